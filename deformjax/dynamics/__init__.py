@@ -1,0 +1,43 @@
+"""Deformation dynamics (thesis Chapter 4): graph state, IN / PropNet, training, rollouts.
+
+Files follow the data's path: ``graph.py`` (Section 4.1: the graph state, contact edges,
+Savitzky-Golay velocities, features, normalisation), ``models.py`` (Section 4.2: Algorithms 6-7 as
+segment-sum message passing in Flax linen), ``data.py`` (Section 4.3: datasets from track files,
+split 16/2/2), ``train.py`` (Section 4.4: optax Adam + reduce-on-plateau, orbax checkpoints,
+resume, data-parallel sharding), ``rollout.py`` (Section 4.4.1: Eq. 4.2 rollouts as one
+``lax.scan``, RMSE per frame and the 1 mm horizon).
+
+Library use (what ``deformjax reproduce`` calls)::
+
+    from deformjax import dynamics
+    ds = dynamics.build_dataset(["a.npz", "b.npz", ...], seed=0)        # Tracks or track files
+    dynamics.save_dataset("ds.npz", ds); ds = dynamics.load_dataset("ds.npz")
+    model_cfg = dynamics.ModelConfig.thesis("propnet")                 # or "in"; 491,003 parameters
+    result = dynamics.train(ds, model_cfg, dynamics.TrainConfig(), "runs/propnet", resume=True)
+    result.history            # per epoch: train_mse, val_mse (normalised), *_phys (m^2/s^2)
+    model = dynamics.load_model("runs/propnet")                       # best validation epoch
+    r = dynamics.rollout(model.model_cfg, model.params, model.normalisation, tracks, T=800,
+                         graph_cfg=model.graph_cfg)
+    r.rmse_m, r.horizon_frames                                        # per-frame RMSE, 1 mm horizon
+"""
+
+from deformjax.dynamics.graph import (Graph, GraphConfig, Normalisation, Trajectory, concatenate_graphs,
+                                      contact_edges, denormalise_features, denormalise_targets,
+                                      fit_normalisation, node_features, normalise_features,
+                                      normalise_graph, normalise_targets, observed_graph,
+                                      savgol_velocities, trajectory_from_tracks)
+from deformjax.dynamics.models import ModelConfig, PropNet, apply, init_params, num_params
+from deformjax.dynamics.data import (Dataset, build_dataset, demo_tracks, load_dataset, save_dataset,
+                                     split_trajectories)
+from deformjax.dynamics.train import TrainConfig, TrainResult, TrainedModel, evaluate, load_model, train
+from deformjax.dynamics.rollout import RolloutResult, rollout, rollout_dataset
+
+__all__ = [
+    "Graph", "GraphConfig", "Normalisation", "Trajectory", "concatenate_graphs", "contact_edges",
+    "denormalise_features", "denormalise_targets", "fit_normalisation", "node_features",
+    "normalise_features", "normalise_graph", "normalise_targets", "observed_graph", "savgol_velocities",
+    "trajectory_from_tracks", "ModelConfig", "PropNet", "apply", "init_params", "num_params", "Dataset",
+    "build_dataset", "demo_tracks", "load_dataset", "save_dataset", "split_trajectories", "TrainConfig",
+    "TrainResult", "TrainedModel", "evaluate", "load_model", "train", "RolloutResult", "rollout",
+    "rollout_dataset",
+]

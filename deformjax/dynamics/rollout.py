@@ -1,0 +1,188 @@
+"""Rollouts of a learned model (thesis Section 4.4.1, "Nodes Position", Eq. 4.2).
+
+How the file is organised:
+
+* Velocity functions -- what predicts v(t+1) from the raw graph of frame t: :class:`ModelVelocity`
+  (normalise, :func:`deformjax.dynamics.apply`, denormalise) and :class:`LabelVelocity`, the
+  "cheating" model of LagrangeBench's rollout test that returns the observed labels.
+* :func:`make_step` -- one rollout step: a fresh observed graph every ``period`` frames; fingertips
+  follow their observed poses and velocities; object edges are held from the last observation;
+  contact edges are recomputed from the predicted positions; x(t+1) = x(t) + dt v(t+1) (Eq. 4.2);
+  the predicted velocity enters the velocity history.
+* :func:`rollout_trajectory` -- the whole trajectory as one jitted ``lax.scan`` (and
+  :func:`rollout_loop`, the same step in a Python loop, the reference of a test and the benchmark);
+  ``jax.vmap`` over stacked trajectories rolls many out at once (:func:`rollout_many`).
+* :func:`rollout`, :func:`rollout_dataset` -- the user API: position RMSE per frame against the
+  observed graphs and the first frame where it exceeds 1 mm.
+
+RMSE of frame t: sqrt(mean over scored object nodes of |x_hat - x|^2) (Euclidean per node, m);
+scored nodes are those present in the last fresh observation and in frame t.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from deformjax.dynamics import graph as G
+from deformjax.dynamics import models
+
+THRESHOLD_M = 1e-3
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelVelocity:
+    """v(t+1) [N, 3] (m/s) from a raw graph with the model; args = (params, normalisation)."""
+
+    model_cfg: models.ModelConfig
+
+    def __call__(self, args, graph: G.Graph, t):
+        params, norm = args
+        pred = models.apply(self.model_cfg, params, G.normalise_graph(norm, graph))
+        return G.denormalise_targets(norm, pred)
+
+
+@dataclasses.dataclass(frozen=True)
+class LabelVelocity:
+    """The cheating model: returns the observed next-frame velocities; args = velocities [T, N, 3]."""
+
+    def __call__(self, args, graph: G.Graph, t):
+        return args[t + 1]
+
+
+class RolloutState(NamedTuple):
+    """positions [N, 3] (object rows predicted), velocity history [N, H+1, 3], node_mask [N] and the
+    object edges held from the last observation."""
+
+    positions: jax.Array
+    history: jax.Array
+    node_mask: jax.Array
+    senders: jax.Array
+    receivers: jax.Array
+    edge_mask: jax.Array
+
+
+def _fresh(traj: G.Trajectory, t, cfg: G.GraphConfig) -> RolloutState:
+    return RolloutState(traj.positions[t], G.history_at(traj.velocities, t, cfg.history), traj.node_mask[t],
+                        traj.object_senders[t], traj.object_receivers[t], traj.object_edge_mask[t])
+
+
+def make_step(velocity_fn, num_object: int, cfg: G.GraphConfig, period: int):
+    """``step(state, t, args, traj) -> (state, (positions_t+1 [M,3], rmse_t+1))`` (see module doc)."""
+
+    def step(state: RolloutState, t, args, traj: G.Trajectory):
+        fresh = _fresh(traj, t, cfg)
+        state = jax.tree.map(lambda a, b: jnp.where(t % period == 0, a, b), fresh, state)
+        N = state.positions.shape[0]
+        is_obj = (jnp.arange(N) < num_object)
+        obs_hist = G.history_at(traj.velocities, t, cfg.history)
+        pos = jnp.where(is_obj[:, None], state.positions, traj.positions[t])
+        hist = jnp.where(is_obj[:, None, None], state.history, obs_hist)
+        mask = jnp.where(is_obj, state.node_mask, traj.node_mask[t])
+        g = G.assemble_graph(pos, hist, mask, state.senders, state.receivers, state.edge_mask,
+                             num_object, cfg.contact_radius_m)
+        v = velocity_fn(args, g, t)
+        new_pos = jnp.where(is_obj[:, None], pos + traj.dt_s * v, pos)          # Eq. 4.2
+        new_hist = jnp.where(is_obj[:, None, None], jnp.concatenate([v[:, None], hist[:, :-1]], axis=1), hist)
+        new_state = state._replace(positions=new_pos, history=new_hist, node_mask=mask)
+        scored = mask[:num_object] & traj.node_mask[t + 1, :num_object]
+        err2 = jnp.sum((new_pos[:num_object] - traj.positions[t + 1, :num_object]) ** 2, axis=-1)
+        rmse = jnp.sqrt(jnp.sum(err2 * scored) / jnp.maximum(jnp.sum(scored), 1))
+        return new_state, (new_pos[:num_object], rmse)
+    return step
+
+
+def _with_static(traj: G.Trajectory) -> G.Trajectory:
+    return traj._replace(num_object=jnp.int32(0))
+
+
+@functools.partial(jax.jit, static_argnames=("velocity_fn", "num_object", "cfg", "period"))
+def rollout_trajectory(velocity_fn, args, traj: G.Trajectory, num_object: int, cfg: G.GraphConfig,
+                       period: int):
+    """One jitted ``lax.scan`` over frames 0..T-2 of ``traj``; returns predicted object positions
+    [T, M, 3] (frame 0 observed) and RMSE [T] (frame 0: 0)."""
+    step = make_step(velocity_fn, num_object, cfg, period)
+    init = _fresh(traj, 0, cfg)
+    _, (pos, rmse) = jax.lax.scan(lambda s, t: step(s, t, args, traj), init,
+                                  jnp.arange(traj.positions.shape[0] - 1))
+    pos = jnp.concatenate([traj.positions[:1, :num_object], pos], axis=0)
+    return pos, jnp.concatenate([jnp.zeros((1,), rmse.dtype), rmse])
+
+
+@functools.partial(jax.jit, static_argnames=("velocity_fn", "num_object", "cfg", "period"))
+def rollout_many(velocity_fn, args, trajs: G.Trajectory, num_object: int, cfg: G.GraphConfig, period: int):
+    """:func:`rollout_trajectory` vmapped over stacked trajectories (leading axis); ``args`` shared
+    (use ``rollout_many_args`` semantics by stacking per-trajectory args yourself if they differ)."""
+    return jax.vmap(lambda tr: rollout_trajectory(velocity_fn, args, tr, num_object, cfg, period))(trajs)
+
+
+def rollout_loop(velocity_fn, args, traj: G.Trajectory, num_object: int, cfg: G.GraphConfig, period: int):
+    """The same rollout as a Python loop of jitted single steps (reference and benchmark)."""
+    step = jax.jit(make_step(velocity_fn, num_object, cfg, period))
+    traj = jax.tree.map(jnp.asarray, _with_static(traj))
+    state = _fresh(traj, 0, cfg)
+    pos, rmse = [traj.positions[0, :num_object]], [jnp.zeros((), jnp.float32)]
+    for t in range(traj.positions.shape[0] - 1):
+        state, (p, r) = step(state, jnp.int32(t), args, traj)
+        pos.append(p)
+        rmse.append(r)
+    return jnp.stack(pos), jnp.stack(rmse)
+
+
+@dataclasses.dataclass
+class RolloutResult:
+    """positions [T, M, 3] predicted (frame 0 observed); observed [T, M, 3]; rmse_m [T];
+    horizon_frames: first frame whose RMSE exceeds ``threshold_m`` (None: never); period: T of the
+    thesis (frames between fresh observations)."""
+
+    positions: np.ndarray
+    observed: np.ndarray
+    rmse_m: np.ndarray
+    horizon_frames: int | None
+    period: int
+    threshold_m: float = THRESHOLD_M
+
+    def summary(self) -> dict:
+        return {"period": self.period, "frames": int(len(self.rmse_m)), "horizon_frames": self.horizon_frames,
+                "rmse_mean_m": float(np.mean(self.rmse_m[1:])) if len(self.rmse_m) > 1 else 0.0,
+                "rmse_final_m": float(self.rmse_m[-1]), "threshold_m": self.threshold_m}
+
+
+def horizon(rmse_m: np.ndarray, threshold_m: float = THRESHOLD_M) -> int | None:
+    over = np.flatnonzero(np.asarray(rmse_m) > threshold_m)
+    return int(over[0]) if len(over) else None
+
+
+def _as_trajectory(tracks, graph_cfg: G.GraphConfig) -> G.Trajectory:
+    if isinstance(tracks, G.Trajectory):
+        return tracks
+    return G.trajectory_from_tracks(tracks, graph_cfg)
+
+
+def rollout(model_cfg: models.ModelConfig, params, norm: G.Normalisation, tracks, T: int = 800,
+            graph_cfg: G.GraphConfig = G.GraphConfig(), *, threshold_m: float = THRESHOLD_M) -> RolloutResult:
+    """Roll ``params`` out over ``tracks`` (a ``Tracks`` or a :class:`Trajectory`) with a fresh
+    observed graph every ``T`` frames (T=1: single-step; T >= the trajectory length: free-running)."""
+    if T < 1:
+        raise ValueError(f"rollout: T (frames between observations) must be >= 1, got {T}")
+    traj = _as_trajectory(tracks, graph_cfg)
+    M = int(traj.num_object)
+    norm = G.Normalisation(*[jnp.asarray(x) for x in norm])
+    pos, rmse = rollout_trajectory(ModelVelocity(model_cfg), (params, norm), _with_static(traj), M, graph_cfg, int(T))
+    rmse = np.asarray(rmse)
+    return RolloutResult(np.asarray(pos), np.asarray(traj.positions[:, :M]), rmse, horizon(rmse, threshold_m),
+                         int(T), threshold_m)
+
+
+def rollout_dataset(model_cfg, params, norm, dataset, split: str = "test", T: int = 800,
+                    threshold_m: float = THRESHOLD_M) -> list[RolloutResult]:
+    """:func:`rollout` on every trajectory of one split of a :class:`~deformjax.dynamics.data.Dataset`
+    (the test split was never used in training or model selection)."""
+    ids = dataset.split[split]
+    return [rollout(model_cfg, params, norm, dataset.trajectories[i], T, dataset.graph_cfg, threshold_m=threshold_m)
+            for i in ids]

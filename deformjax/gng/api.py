@@ -1,0 +1,245 @@
+"""The public entry points ``fit``, ``step`` and ``track``, and the input checks in front of them.
+
+Each public function checks shapes, dtypes and D eagerly (errors name the argument), then calls
+one jitted function with ``cfg`` static:
+
+* ``fit``   -- one frame from scratch: GROWING (Alg. 1-3, or batched) and, for C-GNG/BC-GNG, their
+  ADAPTATION loop (Alg. 4/5 from line 6: frame 1 runs ADAPTATION at least ``min_iters`` times too).
+* ``step``  -- one continual frame: C-GNG (Alg. 4) or BC-GNG (Alg. 5) from the previous graph; for
+  ``method="gng"`` a fresh ``fit`` (GNG is retrained from scratch every frame).
+* ``track`` -- ``fit`` on frame 1 (unless ``init`` is given), then ``step`` on every later frame, as
+  one ``lax.scan``; frame t uses ``jax.random.fold_in(key, t)``.
+
+Conventions shared by all three: non-finite points count as masked; a frame with no valid point
+(fewer than two for a from-scratch GNG frame) keeps the previous graph and sets ``info.empty``
+(its ``qe`` is NaN). Departure from Alg. 2 VII in the continual variants: after frame 1 a node left
+without edges is kept, not removed, because node ids are the region correspondence (Section 3.1.2).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .batch import adapt_bcgng, grow_batch_gng
+from .config import Config
+from .online import adapt_cgng, grow_gng
+from .state import GNGInfo, GNGState, n_nodes, reset_optimizer
+
+
+# ----------------------------------------------------------------------------- traced helpers
+
+def sanitize(points, mask):
+    """Non-finite points become masked; masked rows are zeroed (so junk never reaches arithmetic)."""
+    points = points.astype(jnp.float32)
+    mask = mask & jnp.all(jnp.isfinite(points), axis=-1)
+    return jnp.where(mask[:, None], points, 0.0), mask
+
+
+def compact(points, mask):
+    """Valid points moved to the front in their original order, and their count.
+
+    Online samples index this array below the count, so padding never changes a draw.
+    """
+    n = points.shape[0]
+    target = jnp.where(mask, jnp.cumsum(mask) - 1, n)
+    return jnp.zeros_like(points).at[target].set(points, mode="drop"), jnp.sum(mask).astype(jnp.int32)
+
+
+def _info(state, qe, iterations, saturated, empty, cfg):
+    return GNGInfo(qe=jnp.asarray(qe, jnp.float32), iterations=jnp.asarray(iterations, jnp.int32),
+                   converged=jnp.asarray(qe <= cfg.qe_max), saturated=jnp.asarray(saturated, bool),
+                   empty=jnp.asarray(empty, bool), n_nodes=n_nodes(state))
+
+
+def _fit_frame(points, mask, key, cfg: Config):
+    points, mask = sanitize(points, mask)
+    compact_points, n_valid = compact(points, mask)
+    k_grow, k_adapt = jax.random.split(key)
+    max_grow = cfg.max_iters if cfg.method == "gng" else cfg.grow_max_iters
+    grow = grow_gng if cfg.growth == "thesis" else grow_batch_gng
+    state, qe, iterations, saturated = grow(points, mask, compact_points, n_valid, k_grow, cfg, max_grow)
+    if cfg.method != "gng":
+        state = reset_optimizer(state, cfg)
+        if cfg.method == "cgng":
+            state, qe, more = adapt_cgng(state, points, mask, compact_points, n_valid, k_adapt, cfg)
+        else:
+            state, qe, more = adapt_bcgng(state, points, mask, cfg)
+        iterations = iterations + more
+    return state, _info(state, qe, iterations, saturated, False, cfg)
+
+
+def _continual_frame(state, points, mask, key, cfg: Config):
+    state = reset_optimizer(state, cfg)
+    if cfg.method == "cgng":
+        compact_points, n_valid = compact(points, mask)
+        state, qe, iterations = adapt_cgng(state, points, mask, compact_points, n_valid, key, cfg)
+    else:
+        state, qe, iterations = adapt_bcgng(state, points, mask, cfg)
+    return state, _info(state, qe, iterations, False, False, cfg)
+
+
+def _step_frame(state, points, mask, key, cfg: Config):
+    points, mask = sanitize(points, mask)
+    n_valid = jnp.sum(mask)
+
+    def keep(state, points, mask, key):
+        return state, _info(state, jnp.float32(jnp.nan), 0, False, True, cfg)
+
+    if cfg.method == "gng":
+        return jax.lax.cond(n_valid >= 2, lambda s, p, m, k: _fit_frame(p, m, k, cfg), keep,
+                            state, points, mask, key)
+    return jax.lax.cond(n_valid >= 1, partial(_continual_frame, cfg=cfg), keep,
+                        state, points, mask, key)
+
+
+def _track(frames, masks, key, init, cfg: Config):
+    t0 = 0
+    if init is None:
+        first, first_info = _fit_frame(frames[0], masks[0], jax.random.fold_in(key, 0), cfg)
+        init, t0 = first, 1
+
+    def body(state, xs):
+        t, points, mask = xs
+        state, info = _step_frame(state, points, mask, jax.random.fold_in(key, t), cfg)
+        return state, (state, info)
+
+    ts = jnp.arange(t0, frames.shape[0])
+    _, (states, infos) = jax.lax.scan(body, init, (ts, frames[t0:], masks[t0:]))
+    if t0 == 1:
+        stack = lambda a, b: jnp.concatenate([a[None], b], axis=0)
+        states = jax.tree_util.tree_map(stack, first, states)
+        infos = jax.tree_util.tree_map(stack, first_info, infos)
+    return states, infos
+
+
+_fit_jit = jax.jit(_fit_frame, static_argnames="cfg")
+_step_jit = jax.jit(_step_frame, static_argnames="cfg")
+_track_jit = jax.jit(_track, static_argnames="cfg")
+
+
+# ----------------------------------------------------------------------------- eager checks
+
+def _array(value, name):
+    if not hasattr(value, "shape") or not hasattr(value, "dtype"):
+        try:
+            value = np.asarray(value)
+        except Exception as exc:  # noqa: BLE001 - any conversion failure is the caller's input
+            raise TypeError(f"{name} must be an array, got {type(value).__name__}") from exc
+    return value
+
+
+def _check_cfg(cfg):
+    if not isinstance(cfg, Config):
+        raise TypeError(f"cfg must be a deformjax.gng.Config (e.g. Config.thesis('bcgng')), "
+                        f"got {type(cfg).__name__}")
+
+
+def _check_key(key):
+    if isinstance(key, (int, np.integer)):
+        raise TypeError(f"key must be a jax.random key, e.g. jax.random.key({key}), got the int {key}")
+    key = _array(key, "key")
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        if key.shape != ():
+            raise ValueError(f"key must be a single jax.random key, got a key array of shape {key.shape}")
+    elif not (key.dtype == np.uint32 and key.shape == (2,)):
+        raise TypeError("key must be a jax.random key (jax.random.key(seed) or jax.random.PRNGKey(seed)), "
+                        f"got dtype {key.dtype} shape {key.shape}")
+    return key
+
+
+def _check_points(points, mask, points_name, mask_name, lead=()):
+    """Check ``points [*lead, N, D]`` (real numbers) and ``mask [*lead, N]`` (bool); return f32 points."""
+    points, mask = _array(points, points_name), _array(mask, mask_name)
+    want = len(lead) + 2
+    letters = "".join(f"{c}," for c in lead)
+    if points.ndim != want:
+        raise ValueError(f"{points_name} must have shape [{letters}N,D] (D=3 for clouds in m, D=2 for "
+                         f"pixels), got shape {tuple(points.shape)}")
+    if np.dtype(points.dtype).kind not in "fiu":
+        raise TypeError(f"{points_name} must hold real numbers (float32 preferred), got dtype {points.dtype}")
+    if points.shape[-1] < 1:
+        raise ValueError(f"{points_name} must have at least one coordinate (D >= 1), got D=0")
+    if points.shape[-2] < 1:
+        raise ValueError(f"{points_name} has no rows (N=0); pad to a fixed N and mask instead")
+    if np.dtype(mask.dtype) != np.bool_:
+        raise TypeError(f"{mask_name} must be a boolean array [{letters}N] (True = valid point), got dtype "
+                        f"{mask.dtype}; use mask.astype(bool)")
+    if tuple(mask.shape) != tuple(points.shape[:-1]):
+        raise ValueError(f"{mask_name} must have shape {tuple(points.shape[:-1])} to match {points_name} "
+                         f"{tuple(points.shape)}, got {tuple(mask.shape)}")
+    return jnp.asarray(points, jnp.float32), jnp.asarray(mask)
+
+
+def _count_valid(points, mask):
+    if isinstance(points, jax.core.Tracer) or isinstance(mask, jax.core.Tracer):
+        return None
+    return int(jnp.sum(mask & jnp.all(jnp.isfinite(points), axis=-1)))
+
+
+def _check_state(state, cfg, dim, name="state"):
+    if not isinstance(state, GNGState):
+        raise TypeError(f"{name} must be a GNGState (from gng.fit or gng.step), got {type(state).__name__}")
+    shape = tuple(np.shape(state.positions))
+    if shape != (cfg.capacity, dim):
+        raise ValueError(f"{name}.positions has shape {shape}, but cfg.capacity={cfg.capacity} and the "
+                         f"points have D={dim}: expected {(cfg.capacity, dim)}")
+    if not isinstance(state.node_mask, jax.core.Tracer) and int(jnp.sum(state.node_mask)) < 1:
+        raise ValueError(f"{name} has no active node; grow one first with gng.fit")
+    opt_shapes = jax.tree_util.tree_structure(cfg.optimizer_transform().init(state.positions))
+    if jax.tree_util.tree_structure(state.opt_state) != opt_shapes:
+        raise ValueError(f"{name}.opt_state does not match cfg's optimizer {cfg.optimizer!r}/"
+                         f"{cfg.schedule!r}; continue with the Config the state was made with")
+
+
+# ----------------------------------------------------------------------------- public API
+
+def fit(points, mask, cfg: Config, key) -> tuple[GNGState, GNGInfo]:
+    """Grow a graph on one frame from scratch (Alg. 1-3, or batched GROWING) -> ``(state, info)``.
+
+    ``points [N, D]`` (m for clouds, px for silhouettes), ``mask [N]`` bool. For C-GNG/BC-GNG the
+    method's ADAPTATION loop follows (Alg. 4/5, lines 6-8). Needs at least two valid points.
+    """
+    _check_cfg(cfg)
+    points, mask = _check_points(points, mask, "points", "mask")
+    key = _check_key(key)
+    n = _count_valid(points, mask)
+    if n is not None and n < 2:
+        raise ValueError(f"fit needs at least two valid (finite, unmasked) points to start a graph; "
+                         f"got {n} in points/mask")
+    return _fit_jit(points, mask, key, cfg=cfg)
+
+
+def step(state: GNGState, points, mask, cfg: Config, key) -> tuple[GNGState, GNGInfo]:
+    """One continual frame from ``state`` (C-GNG Alg. 4 / BC-GNG Alg. 5; GNG refits) -> ``(state, info)``.
+
+    Node ids are kept (the region correspondence). An empty frame returns ``state`` unchanged with
+    ``info.empty`` set.
+    """
+    _check_cfg(cfg)
+    points, mask = _check_points(points, mask, "points", "mask")
+    key = _check_key(key)
+    _check_state(state, cfg, points.shape[-1])
+    return _step_jit(state, points, mask, key, cfg=cfg)
+
+
+def track(frames, masks, cfg: Config, key, init: GNGState | None = None) -> tuple[GNGState, GNGInfo]:
+    """Track a sequence ``frames [T, N, D]``, ``masks [T, N]`` as one jitted ``lax.scan``.
+
+    Frame 1 is grown by ``fit`` unless ``init`` (a state to continue from) is given; every later
+    frame is a ``step``. Returns states and infos whose fields gain a leading T.
+    """
+    _check_cfg(cfg)
+    frames, masks = _check_points(frames, masks, "frames", "masks", lead=("T",))
+    key = _check_key(key)
+    if init is None:
+        n = _count_valid(frames[0], masks[0])
+        if n is not None and n < 2:
+            raise ValueError(f"track needs at least two valid points in frames[0] to grow the first graph "
+                             f"(got {n}); drop the leading empty frames or pass init=")
+    else:
+        _check_state(init, cfg, frames.shape[-1], name="init")
+    return _track_jit(frames, masks, key, init, cfg=cfg)

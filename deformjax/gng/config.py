@@ -1,0 +1,190 @@
+"""All settings of GNG, C-GNG and BC-GNG in one frozen, hashable dataclass.
+
+``Config`` is a static argument of every jitted function in :mod:`deformjax.gng` (it is hashed
+by ``jax.jit``), so it holds only numbers, strings and tuples. ``Config.thesis(method)`` returns
+the settings of thesis Section 3.3 (see ``../shared/DESIGN.md``); any field can be overridden.
+
+The optax transformation that applies BC-GNG's Eq. 3.7 displacement is *named* here
+(``optimizer`` + ``schedule`` with their keyword tuples) and built by :meth:`Config.optimizer_transform`
+at trace time, which keeps the config hashable.
+
+Field groups:
+
+* what runs: ``method``, ``capacity`` (M, fixed node slots), ``growth``;
+* stopping: ``qe_max`` (m, Eq. 3.1 target), ``min_iters``, ``max_iters`` (ADAPTATION iterations of
+  a frame), ``grow_max_iters`` (iterations of the first-frame growth);
+* the method's own ADAPTATION (Alg. 2 / Eq. 3.2-3.7): ``eps_b``, ``eps_n``, ``max_age``, ``sigma``;
+* the GNG growth of frame 1 (Alg. 1-3), which C-GNG and BC-GNG run with the GNG settings:
+  ``grow_eps_b``, ``grow_eps_n``, ``grow_max_age``, ``lam``, ``alpha``, ``decay``;
+* batched GROWING (``growth="batch"``, beyond the thesis): ``batch_eps_b``, ``batch_eps_n``,
+  ``grow_fraction``;
+* the BC-GNG optax transformation: ``optimizer``, ``optimizer_params``, ``learning_rate``,
+  ``schedule``, ``schedule_params``;
+* ``exact_winners``: exact two-nearest search instead of the packed-key search (see
+  :mod:`deformjax.gng.nearest`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+METHODS = ("gng", "cgng", "bcgng")
+GROWTHS = ("thesis", "batch")
+
+# Section 3.3 (and DESIGN.md): GNG age 35, eps 0.1/0.005, alpha 0.5, d 0.9995, lambda 100
+# (Fritzke's default; the thesis gives none); C-GNG age 2000, eps 0.1/0.005; BC-GNG age 2000,
+# eps 0.4/0.01; sigma 4 x QE_max (towel 0.6 x QE_max).
+_GNG = dict(eps_b=0.1, eps_n=0.005, max_age=35)
+_THESIS: dict[str, dict[str, Any]] = {
+    "gng": dict(**_GNG, sigma=0.0, max_iters=1000),
+    "cgng": dict(eps_b=0.1, eps_n=0.005, max_age=2000, sigma=4.0, max_iters=20),
+    "bcgng": dict(eps_b=0.4, eps_n=0.01, max_age=2000, sigma=4.0, max_iters=100),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """Settings of one GNG variant (SI units; distances in the points' unit, m for RGB-D clouds).
+
+    Attributes:
+      method: ``"gng"`` (Alg. 1-3, retrained from scratch every frame), ``"cgng"`` (Alg. 4, online
+        continual with the outlier weight of Eq. 3.2-3.4) or ``"bcgng"`` (Alg. 5, batch continual,
+        Eq. 3.5-3.7).
+      capacity: M, the number of node slots. Growth stops there and the info says ``saturated``.
+      qe_max: QE_max of Eq. 3.1, the stopping criterion (m).
+      eps_b, eps_n: learning rates of the closest node and of its neighbours (Alg. 2 III-IV,
+        Eq. 3.4 and 3.7) for this method's ADAPTATION.
+      max_age: a_max, edges older than this are removed (Alg. 2 VII).
+      lam: lambda, samples between two GROWING steps (Alg. 1); also the block size in which online
+        samples are drawn.
+      alpha: GROWING scales the errors of f1 and f2 by alpha (Fritzke's GNG; Alg. 3 omits it).
+      decay: d, every sample multiplies all errors by d (Fritzke's GNG).
+      sigma: the outlier kernel's standard deviation as a multiple of ``qe_max`` (Eq. 3.2-3.3);
+        0 switches the weight off (plain GNG).
+      growth: ``"thesis"`` (Alg. 1-3, one node per lambda samples) or ``"batch"`` (several nodes
+        per batch iteration at the highest-error nodes; see :mod:`deformjax.gng.growing`).
+      min_iters, max_iters: each frame runs ADAPTATION at least ``min_iters`` and at most
+        ``max_iters`` times, stopping as soon as QE <= QE_max. An iteration is one pass over the
+        frame's valid points for C-GNG (Alg. 4), one batch update for BC-GNG (Alg. 5) and one
+        block of ``lam`` samples followed by GROWING for GNG (Alg. 1, with QE checked after every
+        GROWING step).
+      grow_max_iters: cap on the first-frame growth iterations of C-GNG/BC-GNG (blocks of ``lam``
+        samples for ``growth="thesis"``, batch iterations for ``"batch"``).
+      grow_eps_b, grow_eps_n, grow_max_age: the GNG settings C-GNG and BC-GNG grow frame 1 with
+        (Algorithms 4 and 5, line 2). For ``method="gng"`` the method's own ``eps_b`` etc. are used.
+      batch_eps_b, batch_eps_n: learning rates of the batch update used inside batched GROWING.
+      grow_fraction: batched GROWING inserts at most this fraction of the active nodes per iteration.
+      optimizer, optimizer_params: name of an optax optimizer (``optax.<name>(learning_rate, **params)``)
+        that applies BC-GNG's displacement as a pseudo-gradient; ``("sgd", ())`` with
+        ``learning_rate=1`` is Eq. 3.7 exactly.
+      learning_rate: the optimizer's learning rate (the initial value when a schedule is named).
+      schedule, schedule_params: ``"constant"`` or the name of an optax schedule built as
+        ``optax.<name>(init_value=learning_rate, **params)``, e.g. ``"exponential_decay"`` with
+        ``(("transition_steps", 5), ("decay_rate", 0.5))`` (Section 3.3.1). The optimizer state is
+        re-initialised at the start of every frame, so a schedule runs over a frame's iterations.
+      exact_winners: use the exact two-nearest search (slower) instead of the packed-key search.
+    """
+
+    method: str = "bcgng"
+    capacity: int = 128
+    qe_max: float = 0.005
+    eps_b: float = 0.4
+    eps_n: float = 0.01
+    max_age: int = 2000
+    lam: int = 100
+    alpha: float = 0.5
+    decay: float = 0.9995
+    sigma: float = 4.0
+    growth: str = "thesis"
+    min_iters: int = 1
+    max_iters: int = 100
+    grow_max_iters: int = 2000
+    grow_eps_b: float = 0.1
+    grow_eps_n: float = 0.005
+    grow_max_age: int = 35
+    batch_eps_b: float = 1.0
+    batch_eps_n: float = 0.01
+    grow_fraction: float = 0.25
+    batch_adapt_iters: int = 1
+    optimizer: str = "sgd"
+    optimizer_params: tuple = ()
+    learning_rate: float = 1.0
+    schedule: str = "constant"
+    schedule_params: tuple = ()
+    exact_winners: bool = False
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"Config.method must be one of {METHODS}, got {self.method!r}")
+        if self.growth not in GROWTHS:
+            raise ValueError(f"Config.growth must be one of {GROWTHS}, got {self.growth!r}")
+        if int(self.capacity) != self.capacity or self.capacity < 3:
+            raise ValueError(f"Config.capacity must be an integer >= 3 (node slots), got {self.capacity!r}")
+        if not self.qe_max > 0:
+            raise ValueError(f"Config.qe_max must be > 0 (a distance, m), got {self.qe_max!r}")
+        for name in ("eps_b", "eps_n", "grow_eps_b", "grow_eps_n", "batch_eps_b", "batch_eps_n"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"Config.{name} must be a learning rate in [0, 1], got {value!r}")
+        for name in ("max_age", "grow_max_age", "lam", "max_iters", "grow_max_iters", "batch_adapt_iters"):
+            value = getattr(self, name)
+            if int(value) != value or value < 1:
+                raise ValueError(f"Config.{name} must be an integer >= 1, got {value!r}")
+        if int(self.min_iters) != self.min_iters or not 0 <= self.min_iters <= self.max_iters:
+            raise ValueError(f"Config.min_iters must be an integer in [0, max_iters], got {self.min_iters!r}")
+        if not 0.0 < self.alpha <= 1.0 or not 0.0 < self.decay <= 1.0:
+            raise ValueError(f"Config.alpha and Config.decay must be in (0, 1], got {self.alpha!r}, {self.decay!r}")
+        if self.sigma < 0:
+            raise ValueError(f"Config.sigma must be >= 0 (a multiple of qe_max; 0 = no outlier weight), got {self.sigma!r}")
+        if not 0.0 < self.grow_fraction <= 1.0:
+            raise ValueError(f"Config.grow_fraction must be in (0, 1], got {self.grow_fraction!r}")
+        for name in ("optimizer_params", "schedule_params"):
+            value = getattr(self, name)
+            if not isinstance(value, tuple) or not all(isinstance(p, tuple) and len(p) == 2 for p in value):
+                raise ValueError(f"Config.{name} must be a tuple of (name, value) pairs, got {value!r}")
+        hash(self)  # every field must be hashable (Config is a static jit argument)
+
+    @classmethod
+    def thesis(cls, method: str, **overrides) -> "Config":
+        """The Section 3.3 settings of ``method`` ("gng", "cgng", "bcgng"), then ``overrides``.
+
+        C-GNG and BC-GNG carry the GNG settings (``grow_*``, ``lam``, ``alpha``, ``decay``) for the
+        growth of frame 1. The towel uses ``sigma=0.6``: ``Config.thesis("bcgng", sigma=0.6)``.
+        """
+        if method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+        unknown = set(overrides) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise TypeError(f"unknown Config field(s) {sorted(unknown)}; fields: "
+                            f"{[f.name for f in dataclasses.fields(cls)]}")
+        fields = dict(method=method, **_THESIS[method])
+        fields.update(overrides)
+        return cls(**fields)
+
+    def replace(self, **changes) -> "Config":
+        """A copy with ``changes`` applied (validated)."""
+        return dataclasses.replace(self, **changes)
+
+    @property
+    def growth_settings(self) -> tuple[float, float, int]:
+        """(eps_b, eps_n, max_age) of the GNG that grows a graph from scratch (Alg. 1-3)."""
+        if self.method == "gng":
+            return self.eps_b, self.eps_n, self.max_age
+        return self.grow_eps_b, self.grow_eps_n, self.grow_max_age
+
+    def optimizer_transform(self):
+        """The optax ``GradientTransformation`` that applies BC-GNG's Eq. 3.7 displacement."""
+        import optax
+
+        if self.schedule == "constant":
+            lr = self.learning_rate
+        else:
+            make_schedule = getattr(optax, self.schedule, None)
+            if make_schedule is None:
+                raise ValueError(f"Config.schedule {self.schedule!r} is not an optax schedule")
+            lr = make_schedule(init_value=self.learning_rate, **dict(self.schedule_params))
+        make_opt = getattr(optax, self.optimizer, None)
+        if make_opt is None:
+            raise ValueError(f"Config.optimizer {self.optimizer!r} is not an optax optimizer")
+        return make_opt(learning_rate=lr, **dict(self.optimizer_params))

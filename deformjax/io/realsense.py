@@ -1,0 +1,86 @@
+"""RealSense SDK recordings (``.bag`` written by ``rs.config.enable_record_to_file`` or the
+RealSense Viewer), played back with ``pyrealsense2`` (optional extra ``deformjax[realsense]``;
+it needs the system's libusb). ``pyrealsense2`` is imported only when a recording is read.
+
+Depth is aligned to color with ``rs.align(rs.stream.color)`` (as the realsense2_camera node's
+``aligned_depth_to_color`` topic, which the thesis used, Section 3.2.2); the depth scale comes from
+the recorded device's depth sensor and the intrinsics from the color stream. Playback is not real
+time, so no frame is dropped.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from deformjax.io.recording import Frame, Recording
+
+
+def _import_pyrealsense2():
+    try:
+        import pyrealsense2 as rs
+    except ImportError as err:
+        raise ImportError(
+            "reading RealSense recordings needs pyrealsense2, which is not installed: "
+            "pip install 'deformjax[realsense]' (it needs the system's libusb, e.g. "
+            "apt-get install libusb-1.0-0). Alternatively read the .bag with rosbags: "
+            "deformjax.io.read_bag(path, color_topic=..., depth_topic=...)") from err
+    return rs
+
+
+def read_realsense(path: str | os.PathLike, max_frames: int | None = None) -> Recording:
+    """A :class:`~deformjax.io.recording.Recording` of a RealSense ``.bag`` recording."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"RealSense recording {path!r} does not exist")
+    rs = _import_pyrealsense2()
+
+    def start():
+        pipeline = rs.pipeline()
+        config = rs.config()
+        rs.config.enable_device_from_file(config, path, repeat_playback=False)
+        config.enable_stream(rs.stream.color, rs.format.rgb8)
+        config.enable_stream(rs.stream.depth, rs.format.z16)
+        try:
+            profile = pipeline.start(config)
+        except RuntimeError as err:
+            raise ValueError(f"cannot play back {path!r} with pyrealsense2 ({err}); does it hold color "
+                             f"and depth streams?") from err
+        profile.get_device().as_playback().set_real_time(False)
+        return pipeline, profile
+
+    pipeline, profile = start()
+    try:
+        depth_scale = profile.get_device().first_depth_sensor().get_depth_scale()
+        intr = profile.get_stream(rs.stream.color).as_video_stream_profile().get_intrinsics()
+        K = np.array([[intr.fx, 0, intr.ppx], [0, intr.fy, intr.ppy], [0, 0, 1]], np.float64)
+        fps = profile.get_stream(rs.stream.color).fps() or 30
+        duration_s = profile.get_device().as_playback().get_duration().total_seconds()
+    finally:
+        pipeline.stop()
+    n = int(round(duration_s * fps))
+    if max_frames is not None:
+        n = min(n, max_frames)
+
+    def frames():
+        pipeline, _ = start()
+        align = rs.align(rs.stream.color)
+        t = 0
+        try:
+            while max_frames is None or t < max_frames:
+                ok, fs = pipeline.try_wait_for_frames(1000)
+                if not ok:
+                    break
+                fs = align.process(fs)
+                color, depth = fs.get_color_frame(), fs.get_depth_frame()
+                if not color or not depth:
+                    continue
+                yield Frame(np.asanyarray(color.get_data()).copy(), np.asanyarray(depth.get_data()).copy(),
+                            t / fps)
+                t += 1
+        finally:
+            pipeline.stop()
+
+    return Recording(source=path, num_frames=n, dt=1.0 / fps, frame_fn=frames, intrinsics=K,
+                     depth_scale=float(depth_scale), meta={"frame_count_estimated": True})

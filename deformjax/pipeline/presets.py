@@ -1,0 +1,169 @@
+"""Presets of ``deformjax reproduce``: how much of the thesis' experiment to run.
+
+Three sizes of the same pipeline, all defined here (one place for every default):
+
+* ``tiny``   -- the end-to-end test: one object, three very short trajectories, a narrow model,
+  one quantization error. Seconds of compute once compiled; proves every stage and figure runs.
+* ``quick``  -- the README's main job (<= 10 minutes on 2 CPU cores): the small sponge, a few
+  short squeeze-and-release trajectories, thesis-size IN and PropNet, the QE sweep of
+  Figures 3.13-3.14 on one trajectory.
+* ``thesis`` -- Section 4.4 as written: 5 objects x 20 trajectories x 800 frames at 30 Hz, split
+  16/2/2 by trajectory, 20 epochs at batch size 1, QE_max 0.007/0.005/0.003 for the runtime study.
+  Frames are streamed through perception in chunks and never stored.
+
+A preset is a frozen dataclass; ``get_preset(name, **overrides)`` returns one with fields replaced
+(``objects=("ball",)`` from ``--objects``). Every field that changes a result is part of the
+settings that key the stage cache (:mod:`deformjax.pipeline.stages`), so changing a field reruns
+exactly the stages it affects.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+THESIS_OBJECTS = ("ball", "large_sponge", "small_sponge", "towel", "toy")
+METHODS = ("gng", "cgng", "bcgng")
+MODELS = ("in", "propnet")
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    """Everything ``reproduce`` needs to know, in SI units.
+
+    Attributes:
+      name: preset name.
+      objects: objects to run (``deformjax.sim.OBJECTS`` names); the first one that is the
+        small sponge (else the first) is the *figure object* of Chapters 3 and 4.
+      trajectories: trajectories per object (seeds ``seed, seed+1, ...``).
+      frames: frames per trajectory (30 Hz).
+      split: (train, validation, test) trajectory counts; must sum to ``trajectories``.
+      seed: base seed of the trajectories and of every random key downstream.
+      chunk: frames per simulator chunk streamed through perception.
+      max_points: N_max of the padded object point cloud per frame.
+      capacity: M, the fixed node capacity of every GNG graph.
+      qe_max: QE_max (m) of the tracks that feed the dynamics and the Ch. 3 figures (thesis 0.005).
+      qe_sweep: QE_max values of the runtime study (Figures 3.13-3.14).
+      methods: GNG variants compared in Chapter 3.
+      dynamics_method: the variant whose tracks become the graph dataset (Ch. 4 uses BC-GNG).
+      eval_trajectories: how many trajectories of the figure object the three-variant comparison
+        (runtime, smoothness, correspondence) runs on.
+      gng_overrides: extra ``gng.Config.thesis`` fields as (name, value) pairs.
+      model_size: ``"thesis"`` (``dynamics.ModelConfig.thesis``, 491,003 parameters) or ``"small"``
+        (``ModelConfig.small``, the same layout a few thousand parameters wide; ``tiny`` only).
+      model_overrides: extra ``ModelConfig`` fields as (name, value) pairs.
+      models: dynamics models to train.
+      epochs: training epochs (thesis 20).
+      batch_size: graphs per training step (thesis 1).
+      rollout_T: observation intervals T of Figure 4.9 (``frames`` means free-running).
+      correspondence_k: k of the region-correspondence metric (see ``metrics.correspondence_mm``).
+      fingertips: ``"perception"`` (ArUco poses from the rendered frames, as the thesis) or
+        ``"ground_truth"`` (the simulator's poses).
+      figure_frames: how many frames the point-cloud/graph sequence figures show.
+    """
+
+    name: str
+    objects: tuple[str, ...] = ("small_sponge",)
+    trajectories: int = 6
+    frames: int = 150
+    split: tuple[int, int, int] = (4, 1, 1)
+    seed: int = 0
+    chunk: int = 150
+    max_points: int = 2000
+    capacity: int = 64
+    qe_max: float = 0.005
+    qe_sweep: tuple[float, ...] = (0.007, 0.005, 0.003)
+    methods: tuple[str, ...] = METHODS
+    dynamics_method: str = "bcgng"
+    eval_trajectories: int = 1
+    gng_overrides: tuple[tuple[str, Any], ...] = ()
+    model_size: str = "thesis"
+    model_overrides: tuple[tuple[str, Any], ...] = ()
+    models: tuple[str, ...] = MODELS
+    epochs: int = 20
+    batch_size: int = 1
+    rollout_T: tuple[int, ...] = (1, 10, 50, 150)
+    correspondence_k: int = 8
+    fingertips: str = "perception"
+    figure_frames: int = 4
+
+    def __post_init__(self):
+        if not self.objects:
+            raise ValueError("preset needs at least one object (--objects)")
+        if sum(self.split) != self.trajectories:
+            raise ValueError(f"preset {self.name!r}: split {self.split} must sum to trajectories="
+                             f"{self.trajectories}")
+        if min(self.split) < 1:
+            raise ValueError(f"preset {self.name!r}: split {self.split} needs at least one "
+                             f"trajectory in each of train, validation and test")
+        if self.eval_trajectories > self.trajectories:
+            raise ValueError(f"preset {self.name!r}: eval_trajectories={self.eval_trajectories} "
+                             f"exceeds trajectories={self.trajectories}")
+        if self.chunk < 1 or self.frames < 8:
+            raise ValueError(f"preset {self.name!r}: frames must be >= 8 and chunk >= 1")
+        if self.fingertips not in ("perception", "ground_truth"):
+            raise ValueError(f"fingertips must be 'perception' or 'ground_truth', got {self.fingertips!r}")
+        unknown = set(self.methods) - set(METHODS)
+        if unknown or self.dynamics_method not in METHODS:
+            raise ValueError(f"unknown GNG method(s) {sorted(unknown) or self.dynamics_method}; "
+                             f"choose from {METHODS}")
+        if set(self.models) - set(MODELS):
+            raise ValueError(f"unknown model(s) {sorted(set(self.models) - set(MODELS))}; choose from {MODELS}")
+        if self.model_size not in ("thesis", "small"):
+            raise ValueError(f"model_size must be 'thesis' or 'small', got {self.model_size!r}")
+        if self.qe_max not in self.qe_sweep:
+            raise ValueError(f"qe_max={self.qe_max} must be one of qe_sweep={self.qe_sweep}")
+
+    @property
+    def figure_object(self) -> str:
+        """The object of the Ch. 3/4 figures: the small sponge when it runs, as in the thesis."""
+        return "small_sponge" if "small_sponge" in self.objects else self.objects[0]
+
+    @property
+    def seeds(self) -> tuple[int, ...]:
+        return tuple(range(self.seed, self.seed + self.trajectories))
+
+    def split_seeds(self) -> dict[str, tuple[int, ...]]:
+        """Trajectory seeds per split, in order: train first, then validation, then test."""
+        s, (a, b, _) = self.seeds, self.split
+        return {"train": s[:a], "val": s[a:a + b], "test": s[a + b:]}
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["gng_overrides"] = dict(self.gng_overrides)
+        d["model_overrides"] = dict(self.model_overrides)
+        return d
+
+
+PRESETS: dict[str, Preset] = {
+    "tiny": Preset(
+        name="tiny", objects=("small_sponge",), trajectories=3, frames=24, split=(1, 1, 1),
+        chunk=24, max_points=400, capacity=32, qe_sweep=(0.005,), epochs=2, batch_size=8,
+        model_size="small", rollout_T=(1, 24), correspondence_k=8,
+        figure_frames=3,
+    ),
+    "quick": Preset(
+        name="quick", objects=("small_sponge",), trajectories=6, frames=150, split=(4, 1, 1),
+        chunk=50, max_points=2000, capacity=128, epochs=10, batch_size=8,
+        rollout_T=(1, 10, 50, 150),
+    ),
+    "thesis": Preset(
+        name="thesis", objects=THESIS_OBJECTS, trajectories=20, frames=800, split=(16, 2, 2),
+        chunk=100, max_points=5000, capacity=128, epochs=20, batch_size=1,
+        rollout_T=(1, 10, 50, 100, 800), eval_trajectories=1,
+    ),
+}
+
+
+def get_preset(name: str, **overrides: Any) -> Preset:
+    """The named preset with ``overrides`` applied (``None`` values are ignored)."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    for key in ("objects", "qe_sweep", "rollout_T", "methods", "models", "split"):
+        if key in overrides:
+            overrides[key] = tuple(overrides[key])
+    try:
+        return dataclasses.replace(PRESETS[name], **overrides)
+    except TypeError as err:
+        raise ValueError(f"bad preset override for {name!r}: {err}") from err

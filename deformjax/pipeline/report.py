@@ -1,0 +1,292 @@
+"""``metrics.json`` and ``report.md``: every number of a run, beside the thesis' own.
+
+:func:`write_metrics` writes the metrics dict as it is (atomically). :func:`write_report` renders
+``report.md`` from the same dict, so the report never shows a number that is not in the JSON. The
+report has one section per figure group (the figure, a table of our numbers beside the thesis',
+and what the numbers say), then a reading that compares the thesis' qualitative findings with ours.
+The reading's sentences are chosen by comparing numbers, never written in advance.
+
+Expected layout of ``metrics`` (missing parts are reported as not run)::
+
+    preset, figure_object, wall_seconds, failures: {experiment: message}
+    tracking.<gng|cgng|bcgng>.{ms_per_frame, first_frame_ms, correspondence_mm,
+        correspondence_drift_mm, smoothness, smoothness_global, nodes_mean, qe_mean_m, by_qe}
+    tracking.k
+    dynamics.<in|propnet>.{train_mse, val_mse (per epoch, m^2/s^2), single_step_rmse_m,
+        horizon_1mm_frames, rmse_by_T, params}
+    figures: {name: relative path}
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Any, Mapping
+
+from deformjax.pipeline.stages import write_json_atomic
+
+THESIS = {
+    "seconds_per_frame": {"gng": 80.7, "cgng": 7.4, "bcgng": 0.4},   # Section 3.3.1, QE 0.005
+    "nodes_at_0.005": 34,                                             # Section 3.3.1
+    "mse_order": 1e-9,                                                # Section 4.4.1, Fig. 4.7
+    "single_step_rmse_order_m": 1e-7,                                 # Section 4.4.1, Fig. 4.9
+    "horizon_frames": 50,                                             # Section 4.4.1, Fig. 4.9
+}
+METHOD_LABELS = {"gng": "GNG", "cgng": "C-GNG", "bcgng": "BC-GNG"}
+MODEL_LABELS = {"in": "IN", "propnet": "PropNet"}
+
+
+def write_metrics(path: str | os.PathLike, metrics: Mapping[str, Any]) -> None:
+    write_json_atomic(path, metrics)
+
+
+def _fmt(x: Any, digits: int = 3) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    if isinstance(x, int):
+        return str(x)
+    if isinstance(x, float):
+        if math.isnan(x):
+            return "n/a"
+        if x != 0 and (abs(x) < 1e-2 or abs(x) >= 1e5):
+            return f"{x:.{digits - 1}e}"
+        return f"{x:.{digits}g}"
+    return str(x)
+
+
+def _table(header: list[str], rows: list[list[Any]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(_fmt(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def _img(figures: Mapping[str, str], name: str, caption: str) -> str:
+    if name not in figures:
+        return f"*(figure {name} was not produced)*"
+    return f"![{caption}]({figures[name]})"
+
+
+def _best(values: Mapping[str, float], lower: bool = True) -> str | None:
+    vals = {k: v for k, v in values.items() if v is not None and not math.isnan(v)}
+    if not vals:
+        return None
+    return (min if lower else max)(vals, key=vals.get)
+
+
+def reading(metrics: Mapping[str, Any]) -> list[str]:
+    """Sentences comparing the thesis' findings with this run's numbers."""
+    out: list[str] = []
+    tr = metrics.get("tracking", {})
+    methods = [m for m in ("gng", "cgng", "bcgng") if m in tr]
+    if methods:
+        speed = {m: tr[m].get("ms_per_frame") for m in methods}
+        smooth = {m: tr[m].get("smoothness") for m in methods}
+        corr = {m: tr[m].get("correspondence_mm") for m in methods}
+        for what, vals, word in (("fastest", speed, "ms per frame"), ("smoothest", smooth, "mm RMS second difference"),
+                                 ("best region correspondence", corr, "mm")):
+            b = _best(vals)
+            if b is None:
+                continue
+            listing = ", ".join(f"{METHOD_LABELS[m]} {_fmt(vals[m])}" for m in methods)
+            verdict = "agrees with" if b == "bcgng" else "does NOT agree with"
+            out.append(f"**{what.capitalize()}: {METHOD_LABELS[b]}** ({listing} {word}); this {verdict} the "
+                       f"thesis, where BC-GNG is {what}.")
+        if "bcgng" in speed and speed["bcgng"] is not None:
+            ratio = THESIS["seconds_per_frame"]["bcgng"] * 1e3 / speed["bcgng"]
+            out.append(f"Absolute speed is not comparable with the thesis (its Python GNG on a laptop CPU versus "
+                       f"jitted JAX here, and a synthetic cloud of a different size): BC-GNG runs "
+                       f"{_fmt(speed['bcgng'])} ms per frame against the thesis' 400 ms ({_fmt(ratio)}x).")
+        n = tr.get("bcgng", {}).get("nodes_mean")
+        if n is not None:
+            out.append(f"At QE_max 0.005 m BC-GNG uses {_fmt(n)} nodes on average; the thesis reports 34 for its "
+                       f"partial overhead view of the real small sponge. The count depends on how much surface the "
+                       f"camera sees, so only the order of magnitude is meant to agree.")
+    dy = metrics.get("dynamics", {})
+    if "in" in dy and "propnet" in dy:
+        vi, vp = dy["in"].get("val_mse") or [], dy["propnet"].get("val_mse") or []
+        k = min(3, len(vi), len(vp))
+        if k:
+            early_i, early_p = sum(vi[:k]) / k, sum(vp[:k]) / k
+            verdict = "agrees with" if early_p < early_i else "does NOT agree with"
+            out.append(f"**PropNet vs IN early in training**: mean validation MSE over the first {k} epochs "
+                       f"{_fmt(early_p)} (PropNet) vs {_fmt(early_i)} (IN) m^2/s^2; this {verdict} the thesis "
+                       f"(PropNet lower early).")
+    for model in ("in", "propnet"):
+        d = dy.get(model)
+        if not d:
+            continue
+        s = d.get("single_step_rmse_m")
+        if s is not None:
+            verdict = "far below" if s < 1e-4 else ("below" if s < 1e-3 else "ABOVE")
+            out.append(f"{MODEL_LABELS[model]} single-step (T=1) position RMSE {_fmt(s)} m is {verdict} 1 mm "
+                       f"(thesis: order 1e-7 m).")
+        h = d.get("horizon_1mm_frames")
+        if h is not None:
+            out.append(f"{MODEL_LABELS[model]} free-running rollouts stay within 1 mm for {h} frames "
+                       f"(thesis: about 50 frames; trajectories here have {metrics.get('preset', {}).get('frames', '?')} "
+                       f"frames).")
+    for name, msg in (metrics.get("failures") or {}).items():
+        out.append(f"**{name} did not run**: {msg}")
+    return out
+
+
+def stage_seconds(history) -> dict[str, dict[str, Any]]:
+    """Build seconds per stage kind (``observe``, ``track``, ...), each unit counted once."""
+    seen, out = set(), {}
+    for h in history:
+        if (h["name"], h["key"]) in seen:
+            continue
+        seen.add((h["name"], h["key"]))
+        kind = h["name"].split("/")[0]
+        d = out.setdefault(kind, {"units": 0, "built": 0, "seconds": 0.0})
+        d["units"] += 1
+        d["built"] += 0 if h["cached"] else 1
+        d["seconds"] += float(h["build_seconds"])
+    return out
+
+
+def write_report(out_dir: str | os.PathLike, metrics: Mapping[str, Any]) -> str:
+    """Render ``out_dir/report.md`` from ``metrics`` (figure paths relative to ``out_dir``)."""
+    out_dir = Path(out_dir)
+    figs: Mapping[str, str] = metrics.get("figures", {})
+    preset = metrics.get("preset", {})
+    tr = metrics.get("tracking", {})
+    dy = metrics.get("dynamics", {})
+    obj = metrics.get("figure_object", "?")
+    methods = [m for m in ("gng", "cgng", "bcgng") if m in tr]
+    models = [m for m in ("in", "propnet") if m in dy]
+    L: list[str] = []
+    L.append(f"# deformjax reproduce: preset `{preset.get('name', '?')}`\n")
+    L.append(f"Objects {', '.join(preset.get('objects', []))}; {preset.get('trajectories')} trajectories x "
+             f"{preset.get('frames')} frames at 30 Hz per object (split {preset.get('split')}); up to "
+             f"{preset.get('max_points')} points per cloud, node capacity {preset.get('capacity')}, QE_max "
+             f"{preset.get('qe_max')} m. Chapter 3/4 figures show the **{obj}**. Wall time "
+             f"{_fmt(metrics.get('wall_seconds'))} s (cached stages count their original build time in "
+             f"`metrics.json` `stages`). Every number here is in `metrics.json`.\n")
+    if metrics.get("notes"):
+        L += [f"- {n}" for n in metrics["notes"]]
+        L.append("")
+
+    L.append("## Reading\n")
+    L += [f"- {s}" for s in reading(metrics)] or ["- (no results)"]
+    L.append("")
+
+    per = metrics.get("perception") or {}
+    if per:
+        L.append("## Perception (Section 3.2.2) on the first trajectory\n")
+        L.append("Segmentation (HSV back-projection + depth crop) scored against the simulator's visible-object "
+                 "mask; fingertip poses (ArUco + PnP + depth plane) against the simulator's marker poses.\n")
+        L.append(_table(["mask IoU (mean)", "points per cloud", "fingertip frames seen", "fingertip error (median mm)",
+                         "sim+render ms/frame", "perception ms/frame"],
+                        [[per.get("iou_mean"), per.get("points_mean"), per.get("fingertip_seen_fraction"),
+                          per.get("fingertip_error_mm_median"), per.get("sim_ms_per_frame"),
+                          per.get("perception_ms_per_frame")]]))
+        if per.get("fingers_never_seen"):
+            L.append(f"\nFingers whose marker was never seen (their ground-truth poses were used): "
+                     f"{per['fingers_never_seen']}")
+        L.append("")
+
+    L.append("## Point clouds and graphs (Figures 3.10-3.12, 4.6)\n")
+    for m, num in (("gng", "3.10"), ("cgng", "3.11"), ("bcgng", "3.12")):
+        L.append(_img(figs, f"fig3_{num.split('.')[1]}_{m}_sequence", f"Fig. {num}: {METHOD_LABELS[m]}"))
+    L.append(_img(figs, "fig4_6_augmented_graph", "Fig. 4.6: graph with contact nodes"))
+    L.append("")
+
+    L.append("## Runtime (Figures 3.13-3.14)\n")
+    L.append(_img(figs, "fig3_13_runtime_sequence", "Fig. 3.13"))
+    L.append(_img(figs, "fig3_14_runtime_mean", "Fig. 3.14"))
+    if methods:
+        rows = []
+        for m in methods:
+            t = tr[m]
+            ours_s = t.get("ms_per_frame", float("nan")) / 1e3
+            rows.append([METHOD_LABELS[m], t.get("ms_per_frame"), THESIS["seconds_per_frame"][m],
+                         THESIS["seconds_per_frame"][m] / ours_s if ours_s else None,
+                         t.get("first_frame_ms"), t.get("nodes_mean"), THESIS["nodes_at_0.005"], t.get("qe_mean_m"),
+                         t.get("iterations_mean")])
+        L.append("\nAt QE_max 0.005 m, mean over frames t > 1:\n")
+        L.append(_table(["method", "ours ms/frame", "thesis s/frame", "thesis/ours", "first frame ms",
+                         "nodes (ours)", "nodes (thesis)", "mean QE (m)", "iterations/frame"], rows))
+        sweep_rows = []
+        for m in methods:
+            for qe, v in sorted((tr[m].get("by_qe") or {}).items(), key=lambda kv: -float(kv[0])):
+                sweep_rows.append([METHOD_LABELS[m], float(qe), v.get("ms_per_frame"), v.get("first_frame_ms"),
+                                   v.get("nodes_mean")])
+        if sweep_rows:
+            L.append("\nQE sweep (one trajectory):\n")
+            L.append(_table(["method", "QE_max (m)", "ms/frame", "first frame ms", "nodes"], sweep_rows))
+    L.append("")
+
+    L.append("## Temporal smoothing (Figure 3.15)\n")
+    L.append(_img(figs, "fig3_15_displacement", "Fig. 3.15"))
+    if methods:
+        L.append("\nSmoothness = RMS second difference of node positions between consecutive frames "
+                 "(mm; lower is smoother). The thesis shows this only as plots (GNG noisy, BC-GNG a low-pass).\n")
+        L.append(_table(["method", "smoothness, nodes (mm)", "smoothness, centroid (mm)"],
+                        [[METHOD_LABELS[m], tr[m].get("smoothness"), tr[m].get("smoothness_global")] for m in methods]))
+    L.append("")
+
+    L.append("## Region correspondence (Figures 3.16-3.18)\n")
+    for m, num in (("gng", "16"), ("cgng", "17"), ("bcgng", "18")):
+        L.append(_img(figs, f"fig3_{num}_{m}_nodes", f"Fig. 3.{num}: {METHOD_LABELS[m]}"))
+    L.append(_img(figs, "correspondence", "correspondence error per frame"))
+    if methods:
+        k = tr.get("k", "?")
+        L.append(f"\nCorrespondence error = RMS over nodes and frames of the distance between a node and the mean "
+                 f"current position of the k = {k} ground-truth particles nearest to it at the first frame (mm). "
+                 f"Drift = the same after removing each node's frame-1 offset. The thesis judged this by eye only.\n")
+        L.append(_table(["method", "correspondence (mm)", "drift (mm)"],
+                        [[METHOD_LABELS[m], tr[m].get("correspondence_mm"), tr[m].get("correspondence_drift_mm")]
+                         for m in methods]))
+    L.append("")
+
+    L.append("## Training (Figures 4.7-4.8)\n")
+    L.append(_img(figs, "fig4_7_training", "Fig. 4.7"))
+    L.append(_img(figs, "fig4_8_in_vs_propnet", "Fig. 4.8"))
+    if models:
+        L.append("")
+        L.append(_table(["model", "params", "train MSE last (m^2/s^2)", "val MSE first", "val MSE last",
+                         "thesis MSE order"],
+                        [[MODEL_LABELS[m], dy[m].get("params"), (dy[m].get("train_mse") or [None])[-1],
+                          (dy[m].get("val_mse") or [None])[0], (dy[m].get("val_mse") or [None])[-1],
+                          THESIS["mse_order"]] for m in models]))
+    L.append("")
+
+    L.append("## Rollouts (Figure 4.9)\n")
+    L.append(_img(figs, "fig4_9_rollout_rmse", "Fig. 4.9"))
+    if models:
+        L.append("\nOn the test trajectories (never used for training or model selection):\n")
+        L.append(_table(["model", "single-step RMSE (m)", "thesis single-step", "1 mm horizon (frames)",
+                         "thesis horizon"],
+                        [[MODEL_LABELS[m], dy[m].get("single_step_rmse_m"), THESIS["single_step_rmse_order_m"],
+                          dy[m].get("horizon_1mm_frames"), THESIS["horizon_frames"]] for m in models]))
+        rows = []
+        for m in models:
+            for T, v in sorted((dy[m].get("rmse_by_T") or {}).items(), key=lambda kv: int(kv[0])):
+                rows.append([MODEL_LABELS[m], int(T), v])
+        if rows:
+            L.append("\nMean position RMSE over frames, per observation interval T:\n")
+            L.append(_table(["model", "T", "mean RMSE (m)"], rows))
+    L.append("")
+
+    times = stage_seconds(metrics.get("stages") or [])
+    if times:
+        L.append("## Where the time went\n")
+        L.append("Build time of every stage unit this run used (cached units count the time they took when built).\n")
+        L.append(_table(["stage", "units", "built this run", "seconds"],
+                        [[k, v["units"], v["built"], v["seconds"]] for k, v in times.items()]))
+        L.append("")
+
+    if metrics.get("failures"):
+        L.append("## Stages that failed\n")
+        for name, msg in metrics["failures"].items():
+            L.append(f"- **{name}**: {msg}")
+        L.append("")
+    path = out_dir / "report.md"
+    tmp = out_dir / f".report.md.tmp-{os.getpid()}"
+    tmp.write_text("\n".join(L) + "\n")
+    os.replace(tmp, path)
+    return str(path)

@@ -1,0 +1,249 @@
+"""Stage runner: cached, atomic, validated units of pipeline work.
+
+A *stage unit* is one named piece of work, e.g. ``"observe/small_sponge/003"``, described by
+
+* ``settings`` -- a JSON-able dict of everything that determines its output (preset fields, GNG
+  config, stage version),
+* ``inputs``   -- the :class:`StageResult` s it reads (their keys enter this unit's key),
+* ``build(out_dir)`` -- writes the unit's files into a fresh, empty directory,
+* ``validate(out_dir)`` -- optional: loads the files and raises if they are unusable.
+
+Key, layout and validity::
+
+    key  = sha256(canonical JSON of {name, settings, deformjax version, input keys})[:16]
+    root/<name>/<key>/            the unit's files
+    root/<name>/<key>/manifest.json   written last: key, settings, inputs, per-file size + sha256,
+                                      build seconds
+
+A finished unit is reused only if its manifest loads, names the same key, every listed file exists
+with the recorded size and sha256, and ``validate`` passes. Anything else (a truncated file, a file
+edited by hand, a crash between files) is reported and the unit is rebuilt, never trusted.
+
+Atomicity: ``build`` writes into ``root/<name>/.<key>.tmp-<pid>-<rand>/``; the manifest goes in
+last and the directory is moved into place with one ``os.replace``. An interrupted run leaves only
+temporary directories, removed when the unit is next built, so rerunning the same command continues
+from the last finished unit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import time
+import uuid
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+MANIFEST = "manifest.json"
+
+BuildFn = Callable[[Path], Any]
+ValidateFn = Callable[[Path], None]
+
+
+class StageError(RuntimeError):
+    """A stage could not be built; the message names the stage and what to do."""
+
+
+@dataclasses.dataclass(frozen=True)
+class StageResult:
+    """A finished stage unit: where its files are and whether this run rebuilt them."""
+
+    name: str
+    key: str
+    path: Path
+    cached: bool
+    build_seconds: float
+    info: dict[str, Any]
+
+    def file(self, name: str) -> Path:
+        return self.path / name
+
+
+def _jsonable(value: Any) -> Any:
+    """Settings -> plain JSON types (tuples to lists, numpy scalars to Python, dataclasses to dicts)."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _jsonable(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in sorted(value.items(), key=lambda kv: str(kv[0]))}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (str, int, float, bool)) or value is None:
+        return value
+    return repr(value)
+
+
+def settings_key(name: str, settings: dict[str, Any], input_keys: Sequence[str] = ()) -> str:
+    """The cache key of a unit: a hash of its name, resolved settings and input keys."""
+    from deformjax import __version__
+
+    payload = json.dumps({"name": name, "settings": _jsonable(settings), "version": __version__,
+                          "inputs": list(input_keys)}, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+
+def file_sha256(path: Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
+    """Write JSON so that a crash never leaves a half-written file under ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:6]}")
+    with open(tmp, "w") as f:
+        json.dump(_jsonable(obj), f, indent=2)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def save_npz_atomic(path: str | os.PathLike, **arrays: Any) -> None:
+    """``np.savez_compressed`` through a temporary name and ``os.replace``."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}-{uuid.uuid4().hex[:6]}.npz")
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def load_npz(path: str | os.PathLike, required: Sequence[str] = ()) -> dict[str, np.ndarray]:
+    """Load every array of an ``.npz``; raise ``ValueError`` naming the file if it is unreadable
+    or lacks a ``required`` key, or if a float array holds non-finite values where it should not."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            out = {k: data[k] for k in data.files}
+    except Exception as err:  # zipfile.BadZipFile, OSError, ValueError, EOFError, zlib.error
+        raise ValueError(f"{path} is not a readable .npz ({type(err).__name__}: {err})") from err
+    missing = [k for k in required if k not in out]
+    if missing:
+        raise ValueError(f"{path} lacks the arrays {missing} (has {sorted(out)})")
+    return out
+
+
+class Runner:
+    """Runs stage units under ``root`` with caching (see the module docstring).
+
+    Args:
+      root: cache directory (``runs/NAME/stages``).
+      force: unit-name prefixes to rebuild even when a valid cached copy exists.
+      log: where one-line messages go (a rebuilt broken unit is always reported).
+    """
+
+    def __init__(self, root: str | os.PathLike, force: Sequence[str] = (),
+                 log: Callable[[str], None] = print):
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.force = tuple(force)
+        self.log = log
+        self.history: list[dict[str, Any]] = []
+        self._done: dict[tuple[str, str], StageResult] = {}   # units finished or checked in this run
+
+    # -- validity -------------------------------------------------------------------------------
+    def check(self, path: Path, key: str, validate: ValidateFn | None) -> tuple[dict | None, str]:
+        """(manifest, "") if the unit at ``path`` is complete and valid, else (None, reason)."""
+        if not path.is_dir():
+            return None, "not built yet"
+        try:
+            with open(path / MANIFEST) as f:
+                manifest = json.load(f)
+        except (OSError, ValueError) as err:
+            return None, f"manifest unreadable ({err})"
+        if manifest.get("key") != key:
+            return None, f"manifest key {manifest.get('key')!r} != {key!r}"
+        for fname, meta in manifest.get("files", {}).items():
+            fpath = path / fname
+            if not fpath.is_file():
+                return None, f"file {fname} is missing"
+            if fpath.stat().st_size != meta["size"]:
+                return None, f"file {fname} has {fpath.stat().st_size} bytes, manifest says {meta['size']}"
+            if file_sha256(fpath) != meta["sha256"]:
+                return None, f"file {fname} does not match its recorded sha256"
+        if validate is not None:
+            try:
+                validate(path)
+            except Exception as err:  # any failure to load or check means "rebuild"
+                return None, f"validation failed ({type(err).__name__}: {err})"
+        return manifest, ""
+
+    # -- running --------------------------------------------------------------------------------
+    def run(self, name: str, settings: dict[str, Any], build: BuildFn,
+            inputs: Sequence[StageResult] = (), validate: ValidateFn | None = None,
+            resumable: bool = False) -> StageResult:
+        """Return the unit ``name`` for ``settings``: the cached copy if valid, else build it.
+
+        ``build(tmp_dir)`` may return a JSON-able dict; it is stored in the manifest as ``info``
+        (small numbers such as timings) and handed back in :attr:`StageResult.info`.
+        ``resumable=True`` (training): the build directory is ``.<key>.work`` and survives a crash,
+        so the next build of the same key finds what the interrupted one wrote (checkpoints) and
+        can continue from it; it still becomes the unit only when ``build`` returns.
+        """
+        key = settings_key(name, settings, [r.key for r in inputs])
+        unit_dir = self.root / name
+        final = unit_dir / key
+        if (name, key) in self._done:   # checked or built earlier in this run: no need to rehash
+            return self._done[(name, key)]
+        forced = any(name.startswith(p) for p in self.force)
+        if not forced:
+            manifest, reason = self.check(final, key, validate)
+            if manifest is not None:
+                result = StageResult(name, key, final, True, float(manifest.get("build_seconds", 0.0)),
+                                     manifest.get("info") or {})
+                self.history.append({"name": name, "key": key, "cached": True,
+                                     "build_seconds": result.build_seconds})
+                self._done[(name, key)] = result
+                return result
+            if final.exists():
+                self.log(f"[stage] {name}: cached output at {final} is broken ({reason}); rebuilding it")
+        unit_dir.mkdir(parents=True, exist_ok=True)
+        for stale in unit_dir.glob(f".{key}.tmp-*"):
+            shutil.rmtree(stale, ignore_errors=True)
+        if resumable:
+            tmp = unit_dir / f".{key}.work"
+            tmp.mkdir(exist_ok=True)
+            (tmp / MANIFEST).unlink(missing_ok=True)
+        else:
+            tmp = unit_dir / f".{key}.tmp-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+            tmp.mkdir()
+        t0 = time.perf_counter()
+        try:
+            info = build(tmp) or {}
+        except BaseException:
+            if not resumable:
+                shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        seconds = time.perf_counter() - t0
+        files = {}
+        for fpath in sorted(p for p in tmp.rglob("*") if p.is_file()):
+            rel = fpath.relative_to(tmp).as_posix()
+            files[rel] = {"size": fpath.stat().st_size, "sha256": file_sha256(fpath)}
+        manifest = {"name": name, "key": key, "settings": _jsonable(settings),
+                    "inputs": [{"name": r.name, "key": r.key} for r in inputs],
+                    "files": files, "build_seconds": seconds, "info": _jsonable(info),
+                    "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        write_json_atomic(tmp / MANIFEST, manifest)
+        if validate is not None:
+            try:
+                validate(tmp)
+            except Exception as err:
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise StageError(f"stage {name} wrote output that fails its own check: {err}") from err
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+        self.history.append({"name": name, "key": key, "cached": False, "build_seconds": seconds})
+        result = StageResult(name, key, final, False, seconds, manifest["info"])
+        self._done[(name, key)] = result
+        return result

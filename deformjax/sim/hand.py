@@ -1,0 +1,239 @@
+"""A simplified Barrett BH8-280: three fingers, four motors, coupled distal links, trajectories.
+
+Layout: geometry constants (:class:`HandGeometry`), forward kinematics (:func:`finger_boxes`,
+written with ``jax.numpy`` so the solver can evaluate it per substep inside ``lax.scan``, and
+usable on NumPy arrays), marker poses (:func:`marker_poses`), and the trajectory generator of
+thesis Section 3.2.2 (:func:`make_trajectory`).
+
+The hand (world frame: palm centre on the palm surface, z up)
+------------------------------------------------------------
+* Palm: a flat disc of radius 0.09 m, the object rests on it (contact treated as the plane z=0).
+* Fingers 1, 2, 3 have their flexion ("base") joints on a circle of radius 0.080 m, 0.012 m
+  above the palm, with horizontal axes tangent to that circle. Finger 3 sits at azimuth 180 deg
+  and is fixed; fingers 1 and 2 sit at azimuth +-(60 deg + spread_scale * spread): the spread motor
+  moves them symmetrically, as on the BH8-280.
+* Each finger is two rigid boxes: inner link 0.045 m, outer link 0.050 m, both 0.024 m wide
+  and 0.018 m thick (shorter inner link than the BH8-280's 0.070 m, so that the fingertips meet
+  the side of a 3-4 cm tall object on the palm instead of closing over its top and hiding it).
+  The outer (distal) joint is driven through a fixed coupling, theta_distal = 80 deg +
+  theta_base / 3 (the BH8's one-motor-per-finger linkage ratio, without its breakaway).
+* The marker (ArUco 5x5, 1.8 cm) sits on the back (outer) face of the distal link, 0.025 m from
+  the distal joint, on a 0.022 m white patch: it faces the overhead camera once the finger is
+  closed and is seen edge-on when the finger is open, as in thesis Figure 4.5.
+
+Four motors, in order: ``[spread, base_1, base_2, base_3]`` (radians); base 0 = inner link upright,
+positive = closing toward the palm centre.
+
+Trajectories (thesis Section 3.2.2): a seeded random final configuration with the base joints in
+(-90, 90) deg and the spread in (-45, 45) deg, mapped onto this hand: the spread to the azimuth
+offset above, each base value to how deep that finger goes into the object's rest shape (from
+``depth_min_frac`` to ``depth_max_frac`` of the object's half-extent along the finger), which is
+solved for the base angle along the finger's closing path. Then a 50-point linear interpolation
+from the open rest pose, holding each point for a dwell, a hold at the final configuration, the
+same path back (release), and rest.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax.numpy as jnp
+import numpy as np
+
+from deformjax.sim.objects import ObjectSpec, rest_sdf
+
+N_FINGERS = 3
+N_MOTORS = 4
+
+
+@dataclass(frozen=True)
+class HandGeometry:
+    """Dimensions of the simplified BH8-280 (metres, radians). See the module docstring."""
+
+    palm_radius_m: float = 0.09
+    knuckle_radius_m: float = 0.080
+    knuckle_height_m: float = 0.012
+    inner_length_m: float = 0.045
+    outer_length_m: float = 0.050
+    link_width_m: float = 0.024
+    link_thickness_m: float = 0.018
+    coupling_offset_rad: float = float(np.radians(80.0))
+    coupling_ratio: float = 1.0 / 3.0
+    finger_azimuth_rad: tuple[float, float, float] = (
+        float(np.radians(60.0)), float(np.radians(-60.0)), float(np.radians(180.0)))
+    spread_scale: float = 20.0 / 45.0   # thesis spread (-45, 45) deg -> azimuth offset (-20, 20) deg
+    marker_offset_m: float = 0.025      # marker centre from the distal joint, along the link
+    marker_side_m: float = 0.018
+    marker_patch_m: float = 0.022
+    rest_base_rad: float = float(np.radians(-40.0))   # open rest pose (no contact)
+    max_base_rad: float = float(np.radians(135.0))
+
+
+HAND = HandGeometry()
+
+
+def finger_azimuths(spread, geom: HandGeometry = HAND):
+    """Azimuths [..., 3] of fingers 1, 2, 3 for spread motor angles [...] (radians)."""
+    spread = jnp.asarray(spread)
+    off = geom.spread_scale * spread
+    a = geom.finger_azimuth_rad
+    return jnp.stack([a[0] + off, a[1] - off, jnp.full_like(off, a[2])], axis=-1)
+
+
+def finger_boxes(joints, geom: HandGeometry = HAND):
+    """Oriented boxes of the six links for motor angles ``joints [..., 4]``.
+
+    Returns ``(centres [..., 3, 2, 3], rotations [..., 3, 2, 3, 3], half_sizes [2, 3])``: finger,
+    link (0 inner, 1 outer). Rotation columns are the link's local axes in the world frame:
+    column 0 = width axis (tangent), column 1 = along the link (base to tip), column 2 = the
+    link's outer normal (its back, where the marker is). ``half_sizes`` are (width/2, length/2,
+    thickness/2) per link.
+    """
+    joints = jnp.asarray(joints, jnp.float32)
+    az = finger_azimuths(joints[..., 0], geom)                       # [..., 3]
+    base = joints[..., 1:4]                                           # [..., 3]
+    distal = base + geom.coupling_offset_rad + geom.coupling_ratio * base
+    inward = jnp.stack([-jnp.cos(az), -jnp.sin(az), jnp.zeros_like(az)], -1)   # [...,3,3]
+    up = jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0], jnp.float32), inward.shape)
+    tangent = jnp.cross(up, inward)                                   # width axis
+    knuckle = -inward * geom.knuckle_radius_m + up * geom.knuckle_height_m
+
+    def link_frame(angle):
+        along = inward * jnp.sin(angle)[..., None] + up * jnp.cos(angle)[..., None]
+        outer = -inward * jnp.cos(angle)[..., None] + up * jnp.sin(angle)[..., None]
+        return along, outer
+
+    along1, outer1 = link_frame(base)
+    along2, outer2 = link_frame(distal)
+    elbow = knuckle + along1 * geom.inner_length_m
+    c1 = knuckle + along1 * (geom.inner_length_m / 2)
+    c2 = elbow + along2 * (geom.outer_length_m / 2)
+    r1 = jnp.stack([tangent, along1, outer1], axis=-1)
+    r2 = jnp.stack([tangent, along2, outer2], axis=-1)
+    centres = jnp.stack([c1, c2], axis=-2)
+    rots = jnp.stack([r1, r2], axis=-3)
+    half = jnp.array([
+        [geom.link_width_m / 2, geom.inner_length_m / 2, geom.link_thickness_m / 2],
+        [geom.link_width_m / 2, geom.outer_length_m / 2, geom.link_thickness_m / 2],
+    ], jnp.float32)
+    return centres, rots, half
+
+
+def marker_poses_world(joints, geom: HandGeometry = HAND):
+    """Marker centres [..., 3, 3] and frames [..., 3, 3, 3] (columns x, y, z) in the world frame.
+
+    The marker frame is OpenCV's: x right, y up (along the distal link toward the tip), z out of
+    the marker (the link's outer normal), centred on the back face of the distal link.
+    """
+    centres, rots, half = finger_boxes(joints, geom)
+    c2, r2 = centres[..., 1, :], rots[..., 1, :, :]
+    along, outer = r2[..., 1], r2[..., 2]
+    centre = (c2 + along * (geom.marker_offset_m - geom.outer_length_m / 2)
+              + outer * (geom.link_thickness_m / 2))
+    y = along
+    z = outer
+    x = jnp.cross(y, z)
+    return centre, jnp.stack([x, y, z], axis=-1)
+
+
+# --------------------------------------------------------------------------- trajectories
+def _finger_surface_samples(geom: HandGeometry, n: int = 7) -> np.ndarray:
+    """Points [S, 3] on the inner face and tip face of a link box, in its local unit frame."""
+    a = np.linspace(-1, 1, n)
+    w, l = np.meshgrid(a, a, indexing="ij")
+    inner = np.stack([w.ravel(), l.ravel(), -np.ones(w.size)], -1)
+    w2, t2 = np.meshgrid(a, a, indexing="ij")
+    tip = np.stack([w2.ravel(), np.ones(w2.size), t2.ravel()], -1)
+    return np.concatenate([inner, tip])
+
+
+def finger_penetration(spec: ObjectSpec, joints: np.ndarray, geom: HandGeometry = HAND) -> np.ndarray:
+    """How deep [..., 3] (m, >= 0) each finger's links reach into the object's rest shape."""
+    centres, rots, half = (np.asarray(v) for v in finger_boxes(joints, geom))
+    s = _finger_surface_samples(geom)                                  # [S, 3]
+    local = s[None, :, :] * half[:, None, :]                           # [2, S, 3]
+    pts = centres[..., None, :] + np.einsum("...lij,lsj->...lsi", rots, local)
+    return np.maximum(-rest_sdf(spec, pts).min(axis=(-1, -2)), 0.0)
+
+
+def _half_extent_along(spec: ObjectSpec, azimuth: float) -> float:
+    hx, hy = spec.size_m[0] / 2, spec.size_m[1] / 2
+    c, s = abs(np.cos(azimuth)), abs(np.sin(azimuth))
+    if spec.shape == "box":
+        return float(min(hx / max(c, 1e-9), hy / max(s, 1e-9)))
+    return float(1.0 / np.sqrt((c / hx) ** 2 + (s / hy) ** 2))
+
+
+@dataclass(frozen=True)
+class TrajectoryConfig:
+    """Section 3.2.2 trajectory settings. Phases are fractions of the trajectory's frames."""
+
+    n_points: int = 50
+    dwell_frac: float = 0.5             # part of each point's time spent holding it
+    rest_frac: float = 0.04
+    close_frac: float = 0.55
+    hold_frac: float = 0.08
+    release_frac: float = 0.20          # the rest of the frames: open, recovering
+    depth_min_frac: float = 0.30        # shallowest squeeze, fraction of the half-extent
+    depth_max_frac: float = 0.55        # deepest squeeze
+
+
+def final_configuration(spec: ObjectSpec, seed: int, geom: HandGeometry = HAND,
+                        cfg: TrajectoryConfig = TrajectoryConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """Seeded final motor angles [4] and the thesis-range sample [4] (degrees) it came from."""
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 3_2_2]))
+    thesis_deg = np.concatenate([rng.uniform(-45, 45, 1), rng.uniform(-90, 90, 3)])
+    spread = np.radians(thesis_deg[0])
+    az = np.asarray(finger_azimuths(spread, geom))
+    bases = np.linspace(geom.rest_base_rad, geom.max_base_rad, 321)
+    final = np.zeros(N_MOTORS)
+    final[0] = spread
+    for f in range(N_FINGERS):
+        frac = (thesis_deg[1 + f] + 90) / 180
+        # Deep pushes along a long side are capped at the short sides' scale (0.035 m).
+        target = min(_half_extent_along(spec, az[f]), 0.035) * (
+            cfg.depth_min_frac + frac * (cfg.depth_max_frac - cfg.depth_min_frac))
+        joints = np.zeros((bases.size, N_MOTORS))
+        joints[:, 0] = spread
+        joints[:, 1 + f] = bases
+        depth = finger_penetration(spec, joints, geom)[:, f]
+        reach = np.nonzero(depth >= target)[0]
+        # Out of reach (a low object seen end-on): go as deep as the path allows.
+        final[1 + f] = bases[reach[0]] if reach.size else bases[int(np.argmax(depth))]
+    return final, thesis_deg
+
+
+def make_trajectory(spec: ObjectSpec, seed: int, frames: int, geom: HandGeometry = HAND,
+                    cfg: TrajectoryConfig = TrajectoryConfig()) -> np.ndarray:
+    """Motor angles [frames, 4] (radians), thesis Section 3.2.2 (see module docstring).
+
+    50 waypoints linearly interpolated from the rest pose to the seeded final configuration;
+    within each waypoint's slot the hand moves for ``1 - dwell_frac`` of the time and holds for
+    the rest (the quasistatic pauses). Release runs the same waypoints backwards.
+    """
+    if frames < 10:
+        raise ValueError(f"frames={frames} is too short for a squeeze-and-release; use >= 10")
+    final, _ = final_configuration(spec, seed, geom, cfg)
+    rest = np.array([0.0, geom.rest_base_rad, geom.rest_base_rad, geom.rest_base_rad])
+    rest[0] = final[0]   # spread is set while open (no contact), as the BH8 would
+    n_rest = max(1, int(round(cfg.rest_frac * frames)))
+    n_close = max(2, int(round(cfg.close_frac * frames)))
+    n_hold = max(1, int(round(cfg.hold_frac * frames)))
+    n_release = max(2, int(round(cfg.release_frac * frames)))
+    n_after = frames - n_rest - n_close - n_hold - n_release
+    if n_after < 1:
+        n_release += n_after - 1
+        n_after = 1
+
+    def stepped(n: int) -> np.ndarray:
+        # progress s in [0,1] over n frames: per waypoint slot, move then dwell.
+        t = (np.arange(n) + 1) / n * cfg.n_points            # waypoint time
+        k = np.floor(t - 1e-9)
+        frac = np.clip((t - k) / max(1e-6, 1 - cfg.dwell_frac), 0, 1)
+        return np.clip((k + frac) / cfg.n_points, 0, 1)
+
+    s = np.concatenate([
+        np.zeros(n_rest), stepped(n_close), np.ones(n_hold),
+        1 - stepped(n_release), np.zeros(n_after),
+    ])
+    return (rest[None] + s[:, None] * (final - rest)[None]).astype(np.float32)

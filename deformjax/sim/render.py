@@ -1,0 +1,280 @@
+"""Z-buffered RGB-D renderer: object mesh, finger boxes with ArUco markers, palm and table, noise.
+
+Everything runs in one jitted function per frame (``render_frame``; ``render_frames`` maps it over
+a chunk with ``lax.map``). The pieces:
+
+* Object: the lattice's closed surface mesh, rasterised with fixed-size tiles: each triangle
+  tests the ``TILE x TILE`` pixels from its bounding box's corner (triangles here span < 12 px),
+  inside = screen-space edge functions, depth = perspective-correct barycentric interpolation of
+  1/z (exact for a planar triangle), back faces culled, and a scatter-min z-buffer on the key
+  ``(depth in 0.01 mm) << 13 | triangle``. Flat (per-triangle) Lambert shading.
+* Fingers: six oriented boxes, ray-cast (slab method) inside a fixed window around each box's
+  projected bounding box; the marker patch on the back of each distal link is textured from the
+  ``cv2.aruco`` marker image with 4 rays per pixel (box-filtered, perspective-correct).
+* Palm (dark disc, r = 0.09 m, at the palm plane) and table (0.11 m below the palm, a beige
+  texture with slate-blue patches whose hues overlap the towel's a little): static, precomputed.
+* Sensor model (SR305-like): color noise (sigma 2.5 DN), depth noise sigma(z) = 0.4 mm +
+  3 mm * (z / 1 m)^2, quantisation to 0.125 mm, missing pixels at depth edges (> 8 mm jumps),
+  flying pixels at those edges (a per-object rate, highest for the towel), sparse dropouts.
+
+Ground truth comes from the same pass, before noise: ``object_mask`` (object pixels that won the
+z-buffer, so occluded pixels are not in it) and the visible-surface cloud (noise-free depth at
+mask pixels back-projected, randomly subsampled to ``n_cloud`` points, padded + mask).
+"""
+
+from __future__ import annotations
+
+import functools
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from deformjax.sim import hand as hand_mod
+from deformjax.sim.camera import CAMERA, DEPTH_SCALE_M, Camera
+from deformjax.sim.markers import MARKER_SIDE_M, marker_textures
+
+TILE = 16
+WINDOW = 144
+TABLE_DROP_M = 0.11
+LIGHT_CAM = np.array([-0.3, -0.45, -1.0]) / np.linalg.norm([-0.3, -0.45, -1.0])
+FINGER_RGB = np.array([52.0, 54.0, 60.0])
+PALM_RGB = np.array([72.0, 72.0, 78.0])
+DEPTH_EDGE_M = 0.008
+
+
+class Scene(NamedTuple):
+    """Static per-object render data. bg_depth [H, W] (m), bg_rgb [H, W, 3] (0-255),
+    marker_tex [3, M, M] (1 = white), triangles [F, 3], object_rgb [3], flying_rate []."""
+
+    bg_depth: jax.Array
+    bg_rgb: jax.Array
+    marker_tex: jax.Array
+    triangles: jax.Array
+    object_rgb: jax.Array
+    flying_rate: jax.Array
+
+
+def _smooth_noise(rng, shape, scale_px):
+    import cv2
+    small = rng.standard_normal((shape[0] // scale_px + 2, shape[1] // scale_px + 2)).astype(np.float32)
+    big = cv2.resize(small, (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC)
+    return big / (big.std() + 1e-9)
+
+
+def background(camera: Camera = CAMERA, palm_radius_m: float = hand_mod.HAND.palm_radius_m):
+    """Static palm + table depth [H, W] (m) and color [H, W, 3] (fixed texture seed)."""
+    h, w = camera.height, camera.width
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    xr, yr = (u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy
+    z_palm = camera.height_m
+    on_palm = (xr * z_palm) ** 2 + (yr * z_palm) ** 2 < palm_radius_m**2
+    depth = np.where(on_palm, z_palm, z_palm + TABLE_DROP_M).astype(np.float32)
+    rng = np.random.default_rng(12345)
+    grain = _smooth_noise(rng, (h, w), 6)
+    patches = _smooth_noise(rng, (h, w), 90)
+    beige = np.array([176.0, 160.0, 132.0])
+    slate = np.array([96.0, 116.0, 142.0])
+    blend = np.clip((patches - 0.6) * 1.2, 0, 1)[..., None]
+    table = (1 - blend) * beige + blend * slate + 6.0 * grain[..., None]
+    palm = PALM_RGB + 4.0 * grain[..., None]
+    rgb = np.where(on_palm[..., None], palm, table)
+    return depth, rgb.astype(np.float32)
+
+
+def make_scene(triangles: np.ndarray, object_rgb, flying_rate: float, camera: Camera = CAMERA) -> Scene:
+    depth, rgb = background(camera)
+    return Scene(jnp.asarray(depth), jnp.asarray(rgb), jnp.asarray(marker_textures(8)),
+                 jnp.asarray(triangles, jnp.int32), jnp.asarray(object_rgb, jnp.float32),
+                 jnp.float32(flying_rate))
+
+
+def _to_cam(p, camera: Camera):
+    return (p - jnp.asarray(camera.position_world, jnp.float32)) * jnp.array([1.0, -1.0, -1.0], jnp.float32)
+
+
+def _raster_object(verts_cam, triangles, camera: Camera):
+    """Object depth [H*W] (m, inf = none) and winning triangle [H*W] (-1 = none)."""
+    h, w = camera.height, camera.width
+    z = verts_cam[:, 2]
+    uv = jnp.stack([camera.fx * verts_cam[:, 0] / z + camera.cx,
+                    camera.fy * verts_cam[:, 1] / z + camera.cy], -1)
+    a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
+    pa, pb, pc = uv[a], uv[b], uv[c]                                       # [F, 2]
+    va, vb, vc = verts_cam[a], verts_cam[b], verts_cam[c]
+    normal = jnp.cross(vb - va, vc - va)
+    facing = jnp.sum(normal * va, -1) < 0.0
+    lo = jnp.floor(jnp.minimum(jnp.minimum(pa, pb), pc))                   # [F, 2]
+    offs = jnp.arange(TILE, dtype=jnp.float32)
+    px = lo[:, 0, None, None] + offs[None, None, :]                        # [F, 1, T]
+    py = lo[:, 1, None, None] + offs[None, :, None]                        # [F, T, 1]
+
+    def edge(p0, p1):
+        return ((p1[:, 0] - p0[:, 0])[:, None, None] * (py - p0[:, 1, None, None])
+                - (p1[:, 1] - p0[:, 1])[:, None, None] * (px - p0[:, 0, None, None]))
+
+    area = edge(pa, pb)[:, :1, :1] * 0 + ((pb[:, 0] - pa[:, 0]) * (pc[:, 1] - pa[:, 1])
+                                          - (pb[:, 1] - pa[:, 1]) * (pc[:, 0] - pa[:, 0]))[:, None, None]
+    w0 = edge(pb, pc) / area
+    w1 = edge(pc, pa) / area
+    w2 = edge(pa, pb) / area
+    inside = (w0 >= 0) & (w1 >= 0) & (w2 >= 0) & (jnp.abs(area) > 1e-9)
+    inv_z = w0 / z[a][:, None, None] + w1 / z[b][:, None, None] + w2 / z[c][:, None, None]
+    depth = 1.0 / jnp.maximum(inv_z, 1e-6)
+    ok = (inside & facing[:, None, None] & (px >= 0) & (px < w) & (py >= 0) & (py < h)
+          & (depth > 0.05) & (depth < 0.6))
+    n_tri = triangles.shape[0]
+    key = (jnp.round(depth * 1e5).astype(jnp.int32) << 13) + jnp.arange(n_tri, dtype=jnp.int32)[:, None, None]
+    flat = (jnp.clip(py, 0, h - 1) * w + jnp.clip(px, 0, w - 1)).astype(jnp.int32)
+    big = jnp.int32(2**31 - 1)
+    zbuf = jnp.full(h * w, big, jnp.int32).at[jnp.where(ok, flat, h * w).ravel()].min(
+        jnp.where(ok, key, big).ravel(), mode="drop")
+    hit = zbuf < big
+    tri = jnp.where(hit, zbuf & (2**13 - 1), -1)
+    dep = jnp.where(hit, (zbuf >> 13).astype(jnp.float32) * 1e-5, jnp.inf)
+    unit_n = normal / (jnp.linalg.norm(normal, axis=-1, keepdims=True) + 1e-12)
+    return dep, tri, unit_n
+
+
+def _ray_dirs(u, v, camera: Camera):
+    return jnp.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, jnp.ones_like(u)], -1)
+
+
+def _render_fingers(joints, marker_tex, camera: Camera):
+    """Finger depth [H, W] (m, inf = none) and color [H, W, 3] for motor angles [4]."""
+    geom = hand_mod.HAND
+    h, w = camera.height, camera.width
+    centres, rots, half = hand_mod.finger_boxes(joints)
+    flip = jnp.array([1.0, -1.0, -1.0], jnp.float32)
+    depth = jnp.full((h, w), jnp.inf, jnp.float32)
+    color = jnp.zeros((h, w, 3), jnp.float32)
+    m = marker_tex.shape[-1]
+    corners_unit = jnp.asarray(np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T, jnp.float32)
+    y_marker = geom.marker_offset_m - geom.outer_length_m / 2
+    sub = jnp.array([[-0.25, -0.25], [0.25, -0.25], [-0.25, 0.25], [0.25, 0.25]], jnp.float32)
+    light = jnp.asarray(LIGHT_CAM, jnp.float32)
+    for f in range(3):
+        for link in range(2):
+            c = _to_cam(centres[f, link], camera)
+            r = rots[f, link] * flip[:, None]                      # columns: local axes in camera frame
+            hs = half[link]
+            corners = c + (corners_unit * hs) @ r.T
+            cu = camera.fx * corners[:, 0] / corners[:, 2] + camera.cx
+            cv = camera.fy * corners[:, 1] / corners[:, 2] + camera.cy
+            u0 = jnp.clip(jnp.floor((cu.min() + cu.max()) / 2) - WINDOW // 2, 0, w - WINDOW).astype(jnp.int32)
+            v0 = jnp.clip(jnp.floor((cv.min() + cv.max()) / 2) - WINDOW // 2, 0, h - WINDOW).astype(jnp.int32)
+            uu, vv = jnp.meshgrid(jnp.arange(WINDOW, dtype=jnp.float32) + u0,
+                                  jnp.arange(WINDOW, dtype=jnp.float32) + v0)
+            d = _ray_dirs(uu, vv, camera) @ r                       # local ray directions
+            o = (-c) @ r                                            # camera origin, local
+            inv = 1.0 / jnp.where(jnp.abs(d) < 1e-9, 1e-9, d)
+            t1 = (-hs - o) * inv
+            t2 = (hs - o) * inv
+            tmin_ax = jnp.minimum(t1, t2)
+            tmin = tmin_ax.max(-1)
+            tmax = jnp.maximum(t1, t2).min(-1)
+            hit = (tmax >= tmin) & (tmin > 0.0)
+            axis = jnp.argmax(tmin_ax, axis=-1)
+            p = o + tmin[..., None] * d
+            sign = jnp.sign(jnp.take_along_axis(p, axis[..., None], -1)[..., 0])
+            n_local = jax.nn.one_hot(axis, 3) * sign[..., None]
+            n_cam = n_local @ r.T
+            shade = 0.35 + 0.65 * jnp.maximum(n_cam @ light, 0.0)
+            col = FINGER_RGB * shade[..., None]
+            if link == 1:
+                back = (axis == 2) & (sign > 0)
+                patch = back & (jnp.abs(p[..., 0]) < geom.marker_patch_m / 2) & (
+                    jnp.abs(p[..., 1] - y_marker) < geom.marker_patch_m / 2)
+                # 4 rays per pixel onto the back plane (local z = +half), box-filtered texture.
+                tex = 0.0
+                for s in range(4):
+                    ds = _ray_dirs(uu + sub[s, 0], vv + sub[s, 1], camera) @ r
+                    ts = (hs[2] - o[2]) / jnp.where(jnp.abs(ds[..., 2]) < 1e-9, 1e-9, ds[..., 2])
+                    ps = o + ts[..., None] * ds
+                    mx = 0.5 - ps[..., 0] / MARKER_SIDE_M           # marker x = -local x (x = y cross z)
+                    my = 0.5 - (ps[..., 1] - y_marker) / MARKER_SIDE_M
+                    inside = (mx >= 0) & (mx < 1) & (my >= 0) & (my < 1)
+                    ci = jnp.clip((mx * m).astype(jnp.int32), 0, m - 1)
+                    ri = jnp.clip((my * m).astype(jnp.int32), 0, m - 1)
+                    tex = tex + jnp.where(inside, marker_tex[f][ri, ci], 1.0)
+                tex = tex / 4.0
+                paper = (30.0 + 205.0 * tex) * (0.55 + 0.45 * shade / 1.0)
+                col = jnp.where(patch[..., None], paper[..., None], col)
+            old_d = jax.lax.dynamic_slice(depth, (v0, u0), (WINDOW, WINDOW))
+            old_c = jax.lax.dynamic_slice(color, (v0, u0, 0), (WINDOW, WINDOW, 3))
+            zt = tmin  # d has unit z in camera frame, so t is the depth
+            win = hit & (zt < old_d)
+            depth = jax.lax.dynamic_update_slice(depth, jnp.where(win, zt, old_d), (v0, u0))
+            color = jax.lax.dynamic_update_slice(color, jnp.where(win[..., None], col, old_c), (v0, u0, 0))
+    return depth, color
+
+
+def _edge_map(depth):
+    """Pixels next to a depth jump > DEPTH_EDGE_M (3x3 neighbourhood), and the local min/max."""
+    h, w = depth.shape
+    pad = jnp.pad(depth, 1, mode="edge")
+    shifted = [pad[i:i + h, j:j + w] for i in range(3) for j in range(3)]
+    lo = functools.reduce(jnp.minimum, shifted)
+    hi = functools.reduce(jnp.maximum, shifted)
+    return (hi - lo) > DEPTH_EDGE_M, lo, hi
+
+
+class Frame(NamedTuple):
+    rgb: jax.Array            # [H, W, 3] uint8
+    depth: jax.Array          # [H, W] uint16, 0.125 mm units
+    object_mask: jax.Array    # [H, W] bool
+    cloud: jax.Array          # [N, 3] float32 camera frame (m)
+    cloud_mask: jax.Array     # [N] bool
+
+
+@partial(jax.jit, static_argnames=("n_cloud", "noise"))
+def render_frame(positions_world, joints, key, scene: Scene, n_cloud: int = 4096, noise: bool = True) -> Frame:
+    """Render one frame: particles [P, 3] (world, m), motor angles [4], a PRNG key."""
+    camera = CAMERA
+    h, w = camera.height, camera.width
+    verts = _to_cam(positions_world, camera)
+    obj_d, tri, normals = _raster_object(verts, scene.triangles, camera)
+    obj_d = obj_d.reshape(h, w)
+    tri = tri.reshape(h, w)
+    fin_d, fin_c = _render_fingers(joints, scene.marker_tex, camera)
+    n = normals[jnp.maximum(tri, 0)]
+    shade = 0.35 + 0.65 * jnp.maximum(n @ jnp.asarray(LIGHT_CAM, jnp.float32), 0.0)
+    obj_c = scene.object_rgb * shade[..., None]
+    mask = (obj_d < fin_d) & (obj_d < scene.bg_depth)
+    fin_front = (fin_d <= obj_d) & (fin_d < scene.bg_depth)
+    depth = jnp.where(mask, obj_d, jnp.where(fin_front, fin_d, scene.bg_depth))
+    color = jnp.where(mask[..., None], obj_c, jnp.where(fin_front[..., None], fin_c, scene.bg_rgb))
+    # Ground-truth visible-surface cloud: noise-free depth at mask pixels, random subset.
+    k_cloud, k_rgb, k_dn, k_edge, k_fly, k_mix, k_drop = jax.random.split(key, 7)
+    count = jnp.sum(mask)
+    keep_p = jnp.minimum(1.0, 0.92 * n_cloud / jnp.maximum(count, 1))
+    pick = mask & (jax.random.uniform(k_cloud, (h, w)) < keep_p)
+    (rows, cols) = jnp.nonzero(pick, size=n_cloud, fill_value=0)
+    valid = jnp.arange(n_cloud) < jnp.sum(pick)
+    zc = depth[rows, cols]
+    cloud = jnp.stack([(cols - camera.cx) / camera.fx * zc, (rows - camera.cy) / camera.fy * zc, zc], -1)
+    cloud = jnp.where(valid[:, None], cloud, 0.0).astype(jnp.float32)
+    if noise:
+        color = color + 2.5 * jax.random.normal(k_rgb, color.shape)
+        sigma = 0.0004 + 0.003 * depth**2
+        noisy = depth + sigma * jax.random.normal(k_dn, depth.shape)
+        edge, lo, hi = _edge_map(depth)
+        fly = edge & (jax.random.uniform(k_fly, depth.shape) < scene.flying_rate)
+        noisy = jnp.where(fly, lo + (hi - lo) * jax.random.uniform(k_mix, depth.shape), noisy)
+        missing = (edge & ~fly & (jax.random.uniform(k_edge, depth.shape) < 0.4)) | (
+            jax.random.uniform(k_drop, depth.shape) < 0.002)
+        units = jnp.where(missing, 0.0, jnp.round(noisy / DEPTH_SCALE_M))
+    else:
+        units = jnp.round(depth / DEPTH_SCALE_M)
+    rgb = jnp.clip(jnp.round(color), 0, 255).astype(jnp.uint8)
+    depth_u16 = jnp.clip(units, 0, 65535).astype(jnp.uint16)
+    return Frame(rgb, depth_u16, mask, cloud, valid)
+
+
+@partial(jax.jit, static_argnames=("n_cloud", "noise"))
+def render_frames(positions_world, joints, keys, scene: Scene, n_cloud: int = 4096, noise: bool = True) -> Frame:
+    """``render_frame`` over a chunk: positions [T, P, 3], joints [T, 4], keys [T] (``lax.map``)."""
+    return jax.lax.map(lambda a: render_frame(a[0], a[1], a[2], scene, n_cloud, noise),
+                       (positions_world, joints, keys))

@@ -1,0 +1,139 @@
+"""Graph state and datasets (deformjax.dynamics.graph / data) against plain NumPy references."""
+
+import numpy as np
+import pytest
+from hypothesis import given, strategies as st
+
+from deformjax.dynamics import data as D
+from deformjax.dynamics import graph as G
+from deformjax.tracks import Tracks
+
+
+def test_savgol_differentiates_over_time_in_m_per_s():
+    # a quadratic trajectory: the SG derivative (order >= 2) is exact, per axis, in m/s
+    dt = 1 / 30
+    t = np.arange(40) * dt
+    coeffs = np.array([[0.1, -0.2, 0.05], [0.3, 0.0, -0.4], [0.45, 0.01, 0.2]])  # c0 + c1 t + c2 t^2
+    x = coeffs[0] + coeffs[1] * t[:, None] + coeffs[2] * t[:, None] ** 2
+    v = G.savgol_velocities(x[:, None, :], dt, G.GraphConfig())[:, 0]
+    expected = coeffs[1] + 2 * coeffs[2] * t[:, None]
+    np.testing.assert_allclose(v, expected, atol=1e-5)
+
+
+def _brute_contacts(pos, mask, M, r):
+    out = set()
+    for f in range(3):
+        for i in range(M):
+            if mask[i] and np.linalg.norm(pos[M + f] - pos[i]) < r:
+                out.add((M + f, i))
+    return out
+
+
+@given(st.integers(0, 10_000))
+def test_contact_edges_match_brute_force(seed):
+    rng = np.random.default_rng(seed)
+    M = 12
+    pos = rng.uniform(-0.03, 0.03, (M + 3, 3)).astype(np.float32)
+    mask = np.concatenate([rng.random(M) < 0.8, np.ones(3, bool)])
+    s, r, m = G.contact_edges(pos, mask, M, 0.023)
+    got = {(int(a), int(b)) for a, b, k in zip(np.asarray(s), np.asarray(r), np.asarray(m)) if k}
+    assert got == _brute_contacts(pos, mask, M, 0.023)
+    assert np.asarray(s).shape == (3 * M,)  # static candidate set
+
+
+def test_node_features_layout_has_23_inputs():
+    cfg = G.GraphConfig()
+    tr = G.trajectory_from_tracks(D.demo_tracks(seed=1, frames=30, num_nodes=10, capacity=12), cfg)
+    g = G.observed_graph(tr, 7, cfg)
+    nodes = np.asarray(g.nodes)
+    assert nodes.shape == (15, 23) and cfg.num_features == 23
+    np.testing.assert_array_equal(nodes[:, :3], tr.positions[7])
+    for h in range(6):  # v(t), v(t-1), ..., v(t-5)
+        np.testing.assert_array_equal(nodes[:, 3 + 3 * h:6 + 3 * h], tr.velocities[7 - h])
+    np.testing.assert_array_equal(nodes[:12, 21:], [[1, 0]] * 12)
+    np.testing.assert_array_equal(nodes[12:, 21:], [[0, 1]] * 3)
+    # object edges from the adjacency, both directions
+    adj = D.demo_tracks(seed=1, frames=30, num_nodes=10, capacity=12).adjacency[7]
+    E = tr.object_senders.shape[1]
+    es = {(int(a), int(b)) for a, b, k in zip(np.asarray(g.senders[:E]), np.asarray(g.receivers[:E]),
+                                             np.asarray(g.edge_mask[:E])) if k}
+    assert es == {(j, i) for i, j in zip(*np.nonzero(adj))}
+    assert all((b, a) in es for a, b in es)
+
+
+def test_non_finite_positions_name_the_frame():
+    t = D.demo_tracks(seed=0, frames=20, num_nodes=8, capacity=10)
+    pos = t.positions.copy()
+    pos[13, 4, 1] = np.nan
+    bad = Tracks(pos, t.node_mask, t.adjacency, t.qe, t.iterations, t.fingertips, t.fingertip_valid, t.dt, t.method)
+    with pytest.raises(ValueError, match="frame 13.*node slot 4"):
+        D.build_dataset([bad, t, t], names=["bad", "a", "b"])
+    tips = t.fingertips.copy()
+    tips[5, 2, 0] = np.inf
+    bad = Tracks(t.positions, t.node_mask, t.adjacency, t.qe, t.iterations, tips, t.fingertip_valid, t.dt, t.method)
+    with pytest.raises(ValueError, match="frame 5.*fingertip 2"):
+        G.trajectory_from_tracks(bad)
+    # NaN in an empty (masked) slot is fine: trackers leave garbage there
+    pos = t.positions.copy()
+    pos[3, 9] = np.nan
+    ok = Tracks(pos, t.node_mask, t.adjacency, t.qe, t.iterations, t.fingertips, t.fingertip_valid, t.dt, t.method)
+    G.trajectory_from_tracks(ok)
+
+
+def test_split_is_16_2_2_and_seeded():
+    a = D.split_trajectories(20, seed=3)
+    assert [len(a[k]) for k in D.SPLITS] == [16, 2, 2]
+    assert sorted(a["train"] + a["val"] + a["test"]) == list(range(20))
+    assert a == D.split_trajectories(20, seed=3)
+    assert a != D.split_trajectories(20, seed=4)
+
+
+def test_normalisation_round_trip_and_range():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(50, 7, 23)).astype(np.float32)
+    x[..., 5] = 2.0  # constant feature keeps scale 1
+    y = rng.normal(size=(50, 7, 3)).astype(np.float32)
+    m = rng.random((50, 7)) < 0.7
+    norm = G.fit_normalisation(x, m, y, m)
+    xn = np.asarray(G.normalise_features(norm, x[m]))
+    assert xn.min() >= -1e-6 and xn.max() <= 1 + 1e-6
+    np.testing.assert_allclose(np.asarray(G.denormalise_features(norm, xn)), x[m], atol=1e-5)
+    yn = G.normalise_targets(norm, y)
+    np.testing.assert_allclose(np.asarray(G.denormalise_targets(norm, yn)), y, atol=1e-5)
+    assert G.Normalisation.from_dict(norm.to_dict())._asdict().keys() == norm._asdict().keys()
+
+
+def test_dataset_labels_and_round_trip(tmp_path):
+    tracks = [D.demo_tracks(seed=i, frames=25, num_nodes=8, capacity=10) for i in range(3)]
+    ds = D.build_dataset(tracks, seed=0)
+    assert ds.num_samples == 3 * 24
+    tr = G.trajectory_from_tracks(tracks[1], ds.graph_cfg)
+    i = np.flatnonzero((ds.trajectory == 1) & (ds.frame == 10))[0]
+    np.testing.assert_allclose(ds.targets[i, :10], tr.velocities[11, :10])  # label: next frame's velocity
+    assert ds.target_mask[i, :8].all() and not ds.target_mask[i, 8:].any()  # present objects only
+    # edges compacted but the same set as the observed graph
+    g = G.observed_graph(tr, 10, ds.graph_cfg)
+    want = {(int(a), int(b)) for a, b, k in zip(np.asarray(g.senders), np.asarray(g.receivers), np.asarray(g.edge_mask)) if k}
+    got = {(int(a), int(b)) for a, b, k in zip(ds.senders[i], ds.receivers[i], ds.edge_mask[i]) if k}
+    assert want == got
+    D.save_dataset(tmp_path / "ds.npz", ds)
+    back = D.load_dataset(tmp_path / "ds.npz")
+    for k in ("nodes", "targets", "senders", "edge_mask", "trajectory"):
+        np.testing.assert_array_equal(getattr(back, k), getattr(ds, k))
+    assert back.split == ds.split and back.graph_cfg == ds.graph_cfg
+    np.testing.assert_array_equal(back.trajectories[2].positions, ds.trajectories[2].positions)
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="bad.npz"):
+        D.load_dataset(tmp_path / "bad.npz")
+
+
+def test_concatenated_batch_offsets_nodes():
+    rng = np.random.default_rng(1)
+    B, N, E = 3, 5, 4
+    g = G.Graph(rng.random((B, N, 2)), rng.integers(0, N, (B, E)), rng.integers(0, N, (B, E)),
+                np.ones((B, N), bool), np.ones((B, E), bool))
+    c = G.concatenate_graphs(g)
+    assert c.nodes.shape == (B * N, 2)
+    for b in range(B):
+        np.testing.assert_array_equal(np.asarray(c.senders[b * E:(b + 1) * E]), g.senders[b] + b * N)
+        np.testing.assert_array_equal(np.asarray(c.nodes[b * N:(b + 1) * N]), g.nodes[b])

@@ -1,0 +1,122 @@
+"""PropNet / IN (deformjax.dynamics.models) against a plain NumPy reference and graph symmetries."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, strategies as st
+
+from deformjax.dynamics import graph as G
+from deformjax.dynamics import models
+
+SMALL = models.ModelConfig.small("propnet", propagation_steps=3)
+SMALL_CONCAT = models.ModelConfig.small("propnet", propagation_steps=3, factorised=False)
+N, E = 14, 30
+
+
+@pytest.fixture(scope="module")
+def params():
+    return models.init_params(SMALL, jax.random.key(0))
+
+
+_apply = jax.jit(lambda p, g: models.apply(SMALL, p, g))
+_apply_concat = jax.jit(lambda p, g: models.apply(SMALL_CONCAT, p, g))
+
+
+def _graph(seed, n=N, e=E):
+    rng = np.random.default_rng(seed)
+    return G.Graph(rng.random((n, 23)).astype(np.float32), rng.integers(0, n, e).astype(np.int32),
+                   rng.integers(0, n, e).astype(np.int32), np.ones(n, bool), rng.random(e) < 0.8)
+
+
+def _numpy_propnet(p, g, L):
+    """Algorithm 7 in the DPI-Net layout, written out with concatenations and a Python sum."""
+    lin = lambda name, x: x @ np.asarray(p[name]["kernel"], np.float64) + np.asarray(p[name]["bias"], np.float64)
+    relu = lambda x: np.maximum(x, 0)
+    x = np.asarray(g.nodes, np.float64)
+    s, r, em = np.asarray(g.senders), np.asarray(g.receivers), np.asarray(g.edge_mask)
+    c_o = relu(lin("node_encoder_1", relu(lin("node_encoder_0", x))))
+    z = np.concatenate([x[r], x[s]], axis=1)
+    for i in range(3):
+        z = relu(lin(f"relation_encoder_{i}", z))
+    h = np.zeros((x.shape[0], SMALL.effect))
+    for _ in range(L):
+        e = relu(lin("relation_propagator", np.concatenate([z, h[r], h[s]], axis=1)))
+        agg = np.zeros_like(h)
+        for k in range(len(s)):
+            if em[k]:
+                agg[r[k]] += e[k]
+        h = relu(lin("node_propagator", np.concatenate([c_o, agg], axis=1)) + h)
+    y = relu(lin("decoder_0", h))
+    y = relu(lin("decoder_1", y))
+    return lin("decoder_2", y)
+
+
+@pytest.mark.parametrize("kind", ["propnet", "in"])
+def test_thesis_models_have_491003_parameters(kind):
+    cfg = models.ModelConfig.thesis(kind)
+    assert cfg.propagation_steps == (2 if kind == "propnet" else 1)
+    assert models.num_params(models.init_params(cfg, jax.random.key(0))) == 491_003
+
+
+def test_matches_numpy_reference(params):
+    g = _graph(0)
+    np.testing.assert_allclose(np.asarray(_apply(params, g)), _numpy_propnet(params, g, 3), rtol=2e-4, atol=2e-5)
+
+
+@given(st.integers(0, 10_000))
+def test_factorised_equals_concatenated_layers(seed):
+    p = models.init_params(SMALL, jax.random.key(seed % 7))
+    g = _graph(seed)
+    np.testing.assert_allclose(np.asarray(_apply(p, g)), np.asarray(_apply_concat(p, g)), rtol=1e-4, atol=1e-5)
+
+
+@given(st.integers(0, 10_000))
+def test_permuting_nodes_permutes_outputs(params, seed):
+    g = _graph(seed)
+    perm = np.random.default_rng(seed + 1).permutation(N)
+    inv = np.argsort(perm)
+    gp = G.Graph(g.nodes[perm], inv[g.senders].astype(np.int32), inv[g.receivers].astype(np.int32),
+                 g.node_mask[perm], g.edge_mask)
+    eperm = np.random.default_rng(seed + 2).permutation(E)  # edge order does not matter either
+    gp = gp._replace(senders=gp.senders[eperm], receivers=gp.receivers[eperm], edge_mask=gp.edge_mask[eperm])
+    np.testing.assert_allclose(np.asarray(_apply(params, gp)), np.asarray(_apply(params, g))[perm],
+                               rtol=1e-4, atol=1e-5)
+
+
+@given(st.integers(0, 10_000))
+def test_padding_changes_nothing(params, seed):
+    rng = np.random.default_rng(seed)
+    n, e = 10, 20  # a real graph of 10 nodes, 20 edges inside the N=14, E=30 padded one
+    g = _graph(seed, N, E)
+    nodes = g.nodes.copy()
+    nodes[n:] = rng.random((N - n, 23))  # garbage in padded rows
+    senders, receivers = g.senders.copy(), g.receivers.copy()
+    senders[:e] %= n
+    receivers[:e] %= n
+    edge_mask = np.concatenate([g.edge_mask[:e], np.zeros(E - e, bool)])
+    node_mask = np.arange(N) < n
+    padded = G.Graph(nodes, senders, receivers, node_mask, edge_mask)
+    out = np.asarray(_apply(params, padded))
+    ref = _numpy_propnet(params, G.Graph(nodes[:n], senders[:e], receivers[:e], node_mask[:n], edge_mask[:e]), 3)
+    np.testing.assert_allclose(out[:n], ref, rtol=2e-4, atol=2e-5)
+    assert np.all(out[n:] == 0)
+
+
+def test_batch_of_concatenated_graphs_equals_each_graph(params):
+    graphs = [_graph(s) for s in range(4)]
+    stacked = G.Graph(*[np.stack(x) for x in zip(*graphs)])
+    out = np.asarray(jax.jit(lambda p, g: models.apply(SMALL, p, G.concatenate_graphs(g)))(params, stacked))
+    for b, g in enumerate(graphs):
+        np.testing.assert_allclose(out[b * N:(b + 1) * N], np.asarray(_apply(params, g)), rtol=1e-4, atol=1e-5)
+
+
+def test_in_is_propnet_with_one_step():
+    cfg = models.ModelConfig.small("in")
+    assert cfg.propagation_steps == 1
+    p = models.init_params(cfg, jax.random.key(3))
+    g = _graph(5)
+    out = np.asarray(jax.jit(lambda p, g: models.apply(cfg, p, g))(p, g))
+    np.testing.assert_allclose(out, _numpy_propnet(p, g, 1), rtol=2e-4, atol=2e-5)
+    with pytest.raises(ValueError, match="kind"):
+        models.ModelConfig.thesis("gcn")

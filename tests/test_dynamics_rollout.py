@@ -1,0 +1,78 @@
+"""Rollouts (deformjax.dynamics.rollout): the cheating-model test, scan == loop, vmap == one by one."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from deformjax.dynamics import data as D
+from deformjax.dynamics import graph as G
+from deformjax.dynamics import models
+from deformjax.dynamics.rollout import (LabelVelocity, ModelVelocity, _with_static, horizon, rollout,
+                                        rollout_loop, rollout_many, rollout_trajectory)
+
+CFG = G.GraphConfig()
+MODEL = models.ModelConfig.small("propnet")
+M = 12
+
+
+@pytest.fixture(scope="module")
+def trajs():
+    return [G.trajectory_from_tracks(D.demo_tracks(seed=s, frames=40, num_nodes=10, capacity=M, noise_m=2e-4), CFG)
+            for s in range(3)]
+
+
+@pytest.fixture(scope="module")
+def model():
+    params = models.init_params(MODEL, jax.random.key(1))
+    ds = D.build_dataset([D.demo_tracks(seed=s, frames=40, num_nodes=10, capacity=M) for s in range(3)])
+    return params, G.Normalisation(*[jnp.asarray(x) for x in ds.normalisation])
+
+
+def test_cheating_model_reproduces_integrated_labels(trajs):
+    traj = trajs[0]
+    pos, rmse = rollout_trajectory(LabelVelocity(), traj.velocities, _with_static(traj), M, CFG, 1000)
+    v = traj.velocities[1:, :M].astype(np.float64)
+    expected = traj.positions[0, :M].astype(np.float64) + traj.dt_s * np.cumsum(v, axis=0)
+    np.testing.assert_allclose(np.asarray(pos[1:]), expected, atol=2e-6)  # float32 precision at ~0.45 m
+    np.testing.assert_array_equal(np.asarray(pos[0]), traj.positions[0, :M])
+    # RMSE is measured against the observed graphs, over the present nodes
+    mask = traj.node_mask[:, :M]
+    err = np.sqrt((((np.asarray(pos) - traj.positions[:, :M]) ** 2).sum(-1) * mask).sum(1) / mask.sum(1))
+    np.testing.assert_allclose(np.asarray(rmse), err, rtol=1e-4, atol=1e-8)
+
+
+def test_single_step_uses_a_fresh_observation_every_frame(trajs):
+    traj = trajs[1]
+    pos, _ = rollout_trajectory(LabelVelocity(), traj.velocities, _with_static(traj), M, CFG, 1)
+    expected = traj.positions[:-1, :M] + traj.dt_s * traj.velocities[1:, :M]
+    np.testing.assert_allclose(np.asarray(pos[1:]), expected, atol=1e-6)
+
+
+def test_scan_equals_python_loop_of_single_steps(trajs, model):
+    traj = trajs[2]
+    for period in (7, 1000):
+        a = rollout_trajectory(ModelVelocity(MODEL), model, _with_static(traj), M, CFG, period)
+        b = rollout_loop(ModelVelocity(MODEL), model, traj, M, CFG, period)
+        np.testing.assert_allclose(np.asarray(a[0]), np.asarray(b[0]), atol=1e-6)
+        np.testing.assert_allclose(np.asarray(a[1]), np.asarray(b[1]), atol=1e-7)
+
+
+def test_vmap_over_trajectories_equals_one_at_a_time(trajs, model):
+    stacked = G.stack_trajectories([_with_static(t) for t in trajs])
+    stacked = stacked._replace(num_object=np.zeros(3, np.int32))
+    pos, rmse = rollout_many(ModelVelocity(MODEL), model, stacked, M, CFG, 1000)
+    for i, t in enumerate(trajs):
+        p1, r1 = rollout_trajectory(ModelVelocity(MODEL), model, _with_static(t), M, CFG, 1000)
+        np.testing.assert_allclose(np.asarray(pos[i]), np.asarray(p1), atol=1e-6)
+        np.testing.assert_allclose(np.asarray(rmse[i]), np.asarray(r1), atol=1e-7)
+
+
+def test_rollout_api_and_horizon(trajs, model):
+    params, norm = model
+    r = rollout(MODEL, params, norm, trajs[0], T=1000, graph_cfg=CFG)
+    assert r.positions.shape == (40, M, 3) and r.rmse_m.shape == (40,) and r.rmse_m[0] == 0
+    assert r.horizon_frames == horizon(r.rmse_m)
+    assert horizon(np.array([0, 1e-4, 2e-3, 5e-4])) == 2 and horizon(np.zeros(5)) is None
+    with pytest.raises(ValueError, match="T"):
+        rollout(MODEL, params, norm, trajs[0], T=0)

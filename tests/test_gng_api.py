@@ -1,0 +1,132 @@
+"""gng.fit / gng.step / gng.track behaviour: QE_max reached, continual ids, empty frames, capacity."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import gng_reference as ref
+from gng_cases import BCGNG_BATCH, BCGNG_THESIS, CGNG_BATCH, GNG_THESIS, M, N, QE, box_cloud
+from deformjax import gng
+from deformjax.gng import shapes
+
+KEY = jax.random.key(0)
+
+
+def check_graph(state, t=None):
+    adj = np.asarray(state.adjacency if t is None else state.adjacency[t])
+    mask = np.asarray(state.node_mask if t is None else state.node_mask[t])
+    ages = np.asarray(state.ages if t is None else state.ages[t])
+    assert np.array_equal(adj, adj.T)
+    assert not adj.diagonal().any()
+    assert not adj[~mask].any() and not adj[:, ~mask].any()
+    assert (ages >= 0).all() and (ages[~adj] == 0).all()
+
+
+@pytest.mark.parametrize("cfg", [
+    BCGNG_BATCH, GNG_THESIS, pytest.param(BCGNG_THESIS, marks=pytest.mark.slow)],
+    ids=["bcgng-batch", "gng-thesis", "bcgng-thesis"])
+def test_fit_reaches_qe_max_on_the_box_surface(cfg):
+    points, mask = box_cloud(seed=1)
+    state, info = gng.fit(points, mask, cfg, KEY)
+    assert bool(info.converged) and not bool(info.saturated) and not bool(info.empty)
+    qe = ref.quantization_error(np.asarray(state.positions, np.float64), np.asarray(state.node_mask),
+                                points.astype(np.float64), mask)
+    assert float(info.qe) <= QE
+    np.testing.assert_allclose(float(info.qe), qe, rtol=1e-5)
+    assert 4 <= int(info.n_nodes) == int(np.sum(state.node_mask)) < M
+    check_graph(state)
+
+
+def test_fit_in_two_dimensions_pixels():
+    """D=2 (an image silhouette in pixels): a filled disc of radius 60 px to QE 6 px."""
+    rng = np.random.default_rng(0)
+    r, a = 60 * np.sqrt(rng.uniform(size=N)), rng.uniform(0, 2 * np.pi, N)
+    points = np.column_stack([320 + r * np.cos(a), 240 + r * np.sin(a)]).astype(np.float32)
+    cfg = BCGNG_BATCH.replace(qe_max=6.0)
+    state, info = gng.fit(points, np.ones(N, bool), cfg, KEY)
+    assert bool(info.converged) and state.positions.shape == (M, 2)
+    check_graph(state)
+
+
+@pytest.fixture(scope="module")
+def squeeze():
+    return shapes.squeezed_cuboid(frames=6, n_points=N, seed=3, squeeze=0.25)
+
+
+@pytest.mark.parametrize("cfg", [BCGNG_BATCH, CGNG_BATCH], ids=["bcgng", "cgng"])
+def test_track_keeps_node_ids_and_reports_true_qe(cfg, squeeze):
+    states, infos = gng.track(squeeze.frames, squeeze.masks, cfg, KEY)
+    T = squeeze.frames.shape[0]
+    assert states.positions.shape == (T, M, 3) and states.adjacency.shape == (T, M, M)
+    for field in ("qe", "iterations", "converged", "saturated", "empty", "n_nodes"):
+        assert getattr(infos, field).shape == (T,)
+    node_mask = np.asarray(states.node_mask)
+    assert (node_mask == node_mask[0]).all()           # continual: ids never change after frame 1
+    assert (np.asarray(infos.iterations)[1:] >= 1).all()
+    for t in range(T):
+        check_graph(states, t)
+        qe = ref.quantization_error(np.asarray(states.positions[t], np.float64), node_mask[t],
+                                    squeeze.frames[t].astype(np.float64), squeeze.masks[t])
+        np.testing.assert_allclose(float(infos.qe[t]), qe, rtol=1e-5)
+    assert np.asarray(infos.converged).all()
+    drift = shapes.node_drift(states.positions, states.node_mask, squeeze.material_positions)
+    assert np.nanmean(drift[-1]) < 0.01                # nodes follow the material (m)
+
+
+def test_step_is_one_frame_of_track(squeeze):
+    states, infos = gng.track(squeeze.frames, squeeze.masks, BCGNG_BATCH, KEY)
+    first = jax.tree_util.tree_map(lambda a: a[0], states)
+    state, info = gng.step(first, squeeze.frames[1], squeeze.masks[1], BCGNG_BATCH, jax.random.fold_in(KEY, 1))
+    np.testing.assert_allclose(np.asarray(state.positions), np.asarray(states.positions[1]), atol=1e-7)
+    assert int(info.iterations) == int(infos.iterations[1])
+
+
+def test_empty_and_non_finite_frames(squeeze):
+    frames, masks = squeeze.frames.copy(), squeeze.masks.copy()
+    masks[3] = False                                   # an empty frame
+    frames[4, :40] = np.nan                            # non-finite points count as masked
+    states, infos = gng.track(frames, masks, BCGNG_BATCH, KEY)
+    assert bool(infos.empty[3]) and not bool(infos.empty[4]) and np.isnan(float(infos.qe[3]))
+    assert int(infos.iterations[3]) == 0
+    np.testing.assert_array_equal(np.asarray(states.positions[3]), np.asarray(states.positions[2]))
+    masks2 = masks.copy()
+    masks2[4, :40] = False
+    states2, infos2 = gng.track(np.where(np.isnan(frames), 0.0, frames), masks2, BCGNG_BATCH, KEY)
+    np.testing.assert_array_equal(np.asarray(states.positions), np.asarray(states2.positions))
+
+
+def test_gng_retrains_every_frame(squeeze):
+    states, infos = gng.track(squeeze.frames, squeeze.masks, GNG_THESIS, KEY)
+    assert np.asarray(infos.converged).all()
+    assert (np.asarray(infos.iterations) > 1).all()    # grown from two nodes on every frame
+    for t in range(squeeze.frames.shape[0]):
+        check_graph(states, t)
+
+
+def test_capacity_stops_growth_and_says_saturated():
+    points, mask = box_cloud(seed=2)
+    state, info = gng.fit(points * 20.0, mask, BCGNG_BATCH, KEY)   # a 1.4 m box needs > M nodes
+    assert bool(info.saturated) and not bool(info.converged)
+    assert int(info.n_nodes) == M
+    check_graph(state)
+
+
+def test_translation_moves_the_graph_with_the_cloud():
+    points, mask = box_cloud(seed=4)
+    offset = np.array([0.25, -0.5, 0.75], np.float32)
+    a, _ = gng.fit(points, mask, BCGNG_BATCH, KEY)
+    b, _ = gng.fit(points + offset, mask, BCGNG_BATCH, KEY)
+    np.testing.assert_array_equal(np.asarray(a.node_mask), np.asarray(b.node_mask))
+    np.testing.assert_array_equal(np.asarray(a.adjacency), np.asarray(b.adjacency))
+    m = np.asarray(a.node_mask)
+    np.testing.assert_allclose(np.asarray(b.positions)[m] - offset, np.asarray(a.positions)[m], atol=2e-5)
+
+
+def test_same_key_same_result_other_key_other_graph():
+    points, mask = box_cloud(seed=5)
+    a, _ = gng.fit(points, mask, GNG_THESIS, jax.random.key(7))
+    b, _ = gng.fit(points, mask, GNG_THESIS, jax.random.key(7))
+    c, _ = gng.fit(points, mask, GNG_THESIS, jax.random.key(8))
+    np.testing.assert_array_equal(np.asarray(a.positions), np.asarray(b.positions))
+    assert not np.array_equal(np.asarray(a.positions), np.asarray(c.positions))

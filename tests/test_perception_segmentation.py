@@ -1,0 +1,169 @@
+"""Segmentation (HSV back-projection + depth crop) and deprojection, on scenes drawn here: a shaded
+colored ellipse on a textured table, a finger of another color over it, exact depth. Checked
+against the drawn ground truth and a plain-NumPy pinhole deprojection."""
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, strategies as st
+
+from deformjax import perception
+
+K = np.array([[610.0, 0, 318], [0, 605, 243], [0, 0, 1]])
+SCALE = 1e-4
+H, W = 480, 640
+
+
+def draw_scene(seed=0, color=(40, 175, 60), finger_color=(60, 90, 210), centre=(330, 250),
+               axes=(90, 55), angle=20.0, clutter_color=(200, 60, 40)):
+    """rgb, depth (0.1 mm units), object mask. Table at 0.6 m, object a dome up to 0.52 m."""
+    rng = np.random.default_rng(seed)
+    table = rng.integers(90, 150, (H, W, 1)) + rng.integers(-12, 12, (H, W, 3))
+    rgb = np.clip(cv2.GaussianBlur(table.astype(np.float32), (0, 0), 1.5), 0, 255)
+    # Clutter of another hue beside the object (the depth crop does not remove it; color does).
+    cv2.rectangle(rgb, (20, 20), (120, 90), clutter_color, -1)
+    obj = np.zeros((H, W), np.uint8)
+    cv2.ellipse(obj, centre, axes, angle, 0, 360, 1, -1)
+    obj = obj.astype(bool)
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    th = np.radians(angle)
+    du, dv = u - centre[0], v - centre[1]
+    r2 = ((du * np.cos(th) + dv * np.sin(th)) / axes[0]) ** 2 + ((-du * np.sin(th) + dv * np.cos(th)) / axes[1]) ** 2
+    shade = 0.65 + 0.35 * np.sqrt(np.clip(1 - r2, 0, 1))  # darker towards the rim
+    obj_rgb = np.asarray(color, np.float32) * shade[..., None] + rng.normal(0, 4, (H, W, 3))
+    rgb = np.where(obj[..., None], obj_rgb, rgb)
+    depth_m = np.full((H, W), 0.6)
+    depth_m = np.where(obj, 0.6 - 0.08 * np.sqrt(np.clip(1 - r2, 0, 1)), depth_m)
+    finger = np.zeros((H, W), np.uint8)
+    cv2.rectangle(finger, (centre[0] + 40, centre[1] - 120), (centre[0] + 75, centre[1] + 10), 1, -1)
+    finger = finger.astype(bool)
+    rgb = np.where(finger[..., None], np.asarray(finger_color, np.float32), rgb)
+    depth_m = np.where(finger, 0.45, depth_m)
+    rgb = np.clip(rgb, 0, 255).astype(np.uint8)
+    depth = np.round(depth_m / SCALE).astype(np.uint16)
+    return rgb, depth, obj & ~finger, depth_m
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return draw_scene()
+
+
+def test_iou_against_drawn_truth(scene):
+    rgb, depth, truth, _ = scene
+    seg = perception.Segmenter.from_roi(rgb, roi=(300, 240, 30, 20), depth_range=(0.3, 0.59),
+                                        depth_scale=SCALE, intrinsics=K)
+    mask = seg(rgb, depth)
+    assert mask.shape == (H, W) and mask.dtype == bool
+    assert perception.iou(mask, truth) >= 0.95
+    # Color alone: the table is excluded but nothing of the finger or the clutter is taken.
+    color_only = seg(rgb, None)
+    assert perception.iou(color_only, truth) >= 0.95
+    assert not color_only[20:90, 20:120].any()
+
+
+def test_depth_crop_removes_background_of_the_same_color():
+    """Same-colored clutter on the table (behind the crop's far limit) is removed by the depth mask."""
+    rgb, depth, truth, _ = draw_scene(seed=1, clutter_color=(40, 175, 60))
+    seg = perception.Segmenter.from_roi(rgb, roi=(300, 240, 30, 20), depth_range=(0.3, 0.59),
+                                        depth_scale=SCALE, intrinsics=K)
+    assert perception.iou(seg(rgb, None), truth) < 0.9
+    assert perception.iou(seg(rgb, depth), truth) >= 0.95
+
+
+def test_box_crop_in_camera_frame(scene):
+    rgb, depth, truth, _ = scene
+    # A box that keeps only the right half of the image plane (x >= 0 at the object's depth).
+    seg = perception.Segmenter.from_roi(rgb, roi=(300, 240, 30, 20), box_m=(0.0, 1, -1, 1, 0.3, 0.59),
+                                        depth_scale=SCALE, intrinsics=K)
+    mask = seg(rgb, depth)
+    assert mask.any() and not mask[:, : int(K[0, 2]) - 1].any()
+
+
+def test_from_color_matches_from_roi(scene):
+    rgb, depth, truth, _ = scene
+    seg = perception.Segmenter.from_color(rgb, (40, 175, 60), depth_range=(0.3, 0.59), depth_scale=SCALE)
+    assert perception.iou(seg(rgb, depth), truth) >= 0.95
+
+
+def test_frame_without_object_gives_empty_cloud(scene):
+    rgb, depth, truth, _ = scene
+    seg = perception.Segmenter.from_roi(rgb, roi=(300, 240, 30, 20), depth_range=(0.3, 0.59), depth_scale=SCALE)
+    empty_rgb = np.full_like(rgb, 120)
+    mask = seg(empty_rgb, depth)
+    assert not mask.any()
+    points, valid = perception.point_cloud(depth, mask, K, SCALE, max_points=512)
+    assert points.shape == (512, 3) and not valid.any()
+    # All-zero depth: the mask and the cloud are empty, no error.
+    zero = np.zeros_like(depth)
+    assert not seg(rgb, zero).any()
+    points, valid = perception.point_cloud(zero, truth, K, SCALE, max_points=512)
+    assert not valid.any() and not np.isnan(points).any()
+    assert np.isnan(perception.organized_cloud(zero, truth, K, SCALE)).all()
+
+
+def test_bad_input_messages(scene):
+    rgb, depth, _, _ = scene
+    seg = perception.Segmenter.from_roi(rgb, roi=(300, 240, 30, 20))
+    with pytest.raises(ValueError, match="differ in size"):
+        seg(rgb, depth[:, :320])
+    with pytest.raises(ValueError, match="roi"):
+        perception.Segmenter.from_roi(rgb, roi=(600, 400, 100, 100))
+    with pytest.raises(ValueError, match="no colored pixels"):
+        perception.Segmenter.from_roi(np.full_like(rgb, 128), roi=(0, 0, 10, 10))
+    with pytest.raises(ValueError, match="depth_scale"):
+        perception.Segmenter.from_roi(rgb, roi=(300, 240, 30, 20), depth_range=(0.3, 0.6))
+    with pytest.raises(ValueError, match="uint8"):
+        seg(rgb.astype(np.float32))
+
+
+def _reference_deprojection(depth, mask, K, scale):
+    v, u = np.nonzero(mask & (depth > 0))
+    z = depth[v, u] * scale
+    return np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
+
+
+def test_point_cloud_matches_pinhole_reference(scene):
+    rgb, depth, truth, depth_m = scene
+    ref = _reference_deprojection(depth, truth, K, SCALE)
+    points, valid = perception.point_cloud(depth, truth, K, SCALE, max_points=ref.shape[0] + 100)
+    assert valid.sum() == ref.shape[0] and not valid[ref.shape[0]:].any()
+    np.testing.assert_allclose(points[valid], ref, atol=1e-6)
+    org = perception.organized_cloud(depth, truth, K, SCALE)
+    np.testing.assert_allclose(org[truth], ref, atol=1e-6)
+    assert np.isnan(org[~truth]).all()
+    # Capped: a deterministic, evenly spaced subset of the same points.
+    capped, cvalid = perception.point_cloud(depth, truth, K, SCALE, max_points=1000)
+    assert cvalid.all()
+    np.testing.assert_allclose(capped, ref[perception.subsample_indices(ref.shape[0], 1000)], atol=1e-6)
+    again, _ = perception.point_cloud(depth, truth, K, SCALE, max_points=1000)
+    np.testing.assert_array_equal(capped, again)
+
+
+@given(st.integers(0, 2**31 - 1), st.floats(0.0, 0.9))
+def test_point_cloud_property(seed, zero_fraction):
+    rng = np.random.default_rng(seed)
+    depth = rng.integers(2000, 9000, (48, 64)).astype(np.uint16)
+    depth[rng.random((48, 64)) < zero_fraction] = 0
+    mask = rng.random((48, 64)) < 0.5
+    Ks = np.array([[60.0, 0, 31.5], [0, 62, 23.5], [0, 0, 1]])
+    ref = _reference_deprojection(depth, mask, Ks, SCALE)
+    points, valid = perception.point_cloud(depth, mask, Ks, SCALE, max_points=2000)
+    assert valid.sum() == ref.shape[0]
+    np.testing.assert_allclose(points[valid], ref, atol=1e-6)
+    np.testing.assert_array_equal(points[~valid], 0)
+
+
+def test_subsample_indices_even_and_unique():
+    idx = perception.subsample_indices(10_007, 1000)
+    assert idx.size == 1000 and np.unique(idx).size == 1000 and idx[-1] < 10_007
+    assert np.ptp(np.diff(idx)) <= 1
+    np.testing.assert_array_equal(perception.subsample_indices(5, 10), np.arange(5))
+
+
+def test_silhouette_points_are_mask_pixels(scene):
+    _, _, truth, _ = scene
+    pts, ok = perception.silhouette_points(truth, max_points=1500)
+    assert ok.all()
+    u, v = pts[:, 0].astype(int), pts[:, 1].astype(int)
+    assert truth[v, u].all()

@@ -1,0 +1,87 @@
+"""``deformjax track`` on an RGB-D folder drawn here (object + three marker cards) and ``--demo``.
+
+Both runs use the same shapes (4 frames, 1024 points, 64 nodes), so GNG compiles once."""
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from deformjax import io, perception
+from deformjax.cli import main as cli
+from deformjax.tracks import load_tracks
+from test_perception_markers import DEPTH_SCALE, K, random_pose, render_marker_cards
+from test_perception_segmentation import draw_scene
+
+T = 4
+ARGS = ["--max-points", "1024", "--capacity", "64", "--frames", str(T), "--no-progress", "--plot-frames", "3"]
+CARD_PIXELS = ((130, 400), (540, 400), (540, 100))
+
+
+def recording():
+    rng = np.random.default_rng(7)
+    rgb, depth, truth, cards_t = [], [], [], []
+    for t in range(T):
+        bg_rgb, _, obj, depth_m = draw_scene(seed=t, axes=(90 - 5 * t, 55))
+        cards = []
+        for f, (u, v) in enumerate(CARD_PIXELS):
+            R, _ = random_pose(rng, tilt_deg=25)
+            z = 0.45 + 0.01 * t
+            cards.append((f, R, np.array([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z])))
+        r, d = render_marker_cards(cards, background=(bg_rgb, depth_m), seed=t)
+        rgb.append(r)
+        depth.append(d)
+        truth.append(obj)
+        cards_t.append(cards)
+    return np.stack(rgb), np.stack(depth), np.stack(truth), cards_t
+
+
+@pytest.fixture(scope="module")
+def tracked(tmp_path_factory):
+    root = tmp_path_factory.mktemp("rgbd")
+    rgb, depth, truth, cards = recording()
+    # The ROI comes from the folder's metadata (no --roi on the command line).
+    io.write_rgbd_folder(root / "rec", rgb, depth, K, DEPTH_SCALE, meta={"roi": [300, 240, 30, 20]})
+    rc = cli(["track", str(root / "rec"), "--out", str(root / "out.npz")] + ARGS)
+    return rc, root, depth, truth, cards
+
+
+def test_track_rgbd_folder(tracked):
+    rc, root, depth, truth, cards = tracked
+    assert rc == 0
+    tr = load_tracks(root / "out.npz")
+    assert tr.positions.shape == (T, 64, 3) and tr.method == "bcgng"
+    assert (root / "out.png").exists()
+    assert tr.fingertip_valid.all()
+    for t in range(T):
+        # The nodes lie on the object's surface: each within a few mm of the true cloud.
+        surface = cKDTree(perception.organized_cloud(depth[t], truth[t], K, DEPTH_SCALE)[truth[t]])
+        d, _ = surface.query(tr.positions[t][tr.node_mask[t]])
+        assert np.median(d) < 0.003 and d.max() < 0.01
+        for f, R, p in cards[t]:
+            assert np.linalg.norm(tr.fingertips[t, f, :3] - p) < 0.004
+            q = perception.rotation_to_quaternion(R)
+            assert perception.rotation_angle_deg(tr.fingertips[t, f, 3:], q) < 5
+    np.testing.assert_array_equal(tr.extra["points_count"], np.minimum(tr.extra["mask_pixels"], 1024))
+
+
+def test_track_without_roi_needs_one(tracked, tmp_path, capsys):
+    _, root, *_ = tracked
+    rec = io.read_rgbd_folder(root / "rec")
+    rgb, depth = rec.load()
+    io.write_rgbd_folder(tmp_path / "bare", rgb[:1], depth[:1], K, DEPTH_SCALE)
+    assert cli(["track", str(tmp_path / "bare"), "--out", str(tmp_path / "o.npz"), "--no-progress"]) == 1
+    assert "--roi" in capsys.readouterr().err
+
+
+def test_track_marker_never_seen_names_finger(tracked, tmp_path, capsys):
+    _, root, *_ = tracked
+    rc = cli(["track", str(root / "rec"), "--out", str(tmp_path / "o.npz"), "--finger-ids", "0,1,9"] + ARGS)
+    assert rc == 1
+    assert "finger 3 (marker id 9) was never detected" in capsys.readouterr().err
+
+
+def test_track_demo(tmp_path):
+    assert cli(["track", "--demo", "--out", str(tmp_path / "demo")] + ARGS) == 0
+    tr = load_tracks(tmp_path / "demo" / "tracks.npz")
+    assert tr.positions.shape == (T, 64, 3) and (tmp_path / "demo" / "tracks.png").exists()
+    assert np.all(tr.qe < 0.02) and not tr.fingertip_valid.any()

@@ -1,0 +1,87 @@
+"""``deformjax track-video``: the 2-D path on a side-view video with a finger of another color."""
+
+import cv2
+import numpy as np
+import pytest
+
+from deformjax import io, perception
+from deformjax.cli import main as cli
+from deformjax.tracks import load_tracks
+
+T, H, W = 5, 240, 320
+FINGER_RGB = (40, 60, 200)
+OBJECT_RGB = (220, 40, 30)
+
+
+def side_view_video(seed=0):
+    """A red ellipse squeezed from above by a blue finger, seen from the side, on a textured wall."""
+    rng = np.random.default_rng(seed)
+    frames, truths, fingers = [], [], []
+    for t in range(T):
+        img = np.clip(rng.normal(110, 8, (H, W, 3)), 0, 255).astype(np.uint8)
+        cv2.rectangle(img, (0, 200), (W, H), (90, 80, 70), -1)  # the table's edge
+        squeeze = 1.0 - 0.3 * t / (T - 1)
+        obj = np.zeros((H, W), np.uint8)
+        cv2.ellipse(obj, (160, 160), (int(70 / squeeze ** 0.5), int(40 * squeeze)), 0, 0, 360, 1, -1)
+        shade = rng.normal(1.0, 0.04, (H, W, 1))
+        img = np.where(obj[..., None] > 0, np.clip(np.asarray(OBJECT_RGB) * shade, 0, 255), img).astype(np.uint8)
+        finger = np.zeros((H, W), np.uint8)
+        cv2.rectangle(finger, (140, int(160 - 40 * squeeze) - 60), (180, int(160 - 40 * squeeze) + 5), 1, -1)
+        img[finger > 0] = FINGER_RGB
+        frames.append(img)
+        truths.append((obj > 0) & (finger == 0))
+        fingers.append(finger > 0)
+    return np.stack(frames), np.stack(truths), np.stack(fingers)
+
+
+@pytest.fixture(scope="module")
+def tracked(tmp_path_factory):
+    root = tmp_path_factory.mktemp("video")
+    rgb, truth, finger = side_view_video()
+    io.write_video(root / "side.avi", rgb, fps=30)
+    out = root / "out.npz"
+    rc = cli(["track-video", str(root / "side.avi"), "--roi", "150,165,20,15", "--qe-max", "3",
+              "--out", str(out), "--max-points", "1024", "--capacity", "64", "--no-progress"])
+    return rc, out, rgb, truth, finger
+
+
+def test_track_video_outputs(tracked):
+    rc, out, rgb, truth, finger = tracked
+    assert rc == 0
+    tr = load_tracks(out)
+    assert tr.positions.shape == (T, 64, 2) and tr.node_mask.shape == (T, 64) and tr.adjacency.shape == (T, 64, 64)
+    assert tr.qe.shape == (T,) and np.isfinite(tr.qe).all()
+    assert out.with_suffix(".png").exists()
+    # The masks' pixel counts match the drawn silhouettes (finger excluded).
+    np.testing.assert_allclose(tr.extra["mask_pixels"], truth.sum((1, 2)), rtol=0.05)
+    # Every node lies on the object (within 3 px of its silhouette), none on the finger.
+    for t in range(T):
+        near = cv2.dilate(truth[t].astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+        uv = np.round(tr.positions[t][tr.node_mask[t]]).astype(int)
+        assert near[uv[:, 1], uv[:, 0]].all()
+        assert not (finger[t] & ~near)[uv[:, 1], uv[:, 0]].any()
+    # The squeeze shows: the graph gets flatter (height of the nodes' extent shrinks).
+    height = [np.ptp(tr.positions[t][tr.node_mask[t], 1]) for t in (0, T - 1)]
+    assert height[1] < 0.85 * height[0]
+
+
+def test_color_segmentation_of_the_video(tracked):
+    _, out, rgb, truth, _ = tracked
+    rec = io.read_video(out.parent / "side.avi")
+    seg = perception.Segmenter.from_roi(next(rec.frames()).rgb, roi=(150, 165, 20, 15))
+    for t, frame in enumerate(rec.frames()):
+        assert perception.iou(seg(frame.rgb), truth[t]) >= 0.95
+
+
+def test_track_video_bad_roi(tracked, capsys):
+    _, out, *_ = tracked
+    rc = cli(["track-video", str(out.parent / "side.avi"), "--roi", "300,200,100,100", "--out",
+              str(out.parent / "bad.npz"), "--no-progress"])
+    assert rc == 1
+    assert "roi" in capsys.readouterr().err
+
+
+def test_track_requires_recording_or_demo(capsys):
+    with pytest.raises(SystemExit):
+        cli(["track"])  # --out is required
+    assert cli(["track", "--out", "x.npz"]) == 2

@@ -1,0 +1,93 @@
+"""`deformjax reproduce --preset tiny` end to end: every figure and the report come out, a rerun
+skips every finished stage, a damaged intermediate file is rebuilt (not trusted)."""
+
+import json
+import runpy
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from deformjax import cli
+from deformjax.pipeline import run as pipeline_run
+from deformjax.pipeline.stages import StageError
+
+FIGURES = [
+    "fig3_10_gng_sequence", "fig3_11_cgng_sequence", "fig3_12_bcgng_sequence", "fig4_6_augmented_graph",
+    "fig3_13_runtime_sequence", "fig3_14_runtime_mean", "fig3_15_displacement",
+    "fig3_16_gng_nodes", "fig3_17_cgng_nodes", "fig3_18_bcgng_nodes", "correspondence",
+    "fig4_7_training", "fig4_8_in_vs_propnet", "fig4_9_rollout_rmse",
+]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny")
+    status = cli.main(["reproduce", "--preset", "tiny", "--out", str(out), "--no-progress"])
+    return out, status
+
+
+def _metrics(out):
+    return json.loads((Path(out) / "metrics.json").read_text())
+
+
+def test_tiny_produces_every_figure_and_the_report(tiny_run):
+    out, status = tiny_run
+    m = _metrics(out)
+    assert status == 0, m.get("failures")
+    for name in FIGURES:
+        png = out / m["figures"][name]
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+    report = (out / "report.md").read_text()
+    for name in FIGURES:
+        assert m["figures"][name] in report, name
+    for method in ("gng", "cgng", "bcgng"):
+        t = m["tracking"][method]
+        for key in ("ms_per_frame", "correspondence_mm", "smoothness"):
+            assert np.isfinite(t[key]) and t[key] > 0, (method, key)
+    for model in ("in", "propnet"):
+        d = m["dynamics"][model]
+        assert len(d["val_mse"]) == m["preset"]["epochs"]
+        assert all(np.isfinite(v) and v > 0 for v in d["val_mse"])
+        assert np.isfinite(d["single_step_rmse_m"]) and d["single_step_rmse_m"] > 0
+        assert 0 <= d["horizon_1mm_frames"] <= m["preset"]["frames"]
+    # the report quotes the metrics' numbers, not others
+    assert f"{m['tracking']['bcgng']['correspondence_mm']:.3g}" in report
+
+
+def test_rerun_skips_every_finished_stage(tiny_run):
+    out, _ = tiny_run
+    status, m = pipeline_run.reproduce(pipeline_run.get_preset("tiny"), out, progress=False)
+    assert status == 0
+    assert m["stages"] and all(s["cached"] for s in m["stages"]), [s for s in m["stages"] if not s["cached"]]
+
+
+def test_broken_intermediate_file_is_rebuilt(tiny_run):
+    out, _ = tiny_run
+    tracks = sorted((out / "stages" / "track").rglob("tracks.npz"))
+    victim = tracks[0]
+    victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])   # a crash mid-write
+    logs = []
+    status, m = pipeline_run.reproduce(pipeline_run.get_preset("tiny"), out, progress=False, log=logs.append)
+    assert status == 0
+    rebuilt = [s["name"] for s in m["stages"] if not s["cached"]]
+    unit = victim.parent.parent.relative_to(out / "stages").as_posix()
+    assert unit in rebuilt and any("broken" in line for line in logs)
+    # only that unit and what reads it are rebuilt; the simulation is not redone
+    assert not any(name.startswith("observe") for name in rebuilt)
+    np.load(victim)  # readable again
+
+
+def test_experiment_script_runs_alone_from_the_cache(tiny_run, capsys, monkeypatch):
+    out, _ = tiny_run
+    monkeypatch.setattr(sys, "argv", ["fig_runtime.py", "--preset", "tiny", "--out", str(out)])
+    with pytest.raises(SystemExit) as exit_:
+        runpy.run_path(str(Path(__file__).parents[1] / "experiments" / "fig_runtime.py"), run_name="__main__")
+    assert exit_.value.code == 0
+    assert (out / "figures" / "runtime.json").exists()
+
+
+def test_missing_stage_module_fails_with_a_clear_message():
+    with pytest.raises(StageError, match="stage 'observe' needs deformjax.no_such_module"):
+        pipeline_run.require("deformjax.no_such_module", "observe", "issue 3")
