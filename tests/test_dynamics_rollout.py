@@ -18,7 +18,8 @@ M = 12
 
 @pytest.fixture(scope="module")
 def trajs():
-    return [G.trajectory_from_tracks(D.demo_tracks(seed=s, frames=40, num_nodes=10, capacity=M, noise_m=2e-4), CFG)
+    return [G.trajectory_from_tracks(D.demo_tracks(seed=s, frames=40, num_nodes=10, capacity=M, noise_m=2e-4), CFG,
+                                     object_edge_capacity_=60)
             for s in range(3)]
 
 
@@ -51,26 +52,26 @@ def test_single_step_uses_a_fresh_observation_every_frame(trajs):
 
 def test_scan_equals_python_loop_of_single_steps(trajs, model):
     traj = trajs[2]
-    for period in (7, 1000):
-        a = rollout_trajectory(ModelVelocity(MODEL), model, _with_static(traj), M, CFG, period)
-        b = rollout_loop(ModelVelocity(MODEL), model, traj, M, CFG, period)
-        np.testing.assert_allclose(np.asarray(a[0]), np.asarray(b[0]), atol=1e-6)
-        np.testing.assert_allclose(np.asarray(a[1]), np.asarray(b[1]), atol=1e-7)
+    period = 16  # free-running stretches and fresh observations (frames 0, 16, 32)
+    a = rollout_trajectory(ModelVelocity(MODEL), model, _with_static(traj), M, CFG, period)
+    b = rollout_loop(ModelVelocity(MODEL), model, traj, M, CFG, period)
+    np.testing.assert_allclose(np.asarray(a[0]), np.asarray(b[0]), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(a[1]), np.asarray(b[1]), atol=1e-7)
 
 
 def test_vmap_over_trajectories_equals_one_at_a_time(trajs, model):
     stacked = G.stack_trajectories([_with_static(t) for t in trajs])
     stacked = stacked._replace(num_object=np.zeros(3, np.int32))
-    pos, rmse = rollout_many(ModelVelocity(MODEL), model, stacked, M, CFG, 1000)
+    pos, rmse = rollout_many(ModelVelocity(MODEL), model, stacked, M, CFG, 16)
     for i, t in enumerate(trajs):
-        p1, r1 = rollout_trajectory(ModelVelocity(MODEL), model, _with_static(t), M, CFG, 1000)
+        p1, r1 = rollout_trajectory(ModelVelocity(MODEL), model, _with_static(t), M, CFG, 16)
         np.testing.assert_allclose(np.asarray(pos[i]), np.asarray(p1), atol=1e-6)
         np.testing.assert_allclose(np.asarray(rmse[i]), np.asarray(r1), atol=1e-7)
 
 
 def test_rollout_api_and_horizon(trajs, model):
     params, norm = model
-    r = rollout(MODEL, params, norm, trajs[0], T=1000, graph_cfg=CFG)
+    r = rollout(MODEL, params, norm, trajs[0], T=16, graph_cfg=CFG)
     assert r.positions.shape == (40, M, 3) and r.rmse_m.shape == (40,) and r.rmse_m[0] == 0
     assert r.horizon_frames == horizon(r.rmse_m)
     assert horizon(np.array([0, 1e-4, 2e-3, 5e-4])) == 2 and horizon(np.zeros(5)) is None

@@ -25,7 +25,7 @@ def data():
     }
 
 
-def _messages(ts, ros1, data, color_topic, depth_topic):
+def _messages(ts, ros1, data, color_topic, depth_topic, K=K):
     """(topic, msgtype, stamp_ns, message) in time order: 30 Hz images, 60 Hz joint states."""
     Header, Time = ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
     Image, Info = ts.types["sensor_msgs/msg/Image"], ts.types["sensor_msgs/msg/CameraInfo"]
@@ -64,13 +64,14 @@ def _messages(ts, ros1, data, color_topic, depth_topic):
 
 
 def write_bag(path, data, version, color_topic="/camera/color/image_raw",
-              depth_topic="/camera/aligned_depth_to_color/image_raw"):
+              depth_topic="/camera/aligned_depth_to_color/image_raw", K=K):
+    """A realsense2_camera-like bag of ``data`` (rgb [T,H,W,3], depth [T,H,W] u16, joints [2T,4])."""
     ros1 = version == 1
     ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
     writer = Writer1(path) if ros1 else Writer2(path, version=9)
     with writer:
         conns = {}
-        for topic, msgtype, ns, msg in _messages(ts, ros1, data, color_topic, depth_topic):
+        for topic, msgtype, ns, msg in _messages(ts, ros1, data, color_topic, depth_topic, K):
             if topic not in conns:
                 conns[topic] = writer.add_connection(topic, msgtype, typestore=ts)
             raw = ts.serialize_ros1(msg, msgtype) if ros1 else ts.serialize_cdr(msg, msgtype)

@@ -64,6 +64,23 @@ def test_track_rgbd_folder(tracked):
     np.testing.assert_array_equal(tr.extra["points_count"], np.minimum(tr.extra["mask_pixels"], 1024))
 
 
+def test_track_ros2_bag(tracked, tmp_path):
+    """The same recording as a ROS2 bag (depth in mm as ROS stores it): the bag path end to end."""
+    from test_io_rosbag import write_bag
+    _, root, depth, truth, cards = tracked
+    rgb, depth01 = io.read_rgbd_folder(root / "rec").load()
+    depth_mm = np.round(depth01 * (DEPTH_SCALE / 0.001)).astype(np.uint16)
+    joints = np.zeros((2 * T, 4))
+    write_bag(tmp_path / "bag", {"rgb": rgb, "depth": depth_mm, "joints": joints}, 2, K=K)
+    assert cli(["track", str(tmp_path / "bag"), "--out", str(tmp_path / "o.npz"), "--roi", "300,240,30,20",
+                "--depth-scale", "0.001"] + ARGS) == 0
+    tr = load_tracks(tmp_path / "o.npz")
+    assert tr.fingertip_valid.all() and tr.extra["joint_positions"].shape == (T, 4)
+    for t in range(T):
+        for f, R, p in cards[t]:
+            assert np.linalg.norm(tr.fingertips[t, f, :3] - p) < 0.005
+
+
 def test_track_without_roi_needs_one(tracked, tmp_path, capsys):
     _, root, *_ = tracked
     rec = io.read_rgbd_folder(root / "rec")

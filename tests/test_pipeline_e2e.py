@@ -65,17 +65,15 @@ def test_rerun_skips_every_finished_stage(tiny_run):
 
 def test_broken_intermediate_file_is_rebuilt(tiny_run):
     out, _ = tiny_run
-    tracks = sorted((out / "stages" / "track").rglob("tracks.npz"))
-    victim = tracks[0]
+    victim = next((out / "stages" / "track" / "small_sponge" / "000" / "gng-qe0.005").rglob("tracks.npz"))
     victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])   # a crash mid-write
     logs = []
-    status, m = pipeline_run.reproduce(pipeline_run.get_preset("tiny"), out, progress=False, log=logs.append)
+    status, m = pipeline_run.reproduce(pipeline_run.get_preset("tiny"), out, progress=False, log=logs.append,
+                                       only=("runtime",))
     assert status == 0
     rebuilt = [s["name"] for s in m["stages"] if not s["cached"]]
-    unit = victim.parent.parent.relative_to(out / "stages").as_posix()
-    assert unit in rebuilt and any("broken" in line for line in logs)
-    # only that unit and what reads it are rebuilt; the simulation is not redone
-    assert not any(name.startswith("observe") for name in rebuilt)
+    assert rebuilt == ["track/small_sponge/000/gng-qe0.005"], rebuilt   # the simulation is not redone
+    assert any("broken" in line for line in logs)
     np.load(victim)  # readable again
 
 

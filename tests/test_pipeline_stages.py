@@ -99,7 +99,7 @@ def test_failed_build_leaves_nothing_and_interrupted_tmp_is_cleaned(tmp_path):
         (d / "partial.bin").write_bytes(b"123")
         raise RuntimeError("simulated crash")
 
-    with pytest.raises(RuntimeError, match="simulated crash"):
+    with pytest.raises(stages.StageError, match="stage s failed: RuntimeError: simulated crash"):
         r.run("s", {"n": 1}, boom)
     key = stages.settings_key("s", {"n": 1})
     assert not (tmp_path / "s" / key).exists()

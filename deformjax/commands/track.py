@@ -128,7 +128,10 @@ def _recording(args):
                                       ("info_topic", args.info_topic), ("joint_topic", args.joint_topic)) if v}
     if io.is_bag(args.recording):
         bag_options["depth_scale"] = float(args.depth_scale)  # bags carry no depth scale
-    rec = io.open_recording(args.recording, **bag_options)
+    try:
+        rec = io.open_recording(args.recording, **bag_options)
+    except io.NoImagesError as err:
+        return _stored_cloud(args, err)
     rec.require_depth("3-D tracking")
     first = next(rec.frames())
     seg = perception.make_segmenter(first.rgb, first.depth, roi=args.roi, color_rgb=args.color,
@@ -158,6 +161,31 @@ def _recording(args):
                          f"--depth-range")
     return (obs.points, obs.points_mask, obs.fingertips, obs.fingertip_seen, obs.dt, extra,
             Path(str(args.recording)).name)
+
+
+def _stored_cloud(args, err):
+    """A synthetic file saved without images: track its stored visible-surface cloud, with the
+    ground-truth fingertip poses (there are no frames to run perception on)."""
+    from deformjax import io
+    from deformjax.perception import subsample_indices
+
+    traj = io.load_synthetic(args.recording)
+    if traj.cloud is None:
+        raise err
+    print(f"note: {err}; tracking its stored surface cloud and ground-truth fingertip poses instead",
+          file=sys.stderr)
+    T = traj.cloud.shape[0] if args.frames is None else min(args.frames, traj.cloud.shape[0])
+    points = np.zeros((T, args.max_points, 3), np.float32)
+    masks = np.zeros((T, args.max_points), bool)
+    for t in range(T):
+        valid = np.asarray(traj.cloud[t])[np.asarray(traj.cloud_mask[t], bool)]
+        keep = subsample_indices(valid.shape[0], args.max_points)
+        points[t, :keep.size] = valid[keep]
+        masks[t, :keep.size] = True
+    extra = {"particles": np.asarray(traj.particles)[:T], "fingertips_gt": np.asarray(traj.fingertips)[:T],
+             "contact_gt": np.asarray(traj.contact)[:T]}
+    return (points, masks, np.asarray(traj.fingertips, np.float32)[:T], np.ones((T, 3), bool), float(traj.dt),
+            extra, Path(str(args.recording)).name)
 
 
 def main(args: argparse.Namespace) -> int:

@@ -11,7 +11,8 @@ How the file is organised:
   the predicted velocity enters the velocity history.
 * :func:`rollout_trajectory` -- the whole trajectory as one jitted ``lax.scan`` (and
   :func:`rollout_loop`, the same step in a Python loop, the reference of a test and the benchmark);
-  ``jax.vmap`` over stacked trajectories rolls many out at once (:func:`rollout_many`).
+  :func:`rollout_many` rolls many trajectories out at once (``jax.vmap`` over the per-trajectory
+  state, one concatenated graph for the model).
 * :func:`rollout`, :func:`rollout_dataset` -- the user API: position RMSE per frame against the
   observed graphs and the first frame where it exceeds 1 mm.
 
@@ -114,11 +115,54 @@ def rollout_trajectory(velocity_fn, args, traj: G.Trajectory, num_object: int, c
     return pos, jnp.concatenate([jnp.zeros((1,), rmse.dtype), rmse])
 
 
+def make_batched_step(velocity_fn, num_object: int, cfg: G.GraphConfig, period: int):
+    """:func:`make_step` for B trajectories at once: states and graphs are built per trajectory with
+    ``jax.vmap``, but the model sees one graph, the B graphs concatenated with node offsets, so its
+    matrices are B times taller (the cores are used better than by a vmapped per-graph model, whose
+    gathers and segment sums become batched scatters)."""
+
+    def step(state: RolloutState, t, args, traj: G.Trajectory):
+        def build(state, traj):
+            fresh = _fresh(traj, t, cfg)
+            state = jax.tree.map(lambda a, b: jnp.where(t % period == 0, a, b), fresh, state)
+            N = state.positions.shape[0]
+            is_obj = (jnp.arange(N) < num_object)
+            pos = jnp.where(is_obj[:, None], state.positions, traj.positions[t])
+            hist = jnp.where(is_obj[:, None, None], state.history, G.history_at(traj.velocities, t, cfg.history))
+            mask = jnp.where(is_obj, state.node_mask, traj.node_mask[t])
+            g = G.assemble_graph(pos, hist, mask, state.senders, state.receivers, state.edge_mask,
+                                 num_object, cfg.contact_radius_m)
+            return state._replace(positions=pos, history=hist, node_mask=mask), g
+
+        state, graphs = jax.vmap(build)(state, traj)
+        B, N = graphs.nodes.shape[:2]
+        v = velocity_fn(args, G.concatenate_graphs(graphs), t).reshape(B, N, -1)
+
+        def advance(state, v, traj):
+            is_obj = (jnp.arange(N) < num_object)
+            pos, hist = state.positions, state.history
+            new_pos = jnp.where(is_obj[:, None], pos + traj.dt_s * v, pos)          # Eq. 4.2
+            new_hist = jnp.where(is_obj[:, None, None], jnp.concatenate([v[:, None], hist[:, :-1]], axis=1), hist)
+            scored = state.node_mask[:num_object] & traj.node_mask[t + 1, :num_object]
+            err2 = jnp.sum((new_pos[:num_object] - traj.positions[t + 1, :num_object]) ** 2, axis=-1)
+            rmse = jnp.sqrt(jnp.sum(err2 * scored) / jnp.maximum(jnp.sum(scored), 1))
+            return state._replace(positions=new_pos, history=new_hist), (new_pos[:num_object], rmse)
+        return jax.vmap(advance)(state, v, traj)
+    return step
+
+
 @functools.partial(jax.jit, static_argnames=("velocity_fn", "num_object", "cfg", "period"))
 def rollout_many(velocity_fn, args, trajs: G.Trajectory, num_object: int, cfg: G.GraphConfig, period: int):
-    """:func:`rollout_trajectory` vmapped over stacked trajectories (leading axis); ``args`` shared
-    (use ``rollout_many_args`` semantics by stacking per-trajectory args yourself if they differ)."""
-    return jax.vmap(lambda tr: rollout_trajectory(velocity_fn, args, tr, num_object, cfg, period))(trajs)
+    """B stacked trajectories (leading axis, equal shapes) rolled out at once in one ``lax.scan``:
+    returns positions [B, T, M, 3] and RMSE [B, T], equal to :func:`rollout_trajectory` on each.
+    ``velocity_fn`` must be per-node (it sees the B graphs concatenated), as the models are."""
+    step = make_batched_step(velocity_fn, num_object, cfg, period)
+    init = jax.vmap(lambda tr: _fresh(tr, 0, cfg))(trajs)
+    _, (pos, rmse) = jax.lax.scan(lambda s, t: step(s, t, args, trajs), init,
+                                  jnp.arange(trajs.positions.shape[1] - 1))
+    pos = jnp.concatenate([trajs.positions[:, :1, :num_object], jnp.swapaxes(pos, 0, 1)], axis=1)
+    rmse = jnp.concatenate([jnp.zeros((rmse.shape[1], 1), rmse.dtype), jnp.swapaxes(rmse, 0, 1)], axis=1)
+    return pos, rmse
 
 
 def rollout_loop(velocity_fn, args, traj: G.Trajectory, num_object: int, cfg: G.GraphConfig, period: int):

@@ -18,6 +18,7 @@ without edges is kept, not removed, because node ids are the region corresponden
 
 from __future__ import annotations
 
+import functools
 from functools import partial
 
 import jax
@@ -180,6 +181,12 @@ def _count_valid(points, mask):
     return int(jnp.sum(mask & jnp.all(jnp.isfinite(points), axis=-1)))
 
 
+@functools.lru_cache(maxsize=64)
+def _opt_structure(cfg, shape):
+    positions = jax.ShapeDtypeStruct(shape, jnp.float32)
+    return jax.tree_util.tree_structure(jax.eval_shape(cfg.optimizer_transform().init, positions))
+
+
 def _check_state(state, cfg, dim, name="state"):
     if not isinstance(state, GNGState):
         raise TypeError(f"{name} must be a GNGState (from gng.fit or gng.step), got {type(state).__name__}")
@@ -187,10 +194,9 @@ def _check_state(state, cfg, dim, name="state"):
     if shape != (cfg.capacity, dim):
         raise ValueError(f"{name}.positions has shape {shape}, but cfg.capacity={cfg.capacity} and the "
                          f"points have D={dim}: expected {(cfg.capacity, dim)}")
-    if not isinstance(state.node_mask, jax.core.Tracer) and int(jnp.sum(state.node_mask)) < 1:
+    if not isinstance(state.node_mask, jax.core.Tracer) and not np.asarray(state.node_mask).any():
         raise ValueError(f"{name} has no active node; grow one first with gng.fit")
-    opt_shapes = jax.tree_util.tree_structure(cfg.optimizer_transform().init(state.positions))
-    if jax.tree_util.tree_structure(state.opt_state) != opt_shapes:
+    if jax.tree_util.tree_structure(state.opt_state) != _opt_structure(cfg, shape):
         raise ValueError(f"{name}.opt_state does not match cfg's optimizer {cfg.optimizer!r}/"
                          f"{cfg.schedule!r}; continue with the Config the state was made with")
 

@@ -115,13 +115,28 @@ def adapt_bcgng(state: GNGState, points, mask, cfg):
     return state, qe, it
 
 
+def batch_growth_iteration(state, winners, qe, points, mask, n_valid_f, cfg):
+    """One batched-GROWING iteration: ``batch_adapt_iters`` batch updates, then ``grow_batch``.
+
+    ``winners``/``qe`` are those of ``state`` on the frame. Returns (state, saturated).
+    """
+    _, _, max_age = cfg.growth_settings
+    for r in range(cfg.batch_adapt_iters):
+        if r:
+            winners, _ = _winners(state, points, mask, cfg)
+        state, distance_sums = batch_update(state, points, mask, winners, eps_b=cfg.batch_eps_b,
+                                            eps_n=cfg.batch_eps_n, max_age=max_age,
+                                            qe_max=cfg.qe_max, sigma_m=0.0, remove_isolated=True,
+                                            tx=None)
+    return grow_batch(state, distance_sums, qe, n_valid_f, cfg.qe_max, cfg.alpha, cfg.grow_fraction)
+
+
 def grow_batch_gng(points, mask, compact_points, n_valid, key, cfg, max_iters: int):
     """Batched GROWING from two nodes (``growth="batch"``). Returns (state, qe, iterations, saturated).
 
     Each iteration: one batch update with ``batch_eps_b``/``batch_eps_n`` and the GNG edge age
     ``grow_max_age`` (nodes left without edges are removed, as in GNG), then ``grow_batch``.
     """
-    _, _, max_age = cfg.growth_settings
     state = init_graph(compact_points, n_valid, key, cfg)
     n_valid_f = n_valid.astype(jnp.float32)
 
@@ -131,15 +146,7 @@ def grow_batch_gng(points, mask, compact_points, n_valid, key, cfg, max_iters: i
 
     def body(c):
         s, w, qe, it, sat = c
-        for r in range(cfg.batch_adapt_iters):
-            if r:
-                w, _ = _winners(s, points, mask, cfg)
-            s, distance_sums = batch_update(s, points, mask, w, eps_b=cfg.batch_eps_b,
-                                            eps_n=cfg.batch_eps_n, max_age=max_age,
-                                            qe_max=cfg.qe_max, sigma_m=0.0, remove_isolated=True,
-                                            tx=None)
-        s, refused = grow_batch(s, distance_sums, qe, n_valid_f, cfg.qe_max, cfg.alpha,
-                                cfg.grow_fraction)
+        s, refused = batch_growth_iteration(s, w, qe, points, mask, n_valid_f, cfg)
         w, qe = _winners(s, points, mask, cfg)
         return s, w, qe, it + 1, sat | refused
 

@@ -4,8 +4,8 @@ This is the hot path of BC-GNG and of every QE evaluation, so it is written for 
 
 * Distances are direct differences ``sum_d (w_md - x_dn)^2`` (no ``|x|^2 - 2 x.w + |w|^2``
   expansion, whose cancellation costs precision near QE_max = 5 mm), computed node by node in a
-  ``fori_loop`` over the M slots on the transposed points ``[D, N]``, so each step is one
-  vectorised pass over N points and nothing of size ``[N, M]`` is ever materialised.
+  ``fori_loop`` over the slots up to the last active one, on the transposed points ``[D, N]``, so
+  each step is one vectorised pass over N points and nothing of size ``[N, M]`` is materialised.
 * The running top-2 is kept as *packed keys*: the float32 bits of a non-negative squared distance
   order like int32, so ``(bits & ~(2^b - 1)) | node_index`` (b = bits for M indices) gives min and
   argmin in one integer ``minimum``; the second nearest is ``min(m2, max(m1, k))``. Measured on the
@@ -24,7 +24,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-_UNROLL = 1
 _BIG = jnp.iinfo(jnp.int32).max
 
 
@@ -37,6 +36,12 @@ class Winners(NamedTuple):
     s1: jax.Array
     s2: jax.Array
     d1: jax.Array
+
+
+def _active_range(node_mask: jax.Array) -> jax.Array:
+    """1 + the highest active slot: the loops below skip the free slots at the end."""
+    capacity = node_mask.shape[0]
+    return jnp.where(jnp.any(node_mask), capacity - jnp.argmax(node_mask[::-1]), 0)
 
 
 def _sq_dist_to_node(positions_m: jax.Array, points_t: jax.Array) -> jax.Array:
@@ -56,7 +61,7 @@ def _packed_top2(points_t, positions, node_mask):
         return jnp.minimum(m1, key), jnp.minimum(m2, jnp.maximum(m1, key))
 
     init = jnp.full(points_t.shape[1], _BIG, jnp.int32)
-    m1, m2 = jax.lax.fori_loop(0, capacity, body, (init, init), unroll=_UNROLL)
+    m1, m2 = jax.lax.fori_loop(0, _active_range(node_mask), body, (init, init))
     s1 = m1 & low
     s2 = jnp.where(m2 == _BIG, s1, m2 & low)
     return s1, s2
@@ -74,8 +79,7 @@ def _exact_top2(points_t, positions, node_mask):
     n = points_t.shape[1]
     inf = jnp.full(n, jnp.inf, jnp.float32)
     zero = jnp.zeros(n, jnp.int32)
-    _, s1, d2, s2 = jax.lax.fori_loop(0, positions.shape[0], body, (inf, zero, inf, zero),
-                                      unroll=_UNROLL)
+    _, s1, d2, s2 = jax.lax.fori_loop(0, _active_range(node_mask), body, (inf, zero, inf, zero))
     return s1, jnp.where(jnp.isinf(d2), s1, s2)
 
 
@@ -101,8 +105,8 @@ def nearest_distance(points: jax.Array, positions: jax.Array, node_mask: jax.Arr
         d2 = jnp.where(node_mask[m], _sq_dist_to_node(positions[m], points_t), jnp.inf)
         return jnp.minimum(best, d2)
 
-    best = jax.lax.fori_loop(0, positions.shape[0], body,
-                             jnp.full(points.shape[0], jnp.inf, jnp.float32), unroll=_UNROLL)
+    best = jax.lax.fori_loop(0, _active_range(node_mask), body,
+                             jnp.full(points.shape[0], jnp.inf, jnp.float32))
     return jnp.sqrt(best)
 
 

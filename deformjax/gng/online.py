@@ -101,13 +101,22 @@ def _qe(state: GNGState, points, mask):
     return masked_mean(nearest_distance(points, state.positions, state.node_mask), mask)
 
 
+def growth_iteration(state, compact_points, n_valid, key, cfg):
+    """One iteration of Algorithm 1: ``lam`` samples of ADAPTATION (GNG settings), then GROWING.
+
+    Returns (state, saturated).
+    """
+    eps_b, eps_n, max_age = cfg.growth_settings
+    p = OnlineParams(eps_b, eps_n, max_age, cfg.decay, cfg.qe_max, 0.0, True)
+    state = adapt_block(state, compact_points, n_valid, key, cfg.lam, cfg.lam, p)
+    return grow_one(state, cfg.alpha)
+
+
 def grow_gng(points, mask, compact_points, n_valid, key, cfg, max_iters: int):
     """Algorithm 1 (GNG from scratch) with GROWING every ``lam`` samples and QE after each GROWING.
 
     Returns (state, qe, iterations, saturated); an iteration is one block of ``lam`` samples.
     """
-    eps_b, eps_n, max_age = cfg.growth_settings
-    p = OnlineParams(eps_b, eps_n, max_age, cfg.decay, cfg.qe_max, 0.0, True)
     k_init, k_loop = jax.random.split(key)
     state = init_graph(compact_points, n_valid, k_init, cfg)
 
@@ -117,9 +126,7 @@ def grow_gng(points, mask, compact_points, n_valid, key, cfg, max_iters: int):
 
     def body(c):
         s, _, it, sat = c
-        s = adapt_block(s, compact_points, n_valid, jax.random.fold_in(k_loop, it), cfg.lam,
-                        cfg.lam, p)
-        s, refused = grow_one(s, cfg.alpha)
+        s, refused = growth_iteration(s, compact_points, n_valid, jax.random.fold_in(k_loop, it), cfg)
         return s, _qe(s, points, mask), it + 1, sat | refused
 
     init = (state, jnp.float32(jnp.inf), jnp.int32(0), jnp.bool_(False))

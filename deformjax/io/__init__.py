@@ -21,11 +21,11 @@ from deformjax.io.realsense import read_realsense
 from deformjax.io.recording import Frame, Recording, from_arrays
 from deformjax.io.rgbd_folder import INTRINSICS_FILE, read_rgbd_folder, write_rgbd_folder
 from deformjax.io.rosbag import is_bag, read_bag
-from deformjax.io.synthetic import load_synthetic, read_synthetic, trajectory_recording
+from deformjax.io.synthetic import NoImagesError, load_synthetic, read_synthetic, trajectory_recording
 
 __all__ = [
     "Frame", "Recording", "from_arrays", "open_recording",
-    "load_synthetic", "read_synthetic", "trajectory_recording",
+    "load_synthetic", "read_synthetic", "trajectory_recording", "NoImagesError",
     "read_bag", "read_realsense", "read_rgbd_folder", "write_rgbd_folder",
     "read_image_folder", "read_video", "write_video", "natural_sort",
 ]

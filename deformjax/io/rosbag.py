@@ -88,7 +88,7 @@ def read_bag(path: str | os.PathLike, *, color_topic: str = COLOR_TOPIC, depth_t
         topics = {c.topic: c.msgtype for c in reader.connections}
 
         def conns(topic):
-            return [c for c in reader.connections if c.topic == topic]
+            return _connections(reader, topic)
 
         def missing(what, topic):
             listing = "\n  ".join(f"{t} ({m})" for t, m in sorted(topics.items()))
@@ -178,7 +178,7 @@ def read_bag(path: str | os.PathLike, *, color_topic: str = COLOR_TOPIC, depth_t
             depths: dict[int, np.ndarray] = {}
             counters = {color_topic: 0, depth_topic: 0}
             next_k = 0
-            selected = conns_of(reader, color_topic) + (conns_of(reader, depth_topic) if depth_topic else [])
+            selected = _connections(reader, color_topic) + (_connections(reader, depth_topic) if depth_topic else [])
             for c, _, raw in reader.messages(connections=selected):
                 i = counters[c.topic]
                 counters[c.topic] += 1
@@ -201,5 +201,5 @@ def read_bag(path: str | os.PathLike, *, color_topic: str = COLOR_TOPIC, depth_t
                      meta={"dropped_color_frames": int(color_ns.size - n)})
 
 
-def conns_of(reader, topic):
+def _connections(reader, topic):
     return [c for c in reader.connections if c.topic == topic]

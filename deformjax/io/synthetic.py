@@ -28,15 +28,19 @@ def _get(obj, name, default=None):
     return getattr(obj, name, default)
 
 
-GROUND_TRUTH = ("particles", "object_mask", "fingertips", "contact", "surface_points", "surface_mask")
+GROUND_TRUTH = ("particles", "object_mask", "fingertips", "contact", "cloud", "cloud_mask", "joints")
+
+
+class NoImagesError(ValueError):
+    """A synthetic trajectory file without rendered frames (only its ground truth and clouds)."""
 
 
 def trajectory_recording(traj, source: str = "<synthetic>") -> Recording:
     """A :class:`Recording` over a loaded synthetic ``Trajectory`` (needs its rendered frames)."""
     rgb, depth = _get(traj, "rgb"), _get(traj, "depth")
     if rgb is None or depth is None:
-        raise ValueError(f"{source}: the synthetic trajectory has no rendered images (saved with "
-                         f"images=False?); simulate it again with images, or track its stored surface cloud")
+        raise NoImagesError(f"{source}: the synthetic trajectory holds no rendered images (it was saved "
+                            f"without them); simulate it again with images to run perception on it")
     rgb, depth = np.asarray(rgb), np.asarray(depth)
     dt = float(_get(traj, "dt", 1 / 30))
     meta = {}
@@ -48,8 +52,12 @@ def trajectory_recording(traj, source: str = "<synthetic>") -> Recording:
         v = _get(traj, key, None)
         if v is not None:
             meta[key] = v
-    if "object_color" not in meta and "object_color_rgb" in meta:
-        meta["object_color"] = meta["object_color_rgb"]
+    for alias in ("object_rgb", "object_color_rgb"):
+        if "object_color" not in meta and alias in meta:
+            meta["object_color"] = meta[alias]
+    if "box_m" not in meta and meta.get("box_cam_m") is not None:
+        lo, hi = np.asarray(meta["box_cam_m"], np.float64).reshape(2, 3)  # (min corner, max corner)
+        meta["box_m"] = (lo[0], hi[0], lo[1], hi[1], lo[2], hi[2])
     if "object_color" not in meta and meta.get("object_name"):
         try:
             from deformjax.sim.objects import get_spec

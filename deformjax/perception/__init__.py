@@ -9,6 +9,11 @@ Sections 3.2.2 and 4.3.1), with OpenCV.
 * :mod:`~deformjax.perception.gaps`         -- :func:`fill_gaps` (Section 4.3.1's interpolation).
 * :mod:`~deformjax.perception.sequence`     -- :func:`observe_rgbd` / :func:`observe_color`: a whole
   recording to padded clouds (+ poses), and :func:`make_segmenter` (the set-up from ROI/metadata).
+* :mod:`~deformjax.perception.overlay`      -- graphs drawn on color frames (the 2-D path's PNG strip).
+
+Conventions: images RGB ``uint8``; depth ``uint16`` aligned to color with ``depth_scale`` metres
+per unit (0 = no measurement); camera frame x right, y down, z forward (m); poses are position +
+quaternion ``(w, x, y, z)``.
 """
 
 from deformjax.perception.cloud import organized_cloud, point_cloud, silhouette_points, subsample_indices

@@ -137,9 +137,9 @@ class Preset:
 
 PRESETS: dict[str, Preset] = {
     "tiny": Preset(
-        name="tiny", objects=("small_sponge",), trajectories=3, frames=24, split=(1, 1, 1),
-        chunk=24, max_points=400, capacity=32, qe_sweep=(0.005,), epochs=2, batch_size=8,
-        model_size="small", rollout_T=(1, 24), correspondence_k=8,
+        name="tiny", objects=("small_sponge",), trajectories=3, frames=16, split=(1, 1, 1),
+        chunk=16, max_points=400, capacity=32, qe_sweep=(0.005,), epochs=2, batch_size=8,
+        model_size="small", rollout_T=(1, 16), correspondence_k=8,
         figure_frames=3,
     ),
     "quick": Preset(

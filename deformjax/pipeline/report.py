@@ -85,15 +85,17 @@ def reading(metrics: Mapping[str, Any]) -> list[str]:
         speed = {m: tr[m].get("ms_per_frame") for m in methods}
         smooth = {m: tr[m].get("smoothness") for m in methods}
         corr = {m: tr[m].get("correspondence_mm") for m in methods}
-        for what, vals, word in (("fastest", speed, "ms per frame"), ("smoothest", smooth, "mm RMS second difference"),
-                                 ("best region correspondence", corr, "mm")):
+        for what, vals, word, claim in (
+                ("fastest", speed, "ms per frame", "is the fastest (Section 3.3.1)"),
+                ("smoothest", smooth, "mm RMS second difference", "gives the smoothest displacements (Section 3.3.2)"),
+                ("best region correspondence", corr, "mm", "keeps region correspondence best (Section 3.3.3)")):
             b = _best(vals)
             if b is None:
                 continue
             listing = ", ".join(f"{METHOD_LABELS[m]} {_fmt(vals[m])}" for m in methods)
             verdict = "agrees with" if b == "bcgng" else "does NOT agree with"
             out.append(f"**{what.capitalize()}: {METHOD_LABELS[b]}** ({listing} {word}); this {verdict} the "
-                       f"thesis, where BC-GNG is {what}.")
+                       f"thesis, where BC-GNG {claim}.")
         if "bcgng" in speed and speed["bcgng"] is not None:
             ratio = THESIS["seconds_per_frame"]["bcgng"] * 1e3 / speed["bcgng"]
             out.append(f"Absolute speed is not comparable with the thesis (its Python GNG on a laptop CPU versus "

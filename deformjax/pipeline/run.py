@@ -28,6 +28,7 @@ import importlib
 import json
 import os
 import time
+import traceback
 from pathlib import Path
 from typing import Any, Callable
 
@@ -690,7 +691,9 @@ def reproduce(preset: Preset, out: str | os.PathLike, force=(), progress: bool =
             failures.update(results[name].get("failures", {}))
         except StageError as err:
             failures[name] = str(err)
-            log(f"[reproduce] {name} FAILED: {err}")
+            cause = err.__cause__
+            detail = "".join(traceback.format_exception(cause)) if cause is not None else ""
+            log(f"[reproduce] {name} FAILED: {err}\n{detail}")
     metrics = assemble_metrics(ctx, results, failures, time.perf_counter() - t0)
     report.write_metrics(ctx.out / "metrics.json", metrics)
     report.write_report(ctx.out, metrics)

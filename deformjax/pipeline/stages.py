@@ -220,9 +220,12 @@ class Runner:
         t0 = time.perf_counter()
         try:
             info = build(tmp) or {}
-        except BaseException:
+        except BaseException as err:
             if not resumable:
                 shutil.rmtree(tmp, ignore_errors=True)
+            if isinstance(err, Exception) and not isinstance(err, StageError):
+                # a bug or bad data inside a stage's module: name the stage, keep the cause chained
+                raise StageError(f"stage {name} failed: {type(err).__name__}: {err}") from err
             raise
         seconds = time.perf_counter() - t0
         files = {}

@@ -43,6 +43,7 @@ LIGHT_CAM = np.array([-0.3, -0.45, -1.0]) / np.linalg.norm([-0.3, -0.45, -1.0])
 FINGER_RGB = np.array([52.0, 54.0, 60.0])
 PALM_RGB = np.array([72.0, 72.0, 78.0])
 DEPTH_EDGE_M = 0.008
+NOISE_PAD = 64
 
 
 class Scene(NamedTuple):
@@ -55,6 +56,8 @@ class Scene(NamedTuple):
     triangles: jax.Array
     object_rgb: jax.Array
     flying_rate: jax.Array
+    normal_bank: jax.Array      # [H + pad, W + pad, 4] standard normal (3 color channels, depth)
+    uniform_bank: jax.Array     # [H + pad, W + pad, 4] uniform [0, 1)
 
 
 def _smooth_noise(rng, shape, scale_px):
@@ -84,11 +87,16 @@ def background(camera: Camera = CAMERA, palm_radius_m: float = hand_mod.HAND.pal
     return depth, rgb.astype(np.float32)
 
 
-def make_scene(triangles: np.ndarray, object_rgb, flying_rate: float, camera: Camera = CAMERA) -> Scene:
+def make_scene(triangles: np.ndarray, object_rgb, flying_rate: float, camera: Camera = CAMERA,
+               noise_seed: int = 2024) -> Scene:
     depth, rgb = background(camera)
+    rng = np.random.default_rng(noise_seed)
+    shape = (camera.height + NOISE_PAD, camera.width + NOISE_PAD, 4)
     return Scene(jnp.asarray(depth), jnp.asarray(rgb), jnp.asarray(marker_textures(8)),
                  jnp.asarray(triangles, jnp.int32), jnp.asarray(object_rgb, jnp.float32),
-                 jnp.float32(flying_rate))
+                 jnp.float32(flying_rate),
+                 jnp.asarray(rng.standard_normal(shape, np.float32)),
+                 jnp.asarray(rng.random(shape, np.float32)))
 
 
 def _to_cam(p, camera: Camera):
@@ -143,7 +151,10 @@ def _ray_dirs(u, v, camera: Camera):
 
 
 def _render_fingers(joints, marker_tex, camera: Camera):
-    """Finger depth [H, W] (m, inf = none) and color [H, W, 3] for motor angles [4]."""
+    """Finger depth [H, W] (m, inf = none) and color [H, W, 3] for motor angles [4].
+
+    Written component by component (no tiny matmuls) so XLA fuses each window into a few loops.
+    """
     geom = hand_mod.HAND
     h, w = camera.height, camera.width
     centres, rots, half = hand_mod.finger_boxes(joints)
@@ -153,8 +164,9 @@ def _render_fingers(joints, marker_tex, camera: Camera):
     m = marker_tex.shape[-1]
     corners_unit = jnp.asarray(np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T, jnp.float32)
     y_marker = geom.marker_offset_m - geom.outer_length_m / 2
-    sub = jnp.array([[-0.25, -0.25], [0.25, -0.25], [-0.25, 0.25], [0.25, 0.25]], jnp.float32)
+    sub = ((-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25))
     light = jnp.asarray(LIGHT_CAM, jnp.float32)
+    win = jnp.arange(WINDOW, dtype=jnp.float32)
     for f in range(3):
         for link in range(2):
             c = _to_cam(centres[f, link], camera)
@@ -165,60 +177,76 @@ def _render_fingers(joints, marker_tex, camera: Camera):
             cv = camera.fy * corners[:, 1] / corners[:, 2] + camera.cy
             u0 = jnp.clip(jnp.floor((cu.min() + cu.max()) / 2) - WINDOW // 2, 0, w - WINDOW).astype(jnp.int32)
             v0 = jnp.clip(jnp.floor((cv.min() + cv.max()) / 2) - WINDOW // 2, 0, h - WINDOW).astype(jnp.int32)
-            uu, vv = jnp.meshgrid(jnp.arange(WINDOW, dtype=jnp.float32) + u0,
-                                  jnp.arange(WINDOW, dtype=jnp.float32) + v0)
-            d = _ray_dirs(uu, vv, camera) @ r                       # local ray directions
+            rx = ((win + u0.astype(jnp.float32) - camera.cx) / camera.fx)[None, :]     # [1, W]
+            ry = ((win + v0.astype(jnp.float32) - camera.cy) / camera.fy)[:, None]     # [W, 1]
             o = (-c) @ r                                            # camera origin, local
-            inv = 1.0 / jnp.where(jnp.abs(d) < 1e-9, 1e-9, d)
-            t1 = (-hs - o) * inv
-            t2 = (hs - o) * inv
-            tmin_ax = jnp.minimum(t1, t2)
-            tmin = tmin_ax.max(-1)
-            tmax = jnp.maximum(t1, t2).min(-1)
+            # local ray direction component k = rx r[0,k] + ry r[1,k] + r[2,k]
+            d = [rx * r[0, k] + ry * r[1, k] + r[2, k] for k in range(3)]
+            tl, th = [], []
+            for k in range(3):
+                inv = 1.0 / jnp.where(jnp.abs(d[k]) < 1e-9, 1e-9, d[k])
+                t1 = (-hs[k] - o[k]) * inv
+                t2 = (hs[k] - o[k]) * inv
+                tl.append(jnp.minimum(t1, t2))
+                th.append(jnp.maximum(t1, t2))
+            tmin = jnp.maximum(jnp.maximum(tl[0], tl[1]), tl[2])
+            tmax = jnp.minimum(jnp.minimum(th[0], th[1]), th[2])
             hit = (tmax >= tmin) & (tmin > 0.0)
-            axis = jnp.argmax(tmin_ax, axis=-1)
-            p = o + tmin[..., None] * d
-            sign = jnp.sign(jnp.take_along_axis(p, axis[..., None], -1)[..., 0])
-            n_local = jax.nn.one_hot(axis, 3) * sign[..., None]
-            n_cam = n_local @ r.T
-            shade = 0.35 + 0.65 * jnp.maximum(n_cam @ light, 0.0)
+            # entering face: the axis whose slab entry is the latest; its sign from the ray direction
+            ax0 = tl[0] >= jnp.maximum(tl[1], tl[2])
+            ax1 = ~ax0 & (tl[1] >= tl[2])
+            ax2 = ~ax0 & ~ax1
+            s = [-jnp.sign(d[k]) for k in range(3)]
+            n_dot_l = sum(jnp.where(ax, s[k], 0.0) * (r[:, k] @ light)
+                          for k, ax in enumerate((ax0, ax1, ax2)))
+            shade = 0.35 + 0.65 * jnp.maximum(n_dot_l, 0.0)
             col = FINGER_RGB * shade[..., None]
             if link == 1:
-                back = (axis == 2) & (sign > 0)
-                patch = back & (jnp.abs(p[..., 0]) < geom.marker_patch_m / 2) & (
-                    jnp.abs(p[..., 1] - y_marker) < geom.marker_patch_m / 2)
+                px = o[0] + tmin * d[0]
+                py = o[1] + tmin * d[1]
+                back = ax2 & (s[2] > 0)
+                patch = back & (jnp.abs(px) < geom.marker_patch_m / 2) & (
+                    jnp.abs(py - y_marker) < geom.marker_patch_m / 2)
                 # 4 rays per pixel onto the back plane (local z = +half), box-filtered texture.
                 tex = 0.0
-                for s in range(4):
-                    ds = _ray_dirs(uu + sub[s, 0], vv + sub[s, 1], camera) @ r
-                    ts = (hs[2] - o[2]) / jnp.where(jnp.abs(ds[..., 2]) < 1e-9, 1e-9, ds[..., 2])
-                    ps = o + ts[..., None] * ds
-                    mx = 0.5 - ps[..., 0] / MARKER_SIDE_M           # marker x = -local x (x = y cross z)
-                    my = 0.5 - (ps[..., 1] - y_marker) / MARKER_SIDE_M
+                for du, dv in sub:
+                    sx, sy = rx + du / camera.fx, ry + dv / camera.fy
+                    ds = [sx * r[0, k] + sy * r[1, k] + r[2, k] for k in range(3)]
+                    ts = (hs[2] - o[2]) / jnp.where(jnp.abs(ds[2]) < 1e-9, 1e-9, ds[2])
+                    mx = 0.5 - (o[0] + ts * ds[0]) / MARKER_SIDE_M      # marker x = -local x (x = y cross z)
+                    my = 0.5 - (o[1] + ts * ds[1] - y_marker) / MARKER_SIDE_M
                     inside = (mx >= 0) & (mx < 1) & (my >= 0) & (my < 1)
                     ci = jnp.clip((mx * m).astype(jnp.int32), 0, m - 1)
                     ri = jnp.clip((my * m).astype(jnp.int32), 0, m - 1)
                     tex = tex + jnp.where(inside, marker_tex[f][ri, ci], 1.0)
                 tex = tex / 4.0
-                paper = (30.0 + 205.0 * tex) * (0.55 + 0.45 * shade / 1.0)
+                paper = (30.0 + 205.0 * tex) * (0.55 + 0.45 * shade)
                 col = jnp.where(patch[..., None], paper[..., None], col)
             old_d = jax.lax.dynamic_slice(depth, (v0, u0), (WINDOW, WINDOW))
             old_c = jax.lax.dynamic_slice(color, (v0, u0, 0), (WINDOW, WINDOW, 3))
-            zt = tmin  # d has unit z in camera frame, so t is the depth
-            win = hit & (zt < old_d)
-            depth = jax.lax.dynamic_update_slice(depth, jnp.where(win, zt, old_d), (v0, u0))
-            color = jax.lax.dynamic_update_slice(color, jnp.where(win[..., None], col, old_c), (v0, u0, 0))
+            front = hit & (tmin < old_d)   # the ray's z component is 1, so t is the depth
+            depth = jax.lax.dynamic_update_slice(depth, jnp.where(front, tmin, old_d), (v0, u0))
+            color = jax.lax.dynamic_update_slice(color, jnp.where(front[..., None], col, old_c), (v0, u0, 0))
     return depth, color
 
 
 def _edge_map(depth):
-    """Pixels next to a depth jump > DEPTH_EDGE_M (3x3 neighbourhood), and the local min/max."""
+    """Pixels next to a depth jump > DEPTH_EDGE_M (4-neighbourhood), and the local min/max."""
     h, w = depth.shape
     pad = jnp.pad(depth, 1, mode="edge")
-    shifted = [pad[i:i + h, j:j + w] for i in range(3) for j in range(3)]
+    shifted = [depth, pad[0:h, 1:w + 1], pad[2:h + 2, 1:w + 1], pad[1:h + 1, 0:w], pad[1:h + 1, 2:w + 2]]
     lo = functools.reduce(jnp.minimum, shifted)
     hi = functools.reduce(jnp.maximum, shifted)
     return (hi - lo) > DEPTH_EDGE_M, lo, hi
+
+
+def _bank(bank, key):
+    """A random [H, W, ...] window of a precomputed noise bank (cheap per-frame noise)."""
+    ky, kx = jax.random.split(key)
+    oy = jax.random.randint(ky, (), 0, NOISE_PAD)
+    ox = jax.random.randint(kx, (), 0, NOISE_PAD)
+    start = (oy, ox) + (0,) * (bank.ndim - 2)
+    return jax.lax.dynamic_slice(bank, start, (bank.shape[0] - NOISE_PAD, bank.shape[1] - NOISE_PAD) + bank.shape[2:])
 
 
 class Frame(NamedTuple):
@@ -247,7 +275,7 @@ def render_frame(positions_world, joints, key, scene: Scene, n_cloud: int = 4096
     depth = jnp.where(mask, obj_d, jnp.where(fin_front, fin_d, scene.bg_depth))
     color = jnp.where(mask[..., None], obj_c, jnp.where(fin_front[..., None], fin_c, scene.bg_rgb))
     # Ground-truth visible-surface cloud: noise-free depth at mask pixels, random subset.
-    k_cloud, k_rgb, k_dn, k_edge, k_fly, k_mix, k_drop = jax.random.split(key, 7)
+    k_cloud, k_rgb, k_dn = jax.random.split(key, 3)
     count = jnp.sum(mask)
     keep_p = jnp.minimum(1.0, 0.92 * n_cloud / jnp.maximum(count, 1))
     pick = mask & (jax.random.uniform(k_cloud, (h, w)) < keep_p)
@@ -257,14 +285,15 @@ def render_frame(positions_world, joints, key, scene: Scene, n_cloud: int = 4096
     cloud = jnp.stack([(cols - camera.cx) / camera.fx * zc, (rows - camera.cy) / camera.fy * zc, zc], -1)
     cloud = jnp.where(valid[:, None], cloud, 0.0).astype(jnp.float32)
     if noise:
-        color = color + 2.5 * jax.random.normal(k_rgb, color.shape)
+        gauss = _bank(scene.normal_bank, k_rgb)
+        unif = _bank(scene.uniform_bank, k_dn)
+        color = color + 2.5 * gauss[..., :3]
         sigma = 0.0004 + 0.003 * depth**2
-        noisy = depth + sigma * jax.random.normal(k_dn, depth.shape)
+        noisy = depth + sigma * gauss[..., 3]
         edge, lo, hi = _edge_map(depth)
-        fly = edge & (jax.random.uniform(k_fly, depth.shape) < scene.flying_rate)
-        noisy = jnp.where(fly, lo + (hi - lo) * jax.random.uniform(k_mix, depth.shape), noisy)
-        missing = (edge & ~fly & (jax.random.uniform(k_edge, depth.shape) < 0.4)) | (
-            jax.random.uniform(k_drop, depth.shape) < 0.002)
+        fly = edge & (unif[..., 0] < scene.flying_rate)
+        noisy = jnp.where(fly, lo + (hi - lo) * unif[..., 1], noisy)
+        missing = (edge & ~fly & (unif[..., 2] < 0.4)) | (unif[..., 3] < 0.002)
         units = jnp.where(missing, 0.0, jnp.round(noisy / DEPTH_SCALE_M))
     else:
         units = jnp.round(depth / DEPTH_SCALE_M)

@@ -163,15 +163,30 @@ def _lattice_corrections(x, params: SolverParams, lattice, dt):
     return total.reshape(-1, 3)
 
 
+def _polar_rotation(a, iterations: int = 8):
+    """Rotation factor of a 3x3 matrix by Newton's polar iteration R <- (R + R^-T) / 2.
+
+    Converges quadratically for a non-singular ``a`` and, unlike a LAPACK SVD call, fuses into
+    a handful of elementwise ops (this runs every substep).
+    """
+    r = a / (jnp.sqrt(jnp.sum(a * a) / 3.0) + 1e-20)
+
+    def body(_, r):
+        cof = jnp.stack([jnp.cross(r[:, 1], r[:, 2]), jnp.cross(r[:, 2], r[:, 0]),
+                         jnp.cross(r[:, 0], r[:, 1])], axis=1)           # cofactor matrix
+        det = jnp.sum(r[:, 0] * cof[:, 0])
+        return 0.5 * (r + cof / det)                                      # R^-T = cof / det
+
+    return jax.lax.fori_loop(0, iterations, body, r)
+
+
 def _shape_matching_goal(x, rest):
-    """Rigid shape-matching goal positions [P, 3] (Mueller 2005, Eq. 7, SVD polar decomposition)."""
+    """Rigid shape-matching goal positions [P, 3] (Mueller 2005, Eq. 7: the rest shape under
+    the rotation of the polar decomposition of A_pq, at the current centre of mass)."""
     c = jnp.mean(x, axis=0)
-    c0 = jnp.mean(rest, axis=0)
-    q = rest - c0
+    q = rest - jnp.mean(rest, axis=0)
     apq = (x - c).T @ q
-    u, _, vt = jnp.linalg.svd(apq)
-    s = jnp.sign(jnp.linalg.det(u @ vt))
-    r = u @ jnp.diag(jnp.array([1.0, 1.0, 1.0]).at[2].set(s)) @ vt
+    r = _polar_rotation(apq)
     return q @ r.T + c
 
 
@@ -197,34 +212,49 @@ def _box_push(x, x_prev, centres, rots, half, friction):
     centres (now, one substep ago) [B, 3] each, rots (now, before) [B, 3, 3] (columns = local
     axes), half [B, 3]. All boxes are resolved at once from the same positions (Jacobi; links
     of one finger overlap only at their joint). Returns the new positions and, per box, whether
-    any particle is within 1.5 mm of it (contact).
+    any particle is within 1.5 mm of it (contact). Written per component on [B, P] arrays (no
+    tiny matmuls), which XLA fuses into a few loops.
     """
     c, c_prev = centres
     r, r_prev = rots
-    local = jnp.einsum("bpj,bjk->bpk", x[None] - c[:, None], r)            # [B, P, 3]
-    q = jnp.abs(local) - half[:, None]
-    inside = jnp.all(q < 0.0, axis=-1)                                       # [B, P]
-    onehot = jax.nn.one_hot(jnp.argmax(q, axis=-1), 3, dtype=x.dtype)
-    target = jnp.where(onehot > 0, jnp.sign(local) * half[:, None], local)
-    pen = -jnp.max(q, axis=-1)
-    # Where the particle was relative to the link one substep ago, carried with the link.
-    carried_local = jnp.einsum("bpj,bjk->bpk", x_prev[None] - c_prev[:, None], r_prev)
-    slide = (local - carried_local) * (1.0 - onehot)                        # tangential, local
-    slide_len = jnp.linalg.norm(slide, axis=-1, keepdims=True) + 1e-12
-    target = target - slide * jnp.minimum(1.0, friction * pen[..., None] / slide_len)
-    delta = jnp.einsum("bpk,bjk->bpj", target - local, r)                   # back to world
+
+    def to_local(p, c, r):
+        d = [p[None, :, i] - c[:, i, None] for i in range(3)]
+        return [d[0] * r[:, 0, k, None] + d[1] * r[:, 1, k, None] + d[2] * r[:, 2, k, None] for k in range(3)]
+
+    local = to_local(x, c, r)
+    carried = to_local(x_prev, c_prev, r_prev)     # where it was, carried along with the link
+    q = [jnp.abs(local[k]) - half[:, k, None] for k in range(3)]
+    qmax = jnp.maximum(jnp.maximum(q[0], q[1]), q[2])
+    inside = qmax < 0.0                                                        # [B, P]
+    ax0 = q[0] >= jnp.maximum(q[1], q[2])
+    ax1 = ~ax0 & (q[1] >= q[2])
+    axes = (ax0, ax1, ~ax0 & ~ax1)
+    pen = -qmax
+    slide = [jnp.where(axes[k], 0.0, local[k] - carried[k]) for k in range(3)]
+    slide_len = jnp.sqrt(slide[0] ** 2 + slide[1] ** 2 + slide[2] ** 2) + 1e-12
+    stick = jnp.minimum(1.0, friction * pen / slide_len)
+    delta_local = [jnp.where(axes[k], jnp.sign(local[k]) * half[:, k, None] - local[k], -slide[k] * stick)
+                   for k in range(3)]
+    delta = jnp.stack([sum(delta_local[k] * r[:, i, k, None] for k in range(3)) for i in range(3)], -1)
     x = x + jnp.sum(jnp.where(inside[..., None], delta, 0.0), axis=0)
-    near = jnp.any(jnp.all(q < 1.5e-3, axis=-1), axis=-1)                   # [B]
+    near = jnp.any(qmax < 1.5e-3, axis=-1)                                    # [B]
     return x, near
 
 
-def substep(state: SoftBodyState, joints, joints_prev, params: SolverParams, lattice, dt):
+JACOBI_RELAXATION = 1.5
+
+
+def substep(state: SoftBodyState, joints, joints_prev, params: SolverParams, lattice, dt,
+            use_volume: bool = True, lattice_iterations: int = 2):
     """One XPBD substep with the hand at motor angles ``joints [4]`` (``joints_prev`` one before)."""
     x0, v = state
     v = v + dt * jnp.array([0.0, 0.0, -GRAVITY_M_S2], jnp.float32)
     x = x0 + dt * v
-    x = x + _lattice_corrections(x, params, lattice, dt) * params.inv_count[:, None] * 1.5
-    x = x + _volume_correction(x, params, dt)
+    for _ in range(lattice_iterations):
+        x = x + _lattice_corrections(x, params, lattice, dt) * params.inv_count[:, None] * JACOBI_RELAXATION
+    if use_volume:
+        x = x + _volume_correction(x, params, dt)
     x = x + params.shape_stiffness * (_shape_matching_goal(x, params.rest) - x)
     # Palm: the plane z = 0 with Coulomb friction.
     pen = jnp.maximum(-x[:, 2], 0.0)
@@ -243,9 +273,10 @@ def substep(state: SoftBodyState, joints, joints_prev, params: SolverParams, lat
     return SoftBodyState(x, v), contact
 
 
-@partial(jax.jit, static_argnames=("lattice", "substeps", "dt_s"))
+@partial(jax.jit, static_argnames=("lattice", "substeps", "dt_s", "use_volume", "lattice_iterations"))
 def simulate_frames(state: SoftBodyState, joints, joints_before, params: SolverParams,
-                    lattice: tuple[int, int, int], substeps: int = 16, dt_s: float = 1 / 30):
+                    lattice: tuple[int, int, int], substeps: int = 10, dt_s: float = 1 / 30,
+                    use_volume: bool = True, lattice_iterations: int = 2):
     """Advance over frames: ``joints [T, 4]`` are the hand's motor angles at the end of each frame,
     ``joints_before [4]`` at the start of the first. Returns (final state, positions [T, P, 3],
     contact [T, 3] bool, true if a link of that finger is within 1.5 mm of a particle at any
@@ -259,7 +290,7 @@ def simulate_frames(state: SoftBodyState, joints, joints_before, params: SolverP
             st, jp = c
             a = (k + 1.0) / substeps
             j = j_start + a * (j_end - j_start)
-            st, contact = substep(st, j, jp, params, lattice, dt)
+            st, contact = substep(st, j, jp, params, lattice, dt, use_volume, lattice_iterations)
             return (st, j), contact
 
         (st, _), contacts = jax.lax.scan(sub, (st, j_start), jnp.arange(substeps, dtype=jnp.float32))

@@ -1,0 +1,73 @@
+"""Roll a trained model out over trajectories and score it (thesis Section 4.4.1, Eq. 4.2).
+
+A fresh observed graph is fed every T frames (T=1: single-step; T=800: free-running); in between,
+positions follow x(t+1) = x(t) + dt v(t+1) from the predicted velocities, fingertips follow their
+observed poses and contact edges are recomputed from the predicted positions. Reports the position
+RMSE per frame against the observed graphs and the first frame where it exceeds 1 mm, by default on
+the dataset's test trajectories (never seen in training or model selection), as JSON and a PNG.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("model", help="output folder of `deformjax train`")
+    parser.add_argument("--dataset", help="dataset file; rolls out its --split trajectories")
+    parser.add_argument("--split", default="test", choices=("train", "val", "test"))
+    parser.add_argument("--tracks", nargs="*", default=[], help="track files to roll out instead of a dataset split")
+    parser.add_argument("-T", "--period", type=int, nargs="+", default=[1, 800],
+                        help="frames between fresh observations (several allowed)")
+    parser.add_argument("--which", choices=("best", "last"), default="best", help="checkpoint to use")
+    parser.add_argument("-o", "--output", default=None, help="folder for rollout.json and rollout.png")
+
+
+def main(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from deformjax.dynamics import load_dataset, load_model, rollout
+    from deformjax.tracks import load_tracks
+
+    try:
+        model = load_model(args.model, which=args.which)
+        if args.tracks:
+            items = [(p, load_tracks(p)) for p in args.tracks]
+        elif args.dataset:
+            ds = load_dataset(args.dataset)
+            items = [(ds.sources[i], ds.trajectories[i]) for i in ds.split[args.split]]
+        else:
+            print("rollout: give --dataset or --tracks", file=sys.stderr)
+            return 2
+        results = []
+        for name, tr in items:
+            for T in args.period:
+                r = rollout(model.model_cfg, model.params, model.normalisation, tr, T=T, graph_cfg=model.graph_cfg)
+                results.append({"trajectory": name, **r.summary(), "rmse_m": r.rmse_m.tolist()})
+    except (ValueError, FileNotFoundError) as err:
+        print(f"rollout: {err}", file=sys.stderr)
+        return 1
+    out = args.output or os.path.join(args.model, "rollout")
+    os.makedirs(out, exist_ok=True)
+    with open(os.path.join(out, "rollout.json"), "w") as f:
+        json.dump(results, f)
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for r in results:
+        ax.semilogy(np.maximum(r["rmse_m"], 1e-9), label=f"{os.path.basename(str(r['trajectory']))} T={r['period']}")
+    ax.axhline(1e-3, color="k", ls="--", lw=0.8, label="1 mm")
+    ax.set_xlabel("frame")
+    ax.set_ylabel("position RMSE (m)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out, "rollout.png"), dpi=110)
+    plt.close(fig)
+    for r in results:
+        print(f"{r['trajectory']} T={r['period']}: mean RMSE {r['rmse_mean_m'] * 1e3:.3f} mm, "
+              f"1 mm horizon {r['horizon_frames']}")
+    return 0

@@ -1,0 +1,198 @@
+"""Benchmark of the dynamics stage (prints JSON).
+
+Thesis-size PropNet (491,003 parameters) on a 37-node (34 object + 3 fingertip), 160-edge graph:
+training step at batch 1 (as training runs it: a jitted ``lax.scan`` over 64 steps, per step; and
+one jitted call per step) and batch 32 (concatenated graphs), forward pass, an 800-frame rollout
+as one ``lax.scan`` and as a Python loop of jitted steps, 16 rollouts at once with ``jax.vmap``, and
+the same batch-1 training step in PyTorch (CPU, straightforward DPI-Net-style code with
+``index_add_``) where torch is installed (null otherwise). Medians of repeats after warm-up.
+
+    python experiments/bench_dynamics.py [--repeats 5] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from deformjax.dynamics import data as D
+from deformjax.dynamics import graph as G
+from deformjax.dynamics import models
+
+N_OBJ, N_EDGES = 34, 160
+
+
+def _median_ms(fn, repeats: int, inner: int = 1) -> float:
+    fn()  # warm-up (compiles)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(inner):
+            out = fn()
+        jax.block_until_ready(out)
+        times.append((time.perf_counter() - t0) / inner * 1e3)
+    return statistics.median(times)
+
+
+def _graph(rng, n=N_OBJ + 3, e=N_EDGES, f=23):
+    return G.Graph(jnp.asarray(rng.random((n, f)), jnp.float32), jnp.asarray(rng.integers(0, n, e), jnp.int32),
+                   jnp.asarray(rng.integers(0, n, e), jnp.int32), jnp.ones(n, bool), jnp.ones(e, bool))
+
+
+def bench_jax(repeats: int, quick: bool) -> dict:
+    import optax
+    cfg = models.ModelConfig.thesis("propnet")
+    params = models.init_params(cfg, jax.random.key(0))
+    rng = np.random.default_rng(0)
+    opt = optax.adam(1e-3, b1=0.9, b2=0.9999)
+    opt_state = opt.init(params)
+
+    def loss(p, g, y):
+        return jnp.mean((models.apply(cfg, p, g)[:N_OBJ] - y) ** 2)
+
+    def step(carry, batch):
+        p, o = carry
+        g, y = batch
+        l, grads = jax.value_and_grad(loss)(p, g, y)
+        u, o = opt.update(grads, o, p)
+        return (optax.apply_updates(p, u), o), l
+
+    K = 64
+    gs = [_graph(rng) for _ in range(K)]
+    stacked = G.Graph(*[jnp.stack(x) for x in zip(*gs)])
+    ys = jnp.asarray(rng.normal(size=(K, N_OBJ, 3)), jnp.float32)
+    scan_steps = jax.jit(lambda p, o, g, y: jax.lax.scan(step, (p, o), (g, y)))
+    one_step = jax.jit(lambda p, o, g, y: step((p, o), (g, y)))
+    out = {"params": models.num_params(params)}
+    out["train_step_ms_b1"] = _median_ms(lambda: scan_steps(params, opt_state, stacked, ys)[1], repeats) / K
+    out["train_step_ms_b1_one_call_per_step"] = _median_ms(lambda: one_step(params, opt_state, gs[0], ys[0])[1],
+                                                           repeats, inner=20)
+    # batch 32: 32 graphs concatenated with node offsets
+    B = 32
+    g32 = G.concatenate_graphs(G.Graph(*[jnp.stack(x) for x in zip(*[_graph(rng) for _ in range(B)])]))
+    y32 = jnp.asarray(rng.normal(size=(B * (N_OBJ + 3), 3)), jnp.float32)
+
+    def loss32(p, g, y):
+        return jnp.mean((models.apply(cfg, p, g) - y) ** 2)
+
+    @jax.jit
+    def step32(p, o, g, y):
+        l, grads = jax.value_and_grad(loss32)(p, g, y)
+        u, o = opt.update(grads, o, p)
+        return optax.apply_updates(p, u), o, l
+    out["train_step_ms_b32"] = _median_ms(lambda: step32(params, opt_state, g32, y32)[2], repeats, inner=3)
+    fwd = jax.jit(lambda p, g: models.apply(cfg, p, g))
+    out["forward_ms_b1"] = _median_ms(lambda: fwd(params, gs[0]), repeats, inner=50)
+    cfg_naive = models.ModelConfig.thesis("propnet", factorised=False)
+    fwd_naive = jax.jit(lambda p, g: models.apply(cfg_naive, p, g))
+    out["forward_ms_b1_unfactorised"] = _median_ms(lambda: fwd_naive(params, gs[0]), repeats, inner=50)
+
+    # rollouts on an analytic 800-frame trajectory (34 object nodes + 3 fingertips)
+    from deformjax.dynamics.rollout import ModelVelocity, _with_static, rollout_loop, rollout_many, rollout_trajectory
+    gcfg = G.GraphConfig()
+    frames = 200 if quick else 800
+    tracks = [D.demo_tracks(seed=s, frames=frames, num_nodes=N_OBJ, capacity=N_OBJ) for s in range(16)]
+    trajs = [G.trajectory_from_tracks(t, gcfg, object_edge_capacity_=160) for t in tracks]
+    norm = G.Normalisation(jnp.zeros(23), jnp.ones(23), jnp.zeros(3), jnp.ones(3))  # timing only
+    args = (params, norm)
+    vel = ModelVelocity(cfg)
+    t0 = _with_static(trajs[0])
+    out["rollout_frames"] = frames
+    out["rollout_edges"] = int(trajs[0].object_senders.shape[1] + 3 * N_OBJ)
+    out["rollout_800_scan_ms"] = _median_ms(lambda: rollout_trajectory(vel, args, t0, N_OBJ, gcfg, 10_000), repeats)
+    out["rollout_800_loop_ms"] = _median_ms(lambda: rollout_loop(vel, args, trajs[0], N_OBJ, gcfg, 10_000)[1],
+                                            max(1, repeats // 2))
+    stacked_t = G.stack_trajectories([_with_static(t) for t in trajs])
+    stacked_t = stacked_t._replace(num_object=np.zeros(16, np.int32))
+    out["rollout_vmap16_ms"] = _median_ms(lambda: rollout_many(vel, args, stacked_t, N_OBJ, gcfg, 10_000),
+                                          max(1, repeats // 2))
+    out["rollout_loop_over_scan"] = out["rollout_800_loop_ms"] / out["rollout_800_scan_ms"]
+    out["rollout_vmap16_throughput_gain"] = 16 * out["rollout_800_scan_ms"] / out["rollout_vmap16_ms"]
+    return out
+
+
+def bench_torch(repeats: int) -> float | None:
+    try:
+        import torch
+    except ImportError:
+        return None
+    torch.set_num_threads(max(1, os.cpu_count() or 1))
+    torch.manual_seed(0)
+    nn = torch.nn
+
+    class Net(nn.Module):  # DPI-Net layout, straightforward (concatenations on the edges)
+        def __init__(self):
+            super().__init__()
+            self.ne = nn.Sequential(nn.Linear(23, 200), nn.ReLU(), nn.Linear(200, 200), nn.ReLU())
+            self.re = nn.Sequential(nn.Linear(46, 300), nn.ReLU(), nn.Linear(300, 300), nn.ReLU(),
+                                    nn.Linear(300, 200), nn.ReLU())
+            self.rp = nn.Linear(600, 200)
+            self.np_ = nn.Linear(400, 200)
+            self.dec = nn.Sequential(nn.Linear(200, 200), nn.ReLU(), nn.Linear(200, 200), nn.ReLU(),
+                                     nn.Linear(200, 3))
+
+        def forward(self, x, s, r):
+            c_o = self.ne(x)
+            c_r = self.re(torch.cat([x[r], x[s]], 1))
+            h = torch.zeros(x.shape[0], 200)
+            for _ in range(2):
+                e = torch.relu(self.rp(torch.cat([c_r, h[r], h[s]], 1)))
+                agg = torch.zeros_like(h).index_add_(0, r, e)
+                h = torch.relu(self.np_(torch.cat([c_o, agg], 1)) + h)
+            return self.dec(h)
+
+    net = Net()
+    assert sum(p.numel() for p in net.parameters()) == 491_003
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3, betas=(0.9, 0.9999))
+    n = N_OBJ + 3
+    x = torch.rand(n, 23)
+    s = torch.randint(0, n, (N_EDGES,))
+    r = torch.randint(0, n, (N_EDGES,))
+    y = torch.randn(N_OBJ, 3)
+
+    def step():
+        opt.zero_grad()
+        loss = ((net(x, s, r)[:N_OBJ] - y) ** 2).mean()
+        loss.backward()
+        opt.step()
+        return loss
+
+    for _ in range(20):
+        step()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(20):
+            step()
+        times.append((time.perf_counter() - t0) / 20 * 1e3)
+    return statistics.median(times)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--quick", action="store_true", help="200-frame rollouts (smoke test)")
+    a = p.parse_args(argv)
+    out = bench_jax(a.repeats, a.quick)
+    out["torch_train_step_ms_b1"] = bench_torch(a.repeats)
+    out["speedup_vs_torch_b1"] = (out["torch_train_step_ms_b1"] / out["train_step_ms_b1"]
+                                  if out["torch_train_step_ms_b1"] else None)
+    out["graph"] = {"nodes": N_OBJ + 3, "edges": N_EDGES}
+    out["devices"] = [str(d) for d in jax.devices()]
+    out["cpu_count"] = os.cpu_count()
+    out["load_average_1min"] = os.getloadavg()[0]
+    out["xla_flags"] = os.environ.get("XLA_FLAGS", "")
+    print(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

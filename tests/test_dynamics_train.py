@@ -1,0 +1,172 @@
+"""Training (deformjax.dynamics.train): plateau rule, learning, resume, corrupt checkpoints, sharding."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, strategies as st
+
+from deformjax.dynamics import data as D
+from deformjax.dynamics import models
+from deformjax.dynamics.train import (TrainConfig, _init_optimizer, _plateau_update, _step_settings, evaluate,
+                                      load_model, train)
+
+MODEL = models.ModelConfig.small("propnet")
+CFG = TrainConfig(epochs=3, batch_size=4, steps_per_call=32, eval_batch_size=32, seed=0)
+
+
+@pytest.fixture(scope="module")
+def dataset():
+    return D.build_dataset([D.demo_tracks(seed=s, frames=40, num_nodes=10, capacity=12) for s in range(5)], seed=0)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("full")
+    return train(dataset, MODEL, CFG, out, progress=False)
+
+
+def _pytorch_reduce_on_plateau(values, factor, patience, threshold):
+    """PyTorch's ReduceLROnPlateau(mode='min', threshold_mode='rel', cooldown=0), step by step."""
+    best, bad, lr, out = float("inf"), 0, 1.0, []
+    for v in values:
+        if v < best * (1 - threshold):
+            best, bad = v, 0
+        else:
+            bad += 1
+        if bad > patience:
+            lr, bad = lr * factor, 0
+        out.append(lr)
+    return out
+
+
+@given(st.lists(st.floats(0.5, 1.5), min_size=30, max_size=30))
+def test_plateau_matches_pytorch_rule(steps):
+    values = np.cumprod(steps)  # random walks: improvements, plateaus, relapses
+    cfg = _step_settings(CFG)
+    state = _init_optimizer(cfg, {"w": jnp.zeros(2)})["plateau"]
+    scales = []
+    for v in values:
+        state = _plateau_update(cfg, state, np.float32(v))
+        scales.append(float(state.scale))
+    np.testing.assert_allclose(scales, _pytorch_reduce_on_plateau(values.astype(np.float32), 0.8, 3, 1e-4), rtol=1e-6)
+
+
+def test_plateau_matches_torch_itself_when_installed():
+    torch = pytest.importorskip("torch")
+    values = [1.0, 0.9, 0.95, 0.91, 0.92, 0.93, 0.94, 0.8, 0.85, 0.86, 0.87, 0.88, 0.89, 0.9, 0.95, 0.96]
+    opt = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.8, patience=3)
+    cfg = _step_settings(CFG)
+    state = _init_optimizer(cfg, {"w": jnp.zeros(2)})["plateau"]
+    for v in values:
+        sched.step(v)
+        state = _plateau_update(cfg, state, np.float32(v))
+        assert float(state.scale) == pytest.approx(opt.param_groups[0]["lr"], rel=1e-6)
+
+
+def test_short_training_lowers_validation_loss(dataset, uninterrupted):
+    init = models.init_params(MODEL, jax.random.key(CFG.seed))
+    before = evaluate(MODEL, init, dataset.normalisation, dataset, "val", CFG.eval_batch_size)["mse"]
+    hist = uninterrupted.history
+    assert [h["epoch"] for h in hist] == [1, 2, 3]
+    assert hist[-1]["val_mse"] < 0.5 * before
+    assert hist[-1]["train_mse"] < hist[0]["train_mse"]
+    # physical units: normalised MSE times the squared velocity span
+    span = np.asarray(dataset.normalisation.target_max - dataset.normalisation.target_min)
+    assert hist[-1]["val_mse_phys"] < hist[-1]["val_mse"] * float(np.max(span)) ** 2 + 1e-30
+    out = uninterrupted.out_dir
+    assert [h["val_mse"] for h in json.load(open(os.path.join(out, "history.json")))] == [h["val_mse"] for h in hist]
+    assert os.path.getsize(os.path.join(out, "history.png")) > 1000
+    model = load_model(out)
+    assert model.best_epoch == int(np.argmin([h["val_mse"] for h in hist])) + 1
+    assert model.model_cfg == MODEL and model.graph_cfg == dataset.graph_cfg
+
+
+def test_killed_and_resumed_run_ends_where_uninterrupted_ends(dataset, uninterrupted, tmp_path):
+    def kill_after_two(record):
+        if record["epoch"] == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(dataset, MODEL, CFG, tmp_path, progress=False, on_epoch_end=kill_after_two)
+    with pytest.raises(ValueError, match="resume"):
+        train(dataset, MODEL, CFG, tmp_path, progress=False)
+    resumed = train(dataset, MODEL, CFG, tmp_path, progress=False, resume=True)
+    assert [h["epoch"] for h in resumed.history] == [1, 2, 3]
+    for a, b in zip(jax.tree.leaves(resumed.params), jax.tree.leaves(uninterrupted.params)):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose([h["val_mse"] for h in resumed.history],
+                               [h["val_mse"] for h in uninterrupted.history], rtol=1e-5)
+
+
+def test_corrupt_latest_checkpoint_falls_back_to_previous(dataset, uninterrupted, tmp_path):
+    import shutil
+    out = tmp_path / "run"
+    shutil.copytree(uninterrupted.out_dir, out)
+    latest = out / "checkpoints" / "3"
+    for root, _, files in os.walk(latest):
+        for f in files:
+            with open(os.path.join(root, f), "wb") as fh:
+                fh.write(b"\x00garbage")
+    with pytest.warns(RuntimeWarning, match="epoch 3.*unreadable.*previous"):
+        model = load_model(out, which="last")
+    assert model.epoch == 2
+    assert (out / "corrupt_checkpoints" / "3").exists()
+    # resuming retrains the lost epoch and ends where the uninterrupted run ended
+    resumed = train(dataset, MODEL, CFG, out, progress=False, resume=True)
+    for a, b in zip(jax.tree.leaves(resumed.params), jax.tree.leaves(uninterrupted.params)):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+
+
+_SHARDED = textwrap.dedent("""
+    import json, sys
+    import jax, numpy as np
+    from deformjax.dynamics import data as D, models, train as _
+    T = sys.modules["deformjax.dynamics.train"]
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+    assert len(jax.devices()) == 4, jax.devices()
+    ds = D.build_dataset([D.demo_tracks(seed=s, frames=20, num_nodes=8, capacity=10) for s in range(3)])
+    mc = models.ModelConfig.small()
+    cfg = T.TrainConfig(batch_size=4)
+    st = T._init_state(mc, cfg)
+    norm = type(ds.normalisation)(*[jax.numpy.asarray(x) for x in ds.normalisation])
+    chunk = T.make_train_chunk(mc, cfg, ds.graph_cfg, 10, ds.dt_s)
+    idx = np.arange(8).reshape(2, 4)
+    out = {}
+    for groups in (1, 4):
+        mesh = Mesh(np.array(jax.devices()[:groups]), ("data",))
+        b = jax.device_put(T._gather(ds, idx, groups), NamedSharding(mesh, P(None, "data")))
+        rep = NamedSharding(mesh, P())
+        assert len(b.targets.sharding.device_set) == groups
+        p, o, losses, _ = chunk(jax.device_put(st["params"], rep), jax.device_put(st["opt_state"], rep),
+                                np.float32(1), norm, b, np.ones(2, bool), np.int32(1), np.int32(0))
+        out[groups] = {"losses": np.asarray(losses).tolist(),
+                       "param": np.asarray(p["decoder_2"]["kernel"]).ravel()[:20].tolist()}
+    print(json.dumps(out))
+""")
+
+
+def test_four_cpu_devices_give_the_loss_of_one():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    res = subprocess.run([sys.executable, "-c", _SHARDED], capture_output=True, text=True, env=env, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    np.testing.assert_allclose(out["4"]["losses"], out["1"]["losses"], rtol=1e-5)
+    np.testing.assert_allclose(out["4"]["param"], out["1"]["param"], rtol=1e-4, atol=1e-7)
+
+
+@pytest.mark.slow
+def test_noise_and_multi_step_options_train(dataset, tmp_path):
+    cfg = TrainConfig(epochs=2, batch_size=4, steps_per_call=32, velocity_noise_mps=1e-4, multi_step=3)
+    res = train(dataset, MODEL, cfg, tmp_path, progress=False)
+    init = models.init_params(MODEL, jax.random.key(cfg.seed))
+    before = evaluate(MODEL, init, dataset.normalisation, dataset, "val", 32)["mse"]
+    assert res.history[-1]["val_mse"] < before
