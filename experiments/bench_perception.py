@@ -2,6 +2,7 @@
 
 * ``segmentation_deprojection_ms``: ``Segmenter.__call__`` (HSV back-projection, filtering,
   morphology, depth crop) + ``point_cloud`` (cv2.depthTo3d, 4096-point cap). Target <= 10 ms.
+  OpenCV runs single-threaded (``cv2.setNumThreads(1)``), as one worker per core would.
 * ``markers_ms``: ``detect_fingertips`` (ArUco detection of three markers, IPPE_SQUARE PnP, depth
   plane refinement).
 * reference, measured in the same run: ``reference_cvtcolor_ms`` (one RGB->HSV conversion of the
@@ -49,12 +50,13 @@ def drawn_scene():
 
 def sim_scene():
     from deformjax import sim
-    traj = sim.simulate("small_sponge", seed=0, frames=2, render=True)
-    rgb, depth = np.asarray(traj.rgb[-1]), np.asarray(traj.depth[-1])
-    mask = np.asarray(traj.object_mask[-1], bool)
+    traj = sim.simulate("small_sponge", seed=0, frames=10, chunk=10, render=True)
+    t = 5  # mid-squeeze: the three markers face the camera
+    rgb, depth = np.asarray(traj.rgb[t]), np.asarray(traj.depth[t])
+    mask = np.asarray(traj.object_mask[t], bool)
     ys, xs = np.nonzero(mask)
     roi = (int(np.median(xs)) - 8, int(np.median(ys)) - 8, 16, 16)
-    return rgb, depth, np.asarray(traj.intrinsics), float(traj.depth_scale), roi, "synthetic small_sponge"
+    return rgb, depth, np.asarray(traj.intrinsics), float(traj.depth_scale), roi, "synthetic small_sponge, frame 5"
 
 
 def timeit(fn, repeats, warmup):
@@ -80,8 +82,7 @@ def main():
         scene = drawn_scene()
     rgb, depth, K, scale, roi, source = scene
     cv2.setNumThreads(1)
-    seg = perception.Segmenter.from_roi(rgb, roi=roi, depth_range=(0.05, float(np.percentile(depth, 99)) * scale - 0.005),
-                                        depth_scale=scale, intrinsics=K)
+    seg = perception.make_segmenter(rgb, depth, roi=roi, depth_scale=scale, intrinsics=K)
     detector = perception.MarkerConfig().detector()
 
     def segment_and_deproject():

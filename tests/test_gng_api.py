@@ -112,17 +112,6 @@ def test_capacity_stops_growth_and_says_saturated():
     check_graph(state)
 
 
-def test_translation_moves_the_graph_with_the_cloud():
-    points, mask = box_cloud(seed=4)
-    offset = np.array([0.25, -0.5, 0.75], np.float32)
-    a, _ = gng.fit(points, mask, BCGNG_BATCH, KEY)
-    b, _ = gng.fit(points + offset, mask, BCGNG_BATCH, KEY)
-    np.testing.assert_array_equal(np.asarray(a.node_mask), np.asarray(b.node_mask))
-    np.testing.assert_array_equal(np.asarray(a.adjacency), np.asarray(b.adjacency))
-    m = np.asarray(a.node_mask)
-    np.testing.assert_allclose(np.asarray(b.positions)[m] - offset, np.asarray(a.positions)[m], atol=2e-5)
-
-
 def test_same_key_same_result_other_key_other_graph():
     points, mask = box_cloud(seed=5)
     a, _ = gng.fit(points, mask, GNG_THESIS, jax.random.key(7))

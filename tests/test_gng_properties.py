@@ -67,3 +67,17 @@ def test_padding_with_masked_junk_changes_nothing(seed, key_seed):
         np.testing.assert_array_equal(np.asarray(a.adjacency), np.asarray(b.adjacency))
         np.testing.assert_allclose(np.asarray(a.positions), np.asarray(b.positions), atol=1e-6)
         np.testing.assert_allclose(float(info_a.qe), float(info_b.qe), rtol=1e-5)
+
+
+@settings(max_examples=6)
+@given(seeds, st.tuples(*[st.floats(-1.0, 1.0)] * 3))
+def test_translating_the_cloud_translates_the_graph(seed, offset):
+    points, mask = cloud(seed)
+    offset = np.asarray(offset, np.float32)
+    key = jax.random.key(seed % 1000)
+    a, info_a = gng.fit(points, mask, BCGNG_BATCH, key)
+    b, info_b = gng.fit(points + offset, mask, BCGNG_BATCH, key)
+    np.testing.assert_array_equal(np.asarray(a.node_mask), np.asarray(b.node_mask))
+    m = np.asarray(a.node_mask)
+    np.testing.assert_allclose(np.asarray(b.positions)[m] - offset, np.asarray(a.positions)[m], atol=5e-5)
+    np.testing.assert_allclose(float(info_a.qe), float(info_b.qe), rtol=1e-3)

@@ -94,9 +94,12 @@ def test_frame_without_object_gives_empty_cloud(scene):
     assert not mask.any()
     points, valid = perception.point_cloud(depth, mask, K, SCALE, max_points=512)
     assert points.shape == (512, 3) and not valid.any()
-    # All-zero depth: the mask and the cloud are empty, no error.
+    # All-zero depth: no error; the mask falls back to color (no measurement is no evidence
+    # against the object), the cloud is empty.
     zero = np.zeros_like(depth)
-    assert not seg(rgb, zero).any()
+    np.testing.assert_array_equal(seg(rgb, zero), seg(rgb, None))
+    strict = perception.Segmenter(**{**vars(seg), "keep_missing_depth": False})
+    assert not strict(rgb, zero).any()
     points, valid = perception.point_cloud(zero, truth, K, SCALE, max_points=512)
     assert not valid.any() and not np.isnan(points).any()
     assert np.isnan(perception.organized_cloud(zero, truth, K, SCALE)).all()

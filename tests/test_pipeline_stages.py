@@ -135,6 +135,8 @@ def test_presets_are_consistent_and_overridable():
     assert q.objects == ("ball",) and q.figure_object == "ball" and q.frames == PRESETS["quick"].frames
     with pytest.raises(ValueError, match="split"):
         get_preset("quick", trajectories=3)
+    with pytest.raises(ValueError, match="unknown object"):
+        get_preset("quick", objects=["sponge"])
     with pytest.raises(ValueError, match="unknown preset"):
         get_preset("huge")
 

@@ -68,7 +68,7 @@ def plot_graph_sequence(path, positions, node_mask, adjacency, frame_ids, points
             pts = points[f][points_mask[f] & np.all(np.isfinite(points[f]), -1)]
             if len(pts) > max_points:
                 pts = pts[rng.choice(len(pts), max_points, replace=False)]
-            ax.scatter(*pts.T, s=2, c="#6baed6", alpha=0.35, linewidths=0)
+            ax.scatter(*pts.T, s=3, c="#fd8d3c", alpha=0.35, linewidths=0)
         active = node_mask[f]
         i, j = np.nonzero(np.triu(adjacency[f] & active[:, None] & active[None, :], 1))
         for a, b in zip(i, j):

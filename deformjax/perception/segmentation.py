@@ -187,6 +187,9 @@ class Segmenter:
     mask removes the table, the hand and everything else inside the volume.
 
     Build it with :meth:`from_roi`, :meth:`from_sample` or :meth:`from_color`; call it on frames.
+    Fields: the reference ``histogram``; the crop volume (``depth_range`` m, ``box_m``,
+    ``depth_scale``, ``intrinsics``); the color-mask parameters (see :func:`color_mask`);
+    ``keep_missing_depth`` (see :meth:`__call__`).
     """
 
     histogram: np.ndarray
@@ -200,6 +203,7 @@ class Segmenter:
     min_saturation: int = 40
     min_value: int = 40
     min_area_px: int = 0
+    keep_missing_depth: bool = True
 
     # --- construction -------------------------------------------------------------------------
     @classmethod
@@ -264,13 +268,21 @@ class Segmenter:
         return depth_mask(depth, self.depth_scale, self.depth_range, self.box_m, self.intrinsics)
 
     def __call__(self, rgb: np.ndarray, depth: np.ndarray | None = None) -> np.ndarray:
-        """Object mask ``[H,W] bool``: color AND depth (``depth=None``: color only)."""
+        """Object mask ``[H,W] bool``: color AND depth (``depth=None``: color only).
+
+        With ``keep_missing_depth`` (default) pixels without a depth measurement (0) are judged
+        by color alone: no measurement is no evidence against the object, and deprojection drops
+        them anyway (:func:`~deformjax.perception.cloud.point_cloud`), so the cloud is the same;
+        only the 2-D mask keeps the object's full silhouette."""
         rgb = _check_rgb(rgb)
         mask = self.color(rgb)
         if depth is not None:
             depth = np.asarray(depth)
             _check_same_size(rgb, depth)
-            mask &= self.depth(depth)
+            inside = self.depth(depth)
+            if self.keep_missing_depth:
+                inside |= depth == 0
+            mask &= inside
         return mask
 
 

@@ -90,6 +90,9 @@ class Preset:
     def __post_init__(self):
         if not self.objects:
             raise ValueError("preset needs at least one object (--objects)")
+        bad = [o for o in self.objects if o not in THESIS_OBJECTS]
+        if bad:
+            raise ValueError(f"unknown object(s) {bad}; choose from {', '.join(THESIS_OBJECTS)}")
         if sum(self.split) != self.trajectories:
             raise ValueError(f"preset {self.name!r}: split {self.split} must sum to trajectories="
                              f"{self.trajectories}")

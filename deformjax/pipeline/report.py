@@ -226,7 +226,10 @@ def write_report(out_dir: str | os.PathLike, metrics: Mapping[str, Any]) -> str:
     L.append(_img(figs, "fig3_15_displacement", "Fig. 3.15"))
     if methods:
         L.append("\nSmoothness = RMS second difference of node positions between consecutive frames "
-                 "(mm; lower is smoother). The thesis shows this only as plots (GNG noisy, BC-GNG a low-pass).\n")
+                 "(mm; lower is smoother). The thesis shows this only as plots (GNG noisy, BC-GNG a low-pass). "
+                 "GNG regrows its graph every frame, so its node i is a different node each frame and its "
+                 "per-node number mostly measures that; the centroid column (the global displacement of "
+                 "Fig. 3.15 a) compares the signals' noise on equal terms.\n")
         L.append(_table(["method", "smoothness, nodes (mm)", "smoothness, centroid (mm)"],
                         [[METHOD_LABELS[m], tr[m].get("smoothness"), tr[m].get("smoothness_global")] for m in methods]))
     L.append("")

@@ -16,7 +16,7 @@ over the closed surface mesh (divergence theorem); foam has none (it loses volum
 Contacts, all position-based and resolved every substep: the palm is the plane z = 0 with
 Coulomb friction (tangential motion cancelled up to mu times the penetration); the six finger
 links are kinematic oriented boxes (the hand is position-controlled, it does not yield):
-a particle inside a box is pushed out through the nearest face, and its tangential motion
+a particle inside a box is pushed out through the face it entered by, and its tangential motion
 relative to the finger is damped by friction. Fingers are interpolated linearly between frames.
 
 Layout: :class:`SoftBodyState`, :class:`SolverParams`, :func:`make_params` (static lattice
@@ -227,14 +227,21 @@ def _box_push(x, x_prev, centres, rots, half, friction):
     q = [jnp.abs(local[k]) - half[:, k, None] for k in range(3)]
     qmax = jnp.maximum(jnp.maximum(q[0], q[1]), q[2])
     inside = qmax < 0.0                                                        # [B, P]
-    ax0 = q[0] >= jnp.maximum(q[1], q[2])
-    ax1 = ~ax0 & (q[1] >= q[2])
+    # Exit through the face the particle came in by (the slab it was outside of one substep
+    # ago, in the link's frame), not the nearest face: a fingertip poking a thin link into the
+    # object must push material ahead of it, not squeeze it out sideways through the link.
+    qp = [jnp.abs(carried[k]) - half[:, k, None] for k in range(3)]
+    was_out = jnp.maximum(jnp.maximum(qp[0], qp[1]), qp[2]) > 0.0
+    sel = [jnp.where(was_out, qp[k], q[k]) for k in range(3)]
+    side = [jnp.where(was_out, jnp.sign(carried[k]), jnp.sign(local[k])) for k in range(3)]
+    ax0 = sel[0] >= jnp.maximum(sel[1], sel[2])
+    ax1 = ~ax0 & (sel[1] >= sel[2])
     axes = (ax0, ax1, ~ax0 & ~ax1)
-    pen = -qmax
+    pen = sum(jnp.where(axes[k], half[:, k, None] - side[k] * local[k], 0.0) for k in range(3))
     slide = [jnp.where(axes[k], 0.0, local[k] - carried[k]) for k in range(3)]
     slide_len = jnp.sqrt(slide[0] ** 2 + slide[1] ** 2 + slide[2] ** 2) + 1e-12
     stick = jnp.minimum(1.0, friction * pen / slide_len)
-    delta_local = [jnp.where(axes[k], jnp.sign(local[k]) * half[:, k, None] - local[k], -slide[k] * stick)
+    delta_local = [jnp.where(axes[k], side[k] * half[:, k, None] - local[k], -slide[k] * stick)
                    for k in range(3)]
     delta = jnp.stack([sum(delta_local[k] * r[:, i, k, None] for k in range(3)) for i in range(3)], -1)
     x = x + jnp.sum(jnp.where(inside[..., None], delta, 0.0), axis=0)
