@@ -30,15 +30,22 @@ from deformjax.dynamics import models
 N_OBJ, N_EDGES = 34, 160
 
 
+_CPU_MS: dict[int, float] = {}
+
+
 def _median_ms(fn, repeats: int, inner: int = 1) -> float:
-    fn()  # warm-up (compiles)
-    times = []
+    """Median wall-clock ms of ``fn`` (after a warm-up call that compiles); the median process CPU
+    ms (all threads) is kept in ``_CPU_MS[id(fn)]``: less sensitive to other users of the cores."""
+    jax.block_until_ready(fn())
+    times, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         for _ in range(inner):
             out = fn()
         jax.block_until_ready(out)
         times.append((time.perf_counter() - t0) / inner * 1e3)
+        cpu.append((time.process_time() - c0) / inner * 1e3)
+    _CPU_MS[id(fn)] = statistics.median(cpu)
     return statistics.median(times)
 
 
@@ -48,47 +55,38 @@ def _graph(rng, n=N_OBJ + 3, e=N_EDGES, f=23):
 
 
 def bench_jax(repeats: int, quick: bool) -> dict:
-    import optax
+    import sys as _sys
+    T = _sys.modules["deformjax.dynamics.train"]
     cfg = models.ModelConfig.thesis("propnet")
-    params = models.init_params(cfg, jax.random.key(0))
+    tcfg = T.TrainConfig()
+    state = T._init_state(cfg, tcfg)
+    params, opt_state = state["params"], state["opt_state"]
     rng = np.random.default_rng(0)
-    opt = optax.adam(1e-3, b1=0.9, b2=0.9999)
-    opt_state = opt.init(params)
+    n = N_OBJ + 3
+    norm = G.Normalisation(jnp.zeros(23), jnp.ones(23), jnp.zeros(3), jnp.ones(3))  # timing only
+    chunk = T.make_train_chunk(cfg, tcfg, G.GraphConfig(), N_OBJ, 1 / 30)
 
-    def loss(p, g, y):
-        return jnp.mean((models.apply(cfg, p, g)[:N_OBJ] - y) ** 2)
+    def batches(K, B):
+        gs = [_graph(rng) for _ in range(K * B)]
+        g = G.Graph(*[jnp.stack(x).reshape(K, 1, B, *x[0].shape) for x in zip(*gs)])
+        y = jnp.asarray(rng.normal(size=(K, 1, B, n, 3)), jnp.float32)
+        m = jnp.broadcast_to(jnp.arange(n) < N_OBJ, (K, 1, B, n))
+        return T.Batch(g, y, m)
 
-    def step(carry, batch):
-        p, o = carry
-        g, y = batch
-        l, grads = jax.value_and_grad(loss)(p, g, y)
-        u, o = opt.update(grads, o, p)
-        return (optax.apply_updates(p, u), o), l
+    def run(K, B):
+        b = batches(K, B)
+        active = np.ones(K, bool)
+        return lambda: chunk(params, opt_state, np.float32(1), norm, b, active, np.int32(1), np.int32(0))[2]
 
     K = 64
-    gs = [_graph(rng) for _ in range(K)]
-    stacked = G.Graph(*[jnp.stack(x) for x in zip(*gs)])
-    ys = jnp.asarray(rng.normal(size=(K, N_OBJ, 3)), jnp.float32)
-    scan_steps = jax.jit(lambda p, o, g, y: jax.lax.scan(step, (p, o), (g, y)))
-    one_step = jax.jit(lambda p, o, g, y: step((p, o), (g, y)))
+    gs = [_graph(rng) for _ in range(2)]
     out = {"params": models.num_params(params)}
-    out["train_step_ms_b1"] = _median_ms(lambda: scan_steps(params, opt_state, stacked, ys)[1], repeats) / K
-    out["train_step_ms_b1_one_call_per_step"] = _median_ms(lambda: one_step(params, opt_state, gs[0], ys[0])[1],
-                                                           repeats, inner=20)
-    # batch 32: 32 graphs concatenated with node offsets
-    B = 32
-    g32 = G.concatenate_graphs(G.Graph(*[jnp.stack(x) for x in zip(*[_graph(rng) for _ in range(B)])]))
-    y32 = jnp.asarray(rng.normal(size=(B * (N_OBJ + 3), 3)), jnp.float32)
-
-    def loss32(p, g, y):
-        return jnp.mean((models.apply(cfg, p, g) - y) ** 2)
-
-    @jax.jit
-    def step32(p, o, g, y):
-        l, grads = jax.value_and_grad(loss32)(p, g, y)
-        u, o = opt.update(grads, o, p)
-        return optax.apply_updates(p, u), o, l
-    out["train_step_ms_b32"] = _median_ms(lambda: step32(params, opt_state, g32, y32)[2], repeats, inner=3)
+    # as training runs it: one jitted lax.scan over K optimizer steps (masked MSE, normalisation, Adam)
+    f = run(K, 1)
+    out["train_step_ms_b1"] = _median_ms(f, repeats) / K
+    out["train_step_cpu_ms_b1"] = _CPU_MS[id(f)] / K
+    out["train_step_ms_b1_one_call_per_step"] = _median_ms(run(1, 1), repeats, inner=20)
+    out["train_step_ms_b32"] = _median_ms(run(4, 32), repeats) / 4
     fwd = jax.jit(lambda p, g: models.apply(cfg, p, g))
     out["forward_ms_b1"] = _median_ms(lambda: fwd(params, gs[0]), repeats, inner=50)
     cfg_naive = models.ModelConfig.thesis("propnet", factorised=False)
@@ -100,7 +98,8 @@ def bench_jax(repeats: int, quick: bool) -> dict:
     gcfg = G.GraphConfig()
     frames = 200 if quick else 800
     tracks = [D.demo_tracks(seed=s, frames=frames, num_nodes=N_OBJ, capacity=N_OBJ) for s in range(16)]
-    trajs = [G.trajectory_from_tracks(t, gcfg, object_edge_capacity_=160) for t in tracks]
+    cap = max(G.object_edge_capacity(t.adjacency) for t in tracks)
+    trajs = [G.trajectory_from_tracks(t, gcfg, object_edge_capacity_=cap) for t in tracks]
     norm = G.Normalisation(jnp.zeros(23), jnp.ones(23), jnp.zeros(3), jnp.ones(3))  # timing only
     args = (params, norm)
     vel = ModelVelocity(cfg)
@@ -119,11 +118,12 @@ def bench_jax(repeats: int, quick: bool) -> dict:
     return out
 
 
-def bench_torch(repeats: int) -> float | None:
+def bench_torch(repeats: int) -> tuple[float | None, float | None]:
+    """(wall ms, process CPU ms) of one batch-1 training step in PyTorch; (None, None) without torch."""
     try:
         import torch
     except ImportError:
-        return None
+        return None, None
     torch.set_num_threads(max(1, os.cpu_count() or 1))
     torch.manual_seed(0)
     nn = torch.nn
@@ -167,13 +167,14 @@ def bench_torch(repeats: int) -> float | None:
 
     for _ in range(20):
         step()
-    times = []
+    times, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         for _ in range(20):
             step()
         times.append((time.perf_counter() - t0) / 20 * 1e3)
-    return statistics.median(times)
+        cpu.append((time.process_time() - c0) / 20 * 1e3)
+    return statistics.median(times), statistics.median(cpu)
 
 
 def main(argv=None) -> int:
@@ -182,7 +183,7 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="200-frame rollouts (smoke test)")
     a = p.parse_args(argv)
     out = bench_jax(a.repeats, a.quick)
-    out["torch_train_step_ms_b1"] = bench_torch(a.repeats)
+    out["torch_train_step_ms_b1"], out["torch_train_step_cpu_ms_b1"] = bench_torch(a.repeats)
     out["speedup_vs_torch_b1"] = (out["torch_train_step_ms_b1"] / out["train_step_ms_b1"]
                                   if out["torch_train_step_ms_b1"] else None)
     out["graph"] = {"nodes": N_OBJ + 3, "edges": N_EDGES}

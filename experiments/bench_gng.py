@@ -3,11 +3,11 @@
 For N in {2 000, 10 000} points and M = 128 node slots:
 
 * BC-GNG: ms per ADAPTATION iteration (one two-nearest pass + one Eq. 3.5-3.7 update), ms per
-  tracked frame (from ``track`` over the sequence, minus frame 1's fit, divided by the other
-  frames), iterations per frame, and the same BC-GNG frame loop in vectorised NumPy (below) timed
+  tracked frame (``track`` over frames 2..T with ``init`` = frame 1's graph, divided by T - 1),
+  iterations per frame, and the same BC-GNG frame loop in vectorised NumPy (below) timed
   in the same run, with the ratio;
 * first-frame time and node count for thesis GROWING and batched GROWING (``fit``);
-* C-GNG and GNG ms per frame (``track`` over a few frames, frame 1 excluded for C-GNG).
+* C-GNG and GNG ms per frame (``track`` over frames 2-6 from frame 1's graph; GNG refits each).
 
 Times are medians of repeats after a warm-up (compilation) call. The machine is shared, so the
 load average is recorded next to the numbers. Run: ``python experiments/bench_gng.py [--quick]``.
@@ -99,20 +99,19 @@ def bench_n(n, frames, repeats, key):
     bc = gng.Config.thesis("bcgng", growth="batch")
     frames_j, masks_j = jnp.asarray(seq.frames), jnp.asarray(seq.masks)
 
-    # BC-GNG: whole track, minus frame 1
-    t_track, (states, infos) = timed(lambda: gng.track(frames_j, masks_j, bc, key), repeats)
-    t_fit, _ = timed(lambda: gng.fit(frames_j[0], masks_j[0], bc, jax.random.fold_in(key, 0)), repeats)
-    iters = np.asarray(infos.iterations)[1:]
+    # BC-GNG: frame 1 grown by fit, then frames 2..T tracked from it (track with init=)
+    s0, _ = gng.fit(frames_j[0], masks_j[0], bc, key)
+    t_track, (states, infos) = timed(lambda: gng.track(frames_j[1:], masks_j[1:], bc, key, init=s0), repeats)
+    iters = np.asarray(infos.iterations)
     out["bcgng"] = {
-        "ms_per_tracked_frame": 1e3 * (t_track - t_fit) / (frames - 1),
+        "ms_per_tracked_frame": 1e3 * t_track / (frames - 1),
         "iterations_per_frame_mean": float(iters.mean()),
         "iterations_per_frame_median": float(np.median(iters)),
         "frames_with_one_iteration": float(np.mean(iters == 1)),
-        "qe_mean_m": float(np.nanmean(np.asarray(infos.qe)[1:])),
+        "qe_mean_m": float(np.nanmean(np.asarray(infos.qe))),
         "n_nodes": int(infos.n_nodes[0]),
     }
     # one ADAPTATION iteration on frame 2 from frame 1's graph
-    s0 = jax.tree_util.tree_map(lambda a: a[0], states)
     pts, msk = sanitize(frames_j[1], masks_j[1])
     tx = bc.optimizer_transform()
 
@@ -167,15 +166,11 @@ def bench_n(n, frames, repeats, key):
     few = min(frames, 6)
     for method in ("cgng", "gng"):
         cfg = gng.Config.thesis(method, growth="thesis")
-        t_all, (_, inf) = timed(lambda: gng.track(frames_j[:few], masks_j[:few], cfg, key), max(1, repeats // 2))
-        if method == "cgng":
-            t_first, _ = timed(lambda: gng.fit(frames_j[0], masks_j[0], cfg, jax.random.fold_in(key, 0)),
-                               max(1, repeats // 2))
-            per = (t_all - t_first) / (few - 1)
-        else:
-            per = t_all / few
-        out[method] = {"ms_per_frame": 1e3 * per, "qe_mean_m": float(np.nanmean(np.asarray(inf.qe))),
-                       "iterations_mean": float(np.mean(np.asarray(inf.iterations)[1 if method == "cgng" else 0:])),
+        first, _ = gng.fit(frames_j[0], masks_j[0], cfg, key)
+        t_all, (_, inf) = timed(lambda: gng.track(frames_j[1:few], masks_j[1:few], cfg, key, init=first),
+                                max(1, repeats // 2))
+        out[method] = {"ms_per_frame": 1e3 * t_all / (few - 1), "qe_mean_m": float(np.nanmean(np.asarray(inf.qe))),
+                       "iterations_mean": float(np.mean(np.asarray(inf.iterations))),
                        "n_nodes_mean": float(np.mean(np.asarray(inf.n_nodes)))}
     return out
 

@@ -11,7 +11,8 @@
 
 Frames: the synthetic world's (``deformjax.sim.simulate``, small sponge) when it is available,
 else a drawn scene (colored ellipse, textured table, three ArUco cards). Median of ``--repeats``
-after ``--warmup`` runs.
+after ``--warmup`` runs (the minimum is printed too: on a shared CPU it is the closer estimate
+of the uncontended cost).
 
     python experiments/bench_perception.py [--repeats 50]
 """
@@ -67,7 +68,7 @@ def timeit(fn, repeats, warmup):
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(times))
+    return 1e3 * float(np.median(times)), 1e3 * float(np.min(times))
 
 
 def main():
@@ -98,15 +99,16 @@ def main():
         np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], -1)
 
     r = dict(repeats=args.repeats, warmup=args.warmup)
-    seg_ms = timeit(segment_and_deproject, **r)
-    mk_ms = timeit(markers, **r)
-    ref_cvt = timeit(lambda: cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV), **r)
-    ref_np = timeit(numpy_deprojection, **r)
+    seg_ms, seg_min = timeit(segment_and_deproject, **r)
+    mk_ms, mk_min = timeit(markers, **r)
+    ref_cvt, _ = timeit(lambda: cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV), **r)
+    ref_np, _ = timeit(numpy_deprojection, **r)
     _, seen = perception.detect_fingertips(rgb, depth, K, scale, detector=detector)
     print(json.dumps({
         "frame": f"{rgb.shape[1]}x{rgb.shape[0]}", "source": source, "opencv_threads": 1,
         "points": int(seg(rgb, depth).sum()), "markers_seen": int(seen.sum()),
         "segmentation_deprojection_ms": round(seg_ms, 3), "markers_ms": round(mk_ms, 3),
+        "segmentation_deprojection_min_ms": round(seg_min, 3), "markers_min_ms": round(mk_min, 3),
         "reference_cvtcolor_ms": round(ref_cvt, 3), "reference_numpy_deprojection_ms": round(ref_np, 3),
         "segmentation_vs_cvtcolor": round(seg_ms / ref_cvt, 2),
         "segmentation_vs_numpy_deprojection": round(seg_ms / ref_np, 2),

@@ -170,3 +170,30 @@ def test_noise_and_multi_step_options_train(dataset, tmp_path):
     init = models.init_params(MODEL, jax.random.key(cfg.seed))
     before = evaluate(MODEL, init, dataset.normalisation, dataset, "val", 32)["mse"]
     assert res.history[-1]["val_mse"] < before
+
+
+def test_multi_step_loss_feeds_back_predicted_state(dataset):
+    """k=2: the second frame's object rows are x + dt v_hat and [v_hat, v(t), ..., v(t-4)]."""
+    from deformjax.dynamics import graph as G
+    from deformjax.dynamics.train import _gather, loss_terms
+    params = models.init_params(MODEL, jax.random.key(5))
+    norm = G.Normalisation(*[jnp.asarray(x) for x in dataset.normalisation])
+    i = int(np.flatnonzero((dataset.trajectory == dataset.split["train"][0]) & (dataset.frame == 6))[0])
+    batch = jax.tree.map(lambda a: a[0], _gather(dataset, np.array([[i]]), 1, k=2))
+    mse, _, cnt = loss_terms(MODEL, params, norm, batch, gcfg=dataset.graph_cfg, num_object=12, multi_step=2,
+                             dt_s=dataset.dt_s)
+    M = 12
+    g0, y0, m0 = dataset.graphs([i])
+    g1, y1, m1 = dataset.graphs([i + 1])
+    predict = lambda g: np.asarray(models.apply(MODEL, params, G.normalise_graph(norm, jax.tree.map(lambda a: a[0], g))))
+    p0 = predict(g0)
+    v0 = np.asarray(G.denormalise_targets(norm, p0))
+    nodes = g1.nodes.copy()
+    nodes[0, :M, :3] = g0.nodes[0, :M, :3] + dataset.dt_s * v0[:M]
+    nodes[0, :M, 3:6] = v0[:M]
+    nodes[0, :M, 6:21] = g0.nodes[0, :M, 3:18]
+    p1 = predict(g1._replace(nodes=nodes))
+    err = lambda p, y, m: (((p - np.asarray(G.normalise_targets(norm, y[0]))) ** 2) * m[0][:, None]).sum()
+    expected = (err(p0, y0, m0) + err(p1, y1, m1)) / (3 * (m0.sum() + m1.sum()))
+    assert float(cnt) == 3 * (m0.sum() + m1.sum())
+    np.testing.assert_allclose(float(mse), expected, rtol=1e-4)

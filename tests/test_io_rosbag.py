@@ -105,3 +105,34 @@ def test_bag_missing_topic_lists_topics(tmp_path, data):
     np.testing.assert_array_equal(rec.load()[1], data["depth"])
     with pytest.raises(ValueError, match="no joints"):
         io.read_bag(path, depth_topic="/camera/depth/image_rect_raw", joint_names=["nope"])
+
+
+def test_compressed_color_and_float_depth(tmp_path, data):
+    """CompressedImage (PNG, lossless) color and 32FC1 depth in metres read back to the same arrays."""
+    import cv2
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    Header, Time = ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
+    Image, Compressed = ts.types["sensor_msgs/msg/Image"], ts.types["sensor_msgs/msg/CompressedImage"]
+    msgs = [m for m in _messages(ts, False, data, "/c", "/d") if m[0] == "/camera/color/camera_info"]
+    T, h, w = data["depth"].shape
+    for t in range(T):
+        ns = 10**9 + t * 33_333_333
+        header = Header(stamp=Time(sec=ns // 10**9, nanosec=ns % 10**9), frame_id="camera")
+        png = cv2.imencode(".png", cv2.cvtColor(data["rgb"][t], cv2.COLOR_RGB2BGR))[1].reshape(-1)
+        msgs.append(("/camera/color/image_raw/compressed", "sensor_msgs/msg/CompressedImage", ns,
+                     Compressed(header=header, format="bgr8; png compressed bgr8", data=png)))
+        metres = (data["depth"][t] * 0.001).astype(np.float32)
+        msgs.append(("/camera/aligned_depth_to_color/image_raw", "sensor_msgs/msg/Image", ns + 10**6,
+                     Image(header=header, height=h, width=w, encoding="32FC1", is_bigendian=0, step=w * 4,
+                           data=metres.view(np.uint8).reshape(-1))))
+    with Writer2(tmp_path / "bag", version=9) as writer:
+        conns = {}
+        for topic, msgtype, ns, msg in sorted(msgs, key=lambda m: m[2]):
+            if topic not in conns:
+                conns[topic] = writer.add_connection(topic, msgtype, typestore=ts)
+            writer.write(conns[topic], ns, ts.serialize_cdr(msg, msgtype))
+    rec = io.read_bag(tmp_path / "bag", color_topic="/camera/color/image_raw/compressed", max_sync_s=0.005)
+    rgb, depth = rec.load()
+    np.testing.assert_array_equal(rgb, data["rgb"])
+    np.testing.assert_array_equal(depth, data["depth"])
+    assert rec.joint_states is None

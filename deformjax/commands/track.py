@@ -46,7 +46,7 @@ def _ints(n):
 def add_gng_arguments(p: argparse.ArgumentParser, qe_default: float, qe_unit: str) -> None:
     p.add_argument("--method", choices=("bcgng", "cgng", "gng"), default="bcgng", help="GNG variant")
     p.add_argument("--qe-max", type=float, default=qe_default, help=f"QE_max, the Eq. 3.1 target ({qe_unit})")
-    p.add_argument("--capacity", type=int, default=None, help="node slots M (default: the GNG config's)")
+    p.add_argument("--capacity", type=int, default=None, help="node slots M (None: the GNG config's)")
     p.add_argument("--max-points", type=int, default=2048, help="points per frame (deterministic subsampling)")
     p.add_argument("--frames", type=int, default=None, help="track at most this many frames")
     p.add_argument("--seed", type=int, default=0, help="random seed of GNG")
@@ -121,6 +121,15 @@ def _demo(args):
     return frames, masks, fingertips, np.zeros((T, 3), bool), float(seq.dt), extra, "squeezed cuboid (demo)"
 
 
+def _aruco_dictionary(name: str) -> int:
+    import cv2
+    value = getattr(cv2.aruco, name, None)
+    if not name.startswith("DICT_") or not isinstance(value, int):
+        known = ", ".join(n for n in dir(cv2.aruco) if n.startswith("DICT_"))
+        raise ValueError(f"--marker-dict {name!r} is not a cv2.aruco dictionary; one of: {known}")
+    return value
+
+
 def _recording(args):
     from deformjax import io, perception
 
@@ -138,7 +147,7 @@ def _recording(args):
                                     depth_range=args.depth_range, depth_scale=rec.depth_scale,
                                     intrinsics=rec.intrinsics, meta=rec.meta)
     markers = None if args.no_markers else perception.MarkerConfig(
-        dictionary=getattr(__import__("cv2").aruco, args.marker_dict), marker_length_m=args.marker_length,
+        dictionary=_aruco_dictionary(args.marker_dict), marker_length_m=args.marker_length,
         finger_ids=tuple(args.finger_ids), border_bits=args.border_bits)
     T = rec.num_frames if args.frames is None else min(rec.num_frames, args.frames)
     obs = perception.observe_rgbd(rec.frames(limit=T), seg, rec.intrinsics, rec.depth_scale, dt=rec.dt,

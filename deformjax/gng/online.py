@@ -54,13 +54,30 @@ def outlier_weight(distance: jax.Array, qe_max: float, sigma_m: float) -> jax.Ar
     return jnp.where(mu < 0, 1.0, jnp.exp(-(mu * mu) / (2.0 * sigma_m * sigma_m)))
 
 
+_BIG = jnp.iinfo(jnp.int32).max
+
+
+def _two_nearest(d2: jax.Array, mask: jax.Array):
+    """s1, s2 of one sample from its squared distances [M]: packed keys, as in ``nearest``.
+
+    Two integer minima instead of two argmin passes (a measured 20 % of the per-sample cost);
+    squared distances tying to ~2^(b-23) relative resolve to the lower index.
+    """
+    capacity = d2.shape[0]
+    low = (1 << max(1, (capacity - 1).bit_length())) - 1
+    keys = (jax.lax.bitcast_convert_type(jnp.minimum(d2, 3.0e38), jnp.int32) & ~low) | jnp.arange(
+        capacity, dtype=jnp.int32)
+    keys = jnp.where(mask, keys, _BIG)
+    k1 = jnp.min(keys)
+    return k1 & low, jnp.min(jnp.where(keys == k1, _BIG, keys)) & low
+
+
 def adapt_sample(state: GNGState, xi: jax.Array, p: OnlineParams) -> GNGState:
     """Algorithm 2 for one sample ``xi [D]`` (plus Fritzke's error decay; see the module docstring)."""
     x, mask = state.positions, state.node_mask
     diff = xi[None, :] - x
-    d2 = jnp.where(mask, jnp.sum(diff * diff, axis=-1), jnp.inf)
-    s1 = jnp.argmin(d2)                                                   # I
-    s2 = jnp.argmin(d2.at[s1].set(jnp.inf))
+    d2 = jnp.sum(diff * diff, axis=-1)
+    s1, s2 = _two_nearest(d2, mask)                                       # I
     errors = state.errors.at[s1].add(d2[s1])                              # II
     weight = outlier_weight(jnp.sqrt(d2[s1]), p.qe_max, p.sigma_m)       # Eq. 3.2
     neighbours = state.adjacency[s1]

@@ -18,7 +18,8 @@ class GNGState(NamedTuple):
 
     Attributes:
       positions: [M, D] f32, node positions x_i (m for clouds, px for silhouettes).
-      errors: [M] f32, spatial errors e_i (Alg. 2 II; accumulated squared distances).
+      errors: [M] f32, spatial errors e_i (Alg. 2 II): accumulated, decayed squared distances in the
+        online variants; the last batch's per-node sums of squared distances in the batch ones.
       node_mask: [M] bool, which slots hold a node.
       adjacency: [M, M] bool, symmetric, no self loops, only between active nodes.
       ages: [M, M] i32, edge ages a_k (0 where there is no edge).

@@ -45,7 +45,7 @@ def open_recording(path: str | os.PathLike, **bag_options) -> Recording:
     """The :class:`Recording` at ``path``, by what it is:
 
     * a folder with ``intrinsics.json`` -> RGB-D folder; with ``metadata.yaml`` -> ROS2 bag;
-      with images only -> color-only image folder;
+      with images only -> color-only image folder; with one ``.npz`` -> that synthetic trajectory;
     * ``.bag`` -> ROS1 bag (``bag_options`` go to :func:`read_bag`), or a RealSense SDK recording
       (topics under ``/device_0/``) read with pyrealsense2;
     * ``.db3``/``.mcap`` -> ROS2 bag; a video extension -> video;
@@ -61,7 +61,11 @@ def open_recording(path: str | os.PathLike, **bag_options) -> Recording:
             return read_bag(p, **bag_options)
         if any(f.suffix.lower() in IMAGE_EXTENSIONS for f in p.iterdir()):
             return read_image_folder(p)
-        return read_synthetic(p)
+        files = natural_sort(f.name for f in p.iterdir() if f.suffix == ".npz")
+        if len(files) == 1:
+            return read_synthetic(p / files[0])
+        raise ValueError(f"{str(p)!r} is not a recording folder (no intrinsics.json, metadata.yaml or images)"
+                         + (f"; it holds {len(files)} trajectory files, give one of them: {files[:5]}" if files else ""))
     suffix = p.suffix.lower()
     if suffix == ".bag":
         topics_given = any(k.endswith("_topic") for k in bag_options)

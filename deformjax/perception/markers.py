@@ -32,7 +32,7 @@ border width in bits.
 from __future__ import annotations
 
 import dataclasses
-from typing import Iterable, Sequence
+from typing import Iterable
 
 import cv2
 import numpy as np
@@ -87,7 +87,7 @@ def custom_dictionary(bits: np.ndarray, max_correction_bits: int = 0) -> cv2.aru
 
 def detect_markers(rgb: np.ndarray, detector: cv2.aruco.ArucoDetector) -> dict[int, np.ndarray]:
     """``{marker_id: corners [4,2] float64}`` of the markers found in ``rgb`` (RGB uint8 or gray)."""
-    img = np.asarray(rgb)
+    img = np.ascontiguousarray(rgb)
     gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
     corners, ids, _ = detector.detectMarkers(gray)
     if ids is None:

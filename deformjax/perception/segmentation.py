@@ -46,7 +46,7 @@ def _check_rgb(rgb: np.ndarray, name: str = "rgb") -> np.ndarray:
     if rgb.dtype != np.uint8:
         raise ValueError(f"{name} must be uint8 (0..255), got {rgb.dtype}; convert it first, e.g. "
                          f"(img * 255).astype(np.uint8) for float images in [0,1]")
-    return rgb
+    return np.ascontiguousarray(rgb)  # OpenCV needs contiguous rows (views such as img[:, ::-1] are not)
 
 
 def _check_same_size(rgb: np.ndarray, depth: np.ndarray) -> None:
@@ -137,7 +137,7 @@ def depth_mask(depth: np.ndarray, depth_scale: float, depth_range: tuple[float, 
     """The crop volume (Section 3.2.2): valid depth (non-zero) with ``near <= z <= far`` metres and,
     when ``box_m = (x_min, x_max, y_min, y_max, z_min, z_max)`` is given, inside that camera-frame
     box (x right, y down, z forward, metres; needs ``intrinsics``). Returns ``[H,W] bool``."""
-    depth = np.asarray(depth)
+    depth = np.ascontiguousarray(depth)
     if depth.ndim != 2:
         raise ValueError(f"depth must be a single-channel image [H,W], got shape {depth.shape}")
     if not depth_scale or depth_scale <= 0:

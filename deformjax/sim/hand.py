@@ -8,17 +8,17 @@ thesis Section 3.2.2 (:func:`make_trajectory`).
 The hand (world frame: palm centre on the palm surface, z up)
 ------------------------------------------------------------
 * Palm: a flat disc of radius 0.09 m, the object rests on it (contact treated as the plane z=0).
-* Fingers 1, 2, 3 have their flexion ("base") joints on a circle of radius 0.080 m, 0.012 m
-  above the palm, with horizontal axes tangent to that circle. Finger 3 sits at azimuth 180 deg
+* Fingers 1, 2, 3 have their flexion ("base") joints on a circle of radius 0.075 m at the palm
+  surface (the knuckles sit at the palm's rim), with horizontal axes tangent to that circle. Finger 3 sits at azimuth 180 deg
   and is fixed; fingers 1 and 2 sit at azimuth +-(45 deg + spread / 3), 30-60 deg, so together they
   oppose finger 3: the spread motor
   moves them symmetrically, as on the BH8-280.
-* Each finger is two rigid boxes: inner link 0.040 m, outer link 0.050 m, both 0.024 m wide
-  and 0.018 m thick (shorter inner link than the BH8-280's 0.070 m, so that the fingertips meet
+* Each finger is two rigid boxes: inner link 0.035 m, outer link 0.045 m, both 0.024 m wide
+  and 0.018 m thick (links shorter than the BH8-280's ~0.070/0.056 m, so that the fingertips meet
   the side of a 3-4 cm tall object on the palm instead of closing over its top and hiding it).
-  The outer (distal) joint is driven through a fixed coupling, theta_distal = 90 deg +
+  The outer (distal) joint is driven through a fixed coupling, theta_distal = 100 deg +
   theta_base / 3 (the BH8's one-motor-per-finger linkage ratio, without its breakaway).
-* The marker (ArUco 5x5, 1.8 cm) sits on the back (outer) face of the distal link, 0.025 m from
+* The marker (ArUco 5x5, 1.8 cm) sits on the back (outer) face of the distal link, 0.0225 m from
   the distal joint, on a 0.022 m white patch: it faces the overhead camera once the finger is
   closed and is seen edge-on when the finger is open, as in thesis Figure 4.5.
 
@@ -52,18 +52,18 @@ class HandGeometry:
     """Dimensions of the simplified BH8-280 (metres, radians). See the module docstring."""
 
     palm_radius_m: float = 0.09
-    knuckle_radius_m: float = 0.080
-    knuckle_height_m: float = 0.012
-    inner_length_m: float = 0.040
-    outer_length_m: float = 0.050
+    knuckle_radius_m: float = 0.075
+    knuckle_height_m: float = 0.0
+    inner_length_m: float = 0.035
+    outer_length_m: float = 0.045
     link_width_m: float = 0.024
     link_thickness_m: float = 0.018
-    coupling_offset_rad: float = float(np.radians(90.0))
+    coupling_offset_rad: float = float(np.radians(100.0))
     coupling_ratio: float = 1.0 / 3.0
     finger_azimuth_rad: tuple[float, float, float] = (
         float(np.radians(45.0)), float(np.radians(-45.0)), float(np.radians(180.0)))
     spread_scale: float = 15.0 / 45.0   # thesis spread (-45, 45) deg -> azimuth offset (-15, 15) deg
-    marker_offset_m: float = 0.025      # marker centre from the distal joint, along the link
+    marker_offset_m: float = 0.0225     # marker centre from the distal joint, along the link
     marker_side_m: float = 0.018
     marker_patch_m: float = 0.022
     rest_base_rad: float = float(np.radians(-45.0))   # open rest pose (no contact)
