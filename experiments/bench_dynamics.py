@@ -118,13 +118,13 @@ def bench_jax(repeats: int, quick: bool) -> dict:
     return out
 
 
-def bench_torch(repeats: int) -> tuple[float | None, float | None]:
+def bench_torch(repeats: int, threads: int) -> tuple[float | None, float | None]:
     """(wall ms, process CPU ms) of one batch-1 training step in PyTorch; (None, None) without torch."""
     try:
         import torch
     except ImportError:
         return None, None
-    torch.set_num_threads(max(1, os.cpu_count() or 1))
+    torch.set_num_threads(threads)
     torch.manual_seed(0)
     nn = torch.nn
 
@@ -183,7 +183,12 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="200-frame rollouts (smoke test)")
     a = p.parse_args(argv)
     out = bench_jax(a.repeats, a.quick)
-    out["torch_train_step_ms_b1"], out["torch_train_step_cpu_ms_b1"] = bench_torch(a.repeats)
+    # the peer reference is torch's best thread setting: with all cores on a shared machine its
+    # OpenMP threads spin-wait and a step can take 10-50x longer than with one thread
+    per_threads = {n: bench_torch(a.repeats, n) for n in sorted({1, os.cpu_count() or 1})}
+    out["torch_by_threads"] = {str(n): {"wall_ms": w, "cpu_ms": c} for n, (w, c) in per_threads.items()}
+    best = min(per_threads.values(), key=lambda wc: wc[0] if wc[0] is not None else float("inf"))
+    out["torch_train_step_ms_b1"], out["torch_train_step_cpu_ms_b1"] = best
     out["speedup_vs_torch_b1"] = (out["torch_train_step_ms_b1"] / out["train_step_ms_b1"]
                                   if out["torch_train_step_ms_b1"] else None)
     out["graph"] = {"nodes": N_OBJ + 3, "edges": N_EDGES}

@@ -9,8 +9,8 @@ For N in {2 000, 10 000} points and M = 128 node slots:
 * first-frame time and node count for thesis GROWING and batched GROWING (``fit``);
 * C-GNG and GNG ms per frame (``track`` over frames 2-6 from frame 1's graph; GNG refits each).
 
-Times are medians of repeats after a warm-up (compilation) call. The machine is shared, so the
-load average is recorded next to the numbers. Run: ``python experiments/bench_gng.py [--quick]``.
+Times are medians of repeats after a warm-up (compilation) call; the fastest repeat is reported
+too, because the machine is shared and contention inflates medians (the load average is recorded). Run: ``python experiments/bench_gng.py [--quick]``.
 """
 
 from __future__ import annotations
@@ -29,7 +29,11 @@ from deformjax.gng import batch, nearest, shapes
 from deformjax.gng.api import sanitize
 
 
-def timed(fn, repeats):
+BEST = {}  # label -> fastest repeat (s): under contention the minimum is the steadier number
+
+
+def timed(fn, repeats, label=None):
+    """Median wall time (s) of ``repeats`` calls after one warm-up call, and the last output."""
     out = fn()
     jax.block_until_ready(out)
     times = []
@@ -38,6 +42,8 @@ def timed(fn, repeats):
         out = fn()
         jax.block_until_ready(out)
         times.append(time.perf_counter() - t)
+    if label:
+        BEST[label] = float(np.min(times))
     return float(np.median(times)), out
 
 
@@ -101,7 +107,8 @@ def bench_n(n, frames, repeats, key):
 
     # BC-GNG: frame 1 grown by fit, then frames 2..T tracked from it (track with init=)
     s0, _ = gng.fit(frames_j[0], masks_j[0], bc, key)
-    t_track, (states, infos) = timed(lambda: gng.track(frames_j[1:], masks_j[1:], bc, key, init=s0), repeats)
+    t_track, (states, infos) = timed(lambda: gng.track(frames_j[1:], masks_j[1:], bc, key, init=s0),
+                                     repeats, "track")
     iters = np.asarray(infos.iterations)
     out["bcgng"] = {
         "ms_per_tracked_frame": 1e3 * t_track / (frames - 1),
@@ -127,16 +134,21 @@ def bench_n(n, frames, repeats, key):
     def nearest_only(state, points):
         return nearest.nearest_two(points, state.positions, state.node_mask)
 
-    t_iter, _ = timed(lambda: one_iteration(s0, pts, msk), 5 * repeats)
-    t_near, _ = timed(lambda: nearest_only(s0, pts), 5 * repeats)
+    t_iter, _ = timed(lambda: one_iteration(s0, pts, msk), 5 * repeats, "iteration")
+    t_near, _ = timed(lambda: nearest_only(s0, pts), 5 * repeats, "nearest")
     out["bcgng"]["ms_per_adaptation_iteration"] = 1e3 * t_iter
     out["bcgng"]["ms_two_nearest_search"] = 1e3 * t_near
+    out["bcgng"]["fastest_repeat"] = {
+        "ms_per_tracked_frame": 1e3 * BEST["track"] / (frames - 1),
+        "ms_per_adaptation_iteration": 1e3 * BEST["iteration"],
+        "ms_two_nearest_search": 1e3 * BEST["nearest"]}
 
     # NumPy: the same frame loop on the same graphs, every frame after the first
     x0 = np.asarray(s0.positions)
     nm, adj0, ages0 = np.asarray(s0.node_mask), np.asarray(s0.adjacency), np.asarray(s0.ages).astype(np.int64)
     np_frames = [seq.frames[t][seq.masks[t]] for t in range(frames)]
-    t_np_iter, _ = timed(lambda: numpy_bcgng_iteration(x0, nm, adj0, ages0, np_frames[1], bc), 3 * repeats)
+    t_np_iter, _ = timed(lambda: numpy_bcgng_iteration(x0, nm, adj0, ages0, np_frames[1], bc), 3 * repeats,
+                         "numpy_iteration")
 
     def numpy_track():
         x, adj, ages, its = x0, adj0, ages0, []
@@ -145,11 +157,13 @@ def bench_n(n, frames, repeats, key):
             its.append(it)
         return its
 
-    t_np_track, np_iters = timed(numpy_track, max(1, repeats // 2))
+    t_np_track, np_iters = timed(numpy_track, max(1, repeats // 2), "numpy_track")
     out["numpy_bcgng"] = {
         "ms_per_tracked_frame": 1e3 * t_np_track / (frames - 1),
         "ms_per_adaptation_iteration": 1e3 * t_np_iter,
         "iterations_per_frame_mean": float(np.mean(np_iters)),
+        "fastest_repeat": {"ms_per_tracked_frame": 1e3 * BEST["numpy_track"] / (frames - 1),
+                           "ms_per_adaptation_iteration": 1e3 * BEST["numpy_iteration"]},
     }
     out["speedup_vs_numpy_per_frame"] = out["numpy_bcgng"]["ms_per_tracked_frame"] / out["bcgng"]["ms_per_tracked_frame"]
     out["speedup_vs_numpy_per_iteration"] = out["numpy_bcgng"]["ms_per_adaptation_iteration"] / out["bcgng"]["ms_per_adaptation_iteration"]

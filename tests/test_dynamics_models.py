@@ -1,7 +1,6 @@
 """PropNet / IN (deformjax.dynamics.models) against a plain NumPy reference and graph symmetries."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from hypothesis import given, strategies as st

@@ -5,7 +5,6 @@ import os
 import subprocess
 import sys
 import textwrap
-import warnings
 
 import jax
 import jax.numpy as jnp
@@ -180,12 +179,13 @@ def test_multi_step_loss_feeds_back_predicted_state(dataset):
     norm = G.Normalisation(*[jnp.asarray(x) for x in dataset.normalisation])
     i = int(np.flatnonzero((dataset.trajectory == dataset.split["train"][0]) & (dataset.frame == 6))[0])
     batch = jax.tree.map(lambda a: a[0], _gather(dataset, np.array([[i]]), 1, k=2))
-    mse, _, cnt = loss_terms(MODEL, params, norm, batch, gcfg=dataset.graph_cfg, num_object=12, multi_step=2,
-                             dt_s=dataset.dt_s)
+    mse, _, cnt = jax.jit(lambda p, n, b: loss_terms(MODEL, p, n, b, gcfg=dataset.graph_cfg, num_object=12,
+                                                     multi_step=2, dt_s=dataset.dt_s))(params, norm, batch)
     M = 12
     g0, y0, m0 = dataset.graphs([i])
     g1, y1, m1 = dataset.graphs([i + 1])
-    predict = lambda g: np.asarray(models.apply(MODEL, params, G.normalise_graph(norm, jax.tree.map(lambda a: a[0], g))))
+    apply = jax.jit(lambda p, g: models.apply(MODEL, p, G.normalise_graph(norm, g)))
+    predict = lambda g: np.asarray(apply(params, jax.tree.map(lambda a: a[0], g)))
     p0 = predict(g0)
     v0 = np.asarray(G.denormalise_targets(norm, p0))
     nodes = g1.nodes.copy()

@@ -108,3 +108,12 @@ def test_color_only_recording_refuses_3d():
     rec = io.from_arrays(np.zeros((2, 8, 8, 3), np.uint8))
     with pytest.raises(ValueError, match="track-video"):
         rec.require_depth("tracking in 3-D")
+
+
+def test_open_recording_folder_of_trajectories_asks_for_one(tmp_path):
+    for name in ("traj_000.npz", "traj_001.npz"):
+        np.savez(tmp_path / name, x=np.zeros(1))
+    with pytest.raises(ValueError, match="2 trajectory files, give one of them"):
+        io.open_recording(tmp_path)
+    with pytest.raises(ValueError, match="not a deformjax trajectory file"):
+        io.open_recording(tmp_path / "traj_000.npz")

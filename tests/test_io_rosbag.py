@@ -94,6 +94,22 @@ def test_bag_round_trip(tmp_path, data, version):
         np.testing.assert_array_equal(rec.joint_states[name], data["joints"][0::2, j])
 
 
+def test_ros2_driver_topic_layout_is_found(tmp_path, data):
+    """realsense2_camera 4.x (ROS2) publishes under /camera/camera/...; the defaults find it."""
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    with Writer2(tmp_path / "bag", version=9) as writer:
+        conns = {}
+        for topic, msgtype, ns, msg in _messages(ts, False, data, "/camera/color/image_raw",
+                                                 "/camera/aligned_depth_to_color/image_raw"):
+            topic = topic.replace("/camera/", "/camera/camera/", 1)
+            if topic not in conns:
+                conns[topic] = writer.add_connection(topic, msgtype, typestore=ts)
+            writer.write(conns[topic], ns, ts.serialize_cdr(msg, msgtype))
+    rgb, depth = io.read_bag(tmp_path / "bag").load()
+    np.testing.assert_array_equal(rgb, data["rgb"])
+    np.testing.assert_array_equal(depth, data["depth"])
+
+
 def test_bag_missing_topic_lists_topics(tmp_path, data):
     path = tmp_path / "rec.bag"
     write_bag(path, data, 1, depth_topic="/camera/depth/image_rect_raw")

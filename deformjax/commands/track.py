@@ -156,6 +156,7 @@ def _recording(args):
                                   total=T, progress=not args.no_progress)
     T = obs.points.shape[0]
     extra = {"mask_pixels": obs.mask_pixels, "fingertips_raw": obs.fingertips_raw,
+             "fingertips_source": np.array("none" if markers is None else "markers"),
              "intrinsics": np.asarray(rec.intrinsics), "depth_scale": np.float64(rec.depth_scale)}
     for key in ("particles", "fingertips", "contact"):
         if key in rec.meta:
@@ -192,7 +193,7 @@ def _stored_cloud(args, err):
         points[t, :keep.size] = valid[keep]
         masks[t, :keep.size] = True
     extra = {"particles": np.asarray(traj.particles)[:T], "fingertips_gt": np.asarray(traj.fingertips)[:T],
-             "contact_gt": np.asarray(traj.contact)[:T]}
+             "contact_gt": np.asarray(traj.contact)[:T], "fingertips_source": np.array("ground_truth")}
     return (points, masks, np.asarray(traj.fingertips, np.float32)[:T], np.ones((T, 3), bool), float(traj.dt),
             extra, Path(str(args.recording)).name)
 

@@ -116,7 +116,6 @@ def _sample_trajectory(traj: G.Trajectory, cfg: G.GraphConfig):
 
 def _compact_edges(senders, receivers, mask, capacity: int):
     """Move each sample's present edges to the front, padded to ``capacity``."""
-    S = senders.shape[0]
     order = np.argsort(~mask, axis=1, kind="stable")[:, :capacity]
     take = lambda a: np.take_along_axis(a, order, axis=1)
     return take(senders), take(receivers), take(mask)

@@ -42,20 +42,13 @@ Departures from a literal reading, none of which changes the function computed:
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
-from typing import Callable
-
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from deformjax.dynamics.graph import Graph
-
-# A message function: (edge codes [E, C], sender states [E, H], receiver states [E, H]) -> [E, H].
-EdgeFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
-
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:

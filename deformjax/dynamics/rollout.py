@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -34,6 +34,9 @@ from deformjax.dynamics import graph as G
 from deformjax.dynamics import models
 
 THRESHOLD_M = 1e-3
+
+# (args, raw graph of frame t, t) -> v(t+1) [N, 3] in m/s. Must be hashable (it is a static jit argument).
+VelocityFn = Callable[[Any, G.Graph, jax.Array], jax.Array]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,7 +76,7 @@ def _fresh(traj: G.Trajectory, t, cfg: G.GraphConfig) -> RolloutState:
                         traj.object_senders[t], traj.object_receivers[t], traj.object_edge_mask[t])
 
 
-def make_step(velocity_fn, num_object: int, cfg: G.GraphConfig, period: int):
+def make_step(velocity_fn: VelocityFn, num_object: int, cfg: G.GraphConfig, period: int):
     """``step(state, t, args, traj) -> (state, (positions_t+1 [M,3], rmse_t+1))`` (see module doc)."""
 
     def step(state: RolloutState, t, args, traj: G.Trajectory):
@@ -102,11 +105,12 @@ def _with_static(traj: G.Trajectory) -> G.Trajectory:
     return traj._replace(num_object=jnp.int32(0))
 
 
-@functools.partial(jax.jit, static_argnames=("velocity_fn", "num_object", "cfg", "period"))
+@functools.partial(jax.jit, static_argnames=("velocity_fn", "num_object", "cfg"))
 def rollout_trajectory(velocity_fn, args, traj: G.Trajectory, num_object: int, cfg: G.GraphConfig,
                        period: int):
     """One jitted ``lax.scan`` over frames 0..T-2 of ``traj``; returns predicted object positions
-    [T, M, 3] (frame 0 observed) and RMSE [T] (frame 0: 0)."""
+    [T, M, 3] (frame 0 observed) and RMSE [T] (frame 0: 0). ``period`` is traced: every T of an
+    experiment shares one compiled function."""
     step = make_step(velocity_fn, num_object, cfg, period)
     init = _fresh(traj, 0, cfg)
     _, (pos, rmse) = jax.lax.scan(lambda s, t: step(s, t, args, traj), init,
@@ -151,7 +155,7 @@ def make_batched_step(velocity_fn, num_object: int, cfg: G.GraphConfig, period: 
     return step
 
 
-@functools.partial(jax.jit, static_argnames=("velocity_fn", "num_object", "cfg", "period"))
+@functools.partial(jax.jit, static_argnames=("velocity_fn", "num_object", "cfg"))
 def rollout_many(velocity_fn, args, trajs: G.Trajectory, num_object: int, cfg: G.GraphConfig, period: int):
     """B stacked trajectories (leading axis, equal shapes) rolled out at once in one ``lax.scan``:
     returns positions [B, T, M, 3] and RMSE [B, T], equal to :func:`rollout_trajectory` on each.

@@ -3,8 +3,8 @@
 
 :func:`read_bag` returns a :class:`~deformjax.io.recording.Recording` of the color image, the
 aligned depth image, the camera info's intrinsics and ``/joint_states`` matched by joint name.
-Topic defaults are the ``realsense2_camera`` node's (the thesis' sensor driver, Section 3.2.1);
-every topic is an argument. How it works:
+Topic defaults are the ``realsense2_camera`` node's (the thesis' sensor driver, Section 3.2.1;
+its ROS2 4.x layout ``/camera/camera/...`` is found too); every topic is an argument. How it works:
 
 1. One pass over the bag's index reads the record timestamps of color, depth and joint messages
    (no image is decoded) and the first camera info.
@@ -30,6 +30,8 @@ COLOR_TOPIC = "/camera/color/image_raw"
 DEPTH_TOPIC = "/camera/aligned_depth_to_color/image_raw"
 INFO_TOPIC = "/camera/color/camera_info"
 JOINT_TOPIC = "/joint_states"
+# realsense2_camera 4.x on ROS2 publishes under /camera/camera/...: tried when a default is missing.
+ROS2_DRIVER_PREFIX = "/camera/camera/"
 
 
 def _import_rosbags():
@@ -97,6 +99,16 @@ def read_bag(path: str | os.PathLike, *, color_topic: str = COLOR_TOPIC, depth_t
             return ValueError(f"bag {str(path)!r} has no {what} topic {topic!r}{hint}; pass the right topic "
                               f"name. Topics in the bag:\n  {listing}")
 
+        def resolve(topic, default):
+            if topic == default and topic not in topics:
+                alt = ROS2_DRIVER_PREFIX + topic[len("/camera/"):]
+                if alt in topics:
+                    return alt
+            return topic
+
+        color_topic = resolve(color_topic, COLOR_TOPIC)
+        info_topic = resolve(info_topic, INFO_TOPIC)
+        depth_topic = resolve(depth_topic, DEPTH_TOPIC) if depth_topic else depth_topic
         for what, topic in (("color", color_topic), ("camera info", info_topic)) + (
                 (("depth", depth_topic),) if depth_topic else ()):
             if topic not in topics:

@@ -124,6 +124,7 @@ def plot_runtime_sequence(path, seconds: Mapping[float, Mapping[str, np.ndarray]
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
     fig.suptitle("Runtime sequence (Fig. 3.13)")
+    fig.tight_layout()
     return _save(fig, path)
 
 
@@ -276,7 +277,7 @@ def plot_training_comparison(path, histories: Mapping[str, Mapping[str, Sequence
 def plot_rollout_rmse(path, rmse: Mapping[str, Mapping[int, np.ndarray]], threshold_m: float = 1e-3,
                       horizons: Mapping[str, Mapping[int, int]] | None = None, thesis_horizon: int = 50) -> str:
     """Figure 4.9: node position RMSE (m, log scale) per frame of rollouts that get a fresh observed
-    graph every T frames, one panel per model; the 1 mm line, each free-running horizon (the largest
+    graph every T frames (``rmse[model][T][0]`` is the observed frame 0 and is not drawn), one panel per model; the 1 mm line, each free-running horizon (the largest
     T) as a dotted vertical line, and the thesis' ~50-frame horizon in grey."""
     models = list(rmse)
     fig = Figure(figsize=(5.5 * len(models), 3.8))
@@ -285,7 +286,8 @@ def plot_rollout_rmse(path, rmse: Mapping[str, Mapping[int, np.ndarray]], thresh
         Ts = sorted(rmse[model])
         for T in Ts:
             r = np.asarray(rmse[model][T], float)
-            line, = ax.semilogy(np.arange(1, r.size + 1), np.maximum(r, 1e-12), lw=0.9, label=f"T = {T}")
+            # frame 0 is the observation itself (error 0): start the log axis at the first prediction
+            line, = ax.semilogy(np.arange(1, r.size), np.maximum(r[1:], 1e-12), lw=0.9, label=f"T = {T}")
             if horizons and T == Ts[-1] and T in horizons.get(model, {}):
                 h = horizons[model][T]
                 ax.axvline(h, c=line.get_color(), ls=":", lw=1.2, label=f"horizon {h} frames")

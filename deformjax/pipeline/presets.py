@@ -64,9 +64,9 @@ class Preset:
 
     name: str
     objects: tuple[str, ...] = ("small_sponge",)
-    trajectories: int = 6
+    trajectories: int = 5
     frames: int = 150
-    split: tuple[int, int, int] = (4, 1, 1)
+    split: tuple[int, int, int] = (3, 1, 1)
     seed: int = 0
     chunk: int = 150
     max_points: int = 2000
@@ -146,8 +146,8 @@ PRESETS: dict[str, Preset] = {
         figure_frames=3,
     ),
     "quick": Preset(
-        name="quick", objects=("small_sponge",), trajectories=6, frames=150, split=(4, 1, 1),
-        chunk=50, max_points=2000, capacity=128, epochs=10, batch_size=8,
+        name="quick", objects=("small_sponge",), trajectories=5, frames=150, split=(3, 1, 1),
+        chunk=50, max_points=2000, capacity=128, epochs=6, batch_size=8,
         rollout_T=(1, 10, 50, 150),
     ),
     "thesis": Preset(

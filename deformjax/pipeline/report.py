@@ -120,6 +120,13 @@ def reading(metrics: Mapping[str, Any]) -> list[str]:
         d = dy.get(model)
         if not d:
             continue
+        val, rms = (d.get("val_mse") or [None])[-1], d.get("val_velocity_rms_mps")
+        if val is not None:
+            rel = f", i.e. an RMS error of {_fmt(math.sqrt(val) / rms)} of the RMS node velocity {_fmt(rms)} m/s" \
+                if rms else ""
+            out.append(f"{MODEL_LABELS[model]} final validation velocity MSE {_fmt(val)} m^2/s^2{rel} (thesis: order "
+                       f"1e-9 m^2/s^2 on a real sponge squeezed over 800 frames; the MSE scales with the square of "
+                       f"how fast the nodes move, so compare the relative error, not the raw MSE).")
         s = d.get("single_step_rmse_m")
         if s is not None:
             verdict = "far below" if s < 1e-4 else ("below" if s < 1e-3 else "ABOVE")
@@ -165,9 +172,9 @@ def write_report(out_dir: str | os.PathLike, metrics: Mapping[str, Any]) -> str:
     L.append(f"Objects {', '.join(preset.get('objects', []))}; {preset.get('trajectories')} trajectories x "
              f"{preset.get('frames')} frames at 30 Hz per object (split {preset.get('split')}); up to "
              f"{preset.get('max_points')} points per cloud, node capacity {preset.get('capacity')}, QE_max "
-             f"{preset.get('qe_max')} m. Chapter 3/4 figures show the **{obj}**. Wall time "
-             f"{_fmt(metrics.get('wall_seconds'))} s (cached stages count their original build time in "
-             f"`metrics.json` `stages`). Every number here is in `metrics.json`.\n")
+             f"{preset.get('qe_max')} m. Chapter 3/4 figures show the **{obj}**. Wall time of this run "
+             f"{(metrics.get('wall_seconds') or 0) / 60:.1f} min (stages found in the cache cost nothing; "
+             f"see the last table). Every number here is in `metrics.json`.\n")
     if metrics.get("notes"):
         L += [f"- {n}" for n in metrics["notes"]]
         L.append("")

@@ -389,7 +389,10 @@ def train(ctx: Context, ds_result: StageResult, obj: str, model: str) -> StageRe
         t0 = time.perf_counter()
         res = tr.train(ds, mcfg, tcfg, out_dir=work, resume=resume, progress=ctx.progress)
         hist = res.history
+        idx = ds.indices("val")
+        v = ds.targets[idx][ds.target_mask[idx]]
         return {"train_seconds": time.perf_counter() - t0, "resumed": resume,
+                "val_velocity_rms_mps": float(np.sqrt(np.mean(v.astype(np.float64) ** 2))) if v.size else None,
                 "params": int(models.num_params(res.params)), "best_epoch": int(res.best_epoch),
                 "train_mse": [h["train_mse_phys"] for h in hist], "val_mse": [h["val_mse_phys"] for h in hist],
                 "train_mse_normalised": [h["train_mse"] for h in hist],
@@ -524,7 +527,8 @@ def exp_correspondence(ctx: Context) -> dict:
         nodes = list(range(min(LOCAL_NODES, tr.positions.shape[1])))
         local = M.local_displacement(tr.positions, tr.node_mask, nodes)
         anchors = M.material_anchors(tr.positions, tr.node_mask, d["particles"], k=p.correspondence_k)
-        ref = anchors[:, nodes] - d["particles"].mean(axis=1)[:, None, :]
+        # the anchors relative to their own centroid, as the nodes are relative to theirs
+        ref = anchors[:, nodes] - np.nanmean(anchors, axis=1)[:, None, :]
         name = f"fig3_{num.split('.')[1]}_{method}_nodes"
         figs[name] = figures.plot_local_nodes(ctx.figure(name), local, method, reference=ref,
                                               correspondence=summary[method]["correspondence_mm"], figure_number=num)
@@ -660,8 +664,8 @@ def assemble_metrics(ctx: Context, results: dict[str, dict], failures: dict[str,
             if model == "dataset":
                 m["dynamics"]["dataset"] = v
                 continue
-            m["dynamics"][model] = {k: v[k] for k in ("train_mse", "val_mse", "val_mse_normalised", "params",
-                                                      "best_epoch", "train_seconds")}
+            m["dynamics"][model] = {k: v.get(k) for k in ("train_mse", "val_mse", "val_mse_normalised", "params",
+                                                          "best_epoch", "train_seconds", "val_velocity_rms_mps")}
         if trn.get("by_object"):
             m["dynamics"]["by_object"] = trn["by_object"]
     ro = results.get("rollout", {}).get("rollout")

@@ -175,8 +175,8 @@ class TrajectoryConfig:
     close_frac: float = 0.55
     hold_frac: float = 0.08
     release_frac: float = 0.20          # the rest of the frames: open, recovering
-    depth_min_frac: float = 0.35        # shallowest squeeze, fraction of the half-extent
-    depth_max_frac: float = 0.60        # deepest squeeze
+    depth_min_frac: float = 0.50        # shallowest squeeze, fraction of the half-extent
+    depth_max_frac: float = 0.80        # deepest squeeze
 
 
 def final_configuration(spec: ObjectSpec, seed: int, geom: HandGeometry = HAND,
@@ -217,15 +217,16 @@ def make_trajectory(spec: ObjectSpec, seed: int, frames: int, geom: HandGeometry
     final, _ = final_configuration(spec, seed, geom, cfg)
     rest = np.array([0.0, geom.rest_base_rad, geom.rest_base_rad, geom.rest_base_rad])
     rest[0] = final[0]   # spread is set while open (no contact), as the BH8 would
-    n_rest = max(1, int(round(cfg.rest_frac * frames)))
-    n_close = max(2, int(round(cfg.close_frac * frames)))
-    n_hold = max(1, int(round(cfg.hold_frac * frames)))
-    n_release = max(2, int(round(cfg.release_frac * frames)))
-    n_after = frames - n_rest - n_close - n_hold - n_release
-    if n_after < 1:
-        n_release += n_after - 1
-        n_after = 1
-
+    # The open rest after release lasts at least 20 frames (2/3 s) when the trajectory allows,
+    # so short trajectories still show the recovery; the other phases share the remaining frames.
+    after_frac = 1.0 - cfg.rest_frac - cfg.close_frac - cfg.hold_frac - cfg.release_frac
+    n_after = max(int(round(after_frac * frames)), min(20, frames // 3))
+    left = frames - n_after
+    scale = left / (frames * (1.0 - after_frac))
+    n_rest = max(1, int(round(cfg.rest_frac * frames * scale)))
+    n_hold = max(1, int(round(cfg.hold_frac * frames * scale)))
+    n_release = max(2, int(round(cfg.release_frac * frames * scale)))
+    n_close = left - n_rest - n_hold - n_release
     def stepped(n: int) -> np.ndarray:
         # progress s in [0,1] over n frames: per waypoint slot, move then dwell.
         t = (np.arange(n) + 1) / n * cfg.n_points            # waypoint time

@@ -48,7 +48,9 @@ NOISE_PAD = 64
 
 class Scene(NamedTuple):
     """Static per-object render data. bg_depth [H, W] (m), bg_rgb [H, W, 3] (0-255),
-    marker_tex [3, M, M] (1 = white), triangles [F, 3], object_rgb [3], flying_rate []."""
+    marker_tex [3, M, M] (1 = white), triangles [F, 3], object_rgb [3], flying_rate [], and the
+    noise banks: per frame the renderer takes a randomly shifted window of each (drawing fresh
+    full-frame Gaussian noise on a CPU costs more than the whole render)."""
 
     bg_depth: jax.Array
     bg_rgb: jax.Array
@@ -150,83 +152,89 @@ def _ray_dirs(u, v, camera: Camera):
     return jnp.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, jnp.ones_like(u)], -1)
 
 
-def _render_fingers(joints, marker_tex, camera: Camera):
-    """Finger depth [H, W] (m, inf = none) and color [H, W, 3] for motor angles [4].
+def _box_window(c_world, rot_world, hs, tex, textured: bool, camera: Camera):
+    """Ray-cast one link box inside a WINDOW x WINDOW window around its projection.
 
-    Written component by component (no tiny matmuls) so XLA fuses each window into a few loops.
+    Returns the window origin (u0, v0), depth [W, W] (m, inf = miss) and color [W, W, 3].
+    Written component by component (no tiny matmuls) so XLA fuses it into a few loops; with
+    ``textured`` the back face carries the marker patch, sampled with 4 rays per pixel.
     """
     geom = hand_mod.HAND
     h, w = camera.height, camera.width
-    centres, rots, half = hand_mod.finger_boxes(joints)
     flip = jnp.array([1.0, -1.0, -1.0], jnp.float32)
+    c = _to_cam(c_world, camera)
+    r = rot_world * flip[:, None]                      # columns: local axes in the camera frame
+    corners_unit = jnp.asarray(np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T, jnp.float32)
+    corners = c + (corners_unit * hs) @ r.T
+    cu = camera.fx * corners[:, 0] / corners[:, 2] + camera.cx
+    cv = camera.fy * corners[:, 1] / corners[:, 2] + camera.cy
+    u0 = jnp.clip(jnp.floor((cu.min() + cu.max()) / 2) - WINDOW // 2, 0, w - WINDOW).astype(jnp.int32)
+    v0 = jnp.clip(jnp.floor((cv.min() + cv.max()) / 2) - WINDOW // 2, 0, h - WINDOW).astype(jnp.int32)
+    win = jnp.arange(WINDOW, dtype=jnp.float32)
+    rx = ((win + u0.astype(jnp.float32) - camera.cx) / camera.fx)[None, :]     # [1, W]
+    ry = ((win + v0.astype(jnp.float32) - camera.cy) / camera.fy)[:, None]     # [W, 1]
+    o = (-c) @ r                                                                # camera origin, local
+    d = [rx * r[0, k] + ry * r[1, k] + r[2, k] for k in range(3)]             # local ray direction
+    tl, th = [], []
+    for k in range(3):
+        inv = 1.0 / jnp.where(jnp.abs(d[k]) < 1e-9, 1e-9, d[k])
+        t1 = (-hs[k] - o[k]) * inv
+        t2 = (hs[k] - o[k]) * inv
+        tl.append(jnp.minimum(t1, t2))
+        th.append(jnp.maximum(t1, t2))
+    tmin = jnp.maximum(jnp.maximum(tl[0], tl[1]), tl[2])
+    tmax = jnp.minimum(jnp.minimum(th[0], th[1]), th[2])
+    hit = (tmax >= tmin) & (tmin > 0.0)
+    # Entering face: the axis whose slab entry is latest; its outward sign opposes the ray.
+    ax0 = tl[0] >= jnp.maximum(tl[1], tl[2])
+    ax1 = ~ax0 & (tl[1] >= tl[2])
+    ax2 = ~ax0 & ~ax1
+    s = [-jnp.sign(d[k]) for k in range(3)]
+    light = jnp.asarray(LIGHT_CAM, jnp.float32)
+    n_dot_l = sum(jnp.where(ax, s[k], 0.0) * (r[:, k] @ light) for k, ax in enumerate((ax0, ax1, ax2)))
+    shade = 0.35 + 0.65 * jnp.maximum(n_dot_l, 0.0)
+    col = FINGER_RGB * shade[..., None]
+    if textured:
+        m = tex.shape[-1]
+        y_marker = geom.marker_offset_m - geom.outer_length_m / 2
+        px = o[0] + tmin * d[0]
+        py = o[1] + tmin * d[1]
+        patch = ax2 & (s[2] > 0) & (jnp.abs(px) < geom.marker_patch_m / 2) & (
+            jnp.abs(py - y_marker) < geom.marker_patch_m / 2)
+        value = 0.0
+        for du, dv in ((-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25)):
+            sx, sy = rx + du / camera.fx, ry + dv / camera.fy
+            ds = [sx * r[0, k] + sy * r[1, k] + r[2, k] for k in range(3)]
+            ts = (hs[2] - o[2]) / jnp.where(jnp.abs(ds[2]) < 1e-9, 1e-9, ds[2])
+            mx = 0.5 - (o[0] + ts * ds[0]) / MARKER_SIDE_M      # marker x = -local x (x = y cross z)
+            my = 0.5 - (o[1] + ts * ds[1] - y_marker) / MARKER_SIDE_M
+            inside = (mx >= 0) & (mx < 1) & (my >= 0) & (my < 1)
+            ci = jnp.clip((mx * m).astype(jnp.int32), 0, m - 1)
+            ri = jnp.clip((my * m).astype(jnp.int32), 0, m - 1)
+            value = value + jnp.where(inside, tex[ri, ci], 1.0)
+        paper = (30.0 + 205.0 * value / 4.0) * (0.55 + 0.45 * shade)
+        col = jnp.where(patch[..., None], paper[..., None], col)
+    return u0, v0, jnp.where(hit, tmin, jnp.inf), col   # the ray's z component is 1: t = depth
+
+
+def _render_fingers(joints, marker_tex, camera: Camera):
+    """Finger depth [H, W] (m, inf = none) and color [H, W, 3] for motor angles [4]."""
+    h, w = camera.height, camera.width
+    centres, rots, half = hand_mod.finger_boxes(joints)
     depth = jnp.full((h, w), jnp.inf, jnp.float32)
     color = jnp.zeros((h, w, 3), jnp.float32)
-    m = marker_tex.shape[-1]
-    corners_unit = jnp.asarray(np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T, jnp.float32)
-    y_marker = geom.marker_offset_m - geom.outer_length_m / 2
-    sub = ((-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25))
-    light = jnp.asarray(LIGHT_CAM, jnp.float32)
-    win = jnp.arange(WINDOW, dtype=jnp.float32)
-    for f in range(3):
-        for link in range(2):
-            c = _to_cam(centres[f, link], camera)
-            r = rots[f, link] * flip[:, None]                      # columns: local axes in camera frame
-            hs = half[link]
-            corners = c + (corners_unit * hs) @ r.T
-            cu = camera.fx * corners[:, 0] / corners[:, 2] + camera.cx
-            cv = camera.fy * corners[:, 1] / corners[:, 2] + camera.cy
-            u0 = jnp.clip(jnp.floor((cu.min() + cu.max()) / 2) - WINDOW // 2, 0, w - WINDOW).astype(jnp.int32)
-            v0 = jnp.clip(jnp.floor((cv.min() + cv.max()) / 2) - WINDOW // 2, 0, h - WINDOW).astype(jnp.int32)
-            rx = ((win + u0.astype(jnp.float32) - camera.cx) / camera.fx)[None, :]     # [1, W]
-            ry = ((win + v0.astype(jnp.float32) - camera.cy) / camera.fy)[:, None]     # [W, 1]
-            o = (-c) @ r                                            # camera origin, local
-            # local ray direction component k = rx r[0,k] + ry r[1,k] + r[2,k]
-            d = [rx * r[0, k] + ry * r[1, k] + r[2, k] for k in range(3)]
-            tl, th = [], []
-            for k in range(3):
-                inv = 1.0 / jnp.where(jnp.abs(d[k]) < 1e-9, 1e-9, d[k])
-                t1 = (-hs[k] - o[k]) * inv
-                t2 = (hs[k] - o[k]) * inv
-                tl.append(jnp.minimum(t1, t2))
-                th.append(jnp.maximum(t1, t2))
-            tmin = jnp.maximum(jnp.maximum(tl[0], tl[1]), tl[2])
-            tmax = jnp.minimum(jnp.minimum(th[0], th[1]), th[2])
-            hit = (tmax >= tmin) & (tmin > 0.0)
-            # entering face: the axis whose slab entry is the latest; its sign from the ray direction
-            ax0 = tl[0] >= jnp.maximum(tl[1], tl[2])
-            ax1 = ~ax0 & (tl[1] >= tl[2])
-            ax2 = ~ax0 & ~ax1
-            s = [-jnp.sign(d[k]) for k in range(3)]
-            n_dot_l = sum(jnp.where(ax, s[k], 0.0) * (r[:, k] @ light)
-                          for k, ax in enumerate((ax0, ax1, ax2)))
-            shade = 0.35 + 0.65 * jnp.maximum(n_dot_l, 0.0)
-            col = FINGER_RGB * shade[..., None]
-            if link == 1:
-                px = o[0] + tmin * d[0]
-                py = o[1] + tmin * d[1]
-                back = ax2 & (s[2] > 0)
-                patch = back & (jnp.abs(px) < geom.marker_patch_m / 2) & (
-                    jnp.abs(py - y_marker) < geom.marker_patch_m / 2)
-                # 4 rays per pixel onto the back plane (local z = +half), box-filtered texture.
-                tex = 0.0
-                for du, dv in sub:
-                    sx, sy = rx + du / camera.fx, ry + dv / camera.fy
-                    ds = [sx * r[0, k] + sy * r[1, k] + r[2, k] for k in range(3)]
-                    ts = (hs[2] - o[2]) / jnp.where(jnp.abs(ds[2]) < 1e-9, 1e-9, ds[2])
-                    mx = 0.5 - (o[0] + ts * ds[0]) / MARKER_SIDE_M      # marker x = -local x (x = y cross z)
-                    my = 0.5 - (o[1] + ts * ds[1] - y_marker) / MARKER_SIDE_M
-                    inside = (mx >= 0) & (mx < 1) & (my >= 0) & (my < 1)
-                    ci = jnp.clip((mx * m).astype(jnp.int32), 0, m - 1)
-                    ri = jnp.clip((my * m).astype(jnp.int32), 0, m - 1)
-                    tex = tex + jnp.where(inside, marker_tex[f][ri, ci], 1.0)
-                tex = tex / 4.0
-                paper = (30.0 + 205.0 * tex) * (0.55 + 0.45 * shade)
-                col = jnp.where(patch[..., None], paper[..., None], col)
+    layers = []
+    for link in range(2):
+        fn = jax.vmap(partial(_box_window, textured=link == 1, camera=camera), in_axes=(0, 0, None, 0))
+        layers.append(fn(centres[:, link], rots[:, link], half[link], marker_tex))
+    for u0s, v0s, ds, cs in layers:
+        for f in range(3):
+            u0, v0 = u0s[f], v0s[f]
             old_d = jax.lax.dynamic_slice(depth, (v0, u0), (WINDOW, WINDOW))
             old_c = jax.lax.dynamic_slice(color, (v0, u0, 0), (WINDOW, WINDOW, 3))
-            front = hit & (tmin < old_d)   # the ray's z component is 1, so t is the depth
-            depth = jax.lax.dynamic_update_slice(depth, jnp.where(front, tmin, old_d), (v0, u0))
-            color = jax.lax.dynamic_update_slice(color, jnp.where(front[..., None], col, old_c), (v0, u0, 0))
+            front = ds[f] < old_d
+            depth = jax.lax.dynamic_update_slice(depth, jnp.where(front, ds[f], old_d), (v0, u0))
+            color = jax.lax.dynamic_update_slice(color, jnp.where(front[..., None], cs[f], old_c), (v0, u0, 0))
     return depth, color
 
 

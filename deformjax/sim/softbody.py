@@ -106,7 +106,7 @@ def mesh_volume(x, triangles):
 
 
 # Per-substep shape-matching stiffness: the fraction of the way to the rigid goal per substep.
-SHAPE_STIFFNESS = {"ball": 0.05, "large_sponge": 0.03, "small_sponge": 0.03, "towel": 0.015, "toy": 0.025}
+SHAPE_STIFFNESS = {"ball": 0.08, "large_sponge": 0.05, "small_sponge": 0.05, "towel": 0.03, "toy": 0.04}
 
 
 def make_params(spec: ObjectSpec) -> SolverParams:
@@ -253,13 +253,15 @@ JACOBI_RELAXATION = 1.5
 
 
 def substep(state: SoftBodyState, joints, joints_prev, params: SolverParams, lattice, dt,
-            use_volume: bool = True, lattice_iterations: int = 2):
+            use_volume: bool = True, lattice_iterations: int = 3):
     """One XPBD substep with the hand at motor angles ``joints [4]`` (``joints_prev`` one before)."""
     x0, v = state
     v = v + dt * jnp.array([0.0, 0.0, -GRAVITY_M_S2], jnp.float32)
     x = x0 + dt * v
-    for _ in range(lattice_iterations):
-        x = x + _lattice_corrections(x, params, lattice, dt) * params.inv_count[:, None] * JACOBI_RELAXATION
+    x = jax.lax.fori_loop(
+        0, lattice_iterations,
+        lambda _, x: x + _lattice_corrections(x, params, lattice, dt) * params.inv_count[:, None] * JACOBI_RELAXATION,
+        x)
     if use_volume:
         x = x + _volume_correction(x, params, dt)
     x = x + params.shape_stiffness * (_shape_matching_goal(x, params.rest) - x)
@@ -283,7 +285,7 @@ def substep(state: SoftBodyState, joints, joints_prev, params: SolverParams, lat
 @partial(jax.jit, static_argnames=("lattice", "substeps", "dt_s", "use_volume", "lattice_iterations"))
 def simulate_frames(state: SoftBodyState, joints, joints_before, params: SolverParams,
                     lattice: tuple[int, int, int], substeps: int = 10, dt_s: float = 1 / 30,
-                    use_volume: bool = True, lattice_iterations: int = 2):
+                    use_volume: bool = True, lattice_iterations: int = 3):
     """Advance over frames: ``joints [T, 4]`` are the hand's motor angles at the end of each frame,
     ``joints_before [4]`` at the start of the first. Returns (final state, positions [T, P, 3],
     contact [T, 3] bool, true if a link of that finger is within 1.5 mm of a particle at any

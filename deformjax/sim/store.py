@@ -19,17 +19,50 @@ Raw frames are ~1.8 MB each, so they are off by default.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
+from typing import Callable, Iterable
 
 import numpy as np
 
-from deformjax.sim.world import Trajectory
+from deformjax.sim.world import Trajectory, concatenate
 
 FORMAT_VERSION = 1
 CLOUD_UNIT_M = 2e-5
 N_PREVIEW = 5
+
+
+def preview_ids(frames: int, previews: int = N_PREVIEW) -> np.ndarray:
+    """The frame indices kept as preview frames: ``previews`` evenly spaced, first and last included."""
+    return np.unique(np.linspace(0, frames - 1, min(previews, frames)).round().astype(int))
+
+
+def record(chunks: Iterable[Trajectory], frames: int, images: bool = False,
+           previews: int = N_PREVIEW, on_chunk: Callable[[int], None] | None = None) -> Trajectory:
+    """Gather :func:`deformjax.sim.stream` chunks into what :func:`save_trajectory` stores.
+
+    Without ``images`` only the preview frames' RGB-D survive (in ``meta``), so memory stays at
+    ground truth + clouds + masks, never 800 raw frames. ``on_chunk(n)`` is called per chunk
+    (progress bars).
+    """
+    keep = preview_ids(frames, previews)
+    kept, out = [], []
+    for c in chunks:
+        if c.rgb is not None and not images:
+            sel = np.isin(c.frame_ids, keep)
+            kept.append((c.frame_ids[sel], c.rgb[sel], c.depth[sel]))
+            c = dataclasses.replace(c, rgb=None, depth=None)
+        out.append(c)
+        if on_chunk is not None:
+            on_chunk(len(c))
+    traj = concatenate(out)
+    if kept:
+        traj.meta = dict(traj.meta, preview_ids=np.concatenate([k[0] for k in kept]),
+                         preview_rgb=np.concatenate([k[1] for k in kept]),
+                         preview_depth=np.concatenate([k[2] for k in kept]))
+    return traj
 
 
 def save_trajectory(path, traj: Trajectory, images: bool = False, previews: int = N_PREVIEW) -> Path:
@@ -50,7 +83,7 @@ def save_trajectory(path, traj: Trajectory, images: bool = False, previews: int 
         fingertips=np.asarray(traj.fingertips, np.float32),
         contact=np.asarray(traj.contact, bool), joints=np.asarray(traj.joints, np.float32),
         frame_ids=np.asarray(traj.frame_ids, np.int32),
-        meta_json=np.str_(json.dumps(traj.meta)),
+        meta_json=np.str_(json.dumps({k: v for k, v in traj.meta.items() if not k.startswith("preview_")})),
     )
     if traj.cloud is not None:
         arrays["cloud"] = np.round(np.asarray(traj.cloud) / CLOUD_UNIT_M).astype(np.int16)
@@ -60,8 +93,12 @@ def save_trajectory(path, traj: Trajectory, images: bool = False, previews: int 
         arrays["object_mask_bits"] = np.packbits(m.reshape(t, -1), axis=1)
         arrays["object_mask_shape"] = np.asarray(m.shape, np.int64)
     if traj.rgb is not None and previews > 0:
-        ids = np.unique(np.linspace(0, t - 1, min(previews, t)).round().astype(int))
+        ids = preview_ids(t, previews)
         arrays.update(preview_ids=ids, preview_rgb=traj.rgb[ids], preview_depth=traj.depth[ids])
+    elif "preview_rgb" in traj.meta:
+        arrays.update(preview_ids=np.asarray(traj.meta["preview_ids"]),
+                      preview_rgb=np.asarray(traj.meta["preview_rgb"]),
+                      preview_depth=np.asarray(traj.meta["preview_depth"]))
     if images:
         arrays.update(rgb=np.asarray(traj.rgb, np.uint8), depth=np.asarray(traj.depth, np.uint16))
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -8,8 +8,9 @@ memory at once; :func:`simulate` concatenates them. Same seed, same trajectory (
 draw is keyed by the seed and the frame index).
 
 Everything a :class:`Trajectory` holds is in the OpenCV camera frame (metres) unless its name
-says ``world``. Before frame 0 the object settles on the palm for ``settle_frames`` frames with
-the hand open, so frame 0 is at rest.
+says ``world``. Before frame 0 the object settles on the palm with the hand open (``SETTLE_FRAMES``
+rounded up to whole chunks), so frame 0 is at rest. Same seed and same ``chunk``: bit-identical
+trajectory (a different chunk changes the settling length by < 1 chunk, i.e. by float noise).
 """
 
 from __future__ import annotations
@@ -167,6 +168,10 @@ def scene_metadata(object_name: str) -> dict:
     }
 
 
+def _uses_volume(spec) -> bool:
+    return spec.material.volume_compliance is not None
+
+
 @functools.lru_cache(maxsize=None)
 def _object_data(object_name: str):
     spec = get_spec(object_name)
@@ -176,12 +181,15 @@ def _object_data(object_name: str):
 
 
 @functools.lru_cache(maxsize=8)
-def _settled(object_name: str, rest_joints: tuple) -> softbody.SoftBodyState:
+def _settled(object_name: str, rest_joints: tuple, chunk: int) -> softbody.SoftBodyState:
+    """The object after settling on the palm with the hand open: ``SETTLE_FRAMES`` rounded up to
+    whole chunks, so settling reuses the chunk's compiled solver (one compilation per object)."""
     spec, params, _ = _object_data(object_name)
     state = softbody.initial_state(params)
     j = jnp.asarray(rest_joints, jnp.float32)
-    state, _, _ = softbody.simulate_frames(state, jnp.tile(j, (SETTLE_FRAMES, 1)), j, params,
-                                           spec.lattice, SUBSTEPS, DT_S)
+    for _ in range(-(-SETTLE_FRAMES // chunk)):
+        state, _, _ = softbody.simulate_frames(state, jnp.tile(j, (chunk, 1)), j, params,
+                                               spec.lattice, SUBSTEPS, DT_S, _uses_volume(spec))
     return state
 
 
@@ -204,7 +212,7 @@ def stream(object_name: str, seed: int = 0, frames: int = 800, chunk: int = 40, 
     _check(object_name, frames, chunk)
     spec, params, scene = _object_data(object_name)
     joints = hand_mod.make_trajectory(spec, seed, frames)
-    state = _settled(object_name, tuple(float(v) for v in joints[0]))
+    state = _settled(object_name, tuple(float(v) for v in joints[0]), int(chunk))
     key = jax.random.key(np.uint32(seed))
     tips = fingertip_poses(joints)
     meta = scene_metadata(object_name)
@@ -216,7 +224,7 @@ def stream(object_name: str, seed: int = 0, frames: int = 800, chunk: int = 40, 
         j_pad = np.concatenate([j, np.repeat(j[-1:], chunk - n, 0)]) if n < chunk else j
         j_pad = jnp.asarray(j_pad)
         new_state, pos, contact = softbody.simulate_frames(state, j_pad, prev, params, spec.lattice,
-                                                           SUBSTEPS, DT_S)
+                                                           SUBSTEPS, DT_S, _uses_volume(spec))
         if n < chunk:   # re-run the real frames only, so the padded tail never advances the state
             new_state = None
         pos_np = np.asarray(pos)[:n]
