@@ -91,18 +91,23 @@ def main():
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, (ax, ax_it) = plt.subplots(1, 2, figsize=(11, 4))
     for growth, style in (("thesis", "-"), ("batch", "o-")):
         c = result["curves"][growth]
         label = {"thesis": "thesis GROWING (1 node / lambda samples)", "batch": "batched GROWING"}[growth]
         ax.plot(c["n_nodes"], np.asarray(c["qe_m"]) * 1e3, style, ms=3, label=label)
-    for qe_max in (7, 5, 3):
-        ax.axhline(qe_max, color="grey", lw=0.6, ls=":")
+        ax_it.plot(np.maximum(c["iteration"], 1), np.asarray(c["qe_m"]) * 1e3, style, ms=3, label=label)
+    for a in (ax, ax_it):
+        for qe_max in (7, 5, 3):
+            a.axhline(qe_max, color="grey", lw=0.6, ls=":")
+        a.set_ylabel("quantization error QE (mm)")
+        a.set_yscale("log")
+        a.legend(fontsize=8)
     ax.set_xlabel("nodes")
-    ax.set_ylabel("quantization error QE (mm)")
-    ax.set_yscale("log")
-    ax.set_title(f"Frame-1 growth on a {len(points)}-point small-sponge cloud")
-    ax.legend(fontsize=8)
+    ax.set_title(f"QE vs nodes, {len(points)}-point small-sponge cloud", fontsize=10)
+    ax_it.set_xscale("log")
+    ax_it.set_xlabel("growth iterations (thesis: lambda=100 samples + 1 node; batch: 1 update + k nodes)")
+    ax_it.set_title("QE vs growth iterations", fontsize=10)
     fig.tight_layout()
     fig.savefig(os.path.join(args.out, "qe_vs_nodes.png"), dpi=120)
     with open(os.path.join(args.out, "qe_vs_nodes.json"), "w") as f:

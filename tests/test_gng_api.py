@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import gng_reference as ref
-from gng_cases import BCGNG_BATCH, BCGNG_THESIS, CGNG_BATCH, GNG_THESIS, M, N, QE, box_cloud
+from test_gng_cases import BCGNG_BATCH, BCGNG_THESIS, CGNG_BATCH, GNG_THESIS, M, N, QE, box_cloud
 from deformjax import gng
 from deformjax.gng import shapes
 

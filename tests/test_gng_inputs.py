@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gng_cases import BCGNG_BATCH, M, N, box_cloud
+from test_gng_cases import BCGNG_BATCH, M, N, box_cloud
 from deformjax import gng
 
 KEY = jax.random.key(0)

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import gng_reference as ref
-from gng_cases import BCGNG_BATCH, GNG_THESIS, N, N_PADDED, box_cloud, pad_with_junk
+from test_gng_cases import BCGNG_BATCH, GNG_THESIS, N, N_PADDED, box_cloud, pad_with_junk
 from deformjax import gng
 
 seeds = st.integers(0, 2**31 - 1)

@@ -81,6 +81,19 @@ def test_track_ros2_bag(tracked, tmp_path):
             assert np.linalg.norm(tr.fingertips[t, f, :3] - p) < 0.005
 
 
+def test_frame_without_the_object_is_flagged_not_fatal(tracked, tmp_path):
+    _, root, *_ = tracked
+    rgb, depth = io.read_rgbd_folder(root / "rec").load()
+    rgb = rgb.copy()
+    rgb[2] = np.where(rgb[2].std(axis=-1, keepdims=True) > 30, 120, rgb[2])  # paint the colored object grey
+    io.write_rgbd_folder(tmp_path / "rec", rgb, depth, K, DEPTH_SCALE, meta={"roi": [300, 240, 30, 20]})
+    assert cli(["track", str(tmp_path / "rec"), "--out", str(tmp_path / "o.npz")] + ARGS) == 0
+    tr = load_tracks(tmp_path / "o.npz")
+    assert tr.extra["mask_pixels"][2] == 0 and tr.extra["points_count"][2] == 0
+    assert tr.extra["empty"][2] and not tr.extra["empty"][[0, 1, 3]].any()
+    assert np.isfinite(tr.positions[tr.node_mask]).all()
+
+
 def test_track_without_roi_needs_one(tracked, tmp_path, capsys):
     _, root, *_ = tracked
     rec = io.read_rgbd_folder(root / "rec")

@@ -149,8 +149,13 @@ def test_visible_surface_particles_project_inside_mask(traj):
         uv = np.round(p[:, :2] / p[:, 2:] * [k[0, 0], k[1, 1]] + [k[0, 2], k[1, 2]]).astype(int)
         in_mask = traj.object_mask[t][uv[:, 1], uv[:, 0]]
         d = traj.depth[t][uv[:, 1], uv[:, 0]].astype(np.float64) * traj.depth_scale
-        occluded = (d > 0) & (d < p[:, 2] - 0.004)
+        # Hidden: the pixel shows something not farther than the particle (a finger touching or
+        # above it, or the object's own dent wall) that is not object-colored, or no reading.
+        rgb = traj.rgb[t][uv[:, 1], uv[:, 0]].astype(float)
+        object_colored = np.abs(rgb - np.array(spec.color_rgb)).max(axis=1) < 60
+        occluded = (d == 0) | ((d < p[:, 2] + 0.002) & ~object_colored)
         assert (in_mask | occluded).mean() > 0.97
+        assert in_mask.mean() > 0.5
 
 
 def test_markers_detected_and_poses_match_ground_truth(traj):

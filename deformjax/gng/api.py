@@ -36,7 +36,8 @@ from .state import GNGInfo, GNGState, n_nodes, reset_optimizer
 def sanitize(points, mask):
     """Non-finite points become masked; masked rows are zeroed (so junk never reaches arithmetic)."""
     points = points.astype(jnp.float32)
-    mask = mask & jnp.all(jnp.isfinite(points), axis=-1)
+    for d in range(points.shape[-1]):  # per column: a reduction over a minor axis of 3 is slow on CPU
+        mask = mask & jnp.isfinite(points[..., d])
     return jnp.where(mask[:, None], points, 0.0), mask
 
 

@@ -89,8 +89,8 @@ def batch_update(state: GNGState, points: jax.Array, mask: jax.Array, winners: W
     return new, distance_sums
 
 
-def _winners(state, points, mask, cfg):
-    w = nearest_two(points, state.positions, state.node_mask, exact=cfg.exact_winners)
+def _winners(state, points, mask, cfg, points_t=None):
+    w = nearest_two(points, state.positions, state.node_mask, exact=cfg.exact_winners, points_t=points_t)
     return w, masked_mean(w.d1, mask)
 
 
@@ -107,10 +107,11 @@ def adapt_bcgng(state: GNGState, points, mask, cfg):
         s, _ = batch_update(s, points, mask, w, eps_b=cfg.eps_b, eps_n=cfg.eps_n,
                             max_age=cfg.max_age, qe_max=cfg.qe_max,
                             sigma_m=cfg.sigma * cfg.qe_max, remove_isolated=False, tx=tx)
-        w, qe = _winners(s, points, mask, cfg)
+        w, qe = _winners(s, points, mask, cfg, points_t)
         return s, w, qe, it + 1
 
-    w, qe = _winners(state, points, mask, cfg)
+    points_t = points.T
+    w, qe = _winners(state, points, mask, cfg, points_t)
     state, _, qe, it = jax.lax.while_loop(cond, body, (state, w, qe, jnp.int32(0)))
     return state, qe, it
 
@@ -147,9 +148,10 @@ def grow_batch_gng(points, mask, compact_points, n_valid, key, cfg, max_iters: i
     def body(c):
         s, w, qe, it, sat = c
         s, refused = batch_growth_iteration(s, w, qe, points, mask, n_valid_f, cfg)
-        w, qe = _winners(s, points, mask, cfg)
+        w, qe = _winners(s, points, mask, cfg, points_t)
         return s, w, qe, it + 1, sat | refused
 
-    w, qe = _winners(state, points, mask, cfg)
+    points_t = points.T
+    w, qe = _winners(state, points, mask, cfg, points_t)
     state, _, qe, it, sat = jax.lax.while_loop(cond, body, (state, w, qe, jnp.int32(0), jnp.bool_(False)))
     return state, qe, it, sat

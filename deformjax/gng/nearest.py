@@ -84,16 +84,17 @@ def _exact_top2(points_t, positions, node_mask):
 
 
 def nearest_two(points: jax.Array, positions: jax.Array, node_mask: jax.Array,
-                exact: bool = False) -> Winners:
+                exact: bool = False, points_t: jax.Array | None = None) -> Winners:
     """Closest and second-closest active node of each of ``points [N, D]`` (Alg. 2 step I).
 
     Needs at least one active node. Rows of masked points get valid but meaningless winners;
-    callers mask them.
+    callers mask them. ``points_t`` may pass ``points.T`` already made (a loop over one frame
+    transposes once).
     """
-    points_t = points.T
+    points_t = points.T if points_t is None else points_t
     top2 = _exact_top2 if exact else _packed_top2
     s1, s2 = top2(points_t, positions, node_mask)
-    d1 = jnp.sqrt(jnp.sum((positions[s1] - points) ** 2, axis=-1))
+    d1 = jnp.sqrt(sum((positions[:, d][s1] - points_t[d]) ** 2 for d in range(points_t.shape[0])))
     return Winners(s1.astype(jnp.int32), s2.astype(jnp.int32), d1)
 
 

@@ -32,8 +32,13 @@ __all__ = [
 
 
 def _is_realsense_bag(path: Path) -> bool:
-    # RealSense SDK recordings are ROS1 bags whose topics start with /device_0/.
+    """RealSense SDK recordings are ROS1 ``.bag`` (or, from librealsense 2.57, ROS2 sqlite ``.db3``)
+    files whose topics start with ``/device_0/``."""
     try:
+        if path.suffix == ".db3":
+            import sqlite3
+            with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as db:
+                return any(name.startswith("/device_0/") for (name,) in db.execute("SELECT name FROM topics"))
         from rosbags.rosbag1 import Reader
         with Reader(path) as reader:
             return any(c.topic.startswith("/device_0/") for c in reader.connections)
@@ -47,7 +52,7 @@ def open_recording(path: str | os.PathLike, **bag_options) -> Recording:
     * a folder with ``intrinsics.json`` -> RGB-D folder; with ``metadata.yaml`` -> ROS2 bag;
       with images only -> color-only image folder; with one ``.npz`` -> that synthetic trajectory;
     * ``.bag`` -> ROS1 bag (``bag_options`` go to :func:`read_bag`), or a RealSense SDK recording
-      (topics under ``/device_0/``) read with pyrealsense2;
+      (topics under ``/device_0/``; also ``.db3`` from librealsense >= 2.57) read with pyrealsense2;
     * ``.db3``/``.mcap`` -> ROS2 bag; a video extension -> video;
     * anything else -> a synthetic trajectory file (``deformjax simulate``'s output).
     """
@@ -73,6 +78,9 @@ def open_recording(path: str | os.PathLike, **bag_options) -> Recording:
             return read_realsense(p)
         return read_bag(p, **bag_options)
     if suffix in (".db3", ".mcap"):
+        topics_given = any(k.endswith("_topic") for k in bag_options)
+        if suffix == ".db3" and not topics_given and _is_realsense_bag(p):
+            return read_realsense(p)
         return read_bag(p, **bag_options)
     if suffix in VIDEO_EXTENSIONS:
         return read_video(p)

@@ -1,5 +1,5 @@
-"""RealSense SDK recordings (``.bag`` written by ``rs.config.enable_record_to_file`` or the
-RealSense Viewer), played back with ``pyrealsense2`` (optional extra ``deformjax[realsense]``;
+"""RealSense SDK recordings (``.bag``, or ``.db3`` from librealsense >= 2.57, written by
+``rs.config.enable_record_to_file``, ``rs.recorder`` or the RealSense Viewer), played back with ``pyrealsense2`` (optional extra ``deformjax[realsense]``;
 it needs the system's libusb). ``pyrealsense2`` is imported only when a recording is read.
 
 Depth is aligned to color with ``rs.align(rs.stream.color)`` (as the realsense2_camera node's
@@ -30,25 +30,46 @@ def _import_pyrealsense2():
 
 
 def read_realsense(path: str | os.PathLike, max_frames: int | None = None) -> Recording:
-    """A :class:`~deformjax.io.recording.Recording` of a RealSense ``.bag`` recording."""
+    """A :class:`~deformjax.io.recording.Recording` of a RealSense ``.bag``/``.db3`` recording."""
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"RealSense recording {path!r} does not exist")
     rs = _import_pyrealsense2()
 
     def start():
-        pipeline = rs.pipeline()
-        config = rs.config()
-        rs.config.enable_device_from_file(config, path, repeat_playback=False)
-        config.enable_stream(rs.stream.color, rs.format.rgb8)
-        config.enable_stream(rs.stream.depth, rs.format.z16)
-        try:
-            profile = pipeline.start(config)
-        except RuntimeError as err:
-            raise ValueError(f"cannot play back {path!r} with pyrealsense2 ({err}); does it hold color "
-                             f"and depth streams?") from err
-        profile.get_device().as_playback().set_real_time(False)
-        return pipeline, profile
+        # First ask for RGB8 color and Z16 depth (the SDK converts, e.g. from YUYV); some
+        # recordings only play back their streams as recorded: then take those, convert here.
+        err = None
+        for request_formats in (True, False):
+            pipeline = rs.pipeline()
+            config = rs.config()
+            rs.config.enable_device_from_file(config, path, repeat_playback=False)
+            if request_formats:
+                config.enable_stream(rs.stream.color, rs.format.rgb8)
+                config.enable_stream(rs.stream.depth, rs.format.z16)
+            try:
+                profile = pipeline.start(config)
+            except RuntimeError as e:
+                err = e
+                continue
+            kinds = {s.stream_type() for s in profile.get_streams()}
+            if not {rs.stream.color, rs.stream.depth} <= kinds:
+                pipeline.stop()
+                raise ValueError(f"RealSense recording {path!r} lacks a color or depth stream "
+                                 f"(has {sorted(str(k) for k in kinds)})")
+            profile.get_device().as_playback().set_real_time(False)
+            return pipeline, profile
+        raise ValueError(f"cannot play back {path!r} with pyrealsense2 ({err}); does it hold color "
+                         f"and depth streams?") from err
+
+    def to_rgb(color) -> np.ndarray:
+        img = np.asanyarray(color.get_data()).copy()
+        fmt = color.get_profile().format()
+        if fmt == rs.format.rgb8:
+            return img
+        if fmt == rs.format.bgr8:
+            return np.ascontiguousarray(img[..., ::-1])
+        raise ValueError(f"{path!r}: color format {fmt} is not rgb8/bgr8; record color as rgb8")
 
     pipeline, profile = start()
     try:
@@ -76,8 +97,7 @@ def read_realsense(path: str | os.PathLike, max_frames: int | None = None) -> Re
                 color, depth = fs.get_color_frame(), fs.get_depth_frame()
                 if not color or not depth:
                     continue
-                yield Frame(np.asanyarray(color.get_data()).copy(), np.asanyarray(depth.get_data()).copy(),
-                            t / fps)
+                yield Frame(to_rgb(color), np.asanyarray(depth.get_data()).copy(), t / fps)
                 t += 1
         finally:
             pipeline.stop()

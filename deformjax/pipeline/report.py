@@ -134,9 +134,15 @@ def reading(metrics: Mapping[str, Any]) -> list[str]:
                        f"(thesis: order 1e-7 m).")
         h = d.get("horizon_1mm_frames")
         if h is not None:
-            out.append(f"{MODEL_LABELS[model]} free-running rollouts stay within 1 mm for {h} frames "
-                       f"(thesis: about 50 frames; trajectories here have {metrics.get('preset', {}).get('frames', '?')} "
-                       f"frames).")
+            frames = metrics.get("preset", {}).get("frames")
+            if frames is not None and h >= frames:
+                verdict = "never leave 1 mm within the trajectory"
+            elif h >= 0.8 * THESIS["horizon_frames"]:
+                verdict = "comparable to or longer than the thesis' horizon"
+            else:
+                verdict = "much shorter than the thesis' horizon"
+            out.append(f"{MODEL_LABELS[model]} free-running rollouts stay within 1 mm for {h} frames, {verdict} "
+                       f"(thesis: about 50 frames; median over the test trajectories, which have {frames or '?'} frames).")
     for name, msg in (metrics.get("failures") or {}).items():
         out.append(f"**{name} did not run**: {msg}")
     return out

@@ -15,6 +15,9 @@ Key, layout and validity::
     root/<name>/<key>/manifest.json   written last: key, settings, inputs, per-file size + sha256,
                                       build seconds
 
+The key covers the settings and the deformjax version, not the source code of the modules a
+stage calls: after editing a module, rebuild what it feeds with ``--force <stage prefix>``.
+
 A finished unit is reused only if its manifest loads, names the same key, every listed file exists
 with the recorded size and sha256, and ``validate`` passes. Anything else (a truncated file, a file
 edited by hand, a crash between files) is reported and the unit is rebuilt, never trusted.

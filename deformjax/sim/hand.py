@@ -10,8 +10,8 @@ The hand (world frame: palm centre on the palm surface, z up)
 * Palm: a flat disc of radius 0.09 m, the object rests on it (contact treated as the plane z=0).
 * Fingers 1, 2, 3 have their flexion ("base") joints on a circle of radius 0.075 m at the palm
   surface (the knuckles sit at the palm's rim), with horizontal axes tangent to that circle. Finger 3 sits at azimuth 180 deg
-  and is fixed; fingers 1 and 2 sit at azimuth +-(45 deg + spread / 3), 30-60 deg, so together they
-  oppose finger 3: the spread motor
+  and is fixed; fingers 1 and 2 sit at azimuth +-(36 deg + spread * 8/45), 28-44 deg, so together
+  they oppose finger 3 and their knuckles clear the large sponge's ends: the spread motor
   moves them symmetrically, as on the BH8-280.
 * Each finger is two rigid boxes: inner link 0.035 m, outer link 0.045 m, both 0.024 m wide
   and 0.018 m thick (links shorter than the BH8-280's ~0.070/0.056 m, so that the fingertips meet
@@ -61,8 +61,8 @@ class HandGeometry:
     coupling_offset_rad: float = float(np.radians(100.0))
     coupling_ratio: float = 1.0 / 3.0
     finger_azimuth_rad: tuple[float, float, float] = (
-        float(np.radians(45.0)), float(np.radians(-45.0)), float(np.radians(180.0)))
-    spread_scale: float = 15.0 / 45.0   # thesis spread (-45, 45) deg -> azimuth offset (-15, 15) deg
+        float(np.radians(36.0)), float(np.radians(-36.0)), float(np.radians(180.0)))
+    spread_scale: float = 8.0 / 45.0    # thesis spread (-45, 45) deg -> azimuth offset (-8, 8) deg
     marker_offset_m: float = 0.0225     # marker centre from the distal joint, along the link
     marker_side_m: float = 0.018
     marker_patch_m: float = 0.022

@@ -34,7 +34,10 @@ class Material:
         ``None`` switches it off). Inflatable ball ~0, stuffed toy small, foam off (foam's
         Poisson ratio is near 0: it loses volume when squeezed).
     damping_per_s: velocity damping rate (1/s): textiles and foam dissipate quickly.
-    friction: Coulomb coefficient against the palm and the fingers.
+    friction: position-based Coulomb coefficient against the palm and the fingers (per substep,
+        tangential motion is cancelled up to friction x penetration depth). Larger values lock
+        the base of a released object in its squeezed footprint (no elastic recovery), so
+        these stay small.
     density_kg_m3: bulk density (sets particle masses against gravity).
     """
 
@@ -70,32 +73,32 @@ SPECS: dict[str, ObjectSpec] = {
     "ball": ObjectSpec(
         "ball", "sphere", (0.10, 0.10, 0.10), (11, 11, 11), (220, 40, 30),
         Material(edge_compliance=2e-4, volume_compliance=0.0, damping_per_s=2.0,
-                 friction=0.8, density_kg_m3=60.0),
+                 friction=0.15, density_kg_m3=60.0),
         description="inflatable plastic ball, r = 0.05 m: stiff skin, volume held by the air",
     ),
     "large_sponge": ObjectSpec(
         "large_sponge", "box", (0.07, 0.12, 0.04), (11, 17, 7), (235, 205, 20),
         Material(edge_compliance=1e-3, volume_compliance=None, damping_per_s=6.0,
-                 friction=0.9, density_kg_m3=30.0),
+                 friction=0.2, density_kg_m3=30.0),
         description="foam sponge 0.12 x 0.07 x 0.04 m (long side along y)",
     ),
     "small_sponge": ObjectSpec(
         "small_sponge", "box", (0.07, 0.07, 0.04), (11, 11, 7), (40, 175, 60),
         Material(edge_compliance=1e-3, volume_compliance=None, damping_per_s=6.0,
-                 friction=0.9, density_kg_m3=30.0),
+                 friction=0.2, density_kg_m3=30.0),
         description="foam sponge 0.07 x 0.07 x 0.04 m",
     ),
     "towel": ObjectSpec(
         "towel", "cylinder", (0.05, 0.08, 0.03), (8, 12, 6), (70, 120, 170),
         Material(edge_compliance=3e-3, volume_compliance=2e-2, damping_per_s=12.0,
-                 friction=1.0, density_kg_m3=150.0),
+                 friction=0.3, density_kg_m3=150.0),
         flying_pixel_rate=0.45,
         description="rolled textile towel 0.08 x 0.05 x 0.03 m (cylindrical wrap, axis along y)",
     ),
     "toy": ObjectSpec(
         "toy", "cylinder", (0.05, 0.09, 0.03), (8, 13, 6), (230, 90, 190),
         Material(edge_compliance=1.5e-3, volume_compliance=2e-3, damping_per_s=4.0,
-                 friction=0.9, density_kg_m3=80.0),
+                 friction=0.2, density_kg_m3=80.0),
         description="stuffed toy 0.09 x 0.05 x 0.03 m (cylindrical, axis along y)",
     ),
 }

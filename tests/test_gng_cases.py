@@ -1,4 +1,4 @@
-"""Shared shapes, configs and clouds of the GNG tests (equal Configs share jit caches across files)."""
+"""Shared shapes, configs and clouds of the GNG tests (no tests here; equal Configs share jit caches)."""
 
 import numpy as np
 
@@ -31,5 +31,4 @@ def pad_with_junk(points, mask, n_total, seed):
     rest = np.setdiff1d(np.arange(n_total), keep_at)
     out[keep_at], out_mask[keep_at] = points, mask
     out[rest] = junk
-    # valid-but-masked rows of the original stay masked junk-free; masked junk must never matter
     return out, out_mask
