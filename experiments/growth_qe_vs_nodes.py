@@ -106,8 +106,8 @@ def main():
     ax.set_xlabel("nodes")
     ax.set_title(f"QE vs nodes, {len(points)}-point small-sponge cloud", fontsize=10)
     ax_it.set_xscale("log")
-    ax_it.set_xlabel("growth iterations (thesis: lambda=100 samples + 1 node; batch: 1 update + k nodes)")
-    ax_it.set_title("QE vs growth iterations", fontsize=10)
+    ax_it.set_xlabel("growth iterations")
+    ax_it.set_title("QE vs iterations (thesis: 100 samples + 1 node; batch: 1 update + k nodes)", fontsize=9)
     fig.tight_layout()
     fig.savefig(os.path.join(args.out, "qe_vs_nodes.png"), dpi=120)
     with open(os.path.join(args.out, "qe_vs_nodes.json"), "w") as f:

@@ -142,7 +142,8 @@ def test_never_seen_marker_names_the_finger(scenes):
     with pytest.raises(ValueError, match=r"finger 3 \(marker id 7\) was never detected"):
         perception.fingertip_poses(rgb[None], depth[None], K, DEPTH_SCALE, cfg)
     poses, valid = perception.fingertip_poses(rgb[None], depth[None], K, DEPTH_SCALE, cfg, on_missing="zeros")
-    assert valid[0].tolist() == [True, True, False] and not poses[0, 2].any()
+    assert valid[0].tolist() == [True, True, False]
+    np.testing.assert_array_equal(poses[0, 2], [0, 0, 0, 1, 0, 0, 0])
 
 
 def test_custom_dictionary_and_border_bits():

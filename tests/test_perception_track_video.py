@@ -73,6 +73,19 @@ def test_color_segmentation_of_the_video(tracked):
         assert perception.iou(seg(frame.rgb), truth[t]) >= 0.95
 
 
+def test_image_folder_gives_the_same_tracks(tracked, tmp_path):
+    """The same frames as a folder of PNGs (natural sort: frame2 before frame10) track identically."""
+    _, out, rgb, _, _ = tracked
+    for t in range(T):
+        cv2.imwrite(str(tmp_path / f"frame{2 * t + 2}.png"), cv2.cvtColor(rgb[t], cv2.COLOR_RGB2BGR))
+    rc = cli(["track-video", str(tmp_path), "--roi", "150,165,20,15", "--qe-max", "3",
+              "--out", str(tmp_path / "folder.npz"), "--max-points", "1024", "--capacity", "64", "--no-progress"])
+    assert rc == 0
+    a, b = load_tracks(out), load_tracks(tmp_path / "folder.npz")
+    np.testing.assert_array_equal(a.positions, b.positions)
+    np.testing.assert_array_equal(a.extra["mask_pixels"], b.extra["mask_pixels"])
+
+
 def test_track_video_bad_roi(tracked, capsys):
     _, out, *_ = tracked
     rc = cli(["track-video", str(out.parent / "side.avi"), "--roi", "300,200,100,100", "--out",

@@ -63,7 +63,7 @@ def test_api_shapes_and_units(traj):
 def test_object_at_rest_stays_at_rest():
     """Hand open for a whole chunk: particles move < 0.2 mm (the settled object is in equilibrium)."""
     chunks = list(sim.stream(OBJECT, seed=3, frames=FRAMES, chunk=FRAMES, render=False))
-    spec, params, _ = world._object_data(OBJECT)
+    spec, params, _, _ = world._object_data(OBJECT)
     j = hand.make_trajectory(spec, 3, FRAMES)[0]
     state = world._settled(OBJECT, tuple(float(v) for v in j), FRAMES)
     import jax.numpy as jnp

@@ -69,8 +69,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--border-bits", type=int, default=1, help="marker border width (bits)")
     p.add_argument("--finger-ids", type=_ints(3), default=(0, 1, 2), metavar="I,J,K", help="marker ids of fingers 1,2,3")
     p.add_argument("--allow-missing-fingers", action="store_true",
-                   help="a finger whose marker is never seen gets zeros (valid=False) instead of an error")
-    p.add_argument("--no-markers", action="store_true", help="skip fingertip poses (zeros, valid=False)")
+                   help="a finger whose marker is never seen gets position 0, identity orientation, valid=False (instead of an error)")
+    p.add_argument("--no-markers", action="store_true", help="skip fingertip poses (position 0, identity orientation, valid=False)")
     bag = p.add_argument_group("ROS bags")
     bag.add_argument("--depth-scale", type=float, default=0.001, help="metres per depth unit (bags carry none)")
     bag.add_argument("--color-topic", default=None, help="default /camera/color/image_raw")

@@ -20,8 +20,8 @@ import numpy as np
 def fill_gaps(poses: np.ndarray, valid: np.ndarray, names: Sequence[str] | None = None,
               on_missing: str = "raise") -> np.ndarray:
     """Filled copy of ``poses [T,F,7]`` (see module docstring). A column ``f`` with no valid frame
-    raises ``ValueError`` naming ``names[f]`` (``on_missing="raise"``) or stays at zeros
-    (``on_missing="zeros"``)."""
+    raises ``ValueError`` naming ``names[f]`` (``on_missing="raise"``) or becomes position 0 with
+    the identity quaternion (1, 0, 0, 0) (``on_missing="zeros"``)."""
     poses = np.array(poses, np.float64)
     valid = np.asarray(valid, bool)
     if poses.ndim != 3 or poses.shape[2] != 7 or valid.shape != poses.shape[:2]:
@@ -40,6 +40,7 @@ def fill_gaps(poses: np.ndarray, valid: np.ndarray, names: Sequence[str] | None 
                     f"and that the dictionary, border bits and marker ids match the printed markers "
                     f"(or allow missing fingers, which writes zeros with valid=False)")
             poses[:, f] = 0.0
+            poses[:, f, 3] = 1.0  # identity orientation: a valid quaternion, never NaN downstream
             continue
         for k in range(3):
             poses[:, f, k] = np.interp(t, seen, poses[seen, f, k])

@@ -239,7 +239,7 @@ def fingertip_poses(rgb_frames: Iterable[np.ndarray], depth_frames: Iterable[np.
     and ``valid [T,F]`` (where the marker was actually seen). Missing frames: position linearly
     interpolated, orientation the last one seen, ends held (:func:`~deformjax.perception.gaps.fill_gaps`).
     A finger whose marker is never seen raises ``ValueError`` naming it (``on_missing="raise"``) or
-    is left at zeros with ``valid`` False (``on_missing="zeros"``)."""
+    gets position 0 and the identity quaternion with ``valid`` False (``on_missing="zeros"``)."""
     from deformjax.perception.gaps import fill_gaps
 
     detector = config.detector()

@@ -106,6 +106,7 @@ def observe_rgbd(frames, segmenter: Segmenter, intrinsics: np.ndarray, depth_sca
             pose, s = detect_fingertips(rgb, depth, intrinsics, depth_scale, markers, detector)
         else:
             pose, s = np.zeros((F, 7)), np.zeros(F, bool)
+            pose[:, 3] = 1.0  # identity orientation
         raw.append(pose)
         seen.append(s)
     if not points:

@@ -3,8 +3,9 @@
 Everything runs in one jitted function per frame (``render_frame``; ``render_frames`` maps it over
 a chunk with ``lax.map``). The pieces:
 
-* Object: the lattice's closed surface mesh, rasterised with fixed-size tiles: each triangle
-  tests the ``TILE x TILE`` pixels from its bounding box's corner (triangles here span < 12 px),
+* Object: the lattice's surface mesh (less the bottom face, which lies on the palm), rasterised
+  with fixed-size tiles: each triangle tests the ``tile x tile`` pixels from its bounding box's
+  corner (``tile_size``: the largest triangle at rest + 30 %),
   inside = screen-space edge functions, depth = perspective-correct barycentric interpolation of
   1/z (exact for a planar triangle), back faces culled, and a scatter-min z-buffer on the key
   ``(depth in 0.01 mm) << 13 | triangle``. Flat (per-triangle) Lambert shading.
@@ -18,8 +19,9 @@ a chunk with ``lax.map``). The pieces:
   flying pixels at those edges (a per-object rate, highest for the towel), sparse dropouts.
 
 Ground truth comes from the same pass, before noise: ``object_mask`` (object pixels that won the
-z-buffer, so occluded pixels are not in it) and the visible-surface cloud (noise-free depth at
-mask pixels back-projected, randomly subsampled to ``n_cloud`` points, padded + mask).
+z-buffer, so occluded pixels are not in it) and the noise-free object depth, from which
+:func:`visible_cloud` takes the visible-surface cloud (mask pixels back-projected, randomly
+subsampled to ``n_points``, padded + mask) in NumPy.
 """
 
 from __future__ import annotations
@@ -105,7 +107,16 @@ def _to_cam(p, camera: Camera):
     return (p - jnp.asarray(camera.position_world, jnp.float32)) * jnp.array([1.0, -1.0, -1.0], jnp.float32)
 
 
-def _raster_object(verts_cam, triangles, camera: Camera):
+def tile_size(rest_world: np.ndarray, triangles: np.ndarray, camera: Camera = CAMERA) -> int:
+    """Raster tile (px) for an object: its largest triangle's bounding box at rest, + 30 % for
+    stretching and lifting, + 1 px."""
+    p = camera.world_to_camera(np.asarray(rest_world, np.float64))
+    uv = camera.project(p)[triangles]                         # [F, 3, 2]
+    extent = (uv.max(axis=1) - uv.min(axis=1)).max()
+    return int(np.ceil(extent * 1.3)) + 1
+
+
+def _raster_object(verts_cam, triangles, camera: Camera, tile: int = TILE):
     """Object depth [H*W] (m, inf = none) and winning triangle [H*W] (-1 = none)."""
     h, w = camera.height, camera.width
     z = verts_cam[:, 2]
@@ -117,7 +128,7 @@ def _raster_object(verts_cam, triangles, camera: Camera):
     normal = jnp.cross(vb - va, vc - va)
     facing = jnp.sum(normal * va, -1) < 0.0
     lo = jnp.floor(jnp.minimum(jnp.minimum(pa, pb), pc))                   # [F, 2]
-    offs = jnp.arange(TILE, dtype=jnp.float32)
+    offs = jnp.arange(tile, dtype=jnp.float32)
     px = lo[:, 0, None, None] + offs[None, None, :]                        # [F, 1, T]
     py = lo[:, 1, None, None] + offs[None, :, None]                        # [F, T, 1]
 
@@ -261,17 +272,20 @@ class Frame(NamedTuple):
     rgb: jax.Array            # [H, W, 3] uint8
     depth: jax.Array          # [H, W] uint16, 0.125 mm units
     object_mask: jax.Array    # [H, W] bool
-    cloud: jax.Array          # [N, 3] float32 camera frame (m)
-    cloud_mask: jax.Array     # [N] bool
+    surface_depth: jax.Array  # [H, W] float32 noise-free object depth (m), 0 outside the mask
 
 
-@partial(jax.jit, static_argnames=("n_cloud", "noise"))
-def render_frame(positions_world, joints, key, scene: Scene, n_cloud: int = 4096, noise: bool = True) -> Frame:
-    """Render one frame: particles [P, 3] (world, m), motor angles [4], a PRNG key."""
+@partial(jax.jit, static_argnames=("noise", "tile"))
+def render_frame(positions_world, joints, key, scene: Scene, noise: bool = True, tile: int = TILE) -> Frame:
+    """Render one frame: particles [P, 3] (world, m), motor angles [4], a PRNG key.
+
+    Returns RGB, depth (uint16), the visible object mask and the noise-free object depth
+    (m, float32, 0 outside the mask: the ground-truth surface the cloud is taken from).
+    """
     camera = CAMERA
     h, w = camera.height, camera.width
     verts = _to_cam(positions_world, camera)
-    obj_d, tri, normals = _raster_object(verts, scene.triangles, camera)
+    obj_d, tri, normals = _raster_object(verts, scene.triangles, camera, tile)
     obj_d = obj_d.reshape(h, w)
     tri = tri.reshape(h, w)
     fin_d, fin_c = _render_fingers(joints, scene.marker_tex, camera)
@@ -282,17 +296,9 @@ def render_frame(positions_world, joints, key, scene: Scene, n_cloud: int = 4096
     fin_front = (fin_d <= obj_d) & (fin_d < scene.bg_depth)
     depth = jnp.where(mask, obj_d, jnp.where(fin_front, fin_d, scene.bg_depth))
     color = jnp.where(mask[..., None], obj_c, jnp.where(fin_front[..., None], fin_c, scene.bg_rgb))
-    # Ground-truth visible-surface cloud: noise-free depth at mask pixels, random subset.
-    k_cloud, k_rgb, k_dn = jax.random.split(key, 3)
-    count = jnp.sum(mask)
-    keep_p = jnp.minimum(1.0, 0.92 * n_cloud / jnp.maximum(count, 1))
-    pick = mask & (jax.random.uniform(k_cloud, (h, w)) < keep_p)
-    (rows, cols) = jnp.nonzero(pick, size=n_cloud, fill_value=0)
-    valid = jnp.arange(n_cloud) < jnp.sum(pick)
-    zc = depth[rows, cols]
-    cloud = jnp.stack([(cols - camera.cx) / camera.fx * zc, (rows - camera.cy) / camera.fy * zc, zc], -1)
-    cloud = jnp.where(valid[:, None], cloud, 0.0).astype(jnp.float32)
+    surface = jnp.where(mask, obj_d, 0.0)
     if noise:
+        k_rgb, k_dn = jax.random.split(key)
         gauss = _bank(scene.normal_bank, k_rgb)
         unif = _bank(scene.uniform_bank, k_dn)
         color = color + 2.5 * gauss[..., :3]
@@ -307,11 +313,28 @@ def render_frame(positions_world, joints, key, scene: Scene, n_cloud: int = 4096
         units = jnp.round(depth / DEPTH_SCALE_M)
     rgb = jnp.clip(jnp.round(color), 0, 255).astype(jnp.uint8)
     depth_u16 = jnp.clip(units, 0, 65535).astype(jnp.uint16)
-    return Frame(rgb, depth_u16, mask, cloud, valid)
+    return Frame(rgb, depth_u16, mask, surface)
 
 
-@partial(jax.jit, static_argnames=("n_cloud", "noise"))
-def render_frames(positions_world, joints, keys, scene: Scene, n_cloud: int = 4096, noise: bool = True) -> Frame:
+@partial(jax.jit, static_argnames=("noise", "tile"))
+def render_frames(positions_world, joints, keys, scene: Scene, noise: bool = True, tile: int = TILE) -> Frame:
     """``render_frame`` over a chunk: positions [T, P, 3], joints [T, 4], keys [T] (``lax.map``)."""
-    return jax.lax.map(lambda a: render_frame(a[0], a[1], a[2], scene, n_cloud, noise),
+    return jax.lax.map(lambda a: render_frame(a[0], a[1], a[2], scene, noise, tile),
                        (positions_world, joints, keys))
+
+
+def visible_cloud(surface_depth: np.ndarray, n_points: int, rng: np.random.Generator,
+                  camera: Camera = CAMERA) -> tuple[np.ndarray, np.ndarray]:
+    """Ground-truth visible-surface cloud from one frame's noise-free object depth [H, W] (m, 0 =
+    not object): a random subset of at most ``n_points`` mask pixels back-projected to the camera
+    frame, padded. Returns points [n_points, 3] float32 and valid [n_points] bool."""
+    idx = np.flatnonzero(surface_depth.ravel() > 0)
+    if idx.size > n_points:
+        idx = np.sort(rng.choice(idx, n_points, replace=False))
+    rows, cols = np.divmod(idx, camera.width)
+    z = surface_depth.ravel()[idx]
+    pts = np.zeros((n_points, 3), np.float32)
+    pts[: idx.size] = np.stack([(cols - camera.cx) / camera.fx * z, (rows - camera.cy) / camera.fy * z, z], -1)
+    valid = np.zeros(n_points, bool)
+    valid[: idx.size] = True
+    return pts, valid

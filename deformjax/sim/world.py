@@ -176,15 +176,20 @@ def _uses_volume(spec) -> bool:
 def _object_data(object_name: str):
     spec = get_spec(object_name)
     params = softbody.make_params(spec)
-    scene = render_mod.make_scene(surface_triangles(spec.lattice), spec.color_rgb, spec.flying_pixel_rate)
-    return spec, params, scene
+    tris = surface_triangles(spec.lattice)
+    # The bottom face lies on the palm and is never seen from above: not rendered.
+    n_bottom = 2 * (spec.lattice[0] - 1) * (spec.lattice[1] - 1)
+    visible = np.concatenate([tris[:n_bottom], tris[2 * n_bottom:]])
+    scene = render_mod.make_scene(visible, spec.color_rgb, spec.flying_pixel_rate)
+    tile = render_mod.tile_size(rest_positions(spec).reshape(-1, 3), visible)
+    return spec, params, scene, tile
 
 
 @functools.lru_cache(maxsize=8)
 def _settled(object_name: str, rest_joints: tuple, chunk: int) -> softbody.SoftBodyState:
     """The object after settling on the palm with the hand open: ``SETTLE_FRAMES`` rounded up to
     whole chunks, so settling reuses the chunk's compiled solver (one compilation per object)."""
-    spec, params, _ = _object_data(object_name)
+    spec, params, _, _ = _object_data(object_name)
     state = softbody.initial_state(params)
     j = jnp.asarray(rest_joints, jnp.float32)
     for _ in range(-(-SETTLE_FRAMES // chunk)):
@@ -210,7 +215,7 @@ def stream(object_name: str, seed: int = 0, frames: int = 800, chunk: int = 40, 
     renders the noise-free sensor (for tests and for reference depth).
     """
     _check(object_name, frames, chunk)
-    spec, params, scene = _object_data(object_name)
+    spec, params, scene, tile = _object_data(object_name)
     joints = hand_mod.make_trajectory(spec, seed, frames)
     state = _settled(object_name, tuple(float(v) for v in joints[0]), int(chunk))
     key = jax.random.key(np.uint32(seed))
@@ -237,10 +242,13 @@ def stream(object_name: str, seed: int = 0, frames: int = 800, chunk: int = 40, 
         )
         if render:
             keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(start, start + chunk))
-            fr = render_mod.render_frames(pos, j_pad, keys, scene, n_cloud, noise)
+            fr = render_mod.render_frames(pos, j_pad, keys, scene, noise, tile)
+            surface = np.asarray(fr.surface_depth)[:n]
+            clouds = [render_mod.visible_cloud(surface[i], n_cloud, np.random.default_rng([int(seed), start + i, 7]))
+                      for i in range(n)]
             out.update(rgb=np.asarray(fr.rgb)[:n], depth=np.asarray(fr.depth)[:n],
-                       object_mask=np.asarray(fr.object_mask)[:n], cloud=np.asarray(fr.cloud)[:n],
-                       cloud_mask=np.asarray(fr.cloud_mask)[:n])
+                       object_mask=np.asarray(fr.object_mask)[:n],
+                       cloud=np.stack([c[0] for c in clouds]), cloud_mask=np.stack([c[1] for c in clouds]))
         yield Trajectory(**out)
         state = new_state if new_state is not None else state
         prev = j_pad[n - 1]
