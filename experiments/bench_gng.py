@@ -48,11 +48,18 @@ def timed(fn, repeats, label=None):
 
 
 # ----------------------------------------------------------------------------- NumPy BC-GNG
+def _numpy_sq_distances(x, node_mask, points):
+    """[N, M] squared distances, BLAS expansion with in-place adds (inactive nodes at inf)."""
+    d2 = points @ (-2.0 * x.T)
+    d2 += ((x * x).sum(1) + np.where(node_mask, 0.0, np.inf).astype(np.float32))[None]
+    d2 += (points * points).sum(1)[:, None]
+    return d2
+
+
 def numpy_bcgng_iteration(x, node_mask, adj, ages, points, cfg):
     """The BC-GNG update of deformjax.gng.batch in vectorised NumPy (float32, BLAS distances)."""
     m = len(x)
-    d2 = (points * points).sum(1)[:, None] - 2.0 * points @ x.T + (x * x).sum(1)[None]
-    d2[:, ~node_mask] = np.inf
+    d2 = _numpy_sq_distances(x, node_mask, points)
     s1 = np.argmin(d2, axis=1)
     rows = np.arange(len(points))
     d2[rows, s1] = np.inf
@@ -84,8 +91,7 @@ def numpy_bcgng_iteration(x, node_mask, adj, ages, points, cfg):
 
 
 def numpy_qe(x, node_mask, points):
-    d2 = (points * points).sum(1)[:, None] - 2.0 * points @ x.T + (x * x).sum(1)[None]
-    d2[:, ~node_mask] = np.inf
+    d2 = _numpy_sq_distances(x, node_mask, points)
     return float(np.sqrt(np.maximum(d2.min(1), 0)).mean())
 
 
@@ -158,10 +164,13 @@ def bench_n(n, frames, repeats, key):
         return its
 
     t_np_track, np_iters = timed(numpy_track, max(1, repeats // 2), "numpy_track")
+    x_np = numpy_bcgng_iteration(x0, nm, adj0, ages0, np_frames[1], bc)[0]
+    x_jax = np.asarray(one_iteration(s0, pts, msk).positions)
     out["numpy_bcgng"] = {
         "ms_per_tracked_frame": 1e3 * t_np_track / (frames - 1),
         "ms_per_adaptation_iteration": 1e3 * t_np_iter,
         "iterations_per_frame_mean": float(np.mean(np_iters)),
+        "max_abs_difference_to_jax_after_one_iteration_m": float(np.abs(x_np - x_jax)[nm].max()),
         "fastest_repeat": {"ms_per_tracked_frame": 1e3 * BEST["numpy_track"] / (frames - 1),
                            "ms_per_adaptation_iteration": 1e3 * BEST["numpy_iteration"]},
     }

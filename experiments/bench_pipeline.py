@@ -48,7 +48,9 @@ def main(argv=None) -> int:
 
     t0 = time.perf_counter()
     obs = run.observe(ctx, args.object, p.seed)
-    out["observe_s"] = obs.build_seconds
+    out["observe_first_s"] = obs.build_seconds  # includes compiling the simulator and renderer
+    obs2 = run.observe(ctx, args.object, p.seed + 1)
+    out["observe_s"] = obs2.build_seconds       # a later trajectory: what the other 99 cost
     out["observe_info"] = {k: obs.info[k] for k in ("sim_ms_per_frame", "perception_ms_per_frame", "iou_mean",
                                                     "points_mean")}
     tr = run.track(ctx, obs, args.object, p.seed, "bcgng", p.qe_max)
@@ -82,6 +84,8 @@ def main(argv=None) -> int:
         cfg = models.ModelConfig.thesis(model)
         n = args.train_steps
         tcfg = train_mod.TrainConfig(epochs=1, batch_size=1, max_train_samples=n, steps_per_call=64)
+        warm = dataclasses.replace(tcfg, max_train_samples=64)   # compile outside the timed runs
+        train_mod.train(ds, cfg, warm, out_dir=f"{args.out}/train_probe_{model}_warm", progress=False)
         t1 = time.perf_counter()
         train_mod.train(ds, cfg, tcfg, out_dir=f"{args.out}/train_probe_{model}_{n}", progress=False)
         first = time.perf_counter() - t1
@@ -90,7 +94,8 @@ def main(argv=None) -> int:
         train_mod.train(ds, cfg, tcfg2, out_dir=f"{args.out}/train_probe_{model}_{2 * n}", progress=False)
         second = time.perf_counter() - t1
         # the difference of two runs removes compilation and set-up; validation covers 799 graphs in both
-        steps[model] = {"ms_per_step_b1": 1e3 * max(second - first, 1e-9) / n, "setup_s": 2 * first - second}
+        steps[model] = {"ms_per_step_b1": 1e3 * (second - first) / n, "setup_s": max(0.0, 2 * first - second),
+                        "run_s": [first, second]}
     out["train_probe"] = steps
 
     objects, trajs, samples = len(thesis.objects), thesis.trajectories, 16 * (thesis.frames - 1)

@@ -100,7 +100,9 @@ def test_normalisation_round_trip_and_range():
     np.testing.assert_allclose(np.asarray(G.denormalise_features(norm, xn)), x[m], atol=1e-5)
     yn = G.normalise_targets(norm, y)
     np.testing.assert_allclose(np.asarray(G.denormalise_targets(norm, yn)), y, atol=1e-5)
-    assert G.Normalisation.from_dict(norm.to_dict())._asdict().keys() == norm._asdict().keys()
+    back = G.Normalisation.from_dict(norm.to_dict())
+    for a, b in zip(back, norm):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_dataset_labels_and_round_trip(tmp_path):
@@ -116,11 +118,24 @@ def test_dataset_labels_and_round_trip(tmp_path):
     want = {(int(a), int(b)) for a, b, k in zip(np.asarray(g.senders), np.asarray(g.receivers), np.asarray(g.edge_mask)) if k}
     got = {(int(a), int(b)) for a, b, k in zip(ds.senders[i], ds.receivers[i], ds.edge_mask[i]) if k}
     assert want == got
+    # min-max normalisation fitted on the training split only (plain NumPy over its present nodes)
+    tr_idx = ds.indices("train")
+    assert set(ds.trajectory[tr_idx]) == set(ds.split["train"])
+    x_train = ds.nodes[tr_idx][ds.node_mask[tr_idx]]
+    y_train = ds.targets[tr_idx][ds.target_mask[tr_idx]]
+    np.testing.assert_array_equal(ds.normalisation.feature_min, x_train.min(0))
+    np.testing.assert_array_equal(ds.normalisation.feature_max, x_train.max(0))
+    np.testing.assert_array_equal(ds.normalisation.target_min, y_train.min(0))
+    np.testing.assert_array_equal(ds.normalisation.target_max, y_train.max(0))
+    x_all = ds.nodes[ds.node_mask]
+    assert not (np.array_equal(x_all.min(0), x_train.min(0)) and np.array_equal(x_all.max(0), x_train.max(0)))
     D.save_dataset(tmp_path / "ds.npz", ds)
     back = D.load_dataset(tmp_path / "ds.npz")
     for k in ("nodes", "targets", "senders", "edge_mask", "trajectory"):
         np.testing.assert_array_equal(getattr(back, k), getattr(ds, k))
     assert back.split == ds.split and back.graph_cfg == ds.graph_cfg
+    for a, b in zip(back.normalisation, ds.normalisation):
+        np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(back.trajectories[2].positions, ds.trajectories[2].positions)
     (tmp_path / "bad.npz").write_bytes(b"not a zip")
     with pytest.raises(ValueError, match="bad.npz"):

@@ -121,6 +121,9 @@ def test_bag_missing_topic_lists_topics(tmp_path, data):
     np.testing.assert_array_equal(rec.load()[1], data["depth"])
     with pytest.raises(ValueError, match="no joints"):
         io.read_bag(path, depth_topic="/camera/depth/image_rect_raw", joint_names=["nope"])
+    # A joint topic named explicitly but absent is reported (only the default may be missing).
+    with pytest.raises(ValueError, match=r"(?s)no joint state topic '/hand/joint_states'.*/joint_states"):
+        io.read_bag(path, depth_topic="/camera/depth/image_rect_raw", joint_topic="/hand/joint_states")
 
 
 def test_compressed_color_and_float_depth(tmp_path, data):

@@ -163,7 +163,7 @@ def test_custom_dictionary_and_border_bits():
     assert across.max() < 0.003 and along.max() < 0.005 and angle.max() < 5
     # The default 1-bit-border detector reads none of them as fingers.
     _, seen_default = perception.detect_fingertips(rgb, depth, K, DEPTH_SCALE, perception.MarkerConfig())
-    assert not seen_default.all()
+    assert not seen_default.any()
 
 
 def test_color_and_depth_of_different_sizes(scenes):

@@ -42,6 +42,12 @@ def main(args: argparse.Namespace) -> int:
         else:
             print("rollout: give --dataset or --tracks", file=sys.stderr)
             return 2
+        trained_dt = model.meta.get("dt_s")
+        for name, tr in items:
+            dt = float(tr.dt if hasattr(tr, "dt") else tr.dt_s)
+            if trained_dt is not None and abs(dt - float(trained_dt)) > 1e-6 * max(1.0, float(trained_dt)):
+                raise ValueError(f"{name}: frame period {dt} s differs from the {trained_dt} s the model was "
+                                 f"trained on; resample the trajectory to the training rate")
         results = []
         for name, tr in items:
             for T in args.period:

@@ -142,7 +142,9 @@ def _recording(args):
     except io.NoImagesError as err:
         return _stored_cloud(args, err)
     rec.require_depth("3-D tracking")
-    first = next(rec.frames())
+    first = next(rec.frames(), None)
+    if first is None:
+        raise ValueError(f"{rec.source}: the recording has no frames")
     seg = perception.make_segmenter(first.rgb, first.depth, roi=args.roi, color_rgb=args.color,
                                     depth_range=args.depth_range, depth_scale=rec.depth_scale,
                                     intrinsics=rec.intrinsics, meta=rec.meta)

@@ -36,7 +36,9 @@ def main(args: argparse.Namespace) -> int:
     try:
         rec = (io.read_video(args.path, fps=args.fps) if not __import__("os").path.isdir(args.path)
                else io.read_image_folder(args.path, fps=args.fps or 30.0))
-        first = next(rec.frames())
+        first = next(rec.frames(), None)
+        if first is None:
+            raise ValueError(f"{rec.source}: no frame could be decoded")
         seg = perception.Segmenter.from_roi(first.rgb, roi=args.roi)
         T = rec.num_frames if args.frames is None else min(rec.num_frames, args.frames)
         ids = plot_frames(T, args.plot_frames)

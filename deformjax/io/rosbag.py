@@ -74,8 +74,9 @@ def read_bag(path: str | os.PathLike, *, color_topic: str = COLOR_TOPIC, depth_t
              joint_names: list[str] | None = None, depth_scale: float = 0.001,
              max_sync_s: float = 0.02) -> Recording:
     """Read a ROS1/ROS2 bag (see the module docstring). ``depth_topic=None`` reads color only;
-    ``joint_topic=None`` skips joints (a missing ``/joint_states`` is not an error, a missing
-    ``joint_names`` entry is). A missing image/info topic raises ``ValueError`` listing the bag's topics."""
+    ``joint_topic=None`` skips joints (a missing default ``/joint_states`` is not an error; a missing
+    ``joint_names`` entry, or a missing joint topic named explicitly, is). A missing image/info topic
+    raises ``ValueError`` listing the bag's topics."""
     AnyReader, message_to_cvimage, typestore = _import_rosbags()
     path = Path(path)
     if not path.exists():
@@ -159,7 +160,9 @@ def read_bag(path: str | os.PathLike, *, color_topic: str = COLOR_TOPIC, depth_t
                 jt, pos = np.asarray(jt, np.int64), np.asarray(pos)
                 ji = _nearest(color_ns[keep], jt) if jt.size > 1 else np.zeros(keep.size, int)
                 joint_states = {n: pos[ji, k] for k, n in enumerate(names)}
-        elif joint_names:
+        elif joint_names or (joint_topic and joint_topic != JOINT_TOPIC):
+            # Only the default /joint_states may be absent silently; a topic the caller named
+            # (or joints asked for by name) that the bag lacks is a mistake worth reporting.
             raise missing("joint state", joint_topic)
     finally:
         reader.close()

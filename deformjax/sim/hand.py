@@ -1,8 +1,8 @@
 """A simplified Barrett BH8-280: three fingers, four motors, coupled distal links, trajectories.
 
-Layout: geometry constants (:class:`HandGeometry`), forward kinematics (:func:`finger_boxes`,
-written with ``jax.numpy`` so the solver can evaluate it per substep inside ``lax.scan``, and
-usable on NumPy arrays), marker poses (:func:`marker_poses`), and the trajectory generator of
+Layout: geometry constants (:class:`HandGeometry`), forward kinematics (:func:`finger_boxes`:
+``jax.numpy`` on JAX arrays, so the solver evaluates it per substep inside ``lax.scan``; plain
+NumPy on NumPy arrays), marker poses (:func:`marker_poses`), and the trajectory generator of
 thesis Section 3.2.2 (:func:`make_trajectory`).
 
 The hand (world frame: palm centre on the palm surface, z up)
@@ -73,12 +73,18 @@ class HandGeometry:
 HAND = HandGeometry()
 
 
+def _xp(a):
+    """NumPy for NumPy input (no per-shape op compilation on the host), jax.numpy otherwise."""
+    return np if isinstance(a, (np.ndarray, float, int, list, tuple)) else jnp
+
+
 def finger_azimuths(spread, geom: HandGeometry = HAND):
     """Azimuths [..., 3] of fingers 1, 2, 3 for spread motor angles [...] (radians)."""
-    spread = jnp.asarray(spread)
+    xp = _xp(spread)
+    spread = xp.asarray(spread)
     off = geom.spread_scale * spread
     a = geom.finger_azimuth_rad
-    return jnp.stack([a[0] + off, a[1] - off, jnp.full_like(off, a[2])], axis=-1)
+    return xp.stack([a[0] + off, a[1] - off, xp.full_like(off, a[2])], axis=-1)
 
 
 def finger_boxes(joints, geom: HandGeometry = HAND):
@@ -90,18 +96,19 @@ def finger_boxes(joints, geom: HandGeometry = HAND):
     link's outer normal (its back, where the marker is). ``half_sizes`` are (width/2, length/2,
     thickness/2) per link.
     """
-    joints = jnp.asarray(joints, jnp.float32)
+    xp = _xp(joints)
+    joints = xp.asarray(joints, xp.float32)
     az = finger_azimuths(joints[..., 0], geom)                       # [..., 3]
     base = joints[..., 1:4]                                           # [..., 3]
     distal = base + geom.coupling_offset_rad + geom.coupling_ratio * base
-    inward = jnp.stack([-jnp.cos(az), -jnp.sin(az), jnp.zeros_like(az)], -1)   # [...,3,3]
-    up = jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0], jnp.float32), inward.shape)
-    tangent = jnp.cross(up, inward)                                   # width axis
+    inward = xp.stack([-xp.cos(az), -xp.sin(az), xp.zeros_like(az)], -1)   # [...,3,3]
+    up = xp.broadcast_to(xp.asarray([0.0, 0.0, 1.0], xp.float32), inward.shape)
+    tangent = xp.cross(up, inward)                                    # width axis
     knuckle = -inward * geom.knuckle_radius_m + up * geom.knuckle_height_m
 
     def link_frame(angle):
-        along = inward * jnp.sin(angle)[..., None] + up * jnp.cos(angle)[..., None]
-        outer = -inward * jnp.cos(angle)[..., None] + up * jnp.sin(angle)[..., None]
+        along = inward * xp.sin(angle)[..., None] + up * xp.cos(angle)[..., None]
+        outer = -inward * xp.cos(angle)[..., None] + up * xp.sin(angle)[..., None]
         return along, outer
 
     along1, outer1 = link_frame(base)
@@ -109,14 +116,14 @@ def finger_boxes(joints, geom: HandGeometry = HAND):
     elbow = knuckle + along1 * geom.inner_length_m
     c1 = knuckle + along1 * (geom.inner_length_m / 2)
     c2 = elbow + along2 * (geom.outer_length_m / 2)
-    r1 = jnp.stack([tangent, along1, outer1], axis=-1)
-    r2 = jnp.stack([tangent, along2, outer2], axis=-1)
-    centres = jnp.stack([c1, c2], axis=-2)
-    rots = jnp.stack([r1, r2], axis=-3)
-    half = jnp.array([
+    r1 = xp.stack([tangent, along1, outer1], axis=-1)
+    r2 = xp.stack([tangent, along2, outer2], axis=-1)
+    centres = xp.stack([c1, c2], axis=-2)
+    rots = xp.stack([r1, r2], axis=-3)
+    half = xp.asarray([
         [geom.link_width_m / 2, geom.inner_length_m / 2, geom.link_thickness_m / 2],
         [geom.link_width_m / 2, geom.outer_length_m / 2, geom.link_thickness_m / 2],
-    ], jnp.float32)
+    ], xp.float32)
     return centres, rots, half
 
 
@@ -133,8 +140,9 @@ def marker_poses_world(joints, geom: HandGeometry = HAND):
               + outer * (geom.link_thickness_m / 2))
     y = along
     z = outer
-    x = jnp.cross(y, z)
-    return centre, jnp.stack([x, y, z], axis=-1)
+    xp = _xp(centre)
+    x = xp.cross(y, z)
+    return centre, xp.stack([x, y, z], axis=-1)
 
 
 # --------------------------------------------------------------------------- trajectories
