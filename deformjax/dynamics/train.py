@@ -336,6 +336,10 @@ class TrainResult:
     out_dir: str
 
 
+class _ModelMismatch(ValueError):
+    """Checkpoints of another model configuration (not corrupt: never moved aside)."""
+
+
 def _manager(ckpt_dir: str, keep: int) -> ocp.CheckpointManager:
     return ocp.CheckpointManager(
         os.path.abspath(ckpt_dir),
@@ -343,17 +347,31 @@ def _manager(ckpt_dir: str, keep: int) -> ocp.CheckpointManager:
         item_names=("state", "meta"))
 
 
-def _restore_latest(ckpt_dir: str, keep: int, template) -> tuple[int, dict, dict] | None:
+def _restore_latest(ckpt_dir: str, keep: int, template,
+                    model_cfg: models.ModelConfig | None = None) -> tuple[int, dict, dict] | None:
     """Newest readable checkpoint (epoch, state, meta); unreadable ones are moved to
-    ``<out>/corrupt_checkpoints`` with a warning naming them, and the previous one is used."""
+    ``<out>/corrupt_checkpoints`` with a warning naming them, and the previous one is used.
+
+    With ``model_cfg`` the checkpoint's own config (its JSON meta, read first) must match it, else
+    ``ValueError``: a template of another model would fail to restore and wrongly mark good
+    checkpoints as corrupt."""
     mngr = _manager(ckpt_dir, keep)
     for step in sorted(mngr.all_steps(), reverse=True):
         try:
+            meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+            stored = models.ModelConfig.from_dict(meta["model_cfg"])
+            if model_cfg is not None and stored != model_cfg:
+                mngr.close()
+                raise _ModelMismatch(f"the checkpoints in {ckpt_dir} are of model {meta['model_cfg']}, not "
+                                     f"{model_cfg.to_dict()}; use the same model settings or another output "
+                                     f"directory")
             r = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(template),
                                                            meta=ocp.args.JsonRestore()))
             jax.tree.map(lambda a: np.asarray(a).sum(), r["state"])  # force a full read
             mngr.close()
             return step, r["state"], r["meta"]
+        except _ModelMismatch:
+            raise
         except Exception as err:  # orbax raises many kinds for a damaged directory
             bad = os.path.join(ckpt_dir, str(step))
             aside = os.path.join(os.path.dirname(os.path.abspath(ckpt_dir)), "corrupt_checkpoints", str(step))
@@ -442,15 +460,13 @@ def train(dataset: Dataset, model_cfg: models.ModelConfig, train_cfg: TrainConfi
     meta_base = {"model_cfg": model_cfg.to_dict(), "train_cfg": train_cfg.to_dict(),
                  "graph_cfg": gcfg.to_dict(), "normalisation": dataset.normalisation.to_dict(),
                  "dt_s": dt_s, "num_object": num_object, "sources": dataset.sources, "split": dataset.split}
-    with open(os.path.join(out_dir, "config.json"), "w") as f:
-        json.dump(meta_base, f, indent=1)
 
     existing = os.path.isdir(ckpt_dir) and any(n.isdigit() for n in os.listdir(ckpt_dir))
     if existing and not resume:
         raise ValueError(f"{out_dir} already holds checkpoints; pass resume=True (--resume) to continue "
                          f"them or choose another output directory")
     if existing:
-        restored = _restore_latest(ckpt_dir, train_cfg.keep_checkpoints, state)
+        restored = _restore_latest(ckpt_dir, train_cfg.keep_checkpoints, state, model_cfg)
         if restored is None:
             warnings.warn(f"no readable checkpoint in {ckpt_dir}; starting from scratch", RuntimeWarning)
         else:
@@ -462,6 +478,10 @@ def train(dataset: Dataset, model_cfg: models.ModelConfig, train_cfg: TrainConfi
             start_epoch, best_epoch, best_val = step, meta["best_epoch"], meta["best_val"]
             norm = G.Normalisation.from_dict(meta["normalisation"])
             norm = G.Normalisation(*[jnp.asarray(x) for x in norm])
+    # Written only once the run is accepted: a refused call must not overwrite the config that
+    # load_model reads to restore the existing checkpoints (a wrong template reads them as corrupt).
+    with open(os.path.join(out_dir, "config.json"), "w") as f:
+        json.dump(meta_base, f, indent=1)
 
     train_idx = _window_starts(dataset, dataset.indices("train"), k)
     if train_cfg.max_train_samples is not None and len(train_idx) > train_cfg.max_train_samples:
@@ -573,7 +593,7 @@ def load_model(out_dir: str | os.PathLike, which: str = "best") -> TrainedModel:
     model_cfg = models.ModelConfig.from_dict(meta0["model_cfg"])
     train_cfg = TrainConfig.from_dict(meta0["train_cfg"])
     template = _init_state(model_cfg, train_cfg)
-    restored = _restore_latest(ckpt_dir, train_cfg.keep_checkpoints, template)
+    restored = _restore_latest(ckpt_dir, train_cfg.keep_checkpoints, template, model_cfg)
     if restored is None:
         raise ValueError(f"no readable checkpoint in {ckpt_dir}; retrain with `deformjax train`")
     step, state, meta = restored

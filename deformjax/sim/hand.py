@@ -28,8 +28,10 @@ positive = closing toward the palm centre.
 Trajectories (thesis Section 3.2.2): a seeded random final configuration with the base joints in
 (-90, 90) deg and the spread in (-45, 45) deg, mapped onto this hand: the spread to the azimuth
 offset above, each base value to how deep that finger goes into the object's rest shape (from
-``depth_min_frac`` to ``depth_max_frac`` of the object's half-extent along the finger), which is
-solved for the base angle along the finger's closing path. Then a 50-point linear interpolation
+``depth_min_frac`` to ``depth_max_frac`` of the object's half-extent along the finger, capped at
+0.035 m), which is solved for the base angle along the finger's closing path; where that depth
+is out of reach (the fingertip meets the palm first: 1.3-2 cm for the sponges and the ball, less
+for the low towel and toy) the finger closes to its deepest reachable angle. Then a 50-point linear interpolation
 from the open rest pose, holding each point for a dwell, a hold at the final configuration, the
 same path back (release), and rest.
 """
