@@ -125,6 +125,24 @@ def test_corrupt_latest_checkpoint_falls_back_to_previous(dataset, uninterrupted
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
 
 
+def test_refused_runs_leave_the_checkpoints_alone(dataset, uninterrupted, tmp_path):
+    """Another model into an existing run: a clear error, and the run still loads (its config.json is
+    not overwritten, its checkpoints are not taken for corrupt ones and moved aside)."""
+    import shutil
+    out = tmp_path / "run"
+    shutil.copytree(uninterrupted.out_dir, out)
+    config = (out / "config.json").read_text()
+    other = models.ModelConfig.small("in", effect=16)
+    with pytest.raises(ValueError, match="resume"):
+        train(dataset, other, CFG, out, progress=False)
+    with pytest.raises(ValueError, match="checkpoints .* are of model"):
+        train(dataset, other, CFG, out, progress=False, resume=True)
+    assert (out / "config.json").read_text() == config
+    assert not (out / "corrupt_checkpoints").exists()
+    model = load_model(out, which="last")
+    assert model.epoch == 3 and model.model_cfg == MODEL
+
+
 _SHARDED = textwrap.dedent("""
     import json, sys
     import jax, numpy as np

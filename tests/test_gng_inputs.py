@@ -99,6 +99,8 @@ def test_step_and_track_input_checks(fitted):
         gng.track(points, mask, BCGNG_BATCH, KEY)
     with pytest.raises(ValueError, match="masks"):
         gng.track(points[None], mask[None, :-1], BCGNG_BATCH, KEY)
+    with pytest.raises(ValueError, match=r"frames has no frames \(T=0\)"):
+        gng.track(np.zeros((0, N, 3), np.float32), np.zeros((0, N), bool), BCGNG_BATCH, KEY)
     with pytest.raises(ValueError, match=r"frames\[0\]"):
         gng.track(points[None], np.zeros((1, N), bool), BCGNG_BATCH, KEY)
     with pytest.raises(ValueError, match="init"):

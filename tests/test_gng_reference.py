@@ -91,7 +91,7 @@ def test_growing_matches_reference(seed):
     state = random_state(seed)
     got, saturated = _grow_one(state, alpha=0.5)
     expected, ref_saturated = ref.grow_one(ref.to_dict(state), 0.5)
-    assert bool(saturated) == ref_saturated is False
+    assert not bool(saturated) and ref_saturated is False          # free slots left: both insert
     assert_graph_close(got, expected)
 
 
@@ -165,3 +165,21 @@ def test_nearest_two_and_quantization_error(seed):
     mask = rng.uniform(size=N) > 0.3
     np.testing.assert_allclose(float(_qe(state.positions, state.node_mask, points, mask)),
                                ref.quantization_error(positions, node_mask, points, mask), rtol=1e-5)
+
+
+def test_online_adaptation_with_a_single_active_node_adds_no_edge():
+    """One active node (e.g. a user's state): s2 is s1, so no self loop and no edge to a free slot."""
+    state = random_state(6)
+    mask = np.zeros(M, bool)
+    mask[M - 3] = True
+    state = state._replace(node_mask=jnp.asarray(mask), adjacency=jnp.zeros((M, M), bool),
+                           ages=jnp.zeros((M, M), jnp.int32))
+    samples = np.random.default_rng(6).uniform(-0.03, 0.03, (60, D)).astype(np.float32)
+    p = online.OnlineParams(0.1, 0.005, 60, 0.9995, 0.005, 0.02, False)
+    got = _adapt_sequence(state, jnp.asarray(samples), jnp.int32(len(samples)), p)
+    assert not np.asarray(got.adjacency).any() and not np.asarray(got.ages).any()
+    np.testing.assert_array_equal(np.asarray(got.node_mask), mask)
+    x = np.asarray(state.positions, np.float64)[M - 3]
+    for xi in samples.astype(np.float64):                  # Eq. 3.4 only: the node has no neighbours
+        x = x + ref.outlier_weight(np.linalg.norm(xi - x), 0.005, 0.02) * 0.1 * (xi - x)
+    np.testing.assert_allclose(np.asarray(got.positions)[M - 3], x, atol=2e-6)

@@ -216,3 +216,16 @@ def test_quaternion_round_trip():
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     q *= np.sign(q[:, :1])
     np.testing.assert_allclose(world.rotation_to_quaternion(world.quaternion_to_rotation(q)), q, atol=1e-9)
+
+
+def test_simulate_command_writes_readable_files(tmp_path):
+    from deformjax.cli import main
+    rc = main(["simulate", "--object", OBJECT, "--trajectories", "2", "--frames", str(FRAMES),
+               "--chunk", str(FRAMES), "--seed", "3", "--out", str(tmp_path), "--no-render"])
+    assert rc == 0
+    files = sorted(tmp_path.glob("*.npz"))
+    assert [f.name for f in files] == [f"{OBJECT}_seed0003.npz", f"{OBJECT}_seed0004.npz"]
+    back = sim.load_trajectory(files[0])
+    ref = sim.simulate(OBJECT, seed=3, frames=FRAMES, chunk=FRAMES, render=False)
+    np.testing.assert_array_equal(back.particles, ref.particles)
+    assert (tmp_path / "manifest.json").exists()

@@ -152,7 +152,9 @@ def _recording(args):
         dictionary=_aruco_dictionary(args.marker_dict), marker_length_m=args.marker_length,
         finger_ids=tuple(args.finger_ids), border_bits=args.border_bits)
     T = rec.num_frames if args.frames is None else min(rec.num_frames, args.frames)
-    obs = perception.observe_rgbd(rec.frames(limit=T), seg, rec.intrinsics, rec.depth_scale, dt=rec.dt,
+    # only --frames limits the frames: num_frames is an estimate for some readers (RealSense,
+    # video containers), so limiting by it could drop the last frames; T sizes the progress bar.
+    obs = perception.observe_rgbd(rec.frames(limit=args.frames), seg, rec.intrinsics, rec.depth_scale, dt=rec.dt,
                                   max_points=args.max_points, markers=markers,
                                   on_missing="zeros" if args.allow_missing_fingers else "raise",
                                   total=T, progress=not args.no_progress)

@@ -42,7 +42,9 @@ def main(args: argparse.Namespace) -> int:
         seg = perception.Segmenter.from_roi(first.rgb, roi=args.roi)
         T = rec.num_frames if args.frames is None else min(rec.num_frames, args.frames)
         ids = plot_frames(T, args.plot_frames)
-        obs = perception.observe_color(rec.frames(limit=T), seg, dt=rec.dt, max_points=args.max_points,
+        # only --frames limits the frames: num_frames is an estimate for some readers (RealSense,
+        # video containers), so limiting by it could drop the last frames; T sizes the progress bar.
+        obs = perception.observe_color(rec.frames(limit=args.frames), seg, dt=rec.dt, max_points=args.max_points,
                                        keep=ids, total=T, progress=not args.no_progress)
     except (ValueError, FileNotFoundError) as err:
         print(f"deformjax track-video: {err}", file=sys.stderr)

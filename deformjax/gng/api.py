@@ -163,6 +163,8 @@ def _check_points(points, mask, points_name, mask_name, lead=()):
                          f"pixels), got shape {tuple(points.shape)}")
     if np.dtype(points.dtype).kind not in "fiu":
         raise TypeError(f"{points_name} must hold real numbers (float32 preferred), got dtype {points.dtype}")
+    if lead and points.shape[0] < 1:
+        raise ValueError(f"{points_name} has no frames (T=0); pass at least one frame")
     if points.shape[-1] < 1:
         raise ValueError(f"{points_name} must have at least one coordinate (D >= 1), got D=0")
     if points.shape[-2] < 1:

@@ -75,6 +75,7 @@ class Config:
         (Algorithms 4 and 5, line 2). For ``method="gng"`` the method's own ``eps_b`` etc. are used.
       batch_eps_b, batch_eps_n: learning rates of the batch update used inside batched GROWING.
       grow_fraction: batched GROWING inserts at most this fraction of the active nodes per iteration.
+      batch_adapt_iters: batch updates before each batched-GROWING insertion.
       optimizer, optimizer_params: name of an optax optimizer (``optax.<name>(learning_rate, **params)``)
         that applies BC-GNG's displacement as a pseudo-gradient; ``("sgd", ())`` with
         ``learning_rate=1`` is Eq. 3.7 exactly.
@@ -121,6 +122,11 @@ class Config:
             raise ValueError(f"Config.growth must be one of {GROWTHS}, got {self.growth!r}")
         if int(self.capacity) != self.capacity or self.capacity < 3:
             raise ValueError(f"Config.capacity must be an integer >= 3 (node slots), got {self.capacity!r}")
+        for name in ("capacity", "max_age", "grow_max_age", "lam", "max_iters", "grow_max_iters",
+                     "batch_adapt_iters", "min_iters"):
+            value = getattr(self, name)
+            if isinstance(value, float) and value.is_integer():
+                object.__setattr__(self, name, int(value))  # 128.0 -> 128: used as array sizes
         if not self.qe_max > 0:
             raise ValueError(f"Config.qe_max must be > 0 (a distance, m), got {self.qe_max!r}")
         for name in ("eps_b", "eps_n", "grow_eps_b", "grow_eps_n", "batch_eps_b", "batch_eps_n"):
@@ -143,7 +149,11 @@ class Config:
             value = getattr(self, name)
             if not isinstance(value, tuple) or not all(isinstance(p, tuple) and len(p) == 2 for p in value):
                 raise ValueError(f"Config.{name} must be a tuple of (name, value) pairs, got {value!r}")
-        hash(self)  # every field must be hashable (Config is a static jit argument)
+        try:
+            hash(self)  # every field must be hashable (Config is a static jit argument)
+        except TypeError as exc:
+            raise TypeError(f"every Config field must be hashable (Config is a static jit argument): "
+                            f"use tuples, not lists or dicts ({exc})") from exc
 
     @classmethod
     def thesis(cls, method: str, **overrides) -> "Config":

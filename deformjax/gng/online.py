@@ -61,7 +61,8 @@ def _two_nearest(d2: jax.Array, mask: jax.Array):
     """s1, s2 of one sample from its squared distances [M]: packed keys, as in ``nearest``.
 
     Two integer minima instead of two argmin passes (a measured 20 % of the per-sample cost);
-    squared distances tying to ~2^(b-23) relative resolve to the lower index.
+    squared distances tying to ~2^(b-23) relative resolve to the lower index. With a single
+    active node s2 == s1 (as in ``nearest.nearest_two``), never a free slot.
     """
     capacity = d2.shape[0]
     low = (1 << max(1, (capacity - 1).bit_length())) - 1
@@ -69,7 +70,8 @@ def _two_nearest(d2: jax.Array, mask: jax.Array):
         capacity, dtype=jnp.int32)
     keys = jnp.where(mask, keys, _BIG)
     k1 = jnp.min(keys)
-    return k1 & low, jnp.min(jnp.where(keys == k1, _BIG, keys)) & low
+    k2 = jnp.min(jnp.where(keys == k1, _BIG, keys))
+    return k1 & low, jnp.where(k2 == _BIG, k1, k2) & low   # one active node: s2 == s1
 
 
 def adapt_sample(state: GNGState, xi: jax.Array, p: OnlineParams) -> GNGState:
@@ -83,7 +85,7 @@ def adapt_sample(state: GNGState, xi: jax.Array, p: OnlineParams) -> GNGState:
     neighbours = state.adjacency[s1]
     x = x + p.eps_n * diff * neighbours[:, None]                          # IV
     x = x.at[s1].add(weight * p.eps_b * diff[s1])                         # III / Eq. 3.4
-    row = neighbours.at[s2].set(True)                                     # V
+    row = neighbours.at[s2].set(s2 != s1)                                 # V (no self loop)
     row_age = state.ages[s1].at[s2].set(0)
     row_age = jnp.where(row, row_age + 1, 0)                              # VI
     keep = row & (row_age <= p.max_age)                                   # VII

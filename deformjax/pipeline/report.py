@@ -179,8 +179,10 @@ def write_report(out_dir: str | os.PathLike, metrics: Mapping[str, Any]) -> str:
              f"{preset.get('frames')} frames at 30 Hz per object (split {preset.get('split')}); up to "
              f"{preset.get('max_points')} points per cloud, node capacity {preset.get('capacity')}, QE_max "
              f"{preset.get('qe_max')} m. Chapter 3/4 figures show the **{obj}**. Wall time of this run "
-             f"{(metrics.get('wall_seconds') or 0) / 60:.1f} min (stages found in the cache cost nothing; "
-             f"see the last table). Every number here is in `metrics.json`.\n")
+             f"{(metrics.get('wall_seconds') or 0) / 60:.1f} min; building every stage it used took "
+             f"{sum(v['seconds'] for v in stage_seconds(metrics.get('stages') or []).values()) / 60:.1f} min "
+             f"(stages found in the cache cost nothing now; see the last table). Every number here is in "
+             f"`metrics.json`.\n")
     if metrics.get("notes"):
         L += [f"- {n}" for n in metrics["notes"]]
         L.append("")

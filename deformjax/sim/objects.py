@@ -29,7 +29,10 @@ class Material:
     """Solver parameters (XPBD, see :mod:`deformjax.sim.softbody`).
 
     edge_compliance: XPBD compliance of the lattice distance constraints (m/N; 0 = as stiff as
-        the substeps allow). Larger = softer: deeper dents that spread less.
+        the substeps allow). At these particle masses (~mg) every value below ~1 m/N is in the
+        stiff limit, so the lattice is effectively inextensible for all five objects; how far a
+        dent spreads and how fast the object recovers is set per object by the shape-matching
+        stiffness (``softbody.SHAPE_STIFFNESS``), the volume term and the damping.
     volume_compliance: compliance of the global volume constraint (inverse bulk stiffness;
         ``None`` switches it off). Inflatable ball ~0, stuffed toy small, foam off (foam's
         Poisson ratio is near 0: it loses volume when squeezed).
