@@ -28,6 +28,20 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows ``(default: X)`` only where it says something: not for None/False/empty defaults,
+    and not where the help text already names its default."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        default = action.default
+        empty = default is None or default is False or default == argparse.SUPPRESS or (
+            isinstance(default, (tuple, list)) and not default)
+        if empty or "default" in text:
+            return text
+        return super()._get_help_string(action)
+
+
 def _load(name: str):
     module_name, _ = COMMANDS[name]
     return importlib.import_module(module_name)
@@ -48,7 +62,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         doc = (module.__doc__ or help_text).strip().split("\n\n")[0]
         p = sub.add_parser(
             name, help=help_text, description=doc,
-            formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+            formatter_class=_HelpFormatter,
         )
         module.add_arguments(p)
     return parser

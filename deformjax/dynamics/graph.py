@@ -139,8 +139,9 @@ def savgol_velocities(positions: np.ndarray, dt_s: float, cfg: GraphConfig) -> n
     if T < window:
         window = T if T % 2 == 1 else T - 1
     if window <= cfg.savgol_order:
+        need = cfg.savgol_order + 1 + cfg.savgol_order % 2  # the smallest odd window above the order
         raise ValueError(f"trajectory has {T} frames; the Savitzky-Golay velocity needs at least "
-                         f"{cfg.savgol_order + 2} (savgol_order={cfg.savgol_order})")
+                         f"{need} (savgol_order={cfg.savgol_order})")
     return scipy.signal.savgol_filter(positions.astype(np.float64), window, cfg.savgol_order,
                                       deriv=1, delta=dt_s, axis=0).astype(np.float32)
 
@@ -206,7 +207,10 @@ def trajectory_from_tracks(tracks, cfg: GraphConfig = GraphConfig(), *, num_obje
         raise ValueError(f"{name}: num_object={M_pad} is smaller than the tracks' {M} node slots")
 
     obj = _fill_gaps(positions, node_mask)
-    obj_vel = savgol_velocities(obj, dt_s, cfg)
+    try:
+        obj_vel = savgol_velocities(obj, dt_s, cfg)
+    except ValueError as err:
+        raise ValueError(f"{name}: {err}") from None
     tip_vel = savgol_velocities(fingertips, dt_s, cfg)
     N = M_pad + NUM_FINGERTIPS
     pos = np.zeros((T, N, 3), np.float32)
