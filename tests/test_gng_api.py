@@ -119,3 +119,18 @@ def test_same_key_same_result_other_key_other_graph():
     c, _ = gng.fit(points, mask, GNG_THESIS, jax.random.key(8))
     np.testing.assert_array_equal(np.asarray(a.positions), np.asarray(b.positions))
     assert not np.array_equal(np.asarray(a.positions), np.asarray(c.positions))
+
+
+def test_min_iters_and_max_iters_bound_the_adaptation_loop():
+    """Alg. 5 lines 6-8 as a while_loop: at least min_iters iterations, then while QE > QE_max up to max_iters."""
+    points, mask = box_cloud(seed=4)
+    state, _ = gng.fit(points, mask, BCGNG_BATCH, KEY)
+    cfg = BCGNG_BATCH.replace(min_iters=3, max_iters=4)
+    same, info = gng.step(state, points, mask, cfg, KEY)          # already within QE_max
+    assert int(info.iterations) == 3 and bool(info.converged)
+    far = points * np.float32(3.0)                                 # 9x the area: the nodes cannot cover it
+    moved, info = gng.step(state, far, mask, cfg, KEY)
+    assert int(info.iterations) == 4 and not bool(info.converged)
+    qe = ref.quantization_error(np.asarray(moved.positions, np.float64), np.asarray(moved.node_mask),
+                                far.astype(np.float64), mask)
+    np.testing.assert_allclose(float(info.qe), qe, rtol=1e-5)
