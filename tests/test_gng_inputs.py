@@ -90,6 +90,11 @@ def test_step_and_track_input_checks(fitted):
         gng.step(fitted, points, mask, BCGNG_BATCH.replace(capacity=M + 1), KEY)
     with pytest.raises(TypeError, match="state"):
         gng.step({"positions": fitted.positions}, points, mask, BCGNG_BATCH, KEY)
+    with pytest.raises(ValueError, match="state.node_mask must be bool"):
+        gng.step(fitted._replace(node_mask=np.asarray(fitted.node_mask).astype(np.int32)), points, mask,
+                 BCGNG_BATCH, KEY)
+    with pytest.raises(ValueError, match="state.ages"):
+        gng.step(fitted._replace(ages=np.asarray(fitted.ages)[:-1]), points, mask, BCGNG_BATCH, KEY)
     with pytest.raises(ValueError, match="no active node"):
         gng.step(gng.empty_state(M, 3, BCGNG_BATCH), points, mask, BCGNG_BATCH, KEY)
     with pytest.raises(ValueError, match="opt_state"):

@@ -197,6 +197,15 @@ def _check_state(state, cfg, dim, name="state"):
     if shape != (cfg.capacity, dim):
         raise ValueError(f"{name}.positions has shape {shape}, but cfg.capacity={cfg.capacity} and the "
                          f"points have D={dim}: expected {(cfg.capacity, dim)}")
+    m = cfg.capacity
+    for field, want, kinds, what in (("positions", (m, dim), "f", "float32"), ("errors", (m,), "f", "float32"),
+                                     ("node_mask", (m,), "b", "bool"), ("adjacency", (m, m), "b", "bool"),
+                                     ("ages", (m, m), "iu", "int32")):
+        value = getattr(state, field)
+        dtype = np.dtype(value.dtype) if hasattr(value, "dtype") else np.asarray(value).dtype
+        if tuple(np.shape(value)) != want or dtype.kind not in kinds:
+            raise ValueError(f"{name}.{field} must be {what} of shape {want} (cfg.capacity={m}, D={dim}), "
+                             f"got {dtype} of shape {tuple(np.shape(value))}; pass a state from gng.fit/step")
     if not isinstance(state.node_mask, jax.core.Tracer) and not np.asarray(state.node_mask).any():
         raise ValueError(f"{name} has no active node; grow one first with gng.fit")
     if jax.tree_util.tree_structure(state.opt_state) != _opt_structure(cfg, shape):
