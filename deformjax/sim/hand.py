@@ -54,7 +54,7 @@ class HandGeometry:
     """Dimensions of the simplified BH8-280 (metres, radians). See the module docstring."""
 
     palm_radius_m: float = 0.09
-    knuckle_radius_m: float = 0.075
+    knuckle_radius_m: float = 0.060
     knuckle_height_m: float = 0.0
     inner_length_m: float = 0.035
     outer_length_m: float = 0.045
@@ -62,9 +62,11 @@ class HandGeometry:
     link_thickness_m: float = 0.018
     coupling_offset_rad: float = float(np.radians(100.0))
     coupling_ratio: float = 1.0 / 3.0
-    finger_azimuth_rad: tuple[float, float, float] = (
-        float(np.radians(36.0)), float(np.radians(-36.0)), float(np.radians(180.0)))
-    spread_scale: float = 8.0 / 45.0    # thesis spread (-45, 45) deg -> azimuth offset (-8, 8) deg
+    finger_azimuth_rad: tuple[float, float, float] = (      # where the knuckles sit
+        float(np.radians(19.0)), float(np.radians(-19.0)), float(np.radians(180.0)))
+    closing_azimuth_rad: tuple[float, float, float] = (      # which way each finger closes
+        0.0, 0.0, float(np.radians(180.0)))
+    spread_scale: float = 8.0 / 45.0    # thesis spread (-45, 45) deg -> closing turn (-8, 8) deg
     marker_offset_m: float = 0.0225     # marker centre from the distal joint, along the link
     marker_side_m: float = 0.018
     marker_patch_m: float = 0.022
@@ -81,12 +83,26 @@ def _xp(a):
 
 
 def finger_azimuths(spread, geom: HandGeometry = HAND):
-    """Azimuths [..., 3] of fingers 1, 2, 3 for spread motor angles [...] (radians)."""
+    """Closing azimuths [..., 3] of fingers 1, 2, 3 for spread motor angles [...] (radians).
+
+    A finger at closing azimuth ``a`` moves its links in the vertical plane through its knuckle
+    along ``-(cos a, sin a, 0)``. Fingers 1 and 2 close parallel to the x axis (azimuth 0, toward
+    finger 3) at zero spread and turn by +-``spread_scale * spread`` about their knuckles; finger 3
+    (azimuth 180 deg) is fixed.
+    """
     xp = _xp(spread)
     spread = xp.asarray(spread)
     off = geom.spread_scale * spread
-    a = geom.finger_azimuth_rad
+    a = geom.closing_azimuth_rad
     return xp.stack([a[0] + off, a[1] - off, xp.full_like(off, a[2])], axis=-1)
+
+
+def knuckle_positions(geom: HandGeometry = HAND) -> np.ndarray:
+    """Flexion-joint (knuckle) centres [3, 3] in the world frame (m): on the knuckle circle at
+    ``finger_azimuth_rad``, ``knuckle_height_m`` above the palm surface."""
+    a = np.asarray(geom.finger_azimuth_rad)
+    r = geom.knuckle_radius_m
+    return np.stack([r * np.cos(a), r * np.sin(a), np.full(3, geom.knuckle_height_m)], -1).astype(np.float32)
 
 
 def finger_boxes(joints, geom: HandGeometry = HAND):
@@ -106,7 +122,7 @@ def finger_boxes(joints, geom: HandGeometry = HAND):
     inward = xp.stack([-xp.cos(az), -xp.sin(az), xp.zeros_like(az)], -1)   # [...,3,3]
     up = xp.broadcast_to(xp.asarray([0.0, 0.0, 1.0], xp.float32), inward.shape)
     tangent = xp.cross(up, inward)                                    # width axis
-    knuckle = -inward * geom.knuckle_radius_m + up * geom.knuckle_height_m
+    knuckle = xp.broadcast_to(xp.asarray(knuckle_positions(geom)), inward.shape)
 
     def link_frame(angle):
         along = inward * xp.sin(angle)[..., None] + up * xp.cos(angle)[..., None]
