@@ -94,6 +94,15 @@ def test_deforms_while_squeezed_and_returns_to_rest(traj):
     assert traj.contact[-1].sum() == 0
 
 
+def test_squeezed_sponge_loses_a_fifth_of_its_width(traj):
+    """Issue target: at the deepest lattice row the sponge's width across the squeezing
+    direction (world x, fingers 1-2 against finger 3) drops by 1/5 or more from its rest width."""
+    g = _to_world(traj.particles).reshape(len(traj), *objects.get_spec(OBJECT).lattice, 3)
+    width = np.ptp(g[..., 0], axis=1)                                    # [T, ny, nz] (m)
+    assert 1.0 - (width / width[0]).min() >= 0.2
+    assert np.abs(width[-1] / width[0] - 1.0).max() < 0.05             # and it comes back
+
+
 def test_fingertips_do_not_sink_in(traj):
     """No particle lies deeper than 2 mm inside any finger link box (NumPy box test)."""
     centres, rots, half = (np.asarray(a) for a in hand.finger_boxes(traj.joints))

@@ -54,7 +54,7 @@ class HandGeometry:
     """Dimensions of the simplified BH8-280 (metres, radians). See the module docstring."""
 
     palm_radius_m: float = 0.09
-    knuckle_radius_m: float = 0.060
+    knuckle_radius_m: float = 0.075
     knuckle_height_m: float = 0.0
     inner_length_m: float = 0.035
     outer_length_m: float = 0.045
@@ -63,10 +63,10 @@ class HandGeometry:
     coupling_offset_rad: float = float(np.radians(100.0))
     coupling_ratio: float = 1.0 / 3.0
     finger_azimuth_rad: tuple[float, float, float] = (      # where the knuckles sit
-        float(np.radians(19.0)), float(np.radians(-19.0)), float(np.radians(180.0)))
+        float(np.radians(12.0)), float(np.radians(-12.0)), float(np.radians(180.0)))
     closing_azimuth_rad: tuple[float, float, float] = (      # which way each finger closes
         0.0, 0.0, float(np.radians(180.0)))
-    spread_scale: float = 8.0 / 45.0    # thesis spread (-45, 45) deg -> closing turn (-8, 8) deg
+    spread_scale: float = 4.0 / 45.0    # thesis spread (-45, 45) deg -> closing turn (-4, 4) deg
     marker_offset_m: float = 0.0225     # marker centre from the distal joint, along the link
     marker_side_m: float = 0.018
     marker_patch_m: float = 0.022
