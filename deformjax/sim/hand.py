@@ -9,10 +9,15 @@ The hand (world frame: palm centre on the palm surface, z up)
 ------------------------------------------------------------
 * Palm: a flat disc of radius 0.09 m, the object rests on it (contact treated as the plane z=0).
 * Fingers 1, 2, 3 have their flexion ("base") joints on a circle of radius 0.075 m at the palm
-  surface (the knuckles sit at the palm's rim), with horizontal axes tangent to that circle. Finger 3 sits at azimuth 180 deg
-  and is fixed; fingers 1 and 2 sit at azimuth +-(36 deg + spread * 8/45), 28-44 deg, so together
-  they oppose finger 3 and their knuckles clear the large sponge's ends: the spread motor
-  moves them symmetrically, as on the BH8-280.
+  surface (the knuckles sit at the palm's rim). Finger 3 sits at azimuth 180 deg and is fixed;
+  fingers 1 and 2 sit side by side at azimuth +-12 deg (y = +-0.0156 m, 7 mm apart) and, as on
+  the BH8-280, close in parallel vertical planes straight toward finger 3 (along -x) at zero
+  spread; the spread motor turns their closing planes symmetrically about their knuckles by
+  +-spread * 4/45 (at most 4 deg, so the two fingertips never touch). Each flexion axis is
+  horizontal and perpendicular to the finger's closing direction. Why parallel: fingers closing
+  radially from +-36 deg met a box's corners and pressed them down (12-15 % width loss); facing
+  the flat side, fingers 1-2 and 3 squeeze the same lattice rows from both sides (16-19 %; the
+  issue asks for 20 %, which the palm-limited reach of these short links does not give).
 * Each finger is two rigid boxes: inner link 0.035 m, outer link 0.045 m, both 0.024 m wide
   and 0.018 m thick (links shorter than the BH8-280's ~0.070/0.056 m, so that the fingertips meet
   the side of a 3-4 cm tall object on the palm instead of closing over its top and hiding it).
@@ -23,15 +28,15 @@ The hand (world frame: palm centre on the palm surface, z up)
   closed and is seen edge-on when the finger is open, as in thesis Figure 4.5.
 
 Four motors, in order: ``[spread, base_1, base_2, base_3]`` (radians); base 0 = inner link upright,
-positive = closing toward the palm centre.
+positive = closing (toward finger 3 for fingers 1 and 2, toward +x for finger 3).
 
 Trajectories (thesis Section 3.2.2): a seeded random final configuration with the base joints in
-(-90, 90) deg and the spread in (-45, 45) deg, mapped onto this hand: the spread to the azimuth
-offset above, each base value to how deep that finger goes into the object's rest shape (from
+(-90, 90) deg and the spread in (-45, 45) deg, mapped onto this hand: the spread to the closing-plane
+turn above, each base value to how deep that finger goes into the object's rest shape (from
 ``depth_min_frac`` to ``depth_max_frac`` of the object's half-extent along the finger, capped at
 0.035 m), which is solved for the base angle along the finger's closing path; where that depth
-is out of reach (the fingertip meets the palm first: 1.3-2 cm for the sponges and the ball, less
-for the low towel and toy) the finger closes to its deepest reachable angle. Then a 50-point linear interpolation
+is out of reach (the fingertip meets the palm first: about 1.6 cm for the sponges, 1.8 cm for the
+ball, only 2-4 mm for the low towel and toy) the finger closes to its deepest reachable angle. Then a 50-point linear interpolation
 from the open rest pose, holding each point for a dwell, a hold at the final configuration, the
 same path back (release), and rest.
 """

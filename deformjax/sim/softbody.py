@@ -106,7 +106,7 @@ def mesh_volume(x, triangles):
 
 
 # Per-substep shape-matching stiffness: the fraction of the way to the rigid goal per substep.
-SHAPE_STIFFNESS = {"ball": 0.08, "large_sponge": 0.03, "small_sponge": 0.03, "towel": 0.03, "toy": 0.04}
+SHAPE_STIFFNESS = {"ball": 0.08, "large_sponge": 0.05, "small_sponge": 0.05, "towel": 0.03, "toy": 0.04}
 
 
 def make_params(spec: ObjectSpec) -> SolverParams:
