@@ -231,6 +231,6 @@ def main(args: argparse.Namespace) -> int:
     plot.plot_graph_sequence(png_path, tracks.positions, tracks.node_mask, tracks.adjacency, ids,
                              points=points, points_mask=masks,
                              title=f"{name}: {args.method}, QE_max {args.qe_max} m")
-    print(f"wrote {track_path} ({points.shape[0]} frames, mean QE {float(np.mean(infos.qe)):.4f} m, "
+    print(f"wrote {track_path} ({points.shape[0]} frames, mean QE {float(np.nanmean(infos.qe)):.4f} m, "
           f"{int(tracks.node_mask[-1].sum())} nodes) and {png_path}")
     return 0

@@ -67,6 +67,6 @@ def main(args: argparse.Namespace) -> int:
     tiles = [draw_graph(obs.kept_frames[i], tracks.positions[i], tracks.node_mask[i], tracks.adjacency[i],
                         mask=seg(obs.kept_frames[i])) for i in ids]
     save_strip(png_path, tiles, labels=[f"frame {i}" for i in ids])
-    print(f"wrote {track_path} ({T} frames, mean QE {float(np.mean(infos.qe)):.2f} px, "
+    print(f"wrote {track_path} ({T} frames, mean QE {float(np.nanmean(infos.qe)):.2f} px, "
           f"{int(tracks.node_mask[-1].sum())} nodes) and {png_path}")
     return 0
