@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 
+from deformjax.npzfile import save_npz_atomic
+
 _REQUIRED = ("positions", "node_mask", "adjacency", "qe", "iterations",
              "fingertips", "fingertip_valid", "dt", "method")
 
@@ -87,9 +89,7 @@ def save_tracks(path: str | os.PathLike, tracks: Tracks) -> None:
     if clash:
         raise ValueError(f"extra keys {sorted(clash)} clash with the required track keys")
     arrays.update({f"extra__{k}": np.asarray(v) for k, v in tracks.extra.items()})
-    tmp = path + ".tmp.npz"
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)
+    save_npz_atomic(path, **arrays)
 
 
 def load_tracks(path: str | os.PathLike) -> Tracks:

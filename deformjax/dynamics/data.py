@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from deformjax.dynamics import graph as G
+from deformjax.npzfile import save_npz_atomic
 from deformjax.tracks import Tracks, load_tracks
 
 SPLITS = ("train", "val", "test")
@@ -198,9 +199,7 @@ def save_dataset(path: str | os.PathLike, ds: Dataset) -> None:
     for i, tr in enumerate(ds.trajectories):
         for k, v in tr._asdict().items():
             arrays[f"traj{i}__{k}"] = np.asarray(v)
-    tmp = path + ".tmp.npz"
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)
+    save_npz_atomic(path, **arrays)
 
 
 def load_dataset(path: str | os.PathLike) -> Dataset:

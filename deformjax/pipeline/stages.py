@@ -42,6 +42,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from deformjax.npzfile import save_npz_atomic  # noqa: F401  (re-exported for the stages)
+
 MANIFEST = "manifest.json"
 
 BuildFn = Callable[[Path], Any]
@@ -110,14 +112,6 @@ def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
         json.dump(_jsonable(obj), f, indent=2)
         f.flush()
         os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def save_npz_atomic(path: str | os.PathLike, **arrays: Any) -> None:
-    """``np.savez_compressed`` through a temporary name and ``os.replace``."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}-{uuid.uuid4().hex[:6]}.npz")
-    np.savez_compressed(tmp, **arrays)
     os.replace(tmp, path)
 
 

@@ -21,12 +21,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 from pathlib import Path
 from typing import Callable, Iterable
 
 import numpy as np
 
+from deformjax.npzfile import save_npz_atomic
 from deformjax.sim.world import Trajectory, concatenate
 
 FORMAT_VERSION = 1
@@ -102,9 +102,7 @@ def save_trajectory(path, traj: Trajectory, images: bool = False, previews: int 
     if images:
         arrays.update(rgb=np.asarray(traj.rgb, np.uint8), depth=np.asarray(traj.depth, np.uint16))
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)
+    save_npz_atomic(path, **arrays)
     return path
 
 
