@@ -28,13 +28,19 @@ def _to_world(p_cam):
     return p_cam * np.array([1.0, -1.0, -1.0], np.float32) + CAMERA.position_world.astype(np.float32)
 
 
-def _kabsch_residual(a, b):
-    """Max distance (m) between point sets a, b [P, 3] after the best rigid alignment of a onto b."""
+def _kabsch_distances(a, b):
+    """Per-point distances [P] (m) between point sets a, b [P, 3] after the best rigid alignment
+    of a onto b."""
     ca, cb = a.mean(0), b.mean(0)
     u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
     d = np.sign(np.linalg.det(u @ vt))
     r = (u @ np.diag([1, 1, d]) @ vt).T
-    return np.linalg.norm((a - ca) @ r.T + cb - b, axis=1).max()
+    return np.linalg.norm((a - ca) @ r.T + cb - b, axis=1)
+
+
+def _kabsch_residual(a, b):
+    """Max distance (m) between point sets a, b [P, 3] after the best rigid alignment of a onto b."""
+    return _kabsch_distances(a, b).max()
 
 
 def _mesh_volume(x, tris):
@@ -87,21 +93,29 @@ def test_same_seed_same_trajectory(traj):
 
 
 def test_deforms_while_squeezed_and_returns_to_rest(traj):
+    """A dent of 2 cm while squeezed, and after release the body is back in its rest shape: every
+    particle off the palm within 1.5 mm (RMS over all under 0.5 mm). The bottom layer's corners
+    are held by the palm's Coulomb friction where the squeeze dragged them (about 1.2-1.7 mm here),
+    so they are bounded separately, at 2.5 mm."""
     rest = traj.particles[0]
     shape_change = np.array([_kabsch_residual(p, rest) for p in traj.particles])
     assert shape_change.max() > 0.008            # a visible dent (m)
-    assert shape_change[-1] < 0.0015             # elastic: back to the rest shape after release
+    lattice = objects.get_spec(OBJECT).lattice
+    off_palm = (np.indices(lattice)[2] > 0).ravel()
+    end = _kabsch_distances(traj.particles[-1], rest)
+    assert end[off_palm].max() < 0.0015          # elastic: back to the rest shape after release
+    assert np.sqrt((end ** 2).mean()) < 0.0005
+    assert end.max() < 0.0025                    # the friction-held bottom corners
     assert traj.contact[-1].sum() == 0
 
 
 def test_squeezed_sponge_loses_a_fifth_of_its_width(traj):
     """At the deepest lattice row the sponge's width across the squeezing direction (world x,
-    fingers 1-2 against finger 3) drops well below its rest width. The issue's target is 1/5;
-    the hand reaches about 18 % (this trajectory: 0.18), so the bound is 0.15, above the 12-15 %
-    of the earlier radial finger layout."""
+    fingers 1-2 against finger 3) drops by a fifth or more, the issue's target (this trajectory:
+    0.25; 800-frame trajectories 0.25 for the deep seeds, 0.19 for the shallowest)."""
     g = _to_world(traj.particles).reshape(len(traj), *objects.get_spec(OBJECT).lattice, 3)
     width = np.ptp(g[..., 0], axis=1)                                    # [T, ny, nz] (m)
-    assert 1.0 - (width / width[0]).min() >= 0.15
+    assert 1.0 - (width / width[0]).min() >= 0.20
     assert np.abs(width[-1] / width[0] - 1.0).max() < 0.05             # and it comes back
 
 

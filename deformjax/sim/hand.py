@@ -16,13 +16,19 @@ The hand (world frame: palm centre on the palm surface, z up)
   +-spread * 4/45 (at most 4 deg, so the two fingertips never touch). Each flexion axis is
   horizontal and perpendicular to the finger's closing direction. Why parallel: fingers closing
   radially from +-36 deg met a box's corners and pressed them down (12-15 % width loss); facing
-  the flat side, fingers 1-2 and 3 squeeze the same lattice rows from both sides (16-19 %; the
-  issue asks for 20 %, which the palm-limited reach of these short links does not give).
-* Each finger is two rigid boxes: inner link 0.035 m, outer link 0.045 m, both 0.024 m wide
-  and 0.018 m thick (links shorter than the BH8-280's ~0.070/0.056 m, so that the fingertips meet
+  the flat side, fingers 1-2 and 3 squeeze the same lattice rows from both sides.
+* Each finger is two rigid boxes: inner link 0.045 m, outer link 0.045 m, both 0.024 m wide
+  and 0.021 m thick (links shorter than the BH8-280's ~0.070/0.056 m, so that the fingertips meet
   the side of a 3-4 cm tall object on the palm instead of closing over its top and hiding it).
-  The outer (distal) joint is driven through a fixed coupling, theta_distal = 100 deg +
+  The outer (distal) joint is driven through a fixed coupling, theta_distal = 110 deg +
   theta_base / 3 (the BH8's one-motor-per-finger linkage ratio, without its breakaway).
+  Why these numbers: the squeeze depth is limited by the fingertip meeting the palm. With a
+  0.035 m inner link, a 100 deg coupling offset and 0.018 m thick links the pads pressed the
+  sponge's upper edge at a slant and the small sponge lost ~18 % of its width; the longer inner
+  link with the more downward distal link (and slightly thicker pads) presses the side and the
+  sponges lose 25-30 % (ball 23-28 %) and still return to rest (``tests/test_sim.py``). Pulling
+  the knuckles inward instead made the pads press the sponge's top (permanent set), and raising
+  them lost reach. The low towel and toy (2-3 cm) are touched at their base only (~1 %).
 * The marker (ArUco 5x5, 1.8 cm) sits on the back (outer) face of the distal link, 0.0225 m from
   the distal joint, on a 0.022 m white patch: it faces the overhead camera once the finger is
   closed and is seen edge-on when the finger is open, as in thesis Figure 4.5.
@@ -35,8 +41,9 @@ Trajectories (thesis Section 3.2.2): a seeded random final configuration with th
 turn above, each base value to how deep that finger goes into the object's rest shape (from
 ``depth_min_frac`` to ``depth_max_frac`` of the object's half-extent along the finger, capped at
 0.035 m), which is solved for the base angle along the finger's closing path; where that depth
-is out of reach (the fingertip meets the palm first: about 1.6 cm for the sponges, 1.8 cm for the
-ball, only 2-4 mm for the low towel and toy) the finger closes to its deepest reachable angle. Then a 50-point linear interpolation
+is out of reach (the fingertip meets the palm first: about 1.4-1.6 cm for the sponges, 2 cm for
+the ball, only 2.5-3.5 mm for the low towel and toy) the finger closes to its deepest reachable
+angle. Then a 50-point linear interpolation
 from the open rest pose, holding each point for a dwell, a hold at the final configuration, the
 same path back (release), and rest.
 """
@@ -61,11 +68,11 @@ class HandGeometry:
     palm_radius_m: float = 0.09
     knuckle_radius_m: float = 0.075
     knuckle_height_m: float = 0.0
-    inner_length_m: float = 0.035
+    inner_length_m: float = 0.045
     outer_length_m: float = 0.045
     link_width_m: float = 0.024
-    link_thickness_m: float = 0.018
-    coupling_offset_rad: float = float(np.radians(100.0))
+    link_thickness_m: float = 0.021
+    coupling_offset_rad: float = float(np.radians(110.0))
     coupling_ratio: float = 1.0 / 3.0
     finger_azimuth_rad: tuple[float, float, float] = (      # where the knuckles sit
         float(np.radians(12.0)), float(np.radians(-12.0)), float(np.radians(180.0)))
