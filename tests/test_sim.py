@@ -216,6 +216,25 @@ def test_markers_detected_and_poses_match_ground_truth(traj):
     assert np.median(ang) < 5.0
 
 
+def test_finger_windows_cover_the_projected_boxes():
+    """The renderer's static ray-cast windows (sized from the joint range) hold every link box and
+    marker patch of random hand poses, with a pixel to spare on each side."""
+    from deformjax.sim import render
+    rng = np.random.default_rng(0)
+    g = hand.HAND
+    joints = np.concatenate([rng.uniform(-np.pi / 4, np.pi / 4, (400, 1)),
+                             rng.uniform(g.rest_base_rad, g.max_base_rad, (400, 3))], 1)
+    centres, rots, half = hand.finger_boxes(joints)
+    unit = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T
+    sizes = render.window_sizes()
+    for link, pts, size in ((0, unit * half[0], sizes[0]), (1, unit * half[1], sizes[1]),
+                            (1, render._patch_corners_local(half[1]), sizes[2])):
+        world_pts = centres[:, :, link, None, :] + np.einsum("kj,nfij->nfki", pts, rots[:, :, link])
+        uv = CAMERA.project(CAMERA.world_to_camera(world_pts))
+        ext = (uv.max(-2) - uv.min(-2)).reshape(-1, 2).max(0)
+        assert np.all(ext + 2 < np.array(size)), (link, ext, size)
+
+
 def test_file_round_trip(traj, tmp_path):
     path = sim.save_trajectory(tmp_path / "t", traj)
     back = sim.load_trajectory(path)

@@ -4,19 +4,32 @@ Everything runs in one jitted function per frame (``render_frame``; ``render_fra
 a chunk with ``lax.map``). The pieces:
 
 * Object: the lattice's surface mesh (less the bottom face, which lies on the palm), rasterised
-  with fixed-size tiles: each triangle tests the ``tile x tile`` pixels from its bounding box's
-  corner (``tile_size``: the largest triangle at rest + 30 %),
-  inside = screen-space edge functions, depth = perspective-correct barycentric interpolation of
-  1/z (exact for a planar triangle), back faces culled, and a scatter-min z-buffer on the key
+  in ``SUB x SUB`` (8 px) sub-tiles: back faces and off-screen triangles are culled first, each
+  remaining triangle's bounding box (clipped to the frame) is cut into sub-tiles, those that
+  cannot overlap the triangle are dropped (conservative edge-function test), and only the kept
+  ones are drawn, ``BLOCK`` at a time in a ``while_loop`` (so the cost follows the visible,
+  front-facing area, not the triangle count times a fixed tile). A triangle may span up to
+  ``2 * tile_size`` px per axis (``tile_size``: the largest triangle at rest + 30 %; the old
+  fixed ``tile x tile`` window clipped triangles stretched past it). Inside = screen-space edge
+  functions, each evaluated in a canonical orientation (lower to higher vertex id) so that
+  neighbours sharing an edge get exactly opposite values (watertight: no pixel on a shared edge
+  is dropped by both); depth = perspective-correct interpolation of 1/z (affine in screen space,
+  exact for a planar triangle); a scatter-min z-buffer on the key
   ``(depth in 0.01 mm) << 13 | triangle``. Flat (per-triangle) Lambert shading.
-* Fingers: six oriented boxes, ray-cast (slab method) inside a fixed window around each box's
-  projected bounding box; the marker patch on the back of each distal link is textured from the
-  ``cv2.aruco`` marker image with 4 rays per pixel (box-filtered, perspective-correct).
+* Fingers: six oriented boxes, ray-cast (slab method) inside a window around each box's
+  projected bounding box. The window sizes are static, from :func:`window_sizes`: the largest
+  projected box over the whole joint range (sampled from ``hand.finger_boxes``) + a margin,
+  so at present 80 x 64 px for the inner links and 104 x 64 px for the distal links. The
+  marker patch on the back of each distal link is textured from the ``cv2.aruco`` marker image
+  with 4 rays per pixel (box-filtered, perspective-correct), only inside a 56 x 56 px window
+  around the projected patch. The boxes are z-buffered into one packed [H, W, 4] frame
+  (color, signed depth: negative = object pixel) so each box is one in-place window update.
 * Palm (dark disc, r = 0.09 m, at the palm plane) and table (0.11 m below the palm, a beige
   texture with slate-blue patches whose hues overlap the towel's a little): static, precomputed.
 * Sensor model (SR305-like): color noise (sigma 2.5 DN), depth noise sigma(z) = 0.4 mm +
   3 mm * (z / 1 m)^2, quantisation to 0.125 mm, missing pixels at depth edges (> 8 mm jumps),
   flying pixels at those edges (a per-object rate, highest for the towel), sparse dropouts.
+  The per-frame noise is a randomly shifted window of precomputed Gaussian and uniform banks.
 
 Ground truth comes from the same pass, before noise: ``object_mask`` (object pixels that won the
 z-buffer, so occluded pixels are not in it) and the noise-free object depth, from which
@@ -39,13 +52,15 @@ from deformjax.sim.camera import CAMERA, DEPTH_SCALE_M, Camera
 from deformjax.sim.markers import MARKER_SIDE_M, marker_textures
 
 TILE = 16
-WINDOW = 144
 TABLE_DROP_M = 0.11
 LIGHT_CAM = np.array([-0.3, -0.45, -1.0]) / np.linalg.norm([-0.3, -0.45, -1.0])
 FINGER_RGB = np.array([52.0, 54.0, 60.0])
 PALM_RGB = np.array([72.0, 72.0, 78.0])
 DEPTH_EDGE_M = 0.008
 NOISE_PAD = 64
+SUB = 8            # raster sub-tile side (px)
+BLOCK = 256        # sub-tiles per raster step
+SAMPLE_MARGIN_PX = 4   # finger windows: margin around the largest sampled box (px)
 
 
 class Scene(NamedTuple):
@@ -117,8 +132,10 @@ def tile_size(rest_world: np.ndarray, triangles: np.ndarray, camera: Camera = CA
 
 
 def _raster_object(verts_cam, triangles, camera: Camera, tile: int = TILE):
-    """Object depth [H*W] (m, inf = none) and winning triangle [H*W] (-1 = none)."""
+    """Object depth [H*W] (m, inf = none), winning triangle [H*W] (-1 = none), unit normals [F, 3]."""
     h, w = camera.height, camera.width
+    n_tri = triangles.shape[0]
+    m = max(2, -(-2 * tile // SUB))                       # sub-tiles per axis a triangle may use
     z = verts_cam[:, 2]
     uv = jnp.stack([camera.fx * verts_cam[:, 0] / z + camera.cx,
                     camera.fy * verts_cam[:, 1] / z + camera.cy], -1)
@@ -127,31 +144,95 @@ def _raster_object(verts_cam, triangles, camera: Camera, tile: int = TILE):
     va, vb, vc = verts_cam[a], verts_cam[b], verts_cam[c]
     normal = jnp.cross(vb - va, vc - va)
     facing = jnp.sum(normal * va, -1) < 0.0
-    lo = jnp.floor(jnp.minimum(jnp.minimum(pa, pb), pc))                   # [F, 2]
-    offs = jnp.arange(tile, dtype=jnp.float32)
-    px = lo[:, 0, None, None] + offs[None, None, :]                        # [F, 1, T]
-    py = lo[:, 1, None, None] + offs[None, :, None]                        # [F, T, 1]
+    area = (pb[:, 0] - pa[:, 0]) * (pc[:, 1] - pa[:, 1]) - (pb[:, 1] - pa[:, 1]) * (pc[:, 0] - pa[:, 0])
+    inv_area = 1.0 / jnp.where(jnp.abs(area) > 1e-9, area, 1.0)
+    # Barycentric weight of the vertex opposite edge (p0, p1): w = (e_x (y - p0_y) - e_y (x - p0_x)) / area,
+    # affine in (x, y) with gradient (-e_y, e_x) / area; 1/z is the same combination of the 1/z_i.
+    edges = [(pb, pc), (pc, pa), (pa, pb)]
+    grad_x = jnp.stack([-(p1[:, 1] - p0[:, 1]) * inv_area for p0, p1 in edges], -1)   # [F, 3]
+    grad_y = jnp.stack([(p1[:, 0] - p0[:, 0]) * inv_area for p0, p1 in edges], -1)
+    iz = jnp.stack([1.0 / z[a], 1.0 / z[b], 1.0 / z[c]], -1)                          # [F, 3]
+    lo = jnp.floor(jnp.minimum(jnp.minimum(pa, pb), pc))
+    hi = jnp.floor(jnp.maximum(jnp.maximum(pa, pb), pc))
+    lo = jnp.maximum(lo, 0.0)                              # off-screen pixels are never drawn
+    hi = jnp.minimum(hi, jnp.array([w - 1.0, h - 1.0], jnp.float32))
+    usable = facing & (jnp.abs(area) > 1e-9) & jnp.all(hi >= lo, -1) & jnp.all(jnp.isfinite(uv[triangles]), (-1, -2))
 
-    def edge(p0, p1):
-        return ((p1[:, 0] - p0[:, 0])[:, None, None] * (py - p0[:, 1, None, None])
-                - (p1[:, 1] - p0[:, 1])[:, None, None] * (px - p0[:, 0, None, None]))
+    def weights_at(x, y, f):
+        """Barycentric weights [..., 3] of triangles f at pixels (x, y) (difference form: precise)."""
+        out = []
+        for k, (p0, p1) in enumerate(edges):
+            e = (p1[f, 0] - p0[f, 0]) * (y - p0[f, 1]) - (p1[f, 1] - p0[f, 1]) * (x - p0[f, 0])
+            out.append(e * inv_area[f])
+        return jnp.stack(out, -1)
 
-    area = edge(pa, pb)[:, :1, :1] * 0 + ((pb[:, 0] - pa[:, 0]) * (pc[:, 1] - pa[:, 1])
-                                          - (pb[:, 1] - pa[:, 1]) * (pc[:, 0] - pa[:, 0]))[:, None, None]
-    w0 = edge(pb, pc) / area
-    w1 = edge(pc, pa) / area
-    w2 = edge(pa, pb) / area
-    inside = (w0 >= 0) & (w1 >= 0) & (w2 >= 0) & (jnp.abs(area) > 1e-9)
-    inv_z = w0 / z[a][:, None, None] + w1 / z[b][:, None, None] + w2 / z[c][:, None, None]
-    depth = 1.0 / jnp.maximum(inv_z, 1e-6)
-    ok = (inside & facing[:, None, None] & (px >= 0) & (px < w) & (py >= 0) & (py < h)
-          & (depth > 0.05) & (depth < 0.6))
-    n_tri = triangles.shape[0]
-    key = (jnp.round(depth * 1e5).astype(jnp.int32) << 13) + jnp.arange(n_tri, dtype=jnp.int32)[:, None, None]
-    flat = (jnp.clip(py, 0, h - 1) * w + jnp.clip(px, 0, w - 1)).astype(jnp.int32)
+    # Candidate sub-tiles: the m x m grid from each bounding box's corner, kept where the
+    # sub-tile lies inside the box and may overlap the triangle (all three edge functions
+    # reach >= 0 somewhere on it: conservative).
+    sub = jnp.arange(m, dtype=jnp.float32) * SUB
+    x0 = lo[:, 0, None, None] + sub[None, None, :]                            # [F, 1, m]
+    y0 = lo[:, 1, None, None] + sub[None, :, None]                            # [F, m, 1]
+    f_idx = jnp.arange(n_tri)[:, None, None]
+    w_org = weights_at(x0, y0, f_idx)                                        # [F, m, m, 3]
+    reach = w_org + (SUB - 1) * (jnp.maximum(grad_x, 0.0) + jnp.maximum(grad_y, 0.0))[:, None, None, :]
+    cand = (usable[:, None, None] & (x0 <= hi[:, 0, None, None]) & (y0 <= hi[:, 1, None, None])
+            & jnp.all(reach >= -1e-4, -1))
+    n_cand = -(-n_tri * m * m // BLOCK) * BLOCK          # capacity: every candidate (never drops)
+    n_items = jnp.sum(cand)
+    (items,) = jnp.nonzero(cand.ravel(), size=n_cand, fill_value=0)
+    item_tri = (items // (m * m)).astype(jnp.int32)
+    item_x0 = lo[item_tri, 0] + (items % m).astype(jnp.float32) * SUB
+    item_y0 = lo[item_tri, 1] + ((items // m) % m).astype(jnp.float32) * SUB
+    item_w = weights_at(item_x0, item_y0, item_tri)                           # [N, 3]
+    item_iz = jnp.sum(item_w * iz[item_tri], -1)
+    item_izx = jnp.sum(grad_x[item_tri] * iz[item_tri], -1)
+    item_izy = jnp.sum(grad_y[item_tri] * iz[item_tri], -1)
+    # Inside test: each edge's function in a canonical orientation (from its lower to its higher
+    # vertex id), so two triangles sharing an edge compute exactly opposite values and a pixel on
+    # the edge is never dropped by both (watertight); the sign makes "inside" >= 0.
+    q0s, qds, sgns = [], [], []
+    area_sign = jnp.sign(area)
+    for (i0, i1) in ((b, c), (c, a), (a, b)):
+        swap = i0 > i1
+        q0 = jnp.where(swap[:, None], uv[i1], uv[i0])
+        q1 = jnp.where(swap[:, None], uv[i0], uv[i1])
+        q0s.append(q0)
+        qds.append(q1 - q0)
+        sgns.append(jnp.where(swap, -area_sign, area_sign))
+    edge_q0 = jnp.stack(q0s, 1)[item_tri]                                     # [N, 3, 2]
+    edge_d = jnp.stack(qds, 1)[item_tri]
+    edge_s = jnp.stack(sgns, 1)[item_tri]                                     # [N, 3]
+
+    offs = jnp.arange(SUB, dtype=jnp.float32)
+    dx, dy = offs[None, None, :], offs[None, :, None]
     big = jnp.int32(2**31 - 1)
-    zbuf = jnp.full(h * w, big, jnp.int32).at[jnp.where(ok, flat, h * w).ravel()].min(
-        jnp.where(ok, key, big).ravel(), mode="drop")
+
+    def step(carry):
+        i, zbuf = carry
+        s = i * BLOCK
+        take = lambda arr: jax.lax.dynamic_slice_in_dim(arr, s, BLOCK)
+        t, ix, iy, q0, qd, sg = (take(item_tri), take(item_x0), take(item_y0), take(edge_q0), take(edge_d),
+                                 take(edge_s))
+        izo, izx, izy = take(item_iz), take(item_izx), take(item_izy)
+        px = ix[:, None, None] + dx                     # integers: exact
+        py = iy[:, None, None] + dy
+        live = (s + jnp.arange(BLOCK)) < n_items
+        inside = live[:, None, None]
+        for k in range(3):
+            e = (qd[:, k, 0, None, None] * (py - q0[:, k, 1, None, None])
+                 - qd[:, k, 1, None, None] * (px - q0[:, k, 0, None, None]))
+            inside = inside & (sg[:, k, None, None] * e >= 0)
+        inv_z = izo[:, None, None] + izx[:, None, None] * dx + izy[:, None, None] * dy
+        depth = 1.0 / jnp.maximum(inv_z, 1e-6)
+        ok = inside & (px < w) & (py < h) & (depth > 0.05) & (depth < 0.6)
+        key = (jnp.round(depth * 1e5).astype(jnp.int32) << 13) + t[:, None, None]
+        flat = (jnp.minimum(py, h - 1) * w + jnp.minimum(px, w - 1)).astype(jnp.int32)
+        zbuf = zbuf.at[jnp.where(ok, flat, h * w).ravel()].min(jnp.where(ok, key, big).ravel(), mode="drop")
+        return i + 1, zbuf
+
+    n_steps = (n_items + BLOCK - 1) // BLOCK
+    _, zbuf = jax.lax.while_loop(lambda cz: cz[0] < n_steps, step,
+                                 (jnp.int32(0), jnp.full(h * w, big, jnp.int32)))
     hit = zbuf < big
     tri = jnp.where(hit, zbuf & (2**13 - 1), -1)
     dep = jnp.where(hit, (zbuf >> 13).astype(jnp.float32) * 1e-5, jnp.inf)
@@ -159,31 +240,76 @@ def _raster_object(verts_cam, triangles, camera: Camera, tile: int = TILE):
     return dep, tri, unit_n
 
 
-def _ray_dirs(u, v, camera: Camera):
-    return jnp.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, jnp.ones_like(u)], -1)
+_UNIT_CORNERS = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T.astype(np.float32)
 
 
-def _box_window(c_world, rot_world, hs, tex, textured: bool, camera: Camera):
-    """Ray-cast one link box inside a WINDOW x WINDOW window around its projection.
+def _patch_corners_local(half_outer):
+    """Marker-patch corners [4, 3] in the distal link's local frame (on its back face)."""
+    geom = hand_mod.HAND
+    y_marker = geom.marker_offset_m - geom.outer_length_m / 2
+    p = geom.marker_patch_m / 2
+    return np.array([[sx * p, y_marker + sy * p, half_outer[2]] for sx in (-1, 1) for sy in (-1, 1)], np.float32)
 
-    Returns the window origin (u0, v0), depth [W, W] (m, inf = miss) and color [W, W, 3].
-    Written component by component (no tiny matmuls) so XLA fuses it into a few loops; with
-    ``textured`` the back face carries the marker patch, sampled with 4 rays per pixel.
+
+@functools.lru_cache(maxsize=None)
+def window_sizes(camera: Camera = CAMERA) -> tuple[tuple[int, int], tuple[int, int], tuple[int, int]]:
+    """Static ray-cast window sizes (width, height) in px: inner links, distal links, marker patch.
+
+    The largest projected bounding box over the whole joint range (spread +-90 deg, every base
+    angle from below the open rest pose to the fully closed one, from ``hand.finger_boxes``, so
+    the windows follow the hand geometry), + SAMPLE_MARGIN_PX on each side for the sampling
+    between grid points, rounded up to a multiple of 8.
     """
     geom = hand_mod.HAND
-    h, w = camera.height, camera.width
+    base = np.linspace(min(geom.rest_base_rad, 0.0) - 0.2, geom.max_base_rad + 0.2, 241)
+    spread = np.linspace(-np.pi / 2, np.pi / 2, 13)
+    sb, bb = np.meshgrid(spread, base, indexing="ij")
+    joints = np.stack([sb.ravel(), bb.ravel(), bb.ravel(), bb.ravel()], -1)
+    centres, rots, half = hand_mod.finger_boxes(joints)                    # [N, 3, 2, 3], [N, 3, 2, 3, 3]
+    out = []
+    local = [_UNIT_CORNERS * half[0], _UNIT_CORNERS * half[1], _patch_corners_local(half[1])]
+    for link, pts in ((0, local[0]), (1, local[1]), (1, local[2])):
+        world = centres[:, :, link, None, :] + np.einsum("kj,nfij->nfki", pts, rots[:, :, link])
+        uv = camera.project(camera.world_to_camera(world))
+        ext = (uv.max(-2) - uv.min(-2)).reshape(-1, 2).max(0)
+        size = np.ceil((ext + 2 * SAMPLE_MARGIN_PX + 2) / 8) * 8
+        out.append((int(min(size[0], camera.width)), int(min(size[1], camera.height))))
+    return tuple(out)
+
+
+def _window_origin(cu, cv, size, camera: Camera):
+    """Top-left corner (u0, v0) of a size = (width, height) window centred on the points' box."""
+    wu, wv = size
+    u0 = jnp.clip(jnp.floor((cu.min() + cu.max()) / 2) - wu // 2, 0, camera.width - wu).astype(jnp.int32)
+    v0 = jnp.clip(jnp.floor((cv.min() + cv.max()) / 2) - wv // 2, 0, camera.height - wv).astype(jnp.int32)
+    return u0, v0
+
+
+def _project_local(pts_local, c, r, camera: Camera):
+    p = c + pts_local @ r.T
+    return camera.fx * p[:, 0] / p[:, 2] + camera.cx, camera.fy * p[:, 1] / p[:, 2] + camera.cy
+
+
+def _window_rays(u0, v0, size, camera: Camera):
+    wu, wv = size
+    rx = ((jnp.arange(wu, dtype=jnp.float32) + u0.astype(jnp.float32) - camera.cx) / camera.fx)[None, :]   # [1, wu]
+    ry = ((jnp.arange(wv, dtype=jnp.float32) + v0.astype(jnp.float32) - camera.cy) / camera.fy)[:, None]   # [wv, 1]
+    return rx, ry
+
+
+def _box_window(c_world, rot_world, hs, size, camera: Camera):
+    """Ray-cast one link box inside a ``size`` window around its projection.
+
+    Returns the window origin (u0, v0), depth [wv, wu] (m, inf = miss), color [wv, wu, 3] and
+    the box in the camera frame (centre, rotation). Written component by component (no tiny
+    matmuls) so XLA fuses it into a few loops.
+    """
     flip = jnp.array([1.0, -1.0, -1.0], jnp.float32)
     c = _to_cam(c_world, camera)
     r = rot_world * flip[:, None]                      # columns: local axes in the camera frame
-    corners_unit = jnp.asarray(np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T, jnp.float32)
-    corners = c + (corners_unit * hs) @ r.T
-    cu = camera.fx * corners[:, 0] / corners[:, 2] + camera.cx
-    cv = camera.fy * corners[:, 1] / corners[:, 2] + camera.cy
-    u0 = jnp.clip(jnp.floor((cu.min() + cu.max()) / 2) - WINDOW // 2, 0, w - WINDOW).astype(jnp.int32)
-    v0 = jnp.clip(jnp.floor((cv.min() + cv.max()) / 2) - WINDOW // 2, 0, h - WINDOW).astype(jnp.int32)
-    win = jnp.arange(WINDOW, dtype=jnp.float32)
-    rx = ((win + u0.astype(jnp.float32) - camera.cx) / camera.fx)[None, :]     # [1, W]
-    ry = ((win + v0.astype(jnp.float32) - camera.cy) / camera.fy)[:, None]     # [W, 1]
+    cu, cv = _project_local(jnp.asarray(_UNIT_CORNERS) * hs, c, r, camera)
+    u0, v0 = _window_origin(cu, cv, size, camera)
+    rx, ry = _window_rays(u0, v0, size, camera)
     o = (-c) @ r                                                                # camera origin, local
     d = [rx * r[0, k] + ry * r[1, k] + r[2, k] for k in range(3)]             # local ray direction
     tl, th = [], []
@@ -200,53 +326,91 @@ def _box_window(c_world, rot_world, hs, tex, textured: bool, camera: Camera):
     ax0 = tl[0] >= jnp.maximum(tl[1], tl[2])
     ax1 = ~ax0 & (tl[1] >= tl[2])
     ax2 = ~ax0 & ~ax1
-    s = [-jnp.sign(d[k]) for k in range(3)]
     light = jnp.asarray(LIGHT_CAM, jnp.float32)
-    n_dot_l = sum(jnp.where(ax, s[k], 0.0) * (r[:, k] @ light) for k, ax in enumerate((ax0, ax1, ax2)))
+    n_dot_l = sum(jnp.where(ax, -jnp.sign(d[k]), 0.0) * (r[:, k] @ light) for k, ax in enumerate((ax0, ax1, ax2)))
     shade = 0.35 + 0.65 * jnp.maximum(n_dot_l, 0.0)
     col = FINGER_RGB * shade[..., None]
-    if textured:
-        m = tex.shape[-1]
-        y_marker = geom.marker_offset_m - geom.outer_length_m / 2
-        px = o[0] + tmin * d[0]
-        py = o[1] + tmin * d[1]
-        patch = ax2 & (s[2] > 0) & (jnp.abs(px) < geom.marker_patch_m / 2) & (
-            jnp.abs(py - y_marker) < geom.marker_patch_m / 2)
-        value = 0.0
-        for du, dv in ((-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25)):
-            sx, sy = rx + du / camera.fx, ry + dv / camera.fy
-            ds = [sx * r[0, k] + sy * r[1, k] + r[2, k] for k in range(3)]
-            ts = (hs[2] - o[2]) / jnp.where(jnp.abs(ds[2]) < 1e-9, 1e-9, ds[2])
-            mx = 0.5 - (o[0] + ts * ds[0]) / MARKER_SIDE_M      # marker x = -local x (x = y cross z)
-            my = 0.5 - (o[1] + ts * ds[1] - y_marker) / MARKER_SIDE_M
-            inside = (mx >= 0) & (mx < 1) & (my >= 0) & (my < 1)
-            ci = jnp.clip((mx * m).astype(jnp.int32), 0, m - 1)
-            ri = jnp.clip((my * m).astype(jnp.int32), 0, m - 1)
-            value = value + jnp.where(inside, tex[ri, ci], 1.0)
-        paper = (30.0 + 205.0 * value / 4.0) * (0.55 + 0.45 * shade)
-        col = jnp.where(patch[..., None], paper[..., None], col)
-    return u0, v0, jnp.where(hit, tmin, jnp.inf), col   # the ray's z component is 1: t = depth
+    return u0, v0, jnp.where(hit, tmin, jnp.inf), col, c, r   # the ray's z component is 1: t = depth
 
 
-def _render_fingers(joints, marker_tex, camera: Camera):
-    """Finger depth [H, W] (m, inf = none) and color [H, W, 3] for motor angles [4]."""
-    h, w = camera.height, camera.width
+def _marker_patch(c, r, hs, tex, u0, v0, size, psize, camera: Camera):
+    """The marker patch of a distal link inside its box window (origin u0, v0; ``size``).
+
+    Returns the patch sub-window's offset in the box window (du, dv), the patch mask [pv, pu] and
+    its color [pv, pu]. The patch lies on the box's back face (local z = +hs[2]): a pixel shows it
+    when the camera is on that face's outer side and the ray meets the face's plane inside the
+    patch (on a convex box that is the entry point). The marker texture is sampled with 4 rays
+    per pixel (box-filtered, perspective-correct), only in this ``psize`` sub-window.
+    """
+    geom = hand_mod.HAND
+    m = tex.shape[-1]
+    y_marker = geom.marker_offset_m - geom.outer_length_m / 2
+    corners = jnp.asarray(_patch_corners_local(np.zeros(3))).at[:, 2].set(hs[2])
+    pcu, pcv = _project_local(corners, c, r, camera)
+    pu0, pv0 = _window_origin(pcu, pcv, psize, camera)
+    du = jnp.clip(pu0 - u0, 0, size[0] - psize[0])
+    dv = jnp.clip(pv0 - v0, 0, size[1] - psize[1])
+    rx, ry = _window_rays(u0 + du, v0 + dv, psize, camera)
+    o = (-c) @ r
+    light = jnp.asarray(LIGHT_CAM, jnp.float32)
+    shade = 0.35 + 0.65 * jnp.maximum(r[:, 2] @ light, 0.0)          # the back face's shade
+
+    def plane_hit(sx, sy):
+        ds = [sx * r[0, k] + sy * r[1, k] + r[2, k] for k in range(3)]
+        ts = (hs[2] - o[2]) / jnp.where(jnp.abs(ds[2]) < 1e-9, 1e-9, ds[2])
+        return o[0] + ts * ds[0], o[1] + ts * ds[1], ts
+
+    px, py, ts = plane_hit(rx, ry)
+    patch = (o[2] > hs[2]) & (ts > 0) & (jnp.abs(px) < geom.marker_patch_m / 2) & (jnp.abs(py - y_marker) < geom.marker_patch_m / 2)
+    value = 0.0
+    for su, sv in ((-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25)):
+        qx, qy, _ = plane_hit(rx + su / camera.fx, ry + sv / camera.fy)
+        mx = 0.5 - qx / MARKER_SIDE_M      # marker x = -local x (x = y cross z)
+        my = 0.5 - (qy - y_marker) / MARKER_SIDE_M
+        inside = (mx >= 0) & (mx < 1) & (my >= 0) & (my < 1)
+        ci = jnp.clip((mx * m).astype(jnp.int32), 0, m - 1)
+        ri = jnp.clip((my * m).astype(jnp.int32), 0, m - 1)
+        value = value + jnp.where(inside, tex[ri, ci], 1.0)
+    paper = (30.0 + 205.0 * value / 4.0) * (0.55 + 0.45 * shade)
+    return du, dv, patch, paper
+
+
+def _composite_fingers(joints, marker_tex, frame, camera: Camera):
+    """Z-buffer the six finger boxes into ``frame`` [H, W, 4] (r, g, b, signed depth: negative =
+    object pixel) window by window. A finger pixel wins over the object on a tie (the object mask
+    is object < finger), over an earlier finger only when strictly nearer. One packed buffer, so
+    each box is one in-place window update (separate depth / color / mask buffers made XLA copy
+    all three full frames per box)."""
     centres, rots, half = hand_mod.finger_boxes(joints)
-    depth = jnp.full((h, w), jnp.inf, jnp.float32)
-    color = jnp.zeros((h, w, 3), jnp.float32)
-    layers = []
+    sizes = window_sizes(camera)
     for link in range(2):
-        fn = jax.vmap(partial(_box_window, textured=link == 1, camera=camera), in_axes=(0, 0, None, 0))
-        layers.append(fn(centres[:, link], rots[:, link], half[link], marker_tex))
-    for u0s, v0s, ds, cs in layers:
-        for f in range(3):
-            u0, v0 = u0s[f], v0s[f]
-            old_d = jax.lax.dynamic_slice(depth, (v0, u0), (WINDOW, WINDOW))
-            old_c = jax.lax.dynamic_slice(color, (v0, u0, 0), (WINDOW, WINDOW, 3))
-            front = ds[f] < old_d
-            depth = jax.lax.dynamic_update_slice(depth, jnp.where(front, ds[f], old_d), (v0, u0))
-            color = jax.lax.dynamic_update_slice(color, jnp.where(front[..., None], cs[f], old_c), (v0, u0, 0))
-    return depth, color
+        size = sizes[link]
+        fn = jax.vmap(partial(_box_window, size=size, camera=camera), in_axes=(0, 0, None))
+        u0s, v0s, ds, cs, cc, rr = fn(centres[:, link], rots[:, link], half[link])
+        if link == 1:
+            pfn = jax.vmap(partial(_marker_patch, size=size, psize=sizes[2], camera=camera),
+                           in_axes=(0, 0, None, 0, 0, 0))
+            dus, dvs, patches, papers = pfn(cc, rr, half[link], marker_tex, u0s, v0s)
+            pw, ph = sizes[2]
+
+            def paint(fc, du, dv, patch, paper):   # the marker patch, into the box's own window
+                sub = jax.lax.dynamic_slice(fc, (dv, du, 0), (ph, pw, 3))
+                return jax.lax.dynamic_update_slice(fc, jnp.where(patch[..., None], paper[..., None], sub), (dv, du, 0))
+
+            cs = jax.vmap(paint)(cs, dus, dvs, patches, papers)
+        layer = jnp.concatenate([cs, ds[..., None]], -1)                          # [3, wv, wu, 4]
+        wu, wv = size
+
+        def put(f, frame):
+            # A loop, not unrolled: the windows are materialised before it, so each update is a
+            # cheap in-place copy (unrolled, XLA fused the ray cast into the scalar update loop).
+            old = jax.lax.dynamic_slice(frame, (v0s[f], u0s[f], 0), (wv, wu, 4))
+            new = layer[f]
+            front = jnp.where(old[..., 3] < 0, new[..., 3] <= -old[..., 3], new[..., 3] < old[..., 3])
+            return jax.lax.dynamic_update_slice(frame, jnp.where(front[..., None], new, old), (v0s[f], u0s[f], 0))
+
+        frame = jax.lax.fori_loop(0, 3, put, frame)
+    return frame
 
 
 def _edge_map(depth):
@@ -259,11 +423,14 @@ def _edge_map(depth):
     return (hi - lo) > DEPTH_EDGE_M, lo, hi
 
 
-def _bank(bank, key):
-    """A random [H, W, ...] window of a precomputed noise bank (cheap per-frame noise)."""
-    ky, kx = jax.random.split(key)
-    oy = jax.random.randint(ky, (), 0, NOISE_PAD)
-    ox = jax.random.randint(kx, (), 0, NOISE_PAD)
+def _bank_offsets(key):
+    """Two random (row, column) offsets into the noise banks (one threefry call)."""
+    bits = jax.random.bits(key, (4,), jnp.uint32)
+    return (bits % NOISE_PAD).astype(jnp.int32)
+
+
+def _bank(bank, oy, ox):
+    """The [H, W, ...] window at (oy, ox) of a precomputed noise bank (cheap per-frame noise)."""
     start = (oy, ox) + (0,) * (bank.ndim - 2)
     return jax.lax.dynamic_slice(bank, start, (bank.shape[0] - NOISE_PAD, bank.shape[1] - NOISE_PAD) + bank.shape[2:])
 
@@ -288,19 +455,19 @@ def render_frame(positions_world, joints, key, scene: Scene, noise: bool = True,
     obj_d, tri, normals = _raster_object(verts, scene.triangles, camera, tile)
     obj_d = obj_d.reshape(h, w)
     tri = tri.reshape(h, w)
-    fin_d, fin_c = _render_fingers(joints, scene.marker_tex, camera)
-    n = normals[jnp.maximum(tri, 0)]
-    shade = 0.35 + 0.65 * jnp.maximum(n @ jnp.asarray(LIGHT_CAM, jnp.float32), 0.0)
-    obj_c = scene.object_rgb * shade[..., None]
-    mask = (obj_d < fin_d) & (obj_d < scene.bg_depth)
-    fin_front = (fin_d <= obj_d) & (fin_d < scene.bg_depth)
-    depth = jnp.where(mask, obj_d, jnp.where(fin_front, fin_d, scene.bg_depth))
-    color = jnp.where(mask[..., None], obj_c, jnp.where(fin_front[..., None], fin_c, scene.bg_rgb))
-    surface = jnp.where(mask, obj_d, 0.0)
+    tri_shade = 0.35 + 0.65 * jnp.maximum(normals @ jnp.asarray(LIGHT_CAM, jnp.float32), 0.0)   # [F]
+    mask = obj_d < scene.bg_depth
+    frame = jnp.concatenate([
+        jnp.where(mask[..., None], scene.object_rgb * tri_shade[jnp.maximum(tri, 0)][..., None], scene.bg_rgb),
+        jnp.where(mask, -obj_d, scene.bg_depth)[..., None]], -1)
+    frame = _composite_fingers(joints, scene.marker_tex, frame, camera)
+    color, depth = frame[..., :3], jnp.abs(frame[..., 3])
+    mask = frame[..., 3] < 0
+    surface = jnp.where(mask, depth, 0.0)
     if noise:
-        k_rgb, k_dn = jax.random.split(key)
-        gauss = _bank(scene.normal_bank, k_rgb)
-        unif = _bank(scene.uniform_bank, k_dn)
+        offs = _bank_offsets(key)
+        gauss = _bank(scene.normal_bank, offs[0], offs[1])
+        unif = _bank(scene.uniform_bank, offs[2], offs[3])
         color = color + 2.5 * gauss[..., :3]
         sigma = 0.0004 + 0.003 * depth**2
         noisy = depth + sigma * gauss[..., 3]
