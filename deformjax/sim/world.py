@@ -85,7 +85,10 @@ class Trajectory:
 
 
 def concatenate(chunks: list[Trajectory]) -> Trajectory:
-    """Join chunks (in order) into one :class:`Trajectory`."""
+    """Join chunks (in order) into one :class:`Trajectory` (a single chunk is returned as is: copying
+    40 rendered frames costs ~5 ms per frame)."""
+    if len(chunks) == 1:
+        return chunks[0]
     first = chunks[0]
     out = {}
     for f in fields(Trajectory):
