@@ -3,7 +3,8 @@
 Thesis-size PropNet (491,003 parameters) on a 37-node (34 object + 3 fingertip), 160-edge graph:
 training step at batch 1 (as training runs it: a jitted ``lax.scan`` over 64 steps, per step; and
 one jitted call per step) and batch 32 (concatenated graphs), forward pass, an 800-frame rollout
-as one ``lax.scan`` and as a Python loop of jitted steps, 16 rollouts at once with ``jax.vmap``, and
+as one ``lax.scan`` and as a Python loop of jitted steps (the model sees the object edges plus the
+active contact candidates, up to ``rollout_contact_capacity``), 16 rollouts at once with ``jax.vmap``, and
 the same batch-1 training step in PyTorch (CPU, straightforward DPI-Net-style code with
 ``index_add_``) where torch is installed (null otherwise). Medians of repeats after warm-up.
 
@@ -106,6 +107,11 @@ def bench_jax(repeats: int, quick: bool) -> dict:
     t0 = _with_static(trajs[0])
     out["rollout_frames"] = frames
     out["rollout_edges"] = int(trajs[0].object_senders.shape[1] + 3 * N_OBJ)
+    # edges the model sees per rollout step: object edges + the active contact candidates, up to
+    # this many (see rollout.make_step; frames with more active contacts use all 3 M)
+    from deformjax.dynamics.rollout import default_contact_capacity
+    out["rollout_contact_capacity"] = default_contact_capacity(N_OBJ)
+    out["rollout_model_edges"] = int(trajs[0].object_senders.shape[1] + out["rollout_contact_capacity"])
     out["rollout_800_scan_ms"] = _median_ms(lambda: rollout_trajectory(vel, args, t0, N_OBJ, gcfg, 10_000), repeats)
     out["rollout_800_loop_ms"] = _median_ms(lambda: rollout_loop(vel, args, trajs[0], N_OBJ, gcfg, 10_000)[1],
                                             max(1, repeats // 2))

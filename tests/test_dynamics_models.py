@@ -1,6 +1,7 @@
 """PropNet / IN (deformjax.dynamics.models) against a plain NumPy reference and graph symmetries."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from hypothesis import given, strategies as st
@@ -119,3 +120,36 @@ def test_in_is_propnet_with_one_step():
     np.testing.assert_allclose(out, _numpy_propnet(p, g, 1), rtol=2e-4, atol=2e-5)
     with pytest.raises(ValueError, match="kind"):
         models.ModelConfig.thesis("gcn")
+
+
+def test_prepared_and_module_forms_agree(params):
+    """apply() on params, apply() on prepare()d blocks and the Flax module run the same forward."""
+    g = _graph(11)
+    a = np.asarray(_apply(params, g))
+    b = np.asarray(jax.jit(lambda p, g: models.apply(SMALL, models.prepare(SMALL, p), g))(params, g))
+    c = np.asarray(jax.jit(lambda p, g: models.PropNet(SMALL).apply({"params": p}, g))(params, g))
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_allclose(c, a, rtol=1e-6, atol=1e-7)
+    with pytest.raises(ValueError, match="factorised"):
+        models.apply(SMALL_CONCAT, models.prepare(SMALL, params), g)
+
+
+def test_factorised_gradient_equals_concatenated_layers(params):
+    """The training gradient of the factorised forward (split kernels, merged receiver|sender
+    products, masked edges dropped by the segment sum) equals the literal concatenations'."""
+    g = _graph(12)
+    y = np.random.default_rng(3).normal(size=(N, 3)).astype(np.float32)
+    loss = lambda cfg: jax.jit(jax.grad(lambda p: jnp.mean((models.apply(cfg, p, g) - y) ** 2)))
+    ga, gb = loss(SMALL)(params), loss(SMALL_CONCAT)(params)
+    for a, b in zip(jax.tree.leaves(ga), jax.tree.leaves(gb)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+
+
+def test_dropping_masked_edges_changes_nothing(params):
+    """The rollout hands the model graphs with masked contact edges dropped: same output."""
+    g = _graph(13)
+    keep = np.flatnonzero(g.edge_mask)
+    small = G.Graph(g.nodes, g.senders[keep], g.receivers[keep], g.node_mask, g.edge_mask[keep])
+    small_apply = jax.jit(lambda p, g: models.apply(SMALL, p, g))
+    np.testing.assert_allclose(np.asarray(small_apply(params, small)), np.asarray(_apply(params, g)),
+                               rtol=1e-5, atol=1e-6)

@@ -8,8 +8,8 @@ import pytest
 from deformjax.dynamics import data as D
 from deformjax.dynamics import graph as G
 from deformjax.dynamics import models
-from deformjax.dynamics.rollout import (LabelVelocity, ModelVelocity, _with_static, horizon, rollout,
-                                        rollout_loop, rollout_many, rollout_trajectory)
+from deformjax.dynamics.rollout import (LabelVelocity, ModelVelocity, _with_static, default_contact_capacity, horizon,
+                                        rollout, rollout_loop, rollout_many, rollout_trajectory)
 
 CFG = G.GraphConfig()
 MODEL = models.ModelConfig.small("propnet")
@@ -77,3 +77,23 @@ def test_rollout_api_and_horizon(trajs, model):
     assert horizon(np.array([0, 1e-4, 2e-3, 5e-4])) == 2 and horizon(np.zeros(5)) is None
     with pytest.raises(ValueError, match="T"):
         rollout(MODEL, params, norm, trajs[0], T=0)
+
+
+@pytest.mark.parametrize("capacity", [1, 2])
+def test_compacted_contacts_equal_all_candidates(trajs, model, capacity):
+    """The model sees at most ``capacity`` active contact candidates (the rest dropped) or, in a
+    frame with more, all of them: positions equal those of a rollout that always passes all 3M.
+    trajs[2] has frames with 0, 1 and 2 active contacts, so capacity 1 takes both branches."""
+    traj = _with_static(trajs[2])
+    full = rollout_trajectory(ModelVelocity(MODEL), model, traj, M, CFG, 16, contact_capacity=3 * M)
+    comp = rollout_trajectory(ModelVelocity(MODEL), model, traj, M, CFG, 16, contact_capacity=capacity)
+    np.testing.assert_allclose(np.asarray(comp[0]), np.asarray(full[0]), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(comp[1]), np.asarray(full[1]), atol=1e-7)
+    stacked = G.stack_trajectories([_with_static(t) for t in trajs])._replace(num_object=np.zeros(3, np.int32))
+    many = rollout_many(ModelVelocity(MODEL), model, stacked, M, CFG, 16, contact_capacity=capacity)
+    np.testing.assert_allclose(np.asarray(many[0][2]), np.asarray(full[0]), atol=1e-6)
+
+
+def test_contact_capacity_defaults():
+    assert default_contact_capacity(34) == 16 and default_contact_capacity(12) == 8
+    assert default_contact_capacity(100) == 40

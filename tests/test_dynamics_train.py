@@ -215,3 +215,28 @@ def test_multi_step_loss_feeds_back_predicted_state(dataset):
     expected = (err(p0, y0, m0) + err(p1, y1, m1)) / (3 * (m0.sum() + m1.sum()))
     assert float(cnt) == 3 * (m0.sum() + m1.sum())
     np.testing.assert_allclose(float(mse), expected, rtol=1e-4)
+
+
+def test_train_chunk_skips_inactive_steps_and_matches_plain_adam(dataset):
+    """The jitted chunk (a lax.scan whose inactive steps leave params and Adam state alone, via a
+    conditional) equals plain optax Adam over the active steps."""
+    T = sys.modules["deformjax.dynamics.train"]
+    cfg = TrainConfig(batch_size=2, seed=0)
+    state = T._init_state(MODEL, cfg)
+    norm = T.G.Normalisation(*[jnp.asarray(x) for x in dataset.normalisation])
+    idx = dataset.indices("train")[:8].reshape(4, 2)
+    batches = T._gather(dataset, idx, 1)
+    active = np.array([True, False, True, False])
+    chunk = T.make_train_chunk(MODEL, cfg, dataset.graph_cfg, int(dataset.trajectories[0].num_object), 1 / 30)
+    params, opt_state, losses, _ = chunk(state["params"], state["opt_state"], np.float32(0.5), norm, batches,
+                                         active, np.int32(1), np.int32(0))
+    opt = T.adam(cfg)
+    p, o = state["params"], state["opt_state"]
+    for k in np.flatnonzero(active):
+        b = jax.tree.map(lambda a: a[k], batches)
+        g = jax.grad(lambda q: T.loss_terms(MODEL, q, norm, b)[0])(p)
+        u, o = opt.update(g, o, p)
+        p = jax.tree.map(lambda a, d: a + 0.5 * d, p, u)
+    for a, b in zip(jax.tree.leaves((params, opt_state)), jax.tree.leaves((p, o))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+    assert np.all(np.isfinite(np.asarray(losses)))

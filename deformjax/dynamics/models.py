@@ -10,7 +10,9 @@ How the file is organised:
   it is this model with L=1 (the thesis: "in the case of a propagation step equal to 1, PropNet is
   structurally equivalent to IN"); the relation encoder + relation propagator then play phi_r and the
   node encoder + node propagator + decoder phi_o.
-* :func:`init_params`, :func:`apply`, :func:`num_params` -- the functional API.
+* :func:`init_params`, :func:`apply`, :func:`num_params` -- the functional API; :func:`prepare`
+  cuts the parameters into the blocks the factorised forward uses (:class:`Prepared`), so a caller
+  that applies the same parameters many times (a rollout) does it once.
 
 Layout (thesis sizes), ReLU after every layer except the decoder's last:
 
@@ -34,6 +36,13 @@ Departures from a literal reading, none of which changes the function computed:
   propagator's encoder part. With h^0 = 0 the first step needs no node products at all.
   ``ModelConfig(factorised=False)`` runs the literal concatenations (same parameters; a test checks
   both agree) and serves as the reference.
+* Speed-only layout choices (same function up to float32 rounding; tests check each): the
+  receiver and sender blocks of a concatenation layer are one product with the side-by-side kernel
+  ``h @ [W_r | W_s]`` (one matmul of width 2H instead of two); the kernels are cut into these blocks
+  once per call by :func:`prepare` (``lax.split``, whose gradient is a concatenation, not a sum of
+  padded copies), and a rollout prepares them once for all its steps; masked edges are dropped by
+  the segment sum (their receiver is moved out of range) instead of multiplied by 0 and added; the
+  products' weight gradients are computed as untransposed matmuls (:func:`_mm`).
 * The thesis writes "24D" inputs; its 491,003 parameters come out with 23 (see ../shared/DESIGN.md).
 * Weights are initialised like PyTorch's ``nn.Linear`` (uniform +-1/sqrt(fan_in) for kernel and bias),
   as the thesis' DGL/PyTorch models were.
@@ -43,6 +52,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import NamedTuple
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -128,6 +139,9 @@ class Linear(nn.Module):
         y = x @ self.kernel[start:stop]
         return y + self.bias if bias else y
 
+    def weights(self) -> dict:
+        return {"kernel": self.kernel, "bias": self.bias}
+
 
 def _mlp_layers(sizes: tuple[int, ...], in_features: int, prefix: str):
     layers, d = [], in_features
@@ -137,11 +151,132 @@ def _mlp_layers(sizes: tuple[int, ...], in_features: int, prefix: str):
     return layers
 
 
+class Prepared(NamedTuple):
+    """The parameters cut into the blocks of the factorised forward (:func:`prepare`).
+
+    node_encoder, relation_encoder_rest, decoder: ((kernel, bias), ...) of plain layers.
+    relation_encoder_rs: [F, 2 C0], the receiver and sender blocks of the edge encoder's first
+    layer side by side (its bias: relation_encoder_bias). relation_code: [C, H], the edge-code block
+    of phi_r (bias: relation_bias); relation_rs: [H, 2H], its receiver | sender blocks.
+    node_code: [C_o, H] and node_effect: [H, H], the two blocks of phi_o (bias: node_bias).
+    """
+
+    node_encoder: tuple
+    relation_encoder_rs: jax.Array
+    relation_encoder_bias: jax.Array
+    relation_encoder_rest: tuple
+    relation_code: jax.Array
+    relation_rs: jax.Array
+    relation_bias: jax.Array
+    node_code: jax.Array
+    node_effect: jax.Array
+    node_bias: jax.Array
+    decoder: tuple
+
+
+def _layers(params, prefix: str, n: int) -> tuple:
+    return tuple((params[f"{prefix}_{i}"]["kernel"], params[f"{prefix}_{i}"]["bias"]) for i in range(n))
+
+
+def prepare(model_cfg: "ModelConfig", params) -> Prepared:
+    """Cut ``params`` into the blocks of the factorised forward (see the module docstring).
+
+    Pure array slicing (``lax.split``: its gradient is a concatenation); :func:`apply` accepts the
+    result in place of ``params``, so a rollout prepares once instead of once per step.
+    """
+    c = model_cfg
+    F, H, C = c.node_features, c.effect, c.relation_encoder[-1]
+    r0 = params["relation_encoder_0"]
+    r0_r, r0_s = jax.lax.split(r0["kernel"], (F, F), axis=0)
+    rp = params["relation_propagator"]
+    rp_c, rp_r, rp_s = jax.lax.split(rp["kernel"], (C, H, H), axis=0)
+    npk = params["node_propagator"]
+    np_c, np_e = jax.lax.split(npk["kernel"], (c.node_encoder[-1], H), axis=0)
+    return Prepared(
+        node_encoder=_layers(params, "node_encoder", len(c.node_encoder)),
+        relation_encoder_rs=jnp.concatenate([r0_r, r0_s], axis=1), relation_encoder_bias=r0["bias"],
+        relation_encoder_rest=_layers(params, "relation_encoder", len(c.relation_encoder))[1:],
+        relation_code=rp_c, relation_rs=jnp.concatenate([rp_r, rp_s], axis=1), relation_bias=rp["bias"],
+        node_code=np_c, node_effect=np_e, node_bias=npk["bias"],
+        decoder=_layers(params, "decoder", len(c.decoder_hidden) + 1))
+
+
+@jax.custom_vjp
+def _mm(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """``x @ kernel`` (x [rows, in]) with a backward pass that XLA:CPU runs faster.
+
+    Autodiff's weight gradient ``x^T @ dy`` contracts the row axis of both operands; XLA:CPU
+    runs that form as a generic (Eigen) dot, much slower at these sizes than its library matmul
+    (profile of a batch-1 training step: ~30 vs ~85 GFLOP/s for the 37-row products; the step is
+    ~15-20% faster with this backward). The backward here
+    materialises ``x^T`` (behind an optimisation barrier, so XLA does not fold the transpose back
+    into the dot) and multiplies untransposed. Same values up to float32 summation order.
+    """
+    return x @ kernel
+
+
+def _mm_fwd(x, kernel):
+    return x @ kernel, (x, kernel)
+
+
+def _mm_bwd(res, dy):
+    x, kernel = res
+    xt = jax.lax.optimization_barrier(jnp.swapaxes(x, -1, -2))
+    return dy @ jnp.swapaxes(kernel, -1, -2), xt @ dy
+
+
+_mm.defvjp(_mm_fwd, _mm_bwd)
+
+
+def _forward(c: "ModelConfig", w: Prepared, graph: Graph) -> jax.Array:
+    """The factorised PropNet (Algorithm 7, steps I-VI) on prepared parameters."""
+    x, s, r = graph.nodes, graph.senders, graph.receivers
+    N, H = x.shape[0], c.effect
+    C0 = c.relation_encoder[0]
+    # masked edges get a receiver out of range: the segment sum (mode FILL_OR_DROP) drops them,
+    # exactly what multiplying their effect by 0 and adding it would do
+    r_sum = jnp.where(graph.edge_mask, r, N)
+
+    # I. node encoder c^o_i
+    code_o = x
+    for k, b in w.node_encoder:
+        code_o = nn.relu(_mm(code_o, k) + b)
+
+    # II. edge encoder c^r_k on [o_receiver, o_sender]: first layer as node products
+    xw = _mm(x, w.relation_encoder_rs)                                # [N, 2 C0]: receiver | sender
+    z = nn.relu((xw[:, :C0] + w.relation_encoder_bias)[r] + xw[:, C0:][s])
+    for k, b in w.relation_encoder_rest:
+        z = nn.relu(_mm(z, k) + b)
+
+    edge_const = _mm(z, w.relation_code) + w.relation_bias            # constant across the L steps
+    node_const = _mm(code_o, w.node_code) + w.node_bias
+    h = jnp.zeros((N, H), x.dtype)                                    # h^0 = 0
+    for step in range(c.propagation_steps):
+        # III. edge effect e^l_k = phi_r(c^r_k, h_receiver, h_sender); h^0 = 0 contributes nothing
+        pre = edge_const
+        if step > 0:
+            hw = _mm(h, w.relation_rs)                                # [N, 2H]: receiver | sender
+            pre = pre + hw[:, :H][r] + hw[:, H:][s]
+        # IV. sum of incoming (unmasked) edge effects per node
+        agg = jax.ops.segment_sum(nn.relu(pre), r_sum, num_segments=N)
+        # V. node effect with DPI-Net's residual: relu(W [c_i, e_i] + b + h^{l-1})
+        h = nn.relu(node_const + _mm(agg, w.node_effect) + h)
+
+    # VI. decoder
+    y = h
+    for k, b in w.decoder[:-1]:
+        y = nn.relu(_mm(y, k) + b)
+    k, b = w.decoder[-1]
+    y = _mm(y, k) + b
+    return y * graph.node_mask[:, None].astype(y.dtype)
+
+
 class PropNet(nn.Module):
     """PropNet (Algorithm 7) on a :class:`Graph`; with ``propagation_steps=1`` the IN (Algorithm 6).
 
     Input: a graph with normalised node features [N, F]; output: normalised velocities [N, 3]
-    (padded nodes return 0).
+    (padded nodes return 0). With ``cfg.factorised`` it runs :func:`_forward` on its own
+    parameters (as :func:`apply` does without Flax); otherwise the literal concatenations.
     """
 
     cfg: ModelConfig
@@ -157,48 +292,33 @@ class PropNet(nn.Module):
 
     def __call__(self, graph: Graph) -> jax.Array:
         c = self.cfg
+        if c.factorised:
+            layers = (*self.node_encoder, *self.relation_encoder, self.relation_propagator,
+                      self.node_propagator, *self.decoder)
+            return _forward(c, prepare(c, {m.name: m.weights() for m in layers}), graph)
         x, s, r = graph.nodes, graph.senders, graph.receivers
-        N, F, H = x.shape[0], c.node_features, c.effect
-        C = c.relation_encoder[-1]
+        N, H = x.shape[0], c.effect
         edge_mask = graph.edge_mask[:, None].astype(x.dtype)
 
         # I. node encoder c^o_i
         code_o = x
         for layer in self.node_encoder:
             code_o = nn.relu(layer(code_o))
-
         # II. edge encoder c^r_k on [o_receiver, o_sender]
-        first = self.relation_encoder[0]
-        if c.factorised:
-            z = (first.block(x, 0, F) + first.bias)[r] + first.block(x, F, 2 * F)[s]
-        else:
-            z = first(jnp.concatenate([x[r], x[s]], axis=-1))
-        z = nn.relu(z)
+        z = nn.relu(self.relation_encoder[0](jnp.concatenate([x[r], x[s]], axis=-1)))
         for layer in self.relation_encoder[1:]:
             z = nn.relu(layer(z))
         code_r = z
 
         rel, node = self.relation_propagator, self.node_propagator
-        if c.factorised:
-            edge_const = rel.block(code_r, 0, C, bias=True)         # constant across the L steps
-            node_const = node.block(code_o, 0, code_o.shape[-1], bias=True)
         h = jnp.zeros((N, H), x.dtype)                                # h^0 = 0
-        for step in range(c.propagation_steps):
+        for _ in range(c.propagation_steps):
             # III. edge effect e^l_k = phi_r(c^r_k, h_receiver, h_sender)
-            if c.factorised:
-                pre = edge_const
-                if step > 0:  # h^0 = 0 contributes nothing
-                    pre = pre + rel.block(h, C, C + H)[r] + rel.block(h, C + H, C + 2 * H)[s]
-            else:
-                pre = rel(jnp.concatenate([code_r, h[r], h[s]], axis=-1))
-            effect = nn.relu(pre) * edge_mask
+            effect = nn.relu(rel(jnp.concatenate([code_r, h[r], h[s]], axis=-1))) * edge_mask
             # IV. sum of incoming edge effects per node
             agg = jax.ops.segment_sum(effect, r, num_segments=N)
             # V. node effect with DPI-Net's residual: relu(W [c_i, e_i] + b + h^{l-1})
-            if c.factorised:
-                h = nn.relu(node_const + node.block(agg, code_o.shape[-1], code_o.shape[-1] + H) + h)
-            else:
-                h = nn.relu(node(jnp.concatenate([code_o, agg], axis=-1)) + h)
+            h = nn.relu(node(jnp.concatenate([code_o, agg], axis=-1)) + h)
 
         # VI. decoder
         y = h
@@ -234,7 +354,16 @@ def init_params(model_cfg: ModelConfig, key: jax.Array):
 
 
 def apply(model_cfg: ModelConfig, params, graph: Graph) -> jax.Array:
-    """Normalised velocities [N, out_features] predicted for a graph with normalised features."""
+    """Normalised velocities [N, out_features] predicted for a graph with normalised features.
+
+    ``params``: the parameter pytree or its :func:`prepare`-d blocks (factorised models only). A
+    factorised model runs without Flax (the same :func:`_forward` that ``PropNet`` runs)."""
+    if isinstance(params, Prepared):
+        if not model_cfg.factorised:
+            raise ValueError("prepared parameters are for factorised models (ModelConfig.factorised=True)")
+        return _forward(model_cfg, params, graph)
+    if model_cfg.factorised:
+        return _forward(model_cfg, prepare(model_cfg, params), graph)
     return PropNet(model_cfg).apply({"params": params}, graph)
 
 

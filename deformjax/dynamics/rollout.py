@@ -9,6 +9,14 @@ How the file is organised:
   follow their observed poses and velocities; object edges are held from the last observation;
   contact edges are recomputed from the predicted positions; x(t+1) = x(t) + dt v(t+1) (Eq. 4.2);
   the predicted velocity enters the velocity history.
+
+Two speed-only departures from running the model literally on every step's graph, neither of which
+changes the velocities (beyond float32 summation order; tests compare both against the literal
+form): the model's parameters are cut into the blocks it multiplies with once per rollout
+(``ModelVelocity.prepare``), not once per step; and the model sees the object edges plus only the
+*active* contact candidates (the first ``contact_capacity`` of the 3 M, padded; in a frame with
+more active ones, all 3 M). Masked edges never contribute to a message-passing model, and a
+fingertip sphere holds a few nodes, so the thesis model's 102 candidates mostly cost work for zeros.
 * :func:`rollout_trajectory` -- the whole trajectory as one jitted ``lax.scan`` (and
   :func:`rollout_loop`, the same step in a Python loop, the reference of a test and the benchmark);
   :func:`rollout_many` rolls many trajectories out at once (``jax.vmap`` over the per-trajectory
@@ -35,8 +43,55 @@ from deformjax.dynamics import models
 
 THRESHOLD_M = 1e-3
 
-# (args, raw graph of frame t, t) -> v(t+1) [N, 3] in m/s. Must be hashable (it is a static jit argument).
+# (args, raw graph of frame t, t) -> v(t+1) [N, 3] in m/s. Must be hashable (it is a static jit argument),
+# must ignore masked edges (the rollout may hand it the graph with masked contact edges dropped, see
+# make_step) and may have a ``prepare(args) -> args`` method for work that does not change over the
+# steps (run once, before the scan).
 VelocityFn = Callable[[Any, G.Graph, jax.Array], jax.Array]
+
+
+def default_contact_capacity(num_object: int) -> int:
+    """Contact edges the rollout's model sees per step: 3/8 of the 3 M candidates, a multiple of 8,
+    at least 8 (M=34: 16 of 102). Fingertip spheres hold few nodes (the demo data: at most 11);
+    a frame with more falls back to all candidates, so this is a speed setting only."""
+    eighth = -(-3 * num_object // 8)                                   # ceil(3M / 8)
+    return max(8, -(-eighth // 8) * 8)
+
+
+def _prepare(velocity_fn, args):
+    prep = getattr(velocity_fn, "prepare", None)
+    return prep(args) if prep is not None else args
+
+
+def _contact_capacity(num_object: int, capacity: int | None) -> int:
+    K = default_contact_capacity(num_object) if capacity is None else int(capacity)
+    if K < 1:
+        raise ValueError(f"contact_capacity must be >= 1, got {K}")
+    return min(K, G.NUM_FINGERTIPS * num_object)
+
+
+def _compact_contacts(g: G.Graph, num_object_edges: int, K: int):
+    """``g`` (object edges, then the 3 M contact candidates) with only the first K active
+    candidates kept, in order, padded with masked edges; and whether more than K were active.
+
+    The model ignores masked edges, so when nothing overflows it computes the same velocities on
+    the K + E_obj edges as on all 3 M + E_obj (up to float32 summation order), with a third less
+    work for the thesis model (M=34: 236 -> 150 edges)."""
+    cmask = g.edge_mask[num_object_edges:]
+    count = jnp.sum(cmask.astype(jnp.int32))
+    idx = jnp.nonzero(cmask, size=K, fill_value=0)[0]
+    cs, cr = g.senders[num_object_edges:], g.receivers[num_object_edges:]
+    small = g._replace(senders=jnp.concatenate([g.senders[:num_object_edges], cs[idx]]),
+                       receivers=jnp.concatenate([g.receivers[:num_object_edges], cr[idx]]),
+                       edge_mask=jnp.concatenate([g.edge_mask[:num_object_edges], jnp.arange(K) < count]))
+    return small, count > K
+
+
+def _velocity(velocity_fn, args, full: G.Graph, small: G.Graph | None, overflow, t):
+    """v(t+1) from the compacted graph, or from the full one in a frame where the contacts overflow."""
+    if small is None:
+        return velocity_fn(args, full, t)
+    return jax.lax.cond(overflow, lambda: velocity_fn(args, full, t), lambda: velocity_fn(args, small, t))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,6 +99,14 @@ class ModelVelocity:
     """v(t+1) [N, 3] (m/s) from a raw graph with the model; args = (params, normalisation)."""
 
     model_cfg: models.ModelConfig
+
+    def prepare(self, args):
+        """Step-invariant work done once per rollout, outside the scan: the parameters cut into the
+        blocks the factorised model multiplies with (:func:`deformjax.dynamics.models.prepare`)."""
+        params, norm = args
+        if self.model_cfg.factorised and not isinstance(params, models.Prepared):
+            params = models.prepare(self.model_cfg, params)
+        return params, norm
 
     def __call__(self, args, graph: G.Graph, t):
         params, norm = args
@@ -76,8 +139,15 @@ def _fresh(traj: G.Trajectory, t, cfg: G.GraphConfig) -> RolloutState:
                         traj.object_senders[t], traj.object_receivers[t], traj.object_edge_mask[t])
 
 
-def make_step(velocity_fn: VelocityFn, num_object: int, cfg: G.GraphConfig, period: int):
-    """``step(state, t, args, traj) -> (state, (positions_t+1 [M,3], rmse_t+1))`` (see module doc)."""
+def make_step(velocity_fn: VelocityFn, num_object: int, cfg: G.GraphConfig, period: int,
+              contact_capacity: int | None = None):
+    """``step(state, t, args, traj) -> (state, (positions_t+1 [M,3], rmse_t+1))`` (see module doc).
+
+    ``args`` as returned by ``velocity_fn.prepare`` where it has one. The velocity function sees the
+    graph with its masked contact candidates dropped (the first ``contact_capacity`` active ones
+    kept, default :func:`default_contact_capacity`), or the whole graph in a frame with more active
+    contacts than that: the same velocities, less work (see :func:`_compact_contacts`)."""
+    K = _contact_capacity(num_object, contact_capacity)
 
     def step(state: RolloutState, t, args, traj: G.Trajectory):
         fresh = _fresh(traj, t, cfg)
@@ -90,7 +160,11 @@ def make_step(velocity_fn: VelocityFn, num_object: int, cfg: G.GraphConfig, peri
         mask = jnp.where(is_obj, state.node_mask, traj.node_mask[t])
         g = G.assemble_graph(pos, hist, mask, state.senders, state.receivers, state.edge_mask,
                              num_object, cfg.contact_radius_m)
-        v = velocity_fn(args, g, t)
+        if K < G.NUM_FINGERTIPS * num_object:
+            small, overflow = _compact_contacts(g, state.senders.shape[0], K)
+            v = _velocity(velocity_fn, args, g, small, overflow, t)
+        else:
+            v = velocity_fn(args, g, t)
         new_pos = jnp.where(is_obj[:, None], pos + traj.dt_s * v, pos)          # Eq. 4.2
         new_hist = jnp.where(is_obj[:, None, None], jnp.concatenate([v[:, None], hist[:, :-1]], axis=1), hist)
         new_state = state._replace(positions=new_pos, history=new_hist, node_mask=mask)
@@ -105,13 +179,15 @@ def _with_static(traj: G.Trajectory) -> G.Trajectory:
     return traj._replace(num_object=jnp.int32(0))
 
 
-@functools.partial(jax.jit, static_argnames=("velocity_fn", "num_object", "cfg"))
+@functools.partial(jax.jit, static_argnames=("velocity_fn", "num_object", "cfg", "contact_capacity"))
 def rollout_trajectory(velocity_fn, args, traj: G.Trajectory, num_object: int, cfg: G.GraphConfig,
-                       period: int):
+                       period: int, contact_capacity: int | None = None):
     """One jitted ``lax.scan`` over frames 0..T-2 of ``traj``; returns predicted object positions
     [T, M, 3] (frame 0 observed) and RMSE [T] (frame 0: 0). ``period`` is traced: every T of an
-    experiment shares one compiled function."""
-    step = make_step(velocity_fn, num_object, cfg, period)
+    experiment shares one compiled function. Step-invariant work (``velocity_fn.prepare``) runs
+    once, before the scan; ``contact_capacity``: see :func:`make_step`."""
+    step = make_step(velocity_fn, num_object, cfg, period, contact_capacity)
+    args = _prepare(velocity_fn, args)
     init = _fresh(traj, 0, cfg)
     _, (pos, rmse) = jax.lax.scan(lambda s, t: step(s, t, args, traj), init,
                                   jnp.arange(traj.positions.shape[0] - 1))
@@ -119,11 +195,15 @@ def rollout_trajectory(velocity_fn, args, traj: G.Trajectory, num_object: int, c
     return pos, jnp.concatenate([jnp.zeros((1,), rmse.dtype), rmse])
 
 
-def make_batched_step(velocity_fn, num_object: int, cfg: G.GraphConfig, period: int):
+def make_batched_step(velocity_fn, num_object: int, cfg: G.GraphConfig, period: int,
+                      contact_capacity: int | None = None):
     """:func:`make_step` for B trajectories at once: states and graphs are built per trajectory with
     ``jax.vmap``, but the model sees one graph, the B graphs concatenated with node offsets, so its
     matrices are B times taller (the cores are used better than by a vmapped per-graph model, whose
-    gathers and segment sums become batched scatters)."""
+    gathers and segment sums become batched scatters). Contact candidates are compacted per
+    trajectory as in :func:`make_step`; a step where any trajectory overflows uses all of them."""
+    K = _contact_capacity(num_object, contact_capacity)
+    compact = K < G.NUM_FINGERTIPS * num_object
 
     def step(state: RolloutState, t, args, traj: G.Trajectory):
         def build(state, traj):
@@ -136,11 +216,14 @@ def make_batched_step(velocity_fn, num_object: int, cfg: G.GraphConfig, period: 
             mask = jnp.where(is_obj, state.node_mask, traj.node_mask[t])
             g = G.assemble_graph(pos, hist, mask, state.senders, state.receivers, state.edge_mask,
                                  num_object, cfg.contact_radius_m)
-            return state._replace(positions=pos, history=hist, node_mask=mask), g
+            small, overflow = _compact_contacts(g, state.senders.shape[0], K) if compact else (None, False)
+            return state._replace(positions=pos, history=hist, node_mask=mask), g, small, overflow
 
-        state, graphs = jax.vmap(build)(state, traj)
+        state, graphs, small, overflow = jax.vmap(build)(state, traj)
         B, N = graphs.nodes.shape[:2]
-        v = velocity_fn(args, G.concatenate_graphs(graphs), t).reshape(B, N, -1)
+        small = G.concatenate_graphs(small) if compact else None
+        v = _velocity(velocity_fn, args, G.concatenate_graphs(graphs), small, jnp.any(overflow), t)
+        v = v.reshape(B, N, -1)
 
         def advance(state, v, traj):
             is_obj = (jnp.arange(N) < num_object)
@@ -155,12 +238,14 @@ def make_batched_step(velocity_fn, num_object: int, cfg: G.GraphConfig, period: 
     return step
 
 
-@functools.partial(jax.jit, static_argnames=("velocity_fn", "num_object", "cfg"))
-def rollout_many(velocity_fn, args, trajs: G.Trajectory, num_object: int, cfg: G.GraphConfig, period: int):
+@functools.partial(jax.jit, static_argnames=("velocity_fn", "num_object", "cfg", "contact_capacity"))
+def rollout_many(velocity_fn, args, trajs: G.Trajectory, num_object: int, cfg: G.GraphConfig, period: int,
+                 contact_capacity: int | None = None):
     """B stacked trajectories (leading axis, equal shapes) rolled out at once in one ``lax.scan``:
     returns positions [B, T, M, 3] and RMSE [B, T], equal to :func:`rollout_trajectory` on each.
     ``velocity_fn`` must be per-node (it sees the B graphs concatenated), as the models are."""
-    step = make_batched_step(velocity_fn, num_object, cfg, period)
+    step = make_batched_step(velocity_fn, num_object, cfg, period, contact_capacity)
+    args = _prepare(velocity_fn, args)
     init = jax.vmap(lambda tr: _fresh(tr, 0, cfg))(trajs)
     _, (pos, rmse) = jax.lax.scan(lambda s, t: step(s, t, args, trajs), init,
                                   jnp.arange(trajs.positions.shape[1] - 1))
@@ -169,14 +254,27 @@ def rollout_many(velocity_fn, args, trajs: G.Trajectory, num_object: int, cfg: G
     return pos, rmse
 
 
-def rollout_loop(velocity_fn, args, traj: G.Trajectory, num_object: int, cfg: G.GraphConfig, period: int):
-    """The same rollout as a Python loop of jitted single steps (reference and benchmark)."""
-    step = jax.jit(make_step(velocity_fn, num_object, cfg, period))
+@functools.lru_cache(maxsize=32)
+def _loop_functions(velocity_fn, num_object: int, cfg: G.GraphConfig, contact_capacity: int | None):
+    """The jitted single step (``period`` an argument) and ``prepare`` of :func:`rollout_loop`."""
+    step = jax.jit(lambda state, t, args, traj, period: make_step(velocity_fn, num_object, cfg, period,
+                                                                   contact_capacity)(state, t, args, traj))
+    return step, jax.jit(functools.partial(_prepare, velocity_fn))
+
+
+def rollout_loop(velocity_fn, args, traj: G.Trajectory, num_object: int, cfg: G.GraphConfig, period: int,
+                 contact_capacity: int | None = None):
+    """The same rollout as a Python loop of jitted single steps (reference and benchmark). The
+    jitted step is cached per (velocity_fn, num_object, cfg, contact_capacity), ``period`` traced,
+    so repeated calls do not recompile it."""
+    step, prepare = _loop_functions(velocity_fn, num_object, cfg, contact_capacity)
+    args = prepare(args)
     traj = jax.tree.map(jnp.asarray, _with_static(traj))
     state = _fresh(traj, 0, cfg)
     pos, rmse = [traj.positions[0, :num_object]], [jnp.zeros((), jnp.float32)]
+    period = jnp.int32(period)
     for t in range(traj.positions.shape[0] - 1):
-        state, (p, r) = step(state, jnp.int32(t), args, traj)
+        state, (p, r) = step(state, jnp.int32(t), args, traj, period)
         pos.append(p)
         rmse.append(r)
     return jnp.stack(pos), jnp.stack(rmse)

@@ -232,11 +232,18 @@ def _make_train_chunk(model_cfg: models.ModelConfig, train_cfg: TrainConfig, gcf
                                        gcfg=gcfg, num_object=num_object, multi_step=train_cfg.multi_step, dt_s=dt_s)
             return mse, mse_p
         (loss, loss_p), grads = jax.value_and_grad(f, has_aux=True)(params)
-        updates, opt_state = opt.update(grads, opt_state, params)
-        updates = jax.tree.map(lambda u: scale * u, updates)
-        new_params = optax.apply_updates(params, updates)
-        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(active, a, b), new, old)
-        return (keep(new_params, params), keep(opt_state, carry[1]), scale, norm), (loss, loss_p)
+
+        def update(operands):
+            grads, opt_state, params = operands
+            updates, opt_state = opt.update(grads, opt_state, params)
+            updates = jax.tree.map(lambda u: scale * u, updates)
+            return optax.apply_updates(params, updates), opt_state
+
+        # An inactive step keeps params and Adam state as they are. A conditional rather than
+        # jnp.where(active, new, old): the select made XLA copy the whole carry (params + Adam
+        # moments, 6 MB) in every step and read both versions; the conditional updates in place.
+        params, opt_state = jax.lax.cond(active, update, lambda ops: (ops[2], ops[1]), (grads, opt_state, params))
+        return (params, opt_state, scale, norm), (loss, loss_p)
 
     @jax.jit
     def chunk(params, opt_state, scale, norm, batches, active, epoch, first_step):
