@@ -56,8 +56,7 @@ def _graph(rng, n=N_OBJ + 3, e=N_EDGES, f=23):
 
 
 def bench_jax(repeats: int, quick: bool) -> dict:
-    import sys as _sys
-    T = _sys.modules["deformjax.dynamics.train"]
+    from deformjax.dynamics import training as T
     cfg = models.ModelConfig.thesis("propnet")
     tcfg = T.TrainConfig()
     state = T._init_state(cfg, tcfg)
@@ -95,7 +94,7 @@ def bench_jax(repeats: int, quick: bool) -> dict:
     out["forward_ms_b1_unfactorised"] = _median_ms(lambda: fwd_naive(params, gs[0]), repeats, inner=50)
 
     # rollouts on an analytic 800-frame trajectory (34 object nodes + 3 fingertips)
-    from deformjax.dynamics.rollout import ModelVelocity, _with_static, rollout_loop, rollout_many, rollout_trajectory
+    from deformjax.dynamics.rollouts import ModelVelocity, _with_static, rollout_loop, rollout_many, rollout_trajectory
     gcfg = G.GraphConfig()
     frames = 200 if quick else 800
     tracks = [D.demo_tracks(seed=s, frames=frames, num_nodes=N_OBJ, capacity=N_OBJ) for s in range(16)]
@@ -109,7 +108,7 @@ def bench_jax(repeats: int, quick: bool) -> dict:
     out["rollout_edges"] = int(trajs[0].object_senders.shape[1] + 3 * N_OBJ)
     # edges the model sees per rollout step: object edges + the active contact candidates, up to
     # this many (see rollout.make_step; frames with more active contacts use all 3 M)
-    from deformjax.dynamics.rollout import default_contact_capacity
+    from deformjax.dynamics.rollouts import default_contact_capacity
     out["rollout_contact_capacity"] = default_contact_capacity(N_OBJ)
     out["rollout_model_edges"] = int(trajs[0].object_senders.shape[1] + out["rollout_contact_capacity"])
     out["rollout_800_scan_ms"] = _median_ms(lambda: rollout_trajectory(vel, args, t0, N_OBJ, gcfg, 10_000), repeats)

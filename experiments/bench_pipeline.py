@@ -76,7 +76,7 @@ def main(argv=None) -> int:
 
     # training step time at batch 1, thesis-size models, on this trajectory's graphs
     data = importlib.import_module("deformjax.dynamics.data")
-    train_mod = importlib.import_module("deformjax.dynamics.train")
+    train_mod = importlib.import_module("deformjax.dynamics.training")
     models = importlib.import_module("deformjax.dynamics.models")
     ds = data.build_dataset([run.load_track(tr)], split={"train": [0], "val": [0], "test": [0]})
     steps = {}

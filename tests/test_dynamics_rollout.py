@@ -1,4 +1,4 @@
-"""Rollouts (deformjax.dynamics.rollout): the cheating-model test, scan == loop, vmap == one by one."""
+"""Rollouts (deformjax.dynamics.rollouts): the cheating-model test, scan == loop, vmap == one by one."""
 
 import jax
 import jax.numpy as jnp
@@ -8,7 +8,7 @@ import pytest
 from deformjax.dynamics import data as D
 from deformjax.dynamics import graph as G
 from deformjax.dynamics import models
-from deformjax.dynamics.rollout import (LabelVelocity, ModelVelocity, _with_static, default_contact_capacity, horizon,
+from deformjax.dynamics.rollouts import (LabelVelocity, ModelVelocity, _with_static, default_contact_capacity, horizon,
                                         rollout, rollout_loop, rollout_many, rollout_trajectory)
 
 CFG = G.GraphConfig()

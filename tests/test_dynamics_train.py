@@ -1,4 +1,4 @@
-"""Training (deformjax.dynamics.train): plateau rule, learning, resume, corrupt checkpoints, sharding."""
+"""Training (deformjax.dynamics.training): plateau rule, learning, resume, corrupt checkpoints, sharding."""
 
 import json
 import os
@@ -14,7 +14,7 @@ from hypothesis import given, strategies as st
 
 from deformjax.dynamics import data as D
 from deformjax.dynamics import models
-from deformjax.dynamics.train import (TrainConfig, _init_optimizer, _plateau_update, _step_settings, evaluate,
+from deformjax.dynamics.training import (TrainConfig, _init_optimizer, _plateau_update, _step_settings, evaluate,
                                       load_model, train)
 
 MODEL = models.ModelConfig.small("propnet")
@@ -147,7 +147,7 @@ _SHARDED = textwrap.dedent("""
     import json, sys
     import jax, numpy as np
     from deformjax.dynamics import data as D, models, train as _
-    T = sys.modules["deformjax.dynamics.train"]
+    from deformjax.dynamics import training as T
     from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
     assert len(jax.devices()) == 4, jax.devices()
     ds = D.build_dataset([D.demo_tracks(seed=s, frames=20, num_nodes=8, capacity=10) for s in range(3)])
@@ -192,7 +192,7 @@ def test_noise_and_multi_step_options_train(dataset, tmp_path):
 def test_multi_step_loss_feeds_back_predicted_state(dataset):
     """k=2: the second frame's object rows are x + dt v_hat and [v_hat, v(t), ..., v(t-4)]."""
     from deformjax.dynamics import graph as G
-    from deformjax.dynamics.train import _gather, loss_terms
+    from deformjax.dynamics.training import _gather, loss_terms
     params = models.init_params(MODEL, jax.random.key(5))
     norm = G.Normalisation(*[jnp.asarray(x) for x in dataset.normalisation])
     i = int(np.flatnonzero((dataset.trajectory == dataset.split["train"][0]) & (dataset.frame == 6))[0])
@@ -220,7 +220,7 @@ def test_multi_step_loss_feeds_back_predicted_state(dataset):
 def test_train_chunk_skips_inactive_steps_and_matches_plain_adam(dataset):
     """The jitted chunk (a lax.scan whose inactive steps leave params and Adam state alone, via a
     conditional) equals plain optax Adam over the active steps."""
-    T = sys.modules["deformjax.dynamics.train"]
+    from deformjax.dynamics import training as T
     cfg = TrainConfig(batch_size=2, seed=0)
     state = T._init_state(MODEL, cfg)
     norm = T.G.Normalisation(*[jnp.asarray(x) for x in dataset.normalisation])

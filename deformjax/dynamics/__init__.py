@@ -1,10 +1,13 @@
 """Deformation dynamics (thesis Chapter 4): graph state, IN / PropNet, training, rollouts.
 
+The modules are named ``training`` and ``rollouts`` so the package's functions ``train`` and
+``rollout`` do not shadow them.
+
 Files follow the data's path: ``graph.py`` (Section 4.1: the graph state, contact edges,
 Savitzky-Golay velocities, features, normalisation), ``models.py`` (Section 4.2: Algorithms 6-7 as
 segment-sum message passing in Flax linen), ``data.py`` (Section 4.3: datasets from track files,
-split 16/2/2), ``train.py`` (Section 4.4: optax Adam + reduce-on-plateau, orbax checkpoints,
-resume, data-parallel sharding), ``rollout.py`` (Section 4.4.1: Eq. 4.2 rollouts as one
+split 16/2/2), ``training.py`` (Section 4.4: optax Adam + reduce-on-plateau, orbax checkpoints,
+resume, data-parallel sharding), ``rollouts.py`` (Section 4.4.1: Eq. 4.2 rollouts as one
 ``lax.scan``, RMSE per frame and the 1 mm horizon).
 
 Library use (what ``deformjax reproduce`` calls)::
@@ -29,8 +32,8 @@ from deformjax.dynamics.graph import (Graph, GraphConfig, Normalisation, Traject
 from deformjax.dynamics.models import ModelConfig, PropNet, apply, init_params, num_params
 from deformjax.dynamics.data import (Dataset, build_dataset, demo_tracks, load_dataset, save_dataset,
                                      split_trajectories)
-from deformjax.dynamics.train import TrainConfig, TrainResult, TrainedModel, evaluate, load_model, train
-from deformjax.dynamics.rollout import RolloutResult, rollout, rollout_dataset
+from deformjax.dynamics.training import TrainConfig, TrainResult, TrainedModel, evaluate, load_model, train
+from deformjax.dynamics.rollouts import RolloutResult, rollout, rollout_dataset
 
 __all__ = [
     "Graph", "GraphConfig", "Normalisation", "Trajectory", "concatenate_graphs", "contact_edges",

@@ -361,7 +361,7 @@ def model_config(ctx: Context, model: str):
 
 
 def train_config(ctx: Context):
-    tr = require("deformjax.dynamics.train", "train", "issue 5, dynamics")
+    tr = require("deformjax.dynamics.training", "train", "issue 5, dynamics")
     p = ctx.preset
     return tr.TrainConfig(epochs=p.epochs, batch_size=p.batch_size, seed=p.seed)
 
@@ -374,14 +374,14 @@ def _validate_model(path: Path) -> None:
 
 
 def train(ctx: Context, ds_result: StageResult, obj: str, model: str) -> StageResult:
-    """Train ``model`` ("in" or "propnet") on ``obj``'s dataset (``deformjax.dynamics.train``:
+    """Train ``model`` ("in" or "propnet") on ``obj``'s dataset (``deformjax.dynamics.training``:
     Adam, reduce-on-plateau, orbax checkpoints every epoch). Resumable: an interrupted training
     continues from its last checkpoint on the next run."""
     mcfg, tcfg = model_config(ctx, model), train_config(ctx)
     settings = {"version": TRAIN_VERSION, "model": mcfg.to_dict(), "train": tcfg.to_dict()}
 
     def build(out: Path):
-        tr = require("deformjax.dynamics.train", "train", "issue 5, dynamics")
+        tr = require("deformjax.dynamics.training", "train", "issue 5, dynamics")
         models = require("deformjax.dynamics.models", "train", "issue 5, dynamics")
         ds = load_dataset(ds_result)
         work = out / "model"
@@ -414,8 +414,8 @@ def rollout(ctx: Context, ds_result: StageResult, model_result: StageResult, obj
     settings = {"version": ROLLOUT_VERSION, "periods": periods, "threshold_m": 1e-3}
 
     def build(out: Path):
-        tr = require("deformjax.dynamics.train", "rollout", "issue 5, dynamics")
-        ro = require("deformjax.dynamics.rollout", "rollout", "issue 5, dynamics")
+        tr = require("deformjax.dynamics.training", "rollout", "issue 5, dynamics")
+        ro = require("deformjax.dynamics.rollouts", "rollout", "issue 5, dynamics")
         ds = load_dataset(ds_result)
         trained = tr.load_model(model_result.path / "model", "best")
         rmse = []
