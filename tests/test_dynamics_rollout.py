@@ -1,5 +1,7 @@
 """Rollouts (deformjax.dynamics.rollouts): the cheating-model test, scan == loop, vmap == one by one."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -75,6 +77,10 @@ def test_rollout_api_and_horizon(trajs, model):
     assert r.positions.shape == (40, M, 3) and r.rmse_m.shape == (40,) and r.rmse_m[0] == 0
     assert r.horizon_frames == horizon(r.rmse_m)
     assert horizon(np.array([0, 1e-4, 2e-3, 5e-4])) == 2 and horizon(np.zeros(5)) is None
+    assert horizon(np.array([0, 1e-4, np.nan, np.inf])) == 2          # a blown-up rollout has left 1 mm
+    assert r.diverged_frame is None and r.summary()["diverged_frame"] is None
+    blown = dataclasses.replace(r, rmse_m=np.concatenate([r.rmse_m[:5], np.full(35, np.nan)]))
+    assert blown.diverged_frame == 5
     with pytest.raises(ValueError, match="T"):
         rollout(MODEL, params, norm, trajs[0], T=0)
 

@@ -74,6 +74,7 @@ def main(args: argparse.Namespace) -> int:
     fig.savefig(os.path.join(out, "rollout.png"), dpi=110)
     plt.close(fig)
     for r in results:
+        blown = f", diverged (non-finite) from frame {r['diverged_frame']}" if r["diverged_frame"] is not None else ""
         print(f"{r['trajectory']} T={r['period']}: mean RMSE {r['rmse_mean_m'] * 1e3:.3f} mm, "
-              f"1 mm horizon {r['horizon_frames']}")
+              f"1 mm horizon {r['horizon_frames']}{blown}")
     return 0

@@ -293,14 +293,23 @@ class RolloutResult:
     period: int
     threshold_m: float = THRESHOLD_M
 
+    @property
+    def diverged_frame(self) -> int | None:
+        """First frame whose RMSE is not finite (the rollout blew up), None if it never does."""
+        bad = np.flatnonzero(~np.isfinite(self.rmse_m))
+        return int(bad[0]) if len(bad) else None
+
     def summary(self) -> dict:
         return {"period": self.period, "frames": int(len(self.rmse_m)), "horizon_frames": self.horizon_frames,
                 "rmse_mean_m": float(np.mean(self.rmse_m[1:])) if len(self.rmse_m) > 1 else 0.0,
-                "rmse_final_m": float(self.rmse_m[-1]), "threshold_m": self.threshold_m}
+                "rmse_final_m": float(self.rmse_m[-1]), "threshold_m": self.threshold_m,
+                "diverged_frame": self.diverged_frame}
 
 
 def horizon(rmse_m: np.ndarray, threshold_m: float = THRESHOLD_M) -> int | None:
-    over = np.flatnonzero(np.asarray(rmse_m) > threshold_m)
+    """First frame whose RMSE exceeds ``threshold_m``; a non-finite RMSE (a rollout that blew up)
+    counts as exceeding it. None if no frame does."""
+    over = np.flatnonzero(~(np.asarray(rmse_m) <= threshold_m))
     return int(over[0]) if len(over) else None
 
 
