@@ -107,7 +107,7 @@ def test_normalisation_round_trip_and_range():
 
 def test_dataset_labels_and_round_trip(tmp_path):
     tracks = [D.demo_tracks(seed=i, frames=25, num_nodes=8, capacity=10) for i in range(3)]
-    ds = D.build_dataset(tracks, seed=0)
+    ds = D.build_dataset(tracks, seed=0, trim_slots=False)        # slot layout of the tracks (trimming: below)
     assert ds.num_samples == 3 * 24
     tr = G.trajectory_from_tracks(tracks[1], ds.graph_cfg)
     i = np.flatnonzero((ds.trajectory == 1) & (ds.frame == 10))[0]
@@ -152,3 +152,36 @@ def test_concatenated_batch_offsets_nodes():
     for b in range(B):
         np.testing.assert_array_equal(np.asarray(c.senders[b * E:(b + 1) * E]), g.senders[b] + b * N)
         np.testing.assert_array_equal(np.asarray(c.nodes[b * N:(b + 1) * N]), g.nodes[b])
+
+
+def test_unused_tracker_slots_are_trimmed_without_changing_predictions():
+    """A tracker with 40 slots that uses 10 gives graphs of 16 + 3 nodes (slots rounded up to 8);
+    the features, labels, normalisation and a model's velocities of the used slots are those of the
+    untrimmed dataset (fingertips renumbered from 40-42 to 16-18)."""
+    from deformjax.dynamics import models
+    import jax
+    tracks = [D.demo_tracks(seed=i, frames=20, num_nodes=10, capacity=40) for i in range(3)]
+    assert D.used_slots(tracks) == 16
+    full = D.build_dataset(tracks, seed=0, trim_slots=False)
+    trim = D.build_dataset(tracks, seed=0)
+    assert full.nodes.shape[1] == 43 and trim.nodes.shape[1] == 19
+    keep = np.r_[0:16, 40:43]                                    # used slots, then the fingertips
+    np.testing.assert_array_equal(trim.nodes, full.nodes[:, keep])
+    np.testing.assert_array_equal(trim.node_mask, full.node_mask[:, keep])
+    np.testing.assert_array_equal(trim.targets, full.targets[:, keep])
+    for a, b in zip(trim.normalisation, full.normalisation):
+        np.testing.assert_array_equal(a, b)
+    renumber = np.full(43, -1)
+    renumber[keep] = np.arange(19)
+    for i in (0, 25, 50):
+        e_full = {(renumber[s], renumber[r]) for s, r, m in zip(full.senders[i], full.receivers[i], full.edge_mask[i]) if m}
+        e_trim = {(s, r) for s, r, m in zip(trim.senders[i], trim.receivers[i], trim.edge_mask[i]) if m}
+        assert e_full == e_trim and (-1, -1) not in e_full
+    cfg = models.ModelConfig.small()
+    params = models.init_params(cfg, jax.random.key(0))
+    for i in (5, 30):
+        g_full = jax.tree.map(lambda a: a[0], full.graphs(np.array([i]))[0])
+        g_trim = jax.tree.map(lambda a: a[0], trim.graphs(np.array([i]))[0])
+        v_full = np.asarray(models.apply(cfg, params, G.normalise_graph(full.normalisation, g_full)))
+        v_trim = np.asarray(models.apply(cfg, params, G.normalise_graph(trim.normalisation, g_trim)))
+        np.testing.assert_allclose(v_trim, v_full[keep], atol=1e-5)

@@ -122,14 +122,37 @@ def _compact_edges(senders, receivers, mask, capacity: int):
     return take(senders), take(receivers), take(mask)
 
 
+def used_slots(tracks_list: Sequence[Tracks], multiple: int = 8) -> int:
+    """The object slots the trajectories need: one past the highest slot present in any frame,
+    rounded up to ``multiple`` (so datasets of similar trackers share compiled shapes)."""
+    highest = max((int(np.flatnonzero(np.asarray(t.node_mask).any(axis=0)).max(initial=-1)) for t in tracks_list),
+                  default=-1)
+    return max(multiple, -(-(highest + 1) // multiple) * multiple)
+
+
+def _first_slots(t: Tracks, M: int) -> Tracks:
+    """``t`` with its object slots cut to the first M (the rest must be unused)."""
+    if t.positions.shape[1] <= M:
+        return t
+    assert not np.asarray(t.node_mask)[:, M:].any(), "only unused slots may be cut"
+    return dataclasses.replace(t, positions=t.positions[:, :M], node_mask=t.node_mask[:, :M],
+                               adjacency=t.adjacency[:, :M, :M])
+
+
 def build_dataset(tracks_list: Sequence[Tracks | str | os.PathLike], graph_cfg: G.GraphConfig = G.GraphConfig(),
                   *, seed: int = 0, names: Sequence[str] | None = None,
-                  split: dict[str, list[int]] | None = None, edge_capacity: int | None = None) -> Dataset:
+                  split: dict[str, list[int]] | None = None, edge_capacity: int | None = None,
+                  trim_slots: bool = True) -> Dataset:
     """Build the padded graph dataset of Section 4.3 from tracked trajectories.
 
     tracks_list: ``Tracks`` objects or paths of track files (``deformjax track`` output).
     seed: seeds the 80/10/10 split by trajectory (:func:`split_trajectories`); ``split`` overrides it.
     edge_capacity: fixed edge count per graph (default: the most any frame needs).
+    trim_slots: drop the tracker's object slots that no frame of any trajectory uses (keeping the
+      used ones, rounded up to a multiple of 8; see :func:`used_slots`). A tracker with capacity
+      M=128 that settles at 34 nodes would otherwise give graphs of 131 nodes of which 94 are
+      padding, and the node MLPs cost as much as the edges. Speed only: padded slots are masked
+      everywhere, so the model's predictions are unchanged.
     Raises ``ValueError`` naming the trajectory and frame for non-finite input.
     """
     if len(tracks_list) == 0:
@@ -147,6 +170,9 @@ def build_dataset(tracks_list: Sequence[Tracks | str | os.PathLike], graph_cfg: 
         raise ValueError(f"build_dataset: the trajectories have different frame periods {sorted(dts)} s; "
                          f"resample them to one rate first")
     M = max(t.positions.shape[1] for t in loaded)
+    if trim_slots:
+        M = min(M, used_slots(loaded))
+        loaded = [_first_slots(t, M) for t in loaded]
     cap_obj = max(G.object_edge_capacity(np.asarray(t.adjacency) & np.asarray(t.node_mask)[:, :, None]
                                          & np.asarray(t.node_mask)[:, None, :]) for t in loaded)
     trajs = [G.trajectory_from_tracks(t, graph_cfg, num_object=M, object_edge_capacity_=cap_obj, name=src)
