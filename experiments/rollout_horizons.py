@@ -45,13 +45,11 @@ def reference_rmse(traj, period: int, kind: str) -> np.ndarray:
     mask = np.asarray(traj.node_mask, bool)
     M, dt = int(traj.num_object), float(traj.dt_s)
     pred = np.empty_like(x[:, :M])
-    for t in range(len(x)):
-        start = (t // period) * period
-        if kind == "zero" or t == start:
-            pred[t] = x[start, :M]
-        else:                                                     # labels, Eq. 4.2
-            pred[t] = pred[t - 1] + dt * v[t, :M]
-    present = mask[:, :M] & mask[(np.arange(len(x)) // period) * period, :M]
+    pred[0] = x[0, :M]
+    for t in range(len(x) - 1):                                   # frame t predicts frame t+1
+        state = x[t, :M] if t % period == 0 else pred[t]           # a fresh observation every T frames
+        pred[t + 1] = state if kind == "zero" else state + dt * v[t + 1, :M]     # labels: Eq. 4.2
+    present = mask[:, :M] & mask[(np.maximum(np.arange(len(x)) - 1, 0) // period) * period, :M]
     err = ((pred - x[:, :M]) ** 2).sum(-1) * present
     return np.sqrt(err.sum(1) / np.maximum(present.sum(1), 1))
 
@@ -75,6 +73,11 @@ def main(argv=None) -> int:
         entry = {"source": ds.sources[i], "by_period": {}}
         for T in a.period:
             r = rollout(model.model_cfg, model.params, model.normalisation, traj, T=T, graph_cfg=model.graph_cfg)
+            if T == 1:                                            # every segment is one frame long
+                entry["by_period"]["1"] = {"model_rmse_mean_m": float(np.nanmean(r.rmse_m[1:])),
+                                           "zero_rmse_mean_m": float(reference_rmse(traj, 1, "zero")[1:].mean()),
+                                           "labels_rmse_mean_m": float(reference_rmse(traj, 1, "labels")[1:].mean())}
+                continue
             entry["by_period"][str(T)] = {
                 "model": segment_horizons(r.rmse_m, T),
                 "zero": segment_horizons(reference_rmse(traj, T, "zero"), T),
