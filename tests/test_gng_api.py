@@ -134,3 +134,18 @@ def test_min_iters_and_max_iters_bound_the_adaptation_loop():
     qe = ref.quantization_error(np.asarray(moved.positions, np.float64), np.asarray(moved.node_mask),
                                 far.astype(np.float64), mask)
     np.testing.assert_allclose(float(info.qe), qe, rtol=1e-5)
+
+
+@pytest.mark.parametrize("cfg", [BCGNG_THESIS, BCGNG_BATCH], ids=["bcgng-thesis", "bcgng-batch"])
+def test_min_iters_does_not_grow_the_first_graph_past_qe_max(cfg):
+    """min_iters is a bound on ADAPTATION; C-GNG/BC-GNG's first-frame growth still stops at
+    QE_max (the thesis growth used to insert a node per iteration until min_iters growth
+    iterations had run), so a large min_iters only adapts the grown graph longer (a settle on
+    frame 1)."""
+    points, mask = box_cloud(seed=2)
+    base, base_info = gng.fit(points, mask, cfg, KEY)
+    n = int(base_info.iterations) + 20                            # more than the growth needed
+    settled, info = gng.fit(points, mask, cfg.replace(min_iters=n, max_iters=n), KEY)
+    assert int(np.sum(settled.node_mask)) == int(np.sum(base.node_mask))
+    assert bool(info.converged) and not bool(info.saturated)
+    check_graph(settled)

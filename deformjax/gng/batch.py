@@ -30,7 +30,7 @@ import optax
 
 from .growing import grow_batch
 from .nearest import Winners, masked_mean, nearest_two
-from .online import outlier_weight
+from .online import _min_growth_iterations, outlier_weight
 from .state import GNGState, init_graph
 
 
@@ -140,10 +140,11 @@ def grow_batch_gng(points, mask, compact_points, n_valid, key, cfg, max_iters: i
     """
     state = init_graph(compact_points, n_valid, key, cfg)
     n_valid_f = n_valid.astype(jnp.float32)
+    min_grow = _min_growth_iterations(cfg)
 
     def cond(c):
         _, _, qe, it, sat = c
-        return (it < cfg.min_iters) | ((qe > cfg.qe_max) & (it < max_iters) & ~sat)
+        return (it < min_grow) | ((qe > cfg.qe_max) & (it < max_iters) & ~sat)
 
     def body(c):
         s, w, qe, it, sat = c

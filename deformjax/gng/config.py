@@ -68,7 +68,8 @@ class Config:
         ``max_iters`` times, stopping as soon as QE <= QE_max. An iteration is one pass over the
         frame's valid points for C-GNG (Alg. 4), one batch update for BC-GNG (Alg. 5) and one
         block of ``lam`` samples followed by GROWING for GNG (Alg. 1, with QE checked after every
-        GROWING step).
+        GROWING step). The first-frame growth of C-GNG/BC-GNG is not bound by ``min_iters``
+        (it stops at QE_max), so on frame 1 a large ``min_iters`` settles the grown graph.
       grow_max_iters: cap on the first-frame growth iterations of C-GNG/BC-GNG (blocks of ``lam``
         samples for ``growth="thesis"``, batch iterations for ``"batch"``).
       grow_eps_b, grow_eps_n, grow_max_age: the GNG settings C-GNG and BC-GNG grow frame 1 with

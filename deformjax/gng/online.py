@@ -131,6 +131,13 @@ def growth_iteration(state, compact_points, n_valid, key, cfg):
     return grow_one(state, cfg.alpha)
 
 
+def _min_growth_iterations(cfg) -> int:
+    """``min_iters`` bounds GNG's per-frame loop (its ADAPTATION is GROWING); the first-frame
+    growth of C-GNG/BC-GNG stops as soon as QE <= QE_max, whatever ``min_iters`` asks of their
+    ADAPTATION (otherwise a large ``min_iters`` would keep inserting nodes past QE_max)."""
+    return cfg.min_iters if cfg.method == "gng" else 1
+
+
 def grow_gng(points, mask, compact_points, n_valid, key, cfg, max_iters: int):
     """Algorithm 1 (GNG from scratch) with GROWING every ``lam`` samples and QE after each GROWING.
 
@@ -138,10 +145,11 @@ def grow_gng(points, mask, compact_points, n_valid, key, cfg, max_iters: int):
     """
     k_init, k_loop = jax.random.split(key)
     state = init_graph(compact_points, n_valid, k_init, cfg)
+    min_grow = _min_growth_iterations(cfg)
 
     def cond(c):
         _, qe, it, sat = c
-        return (it < cfg.min_iters) | ((qe > cfg.qe_max) & (it < max_iters) & ~sat)
+        return (it < min_grow) | ((qe > cfg.qe_max) & (it < max_iters) & ~sat)
 
     def body(c):
         s, _, it, sat = c
