@@ -149,3 +149,23 @@ def test_min_iters_does_not_grow_the_first_graph_past_qe_max(cfg):
     assert int(np.sum(settled.node_mask)) == int(np.sum(base.node_mask))
     assert bool(info.converged) and not bool(info.saturated)
     check_graph(settled)
+
+
+def test_settle_iters_adapts_frame_one_longer_and_the_graph_creeps_less():
+    """Beyond the thesis: settle_iters runs more ADAPTATION on frame 1 (node count unchanged);
+    on a resting cloud the settled graph then moves less in the following frames."""
+    points, mask = box_cloud(seed=3)
+    frames = np.repeat(points[None], 6, axis=0)
+    masks = np.repeat(mask[None], 6, axis=0)
+    cfg = BCGNG_BATCH
+    _, info0 = gng.fit(points, mask, cfg, KEY)
+    settled, info1 = gng.fit(points, mask, cfg.replace(settle_iters=40), KEY)
+    assert int(info1.iterations) >= int(info0.iterations) + 39 and int(info1.n_nodes) == int(info0.n_nodes)
+    creep = []
+    for c in (cfg, cfg.replace(settle_iters=40)):
+        st, _ = gng.track(frames, masks, c, KEY)
+        x, m = np.asarray(st.positions), np.asarray(st.node_mask).all(0)
+        creep.append(np.linalg.norm(x[-1, m] - x[1, m], axis=-1).mean())
+    assert creep[1] < 0.5 * creep[0]
+    with pytest.raises(ValueError, match="settle_iters"):
+        cfg.replace(settle_iters=-1)

@@ -66,6 +66,8 @@ def _fit_frame(points, mask, key, cfg: Config):
     state, qe, iterations, saturated = grow(points, mask, compact_points, n_valid, k_grow, cfg, max_grow)
     if cfg.method != "gng":
         state = reset_optimizer(state, cfg)
+        if cfg.settle_iters > cfg.min_iters:      # beyond the thesis: settle the grown graph
+            cfg = cfg.replace(min_iters=cfg.settle_iters, max_iters=max(cfg.max_iters, cfg.settle_iters))
         if cfg.method == "cgng":
             state, qe, more = adapt_cgng(state, points, mask, compact_points, n_valid, k_adapt, cfg)
         else:

@@ -70,6 +70,11 @@ class Config:
         block of ``lam`` samples followed by GROWING for GNG (Alg. 1, with QE checked after every
         GROWING step). The first-frame growth of C-GNG/BC-GNG is not bound by ``min_iters``
         (it stops at QE_max), so on frame 1 a large ``min_iters`` settles the grown graph.
+      settle_iters: beyond the thesis (0 = off, the thesis): C-GNG/BC-GNG run at least this many
+        ADAPTATION iterations on frame 1 after its growth, so the grown graph settles before
+        tracking starts. Without it the nodes creep toward where ADAPTATION puts them for tens of
+        frames (about 0.1 mm per frame on a resting sponge, one iteration per frame), which a
+        dynamics model then sees as motion.
       grow_max_iters: cap on the first-frame growth iterations of C-GNG/BC-GNG (blocks of ``lam``
         samples for ``growth="thesis"``, batch iterations for ``"batch"``).
       grow_eps_b, grow_eps_n, grow_max_age: the GNG settings C-GNG and BC-GNG grow frame 1 with
@@ -101,6 +106,7 @@ class Config:
     growth: str = "thesis"
     min_iters: int = 1
     max_iters: int = 100
+    settle_iters: int = 0
     grow_max_iters: int = 2000
     grow_eps_b: float = 0.1
     grow_eps_n: float = 0.005
@@ -124,7 +130,7 @@ class Config:
         if int(self.capacity) != self.capacity or self.capacity < 3:
             raise ValueError(f"Config.capacity must be an integer >= 3 (node slots), got {self.capacity!r}")
         for name in ("capacity", "max_age", "grow_max_age", "lam", "max_iters", "grow_max_iters",
-                     "batch_adapt_iters", "min_iters"):
+                     "batch_adapt_iters", "min_iters", "settle_iters"):
             value = getattr(self, name)
             if isinstance(value, float) and value.is_integer():
                 object.__setattr__(self, name, int(value))  # 128.0 -> 128: used as array sizes
@@ -140,6 +146,8 @@ class Config:
                 raise ValueError(f"Config.{name} must be an integer >= 1, got {value!r}")
         if int(self.min_iters) != self.min_iters or not 0 <= self.min_iters <= self.max_iters:
             raise ValueError(f"Config.min_iters must be an integer in [0, max_iters], got {self.min_iters!r}")
+        if int(self.settle_iters) != self.settle_iters or self.settle_iters < 0:
+            raise ValueError(f"Config.settle_iters must be an integer >= 0 (0 = off), got {self.settle_iters!r}")
         if not 0.0 < self.alpha <= 1.0 or not 0.0 < self.decay <= 1.0:
             raise ValueError(f"Config.alpha and Config.decay must be in (0, 1], got {self.alpha!r}, {self.decay!r}")
         if self.sigma < 0:
