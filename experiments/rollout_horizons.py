@@ -29,12 +29,14 @@ THRESHOLD_M = 1e-3
 
 def segment_horizons(rmse_m: np.ndarray, period: int) -> list:
     """Per segment of ``period`` frames: frames after the observation until RMSE > 1 mm."""
+    from deformjax.dynamics.rollouts import horizon
+
     r = np.asarray(rmse_m, np.float64)
     out = []
     for start in range(0, len(r) - 1, period):
-        seg = r[start + 1:start + period + 1]
-        over = np.flatnonzero(~(seg <= THRESHOLD_M))
-        out.append(int(over[0]) + 1 if len(over) else f">{len(seg)}")
+        seg = r[start:start + period + 1]                         # seg[0]: the observed frame
+        h = horizon(np.concatenate([[0.0], seg[1:]]), THRESHOLD_M)
+        out.append(h if h is not None else f">{len(seg) - 1}")
     return out
 
 

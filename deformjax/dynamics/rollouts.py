@@ -139,6 +139,32 @@ def _fresh(traj: G.Trajectory, t, cfg: G.GraphConfig) -> RolloutState:
                         traj.object_senders[t], traj.object_receivers[t], traj.object_edge_mask[t])
 
 
+def _observe(state: RolloutState, t, traj: G.Trajectory, num_object: int, cfg: G.GraphConfig, period):
+    """The state at frame t (reset to the observation every ``period`` frames; fingertips always
+    observed) and its raw graph: object edges held, contact edges from the current positions."""
+    fresh = _fresh(traj, t, cfg)
+    state = jax.tree.map(lambda a, b: jnp.where(t % period == 0, a, b), fresh, state)
+    is_obj = jnp.arange(state.positions.shape[0]) < num_object
+    pos = jnp.where(is_obj[:, None], state.positions, traj.positions[t])
+    hist = jnp.where(is_obj[:, None, None], state.history, G.history_at(traj.velocities, t, cfg.history))
+    mask = jnp.where(is_obj, state.node_mask, traj.node_mask[t])
+    g = G.assemble_graph(pos, hist, mask, state.senders, state.receivers, state.edge_mask,
+                         num_object, cfg.contact_radius_m)
+    return state._replace(positions=pos, history=hist, node_mask=mask), g
+
+
+def _advance(state: RolloutState, v, t, traj: G.Trajectory, num_object: int):
+    """Eq. 4.2 for the object nodes, v(t+1) into their velocity history, and the RMSE of frame t+1."""
+    is_obj = (jnp.arange(state.positions.shape[0]) < num_object)
+    pos, hist = state.positions, state.history
+    new_pos = jnp.where(is_obj[:, None], pos + traj.dt_s * v, pos)                  # Eq. 4.2
+    new_hist = jnp.where(is_obj[:, None, None], jnp.concatenate([v[:, None], hist[:, :-1]], axis=1), hist)
+    scored = state.node_mask[:num_object] & traj.node_mask[t + 1, :num_object]
+    err2 = jnp.sum((new_pos[:num_object] - traj.positions[t + 1, :num_object]) ** 2, axis=-1)
+    rmse = jnp.sqrt(jnp.sum(err2 * scored) / jnp.maximum(jnp.sum(scored), 1))
+    return state._replace(positions=new_pos, history=new_hist), (new_pos[:num_object], rmse)
+
+
 def make_step(velocity_fn: VelocityFn, num_object: int, cfg: G.GraphConfig, period: int,
               contact_capacity: int | None = None):
     """``step(state, t, args, traj) -> (state, (positions_t+1 [M,3], rmse_t+1))`` (see module doc).
@@ -148,30 +174,13 @@ def make_step(velocity_fn: VelocityFn, num_object: int, cfg: G.GraphConfig, peri
     kept, default :func:`default_contact_capacity`), or the whole graph in a frame with more active
     contacts than that: the same velocities, less work (see :func:`_compact_contacts`)."""
     K = _contact_capacity(num_object, contact_capacity)
+    compact = K < G.NUM_FINGERTIPS * num_object
 
     def step(state: RolloutState, t, args, traj: G.Trajectory):
-        fresh = _fresh(traj, t, cfg)
-        state = jax.tree.map(lambda a, b: jnp.where(t % period == 0, a, b), fresh, state)
-        N = state.positions.shape[0]
-        is_obj = (jnp.arange(N) < num_object)
-        obs_hist = G.history_at(traj.velocities, t, cfg.history)
-        pos = jnp.where(is_obj[:, None], state.positions, traj.positions[t])
-        hist = jnp.where(is_obj[:, None, None], state.history, obs_hist)
-        mask = jnp.where(is_obj, state.node_mask, traj.node_mask[t])
-        g = G.assemble_graph(pos, hist, mask, state.senders, state.receivers, state.edge_mask,
-                             num_object, cfg.contact_radius_m)
-        if K < G.NUM_FINGERTIPS * num_object:
-            small, overflow = _compact_contacts(g, state.senders.shape[0], K)
-            v = _velocity(velocity_fn, args, g, small, overflow, t)
-        else:
-            v = velocity_fn(args, g, t)
-        new_pos = jnp.where(is_obj[:, None], pos + traj.dt_s * v, pos)          # Eq. 4.2
-        new_hist = jnp.where(is_obj[:, None, None], jnp.concatenate([v[:, None], hist[:, :-1]], axis=1), hist)
-        new_state = state._replace(positions=new_pos, history=new_hist, node_mask=mask)
-        scored = mask[:num_object] & traj.node_mask[t + 1, :num_object]
-        err2 = jnp.sum((new_pos[:num_object] - traj.positions[t + 1, :num_object]) ** 2, axis=-1)
-        rmse = jnp.sqrt(jnp.sum(err2 * scored) / jnp.maximum(jnp.sum(scored), 1))
-        return new_state, (new_pos[:num_object], rmse)
+        state, g = _observe(state, t, traj, num_object, cfg, period)
+        small, overflow = _compact_contacts(g, state.senders.shape[0], K) if compact else (None, False)
+        v = _velocity(velocity_fn, args, g, small, overflow, t)
+        return _advance(state, v, t, traj, num_object)
     return step
 
 
@@ -207,34 +216,16 @@ def make_batched_step(velocity_fn, num_object: int, cfg: G.GraphConfig, period: 
 
     def step(state: RolloutState, t, args, traj: G.Trajectory):
         def build(state, traj):
-            fresh = _fresh(traj, t, cfg)
-            state = jax.tree.map(lambda a, b: jnp.where(t % period == 0, a, b), fresh, state)
-            N = state.positions.shape[0]
-            is_obj = (jnp.arange(N) < num_object)
-            pos = jnp.where(is_obj[:, None], state.positions, traj.positions[t])
-            hist = jnp.where(is_obj[:, None, None], state.history, G.history_at(traj.velocities, t, cfg.history))
-            mask = jnp.where(is_obj, state.node_mask, traj.node_mask[t])
-            g = G.assemble_graph(pos, hist, mask, state.senders, state.receivers, state.edge_mask,
-                                 num_object, cfg.contact_radius_m)
+            state, g = _observe(state, t, traj, num_object, cfg, period)
             small, overflow = _compact_contacts(g, state.senders.shape[0], K) if compact else (None, False)
-            return state._replace(positions=pos, history=hist, node_mask=mask), g, small, overflow
+            return state, g, small, overflow
 
         state, graphs, small, overflow = jax.vmap(build)(state, traj)
         B, N = graphs.nodes.shape[:2]
         small = G.concatenate_graphs(small) if compact else None
         v = _velocity(velocity_fn, args, G.concatenate_graphs(graphs), small, jnp.any(overflow), t)
         v = v.reshape(B, N, -1)
-
-        def advance(state, v, traj):
-            is_obj = (jnp.arange(N) < num_object)
-            pos, hist = state.positions, state.history
-            new_pos = jnp.where(is_obj[:, None], pos + traj.dt_s * v, pos)          # Eq. 4.2
-            new_hist = jnp.where(is_obj[:, None, None], jnp.concatenate([v[:, None], hist[:, :-1]], axis=1), hist)
-            scored = state.node_mask[:num_object] & traj.node_mask[t + 1, :num_object]
-            err2 = jnp.sum((new_pos[:num_object] - traj.positions[t + 1, :num_object]) ** 2, axis=-1)
-            rmse = jnp.sqrt(jnp.sum(err2 * scored) / jnp.maximum(jnp.sum(scored), 1))
-            return state._replace(positions=new_pos, history=new_hist), (new_pos[:num_object], rmse)
-        return jax.vmap(advance)(state, v, traj)
+        return jax.vmap(lambda st, vv, tr: _advance(st, vv, t, tr, num_object))(state, v, traj)
     return step
 
 
