@@ -105,6 +105,26 @@ def test_normalisation_round_trip_and_range():
         np.testing.assert_array_equal(a, b)
 
 
+def test_standard_normalisation_is_the_z_score_of_present_rows():
+    rng = np.random.default_rng(1)
+    x = (rng.normal(size=(60, 7, 23)) * rng.uniform(1e-4, 2.0, 23) + rng.normal(size=23)).astype(np.float32)
+    x[..., 4] = -3.0  # constant feature keeps scale 1
+    y = (rng.normal(size=(60, 7, 3)) * [1e-3, 2e-3, 5e-4]).astype(np.float32)
+    m = rng.random((60, 7)) < 0.6
+    x[~m] = 1e3                                                   # padding rows must not count
+    norm = G.fit_normalisation(x, m, y, m, kind="standard")
+    xn = np.asarray(G.normalise_features(norm, x[m]), np.float64)
+    keep = np.arange(23) != 4
+    np.testing.assert_allclose(xn[:, keep].mean(0), 0.0, atol=1e-4)
+    np.testing.assert_allclose(xn[:, keep].std(0), 1.0, rtol=1e-4)
+    np.testing.assert_allclose(xn[:, 4], 0.0, atol=1e-6)
+    yn = np.asarray(G.normalise_targets(norm, y[m]), np.float64)
+    np.testing.assert_allclose(yn.mean(0), 0.0, atol=1e-4)
+    np.testing.assert_allclose(yn.std(0), 1.0, rtol=1e-4)
+    with pytest.raises(ValueError, match="unknown normalisation"):
+        G.fit_normalisation(x, m, y, m, kind="zscore")
+
+
 def test_dataset_labels_and_round_trip(tmp_path):
     tracks = [D.demo_tracks(seed=i, frames=25, num_nodes=8, capacity=10) for i in range(3)]
     ds = D.build_dataset(tracks, seed=0, trim_slots=False)        # slot layout of the tracks (trimming: below)

@@ -189,6 +189,23 @@ def test_noise_and_multi_step_options_train(dataset, tmp_path):
     assert res.history[-1]["val_mse"] < before
 
 
+def test_standard_normalisation_is_refitted_on_the_training_split_and_saved(dataset, tmp_path):
+    cfg = TrainConfig(epochs=1, batch_size=4, steps_per_call=32, eval_batch_size=32, normalisation="standard")
+    res = train(dataset, MODEL, cfg, tmp_path, progress=False)
+    idx = dataset.indices("train")
+    x = dataset.nodes[idx][dataset.node_mask[idx]].astype(np.float64)
+    y = dataset.targets[idx][dataset.target_mask[idx]].astype(np.float64)
+    for got, want in zip(res.normalisation, (x.mean(0), x.mean(0) + x.std(0), y.mean(0), y.mean(0) + y.std(0))):
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-7)
+    loaded = load_model(tmp_path)                       # rollouts read the normalisation the model saw
+    for a, b in zip(loaded.normalisation, res.normalisation):
+        np.testing.assert_array_equal(a, b)
+    assert loaded.train_cfg.normalisation == "standard"
+    assert not np.allclose(res.normalisation.target_max, dataset.normalisation.target_max)
+    with pytest.raises(ValueError, match="normalisation"):
+        TrainConfig(normalisation="z")
+
+
 def test_multi_step_loss_feeds_back_predicted_state(dataset):
     """k=2: the second frame's object rows are x + dt v_hat and [v_hat, v(t), ..., v(t-4)]."""
     from deformjax.dynamics import graph as G

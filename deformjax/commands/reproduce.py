@@ -28,6 +28,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="trajectories for training, validation and test")
     parser.add_argument("--frames", type=int, default=None, help="frames per trajectory (30 Hz)")
     parser.add_argument("--epochs", type=int, default=None, help="training epochs")
+    beyond = parser.add_argument_group(
+        "beyond the thesis", "stabilisers of the dynamics (README 'Limits'); all off by default, so the presets "
+        "reproduce the thesis' settings")
+    beyond.add_argument("--settle-iters", type=int, default=None, metavar="N",
+                        help="C-GNG/BC-GNG: at least N ADAPTATION iterations on frame 1, so the grown graph "
+                             "does not creep over the first frames (gng.Config.settle_iters; try 100)")
+    beyond.add_argument("--normalisation", choices=("minmax", "standard"), default=None,
+                        help="feature/label scaling for training: min-max (thesis) or the z-score")
+    beyond.add_argument("--velocity-noise", type=float, default=None, metavar="MPS",
+                        help="std (m/s) of training noise on the input velocity history")
+    beyond.add_argument("--multi-step", type=int, default=None, metavar="K",
+                        help="frames unrolled in the training loss")
     parser.add_argument("--only", nargs="+", default=None, metavar="EXPERIMENT",
                         help="run only these experiments (sequences runtime displacement correspondence training rollout)")
     parser.add_argument("--force", nargs="+", default=(), metavar="STAGE",
@@ -41,8 +53,19 @@ def main(args: argparse.Namespace) -> int:
     from deformjax.pipeline.run import EXPERIMENTS, reproduce
 
     try:
+        base = get_preset(args.preset)
+        gng_over = dict(base.gng_overrides)
+        if args.settle_iters is not None:
+            gng_over["settle_iters"] = args.settle_iters
+        train_over = dict(base.train_overrides)
+        for field, value in (("normalisation", args.normalisation), ("velocity_noise_mps", args.velocity_noise),
+                             ("multi_step", args.multi_step)):
+            if value is not None:
+                train_over[field] = value
         preset = get_preset(args.preset, objects=args.objects, trajectories=args.trajectories,
-                            split=args.split, frames=args.frames, epochs=args.epochs)
+                            split=args.split, frames=args.frames, epochs=args.epochs,
+                            gng_overrides=tuple(sorted(gng_over.items())),
+                            train_overrides=tuple(sorted(train_over.items())))
     except ValueError as err:
         print(f"deformjax reproduce: {err}", file=sys.stderr)
         return 2

@@ -26,6 +26,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--velocity-noise", type=float, default=0.0,
                         help="std (m/s) of noise on the input velocity history (beyond the thesis)")
     parser.add_argument("--multi-step", type=int, default=1, help="frames unrolled in the loss (beyond the thesis)")
+    parser.add_argument("--normalisation", choices=("minmax", "standard"), default="minmax",
+                        help="feature/label scaling: min-max to [0, 1] (thesis) or the z-score (beyond the "
+                             "thesis; the tracker's rare velocity jumps make min-max squeeze the typical "
+                             "velocities into a few hundredths of the range)")
     parser.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in OUTPUT")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -39,7 +43,7 @@ def main(args: argparse.Namespace) -> int:
         model_cfg = make(args.model, node_features=ds.graph_cfg.num_features)
         cfg = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, learning_rate=args.lr, seed=args.seed,
                           max_train_samples=args.max_train_samples, velocity_noise_mps=args.velocity_noise,
-                          multi_step=args.multi_step)
+                          multi_step=args.multi_step, normalisation=args.normalisation)
         result = train(ds, model_cfg, cfg, args.output, resume=args.resume, progress=not args.no_progress)
     except (ValueError, FileNotFoundError) as err:
         print(f"train: {err}", file=sys.stderr)

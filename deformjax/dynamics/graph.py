@@ -15,7 +15,8 @@ How the file is organised:
   2.3 cm sphere), :func:`node_features` (Section 4.1's [position, velocity, 5 past velocities] plus
   the one-hot [object, fingertip] attribute: 3 + 3 + 15 + 2 = 23 inputs) and
   :func:`observed_graph` (the raw graph of frame t).
-* :class:`Normalisation` -- min-max scaling to [0, 1] (Section 4.4) fitted on the training split;
+* :class:`Normalisation` -- min-max scaling to [0, 1] (Section 4.4; or the z-score, beyond the
+  thesis) fitted on the training split;
   the model maps normalised features to normalised velocities and the helpers convert both ways.
 
 Node layout of every graph of a trajectory with M object slots: rows ``0..M-1`` are the tracker's
@@ -324,10 +325,21 @@ def labels_at(traj: Trajectory, t):
 # Normalisation
 
 
-class Normalisation(NamedTuple):
-    """Min-max normalisation to [0, 1] (Section 4.4), per feature and per velocity component.
+NORMALISATIONS = ("minmax", "standard")
 
-    feature_min/feature_max: [F]; target_min/target_max: [3] (m/s). A constant feature keeps scale 1.
+
+class Normalisation(NamedTuple):
+    """Per-feature affine scaling ``(x - min) / (max - min)`` of the features and the labels.
+
+    feature_min/feature_max: [F]; target_min/target_max: [3] (m/s): the values mapped to 0 and 1.
+    A constant feature keeps scale 1. :func:`fit_normalisation` fits either kind:
+
+    * ``"minmax"`` (the thesis, Section 4.4): the training split's min and max, so everything lies
+      in [0, 1];
+    * ``"standard"`` (beyond the thesis): min = mean and max = mean + std, i.e. the z-score. The
+      tracker's rare jumps set the min-max range of the velocities (+-15-20 mm/s against a
+      standard deviation of 1-1.7 mm/s), so min-max squeezes the velocities a model must resolve
+      into a few hundredths of [0, 1], below the jitter of Adam's fixed-size steps.
     """
 
     feature_min: jax.Array
@@ -380,11 +392,19 @@ def normalise_graph(norm: Normalisation, graph: Graph) -> Graph:
 
 
 def fit_normalisation(nodes: np.ndarray, node_mask: np.ndarray, targets: np.ndarray,
-                      target_mask: np.ndarray) -> Normalisation:
-    """Min and max over the present nodes / labelled object nodes (call it on the training split)."""
+                      target_mask: np.ndarray, kind: str = "minmax") -> Normalisation:
+    """Fit :class:`Normalisation` over the present nodes / labelled object nodes (call it on the
+    training split). ``kind``: ``"minmax"`` (thesis) or ``"standard"`` (mean and standard deviation)."""
+    if kind not in NORMALISATIONS:
+        raise ValueError(f"unknown normalisation {kind!r}; choose from {NORMALISATIONS}")
     x = np.asarray(nodes)[np.asarray(node_mask, bool)]
     y = np.asarray(targets)[np.asarray(target_mask, bool)]
     if len(x) == 0 or len(y) == 0:
         raise ValueError("cannot fit the normalisation: the training split has no labelled nodes")
-    return Normalisation(x.min(0).astype(np.float32), x.max(0).astype(np.float32),
-                         y.min(0).astype(np.float32), y.max(0).astype(np.float32))
+    if kind == "minmax":
+        lo_x, hi_x, lo_y, hi_y = x.min(0), x.max(0), y.min(0), y.max(0)
+    else:  # float64 sums: 10^5-10^6 rows
+        mx, my = x.mean(0, dtype=np.float64), y.mean(0, dtype=np.float64)
+        lo_x, hi_x = mx, mx + x.std(0, dtype=np.float64)
+        lo_y, hi_y = my, my + y.std(0, dtype=np.float64)
+    return Normalisation(*[np.asarray(a, np.float32) for a in (lo_x, hi_x, lo_y, hi_y)])

@@ -54,6 +54,8 @@ class TrainConfig:
     plateau_patience follows PyTorch's meaning (bad epochs tolerated before a reduction).
     steps_per_call: optimizer steps per jitted ``lax.scan`` call (speed only; results identical).
     max_train_samples: use a seeded random subset of the training split (quick runs).
+    normalisation: ``"minmax"`` uses the dataset's min-max normalisation (thesis); ``"standard"``
+      refits the z-score on the training split (beyond the thesis, see ``graph.Normalisation``).
     data_parallel: number of devices to split each batch over (default: the most of
       ``jax.devices()`` that divides batch_size).
     """
@@ -71,6 +73,7 @@ class TrainConfig:
     eval_batch_size: int = 64
     velocity_noise_mps: float = 0.0
     multi_step: int = 1
+    normalisation: str = "minmax"
     max_train_samples: int | None = None
     data_parallel: int | None = None
     keep_checkpoints: int = 3
@@ -78,6 +81,8 @@ class TrainConfig:
     def __post_init__(self):
         if self.epochs < 1 or self.batch_size < 1 or self.steps_per_call < 1 or self.multi_step < 1:
             raise ValueError(f"TrainConfig: epochs, batch_size, steps_per_call and multi_step must be >= 1 ({self})")
+        if self.normalisation not in G.NORMALISATIONS:
+            raise ValueError(f"TrainConfig.normalisation must be one of {G.NORMALISATIONS}, got {self.normalisation!r}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -433,6 +438,17 @@ def evaluate(model_cfg, params, norm, ds: Dataset, split: str, batch_size: int =
     return {"mse": sse / max(cnt, 1), "mse_phys": sse_p / max(cnt, 1), "count": int(cnt)}
 
 
+def _normalisation(dataset: Dataset, kind: str) -> G.Normalisation:
+    """The dataset's own (min-max) normalisation, or the z-score refitted on its training split."""
+    if kind == "minmax":
+        norm = dataset.normalisation
+    else:
+        idx = dataset.indices("train")
+        norm = G.fit_normalisation(dataset.nodes[idx], dataset.node_mask[idx], dataset.targets[idx],
+                                   dataset.target_mask[idx], kind=kind)
+    return G.Normalisation(*[jnp.asarray(x) for x in norm])
+
+
 def train(dataset: Dataset, model_cfg: models.ModelConfig, train_cfg: TrainConfig = TrainConfig(),
           out_dir: str | os.PathLike = "runs/train", *, resume: bool = False, progress: bool = True,
           on_epoch_end: Callable[[dict], None] | None = None) -> TrainResult:
@@ -451,7 +467,7 @@ def train(dataset: Dataset, model_cfg: models.ModelConfig, train_cfg: TrainConfi
     if model_cfg.node_features != dataset.graph_cfg.num_features:
         raise ValueError(f"model_cfg.node_features={model_cfg.node_features} but the dataset's graphs have "
                          f"{dataset.graph_cfg.num_features} features")
-    norm = G.Normalisation(*[jnp.asarray(x) for x in dataset.normalisation])
+    norm = _normalisation(dataset, train_cfg.normalisation)
     gcfg = dataset.graph_cfg
     num_object = int(dataset.trajectories[0].num_object)
     dt_s = float(dataset.dt_s)
@@ -465,7 +481,7 @@ def train(dataset: Dataset, model_cfg: models.ModelConfig, train_cfg: TrainConfi
     history: list[dict] = []
     start_epoch, best_epoch, best_val = 0, 0, float("inf")
     meta_base = {"model_cfg": model_cfg.to_dict(), "train_cfg": train_cfg.to_dict(),
-                 "graph_cfg": gcfg.to_dict(), "normalisation": dataset.normalisation.to_dict(),
+                 "graph_cfg": gcfg.to_dict(), "normalisation": G.Normalisation(*map(np.asarray, norm)).to_dict(),
                  "dt_s": dt_s, "num_object": num_object, "sources": dataset.sources, "split": dataset.split}
 
     existing = os.path.isdir(ckpt_dir) and any(n.isdigit() for n in os.listdir(ckpt_dir))

@@ -52,6 +52,8 @@ class Preset:
       model_size: ``"thesis"`` (``dynamics.ModelConfig.thesis``, 491,003 parameters) or ``"small"``
         (``ModelConfig.small``, the same layout a few thousand parameters wide; ``tiny`` only).
       model_overrides: extra ``ModelConfig`` fields as (name, value) pairs.
+      train_overrides: extra ``dynamics.TrainConfig`` fields as (name, value) pairs (the
+        stabilisers beyond the thesis: ``normalisation``, ``velocity_noise_mps``, ``multi_step``).
       models: dynamics models to train.
       epochs: training epochs (thesis 20).
       batch_size: graphs per training step (thesis 1).
@@ -79,6 +81,7 @@ class Preset:
     gng_overrides: tuple[tuple[str, Any], ...] = ()
     model_size: str = "thesis"
     model_overrides: tuple[tuple[str, Any], ...] = ()
+    train_overrides: tuple[tuple[str, Any], ...] = ()
     models: tuple[str, ...] = MODELS
     epochs: int = 20
     batch_size: int = 1
@@ -135,6 +138,7 @@ class Preset:
         d = dataclasses.asdict(self)
         d["gng_overrides"] = dict(self.gng_overrides)
         d["model_overrides"] = dict(self.model_overrides)
+        d["train_overrides"] = dict(self.train_overrides)
         return d
 
 

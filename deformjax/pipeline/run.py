@@ -363,7 +363,7 @@ def model_config(ctx: Context, model: str):
 def train_config(ctx: Context):
     tr = require("deformjax.dynamics.training", "train", "issue 5, dynamics")
     p = ctx.preset
-    return tr.TrainConfig(epochs=p.epochs, batch_size=p.batch_size, seed=p.seed)
+    return tr.TrainConfig(epochs=p.epochs, batch_size=p.batch_size, seed=p.seed, **dict(p.train_overrides))
 
 
 def _validate_model(path: Path) -> None:
