@@ -13,7 +13,7 @@ per segment: with observation period T the rollout restarts from the observed gr
 0, T, 2T, ...; each segment's horizon is the number of frames after its observation until the
 RMSE first exceeds 1 mm (``">n"``: never within the segment). Test trajectories by default.
 
-    python experiments/rollout_horizons.py MODEL_DIR DATASET.npz [--split test] [-T 100 800]
+    python experiments/rollout_horizons.py MODEL_DIR DATASET.npz [--split test] [-T 100 800] [--which last]
 """
 
 from __future__ import annotations
@@ -62,13 +62,16 @@ def main(argv=None) -> int:
     p.add_argument("dataset", help="dataset file of `deformjax build-dataset`")
     p.add_argument("--split", default="test", choices=("train", "val", "test"))
     p.add_argument("-T", "--period", type=int, nargs="+", default=[100, 800])
+    p.add_argument("--which", default="best", choices=("best", "last"),
+                   help="checkpoint: lowest validation MSE (the thesis' selection) or the last epoch")
     a = p.parse_args(argv)
 
     from deformjax.dynamics import load_dataset, load_model, rollout
 
-    model = load_model(a.model)
+    model = load_model(a.model, a.which)
     ds = load_dataset(a.dataset)
-    out = {"model": a.model, "dataset": a.dataset, "split": a.split, "threshold_m": THRESHOLD_M,
+    out = {"model": a.model, "which": a.which, "epoch": model.best_epoch if a.which == "best" else model.epoch,
+           "dataset": a.dataset, "split": a.split, "threshold_m": THRESHOLD_M,
            "trajectories": []}
     for i in ds.split[a.split]:
         traj = ds.trajectories[i]

@@ -206,6 +206,23 @@ def test_standard_normalisation_is_refitted_on_the_training_split_and_saved(data
         TrainConfig(normalisation="z")
 
 
+def test_init_from_starts_at_the_source_parameters_and_keeps_its_normalisation(dataset, uninterrupted, tmp_path):
+    src = load_model(uninterrupted.out_dir)
+    frozen = TrainConfig(epochs=1, batch_size=4, steps_per_call=32, eval_batch_size=32, learning_rate=0.0)
+    res = train(dataset, MODEL, frozen, tmp_path / "a", progress=False, init_from=src)
+    for a, b in zip(jax.tree.leaves(res.params), jax.tree.leaves(src.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    want = evaluate(MODEL, src.params, src.normalisation, dataset, "val", 32)["mse"]
+    np.testing.assert_allclose(res.history[0]["val_mse"], want, rtol=1e-5)
+    with open(tmp_path / "a" / "config.json") as f:
+        assert json.load(f)["init_from"]["out_dir"] == os.fspath(uninterrupted.out_dir)
+    with pytest.raises(ValueError, match="normalisation"):
+        train(dataset, MODEL, TrainConfig(epochs=1, normalisation="standard"), tmp_path / "b", progress=False,
+              init_from=src)
+    with pytest.raises(ValueError, match="init_from is a model"):
+        train(dataset, models.ModelConfig.small("in"), frozen, tmp_path / "c", progress=False, init_from=src)
+
+
 def test_multi_step_loss_feeds_back_predicted_state(dataset):
     """k=2: the second frame's object rows are x + dt v_hat and [v_hat, v(t), ..., v(t-4)]."""
     from deformjax.dynamics import graph as G

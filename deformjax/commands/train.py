@@ -30,12 +30,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="feature/label scaling: min-max to [0, 1] (thesis) or the z-score (beyond the "
                              "thesis; the tracker's rare velocity jumps make min-max squeeze the typical "
                              "velocities into a few hundredths of the range)")
+    parser.add_argument("--init-from", default=None, metavar="RUN",
+                        help="start from the best parameters (and the normalisation) of another `deformjax "
+                             "train` output of the same model, with a fresh optimizer (fine-tuning, e.g. a few "
+                             "--multi-step epochs after single-step training)")
     parser.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in OUTPUT")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def main(args: argparse.Namespace) -> int:
-    from deformjax.dynamics import ModelConfig, TrainConfig, load_dataset, train
+    from deformjax.dynamics import ModelConfig, TrainConfig, load_dataset, load_model, train
 
     try:
         ds = load_dataset(args.dataset)
@@ -44,7 +48,9 @@ def main(args: argparse.Namespace) -> int:
         cfg = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, learning_rate=args.lr, seed=args.seed,
                           max_train_samples=args.max_train_samples, velocity_noise_mps=args.velocity_noise,
                           multi_step=args.multi_step, normalisation=args.normalisation)
-        result = train(ds, model_cfg, cfg, args.output, resume=args.resume, progress=not args.no_progress)
+        init = load_model(args.init_from, "best") if args.init_from else None
+        result = train(ds, model_cfg, cfg, args.output, resume=args.resume, progress=not args.no_progress,
+                       init_from=init)
     except (ValueError, FileNotFoundError) as err:
         print(f"train: {err}", file=sys.stderr)
         return 1

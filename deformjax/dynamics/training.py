@@ -451,7 +451,8 @@ def _normalisation(dataset: Dataset, kind: str) -> G.Normalisation:
 
 def train(dataset: Dataset, model_cfg: models.ModelConfig, train_cfg: TrainConfig = TrainConfig(),
           out_dir: str | os.PathLike = "runs/train", *, resume: bool = False, progress: bool = True,
-          on_epoch_end: Callable[[dict], None] | None = None) -> TrainResult:
+          on_epoch_end: Callable[[dict], None] | None = None,
+          init_from: "TrainedModel | None" = None) -> TrainResult:
     """Train ``model_cfg`` on ``dataset``'s training split; select on its validation split.
 
     Writes under ``out_dir``: ``checkpoints/<epoch>/`` (orbax; params, best params, Adam and plateau
@@ -460,6 +461,9 @@ def train(dataset: Dataset, model_cfg: models.ModelConfig, train_cfg: TrainConfi
     continues from the newest readable checkpoint, so an interruption loses at most the epoch in
     progress; without it an ``out_dir`` that already has checkpoints is an error.
     ``on_epoch_end(record)`` is called after each epoch's checkpoint is written.
+    ``init_from`` (a :func:`load_model` result of the same model configuration) starts from its
+    parameters and keeps its normalisation, with a fresh optimizer: fine-tuning, e.g. a few epochs
+    of multi-step loss after single-step training (``train --init-from``).
     """
     out_dir = os.fspath(out_dir)
     os.makedirs(out_dir, exist_ok=True)
@@ -478,11 +482,22 @@ def train(dataset: Dataset, model_cfg: models.ModelConfig, train_cfg: TrainConfi
     per_group = NamedSharding(mesh, P(None, "data"))
 
     state = _init_state(model_cfg, train_cfg)
+    if init_from is not None:
+        if init_from.model_cfg != model_cfg:
+            raise ValueError(f"init_from is a model {init_from.model_cfg.to_dict()}, not {model_cfg.to_dict()}")
+        if init_from.train_cfg.normalisation != train_cfg.normalisation:
+            raise ValueError(f"init_from was trained with normalisation={init_from.train_cfg.normalisation!r}; "
+                             f"fine-tune with the same (got {train_cfg.normalisation!r})")
+        start = jax.tree.map(jnp.asarray, init_from.params)
+        state = {"params": start, "best_params": start, **_init_optimizer(_step_settings(train_cfg), start)}
+        norm = G.Normalisation(*[jnp.asarray(x) for x in init_from.normalisation])
     history: list[dict] = []
     start_epoch, best_epoch, best_val = 0, 0, float("inf")
     meta_base = {"model_cfg": model_cfg.to_dict(), "train_cfg": train_cfg.to_dict(),
                  "graph_cfg": gcfg.to_dict(), "normalisation": G.Normalisation(*map(np.asarray, norm)).to_dict(),
-                 "dt_s": dt_s, "num_object": num_object, "sources": dataset.sources, "split": dataset.split}
+                 "dt_s": dt_s, "num_object": num_object, "sources": dataset.sources, "split": dataset.split,
+                 "init_from": None if init_from is None else {"out_dir": init_from.out_dir,
+                                                              "train_cfg": init_from.train_cfg.to_dict()}}
 
     existing = os.path.isdir(ckpt_dir) and any(n.isdigit() for n in os.listdir(ckpt_dir))
     if existing and not resume:
@@ -598,6 +613,7 @@ class TrainedModel:
     epoch: int
     best_epoch: int
     meta: dict
+    out_dir: str = ""
 
 
 def load_model(out_dir: str | os.PathLike, which: str = "best") -> TrainedModel:
@@ -623,4 +639,5 @@ def load_model(out_dir: str | os.PathLike, which: str = "best") -> TrainedModel:
     return TrainedModel(models.ModelConfig.from_dict(meta["model_cfg"]),
                         jax.tree.map(np.asarray, state["best_params" if which == "best" else "params"]),
                         G.Normalisation.from_dict(meta["normalisation"]), G.GraphConfig.from_dict(meta["graph_cfg"]),
-                        TrainConfig.from_dict(meta["train_cfg"]), meta["history"], step, meta["best_epoch"], meta)
+                        TrainConfig.from_dict(meta["train_cfg"]), meta["history"], step, meta["best_epoch"], meta,
+                        out_dir)
