@@ -24,3 +24,23 @@ def test_unknown_command_is_an_error(capsys):
         cli.main(["no-such-command"])
     assert exit_info.value.code == 2
     assert "invalid choice" in capsys.readouterr().err
+
+
+def test_reproduce_stabiliser_flags_reach_the_gng_and_training_configs():
+    import argparse
+
+    from deformjax import gng
+    from deformjax.commands import reproduce
+    from deformjax.dynamics import TrainConfig
+
+    parser = argparse.ArgumentParser()
+    reproduce.add_arguments(parser)
+    plain = reproduce.preset_from_args(parser.parse_args(["--preset", "tiny"]))
+    assert plain.gng_overrides == () and plain.train_overrides == ()      # the thesis' settings by default
+    p = reproduce.preset_from_args(parser.parse_args(
+        ["--preset", "tiny", "--settle-iters", "100", "--normalisation", "standard", "--velocity-noise", "1e-3",
+         "--multi-step", "4"]))
+    assert gng.Config.thesis("bcgng", **dict(p.gng_overrides)).settle_iters == 100
+    cfg = TrainConfig(**dict(p.train_overrides))
+    assert (cfg.normalisation, cfg.velocity_noise_mps, cfg.multi_step) == ("standard", 1e-3, 4)
+    assert p.to_dict()["train_overrides"] == {"multi_step": 4, "normalisation": "standard", "velocity_noise_mps": 1e-3}

@@ -48,24 +48,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
-def main(args: argparse.Namespace) -> int:
+def preset_from_args(args: argparse.Namespace):
+    """The preset named by ``--preset`` with the command line's overrides (raises ``ValueError``)."""
     from deformjax.pipeline.presets import get_preset
+
+    base = get_preset(args.preset)
+    gng_over = dict(base.gng_overrides)
+    if args.settle_iters is not None:
+        gng_over["settle_iters"] = args.settle_iters
+    train_over = dict(base.train_overrides)
+    for field, value in (("normalisation", args.normalisation), ("velocity_noise_mps", args.velocity_noise),
+                         ("multi_step", args.multi_step)):
+        if value is not None:
+            train_over[field] = value
+    return get_preset(args.preset, objects=args.objects, trajectories=args.trajectories, split=args.split,
+                      frames=args.frames, epochs=args.epochs, gng_overrides=tuple(sorted(gng_over.items())),
+                      train_overrides=tuple(sorted(train_over.items())))
+
+
+def main(args: argparse.Namespace) -> int:
     from deformjax.pipeline.run import EXPERIMENTS, reproduce
 
     try:
-        base = get_preset(args.preset)
-        gng_over = dict(base.gng_overrides)
-        if args.settle_iters is not None:
-            gng_over["settle_iters"] = args.settle_iters
-        train_over = dict(base.train_overrides)
-        for field, value in (("normalisation", args.normalisation), ("velocity_noise_mps", args.velocity_noise),
-                             ("multi_step", args.multi_step)):
-            if value is not None:
-                train_over[field] = value
-        preset = get_preset(args.preset, objects=args.objects, trajectories=args.trajectories,
-                            split=args.split, frames=args.frames, epochs=args.epochs,
-                            gng_overrides=tuple(sorted(gng_over.items())),
-                            train_overrides=tuple(sorted(train_over.items())))
+        preset = preset_from_args(args)
     except ValueError as err:
         print(f"deformjax reproduce: {err}", file=sys.stderr)
         return 2

@@ -183,6 +183,11 @@ def write_report(out_dir: str | os.PathLike, metrics: Mapping[str, Any]) -> str:
              f"{sum(v['seconds'] for v in stage_seconds(metrics.get('stages') or []).values()) / 60:.1f} min "
              f"(stages found in the cache cost nothing now; see the last table). Every number here is in "
              f"`metrics.json`.\n")
+    beyond = {**{f"gng.{k}": v for k, v in (preset.get("gng_overrides") or {}).items()},
+              **{f"train.{k}": v for k, v in (preset.get("train_overrides") or {}).items()}}
+    if beyond:
+        L.append("Settings beyond the thesis in this run: " + ", ".join(f"`{k}={v}`" for k, v in sorted(beyond.items()))
+                 + ".\n")
     if metrics.get("notes"):
         L += [f"- {n}" for n in metrics["notes"]]
         L.append("")
