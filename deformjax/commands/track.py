@@ -47,6 +47,10 @@ def add_gng_arguments(p: argparse.ArgumentParser, qe_default: float, qe_unit: st
     p.add_argument("--method", choices=("bcgng", "cgng", "gng"), default="bcgng", help="GNG variant")
     p.add_argument("--qe-max", type=float, default=qe_default, help=f"QE_max, the Eq. 3.1 target ({qe_unit})")
     p.add_argument("--capacity", type=int, default=None, help="node slots M (None: the GNG config's)")
+    p.add_argument("--settle-iters", type=int, default=0, metavar="N",
+                   help="beyond the thesis: at least N ADAPTATION iterations on frame 1 (C-GNG/BC-GNG), so "
+                        "the grown graph does not creep over the first frames; 100 for tracks that feed "
+                        "the dynamics (0: the thesis)")
     p.add_argument("--max-points", type=int, default=2048, help="points per frame (deterministic subsampling)")
     p.add_argument("--frames", type=int, default=None, help="track at most this many frames")
     p.add_argument("--seed", type=int, default=0, help="random seed of GNG")
@@ -90,7 +94,7 @@ def output_paths(out: str) -> tuple[Path, Path]:
 
 
 def gng_config(gng, args):
-    overrides = {"qe_max": float(args.qe_max)}
+    overrides = {"qe_max": float(args.qe_max), "settle_iters": int(args.settle_iters)}
     if args.capacity is not None:
         overrides["capacity"] = int(args.capacity)
     return gng.Config.thesis(args.method, **overrides)

@@ -19,7 +19,12 @@ Beyond the thesis (off by default, item 6 of the issue): ``velocity_noise_mps`` 
 noise to the object nodes' velocity history in the inputs (as learned particle simulators do, so
 the model learns to cope with its own errors in rollouts); ``multi_step`` > 1 unrolls the model
 over that many consecutive frames of a trajectory, feeding back its predicted positions and
-velocities (fingertips and the topology of each frame from observation), and averages the loss.
+velocities (fingertips and the topology of each frame from observation), and averages the loss;
+``normalisation="standard"`` scales features and labels by their z-score instead of min-max
+(``graph.Normalisation`` says why); ``train(init_from=...)`` fine-tunes another run's model.
+What each does to the 1 mm horizon on the synthetic small sponge is in the README ("Limits"): the
+combination that works there is the z-score, lr 1e-4 and velocity noise 1e-3 m/s, on tracks whose
+first graph was settled (``gng.Config.settle_iters``).
 """
 
 from __future__ import annotations
