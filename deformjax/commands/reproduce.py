@@ -36,6 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "does not creep over the first frames (gng.Config.settle_iters; try 100)")
     beyond.add_argument("--normalisation", choices=("minmax", "standard"), default=None,
                         help="feature/label scaling for training: min-max (thesis) or the z-score")
+    beyond.add_argument("--lr", type=float, default=None, help="Adam learning rate (thesis 1e-3)")
     beyond.add_argument("--velocity-noise", type=float, default=None, metavar="MPS",
                         help="std (m/s) of training noise on the input velocity history")
     beyond.add_argument("--multi-step", type=int, default=None, metavar="K",
@@ -58,7 +59,7 @@ def preset_from_args(args: argparse.Namespace):
         gng_over["settle_iters"] = args.settle_iters
     train_over = dict(base.train_overrides)
     for field, value in (("normalisation", args.normalisation), ("velocity_noise_mps", args.velocity_noise),
-                         ("multi_step", args.multi_step)):
+                         ("multi_step", args.multi_step), ("learning_rate", args.lr)):
         if value is not None:
             train_over[field] = value
     return get_preset(args.preset, objects=args.objects, trajectories=args.trajectories, split=args.split,
