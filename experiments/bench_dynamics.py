@@ -6,7 +6,9 @@ one jitted call per step) and batch 32 (concatenated graphs), forward pass, an 8
 as one ``lax.scan`` and as a Python loop of jitted steps (the model sees the object edges plus the
 active contact candidates, up to ``rollout_contact_capacity``), 16 rollouts at once with ``jax.vmap``, and
 the same batch-1 training step in PyTorch (CPU, straightforward DPI-Net-style code with
-``index_add_``) where torch is installed (null otherwise). Medians of repeats after warm-up.
+``index_add_``) where torch is installed (null otherwise). Medians of repeats after warm-up. The
+``*_bf16`` keys repeat the training step, forward pass and scan rollout with bfloat16 operands in
+the products (``ModelConfig(matmul_dtype="bfloat16")``), with their speedups over float32.
 
     python experiments/bench_dynamics.py [--repeats 5] [--quick]
 """
@@ -120,6 +122,21 @@ def bench_jax(repeats: int, quick: bool) -> dict:
                                           max(1, repeats // 2))
     out["rollout_loop_over_scan"] = out["rollout_800_loop_ms"] / out["rollout_800_scan_ms"]
     out["rollout_vmap16_throughput_gain"] = 16 * out["rollout_800_scan_ms"] / out["rollout_vmap16_ms"]
+
+    # the same three with bfloat16 operands in the products (ModelConfig.matmul_dtype, beyond the thesis)
+    bf = models.ModelConfig.thesis("propnet", matmul_dtype="bfloat16")
+    chunk_bf = T.make_train_chunk(bf, tcfg, G.GraphConfig(), N_OBJ, 1 / 30)
+    b1 = batches(K, 1)
+    out["train_step_ms_b1_bf16"] = _median_ms(
+        lambda: chunk_bf(params, opt_state, np.float32(1), norm, b1, np.ones(K, bool), np.int32(1), np.int32(0))[2],
+        repeats) / K
+    fwd_bf = jax.jit(lambda p, g: models.apply(bf, p, g))
+    out["forward_ms_b1_bf16"] = _median_ms(lambda: fwd_bf(params, gs[0]), repeats, inner=50)
+    vel_bf = ModelVelocity(bf)
+    out["rollout_800_scan_ms_bf16"] = _median_ms(lambda: rollout_trajectory(vel_bf, args, t0, N_OBJ, gcfg, 10_000),
+                                                 repeats)
+    out["bf16_speedup_train_b1"] = out["train_step_ms_b1"] / out["train_step_ms_b1_bf16"]
+    out["bf16_speedup_rollout_800"] = out["rollout_800_scan_ms"] / out["rollout_800_scan_ms_bf16"]
     return out
 
 

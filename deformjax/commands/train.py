@@ -18,6 +18,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-o", "--output", required=True, help="output folder (checkpoints, history)")
     parser.add_argument("--model", choices=("propnet", "in"), default="propnet")
     parser.add_argument("--small", action="store_true", help="a small model of the same layout (quick runs)")
+    parser.add_argument("--matmul-dtype", choices=("float32", "bfloat16"), default="float32",
+                        help="operands of the model's matrix products (beyond the thesis: bfloat16 is faster "
+                             "on CPUs with AMX/AVX512-BF16 and on GPUs; accumulation stays float32)")
     parser.add_argument("--epochs", type=int, default=20)
     parser.add_argument("--batch-size", type=int, default=1)
     parser.add_argument("--lr", type=float, default=1e-3)
@@ -44,7 +47,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         ds = load_dataset(args.dataset)
         make = ModelConfig.small if args.small else ModelConfig.thesis
-        model_cfg = make(args.model, node_features=ds.graph_cfg.num_features)
+        model_cfg = make(args.model, node_features=ds.graph_cfg.num_features, matmul_dtype=args.matmul_dtype)
         cfg = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, learning_rate=args.lr, seed=args.seed,
                           max_train_samples=args.max_train_samples, velocity_noise_mps=args.velocity_noise,
                           multi_step=args.multi_step, normalisation=args.normalisation)

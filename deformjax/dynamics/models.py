@@ -63,7 +63,12 @@ from deformjax.dynamics.graph import Graph
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
-    """Sizes of the PropNet / IN (defaults: the thesis' PropNet)."""
+    """Sizes of the PropNet / IN (defaults: the thesis' PropNet).
+
+    matmul_dtype: ``"float32"`` (default) or ``"bfloat16"``: the operands of the factorised
+    forward's matrix products (accumulation, parameters and everything else stay float32; beyond
+    the thesis, for speed on hardware with fast bfloat16 products, see :func:`_mm_bf16`).
+    """
 
     kind: str = "propnet"
     node_features: int = 23
@@ -74,6 +79,7 @@ class ModelConfig:
     decoder_hidden: tuple[int, ...] = (200, 200)
     propagation_steps: int = 2
     factorised: bool = True
+    matmul_dtype: str = "float32"
 
     def __post_init__(self):
         object.__setattr__(self, "node_encoder", tuple(int(x) for x in self.node_encoder))
@@ -85,6 +91,10 @@ class ModelConfig:
             raise ValueError(f"propagation_steps must be >= 1, got {self.propagation_steps}")
         if not self.node_encoder or not self.relation_encoder:
             raise ValueError("node_encoder and relation_encoder need at least one layer")
+        if self.matmul_dtype not in _MATMULS:
+            raise ValueError(f"matmul_dtype must be one of {sorted(_MATMULS)}, got {self.matmul_dtype!r}")
+        if self.matmul_dtype != "float32" and not self.factorised:
+            raise ValueError("matmul_dtype='bfloat16' needs factorised=True (the literal layout is the float32 reference)")
 
     @classmethod
     def thesis(cls, kind: str = "propnet", **overrides) -> "ModelConfig":
@@ -228,8 +238,39 @@ def _mm_bwd(res, dy):
 _mm.defvjp(_mm_fwd, _mm_bwd)
 
 
+@jax.custom_vjp
+def _mm_bf16(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """``x @ kernel`` with bfloat16 operands and float32 accumulation (``matmul_dtype="bfloat16"``).
+
+    Beyond the thesis, for speed: CPUs with AMX-BF16 or AVX512-BF16 (and GPUs) multiply bfloat16
+    several times faster than float32 (XLA:CPU on the 2-core machine: a 160x300 by 300x300 product
+    2.8x, a batch-1 training step ~1.4x). Parameters, optimizer state, biases, sums and the output
+    stay float32; only the operands of the products are rounded to 8 bits of mantissa, forward and
+    backward (same layout as :func:`_mm`).
+    """
+    return jnp.dot(x.astype(jnp.bfloat16), kernel.astype(jnp.bfloat16), preferred_element_type=jnp.float32)
+
+
+def _mm_bf16_fwd(x, kernel):
+    xb, kb = x.astype(jnp.bfloat16), kernel.astype(jnp.bfloat16)
+    return jnp.dot(xb, kb, preferred_element_type=jnp.float32), (xb, kb)
+
+
+def _mm_bf16_bwd(res, dy):
+    xb, kb = res
+    dyb = dy.astype(jnp.bfloat16)
+    xt = jax.lax.optimization_barrier(jnp.swapaxes(xb, -1, -2))
+    return (jnp.dot(dyb, jnp.swapaxes(kb, -1, -2), preferred_element_type=jnp.float32),
+            jnp.dot(xt, dyb, preferred_element_type=jnp.float32))
+
+
+_mm_bf16.defvjp(_mm_bf16_fwd, _mm_bf16_bwd)
+_MATMULS = {"float32": _mm, "bfloat16": _mm_bf16}
+
+
 def _forward(c: "ModelConfig", w: Prepared, graph: Graph) -> jax.Array:
     """The factorised PropNet (Algorithm 7, steps I-VI) on prepared parameters."""
+    mm = _MATMULS[c.matmul_dtype]                                     # float32 or bfloat16 operands
     x, s, r = graph.nodes, graph.senders, graph.receivers
     N, H = x.shape[0], c.effect
     C0 = c.relation_encoder[0]
@@ -240,34 +281,34 @@ def _forward(c: "ModelConfig", w: Prepared, graph: Graph) -> jax.Array:
     # I. node encoder c^o_i
     code_o = x
     for k, b in w.node_encoder:
-        code_o = nn.relu(_mm(code_o, k) + b)
+        code_o = nn.relu(mm(code_o, k) + b)
 
     # II. edge encoder c^r_k on [o_receiver, o_sender]: first layer as node products
-    xw = _mm(x, w.relation_encoder_rs)                                # [N, 2 C0]: receiver | sender
+    xw = mm(x, w.relation_encoder_rs)                                 # [N, 2 C0]: receiver | sender
     z = nn.relu((xw[:, :C0] + w.relation_encoder_bias)[r] + xw[:, C0:][s])
     for k, b in w.relation_encoder_rest:
-        z = nn.relu(_mm(z, k) + b)
+        z = nn.relu(mm(z, k) + b)
 
-    edge_const = _mm(z, w.relation_code) + w.relation_bias            # constant across the L steps
-    node_const = _mm(code_o, w.node_code) + w.node_bias
+    edge_const = mm(z, w.relation_code) + w.relation_bias             # constant across the L steps
+    node_const = mm(code_o, w.node_code) + w.node_bias
     h = jnp.zeros((N, H), x.dtype)                                    # h^0 = 0
     for step in range(c.propagation_steps):
         # III. edge effect e^l_k = phi_r(c^r_k, h_receiver, h_sender); h^0 = 0 contributes nothing
         pre = edge_const
         if step > 0:
-            hw = _mm(h, w.relation_rs)                                # [N, 2H]: receiver | sender
+            hw = mm(h, w.relation_rs)                                 # [N, 2H]: receiver | sender
             pre = pre + hw[:, :H][r] + hw[:, H:][s]
         # IV. sum of incoming (unmasked) edge effects per node
         agg = jax.ops.segment_sum(nn.relu(pre), r_sum, num_segments=N)
         # V. node effect with DPI-Net's residual: relu(W [c_i, e_i] + b + h^{l-1})
-        h = nn.relu(node_const + _mm(agg, w.node_effect) + h)
+        h = nn.relu(node_const + mm(agg, w.node_effect) + h)
 
     # VI. decoder
     y = h
     for k, b in w.decoder[:-1]:
-        y = nn.relu(_mm(y, k) + b)
+        y = nn.relu(mm(y, k) + b)
     k, b = w.decoder[-1]
-    y = _mm(y, k) + b
+    y = mm(y, k) + b
     return y * graph.node_mask[:, None].astype(y.dtype)
 
 
