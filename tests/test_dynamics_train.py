@@ -219,6 +219,8 @@ def test_init_from_starts_at_the_source_parameters_and_keeps_its_normalisation(d
     with pytest.raises(ValueError, match="normalisation"):
         train(dataset, MODEL, TrainConfig(epochs=1, normalisation="standard"), tmp_path / "b", progress=False,
               init_from=src)
+    bf = models.ModelConfig.small("propnet", matmul_dtype="bfloat16")   # same parameters, other products
+    assert train(dataset, bf, frozen, tmp_path / "d", progress=False, init_from=src).history
     with pytest.raises(ValueError, match="init_from is a model"):
         train(dataset, models.ModelConfig.small("in"), frozen, tmp_path / "c", progress=False, init_from=src)
 

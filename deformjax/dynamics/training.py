@@ -466,9 +466,10 @@ def train(dataset: Dataset, model_cfg: models.ModelConfig, train_cfg: TrainConfi
     continues from the newest readable checkpoint, so an interruption loses at most the epoch in
     progress; without it an ``out_dir`` that already has checkpoints is an error.
     ``on_epoch_end(record)`` is called after each epoch's checkpoint is written.
-    ``init_from`` (a :func:`load_model` result of the same model configuration) starts from its
-    parameters and keeps its normalisation, with a fresh optimizer: fine-tuning, e.g. a few epochs
-    of multi-step loss after single-step training (``train --init-from``).
+    ``init_from`` (a :func:`load_model` result of the same model configuration, the products'
+    ``matmul_dtype`` aside) starts from its parameters and keeps its normalisation, with a fresh
+    optimizer: fine-tuning, e.g. a few epochs of multi-step loss after single-step training
+    (``train --init-from``).
     """
     out_dir = os.fspath(out_dir)
     os.makedirs(out_dir, exist_ok=True)
@@ -488,7 +489,7 @@ def train(dataset: Dataset, model_cfg: models.ModelConfig, train_cfg: TrainConfi
 
     state = _init_state(model_cfg, train_cfg)
     if init_from is not None:
-        if init_from.model_cfg != model_cfg:
+        if dataclasses.replace(init_from.model_cfg, matmul_dtype=model_cfg.matmul_dtype) != model_cfg:
             raise ValueError(f"init_from is a model {init_from.model_cfg.to_dict()}, not {model_cfg.to_dict()}")
         if init_from.train_cfg.normalisation != train_cfg.normalisation:
             raise ValueError(f"init_from was trained with normalisation={init_from.train_cfg.normalisation!r}; "
