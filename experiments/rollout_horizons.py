@@ -24,13 +24,11 @@ import sys
 
 import numpy as np
 
-THRESHOLD_M = 1e-3
+from deformjax.dynamics.rollouts import THRESHOLD_M, horizon
 
 
 def segment_horizons(rmse_m: np.ndarray, period: int) -> list:
     """Per segment of ``period`` frames: frames after the observation until RMSE > 1 mm."""
-    from deformjax.dynamics.rollouts import horizon
-
     r = np.asarray(rmse_m, np.float64)
     out = []
     for start in range(0, len(r) - 1, period):

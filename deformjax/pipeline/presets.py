@@ -53,7 +53,8 @@ class Preset:
         (``ModelConfig.small``, the same layout a few thousand parameters wide; ``tiny`` only).
       model_overrides: extra ``ModelConfig`` fields as (name, value) pairs.
       train_overrides: extra ``dynamics.TrainConfig`` fields as (name, value) pairs (the
-        stabilisers beyond the thesis: ``normalisation``, ``velocity_noise_mps``, ``multi_step``).
+        stabilisers beyond the thesis: ``normalisation``, ``learning_rate``, ``velocity_noise_mps``,
+        ``multi_step``).
       models: dynamics models to train.
       epochs: training epochs (thesis 20).
       batch_size: graphs per training step (thesis 1).
