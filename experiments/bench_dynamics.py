@@ -8,7 +8,9 @@ active contact candidates, up to ``rollout_contact_capacity``), 16 rollouts at o
 the same batch-1 training step in PyTorch (CPU, straightforward DPI-Net-style code with
 ``index_add_``) where torch is installed (null otherwise). Medians of repeats after warm-up. The
 ``*_bf16`` keys repeat the training step, forward pass and scan rollout with bfloat16 operands in
-the products (``ModelConfig(matmul_dtype="bfloat16")``), with their speedups over float32.
+the products (``ModelConfig(matmul_dtype="bfloat16")``), with their speedups over float32, and
+``bf16_train_float32_products``: products of the bfloat16 training step that XLA runs in float32
+(0 when the backward's products stay bfloat16).
 
     python experiments/bench_dynamics.py [--repeats 5] [--quick]
 """
@@ -18,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import statistics
 import sys
 import time
@@ -50,6 +53,17 @@ def _median_ms(fn, repeats: int, inner: int = 1) -> float:
         cpu.append((time.process_time() - c0) / inner * 1e3)
     _CPU_MS[id(fn)] = statistics.median(cpu)
     return statistics.median(times)
+
+
+def _float32_products(hlo_text: str) -> int:
+    """Matrix products with float32 operands in compiled HLO text. For the bfloat16 training step it
+    should be 0: XLA:CPU silently runs a bfloat16 product in float32 when it cannot hand it to its
+    bfloat16 kernels (see models._mm_bf16)."""
+    n = 0
+    for m in re.finditer(r"\n%\S+ \(([^)]*)\) -> \S+ \{\n((?:.*\n)*?)\}", hlo_text):
+        if " dot(" in m.group(2) and "f32[" in m.group(1) and "bf16[" not in m.group(1):
+            n += m.group(2).count(" dot(")
+    return n
 
 
 def _graph(rng, n=N_OBJ + 3, e=N_EDGES, f=23):
@@ -135,6 +149,9 @@ def bench_jax(repeats: int, quick: bool) -> dict:
     vel_bf = ModelVelocity(bf)
     out["rollout_800_scan_ms_bf16"] = _median_ms(lambda: rollout_trajectory(vel_bf, args, t0, N_OBJ, gcfg, 10_000),
                                                  repeats)
+    out["bf16_train_float32_products"] = _float32_products(
+        chunk_bf.lower(params, opt_state, np.float32(1), norm, b1, np.ones(K, bool), np.int32(1),
+                       np.int32(0)).compile().as_text())
     out["bf16_speedup_train_b1"] = out["train_step_ms_b1"] / out["train_step_ms_b1_bf16"]
     out["bf16_speedup_rollout_800"] = out["rollout_800_scan_ms"] / out["rollout_800_scan_ms_bf16"]
     return out

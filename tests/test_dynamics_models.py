@@ -175,3 +175,16 @@ def test_bfloat16_products_agree_with_float32_to_bfloat16_precision(params):
         models.ModelConfig.small("propnet", matmul_dtype="float16")
     with pytest.raises(ValueError, match="factorised"):
         models.ModelConfig.small("propnet", matmul_dtype="bfloat16", factorised=False)
+
+
+@pytest.mark.parametrize("rows, inner, out", [(32, 24, 48), (30, 23, 37)])
+def test_bfloat16_product_gradients_are_those_of_the_rounded_operands(rows, inner, out):
+    """_mm_bf16's backward pads its transposed operands with zeros (so XLA keeps the products in
+    bfloat16): both gradients equal the float64 products of the bfloat16-rounded operands, for row
+    and column counts that are and are not multiples of the pad (16)."""
+    rng = np.random.default_rng(rows)
+    x, k, dy = (rng.normal(size=s).astype(np.float32) for s in ((rows, inner), (inner, out), (rows, out)))
+    dx, dk = jax.jit(jax.vjp(models._mm_bf16, x, k)[1])(dy)
+    r = lambda a: np.asarray(jnp.asarray(a).astype(jnp.bfloat16).astype(jnp.float64))
+    np.testing.assert_allclose(np.asarray(dx), r(dy) @ r(k).T, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(dk), r(x).T @ r(dy), rtol=1e-5, atol=1e-5)

@@ -78,6 +78,7 @@ def test_short_training_lowers_validation_loss(dataset, uninterrupted):
     assert [h["epoch"] for h in hist] == [1, 2, 3]
     assert hist[-1]["val_mse"] < 0.5 * before
     assert hist[-1]["train_mse"] < hist[0]["train_mse"]
+    assert all(h["seconds"] > 0 for h in hist)          # wall time per epoch, for the training budget
     # physical units: normalised MSE times the squared velocity span
     span = np.asarray(dataset.normalisation.target_max - dataset.normalisation.target_min)
     assert hist[-1]["val_mse_phys"] < hist[-1]["val_mse"] * float(np.max(span)) ** 2 + 1e-30

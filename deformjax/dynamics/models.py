@@ -246,7 +246,15 @@ def _mm_bf16(x: jax.Array, kernel: jax.Array) -> jax.Array:
     several times faster than float32 (XLA:CPU on the 2-core machine: a 160x300 by 300x300 product
     2.8x, a batch-1 training step ~1.4x). Parameters, optimizer state, biases, sums and the output
     stay float32; only the operands of the products are rounded to 8 bits of mantissa, forward and
-    backward (same layout as :func:`_mm`).
+    backward. x: [rows, in] (2-D).
+
+    The backward's two products need transposed operands (``x^T @ dy``, ``dy @ kernel^T``).
+    XLA:CPU folds a transpose into the product's dimension numbers, and its bfloat16 product
+    kernels (YNNPACK) take only the plain ``[M, K] @ [K, N]`` form, so XLA then quietly runs the
+    product in float32 (measured: the backward was no faster than float32's). Zero-padding the
+    transposed operand along the contraction axis (1-16 zero rows/columns, to a multiple of 16)
+    makes it a physical copy that XLA does not fold, and the product stays bfloat16; the padded
+    terms are exact zeros, so the values are those of the unpadded product.
     """
     return jnp.dot(x.astype(jnp.bfloat16), kernel.astype(jnp.bfloat16), preferred_element_type=jnp.float32)
 
@@ -256,12 +264,23 @@ def _mm_bf16_fwd(x, kernel):
     return jnp.dot(xb, kb, preferred_element_type=jnp.float32), (xb, kb)
 
 
+def _padded_transpose(a: jax.Array, axis: int) -> tuple[jax.Array, int]:
+    """``a^T`` with 1-16 zero slices appended along ``axis`` of the result (the contraction axis
+    of the product it feeds), and the pad width."""
+    pad = 16 - a.shape[1 - axis] % 16
+    widths = [(0, 0), (0, 0)]
+    widths[axis] = (0, pad)
+    return jnp.pad(a.T, widths), pad
+
+
 def _mm_bf16_bwd(res, dy):
     xb, kb = res
     dyb = dy.astype(jnp.bfloat16)
-    xt = jax.lax.optimization_barrier(jnp.swapaxes(xb, -1, -2))
-    return (jnp.dot(dyb, jnp.swapaxes(kb, -1, -2), preferred_element_type=jnp.float32),
-            jnp.dot(xt, dyb, preferred_element_type=jnp.float32))
+    xt, p = _padded_transpose(xb, axis=1)                             # [in, rows + p]
+    kt, q = _padded_transpose(kb, axis=0)                             # [out + q, in]
+    dx = jnp.dot(jnp.pad(dyb, ((0, 0), (0, q))), kt, preferred_element_type=jnp.float32)
+    dk = jnp.dot(xt, jnp.pad(dyb, ((0, p), (0, 0))), preferred_element_type=jnp.float32)
+    return dx, dk
 
 
 _mm_bf16.defvjp(_mm_bf16_fwd, _mm_bf16_bwd)

@@ -36,6 +36,7 @@ import math
 import os
 import shutil
 import sys
+import time
 import warnings
 from typing import Callable, NamedTuple
 
@@ -550,6 +551,7 @@ def train(dataset: Dataset, model_cfg: models.ModelConfig, train_cfg: TrainConfi
     except ImportError:  # pragma: no cover
         tqdm = None
     for epoch in range(start_epoch + 1, train_cfg.epochs + 1):
+        t_epoch = time.perf_counter()
         order = train_idx[np.random.default_rng([train_cfg.seed, epoch]).permutation(len(train_idx))]
         padded = np.full(steps_per_epoch * B, -1, np.int64)
         padded[:len(order)] = order
@@ -587,7 +589,8 @@ def train(dataset: Dataset, model_cfg: models.ModelConfig, train_cfg: TrainConfi
             best_val, best_epoch, best_params = val_mse, epoch, params
         record = {"epoch": epoch, "train_mse": train_mse, "val_mse": val["mse"], "train_mse_phys": train_mse_p,
                   "val_mse_phys": val["mse_phys"], "lr_scale": float(scale),
-                  "next_lr_scale": float(plat_state.scale)}
+                  "next_lr_scale": float(plat_state.scale),
+                  "seconds": round(time.perf_counter() - t_epoch, 2)}   # training + validation (1st: + compiling)
         history.append(record)
         meta = dict(meta_base, history=history, best_epoch=best_epoch, best_val=best_val, epoch=epoch)
         host = jax.tree.map(np.asarray, {"params": params, "best_params": best_params, "opt_state": opt_state,
