@@ -39,9 +39,10 @@ def test_reproduce_stabiliser_flags_reach_the_gng_and_training_configs():
     assert plain.gng_overrides == () and plain.train_overrides == ()      # the thesis' settings by default
     p = reproduce.preset_from_args(parser.parse_args(
         ["--preset", "tiny", "--settle-iters", "100", "--normalisation", "standard", "--velocity-noise", "1e-3",
-         "--multi-step", "4", "--lr", "1e-4"]))
+         "--multi-step", "4", "--lr", "1e-4", "--select-by", "val_horizon"]))
     assert gng.Config.thesis("bcgng", **dict(p.gng_overrides)).settle_iters == 100
     cfg = TrainConfig(**dict(p.train_overrides))
-    assert (cfg.normalisation, cfg.velocity_noise_mps, cfg.multi_step, cfg.learning_rate) == ("standard", 1e-3, 4, 1e-4)
+    assert (cfg.normalisation, cfg.velocity_noise_mps, cfg.multi_step, cfg.learning_rate, cfg.select_by) == (
+        "standard", 1e-3, 4, 1e-4, "val_horizon")
     assert p.to_dict()["train_overrides"] == {"learning_rate": 1e-4, "multi_step": 4, "normalisation": "standard",
-                                              "velocity_noise_mps": 1e-3}
+                                              "select_by": "val_horizon", "velocity_noise_mps": 1e-3}

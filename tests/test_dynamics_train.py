@@ -277,3 +277,34 @@ def test_train_chunk_skips_inactive_steps_and_matches_plain_adam(dataset):
     for a, b in zip(jax.tree.leaves((params, opt_state)), jax.tree.leaves((p, o))):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
     assert np.all(np.isfinite(np.asarray(losses)))
+
+
+def test_select_by_validation_horizon_keeps_the_epoch_with_the_longest_rollout(dataset, tmp_path, monkeypatch):
+    """select_by='val_horizon': every record holds the mean 1 mm horizon on the validation
+    trajectories, the best epoch is its argmax (ties to the lower validation MSE), and the saved best
+    parameters roll out to that horizon again."""
+    from deformjax.dynamics import rollouts
+    cfg = TrainConfig(epochs=3, batch_size=4, steps_per_call=32, eval_batch_size=32, select_by="val_horizon")
+    res = train(dataset, MODEL, cfg, tmp_path, progress=False)
+    h = [r["val_horizon_frames"] for r in res.history]
+    want = min(range(3), key=lambda e: (-h[e], res.history[e]["val_mse"])) + 1
+    assert res.best_epoch == want
+    best = load_model(tmp_path)
+    assert best.best_epoch == want
+    frames = []
+    for i in dataset.split["val"]:
+        r = rollouts.rollout(MODEL, best.params, best.normalisation, dataset.trajectories[i], 10_000,
+                             dataset.graph_cfg)
+        frames.append(len(r.rmse_m) if r.horizon_frames is None else r.horizon_frames)
+    assert np.mean(frames) == h[want - 1]
+    # the rule itself, on horizons that disagree with the validation MSE (which falls every epoch here)
+    from deformjax.dynamics import training as T
+    for fake, expect in (([30.0, 10.0, 20.0], 1), ([10.0, 20.0, 20.0], 3)):
+        seq = iter(fake)
+        monkeypatch.setattr(T, "_validation_horizon", lambda *a, **k: next(seq))
+        r = train(dataset, MODEL, cfg, tmp_path / f"fake{expect}", progress=False)
+        assert [x["val_horizon_frames"] for x in r.history] == fake
+        assert r.history[2]["val_mse"] < r.history[1]["val_mse"] < r.history[0]["val_mse"]
+        assert r.best_epoch == expect
+    with pytest.raises(ValueError, match="select_by"):
+        TrainConfig(select_by="val_loss")

@@ -41,6 +41,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="std (m/s) of training noise on the input velocity history")
     beyond.add_argument("--multi-step", type=int, default=None, metavar="K",
                         help="frames unrolled in the training loss")
+    beyond.add_argument("--select-by", choices=("val_mse", "val_horizon"), default=None,
+                        help="model selection: single-step validation MSE (thesis) or the free-running 1 mm "
+                             "horizon on the validation trajectories")
     parser.add_argument("--only", nargs="+", default=None, metavar="EXPERIMENT",
                         help="run only these experiments (sequences runtime displacement correspondence training rollout)")
     parser.add_argument("--force", nargs="+", default=(), metavar="STAGE",
@@ -59,7 +62,8 @@ def preset_from_args(args: argparse.Namespace):
         gng_over["settle_iters"] = args.settle_iters
     train_over = dict(base.train_overrides)
     for field, value in (("normalisation", args.normalisation), ("velocity_noise_mps", args.velocity_noise),
-                         ("multi_step", args.multi_step), ("learning_rate", args.lr)):
+                         ("multi_step", args.multi_step), ("learning_rate", args.lr),
+                         ("select_by", args.select_by)):
         if value is not None:
             train_over[field] = value
     return get_preset(args.preset, objects=args.objects, trajectories=args.trajectories, split=args.split,

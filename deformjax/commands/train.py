@@ -33,6 +33,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="feature/label scaling: min-max to [0, 1] (thesis) or the z-score (beyond the "
                              "thesis; the tracker's rare velocity jumps make min-max squeeze the typical "
                              "velocities into a few hundredths of the range)")
+    parser.add_argument("--select-by", choices=("val_mse", "val_horizon"), default="val_mse",
+                        help="which epoch is kept as the best: lowest single-step validation MSE (thesis) or "
+                             "longest free-running 1 mm horizon on the validation trajectories (beyond the "
+                             "thesis; one rollout per validation trajectory per epoch)")
     parser.add_argument("--init-from", default=None, metavar="RUN",
                         help="start from the best parameters (and the normalisation) of another `deformjax "
                              "train` output of the same model, with a fresh optimizer (fine-tuning, e.g. a few "
@@ -50,7 +54,8 @@ def main(args: argparse.Namespace) -> int:
         model_cfg = make(args.model, node_features=ds.graph_cfg.num_features, matmul_dtype=args.matmul_dtype)
         cfg = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, learning_rate=args.lr, seed=args.seed,
                           max_train_samples=args.max_train_samples, velocity_noise_mps=args.velocity_noise,
-                          multi_step=args.multi_step, normalisation=args.normalisation)
+                          multi_step=args.multi_step, normalisation=args.normalisation,
+                          select_by=args.select_by)
         init = load_model(args.init_from, "best") if args.init_from else None
         result = train(ds, model_cfg, cfg, args.output, resume=args.resume, progress=not args.no_progress,
                        init_from=init)

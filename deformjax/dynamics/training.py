@@ -53,6 +53,9 @@ from deformjax.dynamics import models
 from deformjax.dynamics.data import Dataset
 
 
+SELECT_BY = ("val_mse", "val_horizon")
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """Training settings (defaults: thesis Section 4.4).
@@ -64,6 +67,13 @@ class TrainConfig:
       refits the z-score on the training split (beyond the thesis, see ``graph.Normalisation``).
     data_parallel: number of devices to split each batch over (default: the most of
       ``jax.devices()`` that divides batch_size).
+    select_by: which epoch's parameters are kept as the best. ``"val_mse"`` (thesis): the lowest
+      single-step validation MSE. ``"val_horizon"`` (beyond the thesis): the longest free-running
+      1 mm horizon on the validation trajectories (mean over them, from frame 0, as
+      :func:`deformjax.dynamics.rollout` measures it; ties go to the lower validation MSE). The
+      single-step loss does not see the stability of the model's own feedback, and the horizon of
+      successive epochs can differ several-fold; this costs one rollout per validation trajectory
+      per epoch. Each epoch's record then holds ``val_horizon_frames``.
     """
 
     epochs: int = 20
@@ -83,12 +93,15 @@ class TrainConfig:
     max_train_samples: int | None = None
     data_parallel: int | None = None
     keep_checkpoints: int = 3
+    select_by: str = "val_mse"
 
     def __post_init__(self):
         if self.epochs < 1 or self.batch_size < 1 or self.steps_per_call < 1 or self.multi_step < 1:
             raise ValueError(f"TrainConfig: epochs, batch_size, steps_per_call and multi_step must be >= 1 ({self})")
         if self.normalisation not in G.NORMALISATIONS:
             raise ValueError(f"TrainConfig.normalisation must be one of {G.NORMALISATIONS}, got {self.normalisation!r}")
+        if self.select_by not in SELECT_BY:
+            raise ValueError(f"TrainConfig.select_by must be one of {SELECT_BY}, got {self.select_by!r}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -444,6 +457,20 @@ def evaluate(model_cfg, params, norm, ds: Dataset, split: str, batch_size: int =
     return {"mse": sse / max(cnt, 1), "mse_phys": sse_p / max(cnt, 1), "count": int(cnt)}
 
 
+def _validation_horizon(model_cfg, params, norm, dataset: Dataset) -> float:
+    """Mean free-running 1 mm horizon (frames from frame 0) over the validation trajectories; a
+    rollout that never exceeds 1 mm counts as its length. For ``select_by="val_horizon"``."""
+    from deformjax.dynamics import rollouts                       # rollouts imports models, not training
+    frames = []
+    for i in dataset.split["val"]:
+        traj = dataset.trajectories[i]
+        r = rollouts.rollout(model_cfg, params, norm, traj, int(traj.positions.shape[0]), dataset.graph_cfg)
+        frames.append(len(r.rmse_m) if r.horizon_frames is None else r.horizon_frames)
+    if not frames:
+        raise ValueError("select_by='val_horizon' needs validation trajectories (the validation split is empty)")
+    return float(np.mean(frames))
+
+
 def _normalisation(dataset: Dataset, kind: str) -> G.Normalisation:
     """The dataset's own (min-max) normalisation, or the z-score refitted on its training split."""
     if kind == "minmax":
@@ -499,7 +526,7 @@ def train(dataset: Dataset, model_cfg: models.ModelConfig, train_cfg: TrainConfi
         state = {"params": start, "best_params": start, **_init_optimizer(_step_settings(train_cfg), start)}
         norm = G.Normalisation(*[jnp.asarray(x) for x in init_from.normalisation])
     history: list[dict] = []
-    start_epoch, best_epoch, best_val = 0, 0, float("inf")
+    start_epoch, best_epoch, best_val, best_score = 0, 0, float("inf"), (float("inf"),)
     meta_base = {"model_cfg": model_cfg.to_dict(), "train_cfg": train_cfg.to_dict(),
                  "graph_cfg": gcfg.to_dict(), "normalisation": G.Normalisation(*map(np.asarray, norm)).to_dict(),
                  "dt_s": dt_s, "num_object": num_object, "sources": dataset.sources, "split": dataset.split,
@@ -521,6 +548,7 @@ def train(dataset: Dataset, model_cfg: models.ModelConfig, train_cfg: TrainConfi
                                  f"{model_cfg.to_dict()}; use another output directory")
             history = list(meta["history"])
             start_epoch, best_epoch, best_val = step, meta["best_epoch"], meta["best_val"]
+            best_score = tuple(meta.get("best_score", (best_val,)))
             norm = G.Normalisation.from_dict(meta["normalisation"])
             norm = G.Normalisation(*[jnp.asarray(x) for x in norm])
     # Written only once the run is accepted: a refused call must not overwrite the config that
@@ -585,14 +613,21 @@ def train(dataset: Dataset, model_cfg: models.ModelConfig, train_cfg: TrainConfi
         val_mse = val["mse"] if val["count"] else train_mse
         # plateau: fed the validation loss once per epoch; its scale applies from the next epoch on
         plat_state = _plateau_update(_step_settings(train_cfg), plat_state, np.float32(val_mse))
-        if val_mse < best_val:
-            best_val, best_epoch, best_params = val_mse, epoch, params
+        extra = {}
+        if train_cfg.select_by == "val_horizon":
+            extra["val_horizon_frames"] = _validation_horizon(model_cfg, params, norm, dataset)
+            score = (-extra["val_horizon_frames"], val_mse)
+        else:
+            score = (val_mse,)
+        if score < best_score:
+            best_score, best_val, best_epoch, best_params = score, val_mse, epoch, params
         record = {"epoch": epoch, "train_mse": train_mse, "val_mse": val["mse"], "train_mse_phys": train_mse_p,
                   "val_mse_phys": val["mse_phys"], "lr_scale": float(scale),
                   "next_lr_scale": float(plat_state.scale),
-                  "seconds": round(time.perf_counter() - t_epoch, 2)}   # training + validation (1st: + compiling)
+                  **extra, "seconds": round(time.perf_counter() - t_epoch, 2)}  # training + validation (1st: + compiling)
         history.append(record)
-        meta = dict(meta_base, history=history, best_epoch=best_epoch, best_val=best_val, epoch=epoch)
+        meta = dict(meta_base, history=history, best_epoch=best_epoch, best_val=best_val,
+                    best_score=list(best_score), epoch=epoch)
         host = jax.tree.map(np.asarray, {"params": params, "best_params": best_params, "opt_state": opt_state,
                                          "plateau": plat_state})
         mngr.save(epoch, args=ocp.args.Composite(state=ocp.args.StandardSave(host), meta=ocp.args.JsonSave(meta)))

@@ -54,7 +54,7 @@ class Preset:
       model_overrides: extra ``ModelConfig`` fields as (name, value) pairs.
       train_overrides: extra ``dynamics.TrainConfig`` fields as (name, value) pairs (the
         stabilisers beyond the thesis: ``normalisation``, ``learning_rate``, ``velocity_noise_mps``,
-        ``multi_step``).
+        ``multi_step``, ``select_by``).
       models: dynamics models to train.
       epochs: training epochs (thesis 20).
       batch_size: graphs per training step (thesis 1).
