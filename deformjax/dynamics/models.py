@@ -249,9 +249,11 @@ def _mm_bf16(x: jax.Array, kernel: jax.Array) -> jax.Array:
     backward. x: [rows, in] (2-D).
 
     The backward's two products need transposed operands (``x^T @ dy``, ``dy @ kernel^T``).
-    XLA:CPU folds a transpose into the product's dimension numbers, and its bfloat16 product
-    kernels (YNNPACK) take only the plain ``[M, K] @ [K, N]`` form, so XLA then quietly runs the
-    product in float32 (measured: the backward was no faster than float32's). Zero-padding the
+    XLA:CPU (jax 0.10) folds such a transpose into the product, and a bfloat16 product in that
+    form is then run in float32 (its compiled HLO converts the operands back; YNNPACK, which runs
+    the plain ``[M, K] @ [K, N]`` form in bfloat16, does not take it): the backward was no faster
+    than float32's. ``experiments/bench_dynamics.py`` counts such products
+    (``bf16_train_float32_products``, 0 with this backward). Zero-padding the
     transposed operand along the contraction axis (1-16 zero rows/columns, to a multiple of 16)
     makes it a physical copy that XLA does not fold, and the product stays bfloat16; the padded
     terms are exact zeros, so the values are those of the unpadded product.
