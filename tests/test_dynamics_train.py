@@ -1,5 +1,6 @@
 """Training (deformjax.dynamics.training): plateau rule, learning, resume, corrupt checkpoints, sharding."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -308,3 +309,6 @@ def test_select_by_validation_horizon_keeps_the_epoch_with_the_longest_rollout(d
         assert r.best_epoch == expect
     with pytest.raises(ValueError, match="select_by"):
         TrainConfig(select_by="val_loss")
+    no_val = dataclasses.replace(dataset, split={**dataset.split, "val": []})
+    with pytest.raises(ValueError, match="validation split is empty"):          # before any training
+        train(no_val, MODEL, cfg, tmp_path / "noval", progress=False)

@@ -563,6 +563,8 @@ def train(dataset: Dataset, model_cfg: models.ModelConfig, train_cfg: TrainConfi
         train_idx = np.sort(train_idx[sub])
     if len(train_idx) == 0:
         raise ValueError("no training samples (is the training split empty, or multi_step longer than a trajectory?)")
+    if train_cfg.select_by == "val_horizon" and not dataset.split.get("val"):
+        raise ValueError("select_by='val_horizon' needs validation trajectories (the validation split is empty)")
     B = train_cfg.batch_size
     steps_per_epoch = math.ceil(len(train_idx) / B)
     chunk_fn = make_train_chunk(model_cfg, train_cfg, gcfg, num_object, dt_s)
