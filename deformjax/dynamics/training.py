@@ -21,7 +21,8 @@ the model learns to cope with its own errors in rollouts); ``multi_step`` > 1 un
 over that many consecutive frames of a trajectory, feeding back its predicted positions and
 velocities (fingertips and the topology of each frame from observation), and averages the loss;
 ``normalisation="standard"`` scales features and labels by their z-score instead of min-max
-(``graph.Normalisation`` says why); ``train(init_from=...)`` fine-tunes another run's model.
+(``graph.Normalisation`` says why); ``train(init_from=...)`` fine-tunes another run's model;
+``select_by="val_horizon"`` keeps the epoch with the longest free-running validation horizon.
 What each does to the 1 mm horizon on the synthetic small sponge is in the README ("Limits"): the
 combination that works there is the z-score, lr 1e-4 and velocity noise 1e-3 m/s, on tracks whose
 first graph was settled (``gng.Config.settle_iters``).
@@ -466,9 +467,7 @@ def _validation_horizon(model_cfg, params, norm, dataset: Dataset) -> float:
         traj = dataset.trajectories[i]
         r = rollouts.rollout(model_cfg, params, norm, traj, int(traj.positions.shape[0]), dataset.graph_cfg)
         frames.append(len(r.rmse_m) if r.horizon_frames is None else r.horizon_frames)
-    if not frames:
-        raise ValueError("select_by='val_horizon' needs validation trajectories (the validation split is empty)")
-    return float(np.mean(frames))
+    return float(np.mean(frames))                                 # train() refuses an empty split
 
 
 def _normalisation(dataset: Dataset, kind: str) -> G.Normalisation:
