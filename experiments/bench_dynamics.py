@@ -10,7 +10,10 @@ the same batch-1 training step in PyTorch (CPU, straightforward DPI-Net-style co
 ``*_bf16`` keys repeat the training step, forward pass and scan rollout with bfloat16 operands in
 the products (``ModelConfig(matmul_dtype="bfloat16")``), with their speedups over float32, and
 ``bf16_train_float32_products``: products of the bfloat16 training step that XLA runs in float32
-(0 when the backward's products stay bfloat16).
+(0 when the backward's products stay bfloat16). ``forward_mflop`` / ``train_step_mflop`` (XLA's
+cost analysis of the forward pass and of forward + backward) with the achieved ``*_gflops_b1``, and
+``largest_product_gflops`` (the step's largest product, [160, 300] @ [300, 300], timed alone) put
+the times against what the machine's products reach.
 
     python experiments/bench_dynamics.py [--repeats 5] [--quick]
 """
@@ -66,6 +69,12 @@ def _float32_products(hlo_text: str) -> int:
     return n
 
 
+def _xla_flops(jitted, *args) -> float:
+    """Floating-point operations of a jitted function's compiled HLO (XLA's cost analysis)."""
+    cost = jitted.lower(*args).compile().cost_analysis()
+    return float((cost[0] if isinstance(cost, (list, tuple)) else cost)["flops"])
+
+
 def _graph(rng, n=N_OBJ + 3, e=N_EDGES, f=23):
     return G.Graph(jnp.asarray(rng.random((n, f)), jnp.float32), jnp.asarray(rng.integers(0, n, e), jnp.int32),
                    jnp.asarray(rng.integers(0, n, e), jnp.int32), jnp.ones(n, bool), jnp.ones(e, bool))
@@ -105,6 +114,16 @@ def bench_jax(repeats: int, quick: bool) -> dict:
     out["train_step_ms_b32"] = _median_ms(run(4, 32), repeats) / 4
     fwd = jax.jit(lambda p, g: models.apply(cfg, p, g))
     out["forward_ms_b1"] = _median_ms(lambda: fwd(params, gs[0]), repeats, inner=50)
+    # achieved product rates: XLA's own FLOP count (cost analysis) over the measured times, and the
+    # step's largest product ([160, 300] @ [300, 300]) timed alone, as the rate one product gets here
+    out["forward_mflop"] = _xla_flops(fwd, params, gs[0]) / 1e6
+    loss = jax.jit(jax.grad(lambda p, g: jnp.sum(models.apply(cfg, p, g) ** 2)))
+    out["train_step_mflop"] = _xla_flops(loss, params, gs[0]) / 1e6           # forward + backward
+    out["forward_gflops_b1"] = out["forward_mflop"] / out["forward_ms_b1"]
+    out["train_step_gflops_b1"] = out["train_step_mflop"] / out["train_step_ms_b1"]
+    a, w = jnp.ones((N_EDGES, 300)), jnp.ones((300, 300))
+    mm = jax.jit(lambda a, w: a @ w)
+    out["largest_product_gflops"] = 2 * N_EDGES * 300 * 300 / 1e6 / _median_ms(lambda: mm(a, w), repeats, inner=50)
     cfg_naive = models.ModelConfig.thesis("propnet", factorised=False)
     fwd_naive = jax.jit(lambda p, g: models.apply(cfg_naive, p, g))
     out["forward_ms_b1_unfactorised"] = _median_ms(lambda: fwd_naive(params, gs[0]), repeats, inner=50)
