@@ -205,3 +205,47 @@ def test_unused_tracker_slots_are_trimmed_without_changing_predictions():
         v_full = np.asarray(models.apply(cfg, params, G.normalise_graph(full.normalisation, g_full)))
         v_trim = np.asarray(models.apply(cfg, params, G.normalise_graph(trim.normalisation, g_trim)))
         np.testing.assert_allclose(v_trim, v_full[keep], atol=1e-5)
+
+
+def test_a_reused_tracker_slot_is_differentiated_per_run_of_presence():
+    """A slot empty for one frame and then refilled 3 cm away (another node) must not get a
+    velocity jump from a filter window across the gap; labels next to the gap stay those of the
+    smooth motion, the empty frame's velocity repeats the refilled node's first one, and a run too short for
+    the filter is dropped from the slot's presence (with its edges)."""
+    base = D.demo_tracks(seed=3, frames=60, num_nodes=8, capacity=10)
+    cfg = G.GraphConfig()
+    clean = G.trajectory_from_tracks(base, cfg)
+    pos = base.positions.copy()
+    mask = base.node_mask.copy()
+    m = int(np.flatnonzero(mask.all(axis=0))[0])
+    mask[30, m] = False
+    pos[30, m] = np.nan                       # garbage in the empty frame
+    pos[31:, m] += np.float32([0.03, 0, 0])    # another node from frame 31 on
+    mask[45:47, m2 := int(np.flatnonzero(mask.all(axis=0))[1])] = False
+    mask[47:49, m2] = True                    # a 2-frame run between gaps ...
+    mask[49:51, m2] = False                   # ... too short for a velocity
+    adj = base.adjacency.copy()
+    tr = G.trajectory_from_tracks(Tracks(pos, mask, adj, base.qe, base.iterations, base.fingertips,
+                                         base.fingertip_valid, base.dt, base.method), cfg)
+    v, cv = tr.velocities[:, m], clean.velocities[:, m]
+    # each run is smooth motion: the velocities match the clean slot's up to the shorter windows
+    # at the runs' ends (same motion, shifted by 3 cm), never the 0.16 m/s a window across the gap gives
+    assert np.abs(v - cv).max() < 0.02 and np.abs(cv).max() < 0.05
+    for t in (25, 28, 29, 31, 33):
+        y, ymask = G.labels_at(tr, t)
+        assert bool(ymask[m]) == (t + 1 != 30 and t != 30)
+        if ymask[m]:
+            np.testing.assert_allclose(y[m], cv[t + 1], atol=0.02)
+    h = np.asarray(G.history_at(tr.velocities, 33, cfg.history))[m]   # frames 33, 32, ..., 28
+    np.testing.assert_array_equal(h[3], v[31])                          # the empty frame repeats v(31)
+    np.testing.assert_array_equal(h[4:], v[[29, 28]])                   # before it: the slot's earlier run
+    # the 2-frame run is gone: no presence, no edges, no labels
+    assert not tr.node_mask[47:49, m2].any()
+    E = tr.object_senders.shape[1]
+    for t in (47, 48):
+        touches = (tr.object_senders[t] == m2) | (tr.object_receivers[t] == m2)
+        assert not (touches & tr.object_edge_mask[t]).any()
+        assert not bool(G.labels_at(tr, t)[1][m2])
+    # slots present throughout keep exactly the velocities of one filter over the trajectory
+    np.testing.assert_array_equal(np.delete(tr.velocities, [m, m2], axis=1),
+                                  np.delete(clean.velocities, [m, m2], axis=1))

@@ -312,3 +312,27 @@ def test_select_by_validation_horizon_keeps_the_epoch_with_the_longest_rollout(d
     no_val = dataclasses.replace(dataset, split={**dataset.split, "val": []})
     with pytest.raises(ValueError, match="validation split is empty"):          # before any training
         train(no_val, MODEL, cfg, tmp_path / "noval", progress=False)
+
+
+def test_resume_refuses_other_settings_and_keeps_the_trained_normalisation(dataset, uninterrupted, tmp_path):
+    """Resuming with another learning rate / normalisation / selection rule, or on another split, is
+    refused (the run would be neither the old one nor a new one); changing only the epoch count or
+    the chunking is allowed, and the normalisation recorded stays the one the run trained with."""
+    import shutil
+    out = tmp_path / "run"
+    shutil.copytree(uninterrupted.out_dir, out)
+    for change in (dict(learning_rate=0.5), dict(normalisation="standard"), dict(select_by="val_horizon"),
+                   dict(seed=1)):
+        with pytest.raises(ValueError, match="other settings.*" + next(iter(change))):
+            train(dataset, MODEL, dataclasses.replace(CFG, epochs=4, **change), out, progress=False, resume=True)
+    other_split = D.Dataset(**{**{f.name: getattr(dataset, f.name) for f in dataclasses.fields(dataset)},
+                               "split": {"train": [0, 1, 2], "val": [4], "test": [3]}})
+    with pytest.raises(ValueError, match="another split"):
+        train(other_split, MODEL, dataclasses.replace(CFG, epochs=4), out, progress=False, resume=True)
+    saved = json.loads((out / "config.json").read_text())["normalisation"]
+    more = train(dataset, MODEL, dataclasses.replace(CFG, epochs=4, steps_per_call=8, eval_batch_size=16), out,
+                 progress=False, resume=True)
+    assert [h["epoch"] for h in more.history] == [1, 2, 3, 4]
+    assert json.loads((out / "config.json").read_text())["normalisation"] == saved
+    model = load_model(out, which="last")
+    np.testing.assert_allclose(model.normalisation.target_max, uninterrupted.normalisation.target_max)

@@ -168,6 +168,47 @@ def _fill_gaps(positions: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return out
 
 
+def _presence_runs(valid: np.ndarray) -> list[tuple[int, int]]:
+    """[start, stop) of each run of consecutive True frames in valid [T]."""
+    edges = np.diff(np.concatenate([[0], valid.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)))
+
+
+def _object_velocities(positions: np.ndarray, mask: np.ndarray, dt_s: float,
+                       cfg: GraphConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Savitzky-Golay velocities [T, M, 3] of the object slots, filtered per run of presence.
+
+    A tracker slot that is empty for a while and then filled again may hold another node: a filter
+    window reaching across the gap would see a jump of centimetres and give velocities (features and
+    labels) tens of times the real ones. So each run of consecutive present frames of a slot is
+    differentiated on its own (:func:`savgol_velocities`, whose windows shrink at the run's ends
+    like at the trajectory's). A frame of an empty slot takes the first velocity of the run after
+    it (v(a) for a node that reappears at frame a, as frames before the first one repeat frame 0
+    in :func:`history_at`); history frames before the gap still hold the slot's earlier run, which
+    are real velocities of a neighbouring surface point, not the filter's jumps. Runs shorter than the filter's
+    minimum (savgol_order + 1 frames, odd) have no velocity: those frames are dropped from the
+    slot's presence, returned as the second value (the mask actually used)."""
+    T, M, _ = positions.shape
+    vel = np.zeros((T, M, 3), np.float32)
+    mask = mask.copy()
+    full = mask.all(axis=0)
+    if full.any():  # the common case: slots present throughout, one filter call
+        vel[:, full] = savgol_velocities(positions[:, full], dt_s, cfg)
+    need = cfg.savgol_order + 1 + cfg.savgol_order % 2
+    for m in np.flatnonzero(~full):
+        next_start = T
+        for a, b in reversed(_presence_runs(mask[:, m])):
+            if b - a < need:
+                mask[a:b, m] = False
+                vel[a:next_start, m] = vel[next_start, m] if next_start < T else 0.0
+                continue
+            vel[a:b, m] = savgol_velocities(positions[a:b, m], dt_s, cfg)
+            vel[b:next_start, m] = vel[next_start, m] if next_start < T else vel[b - 1, m]
+            next_start = a
+        vel[:next_start, m] = vel[next_start, m] if next_start < T else 0.0
+    return vel, mask
+
+
 def object_edge_capacity(adjacency: np.ndarray) -> int:
     """Most directed object edges in any frame of ``adjacency`` [T, M, M]."""
     return int(np.asarray(adjacency).reshape(adjacency.shape[0], -1).sum(axis=1).max(initial=0))
@@ -207,12 +248,13 @@ def trajectory_from_tracks(tracks, cfg: GraphConfig = GraphConfig(), *, num_obje
     if M_pad < M:
         raise ValueError(f"{name}: num_object={M_pad} is smaller than the tracks' {M} node slots")
 
-    obj = _fill_gaps(positions, node_mask)
     try:
-        obj_vel = savgol_velocities(obj, dt_s, cfg)
+        tip_vel = savgol_velocities(fingertips, dt_s, cfg)
+        obj_vel, node_mask = _object_velocities(positions, node_mask, dt_s, cfg)
     except ValueError as err:
         raise ValueError(f"{name}: {err}") from None
-    tip_vel = savgol_velocities(fingertips, dt_s, cfg)
+    adjacency &= node_mask[:, :, None] & node_mask[:, None, :]  # runs too short for a velocity dropped
+    obj = _fill_gaps(positions, node_mask)
     N = M_pad + NUM_FINGERTIPS
     pos = np.zeros((T, N, 3), np.float32)
     vel = np.zeros((T, N, 3), np.float32)

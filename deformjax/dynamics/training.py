@@ -420,6 +420,28 @@ def _restore_latest(ckpt_dir: str, keep: int, template,
     return None
 
 
+# Settings a resumed run may change: they do not change what is computed (or, epochs, how long).
+RESUME_MAY_CHANGE = ("epochs", "steps_per_call", "eval_batch_size", "data_parallel", "keep_checkpoints")
+
+
+def _check_resumable(ckpt_dir: str, meta: dict, train_cfg: TrainConfig, dataset: Dataset) -> None:
+    """Refuse to resume checkpoints written with other training settings or on another dataset split.
+
+    Resuming continues the optimizer state and the epoch count; with another learning rate,
+    normalisation, selection rule, ... the run would be neither the old one nor a new one (and its
+    best epoch would compare scores of different kinds)."""
+    old = TrainConfig.from_dict(meta["train_cfg"]).to_dict()
+    new = train_cfg.to_dict()
+    changed = [f"{k}: {old[k]!r} -> {new[k]!r}" for k in new if k not in RESUME_MAY_CHANGE and old.get(k) != new[k]]
+    if changed:
+        raise ValueError(f"the checkpoints in {ckpt_dir} were trained with other settings ({'; '.join(changed)}); "
+                         f"resume with the run's own settings (config.json) or train into another output directory")
+    as_ints = lambda split: {k: [int(i) for i in v] for k, v in split.items()}
+    if meta.get("split") is not None and as_ints(meta["split"]) != as_ints(dataset.split):
+        raise ValueError(f"the checkpoints in {ckpt_dir} were trained on another split of the trajectories "
+                         f"({meta['split']}, now {dataset.split}); resume on the run's own dataset")
+
+
 def _write_history(out_dir: str, history: list[dict]) -> None:
     with open(os.path.join(out_dir, "history.json"), "w") as f:
         json.dump(history, f, indent=1)
@@ -526,11 +548,8 @@ def train(dataset: Dataset, model_cfg: models.ModelConfig, train_cfg: TrainConfi
         norm = G.Normalisation(*[jnp.asarray(x) for x in init_from.normalisation])
     history: list[dict] = []
     start_epoch, best_epoch, best_val, best_score = 0, 0, float("inf"), (float("inf"),)
-    meta_base = {"model_cfg": model_cfg.to_dict(), "train_cfg": train_cfg.to_dict(),
-                 "graph_cfg": gcfg.to_dict(), "normalisation": G.Normalisation(*map(np.asarray, norm)).to_dict(),
-                 "dt_s": dt_s, "num_object": num_object, "sources": dataset.sources, "split": dataset.split,
-                 "init_from": None if init_from is None else {"out_dir": init_from.out_dir,
-                                                              "train_cfg": init_from.train_cfg.to_dict()}}
+    init_record = None if init_from is None else {"out_dir": init_from.out_dir,
+                                                  "train_cfg": init_from.train_cfg.to_dict()}
 
     existing = os.path.isdir(ckpt_dir) and any(n.isdigit() for n in os.listdir(ckpt_dir))
     if existing and not resume:
@@ -545,11 +564,18 @@ def train(dataset: Dataset, model_cfg: models.ModelConfig, train_cfg: TrainConfi
             if models.ModelConfig.from_dict(meta["model_cfg"]) != model_cfg:
                 raise ValueError(f"the checkpoints in {ckpt_dir} are of model {meta['model_cfg']}, not "
                                  f"{model_cfg.to_dict()}; use another output directory")
+            _check_resumable(ckpt_dir, meta, train_cfg, dataset)
             history = list(meta["history"])
             start_epoch, best_epoch, best_val = step, meta["best_epoch"], meta["best_val"]
             best_score = tuple(meta.get("best_score", (best_val,)))
             norm = G.Normalisation.from_dict(meta["normalisation"])
             norm = G.Normalisation(*[jnp.asarray(x) for x in norm])
+            init_record = meta.get("init_from")  # the run's own start, whatever init_from says now
+    # built after a restore: the normalisation recorded is the one the parameters were trained with
+    meta_base = {"model_cfg": model_cfg.to_dict(), "train_cfg": train_cfg.to_dict(),
+                 "graph_cfg": gcfg.to_dict(), "normalisation": G.Normalisation(*map(np.asarray, norm)).to_dict(),
+                 "dt_s": dt_s, "num_object": num_object, "sources": dataset.sources, "split": dataset.split,
+                 "init_from": init_record}
     # Written only once the run is accepted: a refused call must not overwrite the config that
     # load_model reads to restore the existing checkpoints (a wrong template reads them as corrupt).
     with open(os.path.join(out_dir, "config.json"), "w") as f:

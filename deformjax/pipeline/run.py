@@ -41,7 +41,7 @@ from deformjax.pipeline.stages import (Runner, StageError, StageResult, load_npz
 
 OBSERVE_VERSION = 1
 TRACK_VERSION = 1
-DATASET_VERSION = 1
+DATASET_VERSION = 2  # 2: velocities per run of presence of a slot (graph._object_velocities)
 TRAIN_VERSION = 1
 ROLLOUT_VERSION = 1
 LOCAL_NODES = 6      # Figures 3.16-3.18 show nodes 1-6
