@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -325,8 +326,7 @@ def test_resume_refuses_other_settings_and_keeps_the_trained_normalisation(datas
                    dict(seed=1)):
         with pytest.raises(ValueError, match="other settings.*" + next(iter(change))):
             train(dataset, MODEL, dataclasses.replace(CFG, epochs=4, **change), out, progress=False, resume=True)
-    other_split = D.Dataset(**{**{f.name: getattr(dataset, f.name) for f in dataclasses.fields(dataset)},
-                               "split": {"train": [0, 1, 2], "val": [4], "test": [3]}})
+    other_split = dataclasses.replace(dataset, split={"train": [0, 1, 2], "val": [4], "test": [3]})
     with pytest.raises(ValueError, match="another split"):
         train(other_split, MODEL, dataclasses.replace(CFG, epochs=4), out, progress=False, resume=True)
     saved = json.loads((out / "config.json").read_text())["normalisation"]
@@ -336,3 +336,31 @@ def test_resume_refuses_other_settings_and_keeps_the_trained_normalisation(datas
     assert json.loads((out / "config.json").read_text())["normalisation"] == saved
     model = load_model(out, which="last")
     np.testing.assert_allclose(model.normalisation.target_max, uninterrupted.normalisation.target_max)
+
+
+def test_rollout_command_refuses_a_test_split_the_model_trained_on(dataset, uninterrupted, tmp_path, capsys):
+    """`deformjax rollout --dataset` scores the dataset's test split; a dataset whose split differs
+    from the model's (rebuilt with another seed) would score trajectories the model trained on."""
+    from deformjax import cli
+    same, other = tmp_path / "same.npz", tmp_path / "other.npz"
+    D.save_dataset(same, dataset)
+    trained = json.loads((Path(uninterrupted.out_dir) / "config.json").read_text())["split"]
+    swapped = {"train": trained["test"] + trained["val"], "val": [], "test": trained["train"][:1]}
+    D.save_dataset(other, dataclasses.replace(dataset, split=swapped))
+    out = tmp_path / "roll"
+    assert cli.main(["rollout", uninterrupted.out_dir, "--dataset", str(same), "-T", "40", "-o", str(out)]) == 0
+    assert (out / "rollout.json").exists()
+    capsys.readouterr()
+    assert cli.main(["rollout", uninterrupted.out_dir, "--dataset", str(other), "-T", "40", "-o", str(out)]) == 1
+    assert "used to train or select this model" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("split, match", [
+    ({"train": [0, 1, 2], "val": [2], "test": [3]}, "more than one split"),
+    ({"train": [0, 1, 2], "val": [3], "test": [7]}, r"names trajectories \[7\]"),
+    ({"val": [0], "test": [1]}, "keys 'train'"),
+])
+def test_build_dataset_refuses_an_inconsistent_split(split, match):
+    tracks = [D.demo_tracks(seed=s, frames=12, num_nodes=6, capacity=6) for s in range(4)]
+    with pytest.raises(ValueError, match=match):
+        D.build_dataset(tracks, split=split)

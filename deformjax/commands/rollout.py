@@ -26,6 +26,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-o", "--output", default=None, help="folder for rollout.json and rollout.png")
 
 
+def _same_source(a: str, b: str) -> bool:
+    return a == b or os.path.abspath(a) == os.path.abspath(b)
+
+
+def seen_in_training(meta: dict, names, splits=("train", "val")) -> list[str]:
+    """The names among ``names`` that were trajectories of the model's training or validation split
+    (from the run's config: the dataset sources and split it was trained on)."""
+    sources, split = meta.get("sources") or [], meta.get("split") or {}
+    seen = [sources[i] for k in splits for i in split.get(k, []) if i < len(sources)]
+    return [n for n in names if any(_same_source(str(n), str(s)) for s in seen)]
+
+
 def main(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -36,9 +48,20 @@ def main(args: argparse.Namespace) -> int:
         model = load_model(args.model, which=args.which)
         if args.tracks:
             items = [(p, load_tracks(p)) for p in args.tracks]
+            for name in seen_in_training(model.meta, args.tracks):
+                print(f"rollout: note: {name} was a training/validation trajectory of this model", file=sys.stderr)
         elif args.dataset:
             ds = load_dataset(args.dataset)
             items = [(ds.sources[i], ds.trajectories[i]) for i in ds.split[args.split]]
+            if args.split != "train":
+                # a dataset rebuilt with another seed or other files has another split: its "test"
+                # trajectories may be ones the model was trained or selected on
+                seen = seen_in_training(model.meta, [n for n, _ in items],
+                                        ("train",) if args.split == "val" else ("train", "val"))
+                if seen:
+                    raise ValueError(f"{len(seen)} of the dataset's {args.split} trajectories were used to train or "
+                                     f"select this model ({', '.join(map(str, seen[:3]))}{', ...' if len(seen) > 3 else ''}): "
+                                     f"roll out the split of the dataset the model was trained on")
         else:
             print("rollout: give --dataset or --tracks", file=sys.stderr)
             return 2

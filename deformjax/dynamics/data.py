@@ -139,6 +139,23 @@ def _first_slots(t: Tracks, M: int) -> Tracks:
                                adjacency=t.adjacency[:, :M, :M])
 
 
+def _checked_split(split: dict, n: int) -> dict[str, list[int]]:
+    """A given split: train/val/test (val and test may be empty) of distinct trajectory ids in 0..n-1."""
+    extra = set(split) - {"train", "val", "test"}
+    if extra or "train" not in split:
+        raise ValueError(f"build_dataset: split needs the keys 'train' (and 'val', 'test'), got {sorted(split)}")
+    out = {k: [int(i) for i in split.get(k, [])] for k in ("train", "val", "test")}
+    ids = [i for v in out.values() for i in v]
+    bad = sorted({i for i in ids if not 0 <= i < n})
+    if bad:
+        raise ValueError(f"build_dataset: split names trajectories {bad}, but there are {n} (ids 0..{n - 1})")
+    if len(set(ids)) != len(ids):
+        twice = sorted({i for i in ids if ids.count(i) > 1})
+        raise ValueError(f"build_dataset: trajectories {twice} are in more than one split (or twice in one); "
+                         f"train, val and test must not share a trajectory")
+    return out
+
+
 def build_dataset(tracks_list: Sequence[Tracks | str | os.PathLike], graph_cfg: G.GraphConfig = G.GraphConfig(),
                   *, seed: int = 0, names: Sequence[str] | None = None,
                   split: dict[str, list[int]] | None = None, edge_capacity: int | None = None,
@@ -199,7 +216,7 @@ def build_dataset(tracks_list: Sequence[Tracks | str | os.PathLike], graph_cfg: 
         snd.append(s); rcv.append(r); emask.append(e)
         traj_id.append(np.full(len(y), i, np.int32)); frame.append(np.arange(len(y), dtype=np.int32))
     cat = lambda xs: np.concatenate(xs, axis=0)
-    split = split_trajectories(len(trajs), seed) if split is None else {k: list(v) for k, v in split.items()}
+    split = split_trajectories(len(trajs), seed) if split is None else _checked_split(split, len(trajs))
     ds = Dataset(cat(nodes).astype(np.float32), cat(targets).astype(np.float32), cat(tmask), cat(nmask),
                  cat(snd).astype(np.int32), cat(rcv).astype(np.int32), cat(emask), cat(traj_id), cat(frame),
                  split, None, trajs, sources, graph_cfg, float(loaded[0].dt))
