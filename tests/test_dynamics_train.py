@@ -229,27 +229,39 @@ def test_init_from_starts_at_the_source_parameters_and_keeps_its_normalisation(d
 
 
 def test_multi_step_loss_feeds_back_predicted_state(dataset):
-    """k=2: the second frame's object rows are x + dt v_hat and [v_hat, v(t), ..., v(t-4)]."""
+    """k=2: the second frame's graph is built as a rollout builds it, here in NumPy: object rows
+    x + dt v_hat and [v_hat, v(t), ..., v(t-4)], the first frame's object edges, fingertips observed,
+    contact edges from the predicted positions (fingertip -> object node within the radius)."""
     from deformjax.dynamics import graph as G
     from deformjax.dynamics.training import _gather, loss_terms
     params = models.init_params(MODEL, jax.random.key(5))
     norm = G.Normalisation(*[jnp.asarray(x) for x in dataset.normalisation])
-    i = int(np.flatnonzero((dataset.trajectory == dataset.split["train"][0]) & (dataset.frame == 6))[0])
+    M, r = 12, dataset.graph_cfg.contact_radius_m
+    train_rows = np.flatnonzero(np.isin(dataset.trajectory, dataset.split["train"]) & (dataset.frame < 30))
+    contacts = [int((dataset.senders[i][dataset.edge_mask[i]] >= M).sum()) for i in train_rows]
+    i = int(train_rows[int(np.argmax(contacts))])   # a frame with fingertip contacts
+    assert max(contacts) > 0 and dataset.trajectory[i + 1] == dataset.trajectory[i]
     batch = jax.tree.map(lambda a: a[0], _gather(dataset, np.array([[i]]), 1, k=2))
-    mse, _, cnt = jax.jit(lambda p, n, b: loss_terms(MODEL, p, n, b, gcfg=dataset.graph_cfg, num_object=12,
+    mse, _, cnt = jax.jit(lambda p, n, b: loss_terms(MODEL, p, n, b, gcfg=dataset.graph_cfg, num_object=M,
                                                      multi_step=2, dt_s=dataset.dt_s))(params, norm, batch)
-    M = 12
     g0, y0, m0 = dataset.graphs([i])
     g1, y1, m1 = dataset.graphs([i + 1])
     apply = jax.jit(lambda p, g: models.apply(MODEL, p, G.normalise_graph(norm, g)))
-    predict = lambda g: np.asarray(apply(params, jax.tree.map(lambda a: a[0], g)))
-    p0 = predict(g0)
+    predict = lambda g: np.asarray(apply(params, g))
+    first = jax.tree.map(lambda a: a[0], g0)
+    p0 = predict(first)
     v0 = np.asarray(G.denormalise_targets(norm, p0))
-    nodes = g1.nodes.copy()
-    nodes[0, :M, :3] = g0.nodes[0, :M, :3] + dataset.dt_s * v0[:M]
-    nodes[0, :M, 3:6] = v0[:M]
-    nodes[0, :M, 6:21] = g0.nodes[0, :M, 3:18]
-    p1 = predict(g1._replace(nodes=nodes))
+    nodes = g1.nodes[0].copy()
+    nodes[:M, :3] = g0.nodes[0, :M, :3] + dataset.dt_s * v0[:M]
+    nodes[:M, 3:6] = v0[:M]
+    nodes[:M, 6:21] = g0.nodes[0, :M, 3:18]
+    node_mask = np.concatenate([g0.node_mask[0, :M], g1.node_mask[0, M:]])
+    edges = [(a, b) for a, b, k in zip(g0.senders[0], g0.receivers[0], g0.edge_mask[0]) if k and a < M]
+    edges += [(M + f, n) for f in range(3) for n in range(M)
+              if node_mask[n] and np.linalg.norm(nodes[M + f, :3] - nodes[n, :3]) < r]
+    s_, r_ = np.array(edges, np.int32).T
+    p1 = predict(G.Graph(jnp.asarray(nodes), jnp.asarray(s_), jnp.asarray(r_), jnp.asarray(node_mask),
+                         jnp.ones(len(edges), bool)))
     err = lambda p, y, m: (((p - np.asarray(G.normalise_targets(norm, y[0]))) ** 2) * m[0][:, None]).sum()
     expected = (err(p0, y0, m0) + err(p1, y1, m1)) / (3 * (m0.sum() + m1.sum()))
     assert float(cnt) == 3 * (m0.sum() + m1.sum())
@@ -364,3 +376,29 @@ def test_build_dataset_refuses_an_inconsistent_split(split, match):
     tracks = [D.demo_tracks(seed=s, frames=12, num_nodes=6, capacity=6) for s in range(4)]
     with pytest.raises(ValueError, match=match):
         D.build_dataset(tracks, split=split)
+
+
+def test_unrolled_graph_takes_contacts_from_predicted_positions(dataset):
+    """Frame j of a multi-step window: contact edges from the model's positions (a node moved onto a
+    fingertip gets that fingertip's edge, nodes moved away lose theirs), object edges of frame 0."""
+    from deformjax.dynamics import graph as G
+    from deformjax.dynamics.training import _unrolled_graph
+    M, H = 12, dataset.graph_cfg.history
+    g0, _, _ = dataset.graphs([3])
+    gj, _, _ = dataset.graphs([4])
+    g0, gj = jax.tree.map(jnp.asarray, g0), jax.tree.map(jnp.asarray, gj)
+    pos = np.asarray(gj.nodes[:, :, :3]).copy()
+    pos[0, :M] = pos[0, M + 1] + 1.0                  # every object node far from every fingertip ...
+    n = int(np.flatnonzero(np.asarray(g0.node_mask[0, :M]))[0])
+    pos[0, n] = pos[0, M + 1] + 0.001                 # ... but node n, 1 mm from fingertip 1
+    hist = np.zeros((1, M + 3, H + 1, 3), np.float32)
+    g = _unrolled_graph(g0, gj, jnp.asarray(pos), jnp.asarray(hist), M, dataset.graph_cfg)
+    s, r, k = (np.asarray(a[0]) for a in (g.senders, g.receivers, g.edge_mask))
+    contacts = {(int(a), int(b)) for a, b, m in zip(s, r, k) if m and a >= M}
+    assert contacts == {(M + 1, n)}
+    obj = {(int(a), int(b)) for a, b, m in zip(s, r, k) if m and a < M}
+    obj0 = {(int(a), int(b)) for a, b, m in zip(*(np.asarray(x[0]) for x in (g0.senders, g0.receivers, g0.edge_mask)))
+            if m and a < M}
+    assert obj == obj0 and len(obj) > 0
+    np.testing.assert_array_equal(np.asarray(g.nodes[0, :M, :3]), pos[0, :M])
+    np.testing.assert_array_equal(np.asarray(g.nodes[0, M:]), np.asarray(gj.nodes[0, M:]))  # fingertips observed

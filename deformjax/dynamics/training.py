@@ -151,15 +151,17 @@ def _velocity_slice(cfg: G.GraphConfig):
     return slice(3, 3 + 3 * (cfg.history + 1))
 
 
-def _group_sse(model_cfg, params, norm, graphs: G.Graph, targets, tmask):
-    """Sum of squared errors (normalised and m^2/s^2) and label count of one concatenated group."""
+def _group_sse(model_cfg, params, norm, graphs: G.Graph, targets, tmask, *, with_velocities: bool = False):
+    """Sum of squared errors (normalised and m^2/s^2) and label count of one concatenated group
+    (and, with ``with_velocities``, the predicted velocities [B, N, 3] in m/s)."""
     g = G.concatenate_graphs(graphs)
     y = targets.reshape(-1, targets.shape[-1])
     m = tmask.reshape(-1).astype(jnp.float32)[:, None]
     pred = models.apply(model_cfg, params, G.normalise_graph(norm, g))
     err = (pred - G.normalise_targets(norm, y)) * m
     phys = err * G.target_scale(norm)
-    return jnp.sum(err * err), jnp.sum(phys * phys), jnp.sum(m) * y.shape[-1]
+    sums = jnp.sum(err * err), jnp.sum(phys * phys), jnp.sum(m) * y.shape[-1]
+    return (*sums, G.denormalise_targets(norm, pred).reshape(targets.shape)) if with_velocities else sums
 
 
 def _noisy(graphs: G.Graph, key, sigma: float, gcfg: G.GraphConfig, num_object: int):
@@ -172,6 +174,29 @@ def _noisy(graphs: G.Graph, key, sigma: float, gcfg: G.GraphConfig, num_object: 
     return graphs._replace(nodes=nodes.at[..., sl].add(noise))
 
 
+def _unrolled_graph(g0: G.Graph, gj: G.Graph, pos, hist, num_object: int, gcfg: G.GraphConfig) -> G.Graph:
+    """The graph of frame j of a multi-step window as a rollout builds it (``rollouts._observe``):
+    object rows from the model's own state (positions ``pos`` [B, N, 3], velocity history ``hist``
+    [B, N, H+1, 3]) with the object edges and presence of the window's first (observed) frame,
+    fingertip rows observed at frame j, and contact edges recomputed from those positions.
+
+    g0, gj: raw graphs [B, N, ...] of frames 0 and j. The result has the object edge slots of g0
+    (its contact edges masked off) followed by the 3 * num_object contact candidates."""
+    N = gj.nodes.shape[-2]
+    is_obj = (jnp.arange(N) < num_object)[None, :, None]
+    nodes = gj.nodes
+    nodes = nodes.at[..., :3].set(jnp.where(is_obj, pos, nodes[..., :3]))
+    vel = jnp.where(is_obj[..., None], hist, nodes[..., 3:3 + 3 * (hist.shape[2])].reshape(hist.shape))
+    nodes = nodes.at[..., 3:3 + 3 * hist.shape[2]].set(vel.reshape(*vel.shape[:2], -1))
+    node_mask = jnp.where(is_obj[..., 0], g0.node_mask, gj.node_mask)
+    cs, cr, cm = jax.vmap(lambda x, m: G.contact_edges(x, m, num_object, gcfg.contact_radius_m))(nodes[..., :3],
+                                                                                               node_mask)
+    object_edges = g0.edge_mask & (g0.senders < num_object)
+    return G.Graph(nodes=nodes, senders=jnp.concatenate([g0.senders, cs], axis=1),
+                   receivers=jnp.concatenate([g0.receivers, cr], axis=1), node_mask=node_mask,
+                   edge_mask=jnp.concatenate([object_edges, cm], axis=1))
+
+
 def _unrolled_sse(model_cfg, params, norm, graphs: G.Graph, targets, tmask, gcfg, num_object, dt_s):
     """Multi-step loss of one group: graphs [B, k, N, ...] are k consecutive frames; the model's
     predicted object positions/velocities replace the observed ones from the second frame on."""
@@ -179,23 +204,16 @@ def _unrolled_sse(model_cfg, params, norm, graphs: G.Graph, targets, tmask, gcfg
     H = gcfg.history
     pos0 = graphs.nodes[:, 0, :, :3]
     hist0 = graphs.nodes[:, 0, :, 3:3 + 3 * (H + 1)].reshape(*pos0.shape[:2], H + 1, 3)
-    is_obj = (jnp.arange(pos0.shape[1]) < num_object)[None, :, None]
     sse = sse_p = cnt = 0.0
     pos, hist = pos0, hist0
+    g0 = jax.tree.map(lambda a: a[:, 0], graphs)
     for j in range(k):
         g = jax.tree.map(lambda a: a[:, j], graphs)
-        if j > 0:  # object rows from the model's own state; fingertips/edges observed
-            nodes = g.nodes
-            nodes = nodes.at[..., :3].set(jnp.where(is_obj, pos, nodes[..., :3]))
-            vel = jnp.where(is_obj[..., None], hist, nodes[..., 3:3 + 3 * (H + 1)].reshape(hist.shape))
-            nodes = nodes.at[..., 3:3 + 3 * (H + 1)].set(vel.reshape(*vel.shape[:2], -1))
-            g = g._replace(nodes=nodes)
-        a, b, c = _group_sse(model_cfg, params, norm, g, targets[:, j], tmask[:, j])
+        if j > 0:
+            g = _unrolled_graph(g0, g, pos, hist, num_object, gcfg)
+        a, b, c, v = _group_sse(model_cfg, params, norm, g, targets[:, j], tmask[:, j], with_velocities=True)
         sse, sse_p, cnt = sse + a, sse_p + b, cnt + c
-        if j + 1 < k:
-            cg = G.concatenate_graphs(g)
-            pred = models.apply(model_cfg, params, G.normalise_graph(norm, cg))
-            v = G.denormalise_targets(norm, pred).reshape(pos.shape)
+        if j + 1 < k:   # Eq. 4.2 on the prediction just scored (one forward pass per frame)
             pos = pos + dt_s * v
             hist = jnp.concatenate([v[:, :, None], hist[:, :, :-1]], axis=2)
     return sse, sse_p, cnt
