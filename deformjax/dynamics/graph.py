@@ -184,10 +184,10 @@ def _object_velocities(positions: np.ndarray, mask: np.ndarray, dt_s: float,
     differentiated on its own (:func:`savgol_velocities`, whose windows shrink at the run's ends
     like at the trajectory's). A frame of an empty slot takes the first velocity of the run after
     it (v(a) for a node that reappears at frame a, as frames before the first one repeat frame 0
-    in :func:`history_at`); history frames before the gap still hold the slot's earlier run, which
-    are real velocities of a neighbouring surface point, not the filter's jumps. Runs shorter than the filter's
-    minimum (savgol_order + 1 frames, odd) have no velocity: those frames are dropped from the
-    slot's presence, returned as the second value (the mask actually used)."""
+    in :func:`history_at`); history frames before the gap still hold the slot's earlier run: real
+    velocities of a neighbouring surface point, not the filter's jumps. Runs shorter than the
+    filter's minimum (savgol_order + 1 frames, odd) have no velocity: those frames are dropped from
+    the slot's presence, returned as the second value (the mask actually used)."""
     T, M, _ = positions.shape
     vel = np.zeros((T, M, 3), np.float32)
     mask = mask.copy()
