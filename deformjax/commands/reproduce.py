@@ -33,7 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "reproduce the thesis' settings")
     beyond.add_argument("--settle-iters", type=int, default=None, metavar="N",
                         help="C-GNG/BC-GNG: at least N ADAPTATION iterations on frame 1, so the grown graph "
-                             "does not creep over the first frames (gng.Config.settle_iters; try 100)")
+                             "does not creep over the first frames (gng.Config.settle_iters; try 300)")
     beyond.add_argument("--normalisation", choices=("minmax", "standard"), default=None,
                         help="feature/label scaling for training: min-max (thesis) or the z-score")
     beyond.add_argument("--lr", type=float, default=None, help="Adam learning rate (thesis 1e-3)")

@@ -49,8 +49,8 @@ def add_gng_arguments(p: argparse.ArgumentParser, qe_default: float, qe_unit: st
     p.add_argument("--capacity", type=int, default=None, help="node slots M (None: the GNG config's)")
     p.add_argument("--settle-iters", type=int, default=0, metavar="N",
                    help="beyond the thesis: at least N ADAPTATION iterations on frame 1 (C-GNG/BC-GNG), so "
-                        "the grown graph does not creep over the first frames; 100 for tracks that feed "
-                        "the dynamics (0: the thesis)")
+                        "the grown graph does not creep over the first frames; 300 for tracks that feed "
+                        "the dynamics (BC-GNG's batch ADAPTATION has converged by then; 0: the thesis)")
     p.add_argument("--max-points", type=int, default=2048, help="points per frame (deterministic subsampling)")
     p.add_argument("--frames", type=int, default=None, help="track at most this many frames")
     p.add_argument("--seed", type=int, default=0, help="random seed of GNG")

@@ -74,7 +74,10 @@ class Config:
         ADAPTATION iterations on frame 1 after its growth, so the grown graph settles before
         tracking starts. Without it the nodes creep toward where ADAPTATION puts them for tens of
         frames (about 0.1 mm per frame on a resting sponge, one iteration per frame), which a
-        dynamics model then sees as motion.
+        dynamics model then sees as motion. BC-GNG's batch ADAPTATION is deterministic and has
+        converged after ~300 iterations on the synthetic sponge (300, 1000 and 3000 give the same
+        graph; after 100 one test trajectory's resting graph still moved 1.3 mm by frame 200, 0.55 mm
+        after 300).
       grow_max_iters: cap on the first-frame growth iterations of C-GNG/BC-GNG (blocks of ``lam``
         samples for ``growth="thesis"``, batch iterations for ``"batch"``).
       grow_eps_b, grow_eps_n, grow_max_age: the GNG settings C-GNG and BC-GNG grow frame 1 with
