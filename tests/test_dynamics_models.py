@@ -185,6 +185,6 @@ def test_bfloat16_product_gradients_are_those_of_the_rounded_operands(rows, inne
     rng = np.random.default_rng(rows)
     x, k, dy = (rng.normal(size=s).astype(np.float32) for s in ((rows, inner), (inner, out), (rows, out)))
     dx, dk = jax.jit(jax.vjp(models._mm_bf16, x, k)[1])(dy)
-    r = lambda a: np.asarray(jnp.asarray(a).astype(jnp.bfloat16).astype(jnp.float64))
+    r = lambda a: np.asarray(jnp.asarray(a).astype(jnp.bfloat16).astype(jnp.float32)).astype(np.float64)  # exact
     np.testing.assert_allclose(np.asarray(dx), r(dy) @ r(k).T, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(dk), r(x).T @ r(dy), rtol=1e-5, atol=1e-5)
