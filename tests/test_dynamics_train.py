@@ -228,13 +228,20 @@ def test_init_from_starts_at_the_source_parameters_and_keeps_its_normalisation(d
         train(dataset, models.ModelConfig.small("in"), frozen, tmp_path / "c", progress=False, init_from=src)
 
 
-def test_multi_step_loss_feeds_back_predicted_state(dataset):
+DRIFT = 20.0  # normalised units added to the decoder's x output
+
+
+def test_multi_step_loss_feeds_back_predicted_state(dataset, monkeypatch):
     """k=2: the second frame's graph is built as a rollout builds it, here in NumPy: object rows
     x + dt v_hat and [v_hat, v(t), ..., v(t-4)], the first frame's object edges, fingertips observed,
     contact edges from the predicted positions (fingertip -> object node within the radius)."""
     from deformjax.dynamics import graph as G
+    from deformjax.dynamics import training as T
     from deformjax.dynamics.training import _gather, loss_terms
     params = models.init_params(MODEL, jax.random.key(5))
+    # a large constant velocity (~1 cm per frame along x) so the predicted positions' contacts
+    # differ from the observed frame's (checked below): the old construction used the latter
+    params["decoder_2"]["bias"] = params["decoder_2"]["bias"] + jnp.asarray([DRIFT, 0.0, 0.0])
     norm = G.Normalisation(*[jnp.asarray(x) for x in dataset.normalisation])
     M, r = 12, dataset.graph_cfg.contact_radius_m
     train_rows = np.flatnonzero(np.isin(dataset.trajectory, dataset.split["train"]) & (dataset.frame < 30))
@@ -244,6 +251,13 @@ def test_multi_step_loss_feeds_back_predicted_state(dataset):
     batch = jax.tree.map(lambda a: a[0], _gather(dataset, np.array([[i]]), 1, k=2))
     mse, _, cnt = jax.jit(lambda p, n, b: loss_terms(MODEL, p, n, b, gcfg=dataset.graph_cfg, num_object=M,
                                                      multi_step=2, dt_s=dataset.dt_s))(params, norm, batch)
+    seen = []   # the graphs the model is applied to, one group run eagerly (concrete arrays)
+    apply_ = models.apply
+    monkeypatch.setattr(models, "apply", lambda c, p, g: seen.append(jax.tree.map(np.asarray, g)) or apply_(c, p, g))
+    group = jax.tree.map(lambda a: jnp.asarray(a[0]), batch)
+    T._unrolled_sse(MODEL, params, norm, group.graphs, group.targets, group.target_mask, dataset.graph_cfg, M,
+                    dataset.dt_s)
+    monkeypatch.setattr(models, "apply", apply_)
     g0, y0, m0 = dataset.graphs([i])
     g1, y1, m1 = dataset.graphs([i + 1])
     apply = jax.jit(lambda p, g: models.apply(MODEL, p, G.normalise_graph(norm, g)))
@@ -259,6 +273,11 @@ def test_multi_step_loss_feeds_back_predicted_state(dataset):
     edges = [(a, b) for a, b, k in zip(g0.senders[0], g0.receivers[0], g0.edge_mask[0]) if k and a < M]
     edges += [(M + f, n) for f in range(3) for n in range(M)
               if node_mask[n] and np.linalg.norm(nodes[M + f, :3] - nodes[n, :3]) < r]
+    observed = {(int(a), int(b)) for a, b, k in zip(g1.senders[0], g1.receivers[0], g1.edge_mask[0]) if k and a >= M}
+    assert {e for e in edges if e[0] >= M} != observed      # the drift moved nodes in or out of contact
+    assert len(seen) == 2                                   # one forward pass per frame
+    used = {(int(a), int(b)) for a, b, k in zip(seen[1].senders, seen[1].receivers, seen[1].edge_mask) if k}
+    assert used == set(edges)
     s_, r_ = np.array(edges, np.int32).T
     p1 = predict(G.Graph(jnp.asarray(nodes), jnp.asarray(s_), jnp.asarray(r_), jnp.asarray(node_mask),
                          jnp.ones(len(edges), bool)))
