@@ -239,7 +239,7 @@ def test_multi_step_loss_feeds_back_predicted_state(dataset, monkeypatch):
     from deformjax.dynamics import training as T
     from deformjax.dynamics.training import _gather, loss_terms
     params = models.init_params(MODEL, jax.random.key(5))
-    # a large constant velocity (~1 cm per frame along x) so the predicted positions' contacts
+    # a large constant velocity (~2 cm per frame along x) so the predicted positions' contacts
     # differ from the observed frame's (checked below): the old construction used the latter
     params["decoder_2"]["bias"] = params["decoder_2"]["bias"] + jnp.asarray([DRIFT, 0.0, 0.0])
     norm = G.Normalisation(*[jnp.asarray(x) for x in dataset.normalisation])
@@ -257,7 +257,7 @@ def test_multi_step_loss_feeds_back_predicted_state(dataset, monkeypatch):
     group = jax.tree.map(lambda a: jnp.asarray(a[0]), batch)
     T._unrolled_sse(MODEL, params, norm, group.graphs, group.targets, group.target_mask, dataset.graph_cfg, M,
                     dataset.dt_s)
-    monkeypatch.setattr(models, "apply", apply_)
+    monkeypatch.setattr(models, "apply", apply_)                # the reference below traces the real one
     g0, y0, m0 = dataset.graphs([i])
     g1, y1, m1 = dataset.graphs([i + 1])
     apply = jax.jit(lambda p, g: models.apply(MODEL, p, G.normalise_graph(norm, g)))
