@@ -59,9 +59,10 @@ def main(args: argparse.Namespace) -> int:
                 seen = seen_in_training(model.meta, [n for n, _ in items],
                                         ("train",) if args.split == "val" else ("train", "val"))
                 if seen:
+                    names = ", ".join(map(str, seen[:3])) + (", ..." if len(seen) > 3 else "")
                     raise ValueError(f"{len(seen)} of the dataset's {args.split} trajectories were used to train or "
-                                     f"select this model ({', '.join(map(str, seen[:3]))}{', ...' if len(seen) > 3 else ''}): "
-                                     f"roll out the split of the dataset the model was trained on")
+                                     f"select this model ({names}): roll out the split of the dataset the model "
+                                     f"was trained on")
         else:
             print("rollout: give --dataset or --tracks", file=sys.stderr)
             return 2
