@@ -1,3 +1,5 @@
+import json
+
 import pytest
 
 from deformjax import cli
@@ -46,3 +48,23 @@ def test_reproduce_stabiliser_flags_reach_the_gng_and_training_configs():
         "standard", 1e-3, 4, 1e-4, "val_horizon")
     assert p.to_dict()["train_overrides"] == {"learning_rate": 1e-4, "multi_step": 4, "normalisation": "standard",
                                               "select_by": "val_horizon", "velocity_noise_mps": 1e-3}
+
+
+def test_train_resume_takes_the_runs_own_settings(tmp_path, capsys):
+    """`train --resume` needs only the dataset and -o: the flags left out are the run's own (here a
+    small model, lr 5e-4, batch 4); a flag that disagrees with the run is refused, naming it."""
+    from deformjax.dynamics import data as D
+    ds = tmp_path / "ds.npz"
+    D.save_dataset(ds, D.build_dataset([D.demo_tracks(seed=s, frames=24, num_nodes=6, capacity=8) for s in range(3)],
+                                       split={"train": [0, 1], "val": [2], "test": []}))
+    out = tmp_path / "run"
+    common = [str(ds), "-o", str(out), "--no-progress"]
+    assert cli.main(["train", *common, "--small", "--epochs", "1", "--lr", "5e-4", "--batch-size", "4"]) == 0
+    assert cli.main(["train", *common, "--resume", "--epochs", "2"]) == 0
+    config = json.loads((out / "config.json").read_text())
+    assert config["train_cfg"]["learning_rate"] == 5e-4 and config["train_cfg"]["batch_size"] == 4
+    assert config["model_cfg"]["effect"] == 32                           # the small model's sizes
+    assert [h["epoch"] for h in json.loads((out / "history.json").read_text())] == [1, 2]
+    capsys.readouterr()
+    assert cli.main(["train", *common, "--resume", "--epochs", "3", "--lr", "1e-2"]) == 1
+    assert "learning_rate: 0.0005 -> 0.01" in capsys.readouterr().err
