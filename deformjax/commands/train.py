@@ -15,14 +15,13 @@ import os
 import sys
 
 
-# The training settings and their defaults (the thesis'); with --resume a flag left out takes the
-# run's own value (its config.json) instead, so resuming needs only the dataset, -o and --resume.
-DEFAULTS = {"model": "propnet", "matmul_dtype": "float32", "epochs": 20, "batch_size": 1, "lr": 1e-3, "seed": 0,
-            "max_train_samples": None, "velocity_noise": 0.0, "multi_step": 1, "normalisation": "minmax",
-            "select_by": "val_mse"}
-_SAVED = {"epochs": "epochs", "batch_size": "batch_size", "lr": "learning_rate", "seed": "seed",
-          "max_train_samples": "max_train_samples", "velocity_noise": "velocity_noise_mps",
-          "multi_step": "multi_step", "normalisation": "normalisation", "select_by": "select_by"}
+# The training flags and the TrainConfig fields they set. A flag left out takes, with --resume,
+# the run's own value (its config.json), else TrainConfig's default (the thesis'); so resuming
+# needs only the dataset, -o and --resume. (The help texts spell the defaults out so that --help
+# does not import JAX.)
+_FIELDS = {"epochs": "epochs", "batch_size": "batch_size", "lr": "learning_rate", "seed": "seed",
+           "max_train_samples": "max_train_samples", "velocity_noise": "velocity_noise_mps",
+           "multi_step": "multi_step", "normalisation": "normalisation", "select_by": "select_by"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -60,27 +59,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def _settings(args: argparse.Namespace) -> tuple[dict, dict | None]:
-    """The training settings: the flags given, else (with --resume) the run's own, else the defaults.
-    Also the run's saved model configuration, when resuming one."""
+def _settings(args: argparse.Namespace, TrainConfig) -> tuple[str, str, dict, dict | None]:
+    """Model kind, matmul dtype and TrainConfig fields: the flags given, else (with --resume) the
+    run's own, else the defaults; and the run's saved model configuration when resuming one."""
     saved_model, saved_train = None, {}
     config = os.path.join(args.output, "config.json")
     if args.resume and os.path.exists(config):
         with open(config) as f:
             meta = json.load(f)
         saved_model, saved_train = meta["model_cfg"], meta["train_cfg"]
-    out = {}
-    for k, default in DEFAULTS.items():
-        given = getattr(args, k)
-        if given is not None:
-            out[k] = given
-        elif saved_model is not None and k in ("model", "matmul_dtype"):
-            out[k] = saved_model["kind" if k == "model" else "matmul_dtype"]
-        elif k in _SAVED and _SAVED[k] in saved_train:
-            out[k] = saved_train[_SAVED[k]]
-        else:
-            out[k] = default
-    return out, saved_model
+    pick = lambda given, saved, default: given if given is not None else (saved if saved is not None else default)
+    kind = pick(args.model, saved_model and saved_model["kind"], "propnet")
+    dtype = pick(args.matmul_dtype, saved_model and saved_model["matmul_dtype"], "float32")
+    default = TrainConfig()
+    fields = {f: pick(getattr(args, flag), saved_train.get(f), getattr(default, f)) for flag, f in _FIELDS.items()}
+    return kind, dtype, fields, saved_model
 
 
 def main(args: argparse.Namespace) -> int:
@@ -88,15 +81,13 @@ def main(args: argparse.Namespace) -> int:
 
     try:
         ds = load_dataset(args.dataset)
-        a, saved_model = _settings(args)
+        kind, dtype, fields, saved_model = _settings(args, TrainConfig)
         if saved_model is not None and not args.small:   # the run's own sizes; kind/dtype as resolved
-            model_cfg = ModelConfig.from_dict({**saved_model, "kind": a["model"], "matmul_dtype": a["matmul_dtype"]})
+            model_cfg = ModelConfig.from_dict({**saved_model, "kind": kind, "matmul_dtype": dtype})
         else:
             make = ModelConfig.small if args.small else ModelConfig.thesis
-            model_cfg = make(a["model"], node_features=ds.graph_cfg.num_features, matmul_dtype=a["matmul_dtype"])
-        cfg = TrainConfig(epochs=a["epochs"], batch_size=a["batch_size"], learning_rate=a["lr"], seed=a["seed"],
-                          max_train_samples=a["max_train_samples"], velocity_noise_mps=a["velocity_noise"],
-                          multi_step=a["multi_step"], normalisation=a["normalisation"], select_by=a["select_by"])
+            model_cfg = make(kind, node_features=ds.graph_cfg.num_features, matmul_dtype=dtype)
+        cfg = TrainConfig(**fields)
         init = load_model(args.init_from, "best") if args.init_from else None
         result = train(ds, model_cfg, cfg, args.output, resume=args.resume, progress=not args.no_progress,
                        init_from=init)

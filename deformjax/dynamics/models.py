@@ -245,9 +245,9 @@ def _mm_bf16(x: jax.Array, kernel: jax.Array) -> jax.Array:
     Beyond the thesis, for speed: CPUs with AMX-BF16 or AVX512-BF16 (and GPUs) multiply bfloat16
     several times faster than float32 (XLA:CPU on the 2-core machine: a 160x300 by 300x300 product
     2.8x, a forward pass ~1.3x, an 800-step rollout 1.6-1.9x, a batch-1 training step 1.05-1.3x,
-    where transposes and the Adam update do not get faster). Parameters, optimizer state, biases, sums and the output
-    stay float32; only the operands of the products are rounded to 8 bits of mantissa, forward and
-    backward. x: [rows, in] (2-D).
+    where transposes and the Adam update do not get faster). Parameters, optimizer state, biases,
+    sums and the output stay float32; only the operands of the products are rounded to 8 bits of
+    mantissa, forward and backward. x: [rows, in] (2-D).
 
     The backward's two products need transposed operands (``x^T @ dy``, ``dy @ kernel^T``).
     XLA:CPU (jax 0.10) folds such a transpose into the product, and a bfloat16 product in that

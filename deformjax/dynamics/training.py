@@ -19,7 +19,8 @@ Beyond the thesis (off by default, item 6 of the issue): ``velocity_noise_mps`` 
 noise to the object nodes' velocity history in the inputs (as learned particle simulators do, so
 the model learns to cope with its own errors in rollouts); ``multi_step`` > 1 unrolls the model
 over that many consecutive frames of a trajectory, feeding back its predicted positions and
-velocities (fingertips and the topology of each frame from observation), and averages the loss;
+velocities (fingertips observed, object edges of the first frame, contact edges from the predicted
+positions, as in a rollout), and averages the loss;
 ``normalisation="standard"`` scales features and labels by their z-score instead of min-max
 (``graph.Normalisation`` says why); ``train(init_from=...)`` fine-tunes another run's model;
 ``select_by="val_horizon"`` keeps the epoch with the longest free-running validation horizon.
@@ -175,26 +176,20 @@ def _noisy(graphs: G.Graph, key, sigma: float, gcfg: G.GraphConfig, num_object: 
 
 
 def _unrolled_graph(g0: G.Graph, gj: G.Graph, pos, hist, num_object: int, gcfg: G.GraphConfig) -> G.Graph:
-    """The graph of frame j of a multi-step window as a rollout builds it (``rollouts._observe``):
-    object rows from the model's own state (positions ``pos`` [B, N, 3], velocity history ``hist``
-    [B, N, H+1, 3]) with the object edges and presence of the window's first (observed) frame,
-    fingertip rows observed at frame j, and contact edges recomputed from those positions.
+    """The graph of frame j of a multi-step window, built as a rollout builds it
+    (``rollouts._observe``, with the same :func:`graph.assemble_graph`): object rows from the
+    model's own state (positions ``pos`` [B, N, 3], velocity history ``hist`` [B, N, H+1, 3]) with
+    the object edges and presence of the window's first (observed) frame, fingertip rows observed
+    at frame j, and contact edges recomputed from those positions.
 
     g0, gj: raw graphs [B, N, ...] of frames 0 and j. The result has the object edge slots of g0
     (its contact edges masked off) followed by the 3 * num_object contact candidates."""
-    N = gj.nodes.shape[-2]
-    is_obj = (jnp.arange(N) < num_object)[None, :, None]
-    nodes = gj.nodes
-    nodes = nodes.at[..., :3].set(jnp.where(is_obj, pos, nodes[..., :3]))
-    vel = jnp.where(is_obj[..., None], hist, nodes[..., 3:3 + 3 * (hist.shape[2])].reshape(hist.shape))
-    nodes = nodes.at[..., 3:3 + 3 * hist.shape[2]].set(vel.reshape(*vel.shape[:2], -1))
-    node_mask = jnp.where(is_obj[..., 0], g0.node_mask, gj.node_mask)
-    cs, cr, cm = jax.vmap(lambda x, m: G.contact_edges(x, m, num_object, gcfg.contact_radius_m))(nodes[..., :3],
-                                                                                               node_mask)
-    object_edges = g0.edge_mask & (g0.senders < num_object)
-    return G.Graph(nodes=nodes, senders=jnp.concatenate([g0.senders, cs], axis=1),
-                   receivers=jnp.concatenate([g0.receivers, cr], axis=1), node_mask=node_mask,
-                   edge_mask=jnp.concatenate([object_edges, cm], axis=1))
+    is_obj = jnp.arange(gj.nodes.shape[-2]) < num_object
+    x = jnp.where(is_obj[None, :, None], pos, gj.nodes[..., :3])
+    h = jnp.where(is_obj[None, :, None, None], hist, gj.nodes[..., _velocity_slice(gcfg)].reshape(hist.shape))
+    mask = jnp.where(is_obj[None], g0.node_mask, gj.node_mask)
+    build = lambda x, h, m, s, r, e: G.assemble_graph(x, h, m, s, r, e, num_object, gcfg.contact_radius_m)
+    return jax.vmap(build)(x, h, mask, g0.senders, g0.receivers, g0.edge_mask & (g0.senders < num_object))
 
 
 def _unrolled_sse(model_cfg, params, norm, graphs: G.Graph, targets, tmask, gcfg, num_object, dt_s):
