@@ -18,13 +18,28 @@ import sys
 
 # name -> (module, one-line help). The order is the pipeline's order.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "simulate": ("deformjax.commands.simulate", "simulate squeezed soft bodies and render RGB-D frames"),
-    "track": ("deformjax.commands.track", "track a recording (or the built-in demo) with BC-GNG/C-GNG/GNG"),
-    "track-video": ("deformjax.commands.track_video", "track an object's silhouette in a color video (2-D)"),
-    "build-dataset": ("deformjax.commands.build_dataset", "turn tracked trajectories into graph datasets"),
+    "simulate": (
+        "deformjax.commands.simulate",
+        "simulate squeezed soft bodies and render RGB-D frames",
+    ),
+    "track": (
+        "deformjax.commands.track",
+        "track a recording (or the built-in demo) with BC-GNG/C-GNG/GNG",
+    ),
+    "track-video": (
+        "deformjax.commands.track_video",
+        "track an object's silhouette in a color video (2-D)",
+    ),
+    "build-dataset": (
+        "deformjax.commands.build_dataset",
+        "turn tracked trajectories into graph datasets",
+    ),
     "train": ("deformjax.commands.train", "train an Interaction Network or PropNet"),
     "rollout": ("deformjax.commands.rollout", "roll a trained model out and score it"),
-    "reproduce": ("deformjax.commands.reproduce", "run the whole pipeline and write figures and a report"),
+    "reproduce": (
+        "deformjax.commands.reproduce",
+        "run the whole pipeline and write figures and a report",
+    ),
 }
 
 
@@ -35,8 +50,12 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
     def _get_help_string(self, action):
         text = action.help or ""
         default = action.default
-        empty = default is None or default is False or default == argparse.SUPPRESS or (
-            isinstance(default, (tuple, list)) and not default)
+        empty = (
+            default is None
+            or default is False
+            or default == argparse.SUPPRESS
+            or (isinstance(default, (tuple, list)) and not default)
+        )
         if empty or "default" in text:
             return text
         return super()._get_help_string(action)
@@ -61,7 +80,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         module = _load(name)
         doc = (module.__doc__ or help_text).strip().split("\n\n")[0]
         p = sub.add_parser(
-            name, help=help_text, description=doc,
+            name,
+            help=help_text,
+            description=doc,
             formatter_class=_HelpFormatter,
         )
         module.add_arguments(p)

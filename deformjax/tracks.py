@@ -31,8 +31,17 @@ import numpy as np
 
 from deformjax.npzfile import save_npz_atomic
 
-_REQUIRED = ("positions", "node_mask", "adjacency", "qe", "iterations",
-             "fingertips", "fingertip_valid", "dt", "method")
+_REQUIRED = (
+    "positions",
+    "node_mask",
+    "adjacency",
+    "qe",
+    "iterations",
+    "fingertips",
+    "fingertip_valid",
+    "dt",
+    "method",
+)
 
 
 @dataclasses.dataclass
@@ -56,14 +65,20 @@ class Tracks:
             raise ValueError(f"positions must be [T,M,D], got shape {self.positions.shape}")
         T, M, _ = self.positions.shape
         checks = {
-            "node_mask": (T, M), "adjacency": (T, M, M), "qe": (T,), "iterations": (T,),
-            "fingertips": (T, 3, 7), "fingertip_valid": (T, 3),
+            "node_mask": (T, M),
+            "adjacency": (T, M, M),
+            "qe": (T,),
+            "iterations": (T,),
+            "fingertips": (T, 3, 7),
+            "fingertip_valid": (T, 3),
         }
         for name, shape in checks.items():
             value = np.asarray(getattr(self, name))
             if value.shape != shape:
-                raise ValueError(f"{name} must have shape {shape} for positions {self.positions.shape}, "
-                                 f"got {value.shape}")
+                raise ValueError(
+                    f"{name} must have shape {shape} for positions {self.positions.shape}, "
+                    f"got {value.shape}"
+                )
         self.node_mask = np.asarray(self.node_mask, bool)
         self.adjacency = np.asarray(self.adjacency, bool)
         self.qe = np.asarray(self.qe, np.float32)
@@ -102,10 +117,11 @@ def load_tracks(path: str | os.PathLike) -> Tracks:
         with np.load(path, allow_pickle=False) as data:
             contents = {k: data[k] for k in data.files}
     except (zipfile.BadZipFile, OSError, ValueError, EOFError) as err:
-        raise ValueError(f"track file {path!r} is not a readable .npz ({err}); rebuild it with "
-                         f"`deformjax track`") from err
+        raise ValueError(
+            f"track file {path!r} is not a readable .npz ({err}); rebuild it with `deformjax track`"
+        ) from err
     missing = [k for k in _REQUIRED if k not in contents]
     if missing:
         raise ValueError(f"track file {path!r} lacks the keys {missing} (has {sorted(contents)})")
-    extra = {k[len("extra__"):]: v for k, v in contents.items() if k.startswith("extra__")}
+    extra = {k[len("extra__") :]: v for k, v in contents.items() if k.startswith("extra__")}
     return Tracks(**{k: contents[k] for k in _REQUIRED}, extra=extra)

@@ -4,11 +4,11 @@ Thesis-size PropNet (491,003 parameters) on a 37-node (34 object + 3 fingertip),
 training step at batch 1 (as training runs it: a jitted ``lax.scan`` over 64 steps, per step; and
 one jitted call per step) and batch 32 (concatenated graphs), forward pass, an 800-frame rollout
 as one ``lax.scan`` and as a Python loop of jitted steps (the model sees the object edges plus the
-active contact candidates, up to ``rollout_contact_capacity``), 16 rollouts at once with ``jax.vmap``, and
-the same batch-1 training step in PyTorch (CPU, straightforward DPI-Net-style code with
-``index_add_``) where torch is installed (null otherwise). Medians of repeats after warm-up. The
-``*_bf16`` keys repeat the training step, forward pass and scan rollout with bfloat16 operands in
-the products (``ModelConfig(matmul_dtype="bfloat16")``), with their speedups over float32, and
+active contact candidates, up to ``rollout_contact_capacity``), 16 rollouts at once with
+``jax.vmap``, and the same batch-1 training step in PyTorch (CPU, straightforward DPI-Net-style code
+with ``index_add_``) where torch is installed (null otherwise). Medians of repeats after warm-up.
+The ``*_bf16`` keys repeat the training step, forward pass and scan rollout with bfloat16 operands
+in the products (``ModelConfig(matmul_dtype="bfloat16")``), with their speedups over float32, and
 ``bf16_train_float32_products``: products of the bfloat16 training step that XLA runs in float32
 (0 when the backward's products stay bfloat16). ``forward_mflop`` / ``train_step_mflop`` (XLA's
 cost analysis of the forward pass and of forward + backward) with the achieved ``*_gflops_b1``, and
@@ -76,12 +76,18 @@ def _xla_flops(jitted, *args) -> float:
 
 
 def _graph(rng, n=N_OBJ + 3, e=N_EDGES, f=23):
-    return G.Graph(jnp.asarray(rng.random((n, f)), jnp.float32), jnp.asarray(rng.integers(0, n, e), jnp.int32),
-                   jnp.asarray(rng.integers(0, n, e), jnp.int32), jnp.ones(n, bool), jnp.ones(e, bool))
+    return G.Graph(
+        jnp.asarray(rng.random((n, f)), jnp.float32),
+        jnp.asarray(rng.integers(0, n, e), jnp.int32),
+        jnp.asarray(rng.integers(0, n, e), jnp.int32),
+        jnp.ones(n, bool),
+        jnp.ones(e, bool),
+    )
 
 
 def bench_jax(repeats: int, quick: bool) -> dict:
     from deformjax.dynamics import training as T
+
     cfg = models.ModelConfig.thesis("propnet")
     tcfg = T.TrainConfig()
     state = T._init_state(cfg, tcfg)
@@ -101,7 +107,9 @@ def bench_jax(repeats: int, quick: bool) -> dict:
     def run(K, B):
         b = batches(K, B)
         active = np.ones(K, bool)
-        return lambda: chunk(params, opt_state, np.float32(1), norm, b, active, np.int32(1), np.int32(0))[2]
+        return lambda: chunk(
+            params, opt_state, np.float32(1), norm, b, active, np.int32(1), np.int32(0)
+        )[2]
 
     K = 64
     gs = [_graph(rng) for _ in range(2)]
@@ -118,21 +126,34 @@ def bench_jax(repeats: int, quick: bool) -> dict:
     # step's largest product ([160, 300] @ [300, 300]) timed alone, as the rate one product gets here
     out["forward_mflop"] = _xla_flops(fwd, params, gs[0]) / 1e6
     loss = jax.jit(jax.grad(lambda p, g: jnp.sum(models.apply(cfg, p, g) ** 2)))
-    out["train_step_mflop"] = _xla_flops(loss, params, gs[0]) / 1e6           # forward + backward
+    out["train_step_mflop"] = _xla_flops(loss, params, gs[0]) / 1e6  # forward + backward
     out["forward_gflops_b1"] = out["forward_mflop"] / out["forward_ms_b1"]
     out["train_step_gflops_b1"] = out["train_step_mflop"] / out["train_step_ms_b1"]
     a, w = jnp.ones((N_EDGES, 300)), jnp.ones((300, 300))
     mm = jax.jit(lambda a, w: a @ w)
-    out["largest_product_gflops"] = 2 * N_EDGES * 300 * 300 / 1e6 / _median_ms(lambda: mm(a, w), repeats, inner=50)
+    out["largest_product_gflops"] = (
+        2 * N_EDGES * 300 * 300 / 1e6 / _median_ms(lambda: mm(a, w), repeats, inner=50)
+    )
     cfg_naive = models.ModelConfig.thesis("propnet", factorised=False)
     fwd_naive = jax.jit(lambda p, g: models.apply(cfg_naive, p, g))
-    out["forward_ms_b1_unfactorised"] = _median_ms(lambda: fwd_naive(params, gs[0]), repeats, inner=50)
+    out["forward_ms_b1_unfactorised"] = _median_ms(
+        lambda: fwd_naive(params, gs[0]), repeats, inner=50
+    )
 
     # rollouts on an analytic 800-frame trajectory (34 object nodes + 3 fingertips)
-    from deformjax.dynamics.rollouts import ModelVelocity, _with_static, rollout_loop, rollout_many, rollout_trajectory
+    from deformjax.dynamics.rollouts import (
+        ModelVelocity,
+        _with_static,
+        rollout_loop,
+        rollout_many,
+        rollout_trajectory,
+    )
+
     gcfg = G.GraphConfig()
     frames = 200 if quick else 800
-    tracks = [D.demo_tracks(seed=s, frames=frames, num_nodes=N_OBJ, capacity=N_OBJ) for s in range(16)]
+    tracks = [
+        D.demo_tracks(seed=s, frames=frames, num_nodes=N_OBJ, capacity=N_OBJ) for s in range(16)
+    ]
     cap = max(G.object_edge_capacity(t.adjacency) for t in tracks)
     trajs = [G.trajectory_from_tracks(t, gcfg, object_edge_capacity_=cap) for t in tracks]
     norm = G.Normalisation(jnp.zeros(23), jnp.ones(23), jnp.zeros(3), jnp.ones(3))  # timing only
@@ -144,33 +165,60 @@ def bench_jax(repeats: int, quick: bool) -> dict:
     # edges the model sees per rollout step: object edges + the active contact candidates, up to
     # this many (see rollout.make_step; frames with more active contacts use all 3 M)
     from deformjax.dynamics.rollouts import default_contact_capacity
+
     out["rollout_contact_capacity"] = default_contact_capacity(N_OBJ)
-    out["rollout_model_edges"] = int(trajs[0].object_senders.shape[1] + out["rollout_contact_capacity"])
-    out["rollout_800_scan_ms"] = _median_ms(lambda: rollout_trajectory(vel, args, t0, N_OBJ, gcfg, 10_000), repeats)
-    out["rollout_800_loop_ms"] = _median_ms(lambda: rollout_loop(vel, args, trajs[0], N_OBJ, gcfg, 10_000)[1],
-                                            max(1, repeats // 2))
+    out["rollout_model_edges"] = int(
+        trajs[0].object_senders.shape[1] + out["rollout_contact_capacity"]
+    )
+    out["rollout_800_scan_ms"] = _median_ms(
+        lambda: rollout_trajectory(vel, args, t0, N_OBJ, gcfg, 10_000), repeats
+    )
+    out["rollout_800_loop_ms"] = _median_ms(
+        lambda: rollout_loop(vel, args, trajs[0], N_OBJ, gcfg, 10_000)[1], max(1, repeats // 2)
+    )
     stacked_t = G.stack_trajectories([_with_static(t) for t in trajs])
     stacked_t = stacked_t._replace(num_object=np.zeros(16, np.int32))
-    out["rollout_vmap16_ms"] = _median_ms(lambda: rollout_many(vel, args, stacked_t, N_OBJ, gcfg, 10_000),
-                                          max(1, repeats // 2))
+    out["rollout_vmap16_ms"] = _median_ms(
+        lambda: rollout_many(vel, args, stacked_t, N_OBJ, gcfg, 10_000), max(1, repeats // 2)
+    )
     out["rollout_loop_over_scan"] = out["rollout_800_loop_ms"] / out["rollout_800_scan_ms"]
-    out["rollout_vmap16_throughput_gain"] = 16 * out["rollout_800_scan_ms"] / out["rollout_vmap16_ms"]
+    out["rollout_vmap16_throughput_gain"] = (
+        16 * out["rollout_800_scan_ms"] / out["rollout_vmap16_ms"]
+    )
 
     # the same three with bfloat16 operands in the products (ModelConfig.matmul_dtype, beyond the thesis)
     bf = models.ModelConfig.thesis("propnet", matmul_dtype="bfloat16")
     chunk_bf = T.make_train_chunk(bf, tcfg, G.GraphConfig(), N_OBJ, 1 / 30)
     b1 = batches(K, 1)
-    out["train_step_ms_b1_bf16"] = _median_ms(
-        lambda: chunk_bf(params, opt_state, np.float32(1), norm, b1, np.ones(K, bool), np.int32(1), np.int32(0))[2],
-        repeats) / K
+    out["train_step_ms_b1_bf16"] = (
+        _median_ms(
+            lambda: chunk_bf(
+                params,
+                opt_state,
+                np.float32(1),
+                norm,
+                b1,
+                np.ones(K, bool),
+                np.int32(1),
+                np.int32(0),
+            )[2],
+            repeats,
+        )
+        / K
+    )
     fwd_bf = jax.jit(lambda p, g: models.apply(bf, p, g))
     out["forward_ms_b1_bf16"] = _median_ms(lambda: fwd_bf(params, gs[0]), repeats, inner=50)
     vel_bf = ModelVelocity(bf)
-    out["rollout_800_scan_ms_bf16"] = _median_ms(lambda: rollout_trajectory(vel_bf, args, t0, N_OBJ, gcfg, 10_000),
-                                                 repeats)
+    out["rollout_800_scan_ms_bf16"] = _median_ms(
+        lambda: rollout_trajectory(vel_bf, args, t0, N_OBJ, gcfg, 10_000), repeats
+    )
     out["bf16_train_float32_products"] = _float32_products(
-        chunk_bf.lower(params, opt_state, np.float32(1), norm, b1, np.ones(K, bool), np.int32(1),
-                       np.int32(0)).compile().as_text())
+        chunk_bf.lower(
+            params, opt_state, np.float32(1), norm, b1, np.ones(K, bool), np.int32(1), np.int32(0)
+        )
+        .compile()
+        .as_text()
+    )
     out["bf16_speedup_train_b1"] = out["train_step_ms_b1"] / out["train_step_ms_b1_bf16"]
     out["bf16_speedup_rollout_800"] = out["rollout_800_scan_ms"] / out["rollout_800_scan_ms_bf16"]
     return out
@@ -190,12 +238,19 @@ def bench_torch(repeats: int, threads: int) -> tuple[float | None, float | None]
         def __init__(self):
             super().__init__()
             self.ne = nn.Sequential(nn.Linear(23, 200), nn.ReLU(), nn.Linear(200, 200), nn.ReLU())
-            self.re = nn.Sequential(nn.Linear(46, 300), nn.ReLU(), nn.Linear(300, 300), nn.ReLU(),
-                                    nn.Linear(300, 200), nn.ReLU())
+            self.re = nn.Sequential(
+                nn.Linear(46, 300),
+                nn.ReLU(),
+                nn.Linear(300, 300),
+                nn.ReLU(),
+                nn.Linear(300, 200),
+                nn.ReLU(),
+            )
             self.rp = nn.Linear(600, 200)
             self.np_ = nn.Linear(400, 200)
-            self.dec = nn.Sequential(nn.Linear(200, 200), nn.ReLU(), nn.Linear(200, 200), nn.ReLU(),
-                                     nn.Linear(200, 3))
+            self.dec = nn.Sequential(
+                nn.Linear(200, 200), nn.ReLU(), nn.Linear(200, 200), nn.ReLU(), nn.Linear(200, 3)
+            )
 
         def forward(self, x, s, r):
             c_o = self.ne(x)
@@ -244,11 +299,16 @@ def main(argv=None) -> int:
     # the peer reference is torch's best thread setting: with all cores on a shared machine its
     # OpenMP threads spin-wait and a step can take 10-50x longer than with one thread
     per_threads = {n: bench_torch(a.repeats, n) for n in sorted({1, os.cpu_count() or 1})}
-    out["torch_by_threads"] = {str(n): {"wall_ms": w, "cpu_ms": c} for n, (w, c) in per_threads.items()}
+    out["torch_by_threads"] = {
+        str(n): {"wall_ms": w, "cpu_ms": c} for n, (w, c) in per_threads.items()
+    }
     best = min(per_threads.values(), key=lambda wc: wc[0] if wc[0] is not None else float("inf"))
     out["torch_train_step_ms_b1"], out["torch_train_step_cpu_ms_b1"] = best
-    out["speedup_vs_torch_b1"] = (out["torch_train_step_ms_b1"] / out["train_step_ms_b1"]
-                                  if out["torch_train_step_ms_b1"] else None)
+    out["speedup_vs_torch_b1"] = (
+        out["torch_train_step_ms_b1"] / out["train_step_ms_b1"]
+        if out["torch_train_step_ms_b1"]
+        else None
+    )
     out["graph"] = {"nodes": N_OBJ + 3, "edges": N_EDGES}
     out["devices"] = [str(d) for d in jax.devices()]
     out["cpu_count"] = os.cpu_count()

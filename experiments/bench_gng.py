@@ -10,7 +10,8 @@ For N in {2 000, 10 000} points and M = 128 node slots:
 * C-GNG and GNG ms per frame (``track`` over frames 2-6 from frame 1's graph; GNG refits each).
 
 Times are medians of repeats after a warm-up (compilation) call; the fastest repeat is reported
-too, because the machine is shared and contention inflates medians (the load average is recorded). Run: ``python experiments/bench_gng.py [--quick]``.
+too, because the machine is shared and contention inflates medians (the load average is recorded).
+Run: ``python experiments/bench_gng.py [--quick]``.
 """
 
 from __future__ import annotations
@@ -27,7 +28,6 @@ import numpy as np
 from deformjax import gng
 from deformjax.gng import batch, nearest, shapes
 from deformjax.gng.api import sanitize
-
 
 BEST = {}  # label -> fastest repeat (s): under contention the minimum is the steadier number
 
@@ -70,15 +70,23 @@ def numpy_bcgng_iteration(x, node_mask, adj, ages, points, cfg):
     w = np.where(mu < 0, 1.0, np.exp(-mu * mu / (2 * sigma * sigma))).astype(np.float32)
     counts = np.bincount(s1, minlength=m).astype(np.float32)
     wsum = np.bincount(s1, weights=w, minlength=m)
-    wx = np.stack([np.bincount(s1, weights=w * points[:, d], minlength=m) for d in range(x.shape[1])], 1)
-    px = np.stack([np.bincount(s1, weights=points[:, d], minlength=m) for d in range(x.shape[1])], 1)
+    wx = np.stack(
+        [np.bincount(s1, weights=w * points[:, d], minlength=m) for d in range(x.shape[1])], 1
+    )
+    px = np.stack(
+        [np.bincount(s1, weights=points[:, d], minlength=m) for d in range(x.shape[1])], 1
+    )
     won = counts > 0
     safe = np.maximum(counts, 1)[:, None]
     closest = np.where(won[:, None], (wx - wsum[:, None] * x) / safe, 0)
     linked = (adj & won[None]).astype(np.float32)
     degree = linked.sum(1)
-    neighbour = np.where((degree > 0)[:, None], linked @ (px / safe) / np.maximum(degree, 1)[:, None] - x, 0)
-    x = np.where(node_mask[:, None], x + cfg.eps_b * closest + cfg.eps_n * neighbour, x).astype(np.float32)
+    neighbour = np.where(
+        (degree > 0)[:, None], linked @ (px / safe) / np.maximum(degree, 1)[:, None] - x, 0
+    )
+    x = np.where(node_mask[:, None], x + cfg.eps_b * closest + cfg.eps_n * neighbour, x).astype(
+        np.float32
+    )
     n = counts.astype(np.int64)
     ages = np.where(adj, ages + n[:, None] + n[None], 0)
     pair = s1[s1 != s2] * m + s2[s1 != s2]
@@ -113,8 +121,9 @@ def bench_n(n, frames, repeats, key):
 
     # BC-GNG: frame 1 grown by fit, then frames 2..T tracked from it (track with init=)
     s0, _ = gng.fit(frames_j[0], masks_j[0], bc, key)
-    t_track, (states, infos) = timed(lambda: gng.track(frames_j[1:], masks_j[1:], bc, key, init=s0),
-                                     repeats, "track")
+    t_track, (states, infos) = timed(
+        lambda: gng.track(frames_j[1:], masks_j[1:], bc, key, init=s0), repeats, "track"
+    )
     iters = np.asarray(infos.iterations)
     out["bcgng"] = {
         "ms_per_tracked_frame": 1e3 * t_track / (frames - 1),
@@ -131,9 +140,19 @@ def bench_n(n, frames, repeats, key):
     @jax.jit
     def one_iteration(state, points, mask):
         w = nearest.nearest_two(points, state.positions, state.node_mask)
-        new, _ = batch.batch_update(state, points, mask, w, eps_b=bc.eps_b, eps_n=bc.eps_n,
-                                    max_age=bc.max_age, qe_max=bc.qe_max,
-                                    sigma_m=bc.sigma * bc.qe_max, remove_isolated=False, tx=tx)
+        new, _ = batch.batch_update(
+            state,
+            points,
+            mask,
+            w,
+            eps_b=bc.eps_b,
+            eps_n=bc.eps_n,
+            max_age=bc.max_age,
+            qe_max=bc.qe_max,
+            sigma_m=bc.sigma * bc.qe_max,
+            remove_isolated=False,
+            tx=tx,
+        )
         return new
 
     @jax.jit
@@ -147,14 +166,22 @@ def bench_n(n, frames, repeats, key):
     out["bcgng"]["fastest_repeat"] = {
         "ms_per_tracked_frame": 1e3 * BEST["track"] / (frames - 1),
         "ms_per_adaptation_iteration": 1e3 * BEST["iteration"],
-        "ms_two_nearest_search": 1e3 * BEST["nearest"]}
+        "ms_two_nearest_search": 1e3 * BEST["nearest"],
+    }
 
     # NumPy: the same frame loop on the same graphs, every frame after the first
     x0 = np.asarray(s0.positions)
-    nm, adj0, ages0 = np.asarray(s0.node_mask), np.asarray(s0.adjacency), np.asarray(s0.ages).astype(np.int64)
+    nm, adj0, ages0 = (
+        np.asarray(s0.node_mask),
+        np.asarray(s0.adjacency),
+        np.asarray(s0.ages).astype(np.int64),
+    )
     np_frames = [seq.frames[t][seq.masks[t]] for t in range(frames)]
-    t_np_iter, _ = timed(lambda: numpy_bcgng_iteration(x0, nm, adj0, ages0, np_frames[1], bc), 3 * repeats,
-                         "numpy_iteration")
+    t_np_iter, _ = timed(
+        lambda: numpy_bcgng_iteration(x0, nm, adj0, ages0, np_frames[1], bc),
+        3 * repeats,
+        "numpy_iteration",
+    )
 
     def numpy_track():
         x, adj, ages, its = x0, adj0, ages0, []
@@ -171,30 +198,46 @@ def bench_n(n, frames, repeats, key):
         "ms_per_adaptation_iteration": 1e3 * t_np_iter,
         "iterations_per_frame_mean": float(np.mean(np_iters)),
         "max_abs_difference_to_jax_after_one_iteration_m": float(np.abs(x_np - x_jax)[nm].max()),
-        "fastest_repeat": {"ms_per_tracked_frame": 1e3 * BEST["numpy_track"] / (frames - 1),
-                           "ms_per_adaptation_iteration": 1e3 * BEST["numpy_iteration"]},
+        "fastest_repeat": {
+            "ms_per_tracked_frame": 1e3 * BEST["numpy_track"] / (frames - 1),
+            "ms_per_adaptation_iteration": 1e3 * BEST["numpy_iteration"],
+        },
     }
-    out["speedup_vs_numpy_per_frame"] = out["numpy_bcgng"]["ms_per_tracked_frame"] / out["bcgng"]["ms_per_tracked_frame"]
-    out["speedup_vs_numpy_per_iteration"] = out["numpy_bcgng"]["ms_per_adaptation_iteration"] / out["bcgng"]["ms_per_adaptation_iteration"]
+    out["speedup_vs_numpy_per_frame"] = (
+        out["numpy_bcgng"]["ms_per_tracked_frame"] / out["bcgng"]["ms_per_tracked_frame"]
+    )
+    out["speedup_vs_numpy_per_iteration"] = (
+        out["numpy_bcgng"]["ms_per_adaptation_iteration"]
+        / out["bcgng"]["ms_per_adaptation_iteration"]
+    )
 
     # first frame: thesis vs batch GROWING (BC-GNG settings)
     out["first_frame"] = {}
     for growth in ("thesis", "batch"):
         cfg = gng.Config.thesis("bcgng", growth=growth)
         t, (_, info) = timed(lambda: gng.fit(frames_j[0], masks_j[0], cfg, key), repeats)
-        out["first_frame"][growth] = {"ms": 1e3 * t, "n_nodes": int(info.n_nodes),
-                                      "qe_m": float(info.qe), "iterations": int(info.iterations)}
+        out["first_frame"][growth] = {
+            "ms": 1e3 * t,
+            "n_nodes": int(info.n_nodes),
+            "qe_m": float(info.qe),
+            "iterations": int(info.iterations),
+        }
 
     # C-GNG and GNG per frame (a few frames; C-GNG excludes its first, grown frame)
     few = min(frames, 6)
     for method in ("cgng", "gng"):
         cfg = gng.Config.thesis(method, growth="thesis")
         first, _ = gng.fit(frames_j[0], masks_j[0], cfg, key)
-        t_all, (_, inf) = timed(lambda: gng.track(frames_j[1:few], masks_j[1:few], cfg, key, init=first),
-                                max(1, repeats // 2))
-        out[method] = {"ms_per_frame": 1e3 * t_all / (few - 1), "qe_mean_m": float(np.nanmean(np.asarray(inf.qe))),
-                       "iterations_mean": float(np.mean(np.asarray(inf.iterations))),
-                       "n_nodes_mean": float(np.mean(np.asarray(inf.n_nodes)))}
+        t_all, (_, inf) = timed(
+            lambda: gng.track(frames_j[1:few], masks_j[1:few], cfg, key, init=first),
+            max(1, repeats // 2),
+        )
+        out[method] = {
+            "ms_per_frame": 1e3 * t_all / (few - 1),
+            "qe_mean_m": float(np.nanmean(np.asarray(inf.qe))),
+            "iterations_mean": float(np.mean(np.asarray(inf.iterations))),
+            "n_nodes_mean": float(np.mean(np.asarray(inf.n_nodes))),
+        }
     return out
 
 
@@ -205,9 +248,18 @@ def main():
     args = parser.parse_args()
     frames, repeats = (12, 3) if args.quick else (40, 5)
     key = jax.random.key(0)
-    result = {"machine": {"cpus": os.cpu_count(), "loadavg_start": os.getloadavg(),
-                          "jax": jax.__version__, "backend": jax.default_backend()},
-              "capacity": 128, "frames": frames, "repeats": repeats, "qe_max_m": 0.005}
+    result = {
+        "machine": {
+            "cpus": os.cpu_count(),
+            "loadavg_start": os.getloadavg(),
+            "jax": jax.__version__,
+            "backend": jax.default_backend(),
+        },
+        "capacity": 128,
+        "frames": frames,
+        "repeats": repeats,
+        "qe_max_m": 0.005,
+    }
     for n in args.sizes:
         result[f"N={n}"] = bench_n(n, frames, repeats, key)
     result["machine"]["loadavg_end"] = os.getloadavg()

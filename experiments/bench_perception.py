@@ -44,20 +44,28 @@ def drawn_scene():
     for i, (x, y) in enumerate(((150, 100), (470, 100), (320, 420))):
         m = cv2.aruco.generateImageMarker(d, i, 28, borderBits=1)
         m = cv2.copyMakeBorder(m, 6, 6, 6, 6, cv2.BORDER_CONSTANT, value=255)
-        rgb[y - 20:y + 20, x - 20:x + 20] = m[..., None]
-        depth_m[y - 20:y + 20, x - 20:x + 20] = 0.28
+        rgb[y - 20 : y + 20, x - 20 : x + 20] = m[..., None]
+        depth_m[y - 20 : y + 20, x - 20 : x + 20] = 0.28
     return rgb, np.round(depth_m / scale).astype(np.uint16), K, scale, (300, 240, 30, 20), "drawn"
 
 
 def sim_scene():
     from deformjax import sim
+
     traj = sim.simulate("small_sponge", seed=0, frames=10, chunk=10, render=True)
     t = 5  # mid-squeeze: the three markers face the camera
     rgb, depth = np.asarray(traj.rgb[t]), np.asarray(traj.depth[t])
     mask = np.asarray(traj.object_mask[t], bool)
     ys, xs = np.nonzero(mask)
     roi = (int(np.median(xs)) - 8, int(np.median(ys)) - 8, 16, 16)
-    return rgb, depth, np.asarray(traj.intrinsics), float(traj.depth_scale), roi, "synthetic small_sponge, frame 5"
+    return (
+        rgb,
+        depth,
+        np.asarray(traj.intrinsics),
+        float(traj.depth_scale),
+        roi,
+        "synthetic small_sponge, frame 5",
+    )
 
 
 def timeit(fn, repeats, warmup):
@@ -75,7 +83,9 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeats", type=int, default=50)
     ap.add_argument("--warmup", type=int, default=5)
-    ap.add_argument("--drawn", action="store_true", help="use the drawn scene even if the sim exists")
+    ap.add_argument(
+        "--drawn", action="store_true", help="use the drawn scene even if the sim exists"
+    )
     args = ap.parse_args()
     try:
         scene = drawn_scene() if args.drawn else sim_scene()
@@ -104,18 +114,29 @@ def main():
     ref_cvt, _ = timeit(lambda: cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV), **r)
     ref_np, _ = timeit(numpy_deprojection, **r)
     _, seen = perception.detect_fingertips(rgb, depth, K, scale, detector=detector)
-    print(json.dumps({
-        "frame": f"{rgb.shape[1]}x{rgb.shape[0]}", "source": source, "opencv_threads": 1,
-        "points": int(seg(rgb, depth).sum()), "markers_seen": int(seen.sum()),
-        "segmentation_deprojection_ms": round(seg_ms, 3), "markers_ms": round(mk_ms, 3),
-        "segmentation_deprojection_min_ms": round(seg_min, 3), "markers_min_ms": round(mk_min, 3),
-        "reference_cvtcolor_ms": round(ref_cvt, 3), "reference_numpy_deprojection_ms": round(ref_np, 3),
-        "segmentation_vs_cvtcolor": round(seg_ms / ref_cvt, 2),
-        "segmentation_vs_numpy_deprojection": round(seg_ms / ref_np, 2),
-        "target_segmentation_deprojection_ms": 10.0,
-        "machine": platform.processor() or platform.machine(),
-        "note": "CPU shared with other jobs while measured: numbers are noisy",
-    }, indent=1))
+    print(
+        json.dumps(
+            {
+                "frame": f"{rgb.shape[1]}x{rgb.shape[0]}",
+                "source": source,
+                "opencv_threads": 1,
+                "points": int(seg(rgb, depth).sum()),
+                "markers_seen": int(seen.sum()),
+                "segmentation_deprojection_ms": round(seg_ms, 3),
+                "markers_ms": round(mk_ms, 3),
+                "segmentation_deprojection_min_ms": round(seg_min, 3),
+                "markers_min_ms": round(mk_min, 3),
+                "reference_cvtcolor_ms": round(ref_cvt, 3),
+                "reference_numpy_deprojection_ms": round(ref_np, 3),
+                "segmentation_vs_cvtcolor": round(seg_ms / ref_cvt, 2),
+                "segmentation_vs_numpy_deprojection": round(seg_ms / ref_np, 2),
+                "target_segmentation_deprojection_ms": 10.0,
+                "machine": platform.processor() or platform.machine(),
+                "note": "CPU shared with other jobs while measured: numbers are noisy",
+            },
+            indent=1,
+        )
+    )
 
 
 if __name__ == "__main__":

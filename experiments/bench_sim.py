@@ -32,11 +32,16 @@ def main() -> None:
         sim.simulate(args.object, seed=0, frames=args.chunk, chunk=args.chunk, render=render)
         return time.perf_counter() - t0
 
-    result = {"object": args.object, "frames_per_chunk": args.chunk, "repeats": args.repeats,
-              "cpu_count": os.cpu_count(), "load_average_1min": os.getloadavg()[0]}
+    result = {
+        "object": args.object,
+        "frames_per_chunk": args.chunk,
+        "repeats": args.repeats,
+        "cpu_count": os.cpu_count(),
+        "load_average_1min": os.getloadavg()[0],
+    }
     for name, render in (("physics", False), ("physics_and_render", True)):
         t0 = time.perf_counter()
-        run(render)                                           # warm-up: compile
+        run(render)  # warm-up: compile
         result[f"{name}_compile_s"] = round(time.perf_counter() - t0, 2)
         times = [run(render) for _ in range(args.repeats)]
         fps = args.chunk / statistics.median(times)
@@ -47,10 +52,15 @@ def main() -> None:
     import jax
     import jax.numpy as jnp
     import numpy as np
+
     from deformjax.sim import render, world
     from deformjax.sim.camera import CAMERA
+
     traj = sim.simulate(args.object, seed=0, frames=args.chunk, chunk=args.chunk, render=False)
-    pos = jnp.asarray(traj.particles * np.array([1.0, -1.0, -1.0], np.float32) + CAMERA.position_world.astype(np.float32))
+    pos = jnp.asarray(
+        traj.particles * np.array([1.0, -1.0, -1.0], np.float32)
+        + CAMERA.position_world.astype(np.float32)
+    )
     joints = jnp.asarray(traj.joints)
     keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(0), i))(jnp.arange(args.chunk))
     _, _, scene, tile = world._object_data(args.object)
@@ -60,7 +70,7 @@ def main() -> None:
         jax.block_until_ready(render.render_frames(pos, joints, keys, scene, True, tile))
         return time.perf_counter() - t0
 
-    render_once()                                             # warm-up: compile
+    render_once()  # warm-up: compile
     times = [render_once() for _ in range(args.repeats)]
     result["render_only_ms_per_frame"] = round(statistics.median(times) / args.chunk * 1e3, 2)
     result["render_only_fps"] = round(args.chunk / statistics.median(times), 2)

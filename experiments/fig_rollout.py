@@ -1,4 +1,5 @@
-"""Figure 4.9: rollout position RMSE per frame for several observation intervals T, with the 1 mm line and the horizon marked.
+"""Figure 4.9: rollout position RMSE per frame for several observation intervals T, with the 1 mm
+line and the horizon marked.
 
 Runnable alone: `python experiments/fig_rollout.py --preset quick --out runs/quick` writes PNGs and
 `rollout.json` under OUT/figures/. It shares the stage cache of `deformjax reproduce` with the same

@@ -36,8 +36,10 @@ def curve(cfg, points, mask, key, qe_floor):
     if cfg.growth == "thesis":
         it_fn = jax.jit(lambda s, k: online.growth_iteration(s, compact_points, n_valid, k, cfg))
     else:
+
         def it_fn(s, k, _f=jax.jit(lambda s: _batch_it(s, points, mask, n_valid, cfg))):
             return _f(s)
+
     rows, qe, it = [], float(qe_of(state)), 0
     rows.append((int(state.node_mask.sum()), qe, 0))
     while qe > qe_floor and it < 5000:
@@ -52,7 +54,9 @@ def curve(cfg, points, mask, key, qe_floor):
 def _batch_it(state, points, mask, n_valid, cfg):
     w = nearest.nearest_two(points, state.positions, state.node_mask)
     qe = nearest.masked_mean(w.d1, mask)
-    return batch.batch_growth_iteration(state, w, qe, points, mask, n_valid.astype(jnp.float32), cfg)
+    return batch.batch_growth_iteration(
+        state, w, qe, points, mask, n_valid.astype(jnp.float32), cfg
+    )
 
 
 def main():
@@ -66,13 +70,21 @@ def main():
     mask = np.ones(len(points), bool)
     key = jax.random.key(args.seed)
 
-    result = {"cloud": "small sponge top + sides, 0.07 x 0.07 x 0.04 m", "n_points": len(points),
-              "curves": {}, "fit": {}, "loadavg": os.getloadavg()}
+    result = {
+        "cloud": "small sponge top + sides, 0.07 x 0.07 x 0.04 m",
+        "n_points": len(points),
+        "curves": {},
+        "fit": {},
+        "loadavg": os.getloadavg(),
+    }
     for growth in ("thesis", "batch"):
         cfg = gng.Config.thesis("bcgng", growth=growth, capacity=320, qe_max=0.003)
         rows = curve(cfg, points, mask, key, qe_floor=0.003)
-        result["curves"][growth] = {"n_nodes": [r[0] for r in rows], "qe_m": [r[1] for r in rows],
-                                    "iteration": [r[2] for r in rows]}
+        result["curves"][growth] = {
+            "n_nodes": [r[0] for r in rows],
+            "qe_m": [r[1] for r in rows],
+            "iteration": [r[2] for r in rows],
+        }
         for qe_max, capacity in ((0.007, 128), (0.005, 128), (0.003, 320)):
             c = gng.Config.thesis("bcgng", growth=growth, capacity=capacity, qe_max=qe_max)
             gng.fit(points, mask, c, key)[0].positions.block_until_ready()  # compile
@@ -83,8 +95,12 @@ def main():
                 state.positions.block_until_ready()
                 times.append(time.perf_counter() - t)
             result["fit"].setdefault(growth, {})[str(qe_max)] = {
-                "ms": 1e3 * float(np.median(times)), "n_nodes": int(info.n_nodes),
-                "qe_m": float(info.qe), "iterations": int(info.iterations), "capacity": capacity}
+                "ms": 1e3 * float(np.median(times)),
+                "n_nodes": int(info.n_nodes),
+                "qe_m": float(info.qe),
+                "iterations": int(info.iterations),
+                "capacity": capacity,
+            }
 
     import matplotlib
 
@@ -94,9 +110,13 @@ def main():
     fig, (ax, ax_it) = plt.subplots(1, 2, figsize=(11, 4))
     for growth, style in (("thesis", "-"), ("batch", "o-")):
         c = result["curves"][growth]
-        label = {"thesis": "thesis GROWING (1 node / lambda samples)", "batch": "batched GROWING"}[growth]
+        label = {"thesis": "thesis GROWING (1 node / lambda samples)", "batch": "batched GROWING"}[
+            growth
+        ]
         ax.plot(c["n_nodes"], np.asarray(c["qe_m"]) * 1e3, style, ms=3, label=label)
-        ax_it.plot(np.maximum(c["iteration"], 1), np.asarray(c["qe_m"]) * 1e3, style, ms=3, label=label)
+        ax_it.plot(
+            np.maximum(c["iteration"], 1), np.asarray(c["qe_m"]) * 1e3, style, ms=3, label=label
+        )
     for a in (ax, ax_it):
         for qe_max in (7, 5, 3):
             a.axhline(qe_max, color="grey", lw=0.6, ls=":")
@@ -107,7 +127,9 @@ def main():
     ax.set_title(f"QE vs nodes, {len(points)}-point small-sponge cloud", fontsize=10)
     ax_it.set_xscale("log")
     ax_it.set_xlabel("growth iterations")
-    ax_it.set_title("QE vs iterations (thesis: 100 samples + 1 node; batch: 1 update + k nodes)", fontsize=9)
+    ax_it.set_title(
+        "QE vs iterations (thesis: 100 samples + 1 node; batch: 1 update + k nodes)", fontsize=9
+    )
     fig.tight_layout()
     fig.savefig(os.path.join(args.out, "qe_vs_nodes.png"), dpi=120)
     with open(os.path.join(args.out, "qe_vs_nodes.json"), "w") as f:

@@ -13,7 +13,8 @@ per segment: with observation period T the rollout restarts from the observed gr
 0, T, 2T, ...; each segment's horizon is the number of frames after its observation until the
 RMSE first exceeds 1 mm (``">n"``: never within the segment). Test trajectories by default.
 
-    python experiments/rollout_horizons.py MODEL_DIR DATASET.npz [--split test] [-T 100 800] [--which last]
+    python experiments/rollout_horizons.py MODEL_DIR DATASET.npz [--split test] [-T 100 800]
+    [--which last]
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ def segment_horizons(rmse_m: np.ndarray, period: int) -> list:
     r = np.asarray(rmse_m, np.float64)
     out = []
     for start in range(0, len(r) - 1, period):
-        seg = r[start:start + period + 1]                         # seg[0]: the observed frame
+        seg = r[start : start + period + 1]  # seg[0]: the observed frame
         h = horizon(np.concatenate([[0.0], seg[1:]]), THRESHOLD_M)
         out.append(h if h is not None else f">{len(seg) - 1}")
     return out
@@ -46,9 +47,9 @@ def reference_rmse(traj, period: int, kind: str) -> np.ndarray:
     M, dt = int(traj.num_object), float(traj.dt_s)
     pred = np.empty_like(x[:, :M])
     pred[0] = x[0, :M]
-    for t in range(len(x) - 1):                                   # frame t predicts frame t+1
-        state = x[t, :M] if t % period == 0 else pred[t]           # a fresh observation every T frames
-        pred[t + 1] = state if kind == "zero" else state + dt * v[t + 1, :M]     # labels: Eq. 4.2
+    for t in range(len(x) - 1):  # frame t predicts frame t+1
+        state = x[t, :M] if t % period == 0 else pred[t]  # a fresh observation every T frames
+        pred[t + 1] = state if kind == "zero" else state + dt * v[t + 1, :M]  # labels: Eq. 4.2
     present = mask[:, :M] & mask[(np.maximum(np.arange(len(x)) - 1, 0) // period) * period, :M]
     err = ((pred - x[:, :M]) ** 2).sum(-1) * present
     return np.sqrt(err.sum(1) / np.maximum(present.sum(1), 1))
@@ -60,26 +61,45 @@ def main(argv=None) -> int:
     p.add_argument("dataset", help="dataset file of `deformjax build-dataset`")
     p.add_argument("--split", default="test", choices=("train", "val", "test"))
     p.add_argument("-T", "--period", type=int, nargs="+", default=[100, 800])
-    p.add_argument("--which", default="best", choices=("best", "last"),
-                   help="checkpoint: lowest validation MSE (the thesis' selection) or the last epoch")
+    p.add_argument(
+        "--which",
+        default="best",
+        choices=("best", "last"),
+        help="checkpoint: lowest validation MSE (the thesis' selection) or the last epoch",
+    )
     a = p.parse_args(argv)
 
     from deformjax.dynamics import load_dataset, load_model, rollout
 
     model = load_model(a.model, a.which)
     ds = load_dataset(a.dataset)
-    out = {"model": a.model, "which": a.which, "epoch": model.best_epoch if a.which == "best" else model.epoch,
-           "dataset": a.dataset, "split": a.split, "threshold_m": THRESHOLD_M,
-           "trajectories": []}
+    out = {
+        "model": a.model,
+        "which": a.which,
+        "epoch": model.best_epoch if a.which == "best" else model.epoch,
+        "dataset": a.dataset,
+        "split": a.split,
+        "threshold_m": THRESHOLD_M,
+        "trajectories": [],
+    }
     for i in ds.split[a.split]:
         traj = ds.trajectories[i]
         entry = {"source": ds.sources[i], "by_period": {}}
         for T in a.period:
-            r = rollout(model.model_cfg, model.params, model.normalisation, traj, T=T, graph_cfg=model.graph_cfg)
-            if T == 1:                                            # every segment is one frame long
-                entry["by_period"]["1"] = {"model_rmse_mean_m": float(np.nanmean(r.rmse_m[1:])),
-                                           "zero_rmse_mean_m": float(reference_rmse(traj, 1, "zero")[1:].mean()),
-                                           "labels_rmse_mean_m": float(reference_rmse(traj, 1, "labels")[1:].mean())}
+            r = rollout(
+                model.model_cfg,
+                model.params,
+                model.normalisation,
+                traj,
+                T=T,
+                graph_cfg=model.graph_cfg,
+            )
+            if T == 1:  # every segment is one frame long
+                entry["by_period"]["1"] = {
+                    "model_rmse_mean_m": float(np.nanmean(r.rmse_m[1:])),
+                    "zero_rmse_mean_m": float(reference_rmse(traj, 1, "zero")[1:].mean()),
+                    "labels_rmse_mean_m": float(reference_rmse(traj, 1, "labels")[1:].mean()),
+                }
                 continue
             entry["by_period"][str(T)] = {
                 "model": segment_horizons(r.rmse_m, T),

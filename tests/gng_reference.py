@@ -12,8 +12,10 @@ import numpy as np
 
 
 def to_dict(state) -> dict:
-    return {k: np.array(getattr(state, k), dtype=np.float64 if k in ("positions", "errors") else None)
-            for k in ("positions", "errors", "node_mask", "adjacency", "ages")}
+    return {
+        k: np.array(getattr(state, k), dtype=np.float64 if k in ("positions", "errors") else None)
+        for k in ("positions", "errors", "node_mask", "adjacency", "ages")
+    }
 
 
 def nearest_two(points, positions, node_mask):
@@ -50,21 +52,21 @@ def adapt_sample(g, xi, eps_b, eps_n, max_age, decay, qe_max, sigma_m, remove_is
     rest = list(dist)
     rest[s1] = np.inf
     s2 = int(np.argmin(rest))
-    e[s1] += dist[s1] ** 2                                           # II
+    e[s1] += dist[s1] ** 2  # II
     w = outlier_weight(dist[s1], qe_max, sigma_m)
     old = x[s1].copy()
-    x[s1] = old + w * eps_b * (xi - old)                             # III (Eq. 3.4)
-    for n in range(m):                                               # IV
+    x[s1] = old + w * eps_b * (xi - old)  # III (Eq. 3.4)
+    for n in range(m):  # IV
         if adj[s1, n]:
             x[n] = x[n] + eps_n * (xi - x[n])
-    adj[s1, s2] = adj[s2, s1] = True                                 # V
+    adj[s1, s2] = adj[s2, s1] = True  # V
     age[s1, s2] = age[s2, s1] = 0
     removed = []
     for n in range(m):
         if adj[s1, n]:
-            age[s1, n] += 1                                          # VI
+            age[s1, n] += 1  # VI
             age[n, s1] = age[s1, n]
-            if age[s1, n] > max_age:                                 # VII
+            if age[s1, n] > max_age:  # VII
                 adj[s1, n] = adj[n, s1] = False
                 age[s1, n] = age[n, s1] = 0
                 removed.append(n)
@@ -101,8 +103,21 @@ def grow_one(g, alpha):
     return g, False
 
 
-def batch_update(g, points, mask, s1, s2, d1, eps_b, eps_n, max_age, qe_max, sigma_m,
-                 remove_isolated, step_size=1.0):
+def batch_update(
+    g,
+    points,
+    mask,
+    s1,
+    s2,
+    d1,
+    eps_b,
+    eps_n,
+    max_age,
+    qe_max,
+    sigma_m,
+    remove_isolated,
+    step_size=1.0,
+):
     """Algorithm 5's ADAPTATION: Eq. 3.5-3.7 (times ``step_size``) and the batched edge rules.
 
     Closest term: (1/N_i) sum_{P_i} w (xi - x_i). Neighbour term: mean over i's neighbours j with
@@ -146,5 +161,10 @@ def batch_update(g, points, mask, s1, s2, d1, eps_b, eps_n, max_age, qe_max, sig
             if nm[i] and not new_adj[i].any():
                 new_mask[i] = False
                 errors[i] = 0.0
-    return {"positions": new_x, "errors": np.where(nm, errors, 0.0), "node_mask": new_mask,
-            "adjacency": new_adj, "ages": new_age}
+    return {
+        "positions": new_x,
+        "errors": np.where(nm, errors, 0.0),
+        "node_mask": new_mask,
+        "adjacency": new_adj,
+        "ages": new_age,
+    }

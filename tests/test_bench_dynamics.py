@@ -16,8 +16,16 @@ import pytest
 
 pytestmark = pytest.mark.slow
 
-ISSUE_KEYS = ["train_step_ms_b1", "train_step_ms_b32", "forward_ms_b1", "rollout_800_scan_ms",
-              "rollout_800_loop_ms", "rollout_vmap16_ms", "torch_train_step_ms_b1", "params"]
+ISSUE_KEYS = [
+    "train_step_ms_b1",
+    "train_step_ms_b32",
+    "forward_ms_b1",
+    "rollout_800_scan_ms",
+    "rollout_800_loop_ms",
+    "rollout_vmap16_ms",
+    "torch_train_step_ms_b1",
+    "params",
+]
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, strategies as st
+from hypothesis import given
+from hypothesis import strategies as st
 
 from deformjax.dynamics import graph as G
 from deformjax.dynamics import models
@@ -27,13 +28,20 @@ _apply_concat = jax.jit(lambda p, g: models.apply(SMALL_CONCAT, p, g))
 
 def _graph(seed, n=N, e=E):
     rng = np.random.default_rng(seed)
-    return G.Graph(rng.random((n, 23)).astype(np.float32), rng.integers(0, n, e).astype(np.int32),
-                   rng.integers(0, n, e).astype(np.int32), np.ones(n, bool), rng.random(e) < 0.8)
+    return G.Graph(
+        rng.random((n, 23)).astype(np.float32),
+        rng.integers(0, n, e).astype(np.int32),
+        rng.integers(0, n, e).astype(np.int32),
+        np.ones(n, bool),
+        rng.random(e) < 0.8,
+    )
 
 
 def _numpy_propnet(p, g, L):
     """Algorithm 7 in the DPI-Net layout, written out with concatenations and a Python sum."""
-    lin = lambda name, x: x @ np.asarray(p[name]["kernel"], np.float64) + np.asarray(p[name]["bias"], np.float64)
+    lin = lambda name, x: (
+        x @ np.asarray(p[name]["kernel"], np.float64) + np.asarray(p[name]["bias"], np.float64)
+    )
     relu = lambda x: np.maximum(x, 0)
     x = np.asarray(g.nodes, np.float64)
     s, r, em = np.asarray(g.senders), np.asarray(g.receivers), np.asarray(g.edge_mask)
@@ -63,14 +71,18 @@ def test_thesis_models_have_491003_parameters(kind):
 
 def test_matches_numpy_reference(params):
     g = _graph(0)
-    np.testing.assert_allclose(np.asarray(_apply(params, g)), _numpy_propnet(params, g, 3), rtol=2e-4, atol=2e-5)
+    np.testing.assert_allclose(
+        np.asarray(_apply(params, g)), _numpy_propnet(params, g, 3), rtol=2e-4, atol=2e-5
+    )
 
 
 @given(st.integers(0, 10_000))
 def test_factorised_equals_concatenated_layers(seed):
     p = models.init_params(SMALL, jax.random.key(seed % 7))
     g = _graph(seed)
-    np.testing.assert_allclose(np.asarray(_apply(p, g)), np.asarray(_apply_concat(p, g)), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(_apply(p, g)), np.asarray(_apply_concat(p, g)), rtol=1e-4, atol=1e-5
+    )
 
 
 @given(st.integers(0, 10_000))
@@ -78,12 +90,20 @@ def test_permuting_nodes_permutes_outputs(params, seed):
     g = _graph(seed)
     perm = np.random.default_rng(seed + 1).permutation(N)
     inv = np.argsort(perm)
-    gp = G.Graph(g.nodes[perm], inv[g.senders].astype(np.int32), inv[g.receivers].astype(np.int32),
-                 g.node_mask[perm], g.edge_mask)
+    gp = G.Graph(
+        g.nodes[perm],
+        inv[g.senders].astype(np.int32),
+        inv[g.receivers].astype(np.int32),
+        g.node_mask[perm],
+        g.edge_mask,
+    )
     eperm = np.random.default_rng(seed + 2).permutation(E)  # edge order does not matter either
-    gp = gp._replace(senders=gp.senders[eperm], receivers=gp.receivers[eperm], edge_mask=gp.edge_mask[eperm])
-    np.testing.assert_allclose(np.asarray(_apply(params, gp)), np.asarray(_apply(params, g))[perm],
-                               rtol=1e-4, atol=1e-5)
+    gp = gp._replace(
+        senders=gp.senders[eperm], receivers=gp.receivers[eperm], edge_mask=gp.edge_mask[eperm]
+    )
+    np.testing.assert_allclose(
+        np.asarray(_apply(params, gp)), np.asarray(_apply(params, g))[perm], rtol=1e-4, atol=1e-5
+    )
 
 
 @given(st.integers(0, 10_000))
@@ -100,7 +120,9 @@ def test_padding_changes_nothing(params, seed):
     node_mask = np.arange(N) < n
     padded = G.Graph(nodes, senders, receivers, node_mask, edge_mask)
     out = np.asarray(_apply(params, padded))
-    ref = _numpy_propnet(params, G.Graph(nodes[:n], senders[:e], receivers[:e], node_mask[:n], edge_mask[:e]), 3)
+    ref = _numpy_propnet(
+        params, G.Graph(nodes[:n], senders[:e], receivers[:e], node_mask[:n], edge_mask[:e]), 3
+    )
     np.testing.assert_allclose(out[:n], ref, rtol=2e-4, atol=2e-5)
     assert np.all(out[n:] == 0)
 
@@ -108,9 +130,13 @@ def test_padding_changes_nothing(params, seed):
 def test_batch_of_concatenated_graphs_equals_each_graph(params):
     graphs = [_graph(s) for s in range(4)]
     stacked = G.Graph(*[np.stack(x) for x in zip(*graphs)])
-    out = np.asarray(jax.jit(lambda p, g: models.apply(SMALL, p, G.concatenate_graphs(g)))(params, stacked))
+    out = np.asarray(
+        jax.jit(lambda p, g: models.apply(SMALL, p, G.concatenate_graphs(g)))(params, stacked)
+    )
     for b, g in enumerate(graphs):
-        np.testing.assert_allclose(out[b * N:(b + 1) * N], np.asarray(_apply(params, g)), rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(
+            out[b * N : (b + 1) * N], np.asarray(_apply(params, g)), rtol=1e-4, atol=1e-5
+        )
 
 
 def test_in_is_propnet_with_one_step():
@@ -128,7 +154,9 @@ def test_prepared_and_module_forms_agree(params):
     """apply() on params, apply() on prepare()d blocks and the Flax module run the same forward."""
     g = _graph(11)
     a = np.asarray(_apply(params, g))
-    b = np.asarray(jax.jit(lambda p, g: models.apply(SMALL, models.prepare(SMALL, p), g))(params, g))
+    b = np.asarray(
+        jax.jit(lambda p, g: models.apply(SMALL, models.prepare(SMALL, p), g))(params, g)
+    )
     c = np.asarray(jax.jit(lambda p, g: models.PropNet(SMALL).apply({"params": p}, g))(params, g))
     np.testing.assert_array_equal(a, b)
     np.testing.assert_allclose(c, a, rtol=1e-6, atol=1e-7)
@@ -153,8 +181,9 @@ def test_dropping_masked_edges_changes_nothing(params):
     keep = np.flatnonzero(g.edge_mask)
     small = G.Graph(g.nodes, g.senders[keep], g.receivers[keep], g.node_mask, g.edge_mask[keep])
     small_apply = jax.jit(lambda p, g: models.apply(SMALL, p, g))
-    np.testing.assert_allclose(np.asarray(small_apply(params, small)), np.asarray(_apply(params, g)),
-                               rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(small_apply(params, small)), np.asarray(_apply(params, g)), rtol=1e-5, atol=1e-6
+    )
 
 
 def test_bfloat16_products_agree_with_float32_to_bfloat16_precision(params):
@@ -163,14 +192,19 @@ def test_bfloat16_products_agree_with_float32_to_bfloat16_precision(params):
     not identical (the option takes effect)."""
     bf = dataclasses.replace(SMALL, matmul_dtype="bfloat16")
     g = _graph(14)
-    a, b = np.asarray(_apply(params, g)), np.asarray(jax.jit(lambda p: models.apply(bf, p, g))(params))
+    a, b = (
+        np.asarray(_apply(params, g)),
+        np.asarray(jax.jit(lambda p: models.apply(bf, p, g))(params)),
+    )
     assert 0 < np.abs(a - b).max() < 2e-2 * np.abs(a).max()
     y = np.random.default_rng(4).normal(size=(N, 3)).astype(np.float32)
     loss = lambda cfg: jax.jit(jax.grad(lambda p: jnp.mean((models.apply(cfg, p, g) - y) ** 2)))
     ga, gb = loss(SMALL)(params), loss(bf)(params)
-    num = sum(float(jnp.sum((u - v) ** 2)) for u, v in zip(jax.tree.leaves(ga), jax.tree.leaves(gb)))
-    den = sum(float(jnp.sum(u ** 2)) for u in jax.tree.leaves(ga))
-    assert np.sqrt(num / den) < 5e-2          # 3.6 % here: bfloat16 rounding through 3 steps and back
+    num = sum(
+        float(jnp.sum((u - v) ** 2)) for u, v in zip(jax.tree.leaves(ga), jax.tree.leaves(gb))
+    )
+    den = sum(float(jnp.sum(u**2)) for u in jax.tree.leaves(ga))
+    assert np.sqrt(num / den) < 5e-2  # 3.6 % here: bfloat16 rounding through 3 steps and back
     with pytest.raises(ValueError, match="matmul_dtype"):
         models.ModelConfig.small("propnet", matmul_dtype="float16")
     with pytest.raises(ValueError, match="factorised"):
@@ -183,8 +217,12 @@ def test_bfloat16_product_gradients_are_those_of_the_rounded_operands(rows, inne
     bfloat16): both gradients equal the float64 products of the bfloat16-rounded operands, for row
     and column counts that are and are not multiples of the pad (16)."""
     rng = np.random.default_rng(rows)
-    x, k, dy = (rng.normal(size=s).astype(np.float32) for s in ((rows, inner), (inner, out), (rows, out)))
+    x, k, dy = (
+        rng.normal(size=s).astype(np.float32) for s in ((rows, inner), (inner, out), (rows, out))
+    )
     dx, dk = jax.jit(jax.vjp(models._mm_bf16, x, k)[1])(dy)
-    r = lambda a: np.asarray(jnp.asarray(a).astype(jnp.bfloat16).astype(jnp.float32)).astype(np.float64)  # exact
+    r = lambda a: np.asarray(jnp.asarray(a).astype(jnp.bfloat16).astype(jnp.float32)).astype(
+        np.float64
+    )  # exact
     np.testing.assert_allclose(np.asarray(dx), r(dy) @ r(k).T, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(dk), r(x).T @ r(dy), rtol=1e-5, atol=1e-5)

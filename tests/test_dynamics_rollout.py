@@ -10,8 +10,17 @@ import pytest
 from deformjax.dynamics import data as D
 from deformjax.dynamics import graph as G
 from deformjax.dynamics import models
-from deformjax.dynamics.rollouts import (LabelVelocity, ModelVelocity, _with_static, default_contact_capacity, horizon,
-                                        rollout, rollout_loop, rollout_many, rollout_trajectory)
+from deformjax.dynamics.rollouts import (
+    LabelVelocity,
+    ModelVelocity,
+    _with_static,
+    default_contact_capacity,
+    horizon,
+    rollout,
+    rollout_loop,
+    rollout_many,
+    rollout_trajectory,
+)
 
 CFG = G.GraphConfig()
 MODEL = models.ModelConfig.small("propnet")
@@ -20,28 +29,41 @@ M = 12
 
 @pytest.fixture(scope="module")
 def trajs():
-    return [G.trajectory_from_tracks(D.demo_tracks(seed=s, frames=40, num_nodes=10, capacity=M, noise_m=2e-4), CFG,
-                                     object_edge_capacity_=60)
-            for s in range(3)]
+    return [
+        G.trajectory_from_tracks(
+            D.demo_tracks(seed=s, frames=40, num_nodes=10, capacity=M, noise_m=2e-4),
+            CFG,
+            object_edge_capacity_=60,
+        )
+        for s in range(3)
+    ]
 
 
 @pytest.fixture(scope="module")
 def model():
     params = models.init_params(MODEL, jax.random.key(1))
-    ds = D.build_dataset([D.demo_tracks(seed=s, frames=40, num_nodes=10, capacity=M) for s in range(3)])
+    ds = D.build_dataset(
+        [D.demo_tracks(seed=s, frames=40, num_nodes=10, capacity=M) for s in range(3)]
+    )
     return params, G.Normalisation(*[jnp.asarray(x) for x in ds.normalisation])
 
 
 def test_cheating_model_reproduces_integrated_labels(trajs):
     traj = trajs[0]
-    pos, rmse = rollout_trajectory(LabelVelocity(), traj.velocities, _with_static(traj), M, CFG, 1000)
+    pos, rmse = rollout_trajectory(
+        LabelVelocity(), traj.velocities, _with_static(traj), M, CFG, 1000
+    )
     v = traj.velocities[1:, :M].astype(np.float64)
     expected = traj.positions[0, :M].astype(np.float64) + traj.dt_s * np.cumsum(v, axis=0)
-    np.testing.assert_allclose(np.asarray(pos[1:]), expected, atol=2e-6)  # float32 precision at ~0.45 m
+    np.testing.assert_allclose(
+        np.asarray(pos[1:]), expected, atol=2e-6
+    )  # float32 precision at ~0.45 m
     np.testing.assert_array_equal(np.asarray(pos[0]), traj.positions[0, :M])
     # RMSE is measured against the observed graphs, over the present nodes
     mask = traj.node_mask[:, :M]
-    err = np.sqrt((((np.asarray(pos) - traj.positions[:, :M]) ** 2).sum(-1) * mask).sum(1) / mask.sum(1))
+    err = np.sqrt(
+        (((np.asarray(pos) - traj.positions[:, :M]) ** 2).sum(-1) * mask).sum(1) / mask.sum(1)
+    )
     np.testing.assert_allclose(np.asarray(rmse), err, rtol=1e-4, atol=1e-8)
 
 
@@ -77,7 +99,7 @@ def test_rollout_api_and_horizon(trajs, model):
     assert r.positions.shape == (40, M, 3) and r.rmse_m.shape == (40,) and r.rmse_m[0] == 0
     assert r.horizon_frames == horizon(r.rmse_m)
     assert horizon(np.array([0, 1e-4, 2e-3, 5e-4])) == 2 and horizon(np.zeros(5)) is None
-    assert horizon(np.array([0, 1e-4, np.nan, np.inf])) == 2          # a blown-up rollout has left 1 mm
+    assert horizon(np.array([0, 1e-4, np.nan, np.inf])) == 2  # a blown-up rollout has left 1 mm
     assert r.diverged_frame is None and r.summary()["diverged_frame"] is None
     blown = dataclasses.replace(r, rmse_m=np.concatenate([r.rmse_m[:5], np.full(35, np.nan)]))
     assert blown.diverged_frame == 5
@@ -92,10 +114,14 @@ def test_compacted_contacts_equal_all_candidates(trajs, model, capacity):
     trajs[2] has frames with 0, 1 and 2 active contacts, so capacity 1 takes both branches."""
     traj = _with_static(trajs[2])
     full = rollout_trajectory(ModelVelocity(MODEL), model, traj, M, CFG, 16, contact_capacity=3 * M)
-    comp = rollout_trajectory(ModelVelocity(MODEL), model, traj, M, CFG, 16, contact_capacity=capacity)
+    comp = rollout_trajectory(
+        ModelVelocity(MODEL), model, traj, M, CFG, 16, contact_capacity=capacity
+    )
     np.testing.assert_allclose(np.asarray(comp[0]), np.asarray(full[0]), atol=1e-6)
     np.testing.assert_allclose(np.asarray(comp[1]), np.asarray(full[1]), atol=1e-7)
-    stacked = G.stack_trajectories([_with_static(t) for t in trajs])._replace(num_object=np.zeros(3, np.int32))
+    stacked = G.stack_trajectories([_with_static(t) for t in trajs])._replace(
+        num_object=np.zeros(3, np.int32)
+    )
     many = rollout_many(ModelVelocity(MODEL), model, stacked, M, CFG, 16, contact_capacity=capacity)
     np.testing.assert_allclose(np.asarray(many[0][2]), np.asarray(full[0]), atol=1e-6)
 

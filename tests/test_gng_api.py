@@ -1,12 +1,11 @@
 """gng.fit / gng.step / gng.track behaviour: QE_max reached, continual ids, empty frames, capacity."""
 
+import gng_reference as ref
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_gng_cases import BCGNG_BATCH, BCGNG_THESIS, CGNG_BATCH, GNG_THESIS, QE, M, N, box_cloud
 
-import gng_reference as ref
-from test_gng_cases import BCGNG_BATCH, BCGNG_THESIS, CGNG_BATCH, GNG_THESIS, M, N, QE, box_cloud
 from deformjax import gng
 from deformjax.gng import shapes
 
@@ -23,15 +22,21 @@ def check_graph(state, t=None):
     assert (ages >= 0).all() and (ages[~adj] == 0).all()
 
 
-@pytest.mark.parametrize("cfg", [
-    BCGNG_BATCH, GNG_THESIS, pytest.param(BCGNG_THESIS, marks=pytest.mark.slow)],
-    ids=["bcgng-batch", "gng-thesis", "bcgng-thesis"])
+@pytest.mark.parametrize(
+    "cfg",
+    [BCGNG_BATCH, GNG_THESIS, pytest.param(BCGNG_THESIS, marks=pytest.mark.slow)],
+    ids=["bcgng-batch", "gng-thesis", "bcgng-thesis"],
+)
 def test_fit_reaches_qe_max_on_the_box_surface(cfg):
     points, mask = box_cloud(seed=1)
     state, info = gng.fit(points, mask, cfg, KEY)
     assert bool(info.converged) and not bool(info.saturated) and not bool(info.empty)
-    qe = ref.quantization_error(np.asarray(state.positions, np.float64), np.asarray(state.node_mask),
-                                points.astype(np.float64), mask)
+    qe = ref.quantization_error(
+        np.asarray(state.positions, np.float64),
+        np.asarray(state.node_mask),
+        points.astype(np.float64),
+        mask,
+    )
     assert float(info.qe) <= QE
     np.testing.assert_allclose(float(info.qe), qe, rtol=1e-5)
     assert 4 <= int(info.n_nodes) == int(np.sum(state.node_mask)) < M
@@ -62,30 +67,38 @@ def test_track_keeps_node_ids_and_reports_true_qe(cfg, squeeze):
     for field in ("qe", "iterations", "converged", "saturated", "empty", "n_nodes"):
         assert getattr(infos, field).shape == (T,)
     node_mask = np.asarray(states.node_mask)
-    assert (node_mask == node_mask[0]).all()           # continual: ids never change after frame 1
+    assert (node_mask == node_mask[0]).all()  # continual: ids never change after frame 1
     assert (np.asarray(infos.iterations)[1:] >= 1).all()
     for t in range(T):
         check_graph(states, t)
-        qe = ref.quantization_error(np.asarray(states.positions[t], np.float64), node_mask[t],
-                                    squeeze.frames[t].astype(np.float64), squeeze.masks[t])
+        qe = ref.quantization_error(
+            np.asarray(states.positions[t], np.float64),
+            node_mask[t],
+            squeeze.frames[t].astype(np.float64),
+            squeeze.masks[t],
+        )
         np.testing.assert_allclose(float(infos.qe[t]), qe, rtol=1e-5)
     assert np.asarray(infos.converged).all()
     drift = shapes.node_drift(states.positions, states.node_mask, squeeze.material_positions)
-    assert np.nanmean(drift[-1]) < 0.01                # nodes follow the material (m)
+    assert np.nanmean(drift[-1]) < 0.01  # nodes follow the material (m)
 
 
 def test_step_is_one_frame_of_track(squeeze):
     states, infos = gng.track(squeeze.frames, squeeze.masks, BCGNG_BATCH, KEY)
     first = jax.tree_util.tree_map(lambda a: a[0], states)
-    state, info = gng.step(first, squeeze.frames[1], squeeze.masks[1], BCGNG_BATCH, jax.random.fold_in(KEY, 1))
-    np.testing.assert_allclose(np.asarray(state.positions), np.asarray(states.positions[1]), atol=1e-7)
+    state, info = gng.step(
+        first, squeeze.frames[1], squeeze.masks[1], BCGNG_BATCH, jax.random.fold_in(KEY, 1)
+    )
+    np.testing.assert_allclose(
+        np.asarray(state.positions), np.asarray(states.positions[1]), atol=1e-7
+    )
     assert int(info.iterations) == int(infos.iterations[1])
 
 
 def test_empty_and_non_finite_frames(squeeze):
     frames, masks = squeeze.frames.copy(), squeeze.masks.copy()
-    masks[3] = False                                   # an empty frame
-    frames[4, :40] = np.nan                            # non-finite points count as masked
+    masks[3] = False  # an empty frame
+    frames[4, :40] = np.nan  # non-finite points count as masked
     states, infos = gng.track(frames, masks, BCGNG_BATCH, KEY)
     assert bool(infos.empty[3]) and not bool(infos.empty[4]) and np.isnan(float(infos.qe[3]))
     assert int(infos.iterations[3]) == 0
@@ -99,14 +112,14 @@ def test_empty_and_non_finite_frames(squeeze):
 def test_gng_retrains_every_frame(squeeze):
     states, infos = gng.track(squeeze.frames, squeeze.masks, GNG_THESIS, KEY)
     assert np.asarray(infos.converged).all()
-    assert (np.asarray(infos.iterations) > 1).all()    # grown from two nodes on every frame
+    assert (np.asarray(infos.iterations) > 1).all()  # grown from two nodes on every frame
     for t in range(squeeze.frames.shape[0]):
         check_graph(states, t)
 
 
 def test_capacity_stops_growth_and_says_saturated():
     points, mask = box_cloud(seed=2)
-    state, info = gng.fit(points * 20.0, mask, BCGNG_BATCH, KEY)   # a 1.4 m box needs > M nodes
+    state, info = gng.fit(points * 20.0, mask, BCGNG_BATCH, KEY)  # a 1.4 m box needs > M nodes
     assert bool(info.saturated) and not bool(info.converged)
     assert int(info.n_nodes) == M
     check_graph(state)
@@ -126,13 +139,17 @@ def test_min_iters_and_max_iters_bound_the_adaptation_loop():
     points, mask = box_cloud(seed=4)
     state, _ = gng.fit(points, mask, BCGNG_BATCH, KEY)
     cfg = BCGNG_BATCH.replace(min_iters=3, max_iters=4)
-    same, info = gng.step(state, points, mask, cfg, KEY)          # already within QE_max
+    same, info = gng.step(state, points, mask, cfg, KEY)  # already within QE_max
     assert int(info.iterations) == 3 and bool(info.converged)
-    far = points * np.float32(3.0)                                 # 9x the area: the nodes cannot cover it
+    far = points * np.float32(3.0)  # 9x the area: the nodes cannot cover it
     moved, info = gng.step(state, far, mask, cfg, KEY)
     assert int(info.iterations) == 4 and not bool(info.converged)
-    qe = ref.quantization_error(np.asarray(moved.positions, np.float64), np.asarray(moved.node_mask),
-                                far.astype(np.float64), mask)
+    qe = ref.quantization_error(
+        np.asarray(moved.positions, np.float64),
+        np.asarray(moved.node_mask),
+        far.astype(np.float64),
+        mask,
+    )
     np.testing.assert_allclose(float(info.qe), qe, rtol=1e-5)
 
 
@@ -144,7 +161,7 @@ def test_min_iters_does_not_grow_the_first_graph_past_qe_max(cfg):
     frame 1)."""
     points, mask = box_cloud(seed=2)
     base, base_info = gng.fit(points, mask, cfg, KEY)
-    n = int(base_info.iterations) + 20                            # more than the growth needed
+    n = int(base_info.iterations) + 20  # more than the growth needed
     settled, info = gng.fit(points, mask, cfg.replace(min_iters=n, max_iters=n), KEY)
     assert int(np.sum(settled.node_mask)) == int(np.sum(base.node_mask))
     assert bool(info.converged) and not bool(info.saturated)
@@ -160,7 +177,9 @@ def test_settle_iters_adapts_frame_one_longer_and_the_graph_creeps_less():
     cfg = BCGNG_BATCH
     _, info0 = gng.fit(points, mask, cfg, KEY)
     settled, info1 = gng.fit(points, mask, cfg.replace(settle_iters=40), KEY)
-    assert int(info1.iterations) >= int(info0.iterations) + 39 and int(info1.n_nodes) == int(info0.n_nodes)
+    assert int(info1.iterations) >= int(info0.iterations) + 39 and int(info1.n_nodes) == int(
+        info0.n_nodes
+    )
     creep = []
     for c in (cfg, cfg.replace(settle_iters=40)):
         st, _ = gng.track(frames, masks, c, KEY)

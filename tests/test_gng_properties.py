@@ -4,13 +4,13 @@ Every graph: adjacency symmetric, no self loops, edges only between active nodes
 off the edges; the reported QE equals QE recomputed; padding with masked junk changes nothing.
 """
 
+import gng_reference as ref
 import jax
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from test_gng_cases import BCGNG_BATCH, GNG_THESIS, N_PADDED, N, box_cloud, pad_with_junk
 
-import gng_reference as ref
-from test_gng_cases import BCGNG_BATCH, GNG_THESIS, N, N_PADDED, box_cloud, pad_with_junk
 from deformjax import gng
 
 seeds = st.integers(0, 2**31 - 1)
@@ -29,14 +29,19 @@ def cloud(seed):
 
 
 def assert_valid_graph(state, info, points, mask):
-    adj, node_mask, ages = np.asarray(state.adjacency), np.asarray(state.node_mask), np.asarray(state.ages)
+    adj, node_mask, ages = (
+        np.asarray(state.adjacency),
+        np.asarray(state.node_mask),
+        np.asarray(state.ages),
+    )
     assert np.array_equal(adj, adj.T)
     assert not adj.diagonal().any()
     assert not adj[~node_mask].any() and not adj[:, ~node_mask].any()
     assert (ages >= 0).all() and (ages[~adj] == 0).all()
     assert int(info.n_nodes) == node_mask.sum() <= node_mask.size
-    qe = ref.quantization_error(np.asarray(state.positions, np.float64), node_mask,
-                                points.astype(np.float64), mask)
+    qe = ref.quantization_error(
+        np.asarray(state.positions, np.float64), node_mask, points.astype(np.float64), mask
+    )
     np.testing.assert_allclose(float(info.qe), qe, rtol=1e-5)
     assert bool(info.converged) == (float(info.qe) <= BCGNG_BATCH.qe_max)
 
@@ -60,7 +65,7 @@ def test_padding_with_masked_junk_changes_nothing(seed, key_seed):
     points, mask = cloud(seed)
     padded, padded_mask = pad_with_junk(points, mask, N_PADDED, seed)
     key = jax.random.key(key_seed)
-    for cfg in (BCGNG_BATCH, GNG_THESIS):      # batch and online (sample draws) variants
+    for cfg in (BCGNG_BATCH, GNG_THESIS):  # batch and online (sample draws) variants
         a, info_a = gng.fit(points, mask, cfg, key)
         b, info_b = gng.fit(padded, padded_mask, cfg, key)
         np.testing.assert_array_equal(np.asarray(a.node_mask), np.asarray(b.node_mask))
@@ -79,5 +84,7 @@ def test_translating_the_cloud_translates_the_graph(seed, offset):
     b, info_b = gng.fit(points + offset, mask, BCGNG_BATCH, key)
     np.testing.assert_array_equal(np.asarray(a.node_mask), np.asarray(b.node_mask))
     m = np.asarray(a.node_mask)
-    np.testing.assert_allclose(np.asarray(b.positions)[m] - offset, np.asarray(a.positions)[m], atol=5e-5)
+    np.testing.assert_allclose(
+        np.asarray(b.positions)[m] - offset, np.asarray(a.positions)[m], atol=5e-5
+    )
     np.testing.assert_allclose(float(info_a.qe), float(info_b.qe), rtol=1e-3)

@@ -5,13 +5,13 @@ Eq. 3.5-3.7 with its edge rules, Eq. 3.1, and the two-nearest search. Shapes are
 slots, N=80 points, D=3) so each jitted function compiles once.
 """
 
+import gng_reference as ref
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
 
-import gng_reference as ref
 from deformjax import gng
 from deformjax.gng import batch, growing, nearest, online
 from deformjax.gng.state import GNGState
@@ -24,8 +24,10 @@ _grow_one = jax.jit(growing.grow_one, static_argnames="alpha")
 _nearest_two = jax.jit(nearest.nearest_two, static_argnames="exact")
 _qe = jax.jit(gng.quantization_error)
 _TX = optax.sgd(1.0)
-_batch_update = jax.jit(batch.batch_update, static_argnames=(
-    "eps_b", "eps_n", "max_age", "qe_max", "sigma_m", "remove_isolated", "tx"))
+_batch_update = jax.jit(
+    batch.batch_update,
+    static_argnames=("eps_b", "eps_n", "max_age", "qe_max", "sigma_m", "remove_isolated", "tx"),
+)
 
 
 def random_state(seed, n_active=10, max_age=35, capacity=M):
@@ -44,8 +46,14 @@ def random_state(seed, n_active=10, max_age=35, capacity=M):
     ages = np.where(adj, ages + ages.T, 0).astype(np.int32)
     positions = rng.uniform(-0.03, 0.03, (capacity, D)).astype(np.float32)
     errors = np.where(mask, rng.uniform(0, 1e-3, capacity), 0).astype(np.float32)
-    return GNGState(jnp.asarray(positions), jnp.asarray(errors), jnp.asarray(mask), jnp.asarray(adj),
-                    jnp.asarray(ages), CFG.optimizer_transform().init(jnp.asarray(positions)))
+    return GNGState(
+        jnp.asarray(positions),
+        jnp.asarray(errors),
+        jnp.asarray(mask),
+        jnp.asarray(adj),
+        jnp.asarray(ages),
+        CFG.optimizer_transform().init(jnp.asarray(positions)),
+    )
 
 
 def assert_graph_close(state, expected, atol=1e-6):
@@ -81,8 +89,9 @@ def test_online_adaptation_uses_only_the_first_n_use_samples():
     samples = np.random.default_rng(3).uniform(-0.03, 0.03, (60, D)).astype(np.float32)
     p = online.OnlineParams(0.1, 0.005, 35, 0.9995, 0.005, 0.0, True)
     a = _adapt_sequence(state, jnp.asarray(samples), jnp.int32(20), p)
-    b = _adapt_sequence(state, jnp.asarray(np.concatenate([samples[:20], samples[:40] * 0 + 9.0])),
-                        jnp.int32(20), p)
+    b = _adapt_sequence(
+        state, jnp.asarray(np.concatenate([samples[:20], samples[:40] * 0 + 9.0])), jnp.int32(20), p
+    )
     np.testing.assert_array_equal(np.asarray(a.positions), np.asarray(b.positions))
 
 
@@ -91,7 +100,7 @@ def test_growing_matches_reference(seed):
     state = random_state(seed)
     got, saturated = _grow_one(state, alpha=0.5)
     expected, ref_saturated = ref.grow_one(ref.to_dict(state), 0.5)
-    assert not bool(saturated) and ref_saturated is False          # free slots left: both insert
+    assert not bool(saturated) and ref_saturated is False  # free slots left: both insert
     assert_graph_close(got, expected)
 
 
@@ -108,24 +117,48 @@ def test_batch_update_matches_reference(seed, remove_isolated):
     state = random_state(seed, max_age=300)
     rng = np.random.default_rng(200 + seed)
     points = rng.uniform(-0.035, 0.035, (N, D)).astype(np.float32)
-    points[::9] *= 2.5                                  # outliers for the weight of Eq. 3.2
+    points[::9] *= 2.5  # outliers for the weight of Eq. 3.2
     mask = rng.uniform(size=N) > 0.2
-    s1, s2, d1 = ref.nearest_two(points.astype(np.float64), np.asarray(state.positions, np.float64),
-                                 np.asarray(state.node_mask))
-    winners = nearest.Winners(jnp.asarray(s1, jnp.int32), jnp.asarray(s2, jnp.int32),
-                              jnp.asarray(d1, jnp.float32))
+    s1, s2, d1 = ref.nearest_two(
+        points.astype(np.float64),
+        np.asarray(state.positions, np.float64),
+        np.asarray(state.node_mask),
+    )
+    winners = nearest.Winners(
+        jnp.asarray(s1, jnp.int32), jnp.asarray(s2, jnp.int32), jnp.asarray(d1, jnp.float32)
+    )
     kw = dict(eps_b=0.4, eps_n=0.01, max_age=300, qe_max=0.005, sigma_m=0.02)
-    got, _ = _batch_update(state, jnp.asarray(points), jnp.asarray(mask), winners,
-                           remove_isolated=remove_isolated, tx=_TX, **kw)
-    expected = ref.batch_update(ref.to_dict(state), points.astype(np.float64), mask, s1, s2, d1,
-                                remove_isolated=remove_isolated, **kw)
+    got, _ = _batch_update(
+        state,
+        jnp.asarray(points),
+        jnp.asarray(mask),
+        winners,
+        remove_isolated=remove_isolated,
+        tx=_TX,
+        **kw,
+    )
+    expected = ref.batch_update(
+        ref.to_dict(state),
+        points.astype(np.float64),
+        mask,
+        s1,
+        s2,
+        d1,
+        remove_isolated=remove_isolated,
+        **kw,
+    )
     assert_graph_close(got, expected, atol=1e-6)
 
 
 def test_exponential_decay_schedule_scales_the_eq_3_7_step():
     """A named optax schedule: iteration k moves nodes by lr_k times the Eq. 3.7 displacement."""
-    cfg = gng.Config.thesis("bcgng", capacity=M, learning_rate=0.8, schedule="exponential_decay",
-                            schedule_params=(("transition_steps", 1), ("decay_rate", 0.5)))
+    cfg = gng.Config.thesis(
+        "bcgng",
+        capacity=M,
+        learning_rate=0.8,
+        schedule="exponential_decay",
+        schedule_params=(("transition_steps", 1), ("decay_rate", 0.5)),
+    )
     tx = cfg.optimizer_transform()
     state = random_state(5)
     state = state._replace(opt_state=tx.init(state.positions))
@@ -134,13 +167,37 @@ def test_exponential_decay_schedule_scales_the_eq_3_7_step():
     g = ref.to_dict(state)
     for lr in (0.8, 0.4):
         s1, s2, d1 = ref.nearest_two(points.astype(np.float64), g["positions"], g["node_mask"])
-        winners = nearest.Winners(jnp.asarray(s1, jnp.int32), jnp.asarray(s2, jnp.int32),
-                                  jnp.asarray(d1, jnp.float32))
-        state, _ = batch.batch_update(state, jnp.asarray(points), jnp.asarray(mask), winners,
-                                      eps_b=0.4, eps_n=0.01, max_age=2000, qe_max=0.005,
-                                      sigma_m=0.02, remove_isolated=False, tx=tx)
-        g = ref.batch_update(g, points.astype(np.float64), mask, s1, s2, d1, 0.4, 0.01, 2000,
-                             0.005, 0.02, False, step_size=lr)
+        winners = nearest.Winners(
+            jnp.asarray(s1, jnp.int32), jnp.asarray(s2, jnp.int32), jnp.asarray(d1, jnp.float32)
+        )
+        state, _ = batch.batch_update(
+            state,
+            jnp.asarray(points),
+            jnp.asarray(mask),
+            winners,
+            eps_b=0.4,
+            eps_n=0.01,
+            max_age=2000,
+            qe_max=0.005,
+            sigma_m=0.02,
+            remove_isolated=False,
+            tx=tx,
+        )
+        g = ref.batch_update(
+            g,
+            points.astype(np.float64),
+            mask,
+            s1,
+            s2,
+            d1,
+            0.4,
+            0.01,
+            2000,
+            0.005,
+            0.02,
+            False,
+            step_size=lr,
+        )
         np.testing.assert_allclose(np.asarray(state.positions), g["positions"], atol=1e-6)
 
 
@@ -161,10 +218,15 @@ def test_nearest_two_and_quantization_error(seed):
     rows = np.arange(N)
     for got, want in ((np.asarray(packed.s1), s1), (np.asarray(packed.s2), s2)):
         np.testing.assert_allclose(d[rows, got], d[rows, want], rtol=2e-5)
-    assert np.all(node_mask[np.asarray(packed.s1)]) and np.all(np.asarray(packed.s1) != np.asarray(packed.s2))
+    assert np.all(node_mask[np.asarray(packed.s1)]) and np.all(
+        np.asarray(packed.s1) != np.asarray(packed.s2)
+    )
     mask = rng.uniform(size=N) > 0.3
-    np.testing.assert_allclose(float(_qe(state.positions, state.node_mask, points, mask)),
-                               ref.quantization_error(positions, node_mask, points, mask), rtol=1e-5)
+    np.testing.assert_allclose(
+        float(_qe(state.positions, state.node_mask, points, mask)),
+        ref.quantization_error(positions, node_mask, points, mask),
+        rtol=1e-5,
+    )
 
 
 def test_online_adaptation_with_a_single_active_node_adds_no_edge():
@@ -172,14 +234,17 @@ def test_online_adaptation_with_a_single_active_node_adds_no_edge():
     state = random_state(6)
     mask = np.zeros(M, bool)
     mask[M - 3] = True
-    state = state._replace(node_mask=jnp.asarray(mask), adjacency=jnp.zeros((M, M), bool),
-                           ages=jnp.zeros((M, M), jnp.int32))
+    state = state._replace(
+        node_mask=jnp.asarray(mask),
+        adjacency=jnp.zeros((M, M), bool),
+        ages=jnp.zeros((M, M), jnp.int32),
+    )
     samples = np.random.default_rng(6).uniform(-0.03, 0.03, (60, D)).astype(np.float32)
     p = online.OnlineParams(0.1, 0.005, 60, 0.9995, 0.005, 0.02, False)
     got = _adapt_sequence(state, jnp.asarray(samples), jnp.int32(len(samples)), p)
     assert not np.asarray(got.adjacency).any() and not np.asarray(got.ages).any()
     np.testing.assert_array_equal(np.asarray(got.node_mask), mask)
     x = np.asarray(state.positions, np.float64)[M - 3]
-    for xi in samples.astype(np.float64):                  # Eq. 3.4 only: the node has no neighbours
+    for xi in samples.astype(np.float64):  # Eq. 3.4 only: the node has no neighbours
         x = x + ref.outlier_weight(np.linalg.norm(xi - x), 0.005, 0.02) * 0.1 * (xi - x)
     np.testing.assert_allclose(np.asarray(got.positions)[M - 3], x, atol=2e-6)

@@ -21,7 +21,9 @@ def frames():
 
 def test_rgbd_folder_round_trip(tmp_path, frames):
     rgb, depth = frames
-    io.write_rgbd_folder(tmp_path / "rec", rgb, depth, K, 0.00025, fps=15, meta={"roi": [1, 2, 3, 4]})
+    io.write_rgbd_folder(
+        tmp_path / "rec", rgb, depth, K, 0.00025, fps=15, meta={"roi": [1, 2, 3, 4]}
+    )
     rec = io.open_recording(tmp_path / "rec")
     assert rec.num_frames == 4 and rec.depth_scale == 0.00025 and rec.dt == pytest.approx(1 / 15)
     np.testing.assert_array_equal(rec.intrinsics, K)
@@ -90,6 +92,7 @@ def test_unreadable_files_are_named(tmp_path):
 
 def test_realsense_without_pyrealsense2_says_what_to_install(tmp_path, monkeypatch):
     import builtins
+
     real_import = builtins.__import__
 
     def no_rs(name, *a, **k):

@@ -15,7 +15,9 @@ try:
 except ImportError:  # the package, or the system's libusb, is missing
     rs = None
 
-pytestmark = pytest.mark.skipif(rs is None, reason="pyrealsense2 (deformjax[realsense]) is not importable")
+pytestmark = pytest.mark.skipif(
+    rs is None, reason="pyrealsense2 (deformjax[realsense]) is not importable"
+)
 W, H, T = 64, 48, 4
 
 
@@ -28,7 +30,16 @@ def record(path, rgb, depth):
         intr.width, intr.height, intr.fx, intr.fy, intr.ppx, intr.ppy = W, H, 50.0, 51.0, 31.5, 23.5
         intr.model, intr.coeffs = rs.distortion.none, [0.0] * 5
         v = rs.video_stream()
-        v.type, v.index, v.uid, v.width, v.height, v.fps, v.bpp, v.fmt = kind, 0, uid, W, H, 30, bpp, fmt
+        v.type, v.index, v.uid, v.width, v.height, v.fps, v.bpp, v.fmt = (
+            kind,
+            0,
+            uid,
+            W,
+            H,
+            30,
+            bpp,
+            fmt,
+        )
         v.intrinsics = intr
         return v
 
@@ -49,7 +60,11 @@ def record(path, rgb, depth):
         for sensor, prof, arr, bpp in ((ds, dp, depth[t], 2), (cs, cp, rgb[t], 3)):
             f = rs.software_video_frame()
             f.pixels, f.bpp, f.stride = np.ascontiguousarray(arr), bpp, W * bpp
-            f.timestamp, f.domain, f.frame_number = t * 1000 / 30, rs.timestamp_domain.hardware_clock, t
+            f.timestamp, f.domain, f.frame_number = (
+                t * 1000 / 30,
+                rs.timestamp_domain.hardware_clock,
+                t,
+            )
             f.profile = prof.as_video_stream_profile()
             sensor.on_video_frame(f)
         time.sleep(0.05)
@@ -61,7 +76,9 @@ def test_realsense_recording_reads_back(tmp_path):
     rng = np.random.default_rng(0)
     rgb = rng.integers(0, 256, (T, H, W, 3), dtype=np.uint8)
     v, u = np.mgrid[0:H, 0:W]
-    depth = np.stack([(400 + 2 * u + v + 5 * t).astype(np.uint16) for t in range(T)])  # a smooth tilted plane
+    depth = np.stack(
+        [(400 + 2 * u + v + 5 * t).astype(np.uint16) for t in range(T)]
+    )  # a smooth tilted plane
     path = tmp_path / "rec.db3" if rs.__version__ >= "2.57" else tmp_path / "rec.bag"
     record(path, rgb, depth)
     rec = io.open_recording(path)

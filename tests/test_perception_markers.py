@@ -8,7 +8,8 @@ an image, with the plane's exact depth. The pose error is measured against that 
 import cv2
 import numpy as np
 import pytest
-from hypothesis import given, strategies as st
+from hypothesis import given
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from deformjax import perception
@@ -18,13 +19,27 @@ K = np.array([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]])
 DEPTH_SCALE = 1e-4  # 0.1 mm units, as the synthetic world's sensor
 
 
-def render_marker_cards(cards, shape=(480, 640), dictionary=cv2.aruco.DICT_5X5_50, border_bits=1,
-                        length_m=0.018, card_m=0.03, background_depth_m=0.8, seed=0, px=240, background=None):
+def render_marker_cards(
+    cards,
+    shape=(480, 640),
+    dictionary=cv2.aruco.DICT_5X5_50,
+    border_bits=1,
+    length_m=0.018,
+    card_m=0.03,
+    background_depth_m=0.8,
+    seed=0,
+    px=240,
+    background=None,
+):
     """RGB uint8 + depth uint16 of white cards carrying markers; ``cards`` = [(marker_id, R, t)]
     (marker frame: x right, y up, z out of the face, OpenCV's convention). ``background``: an
     optional ``(rgb uint8, depth_m float)`` scene to paste the cards into."""
     H, W = shape
-    d = dictionary if isinstance(dictionary, cv2.aruco.Dictionary) else cv2.aruco.getPredefinedDictionary(dictionary)
+    d = (
+        dictionary
+        if isinstance(dictionary, cv2.aruco.Dictionary)
+        else cv2.aruco.getPredefinedDictionary(dictionary)
+    )
     rng = np.random.default_rng(seed)
     if background is None:
         gray = cv2.GaussianBlur(rng.integers(60, 200, (H, W), dtype=np.uint8), (0, 0), 3)
@@ -53,7 +68,9 @@ def render_marker_cards(cards, shape=(480, 640), dictionary=cv2.aruco.DICT_5X5_5
 def random_pose(rng, dist=(0.3, 0.5), tilt_deg=40.0):
     axis = rng.normal(size=3)
     axis /= np.linalg.norm(axis)
-    R = Rotation.from_rotvec(axis * np.radians(rng.uniform(0, tilt_deg))).as_matrix() @ np.diag([1.0, -1, -1])
+    R = Rotation.from_rotvec(axis * np.radians(rng.uniform(0, tilt_deg))).as_matrix() @ np.diag(
+        [1.0, -1, -1]
+    )
     z = rng.uniform(*dist)
     return R, np.array([rng.uniform(-0.1, 0.1) * z, rng.uniform(-0.08, 0.08) * z, z])
 
@@ -82,13 +99,17 @@ def _errors(poses, seen, cards):
         ray = t / np.linalg.norm(t)
         along.append(abs(err @ ray))
         across.append(np.linalg.norm(err - (err @ ray) * ray))
-        angle.append(perception.rotation_angle_deg(poses[f, 3:], perception.rotation_to_quaternion(R)))
+        angle.append(
+            perception.rotation_angle_deg(poses[f, 3:], perception.rotation_to_quaternion(R))
+        )
     return np.array(across), np.array(along), np.array(angle)
 
 
 def test_marker_pose_against_known_homography(scenes):
-    errs = [_errors(*perception.detect_fingertips(rgb, depth, K, DEPTH_SCALE), cards)
-            for rgb, depth, cards in scenes]
+    errs = [
+        _errors(*perception.detect_fingertips(rgb, depth, K, DEPTH_SCALE), cards)
+        for rgb, depth, cards in scenes
+    ]
     across, along, angle = (np.concatenate(e) for e in zip(*errs))
     assert across.max() <= 0.003, across.max()
     assert along.max() <= 0.005, along.max()
@@ -98,11 +119,15 @@ def test_marker_pose_against_known_homography(scenes):
 def test_depth_refinement_beats_pnp_alone(scenes):
     """The plane fit matters: PnP alone on a 1.8 cm marker has centimetre depth errors or flips."""
     cfg = perception.MarkerConfig(refine_with_depth=False)
-    errs = [_errors(*perception.detect_fingertips(rgb, depth, K, DEPTH_SCALE, cfg), cards)
-            for rgb, depth, cards in scenes]
+    errs = [
+        _errors(*perception.detect_fingertips(rgb, depth, K, DEPTH_SCALE, cfg), cards)
+        for rgb, depth, cards in scenes
+    ]
     _, along, angle = (np.concatenate(e) for e in zip(*errs))
-    refined = [_errors(*perception.detect_fingertips(rgb, depth, K, DEPTH_SCALE), cards)
-               for rgb, depth, cards in scenes]
+    refined = [
+        _errors(*perception.detect_fingertips(rgb, depth, K, DEPTH_SCALE), cards)
+        for rgb, depth, cards in scenes
+    ]
     _, along_r, angle_r = (np.concatenate(e) for e in zip(*refined))
     assert np.median(along_r) < np.median(along)
     assert np.median(angle_r) < np.median(angle)
@@ -117,7 +142,9 @@ def test_fingertip_poses_fills_hidden_frames(scenes):
         rgb = rgb.copy()
         if t in hidden:
             _, R, tt = cards[1]
-            pts, _ = cv2.projectPoints(M.marker_object_points(0.03), cv2.Rodrigues(R)[0], tt, K, None)
+            pts, _ = cv2.projectPoints(
+                M.marker_object_points(0.03), cv2.Rodrigues(R)[0], tt, K, None
+            )
             cv2.fillConvexPoly(rgb, np.round(pts.reshape(4, 2)).astype(np.int32), (128, 128, 128))
         rgbs.append(rgb)
         depths.append(depth)
@@ -129,8 +156,9 @@ def test_fingertip_poses_fills_hidden_frames(scenes):
     truth = np.array(truth)
     # Frame 7 lies between seen frames 6 and 8; frames 2, 3 between 1 and 4.
     np.testing.assert_allclose(poses[7, 1, :3], (poses[6, 1, :3] + poses[8, 1, :3]) / 2, atol=1e-6)
-    np.testing.assert_allclose(poses[2, 1, :3], poses[1, 1, :3] + (poses[4, 1, :3] - poses[1, 1, :3]) / 3,
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        poses[2, 1, :3], poses[1, 1, :3] + (poses[4, 1, :3] - poses[1, 1, :3]) / 3, atol=1e-6
+    )
     np.testing.assert_array_equal(poses[[2, 3], 1, 3:], poses[[1, 1], 1, 3:])
     np.testing.assert_array_equal(poses[7, 1, 3:], poses[6, 1, 3:])
     assert np.abs(poses[valid[:, 1], 1, :3] - truth[valid[:, 1]]).max() < 0.005
@@ -141,7 +169,9 @@ def test_never_seen_marker_names_the_finger(scenes):
     cfg = perception.MarkerConfig(finger_ids=(0, 1, 7))
     with pytest.raises(ValueError, match=r"finger 3 \(marker id 7\) was never detected"):
         perception.fingertip_poses(rgb[None], depth[None], K, DEPTH_SCALE, cfg)
-    poses, valid = perception.fingertip_poses(rgb[None], depth[None], K, DEPTH_SCALE, cfg, on_missing="zeros")
+    poses, valid = perception.fingertip_poses(
+        rgb[None], depth[None], K, DEPTH_SCALE, cfg, on_missing="zeros"
+    )
     assert valid[0].tolist() == [True, True, False]
     np.testing.assert_array_equal(poses[0, 2], [0, 0, 0, 1, 0, 0, 0])
 
@@ -149,7 +179,12 @@ def test_never_seen_marker_names_the_finger(scenes):
 def test_custom_dictionary_and_border_bits():
     """A dictionary built from bit patterns and a 2-bit border decode, with the ids of the patterns."""
     base = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_5X5_50)
-    bits = np.stack([cv2.aruco.Dictionary.getBitsFromByteList(base.bytesList[i:i + 1], 5) for i in (10, 20, 30)])
+    bits = np.stack(
+        [
+            cv2.aruco.Dictionary.getBitsFromByteList(base.bytesList[i : i + 1], 5)
+            for i in (10, 20, 30)
+        ]
+    )
     custom = perception.custom_dictionary(bits[[2, 0, 1]])  # ids 0,1,2 are ArUco's 30,10,20
     rng = np.random.default_rng(0)
     cards = [(f, *random_pose(rng, tilt_deg=20)) for f in range(3)]
@@ -162,7 +197,9 @@ def test_custom_dictionary_and_border_bits():
     across, along, angle = _errors(poses, seen, cards)
     assert across.max() < 0.003 and along.max() < 0.005 and angle.max() < 5
     # The default 1-bit-border detector reads none of them as fingers.
-    _, seen_default = perception.detect_fingertips(rgb, depth, K, DEPTH_SCALE, perception.MarkerConfig())
+    _, seen_default = perception.detect_fingertips(
+        rgb, depth, K, DEPTH_SCALE, perception.MarkerConfig()
+    )
     assert not seen_default.any()
 
 
@@ -193,9 +230,12 @@ def _reference_fill(poses, valid):
     return out
 
 
-@given(st.lists(st.booleans(), min_size=36, max_size=36).filter(lambda v: any(v[0::3]) and any(v[1::3])
-                                                                and any(v[2::3])),
-       st.integers(0, 2**31 - 1))
+@given(
+    st.lists(st.booleans(), min_size=36, max_size=36).filter(
+        lambda v: any(v[0::3]) and any(v[1::3]) and any(v[2::3])
+    ),
+    st.integers(0, 2**31 - 1),
+)
 def test_fill_gaps_matches_reference(pattern, seed):
     valid = np.array(pattern).reshape(12, 3)
     poses = np.random.default_rng(seed).normal(size=(12, 3, 7))

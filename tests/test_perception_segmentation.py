@@ -5,7 +5,8 @@ against the drawn ground truth and a plain-NumPy pinhole deprojection."""
 import cv2
 import numpy as np
 import pytest
-from hypothesis import given, strategies as st
+from hypothesis import given
+from hypothesis import strategies as st
 
 from deformjax import perception
 
@@ -14,8 +15,15 @@ SCALE = 1e-4
 H, W = 480, 640
 
 
-def draw_scene(seed=0, color=(40, 175, 60), finger_color=(60, 90, 210), centre=(330, 250),
-               axes=(90, 55), angle=20.0, clutter_color=(200, 60, 40)):
+def draw_scene(
+    seed=0,
+    color=(40, 175, 60),
+    finger_color=(60, 90, 210),
+    centre=(330, 250),
+    axes=(90, 55),
+    angle=20.0,
+    clutter_color=(200, 60, 40),
+):
     """rgb, depth (0.1 mm units), object mask. Table at 0.6 m, object a dome up to 0.52 m."""
     rng = np.random.default_rng(seed)
     table = rng.integers(90, 150, (H, W, 1)) + rng.integers(-12, 12, (H, W, 3))
@@ -28,14 +36,18 @@ def draw_scene(seed=0, color=(40, 175, 60), finger_color=(60, 90, 210), centre=(
     u, v = np.meshgrid(np.arange(W), np.arange(H))
     th = np.radians(angle)
     du, dv = u - centre[0], v - centre[1]
-    r2 = ((du * np.cos(th) + dv * np.sin(th)) / axes[0]) ** 2 + ((-du * np.sin(th) + dv * np.cos(th)) / axes[1]) ** 2
+    r2 = ((du * np.cos(th) + dv * np.sin(th)) / axes[0]) ** 2 + (
+        (-du * np.sin(th) + dv * np.cos(th)) / axes[1]
+    ) ** 2
     shade = 0.65 + 0.35 * np.sqrt(np.clip(1 - r2, 0, 1))  # darker towards the rim
     obj_rgb = np.asarray(color, np.float32) * shade[..., None] + rng.normal(0, 4, (H, W, 3))
     rgb = np.where(obj[..., None], obj_rgb, rgb)
     depth_m = np.full((H, W), 0.6)
     depth_m = np.where(obj, 0.6 - 0.08 * np.sqrt(np.clip(1 - r2, 0, 1)), depth_m)
     finger = np.zeros((H, W), np.uint8)
-    cv2.rectangle(finger, (centre[0] + 40, centre[1] - 120), (centre[0] + 75, centre[1] + 10), 1, -1)
+    cv2.rectangle(
+        finger, (centre[0] + 40, centre[1] - 120), (centre[0] + 75, centre[1] + 10), 1, -1
+    )
     finger = finger.astype(bool)
     rgb = np.where(finger[..., None], np.asarray(finger_color, np.float32), rgb)
     depth_m = np.where(finger, 0.45, depth_m)
@@ -51,8 +63,9 @@ def scene():
 
 def test_iou_against_drawn_truth(scene):
     rgb, depth, truth, _ = scene
-    seg = perception.Segmenter.from_roi(rgb, roi=(300, 240, 30, 20), depth_range=(0.3, 0.59),
-                                        depth_scale=SCALE, intrinsics=K)
+    seg = perception.Segmenter.from_roi(
+        rgb, roi=(300, 240, 30, 20), depth_range=(0.3, 0.59), depth_scale=SCALE, intrinsics=K
+    )
     mask = seg(rgb, depth)
     assert mask.shape == (H, W) and mask.dtype == bool
     assert perception.iou(mask, truth) >= 0.95
@@ -65,8 +78,9 @@ def test_iou_against_drawn_truth(scene):
 def test_depth_crop_removes_background_of_the_same_color():
     """Same-colored clutter on the table (behind the crop's far limit) is removed by the depth mask."""
     rgb, depth, truth, _ = draw_scene(seed=1, clutter_color=(40, 175, 60))
-    seg = perception.Segmenter.from_roi(rgb, roi=(300, 240, 30, 20), depth_range=(0.3, 0.59),
-                                        depth_scale=SCALE, intrinsics=K)
+    seg = perception.Segmenter.from_roi(
+        rgb, roi=(300, 240, 30, 20), depth_range=(0.3, 0.59), depth_scale=SCALE, intrinsics=K
+    )
     assert perception.iou(seg(rgb, None), truth) < 0.9
     assert perception.iou(seg(rgb, depth), truth) >= 0.95
 
@@ -74,21 +88,30 @@ def test_depth_crop_removes_background_of_the_same_color():
 def test_box_crop_in_camera_frame(scene):
     rgb, depth, truth, _ = scene
     # A box that keeps only the right half of the image plane (x >= 0 at the object's depth).
-    seg = perception.Segmenter.from_roi(rgb, roi=(300, 240, 30, 20), box_m=(0.0, 1, -1, 1, 0.3, 0.59),
-                                        depth_scale=SCALE, intrinsics=K)
+    seg = perception.Segmenter.from_roi(
+        rgb,
+        roi=(300, 240, 30, 20),
+        box_m=(0.0, 1, -1, 1, 0.3, 0.59),
+        depth_scale=SCALE,
+        intrinsics=K,
+    )
     mask = seg(rgb, depth)
     assert mask.any() and not mask[:, : int(K[0, 2]) - 1].any()
 
 
 def test_from_color_matches_from_roi(scene):
     rgb, depth, truth, _ = scene
-    seg = perception.Segmenter.from_color(rgb, (40, 175, 60), depth_range=(0.3, 0.59), depth_scale=SCALE)
+    seg = perception.Segmenter.from_color(
+        rgb, (40, 175, 60), depth_range=(0.3, 0.59), depth_scale=SCALE
+    )
     assert perception.iou(seg(rgb, depth), truth) >= 0.95
 
 
 def test_frame_without_object_gives_empty_cloud(scene):
     rgb, depth, truth, _ = scene
-    seg = perception.Segmenter.from_roi(rgb, roi=(300, 240, 30, 20), depth_range=(0.3, 0.59), depth_scale=SCALE)
+    seg = perception.Segmenter.from_roi(
+        rgb, roi=(300, 240, 30, 20), depth_range=(0.3, 0.59), depth_scale=SCALE
+    )
     empty_rgb = np.full_like(rgb, 120)
     mask = seg(empty_rgb, depth)
     assert not mask.any()
@@ -130,7 +153,7 @@ def test_point_cloud_matches_pinhole_reference(scene):
     rgb, depth, truth, depth_m = scene
     ref = _reference_deprojection(depth, truth, K, SCALE)
     points, valid = perception.point_cloud(depth, truth, K, SCALE, max_points=ref.shape[0] + 100)
-    assert valid.sum() == ref.shape[0] and not valid[ref.shape[0]:].any()
+    assert valid.sum() == ref.shape[0] and not valid[ref.shape[0] :].any()
     np.testing.assert_allclose(points[valid], ref, atol=1e-6)
     org = perception.organized_cloud(depth, truth, K, SCALE)
     np.testing.assert_allclose(org[truth], ref, atol=1e-6)
@@ -138,7 +161,9 @@ def test_point_cloud_matches_pinhole_reference(scene):
     # Capped: a deterministic, evenly spaced subset of the same points.
     capped, cvalid = perception.point_cloud(depth, truth, K, SCALE, max_points=1000)
     assert cvalid.all()
-    np.testing.assert_allclose(capped, ref[perception.subsample_indices(ref.shape[0], 1000)], atol=1e-6)
+    np.testing.assert_allclose(
+        capped, ref[perception.subsample_indices(ref.shape[0], 1000)], atol=1e-6
+    )
     again, _ = perception.point_cloud(depth, truth, K, SCALE, max_points=1000)
     np.testing.assert_array_equal(capped, again)
 

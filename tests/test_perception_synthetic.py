@@ -22,8 +22,10 @@ sim = pytest.importorskip("deformjax.sim")
 
 FRAMES = 10
 IOU_MIN = {"towel": 0.90}
-OBJECTS = [pytest.param(o, marks=() if o == "small_sponge" else pytest.mark.slow) for o in
-           ("small_sponge", "ball", "large_sponge", "towel", "toy")]
+OBJECTS = [
+    pytest.param(o, marks=() if o == "small_sponge" else pytest.mark.slow)
+    for o in ("small_sponge", "ball", "large_sponge", "towel", "toy")
+]
 
 
 @pytest.fixture(scope="module", params=OBJECTS)
@@ -31,22 +33,26 @@ def world(request):
     traj = sim.simulate(request.param, seed=0, frames=FRAMES, chunk=FRAMES)
     rec = io.trajectory_recording(traj, source=request.param)
     rgb, depth = rec.load()
-    seg = perception.make_segmenter(rgb[0], depth[0], meta=rec.meta, depth_scale=rec.depth_scale,
-                                    intrinsics=rec.intrinsics)
+    seg = perception.make_segmenter(
+        rgb[0], depth[0], meta=rec.meta, depth_scale=rec.depth_scale, intrinsics=rec.intrinsics
+    )
     return request.param, traj, rec, rgb, depth, seg
 
 
 def test_segmentation_iou(world):
     name, traj, rec, rgb, depth, seg = world
-    ious = np.array([perception.iou(seg(rgb[t], depth[t]), traj.object_mask[t]) for t in range(FRAMES)])
+    ious = np.array(
+        [perception.iou(seg(rgb[t], depth[t]), traj.object_mask[t]) for t in range(FRAMES)]
+    )
     assert ious.min() >= IOU_MIN.get(name, 0.95), ious.round(3)
 
 
 def test_cloud_to_surface_distance(world):
     name, traj, rec, rgb, depth, seg = world
     for t in range(FRAMES):
-        points, valid = perception.point_cloud(depth[t], seg(rgb[t], depth[t]), rec.intrinsics, rec.depth_scale,
-                                               max_points=4096)
+        points, valid = perception.point_cloud(
+            depth[t], seg(rgb[t], depth[t]), rec.intrinsics, rec.depth_scale, max_points=4096
+        )
         assert valid.sum() > 500
         surface = cKDTree(traj.cloud[t][traj.cloud_mask[t]])
         d, _ = surface.query(points[valid])
@@ -63,7 +69,9 @@ def _pose_errors(poses, truth):
 
 def test_marker_poses(world):
     name, traj, rec, rgb, depth, seg = world
-    poses, seen = perception.fingertip_poses(rgb, depth, rec.intrinsics, rec.depth_scale, on_missing="zeros")
+    poses, seen = perception.fingertip_poses(
+        rgb, depth, rec.intrinsics, rec.depth_scale, on_missing="zeros"
+    )
     # The markers face the camera once the fingers close (the open hand shows them edge-on).
     assert seen.any(axis=0).all(), seen
     assert seen.mean() >= 0.5, seen
@@ -75,9 +83,11 @@ def test_marker_poses(world):
 
 def test_interpolation_on_hidden_marker_frames(world):
     name, traj, rec, rgb, depth, seg = world
-    _, seen_all = perception.fingertip_poses(rgb, depth, rec.intrinsics, rec.depth_scale, on_missing="zeros")
+    _, seen_all = perception.fingertip_poses(
+        rgb, depth, rec.intrinsics, rec.depth_scale, on_missing="zeros"
+    )
     # Hide finger 1's marker on one frame with seen neighbours on both sides.
-    candidates = [t for t in range(1, FRAMES - 1) if seen_all[t - 1:t + 2, 0].all()]
+    candidates = [t for t in range(1, FRAMES - 1) if seen_all[t - 1 : t + 2, 0].all()]
     assert candidates, seen_all
     hide = candidates[len(candidates) // 2]
     rgb = rgb.copy()
@@ -88,7 +98,9 @@ def test_interpolation_on_hidden_marker_frames(world):
     cv2.fillConvexPoly(rgb[hide], np.round(uv).astype(np.int32), (40, 40, 45))
     poses, seen = perception.fingertip_poses(rgb, depth, K, rec.depth_scale, on_missing="zeros")
     assert not seen[hide, 0] and seen[hide - 1, 0] and seen[hide + 1, 0]
-    np.testing.assert_allclose(poses[hide, 0, :3], (poses[hide - 1, 0, :3] + poses[hide + 1, 0, :3]) / 2, atol=1e-6)
+    np.testing.assert_allclose(
+        poses[hide, 0, :3], (poses[hide - 1, 0, :3] + poses[hide + 1, 0, :3]) / 2, atol=1e-6
+    )
     np.testing.assert_array_equal(poses[hide, 0, 3:], poses[hide - 1, 0, 3:])
     # Against the truth: no worse than the truth's own departure from a straight line, plus 3 mm.
     gt = traj.fingertips[:, 0, :3]
@@ -107,8 +119,23 @@ def test_track_command_on_a_synthetic_file(tmp_path, images):
     traj = sim.simulate("small_sponge", seed=0, frames=FRAMES, chunk=FRAMES)
     path = sim.save_trajectory(tmp_path / "traj.npz", traj, images=images)
     out = tmp_path / "tracks.npz"
-    assert cli(["track", str(path), "--out", str(out), "--max-points", "1024", "--capacity", "64",
-                "--no-progress", "--allow-missing-fingers"]) == 0
+    assert (
+        cli(
+            [
+                "track",
+                str(path),
+                "--out",
+                str(out),
+                "--max-points",
+                "1024",
+                "--capacity",
+                "64",
+                "--no-progress",
+                "--allow-missing-fingers",
+            ]
+        )
+        == 0
+    )
     tr = load_tracks(out)
     assert tr.positions.shape == (FRAMES, 64, 3)
     np.testing.assert_array_equal(tr.extra["particles"], traj.particles)

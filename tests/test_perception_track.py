@@ -5,15 +5,25 @@ Both runs use the same shapes (4 frames, 1024 points, 64 nodes), so GNG compiles
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
+from test_perception_markers import DEPTH_SCALE, K, random_pose, render_marker_cards
+from test_perception_segmentation import draw_scene
 
 from deformjax import io, perception
 from deformjax.cli import main as cli
 from deformjax.tracks import load_tracks
-from test_perception_markers import DEPTH_SCALE, K, random_pose, render_marker_cards
-from test_perception_segmentation import draw_scene
 
 T = 4
-ARGS = ["--max-points", "1024", "--capacity", "64", "--frames", str(T), "--no-progress", "--plot-frames", "3"]
+ARGS = [
+    "--max-points",
+    "1024",
+    "--capacity",
+    "64",
+    "--frames",
+    str(T),
+    "--no-progress",
+    "--plot-frames",
+    "3",
+]
 CARD_PIXELS = ((130, 400), (540, 400), (540, 100))
 
 
@@ -26,7 +36,9 @@ def recording():
         for f, (u, v) in enumerate(CARD_PIXELS):
             R, _ = random_pose(rng, tilt_deg=25)
             z = 0.45 + 0.01 * t
-            cards.append((f, R, np.array([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z])))
+            cards.append(
+                (f, R, np.array([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z]))
+            )
         r, d = render_marker_cards(cards, background=(bg_rgb, depth_m), seed=t)
         rgb.append(r)
         depth.append(d)
@@ -61,19 +73,36 @@ def test_track_rgbd_folder(tracked):
             assert np.linalg.norm(tr.fingertips[t, f, :3] - p) < 0.004
             q = perception.rotation_to_quaternion(R)
             assert perception.rotation_angle_deg(tr.fingertips[t, f, 3:], q) < 5
-    np.testing.assert_array_equal(tr.extra["points_count"], np.minimum(tr.extra["mask_pixels"], 1024))
+    np.testing.assert_array_equal(
+        tr.extra["points_count"], np.minimum(tr.extra["mask_pixels"], 1024)
+    )
 
 
 def test_track_ros2_bag(tracked, tmp_path):
     """The same recording as a ROS2 bag (depth in mm as ROS stores it): the bag path end to end."""
     from test_io_rosbag import write_bag
+
     _, root, depth, truth, cards = tracked
     rgb, depth01 = io.read_rgbd_folder(root / "rec").load()
     depth_mm = np.round(depth01 * (DEPTH_SCALE / 0.001)).astype(np.uint16)
     joints = np.zeros((2 * T, 4))
     write_bag(tmp_path / "bag", {"rgb": rgb, "depth": depth_mm, "joints": joints}, 2, K=K)
-    assert cli(["track", str(tmp_path / "bag"), "--out", str(tmp_path / "o.npz"), "--roi", "300,240,30,20",
-                "--depth-scale", "0.001"] + ARGS) == 0
+    assert (
+        cli(
+            [
+                "track",
+                str(tmp_path / "bag"),
+                "--out",
+                str(tmp_path / "o.npz"),
+                "--roi",
+                "300,240,30,20",
+                "--depth-scale",
+                "0.001",
+            ]
+            + ARGS
+        )
+        == 0
+    )
     tr = load_tracks(tmp_path / "o.npz")
     assert tr.fingertip_valid.all() and tr.extra["joint_positions"].shape == (T, 4)
     for t in range(T):
@@ -85,8 +114,12 @@ def test_frame_without_the_object_is_flagged_not_fatal(tracked, tmp_path):
     _, root, *_ = tracked
     rgb, depth = io.read_rgbd_folder(root / "rec").load()
     rgb = rgb.copy()
-    rgb[2] = np.where(rgb[2].std(axis=-1, keepdims=True) > 30, 120, rgb[2])  # paint the colored object grey
-    io.write_rgbd_folder(tmp_path / "rec", rgb, depth, K, DEPTH_SCALE, meta={"roi": [300, 240, 30, 20]})
+    rgb[2] = np.where(
+        rgb[2].std(axis=-1, keepdims=True) > 30, 120, rgb[2]
+    )  # paint the colored object grey
+    io.write_rgbd_folder(
+        tmp_path / "rec", rgb, depth, K, DEPTH_SCALE, meta={"roi": [300, 240, 30, 20]}
+    )
     assert cli(["track", str(tmp_path / "rec"), "--out", str(tmp_path / "o.npz")] + ARGS) == 0
     tr = load_tracks(tmp_path / "o.npz")
     assert tr.extra["mask_pixels"][2] == 0 and tr.extra["points_count"][2] == 0
@@ -99,13 +132,19 @@ def test_track_without_roi_needs_one(tracked, tmp_path, capsys):
     rec = io.read_rgbd_folder(root / "rec")
     rgb, depth = rec.load()
     io.write_rgbd_folder(tmp_path / "bare", rgb[:1], depth[:1], K, DEPTH_SCALE)
-    assert cli(["track", str(tmp_path / "bare"), "--out", str(tmp_path / "o.npz"), "--no-progress"]) == 1
+    assert (
+        cli(["track", str(tmp_path / "bare"), "--out", str(tmp_path / "o.npz"), "--no-progress"])
+        == 1
+    )
     assert "--roi" in capsys.readouterr().err
 
 
 def test_track_marker_never_seen_names_finger(tracked, tmp_path, capsys):
     _, root, *_ = tracked
-    rc = cli(["track", str(root / "rec"), "--out", str(tmp_path / "o.npz"), "--finger-ids", "0,1,9"] + ARGS)
+    rc = cli(
+        ["track", str(root / "rec"), "--out", str(tmp_path / "o.npz"), "--finger-ids", "0,1,9"]
+        + ARGS
+    )
     assert rc == 1
     assert "finger 3 (marker id 9) was never detected" in capsys.readouterr().err
 

@@ -22,11 +22,15 @@ def side_view_video(seed=0):
         cv2.rectangle(img, (0, 200), (W, H), (90, 80, 70), -1)  # the table's edge
         squeeze = 1.0 - 0.3 * t / (T - 1)
         obj = np.zeros((H, W), np.uint8)
-        cv2.ellipse(obj, (160, 160), (int(70 / squeeze ** 0.5), int(40 * squeeze)), 0, 0, 360, 1, -1)
+        cv2.ellipse(obj, (160, 160), (int(70 / squeeze**0.5), int(40 * squeeze)), 0, 0, 360, 1, -1)
         shade = rng.normal(1.0, 0.04, (H, W, 1))
-        img = np.where(obj[..., None] > 0, np.clip(np.asarray(OBJECT_RGB) * shade, 0, 255), img).astype(np.uint8)
+        img = np.where(
+            obj[..., None] > 0, np.clip(np.asarray(OBJECT_RGB) * shade, 0, 255), img
+        ).astype(np.uint8)
         finger = np.zeros((H, W), np.uint8)
-        cv2.rectangle(finger, (140, int(160 - 40 * squeeze) - 60), (180, int(160 - 40 * squeeze) + 5), 1, -1)
+        cv2.rectangle(
+            finger, (140, int(160 - 40 * squeeze) - 60), (180, int(160 - 40 * squeeze) + 5), 1, -1
+        )
         img[finger > 0] = FINGER_RGB
         frames.append(img)
         truths.append((obj > 0) & (finger == 0))
@@ -40,8 +44,23 @@ def tracked(tmp_path_factory):
     rgb, truth, finger = side_view_video()
     io.write_video(root / "side.avi", rgb, fps=30)
     out = root / "out.npz"
-    rc = cli(["track-video", str(root / "side.avi"), "--roi", "150,165,20,15", "--qe-max", "3",
-              "--out", str(out), "--max-points", "1024", "--capacity", "64", "--no-progress"])
+    rc = cli(
+        [
+            "track-video",
+            str(root / "side.avi"),
+            "--roi",
+            "150,165,20,15",
+            "--qe-max",
+            "3",
+            "--out",
+            str(out),
+            "--max-points",
+            "1024",
+            "--capacity",
+            "64",
+            "--no-progress",
+        ]
+    )
     return rc, out, rgb, truth, finger
 
 
@@ -49,7 +68,11 @@ def test_track_video_outputs(tracked):
     rc, out, rgb, truth, finger = tracked
     assert rc == 0
     tr = load_tracks(out)
-    assert tr.positions.shape == (T, 64, 2) and tr.node_mask.shape == (T, 64) and tr.adjacency.shape == (T, 64, 64)
+    assert (
+        tr.positions.shape == (T, 64, 2)
+        and tr.node_mask.shape == (T, 64)
+        and tr.adjacency.shape == (T, 64, 64)
+    )
     assert tr.qe.shape == (T,) and np.isfinite(tr.qe).all()
     assert out.with_suffix(".png").exists()
     # The masks' pixel counts match the drawn silhouettes (finger excluded).
@@ -77,9 +100,26 @@ def test_image_folder_gives_the_same_tracks(tracked, tmp_path):
     """The same frames as a folder of PNGs (natural sort: frame2 before frame10) track identically."""
     _, out, rgb, _, _ = tracked
     for t in range(T):
-        cv2.imwrite(str(tmp_path / f"frame{2 * t + 2}.png"), cv2.cvtColor(rgb[t], cv2.COLOR_RGB2BGR))
-    rc = cli(["track-video", str(tmp_path), "--roi", "150,165,20,15", "--qe-max", "3",
-              "--out", str(tmp_path / "folder.npz"), "--max-points", "1024", "--capacity", "64", "--no-progress"])
+        cv2.imwrite(
+            str(tmp_path / f"frame{2 * t + 2}.png"), cv2.cvtColor(rgb[t], cv2.COLOR_RGB2BGR)
+        )
+    rc = cli(
+        [
+            "track-video",
+            str(tmp_path),
+            "--roi",
+            "150,165,20,15",
+            "--qe-max",
+            "3",
+            "--out",
+            str(tmp_path / "folder.npz"),
+            "--max-points",
+            "1024",
+            "--capacity",
+            "64",
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     a, b = load_tracks(out), load_tracks(tmp_path / "folder.npz")
     np.testing.assert_array_equal(a.positions, b.positions)
@@ -88,8 +128,17 @@ def test_image_folder_gives_the_same_tracks(tracked, tmp_path):
 
 def test_track_video_bad_roi(tracked, capsys):
     _, out, *_ = tracked
-    rc = cli(["track-video", str(out.parent / "side.avi"), "--roi", "300,200,100,100", "--out",
-              str(out.parent / "bad.npz"), "--no-progress"])
+    rc = cli(
+        [
+            "track-video",
+            str(out.parent / "side.avi"),
+            "--roi",
+            "300,200,100,100",
+            "--out",
+            str(out.parent / "bad.npz"),
+            "--no-progress",
+        ]
+    )
     assert rc == 1
     assert "roi" in capsys.readouterr().err
 

@@ -14,10 +14,20 @@ from deformjax.pipeline import run as pipeline_run
 from deformjax.pipeline.stages import StageError
 
 FIGURES = [
-    "fig3_10_gng_sequence", "fig3_11_cgng_sequence", "fig3_12_bcgng_sequence", "fig4_6_augmented_graph",
-    "fig3_13_runtime_sequence", "fig3_14_runtime_mean", "fig3_15_displacement",
-    "fig3_16_gng_nodes", "fig3_17_cgng_nodes", "fig3_18_bcgng_nodes", "correspondence",
-    "fig4_7_training", "fig4_8_in_vs_propnet", "fig4_9_rollout_rmse",
+    "fig3_10_gng_sequence",
+    "fig3_11_cgng_sequence",
+    "fig3_12_bcgng_sequence",
+    "fig4_6_augmented_graph",
+    "fig3_13_runtime_sequence",
+    "fig3_14_runtime_mean",
+    "fig3_15_displacement",
+    "fig3_16_gng_nodes",
+    "fig3_17_cgng_nodes",
+    "fig3_18_bcgng_nodes",
+    "correspondence",
+    "fig4_7_training",
+    "fig4_8_in_vs_propnet",
+    "fig4_9_rollout_rmse",
 ]
 
 
@@ -60,19 +70,26 @@ def test_rerun_skips_every_finished_stage(tiny_run):
     out, _ = tiny_run
     status, m = pipeline_run.reproduce(pipeline_run.get_preset("tiny"), out, progress=False)
     assert status == 0
-    assert m["stages"] and all(s["cached"] for s in m["stages"]), [s for s in m["stages"] if not s["cached"]]
+    assert m["stages"] and all(s["cached"] for s in m["stages"]), [
+        s for s in m["stages"] if not s["cached"]
+    ]
 
 
 def test_broken_intermediate_file_is_rebuilt(tiny_run):
     out, _ = tiny_run
-    victim = next((out / "stages" / "track" / "small_sponge" / "000" / "gng-qe0.005").rglob("tracks.npz"))
-    victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])   # a crash mid-write
+    victim = next(
+        (out / "stages" / "track" / "small_sponge" / "000" / "gng-qe0.005").rglob("tracks.npz")
+    )
+    victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])  # a crash mid-write
     logs = []
-    status, m = pipeline_run.reproduce(pipeline_run.get_preset("tiny"), out, progress=False, log=logs.append,
-                                       only=("runtime",))
+    status, m = pipeline_run.reproduce(
+        pipeline_run.get_preset("tiny"), out, progress=False, log=logs.append, only=("runtime",)
+    )
     assert status == 0
     rebuilt = [s["name"] for s in m["stages"] if not s["cached"]]
-    assert rebuilt == ["track/small_sponge/000/gng-qe0.005"], rebuilt   # the simulation is not redone
+    assert rebuilt == ["track/small_sponge/000/gng-qe0.005"], (
+        rebuilt
+    )  # the simulation is not redone
     assert any("broken" in line for line in logs)
     np.load(victim)  # readable again
 
@@ -81,7 +98,9 @@ def test_experiment_script_runs_alone_from_the_cache(tiny_run, capsys, monkeypat
     out, _ = tiny_run
     monkeypatch.setattr(sys, "argv", ["fig_runtime.py", "--preset", "tiny", "--out", str(out)])
     with pytest.raises(SystemExit) as exit_:
-        runpy.run_path(str(Path(__file__).parents[1] / "experiments" / "fig_runtime.py"), run_name="__main__")
+        runpy.run_path(
+            str(Path(__file__).parents[1] / "experiments" / "fig_runtime.py"), run_name="__main__"
+        )
     assert exit_.value.code == 0
     assert (out / "figures" / "runtime.json").exists()
 

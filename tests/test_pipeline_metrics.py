@@ -2,7 +2,8 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, strategies as st
+from hypothesis import given
+from hypothesis import strategies as st
 
 from deformjax.pipeline import metrics
 
@@ -29,8 +30,10 @@ def _world(seed, T=6, M=10, P=200):
     base = rng.uniform(-0.03, 0.03, (P, 3))
     # a smooth non-rigid motion: shear + squeeze over time
     t = np.linspace(0, 1, T)[:, None, None]
-    particles = base[None] * np.array([1.0, 1.0, 1.0]) + t * np.stack(
-        [0.2 * base[:, 1], -0.1 * base[:, 1], 0 * base[:, 2]], -1)[None]
+    particles = (
+        base[None] * np.array([1.0, 1.0, 1.0])
+        + t * np.stack([0.2 * base[:, 1], -0.1 * base[:, 1], 0 * base[:, 2]], -1)[None]
+    )
     pos = base[rng.choice(P, M, replace=False)][None] + 0.002 * rng.normal(size=(T, M, 3))
     mask = rng.random((T, M)) > 0.2
     mask[0, :3] = True
@@ -48,15 +51,21 @@ def test_correspondence_zero_when_nodes_ride_their_material():
     rng = np.random.default_rng(3)
     base = rng.uniform(-0.03, 0.03, (300, 3))
     T, k = 8, 6
-    particles = np.stack([base * np.array([1 - 0.03 * t, 1 + 0.02 * t, 1]) + 0.001 * t for t in range(T)])
+    particles = np.stack(
+        [base * np.array([1 - 0.03 * t, 1 + 0.02 * t, 1]) + 0.001 * t for t in range(T)]
+    )
     nodes0 = base[:12] + 0.001
     ids = np.argsort(((nodes0[:, None] - base[None]) ** 2).sum(-1), axis=1)[:, :k]
-    offset = nodes0 - base[ids].mean(axis=1)             # fixed offset of each node from its anchor
+    offset = nodes0 - base[ids].mean(axis=1)  # fixed offset of each node from its anchor
     pos = particles[:, ids].mean(axis=2) + offset[None]  # nodes carried by their material
     mask = np.ones((T, 12), bool)
-    assert metrics.correspondence_mm(pos, mask, particles, k=k, relative=True) == pytest.approx(0.0, abs=1e-9)
-    rms_offset = np.sqrt((offset ** 2).sum(-1).mean()) * 1e3
-    assert metrics.correspondence_mm(pos, mask, particles, k=k) == pytest.approx(rms_offset, rel=1e-9)
+    assert metrics.correspondence_mm(pos, mask, particles, k=k, relative=True) == pytest.approx(
+        0.0, abs=1e-9
+    )
+    rms_offset = np.sqrt((offset**2).sum(-1).mean()) * 1e3
+    assert metrics.correspondence_mm(pos, mask, particles, k=k) == pytest.approx(
+        rms_offset, rel=1e-9
+    )
 
 
 def test_correspondence_punishes_node_ids_that_jump():
@@ -64,7 +73,9 @@ def test_correspondence_punishes_node_ids_that_jump():
     mask[:] = True
     stable = metrics.correspondence_mm(pos, mask, particles, k=5)
     rng = np.random.default_rng(0)
-    shuffled = np.stack([p[rng.permutation(len(p))] for p in pos])  # GNG-like: ids reassigned per frame
+    shuffled = np.stack(
+        [p[rng.permutation(len(p))] for p in pos]
+    )  # GNG-like: ids reassigned per frame
     shuffled[0] = pos[0]
     assert metrics.correspondence_mm(shuffled, mask, particles, k=5) > 3 * stable
 
@@ -74,7 +85,9 @@ def test_correspondence_translation_invariant_and_padding_free(shift, seed):
     pos, mask, particles = _world(seed)
     ref = metrics.correspondence_mm(pos, mask, particles, k=4)
     s = np.asarray(shift)
-    assert metrics.correspondence_mm(pos + s, mask, particles + s, k=4) == pytest.approx(ref, rel=1e-6, abs=1e-9)
+    assert metrics.correspondence_mm(pos + s, mask, particles + s, k=4) == pytest.approx(
+        ref, rel=1e-6, abs=1e-9
+    )
     # padding with masked junk nodes changes nothing
     junk = np.full((pos.shape[0], 3, 3), 7.0)
     padded = np.concatenate([pos, junk], 1)
@@ -98,14 +111,16 @@ def _loop_smoothness_mm(pos, mask):
         for i in range(pos.shape[1]):
             if mask[t - 1, i] and mask[t, i] and mask[t + 1, i]:
                 a = pos[t + 1, i] - 2 * pos[t, i] + pos[t - 1, i]
-                sq += (a ** 2).sum()
+                sq += (a**2).sum()
                 n += 1
     return np.sqrt(sq / n) * 1e3
 
 
 def test_smoothness_matches_loop_reference_and_is_zero_for_constant_velocity():
     pos, mask, _ = _world(5, T=12)
-    assert metrics.smoothness_mm(pos, mask) == pytest.approx(_loop_smoothness_mm(pos, mask), rel=1e-9)
+    assert metrics.smoothness_mm(pos, mask) == pytest.approx(
+        _loop_smoothness_mm(pos, mask), rel=1e-9
+    )
     t = np.arange(20)[:, None, None]
     linear = np.ones((1, 4, 3)) * 0.01 + t * np.array([0.001, -0.002, 0.0005])
     assert metrics.smoothness_mm(linear, np.ones((20, 4), bool)) == pytest.approx(0.0, abs=1e-9)

@@ -117,7 +117,9 @@ def test_force_and_history(tmp_path):
     r = stages.Runner(tmp_path, force=["track"], log=lambda m: None)
     assert not r.run("track/x", {}, c.build).cached and c.calls == 2
     assert r.history[-1]["cached"] is False
-    manifest = json.loads((tmp_path / "track/x" / r.history[-1]["key"] / "manifest.json").read_text())
+    manifest = json.loads(
+        (tmp_path / "track/x" / r.history[-1]["key"] / "manifest.json").read_text()
+    )
     assert set(manifest["files"]) == {"x.npz"}
 
 
@@ -129,10 +131,19 @@ def test_presets_are_consistent_and_overridable():
         assert sum(len(v) for v in seeds.values()) == p.trajectories
         assert not set(seeds["train"]) & set(seeds["test"])
     thesis = PRESETS["thesis"]
-    assert (len(thesis.objects), thesis.trajectories, thesis.frames, thesis.split) == (5, 20, 800, (16, 2, 2))
-    assert thesis.epochs == 20 and thesis.batch_size == 1 and thesis.qe_sweep == (0.007, 0.005, 0.003)
+    assert (len(thesis.objects), thesis.trajectories, thesis.frames, thesis.split) == (
+        5,
+        20,
+        800,
+        (16, 2, 2),
+    )
+    assert (
+        thesis.epochs == 20 and thesis.batch_size == 1 and thesis.qe_sweep == (0.007, 0.005, 0.003)
+    )
     q = get_preset("quick", objects=["ball"], frames=None)
-    assert q.objects == ("ball",) and q.figure_object == "ball" and q.frames == PRESETS["quick"].frames
+    assert (
+        q.objects == ("ball",) and q.figure_object == "ball" and q.frames == PRESETS["quick"].frames
+    )
     with pytest.raises(ValueError, match="split"):
         get_preset("quick", trajectories=3)
     with pytest.raises(ValueError, match="unknown object"):
@@ -156,4 +167,6 @@ def test_resumable_unit_keeps_its_work_after_a_crash(tmp_path):
         r.run("train/x", {}, build, resumable=True)
     res = fresh(r).run("train/x", {}, build, resumable=True)
     assert seen == [[], ["epoch1.ckpt"]]
-    assert (res.path / "final.txt").exists() and fresh(r).run("train/x", {}, build, resumable=True).cached
+    assert (res.path / "final.txt").exists() and fresh(r).run(
+        "train/x", {}, build, resumable=True
+    ).cached

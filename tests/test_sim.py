@@ -25,7 +25,9 @@ def traj():
 
 
 def _to_world(p_cam):
-    return p_cam * np.array([1.0, -1.0, -1.0], np.float32) + CAMERA.position_world.astype(np.float32)
+    return p_cam * np.array([1.0, -1.0, -1.0], np.float32) + CAMERA.position_world.astype(
+        np.float32
+    )
 
 
 def _kabsch_distances(a, b):
@@ -73,10 +75,19 @@ def test_object_at_rest_stays_at_rest():
     j = hand.make_trajectory(spec, 3, FRAMES)[0]
     state = world._settled(OBJECT, tuple(float(v) for v in j), FRAMES)
     import jax.numpy as jnp
+
     from deformjax.sim import softbody
+
     _, pos, contact = softbody.simulate_frames(
-        state, jnp.tile(jnp.asarray(j), (FRAMES, 1)), jnp.asarray(j), params, spec.lattice,
-        world.SUBSTEPS, world.DT_S, world._uses_volume(spec))
+        state,
+        jnp.tile(jnp.asarray(j), (FRAMES, 1)),
+        jnp.asarray(j),
+        params,
+        spec.lattice,
+        world.SUBSTEPS,
+        world.DT_S,
+        world._uses_volume(spec),
+    )
     pos = np.asarray(pos)
     assert np.abs(pos - np.asarray(state.positions)[None]).max() < 2e-4
     assert not np.asarray(contact).any()
@@ -99,13 +110,13 @@ def test_deforms_while_squeezed_and_returns_to_rest(traj):
     so they are bounded separately, at 2.5 mm."""
     rest = traj.particles[0]
     shape_change = np.array([_kabsch_residual(p, rest) for p in traj.particles])
-    assert shape_change.max() > 0.008            # a visible dent (m)
+    assert shape_change.max() > 0.008  # a visible dent (m)
     lattice = objects.get_spec(OBJECT).lattice
     off_palm = (np.indices(lattice)[2] > 0).ravel()
     end = _kabsch_distances(traj.particles[-1], rest)
-    assert end[off_palm].max() < 0.0015          # elastic: back to the rest shape after release
-    assert np.sqrt((end ** 2).mean()) < 0.0005
-    assert end.max() < 0.0025                    # the friction-held bottom corners
+    assert end[off_palm].max() < 0.0015  # elastic: back to the rest shape after release
+    assert np.sqrt((end**2).mean()) < 0.0005
+    assert end.max() < 0.0025  # the friction-held bottom corners
     assert traj.contact[-1].sum() == 0
 
 
@@ -114,17 +125,20 @@ def test_squeezed_sponge_loses_a_fifth_of_its_width(traj):
     fingers 1-2 against finger 3) drops by a fifth or more, the issue's target (this trajectory:
     0.25; 800-frame trajectories 0.25 for the deep seeds, 0.19 for the shallowest)."""
     g = _to_world(traj.particles).reshape(len(traj), *objects.get_spec(OBJECT).lattice, 3)
-    width = np.ptp(g[..., 0], axis=1)                                    # [T, ny, nz] (m)
+    width = np.ptp(g[..., 0], axis=1)  # [T, ny, nz] (m)
     assert 1.0 - (width / width[0]).min() >= 0.20
-    assert np.abs(width[-1] / width[0] - 1.0).max() < 0.05             # and it comes back
+    assert np.abs(width[-1] / width[0] - 1.0).max() < 0.05  # and it comes back
 
 
 def test_fingertips_do_not_sink_in(traj):
     """No particle lies deeper than 2 mm inside any finger link box (NumPy box test)."""
     centres, rots, half = (np.asarray(a) for a in hand.finger_boxes(traj.joints))
-    x = _to_world(traj.particles)                                           # [T, P, 3]
-    local = np.einsum("tpi,tflik->tflpk", x, rots) - np.einsum("tfli,tflik->tflk", centres, rots)[:, :, :, None]
-    depth_inside = np.min(half[None, None, :, None, :] - np.abs(local), axis=-1)   # >0 inside
+    x = _to_world(traj.particles)  # [T, P, 3]
+    local = (
+        np.einsum("tpi,tflik->tflpk", x, rots)
+        - np.einsum("tfli,tflik->tflk", centres, rots)[:, :, :, None]
+    )
+    depth_inside = np.min(half[None, None, :, None, :] - np.abs(local), axis=-1)  # >0 inside
     assert depth_inside.max() < 0.002
 
 
@@ -140,9 +154,9 @@ def test_palm_plane_renders_at_its_depth(traj):
     k = traj.intrinsics
     u, v = np.meshgrid(np.arange(640), np.arange(480))
     r_m = np.hypot((u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1]) * CAMERA.height_m
-    ring = (r_m > 0.078) & (r_m < 0.086)           # palm rim, never under object or fingers here
+    ring = (r_m > 0.078) & (r_m < 0.086)  # palm rim, never under object or fingers here
     d = traj.depth[0][ring & (traj.depth[0] > 0)].astype(np.float64) * traj.depth_scale
-    d = d[np.abs(d - CAMERA.height_m) < 0.01]       # fingers at rest may cross the rim
+    d = d[np.abs(d - CAMERA.height_m) < 0.01]  # fingers at rest may cross the rim
     assert d.size > 1000
     assert abs(np.median(d) - CAMERA.height_m) < 2e-4
     assert 0.3e-3 < d.std() < 1.5e-3
@@ -151,6 +165,7 @@ def test_palm_plane_renders_at_its_depth(traj):
 def test_visible_cloud_lies_on_the_object_surface(traj):
     """Ground-truth cloud points are within 1.5 mm of the particle surface, inside the mask."""
     from scipy.spatial import cKDTree
+
     surf = objects.surface_particle_mask(objects.get_spec(OBJECT).lattice)
     k = traj.intrinsics
     for t in (0, FRAMES // 2):
@@ -158,7 +173,7 @@ def test_visible_cloud_lies_on_the_object_surface(traj):
         tree = cKDTree(traj.particles[t][surf])
         dist, _ = tree.query(pts)
         spacing = 0.007
-        assert np.percentile(dist, 99) < spacing          # on the surface sheet (lattice spacing)
+        assert np.percentile(dist, 99) < spacing  # on the surface sheet (lattice spacing)
         uv = np.round(pts[:, :2] / pts[:, 2:] * [k[0, 0], k[1, 1]] + [k[0, 2], k[1, 2]]).astype(int)
         assert traj.object_mask[t][uv[:, 1], uv[:, 0]].all()
 
@@ -192,19 +207,22 @@ def test_markers_detected_and_poses_match_ground_truth(traj):
     obj = markers.object_points()
     errors, found = [], 0
     from deformjax.sim.world import quaternion_to_rotation
+
     for t in range(0, FRAMES, 6):
         corners, ids, _ = det.detectMarkers(cv2.cvtColor(traj.rgb[t], cv2.COLOR_RGB2GRAY))
         got = {} if ids is None else {int(i): c.reshape(4, 2) for i, c in zip(ids.ravel(), corners)}
         assert set(got) <= {0, 1, 2}
         for f in range(3):
             rot = quaternion_to_rotation(traj.fingertips[t, f, 3:])
-            facing = rot[2, 2] < -0.8                    # marker z points back at the camera
+            facing = rot[2, 2] < -0.8  # marker z points back at the camera
             if f not in got:
                 continue
             found += facing
-            if not facing:       # oblique markers: PnP on a ~28 px square is the limit, not the truth
+            if not facing:  # oblique markers: PnP on a ~28 px square is the limit, not the truth
                 continue
-            ok, rvec, tvec = cv2.solvePnP(obj, got[f], traj.intrinsics, None, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+            ok, rvec, tvec = cv2.solvePnP(
+                obj, got[f], traj.intrinsics, None, flags=cv2.SOLVEPNP_IPPE_SQUARE
+            )
             r_est, _ = cv2.Rodrigues(rvec)
             ang = np.degrees(np.arccos(np.clip((np.trace(r_est.T @ rot) - 1) / 2, -1, 1)))
             errors.append((np.abs(tvec.ravel() - traj.fingertips[t, f, :3]), ang))
@@ -220,15 +238,24 @@ def test_finger_windows_cover_the_projected_boxes():
     """The renderer's static ray-cast windows (sized from the joint range) hold every link box and
     marker patch of random hand poses, with a pixel to spare on each side."""
     from deformjax.sim import render
+
     rng = np.random.default_rng(0)
     g = hand.HAND
-    joints = np.concatenate([rng.uniform(-np.pi / 4, np.pi / 4, (400, 1)),
-                             rng.uniform(g.rest_base_rad, g.max_base_rad, (400, 3))], 1)
+    joints = np.concatenate(
+        [
+            rng.uniform(-np.pi / 4, np.pi / 4, (400, 1)),
+            rng.uniform(g.rest_base_rad, g.max_base_rad, (400, 3)),
+        ],
+        1,
+    )
     centres, rots, half = hand.finger_boxes(joints)
     unit = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T
     sizes = render.window_sizes()
-    for link, pts, size in ((0, unit * half[0], sizes[0]), (1, unit * half[1], sizes[1]),
-                            (1, render._patch_corners_local(half[1]), sizes[2])):
+    for link, pts, size in (
+        (0, unit * half[0], sizes[0]),
+        (1, unit * half[1], sizes[1]),
+        (1, render._patch_corners_local(half[1]), sizes[2]),
+    ):
         world_pts = centres[:, :, link, None, :] + np.einsum("kj,nfij->nfki", pts, rots[:, :, link])
         uv = CAMERA.project(CAMERA.world_to_camera(world_pts))
         ext = (uv.max(-2) - uv.min(-2)).reshape(-1, 2).max(0)
@@ -262,13 +289,32 @@ def test_quaternion_round_trip():
     q = rng.standard_normal((50, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     q *= np.sign(q[:, :1])
-    np.testing.assert_allclose(world.rotation_to_quaternion(world.quaternion_to_rotation(q)), q, atol=1e-9)
+    np.testing.assert_allclose(
+        world.rotation_to_quaternion(world.quaternion_to_rotation(q)), q, atol=1e-9
+    )
 
 
 def test_simulate_command_writes_readable_files(tmp_path):
     from deformjax.cli import main
-    rc = main(["simulate", "--object", OBJECT, "--trajectories", "2", "--frames", str(FRAMES),
-               "--chunk", str(FRAMES), "--seed", "3", "--out", str(tmp_path), "--no-render"])
+
+    rc = main(
+        [
+            "simulate",
+            "--object",
+            OBJECT,
+            "--trajectories",
+            "2",
+            "--frames",
+            str(FRAMES),
+            "--chunk",
+            str(FRAMES),
+            "--seed",
+            "3",
+            "--out",
+            str(tmp_path),
+            "--no-render",
+        ]
+    )
     assert rc == 0
     files = sorted(tmp_path.glob("*.npz"))
     assert [f.name for f in files] == [f"{OBJECT}_seed0003.npz", f"{OBJECT}_seed0004.npz"]

@@ -8,16 +8,33 @@ def _tracks(T=4, M=5):
     rng = np.random.default_rng(0)
     adj = rng.random((T, M, M)) < 0.3
     adj = adj | adj.transpose(0, 2, 1)
-    return Tracks(rng.normal(size=(T, M, 3)), rng.random((T, M)) < 0.8, adj, rng.random(T),
-                  rng.integers(1, 5, T), rng.normal(size=(T, 3, 7)), rng.random((T, 3)) < 0.9,
-                  1 / 30, "bcgng", extra={"particles": rng.normal(size=(T, 7, 3))})
+    return Tracks(
+        rng.normal(size=(T, M, 3)),
+        rng.random((T, M)) < 0.8,
+        adj,
+        rng.random(T),
+        rng.integers(1, 5, T),
+        rng.normal(size=(T, 3, 7)),
+        rng.random((T, 3)) < 0.9,
+        1 / 30,
+        "bcgng",
+        extra={"particles": rng.normal(size=(T, 7, 3))},
+    )
 
 
 def test_round_trip(tmp_path):
     t = _tracks()
     save_tracks(tmp_path / "a.npz", t)
     u = load_tracks(tmp_path / "a.npz")
-    for k in ("positions", "node_mask", "adjacency", "qe", "iterations", "fingertips", "fingertip_valid"):
+    for k in (
+        "positions",
+        "node_mask",
+        "adjacency",
+        "qe",
+        "iterations",
+        "fingertips",
+        "fingertip_valid",
+    ):
         np.testing.assert_array_equal(getattr(u, k), getattr(t, k))
     assert u.dt == 1 / 30 and u.method == "bcgng"
     np.testing.assert_array_equal(u.extra["particles"], t.extra["particles"])
@@ -26,8 +43,17 @@ def test_round_trip(tmp_path):
 def test_wrong_shape_names_the_field():
     t = _tracks()
     with pytest.raises(ValueError, match="adjacency"):
-        Tracks(t.positions, t.node_mask, t.adjacency[:, :3], t.qe, t.iterations, t.fingertips,
-               t.fingertip_valid, t.dt, t.method)
+        Tracks(
+            t.positions,
+            t.node_mask,
+            t.adjacency[:, :3],
+            t.qe,
+            t.iterations,
+            t.fingertips,
+            t.fingertip_valid,
+            t.dt,
+            t.method,
+        )
 
 
 def test_corrupt_and_missing_files_are_named(tmp_path):

@@ -1,4 +1,5 @@
-"""Run the whole pipeline on the embedded synthetic world and write figures, metrics.json and report.md.
+"""Run the whole pipeline on the embedded synthetic world and write figures, metrics.json and
+report.md.
 
 Synthetic squeeze trajectories -> perception (segmentation, point clouds, ArUco fingertip poses) ->
 GNG, C-GNG and BC-GNG tracks -> graph datasets -> IN and PropNet training -> rollouts -> one figure
@@ -17,37 +18,91 @@ import sys
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from deformjax.pipeline.presets import PRESETS
 
-    parser.add_argument("--preset", default="quick", choices=sorted(PRESETS),
-                        help="tiny: seconds (the test); quick: the README's main job (<= 10 min on 2 cores); "
-                             "thesis: Section 4.4 in full (5 objects x 20 trajectories x 800 frames, hours)")
-    parser.add_argument("--objects", nargs="+", default=None, metavar="OBJECT",
-                        help="objects to run (ball large_sponge small_sponge towel toy); default: the preset's")
-    parser.add_argument("--trajectories", type=int, default=None,
-                        help="trajectories per object (then give --split too unless it still sums)")
-    parser.add_argument("--split", type=int, nargs=3, default=None, metavar=("TRAIN", "VAL", "TEST"),
-                        help="trajectories for training, validation and test")
+    parser.add_argument(
+        "--preset",
+        default="quick",
+        choices=sorted(PRESETS),
+        help="tiny: seconds (the test); quick: the README's main job (<= 10 min on 2 cores); "
+        "thesis: Section 4.4 in full (5 objects x 20 trajectories x 800 frames, hours)",
+    )
+    parser.add_argument(
+        "--objects",
+        nargs="+",
+        default=None,
+        metavar="OBJECT",
+        help="objects to run (ball large_sponge small_sponge towel toy); default: the preset's",
+    )
+    parser.add_argument(
+        "--trajectories",
+        type=int,
+        default=None,
+        help="trajectories per object (then give --split too unless it still sums)",
+    )
+    parser.add_argument(
+        "--split",
+        type=int,
+        nargs=3,
+        default=None,
+        metavar=("TRAIN", "VAL", "TEST"),
+        help="trajectories for training, validation and test",
+    )
     parser.add_argument("--frames", type=int, default=None, help="frames per trajectory (30 Hz)")
     parser.add_argument("--epochs", type=int, default=None, help="training epochs")
     beyond = parser.add_argument_group(
-        "beyond the thesis", "stabilisers of the dynamics (README 'Limits'); all off by default, so the presets "
-        "reproduce the thesis' settings")
-    beyond.add_argument("--settle-iters", type=int, default=None, metavar="N",
-                        help="C-GNG/BC-GNG: at least N ADAPTATION iterations on frame 1, so the grown graph "
-                             "does not creep over the first frames (gng.Config.settle_iters; try 300)")
-    beyond.add_argument("--normalisation", choices=("minmax", "standard"), default=None,
-                        help="feature/label scaling for training: min-max (thesis) or the z-score")
+        "beyond the thesis",
+        "stabilisers of the dynamics (README 'Limits'); all off by default, so the presets "
+        "reproduce the thesis' settings",
+    )
+    beyond.add_argument(
+        "--settle-iters",
+        type=int,
+        default=None,
+        metavar="N",
+        help="C-GNG/BC-GNG: at least N ADAPTATION iterations on frame 1, so the grown graph "
+        "does not creep over the first frames (gng.Config.settle_iters; try 300)",
+    )
+    beyond.add_argument(
+        "--normalisation",
+        choices=("minmax", "standard"),
+        default=None,
+        help="feature/label scaling for training: min-max (thesis) or the z-score",
+    )
     beyond.add_argument("--lr", type=float, default=None, help="Adam learning rate (thesis 1e-3)")
-    beyond.add_argument("--velocity-noise", type=float, default=None, metavar="MPS",
-                        help="std (m/s) of training noise on the input velocity history")
-    beyond.add_argument("--multi-step", type=int, default=None, metavar="K",
-                        help="frames unrolled in the training loss")
-    beyond.add_argument("--select-by", choices=("val_mse", "val_horizon"), default=None,
-                        help="model selection: single-step validation MSE (thesis) or the free-running 1 mm "
-                             "horizon on the validation trajectories")
-    parser.add_argument("--only", nargs="+", default=None, metavar="EXPERIMENT",
-                        help="run only these experiments (sequences runtime displacement correspondence training rollout)")
-    parser.add_argument("--force", nargs="+", default=(), metavar="STAGE",
-                        help="rebuild stages whose name starts with these prefixes (observe track dataset train rollout)")
+    beyond.add_argument(
+        "--velocity-noise",
+        type=float,
+        default=None,
+        metavar="MPS",
+        help="std (m/s) of training noise on the input velocity history",
+    )
+    beyond.add_argument(
+        "--multi-step",
+        type=int,
+        default=None,
+        metavar="K",
+        help="frames unrolled in the training loss",
+    )
+    beyond.add_argument(
+        "--select-by",
+        choices=("val_mse", "val_horizon"),
+        default=None,
+        help="model selection: single-step validation MSE (thesis) or the free-running 1 mm "
+        "horizon on the validation trajectories",
+    )
+    parser.add_argument(
+        "--only",
+        nargs="+",
+        default=None,
+        metavar="EXPERIMENT",
+        help="run only these experiments (sequences runtime displacement correspondence training rollout)",
+    )
+    parser.add_argument(
+        "--force",
+        nargs="+",
+        default=(),
+        metavar="STAGE",
+        help="rebuild stages whose name starts with these prefixes (observe track dataset train rollout)",
+    )
     parser.add_argument("--out", default=None, help="output folder (default runs/<preset>)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
@@ -61,14 +116,25 @@ def preset_from_args(args: argparse.Namespace):
     if args.settle_iters is not None:
         gng_over["settle_iters"] = args.settle_iters
     train_over = dict(base.train_overrides)
-    for field, value in (("normalisation", args.normalisation), ("velocity_noise_mps", args.velocity_noise),
-                         ("multi_step", args.multi_step), ("learning_rate", args.lr),
-                         ("select_by", args.select_by)):
+    for field, value in (
+        ("normalisation", args.normalisation),
+        ("velocity_noise_mps", args.velocity_noise),
+        ("multi_step", args.multi_step),
+        ("learning_rate", args.lr),
+        ("select_by", args.select_by),
+    ):
         if value is not None:
             train_over[field] = value
-    return get_preset(args.preset, objects=args.objects, trajectories=args.trajectories, split=args.split,
-                      frames=args.frames, epochs=args.epochs, gng_overrides=tuple(sorted(gng_over.items())),
-                      train_overrides=tuple(sorted(train_over.items())))
+    return get_preset(
+        args.preset,
+        objects=args.objects,
+        trajectories=args.trajectories,
+        split=args.split,
+        frames=args.frames,
+        epochs=args.epochs,
+        gng_overrides=tuple(sorted(gng_over.items())),
+        train_overrides=tuple(sorted(train_over.items())),
+    )
 
 
 def main(args: argparse.Namespace) -> int:
@@ -82,14 +148,23 @@ def main(args: argparse.Namespace) -> int:
     if args.only:
         unknown = sorted(set(args.only) - set(EXPERIMENTS))
         if unknown:
-            print(f"deformjax reproduce: unknown experiment(s) {unknown}; choose from {sorted(EXPERIMENTS)}",
-                  file=sys.stderr)
+            print(
+                f"deformjax reproduce: unknown experiment(s) {unknown}; choose from {sorted(EXPERIMENTS)}",
+                file=sys.stderr,
+            )
             return 2
     out = args.out or f"runs/{preset.name}"
-    status, metrics = reproduce(preset, out, force=tuple(args.force), progress=not args.no_progress,
-                                only=tuple(args.only) if args.only else None)
-    print(f"report: {out}/report.md  metrics: {out}/metrics.json  figures: {out}/figures/  "
-          f"({metrics['wall_seconds']:.0f} s)")
+    status, metrics = reproduce(
+        preset,
+        out,
+        force=tuple(args.force),
+        progress=not args.no_progress,
+        only=tuple(args.only) if args.only else None,
+    )
+    print(
+        f"report: {out}/report.md  metrics: {out}/metrics.json  figures: {out}/figures/  "
+        f"({metrics['wall_seconds']:.0f} s)"
+    )
     for name, msg in metrics.get("failures", {}).items():
         print(f"FAILED {name}: {msg}", file=sys.stderr)
     return status

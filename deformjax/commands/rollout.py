@@ -19,11 +19,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("model", help="output folder of `deformjax train`")
     parser.add_argument("--dataset", help="dataset file; rolls out its --split trajectories")
     parser.add_argument("--split", default="test", choices=("train", "val", "test"))
-    parser.add_argument("--tracks", nargs="*", default=[], help="track files to roll out instead of a dataset split")
-    parser.add_argument("-T", "--period", type=int, nargs="+", default=[1, 800],
-                        help="frames between fresh observations (several allowed)")
-    parser.add_argument("--which", choices=("best", "last"), default="best", help="checkpoint to use")
-    parser.add_argument("-o", "--output", default=None, help="folder for rollout.json and rollout.png")
+    parser.add_argument(
+        "--tracks", nargs="*", default=[], help="track files to roll out instead of a dataset split"
+    )
+    parser.add_argument(
+        "-T",
+        "--period",
+        type=int,
+        nargs="+",
+        default=[1, 800],
+        help="frames between fresh observations (several allowed)",
+    )
+    parser.add_argument(
+        "--which", choices=("best", "last"), default="best", help="checkpoint to use"
+    )
+    parser.add_argument(
+        "-o", "--output", default=None, help="folder for rollout.json and rollout.png"
+    )
 
 
 def _same_source(a: str, b: str) -> bool:
@@ -49,33 +61,52 @@ def main(args: argparse.Namespace) -> int:
         if args.tracks:
             items = [(p, load_tracks(p)) for p in args.tracks]
             for name in seen_in_training(model.meta, args.tracks):
-                print(f"rollout: note: {name} was a training/validation trajectory of this model", file=sys.stderr)
+                print(
+                    f"rollout: note: {name} was a training/validation trajectory of this model",
+                    file=sys.stderr,
+                )
         elif args.dataset:
             ds = load_dataset(args.dataset)
             items = [(ds.sources[i], ds.trajectories[i]) for i in ds.split[args.split]]
             if args.split != "train":
                 # a dataset rebuilt with another seed or other files has another split: its "test"
                 # trajectories may be ones the model was trained or selected on
-                seen = seen_in_training(model.meta, [n for n, _ in items],
-                                        ("train",) if args.split == "val" else ("train", "val"))
+                seen = seen_in_training(
+                    model.meta,
+                    [n for n, _ in items],
+                    ("train",) if args.split == "val" else ("train", "val"),
+                )
                 if seen:
                     names = ", ".join(map(str, seen[:3])) + (", ..." if len(seen) > 3 else "")
-                    raise ValueError(f"{len(seen)} of the dataset's {args.split} trajectories were used to train or "
-                                     f"select this model ({names}): roll out the split of the dataset the model "
-                                     f"was trained on")
+                    raise ValueError(
+                        f"{len(seen)} of the dataset's {args.split} trajectories were used to train or "
+                        f"select this model ({names}): roll out the split of the dataset the model "
+                        f"was trained on"
+                    )
         else:
             print("rollout: give --dataset or --tracks", file=sys.stderr)
             return 2
         trained_dt = model.meta.get("dt_s")
         for name, tr in items:
             dt = float(tr.dt if hasattr(tr, "dt") else tr.dt_s)
-            if trained_dt is not None and abs(dt - float(trained_dt)) > 1e-6 * max(1.0, float(trained_dt)):
-                raise ValueError(f"{name}: frame period {dt} s differs from the {trained_dt} s the model was "
-                                 f"trained on; resample the trajectory to the training rate")
+            if trained_dt is not None and abs(dt - float(trained_dt)) > 1e-6 * max(
+                1.0, float(trained_dt)
+            ):
+                raise ValueError(
+                    f"{name}: frame period {dt} s differs from the {trained_dt} s the model was "
+                    f"trained on; resample the trajectory to the training rate"
+                )
         results = []
         for name, tr in items:
             for T in args.period:
-                r = rollout(model.model_cfg, model.params, model.normalisation, tr, T=T, graph_cfg=model.graph_cfg)
+                r = rollout(
+                    model.model_cfg,
+                    model.params,
+                    model.normalisation,
+                    tr,
+                    T=T,
+                    graph_cfg=model.graph_cfg,
+                )
                 results.append({"trajectory": name, **r.summary(), "rmse_m": r.rmse_m.tolist()})
     except (ValueError, FileNotFoundError) as err:
         print(f"rollout: {err}", file=sys.stderr)
@@ -85,11 +116,16 @@ def main(args: argparse.Namespace) -> int:
     with open(os.path.join(out, "rollout.json"), "w") as f:
         json.dump(results, f)
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(figsize=(6, 3.5))
     for r in results:
-        ax.semilogy(np.maximum(r["rmse_m"], 1e-9), label=f"{os.path.basename(str(r['trajectory']))} T={r['period']}")
+        ax.semilogy(
+            np.maximum(r["rmse_m"], 1e-9),
+            label=f"{os.path.basename(str(r['trajectory']))} T={r['period']}",
+        )
     ax.axhline(1e-3, color="k", ls="--", lw=0.8, label="1 mm")
     ax.set_xlabel("frame")
     ax.set_ylabel("position RMSE (m)")
@@ -98,7 +134,13 @@ def main(args: argparse.Namespace) -> int:
     fig.savefig(os.path.join(out, "rollout.png"), dpi=110)
     plt.close(fig)
     for r in results:
-        blown = f", diverged (non-finite) from frame {r['diverged_frame']}" if r["diverged_frame"] is not None else ""
-        print(f"{r['trajectory']} T={r['period']}: mean RMSE {r['rmse_mean_m'] * 1e3:.3f} mm, "
-              f"1 mm horizon {r['horizon_frames']}{blown}")
+        blown = (
+            f", diverged (non-finite) from frame {r['diverged_frame']}"
+            if r["diverged_frame"] is not None
+            else ""
+        )
+        print(
+            f"{r['trajectory']} T={r['period']}: mean RMSE {r['rmse_mean_m'] * 1e3:.3f} mm, "
+            f"1 mm horizon {r['horizon_frames']}{blown}"
+        )
     return 0

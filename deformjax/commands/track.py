@@ -25,10 +25,13 @@ def _floats(n):
         try:
             values = tuple(float(v) for v in text.split(","))
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected {n} comma-separated numbers, got {text!r}") from None
+            raise argparse.ArgumentTypeError(
+                f"expected {n} comma-separated numbers, got {text!r}"
+            ) from None
         if len(values) != n:
             raise argparse.ArgumentTypeError(f"expected {n} comma-separated numbers, got {text!r}")
         return values
+
     return parse
 
 
@@ -40,18 +43,32 @@ def _ints(n):
         if any(v != int(v) for v in values):
             raise argparse.ArgumentTypeError(f"expected {n} comma-separated integers, got {text!r}")
         return tuple(int(v) for v in values)
+
     return parse
 
 
 def add_gng_arguments(p: argparse.ArgumentParser, qe_default: float, qe_unit: str) -> None:
-    p.add_argument("--method", choices=("bcgng", "cgng", "gng"), default="bcgng", help="GNG variant")
-    p.add_argument("--qe-max", type=float, default=qe_default, help=f"QE_max, the Eq. 3.1 target ({qe_unit})")
-    p.add_argument("--capacity", type=int, default=None, help="node slots M (None: the GNG config's)")
-    p.add_argument("--settle-iters", type=int, default=0, metavar="N",
-                   help="beyond the thesis: at least N ADAPTATION iterations on frame 1 (C-GNG/BC-GNG), so "
-                        "the grown graph does not creep over the first frames; 300 for tracks that feed "
-                        "the dynamics (BC-GNG's batch ADAPTATION has converged by then; 0: the thesis)")
-    p.add_argument("--max-points", type=int, default=2048, help="points per frame (deterministic subsampling)")
+    p.add_argument(
+        "--method", choices=("bcgng", "cgng", "gng"), default="bcgng", help="GNG variant"
+    )
+    p.add_argument(
+        "--qe-max", type=float, default=qe_default, help=f"QE_max, the Eq. 3.1 target ({qe_unit})"
+    )
+    p.add_argument(
+        "--capacity", type=int, default=None, help="node slots M (None: the GNG config's)"
+    )
+    p.add_argument(
+        "--settle-iters",
+        type=int,
+        default=0,
+        metavar="N",
+        help="beyond the thesis: at least N ADAPTATION iterations on frame 1 (C-GNG/BC-GNG), so "
+        "the grown graph does not creep over the first frames; 300 for tracks that feed "
+        "the dynamics (BC-GNG's batch ADAPTATION has converged by then; 0: the thesis)",
+    )
+    p.add_argument(
+        "--max-points", type=int, default=2048, help="points per frame (deterministic subsampling)"
+    )
     p.add_argument("--frames", type=int, default=None, help="track at most this many frames")
     p.add_argument("--seed", type=int, default=0, help="random seed of GNG")
     p.add_argument("--plot-frames", type=int, default=5, help="frames shown in the PNG")
@@ -59,26 +76,67 @@ def add_gng_arguments(p: argparse.ArgumentParser, qe_default: float, qe_unit: st
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("recording", nargs="?", help="synthetic trajectory, ROS1/ROS2 bag, RealSense .bag or RGB-D folder")
+    p.add_argument(
+        "recording",
+        nargs="?",
+        help="synthetic trajectory, ROS1/ROS2 bag, RealSense .bag or RGB-D folder",
+    )
     p.add_argument("--demo", action="store_true", help="track the built-in squeezed cuboid instead")
     p.add_argument("--out", required=True, help="output track file (.npz) or folder")
     add_gng_arguments(p, 0.005, "m")
-    p.add_argument("--roi", type=_ints(4), default=None, metavar="X,Y,W,H",
-                   help="rectangle inside the object on the first frame (pixels); default: the recording's metadata")
-    p.add_argument("--color", type=_floats(3), default=None, metavar="R,G,B", help="object color (0-255) instead of --roi")
-    p.add_argument("--depth-range", type=_floats(2), default=None, metavar="NEAR,FAR",
-                   help="depth crop (m); default: the metadata's, else around the object on frame 1")
-    p.add_argument("--marker-dict", default="DICT_5X5_50", help="cv2.aruco predefined dictionary of the markers")
+    p.add_argument(
+        "--roi",
+        type=_ints(4),
+        default=None,
+        metavar="X,Y,W,H",
+        help="rectangle inside the object on the first frame (pixels); default: the recording's metadata",
+    )
+    p.add_argument(
+        "--color",
+        type=_floats(3),
+        default=None,
+        metavar="R,G,B",
+        help="object color (0-255) instead of --roi",
+    )
+    p.add_argument(
+        "--depth-range",
+        type=_floats(2),
+        default=None,
+        metavar="NEAR,FAR",
+        help="depth crop (m); default: the metadata's, else around the object on frame 1",
+    )
+    p.add_argument(
+        "--marker-dict",
+        default="DICT_5X5_50",
+        help="cv2.aruco predefined dictionary of the markers",
+    )
     p.add_argument("--marker-length", type=float, default=0.018, help="marker side (m)")
     p.add_argument("--border-bits", type=int, default=1, help="marker border width (bits)")
-    p.add_argument("--finger-ids", type=_ints(3), default=(0, 1, 2), metavar="I,J,K", help="marker ids of fingers 1,2,3")
-    p.add_argument("--allow-missing-fingers", action="store_true",
-                   help="a finger whose marker is never seen gets position 0, identity orientation, valid=False (instead of an error)")
-    p.add_argument("--no-markers", action="store_true", help="skip fingertip poses (position 0, identity orientation, valid=False)")
+    p.add_argument(
+        "--finger-ids",
+        type=_ints(3),
+        default=(0, 1, 2),
+        metavar="I,J,K",
+        help="marker ids of fingers 1,2,3",
+    )
+    p.add_argument(
+        "--allow-missing-fingers",
+        action="store_true",
+        help="a finger whose marker is never seen gets position 0, identity orientation, valid=False (instead of an error)",
+    )
+    p.add_argument(
+        "--no-markers",
+        action="store_true",
+        help="skip fingertip poses (position 0, identity orientation, valid=False)",
+    )
     bag = p.add_argument_group("ROS bags")
-    bag.add_argument("--depth-scale", type=float, default=0.001, help="metres per depth unit (bags carry none)")
+    bag.add_argument(
+        "--depth-scale", type=float, default=0.001, help="metres per depth unit (bags carry none)"
+    )
     bag.add_argument("--color-topic", default=None, help="default /camera/color/image_raw")
-    bag.add_argument("--depth-topic", default=None, help="default /camera/aligned_depth_to_color/image_raw")
+    bag.add_argument(
+        "--depth-topic", default=None, help="default /camera/aligned_depth_to_color/image_raw"
+    )
     bag.add_argument("--info-topic", default=None, help="default /camera/color/camera_info")
     bag.add_argument("--joint-topic", default=None, help="default /joint_states")
 
@@ -103,6 +161,7 @@ def gng_config(gng, args):
 def run_gng(gng, points, masks, cfg, seed):
     import jax
     import jax.numpy as jnp
+
     states, infos = gng.track(jnp.asarray(points), jnp.asarray(masks), cfg, jax.random.key(seed))
     return jax.tree_util.tree_map(np.asarray, states), jax.tree_util.tree_map(np.asarray, infos)
 
@@ -113,20 +172,32 @@ def plot_frames(T: int, n: int) -> np.ndarray:
 
 def _demo(args):
     from deformjax.gng import shapes
+
     kwargs = {"seed": args.seed}
     if args.frames is not None:
         kwargs["frames"] = args.frames
     seq = shapes.squeezed_cuboid(n_points=args.max_points, **kwargs)
     frames, masks = np.asarray(seq.frames, np.float32), np.asarray(seq.masks, bool)
-    extra = {k: np.asarray(getattr(seq, k)) for k in seq._fields if k not in ("frames", "masks", "dt")}
+    extra = {
+        k: np.asarray(getattr(seq, k)) for k in seq._fields if k not in ("frames", "masks", "dt")
+    }
     T = frames.shape[0]
     fingertips = np.zeros((T, 3, 7), np.float32)
     fingertips[..., 3] = 1.0  # identity orientation; valid=False: the demo has no hand
-    return frames, masks, fingertips, np.zeros((T, 3), bool), float(seq.dt), extra, "squeezed cuboid (demo)"
+    return (
+        frames,
+        masks,
+        fingertips,
+        np.zeros((T, 3), bool),
+        float(seq.dt),
+        extra,
+        "squeezed cuboid (demo)",
+    )
 
 
 def _aruco_dictionary(name: str) -> int:
     import cv2
+
     value = getattr(cv2.aruco, name, None)
     if not name.startswith("DICT_") or not isinstance(value, int):
         known = ", ".join(n for n in dir(cv2.aruco) if n.startswith("DICT_"))
@@ -137,8 +208,16 @@ def _aruco_dictionary(name: str) -> int:
 def _recording(args):
     from deformjax import io, perception
 
-    bag_options = {k: v for k, v in (("color_topic", args.color_topic), ("depth_topic", args.depth_topic),
-                                      ("info_topic", args.info_topic), ("joint_topic", args.joint_topic)) if v}
+    bag_options = {
+        k: v
+        for k, v in (
+            ("color_topic", args.color_topic),
+            ("depth_topic", args.depth_topic),
+            ("info_topic", args.info_topic),
+            ("joint_topic", args.joint_topic),
+        )
+        if v
+    }
     if io.is_bag(args.recording):
         bag_options["depth_scale"] = float(args.depth_scale)  # bags carry no depth scale
     try:
@@ -149,23 +228,49 @@ def _recording(args):
     first = next(rec.frames(), None)
     if first is None:
         raise ValueError(f"{rec.source}: the recording has no frames")
-    seg = perception.make_segmenter(first.rgb, first.depth, roi=args.roi, color_rgb=args.color,
-                                    depth_range=args.depth_range, depth_scale=rec.depth_scale,
-                                    intrinsics=rec.intrinsics, meta=rec.meta)
-    markers = None if args.no_markers else perception.MarkerConfig(
-        dictionary=_aruco_dictionary(args.marker_dict), marker_length_m=args.marker_length,
-        finger_ids=tuple(args.finger_ids), border_bits=args.border_bits)
+    seg = perception.make_segmenter(
+        first.rgb,
+        first.depth,
+        roi=args.roi,
+        color_rgb=args.color,
+        depth_range=args.depth_range,
+        depth_scale=rec.depth_scale,
+        intrinsics=rec.intrinsics,
+        meta=rec.meta,
+    )
+    markers = (
+        None
+        if args.no_markers
+        else perception.MarkerConfig(
+            dictionary=_aruco_dictionary(args.marker_dict),
+            marker_length_m=args.marker_length,
+            finger_ids=tuple(args.finger_ids),
+            border_bits=args.border_bits,
+        )
+    )
     T = rec.num_frames if args.frames is None else min(rec.num_frames, args.frames)
     # only --frames limits the frames: num_frames is an estimate for some readers (RealSense,
     # video containers), so limiting by it could drop the last frames; T sizes the progress bar.
-    obs = perception.observe_rgbd(rec.frames(limit=args.frames), seg, rec.intrinsics, rec.depth_scale, dt=rec.dt,
-                                  max_points=args.max_points, markers=markers,
-                                  on_missing="zeros" if args.allow_missing_fingers else "raise",
-                                  total=T, progress=not args.no_progress)
+    obs = perception.observe_rgbd(
+        rec.frames(limit=args.frames),
+        seg,
+        rec.intrinsics,
+        rec.depth_scale,
+        dt=rec.dt,
+        max_points=args.max_points,
+        markers=markers,
+        on_missing="zeros" if args.allow_missing_fingers else "raise",
+        total=T,
+        progress=not args.no_progress,
+    )
     T = obs.points.shape[0]
-    extra = {"mask_pixels": obs.mask_pixels, "fingertips_raw": obs.fingertips_raw,
-             "fingertips_source": np.array("none" if markers is None else "markers"),
-             "intrinsics": np.asarray(rec.intrinsics), "depth_scale": np.float64(rec.depth_scale)}
+    extra = {
+        "mask_pixels": obs.mask_pixels,
+        "fingertips_raw": obs.fingertips_raw,
+        "fingertips_source": np.array("none" if markers is None else "markers"),
+        "intrinsics": np.asarray(rec.intrinsics),
+        "depth_scale": np.float64(rec.depth_scale),
+    }
     for key in ("particles", "fingertips", "contact"):
         if key in rec.meta:
             extra[f"{key}_gt" if key != "particles" else key] = np.asarray(rec.meta[key])[:T]
@@ -175,10 +280,19 @@ def _recording(args):
         extra["joint_names"] = np.array(list(rec.joint_states))
         extra["joint_positions"] = np.stack([v[:T] for v in rec.joint_states.values()], axis=1)
     if not obs.points_mask.any():
-        raise ValueError(f"{rec.source}: the object was not found in any frame; check --roi/--color and "
-                         f"--depth-range")
-    return (obs.points, obs.points_mask, obs.fingertips, obs.fingertip_seen, obs.dt, extra,
-            Path(str(args.recording)).name)
+        raise ValueError(
+            f"{rec.source}: the object was not found in any frame; check --roi/--color and "
+            f"--depth-range"
+        )
+    return (
+        obs.points,
+        obs.points_mask,
+        obs.fingertips,
+        obs.fingertip_seen,
+        obs.dt,
+        extra,
+        Path(str(args.recording)).name,
+    )
 
 
 def _stored_cloud(args, err):
@@ -190,20 +304,33 @@ def _stored_cloud(args, err):
     traj = io.load_synthetic(args.recording)
     if traj.cloud is None:
         raise err
-    print(f"note: {err}; tracking its stored surface cloud and ground-truth fingertip poses instead",
-          file=sys.stderr)
+    print(
+        f"note: {err}; tracking its stored surface cloud and ground-truth fingertip poses instead",
+        file=sys.stderr,
+    )
     T = traj.cloud.shape[0] if args.frames is None else min(args.frames, traj.cloud.shape[0])
     points = np.zeros((T, args.max_points, 3), np.float32)
     masks = np.zeros((T, args.max_points), bool)
     for t in range(T):
         valid = np.asarray(traj.cloud[t])[np.asarray(traj.cloud_mask[t], bool)]
         keep = subsample_indices(valid.shape[0], args.max_points)
-        points[t, :keep.size] = valid[keep]
-        masks[t, :keep.size] = True
-    extra = {"particles": np.asarray(traj.particles)[:T], "fingertips_gt": np.asarray(traj.fingertips)[:T],
-             "contact_gt": np.asarray(traj.contact)[:T], "fingertips_source": np.array("ground_truth")}
-    return (points, masks, np.asarray(traj.fingertips, np.float32)[:T], np.ones((T, 3), bool), float(traj.dt),
-            extra, Path(str(args.recording)).name)
+        points[t, : keep.size] = valid[keep]
+        masks[t, : keep.size] = True
+    extra = {
+        "particles": np.asarray(traj.particles)[:T],
+        "fingertips_gt": np.asarray(traj.fingertips)[:T],
+        "contact_gt": np.asarray(traj.contact)[:T],
+        "fingertips_source": np.array("ground_truth"),
+    }
+    return (
+        points,
+        masks,
+        np.asarray(traj.fingertips, np.float32)[:T],
+        np.ones((T, 3), bool),
+        float(traj.dt),
+        extra,
+        Path(str(args.recording)).name,
+    )
 
 
 def main(args: argparse.Namespace) -> int:
@@ -216,25 +343,49 @@ def main(args: argparse.Namespace) -> int:
     cfg = gng_config(gng, args)
     track_path, png_path = output_paths(args.out)
     try:
-        points, masks, tips, tips_valid, dt, extra, name = _demo(args) if args.demo else _recording(args)
+        points, masks, tips, tips_valid, dt, extra, name = (
+            _demo(args) if args.demo else _recording(args)
+        )
     except (ValueError, FileNotFoundError, ImportError) as err:
         print(f"deformjax track: {err}", file=sys.stderr)
         return 1
     if not args.no_progress:
-        print(f"tracking {points.shape[0]} frames with {args.method} (QE_max {args.qe_max} m) ...", file=sys.stderr)
+        print(
+            f"tracking {points.shape[0]} frames with {args.method} (QE_max {args.qe_max} m) ...",
+            file=sys.stderr,
+        )
     states, infos = run_gng(gng, points, masks, cfg, args.seed)
     extra["empty"] = np.asarray(infos.empty)
     extra["converged"] = np.asarray(infos.converged)
     extra["points_count"] = masks.sum(1).astype(np.int32)
-    tracks = Tracks(positions=states.positions, node_mask=states.node_mask, adjacency=states.adjacency,
-                    qe=infos.qe, iterations=infos.iterations, fingertips=tips, fingertip_valid=tips_valid,
-                    dt=dt, method=args.method, extra=extra)
+    tracks = Tracks(
+        positions=states.positions,
+        node_mask=states.node_mask,
+        adjacency=states.adjacency,
+        qe=infos.qe,
+        iterations=infos.iterations,
+        fingertips=tips,
+        fingertip_valid=tips_valid,
+        dt=dt,
+        method=args.method,
+        extra=extra,
+    )
     save_tracks(track_path, tracks)
     from deformjax.gng import plot
+
     ids = plot_frames(points.shape[0], args.plot_frames)
-    plot.plot_graph_sequence(png_path, tracks.positions, tracks.node_mask, tracks.adjacency, ids,
-                             points=points, points_mask=masks,
-                             title=f"{name}: {args.method}, QE_max {args.qe_max} m")
-    print(f"wrote {track_path} ({points.shape[0]} frames, mean QE {float(np.nanmean(infos.qe)):.4f} m, "
-          f"{int(tracks.node_mask[-1].sum())} nodes) and {png_path}")
+    plot.plot_graph_sequence(
+        png_path,
+        tracks.positions,
+        tracks.node_mask,
+        tracks.adjacency,
+        ids,
+        points=points,
+        points_mask=masks,
+        title=f"{name}: {args.method}, QE_max {args.qe_max} m",
+    )
+    print(
+        f"wrote {track_path} ({points.shape[0]} frames, mean QE {float(np.nanmean(infos.qe)):.4f} m, "
+        f"{int(tracks.node_mask[-1].sum())} nodes) and {png_path}"
+    )
     return 0

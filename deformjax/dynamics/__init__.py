@@ -24,23 +24,78 @@ Library use (what ``deformjax reproduce`` calls)::
     r.rmse_m, r.horizon_frames                                        # per-frame RMSE, 1 mm horizon
 """
 
-from deformjax.dynamics.graph import (Graph, GraphConfig, Normalisation, Trajectory, concatenate_graphs,
-                                      contact_edges, denormalise_features, denormalise_targets,
-                                      fit_normalisation, node_features, normalise_features,
-                                      normalise_graph, normalise_targets, observed_graph,
-                                      savgol_velocities, trajectory_from_tracks)
+from deformjax.dynamics.data import (
+    Dataset,
+    build_dataset,
+    demo_tracks,
+    load_dataset,
+    save_dataset,
+    split_trajectories,
+)
+from deformjax.dynamics.graph import (
+    Graph,
+    GraphConfig,
+    Normalisation,
+    Trajectory,
+    concatenate_graphs,
+    contact_edges,
+    denormalise_features,
+    denormalise_targets,
+    fit_normalisation,
+    node_features,
+    normalise_features,
+    normalise_graph,
+    normalise_targets,
+    observed_graph,
+    savgol_velocities,
+    trajectory_from_tracks,
+)
 from deformjax.dynamics.models import ModelConfig, PropNet, apply, init_params, num_params
-from deformjax.dynamics.data import (Dataset, build_dataset, demo_tracks, load_dataset, save_dataset,
-                                     split_trajectories)
-from deformjax.dynamics.training import TrainConfig, TrainResult, TrainedModel, evaluate, load_model, train
 from deformjax.dynamics.rollouts import RolloutResult, rollout, rollout_dataset
+from deformjax.dynamics.training import (
+    TrainConfig,
+    TrainedModel,
+    TrainResult,
+    evaluate,
+    load_model,
+    train,
+)
 
 __all__ = [
-    "Graph", "GraphConfig", "Normalisation", "Trajectory", "concatenate_graphs", "contact_edges",
-    "denormalise_features", "denormalise_targets", "fit_normalisation", "node_features",
-    "normalise_features", "normalise_graph", "normalise_targets", "observed_graph", "savgol_velocities",
-    "trajectory_from_tracks", "ModelConfig", "PropNet", "apply", "init_params", "num_params", "Dataset",
-    "build_dataset", "demo_tracks", "load_dataset", "save_dataset", "split_trajectories", "TrainConfig",
-    "TrainResult", "TrainedModel", "evaluate", "load_model", "train", "RolloutResult", "rollout",
+    "Graph",
+    "GraphConfig",
+    "Normalisation",
+    "Trajectory",
+    "concatenate_graphs",
+    "contact_edges",
+    "denormalise_features",
+    "denormalise_targets",
+    "fit_normalisation",
+    "node_features",
+    "normalise_features",
+    "normalise_graph",
+    "normalise_targets",
+    "observed_graph",
+    "savgol_velocities",
+    "trajectory_from_tracks",
+    "ModelConfig",
+    "PropNet",
+    "apply",
+    "init_params",
+    "num_params",
+    "Dataset",
+    "build_dataset",
+    "demo_tracks",
+    "load_dataset",
+    "save_dataset",
+    "split_trajectories",
+    "TrainConfig",
+    "TrainResult",
+    "TrainedModel",
+    "evaluate",
+    "load_model",
+    "train",
+    "RolloutResult",
+    "rollout",
     "rollout_dataset",
 ]

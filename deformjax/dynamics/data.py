@@ -13,7 +13,8 @@ How the file is organised:
   rollouts on the test split need nothing else.
 * :func:`save_dataset` / :func:`load_dataset` -- one ``.npz``.
 * :func:`demo_tracks` -- a small analytic stand-in for tracked data (tests, demos, benchmarks):
-  a graph of surface nodes on a box, indented smoothly by three fingertips that press in and release.
+  a graph of surface nodes on a box, indented smoothly by three fingertips that press in and
+  release.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import functools
 import json
 import os
 import zipfile
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -48,8 +49,11 @@ def split_trajectories(n: int, seed: int = 0, fractions=(0.8, 0.1, 0.1)) -> dict
     n_val = max(1, int(round(fractions[1] * n))) if n >= 3 else 0
     n_test = max(1, int(round(fractions[2] * n))) if n >= 3 else 0
     n_train = n - n_val - n_test
-    return {"train": sorted(order[:n_train]), "val": sorted(order[n_train:n_train + n_val]),
-            "test": sorted(order[n_train + n_val:])}
+    return {
+        "train": sorted(order[:n_train]),
+        "val": sorted(order[n_train : n_train + n_val]),
+        "test": sorted(order[n_train + n_val :]),
+    }
 
 
 @dataclasses.dataclass
@@ -93,8 +97,13 @@ class Dataset:
     def graphs(self, idx) -> tuple[G.Graph, np.ndarray, np.ndarray]:
         """Stacked raw graphs [len(idx), ...], targets and target masks of samples ``idx``."""
         idx = np.asarray(idx)
-        g = G.Graph(self.nodes[idx], self.senders[idx], self.receivers[idx], self.node_mask[idx],
-                    self.edge_mask[idx])
+        g = G.Graph(
+            self.nodes[idx],
+            self.senders[idx],
+            self.receivers[idx],
+            self.node_mask[idx],
+            self.edge_mask[idx],
+        )
         return g, self.targets[idx], self.target_mask[idx]
 
 
@@ -107,6 +116,7 @@ def _samples(traj: G.Trajectory, num_object: int, cfg: G.GraphConfig):
         g = G.observed_graph(tr, t, cfg)
         y, m = G.labels_at(tr, t)
         return g, y, m
+
     return jax.vmap(one)(jnp.arange(traj.positions.shape[0] - 1))
 
 
@@ -125,8 +135,13 @@ def _compact_edges(senders, receivers, mask, capacity: int):
 def used_slots(tracks_list: Sequence[Tracks], multiple: int = 8) -> int:
     """The object slots the trajectories need: one past the highest slot present in any frame,
     rounded up to ``multiple`` (so datasets of similar trackers share compiled shapes)."""
-    highest = max((int(np.flatnonzero(np.asarray(t.node_mask).any(axis=0)).max(initial=-1)) for t in tracks_list),
-                  default=-1)
+    highest = max(
+        (
+            int(np.flatnonzero(np.asarray(t.node_mask).any(axis=0)).max(initial=-1))
+            for t in tracks_list
+        ),
+        default=-1,
+    )
     return max(multiple, -(-(highest + 1) // multiple) * multiple)
 
 
@@ -135,35 +150,52 @@ def _first_slots(t: Tracks, M: int) -> Tracks:
     if t.positions.shape[1] <= M:
         return t
     assert not np.asarray(t.node_mask)[:, M:].any(), "only unused slots may be cut"
-    return dataclasses.replace(t, positions=t.positions[:, :M], node_mask=t.node_mask[:, :M],
-                               adjacency=t.adjacency[:, :M, :M])
+    return dataclasses.replace(
+        t,
+        positions=t.positions[:, :M],
+        node_mask=t.node_mask[:, :M],
+        adjacency=t.adjacency[:, :M, :M],
+    )
 
 
 def _checked_split(split: dict, n: int) -> dict[str, list[int]]:
     """A given split: train/val/test (val and test may be empty) of distinct trajectory ids in 0..n-1."""
     extra = set(split) - {"train", "val", "test"}
     if extra or "train" not in split:
-        raise ValueError(f"build_dataset: split needs the keys 'train' (and 'val', 'test'), got {sorted(split)}")
+        raise ValueError(
+            f"build_dataset: split needs the keys 'train' (and 'val', 'test'), got {sorted(split)}"
+        )
     out = {k: [int(i) for i in split.get(k, [])] for k in ("train", "val", "test")}
     ids = [i for v in out.values() for i in v]
     bad = sorted({i for i in ids if not 0 <= i < n})
     if bad:
-        raise ValueError(f"build_dataset: split names trajectories {bad}, but there are {n} (ids 0..{n - 1})")
+        raise ValueError(
+            f"build_dataset: split names trajectories {bad}, but there are {n} (ids 0..{n - 1})"
+        )
     if len(set(ids)) != len(ids):
         twice = sorted({i for i in ids if ids.count(i) > 1})
-        raise ValueError(f"build_dataset: trajectories {twice} are in more than one split (or twice in one); "
-                         f"train, val and test must not share a trajectory")
+        raise ValueError(
+            f"build_dataset: trajectories {twice} are in more than one split (or twice in one); "
+            f"train, val and test must not share a trajectory"
+        )
     return out
 
 
-def build_dataset(tracks_list: Sequence[Tracks | str | os.PathLike], graph_cfg: G.GraphConfig = G.GraphConfig(),
-                  *, seed: int = 0, names: Sequence[str] | None = None,
-                  split: dict[str, list[int]] | None = None, edge_capacity: int | None = None,
-                  trim_slots: bool = True) -> Dataset:
+def build_dataset(
+    tracks_list: Sequence[Tracks | str | os.PathLike],
+    graph_cfg: G.GraphConfig = G.GraphConfig(),
+    *,
+    seed: int = 0,
+    names: Sequence[str] | None = None,
+    split: dict[str, list[int]] | None = None,
+    edge_capacity: int | None = None,
+    trim_slots: bool = True,
+) -> Dataset:
     """Build the padded graph dataset of Section 4.3 from tracked trajectories.
 
     tracks_list: ``Tracks`` objects or paths of track files (``deformjax track`` output).
-    seed: seeds the 80/10/10 split by trajectory (:func:`split_trajectories`); ``split`` overrides it.
+    seed: seeds the 80/10/10 split by trajectory (:func:`split_trajectories`); ``split`` overrides
+      it.
     edge_capacity: fixed edge count per graph (default: the most any frame needs).
     trim_slots: drop the tracker's object slots that no frame of any trajectory uses (keeping the
       used ones, rounded up to a multiple of 8; see :func:`used_slots`). A tracker with capacity
@@ -184,16 +216,28 @@ def build_dataset(tracks_list: Sequence[Tracks | str | os.PathLike], graph_cfg: 
             sources.append(os.fspath(item))
     dts = {round(t.dt, 9) for t in loaded}
     if len(dts) != 1:
-        raise ValueError(f"build_dataset: the trajectories have different frame periods {sorted(dts)} s; "
-                         f"resample them to one rate first")
+        raise ValueError(
+            f"build_dataset: the trajectories have different frame periods {sorted(dts)} s; "
+            f"resample them to one rate first"
+        )
     M = max(t.positions.shape[1] for t in loaded)
     if trim_slots:
         M = min(M, used_slots(loaded))
         loaded = [_first_slots(t, M) for t in loaded]
-    cap_obj = max(G.object_edge_capacity(np.asarray(t.adjacency) & np.asarray(t.node_mask)[:, :, None]
-                                         & np.asarray(t.node_mask)[:, None, :]) for t in loaded)
-    trajs = [G.trajectory_from_tracks(t, graph_cfg, num_object=M, object_edge_capacity_=cap_obj, name=src)
-             for t, src in zip(loaded, sources)]
+    cap_obj = max(
+        G.object_edge_capacity(
+            np.asarray(t.adjacency)
+            & np.asarray(t.node_mask)[:, :, None]
+            & np.asarray(t.node_mask)[:, None, :]
+        )
+        for t in loaded
+    )
+    trajs = [
+        G.trajectory_from_tracks(
+            t, graph_cfg, num_object=M, object_edge_capacity_=cap_obj, name=src
+        )
+        for t, src in zip(loaded, sources)
+    ]
     parts = [_sample_trajectory(tr, graph_cfg) for tr in trajs]
     for (g, _, _), src in zip(parts, sources):
         bad = ~np.isfinite(g.nodes).all(axis=2) & g.node_mask
@@ -212,32 +256,71 @@ def build_dataset(tracks_list: Sequence[Tracks | str | os.PathLike], graph_cfg: 
             pad = cap - s.shape[1]
             s, r = np.pad(s, ((0, 0), (0, pad))), np.pad(r, ((0, 0), (0, pad)))
             e = np.pad(e, ((0, 0), (0, pad)))
-        nodes.append(g.nodes); targets.append(y); tmask.append(m); nmask.append(g.node_mask)
-        snd.append(s); rcv.append(r); emask.append(e)
-        traj_id.append(np.full(len(y), i, np.int32)); frame.append(np.arange(len(y), dtype=np.int32))
+        nodes.append(g.nodes)
+        targets.append(y)
+        tmask.append(m)
+        nmask.append(g.node_mask)
+        snd.append(s)
+        rcv.append(r)
+        emask.append(e)
+        traj_id.append(np.full(len(y), i, np.int32))
+        frame.append(np.arange(len(y), dtype=np.int32))
     cat = lambda xs: np.concatenate(xs, axis=0)
-    split = split_trajectories(len(trajs), seed) if split is None else _checked_split(split, len(trajs))
-    ds = Dataset(cat(nodes).astype(np.float32), cat(targets).astype(np.float32), cat(tmask), cat(nmask),
-                 cat(snd).astype(np.int32), cat(rcv).astype(np.int32), cat(emask), cat(traj_id), cat(frame),
-                 split, None, trajs, sources, graph_cfg, float(loaded[0].dt))
+    split = (
+        split_trajectories(len(trajs), seed) if split is None else _checked_split(split, len(trajs))
+    )
+    ds = Dataset(
+        cat(nodes).astype(np.float32),
+        cat(targets).astype(np.float32),
+        cat(tmask),
+        cat(nmask),
+        cat(snd).astype(np.int32),
+        cat(rcv).astype(np.int32),
+        cat(emask),
+        cat(traj_id),
+        cat(frame),
+        split,
+        None,
+        trajs,
+        sources,
+        graph_cfg,
+        float(loaded[0].dt),
+    )
     tr = ds.indices("train")
     if len(tr) == 0:
         raise ValueError("build_dataset: the training split is empty")
-    ds.normalisation = G.fit_normalisation(ds.nodes[tr], ds.node_mask[tr], ds.targets[tr], ds.target_mask[tr])
+    ds.normalisation = G.fit_normalisation(
+        ds.nodes[tr], ds.node_mask[tr], ds.targets[tr], ds.target_mask[tr]
+    )
     return ds
 
 
-_ARRAYS = ("nodes", "targets", "target_mask", "node_mask", "senders", "receivers", "edge_mask",
-           "trajectory", "frame")
+_ARRAYS = (
+    "nodes",
+    "targets",
+    "target_mask",
+    "node_mask",
+    "senders",
+    "receivers",
+    "edge_mask",
+    "trajectory",
+    "frame",
+)
 
 
 def save_dataset(path: str | os.PathLike, ds: Dataset) -> None:
     """Write ``ds`` to one ``.npz`` (atomically)."""
     path = os.fspath(path)
     arrays = {k: getattr(ds, k) for k in _ARRAYS}
-    meta = {"split": ds.split, "normalisation": ds.normalisation.to_dict(), "sources": ds.sources,
-            "graph_cfg": ds.graph_cfg.to_dict(), "dt_s": ds.dt_s, "num_trajectories": len(ds.trajectories),
-            "format": 1}
+    meta = {
+        "split": ds.split,
+        "normalisation": ds.normalisation.to_dict(),
+        "sources": ds.sources,
+        "graph_cfg": ds.graph_cfg.to_dict(),
+        "dt_s": ds.dt_s,
+        "num_trajectories": len(ds.trajectories),
+        "format": 1,
+    }
     arrays["meta_json"] = np.array(json.dumps(meta))
     for i, tr in enumerate(ds.trajectories):
         for k, v in tr._asdict().items():
@@ -249,27 +332,40 @@ def load_dataset(path: str | os.PathLike) -> Dataset:
     """Read a dataset written by :func:`save_dataset`; a bad file raises ``ValueError`` naming it."""
     path = os.fspath(path)
     if not os.path.exists(path):
-        raise FileNotFoundError(f"dataset file {path!r} does not exist; build it with `deformjax build-dataset`")
+        raise FileNotFoundError(
+            f"dataset file {path!r} does not exist; build it with `deformjax build-dataset`"
+        )
     try:
         with np.load(path, allow_pickle=False) as f:
             data = {k: f[k] for k in f.files}
         meta = json.loads(str(data["meta_json"]))
     except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as err:
-        raise ValueError(f"dataset file {path!r} is not a readable dataset ({err}); rebuild it with "
-                         f"`deformjax build-dataset`") from err
+        raise ValueError(
+            f"dataset file {path!r} is not a readable dataset ({err}); rebuild it with "
+            f"`deformjax build-dataset`"
+        ) from err
     trajs = []
     for i in range(meta["num_trajectories"]):
         tr = G.Trajectory(**{k: data[f"traj{i}__{k}"] for k in G.Trajectory._fields})
         trajs.append(tr)
-    return Dataset(**{k: data[k] for k in _ARRAYS}, split={k: list(v) for k, v in meta["split"].items()},
-                   normalisation=G.Normalisation.from_dict(meta["normalisation"]), trajectories=trajs,
-                   sources=list(meta["sources"]), graph_cfg=G.GraphConfig.from_dict(meta["graph_cfg"]),
-                   dt_s=float(meta["dt_s"]))
+    return Dataset(
+        **{k: data[k] for k in _ARRAYS},
+        split={k: list(v) for k, v in meta["split"].items()},
+        normalisation=G.Normalisation.from_dict(meta["normalisation"]),
+        trajectories=trajs,
+        sources=list(meta["sources"]),
+        graph_cfg=G.GraphConfig.from_dict(meta["graph_cfg"]),
+        dt_s=float(meta["dt_s"]),
+    )
 
 
 def batch(graphs: G.Graph, targets, target_mask):
     """Concatenate stacked samples [B, ...] into one padded graph (:func:`graph.concatenate_graphs`)."""
-    return G.concatenate_graphs(graphs), targets.reshape(-1, targets.shape[-1]), target_mask.reshape(-1)
+    return (
+        G.concatenate_graphs(graphs),
+        targets.reshape(-1, targets.shape[-1]),
+        target_mask.reshape(-1),
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -294,9 +390,17 @@ def _box_surface_nodes(rng, n: int, size_m):
     return p
 
 
-def demo_tracks(seed: int = 0, frames: int = 120, num_nodes: int = 30, capacity: int = 34,
-                size_m=(0.07, 0.07, 0.04), depth_m: float = 0.012, noise_m: float = 0.0,
-                dt_s: float = 1 / 30, center_m=(0.0, 0.0, 0.45)) -> Tracks:
+def demo_tracks(
+    seed: int = 0,
+    frames: int = 120,
+    num_nodes: int = 30,
+    capacity: int = 34,
+    size_m=(0.07, 0.07, 0.04),
+    depth_m: float = 0.012,
+    noise_m: float = 0.0,
+    dt_s: float = 1 / 30,
+    center_m=(0.0, 0.0, 0.45),
+) -> Tracks:
     """A small analytic squeezed box as :class:`Tracks` (a stand-in for tracked data).
 
     ``num_nodes`` surface nodes of a box (``capacity`` slots, the rest masked) are linked to their
@@ -341,14 +445,18 @@ def demo_tracks(seed: int = 0, frames: int = 120, num_nodes: int = 30, capacity:
     tips = contact[None] + dirs[None] * (gap - press[:, :, None])
     # indentation of the surface follows the fingertip once it passes the face (gap reached)
     indent = np.clip(press - gap + 0.008, 0, None)  # fingertip pad reaches the face after 7 mm
-    w = np.exp(-np.sum((rest[:, None] - contact[None]) ** 2, axis=-1) / (2 * 0.02 ** 2))  # [n, 3]
+    w = np.exp(-np.sum((rest[:, None] - contact[None]) ** 2, axis=-1) / (2 * 0.02**2))  # [n, 3]
     target = rest[None] - np.einsum("tf,nf,fd->tnd", indent, w, dirs)
     pos = np.empty_like(target)
     pos[0] = target[0]
     alpha = 1 - np.exp(-1 / 2.0)
     for k in range(1, frames):
         pos[k] = pos[k - 1] + alpha * (target[k] - pos[k - 1])
-    pos = pos + np.array(center_m) + rng.normal(0, noise_m, pos.shape) if noise_m else pos + np.array(center_m)
+    pos = (
+        pos + np.array(center_m) + rng.normal(0, noise_m, pos.shape)
+        if noise_m
+        else pos + np.array(center_m)
+    )
     positions = np.zeros((frames, capacity, 3), np.float32)
     positions[:, :num_nodes] = pos
     node_mask = np.zeros((frames, capacity), bool)
@@ -358,5 +466,15 @@ def demo_tracks(seed: int = 0, frames: int = 120, num_nodes: int = 30, capacity:
     fingertips = np.zeros((frames, 3, 7), np.float32)
     fingertips[:, :, :3] = tips + np.array(center_m)
     fingertips[:, :, 3] = 1.0
-    return Tracks(positions, node_mask, adjacency, np.zeros(frames), np.zeros(frames, np.int32), fingertips,
-                  np.ones((frames, 3), bool), dt_s, "bcgng", extra={"rest_positions": rest + np.array(center_m)})
+    return Tracks(
+        positions,
+        node_mask,
+        adjacency,
+        np.zeros(frames),
+        np.zeros(frames, np.int32),
+        fingertips,
+        np.ones((frames, 3), bool),
+        dt_s,
+        "bcgng",
+        extra={"rest_positions": rest + np.array(center_m)},
+    )

@@ -43,8 +43,8 @@ class GraphConfig:
     contact_radius_m: radius of the contact sphere around each fingertip marker (thesis: 2.3 cm).
     savgol_window / savgol_order: Savitzky-Golay window (frames) and polynomial order used to
       differentiate positions over time. The thesis names the filter but not its settings: 9 frames
-      (0.3 s at 30 Hz) with a quadratic fit smooths the tracker's frame-to-frame jitter while keeping
-      the squeeze's onset (the fingers ramp over ~50 waypoints).
+      (0.3 s at 30 Hz) with a quadratic fit smooths the tracker's frame-to-frame jitter while
+      keeping the squeeze's onset (the fingers ramp over ~50 waypoints).
     history: number of past velocities in the node state (thesis: 5).
     """
 
@@ -62,16 +62,16 @@ class GraphConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "GraphConfig":
+    def from_dict(cls, d: dict) -> GraphConfig:
         return cls(**d)
 
 
 class Graph(NamedTuple):
     """A directed graph (or a batch of them concatenated), jraph style.
 
-    nodes: [N, F] node features. senders, receivers: [E] int32 node indices (edge k carries a message
-    from ``senders[k]`` to ``receivers[k]``). node_mask: [N] bool, edge_mask: [E] bool (padding is
-    False; padded edges may point anywhere and never contribute).
+    nodes: [N, F] node features. senders, receivers: [E] int32 node indices (edge k carries a
+    message from ``senders[k]`` to ``receivers[k]``). node_mask: [N] bool, edge_mask: [E] bool
+    (padding is False; padded edges may point anywhere and never contribute).
     """
 
     nodes: jax.Array
@@ -107,7 +107,8 @@ class Trajectory(NamedTuple):
     positions: [T, N, 3] m, object slots then the 3 fingertips (N = M + 3).
     velocities: [T, N, 3] m/s, Savitzky-Golay derivative over time of ``positions``.
     node_mask: [T, N] bool (fingertips always True: gaps in the markers are already filled).
-    object_senders, object_receivers: [T, E_obj] int32, object edges (GNG adjacency, both directions).
+    object_senders, object_receivers: [T, E_obj] int32, object edges (GNG adjacency, both
+    directions).
     object_edge_mask: [T, E_obj] bool.
     num_object: () int32, M.
     dt_s: () float32, frame period.
@@ -130,21 +131,26 @@ class Trajectory(NamedTuple):
 def savgol_velocities(positions: np.ndarray, dt_s: float, cfg: GraphConfig) -> np.ndarray:
     """Velocities [T, ..., 3] of positions [T, ..., 3] by a Savitzky-Golay derivative over time.
 
-    Differentiates along axis 0 (time) with ``delta=dt_s``, so the result is in m/s; SciPy's defaults
-    (``axis=-1, delta=1``) would differentiate across x/y/z within a frame instead. Near the ends the
-    filter fits a polynomial to the first/last window (``mode='interp'``). A trajectory shorter than
-    the window uses the longest odd window that fits (at least order + 2 frames).
+    Differentiates along axis 0 (time) with ``delta=dt_s``, so the result is in m/s; SciPy's
+    defaults (``axis=-1, delta=1``) would differentiate across x/y/z within a frame instead. Near
+    the ends the filter fits a polynomial to the first/last window (``mode='interp'``). A trajectory
+    shorter than the window uses the longest odd window that fits (at least order + 2 frames).
     """
     T = positions.shape[0]
     window = cfg.savgol_window
     if T < window:
         window = T if T % 2 == 1 else T - 1
     if window <= cfg.savgol_order:
-        need = cfg.savgol_order + 1 + cfg.savgol_order % 2  # the smallest odd window above the order
-        raise ValueError(f"trajectory has {T} frames; the Savitzky-Golay velocity needs at least "
-                         f"{need} (savgol_order={cfg.savgol_order})")
-    return scipy.signal.savgol_filter(positions.astype(np.float64), window, cfg.savgol_order,
-                                      deriv=1, delta=dt_s, axis=0).astype(np.float32)
+        need = (
+            cfg.savgol_order + 1 + cfg.savgol_order % 2
+        )  # the smallest odd window above the order
+        raise ValueError(
+            f"trajectory has {T} frames; the Savitzky-Golay velocity needs at least "
+            f"{need} (savgol_order={cfg.savgol_order})"
+        )
+    return scipy.signal.savgol_filter(
+        positions.astype(np.float64), window, cfg.savgol_order, deriv=1, delta=dt_s, axis=0
+    ).astype(np.float32)
 
 
 def _fill_gaps(positions: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -174,8 +180,9 @@ def _presence_runs(valid: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)))
 
 
-def _object_velocities(positions: np.ndarray, mask: np.ndarray, dt_s: float,
-                       cfg: GraphConfig) -> tuple[np.ndarray, np.ndarray]:
+def _object_velocities(
+    positions: np.ndarray, mask: np.ndarray, dt_s: float, cfg: GraphConfig
+) -> tuple[np.ndarray, np.ndarray]:
     """Savitzky-Golay velocities [T, M, 3] of the object slots, filtered per run of presence.
 
     A tracker slot that is empty for a while and then filled again may hold another node: a filter
@@ -214,20 +221,28 @@ def object_edge_capacity(adjacency: np.ndarray) -> int:
     return int(np.asarray(adjacency).reshape(adjacency.shape[0], -1).sum(axis=1).max(initial=0))
 
 
-def trajectory_from_tracks(tracks, cfg: GraphConfig = GraphConfig(), *, num_object: int | None = None,
-                           object_edge_capacity_: int | None = None, name: str = "tracks") -> Trajectory:
+def trajectory_from_tracks(
+    tracks,
+    cfg: GraphConfig = GraphConfig(),
+    *,
+    num_object: int | None = None,
+    object_edge_capacity_: int | None = None,
+    name: str = "tracks",
+) -> Trajectory:
     """Turn a :class:`deformjax.tracks.Tracks` into the per-frame arrays of the graph state.
 
-    ``num_object`` pads the object slots to a larger M (so trajectories of different trackers stack);
-    ``object_edge_capacity_`` pads the object edges to a fixed count (default: this trajectory's
-    most). Non-finite positions of present nodes or fingertips raise ``ValueError`` naming ``name``,
-    the frame and the node/fingertip.
+    ``num_object`` pads the object slots to a larger M (so trajectories of different trackers
+    stack); ``object_edge_capacity_`` pads the object edges to a fixed count (default: this
+    trajectory's most). Non-finite positions of present nodes or fingertips raise ``ValueError``
+    naming ``name``, the frame and the node/fingertip.
     """
     positions = np.asarray(tracks.positions, np.float32)
     T, M, D = positions.shape
     if D != 3:
-        raise ValueError(f"{name}: dynamics needs 3-D node positions (got D={D}); 2-D contour tracks "
-                         f"(track-video) have no fingertip contacts to learn from")
+        raise ValueError(
+            f"{name}: dynamics needs 3-D node positions (got D={D}); 2-D contour tracks "
+            f"(track-video) have no fingertip contacts to learn from"
+        )
     node_mask = np.asarray(tracks.node_mask, bool)
     adjacency = np.asarray(tracks.adjacency, bool) & node_mask[:, :, None] & node_mask[:, None, :]
     fingertips = np.asarray(tracks.fingertips, np.float32)[:, :, :3]
@@ -237,13 +252,17 @@ def trajectory_from_tracks(tracks, cfg: GraphConfig = GraphConfig(), *, num_obje
     bad = ~np.isfinite(positions).all(axis=2) & node_mask
     if bad.any():
         t, m = np.argwhere(bad)[0]
-        raise ValueError(f"{name}: frame {t} has a non-finite position at node slot {m} "
-                         f"({positions[t, m].tolist()}); fix or drop that frame before building a dataset")
+        raise ValueError(
+            f"{name}: frame {t} has a non-finite position at node slot {m} "
+            f"({positions[t, m].tolist()}); fix or drop that frame before building a dataset"
+        )
     bad_f = ~np.isfinite(fingertips).all(axis=2)
     if bad_f.any():
         t, f = np.argwhere(bad_f)[0]
-        raise ValueError(f"{name}: frame {t} has a non-finite pose for fingertip {f} "
-                         f"({fingertips[t, f].tolist()}); fill the gap (perception.fingertip_poses does)")
+        raise ValueError(
+            f"{name}: frame {t} has a non-finite pose for fingertip {f} "
+            f"({fingertips[t, f].tolist()}); fill the gap (perception.fingertip_poses does)"
+        )
     M_pad = M if num_object is None else int(num_object)
     if M_pad < M:
         raise ValueError(f"{name}: num_object={M_pad} is smaller than the tracks' {M} node slots")
@@ -253,7 +272,9 @@ def trajectory_from_tracks(tracks, cfg: GraphConfig = GraphConfig(), *, num_obje
         obj_vel, node_mask = _object_velocities(positions, node_mask, dt_s, cfg)
     except ValueError as err:
         raise ValueError(f"{name}: {err}") from None
-    adjacency &= node_mask[:, :, None] & node_mask[:, None, :]  # runs too short for a velocity dropped
+    adjacency &= (
+        node_mask[:, :, None] & node_mask[:, None, :]
+    )  # runs too short for a velocity dropped
     obj = _fill_gaps(positions, node_mask)
     N = M_pad + NUM_FINGERTIPS
     pos = np.zeros((T, N, 3), np.float32)
@@ -262,7 +283,11 @@ def trajectory_from_tracks(tracks, cfg: GraphConfig = GraphConfig(), *, num_obje
     pos[:, :M], vel[:, :M], mask[:, :M] = obj, obj_vel, node_mask
     pos[:, M_pad:], vel[:, M_pad:], mask[:, M_pad:] = fingertips, tip_vel, True
 
-    cap = object_edge_capacity(adjacency) if object_edge_capacity_ is None else int(object_edge_capacity_)
+    cap = (
+        object_edge_capacity(adjacency)
+        if object_edge_capacity_ is None
+        else int(object_edge_capacity_)
+    )
     cap = max(cap, 1)
     senders = np.zeros((T, cap), np.int32)
     receivers = np.zeros((T, cap), np.int32)
@@ -270,8 +295,10 @@ def trajectory_from_tracks(tracks, cfg: GraphConfig = GraphConfig(), *, num_obje
     for t in range(T):
         r, s = np.nonzero(adjacency[t])  # adjacency is symmetric: both directions appear
         if len(s) > cap:
-            raise ValueError(f"{name}: frame {t} has {len(s)} object edges, more than the capacity {cap}")
-        senders[t, :len(s)], receivers[t, :len(s)], emask[t, :len(s)] = s, r, True
+            raise ValueError(
+                f"{name}: frame {t} has {len(s)} object edges, more than the capacity {cap}"
+            )
+        senders[t, : len(s)], receivers[t, : len(s)], emask[t, : len(s)] = s, r, True
     return Trajectory(pos, vel, mask, senders, receivers, emask, np.int32(M_pad), np.float32(dt_s))
 
 
@@ -328,8 +355,16 @@ def history_at(velocities: jax.Array, t, history: int) -> jax.Array:
     return jnp.swapaxes(velocities[idx], 0, 1)
 
 
-def assemble_graph(positions, velocity_history, node_mask, object_senders, object_receivers,
-                   object_edge_mask, num_object: int, radius_m: float) -> Graph:
+def assemble_graph(
+    positions,
+    velocity_history,
+    node_mask,
+    object_senders,
+    object_receivers,
+    object_edge_mask,
+    num_object: int,
+    radius_m: float,
+) -> Graph:
     """Raw (unnormalised) graph from a node state: object edges followed by the contact candidates."""
     cs, cr, cm = contact_edges(positions, node_mask, num_object, radius_m)
     return Graph(
@@ -347,9 +382,15 @@ def observed_graph(traj: Trajectory, t, cfg: GraphConfig) -> Graph:
     ``traj.num_object`` must be a Python int here (it fixes the node layout)."""
     num_object = int(traj.num_object)
     return assemble_graph(
-        traj.positions[t], history_at(traj.velocities, t, cfg.history), traj.node_mask[t],
-        traj.object_senders[t], traj.object_receivers[t], traj.object_edge_mask[t],
-        num_object, cfg.contact_radius_m)
+        traj.positions[t],
+        history_at(traj.velocities, t, cfg.history),
+        traj.node_mask[t],
+        traj.object_senders[t],
+        traj.object_receivers[t],
+        traj.object_edge_mask[t],
+        num_object,
+        cfg.contact_radius_m,
+    )
 
 
 def labels_at(traj: Trajectory, t):
@@ -393,11 +434,13 @@ class Normalisation(NamedTuple):
         return {k: np.asarray(v).tolist() for k, v in self._asdict().items()}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Normalisation":
+    def from_dict(cls, d: dict) -> Normalisation:
         return cls(**{k: np.asarray(d[k], np.float32) for k in cls._fields})
 
 
-MIN_SPAN = 1e-9  # a feature spanning less than this (m, m/s) is constant: scale 1, not noise / 1e-15
+MIN_SPAN = (
+    1e-9  # a feature spanning less than this (m, m/s) is constant: scale 1, not noise / 1e-15
+)
 
 
 def _scale(lo, hi):
@@ -433,8 +476,13 @@ def normalise_graph(norm: Normalisation, graph: Graph) -> Graph:
     return graph._replace(nodes=nodes)
 
 
-def fit_normalisation(nodes: np.ndarray, node_mask: np.ndarray, targets: np.ndarray,
-                      target_mask: np.ndarray, kind: str = "minmax") -> Normalisation:
+def fit_normalisation(
+    nodes: np.ndarray,
+    node_mask: np.ndarray,
+    targets: np.ndarray,
+    target_mask: np.ndarray,
+    kind: str = "minmax",
+) -> Normalisation:
     """Fit :class:`Normalisation` over the present nodes / labelled object nodes (call it on the
     training split). ``kind``: ``"minmax"`` (thesis) or ``"standard"`` (mean and standard deviation)."""
     if kind not in NORMALISATIONS:

@@ -2,30 +2,32 @@
 
 How the file is organised:
 
-* :class:`ModelConfig` -- sizes and the number of propagation steps L; ``ModelConfig.thesis("propnet")``
-  (L=2) and ``ModelConfig.thesis("in")`` (L=1) both have exactly 491,003 parameters.
+* :class:`ModelConfig` -- sizes and the number of propagation steps L;
+  ``ModelConfig.thesis("propnet")`` (L=2) and ``ModelConfig.thesis("in")`` (L=1) both have exactly
+  491,003 parameters.
 * :class:`PropNet` -- the Flax linen module: PropNet (Algorithm 7) in the DPI-Net code layout the
   thesis follows (Li et al., ICLR 2019, ``models.py``: ``ParticleEncoder``, ``RelationEncoder``,
-  ``Propagator``, ``ParticlePredictor``). The Interaction Network (Algorithm 6) is not a second copy:
-  it is this model with L=1 (the thesis: "in the case of a propagation step equal to 1, PropNet is
-  structurally equivalent to IN"); the relation encoder + relation propagator then play phi_r and the
-  node encoder + node propagator + decoder phi_o.
+  ``Propagator``, ``ParticlePredictor``). The Interaction Network (Algorithm 6) is not a second
+  copy: it is this model with L=1 (the thesis: "in the case of a propagation step equal to 1,
+  PropNet is structurally equivalent to IN"); the relation encoder + relation propagator then play
+  phi_r and the node encoder + node propagator + decoder phi_o.
 * :func:`init_params`, :func:`apply`, :func:`num_params` -- the functional API; :func:`prepare`
   cuts the parameters into the blocks the factorised forward uses (:class:`Prepared`), so a caller
   that applies the same parameters many times (a rollout) does it once.
 
 Layout (thesis sizes), ReLU after every layer except the decoder's last:
 
-=====================  ======================================  ========================================
-Algorithm 7 step        module                                  sizes
-=====================  ======================================  ========================================
-I   node encoder        phi_o^enc(o_i)                          23 -> 200 -> 200
-II  edge encoder        phi_r^enc([o_v, o_u]) (receiver first)  46 -> 300 -> 300 -> 200
-III edge effect         phi_r([c_k, h_v, h_u])                  600 -> 200 (shared over the L steps)
-IV  aggregation         sum over incoming edges (segment_sum)
+=====================  ======================================
+======================================== Algorithm 7 step        module
+sizes =====================  ======================================
+======================================== I   node encoder        phi_o^enc(o_i)
+23 -> 200 -> 200 II  edge encoder        phi_r^enc([o_v, o_u]) (receiver first)  46 -> 300 -> 300 ->
+200 III edge effect         phi_r([c_k, h_v, h_u])                  600 -> 200 (shared over the L
+steps) IV  aggregation         sum over incoming edges (segment_sum)
 V   node effect         phi_o([c_i, e_i]) + h_i (residual)      400 -> 200 (shared over the L steps)
 VI  decoder             phi_o^dec(h_i)                          200 -> 200 -> 200 -> 3
-=====================  ======================================  ========================================
+=====================  ======================================
+========================================
 
 Departures from a literal reading, none of which changes the function computed:
 
@@ -44,8 +46,8 @@ Departures from a literal reading, none of which changes the function computed:
   the segment sum (their receiver is moved out of range) instead of multiplied by 0 and added; the
   products' weight gradients are computed as untransposed matmuls (:func:`_mm`).
 * The thesis writes "24D" inputs; its 491,003 parameters come out with 23 (see ../shared/DESIGN.md).
-* Weights are initialised like PyTorch's ``nn.Linear`` (uniform +-1/sqrt(fan_in) for kernel and bias),
-  as the thesis' DGL/PyTorch models were.
+* Weights are initialised like PyTorch's ``nn.Linear`` (uniform +-1/sqrt(fan_in) for kernel and
+  bias), as the thesis' DGL/PyTorch models were.
 """
 
 from __future__ import annotations
@@ -60,6 +62,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from deformjax.dynamics.graph import Graph
+
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
@@ -92,12 +95,16 @@ class ModelConfig:
         if not self.node_encoder or not self.relation_encoder:
             raise ValueError("node_encoder and relation_encoder need at least one layer")
         if self.matmul_dtype not in _MATMULS:
-            raise ValueError(f"matmul_dtype must be one of {sorted(_MATMULS)}, got {self.matmul_dtype!r}")
+            raise ValueError(
+                f"matmul_dtype must be one of {sorted(_MATMULS)}, got {self.matmul_dtype!r}"
+            )
         if self.matmul_dtype != "float32" and not self.factorised:
-            raise ValueError("matmul_dtype='bfloat16' needs factorised=True (the literal layout is the float32 reference)")
+            raise ValueError(
+                "matmul_dtype='bfloat16' needs factorised=True (the literal layout is the float32 reference)"
+            )
 
     @classmethod
-    def thesis(cls, kind: str = "propnet", **overrides) -> "ModelConfig":
+    def thesis(cls, kind: str = "propnet", **overrides) -> ModelConfig:
         """Section 4.4: L=2 for PropNet, L=1 for IN, sizes shared; 491,003 parameters each."""
         if kind not in ("propnet", "in"):
             raise ValueError(f"ModelConfig.thesis: kind must be 'propnet' or 'in', got {kind!r}")
@@ -106,10 +113,16 @@ class ModelConfig:
         return cls(**base)
 
     @classmethod
-    def small(cls, kind: str = "propnet", **overrides) -> "ModelConfig":
+    def small(cls, kind: str = "propnet", **overrides) -> ModelConfig:
         """A few-thousand-parameter model of the same layout (tests, quick demos)."""
-        base = dict(kind=kind, propagation_steps=2 if kind == "propnet" else 1, node_encoder=(32, 32),
-                    relation_encoder=(32, 32, 32), effect=32, decoder_hidden=(32, 32))
+        base = dict(
+            kind=kind,
+            propagation_steps=2 if kind == "propnet" else 1,
+            node_encoder=(32, 32),
+            relation_encoder=(32, 32, 32),
+            effect=32,
+            decoder_hidden=(32, 32),
+        )
         base.update(overrides)
         return cls(**base)
 
@@ -117,7 +130,7 @@ class ModelConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ModelConfig":
+    def from_dict(cls, d: dict) -> ModelConfig:
         return cls(**d)
 
 
@@ -126,11 +139,13 @@ def _torch_uniform(fan_in: int):
 
     def init(key, shape, dtype=jnp.float32):
         return jax.random.uniform(key, shape, dtype, -bound, bound)
+
     return init
 
 
 class Linear(nn.Module):
-    """``x @ kernel + bias`` with PyTorch's default initialisation; the kernel is exposed so a caller
+    """``x @ kernel + bias`` with PyTorch's default initialisation; the kernel is exposed so a
+    caller
     can apply row blocks of it separately (:meth:`block`)."""
 
     in_features: int
@@ -185,10 +200,12 @@ class Prepared(NamedTuple):
 
 
 def _layers(params, prefix: str, n: int) -> tuple:
-    return tuple((params[f"{prefix}_{i}"]["kernel"], params[f"{prefix}_{i}"]["bias"]) for i in range(n))
+    return tuple(
+        (params[f"{prefix}_{i}"]["kernel"], params[f"{prefix}_{i}"]["bias"]) for i in range(n)
+    )
 
 
-def prepare(model_cfg: "ModelConfig", params) -> Prepared:
+def prepare(model_cfg: ModelConfig, params) -> Prepared:
     """Cut ``params`` into the blocks of the factorised forward (see the module docstring).
 
     Pure array slicing (``lax.split``: its gradient is a concatenation); :func:`apply` accepts the
@@ -204,11 +221,17 @@ def prepare(model_cfg: "ModelConfig", params) -> Prepared:
     np_c, np_e = jax.lax.split(npk["kernel"], (c.node_encoder[-1], H), axis=0)
     return Prepared(
         node_encoder=_layers(params, "node_encoder", len(c.node_encoder)),
-        relation_encoder_rs=jnp.concatenate([r0_r, r0_s], axis=1), relation_encoder_bias=r0["bias"],
+        relation_encoder_rs=jnp.concatenate([r0_r, r0_s], axis=1),
+        relation_encoder_bias=r0["bias"],
         relation_encoder_rest=_layers(params, "relation_encoder", len(c.relation_encoder))[1:],
-        relation_code=rp_c, relation_rs=jnp.concatenate([rp_r, rp_s], axis=1), relation_bias=rp["bias"],
-        node_code=np_c, node_effect=np_e, node_bias=npk["bias"],
-        decoder=_layers(params, "decoder", len(c.decoder_hidden) + 1))
+        relation_code=rp_c,
+        relation_rs=jnp.concatenate([rp_r, rp_s], axis=1),
+        relation_bias=rp["bias"],
+        node_code=np_c,
+        node_effect=np_e,
+        node_bias=npk["bias"],
+        decoder=_layers(params, "decoder", len(c.decoder_hidden) + 1),
+    )
 
 
 @jax.custom_vjp
@@ -259,7 +282,9 @@ def _mm_bf16(x: jax.Array, kernel: jax.Array) -> jax.Array:
     makes it a physical copy that XLA does not fold, and the product stays bfloat16; the padded
     terms are exact zeros, so the values are those of the unpadded product.
     """
-    return jnp.dot(x.astype(jnp.bfloat16), kernel.astype(jnp.bfloat16), preferred_element_type=jnp.float32)
+    return jnp.dot(
+        x.astype(jnp.bfloat16), kernel.astype(jnp.bfloat16), preferred_element_type=jnp.float32
+    )
 
 
 def _mm_bf16_fwd(x, kernel):
@@ -279,8 +304,8 @@ def _padded_transpose(a: jax.Array, axis: int) -> tuple[jax.Array, int]:
 def _mm_bf16_bwd(res, dy):
     xb, kb = res
     dyb = dy.astype(jnp.bfloat16)
-    xt, p = _padded_transpose(xb, axis=1)                             # [in, rows + p]
-    kt, q = _padded_transpose(kb, axis=0)                             # [out + q, in]
+    xt, p = _padded_transpose(xb, axis=1)  # [in, rows + p]
+    kt, q = _padded_transpose(kb, axis=0)  # [out + q, in]
     dx = jnp.dot(jnp.pad(dyb, ((0, 0), (0, q))), kt, preferred_element_type=jnp.float32)
     dk = jnp.dot(xt, jnp.pad(dyb, ((0, p), (0, 0))), preferred_element_type=jnp.float32)
     return dx, dk
@@ -290,9 +315,9 @@ _mm_bf16.defvjp(_mm_bf16_fwd, _mm_bf16_bwd)
 _MATMULS = {"float32": _mm, "bfloat16": _mm_bf16}
 
 
-def _forward(c: "ModelConfig", w: Prepared, graph: Graph) -> jax.Array:
+def _forward(c: ModelConfig, w: Prepared, graph: Graph) -> jax.Array:
     """The factorised PropNet (Algorithm 7, steps I-VI) on prepared parameters."""
-    mm = _MATMULS[c.matmul_dtype]                                     # float32 or bfloat16 operands
+    mm = _MATMULS[c.matmul_dtype]  # float32 or bfloat16 operands
     x, s, r = graph.nodes, graph.senders, graph.receivers
     N, H = x.shape[0], c.effect
     C0 = c.relation_encoder[0]
@@ -306,19 +331,19 @@ def _forward(c: "ModelConfig", w: Prepared, graph: Graph) -> jax.Array:
         code_o = nn.relu(mm(code_o, k) + b)
 
     # II. edge encoder c^r_k on [o_receiver, o_sender]: first layer as node products
-    xw = mm(x, w.relation_encoder_rs)                                 # [N, 2 C0]: receiver | sender
+    xw = mm(x, w.relation_encoder_rs)  # [N, 2 C0]: receiver | sender
     z = nn.relu((xw[:, :C0] + w.relation_encoder_bias)[r] + xw[:, C0:][s])
     for k, b in w.relation_encoder_rest:
         z = nn.relu(mm(z, k) + b)
 
-    edge_const = mm(z, w.relation_code) + w.relation_bias             # constant across the L steps
+    edge_const = mm(z, w.relation_code) + w.relation_bias  # constant across the L steps
     node_const = mm(code_o, w.node_code) + w.node_bias
-    h = jnp.zeros((N, H), x.dtype)                                    # h^0 = 0
+    h = jnp.zeros((N, H), x.dtype)  # h^0 = 0
     for step in range(c.propagation_steps):
         # III. edge effect e^l_k = phi_r(c^r_k, h_receiver, h_sender); h^0 = 0 contributes nothing
         pre = edge_const
         if step > 0:
-            hw = mm(h, w.relation_rs)                                 # [N, 2H]: receiver | sender
+            hw = mm(h, w.relation_rs)  # [N, 2H]: receiver | sender
             pre = pre + hw[:, :H][r] + hw[:, H:][s]
         # IV. sum of incoming (unmasked) edge effects per node
         agg = jax.ops.segment_sum(nn.relu(pre), r_sum, num_segments=N)
@@ -349,15 +374,22 @@ class PropNet(nn.Module):
         F, H = c.node_features, c.effect
         self.node_encoder = _mlp_layers(c.node_encoder, F, "node_encoder")
         self.relation_encoder = _mlp_layers(c.relation_encoder, 2 * F, "relation_encoder")
-        self.relation_propagator = Linear(c.relation_encoder[-1] + 2 * H, H, name="relation_propagator")
+        self.relation_propagator = Linear(
+            c.relation_encoder[-1] + 2 * H, H, name="relation_propagator"
+        )
         self.node_propagator = Linear(c.node_encoder[-1] + H, H, name="node_propagator")
         self.decoder = _mlp_layers(c.decoder_hidden + (c.out_features,), H, "decoder")
 
     def __call__(self, graph: Graph) -> jax.Array:
         c = self.cfg
         if c.factorised:
-            layers = (*self.node_encoder, *self.relation_encoder, self.relation_propagator,
-                      self.node_propagator, *self.decoder)
+            layers = (
+                *self.node_encoder,
+                *self.relation_encoder,
+                self.relation_propagator,
+                self.node_propagator,
+                *self.decoder,
+            )
             return _forward(c, prepare(c, {m.name: m.weights() for m in layers}), graph)
         x, s, r = graph.nodes, graph.senders, graph.receivers
         N, H = x.shape[0], c.effect
@@ -374,7 +406,7 @@ class PropNet(nn.Module):
         code_r = z
 
         rel, node = self.relation_propagator, self.node_propagator
-        h = jnp.zeros((N, H), x.dtype)                                # h^0 = 0
+        h = jnp.zeros((N, H), x.dtype)  # h^0 = 0
         for _ in range(c.propagation_steps):
             # III. edge effect e^l_k = phi_r(c^r_k, h_receiver, h_sender)
             effect = nn.relu(rel(jnp.concatenate([code_r, h[r], h[s]], axis=-1))) * edge_mask
@@ -392,27 +424,36 @@ class PropNet(nn.Module):
 
 
 def _dummy_graph(cfg: ModelConfig) -> Graph:
-    return Graph(jnp.zeros((2, cfg.node_features), jnp.float32), jnp.zeros((1,), jnp.int32),
-                 jnp.ones((1,), jnp.int32), jnp.ones((2,), bool), jnp.ones((1,), bool))
+    return Graph(
+        jnp.zeros((2, cfg.node_features), jnp.float32),
+        jnp.zeros((1,), jnp.int32),
+        jnp.ones((1,), jnp.int32),
+        jnp.ones((2,), bool),
+        jnp.ones((1,), bool),
+    )
 
 
 def init_params(model_cfg: ModelConfig, key: jax.Array):
-    """The parameter pytree of ``model_cfg``: PyTorch's ``nn.Linear`` initialisation (kernel and bias
-    uniform in +-1/sqrt(fan_in)), drawn from ``key``. Same key, same parameters.
+    """The parameter pytree of ``model_cfg``: PyTorch's ``nn.Linear`` initialisation (kernel and
+    bias uniform in +-1/sqrt(fan_in)), drawn from ``key``. Same key, same parameters.
 
-    The structure comes from Flax (``jax.eval_shape`` of ``PropNet.init``: traced, not compiled); the
-    values are drawn with NumPy's generator seeded by the key's data, because a jitted Flax init
+    The structure comes from Flax (``jax.eval_shape`` of ``PropNet.init``: traced, not compiled);
+    the values are drawn with NumPy's generator seeded by the key's data, because a jitted Flax init
     spends seconds compiling random-number kernels on CPU and an eager one compiles every op.
     """
-    shapes = jax.eval_shape(lambda k: PropNet(model_cfg).init(k, _dummy_graph(model_cfg)), key)["params"]
+    shapes = jax.eval_shape(lambda k: PropNet(model_cfg).init(k, _dummy_graph(model_cfg)), key)[
+        "params"
+    ]
     seed = np.asarray(jax.random.key_data(key)).astype(np.uint32).ravel().tolist()
     rng = np.random.default_rng(seed)
     out = {}
     for name in sorted(shapes):
         fan_in = shapes[name]["kernel"].shape[0]
         bound = 1.0 / math.sqrt(fan_in)
-        out[name] = {k: jnp.asarray(rng.uniform(-bound, bound, shapes[name][k].shape).astype(np.float32))
-                     for k in ("kernel", "bias")}
+        out[name] = {
+            k: jnp.asarray(rng.uniform(-bound, bound, shapes[name][k].shape).astype(np.float32))
+            for k in ("kernel", "bias")
+        }
     return out
 
 
@@ -423,7 +464,9 @@ def apply(model_cfg: ModelConfig, params, graph: Graph) -> jax.Array:
     factorised model runs without Flax (the same :func:`_forward` that ``PropNet`` runs)."""
     if isinstance(params, Prepared):
         if not model_cfg.factorised:
-            raise ValueError("prepared parameters are for factorised models (ModelConfig.factorised=True)")
+            raise ValueError(
+                "prepared parameters are for factorised models (ModelConfig.factorised=True)"
+            )
         return _forward(model_cfg, params, graph)
     if model_cfg.factorised:
         return _forward(model_cfg, prepare(model_cfg, params), graph)

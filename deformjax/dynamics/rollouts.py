@@ -32,7 +32,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -54,7 +55,7 @@ def default_contact_capacity(num_object: int) -> int:
     """Contact edges the rollout's model sees per step: 3/8 of the 3 M candidates, a multiple of 8,
     at least 8 (M=34: 16 of 102). Fingertip spheres hold few nodes (the demo data: at most 11);
     a frame with more falls back to all candidates, so this is a speed setting only."""
-    eighth = -(-3 * num_object // 8)                                   # ceil(3M / 8)
+    eighth = -(-3 * num_object // 8)  # ceil(3M / 8)
     return max(8, -(-eighth // 8) * 8)
 
 
@@ -81,9 +82,11 @@ def _compact_contacts(g: G.Graph, num_object_edges: int, K: int):
     count = jnp.sum(cmask.astype(jnp.int32))
     idx = jnp.nonzero(cmask, size=K, fill_value=0)[0]
     cs, cr = g.senders[num_object_edges:], g.receivers[num_object_edges:]
-    small = g._replace(senders=jnp.concatenate([g.senders[:num_object_edges], cs[idx]]),
-                       receivers=jnp.concatenate([g.receivers[:num_object_edges], cr[idx]]),
-                       edge_mask=jnp.concatenate([g.edge_mask[:num_object_edges], jnp.arange(K) < count]))
+    small = g._replace(
+        senders=jnp.concatenate([g.senders[:num_object_edges], cs[idx]]),
+        receivers=jnp.concatenate([g.receivers[:num_object_edges], cr[idx]]),
+        edge_mask=jnp.concatenate([g.edge_mask[:num_object_edges], jnp.arange(K) < count]),
+    )
     return small, count > K
 
 
@@ -91,7 +94,9 @@ def _velocity(velocity_fn, args, full: G.Graph, small: G.Graph | None, overflow,
     """v(t+1) from the compacted graph, or from the full one in a frame where the contacts overflow."""
     if small is None:
         return velocity_fn(args, full, t)
-    return jax.lax.cond(overflow, lambda: velocity_fn(args, full, t), lambda: velocity_fn(args, small, t))
+    return jax.lax.cond(
+        overflow, lambda: velocity_fn(args, full, t), lambda: velocity_fn(args, small, t)
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -135,38 +140,63 @@ class RolloutState(NamedTuple):
 
 
 def _fresh(traj: G.Trajectory, t, cfg: G.GraphConfig) -> RolloutState:
-    return RolloutState(traj.positions[t], G.history_at(traj.velocities, t, cfg.history), traj.node_mask[t],
-                        traj.object_senders[t], traj.object_receivers[t], traj.object_edge_mask[t])
+    return RolloutState(
+        traj.positions[t],
+        G.history_at(traj.velocities, t, cfg.history),
+        traj.node_mask[t],
+        traj.object_senders[t],
+        traj.object_receivers[t],
+        traj.object_edge_mask[t],
+    )
 
 
-def _observe(state: RolloutState, t, traj: G.Trajectory, num_object: int, cfg: G.GraphConfig, period):
+def _observe(
+    state: RolloutState, t, traj: G.Trajectory, num_object: int, cfg: G.GraphConfig, period
+):
     """The state at frame t (reset to the observation every ``period`` frames; fingertips always
     observed) and its raw graph: object edges held, contact edges from the current positions."""
     fresh = _fresh(traj, t, cfg)
     state = jax.tree.map(lambda a, b: jnp.where(t % period == 0, a, b), fresh, state)
     is_obj = jnp.arange(state.positions.shape[0]) < num_object
     pos = jnp.where(is_obj[:, None], state.positions, traj.positions[t])
-    hist = jnp.where(is_obj[:, None, None], state.history, G.history_at(traj.velocities, t, cfg.history))
+    hist = jnp.where(
+        is_obj[:, None, None], state.history, G.history_at(traj.velocities, t, cfg.history)
+    )
     mask = jnp.where(is_obj, state.node_mask, traj.node_mask[t])
-    g = G.assemble_graph(pos, hist, mask, state.senders, state.receivers, state.edge_mask,
-                         num_object, cfg.contact_radius_m)
+    g = G.assemble_graph(
+        pos,
+        hist,
+        mask,
+        state.senders,
+        state.receivers,
+        state.edge_mask,
+        num_object,
+        cfg.contact_radius_m,
+    )
     return state._replace(positions=pos, history=hist, node_mask=mask), g
 
 
 def _advance(state: RolloutState, v, t, traj: G.Trajectory, num_object: int):
     """Eq. 4.2 for the object nodes, v(t+1) into their velocity history, and the RMSE of frame t+1."""
-    is_obj = (jnp.arange(state.positions.shape[0]) < num_object)
+    is_obj = jnp.arange(state.positions.shape[0]) < num_object
     pos, hist = state.positions, state.history
-    new_pos = jnp.where(is_obj[:, None], pos + traj.dt_s * v, pos)                  # Eq. 4.2
-    new_hist = jnp.where(is_obj[:, None, None], jnp.concatenate([v[:, None], hist[:, :-1]], axis=1), hist)
+    new_pos = jnp.where(is_obj[:, None], pos + traj.dt_s * v, pos)  # Eq. 4.2
+    new_hist = jnp.where(
+        is_obj[:, None, None], jnp.concatenate([v[:, None], hist[:, :-1]], axis=1), hist
+    )
     scored = state.node_mask[:num_object] & traj.node_mask[t + 1, :num_object]
     err2 = jnp.sum((new_pos[:num_object] - traj.positions[t + 1, :num_object]) ** 2, axis=-1)
     rmse = jnp.sqrt(jnp.sum(err2 * scored) / jnp.maximum(jnp.sum(scored), 1))
     return state._replace(positions=new_pos, history=new_hist), (new_pos[:num_object], rmse)
 
 
-def make_step(velocity_fn: VelocityFn, num_object: int, cfg: G.GraphConfig, period: int,
-              contact_capacity: int | None = None):
+def make_step(
+    velocity_fn: VelocityFn,
+    num_object: int,
+    cfg: G.GraphConfig,
+    period: int,
+    contact_capacity: int | None = None,
+):
     """``step(state, t, args, traj) -> (state, (positions_t+1 [M,3], rmse_t+1))`` (see module doc).
 
     ``args`` as returned by ``velocity_fn.prepare`` where it has one. The velocity function sees the
@@ -178,9 +208,12 @@ def make_step(velocity_fn: VelocityFn, num_object: int, cfg: G.GraphConfig, peri
 
     def step(state: RolloutState, t, args, traj: G.Trajectory):
         state, g = _observe(state, t, traj, num_object, cfg, period)
-        small, overflow = _compact_contacts(g, state.senders.shape[0], K) if compact else (None, False)
+        small, overflow = (
+            _compact_contacts(g, state.senders.shape[0], K) if compact else (None, False)
+        )
         v = _velocity(velocity_fn, args, g, small, overflow, t)
         return _advance(state, v, t, traj, num_object)
+
     return step
 
 
@@ -188,9 +221,18 @@ def _with_static(traj: G.Trajectory) -> G.Trajectory:
     return traj._replace(num_object=jnp.int32(0))
 
 
-@functools.partial(jax.jit, static_argnames=("velocity_fn", "num_object", "cfg", "contact_capacity"))
-def rollout_trajectory(velocity_fn, args, traj: G.Trajectory, num_object: int, cfg: G.GraphConfig,
-                       period: int, contact_capacity: int | None = None):
+@functools.partial(
+    jax.jit, static_argnames=("velocity_fn", "num_object", "cfg", "contact_capacity")
+)
+def rollout_trajectory(
+    velocity_fn,
+    args,
+    traj: G.Trajectory,
+    num_object: int,
+    cfg: G.GraphConfig,
+    period: int,
+    contact_capacity: int | None = None,
+):
     """One jitted ``lax.scan`` over frames 0..T-2 of ``traj``; returns predicted object positions
     [T, M, 3] (frame 0 observed) and RMSE [T] (frame 0: 0). ``period`` is traced: every T of an
     experiment shares one compiled function. Step-invariant work (``velocity_fn.prepare``) runs
@@ -198,14 +240,20 @@ def rollout_trajectory(velocity_fn, args, traj: G.Trajectory, num_object: int, c
     step = make_step(velocity_fn, num_object, cfg, period, contact_capacity)
     args = _prepare(velocity_fn, args)
     init = _fresh(traj, 0, cfg)
-    _, (pos, rmse) = jax.lax.scan(lambda s, t: step(s, t, args, traj), init,
-                                  jnp.arange(traj.positions.shape[0] - 1))
+    _, (pos, rmse) = jax.lax.scan(
+        lambda s, t: step(s, t, args, traj), init, jnp.arange(traj.positions.shape[0] - 1)
+    )
     pos = jnp.concatenate([traj.positions[:1, :num_object], pos], axis=0)
     return pos, jnp.concatenate([jnp.zeros((1,), rmse.dtype), rmse])
 
 
-def make_batched_step(velocity_fn, num_object: int, cfg: G.GraphConfig, period: int,
-                      contact_capacity: int | None = None):
+def make_batched_step(
+    velocity_fn,
+    num_object: int,
+    cfg: G.GraphConfig,
+    period: int,
+    contact_capacity: int | None = None,
+):
     """:func:`make_step` for B trajectories at once: states and graphs are built per trajectory with
     ``jax.vmap``, but the model sees one graph, the B graphs concatenated with node offsets, so its
     matrices are B times taller (the cores are used better than by a vmapped per-graph model, whose
@@ -217,7 +265,9 @@ def make_batched_step(velocity_fn, num_object: int, cfg: G.GraphConfig, period: 
     def step(state: RolloutState, t, args, traj: G.Trajectory):
         def build(state, traj):
             state, g = _observe(state, t, traj, num_object, cfg, period)
-            small, overflow = _compact_contacts(g, state.senders.shape[0], K) if compact else (None, False)
+            small, overflow = (
+                _compact_contacts(g, state.senders.shape[0], K) if compact else (None, False)
+            )
             return state, g, small, overflow
 
         state, graphs, small, overflow = jax.vmap(build)(state, traj)
@@ -226,35 +276,58 @@ def make_batched_step(velocity_fn, num_object: int, cfg: G.GraphConfig, period: 
         v = _velocity(velocity_fn, args, G.concatenate_graphs(graphs), small, jnp.any(overflow), t)
         v = v.reshape(B, N, -1)
         return jax.vmap(lambda st, vv, tr: _advance(st, vv, t, tr, num_object))(state, v, traj)
+
     return step
 
 
-@functools.partial(jax.jit, static_argnames=("velocity_fn", "num_object", "cfg", "contact_capacity"))
-def rollout_many(velocity_fn, args, trajs: G.Trajectory, num_object: int, cfg: G.GraphConfig, period: int,
-                 contact_capacity: int | None = None):
+@functools.partial(
+    jax.jit, static_argnames=("velocity_fn", "num_object", "cfg", "contact_capacity")
+)
+def rollout_many(
+    velocity_fn,
+    args,
+    trajs: G.Trajectory,
+    num_object: int,
+    cfg: G.GraphConfig,
+    period: int,
+    contact_capacity: int | None = None,
+):
     """B stacked trajectories (leading axis, equal shapes) rolled out at once in one ``lax.scan``:
     returns positions [B, T, M, 3] and RMSE [B, T], equal to :func:`rollout_trajectory` on each.
     ``velocity_fn`` must be per-node (it sees the B graphs concatenated), as the models are."""
     step = make_batched_step(velocity_fn, num_object, cfg, period, contact_capacity)
     args = _prepare(velocity_fn, args)
     init = jax.vmap(lambda tr: _fresh(tr, 0, cfg))(trajs)
-    _, (pos, rmse) = jax.lax.scan(lambda s, t: step(s, t, args, trajs), init,
-                                  jnp.arange(trajs.positions.shape[1] - 1))
+    _, (pos, rmse) = jax.lax.scan(
+        lambda s, t: step(s, t, args, trajs), init, jnp.arange(trajs.positions.shape[1] - 1)
+    )
     pos = jnp.concatenate([trajs.positions[:, :1, :num_object], jnp.swapaxes(pos, 0, 1)], axis=1)
-    rmse = jnp.concatenate([jnp.zeros((rmse.shape[1], 1), rmse.dtype), jnp.swapaxes(rmse, 0, 1)], axis=1)
+    rmse = jnp.concatenate(
+        [jnp.zeros((rmse.shape[1], 1), rmse.dtype), jnp.swapaxes(rmse, 0, 1)], axis=1
+    )
     return pos, rmse
 
 
 @functools.lru_cache(maxsize=32)
 def _loop_functions(velocity_fn, num_object: int, cfg: G.GraphConfig, contact_capacity: int | None):
     """The jitted single step (``period`` an argument) and ``prepare`` of :func:`rollout_loop`."""
-    step = jax.jit(lambda state, t, args, traj, period: make_step(velocity_fn, num_object, cfg, period,
-                                                                   contact_capacity)(state, t, args, traj))
+    step = jax.jit(
+        lambda state, t, args, traj, period: make_step(
+            velocity_fn, num_object, cfg, period, contact_capacity
+        )(state, t, args, traj)
+    )
     return step, jax.jit(functools.partial(_prepare, velocity_fn))
 
 
-def rollout_loop(velocity_fn, args, traj: G.Trajectory, num_object: int, cfg: G.GraphConfig, period: int,
-                 contact_capacity: int | None = None):
+def rollout_loop(
+    velocity_fn,
+    args,
+    traj: G.Trajectory,
+    num_object: int,
+    cfg: G.GraphConfig,
+    period: int,
+    contact_capacity: int | None = None,
+):
     """The same rollout as a Python loop of jitted single steps (reference and benchmark). The
     jitted step is cached per (velocity_fn, num_object, cfg, contact_capacity), ``period`` traced,
     so repeated calls do not recompile it."""
@@ -291,10 +364,15 @@ class RolloutResult:
         return int(bad[0]) if len(bad) else None
 
     def summary(self) -> dict:
-        return {"period": self.period, "frames": int(len(self.rmse_m)), "horizon_frames": self.horizon_frames,
-                "rmse_mean_m": float(np.mean(self.rmse_m[1:])) if len(self.rmse_m) > 1 else 0.0,
-                "rmse_final_m": float(self.rmse_m[-1]), "threshold_m": self.threshold_m,
-                "diverged_frame": self.diverged_frame}
+        return {
+            "period": self.period,
+            "frames": int(len(self.rmse_m)),
+            "horizon_frames": self.horizon_frames,
+            "rmse_mean_m": float(np.mean(self.rmse_m[1:])) if len(self.rmse_m) > 1 else 0.0,
+            "rmse_final_m": float(self.rmse_m[-1]),
+            "threshold_m": self.threshold_m,
+            "diverged_frame": self.diverged_frame,
+        }
 
 
 def horizon(rmse_m: np.ndarray, threshold_m: float = THRESHOLD_M) -> int | None:
@@ -310,8 +388,16 @@ def _as_trajectory(tracks, graph_cfg: G.GraphConfig) -> G.Trajectory:
     return G.trajectory_from_tracks(tracks, graph_cfg)
 
 
-def rollout(model_cfg: models.ModelConfig, params, norm: G.Normalisation, tracks, T: int = 800,
-            graph_cfg: G.GraphConfig = G.GraphConfig(), *, threshold_m: float = THRESHOLD_M) -> RolloutResult:
+def rollout(
+    model_cfg: models.ModelConfig,
+    params,
+    norm: G.Normalisation,
+    tracks,
+    T: int = 800,
+    graph_cfg: G.GraphConfig = G.GraphConfig(),
+    *,
+    threshold_m: float = THRESHOLD_M,
+) -> RolloutResult:
     """Roll ``params`` out over ``tracks`` (a ``Tracks`` or a :class:`Trajectory`) with a fresh
     observed graph every ``T`` frames (T=1: single-step; T >= the trajectory length: free-running)."""
     if T < 1:
@@ -319,16 +405,42 @@ def rollout(model_cfg: models.ModelConfig, params, norm: G.Normalisation, tracks
     traj = _as_trajectory(tracks, graph_cfg)
     M = int(traj.num_object)
     norm = G.Normalisation(*[jnp.asarray(x) for x in norm])
-    pos, rmse = rollout_trajectory(ModelVelocity(model_cfg), (params, norm), _with_static(traj), M, graph_cfg, int(T))
+    pos, rmse = rollout_trajectory(
+        ModelVelocity(model_cfg), (params, norm), _with_static(traj), M, graph_cfg, int(T)
+    )
     rmse = np.asarray(rmse)
-    return RolloutResult(np.asarray(pos), np.asarray(traj.positions[:, :M]), rmse, horizon(rmse, threshold_m),
-                         int(T), threshold_m)
+    return RolloutResult(
+        np.asarray(pos),
+        np.asarray(traj.positions[:, :M]),
+        rmse,
+        horizon(rmse, threshold_m),
+        int(T),
+        threshold_m,
+    )
 
 
-def rollout_dataset(model_cfg, params, norm, dataset, split: str = "test", T: int = 800,
-                    threshold_m: float = THRESHOLD_M) -> list[RolloutResult]:
-    """:func:`rollout` on every trajectory of one split of a :class:`~deformjax.dynamics.data.Dataset`
+def rollout_dataset(
+    model_cfg,
+    params,
+    norm,
+    dataset,
+    split: str = "test",
+    T: int = 800,
+    threshold_m: float = THRESHOLD_M,
+) -> list[RolloutResult]:
+    """:func:`rollout` on every trajectory of one split of a
+    :class:`~deformjax.dynamics.data.Dataset`
     (the test split was never used in training or model selection)."""
     ids = dataset.split[split]
-    return [rollout(model_cfg, params, norm, dataset.trajectories[i], T, dataset.graph_cfg, threshold_m=threshold_m)
-            for i in ids]
+    return [
+        rollout(
+            model_cfg,
+            params,
+            norm,
+            dataset.trajectories[i],
+            T,
+            dataset.graph_cfg,
+            threshold_m=threshold_m,
+        )
+        for i in ids
+    ]

@@ -40,7 +40,8 @@ import shutil
 import sys
 import time
 import warnings
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -48,12 +49,12 @@ import numpy as np
 import optax
 import optax.contrib
 import orbax.checkpoint as ocp
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from deformjax.dynamics import graph as G
 from deformjax.dynamics import models
 from deformjax.dynamics.data import Dataset
-
 
 SELECT_BY = ("val_mse", "val_horizon")
 
@@ -99,22 +100,29 @@ class TrainConfig:
 
     def __post_init__(self):
         if self.epochs < 1 or self.batch_size < 1 or self.steps_per_call < 1 or self.multi_step < 1:
-            raise ValueError(f"TrainConfig: epochs, batch_size, steps_per_call and multi_step must be >= 1 ({self})")
+            raise ValueError(
+                f"TrainConfig: epochs, batch_size, steps_per_call and multi_step must be >= 1 ({self})"
+            )
         if self.normalisation not in G.NORMALISATIONS:
-            raise ValueError(f"TrainConfig.normalisation must be one of {G.NORMALISATIONS}, got {self.normalisation!r}")
+            raise ValueError(
+                f"TrainConfig.normalisation must be one of {G.NORMALISATIONS}, got {self.normalisation!r}"
+            )
         if self.select_by not in SELECT_BY:
-            raise ValueError(f"TrainConfig.select_by must be one of {SELECT_BY}, got {self.select_by!r}")
+            raise ValueError(
+                f"TrainConfig.select_by must be one of {SELECT_BY}, got {self.select_by!r}"
+            )
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "TrainConfig":
+    def from_dict(cls, d: dict) -> TrainConfig:
         return cls(**d)
 
 
 def plateau(cfg: TrainConfig) -> optax.GradientTransformationExtraArgs:
-    """Reduce-on-plateau that matches PyTorch's ``ReduceLROnPlateau(mode='min', threshold_mode='rel')``.
+    """Reduce-on-plateau that matches PyTorch's ``ReduceLROnPlateau(mode='min',
+    threshold_mode='rel')``.
 
     PyTorch counts bad epochs and reduces once ``num_bad_epochs > patience``, i.e. on the
     (patience+1)-th bad epoch in a row; optax's ``reduce_on_plateau`` reduces when its count
@@ -125,8 +133,13 @@ def plateau(cfg: TrainConfig) -> optax.GradientTransformationExtraArgs:
     Adam's updates (= scaling the learning rate, as PyTorch does).
     """
     return optax.contrib.reduce_on_plateau(
-        factor=cfg.plateau_factor, patience=cfg.plateau_patience + 1, rtol=cfg.plateau_threshold,
-        atol=0.0, cooldown=0, accumulation_size=1)
+        factor=cfg.plateau_factor,
+        patience=cfg.plateau_patience + 1,
+        rtol=cfg.plateau_threshold,
+        atol=0.0,
+        cooldown=0,
+        accumulation_size=1,
+    )
 
 
 def adam(cfg: TrainConfig) -> optax.GradientTransformation:
@@ -152,7 +165,9 @@ def _velocity_slice(cfg: G.GraphConfig):
     return slice(3, 3 + 3 * (cfg.history + 1))
 
 
-def _group_sse(model_cfg, params, norm, graphs: G.Graph, targets, tmask, *, with_velocities: bool = False):
+def _group_sse(
+    model_cfg, params, norm, graphs: G.Graph, targets, tmask, *, with_velocities: bool = False
+):
     """Sum of squared errors (normalised and m^2/s^2) and label count of one concatenated group
     (and, with ``with_velocities``, the predicted velocities [B, N, 3] in m/s)."""
     g = G.concatenate_graphs(graphs)
@@ -162,7 +177,11 @@ def _group_sse(model_cfg, params, norm, graphs: G.Graph, targets, tmask, *, with
     err = (pred - G.normalise_targets(norm, y)) * m
     phys = err * G.target_scale(norm)
     sums = jnp.sum(err * err), jnp.sum(phys * phys), jnp.sum(m) * y.shape[-1]
-    return (*sums, G.denormalise_targets(norm, pred).reshape(targets.shape)) if with_velocities else sums
+    return (
+        (*sums, G.denormalise_targets(norm, pred).reshape(targets.shape))
+        if with_velocities
+        else sums
+    )
 
 
 def _noisy(graphs: G.Graph, key, sigma: float, gcfg: G.GraphConfig, num_object: int):
@@ -175,7 +194,9 @@ def _noisy(graphs: G.Graph, key, sigma: float, gcfg: G.GraphConfig, num_object: 
     return graphs._replace(nodes=nodes.at[..., sl].add(noise))
 
 
-def _unrolled_graph(g0: G.Graph, gj: G.Graph, pos, hist, num_object: int, gcfg: G.GraphConfig) -> G.Graph:
+def _unrolled_graph(
+    g0: G.Graph, gj: G.Graph, pos, hist, num_object: int, gcfg: G.GraphConfig
+) -> G.Graph:
     """The graph of frame j of a multi-step window, built as a rollout builds it
     (``rollouts._observe``, with the same :func:`graph.assemble_graph`): object rows from the
     model's own state (positions ``pos`` [B, N, 3], velocity history ``hist`` [B, N, H+1, 3]) with
@@ -186,10 +207,16 @@ def _unrolled_graph(g0: G.Graph, gj: G.Graph, pos, hist, num_object: int, gcfg: 
     (its contact edges masked off) followed by the 3 * num_object contact candidates."""
     is_obj = jnp.arange(gj.nodes.shape[-2]) < num_object
     x = jnp.where(is_obj[None, :, None], pos, gj.nodes[..., :3])
-    h = jnp.where(is_obj[None, :, None, None], hist, gj.nodes[..., _velocity_slice(gcfg)].reshape(hist.shape))
+    h = jnp.where(
+        is_obj[None, :, None, None], hist, gj.nodes[..., _velocity_slice(gcfg)].reshape(hist.shape)
+    )
     mask = jnp.where(is_obj[None], g0.node_mask, gj.node_mask)
-    build = lambda x, h, m, s, r, e: G.assemble_graph(x, h, m, s, r, e, num_object, gcfg.contact_radius_m)
-    return jax.vmap(build)(x, h, mask, g0.senders, g0.receivers, g0.edge_mask & (g0.senders < num_object))
+    build = lambda x, h, m, s, r, e: G.assemble_graph(
+        x, h, m, s, r, e, num_object, gcfg.contact_radius_m
+    )
+    return jax.vmap(build)(
+        x, h, mask, g0.senders, g0.receivers, g0.edge_mask & (g0.senders < num_object)
+    )
 
 
 def _unrolled_sse(model_cfg, params, norm, graphs: G.Graph, targets, tmask, gcfg, num_object, dt_s):
@@ -198,7 +225,7 @@ def _unrolled_sse(model_cfg, params, norm, graphs: G.Graph, targets, tmask, gcfg
     k = graphs.nodes.shape[1]
     H = gcfg.history
     pos0 = graphs.nodes[:, 0, :, :3]
-    hist0 = graphs.nodes[:, 0, :, 3:3 + 3 * (H + 1)].reshape(*pos0.shape[:2], H + 1, 3)
+    hist0 = graphs.nodes[:, 0, :, 3 : 3 + 3 * (H + 1)].reshape(*pos0.shape[:2], H + 1, 3)
     sse = sse_p = cnt = 0.0
     pos, hist = pos0, hist0
     g0 = jax.tree.map(lambda a: a[:, 0], graphs)
@@ -206,17 +233,29 @@ def _unrolled_sse(model_cfg, params, norm, graphs: G.Graph, targets, tmask, gcfg
         g = jax.tree.map(lambda a: a[:, j], graphs)
         if j > 0:
             g = _unrolled_graph(g0, g, pos, hist, num_object, gcfg)
-        a, b, c, v = _group_sse(model_cfg, params, norm, g, targets[:, j], tmask[:, j], with_velocities=True)
+        a, b, c, v = _group_sse(
+            model_cfg, params, norm, g, targets[:, j], tmask[:, j], with_velocities=True
+        )
         sse, sse_p, cnt = sse + a, sse_p + b, cnt + c
-        if j + 1 < k:   # Eq. 4.2 on the prediction just scored (one forward pass per frame)
+        if j + 1 < k:  # Eq. 4.2 on the prediction just scored (one forward pass per frame)
             pos = pos + dt_s * v
             hist = jnp.concatenate([v[:, :, None], hist[:, :, :-1]], axis=2)
     return sse, sse_p, cnt
 
 
-def loss_terms(model_cfg, params, norm, batch: Batch, *, key=None, noise_mps: float = 0.0,
-               gcfg: G.GraphConfig = G.GraphConfig(), num_object: int = 0, multi_step: int = 1,
-               dt_s: float = 1 / 30):
+def loss_terms(
+    model_cfg,
+    params,
+    norm,
+    batch: Batch,
+    *,
+    key=None,
+    noise_mps: float = 0.0,
+    gcfg: G.GraphConfig = G.GraphConfig(),
+    num_object: int = 0,
+    multi_step: int = 1,
+    dt_s: float = 1 / 30,
+):
     """(normalised MSE, MSE in m^2/s^2, label count) over a grouped batch (Eq. 4.1).
 
     Groups are evaluated with ``vmap`` (one per device when sharded); each group is one
@@ -238,24 +277,44 @@ def loss_terms(model_cfg, params, norm, batch: Batch, *, key=None, noise_mps: fl
 def _step_settings(train_cfg: TrainConfig) -> TrainConfig:
     """The fields a compiled step depends on (others reset), so runs that differ only in epochs,
     checkpoints, ... share one compiled function."""
-    return dataclasses.replace(train_cfg, epochs=1, steps_per_call=1, eval_batch_size=1, max_train_samples=None,
-                               data_parallel=None, keep_checkpoints=1, batch_size=1)
+    return dataclasses.replace(
+        train_cfg,
+        epochs=1,
+        steps_per_call=1,
+        eval_batch_size=1,
+        max_train_samples=None,
+        data_parallel=None,
+        keep_checkpoints=1,
+        batch_size=1,
+    )
 
 
-def make_train_chunk(model_cfg: models.ModelConfig, train_cfg: TrainConfig, gcfg: G.GraphConfig,
-                     num_object: int, dt_s: float):
-    return _make_train_chunk(model_cfg, _step_settings(train_cfg), gcfg, int(num_object), float(dt_s))
+def make_train_chunk(
+    model_cfg: models.ModelConfig,
+    train_cfg: TrainConfig,
+    gcfg: G.GraphConfig,
+    num_object: int,
+    dt_s: float,
+):
+    return _make_train_chunk(
+        model_cfg, _step_settings(train_cfg), gcfg, int(num_object), float(dt_s)
+    )
 
 
 @functools.lru_cache(maxsize=16)
-def _make_train_chunk(model_cfg: models.ModelConfig, train_cfg: TrainConfig, gcfg: G.GraphConfig,
-                      num_object: int, dt_s: float):
+def _make_train_chunk(
+    model_cfg: models.ModelConfig,
+    train_cfg: TrainConfig,
+    gcfg: G.GraphConfig,
+    num_object: int,
+    dt_s: float,
+):
     """A jitted function running a chunk of optimizer steps as one ``lax.scan``.
 
-    ``chunk(params, opt_state, scale, norm, batches, active, epoch, first_step) -> (params, opt_state,
-    losses [K], phys_losses [K])`` where ``batches`` is a :class:`Batch` with a leading step axis K,
-    ``active`` [K] bool marks real steps (inactive ones leave params and Adam state untouched, so
-    the last, shorter chunk of an epoch reuses the compiled function),
+    ``chunk(params, opt_state, scale, norm, batches, active, epoch, first_step) -> (params,
+    opt_state, losses [K], phys_losses [K])`` where ``batches`` is a :class:`Batch` with a leading
+    step axis K, ``active`` [K] bool marks real steps (inactive ones leave params and Adam state
+    untouched, so the last, shorter chunk of an epoch reuses the compiled function),
     ``scale`` the plateau scale applied to Adam's updates, and the noise keys derive from
     (seed, epoch, step index), so a resumed run draws the same noise.
     """
@@ -266,9 +325,20 @@ def _make_train_chunk(model_cfg: models.ModelConfig, train_cfg: TrainConfig, gcf
         batch, key, active = xs
 
         def f(p):
-            mse, mse_p, _ = loss_terms(model_cfg, p, norm, batch, key=key, noise_mps=train_cfg.velocity_noise_mps,
-                                       gcfg=gcfg, num_object=num_object, multi_step=train_cfg.multi_step, dt_s=dt_s)
+            mse, mse_p, _ = loss_terms(
+                model_cfg,
+                p,
+                norm,
+                batch,
+                key=key,
+                noise_mps=train_cfg.velocity_noise_mps,
+                gcfg=gcfg,
+                num_object=num_object,
+                multi_step=train_cfg.multi_step,
+                dt_s=dt_s,
+            )
             return mse, mse_p
+
         (loss, loss_p), grads = jax.value_and_grad(f, has_aux=True)(params)
 
         def update(operands):
@@ -280,7 +350,9 @@ def _make_train_chunk(model_cfg: models.ModelConfig, train_cfg: TrainConfig, gcf
         # An inactive step keeps params and Adam state as they are. A conditional rather than
         # jnp.where(active, new, old): the select made XLA copy the whole carry (params + Adam
         # moments, 6 MB) in every step and read both versions; the conditional updates in place.
-        params, opt_state = jax.lax.cond(active, update, lambda ops: (ops[2], ops[1]), (grads, opt_state, params))
+        params, opt_state = jax.lax.cond(
+            active, update, lambda ops: (ops[2], ops[1]), (grads, opt_state, params)
+        )
         return (params, opt_state, scale, norm), (loss, loss_p)
 
     @jax.jit
@@ -288,15 +360,21 @@ def _make_train_chunk(model_cfg: models.ModelConfig, train_cfg: TrainConfig, gcf
         K = batches.targets.shape[0]
         base = jax.random.fold_in(jax.random.key(train_cfg.seed), epoch)
         keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(first_step + jnp.arange(K))
-        (params, opt_state, _, _), (losses, phys) = jax.lax.scan(step, (params, opt_state, scale, norm),
-                                                                 (batches, keys, active))
+        (params, opt_state, _, _), (losses, phys) = jax.lax.scan(
+            step, (params, opt_state, scale, norm), (batches, keys, active)
+        )
         return params, opt_state, losses, phys
+
     return chunk
 
 
 def _init_state(model_cfg: models.ModelConfig, train_cfg: TrainConfig):
     params = models.init_params(model_cfg, jax.random.key(train_cfg.seed))
-    return {"params": params, "best_params": params, **_init_optimizer(_step_settings(train_cfg), params)}
+    return {
+        "params": params,
+        "best_params": params,
+        **_init_optimizer(_step_settings(train_cfg), params),
+    }
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -313,10 +391,12 @@ def _plateau_update(train_cfg: TrainConfig, plateau_state, value):
 @functools.lru_cache(maxsize=16)
 def make_eval(model_cfg: models.ModelConfig):
     """Jitted ``(params, norm, batch) -> (sse_normalised, sse_phys, count)`` for one grouped batch."""
+
     @jax.jit
     def ev(params, norm, batch: Batch):
         mse, mse_p, cnt = loss_terms(model_cfg, params, norm, batch)
         return mse * jnp.maximum(cnt, 1.0), mse_p * jnp.maximum(cnt, 1.0), cnt
+
     return ev
 
 
@@ -331,7 +411,11 @@ def _window_starts(ds: Dataset, idx: np.ndarray, k: int) -> np.ndarray:
     ok = []
     for i in idx:
         j = i + k - 1
-        if j < ds.num_samples and ds.trajectory[j] == ds.trajectory[i] and ds.frame[j] == ds.frame[i] + k - 1:
+        if (
+            j < ds.num_samples
+            and ds.trajectory[j] == ds.trajectory[i]
+            and ds.frame[j] == ds.frame[i] + k - 1
+        ):
             ok.append(i)
     return np.asarray(ok, dtype=np.int64)
 
@@ -355,8 +439,10 @@ def _devices_for(batch_size: int, requested: int | None) -> int:
     n = len(jax.devices())
     if requested is not None:
         if requested > n or batch_size % requested:
-            raise ValueError(f"data_parallel={requested} needs at most {n} devices and must divide "
-                             f"batch_size={batch_size}")
+            raise ValueError(
+                f"data_parallel={requested} needs at most {n} devices and must divide "
+                f"batch_size={batch_size}"
+            )
         return requested
     return max(d for d in range(1, n + 1) if batch_size % d == 0)
 
@@ -388,12 +474,16 @@ class _ModelMismatch(ValueError):
 def _manager(ckpt_dir: str, keep: int) -> ocp.CheckpointManager:
     return ocp.CheckpointManager(
         os.path.abspath(ckpt_dir),
-        options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True, enable_async_checkpointing=False),
-        item_names=("state", "meta"))
+        options=ocp.CheckpointManagerOptions(
+            max_to_keep=keep, create=True, enable_async_checkpointing=False
+        ),
+        item_names=("state", "meta"),
+    )
 
 
-def _restore_latest(ckpt_dir: str, keep: int, template,
-                    model_cfg: models.ModelConfig | None = None) -> tuple[int, dict, dict] | None:
+def _restore_latest(
+    ckpt_dir: str, keep: int, template, model_cfg: models.ModelConfig | None = None
+) -> tuple[int, dict, dict] | None:
     """Newest readable checkpoint (epoch, state, meta); unreadable ones are moved to
     ``<out>/corrupt_checkpoints`` with a warning naming them, and the previous one is used.
 
@@ -407,11 +497,17 @@ def _restore_latest(ckpt_dir: str, keep: int, template,
             stored = models.ModelConfig.from_dict(meta["model_cfg"])
             if model_cfg is not None and stored != model_cfg:
                 mngr.close()
-                raise _ModelMismatch(f"the checkpoints in {ckpt_dir} are of model {meta['model_cfg']}, not "
-                                     f"{model_cfg.to_dict()}; use the same model settings or another output "
-                                     f"directory")
-            r = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(template),
-                                                           meta=ocp.args.JsonRestore()))
+                raise _ModelMismatch(
+                    f"the checkpoints in {ckpt_dir} are of model {meta['model_cfg']}, not "
+                    f"{model_cfg.to_dict()}; use the same model settings or another output "
+                    f"directory"
+                )
+            r = mngr.restore(
+                step,
+                args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(template), meta=ocp.args.JsonRestore()
+                ),
+            )
             jax.tree.map(lambda a: np.asarray(a).sum(), r["state"])  # force a full read
             mngr.close()
             return step, r["state"], r["meta"]
@@ -419,10 +515,15 @@ def _restore_latest(ckpt_dir: str, keep: int, template,
             raise
         except Exception as err:  # orbax raises many kinds for a damaged directory
             bad = os.path.join(ckpt_dir, str(step))
-            aside = os.path.join(os.path.dirname(os.path.abspath(ckpt_dir)), "corrupt_checkpoints", str(step))
-            warnings.warn(f"checkpoint of epoch {step} at {bad} is unreadable ({type(err).__name__}: "
-                          f"{str(err)[:200]}); moved it to {aside} and falling back to the previous checkpoint",
-                          RuntimeWarning, stacklevel=2)
+            aside = os.path.join(
+                os.path.dirname(os.path.abspath(ckpt_dir)), "corrupt_checkpoints", str(step)
+            )
+            warnings.warn(
+                f"checkpoint of epoch {step} at {bad} is unreadable ({type(err).__name__}: "
+                f"{str(err)[:200]}); moved it to {aside} and falling back to the previous checkpoint",
+                RuntimeWarning,
+                stacklevel=2,
+            )
             os.makedirs(os.path.dirname(aside), exist_ok=True)
             if os.path.exists(aside):
                 shutil.rmtree(aside)
@@ -434,33 +535,50 @@ def _restore_latest(ckpt_dir: str, keep: int, template,
 
 
 # Settings a resumed run may change: they do not change what is computed (or, epochs, how long).
-RESUME_MAY_CHANGE = ("epochs", "steps_per_call", "eval_batch_size", "data_parallel", "keep_checkpoints")
+RESUME_MAY_CHANGE = (
+    "epochs",
+    "steps_per_call",
+    "eval_batch_size",
+    "data_parallel",
+    "keep_checkpoints",
+)
 
 
 def _check_resumable(ckpt_dir: str, meta: dict, train_cfg: TrainConfig, dataset: Dataset) -> None:
-    """Refuse to resume checkpoints written with other training settings or on another dataset split.
+    """Refuse to resume checkpoints written with other training settings or on another dataset
+    split.
 
     Resuming continues the optimizer state and the epoch count; with another learning rate,
     normalisation, selection rule, ... the run would be neither the old one nor a new one (and its
     best epoch would compare scores of different kinds)."""
     old = TrainConfig.from_dict(meta["train_cfg"]).to_dict()
     new = train_cfg.to_dict()
-    changed = [f"{k}: {old[k]!r} -> {new[k]!r}" for k in new if k not in RESUME_MAY_CHANGE and old.get(k) != new[k]]
+    changed = [
+        f"{k}: {old[k]!r} -> {new[k]!r}"
+        for k in new
+        if k not in RESUME_MAY_CHANGE and old.get(k) != new[k]
+    ]
     if changed:
-        raise ValueError(f"the checkpoints in {ckpt_dir} were trained with other settings ({'; '.join(changed)}); "
-                         f"resume with the run's own settings (config.json) or train into another output directory")
+        raise ValueError(
+            f"the checkpoints in {ckpt_dir} were trained with other settings ({'; '.join(changed)}); "
+            f"resume with the run's own settings (config.json) or train into another output directory"
+        )
     as_ints = lambda split: {k: [int(i) for i in v] for k, v in split.items()}
     if meta.get("split") is not None and as_ints(meta["split"]) != as_ints(dataset.split):
-        raise ValueError(f"the checkpoints in {ckpt_dir} were trained on another split of the trajectories "
-                         f"({meta['split']}, now {dataset.split}); resume on the run's own dataset")
+        raise ValueError(
+            f"the checkpoints in {ckpt_dir} were trained on another split of the trajectories "
+            f"({meta['split']}, now {dataset.split}); resume on the run's own dataset"
+        )
 
 
 def _write_history(out_dir: str, history: list[dict]) -> None:
     with open(os.path.join(out_dir, "history.json"), "w") as f:
         json.dump(history, f, indent=1)
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
     ep = [h["epoch"] for h in history]
     for ax, suffix, unit in ((axes[0], "", "normalised"), (axes[1], "_phys", "m$^2$/s$^2$")):
@@ -475,7 +593,9 @@ def _write_history(out_dir: str, history: list[dict]) -> None:
     plt.close(fig)
 
 
-def evaluate(model_cfg, params, norm, ds: Dataset, split: str, batch_size: int = 64, _ev=None) -> dict:
+def evaluate(
+    model_cfg, params, norm, ds: Dataset, split: str, batch_size: int = 64, _ev=None
+) -> dict:
     """Velocity MSE of ``split`` (Eq. 4.1), normalised and in m^2/s^2."""
     idx = ds.indices(split)
     if len(idx) == 0:
@@ -483,10 +603,10 @@ def evaluate(model_cfg, params, norm, ds: Dataset, split: str, batch_size: int =
     ev = _ev or make_eval(model_cfg)
     nb = math.ceil(len(idx) / batch_size)
     padded = np.full(nb * batch_size, -1, np.int64)
-    padded[:len(idx)] = idx
+    padded[: len(idx)] = idx
     sse = sse_p = cnt = 0.0
     for b in range(nb):
-        bt = _gather(ds, padded[b * batch_size:(b + 1) * batch_size][None], 1)
+        bt = _gather(ds, padded[b * batch_size : (b + 1) * batch_size][None], 1)
         bt = jax.tree.map(lambda a: a[0], bt)
         a, p, c = ev(params, norm, bt)
         sse, sse_p, cnt = sse + float(a), sse_p + float(p), cnt + float(c)
@@ -496,13 +616,16 @@ def evaluate(model_cfg, params, norm, ds: Dataset, split: str, batch_size: int =
 def _validation_horizon(model_cfg, params, norm, dataset: Dataset) -> float:
     """Mean free-running 1 mm horizon (frames from frame 0) over the validation trajectories; a
     rollout that never exceeds 1 mm counts as its length. For ``select_by="val_horizon"``."""
-    from deformjax.dynamics import rollouts                       # rollouts imports models, not training
+    from deformjax.dynamics import rollouts  # rollouts imports models, not training
+
     frames = []
     for i in dataset.split["val"]:
         traj = dataset.trajectories[i]
-        r = rollouts.rollout(model_cfg, params, norm, traj, int(traj.positions.shape[0]), dataset.graph_cfg)
+        r = rollouts.rollout(
+            model_cfg, params, norm, traj, int(traj.positions.shape[0]), dataset.graph_cfg
+        )
         frames.append(len(r.rmse_m) if r.horizon_frames is None else r.horizon_frames)
-    return float(np.mean(frames))                                 # train() refuses an empty split
+    return float(np.mean(frames))  # train() refuses an empty split
 
 
 def _normalisation(dataset: Dataset, kind: str) -> G.Normalisation:
@@ -511,15 +634,27 @@ def _normalisation(dataset: Dataset, kind: str) -> G.Normalisation:
         norm = dataset.normalisation
     else:
         idx = dataset.indices("train")
-        norm = G.fit_normalisation(dataset.nodes[idx], dataset.node_mask[idx], dataset.targets[idx],
-                                   dataset.target_mask[idx], kind=kind)
+        norm = G.fit_normalisation(
+            dataset.nodes[idx],
+            dataset.node_mask[idx],
+            dataset.targets[idx],
+            dataset.target_mask[idx],
+            kind=kind,
+        )
     return G.Normalisation(*[jnp.asarray(x) for x in norm])
 
 
-def train(dataset: Dataset, model_cfg: models.ModelConfig, train_cfg: TrainConfig = TrainConfig(),
-          out_dir: str | os.PathLike = "runs/train", *, resume: bool = False, progress: bool = True,
-          on_epoch_end: Callable[[dict], None] | None = None,
-          init_from: "TrainedModel | None" = None) -> TrainResult:
+def train(
+    dataset: Dataset,
+    model_cfg: models.ModelConfig,
+    train_cfg: TrainConfig = TrainConfig(),
+    out_dir: str | os.PathLike = "runs/train",
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    on_epoch_end: Callable[[dict], None] | None = None,
+    init_from: TrainedModel | None = None,
+) -> TrainResult:
     """Train ``model_cfg`` on ``dataset``'s training split; select on its validation split.
 
     Writes under ``out_dir``: ``checkpoints/<epoch>/`` (orbax; params, best params, Adam and plateau
@@ -537,8 +672,10 @@ def train(dataset: Dataset, model_cfg: models.ModelConfig, train_cfg: TrainConfi
     os.makedirs(out_dir, exist_ok=True)
     ckpt_dir = os.path.join(out_dir, "checkpoints")
     if model_cfg.node_features != dataset.graph_cfg.num_features:
-        raise ValueError(f"model_cfg.node_features={model_cfg.node_features} but the dataset's graphs have "
-                         f"{dataset.graph_cfg.num_features} features")
+        raise ValueError(
+            f"model_cfg.node_features={model_cfg.node_features} but the dataset's graphs have "
+            f"{dataset.graph_cfg.num_features} features"
+        )
     norm = _normalisation(dataset, train_cfg.normalisation)
     gcfg = dataset.graph_cfg
     num_object = int(dataset.trajectories[0].num_object)
@@ -551,32 +688,52 @@ def train(dataset: Dataset, model_cfg: models.ModelConfig, train_cfg: TrainConfi
 
     state = _init_state(model_cfg, train_cfg)
     if init_from is not None:
-        if dataclasses.replace(init_from.model_cfg, matmul_dtype=model_cfg.matmul_dtype) != model_cfg:
-            raise ValueError(f"init_from is a model {init_from.model_cfg.to_dict()}, not {model_cfg.to_dict()}")
+        if (
+            dataclasses.replace(init_from.model_cfg, matmul_dtype=model_cfg.matmul_dtype)
+            != model_cfg
+        ):
+            raise ValueError(
+                f"init_from is a model {init_from.model_cfg.to_dict()}, not {model_cfg.to_dict()}"
+            )
         if init_from.train_cfg.normalisation != train_cfg.normalisation:
-            raise ValueError(f"init_from was trained with normalisation={init_from.train_cfg.normalisation!r}; "
-                             f"fine-tune with the same (got {train_cfg.normalisation!r})")
+            raise ValueError(
+                f"init_from was trained with normalisation={init_from.train_cfg.normalisation!r}; "
+                f"fine-tune with the same (got {train_cfg.normalisation!r})"
+            )
         start = jax.tree.map(jnp.asarray, init_from.params)
-        state = {"params": start, "best_params": start, **_init_optimizer(_step_settings(train_cfg), start)}
+        state = {
+            "params": start,
+            "best_params": start,
+            **_init_optimizer(_step_settings(train_cfg), start),
+        }
         norm = G.Normalisation(*[jnp.asarray(x) for x in init_from.normalisation])
     history: list[dict] = []
     start_epoch, best_epoch, best_val, best_score = 0, 0, float("inf"), (float("inf"),)
-    init_record = None if init_from is None else {"out_dir": init_from.out_dir,
-                                                  "train_cfg": init_from.train_cfg.to_dict()}
+    init_record = (
+        None
+        if init_from is None
+        else {"out_dir": init_from.out_dir, "train_cfg": init_from.train_cfg.to_dict()}
+    )
 
     existing = os.path.isdir(ckpt_dir) and any(n.isdigit() for n in os.listdir(ckpt_dir))
     if existing and not resume:
-        raise ValueError(f"{out_dir} already holds checkpoints; pass resume=True (--resume) to continue "
-                         f"them or choose another output directory")
+        raise ValueError(
+            f"{out_dir} already holds checkpoints; pass resume=True (--resume) to continue "
+            f"them or choose another output directory"
+        )
     if existing:
         restored = _restore_latest(ckpt_dir, train_cfg.keep_checkpoints, state, model_cfg)
         if restored is None:
-            warnings.warn(f"no readable checkpoint in {ckpt_dir}; starting from scratch", RuntimeWarning)
+            warnings.warn(
+                f"no readable checkpoint in {ckpt_dir}; starting from scratch", RuntimeWarning
+            )
         else:
             step, state, meta = restored
             if models.ModelConfig.from_dict(meta["model_cfg"]) != model_cfg:
-                raise ValueError(f"the checkpoints in {ckpt_dir} are of model {meta['model_cfg']}, not "
-                                 f"{model_cfg.to_dict()}; use another output directory")
+                raise ValueError(
+                    f"the checkpoints in {ckpt_dir} are of model {meta['model_cfg']}, not "
+                    f"{model_cfg.to_dict()}; use another output directory"
+                )
             _check_resumable(ckpt_dir, meta, train_cfg, dataset)
             history = list(meta["history"])
             start_epoch, best_epoch, best_val = step, meta["best_epoch"], meta["best_val"]
@@ -585,10 +742,17 @@ def train(dataset: Dataset, model_cfg: models.ModelConfig, train_cfg: TrainConfi
             norm = G.Normalisation(*[jnp.asarray(x) for x in norm])
             init_record = meta.get("init_from")  # the run's own start, whatever init_from says now
     # built after a restore: the normalisation recorded is the one the parameters were trained with
-    meta_base = {"model_cfg": model_cfg.to_dict(), "train_cfg": train_cfg.to_dict(),
-                 "graph_cfg": gcfg.to_dict(), "normalisation": G.Normalisation(*map(np.asarray, norm)).to_dict(),
-                 "dt_s": dt_s, "num_object": num_object, "sources": dataset.sources, "split": dataset.split,
-                 "init_from": init_record}
+    meta_base = {
+        "model_cfg": model_cfg.to_dict(),
+        "train_cfg": train_cfg.to_dict(),
+        "graph_cfg": gcfg.to_dict(),
+        "normalisation": G.Normalisation(*map(np.asarray, norm)).to_dict(),
+        "dt_s": dt_s,
+        "num_object": num_object,
+        "sources": dataset.sources,
+        "split": dataset.split,
+        "init_from": init_record,
+    }
     # Written only once the run is accepted: a refused call must not overwrite the config that
     # load_model reads to restore the existing checkpoints (a wrong template reads them as corrupt).
     with open(os.path.join(out_dir, "config.json"), "w") as f:
@@ -596,13 +760,18 @@ def train(dataset: Dataset, model_cfg: models.ModelConfig, train_cfg: TrainConfi
 
     train_idx = _window_starts(dataset, dataset.indices("train"), k)
     if train_cfg.max_train_samples is not None and len(train_idx) > train_cfg.max_train_samples:
-        sub = np.random.default_rng([train_cfg.seed, 7]).choice(len(train_idx), train_cfg.max_train_samples,
-                                                                replace=False)
+        sub = np.random.default_rng([train_cfg.seed, 7]).choice(
+            len(train_idx), train_cfg.max_train_samples, replace=False
+        )
         train_idx = np.sort(train_idx[sub])
     if len(train_idx) == 0:
-        raise ValueError("no training samples (is the training split empty, or multi_step longer than a trajectory?)")
+        raise ValueError(
+            "no training samples (is the training split empty, or multi_step longer than a trajectory?)"
+        )
     if train_cfg.select_by == "val_horizon" and not dataset.split.get("val"):
-        raise ValueError("select_by='val_horizon' needs validation trajectories (the validation split is empty)")
+        raise ValueError(
+            "select_by='val_horizon' needs validation trajectories (the validation split is empty)"
+        )
     B = train_cfg.batch_size
     steps_per_epoch = math.ceil(len(train_idx) / B)
     chunk_fn = make_train_chunk(model_cfg, train_cfg, gcfg, num_object, dt_s)
@@ -620,24 +789,36 @@ def train(dataset: Dataset, model_cfg: models.ModelConfig, train_cfg: TrainConfi
         tqdm = None
     for epoch in range(start_epoch + 1, train_cfg.epochs + 1):
         t_epoch = time.perf_counter()
-        order = train_idx[np.random.default_rng([train_cfg.seed, epoch]).permutation(len(train_idx))]
+        order = train_idx[
+            np.random.default_rng([train_cfg.seed, epoch]).permutation(len(train_idx))
+        ]
         padded = np.full(steps_per_epoch * B, -1, np.int64)
-        padded[:len(order)] = order
+        padded[: len(order)] = order
         steps = padded.reshape(steps_per_epoch, B)
         losses, phys = [], []
-        bar = tqdm(total=steps_per_epoch, desc=f"epoch {epoch}/{train_cfg.epochs}", disable=not progress,
-                   file=sys.stderr, leave=False) if tqdm else None
+        bar = (
+            tqdm(
+                total=steps_per_epoch,
+                desc=f"epoch {epoch}/{train_cfg.epochs}",
+                disable=not progress,
+                file=sys.stderr,
+                leave=False,
+            )
+            if tqdm
+            else None
+        )
         scale = jnp.asarray(plat_state.scale, jnp.float32)
         K = min(train_cfg.steps_per_call, steps_per_epoch)
         for c0 in range(0, steps_per_epoch, K):
-            sl = steps[c0:c0 + K]
+            sl = steps[c0 : c0 + K]
             n_real = len(sl)
             if n_real < K:  # pad the last chunk with inactive steps (no recompilation)
                 sl = np.concatenate([sl, np.full((K - n_real, B), -1, np.int64)])
             active = np.arange(K) < n_real
             batches = jax.device_put(_gather(dataset, sl, groups, k), per_group)
-            params, opt_state, l, lp = chunk_fn(params, opt_state, scale, norm_r, batches, active,
-                                                np.int32(epoch), np.int32(c0))
+            params, opt_state, l, lp = chunk_fn(
+                params, opt_state, scale, norm_r, batches, active, np.int32(epoch), np.int32(c0)
+            )
             losses.append(np.asarray(l)[:n_real])
             phys.append(np.asarray(lp)[:n_real])
             if bar is not None:
@@ -648,7 +829,9 @@ def train(dataset: Dataset, model_cfg: models.ModelConfig, train_cfg: TrainConfi
         train_mse = float(np.mean(np.concatenate(losses)))
         train_mse_p = float(np.mean(np.concatenate(phys)))
         if not math.isfinite(train_mse):
-            raise FloatingPointError(f"training loss became non-finite in epoch {epoch}; lower the learning rate")
+            raise FloatingPointError(
+                f"training loss became non-finite in epoch {epoch}; lower the learning rate"
+            )
         val = evaluate(model_cfg, params, norm_r, dataset, "val", train_cfg.eval_batch_size, _ev=ev)
         val_mse = val["mse"] if val["count"] else train_mse
         # plateau: fed the validation loss once per epoch; its scale applies from the next epoch on
@@ -661,27 +844,64 @@ def train(dataset: Dataset, model_cfg: models.ModelConfig, train_cfg: TrainConfi
             score = (val_mse,)
         if score < best_score:
             best_score, best_val, best_epoch, best_params = score, val_mse, epoch, params
-        record = {"epoch": epoch, "train_mse": train_mse, "val_mse": val["mse"], "train_mse_phys": train_mse_p,
-                  "val_mse_phys": val["mse_phys"], "lr_scale": float(scale),
-                  "next_lr_scale": float(plat_state.scale),
-                  **extra, "seconds": round(time.perf_counter() - t_epoch, 2)}  # training + validation (1st: + compiling)
+        record = {
+            "epoch": epoch,
+            "train_mse": train_mse,
+            "val_mse": val["mse"],
+            "train_mse_phys": train_mse_p,
+            "val_mse_phys": val["mse_phys"],
+            "lr_scale": float(scale),
+            "next_lr_scale": float(plat_state.scale),
+            **extra,
+            "seconds": round(time.perf_counter() - t_epoch, 2),
+        }  # training + validation (1st: + compiling)
         history.append(record)
-        meta = dict(meta_base, history=history, best_epoch=best_epoch, best_val=best_val,
-                    best_score=list(best_score), epoch=epoch)
-        host = jax.tree.map(np.asarray, {"params": params, "best_params": best_params, "opt_state": opt_state,
-                                         "plateau": plat_state})
-        mngr.save(epoch, args=ocp.args.Composite(state=ocp.args.StandardSave(host), meta=ocp.args.JsonSave(meta)))
+        meta = dict(
+            meta_base,
+            history=history,
+            best_epoch=best_epoch,
+            best_val=best_val,
+            best_score=list(best_score),
+            epoch=epoch,
+        )
+        host = jax.tree.map(
+            np.asarray,
+            {
+                "params": params,
+                "best_params": best_params,
+                "opt_state": opt_state,
+                "plateau": plat_state,
+            },
+        )
+        mngr.save(
+            epoch,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(host), meta=ocp.args.JsonSave(meta)
+            ),
+        )
         mngr.wait_until_finished()
         _write_history(out_dir, history)
         if progress:
-            print(f"epoch {epoch}: train MSE {train_mse:.4g} ({train_mse_p:.3g} m^2/s^2), validation MSE "
-                  f"{val['mse']:.4g} ({val['mse_phys']:.3g} m^2/s^2), lr x{float(scale):.3g}", file=sys.stderr)
+            print(
+                f"epoch {epoch}: train MSE {train_mse:.4g} ({train_mse_p:.3g} m^2/s^2), validation MSE "
+                f"{val['mse']:.4g} ({val['mse_phys']:.3g} m^2/s^2), lr x{float(scale):.3g}",
+                file=sys.stderr,
+            )
         if on_epoch_end is not None:
             on_epoch_end(record)
     mngr.close()
     to_host = lambda t: jax.tree.map(np.asarray, t)
-    return TrainResult(to_host(params), to_host(best_params), best_epoch, history,
-                       G.Normalisation(*[np.asarray(x) for x in norm]), model_cfg, train_cfg, gcfg, out_dir)
+    return TrainResult(
+        to_host(params),
+        to_host(best_params),
+        best_epoch,
+        history,
+        G.Normalisation(*[np.asarray(x) for x in norm]),
+        model_cfg,
+        train_cfg,
+        gcfg,
+        out_dir,
+    )
 
 
 @dataclasses.dataclass
@@ -708,7 +928,9 @@ def load_model(out_dir: str | os.PathLike, which: str = "best") -> TrainedModel:
     out_dir = os.fspath(out_dir)
     ckpt_dir = os.path.join(out_dir, "checkpoints")
     if not os.path.isdir(ckpt_dir):
-        raise FileNotFoundError(f"{out_dir} has no checkpoints/ directory; train a model with `deformjax train`")
+        raise FileNotFoundError(
+            f"{out_dir} has no checkpoints/ directory; train a model with `deformjax train`"
+        )
     if which not in ("best", "last"):
         raise ValueError(f"which must be 'best' or 'last', got {which!r}")
     with open(os.path.join(out_dir, "config.json")) as f:
@@ -720,8 +942,15 @@ def load_model(out_dir: str | os.PathLike, which: str = "best") -> TrainedModel:
     if restored is None:
         raise ValueError(f"no readable checkpoint in {ckpt_dir}; retrain with `deformjax train`")
     step, state, meta = restored
-    return TrainedModel(models.ModelConfig.from_dict(meta["model_cfg"]),
-                        jax.tree.map(np.asarray, state["best_params" if which == "best" else "params"]),
-                        G.Normalisation.from_dict(meta["normalisation"]), G.GraphConfig.from_dict(meta["graph_cfg"]),
-                        TrainConfig.from_dict(meta["train_cfg"]), meta["history"], step, meta["best_epoch"], meta,
-                        out_dir)
+    return TrainedModel(
+        models.ModelConfig.from_dict(meta["model_cfg"]),
+        jax.tree.map(np.asarray, state["best_params" if which == "best" else "params"]),
+        G.Normalisation.from_dict(meta["normalisation"]),
+        G.GraphConfig.from_dict(meta["graph_cfg"]),
+        TrainConfig.from_dict(meta["train_cfg"]),
+        meta["history"],
+        step,
+        meta["best_epoch"],
+        meta,
+        out_dir,
+    )

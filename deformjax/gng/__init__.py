@@ -3,8 +3,10 @@
 Where each piece lives (one idea per file):
 
 * ``config``   -- :class:`Config`, every setting, ``Config.thesis(method)`` (Section 3.3);
-* ``state``    -- :class:`GNGState` / :class:`GNGInfo` pytrees and the two-node start (Alg. 1 line 1);
-* ``nearest``  -- the two nearest nodes of every point (the hot path) and ``quantization_error`` (Eq. 3.1);
+* ``state``    -- :class:`GNGState` / :class:`GNGInfo` pytrees and the two-node start (Alg. 1 line
+  1);
+* ``nearest``  -- the two nearest nodes of every point (the hot path) and ``quantization_error``
+  (Eq. 3.1);
 * ``online``   -- Algorithm 2 per sample, GNG (Alg. 1) and C-GNG (Alg. 4, Eq. 3.2-3.4);
 * ``growing``  -- GROWING (Alg. 3) and batched GROWING;
 * ``batch``    -- BC-GNG (Alg. 5, Eq. 3.5-3.7) through optax, and the batched-GROWING loop;
@@ -25,5 +27,14 @@ from .config import Config
 from .nearest import nearest_two, quantization_error
 from .state import GNGInfo, GNGState, empty_state
 
-__all__ = ["Config", "GNGInfo", "GNGState", "empty_state", "fit", "step", "track",
-           "nearest_two", "quantization_error"]
+__all__ = [
+    "Config",
+    "GNGInfo",
+    "GNGState",
+    "empty_state",
+    "fit",
+    "step",
+    "track",
+    "nearest_two",
+    "quantization_error",
+]

@@ -30,13 +30,15 @@ from .config import Config
 from .online import adapt_cgng, grow_gng
 from .state import GNGInfo, GNGState, n_nodes, reset_optimizer
 
-
 # ----------------------------------------------------------------------------- traced helpers
+
 
 def sanitize(points, mask):
     """Non-finite points become masked; masked rows are zeroed (so junk never reaches arithmetic)."""
     points = points.astype(jnp.float32)
-    for d in range(points.shape[-1]):  # per column: a reduction over a minor axis of 3 is slow on CPU
+    for d in range(
+        points.shape[-1]
+    ):  # per column: a reduction over a minor axis of 3 is slow on CPU
         mask = mask & jnp.isfinite(points[..., d])
     return jnp.where(mask[:, None], points, 0.0), mask
 
@@ -48,13 +50,20 @@ def compact(points, mask):
     """
     n = points.shape[0]
     target = jnp.where(mask, jnp.cumsum(mask) - 1, n)
-    return jnp.zeros_like(points).at[target].set(points, mode="drop"), jnp.sum(mask).astype(jnp.int32)
+    return jnp.zeros_like(points).at[target].set(points, mode="drop"), jnp.sum(mask).astype(
+        jnp.int32
+    )
 
 
 def _info(state, qe, iterations, saturated, empty, cfg):
-    return GNGInfo(qe=jnp.asarray(qe, jnp.float32), iterations=jnp.asarray(iterations, jnp.int32),
-                   converged=jnp.asarray(qe <= cfg.qe_max), saturated=jnp.asarray(saturated, bool),
-                   empty=jnp.asarray(empty, bool), n_nodes=n_nodes(state))
+    return GNGInfo(
+        qe=jnp.asarray(qe, jnp.float32),
+        iterations=jnp.asarray(iterations, jnp.int32),
+        converged=jnp.asarray(qe <= cfg.qe_max),
+        saturated=jnp.asarray(saturated, bool),
+        empty=jnp.asarray(empty, bool),
+        n_nodes=n_nodes(state),
+    )
 
 
 def _fit_frame(points, mask, key, cfg: Config):
@@ -63,11 +72,15 @@ def _fit_frame(points, mask, key, cfg: Config):
     k_grow, k_adapt = jax.random.split(key)
     max_grow = cfg.max_iters if cfg.method == "gng" else cfg.grow_max_iters
     grow = grow_gng if cfg.growth == "thesis" else grow_batch_gng
-    state, qe, iterations, saturated = grow(points, mask, compact_points, n_valid, k_grow, cfg, max_grow)
+    state, qe, iterations, saturated = grow(
+        points, mask, compact_points, n_valid, k_grow, cfg, max_grow
+    )
     if cfg.method != "gng":
         state = reset_optimizer(state, cfg)
-        if cfg.settle_iters > cfg.min_iters:      # beyond the thesis: settle the grown graph
-            cfg = cfg.replace(min_iters=cfg.settle_iters, max_iters=max(cfg.max_iters, cfg.settle_iters))
+        if cfg.settle_iters > cfg.min_iters:  # beyond the thesis: settle the grown graph
+            cfg = cfg.replace(
+                min_iters=cfg.settle_iters, max_iters=max(cfg.max_iters, cfg.settle_iters)
+            )
         if cfg.method == "cgng":
             state, qe, more = adapt_cgng(state, points, mask, compact_points, n_valid, k_adapt, cfg)
         else:
@@ -94,10 +107,18 @@ def _step_frame(state, points, mask, key, cfg: Config):
         return state, _info(state, jnp.float32(jnp.nan), 0, False, True, cfg)
 
     if cfg.method == "gng":
-        return jax.lax.cond(n_valid >= 2, lambda s, p, m, k: _fit_frame(p, m, k, cfg), keep,
-                            state, points, mask, key)
-    return jax.lax.cond(n_valid >= 1, partial(_continual_frame, cfg=cfg), keep,
-                        state, points, mask, key)
+        return jax.lax.cond(
+            n_valid >= 2,
+            lambda s, p, m, k: _fit_frame(p, m, k, cfg),
+            keep,
+            state,
+            points,
+            mask,
+            key,
+        )
+    return jax.lax.cond(
+        n_valid >= 1, partial(_continual_frame, cfg=cfg), keep, state, points, mask, key
+    )
 
 
 def _track(frames, masks, key, init, cfg: Config):
@@ -127,6 +148,7 @@ _track_jit = jax.jit(_track, static_argnames="cfg")
 
 # ----------------------------------------------------------------------------- eager checks
 
+
 def _array(value, name):
     if not hasattr(value, "shape") or not hasattr(value, "dtype"):
         try:
@@ -138,20 +160,28 @@ def _array(value, name):
 
 def _check_cfg(cfg):
     if not isinstance(cfg, Config):
-        raise TypeError(f"cfg must be a deformjax.gng.Config (e.g. Config.thesis('bcgng')), "
-                        f"got {type(cfg).__name__}")
+        raise TypeError(
+            f"cfg must be a deformjax.gng.Config (e.g. Config.thesis('bcgng')), "
+            f"got {type(cfg).__name__}"
+        )
 
 
 def _check_key(key):
     if isinstance(key, (int, np.integer)):
-        raise TypeError(f"key must be a jax.random key, e.g. jax.random.key({key}), got the int {key}")
+        raise TypeError(
+            f"key must be a jax.random key, e.g. jax.random.key({key}), got the int {key}"
+        )
     key = _array(key, "key")
     if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
         if key.shape != ():
-            raise ValueError(f"key must be a single jax.random key, got a key array of shape {key.shape}")
+            raise ValueError(
+                f"key must be a single jax.random key, got a key array of shape {key.shape}"
+            )
     elif not (key.dtype == np.uint32 and key.shape == (2,)):
-        raise TypeError("key must be a jax.random key (jax.random.key(seed) or jax.random.PRNGKey(seed)), "
-                        f"got dtype {key.dtype} shape {key.shape}")
+        raise TypeError(
+            "key must be a jax.random key (jax.random.key(seed) or jax.random.PRNGKey(seed)), "
+            f"got dtype {key.dtype} shape {key.shape}"
+        )
     return key
 
 
@@ -161,10 +191,14 @@ def _check_points(points, mask, points_name, mask_name, lead=()):
     want = len(lead) + 2
     letters = "".join(f"{c}," for c in lead)
     if points.ndim != want:
-        raise ValueError(f"{points_name} must have shape [{letters}N,D] (D=3 for clouds in m, D=2 for "
-                         f"pixels), got shape {tuple(points.shape)}")
+        raise ValueError(
+            f"{points_name} must have shape [{letters}N,D] (D=3 for clouds in m, D=2 for "
+            f"pixels), got shape {tuple(points.shape)}"
+        )
     if np.dtype(points.dtype).kind not in "fiu":
-        raise TypeError(f"{points_name} must hold real numbers (float32 preferred), got dtype {points.dtype}")
+        raise TypeError(
+            f"{points_name} must hold real numbers (float32 preferred), got dtype {points.dtype}"
+        )
     if lead and points.shape[0] < 1:
         raise ValueError(f"{points_name} has no frames (T=0); pass at least one frame")
     if points.shape[-1] < 1:
@@ -172,11 +206,15 @@ def _check_points(points, mask, points_name, mask_name, lead=()):
     if points.shape[-2] < 1:
         raise ValueError(f"{points_name} has no rows (N=0); pad to a fixed N and mask instead")
     if np.dtype(mask.dtype) != np.bool_:
-        raise TypeError(f"{mask_name} must be a boolean array [{letters}N] (True = valid point), got dtype "
-                        f"{mask.dtype}; use mask.astype(bool)")
+        raise TypeError(
+            f"{mask_name} must be a boolean array [{letters}N] (True = valid point), got dtype "
+            f"{mask.dtype}; use mask.astype(bool)"
+        )
     if tuple(mask.shape) != tuple(points.shape[:-1]):
-        raise ValueError(f"{mask_name} must have shape {tuple(points.shape[:-1])} to match {points_name} "
-                         f"{tuple(points.shape)}, got {tuple(mask.shape)}")
+        raise ValueError(
+            f"{mask_name} must have shape {tuple(points.shape[:-1])} to match {points_name} "
+            f"{tuple(points.shape)}, got {tuple(mask.shape)}"
+        )
     return jnp.asarray(points, jnp.float32), jnp.asarray(mask)
 
 
@@ -194,28 +232,41 @@ def _opt_structure(cfg, shape):
 
 def _check_state(state, cfg, dim, name="state"):
     if not isinstance(state, GNGState):
-        raise TypeError(f"{name} must be a GNGState (from gng.fit or gng.step), got {type(state).__name__}")
+        raise TypeError(
+            f"{name} must be a GNGState (from gng.fit or gng.step), got {type(state).__name__}"
+        )
     shape = tuple(np.shape(state.positions))
     if shape != (cfg.capacity, dim):
-        raise ValueError(f"{name}.positions has shape {shape}, but cfg.capacity={cfg.capacity} and the "
-                         f"points have D={dim}: expected {(cfg.capacity, dim)}")
+        raise ValueError(
+            f"{name}.positions has shape {shape}, but cfg.capacity={cfg.capacity} and the "
+            f"points have D={dim}: expected {(cfg.capacity, dim)}"
+        )
     m = cfg.capacity
-    for field, want, kinds, what in (("positions", (m, dim), "f", "float32"), ("errors", (m,), "f", "float32"),
-                                     ("node_mask", (m,), "b", "bool"), ("adjacency", (m, m), "b", "bool"),
-                                     ("ages", (m, m), "iu", "int32")):
+    for field, want, kinds, what in (
+        ("positions", (m, dim), "f", "float32"),
+        ("errors", (m,), "f", "float32"),
+        ("node_mask", (m,), "b", "bool"),
+        ("adjacency", (m, m), "b", "bool"),
+        ("ages", (m, m), "iu", "int32"),
+    ):
         value = getattr(state, field)
         dtype = np.dtype(value.dtype) if hasattr(value, "dtype") else np.asarray(value).dtype
         if tuple(np.shape(value)) != want or dtype.kind not in kinds:
-            raise ValueError(f"{name}.{field} must be {what} of shape {want} (cfg.capacity={m}, D={dim}), "
-                             f"got {dtype} of shape {tuple(np.shape(value))}; pass a state from gng.fit/step")
+            raise ValueError(
+                f"{name}.{field} must be {what} of shape {want} (cfg.capacity={m}, D={dim}), "
+                f"got {dtype} of shape {tuple(np.shape(value))}; pass a state from gng.fit/step"
+            )
     if not isinstance(state.node_mask, jax.core.Tracer) and not np.asarray(state.node_mask).any():
         raise ValueError(f"{name} has no active node; grow one first with gng.fit")
     if jax.tree_util.tree_structure(state.opt_state) != _opt_structure(cfg, shape):
-        raise ValueError(f"{name}.opt_state does not match cfg's optimizer {cfg.optimizer!r}/"
-                         f"{cfg.schedule!r}; continue with the Config the state was made with")
+        raise ValueError(
+            f"{name}.opt_state does not match cfg's optimizer {cfg.optimizer!r}/"
+            f"{cfg.schedule!r}; continue with the Config the state was made with"
+        )
 
 
 # ----------------------------------------------------------------------------- public API
+
 
 def fit(points, mask, cfg: Config, key) -> tuple[GNGState, GNGInfo]:
     """Grow a graph on one frame from scratch (Alg. 1-3, or batched GROWING) -> ``(state, info)``.
@@ -228,13 +279,16 @@ def fit(points, mask, cfg: Config, key) -> tuple[GNGState, GNGInfo]:
     key = _check_key(key)
     n = _count_valid(points, mask)
     if n is not None and n < 2:
-        raise ValueError(f"fit needs at least two valid (finite, unmasked) points to start a graph; "
-                         f"got {n} in points/mask")
+        raise ValueError(
+            f"fit needs at least two valid (finite, unmasked) points to start a graph; "
+            f"got {n} in points/mask"
+        )
     return _fit_jit(points, mask, key, cfg=cfg)
 
 
 def step(state: GNGState, points, mask, cfg: Config, key) -> tuple[GNGState, GNGInfo]:
-    """One continual frame from ``state`` (C-GNG Alg. 4 / BC-GNG Alg. 5; GNG refits) -> ``(state, info)``.
+    """One continual frame from ``state`` (C-GNG Alg. 4 / BC-GNG Alg. 5; GNG refits) -> ``(state,
+    info)``.
 
     Node ids are kept (the region correspondence). An empty frame returns ``state`` unchanged with
     ``info.empty`` set.
@@ -246,7 +300,9 @@ def step(state: GNGState, points, mask, cfg: Config, key) -> tuple[GNGState, GNG
     return _step_jit(state, points, mask, key, cfg=cfg)
 
 
-def track(frames, masks, cfg: Config, key, init: GNGState | None = None) -> tuple[GNGState, GNGInfo]:
+def track(
+    frames, masks, cfg: Config, key, init: GNGState | None = None
+) -> tuple[GNGState, GNGInfo]:
     """Track a sequence ``frames [T, N, D]``, ``masks [T, N]`` as one jitted ``lax.scan``.
 
     Frame 1 is grown by ``fit`` unless ``init`` (a state to continue from) is given; every later
@@ -258,8 +314,10 @@ def track(frames, masks, cfg: Config, key, init: GNGState | None = None) -> tupl
     if init is None:
         n = _count_valid(frames[0], masks[0])
         if n is not None and n < 2:
-            raise ValueError(f"track needs at least two valid points in frames[0] to grow the first graph "
-                             f"(got {n}); drop the leading empty frames or pass init=")
+            raise ValueError(
+                f"track needs at least two valid points in frames[0] to grow the first graph "
+                f"(got {n}); drop the leading empty frames or pass init="
+            )
     else:
         _check_state(init, cfg, frames.shape[-1], name="init")
     return _track_jit(frames, masks, key, init, cfg=cfg)

@@ -34,45 +34,70 @@ from .online import _min_growth_iterations, outlier_weight
 from .state import GNGState, init_graph
 
 
-def batch_update(state: GNGState, points: jax.Array, mask: jax.Array, winners: Winners, *,
-                 eps_b: float, eps_n: float, max_age: int, qe_max: float, sigma_m: float,
-                 remove_isolated: bool, tx: optax.GradientTransformation | None):
-    """One batch ADAPTATION (Eq. 3.5-3.7 and the batched edge rules). Returns (state, distance_sums [M]).
+def batch_update(
+    state: GNGState,
+    points: jax.Array,
+    mask: jax.Array,
+    winners: Winners,
+    *,
+    eps_b: float,
+    eps_n: float,
+    max_age: int,
+    qe_max: float,
+    sigma_m: float,
+    remove_isolated: bool,
+    tx: optax.GradientTransformation | None,
+):
+    """One batch ADAPTATION (Eq. 3.5-3.7 and the batched edge rules). Returns (state, distance_sums
+    [M]).
 
     ``tx=None`` adds the displacement directly (used inside batched GROWING).
     """
     capacity, dim = state.positions.shape
     x = state.positions
-    s1 = jnp.where(mask, winners.s1, capacity)                     # capacity = dropped
+    s1 = jnp.where(mask, winners.s1, capacity)  # capacity = dropped
     weight = jnp.where(mask, outlier_weight(winners.d1, qe_max, sigma_m), 0.0)
     d1 = jnp.where(mask, winners.d1, 0.0)
-    feats = jnp.concatenate([weight[:, None] * points, weight[:, None], points,
-                             jnp.ones_like(d1)[:, None], d1[:, None], (d1 * d1)[:, None]], axis=1)
+    feats = jnp.concatenate(
+        [
+            weight[:, None] * points,
+            weight[:, None],
+            points,
+            jnp.ones_like(d1)[:, None],
+            d1[:, None],
+            (d1 * d1)[:, None],
+        ],
+        axis=1,
+    )
     sums = jax.ops.segment_sum(feats, s1, num_segments=capacity)
     weighted_sum, weight_sum = sums[:, :dim], sums[:, dim]
-    point_sum, counts = sums[:, dim + 1:2 * dim + 1], sums[:, 2 * dim + 1]
+    point_sum, counts = sums[:, dim + 1 : 2 * dim + 1], sums[:, 2 * dim + 1]
     distance_sums, squared_sums = sums[:, 2 * dim + 2], sums[:, 2 * dim + 3]
 
     won = counts > 0
     safe_counts = jnp.maximum(counts, 1.0)[:, None]
-    closest = jnp.where(won[:, None], (weighted_sum - weight_sum[:, None] * x) / safe_counts, 0.0)  # Eq. 3.5
+    closest = jnp.where(
+        won[:, None], (weighted_sum - weight_sum[:, None] * x) / safe_counts, 0.0
+    )  # Eq. 3.5
     means = point_sum / safe_counts
     linked = (state.adjacency & won[None, :]).astype(jnp.float32)
     degree = jnp.sum(linked, axis=1)
     neighbour_mean = jnp.dot(linked, means, precision=jax.lax.Precision.HIGHEST)
-    neighbour = jnp.where((degree > 0)[:, None],
-                          neighbour_mean / jnp.maximum(degree, 1.0)[:, None] - x, 0.0)     # Eq. 3.6
+    neighbour = jnp.where(
+        (degree > 0)[:, None], neighbour_mean / jnp.maximum(degree, 1.0)[:, None] - x, 0.0
+    )  # Eq. 3.6
     displacement = jnp.where(state.node_mask[:, None], eps_b * closest + eps_n * neighbour, 0.0)
     if tx is None:
         positions, opt_state = x + displacement, state.opt_state
-    else:                                                                                  # Eq. 3.7
+    else:  # Eq. 3.7
         updates, opt_state = tx.update(-displacement, state.opt_state, x)
         positions = jnp.where(state.node_mask[:, None], optax.apply_updates(x, updates), x)
 
     n_won = counts.astype(jnp.int32)
     ages = jnp.where(state.adjacency, state.ages + n_won[:, None] + n_won[None, :], 0)
-    pair = jnp.where(mask & (winners.s1 != winners.s2), winners.s1 * capacity + winners.s2,
-                     capacity * capacity)
+    pair = jnp.where(
+        mask & (winners.s1 != winners.s2), winners.s1 * capacity + winners.s2, capacity * capacity
+    )
     pairs = jax.ops.segment_sum(jnp.ones_like(d1), pair, num_segments=capacity * capacity)
     pairs = pairs.reshape(capacity, capacity) > 0
     pairs = pairs | pairs.T
@@ -84,13 +109,21 @@ def batch_update(state: GNGState, points: jax.Array, mask: jax.Array, winners: W
         isolated = node_mask & ~jnp.any(adjacency, axis=1)
         node_mask = node_mask & ~isolated
         errors = jnp.where(isolated, 0.0, errors)
-    new = state._replace(positions=positions, errors=errors, node_mask=node_mask,
-                         adjacency=adjacency, ages=ages, opt_state=opt_state)
+    new = state._replace(
+        positions=positions,
+        errors=errors,
+        node_mask=node_mask,
+        adjacency=adjacency,
+        ages=ages,
+        opt_state=opt_state,
+    )
     return new, distance_sums
 
 
 def _winners(state, points, mask, cfg, points_t=None):
-    w = nearest_two(points, state.positions, state.node_mask, exact=cfg.exact_winners, points_t=points_t)
+    w = nearest_two(
+        points, state.positions, state.node_mask, exact=cfg.exact_winners, points_t=points_t
+    )
     return w, masked_mean(w.d1, mask)
 
 
@@ -104,9 +137,19 @@ def adapt_bcgng(state: GNGState, points, mask, cfg):
 
     def body(c):
         s, w, _, it = c
-        s, _ = batch_update(s, points, mask, w, eps_b=cfg.eps_b, eps_n=cfg.eps_n,
-                            max_age=cfg.max_age, qe_max=cfg.qe_max,
-                            sigma_m=cfg.sigma * cfg.qe_max, remove_isolated=False, tx=tx)
+        s, _ = batch_update(
+            s,
+            points,
+            mask,
+            w,
+            eps_b=cfg.eps_b,
+            eps_n=cfg.eps_n,
+            max_age=cfg.max_age,
+            qe_max=cfg.qe_max,
+            sigma_m=cfg.sigma * cfg.qe_max,
+            remove_isolated=False,
+            tx=tx,
+        )
         w, qe = _winners(s, points, mask, cfg, points_t)
         return s, w, qe, it + 1
 
@@ -125,15 +168,25 @@ def batch_growth_iteration(state, winners, qe, points, mask, n_valid_f, cfg):
     for r in range(cfg.batch_adapt_iters):
         if r:
             winners, _ = _winners(state, points, mask, cfg)
-        state, distance_sums = batch_update(state, points, mask, winners, eps_b=cfg.batch_eps_b,
-                                            eps_n=cfg.batch_eps_n, max_age=max_age,
-                                            qe_max=cfg.qe_max, sigma_m=0.0, remove_isolated=True,
-                                            tx=None)
+        state, distance_sums = batch_update(
+            state,
+            points,
+            mask,
+            winners,
+            eps_b=cfg.batch_eps_b,
+            eps_n=cfg.batch_eps_n,
+            max_age=max_age,
+            qe_max=cfg.qe_max,
+            sigma_m=0.0,
+            remove_isolated=True,
+            tx=None,
+        )
     return grow_batch(state, distance_sums, qe, n_valid_f, cfg.qe_max, cfg.alpha, cfg.grow_fraction)
 
 
 def grow_batch_gng(points, mask, compact_points, n_valid, key, cfg, max_iters: int):
-    """Batched GROWING from two nodes (``growth="batch"``). Returns (state, qe, iterations, saturated).
+    """Batched GROWING from two nodes (``growth="batch"``). Returns (state, qe, iterations,
+    saturated).
 
     Each iteration: one batch update with ``batch_eps_b``/``batch_eps_n`` and the GNG edge age
     ``grow_max_age`` (nodes left without edges are removed, as in GNG), then ``grow_batch``.
@@ -154,5 +207,7 @@ def grow_batch_gng(points, mask, compact_points, n_valid, key, cfg, max_iters: i
 
     points_t = points.T
     w, qe = _winners(state, points, mask, cfg, points_t)
-    state, _, qe, it, sat = jax.lax.while_loop(cond, body, (state, w, qe, jnp.int32(0), jnp.bool_(False)))
+    state, _, qe, it, sat = jax.lax.while_loop(
+        cond, body, (state, w, qe, jnp.int32(0), jnp.bool_(False))
+    )
     return state, qe, it, sat

@@ -5,8 +5,8 @@ by ``jax.jit``), so it holds only numbers, strings and tuples. ``Config.thesis(m
 the settings of thesis Section 3.3 (see ``../shared/DESIGN.md``); any field can be overridden.
 
 The optax transformation that applies BC-GNG's Eq. 3.7 displacement is *named* here
-(``optimizer`` + ``schedule`` with their keyword tuples) and built by :meth:`Config.optimizer_transform`
-at trace time, which keeps the config hashable.
+(``optimizer`` + ``schedule`` with their keyword tuples) and built by
+:meth:`Config.optimizer_transform` at trace time, which keeps the config hashable.
 
 Field groups:
 
@@ -76,17 +76,18 @@ class Config:
         frames (about 0.1 mm per frame on a resting sponge, one iteration per frame), which a
         dynamics model then sees as motion. BC-GNG's batch ADAPTATION is deterministic and has
         converged after ~300 iterations on the synthetic sponge (300, 1000 and 3000 give the same
-        graph; after 100 one test trajectory's resting graph still moved 1.3 mm by frame 200, 0.55 mm
-        after 300).
+        graph; after 100 one test trajectory's resting graph still moved 1.3 mm by frame 200, 0.55
+        mm after 300).
       grow_max_iters: cap on the first-frame growth iterations of C-GNG/BC-GNG (blocks of ``lam``
         samples for ``growth="thesis"``, batch iterations for ``"batch"``).
       grow_eps_b, grow_eps_n, grow_max_age: the GNG settings C-GNG and BC-GNG grow frame 1 with
         (Algorithms 4 and 5, line 2). For ``method="gng"`` the method's own ``eps_b`` etc. are used.
       batch_eps_b, batch_eps_n: learning rates of the batch update used inside batched GROWING.
-      grow_fraction: batched GROWING inserts at most this fraction of the active nodes per iteration.
+      grow_fraction: batched GROWING inserts at most this fraction of the active nodes per
+        iteration.
       batch_adapt_iters: batch updates before each batched-GROWING insertion.
-      optimizer, optimizer_params: name of an optax optimizer (``optax.<name>(learning_rate, **params)``)
-        that applies BC-GNG's displacement as a pseudo-gradient; ``("sgd", ())`` with
+      optimizer, optimizer_params: name of an optax optimizer (``optax.<name>(learning_rate,
+        **params)``) that applies BC-GNG's displacement as a pseudo-gradient; ``("sgd", ())`` with
         ``learning_rate=1`` is Eq. 3.7 exactly.
       learning_rate: the optimizer's learning rate (the initial value when a schedule is named).
       schedule, schedule_params: ``"constant"`` or the name of an optax schedule built as
@@ -131,9 +132,20 @@ class Config:
         if self.growth not in GROWTHS:
             raise ValueError(f"Config.growth must be one of {GROWTHS}, got {self.growth!r}")
         if int(self.capacity) != self.capacity or self.capacity < 3:
-            raise ValueError(f"Config.capacity must be an integer >= 3 (node slots), got {self.capacity!r}")
-        for name in ("capacity", "max_age", "grow_max_age", "lam", "max_iters", "grow_max_iters",
-                     "batch_adapt_iters", "min_iters", "settle_iters"):
+            raise ValueError(
+                f"Config.capacity must be an integer >= 3 (node slots), got {self.capacity!r}"
+            )
+        for name in (
+            "capacity",
+            "max_age",
+            "grow_max_age",
+            "lam",
+            "max_iters",
+            "grow_max_iters",
+            "batch_adapt_iters",
+            "min_iters",
+            "settle_iters",
+        ):
             value = getattr(self, name)
             if isinstance(value, float) and value.is_integer():
                 object.__setattr__(self, name, int(value))  # 128.0 -> 128: used as array sizes
@@ -143,32 +155,53 @@ class Config:
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"Config.{name} must be a learning rate in [0, 1], got {value!r}")
-        for name in ("max_age", "grow_max_age", "lam", "max_iters", "grow_max_iters", "batch_adapt_iters"):
+        for name in (
+            "max_age",
+            "grow_max_age",
+            "lam",
+            "max_iters",
+            "grow_max_iters",
+            "batch_adapt_iters",
+        ):
             value = getattr(self, name)
             if int(value) != value or value < 1:
                 raise ValueError(f"Config.{name} must be an integer >= 1, got {value!r}")
         if int(self.min_iters) != self.min_iters or not 0 <= self.min_iters <= self.max_iters:
-            raise ValueError(f"Config.min_iters must be an integer in [0, max_iters], got {self.min_iters!r}")
+            raise ValueError(
+                f"Config.min_iters must be an integer in [0, max_iters], got {self.min_iters!r}"
+            )
         if int(self.settle_iters) != self.settle_iters or self.settle_iters < 0:
-            raise ValueError(f"Config.settle_iters must be an integer >= 0 (0 = off), got {self.settle_iters!r}")
+            raise ValueError(
+                f"Config.settle_iters must be an integer >= 0 (0 = off), got {self.settle_iters!r}"
+            )
         if not 0.0 < self.alpha <= 1.0 or not 0.0 < self.decay <= 1.0:
-            raise ValueError(f"Config.alpha and Config.decay must be in (0, 1], got {self.alpha!r}, {self.decay!r}")
+            raise ValueError(
+                f"Config.alpha and Config.decay must be in (0, 1], got {self.alpha!r}, {self.decay!r}"
+            )
         if self.sigma < 0:
-            raise ValueError(f"Config.sigma must be >= 0 (a multiple of qe_max; 0 = no outlier weight), got {self.sigma!r}")
+            raise ValueError(
+                f"Config.sigma must be >= 0 (a multiple of qe_max; 0 = no outlier weight), got {self.sigma!r}"
+            )
         if not 0.0 < self.grow_fraction <= 1.0:
             raise ValueError(f"Config.grow_fraction must be in (0, 1], got {self.grow_fraction!r}")
         for name in ("optimizer_params", "schedule_params"):
             value = getattr(self, name)
-            if not isinstance(value, tuple) or not all(isinstance(p, tuple) and len(p) == 2 for p in value):
-                raise ValueError(f"Config.{name} must be a tuple of (name, value) pairs, got {value!r}")
+            if not isinstance(value, tuple) or not all(
+                isinstance(p, tuple) and len(p) == 2 for p in value
+            ):
+                raise ValueError(
+                    f"Config.{name} must be a tuple of (name, value) pairs, got {value!r}"
+                )
         try:
             hash(self)  # every field must be hashable (Config is a static jit argument)
         except TypeError as exc:
-            raise TypeError(f"every Config field must be hashable (Config is a static jit argument): "
-                            f"use tuples, not lists or dicts ({exc})") from exc
+            raise TypeError(
+                f"every Config field must be hashable (Config is a static jit argument): "
+                f"use tuples, not lists or dicts ({exc})"
+            ) from exc
 
     @classmethod
-    def thesis(cls, method: str, **overrides) -> "Config":
+    def thesis(cls, method: str, **overrides) -> Config:
         """The Section 3.3 settings of ``method`` ("gng", "cgng", "bcgng"), then ``overrides``.
 
         C-GNG and BC-GNG carry the GNG settings (``grow_*``, ``lam``, ``alpha``, ``decay``) for the
@@ -178,13 +211,15 @@ class Config:
             raise ValueError(f"method must be one of {METHODS}, got {method!r}")
         unknown = set(overrides) - {f.name for f in dataclasses.fields(cls)}
         if unknown:
-            raise TypeError(f"unknown Config field(s) {sorted(unknown)}; fields: "
-                            f"{[f.name for f in dataclasses.fields(cls)]}")
+            raise TypeError(
+                f"unknown Config field(s) {sorted(unknown)}; fields: "
+                f"{[f.name for f in dataclasses.fields(cls)]}"
+            )
         fields = dict(method=method, **_THESIS[method])
         fields.update(overrides)
         return cls(**fields)
 
-    def replace(self, **changes) -> "Config":
+    def replace(self, **changes) -> Config:
         """A copy with ``changes`` applied (validated)."""
         return dataclasses.replace(self, **changes)
 

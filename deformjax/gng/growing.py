@@ -23,7 +23,7 @@ import jax.numpy as jnp
 
 from .state import GNGState
 
-SPLIT_GAIN = 1.0 - 2.0 ** -0.5
+SPLIT_GAIN = 1.0 - 2.0**-0.5
 
 
 def grow_one(state: GNGState, alpha: float) -> tuple[GNGState, jax.Array]:
@@ -40,19 +40,54 @@ def grow_one(state: GNGState, alpha: float) -> tuple[GNGState, jax.Array]:
     def insert(s: GNGState) -> GNGState:
         positions = s.positions.at[p].set(0.5 * (s.positions[f1] + s.positions[f2]))
         errors = s.errors.at[f1].multiply(alpha).at[f2].multiply(alpha).at[p].set(0.0)
-        adjacency = (s.adjacency.at[f1, f2].set(False).at[f2, f1].set(False)
-                     .at[f1, p].set(True).at[p, f1].set(True)
-                     .at[f2, p].set(True).at[p, f2].set(True))
-        ages = (s.ages.at[f1, f2].set(0).at[f2, f1].set(0)
-                .at[f1, p].set(0).at[p, f1].set(0).at[f2, p].set(0).at[p, f2].set(0))
-        return s._replace(positions=positions, errors=errors, node_mask=s.node_mask.at[p].set(True),
-                          adjacency=adjacency, ages=ages)
+        adjacency = (
+            s.adjacency.at[f1, f2]
+            .set(False)
+            .at[f2, f1]
+            .set(False)
+            .at[f1, p]
+            .set(True)
+            .at[p, f1]
+            .set(True)
+            .at[f2, p]
+            .set(True)
+            .at[p, f2]
+            .set(True)
+        )
+        ages = (
+            s.ages.at[f1, f2]
+            .set(0)
+            .at[f2, f1]
+            .set(0)
+            .at[f1, p]
+            .set(0)
+            .at[p, f1]
+            .set(0)
+            .at[f2, p]
+            .set(0)
+            .at[p, f2]
+            .set(0)
+        )
+        return s._replace(
+            positions=positions,
+            errors=errors,
+            node_mask=s.node_mask.at[p].set(True),
+            adjacency=adjacency,
+            ages=ages,
+        )
 
     return jax.lax.cond(do_insert, insert, lambda s: s, state), saturated
 
 
-def grow_batch(state: GNGState, distance_sums: jax.Array, qe: jax.Array, n_valid: jax.Array,
-               qe_max: float, alpha: float, grow_fraction: float) -> tuple[GNGState, jax.Array]:
+def grow_batch(
+    state: GNGState,
+    distance_sums: jax.Array,
+    qe: jax.Array,
+    n_valid: jax.Array,
+    qe_max: float,
+    alpha: float,
+    grow_fraction: float,
+) -> tuple[GNGState, jax.Array]:
     """Batched GROWING: Algorithm 3 at the k highest-error nodes at once (see the module docstring).
 
     ``distance_sums [M]``: per node, the sum of distances of the points it won (its share of
@@ -74,28 +109,49 @@ def grow_batch(state: GNGState, distance_sums: jax.Array, qe: jax.Array, n_valid
     f1 = order
     f2 = jnp.argmax(jnp.where(state.adjacency[f1], state.errors[None, :], -jnp.inf), axis=1)
     picked = (rank < k) & active[f1] & jnp.any(state.adjacency[f1], axis=1)
-    rank_of = jnp.zeros(capacity, jnp.int32).at[f1].set(rank)          # node -> its rank
-    picked_node = jnp.zeros(capacity, bool).at[f1].set(picked)          # node -> picked as f1
+    rank_of = jnp.zeros(capacity, jnp.int32).at[f1].set(rank)  # node -> its rank
+    picked_node = jnp.zeros(capacity, bool).at[f1].set(picked)  # node -> picked as f1
     f2_of_node = jnp.zeros(capacity, jnp.int32).at[f1].set(f2)
     mutual_earlier = picked_node[f2] & (f2_of_node[f2] == f1) & (rank_of[f2] < rank)
     picked = picked & ~mutual_earlier
 
-    free_slots = jnp.argsort(active, stable=True)                       # free slots first
+    free_slots = jnp.argsort(active, stable=True)  # free slots first
     slot = free_slots[jnp.cumsum(picked) - 1]
-    p = jnp.where(picked, slot, capacity)                               # capacity = dropped
+    p = jnp.where(picked, slot, capacity)  # capacity = dropped
     a = jnp.where(picked, f1, capacity)
     b = jnp.where(picked, f2, capacity)
 
-    positions = state.positions.at[p].set(0.5 * (state.positions[f1] + state.positions[f2]),
-                                          mode="drop")
+    positions = state.positions.at[p].set(
+        0.5 * (state.positions[f1] + state.positions[f2]), mode="drop"
+    )
     scale = jnp.zeros(capacity, bool).at[a].set(True, mode="drop").at[b].set(True, mode="drop")
     errors = jnp.where(scale, alpha * state.errors, state.errors).at[p].set(0.0, mode="drop")
     node_mask = state.node_mask.at[p].set(True, mode="drop")
-    adjacency = (state.adjacency.at[a, b].set(False, mode="drop").at[b, a].set(False, mode="drop")
-                 .at[a, p].set(True, mode="drop").at[p, a].set(True, mode="drop")
-                 .at[b, p].set(True, mode="drop").at[p, b].set(True, mode="drop"))
+    adjacency = (
+        state.adjacency.at[a, b]
+        .set(False, mode="drop")
+        .at[b, a]
+        .set(False, mode="drop")
+        .at[a, p]
+        .set(True, mode="drop")
+        .at[p, a]
+        .set(True, mode="drop")
+        .at[b, p]
+        .set(True, mode="drop")
+        .at[p, b]
+        .set(True, mode="drop")
+    )
     ages = jnp.where(adjacency, state.ages, 0)
-    ages = (ages.at[a, p].set(0, mode="drop").at[p, a].set(0, mode="drop")
-            .at[b, p].set(0, mode="drop").at[p, b].set(0, mode="drop"))
-    return state._replace(positions=positions, errors=errors, node_mask=node_mask,
-                          adjacency=adjacency, ages=ages), saturated
+    ages = (
+        ages.at[a, p]
+        .set(0, mode="drop")
+        .at[p, a]
+        .set(0, mode="drop")
+        .at[b, p]
+        .set(0, mode="drop")
+        .at[p, b]
+        .set(0, mode="drop")
+    )
+    return state._replace(
+        positions=positions, errors=errors, node_mask=node_mask, adjacency=adjacency, ages=ages
+    ), saturated

@@ -1,4 +1,5 @@
-"""The two nearest nodes of every point (Alg. 2 step I, batched) and the quantization error (Eq. 3.1).
+"""The two nearest nodes of every point (Alg. 2 step I, batched) and the quantization error (Eq.
+3.1).
 
 This is the hot path of BC-GNG and of every QE evaluation, so it is written for XLA on CPU:
 
@@ -83,8 +84,13 @@ def _exact_top2(points_t, positions, node_mask):
     return s1, jnp.where(jnp.isinf(d2), s1, s2)
 
 
-def nearest_two(points: jax.Array, positions: jax.Array, node_mask: jax.Array,
-                exact: bool = False, points_t: jax.Array | None = None) -> Winners:
+def nearest_two(
+    points: jax.Array,
+    positions: jax.Array,
+    node_mask: jax.Array,
+    exact: bool = False,
+    points_t: jax.Array | None = None,
+) -> Winners:
     """Closest and second-closest active node of each of ``points [N, D]`` (Alg. 2 step I).
 
     Needs at least one active node. Rows of masked points get valid but meaningless winners;
@@ -106,8 +112,9 @@ def nearest_distance(points: jax.Array, positions: jax.Array, node_mask: jax.Arr
         d2 = jnp.where(node_mask[m], _sq_dist_to_node(positions[m], points_t), jnp.inf)
         return jnp.minimum(best, d2)
 
-    best = jax.lax.fori_loop(0, _active_range(node_mask), body,
-                             jnp.full(points.shape[0], jnp.inf, jnp.float32))
+    best = jax.lax.fori_loop(
+        0, _active_range(node_mask), body, jnp.full(points.shape[0], jnp.inf, jnp.float32)
+    )
     return jnp.sqrt(best)
 
 
@@ -118,9 +125,11 @@ def masked_mean(values: jax.Array, mask: jax.Array) -> jax.Array:
     return jnp.where(count > 0, total / jnp.maximum(count, 1), jnp.nan).astype(jnp.float32)
 
 
-def quantization_error(positions: jax.Array, node_mask: jax.Array, points: jax.Array,
-                       mask: jax.Array) -> jax.Array:
-    """Eq. 3.1: QE = (1/N) sum over valid points of ||x_s1 - xi||, the mean distance to the closest node.
+def quantization_error(
+    positions: jax.Array, node_mask: jax.Array, points: jax.Array, mask: jax.Array
+) -> jax.Array:
+    """Eq. 3.1: QE = (1/N) sum over valid points of ||x_s1 - xi||, the mean distance to the closest
+    node.
 
     ``positions [M, D]``, ``node_mask [M]``, ``points [N, D]``, ``mask [N]``; non-finite points
     count as masked. NaN when no point is valid. Works under ``jit``.
@@ -128,5 +137,7 @@ def quantization_error(positions: jax.Array, node_mask: jax.Array, points: jax.A
     points = jnp.asarray(points, jnp.float32)
     mask = jnp.asarray(mask, bool) & jnp.all(jnp.isfinite(points), axis=-1)
     points = jnp.where(mask[:, None], points, 0.0)
-    return masked_mean(nearest_distance(points, jnp.asarray(positions, jnp.float32),
-                                        jnp.asarray(node_mask, bool)), mask)
+    return masked_mean(
+        nearest_distance(points, jnp.asarray(positions, jnp.float32), jnp.asarray(node_mask, bool)),
+        mask,
+    )

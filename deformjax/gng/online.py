@@ -1,4 +1,5 @@
-"""Online GNG and C-GNG: Algorithm 2 (ADAPTATION per sample), Algorithm 1 (GNG), Algorithm 4 (C-GNG).
+"""Online GNG and C-GNG: Algorithm 2 (ADAPTATION per sample), Algorithm 1 (GNG), Algorithm 4
+(C-GNG).
 
 Organisation:
 
@@ -42,7 +43,7 @@ class OnlineParams(NamedTuple):
     max_age: int
     decay: float
     qe_max: float
-    sigma_m: float          # kernel sigma in the points' unit; 0 = no outlier weight
+    sigma_m: float  # kernel sigma in the points' unit; 0 = no outlier weight
     remove_isolated: bool
 
 
@@ -67,11 +68,12 @@ def _two_nearest(d2: jax.Array, mask: jax.Array):
     capacity = d2.shape[0]
     low = (1 << max(1, (capacity - 1).bit_length())) - 1
     keys = (jax.lax.bitcast_convert_type(jnp.minimum(d2, 3.0e38), jnp.int32) & ~low) | jnp.arange(
-        capacity, dtype=jnp.int32)
+        capacity, dtype=jnp.int32
+    )
     keys = jnp.where(mask, keys, _BIG)
     k1 = jnp.min(keys)
     k2 = jnp.min(jnp.where(keys == k1, _BIG, keys))
-    return k1 & low, jnp.where(k2 == _BIG, k1, k2) & low   # one active node: s2 == s1
+    return k1 & low, jnp.where(k2 == _BIG, k1, k2) & low  # one active node: s2 == s1
 
 
 def adapt_sample(state: GNGState, xi: jax.Array, p: OnlineParams) -> GNGState:
@@ -79,16 +81,16 @@ def adapt_sample(state: GNGState, xi: jax.Array, p: OnlineParams) -> GNGState:
     x, mask = state.positions, state.node_mask
     diff = xi[None, :] - x
     d2 = jnp.sum(diff * diff, axis=-1)
-    s1, s2 = _two_nearest(d2, mask)                                       # I
-    errors = state.errors.at[s1].add(d2[s1])                              # II
-    weight = outlier_weight(jnp.sqrt(d2[s1]), p.qe_max, p.sigma_m)       # Eq. 3.2
+    s1, s2 = _two_nearest(d2, mask)  # I
+    errors = state.errors.at[s1].add(d2[s1])  # II
+    weight = outlier_weight(jnp.sqrt(d2[s1]), p.qe_max, p.sigma_m)  # Eq. 3.2
     neighbours = state.adjacency[s1]
-    x = x + p.eps_n * diff * neighbours[:, None]                          # IV
-    x = x.at[s1].add(weight * p.eps_b * diff[s1])                         # III / Eq. 3.4
-    row = neighbours.at[s2].set(s2 != s1)                                 # V (no self loop)
+    x = x + p.eps_n * diff * neighbours[:, None]  # IV
+    x = x.at[s1].add(weight * p.eps_b * diff[s1])  # III / Eq. 3.4
+    row = neighbours.at[s2].set(s2 != s1)  # V (no self loop)
     row_age = state.ages[s1].at[s2].set(0)
-    row_age = jnp.where(row, row_age + 1, 0)                              # VI
-    keep = row & (row_age <= p.max_age)                                   # VII
+    row_age = jnp.where(row, row_age + 1, 0)  # VI
+    keep = row & (row_age <= p.max_age)  # VII
     row_age = jnp.where(keep, row_age, 0)
     adjacency = state.adjacency.at[s1, :].set(keep).at[:, s1].set(keep)
     ages = state.ages.at[s1, :].set(row_age).at[:, s1].set(row_age)
@@ -96,22 +98,34 @@ def adapt_sample(state: GNGState, xi: jax.Array, p: OnlineParams) -> GNGState:
         isolated = mask & ~jnp.any(adjacency, axis=1)
         mask = mask & ~isolated
         errors = jnp.where(isolated, 0.0, errors)
-    return state._replace(positions=x, errors=errors * p.decay, node_mask=mask,
-                          adjacency=adjacency, ages=ages)
+    return state._replace(
+        positions=x, errors=errors * p.decay, node_mask=mask, adjacency=adjacency, ages=ages
+    )
 
 
-def adapt_sequence(state: GNGState, samples: jax.Array, n_use: jax.Array, p: OnlineParams) -> GNGState:
+def adapt_sequence(
+    state: GNGState, samples: jax.Array, n_use: jax.Array, p: OnlineParams
+) -> GNGState:
     """Algorithm 2 on ``samples[0], ..., samples[n_use - 1]`` in order."""
     return jax.lax.fori_loop(0, n_use, lambda j, s: adapt_sample(s, samples[j], p), state)
 
 
-def draw_samples(compact_points: jax.Array, n_valid: jax.Array, key: jax.Array, block: int) -> jax.Array:
+def draw_samples(
+    compact_points: jax.Array, n_valid: jax.Array, key: jax.Array, block: int
+) -> jax.Array:
     """``block`` samples xi ~ P: uniform indices below ``n_valid`` into the compacted valid points."""
     return compact_points[jax.random.randint(key, (block,), 0, n_valid)]
 
 
-def adapt_block(state: GNGState, compact_points: jax.Array, n_valid: jax.Array, key: jax.Array,
-                n_use: jax.Array, block: int, p: OnlineParams) -> GNGState:
+def adapt_block(
+    state: GNGState,
+    compact_points: jax.Array,
+    n_valid: jax.Array,
+    key: jax.Array,
+    n_use: jax.Array,
+    block: int,
+    p: OnlineParams,
+) -> GNGState:
     """Draw ``block`` samples and run Algorithm 2 on the first ``n_use`` of them."""
     return adapt_sequence(state, draw_samples(compact_points, n_valid, key, block), n_use, p)
 
@@ -153,7 +167,9 @@ def grow_gng(points, mask, compact_points, n_valid, key, cfg, max_iters: int):
 
     def body(c):
         s, _, it, sat = c
-        s, refused = growth_iteration(s, compact_points, n_valid, jax.random.fold_in(k_loop, it), cfg)
+        s, refused = growth_iteration(
+            s, compact_points, n_valid, jax.random.fold_in(k_loop, it), cfg
+        )
         return s, _qe(s, points, mask), it + 1, sat | refused
 
     init = (state, jnp.float32(jnp.inf), jnp.int32(0), jnp.bool_(False))
@@ -161,12 +177,15 @@ def grow_gng(points, mask, compact_points, n_valid, key, cfg, max_iters: int):
 
 
 def adapt_cgng(state, points, mask, compact_points, n_valid, key, cfg):
-    """Algorithm 4, lines 6-11: passes of ``n_valid`` samples from the previous graph while QE > QE_max.
+    """Algorithm 4, lines 6-11: passes of ``n_valid`` samples from the previous graph while QE >
+    QE_max.
 
-    Returns (state, qe, iterations). Samples are drawn in blocks of ``lam``; nodes are never removed.
+    Returns (state, qe, iterations). Samples are drawn in blocks of ``lam``; nodes are never
+    removed.
     """
-    p = OnlineParams(cfg.eps_b, cfg.eps_n, cfg.max_age, cfg.decay, cfg.qe_max,
-                     cfg.sigma * cfg.qe_max, False)
+    p = OnlineParams(
+        cfg.eps_b, cfg.eps_n, cfg.max_age, cfg.decay, cfg.qe_max, cfg.sigma * cfg.qe_max, False
+    )
     n_blocks = (n_valid + cfg.lam - 1) // cfg.lam
 
     def one_pass(s, it):
@@ -174,8 +193,9 @@ def adapt_cgng(state, points, mask, compact_points, n_valid, key, cfg):
 
         def block(b, s):
             n_use = jnp.minimum(cfg.lam, n_valid - b * cfg.lam)
-            return adapt_block(s, compact_points, n_valid, jax.random.fold_in(k_pass, b), n_use,
-                               cfg.lam, p)
+            return adapt_block(
+                s, compact_points, n_valid, jax.random.fold_in(k_pass, b), n_use, cfg.lam, p
+            )
 
         return jax.lax.fori_loop(0, n_blocks, block, s)
 

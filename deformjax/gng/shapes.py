@@ -11,7 +11,8 @@ first 40 % of the frames (smoothstep), holds for 20 % and ramps back down. Each 
 ``n_points`` of the material points drawn at random (a different subset per frame, like a depth
 sensor's sampling), with Gaussian noise ``noise_m`` and a fraction ``dropout`` masked out.
 Everything is a pure function of ``seed``. Use it for demos, tests and benchmarks; the ground
-truth (``material_ids``, ``material_positions``) lets :func:`node_drift` score region correspondence.
+truth (``material_ids``, ``material_positions``) lets :func:`node_drift` score region
+correspondence.
 """
 
 from __future__ import annotations
@@ -43,19 +44,27 @@ class SqueezeSequence(NamedTuple):
     dt: float
 
 
-def box_surface(n: int, size_m=(0.07, 0.07, 0.04), seed: int = 0, faces: str = "top+sides") -> np.ndarray:
+def box_surface(
+    n: int, size_m=(0.07, 0.07, 0.04), seed: int = 0, faces: str = "top+sides"
+) -> np.ndarray:
     """``n`` points uniform (by area) on a box's top face and four sides (``faces="all"`` adds the bottom)."""
     lx, ly, lz = size_m
     rng = np.random.default_rng(seed)
     # (area, fixed axis, fixed value); the box spans x, y in [-L/2, L/2], z in [0, lz]
-    spec = [(lx * ly, 2, lz), (ly * lz, 0, lx / 2), (ly * lz, 0, -lx / 2),
-            (lx * lz, 1, ly / 2), (lx * lz, 1, -ly / 2)]
+    spec = [
+        (lx * ly, 2, lz),
+        (ly * lz, 0, lx / 2),
+        (ly * lz, 0, -lx / 2),
+        (lx * lz, 1, ly / 2),
+        (lx * lz, 1, -ly / 2),
+    ]
     if faces == "all":
         spec.append((lx * ly, 2, 0.0))
     areas = np.array([a for a, _, _ in spec])
     face = rng.choice(len(spec), size=n, p=areas / areas.sum())
-    pts = np.column_stack([rng.uniform(-lx / 2, lx / 2, n), rng.uniform(-ly / 2, ly / 2, n),
-                           rng.uniform(0.0, lz, n)])
+    pts = np.column_stack(
+        [rng.uniform(-lx / 2, lx / 2, n), rng.uniform(-ly / 2, ly / 2, n), rng.uniform(0.0, lz, n)]
+    )
     for f, (_, axis, value) in enumerate(spec):
         pts[face == f, axis] = value
     return pts.astype(np.float32)
@@ -81,16 +90,27 @@ def deform(rest: np.ndarray, s: float, size_m=(0.07, 0.07, 0.04)) -> np.ndarray:
     return out
 
 
-def squeezed_cuboid(frames: int = 60, n_points: int = 2000, seed: int = 0, *,
-                    size_m=(0.07, 0.07, 0.04), squeeze: float = 0.3, noise_m: float = 0.0005,
-                    dropout: float = 0.05, material_points: int | None = None,
-                    dt: float = 1.0 / 30.0) -> SqueezeSequence:
-    """The squeezed small-sponge-like sequence (see the module docstring) as a :class:`SqueezeSequence`.
+def squeezed_cuboid(
+    frames: int = 60,
+    n_points: int = 2000,
+    seed: int = 0,
+    *,
+    size_m=(0.07, 0.07, 0.04),
+    squeeze: float = 0.3,
+    noise_m: float = 0.0005,
+    dropout: float = 0.05,
+    material_points: int | None = None,
+    dt: float = 1.0 / 30.0,
+) -> SqueezeSequence:
+    """The squeezed small-sponge-like sequence (see the module docstring) as a
+    :class:`SqueezeSequence`.
 
     ``frames`` T, ``n_points`` N observed per frame, ``material_points`` P (default 2 N).
     """
     if frames < 1 or n_points < 2:
-        raise ValueError(f"squeezed_cuboid needs frames >= 1 and n_points >= 2, got {frames}, {n_points}")
+        raise ValueError(
+            f"squeezed_cuboid needs frames >= 1 and n_points >= 2, got {frames}, {n_points}"
+        )
     if not 0 <= squeeze < 1 or not 0 <= dropout < 1 or noise_m < 0:
         raise ValueError("squeeze and dropout must be in [0, 1) and noise_m >= 0")
     p = material_points or 2 * n_points
@@ -100,7 +120,9 @@ def squeezed_cuboid(frames: int = 60, n_points: int = 2000, seed: int = 0, *,
     rest = box_surface(p, size_m, seed=int(rng.integers(2**31)))
     s = squeeze_profile(frames, squeeze)
     material = np.stack([deform(rest, st, size_m) for st in s]).astype(np.float32)
-    ids = np.stack([rng.choice(p, size=n_points, replace=False) for _ in range(frames)]).astype(np.int32)
+    ids = np.stack([rng.choice(p, size=n_points, replace=False) for _ in range(frames)]).astype(
+        np.int32
+    )
     obs = np.take_along_axis(material, ids[:, :, None].astype(np.int64), axis=1)
     obs = obs + rng.normal(0.0, noise_m, size=obs.shape)
     masks = rng.uniform(size=(frames, n_points)) >= dropout
@@ -108,8 +130,11 @@ def squeezed_cuboid(frames: int = 60, n_points: int = 2000, seed: int = 0, *,
     return SqueezeSequence(obs.astype(np.float32), masks, ids, rest, material, s, float(dt))
 
 
-def node_drift(positions: np.ndarray, node_mask: np.ndarray, material_positions: np.ndarray) -> np.ndarray:
-    """[T, M] how far each node has drifted from the material it sat on in frame 0 (m; NaN off-mask).
+def node_drift(
+    positions: np.ndarray, node_mask: np.ndarray, material_positions: np.ndarray
+) -> np.ndarray:
+    """[T, M] how far each node has drifted from the material it sat on in frame 0 (m; NaN
+    off-mask).
 
     Each node is anchored at frame 0 to its nearest material point plus the offset between them;
     the drift at frame t is the distance between the node and that anchor carried by the true

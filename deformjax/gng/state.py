@@ -81,8 +81,9 @@ def init_graph(compact_points: jax.Array, n_valid: jax.Array, key: jax.Array, cf
     state = empty_state(cfg.capacity, compact_points.shape[1], cfg)
     positions = state.positions.at[0].set(compact_points[i0]).at[1].set(compact_points[i1])
     adjacency = state.adjacency.at[0, 1].set(True).at[1, 0].set(True)
-    return state._replace(positions=positions, node_mask=state.node_mask.at[:2].set(True),
-                          adjacency=adjacency)
+    return state._replace(
+        positions=positions, node_mask=state.node_mask.at[:2].set(True), adjacency=adjacency
+    )
 
 
 def reset_optimizer(state: GNGState, cfg) -> GNGState:

@@ -1,9 +1,11 @@
 """Readers: every recording becomes a :class:`Recording` of RGB (+ aligned depth) frames.
 
 * :mod:`~deformjax.io.recording`   -- :class:`Recording`, :class:`Frame`, :func:`from_arrays`.
-* :mod:`~deformjax.io.synthetic`   -- :func:`load_synthetic` (the sim's ``load_trajectory``), :func:`read_synthetic`.
+* :mod:`~deformjax.io.synthetic`   -- :func:`load_synthetic` (the sim's ``load_trajectory``),
+  :func:`read_synthetic`.
 * :mod:`~deformjax.io.rosbag`      -- :func:`read_bag`: ROS1/ROS2 bags through ``rosbags``.
-* :mod:`~deformjax.io.realsense`   -- :func:`read_realsense`: RealSense ``.bag`` via optional ``pyrealsense2``.
+* :mod:`~deformjax.io.realsense`   -- :func:`read_realsense`: RealSense ``.bag`` via optional
+  ``pyrealsense2``.
 * :mod:`~deformjax.io.rgbd_folder` -- :func:`read_rgbd_folder` / :func:`write_rgbd_folder`.
 * :mod:`~deformjax.io.images`      -- :func:`read_image_folder` (natural sort), :func:`read_video`.
 * :func:`open_recording`           -- picks the reader from what the path is.
@@ -15,19 +17,41 @@ import os
 from pathlib import Path
 
 from deformjax.io.images import (
-    IMAGE_EXTENSIONS, VIDEO_EXTENSIONS, natural_sort, read_image_folder, read_video, write_video,
+    IMAGE_EXTENSIONS,
+    VIDEO_EXTENSIONS,
+    natural_sort,
+    read_image_folder,
+    read_video,
+    write_video,
 )
 from deformjax.io.realsense import read_realsense
 from deformjax.io.recording import Frame, Recording, from_arrays
 from deformjax.io.rgbd_folder import INTRINSICS_FILE, read_rgbd_folder, write_rgbd_folder
 from deformjax.io.rosbag import is_bag, read_bag
-from deformjax.io.synthetic import NoImagesError, load_synthetic, read_synthetic, trajectory_recording
+from deformjax.io.synthetic import (
+    NoImagesError,
+    load_synthetic,
+    read_synthetic,
+    trajectory_recording,
+)
 
 __all__ = [
-    "Frame", "Recording", "from_arrays", "open_recording",
-    "load_synthetic", "read_synthetic", "trajectory_recording", "NoImagesError",
-    "read_bag", "read_realsense", "read_rgbd_folder", "write_rgbd_folder",
-    "read_image_folder", "read_video", "write_video", "natural_sort",
+    "Frame",
+    "Recording",
+    "from_arrays",
+    "open_recording",
+    "load_synthetic",
+    "read_synthetic",
+    "trajectory_recording",
+    "NoImagesError",
+    "read_bag",
+    "read_realsense",
+    "read_rgbd_folder",
+    "write_rgbd_folder",
+    "read_image_folder",
+    "read_video",
+    "write_video",
+    "natural_sort",
 ]
 
 
@@ -37,9 +61,14 @@ def _is_realsense_bag(path: Path) -> bool:
     try:
         if path.suffix == ".db3":
             import sqlite3
+
             with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as db:
-                return any(name.startswith("/device_0/") for (name,) in db.execute("SELECT name FROM topics"))
+                return any(
+                    name.startswith("/device_0/")
+                    for (name,) in db.execute("SELECT name FROM topics")
+                )
         from rosbags.rosbag1 import Reader
+
         with Reader(path) as reader:
             return any(c.topic.startswith("/device_0/") for c in reader.connections)
     except Exception:
@@ -69,8 +98,14 @@ def open_recording(path: str | os.PathLike, **bag_options) -> Recording:
         files = natural_sort(f.name for f in p.iterdir() if f.suffix == ".npz")
         if len(files) == 1:
             return read_synthetic(p / files[0])
-        raise ValueError(f"{str(p)!r} is not a recording folder (no intrinsics.json, metadata.yaml or images)"
-                         + (f"; it holds {len(files)} trajectory files, give one of them: {files[:5]}" if files else ""))
+        raise ValueError(
+            f"{str(p)!r} is not a recording folder (no intrinsics.json, metadata.yaml or images)"
+            + (
+                f"; it holds {len(files)} trajectory files, give one of them: {files[:5]}"
+                if files
+                else ""
+            )
+        )
     suffix = p.suffix.lower()
     if suffix == ".bag":
         topics_given = any(k.endswith("_topic") for k in bag_options)

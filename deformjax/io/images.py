@@ -1,7 +1,8 @@
 """Color-only recordings: folders of images (natural sort) and video files, read with OpenCV.
 
 * :func:`natural_sort` -- ``frame2.png`` before ``frame10.png`` (numbers compared as numbers).
-* :func:`read_image_folder` -- every ``.png/.jpg/.jpeg/.bmp/.tif/.tiff`` in a folder, in natural order.
+* :func:`read_image_folder` -- every ``.png/.jpg/.jpeg/.bmp/.tif/.tiff`` in a folder, in natural
+  order.
 * :func:`read_video` -- any file ``cv2.VideoCapture`` opens (``.mp4``, ``.avi``, ``.mkv``, ...).
 * :func:`imread_rgb` / :func:`imread_depth` -- one file, with an error that names it.
 
@@ -25,8 +26,10 @@ VIDEO_EXTENSIONS = (".mp4", ".avi", ".mkv", ".mov", ".webm", ".m4v", ".mpg", ".m
 
 def natural_sort(names):
     """``names`` sorted with digit runs compared as integers (``img2`` < ``img10``)."""
+
     def key(name):
         return [int(p) if p.isdigit() else p.lower() for p in re.split(r"(\d+)", os.fspath(name))]
+
     return sorted(names, key=key)
 
 
@@ -34,16 +37,21 @@ def list_images(folder: str | os.PathLike) -> list[Path]:
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"image folder {str(folder)!r} does not exist")
-    return [folder / n for n in natural_sort(p.name for p in folder.iterdir()
-                                              if p.suffix.lower() in IMAGE_EXTENSIONS and p.is_file())]
+    return [
+        folder / n
+        for n in natural_sort(
+            p.name for p in folder.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS and p.is_file()
+        )
+    ]
 
 
 def imread_rgb(path: str | os.PathLike) -> np.ndarray:
     """``[H,W,3] uint8`` RGB of an image file; an unreadable file raises ``ValueError`` naming it."""
     img = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise ValueError(f"cannot read image {os.fspath(path)!r} (missing, empty or not an image OpenCV "
-                         f"decodes)")
+        raise ValueError(
+            f"cannot read image {os.fspath(path)!r} (missing, empty or not an image OpenCV decodes)"
+        )
     if img.dtype == np.uint16:
         img = (img >> 8).astype(np.uint8)
     if img.ndim == 2:
@@ -57,10 +65,14 @@ def imread_depth(path: str | os.PathLike) -> np.ndarray:
     """``[H,W] uint16`` of a single-channel 16-bit depth PNG (or TIFF); errors name the file."""
     img = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise ValueError(f"cannot read depth image {os.fspath(path)!r} (missing, empty or not an image)")
+        raise ValueError(
+            f"cannot read depth image {os.fspath(path)!r} (missing, empty or not an image)"
+        )
     if img.ndim != 2 or img.dtype != np.uint16:
-        raise ValueError(f"depth image {os.fspath(path)!r} must be single-channel 16-bit "
-                         f"(got {img.dtype} with shape {img.shape}); save depth as uint16 PNG")
+        raise ValueError(
+            f"depth image {os.fspath(path)!r} must be single-channel 16-bit "
+            f"(got {img.dtype} with shape {img.shape}); save depth as uint16 PNG"
+        )
     return img
 
 
@@ -68,7 +80,9 @@ def read_image_folder(folder: str | os.PathLike, fps: float = 30.0) -> Recording
     """A color-only :class:`Recording` of the images in ``folder`` (natural sort)."""
     paths = list_images(folder)
     if not paths:
-        raise ValueError(f"image folder {os.fspath(folder)!r} holds no images ({', '.join(IMAGE_EXTENSIONS)})")
+        raise ValueError(
+            f"image folder {os.fspath(folder)!r} holds no images ({', '.join(IMAGE_EXTENSIONS)})"
+        )
 
     def frames():
         for t, p in enumerate(paths):
@@ -84,7 +98,9 @@ def read_video(path: str | os.PathLike, fps: float | None = None) -> Recording:
         raise FileNotFoundError(f"video {path!r} does not exist")
     cap = cv2.VideoCapture(path)
     if not cap.isOpened():
-        raise ValueError(f"cannot open video {path!r} (not a video OpenCV's FFmpeg backend decodes)")
+        raise ValueError(
+            f"cannot open video {path!r} (not a video OpenCV's FFmpeg backend decodes)"
+        )
     n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
     file_fps = cap.get(cv2.CAP_PROP_FPS)
     cap.release()
@@ -110,7 +126,9 @@ def read_video(path: str | os.PathLike, fps: float | None = None) -> Recording:
     return Recording(source=path, num_frames=n, dt=1.0 / fps, frame_fn=frames)
 
 
-def write_video(path: str | os.PathLike, rgb: np.ndarray, fps: float = 30.0, fourcc: str = "FFV1") -> None:
+def write_video(
+    path: str | os.PathLike, rgb: np.ndarray, fps: float = 30.0, fourcc: str = "FFV1"
+) -> None:
     """Write ``rgb [T,H,W,3] uint8`` as a video (default FFV1: lossless, so it reads back exactly)."""
     rgb = np.asarray(rgb)
     T, H, W, _ = rgb.shape

@@ -1,6 +1,7 @@
 """RealSense SDK recordings (``.bag``, or ``.db3`` from librealsense >= 2.57, written by
-``rs.config.enable_record_to_file``, ``rs.recorder`` or the RealSense Viewer), played back with ``pyrealsense2`` (optional extra ``deformjax[realsense]``;
-it needs the system's libusb). ``pyrealsense2`` is imported only when a recording is read.
+``rs.config.enable_record_to_file``, ``rs.recorder`` or the RealSense Viewer), played back with
+``pyrealsense2`` (optional extra ``deformjax[realsense]``; it needs the system's libusb).
+``pyrealsense2`` is imported only when a recording is read.
 
 Depth is aligned to color with ``rs.align(rs.stream.color)`` (as the realsense2_camera node's
 ``aligned_depth_to_color`` topic, which the thesis used, Section 3.2.2); the depth scale comes from
@@ -25,7 +26,8 @@ def _import_pyrealsense2():
             "reading RealSense recordings needs pyrealsense2, which is not installed: "
             "pip install 'deformjax[realsense]' (it needs the system's libusb, e.g. "
             "apt-get install libusb-1.0-0). Alternatively read the .bag with rosbags: "
-            "deformjax.io.read_bag(path, color_topic=..., depth_topic=...)") from err
+            "deformjax.io.read_bag(path, color_topic=..., depth_topic=...)"
+        ) from err
     return rs
 
 
@@ -55,12 +57,16 @@ def read_realsense(path: str | os.PathLike, max_frames: int | None = None) -> Re
             kinds = {s.stream_type() for s in profile.get_streams()}
             if not {rs.stream.color, rs.stream.depth} <= kinds:
                 pipeline.stop()
-                raise ValueError(f"RealSense recording {path!r} lacks a color or depth stream "
-                                 f"(has {sorted(str(k) for k in kinds)})")
+                raise ValueError(
+                    f"RealSense recording {path!r} lacks a color or depth stream "
+                    f"(has {sorted(str(k) for k in kinds)})"
+                )
             profile.get_device().as_playback().set_real_time(False)
             return pipeline, profile
-        raise ValueError(f"cannot play back {path!r} with pyrealsense2 ({err}); does it hold color "
-                         f"and depth streams?") from err
+        raise ValueError(
+            f"cannot play back {path!r} with pyrealsense2 ({err}); does it hold color "
+            f"and depth streams?"
+        ) from err
 
     def to_rgb(color) -> np.ndarray:
         img = np.asanyarray(color.get_data()).copy()
@@ -102,5 +108,12 @@ def read_realsense(path: str | os.PathLike, max_frames: int | None = None) -> Re
         finally:
             pipeline.stop()
 
-    return Recording(source=path, num_frames=n, dt=1.0 / fps, frame_fn=frames, intrinsics=K,
-                     depth_scale=float(depth_scale), meta={"frame_count_estimated": True})
+    return Recording(
+        source=path,
+        num_frames=n,
+        dt=1.0 / fps,
+        frame_fn=frames,
+        intrinsics=K,
+        depth_scale=float(depth_scale),
+        meta={"frame_count_estimated": True},
+    )

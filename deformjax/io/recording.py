@@ -1,4 +1,5 @@
-"""The common form every reader returns: a :class:`Recording` of color (and optionally depth) frames.
+"""The common form every reader returns: a :class:`Recording` of color (and optionally depth)
+frames.
 
 A recording is re-iterable and lazy: ``for frame in rec.frames():`` decodes one frame at a time, so
 an 800-frame 640x480 recording never has to sit in memory whole (``rec.load()`` stacks it when it
@@ -18,7 +19,8 @@ scene, e.g. the synthetic world's object color, a suggested depth range, ground 
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, Iterator, NamedTuple
+from collections.abc import Callable, Iterator
+from typing import NamedTuple
 
 import numpy as np
 
@@ -57,7 +59,8 @@ class Recording:
                 raise ValueError(
                     f"{self.source}: frame {t} has color {frame.rgb.shape[1]}x{frame.rgb.shape[0]} but depth "
                     f"{frame.depth.shape[1]}x{frame.depth.shape[0]}; depth must be aligned to color "
-                    f"(record the aligned_depth_to_color topic, or align with rs.align)")
+                    f"(record the aligned_depth_to_color topic, or align with rs.align)"
+                )
             yield frame
 
     def load(self, limit: int | None = None) -> tuple[np.ndarray, np.ndarray | None]:
@@ -71,13 +74,22 @@ class Recording:
 
     def require_depth(self, what: str = "this step") -> None:
         if not self.has_depth or self.intrinsics is None:
-            raise ValueError(f"{self.source} is a color-only recording (no depth or intrinsics); {what} "
-                             f"needs RGB-D: use `deformjax track-video` for the 2-D path")
+            raise ValueError(
+                f"{self.source} is a color-only recording (no depth or intrinsics); {what} "
+                f"needs RGB-D: use `deformjax track-video` for the 2-D path"
+            )
 
 
-def from_arrays(rgb: np.ndarray, depth: np.ndarray | None = None, intrinsics: np.ndarray | None = None,
-                depth_scale: float | None = None, dt: float = 1 / 30, source: str = "<arrays>",
-                meta: dict | None = None, joint_states: dict | None = None) -> Recording:
+def from_arrays(
+    rgb: np.ndarray,
+    depth: np.ndarray | None = None,
+    intrinsics: np.ndarray | None = None,
+    depth_scale: float | None = None,
+    dt: float = 1 / 30,
+    source: str = "<arrays>",
+    meta: dict | None = None,
+    joint_states: dict | None = None,
+) -> Recording:
     """A :class:`Recording` over in-memory arrays ``rgb [T,H,W,3]`` (+ ``depth [T,H,W]``)."""
     rgb = np.asarray(rgb)
     if rgb.ndim != 4 or rgb.shape[-1] != 3:
@@ -91,6 +103,13 @@ def from_arrays(rgb: np.ndarray, depth: np.ndarray | None = None, intrinsics: np
         for t in range(rgb.shape[0]):
             yield Frame(rgb[t], None if depth is None else depth[t], t * dt)
 
-    return Recording(source=source, num_frames=rgb.shape[0], dt=float(dt), frame_fn=frames,
-                     intrinsics=None if intrinsics is None else np.asarray(intrinsics, np.float64),
-                     depth_scale=depth_scale, joint_states=joint_states, meta=dict(meta or {}))
+    return Recording(
+        source=source,
+        num_frames=rgb.shape[0],
+        dt=float(dt),
+        frame_fn=frames,
+        intrinsics=None if intrinsics is None else np.asarray(intrinsics, np.float64),
+        depth_scale=depth_scale,
+        joint_states=joint_states,
+        meta=dict(meta or {}),
+    )

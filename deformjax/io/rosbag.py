@@ -40,15 +40,18 @@ def _import_rosbags():
         from rosbags.image import message_to_cvimage
         from rosbags.typesys import Stores, get_typestore
     except ImportError as err:  # pragma: no cover - rosbags is in the test extra
-        raise ImportError("reading ROS bags needs rosbags and rosbags-image: "
-                          "pip install 'deformjax[ros]'") from err
+        raise ImportError(
+            "reading ROS bags needs rosbags and rosbags-image: pip install 'deformjax[ros]'"
+        ) from err
     return AnyReader, message_to_cvimage, get_typestore(Stores.ROS2_HUMBLE)
 
 
 def is_bag(path: str | os.PathLike) -> bool:
     """A ROS1 ``.bag`` file or a ROS2 bag folder (``metadata.yaml``) / ``.db3`` / ``.mcap`` file."""
     p = Path(path)
-    return (p.is_file() and p.suffix in (".bag", ".db3", ".mcap")) or (p.is_dir() and (p / "metadata.yaml").exists())
+    return (p.is_file() and p.suffix in (".bag", ".db3", ".mcap")) or (
+        p.is_dir() and (p / "metadata.yaml").exists()
+    )
 
 
 def _bag_path(path: Path) -> Path:
@@ -65,17 +68,25 @@ def _nearest(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 def _intrinsics(msg) -> np.ndarray:
     k = getattr(msg, "k", None)
     if k is None:
-        k = getattr(msg, "K")
+        k = msg.K
     return np.asarray(k, np.float64).reshape(3, 3)
 
 
-def read_bag(path: str | os.PathLike, *, color_topic: str = COLOR_TOPIC, depth_topic: str | None = DEPTH_TOPIC,
-             info_topic: str = INFO_TOPIC, joint_topic: str | None = JOINT_TOPIC,
-             joint_names: list[str] | None = None, depth_scale: float = 0.001,
-             max_sync_s: float = 0.02) -> Recording:
+def read_bag(
+    path: str | os.PathLike,
+    *,
+    color_topic: str = COLOR_TOPIC,
+    depth_topic: str | None = DEPTH_TOPIC,
+    info_topic: str = INFO_TOPIC,
+    joint_topic: str | None = JOINT_TOPIC,
+    joint_names: list[str] | None = None,
+    depth_scale: float = 0.001,
+    max_sync_s: float = 0.02,
+) -> Recording:
     """Read a ROS1/ROS2 bag (see the module docstring). ``depth_topic=None`` reads color only;
-    ``joint_topic=None`` skips joints (a missing default ``/joint_states`` is not an error; a missing
-    ``joint_names`` entry, or a missing joint topic named explicitly, is). A missing image/info topic
+    ``joint_topic=None`` skips joints (a missing default ``/joint_states`` is not an error; a
+    missing ``joint_names`` entry, or a missing joint topic named explicitly, is). A missing
+    image/info topic
     raises ``ValueError`` listing the bag's topics."""
     AnyReader, message_to_cvimage, typestore = _import_rosbags()
     path = Path(path)
@@ -86,7 +97,9 @@ def read_bag(path: str | os.PathLike, *, color_topic: str = COLOR_TOPIC, depth_t
         reader = AnyReader([bag], default_typestore=typestore)
         reader.open()
     except Exception as err:
-        raise ValueError(f"cannot open {str(path)!r} as a ROS1 or ROS2 bag ({type(err).__name__}: {err})") from err
+        raise ValueError(
+            f"cannot open {str(path)!r} as a ROS1 or ROS2 bag ({type(err).__name__}: {err})"
+        ) from err
     try:
         topics = {c.topic: c.msgtype for c in reader.connections}
 
@@ -95,14 +108,19 @@ def read_bag(path: str | os.PathLike, *, color_topic: str = COLOR_TOPIC, depth_t
 
         def missing(what, topic):
             listing = "\n  ".join(f"{t} ({m})" for t, m in sorted(topics.items()))
-            hint = (" (this looks like a RealSense SDK recording: read it with read_realsense)"
-                    if any(t.startswith("/device_0/") for t in topics) else "")
-            return ValueError(f"bag {str(path)!r} has no {what} topic {topic!r}{hint}; pass the right topic "
-                              f"name. Topics in the bag:\n  {listing}")
+            hint = (
+                " (this looks like a RealSense SDK recording: read it with read_realsense)"
+                if any(t.startswith("/device_0/") for t in topics)
+                else ""
+            )
+            return ValueError(
+                f"bag {str(path)!r} has no {what} topic {topic!r}{hint}; pass the right topic "
+                f"name. Topics in the bag:\n  {listing}"
+            )
 
         def resolve(topic, default):
             if topic == default and topic not in topics:
-                alt = ROS2_DRIVER_PREFIX + topic[len("/camera/"):]
+                alt = ROS2_DRIVER_PREFIX + topic[len("/camera/") :]
                 if alt in topics:
                     return alt
             return topic
@@ -111,12 +129,15 @@ def read_bag(path: str | os.PathLike, *, color_topic: str = COLOR_TOPIC, depth_t
         info_topic = resolve(info_topic, INFO_TOPIC)
         depth_topic = resolve(depth_topic, DEPTH_TOPIC) if depth_topic else depth_topic
         for what, topic in (("color", color_topic), ("camera info", info_topic)) + (
-                (("depth", depth_topic),) if depth_topic else ()):
+            (("depth", depth_topic),) if depth_topic else ()
+        ):
             if topic not in topics:
                 raise missing(what, topic)
 
         def stamps(topic):
-            return np.array([ts for _, ts, _ in reader.messages(connections=conns(topic))], np.int64)
+            return np.array(
+                [ts for _, ts, _ in reader.messages(connections=conns(topic))], np.int64
+            )
 
         color_ns = stamps(color_topic)
         if color_ns.size == 0:
@@ -138,8 +159,10 @@ def read_bag(path: str | os.PathLike, *, color_topic: str = COLOR_TOPIC, depth_t
             j = _nearest(color_ns, depth_ns) if depth_ns.size > 1 else np.zeros(color_ns.size, int)
             close = np.abs(depth_ns[j] - color_ns) <= max_sync_s * 1e9
             if not close.any():
-                raise ValueError(f"bag {str(path)!r}: no depth frame within {max_sync_s} s of any color frame; "
-                                 f"raise max_sync_s or check the topics")
+                raise ValueError(
+                    f"bag {str(path)!r}: no depth frame within {max_sync_s} s of any color frame; "
+                    f"raise max_sync_s or check the topics"
+                )
             keep, depth_index = keep[close], j[close]
 
         joint_states = None
@@ -152,8 +175,10 @@ def read_bag(path: str | os.PathLike, *, color_topic: str = COLOR_TOPIC, depth_t
                 lookup = dict(zip(msg.name, np.asarray(msg.position, np.float64)))
                 absent = [n for n in names if n not in lookup]
                 if absent:
-                    raise ValueError(f"bag {str(path)!r}: {joint_topic} has no joints {absent} "
-                                     f"(its joints: {list(msg.name)})")
+                    raise ValueError(
+                        f"bag {str(path)!r}: {joint_topic} has no joints {absent} "
+                        f"(its joints: {list(msg.name)})"
+                    )
                 pos.append([lookup[n] for n in names])
                 jt.append(ts)
             if jt:
@@ -178,7 +203,9 @@ def read_bag(path: str | os.PathLike, *, color_topic: str = COLOR_TOPIC, depth_t
         if img.dtype in (np.float32, np.float64):  # 32FC1 metres
             img = np.nan_to_num(img, nan=0.0, posinf=0.0, neginf=0.0)
             return np.clip(np.round(img / depth_scale), 0, 65535).astype(np.uint16)
-        raise ValueError(f"bag {str(path)!r}: depth encoding {msg.encoding!r} is not 16UC1 or 32FC1")
+        raise ValueError(
+            f"bag {str(path)!r}: depth encoding {msg.encoding!r} is not 16UC1 or 32FC1"
+        )
 
     def frames():
         reader = AnyReader([bag], default_typestore=typestore)
@@ -193,27 +220,40 @@ def read_bag(path: str | os.PathLike, *, color_topic: str = COLOR_TOPIC, depth_t
             depths: dict[int, np.ndarray] = {}
             counters = {color_topic: 0, depth_topic: 0}
             next_k = 0
-            selected = _connections(reader, color_topic) + (_connections(reader, depth_topic) if depth_topic else [])
+            selected = _connections(reader, color_topic) + (
+                _connections(reader, depth_topic) if depth_topic else []
+            )
             for c, _, raw in reader.messages(connections=selected):
                 i = counters[c.topic]
                 counters[c.topic] += 1
                 if c.topic == color_topic and i in want_color:
                     colors[want_color[i]] = np.asarray(
-                        message_to_cvimage(reader.deserialize(raw, c.msgtype), "rgb8"))
+                        message_to_cvimage(reader.deserialize(raw, c.msgtype), "rgb8")
+                    )
                 elif c.topic == depth_topic and i in want_depth:
                     d = decode_depth(reader.deserialize(raw, c.msgtype))
                     for k in want_depth[i]:
                         depths[k] = d
                 while next_k in colors and (depth_index is None or next_k in depths):
-                    yield Frame(colors.pop(next_k), depths.pop(next_k, None),
-                                float((color_ns[keep[next_k]] - t0) * 1e-9))
+                    yield Frame(
+                        colors.pop(next_k),
+                        depths.pop(next_k, None),
+                        float((color_ns[keep[next_k]] - t0) * 1e-9),
+                    )
                     next_k += 1
         finally:
             reader.close()
 
-    return Recording(source=os.fspath(path), num_frames=n, dt=dt, frame_fn=frames, intrinsics=K,
-                     depth_scale=float(depth_scale) if depth_topic else None, joint_states=joint_states,
-                     meta={"dropped_color_frames": int(color_ns.size - n)})
+    return Recording(
+        source=os.fspath(path),
+        num_frames=n,
+        dt=dt,
+        frame_fn=frames,
+        intrinsics=K,
+        depth_scale=float(depth_scale) if depth_topic else None,
+        joint_states=joint_states,
+        meta={"dropped_color_frames": int(color_ns.size - n)},
+    )
 
 
 def _connections(reader, topic):

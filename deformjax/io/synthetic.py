@@ -19,6 +19,7 @@ from deformjax.io.recording import Frame, Recording
 def load_synthetic(path):
     """Load a synthetic trajectory file (``deformjax.sim.store.load_trajectory``)."""
     from deformjax.sim.store import load_trajectory
+
     return load_trajectory(path)
 
 
@@ -28,7 +29,15 @@ def _get(obj, name, default=None):
     return getattr(obj, name, default)
 
 
-GROUND_TRUTH = ("particles", "object_mask", "fingertips", "contact", "cloud", "cloud_mask", "joints")
+GROUND_TRUTH = (
+    "particles",
+    "object_mask",
+    "fingertips",
+    "contact",
+    "cloud",
+    "cloud_mask",
+    "joints",
+)
 
 
 class NoImagesError(ValueError):
@@ -39,8 +48,10 @@ def trajectory_recording(traj, source: str = "<synthetic>") -> Recording:
     """A :class:`Recording` over a loaded synthetic ``Trajectory`` (needs its rendered frames)."""
     rgb, depth = _get(traj, "rgb"), _get(traj, "depth")
     if rgb is None or depth is None:
-        raise NoImagesError(f"{source}: the synthetic trajectory holds no rendered images (it was saved "
-                            f"without them); simulate it again with images to run perception on it")
+        raise NoImagesError(
+            f"{source}: the synthetic trajectory holds no rendered images (it was saved "
+            f"without them); simulate it again with images to run perception on it"
+        )
     rgb, depth = np.asarray(rgb), np.asarray(depth)
     dt = float(_get(traj, "dt", 1 / 30))
     meta = {}
@@ -61,6 +72,7 @@ def trajectory_recording(traj, source: str = "<synthetic>") -> Recording:
     if "object_color" not in meta and meta.get("object_name"):
         try:
             from deformjax.sim.objects import get_spec
+
             meta["object_color"] = get_spec(str(meta["object_name"])).color_rgb
         except (ImportError, ValueError):
             pass
@@ -73,9 +85,15 @@ def trajectory_recording(traj, source: str = "<synthetic>") -> Recording:
         for t in range(rgb.shape[0]):
             yield Frame(rgb[t], depth[t], t * dt)
 
-    return Recording(source=source, num_frames=rgb.shape[0], dt=dt, frame_fn=frames,
-                     intrinsics=np.asarray(_get(traj, "intrinsics"), np.float64),
-                     depth_scale=float(_get(traj, "depth_scale")), meta=meta)
+    return Recording(
+        source=source,
+        num_frames=rgb.shape[0],
+        dt=dt,
+        frame_fn=frames,
+        intrinsics=np.asarray(_get(traj, "intrinsics"), np.float64),
+        depth_scale=float(_get(traj, "depth_scale")),
+        meta=meta,
+    )
 
 
 def read_synthetic(path: str | os.PathLike) -> Recording:

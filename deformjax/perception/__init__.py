@@ -1,7 +1,8 @@
 """Perception: RGB-D frames to the object's point cloud and the fingertips' poses (thesis
 Sections 3.2.2 and 4.3.1), with OpenCV.
 
-* :mod:`~deformjax.perception.segmentation` -- :class:`Segmenter` (HSV back-projection + depth crop).
+* :mod:`~deformjax.perception.segmentation` -- :class:`Segmenter` (HSV back-projection + depth
+  crop).
 * :mod:`~deformjax.perception.cloud`        -- :func:`point_cloud`, :func:`organized_cloud`,
   :func:`silhouette_points` (the 2-D path).
 * :mod:`~deformjax.perception.markers`      -- ArUco detection, PnP + depth-plane refinement,
@@ -9,26 +10,62 @@ Sections 3.2.2 and 4.3.1), with OpenCV.
 * :mod:`~deformjax.perception.gaps`         -- :func:`fill_gaps` (Section 4.3.1's interpolation).
 * :mod:`~deformjax.perception.sequence`     -- :func:`observe_rgbd` / :func:`observe_color`: a whole
   recording to padded clouds (+ poses), and :func:`make_segmenter` (the set-up from ROI/metadata).
-* :mod:`~deformjax.perception.overlay`      -- graphs drawn on color frames (the 2-D path's PNG strip).
+* :mod:`~deformjax.perception.overlay`      -- graphs drawn on color frames (the 2-D path's PNG
+  strip).
 
 Conventions: images RGB ``uint8``; depth ``uint16`` aligned to color with ``depth_scale`` metres
 per unit (0 = no measurement); camera frame x right, y down, z forward (m); poses are position +
 quaternion ``(w, x, y, z)``.
 """
 
-from deformjax.perception.cloud import organized_cloud, point_cloud, silhouette_points, subsample_indices
+from deformjax.perception.cloud import (
+    organized_cloud,
+    point_cloud,
+    silhouette_points,
+    subsample_indices,
+)
 from deformjax.perception.gaps import fill_gaps
 from deformjax.perception.markers import (
-    MarkerConfig, custom_dictionary, detect_fingertips, detect_markers, fingertip_poses,
-    quaternion_to_rotation, rotation_angle_deg, rotation_to_quaternion,
+    MarkerConfig,
+    custom_dictionary,
+    detect_fingertips,
+    detect_markers,
+    fingertip_poses,
+    quaternion_to_rotation,
+    rotation_angle_deg,
+    rotation_to_quaternion,
 )
 from deformjax.perception.segmentation import Segmenter, color_mask, depth_mask, hs_histogram, iou
-from deformjax.perception.sequence import ColorObservation, RGBDObservation, make_segmenter, observe_color, observe_rgbd
+from deformjax.perception.sequence import (
+    ColorObservation,
+    RGBDObservation,
+    make_segmenter,
+    observe_color,
+    observe_rgbd,
+)
 
 __all__ = [
-    "Segmenter", "color_mask", "depth_mask", "hs_histogram", "iou",
-    "organized_cloud", "point_cloud", "silhouette_points", "subsample_indices",
-    "MarkerConfig", "custom_dictionary", "detect_markers", "detect_fingertips", "fingertip_poses",
-    "rotation_to_quaternion", "quaternion_to_rotation", "rotation_angle_deg", "fill_gaps",
-    "make_segmenter", "observe_rgbd", "observe_color", "RGBDObservation", "ColorObservation",
+    "Segmenter",
+    "color_mask",
+    "depth_mask",
+    "hs_histogram",
+    "iou",
+    "organized_cloud",
+    "point_cloud",
+    "silhouette_points",
+    "subsample_indices",
+    "MarkerConfig",
+    "custom_dictionary",
+    "detect_markers",
+    "detect_fingertips",
+    "fingertip_poses",
+    "rotation_to_quaternion",
+    "quaternion_to_rotation",
+    "rotation_angle_deg",
+    "fill_gaps",
+    "make_segmenter",
+    "observe_rgbd",
+    "observe_color",
+    "RGBDObservation",
+    "ColorObservation",
 ]

@@ -30,20 +30,25 @@ def _prepare(depth: np.ndarray, mask: np.ndarray | None, depth_scale: float):
     if depth.ndim != 2:
         raise ValueError(f"depth must be a single-channel image [H,W], got shape {depth.shape}")
     if not depth_scale or depth_scale <= 0:
-        raise ValueError(f"depth_scale must be the metres per depth unit (> 0), got {depth_scale!r}")
+        raise ValueError(
+            f"depth_scale must be the metres per depth unit (> 0), got {depth_scale!r}"
+        )
     valid = depth > 0
     if mask is not None:
         mask = np.asarray(mask, bool)
         if mask.shape != depth.shape:
-            raise ValueError(f"mask {mask.shape} and depth {depth.shape} differ in size; the mask must "
-                             f"come from color aligned to depth")
+            raise ValueError(
+                f"mask {mask.shape} and depth {depth.shape} differ in size; the mask must "
+                f"come from color aligned to depth"
+            )
         valid &= mask
     depth_m = depth.astype(np.float32) * np.float32(depth_scale)
     return depth_m, valid
 
 
-def organized_cloud(depth: np.ndarray, mask: np.ndarray | None, intrinsics: np.ndarray,
-                    depth_scale: float) -> np.ndarray:
+def organized_cloud(
+    depth: np.ndarray, mask: np.ndarray | None, intrinsics: np.ndarray, depth_scale: float
+) -> np.ndarray:
     """Organized cloud ``[H,W,3]`` float32 (metres, camera frame); NaN outside ``mask`` and where
     depth is 0."""
     depth_m, valid = _prepare(depth, mask, depth_scale)
@@ -59,8 +64,13 @@ def subsample_indices(n: int, max_points: int) -> np.ndarray:
     return (np.arange(max_points, dtype=np.int64) * n) // max_points
 
 
-def point_cloud(depth: np.ndarray, mask: np.ndarray | None, intrinsics: np.ndarray, depth_scale: float,
-                max_points: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+def point_cloud(
+    depth: np.ndarray,
+    mask: np.ndarray | None,
+    intrinsics: np.ndarray,
+    depth_scale: float,
+    max_points: int = 4096,
+) -> tuple[np.ndarray, np.ndarray]:
     """Padded cloud of the masked depth: ``points [max_points,3]`` float32 metres and
     ``valid [max_points]`` bool. An empty mask (object not in view) or all-zero depth gives an
     all-False ``valid``, never an error; callers read ``valid.any()`` as the "object seen" flag."""
@@ -75,8 +85,8 @@ def point_cloud(depth: np.ndarray, mask: np.ndarray | None, intrinsics: np.ndarr
     xyz = cv2.depthTo3d(depth_m, check_intrinsics(intrinsics), mask=valid.view(np.uint8))
     xyz = xyz.reshape(-1, 4)[:, :3]  # masked pixels, raster order
     keep = subsample_indices(n, max_points)
-    points[:keep.size] = xyz[keep]
-    ok[:keep.size] = True
+    points[: keep.size] = xyz[keep]
+    ok[: keep.size] = True
     return points, ok
 
 
@@ -90,7 +100,7 @@ def silhouette_points(mask: np.ndarray, max_points: int = 2048) -> tuple[np.ndar
     points = np.zeros((max_points, 2), np.float32)
     ok = np.zeros(max_points, bool)
     keep = subsample_indices(u.size, max_points)
-    points[:keep.size, 0] = u[keep]
-    points[:keep.size, 1] = v[keep]
-    ok[:keep.size] = True
+    points[: keep.size, 0] = u[keep]
+    points[: keep.size, 1] = v[keep]
+    ok[: keep.size] = True
     return points, ok

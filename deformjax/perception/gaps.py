@@ -12,20 +12,26 @@ last available orientation estimation").
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
 
-def fill_gaps(poses: np.ndarray, valid: np.ndarray, names: Sequence[str] | None = None,
-              on_missing: str = "raise") -> np.ndarray:
+def fill_gaps(
+    poses: np.ndarray,
+    valid: np.ndarray,
+    names: Sequence[str] | None = None,
+    on_missing: str = "raise",
+) -> np.ndarray:
     """Filled copy of ``poses [T,F,7]`` (see module docstring). A column ``f`` with no valid frame
     raises ``ValueError`` naming ``names[f]`` (``on_missing="raise"``) or becomes position 0 with
     the identity quaternion (1, 0, 0, 0) (``on_missing="zeros"``)."""
     poses = np.array(poses, np.float64)
     valid = np.asarray(valid, bool)
     if poses.ndim != 3 or poses.shape[2] != 7 or valid.shape != poses.shape[:2]:
-        raise ValueError(f"poses must be [T,F,7] with valid [T,F], got {poses.shape} and {valid.shape}")
+        raise ValueError(
+            f"poses must be [T,F,7] with valid [T,F], got {poses.shape} and {valid.shape}"
+        )
     if on_missing not in ("raise", "zeros"):
         raise ValueError(f"on_missing must be 'raise' or 'zeros', got {on_missing!r}")
     T, F, _ = poses.shape
@@ -38,7 +44,8 @@ def fill_gaps(poses: np.ndarray, valid: np.ndarray, names: Sequence[str] | None 
                 raise ValueError(
                     f"{names[f]} was never detected in {T} frames: check that its marker is in view "
                     f"and that the dictionary, border bits and marker ids match the printed markers "
-                    f"(or allow missing fingers, which writes zeros with valid=False)")
+                    f"(or allow missing fingers, which writes zeros with valid=False)"
+                )
             poses[:, f] = 0.0
             poses[:, f, 3] = 1.0  # identity orientation: a valid quaternion, never NaN downstream
             continue

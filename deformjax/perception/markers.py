@@ -1,4 +1,5 @@
-"""Fingertip poses from square fiducial markers (thesis Section 4.3.1, "Fingertips Pose Estimation").
+"""Fingertip poses from square fiducial markers (thesis Section 4.3.1, "Fingertips Pose
+Estimation").
 
 The thesis detects ARTag-style markers (1.8 cm, 1-bit border, 5x5-bit pattern) with
 ar_track_alvar: a square blob detector finds candidates, the pattern is decoded, the four corners
@@ -14,7 +15,8 @@ Here the same steps are OpenCV's:
    intersection of the ray through the marker's image centre with that plane, the z axis the plane
    normal (towards the camera), and the x/y axes the directions of the marker's edges after
    intersecting the corner rays with the plane. If too few depth pixels are valid, or the plane
-   disagrees with the marker's known size (edge lengths off by more than 30 %), the PnP pose is kept.
+   disagrees with the marker's known size (edge lengths off by more than 30 %), the PnP pose is
+   kept.
 4. :func:`detect_fingertips` / :func:`fingertip_poses` -- one frame / a sequence, marker ids
    mapped to fingers (ids 0, 1, 2 = fingers 1, 2, 3 by default), then the gaps filled
    (:mod:`deformjax.perception.gaps`).
@@ -32,7 +34,7 @@ border width in bits.
 from __future__ import annotations
 
 import dataclasses
-from typing import Iterable
+from collections.abc import Iterable
 
 import cv2
 import numpy as np
@@ -104,12 +106,21 @@ def marker_object_points(length_m: float) -> np.ndarray:
     return np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]], np.float64)
 
 
-def pnp_pose(corners: np.ndarray, intrinsics: np.ndarray, length_m: float,
-             distortion: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def pnp_pose(
+    corners: np.ndarray,
+    intrinsics: np.ndarray,
+    length_m: float,
+    distortion: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Marker centre ``[3]`` (m) and rotation ``[3,3]`` (marker -> camera) by
     ``cv2.solvePnP(SOLVEPNP_IPPE_SQUARE)``."""
-    ok, rvec, tvec = cv2.solvePnP(marker_object_points(length_m), np.asarray(corners, np.float64),
-                                  check_intrinsics(intrinsics), distortion, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    ok, rvec, tvec = cv2.solvePnP(
+        marker_object_points(length_m),
+        np.asarray(corners, np.float64),
+        check_intrinsics(intrinsics),
+        distortion,
+        flags=cv2.SOLVEPNP_IPPE_SQUARE,
+    )
     if not ok:
         raise RuntimeError("solvePnP failed on a detected marker")
     R, _ = cv2.Rodrigues(rvec)
@@ -118,8 +129,9 @@ def pnp_pose(corners: np.ndarray, intrinsics: np.ndarray, length_m: float,
 
 def _ray(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
     uv = np.atleast_2d(uv)
-    return np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1],
-                     np.ones(len(uv))], axis=1)
+    return np.stack(
+        [(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(uv))], axis=1
+    )
 
 
 def image_centre(corners: np.ndarray) -> np.ndarray:
@@ -142,9 +154,16 @@ def fit_plane(points: np.ndarray, inlier_m: float = 0.003) -> tuple[np.ndarray, 
     return c, n
 
 
-def refine_with_depth(corners: np.ndarray, position: np.ndarray, rotation: np.ndarray,
-                      depth: np.ndarray, intrinsics: np.ndarray, depth_scale: float, length_m: float,
-                      min_depth_pixels: int = 12) -> tuple[np.ndarray, np.ndarray, bool]:
+def refine_with_depth(
+    corners: np.ndarray,
+    position: np.ndarray,
+    rotation: np.ndarray,
+    depth: np.ndarray,
+    intrinsics: np.ndarray,
+    depth_scale: float,
+    length_m: float,
+    min_depth_pixels: int = 12,
+) -> tuple[np.ndarray, np.ndarray, bool]:
     """Plane refinement of a marker pose (see the module docstring); returns
     ``(position, rotation, refined)``."""
     K = check_intrinsics(intrinsics)
@@ -166,7 +185,7 @@ def refine_with_depth(corners: np.ndarray, position: np.ndarray, rotation: np.nd
     z = d[vs, us].astype(np.float64) * depth_scale
     pts = _ray(np.stack([us + x0, vs + y0], axis=1).astype(np.float64), K) * z[:, None]
     c, n = fit_plane(pts)
-    if n @ c > 0:           # normal towards the camera (the camera is at the origin)
+    if n @ c > 0:  # normal towards the camera (the camera is at the origin)
         n = -n
     rays = _ray(np.vstack([centre, corners]), K)
     denom = rays @ n
@@ -197,9 +216,14 @@ def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
     return Rotation.from_quat(np.concatenate([q[..., 1:], q[..., :1]], axis=-1)).as_matrix()
 
 
-def detect_fingertips(rgb: np.ndarray, depth: np.ndarray | None, intrinsics: np.ndarray,
-                      depth_scale: float | None, config: MarkerConfig = MarkerConfig(),
-                      detector: cv2.aruco.ArucoDetector | None = None) -> tuple[np.ndarray, np.ndarray]:
+def detect_fingertips(
+    rgb: np.ndarray,
+    depth: np.ndarray | None,
+    intrinsics: np.ndarray,
+    depth_scale: float | None,
+    config: MarkerConfig = MarkerConfig(),
+    detector: cv2.aruco.ArucoDetector | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """One frame: ``poses [F,7]`` (F = len(config.finger_ids)) and ``seen [F]``; unseen rows are 0."""
     detector = detector or config.detector()
     K = check_intrinsics(intrinsics)
@@ -211,34 +235,52 @@ def detect_fingertips(rgb: np.ndarray, depth: np.ndarray | None, intrinsics: np.
     if use_depth:
         depth = np.asarray(depth)
         if depth.shape[:2] != np.asarray(rgb).shape[:2]:
-            raise ValueError(f"color {np.asarray(rgb).shape[:2]} and depth {depth.shape} differ in size; "
-                             f"the plane refinement needs depth aligned to color")
+            raise ValueError(
+                f"color {np.asarray(rgb).shape[:2]} and depth {depth.shape} differ in size; "
+                f"the plane refinement needs depth aligned to color"
+            )
         if not depth_scale or depth_scale <= 0:
-            raise ValueError(f"depth_scale must be the metres per depth unit (> 0), got {depth_scale!r}")
+            raise ValueError(
+                f"depth_scale must be the metres per depth unit (> 0), got {depth_scale!r}"
+            )
     for f, marker_id in enumerate(config.finger_ids):
         corners = found.get(int(marker_id))
         if corners is None:
             continue
         p, R = pnp_pose(corners, K, config.marker_length_m)
         if use_depth:
-            p, R, _ = refine_with_depth(corners, p, R, depth, K, depth_scale, config.marker_length_m,
-                                        config.min_depth_pixels)
+            p, R, _ = refine_with_depth(
+                corners,
+                p,
+                R,
+                depth,
+                K,
+                depth_scale,
+                config.marker_length_m,
+                config.min_depth_pixels,
+            )
         poses[f, :3] = p
         poses[f, 3:] = rotation_to_quaternion(R)
         seen[f] = True
     return poses, seen
 
 
-def fingertip_poses(rgb_frames: Iterable[np.ndarray], depth_frames: Iterable[np.ndarray] | None,
-                    intrinsics: np.ndarray, depth_scale: float | None,
-                    config: MarkerConfig = MarkerConfig(), on_missing: str = "raise",
-                    progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def fingertip_poses(
+    rgb_frames: Iterable[np.ndarray],
+    depth_frames: Iterable[np.ndarray] | None,
+    intrinsics: np.ndarray,
+    depth_scale: float | None,
+    config: MarkerConfig = MarkerConfig(),
+    on_missing: str = "raise",
+    progress: bool = False,
+) -> tuple[np.ndarray, np.ndarray]:
     """Fingertip marker poses over a sequence, gaps filled (Section 4.3.1).
 
     Returns ``poses [T,F,7]`` float32 (position m + quaternion w,x,y,z; F = 3 fingers by default)
     and ``valid [T,F]`` (where the marker was actually seen). Missing frames: position linearly
-    interpolated, orientation the last one seen, ends held (:func:`~deformjax.perception.gaps.fill_gaps`).
-    A finger whose marker is never seen raises ``ValueError`` naming it (``on_missing="raise"``) or
+    interpolated, orientation the last one seen, ends held
+    (:func:`~deformjax.perception.gaps.fill_gaps`). A finger whose marker is never seen raises
+    ``ValueError`` naming it (``on_missing="raise"``) or
     gets position 0 and the identity quaternion with ``valid`` False (``on_missing="zeros"``)."""
     from deformjax.perception.gaps import fill_gaps
 
@@ -248,19 +290,24 @@ def fingertip_poses(rgb_frames: Iterable[np.ndarray], depth_frames: Iterable[np.
     poses, seen = [], []
     if progress:
         from tqdm import tqdm
+
         rgb_iter = tqdm(rgb_iter, desc="markers", unit="frame")
     for t, rgb in enumerate(rgb_iter):
         depth = next(depth_iter, None) if depth_iter is not None else None
         if depth_iter is not None and depth is None:
-            raise ValueError(f"depth_frames ran out at frame {t}: give one depth frame per color frame")
+            raise ValueError(
+                f"depth_frames ran out at frame {t}: give one depth frame per color frame"
+            )
         p, s = detect_fingertips(rgb, depth, intrinsics, depth_scale, config, detector)
         poses.append(p)
         seen.append(s)
     if not poses:
         raise ValueError("rgb_frames is empty: no frames to detect markers in")
     poses, seen = np.stack(poses), np.stack(seen)
-    names = [f"{FINGER_NAMES[f] if f < 3 else f'finger {f + 1}'} (marker id {i})"
-             for f, i in enumerate(config.finger_ids)]
+    names = [
+        f"{FINGER_NAMES[f] if f < 3 else f'finger {f + 1}'} (marker id {i})"
+        for f, i in enumerate(config.finger_ids)
+    ]
     return fill_gaps(poses, seen, names=names, on_missing=on_missing).astype(np.float32), seen
 
 

@@ -23,19 +23,19 @@ defaults below are OpenCV's back-projection tutorial's (30 hue x 32 saturation b
 threshold 50 of 255), plus a 3 px opening/closing and, optionally (``min_area_px > 0``; off by
 default, it costs ~5 ms a frame), dropping connected components smaller than ``min_area_px``
 (speckles from background pixels of similar hue, which the thesis mentions for the towel; the depth
-crop removes most of them already). Pixels too dark or too grey to have a meaningful hue (V < ``min_value``, S < ``min_saturation``)
-are excluded from the reference and never match.
+crop removes most of them already). Pixels too dark or too grey to have a meaningful hue (V <
+``min_value``, S < ``min_saturation``) are excluded from the reference and never match.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
+from collections.abc import Sequence
 
 import cv2
 import numpy as np
 
-HUE_RANGE = (0, 180)   # OpenCV's 8-bit hue: degrees / 2
+HUE_RANGE = (0, 180)  # OpenCV's 8-bit hue: degrees / 2
 SAT_RANGE = (0, 256)
 
 
@@ -44,9 +44,13 @@ def _check_rgb(rgb: np.ndarray, name: str = "rgb") -> np.ndarray:
     if rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ValueError(f"{name} must be an RGB image [H,W,3], got shape {rgb.shape}")
     if rgb.dtype != np.uint8:
-        raise ValueError(f"{name} must be uint8 (0..255), got {rgb.dtype}; convert it first, e.g. "
-                         f"(img * 255).astype(np.uint8) for float images in [0,1]")
-    return np.ascontiguousarray(rgb)  # OpenCV needs contiguous rows (views such as img[:, ::-1] are not)
+        raise ValueError(
+            f"{name} must be uint8 (0..255), got {rgb.dtype}; convert it first, e.g. "
+            f"(img * 255).astype(np.uint8) for float images in [0,1]"
+        )
+    return np.ascontiguousarray(
+        rgb
+    )  # OpenCV needs contiguous rows (views such as img[:, ::-1] are not)
 
 
 def _check_same_size(rgb: np.ndarray, depth: np.ndarray) -> None:
@@ -54,12 +58,19 @@ def _check_same_size(rgb: np.ndarray, depth: np.ndarray) -> None:
         raise ValueError(
             f"color {rgb.shape[1]}x{rgb.shape[0]} and depth {depth.shape[1]}x{depth.shape[0]} differ "
             f"in size: segmentation needs depth aligned to color (e.g. the realsense2_camera topic "
-            f"aligned_depth_to_color, or rs.align(rs.stream.color) when recording)")
+            f"aligned_depth_to_color, or rs.align(rs.stream.color) when recording)"
+        )
 
 
-def hs_histogram(rgb: np.ndarray, mask: np.ndarray, bins: tuple[int, int] = (30, 32),
-                 min_saturation: int = 40, min_value: int = 40) -> np.ndarray:
-    """Hue-saturation histogram ``[bins_h, bins_s] float32`` of the pixels of ``rgb`` under ``mask``,
+def hs_histogram(
+    rgb: np.ndarray,
+    mask: np.ndarray,
+    bins: tuple[int, int] = (30, 32),
+    min_saturation: int = 40,
+    min_value: int = 40,
+) -> np.ndarray:
+    """Hue-saturation histogram ``[bins_h, bins_s] float32`` of the pixels of ``rgb`` under
+    ``mask``,
     scaled to 0..255 (the reference of the back-projection)."""
     rgb = _check_rgb(rgb)
     mask = np.asarray(mask, bool)
@@ -69,17 +80,29 @@ def hs_histogram(rgb: np.ndarray, mask: np.ndarray, bins: tuple[int, int] = (30,
         raise ValueError(
             f"the reference region has no colored pixels ({int(mask.sum())} pixels selected, none with "
             f"saturation >= {min_saturation} and value >= {min_value}): pick a region of interest inside "
-            f"the object, whose color must be saturated enough to separate it from the scene")
-    hist = cv2.calcHist([hsv], [0, 1], usable.astype(np.uint8), list(bins), [*HUE_RANGE, *SAT_RANGE])
+            f"the object, whose color must be saturated enough to separate it from the scene"
+        )
+    hist = cv2.calcHist(
+        [hsv], [0, 1], usable.astype(np.uint8), list(bins), [*HUE_RANGE, *SAT_RANGE]
+    )
     cv2.normalize(hist, hist, 0, 255, cv2.NORM_MINMAX)
     return hist
 
 
-def color_mask(rgb: np.ndarray, histogram: np.ndarray, *, filter_px: int = 5, threshold: int = 50,
-               morph_px: int = 3, min_saturation: int = 40, min_value: int = 40,
-               min_area_px: int = 0) -> np.ndarray:
+def color_mask(
+    rgb: np.ndarray,
+    histogram: np.ndarray,
+    *,
+    filter_px: int = 5,
+    threshold: int = 50,
+    morph_px: int = 3,
+    min_saturation: int = 40,
+    min_value: int = 40,
+    min_area_px: int = 0,
+) -> np.ndarray:
     """Back-project ``histogram`` onto ``rgb``, convolve with a disc of ``filter_px``, threshold at
-    ``threshold`` (0..255) and keep only pixels with evidence of their own, open and close with a ``morph_px`` ellipse, drop components smaller
+    ``threshold`` (0..255) and keep only pixels with evidence of their own, open and close with a
+    ``morph_px`` ellipse, drop components smaller
     than ``min_area_px``. Returns ``[H,W] bool``."""
     rgb = _check_rgb(rgb)
     hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
@@ -88,7 +111,9 @@ def color_mask(rgb: np.ndarray, histogram: np.ndarray, *, filter_px: int = 5, th
     colored = cv2.inRange(hsv, (0, min_saturation, min_value), (255, 255, 255))
     prob = cv2.bitwise_and(prob, colored)
     if filter_px > 1:
-        disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (filter_px, filter_px)).astype(np.float32)
+        disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (filter_px, filter_px)).astype(
+            np.float32
+        )
         smooth = cv2.filter2D(prob, -1, disc / disc.sum())
     else:
         smooth = prob
@@ -127,13 +152,20 @@ def pixel_rays(shape: tuple[int, int], intrinsics: np.ndarray) -> tuple[np.ndarr
 def check_intrinsics(intrinsics) -> np.ndarray:
     K = np.asarray(intrinsics, np.float64)
     if K.shape != (3, 3) or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise ValueError(f"intrinsics must be a 3x3 camera matrix [[fx,0,cx],[0,fy,cy],[0,0,1]] with "
-                         f"fx, fy > 0, got {K.tolist() if K.size <= 9 else K.shape}")
+        raise ValueError(
+            f"intrinsics must be a 3x3 camera matrix [[fx,0,cx],[0,fy,cy],[0,0,1]] with "
+            f"fx, fy > 0, got {K.tolist() if K.size <= 9 else K.shape}"
+        )
     return K
 
 
-def depth_mask(depth: np.ndarray, depth_scale: float, depth_range: tuple[float, float] | None = None,
-               box_m: Sequence[float] | None = None, intrinsics: np.ndarray | None = None) -> np.ndarray:
+def depth_mask(
+    depth: np.ndarray,
+    depth_scale: float,
+    depth_range: tuple[float, float] | None = None,
+    box_m: Sequence[float] | None = None,
+    intrinsics: np.ndarray | None = None,
+) -> np.ndarray:
     """The crop volume (Section 3.2.2): valid depth (non-zero) with ``near <= z <= far`` metres and,
     when ``box_m = (x_min, x_max, y_min, y_max, z_min, z_max)`` is given, inside that camera-frame
     box (x right, y down, z forward, metres; needs ``intrinsics``). Returns ``[H,W] bool``."""
@@ -141,8 +173,10 @@ def depth_mask(depth: np.ndarray, depth_scale: float, depth_range: tuple[float, 
     if depth.ndim != 2:
         raise ValueError(f"depth must be a single-channel image [H,W], got shape {depth.shape}")
     if not depth_scale or depth_scale <= 0:
-        raise ValueError(f"depth_scale must be the metres per depth unit (> 0, e.g. 0.001 for "
-                         f"millimetres), got {depth_scale!r}")
+        raise ValueError(
+            f"depth_scale must be the metres per depth unit (> 0, e.g. 0.001 for "
+            f"millimetres), got {depth_scale!r}"
+        )
     if depth_range is None and box_m is None:
         return depth > 0
     if box_m is None and depth.dtype == np.uint16:
@@ -173,10 +207,12 @@ def roi_mask(shape: tuple[int, int], roi: Sequence[int]) -> np.ndarray:
         raise ValueError(f"roi must be (x, y, w, h) in pixels, got {roi!r}") from None
     H, W = shape
     if w <= 0 or h <= 0 or x < 0 or y < 0 or x + w > W or y + h > H:
-        raise ValueError(f"roi (x={x}, y={y}, w={w}, h={h}) must be a non-empty rectangle inside the "
-                         f"{W}x{H} image")
+        raise ValueError(
+            f"roi (x={x}, y={y}, w={w}, h={h}) must be a non-empty rectangle inside the "
+            f"{W}x{H} image"
+        )
     mask = np.zeros(shape, bool)
-    mask[y:y + h, x:x + w] = True
+    mask[y : y + h, x : x + w] = True
     return mask
 
 
@@ -207,36 +243,61 @@ class Segmenter:
 
     # --- construction -------------------------------------------------------------------------
     @classmethod
-    def from_sample(cls, rgb: np.ndarray, mask: np.ndarray, *, bins: tuple[int, int] = (30, 32),
-                    depth_range=None, box_m=None, depth_scale=None, intrinsics=None, **params) -> "Segmenter":
+    def from_sample(
+        cls,
+        rgb: np.ndarray,
+        mask: np.ndarray,
+        *,
+        bins: tuple[int, int] = (30, 32),
+        depth_range=None,
+        box_m=None,
+        depth_scale=None,
+        intrinsics=None,
+        **params,
+    ) -> Segmenter:
         """Reference histogram from the pixels of ``rgb`` under ``mask`` (an image of the object)."""
         min_s = params.get("min_saturation", cls.min_saturation)
         min_v = params.get("min_value", cls.min_value)
         hist = hs_histogram(rgb, mask, bins, min_saturation=min_s, min_value=min_v)
         if (depth_range is not None or box_m is not None) and depth_scale is None:
-            raise ValueError("depth_range / box_m are in metres: pass depth_scale (metres per depth unit)")
+            raise ValueError(
+                "depth_range / box_m are in metres: pass depth_scale (metres per depth unit)"
+            )
         if box_m is not None and intrinsics is None:
             raise ValueError("box_m (a camera-frame crop box) needs the camera intrinsics")
         if depth_range is not None:
             near, far = (float(v) for v in depth_range)
             if not 0 <= near < far:
-                raise ValueError(f"depth_range must be (near_m, far_m) with 0 <= near < far, got {depth_range}")
+                raise ValueError(
+                    f"depth_range must be (near_m, far_m) with 0 <= near < far, got {depth_range}"
+                )
             depth_range = (near, far)
-        return cls(histogram=hist, depth_range=depth_range,
-                   box_m=None if box_m is None else tuple(float(v) for v in box_m),
-                   depth_scale=None if depth_scale is None else float(depth_scale),
-                   intrinsics=None if intrinsics is None else check_intrinsics(intrinsics), **params)
+        return cls(
+            histogram=hist,
+            depth_range=depth_range,
+            box_m=None if box_m is None else tuple(float(v) for v in box_m),
+            depth_scale=None if depth_scale is None else float(depth_scale),
+            intrinsics=None if intrinsics is None else check_intrinsics(intrinsics),
+            **params,
+        )
 
     @classmethod
-    def from_roi(cls, rgb: np.ndarray, roi: Sequence[int], **kwargs) -> "Segmenter":
+    def from_roi(cls, rgb: np.ndarray, roi: Sequence[int], **kwargs) -> Segmenter:
         """Reference from the region of interest ``roi = (x, y, w, h)`` (pixels) of ``rgb``; pick a
         rectangle inside the object. Other arguments as :meth:`from_sample`."""
         rgb = _check_rgb(rgb)
         return cls.from_sample(rgb, roi_mask(rgb.shape[:2], roi), **kwargs)
 
     @classmethod
-    def from_color(cls, rgb: np.ndarray, color_rgb: Sequence[float], *, hue_tol_deg: float = 12.0,
-                   sat_tol: int = 70, **kwargs) -> "Segmenter":
+    def from_color(
+        cls,
+        rgb: np.ndarray,
+        color_rgb: Sequence[float],
+        *,
+        hue_tol_deg: float = 12.0,
+        sat_tol: int = 70,
+        **kwargs,
+    ) -> Segmenter:
         """Reference from the pixels of ``rgb`` whose hue is within ``hue_tol_deg`` and saturation
         within ``sat_tol`` of ``color_rgb`` (0..255 or 0..1 floats), e.g. the object color the
         synthetic world reports. Taking real pixels (not the nominal color) keeps the shading."""
@@ -244,22 +305,33 @@ class Segmenter:
         c = np.asarray(color_rgb, np.float64).reshape(3)
         if c.max() <= 1.0:
             c = c * 255.0
-        c_hsv = cv2.cvtColor(np.clip(c, 0, 255).astype(np.uint8)[None, None], cv2.COLOR_RGB2HSV)[0, 0]
+        c_hsv = cv2.cvtColor(np.clip(c, 0, 255).astype(np.uint8)[None, None], cv2.COLOR_RGB2HSV)[
+            0, 0
+        ]
         hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV).astype(np.int32)
         dh = np.abs(hsv[..., 0] - int(c_hsv[0]))
         dh = np.minimum(dh, 180 - dh) * 2.0  # degrees, circular
         near = (dh <= hue_tol_deg) & (np.abs(hsv[..., 1] - int(c_hsv[1])) <= sat_tol)
         if near.sum() < 10:
-            raise ValueError(f"no pixels of the frame are near the object color {tuple(c.round())} "
-                             f"(hue {2 * int(c_hsv[0])} deg): is the object in view? else give a --roi")
+            raise ValueError(
+                f"no pixels of the frame are near the object color {tuple(c.round())} "
+                f"(hue {2 * int(c_hsv[0])} deg): is the object in view? else give a --roi"
+            )
         return cls.from_sample(rgb, near, **kwargs)
 
     # --- use -------------------------------------------------------------------------------------
     def color(self, rgb: np.ndarray) -> np.ndarray:
         """The color mask alone ``[H,W] bool``."""
-        return color_mask(rgb, self.histogram, filter_px=self.filter_px, threshold=self.threshold,
-                          morph_px=self.morph_px, min_saturation=self.min_saturation,
-                          min_value=self.min_value, min_area_px=self.min_area_px)
+        return color_mask(
+            rgb,
+            self.histogram,
+            filter_px=self.filter_px,
+            threshold=self.threshold,
+            morph_px=self.morph_px,
+            min_saturation=self.min_saturation,
+            min_value=self.min_value,
+            min_area_px=self.min_area_px,
+        )
 
     def depth(self, depth: np.ndarray) -> np.ndarray:
         """The depth (crop-volume) mask alone ``[H,W] bool``."""

@@ -18,7 +18,7 @@ never an error; GNG reports such frames as ``empty``.
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -28,11 +28,19 @@ from deformjax.perception.markers import FINGER_NAMES, MarkerConfig, detect_fing
 from deformjax.perception.segmentation import Segmenter
 
 
-def make_segmenter(rgb0: np.ndarray, depth0: np.ndarray | None = None, *, roi: Sequence[int] | None = None,
-                   color_rgb: Sequence[float] | None = None, depth_range: Sequence[float] | None = None,
-                   box_m: Sequence[float] | None = None, depth_scale: float | None = None,
-                   intrinsics: np.ndarray | None = None, meta: dict | None = None,
-                   margin_m: float = 0.03) -> Segmenter:
+def make_segmenter(
+    rgb0: np.ndarray,
+    depth0: np.ndarray | None = None,
+    *,
+    roi: Sequence[int] | None = None,
+    color_rgb: Sequence[float] | None = None,
+    depth_range: Sequence[float] | None = None,
+    box_m: Sequence[float] | None = None,
+    depth_scale: float | None = None,
+    intrinsics: np.ndarray | None = None,
+    meta: dict | None = None,
+    margin_m: float = 0.03,
+) -> Segmenter:
     """A :class:`Segmenter` for a recording whose first frame is ``rgb0``/``depth0`` (see the module
     docstring for the order in which the reference and the depth crop are chosen)."""
     meta = meta or {}
@@ -42,8 +50,10 @@ def make_segmenter(rgb0: np.ndarray, depth0: np.ndarray | None = None, *, roi: S
         depth_range = meta.get("depth_range_m", meta.get("depth_range"))
     box_m = box_m if box_m is not None else meta.get("box_m")
     if roi is None and color_rgb is None:
-        raise ValueError("no region of interest: pass --roi x,y,w,h (a rectangle inside the object on the "
-                         "first frame) or --color r,g,b; this recording's metadata names neither")
+        raise ValueError(
+            "no region of interest: pass --roi x,y,w,h (a rectangle inside the object on the "
+            "first frame) or --color r,g,b; this recording's metadata names neither"
+        )
     if depth0 is None:
         kwargs = {}
     else:
@@ -52,16 +62,23 @@ def make_segmenter(rgb0: np.ndarray, depth0: np.ndarray | None = None, *, roi: S
             kwargs["box_m"] = tuple(float(v) for v in np.asarray(box_m).ravel())
     build: Callable[..., Segmenter]
     if roi is not None:
-        build = lambda **kw: Segmenter.from_roi(rgb0, roi=tuple(int(v) for v in np.asarray(roi).ravel()), **kw)
+        build = lambda **kw: Segmenter.from_roi(
+            rgb0, roi=tuple(int(v) for v in np.asarray(roi).ravel()), **kw
+        )
     else:
         build = lambda **kw: Segmenter.from_color(rgb0, color_rgb, **kw)
     if depth0 is not None and depth_range is None:
         color0 = build().color(rgb0) & (depth0 > 0)
         if color0.sum() < 20:
-            raise ValueError("the object is not found in the first frame's color, so the depth crop cannot "
-                             "be set from it: pass --depth-range near,far (m) or a better --roi")
+            raise ValueError(
+                "the object is not found in the first frame's color, so the depth crop cannot "
+                "be set from it: pass --depth-range near,far (m) or a better --roi"
+            )
         z = depth0[color0].astype(np.float64) * depth_scale
-        depth_range = (max(0.0, float(np.percentile(z, 1)) - margin_m), float(np.percentile(z, 99)) + margin_m)
+        depth_range = (
+            max(0.0, float(np.percentile(z, 1)) - margin_m),
+            float(np.percentile(z, 99)) + margin_m,
+        )
     if depth0 is not None:
         kwargs["depth_range"] = tuple(float(v) for v in np.asarray(depth_range).ravel()[:2])
     return build(**kwargs)
@@ -71,24 +88,35 @@ def make_segmenter(rgb0: np.ndarray, depth0: np.ndarray | None = None, *, roi: S
 class RGBDObservation:
     """Perception's output for a recording (shapes in the field comments)."""
 
-    points: np.ndarray           # [T,N,3] f32, m, camera frame
-    points_mask: np.ndarray      # [T,N] bool
-    mask_pixels: np.ndarray      # [T] i32, pixels in the object mask (0 = object not seen)
-    fingertips: np.ndarray       # [T,F,7] f32, gaps filled (Section 4.3.1)
-    fingertips_raw: np.ndarray   # [T,F,7] f32, as detected (zeros where unseen)
-    fingertip_seen: np.ndarray   # [T,F] bool
+    points: np.ndarray  # [T,N,3] f32, m, camera frame
+    points_mask: np.ndarray  # [T,N] bool
+    mask_pixels: np.ndarray  # [T] i32, pixels in the object mask (0 = object not seen)
+    fingertips: np.ndarray  # [T,F,7] f32, gaps filled (Section 4.3.1)
+    fingertips_raw: np.ndarray  # [T,F,7] f32, as detected (zeros where unseen)
+    fingertip_seen: np.ndarray  # [T,F] bool
     dt: float
 
 
-def observe_rgbd(frames, segmenter: Segmenter, intrinsics: np.ndarray, depth_scale: float, *, dt: float,
-                 max_points: int = 2048, markers: MarkerConfig | None = MarkerConfig(),
-                 on_missing: str = "raise", total: int | None = None, progress: bool = False) -> RGBDObservation:
+def observe_rgbd(
+    frames,
+    segmenter: Segmenter,
+    intrinsics: np.ndarray,
+    depth_scale: float,
+    *,
+    dt: float,
+    max_points: int = 2048,
+    markers: MarkerConfig | None = MarkerConfig(),
+    on_missing: str = "raise",
+    total: int | None = None,
+    progress: bool = False,
+) -> RGBDObservation:
     """Run segmentation, deprojection and marker poses over ``frames`` (an iterable of
     :class:`~deformjax.io.recording.Frame` or ``(rgb, depth)`` pairs); ``markers=None`` skips the
     fingertips (zeros, never seen)."""
     it = frames
     if progress:
         from tqdm import tqdm
+
         it = tqdm(frames, total=total, desc="perception", unit="frame")
     detector = markers.detector() if markers is not None else None
     F = len(markers.finger_ids) if markers is not None else 3
@@ -96,7 +124,9 @@ def observe_rgbd(frames, segmenter: Segmenter, intrinsics: np.ndarray, depth_sca
     for t, frame in enumerate(it):
         rgb, depth = frame[0], frame[1]
         if depth is None:
-            raise ValueError(f"frame {t} has no depth: 3-D tracking needs RGB-D (use track-video for color only)")
+            raise ValueError(
+                f"frame {t} has no depth: 3-D tracking needs RGB-D (use track-video for color only)"
+            )
         mask = segmenter(rgb, depth)
         pts, ok = point_cloud(depth, mask, intrinsics, depth_scale, max_points=max_points)
         points.append(pts)
@@ -113,32 +143,50 @@ def observe_rgbd(frames, segmenter: Segmenter, intrinsics: np.ndarray, depth_sca
         raise ValueError("the recording has no frames")
     raw, seen = np.stack(raw), np.stack(seen)
     if markers is not None:
-        names = [f"{FINGER_NAMES[f] if f < 3 else f'finger {f + 1}'} (marker id {i})"
-                 for f, i in enumerate(markers.finger_ids)]
+        names = [
+            f"{FINGER_NAMES[f] if f < 3 else f'finger {f + 1}'} (marker id {i})"
+            for f, i in enumerate(markers.finger_ids)
+        ]
         filled = fill_gaps(raw, seen, names=names, on_missing=on_missing)
     else:
         filled = raw
-    return RGBDObservation(np.stack(points), np.stack(pmask), np.asarray(counts, np.int32),
-                           filled.astype(np.float32), raw.astype(np.float32), seen, float(dt))
+    return RGBDObservation(
+        np.stack(points),
+        np.stack(pmask),
+        np.asarray(counts, np.int32),
+        filled.astype(np.float32),
+        raw.astype(np.float32),
+        seen,
+        float(dt),
+    )
 
 
 @dataclasses.dataclass
 class ColorObservation:
     """The 2-D path's output: silhouette pixels per frame."""
 
-    points: np.ndarray       # [T,N,2] f32, pixels (u right, v down)
+    points: np.ndarray  # [T,N,2] f32, pixels (u right, v down)
     points_mask: np.ndarray  # [T,N] bool
     mask_pixels: np.ndarray  # [T] i32
-    kept_frames: dict        # frame index -> rgb, for the overlay strip
+    kept_frames: dict  # frame index -> rgb, for the overlay strip
     dt: float
 
 
-def observe_color(frames, segmenter: Segmenter, *, dt: float, max_points: int = 2048,
-                  keep: Sequence[int] = (), total: int | None = None, progress: bool = False) -> ColorObservation:
+def observe_color(
+    frames,
+    segmenter: Segmenter,
+    *,
+    dt: float,
+    max_points: int = 2048,
+    keep: Sequence[int] = (),
+    total: int | None = None,
+    progress: bool = False,
+) -> ColorObservation:
     """Color segmentation over ``frames``; the mask's pixels become 2-D points (subsampled)."""
     it = frames
     if progress:
         from tqdm import tqdm
+
         it = tqdm(frames, total=total, desc="segmentation", unit="frame")
     keep = set(int(k) for k in keep)
     points, pmask, counts, kept = [], [], [], {}
@@ -153,4 +201,6 @@ def observe_color(frames, segmenter: Segmenter, *, dt: float, max_points: int = 
             kept[t] = np.asarray(rgb).copy()
     if not points:
         raise ValueError("the recording has no frames")
-    return ColorObservation(np.stack(points), np.stack(pmask), np.asarray(counts, np.int32), kept, float(dt))
+    return ColorObservation(
+        np.stack(points), np.stack(pmask), np.asarray(counts, np.int32), kept, float(dt)
+    )

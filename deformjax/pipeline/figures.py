@@ -5,10 +5,10 @@ One function per figure group, each writing one PNG and returning its path:
 ==============================  ====================================================================
 function                        thesis figure
 ==============================  ====================================================================
-:func:`plot_graph_sequence_3d`  3.10-3.12 point cloud + graph per frame; 4.6 with contact nodes/edges
-:func:`plot_runtime_sequence`   3.13 runtime per frame, GNG/C-GNG/BC-GNG, one panel per QE_max
-:func:`plot_runtime_mean`       3.14 mean runtime per frame, bars, semi-log, thesis values marked
-:func:`plot_displacement`       3.15 global (centroid) and local (node 1) displacement
+:func:`plot_graph_sequence_3d`  3.10-3.12 point cloud + graph per frame; 4.6 with contact
+nodes/edges :func:`plot_runtime_sequence`   3.13 runtime per frame, GNG/C-GNG/BC-GNG, one panel per
+QE_max :func:`plot_runtime_mean`       3.14 mean runtime per frame, bars, semi-log, thesis values
+marked :func:`plot_displacement`       3.15 global (centroid) and local (node 1) displacement
 :func:`plot_local_nodes`        3.16-3.18 local displacement of nodes 1-6 (+ ground-truth anchors)
 :func:`plot_correspondence`     beyond the thesis: region-correspondence error per frame
 :func:`plot_training_curves`    4.7 train/validation MSE per model; 4.8 IN vs PropNet
@@ -22,8 +22,8 @@ backend or global state is involved. Node "1..6" in captions are ids 0..5 here.
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Mapping, Sequence
 
 import numpy as np
 from matplotlib.figure import Figure
@@ -51,16 +51,27 @@ def _label(method: str) -> str:
     return METHOD_LABELS.get(method, method)
 
 
-def plot_graph_sequence_3d(path, positions, node_mask, adjacency, frame_ids: Sequence[int],
-                           points=None, points_mask=None, contacts=None, contact_edges=None,
-                           title: str | None = None, view=THESIS_VIEW) -> str:
+def plot_graph_sequence_3d(
+    path,
+    positions,
+    node_mask,
+    adjacency,
+    frame_ids: Sequence[int],
+    points=None,
+    points_mask=None,
+    contacts=None,
+    contact_edges=None,
+    title: str | None = None,
+    view=THESIS_VIEW,
+) -> str:
     """Point cloud and graph at a few frames, one 3-D panel each (Figures 3.10-3.12, 4.6).
 
     Args:
       positions: ``[F,M,3]`` node positions (m) of the shown frames; node_mask ``[F,M]``;
         adjacency ``[F,M,M]`` bool.
       frame_ids: the F frame numbers, for the panel titles.
-      points, points_mask: optional ``[F,N,3]`` cloud + ``[F,N]`` mask, drawn light behind the graph.
+      points, points_mask: optional ``[F,N,3]`` cloud + ``[F,N]`` mask, drawn light behind the
+      graph.
       contacts: optional ``[F,C,3]`` contact (fingertip) nodes, drawn as red triangles.
       contact_edges: optional ``[F,C,M]`` bool, directed contact edges fingertip -> object node.
     """
@@ -81,7 +92,9 @@ def plot_graph_sequence_3d(path, positions, node_mask, adjacency, frame_ids: Seq
             p = np.asarray(points[f], float)
             m = np.ones(len(p), bool) if points_mask is None else np.asarray(points_mask[f], bool)
             p = p[m][:: max(1, m.sum() // 1500)]
-            ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=1, c="lightsteelblue", alpha=0.5, depthshade=False)
+            ax.scatter(
+                p[:, 0], p[:, 1], p[:, 2], s=1, c="lightsteelblue", alpha=0.5, depthshade=False
+            )
         x, m = positions[f], node_mask[f]
         ii, jj = np.nonzero(np.triu(adjacency[f] & m[:, None] & m[None, :], 1))
         for i, j in zip(ii, jj):
@@ -116,8 +129,13 @@ def plot_runtime_sequence(path, seconds: Mapping[float, Mapping[str, np.ndarray]
         ax = fig.add_subplot(1, len(qes), i + 1)
         for method, s in seconds[qe].items():
             s = np.asarray(s, float)
-            ax.semilogy(np.arange(1, len(s) + 1), s, label=_label(method),
-                        c=METHOD_COLORS.get(method), lw=0.9)
+            ax.semilogy(
+                np.arange(1, len(s) + 1),
+                s,
+                label=_label(method),
+                c=METHOD_COLORS.get(method),
+                lw=0.9,
+            )
         ax.set_title(f"QE$_{{max}}$ = {qe:g} m")
         ax.set_xlabel("frame")
         ax.set_ylabel("runtime per frame (s)")
@@ -128,8 +146,12 @@ def plot_runtime_sequence(path, seconds: Mapping[float, Mapping[str, np.ndarray]
     return _save(fig, path)
 
 
-def plot_runtime_mean(path, mean_seconds: Mapping[float, Mapping[str, float]],
-                      thesis: Mapping[str, float] = THESIS_SECONDS_PER_FRAME, thesis_qe: float = 0.005) -> str:
+def plot_runtime_mean(
+    path,
+    mean_seconds: Mapping[float, Mapping[str, float]],
+    thesis: Mapping[str, float] = THESIS_SECONDS_PER_FRAME,
+    thesis_qe: float = 0.005,
+) -> str:
     """Figure 3.14: mean runtime per frame after the first (bars, log scale) per QE_max and method;
     the thesis' 80.7/7.4/0.4 s at QE_max 0.005 drawn as hollow bars beside ours."""
     qes = sorted(mean_seconds, reverse=True)
@@ -140,11 +162,20 @@ def plot_runtime_mean(path, mean_seconds: Mapping[float, Mapping[str, float]],
     for j, method in enumerate(methods):
         xs = np.arange(len(qes)) + (j - (len(methods) - 1) / 2) * width
         ys = [mean_seconds[q].get(method, np.nan) for q in qes]
-        ax.bar(xs, ys, width * 0.9, color=METHOD_COLORS.get(method), label=f"{_label(method)} (ours)")
+        ax.bar(
+            xs, ys, width * 0.9, color=METHOD_COLORS.get(method), label=f"{_label(method)} (ours)"
+        )
         if method in thesis and thesis_qe in qes:
             k = qes.index(thesis_qe)
-            ax.bar(xs[k], thesis[method], width * 0.9, fill=False, edgecolor=METHOD_COLORS.get(method),
-                   hatch="//", label=f"{_label(method)} (thesis)")
+            ax.bar(
+                xs[k],
+                thesis[method],
+                width * 0.9,
+                fill=False,
+                edgecolor=METHOD_COLORS.get(method),
+                hatch="//",
+                label=f"{_label(method)} (thesis)",
+            )
     ax.set_yscale("log")
     ax.set_xticks(np.arange(len(qes)))
     ax.set_xticklabels([f"{q:g}" for q in qes])
@@ -156,12 +187,19 @@ def plot_runtime_mean(path, mean_seconds: Mapping[float, Mapping[str, float]],
     return _save(fig, path)
 
 
-def plot_displacement(path, global_disp: Mapping[str, np.ndarray], local_disp: Mapping[str, np.ndarray],
-                      smoothness: Mapping[str, float] | None = None, node: int = 0) -> str:
+def plot_displacement(
+    path,
+    global_disp: Mapping[str, np.ndarray],
+    local_disp: Mapping[str, np.ndarray],
+    smoothness: Mapping[str, float] | None = None,
+    node: int = 0,
+) -> str:
     """Figure 3.15: a) global displacement (centroid, m) and b) local displacement of one node
     (relative to the centroid) per axis, for each method; smoothness (mm) in the legend."""
     fig = Figure(figsize=(12, 6))
-    for row, (name, data) in enumerate((("global", global_disp), (f"local, node {node + 1}", local_disp))):
+    for row, (name, data) in enumerate(
+        (("global", global_disp), (f"local, node {node + 1}", local_disp))
+    ):
         for a in range(3):
             ax = fig.add_subplot(2, 3, 3 * row + a + 1)
             for method, d in data.items():
@@ -181,8 +219,14 @@ def plot_displacement(path, global_disp: Mapping[str, np.ndarray], local_disp: M
     return _save(fig, path)
 
 
-def plot_local_nodes(path, local, method: str, reference=None, correspondence: float | None = None,
-                     figure_number: str = "") -> str:
+def plot_local_nodes(
+    path,
+    local,
+    method: str,
+    reference=None,
+    correspondence: float | None = None,
+    figure_number: str = "",
+) -> str:
     """Figures 3.16-3.18: local displacement (m, relative to the centroid) of nodes 1-6 per axis.
     ``local`` is ``[T,K,3]``; ``reference`` (same shape, optional) the nodes' ground-truth material
     anchors relative to the particles' centroid, dashed."""
@@ -214,7 +258,9 @@ def plot_local_nodes(path, local, method: str, reference=None, correspondence: f
     return _save(fig, path)
 
 
-def plot_correspondence(path, per_frame_mm: Mapping[str, np.ndarray], summary_mm: Mapping[str, float]) -> str:
+def plot_correspondence(
+    path, per_frame_mm: Mapping[str, np.ndarray], summary_mm: Mapping[str, float]
+) -> str:
     """Region-correspondence error (mm) per frame for each method, and the RMS as bars."""
     fig = Figure(figsize=(10, 3.4))
     ax = fig.add_subplot(1, 2, 1)
@@ -226,8 +272,11 @@ def plot_correspondence(path, per_frame_mm: Mapping[str, np.ndarray], summary_mm
     ax.legend(fontsize=8)
     ax2 = fig.add_subplot(1, 2, 2)
     methods = list(summary_mm)
-    ax2.bar([_label(m) for m in methods], [summary_mm[m] for m in methods],
-            color=[METHOD_COLORS.get(m) for m in methods])
+    ax2.bar(
+        [_label(m) for m in methods],
+        [summary_mm[m] for m in methods],
+        color=[METHOD_COLORS.get(m) for m in methods],
+    )
     ax2.set_ylabel("correspondence error (mm)")
     ax2.grid(True, axis="y", alpha=0.3)
     fig.suptitle("Region correspondence against ground-truth material tracks")
@@ -263,7 +312,13 @@ def plot_training_comparison(path, histories: Mapping[str, Mapping[str, Sequence
         for model, h in histories.items():
             y = np.asarray(h.get(split, []), float)
             if y.size:
-                ax.semilogy(np.arange(1, y.size + 1), y, marker="o", ms=3, label=MODEL_LABELS.get(model, model))
+                ax.semilogy(
+                    np.arange(1, y.size + 1),
+                    y,
+                    marker="o",
+                    ms=3,
+                    label=MODEL_LABELS.get(model, model),
+                )
         ax.set_title(f"{'ab'[i]}) {'training' if split == 'train' else 'validation'}")
         ax.set_xlabel("epoch")
         ax.set_ylabel("velocity MSE (m$^2$/s$^2$)")
@@ -274,10 +329,16 @@ def plot_training_comparison(path, histories: Mapping[str, Mapping[str, Sequence
     return _save(fig, path)
 
 
-def plot_rollout_rmse(path, rmse: Mapping[str, Mapping[int, np.ndarray]], threshold_m: float = 1e-3,
-                      horizons: Mapping[str, Mapping[int, int]] | None = None, thesis_horizon: int = 50) -> str:
+def plot_rollout_rmse(
+    path,
+    rmse: Mapping[str, Mapping[int, np.ndarray]],
+    threshold_m: float = 1e-3,
+    horizons: Mapping[str, Mapping[int, int]] | None = None,
+    thesis_horizon: int = 50,
+) -> str:
     """Figure 4.9: node position RMSE (m, log scale) per frame of rollouts that get a fresh observed
-    graph every T frames (``rmse[model][T][0]`` is the observed frame 0 and is not drawn), one panel per model; the 1 mm line, each free-running horizon (the largest
+    graph every T frames (``rmse[model][T][0]`` is the observed frame 0 and is not drawn), one panel
+    per model; the 1 mm line, each free-running horizon (the largest
     T) as a dotted vertical line, and the thesis' ~50-frame horizon in grey."""
     models = list(rmse)
     fig = Figure(figsize=(5.5 * len(models), 3.8))
@@ -287,12 +348,16 @@ def plot_rollout_rmse(path, rmse: Mapping[str, Mapping[int, np.ndarray]], thresh
         for T in Ts:
             r = np.asarray(rmse[model][T], float)
             # frame 0 is the observation itself (error 0): start the log axis at the first prediction
-            line, = ax.semilogy(np.arange(1, r.size), np.maximum(r[1:], 1e-12), lw=0.9, label=f"T = {T}")
+            (line,) = ax.semilogy(
+                np.arange(1, r.size), np.maximum(r[1:], 1e-12), lw=0.9, label=f"T = {T}"
+            )
             if horizons and T == Ts[-1] and T in horizons.get(model, {}):
                 h = horizons[model][T]
                 ax.axvline(h, c=line.get_color(), ls=":", lw=1.2, label=f"horizon {h} frames")
         ax.axhline(threshold_m, c="k", ls="--", lw=1, label="1 mm")
-        ax.axvline(thesis_horizon, c="grey", ls="-.", lw=1, label=f"thesis ~{thesis_horizon} frames")
+        ax.axvline(
+            thesis_horizon, c="grey", ls="-.", lw=1, label=f"thesis ~{thesis_horizon} frames"
+        )
         ax.set_title(f"{'ab'[i % 2]}) {MODEL_LABELS.get(model, model)}")
         ax.set_xlabel("frame")
         ax.set_ylabel("position RMSE (m)")

@@ -36,8 +36,13 @@ def _check_tracks(positions: np.ndarray, node_mask: np.ndarray) -> tuple[np.ndar
     return positions, node_mask & np.all(np.isfinite(positions), axis=-1)
 
 
-def material_anchors(positions: np.ndarray, node_mask: np.ndarray, particles: np.ndarray,
-                     k: int = DEFAULT_K, frame: int = 0) -> np.ndarray:
+def material_anchors(
+    positions: np.ndarray,
+    node_mask: np.ndarray,
+    particles: np.ndarray,
+    k: int = DEFAULT_K,
+    frame: int = 0,
+) -> np.ndarray:
     """Ground-truth anchors of the nodes: for every node active at ``frame``, the mean current
     position, at every frame, of the ``k`` particles nearest to it at ``frame``.
 
@@ -56,13 +61,18 @@ def material_anchors(positions: np.ndarray, node_mask: np.ndarray, particles: np
     if active.size == 0:
         return anchors
     d2 = ((positions[frame, active, None, :] - particles[frame, None, :, :]) ** 2).sum(-1)
-    nearest = np.argpartition(d2, k - 1, axis=1)[:, :k]          # [A,k] particle ids
-    anchors[:, active] = particles[:, nearest].mean(axis=2)      # [T,A,D]
+    nearest = np.argpartition(d2, k - 1, axis=1)[:, :k]  # [A,k] particle ids
+    anchors[:, active] = particles[:, nearest].mean(axis=2)  # [T,A,D]
     return anchors
 
 
-def correspondence_errors_m(positions: np.ndarray, node_mask: np.ndarray, particles: np.ndarray,
-                            k: int = DEFAULT_K, relative: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def correspondence_errors_m(
+    positions: np.ndarray,
+    node_mask: np.ndarray,
+    particles: np.ndarray,
+    k: int = DEFAULT_K,
+    relative: bool = False,
+) -> tuple[np.ndarray, np.ndarray]:
     """Per node and frame, the distance (m) between a node and its material anchor
     (:func:`material_anchors`), and the mask of entries that count (node active at frame 0 and
     at that frame). ``relative=True`` subtracts each node's frame-0 offset from its anchor first,
@@ -77,8 +87,13 @@ def correspondence_errors_m(positions: np.ndarray, node_mask: np.ndarray, partic
     return np.where(valid, err, 0.0), valid
 
 
-def correspondence_mm(positions: np.ndarray, node_mask: np.ndarray, particles: np.ndarray,
-                      k: int = DEFAULT_K, relative: bool = False) -> float:
+def correspondence_mm(
+    positions: np.ndarray,
+    node_mask: np.ndarray,
+    particles: np.ndarray,
+    k: int = DEFAULT_K,
+    relative: bool = False,
+) -> float:
     """Region-correspondence error (mm): RMS over nodes and frames of the distance between a node
     and the mean current position of the ground-truth particles that were its ``k`` nearest at the
     first frame.
@@ -100,7 +115,7 @@ def correspondence_per_frame_mm(positions, node_mask, particles, k: int = DEFAUL
     err, valid = correspondence_errors_m(positions, node_mask, particles, k=k)
     n = valid.sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(n > 0, np.sqrt((err ** 2).sum(axis=1) / np.maximum(n, 1)) * 1e3, np.nan)
+        return np.where(n > 0, np.sqrt((err**2).sum(axis=1) / np.maximum(n, 1)) * 1e3, np.nan)
 
 
 def smoothness_mm(positions: np.ndarray, node_mask: np.ndarray) -> float:

@@ -98,24 +98,36 @@ class Preset:
         if bad:
             raise ValueError(f"unknown object(s) {bad}; choose from {', '.join(THESIS_OBJECTS)}")
         if sum(self.split) != self.trajectories:
-            raise ValueError(f"preset {self.name!r}: split {self.split} must sum to trajectories="
-                             f"{self.trajectories}")
+            raise ValueError(
+                f"preset {self.name!r}: split {self.split} must sum to trajectories="
+                f"{self.trajectories}"
+            )
         if min(self.split) < 1:
-            raise ValueError(f"preset {self.name!r}: split {self.split} needs at least one "
-                             f"trajectory in each of train, validation and test")
+            raise ValueError(
+                f"preset {self.name!r}: split {self.split} needs at least one "
+                f"trajectory in each of train, validation and test"
+            )
         if self.eval_trajectories > self.trajectories:
-            raise ValueError(f"preset {self.name!r}: eval_trajectories={self.eval_trajectories} "
-                             f"exceeds trajectories={self.trajectories}")
+            raise ValueError(
+                f"preset {self.name!r}: eval_trajectories={self.eval_trajectories} "
+                f"exceeds trajectories={self.trajectories}"
+            )
         if self.chunk < 1 or self.frames < 8:
             raise ValueError(f"preset {self.name!r}: frames must be >= 8 and chunk >= 1")
         if self.fingertips not in ("perception", "ground_truth"):
-            raise ValueError(f"fingertips must be 'perception' or 'ground_truth', got {self.fingertips!r}")
+            raise ValueError(
+                f"fingertips must be 'perception' or 'ground_truth', got {self.fingertips!r}"
+            )
         unknown = set(self.methods) - set(METHODS)
         if unknown or self.dynamics_method not in METHODS:
-            raise ValueError(f"unknown GNG method(s) {sorted(unknown) or self.dynamics_method}; "
-                             f"choose from {METHODS}")
+            raise ValueError(
+                f"unknown GNG method(s) {sorted(unknown) or self.dynamics_method}; "
+                f"choose from {METHODS}"
+            )
         if set(self.models) - set(MODELS):
-            raise ValueError(f"unknown model(s) {sorted(set(self.models) - set(MODELS))}; choose from {MODELS}")
+            raise ValueError(
+                f"unknown model(s) {sorted(set(self.models) - set(MODELS))}; choose from {MODELS}"
+            )
         if self.model_size not in ("thesis", "small"):
             raise ValueError(f"model_size must be 'thesis' or 'small', got {self.model_size!r}")
         if self.qe_max not in self.qe_sweep:
@@ -133,7 +145,7 @@ class Preset:
     def split_seeds(self) -> dict[str, tuple[int, ...]]:
         """Trajectory seeds per split, in order: train first, then validation, then test."""
         s, (a, b, _) = self.seeds, self.split
-        return {"train": s[:a], "val": s[a:a + b], "test": s[a + b:]}
+        return {"train": s[:a], "val": s[a : a + b], "test": s[a + b :]}
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -145,20 +157,48 @@ class Preset:
 
 PRESETS: dict[str, Preset] = {
     "tiny": Preset(
-        name="tiny", objects=("small_sponge",), trajectories=3, frames=16, split=(1, 1, 1),
-        chunk=16, max_points=400, capacity=32, qe_sweep=(0.005,), epochs=2, batch_size=8,
-        model_size="small", rollout_T=(1, 16), correspondence_k=8,
+        name="tiny",
+        objects=("small_sponge",),
+        trajectories=3,
+        frames=16,
+        split=(1, 1, 1),
+        chunk=16,
+        max_points=400,
+        capacity=32,
+        qe_sweep=(0.005,),
+        epochs=2,
+        batch_size=8,
+        model_size="small",
+        rollout_T=(1, 16),
+        correspondence_k=8,
         figure_frames=3,
     ),
     "quick": Preset(
-        name="quick", objects=("small_sponge",), trajectories=5, frames=150, split=(3, 1, 1),
-        chunk=50, max_points=2000, capacity=128, epochs=6, batch_size=8,
+        name="quick",
+        objects=("small_sponge",),
+        trajectories=5,
+        frames=150,
+        split=(3, 1, 1),
+        chunk=50,
+        max_points=2000,
+        capacity=128,
+        epochs=6,
+        batch_size=8,
         rollout_T=(1, 10, 50, 150),
     ),
     "thesis": Preset(
-        name="thesis", objects=THESIS_OBJECTS, trajectories=20, frames=800, split=(16, 2, 2),
-        chunk=100, max_points=5000, capacity=128, epochs=20, batch_size=1,
-        rollout_T=(1, 10, 50, 100, 800), eval_trajectories=1,
+        name="thesis",
+        objects=THESIS_OBJECTS,
+        trajectories=20,
+        frames=800,
+        split=(16, 2, 2),
+        chunk=100,
+        max_points=5000,
+        capacity=128,
+        epochs=20,
+        batch_size=1,
+        rollout_T=(1, 10, 50, 100, 800),
+        eval_trajectories=1,
     ),
 }
 

@@ -21,17 +21,18 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 from deformjax.pipeline.stages import write_json_atomic
 
 THESIS = {
-    "seconds_per_frame": {"gng": 80.7, "cgng": 7.4, "bcgng": 0.4},   # Section 3.3.1, QE 0.005
-    "nodes_at_0.005": 34,                                             # Section 3.3.1
-    "mse_order": 1e-9,                                                # Section 4.4.1, Fig. 4.7
-    "single_step_rmse_order_m": 1e-7,                                 # Section 4.4.1, Fig. 4.9
-    "horizon_frames": 50,                                             # Section 4.4.1, Fig. 4.9
+    "seconds_per_frame": {"gng": 80.7, "cgng": 7.4, "bcgng": 0.4},  # Section 3.3.1, QE 0.005
+    "nodes_at_0.005": 34,  # Section 3.3.1
+    "mse_order": 1e-9,  # Section 4.4.1, Fig. 4.7
+    "single_step_rmse_order_m": 1e-7,  # Section 4.4.1, Fig. 4.9
+    "horizon_frames": 50,  # Section 4.4.1, Fig. 4.9
 }
 METHOD_LABELS = {"gng": "GNG", "cgng": "C-GNG", "bcgng": "BC-GNG"}
 MODEL_LABELS = {"in": "IN", "propnet": "PropNet"}
@@ -86,26 +87,43 @@ def reading(metrics: Mapping[str, Any]) -> list[str]:
         smooth = {m: tr[m].get("smoothness") for m in methods}
         corr = {m: tr[m].get("correspondence_mm") for m in methods}
         for what, vals, word, claim in (
-                ("fastest", speed, "ms per frame", "is the fastest (Section 3.3.1)"),
-                ("smoothest", smooth, "mm RMS second difference", "gives the smoothest displacements (Section 3.3.2)"),
-                ("best region correspondence", corr, "mm", "keeps region correspondence best (Section 3.3.3)")):
+            ("fastest", speed, "ms per frame", "is the fastest (Section 3.3.1)"),
+            (
+                "smoothest",
+                smooth,
+                "mm RMS second difference",
+                "gives the smoothest displacements (Section 3.3.2)",
+            ),
+            (
+                "best region correspondence",
+                corr,
+                "mm",
+                "keeps region correspondence best (Section 3.3.3)",
+            ),
+        ):
             b = _best(vals)
             if b is None:
                 continue
             listing = ", ".join(f"{METHOD_LABELS[m]} {_fmt(vals[m])}" for m in methods)
             verdict = "agrees with" if b == "bcgng" else "does NOT agree with"
-            out.append(f"**{what.capitalize()}: {METHOD_LABELS[b]}** ({listing} {word}); this {verdict} the "
-                       f"thesis, where BC-GNG {claim}.")
+            out.append(
+                f"**{what.capitalize()}: {METHOD_LABELS[b]}** ({listing} {word}); this {verdict} the "
+                f"thesis, where BC-GNG {claim}."
+            )
         if "bcgng" in speed and speed["bcgng"] is not None:
             ratio = THESIS["seconds_per_frame"]["bcgng"] * 1e3 / speed["bcgng"]
-            out.append(f"Absolute speed is not comparable with the thesis (its Python GNG on a laptop CPU versus "
-                       f"jitted JAX here, and a synthetic cloud of a different size): BC-GNG runs "
-                       f"{_fmt(speed['bcgng'])} ms per frame against the thesis' 400 ms ({_fmt(ratio)}x).")
+            out.append(
+                f"Absolute speed is not comparable with the thesis (its Python GNG on a laptop CPU versus "
+                f"jitted JAX here, and a synthetic cloud of a different size): BC-GNG runs "
+                f"{_fmt(speed['bcgng'])} ms per frame against the thesis' 400 ms ({_fmt(ratio)}x)."
+            )
         n = tr.get("bcgng", {}).get("nodes_mean")
         if n is not None:
-            out.append(f"At QE_max 0.005 m BC-GNG uses {_fmt(n)} nodes on average; the thesis reports 34 for its "
-                       f"partial overhead view of the real small sponge. The count depends on how much surface the "
-                       f"camera sees, so only the order of magnitude is meant to agree.")
+            out.append(
+                f"At QE_max 0.005 m BC-GNG uses {_fmt(n)} nodes on average; the thesis reports 34 for its "
+                f"partial overhead view of the real small sponge. The count depends on how much surface the "
+                f"camera sees, so only the order of magnitude is meant to agree."
+            )
     dy = metrics.get("dynamics", {})
     if "in" in dy and "propnet" in dy:
         vi, vp = dy["in"].get("val_mse") or [], dy["propnet"].get("val_mse") or []
@@ -113,25 +131,34 @@ def reading(metrics: Mapping[str, Any]) -> list[str]:
         if k:
             early_i, early_p = sum(vi[:k]) / k, sum(vp[:k]) / k
             verdict = "agrees with" if early_p < early_i else "does NOT agree with"
-            out.append(f"**PropNet vs IN early in training**: mean validation MSE over the first {k} epochs "
-                       f"{_fmt(early_p)} (PropNet) vs {_fmt(early_i)} (IN) m^2/s^2; this {verdict} the thesis "
-                       f"(PropNet lower early).")
+            out.append(
+                f"**PropNet vs IN early in training**: mean validation MSE over the first {k} epochs "
+                f"{_fmt(early_p)} (PropNet) vs {_fmt(early_i)} (IN) m^2/s^2; this {verdict} the thesis "
+                f"(PropNet lower early)."
+            )
     for model in ("in", "propnet"):
         d = dy.get(model)
         if not d:
             continue
         val, rms = (d.get("val_mse") or [None])[-1], d.get("val_velocity_rms_mps")
         if val is not None:
-            rel = f", i.e. an RMS error of {_fmt(math.sqrt(val) / rms)} of the RMS node velocity {_fmt(rms)} m/s" \
-                if rms else ""
-            out.append(f"{MODEL_LABELS[model]} final validation velocity MSE {_fmt(val)} m^2/s^2{rel} (thesis: order "
-                       f"1e-9 m^2/s^2 on a real sponge squeezed over 800 frames; the MSE scales with the square of "
-                       f"how fast the nodes move, so compare the relative error, not the raw MSE).")
+            rel = (
+                f", i.e. an RMS error of {_fmt(math.sqrt(val) / rms)} of the RMS node velocity {_fmt(rms)} m/s"
+                if rms
+                else ""
+            )
+            out.append(
+                f"{MODEL_LABELS[model]} final validation velocity MSE {_fmt(val)} m^2/s^2{rel} (thesis: order "
+                f"1e-9 m^2/s^2 on a real sponge squeezed over 800 frames; the MSE scales with the square of "
+                f"how fast the nodes move, so compare the relative error, not the raw MSE)."
+            )
         s = d.get("single_step_rmse_m")
         if s is not None:
             verdict = "far below" if s < 1e-4 else ("below" if s < 1e-3 else "ABOVE")
-            out.append(f"{MODEL_LABELS[model]} single-step (T=1) position RMSE {_fmt(s)} m is {verdict} 1 mm "
-                       f"(thesis: order 1e-7 m).")
+            out.append(
+                f"{MODEL_LABELS[model]} single-step (T=1) position RMSE {_fmt(s)} m is {verdict} 1 mm "
+                f"(thesis: order 1e-7 m)."
+            )
         h = d.get("horizon_1mm_frames")
         if h is not None:
             frames = metrics.get("preset", {}).get("frames")
@@ -141,8 +168,10 @@ def reading(metrics: Mapping[str, Any]) -> list[str]:
                 verdict = "comparable to or longer than the thesis' horizon"
             else:
                 verdict = "much shorter than the thesis' horizon"
-            out.append(f"{MODEL_LABELS[model]} free-running rollouts stay within 1 mm for {h} frames, {verdict} "
-                       f"(thesis: about 50 frames; median over the test trajectories, which have {frames or '?'} frames).")
+            out.append(
+                f"{MODEL_LABELS[model]} free-running rollouts stay within 1 mm for {h} frames, {verdict} "
+                f"(thesis: about 50 frames; median over the test trajectories, which have {frames or '?'} frames)."
+            )
     for name, msg in (metrics.get("failures") or {}).items():
         out.append(f"**{name} did not run**: {msg}")
     return out
@@ -175,19 +204,26 @@ def write_report(out_dir: str | os.PathLike, metrics: Mapping[str, Any]) -> str:
     models = [m for m in ("in", "propnet") if m in dy]
     L: list[str] = []
     L.append(f"# deformjax reproduce: preset `{preset.get('name', '?')}`\n")
-    L.append(f"Objects {', '.join(preset.get('objects', []))}; {preset.get('trajectories')} trajectories x "
-             f"{preset.get('frames')} frames at 30 Hz per object (split {preset.get('split')}); up to "
-             f"{preset.get('max_points')} points per cloud, node capacity {preset.get('capacity')}, QE_max "
-             f"{preset.get('qe_max')} m. Chapter 3/4 figures show the **{obj}**. Wall time of this run "
-             f"{(metrics.get('wall_seconds') or 0) / 60:.1f} min; building every stage it used took "
-             f"{sum(v['seconds'] for v in stage_seconds(metrics.get('stages') or []).values()) / 60:.1f} min "
-             f"(stages found in the cache cost nothing now; see the last table). Every number here is in "
-             f"`metrics.json`.\n")
-    beyond = {**{f"gng.{k}": v for k, v in (preset.get("gng_overrides") or {}).items()},
-              **{f"train.{k}": v for k, v in (preset.get("train_overrides") or {}).items()}}
+    L.append(
+        f"Objects {', '.join(preset.get('objects', []))}; {preset.get('trajectories')} trajectories x "
+        f"{preset.get('frames')} frames at 30 Hz per object (split {preset.get('split')}); up to "
+        f"{preset.get('max_points')} points per cloud, node capacity {preset.get('capacity')}, QE_max "
+        f"{preset.get('qe_max')} m. Chapter 3/4 figures show the **{obj}**. Wall time of this run "
+        f"{(metrics.get('wall_seconds') or 0) / 60:.1f} min; building every stage it used took "
+        f"{sum(v['seconds'] for v in stage_seconds(metrics.get('stages') or []).values()) / 60:.1f} min "
+        f"(stages found in the cache cost nothing now; see the last table). Every number here is in "
+        f"`metrics.json`.\n"
+    )
+    beyond = {
+        **{f"gng.{k}": v for k, v in (preset.get("gng_overrides") or {}).items()},
+        **{f"train.{k}": v for k, v in (preset.get("train_overrides") or {}).items()},
+    }
     if beyond:
-        L.append("Settings beyond the thesis in this run: " + ", ".join(f"`{k}={v}`" for k, v in sorted(beyond.items()))
-                 + ".\n")
+        L.append(
+            "Settings beyond the thesis in this run: "
+            + ", ".join(f"`{k}={v}`" for k, v in sorted(beyond.items()))
+            + ".\n"
+        )
     if metrics.get("notes"):
         L += [f"- {n}" for n in metrics["notes"]]
         L.append("")
@@ -199,21 +235,44 @@ def write_report(out_dir: str | os.PathLike, metrics: Mapping[str, Any]) -> str:
     per = metrics.get("perception") or {}
     if per:
         L.append("## Perception (Section 3.2.2) on the first trajectory\n")
-        L.append("Segmentation (HSV back-projection + depth crop) scored against the simulator's visible-object "
-                 "mask; fingertip poses (ArUco + PnP + depth plane) against the simulator's marker poses.\n")
-        L.append(_table(["mask IoU (mean)", "points per cloud", "fingertip frames seen", "fingertip error (median mm)",
-                         "sim+render ms/frame", "perception ms/frame"],
-                        [[per.get("iou_mean"), per.get("points_mean"), per.get("fingertip_seen_fraction"),
-                          per.get("fingertip_error_mm_median"), per.get("sim_ms_per_frame"),
-                          per.get("perception_ms_per_frame")]]))
+        L.append(
+            "Segmentation (HSV back-projection + depth crop) scored against the simulator's visible-object "
+            "mask; fingertip poses (ArUco + PnP + depth plane) against the simulator's marker poses.\n"
+        )
+        L.append(
+            _table(
+                [
+                    "mask IoU (mean)",
+                    "points per cloud",
+                    "fingertip frames seen",
+                    "fingertip error (median mm)",
+                    "sim+render ms/frame",
+                    "perception ms/frame",
+                ],
+                [
+                    [
+                        per.get("iou_mean"),
+                        per.get("points_mean"),
+                        per.get("fingertip_seen_fraction"),
+                        per.get("fingertip_error_mm_median"),
+                        per.get("sim_ms_per_frame"),
+                        per.get("perception_ms_per_frame"),
+                    ]
+                ],
+            )
+        )
         if per.get("fingers_never_seen"):
-            L.append(f"\nFingers whose marker was never seen (their ground-truth poses were used): "
-                     f"{per['fingers_never_seen']}")
+            L.append(
+                f"\nFingers whose marker was never seen (their ground-truth poses were used): "
+                f"{per['fingers_never_seen']}"
+            )
         L.append("")
 
     L.append("## Point clouds and graphs (Figures 3.10-3.12, 4.6)\n")
     for m, num in (("gng", "3.10"), ("cgng", "3.11"), ("bcgng", "3.12")):
-        L.append(_img(figs, f"fig3_{num.split('.')[1]}_{m}_sequence", f"Fig. {num}: {METHOD_LABELS[m]}"))
+        L.append(
+            _img(figs, f"fig3_{num.split('.')[1]}_{m}_sequence", f"Fig. {num}: {METHOD_LABELS[m]}")
+        )
     L.append(_img(figs, "fig4_6_augmented_graph", "Fig. 4.6: graph with contact nodes"))
     L.append("")
 
@@ -225,33 +284,74 @@ def write_report(out_dir: str | os.PathLike, metrics: Mapping[str, Any]) -> str:
         for m in methods:
             t = tr[m]
             ours_s = t.get("ms_per_frame", float("nan")) / 1e3
-            rows.append([METHOD_LABELS[m], t.get("ms_per_frame"), THESIS["seconds_per_frame"][m],
-                         THESIS["seconds_per_frame"][m] / ours_s if ours_s else None,
-                         t.get("first_frame_ms"), t.get("nodes_mean"), THESIS["nodes_at_0.005"], t.get("qe_mean_m"),
-                         t.get("iterations_mean")])
+            rows.append(
+                [
+                    METHOD_LABELS[m],
+                    t.get("ms_per_frame"),
+                    THESIS["seconds_per_frame"][m],
+                    THESIS["seconds_per_frame"][m] / ours_s if ours_s else None,
+                    t.get("first_frame_ms"),
+                    t.get("nodes_mean"),
+                    THESIS["nodes_at_0.005"],
+                    t.get("qe_mean_m"),
+                    t.get("iterations_mean"),
+                ]
+            )
         L.append("\nAt QE_max 0.005 m, mean over frames t > 1:\n")
-        L.append(_table(["method", "ours ms/frame", "thesis s/frame", "thesis/ours", "first frame ms",
-                         "nodes (ours)", "nodes (thesis)", "mean QE (m)", "iterations/frame"], rows))
+        L.append(
+            _table(
+                [
+                    "method",
+                    "ours ms/frame",
+                    "thesis s/frame",
+                    "thesis/ours",
+                    "first frame ms",
+                    "nodes (ours)",
+                    "nodes (thesis)",
+                    "mean QE (m)",
+                    "iterations/frame",
+                ],
+                rows,
+            )
+        )
         sweep_rows = []
         for m in methods:
             for qe, v in sorted((tr[m].get("by_qe") or {}).items(), key=lambda kv: -float(kv[0])):
-                sweep_rows.append([METHOD_LABELS[m], float(qe), v.get("ms_per_frame"), v.get("first_frame_ms"),
-                                   v.get("nodes_mean")])
+                sweep_rows.append(
+                    [
+                        METHOD_LABELS[m],
+                        float(qe),
+                        v.get("ms_per_frame"),
+                        v.get("first_frame_ms"),
+                        v.get("nodes_mean"),
+                    ]
+                )
         if sweep_rows:
             L.append("\nQE sweep (one trajectory):\n")
-            L.append(_table(["method", "QE_max (m)", "ms/frame", "first frame ms", "nodes"], sweep_rows))
+            L.append(
+                _table(["method", "QE_max (m)", "ms/frame", "first frame ms", "nodes"], sweep_rows)
+            )
     L.append("")
 
     L.append("## Temporal smoothing (Figure 3.15)\n")
     L.append(_img(figs, "fig3_15_displacement", "Fig. 3.15"))
     if methods:
-        L.append("\nSmoothness = RMS second difference of node positions between consecutive frames "
-                 "(mm; lower is smoother). The thesis shows this only as plots (GNG noisy, BC-GNG a low-pass). "
-                 "GNG regrows its graph every frame, so its node i is a different node each frame and its "
-                 "per-node number mostly measures that; the centroid column (the global displacement of "
-                 "Fig. 3.15 a) compares the signals' noise on equal terms.\n")
-        L.append(_table(["method", "smoothness, nodes (mm)", "smoothness, centroid (mm)"],
-                        [[METHOD_LABELS[m], tr[m].get("smoothness"), tr[m].get("smoothness_global")] for m in methods]))
+        L.append(
+            "\nSmoothness = RMS second difference of node positions between consecutive frames "
+            "(mm; lower is smoother). The thesis shows this only as plots (GNG noisy, BC-GNG a low-pass). "
+            "GNG regrows its graph every frame, so its node i is a different node each frame and its "
+            "per-node number mostly measures that; the centroid column (the global displacement of "
+            "Fig. 3.15 a) compares the signals' noise on equal terms.\n"
+        )
+        L.append(
+            _table(
+                ["method", "smoothness, nodes (mm)", "smoothness, centroid (mm)"],
+                [
+                    [METHOD_LABELS[m], tr[m].get("smoothness"), tr[m].get("smoothness_global")]
+                    for m in methods
+                ],
+            )
+        )
     L.append("")
 
     L.append("## Region correspondence (Figures 3.16-3.18)\n")
@@ -260,12 +360,24 @@ def write_report(out_dir: str | os.PathLike, metrics: Mapping[str, Any]) -> str:
     L.append(_img(figs, "correspondence", "correspondence error per frame"))
     if methods:
         k = tr.get("k", "?")
-        L.append(f"\nCorrespondence error = RMS over nodes and frames of the distance between a node and the mean "
-                 f"current position of the k = {k} ground-truth particles nearest to it at the first frame (mm). "
-                 f"Drift = the same after removing each node's frame-1 offset. The thesis judged this by eye only.\n")
-        L.append(_table(["method", "correspondence (mm)", "drift (mm)"],
-                        [[METHOD_LABELS[m], tr[m].get("correspondence_mm"), tr[m].get("correspondence_drift_mm")]
-                         for m in methods]))
+        L.append(
+            f"\nCorrespondence error = RMS over nodes and frames of the distance between a node and the mean "
+            f"current position of the k = {k} ground-truth particles nearest to it at the first frame (mm). "
+            f"Drift = the same after removing each node's frame-1 offset. The thesis judged this by eye only.\n"
+        )
+        L.append(
+            _table(
+                ["method", "correspondence (mm)", "drift (mm)"],
+                [
+                    [
+                        METHOD_LABELS[m],
+                        tr[m].get("correspondence_mm"),
+                        tr[m].get("correspondence_drift_mm"),
+                    ]
+                    for m in methods
+                ],
+            )
+        )
     L.append("")
 
     L.append("## Training (Figures 4.7-4.8)\n")
@@ -273,21 +385,56 @@ def write_report(out_dir: str | os.PathLike, metrics: Mapping[str, Any]) -> str:
     L.append(_img(figs, "fig4_8_in_vs_propnet", "Fig. 4.8"))
     if models:
         L.append("")
-        L.append(_table(["model", "params", "train MSE last (m^2/s^2)", "val MSE first", "val MSE last",
-                         "thesis MSE order"],
-                        [[MODEL_LABELS[m], dy[m].get("params"), (dy[m].get("train_mse") or [None])[-1],
-                          (dy[m].get("val_mse") or [None])[0], (dy[m].get("val_mse") or [None])[-1],
-                          THESIS["mse_order"]] for m in models]))
+        L.append(
+            _table(
+                [
+                    "model",
+                    "params",
+                    "train MSE last (m^2/s^2)",
+                    "val MSE first",
+                    "val MSE last",
+                    "thesis MSE order",
+                ],
+                [
+                    [
+                        MODEL_LABELS[m],
+                        dy[m].get("params"),
+                        (dy[m].get("train_mse") or [None])[-1],
+                        (dy[m].get("val_mse") or [None])[0],
+                        (dy[m].get("val_mse") or [None])[-1],
+                        THESIS["mse_order"],
+                    ]
+                    for m in models
+                ],
+            )
+        )
     L.append("")
 
     L.append("## Rollouts (Figure 4.9)\n")
     L.append(_img(figs, "fig4_9_rollout_rmse", "Fig. 4.9"))
     if models:
         L.append("\nOn the test trajectories (never used for training or model selection):\n")
-        L.append(_table(["model", "single-step RMSE (m)", "thesis single-step", "1 mm horizon (frames)",
-                         "thesis horizon"],
-                        [[MODEL_LABELS[m], dy[m].get("single_step_rmse_m"), THESIS["single_step_rmse_order_m"],
-                          dy[m].get("horizon_1mm_frames"), THESIS["horizon_frames"]] for m in models]))
+        L.append(
+            _table(
+                [
+                    "model",
+                    "single-step RMSE (m)",
+                    "thesis single-step",
+                    "1 mm horizon (frames)",
+                    "thesis horizon",
+                ],
+                [
+                    [
+                        MODEL_LABELS[m],
+                        dy[m].get("single_step_rmse_m"),
+                        THESIS["single_step_rmse_order_m"],
+                        dy[m].get("horizon_1mm_frames"),
+                        THESIS["horizon_frames"],
+                    ]
+                    for m in models
+                ],
+            )
+        )
         rows = []
         for m in models:
             for T, v in sorted((dy[m].get("rmse_by_T") or {}).items(), key=lambda kv: int(kv[0])):
@@ -300,9 +447,15 @@ def write_report(out_dir: str | os.PathLike, metrics: Mapping[str, Any]) -> str:
     times = stage_seconds(metrics.get("stages") or [])
     if times:
         L.append("## Where the time went\n")
-        L.append("Build time of every stage unit this run used (cached units count the time they took when built).\n")
-        L.append(_table(["stage", "units", "built this run", "seconds"],
-                        [[k, v["units"], v["built"], v["seconds"]] for k, v in times.items()]))
+        L.append(
+            "Build time of every stage unit this run used (cached units count the time they took when built).\n"
+        )
+        L.append(
+            _table(
+                ["stage", "units", "built this run", "seconds"],
+                [[k, v["units"], v["built"], v["seconds"]] for k, v in times.items()],
+            )
+        )
         L.append("")
 
     if metrics.get("failures"):

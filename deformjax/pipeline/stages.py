@@ -37,8 +37,9 @@ import os
 import shutil
 import time
 import uuid
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -90,8 +91,16 @@ def settings_key(name: str, settings: dict[str, Any], input_keys: Sequence[str] 
     """The cache key of a unit: a hash of its name, resolved settings and input keys."""
     from deformjax import __version__
 
-    payload = json.dumps({"name": name, "settings": _jsonable(settings), "version": __version__,
-                          "inputs": list(input_keys)}, sort_keys=True, separators=(",", ":"))
+    payload = json.dumps(
+        {
+            "name": name,
+            "settings": _jsonable(settings),
+            "version": __version__,
+            "inputs": list(input_keys),
+        },
+        sort_keys=True,
+        separators=(",", ":"),
+    )
     return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
 
@@ -139,14 +148,15 @@ class Runner:
       log: where one-line messages go (a rebuilt broken unit is always reported).
     """
 
-    def __init__(self, root: str | os.PathLike, force: Sequence[str] = (),
-                 log: Callable[[str], None] = print):
+    def __init__(
+        self, root: str | os.PathLike, force: Sequence[str] = (), log: Callable[[str], None] = print
+    ):
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
         self.force = tuple(force)
         self.log = log
         self.history: list[dict[str, Any]] = []
-        self._done: dict[tuple[str, str], StageResult] = {}   # units finished or checked in this run
+        self._done: dict[tuple[str, str], StageResult] = {}  # units finished or checked in this run
 
     # -- validity -------------------------------------------------------------------------------
     def check(self, path: Path, key: str, validate: ValidateFn | None) -> tuple[dict | None, str]:
@@ -165,7 +175,10 @@ class Runner:
             if not fpath.is_file():
                 return None, f"file {fname} is missing"
             if fpath.stat().st_size != meta["size"]:
-                return None, f"file {fname} has {fpath.stat().st_size} bytes, manifest says {meta['size']}"
+                return (
+                    None,
+                    f"file {fname} has {fpath.stat().st_size} bytes, manifest says {meta['size']}",
+                )
             if file_sha256(fpath) != meta["sha256"]:
                 return None, f"file {fname} does not match its recorded sha256"
         if validate is not None:
@@ -176,9 +189,15 @@ class Runner:
         return manifest, ""
 
     # -- running --------------------------------------------------------------------------------
-    def run(self, name: str, settings: dict[str, Any], build: BuildFn,
-            inputs: Sequence[StageResult] = (), validate: ValidateFn | None = None,
-            resumable: bool = False) -> StageResult:
+    def run(
+        self,
+        name: str,
+        settings: dict[str, Any],
+        build: BuildFn,
+        inputs: Sequence[StageResult] = (),
+        validate: ValidateFn | None = None,
+        resumable: bool = False,
+    ) -> StageResult:
         """Return the unit ``name`` for ``settings``: the cached copy if valid, else build it.
 
         ``build(tmp_dir)`` may return a JSON-able dict; it is stored in the manifest as ``info``
@@ -190,20 +209,34 @@ class Runner:
         key = settings_key(name, settings, [r.key for r in inputs])
         unit_dir = self.root / name
         final = unit_dir / key
-        if (name, key) in self._done:   # checked or built earlier in this run: no need to rehash
+        if (name, key) in self._done:  # checked or built earlier in this run: no need to rehash
             return self._done[(name, key)]
         forced = any(name.startswith(p) for p in self.force)
         if not forced:
             manifest, reason = self.check(final, key, validate)
             if manifest is not None:
-                result = StageResult(name, key, final, True, float(manifest.get("build_seconds", 0.0)),
-                                     manifest.get("info") or {})
-                self.history.append({"name": name, "key": key, "cached": True,
-                                     "build_seconds": result.build_seconds})
+                result = StageResult(
+                    name,
+                    key,
+                    final,
+                    True,
+                    float(manifest.get("build_seconds", 0.0)),
+                    manifest.get("info") or {},
+                )
+                self.history.append(
+                    {
+                        "name": name,
+                        "key": key,
+                        "cached": True,
+                        "build_seconds": result.build_seconds,
+                    }
+                )
                 self._done[(name, key)] = result
                 return result
             if final.exists():
-                self.log(f"[stage] {name}: cached output at {final} is broken ({reason}); rebuilding it")
+                self.log(
+                    f"[stage] {name}: cached output at {final} is broken ({reason}); rebuilding it"
+                )
         unit_dir.mkdir(parents=True, exist_ok=True)
         for stale in unit_dir.glob(f".{key}.tmp-*"):
             shutil.rmtree(stale, ignore_errors=True)
@@ -229,17 +262,25 @@ class Runner:
         for fpath in sorted(p for p in tmp.rglob("*") if p.is_file()):
             rel = fpath.relative_to(tmp).as_posix()
             files[rel] = {"size": fpath.stat().st_size, "sha256": file_sha256(fpath)}
-        manifest = {"name": name, "key": key, "settings": _jsonable(settings),
-                    "inputs": [{"name": r.name, "key": r.key} for r in inputs],
-                    "files": files, "build_seconds": seconds, "info": _jsonable(info),
-                    "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        manifest = {
+            "name": name,
+            "key": key,
+            "settings": _jsonable(settings),
+            "inputs": [{"name": r.name, "key": r.key} for r in inputs],
+            "files": files,
+            "build_seconds": seconds,
+            "info": _jsonable(info),
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        }
         write_json_atomic(tmp / MANIFEST, manifest)
         if validate is not None:
             try:
                 validate(tmp)
             except Exception as err:
                 shutil.rmtree(tmp, ignore_errors=True)
-                raise StageError(f"stage {name} wrote output that fails its own check: {err}") from err
+                raise StageError(
+                    f"stage {name} wrote output that fails its own check: {err}"
+                ) from err
         if final.exists():
             shutil.rmtree(final)
         os.replace(tmp, final)

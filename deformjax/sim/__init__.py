@@ -18,5 +18,14 @@ from deformjax.sim.objects import OBJECTS, SPECS, get_spec
 from deformjax.sim.store import load_trajectory, save_trajectory
 from deformjax.sim.world import Trajectory, scene_metadata, simulate, stream
 
-__all__ = ["OBJECTS", "SPECS", "get_spec", "Trajectory", "simulate", "stream", "scene_metadata",
-           "save_trajectory", "load_trajectory"]
+__all__ = [
+    "OBJECTS",
+    "SPECS",
+    "get_spec",
+    "Trajectory",
+    "simulate",
+    "stream",
+    "scene_metadata",
+    "save_trajectory",
+    "load_trajectory",
+]

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 WIDTH, HEIGHT = 640, 480
-DEPTH_SCALE_M = 0.000125       # metres per depth unit (SR305: 0.125 mm)
+DEPTH_SCALE_M = 0.000125  # metres per depth unit (SR305: 0.125 mm)
 
 
 @dataclass(frozen=True)
@@ -27,7 +27,7 @@ class Camera:
     fy: float = 475.0
     cx: float = 319.5
     cy: float = 239.5
-    height_m: float = 0.32        # above the palm surface
+    height_m: float = 0.32  # above the palm surface
     width: int = WIDTH
     height: int = HEIGHT
 
@@ -51,8 +51,13 @@ class Camera:
     def project(self, points_cam: np.ndarray) -> np.ndarray:
         """Camera-frame points [..., 3] -> pixel coordinates [..., 2] (u right, v down)."""
         z = points_cam[..., 2]
-        return np.stack([self.fx * points_cam[..., 0] / z + self.cx,
-                         self.fy * points_cam[..., 1] / z + self.cy], -1)
+        return np.stack(
+            [
+                self.fx * points_cam[..., 0] / z + self.cx,
+                self.fy * points_cam[..., 1] / z + self.cy,
+            ],
+            -1,
+        )
 
 
 CAMERA = Camera()

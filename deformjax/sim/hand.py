@@ -37,10 +37,10 @@ Four motors, in order: ``[spread, base_1, base_2, base_3]`` (radians); base 0 = 
 positive = closing (toward finger 3 for fingers 1 and 2, toward +x for finger 3).
 
 Trajectories (thesis Section 3.2.2): a seeded random final configuration with the base joints in
-(-90, 90) deg and the spread in (-45, 45) deg, mapped onto this hand: the spread to the closing-plane
-turn above, each base value to how deep that finger goes into the object's rest shape (from
-``depth_min_frac`` to ``depth_max_frac`` of the object's half-extent along the finger, capped at
-0.035 m), which is solved for the base angle along the finger's closing path; where that depth
+(-90, 90) deg and the spread in (-45, 45) deg, mapped onto this hand: the spread to the
+closing-plane turn above, each base value to how deep that finger goes into the object's rest shape
+(from ``depth_min_frac`` to ``depth_max_frac`` of the object's half-extent along the finger, capped
+at 0.035 m), which is solved for the base angle along the finger's closing path; where that depth
 is out of reach (the fingertip meets the palm first: about 1.4-1.6 cm for the sponges, 2 cm for
 the ball, only 2.5-3.5 mm for the low towel and toy) the finger closes to its deepest reachable
 angle. Then a 50-point linear interpolation
@@ -74,15 +74,21 @@ class HandGeometry:
     link_thickness_m: float = 0.021
     coupling_offset_rad: float = float(np.radians(110.0))
     coupling_ratio: float = 1.0 / 3.0
-    finger_azimuth_rad: tuple[float, float, float] = (      # where the knuckles sit
-        float(np.radians(12.0)), float(np.radians(-12.0)), float(np.radians(180.0)))
-    closing_azimuth_rad: tuple[float, float, float] = (      # which way each finger closes
-        0.0, 0.0, float(np.radians(180.0)))
-    spread_scale: float = 4.0 / 45.0    # thesis spread (-45, 45) deg -> closing turn (-4, 4) deg
-    marker_offset_m: float = 0.0225     # marker centre from the distal joint, along the link
+    finger_azimuth_rad: tuple[float, float, float] = (  # where the knuckles sit
+        float(np.radians(12.0)),
+        float(np.radians(-12.0)),
+        float(np.radians(180.0)),
+    )
+    closing_azimuth_rad: tuple[float, float, float] = (  # which way each finger closes
+        0.0,
+        0.0,
+        float(np.radians(180.0)),
+    )
+    spread_scale: float = 4.0 / 45.0  # thesis spread (-45, 45) deg -> closing turn (-4, 4) deg
+    marker_offset_m: float = 0.0225  # marker centre from the distal joint, along the link
     marker_side_m: float = 0.018
     marker_patch_m: float = 0.022
-    rest_base_rad: float = float(np.radians(-45.0))   # open rest pose (no contact)
+    rest_base_rad: float = float(np.radians(-45.0))  # open rest pose (no contact)
     max_base_rad: float = float(np.radians(135.0))
 
 
@@ -114,7 +120,9 @@ def knuckle_positions(geom: HandGeometry = HAND) -> np.ndarray:
     ``finger_azimuth_rad``, ``knuckle_height_m`` above the palm surface."""
     a = np.asarray(geom.finger_azimuth_rad)
     r = geom.knuckle_radius_m
-    return np.stack([r * np.cos(a), r * np.sin(a), np.full(3, geom.knuckle_height_m)], -1).astype(np.float32)
+    return np.stack([r * np.cos(a), r * np.sin(a), np.full(3, geom.knuckle_height_m)], -1).astype(
+        np.float32
+    )
 
 
 def finger_boxes(joints, geom: HandGeometry = HAND):
@@ -128,12 +136,12 @@ def finger_boxes(joints, geom: HandGeometry = HAND):
     """
     xp = _xp(joints)
     joints = xp.asarray(joints, xp.float32)
-    az = finger_azimuths(joints[..., 0], geom)                       # [..., 3]
-    base = joints[..., 1:4]                                           # [..., 3]
+    az = finger_azimuths(joints[..., 0], geom)  # [..., 3]
+    base = joints[..., 1:4]  # [..., 3]
     distal = base + geom.coupling_offset_rad + geom.coupling_ratio * base
-    inward = xp.stack([-xp.cos(az), -xp.sin(az), xp.zeros_like(az)], -1)   # [...,3,3]
+    inward = xp.stack([-xp.cos(az), -xp.sin(az), xp.zeros_like(az)], -1)  # [...,3,3]
     up = xp.broadcast_to(xp.asarray([0.0, 0.0, 1.0], xp.float32), inward.shape)
-    tangent = xp.cross(up, inward)                                    # width axis
+    tangent = xp.cross(up, inward)  # width axis
     knuckle = xp.broadcast_to(xp.asarray(knuckle_positions(geom)), inward.shape)
 
     def link_frame(angle):
@@ -150,10 +158,13 @@ def finger_boxes(joints, geom: HandGeometry = HAND):
     r2 = xp.stack([tangent, along2, outer2], axis=-1)
     centres = xp.stack([c1, c2], axis=-2)
     rots = xp.stack([r1, r2], axis=-3)
-    half = xp.asarray([
-        [geom.link_width_m / 2, geom.inner_length_m / 2, geom.link_thickness_m / 2],
-        [geom.link_width_m / 2, geom.outer_length_m / 2, geom.link_thickness_m / 2],
-    ], xp.float32)
+    half = xp.asarray(
+        [
+            [geom.link_width_m / 2, geom.inner_length_m / 2, geom.link_thickness_m / 2],
+            [geom.link_width_m / 2, geom.outer_length_m / 2, geom.link_thickness_m / 2],
+        ],
+        xp.float32,
+    )
     return centres, rots, half
 
 
@@ -166,8 +177,11 @@ def marker_poses_world(joints, geom: HandGeometry = HAND):
     centres, rots, half = finger_boxes(joints, geom)
     c2, r2 = centres[..., 1, :], rots[..., 1, :, :]
     along, outer = r2[..., 1], r2[..., 2]
-    centre = (c2 + along * (geom.marker_offset_m - geom.outer_length_m / 2)
-              + outer * (geom.link_thickness_m / 2))
+    centre = (
+        c2
+        + along * (geom.marker_offset_m - geom.outer_length_m / 2)
+        + outer * (geom.link_thickness_m / 2)
+    )
     y = along
     z = outer
     xp = _xp(centre)
@@ -186,11 +200,13 @@ def _finger_surface_samples(geom: HandGeometry, n: int = 7) -> np.ndarray:
     return np.concatenate([inner, tip])
 
 
-def finger_penetration(spec: ObjectSpec, joints: np.ndarray, geom: HandGeometry = HAND) -> np.ndarray:
+def finger_penetration(
+    spec: ObjectSpec, joints: np.ndarray, geom: HandGeometry = HAND
+) -> np.ndarray:
     """How deep [..., 3] (m, >= 0) each finger's links reach into the object's rest shape."""
     centres, rots, half = (np.asarray(v) for v in finger_boxes(joints, geom))
-    s = _finger_surface_samples(geom)                                  # [S, 3]
-    local = s[None, :, :] * half[:, None, :]                           # [2, S, 3]
+    s = _finger_surface_samples(geom)  # [S, 3]
+    local = s[None, :, :] * half[:, None, :]  # [2, S, 3]
     pts = centres[..., None, :] + np.einsum("...lij,lsj->...lsi", rots, local)
     return np.maximum(-rest_sdf(spec, pts).min(axis=(-1, -2)), 0.0)
 
@@ -208,17 +224,21 @@ class TrajectoryConfig:
     """Section 3.2.2 trajectory settings. Phases are fractions of the trajectory's frames."""
 
     n_points: int = 50
-    dwell_frac: float = 0.5             # part of each point's time spent holding it
+    dwell_frac: float = 0.5  # part of each point's time spent holding it
     rest_frac: float = 0.04
     close_frac: float = 0.55
     hold_frac: float = 0.08
-    release_frac: float = 0.20          # the rest of the frames: open, recovering
-    depth_min_frac: float = 0.50        # shallowest squeeze, fraction of the half-extent
-    depth_max_frac: float = 0.80        # deepest squeeze
+    release_frac: float = 0.20  # the rest of the frames: open, recovering
+    depth_min_frac: float = 0.50  # shallowest squeeze, fraction of the half-extent
+    depth_max_frac: float = 0.80  # deepest squeeze
 
 
-def final_configuration(spec: ObjectSpec, seed: int, geom: HandGeometry = HAND,
-                        cfg: TrajectoryConfig = TrajectoryConfig()) -> tuple[np.ndarray, np.ndarray]:
+def final_configuration(
+    spec: ObjectSpec,
+    seed: int,
+    geom: HandGeometry = HAND,
+    cfg: TrajectoryConfig = TrajectoryConfig(),
+) -> tuple[np.ndarray, np.ndarray]:
     """Seeded final motor angles [4] and the thesis-range sample [4] (degrees) it came from."""
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 3_2_2]))
     thesis_deg = np.concatenate([rng.uniform(-45, 45, 1), rng.uniform(-90, 90, 3)])
@@ -231,7 +251,8 @@ def final_configuration(spec: ObjectSpec, seed: int, geom: HandGeometry = HAND,
         frac = (thesis_deg[1 + f] + 90) / 180
         # Deep pushes along a long side are capped at the short sides' scale (0.035 m).
         target = min(_half_extent_along(spec, az[f]), 0.035) * (
-            cfg.depth_min_frac + frac * (cfg.depth_max_frac - cfg.depth_min_frac))
+            cfg.depth_min_frac + frac * (cfg.depth_max_frac - cfg.depth_min_frac)
+        )
         joints = np.zeros((bases.size, N_MOTORS))
         joints[:, 0] = spread
         joints[:, 1 + f] = bases
@@ -242,8 +263,13 @@ def final_configuration(spec: ObjectSpec, seed: int, geom: HandGeometry = HAND,
     return final, thesis_deg
 
 
-def make_trajectory(spec: ObjectSpec, seed: int, frames: int, geom: HandGeometry = HAND,
-                    cfg: TrajectoryConfig = TrajectoryConfig()) -> np.ndarray:
+def make_trajectory(
+    spec: ObjectSpec,
+    seed: int,
+    frames: int,
+    geom: HandGeometry = HAND,
+    cfg: TrajectoryConfig = TrajectoryConfig(),
+) -> np.ndarray:
     """Motor angles [frames, 4] (radians), thesis Section 3.2.2 (see module docstring).
 
     50 waypoints linearly interpolated from the rest pose to the seeded final configuration;
@@ -254,7 +280,7 @@ def make_trajectory(spec: ObjectSpec, seed: int, frames: int, geom: HandGeometry
         raise ValueError(f"frames={frames} is too short for a squeeze-and-release; use >= 10")
     final, _ = final_configuration(spec, seed, geom, cfg)
     rest = np.array([0.0, geom.rest_base_rad, geom.rest_base_rad, geom.rest_base_rad])
-    rest[0] = final[0]   # spread is set while open (no contact), as the BH8 would
+    rest[0] = final[0]  # spread is set while open (no contact), as the BH8 would
     # The open rest after release lasts at least 20 frames (2/3 s) when the trajectory allows,
     # so short trajectories still show the recovery; the other phases share the remaining frames.
     after_frac = 1.0 - cfg.rest_frac - cfg.close_frac - cfg.hold_frac - cfg.release_frac
@@ -265,15 +291,21 @@ def make_trajectory(spec: ObjectSpec, seed: int, frames: int, geom: HandGeometry
     n_hold = max(1, int(round(cfg.hold_frac * frames * scale)))
     n_release = max(2, int(round(cfg.release_frac * frames * scale)))
     n_close = left - n_rest - n_hold - n_release
+
     def stepped(n: int) -> np.ndarray:
         # progress s in [0,1] over n frames: per waypoint slot, move then dwell.
-        t = (np.arange(n) + 1) / n * cfg.n_points            # waypoint time
+        t = (np.arange(n) + 1) / n * cfg.n_points  # waypoint time
         k = np.floor(t - 1e-9)
         frac = np.clip((t - k) / max(1e-6, 1 - cfg.dwell_frac), 0, 1)
         return np.clip((k + frac) / cfg.n_points, 0, 1)
 
-    s = np.concatenate([
-        np.zeros(n_rest), stepped(n_close), np.ones(n_hold),
-        1 - stepped(n_release), np.zeros(n_after),
-    ])
+    s = np.concatenate(
+        [
+            np.zeros(n_rest),
+            stepped(n_close),
+            np.ones(n_hold),
+            1 - stepped(n_release),
+            np.zeros(n_after),
+        ]
+    )
     return (rest[None] + s[:, None] * (final - rest)[None]).astype(np.float32)

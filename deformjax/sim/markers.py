@@ -13,7 +13,7 @@ import numpy as np
 ARUCO_DICTIONARY = cv2.aruco.DICT_5X5_50
 MARKER_IDS = (0, 1, 2)
 MARKER_SIDE_M = 0.018
-MARKER_CELLS = 7          # 5 data bits + 1-bit border on each side
+MARKER_CELLS = 7  # 5 data bits + 1-bit border on each side
 
 
 def dictionary():
@@ -24,10 +24,12 @@ def marker_textures(cells_px: int = 1) -> np.ndarray:
     """Marker images [3, 7c, 7c] float32 in [0, 1] (1 = white) for ids 0, 1, 2."""
     d = dictionary()
     side = MARKER_CELLS * cells_px
-    return np.stack([
-        cv2.aruco.generateImageMarker(d, i, side, borderBits=1).astype(np.float32) / 255.0
-        for i in MARKER_IDS
-    ])
+    return np.stack(
+        [
+            cv2.aruco.generateImageMarker(d, i, side, borderBits=1).astype(np.float32) / 255.0
+            for i in MARKER_IDS
+        ]
+    )
 
 
 def detector() -> cv2.aruco.ArucoDetector:

@@ -74,34 +74,79 @@ class ObjectSpec:
 
 SPECS: dict[str, ObjectSpec] = {
     "ball": ObjectSpec(
-        "ball", "sphere", (0.10, 0.10, 0.10), (11, 11, 11), (220, 40, 30),
-        Material(edge_compliance=2e-4, volume_compliance=0.0, damping_per_s=2.0,
-                 friction=0.15, density_kg_m3=60.0),
+        "ball",
+        "sphere",
+        (0.10, 0.10, 0.10),
+        (11, 11, 11),
+        (220, 40, 30),
+        Material(
+            edge_compliance=2e-4,
+            volume_compliance=0.0,
+            damping_per_s=2.0,
+            friction=0.15,
+            density_kg_m3=60.0,
+        ),
         description="inflatable plastic ball, r = 0.05 m: stiff skin, volume held by the air",
     ),
     "large_sponge": ObjectSpec(
-        "large_sponge", "box", (0.07, 0.12, 0.04), (11, 17, 7), (235, 205, 20),
-        Material(edge_compliance=1e-3, volume_compliance=None, damping_per_s=6.0,
-                 friction=0.2, density_kg_m3=30.0),
+        "large_sponge",
+        "box",
+        (0.07, 0.12, 0.04),
+        (11, 17, 7),
+        (235, 205, 20),
+        Material(
+            edge_compliance=1e-3,
+            volume_compliance=None,
+            damping_per_s=6.0,
+            friction=0.2,
+            density_kg_m3=30.0,
+        ),
         description="foam sponge 0.12 x 0.07 x 0.04 m (long side along y)",
     ),
     "small_sponge": ObjectSpec(
-        "small_sponge", "box", (0.07, 0.07, 0.04), (11, 11, 7), (40, 175, 60),
-        Material(edge_compliance=1e-3, volume_compliance=None, damping_per_s=6.0,
-                 friction=0.2, density_kg_m3=30.0),
+        "small_sponge",
+        "box",
+        (0.07, 0.07, 0.04),
+        (11, 11, 7),
+        (40, 175, 60),
+        Material(
+            edge_compliance=1e-3,
+            volume_compliance=None,
+            damping_per_s=6.0,
+            friction=0.2,
+            density_kg_m3=30.0,
+        ),
         description="foam sponge 0.07 x 0.07 x 0.04 m",
     ),
     "towel": ObjectSpec(
-        "towel", "cylinder", (0.05, 0.08, 0.03), (8, 12, 6), (70, 120, 170),
-        Material(edge_compliance=3e-3, volume_compliance=2e-2, damping_per_s=12.0,
-                 friction=0.3, density_kg_m3=150.0),
+        "towel",
+        "cylinder",
+        (0.05, 0.08, 0.03),
+        (8, 12, 6),
+        (70, 120, 170),
+        Material(
+            edge_compliance=3e-3,
+            volume_compliance=2e-2,
+            damping_per_s=12.0,
+            friction=0.3,
+            density_kg_m3=150.0,
+        ),
         flying_pixel_rate=0.45,
         description="rolled textile towel 0.08 x 0.05 x 0.03 m (cylindrical wrap, axis along y)",
     ),
     "toy": ObjectSpec(
-        "toy", "cylinder", (0.05, 0.09, 0.03), (8, 13, 6), (230, 90, 190),
-        Material(edge_compliance=1.5e-3, volume_compliance=2e-3, damping_per_s=4.0,
-                 friction=0.2, density_kg_m3=80.0),
+        "toy",
+        "cylinder",
+        (0.05, 0.09, 0.03),
+        (8, 13, 6),
+        (230, 90, 190),
+        Material(
+            edge_compliance=1.5e-3,
+            volume_compliance=2e-3,
+            damping_per_s=4.0,
+            friction=0.2,
+            density_kg_m3=80.0,
+        ),
         description="stuffed toy 0.09 x 0.05 x 0.03 m (cylindrical, axis along y)",
     ),
 }
@@ -136,11 +181,14 @@ def rest_positions(spec: ObjectSpec) -> np.ndarray:
     elif spec.shape == "cylinder":
         m = np.stack([a * np.sqrt(1 - c**2 / 2), b, c * np.sqrt(1 - a**2 / 2)], axis=-1)
     elif spec.shape == "sphere":
-        m = np.stack([
-            a * np.sqrt(1 - b**2 / 2 - c**2 / 2 + b**2 * c**2 / 3),
-            b * np.sqrt(1 - c**2 / 2 - a**2 / 2 + c**2 * a**2 / 3),
-            c * np.sqrt(1 - a**2 / 2 - b**2 / 2 + a**2 * b**2 / 3),
-        ], axis=-1)
+        m = np.stack(
+            [
+                a * np.sqrt(1 - b**2 / 2 - c**2 / 2 + b**2 * c**2 / 3),
+                b * np.sqrt(1 - c**2 / 2 - a**2 / 2 + c**2 * a**2 / 3),
+                c * np.sqrt(1 - a**2 / 2 - b**2 / 2 + a**2 * b**2 / 3),
+            ],
+            axis=-1,
+        )
     else:  # pragma: no cover - specs are fixed above
         raise ValueError(f"unknown shape {spec.shape!r}")
     x = m * half
@@ -164,12 +212,12 @@ def surface_triangles(lattice: tuple[int, int, int]) -> np.ndarray:
         tris.append(t[:, ::-1] if flip else t)
 
     # Orientation: (axis0, axis1) of the face with normal = axis0 x axis1 pointing outwards.
-    quads(idx[:, :, -1], False)      # +z: x, y -> +z
-    quads(idx[:, :, 0], True)        # -z
-    quads(idx[-1, :, :], False)      # +x: y, z -> +x
-    quads(idx[0, :, :], True)        # -x
-    quads(idx[:, 0, :], False)       # -y: x, z -> -y
-    quads(idx[:, -1, :], True)       # +y
+    quads(idx[:, :, -1], False)  # +z: x, y -> +z
+    quads(idx[:, :, 0], True)  # -z
+    quads(idx[-1, :, :], False)  # +x: y, z -> +x
+    quads(idx[0, :, :], True)  # -x
+    quads(idx[:, 0, :], False)  # -y: x, z -> -y
+    quads(idx[:, -1, :], True)  # +y
     return np.concatenate(tris).astype(np.int32)
 
 

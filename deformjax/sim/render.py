@@ -58,9 +58,9 @@ FINGER_RGB = np.array([52.0, 54.0, 60.0])
 PALM_RGB = np.array([72.0, 72.0, 78.0])
 DEPTH_EDGE_M = 0.008
 NOISE_PAD = 64
-SUB = 8            # raster sub-tile side (px)
-BLOCK = 256        # sub-tiles per raster step
-SAMPLE_MARGIN_PX = 4   # finger windows: margin around the largest sampled box (px)
+SUB = 8  # raster sub-tile side (px)
+BLOCK = 256  # sub-tiles per raster step
+SAMPLE_MARGIN_PX = 4  # finger windows: margin around the largest sampled box (px)
 
 
 class Scene(NamedTuple):
@@ -75,13 +75,16 @@ class Scene(NamedTuple):
     triangles: jax.Array
     object_rgb: jax.Array
     flying_rate: jax.Array
-    normal_bank: jax.Array      # [H + pad, W + pad, 4] standard normal (3 color channels, depth)
-    uniform_bank: jax.Array     # [H + pad, W + pad, 4] uniform [0, 1)
+    normal_bank: jax.Array  # [H + pad, W + pad, 4] standard normal (3 color channels, depth)
+    uniform_bank: jax.Array  # [H + pad, W + pad, 4] uniform [0, 1)
 
 
 def _smooth_noise(rng, shape, scale_px):
     import cv2
-    small = rng.standard_normal((shape[0] // scale_px + 2, shape[1] // scale_px + 2)).astype(np.float32)
+
+    small = rng.standard_normal((shape[0] // scale_px + 2, shape[1] // scale_px + 2)).astype(
+        np.float32
+    )
     big = cv2.resize(small, (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC)
     return big / (big.std() + 1e-9)
 
@@ -106,27 +109,39 @@ def background(camera: Camera = CAMERA, palm_radius_m: float = hand_mod.HAND.pal
     return depth, rgb.astype(np.float32)
 
 
-def make_scene(triangles: np.ndarray, object_rgb, flying_rate: float, camera: Camera = CAMERA,
-               noise_seed: int = 2024) -> Scene:
+def make_scene(
+    triangles: np.ndarray,
+    object_rgb,
+    flying_rate: float,
+    camera: Camera = CAMERA,
+    noise_seed: int = 2024,
+) -> Scene:
     depth, rgb = background(camera)
     rng = np.random.default_rng(noise_seed)
     shape = (camera.height + NOISE_PAD, camera.width + NOISE_PAD, 4)
-    return Scene(jnp.asarray(depth), jnp.asarray(rgb), jnp.asarray(marker_textures(8)),
-                 jnp.asarray(triangles, jnp.int32), jnp.asarray(object_rgb, jnp.float32),
-                 jnp.float32(flying_rate),
-                 jnp.asarray(rng.standard_normal(shape, np.float32)),
-                 jnp.asarray(rng.random(shape, np.float32)))
+    return Scene(
+        jnp.asarray(depth),
+        jnp.asarray(rgb),
+        jnp.asarray(marker_textures(8)),
+        jnp.asarray(triangles, jnp.int32),
+        jnp.asarray(object_rgb, jnp.float32),
+        jnp.float32(flying_rate),
+        jnp.asarray(rng.standard_normal(shape, np.float32)),
+        jnp.asarray(rng.random(shape, np.float32)),
+    )
 
 
 def _to_cam(p, camera: Camera):
-    return (p - jnp.asarray(camera.position_world, jnp.float32)) * jnp.array([1.0, -1.0, -1.0], jnp.float32)
+    return (p - jnp.asarray(camera.position_world, jnp.float32)) * jnp.array(
+        [1.0, -1.0, -1.0], jnp.float32
+    )
 
 
 def tile_size(rest_world: np.ndarray, triangles: np.ndarray, camera: Camera = CAMERA) -> int:
     """Raster tile (px) for an object: its largest triangle's bounding box at rest, + 30 % for
     stretching and lifting, + 1 px."""
     p = camera.world_to_camera(np.asarray(rest_world, np.float64))
-    uv = camera.project(p)[triangles]                         # [F, 3, 2]
+    uv = camera.project(p)[triangles]  # [F, 3, 2]
     extent = (uv.max(axis=1) - uv.min(axis=1)).max()
     return int(np.ceil(extent * 1.3)) + 1
 
@@ -135,28 +150,37 @@ def _raster_object(verts_cam, triangles, camera: Camera, tile: int = TILE):
     """Object depth [H*W] (m, inf = none), winning triangle [H*W] (-1 = none), unit normals [F, 3]."""
     h, w = camera.height, camera.width
     n_tri = triangles.shape[0]
-    m = max(2, -(-2 * tile // SUB))                       # sub-tiles per axis a triangle may use
+    m = max(2, -(-2 * tile // SUB))  # sub-tiles per axis a triangle may use
     z = verts_cam[:, 2]
-    uv = jnp.stack([camera.fx * verts_cam[:, 0] / z + camera.cx,
-                    camera.fy * verts_cam[:, 1] / z + camera.cy], -1)
+    uv = jnp.stack(
+        [camera.fx * verts_cam[:, 0] / z + camera.cx, camera.fy * verts_cam[:, 1] / z + camera.cy],
+        -1,
+    )
     a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
-    pa, pb, pc = uv[a], uv[b], uv[c]                                       # [F, 2]
+    pa, pb, pc = uv[a], uv[b], uv[c]  # [F, 2]
     va, vb, vc = verts_cam[a], verts_cam[b], verts_cam[c]
     normal = jnp.cross(vb - va, vc - va)
     facing = jnp.sum(normal * va, -1) < 0.0
-    area = (pb[:, 0] - pa[:, 0]) * (pc[:, 1] - pa[:, 1]) - (pb[:, 1] - pa[:, 1]) * (pc[:, 0] - pa[:, 0])
+    area = (pb[:, 0] - pa[:, 0]) * (pc[:, 1] - pa[:, 1]) - (pb[:, 1] - pa[:, 1]) * (
+        pc[:, 0] - pa[:, 0]
+    )
     inv_area = 1.0 / jnp.where(jnp.abs(area) > 1e-9, area, 1.0)
     # Barycentric weight of the vertex opposite edge (p0, p1): w = (e_x (y - p0_y) - e_y (x - p0_x)) / area,
     # affine in (x, y) with gradient (-e_y, e_x) / area; 1/z is the same combination of the 1/z_i.
     edges = [(pb, pc), (pc, pa), (pa, pb)]
-    grad_x = jnp.stack([-(p1[:, 1] - p0[:, 1]) * inv_area for p0, p1 in edges], -1)   # [F, 3]
+    grad_x = jnp.stack([-(p1[:, 1] - p0[:, 1]) * inv_area for p0, p1 in edges], -1)  # [F, 3]
     grad_y = jnp.stack([(p1[:, 0] - p0[:, 0]) * inv_area for p0, p1 in edges], -1)
-    iz = jnp.stack([1.0 / z[a], 1.0 / z[b], 1.0 / z[c]], -1)                          # [F, 3]
+    iz = jnp.stack([1.0 / z[a], 1.0 / z[b], 1.0 / z[c]], -1)  # [F, 3]
     lo = jnp.floor(jnp.minimum(jnp.minimum(pa, pb), pc))
     hi = jnp.floor(jnp.maximum(jnp.maximum(pa, pb), pc))
-    lo = jnp.maximum(lo, 0.0)                              # off-screen pixels are never drawn
+    lo = jnp.maximum(lo, 0.0)  # off-screen pixels are never drawn
     hi = jnp.minimum(hi, jnp.array([w - 1.0, h - 1.0], jnp.float32))
-    usable = facing & (jnp.abs(area) > 1e-9) & jnp.all(hi >= lo, -1) & jnp.all(jnp.isfinite(uv[triangles]), (-1, -2))
+    usable = (
+        facing
+        & (jnp.abs(area) > 1e-9)
+        & jnp.all(hi >= lo, -1)
+        & jnp.all(jnp.isfinite(uv[triangles]), (-1, -2))
+    )
 
     def weights_at(x, y, f):
         """Barycentric weights [..., 3] of triangles f at pixels (x, y) (difference form: precise)."""
@@ -170,20 +194,26 @@ def _raster_object(verts_cam, triangles, camera: Camera, tile: int = TILE):
     # sub-tile lies inside the box and may overlap the triangle (all three edge functions
     # reach >= 0 somewhere on it: conservative).
     sub = jnp.arange(m, dtype=jnp.float32) * SUB
-    x0 = lo[:, 0, None, None] + sub[None, None, :]                            # [F, 1, m]
-    y0 = lo[:, 1, None, None] + sub[None, :, None]                            # [F, m, 1]
+    x0 = lo[:, 0, None, None] + sub[None, None, :]  # [F, 1, m]
+    y0 = lo[:, 1, None, None] + sub[None, :, None]  # [F, m, 1]
     f_idx = jnp.arange(n_tri)[:, None, None]
-    w_org = weights_at(x0, y0, f_idx)                                        # [F, m, m, 3]
-    reach = w_org + (SUB - 1) * (jnp.maximum(grad_x, 0.0) + jnp.maximum(grad_y, 0.0))[:, None, None, :]
-    cand = (usable[:, None, None] & (x0 <= hi[:, 0, None, None]) & (y0 <= hi[:, 1, None, None])
-            & jnp.all(reach >= -1e-4, -1))
-    n_cand = -(-n_tri * m * m // BLOCK) * BLOCK          # capacity: every candidate (never drops)
+    w_org = weights_at(x0, y0, f_idx)  # [F, m, m, 3]
+    reach = (
+        w_org + (SUB - 1) * (jnp.maximum(grad_x, 0.0) + jnp.maximum(grad_y, 0.0))[:, None, None, :]
+    )
+    cand = (
+        usable[:, None, None]
+        & (x0 <= hi[:, 0, None, None])
+        & (y0 <= hi[:, 1, None, None])
+        & jnp.all(reach >= -1e-4, -1)
+    )
+    n_cand = -(-n_tri * m * m // BLOCK) * BLOCK  # capacity: every candidate (never drops)
     n_items = jnp.sum(cand)
     (items,) = jnp.nonzero(cand.ravel(), size=n_cand, fill_value=0)
     item_tri = (items // (m * m)).astype(jnp.int32)
     item_x0 = lo[item_tri, 0] + (items % m).astype(jnp.float32) * SUB
     item_y0 = lo[item_tri, 1] + ((items // m) % m).astype(jnp.float32) * SUB
-    item_w = weights_at(item_x0, item_y0, item_tri)                           # [N, 3]
+    item_w = weights_at(item_x0, item_y0, item_tri)  # [N, 3]
     item_iz = jnp.sum(item_w * iz[item_tri], -1)
     item_izx = jnp.sum(grad_x[item_tri] * iz[item_tri], -1)
     item_izy = jnp.sum(grad_y[item_tri] * iz[item_tri], -1)
@@ -192,16 +222,16 @@ def _raster_object(verts_cam, triangles, camera: Camera, tile: int = TILE):
     # the edge is never dropped by both (watertight); the sign makes "inside" >= 0.
     q0s, qds, sgns = [], [], []
     area_sign = jnp.sign(area)
-    for (i0, i1) in ((b, c), (c, a), (a, b)):
+    for i0, i1 in ((b, c), (c, a), (a, b)):
         swap = i0 > i1
         q0 = jnp.where(swap[:, None], uv[i1], uv[i0])
         q1 = jnp.where(swap[:, None], uv[i0], uv[i1])
         q0s.append(q0)
         qds.append(q1 - q0)
         sgns.append(jnp.where(swap, -area_sign, area_sign))
-    edge_q0 = jnp.stack(q0s, 1)[item_tri]                                     # [N, 3, 2]
+    edge_q0 = jnp.stack(q0s, 1)[item_tri]  # [N, 3, 2]
     edge_d = jnp.stack(qds, 1)[item_tri]
-    edge_s = jnp.stack(sgns, 1)[item_tri]                                     # [N, 3]
+    edge_s = jnp.stack(sgns, 1)[item_tri]  # [N, 3]
 
     offs = jnp.arange(SUB, dtype=jnp.float32)
     dx, dy = offs[None, None, :], offs[None, :, None]
@@ -211,28 +241,38 @@ def _raster_object(verts_cam, triangles, camera: Camera, tile: int = TILE):
         i, zbuf = carry
         s = i * BLOCK
         take = lambda arr: jax.lax.dynamic_slice_in_dim(arr, s, BLOCK)
-        t, ix, iy, q0, qd, sg = (take(item_tri), take(item_x0), take(item_y0), take(edge_q0), take(edge_d),
-                                 take(edge_s))
+        t, ix, iy, q0, qd, sg = (
+            take(item_tri),
+            take(item_x0),
+            take(item_y0),
+            take(edge_q0),
+            take(edge_d),
+            take(edge_s),
+        )
         izo, izx, izy = take(item_iz), take(item_izx), take(item_izy)
-        px = ix[:, None, None] + dx                     # integers: exact
+        px = ix[:, None, None] + dx  # integers: exact
         py = iy[:, None, None] + dy
         live = (s + jnp.arange(BLOCK)) < n_items
         inside = live[:, None, None]
         for k in range(3):
-            e = (qd[:, k, 0, None, None] * (py - q0[:, k, 1, None, None])
-                 - qd[:, k, 1, None, None] * (px - q0[:, k, 0, None, None]))
+            e = qd[:, k, 0, None, None] * (py - q0[:, k, 1, None, None]) - qd[
+                :, k, 1, None, None
+            ] * (px - q0[:, k, 0, None, None])
             inside = inside & (sg[:, k, None, None] * e >= 0)
         inv_z = izo[:, None, None] + izx[:, None, None] * dx + izy[:, None, None] * dy
         depth = 1.0 / jnp.maximum(inv_z, 1e-6)
         ok = inside & (px < w) & (py < h) & (depth > 0.05) & (depth < 0.6)
         key = (jnp.round(depth * 1e5).astype(jnp.int32) << 13) + t[:, None, None]
         flat = (jnp.minimum(py, h - 1) * w + jnp.minimum(px, w - 1)).astype(jnp.int32)
-        zbuf = zbuf.at[jnp.where(ok, flat, h * w).ravel()].min(jnp.where(ok, key, big).ravel(), mode="drop")
+        zbuf = zbuf.at[jnp.where(ok, flat, h * w).ravel()].min(
+            jnp.where(ok, key, big).ravel(), mode="drop"
+        )
         return i + 1, zbuf
 
     n_steps = (n_items + BLOCK - 1) // BLOCK
-    _, zbuf = jax.lax.while_loop(lambda cz: cz[0] < n_steps, step,
-                                 (jnp.int32(0), jnp.full(h * w, big, jnp.int32)))
+    _, zbuf = jax.lax.while_loop(
+        lambda cz: cz[0] < n_steps, step, (jnp.int32(0), jnp.full(h * w, big, jnp.int32))
+    )
     hit = zbuf < big
     tri = jnp.where(hit, zbuf & (2**13 - 1), -1)
     dep = jnp.where(hit, (zbuf >> 13).astype(jnp.float32) * 1e-5, jnp.inf)
@@ -248,11 +288,15 @@ def _patch_corners_local(half_outer):
     geom = hand_mod.HAND
     y_marker = geom.marker_offset_m - geom.outer_length_m / 2
     p = geom.marker_patch_m / 2
-    return np.array([[sx * p, y_marker + sy * p, half_outer[2]] for sx in (-1, 1) for sy in (-1, 1)], np.float32)
+    return np.array(
+        [[sx * p, y_marker + sy * p, half_outer[2]] for sx in (-1, 1) for sy in (-1, 1)], np.float32
+    )
 
 
-@functools.lru_cache(maxsize=None)
-def window_sizes(camera: Camera = CAMERA) -> tuple[tuple[int, int], tuple[int, int], tuple[int, int]]:
+@functools.cache
+def window_sizes(
+    camera: Camera = CAMERA,
+) -> tuple[tuple[int, int], tuple[int, int], tuple[int, int]]:
     """Static ray-cast window sizes (width, height) in px: inner links, distal links, marker patch.
 
     The largest projected bounding box over the whole joint range (spread +-90 deg, every base
@@ -265,7 +309,7 @@ def window_sizes(camera: Camera = CAMERA) -> tuple[tuple[int, int], tuple[int, i
     spread = np.linspace(-np.pi / 2, np.pi / 2, 13)
     sb, bb = np.meshgrid(spread, base, indexing="ij")
     joints = np.stack([sb.ravel(), bb.ravel(), bb.ravel(), bb.ravel()], -1)
-    centres, rots, half = hand_mod.finger_boxes(joints)                    # [N, 3, 2, 3], [N, 3, 2, 3, 3]
+    centres, rots, half = hand_mod.finger_boxes(joints)  # [N, 3, 2, 3], [N, 3, 2, 3, 3]
     out = []
     local = [_UNIT_CORNERS * half[0], _UNIT_CORNERS * half[1], _patch_corners_local(half[1])]
     for link, pts in ((0, local[0]), (1, local[1]), (1, local[2])):
@@ -280,8 +324,12 @@ def window_sizes(camera: Camera = CAMERA) -> tuple[tuple[int, int], tuple[int, i
 def _window_origin(cu, cv, size, camera: Camera):
     """Top-left corner (u0, v0) of a size = (width, height) window centred on the points' box."""
     wu, wv = size
-    u0 = jnp.clip(jnp.floor((cu.min() + cu.max()) / 2) - wu // 2, 0, camera.width - wu).astype(jnp.int32)
-    v0 = jnp.clip(jnp.floor((cv.min() + cv.max()) / 2) - wv // 2, 0, camera.height - wv).astype(jnp.int32)
+    u0 = jnp.clip(jnp.floor((cu.min() + cu.max()) / 2) - wu // 2, 0, camera.width - wu).astype(
+        jnp.int32
+    )
+    v0 = jnp.clip(jnp.floor((cv.min() + cv.max()) / 2) - wv // 2, 0, camera.height - wv).astype(
+        jnp.int32
+    )
     return u0, v0
 
 
@@ -292,8 +340,12 @@ def _project_local(pts_local, c, r, camera: Camera):
 
 def _window_rays(u0, v0, size, camera: Camera):
     wu, wv = size
-    rx = ((jnp.arange(wu, dtype=jnp.float32) + u0.astype(jnp.float32) - camera.cx) / camera.fx)[None, :]   # [1, wu]
-    ry = ((jnp.arange(wv, dtype=jnp.float32) + v0.astype(jnp.float32) - camera.cy) / camera.fy)[:, None]   # [wv, 1]
+    rx = ((jnp.arange(wu, dtype=jnp.float32) + u0.astype(jnp.float32) - camera.cx) / camera.fx)[
+        None, :
+    ]  # [1, wu]
+    ry = ((jnp.arange(wv, dtype=jnp.float32) + v0.astype(jnp.float32) - camera.cy) / camera.fy)[
+        :, None
+    ]  # [wv, 1]
     return rx, ry
 
 
@@ -306,12 +358,12 @@ def _box_window(c_world, rot_world, hs, size, camera: Camera):
     """
     flip = jnp.array([1.0, -1.0, -1.0], jnp.float32)
     c = _to_cam(c_world, camera)
-    r = rot_world * flip[:, None]                      # columns: local axes in the camera frame
+    r = rot_world * flip[:, None]  # columns: local axes in the camera frame
     cu, cv = _project_local(jnp.asarray(_UNIT_CORNERS) * hs, c, r, camera)
     u0, v0 = _window_origin(cu, cv, size, camera)
     rx, ry = _window_rays(u0, v0, size, camera)
-    o = (-c) @ r                                                                # camera origin, local
-    d = [rx * r[0, k] + ry * r[1, k] + r[2, k] for k in range(3)]             # local ray direction
+    o = (-c) @ r  # camera origin, local
+    d = [rx * r[0, k] + ry * r[1, k] + r[2, k] for k in range(3)]  # local ray direction
     tl, th = [], []
     for k in range(3):
         inv = 1.0 / jnp.where(jnp.abs(d[k]) < 1e-9, 1e-9, d[k])
@@ -327,10 +379,13 @@ def _box_window(c_world, rot_world, hs, size, camera: Camera):
     ax1 = ~ax0 & (tl[1] >= tl[2])
     ax2 = ~ax0 & ~ax1
     light = jnp.asarray(LIGHT_CAM, jnp.float32)
-    n_dot_l = sum(jnp.where(ax, -jnp.sign(d[k]), 0.0) * (r[:, k] @ light) for k, ax in enumerate((ax0, ax1, ax2)))
+    n_dot_l = sum(
+        jnp.where(ax, -jnp.sign(d[k]), 0.0) * (r[:, k] @ light)
+        for k, ax in enumerate((ax0, ax1, ax2))
+    )
     shade = 0.35 + 0.65 * jnp.maximum(n_dot_l, 0.0)
     col = FINGER_RGB * shade[..., None]
-    return u0, v0, jnp.where(hit, tmin, jnp.inf), col, c, r   # the ray's z component is 1: t = depth
+    return u0, v0, jnp.where(hit, tmin, jnp.inf), col, c, r  # the ray's z component is 1: t = depth
 
 
 def _marker_patch(c, r, hs, tex, u0, v0, size, psize, camera: Camera):
@@ -353,7 +408,7 @@ def _marker_patch(c, r, hs, tex, u0, v0, size, psize, camera: Camera):
     rx, ry = _window_rays(u0 + du, v0 + dv, psize, camera)
     o = (-c) @ r
     light = jnp.asarray(LIGHT_CAM, jnp.float32)
-    shade = 0.35 + 0.65 * jnp.maximum(r[:, 2] @ light, 0.0)          # the back face's shade
+    shade = 0.35 + 0.65 * jnp.maximum(r[:, 2] @ light, 0.0)  # the back face's shade
 
     def plane_hit(sx, sy):
         ds = [sx * r[0, k] + sy * r[1, k] + r[2, k] for k in range(3)]
@@ -361,11 +416,16 @@ def _marker_patch(c, r, hs, tex, u0, v0, size, psize, camera: Camera):
         return o[0] + ts * ds[0], o[1] + ts * ds[1], ts
 
     px, py, ts = plane_hit(rx, ry)
-    patch = (o[2] > hs[2]) & (ts > 0) & (jnp.abs(px) < geom.marker_patch_m / 2) & (jnp.abs(py - y_marker) < geom.marker_patch_m / 2)
+    patch = (
+        (o[2] > hs[2])
+        & (ts > 0)
+        & (jnp.abs(px) < geom.marker_patch_m / 2)
+        & (jnp.abs(py - y_marker) < geom.marker_patch_m / 2)
+    )
     value = 0.0
     for su, sv in ((-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25)):
         qx, qy, _ = plane_hit(rx + su / camera.fx, ry + sv / camera.fy)
-        mx = 0.5 - qx / MARKER_SIDE_M      # marker x = -local x (x = y cross z)
+        mx = 0.5 - qx / MARKER_SIDE_M  # marker x = -local x (x = y cross z)
         my = 0.5 - (qy - y_marker) / MARKER_SIDE_M
         inside = (mx >= 0) & (mx < 1) & (my >= 0) & (my < 1)
         ci = jnp.clip((mx * m).astype(jnp.int32), 0, m - 1)
@@ -388,17 +448,21 @@ def _composite_fingers(joints, marker_tex, frame, camera: Camera):
         fn = jax.vmap(partial(_box_window, size=size, camera=camera), in_axes=(0, 0, None))
         u0s, v0s, ds, cs, cc, rr = fn(centres[:, link], rots[:, link], half[link])
         if link == 1:
-            pfn = jax.vmap(partial(_marker_patch, size=size, psize=sizes[2], camera=camera),
-                           in_axes=(0, 0, None, 0, 0, 0))
+            pfn = jax.vmap(
+                partial(_marker_patch, size=size, psize=sizes[2], camera=camera),
+                in_axes=(0, 0, None, 0, 0, 0),
+            )
             dus, dvs, patches, papers = pfn(cc, rr, half[link], marker_tex, u0s, v0s)
             pw, ph = sizes[2]
 
-            def paint(fc, du, dv, patch, paper):   # the marker patch, into the box's own window
+            def paint(fc, du, dv, patch, paper):  # the marker patch, into the box's own window
                 sub = jax.lax.dynamic_slice(fc, (dv, du, 0), (ph, pw, 3))
-                return jax.lax.dynamic_update_slice(fc, jnp.where(patch[..., None], paper[..., None], sub), (dv, du, 0))
+                return jax.lax.dynamic_update_slice(
+                    fc, jnp.where(patch[..., None], paper[..., None], sub), (dv, du, 0)
+                )
 
             cs = jax.vmap(paint)(cs, dus, dvs, patches, papers)
-        layer = jnp.concatenate([cs, ds[..., None]], -1)                          # [3, wv, wu, 4]
+        layer = jnp.concatenate([cs, ds[..., None]], -1)  # [3, wv, wu, 4]
         wu, wv = size
 
         def put(f, frame):
@@ -406,8 +470,12 @@ def _composite_fingers(joints, marker_tex, frame, camera: Camera):
             # cheap in-place copy (unrolled, XLA fused the ray cast into the scalar update loop).
             old = jax.lax.dynamic_slice(frame, (v0s[f], u0s[f], 0), (wv, wu, 4))
             new = layer[f]
-            front = jnp.where(old[..., 3] < 0, new[..., 3] <= -old[..., 3], new[..., 3] < old[..., 3])
-            return jax.lax.dynamic_update_slice(frame, jnp.where(front[..., None], new, old), (v0s[f], u0s[f], 0))
+            front = jnp.where(
+                old[..., 3] < 0, new[..., 3] <= -old[..., 3], new[..., 3] < old[..., 3]
+            )
+            return jax.lax.dynamic_update_slice(
+                frame, jnp.where(front[..., None], new, old), (v0s[f], u0s[f], 0)
+            )
 
         frame = jax.lax.fori_loop(0, 3, put, frame)
     return frame
@@ -417,7 +485,13 @@ def _edge_map(depth):
     """Pixels next to a depth jump > DEPTH_EDGE_M (4-neighbourhood), and the local min/max."""
     h, w = depth.shape
     pad = jnp.pad(depth, 1, mode="edge")
-    shifted = [depth, pad[0:h, 1:w + 1], pad[2:h + 2, 1:w + 1], pad[1:h + 1, 0:w], pad[1:h + 1, 2:w + 2]]
+    shifted = [
+        depth,
+        pad[0:h, 1 : w + 1],
+        pad[2 : h + 2, 1 : w + 1],
+        pad[1 : h + 1, 0:w],
+        pad[1 : h + 1, 2 : w + 2],
+    ]
     lo = functools.reduce(jnp.minimum, shifted)
     hi = functools.reduce(jnp.maximum, shifted)
     return (hi - lo) > DEPTH_EDGE_M, lo, hi
@@ -432,18 +506,22 @@ def _bank_offsets(key):
 def _bank(bank, oy, ox):
     """The [H, W, ...] window at (oy, ox) of a precomputed noise bank (cheap per-frame noise)."""
     start = (oy, ox) + (0,) * (bank.ndim - 2)
-    return jax.lax.dynamic_slice(bank, start, (bank.shape[0] - NOISE_PAD, bank.shape[1] - NOISE_PAD) + bank.shape[2:])
+    return jax.lax.dynamic_slice(
+        bank, start, (bank.shape[0] - NOISE_PAD, bank.shape[1] - NOISE_PAD) + bank.shape[2:]
+    )
 
 
 class Frame(NamedTuple):
-    rgb: jax.Array            # [H, W, 3] uint8
-    depth: jax.Array          # [H, W] uint16, 0.125 mm units
-    object_mask: jax.Array    # [H, W] bool
+    rgb: jax.Array  # [H, W, 3] uint8
+    depth: jax.Array  # [H, W] uint16, 0.125 mm units
+    object_mask: jax.Array  # [H, W] bool
     surface_depth: jax.Array  # [H, W] float32 noise-free object depth (m), 0 outside the mask
 
 
 @partial(jax.jit, static_argnames=("noise", "tile"))
-def render_frame(positions_world, joints, key, scene: Scene, noise: bool = True, tile: int = TILE) -> Frame:
+def render_frame(
+    positions_world, joints, key, scene: Scene, noise: bool = True, tile: int = TILE
+) -> Frame:
     """Render one frame: particles [P, 3] (world, m), motor angles [4], a PRNG key.
 
     Returns RGB, depth (uint16), the visible object mask and the noise-free object depth
@@ -455,11 +533,19 @@ def render_frame(positions_world, joints, key, scene: Scene, noise: bool = True,
     obj_d, tri, normals = _raster_object(verts, scene.triangles, camera, tile)
     obj_d = obj_d.reshape(h, w)
     tri = tri.reshape(h, w)
-    tri_shade = 0.35 + 0.65 * jnp.maximum(normals @ jnp.asarray(LIGHT_CAM, jnp.float32), 0.0)   # [F]
+    tri_shade = 0.35 + 0.65 * jnp.maximum(normals @ jnp.asarray(LIGHT_CAM, jnp.float32), 0.0)  # [F]
     mask = obj_d < scene.bg_depth
-    frame = jnp.concatenate([
-        jnp.where(mask[..., None], scene.object_rgb * tri_shade[jnp.maximum(tri, 0)][..., None], scene.bg_rgb),
-        jnp.where(mask, -obj_d, scene.bg_depth)[..., None]], -1)
+    frame = jnp.concatenate(
+        [
+            jnp.where(
+                mask[..., None],
+                scene.object_rgb * tri_shade[jnp.maximum(tri, 0)][..., None],
+                scene.bg_rgb,
+            ),
+            jnp.where(mask, -obj_d, scene.bg_depth)[..., None],
+        ],
+        -1,
+    )
     frame = _composite_fingers(joints, scene.marker_tex, frame, camera)
     color, depth = frame[..., :3], jnp.abs(frame[..., 3])
     mask = frame[..., 3] < 0
@@ -484,14 +570,19 @@ def render_frame(positions_world, joints, key, scene: Scene, noise: bool = True,
 
 
 @partial(jax.jit, static_argnames=("noise", "tile"))
-def render_frames(positions_world, joints, keys, scene: Scene, noise: bool = True, tile: int = TILE) -> Frame:
+def render_frames(
+    positions_world, joints, keys, scene: Scene, noise: bool = True, tile: int = TILE
+) -> Frame:
     """``render_frame`` over a chunk: positions [T, P, 3], joints [T, 4], keys [T] (``lax.map``)."""
-    return jax.lax.map(lambda a: render_frame(a[0], a[1], a[2], scene, noise, tile),
-                       (positions_world, joints, keys))
+    return jax.lax.map(
+        lambda a: render_frame(a[0], a[1], a[2], scene, noise, tile),
+        (positions_world, joints, keys),
+    )
 
 
-def visible_cloud(surface_depth: np.ndarray, n_points: int, rng: np.random.Generator,
-                  camera: Camera = CAMERA) -> tuple[np.ndarray, np.ndarray]:
+def visible_cloud(
+    surface_depth: np.ndarray, n_points: int, rng: np.random.Generator, camera: Camera = CAMERA
+) -> tuple[np.ndarray, np.ndarray]:
     """Ground-truth visible-surface cloud from one frame's noise-free object depth [H, W] (m, 0 =
     not object): a random subset of at most ``n_points`` mask pixels back-projected to the camera
     frame, padded. Returns points [n_points, 3] float32 and valid [n_points] bool."""
@@ -501,7 +592,9 @@ def visible_cloud(surface_depth: np.ndarray, n_points: int, rng: np.random.Gener
     rows, cols = np.divmod(idx, camera.width)
     z = surface_depth.ravel()[idx]
     pts = np.zeros((n_points, 3), np.float32)
-    pts[: idx.size] = np.stack([(cols - camera.cx) / camera.fx * z, (rows - camera.cy) / camera.fy * z, z], -1)
+    pts[: idx.size] = np.stack(
+        [(cols - camera.cx) / camera.fx * z, (rows - camera.cy) / camera.fy * z, z], -1
+    )
     valid = np.zeros(n_points, bool)
     valid[: idx.size] = True
     return pts, valid

@@ -38,11 +38,23 @@ from deformjax.sim.objects import ObjectSpec, rest_positions, surface_triangles
 
 GRAVITY_M_S2 = 9.81
 # The 13 lattice offsets with a canonical sign: each undirected neighbour pair once.
-OFFSETS = np.array([
-    (1, 0, 0), (0, 1, 0), (0, 0, 1),
-    (1, 1, 0), (1, -1, 0), (1, 0, 1), (1, 0, -1), (0, 1, 1), (0, 1, -1),
-    (1, 1, 1), (1, 1, -1), (1, -1, 1), (1, -1, -1),
-])
+OFFSETS = np.array(
+    [
+        (1, 0, 0),
+        (0, 1, 0),
+        (0, 0, 1),
+        (1, 1, 0),
+        (1, -1, 0),
+        (1, 0, 1),
+        (1, 0, -1),
+        (0, 1, 1),
+        (0, 1, -1),
+        (1, 1, 1),
+        (1, 1, -1),
+        (1, -1, 1),
+        (1, -1, -1),
+    ]
+)
 
 
 class SoftBodyState(NamedTuple):
@@ -79,11 +91,14 @@ def _pair_slices(offset):
     a, b = [], []
     for d in offset:
         if d == 1:
-            a.append(slice(0, -1)); b.append(slice(1, None))
+            a.append(slice(0, -1))
+            b.append(slice(1, None))
         elif d == -1:
-            a.append(slice(1, None)); b.append(slice(0, -1))
+            a.append(slice(1, None))
+            b.append(slice(0, -1))
         else:
-            a.append(slice(None)); b.append(slice(None))
+            a.append(slice(None))
+            b.append(slice(None))
     return tuple(a), tuple(b)
 
 
@@ -106,12 +121,18 @@ def mesh_volume(x, triangles):
 
 
 # Per-substep shape-matching stiffness: the fraction of the way to the rigid goal per substep.
-SHAPE_STIFFNESS = {"ball": 0.08, "large_sponge": 0.05, "small_sponge": 0.05, "towel": 0.03, "toy": 0.04}
+SHAPE_STIFFNESS = {
+    "ball": 0.08,
+    "large_sponge": 0.05,
+    "small_sponge": 0.05,
+    "towel": 0.03,
+    "toy": 0.04,
+}
 
 
 def make_params(spec: ObjectSpec) -> SolverParams:
     """The solver data for one object (NumPy precomputation, then device arrays)."""
-    rest = rest_positions(spec)                         # [nx, ny, nz, 3]
+    rest = rest_positions(spec)  # [nx, ny, nz, 3]
     shape = rest.shape[:3]
     lengths, count = [], np.zeros(shape)
     for off in OFFSETS:
@@ -172,10 +193,12 @@ def _polar_rotation(a, iterations: int = 8):
     r = a / (jnp.sqrt(jnp.sum(a * a) / 3.0) + 1e-20)
 
     def body(_, r):
-        cof = jnp.stack([jnp.cross(r[:, 1], r[:, 2]), jnp.cross(r[:, 2], r[:, 0]),
-                         jnp.cross(r[:, 0], r[:, 1])], axis=1)           # cofactor matrix
+        cof = jnp.stack(
+            [jnp.cross(r[:, 1], r[:, 2]), jnp.cross(r[:, 2], r[:, 0]), jnp.cross(r[:, 0], r[:, 1])],
+            axis=1,
+        )  # cofactor matrix
         det = jnp.sum(r[:, 0] * cof[:, 0])
-        return 0.5 * (r + cof / det)                                      # R^-T = cof / det
+        return 0.5 * (r + cof / det)  # R^-T = cof / det
 
     return jax.lax.fori_loop(0, iterations, body, r)
 
@@ -220,13 +243,16 @@ def _box_push(x, x_prev, centres, rots, half, friction):
 
     def to_local(p, c, r):
         d = [p[None, :, i] - c[:, i, None] for i in range(3)]
-        return [d[0] * r[:, 0, k, None] + d[1] * r[:, 1, k, None] + d[2] * r[:, 2, k, None] for k in range(3)]
+        return [
+            d[0] * r[:, 0, k, None] + d[1] * r[:, 1, k, None] + d[2] * r[:, 2, k, None]
+            for k in range(3)
+        ]
 
     local = to_local(x, c, r)
-    carried = to_local(x_prev, c_prev, r_prev)     # where it was, carried along with the link
+    carried = to_local(x_prev, c_prev, r_prev)  # where it was, carried along with the link
     q = [jnp.abs(local[k]) - half[:, k, None] for k in range(3)]
     qmax = jnp.maximum(jnp.maximum(q[0], q[1]), q[2])
-    inside = qmax < 0.0                                                        # [B, P]
+    inside = qmax < 0.0  # [B, P]
     # Exit through the face the particle came in by (the slab it was outside of one substep
     # ago, in the link's frame), not the nearest face: a fingertip poking a thin link into the
     # object must push material ahead of it, not squeeze it out sideways through the link.
@@ -241,27 +267,46 @@ def _box_push(x, x_prev, centres, rots, half, friction):
     slide = [jnp.where(axes[k], 0.0, local[k] - carried[k]) for k in range(3)]
     slide_len = jnp.sqrt(slide[0] ** 2 + slide[1] ** 2 + slide[2] ** 2) + 1e-12
     stick = jnp.minimum(1.0, friction * pen / slide_len)
-    delta_local = [jnp.where(axes[k], side[k] * half[:, k, None] - local[k], -slide[k] * stick)
-                   for k in range(3)]
-    delta = jnp.stack([sum(delta_local[k] * r[:, i, k, None] for k in range(3)) for i in range(3)], -1)
+    delta_local = [
+        jnp.where(axes[k], side[k] * half[:, k, None] - local[k], -slide[k] * stick)
+        for k in range(3)
+    ]
+    delta = jnp.stack(
+        [sum(delta_local[k] * r[:, i, k, None] for k in range(3)) for i in range(3)], -1
+    )
     x = x + jnp.sum(jnp.where(inside[..., None], delta, 0.0), axis=0)
-    near = jnp.any(qmax < 1.5e-3, axis=-1)                                    # [B]
+    near = jnp.any(qmax < 1.5e-3, axis=-1)  # [B]
     return x, near
 
 
 JACOBI_RELAXATION = 1.5
 
 
-def substep(state: SoftBodyState, joints, joints_prev, params: SolverParams, lattice, dt,
-            use_volume: bool = True, lattice_iterations: int = 3):
+def substep(
+    state: SoftBodyState,
+    joints,
+    joints_prev,
+    params: SolverParams,
+    lattice,
+    dt,
+    use_volume: bool = True,
+    lattice_iterations: int = 3,
+):
     """One XPBD substep with the hand at motor angles ``joints [4]`` (``joints_prev`` one before)."""
     x0, v = state
     v = v + dt * jnp.array([0.0, 0.0, -GRAVITY_M_S2], jnp.float32)
     x = x0 + dt * v
     x = jax.lax.fori_loop(
-        0, lattice_iterations,
-        lambda _, x: x + _lattice_corrections(x, params, lattice, dt) * params.inv_count[:, None] * JACOBI_RELAXATION,
-        x)
+        0,
+        lattice_iterations,
+        lambda _, x: (
+            x
+            + _lattice_corrections(x, params, lattice, dt)
+            * params.inv_count[:, None]
+            * JACOBI_RELAXATION
+        ),
+        x,
+    )
     if use_volume:
         x = x + _volume_correction(x, params, dt)
     x = x + params.shape_stiffness * (_shape_matching_goal(x, params.rest) - x)
@@ -274,18 +319,33 @@ def substep(state: SoftBodyState, joints, joints_prev, params: SolverParams, lat
     # Fingers.
     c, r, h = hand_mod.finger_boxes(joints)
     cp, rp, _ = hand_mod.finger_boxes(joints_prev)
-    x, near = _box_push(x, x0, (c.reshape(6, 3), cp.reshape(6, 3)),
-                        (r.reshape(6, 3, 3), rp.reshape(6, 3, 3)), jnp.tile(h, (3, 1)),
-                        params.friction)
+    x, near = _box_push(
+        x,
+        x0,
+        (c.reshape(6, 3), cp.reshape(6, 3)),
+        (r.reshape(6, 3, 3), rp.reshape(6, 3, 3)),
+        jnp.tile(h, (3, 1)),
+        params.friction,
+    )
     v = (x - x0) / dt * jnp.exp(-params.damping_per_s * dt)
     contact = jnp.any(near.reshape(3, 2), axis=-1)
     return SoftBodyState(x, v), contact
 
 
-@partial(jax.jit, static_argnames=("lattice", "substeps", "dt_s", "use_volume", "lattice_iterations"))
-def simulate_frames(state: SoftBodyState, joints, joints_before, params: SolverParams,
-                    lattice: tuple[int, int, int], substeps: int = 10, dt_s: float = 1 / 30,
-                    use_volume: bool = True, lattice_iterations: int = 3):
+@partial(
+    jax.jit, static_argnames=("lattice", "substeps", "dt_s", "use_volume", "lattice_iterations")
+)
+def simulate_frames(
+    state: SoftBodyState,
+    joints,
+    joints_before,
+    params: SolverParams,
+    lattice: tuple[int, int, int],
+    substeps: int = 10,
+    dt_s: float = 1 / 30,
+    use_volume: bool = True,
+    lattice_iterations: int = 3,
+):
     """Advance over frames: ``joints [T, 4]`` are the hand's motor angles at the end of each frame,
     ``joints_before [4]`` at the start of the first. Returns (final state, positions [T, P, 3],
     contact [T, 3] bool, true if a link of that finger is within 1.5 mm of a particle at any
@@ -302,7 +362,9 @@ def simulate_frames(state: SoftBodyState, joints, joints_before, params: SolverP
             st, contact = substep(st, j, jp, params, lattice, dt, use_volume, lattice_iterations)
             return (st, j), contact
 
-        (st, _), contacts = jax.lax.scan(sub, (st, j_start), jnp.arange(substeps, dtype=jnp.float32))
+        (st, _), contacts = jax.lax.scan(
+            sub, (st, j_start), jnp.arange(substeps, dtype=jnp.float32)
+        )
         return (st, j_end), (st.positions, jnp.any(contacts, axis=0))
 
     (state, _), (pos, contact) = jax.lax.scan(frame, (state, joints_before), joints)

@@ -1,4 +1,5 @@
-"""Trajectory files: one compressed ``.npz`` per trajectory (``save_trajectory`` / ``load_trajectory``).
+"""Trajectory files: one compressed ``.npz`` per trajectory (``save_trajectory`` /
+``load_trajectory``).
 
 Why npz: a trajectory is a handful of fixed-shape arrays written once and read whole by the
 next stage; ``np.savez_compressed`` does that with NumPy alone (no extra dependency), one
@@ -21,8 +22,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Callable, Iterable
 
 import numpy as np
 
@@ -39,8 +40,13 @@ def preview_ids(frames: int, previews: int = N_PREVIEW) -> np.ndarray:
     return np.unique(np.linspace(0, frames - 1, min(previews, frames)).round().astype(int))
 
 
-def record(chunks: Iterable[Trajectory], frames: int, images: bool = False,
-           previews: int = N_PREVIEW, on_chunk: Callable[[int], None] | None = None) -> Trajectory:
+def record(
+    chunks: Iterable[Trajectory],
+    frames: int,
+    images: bool = False,
+    previews: int = N_PREVIEW,
+    on_chunk: Callable[[int], None] | None = None,
+) -> Trajectory:
     """Gather :func:`deformjax.sim.stream` chunks into what :func:`save_trajectory` stores.
 
     Without ``images`` only the preview frames' RGB-D survive (in ``meta``), so memory stays at
@@ -59,31 +65,43 @@ def record(chunks: Iterable[Trajectory], frames: int, images: bool = False,
             on_chunk(len(c))
     traj = concatenate(out)
     if kept:
-        traj.meta = dict(traj.meta, preview_ids=np.concatenate([k[0] for k in kept]),
-                         preview_rgb=np.concatenate([k[1] for k in kept]),
-                         preview_depth=np.concatenate([k[2] for k in kept]))
+        traj.meta = dict(
+            traj.meta,
+            preview_ids=np.concatenate([k[0] for k in kept]),
+            preview_rgb=np.concatenate([k[1] for k in kept]),
+            preview_depth=np.concatenate([k[2] for k in kept]),
+        )
     return traj
 
 
-def save_trajectory(path, traj: Trajectory, images: bool = False, previews: int = N_PREVIEW) -> Path:
+def save_trajectory(
+    path, traj: Trajectory, images: bool = False, previews: int = N_PREVIEW
+) -> Path:
     """Write ``traj`` to ``path`` (``.npz`` appended if missing); returns the path written."""
     path = Path(path)
     if path.suffix != ".npz":
         path = path.with_name(path.name + ".npz")
     if images and (traj.rgb is None or traj.depth is None):
-        raise ValueError("save_trajectory(images=True) needs a rendered trajectory "
-                         "(simulate(..., render=True)); this one has no rgb/depth")
+        raise ValueError(
+            "save_trajectory(images=True) needs a rendered trajectory "
+            "(simulate(..., render=True)); this one has no rgb/depth"
+        )
     t = len(traj)
     arrays = dict(
         format_version=np.int32(FORMAT_VERSION),
-        object_name=np.str_(traj.object_name), seed=np.int64(traj.seed),
-        dt=np.float64(traj.dt), depth_scale=np.float64(traj.depth_scale),
+        object_name=np.str_(traj.object_name),
+        seed=np.int64(traj.seed),
+        dt=np.float64(traj.dt),
+        depth_scale=np.float64(traj.depth_scale),
         intrinsics=np.asarray(traj.intrinsics, np.float64),
         particles=np.asarray(traj.particles, np.float32),
         fingertips=np.asarray(traj.fingertips, np.float32),
-        contact=np.asarray(traj.contact, bool), joints=np.asarray(traj.joints, np.float32),
+        contact=np.asarray(traj.contact, bool),
+        joints=np.asarray(traj.joints, np.float32),
         frame_ids=np.asarray(traj.frame_ids, np.int32),
-        meta_json=np.str_(json.dumps({k: v for k, v in traj.meta.items() if not k.startswith("preview_")})),
+        meta_json=np.str_(
+            json.dumps({k: v for k, v in traj.meta.items() if not k.startswith("preview_")})
+        ),
     )
     if traj.cloud is not None:
         arrays["cloud"] = np.round(np.asarray(traj.cloud) / CLOUD_UNIT_M).astype(np.int16)
@@ -96,9 +114,11 @@ def save_trajectory(path, traj: Trajectory, images: bool = False, previews: int 
         ids = preview_ids(t, previews)
         arrays.update(preview_ids=ids, preview_rgb=traj.rgb[ids], preview_depth=traj.depth[ids])
     elif "preview_rgb" in traj.meta:
-        arrays.update(preview_ids=np.asarray(traj.meta["preview_ids"]),
-                      preview_rgb=np.asarray(traj.meta["preview_rgb"]),
-                      preview_depth=np.asarray(traj.meta["preview_depth"]))
+        arrays.update(
+            preview_ids=np.asarray(traj.meta["preview_ids"]),
+            preview_rgb=np.asarray(traj.meta["preview_rgb"]),
+            preview_depth=np.asarray(traj.meta["preview_depth"]),
+        )
     if images:
         arrays.update(rgb=np.asarray(traj.rgb, np.uint8), depth=np.asarray(traj.depth, np.uint16))
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -114,14 +134,20 @@ def load_trajectory(path) -> Trajectory:
     """
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"trajectory file {path} does not exist (write it with "
-                                f"`deformjax simulate --out DIR` or sim.save_trajectory)")
+        raise FileNotFoundError(
+            f"trajectory file {path} does not exist (write it with "
+            f"`deformjax simulate --out DIR` or sim.save_trajectory)"
+        )
     with np.load(path, allow_pickle=False) as z:
         if "particles" not in z.files or "format_version" not in z.files:
-            raise ValueError(f"{path} is not a deformjax trajectory file (no 'particles'/'format_version')")
+            raise ValueError(
+                f"{path} is not a deformjax trajectory file (no 'particles'/'format_version')"
+            )
         if int(z["format_version"]) > FORMAT_VERSION:
-            raise ValueError(f"{path} has format version {int(z['format_version'])}; this deformjax "
-                             f"reads up to {FORMAT_VERSION}: upgrade deformjax")
+            raise ValueError(
+                f"{path} has format version {int(z['format_version'])}; this deformjax "
+                f"reads up to {FORMAT_VERSION}: upgrade deformjax"
+            )
         meta = json.loads(str(z["meta_json"]))
         mask = None
         if "object_mask_bits" in z.files:
@@ -129,14 +155,26 @@ def load_trajectory(path) -> Trajectory:
             n = int(np.prod(shape[1:]))
             mask = np.unpackbits(z["object_mask_bits"], axis=1, count=n).astype(bool).reshape(shape)
         if "preview_ids" in z.files:
-            meta.update(preview_ids=z["preview_ids"], preview_rgb=z["preview_rgb"],
-                        preview_depth=z["preview_depth"])
-        cloud = z["cloud"].astype(np.float32) * np.float32(CLOUD_UNIT_M) if "cloud" in z.files else None
+            meta.update(
+                preview_ids=z["preview_ids"],
+                preview_rgb=z["preview_rgb"],
+                preview_depth=z["preview_depth"],
+            )
+        cloud = (
+            z["cloud"].astype(np.float32) * np.float32(CLOUD_UNIT_M) if "cloud" in z.files else None
+        )
         return Trajectory(
-            object_name=str(z["object_name"]), seed=int(z["seed"]), dt=float(z["dt"]),
-            depth_scale=float(z["depth_scale"]), intrinsics=z["intrinsics"],
-            particles=z["particles"], fingertips=z["fingertips"], contact=z["contact"],
-            joints=z["joints"], frame_ids=z["frame_ids"], cloud=cloud,
+            object_name=str(z["object_name"]),
+            seed=int(z["seed"]),
+            dt=float(z["dt"]),
+            depth_scale=float(z["depth_scale"]),
+            intrinsics=z["intrinsics"],
+            particles=z["particles"],
+            fingertips=z["fingertips"],
+            contact=z["contact"],
+            joints=z["joints"],
+            frame_ids=z["frame_ids"],
+            cloud=cloud,
             cloud_mask=z["cloud_mask"] if "cloud_mask" in z.files else None,
             object_mask=mask,
             rgb=z["rgb"] if "rgb" in z.files else None,

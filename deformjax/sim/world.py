@@ -16,8 +16,8 @@ trajectory (a different chunk changes the settling length by < 1 chunk, i.e. by 
 from __future__ import annotations
 
 import functools
+from collections.abc import Iterator
 from dataclasses import dataclass, field, fields
-from typing import Iterator
 
 import jax
 import jax.numpy as jnp
@@ -85,7 +85,8 @@ class Trajectory:
 
 
 def concatenate(chunks: list[Trajectory]) -> Trajectory:
-    """Join chunks (in order) into one :class:`Trajectory` (a single chunk is returned as is: copying
+    """Join chunks (in order) into one :class:`Trajectory` (a single chunk is returned as is:
+    copying
     40 rendered frames costs ~5 ms per frame)."""
     if len(chunks) == 1:
         return chunks[0]
@@ -104,12 +105,15 @@ def rotation_to_quaternion(r: np.ndarray) -> np.ndarray:
     """Rotation matrices [..., 3, 3] -> unit quaternions [..., 4] (w, x, y, z), w >= 0."""
     r = np.asarray(r, np.float64)
     m00, m11, m22 = r[..., 0, 0], r[..., 1, 1], r[..., 2, 2]
-    q = np.stack([
-        np.sqrt(np.maximum(0, 1 + m00 + m11 + m22)) / 2,
-        np.sqrt(np.maximum(0, 1 + m00 - m11 - m22)) / 2,
-        np.sqrt(np.maximum(0, 1 - m00 + m11 - m22)) / 2,
-        np.sqrt(np.maximum(0, 1 - m00 - m11 + m22)) / 2,
-    ], -1)
+    q = np.stack(
+        [
+            np.sqrt(np.maximum(0, 1 + m00 + m11 + m22)) / 2,
+            np.sqrt(np.maximum(0, 1 + m00 - m11 - m22)) / 2,
+            np.sqrt(np.maximum(0, 1 - m00 + m11 - m22)) / 2,
+            np.sqrt(np.maximum(0, 1 - m00 - m11 + m22)) / 2,
+        ],
+        -1,
+    )
     q[..., 1] = np.copysign(q[..., 1], r[..., 2, 1] - r[..., 1, 2])
     q[..., 2] = np.copysign(q[..., 2], r[..., 0, 2] - r[..., 2, 0])
     q[..., 3] = np.copysign(q[..., 3], r[..., 1, 0] - r[..., 0, 1])
@@ -119,11 +123,14 @@ def rotation_to_quaternion(r: np.ndarray) -> np.ndarray:
 def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
     """Unit quaternions [..., 4] (w, x, y, z) -> rotation matrices [..., 3, 3]."""
     w, x, y, z = np.moveaxis(np.asarray(q, np.float64), -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
 
 
 def fingertip_poses(joints: np.ndarray) -> np.ndarray:
@@ -144,6 +151,7 @@ def scene_metadata(object_name: str) -> dict:
     in; palm_depth_m; marker facts; camera pose (world -> camera rotation and camera position).
     """
     import cv2
+
     spec = get_spec(object_name)
     rgb = np.array(spec.color_rgb, np.uint8)
     hsv = cv2.cvtColor(rgb[None, None], cv2.COLOR_RGB2HSV)[0, 0]
@@ -175,14 +183,14 @@ def _uses_volume(spec) -> bool:
     return spec.material.volume_compliance is not None
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _object_data(object_name: str):
     spec = get_spec(object_name)
     params = softbody.make_params(spec)
     tris = surface_triangles(spec.lattice)
     # The bottom face lies on the palm and is never seen from above: not rendered.
     n_bottom = 2 * (spec.lattice[0] - 1) * (spec.lattice[1] - 1)
-    visible = np.concatenate([tris[:n_bottom], tris[2 * n_bottom:]])
+    visible = np.concatenate([tris[:n_bottom], tris[2 * n_bottom :]])
     scene = render_mod.make_scene(visible, spec.color_rgb, spec.flying_pixel_rate)
     tile = render_mod.tile_size(rest_positions(spec).reshape(-1, 3), visible)
     return spec, params, scene, tile
@@ -196,23 +204,41 @@ def _settled(object_name: str, rest_joints: tuple, chunk: int) -> softbody.SoftB
     state = softbody.initial_state(params)
     j = jnp.asarray(rest_joints, jnp.float32)
     for _ in range(-(-SETTLE_FRAMES // chunk)):
-        state, _, _ = softbody.simulate_frames(state, jnp.tile(j, (chunk, 1)), j, params,
-                                               spec.lattice, SUBSTEPS, DT_S, _uses_volume(spec))
+        state, _, _ = softbody.simulate_frames(
+            state,
+            jnp.tile(j, (chunk, 1)),
+            j,
+            params,
+            spec.lattice,
+            SUBSTEPS,
+            DT_S,
+            _uses_volume(spec),
+        )
     return state
 
 
 def _check(object_name: str, frames: int, chunk: int) -> None:
     if object_name not in OBJECTS:
-        raise ValueError(f"object_name={object_name!r} is not a known object; choose one of {', '.join(OBJECTS)}")
+        raise ValueError(
+            f"object_name={object_name!r} is not a known object; choose one of {', '.join(OBJECTS)}"
+        )
     if int(frames) < 10:
         raise ValueError(f"frames={frames}: a squeeze-and-release needs at least 10 frames")
     if int(chunk) < 1:
         raise ValueError(f"chunk={chunk} must be >= 1 frame")
 
 
-def stream(object_name: str, seed: int = 0, frames: int = 800, chunk: int = 40, render: bool = True,
-           noise: bool = True, n_cloud: int = N_CLOUD) -> Iterator[Trajectory]:
-    """Yield the trajectory as :class:`Trajectory` chunks of ``chunk`` frames (the last may be shorter).
+def stream(
+    object_name: str,
+    seed: int = 0,
+    frames: int = 800,
+    chunk: int = 40,
+    render: bool = True,
+    noise: bool = True,
+    n_cloud: int = N_CLOUD,
+) -> Iterator[Trajectory]:
+    """Yield the trajectory as :class:`Trajectory` chunks of ``chunk`` frames (the last may be
+    shorter).
 
     ``render=False`` skips images, masks and clouds (physics and poses only). ``noise=False``
     renders the noise-free sensor (for tests and for reference depth).
@@ -228,37 +254,61 @@ def stream(object_name: str, seed: int = 0, frames: int = 800, chunk: int = 40, 
     prev = jnp.asarray(joints[0])
     for start in range(0, frames, chunk):
         n = min(chunk, frames - start)
-        j = joints[start:start + n]
+        j = joints[start : start + n]
         j_pad = np.concatenate([j, np.repeat(j[-1:], chunk - n, 0)]) if n < chunk else j
         j_pad = jnp.asarray(j_pad)
-        new_state, pos, contact = softbody.simulate_frames(state, j_pad, prev, params, spec.lattice,
-                                                           SUBSTEPS, DT_S, _uses_volume(spec))
-        if n < chunk:   # re-run the real frames only, so the padded tail never advances the state
+        new_state, pos, contact = softbody.simulate_frames(
+            state, j_pad, prev, params, spec.lattice, SUBSTEPS, DT_S, _uses_volume(spec)
+        )
+        if n < chunk:  # re-run the real frames only, so the padded tail never advances the state
             new_state = None
         pos_np = np.asarray(pos)[:n]
         out = dict(
-            object_name=object_name, seed=int(seed), dt=DT_S, depth_scale=DEPTH_SCALE_M,
+            object_name=object_name,
+            seed=int(seed),
+            dt=DT_S,
+            depth_scale=DEPTH_SCALE_M,
             intrinsics=CAMERA.intrinsics.copy(),
-            particles=((pos_np - CAMERA.position_world.astype(np.float32)) * flip).astype(np.float32),
-            fingertips=tips[start:start + n], contact=np.asarray(contact)[:n],
-            joints=j.astype(np.float32), frame_ids=np.arange(start, start + n), meta=meta,
+            particles=((pos_np - CAMERA.position_world.astype(np.float32)) * flip).astype(
+                np.float32
+            ),
+            fingertips=tips[start : start + n],
+            contact=np.asarray(contact)[:n],
+            joints=j.astype(np.float32),
+            frame_ids=np.arange(start, start + n),
+            meta=meta,
         )
         if render:
             keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(start, start + chunk))
             fr = render_mod.render_frames(pos, j_pad, keys, scene, noise, tile)
             surface = np.asarray(fr.surface_depth)[:n]
-            clouds = [render_mod.visible_cloud(surface[i], n_cloud, np.random.default_rng([int(seed), start + i, 7]))
-                      for i in range(n)]
-            out.update(rgb=np.asarray(fr.rgb)[:n], depth=np.asarray(fr.depth)[:n],
-                       object_mask=np.asarray(fr.object_mask)[:n],
-                       cloud=np.stack([c[0] for c in clouds]), cloud_mask=np.stack([c[1] for c in clouds]))
+            clouds = [
+                render_mod.visible_cloud(
+                    surface[i], n_cloud, np.random.default_rng([int(seed), start + i, 7])
+                )
+                for i in range(n)
+            ]
+            out.update(
+                rgb=np.asarray(fr.rgb)[:n],
+                depth=np.asarray(fr.depth)[:n],
+                object_mask=np.asarray(fr.object_mask)[:n],
+                cloud=np.stack([c[0] for c in clouds]),
+                cloud_mask=np.stack([c[1] for c in clouds]),
+            )
         yield Trajectory(**out)
         state = new_state if new_state is not None else state
         prev = j_pad[n - 1]
 
 
-def simulate(object_name: str, seed: int = 0, frames: int = 800, render: bool = True,
-             chunk: int = 40, noise: bool = True, n_cloud: int = N_CLOUD) -> Trajectory:
+def simulate(
+    object_name: str,
+    seed: int = 0,
+    frames: int = 800,
+    render: bool = True,
+    chunk: int = 40,
+    noise: bool = True,
+    n_cloud: int = N_CLOUD,
+) -> Trajectory:
     """Simulate (and render) one squeeze-and-release trajectory of ``object_name``.
 
     Returns a :class:`Trajectory` (see its docstring for fields and units). 800 rendered frames
