@@ -192,8 +192,10 @@ _SHARDED = textwrap.dedent("""
     from deformjax.dynamics import training as T
     from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
     assert len(jax.devices()) == 4, jax.devices()
-    ds = D.build_dataset([D.demo_tracks(seed=s, frames=20, num_nodes=8, capacity=10) for s in
-    range(3)]) mc = models.ModelConfig.small()
+    ds = D.build_dataset(
+        [D.demo_tracks(seed=s, frames=20, num_nodes=8, capacity=10) for s in range(3)]
+    )
+    mc = models.ModelConfig.small()
     cfg = T.TrainConfig(batch_size=4)
     st = T._init_state(mc, cfg)
     norm = type(ds.normalisation)(*[jax.numpy.asarray(x) for x in ds.normalisation])
@@ -205,9 +207,10 @@ _SHARDED = textwrap.dedent("""
         b = jax.device_put(T._gather(ds, idx, groups), NamedSharding(mesh, P(None, "data")))
         rep = NamedSharding(mesh, P())
         assert len(b.targets.sharding.device_set) == groups
-        p, o, losses, _ = chunk(jax.device_put(st["params"], rep), jax.device_put(st["opt_state"],
-                                rep), np.float32(1), norm, b, np.ones(2, bool), np.int32(1),
-                                np.int32(0))
+        p, o, losses, _ = chunk(
+            jax.device_put(st["params"], rep), jax.device_put(st["opt_state"], rep),
+            np.float32(1), norm, b, np.ones(2, bool), np.int32(1), np.int32(0),
+        )
         out[groups] = {"losses": np.asarray(losses).tolist(),
                        "param": np.asarray(p["decoder_2"]["kernel"]).ravel()[:20].tolist()}
     print(json.dumps(out))
