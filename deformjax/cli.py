@@ -40,6 +40,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "deformjax.commands.reproduce",
         "run the whole pipeline and write figures and a report",
     ),
+    "view": (
+        "deformjax.commands.view",
+        "write a Rerun recording (.rrd) and an overlay video of a run",
+    ),
 }
 
 

@@ -221,6 +221,48 @@ def bench_jax(repeats: int, quick: bool) -> dict:
     )
     out["bf16_speedup_train_b1"] = out["train_step_ms_b1"] / out["train_step_ms_b1_bf16"]
     out["bf16_speedup_rollout_800"] = out["rollout_800_scan_ms"] / out["rollout_800_scan_ms_bf16"]
+    out.update(bench_relational(repeats, trajs, out, K))
+    return out
+
+
+def bench_relational(repeats: int, trajs: list, propnet: dict, K: int) -> dict:
+    """The relational model (``ModelConfig.relational()``) as its training runs it (samples with
+    random-walk noise built inside the jitted ``lax.scan`` of K steps, batch 1 and 8) and its
+    800-frame scan rollout, with the ratios to PropNet's step and rollout measured above."""
+    from deformjax.dynamics import relational, relational_training
+    from deformjax.dynamics import training as T
+    from deformjax.dynamics.rollouts import ModelVelocity, _with_static, rollout_trajectory
+
+    cfg = models.ModelConfig.relational()
+    gcfg = G.GraphConfig()
+    out = {"relational_params": None}
+    norm = G.Normalisation(jnp.zeros(23), jnp.ones(23), jnp.zeros(3), jnp.ones(3))  # timing only
+    fd = relational.with_finite_differences(G.stack_trajectories([_with_static(t) for t in trajs]))
+    fd = fd._replace(num_object=np.zeros(len(trajs), np.int32))
+    for B in (1, 8):
+        tcfg = T.TrainConfig(batch_size=B, velocity_noise_mps=1e-3)
+        state = relational_training.TrainState(**T._init_state(cfg, tcfg))
+        out["relational_params"] = models.num_params(state.params)
+        chunk = relational_training._make_chunk(cfg, T._step_settings(tcfg), gcfg, N_OBJ)
+        rng = np.random.default_rng(B)
+        ii = rng.integers(0, len(trajs), (K, B)).astype(np.int64)
+        tt = rng.integers(0, fd.positions.shape[1] - 1, (K, B)).astype(np.int64)
+        run = (state, np.float32(1), norm, fd, ii, tt, np.ones(K, bool), np.int32(1), np.int32(0))
+        out[f"relational_train_step_ms_b{B}"] = (
+            _median_ms(lambda c=chunk, a=run: c(*a)[1], repeats) / K
+        )
+    out["relational_train_step_over_propnet_b1"] = (
+        out["relational_train_step_ms_b1"] / propnet["train_step_ms_b1"]
+    )
+    vel = ModelVelocity(cfg)
+    one = jax.tree.map(lambda a: a[0], fd)._replace(num_object=np.int32(0))
+    out["relational_rollout_800_scan_ms"] = _median_ms(
+        lambda: rollout_trajectory(vel, (state.params, norm), one, N_OBJ, gcfg, 10_000), repeats
+    )
+    out["relational_rollout_over_propnet_800"] = (
+        out["relational_rollout_800_scan_ms"] / propnet["rollout_800_scan_ms"]
+    )
+    out["relational_model_cfg"] = cfg.to_dict()
     return out
 
 

@@ -1,4 +1,4 @@
-"""experiments/bench_dynamics.py runs and prints the JSON the dynamics issue asks for (slow: ~45 s).
+"""experiments/bench_dynamics.py runs and prints its JSON keys (slow).
 
 Times are not asserted (speed is the benchmark's business, not a test's); what is checked is that
 every key is there with a sensible value, that the bfloat16 step's products stay bfloat16, and that
@@ -16,7 +16,7 @@ import pytest
 
 pytestmark = pytest.mark.slow
 
-ISSUE_KEYS = [
+TIMING_KEYS = [
     "train_step_ms_b1",
     "train_step_ms_b32",
     "forward_ms_b1",
@@ -43,11 +43,11 @@ def bench():
     return json.loads(buf.getvalue())
 
 
-def test_issue_keys_present_and_positive(bench):
-    for k in ISSUE_KEYS:
+def test_timing_keys_present_and_positive(bench):
+    for k in TIMING_KEYS:
         assert k in bench, k
     assert bench["params"] == 491_003
-    for k in ISSUE_KEYS[:-2]:
+    for k in TIMING_KEYS[:-2]:
         assert bench[k] > 0, k
     torch_ms = bench["torch_train_step_ms_b1"]
     assert torch_ms is None or torch_ms > 0

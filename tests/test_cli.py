@@ -79,11 +79,12 @@ def test_reproduce_stabiliser_flags_reach_the_gng_and_training_configs():
     }
 
 
-def test_train_resume_takes_the_runs_own_settings(tmp_path, capsys):
-    """`train --resume` needs only the dataset and -o: the flags left out are the run's own (here a
-    small model, lr 5e-4, batch 4); a flag that disagrees with the run is refused, naming it."""
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    """A small model trained 1 epoch, then resumed to 2 with only the dataset, -o and --resume."""
     from deformjax.dynamics import data as D
 
+    tmp_path = tmp_path_factory.mktemp("train")
     ds = tmp_path / "ds.npz"
     D.save_dataset(
         ds,
@@ -101,6 +102,14 @@ def test_train_resume_takes_the_runs_own_settings(tmp_path, capsys):
         == 0
     )
     assert cli.main(["train", *common, "--resume", "--epochs", "2"]) == 0
+    return ds, out
+
+
+def test_train_resume_takes_the_runs_own_settings(trained_run, capsys):
+    """`train --resume` needs only the dataset and -o: the flags left out are the run's own (here a
+    small model, lr 5e-4, batch 4); a flag that disagrees with the run is refused, naming it."""
+    ds, out = trained_run
+    common = [str(ds), "-o", str(out), "--no-progress"]
     config = json.loads((out / "config.json").read_text())
     assert config["train_cfg"]["learning_rate"] == 5e-4 and config["train_cfg"]["batch_size"] == 4
     assert config["model_cfg"]["effect"] == 32  # the small model's sizes
@@ -108,3 +117,64 @@ def test_train_resume_takes_the_runs_own_settings(tmp_path, capsys):
     capsys.readouterr()
     assert cli.main(["train", *common, "--resume", "--epochs", "3", "--lr", "1e-2"]) == 1
     assert "learning_rate: 0.0005 -> 0.01" in capsys.readouterr().err
+
+
+def test_train_resume_never_shortens_a_run_and_says_when_it_has_nothing_to_do(trained_run, capsys):
+    """`--resume --epochs 1` on a 2-epoch run is refused with config.json untouched; `--resume`
+    on a finished run trains nothing and says so."""
+    ds, out = trained_run
+    common = ["train", str(ds), "-o", str(out), "--no-progress", "--resume"]
+    config = (out / "config.json").read_bytes()
+    capsys.readouterr()
+    assert cli.main([*common, "--epochs", "1"]) == 1
+    assert "has trained 2 epochs" in capsys.readouterr().err
+    assert (out / "config.json").read_bytes() == config
+    assert cli.main(common) == 0
+    assert "nothing to do" in capsys.readouterr().err
+    assert (out / "config.json").read_bytes() == config
+    assert [h["epoch"] for h in json.loads((out / "history.json").read_text())] == [1, 2]
+
+
+def test_rollout_needs_force_to_replace_its_results(trained_run, capsys, monkeypatch):
+    """A second rollout into the same folder is refused (the first's rollout.json stays); with
+    --force it goes on to the rollouts (stubbed here: the check is what is tested)."""
+    import deformjax.dynamics as dynamics
+
+    ds, run = trained_run
+    out = run / "roll"
+    out.mkdir()
+    (out / "rollout.json").write_text("[]")
+    args = ["rollout", str(run), "--dataset", str(ds), "--split", "val", "-o", str(out)]
+    assert cli.main(args) == 2
+    assert "--force" in capsys.readouterr().err
+    assert (out / "rollout.json").read_text() == "[]"
+
+    def stub(*a, **k):
+        raise ValueError("the rollout was reached")
+
+    monkeypatch.setattr(dynamics, "rollout", stub)
+    assert cli.main([*args, "--force"]) == 1
+    assert "the rollout was reached" in capsys.readouterr().err
+
+
+def test_rollout_knows_a_training_trajectory_under_another_name(trained_run, capsys, monkeypatch):
+    """The run records each trajectory's content digest: a track file holding a training
+    trajectory is named as one whatever the file is called; another trajectory is not."""
+    import deformjax.dynamics as dynamics
+    from deformjax.dynamics import data as D
+    from deformjax.tracks import save_tracks
+
+    ds, run = trained_run
+    renamed, unseen = run.parent / "renamed.npz", run.parent / "unseen.npz"
+    save_tracks(renamed, D.demo_tracks(seed=0, frames=24, num_nodes=6, capacity=8))  # train [0]
+    save_tracks(unseen, D.demo_tracks(seed=7, frames=24, num_nodes=6, capacity=8))
+
+    def stub(*a, **k):
+        raise ValueError("the rollout was reached")
+
+    monkeypatch.setattr(dynamics, "rollout", stub)
+    capsys.readouterr()
+    out = ["-o", str(run.parent / "roll_tracks"), "--force"]
+    assert cli.main(["rollout", str(run), "--tracks", str(renamed), str(unseen), *out]) == 1
+    notes = [line for line in capsys.readouterr().err.splitlines() if "note:" in line]
+    assert len(notes) == 1 and "renamed.npz was a training/validation trajectory" in notes[0]

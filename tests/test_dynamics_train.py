@@ -314,7 +314,7 @@ def test_multi_step_loss_feeds_back_predicted_state(dataset, monkeypatch):
 
     params = models.init_params(MODEL, jax.random.key(5))
     # a large constant velocity (~2 cm per frame along x) so the predicted positions' contacts
-    # differ from the observed frame's (checked below): the old construction used the latter
+    # differ from the observed frame's (checked below): a window built from the latter fails
     params["decoder_2"]["bias"] = params["decoder_2"]["bias"] + jnp.asarray([DRIFT, 0.0, 0.0])
     norm = G.Normalisation(*[jnp.asarray(x) for x in dataset.normalisation])
     M, r = 12, dataset.graph_cfg.contact_radius_m

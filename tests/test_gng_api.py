@@ -1,4 +1,5 @@
-"""gng.fit / gng.step / gng.track behaviour: QE_max reached, continual ids, empty frames, capacity."""
+"""gng.fit / gng.step / gng.track behaviour: QE_max reached, continual ids, empty frames,
+capacity."""
 
 import gng_reference as ref
 import jax
@@ -59,6 +60,13 @@ def squeeze():
     return shapes.squeezed_cuboid(frames=6, n_points=N, seed=3, squeeze=0.25)
 
 
+@pytest.fixture(scope="module")
+def deep_squeeze():
+    """The same frames squeezed to half the box's width at the deepest frames (2 and 3): the
+    material there moves about 14 mm on average, well beyond QE_max (10 mm)."""
+    return shapes.squeezed_cuboid(frames=6, n_points=N, seed=3, squeeze=0.5)
+
+
 @pytest.mark.parametrize("cfg", [BCGNG_BATCH, CGNG_BATCH], ids=["bcgng", "cgng"])
 def test_track_keeps_node_ids_and_reports_true_qe(cfg, squeeze):
     states, infos = gng.track(squeeze.frames, squeeze.masks, cfg, KEY)
@@ -68,7 +76,6 @@ def test_track_keeps_node_ids_and_reports_true_qe(cfg, squeeze):
         assert getattr(infos, field).shape == (T,)
     node_mask = np.asarray(states.node_mask)
     assert (node_mask == node_mask[0]).all()  # continual: ids never change after frame 1
-    assert (np.asarray(infos.iterations)[1:] >= 1).all()
     for t in range(T):
         check_graph(states, t)
         qe = ref.quantization_error(
@@ -79,8 +86,64 @@ def test_track_keeps_node_ids_and_reports_true_qe(cfg, squeeze):
         )
         np.testing.assert_allclose(float(infos.qe[t]), qe, rtol=1e-5)
     assert np.asarray(infos.converged).all()
-    drift = shapes.node_drift(states.positions, states.node_mask, squeeze.material_positions)
-    assert np.nanmean(drift[-1]) < 0.01  # nodes follow the material (m)
+
+
+@pytest.mark.parametrize("cfg", [BCGNG_BATCH, CGNG_BATCH], ids=["bcgng", "cgng"])
+def test_thesis_adapts_a_frame_only_while_its_qe_is_above_qe_max(cfg, squeeze):
+    """Algorithms 4-5, lines 6-8 (``min_iters=0``, ``Config.thesis``): QE is tested before the
+    first ADAPTATION, so a frame on which the previous graph is already within QE_max keeps that
+    graph untouched, and a frame on which it is not adapts at least once. The previous graph's QE
+    on the new frame comes from the NumPy reference; frames within float32 rounding (1e-5
+    relative) of QE_max could go either way and are not judged."""
+    assert cfg.min_iters == 0
+    states, infos = gng.track(squeeze.frames, squeeze.masks, cfg, KEY)
+    positions, node_mask = np.asarray(states.positions), np.asarray(states.node_mask)
+    iterations = np.asarray(infos.iterations)
+    judged = {"still": 0, "adapted": 0}
+    for t in range(1, squeeze.frames.shape[0]):
+        qe_before = ref.quantization_error(
+            positions[t - 1].astype(np.float64),
+            node_mask[t - 1],
+            squeeze.frames[t].astype(np.float64),
+            squeeze.masks[t],
+        )
+        if qe_before < QE * (1 - 1e-5):
+            assert iterations[t] == 0, f"frame {t}: QE {qe_before:.5f} m already within QE_max"
+            np.testing.assert_array_equal(positions[t], positions[t - 1])  # nothing ran
+            judged["still"] += 1
+        elif qe_before > QE * (1 + 1e-5):
+            assert iterations[t] >= 1, f"frame {t}: QE {qe_before:.5f} m above QE_max"
+            judged["adapted"] += 1
+    assert min(judged.values()) >= 1, judged  # the sequence exercises both branches
+
+
+def test_min_iters_one_adapts_every_frame(squeeze):
+    """The departure (``min_iters=1``): every frame adapts, also those already within QE_max
+    (the same compiled track as the settle test below)."""
+    _, infos = gng.track(squeeze.frames, squeeze.masks, BCGNG_BATCH.replace(min_iters=1), KEY)
+    assert (np.asarray(infos.iterations)[1:] >= 1).all()
+    _, thesis = gng.track(squeeze.frames, squeeze.masks, BCGNG_BATCH, KEY)
+    assert (np.asarray(thesis.iterations)[1:] == 0).any()  # else this checks nothing
+
+
+@pytest.mark.parametrize("cfg", [BCGNG_BATCH, CGNG_BATCH], ids=["bcgng", "cgng"])
+def test_nodes_follow_the_material_at_the_deepest_squeeze(cfg, deep_squeeze):
+    """Region correspondence where the squeeze is deepest (not at the end, where the material is
+    back at rest and a graph that never moves scores zero): the nodes' drift from the material
+    they sat on in frame 1 against that of a graph that never moves. The tracker stops as soon
+    as QE <= QE_max, so it may lag the material by up to about QE_max (10 mm) of the ~14 mm the
+    material moved; following it means at least 30 % less drift than standing still."""
+    seq = deep_squeeze
+    states, infos = gng.track(seq.frames, seq.masks, cfg, KEY)
+    assert np.asarray(infos.converged).all()
+    positions, node_mask = np.asarray(states.positions), np.asarray(states.node_mask)
+    deepest = int(np.argmax(seq.squeeze))
+    assert deepest in (2, 3) and seq.squeeze[-1] == 0  # at rest again on the last frame
+    drift = np.nanmean(shapes.node_drift(positions, node_mask, seq.material_positions)[deepest])
+    frozen = np.repeat(positions[:1], len(positions), axis=0)  # the graph of frame 1, kept
+    still = np.nanmean(shapes.node_drift(frozen, node_mask, seq.material_positions)[deepest])
+    assert still > QE  # the material moved beyond QE_max: standing still is not good enough
+    assert drift < 0.7 * still, (drift, still)
 
 
 def test_step_is_one_frame_of_track(squeeze):
@@ -135,7 +198,8 @@ def test_same_key_same_result_other_key_other_graph():
 
 
 def test_min_iters_and_max_iters_bound_the_adaptation_loop():
-    """Alg. 5 lines 6-8 as a while_loop: at least min_iters iterations, then while QE > QE_max up to max_iters."""
+    """Alg. 5 lines 6-8 as a while_loop: at least min_iters iterations, then while QE > QE_max up
+    to max_iters."""
     points, mask = box_cloud(seed=4)
     state, _ = gng.fit(points, mask, BCGNG_BATCH, KEY)
     cfg = BCGNG_BATCH.replace(min_iters=3, max_iters=4)
@@ -156,9 +220,8 @@ def test_min_iters_and_max_iters_bound_the_adaptation_loop():
 @pytest.mark.parametrize("cfg", [BCGNG_THESIS, BCGNG_BATCH], ids=["bcgng-thesis", "bcgng-batch"])
 def test_min_iters_does_not_grow_the_first_graph_past_qe_max(cfg):
     """min_iters is a bound on ADAPTATION; C-GNG/BC-GNG's first-frame growth still stops at
-    QE_max (the thesis growth used to insert a node per iteration until min_iters growth
-    iterations had run), so a large min_iters only adapts the grown graph longer (a settle on
-    frame 1)."""
+    QE_max (it must not insert a node per iteration until min_iters growth iterations have run),
+    so a large min_iters only adapts the grown graph longer (a settle on frame 1)."""
     points, mask = box_cloud(seed=2)
     base, base_info = gng.fit(points, mask, cfg, KEY)
     n = int(base_info.iterations) + 20  # more than the growth needed
@@ -170,11 +233,13 @@ def test_min_iters_does_not_grow_the_first_graph_past_qe_max(cfg):
 
 def test_settle_iters_adapts_frame_one_longer_and_the_graph_creeps_less():
     """Beyond the thesis: settle_iters runs more ADAPTATION on frame 1 (node count unchanged);
-    on a resting cloud the settled graph then moves less in the following frames."""
+    on a resting cloud the settled graph then moves less in the following frames when every
+    frame adapts (``min_iters=1``; with the thesis' ``min_iters=0`` a graph within QE_max of a
+    resting cloud does not move at all)."""
     points, mask = box_cloud(seed=3)
     frames = np.repeat(points[None], 6, axis=0)
     masks = np.repeat(mask[None], 6, axis=0)
-    cfg = BCGNG_BATCH
+    cfg = BCGNG_BATCH.replace(min_iters=1)  # the departure that adapts every frame and creeps
     _, info0 = gng.fit(points, mask, cfg, KEY)
     settled, info1 = gng.fit(points, mask, cfg.replace(settle_iters=40), KEY)
     assert int(info1.iterations) >= int(info0.iterations) + 39 and int(info1.n_nodes) == int(

@@ -99,14 +99,16 @@ def test_color_segmentation_of_the_video(tracked):
 def test_image_folder_gives_the_same_tracks(tracked, tmp_path):
     """The same frames as a folder of PNGs (natural sort: frame2 before frame10) track identically."""
     _, out, rgb, _, _ = tracked
+    (tmp_path / "frames").mkdir()
     for t in range(T):
         cv2.imwrite(
-            str(tmp_path / f"frame{2 * t + 2}.png"), cv2.cvtColor(rgb[t], cv2.COLOR_RGB2BGR)
+            str(tmp_path / "frames" / f"frame{2 * t + 2}.png"),
+            cv2.cvtColor(rgb[t], cv2.COLOR_RGB2BGR),
         )
     rc = cli(
         [
             "track-video",
-            str(tmp_path),
+            str(tmp_path / "frames"),
             "--roi",
             "150,165,20,15",
             "--qe-max",

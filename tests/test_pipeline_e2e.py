@@ -107,4 +107,4 @@ def test_experiment_script_runs_alone_from_the_cache(tiny_run, capsys, monkeypat
 
 def test_missing_stage_module_fails_with_a_clear_message():
     with pytest.raises(StageError, match="stage 'observe' needs deformjax.no_such_module"):
-        pipeline_run.require("deformjax.no_such_module", "observe", "issue 3")
+        pipeline_run.require("deformjax.no_such_module", "observe", "the synthetic world")

@@ -4,7 +4,9 @@ Each frame of each trajectory becomes one graph (thesis Section 4.1: object node
 fingertip contact nodes, Savitzky-Golay velocities, 5 past velocities, contact edges within 2.3 cm)
 labelled with the next frame's object-node velocities. The trajectories are split 80/10/10 by
 trajectory (16/2/2 for 20 files), seeded, and the min-max normalisation is fitted on the training
-split. Without track files, `--demo N` builds N analytic squeezed-box trajectories instead.
+split, so at least 3 trajectories are needed, each given once (a copy under another name is found
+by its content). Without track files, `--demo N` builds N analytic squeezed-box trajectories
+instead. An existing OUTPUT is replaced only with `--force`, and never when it is an input.
 """
 
 from __future__ import annotations
@@ -14,21 +16,41 @@ import glob
 import os
 import sys
 
+from deformjax.commands._safety import (
+    UsageError,
+    add_force_argument,
+    check_outputs,
+    int_at_least,
+    positive_float,
+)
+
+# The 80/10/10 split gives validation and test one trajectory each from 3 on (split_trajectories).
+MIN_TRAJECTORIES = 3
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("tracks", nargs="*", help="track files (.npz) or folders of them")
     parser.add_argument("-o", "--output", required=True, help="dataset file to write (.npz)")
+    add_force_argument(parser)
     parser.add_argument("--seed", type=int, default=0, help="seed of the train/val/test split")
     parser.add_argument(
         "--demo",
-        type=int,
-        default=0,
+        type=int_at_least(MIN_TRAJECTORIES, "trajectories"),
+        default=None,
         metavar="N",
         help="ignore TRACKS and build N analytic demo trajectories",
     )
-    parser.add_argument("--demo-frames", type=int, default=200, help="frames per demo trajectory")
     parser.add_argument(
-        "--contact-radius", type=float, default=0.023, help="contact sphere radius (m)"
+        "--demo-frames",
+        type=int_at_least(2, "frames per demo trajectory"),
+        default=200,
+        help="frames per demo trajectory",
+    )
+    parser.add_argument(
+        "--contact-radius",
+        type=positive_float("m"),
+        default=0.023,
+        help="contact sphere radius (m)",
     )
     parser.add_argument(
         "--savgol-window", type=int, default=9, help="Savitzky-Golay window (frames, odd)"
@@ -36,49 +58,95 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--savgol-order", type=int, default=2, help="Savitzky-Golay polynomial order"
     )
-    parser.add_argument("--history", type=int, default=5, help="past velocities in the node state")
+    parser.add_argument(
+        "--history",
+        type=int_at_least(1, "past velocities"),
+        default=5,
+        help="past velocities in the node state",
+    )
 
 
 def _expand(paths: list[str]) -> list[str]:
+    """Track files: the files given and the ``.npz`` files of the folders given, each once;
+    a missing path, an empty folder or a file given twice is a ``UsageError``."""
     out = []
     for p in paths:
         if os.path.isdir(p):
             found = sorted(glob.glob(os.path.join(p, "*.npz")))
             if not found:
-                raise ValueError(f"folder {p!r} holds no .npz track files")
+                raise UsageError(f"folder {p!r} holds no .npz track files")
             out.extend(found)
-        else:
+        elif os.path.exists(p):
             out.append(p)
+        else:
+            raise UsageError(f"track file {p!r} does not exist")
+    seen = {}
+    for p in out:
+        key = os.path.realpath(p)
+        if key in seen:
+            raise UsageError(
+                f"{p!r} is given twice (also as {seen[key]!r}); a trajectory in two splits would "
+                f"score the model on what it trained on"
+            )
+        seen[key] = p
     return out
+
+
+def _check_settings(args) -> None:
+    if args.savgol_window < 3 or args.savgol_window % 2 == 0:
+        raise UsageError(f"--savgol-window must be an odd number >= 3, got {args.savgol_window}")
+    if not 0 <= args.savgol_order < args.savgol_window:
+        raise UsageError(
+            f"--savgol-order must be in [0, --savgol-window), got {args.savgol_order} "
+            f"(window {args.savgol_window})"
+        )
+    if args.demo and args.demo_frames <= args.savgol_window:
+        raise UsageError(
+            f"--demo-frames {args.demo_frames} is too short for the Savitzky-Golay window "
+            f"{args.savgol_window}: give more frames than the window"
+        )
 
 
 def main(args: argparse.Namespace) -> int:
     from deformjax.dynamics import GraphConfig, build_dataset, demo_tracks, save_dataset
 
-    cfg = GraphConfig(
-        contact_radius_m=args.contact_radius,
-        savgol_window=args.savgol_window,
-        savgol_order=args.savgol_order,
-        history=args.history,
-    )
-    if args.demo:
-        items = [demo_tracks(seed=i, frames=args.demo_frames) for i in range(args.demo)]
-        names = [f"demo_{i}" for i in range(args.demo)]
-    else:
-        if not args.tracks:
-            print("build-dataset: give track files (or --demo N)", file=sys.stderr)
-            return 2
-        items = _expand(args.tracks)
-        names = None
     try:
+        _check_settings(args)
+        if args.demo:
+            items = [demo_tracks(seed=i, frames=args.demo_frames) for i in range(args.demo)]
+            names = [f"demo_{i}" for i in range(args.demo)]
+            inputs = []
+        else:
+            if not args.tracks:
+                raise UsageError("give track files (or --demo N)")
+            items = inputs = _expand(args.tracks)
+            names = None
+            if len(items) < MIN_TRAJECTORIES:
+                raise UsageError(
+                    f"{len(items)} track file(s) given; the split by trajectory needs at least "
+                    f"{MIN_TRAJECTORIES} (one each for training, validation and test): with fewer, "
+                    f"training could not select an epoch and rollout would have nothing unseen "
+                    f"to score"
+                )
+        check_outputs([args.output], [*inputs, *args.tracks], force=args.force, flag="-o")
+        os.makedirs(os.path.dirname(os.path.abspath(args.output)), exist_ok=True)
+        cfg = GraphConfig(
+            contact_radius_m=args.contact_radius,
+            savgol_window=args.savgol_window,
+            savgol_order=args.savgol_order,
+            history=args.history,
+        )
         ds = build_dataset(items, cfg, seed=args.seed, names=names)
+    except UsageError as err:
+        print(f"build-dataset: {err}", file=sys.stderr)
+        return 2
     except (ValueError, FileNotFoundError) as err:
         print(f"build-dataset: {err}", file=sys.stderr)
         return 1
     save_dataset(args.output, ds)
     sizes = {k: len(v) for k, v in ds.split.items()}
     print(
-        f"wrote {args.output}: {ds.num_samples} graphs of {ds.nodes.shape[1]} nodes / {ds.senders.shape[1]} "
-        f"edges from {len(ds.trajectories)} trajectories (split {sizes})"
+        f"wrote {args.output}: {ds.num_samples} graphs of {ds.nodes.shape[1]} nodes / "
+        f"{ds.senders.shape[1]} edges from {len(ds.trajectories)} trajectories (split {sizes})"
     )
     return 0

@@ -14,6 +14,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from deformjax.commands._safety import int_at_least
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from deformjax.pipeline.presets import PRESETS
@@ -48,6 +50,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--frames", type=int, default=None, help="frames per trajectory (30 Hz)")
     parser.add_argument("--epochs", type=int, default=None, help="training epochs")
+    parser.add_argument(
+        "--motion",
+        choices=("flow", "none"),
+        default=None,
+        help="flow (default): also track with the flow-guided BC-GNG (bcgng_flow: nodes moved by "
+        "the rendered frames' optical flow before each ADAPTATION) and report its drift from the "
+        "material beside the thesis' methods; none: the thesis' tracking only",
+    )
     beyond = parser.add_argument_group(
         "beyond the thesis",
         "stabilisers of the dynamics (README 'Limits'); all off by default, so the presets "
@@ -60,6 +70,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="N",
         help="C-GNG/BC-GNG: at least N ADAPTATION iterations on frame 1, so the grown graph "
         "does not creep over the first frames (gng.Config.settle_iters; try 300)",
+    )
+    beyond.add_argument(
+        "--min-iters",
+        type=int_at_least(0, "ADAPTATION iterations per frame"),
+        default=None,
+        metavar="N",
+        help="at least N ADAPTATION iterations on every frame (gng.Config.min_iters; the thesis "
+        "adapts a frame only while its QE is above QE_max: 0)",
     )
     beyond.add_argument(
         "--normalisation",
@@ -104,6 +122,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="rebuild stages whose name starts with these prefixes (observe track dataset train rollout)",
     )
     parser.add_argument("--out", default=None, help="output folder (default runs/<preset>)")
+    parser.add_argument(
+        "--videos",
+        action="store_true",
+        help="also write OUT/videos/sequences.mp4 and rollout.mp4: the first test trajectory's "
+        "graphs and rollouts, a few seconds (deformjax view shows the whole run)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -115,6 +139,8 @@ def preset_from_args(args: argparse.Namespace):
     gng_over = dict(base.gng_overrides)
     if args.settle_iters is not None:
         gng_over["settle_iters"] = args.settle_iters
+    if args.min_iters is not None:
+        gng_over["min_iters"] = args.min_iters
     train_over = dict(base.train_overrides)
     for field, value in (
         ("normalisation", args.normalisation),
@@ -132,6 +158,7 @@ def preset_from_args(args: argparse.Namespace):
         split=args.split,
         frames=args.frames,
         epochs=args.epochs,
+        motion=args.motion,
         gng_overrides=tuple(sorted(gng_over.items())),
         train_overrides=tuple(sorted(train_over.items())),
     )
@@ -167,4 +194,13 @@ def main(args: argparse.Namespace) -> int:
     )
     for name, msg in metrics.get("failures", {}).items():
         print(f"FAILED {name}: {msg}", file=sys.stderr)
+    if args.videos:
+        from deformjax.viz.video import write_run_videos
+
+        try:
+            paths = write_run_videos(out, f"{out}/videos", progress=not args.no_progress)
+        except (ValueError, FileNotFoundError) as err:
+            print(f"deformjax reproduce: --videos: {err}", file=sys.stderr)
+            return status or 1
+        print("videos: " + ", ".join(str(p) for p in paths))
     return status

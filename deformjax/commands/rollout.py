@@ -4,7 +4,8 @@ A fresh observed graph is fed every T frames (T=1: single-step; T=800: free-runn
 positions follow x(t+1) = x(t) + dt v(t+1) from the predicted velocities, fingertips follow their
 observed poses and contact edges are recomputed from the predicted positions. Reports the position
 RMSE per frame against the observed graphs and the first frame where it exceeds 1 mm, by default on
-the dataset's test trajectories (never seen in training or model selection), as JSON and a PNG.
+the dataset's test trajectories (never seen in training or model selection), as JSON and a PNG
+(an earlier rollout.json in the output folder is replaced only with `--force`).
 """
 
 from __future__ import annotations
@@ -13,6 +14,9 @@ import argparse
 import json
 import os
 import sys
+
+from deformjax.commands._safety import UsageError, add_force_argument, check_outputs, int_at_least
+from deformjax.commands.view import add_video_argument, check_video_output
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -25,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "-T",
         "--period",
-        type=int,
+        type=int_at_least(1, "frames"),
         nargs="+",
         default=[1, 800],
         help="frames between fresh observations (several allowed)",
@@ -34,20 +38,41 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--which", choices=("best", "last"), default="best", help="checkpoint to use"
     )
     parser.add_argument(
-        "-o", "--output", default=None, help="folder for rollout.json and rollout.png"
+        "-o",
+        "--output",
+        default=None,
+        help="folder for rollout.json and rollout.png (default MODEL/rollout)",
     )
+    add_force_argument(parser)
+    add_video_argument(parser)
 
 
 def _same_source(a: str, b: str) -> bool:
     return a == b or os.path.abspath(a) == os.path.abspath(b)
 
 
-def seen_in_training(meta: dict, names, splits=("train", "val")) -> list[str]:
-    """The names among ``names`` that were trajectories of the model's training or validation split
-    (from the run's config: the dataset sources and split it was trained on)."""
+def seen_in_training(meta: dict, items, splits=("train", "val")) -> list[str]:
+    """The names of the ``(name, trajectory)`` pairs in ``items`` that were trajectories of the
+    model's training or validation split (from the run's config: the dataset sources and split it
+    was trained on), by file name or, for runs that record them, by content (a renamed copy of a
+    training trajectory is found too; :func:`deformjax.dynamics.data.trajectory_digest`)."""
+    from deformjax.dynamics import graph as G
+    from deformjax.dynamics.data import trajectory_digest
+
     sources, split = meta.get("sources") or [], meta.get("split") or {}
-    seen = [sources[i] for k in splits for i in split.get(k, []) if i < len(sources)]
-    return [n for n in names if any(_same_source(str(n), str(s)) for s in seen)]
+    digests = meta.get("trajectory_digests") or []
+    ids = [i for k in splits for i in split.get(k, []) if i < len(sources)]
+    seen_names = [str(sources[i]) for i in ids]
+    seen_digests = {digests[i] for i in ids if i < len(digests)}
+    out = []
+    for name, traj in items:
+        if any(_same_source(str(name), s) for s in seen_names):
+            out.append(name)
+        elif seen_digests:
+            graph = traj if isinstance(traj, G.Trajectory) else G.trajectory_from_tracks(traj)
+            if trajectory_digest(graph) in seen_digests:
+                out.append(name)
+    return out
 
 
 def main(args: argparse.Namespace) -> int:
@@ -57,35 +82,42 @@ def main(args: argparse.Namespace) -> int:
     from deformjax.tracks import load_tracks
 
     try:
+        if args.tracks and args.dataset:
+            raise UsageError("give --dataset or --tracks, not both")
+        if not args.tracks and not args.dataset:
+            raise UsageError("give --dataset or --tracks")
+        ds = load_dataset(args.dataset) if args.dataset else None
+        if ds is not None and not ds.split[args.split]:
+            sizes = {k: len(v) for k, v in ds.split.items()}
+            raise ValueError(
+                f"the {args.split} split of {args.dataset} is empty (split sizes {sizes}): "
+                f"nothing to roll out; give another --split, or --tracks"
+            )
         model = load_model(args.model, which=args.which)
         if args.tracks:
             items = [(p, load_tracks(p)) for p in args.tracks]
-            for name in seen_in_training(model.meta, args.tracks):
+            for name in seen_in_training(model.meta, items):
                 print(
                     f"rollout: note: {name} was a training/validation trajectory of this model",
                     file=sys.stderr,
                 )
-        elif args.dataset:
-            ds = load_dataset(args.dataset)
+        else:
             items = [(ds.sources[i], ds.trajectories[i]) for i in ds.split[args.split]]
             if args.split != "train":
                 # a dataset rebuilt with another seed or other files has another split: its "test"
                 # trajectories may be ones the model was trained or selected on
                 seen = seen_in_training(
                     model.meta,
-                    [n for n, _ in items],
+                    items,
                     ("train",) if args.split == "val" else ("train", "val"),
                 )
                 if seen:
                     names = ", ".join(map(str, seen[:3])) + (", ..." if len(seen) > 3 else "")
                     raise ValueError(
-                        f"{len(seen)} of the dataset's {args.split} trajectories were used to train or "
-                        f"select this model ({names}): roll out the split of the dataset the model "
-                        f"was trained on"
+                        f"{len(seen)} of the dataset's {args.split} trajectories were used to "
+                        f"train or select this model ({names}): roll out the split of the "
+                        f"dataset the model was trained on"
                     )
-        else:
-            print("rollout: give --dataset or --tracks", file=sys.stderr)
-            return 2
         trained_dt = model.meta.get("dt_s")
         for name, tr in items:
             dt = float(tr.dt if hasattr(tr, "dt") else tr.dt_s)
@@ -96,7 +128,14 @@ def main(args: argparse.Namespace) -> int:
                     f"{name}: frame period {dt} s differs from the {trained_dt} s the model was "
                     f"trained on; resample the trajectory to the training rate"
                 )
-        results = []
+        # checked after the cheap checks above and before the rollouts
+        out = args.output or os.path.join(args.model, "rollout")
+        if os.path.exists(out) and not os.path.isdir(out):
+            raise UsageError(f"-o {out!r} is an existing file; -o names a folder")
+        outputs = [os.path.join(out, "rollout.json"), os.path.join(out, "rollout.png")]
+        check_outputs(outputs, [*args.tracks, args.dataset], force=args.force, flag="-o")
+        check_video_output(args.video, [*args.tracks, args.dataset, *outputs], args.force)
+        results, shown = [], {}  # shown: the first trajectory's rollouts, for --video
         for name, tr in items:
             for T in args.period:
                 r = rollout(
@@ -108,10 +147,14 @@ def main(args: argparse.Namespace) -> int:
                     graph_cfg=model.graph_cfg,
                 )
                 results.append({"trajectory": name, **r.summary(), "rmse_m": r.rmse_m.tolist()})
+                if args.video and name == items[0][0]:
+                    shown[f"T={T}"] = r
+    except UsageError as err:
+        print(f"rollout: {err}", file=sys.stderr)
+        return 2
     except (ValueError, FileNotFoundError) as err:
         print(f"rollout: {err}", file=sys.stderr)
         return 1
-    out = args.output or os.path.join(args.model, "rollout")
     os.makedirs(out, exist_ok=True)
     with open(os.path.join(out, "rollout.json"), "w") as f:
         json.dump(results, f)
@@ -143,4 +186,22 @@ def main(args: argparse.Namespace) -> int:
             f"{r['trajectory']} T={r['period']}: mean RMSE {r['rmse_mean_m'] * 1e3:.3f} mm, "
             f"1 mm horizon {r['horizon_frames']}{blown}"
         )
+    if args.video:
+        from deformjax.viz.scene import image_size_of
+        from deformjax.viz.video import write_rollout_video
+
+        name, tr = items[0]
+        K = getattr(tr, "extra", {}).get("intrinsics")
+        first = next(iter(shown.values()))
+        write_rollout_video(
+            args.video,
+            first.observed,
+            {label: r.positions for label, r in shown.items()},
+            float(tr.dt if hasattr(tr, "dt") else tr.dt_s),
+            rmse_m={label: r.rmse_m for label, r in shown.items()},
+            node_mask=tr.node_mask,
+            intrinsics=K,
+            image_size=None if K is None else image_size_of(K),
+        )
+        print(f"wrote {args.video} ({os.path.basename(str(name))}, one panel per T)")
     return 0

@@ -4,11 +4,16 @@ RECORDING is a synthetic trajectory (``deformjax simulate``'s output), a ROS1 ``
 folder (realsense2_camera topics by default), a RealSense SDK ``.bag`` (needs pyrealsense2), or an
 RGB-D folder (color/ + depth/ PNGs + intrinsics.json). ``--demo`` tracks the built-in squeezed
 cuboid instead (no recording needed). Writes OUT (a ``.npz`` track file, or OUT/tracks.npz when OUT
-is a folder) and a PNG of a few frames beside it.
+is a folder) and a PNG of a few frames beside it; either is replaced only with ``--force``, and
+never when it is the recording or lies inside the recording's folder.
 
 The object is segmented by the color of ``--roi`` (a rectangle inside the object on the first
 frame); without it, by the color the recording's metadata names (the synthetic world's object
 color) or ``--color``. The depth crop is ``--depth-range`` or set around the object on frame 1.
+
+``--motion flow`` (the default for recordings with colour frames; beyond the thesis) moves the
+nodes with the optical flow between frames before each ADAPTATION, lifted to 3-D with the depth
+at the new pixel (:mod:`deformjax.perception.flow`); ``--motion none`` is the thesis' tracking.
 """
 
 from __future__ import annotations
@@ -18,6 +23,17 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
+from deformjax.commands._safety import (
+    UsageError,
+    add_force_argument,
+    check_outputs,
+    gng_warnings,
+    int_at_least,
+    positive_float,
+)
+from deformjax.commands.view import add_video_argument, check_video_output
+from deformjax.pipeline.presets import THESIS_OBJECTS
 
 
 def _floats(n):
@@ -47,15 +63,26 @@ def _ints(n):
     return parse
 
 
-def add_gng_arguments(p: argparse.ArgumentParser, qe_default: float, qe_unit: str) -> None:
+def add_gng_arguments(
+    p: argparse.ArgumentParser,
+    qe_default: float | None,
+    qe_unit: str,
+    qe_help: str | None = None,
+) -> None:
     p.add_argument(
         "--method", choices=("bcgng", "cgng", "gng"), default="bcgng", help="GNG variant"
     )
     p.add_argument(
-        "--qe-max", type=float, default=qe_default, help=f"QE_max, the Eq. 3.1 target ({qe_unit})"
+        "--qe-max",
+        type=positive_float(qe_unit),
+        default=qe_default,
+        help=qe_help or f"QE_max, the Eq. 3.1 target ({qe_unit})",
     )
     p.add_argument(
-        "--capacity", type=int, default=None, help="node slots M (None: the GNG config's)"
+        "--capacity",
+        type=int_at_least(3, "node slots"),
+        default=None,
+        help="node slots M (None: the GNG config's)",
     )
     p.add_argument(
         "--settle-iters",
@@ -67,10 +94,44 @@ def add_gng_arguments(p: argparse.ArgumentParser, qe_default: float, qe_unit: st
         "the dynamics (BC-GNG's batch ADAPTATION has converged by then; 0: the thesis)",
     )
     p.add_argument(
-        "--max-points", type=int, default=2048, help="points per frame (deterministic subsampling)"
+        "--min-iters",
+        type=int_at_least(0, "ADAPTATION iterations per frame"),
+        default=0,
+        metavar="N",
+        help="ADAPTATION iterations every frame runs at least (0: the thesis, which adapts a "
+        "frame only while its QE is above QE_max; 1 or more, beyond the thesis: the graph also "
+        "follows motion smaller than QE_max, and creeps on a resting object)",
     )
-    p.add_argument("--frames", type=int, default=None, help="track at most this many frames")
+    p.add_argument(
+        "--object",
+        choices=THESIS_OBJECTS,
+        default=None,
+        help="the object's thesis settings (the towel: outlier sigma 0.6 x QE_max for C-GNG and "
+        "BC-GNG, the others 4); default: the object a synthetic recording names, else 4",
+    )
+    p.add_argument(
+        "--max-points",
+        type=int_at_least(2, "points per frame"),
+        default=2048,
+        help="points per frame (deterministic subsampling)",
+    )
+    p.add_argument(
+        "--frames",
+        type=int_at_least(1, "frames"),
+        default=None,
+        help="track at most this many frames",
+    )
     p.add_argument("--seed", type=int, default=0, help="random seed of GNG")
+    p.add_argument(
+        "--motion",
+        choices=("flow", "none"),
+        default=None,
+        help="flow (beyond the thesis): before each frame's ADAPTATION the nodes move with the "
+        "dense optical flow between the two frames (Farneback, at the nodes' pixels; nodes "
+        "without trustworthy flow move with their graph neighbours), so they follow the "
+        "material; none: the thesis' tracking. Default: flow where colour frames exist and the "
+        "method is continual (bcgng, cgng), else none",
+    )
     p.add_argument("--plot-frames", type=int, default=5, help="frames shown in the PNG")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
@@ -83,13 +144,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--demo", action="store_true", help="track the built-in squeezed cuboid instead")
     p.add_argument("--out", required=True, help="output track file (.npz) or folder")
+    add_force_argument(p)
+    add_video_argument(p)
     add_gng_arguments(p, 0.005, "m")
     p.add_argument(
         "--roi",
         type=_ints(4),
         default=None,
         metavar="X,Y,W,H",
-        help="rectangle inside the object on the first frame (pixels); default: the recording's metadata",
+        help="rectangle inside the object on the first frame (pixels); default: the recording's "
+        "metadata",
     )
     p.add_argument(
         "--color",
@@ -122,7 +186,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--allow-missing-fingers",
         action="store_true",
-        help="a finger whose marker is never seen gets position 0, identity orientation, valid=False (instead of an error)",
+        help="a finger whose marker is never seen gets position 0, identity orientation, "
+        "valid=False (instead of an error)",
     )
     p.add_argument(
         "--no-markers",
@@ -142,27 +207,67 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def output_paths(out: str) -> tuple[Path, Path]:
-    """``(track file, png)``: OUT.npz + OUT.png, or OUT/tracks.npz + OUT/tracks.png for a folder."""
+    """``(track file, png)``: OUT.npz + OUT.png, or OUT/tracks.npz + OUT/tracks.png for a folder.
+    Creates nothing; an existing file that is not ``.npz`` is a ``UsageError``."""
     out = Path(out)
     if out.suffix == ".npz":
-        out.parent.mkdir(parents=True, exist_ok=True)
         return out, out.with_suffix(".png")
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise UsageError(
+            f"--out {str(out)!r} is an existing file, neither a .npz track file nor a folder; "
+            f"give OUT.npz or a folder"
+        )
     return out / "tracks.npz", out / "tracks.png"
 
 
+def prepare_outputs(args, inputs) -> tuple[Path, Path]:
+    """:func:`output_paths` checked against ``inputs`` and ``--force``
+    (:func:`~deformjax.commands._safety.check_outputs`), with the output folder created."""
+    track_path, png_path = output_paths(args.out)
+    check_outputs((track_path, png_path), inputs, force=args.force)
+    track_path.parent.mkdir(parents=True, exist_ok=True)
+    return track_path, png_path
+
+
 def gng_config(gng, args):
-    overrides = {"qe_max": float(args.qe_max), "settle_iters": int(args.settle_iters)}
+    overrides = {
+        "qe_max": float(args.qe_max),
+        "settle_iters": int(args.settle_iters),
+        "min_iters": int(args.min_iters),
+        "object_name": args.object,
+    }
     if args.capacity is not None:
         overrides["capacity"] = int(args.capacity)
     return gng.Config.thesis(args.method, **overrides)
 
 
-def run_gng(gng, points, masks, cfg, seed):
+def resolve_motion(args, has_frames: bool) -> str:
+    """``--motion`` for this run: its default (flow where colour frames exist and the method is
+    continual), or the user's choice checked against the method and the input."""
+    if args.motion is None:
+        return "flow" if has_frames and args.method != "gng" else "none"
+    if args.motion == "flow" and args.method == "gng":
+        raise UsageError(
+            "--motion flow moves the previous frame's nodes, but --method gng grows every frame "
+            "from scratch: use --method bcgng or cgng, or --motion none"
+        )
+    if args.motion == "flow" and not has_frames:
+        raise UsageError(
+            "--motion flow needs colour frames to measure the image motion, and this input has "
+            "none (the demo, a stored cloud): use --motion none"
+        )
+    return args.motion
+
+
+def run_gng(gng, points, masks, cfg, seed, predicted=None):
+    """``gng.track`` on host arrays -> numpy states and infos; ``predicted`` is its callback
+    (e.g. a :class:`~deformjax.perception.flow.FlowPredictor` for ``--motion flow``)."""
     import jax
     import jax.numpy as jnp
 
-    states, infos = gng.track(jnp.asarray(points), jnp.asarray(masks), cfg, jax.random.key(seed))
+    states, infos = gng.track(
+        jnp.asarray(points), jnp.asarray(masks), cfg, jax.random.key(seed), predicted=predicted
+    )
     return jax.tree_util.tree_map(np.asarray, states), jax.tree_util.tree_map(np.asarray, infos)
 
 
@@ -238,6 +343,11 @@ def _recording(args):
         intrinsics=rec.intrinsics,
         meta=rec.meta,
     )
+    motion = resolve_motion(args, has_frames=True)
+    if motion == "flow":
+        from deformjax.perception.flow import MaskLog
+
+        seg = MaskLog(seg)  # the flow checks each node against the new frame's mask
     markers = (
         None
         if args.no_markers
@@ -265,6 +375,7 @@ def _recording(args):
     )
     T = obs.points.shape[0]
     extra = {
+        "motion": np.array(motion),
         "mask_pixels": obs.mask_pixels,
         "fingertips_raw": obs.fingertips_raw,
         "fingertips_source": np.array("none" if markers is None else "markers"),
@@ -276,6 +387,8 @@ def _recording(args):
             extra[f"{key}_gt" if key != "particles" else key] = np.asarray(rec.meta[key])[:T]
     if "object_mask" in rec.meta:
         extra["object_mask_pixels"] = np.asarray(rec.meta["object_mask"])[:T].reshape(T, -1).sum(1)
+    if "object_name" in rec.meta:
+        extra["object_name"] = np.array(str(rec.meta["object_name"]))
     if rec.joint_states:
         extra["joint_names"] = np.array(list(rec.joint_states))
         extra["joint_positions"] = np.stack([v[:T] for v in rec.joint_states.values()], axis=1)
@@ -283,6 +396,17 @@ def _recording(args):
         raise ValueError(
             f"{rec.source}: the object was not found in any frame; check --roi/--color and "
             f"--depth-range"
+        )
+    if motion == "flow":  # read the frames a second time, in order, while tracking
+        from deformjax.perception.flow import FlowPredictor, InOrder
+
+        frames = InOrder(rec.frames(limit=args.frames))
+        extra["motion_predictor"] = FlowPredictor(
+            lambda t: frames(t).rgb,
+            masks=seg,
+            depths=lambda t: frames(t).depth,
+            intrinsics=rec.intrinsics,
+            depth_scale=rec.depth_scale,
         )
     return (
         obs.points,
@@ -304,6 +428,21 @@ def _stored_cloud(args, err):
     traj = io.load_synthetic(args.recording)
     if traj.cloud is None:
         raise err
+    given = [
+        flag
+        for flag, value in (
+            ("--roi", args.roi),
+            ("--color", args.color),
+            ("--depth-range", args.depth_range),
+        )
+        if value is not None
+    ]
+    if given:
+        raise UsageError(
+            f"{err}, so {' and '.join(given)} (which act on its frames) cannot apply; its stored "
+            f"surface cloud is tracked as it is: leave {' and '.join(given)} out"
+        )
+    resolve_motion(args, has_frames=False)
     print(
         f"note: {err}; tracking its stored surface cloud and ground-truth fingertip poses instead",
         file=sys.stderr,
@@ -321,6 +460,7 @@ def _stored_cloud(args, err):
         "fingertips_gt": np.asarray(traj.fingertips)[:T],
         "contact_gt": np.asarray(traj.contact)[:T],
         "fingertips_source": np.array("ground_truth"),
+        "object_name": np.array(str(traj.object_name)),
     }
     return (
         points,
@@ -340,21 +480,38 @@ def main(args: argparse.Namespace) -> int:
     if args.demo == (args.recording is not None):
         print("deformjax track: give a RECORDING or --demo (one of the two)", file=sys.stderr)
         return 2
-    cfg = gng_config(gng, args)
-    track_path, png_path = output_paths(args.out)
     try:
+        cfg = gng_config(gng, args)
+        track_path, png_path = prepare_outputs(args, [] if args.demo else [args.recording])
+        if args.demo and args.video:
+            raise UsageError("--video needs a recording: the demo has no camera or frames")
+        if args.demo:
+            resolve_motion(args, has_frames=False)
+        check_video_output(args.video, [args.recording, track_path], args.force)
         points, masks, tips, tips_valid, dt, extra, name = (
             _demo(args) if args.demo else _recording(args)
         )
+    except UsageError as err:
+        print(f"deformjax track: {err}", file=sys.stderr)
+        return 2
     except (ValueError, FileNotFoundError, ImportError) as err:
         print(f"deformjax track: {err}", file=sys.stderr)
         return 1
+    recorded = str(extra.get("object_name", ""))
+    if args.object is None and recorded in THESIS_OBJECTS:
+        cfg = cfg.replace(object_name=recorded)  # its thesis settings (the towel's sigma)
     if not args.no_progress:
         print(
             f"tracking {points.shape[0]} frames with {args.method} (QE_max {args.qe_max} m) ...",
             file=sys.stderr,
         )
-    states, infos = run_gng(gng, points, masks, cfg, args.seed)
+    predictor = extra.pop("motion_predictor", None)
+    try:
+        states, infos = run_gng(gng, points, masks, cfg, args.seed, predicted=predictor)
+    except ValueError as err:  # the second, in-order read of the frames for the flow
+        print(f"deformjax track: --motion flow: {err}", file=sys.stderr)
+        return 1
+    extra.setdefault("motion", np.array("none"))
     extra["empty"] = np.asarray(infos.empty)
     extra["converged"] = np.asarray(infos.converged)
     extra["points_count"] = masks.sum(1).astype(np.int32)
@@ -385,7 +542,19 @@ def main(args: argparse.Namespace) -> int:
         title=f"{name}: {args.method}, QE_max {args.qe_max} m",
     )
     print(
-        f"wrote {track_path} ({points.shape[0]} frames, mean QE {float(np.nanmean(infos.qe)):.4f} m, "
-        f"{int(tracks.node_mask[-1].sum())} nodes) and {png_path}"
+        f"wrote {track_path} ({points.shape[0]} frames, mean QE "
+        f"{float(np.nanmean(infos.qe)):.4f} m, {int(tracks.node_mask[-1].sum())} nodes) and "
+        f"{png_path}"
     )
+    for warning in gng_warnings(infos, args.qe_max, cfg.capacity, "m", args.method):
+        print(f"deformjax track: warning: {warning}", file=sys.stderr)
+    if args.video:
+        from deformjax.viz.video import write_track_video
+
+        try:
+            write_track_video(args.recording, track_path, args.video, progress=not args.no_progress)
+        except (ValueError, FileNotFoundError) as err:
+            print(f"deformjax track: --video: {err}", file=sys.stderr)
+            return 1
+        print(f"wrote {args.video}")
     return 0

@@ -1,28 +1,60 @@
 """Track an object's silhouette in a color video or image folder (2-D, pixel units) with BC-GNG.
 
 The object is segmented by the color of ``--roi`` (a rectangle inside the object on the first
-frame; HSV back-projection, Section 3.2.2 without depth), its mask's pixels become 2-D points
+frame): ``--segmentation grabcut`` (default) learns a two-class colour model there and follows the
+object with a graph cut propagated from frame to frame, cutting the red fingertip ball out
+(:mod:`deformjax.perception.graphcut`); ``--segmentation hsv`` is the thesis' HSV back-projection
+(Section 3.2.2 without depth). The mask's pixels become 2-D points
 (deterministically subsampled to ``--max-points``), and BC-GNG (or C-GNG/GNG) tracks them with
-QE_max in pixels. Writes OUT.npz (a track file: positions [T,M,2] px, node_mask, adjacency, qe, and
-the masks' pixel counts as ``extra mask_pixels``) and OUT.png, an overlay strip of a few frames.
+QE_max in pixels (by default set from the object's size on the first frame, see
+:func:`auto_qe_max`). Writes OUT.npz (a track file: positions [T,M,2] px, node_mask, adjacency,
+qe, and the masks' pixel counts as ``extra mask_pixels``) and OUT.png, an overlay strip of a few
+frames.
 Works from any viewpoint (e.g. a side camera); parts of other colors (a finger) are not the object.
+``--motion flow`` (default for the continual methods; beyond the thesis) moves the nodes with the
+optical flow between frames before each ADAPTATION (:mod:`deformjax.perception.flow`), so they
+follow the material; ``--motion none`` is the thesis' tracking.
+
+Departure: the thesis gives QE_max in metres (5 mm) for clouds in metric units; a pixel target
+depends on the camera's resolution and distance, so one fixed default in pixels would be far too
+fine for one recording and coarse for another.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import warnings
 
 import numpy as np
 
+from deformjax.commands._safety import (
+    UsageError,
+    add_force_argument,
+    gng_warnings,
+    positive_float,
+)
 from deformjax.commands.track import (
     _ints,
     add_gng_arguments,
     gng_config,
-    output_paths,
     plot_frames,
+    prepare_outputs,
+    resolve_motion,
     run_gng,
 )
+from deformjax.commands.view import add_video_argument, check_video_output
+
+# QE_max / sqrt(silhouette area). M nodes quantize a uniform region of area A with a mean distance
+# of about 0.4 sqrt(A / M) (0.377 for the ideal hexagonal cells), so this target needs about 65
+# nodes: the default 128 slots leave room for a silhouette that doubles its area under the press.
+AUTO_QE_FRACTION = 0.05
+
+
+def auto_qe_max(mask_pixels: int) -> float:
+    """The default QE_max (px) for a silhouette of ``mask_pixels`` pixels on the first frame."""
+    return AUTO_QE_FRACTION * float(np.sqrt(mask_pixels))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -34,42 +66,149 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="X,Y,W,H",
         help="rectangle inside the object on the first frame (pixels)",
     )
-    p.add_argument("--out", required=True, help="output track file (.npz) or folder")
-    add_gng_arguments(p, 3.0, "pixels")
     p.add_argument(
-        "--fps", type=float, default=None, help="frame rate (default: the video's, images 30)"
+        "--segmentation",
+        choices=("grabcut", "hsv"),
+        default="grabcut",
+        help="grabcut: two-class colour model + graph cut propagated frame to frame, the red "
+        "fingertip ball cut out (holds on shaded real frames); hsv: the thesis' HSV "
+        "back-projection of the ROI's colour",
     )
+    p.add_argument(
+        "--pusher-color",
+        type=_pusher_color,
+        default="red",
+        metavar="NAME|R,G,B|none",
+        help="colour of the pusher's fingertip ball, cut out of the object by --segmentation "
+        "grabcut: a name (red, orange, yellow, green, cyan, blue, magenta), an R,G,B sample of a "
+        "ball pixel, or none (default red)",
+    )
+    p.add_argument("--out", required=True, help="output track file (.npz) or folder")
+    add_force_argument(p)
+    add_video_argument(p)
+    add_gng_arguments(
+        p,
+        None,
+        "px",
+        qe_help=f"QE_max, the Eq. 3.1 target (px); default {AUTO_QE_FRACTION:g} x the square root "
+        f"of the object's area on the first frame (in pixels), which the default 128 node slots "
+        f"reach",
+    )
+    p.add_argument(
+        "--fps",
+        type=positive_float("frames per second"),
+        default=None,
+        help="frame rate (default: the video's, images 30)",
+    )
+    p.add_argument(
+        "--on-bad-frame",
+        choices=("error", "skip"),
+        default="error",
+        help="a damaged (truncated, undecodable) image in a folder: stop with an error naming it, "
+        "or skip it with a warning (the other frames keep their times)",
+    )
+
+
+def _pusher_color(text: str):
+    from deformjax.perception.pusher import NAMED_HUES_DEG, BallColor
+
+    text = text.strip().lower()
+    if text == "none":
+        return None
+    if text in NAMED_HUES_DEG:
+        return text
+    try:
+        rgb = tuple(int(v) for v in text.split(","))
+        BallColor.of(rgb)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a colour name ({', '.join(NAMED_HUES_DEG)}), an R,G,B sample in "
+            f"0..255 or none ({err})"
+        ) from None
+    return rgb
+
+
+def _read(args, io):
+    if os.path.isdir(args.path):
+        return io.read_image_folder(args.path, fps=args.fps or 30.0, on_bad_frame=args.on_bad_frame)
+    return io.read_video(args.path, fps=args.fps)
+
+
+def _stamped(frames, stamps: list):
+    """``frames``, appending each one's time stamp to ``stamps`` as it passes."""
+    for frame in frames:
+        stamps.append(frame.stamp_s)
+        yield frame
 
 
 def main(args: argparse.Namespace) -> int:
     from deformjax import gng, io, perception
+    from deformjax.io.images import DamagedImageError, FrameSkippedWarning
+    from deformjax.perception.flow import FlowPredictor, MaskLog
     from deformjax.perception.overlay import draw_graph, save_strip
     from deformjax.tracks import Tracks, save_tracks
 
-    track_path, png_path = output_paths(args.out)
+    skipped, stamps = [], []
+    qe_max = args.qe_max
     try:
-        rec = (
-            io.read_video(args.path, fps=args.fps)
-            if not __import__("os").path.isdir(args.path)
-            else io.read_image_folder(args.path, fps=args.fps or 30.0)
+        # validated before any frame is read; an automatic QE_max is set from the first frame
+        cfg = gng_config(gng, argparse.Namespace(**{**vars(args), "qe_max": qe_max or 1.0}))
+        motion = resolve_motion(args, has_frames=True)
+        track_path, png_path = prepare_outputs(args, [args.path])
+        check_video_output(args.video, [args.path, track_path, png_path], args.force)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", FrameSkippedWarning)
+            rec = _read(args, io)
+            first = next(rec.frames(), None)
+            if first is None:
+                raise ValueError(f"{rec.source}: no frame could be decoded")
+            if args.segmentation == "grabcut":
+                seg = perception.GraphCutSegmenter.from_roi(
+                    first.rgb, args.roi, pusher_color=args.pusher_color
+                )
+            else:
+                seg = perception.Segmenter.from_roi(first.rgb, roi=args.roi)
+            if args.qe_max is None:
+                area = int(np.count_nonzero(seg(first.rgb)))
+                if area == 0:
+                    raise ValueError(
+                        f"the ROI's color selects no pixel of the first frame of {args.path}; "
+                        f"check --roi"
+                    )
+                qe_max = auto_qe_max(area)
+                cfg = cfg.replace(qe_max=qe_max)
+                if isinstance(seg, perception.GraphCutSegmenter):
+                    seg.reset()  # it propagates its mask: start the sequence from frame 0 again
+            T = rec.num_frames if args.frames is None else min(rec.num_frames, args.frames)
+            ids = plot_frames(T, args.plot_frames)
+            # only --frames limits the frames: num_frames is an estimate for some readers
+            # (video containers), so limiting by it could drop the last frames; T sizes the bar.
+            if motion == "flow":  # keep every mask: the flow checks nodes against them
+                seg = MaskLog(seg)
+            obs = perception.observe_color(
+                _stamped(rec.frames(limit=args.frames), stamps),
+                seg,
+                dt=rec.dt,
+                max_points=args.max_points,
+                keep=ids,
+                total=T,
+                progress=not args.no_progress,
+            )
+        for w in caught:
+            if issubclass(w.category, FrameSkippedWarning):
+                if str(w.message) not in skipped:  # the first frame is read twice
+                    skipped.append(str(w.message))
+            else:
+                warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+    except UsageError as err:
+        print(f"deformjax track-video: {err}", file=sys.stderr)
+        return 2
+    except DamagedImageError as err:
+        print(
+            f"deformjax track-video: {err}; replace it, or pass --on-bad-frame skip",
+            file=sys.stderr,
         )
-        first = next(rec.frames(), None)
-        if first is None:
-            raise ValueError(f"{rec.source}: no frame could be decoded")
-        seg = perception.Segmenter.from_roi(first.rgb, roi=args.roi)
-        T = rec.num_frames if args.frames is None else min(rec.num_frames, args.frames)
-        ids = plot_frames(T, args.plot_frames)
-        # only --frames limits the frames: num_frames is an estimate for some readers (RealSense,
-        # video containers), so limiting by it could drop the last frames; T sizes the progress bar.
-        obs = perception.observe_color(
-            rec.frames(limit=args.frames),
-            seg,
-            dt=rec.dt,
-            max_points=args.max_points,
-            keep=ids,
-            total=T,
-            progress=not args.no_progress,
-        )
+        return 1
     except (ValueError, FileNotFoundError) as err:
         print(f"deformjax track-video: {err}", file=sys.stderr)
         return 1
@@ -79,8 +218,18 @@ def main(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 1
-    cfg = gng_config(gng, args)
-    states, infos = run_gng(gng, obs.points, obs.points_mask, cfg, args.seed)
+    predictor = None
+    if motion == "flow":  # the frames are read a second time, in order, while tracking
+        predictor = FlowPredictor((f.rgb for f in rec.frames(limit=args.frames)), masks=seg)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FrameSkippedWarning)  # reported on the first read
+            states, infos = run_gng(
+                gng, obs.points, obs.points_mask, cfg, args.seed, predicted=predictor
+            )
+    except ValueError as err:
+        print(f"deformjax track-video: --motion flow: {err}", file=sys.stderr)
+        return 1
     T = obs.points.shape[0]
     tips = np.zeros((T, 3, 7), np.float32)
     tips[..., 3] = 1.0
@@ -97,7 +246,12 @@ def main(args: argparse.Namespace) -> int:
         extra={
             "mask_pixels": obs.mask_pixels,
             "empty": np.asarray(infos.empty),
+            "converged": np.asarray(infos.converged),
+            "stamp_s": np.asarray(stamps, np.float64),  # with skipped frames, not t * dt
             "roi": np.asarray(args.roi, np.int32),
+            "segmentation": np.array(args.segmentation),
+            "motion": np.array(motion),
+            "qe_max": np.float64(qe_max),
             "units": np.array("pixels"),
         },
     )
@@ -109,13 +263,27 @@ def main(args: argparse.Namespace) -> int:
             tracks.positions[i],
             tracks.node_mask[i],
             tracks.adjacency[i],
-            mask=seg(obs.kept_frames[i]),
+            mask=obs.kept_masks[i],
         )
         for i in ids
     ]
     save_strip(png_path, tiles, labels=[f"frame {i}" for i in ids])
     print(
-        f"wrote {track_path} ({T} frames, mean QE {float(np.nanmean(infos.qe)):.2f} px, "
+        f"wrote {track_path} ({T} frames, mean QE {float(np.nanmean(infos.qe)):.2f} px against "
+        f"QE_max {qe_max:.3g} px{'' if args.qe_max else ' (auto)'}, "
         f"{int(tracks.node_mask[-1].sum())} nodes) and {png_path}"
     )
+    for warning in skipped + gng_warnings(infos, qe_max, cfg.capacity, "px", args.method):
+        print(f"deformjax track-video: warning: {warning}", file=sys.stderr)
+    if args.video:
+        from deformjax.viz.video import write_track_video
+
+        try:
+            write_track_video(
+                args.path, track_path, args.video, fps=args.fps, progress=not args.no_progress
+            )
+        except (ValueError, FileNotFoundError) as err:
+            print(f"deformjax track-video: --video: {err}", file=sys.stderr)
+            return 1
+        print(f"wrote {args.video}")
     return 0

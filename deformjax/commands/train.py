@@ -4,8 +4,9 @@ Defaults are the thesis' settings: Adam (lr 1e-3, betas 0.9/0.9999), reduce-on-p
 patience 3) on the validation loss, 20 epochs, batch size 1, and the 491,003-parameter model. A
 checkpoint is written after every epoch; `--resume` continues after an interruption, losing at most
 the epoch in progress, with the run's own settings (flags given must agree with them, except
-`--epochs`, which may extend the run). The per-epoch train/validation MSE goes to history.json and
-history.png.
+`--epochs`, which may extend the run but never shorten it). The dataset needs validation
+trajectories (they select the best epoch). The per-epoch train/validation MSE goes to history.json
+and history.png.
 """
 
 from __future__ import annotations
@@ -14,6 +15,14 @@ import argparse
 import json
 import os
 import sys
+import warnings
+
+from deformjax.commands._safety import (
+    UsageError,
+    int_at_least,
+    nonnegative_float,
+    positive_float,
+)
 
 # The training flags and the TrainConfig fields they set. A flag left out takes, with --resume,
 # the run's own value (its config.json), else TrainConfig's default (the thesis'); so resuming
@@ -37,7 +46,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "-o", "--output", required=True, help="output folder (checkpoints, history)"
     )
-    parser.add_argument("--model", choices=("propnet", "in"), default=None, help="default propnet")
+    parser.add_argument(
+        "--model",
+        choices=("propnet", "in", "relational"),
+        default=None,
+        help="default propnet; relational: the relative-geometry learned simulator (beyond the "
+        "thesis: translation-invariant edges, finite-difference velocities, z-score, random-walk "
+        "noise from --velocity-noise, the epoch kept by validation rollouts)",
+    )
+    parser.add_argument(
+        "--target",
+        choices=("velocity", "acceleration"),
+        default=None,
+        help="relational model: predict v(t+1) (default) or v(t+1) - v(t)",
+    )
+    parser.add_argument(
+        "--message-steps",
+        type=int,
+        default=None,
+        help="relational model: message-passing steps (default 5)",
+    )
     parser.add_argument(
         "--small", action="store_true", help="a small model of the same layout (quick runs)"
     )
@@ -49,24 +77,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "bfloat16 is faster on CPUs with AMX/AVX512-BF16 and on GPUs; accumulation stays "
         "float32)",
     )
-    parser.add_argument("--epochs", type=int, default=None, help="default 20")
-    parser.add_argument("--batch-size", type=int, default=None, help="default 1")
+    parser.add_argument("--epochs", type=int_at_least(1, "epochs"), default=None, help="default 20")
     parser.add_argument(
-        "--lr", type=float, default=None, help="Adam's learning rate (default 1e-3)"
+        "--batch-size", type=int_at_least(1, "graphs per step"), default=None, help="default 1"
+    )
+    parser.add_argument(
+        "--lr",
+        type=positive_float("Adam's learning rate"),
+        default=None,
+        help="Adam's learning rate (default 1e-3)",
     )
     parser.add_argument("--seed", type=int, default=None, help="default 0")
     parser.add_argument(
-        "--max-train-samples", type=int, default=None, help="train on a random subset"
+        "--max-train-samples",
+        type=int_at_least(1, "training samples"),
+        default=None,
+        help="train on a random subset",
     )
     parser.add_argument(
         "--velocity-noise",
-        type=float,
+        type=nonnegative_float("m/s"),
         default=None,
         help="std (m/s) of noise on the input velocity history (default 0; beyond the thesis)",
     )
     parser.add_argument(
         "--multi-step",
-        type=int,
+        type=int_at_least(1, "frames"),
         default=None,
         help="frames unrolled in the loss (default 1; beyond the thesis)",
     )
@@ -111,9 +147,10 @@ def _settings(args: argparse.Namespace, TrainConfig) -> tuple[str, str, dict, di
         with open(config) as f:
             meta = json.load(f)
         saved_model, saved_train = meta["model_cfg"], meta["train_cfg"]
-    pick = lambda given, saved, default: (
-        given if given is not None else (saved if saved is not None else default)
-    )
+
+    def pick(given, saved, default):
+        return given if given is not None else (saved if saved is not None else default)
+
     kind = pick(args.model, saved_model and saved_model["kind"], "propnet")
     dtype = pick(args.matmul_dtype, saved_model and saved_model["matmul_dtype"], "float32")
     default = TrainConfig()
@@ -124,10 +161,42 @@ def _settings(args: argparse.Namespace, TrainConfig) -> tuple[str, str, dict, di
     return kind, dtype, fields, saved_model
 
 
+def _check_paths(args) -> None:
+    """The output must be a folder (new or a run's) and not the dataset; before any work."""
+    out = os.path.abspath(args.output)
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise UsageError(
+            f"-o {args.output!r} is an existing file; -o names the run's output folder"
+        )
+    if os.path.exists(args.dataset) and os.path.isdir(out):
+        if os.path.samefile(out, args.dataset):
+            raise UsageError(f"-o {args.output!r} is the dataset; choose an output folder")
+    if args.init_from and os.path.abspath(args.init_from) == out:
+        raise UsageError(
+            f"--init-from {args.init_from!r} is the output folder; fine-tune into another one"
+        )
+
+
+def _new_model(args: argparse.Namespace, kind: str, dtype: str, features: int, ModelConfig):
+    """The ModelConfig of a new run: the thesis' sizes (or --small); the relational model's own
+    defaults with --target / --message-steps."""
+    given = {"target": args.target, "propagation_steps": args.message_steps}
+    given = {k: v for k, v in given.items() if v is not None}
+    if kind != "relational":
+        if given:
+            raise ValueError("--target and --message-steps are options of --model relational")
+        make = ModelConfig.small if args.small else ModelConfig.thesis
+        return make(kind, node_features=features, matmul_dtype=dtype)
+    if args.small:
+        return ModelConfig.small(kind, node_features=features, matmul_dtype=dtype, **given)
+    return ModelConfig.relational(node_features=features, matmul_dtype=dtype, **given)
+
+
 def main(args: argparse.Namespace) -> int:
     from deformjax.dynamics import ModelConfig, TrainConfig, load_dataset, load_model, train
 
     try:
+        _check_paths(args)
         ds = load_dataset(args.dataset)
         kind, dtype, fields, saved_model = _settings(args, TrainConfig)
         if (
@@ -135,20 +204,29 @@ def main(args: argparse.Namespace) -> int:
         ):  # the run's own sizes; kind/dtype as resolved
             model_cfg = ModelConfig.from_dict({**saved_model, "kind": kind, "matmul_dtype": dtype})
         else:
-            make = ModelConfig.small if args.small else ModelConfig.thesis
-            model_cfg = make(kind, node_features=ds.graph_cfg.num_features, matmul_dtype=dtype)
+            model_cfg = _new_model(args, kind, dtype, ds.graph_cfg.num_features, ModelConfig)
         cfg = TrainConfig(**fields)
         init = load_model(args.init_from, "best") if args.init_from else None
-        result = train(
-            ds,
-            model_cfg,
-            cfg,
-            args.output,
-            resume=args.resume,
-            progress=not args.no_progress,
-            init_from=init,
-        )
-    except (ValueError, FileNotFoundError) as err:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", RuntimeWarning)
+            result = train(
+                ds,
+                model_cfg,
+                cfg,
+                args.output,
+                resume=args.resume,
+                progress=not args.no_progress,
+                init_from=init,
+            )
+        for w in caught:
+            if issubclass(w.category, RuntimeWarning):
+                print(f"train: note: {w.message}", file=sys.stderr)
+            else:
+                warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+    except UsageError as err:
+        print(f"train: {err}", file=sys.stderr)
+        return 2
+    except (ValueError, FileNotFoundError, FloatingPointError) as err:
         print(f"train: {err}", file=sys.stderr)
         return 1
     print(json.dumps({"best_epoch": result.best_epoch, "history": result.history}, indent=1))

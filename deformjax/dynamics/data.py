@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import json
 import os
 import zipfile
@@ -181,6 +182,31 @@ def _checked_split(split: dict, n: int) -> dict[str, list[int]]:
     return out
 
 
+def trajectory_digest(traj: G.Trajectory) -> str:
+    """SHA-256 of a trajectory's content: the present nodes' positions frame by frame (object
+    nodes in slot order, then the fingertips) and their count per frame. Two trajectories with
+    one digest are the same, whatever their names; padding or trimming unused slots
+    (``trim_slots``, ``num_object``) leaves it unchanged."""
+    mask = np.asarray(traj.node_mask, bool)
+    h = hashlib.sha256()
+    h.update(mask.sum(axis=1).astype(np.int64).tobytes())
+    h.update(np.ascontiguousarray(np.asarray(traj.positions, np.float32)[mask]).tobytes())
+    return h.hexdigest()
+
+
+def _refuse_duplicates(trajs: Sequence[G.Trajectory], sources: Sequence[str]) -> None:
+    first: dict[str, str] = {}
+    for traj, src in zip(trajs, sources, strict=True):
+        digest = trajectory_digest(traj)
+        if digest in first:
+            raise ValueError(
+                f"build_dataset: {src} holds the same trajectory as {first[digest]} (the same "
+                f"node positions in every frame); a trajectory twice could be in training and "
+                f"test at once: give each trajectory once"
+            )
+        first[digest] = src
+
+
 def build_dataset(
     tracks_list: Sequence[Tracks | str | os.PathLike],
     graph_cfg: G.GraphConfig = G.GraphConfig(),
@@ -202,7 +228,8 @@ def build_dataset(
       M=128 that settles at 34 nodes would otherwise give graphs of 131 nodes of which 94 are
       padding, and the node MLPs cost as much as the edges. Speed only: padded slots are masked
       everywhere, so the model's predictions are unchanged.
-    Raises ``ValueError`` naming the trajectory and frame for non-finite input.
+    Raises ``ValueError`` naming the trajectory and frame for non-finite input, and naming both
+    for a trajectory given twice (same content, :func:`trajectory_digest`, whatever the names).
     """
     if len(tracks_list) == 0:
         raise ValueError("build_dataset: tracks_list is empty; pass at least one track file")
@@ -244,6 +271,7 @@ def build_dataset(
         if bad.any():
             t, n = np.argwhere(bad)[0]
             raise ValueError(f"{src}: frame {t} gives non-finite features at node {n}")
+    _refuse_duplicates(trajs, sources)
     needed = max(int(g.edge_mask.sum(axis=1).max(initial=0)) for g, _, _ in parts)
     cap = needed if edge_capacity is None else int(edge_capacity)
     if cap < needed:

@@ -71,6 +71,13 @@ class ModelConfig:
     matmul_dtype: ``"float32"`` (default) or ``"bfloat16"``: the operands of the factorised
     forward's matrix products (accumulation, parameters and everything else stay float32; beyond
     the thesis, for speed on hardware with fast bfloat16 products, see :func:`_mm_bf16`).
+
+    ``kind="relational"`` (beyond the thesis, :mod:`deformjax.dynamics.relational`, built with
+    :meth:`relational`) reads the same fields its own way: ``node_encoder`` / ``relation_encoder``
+    are its node and edge encoders (their last size is the latent size ``effect``),
+    ``propagation_steps`` its message-passing steps, ``decoder_hidden`` its decoder; ``target``
+    is what it predicts: ``"velocity"`` (v(t+1), as IN / PropNet) or ``"acceleration"``
+    (v(t+1) - v(t)). IN and PropNet predict velocities only.
     """
 
     kind: str = "propnet"
@@ -83,13 +90,26 @@ class ModelConfig:
     propagation_steps: int = 2
     factorised: bool = True
     matmul_dtype: str = "float32"
+    target: str = "velocity"
 
     def __post_init__(self):
         object.__setattr__(self, "node_encoder", tuple(int(x) for x in self.node_encoder))
         object.__setattr__(self, "relation_encoder", tuple(int(x) for x in self.relation_encoder))
         object.__setattr__(self, "decoder_hidden", tuple(int(x) for x in self.decoder_hidden))
-        if self.kind not in ("propnet", "in"):
-            raise ValueError(f"ModelConfig.kind must be 'propnet' or 'in', got {self.kind!r}")
+        if self.kind not in KINDS:
+            raise ValueError(f"ModelConfig.kind must be one of {KINDS}, got {self.kind!r}")
+        if self.target not in TARGETS or (self.kind != "relational" and self.target != "velocity"):
+            raise ValueError(
+                f"ModelConfig.target must be one of {TARGETS} (IN / PropNet: 'velocity'), got "
+                f"{self.target!r} for kind {self.kind!r}"
+            )
+        if self.kind == "relational" and not (
+            self.node_encoder[-1] == self.relation_encoder[-1] == self.effect
+        ):
+            raise ValueError(
+                "the relational model's node and edge encoders must end in its latent size "
+                f"effect={self.effect} (got {self.node_encoder}, {self.relation_encoder})"
+            )
         if self.propagation_steps < 1:
             raise ValueError(f"propagation_steps must be >= 1, got {self.propagation_steps}")
         if not self.node_encoder or not self.relation_encoder:
@@ -100,7 +120,8 @@ class ModelConfig:
             )
         if self.matmul_dtype != "float32" and not self.factorised:
             raise ValueError(
-                "matmul_dtype='bfloat16' needs factorised=True (the literal layout is the float32 reference)"
+                "matmul_dtype='bfloat16' needs factorised=True (the literal layout is the float32 "
+                "reference)"
             )
 
     @classmethod
@@ -113,11 +134,27 @@ class ModelConfig:
         return cls(**base)
 
     @classmethod
+    def relational(cls, **overrides) -> ModelConfig:
+        """The relational learned simulator (beyond the thesis): latent 128, MLPs of one hidden
+        layer, 5 message-passing steps, velocity targets (see :mod:`deformjax.dynamics.relational`
+        for what was measured against the alternatives)."""
+        base = dict(
+            kind="relational",
+            node_encoder=(128, 128),
+            relation_encoder=(128, 128),
+            effect=128,
+            decoder_hidden=(128,),
+            propagation_steps=5,
+        )
+        base.update(overrides)
+        return cls(**base)
+
+    @classmethod
     def small(cls, kind: str = "propnet", **overrides) -> ModelConfig:
         """A few-thousand-parameter model of the same layout (tests, quick demos)."""
         base = dict(
             kind=kind,
-            propagation_steps=2 if kind == "propnet" else 1,
+            propagation_steps={"propnet": 2, "in": 1}.get(kind, 3),
             node_encoder=(32, 32),
             relation_encoder=(32, 32, 32),
             effect=32,
@@ -132,6 +169,10 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, d: dict) -> ModelConfig:
         return cls(**d)
+
+
+KINDS = ("propnet", "in", "relational")
+TARGETS = ("velocity", "acceleration")
 
 
 def _torch_uniform(fan_in: int):
@@ -160,7 +201,8 @@ class Linear(nn.Module):
         return x @ self.kernel + self.bias
 
     def block(self, x, start: int, stop: int, bias: bool = False):
-        """``x @ kernel[start:stop]`` (+ bias): the contribution of one block of a concatenated input."""
+        """``x @ kernel[start:stop]`` (+ bias): the contribution of one block of a concatenated
+        input."""
         y = x @ self.kernel[start:stop]
         return y + self.bias if bias else y
 
@@ -240,8 +282,8 @@ def _mm(x: jax.Array, kernel: jax.Array) -> jax.Array:
 
     Autodiff's weight gradient ``x^T @ dy`` contracts the row axis of both operands; XLA:CPU
     runs that form as a generic (Eigen) dot, much slower at these sizes than its library matmul
-    (profile of a batch-1 training step: ~30 vs ~85 GFLOP/s for the 37-row products; the step is
-    ~15-20% faster with this backward). The backward here
+    (a batch-1 training step's profile shows it; ``experiments/bench_dynamics.py`` times the
+    step). The backward here
     materialises ``x^T`` (behind an optimisation barrier, so XLA does not fold the transpose back
     into the dot) and multiplies untransposed. Same values up to float32 summation order.
     """
@@ -266,9 +308,9 @@ def _mm_bf16(x: jax.Array, kernel: jax.Array) -> jax.Array:
     """``x @ kernel`` with bfloat16 operands and float32 accumulation (``matmul_dtype="bfloat16"``).
 
     Beyond the thesis, for speed: CPUs with AMX-BF16 or AVX512-BF16 (and GPUs) multiply bfloat16
-    several times faster than float32 (XLA:CPU on the 2-core machine: a 160x300 by 300x300 product
-    2.8x, a forward pass ~1.3x, an 800-step rollout 1.6-1.9x, a batch-1 training step 1.05-1.3x,
-    where transposes and the Adam update do not get faster). Parameters, optimizer state, biases,
+    faster than float32 (on XLA:CPU the products gain most and a training step least, as
+    transposes and the Adam update do not get faster; ``experiments/bench_dynamics.py`` times
+    both). Parameters, optimizer state, biases,
     sums and the output stay float32; only the operands of the products are rounded to 8 bits of
     mantissa, forward and backward. x: [rows, in] (2-D).
 
@@ -433,6 +475,15 @@ def _dummy_graph(cfg: ModelConfig) -> Graph:
     )
 
 
+def _module(model_cfg: ModelConfig) -> nn.Module:
+    """The Flax module of ``model_cfg``: :class:`PropNet` (IN, PropNet) or the relational model."""
+    if model_cfg.kind == "relational":
+        from deformjax.dynamics.relational import RelationalSimulator  # it imports this module
+
+        return RelationalSimulator(model_cfg)
+    return PropNet(model_cfg)
+
+
 def init_params(model_cfg: ModelConfig, key: jax.Array):
     """The parameter pytree of ``model_cfg``: PyTorch's ``nn.Linear`` initialisation (kernel and
     bias uniform in +-1/sqrt(fan_in)), drawn from ``key``. Same key, same parameters.
@@ -441,9 +492,8 @@ def init_params(model_cfg: ModelConfig, key: jax.Array):
     the values are drawn with NumPy's generator seeded by the key's data, because a jitted Flax init
     spends seconds compiling random-number kernels on CPU and an eager one compiles every op.
     """
-    shapes = jax.eval_shape(lambda k: PropNet(model_cfg).init(k, _dummy_graph(model_cfg)), key)[
-        "params"
-    ]
+    module = _module(model_cfg)
+    shapes = jax.eval_shape(lambda k: module.init(k, _dummy_graph(model_cfg)), key)["params"]
     seed = np.asarray(jax.random.key_data(key)).astype(np.uint32).ravel().tolist()
     rng = np.random.default_rng(seed)
     out = {}
@@ -461,7 +511,10 @@ def apply(model_cfg: ModelConfig, params, graph: Graph) -> jax.Array:
     """Normalised velocities [N, out_features] predicted for a graph with normalised features.
 
     ``params``: the parameter pytree or its :func:`prepare`-d blocks (factorised models only). A
-    factorised model runs without Flax (the same :func:`_forward` that ``PropNet`` runs)."""
+    factorised model runs without Flax (the same :func:`_forward` that ``PropNet`` runs). The
+    relational model returns its normalised target (velocity or velocity change)."""
+    if model_cfg.kind == "relational":
+        return _module(model_cfg).apply({"params": params}, graph)
     if isinstance(params, Prepared):
         if not model_cfg.factorised:
             raise ValueError(

@@ -3,7 +3,9 @@
 How the file is organised:
 
 * Velocity functions -- what predicts v(t+1) from the raw graph of frame t: :class:`ModelVelocity`
-  (normalise, :func:`deformjax.dynamics.apply`, denormalise) and :class:`LabelVelocity`, the
+  (normalise, :func:`deformjax.dynamics.apply`, denormalise; for the relational model the
+  trajectory's velocities are finite differences, :func:`model_trajectory`) and
+  :class:`LabelVelocity`, the
   "cheating" model of LagrangeBench's rollout test that returns the observed labels.
 * :func:`make_step` -- one rollout step: a fresh observed graph every ``period`` frames; fingertips
   follow their observed poses and velocities; object edges are held from the last observation;
@@ -40,14 +42,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from deformjax.dynamics import graph as G
-from deformjax.dynamics import models
+from deformjax.dynamics import models, relational
 
 THRESHOLD_M = 1e-3
 
-# (args, raw graph of frame t, t) -> v(t+1) [N, 3] in m/s. Must be hashable (it is a static jit argument),
-# must ignore masked edges (the rollout may hand it the graph with masked contact edges dropped, see
-# make_step) and may have a ``prepare(args) -> args`` method for work that does not change over the
-# steps (run once, before the scan).
+# (args, raw graph of frame t, t) -> v(t+1) [N, 3] in m/s. Must be hashable (it is a static jit
+# argument), must ignore masked edges (the rollout may hand it the graph with masked contact edges
+# dropped, see make_step) and may have a ``prepare(args) -> args`` method for work that does not
+# change over the steps (run once, before the scan).
 VelocityFn = Callable[[Any, G.Graph, jax.Array], jax.Array]
 
 
@@ -91,7 +93,8 @@ def _compact_contacts(g: G.Graph, num_object_edges: int, K: int):
 
 
 def _velocity(velocity_fn, args, full: G.Graph, small: G.Graph | None, overflow, t):
-    """v(t+1) from the compacted graph, or from the full one in a frame where the contacts overflow."""
+    """v(t+1) from the compacted graph, or from the full one in a frame where the contacts
+    overflow."""
     if small is None:
         return velocity_fn(args, full, t)
     return jax.lax.cond(
@@ -109,19 +112,21 @@ class ModelVelocity:
         """Step-invariant work done once per rollout, outside the scan: the parameters cut into the
         blocks the factorised model multiplies with (:func:`deformjax.dynamics.models.prepare`)."""
         params, norm = args
-        if self.model_cfg.factorised and not isinstance(params, models.Prepared):
-            params = models.prepare(self.model_cfg, params)
+        c = self.model_cfg
+        if c.kind != "relational" and c.factorised and not isinstance(params, models.Prepared):
+            params = models.prepare(c, params)
         return params, norm
 
     def __call__(self, args, graph: G.Graph, t):
         params, norm = args
         pred = models.apply(self.model_cfg, params, G.normalise_graph(norm, graph))
-        return G.denormalise_targets(norm, pred)
+        return relational.velocity_from_prediction(self.model_cfg, norm, graph, pred)
 
 
 @dataclasses.dataclass(frozen=True)
 class LabelVelocity:
-    """The cheating model: returns the observed next-frame velocities; args = velocities [T, N, 3]."""
+    """The cheating model: returns the observed next-frame velocities; args = velocities
+    [T, N, 3]."""
 
     def __call__(self, args, graph: G.Graph, t):
         return args[t + 1]
@@ -177,7 +182,8 @@ def _observe(
 
 
 def _advance(state: RolloutState, v, t, traj: G.Trajectory, num_object: int):
-    """Eq. 4.2 for the object nodes, v(t+1) into their velocity history, and the RMSE of frame t+1."""
+    """Eq. 4.2 for the object nodes, v(t+1) into their velocity history, and the RMSE of frame
+    t+1."""
     is_obj = jnp.arange(state.positions.shape[0]) < num_object
     pos, hist = state.positions, state.history
     new_pos = jnp.where(is_obj[:, None], pos + traj.dt_s * v, pos)  # Eq. 4.2
@@ -388,6 +394,15 @@ def _as_trajectory(tracks, graph_cfg: G.GraphConfig) -> G.Trajectory:
     return G.trajectory_from_tracks(tracks, graph_cfg)
 
 
+def model_trajectory(model_cfg: models.ModelConfig, traj: G.Trajectory) -> G.Trajectory:
+    """The trajectory as ``model_cfg`` sees it: the relational model's velocities are finite
+    differences of the positions (:func:`relational.with_finite_differences`), IN / PropNet's the
+    trajectory's Savitzky-Golay ones. Positions (and so every score) are the same."""
+    if model_cfg.kind == "relational":
+        return relational.with_finite_differences(traj)
+    return traj
+
+
 def rollout(
     model_cfg: models.ModelConfig,
     params,
@@ -399,10 +414,11 @@ def rollout(
     threshold_m: float = THRESHOLD_M,
 ) -> RolloutResult:
     """Roll ``params`` out over ``tracks`` (a ``Tracks`` or a :class:`Trajectory`) with a fresh
-    observed graph every ``T`` frames (T=1: single-step; T >= the trajectory length: free-running)."""
+    observed graph every ``T`` frames (T=1: single-step; T >= the trajectory length:
+    free-running)."""
     if T < 1:
         raise ValueError(f"rollout: T (frames between observations) must be >= 1, got {T}")
-    traj = _as_trajectory(tracks, graph_cfg)
+    traj = model_trajectory(model_cfg, _as_trajectory(tracks, graph_cfg))
     M = int(traj.num_object)
     norm = G.Normalisation(*[jnp.asarray(x) for x in norm])
     pos, rmse = rollout_trajectory(

@@ -15,7 +15,7 @@ How the file is organised:
   config, normalisation, optimizer and plateau state, history), ``resume``, JSON + PNG history.
 * :func:`load_model` -- the trained model back from an output directory.
 
-Beyond the thesis (off by default, item 6 of the issue): ``velocity_noise_mps`` adds Gaussian
+Beyond the thesis (off by default): ``velocity_noise_mps`` adds Gaussian
 noise to the object nodes' velocity history in the inputs (as learned particle simulators do, so
 the model learns to cope with its own errors in rollouts); ``multi_step`` > 1 unrolls the model
 over that many consecutive frames of a trajectory, feeding back its predicted positions and
@@ -54,7 +54,7 @@ from jax.sharding import PartitionSpec as P
 
 from deformjax.dynamics import graph as G
 from deformjax.dynamics import models
-from deformjax.dynamics.data import Dataset
+from deformjax.dynamics.data import Dataset, trajectory_digest
 
 SELECT_BY = ("val_mse", "val_horizon")
 
@@ -667,7 +667,31 @@ def train(
     ``matmul_dtype`` aside) starts from its parameters and keeps its normalisation, with a fresh
     optimizer: fine-tuning, e.g. a few epochs of multi-step loss after single-step training
     (``train --init-from``).
+
+    Refused before any work: a dataset with an empty validation split (no epoch could be selected
+    and the plateau schedule would have nothing to watch), and resuming a run with fewer epochs
+    than it has trained (it cannot be shortened). Resuming a run that has trained all its epochs
+    trains nothing, says so with a ``RuntimeWarning`` and leaves its files as they are.
+
+    A ``ModelConfig(kind="relational")`` is trained by
+    :func:`deformjax.dynamics.relational_training.train` (same outputs; no ``init_from``).
     """
+    if not dataset.split.get("val"):
+        sizes = {k: len(v) for k, v in dataset.split.items()}
+        raise ValueError(
+            f"the dataset's validation split is empty (split sizes {sizes}): no epoch could be "
+            f"selected; build the dataset from at least 3 trajectories, or give it validation "
+            f"trajectories"
+        )
+    if model_cfg.kind == "relational":
+        from deformjax.dynamics import relational_training  # it imports this module
+
+        if init_from is not None:
+            raise ValueError("init_from (fine-tuning) is for IN / PropNet runs")
+        return relational_training.train(
+            dataset, model_cfg, train_cfg, out_dir, resume=resume, progress=progress,
+            on_epoch_end=on_epoch_end,
+        )
     out_dir = os.fspath(out_dir)
     os.makedirs(out_dir, exist_ok=True)
     ckpt_dir = os.path.join(out_dir, "checkpoints")
@@ -715,6 +739,7 @@ def train(
         else {"out_dir": init_from.out_dir, "train_cfg": init_from.train_cfg.to_dict()}
     )
 
+    finished = False
     existing = os.path.isdir(ckpt_dir) and any(n.isdigit() for n in os.listdir(ckpt_dir))
     if existing and not resume:
         raise ValueError(
@@ -735,6 +760,20 @@ def train(
                     f"{model_cfg.to_dict()}; use another output directory"
                 )
             _check_resumable(ckpt_dir, meta, train_cfg, dataset)
+            if step > train_cfg.epochs:
+                raise ValueError(
+                    f"the run in {out_dir} has trained {step} epochs; epochs={train_cfg.epochs} "
+                    f"would train none (a run cannot be shortened): resume with more than {step} "
+                    f"epochs to extend it, or train into another output directory"
+                )
+            finished = step == train_cfg.epochs
+            if finished:
+                warnings.warn(
+                    f"the run in {out_dir} has trained all its {step} epochs; nothing to do "
+                    f"(resume with more epochs to extend it)",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
             history = list(meta["history"])
             start_epoch, best_epoch, best_val = step, meta["best_epoch"], meta["best_val"]
             best_score = tuple(meta.get("best_score", (best_val,)))
@@ -750,13 +789,16 @@ def train(
         "dt_s": dt_s,
         "num_object": num_object,
         "sources": dataset.sources,
+        # content of each trajectory, so rollout can tell a renamed copy of a training trajectory
+        "trajectory_digests": [trajectory_digest(tr) for tr in dataset.trajectories],
         "split": dataset.split,
         "init_from": init_record,
     }
     # Written only once the run is accepted: a refused call must not overwrite the config that
     # load_model reads to restore the existing checkpoints (a wrong template reads them as corrupt).
-    with open(os.path.join(out_dir, "config.json"), "w") as f:
-        json.dump(meta_base, f, indent=1)
+    if not finished:
+        with open(os.path.join(out_dir, "config.json"), "w") as f:
+            json.dump(meta_base, f, indent=1)
 
     train_idx = _window_starts(dataset, dataset.indices("train"), k)
     if train_cfg.max_train_samples is not None and len(train_idx) > train_cfg.max_train_samples:
@@ -767,10 +809,6 @@ def train(
     if len(train_idx) == 0:
         raise ValueError(
             "no training samples (is the training split empty, or multi_step longer than a trajectory?)"
-        )
-    if train_cfg.select_by == "val_horizon" and not dataset.split.get("val"):
-        raise ValueError(
-            "select_by='val_horizon' needs validation trajectories (the validation split is empty)"
         )
     B = train_cfg.batch_size
     steps_per_epoch = math.ceil(len(train_idx) / B)

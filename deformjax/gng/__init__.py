@@ -2,7 +2,8 @@
 
 Where each piece lives (one idea per file):
 
-* ``config``   -- :class:`Config`, every setting, ``Config.thesis(method)`` (Section 3.3);
+* ``config``   -- :class:`Config`, every setting, ``Config.thesis(method)`` (Section 3.3; the
+  per-method and per-object values follow ``method`` and ``object_name``);
 * ``state``    -- :class:`GNGState` / :class:`GNGInfo` pytrees and the two-node start (Alg. 1 line
   1);
 * ``nearest``  -- the two nearest nodes of every point (the hot path) and ``quantization_error``

@@ -8,7 +8,17 @@ one jitted function with ``cfg`` static:
 * ``step``  -- one continual frame: C-GNG (Alg. 4) or BC-GNG (Alg. 5) from the previous graph; for
   ``method="gng"`` a fresh ``fit`` (GNG is retrained from scratch every frame).
 * ``track`` -- ``fit`` on frame 1 (unless ``init`` is given), then ``step`` on every later frame, as
-  one ``lax.scan``; frame t uses ``jax.random.fold_in(key, t)``.
+  one ``lax.scan``; frame t uses ``jax.random.fold_in(key, t)``. With a ``predicted`` callback
+  the frames run as a host loop over the jitted ``step`` instead (see ``track``).
+
+Beyond the thesis, both continual entry points take predicted node positions (``step``'s
+``predicted [M, D]``, ``track``'s ``predicted(t, state)`` callback): the nodes are moved there
+before ADAPTATION, so a graph can follow the material (image motion, computed by
+:mod:`deformjax.perception.flow`) instead of only the silhouette; ``None`` is the thesis.
+
+Saturation: ``info.saturated`` is set on every frame whose graph holds all ``capacity`` nodes and
+still has QE > QE_max (and on frame 1 when growth asked for a node it had no slot for); such a
+frame's ADAPTATION stops at the update's convergence (``Config.converge_tol``), not ``max_iters``.
 
 Conventions shared by all three: non-finite points count as masked; a frame with no valid point
 (fewer than two for a from-scratch GNG frame) keeps the previous graph and sets ``info.empty``
@@ -19,6 +29,7 @@ without edges is kept, not removed, because node ids are the region corresponden
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from functools import partial
 
 import jax
@@ -34,7 +45,7 @@ from .state import GNGInfo, GNGState, n_nodes, reset_optimizer
 
 
 def sanitize(points, mask):
-    """Non-finite points become masked; masked rows are zeroed (so junk never reaches arithmetic)."""
+    """Non-finite points become masked; masked rows are zeroed (junk never reaches arithmetic)."""
     points = points.astype(jnp.float32)
     for d in range(
         points.shape[-1]
@@ -56,6 +67,8 @@ def compact(points, mask):
 
 
 def _info(state, qe, iterations, saturated, empty, cfg):
+    # at capacity and still above QE_max: the graph would need a node it has no slot for
+    saturated = saturated | ((n_nodes(state) == cfg.capacity) & (qe > cfg.qe_max))
     return GNGInfo(
         qe=jnp.asarray(qe, jnp.float32),
         iterations=jnp.asarray(iterations, jnp.int32),
@@ -89,7 +102,12 @@ def _fit_frame(points, mask, key, cfg: Config):
     return state, _info(state, qe, iterations, saturated, False, cfg)
 
 
-def _continual_frame(state, points, mask, key, cfg: Config):
+def _continual_frame(state, points, mask, key, predicted, cfg: Config):
+    if predicted is not None:  # beyond the thesis: move the nodes by the predicted motion first
+        move = state.node_mask & jnp.all(jnp.isfinite(predicted), axis=-1)
+        state = state._replace(
+            positions=jnp.where(move[:, None], predicted.astype(jnp.float32), state.positions)
+        )
     state = reset_optimizer(state, cfg)
     if cfg.method == "cgng":
         compact_points, n_valid = compact(points, mask)
@@ -99,11 +117,11 @@ def _continual_frame(state, points, mask, key, cfg: Config):
     return state, _info(state, qe, iterations, False, False, cfg)
 
 
-def _step_frame(state, points, mask, key, cfg: Config):
+def _step_frame(state, points, mask, key, predicted=None, cfg: Config = None):
     points, mask = sanitize(points, mask)
     n_valid = jnp.sum(mask)
 
-    def keep(state, points, mask, key):
+    def keep(state, points, mask, key, predicted=None):
         return state, _info(state, jnp.float32(jnp.nan), 0, False, True, cfg)
 
     if cfg.method == "gng":
@@ -116,8 +134,25 @@ def _step_frame(state, points, mask, key, cfg: Config):
             mask,
             key,
         )
+    if predicted is None:
+        return jax.lax.cond(
+            n_valid >= 1,
+            partial(_continual_frame, predicted=None, cfg=cfg),
+            keep,
+            state,
+            points,
+            mask,
+            key,
+        )
     return jax.lax.cond(
-        n_valid >= 1, partial(_continual_frame, cfg=cfg), keep, state, points, mask, key
+        n_valid >= 1,
+        partial(_continual_frame, cfg=cfg),
+        keep,
+        state,
+        points,
+        mask,
+        key,
+        predicted,
     )
 
 
@@ -129,13 +164,16 @@ def _track(frames, masks, key, init, cfg: Config):
 
     def body(state, xs):
         t, points, mask = xs
-        state, info = _step_frame(state, points, mask, jax.random.fold_in(key, t), cfg)
+        state, info = _step_frame(state, points, mask, jax.random.fold_in(key, t), cfg=cfg)
         return state, (state, info)
 
     ts = jnp.arange(t0, frames.shape[0])
     _, (states, infos) = jax.lax.scan(body, init, (ts, frames[t0:], masks[t0:]))
     if t0 == 1:
-        stack = lambda a, b: jnp.concatenate([a[None], b], axis=0)
+
+        def stack(a, b):
+            return jnp.concatenate([a[None], b], axis=0)
+
         states = jax.tree_util.tree_map(stack, first, states)
         infos = jax.tree_util.tree_map(stack, first_info, infos)
     return states, infos
@@ -186,7 +224,7 @@ def _check_key(key):
 
 
 def _check_points(points, mask, points_name, mask_name, lead=()):
-    """Check ``points [*lead, N, D]`` (real numbers) and ``mask [*lead, N]`` (bool); return f32 points."""
+    """Check ``points [*lead, N, D]`` (real) and ``mask [*lead, N]`` (bool); return f32 points."""
     points, mask = _array(points, points_name), _array(mask, mask_name)
     want = len(lead) + 2
     letters = "".join(f"{c}," for c in lead)
@@ -286,27 +324,74 @@ def fit(points, mask, cfg: Config, key) -> tuple[GNGState, GNGInfo]:
     return _fit_jit(points, mask, key, cfg=cfg)
 
 
-def step(state: GNGState, points, mask, cfg: Config, key) -> tuple[GNGState, GNGInfo]:
+Predictor = Callable[[int, GNGState], "jax.Array | np.ndarray | None"]
+"""``predicted(t, state) -> [M, D] | None``: where the nodes of ``state`` (the graph after frame
+t - 1) have moved by frame t; ``None`` = no prediction for this frame (the thesis' step)."""
+
+
+def _check_predicted(predicted, cfg, dim, name="predicted"):
+    predicted = _array(predicted, name)
+    if tuple(predicted.shape) != (cfg.capacity, dim):
+        raise ValueError(
+            f"{name} must hold one position per node slot, shape {(cfg.capacity, dim)} "
+            f"(cfg.capacity={cfg.capacity}, D={dim}), got {tuple(predicted.shape)}"
+        )
+    if np.dtype(predicted.dtype).kind not in "fiu":
+        raise TypeError(f"{name} must hold real numbers (float32), got dtype {predicted.dtype}")
+    if cfg.method == "gng":
+        raise ValueError(
+            f"{name} is for the continual variants: method='gng' grows every frame from scratch, "
+            f"so there are no nodes to move; use method='bcgng' or 'cgng', or pass {name}=None"
+        )
+    return jnp.asarray(predicted, jnp.float32)
+
+
+def step(
+    state: GNGState, points, mask, cfg: Config, key, predicted=None
+) -> tuple[GNGState, GNGInfo]:
     """One continual frame from ``state`` (C-GNG Alg. 4 / BC-GNG Alg. 5; GNG refits) -> ``(state,
     info)``.
 
+    ``predicted [M, D]`` (beyond the thesis; ``None`` is the thesis' step): the positions the
+    active nodes are moved to before ADAPTATION, e.g. the previous nodes carried by the image
+    motion (:mod:`deformjax.perception.flow`); ADAPTATION then corrects them onto the frame's
+    points. Rows of free slots are ignored; a non-finite row leaves its node where it was. Edges,
+    ages and node ids are kept. Not for ``method="gng"`` (no graph is carried over).
+
     Node ids are kept (the region correspondence). An empty frame returns ``state`` unchanged with
-    ``info.empty`` set.
+    ``info.empty`` set (the prediction is not applied either).
     """
     _check_cfg(cfg)
     points, mask = _check_points(points, mask, "points", "mask")
     key = _check_key(key)
     _check_state(state, cfg, points.shape[-1])
-    return _step_jit(state, points, mask, key, cfg=cfg)
+    if predicted is not None:
+        predicted = _check_predicted(predicted, cfg, points.shape[-1])
+    return _step_jit(state, points, mask, key, predicted, cfg=cfg)
 
 
 def track(
-    frames, masks, cfg: Config, key, init: GNGState | None = None
+    frames,
+    masks,
+    cfg: Config,
+    key,
+    init: GNGState | None = None,
+    predicted: Predictor | None = None,
 ) -> tuple[GNGState, GNGInfo]:
     """Track a sequence ``frames [T, N, D]``, ``masks [T, N]`` as one jitted ``lax.scan``.
 
     Frame 1 is grown by ``fit`` unless ``init`` (a state to continue from) is given; every later
     frame is a ``step``. Returns states and infos whose fields gain a leading T.
+
+    ``predicted`` (beyond the thesis; ``None`` is the thesis' tracking): a host-side callback
+    ``predicted(t, state) -> [M, D] | None`` called before each continual frame t with the graph
+    after frame t - 1 (``init`` itself for t = 0 when ``init`` is given); its answer is ``step``'s
+    ``predicted``. The frames then run as a Python loop over the jitted ``step`` (the function
+    the scan runs, compiled on its own) instead of one scan, because a prediction depends on
+    where the previous frame left the nodes, and image motion comes from OpenCV on the host: a
+    callback keeps ``deformjax.gng`` free of images, and samples the flow only at the M nodes
+    instead of shipping a dense ``[T, H, W, 2]`` field (about 1 GB for 100 frames at 1288x964)
+    into the scan. The per-frame cost is one dispatch and one device-to-host copy of the state.
     """
     _check_cfg(cfg)
     frames, masks = _check_points(frames, masks, "frames", "masks", lead=("T",))
@@ -320,4 +405,41 @@ def track(
             )
     else:
         _check_state(init, cfg, frames.shape[-1], name="init")
-    return _track_jit(frames, masks, key, init, cfg=cfg)
+    if predicted is None:
+        return _track_jit(frames, masks, key, init, cfg=cfg)
+    if not callable(predicted):
+        raise TypeError(
+            "track's predicted must be a callable predicted(t, state) -> [M, D] positions or None "
+            f"(e.g. deformjax.perception.flow.FlowPredictor), got {type(predicted).__name__}"
+        )
+    if cfg.method == "gng":
+        raise ValueError(
+            "predicted is for the continual variants: method='gng' grows every frame from "
+            "scratch, so there are no nodes to move; use method='bcgng' or 'cgng'"
+        )
+    return _track_predicted(frames, masks, cfg, key, init, predicted)
+
+
+def _track_predicted(frames, masks, cfg, key, init, predicted):
+    dim = frames.shape[-1]
+    states, infos = [], []
+    state, t0 = init, 0
+    if init is None:
+        state, info = _fit_jit(frames[0], masks[0], jax.random.fold_in(key, 0), cfg=cfg)
+        states.append(state)
+        infos.append(info)
+        t0 = 1
+    for t in range(t0, frames.shape[0]):
+        guess = predicted(t, state)
+        if guess is not None:
+            guess = _check_predicted(guess, cfg, dim, name=f"predicted(t={t}, state)")
+        state, info = _step_jit(
+            state, frames[t], masks[t], jax.random.fold_in(key, t), guess, cfg=cfg
+        )
+        states.append(state)
+        infos.append(info)
+
+    def stack(*xs):
+        return jnp.stack(xs)
+
+    return jax.tree_util.tree_map(stack, *states), jax.tree_util.tree_map(stack, *infos)

@@ -16,7 +16,9 @@
 * ``errors`` become this batch's per-node sums of squared distances (Alg. 2 II over the batch),
   a fresh measurement each iteration rather than a decayed running sum.
 
-``adapt_bcgng`` repeats it while QE > QE_max (Alg. 5 lines 6-8); ``grow_batch_gng`` grows a graph
+``adapt_bcgng`` repeats it while QE > QE_max (Alg. 5 lines 6-8), and stops early once the update
+has converged (nodes move less than ``Config.converge_tol x QE_max`` in an iteration; beyond the
+thesis, whose loop never ends when QE_max is out of reach); ``grow_batch_gng`` grows a graph
 from two nodes with batch updates plus ``growing.grow_batch`` insertions (``growth="batch"``).
 Each loop needs one two-nearest pass per iteration: the winners found to measure the QE of the
 graph are the ones the next update uses.
@@ -30,7 +32,7 @@ import optax
 
 from .growing import grow_batch
 from .nearest import Winners, masked_mean, nearest_two
-from .online import _min_growth_iterations, outlier_weight
+from .online import _min_growth_iterations, node_motion, outlier_weight, update_converged
 from .state import GNGState, init_graph
 
 
@@ -128,17 +130,22 @@ def _winners(state, points, mask, cfg, points_t=None):
 
 
 def adapt_bcgng(state: GNGState, points, mask, cfg):
-    """Algorithm 5, lines 6-8: batch ADAPTATION while QE > QE_max. Returns (state, qe, iterations)."""
+    """Algorithm 5, lines 6-8: batch ADAPTATION while QE > QE_max. Returns (state, qe, iterations).
+
+    Also stops once the update has converged (``Config.converge_tol``; see ``node_motion``).
+    """
     tx = cfg.optimizer_transform()
 
     def cond(c):
-        _, _, qe, it = c
-        return (it < cfg.min_iters) | ((qe > cfg.qe_max) & (it < cfg.max_iters))
+        _, _, qe, it, motion = c
+        return (it < cfg.min_iters) | (
+            (qe > cfg.qe_max) & (it < cfg.max_iters) & ~update_converged(motion, cfg)
+        )
 
     def body(c):
-        s, w, _, it = c
+        s0, w, _, it, _ = c
         s, _ = batch_update(
-            s,
+            s0,
             points,
             mask,
             w,
@@ -151,11 +158,12 @@ def adapt_bcgng(state: GNGState, points, mask, cfg):
             tx=tx,
         )
         w, qe = _winners(s, points, mask, cfg, points_t)
-        return s, w, qe, it + 1
+        return s, w, qe, it + 1, node_motion(s0, s)
 
     points_t = points.T
     w, qe = _winners(state, points, mask, cfg, points_t)
-    state, _, qe, it = jax.lax.while_loop(cond, body, (state, w, qe, jnp.int32(0)))
+    init = (state, w, qe, jnp.int32(0), jnp.float32(jnp.inf))
+    state, _, qe, it, _ = jax.lax.while_loop(cond, body, init)
     return state, qe, it
 
 

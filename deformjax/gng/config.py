@@ -4,15 +4,24 @@
 by ``jax.jit``), so it holds only numbers, strings and tuples. ``Config.thesis(method)`` returns
 the settings of thesis Section 3.3 (see ``../shared/DESIGN.md``); any field can be overridden.
 
+The method's own settings (``eps_b``, ``eps_n``, ``max_age``, ``sigma``, ``max_iters``) follow
+``method`` and ``object_name`` wherever a Config is made: left out (``None``), each takes the
+thesis value of that method and object (the towel's outlier sigma is 0.6 x QE_max, every other
+object's 4 x QE_max), so ``Config(method="cgng")`` is C-GNG as the thesis runs it, and
+``cfg.replace(method="gng")`` moves every such field that still holds the current method's
+thesis value to the new method's; a value that differs from it was chosen and is kept.
+
 The optax transformation that applies BC-GNG's Eq. 3.7 displacement is *named* here
 (``optimizer`` + ``schedule`` with their keyword tuples) and built by
 :meth:`Config.optimizer_transform` at trace time, which keeps the config hashable.
 
 Field groups:
 
-* what runs: ``method``, ``capacity`` (M, fixed node slots), ``growth``;
+* what runs: ``method``, ``object_name`` (for the per-object settings), ``capacity`` (M, fixed
+  node slots), ``growth``;
 * stopping: ``qe_max`` (m, Eq. 3.1 target), ``min_iters``, ``max_iters`` (ADAPTATION iterations of
-  a frame), ``grow_max_iters`` (iterations of the first-frame growth);
+  a frame), ``converge_tol`` (the update's convergence), ``grow_max_iters`` (iterations of the
+  first-frame growth);
 * the method's own ADAPTATION (Alg. 2 / Eq. 3.2-3.7): ``eps_b``, ``eps_n``, ``max_age``, ``sigma``;
 * the GNG growth of frame 1 (Alg. 1-3), which C-GNG and BC-GNG run with the GNG settings:
   ``grow_eps_b``, ``grow_eps_n``, ``grow_max_age``, ``lam``, ``alpha``, ``decay``;
@@ -34,13 +43,38 @@ GROWTHS = ("thesis", "batch")
 
 # Section 3.3 (and DESIGN.md): GNG age 35, eps 0.1/0.005, alpha 0.5, d 0.9995, lambda 100
 # (Fritzke's default; the thesis gives none); C-GNG age 2000, eps 0.1/0.005; BC-GNG age 2000,
-# eps 0.4/0.01; sigma 4 x QE_max (towel 0.6 x QE_max).
-_GNG = dict(eps_b=0.1, eps_n=0.005, max_age=35)
+# eps 0.4/0.01; sigma 4 x QE_max (towel 0.6 x QE_max). The iteration caps are not in the
+# thesis (its loops run until QE <= QE_max): they bound a frame that cannot reach the target.
 _THESIS: dict[str, dict[str, Any]] = {
-    "gng": dict(**_GNG, sigma=0.0, max_iters=1000),
+    "gng": dict(eps_b=0.1, eps_n=0.005, max_age=35, sigma=0.0, max_iters=1000),
     "cgng": dict(eps_b=0.1, eps_n=0.005, max_age=2000, sigma=4.0, max_iters=20),
     "bcgng": dict(eps_b=0.4, eps_n=0.01, max_age=2000, sigma=4.0, max_iters=100),
 }
+METHOD_FIELDS = tuple(_THESIS["bcgng"])  # the fields whose default depends on the method
+
+# Section 3.3: "the distribution of the towel tends to include more outliers", so C-GNG and
+# BC-GNG weight far samples down harder there (sigma 0.6 x QE_max instead of 4). The objects of
+# the thesis (``deformjax.sim.OBJECTS``); only the towel has settings of its own.
+OBJECT_SETTINGS: dict[str, dict[str, Any]] = {
+    "ball": {},
+    "large_sponge": {},
+    "small_sponge": {},
+    "towel": dict(sigma=0.6),
+    "toy": {},
+}
+OBJECTS = tuple(OBJECT_SETTINGS)
+
+
+def thesis_value(method: str, object_name: str | None, name: str) -> Any:
+    """The thesis value of the per-method field ``name`` for ``method`` tracking ``object_name``.
+
+    The per-object settings belong to the outlier weight of C-GNG and BC-GNG (Eq. 3.2-3.3); GNG
+    has none (its sigma stays 0 for every object).
+    """
+    value = _THESIS[method][name]
+    if object_name is not None and method != "gng":
+        value = OBJECT_SETTINGS[object_name].get(name, value)
+    return value
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,10 +85,14 @@ class Config:
       method: ``"gng"`` (Alg. 1-3, retrained from scratch every frame), ``"cgng"`` (Alg. 4, online
         continual with the outlier weight of Eq. 3.2-3.4) or ``"bcgng"`` (Alg. 5, batch continual,
         Eq. 3.5-3.7).
+      object_name: the object tracked (one of ``OBJECTS``), for the thesis' per-object settings:
+        the towel's ``sigma`` is 0.6 for C-GNG and BC-GNG. ``None``: any other object, or one
+        the thesis did not track.
       capacity: M, the number of node slots. Growth stops there and the info says ``saturated``.
       qe_max: QE_max of Eq. 3.1, the stopping criterion (m).
       eps_b, eps_n: learning rates of the closest node and of its neighbours (Alg. 2 III-IV,
-        Eq. 3.4 and 3.7) for this method's ADAPTATION.
+        Eq. 3.4 and 3.7) for this method's ADAPTATION. ``None``: the method's thesis value (so
+        are ``max_age``, ``sigma`` and ``max_iters``; see the module docstring).
       max_age: a_max, edges older than this are removed (Alg. 2 VII).
       lam: lambda, samples between two GROWING steps (Alg. 1); also the block size in which online
         samples are drawn.
@@ -68,16 +106,27 @@ class Config:
         ``max_iters`` times, stopping as soon as QE <= QE_max. An iteration is one pass over the
         frame's valid points for C-GNG (Alg. 4), one batch update for BC-GNG (Alg. 5) and one
         block of ``lam`` samples followed by GROWING for GNG (Alg. 1, with QE checked after every
-        GROWING step). The first-frame growth of C-GNG/BC-GNG is not bound by ``min_iters``
-        (it stops at QE_max), so on frame 1 a large ``min_iters`` settles the grown graph.
+        GROWING step). ``min_iters=0`` is the thesis: Algorithms 4-5 test QE before the first
+        ADAPTATION, so a frame whose QE is already within QE_max leaves the graph as it is.
+        ``min_iters >= 1`` departs from it (beyond the thesis): every frame adapts, so the graph
+        follows motion smaller than QE_max, and on a resting object creeps toward where
+        ADAPTATION puts it. The first-frame growth of C-GNG/BC-GNG is not bound by
+        ``min_iters`` (it stops at QE_max), so on frame 1 a large ``min_iters`` settles the
+        grown graph. ``max_iters`` is not in the thesis (see ``_THESIS``).
       settle_iters: beyond the thesis (0 = off, the thesis): C-GNG/BC-GNG run at least this many
         ADAPTATION iterations on frame 1 after its growth, so the grown graph settles before
-        tracking starts. Without it the nodes creep toward where ADAPTATION puts them for tens of
-        frames (about 0.1 mm per frame on a resting sponge, one iteration per frame), which a
-        dynamics model then sees as motion. BC-GNG's batch ADAPTATION is deterministic and has
-        converged after ~300 iterations on the synthetic sponge (300, 1000 and 3000 give the same
-        graph; after 100 one test trajectory's resting graph still moved 1.3 mm by frame 200, 0.55
-        mm after 300).
+        tracking starts. The growth stops as soon as QE <= QE_max, with the nodes short of where
+        ADAPTATION puts them; every later ADAPTATION moves them on toward it (each frame with
+        ``min_iters >= 1``, else each frame whose QE exceeds QE_max), which a dynamics model then
+        sees as motion of a resting object. BC-GNG's batch ADAPTATION is deterministic and
+        converges within a few hundred iterations on the synthetic sponge (how far the graph
+        creeps with and without settling: ``docs/dynamics_experiments.md``).
+      converge_tol: ADAPTATION also stops once one iteration moves the nodes by less than
+        ``converge_tol x qe_max`` (root mean square over the active nodes): the update has
+        converged, and more iterations cannot bring QE to QE_max (a graph at capacity that is
+        too coarse for QE_max, a frame whose QE_max is out of reach). Beyond the thesis, whose
+        ``while QE > QE_max`` never ends there; 0 turns it off (only ``max_iters`` stops).
+        ``min_iters`` still comes first.
       grow_max_iters: cap on the first-frame growth iterations of C-GNG/BC-GNG (blocks of ``lam``
         samples for ``growth="thesis"``, batch iterations for ``"batch"``).
       grow_eps_b, grow_eps_n, grow_max_age: the GNG settings C-GNG and BC-GNG grow frame 1 with
@@ -98,19 +147,21 @@ class Config:
     """
 
     method: str = "bcgng"
+    object_name: str | None = None
     capacity: int = 128
     qe_max: float = 0.005
-    eps_b: float = 0.4
-    eps_n: float = 0.01
-    max_age: int = 2000
+    eps_b: float | None = None
+    eps_n: float | None = None
+    max_age: int | None = None
     lam: int = 100
     alpha: float = 0.5
     decay: float = 0.9995
-    sigma: float = 4.0
+    sigma: float | None = None
     growth: str = "thesis"
-    min_iters: int = 1
-    max_iters: int = 100
+    min_iters: int = 0
+    max_iters: int | None = None
     settle_iters: int = 0
+    converge_tol: float = 0.01
     grow_max_iters: int = 2000
     grow_eps_b: float = 0.1
     grow_eps_n: float = 0.005
@@ -129,6 +180,15 @@ class Config:
     def __post_init__(self):
         if self.method not in METHODS:
             raise ValueError(f"Config.method must be one of {METHODS}, got {self.method!r}")
+        if self.object_name is not None and self.object_name not in OBJECTS:
+            raise ValueError(
+                f"Config.object_name must be one of {OBJECTS} (the thesis' objects) or None "
+                f"(the method's default settings), got {self.object_name!r}"
+            )
+        for name in METHOD_FIELDS:
+            if getattr(self, name) is None:
+                value = thesis_value(self.method, self.object_name, name)
+                object.__setattr__(self, name, value)
         if self.growth not in GROWTHS:
             raise ValueError(f"Config.growth must be one of {GROWTHS}, got {self.growth!r}")
         if int(self.capacity) != self.capacity or self.capacity < 3:
@@ -174,13 +234,20 @@ class Config:
             raise ValueError(
                 f"Config.settle_iters must be an integer >= 0 (0 = off), got {self.settle_iters!r}"
             )
+        if not self.converge_tol >= 0:
+            raise ValueError(
+                f"Config.converge_tol must be >= 0 (a multiple of qe_max; 0 = off), "
+                f"got {self.converge_tol!r}"
+            )
         if not 0.0 < self.alpha <= 1.0 or not 0.0 < self.decay <= 1.0:
             raise ValueError(
-                f"Config.alpha and Config.decay must be in (0, 1], got {self.alpha!r}, {self.decay!r}"
+                f"Config.alpha and Config.decay must be in (0, 1], got {self.alpha!r}, "
+                f"{self.decay!r}"
             )
         if self.sigma < 0:
             raise ValueError(
-                f"Config.sigma must be >= 0 (a multiple of qe_max; 0 = no outlier weight), got {self.sigma!r}"
+                f"Config.sigma must be >= 0 (a multiple of qe_max; 0 = no outlier weight), "
+                f"got {self.sigma!r}"
             )
         if not 0.0 < self.grow_fraction <= 1.0:
             raise ValueError(f"Config.grow_fraction must be in (0, 1], got {self.grow_fraction!r}")
@@ -205,7 +272,9 @@ class Config:
         """The Section 3.3 settings of ``method`` ("gng", "cgng", "bcgng"), then ``overrides``.
 
         C-GNG and BC-GNG carry the GNG settings (``grow_*``, ``lam``, ``alpha``, ``decay``) for the
-        growth of frame 1. The towel uses ``sigma=0.6``: ``Config.thesis("bcgng", sigma=0.6)``.
+        growth of frame 1. Per-object settings come with ``object_name``:
+        ``Config.thesis("bcgng", object_name="towel")`` has ``sigma=0.6``. The same as
+        ``Config(method=method, **overrides)``, with the unknown field named.
         """
         if method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -215,12 +284,25 @@ class Config:
                 f"unknown Config field(s) {sorted(unknown)}; fields: "
                 f"{[f.name for f in dataclasses.fields(cls)]}"
             )
-        fields = dict(method=method, **_THESIS[method])
-        fields.update(overrides)
-        return cls(**fields)
+        return cls(method=method, **overrides)
 
     def replace(self, **changes) -> Config:
-        """A copy with ``changes`` applied (validated)."""
+        """A copy with ``changes`` applied (validated).
+
+        When ``method`` or ``object_name`` changes, each per-method field (``METHOD_FIELDS``) not
+        named in ``changes`` that holds this config's thesis value takes the thesis value of the
+        new method and object; one that holds another value keeps it. (``dataclasses.replace``
+        copies every field as it is: use this method.)
+        """
+        unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
+        if unknown:
+            raise TypeError(f"unknown Config field(s) {sorted(unknown)}")
+        if {"method", "object_name"} & set(changes):
+            for name in METHOD_FIELDS:
+                if name not in changes and getattr(self, name) == thesis_value(
+                    self.method, self.object_name, name
+                ):
+                    changes[name] = None  # resolved by __post_init__ for the new method/object
         return dataclasses.replace(self, **changes)
 
     @property

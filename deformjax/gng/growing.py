@@ -1,6 +1,6 @@
 """GROWING: Algorithm 3 (one node per call) and batched GROWING (several nodes per call).
 
-``grow_one`` is Algorithm 3 as the issue reads it: f1 is the active node with the largest error,
+``grow_one`` is Algorithm 3 as written: f1 is the active node with the largest error,
 f2 its neighbour with the largest error (the removed edge f1-f2 implies they are neighbours), the
 new node p sits at their midpoint with error 0 (Alg. 3 II), edges f1-p and f2-p replace f1-f2,
 and the errors of f1 and f2 are scaled by alpha (Fritzke's GNG; the thesis' settings list alpha).

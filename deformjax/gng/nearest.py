@@ -9,9 +9,9 @@ This is the hot path of BC-GNG and of every QE evaluation, so it is written for 
   each step is one vectorised pass over N points and nothing of size ``[N, M]`` is materialised.
 * The running top-2 is kept as *packed keys*: the float32 bits of a non-negative squared distance
   order like int32, so ``(bits & ~(2^b - 1)) | node_index`` (b = bits for M indices) gives min and
-  argmin in one integer ``minimum``; the second nearest is ``min(m2, max(m1, k))``. Measured on the
-  2-core machine at N=10 000, M=128: about 0.9 ms against 2.5-7 ms for two ``argmin`` passes over an
-  ``[N, M]`` matrix and 1.7 ms for the exact (value, index) top-2 loop.
+  argmin in one integer ``minimum``; the second nearest is ``min(m2, max(m1, k))``: on CPU one
+  such pass is faster than two ``argmin`` passes over an ``[N, M]`` matrix and than the exact
+  (value, index) top-2 loop (``experiments/bench_nearest.py`` times the three).
 * Departure: packing drops the b lowest mantissa bits of d^2, so two nodes whose squared distances
   differ by less than ~2^(b-23) relative (1.5e-5 for M=128) tie and the lower index wins. The
   returned distance of the winner is recomputed exactly. ``exact=True`` runs the exact

@@ -61,7 +61,7 @@ _BIG = jnp.iinfo(jnp.int32).max
 def _two_nearest(d2: jax.Array, mask: jax.Array):
     """s1, s2 of one sample from its squared distances [M]: packed keys, as in ``nearest``.
 
-    Two integer minima instead of two argmin passes (a measured 20 % of the per-sample cost);
+    Two integer minima instead of two argmin passes (fewer passes over the M distances);
     squared distances tying to ~2^(b-23) relative resolve to the lower index. With a single
     active node s2 == s1 (as in ``nearest.nearest_two``), never a free slot.
     """
@@ -77,7 +77,7 @@ def _two_nearest(d2: jax.Array, mask: jax.Array):
 
 
 def adapt_sample(state: GNGState, xi: jax.Array, p: OnlineParams) -> GNGState:
-    """Algorithm 2 for one sample ``xi [D]`` (plus Fritzke's error decay; see the module docstring)."""
+    """Algorithm 2 for one sample ``xi [D]`` (plus Fritzke's error decay; see the module doc)."""
     x, mask = state.positions, state.node_mask
     diff = xi[None, :] - x
     d2 = jnp.sum(diff * diff, axis=-1)
@@ -113,7 +113,7 @@ def adapt_sequence(
 def draw_samples(
     compact_points: jax.Array, n_valid: jax.Array, key: jax.Array, block: int
 ) -> jax.Array:
-    """``block`` samples xi ~ P: uniform indices below ``n_valid`` into the compacted valid points."""
+    """``block`` samples xi ~ P: uniform indices below ``n_valid`` into the compacted points."""
     return compact_points[jax.random.randint(key, (block,), 0, n_valid)]
 
 
@@ -128,6 +128,23 @@ def adapt_block(
 ) -> GNGState:
     """Draw ``block`` samples and run Algorithm 2 on the first ``n_use`` of them."""
     return adapt_sequence(state, draw_samples(compact_points, n_valid, key, block), n_use, p)
+
+
+def node_motion(before: GNGState, after: GNGState) -> jax.Array:
+    """Root-mean-square displacement of the active nodes between two states (points' unit)."""
+    moved = jnp.sum((after.positions - before.positions) ** 2, axis=-1)
+    return jnp.sqrt(masked_mean(moved, after.node_mask & before.node_mask))
+
+
+def update_converged(motion: jax.Array, cfg) -> jax.Array:
+    """True once an ADAPTATION iteration moved the nodes by less than ``converge_tol x qe_max``.
+
+    Beyond the thesis (Alg. 4/5 loop while QE > QE_max, which never ends when the graph cannot
+    reach QE_max, e.g. at capacity): further iterations no longer change the graph, so stop.
+    """
+    if cfg.converge_tol <= 0:
+        return jnp.bool_(False)
+    return motion < cfg.converge_tol * cfg.qe_max
 
 
 def _qe(state: GNGState, points, mask):
@@ -178,7 +195,7 @@ def grow_gng(points, mask, compact_points, n_valid, key, cfg, max_iters: int):
 
 def adapt_cgng(state, points, mask, compact_points, n_valid, key, cfg):
     """Algorithm 4, lines 6-11: passes of ``n_valid`` samples from the previous graph while QE >
-    QE_max.
+    QE_max, or until a pass moves the nodes less than ``Config.converge_tol x qe_max`` (RMS).
 
     Returns (state, qe, iterations). Samples are drawn in blocks of ``lam``; nodes are never
     removed.
@@ -200,13 +217,16 @@ def adapt_cgng(state, points, mask, compact_points, n_valid, key, cfg):
         return jax.lax.fori_loop(0, n_blocks, block, s)
 
     def cond(c):
-        _, qe, it = c
-        return (it < cfg.min_iters) | ((qe > cfg.qe_max) & (it < cfg.max_iters))
+        _, qe, it, motion = c
+        return (it < cfg.min_iters) | (
+            (qe > cfg.qe_max) & (it < cfg.max_iters) & ~update_converged(motion, cfg)
+        )
 
     def body(c):
-        s, _, it = c
-        s = one_pass(s, it)
-        return s, _qe(s, points, mask), it + 1
+        s0, _, it, _ = c
+        s = one_pass(s0, it)
+        return s, _qe(s, points, mask), it + 1, node_motion(s0, s)
 
-    init = (state, _qe(state, points, mask), jnp.int32(0))
-    return jax.lax.while_loop(cond, body, init)
+    init = (state, _qe(state, points, mask), jnp.int32(0), jnp.float32(jnp.inf))
+    state, qe, it, _ = jax.lax.while_loop(cond, body, init)
+    return state, qe, it

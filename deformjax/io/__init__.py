@@ -8,6 +8,8 @@
   ``pyrealsense2``.
 * :mod:`~deformjax.io.rgbd_folder` -- :func:`read_rgbd_folder` / :func:`write_rgbd_folder`.
 * :mod:`~deformjax.io.images`      -- :func:`read_image_folder` (natural sort), :func:`read_video`.
+* :mod:`~deformjax.io.real`        -- :func:`read_real`: real side-view press recordings (video,
+  finger track, contour labels in video time) and their label polygons.
 * :func:`open_recording`           -- picks the reader from what the path is.
 """
 
@@ -24,6 +26,7 @@ from deformjax.io.images import (
     read_video,
     write_video,
 )
+from deformjax.io.real import RealRecording, iter_frames, read_real, scored_label_mask
 from deformjax.io.realsense import read_realsense
 from deformjax.io.recording import Frame, Recording, from_arrays
 from deformjax.io.rgbd_folder import INTRINSICS_FILE, read_rgbd_folder, write_rgbd_folder
@@ -46,6 +49,10 @@ __all__ = [
     "NoImagesError",
     "read_bag",
     "read_realsense",
+    "RealRecording",
+    "read_real",
+    "iter_frames",
+    "scored_label_mask",
     "read_rgbd_folder",
     "write_rgbd_folder",
     "read_image_folder",

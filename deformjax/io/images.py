@@ -2,17 +2,24 @@
 
 * :func:`natural_sort` -- ``frame2.png`` before ``frame10.png`` (numbers compared as numbers).
 * :func:`read_image_folder` -- every ``.png/.jpg/.jpeg/.bmp/.tif/.tiff`` in a folder, in natural
-  order.
+  order, all of one size; a damaged file is refused or skipped (``on_bad_frame``), and the PNG
+  plot that ``deformjax track``/``track-video`` writes beside its track file is never a frame.
 * :func:`read_video` -- any file ``cv2.VideoCapture`` opens (``.mp4``, ``.avi``, ``.mkv``, ...).
 * :func:`imread_rgb` / :func:`imread_depth` -- one file, with an error that names it.
 
 Frames come out RGB ``uint8`` (OpenCV's BGR is converted); 16-bit color images are scaled to 8 bit.
+
+A truncated JPEG or PNG is found by its missing end marker (JPEG's EOI, PNG's IEND chunk) before it
+is decoded: ``cv2.imread`` decodes a truncated JPEG without an error, filling the missing rows with
+grey (libjpeg only prints "Premature end of JPEG file"), so the decoder alone cannot tell.
 """
 
 from __future__ import annotations
 
 import os
 import re
+import warnings
+import zipfile
 from pathlib import Path
 
 import cv2
@@ -33,25 +40,98 @@ def natural_sort(names):
     return sorted(names, key=key)
 
 
+BAD_FRAME_POLICIES = ("error", "skip")
+
+
+class DamagedImageError(ValueError):
+    """An image file that is truncated or that OpenCV cannot decode; ``path`` names it."""
+
+    def __init__(self, path: str | os.PathLike, reason: str):
+        self.path = os.fspath(path)
+        super().__init__(f"image {self.path!r} is {reason}")
+
+
+class FrameSkippedWarning(UserWarning):
+    """A file of an image folder that was not used as a frame (damaged, or the project's output)."""
+
+
+def is_track_plot(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is the PNG that ``deformjax track``/``track-video`` writes beside its
+    track file (``OUT.png`` beside ``OUT.npz``, whose keys are a track file's)."""
+    path = Path(path)
+    track = path.with_suffix(".npz")
+    if path.suffix.lower() != ".png" or not track.is_file():
+        return False
+    try:
+        with zipfile.ZipFile(track) as z:
+            names = set(z.namelist())
+    except (zipfile.BadZipFile, OSError):
+        return False
+    return {"positions.npy", "node_mask.npy", "adjacency.npy", "qe.npy"} <= names
+
+
 def list_images(folder: str | os.PathLike) -> list[Path]:
+    """The image files of ``folder`` in natural order, without the track plots of
+    :func:`is_track_plot` (a :class:`FrameSkippedWarning` names each one left out)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"image folder {str(folder)!r} does not exist")
-    return [
+    paths = [
         folder / n
         for n in natural_sort(
             p.name for p in folder.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS and p.is_file()
         )
     ]
+    images = []
+    for p in paths:
+        if is_track_plot(p):
+            warnings.warn(
+                FrameSkippedWarning(
+                    f"{str(p)!r} is not a frame: it is the plot of the track file "
+                    f"{p.with_suffix('.npz').name} beside it"
+                ),
+                stacklevel=2,
+            )
+        else:
+            images.append(p)
+    return images
+
+
+def truncation(data: bytes) -> str | None:
+    """Why the encoded image ``data`` is truncated (JPEG without its EOI marker, PNG without its
+    IEND chunk), or ``None``. Other formats are left to the decoder. Zero bytes after the end
+    marker (padding some cameras write) are allowed."""
+    if data[:2] == b"\xff\xd8":
+        tail = data.rstrip(b"\x00")
+        if not tail.endswith(b"\xff\xd9"):
+            return "a truncated JPEG (no end-of-image marker)"
+    elif data[:8] == b"\x89PNG\r\n\x1a\n":
+        if not data.rstrip(b"\x00").endswith(b"IEND\xaeB`\x82"):
+            return "a truncated PNG (no IEND chunk)"
+    return None
+
+
+def _decode(path: str | os.PathLike, what: str = "image") -> np.ndarray:
+    path = os.fspath(path)
+    try:
+        data = np.fromfile(path, np.uint8)
+    except OSError as err:
+        raise ValueError(f"cannot read {what} {path!r} ({err.strerror or err})") from None
+    if data.size == 0:
+        raise DamagedImageError(path, "empty (0 bytes)")
+    reason = truncation(data.tobytes())
+    if reason is not None:
+        raise DamagedImageError(path, reason)
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise DamagedImageError(path, "not an image OpenCV decodes (damaged, or another format)")
+    return img
 
 
 def imread_rgb(path: str | os.PathLike) -> np.ndarray:
-    """``[H,W,3] uint8`` RGB of an image file; an unreadable file raises ``ValueError`` naming it."""
-    img = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise ValueError(
-            f"cannot read image {os.fspath(path)!r} (missing, empty or not an image OpenCV decodes)"
-        )
+    """``[H,W,3] uint8`` RGB of an image file; a missing, truncated or undecodable file raises
+    ``ValueError`` (:class:`DamagedImageError` when the file is there) naming it."""
+    img = _decode(path)
     if img.dtype == np.uint16:
         img = (img >> 8).astype(np.uint8)
     if img.ndim == 2:
@@ -63,11 +143,7 @@ def imread_rgb(path: str | os.PathLike) -> np.ndarray:
 
 def imread_depth(path: str | os.PathLike) -> np.ndarray:
     """``[H,W] uint16`` of a single-channel 16-bit depth PNG (or TIFF); errors name the file."""
-    img = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise ValueError(
-            f"cannot read depth image {os.fspath(path)!r} (missing, empty or not an image)"
-        )
+    img = _decode(path, "depth image")
     if img.ndim != 2 or img.dtype != np.uint16:
         raise ValueError(
             f"depth image {os.fspath(path)!r} must be single-channel 16-bit "
@@ -76,8 +152,18 @@ def imread_depth(path: str | os.PathLike) -> np.ndarray:
     return img
 
 
-def read_image_folder(folder: str | os.PathLike, fps: float = 30.0) -> Recording:
-    """A color-only :class:`Recording` of the images in ``folder`` (natural sort)."""
+def read_image_folder(
+    folder: str | os.PathLike, fps: float = 30.0, on_bad_frame: str = "error"
+) -> Recording:
+    """A color-only :class:`Recording` of the images in ``folder`` (natural sort).
+
+    Every frame must have the first frame's size (a ``ValueError`` names the one that differs).
+    A damaged file (truncated, undecodable) raises :class:`DamagedImageError` with
+    ``on_bad_frame="error"``; with ``"skip"`` it is left out with a :class:`FrameSkippedWarning`
+    naming it, and the frames after it keep their time stamps (file index / fps).
+    """
+    if on_bad_frame not in BAD_FRAME_POLICIES:
+        raise ValueError(f"on_bad_frame must be one of {BAD_FRAME_POLICIES}, got {on_bad_frame!r}")
     paths = list_images(folder)
     if not paths:
         raise ValueError(
@@ -85,8 +171,27 @@ def read_image_folder(folder: str | os.PathLike, fps: float = 30.0) -> Recording
         )
 
     def frames():
+        size = None
         for t, p in enumerate(paths):
-            yield Frame(imread_rgb(p), None, t / fps)
+            try:
+                rgb = imread_rgb(p)
+            except DamagedImageError as err:
+                if on_bad_frame == "error":
+                    raise
+                warnings.warn(
+                    FrameSkippedWarning(f"frame {t} skipped: {err}"),
+                    stacklevel=2,
+                )
+                continue
+            if size is None:
+                size = (rgb.shape[1], rgb.shape[0], paths[t].name)
+            elif (rgb.shape[1], rgb.shape[0]) != size[:2]:
+                raise ValueError(
+                    f"image {str(p)!r} is {rgb.shape[1]}x{rgb.shape[0]} px but the first frame "
+                    f"({size[2]}) is {size[0]}x{size[1]}: the frames of a folder must all have "
+                    f"one size; move the odd file out"
+                )
+            yield Frame(rgb, None, t / fps)
 
     return Recording(source=os.fspath(folder), num_frames=len(paths), dt=1.0 / fps, frame_fn=frames)
 
@@ -129,7 +234,8 @@ def read_video(path: str | os.PathLike, fps: float | None = None) -> Recording:
 def write_video(
     path: str | os.PathLike, rgb: np.ndarray, fps: float = 30.0, fourcc: str = "FFV1"
 ) -> None:
-    """Write ``rgb [T,H,W,3] uint8`` as a video (default FFV1: lossless, so it reads back exactly)."""
+    """Write ``rgb [T,H,W,3] uint8`` as a video (default FFV1: lossless, so it reads back
+    exactly)."""
     rgb = np.asarray(rgb)
     T, H, W, _ = rgb.shape
     writer = cv2.VideoWriter(os.fspath(path), cv2.VideoWriter_fourcc(*fourcc), fps, (W, H))

@@ -10,6 +10,8 @@ truth (particles, object masks, fingertip poses, contact flags) go into ``rec.me
 from __future__ import annotations
 
 import os
+import zipfile
+import zlib
 
 import numpy as np
 
@@ -17,10 +19,31 @@ from deformjax.io.recording import Frame, Recording
 
 
 def load_synthetic(path):
-    """Load a synthetic trajectory file (``deformjax.sim.store.load_trajectory``)."""
+    """Load a synthetic trajectory file (``deformjax.sim.store.load_trajectory``).
+
+    A file that is not a readable trajectory (truncated, not a zip, keys missing or of the wrong
+    kind) raises ``ValueError`` naming it; a missing file ``FileNotFoundError``.
+    """
     from deformjax.sim.store import load_trajectory
 
-    return load_trajectory(path)
+    try:
+        return load_trajectory(path)
+    except FileNotFoundError:
+        raise
+    except ValueError as err:
+        if os.fspath(path) in str(err):
+            raise  # the reader's own message names the file
+        raise _unreadable(path, err) from err
+    except (zipfile.BadZipFile, EOFError, OSError, KeyError, TypeError, zlib.error) as err:
+        raise _unreadable(path, err) from err
+
+
+def _unreadable(path, err: BaseException) -> ValueError:
+    what = f"{type(err).__name__}: {err}" if isinstance(err, KeyError) else str(err) or repr(err)
+    return ValueError(
+        f"{os.fspath(path)!r} is not a readable deformjax trajectory file ({what}); write it "
+        f"again with `deformjax simulate`"
+    )
 
 
 def _get(obj, name, default=None):

@@ -3,6 +3,10 @@ Sections 3.2.2 and 4.3.1), with OpenCV.
 
 * :mod:`~deformjax.perception.segmentation` -- :class:`Segmenter` (HSV back-projection + depth
   crop).
+* :mod:`~deformjax.perception.graphcut`     -- :class:`GraphCutSegmenter` (two-class colour model
+  + ``cv2.grabCut`` propagated frame to frame, the manipulator cut out; beyond the thesis).
+* :mod:`~deformjax.perception.pusher`       -- :func:`track_pusher` (the fingertip ball found by
+  colour), :func:`read_pusher` (``finger_position.txt``).
 * :mod:`~deformjax.perception.cloud`        -- :func:`point_cloud`, :func:`organized_cloud`,
   :func:`silhouette_points` (the 2-D path).
 * :mod:`~deformjax.perception.markers`      -- ArUco detection, PnP + depth-plane refinement,
@@ -18,6 +22,7 @@ per unit (0 = no measurement); camera frame x right, y down, z forward (m); pose
 quaternion ``(w, x, y, z)``.
 """
 
+from deformjax.geometry import quaternion_to_rotation, rotation_to_quaternion
 from deformjax.perception.cloud import (
     organized_cloud,
     point_cloud,
@@ -25,16 +30,16 @@ from deformjax.perception.cloud import (
     subsample_indices,
 )
 from deformjax.perception.gaps import fill_gaps
+from deformjax.perception.graphcut import GraphCutSegmenter
 from deformjax.perception.markers import (
     MarkerConfig,
     custom_dictionary,
     detect_fingertips,
     detect_markers,
     fingertip_poses,
-    quaternion_to_rotation,
     rotation_angle_deg,
-    rotation_to_quaternion,
 )
+from deformjax.perception.pusher import PusherTrack, read_pusher, track_pusher
 from deformjax.perception.segmentation import Segmenter, color_mask, depth_mask, hs_histogram, iou
 from deformjax.perception.sequence import (
     ColorObservation,
@@ -46,6 +51,10 @@ from deformjax.perception.sequence import (
 
 __all__ = [
     "Segmenter",
+    "GraphCutSegmenter",
+    "PusherTrack",
+    "track_pusher",
+    "read_pusher",
     "color_mask",
     "depth_mask",
     "hs_histogram",

@@ -38,8 +38,8 @@ from collections.abc import Iterable
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
+from deformjax.geometry import rotation_to_quaternion
 from deformjax.perception.segmentation import check_intrinsics
 
 FINGER_NAMES = ("finger 1", "finger 2", "finger 3")
@@ -201,19 +201,6 @@ def refine_with_depth(
     x_axis /= np.linalg.norm(x_axis)
     y_axis = np.cross(n, x_axis)
     return p_centre, np.stack([x_axis, y_axis, n], axis=1), True
-
-
-def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
-    """``(w, x, y, z)`` of a rotation matrix (or ``[...,3,3]``)."""
-    q = Rotation.from_matrix(R).as_quat()  # x, y, z, w
-    q = np.concatenate([q[..., 3:], q[..., :3]], axis=-1)
-    return np.where(q[..., :1] < 0, -q, q)  # w >= 0: one of the two equal quaternions
-
-
-def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
-    """Rotation matrix ``[...,3,3]`` of ``(w, x, y, z)`` quaternions ``[...,4]``."""
-    q = np.asarray(q, np.float64)
-    return Rotation.from_quat(np.concatenate([q[..., 1:], q[..., :1]], axis=-1)).as_matrix()
 
 
 def detect_fingertips(

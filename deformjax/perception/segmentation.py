@@ -21,9 +21,9 @@ with ``depth_scale`` metres per unit (0 = no measurement).
 Departures from the thesis: it does not give the histogram bins, kernel sizes or threshold; the
 defaults below are OpenCV's back-projection tutorial's (30 hue x 32 saturation bins, a 5 px disc,
 threshold 50 of 255), plus a 3 px opening/closing and, optionally (``min_area_px > 0``; off by
-default, it costs ~5 ms a frame), dropping connected components smaller than ``min_area_px``
-(speckles from background pixels of similar hue, which the thesis mentions for the towel; the depth
-crop removes most of them already). Pixels too dark or too grey to have a meaningful hue (V <
+default: a connected-components pass per frame), dropping connected components smaller than
+``min_area_px`` (speckles from background pixels of similar hue, which the thesis mentions for the
+towel; the depth crop removes most of them already). Pixels too dark or too grey to have a meaningful hue (V <
 ``min_value``, S < ``min_saturation``) are excluded from the reference and never match.
 """
 

@@ -7,6 +7,9 @@ This is what ``deformjax track`` (3-D) and ``deformjax track-video`` (2-D) run b
   recording's metadata: the synthetic world reports its object's color); the depth crop from
   ``depth_range`` (or the metadata's), else from the first frame's color mask (1st-99th percentile
   of its depths, widened by ``margin_m``: a user would set the crop around the object the same way).
+  ``method="hsv"`` is the thesis' back-projection (:class:`Segmenter`); ``method="grabcut"`` the
+  propagated two-class colour model + graph cut (:class:`GraphCutSegmenter`, beyond the thesis),
+  which keeps the previous frame's mask: give it the frames in order, once.
 * :func:`observe_rgbd` -- frames -> ``points [T,N,3]`` + mask, fingertip poses ``[T,3,7]`` (raw and
   filled) + seen ``[T,3]``, mask pixel counts ``[T]``. One pass; frames are not kept.
 * :func:`observe_color` -- the 2-D path: frames -> silhouette pixels ``[T,N,2]`` + mask + counts.
@@ -18,14 +21,17 @@ never an error; GNG reports such frames as ``empty``.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
 from deformjax.perception.cloud import point_cloud, silhouette_points
 from deformjax.perception.gaps import fill_gaps
+from deformjax.perception.graphcut import GraphCutSegmenter
 from deformjax.perception.markers import FINGER_NAMES, MarkerConfig, detect_fingertips
 from deformjax.perception.segmentation import Segmenter
+
+SEGMENTATION_METHODS = ("hsv", "grabcut")
 
 
 def make_segmenter(
@@ -40,9 +46,15 @@ def make_segmenter(
     intrinsics: np.ndarray | None = None,
     meta: dict | None = None,
     margin_m: float = 0.03,
-) -> Segmenter:
-    """A :class:`Segmenter` for a recording whose first frame is ``rgb0``/``depth0`` (see the module
-    docstring for the order in which the reference and the depth crop are chosen)."""
+    method: str = "hsv",
+) -> Segmenter | GraphCutSegmenter:
+    """A :class:`Segmenter` (``method="hsv"``) or :class:`GraphCutSegmenter` (``"grabcut"``) for
+    a recording whose first frame is ``rgb0``/``depth0`` (see the module docstring for the order in
+    which the reference and the depth crop are chosen)."""
+    if method not in SEGMENTATION_METHODS:
+        raise ValueError(
+            f"unknown segmentation method {method!r}; use one of {', '.join(SEGMENTATION_METHODS)}"
+        )
     meta = meta or {}
     roi = roi if roi is not None else meta.get("roi")
     color_rgb = color_rgb if color_rgb is not None else meta.get("object_color")
@@ -60,13 +72,14 @@ def make_segmenter(
         kwargs = dict(depth_scale=depth_scale, intrinsics=intrinsics)
         if box_m is not None:
             kwargs["box_m"] = tuple(float(v) for v in np.asarray(box_m).ravel())
-    build: Callable[..., Segmenter]
-    if roi is not None:
-        build = lambda **kw: Segmenter.from_roi(
-            rgb0, roi=tuple(int(v) for v in np.asarray(roi).ravel()), **kw
-        )
-    else:
-        build = lambda **kw: Segmenter.from_color(rgb0, color_rgb, **kw)
+
+    def build(**kw) -> Segmenter:
+        if roi is not None:
+            return Segmenter.from_roi(
+                rgb0, roi=tuple(int(v) for v in np.asarray(roi).ravel()), **kw
+            )
+        return Segmenter.from_color(rgb0, color_rgb, **kw)
+
     if depth0 is not None and depth_range is None:
         color0 = build().color(rgb0) & (depth0 > 0)
         if color0.sum() < 20:
@@ -81,7 +94,19 @@ def make_segmenter(
         )
     if depth0 is not None:
         kwargs["depth_range"] = tuple(float(v) for v in np.asarray(depth_range).ravel()[:2])
-    return build(**kwargs)
+    if method == "hsv":
+        return build(**kwargs)
+    kwargs.pop("intrinsics", None)
+    if "box_m" in kwargs:
+        raise ValueError(
+            "a camera-frame crop box (box_m) is only supported by the hsv segmentation; give "
+            "a depth range instead, or use method hsv"
+        )
+    if roi is not None:
+        return GraphCutSegmenter.from_roi(
+            rgb0, tuple(int(v) for v in np.asarray(roi).ravel()), **kwargs
+        )
+    return GraphCutSegmenter.from_color(rgb0, color_rgb, **kwargs)
 
 
 @dataclasses.dataclass
@@ -170,11 +195,12 @@ class ColorObservation:
     mask_pixels: np.ndarray  # [T] i32
     kept_frames: dict  # frame index -> rgb, for the overlay strip
     dt: float
+    kept_masks: dict = dataclasses.field(default_factory=dict)  # frame index -> [H,W] bool mask
 
 
 def observe_color(
     frames,
-    segmenter: Segmenter,
+    segmenter: Segmenter | GraphCutSegmenter,
     *,
     dt: float,
     max_points: int = 2048,
@@ -182,14 +208,16 @@ def observe_color(
     total: int | None = None,
     progress: bool = False,
 ) -> ColorObservation:
-    """Color segmentation over ``frames``; the mask's pixels become 2-D points (subsampled)."""
+    """Color segmentation over ``frames``; the mask's pixels become 2-D points (subsampled). The
+    frames and masks of the ``keep`` indices are kept (a propagated segmenter cannot be asked for
+    a frame's mask again out of order)."""
     it = frames
     if progress:
         from tqdm import tqdm
 
         it = tqdm(frames, total=total, desc="segmentation", unit="frame")
     keep = set(int(k) for k in keep)
-    points, pmask, counts, kept = [], [], [], {}
+    points, pmask, counts, kept, kept_masks = [], [], [], {}, {}
     for t, frame in enumerate(it):
         rgb = frame[0]
         mask = segmenter(rgb, None)
@@ -199,8 +227,14 @@ def observe_color(
         counts.append(int(mask.sum()))
         if t in keep:
             kept[t] = np.asarray(rgb).copy()
+            kept_masks[t] = mask
     if not points:
         raise ValueError("the recording has no frames")
     return ColorObservation(
-        np.stack(points), np.stack(pmask), np.asarray(counts, np.int32), kept, float(dt)
+        np.stack(points),
+        np.stack(pmask),
+        np.asarray(counts, np.int32),
+        kept,
+        float(dt),
+        kept_masks,
     )

@@ -28,9 +28,14 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-METHOD_LABELS = {"gng": "GNG", "cgng": "C-GNG", "bcgng": "BC-GNG"}
-METHOD_COLORS = {"gng": "tab:blue", "cgng": "tab:orange", "bcgng": "tab:green"}
-MODEL_LABELS = {"in": "IN", "propnet": "PropNet"}
+METHOD_LABELS = {"gng": "GNG", "cgng": "C-GNG", "bcgng": "BC-GNG", "bcgng_flow": "BC-GNG + flow"}
+METHOD_COLORS = {
+    "gng": "tab:blue",
+    "cgng": "tab:orange",
+    "bcgng": "tab:green",
+    "bcgng_flow": "tab:purple",
+}
+MODEL_LABELS = {"in": "IN", "propnet": "PropNet", "relational": "relational", "v0": "v = 0"}
 AXES = ("X", "Y", "Z")
 # Section 3.3.1: mean seconds per frame at QE_max = 0.005 m on the small sponge (800 frames).
 THESIS_SECONDS_PER_FRAME = {"gng": 80.7, "cgng": 7.4, "bcgng": 0.4}
@@ -338,7 +343,8 @@ def plot_rollout_rmse(
 ) -> str:
     """Figure 4.9: node position RMSE (m, log scale) per frame of rollouts that get a fresh observed
     graph every T frames (``rmse[model][T][0]`` is the observed frame 0 and is not drawn), one panel
-    per model; the 1 mm line, each free-running horizon (the largest
+    per model (``"v0"``: every node held at its last observation, the baseline); the 1 mm line,
+    each free-running horizon (the largest
     T) as a dotted vertical line, and the thesis' ~50-frame horizon in grey."""
     models = list(rmse)
     fig = Figure(figsize=(5.5 * len(models), 3.8))
@@ -358,7 +364,7 @@ def plot_rollout_rmse(
         ax.axvline(
             thesis_horizon, c="grey", ls="-.", lw=1, label=f"thesis ~{thesis_horizon} frames"
         )
-        ax.set_title(f"{'ab'[i % 2]}) {MODEL_LABELS.get(model, model)}")
+        ax.set_title(f"{'abcdefgh'[i % 8]}) {MODEL_LABELS.get(model, model)}")
         ax.set_xlabel("frame")
         ax.set_ylabel("position RMSE (m)")
         ax.grid(True, which="both", alpha=0.3)

@@ -5,6 +5,8 @@ be able to check them by eye). Organised as
 
 * tracking quality  -- :func:`correspondence_mm` (region correspondence against ground-truth
   material tracks, beyond the thesis, which could only look at Figures 3.16-3.18),
+  :func:`drift_mm` (drift from the material beside a frozen graph's, from
+  :mod:`deformjax.evaluation.tracking`, where the anchors are defined),
   :func:`smoothness_mm` (Section 3.3.2 as a number), :func:`global_displacement` and
   :func:`local_displacement` (the signals of Figures 3.15-3.18);
 * runtime           -- :func:`runtime_stats` (Figures 3.13-3.14);
@@ -19,11 +21,12 @@ from typing import Any
 
 import numpy as np
 
-DEFAULT_K = 8
-"""k of :func:`correspondence_mm`. The synthetic objects carry a few thousand particles, a few
-millimetres apart; the 8 nearest particles of a node span about one particle spacing around it,
-which is small beside a node's region at QE_max = 5 mm (so the anchor stays local) yet averages out
-the jitter of any single particle. ``reproduce`` reports the k it used in ``metrics.json``."""
+# material_anchors is re-exported: the pipeline's figures draw the anchors
+from deformjax.evaluation.tracking import (  # noqa: F401
+    DEFAULT_K,
+    material_anchors,
+    material_drift,
+)
 
 
 def _check_tracks(positions: np.ndarray, node_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -36,34 +39,20 @@ def _check_tracks(positions: np.ndarray, node_mask: np.ndarray) -> tuple[np.ndar
     return positions, node_mask & np.all(np.isfinite(positions), axis=-1)
 
 
-def material_anchors(
-    positions: np.ndarray,
-    node_mask: np.ndarray,
-    particles: np.ndarray,
-    k: int = DEFAULT_K,
-    frame: int = 0,
-) -> np.ndarray:
-    """Ground-truth anchors of the nodes: for every node active at ``frame``, the mean current
-    position, at every frame, of the ``k`` particles nearest to it at ``frame``.
-
-    Returns ``[T,M,D]`` (NaN for nodes inactive at ``frame``).
-    """
-    positions, node_mask = _check_tracks(positions, node_mask)
-    particles = np.asarray(particles, np.float64)
-    T, M, D = positions.shape
-    if particles.ndim != 3 or particles.shape[0] != T or particles.shape[2] != D:
-        raise ValueError(f"particles must be [T={T},P,{D}], got shape {particles.shape}")
-    P = particles.shape[1]
-    if not 1 <= k <= P:
-        raise ValueError(f"k must be in 1..{P} (the number of particles), got {k}")
-    anchors = np.full((T, M, D), np.nan)
-    active = np.flatnonzero(node_mask[frame])
-    if active.size == 0:
-        return anchors
-    d2 = ((positions[frame, active, None, :] - particles[frame, None, :, :]) ** 2).sum(-1)
-    nearest = np.argpartition(d2, k - 1, axis=1)[:, :k]  # [A,k] particle ids
-    anchors[:, active] = particles[:, nearest].mean(axis=2)  # [T,A,D]
-    return anchors
+def drift_mm(positions, node_mask, particles, k: int = DEFAULT_K) -> dict[str, float]:
+    """Drift from the material (mm, :func:`deformjax.evaluation.tracking.material_drift`): the
+    RMS over nodes, per frame, of how far a node has moved away from the particles it sat on at
+    frame 0, as the mean over frames t > 1 (``drift_mm``), at the deepest squeeze (the frame the
+    material is furthest from rest, ``drift_deepest_mm``) and at the last frame
+    (``drift_end_mm``); the same for the frozen graph (frame 0's nodes held still,
+    ``frozen_drift_*``). ``reproduce`` reports the k it used in ``metrics.json``."""
+    s = material_drift(positions, node_mask, particles, k=k).summary()
+    out: dict[str, float] = {}
+    for prefix in ("", "frozen_"):
+        out[f"{prefix}drift_mm"] = s[f"{prefix}mean"] * 1e3
+        out[f"{prefix}drift_deepest_mm"] = s[f"{prefix}deepest"] * 1e3
+        out[f"{prefix}drift_end_mm"] = s[f"{prefix}end"] * 1e3
+    return out
 
 
 def correspondence_errors_m(
@@ -134,7 +123,8 @@ def smoothness_mm(positions: np.ndarray, node_mask: np.ndarray) -> float:
 
 
 def global_displacement(positions: np.ndarray, node_mask: np.ndarray) -> np.ndarray:
-    """The centroid of the active nodes per frame, ``[T,D]`` (Section 3.3.2's global displacement)."""
+    """The centroid of the active nodes per frame, ``[T,D]`` (Section 3.3.2's global
+    displacement)."""
     positions, node_mask = _check_tracks(positions, node_mask)
     w = node_mask[..., None].astype(np.float64)
     n = w.sum(axis=1)
@@ -144,7 +134,8 @@ def global_displacement(positions: np.ndarray, node_mask: np.ndarray) -> np.ndar
 
 def local_displacement(positions: np.ndarray, node_mask: np.ndarray, nodes) -> np.ndarray:
     """Positions of ``nodes`` (ids) relative to the centroid, ``[T,len(nodes),D]``, NaN where a node
-    is inactive (Section 3.3.2's local displacement; Figures 3.16-3.18 use ids 1-6, i.e. 0-5 here)."""
+    is inactive (Section 3.3.2's local displacement; Figures 3.16-3.18 use ids 1-6, i.e. 0-5
+    here)."""
     positions, node_mask = _check_tracks(positions, node_mask)
     nodes = np.atleast_1d(np.asarray(nodes, int))
     centroid = global_displacement(positions, node_mask)
@@ -154,7 +145,8 @@ def local_displacement(positions: np.ndarray, node_mask: np.ndarray, nodes) -> n
 
 def runtime_stats(seconds_per_frame) -> dict[str, Any]:
     """Runtime of a tracked sequence: ``ms_per_frame`` is the mean over frames after the first
-    (the thesis' sequential average, t > 1, since frame 1 runs GROWING); the first frame separately."""
+    (the thesis' sequential average, t > 1, since frame 1 runs GROWING); the first frame
+    separately."""
     s = np.asarray(seconds_per_frame, np.float64).ravel()
     if s.size == 0:
         raise ValueError("runtime_stats needs at least one frame time")

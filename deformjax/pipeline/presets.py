@@ -24,7 +24,26 @@ from typing import Any
 
 THESIS_OBJECTS = ("ball", "large_sponge", "small_sponge", "towel", "toy")
 METHODS = ("gng", "cgng", "bcgng")
-MODELS = ("in", "propnet")
+MODELS = ("in", "propnet", "relational")  # the thesis' two and the relational simulator
+MOTIONS = ("flow", "none")
+FLOW_SUFFIX = "_flow"
+"""Method names of the flow-guided runs: ``bcgng_flow`` is BC-GNG with ``motion="flow"``."""
+
+
+def flow_methods(preset: Preset) -> tuple[str, ...]:
+    """The flow-guided method names a preset's tracking-quality experiments run: BC-GNG's, when
+    it runs (the method the thesis tracks with; GNG regrows every frame, so it has no nodes to
+    carry, and C-GNG is left out to keep the run's cost)."""
+    if preset.motion != "flow" or "bcgng" not in preset.methods:
+        return ()
+    return ("bcgng" + FLOW_SUFFIX,)
+
+
+def base_method(method: str) -> tuple[str, bool]:
+    """``("bcgng", True)`` for ``"bcgng_flow"``; ``(method, False)`` for a thesis method."""
+    if method.endswith(FLOW_SUFFIX):
+        return method[: -len(FLOW_SUFFIX)], True
+    return method, False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,6 +82,10 @@ class Preset:
       fingertips: ``"perception"`` (ArUco poses from the rendered frames, as the thesis) or
         ``"ground_truth"`` (the simulator's poses).
       figure_frames: how many frames the point-cloud/graph sequence figures show.
+      motion: ``"flow"`` (beyond the thesis): the tracking-quality experiments also run the
+        flow-guided BC-GNG (``bcgng_flow``: nodes carried by the rendered frames' optical flow
+        before each ADAPTATION, :mod:`deformjax.perception.flow`) beside the thesis' methods;
+        ``"none"``: the thesis only.
     """
 
     name: str
@@ -90,6 +113,7 @@ class Preset:
     correspondence_k: int = 8
     fingertips: str = "perception"
     figure_frames: int = 4
+    motion: str = "flow"
 
     def __post_init__(self):
         if not self.objects:
@@ -128,6 +152,8 @@ class Preset:
             raise ValueError(
                 f"unknown model(s) {sorted(set(self.models) - set(MODELS))}; choose from {MODELS}"
             )
+        if self.motion not in MOTIONS:
+            raise ValueError(f"motion must be one of {MOTIONS}, got {self.motion!r}")
         if self.model_size not in ("thesis", "small"):
             raise ValueError(f"model_size must be 'thesis' or 'small', got {self.model_size!r}")
         if self.qe_max not in self.qe_sweep:
@@ -169,6 +195,7 @@ PRESETS: dict[str, Preset] = {
         epochs=2,
         batch_size=8,
         model_size="small",
+        models=("in", "propnet"),  # the relational model's compile would double the test's time
         rollout_T=(1, 16),
         correspondence_k=8,
         figure_frames=3,

@@ -9,11 +9,15 @@ The reading's sentences are chosen by comparing numbers, never written in advanc
 Expected layout of ``metrics`` (missing parts are reported as not run)::
 
     preset, figure_object, wall_seconds, failures: {experiment: message}
-    tracking.<gng|cgng|bcgng>.{ms_per_frame, first_frame_ms, correspondence_mm,
-        correspondence_drift_mm, smoothness, smoothness_global, nodes_mean, qe_mean_m, by_qe}
+    tracking.<gng|cgng|bcgng|bcgng_flow>.{ms_per_frame, first_frame_ms, correspondence_mm,
+        drift_mm, drift_deepest_mm, drift_end_mm, frozen_drift_mm, frozen_drift_deepest_mm,
+        frozen_drift_end_mm, smoothness, smoothness_global, nodes_mean, qe_mean_m, by_qe}
+        (bcgng_flow: the flow-guided BC-GNG of ``--motion flow``; no by_qe)
     tracking.k
-    dynamics.<in|propnet>.{train_mse, val_mse (per epoch, m^2/s^2), single_step_rmse_m,
-        horizon_1mm_frames, rmse_by_T, params}
+    dynamics.<in|propnet|relational>.{train_mse, val_mse (per epoch, m^2/s^2),
+        single_step_rmse_m, horizon_1mm_frames, rmse_by_T, params, score_period,
+        <contact|rest>.{horizon_1mm_frames(_v0), rmse_m, rmse_v0_m, skill, rmse_material_m,
+        rmse_material_v0_m, skill_material, frames, segments}, scores_by_T}
     figures: {name: relative path}
 """
 
@@ -34,8 +38,8 @@ THESIS = {
     "single_step_rmse_order_m": 1e-7,  # Section 4.4.1, Fig. 4.9
     "horizon_frames": 50,  # Section 4.4.1, Fig. 4.9
 }
-METHOD_LABELS = {"gng": "GNG", "cgng": "C-GNG", "bcgng": "BC-GNG"}
-MODEL_LABELS = {"in": "IN", "propnet": "PropNet"}
+METHOD_LABELS = {"gng": "GNG", "cgng": "C-GNG", "bcgng": "BC-GNG", "bcgng_flow": "BC-GNG + flow"}
+MODEL_LABELS = {"in": "IN", "propnet": "PropNet", "relational": "relational"}
 
 
 def write_metrics(path: str | os.PathLike, metrics: Mapping[str, Any]) -> None:
@@ -110,6 +114,7 @@ def reading(metrics: Mapping[str, Any]) -> list[str]:
                 f"**{what.capitalize()}: {METHOD_LABELS[b]}** ({listing} {word}); this {verdict} the "
                 f"thesis, where BC-GNG {claim}."
             )
+        out += _drift_reading(tr)
         if "bcgng" in speed and speed["bcgng"] is not None:
             ratio = THESIS["seconds_per_frame"]["bcgng"] * 1e3 / speed["bcgng"]
             out.append(
@@ -172,9 +177,89 @@ def reading(metrics: Mapping[str, Any]) -> list[str]:
                 f"{MODEL_LABELS[model]} free-running rollouts stay within 1 mm for {h} frames, {verdict} "
                 f"(thesis: about 50 frames; median over the test trajectories, which have {frames or '?'} frames)."
             )
+    out.extend(_squeeze_reading(dy))
     for name, msg in (metrics.get("failures") or {}).items():
         out.append(f"**{name} did not run**: {msg}")
     return out
+
+
+PHASE_COLUMNS = (
+    "model", "phase", "frames", "1 mm horizon", "v = 0 horizon", "RMSE (m)", "v = 0 RMSE (m)",
+    "skill", "material RMSE (m)", "material skill",
+)  # fmt: skip
+
+
+def _phase_table(dy: Mapping[str, Any], models: list[str]) -> list[str]:
+    """Contact / rest scores of each model beside v = 0 (``deformjax.dynamics.scoring``)."""
+    rows = []
+    for m in models:
+        for phase in ("contact", "rest"):
+            d = dy[m].get(phase)
+            if d and d.get("frames"):
+                rows.append(
+                    [MODEL_LABELS[m], phase, d.get("frames"), d.get("horizon_1mm_frames"),
+                     d.get("horizon_1mm_frames_v0"), d.get("rmse_m"), d.get("rmse_v0_m"),
+                     d.get("skill"), d.get("rmse_material_m"), d.get("skill_material")]
+                )  # fmt: skip
+    if not rows:
+        return []
+    period = next((dy[m].get("score_period") for m in models if dy[m].get("score_period")), "?")
+    return [
+        f"\nWhile the hand moves (contact: a fingertip touching the object or moving) and at rest, "
+        f"with a fresh observation every {period} frames; v = 0 holds every node where it was "
+        f"last observed; skill = 1 - RMSE / RMSE(v = 0); material: against the ground-truth "
+        f"particles under each node instead of the tracked nodes:\n",
+        _table(PHASE_COLUMNS, rows),
+    ]
+
+
+def _squeeze_reading(dy: Mapping[str, Any]) -> list[str]:
+    """Which model predicts the squeeze (contact phase) best, and by how much against v = 0."""
+    scored = {
+        m: dy[m]["contact"]
+        for m in ("in", "propnet", "relational")
+        if isinstance(dy.get(m), Mapping) and (dy[m].get("contact") or {}).get("skill") is not None
+    }
+    if not scored:
+        return []
+    best = max(scored, key=lambda m: scored[m]["skill"])
+    c = scored[best]
+    others = ", ".join(
+        f"{MODEL_LABELS[m]} {_fmt(v['skill'])}" for m, v in scored.items() if m != best
+    )
+    verdict = "beats" if c["skill"] > 0 else "does NOT beat"
+    mat = (
+        f"; against the material its skill is {_fmt(c['skill_material'])}"
+        if c.get("skill_material") is not None
+        else ""
+    )
+    return [
+        f"**Predicting the squeeze**: {MODEL_LABELS[best]} predicts the contact frames best and "
+        f"{verdict} v = 0 (nothing moves): skill {_fmt(c['skill'])} (mean RMSE "
+        f"{_fmt(c['rmse_m'])} m vs {_fmt(c['rmse_v0_m'])} m), 1 mm horizon "
+        f"{_fmt(c['horizon_1mm_frames'])} vs {_fmt(c['horizon_1mm_frames_v0'])} frames after "
+        f"each fresh observation{mat}" + (f" (others: {others})." if others else ".")
+    ]
+
+
+def _drift_reading(tr: Mapping[str, Any]) -> list[str]:
+    """One sentence: each method's drift beside its frozen graph's, and which beat standing still."""
+    parts, better = [], []
+    for m in tracked_methods(tr):
+        drift, frozen = tr[m].get("drift_mm"), tr[m].get("frozen_drift_mm")
+        if drift is None or frozen is None or math.isnan(drift) or not frozen > 0:
+            continue
+        parts.append(f"{_label(m)} {_fmt(drift)} vs {_fmt(frozen)} mm ({_fmt(drift / frozen)}x)")
+        if drift < frozen:
+            better.append(_label(m))
+    if not parts:
+        return []
+    return [
+        f"**Following the material** (drift from the material, mean over frames, beside a graph "
+        f"that never moves): {'; '.join(parts)}. Better than standing still: "
+        f"{', '.join(better) or 'none'} (the thesis, Section 4.5, expects its graphs not to "
+        f"capture the long-term deformation)."
+    ]
 
 
 def stage_seconds(history) -> dict[str, dict[str, Any]]:
@@ -192,6 +277,39 @@ def stage_seconds(history) -> dict[str, dict[str, Any]]:
     return out
 
 
+CORRESPONDENCE_COLUMNS = (
+    ("method", None),
+    ("correspondence (mm)", "correspondence_mm"),
+    ("drift mean (mm)", "drift_mm"),
+    ("drift deepest (mm)", "drift_deepest_mm"),
+    ("drift end (mm)", "drift_end_mm"),
+    ("frozen drift mean (mm)", "frozen_drift_mm"),
+    ("frozen drift deepest (mm)", "frozen_drift_deepest_mm"),
+    ("frozen drift end (mm)", "frozen_drift_end_mm"),
+)
+"""The region-correspondence table: header and the ``tracking.<method>`` key of each column."""
+
+
+def tracked_methods(tracking: Mapping[str, Any]) -> list[str]:
+    """The methods of ``metrics["tracking"]`` in report order: the thesis' three, then the
+    flow-guided runs (``<method>_flow``)."""
+    thesis = [m for m in ("gng", "cgng", "bcgng") if m in tracking]
+    return thesis + [f"{m}_flow" for m in ("cgng", "bcgng") if f"{m}_flow" in tracking]
+
+
+def correspondence_table(tracking: Mapping[str, Any]) -> str:
+    """The region-correspondence and drift table (one row per tracked method)."""
+    rows = [
+        [_label(m)] + [tracking[m].get(key) for _, key in CORRESPONDENCE_COLUMNS[1:]]
+        for m in tracked_methods(tracking)
+    ]
+    return _table([h for h, _ in CORRESPONDENCE_COLUMNS], rows)
+
+
+def _label(method: str) -> str:
+    return METHOD_LABELS.get(method, method)
+
+
 def write_report(out_dir: str | os.PathLike, metrics: Mapping[str, Any]) -> str:
     """Render ``out_dir/report.md`` from ``metrics`` (figure paths relative to ``out_dir``)."""
     out_dir = Path(out_dir)
@@ -201,7 +319,7 @@ def write_report(out_dir: str | os.PathLike, metrics: Mapping[str, Any]) -> str:
     dy = metrics.get("dynamics", {})
     obj = metrics.get("figure_object", "?")
     methods = [m for m in ("gng", "cgng", "bcgng") if m in tr]
-    models = [m for m in ("in", "propnet") if m in dy]
+    models = [m for m in ("in", "propnet", "relational") if m in dy]
     L: list[str] = []
     L.append(f"# deformjax reproduce: preset `{preset.get('name', '?')}`\n")
     L.append(
@@ -361,23 +479,15 @@ def write_report(out_dir: str | os.PathLike, metrics: Mapping[str, Any]) -> str:
     if methods:
         k = tr.get("k", "?")
         L.append(
-            f"\nCorrespondence error = RMS over nodes and frames of the distance between a node and the mean "
-            f"current position of the k = {k} ground-truth particles nearest to it at the first frame (mm). "
-            f"Drift = the same after removing each node's frame-1 offset. The thesis judged this by eye only.\n"
+            f"\nCorrespondence error = RMS over nodes and frames of the distance between a node and "
+            f"the mean current position of the k = {k} ground-truth particles nearest to it at the "
+            f"first frame (mm). Drift = how far a node has moved away from those particles "
+            f"relative to its frame-1 offset, RMS over nodes per frame, as the mean over frames "
+            f"t > 1, at the deepest squeeze (the frame the material is furthest from rest) and at "
+            f"the last frame; the frozen graph (frame 1's nodes held still) is the baseline a "
+            f"tracker must beat. The thesis judged this by eye only.\n"
         )
-        L.append(
-            _table(
-                ["method", "correspondence (mm)", "drift (mm)"],
-                [
-                    [
-                        METHOD_LABELS[m],
-                        tr[m].get("correspondence_mm"),
-                        tr[m].get("correspondence_drift_mm"),
-                    ]
-                    for m in methods
-                ],
-            )
-        )
+        L.append(correspondence_table(tr))
     L.append("")
 
     L.append("## Training (Figures 4.7-4.8)\n")
@@ -442,6 +552,7 @@ def write_report(out_dir: str | os.PathLike, metrics: Mapping[str, Any]) -> str:
         if rows:
             L.append("\nMean position RMSE over frames, per observation interval T:\n")
             L.append(_table(["model", "T", "mean RMSE (m)"], rows))
+        L.extend(_phase_table(dy, models))
     L.append("")
 
     times = stage_seconds(metrics.get("stages") or [])

@@ -39,7 +39,7 @@ import numpy as np
 
 from deformjax.pipeline import figures, report
 from deformjax.pipeline import metrics as M
-from deformjax.pipeline.presets import Preset, get_preset
+from deformjax.pipeline.presets import Preset, base_method, flow_methods, get_preset
 from deformjax.pipeline.stages import (
     Runner,
     StageError,
@@ -53,7 +53,7 @@ OBSERVE_VERSION = 1
 TRACK_VERSION = 1
 DATASET_VERSION = 2  # 2: velocities per run of presence of a slot (graph._object_velocities)
 TRAIN_VERSION = 1
-ROLLOUT_VERSION = 1
+ROLLOUT_VERSION = 2
 LOCAL_NODES = 6  # Figures 3.16-3.18 show nodes 1-6
 
 
@@ -65,13 +65,13 @@ def _tqdm(iterable, ctx: Context, **kw):
     return tqdm(iterable, **kw)
 
 
-def require(module: str, stage: str, issue: str):
+def require(module: str, stage: str, part: str):
     """Import ``module`` for ``stage`` or raise a StageError that says which module is missing."""
     try:
         return importlib.import_module(module)
     except Exception as err:  # ImportError, or an error inside a half-written module
         raise StageError(
-            f"stage '{stage}' needs {module} ({issue}), which cannot be imported: "
+            f"stage '{stage}' needs {module} ({part}), which cannot be imported: "
             f"{type(err).__name__}: {err}"
         ) from err
 
@@ -152,7 +152,7 @@ def _segmenter(rgb0, depth0, gt_mask0, depth_scale, K, meta):
     an ROI inside the object on the first frame (the central half of the ground-truth mask's
     bounding box) and the depth crop from the simulator's suggested range, else from the first
     frame (``perception.sequence.make_segmenter``, the same set-up ``deformjax track`` uses)."""
-    sequence = require("deformjax.perception.sequence", "observe", "issue 4, perception")
+    sequence = require("deformjax.perception.sequence", "observe", "perception")
     ys, xs = np.nonzero(gt_mask0)
     if xs.size < 50:
         raise StageError(
@@ -200,12 +200,8 @@ def observe(ctx: Context, obj: str, seed: int) -> StageResult:
     }
 
     def build(out: Path):
-        sim = require("deformjax.sim", "observe", "issue 3, the synthetic world")
-        perception = require("deformjax.perception", "observe", "issue 4, perception")
-        if not hasattr(sim, "stream"):
-            raise StageError(
-                "stage 'observe' needs deformjax.sim.stream (issue 3), which does not exist yet"
-            )
+        sim = require("deformjax.sim", "observe", "the synthetic world")
+        perception = require("deformjax.perception", "observe", "perception")
         t_sim = t_per = 0.0
         points, pmask, particles, tips_gt, contact, ious, tips, seen = (
             [],
@@ -312,11 +308,11 @@ def load_observation(result: StageResult) -> dict[str, np.ndarray]:
 
 
 def gng_config(ctx: Context, obj: str, method: str, qe_max: float):
-    gng = require("deformjax.gng", "track", "issue 2, the GNG family")
+    gng = require("deformjax.gng", "track", "the GNG family")
+    method, _ = base_method(method)
     overrides = dict(ctx.preset.gng_overrides)
     overrides.update(capacity=ctx.preset.capacity, qe_max=qe_max)
-    if obj == "towel" and method != "gng":
-        overrides.setdefault("sigma", 0.6)  # Section 3.3: more regularisation against outliers
+    overrides.setdefault("object_name", obj)  # per-object thesis settings (the towel's sigma)
     return gng.Config.thesis(method, **overrides)
 
 
@@ -338,14 +334,23 @@ def track(
     """Track one observed trajectory with ``method`` at ``qe_max``: ``gng.fit`` on frame 1, then
     ``gng.step`` per frame (the streaming form), each timed after a warm-up call so compilation is
     not counted (the thesis' runtime is per-frame compute). Writes ``tracks.npz``
-    (:mod:`deformjax.tracks`) with ``extra.seconds_per_frame``."""
+    (:mod:`deformjax.tracks`) with ``extra.seconds_per_frame``.
+
+    A flow-guided ``method`` (``bcgng_flow``) moves the nodes by the optical flow between the
+    rendered frames before each step (:class:`~deformjax.perception.flow.FlowPredictor`, in 3-D
+    with the depth frames); the observation keeps no frame, so they are rendered again
+    (:class:`_RenderedFrames`, same seed, same frames). A frame's time then counts the flow too,
+    not the rendering."""
     cfg = gng_config(ctx, obj, method, qe_max)
+    _, flow = base_method(method)
     settings = {"version": TRACK_VERSION, "config": dataclasses.asdict(cfg), "seed": seed}
+    if flow:
+        settings["motion"] = "flow"
 
     def build(out: Path):
         import jax
 
-        gng = require("deformjax.gng", "track", "issue 2, the GNG family")
+        gng = require("deformjax.gng", "track", "the GNG family")
         from deformjax.tracks import Tracks, save_tracks
 
         d = load_observation(obs)
@@ -353,10 +358,22 @@ def track(
         T = frames.shape[0]
         key = jax.random.PRNGKey(ctx.preset.seed * 7919 + seed)
         keys = jax.random.split(key, T)
+        predictor = rendered = None
+        if flow:
+            flow_mod = require("deformjax.perception.flow", "track", "flow-guided tracking")
+            rendered = _RenderedFrames(ctx, obj, seed)
+            predictor = flow_mod.FlowPredictor(
+                rendered.rgb,
+                masks=rendered.mask,
+                depths=rendered.depth,
+                intrinsics=d["intrinsics"],
+                depth_scale=float(d["depth_scale"]),
+            )
         # warm-up: compile fit and step on this trajectory's shapes (results discarded)
         st, _ = gng.fit(frames[0], masks[0], cfg, keys[0])
+        warm = st.positions if flow else None
         jax.block_until_ready(
-            gng.step(st, frames[min(1, T - 1)], masks[min(1, T - 1)], cfg, keys[0])
+            gng.step(st, frames[min(1, T - 1)], masks[min(1, T - 1)], cfg, keys[0], warm)
         )
         seconds = np.zeros(T)
         pos, nmask, adj, qe, iters = [], [], [], [], []
@@ -368,11 +385,14 @@ def track(
             unit="frame",
             leave=False,
         ):
+            if rendered is not None:
+                rendered.advance(t)  # render before the clock starts: rendering is not tracking
             t0 = time.perf_counter()
             if t == 0:
                 state, info = gng.fit(frames[0], masks[0], cfg, keys[0])
             else:
-                state, info = gng.step(state, frames[t], masks[t], cfg, keys[t])
+                guess = predictor(t, state) if predictor is not None else None
+                state, info = gng.step(state, frames[t], masks[t], cfg, keys[t], guess)
             jax.block_until_ready((state.positions, info.qe))
             seconds[t] = time.perf_counter() - t0
             pos.append(np.asarray(state.positions))
@@ -412,6 +432,49 @@ def track(
     )
 
 
+class _RenderedFrames:
+    """The colour, depth and segmentation mask of frame t of a synthetic trajectory, rendered
+    again in order (``advance(t)``; the frames t - 1 and t stay available), for the flow."""
+
+    def __init__(self, ctx: Context, obj: str, seed: int):
+        sim = require("deformjax.sim", "track", "the synthetic world")
+        p = ctx.preset
+        self._chunks = sim.stream(
+            obj, seed=seed, frames=p.frames, chunk=min(p.chunk, p.frames), render=True
+        )
+        self._frames: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._next = 0
+        self._seg = None
+
+    def advance(self, t: int) -> None:
+        while self._next <= t:
+            chunk = next(self._chunks)
+            rgb, depth = np.asarray(chunk.rgb), np.asarray(chunk.depth)
+            if self._seg is None:  # the observe stage's segmenter, built the same way
+                K, scale = np.asarray(chunk.intrinsics, np.float64), float(chunk.depth_scale)
+                gt0 = np.asarray(chunk.object_mask[0], bool)
+                self._seg = _segmenter(rgb[0], depth[0], gt0, scale, K, _traj_meta(chunk))[0]
+            for i in range(rgb.shape[0]):
+                mask = self._seg(rgb[i], depth[i])
+                self._frames[self._next] = (rgb[i], depth[i], mask)
+                self._next += 1
+        for old in [k for k in self._frames if k < t - 1]:
+            del self._frames[old]
+
+    def _get(self, t: int, i: int) -> np.ndarray:
+        self.advance(t)
+        return self._frames[t][i]
+
+    def rgb(self, t: int) -> np.ndarray:
+        return self._get(t, 0)
+
+    def depth(self, t: int) -> np.ndarray:
+        return self._get(t, 1)
+
+    def mask(self, t: int) -> np.ndarray:
+        return self._get(t, 2)
+
+
 def load_track(result: StageResult):
     from deformjax.tracks import load_tracks
 
@@ -437,7 +500,7 @@ def dataset(ctx: Context, obj: str) -> StageResult:
     settings = {"version": DATASET_VERSION, "object": obj, "split": split}
 
     def build(out: Path):
-        data = require("deformjax.dynamics.data", "dataset", "issue 5, dynamics")
+        data = require("deformjax.dynamics.data", "dataset", "dynamics")
         ds = data.build_dataset(
             [r.file("tracks.npz") for r in tracks],
             seed=p.seed,
@@ -453,7 +516,7 @@ def dataset(ctx: Context, obj: str) -> StageResult:
         }
 
     def validate(path: Path):
-        data = require("deformjax.dynamics.data", "dataset", "issue 5, dynamics")
+        data = require("deformjax.dynamics.data", "dataset", "dynamics")
         ds = data.load_dataset(path / "dataset.npz")
         if not np.isfinite(ds.nodes[ds.node_mask]).all():
             raise ValueError("dataset holds non-finite node features")
@@ -462,13 +525,13 @@ def dataset(ctx: Context, obj: str) -> StageResult:
 
 
 def load_dataset(result: StageResult):
-    data = require("deformjax.dynamics.data", "dataset", "issue 5, dynamics")
+    data = require("deformjax.dynamics.data", "dataset", "dynamics")
     return data.load_dataset(result.file("dataset.npz"))
 
 
 def _augmented_graph_figure(ctx: Context, obj: str, frame_ids) -> tuple[dict, dict]:
     """Figure 4.6: the graph of trajectory 1 with its 3 contact nodes and contact edges (Sec. 4.1)."""
-    G = require("deformjax.dynamics.graph", "dataset", "issue 5, dynamics")
+    G = require("deformjax.dynamics.graph", "dataset", "dynamics")
     ds = load_dataset(dataset(ctx, obj))
     traj = ds.trajectories[0]
     Mo = int(traj.num_object)
@@ -506,15 +569,17 @@ def _augmented_graph_figure(ctx: Context, obj: str, frame_ids) -> tuple[dict, di
 
 
 def model_config(ctx: Context, model: str):
-    models = require("deformjax.dynamics.models", "train", "issue 5, dynamics")
+    models = require("deformjax.dynamics.models", "train", "dynamics")
     make = (
         models.ModelConfig.thesis if ctx.preset.model_size == "thesis" else models.ModelConfig.small
     )
+    if model == "relational" and ctx.preset.model_size == "thesis":
+        make = lambda _, **kw: models.ModelConfig.relational(**kw)  # noqa: E731 (not a thesis model)
     return make(model, **dict(ctx.preset.model_overrides))
 
 
 def train_config(ctx: Context):
-    tr = require("deformjax.dynamics.training", "train", "issue 5, dynamics")
+    tr = require("deformjax.dynamics.training", "train", "dynamics")
     p = ctx.preset
     return tr.TrainConfig(
         epochs=p.epochs, batch_size=p.batch_size, seed=p.seed, **dict(p.train_overrides)
@@ -536,8 +601,8 @@ def train(ctx: Context, ds_result: StageResult, obj: str, model: str) -> StageRe
     settings = {"version": TRAIN_VERSION, "model": mcfg.to_dict(), "train": tcfg.to_dict()}
 
     def build(out: Path):
-        tr = require("deformjax.dynamics.training", "train", "issue 5, dynamics")
-        models = require("deformjax.dynamics.models", "train", "issue 5, dynamics")
+        tr = require("deformjax.dynamics.training", "train", "dynamics")
+        models = require("deformjax.dynamics.models", "train", "dynamics")
         ds = load_dataset(ds_result)
         work = out / "model"
         resume = (work / "checkpoints").is_dir()
@@ -579,32 +644,52 @@ def rollout(
     ctx: Context, ds_result: StageResult, model_result: StageResult, obj: str, model: str
 ) -> StageResult:
     """Roll the trained ``model`` (its best-validation checkpoint) out on every test trajectory of
-    ``obj`` with a fresh observation every T frames, for each T of the preset (Figure 4.9).
-    Writes ``rmse.npz``: ``rmse_m [len(T), n_test, frames]``, ``periods [len(T)]``."""
+    ``obj`` with a fresh observation every T frames, for each T of the preset (Figure 4.9), and
+    score each T by contact / rest phase beside v = 0, against the tracked nodes and the material
+    (``deformjax.dynamics.scoring``; the headline ``contact`` / ``rest`` scores are those of the
+    longest T shorter than the trajectory). Writes ``rmse.npz``: ``rmse_m`` and the v = 0
+    ``rmse_v0_m`` ``[len(T), n_test, frames]``, ``periods [len(T)]``."""
     p = ctx.preset
     periods = sorted({min(int(T), p.frames) for T in p.rollout_T})
+    a, b, _ = p.split
+    observations = [observe(ctx, obj, s) for s in p.seeds[a + b :]]  # the test split's particles
     settings = {"version": ROLLOUT_VERSION, "periods": periods, "threshold_m": 1e-3}
 
     def build(out: Path):
-        tr = require("deformjax.dynamics.training", "rollout", "issue 5, dynamics")
-        ro = require("deformjax.dynamics.rollouts", "rollout", "issue 5, dynamics")
+        tr = require("deformjax.dynamics.training", "rollout", "dynamics")
+        ro = require("deformjax.dynamics.rollouts", "rollout", "dynamics")
+        sc = require("deformjax.dynamics.scoring", "rollout", "dynamics scoring")
         ds = load_dataset(ds_result)
         trained = tr.load_model(model_result.path / "model", "best")
-        rmse = []
+        test = [ds.trajectories[i] for i in ds.split["test"]]
+        particles = [load_observation(o)["particles"] for o in observations]
+        rmse, rmse_v0, scores = [], [], {}
         for T in _tqdm(periods, ctx, desc=f"rollout {obj} {model}", unit="T", leave=False):
             res = ro.rollout_dataset(
                 trained.model_cfg, trained.params, trained.normalisation, ds, "test", T
             )
             rmse.append(np.stack([r.rmse_m for r in res]))
+            rmse_v0.append(np.stack([sc.rmse_v0(tj, T) for tj in test]))
+            scores[str(T)] = sc.score_rollouts(
+                res, test, T, ds.graph_cfg, particles, p.correspondence_k
+            )
         rmse = np.stack(rmse).astype(np.float64)
-        save_npz_atomic(out / "rmse.npz", rmse_m=rmse, periods=np.asarray(periods))
+        save_npz_atomic(
+            out / "rmse.npz", rmse_m=rmse, rmse_v0_m=np.stack(rmse_v0), periods=np.asarray(periods)
+        )
         free = rmse[-1]
+        headline = str(max([T for T in periods if T < p.frames] or periods))
         return {
             "best_epoch": int(trained.best_epoch),
             "single_step_rmse_m": float(np.mean(rmse[0][:, 1:])) if periods[0] == 1 else None,
             "horizon_1mm_frames": int(np.median([M.horizon_frames(r) for r in free])),
             "horizon_1mm_frames_per_trajectory": [M.horizon_frames(r) for r in free],
+            "horizon_1mm_frames_v0": int(np.median([M.horizon_frames(r) for r in rmse_v0[-1]])),
             "rmse_by_T": {str(T): float(np.mean(rmse[i][:, 1:])) for i, T in enumerate(periods)},
+            "contact": scores[headline]["contact"],
+            "rest": scores[headline]["rest"],
+            "score_period": int(headline),
+            "scores_by_T": scores,
         }
 
     def validate(path: Path):
@@ -616,7 +701,7 @@ def rollout(
         f"rollout/{obj}/{model}",
         settings,
         build,
-        inputs=[ds_result, model_result],
+        inputs=[ds_result, model_result, *observations],
         validate=validate,
     )
 
@@ -661,11 +746,12 @@ def exp_runtime(ctx: Context) -> dict:
 
 
 def _tracking_quality(ctx: Context, obj: str, seeds) -> dict:
-    """Correspondence and smoothness of each method at QE_max on ``seeds`` of ``obj`` (means over
-    trajectories), plus the arrays of the first trajectory for the figures."""
+    """Correspondence, drift from the material (beside the frozen graph's) and smoothness of each
+    method at QE_max on ``seeds`` of ``obj`` (means over trajectories; the flow-guided methods of
+    the preset's ``motion`` too), plus the arrays of the first trajectory for the figures."""
     p = ctx.preset
     out, arrays = {}, {}
-    for method in p.methods:
+    for method in p.methods + flow_methods(p):
         per = []
         for i, seed in enumerate(seeds):
             obs = observe(ctx, obj, seed)
@@ -676,13 +762,7 @@ def _tracking_quality(ctx: Context, obj: str, seeds) -> dict:
                     "correspondence_mm": M.correspondence_mm(
                         tr.positions, tr.node_mask, d["particles"], k=p.correspondence_k
                     ),
-                    "correspondence_drift_mm": M.correspondence_mm(
-                        tr.positions,
-                        tr.node_mask,
-                        d["particles"],
-                        k=p.correspondence_k,
-                        relative=True,
-                    ),
+                    **M.drift_mm(tr.positions, tr.node_mask, d["particles"], p.correspondence_k),
                     "smoothness": M.smoothness_mm(tr.positions, tr.node_mask),
                     "smoothness_global": M.smoothness_mm(
                         M.global_displacement(tr.positions, tr.node_mask)[:, None],
@@ -742,8 +822,9 @@ def exp_displacement(ctx: Context) -> dict:
 
 def exp_correspondence(ctx: Context) -> dict:
     """Figures 3.16-3.18: local displacement of nodes 1-6 of each method, with the nodes'
-    ground-truth material anchors, and the region-correspondence error (mm) of all three variants
-    (on every object of the preset; the figures show the figure object)."""
+    ground-truth material anchors, and the region-correspondence error and the drift from the
+    material beside the frozen graph's (mm) of all three variants and the flow-guided BC-GNG of
+    ``motion="flow"`` (on every object of the preset; the figures show the figure object)."""
     p, obj = ctx.preset, ctx.preset.figure_object
     q = _tracking_quality(ctx, obj, p.seeds[: p.eval_trajectories])
     summary, arrays = q["summary"], q["arrays"]
@@ -768,6 +849,11 @@ def exp_correspondence(ctx: Context) -> dict:
             correspondence=summary[method]["correspondence_mm"],
             figure_number=num,
         )
+        per_frame[method] = M.correspondence_per_frame_mm(
+            tr.positions, tr.node_mask, d["particles"], k=p.correspondence_k
+        )
+    for method in flow_methods(p):
+        tr, d = arrays[method]
         per_frame[method] = M.correspondence_per_frame_mm(
             tr.positions, tr.node_mask, d["particles"], k=p.correspondence_k
         )
@@ -874,6 +960,8 @@ def exp_rollout(ctx: Context) -> dict:
             if obj == p.figure_object:
                 d = load_npz(r.file("rmse.npz"))
                 curves[m] = {int(T): d["rmse_m"][i, 0] for i, T in enumerate(d["periods"])}
+                # v = 0 (nothing moves) on the same trajectory and periods, beside the models
+                curves["v0"] = {int(T): d["rmse_v0_m"][i, 0] for i, T in enumerate(d["periods"])}
     obj = p.figure_object
     horizons = {m: {max(curves[m]): M.horizon_frames(curves[m][max(curves[m])])} for m in curves}
     figs = {
@@ -987,6 +1075,9 @@ def assemble_metrics(
                     )
                 }
             )
+            for k in ("horizon_1mm_frames_v0", "contact", "rest", "score_period", "scores_by_T"):
+                if k in v:  # contact / rest scores beside v = 0 (deformjax.dynamics.scoring)
+                    m["dynamics"][model][k] = v[k]
         if ro.get("by_object"):
             m["dynamics"].setdefault("rollout_by_object", ro["by_object"])
     m["stages"] = ctx.runner.history

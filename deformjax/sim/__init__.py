@@ -9,7 +9,9 @@ camera, with ArUco fingertip markers and full ground truth. Files:
 * :mod:`~deformjax.sim.hand`     -- hand kinematics, marker poses, trajectory generation.
 * :mod:`~deformjax.sim.camera`   -- intrinsics and the world-to-camera transform.
 * :mod:`~deformjax.sim.markers`  -- ArUco marker textures and the matching detector.
-* :mod:`~deformjax.sim.render`   -- the z-buffered RGB-D renderer and sensor noise.
+* :mod:`~deformjax.sim.texture`  -- surface textures fixed to the material (texture atlas).
+* :mod:`~deformjax.sim.render`   -- the z-buffered RGB-D renderer, lighting and sensor noise.
+* :mod:`~deformjax.sim.flowcheck` -- optical flow on rendered frames scored against the particles.
 * :mod:`~deformjax.sim.world`    -- ``simulate`` / ``stream`` and the :class:`Trajectory` record.
 * :mod:`~deformjax.sim.store`    -- ``save_trajectory`` / ``load_trajectory`` (npz).
 """

@@ -9,6 +9,10 @@ Extrinsics: the camera looks straight down at the palm from 0.32 m above it (the
 its sensor close so the 1.8 cm markers are resolved: a marker here spans ~30 px). World (palm
 centre, z up) to camera: x_cam = x_world, y_cam = -y_world, z_cam = 0.32 m - z_world, so the
 palm plane is at constant depth 0.32 m and a depth crop separates it from the object.
+
+Clipping: the renderer draws object surface between ``near_m`` (0.05 m) and ``far_m`` (0.6 m);
+its z-buffer resolves depth to (far - near) / 2^(31 - ceil(log2 triangles)) (see
+:func:`deformjax.sim.render.rasterize`), so a camera set far away should set ``far_m`` with it.
 """
 
 from __future__ import annotations
@@ -30,6 +34,14 @@ class Camera:
     height_m: float = 0.32  # above the palm surface
     width: int = WIDTH
     height: int = HEIGHT
+    near_m: float = 0.05  # the renderer draws object surface with near_m < depth < far_m
+    far_m: float = 0.6
+
+    def __post_init__(self):
+        if not 0.0 < self.near_m < self.far_m:
+            raise ValueError(
+                f"Camera near_m={self.near_m}, far_m={self.far_m}: need 0 < near_m < far_m (m)"
+            )
 
     @property
     def intrinsics(self) -> np.ndarray:

@@ -28,7 +28,12 @@ The hand (world frame: palm centre on the palm surface, z up)
   link with the more downward distal link (and slightly thicker pads) presses the side and the
   sponges lose 25-30 % (ball 23-28 %) and still return to rest (``tests/test_sim.py``). Pulling
   the knuckles inward instead made the pads press the sponge's top (permanent set), and raising
-  them lost reach. The low towel and toy (2-3 cm) are touched at their base only (~1 %).
+  them lost reach. With this coupling the fingertips meet the palm 2.5-3.5 mm into the low
+  towel and toy (3 cm tall), so objects lower than ``LOW_OBJECT_M`` get their own closing path
+  (:func:`geometry_for`, ``LOW_PATH_DEG``): the distal angle follows a piecewise-linear path in
+  the base angle, so the fingers come down to the object's mid-height and then close sideways
+  over the palm, the fingertips pressing the object's side (towel and toy lose 22-33 % of their
+  width; the distal links stay above the palm).
 * The marker (ArUco 5x5, 1.8 cm) sits on the back (outer) face of the distal link, 0.0225 m from
   the distal joint, on a 0.022 m white patch: it faces the overhead camera once the finger is
   closed and is seen edge-on when the finger is open, as in thesis Figure 4.5.
@@ -40,16 +45,19 @@ Trajectories (thesis Section 3.2.2): a seeded random final configuration with th
 (-90, 90) deg and the spread in (-45, 45) deg, mapped onto this hand: the spread to the
 closing-plane turn above, each base value to how deep that finger goes into the object's rest shape
 (from ``depth_min_frac`` to ``depth_max_frac`` of the object's half-extent along the finger, capped
-at 0.035 m), which is solved for the base angle along the finger's closing path; where that depth
-is out of reach (the fingertip meets the palm first: about 1.4-1.6 cm for the sponges, 2 cm for
-the ball, only 2.5-3.5 mm for the low towel and toy) the finger closes to its deepest reachable
-angle. Then a 50-point linear interpolation
+at 0.035 m; for low objects ``low_depth_min_frac`` to ``low_depth_max_frac``: pressed at
+mid-height, their whole cross-section gives way), which is solved for the base angle along the
+finger's closing path, over the angles that keep the distal links ``palm_clearance_m`` above the
+palm; where that depth is out of reach (the fingertip would meet the palm first: about 1.4-1.6 cm
+for the sponges, 2 cm for the ball) the finger closes to its deepest reachable angle. Then a
+50-point linear interpolation
 from the open rest pose, holding each point for a dwell, a hold at the final configuration, the
 same path back (release), and rest.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import jax.numpy as jnp
@@ -74,6 +82,10 @@ class HandGeometry:
     link_thickness_m: float = 0.021
     coupling_offset_rad: float = float(np.radians(110.0))
     coupling_ratio: float = 1.0 / 3.0
+    # A closing path other than the linear coupling: the distal link's angle from the vertical
+    # (rad) at base angles (rad), linearly interpolated, both increasing from the rest pose;
+    # None = theta_distal = offset + ratio x theta_base (see geometry_for).
+    distal_path: tuple[tuple[float, ...], tuple[float, ...]] | None = None
     finger_azimuth_rad: tuple[float, float, float] = (  # where the knuckles sit
         float(np.radians(12.0)),
         float(np.radians(-12.0)),
@@ -93,6 +105,30 @@ class HandGeometry:
 
 
 HAND = HandGeometry()
+LOW_OBJECT_M = 0.035  # objects lower than this get the low closing path (geometry_for)
+# The low closing path (geometry_for): base angle (deg) -> the distal link's angle from the
+# vertical (deg). Open at rest as the BH8 coupling; coming down until the fingertip is at mid-
+# height of a 3 cm object (8 deg); then, the distal link slanting down-inward, the tip moves
+# inward at that height (the two-link inverse kinematics of a tip at 15 mm, 40 to 64 mm from the
+# knuckle, gives 131 deg at base 8 deg and 120 deg at 34 deg), and on at that slope.
+LOW_PATH_DEG = ((-45.0, 0.0, 8.0, 34.0, 135.0), (50.0, 100.0, 131.0, 120.0, 77.0))
+
+
+def geometry_for(spec: ObjectSpec, geom: HandGeometry = HAND) -> HandGeometry:
+    """The hand that squeezes ``spec``: ``geom`` itself for objects at least ``LOW_OBJECT_M``
+    tall; for lower ones (towel, toy) the low closing path ``LOW_PATH_DEG``: the fingers come
+    down to the object's mid-height, then close sideways over the palm, the fingertips pressing
+    the object's side.
+
+    Departure: a BH8-280 has one coupling (a distal link closes with its inner link; with its
+    breakaway clutch, on past a blocked inner link). Position-controlled here, the low path
+    stands for a grasp that sets the distal joints apart: with the BH8 coupling the fingertips
+    of this shorter-linked hand meet the palm 2.5-3.5 mm into a 3 cm tall object.
+    """
+    if spec.size_m[2] >= LOW_OBJECT_M:
+        return geom
+    base, distal = (tuple(float(np.radians(v)) for v in row) for row in LOW_PATH_DEG)
+    return dataclasses.replace(geom, distal_path=(base, distal))
 
 
 def _xp(a):
@@ -138,7 +174,11 @@ def finger_boxes(joints, geom: HandGeometry = HAND):
     joints = xp.asarray(joints, xp.float32)
     az = finger_azimuths(joints[..., 0], geom)  # [..., 3]
     base = joints[..., 1:4]  # [..., 3]
-    distal = base + geom.coupling_offset_rad + geom.coupling_ratio * base
+    if geom.distal_path is None:
+        distal = base + geom.coupling_offset_rad + geom.coupling_ratio * base
+    else:
+        knots, values = (xp.asarray(v, xp.float32) for v in geom.distal_path)
+        distal = xp.interp(base, knots, values)
     inward = xp.stack([-xp.cos(az), -xp.sin(az), xp.zeros_like(az)], -1)  # [...,3,3]
     up = xp.broadcast_to(xp.asarray([0.0, 0.0, 1.0], xp.float32), inward.shape)
     tangent = xp.cross(up, inward)  # width axis
@@ -219,6 +259,20 @@ def _half_extent_along(spec: ObjectSpec, azimuth: float) -> float:
     return float(1.0 / np.sqrt((c / hx) ** 2 + (s / hy) ** 2))
 
 
+def _above_palm_count(bases: np.ndarray, spread: float, geom: HandGeometry, clearance_m: float):
+    """How many of the increasing base angles ``bases``, from the first on, keep every finger's
+    distal link (all eight box corners) at least ``clearance_m`` above the palm plane."""
+    joints = np.zeros((bases.size, N_MOTORS))
+    joints[:, 0] = spread
+    joints[:, 1:] = bases[:, None]
+    centres, rots, half = finger_boxes(joints, geom)
+    unit = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T
+    corners = centres[:, :, 1, None, :] + np.einsum("kj,nfij->nfki", unit * half[1], rots[:, :, 1])
+    low = corners[..., 2].min(axis=(-1, -2))  # [N]
+    bad = np.nonzero(low < clearance_m)[0]
+    return int(bad[0]) if bad.size else bases.size
+
+
 @dataclass(frozen=True)
 class TrajectoryConfig:
     """Section 3.2.2 trajectory settings. Phases are fractions of the trajectory's frames."""
@@ -231,6 +285,11 @@ class TrajectoryConfig:
     release_frac: float = 0.20  # the rest of the frames: open, recovering
     depth_min_frac: float = 0.50  # shallowest squeeze, fraction of the half-extent
     depth_max_frac: float = 0.80  # deepest squeeze
+    palm_clearance_m: float = 0.5e-3  # the distal links stay this far above the palm
+    # Low objects (geometry_for): pressed from the side at mid-height, the whole cross-section
+    # gives way, so a shallower push squeezes as much as the deep one into a sponge.
+    low_depth_min_frac: float = 0.28
+    low_depth_max_frac: float = 0.40
 
 
 def final_configuration(
@@ -245,14 +304,16 @@ def final_configuration(
     spread = np.radians(thesis_deg[0])
     az = np.asarray(finger_azimuths(spread, geom))
     bases = np.linspace(geom.rest_base_rad, geom.max_base_rad, 321)
+    bases = bases[: _above_palm_count(bases, spread, geom, cfg.palm_clearance_m)]
     final = np.zeros(N_MOTORS)
     final[0] = spread
     for f in range(N_FINGERS):
         frac = (thesis_deg[1 + f] + 90) / 180
         # Deep pushes along a long side are capped at the short sides' scale (0.035 m).
-        target = min(_half_extent_along(spec, az[f]), 0.035) * (
-            cfg.depth_min_frac + frac * (cfg.depth_max_frac - cfg.depth_min_frac)
-        )
+        lo, hi = cfg.depth_min_frac, cfg.depth_max_frac
+        if spec.size_m[2] < LOW_OBJECT_M:
+            lo, hi = cfg.low_depth_min_frac, cfg.low_depth_max_frac
+        target = min(_half_extent_along(spec, az[f]), 0.035) * (lo + frac * (hi - lo))
         joints = np.zeros((bases.size, N_MOTORS))
         joints[:, 0] = spread
         joints[:, 1 + f] = bases

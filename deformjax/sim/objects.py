@@ -58,8 +58,11 @@ class ObjectSpec:
     shape: "sphere", "box" or "cylinder" (elliptic cylinder lying along y).
     size_m: (x, y, z) extent of the stress-free shape (for the sphere 2r in every axis).
     lattice: particle counts (nx, ny, nz).
-    color_rgb: the uniform object color (uint8 RGB) the perception stage segments.
+    color_rgb: the object's color (uint8 RGB) the perception stage segments: the flat renderer's
+        uniform color, and the base the texture modulates in brightness.
     flying_pixel_rate: fraction of depth-edge pixels that become flying pixels (towel: fibres).
+    texture: the surface pattern the renderer paints (:mod:`deformjax.sim.texture`): "pores"
+        (foam), "weave" (textile), "print" (printed fabric), "mottle" (printed plastic).
     """
 
     name: str
@@ -70,6 +73,7 @@ class ObjectSpec:
     material: Material
     flying_pixel_rate: float = 0.15
     description: str = ""
+    texture: str = "pores"
 
 
 SPECS: dict[str, ObjectSpec] = {
@@ -87,6 +91,7 @@ SPECS: dict[str, ObjectSpec] = {
             density_kg_m3=60.0,
         ),
         description="inflatable plastic ball, r = 0.05 m: stiff skin, volume held by the air",
+        texture="mottle",
     ),
     "large_sponge": ObjectSpec(
         "large_sponge",
@@ -133,6 +138,7 @@ SPECS: dict[str, ObjectSpec] = {
         ),
         flying_pixel_rate=0.45,
         description="rolled textile towel 0.08 x 0.05 x 0.03 m (cylindrical wrap, axis along y)",
+        texture="weave",
     ),
     "toy": ObjectSpec(
         "toy",
@@ -148,6 +154,7 @@ SPECS: dict[str, ObjectSpec] = {
             density_kg_m3=80.0,
         ),
         description="stuffed toy 0.09 x 0.05 x 0.03 m (cylindrical, axis along y)",
+        texture="print",
     ),
 }
 
@@ -166,14 +173,16 @@ def _unit_lattice(lattice: tuple[int, int, int]) -> np.ndarray:
     return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)  # [nx, ny, nz, 3]
 
 
-def rest_positions(spec: ObjectSpec) -> np.ndarray:
-    """Stress-free particle positions [nx, ny, nz, 3] (world frame, m), bottom on z = 0.
+def shape_map(spec: ObjectSpec, unit: np.ndarray) -> np.ndarray:
+    """Unit-lattice coordinates [..., 3] (each in [-1, 1]) -> stress-free world points [..., 3] (m).
 
-    Box: a regular lattice. Cylinder: each (x, z) cross-section is the square mapped to an
+    Box: the identity, scaled. Cylinder: each (x, z) cross-section is the square mapped to an
     ellipse with the area-friendly map (u sqrt(1 - w^2/2), w sqrt(1 - u^2/2)). Sphere: the cube
-    mapped to the ball with the analogous 3-D map, so the lattice's faces are the sphere.
+    mapped to the ball with the analogous 3-D map, so the lattice's faces are the sphere. The
+    renderer's texture atlas uses the same map, so a texel and a particle agree on where they
+    sit in the object.
     """
-    u = _unit_lattice(spec.lattice)
+    u = np.asarray(unit, np.float64)
     a, b, c = u[..., 0], u[..., 1], u[..., 2]
     half = np.asarray(spec.size_m) / 2.0
     if spec.shape == "box":
@@ -193,7 +202,13 @@ def rest_positions(spec: ObjectSpec) -> np.ndarray:
         raise ValueError(f"unknown shape {spec.shape!r}")
     x = m * half
     x[..., 2] += half[2]
-    return x.astype(np.float32)
+    return x
+
+
+def rest_positions(spec: ObjectSpec) -> np.ndarray:
+    """Stress-free particle positions [nx, ny, nz, 3] (world frame, m), bottom on z = 0: the
+    regular unit lattice through :func:`shape_map`."""
+    return shape_map(spec, _unit_lattice(spec.lattice)).astype(np.float32)
 
 
 def surface_triangles(lattice: tuple[int, int, int]) -> np.ndarray:

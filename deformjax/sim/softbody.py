@@ -104,7 +104,7 @@ def _pair_slices(offset):
 
 def _pad_widths(sl, shape):
     pads = []
-    for s, n in zip(sl, shape):
+    for s, _ in zip(sl, shape, strict=True):
         if s.start == 1:
             pads.append((1, 0))
         elif s.stop == -1:
@@ -172,7 +172,7 @@ def _lattice_corrections(x, params: SolverParams, lattice, dt):
     w = 1.0 / params.particle_mass_kg
     alpha = params.edge_compliance / (dt * dt)
     total = jnp.zeros_like(g)
-    for off, rest_len in zip(OFFSETS, params.rest_lengths):
+    for off, rest_len in zip(OFFSETS, params.rest_lengths, strict=True):
         sa, sb = _pair_slices(off)
         d = g[sa] - g[sb]
         dist = jnp.sqrt(jnp.sum(d * d, axis=-1) + 1e-18)
@@ -291,8 +291,10 @@ def substep(
     dt,
     use_volume: bool = True,
     lattice_iterations: int = 3,
+    hand: hand_mod.HandGeometry = hand_mod.HAND,
 ):
-    """One XPBD substep with the hand at motor angles ``joints [4]`` (``joints_prev`` one before)."""
+    """One XPBD substep with the hand at motor angles ``joints [4]`` (``joints_prev``: one
+    substep before)."""
     x0, v = state
     v = v + dt * jnp.array([0.0, 0.0, -GRAVITY_M_S2], jnp.float32)
     x = x0 + dt * v
@@ -317,8 +319,8 @@ def substep(
     stick = jnp.minimum(1.0, params.friction * pen[:, None] / slide_len)
     x = jnp.where((pen > 0)[:, None], x - slide * stick, x).at[:, 2].max(0.0)
     # Fingers.
-    c, r, h = hand_mod.finger_boxes(joints)
-    cp, rp, _ = hand_mod.finger_boxes(joints_prev)
+    c, r, h = hand_mod.finger_boxes(joints, hand)
+    cp, rp, _ = hand_mod.finger_boxes(joints_prev, hand)
     x, near = _box_push(
         x,
         x0,
@@ -333,7 +335,8 @@ def substep(
 
 
 @partial(
-    jax.jit, static_argnames=("lattice", "substeps", "dt_s", "use_volume", "lattice_iterations")
+    jax.jit,
+    static_argnames=("lattice", "substeps", "dt_s", "use_volume", "lattice_iterations", "hand"),
 )
 def simulate_frames(
     state: SoftBodyState,
@@ -345,6 +348,7 @@ def simulate_frames(
     dt_s: float = 1 / 30,
     use_volume: bool = True,
     lattice_iterations: int = 3,
+    hand: hand_mod.HandGeometry = hand_mod.HAND,
 ):
     """Advance over frames: ``joints [T, 4]`` are the hand's motor angles at the end of each frame,
     ``joints_before [4]`` at the start of the first. Returns (final state, positions [T, P, 3],
@@ -359,7 +363,9 @@ def simulate_frames(
             st, jp = c
             a = (k + 1.0) / substeps
             j = j_start + a * (j_end - j_start)
-            st, contact = substep(st, j, jp, params, lattice, dt, use_volume, lattice_iterations)
+            st, contact = substep(
+                st, j, jp, params, lattice, dt, use_volume, lattice_iterations, hand
+            )
             return (st, j), contact
 
         (st, _), contacts = jax.lax.scan(

@@ -36,7 +36,8 @@ N_PREVIEW = 5
 
 
 def preview_ids(frames: int, previews: int = N_PREVIEW) -> np.ndarray:
-    """The frame indices kept as preview frames: ``previews`` evenly spaced, first and last included."""
+    """The frame indices kept as preview frames: ``previews`` evenly spaced, first and last
+    included."""
     return np.unique(np.linspace(0, frames - 1, min(previews, frames)).round().astype(int))
 
 

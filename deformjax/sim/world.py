@@ -18,17 +18,20 @@ from __future__ import annotations
 import functools
 from collections.abc import Iterator
 from dataclasses import dataclass, field, fields
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from deformjax.geometry import rotation_to_quaternion
 from deformjax.sim import hand as hand_mod
 from deformjax.sim import render as render_mod
 from deformjax.sim import softbody
 from deformjax.sim.camera import CAMERA, DEPTH_SCALE_M
 from deformjax.sim.markers import MARKER_IDS, MARKER_SIDE_M
-from deformjax.sim.objects import OBJECTS, get_spec, rest_positions, surface_triangles
+from deformjax.sim.objects import OBJECTS, ObjectSpec, get_spec, rest_positions
+from deformjax.sim.texture import surface_material
 
 DT_S = 1.0 / 30.0
 SUBSTEPS = 10
@@ -85,9 +88,8 @@ class Trajectory:
 
 
 def concatenate(chunks: list[Trajectory]) -> Trajectory:
-    """Join chunks (in order) into one :class:`Trajectory` (a single chunk is returned as is:
-    copying
-    40 rendered frames costs ~5 ms per frame)."""
+    """Join chunks (in order) into one :class:`Trajectory` (a single chunk is returned as is,
+    not copied: its rendered frames are most of its memory)."""
     if len(chunks) == 1:
         return chunks[0]
     first = chunks[0]
@@ -101,41 +103,12 @@ def concatenate(chunks: list[Trajectory]) -> Trajectory:
     return Trajectory(**out)
 
 
-def rotation_to_quaternion(r: np.ndarray) -> np.ndarray:
-    """Rotation matrices [..., 3, 3] -> unit quaternions [..., 4] (w, x, y, z), w >= 0."""
-    r = np.asarray(r, np.float64)
-    m00, m11, m22 = r[..., 0, 0], r[..., 1, 1], r[..., 2, 2]
-    q = np.stack(
-        [
-            np.sqrt(np.maximum(0, 1 + m00 + m11 + m22)) / 2,
-            np.sqrt(np.maximum(0, 1 + m00 - m11 - m22)) / 2,
-            np.sqrt(np.maximum(0, 1 - m00 + m11 - m22)) / 2,
-            np.sqrt(np.maximum(0, 1 - m00 - m11 + m22)) / 2,
-        ],
-        -1,
+def fingertip_poses(joints: np.ndarray, hand: hand_mod.HandGeometry = hand_mod.HAND) -> np.ndarray:
+    """Marker poses [T, 3, 7] (camera frame: centre m, quaternion w, x, y, z) for joints [T, 4]
+    of the hand ``hand``."""
+    centre_w, frame_w = (
+        np.asarray(a, np.float64) for a in hand_mod.marker_poses_world(joints, hand)
     )
-    q[..., 1] = np.copysign(q[..., 1], r[..., 2, 1] - r[..., 1, 2])
-    q[..., 2] = np.copysign(q[..., 2], r[..., 0, 2] - r[..., 2, 0])
-    q[..., 3] = np.copysign(q[..., 3], r[..., 1, 0] - r[..., 0, 1])
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
-
-
-def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
-    """Unit quaternions [..., 4] (w, x, y, z) -> rotation matrices [..., 3, 3]."""
-    w, x, y, z = np.moveaxis(np.asarray(q, np.float64), -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )
-
-
-def fingertip_poses(joints: np.ndarray) -> np.ndarray:
-    """Marker poses [T, 3, 7] (camera frame: centre m, quaternion w, x, y, z) for joints [T, 4]."""
-    centre_w, frame_w = (np.asarray(a, np.float64) for a in hand_mod.marker_poses_world(joints))
     flip = np.diag([1.0, -1.0, -1.0])
     centre = (centre_w - CAMERA.position_world) @ flip
     frame = np.einsum("ij,...jk->...ik", flip, frame_w)
@@ -145,10 +118,13 @@ def fingertip_poses(joints: np.ndarray) -> np.ndarray:
 def scene_metadata(object_name: str) -> dict:
     """What a perception stage needs without guessing (plain Python/NumPy values).
 
-    object_rgb / object_hsv (OpenCV HSV: H 0-179, S, V 0-255) of the uniform object color;
+    object_rgb / object_hsv (OpenCV HSV: H 0-179, S, V 0-255) of the object color (the base its
+    texture modulates in brightness);
     depth_range_m (near, far): a depth crop that keeps the object and drops the palm (3 mm above
     it) and the table; box_cam_m: [2, 3] camera-frame box (min, max corner) the object stays
-    in; palm_depth_m; marker facts; camera pose (world -> camera rotation and camera position).
+    in; palm_depth_m; marker facts; camera pose (world -> camera rotation and camera position);
+    hand_coupling: the distal-joint coupling of the hand that squeezes this object
+    (:func:`deformjax.sim.hand.geometry_for`).
     """
     import cv2
 
@@ -174,6 +150,10 @@ def scene_metadata(object_name: str) -> dict:
         "marker_dictionary": "DICT_5X5_50",
         "camera_rotation_world_to_camera": CAMERA.rotation_world_to_camera.tolist(),
         "camera_position_world_m": CAMERA.position_world.tolist(),
+        "hand_coupling": {
+            "offset_rad": hand_mod.geometry_for(spec).coupling_offset_rad,
+            "ratio": hand_mod.geometry_for(spec).coupling_ratio,
+        },
         "n_particles": int(np.prod(spec.lattice)),
         "lattice": list(spec.lattice),
     }
@@ -183,24 +163,39 @@ def _uses_volume(spec) -> bool:
     return spec.material.volume_compliance is not None
 
 
+class ObjectData(NamedTuple):
+    """Everything static about one object's world: its spec, solver data, render scene, raster
+    tile (px), textured-shading window (width, height px) and the hand that squeezes it."""
+
+    spec: ObjectSpec
+    params: softbody.SolverParams
+    scene: render_mod.Scene
+    tile: int
+    window: tuple[int, int]
+    hand: hand_mod.HandGeometry
+
+
 @functools.cache
-def _object_data(object_name: str):
+def object_data(object_name: str) -> ObjectData:
+    """The :class:`ObjectData` of ``object_name`` (built once per process)."""
     spec = get_spec(object_name)
     params = softbody.make_params(spec)
-    tris = surface_triangles(spec.lattice)
-    # The bottom face lies on the palm and is never seen from above: not rendered.
-    n_bottom = 2 * (spec.lattice[0] - 1) * (spec.lattice[1] - 1)
-    visible = np.concatenate([tris[:n_bottom], tris[2 * n_bottom :]])
-    scene = render_mod.make_scene(visible, spec.color_rgb, spec.flying_pixel_rate)
-    tile = render_mod.tile_size(rest_positions(spec).reshape(-1, 3), visible)
-    return spec, params, scene, tile
+    # The rendered surface: the lattice's faces less the bottom one (it lies on the palm and is
+    # never seen from above), with the object's texture.
+    material = surface_material(spec)
+    scene = render_mod.make_scene(material, spec.color_rgb, spec.flying_pixel_rate)
+    rest = rest_positions(spec).reshape(-1, 3)
+    tile = render_mod.tile_size(rest, material.triangles)
+    window = render_mod.shade_window(rest)
+    return ObjectData(spec, params, scene, tile, window, hand_mod.geometry_for(spec))
 
 
 @functools.lru_cache(maxsize=8)
 def _settled(object_name: str, rest_joints: tuple, chunk: int) -> softbody.SoftBodyState:
     """The object after settling on the palm with the hand open: ``SETTLE_FRAMES`` rounded up to
     whole chunks, so settling reuses the chunk's compiled solver (one compilation per object)."""
-    spec, params, _, _ = _object_data(object_name)
+    data = object_data(object_name)
+    spec, params = data.spec, data.params
     state = softbody.initial_state(params)
     j = jnp.asarray(rest_joints, jnp.float32)
     for _ in range(-(-SETTLE_FRAMES // chunk)):
@@ -213,6 +208,7 @@ def _settled(object_name: str, rest_joints: tuple, chunk: int) -> softbody.SoftB
             SUBSTEPS,
             DT_S,
             _uses_volume(spec),
+            hand=data.hand,
         )
     return state
 
@@ -236,19 +232,26 @@ def stream(
     render: bool = True,
     noise: bool = True,
     n_cloud: int = N_CLOUD,
+    shading: str = "textured",
 ) -> Iterator[Trajectory]:
     """Yield the trajectory as :class:`Trajectory` chunks of ``chunk`` frames (the last may be
     shorter).
 
     ``render=False`` skips images, masks and clouds (physics and poses only). ``noise=False``
-    renders the noise-free sensor (for tests and for reference depth).
+    renders the noise-free sensor (for tests and for reference depth). ``shading``: "textured"
+    (the object's material texture, smooth Lambert + specular lighting) or "flat" (its uniform
+    colour, one shade per triangle: the untextured reference; see
+    :func:`deformjax.sim.render.render_frame`).
     """
     _check(object_name, frames, chunk)
-    spec, params, scene, tile = _object_data(object_name)
-    joints = hand_mod.make_trajectory(spec, seed, frames)
+    if shading not in render_mod.SHADINGS:
+        raise ValueError(f"shading={shading!r}; choose one of {', '.join(render_mod.SHADINGS)}")
+    data = object_data(object_name)
+    spec, params, scene = data.spec, data.params, data.scene
+    joints = hand_mod.make_trajectory(spec, seed, frames, data.hand)
     state = _settled(object_name, tuple(float(v) for v in joints[0]), int(chunk))
     key = jax.random.key(np.uint32(seed))
-    tips = fingertip_poses(joints)
+    tips = fingertip_poses(joints, data.hand)
     meta = scene_metadata(object_name)
     flip = np.array([1.0, -1.0, -1.0], np.float32)
     prev = jnp.asarray(joints[0])
@@ -258,7 +261,15 @@ def stream(
         j_pad = np.concatenate([j, np.repeat(j[-1:], chunk - n, 0)]) if n < chunk else j
         j_pad = jnp.asarray(j_pad)
         new_state, pos, contact = softbody.simulate_frames(
-            state, j_pad, prev, params, spec.lattice, SUBSTEPS, DT_S, _uses_volume(spec)
+            state,
+            j_pad,
+            prev,
+            params,
+            spec.lattice,
+            SUBSTEPS,
+            DT_S,
+            _uses_volume(spec),
+            hand=data.hand,
         )
         if n < chunk:  # re-run the real frames only, so the padded tail never advances the state
             new_state = None
@@ -280,7 +291,17 @@ def stream(
         )
         if render:
             keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(start, start + chunk))
-            fr = render_mod.render_frames(pos, j_pad, keys, scene, noise, tile)
+            fr = render_mod.render_frames(
+                pos,
+                j_pad,
+                keys,
+                scene,
+                noise,
+                data.tile,
+                shading,
+                window=data.window,
+                hand=data.hand,
+            )
             surface = np.asarray(fr.surface_depth)[:n]
             clouds = [
                 render_mod.visible_cloud(
@@ -308,10 +329,13 @@ def simulate(
     chunk: int = 40,
     noise: bool = True,
     n_cloud: int = N_CLOUD,
+    shading: str = "textured",
 ) -> Trajectory:
     """Simulate (and render) one squeeze-and-release trajectory of ``object_name``.
 
     Returns a :class:`Trajectory` (see its docstring for fields and units). 800 rendered frames
     take ~1.8 GB; use :func:`stream` to process them chunk by chunk.
     """
-    return concatenate(list(stream(object_name, seed, frames, chunk, render, noise, n_cloud)))
+    return concatenate(
+        list(stream(object_name, seed, frames, chunk, render, noise, n_cloud, shading))
+    )

@@ -1,0 +1,207 @@
+"""Look at a run: write a Rerun recording (.rrd) of PATH on a frame timeline, and an overlay video.
+
+PATH is a synthetic trajectory file (``deformjax simulate``), a track file (``deformjax track``),
+a recording (ROS bag, RGB-D folder, video, image folder, a real side-view folder of
+``shared/real``) with ``--track`` its track file, or a ``deformjax reproduce`` output folder
+(``--trajectory OBJECT/SEED`` picks one; default its first test trajectory). The recording holds
+the colour and depth frames with the camera's pinhole model, the object mask, the point cloud,
+the graph (nodes coloured by slot id, edges as line strips), the fingertip poses and contact
+edges, the material ground truth (synthetic) and the rollouts beside the observation (per model
+and T; ``--model`` rolls a trained model out over the track). ``--spawn`` opens the Rerun viewer,
+``--serve`` serves the web viewer on localhost; ``--video out.mp4`` writes the graph drawn on the
+colour frames. Needs the optional extra ``viz``: ``pip install -e ".[viz]"``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from deformjax.commands._safety import UsageError, add_force_argument, check_outputs, int_at_least
+
+
+def add_video_argument(p: argparse.ArgumentParser) -> None:
+    """``--video OUT.mp4``, shared by the commands that write overlay videos."""
+    p.add_argument(
+        "--video",
+        default=None,
+        metavar="OUT.mp4",
+        help="also write an overlay video: the graph drawn on the colour frames (mp4v)",
+    )
+
+
+def check_video_output(video: str | None, inputs, force: bool) -> None:
+    """Refuse (``UsageError``) a ``--video`` that is not ``.mp4`` or would replace or land in an
+    input, or replace an existing file without ``--force``; nothing for ``None``."""
+    if video is None:
+        return
+    if Path(video).suffix.lower() != ".mp4":
+        raise UsageError(f"--video {video!r}: give an .mp4 file (MPEG-4, codec mp4v)")
+    check_outputs([video], [i for i in inputs if i is not None], force=force, flag="--video")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "path", help="trajectory file, track file, recording (with --track) or reproduce folder"
+    )
+    p.add_argument("--track", default=None, help="the track file of a recording (.npz)")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="Rerun recording to write (default: PATH's name + .rrd in the current folder)",
+    )
+    add_video_argument(p)
+    p.add_argument("--no-rrd", action="store_true", help="write only the --video, no .rrd")
+    p.add_argument(
+        "--trajectory", default=None, metavar="OBJECT/SEED", help="run folders: which trajectory"
+    )
+    p.add_argument(
+        "--model",
+        nargs="+",
+        default=[],
+        metavar="DIR",
+        help="trained model folders (deformjax train) to roll out over the track; in a run "
+        "folder its own trained models are rolled out when --period is given",
+    )
+    p.add_argument(
+        "-T",
+        "--period",
+        type=int,
+        nargs="+",
+        default=None,
+        help="observation intervals T of the rollouts (default with --model: 1 and the length)",
+    )
+    p.add_argument(
+        "--frames", type=int_at_least(1, "frames"), default=None, help="show at most N frames"
+    )
+    p.add_argument(
+        "--max-points",
+        type=int_at_least(1, "points"),
+        default=2048,
+        help="cloud and particle points logged per frame",
+    )
+    p.add_argument(
+        "--jpeg-quality",
+        type=int_at_least(1, "JPEG quality, 1..100"),
+        default=80,
+        help="JPEG quality of the colour frames (1..100)",
+    )
+    p.add_argument(
+        "--depth-stride",
+        type=int_at_least(1, "pixels"),
+        default=2,
+        help="log every N-th depth pixel (1: full resolution)",
+    )
+    p.add_argument(
+        "--depth-step-mm",
+        type=float,
+        default=1.0,
+        help="depth logged in steps of this many mm (0: the recording's own units)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the cloud subsampling")
+    viewer = p.add_mutually_exclusive_group()
+    viewer.add_argument("--spawn", action="store_true", help="open the Rerun viewer as well")
+    viewer.add_argument(
+        "--serve",
+        action="store_true",
+        help="serve the web viewer on localhost (until Ctrl-C)",
+    )
+    p.add_argument("--web-port", type=int, default=9090, help="port of the web viewer (--serve)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_force_argument(p)
+
+
+def _default_out(path: str) -> Path:
+    """``NAME.rrd`` in the current folder (never beside the data: a data folder may be shared)."""
+    p = Path(path.rstrip("/"))
+    return Path((p.name if p.is_dir() else p.stem) + ".rrd")
+
+
+def _check(args, out: Path | None) -> None:
+    inputs = [args.path, args.track]
+    if out is None and (args.serve or args.spawn):
+        raise UsageError("--serve and --spawn show the recording: leave --no-rrd out")
+    if args.jpeg_quality > 100:
+        raise UsageError(f"--jpeg-quality must be in 1..100, got {args.jpeg_quality}")
+    if not args.depth_step_mm >= 0:
+        raise UsageError(f"--depth-step-mm must be >= 0, got {args.depth_step_mm}")
+    if out is not None:
+        if out.suffix != ".rrd":
+            raise UsageError(f"--out {str(out)!r}: a Rerun recording file ends in .rrd")
+        check_outputs([out], [i for i in inputs if i is not None], force=args.force, flag="--out")
+    check_video_output(args.video, inputs, args.force)
+
+
+def _models(args, scene_mod, scene) -> dict[str, str]:
+    models = {Path(m).name: m for m in args.model}
+    if not models and args.period and Path(args.path, "stages").is_dir():
+        obj = scene.name.split(":", 1)[1].split("/")[0]
+        models = {k: str(v) for k, v in scene_mod.run_models(args.path, obj).items()}
+    return models
+
+
+def main(args: argparse.Namespace) -> int:
+    from deformjax.viz import scene as scene_mod
+
+    if not args.no_rrd:
+        from deformjax.viz.rerun_log import VizUnavailable, require_rerun
+
+        try:
+            require_rerun()
+        except VizUnavailable as err:
+            print(f"deformjax view: {err}", file=sys.stderr)
+            return 1
+    elif args.video is None:
+        print("deformjax view: --no-rrd needs --video (nothing to write)", file=sys.stderr)
+        return 2
+    out = None if args.no_rrd else Path(args.out) if args.out else _default_out(args.path)
+    try:
+        _check(args, out)
+    except UsageError as err:
+        print(f"deformjax view: {err}", file=sys.stderr)
+        return 2
+    try:
+        scene = scene_mod.load_scene(args.path, args.track, args.frames, args.trajectory)
+        models = _models(args, scene_mod, scene)
+        if models:
+            periods = args.period or sorted({1, scene.num_frames})
+            scene_mod.add_rollouts(scene, models, periods)
+        for note in scene.notes:
+            print(f"note: {note}", file=sys.stderr)
+        if out is not None:
+            from deformjax.viz.rerun_log import log_scene
+
+            stream = log_scene(  # held: the --serve server lives as long as the stream
+                scene,
+                out,
+                max_points=args.max_points,
+                jpeg_quality=args.jpeg_quality,
+                depth_stride=args.depth_stride,
+                depth_step_mm=args.depth_step_mm,
+                seed=args.seed,
+                spawn=args.spawn,
+                serve=args.serve,
+                web_port=args.web_port,
+                progress=not args.no_progress,
+            )
+            print(f"wrote {out} ({scene.num_frames} frames, {out.stat().st_size / 1e6:.1f} MB)")
+        if args.video:
+            from deformjax.viz.video import write_overlay_video
+
+            write_overlay_video(scene, args.video, progress=not args.no_progress)
+            print(f"wrote {args.video}")
+    except (ValueError, FileNotFoundError) as err:
+        print(f"deformjax view: {err}", file=sys.stderr)
+        return 1
+    if args.serve:
+        print("serving the web viewer (the address above; Ctrl-C to stop)", file=sys.stderr)
+        try:
+            import time
+
+            while True:
+                time.sleep(3600)
+        except KeyboardInterrupt:
+            pass
+        stream.disconnect()
+    return 0

@@ -1,0 +1,208 @@
+"""A relational learned simulator beyond the thesis: relative geometry on the edges.
+
+The thesis' IN and PropNet (``models.py``) see absolute camera-frame positions in every node and
+edge code, Savitzky-Golay velocities that look 4 frames ahead in training but their own outputs in
+a rollout, and min-max scaled labels. This model is built from the same blocks (``Linear``
+layers, a segment sum over incoming edges) the way learned particle simulators are (Sanchez-
+Gonzalez et al., "Learning to Simulate Complex Physics with Graph Networks", ICML 2020, "GNS";
+Battaglia et al. arXiv:1806.01261, Algorithm 1, for the edge / node updates):
+
+* inputs that do not change when the scene is translated: a node sees its velocity history and
+  its one-hot kind (object, fingertip), never its position; an edge k from sender u to receiver v
+  sees the displacement ``x_u - x_v``, its length and the relative velocity ``v_u(t) - v_v(t)``
+  (on a contact edge: the fingertip's motion against the node it presses), plus the sender's kind;
+* velocities are backward finite differences of positions, ``v(t) = (x(t) - x(t-1)) / dt``
+  (:func:`with_finite_differences`), in training and in a rollout alike, so the model's own
+  Eq. 4.2 step writes exactly the velocity it would have been given;
+* features and targets are z-scored on the training split (:func:`fit_normalisation`);
+* encode-process-decode: node and edge encoders, ``propagation_steps`` message-passing steps with
+  their own weights (GNS), each ``e_k += phi_e([e_k, h_v, h_u])``, ``h_i += phi_o([h_i,
+  sum_{k -> i} e_k])``, then a decoder to the target: the next velocity v(t+1) or the velocity
+  change v(t+1) - v(t) (``ModelConfig.target``; :func:`velocity_from_prediction` turns either into
+  v(t+1));
+* training noise as in GNS: a random walk on the velocity history of the object nodes (its newest
+  slot has std ``TrainConfig.velocity_noise_mps``) with the positions integrated from it
+  (:func:`noisy_sample`); the velocity target stays the true v(t+1), so a velocity-change target
+  is corrected for the noise in v(t).
+
+Departures from GNS: no LayerNorm (the graphs are small and the latent stays bounded in the
+measured runs); the edge displacement is in units of the z-score's per-axis standard deviation
+of the node positions (the mean cancels in a difference, so it stays translation invariant);
+the first layer of the edge update is applied as per-block products (``e W_e + (h W_v)[v] + (h
+W_u)[u]``, the receiver / sender products on the N nodes instead of the E edges), the same
+function as the concatenation. Training (:mod:`deformjax.dynamics.relational_training`) keeps the
+epoch whose validation rollouts have the lowest RMSE.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from deformjax.dynamics import graph as G
+from deformjax.dynamics.models import ModelConfig, _mlp_layers
+
+EDGE_INPUTS = 3 + 1 + 3 + 2  # displacement, distance, relative velocity, sender's one-hot
+_TINY = 1e-12  # inside the distance's square root: a zero-length (padded) edge has a gradient
+
+
+def with_finite_differences(traj: G.Trajectory) -> G.Trajectory:
+    """``traj`` with its velocities replaced by backward finite differences of its positions.
+
+    ``v(t) = (x(t) - x(t-1)) / dt`` where the node is present at t and t-1, else 0 (a slot that
+    appears at t has no past; frame 0 has none either). Then ``x(t+1) = x(t) + dt v(t+1)``
+    (Eq. 4.2) holds exactly for every label, and a rollout's history holds the same kind of
+    velocity as the training samples. Works on one trajectory [T, N, 3] or a stack [B, T, N, 3].
+    """
+    pos = np.asarray(traj.positions, np.float64)
+    mask = np.asarray(traj.node_mask, bool)
+    vel = np.zeros_like(pos)
+    dt_s = np.asarray(traj.dt_s, np.float64)
+    vel[..., 1:, :, :] = np.diff(pos, axis=-3) / dt_s.reshape(dt_s.shape + (1, 1, 1))
+    ok = np.zeros_like(mask)
+    ok[..., 1:, :] = mask[..., 1:, :] & mask[..., :-1, :]
+    return traj._replace(velocities=np.where(ok[..., None], vel, 0.0).astype(np.float32))
+
+
+def split_features(nodes: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Node features [N, F] (Section 4.1's layout) -> positions [N, 3], velocity history
+    [N, 3 (H+1)] (newest first) and the one-hot kind [N, 2]."""
+    return nodes[:, :3], nodes[:, 3:-2], nodes[:, -2:]
+
+
+def _relu_mlp(layers, x):
+    """ReLU between the layers, none after the last."""
+    for layer in layers[:-1]:
+        x = nn.relu(layer(x))
+    return layers[-1](x)
+
+
+class RelationalSimulator(nn.Module):
+    """The relational model on a :class:`~deformjax.dynamics.graph.Graph` with normalised
+    features (module docstring); returns the normalised target [N, 3] (padded nodes: 0)."""
+
+    cfg: ModelConfig
+
+    def setup(self):
+        c = self.cfg
+        L = c.effect
+        self.node_encoder = _mlp_layers(c.node_encoder, c.node_features - 3, "node_encoder")
+        self.edge_encoder = _mlp_layers(c.relation_encoder, EDGE_INPUTS, "edge_encoder")
+        steps = range(c.propagation_steps)
+        self.edge_updates = [_mlp_layers((L, L), 3 * L, f"edge_update{k}") for k in steps]
+        self.node_updates = [_mlp_layers((L, L), 2 * L, f"node_update{k}") for k in steps]
+        self.decoder = _mlp_layers(c.decoder_hidden + (c.out_features,), L, "decoder")
+
+    def __call__(self, graph: G.Graph) -> jax.Array:
+        L = self.cfg.effect
+        s, r = graph.senders, graph.receivers
+        N = graph.nodes.shape[0]
+        r_sum = jnp.where(graph.edge_mask, r, N)  # masked edges: dropped by the segment sum
+        pos, vel, kind = split_features(graph.nodes)
+        h = _relu_mlp(self.node_encoder, jnp.concatenate([vel, kind], axis=-1))
+        d = pos[s] - pos[r]
+        dist = jnp.sqrt(jnp.sum(d * d, axis=-1, keepdims=True) + _TINY)
+        e = _relu_mlp(
+            self.edge_encoder, jnp.concatenate([d, dist, vel[s, :3] - vel[r, :3], kind[s]], -1)
+        )
+        for (e1, e2), (n1, n2) in zip(self.edge_updates, self.node_updates, strict=True):
+            pre = e1.block(e, 0, L, bias=True) + e1.block(h, L, 2 * L)[r]
+            e = e + e2(nn.relu(pre + e1.block(h, 2 * L, 3 * L)[s]))
+            agg = jax.ops.segment_sum(e, r_sum, num_segments=N)
+            h = h + n2(nn.relu(n1.block(h, 0, L, bias=True) + n1.block(agg, L, 2 * L)))
+        y = _relu_mlp(self.decoder, h)
+        return y * graph.node_mask[:, None].astype(y.dtype)
+
+
+def velocity_from_prediction(
+    model_cfg: ModelConfig, norm: G.Normalisation, raw_graph: G.Graph, prediction: jax.Array
+) -> jax.Array:
+    """v(t+1) [N, 3] (m/s) from a model's normalised output on ``raw_graph`` (SI features):
+    the denormalised target, plus v(t) for a velocity-change target."""
+    target = G.denormalise_targets(norm, prediction)
+    if model_cfg.target == "acceleration":
+        return target + split_features(raw_graph.nodes)[1][:, :3]
+    return target
+
+
+# ----------------------------------------------------------------------------------------------
+# Samples, noise and normalisation
+
+
+def _history(velocities: jax.Array, t, history: int) -> jax.Array:
+    """Velocities [N, H+1, 3] of frames t, t-1, ..., t-H (frames before 0 repeat frame 0)."""
+    return jnp.swapaxes(velocities[jnp.maximum(t - jnp.arange(history + 1), 0)], 0, 1)
+
+
+def noisy_sample(
+    trajs: G.Trajectory,
+    i,
+    t,
+    key,
+    noise_mps: float,
+    cfg: G.GraphConfig,
+    num_object: int,
+    target: str,
+):
+    """Raw graph of frame ``t`` of stacked trajectory ``i`` with GNS's random-walk noise on the
+    object nodes, and its target [N, 3] and label mask [N].
+
+    trajs: stacked finite-difference trajectories [B, T, N, ...]. The noise on the H+1 history
+    velocities is a random walk from the oldest slot to the newest (steps of std
+    ``noise_mps / sqrt(H+1)``); the position at t moves by ``dt`` times its sum, as if the noisy
+    velocities had been integrated. The target is the true v(t+1) (``"velocity"``), or
+    ``v(t+1) - noisy v(t)`` (``"acceleration"``): the change that lands on the true next
+    velocity."""
+    H1 = cfg.history + 1
+    pos, mask = trajs.positions[i, t], trajs.node_mask[i, t]
+    hist = _history(trajs.velocities[i], t, cfg.history)
+    N = pos.shape[0]
+    noisy = ((jnp.arange(N) < num_object) & mask).astype(pos.dtype)[:, None, None]
+    steps = noise_mps / np.sqrt(H1) * jax.random.normal(key, hist.shape, hist.dtype)
+    walk = jnp.cumsum(steps[:, ::-1], axis=1)[:, ::-1] * noisy  # newest slot: the whole walk
+    hist = hist + walk
+    pos = pos + trajs.dt_s[i] * jnp.sum(walk, axis=1)
+    graph = G.assemble_graph(
+        pos,
+        hist,
+        mask,
+        trajs.object_senders[i, t],
+        trajs.object_receivers[i, t],
+        trajs.object_edge_mask[i, t],
+        num_object,
+        cfg.contact_radius_m,
+    )
+    y = trajs.velocities[i, t + 1]
+    if target == "acceleration":
+        y = y - hist[:, 0]
+    label_mask = mask & trajs.node_mask[i, t + 1] & (jnp.arange(N) < num_object)
+    return graph, y, label_mask
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "num_object", "target"))
+def _all_samples(trajs: G.Trajectory, cfg: G.GraphConfig, num_object: int, target: str):
+    """Noise-free samples of every frame 0..T-2 of every stacked trajectory: graphs [B, T-1,...]."""
+    B, T = trajs.positions.shape[:2]
+    key = jax.random.key(0)  # unused: zero noise
+
+    def one(i, t):
+        return noisy_sample(trajs, i, t, key, 0.0, cfg, num_object, target)
+
+    ii, tt = jnp.meshgrid(jnp.arange(B), jnp.arange(T - 1), indexing="ij")
+    return jax.vmap(jax.vmap(one))(ii, tt)
+
+
+def fit_normalisation(
+    trajs: G.Trajectory, cfg: G.GraphConfig, num_object: int, target: str
+) -> G.Normalisation:
+    """The z-score of the node features and of the target over every frame of the stacked
+    (training) finite-difference trajectories ``trajs`` (``graph.fit_normalisation``)."""
+    graphs, y, m = _all_samples(trajs, cfg, num_object, target)
+    nodes, node_mask, y, m = (
+        np.asarray(a).reshape(-1, *a.shape[3:]) for a in (graphs.nodes, graphs.node_mask, y, m)
+    )
+    return G.fit_normalisation(nodes, node_mask, y, m, kind="standard")

@@ -1,0 +1,324 @@
+"""Training of the relational model (:mod:`deformjax.dynamics.relational`), beyond the thesis.
+
+``training.train`` hands a ``ModelConfig(kind="relational")`` here. What differs from IN /
+PropNet's training, and why:
+
+* samples are built inside the jitted step from the dataset's trajectories with finite-difference
+  velocities (:func:`relational.noisy_sample`), not read from the dataset's precomputed
+  Savitzky-Golay graphs, so every step draws fresh random-walk noise on the positions;
+* the features and the target are z-scored on the training trajectories
+  (:func:`relational.fit_normalisation`) whatever ``TrainConfig.normalisation`` says: the
+  normalisation is part of the model;
+* the epoch kept is the one whose validation rollouts (a fresh observation every
+  ``VAL_PERIOD_FRAMES`` frames, the rollout of :func:`deformjax.dynamics.rollout`) have the
+  lowest mean RMSE; ``TrainConfig.select_by`` does not apply. The plateau is fed the single-step
+  validation MSE, as in the thesis.
+
+The rest is shared with ``training``: Adam with the plateau scale, a ``lax.scan`` over a chunk of
+steps per call, orbax checkpoints after every epoch in the layout ``training.load_model`` reads
+(so ``deformjax rollout`` and the pipeline load a relational run like any other), ``resume``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import orbax.checkpoint as ocp
+
+from deformjax.dynamics import graph as G
+from deformjax.dynamics import models, relational, rollouts
+from deformjax.dynamics import training as TR
+
+VAL_PERIOD_FRAMES = 50  # frames between fresh observations in the validation rollouts
+
+
+class TrainState(NamedTuple):
+    """What a checkpoint holds (the keys ``training.load_model`` restores): parameters, the best
+    epoch's parameters, Adam's state and the plateau's state."""
+
+    params: dict
+    best_params: dict
+    opt_state: optax.OptState
+    plateau: optax.OptState
+
+
+def _stack(dataset, split: str) -> G.Trajectory:
+    """The split's trajectories with finite-difference velocities, stacked [B, T, N, ...]."""
+    trajs = [dataset.trajectories[i] for i in dataset.split[split]]
+    shapes = {tuple(a.shape for a in tr) for tr in trajs}
+    if len(shapes) != 1:
+        raise ValueError(
+            f"the relational model trains on trajectories of one shape; the {split} split has "
+            f"{len(shapes)} different ones (frames, node slots or edge capacity differ)"
+        )
+    stacked = G.stack_trajectories(trajs)
+    # the node layout is static (an argument of the jitted functions), not a traced array
+    static = np.zeros(len(trajs), np.int32)
+    return relational.with_finite_differences(stacked)._replace(num_object=static)
+
+
+def _batch_loss(model_cfg, gcfg, num_object, noise_mps, params, norm, trajs, ii, tt, key):
+    """(normalised MSE, MSE in target units^2, label count) of samples (ii, tt) [B]."""
+    keys = jax.random.split(key, ii.shape[0])
+
+    def sample(i, t, k):
+        return relational.noisy_sample(
+            trajs, i, t, k, noise_mps, gcfg, num_object, model_cfg.target
+        )
+
+    graphs, y, m = jax.vmap(sample)(ii, tt, keys)
+    pred = models.apply(model_cfg, params, G.normalise_graph(norm, G.concatenate_graphs(graphs)))
+    w = m.reshape(-1, 1).astype(jnp.float32)
+    err = (pred - G.normalise_targets(norm, y.reshape(-1, 3))) * w
+    phys = err * G.target_scale(norm)
+    n = jnp.maximum(jnp.sum(w) * 3, 1.0)
+    return jnp.sum(err * err) / n, jnp.sum(phys * phys) / n, jnp.sum(w) * 3
+
+
+def _make_chunk(model_cfg, train_cfg, gcfg, num_object):
+    """Jitted ``chunk(state, scale, norm, trajs, ii, tt, active, epoch, first_step) -> (state,
+    losses [K], phys [K])``: K optimizer steps as one ``lax.scan`` (inactive steps change
+    nothing); noise keys from (seed, epoch, step), so a resumed run draws the same noise."""
+    opt = TR.adam(train_cfg)
+    noise = float(train_cfg.velocity_noise_mps)
+
+    def step(carry, xs):
+        state, scale, norm, trajs = carry
+        ii, tt, key, active = xs
+
+        def loss(p):
+            mse, mse_p, _ = _batch_loss(
+                model_cfg, gcfg, num_object, noise, p, norm, trajs, ii, tt, key
+            )
+            return mse, mse_p
+
+        (mse, mse_p), grads = jax.value_and_grad(loss, has_aux=True)(state.params)
+
+        def update(state):
+            updates, opt_state = opt.update(grads, state.opt_state, state.params)
+            updates = jax.tree.map(lambda u: scale * u, updates)
+            return state._replace(
+                params=optax.apply_updates(state.params, updates), opt_state=opt_state
+            )
+
+        state = jax.lax.cond(active, update, lambda s: s, state)
+        return (state, scale, norm, trajs), (mse, mse_p)
+
+    @jax.jit
+    def chunk(state, scale, norm, trajs, ii, tt, active, epoch, first_step):
+        base = jax.random.fold_in(jax.random.key(train_cfg.seed), epoch)
+        keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(first_step + jnp.arange(len(active)))
+        (state, *_), (losses, phys) = jax.lax.scan(
+            step, (state, scale, norm, trajs), (ii, tt, keys, active)
+        )
+        return state, losses, phys
+
+    return chunk
+
+
+def _samples(trajs: G.Trajectory) -> tuple[np.ndarray, np.ndarray]:
+    """(trajectory, frame) of every sample: frames 0..T-2 of each stacked trajectory."""
+    B, T = trajs.positions.shape[:2]
+    ii, tt = np.meshgrid(np.arange(B), np.arange(T - 1), indexing="ij")
+    return ii.ravel(), tt.ravel()
+
+
+def _validation(model_cfg, gcfg, num_object, params, norm, trajs, evaluate) -> tuple[dict, float]:
+    """Single-step validation MSE (no noise) and the mean RMSE (m) of validation rollouts with a
+    fresh observation every ``VAL_PERIOD_FRAMES`` frames."""
+    ii, tt = _samples(trajs)
+    mse, mse_p, _ = evaluate(params, norm, trajs, jnp.asarray(ii), jnp.asarray(tt))
+    T = trajs.positions.shape[1]
+    period = min(VAL_PERIOD_FRAMES, T - 1)
+    _, rmse = rollouts.rollout_many(
+        rollouts.ModelVelocity(model_cfg), (params, norm), trajs, num_object, gcfg, period
+    )
+    return {"mse": float(mse), "mse_phys": float(mse_p)}, float(np.mean(np.asarray(rmse)[:, 1:]))
+
+
+def _check(train_cfg: TR.TrainConfig, dataset) -> None:
+    if train_cfg.multi_step != 1:
+        raise ValueError(
+            "the relational model trains on single frames with random-walk noise; multi_step "
+            f"must be 1 (got {train_cfg.multi_step})"
+        )
+    for split in ("train", "val"):
+        if not dataset.split.get(split):
+            raise ValueError(
+                f"the relational model needs {split} trajectories (the split is empty)"
+            )
+
+
+def train(
+    dataset,
+    model_cfg: models.ModelConfig,
+    train_cfg: TR.TrainConfig,
+    out_dir,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    on_epoch_end=None,
+) -> TR.TrainResult:
+    """Train the relational model on ``dataset``'s training trajectories (see the module
+    docstring); same outputs under ``out_dir`` and same return value as ``training.train``."""
+    _check(train_cfg, dataset)
+    out_dir = os.fspath(out_dir)
+    os.makedirs(out_dir, exist_ok=True)
+    ckpt_dir = os.path.join(out_dir, "checkpoints")
+    gcfg = dataset.graph_cfg
+    num_object = int(dataset.trajectories[0].num_object)
+    train_trajs, val_trajs = _stack(dataset, "train"), _stack(dataset, "val")
+    norm = relational.fit_normalisation(train_trajs, gcfg, num_object, model_cfg.target)
+    state = TrainState(**TR._init_state(model_cfg, train_cfg))
+    history, start, best_epoch, best_score = [], 0, 0, (math.inf, math.inf)
+
+    existing = os.path.isdir(ckpt_dir) and any(n.isdigit() for n in os.listdir(ckpt_dir))
+    if existing and not resume:
+        raise ValueError(
+            f"{out_dir} already holds checkpoints; pass resume=True (--resume) to continue "
+            f"them or choose another output directory"
+        )
+    restored = (
+        TR._restore_latest(ckpt_dir, train_cfg.keep_checkpoints, state._asdict(), model_cfg)
+        if existing
+        else None
+    )
+    if restored is not None:
+        start, saved, meta = restored
+        TR._check_resumable(ckpt_dir, meta, train_cfg, dataset)
+        state = TrainState(**saved)
+        history, best_epoch = list(meta["history"]), meta["best_epoch"]
+        best_score = tuple(meta["best_score"])
+        norm = G.Normalisation.from_dict(meta["normalisation"])
+    norm = G.Normalisation(*[jnp.asarray(x) for x in norm])
+    meta_base = {
+        "model_cfg": model_cfg.to_dict(),
+        "train_cfg": train_cfg.to_dict(),
+        "graph_cfg": gcfg.to_dict(),
+        "normalisation": G.Normalisation(*map(np.asarray, norm)).to_dict(),
+        "dt_s": float(dataset.dt_s),
+        "num_object": num_object,
+        "sources": dataset.sources,
+        "split": dataset.split,
+        "init_from": None,
+        "selected_by": f"validation rollout RMSE, fresh observation every {VAL_PERIOD_FRAMES}",
+    }
+    with open(os.path.join(out_dir, "config.json"), "w") as f:
+        json.dump(meta_base, f, indent=1)
+
+    ii_all, tt_all = _samples(train_trajs)
+    if train_cfg.max_train_samples is not None and len(ii_all) > train_cfg.max_train_samples:
+        sub = np.random.default_rng([train_cfg.seed, 7]).choice(
+            len(ii_all), train_cfg.max_train_samples, replace=False
+        )
+        ii_all, tt_all = ii_all[np.sort(sub)], tt_all[np.sort(sub)]
+    B = train_cfg.batch_size
+    steps = math.ceil(len(ii_all) / B)
+    K = min(train_cfg.steps_per_call, steps)
+    chunk = _make_chunk(model_cfg, TR._step_settings(train_cfg), gcfg, num_object)
+    evaluate = jax.jit(
+        lambda p, n, tr, ii, tt: _batch_loss(
+            model_cfg, gcfg, num_object, 0.0, p, n, tr, ii, tt, jax.random.key(0)
+        )
+    )
+    step_cfg = TR._step_settings(train_cfg)
+    mngr = TR._manager(ckpt_dir, train_cfg.keep_checkpoints)
+    for epoch in range(start + 1, train_cfg.epochs + 1):
+        t0 = time.perf_counter()
+        order = np.random.default_rng([train_cfg.seed, epoch]).permutation(len(ii_all))
+        pad = steps * B - len(order)
+        order = np.concatenate([order, order[:pad]])  # the last batch is filled up with repeats
+        ii, tt = ii_all[order].reshape(steps, B), tt_all[order].reshape(steps, B)
+        scale = jnp.asarray(state.plateau.scale, jnp.float32)
+        losses, phys = [], []
+        for c0 in range(0, steps, K):
+            n = min(K, steps - c0)
+            ii_k, tt_k = (
+                np.concatenate([a[c0 : c0 + n], np.zeros((K - n, B), a.dtype)]) for a in (ii, tt)
+            )
+            state, l, p = chunk(
+                state,
+                scale,
+                norm,
+                train_trajs,
+                ii_k,
+                tt_k,
+                np.arange(K) < n,
+                np.int32(epoch),
+                np.int32(c0),
+            )
+            losses.append(np.asarray(l)[:n])
+            phys.append(np.asarray(p)[:n])
+        train_mse = float(np.mean(np.concatenate(losses)))
+        if not math.isfinite(train_mse):
+            raise FloatingPointError(
+                f"training loss became non-finite in epoch {epoch}; lower the learning rate"
+            )
+        val, val_rmse = _validation(
+            model_cfg, gcfg, num_object, state.params, norm, val_trajs, evaluate
+        )
+        plateau = TR._plateau_update(step_cfg, state.plateau, np.float32(val["mse"]))
+        state = state._replace(plateau=plateau)
+        score = (val_rmse if math.isfinite(val_rmse) else math.inf, val["mse"])
+        if score < best_score:
+            best_score, best_epoch = score, epoch
+            state = state._replace(best_params=state.params)
+        record = {
+            "epoch": epoch,
+            "train_mse": train_mse,
+            "val_mse": val["mse"],
+            "train_mse_phys": float(np.mean(np.concatenate(phys))),
+            "val_mse_phys": val["mse_phys"],
+            "lr_scale": float(scale),
+            "next_lr_scale": float(plateau.scale),
+            "val_rollout_rmse_m": val_rmse,
+            "seconds": round(time.perf_counter() - t0, 2),
+        }
+        history.append(record)
+        meta = dict(
+            meta_base,
+            history=history,
+            best_epoch=best_epoch,
+            best_val=best_score[1],
+            best_score=list(best_score),
+            epoch=epoch,
+        )
+        host = jax.tree.map(np.asarray, state._asdict())
+        mngr.save(
+            epoch,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(host), meta=ocp.args.JsonSave(meta)
+            ),
+        )
+        mngr.wait_until_finished()
+        TR._write_history(out_dir, history)
+        if progress:
+            print(
+                f"epoch {epoch}: train MSE {train_mse:.4g}, validation MSE {val['mse']:.4g}, "
+                f"validation rollout RMSE {val_rmse * 1e3:.3g} mm, lr x{float(scale):.3g}",
+                file=sys.stderr,
+            )
+        if on_epoch_end is not None:
+            on_epoch_end(record)
+    mngr.close()
+    params, best_params = jax.tree.map(np.asarray, (state.params, state.best_params))
+    return TR.TrainResult(
+        params,
+        best_params,
+        best_epoch,
+        history,
+        G.Normalisation(*[np.asarray(x) for x in norm]),
+        model_cfg,
+        train_cfg,
+        gcfg,
+        out_dir,
+    )

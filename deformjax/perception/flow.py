@@ -1,0 +1,471 @@
+"""Image motion for flow-guided tracking: where did each node's material go between two frames?
+
+Beyond the thesis (Section 4.5: its graphs follow the silhouette, not the material). Before each
+continual frame's ADAPTATION, ``gng.track(..., predicted=FlowPredictor(...))`` moves every node
+by the dense optical flow between the previous and the new frame, sampled at the node's pixel;
+ADAPTATION then corrects the nodes onto the new cloud. ``deformjax.gng`` stays arrays only: this
+module turns images into the predicted node positions ``[M, D]`` it takes.
+
+How the file is organised:
+
+* :class:`FlowField` / :func:`optical_flow` -- dense flow (OpenCV Farneback, or DIS) on a crop
+  of the frames (the nodes' bounding box plus a margin: flow is only needed where nodes are, and
+  its cost grows with the area), sampled bilinearly at sub-pixel positions.
+* :func:`flow_reliable` -- the forward-backward check: a pixel carried forward and back must
+  return to itself (|f + b|^2 <= 0.01 (|f|^2 + |b|^2) + 0.5 px^2, the occlusion test of
+  Sundaram, Brox & Keutzer, ECCV 2010), so pixels the finger covers or uncovers are rejected.
+* :func:`fill_from_neighbours` -- nodes with no reliable motion of their own (failed check, off
+  the new mask, no depth) take the mean displacement of their graph neighbours that have one,
+  repeated hop by hop, so a covered region moves with the material around it; a component with
+  no reliable node keeps its place (the thesis' step).
+* :func:`carry_pixels` (D=2, pixels) and :func:`carry_points` (D=3, camera-frame metres: the
+  node's pixel is carried by the flow and lifted back to 3-D with the depth at the new pixel,
+  the node keeping its offset from the surface) -- one frame's prediction from arrays.
+* :class:`FlowPredictor` -- the ``predicted(t, state)`` callback of ``gng.track`` over a
+  recording's frames (and masks, depths), with the reliable fraction of every frame recorded;
+  :class:`MaskLog` keeps a segmenter's masks for it.
+
+Choices: Farneback, because it carries points far better than DIS or sparse Lucas-Kanade on the
+real sponge press (points carried from frame 0 to frame 99, where the sponge is back at rest,
+come back to a median 0.1 px with Farneback at full resolution, 10 px with DIS); its parameters
+are OpenCV's tutorial values (pyramid scale 0.5, 3 levels, 15 px window, 3 iterations, poly_n 5,
+sigma 1.2). Node positions are never rounded: the flow is sampled bilinearly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Iterable, Sequence
+
+import cv2
+import numpy as np
+
+FLOW_METHODS = ("farneback", "dis")
+FARNEBACK_PARAMS = dict(
+    pyr_scale=0.5, levels=3, winsize=15, iterations=3, poly_n=5, poly_sigma=1.2, flags=0
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class FlowField:
+    """Dense optical flow on a crop of a frame.
+
+    Attributes:
+      origin: ``(x0, y0)`` pixel of the crop's top-left corner in the full frame.
+      flow: ``[h, w, 2] float32`` px, the displacement ``(du, dv)`` of the pixel at
+        ``(x0 + j, y0 + i)`` from the first frame to the second.
+    """
+
+    origin: tuple[int, int]
+    flow: np.ndarray
+
+    def sample(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Bilinear flow at ``uv [K, 2]`` (full-frame pixels, x right, y down) -> ``(flow [K, 2],
+        inside [K] bool)``; outside the crop the flow is 0 and ``inside`` False."""
+        uv = np.asarray(uv, np.float64)
+        h, w = self.flow.shape[:2]
+        x = uv[:, 0] - self.origin[0]
+        y = uv[:, 1] - self.origin[1]
+        inside = np.isfinite(x) & np.isfinite(y) & (x >= 0) & (y >= 0) & (x <= w - 1)
+        inside &= y <= h - 1
+        x = np.clip(np.nan_to_num(x), 0, w - 1)
+        y = np.clip(np.nan_to_num(y), 0, h - 1)
+        x0 = np.minimum(np.floor(x).astype(int), max(w - 2, 0))
+        y0 = np.minimum(np.floor(y).astype(int), max(h - 2, 0))
+        x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
+        fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+        f = self.flow
+        out = (
+            f[y0, x0] * (1 - fx) * (1 - fy)
+            + f[y0, x1] * fx * (1 - fy)
+            + f[y1, x0] * (1 - fx) * fy
+            + f[y1, x1] * fx * fy
+        )
+        return np.where(inside[:, None], out, 0.0).astype(np.float32), inside
+
+
+def _gray(rgb: np.ndarray, name: str) -> np.ndarray:
+    rgb = np.asarray(rgb)
+    if rgb.ndim == 2:
+        img = rgb
+    elif rgb.ndim == 3 and rgb.shape[2] == 3:
+        img = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY)
+    else:
+        raise ValueError(f"{name} must be an RGB image [H,W,3] or grey [H,W], got {rgb.shape}")
+    if img.dtype != np.uint8:
+        raise ValueError(f"{name} must be uint8 (0..255), got {img.dtype}")
+    return img
+
+
+def box_around(uv: np.ndarray, shape: tuple[int, int], margin_px: float) -> tuple[int, ...]:
+    """``(x0, y0, x1, y1)`` (x1, y1 exclusive): the bounding box of ``uv [K, 2]`` plus
+    ``margin_px`` on every side, clipped to an image of ``shape (H, W)``."""
+    h, w = shape
+    uv = np.asarray(uv, np.float64)
+    uv = uv[np.all(np.isfinite(uv), axis=1)]
+    if uv.size == 0:
+        return 0, 0, w, h
+    lo = np.floor(uv.min(0) - margin_px).astype(int)
+    hi = np.ceil(uv.max(0) + margin_px).astype(int) + 1
+    x0, y0 = max(0, lo[0]), max(0, lo[1])
+    x1, y1 = min(w, max(hi[0], x0 + 2)), min(h, max(hi[1], y0 + 2))
+    return int(x0), int(y0), int(x1), int(y1)
+
+
+def optical_flow(
+    first: np.ndarray,
+    second: np.ndarray,
+    box: Sequence[int] | None = None,
+    method: str = "farneback",
+) -> FlowField:
+    """Dense optical flow from ``first`` to ``second`` (RGB or grey ``uint8``, same size) on the
+    crop ``box = (x0, y0, x1, y1)`` (default: the whole frame).
+
+    ``method``: ``"farneback"`` (``cv2.calcOpticalFlowFarneback``, :data:`FARNEBACK_PARAMS`) or
+    ``"dis"`` (``cv2.DISOpticalFlow``, medium preset; faster, worse at carrying points).
+    """
+    if method not in FLOW_METHODS:
+        raise ValueError(f"flow method must be one of {FLOW_METHODS}, got {method!r}")
+    a, b = _gray(first, "first"), _gray(second, "second")
+    if a.shape != b.shape:
+        raise ValueError(f"the two frames differ in size: {a.shape} and {b.shape}")
+    h, w = a.shape
+    x0, y0, x1, y1 = (0, 0, w, h) if box is None else (int(v) for v in box)
+    x0, y0, x1, y1 = max(0, x0), max(0, y0), min(w, x1), min(h, y1)
+    if x1 - x0 < 2 or y1 - y0 < 2:
+        raise ValueError(f"flow box {tuple(box)} holds no pixels of a {w}x{h} frame")
+    a = np.ascontiguousarray(a[y0:y1, x0:x1])
+    b = np.ascontiguousarray(b[y0:y1, x0:x1])
+    if method == "farneback":
+        flow = cv2.calcOpticalFlowFarneback(a, b, None, **FARNEBACK_PARAMS)
+    else:
+        flow = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM).calc(a, b, None)
+    return FlowField((x0, y0), flow.astype(np.float32))
+
+
+def object_flow(field: FlowField, mask: np.ndarray, window_px: int = 31) -> FlowField:
+    """The flow of the object alone: at every pixel, the mean flow of the object's pixels
+    (``mask [H, W]`` of the first frame) within a ``window_px`` square; 0 where none is.
+
+    A node on the silhouette sits half on the background, whose flow (static, or the finger's)
+    Farneback's windows blend into the object's; this masked average keeps only the material's.
+    """
+    x0, y0 = field.origin
+    h, w = field.flow.shape[:2]
+    m = np.asarray(mask, bool)[y0 : y0 + h, x0 : x0 + w].astype(np.float32)
+    k = (int(window_px), int(window_px))
+    weight = cv2.boxFilter(m, -1, k, normalize=False)
+    summed = cv2.boxFilter(field.flow * m[..., None], -1, k, normalize=False)
+    flow = np.where(weight[..., None] > 0, summed / np.maximum(weight, 1.0)[..., None], 0.0)
+    return FlowField(field.origin, flow.astype(np.float32))
+
+
+def flow_reliable(forward: np.ndarray, backward: np.ndarray) -> np.ndarray:
+    """The forward-backward check of Sundaram et al. (2010): ``[K] bool`` where the forward flow
+    ``[K, 2]`` and the backward flow at the carried pixel ``[K, 2]`` cancel,
+    ``|f + b|^2 <= 0.01 (|f|^2 + |b|^2) + 0.5`` (px^2)."""
+    f, b = np.asarray(forward, np.float64), np.asarray(backward, np.float64)
+    lhs = np.sum((f + b) ** 2, axis=-1)
+    return lhs <= 0.01 * (np.sum(f * f, axis=-1) + np.sum(b * b, axis=-1)) + 0.5
+
+
+def fill_from_neighbours(
+    displacement: np.ndarray,
+    reliable: np.ndarray,
+    node_mask: np.ndarray,
+    adjacency: np.ndarray,
+) -> np.ndarray:
+    """``[M, D]`` displacements where every active node without a reliable one takes the mean of
+    its graph neighbours' that have one, hop by hop (a node filled at hop k is a source at hop
+    k + 1); a node no reliable node reaches gets 0 (it keeps its place).
+    """
+    disp = np.where(reliable[:, None], np.asarray(displacement, np.float64), 0.0)
+    known = np.asarray(reliable, bool) & np.asarray(node_mask, bool)
+    adj = np.asarray(adjacency, bool) & node_mask[None, :] & node_mask[:, None]
+    todo = node_mask & ~known
+    while todo.any():
+        counts = adj[todo] @ known.astype(np.float64)
+        ready = counts > 0
+        if not ready.any():
+            break
+        sums = adj[todo][ready].astype(np.float64) @ np.where(known[:, None], disp, 0.0)
+        idx = np.flatnonzero(todo)[ready]
+        disp[idx] = sums / counts[ready][:, None]
+        known[idx] = True
+        todo[idx] = False
+    return np.where(node_mask[:, None], disp, 0.0).astype(np.float32)
+
+
+def _on_mask(mask: np.ndarray | None, uv: np.ndarray) -> np.ndarray:
+    if mask is None:
+        return np.ones(uv.shape[0], bool)
+    h, w = mask.shape
+    ij = np.rint(np.nan_to_num(uv, nan=-1.0)).astype(int)
+    inside = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < w) & (ij[:, 1] < h)
+    out = np.zeros(uv.shape[0], bool)
+    out[inside] = mask[ij[inside, 1], ij[inside, 0]]
+    return out
+
+
+def _pixel_motion(uv, node_mask, forward, backward, next_mask):
+    """Flow at the nodes' pixels and whether to trust it (in the crop, forward-backward, mask)."""
+    disp, reliable = forward.sample(uv)
+    if backward is not None:
+        back, back_inside = backward.sample(uv + disp)
+        reliable &= back_inside & flow_reliable(disp, back)
+    reliable &= _on_mask(next_mask, uv + disp)
+    return disp, reliable & node_mask
+
+
+def carry_pixels(
+    uv: np.ndarray,
+    node_mask: np.ndarray,
+    adjacency: np.ndarray,
+    forward: FlowField,
+    backward: FlowField | None = None,
+    next_mask: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One frame's prediction for a 2-D graph in pixels -> ``(predicted [M, 2], reliable [M])``.
+
+    ``uv [M, 2]`` node pixels on the first frame, ``forward`` the flow first -> second,
+    ``backward`` second -> first (``None`` skips the forward-backward check), ``next_mask`` the
+    object mask ``[H, W]`` of the second frame (``None`` skips the check that the carried pixel
+    lands on the object). Unreliable nodes move with their neighbours
+    (:func:`fill_from_neighbours`).
+    """
+    uv = np.asarray(uv, np.float64)
+    node_mask = np.asarray(node_mask, bool)
+    disp, reliable = _pixel_motion(uv, node_mask, forward, backward, next_mask)
+    disp = fill_from_neighbours(disp, reliable, node_mask, adjacency)
+    return (uv + disp).astype(np.float32), reliable
+
+
+def project(xyz: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
+    """Pinhole projection of camera-frame points ``[K, 3]`` (m, z forward) to pixels ``[K, 2]``."""
+    k = np.asarray(intrinsics, np.float64)
+    z = np.where(xyz[:, 2] > 0, xyz[:, 2], np.nan)
+    return np.stack([k[0, 0] * xyz[:, 0] / z + k[0, 2], k[1, 1] * xyz[:, 1] / z + k[1, 2]], axis=1)
+
+
+def _lift(uv, depth, intrinsics, depth_scale):
+    """Camera-frame points at pixels ``uv`` with the depth at the nearest pixel (NaN: none)."""
+    k = np.asarray(intrinsics, np.float64)
+    h, w = depth.shape
+    ij = np.rint(np.nan_to_num(uv, nan=-1.0)).astype(int)
+    inside = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < w) & (ij[:, 1] < h)
+    z = np.full(uv.shape[0], np.nan)
+    z[inside] = depth[ij[inside, 1], ij[inside, 0]].astype(np.float64) * depth_scale
+    z[z <= 0] = np.nan
+    x = (uv[:, 0] - k[0, 2]) * z / k[0, 0]
+    y = (uv[:, 1] - k[1, 2]) * z / k[1, 1]
+    return np.stack([x, y, z], axis=1)
+
+
+def carry_points(
+    xyz: np.ndarray,
+    node_mask: np.ndarray,
+    adjacency: np.ndarray,
+    forward: FlowField,
+    backward: FlowField | None,
+    depth_first: np.ndarray,
+    depth_second: np.ndarray,
+    intrinsics: np.ndarray,
+    depth_scale: float,
+    next_mask: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One frame's prediction for a 3-D graph (camera frame, m) -> ``(predicted [M, 3],
+    reliable [M])``.
+
+    Each node is projected to its pixel, carried by the flow, and moved by the 3-D displacement
+    of the surface between the two pixels, ``lift(uv', depth_second) - lift(uv, depth_first)``
+    (so a node keeps its offset from the surface); a node without depth at either pixel is
+    unreliable and moves with its neighbours, like one that fails the flow checks.
+    """
+    xyz = np.asarray(xyz, np.float64)
+    node_mask = np.asarray(node_mask, bool)
+    uv = project(xyz, intrinsics)
+    disp_px, reliable = _pixel_motion(uv, node_mask, forward, backward, next_mask)
+    before = _lift(uv, np.asarray(depth_first), intrinsics, depth_scale)
+    after = _lift(uv + disp_px, np.asarray(depth_second), intrinsics, depth_scale)
+    motion = after - before
+    reliable &= np.all(np.isfinite(motion), axis=1)
+    motion = fill_from_neighbours(np.nan_to_num(motion), reliable, node_mask, adjacency)
+    return (xyz + motion).astype(np.float32), reliable
+
+
+class MaskLog:
+    """A segmenter that remembers: wraps ``segmenter(rgb, depth) -> mask`` and keeps every mask it
+    returns, bit-packed (1 bit a pixel), so that after a one-pass perception (a propagated graph
+    cut cannot be asked again out of order) ``log[t]`` is frame t's mask for :class:`FlowPredictor`.
+    Other attributes are the wrapped segmenter's."""
+
+    def __init__(self, segmenter):
+        self.segmenter = segmenter
+        self._packed: list[tuple[np.ndarray, tuple[int, int]]] = []
+
+    def __call__(self, *args, **kwargs):
+        mask = np.asarray(self.segmenter(*args, **kwargs), bool)
+        self._packed.append((np.packbits(mask), mask.shape))
+        return mask
+
+    def __len__(self) -> int:
+        return len(self._packed)
+
+    def __getitem__(self, t: int) -> np.ndarray:
+        bits, shape = self._packed[t]
+        return np.unpackbits(bits, count=shape[0] * shape[1]).reshape(shape).astype(bool)
+
+    def __getattr__(self, name):
+        return getattr(self.__dict__["segmenter"], name)
+
+
+FlowSource = Callable[[int, int], "tuple[FlowField, FlowField | None]"]
+"""``flow(t_first, t_second) -> (forward, backward or None)``: a replacement for OpenCV (e.g. the
+projected ground-truth motion of a synthetic scene, an "oracle flow")."""
+
+
+class InOrder:
+    """Frame t of a sequence, a callable, or an iterator read in order (the last two kept):
+    ``InOrder(rec.frames())(t)``. One reader can feed several callables (colour and depth)."""
+
+    def __init__(self, frames, name):
+        self.name = name
+        self.cache: dict[int, np.ndarray] = {}
+        if frames is None or callable(frames) or hasattr(frames, "__getitem__"):
+            self.get, self.iterator = frames, None
+        elif isinstance(frames, Iterable):
+            self.get, self.iterator, self.next_t = None, iter(frames), 0
+        else:
+            raise TypeError(
+                f"{name} must be a sequence of images, a callable t -> image or an iterator, "
+                f"got {type(frames).__name__}"
+            )
+
+    def __call__(self, t: int):
+        if self.get is None and self.iterator is None:
+            return None
+        if self.iterator is None:
+            return self.get(t) if callable(self.get) else self.get[t]
+        while self.next_t <= t:
+            try:
+                self.cache[self.next_t] = next(self.iterator)
+            except StopIteration:
+                raise ValueError(f"{self.name} ended before frame {t}") from None
+            self.cache.pop(self.next_t - 2, None)
+            self.next_t += 1
+        if t not in self.cache:
+            raise ValueError(
+                f"{self.name} is an iterator, read in order: frame {t} was already dropped; "
+                f"pass a sequence (e.g. a list) to predict frames out of order"
+            )
+        return self.cache[t]
+
+
+class FlowPredictor:
+    """``predicted(t, state)`` for ``gng.track``: the nodes of frame t - 1 carried by the image
+    motion from frame t - 1 to frame t (see the module docstring).
+
+    Args:
+      frames: RGB ``uint8 [H, W, 3]`` frames, as a sequence, a callable ``t -> rgb`` or an
+        iterator read in order (``track`` asks for t = 1, 2, ...). Index t is ``track``'s frame t.
+      masks: the object masks ``[H, W] bool`` the same way, or ``None``: a node whose carried
+        pixel leaves the new frame's mask moves with its neighbours instead.
+      depths, intrinsics, depth_scale: for 3-D graphs (RGB-D, camera-frame metres): aligned
+        ``uint16`` depth frames, the 3x3 camera matrix and metres per depth unit.
+      method: ``"farneback"`` (default) or ``"dis"``.
+      margin_px: the flow is computed on the nodes' bounding box plus this margin.
+      backward_check: run the backward flow too, for the forward-backward check (twice the
+        cost; without it only the crop and the mask decide which flow to trust).
+      object_window_px: with masks, the flow is averaged over the object's pixels in a window
+        of this size (:func:`object_flow`), so silhouette nodes move with the material and not
+        with the background beside them; 1 turns it off.
+      flow: a :data:`FlowSource` to use instead of OpenCV (then ``frames`` may be ``None``).
+
+    ``reliable_fraction`` maps each predicted frame t to the fraction of active nodes whose own
+    flow was trusted (the rest moved with their neighbours).
+    """
+
+    def __init__(
+        self,
+        frames=None,
+        *,
+        masks=None,
+        depths=None,
+        intrinsics: np.ndarray | None = None,
+        depth_scale: float | None = None,
+        method: str = "farneback",
+        margin_px: float = 24.0,
+        backward_check: bool = True,
+        object_window_px: int = 31,
+        flow: FlowSource | None = None,
+    ):
+        if method not in FLOW_METHODS:
+            raise ValueError(f"flow method must be one of {FLOW_METHODS}, got {method!r}")
+        if frames is None and flow is None:
+            raise ValueError("FlowPredictor needs the colour frames (frames=) or a flow source")
+        if depths is not None and (intrinsics is None or not depth_scale):
+            raise ValueError(
+                "3-D flow needs the camera: pass intrinsics= (3x3) and depth_scale= (m per unit) "
+                "with depths="
+            )
+        self.frames = InOrder(frames, "frames")
+        self.masks = InOrder(masks, "masks")
+        self.depths = InOrder(depths, "depths")
+        self.intrinsics = None if intrinsics is None else np.asarray(intrinsics, np.float64)
+        self.depth_scale = depth_scale
+        self.method, self.margin_px, self.backward_check = method, margin_px, backward_check
+        self.object_window_px = int(object_window_px)
+        self.flow = flow
+        self.reliable_fraction: dict[int, float] = {}
+
+    def _flows(self, t0, t1, uv):
+        if self.flow is not None:
+            return self.flow(t0, t1)
+        first, second = self.frames(t0), self.frames(t1)
+        box = box_around(uv, np.shape(first)[:2], self.margin_px)
+        forward = optical_flow(first, second, box, self.method)
+        backward = optical_flow(second, first, box, self.method) if self.backward_check else None
+        mask_first, mask_second = self.masks(t0), self.masks(t1)
+        if mask_first is not None and self.object_window_px > 1:
+            forward = object_flow(forward, mask_first, self.object_window_px)
+            if backward is not None:
+                backward = object_flow(backward, mask_second, self.object_window_px)
+        return forward, backward
+
+    def __call__(self, t: int, state) -> np.ndarray | None:
+        if t < 1:
+            return None  # no previous frame to measure motion from
+        positions = np.asarray(state.positions, np.float64)
+        node_mask = np.asarray(state.node_mask, bool)
+        adjacency = np.asarray(state.adjacency, bool)
+        dim = positions.shape[1]
+        if dim == 3 and (self.depths.get is None and self.depths.iterator is None):
+            raise ValueError(
+                "the graph is 3-D (camera-frame metres) but FlowPredictor has no depths=, "
+                "intrinsics= and depth_scale= to project it; pass them, or track in pixels"
+            )
+        if dim not in (2, 3):
+            raise ValueError(f"FlowPredictor carries 2-D (px) or 3-D (m) graphs, got D={dim}")
+        uv = positions if dim == 2 else project(positions, self.intrinsics)
+        forward, backward = self._flows(t - 1, t, uv[node_mask])
+        next_mask = self.masks(t)
+        next_mask = None if next_mask is None else np.asarray(next_mask, bool)
+        if dim == 2:
+            predicted, reliable = carry_pixels(
+                positions, node_mask, adjacency, forward, backward, next_mask
+            )
+        else:
+            predicted, reliable = carry_points(
+                positions,
+                node_mask,
+                adjacency,
+                forward,
+                backward,
+                self.depths(t - 1),
+                self.depths(t),
+                self.intrinsics,
+                self.depth_scale,
+                next_mask,
+            )
+        self.reliable_fraction[t] = float(reliable.sum() / max(node_mask.sum(), 1))
+        return predicted

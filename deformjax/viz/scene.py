@@ -1,0 +1,582 @@
+"""What one input shows: a :class:`Scene`, gathered from whatever the user points ``view`` at.
+
+A scene is the per-frame content of one trajectory, in the camera frame (SI units; pixels for 2-D
+tracks): colour and depth frames (streamed, never stacked), the camera's pinhole model, the object
+mask, the point cloud, one or more graph sequences (:class:`~deformjax.tracks.Tracks`), the
+fingertip poses, the material ground truth (synthetic particles), rollouts of a learned model
+(:class:`Rollout`, per model and observation interval T) and, on the real side-view recordings,
+the finger's ball and the contour labels. Every field but the frame count is optional: each input
+fills what it has and :attr:`Scene.notes` says what it lacks.
+
+Loaders, one per kind of input (:func:`load_scene` picks by what the path is):
+
+* :func:`from_trajectory` -- a synthetic trajectory file (:mod:`deformjax.sim.store`), its
+  frames and masks read one frame at a time. Files saved without ``--images`` keep only a few
+  preview frames; the scene then has those frames and, for every frame, the stored surface
+  cloud, object mask, particles and fingertip poses. Frames are not re-rendered: the file's
+  content is what is shown.
+* :func:`from_tracks` -- a track file alone (graphs, fingertips, and the ground truth a track of a
+  synthetic trajectory carries in its extras).
+* :func:`from_recording` -- a recording (ROS bag, RGB-D folder, video, image folder, or a real
+  side-view folder of ``shared/real``) with its track file.
+* :func:`from_run` -- a ``deformjax reproduce`` output folder: one trajectory's observation
+  (cloud, particles, fingertip poses), its GNG/C-GNG/BC-GNG tracks and the rollouts of the trained
+  models (RMSE from the rollout stage; positions re-run with :func:`add_rollouts`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+
+from deformjax.tracks import Tracks, load_tracks
+
+# (t, rgb [H,W,3] u8, depth [H,W] u16 or None), in increasing t; may skip frames (previews).
+FrameStream = Callable[[], Iterator[tuple[int, np.ndarray, np.ndarray | None]]]
+
+CONTACT_RADIUS_M = 0.023
+"""Contact region: a sphere of this radius on each fingertip marker (thesis Section 4.2)."""
+
+
+def image_size_of(intrinsics) -> tuple[int, int]:
+    """``(width, height)`` of a camera whose principal point is the image centre in OpenCV's
+    pixel-centre convention (cx = (W - 1) / 2): the size of the canvas drawn when a source
+    stores no frame (off by at most a pixel for a camera whose principal point is elsewhere)."""
+    K = np.asarray(intrinsics, np.float64)
+    return int(round(2 * K[0, 2] + 1)), int(round(2 * K[1, 2] + 1))
+
+
+@dataclasses.dataclass
+class Rollout:
+    """One model's rollout: ``positions [T, M, 3]`` predicted object nodes (``None`` when only
+    the error was stored), ``rmse_m [T]`` against the observed graph, ``period`` the thesis'
+    observation interval T, and the track (``source``, a key of :attr:`Scene.tracks`) it rolls
+    out, whose node mask and edges it shares."""
+
+    model: str
+    period: int
+    rmse_m: np.ndarray | None
+    positions: np.ndarray | None = None
+    source: str | None = None
+
+
+@dataclasses.dataclass
+class Scene:
+    """The content of one trajectory; see the module docstring. Shapes: T frames, N cloud
+    points, P particles, M node slots."""
+
+    name: str
+    num_frames: int
+    dt: float
+    frames: FrameStream | None = None
+    image_size: tuple[int, int] | None = None  # (width, height) px
+    intrinsics: np.ndarray | None = None  # [3, 3]
+    depth_scale: float | None = None  # m per depth unit
+    object_mask: Callable[[int], np.ndarray | None] | None = None  # t -> [H, W] bool
+    cloud: np.ndarray | None = None  # [T, N, 3] m
+    cloud_mask: np.ndarray | None = None  # [T, N]
+    particles: np.ndarray | None = None  # [T, P, 3] m
+    fingertips: np.ndarray | None = None  # [T, 3, 7] position + quaternion (w, x, y, z)
+    fingertip_valid: np.ndarray | None = None  # [T, 3]
+    tracks: dict[str, Tracks] = dataclasses.field(default_factory=dict)
+    rollouts: list[Rollout] = dataclasses.field(default_factory=list)
+    finger_px: np.ndarray | None = None  # [T, 2] real recordings: the finger ball's centre
+    finger_radius_px: float | None = None
+    labels_px: np.ndarray | None = None  # [T, K, 2] contour polygon per frame
+    contact_radius_m: float = CONTACT_RADIUS_M
+    sparse_frames: bool = False  # ``frames`` yields only a few (preview) frames
+    notes: list[str] = dataclasses.field(default_factory=list)
+
+    def add_tracks(self, tracks: Tracks, label: str | None = None) -> str:
+        """Add a graph sequence (its frame count must match) under ``label`` (its method)."""
+        label = label or tracks.method
+        if tracks.num_frames != self.num_frames:
+            raise ValueError(
+                f"the track file has {tracks.num_frames} frames but {self.name} has "
+                f"{self.num_frames}; give the track of this recording (or --frames to cut both)"
+            )
+        self.tracks[label] = tracks
+        return label
+
+
+def _cut_tracks(tracks: Tracks, T: int) -> Tracks:
+    if tracks.num_frames == T:
+        return tracks
+    cut = {k: np.asarray(getattr(tracks, k))[:T] for k in ("positions", "node_mask", "adjacency")}
+    cut.update({k: np.asarray(getattr(tracks, k))[:T] for k in ("qe", "iterations")})
+    cut.update(fingertips=tracks.fingertips[:T], fingertip_valid=tracks.fingertip_valid[:T])
+    extra = {
+        k: (v[:T] if np.ndim(v) and len(v) == tracks.num_frames else v)
+        for k, v in tracks.extra.items()
+    }
+    return Tracks(**cut, dt=tracks.dt, method=tracks.method, extra=extra)
+
+
+def _frames_from_arrays(rgb, depth, ids=None) -> FrameStream:
+    def frames():
+        for k in range(len(rgb)):
+            t = int(k if ids is None else ids[k])
+            yield t, np.asarray(rgb[k]), None if depth is None else np.asarray(depth[k])
+
+    return frames
+
+
+def _npy_frames(path: Path, key: str, stop: int) -> Iterator[np.ndarray]:
+    """Rows ``0..stop-1`` of the array ``key`` of the ``.npz`` at ``path``, decompressed one
+    row at a time (``np.load`` would inflate the whole ``[T, H, W, ...]`` stack at once)."""
+    import zipfile
+
+    with zipfile.ZipFile(path) as zf, zf.open(f"{key}.npy") as f:
+        version = np.lib.format.read_magic(f)
+        read_header = (
+            np.lib.format.read_array_header_1_0
+            if version == (1, 0)
+            else np.lib.format.read_array_header_2_0
+        )
+        shape, fortran, dtype = read_header(f)
+        if fortran:
+            raise ValueError(f"{path}: {key} is stored in Fortran order; cannot stream its rows")
+        row = int(np.prod(shape[1:])) * dtype.itemsize
+        for _ in range(min(stop, shape[0])):
+            yield np.frombuffer(f.read(row), dtype).reshape(shape[1:])
+
+
+def _prefetch(iterator: Iterator, depth: int = 4) -> Iterator:
+    """``iterator`` run ahead in a thread (decompression releases the GIL, so decoding the next
+    frames overlaps with logging this one); exceptions surface in the consumer."""
+    import queue
+    import threading
+
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    done = object()
+
+    def run():
+        try:
+            for item in iterator:
+                q.put(item)
+        except BaseException as err:  # re-raised in the consumer
+            q.put(err)
+        q.put(done)
+
+    threading.Thread(target=run, daemon=True).start()
+    while (item := q.get()) is not done:
+        if isinstance(item, BaseException):
+            raise item
+        yield item
+
+
+def from_trajectory(path: str | os.PathLike, frames: int | None = None) -> Scene:
+    """A synthetic trajectory file (``deformjax simulate``'s output); see the module docstring.
+
+    Departure from :func:`deformjax.sim.store.load_trajectory` (which reads every array whole):
+    the frames and object masks of a file saved with images are read lazily, one frame at a
+    time (rows of the stored ``rgb``/``depth`` arrays, masks unpacked from their bits per frame),
+    so an 800-frame file never sits in memory as 1.2 GB of raw frames. The small arrays come from
+    ``load_trajectory`` itself, on a copy of the file's directory that leaves the frames out.
+    """
+    from deformjax.sim import store
+
+    path = Path(path)
+    with np.load(path, allow_pickle=False) as z:
+        keys = set(z.files)
+    heavy = {"rgb", "depth", "object_mask_bits"} & keys
+    traj = _load_without(path, heavy) if heavy else store.load_trajectory(path)
+    T = len(traj) if frames is None else min(int(frames), len(traj))
+    scene = Scene(
+        name=path.stem,
+        num_frames=T,
+        dt=float(traj.dt),
+        intrinsics=np.asarray(traj.intrinsics, np.float64),
+        depth_scale=float(traj.depth_scale),
+        particles=np.asarray(traj.particles)[:T],
+        fingertips=np.asarray(traj.fingertips)[:T],
+        fingertip_valid=np.ones((T, 3), bool),
+    )
+    if traj.cloud is not None:
+        scene.cloud, scene.cloud_mask = traj.cloud[:T], np.asarray(traj.cloud_mask)[:T]
+    if "object_mask_bits" in keys:
+        with np.load(path, allow_pickle=False) as z:
+            bits, shape = z["object_mask_bits"], tuple(int(v) for v in z["object_mask_shape"])
+        n = int(np.prod(shape[1:]))
+        scene.object_mask = lambda t: (
+            np.unpackbits(bits[t], count=n).astype(bool).reshape(shape[1:])
+        )
+        scene.image_size = (shape[2], shape[1])
+    if "rgb" in keys:
+
+        def stream():
+            pairs = zip(_npy_frames(path, "rgb", T), _npy_frames(path, "depth", T), strict=True)
+            for t, (rgb, depth) in enumerate(_prefetch(pairs)):
+                yield t, rgb, depth
+
+        scene.frames = stream
+    elif "preview_ids" in traj.meta:
+        ids = np.asarray(traj.meta["preview_ids"])
+        keep = ids < T
+        scene.frames = _frames_from_arrays(
+            traj.meta["preview_rgb"][keep], traj.meta["preview_depth"][keep], ids[keep]
+        )
+        scene.sparse_frames = True
+        scene.image_size = (traj.meta["preview_rgb"].shape[2], traj.meta["preview_rgb"].shape[1])
+        scene.notes.append(
+            f"the trajectory file stores no frames (simulated without --images): only its "
+            f"{int(keep.sum())} preview frames are shown; every frame has its stored cloud, object "
+            f"mask, particles and fingertip poses"
+        )
+    if scene.image_size is None and scene.intrinsics is not None:
+        scene.image_size = image_size_of(scene.intrinsics)
+    return scene
+
+
+def _load_without(path: Path, leave_out: set[str]):
+    """``store.load_trajectory`` of ``path`` without the arrays ``leave_out``, which are never
+    decompressed: the small arrays go, uncompressed, into a temporary copy of the file that the
+    store's own reader then reads and validates."""
+    import tempfile
+    import zipfile
+
+    from deformjax.sim import store
+
+    with tempfile.TemporaryDirectory() as tmp:
+        small = Path(tmp) / path.name
+        with zipfile.ZipFile(path) as src, zipfile.ZipFile(small, "w", zipfile.ZIP_STORED) as dst:
+            for info in src.infolist():
+                if info.filename.removesuffix(".npy") not in leave_out:
+                    dst.writestr(info.filename, src.read(info))
+        return store.load_trajectory(small)
+
+
+def from_tracks(path: str | os.PathLike, frames: int | None = None) -> Scene:
+    """A track file alone: its graphs, fingertip poses and the ground truth in its extras."""
+    tracks = load_tracks(path)
+    T = tracks.num_frames if frames is None else min(int(frames), tracks.num_frames)
+    tracks = _cut_tracks(tracks, T)
+    x = tracks.extra
+    scene = Scene(name=Path(path).stem, num_frames=T, dt=tracks.dt)
+    if tracks.positions.shape[2] == 3:
+        scene.fingertips, scene.fingertip_valid = tracks.fingertips, tracks.fingertip_valid
+    if "particles" in x:
+        scene.particles = np.asarray(x["particles"])
+    if "intrinsics" in x:
+        scene.intrinsics = np.asarray(x["intrinsics"], np.float64)
+        K = scene.intrinsics
+        scene.image_size = image_size_of(K)
+    scene.add_tracks(tracks)
+    scene.notes.append("a track file holds no frames: give the recording too to see them")
+    return scene
+
+
+def _is_real_folder(p: Path) -> bool:
+    from deformjax.io import real
+
+    return p.is_dir() and (
+        (p / real.FINGER_FILE).exists()
+        or ((p / real.VIDEO_FILE).exists() and not (p / "intrinsics.json").exists())
+    )
+
+
+def _from_real(p: Path, frames: int | None) -> Scene:
+    from deformjax.io import real
+
+    rec = real.read_real(p)
+    T = rec.num_frames if frames is None else min(int(frames), rec.num_frames)
+
+    def stream():
+        for t, rgb in enumerate(real.iter_frames(rec, stop=T)):
+            yield t, rgb, None
+
+    scene = Scene(
+        name=rec.name,
+        num_frames=T,
+        dt=1.0 / rec.fps,
+        frames=stream,
+        image_size=tuple(rec.frame_size),
+        finger_radius_px=rec.finger_radius_px,
+    )
+    if rec.finger_xy_px is not None:
+        scene.finger_px = np.asarray(rec.finger_xy_px, np.float64)[:T]
+    if rec.labels_px is not None:
+        scene.labels_px = np.stack([real.label_polygon(rec, t) for t in range(T)])
+    return scene
+
+
+def from_recording(
+    path: str | os.PathLike, track: str | os.PathLike | None = None, frames: int | None = None
+) -> Scene:
+    """A recording (bag, RGB-D folder, video, image folder, real side-view folder), streamed,
+    with its track file when given."""
+    from deformjax import io
+
+    p = Path(path)
+    tracks = load_tracks(track) if track is not None else None
+    if tracks is not None:
+        frames = tracks.num_frames if frames is None else min(frames, tracks.num_frames)
+    if _is_real_folder(p):
+        scene = _from_real(p, frames)
+    else:
+        rec = io.open_recording(p)
+        T = rec.num_frames if frames is None else min(int(frames), rec.num_frames)
+        rows = None
+        if tracks is not None and "stamp_s" in tracks.extra:
+            # a reader that skipped damaged frames: track row k is the frame at stamp_s[k]
+            stamps = np.asarray(tracks.extra["stamp_s"], np.float64)[:T]
+            rows = {int(round(s / tracks.dt)): k for k, s in enumerate(stamps)}
+            T = len(stamps)
+
+        def stream():
+            if rows is None:
+                for t, f in enumerate(rec.frames(limit=T)):
+                    yield t, f.rgb, f.depth
+                return
+            last = max(rows, default=-1)
+            for f in rec.frames():
+                index = int(round(f.stamp_s / rec.dt))
+                if index in rows:
+                    yield rows[index], f.rgb, f.depth
+                if index >= last:
+                    return
+
+        scene = Scene(
+            name=f"{p.parent.name}/{p.name}" if p.is_file() else p.name,
+            num_frames=T,
+            dt=float(rec.dt),
+            frames=stream,
+            intrinsics=None if rec.intrinsics is None else np.asarray(rec.intrinsics, np.float64),
+            depth_scale=rec.depth_scale,
+        )
+        first = next(rec.frames(limit=1), None)  # one decoded frame gives the frame size
+        if first is not None:
+            scene.image_size = (first.rgb.shape[1], first.rgb.shape[0])
+        for key in ("particles", "fingertips"):
+            if key in rec.meta:
+                setattr(scene, key, np.asarray(rec.meta[key])[:T])
+        if "object_mask" in rec.meta:
+            masks = rec.meta["object_mask"]
+            scene.object_mask = lambda t: np.asarray(masks[t], bool)
+    if tracks is not None:
+        tracks = _cut_tracks(tracks, scene.num_frames)
+        if scene.num_frames < tracks.num_frames:
+            raise ValueError(
+                f"{path} has {scene.num_frames} frames but the track file {track} has "
+                f"{tracks.num_frames}: give the track of this recording"
+            )
+        scene.add_tracks(tracks)
+        if tracks.positions.shape[2] == 3 and tracks.fingertip_valid.any():
+            scene.fingertips, scene.fingertip_valid = tracks.fingertips, tracks.fingertip_valid
+        if scene.particles is None and "particles" in tracks.extra:
+            scene.particles = np.asarray(tracks.extra["particles"])
+    return scene
+
+
+# ----------------------------------------------------------------------------------------------
+# reproduce run folders
+
+
+def _finished_units(root: Path, name: str) -> list[Path]:
+    """Finished stage units under ``root/name`` (those with a manifest), newest first."""
+    base = root / name
+    if not base.is_dir():
+        return []
+    units = [d for d in base.iterdir() if d.is_dir() and (d / "manifest.json").exists()]
+    return sorted(units, key=lambda d: (d / "manifest.json").stat().st_mtime, reverse=True)
+
+
+def run_trajectories(run: str | os.PathLike) -> list[str]:
+    """``OBJECT/SEED`` of every observed trajectory of a ``reproduce`` run folder."""
+    root = Path(run) / "stages" / "observe"
+    if not root.is_dir():
+        return []
+    return sorted(
+        f"{o.name}/{s.name}"
+        for o in root.iterdir()
+        if o.is_dir()
+        for s in o.iterdir()
+        if _finished_units(root / o.name, s.name)
+    )
+
+
+def _test_sources(root: Path, obj: str) -> list[str]:
+    """``OBJECT/SEED/VARIANT`` of the test trajectories of ``obj``'s dataset stage, in the order
+    the rollout stage scores them (empty when there is no dataset)."""
+    units = _finished_units(root / "dataset", obj)
+    if not units:
+        return []
+    from deformjax.dynamics.data import load_dataset  # JAX: only where there is a dataset
+
+    ds = load_dataset(units[0] / "dataset.npz")
+    out = []
+    for i in ds.split.get("test", []):
+        parts = Path(str(ds.sources[i])).parts
+        k = parts.index("track") if "track" in parts else -1
+        out.append("/".join(parts[k + 1 : k + 4]) if k >= 0 else "")
+    return out
+
+
+def _default_trajectory(root: Path, found: list[str]) -> str:
+    """The first test trajectory (the one the rollouts score), else the first observed."""
+    for obj in sorted({f.split("/")[0] for f in found}):
+        for source in _test_sources(root, obj):
+            name = "/".join(source.split("/")[:2])
+            if name in found:
+                return name
+    return found[0]
+
+
+def from_run(
+    run: str | os.PathLike, trajectory: str | None = None, frames: int | None = None
+) -> Scene:
+    """One trajectory (``OBJECT/SEED``, default the first test trajectory) of a ``reproduce``
+    run folder; see the module docstring."""
+    from deformjax.pipeline.stages import load_npz
+
+    root = Path(run) / "stages"
+    found = run_trajectories(run)
+    if not found:
+        raise ValueError(
+            f"{run} holds no finished observe stage (stages/observe/OBJECT/SEED/): run "
+            f"`deformjax reproduce --out {run}` first"
+        )
+    name = trajectory or _default_trajectory(root, found)
+    if name not in found:
+        raise ValueError(f"{run} has no trajectory {name!r}; it has {', '.join(found)}")
+    obj, seed = name.split("/")
+    obs = load_npz(_finished_units(root / "observe" / obj, seed)[0] / "observation.npz")
+    T = obs["points"].shape[0] if frames is None else min(int(frames), obs["points"].shape[0])
+    K = np.asarray(obs["intrinsics"], np.float64)
+    scene = Scene(
+        name=f"{Path(run).name}:{name}",
+        num_frames=T,
+        dt=float(obs["dt"]),
+        intrinsics=K,
+        depth_scale=float(obs["depth_scale"]),
+        image_size=image_size_of(K),
+        cloud=obs["points"][:T],
+        cloud_mask=obs["points_mask"][:T],
+        particles=obs["particles"][:T],
+        fingertips=obs["fingertips"][:T],
+        fingertip_valid=obs["fingertip_valid"][:T],
+    )
+    scene.notes.append(
+        "a reproduce run stores no frames (perception streams them): the cloud, particles, "
+        "fingertip poses, tracks and rollouts are shown"
+    )
+    track_root = root / "track" / obj / seed
+    for variant in sorted(p.name for p in track_root.iterdir()) if track_root.is_dir() else []:
+        units = _finished_units(track_root, variant)
+        if units:
+            scene.add_tracks(_cut_tracks(load_tracks(units[0] / "tracks.npz"), T), variant)
+    _run_rollout_errors(root, obj, name, scene)
+    return scene
+
+
+def _run_rollout_errors(root: Path, obj: str, name: str, scene: Scene) -> None:
+    """The rollout stage's RMSE curves of ``name`` when it is a test trajectory, per model and
+    T (``rmse.npz``: ``rmse_m [len(T), n_test, frames]``)."""
+    from deformjax.pipeline.stages import load_npz
+
+    sources = _test_sources(root, obj)
+    rows = [k for k, s in enumerate(sources) if s.startswith(name + "/")]
+    if not rows:
+        return
+    variant = sources[rows[0]].split("/")[2]
+    model_root = root / "rollout" / obj
+    for model in sorted(p.name for p in model_root.iterdir()) if model_root.is_dir() else []:
+        units = _finished_units(model_root, model)
+        if not units:
+            continue
+        d = load_npz(units[0] / "rmse.npz")
+        for j, period in enumerate(d["periods"]):
+            scene.rollouts.append(
+                Rollout(
+                    model,
+                    int(period),
+                    np.asarray(d["rmse_m"][j, rows[0]])[: scene.num_frames],
+                    source=variant if variant in scene.tracks else None,
+                )
+            )
+
+
+def run_models(run: str | os.PathLike, obj: str) -> dict[str, Path]:
+    """``model name -> trained model folder`` of a run folder's train stage for ``obj``."""
+    base = Path(run) / "stages" / "train" / obj
+    out = {}
+    for model in sorted(p.name for p in base.iterdir()) if base.is_dir() else []:
+        units = _finished_units(base, model)
+        if units and (units[0] / "model").is_dir():
+            out[model] = units[0] / "model"
+    return out
+
+
+def add_rollouts(
+    scene: Scene, models: dict[str, str | os.PathLike], periods, source: str | None = None
+) -> None:
+    """Roll each trained model (``name -> deformjax train folder``) out over the scene's track
+    ``source`` (default: its only or BC-GNG track) for each observation interval T in
+    ``periods``, with :func:`deformjax.dynamics.rollout`; replaces stored RMSE-only rollouts of
+    the same model and T."""
+    from deformjax.dynamics import load_model, rollout
+
+    if not scene.tracks:
+        raise ValueError("rollouts need a track (give --track, or a run folder)")
+    if source is None:
+        source = next((k for k in scene.tracks if k.startswith("bcgng")), next(iter(scene.tracks)))
+    tracks = scene.tracks[source]
+    if tracks.positions.shape[2] != 3:
+        raise ValueError("rollouts need a 3-D track (the dynamics model predicts 3-D motion)")
+    for name, folder in models.items():
+        model = load_model(folder)
+        for T in periods:
+            r = rollout(
+                model.model_cfg,
+                model.params,
+                model.normalisation,
+                tracks,
+                T=int(T),
+                graph_cfg=model.graph_cfg,
+            )
+            scene.rollouts = [
+                x for x in scene.rollouts if not (x.model == name and x.period == int(T))
+            ]
+            scene.rollouts.append(Rollout(name, int(T), r.rmse_m, r.positions, source))
+
+
+def load_scene(
+    path: str | os.PathLike,
+    track: str | os.PathLike | None = None,
+    frames: int | None = None,
+    trajectory: str | None = None,
+) -> Scene:
+    """The :class:`Scene` of ``path``: a run folder (has ``stages/``), a track file, a synthetic
+    trajectory file (with its ``track``, when given) or a recording (with its ``track``)."""
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"{path} does not exist")
+    if p.is_dir() and (p / "stages").is_dir():
+        if track is not None:
+            raise ValueError("a run folder holds its own tracks: leave --track out")
+        return from_run(p, trajectory, frames)
+    if p.is_file() and p.suffix == ".npz":
+        with np.load(p, allow_pickle=False) as z:
+            keys = set(z.files)
+        if {"positions", "node_mask", "adjacency"} <= keys:
+            if track is not None:
+                raise ValueError(f"{path} is itself a track file: give its recording as PATH")
+            return from_tracks(p, frames)
+        if "particles" in keys and "format_version" in keys:
+            if track is not None:
+                tr = load_tracks(track)
+                frames = tr.num_frames if frames is None else min(frames, tr.num_frames)
+            scene = from_trajectory(p, frames)
+            if track is not None:
+                tr = _cut_tracks(tr, scene.num_frames)
+                scene.add_tracks(tr)
+            return scene
+        raise ValueError(
+            f"{path} is neither a track file (positions/node_mask/adjacency) nor a synthetic "
+            f"trajectory file (particles/format_version)"
+        )
+    return from_recording(p, track, frames)

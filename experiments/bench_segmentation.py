@@ -1,0 +1,188 @@
+"""Benchmark: segmentation on the real recordings, quality and speed (JSON on stdout).
+
+For each labelled recording of ``shared/real`` (the plasticine presses), both segmentations run
+over the frames in order, at the recording's 1288x964 and scaled to 640x480:
+
+* ``grabcut``: :class:`~deformjax.perception.graphcut.GraphCutSegmenter` (two-class colour model,
+  graph cut propagated frame to frame, the red fingertip ball cut out);
+* ``hsv`` (the reference, measured in the same run): the thesis' HSV back-projection,
+  :class:`~deformjax.perception.segmentation.Segmenter` with its defaults.
+
+Quality: silhouette IoU against the label polygon with the fingertip disc removed
+(:func:`~deformjax.io.real.scored_label_mask`), on the frames where the polygon is simple: median,
+minimum (and its frame), number of frames scored. Targets: median >= 0.95, every frame >= 0.92.
+Speed: per-frame wall time (median over the frames after the first ``--warmup``; the first frame
+also learns the colour model) and CPU time of this process (``time.process_time``, closer to the
+uncontended cost on a shared machine); OpenCV single-threaded (``cv2.setNumThreads(1)``).
+Targets: about 60 ms at 1288x964, 20 ms at 640x480. The unlabelled sponge is timed too.
+
+The ROI (what a user draws inside the object on the first frame) is the middle half of the
+frame-0 label polygon's bounding box for the plasticine, and a fixed rectangle on the sponge.
+
+The pusher: :func:`~deformjax.perception.pusher.track_pusher` against ``finger_position.txt`` on
+every recording (median / max pixel error), beside "nothing moves" (the file's frame-0 position
+held) and the ball radius it measures beside the README's.
+
+    python experiments/bench_segmentation.py [--frames 100] [--png OUT.png]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from deformjax.io import real
+from deformjax.perception.graphcut import GraphCutSegmenter
+from deformjax.perception.pusher import track_pusher
+from deformjax.perception.segmentation import Segmenter, iou
+
+REAL = Path(__file__).resolve().parents[1].parent / "shared" / "real"
+LABELLED = ("plasticine_centre", "plasticine_longside", "plasticine_shortside")
+SPONGE_ROI = (560, 330, 100, 200)  # inside the sponge on frame 0 (1288x964)
+
+
+def label_roi(rec: real.RealRecording) -> tuple[int, int, int, int]:
+    """The middle half of the frame-0 label polygon's bounding box."""
+    p = rec.labels_px[0]
+    lo, hi = p.min(axis=0), p.max(axis=0)
+    c, half = (lo + hi) / 2, (hi - lo) / 4
+    return (int(c[0] - half[0]), int(c[1] - half[1]), int(2 * half[0]), int(2 * half[1]))
+
+
+def scaled_truth(rec: real.RealRecording, t: int, size: tuple[int, int]) -> np.ndarray | None:
+    """The scored label mask of frame ``t`` at ``size = (w, h)`` (polygon and disc scaled)."""
+    poly = real.label_polygon(rec, t)
+    if not real.polygon_is_simple(poly):
+        return None
+    s = np.array([size[0] / rec.frame_size[0], size[1] / rec.frame_size[1]])
+    disc = None
+    if rec.finger_xy_px is not None:
+        cx, cy = rec.finger_xy_px[t] * s
+        disc = (cx, cy, rec.finger_radius_px * s.mean())
+    return real.polygon_mask(poly * s, (size[1], size[0]), exclude_disc=disc)
+
+
+def run_method(
+    make, frames: list[np.ndarray], truths: list, warmup: int
+) -> tuple[dict, list[np.ndarray]]:
+    seg = make(frames[0])
+    wall, cpu, scores, masks = [], [], [], []
+    for t, rgb in enumerate(frames):
+        w0, c0 = time.perf_counter(), time.process_time()
+        mask = seg(rgb)
+        wall.append(time.perf_counter() - w0)
+        cpu.append(time.process_time() - c0)
+        masks.append(mask)
+        if truths[t] is not None:
+            scores.append((t, iou(mask, truths[t])))
+    out = {
+        "wall_ms": round(1e3 * float(np.median(wall[warmup:])), 1),
+        "cpu_ms": round(1e3 * float(np.median(cpu[warmup:])), 1),
+        "first_frame_ms": round(1e3 * wall[0], 1),
+    }
+    if scores:
+        ious = np.array([s for _, s in scores])
+        k = int(np.argmin(ious))
+        out.update(
+            iou_median=round(float(np.median(ious)), 4),
+            iou_min=round(float(ious[k]), 4),
+            iou_min_frame=int(scores[k][0]),
+            frames_scored=len(scores),
+            frames_below_0_92=int((ious < 0.92).sum()),
+        )
+    return out, masks
+
+
+def grabcut_maker(roi):
+    return lambda rgb: GraphCutSegmenter.from_roi(rgb, roi)
+
+
+def hsv_maker(roi):
+    return lambda rgb: Segmenter.from_roi(rgb, roi=roi)
+
+
+def scale_roi(roi, s):
+    return tuple(int(round(v * f)) for v, f in zip(roi, (s[0], s[1], s[0], s[1]), strict=True))
+
+
+def contour_png(path: Path, frames, masks, ids) -> None:
+    tiles = []
+    for t in ids:
+        vis = np.ascontiguousarray(frames[t])
+        cs, _ = cv2.findContours(masks[t].astype(np.uint8), cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
+        cv2.drawContours(vis, cs, -1, (0, 255, 0), 2)
+        cv2.putText(vis, f"frame {t}", (20, 40), cv2.FONT_HERSHEY_SIMPLEX, 1.2, (255, 255, 255), 2)
+        tiles.append(vis)
+    cv2.imwrite(str(path), cv2.cvtColor(np.concatenate(tiles, axis=1), cv2.COLOR_RGB2BGR))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--real", type=Path, default=REAL, help="folder of real recordings")
+    ap.add_argument("--frames", type=int, default=100, help="frames per recording (from 0)")
+    ap.add_argument("--warmup", type=int, default=2, help="frames left out of the timing")
+    ap.add_argument("--png", type=Path, default=None, help="sponge mask contours (0, 50, 99)")
+    args = ap.parse_args()
+    if not args.real.is_dir():
+        raise SystemExit(f"bench_segmentation: no real recordings at {args.real}")
+    cv2.setNumThreads(1)
+    report = {
+        "machine": platform.processor() or platform.machine(),
+        "opencv": cv2.__version__,
+        "frames": args.frames,
+        "targets": {"iou_median": 0.95, "iou_min": 0.92, "ms_1288x964": 60, "ms_640x480": 20},
+        "segmentation": {},
+        "pusher": {},
+    }
+    for name in (*LABELLED, "sponge_shortside"):
+        folder = args.real / name
+        if not folder.is_dir():
+            continue
+        rec = real.read_real(folder)
+        frames = list(real.iter_frames(rec, 0, args.frames))
+        T = len(frames)
+        labelled = rec.labels_px is not None
+        roi = label_roi(rec) if labelled else SPONGE_ROI
+        entry = {"roi": list(roi)}
+        for size in ((rec.frame_size[0], rec.frame_size[1]), (640, 480)):
+            s = (size[0] / rec.frame_size[0], size[1] / rec.frame_size[1])
+            fr = (
+                frames if s == (1.0, 1.0) else [cv2.resize(f, size, cv2.INTER_AREA) for f in frames]
+            )
+            truths = [scaled_truth(rec, t, size) if labelled else None for t in range(T)]
+            r = scale_roi(roi, s)
+            key = f"{size[0]}x{size[1]}"
+            gc, masks = run_method(grabcut_maker(r), fr, truths, args.warmup)
+            hsv, _ = run_method(hsv_maker(r), fr, truths, args.warmup)
+            gc["cpu_ratio_to_hsv"] = round(gc["cpu_ms"] / max(hsv["cpu_ms"], 1e-3), 2)
+            entry[key] = {"grabcut": gc, "hsv": hsv}
+            if args.png is not None and name == "sponge_shortside" and s == (1.0, 1.0):
+                ids = [t for t in (0, 50, T - 1) if t < T]
+                contour_png(args.png, frames, masks, ids)
+        report["segmentation"][name] = entry
+        if rec.finger_xy_px is not None:
+            pusher = track_pusher(frames)
+            ref = rec.finger_xy_px[:T]
+            err = np.linalg.norm(pusher.xy_px - ref, axis=1)
+            still = np.linalg.norm(ref[:1] - ref, axis=1)
+            report["pusher"][name] = {
+                "median_px": round(float(np.median(err)), 2),
+                "max_px": round(float(err.max()), 2),
+                "max_frame": int(np.argmax(err)),
+                "detected_frames": int(pusher.valid.sum()),
+                "nothing_moves_median_px": round(float(np.median(still)), 2),
+                "nothing_moves_max_px": round(float(still.max()), 2),
+                "radius_px": round(pusher.radius_px, 1),
+                "readme_radius_px": rec.finger_radius_px,
+            }
+    print(json.dumps(report, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,188 @@
+"""The relational model (deformjax.dynamics.relational): a NumPy reference of its forward pass,
+translation invariance, padding, finite differences, GNS noise, and a short training run."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from deformjax import dynamics
+from deformjax.dynamics import data as D
+from deformjax.dynamics import graph as G
+from deformjax.dynamics import models, relational
+from deformjax.dynamics.rollouts import LabelVelocity, _with_static, rollout_trajectory
+
+CFG = G.GraphConfig()
+MODEL = models.ModelConfig.small("relational")
+M = 12
+
+
+@pytest.fixture(scope="module")
+def traj():
+    tracks = D.demo_tracks(seed=3, frames=40, num_nodes=10, capacity=M, noise_m=2e-4)
+    return relational.with_finite_differences(
+        G.trajectory_from_tracks(tracks, CFG, object_edge_capacity_=60)
+    )
+
+
+@pytest.fixture(scope="module")
+def params():
+    return models.init_params(MODEL, jax.random.key(2))
+
+
+def _normalised(traj, t, shift=(0.0, 0.0, 0.0)):
+    """The graph of frame t with every position shifted by ``shift`` (m), normalised with a
+    z-score that does not depend on the shift (positions scaled, not centred, by 2 cm)."""
+    g = G.observed_graph(traj._replace(positions=traj.positions + np.float32(shift)), t, CFG)
+    F = g.nodes.shape[1]
+    norm = G.Normalisation(
+        np.zeros(F, np.float32), np.r_[np.full(3, 0.02), np.full(F - 3, 0.003)].astype(np.float32),
+        np.zeros(3, np.float32), np.full(3, 0.003, np.float32),
+    )  # fmt: skip
+    return G.normalise_graph(norm, g)
+
+
+def _reference_forward(p, nodes, senders, receivers, node_mask, edge_mask, steps):
+    """The model written literally in NumPy float64: concatenations, a dense incidence sum."""
+
+    def mlp(prefix, x):  # ReLU between layers, none after the last
+        n = sum(name.startswith(prefix + "_") for name in p)
+        for i in range(n):
+            x = x @ np.float64(p[f"{prefix}_{i}"]["kernel"]) + np.float64(
+                p[f"{prefix}_{i}"]["bias"]
+            )
+            x = np.maximum(x, 0.0) if i < n - 1 else x
+        return x
+
+    x = np.float64(nodes)
+    pos, vel, kind = x[:, :3], x[:, 3:-2], x[:, -2:]
+    h = mlp("node_encoder", np.c_[vel, kind])
+    d = pos[senders] - pos[receivers]
+    dist = np.sqrt((d**2).sum(-1, keepdims=True) + 1e-12)
+    e = mlp("edge_encoder", np.c_[d, dist, vel[senders, :3] - vel[receivers, :3], kind[senders]])
+    incidence = (receivers[None, :] == np.arange(len(x))[:, None]) & edge_mask[None, :]
+    for k in range(steps):
+        cat = np.c_[e, h[receivers], h[senders]]
+        e = e + mlp(f"edge_update{k}", cat)
+        h = h + mlp(f"node_update{k}", np.c_[h, incidence.astype(np.float64) @ e])
+    return mlp("decoder", h) * node_mask[:, None]
+
+
+def test_forward_matches_a_numpy_reference(traj, params):
+    g = _normalised(traj, 20)
+    got = np.asarray(models.apply(MODEL, params, g))
+    want = _reference_forward(params, *(np.asarray(a) for a in g), steps=MODEL.propagation_steps)
+    # float32 against float64 through ~10 layers of width 32: agreement to ~1e-5 of the scale
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5 * np.abs(want).max())
+
+
+def test_translation_invariant_unlike_propnet(traj, params):
+    a, b = _normalised(traj, 20), _normalised(traj, 20, shift=(0.05, -0.03, 0.2))
+    ya, yb = models.apply(MODEL, params, a), models.apply(MODEL, params, b)
+    # the shift enters only through differences of positions ~10 (normalised) apart: float32
+    # rounding of those differences, ~1e-6 relative
+    np.testing.assert_allclose(ya, yb, rtol=1e-4, atol=1e-5 * float(jnp.abs(ya).max()))
+    prop = models.ModelConfig.small("propnet")
+    pp = models.init_params(prop, jax.random.key(0))
+    pa, pb = models.apply(prop, pp, a), models.apply(prop, pp, b)
+    assert float(jnp.abs(pa - pb).max()) > 1e-3 * float(jnp.abs(pa).max())
+
+
+def test_padding_changes_nothing(traj, params):
+    g = _normalised(traj, 25)
+    padded = G.Graph(
+        jnp.concatenate([g.nodes, jnp.ones((5, g.nodes.shape[1]))]),
+        jnp.concatenate([g.senders, jnp.zeros(7, jnp.int32)]),
+        jnp.concatenate([g.receivers, jnp.full(7, 3, jnp.int32)]),
+        jnp.concatenate([g.node_mask, jnp.zeros(5, bool)]),
+        jnp.concatenate([g.edge_mask, jnp.zeros(7, bool)]),
+    )
+    y, yp = models.apply(MODEL, params, g), models.apply(MODEL, params, padded)
+    n = g.nodes.shape[0]
+    # same values, summation order of the segment sum aside
+    np.testing.assert_allclose(yp[:n], y, rtol=1e-5, atol=1e-6 * float(jnp.abs(y).max()))
+    assert float(jnp.abs(yp[n:]).max()) == 0.0
+
+
+def test_finite_differences_integrate_back_exactly(traj):
+    # Eq. 4.2 with the labels reproduces the positions: the cheating-model rollout, free-running
+    pos, rmse = rollout_trajectory(
+        LabelVelocity(), jnp.asarray(traj.velocities), _with_static(traj), M, CFG, 40
+    )
+    both = traj.node_mask[1:, :M] & traj.node_mask[:-1, :M]
+    step = traj.positions[:-1, :M] + traj.dt_s * traj.velocities[1:, :M]
+    # float32: v = (x1 - x0) / dt then x0 + dt v rounds at ~1e-7 m on 0.45 m coordinates
+    np.testing.assert_allclose(step[both], traj.positions[1:, :M][both], atol=1e-6)
+    assert float(np.max(rmse)) < 5e-6  # 40 frames of the same rounding
+    assert np.all(traj.velocities[0] == 0.0)
+
+
+def test_noise_is_a_random_walk_with_consistent_positions(traj):
+    stacked = G.stack_trajectories([traj])._replace(num_object=np.zeros(1, np.int32))
+    sigma, t, H1 = 2e-3, 20, CFG.history + 1
+    clean, y0, m0 = relational.noisy_sample(
+        stacked, 0, t, jax.random.key(0), 0.0, CFG, M, "velocity"
+    )
+    ref = G.observed_graph(traj._replace(num_object=M), t, CFG)
+    np.testing.assert_array_equal(clean.nodes, ref.nodes)
+    keys = jax.random.split(jax.random.key(1), 2000)
+    draw = jax.vmap(
+        lambda k: relational.noisy_sample(stacked, 0, t, k, sigma, CFG, M, "acceleration")
+    )
+    g, acc, m = draw(keys)
+    present = np.flatnonzero(traj.node_mask[t, :M])
+    dv = np.asarray(g.nodes - clean.nodes)[:, :, 3 : 3 + 3 * H1].reshape(2000, -1, H1, 3)
+    dx = np.asarray(g.nodes - clean.nodes)[:, :, :3]
+    # newest slot carries the whole walk (std sigma), the oldest one step (sigma / sqrt(H+1));
+    # 2000 x 10 nodes x 3 draws: the std is known to ~1%; positions differ by float32 rounding of
+    # 0.45 m coordinates (~6e-8 m) besides
+    np.testing.assert_allclose(dv[:, present, 0].std(), sigma, rtol=0.03)
+    np.testing.assert_allclose(dv[:, present, -1].std(), sigma / np.sqrt(H1), rtol=0.03)
+    np.testing.assert_allclose(
+        dx[:, present], traj.dt_s * dv[:, present].sum(axis=2), rtol=1e-3, atol=1e-7
+    )
+    assert np.all(dv[:, M:] == 0) and np.all(dx[:, M:] == 0)  # fingertips are observed
+    # the velocity-change target lands on the true next velocity from the noisy v(t)
+    np.testing.assert_allclose(
+        (acc + g.nodes[:, :, 3:6])[:, present], np.broadcast_to(y0[present], acc[:, present].shape),
+        atol=1e-7,
+    )  # fmt: skip
+    np.testing.assert_array_equal(m, np.broadcast_to(m0, m.shape))
+
+
+def test_config_checks():
+    with pytest.raises(ValueError, match="target"):
+        models.ModelConfig.thesis("propnet", target="acceleration")
+    with pytest.raises(ValueError, match="latent"):
+        models.ModelConfig.relational(effect=64)
+    cfg = models.ModelConfig.relational(target="acceleration", propagation_steps=3)
+    assert models.ModelConfig.from_dict(cfg.to_dict()) == cfg
+
+
+def test_train_load_and_roll_out(tmp_path):
+    ds = D.build_dataset(
+        [D.demo_tracks(seed=s, frames=30, num_nodes=10, capacity=M) for s in range(3)],
+        split={"train": [0], "val": [1], "test": [2]},
+    )
+    cfg = models.ModelConfig.small("relational", target="acceleration")
+    tcfg = dynamics.TrainConfig(epochs=2, batch_size=4, velocity_noise_mps=1e-3)
+    res = dynamics.train(ds, cfg, tcfg, tmp_path / "run", progress=False)
+    assert [h["epoch"] for h in res.history] == [1, 2]
+    assert all(np.isfinite(h["val_rollout_rmse_m"]) for h in res.history)
+    best = min(res.history, key=lambda h: h["val_rollout_rmse_m"])["epoch"]
+    assert res.best_epoch == best
+    with pytest.raises(ValueError, match="already holds checkpoints"):
+        dynamics.train(ds, cfg, tcfg, tmp_path / "run", progress=False)
+    more = dynamics.TrainConfig(epochs=3, batch_size=4, velocity_noise_mps=1e-3)
+    res3 = dynamics.train(ds, cfg, more, tmp_path / "run", resume=True, progress=False)
+    assert [h["epoch"] for h in res3.history] == [1, 2, 3]
+    assert res3.history[:2] == res.history
+    model = dynamics.load_model(tmp_path / "run")
+    assert model.model_cfg == cfg and model.best_epoch == res3.best_epoch
+    jax.tree.map(np.testing.assert_array_equal, model.params, res3.best_params)
+    r = dynamics.rollout(model.model_cfg, model.params, model.normalisation, ds.trajectories[2], 30)
+    assert np.isfinite(r.rmse_m).all()
+    meta = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert meta["model_cfg"]["kind"] == "relational"

@@ -1,0 +1,150 @@
+"""The real-recording reader and the label polygon helpers.
+
+Synthetic polygons (a square, a bow-tie, a dented shape with a known area) check ordering,
+simplicity and rasterisation; the time flip and the reader's errors are checked on small folders
+written here, and the reader against ``shared/real`` when it is present.
+"""
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from deformjax.io import real
+
+REAL = Path(__file__).resolve().parents[1].parent / "shared" / "real"
+needs_real = pytest.mark.skipif(
+    not (REAL / "plasticine_centre").is_dir(),
+    reason=f"real recordings not found at {REAL} (the dataset of shared/real/README.md)",
+)
+
+
+def write_folder(tmp_path, T=6, size=(64, 48), labels=None, finger=None, images=True):
+    """A recording folder of T flat frames whose pixel (0, 0) encodes the frame number."""
+    folder = tmp_path / "rec"
+    (folder / "images").mkdir(parents=True)
+    for t in range(T):
+        img = np.full((size[1], size[0], 3), 30, np.uint8)
+        img[0, 0] = (10 * t, 0, 0)  # BGR: the blue channel carries t
+        if images:
+            cv2.imwrite(str(folder / "images" / f"frame{t}.png"), img)
+    if labels is not None:
+        np.save(folder / "fixed_control_points.npy", labels)
+    if finger is not None:
+        np.savetxt(folder / "finger_position.txt", finger, fmt="%d")
+    return folder
+
+
+def test_labels_are_flipped_to_video_time_and_frames_sorted_numerically(tmp_path):
+    T = 12  # frame10 and frame11 sort before frame2 as strings
+    stored = np.random.default_rng(0).uniform(5, 40, (T, 5, 2))
+    finger = np.stack([np.full(T, 20), np.arange(T)], axis=1)
+    rec = real.read_real(write_folder(tmp_path, T, labels=stored, finger=finger))
+    assert rec.num_frames == T and rec.frame_size == (64, 48)
+    np.testing.assert_array_equal(rec.labels_px[0], stored[-1])
+    np.testing.assert_array_equal(rec.labels_px[T - 1], stored[0])
+    np.testing.assert_array_equal(rec.finger_xy_px[:, 1], np.arange(T))
+    frames = list(real.iter_frames(rec, start=1, stop=11, step=3))
+    assert [int(f[0, 0, 2]) // 10 for f in frames] == [1, 4, 7, 10]  # RGB: blue is channel 2
+    assert frames[0].dtype == np.uint8 and frames[0].shape == (48, 64, 3)
+
+
+def test_reader_errors_name_the_problem(tmp_path):
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        real.read_real(tmp_path / "nowhere")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(FileNotFoundError, match="no video.mp4 and no images"):
+        real.read_real(empty)
+    bad = write_folder(tmp_path, 4, labels=np.zeros((4, 5, 3)))
+    with pytest.raises(ValueError, match=r"expected \[T, P, 2\]"):
+        real.read_real(bad)
+    (bad / "fixed_control_points.npy").unlink()
+    np.save(bad / "fixed_control_points.npy", np.zeros((3, 5, 2)))
+    with pytest.raises(ValueError, match="3 frames of labels but the recording has 4"):
+        real.read_real(bad)
+    (bad / "fixed_control_points.npy").unlink()
+    np.savetxt(bad / "finger_position.txt", np.zeros((5, 2)))
+    with pytest.raises(ValueError, match="one 'x y' row per frame"):
+        real.read_real(bad)
+    (bad / "finger_position.txt").unlink()
+    (bad / "images" / "frame2.png").write_bytes(b"not a png")
+    rec = real.read_real(bad)
+    with pytest.raises(ValueError, match="frame 2 .*fails to decode"):
+        list(real.iter_frames(rec))
+
+
+def test_polygon_simplicity_on_synthetic_polygons():
+    square = np.array([[0, 0], [10, 0], [10, 10], [0, 10]], float)
+    bowtie = square[[0, 2, 1, 3]]
+    assert real.polygon_is_simple(square)
+    assert not real.polygon_is_simple(bowtie)
+    # A deep dent (a slit) stays simple; a circle with two far-apart vertices swapped does not.
+    dent = np.array([[0, 0], [10, 0], [10, 10], [6, 10], [5, 2], [4, 10], [0, 10]], float)
+    assert real.polygon_is_simple(dent)
+    ang = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    circle = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    assert real.polygon_is_simple(circle)
+    assert not real.polygon_is_simple(circle[[0, 1, 8, 3, 4, 5, 6, 7, 2, 9, 10, 11]])
+
+
+def test_label_polygon_keeps_frame0_order_along_a_dent(tmp_path):
+    """Frame 0 is a circle (ordered by angle); by the last frame the top points have slid into a
+    dent. The frame-0 order follows the dent; sorting that frame by angle afresh would not."""
+    P = 24
+    ang = np.linspace(-np.pi, np.pi, P, endpoint=False)
+    circle = np.stack([32 + 15 * np.cos(ang), 24 + 15 * np.sin(ang)], axis=1)
+    dented = circle.copy()
+    top = np.abs(ang + np.pi / 2) < 0.6  # image y down: -pi/2 is the top
+    dented[top, 1] += 12 * (1 - np.abs(ang[top] + np.pi / 2) / 0.6)
+    perm = np.random.default_rng(1).permutation(P)
+    video = np.stack([circle, dented])[:, perm]  # stored in no spatial order
+    rec = real.read_real(write_folder(tmp_path, 2, labels=video[::-1]))
+    poly = real.label_polygon(rec, 1)
+    np.testing.assert_allclose(poly, dented)  # the circle's angular order, slid points included
+    assert real.polygon_is_simple(poly)
+    # The rasterised dent: the count of pixel centres inside agrees with the shoelace area within
+    # a tenth of the perimeter (the boundary's pixels are cut at random fractions, which average
+    # out; a rasteriser that fills every pixel the outline touches is off by half the perimeter).
+    mask = real.polygon_mask(poly, (48, 64))
+    x, y = poly[:, 0], poly[:, 1]
+    area = 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+    perimeter = np.linalg.norm(poly - np.roll(poly, -1, axis=0), axis=1).sum()
+    assert abs(mask.sum() - area) < 0.1 * perimeter
+
+
+def test_polygon_mask_removes_the_disc():
+    square = np.array([[9.5, 9.5], [50.5, 9.5], [50.5, 40.5], [9.5, 40.5]])
+    full = real.polygon_mask(square, (48, 64))
+    cut = real.polygon_mask(square, (48, 64), exclude_disc=(30, 10, 6))
+    assert full[10, 30] and not cut[10, 30] and not cut[15, 30] and cut[20, 30]
+    assert full.sum() == 41 * 31  # pixel centres 10..50 x 10..40
+    # Half the disc lies inside the square: pi r^2 / 2 pixels removed, within the arc's length.
+    removed = full.sum() - cut.sum()
+    assert abs(removed - np.pi * 36 / 2) < np.pi * 6
+    with pytest.raises(ValueError, match="polygon must be"):
+        real.polygon_mask(square[:2], (48, 64))
+
+
+@needs_real
+def test_shared_real_recordings():
+    rec = real.read_real(REAL / "plasticine_shortside")
+    assert rec.num_frames == 100 and rec.frame_size == (1288, 964) and rec.fps == 40.0
+    stored = np.load(REAL / "plasticine_shortside" / "fixed_control_points.npy")
+    np.testing.assert_array_equal(rec.labels_px[0], stored[-1])
+    assert rec.finger_radius_px == 26.0
+    # The README counts 34 frames where the shortside polygon self-crosses at the slit.
+    simple = [real.polygon_is_simple(real.label_polygon(rec, t)) for t in range(100)]
+    assert sum(not s for s in simple) == 34
+    t = 40
+    mask = real.scored_label_mask(rec, t)
+    fx, fy = rec.finger_xy_px[t].astype(int)
+    assert mask.shape == (964, 1288) and not mask[fy, fx]
+    assert real.scored_label_mask(rec, 80) is None
+    sponge = real.read_real(REAL / "sponge_shortside")
+    assert sponge.labels_px is None and sponge.finger_xy_px.shape == (100, 2)
+    with pytest.raises(ValueError, match="no contour labels"):
+        real.label_polygon(sponge, 0)
+    frame = next(real.iter_frames(sponge, start=50, stop=51))
+    assert frame.shape == (964, 1288, 3)

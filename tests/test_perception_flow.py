@@ -1,0 +1,217 @@
+"""perception.flow: flow sampling, the forward-backward check, neighbour fill, 2-D/3-D carrying,
+OpenCV flow on a known shift, and flow-guided tracking with an oracle flow."""
+
+import jax
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from deformjax import gng
+from deformjax.perception import flow as F
+
+
+def grid_field(fn, shape, origin=(0, 0)):
+    """A FlowField whose flow at pixel (x, y) is ``fn(x, y) -> (du, dv)`` (an oracle flow)."""
+    h, w = shape
+    y, x = np.mgrid[0:h, 0:w].astype(np.float64)
+    du, dv = fn(x + origin[0], y + origin[1])
+    return F.FlowField(origin, np.stack([du, dv], -1).astype(np.float32))
+
+
+def test_sample_is_bilinear_and_knows_the_crop():
+    rng = np.random.default_rng(0)
+    field = F.FlowField((10, 20), rng.normal(size=(30, 40, 2)).astype(np.float32))
+    uv = np.column_stack([rng.uniform(10, 49, 200), rng.uniform(20, 49, 200)])
+    got, inside = field.sample(uv)
+    assert inside.all()
+    coords = [uv[:, 1] - 20, uv[:, 0] - 10]  # (row, col) in the crop
+    for c in range(2):  # scipy's linear spline is the independent bilinear reference
+        want = ndimage.map_coordinates(field.flow[..., c].astype(np.float64), coords, order=1)
+        np.testing.assert_allclose(got[:, c], want, atol=1e-5)  # float32 flow, O(1) values
+    out, inside = field.sample(np.array([[9.0, 25.0], [30.0, 50.5], [np.nan, 30.0]]))
+    assert not inside.any() and (out == 0).all()
+
+
+def test_forward_backward_check():
+    f = np.array([[3.0, 0.0], [3.0, 0.0], [10.0, -4.0]])
+    b = np.array([[-3.0, 0.0], [0.0, 0.0], [-10.2, 4.1]])
+    # cancel; a pixel that does not come back (occluded); 2 % of a 10 px motion is tolerated
+    assert F.flow_reliable(f, b).tolist() == [True, False, True]
+
+
+def test_fill_from_neighbours_hop_by_hop():
+    # chain 0-1-2-3, a triangle 4-5-6 where only 4 and 5 are reliable, node 7 alone, slot 8 free
+    m = 9
+    adj = np.zeros((m, m), bool)
+    for a, b in [(0, 1), (1, 2), (2, 3), (4, 5), (5, 6), (4, 6)]:
+        adj[a, b] = adj[b, a] = True
+    node_mask = np.ones(m, bool)
+    node_mask[8] = False
+    disp = np.zeros((m, 2))
+    disp[0], disp[4], disp[5] = (1.0, 2.0), (2.0, 0.0), (4.0, 2.0)
+    disp[[1, 2, 3, 6, 7]] = 99.0  # unreliable values must not leak
+    reliable = np.zeros(m, bool)
+    reliable[[0, 4, 5]] = True
+    out = F.fill_from_neighbours(disp, reliable, node_mask, adj)
+    np.testing.assert_array_equal(out[:4], np.tile([1.0, 2.0], (4, 1)))  # carried down the chain
+    np.testing.assert_array_equal(out[6], [3.0, 1.0])  # mean of its two reliable neighbours
+    np.testing.assert_array_equal(out[7], [0.0, 0.0])  # nobody reaches it: it stays
+    np.testing.assert_array_equal(out[8], [0.0, 0.0])  # free slot
+
+
+def affine(x, y):
+    """A squeeze about (100, 80): 5 % shorter in x, 3 % taller in y, plus a 1.5 px drift."""
+    return -0.05 * (x - 100) + 1.5, 0.03 * (y - 80)
+
+
+def ring_graph(n=12, radius=30.0, centre=(100.0, 80.0), capacity=16):
+    a = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    uv = np.zeros((capacity, 2))
+    uv[:n] = np.column_stack([centre[0] + radius * np.cos(a), centre[1] + radius * np.sin(a)])
+    adj = np.zeros((capacity, capacity), bool)
+    for i in range(n):
+        adj[i, (i + 1) % n] = adj[(i + 1) % n, i] = True
+    mask = np.zeros(capacity, bool)
+    mask[:n] = True
+    return uv, mask, adj
+
+
+def test_carry_pixels_with_an_oracle_flow_and_an_occluder():
+    """An affine motion is exactly bilinear, so reliable nodes land exactly on it; nodes whose
+    backward flow disagrees (an "occluder" over x > 120) take their neighbours' motion, which on
+    a ring of 12 nodes differs from their own by at most the motion's change over two edges."""
+    shape = (200, 240)
+    uv, mask, adj = ring_graph()
+    forward = grid_field(affine, shape)
+    truth = uv + np.column_stack(affine(uv[:, 0], uv[:, 1]))
+
+    def backward_fn(x, y):  # the inverse to first order, broken where the occluder is
+        du, dv = affine(x, y)
+        return np.where(x > 120, 5.0, -du), np.where(x > 120, 5.0, -dv)
+
+    backward = grid_field(backward_fn, shape)
+    got, reliable = F.carry_pixels(uv, mask, adj, forward, backward)
+    occluded = mask & (uv[:, 0] + np.column_stack(affine(uv[:, 0], uv[:, 1]))[:, 0] > 120)
+    assert occluded.sum() >= 2 and (reliable == (mask & ~occluded)).all()
+    np.testing.assert_allclose(got[reliable], truth[reliable], atol=1e-3)  # float32 px ~100
+    edge = 2 * np.pi * 30 / 12
+    err = np.linalg.norm(got[occluded] - truth[occluded], axis=1)
+    assert (err <= 0.05 * 2 * edge + 1e-3).all()
+    # the new frame's mask: a node carried off it is unreliable too
+    next_mask = np.ones(shape, bool)
+    next_mask[:, :90] = False
+    _, reliable_m = F.carry_pixels(uv, mask, adj, forward, None, next_mask)
+    assert (reliable_m == (mask & (truth[:, 0] >= 89.5))).all()
+
+
+def test_carry_points_lifts_the_pixel_motion_with_depth():
+    """A plane at 1 m moving 2 px right in the image moves 2 px x z / f to the right in 3-D; a
+    node over a depth hole moves with its neighbours."""
+    k = np.array([[500.0, 0, 120], [0, 500.0, 100], [0, 0, 1]])
+    shape = (200, 240)
+    depth0 = np.full(shape, 1000, np.uint16)
+    depth1 = depth0.copy()
+    uv, mask, adj = ring_graph(radius=40.0, centre=(120.0, 100.0))
+    xyz = np.column_stack([(uv[:, 0] - 120) / 500, (uv[:, 1] - 100) / 500, np.ones(len(uv))])
+    xyz[~mask] = 0.0
+    hole = int(np.argmax(uv[:, 0] * mask))  # the rightmost node
+    u, v = np.rint(uv[hole] + [2.0, 0.0]).astype(int)
+    depth1[v - 2 : v + 3, u - 2 : u + 3] = 0
+    forward = grid_field(lambda x, y: (np.full_like(x, 2.0), np.zeros_like(y)), shape)
+    got, reliable = F.carry_points(xyz, mask, adj, forward, None, depth0, depth1, k, 0.001)
+    assert reliable.sum() == mask.sum() - 1 and not reliable[hole]
+    want = xyz[mask] + [2.0 / 500, 0.0, 0.0]
+    np.testing.assert_allclose(got[mask], want, atol=2e-4)  # 1 mm depth steps, rounded pixels
+
+
+def textured(shape, seed):
+    rng = np.random.default_rng(seed)
+    img = ndimage.gaussian_filter(rng.uniform(0, 255, shape), 2.0)
+    img = (img - img.min()) / (img.max() - img.min()) * 255
+    return img.astype(np.uint8)
+
+
+def test_opencv_flow_recovers_a_known_shift_on_a_crop():
+    img = textured((160, 200), seed=1)
+    moved = np.roll(img, (2, 3), axis=(0, 1))  # 3 px right, 2 px down
+    for method in F.FLOW_METHODS:
+        field = F.optical_flow(img, moved, box=(40, 30, 160, 130), method=method)
+        assert field.origin == (40, 30) and field.flow.shape == (100, 120, 2)
+        inner = field.flow[15:-15, 15:-15].reshape(-1, 2)
+        # sub-pixel on a smooth texture; DIS is coarser than Farneback
+        np.testing.assert_allclose(np.median(inner, axis=0), [3.0, 2.0], atol=0.25)
+    with pytest.raises(ValueError, match="flow method"):
+        F.optical_flow(img, moved, method="lk")
+    with pytest.raises(ValueError, match="differ in size"):
+        F.optical_flow(img, moved[:-1])
+
+
+def test_object_flow_ignores_the_background_beside_the_object():
+    field = F.FlowField((0, 0), np.zeros((20, 20, 2), np.float32))
+    field.flow[:, 10:] = (4.0, 0.0)  # the object (right half) moves, the background does not
+    mask = np.zeros((20, 20), bool)
+    mask[:, 10:] = True
+    out = F.object_flow(field, mask, window_px=5)
+    np.testing.assert_array_equal(out.flow[:, 10:], field.flow[:, 10:])
+    raw, _ = field.sample(np.array([[10.0, 5.0]]))
+    assert raw[0, 0] == 4.0
+
+
+def test_box_around_clips_to_the_image():
+    uv = np.array([[5.0, 10.0], [50.0, 40.0], [np.nan, 0.0]])
+    assert F.box_around(uv, (60, 80), 8) == (0, 2, 59, 49)
+
+
+def test_predictor_errors_name_what_is_missing():
+    with pytest.raises(ValueError, match="colour frames"):
+        F.FlowPredictor()
+    with pytest.raises(ValueError, match="intrinsics"):
+        F.FlowPredictor([np.zeros((4, 4, 3), np.uint8)], depths=[np.zeros((4, 4), np.uint16)])
+    state = gng.empty_state(4, 3, gng.Config.thesis("bcgng", capacity=4))
+    with pytest.raises(ValueError, match="3-D"):
+        F.FlowPredictor([np.zeros((4, 4, 3), np.uint8)] * 2)(1, state)
+    frames = iter([textured((40, 40), s) for s in range(3)])
+    pred = F.FlowPredictor(frames, masks=None)
+    state2 = gng.empty_state(4, 2, gng.Config.thesis("bcgng", capacity=4))
+    state2 = state2._replace(node_mask=state2.node_mask.at[:2].set(True))
+    assert pred(1, state2).shape == (4, 2) and pred(2, state2).shape == (4, 2)
+    with pytest.raises(ValueError, match="read in order"):
+        pred(1, state2)
+
+
+def squeezing_silhouette(t_frames=5, n=256, seed=0):
+    """Material points of a 60 x 40 px rectangle squeezed by the affine motion above, frame by
+    frame (the same material every frame, like a dense silhouette)."""
+    rng = np.random.default_rng(seed)
+    rest = np.column_stack([rng.uniform(70, 130, n), rng.uniform(60, 100, n)])
+    frames = [rest]
+    for _ in range(1, t_frames):
+        x = frames[-1]
+        frames.append(x + np.column_stack(affine(x[:, 0], x[:, 1])))
+    return np.stack(frames).astype(np.float32)
+
+
+def test_flow_guided_tracking_follows_the_material_with_an_oracle_flow():
+    """gng.track with FlowPredictor fed by the true motion (no OpenCV): the nodes' drift from
+    the material they started on is far below the thesis' BC-GNG and a frozen graph."""
+    frames = squeezing_silhouette()
+    masks = np.ones(frames.shape[:2], bool)
+    cfg = gng.Config.thesis("bcgng", capacity=32, qe_max=4.0, growth="batch")
+    shape = (200, 240)
+    oracle = F.FlowPredictor(flow=lambda t0, t1: (grid_field(affine, shape), None))
+    key = jax.random.key(0)
+    states, _ = gng.track(frames, masks, cfg, key, predicted=oracle)
+    thesis, _ = gng.track(frames, masks, cfg, key)
+    first = np.asarray(states.positions[0])
+    active = np.asarray(states.node_mask[0])
+    truth = first.astype(np.float64)
+    for _ in range(1, frames.shape[0]):  # the material under each frame-0 node, carried
+        truth = truth + np.column_stack(affine(truth[:, 0], truth[:, 1]))
+
+    def drift(pos):
+        return np.sqrt(np.mean(np.sum((pos[active] - truth[active]) ** 2, -1)))
+
+    frozen = drift(first)
+    assert oracle.reliable_fraction == {t: 1.0 for t in range(1, frames.shape[0])}
+    assert drift(np.asarray(states.positions[-1])) < 0.1 * frozen
+    assert drift(np.asarray(states.positions[-1])) < 0.5 * drift(np.asarray(thesis.positions[-1]))
