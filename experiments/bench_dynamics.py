@@ -13,7 +13,10 @@ in the products (``ModelConfig(matmul_dtype="bfloat16")``), with their speedups 
 (0 when the backward's products stay bfloat16). ``forward_mflop`` / ``train_step_mflop`` (XLA's
 cost analysis of the forward pass and of forward + backward) with the achieved ``*_gflops_b1``, and
 ``largest_product_gflops`` (the step's largest product, [160, 300] @ [300, 300], timed alone) put
-the times against what the machine's products reach.
+the times against what the machine's products reach. The ``relational_*`` keys time the
+relational model (``ModelConfig.relational()``) as its training runs it and its 800-frame scan
+rollout, with their ratios to PropNet's (``relational_train_step_over_propnet_b1``,
+``relational_rollout_over_propnet_800``), measured in the same run.
 
     python experiments/bench_dynamics.py [--repeats 5] [--quick]
 """
@@ -99,7 +102,7 @@ def bench_jax(repeats: int, quick: bool) -> dict:
 
     def batches(K, B):
         gs = [_graph(rng) for _ in range(K * B)]
-        g = G.Graph(*[jnp.stack(x).reshape(K, 1, B, *x[0].shape) for x in zip(*gs)])
+        g = G.Graph(*[jnp.stack(x).reshape(K, 1, B, *x[0].shape) for x in zip(*gs, strict=True)])
         y = jnp.asarray(rng.normal(size=(K, 1, B, n, 3)), jnp.float32)
         m = jnp.broadcast_to(jnp.arange(n) < N_OBJ, (K, 1, B, n))
         return T.Batch(g, y, m)
@@ -114,7 +117,8 @@ def bench_jax(repeats: int, quick: bool) -> dict:
     K = 64
     gs = [_graph(rng) for _ in range(2)]
     out = {"params": models.num_params(params)}
-    # as training runs it: one jitted lax.scan over K optimizer steps (masked MSE, normalisation, Adam)
+    # as training runs it: one jitted lax.scan over K optimizer steps (masked MSE, normalisation,
+    # Adam)
     f = run(K, 1)
     out["train_step_ms_b1"] = _median_ms(f, repeats) / K
     out["train_step_cpu_ms_b1"] = _CPU_MS[id(f)] / K
@@ -123,7 +127,8 @@ def bench_jax(repeats: int, quick: bool) -> dict:
     fwd = jax.jit(lambda p, g: models.apply(cfg, p, g))
     out["forward_ms_b1"] = _median_ms(lambda: fwd(params, gs[0]), repeats, inner=50)
     # achieved product rates: XLA's own FLOP count (cost analysis) over the measured times, and the
-    # step's largest product ([160, 300] @ [300, 300]) timed alone, as the rate one product gets here
+    # step's largest product ([160, 300] @ [300, 300]) timed alone, as the rate one product gets
+    # here
     out["forward_mflop"] = _xla_flops(fwd, params, gs[0]) / 1e6
     loss = jax.jit(jax.grad(lambda p, g: jnp.sum(models.apply(cfg, p, g) ** 2)))
     out["train_step_mflop"] = _xla_flops(loss, params, gs[0]) / 1e6  # forward + backward
@@ -186,7 +191,8 @@ def bench_jax(repeats: int, quick: bool) -> dict:
         16 * out["rollout_800_scan_ms"] / out["rollout_vmap16_ms"]
     )
 
-    # the same three with bfloat16 operands in the products (ModelConfig.matmul_dtype, beyond the thesis)
+    # the same three with bfloat16 operands in the products (ModelConfig.matmul_dtype, beyond the
+    # thesis)
     bf = models.ModelConfig.thesis("propnet", matmul_dtype="bfloat16")
     chunk_bf = T.make_train_chunk(bf, tcfg, G.GraphConfig(), N_OBJ, 1 / 30)
     b1 = batches(K, 1)
@@ -267,7 +273,8 @@ def bench_relational(repeats: int, trajs: list, propnet: dict, K: int) -> dict:
 
 
 def bench_torch(repeats: int, threads: int) -> tuple[float | None, float | None]:
-    """(wall ms, process CPU ms) of one batch-1 training step in PyTorch; (None, None) without torch."""
+    """(wall ms, process CPU ms) of one batch-1 training step in PyTorch; (None, None) without
+    torch."""
     try:
         import torch
     except ImportError:

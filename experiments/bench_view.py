@@ -1,13 +1,17 @@
 """Benchmark: `deformjax view` of a trajectory with its track -- seconds and .rrd size (JSON).
 
 Times, after a warm-up pass (imports, first writes), the median of ``--repeats`` runs of each
-part of ``deformjax view TRAJECTORY --track TRACK``: reading the inputs into a scene
-(:func:`deformjax.viz.scene.load_scene`, the reference: what any viewer pays before it shows a
-frame), writing the Rerun recording (:func:`deformjax.viz.rerun_log.log_scene`) and writing the
-overlay video (:func:`deformjax.viz.video.write_overlay_video`). ``view_s`` is load + recording,
-the command's work for the target (at most 30 s for 800 frames on 2 cores); ``ratio_to_load``
-is ``view_s / load_s``. Size: the .rrd in MB beside the raw size of what it holds (the frames,
-clouds, particles and graphs as uncompressed arrays), the 100 MB target, and the ratio.
+part of ``deformjax view TRAJECTORY --track TRACK``: opening the inputs as a scene
+(:func:`deformjax.viz.scene.load_scene`; frames and masks are read lazily, later), writing the
+Rerun recording (:func:`deformjax.viz.rerun_log.log_scene`, which decodes the frames as it logs
+them) and writing the overlay video (:func:`deformjax.viz.video.write_overlay_video`).
+``view_s`` is open + recording, the command's work for the target (at most 30 s for 800 frames
+on 2 cores); ``view_cpu_s`` is its CPU time (all threads), which contention from other jobs
+inflates much less than the wall-clock time. The reference, ``read_s``, is opening the scene
+and decoding every frame and mask while logging nothing: what any viewer pays to read the
+data; ``ratio_to_read`` is ``view_s / read_s``. Size: the .rrd in MB beside the raw size of
+what it holds (the frames, clouds, particles and graphs as uncompressed arrays), the 100 MB
+target, and the ratio.
 The load average at start and end is printed too: contention from other jobs inflates times.
 
     python experiments/bench_view.py TRAJ.npz --track TRACKS.npz --repeats 3
@@ -55,9 +59,22 @@ def main() -> None:
 
     load0 = os.getloadavg()[0]
     out = Path(tempfile.mkdtemp(prefix="bench_view_"))
-    times: dict[str, list[float]] = {"load_s": [], "rrd_s": [], "video_s": []}
+    times: dict[str, list[float]] = {
+        "read_s": [],
+        "load_s": [],
+        "rrd_s": [],
+        "video_s": [],
+        "view_cpu_s": [],
+    }
     for k in range(args.repeats + 1):  # pass 0 warms up
         t0 = time.perf_counter()
+        s = scene.load_scene(args.trajectory, args.track)
+        for t, _, _ in s.frames() if s.frames is not None else ():
+            if s.object_mask is not None:
+                s.object_mask(t)
+        if k:
+            times["read_s"].append(time.perf_counter() - t0)
+        t0, c0 = time.perf_counter(), time.process_time()
         s = scene.load_scene(args.trajectory, args.track)
         t1 = time.perf_counter()
         rerun_log.log_scene(
@@ -67,7 +84,7 @@ def main() -> None:
             jpeg_quality=args.jpeg_quality,
             progress=False,
         )
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.process_time()
         if not args.no_video:
             video.write_overlay_video(s, out / "view.mp4", progress=False)
         t3 = time.perf_counter()
@@ -75,6 +92,9 @@ def main() -> None:
             times["load_s"].append(t1 - t0)
             times["rrd_s"].append(t2 - t1)
             times["video_s"].append(t3 - t2)
+            times["view_cpu_s"].append(c2 - c0)
+    if args.no_video:
+        del times["video_s"]
     med = {k: statistics.median(v) for k, v in times.items() if v}
     view_s = med["load_s"] + med["rrd_s"]
     rrd_mb = (out / "view.rrd").stat().st_size / 1e6
@@ -86,7 +106,7 @@ def main() -> None:
         "repeats": args.repeats,
         **{k: round(v, 3) for k, v in med.items()},
         "view_s": round(view_s, 3),
-        "ratio_to_load": round(view_s / med["load_s"], 2),
+        "ratio_to_read": round(view_s / med["read_s"], 2),
         "target_view_s": 30.0,
         "rrd_mb": round(rrd_mb, 2),
         "raw_mb": round(raw_mb, 1),

@@ -69,9 +69,7 @@ def run_variant(ds, text, args, particles) -> dict:
     from deformjax.dynamics import scoring
 
     model_over, train_over = parse_variant(text)
-    base = {"effect": 64, "node_encoder": (64, 64), "relation_encoder": (64, 64)}
-    base["decoder_hidden"] = (64,)
-    model_cfg = dynamics.ModelConfig.relational(**{**base, **model_over})
+    model_cfg = dynamics.ModelConfig.relational(**model_over)
     train_cfg = dynamics.TrainConfig(
         epochs=args.epochs, batch_size=8, seed=args.seed, **{"learning_rate": 1e-3, **train_over}
     )

@@ -23,6 +23,10 @@ TIMING_KEYS = [
     "rollout_800_scan_ms",
     "rollout_800_loop_ms",
     "rollout_vmap16_ms",
+    "relational_train_step_ms_b1",
+    "relational_rollout_800_scan_ms",
+    "relational_train_step_over_propnet_b1",
+    "relational_rollout_over_propnet_800",
     "torch_train_step_ms_b1",
     "params",
 ]

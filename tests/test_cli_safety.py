@@ -7,6 +7,7 @@ processed exits with 1. Fixtures are tiny (6 frames of 320x240, trajectories of 
 run tracks frames, none trains (the resume probes are in test_cli.py, beside its training run).
 """
 
+import warnings
 import zipfile
 from pathlib import Path
 from types import SimpleNamespace
@@ -31,8 +32,12 @@ VIDEO_ARGS = [
     "1024",
     "--capacity",
     "64",
+    "--segmentation",
+    "hsv",
+    "--motion",
+    "none",
     "--no-progress",
-]  # the shapes and settings of test_perception_track_video's run: GNG compiles once per suite
+]  # the thesis' segmentation and tracking, at the shapes of test_perception_track_video's run
 
 
 def _err(capsys) -> str:
@@ -117,6 +122,11 @@ def test_build_dataset_refuses_to_write_over_an_input(track_files, capsys):
     assert "is an input" in _err(capsys)
     assert cli([*args, "--force"]) == 2
     assert a.read_bytes() == before
+    # a dataset inside a folder of track files would be read as one by the next run
+    folder = a.parent
+    assert cli(["build-dataset", str(folder), "-o", str(folder / "ds.npz")]) == 2
+    assert "inside the input folder" in _err(capsys)
+    assert not (folder / "ds.npz").exists()
 
 
 @pytest.mark.parametrize("existing", ["X.npz", "X.png"])
@@ -213,6 +223,18 @@ def test_every_cut_of_an_image_file_is_found_truncated(ext):
     assert whole == []
 
 
+def test_a_video_cut_short_is_said(tmp_path):
+    rgb, _, _ = side_view_video()
+    io.write_video(tmp_path / "whole.avi", rgb)
+    data = (tmp_path / "whole.avi").read_bytes()
+    (tmp_path / "cut.avi").write_bytes(data[: int(len(data) * 0.7)])
+    with pytest.warns(io.images.FrameSkippedWarning, match=r"cut.avi.*of the 5 frames"):
+        assert io.read_video(tmp_path / "cut.avi").load()[0].shape[0] < 5
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", io.images.FrameSkippedWarning)
+        assert io.read_video(tmp_path / "whole.avi").load()[0].shape[0] == 5
+
+
 def test_a_jpeg_with_zero_padding_after_its_end_marker_is_whole(tmp_path):
     _write_frames(tmp_path)
     p = tmp_path / "frame1.jpg"
@@ -243,11 +265,11 @@ def test_track_video_skips_a_damaged_frame_and_says_what_the_summary_must(damage
     args = ["track-video", str(damaged_run / "imgs"), "--out", str(out), *VIDEO_ARGS]
     assert cli([*args, "--on-bad-frame", "skip"]) == 0
     err = _err(capsys)
-    warnings = [line for line in err.splitlines() if "warning:" in line]
-    assert any("frame 3 skipped" in w and "frame3.jpg" in w for w in warnings), err
-    assert any("frames hold no object points (frames 2)" in w for w in warnings), err
-    assert any("QE_max target 3 px is missed" in w for w in warnings), err
-    assert any("all 64 node slots are in use" in w for w in warnings), err
+    said = [line for line in err.splitlines() if "warning:" in line]
+    assert any("frame 3 skipped" in w and "frame3.jpg" in w for w in said), err
+    assert any("frames hold no object points (frames 2)" in w for w in said), err
+    assert any("QE_max target 3 px is missed" in w for w in said), err
+    assert any("all 64 node slots are in use" in w for w in said), err
     tr = load_tracks(out)
     assert tr.positions.shape[0] == 5
     np.testing.assert_allclose(tr.extra["stamp_s"], np.array([0, 1, 2, 4, 5]) / 30.0, rtol=1e-12)
@@ -439,7 +461,7 @@ def test_the_default_qe_max_in_pixels_is_reached_by_the_default_capacity(tmp_pat
     io.write_video(tmp_path / "side.avi", rgb, fps=30)
     out = tmp_path / "auto.npz"
     args = ["track-video", str(tmp_path / "side.avi"), "--roi", "150,165,20,15", "--out", str(out)]
-    assert cli([*args, "--no-progress"]) == 0
+    assert cli([*args, "--segmentation", "hsv", "--motion", "none", "--no-progress"]) == 0
     assert "warning" not in _err(capsys)
     tr = load_tracks(out)
     # the segmented area is within 5 % of the drawn one (test_perception_track_video), its root

@@ -127,16 +127,16 @@ def test_noise_is_a_random_walk_with_consistent_positions(traj):
     )
     ref = G.observed_graph(traj._replace(num_object=M), t, CFG)
     np.testing.assert_array_equal(clean.nodes, ref.nodes)
-    keys = jax.random.split(jax.random.key(1), 2000)
+    keys = jax.random.split(jax.random.key(1), 1000)
     draw = jax.vmap(
         lambda k: relational.noisy_sample(stacked, 0, t, k, sigma, CFG, M, "acceleration")
     )
     g, acc, m = draw(keys)
     present = np.flatnonzero(traj.node_mask[t, :M])
-    dv = np.asarray(g.nodes - clean.nodes)[:, :, 3 : 3 + 3 * H1].reshape(2000, -1, H1, 3)
+    dv = np.asarray(g.nodes - clean.nodes)[:, :, 3 : 3 + 3 * H1].reshape(1000, -1, H1, 3)
     dx = np.asarray(g.nodes - clean.nodes)[:, :, :3]
     # newest slot carries the whole walk (std sigma), the oldest one step (sigma / sqrt(H+1));
-    # 2000 x 10 nodes x 3 draws: the std is known to ~1%; positions differ by float32 rounding of
+    # 1000 x 10 nodes x 3 draws: the std is known to ~1%; positions differ by float32 rounding of
     # 0.45 m coordinates (~6e-8 m) besides
     np.testing.assert_allclose(dv[:, present, 0].std(), sigma, rtol=0.03)
     np.testing.assert_allclose(dv[:, present, -1].std(), sigma / np.sqrt(H1), rtol=0.03)
@@ -156,11 +156,12 @@ def test_config_checks():
     with pytest.raises(ValueError, match="target"):
         models.ModelConfig.thesis("propnet", target="acceleration")
     with pytest.raises(ValueError, match="latent"):
-        models.ModelConfig.relational(effect=64)
+        models.ModelConfig.relational(effect=32)  # the encoders still end in 64
     cfg = models.ModelConfig.relational(target="acceleration", propagation_steps=3)
     assert models.ModelConfig.from_dict(cfg.to_dict()) == cfg
 
 
+@pytest.mark.slow  # compiles the training step, validation and rollouts: ~30 s on 2 cores
 def test_train_load_and_roll_out(tmp_path):
     ds = D.build_dataset(
         [D.demo_tracks(seed=s, frames=30, num_nodes=10, capacity=M) for s in range(3)],

@@ -200,7 +200,7 @@ def test_track_takes_the_object_a_synthetic_recording_names(tmp_path, monkeypatc
     from deformjax.cli import main as cli
     from deformjax.commands import track
 
-    def stub(gng_module, points, masks, cfg, seed):
+    def stub(gng_module, points, masks, cfg, seed, **options):
         raise _Tracked(cfg)
 
     monkeypatch.setattr(track, "run_gng", stub)

@@ -37,7 +37,7 @@ def random_state(seed, n_active=10, max_age=35, capacity=M):
     mask = np.zeros(capacity, bool)
     mask[slots] = True
     adj = np.zeros((capacity, capacity), bool)
-    for a, b in zip(slots, np.roll(slots, 1)):
+    for a, b in zip(slots, np.roll(slots, 1), strict=True):
         adj[a, b] = adj[b, a] = True
     for _ in range(n_active):
         a, b = rng.choice(slots, 2, replace=False)
@@ -74,7 +74,7 @@ def test_online_adaptation_matches_reference(seed, variant):
     samples = rng.uniform(-0.035, 0.035, (60, D)).astype(np.float32)
     if variant == "gng":
         p = online.OnlineParams(0.1, 0.005, 35, 0.9995, 0.005, 0.0, True)
-    else:  # far samples exercise the outlier weight; ages near a_max exercise removal without node loss
+    else:  # far samples: the outlier weight; ages near a_max: removal without node loss
         samples[::7] *= 3.0
         p = online.OnlineParams(0.1, 0.005, 60, 0.9995, 0.005, 0.02, False)
     got = _adapt_sequence(state, jnp.asarray(samples), jnp.int32(len(samples)), p)
@@ -209,6 +209,11 @@ def test_nearest_two_and_quantization_error(seed):
     positions, node_mask = np.asarray(state.positions, np.float64), np.asarray(state.node_mask)
     s1, s2, d1 = ref.nearest_two(points.astype(np.float64), positions, node_mask)
     exact = _nearest_two(jnp.asarray(points), state.positions, state.node_mask, exact=True)
+    # The winners are compared exactly, so this data must have no near-tie that float32 rounding
+    # (~1e-7 relative, on any CPU) could swap: the three nearest squared distances of every point
+    # differ by far more.
+    sq = np.sort(np.where(node_mask, np.sum((points[:, None] - positions[None]) ** 2, -1), np.inf))
+    assert ((sq[:, 1:3] - sq[:, 0:2]) / sq[:, 1:3]).min() > 1e-4
     np.testing.assert_array_equal(np.asarray(exact.s1), s1)
     np.testing.assert_array_equal(np.asarray(exact.s2), s2)
     np.testing.assert_allclose(np.asarray(exact.d1), d1, rtol=1e-5)
@@ -230,7 +235,8 @@ def test_nearest_two_and_quantization_error(seed):
 
 
 def test_online_adaptation_with_a_single_active_node_adds_no_edge():
-    """One active node (e.g. a user's state): s2 is s1, so no self loop and no edge to a free slot."""
+    """One active node (e.g. a user's state): s2 is s1, so no self loop and no edge to a free
+    slot."""
     state = random_state(6)
     mask = np.zeros(M, bool)
     mask[M - 3] = True

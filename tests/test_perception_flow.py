@@ -179,6 +179,25 @@ def test_predictor_errors_name_what_is_missing():
         pred(1, state2)
 
 
+def test_mask_log_keeps_every_mask_for_the_predictor():
+    calls = []
+
+    def segment(rgb, depth=None):
+        calls.append(rgb.shape)
+        return rgb[..., 0] > 100
+
+    log = F.MaskLog(segment)
+    images = [textured((30, 40), s) for s in range(3)]
+    rgbs = [np.repeat(img[..., None], 3, axis=2) for img in images]
+    got = [log(rgb, None) for rgb in rgbs]
+    assert len(log) == 3 and len(calls) == 3
+    for t in range(3):
+        np.testing.assert_array_equal(log[t], got[t])
+    reader = F.InOrder(log, "masks")  # as FlowPredictor reads it: by index, no new segmentation
+    np.testing.assert_array_equal(reader(2), got[2])
+    assert len(calls) == 3
+
+
 def squeezing_silhouette(t_frames=5, n=256, seed=0):
     """Material points of a 60 x 40 px rectangle squeezed by the affine motion above, frame by
     frame (the same material every frame, like a dense silhouette)."""

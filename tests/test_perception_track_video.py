@@ -14,7 +14,8 @@ OBJECT_RGB = (220, 40, 30)
 
 
 def side_view_video(seed=0):
-    """A red ellipse squeezed from above by a blue finger, seen from the side, on a textured wall."""
+    """A red ellipse squeezed from above by a blue finger, seen from the side, on a textured
+    wall."""
     rng = np.random.default_rng(seed)
     frames, truths, fingers = [], [], []
     for t in range(T):
@@ -97,7 +98,8 @@ def test_color_segmentation_of_the_video(tracked):
 
 
 def test_image_folder_gives_the_same_tracks(tracked, tmp_path):
-    """The same frames as a folder of PNGs (natural sort: frame2 before frame10) track identically."""
+    """The same frames as a folder of PNGs (natural sort: frame2 before frame10) track
+    identically."""
     _, out, rgb, _, _ = tracked
     (tmp_path / "frames").mkdir()
     for t in range(T):

@@ -84,9 +84,10 @@ def _expand(paths: list[str]) -> list[str]:
     for p in out:
         key = os.path.realpath(p)
         if key in seen:
+            also = "" if seen[key] == p else f" (also as {seen[key]!r})"
             raise UsageError(
-                f"{p!r} is given twice (also as {seen[key]!r}); a trajectory in two splits would "
-                f"score the model on what it trained on"
+                f"{p!r} is given twice{also}; a trajectory in two splits would score the model "
+                f"on what it trained on"
             )
         seen[key] = p
     return out

@@ -60,8 +60,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     beyond = parser.add_argument_group(
         "beyond the thesis",
-        "stabilisers of the dynamics (README 'Limits'); all off by default, so the presets "
-        "reproduce the thesis' settings",
+        "stabilisers of the dynamics (docs/dynamics_experiments.md); all off by default, so the "
+        "presets reproduce the thesis' settings",
     )
     beyond.add_argument(
         "--settle-iters",

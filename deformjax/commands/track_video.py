@@ -105,7 +105,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         choices=("error", "skip"),
         default="error",
         help="a damaged (truncated, undecodable) image in a folder: stop with an error naming it, "
-        "or skip it with a warning (the other frames keep their times)",
+        "or skip it with a warning (the other frames keep their times); a video that decodes "
+        "fewer frames than it lists is said in the summary either way",
     )
 
 
@@ -119,12 +120,17 @@ def _pusher_color(text: str):
         return text
     try:
         rgb = tuple(int(v) for v in text.split(","))
-        BallColor.of(rgb)
-    except ValueError as err:
+    except ValueError:
+        rgb = ()
+    if len(rgb) != 3:
         raise argparse.ArgumentTypeError(
             f"{text!r} is not a colour name ({', '.join(NAMED_HUES_DEG)}), an R,G,B sample in "
-            f"0..255 or none ({err})"
-        ) from None
+            f"0..255 or none"
+        )
+    try:
+        BallColor.of(rgb)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
     return rgb
 
 

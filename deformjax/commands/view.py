@@ -133,11 +133,14 @@ def _check(args, out: Path | None) -> None:
     check_video_output(args.video, inputs, args.force)
 
 
-def _models(args, scene_mod, scene) -> dict[str, str]:
+def _models(args, scene) -> dict[str, str]:
+    """``name -> model folder`` to roll out: ``--model``, else a run folder's own with ``-T``."""
+    from deformjax.viz import run_folder
+
     models = {Path(m).name: m for m in args.model}
     if not models and args.period and Path(args.path, "stages").is_dir():
         obj = scene.name.split(":", 1)[1].split("/")[0]
-        models = {k: str(v) for k, v in scene_mod.run_models(args.path, obj).items()}
+        models = {k: str(v) for k, v in run_folder.run_models(args.path, obj).items()}
     return models
 
 
@@ -163,7 +166,7 @@ def main(args: argparse.Namespace) -> int:
         return 2
     try:
         scene = scene_mod.load_scene(args.path, args.track, args.frames, args.trajectory)
-        models = _models(args, scene_mod, scene)
+        models = _models(args, scene)
         if models:
             periods = args.period or sorted({1, scene.num_frames})
             scene_mod.add_rollouts(scene, models, periods)

@@ -135,15 +135,15 @@ class ModelConfig:
 
     @classmethod
     def relational(cls, **overrides) -> ModelConfig:
-        """The relational learned simulator (beyond the thesis): latent 128, MLPs of one hidden
-        layer, 5 message-passing steps, velocity targets (see :mod:`deformjax.dynamics.relational`
-        for what was measured against the alternatives)."""
+        """The relational learned simulator (beyond the thesis): latent 64, MLPs of one hidden
+        layer, 5 message-passing steps, velocity targets (docs/dynamics_scoring.md has what was
+        measured against the alternatives)."""
         base = dict(
             kind="relational",
-            node_encoder=(128, 128),
-            relation_encoder=(128, 128),
-            effect=128,
-            decoder_hidden=(128,),
+            node_encoder=(64, 64),
+            relation_encoder=(64, 64),
+            effect=64,
+            decoder_hidden=(64,),
             propagation_steps=5,
         )
         base.update(overrides)

@@ -24,9 +24,9 @@ positions, as in a rollout), and averages the loss;
 ``normalisation="standard"`` scales features and labels by their z-score instead of min-max
 (``graph.Normalisation`` says why); ``train(init_from=...)`` fine-tunes another run's model;
 ``select_by="val_horizon"`` keeps the epoch with the longest free-running validation horizon.
-What each does to the 1 mm horizon on the synthetic small sponge is in the README ("Limits"): the
-combination that works there is the z-score, lr 1e-4 and velocity noise 1e-3 m/s, on tracks whose
-first graph was settled (``gng.Config.settle_iters``).
+What each does to the 1 mm horizon on the synthetic small sponge is in
+``docs/dynamics_experiments.md``: the combination that works there is the z-score, lr 1e-4 and
+velocity noise 1e-3 m/s, on tracks whose first graph was settled (``gng.Config.settle_iters``).
 """
 
 from __future__ import annotations

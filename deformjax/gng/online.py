@@ -9,7 +9,9 @@ Organisation:
   ``fori_loop``; samples are uniform integers below the number of valid points, indexing the
   valid points compacted to the front, so padding never changes the draws;
 * ``grow_gng`` is Algorithm 1 (from scratch, with GROWING every lambda samples) and
-  ``adapt_cgng`` Algorithm 4 lines 6-11 (ADAPTATION passes from the previous graph).
+  ``adapt_cgng`` Algorithm 4 lines 6-11 (ADAPTATION passes from the previous graph), which also
+  stops once a pass moves the nodes less than ``Config.converge_tol x QE_max`` (``node_motion``,
+  ``update_converged``; beyond the thesis, whose loop has no end when QE_max is out of reach).
 
 Order inside Algorithm 2, followed literally: positions move (III-IV) with the neighbours the
 node had *before* the s1-s2 edge is added or reset (V); then every edge of s1, s1-s2 included,

@@ -42,7 +42,10 @@ class GNGInfo(NamedTuple):
         (NaN on an empty frame).
       iterations: i32, iterations spent (growth + ADAPTATION; see ``Config.max_iters``).
       converged: bool, ``qe <= qe_max``.
-      saturated: bool, growth wanted a node but all ``capacity`` slots were taken.
+      saturated: bool, the graph holds all ``capacity`` nodes and its QE is still above QE_max
+        (it would need a node it has no slot for), or, on a frame grown from scratch, growth
+        asked for a node when every slot was taken. Set on every such frame; ADAPTATION there
+        stops at the update's convergence (``Config.converge_tol``).
       empty: bool, the frame had no valid point (fewer than two for a from-scratch GNG frame);
         the previous graph is returned unchanged.
       n_nodes: i32, active nodes of the returned graph.
@@ -57,7 +60,7 @@ class GNGInfo(NamedTuple):
 
 
 def empty_state(capacity: int, dim: int, cfg) -> GNGState:
-    """A graph with no nodes (all slots free), shaped for ``capacity`` nodes in ``dim`` dimensions."""
+    """A graph with no nodes (all slots free), shaped for ``capacity`` nodes in ``dim`` dims."""
     positions = jnp.zeros((capacity, dim), jnp.float32)
     return GNGState(
         positions=positions,

@@ -197,7 +197,10 @@ def read_image_folder(
 
 
 def read_video(path: str | os.PathLike, fps: float | None = None) -> Recording:
-    """A color-only :class:`Recording` of a video file (frame rate from the file unless ``fps``)."""
+    """A color-only :class:`Recording` of a video file (frame rate from the file unless ``fps``).
+
+    A file that decodes fewer frames than its container lists (cut short, damaged) gives a
+    :class:`FrameSkippedWarning` once its frames are read to the end."""
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"video {path!r} does not exist")
@@ -223,6 +226,15 @@ def read_video(path: str | os.PathLike, fps: float | None = None) -> Recording:
                 t += 1
         finally:
             cap.release()
+        if 0 < t < n:  # a cut or damaged file: the decoder stops early without an error
+            warnings.warn(
+                FrameSkippedWarning(
+                    f"video {path!r}: {t} of the {n} frames its container lists could be "
+                    f"decoded; the file may be cut short or damaged (the last frame read may "
+                    f"be partly decoded)"
+                ),
+                stacklevel=2,
+            )
 
     if n <= 0:  # some containers do not store the count: decode once to count
         n = sum(1 for _ in frames())

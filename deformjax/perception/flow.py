@@ -117,13 +117,18 @@ def optical_flow(
     second: np.ndarray,
     box: Sequence[int] | None = None,
     method: str = "farneback",
+    scale: float = 1.0,
 ) -> FlowField:
     """Dense optical flow from ``first`` to ``second`` (RGB or grey ``uint8``, same size) on the
     crop ``box = (x0, y0, x1, y1)`` (default: the whole frame).
 
     ``method``: ``"farneback"`` (``cv2.calcOpticalFlowFarneback``, :data:`FARNEBACK_PARAMS`) or
     ``"dis"`` (``cv2.DISOpticalFlow``, medium preset; faster, worse at carrying points).
+    ``scale < 1`` computes the flow on the crop resized by ``scale`` (a quarter of the pixels at
+    0.5) and resizes it back, in full-resolution pixels.
     """
+    if not 0.0 < scale <= 1.0:
+        raise ValueError(f"flow scale must be in (0, 1], got {scale!r}")
     if method not in FLOW_METHODS:
         raise ValueError(f"flow method must be one of {FLOW_METHODS}, got {method!r}")
     a, b = _gray(first, "first"), _gray(second, "second")
@@ -136,10 +141,18 @@ def optical_flow(
         raise ValueError(f"flow box {tuple(box)} holds no pixels of a {w}x{h} frame")
     a = np.ascontiguousarray(a[y0:y1, x0:x1])
     b = np.ascontiguousarray(b[y0:y1, x0:x1])
+    size = (x1 - x0, y1 - y0)
+    if scale < 1.0:
+        small = (max(2, round(size[0] * scale)), max(2, round(size[1] * scale)))
+        a = cv2.resize(a, small, interpolation=cv2.INTER_AREA)
+        b = cv2.resize(b, small, interpolation=cv2.INTER_AREA)
     if method == "farneback":
         flow = cv2.calcOpticalFlowFarneback(a, b, None, **FARNEBACK_PARAMS)
     else:
         flow = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM).calc(a, b, None)
+    if scale < 1.0:
+        gain = np.array([size[0] / a.shape[1], size[1] / a.shape[0]], np.float32)
+        flow = cv2.resize(flow, size, interpolation=cv2.INTER_LINEAR) * gain
     return FlowField((x0, y0), flow.astype(np.float32))
 
 
@@ -328,7 +341,7 @@ class InOrder:
     """Frame t of a sequence, a callable, or an iterator read in order (the last two kept):
     ``InOrder(rec.frames())(t)``. One reader can feed several callables (colour and depth)."""
 
-    def __init__(self, frames, name):
+    def __init__(self, frames, name: str = "frames"):
         self.name = name
         self.cache: dict[int, np.ndarray] = {}
         if frames is None or callable(frames) or hasattr(frames, "__getitem__"):
@@ -345,7 +358,8 @@ class InOrder:
         if self.get is None and self.iterator is None:
             return None
         if self.iterator is None:
-            return self.get(t) if callable(self.get) else self.get[t]
+            # indexing first: a MaskLog is both indexable (its masks) and callable (a segmenter)
+            return self.get[t] if hasattr(self.get, "__getitem__") else self.get(t)
         while self.next_t <= t:
             try:
                 self.cache[self.next_t] = next(self.iterator)
@@ -379,6 +393,7 @@ class FlowPredictor:
       object_window_px: with masks, the flow is averaged over the object's pixels in a window
         of this size (:func:`object_flow`), so silhouette nodes move with the material and not
         with the background beside them; 1 turns it off.
+      scale: compute the flow on the crop resized by this factor (0.5: a quarter of the cost).
       flow: a :data:`FlowSource` to use instead of OpenCV (then ``frames`` may be ``None``).
 
     ``reliable_fraction`` maps each predicted frame t to the fraction of active nodes whose own
@@ -397,6 +412,7 @@ class FlowPredictor:
         margin_px: float = 24.0,
         backward_check: bool = True,
         object_window_px: int = 31,
+        scale: float = 1.0,
         flow: FlowSource | None = None,
     ):
         if method not in FLOW_METHODS:
@@ -415,6 +431,9 @@ class FlowPredictor:
         self.depth_scale = depth_scale
         self.method, self.margin_px, self.backward_check = method, margin_px, backward_check
         self.object_window_px = int(object_window_px)
+        if not 0.0 < scale <= 1.0:
+            raise ValueError(f"FlowPredictor scale must be in (0, 1], got {scale!r}")
+        self.scale = float(scale)
         self.flow = flow
         self.reliable_fraction: dict[int, float] = {}
 
@@ -423,8 +442,10 @@ class FlowPredictor:
             return self.flow(t0, t1)
         first, second = self.frames(t0), self.frames(t1)
         box = box_around(uv, np.shape(first)[:2], self.margin_px)
-        forward = optical_flow(first, second, box, self.method)
-        backward = optical_flow(second, first, box, self.method) if self.backward_check else None
+        forward = optical_flow(first, second, box, self.method, self.scale)
+        backward = None
+        if self.backward_check:
+            backward = optical_flow(second, first, box, self.method, self.scale)
         mask_first, mask_second = self.masks(t0), self.masks(t1)
         if mask_first is not None and self.object_window_px > 1:
             forward = object_flow(forward, mask_first, self.object_window_px)

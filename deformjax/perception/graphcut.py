@@ -10,20 +10,36 @@ background with it. Here:
   ``(r, g) = (R, G) / (R + G + B)`` (shading scales R, G and B together and leaves it unchanged)
   and a coarse brightness axis (so dark background and shaded object, whose chromaticity is noisy,
   are still told apart); a pixel's evidence is the log-likelihood ratio of the two.
-* :class:`GraphCutSegmenter` -- per frame: a crop around the previous mask (its bounding box plus
-  ``margin_px``: graph cut costs per pixel), an initial labelling for ``cv2.grabCut`` in mask mode
-  built from the previous mask and the colour model (well inside the previous mask and object-
-  coloured: sure object; near it: probable object or background by colour; farther than
-  ``grow_px``: sure background), the manipulator cut out (pixels of the pusher's colour and its
-  detected disc are sure background), ``cv2.grabCut`` (Rother et al. 2004: colour GMMs + a min-cut
-  with contrast-sensitive smoothness), then the largest connected component with its holes filled.
+* :class:`GraphCutSegmenter` -- per frame:
+
+  1. a crop around the previous mask (its bounding box plus ``margin_px``; on the first frame the
+     object-coloured region connected to the ROI): graph cut costs per pixel;
+  2. an initial labelling for ``cv2.grabCut`` in mask mode from the previous mask and the colour
+     model: well inside the previous mask (``shrink_px``) and object-coloured, sure object; near
+     it, probable object or background by colour (the previous object stays probable object
+     whatever its colour: the cut decides); farther than ``grow_px``, sure
+     background; the manipulator -- pixels of the pusher's colour, the disc of its detected ball
+     (:mod:`~deformjax.perception.pusher`) and any ``exclude`` pixels -- sure background;
+  3. ``cv2.grabCut`` (Rother, Kolmogorov and Blake 2004, "GrabCut": colour GMMs and a min-cut
+     with contrast-sensitive smoothness) on a copy scaled to about ``graph_pixels`` pixels;
+  4. the boundary re-decided at full resolution in a band around the upsampled cut, each pixel by
+     its colour between the local object and background means (a matting-style alpha);
+  5. the largest connected component, its small holes filled, the manipulator removed.
+
   The result is the next frame's prior, so a changing shape and changing lighting are followed.
-  The first frame starts from the ROI (sure object) and the colour model learned from it, and the
-  colour model is then re-learned from the first frame's mask.
+  The first frame starts from the ROI (sure object) with the colour model learned there; the model
+  is then re-learned from the first frame's whole mask and the first frame segmented again with
+  that mask as its prior.
 
 A :class:`GraphCutSegmenter` keeps the previous mask between calls: call it on the frames in order
 (``reset()`` starts again from the ROI). With depth, the mask is ANDed with a depth crop as the
 thesis' method does (:func:`~deformjax.perception.segmentation.depth_mask`).
+
+Departures from GrabCut as published: it is interactive and iterates to convergence on one image;
+here the user's rectangle is replaced by the previous frame's mask, one iteration is run per frame
+(the prior is already close), and the cut is computed at reduced resolution with a full-resolution
+boundary (the cut's cost grows with the pixel count, the boundary's accuracy is what the
+silhouette scores measure).
 """
 
 from __future__ import annotations
@@ -46,8 +62,8 @@ def chromaticity_features(rgb: np.ndarray, bins: int, value_bins: int) -> np.nda
     total = cv2.add(cv2.add(red, green, dtype=cv2.CV_32F), blue, dtype=cv2.CV_32F) + 1.0
     r = cv2.multiply(red, bins, dtype=cv2.CV_32F) / total  # < bins: R < R + G + B + 1
     g = cv2.multiply(green, bins, dtype=cv2.CV_32F) / total
-    v = cv2.max(cv2.max(red, green), blue) // (256 // value_bins)
-    return (r.astype(np.int32) * bins + g.astype(np.int32)) * value_bins + v.astype(np.int32)
+    v = (cv2.max(cv2.max(red, green), blue).astype(np.int32) * value_bins) >> 8
+    return (r.astype(np.int32) * bins + g.astype(np.int32)) * value_bins + v
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -188,7 +204,7 @@ class GraphCutSegmenter:
     shrink_px: int = 12
     grow_px: int = 12
     iterations: int = 1
-    graph_pixels: int = 20000
+    graph_pixels: int = 8000
     pusher_color: BallColor | None = dataclasses.field(default_factory=lambda: BallColor.of("red"))
     pusher_margin_px: float = 3.0
     depth_range: tuple[float, float] | None = None
@@ -293,13 +309,15 @@ class GraphCutSegmenter:
         return colour, disc
 
     def _segment_crop(
-        self, crop: np.ndarray, prior: np.ndarray, first: bool
+        self, crop: np.ndarray, prior: np.ndarray, first: bool, never: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
         """``(object, manipulator)`` masks of ``crop``; ``prior`` is the previous mask there."""
         h, w = prior.shape
         llr = self.model.log_likelihood_ratio(crop)
         colour, (cx, cy, cr) = self._pusher_disc(crop)
         pusher = colour | _disc((h, w), cx, cy, cr) if cr > 0 else colour
+        if never is not None:
+            pusher = pusher | never
         # Graph cut on a copy scaled to about graph_pixels pixels (its cost grows with the pixel
         # count), then the boundary re-decided at full resolution in a band around it.
         scale = min(1.0, float(np.sqrt(self.graph_pixels / (h * w))))
@@ -323,7 +341,9 @@ class GraphCutSegmenter:
         gc[reach & (llr_s <= 0)] = cv2.GC_PR_BGD
         gc[reach & (llr_s > 0)] = cv2.GC_PR_FGD
         if not first:
-            gc[(prior_s > 0) & (llr_s <= 0)] = cv2.GC_PR_FGD  # the cut decides, not colour alone
+            # The previous object stays probable object where its colour is doubtful (the
+            # shaded parts): the cut decides, not colour alone.
+            gc[(prior_s > 0) & (llr_s <= 0)] = cv2.GC_PR_FGD
         gc[sure_fg] = cv2.GC_FGD
         gc[pusher_s] = cv2.GC_BGD
         if not np.isin(gc, (cv2.GC_FGD, cv2.GC_PR_FGD)).any():
@@ -341,10 +361,23 @@ class GraphCutSegmenter:
             fg = _refine_boundary(crop, soft, round(1.0 / scale))
         return fg & ~pusher, pusher
 
-    def __call__(self, rgb: np.ndarray, depth: np.ndarray | None = None) -> np.ndarray:
-        """Object mask ``[H, W] bool`` of this frame (the next call's prior)."""
+    def __call__(
+        self,
+        rgb: np.ndarray,
+        depth: np.ndarray | None = None,
+        exclude: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Object mask ``[H, W] bool`` of this frame (the next call's prior). ``exclude [H, W]
+        bool``: pixels that are never object (the manipulator found otherwise, e.g. the RGB-D
+        fingertip marker boxes), sure background like the pusher's colour."""
         rgb = _check_rgb(rgb)
         H, W = rgb.shape[:2]
+        if exclude is not None:
+            exclude = np.asarray(exclude, bool)
+            if exclude.shape != (H, W):
+                raise ValueError(
+                    f"exclude mask is {exclude.shape[1]}x{exclude.shape[0]}, the frame {W}x{H}"
+                )
         first = self.previous is None
         if self.initial.shape != (H, W):
             raise ValueError(
@@ -366,7 +399,8 @@ class GraphCutSegmenter:
         x0, y0 = max(0, int(box[0])), max(0, int(box[1]))
         x1, y1 = min(W, int(box[2])), min(H, int(box[3]))
         crop = rgb[y0:y1, x0:x1]
-        fg, pusher = self._segment_crop(crop, prior_full[y0:y1, x0:x1], first)
+        never = None if exclude is None else exclude[y0:y1, x0:x1]
+        fg, pusher = self._segment_crop(crop, prior_full[y0:y1, x0:x1], first, never)
         mask = np.zeros((H, W), bool)
         mask[y0:y1, x0:x1] = largest_component_filled(fg) & ~pusher
         if first and mask.any():
@@ -378,7 +412,7 @@ class GraphCutSegmenter:
             # ... and segment the first frame again with its own mask as the prior, as every
             # later frame is: the ROI alone is a weak prior for the object's far parts.
             self.previous = mask
-            return self(rgb, depth)
+            return self(rgb, depth, exclude)
         if depth is not None and self.depth_scale is not None:
             inside = depth_mask(depth, self.depth_scale, self.depth_range)
             mask &= inside | (np.asarray(depth) == 0)

@@ -135,6 +135,13 @@ def detect_ball(
     return centroids[k] + (x0, y0), float(np.sqrt(area / np.pi)), True
 
 
+def _well_inside(c, r, window, shape) -> bool:
+    """Whether the disc ``(c, r)`` lies inside ``window`` (clipped to the frame ``shape``)."""
+    x0, y0 = max(0.0, window[0]), max(0.0, window[1])
+    x1, y1 = min(float(shape[1]), window[2]), min(float(shape[0]), window[3])
+    return x0 <= c[0] - r and c[0] + r <= x1 and y0 <= c[1] - r and c[1] + r <= y1
+
+
 def track_pusher(
     frames: Iterable[np.ndarray],
     color: BallColor | str | Sequence[float] = "red",
@@ -144,7 +151,8 @@ def track_pusher(
     """The ball found in every frame of ``frames`` (RGB ``uint8``); see the module docstring.
 
     After a detection the next frame is searched in a window of 4 radii around it (the ball moves
-    a few pixels a frame), and the whole frame when that finds nothing. Raises ``ValueError`` when
+    a few pixels a frame), and the whole frame when that finds nothing or a blob the window's edge
+    may have cut. Raises ``ValueError`` when
     the ball is found in no frame.
     """
     color = BallColor.of(color)
@@ -152,7 +160,9 @@ def track_pusher(
     window = None
     for rgb in frames:
         c, r, ok = detect_ball(rgb, color, min_area_px, window)
-        if not ok and window is not None:
+        if window is not None and not (ok and _well_inside(c, 1.5 * r, window, rgb.shape)):
+            # Not found, or cut by the window's edge (a part of the ball has a shifted
+            # centroid): search the whole frame.
             c, r, ok = detect_ball(rgb, color, min_area_px)
         xy.append(c)
         radii.append(r)

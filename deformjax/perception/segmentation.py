@@ -23,8 +23,9 @@ defaults below are OpenCV's back-projection tutorial's (30 hue x 32 saturation b
 threshold 50 of 255), plus a 3 px opening/closing and, optionally (``min_area_px > 0``; off by
 default: a connected-components pass per frame), dropping connected components smaller than
 ``min_area_px`` (speckles from background pixels of similar hue, which the thesis mentions for the
-towel; the depth crop removes most of them already). Pixels too dark or too grey to have a meaningful hue (V <
-``min_value``, S < ``min_saturation``) are excluded from the reference and never match.
+towel; the depth crop removes most of them already). Pixels too dark or too grey to have a
+meaningful hue (V < ``min_value``, S < ``min_saturation``) are excluded from the reference and
+never match.
 """
 
 from __future__ import annotations

@@ -9,7 +9,9 @@ This is what ``deformjax track`` (3-D) and ``deformjax track-video`` (2-D) run b
   of its depths, widened by ``margin_m``: a user would set the crop around the object the same way).
   ``method="hsv"`` is the thesis' back-projection (:class:`Segmenter`); ``method="grabcut"`` the
   propagated two-class colour model + graph cut (:class:`GraphCutSegmenter`, beyond the thesis),
-  which keeps the previous frame's mask: give it the frames in order, once.
+  which keeps the previous frame's mask: give it the frames in order, once. In
+  :func:`observe_rgbd` it is told the fingertip markers' boxes (:func:`marker_boxes`), never
+  object.
 * :func:`observe_rgbd` -- frames -> ``points [T,N,3]`` + mask, fingertip poses ``[T,3,7]`` (raw and
   filled) + seen ``[T,3]``, mask pixel counts ``[T]``. One pass; frames are not kept.
 * :func:`observe_color` -- the 2-D path: frames -> silhouette pixels ``[T,N,2]`` + mask + counts.
@@ -28,7 +30,12 @@ import numpy as np
 from deformjax.perception.cloud import point_cloud, silhouette_points
 from deformjax.perception.gaps import fill_gaps
 from deformjax.perception.graphcut import GraphCutSegmenter
-from deformjax.perception.markers import FINGER_NAMES, MarkerConfig, detect_fingertips
+from deformjax.perception.markers import (
+    FINGER_NAMES,
+    MarkerConfig,
+    detect_fingertips,
+    detect_markers,
+)
 from deformjax.perception.segmentation import Segmenter
 
 SEGMENTATION_METHODS = ("hsv", "grabcut")
@@ -109,6 +116,19 @@ def make_segmenter(
     return GraphCutSegmenter.from_color(rgb0, color_rgb, **kwargs)
 
 
+def marker_boxes(rgb: np.ndarray, detector, grow: float = 1.5) -> np.ndarray:
+    """``[H,W] bool``: the fingertip markers' quadrilaterals found in ``rgb``, each scaled by
+    ``grow`` about its centre (the card around the printed square): never object."""
+    import cv2
+
+    out = np.zeros(rgb.shape[:2], np.uint8)
+    for corners in detect_markers(rgb, detector).values():
+        c = corners.mean(axis=0)
+        quad = np.round(c + grow * (corners - c)).astype(np.int32)
+        cv2.fillConvexPoly(out, quad, 1)
+    return out > 0
+
+
 @dataclasses.dataclass
 class RGBDObservation:
     """Perception's output for a recording (shapes in the field comments)."""
@@ -152,7 +172,10 @@ def observe_rgbd(
             raise ValueError(
                 f"frame {t} has no depth: 3-D tracking needs RGB-D (use track-video for color only)"
             )
-        mask = segmenter(rgb, depth)
+        if isinstance(segmenter, GraphCutSegmenter) and detector is not None:
+            mask = segmenter(rgb, depth, exclude=marker_boxes(rgb, detector))
+        else:
+            mask = segmenter(rgb, depth)
         pts, ok = point_cloud(depth, mask, intrinsics, depth_scale, max_points=max_points)
         points.append(pts)
         pmask.append(ok)

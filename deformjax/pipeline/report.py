@@ -111,23 +111,23 @@ def reading(metrics: Mapping[str, Any]) -> list[str]:
             listing = ", ".join(f"{METHOD_LABELS[m]} {_fmt(vals[m])}" for m in methods)
             verdict = "agrees with" if b == "bcgng" else "does NOT agree with"
             out.append(
-                f"**{what.capitalize()}: {METHOD_LABELS[b]}** ({listing} {word}); this {verdict} the "
-                f"thesis, where BC-GNG {claim}."
+                f"**{what.capitalize()}: {METHOD_LABELS[b]}** ({listing} {word}); this {verdict} "
+                f"the thesis, where BC-GNG {claim}."
             )
         out += _drift_reading(tr)
         if "bcgng" in speed and speed["bcgng"] is not None:
             ratio = THESIS["seconds_per_frame"]["bcgng"] * 1e3 / speed["bcgng"]
             out.append(
-                f"Absolute speed is not comparable with the thesis (its Python GNG on a laptop CPU versus "
-                f"jitted JAX here, and a synthetic cloud of a different size): BC-GNG runs "
+                f"Absolute speed is not comparable with the thesis (its Python GNG on a laptop CPU "
+                f"versus jitted JAX here, and a synthetic cloud of a different size): BC-GNG runs "
                 f"{_fmt(speed['bcgng'])} ms per frame against the thesis' 400 ms ({_fmt(ratio)}x)."
             )
         n = tr.get("bcgng", {}).get("nodes_mean")
         if n is not None:
             out.append(
-                f"At QE_max 0.005 m BC-GNG uses {_fmt(n)} nodes on average; the thesis reports 34 for its "
-                f"partial overhead view of the real small sponge. The count depends on how much surface the "
-                f"camera sees, so only the order of magnitude is meant to agree."
+                f"At QE_max 0.005 m BC-GNG uses {_fmt(n)} nodes on average; the thesis reports 34 for "
+                f"its partial overhead view of the real small sponge. The count depends on how much "
+                f"surface the camera sees, so only the order of magnitude is meant to agree."
             )
     dy = metrics.get("dynamics", {})
     if "in" in dy and "propnet" in dy:
@@ -243,7 +243,8 @@ def _squeeze_reading(dy: Mapping[str, Any]) -> list[str]:
 
 
 def _drift_reading(tr: Mapping[str, Any]) -> list[str]:
-    """One sentence: each method's drift beside its frozen graph's, and which beat standing still."""
+    """One sentence: each method's drift beside its frozen graph's, and which beat standing
+    still."""
     parts, better = [], []
     for m in tracked_methods(tr):
         drift, frozen = tr[m].get("drift_mm"), tr[m].get("frozen_drift_mm")

@@ -19,9 +19,10 @@ Loaders, one per kind of input (:func:`load_scene` picks by what the path is):
   synthetic trajectory carries in its extras).
 * :func:`from_recording` -- a recording (ROS bag, RGB-D folder, video, image folder, or a real
   side-view folder of ``shared/real``) with its track file.
-* :func:`from_run` -- a ``deformjax reproduce`` output folder: one trajectory's observation
-  (cloud, particles, fingertip poses), its GNG/C-GNG/BC-GNG tracks and the rollouts of the trained
-  models (RMSE from the rollout stage; positions re-run with :func:`add_rollouts`).
+* :func:`deformjax.viz.run_folder.from_run` -- a ``deformjax reproduce`` output folder: one
+  trajectory's observation (cloud, particles, fingertip poses), its GNG/C-GNG/BC-GNG tracks and
+  the rollouts of the trained models (RMSE from the rollout stage; positions re-run with
+  :func:`add_rollouts`).
 """
 
 from __future__ import annotations
@@ -372,145 +373,6 @@ def from_recording(
     return scene
 
 
-# ----------------------------------------------------------------------------------------------
-# reproduce run folders
-
-
-def _finished_units(root: Path, name: str) -> list[Path]:
-    """Finished stage units under ``root/name`` (those with a manifest), newest first."""
-    base = root / name
-    if not base.is_dir():
-        return []
-    units = [d for d in base.iterdir() if d.is_dir() and (d / "manifest.json").exists()]
-    return sorted(units, key=lambda d: (d / "manifest.json").stat().st_mtime, reverse=True)
-
-
-def run_trajectories(run: str | os.PathLike) -> list[str]:
-    """``OBJECT/SEED`` of every observed trajectory of a ``reproduce`` run folder."""
-    root = Path(run) / "stages" / "observe"
-    if not root.is_dir():
-        return []
-    return sorted(
-        f"{o.name}/{s.name}"
-        for o in root.iterdir()
-        if o.is_dir()
-        for s in o.iterdir()
-        if _finished_units(root / o.name, s.name)
-    )
-
-
-def _test_sources(root: Path, obj: str) -> list[str]:
-    """``OBJECT/SEED/VARIANT`` of the test trajectories of ``obj``'s dataset stage, in the order
-    the rollout stage scores them (empty when there is no dataset)."""
-    units = _finished_units(root / "dataset", obj)
-    if not units:
-        return []
-    from deformjax.dynamics.data import load_dataset  # JAX: only where there is a dataset
-
-    ds = load_dataset(units[0] / "dataset.npz")
-    out = []
-    for i in ds.split.get("test", []):
-        parts = Path(str(ds.sources[i])).parts
-        k = parts.index("track") if "track" in parts else -1
-        out.append("/".join(parts[k + 1 : k + 4]) if k >= 0 else "")
-    return out
-
-
-def _default_trajectory(root: Path, found: list[str]) -> str:
-    """The first test trajectory (the one the rollouts score), else the first observed."""
-    for obj in sorted({f.split("/")[0] for f in found}):
-        for source in _test_sources(root, obj):
-            name = "/".join(source.split("/")[:2])
-            if name in found:
-                return name
-    return found[0]
-
-
-def from_run(
-    run: str | os.PathLike, trajectory: str | None = None, frames: int | None = None
-) -> Scene:
-    """One trajectory (``OBJECT/SEED``, default the first test trajectory) of a ``reproduce``
-    run folder; see the module docstring."""
-    from deformjax.pipeline.stages import load_npz
-
-    root = Path(run) / "stages"
-    found = run_trajectories(run)
-    if not found:
-        raise ValueError(
-            f"{run} holds no finished observe stage (stages/observe/OBJECT/SEED/): run "
-            f"`deformjax reproduce --out {run}` first"
-        )
-    name = trajectory or _default_trajectory(root, found)
-    if name not in found:
-        raise ValueError(f"{run} has no trajectory {name!r}; it has {', '.join(found)}")
-    obj, seed = name.split("/")
-    obs = load_npz(_finished_units(root / "observe" / obj, seed)[0] / "observation.npz")
-    T = obs["points"].shape[0] if frames is None else min(int(frames), obs["points"].shape[0])
-    K = np.asarray(obs["intrinsics"], np.float64)
-    scene = Scene(
-        name=f"{Path(run).name}:{name}",
-        num_frames=T,
-        dt=float(obs["dt"]),
-        intrinsics=K,
-        depth_scale=float(obs["depth_scale"]),
-        image_size=image_size_of(K),
-        cloud=obs["points"][:T],
-        cloud_mask=obs["points_mask"][:T],
-        particles=obs["particles"][:T],
-        fingertips=obs["fingertips"][:T],
-        fingertip_valid=obs["fingertip_valid"][:T],
-    )
-    scene.notes.append(
-        "a reproduce run stores no frames (perception streams them): the cloud, particles, "
-        "fingertip poses, tracks and rollouts are shown"
-    )
-    track_root = root / "track" / obj / seed
-    for variant in sorted(p.name for p in track_root.iterdir()) if track_root.is_dir() else []:
-        units = _finished_units(track_root, variant)
-        if units:
-            scene.add_tracks(_cut_tracks(load_tracks(units[0] / "tracks.npz"), T), variant)
-    _run_rollout_errors(root, obj, name, scene)
-    return scene
-
-
-def _run_rollout_errors(root: Path, obj: str, name: str, scene: Scene) -> None:
-    """The rollout stage's RMSE curves of ``name`` when it is a test trajectory, per model and
-    T (``rmse.npz``: ``rmse_m [len(T), n_test, frames]``)."""
-    from deformjax.pipeline.stages import load_npz
-
-    sources = _test_sources(root, obj)
-    rows = [k for k, s in enumerate(sources) if s.startswith(name + "/")]
-    if not rows:
-        return
-    variant = sources[rows[0]].split("/")[2]
-    model_root = root / "rollout" / obj
-    for model in sorted(p.name for p in model_root.iterdir()) if model_root.is_dir() else []:
-        units = _finished_units(model_root, model)
-        if not units:
-            continue
-        d = load_npz(units[0] / "rmse.npz")
-        for j, period in enumerate(d["periods"]):
-            scene.rollouts.append(
-                Rollout(
-                    model,
-                    int(period),
-                    np.asarray(d["rmse_m"][j, rows[0]])[: scene.num_frames],
-                    source=variant if variant in scene.tracks else None,
-                )
-            )
-
-
-def run_models(run: str | os.PathLike, obj: str) -> dict[str, Path]:
-    """``model name -> trained model folder`` of a run folder's train stage for ``obj``."""
-    base = Path(run) / "stages" / "train" / obj
-    out = {}
-    for model in sorted(p.name for p in base.iterdir()) if base.is_dir() else []:
-        units = _finished_units(base, model)
-        if units and (units[0] / "model").is_dir():
-            out[model] = units[0] / "model"
-    return out
-
-
 def add_rollouts(
     scene: Scene, models: dict[str, str | os.PathLike], periods, source: str | None = None
 ) -> None:
@@ -558,6 +420,8 @@ def load_scene(
     if p.is_dir() and (p / "stages").is_dir():
         if track is not None:
             raise ValueError("a run folder holds its own tracks: leave --track out")
+        from deformjax.viz.run_folder import from_run
+
         return from_run(p, trajectory, frames)
     if p.is_file() and p.suffix == ".npz":
         with np.load(p, allow_pickle=False) as z:

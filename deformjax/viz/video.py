@@ -362,11 +362,12 @@ def write_run_videos(
     GNG, C-GNG and BC-GNG graphs side by side over the projected cloud) and ``rollout.mp4``
     (Figure 4.9: each trained model's rollout beside the observation, for the run's smallest and
     largest observation interval T, re-run on those frames). Returns the paths written."""
+    from deformjax.viz import run_folder
     from deformjax.viz import scene as S
 
-    first = S.from_run(run)
+    first = run_folder.from_run(run)
     frames = max(2, min(first.num_frames, int(round(seconds / first.dt))))
-    scene = S.from_run(run, frames=frames)
+    scene = run_folder.from_run(run, frames=frames)
     out_dir = Path(out_dir)
     written = []
     if scene.tracks:
@@ -376,7 +377,7 @@ def write_run_videos(
             )
         )
     obj = scene.name.split(":", 1)[1].split("/")[0]
-    models = S.run_models(run, obj)
+    models = run_folder.run_models(run, obj)
     periods = sorted({r.period for r in scene.rollouts})
     source = next((r.source for r in scene.rollouts if r.source), None)
     if models and periods and source:
