@@ -11,6 +11,9 @@ over the frames in order, at the recording's 1288x964 and scaled to 640x480:
 Quality: silhouette IoU against the label polygon with the fingertip disc removed
 (:func:`~deformjax.io.real.scored_label_mask`), on the frames where the polygon is simple: median,
 minimum (and its frame), number of frames scored. Targets: median >= 0.95, every frame >= 0.92.
+Beside it, at full resolution, how far the label points lie from the mask's outline and the IoU a
+mask would score if its outline passed through every label point (the 47-point polygon's chords
+cut the object's rounded corners: that score is the reference's own ceiling).
 Speed: per-frame wall time (median over the frames after the first ``--warmup``; the first frame
 also learns the colour model) and CPU time of this process (``time.process_time``, closer to the
 uncontended cost on a shared machine); OpenCV single-threaded (``cv2.setNumThreads(1)``).
@@ -66,6 +69,39 @@ def scaled_truth(rec: real.RealRecording, t: int, size: tuple[int, int]) -> np.n
         cx, cy = rec.finger_xy_px[t] * s
         disc = (cx, cy, rec.finger_radius_px * s.mean())
     return real.polygon_mask(poly * s, (size[1], size[0]), exclude_disc=disc)
+
+
+def label_agreement(rec: real.RealRecording, masks: list[np.ndarray]) -> dict:
+    """How far the labels are from a mask's outline, and what a perfect 47-point polygon scores.
+
+    Per scored frame: each label point's distance to the mask's outer contour (px), and the IoU
+    of the mask against the polygon through the contour points nearest to the label points (in
+    the labels' order, fingertip disc removed) -- the score a mask would get if it agreed with
+    every label point exactly, i.e. what the polygon's chords alone cost.
+    """
+    from scipy.spatial import cKDTree
+
+    dists, ceilings = [], []
+    for t, mask in enumerate(masks):
+        poly = real.label_polygon(rec, t)
+        if not real.polygon_is_simple(poly) or not mask.any():
+            continue
+        contours, _ = cv2.findContours(
+            mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE
+        )
+        outline = max(contours, key=len)[:, 0].astype(np.float64)
+        d, idx = cKDTree(outline).query(poly)
+        dists.append(d)
+        snapped = outline[idx]
+        if real.polygon_is_simple(snapped):
+            disc = (*rec.finger_xy_px[t], rec.finger_radius_px)
+            ceilings.append(iou(mask, real.polygon_mask(snapped, rec.shape, exclude_disc=disc)))
+    d = np.concatenate(dists)
+    return {
+        "label_to_outline_median_px": round(float(np.median(d)), 2),
+        "label_to_outline_p90_px": round(float(np.percentile(d, 90)), 2),
+        "iou_if_every_label_point_agreed_median": round(float(np.median(ceilings)), 4),
+    }
 
 
 def run_method(
@@ -161,6 +197,8 @@ def main() -> None:
             gc, masks = run_method(grabcut_maker(r), fr, truths, args.warmup)
             hsv, _ = run_method(hsv_maker(r), fr, truths, args.warmup)
             gc["cpu_ratio_to_hsv"] = round(gc["cpu_ms"] / max(hsv["cpu_ms"], 1e-3), 2)
+            if labelled and s == (1.0, 1.0):
+                gc.update(label_agreement(rec, masks))
             entry[key] = {"grabcut": gc, "hsv": hsv}
             if args.png is not None and name == "sponge_shortside" and s == (1.0, 1.0):
                 ids = [t for t in (0, 50, T - 1) if t < T]

@@ -14,7 +14,7 @@ for:
   frames): what flow-guided tracking gives with a perfect flow, and a check of the prediction
   path without images.
 
-    python experiments/motion_shapes.py                 # capacity 128 (saturated) and 512
+    python experiments/motion_shapes.py     # capacity 48 (saturated: QE_max needs ~94) and 128
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--frames", type=int, default=30)
     p.add_argument("--points", type=int, default=2000)
-    p.add_argument("--capacity", type=int, nargs="*", default=[128, 512])
+    p.add_argument("--capacity", type=int, nargs="*", default=[48, 128])
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     seq = shapes.squeezed_cuboid(frames=args.frames, n_points=args.points, seed=args.seed)

@@ -1,4 +1,9 @@
-"""ROS1 and ROS2 bags written here with rosbags' own writers read back to identical arrays."""
+"""ROS1 and ROS2 bags written here with rosbags' own writers read back to identical arrays.
+
+The bags are stamped as a driver stamps them, not on a grid: depth arrives a few milliseconds
+before or after its color frame (the jitter alternates in sign) and the joint states at 60 Hz start
+before the color frame, so only pairing by nearest time gives back the written pairs ("first at or
+after", "last at or before" and pairing by message count each pick another frame or none)."""
 
 import numpy as np
 import pytest
@@ -25,8 +30,19 @@ def data():
     }
 
 
-def _messages(ts, ros1, data, color_topic, depth_topic, K=K):
-    """(topic, msgtype, stamp_ns, message) in time order: 30 Hz images, 60 Hz joint states."""
+# Depth stamp minus color stamp per frame (cycled), ns: both signs, all within max_sync_s (20 ms),
+# and each more than 20 ms from the neighbouring color frames.
+DEPTH_JITTER_NS = (-6_000_000, 7_000_000, -4_000_000, 5_000_000, -7_000_000)
+# The first joint state of a frame comes 3 ms before its color image, the second 13.7 ms after:
+# the nearest is the first.
+JOINT_LEAD_NS = -3_000_000
+FRAME_NS = 33_333_333
+T0_NS = 1_700_000_000 * 10**9
+
+
+def _messages(ts, ros1, data, color_topic, depth_topic, K=K, skip=()):
+    """(topic, msgtype, stamp_ns, message) in time order: 30 Hz images with jittered depth stamps,
+    60 Hz joint states. ``skip``: ``(topic, frame)`` pairs left out (a dropped message)."""
     Header, Time = ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
     Image, Info = ts.types["sensor_msgs/msg/Image"], ts.types["sensor_msgs/msg/CameraInfo"]
     Joint, Roi = (
@@ -44,9 +60,8 @@ def _messages(ts, ros1, data, color_topic, depth_topic, K=K):
 
     T, h, w = data["depth"].shape
     out = []
-    t0 = 1_700_000_000 * 10**9
     for t in range(T):
-        ns = t0 + t * 33_333_333
+        ns = T0_NS + t * FRAME_NS
         out.append(
             (
                 color_topic,
@@ -67,7 +82,7 @@ def _messages(ts, ros1, data, color_topic, depth_topic, K=K):
             (
                 depth_topic,
                 "sensor_msgs/msg/Image",
-                ns + 1_000_000,
+                ns + DEPTH_JITTER_NS[t % len(DEPTH_JITTER_NS)],
                 Image(
                     header=header(ns),
                     height=h,
@@ -103,7 +118,7 @@ def _messages(ts, ros1, data, color_topic, depth_topic, K=K):
             )
         )
         for k in range(2):
-            jns = ns + k * 16_666_666 + 3_000_000
+            jns = ns + k * 16_666_666 + JOINT_LEAD_NS
             # Joint order in the message differs from JOINTS: the reader must match by name.
             order = [2, 0, 3, 1]
             out.append(
@@ -120,7 +135,16 @@ def _messages(ts, ros1, data, color_topic, depth_topic, K=K):
                     ),
                 )
             )
-    return sorted(out, key=lambda m: m[2])
+    frame_of = {}
+    for m in out:
+        frame_of.setdefault(m[0], []).append(m)
+    kept = [
+        m
+        for topic, ms in frame_of.items()
+        for t, m in enumerate(ms)
+        if (topic, t if topic != "/joint_states" else t // 2) not in skip
+    ]
+    return sorted(kept, key=lambda m: m[2])
 
 
 def write_bag(
@@ -130,16 +154,25 @@ def write_bag(
     color_topic="/camera/color/image_raw",
     depth_topic="/camera/aligned_depth_to_color/image_raw",
     K=K,
+    skip=(),
+    empty=(),
 ):
-    """A realsense2_camera-like bag of ``data`` (rgb [T,H,W,3], depth [T,H,W] u16, joints [2T,4])."""
+    """A realsense2_camera-like bag of ``data`` (rgb [T,H,W,3], depth [T,H,W] u16, joints [2T,4]).
+
+    ``skip``: ``(topic, frame)`` messages left out; ``empty``: topics whose connection is in the
+    bag but none of whose messages are."""
     ros1 = version == 1
     ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
     writer = Writer1(path) if ros1 else Writer2(path, version=9)
+    messages = _messages(ts, ros1, data, color_topic, depth_topic, K, skip)
     with writer:
         conns = {}
-        for topic, msgtype, ns, msg in _messages(ts, ros1, data, color_topic, depth_topic, K):
+        for topic, msgtype, _, _ in messages:
             if topic not in conns:
                 conns[topic] = writer.add_connection(topic, msgtype, typestore=ts)
+        for topic, msgtype, ns, msg in messages:
+            if topic in empty:
+                continue
             raw = ts.serialize_ros1(msg, msgtype) if ros1 else ts.serialize_cdr(msg, msgtype)
             writer.write(conns[topic], ns, raw)
 
@@ -256,3 +289,92 @@ def test_compressed_color_and_float_depth(tmp_path, data):
     np.testing.assert_array_equal(rgb, data["rgb"])
     np.testing.assert_array_equal(depth, data["depth"])
     assert rec.joint_states is None
+
+
+@pytest.fixture(scope="module")
+def data5():
+    """Five frames: enough that one dropped frame leaves the median frame interval at 1/30 s."""
+    rng = np.random.default_rng(6)
+    T = 5
+    return {
+        "rgb": rng.integers(0, 256, (T, 12, 16, 3), dtype=np.uint8),
+        "depth": rng.integers(1, 4000, (T, 12, 16), dtype=np.uint16),
+        "joints": rng.normal(size=(T * 2, len(JOINTS))),
+    }
+
+
+COLOR = "/camera/color/image_raw"
+DEPTH = "/camera/aligned_depth_to_color/image_raw"
+INFO = "/camera/color/camera_info"
+
+
+def _stamps_s(rec):
+    return np.array([f.stamp_s for f in rec.frames()])
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_dropped_color_frame_keeps_its_neighbours_pairs(tmp_path, data5, version):
+    """Color frame 1 is missing (the driver dropped it): the others keep their own depth and joints,
+    their stamps, and the frame interval (median of the kept color stamps)."""
+    path = tmp_path / ("rec.bag" if version == 1 else "rec2")
+    write_bag(path, data5, version, skip={(COLOR, 1)})
+    rec = io.read_bag(path, joint_names=JOINTS)
+    kept = [0, 2, 3, 4]
+    assert rec.num_frames == 4 and rec.meta["dropped_color_frames"] == 0
+    rgb, depth = rec.load()
+    np.testing.assert_array_equal(rgb, data5["rgb"][kept])
+    np.testing.assert_array_equal(depth, data5["depth"][kept])
+    for j, name in enumerate(JOINTS):
+        np.testing.assert_array_equal(rec.joint_states[name], data5["joints"][0::2, j][kept])
+    # Stamps are whole nanoseconds apart; 1e-9 s covers float64 rounding of ~0.1 s values.
+    np.testing.assert_allclose(_stamps_s(rec), np.array(kept) * FRAME_NS * 1e-9, atol=1e-9)
+    assert rec.dt == pytest.approx(FRAME_NS * 1e-9, abs=1e-9)
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_color_frame_without_depth_partner_is_dropped_and_counted(tmp_path, data5, version):
+    """Depth frame 3 is missing: color frame 3 has no depth within max_sync_s (its neighbours'
+    depth is 26 ms and 37 ms away), so it is dropped and counted, never paired with another
+    frame's depth."""
+    path = tmp_path / ("rec.bag" if version == 1 else "rec2")
+    write_bag(path, data5, version, skip={(DEPTH, 3)})
+    rec = io.read_bag(path, joint_names=JOINTS)
+    kept = [0, 1, 2, 4]
+    assert rec.num_frames == 4 and rec.meta["dropped_color_frames"] == 1
+    rgb, depth = rec.load()
+    np.testing.assert_array_equal(rgb, data5["rgb"][kept])
+    np.testing.assert_array_equal(depth, data5["depth"][kept])
+    np.testing.assert_allclose(_stamps_s(rec), np.array(kept) * FRAME_NS * 1e-9, atol=1e-9)
+    # A wider max_sync_s pairs it with the nearest depth frame (frame 4's, 26 ms away).
+    wide = io.read_bag(path, max_sync_s=0.03)
+    assert wide.num_frames == 5 and wide.meta["dropped_color_frames"] == 0
+    np.testing.assert_array_equal(wide.load()[1], data5["depth"][[0, 1, 2, 4, 4]])
+
+
+@pytest.mark.parametrize("version", [1, 2])
+@pytest.mark.parametrize(
+    "topic, message",
+    [
+        (COLOR, r"color topic '/camera/color/image_raw' has no messages"),
+        (DEPTH, r"depth topic '/camera/aligned_depth_to_color/image_raw' has no messages"),
+        (INFO, r"camera info topic '/camera/color/camera_info' has no messages"),
+    ],
+)
+def test_topic_without_messages_is_a_clear_error(tmp_path, data5, version, topic, message):
+    """A topic the bag declares but never wrote to (a driver that crashed, a recording cut short)
+    is named in a ValueError that says what to pass instead."""
+    path = tmp_path / ("rec.bag" if version == 1 else "rec2")
+    write_bag(path, data5, version, empty={topic})
+    with pytest.raises(ValueError, match=message + r".*pass"):
+        io.read_bag(path)
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_empty_depth_topic_reads_color_only_when_asked(tmp_path, data5, version):
+    path = tmp_path / ("rec.bag" if version == 1 else "rec2")
+    write_bag(path, data5, version, empty={DEPTH})
+    rec = io.read_bag(path, depth_topic=None)
+    assert rec.num_frames == 5 and rec.depth_scale is None
+    rgb, depth = rec.load()
+    np.testing.assert_array_equal(rgb, data5["rgb"])
+    assert depth is None

@@ -179,6 +179,18 @@ def test_predictor_errors_name_what_is_missing():
         pred(1, state2)
 
 
+def test_snap_moves_only_nodes_off_the_mask_to_the_nearest_object_pixel():
+    mask = np.zeros((60, 80), bool)
+    mask[20:40, 30:50] = True
+    uv = np.array([[35.0, 25.0], [20.0, 30.0], [45.5, 10.0], [0.0, 0.0]])
+    node_mask = np.array([True, True, True, False])
+    got = F.snap_to_mask(uv, node_mask, mask)
+    np.testing.assert_array_equal(got[0], uv[0])  # on the object: untouched
+    np.testing.assert_array_equal(got[1], [30.0, 30.0])  # left of the square: its left edge
+    assert got[2, 1] == 20.0 and abs(got[2, 0] - 45.5) <= 0.5  # above: the top edge
+    np.testing.assert_array_equal(got[3], uv[3])  # free slot
+
+
 def test_mask_log_keeps_every_mask_for_the_predictor():
     calls = []
 

@@ -250,3 +250,112 @@ def test_quaternion_round_trip():
     assert np.all(q[:, 0] >= 0)
     np.testing.assert_allclose(perception.quaternion_to_rotation(q), R, atol=1e-12)
     assert perception.rotation_angle_deg(q, q).max() < 1e-4
+
+
+@pytest.fixture(scope="module")
+def one_marker():
+    """One tilted marker card: the image, its exact depth, the detected corners and PnP pose."""
+    R, t = random_pose(np.random.default_rng(11), tilt_deg=30)
+    rgb, depth = render_marker_cards([(0, R, t)])
+    corners = M.detect_markers(rgb, M.MarkerConfig().detector())[0]
+    p, Rp = M.pnp_pose(corners, K, 0.018)
+    return depth, corners, p, Rp
+
+
+def _refine(one_marker, depth, depth_scale=DEPTH_SCALE, min_depth_pixels=12):
+    _, corners, p, Rp = one_marker
+    return M.refine_with_depth(corners, p, Rp, depth, K, depth_scale, 0.018, min_depth_pixels)
+
+
+def _centre_px(corners):
+    return np.round(M.image_centre(corners)).astype(int)
+
+
+@pytest.mark.parametrize(
+    "offset_m",
+    [
+        0.01,  # within the marker's size in depth: removed by fit_plane's refit
+        0.05,  # beyond it: removed before the fit (an SVD fit would tilt towards it)
+    ],
+)
+def test_plane_refinement_rejects_outlying_depth(one_marker, offset_m):
+    """A block of about a tenth of the marker's pixels lies behind it (a fingertip's edge, flying
+    pixels): the refined pose is the one of the clean depth."""
+    depth, corners, _, _ = one_marker
+    p_clean, R_clean, ok_clean = _refine(one_marker, depth)
+    assert ok_clean
+    u0, v0 = _centre_px(corners)
+    bad = depth.copy()
+    bad[v0 - 6 : v0, u0 - 6 : u0 + 6] += np.uint16(round(offset_m / DEPTH_SCALE))
+    p, R, ok = _refine(one_marker, bad)
+    assert ok
+    # The inliers are the clean pixels less the block: the fit moves by far less than one depth
+    # unit (0.1 mm); a fit that keeps the block moves by about 1 mm and tilts by about 10 degrees.
+    assert np.linalg.norm(p - p_clean) < 1e-4
+    q, q_clean = perception.rotation_to_quaternion(R), perception.rotation_to_quaternion(R_clean)
+    assert perception.rotation_angle_deg(q, q_clean) < 0.5
+
+
+def test_fit_plane_refit_against_numpy_plane():
+    """Points on a known plane plus a cluster 1 cm off it: the refit recovers the plane."""
+    rng = np.random.default_rng(2)
+    normal = np.array([0.2, -0.3, -1.0]) / np.linalg.norm([0.2, -0.3, -1.0])
+    a = np.cross(normal, [1.0, 0, 0])
+    a /= np.linalg.norm(a)
+    b = np.cross(normal, a)
+    centre = np.array([0.02, -0.01, 0.4])
+    uv = rng.uniform(-0.008, 0.008, (300, 2))
+    pts = centre + uv[:, :1] * a + uv[:, 1:] * b
+    pts[:30] += 0.01 * normal  # 10 % of the points 1 cm off the plane
+    c, n = M.fit_plane(pts)
+    # Exact points on the plane: only float64 rounding separates the fit from the truth.
+    assert abs(abs(n @ normal) - 1.0) < 1e-9
+    assert abs((c - centre) @ normal) < 1e-9
+
+
+def test_too_few_depth_pixels_keep_the_pnp_pose(one_marker):
+    """Fewer than ``min_depth_pixels`` valid depth pixels inside the marker: the PnP pose is kept
+    unchanged; at the threshold the plane is fitted."""
+    depth, corners, p, Rp = one_marker
+    u0, v0 = _centre_px(corners)
+    grid = [(v0 + dv, u0 + du) for dv in (-6, -2, 2, 6) for du in (-6, -2, 2, 6)]
+    for count, refined in ((11, False), (12, True)):
+        sparse = np.zeros_like(depth)
+        for v, u in grid[:count]:
+            sparse[v, u] = depth[v, u]
+        pos, rot, ok = _refine(one_marker, sparse)
+        assert ok is refined, count
+        if not refined:
+            assert pos is p and rot is Rp
+    pos, rot, ok = _refine(one_marker, np.zeros_like(depth))
+    assert not ok and pos is p and rot is Rp
+
+
+def test_plane_off_the_marker_size_keeps_the_pnp_pose(one_marker):
+    """Depth that puts the marker 1.5 times as far (its edges 50 % too long, beyond the 30 %
+    tolerance) is not trusted; 1.2 times as far is within it and moves the pose."""
+    depth, corners, p, Rp = one_marker
+    pos, rot, ok = _refine(one_marker, depth, depth_scale=1.5 * DEPTH_SCALE)
+    assert not ok and pos is p and rot is Rp
+    pos, _, ok = _refine(one_marker, depth, depth_scale=1.2 * DEPTH_SCALE)
+    assert ok and np.linalg.norm(pos) == pytest.approx(1.2 * np.linalg.norm(p), rel=0.02)
+
+
+def test_detect_fingertips_falls_back_to_pnp_without_depth_under_a_marker(scenes):
+    """No depth under marker 2 (a hole in the depth image): its pose is the PnP pose (the same
+    solvePnP call computes both, so they are equal), the others are refined."""
+    rgb, depth, cards = scenes[0]
+    poses, seen = perception.detect_fingertips(rgb, depth, K, DEPTH_SCALE)
+    pnp, _ = perception.detect_fingertips(
+        rgb, depth, K, DEPTH_SCALE, perception.MarkerConfig(refine_with_depth=False)
+    )
+    corners = M.detect_markers(rgb, M.MarkerConfig().detector())[1]
+    x0, y0 = np.floor(corners.min(axis=0)).astype(int) - 2
+    x1, y1 = np.ceil(corners.max(axis=0)).astype(int) + 2
+    holed = depth.copy()
+    holed[y0:y1, x0:x1] = 0
+    poses_h, seen_h = perception.detect_fingertips(rgb, holed, K, DEPTH_SCALE)
+    assert seen_h.all()
+    np.testing.assert_array_equal(poses_h[1], pnp[1])
+    np.testing.assert_array_equal(poses_h[[0, 2]], poses[[0, 2]])
+    assert not np.array_equal(poses[1], pnp[1])

@@ -409,3 +409,25 @@ def test_trajectory_scene_matches_the_store_reader(files):
     np.testing.assert_array_equal(s.cloud, ref.cloud)
     np.testing.assert_array_equal(s.particles, ref.particles)
     assert s.image_size == (W, H) and s.dt == ref.dt
+
+
+def test_rgbd_folder_with_3d_track(files, tmp_path):
+    """An RGB-D folder (streamed by its reader) with a 3-D track: colour and depth frames under
+    the pinhole model, the graph in 3-D and projected into the image, one row per frame."""
+    pytest.importorskip("rerun")
+    from deformjax.io import write_rgbd_folder
+
+    d, _, track_path, tracks = files
+    rng = np.random.default_rng(7)
+    rgb = rng.integers(0, 255, (T, H, W, 3), dtype=np.uint8)
+    write_rgbd_folder(tmp_path / "rec", rgb, np.full((T, H, W), 500, np.uint16), K, 0.001)
+    out = tmp_path / "rec.rrd"
+    assert _run_view(tmp_path / "rec", "--track", track_path, "--out", out) == 0
+    assert {
+        "/world/camera",
+        "/world/camera/image",
+        "/world/depth_camera/depth",
+        "/world/graph/bcgng/nodes",
+        "/world/camera/image/graph/bcgng/nodes",
+    } <= _entities(out)
+    assert _frames_of(out, "/world/depth_camera/depth") == list(range(T))

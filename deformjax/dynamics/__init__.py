@@ -8,7 +8,10 @@ Savitzky-Golay velocities, features, normalisation), ``models.py`` (Section 4.2:
 segment-sum message passing in Flax linen), ``data.py`` (Section 4.3: datasets from track files,
 split 16/2/2), ``training.py`` (Section 4.4: optax Adam + reduce-on-plateau, orbax checkpoints,
 resume, data-parallel sharding), ``rollouts.py`` (Section 4.4.1: Eq. 4.2 rollouts as one
-``lax.scan``, RMSE per frame and the 1 mm horizon).
+``lax.scan``, RMSE per frame and the 1 mm horizon). Beyond the thesis: ``scoring.py`` (rollouts
+scored by contact / rest phase beside v = 0, against the tracked nodes and the material),
+``relational.py`` and ``relational_training.py`` (the relative-geometry learned simulator,
+``ModelConfig.relational()``, trained by the same :func:`train`).
 
 Library use (what ``deformjax reproduce`` calls)::
 
@@ -16,12 +19,14 @@ Library use (what ``deformjax reproduce`` calls)::
     ds = dynamics.build_dataset(["a.npz", "b.npz", ...], seed=0)        # Tracks or track files
     dynamics.save_dataset("ds.npz", ds); ds = dynamics.load_dataset("ds.npz")
     model_cfg = dynamics.ModelConfig.thesis("propnet")                 # or "in"; 491,003 parameters
+    # or dynamics.ModelConfig.relational(): the relative-geometry simulator (beyond the thesis)
     result = dynamics.train(ds, model_cfg, dynamics.TrainConfig(), "runs/propnet", resume=True)
     result.history            # per epoch: train_mse, val_mse (normalised), *_phys (m^2/s^2)
     model = dynamics.load_model("runs/propnet")                       # best validation epoch
     r = dynamics.rollout(model.model_cfg, model.params, model.normalisation, tracks, T=800,
                          graph_cfg=model.graph_cfg)
     r.rmse_m, r.horizon_frames                                        # per-frame RMSE, 1 mm horizon
+    dynamics.score_rollouts([r], [traj], T)["contact"]["skill"]       # 1 - RMSE / RMSE(v = 0)
 """
 
 from deformjax.dynamics.data import (
@@ -52,6 +57,7 @@ from deformjax.dynamics.graph import (
 )
 from deformjax.dynamics.models import ModelConfig, PropNet, apply, init_params, num_params
 from deformjax.dynamics.rollouts import RolloutResult, rollout, rollout_dataset
+from deformjax.dynamics.scoring import score_rollouts
 from deformjax.dynamics.training import (
     TrainConfig,
     TrainedModel,
@@ -98,4 +104,5 @@ __all__ = [
     "RolloutResult",
     "rollout",
     "rollout_dataset",
+    "score_rollouts",
 ]

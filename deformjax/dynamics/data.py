@@ -160,7 +160,8 @@ def _first_slots(t: Tracks, M: int) -> Tracks:
 
 
 def _checked_split(split: dict, n: int) -> dict[str, list[int]]:
-    """A given split: train/val/test (val and test may be empty) of distinct trajectory ids in 0..n-1."""
+    """A given split: train/val/test (val and test may be empty) of distinct trajectory ids in
+    0..n-1."""
     extra = set(split) - {"train", "val", "test"}
     if extra or "train" not in split:
         raise ValueError(
@@ -357,7 +358,8 @@ def save_dataset(path: str | os.PathLike, ds: Dataset) -> None:
 
 
 def load_dataset(path: str | os.PathLike) -> Dataset:
-    """Read a dataset written by :func:`save_dataset`; a bad file raises ``ValueError`` naming it."""
+    """Read a dataset written by :func:`save_dataset`; a bad file raises ``ValueError`` naming
+    it."""
     path = os.fspath(path)
     if not os.path.exists(path):
         raise FileNotFoundError(
@@ -388,7 +390,8 @@ def load_dataset(path: str | os.PathLike) -> Dataset:
 
 
 def batch(graphs: G.Graph, targets, target_mask):
-    """Concatenate stacked samples [B, ...] into one padded graph (:func:`graph.concatenate_graphs`)."""
+    """Concatenate stacked samples [B, ...] into one padded graph
+    (:func:`graph.concatenate_graphs`)."""
     return (
         G.concatenate_graphs(graphs),
         targets.reshape(-1, targets.shape[-1]),

@@ -365,7 +365,8 @@ def assemble_graph(
     num_object: int,
     radius_m: float,
 ) -> Graph:
-    """Raw (unnormalised) graph from a node state: object edges followed by the contact candidates."""
+    """Raw (unnormalised) graph from a node state: object edges followed by the contact
+    candidates."""
     cs, cr, cm = contact_edges(positions, node_mask, num_object, radius_m)
     return Graph(
         nodes=node_features(positions, velocity_history, num_object),
@@ -484,7 +485,8 @@ def fit_normalisation(
     kind: str = "minmax",
 ) -> Normalisation:
     """Fit :class:`Normalisation` over the present nodes / labelled object nodes (call it on the
-    training split). ``kind``: ``"minmax"`` (thesis) or ``"standard"`` (mean and standard deviation)."""
+    training split). ``kind``: ``"minmax"`` (thesis) or ``"standard"`` (mean and standard
+    deviation)."""
     if kind not in NORMALISATIONS:
         raise ValueError(f"unknown normalisation {kind!r}; choose from {NORMALISATIONS}")
     x = np.asarray(nodes)[np.asarray(node_mask, bool)]

@@ -139,9 +139,17 @@ def _validation(model_cfg, gcfg, num_object, params, norm, trajs, evaluate) -> t
     mse, mse_p, _ = evaluate(params, norm, trajs, jnp.asarray(ii), jnp.asarray(tt))
     T = trajs.positions.shape[1]
     period = min(VAL_PERIOD_FRAMES, T - 1)
-    _, rmse = rollouts.rollout_many(
-        rollouts.ModelVelocity(model_cfg), (params, norm), trajs, num_object, gcfg, period
-    )
+    rmse = [  # one trajectory at a time: the compiled rollout is the one rollout() uses later
+        rollouts.rollout_trajectory(
+            rollouts.ModelVelocity(model_cfg),
+            (params, norm),
+            jax.tree.map(lambda a, i=i: a[i], trajs),
+            num_object,
+            gcfg,
+            period,
+        )[1]
+        for i in range(trajs.positions.shape[0])
+    ]
     return {"mse": float(mse), "mse_phys": float(mse_p)}, float(np.mean(np.asarray(rmse)[:, 1:]))
 
 

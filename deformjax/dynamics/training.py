@@ -689,7 +689,12 @@ def train(
         if init_from is not None:
             raise ValueError("init_from (fine-tuning) is for IN / PropNet runs")
         return relational_training.train(
-            dataset, model_cfg, train_cfg, out_dir, resume=resume, progress=progress,
+            dataset,
+            model_cfg,
+            train_cfg,
+            out_dir,
+            resume=resume,
+            progress=progress,
             on_epoch_end=on_epoch_end,
         )
     out_dir = os.fspath(out_dir)

@@ -139,15 +139,22 @@ def read_bag(
                 [ts for _, ts, _ in reader.messages(connections=conns(topic))], np.int64
             )
 
+        def no_messages(what, topic, arg, extra=""):
+            # A declared topic with no messages: a driver that crashed or a recording cut short.
+            return ValueError(
+                f"bag {str(path)!r}: {what} topic {topic!r} has no messages; pass the topic that "
+                f"carries them ({arg}=..., --{arg.replace('_', '-')} on the command line){extra}"
+            )
+
         color_ns = stamps(color_topic)
         if color_ns.size == 0:
-            raise ValueError(f"bag {str(path)!r}: topic {color_topic!r} has no messages")
+            raise no_messages("color", color_topic, "color_topic")
         info_msg = None
         for c, _, raw in reader.messages(connections=conns(info_topic)):
             info_msg = reader.deserialize(raw, c.msgtype)
             break
         if info_msg is None:
-            raise ValueError(f"bag {str(path)!r}: camera info topic {info_topic!r} has no messages")
+            raise no_messages("camera info", info_topic, "info_topic")
         K = _intrinsics(info_msg)
 
         keep = np.arange(color_ns.size)
@@ -155,7 +162,9 @@ def read_bag(
         if depth_topic:
             depth_ns = stamps(depth_topic)
             if depth_ns.size == 0:
-                raise ValueError(f"bag {str(path)!r}: depth topic {depth_topic!r} has no messages")
+                raise no_messages(
+                    "depth", depth_topic, "depth_topic", "; depth_topic=None reads color only"
+                )
             j = _nearest(color_ns, depth_ns) if depth_ns.size > 1 else np.zeros(color_ns.size, int)
             close = np.abs(depth_ns[j] - color_ns) <= max_sync_s * 1e9
             if not close.any():

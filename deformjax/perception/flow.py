@@ -18,6 +18,8 @@ How the file is organised:
   the new mask, no depth) take the mean displacement of their graph neighbours that have one,
   repeated hop by hop, so a covered region moves with the material around it; a component with
   no reliable node keeps its place (the thesis' step).
+* :func:`snap_to_mask` -- a node still off the new frame's mask moves to the nearest object
+  pixel (2-D), so the graph does not keep nodes on the finger or the background.
 * :func:`carry_pixels` (D=2, pixels) and :func:`carry_points` (D=3, camera-frame metres: the
   node's pixel is carried by the flow and lifted back to 3-D with the depth at the new pixel,
   the node keeping its offset from the surface) -- one frame's prediction from arrays.
@@ -230,6 +232,28 @@ def _pixel_motion(uv, node_mask, forward, backward, next_mask):
     return disp, reliable & node_mask
 
 
+def snap_to_mask(uv: np.ndarray, node_mask: np.ndarray, mask: np.ndarray, margin_px: float = 8.0):
+    """``uv [M, 2]`` with every active node whose pixel is off ``mask [H, W]`` moved to the
+    nearest mask pixel (exact Euclidean, ``scipy.ndimage.distance_transform_edt``, on the nodes'
+    bounding box plus ``margin_px``); nodes with no mask pixel in that box stay."""
+    from scipy import ndimage
+
+    uv = np.array(uv, np.float64)
+    off = node_mask & ~_on_mask(mask, uv)
+    if not off.any():
+        return uv
+    x0, y0, x1, y1 = box_around(uv[node_mask], mask.shape, margin_px)
+    crop = np.asarray(mask, bool)[y0:y1, x0:x1]
+    if not crop.any():
+        return uv
+    _, (rows, cols) = ndimage.distance_transform_edt(~crop, return_indices=True)
+    ij = np.rint(uv[off]).astype(int)
+    c = np.clip(ij[:, 0] - x0, 0, crop.shape[1] - 1)
+    r = np.clip(ij[:, 1] - y0, 0, crop.shape[0] - 1)
+    uv[off] = np.column_stack([cols[r, c] + x0, rows[r, c] + y0])
+    return uv
+
+
 def carry_pixels(
     uv: np.ndarray,
     node_mask: np.ndarray,
@@ -237,6 +261,7 @@ def carry_pixels(
     forward: FlowField,
     backward: FlowField | None = None,
     next_mask: np.ndarray | None = None,
+    snap: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """One frame's prediction for a 2-D graph in pixels -> ``(predicted [M, 2], reliable [M])``.
 
@@ -244,13 +269,18 @@ def carry_pixels(
     ``backward`` second -> first (``None`` skips the forward-backward check), ``next_mask`` the
     object mask ``[H, W]`` of the second frame (``None`` skips the check that the carried pixel
     lands on the object). Unreliable nodes move with their neighbours
-    (:func:`fill_from_neighbours`).
+    (:func:`fill_from_neighbours`). ``snap`` (needs ``next_mask``): a node that still ends off
+    the object moves to its nearest object pixel (:func:`snap_to_mask`), so no node is left on
+    the background or the finger for ADAPTATION, which may not run when QE is within QE_max.
     """
     uv = np.asarray(uv, np.float64)
     node_mask = np.asarray(node_mask, bool)
     disp, reliable = _pixel_motion(uv, node_mask, forward, backward, next_mask)
     disp = fill_from_neighbours(disp, reliable, node_mask, adjacency)
-    return (uv + disp).astype(np.float32), reliable
+    predicted = uv + disp
+    if snap and next_mask is not None:
+        predicted = snap_to_mask(predicted, node_mask, next_mask)
+    return predicted.astype(np.float32), reliable
 
 
 def project(xyz: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
@@ -394,6 +424,8 @@ class FlowPredictor:
         of this size (:func:`object_flow`), so silhouette nodes move with the material and not
         with the background beside them; 1 turns it off.
       scale: compute the flow on the crop resized by this factor (0.5: a quarter of the cost).
+      snap: with masks, a 2-D node still off the new mask after the neighbour fill moves to the
+        nearest object pixel (:func:`snap_to_mask`).
       flow: a :data:`FlowSource` to use instead of OpenCV (then ``frames`` may be ``None``).
 
     ``reliable_fraction`` maps each predicted frame t to the fraction of active nodes whose own
@@ -413,6 +445,7 @@ class FlowPredictor:
         backward_check: bool = True,
         object_window_px: int = 31,
         scale: float = 1.0,
+        snap: bool = True,
         flow: FlowSource | None = None,
     ):
         if method not in FLOW_METHODS:
@@ -434,6 +467,7 @@ class FlowPredictor:
         if not 0.0 < scale <= 1.0:
             raise ValueError(f"FlowPredictor scale must be in (0, 1], got {scale!r}")
         self.scale = float(scale)
+        self.snap = bool(snap)
         self.flow = flow
         self.reliable_fraction: dict[int, float] = {}
 
@@ -473,7 +507,7 @@ class FlowPredictor:
         next_mask = None if next_mask is None else np.asarray(next_mask, bool)
         if dim == 2:
             predicted, reliable = carry_pixels(
-                positions, node_mask, adjacency, forward, backward, next_mask
+                positions, node_mask, adjacency, forward, backward, next_mask, self.snap
             )
         else:
             predicted, reliable = carry_points(

@@ -101,8 +101,7 @@ class ColorModel:
 
         def hist(m):
             h = np.bincount(cells[m], minlength=n).astype(np.float32).reshape(bins, bins, -1)
-            h = cv2.blur(h, (3, 3), borderType=cv2.BORDER_CONSTANT) if value_bins > 1 else h
-            h = h.reshape(-1) + prior_count
+            h = cv2.blur(h, (3, 3), borderType=cv2.BORDER_CONSTANT).reshape(-1) + prior_count
             return h / h.sum()
 
         return cls(np.log(hist(obj) / hist(bg)).astype(np.float32), bins, value_bins)
@@ -124,7 +123,6 @@ def largest_component_filled(mask: np.ndarray, max_hole_frac: float = 0.01) -> n
     one = labels == k
     holes = (~one).astype(np.uint8)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(holes, connectivity=4)
-    h, w = mask.shape
     border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
     small = stats[:, cv2.CC_STAT_AREA] < max_hole_frac * one.sum()
     small[border] = False

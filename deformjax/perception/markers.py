@@ -11,7 +11,8 @@ Here the same steps are OpenCV's:
    bottom-left, pixels).
 2. :func:`pnp_pose` -- ``cv2.solvePnP(..., SOLVEPNP_IPPE_SQUARE)`` -> marker centre and rotation.
 3. :func:`refine_with_depth` -- the plane refinement: a plane is fitted (SVD, one round of outlier
-   rejection) to the deprojected depth pixels inside the marker; the centre becomes the
+   rejection) to the deprojected depth pixels inside the marker, less those farther from their
+   median depth than the marker's side (they cannot be on it); the centre becomes the
    intersection of the ray through the marker's image centre with that plane, the z axis the plane
    normal (towards the camera), and the x/y axes the directions of the marker's edges after
    intersecting the corner rays with the plane. If too few depth pixels are valid, or the plane
@@ -183,6 +184,13 @@ def refine_with_depth(
     if us.size < min_depth_pixels:
         return position, rotation, False
     z = d[vs, us].astype(np.float64) * depth_scale
+    # The marker spans less than its side in depth: pixels farther than that from the median depth
+    # (a fingertip's edge, flying pixels) lie on something else, and would pull the SVD fit's
+    # normal towards the viewing ray, beyond what the refit in fit_plane can recover.
+    near = np.abs(z - np.median(z)) <= length_m
+    if near.sum() < min_depth_pixels:
+        return position, rotation, False
+    us, vs, z = us[near], vs[near], z[near]
     pts = _ray(np.stack([us + x0, vs + y0], axis=1).astype(np.float64), K) * z[:, None]
     c, n = fit_plane(pts)
     if n @ c > 0:  # normal towards the camera (the camera is at the origin)
