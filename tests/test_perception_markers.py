@@ -359,3 +359,60 @@ def test_detect_fingertips_falls_back_to_pnp_without_depth_under_a_marker(scenes
     np.testing.assert_array_equal(poses_h[1], pnp[1])
     np.testing.assert_array_equal(poses_h[[0, 2]], poses[[0, 2]])
     assert not np.array_equal(poses[1], pnp[1])
+
+
+# Frames of the closing hand in which a finger's marker is hidden (not drawn: occluded), by finger.
+HIDDEN = {0: (3, 4, 5), 2: (8,)}
+
+
+@pytest.fixture(scope="module")
+def closing_hand():
+    """The synthetic world's fingertip marker poses while the hand closes on the small sponge
+    (frames 4-15 of a 60-frame squeeze: the fingertips move about 3 mm a frame), drawn as marker
+    cards at those poses, with the markers of ``HIDDEN`` left out. Returns the detected and
+    gap-filled poses, ``valid`` and the true poses [T,3,7]."""
+    from deformjax.sim import hand, objects, world
+
+    spec = objects.get_spec("small_sponge")
+    geom = hand.geometry_for(spec)
+    truth = world.fingertip_poses(hand.make_trajectory(spec, 0, 60, geom), geom)[4:16]
+    truth = truth.astype(np.float64)
+    rgbs, depths = [], []
+    for t, tips in enumerate(truth):
+        cards = [
+            (f, perception.quaternion_to_rotation(tips[f, 3:]), tips[f, :3])
+            for f in range(3)
+            if t not in HIDDEN.get(f, ())
+        ]
+        rgb, depth = render_marker_cards(cards, seed=t)
+        rgbs.append(rgb)
+        depths.append(depth)
+    poses, valid = perception.fingertip_poses(rgbs, depths, K, DEPTH_SCALE)
+    return poses.astype(np.float64), valid, truth
+
+
+def test_gap_filled_fingertips_against_the_synthetic_worlds_truth(closing_hand):
+    """Hidden frames are scored against the true fingertip poses: a filled position is off the
+    truth by at most the truth's own departure from the straight line between the seen frames
+    around the gap, plus the detection error at those frames; a filled orientation by at most the
+    true rotation since the last seen frame plus the detection error there."""
+    poses, valid, truth = closing_hand
+    expected = np.ones_like(valid)
+    for f, frames in HIDDEN.items():
+        expected[list(frames), f] = False
+    np.testing.assert_array_equal(valid, expected)
+    pos_err = np.linalg.norm(poses[..., :3] - truth[..., :3], axis=-1)
+    ang_err = perception.rotation_angle_deg(poses[..., 3:], truth[..., 3:])
+    assert pos_err[valid].max() <= 0.005 and ang_err[valid].max() <= 5.0
+    for f, frames in HIDDEN.items():
+        a, b = frames[0] - 1, frames[-1] + 1  # the seen frames around the gap
+        for t in frames:
+            w = (t - a) / (b - a)
+            line = (1 - w) * truth[a, f, :3] + w * truth[b, f, :3]
+            bend = np.linalg.norm(line - truth[t, f, :3])
+            assert pos_err[t, f] <= bend + max(pos_err[a, f], pos_err[b, f]) + 1e-6, (t, f)
+            turned = perception.rotation_angle_deg(truth[a, f, 3:], truth[t, f, 3:])
+            assert ang_err[t, f] <= turned + ang_err[a, f] + 1e-3, (t, f)
+    # The gaps matter: holding the last seen position would be millimetres off the truth.
+    held = np.linalg.norm(truth[5, 0, :3] - truth[2, 0, :3])
+    assert held > 3 * pos_err[5, 0], (held, pos_err[5, 0])

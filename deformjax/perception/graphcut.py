@@ -29,7 +29,7 @@ background with it. Here:
   The result is the next frame's prior, so a changing shape and changing lighting are followed.
   The first frame starts from the ROI (sure object) with the colour model learned there; the model
   is then re-learned from the first frame's whole mask and the first frame segmented again with
-  that mask as its prior.
+  that mask as its prior until the mask settles.
 
 A :class:`GraphCutSegmenter` keeps the previous mask between calls: call it on the frames in order
 (``reset()`` starts again from the ROI). With depth, the mask is ANDed with a depth crop as the
@@ -188,7 +188,9 @@ class GraphCutSegmenter:
     ``model`` (:class:`ColorModel`); ``initial``, the first frame's sure-object pixels (the ROI);
     the crop ``margin_px``; ``shrink_px`` / ``grow_px``, how far inside the previous mask a pixel is
     sure object and how far outside it the object may grow in one frame; ``iterations`` of
-    ``cv2.grabCut`` and ``graph_pixels``, the size the crop is scaled to for it; the manipulator's
+    ``cv2.grabCut`` and ``graph_pixels``, the size the crop is scaled to for it; ``first_passes``,
+    how many times at most the first frame is segmented again with its own mask as the prior (it
+    stops when the mask settles); the manipulator's
     colour (``pusher_color``, ``None``: no manipulator) and the margin around its detected ball
     (``pusher_margin_px``); the depth crop (``depth_range`` m, ``depth_scale``; see
     :func:`~deformjax.perception.segmentation.depth_mask`); the ``seed`` OpenCV's random number
@@ -203,6 +205,7 @@ class GraphCutSegmenter:
     grow_px: int = 12
     iterations: int = 1
     graph_pixels: int = 8000
+    first_passes: int = 4
     pusher_color: BallColor | None = dataclasses.field(default_factory=lambda: BallColor.of("red"))
     pusher_margin_px: float = 3.0
     depth_range: tuple[float, float] | None = None
@@ -408,9 +411,15 @@ class GraphCutSegmenter:
             ring = cv2.dilate(mask.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
             self.model = ColorModel.learn(rgb, mask, ~ring, self.model.bins, self.model.value_bins)
             # ... and segment the first frame again with its own mask as the prior, as every
-            # later frame is: the ROI alone is a weak prior for the object's far parts.
-            self.previous = mask
-            return self(rgb, depth, exclude)
+            # later frame is (the ROI alone is a weak prior for the object's far parts), until
+            # the mask settles (at most first_passes times).
+            for _ in range(self.first_passes):
+                self.previous = mask
+                again = self(rgb, None, exclude)
+                settled = np.count_nonzero(again != mask) <= 1e-3 * max(1, again.sum())
+                mask = again
+                if settled:
+                    break
         if depth is not None and self.depth_scale is not None:
             inside = depth_mask(depth, self.depth_scale, self.depth_range)
             mask &= inside | (np.asarray(depth) == 0)

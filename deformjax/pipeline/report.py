@@ -233,6 +233,13 @@ def _squeeze_reading(dy: Mapping[str, Any]) -> list[str]:
         if c.get("skill_material") is not None
         else ""
     )
+    on_material = {m: v["skill_material"] for m, v in scored.items() if v.get("skill_material")}
+    best_mat = max(on_material, key=on_material.get) if on_material else best
+    if best_mat != best:
+        mat += (
+            f", while against the material {MODEL_LABELS[best_mat]} is best "
+            f"({_fmt(on_material[best_mat])})"
+        )
     return [
         f"**Predicting the squeeze**: {MODEL_LABELS[best]} predicts the contact frames best and "
         f"{verdict} v = 0 (nothing moves): skill {_fmt(c['skill'])} (mean RMSE "

@@ -30,9 +30,9 @@ a smoothing group: normals are averaged over a group's triangles at each vertex,
 its sharp edges and a sphere or a roll is shaded smooth.
 
 Departure from a texture-mapping pipeline: the atlas texels are point samples of the pattern at
-about 0.3 mm, the pattern's finest features are about 1 mm, and the renderer samples the atlas
-bilinearly once per pixel (about 0.6 mm on the object): no mip-mapping, which these scales do
-not need.
+0.3 mm, the pattern's finest features (grain, fuzz) are 0.5-0.6 mm noise cells, and the renderer
+samples the atlas bilinearly once per pixel (about 0.6 mm on the object): no mip-mapping, so the
+finest grain aliases a little, as a camera's own sensor noise would hide.
 """
 
 from __future__ import annotations
