@@ -57,13 +57,19 @@ def main(argv=None) -> int:
     p.add_argument("--points", type=int, default=2000)
     p.add_argument("--capacity", type=int, nargs="*", default=[48, 128])
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--converge-tol", type=float, default=None, help="Config.converge_tol (default: its)"
+    )
     args = p.parse_args(argv)
     seq = shapes.squeezed_cuboid(frames=args.frames, n_points=args.points, seed=args.seed)
     deepest = int(np.argmax(seq.squeeze))
     key = jax.random.key(args.seed)
     out = {"experiment": "motion_shapes", "frames": args.frames, "qe_max_m": 0.005, "runs": {}}
+    out["converge_tol"] = args.converge_tol
     for capacity in args.capacity:
         cfg = gng.Config.thesis("bcgng", qe_max=0.005, capacity=capacity, growth="batch")
+        if args.converge_tol is not None:
+            cfg = cfg.replace(converge_tol=args.converge_tol)
         runs = {}
         for name, c, pred in (
             ("thesis_no_converge_tol", cfg.replace(converge_tol=0.0), None),

@@ -188,7 +188,8 @@ def test_bag_round_trip(tmp_path, data, version):
     rgb, depth = rec.load()
     np.testing.assert_array_equal(rgb, data["rgb"])
     np.testing.assert_array_equal(depth, data["depth"])
-    # Joint states: matched by name, the nearest in time to each color frame (the first of each pair).
+    # Joint states: matched by name, the nearest in time to each color frame (the first of each
+    # pair).
     for j, name in enumerate(JOINTS):
         np.testing.assert_array_equal(rec.joint_states[name], data["joints"][0::2, j])
 
@@ -234,7 +235,8 @@ def test_bag_missing_topic_lists_topics(tmp_path, data):
 
 
 def test_compressed_color_and_float_depth(tmp_path, data):
-    """CompressedImage (PNG, lossless) color and 32FC1 depth in metres read back to the same arrays."""
+    """CompressedImage (PNG, lossless) color and 32FC1 depth in metres read back to the same
+    arrays."""
     import cv2
 
     ts = get_typestore(Stores.ROS2_HUMBLE)

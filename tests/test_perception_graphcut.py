@@ -182,3 +182,17 @@ def test_track_video_rejects_a_bad_pusher_colour(capsys):
                 ]
             )
         assert exit_info.value.code == 2 and says in capsys.readouterr().err
+
+
+def test_rod_strip_and_its_validation(press):
+    from deformjax.perception.graphcut import _rod
+
+    up = _rod((50, 40), 20.0, 30.0, 6.0, "up")
+    ys, xs = np.nonzero(up)
+    assert ys.min() == 0 and ys.max() == 29 and xs.min() == 17 and xs.max() == 23
+    left = _rod((50, 40), 20.0, 30.0, 6.0, "left")
+    ys, xs = np.nonzero(left)
+    assert xs.min() == 0 and xs.max() == 19 and ys.min() == 27 and ys.max() == 33
+    frames, *_ = press
+    with pytest.raises(ValueError, match="pusher_rod must be one of up, down, left, right"):
+        GraphCutSegmenter.from_roi(frames[0], (100, 110, 40, 30), pusher_rod="above")

@@ -177,7 +177,8 @@ def test_never_seen_marker_names_the_finger(scenes):
 
 
 def test_custom_dictionary_and_border_bits():
-    """A dictionary built from bit patterns and a 2-bit border decode, with the ids of the patterns."""
+    """A dictionary built from bit patterns and a 2-bit border decode, with the ids of the
+    patterns."""
     base = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_5X5_50)
     bits = np.stack(
         [
@@ -395,7 +396,9 @@ def test_gap_filled_fingertips_against_the_synthetic_worlds_truth(closing_hand):
     """Hidden frames are scored against the true fingertip poses: a filled position is off the
     truth by at most the truth's own departure from the straight line between the seen frames
     around the gap, plus the detection error at those frames; a filled orientation by at most the
-    true rotation since the last seen frame plus the detection error there."""
+    true rotation since the last seen frame plus the detection error there (both bounds are the
+    triangle inequality, so they hold for a correct fill whatever the detection error; the 1e-6 m
+    and 1e-3 degree slack covers the float32 rounding of the returned poses)."""
     poses, valid, truth = closing_hand
     expected = np.ones_like(valid)
     for f, frames in HIDDEN.items():

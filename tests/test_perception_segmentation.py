@@ -76,7 +76,8 @@ def test_iou_against_drawn_truth(scene):
 
 
 def test_depth_crop_removes_background_of_the_same_color():
-    """Same-colored clutter on the table (behind the crop's far limit) is removed by the depth mask."""
+    """Same-colored clutter on the table (behind the crop's far limit) is removed by the depth
+    mask."""
     rgb, depth, truth, _ = draw_scene(seed=1, clutter_color=(40, 175, 60))
     seg = perception.Segmenter.from_roi(
         rgb, roi=(300, 240, 30, 20), depth_range=(0.3, 0.59), depth_scale=SCALE, intrinsics=K
@@ -85,18 +86,58 @@ def test_depth_crop_removes_background_of_the_same_color():
     assert perception.iou(seg(rgb, depth), truth) >= 0.95
 
 
+def _box_reference(depth, box_m):
+    """Per-limit masks ``[6,H,W]`` of the camera-frame box ``(x_min, x_max, y_min, y_max, z_min,
+    z_max)`` by plain pinhole deprojection in float64, and the pixels within 1e-6 m of a limit
+    (the code deprojects in float32: 0.9 m rounds by 3e-8 m)."""
+    z = depth.astype(np.float64) * SCALE
+    v, u = np.mgrid[: depth.shape[0], : depth.shape[1]]
+    x, y = (u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1]
+    limits = [x >= box_m[0], x <= box_m[1], y >= box_m[2], y <= box_m[3]]
+    limits += [z >= box_m[4], z <= box_m[5]]
+    near = np.zeros(depth.shape, bool)
+    for c, b in zip((x, x, y, y, z, z), box_m):
+        near |= np.abs(c - b) < 1e-6
+    return np.stack(limits), near & (depth > 0)
+
+
+def test_box_crop_against_numpy_deprojection():
+    """Random depth (0.3-0.9 m, a tenth missing): the crop box pixel by pixel against a NumPy
+    deprojection, with each of its six limits removing pixels that the other five keep."""
+    rng = np.random.default_rng(4)
+    depth = rng.integers(3000, 9000, (H, W)).astype(np.uint16)
+    depth[rng.random((H, W)) < 0.1] = 0
+    box_m = (-0.1, 0.12, -0.08, 0.09, 0.4, 0.8)
+    limits, near = _box_reference(depth, box_m)
+    inside = limits.all(axis=0) & (depth > 0)
+    for k in range(6):
+        others = np.delete(limits, k, axis=0).all(axis=0) & (depth > 0)
+        assert (others & ~limits[k] & ~near).sum() > 1000, f"limit {k} of the box cuts nothing"
+    assert near.sum() < 1e-3 * depth.size
+    mask = perception.depth_mask(depth, SCALE, box_m=box_m, intrinsics=K)
+    np.testing.assert_array_equal(mask[~near], inside[~near])
+    # With a depth range as well, both apply.
+    both = perception.depth_mask(depth, SCALE, (0.5, 0.7), box_m=box_m, intrinsics=K)
+    z = depth * SCALE
+    ranged = inside & (z >= 0.5) & (z <= 0.7)
+    keep = ~near & (np.abs(z - 0.5) > 1e-6) & (np.abs(z - 0.7) > 1e-6)
+    np.testing.assert_array_equal(both[keep], ranged[keep])
+
+
 def test_box_crop_in_camera_frame(scene):
+    """The segmenter's depth crop is the box: its mask lies inside it and holds the object
+    there."""
     rgb, depth, truth, _ = scene
-    # A box that keeps only the right half of the image plane (x >= 0 at the object's depth).
+    box_m = (0.0, 0.06, -0.03, 0.04, 0.3, 0.59)
+    limits, near = _box_reference(depth, box_m)
+    inside = limits.all(axis=0) & (depth > 0)
     seg = perception.Segmenter.from_roi(
-        rgb,
-        roi=(300, 240, 30, 20),
-        box_m=(0.0, 1, -1, 1, 0.3, 0.59),
-        depth_scale=SCALE,
-        intrinsics=K,
+        rgb, roi=(300, 240, 30, 20), box_m=box_m, depth_scale=SCALE, intrinsics=K
     )
     mask = seg(rgb, depth)
-    assert mask.any() and not mask[:, : int(K[0, 2]) - 1].any()
+    assert not (mask & ~inside & ~near).any()
+    assert (truth & ~inside).sum() > 0.3 * truth.sum()  # the box cuts the object
+    assert perception.iou(mask, truth & inside) >= 0.95
 
 
 def test_from_color_matches_from_roi(scene):

@@ -95,14 +95,54 @@ def test_broken_intermediate_file_is_rebuilt(tiny_run):
 
 
 def test_experiment_script_runs_alone_from_the_cache(tiny_run, capsys, monkeypatch):
+    """``experiments/fig_runtime.py`` alone redraws the runtime figures and rewrites
+    ``runtime.json`` (deleted first, so only the script can have written them) from the cached
+    track stages: its per-frame times are the ones stored in each stage's ``tracks.npz`` under the
+    right method and QE_max, and its means follow from them (Section 3.3.3: frames after the
+    first)."""
+    from deformjax.tracks import load_tracks
+
     out, _ = tiny_run
+    m = _metrics(out)
+    runtime_json = out / "figures" / "runtime.json"
+    pngs = [out / m["figures"][k] for k in ("fig3_13_runtime_sequence", "fig3_14_runtime_mean")]
+    for path in [runtime_json, *pngs]:
+        path.unlink()
+    capsys.readouterr()
     monkeypatch.setattr(sys, "argv", ["fig_runtime.py", "--preset", "tiny", "--out", str(out)])
     with pytest.raises(SystemExit) as exit_:
         runpy.run_path(
             str(Path(__file__).parents[1] / "experiments" / "fig_runtime.py"), run_name="__main__"
         )
     assert exit_.value.code == 0
-    assert (out / "figures" / "runtime.json").exists()
+    printed = json.loads(capsys.readouterr().out)
+    assert Path(printed["json"]) == runtime_json
+    assert sorted(Path(f).name for f in printed["figures"].values()) == sorted(p.name for p in pngs)
+    for png in pngs:
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", png
+    rt = json.loads(runtime_json.read_text())
+    preset = pipeline_run.get_preset("tiny")
+    obj, seed = m["figure_object"], preset.seeds[0]
+    assert rt["object"] == obj and rt["seed"] == seed
+    stage_root = out / "stages" / "track" / obj / f"{seed:03d}"
+    qes = [f"{q:g}" for q in preset.qe_sweep]
+    assert sorted(rt["seconds_per_frame"]) == sorted(qes)
+    for qe in qes:
+        assert sorted(rt["seconds_per_frame"][qe]) == sorted(preset.methods)
+        for method in preset.methods:
+            tracks = load_tracks(next((stage_root / f"{method}-qe{qe}").rglob("tracks.npz")))
+            assert tracks.method == method
+            stored = np.asarray(tracks.extra["seconds_per_frame"], np.float64)
+            # JSON round-trips float64 exactly: the same numbers, not a recomputation.
+            np.testing.assert_array_equal(rt["seconds_per_frame"][qe][method], stored)
+            info = rt["by_method"][method][qe]
+            assert info["frames"] == stored.size == preset.frames
+            # Mean of frames after the first, recomputed here: summation order may differ.
+            assert info["ms_per_frame"] == pytest.approx(1e3 * stored[1:].mean(), rel=1e-12)
+            assert info["first_frame_ms"] == pytest.approx(1e3 * stored[0], rel=1e-12)
+            # The report's metrics quote the same stage results.
+            by_qe = m["tracking"][method]["by_qe"][qe]
+            assert by_qe["ms_per_frame"] == info["ms_per_frame"]
 
 
 def test_missing_stage_module_fails_with_a_clear_message():

@@ -8,8 +8,11 @@ its ROS2 4.x layout ``/camera/camera/...`` is found too); every topic is an argu
 
 1. One pass over the bag's index reads the record timestamps of color, depth and joint messages
    (no image is decoded) and the first camera info.
-2. Each color frame is paired with the depth frame nearest in time (within ``max_sync_s``) and the
-   joint state nearest in time; color frames without a depth partner are dropped and counted.
+2. Each color frame is paired with the depth frame nearest in time (within ``max_sync_s``; the
+   driver stamps depth before or after color) and the joint state nearest in time; pairing is by
+   stamp, never by message count, so a dropped message shifts no other pair. Color frames without
+   a depth partner are dropped and counted (``meta["dropped_color_frames"]``). A color, depth or
+   camera info topic that the bag declares but holds no message on is a ``ValueError`` naming it.
 3. ``rec.frames()`` decodes the pairs lazily in a second pass.
 
 Bags do not carry the depth scale: ``depth_scale`` is an argument (ROS ``16UC1`` depth images are

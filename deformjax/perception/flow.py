@@ -11,6 +11,8 @@ How the file is organised:
 * :class:`FlowField` / :func:`optical_flow` -- dense flow (OpenCV Farneback, or DIS) on a crop
   of the frames (the nodes' bounding box plus a margin: flow is only needed where nodes are, and
   its cost grows with the area), sampled bilinearly at sub-pixel positions.
+* :func:`object_flow` -- with the object's mask, the flow averaged over the object's pixels
+  near each pixel, so a node on the silhouette moves with the material, not the background.
 * :func:`flow_reliable` -- the forward-backward check: a pixel carried forward and back must
   return to itself (|f + b|^2 <= 0.01 (|f|^2 + |b|^2) + 0.5 px^2, the occlusion test of
   Sundaram, Brox & Keutzer, ECCV 2010), so pixels the finger covers or uncovers are rejected.
@@ -18,8 +20,8 @@ How the file is organised:
   the new mask, no depth) take the mean displacement of their graph neighbours that have one,
   repeated hop by hop, so a covered region moves with the material around it; a component with
   no reliable node keeps its place (the thesis' step).
-* :func:`snap_to_mask` -- a node still off the new frame's mask moves to the nearest object
-  pixel (2-D), so the graph does not keep nodes on the finger or the background.
+* :func:`snap_to_mask` -- optionally, a node still off the new frame's mask moves to the nearest
+  object pixel (2-D), so the graph keeps no node on the finger or the background.
 * :func:`carry_pixels` (D=2, pixels) and :func:`carry_points` (D=3, camera-frame metres: the
   node's pixel is carried by the flow and lifted back to 3-D with the depth at the new pixel,
   the node keeping its offset from the surface) -- one frame's prediction from arrays.
@@ -27,9 +29,9 @@ How the file is organised:
   recording's frames (and masks, depths), with the reliable fraction of every frame recorded;
   :class:`MaskLog` keeps a segmenter's masks for it.
 
-Choices: Farneback, because it carries points far better than DIS or sparse Lucas-Kanade on the
-real sponge press (points carried from frame 0 to frame 99, where the sponge is back at rest,
-come back to a median 0.1 px with Farneback at full resolution, 10 px with DIS); its parameters
+Choices: Farneback at full resolution, because on the real sponge press points it carries
+through the press and the release come back far closer to where they started than with DIS,
+sparse Lucas-Kanade or Farneback at half resolution (``docs/flow_tracking.md``); its parameters
 are OpenCV's tutorial values (pyramid scale 0.5, 3 levels, 15 px window, 3 iterations, poly_n 5,
 sigma 1.2). Node positions are never rounded: the flow is sampled bilinearly.
 """
@@ -425,7 +427,10 @@ class FlowPredictor:
         with the background beside them; 1 turns it off.
       scale: compute the flow on the crop resized by this factor (0.5: a quarter of the cost).
       snap: with masks, a 2-D node still off the new mask after the neighbour fill moves to the
-        nearest object pixel (:func:`snap_to_mask`).
+        nearest object pixel (:func:`snap_to_mask`). Off by default: on the real sponge press it
+        brings every node onto the object at the deepest press, but the snapped nodes leave
+        their material and do not come back with it on release (loop closure is lost; see
+        ``docs/flow_tracking.md``).
       flow: a :data:`FlowSource` to use instead of OpenCV (then ``frames`` may be ``None``).
 
     ``reliable_fraction`` maps each predicted frame t to the fraction of active nodes whose own
@@ -445,7 +450,7 @@ class FlowPredictor:
         backward_check: bool = True,
         object_window_px: int = 31,
         scale: float = 1.0,
-        snap: bool = True,
+        snap: bool = False,
         flow: FlowSource | None = None,
     ):
         if method not in FLOW_METHODS:

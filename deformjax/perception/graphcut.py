@@ -19,7 +19,9 @@ background with it. Here:
      it, probable object or background by colour (the previous object stays probable object
      whatever its colour: the cut decides); farther than ``grow_px``, sure
      background; the manipulator -- pixels of the pusher's colour, the disc of its detected ball
-     (:mod:`~deformjax.perception.pusher`) and any ``exclude`` pixels -- sure background;
+     (:mod:`~deformjax.perception.pusher`), a strip for the rod behind it (``pusher_rod``) and
+     any ``exclude`` pixels -- sure background (a grey rod has no colour of its own to go by,
+     and where the object closes around it the slit would otherwise be a hole the cut fills);
   3. ``cv2.grabCut`` (Rother, Kolmogorov and Blake 2004, "GrabCut": colour GMMs and a min-cut
      with contrast-sensitive smoothness) on a copy scaled to about ``graph_pixels`` pixels;
   4. the boundary re-decided at full resolution in a band around the upsampled cut, each pixel by
@@ -145,6 +147,28 @@ def _disc(shape, cx, cy, r):
     return (xx - cx) ** 2 + (yy - cy) ** 2 <= r * r
 
 
+ROD_DIRECTIONS = ("up", "down", "left", "right")
+
+
+def _rod(shape, cx, cy, width, direction) -> np.ndarray:
+    """``bool [h, w]``: a strip ``width`` px wide from ``(cx, cy)`` to the image's edge in
+    ``direction`` (the finger's rod behind its ball)."""
+    h, w = shape
+    out = np.zeros((h, w), bool)
+    lo_x, hi_x = max(0, int(round(cx - width / 2))), max(0, int(round(cx + width / 2)) + 1)
+    lo_y, hi_y = max(0, int(round(cy - width / 2))), max(0, int(round(cy + width / 2)) + 1)
+    x, y = max(0, int(round(cx))), max(0, int(round(cy)))
+    if direction == "up":
+        out[:y, lo_x:hi_x] = True
+    elif direction == "down":
+        out[y:, lo_x:hi_x] = True
+    elif direction == "left":
+        out[lo_y:hi_y, :x] = True
+    else:
+        out[lo_y:hi_y, x:] = True
+    return out
+
+
 def _refine_boundary(crop: np.ndarray, soft: np.ndarray, band_px: int) -> np.ndarray:
     """Full-resolution boundary of a mask upsampled from the coarse graph cut.
 
@@ -191,8 +215,10 @@ class GraphCutSegmenter:
     ``cv2.grabCut`` and ``graph_pixels``, the size the crop is scaled to for it; ``first_passes``,
     how many times at most the first frame is segmented again with its own mask as the prior (it
     stops when the mask settles); the manipulator's
-    colour (``pusher_color``, ``None``: no manipulator) and the margin around its detected ball
-    (``pusher_margin_px``); the depth crop (``depth_range`` m, ``depth_scale``; see
+    colour (``pusher_color``, ``None``: no manipulator), the margin around its detected ball
+    (``pusher_margin_px``) and the rod that holds the ball (``pusher_rod``: the direction it
+    leaves the ball in the image, ``None`` for none; ``pusher_rod_width`` times the ball's radius
+    wide), both sure background; the depth crop (``depth_range`` m, ``depth_scale``; see
     :func:`~deformjax.perception.segmentation.depth_mask`); the ``seed`` OpenCV's random number
     generator is set to before each ``cv2.grabCut`` (its k-means initialisation draws from it), so
     that a frame's mask depends on nothing but its inputs.
@@ -208,12 +234,19 @@ class GraphCutSegmenter:
     first_passes: int = 4
     pusher_color: BallColor | None = dataclasses.field(default_factory=lambda: BallColor.of("red"))
     pusher_margin_px: float = 3.0
+    pusher_rod: str | None = "up"
+    pusher_rod_width: float = 0.5
     depth_range: tuple[float, float] | None = None
     depth_scale: float | None = None
     seed: int = 0
     previous: np.ndarray | None = None
 
     def __post_init__(self):
+        if self.pusher_rod is not None and self.pusher_rod not in ROD_DIRECTIONS:
+            raise ValueError(
+                f"pusher_rod must be one of {', '.join(ROD_DIRECTIONS)} or None, got "
+                f"{self.pusher_rod!r}"
+            )
         self._first_model = self.model
 
     @classmethod
@@ -317,6 +350,8 @@ class GraphCutSegmenter:
         llr = self.model.log_likelihood_ratio(crop)
         colour, (cx, cy, cr) = self._pusher_disc(crop)
         pusher = colour | _disc((h, w), cx, cy, cr) if cr > 0 else colour
+        if cr > 0 and self.pusher_rod is not None:
+            pusher |= _rod((h, w), cx, cy, self.pusher_rod_width * cr, self.pusher_rod)
         if never is not None:
             pusher = pusher | never
         # Graph cut on a copy scaled to about graph_pixels pixels (its cost grows with the pixel

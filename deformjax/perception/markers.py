@@ -89,7 +89,8 @@ def custom_dictionary(bits: np.ndarray, max_correction_bits: int = 0) -> cv2.aru
 
 
 def detect_markers(rgb: np.ndarray, detector: cv2.aruco.ArucoDetector) -> dict[int, np.ndarray]:
-    """``{marker_id: corners [4,2] float64}`` of the markers found in ``rgb`` (RGB uint8 or gray)."""
+    """``{marker_id: corners [4,2] float64}`` of the markers found in ``rgb`` (RGB uint8 or
+    gray)."""
     img = np.ascontiguousarray(rgb)
     gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
     corners, ids, _ = detector.detectMarkers(gray)
@@ -136,7 +137,8 @@ def _ray(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 
 def image_centre(corners: np.ndarray) -> np.ndarray:
-    """The projected marker centre: the intersection of the image diagonals (exact under perspective)."""
+    """The projected marker centre: the intersection of the image diagonals (exact under
+    perspective)."""
     p0, p1, p2, p3 = (np.append(c, 1.0) for c in corners)
     x = np.cross(np.cross(p0, p2), np.cross(p1, p3))
     return x[:2] / x[2]
@@ -169,7 +171,8 @@ def refine_with_depth(
     ``(position, rotation, refined)``."""
     K = check_intrinsics(intrinsics)
     H, W = depth.shape
-    # Pixels inside the marker, shrunk by 15 % towards the centre (edge pixels mix with the background).
+    # Pixels inside the marker, shrunk by 15 % towards the centre (edge pixels mix with the
+    # background).
     centre = image_centre(corners)
     inner = centre + 0.85 * (corners - centre)
     x0, y0 = np.floor(inner.min(axis=0)).astype(int)
@@ -219,7 +222,8 @@ def detect_fingertips(
     config: MarkerConfig = MarkerConfig(),
     detector: cv2.aruco.ArucoDetector | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """One frame: ``poses [F,7]`` (F = len(config.finger_ids)) and ``seen [F]``; unseen rows are 0."""
+    """One frame: ``poses [F,7]`` (F = len(config.finger_ids)) and ``seen [F]``; unseen rows are
+    0."""
     detector = detector or config.detector()
     K = check_intrinsics(intrinsics)
     found = detect_markers(rgb, detector)

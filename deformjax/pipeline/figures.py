@@ -353,8 +353,8 @@ def plot_rollout_rmse(
         Ts = sorted(rmse[model])
         for T in Ts:
             r = np.asarray(rmse[model][T], float)
-            # frame 0 is the observation itself (error 0): start the log axis at the first prediction;
-            # an exact 0 (v = 0 on a node the tracker left still) has no place on it: a gap
+            # frame 0 is the observation itself (error 0): start the log axis at the first
+            # prediction; an exact 0 (v = 0 where the tracker left every node still) is a gap
             (line,) = ax.semilogy(
                 np.arange(1, r.size), np.where(r[1:] > 0, r[1:], np.nan), lw=0.9, label=f"T = {T}"
             )

@@ -8,7 +8,8 @@ How the file is organised:
 * Stage units (each cached under ``OUT/stages/<name>/<key>/``, see
   :mod:`deformjax.pipeline.stages`): :func:`observe` (simulate one trajectory and stream its frames
   through perception: point clouds, fingertip poses, ground truth; no frame is stored),
-  :func:`track` (one GNG variant on one trajectory, timed per frame), :func:`dataset`,
+  :func:`track` (one GNG variant on one trajectory, timed per frame; ``bcgng_flow`` moves the
+  nodes by the rendered frames' optical flow first), :func:`dataset`,
   :func:`train`, :func:`rollout`.
 * Experiments, one per thesis figure group, each writing PNG + JSON under ``OUT/figures/`` and
   returning its slice of the metrics: :func:`exp_sequences` (3.10-3.12, 4.6), :func:`exp_runtime`
@@ -44,6 +45,7 @@ from deformjax.pipeline.stages import (
     Runner,
     StageError,
     StageResult,
+    code_hash,
     load_npz,
     save_npz_atomic,
     write_json_atomic,
@@ -195,8 +197,10 @@ def observe(ctx: Context, obj: str, seed: int) -> StageResult:
         "object": obj,
         "seed": seed,
         "frames": p.frames,
+        "chunk": min(p.chunk, p.frames),  # frames are simulated and rendered chunk by chunk
         "max_points": p.max_points,
         "fingertips": p.fingertips,
+        "code": code_hash("deformjax.sim", "deformjax.perception", observe, _segmenter, _traj_meta),
     }
 
     def build(out: Path):
@@ -343,9 +347,20 @@ def track(
     not the rendering."""
     cfg = gng_config(ctx, obj, method, qe_max)
     _, flow = base_method(method)
-    settings = {"version": TRACK_VERSION, "config": dataclasses.asdict(cfg), "seed": seed}
+    settings = {
+        "version": TRACK_VERSION,
+        "config": dataclasses.asdict(cfg),
+        "seed": seed,
+        "preset_seed": ctx.preset.seed,  # the GNG's random key is made from both seeds
+        "code": code_hash(
+            "deformjax.gng", "deformjax.tracks", "deformjax.pipeline.metrics", track, gng_config
+        ),
+    }
     if flow:
         settings["motion"] = "flow"
+        settings["flow_code"] = code_hash(
+            "deformjax.perception.flow", "deformjax.sim", _RenderedFrames, _segmenter, _traj_meta
+        )
 
     def build(out: Path):
         import jax
@@ -497,7 +512,13 @@ def dataset(ctx: Context, obj: str) -> StageResult:
     a, b, _ = p.split
     n = len(tracks)
     split = {"train": list(range(a)), "val": list(range(a, a + b)), "test": list(range(a + b, n))}
-    settings = {"version": DATASET_VERSION, "object": obj, "split": split}
+    settings = {
+        "version": DATASET_VERSION,
+        "object": obj,
+        "split": split,
+        "seed": p.seed,  # build_dataset's seed
+        "code": code_hash("deformjax.dynamics.data", dataset),
+    }
 
     def build(out: Path):
         data = require("deformjax.dynamics.data", "dataset", "dynamics")
@@ -598,7 +619,19 @@ def train(ctx: Context, ds_result: StageResult, obj: str, model: str) -> StageRe
     Adam, reduce-on-plateau, orbax checkpoints every epoch). Resumable: an interrupted training
     continues from its last checkpoint on the next run."""
     mcfg, tcfg = model_config(ctx, model), train_config(ctx)
-    settings = {"version": TRAIN_VERSION, "model": mcfg.to_dict(), "train": tcfg.to_dict()}
+    settings = {
+        "version": TRAIN_VERSION,
+        "model": mcfg.to_dict(),
+        "train": tcfg.to_dict(),
+        "code": code_hash(
+            "deformjax.dynamics.training",
+            "deformjax.dynamics.models",
+            train,
+            model_config,
+            train_config,
+            load_dataset,
+        ),
+    }
 
     def build(out: Path):
         tr = require("deformjax.dynamics.training", "train", "dynamics")
@@ -653,7 +686,21 @@ def rollout(
     periods = sorted({min(int(T), p.frames) for T in p.rollout_T})
     a, b, _ = p.split
     observations = [observe(ctx, obj, s) for s in p.seeds[a + b :]]  # the test split's particles
-    settings = {"version": ROLLOUT_VERSION, "periods": periods, "threshold_m": 1e-3}
+    settings = {
+        "version": ROLLOUT_VERSION,
+        "periods": periods,
+        "threshold_m": 1e-3,
+        "correspondence_k": p.correspondence_k,  # of the material scores
+        "code": code_hash(
+            "deformjax.dynamics.training",
+            "deformjax.dynamics.rollouts",
+            "deformjax.dynamics.scoring",
+            "deformjax.pipeline.metrics",
+            rollout,
+            load_dataset,
+            load_observation,
+        ),
+    }
 
     def build(out: Path):
         tr = require("deformjax.dynamics.training", "rollout", "dynamics")

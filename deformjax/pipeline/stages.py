@@ -15,8 +15,16 @@ Key, layout and validity::
     root/<name>/<key>/manifest.json   written last: key, settings, inputs, per-file size + sha256,
                                       build seconds
 
-The key covers the settings and the deformjax version, not the source code of the modules a
-stage calls: after editing a module, rebuild what it feeds with ``--force <stage prefix>``.
+What a stage's settings must hold: every preset field, seed and chunk size its build reads, and
+``code_hash(...)`` of the code it runs -- the deformjax modules it calls (with every deformjax
+module they import, transitively) and its own function in the pipeline. Code is hashed as syntax
+trees without docstrings, so an edit that could change the output (any statement, constant or
+default) rebuilds the unit and everything downstream of it (an input's key enters its consumers'
+keys), while comments, docstrings and reformatting do not. Third-party libraries (jax, OpenCV)
+are not hashed: after upgrading one, rebuild with ``--force <stage prefix>``.
+
+``Runner(root, plan=True)`` builds nothing: ``run`` returns each unit's key and path as if it
+were built, so the units a preset would run, and their keys, can be listed without running them.
 
 A finished unit is reused only if its manifest loads, names the same key, every listed file exists
 with the recorded size and sha256, and ``validate`` passes. Anything else (a truncated file, a file
@@ -30,7 +38,9 @@ from the last finished unit.
 
 from __future__ import annotations
 
+import ast
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -71,7 +81,8 @@ class StageResult:
 
 
 def _jsonable(value: Any) -> Any:
-    """Settings -> plain JSON types (tuples to lists, numpy scalars to Python, dataclasses to dicts)."""
+    """Settings -> plain JSON types (tuples to lists, numpy scalars to Python, dataclasses to
+    dicts)."""
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return {f.name: _jsonable(getattr(value, f.name)) for f in dataclasses.fields(value)}
     if isinstance(value, dict):
@@ -102,6 +113,119 @@ def settings_key(name: str, settings: dict[str, Any], input_keys: Sequence[str] 
         separators=(",", ":"),
     )
     return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+
+_PACKAGE_ROOT = Path(__file__).resolve().parents[1]  # the deformjax package directory
+
+
+def _module_file(module: str) -> Path | None:
+    """The source file of a deformjax module name (a package: its ``__init__.py``), found on disk
+    without importing it; ``None`` if ``module`` is not a deformjax module."""
+    parts = module.split(".")
+    if parts[0] != "deformjax":
+        return None
+    base = _PACKAGE_ROOT.joinpath(*parts[1:])
+    for candidate in (base.with_suffix(".py"), base / "__init__.py"):
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def _strip_docstrings(tree: ast.AST) -> None:
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)):
+            body = node.body
+            if body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant):
+                if isinstance(body[0].value.value, str):
+                    node.body = body[1:] or [ast.Pass()]
+
+
+def _imported_modules(tree: ast.AST, module: str, is_package: bool) -> set[str]:
+    """Every deformjax module ``tree`` (the source of ``module``) imports, anywhere in the file."""
+    package = module if is_package else module.rpartition(".")[0]
+    found = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                anchor = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+                base = ".".join(anchor + ([node.module] if node.module else []))
+            else:
+                base = node.module or ""
+            found.add(base)
+            found.update(f"{base}.{alias.name}" for alias in node.names)  # submodule imports
+    out = set()
+    for name in found:
+        parts = name.split(".")
+        # importing a.b.c runs the packages a and a.b too
+        out.update(".".join(parts[: i + 1]) for i in range(len(parts)))
+    return {m for m in out if _module_file(m) is not None}
+
+
+@functools.cache
+def _source_digest(source: str, module: str, is_package: bool) -> tuple[str, frozenset[str]]:
+    """(sha256 of the docstring-free syntax tree, deformjax modules imported) of one file's
+    ``source`` (cached by content: reading is cheap, parsing is not)."""
+    tree = ast.parse(source, filename=module)
+    imports = _imported_modules(tree, module, is_package)
+    _strip_docstrings(tree)
+    return hashlib.sha256(ast.dump(tree).encode()).hexdigest(), frozenset(imports)
+
+
+def _module_closure(module: str) -> dict[str, str]:
+    """{module: digest} of ``module`` and every deformjax module it imports, transitively."""
+    digests: dict[str, str] = {}
+    todo = [module]
+    while todo:
+        name = todo.pop()
+        if name in digests:
+            continue
+        path = _module_file(name)
+        if path is None:
+            raise ValueError(f"code_hash: {name!r} is not a deformjax module")
+        digest, imports = _source_digest(path.read_text(), name, path.name == "__init__.py")
+        digests[name] = digest
+        todo.extend(imports - digests.keys())
+    return digests
+
+
+def code_hash(*parts: str | Callable | type) -> str:
+    """A hash of the code a stage runs, for its settings.
+
+    Args:
+      parts: deformjax module names (``"deformjax.gng"``: the module, a package's
+        ``__init__.py``, and every deformjax module either imports, transitively, wherever the
+        import statement is), and functions or classes (their own source: the stage's function
+        and the helpers of the pipeline it calls, which would pull in the whole pipeline as a
+        module).
+
+    Each source is hashed as its syntax tree without docstrings (``ast.dump``), so comments,
+    docstrings and formatting do not change the hash and everything else does. Each part is
+    hashed once per process: a process runs the code it imported, so a file edited while it runs
+    does not change its keys (the next process sees the edit).
+    """
+    digests = {}
+    for part in parts:
+        digests.update(_part_digests(part))
+    payload = json.dumps(digests, sort_keys=True)
+    return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+
+@functools.cache
+def _part_digests(part: str | Callable | type) -> dict[str, str]:
+    import inspect
+    import textwrap
+
+    if isinstance(part, str):
+        return _module_closure(part)
+    tree = ast.parse(textwrap.dedent(inspect.getsource(part)))
+    _strip_docstrings(tree)
+    return {
+        f"{part.__module__}.{part.__qualname__}": hashlib.sha256(
+            ast.dump(tree).encode()
+        ).hexdigest()
+    }
 
 
 def file_sha256(path: Path, chunk: int = 1 << 20) -> str:
@@ -146,13 +270,21 @@ class Runner:
       root: cache directory (``runs/NAME/stages``).
       force: unit-name prefixes to rebuild even when a valid cached copy exists.
       log: where one-line messages go (a rebuilt broken unit is always reported).
+      plan: build and check nothing: ``run`` returns each unit's key and final path (``cached``
+        false, empty ``info``) and records it in ``history``; ``root`` is not created.
     """
 
     def __init__(
-        self, root: str | os.PathLike, force: Sequence[str] = (), log: Callable[[str], None] = print
+        self,
+        root: str | os.PathLike,
+        force: Sequence[str] = (),
+        log: Callable[[str], None] = print,
+        plan: bool = False,
     ):
         self.root = Path(root)
-        self.root.mkdir(parents=True, exist_ok=True)
+        self.plan = plan
+        if not plan:
+            self.root.mkdir(parents=True, exist_ok=True)
         self.force = tuple(force)
         self.log = log
         self.history: list[dict[str, Any]] = []
@@ -211,6 +343,11 @@ class Runner:
         final = unit_dir / key
         if (name, key) in self._done:  # checked or built earlier in this run: no need to rehash
             return self._done[(name, key)]
+        if self.plan:
+            result = StageResult(name, key, final, False, 0.0, {})
+            self.history.append({"name": name, "key": key, "cached": False, "build_seconds": 0.0})
+            self._done[(name, key)] = result
+            return result
         forced = any(name.startswith(p) for p in self.force)
         if not forced:
             manifest, reason = self.check(final, key, validate)

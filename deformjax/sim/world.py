@@ -124,7 +124,7 @@ def scene_metadata(object_name: str) -> dict:
     it) and the table; box_cam_m: [2, 3] camera-frame box (min, max corner) the object stays
     in; palm_depth_m; marker facts; camera pose (world -> camera rotation and camera position);
     hand_coupling: the distal-joint coupling of the hand that squeezes this object
-    (:func:`deformjax.sim.hand.geometry_for`).
+    (:func:`deformjax.sim.hand.geometry_for`: a closing path's knots, or offset and ratio).
     """
     import cv2
 
@@ -150,13 +150,18 @@ def scene_metadata(object_name: str) -> dict:
         "marker_dictionary": "DICT_5X5_50",
         "camera_rotation_world_to_camera": CAMERA.rotation_world_to_camera.tolist(),
         "camera_position_world_m": CAMERA.position_world.tolist(),
-        "hand_coupling": {
-            "offset_rad": hand_mod.geometry_for(spec).coupling_offset_rad,
-            "ratio": hand_mod.geometry_for(spec).coupling_ratio,
-        },
+        "hand_coupling": _coupling(hand_mod.geometry_for(spec)),
         "n_particles": int(np.prod(spec.lattice)),
         "lattice": list(spec.lattice),
     }
+
+
+def _coupling(geom: hand_mod.HandGeometry) -> dict:
+    """The distal-joint coupling as plain values: the closing path's knots (base angles and
+    distal angles, rad) where it has one, else the linear coupling's offset and ratio."""
+    if geom.distal_path is not None:
+        return {"distal_path_rad": [list(geom.distal_path[0]), list(geom.distal_path[1])]}
+    return {"offset_rad": geom.coupling_offset_rad, "ratio": geom.coupling_ratio}
 
 
 def _uses_volume(spec) -> bool:

@@ -1,0 +1,202 @@
+"""The stage cache's keys cover everything that changes a stage's output, and a cached file is
+trusted only if it is byte for byte what was written.
+
+* Every field of :class:`~deformjax.pipeline.presets.Preset` is changed in turn (the fields are
+  listed with ``dataclasses.fields``, so a new field cannot be forgotten) and the stage kinds that
+  must rebuild are read from an explicit table: a field missing from the table fails.
+  The keys come from the real stage functions over a planning runner (``Runner(plan=True)``),
+  which builds nothing.
+* One real run: another preset seed reuses the observations (they depend on the trajectory seed
+  only) and rebuilds the tracks (the GNG's random key depends on the preset seed too).
+* A cached file edited in place, same size, still loadable, is rebuilt (only its sha256 says so).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import numpy as np
+import pytest
+
+from deformjax.pipeline import run as pipeline_run
+from deformjax.pipeline import stages
+from deformjax.pipeline.presets import flow_methods, get_preset
+
+KINDS = ("observe", "track", "dataset", "train", "rollout")
+ALL = frozenset(KINDS)
+TRACKS_ON = frozenset({"track", "dataset", "train", "rollout"})  # a track and what it feeds
+MODELS_ON = frozenset({"train", "rollout"})
+
+# 4 trajectories so that ``split`` can change without ``trajectories`` (tiny has (1, 1, 1)).
+BASE = get_preset("tiny", trajectories=4, split=(2, 1, 1))
+
+# field -> (the change, with the fields it must be changed together with, the stage kinds with a
+# unit that must not be reused). Whoever adds a preset field adds its row.
+CHANGES: dict[str, tuple[dict, frozenset[str]]] = {
+    "name": ({"name": "tiny-renamed"}, frozenset()),
+    "objects": ({"objects": ("ball",)}, ALL),
+    # a fifth trajectory (observe, track) moves the test split (dataset, train, rollout)
+    "trajectories": ({"trajectories": 5, "split": (3, 1, 1)}, ALL),
+    "frames": ({"frames": 20}, ALL),
+    # the same four trajectories, split differently: nothing is observed or tracked again
+    "split": ({"split": (1, 2, 1)}, frozenset({"dataset", "train", "rollout"})),
+    "seed": ({"seed": 1}, ALL),
+    "chunk": ({"chunk": 8}, ALL),
+    "max_points": ({"max_points": 300}, ALL),
+    "capacity": ({"capacity": 16}, TRACKS_ON),
+    "qe_max": ({"qe_max": 0.007, "qe_sweep": (0.007,)}, TRACKS_ON),
+    # a second QE_max of the runtime study adds tracks that nothing downstream reads
+    "qe_sweep": ({"qe_sweep": (0.005, 0.007)}, frozenset({"track"})),
+    "methods": ({"methods": ("cgng", "bcgng")}, frozenset()),  # fewer units, none new
+    # C-GNG's tracks of the trajectories beyond the evaluated one are new
+    "dynamics_method": ({"dynamics_method": "cgng"}, TRACKS_ON),
+    "eval_trajectories": ({"eval_trajectories": 2}, frozenset({"track"})),
+    "gng_overrides": ({"gng_overrides": (("eps_n", 0.02),)}, TRACKS_ON),
+    "model_size": ({"model_size": "thesis"}, MODELS_ON),
+    "model_overrides": ({"model_overrides": (("propagation_steps", 3),)}, MODELS_ON),
+    "train_overrides": ({"train_overrides": (("learning_rate", 5e-4),)}, MODELS_ON),
+    "models": ({"models": ("in",)}, frozenset()),
+    "epochs": ({"epochs": 3}, MODELS_ON),
+    "batch_size": ({"batch_size": 4}, MODELS_ON),
+    "rollout_T": ({"rollout_T": (1, 8, 16)}, frozenset({"rollout"})),
+    # k of the rollouts' material scores; the tracking scores are computed outside the stages
+    "correspondence_k": ({"correspondence_k": 4}, frozenset({"rollout"})),
+    "fingertips": ({"fingertips": "ground_truth"}, ALL),
+    "figure_frames": ({"figure_frames": 5}, frozenset()),  # figures only
+    "motion": ({"motion": "none"}, frozenset()),  # the flow-guided tracks are left out
+}
+
+
+def planned_units(preset, root) -> dict[str, str]:
+    """{unit name: key} of every stage unit ``reproduce`` runs for ``preset``, from the stage
+    functions themselves over a planning runner, called as the experiments call them."""
+    ctx = pipeline_run.Context(
+        preset, root, stages.Runner(root / "stages", plan=True), progress=False
+    )
+    p, run = preset, pipeline_run
+    fig, first = p.figure_object, p.seeds[0]
+    obs = run.observe(ctx, fig, first)
+    for method in p.methods:  # sequences at QE_max and the runtime study at every QE_max
+        for qe in {p.qe_max, *p.qe_sweep}:
+            run.track(ctx, obs, fig, first, method, qe)
+    for obj in p.objects:  # tracking quality (every object), training and rollouts
+        for seed in p.seeds[: p.eval_trajectories]:
+            for method in p.methods + flow_methods(p):
+                run.track(ctx, run.observe(ctx, obj, seed), obj, seed, method, p.qe_max)
+        ds = run.dataset(ctx, obj)
+        for model in p.models:
+            run.rollout(ctx, ds, run.train(ctx, ds, obj, model), obj, model)
+    units = {h["name"]: h["key"] for h in ctx.runner.history}
+    assert len(units) == len(ctx.runner.history), "a unit name was planned with two keys"
+    return units
+
+
+def rebuilt_kinds(base: dict[str, str], changed: dict[str, str]) -> set[str]:
+    """Stage kinds with a unit of ``changed`` that ``base``'s cache cannot serve."""
+    return {name.split("/")[0] for name, key in changed.items() if base.get(name) != key}
+
+
+@pytest.fixture(scope="module")
+def base_units(tmp_path_factory):
+    return planned_units(BASE, tmp_path_factory.mktemp("plan"))
+
+
+def test_the_plan_covers_every_stage_kind_and_is_deterministic(base_units, tmp_path):
+    assert {name.split("/")[0] for name in base_units} == ALL
+    # bcgng_flow runs on the evaluated trajectory beside the thesis' methods
+    assert any(name.endswith("bcgng_flow-qe0.005") for name in base_units)
+    assert planned_units(BASE, tmp_path) == base_units  # keys do not depend on the folder
+
+
+def test_the_change_table_names_every_preset_field():
+    fields = {f.name for f in dataclasses.fields(BASE)}
+    missing, stale = fields - CHANGES.keys(), CHANGES.keys() - fields
+    assert not missing, f"add a row to CHANGES for the new preset field(s) {sorted(missing)}"
+    assert not stale, f"CHANGES names field(s) the preset no longer has: {sorted(stale)}"
+
+
+@pytest.mark.parametrize("field", sorted(f.name for f in dataclasses.fields(BASE)))
+def test_changing_a_preset_field_rebuilds_exactly_its_stages(field, base_units, tmp_path):
+    if field not in CHANGES:
+        pytest.fail(f"preset field {field!r} has no row in CHANGES: say which stages it rebuilds")
+    change, expected = CHANGES[field]
+    assert field in change and getattr(BASE, field) != change[field], "the row changes nothing"
+    changed = planned_units(dataclasses.replace(BASE, **change), tmp_path)
+    assert rebuilt_kinds(base_units, changed) == expected
+
+
+def test_a_code_change_invalidates_and_a_docstring_or_comment_does_not(tmp_path, monkeypatch):
+    pkg = tmp_path / "deformjax"
+    (pkg / "sub").mkdir(parents=True)
+    (pkg / "__init__.py").write_text('"""Package."""\n')
+    (pkg / "sub" / "__init__.py").write_text("from .leaf import f\n")
+    leaf = pkg / "sub" / "leaf.py"
+    leaf.write_text('"""Leaf."""\n\n\ndef f(x):\n    return x + 1\n')
+    monkeypatch.setattr(stages, "_PACKAGE_ROOT", pkg)
+    monkeypatch.setattr(stages, "_part_digests", functools.cache(stages._part_digests.__wrapped__))
+
+    def new_process_hash():  # hashes are kept for the life of a process
+        stages._part_digests.cache_clear()
+        return stages.code_hash("deformjax.sub")
+
+    h0 = new_process_hash()
+    leaf.write_text('"""Another docstring."""\n\n\ndef f(x):  # a comment\n    return (x + 1)\n')
+    assert new_process_hash() == h0
+    leaf.write_text('"""Leaf."""\n\n\ndef f(x):\n    return x + 2\n')  # imported, not named
+    assert stages.code_hash("deformjax.sub") == h0  # this process still runs the code it read
+    assert new_process_hash() != h0
+    with pytest.raises(ValueError, match="not a deformjax module"):
+        stages.code_hash("deformjax.missing")
+
+
+def test_stage_code_is_in_every_key():
+    # the library modules a stage calls are hashed with their imports: GNG into the tracks,
+    # the simulator into the observations
+    assert "deformjax.gng.growing" in stages._module_closure("deformjax.gng")
+    assert "deformjax.sim.render" in stages._module_closure("deformjax.sim")
+    assert "deformjax.dynamics.graph" in stages._module_closure("deformjax.dynamics.data")
+
+
+@pytest.mark.slow  # simulates, renders and tracks a trajectory twice
+def test_another_preset_seed_reuses_observations_and_rebuilds_tracks(tmp_path):
+    obj, traj = BASE.figure_object, 1  # trajectory 1 is in the seed 0 and the seed 1 presets
+    logs: list[str] = []
+    results = []
+    for preset_seed in (0, 1):
+        p = get_preset("tiny", seed=preset_seed)
+        ctx = pipeline_run.Context.create(p, tmp_path, progress=False, log=logs.append)
+        obs = pipeline_run.observe(ctx, obj, traj)
+        tr = pipeline_run.track(ctx, obs, obj, traj, "bcgng", p.qe_max)
+        results.append((obs, tr, pipeline_run.load_track(tr)))
+        # the planning runner gives the keys the real one uses
+        plan = planned_units(p, tmp_path / f"plan{preset_seed}")
+        assert plan[obs.name] == obs.key and plan[tr.name] == tr.key
+    (obs0, tr0, t0), (obs1, tr1, t1) = results
+    assert obs1.cached and obs1.key == obs0.key  # the simulation depends on its own seed only
+    assert not tr1.cached and tr1.key != tr0.key and tr1.name == tr0.name
+    # the key must change: another random key gives another graph (node positions in metres,
+    # far more apart than any rounding)
+    assert not np.allclose(t0.positions, t1.positions, atol=1e-6)
+
+
+class _TextUnit:
+    def __init__(self):
+        self.calls = 0
+
+    def build(self, d):
+        self.calls += 1
+        (d / "numbers.txt").write_text("0123456789\n")
+
+
+def test_a_cached_file_edited_in_place_is_rebuilt(tmp_path):
+    """Same size, still readable, no validate hook: only the recorded sha256 can tell."""
+    logs: list[str] = []
+    unit = _TextUnit()
+    a = stages.Runner(tmp_path, log=logs.append).run("s/text", {"n": 1}, unit.build)
+    victim = a.file("numbers.txt")
+    victim.write_text("0123456780\n")
+    b = stages.Runner(tmp_path, log=logs.append).run("s/text", {"n": 1}, unit.build)
+    assert unit.calls == 2 and not b.cached
+    assert victim.read_text() == "0123456789\n"
+    assert any("sha256" in m for m in logs), logs
