@@ -76,7 +76,8 @@ def main(argv=None) -> int:
     out["track_bcgng_ms_per_frame"] = tr.info["ms_per_frame"]
     out["bcgng_nodes_mean"] = tr.info["nodes_mean"]
 
-    # GNG and C-GNG at each QE_max on the first frames only: their per-frame cost is ~constant (Fig. 3.13)
+    # GNG and C-GNG at each QE_max on the first frames only: their per-frame cost is about
+    # constant (Fig. 3.13)
     d = run.load_observation(obs)
     short = run.Context.create(
         dataclasses.replace(p, frames=args.gng_frames), args.out + "/short", progress=False
@@ -107,7 +108,12 @@ def main(argv=None) -> int:
     data = importlib.import_module("deformjax.dynamics.data")
     train_mod = importlib.import_module("deformjax.dynamics.training")
     models = importlib.import_module("deformjax.dynamics.models")
-    ds = data.build_dataset([run.load_track(tr)], split={"train": [0], "val": [0], "test": [0]})
+    # validation needs a trajectory of its own (a split may not share one): the second one
+    tr2 = run.track(ctx, obs2, args.object, p.seed + 1, "bcgng", p.qe_max)
+    out["track_bcgng_second_s"] = tr2.build_seconds
+    ds = data.build_dataset(
+        [run.load_track(tr), run.load_track(tr2)], split={"train": [0], "val": [1], "test": []}
+    )
     steps = {}
     for model in ("in", "propnet"):
         cfg = models.ModelConfig.thesis(model)
@@ -128,7 +134,8 @@ def main(argv=None) -> int:
             ds, cfg, tcfg2, out_dir=f"{args.out}/train_probe_{model}_{2 * n}", progress=False
         )
         second = time.perf_counter() - t1
-        # the difference of two runs removes compilation and set-up; validation covers 799 graphs in both
+        # the difference of two runs removes compilation and set-up; validation covers the
+        # second trajectory's graphs in both
         steps[model] = {
             "ms_per_step_b1": 1e3 * (second - first) / n,
             "setup_s": max(0.0, 2 * first - second),

@@ -26,7 +26,7 @@ The pusher: :func:`~deformjax.perception.pusher.track_pusher` against ``finger_p
 every recording (median / max pixel error), beside "nothing moves" (the file's frame-0 position
 held) and the ball radius it measures beside the README's.
 
-    python experiments/bench_segmentation.py [--frames 100] [--png OUT.png]
+    python experiments/bench_segmentation.py [--frames 100] [--pusher-rod up|none] [--png OUT.png]
 """
 
 from __future__ import annotations
@@ -135,8 +135,8 @@ def run_method(
     return out, masks
 
 
-def grabcut_maker(roi):
-    return lambda rgb: GraphCutSegmenter.from_roi(rgb, roi)
+def grabcut_maker(roi, rod):
+    return lambda rgb: GraphCutSegmenter.from_roi(rgb, roi, pusher_rod=rod)
 
 
 def hsv_maker(roi):
@@ -163,6 +163,12 @@ def main() -> None:
     ap.add_argument("--real", type=Path, default=REAL, help="folder of real recordings")
     ap.add_argument("--frames", type=int, default=100, help="frames per recording (from 0)")
     ap.add_argument("--warmup", type=int, default=2, help="frames left out of the timing")
+    ap.add_argument(
+        "--pusher-rod",
+        default="up",
+        choices=("up", "down", "left", "right", "none"),
+        help="the rod behind the fingertip ball cut out by grabcut (none: the ball only)",
+    )
     ap.add_argument("--png", type=Path, default=None, help="sponge mask contours (0, 50, 99)")
     args = ap.parse_args()
     if not args.real.is_dir():
@@ -172,6 +178,7 @@ def main() -> None:
         "machine": platform.processor() or platform.machine(),
         "opencv": cv2.__version__,
         "frames": args.frames,
+        "pusher_rod": args.pusher_rod,
         "targets": {"iou_median": 0.95, "iou_min": 0.92, "ms_1288x964": 60, "ms_640x480": 20},
         "segmentation": {},
         "pusher": {},
@@ -194,7 +201,8 @@ def main() -> None:
             truths = [scaled_truth(rec, t, size) if labelled else None for t in range(T)]
             r = scale_roi(roi, s)
             key = f"{size[0]}x{size[1]}"
-            gc, masks = run_method(grabcut_maker(r), fr, truths, args.warmup)
+            rod = None if args.pusher_rod == "none" else args.pusher_rod
+            gc, masks = run_method(grabcut_maker(r, rod), fr, truths, args.warmup)
             hsv, _ = run_method(hsv_maker(r), fr, truths, args.warmup)
             gc["cpu_ratio_to_hsv"] = round(gc["cpu_ms"] / max(hsv["cpu_ms"], 1e-3), 2)
             if labelled and s == (1.0, 1.0):

@@ -2,8 +2,9 @@
 trusted only if it is byte for byte what was written.
 
 * Every field of :class:`~deformjax.pipeline.presets.Preset` is changed in turn (the fields are
-  listed with ``dataclasses.fields``, so a new field cannot be forgotten) and the stage kinds that
-  must rebuild are read from an explicit table: a field missing from the table fails.
+  listed with ``dataclasses.fields``, so a new field cannot be forgotten) and the stage kinds
+  whose units get new keys, and those that gain new units, are read from an explicit table: a
+  field missing from the table fails. Likewise an edit of a library module or a stage function.
   The keys come from the real stage functions over a planning runner (``Runner(plan=True)``),
   which builds nothing.
 * One real run: another preset seed reuses the observations (they depend on the trajectory seed
@@ -25,46 +26,51 @@ from deformjax.pipeline.presets import flow_methods, get_preset
 
 KINDS = ("observe", "track", "dataset", "train", "rollout")
 ALL = frozenset(KINDS)
+NONE: frozenset[str] = frozenset()
 TRACKS_ON = frozenset({"track", "dataset", "train", "rollout"})  # a track and what it feeds
+DATASET_ON = frozenset({"dataset", "train", "rollout"})
 MODELS_ON = frozenset({"train", "rollout"})
+TRACK = frozenset({"track"})
 
 # 4 trajectories so that ``split`` can change without ``trajectories`` (tiny has (1, 1, 1)).
 BASE = get_preset("tiny", trajectories=4, split=(2, 1, 1))
 
-# field -> (the change, with the fields it must be changed together with, the stage kinds with a
-# unit that must not be reused). Whoever adds a preset field adds its row.
-CHANGES: dict[str, tuple[dict, frozenset[str]]] = {
-    "name": ({"name": "tiny-renamed"}, frozenset()),
-    "objects": ({"objects": ("ball",)}, ALL),
-    # a fifth trajectory (observe, track) moves the test split (dataset, train, rollout)
-    "trajectories": ({"trajectories": 5, "split": (3, 1, 1)}, ALL),
-    "frames": ({"frames": 20}, ALL),
+# field -> (the change, with any field it must change together with; the stage kinds with a unit
+# of the same name that must get a new key (rebuilt); the kinds that gain units of new names
+# (added)). Whoever adds a preset field adds its row.
+CHANGES: dict[str, tuple[dict, frozenset[str], frozenset[str]]] = {
+    "name": ({"name": "tiny-renamed"}, NONE, NONE),
+    "objects": ({"objects": ("ball",)}, NONE, ALL),
+    # a fifth trajectory moves the test split
+    "trajectories": ({"trajectories": 5, "split": (3, 1, 1)}, DATASET_ON, {"observe", "track"}),
+    "frames": ({"frames": 20}, ALL, NONE),
     # the same four trajectories, split differently: nothing is observed or tracked again
-    "split": ({"split": (1, 2, 1)}, frozenset({"dataset", "train", "rollout"})),
-    "seed": ({"seed": 1}, ALL),
-    "chunk": ({"chunk": 8}, ALL),
-    "max_points": ({"max_points": 300}, ALL),
-    "capacity": ({"capacity": 16}, TRACKS_ON),
-    "qe_max": ({"qe_max": 0.007, "qe_sweep": (0.007,)}, TRACKS_ON),
-    # a second QE_max of the runtime study adds tracks that nothing downstream reads
-    "qe_sweep": ({"qe_sweep": (0.005, 0.007)}, frozenset({"track"})),
-    "methods": ({"methods": ("cgng", "bcgng")}, frozenset()),  # fewer units, none new
+    "split": ({"split": (1, 2, 1)}, DATASET_ON, NONE),
+    # trajectories 1-3 again: their observations are reused (a trajectory is its own seed), their
+    # tracks are not (the GNG's key is made from both seeds); trajectory 4 is new
+    "seed": ({"seed": 1}, TRACKS_ON, {"observe", "track"}),
+    "chunk": ({"chunk": 8}, ALL, NONE),
+    "max_points": ({"max_points": 300}, ALL, NONE),
+    "capacity": ({"capacity": 16}, TRACKS_ON, NONE),
+    "qe_max": ({"qe_max": 0.007, "qe_sweep": (0.007,)}, DATASET_ON, TRACK),  # QE in the name
+    "qe_sweep": ({"qe_sweep": (0.005, 0.007)}, NONE, TRACK),  # the runtime study's extra QE
+    "methods": ({"methods": ("cgng", "bcgng")}, NONE, NONE),  # fewer units, none new
     # C-GNG's tracks of the trajectories beyond the evaluated one are new
-    "dynamics_method": ({"dynamics_method": "cgng"}, TRACKS_ON),
-    "eval_trajectories": ({"eval_trajectories": 2}, frozenset({"track"})),
-    "gng_overrides": ({"gng_overrides": (("eps_n", 0.02),)}, TRACKS_ON),
-    "model_size": ({"model_size": "thesis"}, MODELS_ON),
-    "model_overrides": ({"model_overrides": (("propagation_steps", 3),)}, MODELS_ON),
-    "train_overrides": ({"train_overrides": (("learning_rate", 5e-4),)}, MODELS_ON),
-    "models": ({"models": ("in",)}, frozenset()),
-    "epochs": ({"epochs": 3}, MODELS_ON),
-    "batch_size": ({"batch_size": 4}, MODELS_ON),
-    "rollout_T": ({"rollout_T": (1, 8, 16)}, frozenset({"rollout"})),
+    "dynamics_method": ({"dynamics_method": "cgng"}, DATASET_ON, TRACK),
+    "eval_trajectories": ({"eval_trajectories": 2}, NONE, TRACK),
+    "gng_overrides": ({"gng_overrides": (("eps_n", 0.02),)}, TRACKS_ON, NONE),
+    "model_size": ({"model_size": "thesis"}, MODELS_ON, NONE),
+    "model_overrides": ({"model_overrides": (("propagation_steps", 3),)}, MODELS_ON, NONE),
+    "train_overrides": ({"train_overrides": (("learning_rate", 5e-4),)}, MODELS_ON, NONE),
+    "models": ({"models": ("in",)}, NONE, NONE),
+    "epochs": ({"epochs": 3}, MODELS_ON, NONE),
+    "batch_size": ({"batch_size": 4}, MODELS_ON, NONE),
+    "rollout_T": ({"rollout_T": (1, 8, 16)}, frozenset({"rollout"}), NONE),
     # k of the rollouts' material scores; the tracking scores are computed outside the stages
-    "correspondence_k": ({"correspondence_k": 4}, frozenset({"rollout"})),
-    "fingertips": ({"fingertips": "ground_truth"}, ALL),
-    "figure_frames": ({"figure_frames": 5}, frozenset()),  # figures only
-    "motion": ({"motion": "none"}, frozenset()),  # the flow-guided tracks are left out
+    "correspondence_k": ({"correspondence_k": 4}, frozenset({"rollout"}), NONE),
+    "fingertips": ({"fingertips": "ground_truth"}, ALL, NONE),
+    "figure_frames": ({"figure_frames": 5}, NONE, NONE),  # figures only
+    "motion": ({"motion": "none"}, NONE, NONE),  # the flow-guided tracks are left out
 }
 
 
@@ -92,9 +98,11 @@ def planned_units(preset, root) -> dict[str, str]:
     return units
 
 
-def rebuilt_kinds(base: dict[str, str], changed: dict[str, str]) -> set[str]:
-    """Stage kinds with a unit of ``changed`` that ``base``'s cache cannot serve."""
-    return {name.split("/")[0] for name, key in changed.items() if base.get(name) != key}
+def rebuilt_and_added(base: dict[str, str], changed: dict[str, str]) -> tuple[set, set]:
+    """Stage kinds with a unit of ``changed`` whose name ``base`` has with another key, and kinds
+    with a unit whose name ``base`` lacks."""
+    rebuilt = {n.split("/")[0] for n, k in changed.items() if n in base and base[n] != k}
+    return rebuilt, {n.split("/")[0] for n in changed if n not in base}
 
 
 @pytest.fixture(scope="module")
@@ -120,10 +128,10 @@ def test_the_change_table_names_every_preset_field():
 def test_changing_a_preset_field_rebuilds_exactly_its_stages(field, base_units, tmp_path):
     if field not in CHANGES:
         pytest.fail(f"preset field {field!r} has no row in CHANGES: say which stages it rebuilds")
-    change, expected = CHANGES[field]
+    change, rebuilt, added = CHANGES[field]
     assert field in change and getattr(BASE, field) != change[field], "the row changes nothing"
     changed = planned_units(dataclasses.replace(BASE, **change), tmp_path)
-    assert rebuilt_kinds(base_units, changed) == expected
+    assert rebuilt_and_added(base_units, changed) == (set(rebuilt), set(added))
 
 
 def test_a_code_change_invalidates_and_a_docstring_or_comment_does_not(tmp_path, monkeypatch):
@@ -200,3 +208,36 @@ def test_a_cached_file_edited_in_place_is_rebuilt(tmp_path):
     assert unit.calls == 2 and not b.cached
     assert victim.read_text() == "0123456789\n"
     assert any("sha256" in m for m in logs), logs
+
+
+# an edit of this module or stage function -> the stage kinds whose units must rebuild. A module
+# reaches a stage through the imports of the modules the stage names (importing
+# ``deformjax.dynamics.data`` runs the package's ``__init__``, which imports training too).
+CODE_EDITS = {
+    "deformjax.sim.render": ALL,
+    "deformjax.perception.markers": ALL,
+    "deformjax.gng.growing": TRACKS_ON,
+    "deformjax.tracks": TRACKS_ON,
+    "deformjax.dynamics.data": DATASET_ON,
+    "deformjax.dynamics.training": DATASET_ON,
+    "deformjax.pipeline.run.observe": ALL,
+    "deformjax.pipeline.run.track": TRACKS_ON,
+    "deformjax.pipeline.run.dataset": DATASET_ON,
+    "deformjax.pipeline.run.train": MODELS_ON,
+    "deformjax.pipeline.run.rollout": frozenset({"rollout"}),
+}
+
+
+@pytest.mark.parametrize("edited", sorted(CODE_EDITS))
+def test_editing_a_stage_module_rebuilds_what_it_feeds(edited, base_units, tmp_path, monkeypatch):
+    original = stages._part_digests
+
+    def edited_digests(part):
+        digests = dict(original(part))
+        if edited in digests:
+            digests[edited] = "edited" + digests[edited]
+        return digests
+
+    monkeypatch.setattr(stages, "_part_digests", edited_digests)
+    changed = planned_units(BASE, tmp_path)
+    assert rebuilt_and_added(base_units, changed) == (set(CODE_EDITS[edited]), set())

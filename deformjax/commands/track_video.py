@@ -83,6 +83,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "grabcut: a name (red, orange, yellow, green, cyan, blue, magenta), an R,G,B sample of a "
         "ball pixel, or none (default red)",
     )
+    p.add_argument(
+        "--pusher-rod",
+        choices=("up", "down", "left", "right", "none"),
+        default="up",
+        help="direction in the image in which the rod holding the ball leaves it; the rod is cut "
+        "out with the ball by --segmentation grabcut (default up: a finger pressing from above)",
+    )
     p.add_argument("--out", required=True, help="output track file (.npz) or folder")
     add_force_argument(p)
     add_video_argument(p)
@@ -170,7 +177,10 @@ def main(args: argparse.Namespace) -> int:
                 raise ValueError(f"{rec.source}: no frame could be decoded")
             if args.segmentation == "grabcut":
                 seg = perception.GraphCutSegmenter.from_roi(
-                    first.rgb, args.roi, pusher_color=args.pusher_color
+                    first.rgb,
+                    args.roi,
+                    pusher_color=args.pusher_color,
+                    pusher_rod=None if args.pusher_rod == "none" else args.pusher_rod,
                 )
             else:
                 seg = perception.Segmenter.from_roi(first.rgb, roi=args.roi)

@@ -516,7 +516,7 @@ def dataset(ctx: Context, obj: str) -> StageResult:
         "version": DATASET_VERSION,
         "object": obj,
         "split": split,
-        "seed": p.seed,  # build_dataset's seed
+        "seed": p.seed,  # build_dataset's seed (draws the split when none is given)
         "code": code_hash("deformjax.dynamics.data", dataset),
     }
 

@@ -3,7 +3,7 @@
 A *stage unit* is one named piece of work, e.g. ``"observe/small_sponge/003"``, described by
 
 * ``settings`` -- a JSON-able dict of everything that determines its output (preset fields, GNG
-  config, stage version),
+  config, seeds, chunking, stage version, the hash of its code: below),
 * ``inputs``   -- the :class:`StageResult` s it reads (their keys enter this unit's key),
 * ``build(out_dir)`` -- writes the unit's files into a fresh, empty directory,
 * ``validate(out_dir)`` -- optional: loads the files and raises if they are unusable.
@@ -20,8 +20,9 @@ What a stage's settings must hold: every preset field, seed and chunk size its b
 module they import, transitively) and its own function in the pipeline. Code is hashed as syntax
 trees without docstrings, so an edit that could change the output (any statement, constant or
 default) rebuilds the unit and everything downstream of it (an input's key enters its consumers'
-keys), while comments, docstrings and reformatting do not. Third-party libraries (jax, OpenCV)
-are not hashed: after upgrading one, rebuild with ``--force <stage prefix>``.
+keys), while comments, docstrings and reformatting do not. The code is hashed once per process,
+as it is imported once. Third-party libraries (jax, OpenCV) are not hashed: after upgrading one,
+rebuild with ``--force <stage prefix>``.
 
 ``Runner(root, plan=True)`` builds nothing: ``run`` returns each unit's key and path as if it
 were built, so the units a preset would run, and their keys, can be listed without running them.

@@ -686,22 +686,27 @@ def _shade_textured(verts_cam, tri, scene: Scene, camera: Camera, window: tuple[
     screen = jnp.array([1.0, 0.0, 0.0]) + d[:, 2:5] * dx[:, None] + d[:, 5:8] * dy[:, None]
     q = screen * d[:, 8:11]
     b = q / jnp.where(jnp.abs(q.sum(-1, keepdims=True)) > 0, q.sum(-1, keepdims=True), 1.0)
-    tex = jnp.einsum("pk,pkc->pc", b, d[:, 11:17].reshape(-1, 3, 2))
-    normal = jnp.einsum("pk,pkc->pc", b, d[:, 17:26].reshape(-1, 3, 3))
+    # Weighted sums written out: as batched tiny matmuls (einsum) XLA's CPU backend is slow.
+    tex = sum(b[:, k, None] * d[:, 11 + 2 * k : 13 + 2 * k] for k in range(3))
+    normal = sum(b[:, k, None] * d[:, 17 + 3 * k : 20 + 3 * k] for k in range(3))
     normal = normal / (jnp.linalg.norm(normal, axis=-1, keepdims=True) + 1e-12)
-    # Bilinear atlas lookup.
+    # Bilinear atlas lookup: one 2 x 2 texel block per pixel (a single gather of blocks; four
+    # separate texel gathers cost XLA's CPU backend over ten times as much).
     n_face, th, tw = scene.atlas.shape[:3]
-    flat = scene.atlas.reshape(-1, 4)
+    rows = scene.atlas.reshape(n_face * th, tw, 4)
     col = jnp.clip(tex[:, 0], 0.0, tw - 1.001)
     row = jnp.clip(tex[:, 1], 0.0, th - 1.001)
     c0, r0 = jnp.floor(col), jnp.floor(row)
     fc, fr = (col - c0)[:, None], (row - r0)[:, None]
-    base = d[:, 26].astype(jnp.int32) * (th * tw) + r0.astype(jnp.int32) * tw + c0.astype(jnp.int32)
+    r_start = d[:, 26].astype(jnp.int32) * th + r0.astype(jnp.int32)
+    block = jax.vmap(lambda r, c: jax.lax.dynamic_slice(rows, (r, c, 0), (2, 2, 4)))(
+        r_start, c0.astype(jnp.int32)
+    )  # [N, 2, 2, 4]: (row, column)
     texel = (
-        flat[base] * (1 - fc) * (1 - fr)
-        + flat[base + 1] * fc * (1 - fr)
-        + flat[base + tw] * (1 - fc) * fr
-        + flat[base + tw + 1] * fc * fr
+        block[:, 0, 0] * (1 - fc) * (1 - fr)
+        + block[:, 0, 1] * fc * (1 - fr)
+        + block[:, 1, 0] * (1 - fc) * fr
+        + block[:, 1, 1] * fc * fr
     )
     light = jnp.asarray(LIGHT_CAM, jnp.float32)
     ray = jnp.stack(
@@ -710,7 +715,7 @@ def _shade_textured(verts_cam, tri, scene: Scene, camera: Camera, window: tuple[
     view = -ray / jnp.linalg.norm(ray, axis=-1, keepdims=True)
     half = light + view
     half = half / jnp.linalg.norm(half, axis=-1, keepdims=True)
-    n_dot_l = normal @ light
+    n_dot_l = jnp.sum(normal * light, -1)
     n_dot_h = jnp.maximum(jnp.sum(normal * half, -1), 0.0)
     spec = jnp.where(n_dot_l > 0, SPECULAR * texel[:, 3] * n_dot_h**scene.shininess, 0.0)
     rgb = texel[:, :3] * (AMBIENT + DIFFUSE * jnp.maximum(n_dot_l, 0.0))[:, None]
