@@ -40,7 +40,9 @@ def segment_horizons(rmse_m: np.ndarray, period: int) -> list:
 
 
 def reference_rmse(traj, period: int, kind: str) -> np.ndarray:
-    """RMSE per frame [T] of a model-free rollout (``zero`` or ``labels``) against the observations."""
+    """RMSE per frame [T] of a model-free rollout (``zero`` or ``labels``) against the
+    observations.
+    """
     x = np.asarray(traj.positions, np.float64)
     v = np.asarray(traj.velocities, np.float64)
     mask = np.asarray(traj.node_mask, bool)

@@ -314,7 +314,8 @@ def test_a_reused_tracker_slot_is_differentiated_per_run_of_presence():
     )
     v, cv = tr.velocities[:, m], clean.velocities[:, m]
     # each run is smooth motion: the velocities match the clean slot's up to the shorter windows
-    # at the runs' ends (same motion, shifted by 3 cm), never the 0.16 m/s a window across the gap gives
+    # at the runs' ends (same motion, shifted by 3 cm), never the 0.16 m/s that a window across
+    # the gap gives
     assert np.abs(v - cv).max() < 0.02 and np.abs(cv).max() < 0.05
     for t in (25, 28, 29, 31, 33):
         y, ymask = G.labels_at(tr, t)
@@ -326,7 +327,6 @@ def test_a_reused_tracker_slot_is_differentiated_per_run_of_presence():
     np.testing.assert_array_equal(h[4:], v[[29, 28]])  # before it: the slot's earlier run
     # the 2-frame run is gone: no presence, no edges, no labels
     assert not tr.node_mask[47:49, m2].any()
-    E = tr.object_senders.shape[1]
     for t in (47, 48):
         touches = (tr.object_senders[t] == m2) | (tr.object_receivers[t] == m2)
         assert not (touches & tr.object_edge_mask[t]).any()

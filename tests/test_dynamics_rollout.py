@@ -1,4 +1,6 @@
-"""Rollouts (deformjax.dynamics.rollouts): the cheating-model test, scan == loop, vmap == one by one."""
+"""Rollouts (deformjax.dynamics.rollouts): the cheating-model test, scan == loop, vmap == one by
+one.
+"""
 
 import dataclasses
 

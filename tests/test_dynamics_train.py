@@ -1,4 +1,6 @@
-"""Training (deformjax.dynamics.training): plateau rule, learning, resume, corrupt checkpoints, sharding."""
+"""Training (deformjax.dynamics.training): plateau rule, learning, resume, corrupt checkpoints,
+sharding.
+"""
 
 import dataclasses
 import json
@@ -466,7 +468,8 @@ def test_select_by_validation_horizon_keeps_the_epoch_with_the_longest_rollout(
         )
         frames.append(len(r.rmse_m) if r.horizon_frames is None else r.horizon_frames)
     assert np.mean(frames) == h[want - 1]
-    # the rule itself, on horizons that disagree with the validation MSE (which falls every epoch here)
+    # the rule itself, on horizons that disagree with the validation MSE (which falls every epoch
+    # here)
     from deformjax.dynamics import training as T
 
     for fake, expect in (([30.0, 10.0, 20.0], 1), ([10.0, 20.0, 20.0], 3)):

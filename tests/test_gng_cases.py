@@ -1,4 +1,6 @@
-"""Shared shapes, configs and clouds of the GNG tests (no tests here; equal Configs share jit caches)."""
+"""Shared shapes, configs and clouds of the GNG tests (no tests here; equal Configs share jit
+caches).
+"""
 
 import numpy as np
 

@@ -97,13 +97,20 @@ def test_broken_intermediate_file_is_rebuilt(tiny_run):
 def test_experiment_script_runs_alone_from_the_cache(tiny_run, capsys, monkeypatch):
     """``experiments/fig_runtime.py`` alone redraws the runtime figures and rewrites
     ``runtime.json`` (deleted first, so only the script can have written them) from the cached
-    track stages: its per-frame times are the ones stored in each stage's ``tracks.npz`` under the
-    right method and QE_max, and its means follow from them (Section 3.3.3: frames after the
-    first)."""
+    track stages, building none: its per-frame times are the ones stored in each stage's
+    ``tracks.npz`` under the right method and QE_max, and its means follow from them (Section
+    3.3.3: frames after the first)."""
     from deformjax.tracks import load_tracks
 
     out, _ = tiny_run
     m = _metrics(out)
+
+    def stage_dirs():
+        # A stage unit holds one folder per cache key (hidden folders are builds in progress).
+        root = out / "stages" / "track"
+        return sorted(p for p in root.glob("*/*/*/*") if p.is_dir() and p.name[0] != ".")
+
+    before = stage_dirs()
     runtime_json = out / "figures" / "runtime.json"
     pngs = [out / m["figures"][k] for k in ("fig3_13_runtime_sequence", "fig3_14_runtime_mean")]
     for path in [runtime_json, *pngs]:
@@ -115,6 +122,7 @@ def test_experiment_script_runs_alone_from_the_cache(tiny_run, capsys, monkeypat
             str(Path(__file__).parents[1] / "experiments" / "fig_runtime.py"), run_name="__main__"
         )
     assert exit_.value.code == 0
+    assert stage_dirs() == before  # nothing rebuilt: the script read the cache
     printed = json.loads(capsys.readouterr().out)
     assert Path(printed["json"]) == runtime_json
     assert sorted(Path(f).name for f in printed["figures"].values()) == sorted(p.name for p in pngs)
@@ -130,7 +138,8 @@ def test_experiment_script_runs_alone_from_the_cache(tiny_run, capsys, monkeypat
     for qe in qes:
         assert sorted(rt["seconds_per_frame"][qe]) == sorted(preset.methods)
         for method in preset.methods:
-            tracks = load_tracks(next((stage_root / f"{method}-qe{qe}").rglob("tracks.npz")))
+            (key_dir,) = [d for d in before if d.parent == stage_root / f"{method}-qe{qe}"]
+            tracks = load_tracks(key_dir / "tracks.npz")
             assert tracks.method == method
             stored = np.asarray(tracks.extra["seconds_per_frame"], np.float64)
             # JSON round-trips float64 exactly: the same numbers, not a recomputation.

@@ -112,14 +112,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         nargs="+",
         default=None,
         metavar="EXPERIMENT",
-        help="run only these experiments (sequences runtime displacement correspondence training rollout)",
+        help="run only these experiments "
+        "(sequences runtime displacement correspondence training rollout)",
     )
     parser.add_argument(
         "--force",
         nargs="+",
         default=(),
         metavar="STAGE",
-        help="rebuild stages whose name starts with these prefixes (observe track dataset train rollout)",
+        help="rebuild stages whose name starts with these prefixes "
+        "(observe track dataset train rollout)",
     )
     parser.add_argument("--out", default=None, help="output folder (default runs/<preset>)")
     parser.add_argument(
@@ -132,7 +134,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def preset_from_args(args: argparse.Namespace):
-    """The preset named by ``--preset`` with the command line's overrides (raises ``ValueError``)."""
+    """The preset named by ``--preset`` with the command line's overrides (raises
+    ``ValueError``).
+    """
     from deformjax.pipeline.presets import get_preset
 
     base = get_preset(args.preset)
@@ -176,7 +180,8 @@ def main(args: argparse.Namespace) -> int:
         unknown = sorted(set(args.only) - set(EXPERIMENTS))
         if unknown:
             print(
-                f"deformjax reproduce: unknown experiment(s) {unknown}; choose from {sorted(EXPERIMENTS)}",
+                f"deformjax reproduce: unknown experiment(s) {unknown}; choose from "
+                f"{sorted(EXPERIMENTS)}",
                 file=sys.stderr,
             )
             return 2

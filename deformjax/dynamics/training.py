@@ -101,11 +101,13 @@ class TrainConfig:
     def __post_init__(self):
         if self.epochs < 1 or self.batch_size < 1 or self.steps_per_call < 1 or self.multi_step < 1:
             raise ValueError(
-                f"TrainConfig: epochs, batch_size, steps_per_call and multi_step must be >= 1 ({self})"
+                "TrainConfig: epochs, batch_size, steps_per_call and multi_step must be >= 1 "
+                f"({self})"
             )
         if self.normalisation not in G.NORMALISATIONS:
             raise ValueError(
-                f"TrainConfig.normalisation must be one of {G.NORMALISATIONS}, got {self.normalisation!r}"
+                f"TrainConfig.normalisation must be one of {G.NORMALISATIONS}, got "
+                f"{self.normalisation!r}"
             )
         if self.select_by not in SELECT_BY:
             raise ValueError(
@@ -390,7 +392,9 @@ def _plateau_update(train_cfg: TrainConfig, plateau_state, value):
 
 @functools.lru_cache(maxsize=16)
 def make_eval(model_cfg: models.ModelConfig):
-    """Jitted ``(params, norm, batch) -> (sse_normalised, sse_phys, count)`` for one grouped batch."""
+    """Jitted ``(params, norm, batch) -> (sse_normalised, sse_phys, count)`` for one grouped
+    batch.
+    """
 
     @jax.jit
     def ev(params, norm, batch: Batch):
@@ -520,7 +524,8 @@ def _restore_latest(
             )
             warnings.warn(
                 f"checkpoint of epoch {step} at {bad} is unreadable ({type(err).__name__}: "
-                f"{str(err)[:200]}); moved it to {aside} and falling back to the previous checkpoint",
+                f"{str(err)[:200]}); moved it to {aside} and falling back to the previous "
+                "checkpoint",
                 RuntimeWarning,
                 stacklevel=2,
             )
@@ -560,8 +565,10 @@ def _check_resumable(ckpt_dir: str, meta: dict, train_cfg: TrainConfig, dataset:
     ]
     if changed:
         raise ValueError(
-            f"the checkpoints in {ckpt_dir} were trained with other settings ({'; '.join(changed)}); "
-            f"resume with the run's own settings (config.json) or train into another output directory"
+            f"the checkpoints in {ckpt_dir} were trained with other settings "
+            f"({'; '.join(changed)}); "
+            "resume with the run's own settings (config.json) or train into another output "
+            "directory"
         )
     as_ints = lambda split: {k: [int(i) for i in v] for k, v in split.items()}
     if meta.get("split") is not None and as_ints(meta["split"]) != as_ints(dataset.split):
@@ -755,7 +762,9 @@ def train(
         restored = _restore_latest(ckpt_dir, train_cfg.keep_checkpoints, state, model_cfg)
         if restored is None:
             warnings.warn(
-                f"no readable checkpoint in {ckpt_dir}; starting from scratch", RuntimeWarning
+                f"no readable checkpoint in {ckpt_dir}; starting from scratch",
+                RuntimeWarning,
+                stacklevel=2,
             )
         else:
             step, state, meta = restored
@@ -813,7 +822,8 @@ def train(
         train_idx = np.sort(train_idx[sub])
     if len(train_idx) == 0:
         raise ValueError(
-            "no training samples (is the training split empty, or multi_step longer than a trajectory?)"
+            "no training samples (is the training split empty, or multi_step longer than a "
+            "trajectory?)"
         )
     B = train_cfg.batch_size
     steps_per_epoch = math.ceil(len(train_idx) / B)
@@ -926,7 +936,8 @@ def train(
         _write_history(out_dir, history)
         if progress:
             print(
-                f"epoch {epoch}: train MSE {train_mse:.4g} ({train_mse_p:.3g} m^2/s^2), validation MSE "
+                f"epoch {epoch}: train MSE {train_mse:.4g} ({train_mse_p:.3g} m^2/s^2), "
+                "validation MSE "
                 f"{val['mse']:.4g} ({val['mse_phys']:.3g} m^2/s^2), lr x{float(scale):.3g}",
                 file=sys.stderr,
             )

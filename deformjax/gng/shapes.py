@@ -47,7 +47,9 @@ class SqueezeSequence(NamedTuple):
 def box_surface(
     n: int, size_m=(0.07, 0.07, 0.04), seed: int = 0, faces: str = "top+sides"
 ) -> np.ndarray:
-    """``n`` points uniform (by area) on a box's top face and four sides (``faces="all"`` adds the bottom)."""
+    """``n`` points uniform (by area) on a box's top face and four sides (``faces="all"`` adds the
+    bottom).
+    """
     lx, ly, lz = size_m
     rng = np.random.default_rng(seed)
     # (area, fixed axis, fixed value); the box spans x, y in [-L/2, L/2], z in [0, lz]

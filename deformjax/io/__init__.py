@@ -47,6 +47,7 @@ __all__ = [
     "read_synthetic",
     "trajectory_recording",
     "NoImagesError",
+    "is_bag",
     "read_bag",
     "read_realsense",
     "RealRecording",

@@ -57,8 +57,10 @@ class Recording:
                 return
             if frame.depth is not None and frame.depth.shape[:2] != frame.rgb.shape[:2]:
                 raise ValueError(
-                    f"{self.source}: frame {t} has color {frame.rgb.shape[1]}x{frame.rgb.shape[0]} but depth "
-                    f"{frame.depth.shape[1]}x{frame.depth.shape[0]}; depth must be aligned to color "
+                    f"{self.source}: frame {t} has color "
+                    f"{frame.rgb.shape[1]}x{frame.rgb.shape[0]} but depth "
+                    f"{frame.depth.shape[1]}x{frame.depth.shape[0]}; depth must be aligned to "
+                    "color "
                     f"(record the aligned_depth_to_color topic, or align with rs.align)"
                 )
             yield frame

@@ -29,7 +29,9 @@ INTRINSICS_FILE = "intrinsics.json"
 
 
 def read_intrinsics_json(path: str | os.PathLike) -> dict:
-    """``{"K": [3,3], "depth_scale": float, "fps": float, "meta": dict}`` from an intrinsics JSON."""
+    """``{"K": [3,3], "depth_scale": float, "fps": float, "meta": dict}`` from an intrinsics
+    JSON.
+    """
     path = os.fspath(path)
     try:
         with open(path) as fh:
@@ -113,7 +115,9 @@ def write_rgbd_folder(
     fps: float = 30.0,
     meta: dict | None = None,
 ) -> None:
-    """Write ``rgb [T,H,W,3] uint8`` and ``depth [T,H,W] uint16`` as an RGB-D folder (lossless PNGs)."""
+    """Write ``rgb [T,H,W,3] uint8`` and ``depth [T,H,W] uint16`` as an RGB-D folder (lossless
+    PNGs).
+    """
     folder = Path(folder)
     rgb, depth = np.asarray(rgb), np.asarray(depth)
     if depth.dtype != np.uint16:

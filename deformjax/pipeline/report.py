@@ -125,9 +125,9 @@ def reading(metrics: Mapping[str, Any]) -> list[str]:
         n = tr.get("bcgng", {}).get("nodes_mean")
         if n is not None:
             out.append(
-                f"At QE_max 0.005 m BC-GNG uses {_fmt(n)} nodes on average; the thesis reports 34 for "
-                f"its partial overhead view of the real small sponge. The count depends on how much "
-                f"surface the camera sees, so only the order of magnitude is meant to agree."
+                f"At QE_max 0.005 m BC-GNG uses {_fmt(n)} nodes on average; the thesis reports 34 "
+                "for its partial overhead view of the real small sponge. The count depends on how "
+                "much surface the camera sees, so only the order of magnitude is meant to agree."
             )
     dy = metrics.get("dynamics", {})
     if "in" in dy and "propnet" in dy:
@@ -137,9 +137,9 @@ def reading(metrics: Mapping[str, Any]) -> list[str]:
             early_i, early_p = sum(vi[:k]) / k, sum(vp[:k]) / k
             verdict = "agrees with" if early_p < early_i else "does NOT agree with"
             out.append(
-                f"**PropNet vs IN early in training**: mean validation MSE over the first {k} epochs "
-                f"{_fmt(early_p)} (PropNet) vs {_fmt(early_i)} (IN) m^2/s^2; this {verdict} the thesis "
-                f"(PropNet lower early)."
+                f"**PropNet vs IN early in training**: mean validation MSE over the first {k} "
+                f"epochs {_fmt(early_p)} (PropNet) vs {_fmt(early_i)} (IN) m^2/s^2; this {verdict} "
+                "the thesis (PropNet lower early)."
             )
     for model in ("in", "propnet"):
         d = dy.get(model)
@@ -148,21 +148,23 @@ def reading(metrics: Mapping[str, Any]) -> list[str]:
         val, rms = (d.get("val_mse") or [None])[-1], d.get("val_velocity_rms_mps")
         if val is not None:
             rel = (
-                f", i.e. an RMS error of {_fmt(math.sqrt(val) / rms)} of the RMS node velocity {_fmt(rms)} m/s"
+                f", i.e. an RMS error of {_fmt(math.sqrt(val) / rms)} of the RMS node velocity "
+                f"{_fmt(rms)} m/s"
                 if rms
                 else ""
             )
             out.append(
-                f"{MODEL_LABELS[model]} final validation velocity MSE {_fmt(val)} m^2/s^2{rel} (thesis: order "
-                f"1e-9 m^2/s^2 on a real sponge squeezed over 800 frames; the MSE scales with the square of "
-                f"how fast the nodes move, so compare the relative error, not the raw MSE)."
+                f"{MODEL_LABELS[model]} final validation velocity MSE {_fmt(val)} m^2/s^2{rel} "
+                "(thesis: order 1e-9 m^2/s^2 on a real sponge squeezed over 800 frames; the MSE "
+                "scales with the square of how fast the nodes move, so compare the relative "
+                "error, not the raw MSE)."
             )
         s = d.get("single_step_rmse_m")
         if s is not None:
             verdict = "far below" if s < 1e-4 else ("below" if s < 1e-3 else "ABOVE")
             out.append(
-                f"{MODEL_LABELS[model]} single-step (T=1) position RMSE {_fmt(s)} m is {verdict} 1 mm "
-                f"(thesis: order 1e-7 m)."
+                f"{MODEL_LABELS[model]} single-step (T=1) position RMSE {_fmt(s)} m is {verdict} 1 "
+                "mm (thesis: order 1e-7 m)."
             )
         h = d.get("horizon_1mm_frames")
         if h is not None:
@@ -174,8 +176,9 @@ def reading(metrics: Mapping[str, Any]) -> list[str]:
             else:
                 verdict = "much shorter than the thesis' horizon"
             out.append(
-                f"{MODEL_LABELS[model]} free-running rollouts stay within 1 mm for {h} frames, {verdict} "
-                f"(thesis: about 50 frames; median over the test trajectories, which have {frames or '?'} frames)."
+                f"{MODEL_LABELS[model]} free-running rollouts stay within 1 mm for {h} frames, "
+                f"{verdict} (thesis: about 50 frames; median over the test trajectories, which "
+                f"have {frames or '?'} frames)."
             )
     out.extend(_squeeze_reading(dy))
     for name, msg in (metrics.get("failures") or {}).items():
@@ -330,15 +333,17 @@ def write_report(out_dir: str | os.PathLike, metrics: Mapping[str, Any]) -> str:
     models = [m for m in ("in", "propnet", "relational") if m in dy]
     L: list[str] = []
     L.append(f"# deformjax reproduce: preset `{preset.get('name', '?')}`\n")
+    build_s = sum(v["seconds"] for v in stage_seconds(metrics.get("stages") or []).values())
     L.append(
-        f"Objects {', '.join(preset.get('objects', []))}; {preset.get('trajectories')} trajectories x "
-        f"{preset.get('frames')} frames at 30 Hz per object (split {preset.get('split')}); up to "
-        f"{preset.get('max_points')} points per cloud, node capacity {preset.get('capacity')}, QE_max "
-        f"{preset.get('qe_max')} m. Chapter 3/4 figures show the **{obj}**. Wall time of this run "
-        f"{(metrics.get('wall_seconds') or 0) / 60:.1f} min; building every stage it used took "
-        f"{sum(v['seconds'] for v in stage_seconds(metrics.get('stages') or []).values()) / 60:.1f} min "
-        f"(stages found in the cache cost nothing now; see the last table). Every number here is in "
-        f"`metrics.json`.\n"
+        f"Objects {', '.join(preset.get('objects', []))}; {preset.get('trajectories')} "
+        f"trajectories x {preset.get('frames')} frames at 30 Hz per object (split "
+        f"{preset.get('split')}); up to {preset.get('max_points')} points per cloud, node capacity "
+        f"{preset.get('capacity')}, QE_max {preset.get('qe_max')} m. Chapter 3/4 figures show the "
+        f"**{obj}**. Wall time of this run {(metrics.get('wall_seconds') or 0) / 60:.1f} min; "
+        "building every stage it used took "
+        f"{build_s / 60:.1f} "
+        "min (stages found in the cache cost nothing now; see the last table). Every number here "
+        "is in `metrics.json`.\n"
     )
     beyond = {
         **{f"gng.{k}": v for k, v in (preset.get("gng_overrides") or {}).items()},
@@ -362,8 +367,9 @@ def write_report(out_dir: str | os.PathLike, metrics: Mapping[str, Any]) -> str:
     if per:
         L.append("## Perception (Section 3.2.2) on the first trajectory\n")
         L.append(
-            "Segmentation (HSV back-projection + depth crop) scored against the simulator's visible-object "
-            "mask; fingertip poses (ArUco + PnP + depth plane) against the simulator's marker poses.\n"
+            "Segmentation (HSV back-projection + depth crop) scored against the simulator's "
+            "visible-object mask; fingertip poses (ArUco + PnP + depth plane) against the "
+            "simulator's marker poses.\n"
         )
         L.append(
             _table(
@@ -464,10 +470,10 @@ def write_report(out_dir: str | os.PathLike, metrics: Mapping[str, Any]) -> str:
     if methods:
         L.append(
             "\nSmoothness = RMS second difference of node positions between consecutive frames "
-            "(mm; lower is smoother). The thesis shows this only as plots (GNG noisy, BC-GNG a low-pass). "
-            "GNG regrows its graph every frame, so its node i is a different node each frame and its "
-            "per-node number mostly measures that; the centroid column (the global displacement of "
-            "Fig. 3.15 a) compares the signals' noise on equal terms.\n"
+            "(mm; lower is smoother). The thesis shows this only as plots (GNG noisy, BC-GNG a "
+            "low-pass). GNG regrows its graph every frame, so its node i is a different node each "
+            "frame and its per-node number mostly measures that; the centroid column (the global "
+            "displacement of Fig. 3.15 a) compares the signals' noise on equal terms.\n"
         )
         L.append(
             _table(
@@ -487,13 +493,13 @@ def write_report(out_dir: str | os.PathLike, metrics: Mapping[str, Any]) -> str:
     if methods:
         k = tr.get("k", "?")
         L.append(
-            f"\nCorrespondence error = RMS over nodes and frames of the distance between a node and "
-            f"the mean current position of the k = {k} ground-truth particles nearest to it at the "
-            f"first frame (mm). Drift = how far a node has moved away from those particles "
-            f"relative to its frame-1 offset, RMS over nodes per frame, as the mean over frames "
-            f"t > 1, at the deepest squeeze (the frame the material is furthest from rest) and at "
-            f"the last frame; the frozen graph (frame 1's nodes held still) is the baseline a "
-            f"tracker must beat. The thesis judged this by eye only.\n"
+            "\nCorrespondence error = RMS over nodes and frames of the distance between a node "
+            f"and the mean current position of the k = {k} ground-truth particles nearest to it at "
+            "the first frame (mm). Drift = how far a node has moved away from those particles "
+            "relative to its frame-1 offset, RMS over nodes per frame, as the mean over frames t "
+            "> 1, at the deepest squeeze (the frame the material is furthest from rest) and at "
+            "the last frame; the frozen graph (frame 1's nodes held still) is the baseline a "
+            "tracker must beat. The thesis judged this by eye only.\n"
         )
         L.append(correspondence_table(tr))
     L.append("")
@@ -567,7 +573,8 @@ def write_report(out_dir: str | os.PathLike, metrics: Mapping[str, Any]) -> str:
     if times:
         L.append("## Where the time went\n")
         L.append(
-            "Build time of every stage unit this run used (cached units count the time they took when built).\n"
+            "Build time of every stage unit this run used (cached units count the time they took "
+            "when built).\n"
         )
         L.append(
             _table(
