@@ -223,6 +223,40 @@ def test_every_cut_of_an_image_file_is_found_truncated(ext):
     assert whole == []
 
 
+def _app1(payload: bytes) -> bytes:
+    return b"\xff\xe1" + (len(payload) + 2).to_bytes(2, "big") + payload
+
+
+@pytest.mark.parametrize(
+    "trailer",
+    [b"\r\n", b"\xff" * 16, b"\x00\x00\x00\x18ftypmp42" + b"x" * 100, b"garbage"],
+    ids=["crlf", "ff-fill", "motion-photo", "garbage"],
+)
+@pytest.mark.parametrize("ext", [".jpg", ".png"])
+def test_bytes_after_the_end_marker_are_not_a_truncation(tmp_path, ext, trailer):
+    """A whole file with bytes after its end (a CRLF, 0xFF fill, a phone's motion-photo video
+    appended to the JPEG, anything after PNG's IEND) is a valid image: OpenCV decodes it, and it
+    is read as a frame."""
+    ok, buf = cv2.imencode(ext, side_view_video()[0][0])
+    data = buf.tobytes() + trailer
+    assert ok and cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) is not None
+    assert io.images.truncation(data) is None
+    (tmp_path / f"frame0{ext}").write_bytes(data)
+    np.testing.assert_array_equal(io.imread_rgb(tmp_path / f"frame0{ext}"), side_view_video()[0][0])
+
+
+def test_a_thumbnail_end_marker_does_not_hide_a_truncated_jpeg():
+    """An EXIF-style thumbnail (a JPEG inside an APP1 segment) ends with its own EOI: a file cut
+    right after it is still truncated, and the whole file with it is not."""
+    ok, buf = cv2.imencode(".jpg", side_view_video()[0][0])
+    ok2, thumb = cv2.imencode(".jpg", side_view_video()[0][0][:8, :8])
+    data, app1 = buf.tobytes(), _app1(thumb.tobytes())
+    assert ok and ok2
+    assert io.images.truncation(data[:2] + app1 + data[2:]) is None
+    assert "truncated" in io.images.truncation(data[:2] + app1)
+    assert "truncated" in io.images.truncation(data[:2] + app1 + data[2 : len(data) // 2])
+
+
 def test_a_video_cut_short_is_said(tmp_path):
     rgb, _, _ = side_view_video()
     io.write_video(tmp_path / "whole.avi", rgb)

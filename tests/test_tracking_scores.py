@@ -188,6 +188,32 @@ def test_graph_silhouette_against_geometry():
     assert not sil[0:2, 0:2].any()  # the inactive node at the origin draws nothing
 
 
+def test_graph_silhouette_of_a_clique_is_the_union_of_its_triangles():
+    """A 4-clique on a convex quadrilateral: every interior pixel lies in two of its four
+    triangles, so the silhouette (radius 0) must be their union, not their even-odd parity. The
+    reference is a brute-force point-in-triangle test; pixels within 1 px of a triangle edge may
+    go either way under OpenCV's rasterisation and are not checked."""
+    pos = np.array([[10.0, 8.0], [62.0, 12.0], [58.0, 55.0], [12.0, 60.0]])
+    adj = ~np.eye(4, dtype=bool)
+    sil = S.graph_silhouette(pos, np.ones(4, bool), adj, (70, 70), 0.0)
+    v, u = np.mgrid[0:70, 0:70]
+    p = np.stack([u, v]).astype(float)
+    union = np.zeros(u.shape, bool)
+    for tri in S.graph_triangles(adj):
+        union |= _point_in_triangle(p, *pos[tri])
+    dist = np.full(u.shape, np.inf)
+    for a in range(4):
+        for b in range(a + 1, 4):
+            A, B = pos[a], pos[b]
+            t = np.clip(
+                ((u - A[0]) * (B - A)[0] + (v - A[1]) * (B - A)[1]) / ((B - A) ** 2).sum(), 0, 1
+            )
+            dist = np.minimum(dist, np.hypot(u - A[0] - t * (B - A)[0], v - A[1] - t * (B - A)[1]))
+    far = dist > 1.0
+    assert union[far].sum() > 1500  # the quadrilateral's interior is checked, not just its rim
+    np.testing.assert_array_equal(sil[far], union[far])
+
+
 def test_silhouette_iou_fails_a_graph_that_bridges_a_dent():
     """A U-shaped object (a dent from above): a graph meshing only the object scores near 1, the
     same nodes with triangles across the dent score visibly lower."""

@@ -221,7 +221,7 @@ def graph_silhouette(positions, node_mask, adjacency, shape, radius_px: float) -
 
     This is the silhouette the graph claims; compared with a label polygon by IoU it fails both a
     graph that leaves part of the object bare and one whose triangles bridge the background (the
-    dent around a pressing finger). The rasterisation is OpenCV's (``fillPoly``, ``line``,
+    dent around a pressing finger). The rasterisation is OpenCV's (``fillConvexPoly``, ``line``,
     ``circle`` with 1/16 px sub-pixel precision), so a boundary pixel can go either way.
     """
     positions, mask, adj = _graph_2d(positions, node_mask, adjacency)
@@ -233,8 +233,8 @@ def graph_silhouette(positions, node_mask, adjacency, shape, radius_px: float) -
     fixed = np.round(positions * (1 << shift)).astype(np.int64)
     fixed[~mask] = 0
     tris = graph_triangles(adj)
-    if tris.size:
-        cv2.fillPoly(canvas, list(fixed[tris].astype(np.int32)), 1, cv2.LINE_8, shift)
+    for tri in fixed[tris].astype(np.int32):  # one call each: fillPoly's even-odd rule would
+        cv2.fillConvexPoly(canvas, tri, 1, cv2.LINE_8, shift)  # cancel overlapping triangles
     r = int(round(radius_px * (1 << shift)))
     width = max(1, int(round(2 * radius_px)))
     for a, b in zip(*np.nonzero(np.triu(adj, 1)), strict=True):
