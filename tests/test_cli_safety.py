@@ -156,6 +156,23 @@ def test_build_dataset_replaces_its_own_output_with_force(tmp_path, track_files,
     assert D.load_dataset(out).num_samples == 3 * 23
 
 
+def test_a_folder_named_tilde_is_the_path_the_writers_open(tmp_path, monkeypatch):
+    """The shell expands ``~``, the writers (``open``, ``np.savez``) do not: ``~/x.npz`` is the
+    file ``x.npz`` in a folder named ``~``, and the check must guard that file, not one in HOME."""
+    from deformjax.commands._safety import UsageError, check_outputs
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    (tmp_path / "home").mkdir()
+    (tmp_path / "~").mkdir()
+    (tmp_path / "~" / "x.npz").write_bytes(b"the user's own file")
+    with pytest.raises(UsageError, match="already exists"):
+        check_outputs(["~/x.npz"], [])
+    with pytest.raises(UsageError, match="is an input"):
+        check_outputs(["~/x.npz"], ["./~/x.npz"], force=True)
+    check_outputs(["~/y.npz"], [str(tmp_path / "home" / "y.npz")])  # another file: no clash
+
+
 def test_out_naming_an_existing_file_that_is_not_npz_is_refused(tmp_path, capsys):
     notes = tmp_path / "notes.txt"
     notes.write_text("keep me")
@@ -242,7 +259,9 @@ def test_bytes_after_the_end_marker_are_not_a_truncation(tmp_path, ext, trailer)
     assert ok and cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) is not None
     assert io.images.truncation(data) is None
     (tmp_path / f"frame0{ext}").write_bytes(data)
-    np.testing.assert_array_equal(io.imread_rgb(tmp_path / f"frame0{ext}"), side_view_video()[0][0])
+    (tmp_path / f"plain{ext}").write_bytes(buf.tobytes())
+    read = io.images.imread_rgb(tmp_path / f"frame0{ext}")
+    np.testing.assert_array_equal(read, io.images.imread_rgb(tmp_path / f"plain{ext}"))
 
 
 def test_a_thumbnail_end_marker_does_not_hide_a_truncated_jpeg():
@@ -253,8 +272,8 @@ def test_a_thumbnail_end_marker_does_not_hide_a_truncated_jpeg():
     data, app1 = buf.tobytes(), _app1(thumb.tobytes())
     assert ok and ok2
     assert io.images.truncation(data[:2] + app1 + data[2:]) is None
-    assert "truncated" in io.images.truncation(data[:2] + app1)
-    assert "truncated" in io.images.truncation(data[:2] + app1 + data[2 : len(data) // 2])
+    assert "truncated" in (io.images.truncation(data[:2] + app1) or "")
+    assert "truncated" in (io.images.truncation(data[:2] + app1 + data[2 : len(data) // 2]) or "")
 
 
 def test_a_video_cut_short_is_said(tmp_path):

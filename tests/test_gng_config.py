@@ -92,6 +92,14 @@ def test_the_objects_are_the_thesis_objects_everywhere():
         (lambda: gng.Config.thesis("bcgng").replace(qe_maxx=1.0), ("qe_maxx",)),
         (lambda: gng.Config.thesis("bcgng").replace(method="som"), ("method",)),
         (lambda: gng.Config(min_iters=-1), ("min_iters",)),
+        (lambda: gng.Config(sigma=float("nan")), ("sigma",)),
+        (lambda: gng.Config(learning_rate=float("nan")), ("learning_rate",)),
+        (lambda: gng.Config(max_iters=True), ("max_iters", "integer")),
+        (lambda: gng.Config(min_iters=False), ("min_iters", "integer")),
+        (lambda: gng.Config(capacity=True), ("capacity", "integer")),
+        (lambda: gng.Config(lam=float("nan")), ("lam", "integer")),
+        (lambda: gng.Config(max_iters=float("inf")), ("max_iters", "integer")),
+        (lambda: gng.Config(settle_iters=float("nan")), ("settle_iters", "integer")),
     ],
 )
 def test_bad_values_are_named(make, words):
@@ -116,6 +124,44 @@ def test_a_config_is_a_static_jit_argument_shared_by_equal_configs():
     assert traces == ["cgng"]  # equal and hash-equal: one compilation
     f(x, gng.Config.thesis("bcgng"))
     assert traces == ["cgng", "bcgng"]
+
+
+def test_objects_with_the_same_settings_share_one_compilation():
+    """``object_name`` only chooses the thesis values when a Config is made or replaced; configs
+    of objects with identical settings are equal and compile once, the towel's do not."""
+    traces = []
+
+    def body(x, cfg):
+        traces.append(cfg.sigma)  # runs once per compilation
+        return x * cfg.sigma
+
+    f = jax.jit(body, static_argnums=1)
+    x = jnp.ones(3)
+    same = [gng.Config(method="bcgng", object_name=o) for o in (*OBJECTS, None) if o != "towel"]
+    for cfg in same:
+        f(x, cfg)
+        assert cfg == same[0] and hash(cfg) == hash(same[0])
+    assert traces == [4.0] and f._cache_size() == 1
+    f(x, gng.Config(method="bcgng", object_name="towel"))
+    assert traces == [4.0, 0.6]
+    # the name still decides what replace derives
+    assert same[0].replace(object_name="towel").sigma == 0.6
+
+
+def test_a_choice_equal_to_a_thesis_value_is_kept():
+    """A value the user gave is kept through any change of method or object, even when it equals
+    the thesis value of some method; only the fields left out follow the method."""
+    cfg = gng.Config(method="bcgng", eps_b=0.1)  # C-GNG's thesis eps_b, chosen for BC-GNG
+    assert cfg.replace(method="cgng").replace(method="bcgng").eps_b == 0.1
+    assert gng.Config(method="cgng", eps_b=0.1).replace(method="bcgng").eps_b == 0.1
+    assert gng.Config(method="bcgng", sigma=4.0).replace(object_name="towel").sigma == 4.0
+    c = gng.Config(method="cgng", max_iters=100).replace(method="bcgng").replace(method="cgng")
+    assert c.max_iters == 100
+    # the fields left out keep following, through replaces of other fields too
+    d = gng.Config(method="bcgng").replace(capacity=40).replace(method="cgng")
+    assert method_values(d) == THESIS["cgng"] and d.capacity == 40
+    assert d == gng.Config(method="cgng", eps_b=0.1, capacity=40)  # how made is not compared
+    assert "derived" not in repr(d)
 
 
 # ------------------------------------------------------------------ the commands build it alike

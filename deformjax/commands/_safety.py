@@ -84,7 +84,8 @@ def add_force_argument(parser: argparse.ArgumentParser) -> None:
 
 
 def _resolved(path: str | os.PathLike) -> Path:
-    return Path(os.path.abspath(os.path.expanduser(os.fspath(path)))).resolve()
+    # no expanduser: the writers open a literal ``~`` as a folder of that name (the shell expands)
+    return Path(os.path.abspath(os.fspath(path))).resolve()
 
 
 def _same_file(a: Path, b: Path) -> bool:

@@ -8,8 +8,11 @@ The method's own settings (``eps_b``, ``eps_n``, ``max_age``, ``sigma``, ``max_i
 ``method`` and ``object_name`` wherever a Config is made: left out (``None``), each takes the
 thesis value of that method and object (the towel's outlier sigma is 0.6 x QE_max, every other
 object's 4 x QE_max), so ``Config(method="cgng")`` is C-GNG as the thesis runs it, and
-``cfg.replace(method="gng")`` moves every such field that still holds the current method's
-thesis value to the new method's; a value that differs from it was chosen and is kept.
+``cfg.replace(method="gng")`` moves every such field that was left out to the new method's
+value; a value that was given is kept, even one equal to a thesis value. Which fields were left
+out is remembered outside the dataclass fields (not compared, hashed or shown), and
+``object_name`` is not compared or hashed either: both only decide values when a Config is made
+or replaced, so configs with the same settings are equal and share one compilation.
 
 The optax transformation that applies BC-GNG's Eq. 3.7 displacement is *named* here
 (``optimizer`` + ``schedule`` with their keyword tuples) and built by
@@ -36,6 +39,7 @@ Field groups:
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from typing import Any
 
 METHODS = ("gng", "cgng", "bcgng")
@@ -75,6 +79,11 @@ def thesis_value(method: str, object_name: str | None, name: str) -> Any:
     if object_name is not None and method != "gng":
         value = OBJECT_SETTINGS[object_name].get(name, value)
     return value
+
+
+def _is_int(value) -> bool:
+    """Whether ``value`` is an integer (a bool is not: ``max_iters=True`` is a mistake)."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -147,7 +156,7 @@ class Config:
     """
 
     method: str = "bcgng"
-    object_name: str | None = None
+    object_name: str | None = dataclasses.field(default=None, compare=False)
     capacity: int = 128
     qe_max: float = 0.005
     eps_b: float | None = None
@@ -185,13 +194,13 @@ class Config:
                 f"Config.object_name must be one of {OBJECTS} (the thesis' objects) or None "
                 f"(the method's default settings), got {self.object_name!r}"
             )
-        for name in METHOD_FIELDS:
-            if getattr(self, name) is None:
-                value = thesis_value(self.method, self.object_name, name)
-                object.__setattr__(self, name, value)
+        derived = tuple(name for name in METHOD_FIELDS if getattr(self, name) is None)
+        for name in derived:
+            object.__setattr__(self, name, thesis_value(self.method, self.object_name, name))
+        object.__setattr__(self, "_derived", derived)  # not a field: no eq, hash or repr
         if self.growth not in GROWTHS:
             raise ValueError(f"Config.growth must be one of {GROWTHS}, got {self.growth!r}")
-        if int(self.capacity) != self.capacity or self.capacity < 3:
+        if not _is_int(self.capacity) or self.capacity < 3:
             raise ValueError(
                 f"Config.capacity must be an integer >= 3 (node slots), got {self.capacity!r}"
             )
@@ -224,13 +233,13 @@ class Config:
             "batch_adapt_iters",
         ):
             value = getattr(self, name)
-            if int(value) != value or value < 1:
+            if not _is_int(value) or value < 1:
                 raise ValueError(f"Config.{name} must be an integer >= 1, got {value!r}")
-        if int(self.min_iters) != self.min_iters or not 0 <= self.min_iters <= self.max_iters:
+        if not _is_int(self.min_iters) or not 0 <= self.min_iters <= self.max_iters:
             raise ValueError(
                 f"Config.min_iters must be an integer in [0, max_iters], got {self.min_iters!r}"
             )
-        if int(self.settle_iters) != self.settle_iters or self.settle_iters < 0:
+        if not _is_int(self.settle_iters) or self.settle_iters < 0:
             raise ValueError(
                 f"Config.settle_iters must be an integer >= 0 (0 = off), got {self.settle_iters!r}"
             )
@@ -244,13 +253,17 @@ class Config:
                 f"Config.alpha and Config.decay must be in (0, 1], got {self.alpha!r}, "
                 f"{self.decay!r}"
             )
-        if self.sigma < 0:
+        if not self.sigma >= 0:
             raise ValueError(
                 f"Config.sigma must be >= 0 (a multiple of qe_max; 0 = no outlier weight), "
                 f"got {self.sigma!r}"
             )
         if not 0.0 < self.grow_fraction <= 1.0:
             raise ValueError(f"Config.grow_fraction must be in (0, 1], got {self.grow_fraction!r}")
+        if not 0.0 < self.learning_rate < float("inf"):
+            raise ValueError(
+                f"Config.learning_rate must be a finite number > 0, got {self.learning_rate!r}"
+            )
         for name in ("optimizer_params", "schedule_params"):
             value = getattr(self, name)
             if not isinstance(value, tuple) or not all(
@@ -289,20 +302,16 @@ class Config:
     def replace(self, **changes) -> Config:
         """A copy with ``changes`` applied (validated).
 
-        When ``method`` or ``object_name`` changes, each per-method field (``METHOD_FIELDS``) not
-        named in ``changes`` that holds this config's thesis value takes the thesis value of the
-        new method and object; one that holds another value keeps it. (``dataclasses.replace``
-        copies every field as it is: use this method.)
+        Each per-method field (``METHOD_FIELDS``) not named in ``changes`` that was left out
+        (``None``) when this config was made follows ``method`` and ``object_name``: it takes the
+        thesis value of the new method and object; one that was given keeps its value.
+        (``dataclasses.replace`` copies every field as it is: use this method.)
         """
         unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
         if unknown:
             raise TypeError(f"unknown Config field(s) {sorted(unknown)}")
-        if {"method", "object_name"} & set(changes):
-            for name in METHOD_FIELDS:
-                if name not in changes and getattr(self, name) == thesis_value(
-                    self.method, self.object_name, name
-                ):
-                    changes[name] = None  # resolved by __post_init__ for the new method/object
+        for name in self._derived:
+            changes.setdefault(name, None)  # resolved by __post_init__ for the new method/object
         return dataclasses.replace(self, **changes)
 
     @property

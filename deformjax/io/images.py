@@ -9,8 +9,8 @@
 
 Frames come out RGB ``uint8`` (OpenCV's BGR is converted); 16-bit color images are scaled to 8 bit.
 
-A truncated JPEG or PNG is found by its missing end marker (JPEG's EOI, PNG's IEND chunk) before it
-is decoded: ``cv2.imread`` decodes a truncated JPEG without an error, filling the missing rows with
+A truncated JPEG or PNG is found by walking its structure (JPEG's marker segments to EOI, PNG's
+chunks to IEND) before it is decoded: ``cv2.imread`` decodes a truncated JPEG without an error, filling the missing rows with
 grey (libjpeg only prints "Premature end of JPEG file"), so the decoder alone cannot tell.
 """
 
@@ -98,17 +98,69 @@ def list_images(folder: str | os.PathLike) -> list[Path]:
 
 
 def truncation(data: bytes) -> str | None:
-    """Why the encoded image ``data`` is truncated (JPEG without its EOI marker, PNG without its
-    IEND chunk), or ``None``. Other formats are left to the decoder. Zero bytes after the end
-    marker (padding some cameras write) are allowed."""
+    """Why the encoded image ``data`` is truncated (a JPEG whose marker segments end before its
+    EOI marker, a PNG whose chunks end before a complete IEND chunk), or ``None``. Other formats
+    are left to the decoder. Bytes after the end (a CRLF, fill, a phone's appended motion-photo
+    video) are allowed, as decoders allow them."""
     if data[:2] == b"\xff\xd8":
-        tail = data.rstrip(b"\x00")
-        if not tail.endswith(b"\xff\xd9"):
-            return "a truncated JPEG (no end-of-image marker)"
-    elif data[:8] == b"\x89PNG\r\n\x1a\n":
-        if not data.rstrip(b"\x00").endswith(b"IEND\xaeB`\x82"):
-            return "a truncated PNG (no IEND chunk)"
+        return None if _jpeg_complete(data) else "a truncated JPEG (no end-of-image marker)"
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return None if _png_complete(data) else "a truncated PNG (no IEND chunk)"
     return None
+
+
+def _png_complete(data: bytes) -> bool:
+    """Whether the chunks (length, type, data, CRC) after PNG's signature reach a whole IEND."""
+    pos = 8
+    while pos + 8 <= len(data):
+        length = int.from_bytes(data[pos : pos + 4], "big")
+        end = pos + 12 + length
+        if end > len(data):
+            return False
+        if data[pos + 4 : pos + 8] == b"IEND":
+            return True
+        pos = end
+    return False
+
+
+def _jpeg_complete(data: bytes) -> bool:
+    """Whether JPEG's marker segments after SOI reach the EOI marker (ITU T.81, B.1).
+
+    Segments with a length are skipped by it (so an EXIF thumbnail's own EOI, inside APP1, is not
+    taken for the file's); after SOS the entropy-coded data runs to the next ``FF xx`` with ``xx``
+    not a stuffed zero, a restart marker ``D0``-``D7`` or fill ``FF``. Bytes between segments that
+    are not a marker are skipped, as libjpeg skips them."""
+    n, pos = len(data), 2
+    while True:
+        pos = data.find(b"\xff", pos)
+        if pos < 0 or pos + 1 >= n:
+            return False
+        marker = data[pos + 1]
+        if marker == 0xD9:
+            return True
+        if marker == 0xFF or marker == 0x00:  # fill before a marker, or a stray stuffed zero
+            pos += 1
+            continue
+        if 0xD0 <= marker <= 0xD8 or marker == 0x01:  # RSTn, SOI, TEM: no length
+            pos += 2
+            continue
+        if pos + 4 > n:
+            return False
+        pos += 2 + int.from_bytes(data[pos + 2 : pos + 4], "big")
+        if pos > n:
+            return False
+        if marker == 0xDA:  # SOS: skip the entropy-coded data to the next marker
+            while True:
+                pos = data.find(b"\xff", pos)
+                if pos < 0 or pos + 1 >= n:
+                    return False
+                nxt = data[pos + 1]
+                if nxt == 0x00 or 0xD0 <= nxt <= 0xD7:
+                    pos += 2
+                elif nxt == 0xFF:
+                    pos += 1
+                else:
+                    break
 
 
 def _decode(path: str | os.PathLike, what: str = "image") -> np.ndarray:
