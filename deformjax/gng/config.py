@@ -96,7 +96,8 @@ class Config:
         Eq. 3.5-3.7).
       object_name: the object tracked (one of ``OBJECTS``), for the thesis' per-object settings:
         the towel's ``sigma`` is 0.6 for C-GNG and BC-GNG. ``None``: any other object, or one
-        the thesis did not track.
+        the thesis did not track. Not compared or hashed (it only decides the values of the
+        fields left out, when the Config is made or replaced).
       capacity: M, the number of node slots. Growth stops there and the info says ``saturated``.
       qe_max: QE_max of Eq. 3.1, the stopping criterion (m).
       eps_b, eps_n: learning rates of the closest node and of its neighbours (Alg. 2 III-IV,
