@@ -8,8 +8,10 @@ a fake run folder, a fake real side-view folder), so nothing here simulates or t
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -220,6 +222,98 @@ def test_bad_inputs_give_clear_errors(files, tmp_path, capsys):
     assert not (tmp_path / "x.mp4").exists()
 
 
+def test_a_damaged_input_file_is_named_without_a_traceback(files, tmp_path, capsys):
+    """A cut .npz (not a zip any more) as PATH or as --track: exit 1, one message naming it."""
+    _, traj_path, track_path, _ = files
+    for name, src in (("cut_traj.npz", traj_path), ("cut_tracks.npz", track_path)):
+        data = src.read_bytes()
+        (tmp_path / name).write_bytes(data[: len(data) // 2])
+    video = tmp_path / "x.mp4"
+    assert _run_view(tmp_path / "cut_traj.npz", "--no-rrd", "--video", video) == 1
+    err = capsys.readouterr().err
+    assert "cut_traj.npz" in err and "Traceback" not in err
+    cut = tmp_path / "cut_tracks.npz"
+    assert _run_view(traj_path, "--track", cut, "--no-rrd", "--video", video) == 1
+    err = capsys.readouterr().err
+    assert "cut_tracks.npz" in err and "Traceback" not in err
+    assert not video.exists()
+
+
+@pytest.mark.parametrize("output", ["rrd", "video"])
+def test_a_failed_write_leaves_no_half_written_output(files, tmp_path, capsys, monkeypatch, output):
+    """A write that fails part way (the disk full) leaves neither the output nor a partial file:
+    each is written under a temporary name and renamed once whole."""
+    _, traj_path, track_path, _ = files
+
+    def fail(scene, path, **_):
+        Path(path).write_bytes(b"half")
+        raise OSError(28, "No space left on device")
+
+    if output == "rrd":
+        pytest.importorskip("rerun")
+        monkeypatch.setattr(rerun_log, "log_scene", fail)
+        args = ["--out", tmp_path / "v.rrd"]
+    else:
+        monkeypatch.setattr(video, "write_overlay_video", fail)
+        args = ["--no-rrd", "--video", tmp_path / "v.mp4"]
+    assert _run_view(traj_path, "--track", track_path, *args) == 1
+    err = capsys.readouterr().err
+    assert "No space left" in err and "Traceback" not in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_folder_tracked_skipping_a_damaged_frame_is_drawn(tmp_path):
+    """A track made with ``--on-bad-frame skip`` (its ``stamp_s`` leaves frame 2 out) is drawn
+    on the frames it was made from: the damaged file is skipped again, the rows stay matched."""
+    for t in range(4):
+        cv2.imwrite(str(tmp_path / f"f{t}.png"), np.full((H, W, 3), 40 * t, np.uint8))
+    data = (tmp_path / "f2.png").read_bytes()
+    (tmp_path / "f2.png").write_bytes(data[: len(data) // 2])
+    tr = _track_arrays(np.random.default_rng(1), D=2)
+    stamps = np.array([0, 1, 3]) * tr.dt
+    tr = scene._cut_tracks(dataclasses.replace(tr, extra={"stamp_s": stamps}), 3)
+    save_tracks(tmp_path.parent / f"{tmp_path.name}_tracks.npz", tr)
+    sc = scene.load_scene(tmp_path, tmp_path.parent / f"{tmp_path.name}_tracks.npz")
+    with pytest.warns(UserWarning, match="f2.png"):
+        shown = [(t, int(rgb[0, 0, 0])) for t, rgb, _ in sc.frames()]
+    assert shown == [(0, 0), (1, 40), (2, 120)]
+
+
+def test_a_folder_of_one_trajectory_is_streamed_like_the_file(files, tmp_path, monkeypatch):
+    """A folder holding one trajectory file is that file's scene, read frame by frame (never
+    through the whole-file recording reader)."""
+    from deformjax import io
+
+    _, traj_path, _, _ = files
+    (tmp_path / "traj.npz").write_bytes(traj_path.read_bytes())
+    monkeypatch.setattr(io, "open_recording", lambda *a, **k: pytest.fail("loaded whole"))
+    a, b = scene.load_scene(tmp_path), scene.load_scene(traj_path)
+    assert a.num_frames == b.num_frames == T
+    for (ta, ra, da), (tb, rb, db) in zip(a.frames(), b.frames(), strict=True):
+        assert ta == tb
+        np.testing.assert_array_equal(ra, rb)
+        np.testing.assert_array_equal(da, db)
+
+
+def test_prefetch_stops_its_thread_when_the_consumer_stops_early():
+    """A consumer that stops after two frames (an error while logging, --frames) ends the
+    read-ahead thread, which closes its source, instead of leaving it blocked on a full queue."""
+    import threading
+
+    closed = threading.Event()
+
+    def source():
+        try:
+            yield from range(1000)
+        finally:
+            closed.set()
+
+    it = scene._prefetch(source(), depth=2)
+    assert [next(it), next(it)] == [0, 1]
+    it.close()
+    assert closed.wait(timeout=5.0)  # the thread polls its stop flag every 0.1 s
+
+
 def test_palette_is_stable_and_distinct():
     """A slot's colour does not depend on the capacity M, and the first 64 slots differ."""
     np.testing.assert_array_equal(palette.slot_colors(64)[:16], palette.slot_colors(16))
@@ -307,6 +401,29 @@ def test_run_folder(files, tmp_path):
         )
         == 1
     )
+
+
+def test_run_folder_reads_its_dataset_once(files, tmp_path, monkeypatch):
+    """The test split decides the default trajectory and its rollout errors: one dataset read."""
+    from types import SimpleNamespace
+
+    from deformjax.dynamics import data
+
+    _fake_run(tmp_path / "run", files[3])
+    unit = tmp_path / "run/stages/dataset/small_sponge/k3"
+    unit.mkdir(parents=True)
+    (unit / "manifest.json").write_text(json.dumps({"key": unit.name}))
+    (unit / "dataset.npz").write_bytes(b"")
+    reads = []
+    source = "run/stages/track/small_sponge/000/bcgng-qe0.005/k2/tracks.npz"
+
+    def load_dataset(path):
+        reads.append(path)
+        return SimpleNamespace(split={"test": [0]}, sources=[source])
+
+    monkeypatch.setattr(data, "load_dataset", load_dataset)
+    s = scene.load_scene(tmp_path / "run")
+    assert s.name.endswith("small_sponge/000") and reads == [unit / "dataset.npz"]
 
 
 def test_real_folder_with_2d_track(tmp_path):

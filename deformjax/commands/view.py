@@ -15,7 +15,11 @@ colour frames. Needs the optional extra ``viz``: ``pip install -e ".[viz]"``.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import sys
+import zipfile
+import zlib
 from pathlib import Path
 
 from deformjax.commands._safety import UsageError, add_force_argument, check_outputs, int_at_least
@@ -144,7 +148,23 @@ def _models(args, scene) -> dict[str, str]:
     return models
 
 
+@contextlib.contextmanager
+def _written(path: Path):
+    """A temporary name beside ``path`` (with its suffix, which picks the container) for the
+    block to write, renamed to ``path`` once the block is done; removed if the block fails, so
+    no half-written output is left under the output's name."""
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.partial{path.suffix}")
+    try:
+        yield tmp
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, path)
+
+
 def main(args: argparse.Namespace) -> int:
+    import cv2
+
     from deformjax.viz import scene as scene_mod
 
     if not args.no_rrd:
@@ -175,27 +195,38 @@ def main(args: argparse.Namespace) -> int:
         if out is not None:
             from deformjax.viz.rerun_log import log_scene
 
-            stream = log_scene(  # held: the --serve server lives as long as the stream
-                scene,
-                out,
-                max_points=args.max_points,
-                jpeg_quality=args.jpeg_quality,
-                depth_stride=args.depth_stride,
-                depth_step_mm=args.depth_step_mm,
-                seed=args.seed,
-                spawn=args.spawn,
-                serve=args.serve,
-                web_port=args.web_port,
-                progress=not args.no_progress,
-            )
+            with _written(out) as tmp:
+                stream = log_scene(  # held: the --serve server lives as long as the stream
+                    scene,
+                    tmp,
+                    max_points=args.max_points,
+                    jpeg_quality=args.jpeg_quality,
+                    depth_stride=args.depth_stride,
+                    depth_step_mm=args.depth_step_mm,
+                    seed=args.seed,
+                    spawn=args.spawn,
+                    serve=args.serve,
+                    web_port=args.web_port,
+                    progress=not args.no_progress,
+                )
             print(f"wrote {out} ({scene.num_frames} frames, {out.stat().st_size / 1e6:.1f} MB)")
         if args.video:
             from deformjax.viz.video import write_overlay_video
 
-            write_overlay_video(scene, args.video, progress=not args.no_progress)
+            with _written(Path(args.video)) as tmp:
+                write_overlay_video(scene, tmp, progress=not args.no_progress)
             print(f"wrote {args.video}")
     except (ValueError, FileNotFoundError) as err:
         print(f"deformjax view: {err}", file=sys.stderr)
+        return 1
+    except (zipfile.BadZipFile, KeyError, OSError, zlib.error, cv2.error) as err:
+        named = " with ".join(repr(str(p)) for p in (args.path, args.track) if p is not None)
+        print(
+            f"deformjax view: cannot read {named} or write the output "
+            f"({type(err).__name__}: {err}); a damaged file is made again by the command that "
+            f"wrote it (simulate, track)",
+            file=sys.stderr,
+        )
         return 1
     if args.serve:
         print("serving the web viewer (the address above; Ctrl-C to stop)", file=sys.stderr)

@@ -10,8 +10,9 @@
 Frames come out RGB ``uint8`` (OpenCV's BGR is converted); 16-bit color images are scaled to 8 bit.
 
 A truncated JPEG or PNG is found by walking its structure (JPEG's marker segments to EOI, PNG's
-chunks to IEND) before it is decoded: ``cv2.imread`` decodes a truncated JPEG without an error, filling the missing rows with
-grey (libjpeg only prints "Premature end of JPEG file"), so the decoder alone cannot tell.
+chunks to IEND) before it is decoded: ``cv2.imread`` decodes a truncated JPEG without an error,
+filling the missing rows with grey (libjpeg only prints "Premature end of JPEG file"), so the
+decoder alone cannot tell.
 """
 
 from __future__ import annotations

@@ -18,6 +18,7 @@ settings, the newest unit is shown.
 
 from __future__ import annotations
 
+import functools
 import os
 from pathlib import Path
 
@@ -67,10 +68,11 @@ def _test_sources(root: Path, obj: str) -> list[str]:
     return out
 
 
-def _default_trajectory(root: Path, found: list[str]) -> str:
-    """The first test trajectory (the one the rollouts score), else the first observed."""
+def _default_trajectory(found: list[str], test_sources) -> str:
+    """The first test trajectory (the one the rollouts score), else the first observed;
+    ``test_sources(obj)`` is :func:`_test_sources` of the run."""
     for obj in sorted({f.split("/")[0] for f in found}):
-        for source in _test_sources(root, obj):
+        for source in test_sources(obj):
             name = "/".join(source.split("/")[:2])
             if name in found:
                 return name
@@ -91,7 +93,8 @@ def from_run(
             f"{run} holds no finished observe stage (stages/observe/OBJECT/SEED/): run "
             f"`deformjax reproduce --out {run}` first"
         )
-    name = trajectory or _default_trajectory(root, found)
+    test_sources = functools.cache(lambda obj: _test_sources(root, obj))  # one dataset read
+    name = trajectory or _default_trajectory(found, test_sources)
     if name not in found:
         raise ValueError(f"{run} has no trajectory {name!r}; it has {', '.join(found)}")
     obj, seed = name.split("/")
@@ -120,16 +123,17 @@ def from_run(
         units = _finished_units(track_root, variant)
         if units:
             scene.add_tracks(_cut_tracks(load_tracks(units[0] / "tracks.npz"), T), variant)
-    _run_rollout_errors(root, obj, name, scene)
+    _run_rollout_errors(root, name, scene, test_sources(obj))
     return scene
 
 
-def _run_rollout_errors(root: Path, obj: str, name: str, scene: Scene) -> None:
+def _run_rollout_errors(root: Path, name: str, scene: Scene, sources: list[str]) -> None:
     """The rollout stage's RMSE curves of ``name`` when it is a test trajectory, per model and
-    T (``rmse.npz``: ``rmse_m [len(T), n_test, frames]``)."""
+    T (``rmse.npz``: ``rmse_m [len(T), n_test, frames]``); ``sources`` is
+    :func:`_test_sources` of its object."""
     from deformjax.pipeline.stages import load_npz
 
-    sources = _test_sources(root, obj)
+    obj = name.split("/")[0]
     rows = [k for k, s in enumerate(sources) if s.startswith(name + "/")]
     if not rows:
         return

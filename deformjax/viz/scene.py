@@ -148,26 +148,45 @@ def _npy_frames(path: Path, key: str, stop: int) -> Iterator[np.ndarray]:
 
 def _prefetch(iterator: Iterator, depth: int = 4) -> Iterator:
     """``iterator`` run ahead in a thread (decompression releases the GIL, so decoding the next
-    frames overlaps with logging this one); exceptions surface in the consumer."""
+    frames overlaps with logging this one); exceptions surface in the consumer. A consumer that
+    stops early stops the thread, which closes ``iterator``."""
     import queue
     import threading
 
     q: queue.Queue = queue.Queue(maxsize=depth)
     done = object()
+    stop = threading.Event()
+
+    def put(item) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                pass
+        return False
 
     def run():
         try:
             for item in iterator:
-                q.put(item)
+                if not put(item):
+                    return
         except BaseException as err:  # re-raised in the consumer
-            q.put(err)
-        q.put(done)
+            put(err)
+            return
+        finally:
+            if hasattr(iterator, "close"):
+                iterator.close()
+        put(done)
 
     threading.Thread(target=run, daemon=True).start()
-    while (item := q.get()) is not done:
-        if isinstance(item, BaseException):
-            raise item
-        yield item
+    try:
+        while (item := q.get()) is not done:
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
 
 
 def from_trajectory(path: str | os.PathLike, frames: int | None = None) -> Scene:
@@ -271,6 +290,31 @@ def from_tracks(path: str | os.PathLike, frames: int | None = None) -> Scene:
     return scene
 
 
+def _is_image_folder(p: Path) -> bool:
+    """Whether ``io.open_recording`` reads the folder ``p`` as a color-only image folder."""
+    from deformjax import io
+
+    return (
+        p.is_dir()
+        and not (p / io.INTRINSICS_FILE).exists()
+        and not (p / "metadata.yaml").exists()
+        and any(f.suffix.lower() in io.IMAGE_EXTENSIONS for f in p.iterdir())
+    )
+
+
+def _lone_trajectory(p: Path) -> Path | None:
+    """The one ``.npz`` of a folder that ``io.open_recording`` reads as that synthetic
+    trajectory (no RGB-D, bag or image files beside it), else ``None``."""
+    from deformjax import io
+
+    if not p.is_dir() or (p / io.INTRINSICS_FILE).exists() or (p / "metadata.yaml").exists():
+        return None
+    if any(f.suffix.lower() in io.IMAGE_EXTENSIONS for f in p.iterdir()):
+        return None
+    files = [f for f in p.iterdir() if f.suffix == ".npz" and f.is_file()]
+    return files[0] if len(files) == 1 else None
+
+
 def _is_real_folder(p: Path) -> bool:
     from deformjax.io import real
 
@@ -319,10 +363,14 @@ def from_recording(
     if _is_real_folder(p):
         scene = _from_real(p, frames)
     else:
-        rec = io.open_recording(p)
+        skipped = tracks is not None and "stamp_s" in tracks.extra
+        if skipped and _is_image_folder(p):  # tracked with --on-bad-frame skip: skip them again
+            rec = io.read_image_folder(p, fps=1.0 / tracks.dt, on_bad_frame="skip")
+        else:
+            rec = io.open_recording(p)
         T = rec.num_frames if frames is None else min(int(frames), rec.num_frames)
         rows = None
-        if tracks is not None and "stamp_s" in tracks.extra:
+        if skipped:
             # a reader that skipped damaged frames: track row k is the frame at stamp_s[k]
             stamps = np.asarray(tracks.extra["stamp_s"], np.float64)[:T]
             rows = {int(round(s / tracks.dt)): k for k, s in enumerate(stamps)}
@@ -423,6 +471,8 @@ def load_scene(
         from deformjax.viz.run_folder import from_run
 
         return from_run(p, trajectory, frames)
+    if not _is_real_folder(p) and _lone_trajectory(p) is not None:
+        p = _lone_trajectory(p)  # streamed by from_trajectory, not loaded whole as a recording
     if p.is_file() and p.suffix == ".npz":
         with np.load(p, allow_pickle=False) as z:
             keys = set(z.files)
