@@ -106,7 +106,7 @@ def test_track_ros2_bag(tracked, tmp_path):
     tr = load_tracks(tmp_path / "o.npz")
     assert tr.fingertip_valid.all() and tr.extra["joint_positions"].shape == (T, 4)
     for t in range(T):
-        for f, R, p in cards[t]:
+        for f, _R, p in cards[t]:
             assert np.linalg.norm(tr.fingertips[t, f, :3] - p) < 0.005
 
 

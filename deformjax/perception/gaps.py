@@ -42,9 +42,9 @@ def fill_gaps(
         if seen.size == 0:
             if on_missing == "raise":
                 raise ValueError(
-                    f"{names[f]} was never detected in {T} frames: check that its marker is in view "
-                    f"and that the dictionary, border bits and marker ids match the printed markers "
-                    f"(or allow missing fingers, which writes zeros with valid=False)"
+                    f"{names[f]} was never detected in {T} frames: check that its marker is in "
+                    "view and that the dictionary, border bits and marker ids match the printed "
+                    "markers (or allow missing fingers, which writes zeros with valid=False)"
                 )
             poses[:, f] = 0.0
             poses[:, f, 3] = 1.0  # identity orientation: a valid quaternion, never NaN downstream

@@ -46,8 +46,8 @@ def _check_rgb(rgb: np.ndarray, name: str = "rgb") -> np.ndarray:
         raise ValueError(f"{name} must be an RGB image [H,W,3], got shape {rgb.shape}")
     if rgb.dtype != np.uint8:
         raise ValueError(
-            f"{name} must be uint8 (0..255), got {rgb.dtype}; convert it first, e.g. "
-            f"(img * 255).astype(np.uint8) for float images in [0,1]"
+            f"{name} must be uint8 (0..255), got {rgb.dtype}; convert it first, e.g. (img * "
+            "255).astype(np.uint8) for float images in [0,1]"
         )
     return np.ascontiguousarray(
         rgb
@@ -57,9 +57,10 @@ def _check_rgb(rgb: np.ndarray, name: str = "rgb") -> np.ndarray:
 def _check_same_size(rgb: np.ndarray, depth: np.ndarray) -> None:
     if depth.shape[:2] != rgb.shape[:2]:
         raise ValueError(
-            f"color {rgb.shape[1]}x{rgb.shape[0]} and depth {depth.shape[1]}x{depth.shape[0]} differ "
-            f"in size: segmentation needs depth aligned to color (e.g. the realsense2_camera topic "
-            f"aligned_depth_to_color, or rs.align(rs.stream.color) when recording)"
+            f"color {rgb.shape[1]}x{rgb.shape[0]} and depth {depth.shape[1]}x{depth.shape[0]} "
+            "differ in size: segmentation needs depth aligned to color (e.g. the "
+            "realsense2_camera topic aligned_depth_to_color, or rs.align(rs.stream.color) when "
+            "recording)"
         )
 
 
@@ -79,9 +80,10 @@ def hs_histogram(
     usable = mask & (hsv[..., 1] >= min_saturation) & (hsv[..., 2] >= min_value)
     if not usable.any():
         raise ValueError(
-            f"the reference region has no colored pixels ({int(mask.sum())} pixels selected, none with "
-            f"saturation >= {min_saturation} and value >= {min_value}): pick a region of interest inside "
-            f"the object, whose color must be saturated enough to separate it from the scene"
+            f"the reference region has no colored pixels ({int(mask.sum())} pixels selected, none "
+            f"with saturation >= {min_saturation} and value >= {min_value}): pick a region of "
+            "interest inside the object, whose color must be saturated enough to separate it from "
+            "the scene"
         )
     hist = cv2.calcHist(
         [hsv], [0, 1], usable.astype(np.uint8), list(bins), [*HUE_RANGE, *SAT_RANGE]
@@ -154,8 +156,8 @@ def check_intrinsics(intrinsics) -> np.ndarray:
     K = np.asarray(intrinsics, np.float64)
     if K.shape != (3, 3) or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise ValueError(
-            f"intrinsics must be a 3x3 camera matrix [[fx,0,cx],[0,fy,cy],[0,0,1]] with "
-            f"fx, fy > 0, got {K.tolist() if K.size <= 9 else K.shape}"
+            "intrinsics must be a 3x3 camera matrix [[fx,0,cx],[0,fy,cy],[0,0,1]] with fx, fy > "
+            f"0, got {K.tolist() if K.size <= 9 else K.shape}"
         )
     return K
 
@@ -175,8 +177,8 @@ def depth_mask(
         raise ValueError(f"depth must be a single-channel image [H,W], got shape {depth.shape}")
     if not depth_scale or depth_scale <= 0:
         raise ValueError(
-            f"depth_scale must be the metres per depth unit (> 0, e.g. 0.001 for "
-            f"millimetres), got {depth_scale!r}"
+            "depth_scale must be the metres per depth unit (> 0, e.g. 0.001 for millimetres), got "
+            f"{depth_scale!r}"
         )
     if depth_range is None and box_m is None:
         return depth > 0
@@ -201,7 +203,9 @@ def depth_mask(
 
 
 def roi_mask(shape: tuple[int, int], roi: Sequence[int]) -> np.ndarray:
-    """``[H,W] bool`` of the rectangle ``roi = (x, y, w, h)`` (pixels); checks it lies in the image."""
+    """``[H,W] bool`` of the rectangle ``roi = (x, y, w, h)`` (pixels); checks it lies in the
+    image.
+    """
     try:
         x, y, w, h = (int(v) for v in roi)
     except (TypeError, ValueError):
@@ -209,8 +213,8 @@ def roi_mask(shape: tuple[int, int], roi: Sequence[int]) -> np.ndarray:
     H, W = shape
     if w <= 0 or h <= 0 or x < 0 or y < 0 or x + w > W or y + h > H:
         raise ValueError(
-            f"roi (x={x}, y={y}, w={w}, h={h}) must be a non-empty rectangle inside the "
-            f"{W}x{H} image"
+            f"roi (x={x}, y={y}, w={w}, h={h}) must be a non-empty rectangle inside the {W}x{H} "
+            "image"
         )
     mask = np.zeros(shape, bool)
     mask[y : y + h, x : x + w] = True
@@ -256,7 +260,9 @@ class Segmenter:
         intrinsics=None,
         **params,
     ) -> Segmenter:
-        """Reference histogram from the pixels of ``rgb`` under ``mask`` (an image of the object)."""
+        """Reference histogram from the pixels of ``rgb`` under ``mask`` (an image of the
+        object).
+        """
         min_s = params.get("min_saturation", cls.min_saturation)
         min_v = params.get("min_value", cls.min_value)
         hist = hs_histogram(rgb, mask, bins, min_saturation=min_s, min_value=min_v)
@@ -315,8 +321,8 @@ class Segmenter:
         near = (dh <= hue_tol_deg) & (np.abs(hsv[..., 1] - int(c_hsv[1])) <= sat_tol)
         if near.sum() < 10:
             raise ValueError(
-                f"no pixels of the frame are near the object color {tuple(c.round())} "
-                f"(hue {2 * int(c_hsv[0])} deg): is the object in view? else give a --roi"
+                f"no pixels of the frame are near the object color {tuple(c.round())} (hue "
+                f"{2 * int(c_hsv[0])} deg): is the object in view? else give a --roi"
             )
         return cls.from_sample(rgb, near, **kwargs)
 

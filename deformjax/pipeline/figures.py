@@ -290,7 +290,9 @@ def plot_correspondence(
 
 
 def plot_training_curves(path, histories: Mapping[str, Mapping[str, Sequence[float]]]) -> str:
-    """Figure 4.7: training and validation MSE (m^2/s^2, log scale) per epoch, one panel per model."""
+    """Figure 4.7: training and validation MSE (m^2/s^2, log scale) per epoch, one panel per
+    model.
+    """
     models = list(histories)
     fig = Figure(figsize=(5 * len(models), 3.6))
     for i, model in enumerate(models):

@@ -551,7 +551,9 @@ def load_dataset(result: StageResult):
 
 
 def _augmented_graph_figure(ctx: Context, obj: str, frame_ids) -> tuple[dict, dict]:
-    """Figure 4.6: the graph of trajectory 1 with its 3 contact nodes and contact edges (Sec. 4.1)."""
+    """Figure 4.6: the graph of trajectory 1 with its 3 contact nodes and contact edges (Sec.
+    4.1).
+    """
     G = require("deformjax.dynamics.graph", "dataset", "dynamics")
     ds = load_dataset(dataset(ctx, obj))
     traj = ds.trajectories[0]
