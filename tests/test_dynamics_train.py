@@ -219,6 +219,7 @@ _SHARDED = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_four_cpu_devices_give_the_loss_of_one():
     env = dict(
         os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu"
@@ -264,6 +265,7 @@ def test_standard_normalisation_is_refitted_on_the_training_split_and_saved(data
         TrainConfig(normalisation="z")
 
 
+@pytest.mark.slow
 def test_init_from_starts_at_the_source_parameters_and_keeps_its_normalisation(
     dataset, uninterrupted, tmp_path
 ):
@@ -402,6 +404,7 @@ def test_multi_step_loss_feeds_back_predicted_state(dataset, monkeypatch):
     np.testing.assert_allclose(float(mse), expected, rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_train_chunk_skips_inactive_steps_and_matches_plain_adam(dataset):
     """The jitted chunk (a lax.scan whose inactive steps leave params and Adam state alone, via a
     conditional) equals plain optax Adam over the active steps."""
@@ -438,6 +441,7 @@ def test_train_chunk_skips_inactive_steps_and_matches_plain_adam(dataset):
     assert np.all(np.isfinite(np.asarray(losses)))
 
 
+@pytest.mark.slow
 def test_select_by_validation_horizon_keeps_the_epoch_with_the_longest_rollout(
     dataset, tmp_path, monkeypatch
 ):
