@@ -15,6 +15,7 @@ from types import SimpleNamespace
 import cv2
 import numpy as np
 import pytest
+from synthetic_files import cloud_only_trajectory
 from test_perception_track_video import OBJECT_RGB, side_view_video
 
 from deformjax import io
@@ -48,27 +49,7 @@ def _err(capsys) -> str:
 
 def _synthetic_file(path: Path, T: int = 3, N: int = 64) -> Path:
     """A synthetic trajectory saved without images (only its stored surface cloud)."""
-    from deformjax import sim
-
-    rng = np.random.default_rng(0)
-    cloud = rng.normal([0.0, 0.0, 0.45], 0.02, (T, N, 3)).astype(np.float32)
-    tips = np.zeros((T, 3, 7), np.float32)
-    tips[..., 3] = 1.0
-    traj = sim.Trajectory(
-        object_name="small_sponge",
-        seed=0,
-        dt=1 / 30,
-        depth_scale=0.001,
-        intrinsics=np.eye(3),
-        particles=cloud,
-        fingertips=tips,
-        contact=np.zeros((T, 3), bool),
-        joints=np.zeros((T, 4), np.float32),
-        frame_ids=np.arange(T, dtype=np.int32),
-        cloud=cloud,
-        cloud_mask=np.ones((T, N), bool),
-    )
-    return sim.save_trajectory(path, traj, previews=0)
+    return cloud_only_trajectory(path, "small_sponge", T, N)
 
 
 def _write_frames(folder: Path, ext: str = ".jpg") -> np.ndarray:

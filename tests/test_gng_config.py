@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from synthetic_files import cloud_only_trajectory
 
 from deformjax import gng
 from deformjax.gng.config import METHOD_FIELDS, OBJECTS
@@ -214,27 +215,7 @@ class _Tracked(Exception):
 
 def _towel_file(path, T=3, N=64):
     """A synthetic towel trajectory saved without images (only its stored surface cloud)."""
-    from deformjax import sim
-
-    rng = np.random.default_rng(0)
-    cloud = rng.normal([0.0, 0.0, 0.45], 0.02, (T, N, 3)).astype(np.float32)
-    tips = np.zeros((T, 3, 7), np.float32)
-    tips[..., 3] = 1.0
-    traj = sim.Trajectory(
-        object_name="towel",
-        seed=0,
-        dt=1 / 30,
-        depth_scale=0.001,
-        intrinsics=np.eye(3),
-        particles=cloud,
-        fingertips=tips,
-        contact=np.zeros((T, 3), bool),
-        joints=np.zeros((T, 4), np.float32),
-        frame_ids=np.arange(T, dtype=np.int32),
-        cloud=cloud,
-        cloud_mask=np.ones((T, N), bool),
-    )
-    return sim.save_trajectory(path, traj, previews=0)
+    return cloud_only_trajectory(path, "towel", T, N)
 
 
 @pytest.mark.parametrize(
