@@ -236,3 +236,21 @@ def test_silhouette_points_are_mask_pixels(scene):
     assert ok.all()
     u, v = pts[:, 0].astype(int), pts[:, 1].astype(int)
     assert truth[v, u].all()
+
+
+def test_small_enclosed_holes_are_filled_and_open_notches_and_large_holes_are_kept():
+    """A specular highlight (a small hole enclosed by the object) becomes object; a notch open to
+    the background and a hole larger than ``max_fraction`` of the object stay background."""
+    from deformjax.perception.segmentation import fill_small_holes
+
+    m = np.zeros((50, 60), bool)
+    m[10:40, 10:50] = True
+    m[20:25, 20:25] = False  # enclosed, 25 px of 1200
+    m[30:40, 45:50] = False  # open to the background on the right
+    out = fill_small_holes(m, 0.25)
+    assert out[20:25, 20:25].all() and not out[30:40, 45:50].any()
+    assert out.sum() - m.sum() == 25
+    ring = np.zeros((50, 60), bool)
+    ring[10:40, 10:50] = True
+    ring[12:38, 12:48] = False  # a hole far larger than the ring itself
+    np.testing.assert_array_equal(fill_small_holes(ring, 0.25), ring)

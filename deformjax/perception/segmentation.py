@@ -133,6 +133,20 @@ def color_mask(
     return binary > 0
 
 
+def fill_small_holes(binary: np.ndarray, max_fraction: float) -> np.ndarray:
+    """``binary`` with its holes (4-connected regions of False not touching the image border)
+    smaller than ``max_fraction`` of its True area set to True."""
+    n, labels, stats, _ = cv2.connectedComponentsWithStats((~binary).astype(np.uint8), 4)
+    if n <= 1:
+        return binary
+    x, y, w, h, area = (stats[:, k] for k in range(5))
+    H, W = binary.shape
+    inner = (x > 0) & (y > 0) & (x + w < W) & (y + h < H)
+    small = inner & (area < max_fraction * max(int(binary.sum()), 1))
+    small[0] = False  # label 0 is the mask itself
+    return binary | small[labels]
+
+
 def remove_small_components(binary: np.ndarray, min_area_px: int) -> np.ndarray:
     """Zero the 8-connected components of ``binary`` with fewer than ``min_area_px`` pixels."""
     n, labels, stats, _ = cv2.connectedComponentsWithStats(binary.astype(np.uint8), connectivity=8)
@@ -230,7 +244,7 @@ class Segmenter:
     Build it with :meth:`from_roi`, :meth:`from_sample` or :meth:`from_color`; call it on frames.
     Fields: the reference ``histogram``; the crop volume (``depth_range`` m, ``box_m``,
     ``depth_scale``, ``intrinsics``); the color-mask parameters (see :func:`color_mask`);
-    ``keep_missing_depth`` (see :meth:`__call__`).
+    ``keep_missing_depth`` and ``max_hole_fraction`` (see :meth:`__call__`).
     """
 
     histogram: np.ndarray
@@ -245,6 +259,7 @@ class Segmenter:
     min_value: int = 40
     min_area_px: int = 0
     keep_missing_depth: bool = True
+    max_hole_fraction: float = 0.25
 
     # --- construction -------------------------------------------------------------------------
     @classmethod
@@ -352,7 +367,11 @@ class Segmenter:
         With ``keep_missing_depth`` (default) pixels without a depth measurement (0) are judged
         by color alone: no measurement is no evidence against the object, and deprojection drops
         them anyway (:func:`~deformjax.perception.cloud.point_cloud`), so the cloud is the same;
-        only the 2-D mask keeps the object's full silhouette."""
+        only the 2-D mask keeps the object's full silhouette.
+
+        Holes enclosed by the mask and smaller than ``max_hole_fraction`` of its area are filled
+        (beyond the thesis): a specular highlight has lost the object's hue, so back-projection
+        drops it although depth sees the object there. 0 turns this off."""
         rgb = _check_rgb(rgb)
         mask = self.color(rgb)
         if depth is not None:
@@ -362,6 +381,8 @@ class Segmenter:
             if self.keep_missing_depth:
                 inside |= depth == 0
             mask &= inside
+        if self.max_hole_fraction > 0:
+            mask = fill_small_holes(mask, self.max_hole_fraction)
         return mask
 
 
