@@ -1,21 +1,31 @@
-"""Track files: the hand-off between tracking (``deformjax track``) and dynamics.
+"""Track files: the hand-off between tracking (``deformjax track``, ``track-video``) and dynamics.
 
 One ``.npz`` per trajectory (npz: plain NumPy, no extra dependency, readable anywhere; the
-arrays are small once frames are reduced to graphs). Keys, all in the camera frame, SI units:
+arrays are small once frames are reduced to graphs). Keys, all in one frame and one unit:
 
-=================  ==============  ====================================================
-key                shape / dtype   meaning
-=================  ==============  ====================================================
-``positions``      [T,M,D] f32     node positions (m for D=3, pixels for D=2)
-``node_mask``      [T,M] bool      which of the M fixed slots hold a node
-``adjacency``      [T,M,M] bool    GNG edges (symmetric, no self loops)
-``qe``             [T] f32         quantization error (Eq. 3.1) of each frame's graph
-``iterations``     [T] i32         ADAPTATION iterations spent on each frame
-``fingertips``     [T,3,7] f32     fingertip marker poses: position + quaternion (w,x,y,z)
-``fingertip_valid``[T,3] bool      where the marker was actually observed (else filled)
-``dt``             () f64          frame period in seconds
-``method``         () str          "gng", "cgng" or "bcgng"
-=================  ==============  ====================================================
+====================  ==============  ====================================================
+key                   shape / dtype   meaning
+====================  ==============  ====================================================
+``positions``         [T,M,D] f32     node positions (D = 3: camera frame; D = 2: image)
+``node_mask``         [T,M] bool      which of the M fixed slots hold a node
+``adjacency``         [T,M,M] bool    GNG edges (symmetric, no self loops)
+``qe``                [T] f32         quantization error (Eq. 3.1) of each frame's graph
+``iterations``        [T] i32         ADAPTATION iterations spent on each frame
+``fingertips``        [T,C,7] f32     C contact nodes: marker poses, position + quaternion
+                      or [T,C,2]      (w,x,y,z), for D = 3; or, for D = 2, contact points
+                                      (the pusher's centre, in the positions' units)
+``fingertip_valid``   [T,C] bool      where the contact node was actually observed (else filled)
+``dt``                () f64          frame period in seconds
+``method``            () str          "gng", "cgng" or "bcgng"
+``units``             () str          "m" or "px": the unit of positions, fingertip positions
+                                      and contact_radius
+``contact_radius``    () f64          optional: the contact region's radius in ``units``
+                                      (required to build a dataset from a "px" file)
+====================  ==============  ====================================================
+
+Files written before ``units`` existed load unchanged: a D = 3 file is in metres; a D = 2 file
+is read in the unit its ``extra__units`` names (``track-video`` wrote "pixels"), and one with
+neither is refused (its unit cannot be guessed, and mixing pixels with metres would be silent).
 
 Extra keys (ground truth, per-frame diagnostics) are kept in ``extra`` and round-trip unchanged.
 """
@@ -42,11 +52,18 @@ _REQUIRED = (
     "dt",
     "method",
 )
+UNITS = ("m", "px")
+_LEGACY_UNITS = {"m": "m", "metres": "m", "meters": "m", "px": "px", "pixels": "px"}
 
 
 @dataclasses.dataclass
 class Tracks:
-    """The graphs of one tracked trajectory plus the fingertip poses (see the module docstring)."""
+    """The graphs of one tracked trajectory plus its contact nodes (see the module docstring).
+
+    units: ``"m"`` or ``"px"``; ``None`` reads an older in-memory track: metres for D = 3, the
+    unit named by ``extra["units"]`` for D = 2 (moved out of ``extra``), else unknown (``None``:
+    such a track cannot build a dataset). contact_radius: optional, in ``units``.
+    """
 
     positions: np.ndarray
     node_mask: np.ndarray
@@ -58,26 +75,34 @@ class Tracks:
     dt: float
     method: str
     extra: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+    units: str | None = None
+    contact_radius: float | None = None
 
     def __post_init__(self):
         self.positions = np.asarray(self.positions, np.float32)
         if self.positions.ndim != 3:
             raise ValueError(f"positions must be [T,M,D], got shape {self.positions.shape}")
-        T, M, _ = self.positions.shape
+        T, M, D = self.positions.shape
+        tips = np.asarray(self.fingertips)
+        if tips.ndim != 3 or tips.shape[0] != T or tips.shape[2] not in {7, D}:
+            raise ValueError(
+                f"fingertips must have shape (T, C, 7) (poses) or (T, C, {D}) (contact points) "
+                f"for positions {self.positions.shape}, got {tips.shape}"
+            )
+        C = tips.shape[1]
         checks = {
             "node_mask": (T, M),
             "adjacency": (T, M, M),
             "qe": (T,),
             "iterations": (T,),
-            "fingertips": (T, 3, 7),
-            "fingertip_valid": (T, 3),
+            "fingertip_valid": (T, C),
         }
         for name, shape in checks.items():
             value = np.asarray(getattr(self, name))
             if value.shape != shape:
                 raise ValueError(
-                    f"{name} must have shape {shape} for positions {self.positions.shape}, "
-                    f"got {value.shape}"
+                    f"{name} must have shape {shape} for positions {self.positions.shape} and "
+                    f"fingertips {tips.shape}, got {value.shape}"
                 )
         self.node_mask = np.asarray(self.node_mask, bool)
         self.adjacency = np.asarray(self.adjacency, bool)
@@ -87,10 +112,39 @@ class Tracks:
         self.fingertip_valid = np.asarray(self.fingertip_valid, bool)
         self.dt = float(self.dt)
         self.method = str(self.method)
+        self.extra = dict(self.extra)
+        if "units" in self.extra:  # where the unit was written before the key existed
+            legacy = str(self.extra.pop("units"))
+            if _LEGACY_UNITS.get(legacy, legacy) not in UNITS:
+                raise ValueError(f"extra['units'] is {legacy!r}; the units are one of {UNITS}")
+            if self.units is not None and self.units != _LEGACY_UNITS[legacy]:
+                raise ValueError(f"units={self.units!r} but extra['units'] says {legacy!r}")
+            self.units = _LEGACY_UNITS[legacy]
+        if self.units is None and D == 3:
+            self.units = "m"
+        if self.units is not None:
+            self.units = str(self.units)
+            if self.units not in UNITS:
+                raise ValueError(f"units must be one of {UNITS}, got {self.units!r}")
+        if self.contact_radius is not None:
+            r = float(self.contact_radius)
+            if not np.isfinite(r) or r <= 0:
+                raise ValueError(f"contact_radius must be a positive length in units, got {r}")
+            self.contact_radius = r
 
     @property
     def num_frames(self) -> int:
         return self.positions.shape[0]
+
+    @property
+    def dim(self) -> int:
+        """The point dimension D."""
+        return self.positions.shape[2]
+
+    @property
+    def num_contact(self) -> int:
+        """C, the contact nodes (fingertips or pusher points)."""
+        return self.fingertips.shape[1]
 
 
 def save_tracks(path: str | os.PathLike, tracks: Tracks) -> None:
@@ -100,6 +154,10 @@ def save_tracks(path: str | os.PathLike, tracks: Tracks) -> None:
     arrays: dict[str, Any] = {k: getattr(tracks, k) for k in _REQUIRED}
     arrays["dt"] = np.float64(tracks.dt)
     arrays["method"] = np.array(tracks.method)
+    if tracks.units is not None:
+        arrays["units"] = np.array(tracks.units)
+    if tracks.contact_radius is not None:
+        arrays["contact_radius"] = np.float64(tracks.contact_radius)
     clash = set(tracks.extra) & set(arrays)
     if clash:
         raise ValueError(f"extra keys {sorted(clash)} clash with the required track keys")
@@ -124,4 +182,18 @@ def load_tracks(path: str | os.PathLike) -> Tracks:
     if missing:
         raise ValueError(f"track file {path!r} lacks the keys {missing} (has {sorted(contents)})")
     extra = {k[len("extra__") :]: v for k, v in contents.items() if k.startswith("extra__")}
-    return Tracks(**{k: contents[k] for k in _REQUIRED}, extra=extra)
+    units = str(contents["units"]) if "units" in contents else None
+    radius = float(contents["contact_radius"]) if "contact_radius" in contents else None
+    try:
+        tracks = Tracks(
+            **{k: contents[k] for k in _REQUIRED}, extra=extra, units=units, contact_radius=radius
+        )
+    except ValueError as err:
+        raise ValueError(f"track file {path!r}: {err}") from None
+    if tracks.units is None:
+        raise ValueError(
+            f"track file {path!r} holds {tracks.dim}-D positions but no 'units' key: its unit "
+            f"(pixels or metres) cannot be guessed; rewrite it with units='px' or 'm' "
+            f"(deformjax.tracks.Tracks(..., units=...), save_tracks)"
+        )
+    return tracks

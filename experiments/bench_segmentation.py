@@ -104,6 +104,89 @@ def label_agreement(rec: real.RealRecording, masks: list[np.ndarray]) -> dict:
     }
 
 
+def edge_strength(rgb: np.ndarray) -> np.ndarray:
+    """``float32 [H, W]``: colour gradient magnitude (Sobel on each channel of the image blurred
+    with sigma 1 px, summed in quadrature)."""
+    f = cv2.GaussianBlur(rgb.astype(np.float32), (0, 0), 1.0)
+    gx = cv2.Sobel(f, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(f, cv2.CV_32F, 0, 1, ksize=3)
+    return np.sqrt((gx * gx + gy * gy).sum(axis=-1))
+
+
+def snap_labels_to_edges(
+    rec: real.RealRecording, t: int, rgb: np.ndarray, reach_px: float = 12.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Frame ``t``'s label polygon with each point moved along the polygon's outward normal
+    (within ``reach_px``) to the strongest colour edge of the image: ``(snapped [P, 2], offset_px
+    [P] (positive: the edge lies outside the label point), moved [P] bool)``. Points within the
+    fingertip's reach keep their place (the ball's own edge is stronger than the object's)."""
+    poly = real.label_polygon(rec, t)
+    tangent = np.roll(poly, -1, axis=0) - np.roll(poly, 1, axis=0)
+    normal = np.stack([tangent[:, 1], -tangent[:, 0]], axis=1)
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True) + 1e-12
+    contour = poly.astype(np.float32).reshape(-1, 1, 2)
+    inward = np.array(
+        [
+            cv2.pointPolygonTest(contour, (float(x), float(y)), False) >= 0
+            for x, y in poly + 2.0 * normal
+        ]
+    )
+    normal[inward] *= -1.0
+    offsets = np.arange(-reach_px, reach_px + 1e-9, 0.5)
+    along = poly[:, None, :] + offsets[None, :, None] * normal[:, None, :]
+    strength = cv2.remap(
+        edge_strength(rgb),
+        along[..., 0].astype(np.float32),
+        along[..., 1].astype(np.float32),
+        cv2.INTER_LINEAR,
+    )
+    best = offsets[np.argmax(strength, axis=1)]
+    moved = np.ones(len(poly), bool)
+    if rec.finger_xy_px is not None:
+        fx, fy = rec.finger_xy_px[t]
+        near = np.hypot(poly[:, 0] - fx, poly[:, 1] - fy) < rec.finger_radius_px + reach_px + 4
+        moved &= ~near
+    best = np.where(moved, best, 0.0)
+    return poly + best[:, None] * normal, best, moved
+
+
+def label_edge_bound(rec: real.RealRecording, frames: list[np.ndarray], masks) -> dict:
+    """The labels' own placement against the image, independent of any segmentation.
+
+    Each label point is moved to the strongest colour edge along the polygon's normal
+    (:func:`snap_labels_to_edges`); per scored frame the IoU between the label polygon and the
+    edge-snapped polygon (both fingertip disc removed) is what the labels' placement alone costs
+    a silhouette that follows the image's edges (the 47-point chords are the same in both). The
+    mask's IoU against the edge-snapped polygon is printed beside its IoU against the labels.
+    """
+    offsets, bound, mask_vs_snapped = [], [], []
+    for t, rgb in enumerate(frames):
+        poly = real.label_polygon(rec, t)
+        if not real.polygon_is_simple(poly):
+            continue
+        snapped, off, moved = snap_labels_to_edges(rec, t, rgb)
+        if not real.polygon_is_simple(snapped):
+            continue
+        offsets.append(off[moved])
+        disc = None
+        if rec.finger_xy_px is not None:
+            disc = (*rec.finger_xy_px[t], rec.finger_radius_px)
+        label = real.polygon_mask(poly, rec.shape, exclude_disc=disc)
+        edge = real.polygon_mask(snapped, rec.shape, exclude_disc=disc)
+        bound.append(iou(label, edge))
+        mask_vs_snapped.append(iou(masks[t], edge))
+    d = np.concatenate(offsets)
+    return {
+        "label_to_edge_offset_median_px": round(float(np.median(d)), 2),
+        "label_to_edge_abs_offset_p90_px": round(float(np.percentile(np.abs(d), 90)), 2),
+        "labels_vs_edge_snapped_labels_iou_median": round(float(np.median(bound)), 4),
+        "labels_vs_edge_snapped_labels_iou_min": round(float(np.min(bound)), 4),
+        "mask_vs_edge_snapped_labels_iou_median": round(float(np.median(mask_vs_snapped)), 4),
+        "mask_vs_edge_snapped_labels_iou_min": round(float(np.min(mask_vs_snapped)), 4),
+        "edge_snapped_frames": len(bound),
+    }
+
+
 def run_method(
     make, frames: list[np.ndarray], truths: list, warmup: int
 ) -> tuple[dict, list[np.ndarray]]:
@@ -207,6 +290,7 @@ def main() -> None:
             gc["cpu_ratio_to_hsv"] = round(gc["cpu_ms"] / max(hsv["cpu_ms"], 1e-3), 2)
             if labelled and s == (1.0, 1.0):
                 gc.update(label_agreement(rec, masks))
+                gc.update(label_edge_bound(rec, frames, masks))
             entry[key] = {"grabcut": gc, "hsv": hsv}
             if args.png is not None and name == "sponge_shortside" and s == (1.0, 1.0):
                 ids = [t for t in (0, 50, T - 1) if t < T]

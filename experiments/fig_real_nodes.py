@@ -25,8 +25,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
+
+from deformjax.gng.plot import plot_graph_frame
 
 ROWS = (("bcgng", "BC-GNG (thesis)"), ("bcgng_flow", "flow-guided BC-GNG"))
 
@@ -75,15 +76,19 @@ def draw(path: Path, title: str, frames: dict, tracks: dict, K=None, labels=None
         pos, mask, adj = uv[m], tracks[m]["node_mask"], tracks[m]["adjacency"]
         for c, t in enumerate(ids):
             ax = axes[r, c]
-            ax.imshow(frames["rgb"][c][y0:y1, x0:x1], extent=(x0, x1, y1, y0))
-            a, b = np.nonzero(np.triu(adj[t] & mask[t][:, None] & mask[t][None], 1))
-            ax.add_collection(
-                LineCollection(
-                    np.stack([pos[t][a], pos[t][b]], 1), colors="white", lw=0.4, alpha=0.5
-                )
+            plot_graph_frame(
+                ax,
+                pos[t],
+                mask[t],
+                adj[t],
+                node_colors=colours,
+                image=frames["rgb"][c][y0:y1, x0:x1],
+                image_extent=(x0, x1, y1, y0),
+                node_size=18,
+                edge_color="white",
+                edge_width=0.4,
+                edge_alpha=0.5,
             )
-            on = mask[t]
-            ax.scatter(*pos[t][on].T, s=18, c=colours[on], edgecolors="black", linewidths=0.3)
             ax.set_xlim(x0, x1)
             ax.set_ylim(y1, y0)
             ax.set_xticks([])

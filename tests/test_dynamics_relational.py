@@ -12,7 +12,7 @@ from deformjax import dynamics
 from deformjax.dynamics import data as D
 from deformjax.dynamics import graph as G
 from deformjax.dynamics import models, relational
-from deformjax.dynamics.rollouts import LabelVelocity, _with_static, rollout_trajectory
+from deformjax.dynamics.rollouts import LabelVelocity, rollout_trajectory
 
 CFG = G.GraphConfig()
 MODEL = models.ModelConfig.small("relational")
@@ -35,7 +35,7 @@ def params():
 def _normalised(traj, t, shift=(0.0, 0.0, 0.0)):
     """The graph of frame t with every position shifted by ``shift`` (m), normalised with a
     z-score that does not depend on the shift (positions scaled, not centred, by 2 cm)."""
-    g = G.observed_graph(traj._replace(positions=traj.positions + np.float32(shift)), t, CFG)
+    g = G.observed_graph(traj.replace(positions=traj.positions + np.float32(shift)), t, CFG)
     F = g.nodes.shape[1]
     norm = G.Normalisation(
         np.zeros(F, np.float32), np.r_[np.full(3, 0.02), np.full(F - 3, 0.003)].astype(np.float32),
@@ -109,7 +109,7 @@ def test_padding_changes_nothing(traj, params):
 def test_finite_differences_integrate_back_exactly(traj):
     # Eq. 4.2 with the labels reproduces the positions: the cheating-model rollout, free-running
     pos, rmse = rollout_trajectory(
-        LabelVelocity(), jnp.asarray(traj.velocities), _with_static(traj), M, CFG, 40
+        LabelVelocity(), jnp.asarray(traj.velocities), traj, 40
     )
     both = traj.node_mask[1:, :M] & traj.node_mask[:-1, :M]
     step = traj.positions[:-1, :M] + traj.dt_s * traj.velocities[1:, :M]
@@ -120,16 +120,14 @@ def test_finite_differences_integrate_back_exactly(traj):
 
 
 def test_noise_is_a_random_walk_with_consistent_positions(traj):
-    stacked = G.stack_trajectories([traj])._replace(num_object=np.zeros(1, np.int32))
+    stacked = G.stack_trajectories([traj])
     sigma, t, H1 = 2e-3, 20, CFG.history + 1
-    clean, y0, m0 = relational.noisy_sample(
-        stacked, 0, t, jax.random.key(0), 0.0, CFG, M, "velocity"
-    )
-    ref = G.observed_graph(traj._replace(num_object=M), t, CFG)
+    clean, y0, m0 = relational.noisy_sample(stacked, 0, t, jax.random.key(0), 0.0, "velocity")
+    ref = G.observed_graph(traj, t, CFG)
     np.testing.assert_array_equal(clean.nodes, ref.nodes)
     keys = jax.random.split(jax.random.key(1), 1000)
     draw = jax.vmap(
-        lambda k: relational.noisy_sample(stacked, 0, t, k, sigma, CFG, M, "acceleration")
+        lambda k: relational.noisy_sample(stacked, 0, t, k, sigma, "acceleration")
     )
     g, acc, m = draw(keys)
     present = np.flatnonzero(traj.node_mask[t, :M])

@@ -15,7 +15,6 @@ from deformjax.dynamics import models
 from deformjax.dynamics.rollouts import (
     LabelVelocity,
     ModelVelocity,
-    _with_static,
     default_contact_capacity,
     horizon,
     rollout,
@@ -53,7 +52,7 @@ def model():
 def test_cheating_model_reproduces_integrated_labels(trajs):
     traj = trajs[0]
     pos, rmse = rollout_trajectory(
-        LabelVelocity(), traj.velocities, _with_static(traj), M, CFG, 1000
+        LabelVelocity(), traj.velocities, traj, 1000
     )
     v = traj.velocities[1:, :M].astype(np.float64)
     expected = traj.positions[0, :M].astype(np.float64) + traj.dt_s * np.cumsum(v, axis=0)
@@ -71,7 +70,7 @@ def test_cheating_model_reproduces_integrated_labels(trajs):
 
 def test_single_step_uses_a_fresh_observation_every_frame(trajs):
     traj = trajs[1]
-    pos, _ = rollout_trajectory(LabelVelocity(), traj.velocities, _with_static(traj), M, CFG, 1)
+    pos, _ = rollout_trajectory(LabelVelocity(), traj.velocities, traj, 1)
     expected = traj.positions[:-1, :M] + traj.dt_s * traj.velocities[1:, :M]
     np.testing.assert_allclose(np.asarray(pos[1:]), expected, atol=1e-6)
 
@@ -79,18 +78,17 @@ def test_single_step_uses_a_fresh_observation_every_frame(trajs):
 def test_scan_equals_python_loop_of_single_steps(trajs, model):
     traj = trajs[2]
     period = 16  # free-running stretches and fresh observations (frames 0, 16, 32)
-    a = rollout_trajectory(ModelVelocity(MODEL), model, _with_static(traj), M, CFG, period)
-    b = rollout_loop(ModelVelocity(MODEL), model, traj, M, CFG, period)
+    a = rollout_trajectory(ModelVelocity(MODEL), model, traj, period)
+    b = rollout_loop(ModelVelocity(MODEL), model, traj, period)
     np.testing.assert_allclose(np.asarray(a[0]), np.asarray(b[0]), atol=1e-6)
     np.testing.assert_allclose(np.asarray(a[1]), np.asarray(b[1]), atol=1e-7)
 
 
 def test_vmap_over_trajectories_equals_one_at_a_time(trajs, model):
-    stacked = G.stack_trajectories([_with_static(t) for t in trajs])
-    stacked = stacked._replace(num_object=np.zeros(3, np.int32))
-    pos, rmse = rollout_many(ModelVelocity(MODEL), model, stacked, M, CFG, 16)
+    stacked = G.stack_trajectories(trajs)
+    pos, rmse = rollout_many(ModelVelocity(MODEL), model, stacked, 16)
     for i, t in enumerate(trajs):
-        p1, r1 = rollout_trajectory(ModelVelocity(MODEL), model, _with_static(t), M, CFG, 16)
+        p1, r1 = rollout_trajectory(ModelVelocity(MODEL), model, t, 16)
         np.testing.assert_allclose(np.asarray(pos[i]), np.asarray(p1), atol=1e-6)
         np.testing.assert_allclose(np.asarray(rmse[i]), np.asarray(r1), atol=1e-7)
 
@@ -114,17 +112,13 @@ def test_compacted_contacts_equal_all_candidates(trajs, model, capacity):
     """The model sees at most ``capacity`` active contact candidates (the rest dropped) or, in a
     frame with more, all of them: positions equal those of a rollout that always passes all 3M.
     trajs[2] has frames with 0, 1 and 2 active contacts, so capacity 1 takes both branches."""
-    traj = _with_static(trajs[2])
-    full = rollout_trajectory(ModelVelocity(MODEL), model, traj, M, CFG, 16, contact_capacity=3 * M)
-    comp = rollout_trajectory(
-        ModelVelocity(MODEL), model, traj, M, CFG, 16, contact_capacity=capacity
-    )
+    traj = trajs[2]
+    full = rollout_trajectory(ModelVelocity(MODEL), model, traj, 16, contact_capacity=3 * M)
+    comp = rollout_trajectory(ModelVelocity(MODEL), model, traj, 16, contact_capacity=capacity)
     np.testing.assert_allclose(np.asarray(comp[0]), np.asarray(full[0]), atol=1e-6)
     np.testing.assert_allclose(np.asarray(comp[1]), np.asarray(full[1]), atol=1e-7)
-    stacked = G.stack_trajectories([_with_static(t) for t in trajs])._replace(
-        num_object=np.zeros(3, np.int32)
-    )
-    many = rollout_many(ModelVelocity(MODEL), model, stacked, M, CFG, 16, contact_capacity=capacity)
+    stacked = G.stack_trajectories(trajs)
+    many = rollout_many(ModelVelocity(MODEL), model, stacked, 16, contact_capacity=capacity)
     np.testing.assert_allclose(np.asarray(many[0][2]), np.asarray(full[0]), atol=1e-6)
 
 

@@ -8,7 +8,7 @@ import pytest
 from deformjax.dynamics import data as D
 from deformjax.dynamics import graph as G
 from deformjax.dynamics import scoring
-from deformjax.dynamics.rollouts import _with_static, rollout_trajectory
+from deformjax.dynamics.rollouts import rollout_trajectory
 
 CFG = G.GraphConfig()
 M = 12
@@ -41,7 +41,7 @@ def test_segment_starts_follow_the_rollout():
 
 @pytest.mark.parametrize("period", [7, 60])
 def test_v0_equals_a_zero_velocity_rollout(traj, period):
-    pos, rmse = rollout_trajectory(ZeroVelocity(), None, _with_static(traj), M, CFG, period)
+    pos, rmse = rollout_trajectory(ZeroVelocity(), None, traj, period)
     obs = traj.positions[:, :M]
     still = obs[scoring.segment_starts(len(obs), period)]
     np.testing.assert_allclose(still, pos, atol=1e-7)  # Eq. 4.2 with v = 0 adds exact zeros
@@ -83,7 +83,8 @@ def test_contact_frames():
     pos = np.concatenate([nodes, tips], axis=1)
     tr = G.Trajectory(
         pos, np.zeros_like(pos), np.ones((T, 7), bool), np.zeros((T, 1), np.int32),
-        np.zeros((T, 1), np.int32), np.zeros((T, 1), bool), np.int32(4), np.float32(1 / 30),
+        np.zeros((T, 1), np.int32), np.zeros((T, 1), bool), np.float32(1 / 30),
+        G.GraphLayout(num_object=4, num_contact=3),
     )  # fmt: skip
     c = scoring.contact_frames(tr, CFG)
     # the 9-frame Savitzky-Golay window sees fingertip 0's jumps in and out 4 frames early/late

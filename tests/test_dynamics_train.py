@@ -201,7 +201,7 @@ _SHARDED = textwrap.dedent("""
     cfg = T.TrainConfig(batch_size=4)
     st = T._init_state(mc, cfg)
     norm = type(ds.normalisation)(*[jax.numpy.asarray(x) for x in ds.normalisation])
-    chunk = T.make_train_chunk(mc, cfg, ds.graph_cfg, 10, ds.dt_s)
+    chunk = T.make_train_chunk(mc, cfg, ds.layout, ds.dt_s)
     idx = np.arange(8).reshape(2, 4)
     out = {}
     for groups in (1, 4):
@@ -331,7 +331,7 @@ def test_multi_step_loss_feeds_back_predicted_state(dataset, monkeypatch):
     batch = jax.tree.map(lambda a: a[0], _gather(dataset, np.array([[i]]), 1, k=2))
     mse, _, cnt = jax.jit(
         lambda p, n, b: loss_terms(
-            MODEL, p, n, b, gcfg=dataset.graph_cfg, num_object=M, multi_step=2, dt_s=dataset.dt_s
+            MODEL, p, n, b, layout=dataset.layout, multi_step=2, dt_s=dataset.dt_s
         )
     )(params, norm, batch)
     seen = []  # the graphs the model is applied to, one group run eagerly (concrete arrays)
@@ -347,8 +347,7 @@ def test_multi_step_loss_feeds_back_predicted_state(dataset, monkeypatch):
         group.graphs,
         group.targets,
         group.target_mask,
-        dataset.graph_cfg,
-        M,
+        dataset.layout,
         dataset.dt_s,
     )
     monkeypatch.setattr(models, "apply", apply_)  # the reference below traces the real one
@@ -416,9 +415,7 @@ def test_train_chunk_skips_inactive_steps_and_matches_plain_adam(dataset):
     idx = dataset.indices("train")[:8].reshape(4, 2)
     batches = T._gather(dataset, idx, 1)
     active = np.array([True, False, True, False])
-    chunk = T.make_train_chunk(
-        MODEL, cfg, dataset.graph_cfg, int(dataset.trajectories[0].num_object), 1 / 30
-    )
+    chunk = T.make_train_chunk(MODEL, cfg, dataset.layout, 1 / 30)
     params, opt_state, losses, _ = chunk(
         state["params"],
         state["opt_state"],
@@ -595,7 +592,7 @@ def test_unrolled_graph_takes_contacts_from_predicted_positions(dataset):
     n = int(np.flatnonzero(np.asarray(g0.node_mask[0, :M]))[0])
     pos[0, n] = pos[0, M + 1] + 0.001  # ... but node n, 1 mm from fingertip 1
     hist = np.zeros((1, M + 3, H + 1, 3), np.float32)
-    g = _unrolled_graph(g0, gj, jnp.asarray(pos), jnp.asarray(hist), M, dataset.graph_cfg)
+    g = _unrolled_graph(g0, gj, jnp.asarray(pos), jnp.asarray(hist), dataset.layout)
     s, r, k = (np.asarray(a[0]) for a in (g.senders, g.receivers, g.edge_mask))
     contacts = {(int(a), int(b)) for a, b, m in zip(s, r, k) if m and a >= M}
     assert contacts == {(M + 1, n)}

@@ -20,7 +20,6 @@ from deformjax.dynamics.training import (
     _init_optimizer,
     _noisy,
     _step_settings,
-    _velocity_slice,
     loss_terms,
     make_train_chunk,
 )
@@ -38,7 +37,7 @@ def setup():
     idx = ds.indices("train")[:8].reshape(2, 4)  # [steps, batch]
     batches = jax.tree.map(jnp.asarray, _gather(ds, idx, groups=1))  # on device, as in train
     num_object = int(ds.trajectories[0].num_object)
-    chunk = make_train_chunk(MODEL, CFG, ds.graph_cfg, num_object, ds.dt_s)
+    chunk = make_train_chunk(MODEL, CFG, ds.layout, ds.dt_s)
     params = models.init_params(MODEL, jax.random.key(CFG.seed))
     norm = jax.tree.map(jnp.asarray, ds.normalisation)
     opt_state = _init_optimizer(_step_settings(CFG), params)["opt_state"]
@@ -62,9 +61,9 @@ def setup():
 def test_noise_touches_only_the_object_velocity_history_with_the_asked_std(setup):
     ds, num_object = setup["ds"], setup["num_object"]
     graphs = jax.tree.map(lambda a: a[0, 0], setup["batches"].graphs)  # step 0: [B, N, F]
-    noisy = _noisy(graphs, jax.random.key(0), SIGMA, ds.graph_cfg, num_object)
+    noisy = _noisy(graphs, jax.random.key(0), SIGMA, ds.layout)
     diff = np.asarray(noisy.nodes, np.float64) - np.asarray(graphs.nodes, np.float64)
-    sl = _velocity_slice(ds.graph_cfg)
+    sl = ds.layout.velocities
     inside = np.zeros(diff.shape, bool)
     inside[:, :num_object, sl] = True
     # positions, attributes and fingertip rows: x + 0 is x exactly
@@ -88,7 +87,7 @@ def test_the_training_step_sees_exactly_the_noisy_inputs(setup):
     _, _, losses, _ = setup["run"](epoch=2)
     first = jax.tree.map(lambda a: a[0], setup["batches"])  # step 0: [groups, B, ...]
     key = jax.random.fold_in(jax.random.fold_in(jax.random.key(CFG.seed), 2), 0)
-    kw = dict(gcfg=ds.graph_cfg, num_object=num_object, dt_s=ds.dt_s)
+    kw = dict(layout=ds.layout, dt_s=ds.dt_s)
     noisy, _, _ = loss_terms(MODEL, params, norm, first, key=key, noise_mps=SIGMA, **kw)
     clean, _, _ = loss_terms(MODEL, params, norm, first, **kw)
     # one compiled scan against the same arithmetic called eagerly: float32 sums in another

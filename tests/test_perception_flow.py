@@ -116,12 +116,70 @@ def test_carry_points_lifts_the_pixel_motion_with_depth():
     xyz[~mask] = 0.0
     hole = int(np.argmax(uv[:, 0] * mask))  # the rightmost node
     u, v = np.rint(uv[hole] + [2.0, 0.0]).astype(int)
-    depth1[v - 2 : v + 3, u - 2 : u + 3] = 0
+    r = F.SURFACE_WINDOW_PX // 2 + 1  # the hole covers the whole window the surface is read in
+    depth1[v - r : v + r + 1, u - r : u + r + 1] = 0
     forward = grid_field(lambda x, y: (np.full_like(x, 2.0), np.zeros_like(y)), shape)
     got, reliable = F.carry_points(xyz, mask, adj, forward, None, depth0, depth1, k, 0.001)
     assert reliable.sum() == mask.sum() - 1 and not reliable[hole]
     want = xyz[mask] + [2.0 / 500, 0.0, 0.0]
     np.testing.assert_allclose(got[mask], want, atol=2e-4)  # 1 mm depth steps, rounded pixels
+    old, _ = F.carry_points(xyz, mask, adj, forward, None, depth0, depth1, k, 0.001, lift="pixel")
+    np.testing.assert_allclose(old[mask & reliable], want[reliable[mask]], atol=2e-4)
+    with pytest.raises(ValueError, match="lift"):
+        F.carry_points(xyz, mask, adj, forward, None, depth0, depth1, k, 0.001, lift="median")
+
+
+def noisy_plane_scene(frames, sigma_m=0.001, seed=0):
+    """A static plane 0.5 m from a 500 px camera, seen through a sensor whose depth noise
+    (sigma 1 mm, 0.1 mm units) is new every frame; a graph of 40 nodes on it at sub-pixel
+    positions. Nothing moves, so any predicted motion is the tracker's own."""
+    rng = np.random.default_rng(seed)
+    k = np.array([[500.0, 0, 100], [0, 500.0, 80], [0, 0, 1]])
+    shape = (160, 200)
+    depths = [
+        np.rint((0.5 + sigma_m * rng.standard_normal(shape)) / 1e-4).astype(np.uint16)
+        for _ in range(frames)
+    ]
+    uv = np.column_stack([rng.uniform(40, 160, 40), rng.uniform(30, 130, 40)])
+    xyz = np.column_stack([(uv - [100, 80]) * 0.5 / 500, np.full(40, 0.5)])
+    adj = np.zeros((40, 40), bool)
+    return k, shape, depths, xyz, np.ones(40, bool), adj
+
+
+def test_the_surface_lift_does_not_random_walk_with_depth_noise():
+    """Static scene, zero flow, noisy depth: the pixel lift moves every node by the difference
+    of two noise draws each frame (about sqrt(2) sigma = 1.4 mm, and the nodes' sub-pixel
+    rounding then changes the pixel it reads); the plane fitted over the window averages the
+    noise out, so the nodes stay put over 20 frames."""
+    k, shape, depths, xyz, mask, adj = noisy_plane_scene(21)
+    still = grid_field(lambda x, y: (0.0 * x, 0.0 * y), shape)
+    err = {}
+    for lift in F.LIFTS:
+        x = xyz.copy()
+        for t in range(1, len(depths)):
+            x, _ = F.carry_points(x, mask, adj, still, None, depths[t - 1], depths[t], k, 1e-4,
+                                  lift=lift)
+        err[lift] = float(np.sqrt(np.mean(np.sum((x - xyz) ** 2, -1))))
+    # 49 pixels per window: the plane's noise is about sigma / 5 at each end; 0.5 mm leaves a
+    # factor 2 of room for it and fails the pixel lift by a factor 2 or more
+    assert err["surface"] < 5e-4, err
+    assert err["pixel"] > 1e-3, err
+
+
+def test_the_surface_depth_leaves_out_the_finger_and_follows_the_slope():
+    """A sloped plane (1 mm per pixel in u) with a finger 3 cm in front over part of the window:
+    with the object's mask the finger is left out, and the plane is read at the sub-pixel point
+    (a nearest-pixel read would be off by up to half a pixel's slope, 0.5 mm)."""
+    h, w = 40, 60
+    cols = np.arange(w)[None, :].repeat(h, 0)
+    depth = np.rint((0.4 + 0.001 * cols) / 1e-4).astype(np.uint16)
+    mask = np.ones((h, w), bool)
+    depth[:, 31:] -= 300  # the finger, 3 cm nearer, right of column 30
+    mask[:, 31:] = False
+    uv = np.array([[29.4, 20.0], [10.0, 10.0], [55.0, 20.0]])
+    z = F.surface_depth(uv, depth, 1e-4, mask)
+    np.testing.assert_allclose(z[:2], 0.4 + 0.001 * uv[:2, 0], atol=2e-5)  # 0.1 mm units
+    assert np.isnan(z[2])  # no object pixel in its window: no depth, the neighbours decide
 
 
 def textured(shape, seed):
@@ -144,6 +202,38 @@ def test_opencv_flow_recovers_a_known_shift_on_a_crop():
         F.optical_flow(img, moved, method="lk")
     with pytest.raises(ValueError, match="differ in size"):
         F.optical_flow(img, moved[:-1])
+
+
+def test_masked_frames_keep_a_moving_finger_out_of_the_objects_flow():
+    """A textured object moving 1 px right under a textured finger moving 6 px left: on the
+    frames as they are, Farneback's windows give the object's pixels beside the finger part of
+    the finger's motion; on :func:`object_frame` (the finger flattened to the object's median
+    grey) they keep the object's own."""
+    h, w = 120, 160
+    obj, finger = textured((h, w + 20), seed=3), textured((h, w + 20), seed=4)
+    fmask = np.zeros((h, w), bool)
+    frames, masks = [], []
+    for t in range(2):
+        img = obj[:, 10 - t : 10 - t + w].copy()  # the object moves 1 px right
+        fm = fmask.copy()
+        fm[40:80, 90 - 6 * t : 130 - 6 * t] = True  # the finger moves 6 px left
+        img[fm] = finger[:, :w][fm]
+        frames.append(img)
+        masks.append(~fm)
+    beside = np.array([[u, v] for u in (78.0, 80.0, 82.0) for v in (45.0, 60.0, 75.0)])
+    err = {}
+    for masked in (False, True):
+        a, b = frames
+        if masked:
+            a, b = F.object_frame(a, masks[0]), F.object_frame(b, masks[1])
+        flow, _ = F.optical_flow(a, b, (20, 20, 150, 110)).sample(beside)
+        err[masked] = float(np.sqrt(np.mean(np.sum((flow - [1.0, 0.0]) ** 2, -1))))
+    # within half a pixel (the flat grey's moving edge still pulls a little), against a
+    # contamination of over a pixel on the frames as they are
+    assert err[True] < 0.5, err
+    assert err[False] > 2 * err[True], err
+    with pytest.raises(ValueError, match="mask"):
+        F.object_frame(frames[0], masks[0][:-1])
 
 
 def test_object_flow_ignores_the_background_beside_the_object():

@@ -254,3 +254,90 @@ def test_small_enclosed_holes_are_filled_and_open_notches_and_large_holes_are_ke
     ring[10:40, 10:50] = True
     ring[12:38, 12:48] = False  # a hole far larger than the ring itself
     np.testing.assert_array_equal(fill_small_holes(ring, 0.25), ring)
+
+
+# ------------------------------------------------------------------ edges that bridge the background
+
+U_SHAPE = np.zeros((120, 160), bool)
+U_SHAPE[20:110, 20:140] = True
+U_SHAPE[20:80, 65:95] = False  # the slot between the two arms (x 65..94, y 20..79)
+
+
+def test_edges_on_mask_by_hand():
+    # (u0, v0) -> (u1, v1), kept with 3 samples (1/4, 1/2, 3/4), kept with the midpoint only;
+    # the slot is columns 65..94 of rows 20..79
+    cases = [
+        ((30, 30), (50, 70), True, True),  # inside the left arm
+        ((50, 40), (110, 40), False, False),  # straight across the slot: (65, 40), (80, 40) off
+        ((30, 100), (130, 100), True, True),  # along the bottom bar, under the slot
+        ((75, 60), (75, 100), False, True),  # quarter (75, 70) in the slot, midpoint (75, 80) on
+    ]
+    pos = np.array([p for c in cases for p in c[:2]], np.float64)
+    m = pos.shape[0]
+    adj = np.zeros((m, m), bool)
+    for k in range(len(cases)):
+        adj[2 * k, 2 * k + 1] = adj[2 * k + 1, 2 * k] = True
+    keep3 = perception.segmentation.edges_on_mask(U_SHAPE, pos, adj, samples=3)
+    keep1 = perception.segmentation.edges_on_mask(U_SHAPE, pos, adj, samples=1)
+    for k, (_, _, want3, want1) in enumerate(cases):
+        assert keep3[2 * k, 2 * k + 1] == keep3[2 * k + 1, 2 * k] == want3, k
+        assert keep1[2 * k, 2 * k + 1] == want1, k
+    assert keep3[~adj].all()  # non-edges are never marked
+    # tolerance: an edge 2 px outside the mask's left side is kept only when tolerated
+    side = np.array([[18.0, 30.0], [18.0, 90.0]])
+    one = np.array([[False, True], [True, False]])
+    assert not perception.segmentation.edges_on_mask(U_SHAPE, side, one)[0, 1]
+    assert perception.segmentation.edges_on_mask(U_SHAPE, side, one, tolerance_px=2)[0, 1]
+
+
+def test_edges_on_mask_projects_3d_graphs_and_rejects_bad_input():
+    k = np.array([[100.0, 0, 80], [0, 100, 60], [0, 0, 1]])
+    uv = np.array([[50.0, 40], [110, 40], [30, 30], [50, 70]])
+    z = np.array([0.5, 0.8, 0.6, 0.7])
+    xyz = np.stack([(uv[:, 0] - 80) * z / 100, (uv[:, 1] - 60) * z / 100, z], axis=1)
+    adj = np.zeros((4, 4), bool)
+    adj[0, 1] = adj[1, 0] = adj[2, 3] = adj[3, 2] = True
+    keep = perception.segmentation.edges_on_mask(U_SHAPE, xyz, adj, intrinsics=k)
+    np.testing.assert_array_equal(
+        keep, perception.segmentation.edges_on_mask(U_SHAPE, uv, adj)
+    )
+    assert not keep[0, 1] and keep[2, 3]
+    with pytest.raises(ValueError, match="intrinsics"):
+        perception.segmentation.edges_on_mask(U_SHAPE, xyz, adj)
+    with pytest.raises(ValueError, match=r"mask must be \[H, W\]"):
+        perception.segmentation.edges_on_mask(U_SHAPE[None], uv, adj)
+    with pytest.raises(ValueError, match="adjacency"):
+        perception.segmentation.edges_on_mask(U_SHAPE, uv, adj[:3])
+    with pytest.raises(TypeError, match="masks must be"):
+        perception.segmentation.MaskEdgeFilter(masks=3)
+
+
+def test_bcgng_on_an_opening_slot_keeps_bridges_unless_they_are_filtered():
+    """Frame 0 is the whole block; then a slot opens from the top (a finger pressing a slit in).
+    The thesis' BC-GNG keeps the edges across the slot (a_max 2000: they never age out); with the
+    mask edge filter every edge midpoint is on the object and the nodes are all kept."""
+    import jax
+
+    from deformjax import gng
+    from deformjax.evaluation.tracking import on_object_fraction
+
+    block = np.zeros_like(U_SHAPE)
+    block[20:110, 20:140] = True
+    masks = [block, U_SHAPE, U_SHAPE, U_SHAPE]
+    cloud = [perception.silhouette_points(m, max_points=600) for m in masks]
+    points, pmask = np.stack([c[0] for c in cloud]), np.stack([c[1] for c in cloud])
+    cfg = gng.Config.thesis("bcgng", qe_max=10.0, capacity=96)
+    key = jax.random.key(0)
+    thesis, _ = gng.track(points, pmask, cfg, key)
+    edge_filter = perception.segmentation.MaskEdgeFilter(masks)
+    pruned, _ = gng.track(points, pmask, cfg, key, edge_filter=edge_filter)
+    last = [np.asarray(s[-1]) for s in (thesis.positions, thesis.node_mask, thesis.adjacency)]
+    _, thesis_mids = on_object_fraction(U_SHAPE, *last)
+    last = [np.asarray(s[-1]) for s in (pruned.positions, pruned.node_mask, pruned.adjacency)]
+    nodes, mids = on_object_fraction(U_SHAPE, *last)
+    assert thesis_mids < 1.0  # the thesis' graph bridges the slot ...
+    assert mids == 1.0  # ... the filtered one never does
+    assert edge_filter.dropped[1] > 0
+    # frame 0 (the whole block) loses nothing, and no node is removed
+    np.testing.assert_array_equal(pruned.adjacency[0], thesis.adjacency[0])
+    np.testing.assert_array_equal(pruned.node_mask[-1], thesis.node_mask[-1])

@@ -5,8 +5,8 @@ trusted only if it is byte for byte what was written.
   listed with ``dataclasses.fields``, so a new field cannot be forgotten) and the stage kinds
   whose units get new keys, and those that gain new units, are read from an explicit table: a
   field missing from the table fails. Likewise an edit of a library module or a stage function.
-  The keys come from the real stage functions over a planning runner (``Runner(plan=True)``),
-  which builds nothing.
+  The keys come from :func:`deformjax.pipeline.run.plan` (the real stage functions over a
+  planning runner, ``Runner(plan=True)``, which builds nothing).
 * One real run: another preset seed reuses the observations (they depend on the trajectory seed
   only) and rebuilds the tracks (the GNG's random key depends on the preset seed too).
 * A cached file edited in place, same size, still loadable, is rebuilt (only its sha256 says so).
@@ -22,7 +22,7 @@ import pytest
 
 from deformjax.pipeline import run as pipeline_run
 from deformjax.pipeline import stages
-from deformjax.pipeline.presets import flow_methods, get_preset
+from deformjax.pipeline.presets import get_preset
 
 KINDS = ("observe", "track", "dataset", "train", "rollout")
 ALL = frozenset(KINDS)
@@ -74,30 +74,6 @@ CHANGES: dict[str, tuple[dict, frozenset[str], frozenset[str]]] = {
 }
 
 
-def planned_units(preset, root) -> dict[str, str]:
-    """{unit name: key} of every stage unit ``reproduce`` runs for ``preset``, from the stage
-    functions themselves over a planning runner, called as the experiments call them."""
-    ctx = pipeline_run.Context(
-        preset, root, stages.Runner(root / "stages", plan=True), progress=False
-    )
-    p, run = preset, pipeline_run
-    fig, first = p.figure_object, p.seeds[0]
-    obs = run.observe(ctx, fig, first)
-    for method in p.methods:  # sequences at QE_max and the runtime study at every QE_max
-        for qe in {p.qe_max, *p.qe_sweep}:
-            run.track(ctx, obs, fig, first, method, qe)
-    for obj in p.objects:  # tracking quality (every object), training and rollouts
-        for seed in p.seeds[: p.eval_trajectories]:
-            for method in p.methods + flow_methods(p):
-                run.track(ctx, run.observe(ctx, obj, seed), obj, seed, method, p.qe_max)
-        ds = run.dataset(ctx, obj)
-        for model in p.models:
-            run.rollout(ctx, ds, run.train(ctx, ds, obj, model), obj, model)
-    units = {h["name"]: h["key"] for h in ctx.runner.history}
-    assert len(units) == len(ctx.runner.history), "a unit name was planned with two keys"
-    return units
-
-
 def rebuilt_and_added(base: dict[str, str], changed: dict[str, str]) -> tuple[set, set]:
     """Stage kinds with a unit of ``changed`` whose name ``base`` has with another key, and kinds
     with a unit whose name ``base`` lacks."""
@@ -107,14 +83,15 @@ def rebuilt_and_added(base: dict[str, str], changed: dict[str, str]) -> tuple[se
 
 @pytest.fixture(scope="module")
 def base_units(tmp_path_factory):
-    return planned_units(BASE, tmp_path_factory.mktemp("plan"))
+    return pipeline_run.plan(BASE)
 
 
-def test_the_plan_covers_every_stage_kind_and_is_deterministic(base_units, tmp_path):
+def test_the_plan_covers_every_stage_kind_and_is_deterministic(base_units):
     assert {name.split("/")[0] for name in base_units} == ALL
     # bcgng_flow runs on the evaluated trajectory beside the thesis' methods
     assert any(name.endswith("bcgng_flow-qe0.005") for name in base_units)
-    assert planned_units(BASE, tmp_path) == base_units  # keys do not depend on the folder
+    # each plan runs in a fresh temporary folder: keys do not depend on the folder
+    assert pipeline_run.plan(BASE) == base_units
 
 
 def test_the_change_table_names_every_preset_field():
@@ -125,12 +102,12 @@ def test_the_change_table_names_every_preset_field():
 
 
 @pytest.mark.parametrize("field", sorted(f.name for f in dataclasses.fields(BASE)))
-def test_changing_a_preset_field_rebuilds_exactly_its_stages(field, base_units, tmp_path):
+def test_changing_a_preset_field_rebuilds_exactly_its_stages(field, base_units):
     if field not in CHANGES:
         pytest.fail(f"preset field {field!r} has no row in CHANGES: say which stages it rebuilds")
     change, rebuilt, added = CHANGES[field]
     assert field in change and getattr(BASE, field) != change[field], "the row changes nothing"
-    changed = planned_units(dataclasses.replace(BASE, **change), tmp_path)
+    changed = pipeline_run.plan(dataclasses.replace(BASE, **change))
     assert rebuilt_and_added(base_units, changed) == (set(rebuilt), set(added))
 
 
@@ -178,7 +155,7 @@ def test_another_preset_seed_reuses_observations_and_rebuilds_tracks(tmp_path):
         tr = pipeline_run.track(ctx, obs, obj, traj, "bcgng", p.qe_max)
         results.append((obs, tr, pipeline_run.load_track(tr)))
         # the planning runner gives the keys the real one uses
-        plan = planned_units(p, tmp_path / f"plan{preset_seed}")
+        plan = pipeline_run.plan(p)
         assert plan[obs.name] == obs.key and plan[tr.name] == tr.key
     (obs0, tr0, t0), (obs1, tr1, t1) = results
     assert obs1.cached and obs1.key == obs0.key  # the simulation depends on its own seed only
@@ -220,11 +197,11 @@ CODE_EDITS = {
     "deformjax.tracks": TRACKS_ON,
     "deformjax.dynamics.data": DATASET_ON,
     "deformjax.dynamics.training": DATASET_ON,
-    "deformjax.pipeline.run.observe": ALL,
-    "deformjax.pipeline.run.track": TRACKS_ON,
-    "deformjax.pipeline.run.dataset": DATASET_ON,
-    "deformjax.pipeline.run.train": MODELS_ON,
-    "deformjax.pipeline.run.rollout": frozenset({"rollout"}),
+    "deformjax.pipeline.observe.observe": ALL,
+    "deformjax.pipeline.track.track": TRACKS_ON,
+    "deformjax.pipeline.dataset.dataset": DATASET_ON,
+    "deformjax.pipeline.train.train": MODELS_ON,
+    "deformjax.pipeline.rollout.rollout": frozenset({"rollout"}),
 }
 
 
@@ -239,5 +216,5 @@ def test_editing_a_stage_module_rebuilds_what_it_feeds(edited, base_units, tmp_p
         return digests
 
     monkeypatch.setattr(stages, "_part_digests", edited_digests)
-    changed = planned_units(BASE, tmp_path)
+    changed = pipeline_run.plan(BASE)
     assert rebuilt_and_added(base_units, changed) == (set(CODE_EDITS[edited]), set())

@@ -8,9 +8,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from report_tables import TABLES, check_report
 
 from deformjax import cli
 from deformjax.pipeline import run as pipeline_run
+from deformjax.pipeline import schema
 from deformjax.pipeline.stages import StageError
 
 FIGURES = [
@@ -49,6 +51,8 @@ def test_tiny_produces_every_figure_and_the_report(tiny_run):
     for name in FIGURES:
         png = out / m["figures"][name]
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+    # the report's figure list (schema.FIGURES) is what the experiments draw
+    assert sorted(m["figures"]) == sorted(FIGURES) == sorted(schema.FIGURES)
     report = (out / "report.md").read_text()
     for name in FIGURES:
         assert m["figures"][name] in report, name
@@ -64,6 +68,23 @@ def test_tiny_produces_every_figure_and_the_report(tiny_run):
         assert 0 <= d["horizon_1mm_frames"] <= m["preset"]["frames"]
     # the report quotes the metrics' numbers, not others
     assert f"{m['tracking']['bcgng']['correspondence_mm']:.3g}" in report
+
+
+def test_the_run_builds_exactly_the_planned_stage_units(tiny_run):
+    """``plan(preset)`` lists the units a run builds, with the keys it builds them under."""
+    out, _ = tiny_run
+    ran = _metrics(out)["stages"]
+    assert len({s["name"] for s in ran}) == len(ran)  # each unit once
+    assert {s["name"]: s["key"] for s in ran} == pipeline_run.plan(pipeline_run.get_preset("tiny"))
+
+
+def test_every_report_table_shows_metrics_json_cell_by_cell(tiny_run):
+    """The real run's report against its metrics.json (``tests/report_tables.py``; the synthetic
+    report of ``test_pipeline_report_tables.py`` makes every number distinct)."""
+    out, _ = tiny_run
+    found, problems = check_report((out / "report.md").read_text(), _metrics(out))
+    assert not problems, "\n".join(problems)
+    assert sorted(found) == sorted(TABLES)  # the tiny run writes every table, each once
 
 
 def test_rerun_skips_every_finished_stage(tiny_run):

@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 
+from deformjax.gng.plot import THESIS_VIEW, plot_graph_sequence
 from deformjax.pipeline import figures, report
 
 
@@ -88,16 +89,17 @@ def test_every_figure_function_writes_a_png(tmp_path):
     adj = np.zeros((3, M, M), bool)
     adj[:, 0, 1] = adj[:, 1, 0] = True
     paths = [
-        figures.plot_graph_sequence_3d(
+        plot_graph_sequence(
             tmp_path / "seq.png",
             pos,
             np.ones((3, M), bool),
             adj,
-            [0, 10, 20],
+            [0, 1, 2],
             points=rng.normal(size=(3, 50, 3)) * 0.01,
             points_mask=np.ones((3, 50), bool),
             contacts=rng.normal(size=(3, 3, 3)) * 0.01,
             contact_edges=rng.random((3, 3, M)) > 0.7,
+            view=THESIS_VIEW,
         ),
         figures.plot_runtime_sequence(
             tmp_path / "rs.png",
@@ -122,15 +124,16 @@ def test_every_figure_function_writes_a_png(tmp_path):
             figure_number="3.18",
         ),
         figures.plot_correspondence(tmp_path / "c.png", {"gng": rng.random(T)}, {"gng": 1.0}),
-        figures.plot_training_curves(
+        figures.plot_loss_curves(
             tmp_path / "t.png", {"in": {"train": [1e-5, 1e-6], "val": [2e-5, 3e-6]}}
         ),
-        figures.plot_training_comparison(
+        figures.plot_loss_curves(
             tmp_path / "tc.png",
             {
                 "in": {"train": [1e-5, 1e-6], "val": [2e-5, 3e-6]},
                 "propnet": {"train": [1e-5], "val": [1e-5]},
             },
+            panels="split",
         ),
         figures.plot_rollout_rmse(
             tmp_path / "r.png",

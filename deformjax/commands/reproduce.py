@@ -23,9 +23,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--preset",
         default="quick",
-        choices=sorted(PRESETS),
+        choices=sorted(PRESETS) + ["real"],
         help="tiny: seconds (the test); quick: the README's main job (<= 10 min on 2 cores); "
-        "thesis: Section 4.4 in full (5 objects x 20 trajectories x 800 frames, hours)",
+        "thesis: Section 4.4 in full (5 objects x 20 trajectories x 800 frames, hours); real: "
+        "the real recordings of FOLDER tracked, learned and predicted on a held-out press",
+    )
+    parser.add_argument(
+        "folder",
+        nargs="?",
+        default=None,
+        metavar="FOLDER",
+        help="--preset real: the folder of real recordings (default ../shared/real beside the "
+        "repository)",
+    )
+    parser.add_argument(
+        "--test-recording",
+        default=None,
+        metavar="NAME",
+        help="--preset real: the held-out press (default plasticine_centre, else the first "
+        "labelled recording); training takes the other recordings of the same object",
     )
     parser.add_argument(
         "--objects",
@@ -169,6 +185,16 @@ def preset_from_args(args: argparse.Namespace):
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.preset == "real":
+        from deformjax.pipeline.real import main as real_main
+
+        return real_main(args)
+    if args.folder is not None or args.test_recording is not None:
+        print(
+            "deformjax reproduce: FOLDER and --test-recording are for --preset real",
+            file=sys.stderr,
+        )
+        return 2
     from deformjax.pipeline.run import EXPERIMENTS, reproduce
 
     try:

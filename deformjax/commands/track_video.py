@@ -15,6 +15,14 @@ Works from any viewpoint (e.g. a side camera); parts of other colors (a finger) 
 optical flow between frames before each ADAPTATION (:mod:`deformjax.perception.flow`), so they
 follow the material; ``--motion none`` is the thesis' tracking.
 
+The pusher's track is written beside the graph (the dynamics' contact node, the 2-D analogue of the
+thesis' fingertip markers, Section 4.3.1): found by the colour of its ball
+(``--pusher-color``, :func:`~deformjax.perception.pusher.track_pusher`) or read from a text file
+of ``x y`` rows (``--pusher-file``, the ``finger_position.txt`` format). The track file then has
+``fingertips [T,C,2]`` px (C = 1: the ball's centre; C = 0 without a pusher),
+``fingertip_valid [T,C]``, ``units`` = ``"px"`` and ``contact_radius`` px, the radius of the
+contact edges: the ball's radius plus :data:`CONTACT_MARGIN_X_QE` x QE_max (see there).
+
 Departure: the thesis gives QE_max in metres (5 mm) for clouds in metric units; a pixel target
 depends on the camera's resolution and distance, so one fixed default in pixels would be far too
 fine for one recording and coarse for another.
@@ -27,6 +35,7 @@ import os
 import sys
 import warnings
 
+import cv2
 import numpy as np
 
 from deformjax.commands._safety import (
@@ -50,6 +59,20 @@ from deformjax.commands.view import add_video_argument, check_video_output
 # of about 0.4 sqrt(A / M) (0.377 for the ideal hexagonal cells), so this target needs about 65
 # nodes: the default 128 slots leave room for a silhouette that doubles its area under the press.
 AUTO_QE_FRACTION = 0.05
+
+
+CONTACT_MARGIN_X_QE = 2.0
+"""``contact_radius`` = ball radius + this x QE_max (px). Neighbouring nodes lie about
+2.5 QE_max apart (the mean quantisation distance 0.4 sqrt(A / M) is QE_max), so the first layer of
+nodes under the ball sits about half that from its surface, plus the few pixels segmentation cuts
+out around the ball: a margin of 2 QE_max reaches that layer and not the next. The thesis' 2.3 cm
+contact sphere around a 1.8 cm marker leaves a margin of the same order (1.4 cm, 2.8 x its 5 mm
+QE_max)."""
+
+
+def contact_radius_px(ball_radius_px: float, qe_max_px: float) -> float:
+    """The contact edges' radius (px) for a pusher ball of ``ball_radius_px`` and QE_max."""
+    return float(ball_radius_px) + CONTACT_MARGIN_X_QE * float(qe_max_px)
 
 
 def auto_qe_max(mask_pixels: int) -> float:
@@ -89,6 +112,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default="up",
         help="direction in the image in which the rod holding the ball leaves it; the rod is cut "
         "out with the ball by --segmentation grabcut (default up: a finger pressing from above)",
+    )
+    p.add_argument(
+        "--pusher-file",
+        default=None,
+        metavar="finger_position.txt",
+        help="read the pusher's track (written beside the graph as its contact node) from a text "
+        "file of 'x y' pixel rows, one per frame, instead of finding its ball by --pusher-color "
+        "in every frame",
+    )
+    p.add_argument(
+        "--pusher-radius",
+        type=positive_float("pixels"),
+        default=None,
+        metavar="PX",
+        help="the pusher ball's radius (px); default: measured from its colour (the median over "
+        "the frames it is found in)",
     )
     p.add_argument("--out", required=True, help="output track file (.npz) or folder")
     add_force_argument(p)
@@ -147,6 +186,96 @@ def _read(args, io):
     return io.read_video(args.path, fps=args.fps)
 
 
+def _pusher_file(args):
+    """The ``--pusher-file`` track (radius still unknown: NaN), checked before any frame is read;
+    ``None`` without the option."""
+    if args.pusher_file is None:
+        return None
+    from deformjax.perception.pusher import read_pusher
+
+    if not os.path.isfile(args.pusher_file):
+        raise UsageError(f"--pusher-file {args.pusher_file!r} does not exist")
+    if args.pusher_radius is None and args.pusher_color is None:
+        raise UsageError(
+            "--pusher-file gives the ball's centre only: give its radius with --pusher-radius PX "
+            "(or a --pusher-color to measure it by)"
+        )
+    track = read_pusher(args.pusher_file, radius_px=args.pusher_radius or 1.0)
+    if not np.isfinite(track.xy_px).all():
+        raise UsageError(f"--pusher-file {args.pusher_file!r} holds NaN or infinite positions")
+    return track
+
+
+def _pusher(args, rec, T: int, from_file):
+    """The pusher's :class:`~deformjax.perception.pusher.PusherTrack` over the T tracked frames,
+    or ``None`` (with the reason, a warning) where there is none."""
+    import dataclasses
+
+    from deformjax.perception.pusher import track_pusher
+
+    if from_file is not None and len(from_file.xy_px) < T:
+        raise ValueError(
+            f"--pusher-file {args.pusher_file!r} has {len(from_file.xy_px)} rows but {T} frames "
+            f"are tracked; it needs one 'x y' row per frame"
+        )
+    radius = args.pusher_radius
+    if args.pusher_color is None and from_file is None:
+        return None, None
+    if from_file is None or radius is None:
+        try:
+            found = track_pusher(
+                (f.rgb for f in rec.frames(limit=T)), args.pusher_color, radius_px=radius
+            )
+        except ValueError as err:
+            if from_file is None:
+                return None, f"{err}; the track file has no pusher"
+            raise ValueError(f"{err}; or give --pusher-radius PX") from None
+        if from_file is None:
+            return dataclasses.replace(found, xy_px=found.xy_px[:T], valid=found.valid[:T]), None
+        radius = found.radius_px
+    return (
+        dataclasses.replace(
+            from_file, xy_px=from_file.xy_px[:T], valid=from_file.valid[:T], radius_px=radius
+        ),
+        None,
+    )
+
+
+def pusher_fields(tracks_type, T: int, pusher, qe_max_px: float) -> tuple[dict, dict]:
+    """``(fields, extra)`` of a 2-D track file for the pusher's track: ``fingertips [T,C,2]``,
+    ``fingertip_valid [T,C]``, ``units`` and ``contact_radius`` (px).
+
+    Where ``tracks_type`` (:class:`~deformjax.tracks.Tracks`) does not know ``units`` and
+    ``contact_radius`` yet, the same content is written in its older layout: the pusher in
+    fingertip slot 0 of ``fingertips [T,3,7]`` (``x, y, 0`` and the identity quaternion; the other
+    slots never valid) and ``units``, ``contact_radius`` and ``num_contacts`` (C) in ``extra``.
+    """
+    import dataclasses
+
+    C = 0 if pusher is None else 1
+    xy = np.zeros((T, C, 2), np.float32)
+    valid = np.zeros((T, C), bool)
+    radius = None  # no pusher, no contact region
+    if pusher is not None:
+        xy[:, 0] = pusher.xy_px[:T]
+        valid[:, 0] = pusher.valid[:T]
+        radius = contact_radius_px(pusher.radius_px, qe_max_px)
+    extra = {} if pusher is None else {"pusher_radius_px": np.float64(pusher.radius_px)}
+    names = {f.name for f in dataclasses.fields(tracks_type)}
+    if {"units", "contact_radius"} <= names:
+        fields = dict(fingertips=xy, fingertip_valid=valid, units="px", contact_radius=radius)
+        return fields, extra
+    tips = np.zeros((T, 3, 7), np.float32)
+    tips[..., 3] = 1.0
+    tips[:, :C, :2] = xy
+    tips_valid = np.zeros((T, 3), bool)
+    tips_valid[:, :C] = valid
+    extra.update(units=np.array("px"), num_contacts=np.int32(C))
+    if radius is not None:
+        extra["contact_radius"] = np.float64(radius)
+    return dict(fingertips=tips, fingertip_valid=tips_valid), extra
+
+
 def _stamped(frames, stamps: list):
     """``frames``, appending each one's time stamp to ``stamps`` as it passes."""
     for frame in frames:
@@ -167,6 +296,7 @@ def main(args: argparse.Namespace) -> int:
         # validated before any frame is read; an automatic QE_max is set from the first frame
         cfg = gng_config(gng, argparse.Namespace(**{**vars(args), "qe_max": qe_max or 1.0}))
         motion = resolve_motion(args, has_frames=True)
+        from_file = _pusher_file(args)
         track_path, png_path = prepare_outputs(args, [args.path])
         check_video_output(args.video, [args.path, track_path, png_path], args.force)
         with warnings.catch_warnings(record=True) as caught:
@@ -247,16 +377,22 @@ def main(args: argparse.Namespace) -> int:
         print(f"deformjax track-video: --motion flow: {err}", file=sys.stderr)
         return 1
     T = obs.points.shape[0]
-    tips = np.zeros((T, 3, 7), np.float32)
-    tips[..., 3] = 1.0
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FrameSkippedWarning)
+            pusher, no_pusher = _pusher(args, rec, T, from_file)
+    except ValueError as err:
+        print(f"deformjax track-video: pusher: {err}", file=sys.stderr)
+        return 1
+    if no_pusher:
+        skipped.append(no_pusher)
+    fields, pusher_extra = pusher_fields(Tracks, T, pusher, qe_max)
     tracks = Tracks(
         positions=states.positions,
         node_mask=states.node_mask,
         adjacency=states.adjacency,
         qe=infos.qe,
         iterations=infos.iterations,
-        fingertips=tips,
-        fingertip_valid=np.zeros((T, 3), bool),
         dt=obs.dt,
         method=args.method,
         extra={
@@ -268,8 +404,9 @@ def main(args: argparse.Namespace) -> int:
             "segmentation": np.array(args.segmentation),
             "motion": np.array(motion),
             "qe_max": np.float64(qe_max),
-            "units": np.array("pixels"),
+            **pusher_extra,
         },
+        **fields,
     )
     save_tracks(track_path, tracks)
     ids = [i for i in ids if i < T]
@@ -283,11 +420,23 @@ def main(args: argparse.Namespace) -> int:
         )
         for i in ids
     ]
+    if pusher is not None:  # the contact radius around the pusher's centre, in magenta
+        for tile, i in zip(tiles, ids, strict=True):
+            centre = tuple(int(v) for v in np.round(pusher.xy_px[i]))
+            r = int(round(contact_radius_px(pusher.radius_px, qe_max)))
+            cv2.circle(tile, centre, r, (255, 0, 255), 1, cv2.LINE_AA)
     save_strip(png_path, tiles, labels=[f"frame {i}" for i in ids])
+    found = (
+        "no pusher"
+        if pusher is None
+        else f"the pusher in {int(pusher.valid.sum())} of {T} frames (ball radius "
+        f"{pusher.radius_px:.1f} px, contact radius "
+        f"{contact_radius_px(pusher.radius_px, qe_max):.1f} px)"
+    )
     print(
         f"wrote {track_path} ({T} frames, mean QE {float(np.nanmean(infos.qe)):.2f} px against "
         f"QE_max {qe_max:.3g} px{'' if args.qe_max else ' (auto)'}, "
-        f"{int(tracks.node_mask[-1].sum())} nodes) and {png_path}"
+        f"{int(tracks.node_mask[-1].sum())} nodes, {found}) and {png_path}"
     )
     for warning in skipped + gng_warnings(infos, qe_max, cfg.capacity, "px", args.method):
         print(f"deformjax track-video: warning: {warning}", file=sys.stderr)

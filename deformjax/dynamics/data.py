@@ -10,8 +10,12 @@ How the file is organised:
   present in that frame, then padding), so any batch is a reshape plus node offsets
   (:func:`batch`). The min-max normalisation is fitted on the training split here and travels
   with the dataset and later the model. Each trajectory's per-frame arrays are kept too, so
-  rollouts on the test split need nothing else.
-* :func:`save_dataset` / :func:`load_dataset` -- one ``.npz``.
+  rollouts on the test split need nothing else. All trajectories share one point dimension D,
+  one unit (m or px), one number of contact nodes and one contact radius: inputs that differ are
+  refused, naming the files (:func:`check_compatible`), never mixed.
+* :func:`save_dataset` / :func:`load_dataset` -- one ``.npz`` (the static layout in its JSON
+  metadata; files written before the layout existed are read as the thesis' 3-D, 3-fingertip
+  layout they hold).
 * :func:`demo_tracks` -- a small analytic stand-in for tracked data (tests, demos, benchmarks):
   a graph of surface nodes on a box, indented smoothly by three fingertips that press in and
   release.
@@ -20,7 +24,6 @@ How the file is organised:
 from __future__ import annotations
 
 import dataclasses
-import functools
 import hashlib
 import json
 import os
@@ -32,6 +35,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from deformjax.dynamics import graph as G
+from deformjax.dynamics.layout import GraphLayout
+from deformjax.dynamics.trajectory import resolved_radius
 from deformjax.npzfile import save_npz_atomic
 from deformjax.tracks import Tracks, load_tracks
 
@@ -61,12 +66,14 @@ def split_trajectories(n: int, seed: int = 0, fractions=(0.8, 0.1, 0.1)) -> dict
 class Dataset:
     """Padded graph samples of several trajectories.
 
-    nodes [S, N, F] raw features (SI units); targets [S, N, 3] next-frame velocity (m/s);
+    nodes [S, N, F] raw features (the tracks' units); targets [S, N, D] next-frame velocity
+    (units/s);
     target_mask [S, N]; node_mask [S, N]; senders, receivers, edge_mask [S, E];
     trajectory [S], frame [S] (which trajectory/frame a sample is); split: name -> trajectory ids;
     normalisation fitted on the training split; trajectories: the per-frame arrays of each
     trajectory (:class:`deformjax.dynamics.graph.Trajectory`, object slots padded to a common M);
-    sources: names of the trajectories (file paths where known); graph_cfg; dt_s.
+    sources: names of the trajectories (file paths where known); graph_cfg (its contact radius
+    resolved); dt_s. Its ``layout`` and ``units`` are those of its trajectories.
     """
 
     nodes: np.ndarray
@@ -89,6 +96,16 @@ class Dataset:
     def num_samples(self) -> int:
         return self.nodes.shape[0]
 
+    @property
+    def layout(self) -> GraphLayout:
+        """The static layout every graph of the dataset shares (M, C, D, history, radius)."""
+        return self.trajectories[0].layout
+
+    @property
+    def units(self) -> str:
+        """``"m"`` or ``"px"``: the unit of positions (velocities: per second)."""
+        return self.layout.units
+
     def indices(self, split: str) -> np.ndarray:
         """Sample indices of one split, in trajectory/frame order."""
         if split not in self.split:
@@ -108,22 +125,21 @@ class Dataset:
         return g, self.targets[idx], self.target_mask[idx]
 
 
-@functools.partial(jax.jit, static_argnames=("num_object", "cfg"))
-def _samples(traj: G.Trajectory, num_object: int, cfg: G.GraphConfig):
-    """All samples (frames 0..T-2) of one trajectory as stacked raw graphs (one jitted vmap)."""
-    tr = traj._replace(num_object=num_object)
+@jax.jit
+def _samples(traj: G.Trajectory):
+    """All samples (frames 0..T-2) of one trajectory as stacked raw graphs (one jitted vmap; the
+    trajectory's layout is static)."""
 
     def one(t):
-        g = G.observed_graph(tr, t, cfg)
-        y, m = G.labels_at(tr, t)
+        g = G.observed_graph(traj, t)
+        y, m = G.labels_at(traj, t)
         return g, y, m
 
     return jax.vmap(one)(jnp.arange(traj.positions.shape[0] - 1))
 
 
-def _sample_trajectory(traj: G.Trajectory, cfg: G.GraphConfig):
-    out = _samples(traj._replace(num_object=np.int32(0)), int(traj.num_object), cfg)
-    return jax.tree.map(np.asarray, out)
+def _sample_trajectory(traj: G.Trajectory):
+    return jax.tree.map(np.asarray, _samples(traj))
 
 
 def _compact_edges(senders, receivers, mask, capacity: int):
@@ -208,6 +224,45 @@ def _refuse_duplicates(trajs: Sequence[G.Trajectory], sources: Sequence[str]) ->
         first[digest] = src
 
 
+def check_compatible(
+    tracks_list: Sequence[Tracks], sources: Sequence[str], graph_cfg: G.GraphConfig
+) -> float:
+    """Refuse trajectories that cannot share one graph layout, naming the files and what differs:
+    an unknown unit, another point dimension D, unit (m / px), number of contact nodes or
+    contact radius. Returns the common contact radius (:func:`trajectory.resolved_radius`)."""
+    for t, src in zip(tracks_list, sources, strict=True):
+        if t.units is None:
+            raise ValueError(
+                f"build_dataset: {src} has {t.dim}-D positions in no stated unit; give the "
+                f"track its units ('px' or 'm', deformjax.tracks.Tracks(units=...))"
+            )
+
+    def refuse_mixed(what: str, value_of) -> None:
+        values = {}
+        for t, src in zip(tracks_list, sources, strict=True):
+            values.setdefault(value_of(t), []).append(src)
+        if len(values) > 1:
+            parts = "; ".join(
+                f"{v!r}: {', '.join(map(str, names[:3]))}{', ...' if len(names) > 3 else ''}"
+                for v, names in values.items()
+            )
+            raise ValueError(
+                f"build_dataset: the track files differ in {what} ({parts}); a dataset holds "
+                f"one kind of track: build one dataset per kind"
+            )
+
+    refuse_mixed("point dimension D", lambda t: t.dim)
+    refuse_mixed("units", lambda t: t.units)
+    refuse_mixed("number of contact nodes", lambda t: t.num_contact)
+    radii = [resolved_radius(t, graph_cfg, src) for t, src in zip(tracks_list, sources)]
+    refuse_mixed(
+        f"contact radius (in {tracks_list[0].units}; set one for all with "
+        "GraphConfig(contact_radius=...), build-dataset --contact-radius)",
+        lambda t: resolved_radius(t, graph_cfg),
+    )
+    return radii[0]
+
+
 def build_dataset(
     tracks_list: Sequence[Tracks | str | os.PathLike],
     graph_cfg: G.GraphConfig = G.GraphConfig(),
@@ -220,7 +275,10 @@ def build_dataset(
 ) -> Dataset:
     """Build the padded graph dataset of Section 4.3 from tracked trajectories.
 
-    tracks_list: ``Tracks`` objects or paths of track files (``deformjax track`` output).
+    tracks_list: ``Tracks`` objects or paths of track files (``deformjax track`` or
+      ``track-video`` output): one point dimension, unit, contact count and radius for all
+      (:func:`check_compatible`). ``graph_cfg.contact_radius`` (in the tracks' units) overrides
+      the files' own.
     seed: seeds the 80/10/10 split by trajectory (:func:`split_trajectories`); ``split`` overrides
       it.
     edge_capacity: fixed edge count per graph (default: the most any frame needs).
@@ -242,6 +300,8 @@ def build_dataset(
         else:
             loaded.append(load_tracks(item))
             sources.append(os.fspath(item))
+    radius = check_compatible(loaded, sources, graph_cfg)
+    graph_cfg = dataclasses.replace(graph_cfg, contact_radius=radius)
     dts = {round(t.dt, 9) for t in loaded}
     if len(dts) != 1:
         raise ValueError(
@@ -266,7 +326,7 @@ def build_dataset(
         )
         for t, src in zip(loaded, sources)
     ]
-    parts = [_sample_trajectory(tr, graph_cfg) for tr in trajs]
+    parts = [_sample_trajectory(tr) for tr in trajs]
     for (g, _, _), src in zip(parts, sources):
         bad = ~np.isfinite(g.nodes).all(axis=2) & g.node_mask
         if bad.any():
@@ -348,11 +408,13 @@ def save_dataset(path: str | os.PathLike, ds: Dataset) -> None:
         "graph_cfg": ds.graph_cfg.to_dict(),
         "dt_s": ds.dt_s,
         "num_trajectories": len(ds.trajectories),
-        "format": 1,
+        "units": ds.units,
+        "layout": ds.layout.to_dict(),
+        "format": 2,
     }
     arrays["meta_json"] = np.array(json.dumps(meta))
     for i, tr in enumerate(ds.trajectories):
-        for k, v in tr._asdict().items():
+        for k, v in tr.arrays().items():
             arrays[f"traj{i}__{k}"] = np.asarray(v)
     save_npz_atomic(path, **arrays)
 
@@ -374,17 +436,24 @@ def load_dataset(path: str | os.PathLike) -> Dataset:
             f"dataset file {path!r} is not a readable dataset ({err}); rebuild it with "
             f"`deformjax build-dataset`"
         ) from err
+    graph_cfg = G.GraphConfig.from_dict(meta["graph_cfg"])
     trajs = []
     for i in range(meta["num_trajectories"]):
-        tr = G.Trajectory(**{k: data[f"traj{i}__{k}"] for k in G.Trajectory._fields})
-        trajs.append(tr)
+        arrays = {k: data[f"traj{i}__{k}"] for k in G.Trajectory.ARRAYS}
+        if "layout" in meta:
+            layout = GraphLayout.from_dict(meta["layout"])
+        else:  # format 1: the thesis' 3-D layout, M stored beside the arrays
+            M = int(data[f"traj{i}__num_object"])
+            N, D = arrays["positions"].shape[1:]
+            layout = GraphLayout.of(M, N - M, D, graph_cfg, "m")
+        trajs.append(G.Trajectory(**arrays, layout=layout))
     return Dataset(
         **{k: data[k] for k in _ARRAYS},
         split={k: list(v) for k, v in meta["split"].items()},
         normalisation=G.Normalisation.from_dict(meta["normalisation"]),
         trajectories=trajs,
         sources=list(meta["sources"]),
-        graph_cfg=G.GraphConfig.from_dict(meta["graph_cfg"]),
+        graph_cfg=graph_cfg,
         dt_s=float(meta["dt_s"]),
     )
 

@@ -1,69 +1,53 @@
-"""Graph state of the object and the hand (thesis Section 4.1).
+"""Graph construction of the object and its contact nodes (thesis Section 4.1).
 
 How the file is organised:
 
-* :class:`GraphConfig` -- the few settings of the state (contact radius, Savitzky-Golay window,
-  history length), all defaults in one place.
 * :class:`Graph` -- the jraph-style NamedTuple every model takes (``nodes``, ``senders``,
   ``receivers``, ``node_mask``, ``edge_mask``). A batch is several graphs concatenated with node
   offsets (:func:`concatenate_graphs`), padded to fixed totals, so shapes never change.
-* :class:`Trajectory` and :func:`trajectory_from_tracks` -- a ``Tracks`` file turned into per-frame
-  arrays (NumPy): node positions and Savitzky-Golay velocities of the M object slots plus the 3
-  fingertip contact nodes, and the object edges of each frame padded to a fixed count.
-* JAX functions shared by dataset building and rollouts (so both build exactly the same graph):
-  :func:`contact_edges` (the static candidate set fingertip -> object node, masked by the
-  2.3 cm sphere), :func:`node_features` (Section 4.1's [position, velocity, 5 past velocities] plus
-  the one-hot [object, fingertip] attribute: 3 + 3 + 15 + 2 = 23 inputs) and
-  :func:`observed_graph` (the raw graph of frame t).
-* :class:`Normalisation` -- min-max scaling to [0, 1] (Section 4.4; or the z-score, beyond the
-  thesis) fitted on the training split;
-  the model maps normalised features to normalised velocities and the helpers convert both ways.
+* JAX functions shared by dataset building, training and rollouts (so all build exactly the same
+  graph), each taking the static :class:`~deformjax.dynamics.layout.GraphLayout`:
+  :func:`contact_edges` (the static candidate set contact node -> object node, masked by the
+  contact radius), :func:`node_features` (Section 4.1's [position, velocity, H past velocities]
+  plus the one-hot [object, contact] attribute: 2D + HD + 2, the thesis' 23 for D = 3, H = 5),
+  :func:`assemble_graph` and :func:`observed_graph` (the raw graph of frame t) and
+  :func:`labels_at` (its next-frame velocity labels).
 
-Node layout of every graph of a trajectory with M object slots: rows ``0..M-1`` are the tracker's
-slots (masked by its ``node_mask``), rows ``M..M+2`` the three fingertips, padded rows after that.
+The settings and the layout are in :mod:`deformjax.dynamics.layout`, trajectories in
+:mod:`deformjax.dynamics.trajectory`, the normalisation in :mod:`deformjax.dynamics.normalisation`;
+their names are re-exported here, where they were first defined.
 """
 
 from __future__ import annotations
 
-import dataclasses
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
-import scipy.signal
 
-NUM_FINGERTIPS = 3
+from deformjax.dynamics.layout import GraphConfig, GraphLayout
+from deformjax.dynamics.normalisation import (  # noqa: F401 (re-exported)
+    MIN_SPAN,
+    NORMALISATIONS,
+    Normalisation,
+    denormalise_features,
+    denormalise_targets,
+    fit_normalisation,
+    normalise_features,
+    normalise_graph,
+    normalise_targets,
+    target_scale,
+)
+from deformjax.dynamics.trajectory import (  # noqa: F401 (re-exported)
+    Trajectory,
+    contact_positions,
+    object_edge_capacity,
+    savgol_velocities,
+    stack_trajectories,
+    trajectory_from_tracks,
+)
 
-
-@dataclasses.dataclass(frozen=True)
-class GraphConfig:
-    """Settings of the graph state (thesis Section 4.1 and 4.3).
-
-    contact_radius_m: radius of the contact sphere around each fingertip marker (thesis: 2.3 cm).
-    savgol_window / savgol_order: Savitzky-Golay window (frames) and polynomial order used to
-      differentiate positions over time. The thesis names the filter but not its settings: 9 frames
-      (0.3 s at 30 Hz) with a quadratic fit smooths the tracker's frame-to-frame jitter while
-      keeping the squeeze's onset (the fingers ramp over ~50 waypoints).
-    history: number of past velocities in the node state (thesis: 5).
-    """
-
-    contact_radius_m: float = 0.023
-    savgol_window: int = 9
-    savgol_order: int = 2
-    history: int = 5
-
-    @property
-    def num_features(self) -> int:
-        """3 position + 3 velocity + 3 x history + 2 one-hot = 23 for the thesis settings."""
-        return 3 + 3 + 3 * self.history + 2
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> GraphConfig:
-        return cls(**d)
+NUM_FINGERTIPS = 3  # the thesis' hand; a layout has any number (GraphLayout.num_contact)
 
 
 class Graph(NamedTuple):
@@ -97,247 +81,40 @@ def concatenate_graphs(graphs: Graph) -> Graph:
     )
 
 
-# ----------------------------------------------------------------------------------------------
-# Trajectory arrays (NumPy)
+def contact_candidates(layout: GraphLayout | int):
+    """The static candidate set: every contact node -> every object slot (senders, receivers
+    [C * M]); see :meth:`GraphLayout.contact_candidates`. An int is the thesis' layout with that
+    many object slots and 3 fingertips."""
+    if not isinstance(layout, GraphLayout):
+        layout = GraphLayout(int(layout), NUM_FINGERTIPS)
+    return layout.contact_candidates()
 
 
-class Trajectory(NamedTuple):
-    """Per-frame arrays of one trajectory, all in the camera frame, SI units.
+def contact_edges(positions: jax.Array, node_mask: jax.Array, layout, radius=None):
+    """Directed contact edges contact node -> object node inside the contact node's radius.
 
-    positions: [T, N, 3] m, object slots then the 3 fingertips (N = M + 3).
-    velocities: [T, N, 3] m/s, Savitzky-Golay derivative over time of ``positions``.
-    node_mask: [T, N] bool (fingertips always True: gaps in the markers are already filled).
-    object_senders, object_receivers: [T, E_obj] int32, object edges (GNG adjacency, both
-    directions).
-    object_edge_mask: [T, E_obj] bool.
-    num_object: () int32, M.
-    dt_s: () float32, frame period.
+    Section 4.1/4.3: an edge from contact node c to object node i exists when i lies within
+    ``layout.contact_radius`` of c (in the positions' units). Taken from the static candidate set
+    :meth:`GraphLayout.contact_candidates` and masked, so shapes never change. positions [N, D],
+    node_mask [N]; returns senders, receivers, edge_mask, each [C * M].
+
+    Also callable as ``contact_edges(positions, node_mask, num_object, radius)``: the contact
+    nodes are then the rows of ``positions`` after the ``num_object`` object slots.
     """
-
-    positions: np.ndarray
-    velocities: np.ndarray
-    node_mask: np.ndarray
-    object_senders: np.ndarray
-    object_receivers: np.ndarray
-    object_edge_mask: np.ndarray
-    num_object: np.ndarray
-    dt_s: np.ndarray
-
-    @property
-    def num_frames(self) -> int:
-        return self.positions.shape[0]
-
-
-def savgol_velocities(positions: np.ndarray, dt_s: float, cfg: GraphConfig) -> np.ndarray:
-    """Velocities [T, ..., 3] of positions [T, ..., 3] by a Savitzky-Golay derivative over time.
-
-    Differentiates along axis 0 (time) with ``delta=dt_s``, so the result is in m/s; SciPy's
-    defaults (``axis=-1, delta=1``) would differentiate across x/y/z within a frame instead. Near
-    the ends the filter fits a polynomial to the first/last window (``mode='interp'``). A trajectory
-    shorter than the window uses the longest odd window that fits (at least order + 2 frames).
-    """
-    T = positions.shape[0]
-    window = cfg.savgol_window
-    if T < window:
-        window = T if T % 2 == 1 else T - 1
-    if window <= cfg.savgol_order:
-        need = (
-            cfg.savgol_order + 1 + cfg.savgol_order % 2
-        )  # the smallest odd window above the order
-        raise ValueError(
-            f"trajectory has {T} frames; the Savitzky-Golay velocity needs at least "
-            f"{need} (savgol_order={cfg.savgol_order})"
-        )
-    return scipy.signal.savgol_filter(
-        positions.astype(np.float64), window, cfg.savgol_order, deriv=1, delta=dt_s, axis=0
-    ).astype(np.float32)
-
-
-def _fill_gaps(positions: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Hold each slot's position over the frames where it is masked (nearest valid frame), so the
-    time filter never sees the garbage a tracker leaves in empty slots."""
-    T, M, _ = positions.shape
-    out = positions.copy()
-    idx = np.arange(T)
-    for m in range(M):
-        valid = mask[:, m]
-        if valid.all() or not valid.any():
-            if not valid.any():
-                out[:, m] = 0.0
-            continue
-        vidx = idx[valid]
-        nearest = vidx[np.clip(np.searchsorted(vidx, idx), 0, len(vidx) - 1)]
-        prev = vidx[np.clip(np.searchsorted(vidx, idx) - 1, 0, len(vidx) - 1)]
-        choose_prev = np.abs(prev - idx) < np.abs(nearest - idx)
-        src = np.where(valid, idx, np.where(choose_prev, prev, nearest))
-        out[:, m] = positions[src, m]
-    return out
-
-
-def _presence_runs(valid: np.ndarray) -> list[tuple[int, int]]:
-    """[start, stop) of each run of consecutive True frames in valid [T]."""
-    edges = np.diff(np.concatenate([[0], valid.astype(np.int8), [0]]))
-    return list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)))
-
-
-def _object_velocities(
-    positions: np.ndarray, mask: np.ndarray, dt_s: float, cfg: GraphConfig
-) -> tuple[np.ndarray, np.ndarray]:
-    """Savitzky-Golay velocities [T, M, 3] of the object slots, filtered per run of presence.
-
-    A tracker slot that is empty for a while and then filled again may hold another node: a filter
-    window reaching across the gap would see a jump of centimetres and give velocities (features and
-    labels) tens of times the real ones. So each run of consecutive present frames of a slot is
-    differentiated on its own (:func:`savgol_velocities`, whose windows shrink at the run's ends
-    like at the trajectory's). A frame of an empty slot takes the first velocity of the run after
-    it (v(a) for a node that reappears at frame a, as frames before the first one repeat frame 0
-    in :func:`history_at`); history frames before the gap still hold the slot's earlier run: real
-    velocities of a neighbouring surface point, not the filter's jumps. Runs shorter than the
-    filter's minimum (savgol_order + 1 frames, odd) have no velocity: those frames are dropped from
-    the slot's presence, returned as the second value (the mask actually used)."""
-    T, M, _ = positions.shape
-    vel = np.zeros((T, M, 3), np.float32)
-    mask = mask.copy()
-    full = mask.all(axis=0)
-    if full.any():  # the common case: slots present throughout, one filter call
-        vel[:, full] = savgol_velocities(positions[:, full], dt_s, cfg)
-    need = cfg.savgol_order + 1 + cfg.savgol_order % 2
-    for m in np.flatnonzero(~full):
-        next_start = T
-        for a, b in reversed(_presence_runs(mask[:, m])):
-            if b - a < need:
-                mask[a:b, m] = False
-                vel[a:next_start, m] = vel[next_start, m] if next_start < T else 0.0
-                continue
-            vel[a:b, m] = savgol_velocities(positions[a:b, m], dt_s, cfg)
-            vel[b:next_start, m] = vel[next_start, m] if next_start < T else vel[b - 1, m]
-            next_start = a
-        vel[:next_start, m] = vel[next_start, m] if next_start < T else 0.0
-    return vel, mask
-
-
-def object_edge_capacity(adjacency: np.ndarray) -> int:
-    """Most directed object edges in any frame of ``adjacency`` [T, M, M]."""
-    return int(np.asarray(adjacency).reshape(adjacency.shape[0], -1).sum(axis=1).max(initial=0))
-
-
-def trajectory_from_tracks(
-    tracks,
-    cfg: GraphConfig = GraphConfig(),
-    *,
-    num_object: int | None = None,
-    object_edge_capacity_: int | None = None,
-    name: str = "tracks",
-) -> Trajectory:
-    """Turn a :class:`deformjax.tracks.Tracks` into the per-frame arrays of the graph state.
-
-    ``num_object`` pads the object slots to a larger M (so trajectories of different trackers
-    stack); ``object_edge_capacity_`` pads the object edges to a fixed count (default: this
-    trajectory's most). Non-finite positions of present nodes or fingertips raise ``ValueError``
-    naming ``name``, the frame and the node/fingertip.
-    """
-    positions = np.asarray(tracks.positions, np.float32)
-    T, M, D = positions.shape
-    if D != 3:
-        raise ValueError(
-            f"{name}: dynamics needs 3-D node positions (got D={D}); 2-D contour tracks "
-            f"(track-video) have no fingertip contacts to learn from"
-        )
-    node_mask = np.asarray(tracks.node_mask, bool)
-    adjacency = np.asarray(tracks.adjacency, bool) & node_mask[:, :, None] & node_mask[:, None, :]
-    fingertips = np.asarray(tracks.fingertips, np.float32)[:, :, :3]
-    dt_s = float(tracks.dt)
-    if not np.isfinite(dt_s) or dt_s <= 0:
-        raise ValueError(f"{name}: dt must be a positive frame period in seconds, got {tracks.dt}")
-    bad = ~np.isfinite(positions).all(axis=2) & node_mask
-    if bad.any():
-        t, m = np.argwhere(bad)[0]
-        raise ValueError(
-            f"{name}: frame {t} has a non-finite position at node slot {m} "
-            f"({positions[t, m].tolist()}); fix or drop that frame before building a dataset"
-        )
-    bad_f = ~np.isfinite(fingertips).all(axis=2)
-    if bad_f.any():
-        t, f = np.argwhere(bad_f)[0]
-        raise ValueError(
-            f"{name}: frame {t} has a non-finite pose for fingertip {f} "
-            f"({fingertips[t, f].tolist()}); fill the gap (perception.fingertip_poses does)"
-        )
-    M_pad = M if num_object is None else int(num_object)
-    if M_pad < M:
-        raise ValueError(f"{name}: num_object={M_pad} is smaller than the tracks' {M} node slots")
-
-    try:
-        tip_vel = savgol_velocities(fingertips, dt_s, cfg)
-        obj_vel, node_mask = _object_velocities(positions, node_mask, dt_s, cfg)
-    except ValueError as err:
-        raise ValueError(f"{name}: {err}") from None
-    adjacency &= (
-        node_mask[:, :, None] & node_mask[:, None, :]
-    )  # runs too short for a velocity dropped
-    obj = _fill_gaps(positions, node_mask)
-    N = M_pad + NUM_FINGERTIPS
-    pos = np.zeros((T, N, 3), np.float32)
-    vel = np.zeros((T, N, 3), np.float32)
-    mask = np.zeros((T, N), bool)
-    pos[:, :M], vel[:, :M], mask[:, :M] = obj, obj_vel, node_mask
-    pos[:, M_pad:], vel[:, M_pad:], mask[:, M_pad:] = fingertips, tip_vel, True
-
-    cap = (
-        object_edge_capacity(adjacency)
-        if object_edge_capacity_ is None
-        else int(object_edge_capacity_)
-    )
-    cap = max(cap, 1)
-    senders = np.zeros((T, cap), np.int32)
-    receivers = np.zeros((T, cap), np.int32)
-    emask = np.zeros((T, cap), bool)
-    for t in range(T):
-        r, s = np.nonzero(adjacency[t])  # adjacency is symmetric: both directions appear
-        if len(s) > cap:
-            raise ValueError(
-                f"{name}: frame {t} has {len(s)} object edges, more than the capacity {cap}"
-            )
-        senders[t, : len(s)], receivers[t, : len(s)], emask[t, : len(s)] = s, r, True
-    return Trajectory(pos, vel, mask, senders, receivers, emask, np.int32(M_pad), np.float32(dt_s))
-
-
-def stack_trajectories(trajectories: list[Trajectory]) -> Trajectory:
-    """Stack trajectories of equal shapes along a new leading axis (for ``jax.vmap``)."""
-    return Trajectory(*[np.stack(x) for x in zip(*trajectories)])
-
-
-# ----------------------------------------------------------------------------------------------
-# Graph construction (JAX; shared by datasets and rollouts)
-
-
-def contact_candidates(num_object: int) -> tuple[np.ndarray, np.ndarray]:
-    """The static candidate set of contact edges: every fingertip -> every object slot.
-
-    Returns senders, receivers [3 * num_object] (fingertip f is node ``num_object + f``).
-    """
-    f, i = np.meshgrid(np.arange(NUM_FINGERTIPS), np.arange(num_object), indexing="ij")
-    return (num_object + f).reshape(-1).astype(np.int32), i.reshape(-1).astype(np.int32)
-
-
-def contact_edges(positions: jax.Array, node_mask: jax.Array, num_object: int, radius_m: float):
-    """Directed contact edges fingertip -> object node inside the fingertip's contact sphere.
-
-    Section 4.1/4.3: an edge from contact node f to object node i exists when i lies within
-    ``radius_m`` of fingertip f. Taken from the static candidate set :func:`contact_candidates` and
-    masked, so shapes never change. positions [N, 3], node_mask [N]; returns senders, receivers,
-    edge_mask, each [3 * num_object].
-    """
-    senders, receivers = contact_candidates(num_object)
+    if not isinstance(layout, GraphLayout):
+        M = int(layout)
+        layout = GraphLayout(M, positions.shape[0] - M, positions.shape[-1], 0, float(radius))
+    senders, receivers = layout.contact_candidates()
     d = positions[senders] - positions[receivers]
-    inside = jnp.sum(d * d, axis=-1) < radius_m * radius_m
+    r = layout.contact_radius
+    inside = jnp.sum(d * d, axis=-1) < r * r
     return jnp.asarray(senders), jnp.asarray(receivers), inside & node_mask[receivers]
 
 
 def node_features(positions: jax.Array, velocity_history: jax.Array, num_object: int) -> jax.Array:
-    """Node state of Section 4.1: [x(t), v(t), v(t-1), ..., v(t-H), one-hot(object, fingertip)].
+    """Node state of Section 4.1: [x(t), v(t), v(t-1), ..., v(t-H), one-hot(object, contact)].
 
-    positions [N, 3], velocity_history [N, H+1, 3] (newest first); returns [N, 3 + 3(H+1) + 2].
+    positions [N, D], velocity_history [N, H+1, D] (newest first); returns [N, D + D(H+1) + 2].
     Rows ``>= num_object`` are the contact nodes (one-hot [0, 1]).
     """
     N = positions.shape[0]
@@ -347,7 +124,7 @@ def node_features(positions: jax.Array, velocity_history: jax.Array, num_object:
 
 
 def history_at(velocities: jax.Array, t, history: int) -> jax.Array:
-    """Velocities [N, H+1, 3] of frames t, t-1, ..., t-H from velocities [T, N, 3].
+    """Velocities [N, H+1, D] of frames t, t-1, ..., t-H from velocities [T, N, D].
 
     Frames before the first one repeat frame 0 (the thesis drops nothing: every frame is a sample).
     """
@@ -362,14 +139,13 @@ def assemble_graph(
     object_senders,
     object_receivers,
     object_edge_mask,
-    num_object: int,
-    radius_m: float,
+    layout: GraphLayout,
 ) -> Graph:
-    """Raw (unnormalised) graph from a node state: object edges followed by the contact
+    """Raw (unnormalised) graph from a node state: object edges followed by the C x M contact
     candidates."""
-    cs, cr, cm = contact_edges(positions, node_mask, num_object, radius_m)
+    cs, cr, cm = contact_edges(positions, node_mask, layout)
     return Graph(
-        nodes=node_features(positions, velocity_history, num_object),
+        nodes=node_features(positions, velocity_history, layout.num_object),
         senders=jnp.concatenate([object_senders, cs]),
         receivers=jnp.concatenate([object_receivers, cr]),
         node_mask=node_mask,
@@ -377,126 +153,26 @@ def assemble_graph(
     )
 
 
-def observed_graph(traj: Trajectory, t, cfg: GraphConfig) -> Graph:
-    """The raw graph of frame ``t`` of a trajectory (features in SI units, not normalised).
-
-    ``traj.num_object`` must be a Python int here (it fixes the node layout)."""
-    num_object = int(traj.num_object)
+def observed_graph(traj: Trajectory, t, cfg: GraphConfig | None = None) -> Graph:
+    """The raw graph of frame ``t`` of a trajectory (features in the tracks' units, not
+    normalised), in the trajectory's layout (with ``cfg``'s history and radius where given)."""
+    layout = traj.layout if cfg is None else traj.layout.with_settings(cfg)
     return assemble_graph(
         traj.positions[t],
-        history_at(traj.velocities, t, cfg.history),
+        history_at(traj.velocities, t, layout.history),
         traj.node_mask[t],
         traj.object_senders[t],
         traj.object_receivers[t],
         traj.object_edge_mask[t],
-        num_object,
-        cfg.contact_radius_m,
+        layout,
     )
 
 
 def labels_at(traj: Trajectory, t):
     """Label of frame t (Section 4.4.1): the next frame's velocity of each object node.
 
-    Returns velocities [N, 3] (m/s) and a mask [N]: object slots present at t and t+1.
+    Returns velocities [N, D] (units/s) and a mask [N]: object slots present at t and t+1.
     """
-    num_object = int(traj.num_object)
     N = traj.positions.shape[1]
-    mask = traj.node_mask[t] & traj.node_mask[t + 1] & (jnp.arange(N) < num_object)
+    mask = traj.node_mask[t] & traj.node_mask[t + 1] & (jnp.arange(N) < traj.num_object)
     return traj.velocities[t + 1], mask
-
-
-# ----------------------------------------------------------------------------------------------
-# Normalisation
-
-
-NORMALISATIONS = ("minmax", "standard")
-
-
-class Normalisation(NamedTuple):
-    """Per-feature affine scaling ``(x - min) / (max - min)`` of the features and the labels.
-
-    feature_min/feature_max: [F]; target_min/target_max: [3] (m/s): the values mapped to 0 and 1.
-    A constant feature keeps scale 1. :func:`fit_normalisation` fits either kind:
-
-    * ``"minmax"`` (the thesis, Section 4.4): the training split's min and max, so everything lies
-      in [0, 1];
-    * ``"standard"`` (beyond the thesis): min = mean and max = mean + std, i.e. the z-score. The
-      tracker's rare jumps set the min-max range of the velocities (+-15-20 mm/s against a
-      standard deviation of 1-1.7 mm/s), so min-max squeezes the velocities a model must resolve
-      into a few hundredths of [0, 1], below the jitter of Adam's fixed-size steps.
-    """
-
-    feature_min: jax.Array
-    feature_max: jax.Array
-    target_min: jax.Array
-    target_max: jax.Array
-
-    def to_dict(self) -> dict:
-        return {k: np.asarray(v).tolist() for k, v in self._asdict().items()}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> Normalisation:
-        return cls(**{k: np.asarray(d[k], np.float32) for k in cls._fields})
-
-
-MIN_SPAN = (
-    1e-9  # a feature spanning less than this (m, m/s) is constant: scale 1, not noise / 1e-15
-)
-
-
-def _scale(lo, hi):
-    span = hi - lo
-    return jnp.where(span > MIN_SPAN, span, 1.0)
-
-
-def normalise_features(norm: Normalisation, nodes):
-    return (nodes - norm.feature_min) / _scale(norm.feature_min, norm.feature_max)
-
-
-def denormalise_features(norm: Normalisation, nodes):
-    return nodes * _scale(norm.feature_min, norm.feature_max) + norm.feature_min
-
-
-def normalise_targets(norm: Normalisation, velocities):
-    return (velocities - norm.target_min) / _scale(norm.target_min, norm.target_max)
-
-
-def denormalise_targets(norm: Normalisation, velocities):
-    """Normalised model output -> velocities in m/s."""
-    return velocities * _scale(norm.target_min, norm.target_max) + norm.target_min
-
-
-def target_scale(norm: Normalisation):
-    """[3] factor from normalised velocity error to m/s (squared: normalised MSE -> m^2/s^2)."""
-    return _scale(norm.target_min, norm.target_max)
-
-
-def normalise_graph(norm: Normalisation, graph: Graph) -> Graph:
-    """Normalised features; padded nodes stay exactly zero."""
-    nodes = normalise_features(norm, graph.nodes) * graph.node_mask[:, None]
-    return graph._replace(nodes=nodes)
-
-
-def fit_normalisation(
-    nodes: np.ndarray,
-    node_mask: np.ndarray,
-    targets: np.ndarray,
-    target_mask: np.ndarray,
-    kind: str = "minmax",
-) -> Normalisation:
-    """Fit :class:`Normalisation` over the present nodes / labelled object nodes (call it on the
-    training split). ``kind``: ``"minmax"`` (thesis) or ``"standard"`` (mean and standard
-    deviation)."""
-    if kind not in NORMALISATIONS:
-        raise ValueError(f"unknown normalisation {kind!r}; choose from {NORMALISATIONS}")
-    x = np.asarray(nodes)[np.asarray(node_mask, bool)]
-    y = np.asarray(targets)[np.asarray(target_mask, bool)]
-    if len(x) == 0 or len(y) == 0:
-        raise ValueError("cannot fit the normalisation: the training split has no labelled nodes")
-    if kind == "minmax":
-        lo_x, hi_x, lo_y, hi_y = x.min(0), x.max(0), y.min(0), y.max(0)
-    else:  # float64 sums: 10^5-10^6 rows
-        mx, my = x.mean(0, dtype=np.float64), y.mean(0, dtype=np.float64)
-        lo_x, hi_x = mx, mx + x.std(0, dtype=np.float64)
-        lo_y, hi_y = my, my + y.std(0, dtype=np.float64)
-    return Normalisation(*[np.asarray(a, np.float32) for a in (lo_x, hi_x, lo_y, hi_y)])

@@ -163,6 +163,12 @@ class ModelConfig:
         base.update(overrides)
         return cls(**base)
 
+    def fitted_to(self, layout) -> ModelConfig:
+        """This configuration with the input and output sizes of graphs of ``layout``
+        (:class:`~deformjax.dynamics.layout.GraphLayout`): 2D + HD + 2 node features and
+        D-dimensional velocities (the thesis' 23 and 3 for D = 3, H = 5)."""
+        return dataclasses.replace(self, node_features=layout.num_features, out_features=layout.dim)
+
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
@@ -404,7 +410,7 @@ def _forward(c: ModelConfig, w: Prepared, graph: Graph) -> jax.Array:
 class PropNet(nn.Module):
     """PropNet (Algorithm 7) on a :class:`Graph`; with ``propagation_steps=1`` the IN (Algorithm 6).
 
-    Input: a graph with normalised node features [N, F]; output: normalised velocities [N, 3]
+    Input: a graph with normalised node features [N, F]; output: normalised velocities [N, D]
     (padded nodes return 0). With ``cfg.factorised`` it runs :func:`_forward` on its own
     parameters (as :func:`apply` does without Flax); otherwise the literal concatenations.
     """

@@ -46,7 +46,13 @@ import numpy as np
 from deformjax.dynamics import graph as G
 from deformjax.dynamics.models import ModelConfig, _mlp_layers
 
-EDGE_INPUTS = 3 + 1 + 3 + 2  # displacement, distance, relative velocity, sender's one-hot
+def edge_inputs(dim: int) -> int:
+    """Edge features in D dimensions: displacement D, distance 1, relative velocity D, sender's
+    one-hot 2 (9 for D = 3)."""
+    return dim + 1 + dim + 2
+
+
+EDGE_INPUTS = edge_inputs(3)
 _TINY = 1e-12  # inside the distance's square root: a zero-length (padded) edge has a gradient
 
 
@@ -56,7 +62,7 @@ def with_finite_differences(traj: G.Trajectory) -> G.Trajectory:
     ``v(t) = (x(t) - x(t-1)) / dt`` where the node is present at t and t-1, else 0 (a slot that
     appears at t has no past; frame 0 has none either). Then ``x(t+1) = x(t) + dt v(t+1)``
     (Eq. 4.2) holds exactly for every label, and a rollout's history holds the same kind of
-    velocity as the training samples. Works on one trajectory [T, N, 3] or a stack [B, T, N, 3].
+    velocity as the training samples. Works on one trajectory [T, N, D] or a stack [B, T, N, D].
     """
     pos = np.asarray(traj.positions, np.float64)
     mask = np.asarray(traj.node_mask, bool)
@@ -65,13 +71,13 @@ def with_finite_differences(traj: G.Trajectory) -> G.Trajectory:
     vel[..., 1:, :, :] = np.diff(pos, axis=-3) / dt_s.reshape(dt_s.shape + (1, 1, 1))
     ok = np.zeros_like(mask)
     ok[..., 1:, :] = mask[..., 1:, :] & mask[..., :-1, :]
-    return traj._replace(velocities=np.where(ok[..., None], vel, 0.0).astype(np.float32))
+    return traj.replace(velocities=np.where(ok[..., None], vel, 0.0).astype(np.float32))
 
 
-def split_features(nodes: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Node features [N, F] (Section 4.1's layout) -> positions [N, 3], velocity history
-    [N, 3 (H+1)] (newest first) and the one-hot kind [N, 2]."""
-    return nodes[:, :3], nodes[:, 3:-2], nodes[:, -2:]
+def split_features(nodes: jax.Array, dim: int = 3) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Node features [N, F] (Section 4.1's layout, points of dimension ``dim``) -> positions
+    [N, D], velocity history [N, D (H+1)] (newest first) and the one-hot kind [N, 2]."""
+    return nodes[:, :dim], nodes[:, dim:-2], nodes[:, -2:]
 
 
 def _relu_mlp(layers, x):
@@ -83,31 +89,34 @@ def _relu_mlp(layers, x):
 
 class RelationalSimulator(nn.Module):
     """The relational model on a :class:`~deformjax.dynamics.graph.Graph` with normalised
-    features (module docstring); returns the normalised target [N, 3] (padded nodes: 0)."""
+    features (module docstring); returns the normalised target [N, D] (padded nodes: 0). The
+    point dimension D is ``cfg.out_features``: the model predicts one velocity component per
+    coordinate."""
 
     cfg: ModelConfig
 
     def setup(self):
         c = self.cfg
         L = c.effect
-        self.node_encoder = _mlp_layers(c.node_encoder, c.node_features - 3, "node_encoder")
-        self.edge_encoder = _mlp_layers(c.relation_encoder, EDGE_INPUTS, "edge_encoder")
+        D = c.out_features
+        self.node_encoder = _mlp_layers(c.node_encoder, c.node_features - D, "node_encoder")
+        self.edge_encoder = _mlp_layers(c.relation_encoder, edge_inputs(D), "edge_encoder")
         steps = range(c.propagation_steps)
         self.edge_updates = [_mlp_layers((L, L), 3 * L, f"edge_update{k}") for k in steps]
         self.node_updates = [_mlp_layers((L, L), 2 * L, f"node_update{k}") for k in steps]
         self.decoder = _mlp_layers(c.decoder_hidden + (c.out_features,), L, "decoder")
 
     def __call__(self, graph: G.Graph) -> jax.Array:
-        L = self.cfg.effect
+        L, D = self.cfg.effect, self.cfg.out_features
         s, r = graph.senders, graph.receivers
         N = graph.nodes.shape[0]
         r_sum = jnp.where(graph.edge_mask, r, N)  # masked edges: dropped by the segment sum
-        pos, vel, kind = split_features(graph.nodes)
+        pos, vel, kind = split_features(graph.nodes, D)
         h = _relu_mlp(self.node_encoder, jnp.concatenate([vel, kind], axis=-1))
         d = pos[s] - pos[r]
         dist = jnp.sqrt(jnp.sum(d * d, axis=-1, keepdims=True) + _TINY)
         e = _relu_mlp(
-            self.edge_encoder, jnp.concatenate([d, dist, vel[s, :3] - vel[r, :3], kind[s]], -1)
+            self.edge_encoder, jnp.concatenate([d, dist, vel[s, :D] - vel[r, :D], kind[s]], -1)
         )
         for (e1, e2), (n1, n2) in zip(self.edge_updates, self.node_updates, strict=True):
             pre = e1.block(e, 0, L, bias=True) + e1.block(h, L, 2 * L)[r]
@@ -121,11 +130,12 @@ class RelationalSimulator(nn.Module):
 def velocity_from_prediction(
     model_cfg: ModelConfig, norm: G.Normalisation, raw_graph: G.Graph, prediction: jax.Array
 ) -> jax.Array:
-    """v(t+1) [N, 3] (m/s) from a model's normalised output on ``raw_graph`` (SI features):
+    """v(t+1) [N, D] (units/s) from a model's normalised output on ``raw_graph`` (raw features):
     the denormalised target, plus v(t) for a velocity-change target."""
     target = G.denormalise_targets(norm, prediction)
     if model_cfg.target == "acceleration":
-        return target + split_features(raw_graph.nodes)[1][:, :3]
+        D = model_cfg.out_features
+        return target + split_features(raw_graph.nodes, D)[1][:, :D]
     return target
 
 
@@ -133,23 +143,9 @@ def velocity_from_prediction(
 # Samples, noise and normalisation
 
 
-def _history(velocities: jax.Array, t, history: int) -> jax.Array:
-    """Velocities [N, H+1, 3] of frames t, t-1, ..., t-H (frames before 0 repeat frame 0)."""
-    return jnp.swapaxes(velocities[jnp.maximum(t - jnp.arange(history + 1), 0)], 0, 1)
-
-
-def noisy_sample(
-    trajs: G.Trajectory,
-    i,
-    t,
-    key,
-    noise_mps: float,
-    cfg: G.GraphConfig,
-    num_object: int,
-    target: str,
-):
+def noisy_sample(trajs: G.Trajectory, i, t, key, noise_mps: float, target: str):
     """Raw graph of frame ``t`` of stacked trajectory ``i`` with GNS's random-walk noise on the
-    object nodes, and its target [N, 3] and label mask [N].
+    object nodes, and its target [N, D] and label mask [N] (in the trajectories' layout).
 
     trajs: stacked finite-difference trajectories [B, T, N, ...]. The noise on the H+1 history
     velocities is a random walk from the oldest slot to the newest (steps of std
@@ -157,9 +153,11 @@ def noisy_sample(
     velocities had been integrated. The target is the true v(t+1) (``"velocity"``), or
     ``v(t+1) - noisy v(t)`` (``"acceleration"``): the change that lands on the true next
     velocity."""
-    H1 = cfg.history + 1
+    layout = trajs.layout
+    num_object = layout.num_object
+    H1 = layout.history + 1
     pos, mask = trajs.positions[i, t], trajs.node_mask[i, t]
-    hist = _history(trajs.velocities[i], t, cfg.history)
+    hist = G.history_at(trajs.velocities[i], t, layout.history)
     N = pos.shape[0]
     noisy = ((jnp.arange(N) < num_object) & mask).astype(pos.dtype)[:, None, None]
     steps = noise_mps / np.sqrt(H1) * jax.random.normal(key, hist.shape, hist.dtype)
@@ -173,8 +171,7 @@ def noisy_sample(
         trajs.object_senders[i, t],
         trajs.object_receivers[i, t],
         trajs.object_edge_mask[i, t],
-        num_object,
-        cfg.contact_radius_m,
+        layout,
     )
     y = trajs.velocities[i, t + 1]
     if target == "acceleration":
@@ -183,25 +180,23 @@ def noisy_sample(
     return graph, y, label_mask
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "num_object", "target"))
-def _all_samples(trajs: G.Trajectory, cfg: G.GraphConfig, num_object: int, target: str):
+@functools.partial(jax.jit, static_argnames=("target",))
+def _all_samples(trajs: G.Trajectory, target: str):
     """Noise-free samples of every frame 0..T-2 of every stacked trajectory: graphs [B, T-1,...]."""
     B, T = trajs.positions.shape[:2]
     key = jax.random.key(0)  # unused: zero noise
 
     def one(i, t):
-        return noisy_sample(trajs, i, t, key, 0.0, cfg, num_object, target)
+        return noisy_sample(trajs, i, t, key, 0.0, target)
 
     ii, tt = jnp.meshgrid(jnp.arange(B), jnp.arange(T - 1), indexing="ij")
     return jax.vmap(jax.vmap(one))(ii, tt)
 
 
-def fit_normalisation(
-    trajs: G.Trajectory, cfg: G.GraphConfig, num_object: int, target: str
-) -> G.Normalisation:
+def fit_normalisation(trajs: G.Trajectory, target: str) -> G.Normalisation:
     """The z-score of the node features and of the target over every frame of the stacked
     (training) finite-difference trajectories ``trajs`` (``graph.fit_normalisation``)."""
-    graphs, y, m = _all_samples(trajs, cfg, num_object, target)
+    graphs, y, m = _all_samples(trajs, target)
     nodes, node_mask, y, m = (
         np.asarray(a).reshape(-1, *a.shape[3:]) for a in (graphs.nodes, graphs.node_mask, y, m)
     )

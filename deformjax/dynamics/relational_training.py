@@ -60,31 +60,27 @@ def _stack(dataset, split: str) -> G.Trajectory:
             f"the relational model trains on trajectories of one shape; the {split} split has "
             f"{len(shapes)} different ones (frames, node slots or edge capacity differ)"
         )
-    stacked = G.stack_trajectories(trajs)
-    # the node layout is static (an argument of the jitted functions), not a traced array
-    static = np.zeros(len(trajs), np.int32)
-    return relational.with_finite_differences(stacked)._replace(num_object=static)
+    return relational.with_finite_differences(G.stack_trajectories(trajs))
 
 
-def _batch_loss(model_cfg, gcfg, num_object, noise_mps, params, norm, trajs, ii, tt, key):
+def _batch_loss(model_cfg, noise_mps, params, norm, trajs, ii, tt, key):
     """(normalised MSE, MSE in target units^2, label count) of samples (ii, tt) [B]."""
     keys = jax.random.split(key, ii.shape[0])
 
     def sample(i, t, k):
-        return relational.noisy_sample(
-            trajs, i, t, k, noise_mps, gcfg, num_object, model_cfg.target
-        )
+        return relational.noisy_sample(trajs, i, t, k, noise_mps, model_cfg.target)
 
     graphs, y, m = jax.vmap(sample)(ii, tt, keys)
     pred = models.apply(model_cfg, params, G.normalise_graph(norm, G.concatenate_graphs(graphs)))
+    D = y.shape[-1]
     w = m.reshape(-1, 1).astype(jnp.float32)
-    err = (pred - G.normalise_targets(norm, y.reshape(-1, 3))) * w
+    err = (pred - G.normalise_targets(norm, y.reshape(-1, D))) * w
     phys = err * G.target_scale(norm)
-    n = jnp.maximum(jnp.sum(w) * 3, 1.0)
-    return jnp.sum(err * err) / n, jnp.sum(phys * phys) / n, jnp.sum(w) * 3
+    n = jnp.maximum(jnp.sum(w) * D, 1.0)
+    return jnp.sum(err * err) / n, jnp.sum(phys * phys) / n, jnp.sum(w) * D
 
 
-def _make_chunk(model_cfg, train_cfg, gcfg, num_object):
+def _make_chunk(model_cfg, train_cfg):
     """Jitted ``chunk(state, scale, norm, trajs, ii, tt, active, epoch, first_step) -> (state,
     losses [K], phys [K])``: K optimizer steps as one ``lax.scan`` (inactive steps change
     nothing); noise keys from (seed, epoch, step), so a resumed run draws the same noise."""
@@ -96,9 +92,7 @@ def _make_chunk(model_cfg, train_cfg, gcfg, num_object):
         ii, tt, key, active = xs
 
         def loss(p):
-            mse, mse_p, _ = _batch_loss(
-                model_cfg, gcfg, num_object, noise, p, norm, trajs, ii, tt, key
-            )
+            mse, mse_p, _ = _batch_loss(model_cfg, noise, p, norm, trajs, ii, tt, key)
             return mse, mse_p
 
         (mse, mse_p), grads = jax.value_and_grad(loss, has_aux=True)(state.params)
@@ -132,7 +126,7 @@ def _samples(trajs: G.Trajectory) -> tuple[np.ndarray, np.ndarray]:
     return ii.ravel(), tt.ravel()
 
 
-def _validation(model_cfg, gcfg, num_object, params, norm, trajs, evaluate) -> tuple[dict, float]:
+def _validation(model_cfg, params, norm, trajs, evaluate) -> tuple[dict, float]:
     """Single-step validation MSE (no noise) and the mean RMSE (m) of validation rollouts with a
     fresh observation every ``VAL_PERIOD_FRAMES`` frames."""
     ii, tt = _samples(trajs)
@@ -144,8 +138,6 @@ def _validation(model_cfg, gcfg, num_object, params, norm, trajs, evaluate) -> t
             rollouts.ModelVelocity(model_cfg),
             (params, norm),
             jax.tree.map(lambda a, i=i: a[i], trajs),
-            num_object,
-            gcfg,
             period,
         )[1]
         for i in range(trajs.positions.shape[0])
@@ -182,10 +174,11 @@ def train(
     out_dir = os.fspath(out_dir)
     os.makedirs(out_dir, exist_ok=True)
     ckpt_dir = os.path.join(out_dir, "checkpoints")
+    TR.check_fits(model_cfg, dataset.layout)
     gcfg = dataset.graph_cfg
-    num_object = int(dataset.trajectories[0].num_object)
+    num_object = dataset.layout.num_object
     train_trajs, val_trajs = _stack(dataset, "train"), _stack(dataset, "val")
-    norm = relational.fit_normalisation(train_trajs, gcfg, num_object, model_cfg.target)
+    norm = relational.fit_normalisation(train_trajs, model_cfg.target)
     state = TrainState(**TR._init_state(model_cfg, train_cfg))
     history, start, best_epoch, best_score = [], 0, 0, (math.inf, math.inf)
 
@@ -215,6 +208,8 @@ def train(
         "normalisation": G.Normalisation(*map(np.asarray, norm)).to_dict(),
         "dt_s": float(dataset.dt_s),
         "num_object": num_object,
+        "layout": dataset.layout.to_dict(),
+        "units": dataset.units,
         "sources": dataset.sources,
         "split": dataset.split,
         "init_from": None,
@@ -232,11 +227,9 @@ def train(
     B = train_cfg.batch_size
     steps = math.ceil(len(ii_all) / B)
     K = min(train_cfg.steps_per_call, steps)
-    chunk = _make_chunk(model_cfg, TR._step_settings(train_cfg), gcfg, num_object)
+    chunk = _make_chunk(model_cfg, TR._step_settings(train_cfg))
     evaluate = jax.jit(
-        lambda p, n, tr, ii, tt: _batch_loss(
-            model_cfg, gcfg, num_object, 0.0, p, n, tr, ii, tt, jax.random.key(0)
-        )
+        lambda p, n, tr, ii, tt: _batch_loss(model_cfg, 0.0, p, n, tr, ii, tt, jax.random.key(0))
     )
     step_cfg = TR._step_settings(train_cfg)
     mngr = TR._manager(ckpt_dir, train_cfg.keep_checkpoints)
@@ -271,9 +264,7 @@ def train(
             raise FloatingPointError(
                 f"training loss became non-finite in epoch {epoch}; lower the learning rate"
             )
-        val, val_rmse = _validation(
-            model_cfg, gcfg, num_object, state.params, norm, val_trajs, evaluate
-        )
+        val, val_rmse = _validation(model_cfg, state.params, norm, val_trajs, evaluate)
         plateau = TR._plateau_update(step_cfg, state.plateau, np.float32(val["mse"]))
         state = state._replace(plateau=plateau)
         score = (val_rmse if math.isfinite(val_rmse) else math.inf, val["mse"])

@@ -46,18 +46,19 @@ from deformjax.dynamics import models, relational
 
 THRESHOLD_M = 1e-3
 
-# (args, raw graph of frame t, t) -> v(t+1) [N, 3] in m/s. Must be hashable (it is a static jit
+# (args, raw graph of frame t, t) -> v(t+1) [N, D] in units/s. Must be hashable (it is a static jit
 # argument), must ignore masked edges (the rollout may hand it the graph with masked contact edges
 # dropped, see make_step) and may have a ``prepare(args) -> args`` method for work that does not
 # change over the steps (run once, before the scan).
 VelocityFn = Callable[[Any, G.Graph, jax.Array], jax.Array]
 
 
-def default_contact_capacity(num_object: int) -> int:
-    """Contact edges the rollout's model sees per step: 3/8 of the 3 M candidates, a multiple of 8,
-    at least 8 (M=34: 16 of 102). Fingertip spheres hold few nodes (the demo data: at most 11);
-    a frame with more falls back to all candidates, so this is a speed setting only."""
-    eighth = -(-3 * num_object // 8)  # ceil(3M / 8)
+def default_contact_capacity(num_object: int, num_contact: int = G.NUM_FINGERTIPS) -> int:
+    """Contact edges the rollout's model sees per step: an eighth of the C M candidates rounded
+    up to a multiple of 8, at least 8 (the thesis' C = 3, M = 34: 16 of 102). Contact regions
+    hold few nodes (the demo data: at most 11); a frame with more falls back to all candidates,
+    so this is a speed setting only."""
+    eighth = -(-num_contact * num_object // 8)  # ceil(C M / 8)
     return max(8, -(-eighth // 8) * 8)
 
 
@@ -66,15 +67,16 @@ def _prepare(velocity_fn, args):
     return prep(args) if prep is not None else args
 
 
-def _contact_capacity(num_object: int, capacity: int | None) -> int:
-    K = default_contact_capacity(num_object) if capacity is None else int(capacity)
+def _contact_capacity(layout: G.GraphLayout, capacity: int | None) -> int:
+    M, C = layout.num_object, layout.num_contact
+    K = default_contact_capacity(M, C) if capacity is None else int(capacity)
     if K < 1:
         raise ValueError(f"contact_capacity must be >= 1, got {K}")
-    return min(K, G.NUM_FINGERTIPS * num_object)
+    return min(K, layout.num_candidates)
 
 
 def _compact_contacts(g: G.Graph, num_object_edges: int, K: int):
-    """``g`` (object edges, then the 3 M contact candidates) with only the first K active
+    """``g`` (object edges, then the C M contact candidates) with only the first K active
     candidates kept, in order, padded with masked edges; and whether more than K were active.
 
     The model ignores masked edges, so when nothing overflows it computes the same velocities on
@@ -104,7 +106,7 @@ def _velocity(velocity_fn, args, full: G.Graph, small: G.Graph | None, overflow,
 
 @dataclasses.dataclass(frozen=True)
 class ModelVelocity:
-    """v(t+1) [N, 3] (m/s) from a raw graph with the model; args = (params, normalisation)."""
+    """v(t+1) [N, D] (units/s) from a raw graph with the model; args = (params, normalisation)."""
 
     model_cfg: models.ModelConfig
 
@@ -126,15 +128,15 @@ class ModelVelocity:
 @dataclasses.dataclass(frozen=True)
 class LabelVelocity:
     """The cheating model: returns the observed next-frame velocities; args = velocities
-    [T, N, 3]."""
+    [T, N, D]."""
 
     def __call__(self, args, graph: G.Graph, t):
         return args[t + 1]
 
 
 class RolloutState(NamedTuple):
-    """positions [N, 3] (object rows predicted), velocity history [N, H+1, 3], node_mask [N] and the
-    object edges held from the last observation."""
+    """positions [N, D] (object rows predicted), velocity history [N, H+1, D], node_mask [N] and
+    the object edges held from the last observation."""
 
     positions: jax.Array
     history: jax.Array
@@ -144,10 +146,10 @@ class RolloutState(NamedTuple):
     edge_mask: jax.Array
 
 
-def _fresh(traj: G.Trajectory, t, cfg: G.GraphConfig) -> RolloutState:
+def _fresh(traj: G.Trajectory, t) -> RolloutState:
     return RolloutState(
         traj.positions[t],
-        G.history_at(traj.velocities, t, cfg.history),
+        G.history_at(traj.velocities, t, traj.layout.history),
         traj.node_mask[t],
         traj.object_senders[t],
         traj.object_receivers[t],
@@ -155,35 +157,29 @@ def _fresh(traj: G.Trajectory, t, cfg: G.GraphConfig) -> RolloutState:
     )
 
 
-def _observe(
-    state: RolloutState, t, traj: G.Trajectory, num_object: int, cfg: G.GraphConfig, period
-):
-    """The state at frame t (reset to the observation every ``period`` frames; fingertips always
-    observed) and its raw graph: object edges held, contact edges from the current positions."""
-    fresh = _fresh(traj, t, cfg)
+def _observe(state: RolloutState, t, traj: G.Trajectory, period):
+    """The state at frame t (reset to the observation every ``period`` frames; contact nodes
+    always observed) and its raw graph: object edges held, contact edges from the current
+    positions."""
+    layout = traj.layout
+    fresh = _fresh(traj, t)
     state = jax.tree.map(lambda a, b: jnp.where(t % period == 0, a, b), fresh, state)
-    is_obj = jnp.arange(state.positions.shape[0]) < num_object
+    is_obj = jnp.arange(state.positions.shape[0]) < layout.num_object
     pos = jnp.where(is_obj[:, None], state.positions, traj.positions[t])
     hist = jnp.where(
-        is_obj[:, None, None], state.history, G.history_at(traj.velocities, t, cfg.history)
+        is_obj[:, None, None], state.history, G.history_at(traj.velocities, t, layout.history)
     )
     mask = jnp.where(is_obj, state.node_mask, traj.node_mask[t])
     g = G.assemble_graph(
-        pos,
-        hist,
-        mask,
-        state.senders,
-        state.receivers,
-        state.edge_mask,
-        num_object,
-        cfg.contact_radius_m,
+        pos, hist, mask, state.senders, state.receivers, state.edge_mask, layout
     )
     return state._replace(positions=pos, history=hist, node_mask=mask), g
 
 
-def _advance(state: RolloutState, v, t, traj: G.Trajectory, num_object: int):
+def _advance(state: RolloutState, v, t, traj: G.Trajectory):
     """Eq. 4.2 for the object nodes, v(t+1) into their velocity history, and the RMSE of frame
     t+1."""
+    num_object = traj.layout.num_object
     is_obj = jnp.arange(state.positions.shape[0]) < num_object
     pos, hist = state.positions, state.history
     new_pos = jnp.where(is_obj[:, None], pos + traj.dt_s * v, pos)  # Eq. 4.2
@@ -197,55 +193,42 @@ def _advance(state: RolloutState, v, t, traj: G.Trajectory, num_object: int):
 
 
 def make_step(
-    velocity_fn: VelocityFn,
-    num_object: int,
-    cfg: G.GraphConfig,
-    period: int,
-    contact_capacity: int | None = None,
+    velocity_fn: VelocityFn, layout: G.GraphLayout, period, contact_capacity: int | None = None
 ):
-    """``step(state, t, args, traj) -> (state, (positions_t+1 [M,3], rmse_t+1))`` (see module doc).
+    """``step(state, t, args, traj) -> (state, (positions_t+1 [M,D], rmse_t+1))`` (module doc);
+    ``traj`` of the static ``layout``.
 
     ``args`` as returned by ``velocity_fn.prepare`` where it has one. The velocity function sees the
     graph with its masked contact candidates dropped (the first ``contact_capacity`` active ones
     kept, default :func:`default_contact_capacity`), or the whole graph in a frame with more active
     contacts than that: the same velocities, less work (see :func:`_compact_contacts`)."""
-    K = _contact_capacity(num_object, contact_capacity)
-    compact = K < G.NUM_FINGERTIPS * num_object
+    K = _contact_capacity(layout, contact_capacity)
+    compact = K < layout.num_candidates
 
     def step(state: RolloutState, t, args, traj: G.Trajectory):
-        state, g = _observe(state, t, traj, num_object, cfg, period)
+        state, g = _observe(state, t, traj, period)
         small, overflow = (
             _compact_contacts(g, state.senders.shape[0], K) if compact else (None, False)
         )
         v = _velocity(velocity_fn, args, g, small, overflow, t)
-        return _advance(state, v, t, traj, num_object)
+        return _advance(state, v, t, traj)
 
     return step
 
 
-def _with_static(traj: G.Trajectory) -> G.Trajectory:
-    return traj._replace(num_object=jnp.int32(0))
-
-
-@functools.partial(
-    jax.jit, static_argnames=("velocity_fn", "num_object", "cfg", "contact_capacity")
-)
+@functools.partial(jax.jit, static_argnames=("velocity_fn", "contact_capacity"))
 def rollout_trajectory(
-    velocity_fn,
-    args,
-    traj: G.Trajectory,
-    num_object: int,
-    cfg: G.GraphConfig,
-    period: int,
-    contact_capacity: int | None = None,
+    velocity_fn, args, traj: G.Trajectory, period, contact_capacity: int | None = None
 ):
     """One jitted ``lax.scan`` over frames 0..T-2 of ``traj``; returns predicted object positions
-    [T, M, 3] (frame 0 observed) and RMSE [T] (frame 0: 0). ``period`` is traced: every T of an
-    experiment shares one compiled function. Step-invariant work (``velocity_fn.prepare``) runs
-    once, before the scan; ``contact_capacity``: see :func:`make_step`."""
-    step = make_step(velocity_fn, num_object, cfg, period, contact_capacity)
+    [T, M, D] (frame 0 observed) and RMSE [T] (frame 0: 0). ``period`` is traced: every T of an
+    experiment shares one compiled function (the trajectory's layout is static). Step-invariant
+    work (``velocity_fn.prepare``) runs once, before the scan; ``contact_capacity``: see
+    :func:`make_step`."""
+    num_object = traj.layout.num_object
+    step = make_step(velocity_fn, traj.layout, period, contact_capacity)
     args = _prepare(velocity_fn, args)
-    init = _fresh(traj, 0, cfg)
+    init = _fresh(traj, 0)
     _, (pos, rmse) = jax.lax.scan(
         lambda s, t: step(s, t, args, traj), init, jnp.arange(traj.positions.shape[0] - 1)
     )
@@ -254,23 +237,19 @@ def rollout_trajectory(
 
 
 def make_batched_step(
-    velocity_fn,
-    num_object: int,
-    cfg: G.GraphConfig,
-    period: int,
-    contact_capacity: int | None = None,
+    velocity_fn, layout: G.GraphLayout, period, contact_capacity: int | None = None
 ):
     """:func:`make_step` for B trajectories at once: states and graphs are built per trajectory with
     ``jax.vmap``, but the model sees one graph, the B graphs concatenated with node offsets, so its
     matrices are B times taller (the cores are used better than by a vmapped per-graph model, whose
     gathers and segment sums become batched scatters). Contact candidates are compacted per
     trajectory as in :func:`make_step`; a step where any trajectory overflows uses all of them."""
-    K = _contact_capacity(num_object, contact_capacity)
-    compact = K < G.NUM_FINGERTIPS * num_object
+    K = _contact_capacity(layout, contact_capacity)
+    compact = K < layout.num_candidates
 
     def step(state: RolloutState, t, args, traj: G.Trajectory):
         def build(state, traj):
-            state, g = _observe(state, t, traj, num_object, cfg, period)
+            state, g = _observe(state, t, traj, period)
             small, overflow = (
                 _compact_contacts(g, state.senders.shape[0], K) if compact else (None, False)
             )
@@ -281,29 +260,23 @@ def make_batched_step(
         small = G.concatenate_graphs(small) if compact else None
         v = _velocity(velocity_fn, args, G.concatenate_graphs(graphs), small, jnp.any(overflow), t)
         v = v.reshape(B, N, -1)
-        return jax.vmap(lambda st, vv, tr: _advance(st, vv, t, tr, num_object))(state, v, traj)
+        return jax.vmap(lambda st, vv, tr: _advance(st, vv, t, tr))(state, v, traj)
 
     return step
 
 
-@functools.partial(
-    jax.jit, static_argnames=("velocity_fn", "num_object", "cfg", "contact_capacity")
-)
+@functools.partial(jax.jit, static_argnames=("velocity_fn", "contact_capacity"))
 def rollout_many(
-    velocity_fn,
-    args,
-    trajs: G.Trajectory,
-    num_object: int,
-    cfg: G.GraphConfig,
-    period: int,
-    contact_capacity: int | None = None,
+    velocity_fn, args, trajs: G.Trajectory, period, contact_capacity: int | None = None
 ):
-    """B stacked trajectories (leading axis, equal shapes) rolled out at once in one ``lax.scan``:
-    returns positions [B, T, M, 3] and RMSE [B, T], equal to :func:`rollout_trajectory` on each.
-    ``velocity_fn`` must be per-node (it sees the B graphs concatenated), as the models are."""
-    step = make_batched_step(velocity_fn, num_object, cfg, period, contact_capacity)
+    """B stacked trajectories (leading axis, equal shapes, one layout) rolled out at once in one
+    ``lax.scan``: returns positions [B, T, M, D] and RMSE [B, T], equal to
+    :func:`rollout_trajectory` on each. ``velocity_fn`` must be per-node (it sees the B graphs
+    concatenated), as the models are."""
+    num_object = trajs.layout.num_object
+    step = make_batched_step(velocity_fn, trajs.layout, period, contact_capacity)
     args = _prepare(velocity_fn, args)
-    init = jax.vmap(lambda tr: _fresh(tr, 0, cfg))(trajs)
+    init = jax.vmap(lambda tr: _fresh(tr, 0))(trajs)
     _, (pos, rmse) = jax.lax.scan(
         lambda s, t: step(s, t, args, trajs), init, jnp.arange(trajs.positions.shape[1] - 1)
     )
@@ -315,32 +288,27 @@ def rollout_many(
 
 
 @functools.lru_cache(maxsize=32)
-def _loop_functions(velocity_fn, num_object: int, cfg: G.GraphConfig, contact_capacity: int | None):
+def _loop_functions(velocity_fn, layout: G.GraphLayout, contact_capacity: int | None):
     """The jitted single step (``period`` an argument) and ``prepare`` of :func:`rollout_loop`."""
     step = jax.jit(
         lambda state, t, args, traj, period: make_step(
-            velocity_fn, num_object, cfg, period, contact_capacity
+            velocity_fn, layout, period, contact_capacity
         )(state, t, args, traj)
     )
     return step, jax.jit(functools.partial(_prepare, velocity_fn))
 
 
 def rollout_loop(
-    velocity_fn,
-    args,
-    traj: G.Trajectory,
-    num_object: int,
-    cfg: G.GraphConfig,
-    period: int,
-    contact_capacity: int | None = None,
+    velocity_fn, args, traj: G.Trajectory, period: int, contact_capacity: int | None = None
 ):
     """The same rollout as a Python loop of jitted single steps (reference and benchmark). The
-    jitted step is cached per (velocity_fn, num_object, cfg, contact_capacity), ``period`` traced,
-    so repeated calls do not recompile it."""
-    step, prepare = _loop_functions(velocity_fn, num_object, cfg, contact_capacity)
+    jitted step is cached per (velocity_fn, layout, contact_capacity), ``period`` traced, so
+    repeated calls do not recompile it."""
+    num_object = traj.layout.num_object
+    step, prepare = _loop_functions(velocity_fn, traj.layout, contact_capacity)
     args = prepare(args)
-    traj = jax.tree.map(jnp.asarray, _with_static(traj))
-    state = _fresh(traj, 0, cfg)
+    traj = jax.tree.map(jnp.asarray, traj)
+    state = _fresh(traj, 0)
     pos, rmse = [traj.positions[0, :num_object]], [jnp.zeros((), jnp.float32)]
     period = jnp.int32(period)
     for t in range(traj.positions.shape[0] - 1):
@@ -352,9 +320,10 @@ def rollout_loop(
 
 @dataclasses.dataclass
 class RolloutResult:
-    """positions [T, M, 3] predicted (frame 0 observed); observed [T, M, 3]; rmse_m [T];
-    horizon_frames: first frame whose RMSE exceeds ``threshold_m`` (None: never); period: T of the
-    thesis (frames between fresh observations)."""
+    """positions [T, M, D] predicted (frame 0 observed); observed [T, M, D]; rmse_m [T], in the
+    trajectory's ``units`` (metres for metre tracks, the name the thesis' tracks gave it; pixels
+    for pixel tracks); horizon_frames: first frame whose RMSE exceeds ``threshold_m`` (same
+    units; None: never); period: T of the thesis (frames between fresh observations)."""
 
     positions: np.ndarray
     observed: np.ndarray
@@ -362,6 +331,12 @@ class RolloutResult:
     horizon_frames: int | None
     period: int
     threshold_m: float = THRESHOLD_M
+    units: str = "m"
+
+    @property
+    def rmse(self) -> np.ndarray:
+        """[T] RMSE per frame in ``units``."""
+        return self.rmse_m
 
     @property
     def diverged_frame(self) -> int | None:
@@ -370,15 +345,23 @@ class RolloutResult:
         return int(bad[0]) if len(bad) else None
 
     def summary(self) -> dict:
+        """The scores as JSON; the keys of lengths end in the unit (``rmse_mean_m`` or
+        ``rmse_mean_px``, ...) and ``units`` names it."""
+        u = self.units
         return {
             "period": self.period,
             "frames": int(len(self.rmse_m)),
             "horizon_frames": self.horizon_frames,
-            "rmse_mean_m": float(np.mean(self.rmse_m[1:])) if len(self.rmse_m) > 1 else 0.0,
-            "rmse_final_m": float(self.rmse_m[-1]),
-            "threshold_m": self.threshold_m,
+            f"rmse_mean_{u}": float(np.mean(self.rmse_m[1:])) if len(self.rmse_m) > 1 else 0.0,
+            f"rmse_final_{u}": float(self.rmse_m[-1]),
+            f"threshold_{u}": self.threshold_m,
+            "units": u,
             "diverged_frame": self.diverged_frame,
         }
+
+
+# the horizon's threshold by unit: the thesis' 1 mm; one pixel for image tracks
+THRESHOLDS = {"m": THRESHOLD_M, "px": 1.0}
 
 
 def horizon(rmse_m: np.ndarray, threshold_m: float = THRESHOLD_M) -> int | None:
@@ -389,9 +372,20 @@ def horizon(rmse_m: np.ndarray, threshold_m: float = THRESHOLD_M) -> int | None:
 
 
 def _as_trajectory(tracks, graph_cfg: G.GraphConfig) -> G.Trajectory:
+    """A trajectory in ``graph_cfg``'s history and (where set) contact radius."""
     if isinstance(tracks, G.Trajectory):
-        return tracks
+        return tracks.replace(layout=tracks.layout.with_settings(graph_cfg))
     return G.trajectory_from_tracks(tracks, graph_cfg)
+
+
+def check_model_fits(model_cfg: models.ModelConfig, layout: G.GraphLayout, what: str) -> None:
+    """Refuse graphs of another feature layout than the model's (another D or history)."""
+    if (model_cfg.node_features, model_cfg.out_features) != (layout.num_features, layout.dim):
+        raise ValueError(
+            f"{what} has {layout.dim}-D graphs with {layout.num_features} node features, but the "
+            f"model takes {model_cfg.node_features} features and predicts "
+            f"{model_cfg.out_features}-D velocities; roll out tracks of the kind it was trained on"
+        )
 
 
 def model_trajectory(model_cfg: models.ModelConfig, traj: G.Trajectory) -> G.Trajectory:
@@ -411,27 +405,30 @@ def rollout(
     T: int = 800,
     graph_cfg: G.GraphConfig = G.GraphConfig(),
     *,
-    threshold_m: float = THRESHOLD_M,
+    threshold_m: float | None = None,
 ) -> RolloutResult:
     """Roll ``params`` out over ``tracks`` (a ``Tracks`` or a :class:`Trajectory`) with a fresh
     observed graph every ``T`` frames (T=1: single-step; T >= the trajectory length:
-    free-running)."""
+    free-running). ``threshold_m``: the horizon's threshold in the tracks' units (default
+    :data:`THRESHOLDS`: 1 mm, or 1 px for pixel tracks)."""
     if T < 1:
         raise ValueError(f"rollout: T (frames between observations) must be >= 1, got {T}")
     traj = model_trajectory(model_cfg, _as_trajectory(tracks, graph_cfg))
-    M = int(traj.num_object)
+    layout = traj.layout
+    check_model_fits(model_cfg, layout, "rollout: the trajectory")
+    threshold = THRESHOLDS[layout.units] if threshold_m is None else float(threshold_m)
+    M = layout.num_object
     norm = G.Normalisation(*[jnp.asarray(x) for x in norm])
-    pos, rmse = rollout_trajectory(
-        ModelVelocity(model_cfg), (params, norm), _with_static(traj), M, graph_cfg, int(T)
-    )
+    pos, rmse = rollout_trajectory(ModelVelocity(model_cfg), (params, norm), traj, int(T))
     rmse = np.asarray(rmse)
     return RolloutResult(
         np.asarray(pos),
         np.asarray(traj.positions[:, :M]),
         rmse,
-        horizon(rmse, threshold_m),
+        horizon(rmse, threshold),
         int(T),
-        threshold_m,
+        threshold,
+        layout.units,
     )
 
 
@@ -442,11 +439,11 @@ def rollout_dataset(
     dataset,
     split: str = "test",
     T: int = 800,
-    threshold_m: float = THRESHOLD_M,
+    threshold_m: float | None = None,
 ) -> list[RolloutResult]:
     """:func:`rollout` on every trajectory of one split of a
-    :class:`~deformjax.dynamics.data.Dataset`
-    (the test split was never used in training or model selection)."""
+    :class:`~deformjax.dynamics.data.Dataset` (the test split was never used in training or model
+    selection)."""
     ids = dataset.split[split]
     return [
         rollout(

@@ -41,12 +41,14 @@ PHASES = ("contact", "rest")
 def contact_frames(
     traj: G.Trajectory, cfg: G.GraphConfig = G.GraphConfig(), moving_mps: float = MOVING_MPS
 ) -> np.ndarray:
-    """[T] bool: frames where a fingertip is in contact with the observed object or moving."""
-    M = int(traj.num_object)
+    """[T] bool: frames where a contact node (fingertip) is in contact with the observed object
+    (within the layout's radius, or ``cfg``'s where it sets one) or moving."""
+    layout = traj.layout.with_settings(cfg)
+    M, C = layout.num_object, layout.num_contact
     pos, mask = np.asarray(traj.positions), np.asarray(traj.node_mask)
-    tips = pos[:, M : M + G.NUM_FINGERTIPS]
+    tips = pos[:, M : M + C]
     d2 = np.sum((tips[:, :, None] - pos[:, None, :M]) ** 2, axis=-1)
-    touching = ((d2 < cfg.contact_radius_m**2) & mask[:, None, :M]).any(axis=(1, 2))
+    touching = ((d2 < layout.contact_radius**2) & mask[:, None, :M]).any(axis=(1, 2))
     speed = np.linalg.norm(G.savgol_velocities(tips, float(traj.dt_s), cfg), axis=-1)
     return touching | (speed > moving_mps).any(axis=1)
 

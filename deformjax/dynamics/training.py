@@ -163,15 +163,11 @@ class Batch(NamedTuple):
     target_mask: jax.Array
 
 
-def _velocity_slice(cfg: G.GraphConfig):
-    return slice(3, 3 + 3 * (cfg.history + 1))
-
-
 def _group_sse(
     model_cfg, params, norm, graphs: G.Graph, targets, tmask, *, with_velocities: bool = False
 ):
     """Sum of squared errors (normalised and m^2/s^2) and label count of one concatenated group
-    (and, with ``with_velocities``, the predicted velocities [B, N, 3] in m/s)."""
+    (and, with ``with_velocities``, the predicted velocities [B, N, D] in units/s)."""
     g = G.concatenate_graphs(graphs)
     y = targets.reshape(-1, targets.shape[-1])
     m = tmask.reshape(-1).astype(jnp.float32)[:, None]
@@ -186,55 +182,50 @@ def _group_sse(
     )
 
 
-def _noisy(graphs: G.Graph, key, sigma: float, gcfg: G.GraphConfig, num_object: int):
-    """Gaussian noise (std ``sigma`` m/s) on the object nodes' velocity history features."""
-    sl = _velocity_slice(gcfg)
+def _noisy(graphs: G.Graph, key, sigma: float, layout: G.GraphLayout):
+    """Gaussian noise (std ``sigma`` units/s) on the object nodes' velocity history features."""
+    sl = layout.velocities
     nodes = graphs.nodes
     N = nodes.shape[-2]
-    is_obj = (jnp.arange(N) < num_object)[:, None]
+    is_obj = (jnp.arange(N) < layout.num_object)[:, None]
     noise = sigma * jax.random.normal(key, nodes[..., sl].shape, nodes.dtype) * is_obj
     return graphs._replace(nodes=nodes.at[..., sl].add(noise))
 
 
-def _unrolled_graph(
-    g0: G.Graph, gj: G.Graph, pos, hist, num_object: int, gcfg: G.GraphConfig
-) -> G.Graph:
+def _unrolled_graph(g0: G.Graph, gj: G.Graph, pos, hist, layout: G.GraphLayout) -> G.Graph:
     """The graph of frame j of a multi-step window, built as a rollout builds it
     (``rollouts._observe``, with the same :func:`graph.assemble_graph`): object rows from the
-    model's own state (positions ``pos`` [B, N, 3], velocity history ``hist`` [B, N, H+1, 3]) with
-    the object edges and presence of the window's first (observed) frame, fingertip rows observed
-    at frame j, and contact edges recomputed from those positions.
+    model's own state (positions ``pos`` [B, N, D], velocity history ``hist`` [B, N, H+1, D])
+    with the object edges and presence of the window's first (observed) frame, contact rows
+    observed at frame j, and contact edges recomputed from those positions.
 
     g0, gj: raw graphs [B, N, ...] of frames 0 and j. The result has the object edge slots of g0
-    (its contact edges masked off) followed by the 3 * num_object contact candidates."""
-    is_obj = jnp.arange(gj.nodes.shape[-2]) < num_object
-    x = jnp.where(is_obj[None, :, None], pos, gj.nodes[..., :3])
+    (its contact edges masked off) followed by the C * M contact candidates."""
+    M = layout.num_object
+    is_obj = jnp.arange(gj.nodes.shape[-2]) < M
+    x = jnp.where(is_obj[None, :, None], pos, gj.nodes[..., layout.position])
     h = jnp.where(
-        is_obj[None, :, None, None], hist, gj.nodes[..., _velocity_slice(gcfg)].reshape(hist.shape)
+        is_obj[None, :, None, None], hist, gj.nodes[..., layout.velocities].reshape(hist.shape)
     )
     mask = jnp.where(is_obj[None], g0.node_mask, gj.node_mask)
-    build = lambda x, h, m, s, r, e: G.assemble_graph(
-        x, h, m, s, r, e, num_object, gcfg.contact_radius_m
-    )
-    return jax.vmap(build)(
-        x, h, mask, g0.senders, g0.receivers, g0.edge_mask & (g0.senders < num_object)
-    )
+    build = lambda x, h, m, s, r, e: G.assemble_graph(x, h, m, s, r, e, layout)
+    return jax.vmap(build)(x, h, mask, g0.senders, g0.receivers, g0.edge_mask & (g0.senders < M))
 
 
-def _unrolled_sse(model_cfg, params, norm, graphs: G.Graph, targets, tmask, gcfg, num_object, dt_s):
+def _unrolled_sse(model_cfg, params, norm, graphs: G.Graph, targets, tmask, layout, dt_s):
     """Multi-step loss of one group: graphs [B, k, N, ...] are k consecutive frames; the model's
     predicted object positions/velocities replace the observed ones from the second frame on."""
     k = graphs.nodes.shape[1]
-    H = gcfg.history
-    pos0 = graphs.nodes[:, 0, :, :3]
-    hist0 = graphs.nodes[:, 0, :, 3 : 3 + 3 * (H + 1)].reshape(*pos0.shape[:2], H + 1, 3)
+    H, D = layout.history, layout.dim
+    pos0 = graphs.nodes[:, 0, :, layout.position]
+    hist0 = graphs.nodes[:, 0, :, layout.velocities].reshape(*pos0.shape[:2], H + 1, D)
     sse = sse_p = cnt = 0.0
     pos, hist = pos0, hist0
     g0 = jax.tree.map(lambda a: a[:, 0], graphs)
     for j in range(k):
         g = jax.tree.map(lambda a: a[:, j], graphs)
         if j > 0:
-            g = _unrolled_graph(g0, g, pos, hist, num_object, gcfg)
+            g = _unrolled_graph(g0, g, pos, hist, layout)
         a, b, c, v = _group_sse(
             model_cfg, params, norm, g, targets[:, j], tmask[:, j], with_velocities=True
         )
@@ -253,22 +244,24 @@ def loss_terms(
     *,
     key=None,
     noise_mps: float = 0.0,
-    gcfg: G.GraphConfig = G.GraphConfig(),
-    num_object: int = 0,
+    layout: G.GraphLayout | None = None,
     multi_step: int = 1,
     dt_s: float = 1 / 30,
 ):
-    """(normalised MSE, MSE in m^2/s^2, label count) over a grouped batch (Eq. 4.1).
+    """(normalised MSE, MSE in units^2/s^2, label count) over a grouped batch (Eq. 4.1).
 
     Groups are evaluated with ``vmap`` (one per device when sharded); each group is one
     concatenated graph. The MSE averages over all labelled object nodes and components of the
-    whole batch, so it does not depend on how the batch is split over devices.
+    whole batch, so it does not depend on how the batch is split over devices. ``layout`` (the
+    dataset's) is needed for velocity noise and multi-step losses.
     """
     graphs = batch.graphs
+    if (noise_mps > 0 or multi_step > 1) and layout is None:
+        raise ValueError("loss_terms: velocity noise and multi-step losses need the layout")
     if noise_mps > 0:
-        graphs = _noisy(graphs, key, noise_mps, gcfg, num_object)
+        graphs = _noisy(graphs, key, noise_mps, layout)
     if multi_step > 1:
-        fn = lambda g, y, m: _unrolled_sse(model_cfg, params, norm, g, y, m, gcfg, num_object, dt_s)
+        fn = lambda g, y, m: _unrolled_sse(model_cfg, params, norm, g, y, m, layout, dt_s)
     else:
         fn = lambda g, y, m: _group_sse(model_cfg, params, norm, g, y, m)
     sse, sse_p, cnt = jax.vmap(fn)(graphs, batch.targets, batch.target_mask)
@@ -292,24 +285,14 @@ def _step_settings(train_cfg: TrainConfig) -> TrainConfig:
 
 
 def make_train_chunk(
-    model_cfg: models.ModelConfig,
-    train_cfg: TrainConfig,
-    gcfg: G.GraphConfig,
-    num_object: int,
-    dt_s: float,
+    model_cfg: models.ModelConfig, train_cfg: TrainConfig, layout: G.GraphLayout, dt_s: float
 ):
-    return _make_train_chunk(
-        model_cfg, _step_settings(train_cfg), gcfg, int(num_object), float(dt_s)
-    )
+    return _make_train_chunk(model_cfg, _step_settings(train_cfg), layout, float(dt_s))
 
 
 @functools.lru_cache(maxsize=16)
 def _make_train_chunk(
-    model_cfg: models.ModelConfig,
-    train_cfg: TrainConfig,
-    gcfg: G.GraphConfig,
-    num_object: int,
-    dt_s: float,
+    model_cfg: models.ModelConfig, train_cfg: TrainConfig, layout: G.GraphLayout, dt_s: float
 ):
     """A jitted function running a chunk of optimizer steps as one ``lax.scan``.
 
@@ -334,8 +317,7 @@ def _make_train_chunk(
                 batch,
                 key=key,
                 noise_mps=train_cfg.velocity_noise_mps,
-                gcfg=gcfg,
-                num_object=num_object,
+                layout=layout,
                 multi_step=train_cfg.multi_step,
                 dt_s=dt_s,
             )
@@ -651,6 +633,18 @@ def _normalisation(dataset: Dataset, kind: str) -> G.Normalisation:
     return G.Normalisation(*[jnp.asarray(x) for x in norm])
 
 
+def check_fits(model_cfg: models.ModelConfig, layout: G.GraphLayout) -> None:
+    """Refuse a model whose input / output sizes are not the dataset's (2D + HD + 2 features,
+    D-dimensional velocities), saying which sizes it needs (:meth:`ModelConfig.fitted_to`)."""
+    if (model_cfg.node_features, model_cfg.out_features) != (layout.num_features, layout.dim):
+        raise ValueError(
+            f"model_cfg has node_features={model_cfg.node_features}, out_features="
+            f"{model_cfg.out_features} but the dataset's graphs have {layout.num_features} "
+            f"features of {layout.dim}-D points; build the model with node_features="
+            f"{layout.num_features}, out_features={layout.dim} (ModelConfig.fitted_to(layout))"
+        )
+
+
 def train(
     dataset: Dataset,
     model_cfg: models.ModelConfig,
@@ -707,14 +701,11 @@ def train(
     out_dir = os.fspath(out_dir)
     os.makedirs(out_dir, exist_ok=True)
     ckpt_dir = os.path.join(out_dir, "checkpoints")
-    if model_cfg.node_features != dataset.graph_cfg.num_features:
-        raise ValueError(
-            f"model_cfg.node_features={model_cfg.node_features} but the dataset's graphs have "
-            f"{dataset.graph_cfg.num_features} features"
-        )
+    layout = dataset.layout
+    check_fits(model_cfg, layout)
     norm = _normalisation(dataset, train_cfg.normalisation)
     gcfg = dataset.graph_cfg
-    num_object = int(dataset.trajectories[0].num_object)
+    num_object = layout.num_object
     dt_s = float(dataset.dt_s)
     k = train_cfg.multi_step
     groups = _devices_for(train_cfg.batch_size, train_cfg.data_parallel)
@@ -802,6 +793,8 @@ def train(
         "normalisation": G.Normalisation(*map(np.asarray, norm)).to_dict(),
         "dt_s": dt_s,
         "num_object": num_object,
+        "layout": layout.to_dict(),
+        "units": layout.units,
         "sources": dataset.sources,
         # content of each trajectory, so rollout can tell a renamed copy of a training trajectory
         "trajectory_digests": [trajectory_digest(tr) for tr in dataset.trajectories],
@@ -827,7 +820,7 @@ def train(
         )
     B = train_cfg.batch_size
     steps_per_epoch = math.ceil(len(train_idx) / B)
-    chunk_fn = make_train_chunk(model_cfg, train_cfg, gcfg, num_object, dt_s)
+    chunk_fn = make_train_chunk(model_cfg, train_cfg, layout, dt_s)
     ev = make_eval(model_cfg)
 
     params = jax.device_put(state["params"], replicated)

@@ -11,7 +11,7 @@ Where each piece lives (one idea per file):
 * ``online``   -- Algorithm 2 per sample, GNG (Alg. 1) and C-GNG (Alg. 4, Eq. 3.2-3.4);
 * ``growing``  -- GROWING (Alg. 3) and batched GROWING;
 * ``batch``    -- BC-GNG (Alg. 5, Eq. 3.5-3.7) through optax, and the batched-GROWING loop;
-* ``api``      -- ``fit``, ``step``, ``track`` and their input checks;
+* ``api``      -- ``fit``, ``step``, ``track``, ``drop_edges`` and their input checks;
 * ``shapes``   -- a built-in squeezed-cuboid sequence with material ground truth;
 * ``plot``     -- ``plot_graph_sequence`` (PNG).
 
@@ -23,13 +23,14 @@ Usage::
     states, infos = gng.track(frames, masks, cfg, jax.random.key(0))
 """
 
-from .api import fit, step, track
+from .api import drop_edges, fit, step, track
 from .config import Config
 from .nearest import nearest_two, quantization_error
 from .state import GNGInfo, GNGState, empty_state
 
 __all__ = [
     "Config",
+    "drop_edges",
     "GNGInfo",
     "GNGState",
     "empty_state",

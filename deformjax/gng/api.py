@@ -16,6 +16,13 @@ Beyond the thesis, both continual entry points take predicted node positions (``
 before ADAPTATION, so a graph can follow the material (image motion, computed by
 :mod:`deformjax.perception.flow`) instead of only the silhouette; ``None`` is the thesis.
 
+Also beyond the thesis: :func:`drop_edges` removes the edges a caller marks (``keep [M, M]``),
+and ``track``'s ``edge_filter(t, state)`` callback is asked for that mark after every frame's
+ADAPTATION, e.g. the edges that bridge the background
+(:func:`deformjax.perception.segmentation.edges_on_mask`). The thesis removes an edge only by
+age (Alg. 2 VII, Alg. 3), and BC-GNG's a_max of 2000 lets an edge across a finger or a slit
+stand for the whole sequence; ``None`` (the default) is the thesis' rule.
+
 Saturation: ``info.saturated`` is set on every frame whose graph holds all ``capacity`` nodes and
 still has QE > QE_max (and on frame 1 when growth asked for a node it had no slot for); such a
 frame's ADAPTATION stops at the update's convergence (``Config.converge_tol``), not ``max_iters``.
@@ -329,6 +336,45 @@ Predictor = Callable[[int, GNGState], "jax.Array | np.ndarray | None"]
 t - 1) have moved by frame t; ``None`` = no prediction for this frame (the thesis' step)."""
 
 
+EdgeFilter = Callable[[int, GNGState], "jax.Array | np.ndarray | None"]
+"""``edge_filter(t, state) -> [M, M] bool | None``: which edges of ``state`` (the graph after
+frame t's ADAPTATION) to keep; ``None`` = keep them all (the thesis)."""
+
+
+def _drop_edges(state: GNGState, keep) -> GNGState:
+    keep = keep & keep.T  # an edge goes when either end's row says so
+    adjacency = state.adjacency & keep
+    return state._replace(adjacency=adjacency, ages=jnp.where(adjacency, state.ages, 0))
+
+
+_drop_edges_jit = jax.jit(_drop_edges)
+
+
+def _check_keep(keep, cfg, name="keep"):
+    keep = _array(keep, name)
+    if tuple(keep.shape) != (cfg.capacity, cfg.capacity) or np.dtype(keep.dtype) != np.bool_:
+        raise ValueError(
+            f"{name} must be a bool array of shape {(cfg.capacity, cfg.capacity)} (one entry per "
+            f"pair of node slots, cfg.capacity={cfg.capacity}), got {np.dtype(keep.dtype)} of "
+            f"shape {tuple(keep.shape)}"
+        )
+    return jnp.asarray(keep)
+
+
+def drop_edges(state: GNGState, keep, cfg: Config) -> GNGState:
+    """``state`` without the edges where ``keep [M, M]`` (bool) is False; their ages reset to 0.
+
+    Beyond the thesis, whose edges go only by age (Alg. 2 VII): e.g. the edges whose midpoint
+    lies off the object (:func:`deformjax.perception.segmentation.edges_on_mask`), which bridge
+    the background around a pressing finger. ``keep`` is symmetrised (an edge goes when either
+    ``keep[i, j]`` or ``keep[j, i]`` is False). Nodes, ids and positions are kept, a node left
+    without edges included (its id is the region correspondence).
+    """
+    _check_cfg(cfg)
+    _check_state(state, cfg, int(np.shape(state.positions)[-1]))
+    return _drop_edges_jit(state, _check_keep(keep, cfg))
+
+
 def _check_predicted(predicted, cfg, dim, name="predicted"):
     predicted = _array(predicted, name)
     if tuple(predicted.shape) != (cfg.capacity, dim):
@@ -377,6 +423,7 @@ def track(
     key,
     init: GNGState | None = None,
     predicted: Predictor | None = None,
+    edge_filter: EdgeFilter | None = None,
 ) -> tuple[GNGState, GNGInfo]:
     """Track a sequence ``frames [T, N, D]``, ``masks [T, N]`` as one jitted ``lax.scan``.
 
@@ -392,6 +439,12 @@ def track(
     callback keeps ``deformjax.gng`` free of images, and samples the flow only at the M nodes
     instead of shipping a dense ``[T, H, W, 2]`` field (about 1 GB for 100 frames at 1288x964)
     into the scan. The per-frame cost is one dispatch and one device-to-host copy of the state.
+
+    ``edge_filter`` (beyond the thesis; ``None`` keeps the thesis' edge rules): a host-side
+    callback ``edge_filter(t, state) -> [M, M] bool | None`` called with the graph after frame
+    t's ADAPTATION (frame 0's GROWING included); the edges it marks False are removed
+    (:func:`drop_edges`) before the frame's state is returned and the next frame starts from it.
+    It also runs the frames as the host loop.
     """
     _check_cfg(cfg)
     frames, masks = _check_points(frames, masks, "frames", "masks", lead=("T",))
@@ -405,8 +458,16 @@ def track(
             )
     else:
         _check_state(init, cfg, frames.shape[-1], name="init")
-    if predicted is None:
+    if edge_filter is not None and not callable(edge_filter):
+        raise TypeError(
+            "track's edge_filter must be a callable edge_filter(t, state) -> [M, M] bool or None "
+            "(e.g. deformjax.perception.segmentation.MaskEdgeFilter), got "
+            f"{type(edge_filter).__name__}"
+        )
+    if predicted is None and edge_filter is None:
         return _track_jit(frames, masks, key, init, cfg=cfg)
+    if predicted is None:
+        return _track_predicted(frames, masks, cfg, key, init, None, edge_filter)
     if not callable(predicted):
         raise TypeError(
             "track's predicted must be a callable predicted(t, state) -> [M, D] positions or None "
@@ -417,25 +478,36 @@ def track(
             "predicted is for the continual variants: method='gng' grows every frame from "
             "scratch, so there are no nodes to move; use method='bcgng' or 'cgng'"
         )
-    return _track_predicted(frames, masks, cfg, key, init, predicted)
+    return _track_predicted(frames, masks, cfg, key, init, predicted, edge_filter)
 
 
-def _track_predicted(frames, masks, cfg, key, init, predicted):
+def _filtered(state, t, edge_filter, cfg):
+    if edge_filter is None:
+        return state
+    keep = edge_filter(t, state)
+    if keep is None:
+        return state
+    return _drop_edges_jit(state, _check_keep(keep, cfg, name=f"edge_filter(t={t}, state)"))
+
+
+def _track_predicted(frames, masks, cfg, key, init, predicted, edge_filter=None):
     dim = frames.shape[-1]
     states, infos = [], []
     state, t0 = init, 0
     if init is None:
         state, info = _fit_jit(frames[0], masks[0], jax.random.fold_in(key, 0), cfg=cfg)
+        state = _filtered(state, 0, edge_filter, cfg)
         states.append(state)
         infos.append(info)
         t0 = 1
     for t in range(t0, frames.shape[0]):
-        guess = predicted(t, state)
+        guess = None if predicted is None else predicted(t, state)
         if guess is not None:
             guess = _check_predicted(guess, cfg, dim, name=f"predicted(t={t}, state)")
         state, info = _step_jit(
             state, frames[t], masks[t], jax.random.fold_in(key, t), guess, cfg=cfg
         )
+        state = _filtered(state, t, edge_filter, cfg)
         states.append(state)
         infos.append(info)
 

@@ -39,6 +39,7 @@ sigma 1.2). Node positions are never rounded: the flow is sampled bilinearly.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from collections.abc import Callable, Iterable, Sequence
 
 import cv2
@@ -99,6 +100,26 @@ def _gray(rgb: np.ndarray, name: str) -> np.ndarray:
     if img.dtype != np.uint8:
         raise ValueError(f"{name} must be uint8 (0..255), got {img.dtype}")
     return img
+
+
+def object_frame(rgb: np.ndarray, mask: np.ndarray, name: str = "frame") -> np.ndarray:
+    """The grey frame the flow sees when the object's mask is known: the object's pixels as
+    they are, every other pixel set to the object's median grey.
+
+    Dense flow estimates each pixel's motion from a window around it, so near a moving finger
+    the object's flow takes on the finger's motion (and near the static background, none): the
+    contamination the forward-backward check does not catch, because it is consistent in both
+    directions. With the finger and the background flattened to one grey there is no texture
+    outside the object to follow. An empty mask leaves the frame as it is.
+    """
+    grey = _gray(rgb, name)
+    mask = np.asarray(mask, bool)
+    if mask.shape != grey.shape:
+        raise ValueError(f"{name}'s mask is {mask.shape}, the frame {grey.shape}: they must match")
+    if not mask.any():
+        return grey
+    fill = np.uint8(np.median(grey[mask]))
+    return np.where(mask, grey, fill).astype(np.uint8)
 
 
 def box_around(uv: np.ndarray, shape: tuple[int, int], margin_px: float) -> tuple[int, ...]:
@@ -292,15 +313,88 @@ def project(xyz: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
     return np.stack([k[0, 0] * xyz[:, 0] / z + k[0, 2], k[1, 1] * xyz[:, 1] / z + k[1, 2]], axis=1)
 
 
-def _lift(uv, depth, intrinsics, depth_scale):
-    """Camera-frame points at pixels ``uv`` with the depth at the nearest pixel (NaN: none)."""
-    k = np.asarray(intrinsics, np.float64)
+LIFTS = ("surface", "pixel")
+"""How :func:`carry_points` reads the surface's depth at a pixel: ``"surface"`` (default) fits a
+plane to the object's depth around it (:func:`surface_depth`); ``"pixel"`` reads the one nearest
+depth pixel, noise, dropouts, the finger and the background behind a silhouette included."""
+
+SURFACE_WINDOW_PX = 7
+SURFACE_GATE_M = 0.01
+SURFACE_MIN_PIXELS = 6
+
+
+def _pixel_depth(uv, depth, depth_scale):
+    """Depth (m) of the pixel nearest to each of ``uv [K, 2]``; NaN off the image or missing."""
     h, w = depth.shape
     ij = np.rint(np.nan_to_num(uv, nan=-1.0)).astype(int)
     inside = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < w) & (ij[:, 1] < h)
     z = np.full(uv.shape[0], np.nan)
     z[inside] = depth[ij[inside, 1], ij[inside, 0]].astype(np.float64) * depth_scale
     z[z <= 0] = np.nan
+    return z
+
+
+def surface_depth(
+    uv: np.ndarray,
+    depth: np.ndarray,
+    depth_scale: float,
+    mask: np.ndarray | None = None,
+    window_px: int = SURFACE_WINDOW_PX,
+    gate_m: float = SURFACE_GATE_M,
+    min_pixels: int = SURFACE_MIN_PIXELS,
+) -> np.ndarray:
+    """The object surface's depth (m) at sub-pixel points ``uv [K, 2]`` -> ``[K]`` (NaN: none).
+
+    In the ``window_px`` square around each point, the depth pixels that are valid (non-zero),
+    on the object (``mask [H, W]``, when given) and within ``gate_m`` of their median (so a
+    finger in front of the surface or the background behind a silhouette is left out) are
+    fitted with a plane ``z = a + b du + c dv`` by least squares, evaluated at the point itself;
+    with fewer than ``min_pixels`` such pixels there is no depth. A single depth pixel would put
+    its sensor noise, its rounding to the pixel grid and every depth edge into the motion; the
+    plane averages the noise over the window and follows the surface's slope to the sub-pixel.
+    """
+    depth = np.asarray(depth)
+    h, w = depth.shape
+    uv = np.asarray(uv, np.float64)
+    r = int(window_px) // 2
+    off = np.arange(-r, r + 1)
+    dv, du = (g.ravel() for g in np.meshgrid(off, off, indexing="ij"))  # [W2]
+    centre = np.rint(np.nan_to_num(uv, nan=-1e6)).astype(np.int64)
+    cols, rows = centre[:, :1] + du[None], centre[:, 1:] + dv[None]  # [K, W2]
+    ok = (cols >= 0) & (rows >= 0) & (cols < w) & (rows < h)
+    ok &= np.all(np.isfinite(uv), axis=1)[:, None]
+    cc, rr = np.clip(cols, 0, w - 1), np.clip(rows, 0, h - 1)
+    z = depth[rr, cc].astype(np.float64) * depth_scale
+    ok &= z > 0
+    if mask is not None:
+        ok &= np.asarray(mask, bool)[rr, cc]
+    with warnings.catch_warnings():  # a window with no object depth: NaN, no depth
+        warnings.simplefilter("ignore", RuntimeWarning)
+        med = np.nanmedian(np.where(ok, z, np.nan), axis=1)
+    with np.errstate(invalid="ignore"):
+        ok &= np.abs(z - med[:, None]) <= gate_m
+    # weighted least squares of the plane, in coordinates centred on the point itself
+    x = np.where(ok, cols - np.nan_to_num(uv[:, :1]), 0.0)
+    y = np.where(ok, rows - np.nan_to_num(uv[:, 1:]), 0.0)
+    wgt = ok.astype(np.float64)
+    basis = np.stack([np.ones_like(x), x, y], axis=-1)  # [K, W2, 3]
+    ata = np.einsum("kni,kn,knj->kij", basis, wgt, basis)
+    atb = np.einsum("kni,kn,kn->ki", basis, wgt, np.where(ok, z, 0.0))
+    count = ok.sum(axis=1)
+    solvable = (count >= min_pixels) & (np.abs(np.linalg.det(ata)) > 1e-9)
+    out = np.full(uv.shape[0], np.nan)
+    if solvable.any():
+        coef = np.linalg.solve(ata[solvable], atb[solvable][..., None])[..., 0]
+        out[solvable] = coef[:, 0]
+    # a window whose pixels lie on one line (a one-pixel-wide sliver) has no plane: its mean
+    flat = (count >= min_pixels) & ~solvable
+    out[flat] = np.where(ok[flat], z[flat], 0.0).sum(1) / count[flat]
+    return out
+
+
+def _lift(uv, z, intrinsics):
+    """Camera-frame points ``[K, 3]`` at pixels ``uv [K, 2]`` with depths ``z [K]`` (m)."""
+    k = np.asarray(intrinsics, np.float64)
     x = (uv[:, 0] - k[0, 2]) * z / k[0, 0]
     y = (uv[:, 1] - k[1, 2]) * z / k[1, 1]
     return np.stack([x, y, z], axis=1)
@@ -317,22 +411,37 @@ def carry_points(
     intrinsics: np.ndarray,
     depth_scale: float,
     next_mask: np.ndarray | None = None,
+    first_mask: np.ndarray | None = None,
+    lift: str = "surface",
 ) -> tuple[np.ndarray, np.ndarray]:
     """One frame's prediction for a 3-D graph (camera frame, m) -> ``(predicted [M, 3],
     reliable [M])``.
 
-    Each node is projected to its pixel, carried by the flow, and moved by the 3-D displacement
-    of the surface between the two pixels, ``lift(uv', depth_second) - lift(uv, depth_first)``
-    (so a node keeps its offset from the surface); a node without depth at either pixel is
+    Each node is projected to its pixel ``uv``, carried by the flow to ``uv'``, and moved by the
+    3-D displacement of the surface between the two pixels, ``lift(uv', z_second) - lift(uv,
+    z_first)`` (so a node keeps its offset from the surface). ``lift="surface"`` (default) reads
+    ``z`` as a plane fitted to the object's depth around the pixel (:func:`surface_depth`, on
+    ``first_mask`` / ``next_mask`` when given); ``"pixel"`` from the one nearest depth pixel at
+    each end, which lets every frame's sensor noise and every depth edge (a finger in front, the
+    background behind a silhouette) into the motion. A node without depth at either end, or
+    whose surface moves more than ``SURFACE_GATE_M`` in depth between the frames, is
     unreliable and moves with its neighbours, like one that fails the flow checks.
     """
+    if lift not in LIFTS:
+        raise ValueError(f"lift must be one of {LIFTS}, got {lift!r}")
     xyz = np.asarray(xyz, np.float64)
     node_mask = np.asarray(node_mask, bool)
     uv = project(xyz, intrinsics)
     disp_px, reliable = _pixel_motion(uv, node_mask, forward, backward, next_mask)
-    before = _lift(uv, np.asarray(depth_first), intrinsics, depth_scale)
-    after = _lift(uv + disp_px, np.asarray(depth_second), intrinsics, depth_scale)
-    motion = after - before
+    if lift == "pixel":
+        z0 = _pixel_depth(uv, np.asarray(depth_first), depth_scale)
+        z1 = _pixel_depth(uv + disp_px, np.asarray(depth_second), depth_scale)
+    else:
+        z0 = surface_depth(uv, depth_first, depth_scale, first_mask)
+        z1 = surface_depth(uv + disp_px, depth_second, depth_scale, next_mask)
+        with np.errstate(invalid="ignore"):
+            reliable &= np.abs(z1 - z0) <= SURFACE_GATE_M
+    motion = _lift(uv + disp_px, z1, intrinsics) - _lift(uv, z0, intrinsics)
     reliable &= np.all(np.isfinite(motion), axis=1)
     motion = fill_from_neighbours(np.nan_to_num(motion), reliable, node_mask, adjacency)
     return (xyz + motion).astype(np.float32), reliable
@@ -426,6 +535,11 @@ class FlowPredictor:
         of this size (:func:`object_flow`), so silhouette nodes move with the material and not
         with the background beside them; 1 turns it off.
       scale: compute the flow on the crop resized by this factor (0.5: a quarter of the cost).
+      masked_frames: with masks, the flow is computed on :func:`object_frame` (everything off
+        the object flattened to one grey), so the finger's motion does not leak into the
+        object's flow; ``False`` computes it on the frames as they are.
+      lift: for 3-D graphs, how the depth at a pixel is read (:data:`LIFTS`; default
+        ``"surface"``, a plane fitted to the object's depth around the pixel).
       snap: with masks, a 2-D node still off the new mask after the neighbour fill moves to the
         nearest object pixel (:func:`snap_to_mask`). Off by default: on the real sponge press it
         brings every node onto the object at the deepest press, but the snapped nodes leave
@@ -451,6 +565,8 @@ class FlowPredictor:
         object_window_px: int = 31,
         scale: float = 1.0,
         snap: bool = False,
+        masked_frames: bool = True,
+        lift: str = "surface",
         flow: FlowSource | None = None,
     ):
         if method not in FLOW_METHODS:
@@ -473,6 +589,10 @@ class FlowPredictor:
             raise ValueError(f"FlowPredictor scale must be in (0, 1], got {scale!r}")
         self.scale = float(scale)
         self.snap = bool(snap)
+        self.masked_frames = bool(masked_frames)
+        if lift not in LIFTS:
+            raise ValueError(f"FlowPredictor lift must be one of {LIFTS}, got {lift!r}")
+        self.lift = lift
         self.flow = flow
         self.reliable_fraction: dict[int, float] = {}
 
@@ -480,12 +600,15 @@ class FlowPredictor:
         if self.flow is not None:
             return self.flow(t0, t1)
         first, second = self.frames(t0), self.frames(t1)
+        mask_first, mask_second = self.masks(t0), self.masks(t1)
+        if self.masked_frames and mask_first is not None and mask_second is not None:
+            first = object_frame(first, mask_first, f"frame {t0}")
+            second = object_frame(second, mask_second, f"frame {t1}")
         box = box_around(uv, np.shape(first)[:2], self.margin_px)
         forward = optical_flow(first, second, box, self.method, self.scale)
         backward = None
         if self.backward_check:
             backward = optical_flow(second, first, box, self.method, self.scale)
-        mask_first, mask_second = self.masks(t0), self.masks(t1)
         if mask_first is not None and self.object_window_px > 1:
             forward = object_flow(forward, mask_first, self.object_window_px)
             if backward is not None:
@@ -526,6 +649,8 @@ class FlowPredictor:
                 self.intrinsics,
                 self.depth_scale,
                 next_mask,
+                first_mask=None if self.masks(t - 1) is None else np.asarray(self.masks(t - 1)),
+                lift=self.lift,
             )
         self.reliable_fraction[t] = float(reliable.sum() / max(node_mask.sum(), 1))
         return predicted

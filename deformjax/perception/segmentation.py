@@ -14,6 +14,9 @@ How the file is organised:
   from any image and mask of the object; ``Segmenter.from_color(rgb, color_rgb)`` from the pixels of
   a frame near a known color (what the synthetic world's metadata gives). ``seg(rgb, depth)``
   returns the object mask ``[H,W] bool``; ``depth=None`` gives the color mask alone (the 2-D path).
+* :func:`edges_on_mask` / :class:`MaskEdgeFilter` -- beyond the thesis: which edges of a graph
+  leave the object mask (they bridge the background), for :func:`deformjax.gng.drop_edges` and
+  ``gng.track``'s ``edge_filter``.
 
 Images are RGB ``uint8`` (readers convert from OpenCV's BGR); depth is ``uint16`` sensor units
 with ``depth_scale`` metres per unit (0 = no measurement).
@@ -391,3 +394,122 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
     a, b = np.asarray(a, bool), np.asarray(b, bool)
     union = np.logical_or(a, b).sum()
     return 1.0 if union == 0 else float(np.logical_and(a, b).sum() / union)
+
+
+def _on_mask(mask: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Whether the pixels nearest to ``uv [..., 2]`` are mask pixels (off the image: no)."""
+    H, W = mask.shape
+    col, row = np.round(uv[..., 0]).astype(np.int64), np.round(uv[..., 1]).astype(np.int64)
+    ok = np.isfinite(uv).all(-1) & (col >= 0) & (col < W) & (row >= 0) & (row < H)
+    out = np.zeros(uv.shape[:-1], bool)
+    out[ok] = mask[row[ok], col[ok]]
+    return out
+
+
+def edges_on_mask(
+    mask: np.ndarray,
+    positions: np.ndarray,
+    adjacency: np.ndarray,
+    *,
+    samples: int = 3,
+    tolerance_px: int = 0,
+    intrinsics: np.ndarray | None = None,
+) -> np.ndarray:
+    """``bool [M, M]``: the edges of a graph that stay on the object mask, to keep.
+
+    An edge is kept when each of ``samples`` points evenly spaced along it (``k / (samples + 1)``
+    of the way, k = 1..samples: the midpoint for 1) falls on a pixel of ``mask [H, W]`` dilated
+    by ``tolerance_px``; an edge across the background (around a pressing finger, across a slit
+    between two lobes) has such a point off the object and is marked False, for
+    :func:`deformjax.gng.drop_edges`. Beyond the thesis, whose edges go only by age. Points are
+    ``positions [M, 2]`` pixels ``(u, v)``, or ``[M, 3]`` camera-frame points projected with the
+    3x3 ``intrinsics``. Entries that are not edges are True (nothing to drop).
+    """
+    mask = np.asarray(mask, bool)
+    if mask.ndim != 2:
+        raise ValueError(f"mask must be [H, W] bool, got shape {mask.shape}")
+    positions = np.asarray(positions, np.float64)
+    adjacency = np.asarray(adjacency, bool)
+    m = positions.shape[0]
+    if positions.ndim != 2 or adjacency.shape != (m, m):
+        raise ValueError(
+            f"positions must be [M, D] and adjacency [M, M], got {positions.shape} and "
+            f"{adjacency.shape}"
+        )
+    if samples < 1:
+        raise ValueError(f"samples must be at least 1 (the midpoint), got {samples}")
+    if positions.shape[1] == 3:
+        if intrinsics is None:
+            raise ValueError(
+                "3-D node positions need the camera's 3x3 intrinsics to be projected onto the "
+                "mask; pass intrinsics="
+            )
+        k = check_intrinsics(intrinsics)
+        z = positions[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = np.stack(
+                [k[0, 0] * positions[:, 0] / z + k[0, 2], k[1, 1] * positions[:, 1] / z + k[1, 2]],
+                axis=1,
+            )
+        uv[~(z > 0)] = np.nan
+    elif positions.shape[1] == 2:
+        uv = positions
+    else:
+        raise ValueError(f"positions must be 2-D pixels or 3-D points, got D={positions.shape[1]}")
+    if tolerance_px > 0:
+        size = 2 * int(tolerance_px) + 1
+        ell = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
+        mask = cv2.dilate(mask.astype(np.uint8), ell) > 0
+    keep = np.ones((m, m), bool)
+    a, b = np.nonzero(np.triu(adjacency, 1))
+    if a.size == 0:
+        return keep
+    f = np.arange(1, samples + 1, dtype=np.float64)[None, :, None] / (samples + 1)
+    along = uv[a][:, None, :] + f * (uv[b] - uv[a])[:, None, :]
+    on = _on_mask(mask, along).all(axis=1)
+    keep[a, b] = keep[b, a] = on
+    return keep
+
+
+@dataclasses.dataclass
+class MaskEdgeFilter:
+    """``edge_filter(t, state)`` for :func:`deformjax.gng.track`: after frame t's ADAPTATION,
+    drop the edges that leave frame t's object mask (:func:`edges_on_mask`).
+
+    ``masks``: the masks ``[H, W] bool`` as a sequence indexed by track frame (a
+    :class:`~deformjax.perception.flow.MaskLog` included) or a callable ``t -> mask``; a frame
+    whose mask is ``None`` or empty keeps its edges. ``samples``, ``tolerance_px`` and
+    ``intrinsics`` (3-D graphs) are :func:`edges_on_mask`'s. ``dropped`` maps each frame to the
+    number of edges dropped there.
+    """
+
+    masks: object
+    samples: int = 3
+    tolerance_px: int = 0
+    intrinsics: np.ndarray | None = None
+    dropped: dict = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        if not (hasattr(self.masks, "__getitem__") or callable(self.masks)):
+            raise TypeError(
+                f"masks must be a sequence of [H, W] masks or a callable t -> mask, got "
+                f"{type(self.masks).__name__}"
+            )
+
+    def __call__(self, t: int, state) -> np.ndarray | None:
+        # indexing first: a MaskLog is both indexable (its masks) and callable (a segmenter)
+        mask = self.masks[t] if hasattr(self.masks, "__getitem__") else self.masks(t)
+        if mask is None or not np.any(mask):
+            return None
+        positions = np.asarray(state.positions)
+        adjacency = np.asarray(state.adjacency) & np.asarray(state.node_mask)[:, None]
+        keep = edges_on_mask(
+            mask,
+            positions,
+            adjacency,
+            samples=self.samples,
+            tolerance_px=self.tolerance_px,
+            intrinsics=self.intrinsics,
+        )
+        self.dropped[t] = int((~keep).sum() // 2)
+        return keep

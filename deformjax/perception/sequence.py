@@ -23,7 +23,7 @@ never an error; GNG reports such frames as ``empty``.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -154,10 +154,13 @@ def observe_rgbd(
     on_missing: str = "raise",
     total: int | None = None,
     progress: bool = False,
+    on_mask: Callable[[int, np.ndarray], None] | None = None,
 ) -> RGBDObservation:
     """Run segmentation, deprojection and marker poses over ``frames`` (an iterable of
     :class:`~deformjax.io.recording.Frame` or ``(rgb, depth)`` pairs); ``markers=None`` skips the
-    fingertips (zeros, never seen)."""
+    fingertips (zeros, never seen). ``on_mask(t, mask)`` is called with each frame's object mask
+    ``[H,W] bool`` (to score it against a ground truth, say: a propagated segmenter cannot be
+    asked for a frame's mask again)."""
     it = frames
     if progress:
         from tqdm import tqdm
@@ -176,6 +179,8 @@ def observe_rgbd(
             mask = segmenter(rgb, depth, exclude=marker_boxes(rgb, detector))
         else:
             mask = segmenter(rgb, depth)
+        if on_mask is not None:
+            on_mask(t, mask)
         pts, ok = point_cloud(depth, mask, intrinsics, depth_scale, max_points=max_points)
         points.append(pts)
         pmask.append(ok)

@@ -2,18 +2,20 @@
 
 One function per figure group, each writing one PNG and returning its path:
 
-==============================  ====================================================================
-function                        thesis figure
-==============================  ====================================================================
-:func:`plot_graph_sequence_3d`  3.10-3.12 point cloud + graph per frame; 4.6 with contact
-nodes/edges :func:`plot_runtime_sequence`   3.13 runtime per frame, GNG/C-GNG/BC-GNG, one panel per
-QE_max :func:`plot_runtime_mean`       3.14 mean runtime per frame, bars, semi-log, thesis values
-marked :func:`plot_displacement`       3.15 global (centroid) and local (node 1) displacement
-:func:`plot_local_nodes`        3.16-3.18 local displacement of nodes 1-6 (+ ground-truth anchors)
-:func:`plot_correspondence`     beyond the thesis: region-correspondence error per frame
-:func:`plot_training_curves`    4.7 train/validation MSE per model; 4.8 IN vs PropNet
-:func:`plot_rollout_rmse`       4.9 position RMSE per frame for several T, 1 mm line and horizon
-==============================  ====================================================================
+=============================  =====================================================================
+function                       thesis figure
+=============================  =====================================================================
+:func:`plot_runtime_sequence`  3.13 runtime per frame, GNG/C-GNG/BC-GNG, one panel per QE_max
+:func:`plot_runtime_mean`      3.14 mean runtime per frame, bars, semi-log, thesis values marked
+:func:`plot_displacement`      3.15 global (centroid) and local (node 1) displacement
+:func:`plot_local_nodes`       3.16-3.18 local displacement of nodes 1-6 (+ ground-truth anchors)
+:func:`plot_correspondence`    beyond the thesis: region-correspondence error per frame
+:func:`plot_loss_curves`       4.7 train/validation MSE per model; 4.8 IN vs PropNet
+:func:`plot_rollout_rmse`      4.9 position RMSE per frame for several T, 1 mm line and horizon
+=============================  =====================================================================
+
+The graph sequences of Figures 3.10-3.12 and 4.6 are :func:`deformjax.gng.plot.plot_graph_sequence`
+(the figure ``deformjax track`` draws too).
 
 Figures use matplotlib's object API (``matplotlib.figure.Figure``), never ``pyplot``, so no GUI
 backend or global state is involved. Node "1..6" in captions are ids 0..5 here.
@@ -39,8 +41,6 @@ MODEL_LABELS = {"in": "IN", "propnet": "PropNet", "relational": "relational", "v
 AXES = ("X", "Y", "Z")
 # Section 3.3.1: mean seconds per frame at QE_max = 0.005 m on the small sponge (800 frames).
 THESIS_SECONDS_PER_FRAME = {"gng": 80.7, "cgng": 7.4, "bcgng": 0.4}
-# The thesis' view of its 3-D plots (Section 3.2: pitch 240 deg, yaw 225 deg).
-THESIS_VIEW = (240.0, 225.0)
 
 
 def _save(fig: Figure, path: str | os.PathLike) -> str:
@@ -54,76 +54,6 @@ def _save(fig: Figure, path: str | os.PathLike) -> str:
 
 def _label(method: str) -> str:
     return METHOD_LABELS.get(method, method)
-
-
-def plot_graph_sequence_3d(
-    path,
-    positions,
-    node_mask,
-    adjacency,
-    frame_ids: Sequence[int],
-    points=None,
-    points_mask=None,
-    contacts=None,
-    contact_edges=None,
-    title: str | None = None,
-    view=THESIS_VIEW,
-) -> str:
-    """Point cloud and graph at a few frames, one 3-D panel each (Figures 3.10-3.12, 4.6).
-
-    Args:
-      positions: ``[F,M,3]`` node positions (m) of the shown frames; node_mask ``[F,M]``;
-        adjacency ``[F,M,M]`` bool.
-      frame_ids: the F frame numbers, for the panel titles.
-      points, points_mask: optional ``[F,N,3]`` cloud + ``[F,N]`` mask, drawn light behind the
-      graph.
-      contacts: optional ``[F,C,3]`` contact (fingertip) nodes, drawn as red triangles.
-      contact_edges: optional ``[F,C,M]`` bool, directed contact edges fingertip -> object node.
-    """
-    positions = np.asarray(positions, float)
-    F = positions.shape[0]
-    node_mask = np.asarray(node_mask, bool)
-    adjacency = np.asarray(adjacency, bool)
-    fig = Figure(figsize=(3.4 * F, 3.6))
-    lo = np.nanmin(np.where(node_mask[..., None], positions, np.nan), axis=(0, 1))
-    hi = np.nanmax(np.where(node_mask[..., None], positions, np.nan), axis=(0, 1))
-    if contacts is not None:
-        c = np.asarray(contacts, float)
-        lo, hi = np.fmin(lo, np.nanmin(c, axis=(0, 1))), np.fmax(hi, np.nanmax(c, axis=(0, 1)))
-    pad = 0.1 * np.nanmax(hi - lo) + 1e-3
-    for f in range(F):
-        ax = fig.add_subplot(1, F, f + 1, projection="3d")
-        if points is not None:
-            p = np.asarray(points[f], float)
-            m = np.ones(len(p), bool) if points_mask is None else np.asarray(points_mask[f], bool)
-            p = p[m][:: max(1, m.sum() // 1500)]
-            ax.scatter(
-                p[:, 0], p[:, 1], p[:, 2], s=1, c="lightsteelblue", alpha=0.5, depthshade=False
-            )
-        x, m = positions[f], node_mask[f]
-        ii, jj = np.nonzero(np.triu(adjacency[f] & m[:, None] & m[None, :], 1))
-        for i, j in zip(ii, jj):
-            ax.plot(*zip(x[i], x[j]), c="k", lw=0.7)
-        ax.scatter(x[m, 0], x[m, 1], x[m, 2], s=8, c="navy", depthshade=False)
-        if contacts is not None:
-            c = np.asarray(contacts[f], float)
-            ax.scatter(c[:, 0], c[:, 1], c[:, 2], s=40, c="red", marker="^", depthshade=False)
-            if contact_edges is not None:
-                e = np.asarray(contact_edges[f], bool) & m[None, :]
-                for ci, ni in zip(*np.nonzero(e)):
-                    ax.plot(*zip(c[ci], x[ni]), c="red", lw=0.6, alpha=0.7)
-        ax.set_xlim(lo[0] - pad, hi[0] + pad)
-        ax.set_ylim(lo[1] - pad, hi[1] + pad)
-        ax.set_zlim(lo[2] - pad, hi[2] + pad)
-        ax.view_init(elev=view[0], azim=view[1])
-        ax.set_title(f"t = {int(frame_ids[f])}  ({int(m.sum())} nodes)", fontsize=9)
-        ax.tick_params(labelsize=6)
-        ax.set_xlabel("x (m)", fontsize=7)
-        ax.set_ylabel("y (m)", fontsize=7)
-        ax.set_zlabel("z (m)", fontsize=7)
-    if title:
-        fig.suptitle(title)
-    return _save(fig, path)
 
 
 def plot_runtime_sequence(path, seconds: Mapping[float, Mapping[str, np.ndarray]]) -> str:
@@ -289,49 +219,53 @@ def plot_correspondence(
     return _save(fig, path)
 
 
-def plot_training_curves(path, histories: Mapping[str, Mapping[str, Sequence[float]]]) -> str:
-    """Figure 4.7: training and validation MSE (m^2/s^2, log scale) per epoch, one panel per
-    model.
-    """
+SPLIT_LABELS = {"train": "training", "val": "validation"}
+
+
+def plot_loss_curves(
+    path,
+    histories: Mapping[str, Mapping[str, Sequence[float]]],
+    panels: str = "model",
+    title: str | None = None,
+    ylabel: str = "velocity MSE (m$^2$/s$^2$)",
+) -> str:
+    """The loss-curve figure: loss per epoch (log scale) of ``histories[model][split]``
+    (``split``: ``"train"``, ``"val"``).
+
+    ``panels="model"``: one panel per model, a line per split (Figure 4.7); ``panels="split"``:
+    one panel per split, a line per model (Figure 4.8, IN vs PropNet). A missing or empty split
+    draws no line."""
+    if panels not in ("model", "split"):
+        raise ValueError(f"panels must be 'model' or 'split', got {panels!r}")
     models = list(histories)
-    fig = Figure(figsize=(5 * len(models), 3.6))
-    for i, model in enumerate(models):
-        ax = fig.add_subplot(1, len(models), i + 1)
-        for split, style in (("train", "-"), ("val", "--")):
-            y = np.asarray(histories[model].get(split, []), float)
+    splits = list(dict.fromkeys(s for h in histories.values() for s in h)) or ["train", "val"]
+    outer = models if panels == "model" else splits
+    fig = Figure(figsize=(5 * len(outer), 3.6))
+    for i, key in enumerate(outer):
+        ax = fig.add_subplot(1, len(outer), i + 1)
+        if panels == "model":
+            lines = [(s, histories[key].get(s, []), SPLIT_LABELS.get(s, s)) for s in splits]
+            name = MODEL_LABELS.get(key, key)
+        else:
+            lines = [(m, histories[m].get(key, []), MODEL_LABELS.get(m, m)) for m in models]
+            name = SPLIT_LABELS.get(key, key)
+        for series, values, label in lines:
+            y = np.asarray(values, float)
             if y.size:
-                ax.semilogy(np.arange(1, y.size + 1), y, style, marker="o", ms=3, label=split)
-        ax.set_title(f"{'ab'[i % 2]}) {MODEL_LABELS.get(model, model)}")
+                style = "--" if panels == "model" and series == "val" else "-"
+                ax.semilogy(np.arange(1, y.size + 1), y, style, marker="o", ms=3, label=label)
+        ax.set_title(f"{'abcdefgh'[i % 8]}) {name}")
         ax.set_xlabel("epoch")
-        ax.set_ylabel("velocity MSE (m$^2$/s$^2$)")
+        ax.set_ylabel(ylabel)
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle("Training and validation error (Fig. 4.7)")
-    fig.tight_layout()
-    return _save(fig, path)
-
-
-def plot_training_comparison(path, histories: Mapping[str, Mapping[str, Sequence[float]]]) -> str:
-    """Figure 4.8: a) training and b) validation MSE of IN and PropNet on one axis each."""
-    fig = Figure(figsize=(10, 3.6))
-    for i, split in enumerate(("train", "val")):
-        ax = fig.add_subplot(1, 2, i + 1)
-        for model, h in histories.items():
-            y = np.asarray(h.get(split, []), float)
-            if y.size:
-                ax.semilogy(
-                    np.arange(1, y.size + 1),
-                    y,
-                    marker="o",
-                    ms=3,
-                    label=MODEL_LABELS.get(model, model),
-                )
-        ax.set_title(f"{'ab'[i]}) {'training' if split == 'train' else 'validation'}")
-        ax.set_xlabel("epoch")
-        ax.set_ylabel("velocity MSE (m$^2$/s$^2$)")
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.suptitle("IN vs PropNet (Fig. 4.8)")
+    if title is None:
+        title = (
+            "Training and validation error (Fig. 4.7)"
+            if panels == "model"
+            else " vs ".join(MODEL_LABELS.get(m, m) for m in models) + " (Fig. 4.8)"
+        )
+    fig.suptitle(title)
     fig.tight_layout()
     return _save(fig, path)
 

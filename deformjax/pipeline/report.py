@@ -6,19 +6,10 @@ report has one section per figure group (the figure, a table of our numbers besi
 and what the numbers say), then a reading that compares the thesis' qualitative findings with ours.
 The reading's sentences are chosen by comparing numbers, never written in advance.
 
-Expected layout of ``metrics`` (missing parts are reported as not run)::
-
-    preset, figure_object, wall_seconds, failures: {experiment: message}
-    tracking.<gng|cgng|bcgng|bcgng_flow>.{ms_per_frame, first_frame_ms, correspondence_mm,
-        drift_mm, drift_deepest_mm, drift_end_mm, frozen_drift_mm, frozen_drift_deepest_mm,
-        frozen_drift_end_mm, smoothness, smoothness_global, nodes_mean, qe_mean_m, by_qe}
-        (bcgng_flow: the flow-guided BC-GNG of ``--motion flow``; no by_qe)
-    tracking.k
-    dynamics.<in|propnet|relational>.{train_mse, val_mse (per epoch, m^2/s^2),
-        single_step_rmse_m, horizon_1mm_frames, rmse_by_T, params, score_period,
-        <contact|rest>.{horizon_1mm_frames(_v0), rmse_m, rmse_v0_m, skill, rmse_material_m,
-        rmse_material_v0_m, skill_material, frames, segments}, scores_by_T}
-    figures: {name: relative path}
+The layout of ``metrics`` is :mod:`deformjax.pipeline.schema` (missing parts are reported as not
+run); each section's figures are the schema's :data:`~deformjax.pipeline.schema.FIGURES` of that
+section, and each table's columns are declared once here (``*_COLUMNS``: header and the metric
+key each column shows; ``*_HEADER`` where a column shows the thesis' number beside ours).
 """
 
 from __future__ import annotations
@@ -29,6 +20,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from deformjax.pipeline.schema import Metrics, section_figures
 from deformjax.pipeline.stages import write_json_atomic
 
 THESIS = {
@@ -42,7 +34,7 @@ METHOD_LABELS = {"gng": "GNG", "cgng": "C-GNG", "bcgng": "BC-GNG", "bcgng_flow":
 MODEL_LABELS = {"in": "IN", "propnet": "PropNet", "relational": "relational"}
 
 
-def write_metrics(path: str | os.PathLike, metrics: Mapping[str, Any]) -> None:
+def write_metrics(path: str | os.PathLike, metrics: Metrics) -> None:
     write_json_atomic(path, metrics)
 
 
@@ -81,7 +73,7 @@ def _best(values: Mapping[str, float], lower: bool = True) -> str | None:
     return (min if lower else max)(vals, key=vals.get)
 
 
-def reading(metrics: Mapping[str, Any]) -> list[str]:
+def reading(metrics: Metrics) -> list[str]:
     """Sentences comparing the thesis' findings with this run's numbers."""
     out: list[str] = []
     tr = metrics.get("tracking", {})
@@ -321,7 +313,114 @@ def _label(method: str) -> str:
     return METHOD_LABELS.get(method, method)
 
 
-def write_report(out_dir: str | os.PathLike, metrics: Mapping[str, Any]) -> str:
+PERCEPTION_COLUMNS = (
+    ("mask IoU (mean)", "iou_mean"),
+    ("points per cloud", "points_mean"),
+    ("fingertip frames seen", "fingertip_seen_fraction"),
+    ("fingertip error (median mm)", "fingertip_error_mm_median"),
+    ("sim+render ms/frame", "sim_ms_per_frame"),
+    ("perception ms/frame", "perception_ms_per_frame"),
+)
+"""The perception table: header and the ``perception`` key of each column."""
+
+RUNTIME_HEADER = (
+    "method", "ours ms/frame", "thesis s/frame", "thesis/ours", "first frame ms", "nodes (ours)",
+    "nodes (thesis)", "mean QE (m)", "iterations/frame",
+)  # fmt: skip
+SWEEP_COLUMNS = (
+    ("method", None),
+    ("QE_max (m)", None),
+    ("ms/frame", "ms_per_frame"),
+    ("first frame ms", "first_frame_ms"),
+    ("nodes", "nodes_mean"),
+)
+"""The QE sweep table: header and the ``tracking.<method>.by_qe.<QE_max>`` key of each column."""
+
+SMOOTHNESS_COLUMNS = (
+    ("method", None),
+    ("smoothness, nodes (mm)", "smoothness"),
+    ("smoothness, centroid (mm)", "smoothness_global"),
+)
+"""The smoothness table: header and the ``tracking.<method>`` key of each column."""
+
+TRAINING_HEADER = (
+    "model", "params", "train MSE last (m^2/s^2)", "val MSE first", "val MSE last",
+    "thesis MSE order",
+)  # fmt: skip
+ROLLOUT_HEADER = (
+    "model", "single-step RMSE (m)", "thesis single-step", "1 mm horizon (frames)",
+    "thesis horizon",
+)  # fmt: skip
+RMSE_BY_T_HEADER = ("model", "T", "mean RMSE (m)")
+STAGE_TIME_HEADER = ("stage", "units", "built this run", "seconds")
+
+
+def _images(figs: Mapping[str, str], section: str) -> list[str]:
+    return [_img(figs, name, caption) for name, caption in section_figures(section)]
+
+
+def _runtime_tables(tr: Mapping[str, Any], methods: list[str]) -> list[str]:
+    """The runtime table at QE_max (beside the thesis' seconds and nodes) and the QE sweep."""
+    rows = []
+    for m in methods:
+        t = tr[m]
+        ours_s = t.get("ms_per_frame", float("nan")) / 1e3
+        thesis_s = THESIS["seconds_per_frame"][m]
+        rows.append(
+            [METHOD_LABELS[m], t.get("ms_per_frame"), thesis_s,
+             thesis_s / ours_s if ours_s else None, t.get("first_frame_ms"), t.get("nodes_mean"),
+             THESIS["nodes_at_0.005"], t.get("qe_mean_m"), t.get("iterations_mean")]
+        )  # fmt: skip
+    out = ["\nAt QE_max 0.005 m, mean over frames t > 1:\n", _table(list(RUNTIME_HEADER), rows)]
+    sweep_rows = []
+    for m in methods:
+        for qe, v in sorted((tr[m].get("by_qe") or {}).items(), key=lambda kv: -float(kv[0])):
+            sweep_rows.append(
+                [METHOD_LABELS[m], float(qe)] + [v.get(key) for _, key in SWEEP_COLUMNS[2:]]
+            )
+    if sweep_rows:
+        out += ["\nQE sweep (one trajectory):\n", _table([h for h, _ in SWEEP_COLUMNS], sweep_rows)]
+    return out
+
+
+def _dynamics_tables(dy: Mapping[str, Any], models: list[str]) -> tuple[list[str], list[str]]:
+    """(the training table, the rollout tables) of ``models``."""
+    training = [
+        _table(
+            list(TRAINING_HEADER),
+            [
+                [MODEL_LABELS[m], dy[m].get("params"), (dy[m].get("train_mse") or [None])[-1],
+                 (dy[m].get("val_mse") or [None])[0], (dy[m].get("val_mse") or [None])[-1],
+                 THESIS["mse_order"]]
+                for m in models
+            ],
+        )
+    ]  # fmt: skip
+    rollout = [
+        "\nOn the test trajectories (never used for training or model selection):\n",
+        _table(
+            list(ROLLOUT_HEADER),
+            [
+                [MODEL_LABELS[m], dy[m].get("single_step_rmse_m"),
+                 THESIS["single_step_rmse_order_m"], dy[m].get("horizon_1mm_frames"),
+                 THESIS["horizon_frames"]]
+                for m in models
+            ],
+        ),
+    ]  # fmt: skip
+    rows = []
+    for m in models:
+        for T, v in sorted((dy[m].get("rmse_by_T") or {}).items(), key=lambda kv: int(kv[0])):
+            rows.append([MODEL_LABELS[m], int(T), v])
+    if rows:
+        rollout += [
+            "\nMean position RMSE over frames, per observation interval T:\n",
+            _table(list(RMSE_BY_T_HEADER), rows),
+        ]
+    return training, rollout + _phase_table(dy, models)
+
+
+def write_report(out_dir: str | os.PathLike, metrics: Metrics) -> str:
     """Render ``out_dir/report.md`` from ``metrics`` (figure paths relative to ``out_dir``)."""
     out_dir = Path(out_dir)
     figs: Mapping[str, str] = metrics.get("figures", {})
@@ -373,24 +472,7 @@ def write_report(out_dir: str | os.PathLike, metrics: Mapping[str, Any]) -> str:
         )
         L.append(
             _table(
-                [
-                    "mask IoU (mean)",
-                    "points per cloud",
-                    "fingertip frames seen",
-                    "fingertip error (median mm)",
-                    "sim+render ms/frame",
-                    "perception ms/frame",
-                ],
-                [
-                    [
-                        per.get("iou_mean"),
-                        per.get("points_mean"),
-                        per.get("fingertip_seen_fraction"),
-                        per.get("fingertip_error_mm_median"),
-                        per.get("sim_ms_per_frame"),
-                        per.get("perception_ms_per_frame"),
-                    ]
-                ],
+                [h for h, _ in PERCEPTION_COLUMNS], [[per.get(k) for _, k in PERCEPTION_COLUMNS]]
             )
         )
         if per.get("fingers_never_seen"):
@@ -401,72 +483,17 @@ def write_report(out_dir: str | os.PathLike, metrics: Mapping[str, Any]) -> str:
         L.append("")
 
     L.append("## Point clouds and graphs (Figures 3.10-3.12, 4.6)\n")
-    for m, num in (("gng", "3.10"), ("cgng", "3.11"), ("bcgng", "3.12")):
-        L.append(
-            _img(figs, f"fig3_{num.split('.')[1]}_{m}_sequence", f"Fig. {num}: {METHOD_LABELS[m]}")
-        )
-    L.append(_img(figs, "fig4_6_augmented_graph", "Fig. 4.6: graph with contact nodes"))
+    L += _images(figs, "graphs")
     L.append("")
 
     L.append("## Runtime (Figures 3.13-3.14)\n")
-    L.append(_img(figs, "fig3_13_runtime_sequence", "Fig. 3.13"))
-    L.append(_img(figs, "fig3_14_runtime_mean", "Fig. 3.14"))
+    L += _images(figs, "runtime")
     if methods:
-        rows = []
-        for m in methods:
-            t = tr[m]
-            ours_s = t.get("ms_per_frame", float("nan")) / 1e3
-            rows.append(
-                [
-                    METHOD_LABELS[m],
-                    t.get("ms_per_frame"),
-                    THESIS["seconds_per_frame"][m],
-                    THESIS["seconds_per_frame"][m] / ours_s if ours_s else None,
-                    t.get("first_frame_ms"),
-                    t.get("nodes_mean"),
-                    THESIS["nodes_at_0.005"],
-                    t.get("qe_mean_m"),
-                    t.get("iterations_mean"),
-                ]
-            )
-        L.append("\nAt QE_max 0.005 m, mean over frames t > 1:\n")
-        L.append(
-            _table(
-                [
-                    "method",
-                    "ours ms/frame",
-                    "thesis s/frame",
-                    "thesis/ours",
-                    "first frame ms",
-                    "nodes (ours)",
-                    "nodes (thesis)",
-                    "mean QE (m)",
-                    "iterations/frame",
-                ],
-                rows,
-            )
-        )
-        sweep_rows = []
-        for m in methods:
-            for qe, v in sorted((tr[m].get("by_qe") or {}).items(), key=lambda kv: -float(kv[0])):
-                sweep_rows.append(
-                    [
-                        METHOD_LABELS[m],
-                        float(qe),
-                        v.get("ms_per_frame"),
-                        v.get("first_frame_ms"),
-                        v.get("nodes_mean"),
-                    ]
-                )
-        if sweep_rows:
-            L.append("\nQE sweep (one trajectory):\n")
-            L.append(
-                _table(["method", "QE_max (m)", "ms/frame", "first frame ms", "nodes"], sweep_rows)
-            )
+        L += _runtime_tables(tr, methods)
     L.append("")
 
     L.append("## Temporal smoothing (Figure 3.15)\n")
-    L.append(_img(figs, "fig3_15_displacement", "Fig. 3.15"))
+    L += _images(figs, "smoothing")
     if methods:
         L.append(
             "\nSmoothness = RMS second difference of node positions between consecutive frames "
@@ -477,9 +504,9 @@ def write_report(out_dir: str | os.PathLike, metrics: Mapping[str, Any]) -> str:
         )
         L.append(
             _table(
-                ["method", "smoothness, nodes (mm)", "smoothness, centroid (mm)"],
+                [h for h, _ in SMOOTHNESS_COLUMNS],
                 [
-                    [METHOD_LABELS[m], tr[m].get("smoothness"), tr[m].get("smoothness_global")]
+                    [METHOD_LABELS[m]] + [tr[m].get(k) for _, k in SMOOTHNESS_COLUMNS[1:]]
                     for m in methods
                 ],
             )
@@ -487,9 +514,7 @@ def write_report(out_dir: str | os.PathLike, metrics: Mapping[str, Any]) -> str:
     L.append("")
 
     L.append("## Region correspondence (Figures 3.16-3.18)\n")
-    for m, num in (("gng", "16"), ("cgng", "17"), ("bcgng", "18")):
-        L.append(_img(figs, f"fig3_{num}_{m}_nodes", f"Fig. 3.{num}: {METHOD_LABELS[m]}"))
-    L.append(_img(figs, "correspondence", "correspondence error per frame"))
+    L += _images(figs, "correspondence")
     if methods:
         k = tr.get("k", "?")
         L.append(
@@ -504,69 +529,17 @@ def write_report(out_dir: str | os.PathLike, metrics: Mapping[str, Any]) -> str:
         L.append(correspondence_table(tr))
     L.append("")
 
+    training, rollout = _dynamics_tables(dy, models) if models else ([], [])
     L.append("## Training (Figures 4.7-4.8)\n")
-    L.append(_img(figs, "fig4_7_training", "Fig. 4.7"))
-    L.append(_img(figs, "fig4_8_in_vs_propnet", "Fig. 4.8"))
+    L += _images(figs, "training")
     if models:
         L.append("")
-        L.append(
-            _table(
-                [
-                    "model",
-                    "params",
-                    "train MSE last (m^2/s^2)",
-                    "val MSE first",
-                    "val MSE last",
-                    "thesis MSE order",
-                ],
-                [
-                    [
-                        MODEL_LABELS[m],
-                        dy[m].get("params"),
-                        (dy[m].get("train_mse") or [None])[-1],
-                        (dy[m].get("val_mse") or [None])[0],
-                        (dy[m].get("val_mse") or [None])[-1],
-                        THESIS["mse_order"],
-                    ]
-                    for m in models
-                ],
-            )
-        )
+        L += training
     L.append("")
 
     L.append("## Rollouts (Figure 4.9)\n")
-    L.append(_img(figs, "fig4_9_rollout_rmse", "Fig. 4.9"))
-    if models:
-        L.append("\nOn the test trajectories (never used for training or model selection):\n")
-        L.append(
-            _table(
-                [
-                    "model",
-                    "single-step RMSE (m)",
-                    "thesis single-step",
-                    "1 mm horizon (frames)",
-                    "thesis horizon",
-                ],
-                [
-                    [
-                        MODEL_LABELS[m],
-                        dy[m].get("single_step_rmse_m"),
-                        THESIS["single_step_rmse_order_m"],
-                        dy[m].get("horizon_1mm_frames"),
-                        THESIS["horizon_frames"],
-                    ]
-                    for m in models
-                ],
-            )
-        )
-        rows = []
-        for m in models:
-            for T, v in sorted((dy[m].get("rmse_by_T") or {}).items(), key=lambda kv: int(kv[0])):
-                rows.append([MODEL_LABELS[m], int(T), v])
-        if rows:
-            L.append("\nMean position RMSE over frames, per observation interval T:\n")
-            L.append(_table(["model", "T", "mean RMSE (m)"], rows))
-        L.extend(_phase_table(dy, models))
+    L += _images(figs, "rollout")
+    L += rollout
     L.append("")
 
     times = stage_seconds(metrics.get("stages") or [])
@@ -578,7 +551,7 @@ def write_report(out_dir: str | os.PathLike, metrics: Mapping[str, Any]) -> str:
         )
         L.append(
             _table(
-                ["stage", "units", "built this run", "seconds"],
+                list(STAGE_TIME_HEADER),
                 [[k, v["units"], v["built"], v["seconds"]] for k, v in times.items()],
             )
         )

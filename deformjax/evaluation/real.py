@@ -1,0 +1,369 @@
+"""Scores of a predicted (or tracked) 2-D graph against a real recording's contour labels, beside
+the baselines that say what a score is worth. Arrays in, numbers out (NumPy, SciPy's k-d tree,
+OpenCV's rasteriser and optical flow); no pipeline state.
+
+The thesis scores its rollouts against the tracked graph (Section 4.4.1). A real recording has
+contour labels instead (``deformjax.io.real``: a polygon per frame whose points slide along the
+contour), so a prediction is scored against those:
+
+* :func:`contour_distance` -- the symmetric mean distance between two closed contours (px): each
+  contour is sampled along its arc length at least every :data:`SAMPLE_SPACING_PX`, every sample's
+  exact distance to the other contour's segments is taken, and the two directed means are
+  averaged. The mean (not the Hausdorff maximum) because one bad spot, such as the slit of a deep
+  press, would otherwise decide the whole frame; symmetric because a one-sided mean forgives a
+  prediction that grows parts the object does not have (or, the other way, loses some).
+* :func:`graph_outline` -- the outline of a graph's silhouette
+  (:func:`~deformjax.evaluation.tracking.graph_silhouette`: filled triangles, edges and a disc of
+  ``radius_px`` around every node): the outer boundary pixels of each connected part, as closed
+  polygons of pixel centres (:func:`mask_outline`).
+* :func:`carry_points` -- the nodes' displacement since frame 0, interpolated at points given on
+  frame 0 (inverse-distance weights over the ``k`` nearest frame-0 nodes): the label points
+  carried by the graph's motion, compared with the labels at frame t in px per point
+  (:func:`per_point_error`).
+* :func:`flow_carried_points` -- the flow floor: the frame-0 points carried frame to frame by
+  Farneback optical flow (:func:`~deformjax.perception.flow.optical_flow`, sampled bilinearly at
+  each point). That is tracking with every frame seen, not prediction: a prediction learned from
+  tracks can hardly do better.
+* :func:`graph_scores`, :func:`points_scores` -- the per-frame series (contour distance, IoU of
+  the silhouette against the scored label mask, and per point) of a graph or of carried label
+  points; :func:`summarise` -- mean over frames 1..T-1 and at the deepest press.
+
+The baseline "nothing moves" is frame 0's graph held still
+(:func:`~deformjax.evaluation.tracking.frozen_graph`) or frame 0's labels held still.
+
+Departure from the thesis: it has no labels and scores rollouts against the tracked graph only;
+here both the tracked and the predicted graph are scored against the labels.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from deformjax.evaluation.tracking import graph_silhouette
+
+SAMPLE_SPACING_PX = 0.5
+"""Largest arc-length spacing (px) of the samples :func:`contour_distance` averages over; the
+mean over samples is then the arc-length mean to well under 0.1 px on contours of pixel scale."""
+
+DEFAULT_CARRY_K = 4
+"""k of :func:`carry_points`: the nodes nearest a label point on frame 0 whose displacements are
+blended. Label points lie on the contour, outside the graph's nodes; 4 neighbours span one cell of
+the graph's mesh around the point (the nearest node alone jumps from node to node along it)."""
+
+
+def _closed(poly) -> np.ndarray:
+    p = np.asarray(poly, np.float64)
+    if p.ndim != 2 or p.shape[1] != 2 or len(p) < 2:
+        raise ValueError(f"a contour must be [K >= 2, 2] (x, y) points, got shape {p.shape}")
+    if not np.isfinite(p).all():
+        raise ValueError("a contour holds NaN or infinite points")
+    return p
+
+
+def _contours(contours) -> list[np.ndarray]:
+    """One ``[K,2]`` contour or a sequence of them -> a list of closed contours."""
+    if isinstance(contours, np.ndarray) and contours.ndim == 2:
+        return [_closed(contours)]
+    out = [_closed(c) for c in contours]
+    if not out:
+        raise ValueError("no contour given")
+    return out
+
+
+def _segments(contours: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Start and end points ``[S,2]`` of every edge of the closed contours."""
+    a = np.concatenate(contours)
+    b = np.concatenate([np.roll(c, -1, axis=0) for c in contours])
+    return a, b
+
+
+def sample_contour(contours, spacing_px: float = SAMPLE_SPACING_PX) -> np.ndarray:
+    """Points ``[n,2]`` along closed contours, at most ``spacing_px`` apart along each edge and
+    evenly spaced on it (the vertices included), so a mean over them is an arc-length mean."""
+    a, b = _segments(_contours(contours))
+    length = np.linalg.norm(b - a, axis=1)
+    pieces = np.maximum(1, np.ceil(length / spacing_px)).astype(int)
+    edge = np.repeat(np.arange(len(a)), pieces)
+    start = np.repeat(np.cumsum(pieces) - pieces, pieces)
+    frac = (np.arange(edge.size) - start) / pieces[edge]
+    return a[edge] + frac[:, None] * (b[edge] - a[edge])
+
+
+def _segment_distance(p, a, b) -> np.ndarray:
+    """Distance from points ``p [...,2]`` to segments ``a -> b [...,2]`` (broadcast)."""
+    ab = b - a
+    denom = np.maximum((ab**2).sum(-1), 1e-300)
+    s = np.clip(((p - a) * ab).sum(-1) / denom, 0.0, 1.0)
+    return np.sqrt(((a + s[..., None] * ab - p) ** 2).sum(-1))
+
+
+def distance_to_contour(points, contours, piece_px: float = 2.0, k: int = 8) -> np.ndarray:
+    """``[n]`` exact distance (px) from each of ``points [n,2]`` to the nearest edge of the closed
+    ``contours`` (one ``[K,2]`` polygon or a sequence of them).
+
+    The edges are cut into pieces of at most ``piece_px`` (the same polyline, so the same
+    distances); a point's distance is the least over the pieces with the ``k`` nearest midpoints
+    (a k-d tree). That is exact wherever the k-th midpoint is farther than the best distance plus
+    half a piece (no other piece can be closer); the points where it is not are measured against
+    the pieces whose midpoints lie within that bound.
+    """
+    pts = np.asarray(points, np.float64).reshape(-1, 2)
+    pieces = sample_contour(contours, piece_px)  # vertices of the cut polyline, in order
+    cs = _contours(contours)
+    ends = np.cumsum([0] + [len(sample_contour(c, piece_px)) for c in cs])
+    nxt = np.arange(len(pieces)) + 1
+    for lo, hi in zip(ends[:-1], ends[1:], strict=True):
+        nxt[hi - 1] = lo  # each contour closes on itself
+    a, b = pieces, pieces[nxt]
+    half = 0.5 * float(np.linalg.norm(b - a, axis=1).max())
+    k = min(int(k), len(a))
+    tree = cKDTree(0.5 * (a + b))
+    dm, idx = tree.query(pts, k=k)
+    dm, idx = dm.reshape(len(pts), k), np.asarray(idx).reshape(len(pts), k)
+    out = _segment_distance(pts[:, None, :], a[idx], b[idx]).min(axis=1)
+    unsure = np.flatnonzero(dm[:, -1] < out + half) if k < len(a) else np.zeros(0, int)
+    if unsure.size:  # every piece that could be closer has its midpoint within out + half
+        near = tree.query_ball_point(pts[unsure], r=out[unsure] + half)
+        owner = np.repeat(unsure, [len(n) for n in near])
+        cand = np.concatenate([np.asarray(n, int) for n in near])
+        d = _segment_distance(pts[owner], a[cand], b[cand])
+        np.minimum.at(out, owner, d)
+    return out
+
+
+def contour_distance(a, b, spacing_px: float = SAMPLE_SPACING_PX) -> float:
+    """Symmetric mean distance (px) between the closed contours ``a`` and ``b`` (each one
+    ``[K,2]`` polygon or a sequence of them): the mean over ``a`` of the distance to ``b`` and the
+    mean over ``b`` of the distance to ``a``, averaged (see the module docstring for why)."""
+    da = distance_to_contour(sample_contour(a, spacing_px), b)
+    db = distance_to_contour(sample_contour(b, spacing_px), a)
+    return float(0.5 * (da.mean() + db.mean()))
+
+
+def mask_outline(mask) -> list[np.ndarray]:
+    """The outer boundary of each connected part of ``mask [H,W]``: closed polygons ``[K,2]``
+    of boundary pixel centres ``(x, y)`` (``cv2.findContours``, external only: holes are not
+    outline). Empty list for an empty mask."""
+    m = np.ascontiguousarray(np.asarray(mask, np.uint8))
+    if m.ndim != 2:
+        raise ValueError(f"mask must be [H,W], got shape {m.shape}")
+    contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    out = [c.reshape(-1, 2).astype(np.float64) for c in contours]
+    return [c if len(c) >= 2 else np.repeat(c, 2, axis=0) for c in out]
+
+
+def graph_outline(positions, node_mask, adjacency, shape, radius_px: float) -> list[np.ndarray]:
+    """The outline of one frame's 2-D graph (``positions [M,2]`` px, ``node_mask [M]``,
+    ``adjacency [M,M]``): :func:`mask_outline` of its
+    :func:`~deformjax.evaluation.tracking.graph_silhouette` in an image of ``shape``."""
+    return mask_outline(graph_silhouette(positions, node_mask, adjacency, shape, radius_px))
+
+
+def carry_points(positions, node_mask, points0, k: int = DEFAULT_CARRY_K) -> np.ndarray:
+    """The points ``points0 [P,2]`` (given on frame 0) carried by the graph's motion:
+    ``[T,P,2]``, frame 0 equal to ``points0``.
+
+    Each point takes the inverse-distance weighted mean displacement ``x_i(t) - x_i(0)`` of its
+    ``k`` nearest nodes on frame 0 (weights ``1 / d_i``; a point on a node takes that node's). A
+    node missing at frame t (mask off, non-finite) drops out of that frame's mean; a point whose
+    ``k`` nodes are all missing keeps its place.
+    """
+    positions = np.asarray(positions, np.float64)
+    node_mask = np.asarray(node_mask, bool) & np.isfinite(positions).all(-1)
+    p0 = np.asarray(points0, np.float64)
+    if positions.ndim != 3 or positions.shape[2] != 2:
+        raise ValueError(f"positions must be [T,M,2] px, got shape {positions.shape}")
+    if p0.ndim != 2 or p0.shape[1] != 2:
+        raise ValueError(f"points0 must be [P,2] px, got shape {p0.shape}")
+    active = np.flatnonzero(node_mask[0])
+    if active.size == 0:
+        raise ValueError("frame 0 has no active node to carry the points with")
+    k = min(int(k), active.size)
+    if k < 1:
+        raise ValueError(f"k must be at least 1, got {k}")
+    dist, idx = cKDTree(positions[0, active]).query(p0, k=k)
+    dist, idx = dist.reshape(len(p0), k), active[np.asarray(idx).reshape(len(p0), k)]
+    on_node = dist <= 1e-9
+    w = np.where(on_node.any(axis=1, keepdims=True), on_node, 1.0 / np.maximum(dist, 1e-9))
+    disp = positions[:, idx] - positions[:1, idx]  # [T,P,k,2]
+    present = node_mask[:, idx] & node_mask[:1, idx]  # [T,P,k]
+    wt = np.where(present, w[None], 0.0)
+    total = wt.sum(axis=-1, keepdims=True)
+    moved = (np.where(present[..., None], disp, 0.0) * wt[..., None]).sum(axis=2)
+    moved = np.where(total > 0, moved / np.maximum(total, 1e-300), 0.0)
+    return p0[None] + moved
+
+
+def flow_carried_points(frames: Sequence[np.ndarray], points0, margin_px: int = 40) -> np.ndarray:
+    """The flow floor: ``points0 [P,2]`` (on ``frames[0]``) carried from frame to frame by
+    Farneback optical flow sampled bilinearly at each point, ``[T,P,2]``.
+
+    The flow is computed on the points' bounding box plus ``margin_px`` (enough for the pyramid's
+    reach at the motion of one frame). A point that leaves the frame keeps its last place.
+    """
+    from deformjax.perception.flow import box_around, optical_flow
+
+    p = np.asarray(points0, np.float64).copy()
+    if p.ndim != 2 or p.shape[1] != 2:
+        raise ValueError(f"points0 must be [P,2] px, got shape {p.shape}")
+    out = [p.copy()]
+    for prev, cur in zip(frames[:-1], frames[1:], strict=True):
+        box = box_around(p, np.asarray(prev).shape[:2], margin_px)
+        flow, inside = optical_flow(prev, cur, box).sample(p)
+        p = p + np.where(inside[:, None], flow, 0.0)
+        out.append(p.copy())
+    return np.stack(out)
+
+
+def polygon_pixels(poly, shape, exclude_disc=None) -> np.ndarray:
+    """``bool [H,W]`` the pixels whose centre (integer ``x, y``) lies inside the closed polygon
+    ``poly [P,2]``, minus the disc ``exclude_disc = (cx, cy, r)`` (the fingertip).
+
+    The set :func:`deformjax.io.real.polygon_mask` gives, computed by scanlines: on each pixel row
+    the polygon's edges are crossed at sorted x, and a pixel centre is inside where an odd number
+    of crossings lies left of it (the even-odd rule; the same set for a simple polygon, which is
+    all the label masks are scored on). Tens of times faster on a 300 px silhouette, which matters
+    when every frame of every series is scored.
+    """
+    poly = np.asarray(poly, np.float64)
+    H, W = int(shape[0]), int(shape[1])
+    if poly.ndim != 2 or poly.shape[1] != 2 or len(poly) < 3:
+        raise ValueError(f"polygon must be [P >= 3, 2] (x, y) points, got shape {poly.shape}")
+    mask = np.zeros((H, W), bool)
+    y0, y1 = max(0, int(np.ceil(poly[:, 1].min()))), min(H - 1, int(np.floor(poly[:, 1].max())))
+    x0, x1 = max(0, int(np.ceil(poly[:, 0].min()))), min(W - 1, int(np.floor(poly[:, 0].max())))
+    if y0 > y1 or x0 > x1:
+        return mask
+    a, b = poly, np.roll(poly, -1, axis=0)
+    ys = np.arange(y0, y1 + 1, dtype=np.float64)[:, None]
+    crosses = ((a[:, 1] <= ys) & (b[:, 1] > ys)) | ((b[:, 1] <= ys) & (a[:, 1] > ys))  # [R,E]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = a[:, 0] + (ys - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
+    x = np.where(crosses, x, np.inf)
+    xs = np.arange(x0, x1 + 1, dtype=np.float64)
+    left = (x[:, :, None] < xs[None, None, :]).sum(axis=1)  # [R, columns]
+    inside = (left % 2) == 1
+    if exclude_disc is not None:
+        cx, cy, r = (float(v) for v in exclude_disc)
+        inside &= (xs[None, :] - cx) ** 2 + (ys - cy) ** 2 > r * r
+    mask[y0 : y1 + 1, x0 : x1 + 1] = inside
+    return mask
+
+
+def scored_mask(poly, shape, exclude_disc=None) -> np.ndarray | None:
+    """The scored label mask of one frame (:func:`deformjax.io.real.scored_label_mask`'s rule):
+    :func:`polygon_pixels` minus the fingertip disc, ``None`` where the polygon self-crosses."""
+    from deformjax.io.real import polygon_is_simple
+
+    if not polygon_is_simple(poly):
+        return None
+    return polygon_pixels(poly, shape, exclude_disc)
+
+
+def per_point_error(points, labels) -> np.ndarray:
+    """``[T]`` mean distance (px) between ``points [T,P,2]`` and ``labels [T,P,2]``, point by
+    point (index i against index i)."""
+    points, labels = np.asarray(points, np.float64), np.asarray(labels, np.float64)
+    if points.shape != labels.shape or points.ndim != 3:
+        raise ValueError(
+            f"points and labels must both be [T,P,2], got {points.shape}, {labels.shape}"
+        )
+    return np.linalg.norm(points - labels, axis=-1).mean(axis=1)
+
+
+def _iou(a, b) -> float:
+    union = np.logical_or(a, b).sum()
+    return 1.0 if union == 0 else float(np.logical_and(a, b).sum() / union)
+
+
+def graph_scores(
+    positions,
+    node_mask,
+    adjacency,
+    label_polygons,
+    label_masks: Sequence[np.ndarray | None],
+    shape,
+    radius_px: float,
+    labels=None,
+    k: int = DEFAULT_CARRY_K,
+) -> dict[str, np.ndarray]:
+    """Per-frame scores ``[T]`` of a 2-D graph sequence against the labels.
+
+    ``contour_px``: :func:`contour_distance` between the graph's outline (:func:`graph_outline`
+    with ``radius_px``) and ``label_polygons[t] [P,2]``; ``iou``: its silhouette against
+    ``label_masks[t]`` (NaN where that is ``None``, a self-crossing polygon); ``per_point_px``
+    (when ``labels [T,P,2]`` are given): the frame-0 labels carried by the graph
+    (:func:`carry_points`) against ``labels``. NaN where the graph has no outline.
+    """
+    positions = np.asarray(positions, np.float64)
+    node_mask = np.asarray(node_mask, bool)
+    adjacency = np.asarray(adjacency, bool)
+    T = positions.shape[0]
+    if len(label_polygons) != T or len(label_masks) != T:
+        raise ValueError(
+            f"need one label polygon and one label mask per frame ({T}), got "
+            f"{len(label_polygons)} and {len(label_masks)}"
+        )
+    contour, iou = np.full(T, np.nan), np.full(T, np.nan)
+    for t in range(T):
+        sil = graph_silhouette(positions[t], node_mask[t], adjacency[t], shape, radius_px)
+        outline = mask_outline(sil)
+        if outline:
+            contour[t] = contour_distance(outline, label_polygons[t])
+        if label_masks[t] is not None:
+            iou[t] = _iou(sil, label_masks[t])
+    out = {"contour_px": contour, "iou": iou}
+    if labels is not None:
+        labels = np.asarray(labels, np.float64)
+        out["per_point_px"] = per_point_error(
+            carry_points(positions, node_mask, labels[0], k), labels
+        )
+    return out
+
+
+def points_scores(
+    points,
+    labels,
+    order,
+    label_masks: Sequence[np.ndarray | None],
+    shape,
+    exclude_discs=None,
+) -> dict[str, np.ndarray]:
+    """Per-frame scores ``[T]`` of carried label points ``points [T,P,2]`` against
+    ``labels [T,P,2]``: ``contour_px`` between the polygons both make in ``order`` (the label
+    polygon's vertex order, :func:`deformjax.io.real.label_polygon`), ``iou`` of the carried
+    polygon's mask (minus ``exclude_discs[t] = (cx, cy, r)``, the fingertip, as the scored label
+    mask has it removed) against ``label_masks[t]``, and ``per_point_px``."""
+    points, labels = np.asarray(points, np.float64), np.asarray(labels, np.float64)
+    T = labels.shape[0]
+    order = np.asarray(order)
+    contour, iou = np.full(T, np.nan), np.full(T, np.nan)
+    for t in range(T):
+        contour[t] = contour_distance(points[t][order], labels[t][order])
+        if label_masks[t] is not None:
+            disc = None if exclude_discs is None else exclude_discs[t]
+            iou[t] = _iou(polygon_pixels(points[t][order], shape, disc), label_masks[t])
+    return {"contour_px": contour, "iou": iou, "per_point_px": per_point_error(points, labels)}
+
+
+def deepest_frame(pusher_xy) -> int:
+    """The deepest press: the frame where the pusher ``[T,2]`` is farthest from its frame-0
+    place (the first such frame)."""
+    xy = np.asarray(pusher_xy, np.float64)
+    return int(np.argmax(np.linalg.norm(xy - xy[:1], axis=-1)))
+
+
+def summarise(series: dict[str, np.ndarray], deepest: int) -> dict[str, float]:
+    """``<score>_mean`` (over frames 1..T-1, NaN frames left out) and ``<score>_deepest`` of each
+    per-frame series."""
+    out = {}
+    for name, s in series.items():
+        s = np.asarray(s, np.float64)
+        later = s[1:] if s.size > 1 else s
+        out[f"{name}_mean"] = float(np.nanmean(later)) if np.isfinite(later).any() else np.nan
+        out[f"{name}_deepest"] = float(s[deepest])
+    return out

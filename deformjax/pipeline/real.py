@@ -1,0 +1,715 @@
+"""``deformjax reproduce --preset real``: the real recordings end to end, cached, scored, reported.
+
+For a folder of real recordings (the layout of ``shared/real``, :mod:`deformjax.io.real`):
+
+1. ``frames/<recording>`` -- every ``step``-th video frame, resized by ``scale``, written as PNG
+   files with the pusher's track (``finger_position.txt`` scaled, or none) beside them;
+2. ``track/<recording>`` -- ``deformjax track-video`` on those frames (flow-guided BC-GNG, graph-cut
+   segmentation, the pusher from the file, else found by colour): the same command a user runs;
+3. ``flow/<recording>`` -- the flow floor: the frame-0 contour labels carried by Farneback flow over
+   every full-resolution frame (:func:`~deformjax.evaluation.real.flow_carried_points`);
+4. ``dataset`` / ``train`` / ``rollout`` -- a 2-D graph dataset split by recording (the test press
+   held out), the relational model (``ModelConfig.relational()``) trained on it and rolled out
+   free-running from frame 0 of the held-out press, only the pusher's trajectory known. Where the
+   dynamics does not take 2-D track files, these stages are skipped and the report says why;
+5. scores (:mod:`deformjax.evaluation.real`) of the predicted graph, the tracked graph, "nothing
+   moves" (frame 0's graph held still) and the flow floor against the labels, in full-resolution
+   pixels, then ``metrics.json``, ``report.md`` and ``figures/`` under the output folder.
+
+Stages are cached under ``OUT/stages`` (:mod:`deformjax.pipeline.stages`): a second run only
+scores and reports. Inputs are read, never written.
+
+Choices (for the 10-minute budget on 2 cores): ``step = 2`` and ``scale = 0.5``. The graph cut and
+the flow cost grow with the pixel count, and the press moves the material a few pixels per video
+frame at 40 fps, so every second frame at half resolution (50 frames of 644x482 per recording)
+keeps the motion well inside the flow's reach at a quarter of the pixels and half the frames.
+Tracks are in the half-resolution pixels of their frames (the track file says ``units = "px"``);
+every score is converted back to the full-resolution pixels of the labels.
+
+Split: the test press is ``test_recording`` (default :data:`DEFAULT_TEST`, else the first
+labelled recording by name); training takes the other recordings of the same object (the folder
+name's first word: ``plasticine_*``), since a sponge that springs back teaches nothing about
+plasticine that keeps its dent. Plasticine: train on the long-side and short-side presses, test
+on the centre press, a dent between the two in position and depth.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from deformjax.pipeline.stages import Runner, code_hash, write_json_atomic
+
+DEFAULT_TEST = "plasticine_centre"
+KNOWN_ROIS = {"sponge_shortside": (540, 300, 140, 260)}
+"""Full-resolution ROIs (x, y, w, h) of recordings without labels, chosen by eye (a rectangle
+inside the object on frame 0); labelled recordings take the central half of the frame-0 label
+polygon's bounding box."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RealPreset:
+    """Settings of the real preset (see the module docstring).
+
+    step: every step-th video frame is tracked. scale: frames resized by this for tracking.
+    max_points: silhouette points per frame. test_recording: the held-out press (None: default).
+    epochs: training epochs of the relational model. seed: GNG and training seed.
+    """
+
+    step: int = 2
+    scale: float = 0.5
+    max_points: int = 1024
+    test_recording: str | None = None
+    epochs: int = 20
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def default_folder() -> Path:
+    """``../shared/real`` next to the repository holding this package."""
+    return Path(__file__).resolve().parents[2].parent / "shared" / "real"
+
+
+def find_recordings(folder: Path):
+    """The recording folders under ``folder`` (read with :func:`deformjax.io.real.read_real`),
+    by name; ``ValueError`` naming the folder when it holds none."""
+    from deformjax.io import real
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ValueError(
+            f"real recordings folder {str(folder)!r} does not exist; give the folder that holds "
+            f"the recordings (sub-folders with video.mp4 or images/): deformjax reproduce "
+            f"--preset real FOLDER"
+        )
+    recs = []
+    for sub in sorted(p for p in folder.iterdir() if p.is_dir()):
+        if (sub / real.VIDEO_FILE).is_file() or (sub / real.IMAGES_DIR).is_dir():
+            recs.append(real.read_real(sub))
+    if not recs:
+        raise ValueError(
+            f"{str(folder)!r} holds no real recording (a sub-folder with video.mp4 or images/)"
+        )
+    return recs
+
+
+def choose_split(recs, test: str | None) -> tuple[object, list]:
+    """``(test recording, training recordings)`` (see the module docstring)."""
+    labelled = [r for r in recs if r.labels_px is not None]
+    names = [r.name for r in recs]
+    if test is None:
+        if not labelled:
+            raise ValueError(
+                "no recording has contour labels (fixed_control_points.npy) to test on"
+            )
+        test = DEFAULT_TEST if DEFAULT_TEST in [r.name for r in labelled] else labelled[0].name
+    if test not in names:
+        raise ValueError(f"--test-recording {test!r} is not one of the recordings {names}")
+    held = recs[names.index(test)]
+    if held.labels_px is None:
+        raise ValueError(f"--test-recording {test!r} has no contour labels to score against")
+    family = test.split("_")[0]
+    train = [r for r in recs if r.name != test and r.name.split("_")[0] == family]
+    return held, train
+
+
+def label_roi(rec) -> tuple[int, int, int, int]:
+    """The full-resolution ROI of a recording (see :data:`KNOWN_ROIS`)."""
+    if rec.labels_px is None:
+        if rec.name not in KNOWN_ROIS:
+            raise ValueError(f"{rec.name}: no labels to place the ROI from and no known ROI")
+        return KNOWN_ROIS[rec.name]
+    from deformjax.io.real import label_polygon
+
+    poly = label_polygon(rec, 0)
+    (x0, y0), (x1, y1) = poly.min(0), poly.max(0)
+    w, h = x1 - x0, y1 - y0
+    return (int(x0 + w / 4), int(y0 + h / 4), int(w / 2), int(h / 2))
+
+
+def kept_frames(rec, step: int) -> np.ndarray:
+    """Video frame indices tracked: every ``step``-th one."""
+    return np.arange(0, rec.num_frames, step)
+
+
+# ------------------------------------------------------------------------------------- stages
+
+
+def _build_frames(rec, preset: RealPreset, out: Path) -> dict:
+    import cv2
+
+    from deformjax.io.real import iter_frames
+
+    frames_dir = out / "frames"
+    frames_dir.mkdir()
+    size = None
+    for i, rgb in enumerate(iter_frames(rec, step=preset.step)):
+        size = (round(rgb.shape[1] * preset.scale), round(rgb.shape[0] * preset.scale))
+        small = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+        cv2.imwrite(str(frames_dir / f"frame{i}.png"), cv2.cvtColor(small, cv2.COLOR_RGB2BGR))
+    if rec.finger_xy_px is not None:
+        xy = rec.finger_xy_px[kept_frames(rec, preset.step)] * preset.scale
+        np.savetxt(out / "finger_position.txt", xy, fmt="%.2f")
+    return {"frames": len(kept_frames(rec, preset.step)), "size": list(size)}
+
+
+def _frames_stage(runner: Runner, rec, preset: RealPreset):
+    stat = (rec.video_path or rec.image_paths[0]).stat()
+    settings = {
+        "recording": rec.name,
+        "source_size": stat.st_size,
+        "source_mtime": stat.st_mtime,
+        "step": preset.step,
+        "scale": preset.scale,
+        "code": code_hash("deformjax.io.real", _build_frames),
+    }
+    return runner.run(
+        f"frames/{rec.name}", settings, lambda out: _build_frames(rec, preset, Path(out))
+    )
+
+
+def _build_track(rec, preset: RealPreset, frames, out: Path, progress: bool) -> dict:
+    import contextlib
+    import io
+
+    from deformjax.cli import main as cli
+
+    roi = [int(round(v * preset.scale)) for v in label_roi(rec)]
+    argv = [
+        "track-video",
+        str(frames.file("frames")),
+        "--roi",
+        ",".join(str(v) for v in roi),
+        "--out",
+        str(out / "track.npz"),
+        "--fps",
+        repr(rec.fps / preset.step),
+        "--max-points",
+        str(preset.max_points),
+        "--seed",
+        str(preset.seed),
+        "--plot-frames",
+        "4",
+    ]
+    if frames.file("finger_position.txt").is_file():
+        argv += [
+            "--pusher-file",
+            str(frames.file("finger_position.txt")),
+            "--pusher-radius",
+            repr(rec.finger_radius_px * preset.scale),
+        ]
+    if not progress:
+        argv.append("--no-progress")
+    log = io.StringIO()
+    with contextlib.redirect_stderr(log) if not progress else contextlib.nullcontext():
+        rc = cli(argv)
+    if rc != 0:
+        raise RuntimeError(f"deformjax {' '.join(argv)} exited with {rc}: {log.getvalue()[-500:]}")
+    return {"argv": argv}
+
+
+def _track_stage(runner: Runner, rec, preset: RealPreset, frames, progress: bool):
+    settings = {
+        "recording": rec.name,
+        "roi": label_roi(rec),
+        "max_points": preset.max_points,
+        "seed": preset.seed,
+        "finger_radius_px": rec.finger_radius_px,
+        "code": code_hash("deformjax.commands.track_video", _build_track),
+    }
+    return runner.run(
+        f"track/{rec.name}",
+        settings,
+        lambda out: _build_track(rec, preset, frames, Path(out), progress),
+        inputs=[frames],
+    )
+
+
+def _build_flow(rec, out: Path) -> dict:
+    from deformjax.evaluation.real import flow_carried_points
+    from deformjax.io.real import iter_frames
+
+    frames = list(iter_frames(rec))
+    carried = flow_carried_points(frames, rec.labels_px[0])
+    np.save(out / "carried.npy", carried.astype(np.float64))
+    return {"frames": len(frames)}
+
+
+def _flow_stage(runner: Runner, rec):
+    stat = (rec.video_path or rec.image_paths[0]).stat()
+    settings = {
+        "recording": rec.name,
+        "source_size": stat.st_size,
+        "source_mtime": stat.st_mtime,
+        "code": code_hash("deformjax.evaluation.real", _build_flow),
+    }
+    return runner.run(f"flow/{rec.name}", settings, lambda out: _build_flow(rec, Path(out)))
+
+
+# ------------------------------------------------------------------------------------- scores
+
+
+def contact_nodes(tracks) -> tuple[np.ndarray, np.ndarray, float]:
+    """``(xy [T,C,2], valid [T,C], contact_radius)`` of a 2-D track file, from the track file's
+    own fields or, in the older layout, from fingertip slot 0.. C-1 and ``extra``
+    (:func:`deformjax.commands.track_video.pusher_fields`)."""
+    if hasattr(tracks, "contact_radius"):
+        return (
+            np.asarray(tracks.fingertips)[..., :2],
+            np.asarray(tracks.fingertip_valid),
+            np.nan if tracks.contact_radius is None else float(tracks.contact_radius),
+        )
+    C = int(tracks.extra.get("num_contacts", 0))
+    return (
+        np.asarray(tracks.fingertips)[:, :C, :2],
+        np.asarray(tracks.fingertip_valid)[:, :C],
+        float(tracks.extra.get("contact_radius", np.nan)),
+    )
+
+
+def score_recording(rec, preset: RealPreset, tracks, flow_carried, predicted=None) -> dict:
+    """Per-frame series and summaries of one labelled recording: the tracked graph, "nothing
+    moves", the flow floor and (when given, ``[T,M,2]`` in the track's pixels) the prediction, all
+    in full-resolution pixels on the tracked frames."""
+    from deformjax.evaluation import real as E
+    from deformjax.evaluation.tracking import frozen_graph
+    from deformjax.io.real import label_polygon
+
+    ids = kept_frames(rec, preset.step)[: tracks.num_frames]
+    to_full = 1.0 / preset.scale
+    pos = np.asarray(tracks.positions, np.float64) * to_full
+    nm, adj = np.asarray(tracks.node_mask), np.asarray(tracks.adjacency)
+    radius = float(tracks.extra["qe_max"]) * to_full
+    polys = [label_polygon(rec, int(t)) for t in ids]
+    labels = rec.labels_px[ids]
+    centre = rec.labels_px[0].mean(axis=0)
+    first = rec.labels_px[0]
+    order = np.argsort(np.arctan2(first[:, 1] - centre[1], first[:, 0] - centre[0]), kind="stable")
+    discs = [(*rec.finger_xy_px[t], rec.finger_radius_px) for t in ids]
+    shape = rec.shape
+    masks = [E.scored_mask(poly, shape, disc) for poly, disc in zip(polys, discs, strict=True)]
+    held_pos, held_mask = frozen_graph(pos, nm)
+    held_adj = np.repeat(adj[:1], len(ids), axis=0)
+    series = {
+        "tracked": E.graph_scores(pos, nm, adj, polys, masks, shape, radius, labels),
+        "nothing_moves": E.graph_scores(
+            held_pos, held_mask, held_adj, polys, masks, shape, radius, labels
+        ),
+        "flow_floor": E.points_scores(flow_carried[ids], labels, order, masks, shape, discs),
+        "labels_held": E.points_scores(
+            np.repeat(labels[:1], len(ids), axis=0), labels, order, masks, shape, discs
+        ),
+    }
+    if predicted is not None:
+        pred = np.asarray(predicted, np.float64) * to_full
+        pred = np.concatenate([pred, held_pos[:, pred.shape[1] :]], axis=1)  # slots cut: unused
+        pred_mask = np.repeat(nm[:1], len(ids), axis=0)
+        series["predicted"] = E.graph_scores(
+            pred, pred_mask, held_adj, polys, masks, shape, radius, labels
+        )
+    deepest = E.deepest_frame(rec.finger_xy_px[ids])
+    return {
+        "frames": ids.tolist(),
+        "deepest_index": int(deepest),
+        "deepest_frame": int(ids[deepest]),
+        "series": {k: {n: v.tolist() for n, v in s.items()} for k, s in series.items()},
+        "summary": {k: E.summarise(s, deepest) for k, s in series.items()},
+    }
+
+
+# ------------------------------------------------------------------------------------ dynamics
+
+
+def _graph_cfg(contact_radius: float):
+    from deformjax.dynamics import GraphConfig
+
+    names = {f.name for f in dataclasses.fields(GraphConfig)}
+    field = "contact_radius" if "contact_radius" in names else "contact_radius_m"
+    return GraphConfig(**{field: float(contact_radius)})
+
+
+VAL_FRACTION = 0.25
+"""The last quarter of each training press validates (model selection, the plateau schedule); the
+first three quarters train. Training needs a validation split and there are only two training
+presses; the held-out press is never seen, not even for selection."""
+
+
+def frames_of(tracks, lo: int, hi: int):
+    """``tracks`` cut to frames ``lo..hi-1`` (the per-frame ``extra`` diagnostics left out)."""
+    from deformjax.tracks import Tracks
+
+    cut = slice(lo, hi)
+    return Tracks(
+        positions=tracks.positions[cut],
+        node_mask=tracks.node_mask[cut],
+        adjacency=tracks.adjacency[cut],
+        qe=tracks.qe[cut],
+        iterations=tracks.iterations[cut],
+        fingertips=tracks.fingertips[cut],
+        fingertip_valid=tracks.fingertip_valid[cut],
+        dt=tracks.dt,
+        method=tracks.method,
+        units=tracks.units,
+        contact_radius=tracks.contact_radius,
+    )
+
+
+def predict(runner: Runner, preset, held, train_recs, tracks_by_name: dict, progress: bool):
+    """Train the relational model on ``train_recs``' tracks and roll it out free-running on
+    ``held``'s: ``(positions [T,M,2] or None, note)``. ``None`` with the reason where the dynamics
+    does not take these track files (2-D positions, one contact node).
+
+    The dataset: each training press's first three quarters train, its last quarter validates
+    (:data:`VAL_FRACTION`); the held-out press is the test split. One contact radius for all (the
+    largest of the files', in the tracks' pixels), since the dataset holds one.
+    """
+    from deformjax import dynamics
+
+    parts, names = [], []
+    for r in train_recs:
+        tr = tracks_by_name[r.name][1]
+        cut = int(round(tr.num_frames * (1 - VAL_FRACTION)))
+        parts += [frames_of(tr, 0, cut), frames_of(tr, cut, tr.num_frames)]
+        names += [f"{r.name}[:{cut}]", f"{r.name}[{cut}:]"]
+    parts.append(tracks_by_name[held.name][1])
+    names.append(held.name)
+    n = len(train_recs)
+    split = {"train": [2 * i for i in range(n)], "val": [2 * i + 1 for i in range(n)]}
+    split["test"] = [2 * n]
+    radius = max(contact_nodes(tracks_by_name[r.name][1])[2] for r in [*train_recs, held])
+    graph_cfg = _graph_cfg(radius)
+    try:
+        ds = dynamics.build_dataset(parts, graph_cfg, split=split, names=names)
+    except ValueError as err:
+        return None, f"the dynamics does not take these 2-D track files yet ({err})"
+    model_cfg = dynamics.ModelConfig.relational()
+    train_cfg = dynamics.TrainConfig(epochs=preset.epochs, seed=preset.seed)
+    paths = [tracks_by_name[r.name][0] for r in [*train_recs, held]]
+    settings = {
+        "tracks": [runner_key(p) for p in paths],
+        "names": names,
+        "split": split,
+        "graph_cfg": graph_cfg.to_dict(),
+        "model": dataclasses.asdict(model_cfg),
+        "train": dataclasses.asdict(train_cfg),
+        "code": code_hash("deformjax.dynamics", predict, frames_of),
+    }
+
+    def build(out):
+        dynamics.train(ds, model_cfg, train_cfg, str(out), resume=True)
+        model = dynamics.load_model(str(out))
+        r = dynamics.rollout(
+            model.model_cfg,
+            model.params,
+            model.normalisation,
+            ds.trajectories[split["test"][0]],
+            T=10**9,
+            graph_cfg=model.graph_cfg,
+        )
+        np.save(Path(out) / "predicted.npy", np.asarray(r.positions))
+        return {}
+
+    unit = runner.run("train_rollout", settings, build, resumable=True)
+    pred = np.load(unit.file("predicted.npy"))
+    return pred[..., :2], "relational model, free-running from frame 0"
+
+
+def runner_key(path) -> str:
+    from deformjax.pipeline.stages import file_sha256
+
+    return file_sha256(Path(path))
+
+
+# ------------------------------------------------------------------------------------- runner
+
+
+def reproduce_real(
+    folder: str | os.PathLike | None,
+    out: str | os.PathLike,
+    preset: RealPreset = RealPreset(),
+    force: tuple[str, ...] = (),
+    progress: bool = True,
+) -> dict:
+    """Run the real preset (module docstring) and write ``out/metrics.json``, ``out/report.md``
+    and ``out/figures/``; returns the metrics. ``ValueError`` for a bad folder or split."""
+    from deformjax.tracks import load_tracks
+
+    t0 = time.perf_counter()
+    folder = default_folder() if folder is None else Path(folder)
+    recs = find_recordings(folder)
+    held, train = choose_split(recs, preset.test_recording)
+    out = Path(out)
+    if out.resolve() == folder.resolve() or folder.resolve() in out.resolve().parents:
+        raise ValueError(
+            f"the output folder {str(out)!r} is inside the input folder; choose another"
+        )
+    runner = Runner(out / "stages", force=force, log=print)
+    tracks_by_name, skipped = {}, {}
+    for rec in recs:
+        try:
+            label_roi(rec)
+        except ValueError as err:
+            skipped[rec.name] = str(err)
+            continue
+        if progress:
+            print(f"[real] {rec.name}: frames and tracking")
+        frames = _frames_stage(runner, rec, preset)
+        unit = _track_stage(runner, rec, preset, frames, progress)
+        tracks_by_name[rec.name] = (unit.file("track.npz"), load_tracks(unit.file("track.npz")))
+    t_track = time.perf_counter() - t0
+    train = [r for r in train if r.name in tracks_by_name]
+    predicted, note = None, "no training recording"
+    if train:
+        predicted, note = predict(runner, preset, held, train, tracks_by_name, progress)
+    t_dyn = time.perf_counter() - t0 - t_track
+    scores = {}
+    for rec in recs:
+        if rec.labels_px is None or rec.name not in tracks_by_name:
+            continue
+        flow = np.load(_flow_stage(runner, rec).file("carried.npy"))
+        pred = predicted if rec.name == held.name else None
+        scores[rec.name] = score_recording(rec, preset, tracks_by_name[rec.name][1], flow, pred)
+    metrics = {
+        "preset": "real",
+        "folder": str(folder),
+        "settings": preset.to_dict(),
+        "test_recording": held.name,
+        "train_recordings": [r.name for r in train],
+        "prediction": note if predicted is None else "relational",
+        "prediction_note": note,
+        "skipped": skipped,
+        "scores": scores,
+        "stages": runner.history,
+        "seconds": {"tracking": t_track, "dynamics": t_dyn},
+    }
+    metrics["figures"] = write_figures(
+        out / "figures", held, preset, tracks_by_name[held.name][1], scores[held.name], predicted
+    )
+    metrics["seconds"]["total"] = time.perf_counter() - t0
+    metrics["wall_seconds"] = metrics["seconds"]["total"]
+    write_json_atomic(out / "metrics.json", metrics)
+    write_report(out / "report.md", metrics)
+    return metrics
+
+
+def load_metrics(out) -> dict:
+    with open(Path(out) / "metrics.json") as f:
+        return json.load(f)
+
+
+# ------------------------------------------------------------------------ figures and report
+
+SERIES_STYLE = {
+    "predicted": ("predicted (relational, free-running)", "tab:red"),
+    "tracked": ("tracked (flow-guided BC-GNG)", "tab:blue"),
+    "nothing_moves": ('"nothing moves" (frame 0 graph)', "tab:gray"),
+    "flow_floor": ("flow floor (labels carried by Farneback)", "tab:green"),
+}
+
+
+def write_figures(folder, rec, preset: RealPreset, tracks, scores: dict, predicted=None) -> list:
+    """``outlines.png`` (the held-out press at its first, deepest and last tracked frame: the
+    label polygon, the tracked graph's outline and the predicted one over the real frame) and
+    ``contour_error.png`` (contour distance against frame, with "nothing moves" and the flow floor
+    beside it). Returns the paths written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from deformjax.evaluation.real import graph_outline
+    from deformjax.io.real import iter_frames, label_polygon
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    ids = scores["frames"]
+    picks = sorted({0, scores["deepest_index"], len(ids) - 1})
+    to_full = 1.0 / preset.scale
+    pos = np.asarray(tracks.positions, np.float64) * to_full
+    nm, adj = np.asarray(tracks.node_mask), np.asarray(tracks.adjacency)
+    radius = float(tracks.extra["qe_max"]) * to_full
+    rows = [("tracked", pos, nm, adj)]
+    if predicted is not None:
+        pred = np.asarray(predicted, np.float64) * to_full
+        M = pred.shape[1]
+        rows.append(("predicted", pred, np.repeat(nm[:1, :M], len(pred), 0), adj[:1, :M, :M]))
+    poly0 = label_polygon(rec, 0)
+    (x0, y0), (x1, y1) = poly0.min(0) - 80, poly0.max(0) + 80
+    x0, y0 = max(0, int(x0)), max(0, int(y0 - 120))  # room above for the finger
+    x1, y1 = min(rec.shape[1], int(x1)), min(rec.shape[0], int(y1))
+    fig, axes = plt.subplots(
+        len(rows), len(picks), figsize=(4.2 * len(picks), 3.2 * len(rows)), squeeze=False
+    )
+    for j, k in enumerate(picks):
+        t = ids[k]
+        rgb = next(iter_frames(rec, start=t, stop=t + 1))
+        for i, (name, p, m, a) in enumerate(rows):
+            ax = axes[i, j]
+            ax.imshow(rgb[y0:y1, x0:x1], extent=(x0, x1, y1, y0))
+            lab = label_polygon(rec, t)
+            ax.plot(*np.vstack([lab, lab[:1]]).T, color="yellow", lw=1.2, label="label polygon")
+            a_t = a[min(k, len(a) - 1)]
+            for c in graph_outline(p[k], m[k], a_t, rec.shape, radius):
+                ax.plot(*np.vstack([c, c[:1]]).T, color=SERIES_STYLE[name][1], lw=1.2)
+            err = scores["series"][name]["contour_px"][k]
+            ax.set_title(f"{name}, frame {t}: {err:.1f} px", fontsize=9)
+            ax.set_xlim(x0, x1)
+            ax.set_ylim(y1, y0)
+            ax.axis("off")
+    fig.suptitle(f"{rec.name} (held out): outlines over the real frames", fontsize=10)
+    fig.tight_layout()
+    paths = [folder / "outlines.png", folder / "contour_error.png"]
+    fig.savefig(paths[0], dpi=90)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.4))
+    for name, (label, colour) in SERIES_STYLE.items():
+        if name not in scores["series"]:
+            continue
+        ser = scores["series"][name]
+        ax[0].plot(ids, ser["contour_px"], color=colour, label=label)
+        ax[1].plot(ids, ser["iou"], color=colour, label=label)
+    for a_ in ax:
+        a_.axvline(scores["deepest_frame"], color="k", ls=":", lw=0.8)
+        a_.set_xlabel("video frame")
+    ax[0].set_ylabel("contour distance to the labels (px)")
+    ax[1].set_ylabel("silhouette IoU")
+    ax[0].legend(fontsize=7)
+    fig.suptitle(f"{rec.name} (held out); dotted: the deepest press", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(paths[1], dpi=90)
+    plt.close(fig)
+    return [str(p) for p in paths]
+
+
+def _fmt(x, digits=1) -> str:
+    return "-" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
+
+
+def write_report(path, metrics: dict) -> None:
+    """``report.md``: the held-out press's scores beside the baselines and the targets, then the
+    tracking scores of every labelled recording."""
+    held = metrics["test_recording"]
+    s = metrics["scores"][held]["summary"]
+    lines = [
+        "# Real recordings: tracked and predicted (`deformjax reproduce --preset real`)",
+        "",
+        f"Folder `{metrics['folder']}`; held-out press **{held}**, trained on "
+        f"{', '.join(metrics['train_recordings']) or 'nothing'}; every "
+        f"{metrics['settings']['step']}nd video frame tracked at "
+        f"{metrics['settings']['scale']:g}x resolution; all distances in full-resolution pixels "
+        f"(1288x964). Prediction: {metrics['prediction_note']}.",
+        "",
+        f"## {held} (held out): mean over frames 1..T-1 / at the deepest press "
+        f"(video frame {metrics['scores'][held]['deepest_frame']})",
+        "",
+        "| what | contour distance (px) | silhouette IoU | labels carried, per point (px) |",
+        "|---|---|---|---|",
+    ]
+    for name, (label, _) in SERIES_STYLE.items():
+        if name not in s:
+            continue
+        row = s[name]
+        lines.append(
+            f"| {label} | {_fmt(row['contour_px_mean'])} / {_fmt(row['contour_px_deepest'])} | "
+            f"{_fmt(row['iou_mean'], 3)} / {_fmt(row['iou_deepest'], 3)} | "
+            f"{_fmt(row['per_point_px_mean'])} / {_fmt(row['per_point_px_deepest'])} |"
+        )
+    lh = s["labels_held"]
+    lines += [
+        f"| frame-0 labels held still (per-point baseline) | {_fmt(lh['contour_px_mean'])} / "
+        f"{_fmt(lh['contour_px_deepest'])} | {_fmt(lh['iou_mean'], 3)} / "
+        f"{_fmt(lh['iou_deepest'], 3)} | {_fmt(lh['per_point_px_mean'])} / "
+        f"{_fmt(lh['per_point_px_deepest'])} |",
+        "",
+        "Per-point numbers reward predicting how the labels slide along the contour; judge by the "
+        "contour distance.",
+        "",
+        "## Targets",
+        "",
+    ]
+    nm = s["nothing_moves"]["contour_px_mean"]
+    if "predicted" in s:
+        p = s["predicted"]
+        ratio = p["contour_px_mean"] / nm
+        lines += [
+            f'- contour distance <= 0.5x "nothing moves": {_fmt(p["contour_px_mean"])} / '
+            f"{_fmt(nm)} px = {ratio:.2f}x: {'met' if ratio <= 0.5 else 'not met'}",
+            f"- IoU >= 0.9 at the deepest press: {_fmt(p['iou_deepest'], 3)}: "
+            f"{'met' if p['iou_deepest'] >= 0.9 else 'not met'}",
+        ]
+    else:
+        lines.append(f"- prediction targets: not measured ({metrics['prediction_note']})")
+    wall = metrics["wall_seconds"]
+    lines += [
+        f"- whole preset <= 10 min: {wall:.0f} s: {'met' if wall <= 600 else 'not met'} "
+        f"(stages cached: a rerun only scores)",
+        "",
+        "## Tracking against the labels, every labelled recording",
+        "",
+        "| recording | tracked contour (px) | nothing moves (px) | flow floor (px) | tracked IoU "
+        "mean / deepest |",
+        "|---|---|---|---|---|",
+    ]
+    for name, sc in metrics["scores"].items():
+        sm = sc["summary"]
+        lines.append(
+            f"| {name} | {_fmt(sm['tracked']['contour_px_mean'])} | "
+            f"{_fmt(sm['nothing_moves']['contour_px_mean'])} | "
+            f"{_fmt(sm['flow_floor']['contour_px_mean'])} | "
+            f"{_fmt(sm['tracked']['iou_mean'], 3)} / {_fmt(sm['tracked']['iou_deepest'], 3)} |"
+        )
+    for name, why in metrics["skipped"].items():
+        lines.append(f"\n{name} not tracked: {why}")
+    lines += ["", "Figures: " + ", ".join(f"`{Path(f).name}`" for f in metrics["figures"]), ""]
+    Path(path).write_text("\n".join(lines))
+
+
+SYNTHETIC_ONLY = ("objects", "trajectories", "split", "frames", "only", "motion")
+
+
+def main(args) -> int:
+    """``deformjax reproduce --preset real [FOLDER]`` (the arguments of
+    :mod:`deformjax.commands.reproduce`)."""
+    import sys
+
+    given = [f"--{n.replace('_', '-')}" for n in SYNTHETIC_ONLY if getattr(args, n, None)]
+    if given:
+        print(
+            f"deformjax reproduce: {', '.join(given)} are for the synthetic presets, not --preset "
+            f"real",
+            file=sys.stderr,
+        )
+        return 2
+    folder = Path(args.folder) if args.folder else default_folder()
+    if args.folder is None and not folder.is_dir():
+        print(
+            f"deformjax reproduce: --preset real needs a folder of real recordings; "
+            f"{str(folder)} does not exist, so give one: deformjax reproduce --preset real FOLDER",
+            file=sys.stderr,
+        )
+        return 2
+    preset = RealPreset(
+        test_recording=args.test_recording,
+        **({"epochs": args.epochs} if args.epochs else {}),
+    )
+    out = args.out or "runs/real"
+    try:
+        metrics = reproduce_real(
+            folder, out, preset, force=tuple(args.force), progress=not args.no_progress
+        )
+    except ValueError as err:
+        print(f"deformjax reproduce: {err}", file=sys.stderr)
+        return 2
+    print(
+        f"report: {out}/report.md  metrics: {out}/metrics.json  figures: {out}/figures/  "
+        f"({metrics['wall_seconds']:.0f} s)"
+    )
+    return 0

@@ -1,0 +1,176 @@
+"""Benchmark: does the graph stay on the object at the deepest press? (JSON on stdout)
+
+On each recording of ``shared/real`` (side view, 1288x964; 2-D graphs on the graph-cut
+silhouette, BC-GNG at QE_max 8 px with 256 node slots, every ``--step``-th frame as
+``experiments/bench_correspondence.py`` tracks them), four trackers:
+
+* ``bcgng`` -- the thesis' BC-GNG (edges go only by age, Alg. 2 VII / Alg. 3);
+* ``bcgng_pruned`` -- the same, with the edges that leave the frame's mask dropped after every
+  frame's ADAPTATION (:class:`~deformjax.perception.segmentation.MaskEdgeFilter`);
+* ``bcgng_flow`` -- flow-guided BC-GNG (:class:`~deformjax.perception.flow.FlowPredictor`);
+* ``bcgng_flow_pruned`` -- flow-guided with the edge filter (what ``track-video --motion flow``
+  runs);
+* on request (``--methods``), ``bcgng_flow_snap`` and ``bcgng_flow_snap_pruned``: the flow's
+  ``snap`` option (a node the flow leaves off the new mask moves to the nearest object pixel).
+
+Scores at the deepest press (the finger's lowest tracked frame), by
+:func:`~deformjax.evaluation.tracking.on_object_fraction`: the fraction of nodes and of edge
+midpoints on the object, against the label polygon with the fingertip disc removed where the
+recording has labels (plasticine) and against the segmentation itself (every recording; the
+sponge has no labels); beside them the number of edges, the coverage (mean distance from the
+reference's pixels to the nearest node, px) and the minimum over the scored frames of the
+edge-midpoint fraction against the segmentation, and the loop closure (RMS node displacement
+between the first and the last tracked frame, px; meaningful on the sponge, which springs back).
+Target: >= 0.95 nodes and edge midpoints on the
+object at the deepest press, every recording.
+
+    python experiments/bench_on_object.py [--recordings sponge_shortside ...] [--step 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from deformjax import perception
+from deformjax.evaluation import tracking as S
+
+REAL = Path(__file__).resolve().parents[1].parent / "shared" / "real"
+RECORDINGS = ("plasticine_centre", "plasticine_longside", "plasticine_shortside", "sponge_shortside")
+SPONGE_ROI = (540, 300, 140, 260)  # inside the sponge on frame 0, as bench_correspondence's
+METHODS = ("bcgng", "bcgng_pruned", "bcgng_flow", "bcgng_flow_pruned")
+EXTRA = ("bcgng_flow_snap", "bcgng_flow_snap_pruned")  # FlowPredictor(snap=True)
+
+
+def _roi(rec) -> tuple[int, int, int, int]:
+    if rec.labels_px is None:
+        return SPONGE_ROI
+    from deformjax.io.real import label_polygon
+
+    poly = label_polygon(rec, 0)
+    (x0, y0), (x1, y1) = poly.min(0), poly.max(0)
+    w, h = x1 - x0, y1 - y0
+    return (int(x0 + w / 4), int(y0 + h / 4), int(w / 2), int(h / 2))
+
+
+def _scores(ref, pos, nm, adj) -> dict:
+    nodes, mids = S.on_object_fraction(ref, pos, nm, adj)
+    return {
+        "nodes": round(nodes, 4),
+        "edge_midpoints": round(mids, 4),
+        "coverage_px": round(S.coverage(ref, pos, nm), 2),
+    }
+
+
+def run(name: str, args) -> dict:
+    import jax
+
+    from deformjax import gng
+    from deformjax.io.real import iter_frames, read_real, scored_label_mask
+    from deformjax.perception.flow import FlowPredictor
+    from deformjax.perception.graphcut import GraphCutSegmenter
+    from deformjax.perception.segmentation import MaskEdgeFilter
+
+    rec = read_real(Path(args.real) / name)
+    T_video = min(rec.num_frames, args.frames)
+    ids = list(range(0, T_video, args.step))
+    if ids[-1] != T_video - 1:
+        ids.append(T_video - 1)
+    wanted = set(ids)
+    frames = [f for i, f in enumerate(iter_frames(rec, 0, T_video)) if i in wanted]
+    t0 = time.perf_counter()
+    seg = GraphCutSegmenter.from_roi(frames[0], _roi(rec))
+    masks = [seg(f) for f in frames]
+    t_seg = time.perf_counter() - t0
+    cloud = [perception.silhouette_points(m, max_points=args.max_points) for m in masks]
+    points, pmask = np.stack([c[0] for c in cloud]), np.stack([c[1] for c in cloud])
+    deepest = int(np.argmax(rec.finger_xy_px[ids, 1])) if rec.finger_xy_px is not None else 0
+    label = scored_label_mask(rec, ids[deepest]) if rec.labels_px is not None else None
+    cfg = gng.Config.thesis("bcgng", qe_max=args.qe_max_px, capacity=args.capacity)
+    out = {"deepest_frame": ids[deepest], "segmentation_seconds": round(t_seg, 1), "methods": {}}
+    for method in args.methods:
+        snap = "snap" in method
+        flow = FlowPredictor(frames, masks=masks, snap=snap) if "flow" in method else None
+        edges = MaskEdgeFilter(masks) if "pruned" in method else None
+        t1 = time.perf_counter()
+        states, _ = gng.track(
+            points, pmask, cfg, jax.random.key(args.seed), predicted=flow, edge_filter=edges
+        )
+        pos, nm, adj = (np.asarray(a) for a in (states.positions, states.node_mask, states.adjacency))
+        row = {"seconds": round(time.perf_counter() - t1, 1)}
+        if label is not None:
+            row["vs_labels"] = _scores(label, pos[deepest], nm[deepest], adj[deepest])
+        row["vs_segmentation"] = _scores(masks[deepest], pos[deepest], nm[deepest], adj[deepest])
+        mids_all = [
+            S.on_object_fraction(masks[t], pos[t], nm[t], adj[t])[1] for t in range(len(ids))
+        ]
+        row["vs_segmentation"]["edge_midpoints_min_over_frames"] = round(float(np.min(mids_all)), 4)
+        row["loop_closure_px"] = round(S.rms_displacement(pos[0], pos[-1], nm[0], nm[-1]), 2)
+        row["edges_at_deepest"] = int(np.triu(adj[deepest], 1).sum())
+        row["nodes_at_deepest"] = int(nm[deepest].sum())
+        if edges is not None:
+            row["edges_dropped_at_deepest"] = edges.dropped.get(deepest, 0)
+        out["methods"][method] = row
+        if args.png:
+            _png(Path(args.png) / f"{name}_{method}.png", frames[deepest], masks[deepest],
+                 label, pos[deepest], nm[deepest], adj[deepest])
+    return out
+
+
+def _png(path, rgb, mask, label, pos, nm, adj) -> None:
+    """The deepest frame cropped to the object: segmentation outline green, label outline blue,
+    edges yellow (red where the midpoint is off the reference), nodes white (red: off)."""
+    import cv2
+
+    ref = label if label is not None else mask
+    vis = np.ascontiguousarray(rgb.copy())
+    for m, colour in ((mask, (0, 255, 0)), (label, (0, 128, 255))):
+        if m is not None:
+            cs, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
+            cv2.drawContours(vis, cs, -1, colour, 1)
+    for a, b in zip(*np.nonzero(np.triu(adj, 1)), strict=True):
+        mid = S._inside(ref, 0.5 * (pos[a:a + 1] + pos[b:b + 1]))[0]
+        pa, pb = (tuple(np.round(pos[i]).astype(int).tolist()) for i in (a, b))
+        cv2.line(vis, pa, pb, (255, 255, 0) if mid else (255, 0, 0), 1)
+    on = S._inside(ref, pos)
+    for i in np.flatnonzero(nm):
+        cv2.circle(vis, tuple(np.round(pos[i]).astype(int).tolist()), 2,
+                   (255, 255, 255) if on[i] else (255, 0, 0), -1)
+    ys, xs = np.nonzero(mask)
+    crop = vis[max(0, ys.min() - 20) : ys.max() + 20, max(0, xs.min() - 20) : xs.max() + 20]
+    crop = cv2.resize(crop, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), cv2.cvtColor(crop, cv2.COLOR_RGB2BGR))
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--real", default=str(REAL), help="folder of real recordings")
+    ap.add_argument("--recordings", nargs="*", default=list(RECORDINGS))
+    ap.add_argument("--frames", type=int, default=100, help="video frames (from frame 0)")
+    ap.add_argument("--step", type=int, default=2, help="track every n-th frame (and the last)")
+    ap.add_argument("--qe-max-px", type=float, default=8.0)
+    ap.add_argument("--capacity", type=int, default=256)
+    ap.add_argument("--max-points", type=int, default=2000)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--methods", nargs="*", default=list(METHODS), choices=(*METHODS, *EXTRA))
+    ap.add_argument("--png", default=None, help="folder for overlays of the deepest press")
+    args = ap.parse_args(argv)
+    if not Path(args.real).is_dir():
+        raise SystemExit(f"bench_on_object: no real recordings at {args.real}")
+    report = {
+        "settings": {k: v for k, v in vars(args).items() if k != "real"},
+        "target_on_object": 0.95,
+        "recordings": {},
+    }
+    for name in args.recordings:
+        report["recordings"][name] = run(name, args)
+    print(json.dumps(report, indent=1))
+
+
+if __name__ == "__main__":
+    main()

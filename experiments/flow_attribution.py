@@ -1,0 +1,260 @@
+"""Experiment: where does flow-guided BC-GNG's drift from the material come from? (JSON)
+
+One synthetic trajectory per object (the frames and perception of
+``experiments/bench_correspondence.py``: HSV back-projection + depth crop, QE_max 5 mm, 128
+slots), tracked with one ingredient of the flow-guided prediction swapped at a time, all against
+the same frames and scored by the same drift from the material
+(:func:`deformjax.evaluation.tracking.material_drift`, mean over frames 1..T-1, mm):
+
+* ``frozen`` -- frame 0's graph held still (the baseline); ``bcgng`` -- the thesis' BC-GNG.
+* ``oracle_3d`` -- each node moved by the true 3-D motion of its 8 nearest particles (the
+  prediction path without images).
+* ``flow`` -- ``FlowPredictor`` as the benchmark runs it: OpenCV flow, sensor depth.
+* ``flow_true_depth`` -- OpenCV flow, the noise-free depth of the same frames.
+* ``oracle_flow`` / ``oracle_flow_true_depth`` -- the projected ground-truth motion of the
+  visible surface particles as the 2-D flow (nearest visible particle at every object pixel),
+  lifted with the sensor's / the noise-free depth.
+* ``flow_image_plane`` -- OpenCV flow, the node keeps its depth (motion in the image plane only).
+* ``flow_no_adaptation`` -- the flow prediction chained alone, no ADAPTATION.
+* every ``lift`` of :data:`deformjax.perception.flow.LIFTS` with OpenCV flow and sensor depth
+  (``flow_lift_<name>``).
+
+For each flow run it also reports the drift of the predicted positions (before that frame's
+ADAPTATION) beside the drift after it, so what ADAPTATION adds or removes shows per frame; and a
+planted perfect tracker (nodes moved with their anchors) must score ~0 (the metric's own floor).
+
+    python experiments/flow_attribution.py --objects towel small_sponge   # ~4 min, 2 cores
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+from scipy.spatial import cKDTree
+
+from deformjax import gng, perception
+from deformjax.evaluation import tracking as S
+from deformjax.perception import flow as F
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bench_correspondence as B  # noqa: E402
+
+VISIBLE_DEPTH_M = 0.003  # a particle is visible where the noise-free depth is within 3 mm of it
+
+
+def observe(obj: str, seed: int, frames: int, max_points: int, cache: str) -> dict:
+    """Frames, perception and ground truth of one trajectory, from ``cache`` when made before:
+    the benchmark's observation plus the noise-free depth and the true object mask."""
+    from deformjax import sim
+
+    path = Path(cache) / f"attribution_{obj}_{seed}_{frames}_{max_points}.npz" if cache else None
+    if path is not None and path.is_file():
+        with np.load(path) as d:
+            obs = {k: d[k] for k in d.files}
+        obs["depth_scale"] = float(obs["depth_scale"])
+        return obs
+    obs = B.observe_synthetic(obj, seed, frames, max_points)
+    true_depth, true_mask = [], []
+    for chunk in sim.stream(obj, seed=seed, frames=frames, chunk=min(40, frames), noise=False):
+        true_depth.append(np.asarray(chunk.depth))
+        true_mask.append(np.asarray(chunk.object_mask))
+    obs = {k: np.asarray(v) for k, v in obs.items()}
+    obs["true_depth"] = np.concatenate(true_depth)
+    obs["true_mask"] = np.concatenate(true_mask)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(path, **obs)
+    return obs
+
+
+def oracle_flow(obs) -> F.FlowSource:
+    """The projected ground-truth motion as a :data:`~deformjax.perception.flow.FlowSource`: at
+    every pixel of the true object mask, the image motion of the nearest visible particle."""
+    K, scale = obs["intrinsics"], obs["depth_scale"]
+    parts = obs["particles"]
+
+    def field(t0, t1):
+        mask, depth = obs["true_mask"][t0], obs["true_depth"][t0].astype(np.float64) * scale
+        h, w = mask.shape
+        uv0, uv1 = F.project(parts[t0], K), F.project(parts[t1], K)
+        px = np.rint(np.nan_to_num(uv0, nan=-1)).astype(int)
+        ok = (px[:, 0] >= 0) & (px[:, 1] >= 0) & (px[:, 0] < w) & (px[:, 1] < h)
+        vis = np.zeros(len(px), bool)
+        i, j = px[ok, 1], px[ok, 0]
+        vis[ok] = mask[i, j] & (np.abs(depth[i, j] - parts[t0][ok, 2]) < VISIBLE_DEPTH_M)
+        flow = np.zeros((h, w, 2), np.float32)
+        rows, cols = np.nonzero(mask)
+        if vis.any() and rows.size:
+            _, near = cKDTree(uv0[vis]).query(np.column_stack([cols, rows]))
+            flow[rows, cols] = (uv1[vis] - uv0[vis])[near]
+        return F.FlowField((0, 0), flow), None
+
+    return field
+
+
+def oracle_3d(particles, k: int = 8):
+    """``predicted(t, state)``: each node moved by the mean 3-D motion of its k nearest
+    particles from frame t - 1 to frame t."""
+
+    def predicted(t, state):
+        x = np.asarray(state.positions, np.float64)
+        _, near = cKDTree(particles[t - 1]).query(x, k=k)
+        return (x + (particles[t][near] - particles[t - 1][near]).mean(axis=1)).astype(np.float32)
+
+    return predicted
+
+
+class ImagePlane(F.FlowPredictor):
+    """The flow moves a node's pixel; the node keeps its depth (no lift)."""
+
+    def __call__(self, t, state):
+        if t < 1:
+            return None
+        x = np.asarray(state.positions, np.float64)
+        nm, adj = np.asarray(state.node_mask, bool), np.asarray(state.adjacency, bool)
+        uv = F.project(x, self.intrinsics)
+        forward, backward = self._flows(t - 1, t, uv[nm])
+        pred_uv, reliable = F.carry_pixels(uv, nm, adj, forward, backward, self.masks(t))
+        k = self.intrinsics
+        z = x[:, 2]
+        out = np.stack(
+            [(pred_uv[:, 0] - k[0, 2]) * z / k[0, 0], (pred_uv[:, 1] - k[1, 2]) * z / k[1, 1], z],
+            axis=1,
+        )
+        self.reliable_fraction[t] = float(reliable.sum() / max(nm.sum(), 1))
+        return np.where(nm[:, None], out, x).astype(np.float32)
+
+
+class Recorder:
+    """Wraps a predictor and keeps each frame's predicted positions (before ADAPTATION)."""
+
+    def __init__(self, predictor):
+        self.predictor, self.predicted = predictor, {}
+
+    def __call__(self, t, state):
+        out = self.predictor(t, state)
+        if out is not None:
+            self.predicted[t] = np.asarray(out, np.float64)
+        return out
+
+
+def _drift_mm(positions, node_mask, particles) -> tuple[float, np.ndarray]:
+    d = S.material_drift(positions, node_mask, particles)
+    return d.summary()["mean"] * 1e3, d
+
+
+def predictors(obs) -> dict:
+    common = dict(masks=list(obs["masks"]), intrinsics=obs["intrinsics"])
+    common["depth_scale"] = obs["depth_scale"]
+    rgb, depth, true_depth = list(obs["rgb"]), list(obs["depth"]), list(obs["true_depth"])
+    lift_default = inspect.signature(F.FlowPredictor).parameters.get("lift")
+    out = {
+        "oracle_3d": lambda: oracle_3d(obs["particles"]),
+        "flow": lambda: F.FlowPredictor(rgb, depths=depth, **common),
+        "flow_true_depth": lambda: F.FlowPredictor(rgb, depths=true_depth, **common),
+        "oracle_flow": lambda: F.FlowPredictor(flow=oracle_flow(obs), depths=depth, **common),
+        "oracle_flow_true_depth": lambda: F.FlowPredictor(
+            flow=oracle_flow(obs), depths=true_depth, **common
+        ),
+        "flow_image_plane": lambda: ImagePlane(rgb, depths=depth, **common),
+    }
+    if lift_default is not None:
+        for name in F.LIFTS:
+            out[f"flow_lift_{name}"] = lambda name=name: F.FlowPredictor(
+                rgb, depths=depth, lift=name, **common
+            )
+    return out
+
+
+def run(obj: str, args) -> dict:
+    obs = observe(obj, args.seed, args.frames, args.max_points, args.cache)
+    overrides = dict(qe_max=args.qe_max_m, capacity=args.capacity)
+    if obj == "towel":
+        overrides["sigma"] = 0.6
+    cfg = gng.Config.thesis("bcgng", **overrides)
+    key = jax.random.key(args.seed)
+    parts = obs["particles"]
+    states, _ = gng.track(obs["points"], obs["points_mask"], cfg, key)
+    pos, nm = np.asarray(states.positions), np.asarray(states.node_mask)
+    rows = {}
+    mean, drift = _drift_mm(pos, nm, parts)
+    rows["frozen"] = {"drift_mean_mm": drift.summary()["frozen_mean"] * 1e3}
+    rows["bcgng"] = {"drift_mean_mm": mean}
+    start = jax.tree_util.tree_map(lambda a: a[0], states)
+    # a planted tracker that follows the material by another rule than the metric's anchors
+    # (its 8 nearest particles found again every frame): the metric's floor, should be ~0
+    carrier, state, carried = oracle_3d(parts), start, [pos[0]]
+    for t in range(1, len(parts)):
+        state = state._replace(positions=carrier(t, state))
+        carried.append(np.asarray(state.positions))
+    still = nm[:1].repeat(len(nm), 0)
+    rows["planted_material_tracker"] = {"drift_mean_mm": _drift_mm(np.stack(carried), still, parts)[0]}
+    for name, make in predictors(obs).items():
+        if args.only and name not in args.only:
+            continue
+        t0 = time.perf_counter()
+        rec = Recorder(make())
+        st, inf = gng.track(obs["points"], obs["points_mask"], cfg, key, predicted=rec)
+        p, m = np.asarray(st.positions), np.asarray(st.node_mask)
+        mean, d = _drift_mm(p, m, parts)
+        pred = p.copy()
+        for t, x in rec.predicted.items():
+            pred[t] = x
+        # drift of the prediction at frame t, measured against frame 0 like the track itself
+        pred_mean, dp = _drift_mm(pred, m, parts)
+        rows[name] = {
+            "drift_mean_mm": mean,
+            "drift_predicted_mean_mm": pred_mean,
+            "drift_end_mm": float(d.tracked[-1] * 1e3),
+            "iterations_mean": float(np.asarray(inf.iterations)[1:].mean()),
+            "seconds": time.perf_counter() - t0,
+        }
+        predictor = rec.predictor
+        if hasattr(predictor, "reliable_fraction") and predictor.reliable_fraction:
+            rows[name]["reliable"] = float(np.mean(list(predictor.reliable_fraction.values())))
+        if name == "flow":
+            # ADAPTATION's own share: per frame, drift after adaptation minus after prediction
+            rows[name]["per_frame_predicted_mm"] = [round(float(v) * 1e3, 3) for v in dp.tracked]
+            rows[name]["per_frame_adapted_mm"] = [round(float(v) * 1e3, 3) for v in d.tracked]
+            # the flow alone: frame 0's nodes carried by the prediction, no ADAPTATION
+            carrier, state = make(), start
+            carried = [np.asarray(start.positions)]
+            for t in range(1, len(obs["points"])):
+                state = state._replace(positions=carrier(t, state))
+                carried.append(np.asarray(state.positions))
+            carried = np.stack(carried)
+            rows["flow_no_adaptation"] = {
+                "drift_mean_mm": _drift_mm(carried, still, parts)[0]
+            }
+    return {"frames": int(len(parts)), "methods": rows}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--objects", nargs="*", default=["towel", "small_sponge"], choices=B.OBJECTS)
+    p.add_argument("--only", nargs="*", default=None, help="run only these flow variants")
+    p.add_argument("--frames", type=int, default=40)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--qe-max-m", type=float, default=0.005)
+    p.add_argument("--capacity", type=int, default=128)
+    p.add_argument("--max-points", type=int, default=2000)
+    p.add_argument("--cache", default="runs/flow_attribution/cache", help="'' for none")
+    args = p.parse_args(argv)
+    t0 = time.perf_counter()
+    out = {"experiment": "flow_attribution", "objects": {}}
+    for obj in args.objects:
+        out["objects"][obj] = run(obj, args)
+    out["seconds"] = time.perf_counter() - t0
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,239 @@
+"""``deformjax.evaluation.real``: each score against a brute-force NumPy reference or an exact
+geometric answer."""
+
+import cv2
+import numpy as np
+import pytest
+
+from deformjax.evaluation import real as R
+from deformjax.io.real import polygon_mask
+
+
+def square(x0, y0, side, n_per_side=1):
+    """A closed square ``[4 n, 2]`` with ``n_per_side`` vertices per side (counter-clockwise)."""
+    s = np.linspace(0.0, 1.0, n_per_side, endpoint=False)
+    a = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float64)
+    pts = [a[i] + s[:, None] * (a[(i + 1) % 4] - a[i]) for i in range(4)]
+    return np.array([x0, y0]) + side * np.concatenate(pts)
+
+
+def dense_reference(a, b, step=0.02):
+    """Brute force: both contours sampled every ``step`` px, each sample's distance the minimum
+    over the other's dense samples."""
+
+    def dense(poly):
+        out = []
+        for p, q in zip(poly, np.roll(poly, -1, axis=0)):
+            n = max(1, int(np.ceil(np.linalg.norm(q - p) / step)))
+            out.append(p + np.arange(n)[:, None] / n * (q - p))
+        return np.concatenate(out)
+
+    da, db = dense(a), dense(b)
+    d = np.sqrt(((da[:, None] - db[None]) ** 2).sum(-1))
+    return 0.5 * (d.min(axis=1).mean() + d.min(axis=0).mean())
+
+
+def test_contour_distance_of_concentric_squares_is_exact():
+    """Squares of sides 20 and 30 with one centre: every point of either is 5 px from the other's
+    edges except near the corners, where the outer square's points are sqrt(2) x farther. The
+    inner-to-outer mean is 5; the outer-to-inner mean integrates the corner region exactly:
+    per corner of the outer square, 2 x int_0^5 sqrt(25 + s^2) ds over a 120 px perimeter."""
+    inner, outer = square(5, 5, 20), square(0, 0, 30)
+    corner = 2 * (5 * np.sqrt(50) / 2 + 25 / 2 * np.arcsinh(1.0))  # 2 int_0^5 sqrt(25+s^2) ds
+    outer_mean = (4 * corner + 4 * 20 * 5) / 120
+    expected = 0.5 * (5.0 + outer_mean)
+    # sampled at 0.5 px along the edges: an arc-length mean to ~1e-3 px on this shape
+    assert R.contour_distance(inner, outer) == pytest.approx(expected, abs=5e-3)
+    assert R.contour_distance(outer, inner) == pytest.approx(expected, abs=5e-3)
+    assert R.contour_distance(outer, outer) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_contour_distance_against_dense_brute_force():
+    rng = np.random.default_rng(0)
+    t = np.linspace(0, 2 * np.pi, 23, endpoint=False)
+    a = np.stack([50 + 20 * np.cos(t), 40 + 12 * np.sin(t)], 1) + rng.normal(0, 1.0, (23, 2))
+    t2 = np.linspace(0, 2 * np.pi, 31, endpoint=False) + 0.1
+    b = np.stack([53 + 18 * np.cos(t2), 41 + 14 * np.sin(t2)], 1)
+    ref = dense_reference(a, b)
+    # the dense reference's samples are 0.02 px apart: its minimum overestimates by < 0.01 px
+    assert R.contour_distance(a, b) == pytest.approx(ref, abs=0.02)
+    # several contours on one side: the union of their edges
+    c = square(0, 0, 10) + 200
+    both = R.contour_distance([a, c], b)
+    da = R.distance_to_contour(R.sample_contour([a, c]), b)
+    db = R.distance_to_contour(R.sample_contour(b), [a, c])
+    assert both == pytest.approx(0.5 * (da.mean() + db.mean()), rel=1e-12)
+    assert both > R.contour_distance(a, b)  # the far square counts against it
+
+
+def test_distance_to_contour_matches_brute_force_segments():
+    rng = np.random.default_rng(1)
+    poly = rng.uniform(0, 50, (9, 2))
+    pts = rng.uniform(-10, 60, (200, 2))
+    ref = []
+    for p in pts:
+        best = np.inf
+        for a, b in zip(poly, np.roll(poly, -1, axis=0)):
+            s = np.clip(np.dot(p - a, b - a) / np.dot(b - a, b - a), 0, 1)
+            best = min(best, float(np.linalg.norm(a + s * (b - a) - p)))
+        ref.append(best)
+    np.testing.assert_allclose(R.distance_to_contour(pts, poly), ref, rtol=1e-10, atol=1e-10)
+
+
+def test_mask_outline_of_a_rectangle():
+    mask = np.zeros((40, 60), bool)
+    mask[10:20, 5:35] = True
+    other = np.zeros_like(mask)
+    other[30:35, 50:55] = True
+    outlines = R.mask_outline(mask | other)
+    assert len(outlines) == 2
+    pts = np.concatenate(outlines)
+    # boundary pixel centres of the two rectangles
+    on_a = (pts[:, 0] >= 5) & (pts[:, 0] <= 34) & (pts[:, 1] >= 10) & (pts[:, 1] <= 19)
+    on_b = (pts[:, 0] >= 50) & (pts[:, 0] <= 54) & (pts[:, 1] >= 30) & (pts[:, 1] <= 34)
+    assert (on_a | on_b).all()
+    rect = np.array([[5, 10], [34, 10], [34, 19], [5, 19]], float)
+    big = max(outlines, key=len)
+    assert R.contour_distance(big, rect) == pytest.approx(0.0, abs=1e-9)
+    assert R.mask_outline(np.zeros((5, 5), bool)) == []
+
+
+def numpy_carry(positions, mask, p0, k):
+    """Brute force: per point, the k nearest frame-0 nodes by a full sort, 1/d weights."""
+    out = np.repeat(p0[None], len(positions), axis=0)
+    act = np.flatnonzero(mask[0])
+    for j, p in enumerate(p0):
+        d = np.linalg.norm(positions[0, act] - p, axis=1)
+        near = act[np.argsort(d, kind="stable")[:k]]
+        dn = np.sort(d)[:k]
+        for t in range(len(positions)):
+            ok = mask[t, near]
+            if not ok.any():
+                continue
+            w = 1.0 / dn[ok]
+            disp = positions[t, near[ok]] - positions[0, near[ok]]
+            out[t, j] = p + (w[:, None] * disp).sum(0) / w.sum()
+    return out
+
+
+def test_carry_points_against_numpy_reference():
+    rng = np.random.default_rng(2)
+    T, M = 6, 30
+    pos = np.cumsum(rng.normal(0, 1.0, (T, M, 2)), axis=0) + rng.uniform(0, 100, (1, M, 2))
+    mask = rng.random((T, M)) > 0.15
+    mask[0] = rng.random(M) > 0.1
+    p0 = rng.uniform(0, 100, (12, 2))
+    got = R.carry_points(pos, mask, p0, k=4)
+    np.testing.assert_allclose(got, numpy_carry(pos, mask, p0, 4), rtol=1e-10, atol=1e-9)
+    np.testing.assert_array_equal(got[0], p0)
+
+
+def test_carry_points_rigid_motion_and_on_node():
+    """A translation carries every point by it; a point on a node takes that node's motion."""
+    rng = np.random.default_rng(3)
+    pos0 = rng.uniform(0, 50, (20, 2))
+    shift = np.array([3.5, -2.0])
+    pos = np.stack([pos0, pos0 + shift, pos0 + 2 * shift])
+    mask = np.ones((3, 20), bool)
+    p0 = rng.uniform(0, 50, (7, 2))
+    got = R.carry_points(pos, mask, p0)
+    np.testing.assert_allclose(got[2] - p0, np.broadcast_to(2 * shift, p0.shape), atol=1e-9)
+    pos[1, 5] += (10.0, 0.0)  # one node alone moves: a point on it follows exactly
+    on = R.carry_points(pos, mask, pos0[5:6])
+    np.testing.assert_allclose(on[1, 0], pos[1, 5], atol=1e-9)
+
+
+def test_flow_carried_points_follow_a_translated_texture():
+    """A smooth random texture shifted by (2, 1) px per frame: points carried by the flow follow
+    it (Farneback on a textured rigid shift is accurate to about a tenth of a pixel per frame)."""
+    rng = np.random.default_rng(4)
+    big = cv2.GaussianBlur(rng.uniform(0, 255, (200, 260)).astype(np.float32), (0, 0), 3)
+    big = cv2.normalize(big, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    frames = [
+        np.ascontiguousarray(big[20 - t : 170 - t, 40 - 2 * t : 240 - 2 * t]) for t in range(4)
+    ]
+    p0 = np.array([[80.0, 60.0], [120.0, 80.0], [100.0, 70.0]])
+    got = R.flow_carried_points(frames, p0)
+    expected = p0[None] + np.arange(4)[:, None, None] * np.array([2.0, 1.0])
+    np.testing.assert_allclose(got, expected, atol=0.5)  # 3 frames x ~0.15 px
+
+
+def test_graph_scores_of_a_square_graph_against_its_polygon():
+    """A 4-node square graph with both triangles, radius 0: its silhouette is the square's pixels;
+    its IoU with the polygon's mask is 1 up to the boundary rows, its outline within a pixel."""
+    sq = np.array([[20.0, 20.0], [60.0, 20.0], [60.0, 50.0], [20.0, 50.0]])
+    adj = np.zeros((4, 4), bool)
+    for i, j in [(0, 1), (1, 2), (2, 3), (3, 0), (0, 2)]:
+        adj[i, j] = adj[j, i] = True
+    T = 3
+    pos = np.repeat(sq[None], T, axis=0)
+    pos[2] += (5.0, 0.0)  # the last frame shifted by 5 px
+    mask = np.ones((T, 4), bool)
+    shape = (80, 100)
+    polys = [sq] * T
+    masks = [polygon_mask(sq, shape)] * 2 + [None]
+    s = R.graph_scores(pos, mask, np.repeat(adj[None], T, 0), polys, masks, shape, 0.0)
+    assert s["contour_px"][0] < 1.0  # boundary pixel centres vs the polygon's edges
+    assert s["iou"][0] > 0.95
+    assert np.isnan(s["iou"][2])
+    # shifted by 5 px: the distance of the exact shifted square, to within the raster's pixel
+    assert s["contour_px"][2] == pytest.approx(dense_reference(sq + (5.0, 0.0), sq, 0.1), abs=1.0)
+    labels = np.repeat(sq[None], T, axis=0)
+    s = R.graph_scores(pos, mask, np.repeat(adj[None], T, 0), polys, masks, shape, 0.0, labels)
+    np.testing.assert_allclose(s["per_point_px"], [0.0, 0.0, 5.0], atol=1e-9)
+
+
+def test_points_scores_and_summary():
+    sq = square(10.3, 10.6, 30, 3)  # off the pixel grid: no centre on an edge
+    order = np.arange(len(sq))[::-1]
+    labels = np.stack([sq, sq + (0.0, 4.0)])
+    held = np.stack([sq, sq])  # "nothing moves"
+    shape = (60, 60)
+    masks = [polygon_mask(sq[order], shape), polygon_mask(labels[1][order], shape)]
+    s = R.points_scores(held, labels, order, masks, shape)
+    np.testing.assert_allclose(s["per_point_px"], [0.0, 4.0])
+    assert s["contour_px"][0] == pytest.approx(0.0, abs=1e-12)
+    # shifted 4 px down: the top and bottom edges are 4 px off over the 30 px overlap
+    assert 1.5 < s["contour_px"][1] < 4.0
+    assert s["iou"][0] == 1.0
+    assert s["iou"][1] == pytest.approx(26 / 34, abs=1e-12)  # 26 of 34 pixel rows overlap
+    summary = R.summarise(s, deepest=1)
+    assert summary["per_point_px_mean"] == pytest.approx(4.0)
+    assert summary["per_point_px_deepest"] == pytest.approx(4.0)
+
+
+def test_polygon_pixels_match_the_readers_polygon_mask():
+    """The scanline mask is the set of pixel centres matplotlib's point-in-polygon test gives
+    (vertices off the pixel grid, so no centre lies on an edge and the two must agree exactly);
+    a self-crossing polygon has no scored mask."""
+    rng = np.random.default_rng(5)
+    t = np.sort(rng.uniform(0, 2 * np.pi, 40))
+    r = 60 + 15 * np.sin(3 * t) + rng.uniform(-5, 5, 40)
+    poly = np.stack([100.3 + r * np.cos(t), 90.7 + 0.6 * r * np.sin(t)], 1)
+    shape = (200, 220)
+    disc = (110.2, 60.1, 17.5)
+    np.testing.assert_array_equal(R.polygon_pixels(poly, shape), polygon_mask(poly, shape))
+    np.testing.assert_array_equal(
+        R.polygon_pixels(poly, shape, disc), polygon_mask(poly, shape, exclude_disc=disc)
+    )
+    np.testing.assert_array_equal(
+        R.scored_mask(poly, shape, disc), R.polygon_pixels(poly, shape, disc)
+    )
+    bowtie = np.array([[10.2, 10.1], [50.3, 40.2], [50.1, 10.4], [10.3, 40.3]])
+    assert R.scored_mask(bowtie, shape) is None
+    off = poly + 1000.0  # off the image: empty
+    assert not R.polygon_pixels(off, shape).any()
+
+
+def test_deepest_frame():
+    xy = np.array([[700, 100], [700, 130], [700, 180], [700, 150]], float)
+    assert R.deepest_frame(xy) == 2
+
+
+def test_bad_input_is_named():
+    with pytest.raises(ValueError, match="contour must be"):
+        R.contour_distance(np.zeros((1, 2)), np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="no active node"):
+        R.carry_points(np.zeros((2, 3, 2)), np.zeros((2, 3), bool), np.zeros((1, 2)))
+    with pytest.raises(ValueError, match=r"\[T,P,2\]"):
+        R.per_point_error(np.zeros((2, 3, 2)), np.zeros((2, 4, 2)))

@@ -1,0 +1,193 @@
+"""Real recordings end to end: ``track-video`` writes the pusher beside the graph (on a small crop
+of a real press, cut at test time), the track file's 2-D contract, and the real preset's split,
+errors and scoring on arrays."""
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from deformjax.cli import main as cli
+from deformjax.commands.track_video import CONTACT_MARGIN_X_QE, pusher_fields
+from deformjax.perception.pusher import PusherTrack
+from deformjax.pipeline import real as P
+from deformjax.tracks import Tracks, load_tracks
+
+REAL = Path(__file__).resolve().parents[1].parent / "shared" / "real"
+needs_real = pytest.mark.skipif(
+    not (REAL / "plasticine_centre").is_dir(), reason=f"real recordings not found at {REAL}"
+)
+FRAMES = (40, 44, 48, 52)  # into the deepest press of plasticine_centre (frames 48-54)
+CROP = (560, 100, 880, 460)  # x0, y0, x1, y1 (full-resolution px): the block and the finger
+
+
+@pytest.fixture(scope="module")
+def crop(tmp_path_factory):
+    """Four frames of plasticine_centre cut to the block and the finger, as PNG files, with the
+    dataset's finger track for them in the crop's pixels."""
+    from deformjax.io import real
+
+    rec = real.read_real(REAL / "plasticine_centre")
+    root = tmp_path_factory.mktemp("crop")
+    (root / "frames").mkdir()
+    x0, y0, x1, y1 = CROP
+    for i, t in enumerate(FRAMES):
+        rgb = next(real.iter_frames(rec, start=t, stop=t + 1))[y0:y1, x0:x1]
+        cv2.imwrite(str(root / "frames" / f"frame{i}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    finger = rec.finger_xy_px[list(FRAMES)] - (x0, y0)
+    np.savetxt(root / "finger_position.txt", finger, fmt="%.1f")
+    roi = [int(v) for v in P.label_roi(rec)]
+    roi = (roi[0] - x0, roi[1] - y0, roi[2], roi[3])
+    return root, finger, roi, rec.finger_radius_px
+
+
+def _track(root, roi, out, *extra):
+    argv = [
+        "track-video",
+        str(root / "frames"),
+        "--roi",
+        ",".join(str(v) for v in roi),
+        "--out",
+        str(out),
+        "--fps",
+        "10",
+        "--motion",
+        "none",
+        "--capacity",
+        "64",
+        "--max-points",
+        "512",
+        "--qe-max",
+        "12",
+        "--no-progress",
+        *extra,
+    ]
+    return cli(argv)
+
+
+@needs_real
+@pytest.mark.slow
+def test_track_video_writes_the_pusher_found_by_colour_and_read_from_file(crop, tmp_path):
+    """By colour: the ball's centre within a few pixels of the dataset's track (the same limits as
+    the pusher's own test, median 3 px, at most 6 px) and its radius near the README's 30 px; from
+    the file: exactly the file's rows. Both say px and the contact radius they used."""
+    root, finger, roi, radius = crop
+    assert _track(root, roi, tmp_path / "colour.npz") == 0
+    tr = load_tracks(tmp_path / "colour.npz")
+    xy, valid, contact = P.contact_nodes(tr)
+    assert tr.units == "px" and xy.shape == (len(FRAMES), 1, 2) and valid.all()
+    err = np.linalg.norm(xy[:, 0] - finger, axis=1)
+    assert np.median(err) < 3.0 and err.max() < 6.0, err.round(1)
+    ball = float(tr.extra["pusher_radius_px"])
+    assert 25.0 < ball < 31.0
+    assert contact == pytest.approx(ball + CONTACT_MARGIN_X_QE * 12.0, rel=1e-6)
+
+    out = tmp_path / "file.npz"
+    rc = _track(root, roi, out, "--pusher-file", str(root / "finger_position.txt"))
+    assert rc == 0
+    xy_f, valid_f, contact_f = P.contact_nodes(load_tracks(out))
+    np.testing.assert_allclose(xy_f[:, 0], finger, atol=1e-4)  # float32 of 0.1 px values
+    assert valid_f.all()
+    # the radius is measured by colour unless given
+    assert contact_f == pytest.approx(contact, rel=1e-6)
+    rc = _track(
+        root, roi, out, "--pusher-file", str(root / "finger_position.txt"),
+        "--pusher-radius", str(radius), "--force",
+    )  # fmt: skip
+    assert rc == 0
+    assert P.contact_nodes(load_tracks(out))[2] == pytest.approx(radius + 2 * 12.0, rel=1e-6)
+
+
+@needs_real
+def test_pusher_file_errors_are_clear(crop, tmp_path, capsys):
+    root, _, roi, _ = crop
+    rc = _track(root, roi, tmp_path / "a.npz", "--pusher-file", str(tmp_path / "missing.txt"))
+    assert rc == 2 and "--pusher-file" in capsys.readouterr().err
+    rc = _track(
+        root, roi, tmp_path / "a.npz", "--pusher-file", str(root / "finger_position.txt"),
+        "--pusher-color", "none",
+    )  # fmt: skip
+    assert rc == 2 and "--pusher-radius" in capsys.readouterr().err
+    bad = tmp_path / "bad.txt"
+    bad.write_text("1 2 3\n")
+    rc = _track(root, roi, tmp_path / "a.npz", "--pusher-file", str(bad))
+    assert rc != 0 and "x y" in capsys.readouterr().err
+    assert not (tmp_path / "a.npz").exists()  # nothing written on bad input
+
+
+def _tracks(T=5, M=6, pusher=None, qe=4.0):
+    fields, extra = pusher_fields(Tracks, T, pusher, qe)
+    rng = np.random.default_rng(0)
+    return Tracks(
+        positions=rng.uniform(0, 50, (T, M, 2)),
+        node_mask=np.ones((T, M), bool),
+        adjacency=np.zeros((T, M, M), bool),
+        qe=np.zeros(T),
+        iterations=np.zeros(T, np.int32),
+        dt=0.05,
+        method="bcgng",
+        extra=extra,
+        **fields,
+    )
+
+
+def test_track_file_contract_round_trips(tmp_path):
+    """``fingertips [T,C,2]``, ``fingertip_valid [T,C]``, ``units`` and ``contact_radius`` through
+    save and load; without a pusher, C = 0 and no contact radius."""
+    from deformjax.tracks import save_tracks
+
+    T = 5
+    xy = np.stack([np.full(T, 30.5), np.linspace(10, 20, T)], 1)
+    valid = np.array([True, True, False, True, True])
+    save_tracks(tmp_path / "a.npz", _tracks(T, pusher=PusherTrack(xy, valid, 7.5)))
+    back = load_tracks(tmp_path / "a.npz")
+    got_xy, got_valid, radius = P.contact_nodes(back)
+    np.testing.assert_allclose(got_xy[:, 0], xy, rtol=1e-6)
+    np.testing.assert_array_equal(got_valid[:, 0], valid)
+    assert radius == pytest.approx(7.5 + CONTACT_MARGIN_X_QE * 4.0)
+    assert back.units == "px"
+    save_tracks(tmp_path / "b.npz", _tracks(T, pusher=None))
+    none_xy, none_valid, _ = P.contact_nodes(load_tracks(tmp_path / "b.npz"))
+    assert none_xy.shape == (T, 0, 2) and none_valid.shape == (T, 0)
+
+
+def _fake_recording(root: Path, name: str, labels: bool):
+    d = root / name
+    (d / "images").mkdir(parents=True)
+    cv2.imwrite(str(d / "images" / "frame0.jpg"), np.zeros((8, 8, 3), np.uint8))
+    if labels:
+        np.save(d / "fixed_control_points.npy", np.random.default_rng(0).uniform(0, 8, (1, 5, 2)))
+
+
+def test_split_by_recording(tmp_path):
+    for name, lab in [
+        ("plasticine_a", True),
+        ("plasticine_centre", True),
+        ("plasticine_z", True),
+        ("sponge_x", False),
+    ]:
+        _fake_recording(tmp_path, name, lab)
+    recs = P.find_recordings(tmp_path)
+    held, train = P.choose_split(recs, None)
+    assert held.name == "plasticine_centre"
+    assert [r.name for r in train] == ["plasticine_a", "plasticine_z"]  # not the sponge
+    held, train = P.choose_split(recs, "plasticine_z")
+    assert held.name == "plasticine_z" and {r.name for r in train} == {
+        "plasticine_a",
+        "plasticine_centre",
+    }
+    with pytest.raises(ValueError, match="not one of the recordings"):
+        P.choose_split(recs, "towel")
+    with pytest.raises(ValueError, match="no contour labels"):
+        P.choose_split(recs, "sponge_x")
+
+
+def test_reproduce_real_refuses_bad_folders(tmp_path, capsys):
+    rc = cli(["reproduce", "--preset", "real", str(tmp_path / "nope"), "--out", str(tmp_path)])
+    assert rc == 2 and "does not exist" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    rc = cli(["reproduce", "--preset", "real", str(tmp_path / "empty"), "--out", str(tmp_path)])
+    assert rc == 2 and "no real recording" in capsys.readouterr().err
+    rc = cli(["reproduce", "--preset", "quick", str(tmp_path)])
+    assert rc == 2 and "--preset real" in capsys.readouterr().err
