@@ -93,12 +93,13 @@ def bench_jax(repeats: int, quick: bool) -> dict:
 
     cfg = models.ModelConfig.thesis("propnet")
     tcfg = T.TrainConfig()
-    state = T._init_state(cfg, tcfg)
-    params, opt_state = state["params"], state["opt_state"]
+    state = T.init_state(cfg, tcfg)
+    params, opt_state = state.params, state.opt_state
     rng = np.random.default_rng(0)
     n = N_OBJ + 3
     norm = G.Normalisation(jnp.zeros(23), jnp.ones(23), jnp.zeros(3), jnp.ones(3))  # timing only
-    chunk = T.make_train_chunk(cfg, tcfg, G.GraphConfig(), N_OBJ, 1 / 30)
+    layout = G.GraphLayout(num_object=N_OBJ)  # the thesis' 3 fingertips, D = 3, H = 5
+    chunk = T.make_train_chunk(cfg, tcfg, layout, 1 / 30)
 
     def batches(K, B):
         gs = [_graph(rng) for _ in range(K * B)]
@@ -148,7 +149,6 @@ def bench_jax(repeats: int, quick: bool) -> dict:
     # rollouts on an analytic 800-frame trajectory (34 object nodes + 3 fingertips)
     from deformjax.dynamics.rollouts import (
         ModelVelocity,
-        _with_static,
         rollout_loop,
         rollout_many,
         rollout_trajectory,
@@ -164,7 +164,7 @@ def bench_jax(repeats: int, quick: bool) -> dict:
     norm = G.Normalisation(jnp.zeros(23), jnp.ones(23), jnp.zeros(3), jnp.ones(3))  # timing only
     args = (params, norm)
     vel = ModelVelocity(cfg)
-    t0 = _with_static(trajs[0])
+    t0 = trajs[0]
     out["rollout_frames"] = frames
     out["rollout_edges"] = int(trajs[0].object_senders.shape[1] + 3 * N_OBJ)
     # edges the model sees per rollout step: object edges + the active contact candidates, up to
@@ -176,15 +176,14 @@ def bench_jax(repeats: int, quick: bool) -> dict:
         trajs[0].object_senders.shape[1] + out["rollout_contact_capacity"]
     )
     out["rollout_800_scan_ms"] = _median_ms(
-        lambda: rollout_trajectory(vel, args, t0, N_OBJ, gcfg, 10_000), repeats
+        lambda: rollout_trajectory(vel, args, t0, 10_000), repeats
     )
     out["rollout_800_loop_ms"] = _median_ms(
-        lambda: rollout_loop(vel, args, trajs[0], N_OBJ, gcfg, 10_000)[1], max(1, repeats // 2)
+        lambda: rollout_loop(vel, args, trajs[0], 10_000)[1], max(1, repeats // 2)
     )
-    stacked_t = G.stack_trajectories([_with_static(t) for t in trajs])
-    stacked_t = stacked_t._replace(num_object=np.zeros(16, np.int32))
+    stacked_t = G.stack_trajectories(trajs)
     out["rollout_vmap16_ms"] = _median_ms(
-        lambda: rollout_many(vel, args, stacked_t, N_OBJ, gcfg, 10_000), max(1, repeats // 2)
+        lambda: rollout_many(vel, args, stacked_t, 10_000), max(1, repeats // 2)
     )
     out["rollout_loop_over_scan"] = out["rollout_800_loop_ms"] / out["rollout_800_scan_ms"]
     out["rollout_vmap16_throughput_gain"] = (
@@ -194,7 +193,7 @@ def bench_jax(repeats: int, quick: bool) -> dict:
     # the same three with bfloat16 operands in the products (ModelConfig.matmul_dtype, beyond the
     # thesis)
     bf = models.ModelConfig.thesis("propnet", matmul_dtype="bfloat16")
-    chunk_bf = T.make_train_chunk(bf, tcfg, G.GraphConfig(), N_OBJ, 1 / 30)
+    chunk_bf = T.make_train_chunk(bf, tcfg, layout, 1 / 30)
     b1 = batches(K, 1)
     out["train_step_ms_b1_bf16"] = (
         _median_ms(
@@ -216,7 +215,7 @@ def bench_jax(repeats: int, quick: bool) -> dict:
     out["forward_ms_b1_bf16"] = _median_ms(lambda: fwd_bf(params, gs[0]), repeats, inner=50)
     vel_bf = ModelVelocity(bf)
     out["rollout_800_scan_ms_bf16"] = _median_ms(
-        lambda: rollout_trajectory(vel_bf, args, t0, N_OBJ, gcfg, 10_000), repeats
+        lambda: rollout_trajectory(vel_bf, args, t0, 10_000), repeats
     )
     out["bf16_train_float32_products"] = _float32_products(
         chunk_bf.lower(
@@ -237,19 +236,17 @@ def bench_relational(repeats: int, trajs: list, propnet: dict, K: int) -> dict:
     800-frame scan rollout, with the ratios to PropNet's step and rollout measured above."""
     from deformjax.dynamics import relational, relational_training
     from deformjax.dynamics import training as T
-    from deformjax.dynamics.rollouts import ModelVelocity, _with_static, rollout_trajectory
+    from deformjax.dynamics.rollouts import ModelVelocity, rollout_trajectory
 
     cfg = models.ModelConfig.relational()
-    gcfg = G.GraphConfig()
     out = {"relational_params": None}
     norm = G.Normalisation(jnp.zeros(23), jnp.ones(23), jnp.zeros(3), jnp.ones(3))  # timing only
-    fd = relational.with_finite_differences(G.stack_trajectories([_with_static(t) for t in trajs]))
-    fd = fd._replace(num_object=np.zeros(len(trajs), np.int32))
+    fd = relational.with_finite_differences(G.stack_trajectories(trajs))
     for B in (1, 8):
         tcfg = T.TrainConfig(batch_size=B, velocity_noise_mps=1e-3)
-        state = relational_training.TrainState(**T._init_state(cfg, tcfg))
+        state = T.init_state(cfg, tcfg)
         out["relational_params"] = models.num_params(state.params)
-        chunk = relational_training._make_chunk(cfg, T._step_settings(tcfg), gcfg, N_OBJ)
+        chunk = relational_training._make_chunk(cfg, T._step_settings(tcfg))
         rng = np.random.default_rng(B)
         ii = rng.integers(0, len(trajs), (K, B)).astype(np.int64)
         tt = rng.integers(0, fd.positions.shape[1] - 1, (K, B)).astype(np.int64)
@@ -261,9 +258,9 @@ def bench_relational(repeats: int, trajs: list, propnet: dict, K: int) -> dict:
         out["relational_train_step_ms_b1"] / propnet["train_step_ms_b1"]
     )
     vel = ModelVelocity(cfg)
-    one = jax.tree.map(lambda a: a[0], fd)._replace(num_object=np.int32(0))
+    one = jax.tree.map(lambda a: a[0], fd)
     out["relational_rollout_800_scan_ms"] = _median_ms(
-        lambda: rollout_trajectory(vel, (state.params, norm), one, N_OBJ, gcfg, 10_000), repeats
+        lambda: rollout_trajectory(vel, (state.params, norm), one, 10_000), repeats
     )
     out["relational_rollout_over_propnet_800"] = (
         out["relational_rollout_800_scan_ms"] / propnet["rollout_800_scan_ms"]

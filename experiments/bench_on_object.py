@@ -5,13 +5,16 @@ silhouette, BC-GNG at QE_max 8 px with 256 node slots, every ``--step``-th frame
 ``experiments/bench_correspondence.py`` tracks them), four trackers:
 
 * ``bcgng`` -- the thesis' BC-GNG (edges go only by age, Alg. 2 VII / Alg. 3);
-* ``bcgng_pruned`` -- the same, with the edges that leave the frame's mask dropped after every
-  frame's ADAPTATION (:class:`~deformjax.perception.segmentation.MaskEdgeFilter`);
+* ``bcgng_pruned`` -- the same, with the edges that leave the frame's mask dropped from every
+  frame's graph after its ADAPTATION (:class:`~deformjax.perception.segmentation.MaskEdgeFilter`;
+  the graph carried to the next frame keeps them, ``gng.track``'s default);
 * ``bcgng_flow`` -- flow-guided BC-GNG (:class:`~deformjax.perception.flow.FlowPredictor`);
 * ``bcgng_flow_pruned`` -- flow-guided with the edge filter (what ``track-video --motion flow``
   runs);
-* on request (``--methods``), ``bcgng_flow_snap`` and ``bcgng_flow_snap_pruned``: the flow's
-  ``snap`` option (a node the flow leaves off the new mask moves to the nearest object pixel).
+* on request (``--methods``): ``bcgng_flow_pruned_carried`` (the edges dropped from the carried
+  graph too, ``prune_carried=True``), ``bcgng_flow_snap`` and ``bcgng_flow_snap_pruned`` (the
+  flow's ``snap`` option: a node the flow leaves off the new mask moves to the nearest object
+  pixel).
 
 Scores at the deepest press (the finger's lowest tracked frame), by
 :func:`~deformjax.evaluation.tracking.on_object_fraction`: the fraction of nodes and of edge
@@ -40,10 +43,15 @@ from deformjax import perception
 from deformjax.evaluation import tracking as S
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "real"
-RECORDINGS = ("plasticine_centre", "plasticine_longside", "plasticine_shortside", "sponge_shortside")
+RECORDINGS = (
+    "plasticine_centre",
+    "plasticine_longside",
+    "plasticine_shortside",
+    "sponge_shortside",
+)
 SPONGE_ROI = (540, 300, 140, 260)  # inside the sponge on frame 0, as bench_correspondence's
 METHODS = ("bcgng", "bcgng_pruned", "bcgng_flow", "bcgng_flow_pruned")
-EXTRA = ("bcgng_flow_snap", "bcgng_flow_snap_pruned")  # FlowPredictor(snap=True)
+EXTRA = ("bcgng_flow_pruned_carried", "bcgng_flow_snap", "bcgng_flow_snap_pruned")
 
 
 def _roi(rec) -> tuple[int, int, int, int]:
@@ -98,9 +106,17 @@ def run(name: str, args) -> dict:
         edges = MaskEdgeFilter(masks) if "pruned" in method else None
         t1 = time.perf_counter()
         states, _ = gng.track(
-            points, pmask, cfg, jax.random.key(args.seed), predicted=flow, edge_filter=edges
+            points,
+            pmask,
+            cfg,
+            jax.random.key(args.seed),
+            predicted=flow,
+            edge_filter=edges,
+            prune_carried="carried" in method,
         )
-        pos, nm, adj = (np.asarray(a) for a in (states.positions, states.node_mask, states.adjacency))
+        pos, nm, adj = (
+            np.asarray(a) for a in (states.positions, states.node_mask, states.adjacency)
+        )
         row = {"seconds": round(time.perf_counter() - t1, 1)}
         if label is not None:
             row["vs_labels"] = _scores(label, pos[deepest], nm[deepest], adj[deepest])
@@ -116,8 +132,15 @@ def run(name: str, args) -> dict:
             row["edges_dropped_at_deepest"] = edges.dropped.get(deepest, 0)
         out["methods"][method] = row
         if args.png:
-            _png(Path(args.png) / f"{name}_{method}.png", frames[deepest], masks[deepest],
-                 label, pos[deepest], nm[deepest], adj[deepest])
+            _png(
+                Path(args.png) / f"{name}_{method}.png",
+                frames[deepest],
+                masks[deepest],
+                label,
+                pos[deepest],
+                nm[deepest],
+                adj[deepest],
+            )
     return out
 
 
@@ -133,13 +156,18 @@ def _png(path, rgb, mask, label, pos, nm, adj) -> None:
             cs, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
             cv2.drawContours(vis, cs, -1, colour, 1)
     for a, b in zip(*np.nonzero(np.triu(adj, 1)), strict=True):
-        mid = S._inside(ref, 0.5 * (pos[a:a + 1] + pos[b:b + 1]))[0]
+        mid = S._inside(ref, 0.5 * (pos[a : a + 1] + pos[b : b + 1]))[0]
         pa, pb = (tuple(np.round(pos[i]).astype(int).tolist()) for i in (a, b))
         cv2.line(vis, pa, pb, (255, 255, 0) if mid else (255, 0, 0), 1)
     on = S._inside(ref, pos)
     for i in np.flatnonzero(nm):
-        cv2.circle(vis, tuple(np.round(pos[i]).astype(int).tolist()), 2,
-                   (255, 255, 255) if on[i] else (255, 0, 0), -1)
+        cv2.circle(
+            vis,
+            tuple(np.round(pos[i]).astype(int).tolist()),
+            2,
+            (255, 255, 255) if on[i] else (255, 0, 0),
+            -1,
+        )
     ys, xs = np.nonzero(mask)
     crop = vis[max(0, ys.min() - 20) : ys.max() + 20, max(0, xs.min() - 20) : xs.max() + 20]
     crop = cv2.resize(crop, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)

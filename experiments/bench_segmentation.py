@@ -13,7 +13,11 @@ Quality: silhouette IoU against the label polygon with the fingertip disc remove
 minimum (and its frame), number of frames scored. Targets: median >= 0.95, every frame >= 0.92.
 Beside it, at full resolution, how far the label points lie from the mask's outline and the IoU a
 mask would score if its outline passed through every label point (the 47-point polygon's chords
-cut the object's rounded corners: that score is the reference's own ceiling).
+cut the object's rounded corners: that score is the reference's own ceiling), and, independent
+of any segmentation, how far the label points lie from the image's strongest colour edge along
+the polygon's normal and the IoU between the label polygon and the same polygon through the
+edge-snapped points (what the labels' placement alone costs a silhouette that follows the
+image's edges), with the mask's IoU against that edge-snapped polygon beside.
 Speed: per-frame wall time (median over the frames after the first ``--warmup``; the first frame
 also learns the colour model) and CPU time of this process (``time.process_time``, closer to the
 uncontended cost on a shared machine); OpenCV single-threaded (``cv2.setNumThreads(1)``).

@@ -17,11 +17,14 @@ the same frames and scored by the same drift from the material
 * ``flow_image_plane`` -- OpenCV flow, the node keeps its depth (motion in the image plane only).
 * ``flow_no_adaptation`` -- the flow prediction chained alone, no ADAPTATION.
 * every ``lift`` of :data:`deformjax.perception.flow.LIFTS` with OpenCV flow and sensor depth
-  (``flow_lift_<name>``).
+  (``flow_lift_<name>``), and ``flow_unmasked_frames`` (the flow on the frames as they are, the
+  finger's texture included).
 
 For each flow run it also reports the drift of the predicted positions (before that frame's
 ADAPTATION) beside the drift after it, so what ADAPTATION adds or removes shows per frame; and a
-planted perfect tracker (nodes moved with their anchors) must score ~0 (the metric's own floor).
+planted tracker must score ~0: nodes glued to the particle nearest to them on frame 0 (the metric's
+own floor), and nodes carried by their 8 nearest particles found again every frame (which
+drifts by the neighbourhood's own slide).
 
     python experiments/flow_attribution.py --objects towel small_sponge   # ~4 min, 2 cores
 """
@@ -39,7 +42,7 @@ import jax
 import numpy as np
 from scipy.spatial import cKDTree
 
-from deformjax import gng, perception
+from deformjax import gng
 from deformjax.evaluation import tracking as S
 from deformjax.perception import flow as F
 
@@ -164,6 +167,9 @@ def predictors(obs) -> dict:
             flow=oracle_flow(obs), depths=true_depth, **common
         ),
         "flow_image_plane": lambda: ImagePlane(rgb, depths=depth, **common),
+        "flow_unmasked_frames": lambda: F.FlowPredictor(
+            rgb, depths=depth, masked_frames=False, **common
+        ),
     }
     if lift_default is not None:
         for name in F.LIFTS:
@@ -195,7 +201,13 @@ def run(obj: str, args) -> dict:
         state = state._replace(positions=carrier(t, state))
         carried.append(np.asarray(state.positions))
     still = nm[:1].repeat(len(nm), 0)
-    rows["planted_material_tracker"] = {"drift_mean_mm": _drift_mm(np.stack(carried), still, parts)[0]}
+    rows["planted_chained_neighbours"] = {
+        "drift_mean_mm": _drift_mm(np.stack(carried), still, parts)[0]
+    }
+    # the metric's floor: every node glued to the particle nearest to it on frame 0
+    _, glue = cKDTree(parts[0]).query(pos[0])
+    glued = pos[:1] + (parts[:, glue] - parts[:1, glue])
+    rows["planted_glued_to_a_particle"] = {"drift_mean_mm": _drift_mm(glued, still, parts)[0]}
     for name, make in predictors(obs).items():
         if args.only and name not in args.only:
             continue
@@ -230,9 +242,7 @@ def run(obj: str, args) -> dict:
                 state = state._replace(positions=carrier(t, state))
                 carried.append(np.asarray(state.positions))
             carried = np.stack(carried)
-            rows["flow_no_adaptation"] = {
-                "drift_mean_mm": _drift_mm(carried, still, parts)[0]
-            }
+            rows["flow_no_adaptation"] = {"drift_mean_mm": _drift_mm(carried, still, parts)[0]}
     return {"frames": int(len(parts)), "methods": rows}
 
 

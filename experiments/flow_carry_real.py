@@ -4,9 +4,10 @@ The nodes of BC-GNG's frame-0 graph on ``shared/real/sponge_shortside`` (QE_max 
 graph-cut segmentation) are carried by ``FlowPredictor`` alone (no ADAPTATION) over every
 ``--step``-th video frame to frame 99, where the sponge is back at rest: a node that follows its
 material returns to where it started. Reported: RMS, median and 90th percentile of the return
-error (px) for the raw flow at the node (``object_window_px=1``), the default object-only average,
-half resolution (``scale=0.5``) and DIS; beside them the baseline "nothing moves" is 0 by
-construction, so read them against QE_max (8 px).
+error (px) for the raw flow at the node (``object_window_px=1``), the default (object-only
+frames and average), the frames as they are (``masked_frames=False``), no backward check, half
+resolution (``scale=0.5``) and DIS with and without the backward check; beside them the
+baseline "nothing moves" is 0 by construction, so read them against QE_max (8 px).
 
     python experiments/flow_carry_real.py          # ~5 min on the loaded 2-core machine
 """
@@ -31,8 +32,11 @@ SPONGE_ROI = (540, 300, 140, 260)
 VARIANTS = {
     "raw_flow_at_node": dict(object_window_px=1),
     "default": dict(),
+    "unmasked_frames": dict(masked_frames=False),
+    "forward_only": dict(backward_check=False),
     "half_resolution": dict(scale=0.5),
     "dis": dict(method="dis"),
+    "dis_forward_only": dict(method="dis", backward_check=False),
 }
 
 

@@ -108,9 +108,7 @@ def test_padding_changes_nothing(traj, params):
 
 def test_finite_differences_integrate_back_exactly(traj):
     # Eq. 4.2 with the labels reproduces the positions: the cheating-model rollout, free-running
-    pos, rmse = rollout_trajectory(
-        LabelVelocity(), jnp.asarray(traj.velocities), traj, 40
-    )
+    pos, rmse = rollout_trajectory(LabelVelocity(), jnp.asarray(traj.velocities), traj, 40)
     both = traj.node_mask[1:, :M] & traj.node_mask[:-1, :M]
     step = traj.positions[:-1, :M] + traj.dt_s * traj.velocities[1:, :M]
     # float32: v = (x1 - x0) / dt then x0 + dt v rounds at ~1e-7 m on 0.45 m coordinates
@@ -126,9 +124,7 @@ def test_noise_is_a_random_walk_with_consistent_positions(traj):
     ref = G.observed_graph(traj, t, CFG)
     np.testing.assert_array_equal(clean.nodes, ref.nodes)
     keys = jax.random.split(jax.random.key(1), 1000)
-    draw = jax.vmap(
-        lambda k: relational.noisy_sample(stacked, 0, t, k, sigma, "acceleration")
-    )
+    draw = jax.vmap(lambda k: relational.noisy_sample(stacked, 0, t, k, sigma, "acceleration"))
     g, acc, m = draw(keys)
     present = np.flatnonzero(traj.node_mask[t, :M])
     dv = np.asarray(g.nodes - clean.nodes)[:, :, 3 : 3 + 3 * H1].reshape(1000, -1, H1, 3)

@@ -51,9 +51,7 @@ def model():
 
 def test_cheating_model_reproduces_integrated_labels(trajs):
     traj = trajs[0]
-    pos, rmse = rollout_trajectory(
-        LabelVelocity(), traj.velocities, traj, 1000
-    )
+    pos, rmse = rollout_trajectory(LabelVelocity(), traj.velocities, traj, 1000)
     v = traj.velocities[1:, :M].astype(np.float64)
     expected = traj.positions[0, :M].astype(np.float64) + traj.dt_s * np.cumsum(v, axis=0)
     np.testing.assert_allclose(

@@ -210,7 +210,7 @@ _SHARDED = textwrap.dedent("""
         rep = NamedSharding(mesh, P())
         assert len(b.targets.sharding.device_set) == groups
         p, o, losses, _ = chunk(
-            jax.device_put(st["params"], rep), jax.device_put(st["opt_state"], rep),
+            jax.device_put(st.params, rep), jax.device_put(st.opt_state, rep),
             np.float32(1), norm, b, np.ones(2, bool), np.int32(1), np.int32(0),
         )
         out[groups] = {"losses": np.asarray(losses).tolist(),
@@ -417,8 +417,8 @@ def test_train_chunk_skips_inactive_steps_and_matches_plain_adam(dataset):
     active = np.array([True, False, True, False])
     chunk = T.make_train_chunk(MODEL, cfg, dataset.layout, 1 / 30)
     params, opt_state, losses, _ = chunk(
-        state["params"],
-        state["opt_state"],
+        state.params,
+        state.opt_state,
         np.float32(0.5),
         norm,
         batches,
@@ -427,7 +427,7 @@ def test_train_chunk_skips_inactive_steps_and_matches_plain_adam(dataset):
         np.int32(0),
     )
     opt = T.adam(cfg)
-    p, o = state["params"], state["opt_state"]
+    p, o = state.params, state.opt_state
     for k in np.flatnonzero(active):
         b = jax.tree.map(lambda a: a[k], batches)
         g = jax.grad(lambda q: T.loss_terms(MODEL, q, norm, b)[0])(p)

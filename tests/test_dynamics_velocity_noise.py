@@ -83,7 +83,7 @@ def test_noise_touches_only_the_object_velocity_history_with_the_asked_std(setup
 def test_the_training_step_sees_exactly_the_noisy_inputs(setup):
     """The chunk's first loss is the loss of the inputs noised with the key of (seed, epoch,
     step 0), and differs from the noiseless loss: the noise is in the training path."""
-    ds, num_object, params, norm = setup["ds"], setup["num_object"], setup["params"], setup["norm"]
+    ds, params, norm = setup["ds"], setup["params"], setup["norm"]
     _, _, losses, _ = setup["run"](epoch=2)
     first = jax.tree.map(lambda a: a[0], setup["batches"])  # step 0: [groups, B, ...]
     key = jax.random.fold_in(jax.random.fold_in(jax.random.key(CFG.seed), 2), 0)

@@ -50,13 +50,24 @@ def test_track_with_a_keep_all_filter_is_the_thesis_track():
 
 
 def test_track_edge_filter_is_applied_every_frame_and_checked():
+    """A filter that drops every edge: the returned graphs have none on any frame. The carried
+    graph keeps them by default (positions are the thesis track's), and loses them with
+    ``prune_carried`` (Eq. 3.6's neighbour term then starts from no edge: other positions)."""
     seq = shapes.squeezed_cuboid(frames=4, n_points=256, seed=3, squeeze=0.25)
     frames, masks = seq.frames, seq.masks
+    key = jax.random.key(3)
     none = np.zeros((CFG.capacity, CFG.capacity), bool)
-    out, _ = gng.track(frames, masks, CFG, jax.random.key(0), edge_filter=lambda t, s: none)
-    assert not np.asarray(out.adjacency).any()  # every frame's edges dropped after ADAPTATION
-    assert np.asarray(out.node_mask).sum(1).min() > 2  # the nodes stay
+    ref, _ = gng.track(frames, masks, CFG, key)
+    shown, _ = gng.track(frames, masks, CFG, key, edge_filter=lambda t, s: none)
+    cut, _ = gng.track(frames, masks, CFG, key, edge_filter=lambda t, s: none, prune_carried=True)
+    for out in (shown, cut):
+        assert not np.asarray(out.adjacency).any()  # every frame's edges dropped
+        np.testing.assert_array_equal(np.asarray(out.node_mask), np.asarray(ref.node_mask))
+    # as in the keep-all test: the same step compiled apart, 1 um
+    np.testing.assert_allclose(np.asarray(shown.positions), np.asarray(ref.positions), atol=1e-6)
+    moved = np.abs(np.asarray(cut.positions) - np.asarray(ref.positions))[1:].max()
+    assert moved > 10 * 1e-6
     with pytest.raises(TypeError, match="edge_filter must be a callable"):
-        gng.track(frames, masks, CFG, jax.random.key(0), edge_filter=none)
+        gng.track(frames, masks, CFG, key, edge_filter=none)
     with pytest.raises(ValueError, match=r"edge_filter\(t=0, state\) must be a bool array"):
-        gng.track(frames, masks, CFG, jax.random.key(0), edge_filter=lambda t, s: none[:2])
+        gng.track(frames, masks, CFG, key, edge_filter=lambda t, s: none[:2])

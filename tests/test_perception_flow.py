@@ -157,8 +157,9 @@ def test_the_surface_lift_does_not_random_walk_with_depth_noise():
     for lift in F.LIFTS:
         x = xyz.copy()
         for t in range(1, len(depths)):
-            x, _ = F.carry_points(x, mask, adj, still, None, depths[t - 1], depths[t], k, 1e-4,
-                                  lift=lift)
+            x, _ = F.carry_points(
+                x, mask, adj, still, None, depths[t - 1], depths[t], k, 1e-4, lift=lift
+            )
         err[lift] = float(np.sqrt(np.mean(np.sum((x - xyz) ** 2, -1))))
     # 49 pixels per window: the plane's noise is about sigma / 5 at each end; 0.5 mm leaves a
     # factor 2 of room for it and fails the pixel lift by a factor 2 or more

@@ -256,7 +256,7 @@ def test_small_enclosed_holes_are_filled_and_open_notches_and_large_holes_are_ke
     np.testing.assert_array_equal(fill_small_holes(ring, 0.25), ring)
 
 
-# ------------------------------------------------------------------ edges that bridge the background
+# ---------------------------------------------------------- edges that bridge the background
 
 U_SHAPE = np.zeros((120, 160), bool)
 U_SHAPE[20:110, 20:140] = True
@@ -298,9 +298,7 @@ def test_edges_on_mask_projects_3d_graphs_and_rejects_bad_input():
     adj = np.zeros((4, 4), bool)
     adj[0, 1] = adj[1, 0] = adj[2, 3] = adj[3, 2] = True
     keep = perception.segmentation.edges_on_mask(U_SHAPE, xyz, adj, intrinsics=k)
-    np.testing.assert_array_equal(
-        keep, perception.segmentation.edges_on_mask(U_SHAPE, uv, adj)
-    )
+    np.testing.assert_array_equal(keep, perception.segmentation.edges_on_mask(U_SHAPE, uv, adj))
     assert not keep[0, 1] and keep[2, 3]
     with pytest.raises(ValueError, match="intrinsics"):
         perception.segmentation.edges_on_mask(U_SHAPE, xyz, adj)
@@ -313,31 +311,36 @@ def test_edges_on_mask_projects_3d_graphs_and_rejects_bad_input():
 
 
 def test_bcgng_on_an_opening_slot_keeps_bridges_unless_they_are_filtered():
-    """Frame 0 is the whole block; then a slot opens from the top (a finger pressing a slit in).
-    The thesis' BC-GNG keeps the edges across the slot (a_max 2000: they never age out); with the
-    mask edge filter every edge midpoint is on the object and the nodes are all kept."""
+    """Frame 0 is a 60 x 40 px block; then a slot opens from the top (a finger pressing a slit
+    in). The thesis' BC-GNG keeps the edges across the slot (a_max 2000: they never age out);
+    with the mask edge filter every edge midpoint is on the object and no node is removed."""
     import jax
 
     from deformjax import gng
     from deformjax.evaluation.tracking import on_object_fraction
 
-    block = np.zeros_like(U_SHAPE)
-    block[20:110, 20:140] = True
-    masks = [block, U_SHAPE, U_SHAPE, U_SHAPE]
-    cloud = [perception.silhouette_points(m, max_points=600) for m in masks]
+    block = np.zeros((200, 240), bool)
+    block[60:100, 70:130] = True
+    slot = block.copy()
+    slot[60:88, 94:106] = False
+    masks = [block] + [slot] * 4
+    cloud = [perception.silhouette_points(m, max_points=256) for m in masks]
     points, pmask = np.stack([c[0] for c in cloud]), np.stack([c[1] for c in cloud])
-    cfg = gng.Config.thesis("bcgng", qe_max=10.0, capacity=96)
+    # the flow tests' config and shapes (D = 2, N = 256, T = 5): one compilation for both
+    cfg = gng.Config.thesis("bcgng", capacity=32, qe_max=4.0, growth="batch")
     key = jax.random.key(0)
     thesis, _ = gng.track(points, pmask, cfg, key)
     edge_filter = perception.segmentation.MaskEdgeFilter(masks)
     pruned, _ = gng.track(points, pmask, cfg, key, edge_filter=edge_filter)
-    last = [np.asarray(s[-1]) for s in (thesis.positions, thesis.node_mask, thesis.adjacency)]
-    _, thesis_mids = on_object_fraction(U_SHAPE, *last)
-    last = [np.asarray(s[-1]) for s in (pruned.positions, pruned.node_mask, pruned.adjacency)]
-    nodes, mids = on_object_fraction(U_SHAPE, *last)
+    last = [np.asarray(a[-1]) for a in (thesis.positions, thesis.node_mask, thesis.adjacency)]
+    _, thesis_mids = on_object_fraction(slot, *last)
+    last = [np.asarray(a[-1]) for a in (pruned.positions, pruned.node_mask, pruned.adjacency)]
+    _, mids = on_object_fraction(slot, *last)
     assert thesis_mids < 1.0  # the thesis' graph bridges the slot ...
-    assert mids == 1.0  # ... the filtered one never does
-    assert edge_filter.dropped[1] > 0
-    # frame 0 (the whole block) loses nothing, and no node is removed
+    assert mids == 1.0  # ... the filtered one does not
+    assert edge_filter.dropped[1] > 0 and edge_filter.dropped[0] == 0
+    # frame 0 (the whole block) loses nothing; no node is removed; the nodes move as the thesis'
+    # (the carried graph keeps its edges; the same step compiled apart: float32 tolerance, px)
     np.testing.assert_array_equal(pruned.adjacency[0], thesis.adjacency[0])
-    np.testing.assert_array_equal(pruned.node_mask[-1], thesis.node_mask[-1])
+    np.testing.assert_array_equal(pruned.node_mask, thesis.node_mask)
+    np.testing.assert_allclose(pruned.positions, thesis.positions, atol=1e-3)

@@ -191,3 +191,64 @@ def test_reproduce_real_refuses_bad_folders(tmp_path, capsys):
     assert rc == 2 and "no real recording" in capsys.readouterr().err
     rc = cli(["reproduce", "--preset", "quick", str(tmp_path)])
     assert rc == 2 and "--preset real" in capsys.readouterr().err
+
+
+@needs_real
+@pytest.mark.slow
+def test_two_d_dataset_and_rollout_on_a_real_crop(tmp_path):
+    """Two short crops of the approach and first press (every 2nd frame from 0 and from 1, 12
+    frames each) tracked with the pusher from the file; a 2-D dataset from them (one trains, one
+    validates) has contact edges from the pusher once its contact radius (in the tracks' pixels)
+    reaches the block and none while it is farther; a small model's free-running 2-D rollout
+    starts on the observed frame 0 and stays finite."""
+    from deformjax import dynamics
+    from deformjax.io import real
+
+    rec = real.read_real(REAL / "plasticine_centre")
+    x0, y0, x1, y1 = CROP
+    roi = [int(v) for v in P.label_roi(rec)]
+    roi = (roi[0] - x0, roi[1] - y0, roi[2], roi[3])
+    paths = []
+    for start in (0, 1):
+        root = tmp_path / f"from{start}"
+        (root / "frames").mkdir(parents=True)
+        frames = list(range(start, start + 24, 2))
+        for i, t in enumerate(frames):
+            rgb = next(real.iter_frames(rec, start=t, stop=t + 1))[y0:y1, x0:x1]
+            cv2.imwrite(
+                str(root / "frames" / f"frame{i}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+            )
+        np.savetxt(root / "finger.txt", rec.finger_xy_px[frames] - (x0, y0), fmt="%.1f")
+        out = root / "track.npz"
+        rc = _track(
+            root, roi, out, "--pusher-file", str(root / "finger.txt"), "--pusher-radius", "30"
+        )
+        assert rc == 0
+        paths.append(out)
+    ds = dynamics.build_dataset(
+        [str(p) for p in paths], split={"train": [0], "val": [1], "test": []}
+    )
+    assert ds.layout.dim == 2 and ds.layout.num_contact == 1 and ds.layout.units == "px"
+    M = ds.layout.num_object
+    assert ds.layout.contact_radius == pytest.approx(30 + CONTACT_MARGIN_X_QE * 12.0)
+    contact = ((ds.senders == M) & ds.edge_mask).sum(axis=1)  # edges sent by the pusher
+    first = ds.trajectory == 0
+    top = real.label_polygon(rec, 0)[:, 1].min() - y0  # the block's top edge in the crop
+    finger_y = rec.finger_xy_px[0:24:2][:-1, 1] - y0  # at each sample of the first crop
+    far = finger_y + ds.layout.contact_radius < top
+    near = finger_y + 30 > top + 15  # the ball itself 15 px into the block
+    assert far.sum() >= 2 and near.sum() >= 2  # the crop holds both
+    assert contact[first][far].sum() == 0
+    assert contact[first][near].min() > 0
+    cfg = dynamics.ModelConfig.small("in").fitted_to(ds.layout)
+    dynamics.train(ds, cfg, dynamics.TrainConfig(epochs=1), str(tmp_path / "model"))
+    model = dynamics.load_model(str(tmp_path / "model"))
+    traj = load_tracks(paths[0])
+    r = dynamics.rollout(
+        model.model_cfg, model.params, model.normalisation, traj, T=10**6,
+        graph_cfg=model.graph_cfg,
+    )  # fmt: skip
+    assert r.positions.shape[0] == traj.num_frames and r.positions.shape[2] == 2
+    on = traj.node_mask[0, : r.positions.shape[1]]
+    np.testing.assert_array_equal(r.positions[0][on], traj.positions[0, : r.positions.shape[1]][on])
+    assert np.isfinite(r.positions[:, on]).all()

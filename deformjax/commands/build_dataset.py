@@ -1,12 +1,16 @@
 """Turn tracked trajectories (track files from `deformjax track`) into a padded graph dataset.
 
-Each frame of each trajectory becomes one graph (thesis Section 4.1: object nodes plus three
-fingertip contact nodes, Savitzky-Golay velocities, 5 past velocities, contact edges within 2.3 cm)
-labelled with the next frame's object-node velocities. The trajectories are split 80/10/10 by
-trajectory (16/2/2 for 20 files), seeded, and the min-max normalisation is fitted on the training
-split, so at least 3 trajectories are needed, each given once (a copy under another name is found
-by its content). Without track files, `--demo N` builds N analytic squeezed-box trajectories
-instead. An existing OUTPUT is replaced only with `--force`, and never when it is an input.
+Each frame of each trajectory becomes one graph (thesis Section 4.1: object nodes plus the
+contact nodes -- three fingertips, or the pusher of a 2-D track -- Savitzky-Golay velocities, 5 past
+velocities, contact edges within the contact radius: 2.3 cm for metre tracks, the file's own for
+pixel tracks) labelled with the next frame's object-node velocities. 3-D and 2-D track files are
+both accepted, but never mixed: all inputs must share one point dimension, unit ("m" or "px"),
+number of contact nodes and contact radius, else the command names the files that differ. The
+trajectories are split 80/10/10 by trajectory (16/2/2 for 20 files), seeded, and the min-max
+normalisation is fitted on the training split, so at least 3 trajectories are needed, each given
+once (a copy under another name is found by its content). Without track files, `--demo N` builds N
+analytic squeezed-box trajectories instead. An existing OUTPUT is replaced only with `--force`,
+and never when it is an input.
 """
 
 from __future__ import annotations
@@ -48,9 +52,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--contact-radius",
-        type=positive_float("m"),
-        default=0.023,
-        help="contact sphere radius (m)",
+        type=positive_float("in the track files' units"),
+        default=None,
+        help="contact radius in the track files' units (default: the files' own contact_radius, "
+        "else 0.023 for metre tracks)",
     )
     parser.add_argument(
         "--savgol-window", type=int, default=9, help="Savitzky-Golay window (frames, odd)"
@@ -132,7 +137,7 @@ def main(args: argparse.Namespace) -> int:
         check_outputs([args.output], [*inputs, *args.tracks], force=args.force, flag="-o")
         os.makedirs(os.path.dirname(os.path.abspath(args.output)), exist_ok=True)
         cfg = GraphConfig(
-            contact_radius_m=args.contact_radius,
+            contact_radius=args.contact_radius,
             savgol_window=args.savgol_window,
             savgol_order=args.savgol_order,
             history=args.history,
@@ -146,8 +151,11 @@ def main(args: argparse.Namespace) -> int:
         return 1
     save_dataset(args.output, ds)
     sizes = {k: len(v) for k, v in ds.split.items()}
+    lay = ds.layout
     print(
         f"wrote {args.output}: {ds.num_samples} graphs of {ds.nodes.shape[1]} nodes / "
-        f"{ds.senders.shape[1]} edges from {len(ds.trajectories)} trajectories (split {sizes})"
+        f"{ds.senders.shape[1]} edges from {len(ds.trajectories)} trajectories (split {sizes}; "
+        f"{lay.dim}-D in {lay.units}, {lay.num_contact} contact nodes, contact radius "
+        f"{lay.contact_radius:g} {lay.units})"
     )
     return 0

@@ -44,6 +44,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "labelled recording); training takes the other recordings of the same object",
     )
     parser.add_argument(
+        "--model",
+        choices=("relational", "in", "propnet"),
+        default="relational",
+        help="--preset real: the dynamics model trained on the 2-D tracks (relational: "
+        "ModelConfig.relational(); in / propnet: the thesis' models)",
+    )
+    parser.add_argument(
         "--objects",
         nargs="+",
         default=None,
@@ -189,9 +196,9 @@ def main(args: argparse.Namespace) -> int:
         from deformjax.pipeline.real import main as real_main
 
         return real_main(args)
-    if args.folder is not None or args.test_recording is not None:
+    if args.folder is not None or args.test_recording is not None or args.model != "relational":
         print(
-            "deformjax reproduce: FOLDER and --test-recording are for --preset real",
+            "deformjax reproduce: FOLDER, --test-recording and --model are for --preset real",
             file=sys.stderr,
         )
         return 2

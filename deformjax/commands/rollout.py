@@ -5,7 +5,10 @@ positions follow x(t+1) = x(t) + dt v(t+1) from the predicted velocities, finger
 observed poses and contact edges are recomputed from the predicted positions. Reports the position
 RMSE per frame against the observed graphs and the first frame where it exceeds 1 mm, by default on
 the dataset's test trajectories (never seen in training or model selection), as JSON and a PNG
-(an earlier rollout.json in the output folder is replaced only with `--force`).
+(an earlier rollout.json in the output folder is replaced only with `--force`). Errors are in the
+tracks' units: each JSON record has ``units`` ("m" or "px") and its lengths say it in their keys
+(``rmse_mean_m``, ``rmse_m`` for metre tracks; ``rmse_mean_px``, ``rmse_px`` and a 1 px horizon
+for pixel tracks). Tracks in another unit or dimension than the model's training data are refused.
 """
 
 from __future__ import annotations
@@ -69,7 +72,12 @@ def seen_in_training(meta: dict, items, splits=("train", "val")) -> list[str]:
         if any(_same_source(str(name), s) for s in seen_names):
             out.append(name)
         elif seen_digests:
-            graph = traj if isinstance(traj, G.Trajectory) else G.trajectory_from_tracks(traj)
+            cfg = G.GraphConfig.from_dict(meta["graph_cfg"]) if "graph_cfg" in meta else None
+            graph = (
+                traj
+                if isinstance(traj, G.Trajectory)
+                else G.trajectory_from_tracks(traj, cfg or G.GraphConfig())
+            )
             if trajectory_digest(graph) in seen_digests:
                 out.append(name)
     return out
@@ -119,7 +127,14 @@ def main(args: argparse.Namespace) -> int:
                         f"dataset the model was trained on"
                     )
         trained_dt = model.meta.get("dt_s")
+        trained_units = model.meta.get("units", "m")  # runs from before the key: metres
         for name, tr in items:
+            units = tr.units if hasattr(tr, "units") else tr.layout.units
+            if units != trained_units:
+                raise ValueError(
+                    f"{name}: its positions are in {units!r} but the model was trained on tracks "
+                    f"in {trained_units!r}; roll out tracks of the training data's unit"
+                )
             dt = float(tr.dt if hasattr(tr, "dt") else tr.dt_s)
             if trained_dt is not None and abs(dt - float(trained_dt)) > 1e-6 * max(
                 1.0, float(trained_dt)
@@ -146,7 +161,9 @@ def main(args: argparse.Namespace) -> int:
                     T=T,
                     graph_cfg=model.graph_cfg,
                 )
-                results.append({"trajectory": name, **r.summary(), "rmse_m": r.rmse_m.tolist()})
+                results.append(
+                    {"trajectory": name, **r.summary(), f"rmse_{r.units}": r.rmse.tolist()}
+                )
                 if args.video and name == items[0][0]:
                     shown[f"T={T}"] = r
     except UsageError as err:
@@ -164,14 +181,16 @@ def main(args: argparse.Namespace) -> int:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 3.5))
+    u = results[0]["units"]
     for r in results:
         ax.semilogy(
-            np.maximum(r["rmse_m"], 1e-9),
+            np.maximum(r[f"rmse_{u}"], 1e-9),
             label=f"{os.path.basename(str(r['trajectory']))} T={r['period']}",
         )
-    ax.axhline(1e-3, color="k", ls="--", lw=0.8, label="1 mm")
+    threshold = results[0][f"threshold_{u}"]
+    ax.axhline(threshold, color="k", ls="--", lw=0.8, label="1 mm" if u == "m" else f"1 {u}")
     ax.set_xlabel("frame")
-    ax.set_ylabel("position RMSE (m)")
+    ax.set_ylabel(f"position RMSE ({u})")
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(os.path.join(out, "rollout.png"), dpi=110)
@@ -182,10 +201,11 @@ def main(args: argparse.Namespace) -> int:
             if r["diverged_frame"] is not None
             else ""
         )
-        print(
-            f"{r['trajectory']} T={r['period']}: mean RMSE {r['rmse_mean_m'] * 1e3:.3f} mm, "
-            f"1 mm horizon {r['horizon_frames']}{blown}"
-        )
+        if u == "m":
+            err = f"mean RMSE {r['rmse_mean_m'] * 1e3:.3f} mm, 1 mm horizon"
+        else:
+            err = f"mean RMSE {r[f'rmse_mean_{u}']:.3f} {u}, {r[f'threshold_{u}']:g} {u} horizon"
+        print(f"{r['trajectory']} T={r['period']}: {err} {r['horizon_frames']}{blown}")
     if args.video:
         from deformjax.viz.scene import image_size_of
         from deformjax.viz.video import write_rollout_video

@@ -259,14 +259,21 @@ def resolve_motion(args, has_frames: bool) -> str:
     return args.motion
 
 
-def run_gng(gng, points, masks, cfg, seed, predicted=None):
+def run_gng(gng, points, masks, cfg, seed, predicted=None, edge_filter=None):
     """``gng.track`` on host arrays -> numpy states and infos; ``predicted`` is its callback
-    (e.g. a :class:`~deformjax.perception.flow.FlowPredictor` for ``--motion flow``)."""
+    (e.g. a :class:`~deformjax.perception.flow.FlowPredictor` for ``--motion flow``), and
+    ``edge_filter`` its other one (e.g. a
+    :class:`~deformjax.perception.segmentation.MaskEdgeFilter` for ``--bridging-edges drop``)."""
     import jax
     import jax.numpy as jnp
 
     states, infos = gng.track(
-        jnp.asarray(points), jnp.asarray(masks), cfg, jax.random.key(seed), predicted=predicted
+        jnp.asarray(points),
+        jnp.asarray(masks),
+        cfg,
+        jax.random.key(seed),
+        predicted=predicted,
+        edge_filter=edge_filter,
     )
     return jax.tree_util.tree_map(np.asarray, states), jax.tree_util.tree_map(np.asarray, infos)
 

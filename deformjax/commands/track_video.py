@@ -13,7 +13,11 @@ frames.
 Works from any viewpoint (e.g. a side camera); parts of other colors (a finger) are not the object.
 ``--motion flow`` (default for the continual methods; beyond the thesis) moves the nodes with the
 optical flow between frames before each ADAPTATION (:mod:`deformjax.perception.flow`), so they
-follow the material; ``--motion none`` is the thesis' tracking.
+follow the material; ``--motion none`` is the thesis' tracking. ``--bridging-edges drop``
+(default with ``--motion flow``; beyond the thesis) leaves the edges that cross the background
+(around the pressing finger, across a slit) out of each frame's graph
+(:class:`~deformjax.perception.segmentation.MaskEdgeFilter`); ``keep`` (default with
+``--motion none``) is the thesis' graph, whose edges go only by age.
 
 The pusher's track is written beside the graph (the dynamics' contact node, the 2-D analogue of the
 thesis' fingertip markers, Section 4.3.1): found by the colour of its ball
@@ -145,6 +149,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=positive_float("frames per second"),
         default=None,
         help="frame rate (default: the video's, images 30)",
+    )
+    p.add_argument(
+        "--bridging-edges",
+        choices=("drop", "keep"),
+        default=None,
+        help="drop (beyond the thesis): after each frame's ADAPTATION, the edges whose points "
+        "(a quarter, half and three quarters along) leave the object's mask -- across the "
+        "pressing finger or a slit -- are left out of that frame's graph; keep: the thesis' "
+        "edges, removed only by age. Default: drop with --motion flow, keep with --motion none",
     )
     p.add_argument(
         "--on-bad-frame",
@@ -329,7 +342,8 @@ def main(args: argparse.Namespace) -> int:
             ids = plot_frames(T, args.plot_frames)
             # only --frames limits the frames: num_frames is an estimate for some readers
             # (video containers), so limiting by it could drop the last frames; T sizes the bar.
-            if motion == "flow":  # keep every mask: the flow checks nodes against them
+            bridging = args.bridging_edges or ("drop" if motion == "flow" else "keep")
+            if motion == "flow" or bridging == "drop":  # keep every mask: flow and edges use them
                 seg = MaskLog(seg)
             obs = perception.observe_color(
                 _stamped(rec.frames(limit=args.frames), stamps),
@@ -364,14 +378,22 @@ def main(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 1
-    predictor = None
+    predictor = edge_filter = None
     if motion == "flow":  # the frames are read a second time, in order, while tracking
         predictor = FlowPredictor((f.rgb for f in rec.frames(limit=args.frames)), masks=seg)
+    if bridging == "drop":
+        edge_filter = perception.segmentation.MaskEdgeFilter(seg)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", FrameSkippedWarning)  # reported on the first read
             states, infos = run_gng(
-                gng, obs.points, obs.points_mask, cfg, args.seed, predicted=predictor
+                gng,
+                obs.points,
+                obs.points_mask,
+                cfg,
+                args.seed,
+                predicted=predictor,
+                edge_filter=edge_filter,
             )
     except ValueError as err:
         print(f"deformjax track-video: --motion flow: {err}", file=sys.stderr)
@@ -403,6 +425,7 @@ def main(args: argparse.Namespace) -> int:
             "roi": np.asarray(args.roi, np.int32),
             "segmentation": np.array(args.segmentation),
             "motion": np.array(motion),
+            "bridging_edges": np.array(bridging),
             "qe_max": np.float64(qe_max),
             **pusher_extra,
         },

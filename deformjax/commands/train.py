@@ -177,19 +177,20 @@ def _check_paths(args) -> None:
         )
 
 
-def _new_model(args: argparse.Namespace, kind: str, dtype: str, features: int, ModelConfig):
+def _new_model(args: argparse.Namespace, kind: str, dtype: str, layout, ModelConfig):
     """The ModelConfig of a new run: the thesis' sizes (or --small); the relational model's own
-    defaults with --target / --message-steps."""
+    defaults with --target / --message-steps; inputs and outputs sized for the dataset's graphs
+    (``layout``: 2D + HD + 2 features, D-dimensional velocities)."""
     given = {"target": args.target, "propagation_steps": args.message_steps}
     given = {k: v for k, v in given.items() if v is not None}
     if kind != "relational":
         if given:
             raise ValueError("--target and --message-steps are options of --model relational")
         make = ModelConfig.small if args.small else ModelConfig.thesis
-        return make(kind, node_features=features, matmul_dtype=dtype)
+        return make(kind, matmul_dtype=dtype).fitted_to(layout)
     if args.small:
-        return ModelConfig.small(kind, node_features=features, matmul_dtype=dtype, **given)
-    return ModelConfig.relational(node_features=features, matmul_dtype=dtype, **given)
+        return ModelConfig.small(kind, matmul_dtype=dtype, **given).fitted_to(layout)
+    return ModelConfig.relational(matmul_dtype=dtype, **given).fitted_to(layout)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -204,7 +205,7 @@ def main(args: argparse.Namespace) -> int:
         ):  # the run's own sizes; kind/dtype as resolved
             model_cfg = ModelConfig.from_dict({**saved_model, "kind": kind, "matmul_dtype": dtype})
         else:
-            model_cfg = _new_model(args, kind, dtype, ds.graph_cfg.num_features, ModelConfig)
+            model_cfg = _new_model(args, kind, dtype, ds.layout, ModelConfig)
         cfg = TrainConfig(**fields)
         init = load_model(args.init_from, "best") if args.init_from else None
         with warnings.catch_warnings(record=True) as caught:
@@ -229,5 +230,7 @@ def main(args: argparse.Namespace) -> int:
     except (ValueError, FileNotFoundError, FloatingPointError) as err:
         print(f"train: {err}", file=sys.stderr)
         return 1
-    print(json.dumps({"best_epoch": result.best_epoch, "history": result.history}, indent=1))
+    # the *_phys MSEs are in (units/s)^2 of the dataset: m for metre tracks, px for pixel tracks
+    summary = {"best_epoch": result.best_epoch, "units": ds.units, "history": result.history}
+    print(json.dumps(summary, indent=1))
     return 0

@@ -46,6 +46,7 @@ import numpy as np
 from deformjax.dynamics import graph as G
 from deformjax.dynamics.models import ModelConfig, _mlp_layers
 
+
 def edge_inputs(dim: int) -> int:
     """Edge features in D dimensions: displacement D, distance 1, relative velocity D, sender's
     one-hot 2 (9 for D = 3)."""

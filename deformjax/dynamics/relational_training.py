@@ -26,29 +26,26 @@ import math
 import os
 import sys
 import time
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-import orbax.checkpoint as ocp
 
 from deformjax.dynamics import graph as G
 from deformjax.dynamics import models, relational, rollouts
 from deformjax.dynamics import training as TR
+from deformjax.dynamics.checkpoints import (
+    check_resumable,
+    manager,
+    restore_latest,
+    save_checkpoint,
+    write_history,
+)
+from deformjax.dynamics.train_config import adam, step_settings
+from deformjax.dynamics.train_step import TrainState, init_state, plateau_update
 
 VAL_PERIOD_FRAMES = 50  # frames between fresh observations in the validation rollouts
-
-
-class TrainState(NamedTuple):
-    """What a checkpoint holds (the keys ``training.load_model`` restores): parameters, the best
-    epoch's parameters, Adam's state and the plateau's state."""
-
-    params: dict
-    best_params: dict
-    opt_state: optax.OptState
-    plateau: optax.OptState
 
 
 def _stack(dataset, split: str) -> G.Trajectory:
@@ -84,7 +81,7 @@ def _make_chunk(model_cfg, train_cfg):
     """Jitted ``chunk(state, scale, norm, trajs, ii, tt, active, epoch, first_step) -> (state,
     losses [K], phys [K])``: K optimizer steps as one ``lax.scan`` (inactive steps change
     nothing); noise keys from (seed, epoch, step), so a resumed run draws the same noise."""
-    opt = TR.adam(train_cfg)
+    opt = adam(train_cfg)
     noise = float(train_cfg.velocity_noise_mps)
 
     def step(carry, xs):
@@ -145,6 +142,11 @@ def _validation(model_cfg, params, norm, trajs, evaluate) -> tuple[dict, float]:
     return {"mse": float(mse), "mse_phys": float(mse_p)}, float(np.mean(np.asarray(rmse)[:, 1:]))
 
 
+def _length(value: float, units: str) -> str:
+    """A length for the progress line: mm for metre tracks, px for pixel tracks."""
+    return f"{value * 1e3:.3g} mm" if units == "m" else f"{value:.3g} {units}"
+
+
 def _check(train_cfg: TR.TrainConfig, dataset) -> None:
     if train_cfg.multi_step != 1:
         raise ValueError(
@@ -179,7 +181,7 @@ def train(
     num_object = dataset.layout.num_object
     train_trajs, val_trajs = _stack(dataset, "train"), _stack(dataset, "val")
     norm = relational.fit_normalisation(train_trajs, model_cfg.target)
-    state = TrainState(**TR._init_state(model_cfg, train_cfg))
+    state = init_state(model_cfg, train_cfg)
     history, start, best_epoch, best_score = [], 0, 0, (math.inf, math.inf)
 
     existing = os.path.isdir(ckpt_dir) and any(n.isdigit() for n in os.listdir(ckpt_dir))
@@ -189,13 +191,13 @@ def train(
             f"them or choose another output directory"
         )
     restored = (
-        TR._restore_latest(ckpt_dir, train_cfg.keep_checkpoints, state._asdict(), model_cfg)
+        restore_latest(ckpt_dir, train_cfg.keep_checkpoints, state._asdict(), model_cfg)
         if existing
         else None
     )
     if restored is not None:
         start, saved, meta = restored
-        TR._check_resumable(ckpt_dir, meta, train_cfg, dataset)
+        check_resumable(ckpt_dir, meta, train_cfg, dataset)
         state = TrainState(**saved)
         history, best_epoch = list(meta["history"]), meta["best_epoch"]
         best_score = tuple(meta["best_score"])
@@ -227,12 +229,12 @@ def train(
     B = train_cfg.batch_size
     steps = math.ceil(len(ii_all) / B)
     K = min(train_cfg.steps_per_call, steps)
-    chunk = _make_chunk(model_cfg, TR._step_settings(train_cfg))
+    chunk = _make_chunk(model_cfg, step_settings(train_cfg))
     evaluate = jax.jit(
         lambda p, n, tr, ii, tt: _batch_loss(model_cfg, 0.0, p, n, tr, ii, tt, jax.random.key(0))
     )
-    step_cfg = TR._step_settings(train_cfg)
-    mngr = TR._manager(ckpt_dir, train_cfg.keep_checkpoints)
+    step_cfg = step_settings(train_cfg)
+    mngr = manager(ckpt_dir, train_cfg.keep_checkpoints)
     for epoch in range(start + 1, train_cfg.epochs + 1):
         t0 = time.perf_counter()
         order = np.random.default_rng([train_cfg.seed, epoch]).permutation(len(ii_all))
@@ -265,7 +267,7 @@ def train(
                 f"training loss became non-finite in epoch {epoch}; lower the learning rate"
             )
         val, val_rmse = _validation(model_cfg, state.params, norm, val_trajs, evaluate)
-        plateau = TR._plateau_update(step_cfg, state.plateau, np.float32(val["mse"]))
+        plateau = plateau_update(step_cfg, state.plateau, np.float32(val["mse"]))
         state = state._replace(plateau=plateau)
         score = (val_rmse if math.isfinite(val_rmse) else math.inf, val["mse"])
         if score < best_score:
@@ -279,7 +281,7 @@ def train(
             "val_mse_phys": val["mse_phys"],
             "lr_scale": float(scale),
             "next_lr_scale": float(plateau.scale),
-            "val_rollout_rmse_m": val_rmse,
+            f"val_rollout_rmse_{dataset.units}": val_rmse,
             "seconds": round(time.perf_counter() - t0, 2),
         }
         history.append(record)
@@ -291,19 +293,13 @@ def train(
             best_score=list(best_score),
             epoch=epoch,
         )
-        host = jax.tree.map(np.asarray, state._asdict())
-        mngr.save(
-            epoch,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardSave(host), meta=ocp.args.JsonSave(meta)
-            ),
-        )
-        mngr.wait_until_finished()
-        TR._write_history(out_dir, history)
+        save_checkpoint(mngr, epoch, state, meta)
+        write_history(out_dir, history, dataset.units)
         if progress:
             print(
                 f"epoch {epoch}: train MSE {train_mse:.4g}, validation MSE {val['mse']:.4g}, "
-                f"validation rollout RMSE {val_rmse * 1e3:.3g} mm, lr x{float(scale):.3g}",
+                f"validation rollout RMSE {_length(val_rmse, dataset.units)}, "
+                f"lr x{float(scale):.3g}",
                 file=sys.stderr,
             )
         if on_epoch_end is not None:

@@ -170,9 +170,7 @@ def _observe(state: RolloutState, t, traj: G.Trajectory, period):
         is_obj[:, None, None], state.history, G.history_at(traj.velocities, t, layout.history)
     )
     mask = jnp.where(is_obj, state.node_mask, traj.node_mask[t])
-    g = G.assemble_graph(
-        pos, hist, mask, state.senders, state.receivers, state.edge_mask, layout
-    )
+    g = G.assemble_graph(pos, hist, mask, state.senders, state.receivers, state.edge_mask, layout)
     return state._replace(positions=pos, history=hist, node_mask=mask), g
 
 

@@ -21,7 +21,12 @@ and ``track``'s ``edge_filter(t, state)`` callback is asked for that mark after 
 ADAPTATION, e.g. the edges that bridge the background
 (:func:`deformjax.perception.segmentation.edges_on_mask`). The thesis removes an edge only by
 age (Alg. 2 VII, Alg. 3), and BC-GNG's a_max of 2000 lets an edge across a finger or a slit
-stand for the whole sequence; ``None`` (the default) is the thesis' rule.
+stand for the whole sequence; ``None`` (the default) is the thesis' rule. By default the marked
+edges leave the graph ``track`` returns for the frame, while the graph carried to the next frame
+keeps them (``prune_carried=True`` removes them there too): a node the object has left (the
+material under a pressing finger, a surface that moved where the flow could not follow) wins no
+sample, and its edges are then all that moves it -- Eq. 3.6's neighbour term and the flow's
+neighbour fill -- so cutting them from the carried graph strands it for good.
 
 Saturation: ``info.saturated`` is set on every frame whose graph holds all ``capacity`` nodes and
 still has QE > QE_max (and on frame 1 when growth asked for a node it had no slot for); such a
@@ -424,6 +429,7 @@ def track(
     init: GNGState | None = None,
     predicted: Predictor | None = None,
     edge_filter: EdgeFilter | None = None,
+    prune_carried: bool = False,
 ) -> tuple[GNGState, GNGInfo]:
     """Track a sequence ``frames [T, N, D]``, ``masks [T, N]`` as one jitted ``lax.scan``.
 
@@ -443,8 +449,11 @@ def track(
     ``edge_filter`` (beyond the thesis; ``None`` keeps the thesis' edge rules): a host-side
     callback ``edge_filter(t, state) -> [M, M] bool | None`` called with the graph after frame
     t's ADAPTATION (frame 0's GROWING included); the edges it marks False are removed
-    (:func:`drop_edges`) before the frame's state is returned and the next frame starts from it.
-    It also runs the frames as the host loop.
+    (:func:`drop_edges`) from the frame's returned state. The next frame starts from the graph
+    before the removal (the thesis' edges: see the module docstring), or, with
+    ``prune_carried=True``, from the returned one; so without ``prune_carried`` the last
+    returned state, given as another track's ``init``, lacks the removed edges. It also runs the
+    frames as the host loop.
     """
     _check_cfg(cfg)
     frames, masks = _check_points(frames, masks, "frames", "masks", lead=("T",))
@@ -467,7 +476,7 @@ def track(
     if predicted is None and edge_filter is None:
         return _track_jit(frames, masks, key, init, cfg=cfg)
     if predicted is None:
-        return _track_predicted(frames, masks, cfg, key, init, None, edge_filter)
+        return _track_predicted(frames, masks, cfg, key, init, None, edge_filter, prune_carried)
     if not callable(predicted):
         raise TypeError(
             "track's predicted must be a callable predicted(t, state) -> [M, D] positions or None "
@@ -478,7 +487,7 @@ def track(
             "predicted is for the continual variants: method='gng' grows every frame from "
             "scratch, so there are no nodes to move; use method='bcgng' or 'cgng'"
         )
-    return _track_predicted(frames, masks, cfg, key, init, predicted, edge_filter)
+    return _track_predicted(frames, masks, cfg, key, init, predicted, edge_filter, prune_carried)
 
 
 def _filtered(state, t, edge_filter, cfg):
@@ -490,14 +499,15 @@ def _filtered(state, t, edge_filter, cfg):
     return _drop_edges_jit(state, _check_keep(keep, cfg, name=f"edge_filter(t={t}, state)"))
 
 
-def _track_predicted(frames, masks, cfg, key, init, predicted, edge_filter=None):
+def _track_predicted(frames, masks, cfg, key, init, predicted, edge_filter=None, carried=False):
     dim = frames.shape[-1]
     states, infos = [], []
     state, t0 = init, 0
     if init is None:
         state, info = _fit_jit(frames[0], masks[0], jax.random.fold_in(key, 0), cfg=cfg)
-        state = _filtered(state, 0, edge_filter, cfg)
-        states.append(state)
+        shown = _filtered(state, 0, edge_filter, cfg)
+        state = shown if carried else state
+        states.append(shown)
         infos.append(info)
         t0 = 1
     for t in range(t0, frames.shape[0]):
@@ -507,8 +517,9 @@ def _track_predicted(frames, masks, cfg, key, init, predicted, edge_filter=None)
         state, info = _step_jit(
             state, frames[t], masks[t], jax.random.fold_in(key, t), guess, cfg=cfg
         )
-        state = _filtered(state, t, edge_filter, cfg)
-        states.append(state)
+        shown = _filtered(state, t, edge_filter, cfg)
+        state = shown if carried else state
+        states.append(shown)
         infos.append(info)
 
     def stack(*xs):

@@ -22,9 +22,18 @@ How the file is organised:
   no reliable node keeps its place (the thesis' step).
 * :func:`snap_to_mask` -- optionally, a node still off the new frame's mask moves to the nearest
   object pixel (2-D), so the graph keeps no node on the finger or the background.
+* :func:`object_frame` -- with the object's mask, the frame the flow sees: everything off the
+  object flattened to the object's median grey, so a moving finger's texture cannot drag the
+  object's flow along (Farneback's windows otherwise blend it in, consistently forwards and
+  backwards, so the forward-backward check keeps it).
+* :func:`surface_depth` -- the object surface's depth at a sub-pixel point: a plane fitted to
+  the object's depth pixels around it (mask, gate around their median), so neither one pixel's
+  sensor noise nor a depth edge (finger in front, background behind a silhouette) enters the
+  node's 3-D motion.
 * :func:`carry_pixels` (D=2, pixels) and :func:`carry_points` (D=3, camera-frame metres: the
-  node's pixel is carried by the flow and lifted back to 3-D with the depth at the new pixel,
-  the node keeping its offset from the surface) -- one frame's prediction from arrays.
+  node's pixel is carried by the flow and moved by the surface's 3-D displacement between the
+  two pixels, the node keeping its offset from the surface) -- one frame's prediction from
+  arrays.
 * :class:`FlowPredictor` -- the ``predicted(t, state)`` callback of ``gng.track`` over a
   recording's frames (and masks, depths), with the reliable fraction of every frame recorded;
   :class:`MaskLog` keeps a segmenter's masks for it.
@@ -33,7 +42,12 @@ Choices: Farneback at full resolution, because on the real sponge press points i
 through the press and the release come back far closer to where they started than with DIS,
 sparse Lucas-Kanade or Farneback at half resolution (``docs/flow_tracking.md``); its parameters
 are OpenCV's tutorial values (pyramid scale 0.5, 3 levels, 15 px window, 3 iterations, poly_n 5,
-sigma 1.2). Node positions are never rounded: the flow is sampled bilinearly.
+sigma 1.2). Node positions are never rounded: the flow is sampled bilinearly, the depth read
+from a plane at the sub-pixel point. Departures from the plain "flow at the node's pixel, depth
+at the new pixel" of the tracking's specification, both measured on the synthetic world with
+ground-truth material motion (``experiments/flow_attribution.py``, ``docs/flow_tracking.md``):
+the flow is computed on object-only frames, and the depth is read from the fitted surface at
+both ends of the motion rather than from single pixels.
 """
 
 from __future__ import annotations
@@ -313,6 +327,9 @@ def project(xyz: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
     return np.stack([k[0, 0] * xyz[:, 0] / z + k[0, 2], k[1, 1] * xyz[:, 1] / z + k[1, 2]], axis=1)
 
 
+ADAPTATION_KEPT = ("normal", "all")
+"""What of the last ADAPTATION a 3-D prediction starts from (:class:`FlowPredictor`)."""
+
 LIFTS = ("surface", "pixel")
 """How :func:`carry_points` reads the surface's depth at a pixel: ``"surface"`` (default) fits a
 plane to the object's depth around it (:func:`surface_depth`); ``"pixel"`` reads the one nearest
@@ -342,8 +359,10 @@ def surface_depth(
     window_px: int = SURFACE_WINDOW_PX,
     gate_m: float = SURFACE_GATE_M,
     min_pixels: int = SURFACE_MIN_PIXELS,
+    slope: bool = False,
 ) -> np.ndarray:
-    """The object surface's depth (m) at sub-pixel points ``uv [K, 2]`` -> ``[K]`` (NaN: none).
+    """The object surface's depth (m) at sub-pixel points ``uv [K, 2]`` -> ``[K]`` (NaN: none);
+    with ``slope``, ``[K, 3]``: the depth and its slopes ``dz/du, dz/dv`` (m per px).
 
     In the ``window_px`` square around each point, the depth pixels that are valid (non-zero),
     on the object (``mask [H, W]``, when given) and within ``gate_m`` of their median (so a
@@ -382,14 +401,27 @@ def surface_depth(
     atb = np.einsum("kni,kn,kn->ki", basis, wgt, np.where(ok, z, 0.0))
     count = ok.sum(axis=1)
     solvable = (count >= min_pixels) & (np.abs(np.linalg.det(ata)) > 1e-9)
-    out = np.full(uv.shape[0], np.nan)
+    out = np.full((uv.shape[0], 3), np.nan)  # z, dz/du, dz/dv
     if solvable.any():
-        coef = np.linalg.solve(ata[solvable], atb[solvable][..., None])[..., 0]
-        out[solvable] = coef[:, 0]
+        out[solvable] = np.linalg.solve(ata[solvable], atb[solvable][..., None])[..., 0]
     # a window whose pixels lie on one line (a one-pixel-wide sliver) has no plane: its mean
     flat = (count >= min_pixels) & ~solvable
-    out[flat] = np.where(ok[flat], z[flat], 0.0).sum(1) / count[flat]
-    return out
+    out[flat, 0] = np.where(ok[flat], z[flat], 0.0).sum(1) / count[flat]
+    return out if slope else out[:, 0]
+
+
+def surface_normals(uv, plane, intrinsics) -> np.ndarray:
+    """Unit normals ``[K, 3]`` (camera frame) of the surface planes ``plane [K, 3]`` (``z, dz/du,
+    dz/dv`` from :func:`surface_depth` with ``slope=True``) at pixels ``uv [K, 2]``: the cross
+    product of the lifted surface's tangents along u and v. NaN where there is no plane."""
+    k = np.asarray(intrinsics, np.float64)
+    z, bu, bv = plane[:, 0], plane[:, 1], plane[:, 2]
+    xu, yv = (uv[:, 0] - k[0, 2]) / k[0, 0], (uv[:, 1] - k[1, 2]) / k[1, 1]
+    tu = np.stack([z / k[0, 0] + xu * bu, yv * bu, bu], axis=1)
+    tv = np.stack([xu * bv, z / k[1, 1] + yv * bv, bv], axis=1)
+    n = np.cross(tu, tv)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return n / np.linalg.norm(n, axis=1, keepdims=True)
 
 
 def _lift(uv, z, intrinsics):
@@ -540,6 +572,13 @@ class FlowPredictor:
         object's flow; ``False`` computes it on the frames as they are.
       lift: for 3-D graphs, how the depth at a pixel is read (:data:`LIFTS`; default
         ``"surface"``, a plane fitted to the object's depth around the pixel).
+      adaptation_kept: which part of the last frame's ADAPTATION the prediction starts from
+        (:data:`ADAPTATION_KEPT`). ``"all"``: the adapted nodes, as ``track`` returns them.
+        ``"normal"`` (3-D graphs; the default there): the node as this predictor placed it plus
+        the component of ADAPTATION's correction along the surface normal, so ADAPTATION puts
+        the node back onto the cloud and the flow alone says where along the surface it goes
+        (a BC-GNG iteration pulls every node towards the centroid of its Voronoi cell, a slide
+        along the surface that has nothing to do with the material). 2-D graphs keep ``"all"``.
       snap: with masks, a 2-D node still off the new mask after the neighbour fill moves to the
         nearest object pixel (:func:`snap_to_mask`). Off by default: on the real sponge press it
         brings every node onto the object at the deepest press, but the snapped nodes leave
@@ -567,6 +606,7 @@ class FlowPredictor:
         snap: bool = False,
         masked_frames: bool = True,
         lift: str = "surface",
+        adaptation_kept: str = "normal",
         flow: FlowSource | None = None,
     ):
         if method not in FLOW_METHODS:
@@ -593,22 +633,34 @@ class FlowPredictor:
         if lift not in LIFTS:
             raise ValueError(f"FlowPredictor lift must be one of {LIFTS}, got {lift!r}")
         self.lift = lift
+        if adaptation_kept not in ADAPTATION_KEPT:
+            raise ValueError(
+                f"FlowPredictor adaptation_kept must be one of {ADAPTATION_KEPT}, "
+                f"got {adaptation_kept!r}"
+            )
+        self.adaptation_kept = adaptation_kept
         self.flow = flow
         self.reliable_fraction: dict[int, float] = {}
+        self._last: tuple[int, np.ndarray] | None = None  # (t, the positions predicted for t)
 
     def _flows(self, t0, t1, uv):
         if self.flow is not None:
             return self.flow(t0, t1)
         first, second = self.frames(t0), self.frames(t1)
         mask_first, mask_second = self.masks(t0), self.masks(t1)
+        x0, y0, x1, y1 = box_around(uv, np.shape(first)[:2], self.margin_px)
+        crop = (slice(y0, y1), slice(x0, x1))  # flow is needed on the nodes' box only
+        a, b = np.asarray(first)[crop], np.asarray(second)[crop]
         if self.masked_frames and mask_first is not None and mask_second is not None:
-            first = object_frame(first, mask_first, f"frame {t0}")
-            second = object_frame(second, mask_second, f"frame {t1}")
-        box = box_around(uv, np.shape(first)[:2], self.margin_px)
-        forward = optical_flow(first, second, box, self.method, self.scale)
-        backward = None
-        if self.backward_check:
-            backward = optical_flow(second, first, box, self.method, self.scale)
+            a = object_frame(a, np.asarray(mask_first)[crop], f"frame {t0}")
+            b = object_frame(b, np.asarray(mask_second)[crop], f"frame {t1}")
+
+        def flow(p, q):
+            field = optical_flow(p, q, None, self.method, self.scale)
+            return FlowField((x0, y0), field.flow)
+
+        forward = flow(a, b)
+        backward = flow(b, a) if self.backward_check else None
         if mask_first is not None and self.object_window_px > 1:
             forward = object_flow(forward, mask_first, self.object_window_px)
             if backward is not None:
@@ -629,6 +681,10 @@ class FlowPredictor:
             )
         if dim not in (2, 3):
             raise ValueError(f"FlowPredictor carries 2-D (px) or 3-D (m) graphs, got D={dim}")
+        first_mask = self.masks(t - 1)
+        first_mask = None if first_mask is None else np.asarray(first_mask, bool)
+        if dim == 3 and self.adaptation_kept == "normal":
+            positions = self._normal_adaptation(t, positions, node_mask, first_mask)
         uv = positions if dim == 2 else project(positions, self.intrinsics)
         forward, backward = self._flows(t - 1, t, uv[node_mask])
         next_mask = self.masks(t)
@@ -649,8 +705,31 @@ class FlowPredictor:
                 self.intrinsics,
                 self.depth_scale,
                 next_mask,
-                first_mask=None if self.masks(t - 1) is None else np.asarray(self.masks(t - 1)),
+                first_mask=first_mask,
                 lift=self.lift,
             )
         self.reliable_fraction[t] = float(reliable.sum() / max(node_mask.sum(), 1))
+        self._last = (t, np.where(node_mask[:, None], predicted, np.nan))
         return predicted
+
+    def _normal_adaptation(self, t, adapted, node_mask, mask):
+        """The nodes this predictor placed on frame t - 1 plus the normal part of ADAPTATION's
+        correction there; nodes it did not place (new, or a slot reused: a correction beyond
+        ``SURFACE_GATE_M``) and nodes with no surface plane keep their adapted position."""
+        if self._last is None or self._last[0] != t - 1:
+            return adapted
+        placed = self._last[1]
+        correction = adapted - placed
+        ok = node_mask & np.all(np.isfinite(placed), axis=1)
+        with np.errstate(invalid="ignore"):
+            ok &= np.linalg.norm(correction, axis=1) <= SURFACE_GATE_M
+        if not ok.any():
+            return adapted
+        uv = project(placed[ok], self.intrinsics)
+        plane = surface_depth(uv, self.depths(t - 1), self.depth_scale, mask, slope=True)
+        normal = surface_normals(uv, plane, self.intrinsics)
+        along = np.sum(correction[ok] * normal, axis=1, keepdims=True) * normal
+        kept = np.where(np.isfinite(along).all(1, keepdims=True), placed[ok] + along, adapted[ok])
+        out = adapted.copy()
+        out[ok] = kept
+        return out

@@ -43,9 +43,15 @@ from pathlib import Path
 
 import numpy as np
 
-from deformjax.pipeline.stages import Runner, code_hash, write_json_atomic
+from deformjax.pipeline.stages import Runner, StageError, code_hash, write_json_atomic
 
 DEFAULT_TEST = "plasticine_centre"
+OUTLINE_RADIUS_X_QE = 1.5
+"""The graph's outline is that of its silhouette with discs of this x QE_max around the nodes
+(:func:`~deformjax.evaluation.tracking.graph_silhouette`). The nodes of the silhouette's rim sit
+inside it by about a quantisation distance and the outline between them is scalloped inward, so
+discs of QE_max leave it short; 1.5 was chosen on frame 0 of the training presses, against
+1.0 and 2.0 (``docs/real_recordings.md``)."""
 KNOWN_ROIS = {"sponge_shortside": (540, 300, 140, 260)}
 """Full-resolution ROIs (x, y, w, h) of recordings without labels, chosen by eye (a rectangle
 inside the object on frame 0); labelled recordings take the central half of the frame-0 label
@@ -58,13 +64,15 @@ class RealPreset:
 
     step: every step-th video frame is tracked. scale: frames resized by this for tracking.
     max_points: silhouette points per frame. test_recording: the held-out press (None: default).
-    epochs: training epochs of the relational model. seed: GNG and training seed.
+    model: ``"relational"`` (``ModelConfig.relational()``), or the thesis' ``"in"`` / ``"propnet"``.
+    epochs: training epochs. seed: GNG and training seed.
     """
 
     step: int = 2
     scale: float = 0.5
     max_points: int = 1024
     test_recording: str | None = None
+    model: str = "relational"
     epochs: int = 20
     seed: int = 0
 
@@ -286,7 +294,7 @@ def score_recording(rec, preset: RealPreset, tracks, flow_carried, predicted=Non
     to_full = 1.0 / preset.scale
     pos = np.asarray(tracks.positions, np.float64) * to_full
     nm, adj = np.asarray(tracks.node_mask), np.asarray(tracks.adjacency)
-    radius = float(tracks.extra["qe_max"]) * to_full
+    radius = OUTLINE_RADIUS_X_QE * float(tracks.extra["qe_max"]) * to_full
     polys = [label_polygon(rec, int(t)) for t in ids]
     labels = rec.labels_px[ids]
     centre = rec.labels_px[0].mean(axis=0)
@@ -389,7 +397,12 @@ def predict(runner: Runner, preset, held, train_recs, tracks_by_name: dict, prog
         ds = dynamics.build_dataset(parts, graph_cfg, split=split, names=names)
     except ValueError as err:
         return None, f"the dynamics does not take these 2-D track files yet ({err})"
-    model_cfg = dynamics.ModelConfig.relational()
+    base = (
+        dynamics.ModelConfig.relational()
+        if preset.model == "relational"
+        else dynamics.ModelConfig.thesis(preset.model)
+    )
+    model_cfg = base.fitted_to(ds.layout)  # D = 2 in and out
     train_cfg = dynamics.TrainConfig(epochs=preset.epochs, seed=preset.seed)
     paths = [tracks_by_name[r.name][0] for r in [*train_recs, held]]
     settings = {
@@ -418,7 +431,7 @@ def predict(runner: Runner, preset, held, train_recs, tracks_by_name: dict, prog
 
     unit = runner.run("train_rollout", settings, build, resumable=True)
     pred = np.load(unit.file("predicted.npy"))
-    return pred[..., :2], "relational model, free-running from frame 0"
+    return pred[..., :2], f"{preset.model} model, free-running from frame 0"
 
 
 def runner_key(path) -> str:
@@ -467,7 +480,11 @@ def reproduce_real(
     train = [r for r in train if r.name in tracks_by_name]
     predicted, note = None, "no training recording"
     if train:
-        predicted, note = predict(runner, preset, held, train, tracks_by_name, progress)
+        try:
+            predicted, note = predict(runner, preset, held, train, tracks_by_name, progress)
+        except StageError as err:  # the rest of the report still stands; the error is in it
+            predicted, note = None, f"training or rollout failed: {err}"
+            print(f"[real] {note}")
     t_dyn = time.perf_counter() - t0 - t_track
     scores = {}
     for rec in recs:
@@ -475,6 +492,8 @@ def reproduce_real(
             continue
         flow = np.load(_flow_stage(runner, rec).file("carried.npy"))
         pred = predicted if rec.name == held.name else None
+        if progress:
+            print(f"[real] {rec.name}: scores")
         scores[rec.name] = score_recording(rec, preset, tracks_by_name[rec.name][1], flow, pred)
     metrics = {
         "preset": "real",
@@ -482,7 +501,7 @@ def reproduce_real(
         "settings": preset.to_dict(),
         "test_recording": held.name,
         "train_recordings": [r.name for r in train],
-        "prediction": note if predicted is None else "relational",
+        "prediction": None if predicted is None else preset.model,
         "prediction_note": note,
         "skipped": skipped,
         "scores": scores,
@@ -507,7 +526,7 @@ def load_metrics(out) -> dict:
 # ------------------------------------------------------------------------ figures and report
 
 SERIES_STYLE = {
-    "predicted": ("predicted (relational, free-running)", "tab:red"),
+    "predicted": ("predicted (free-running)", "tab:red"),
     "tracked": ("tracked (flow-guided BC-GNG)", "tab:blue"),
     "nothing_moves": ('"nothing moves" (frame 0 graph)', "tab:gray"),
     "flow_floor": ("flow floor (labels carried by Farneback)", "tab:green"),
@@ -534,7 +553,7 @@ def write_figures(folder, rec, preset: RealPreset, tracks, scores: dict, predict
     to_full = 1.0 / preset.scale
     pos = np.asarray(tracks.positions, np.float64) * to_full
     nm, adj = np.asarray(tracks.node_mask), np.asarray(tracks.adjacency)
-    radius = float(tracks.extra["qe_max"]) * to_full
+    radius = OUTLINE_RADIUS_X_QE * float(tracks.extra["qe_max"]) * to_full
     rows = [("tracked", pos, nm, adj)]
     if predicted is not None:
         pred = np.asarray(predicted, np.float64) * to_full
@@ -698,6 +717,7 @@ def main(args) -> int:
         return 2
     preset = RealPreset(
         test_recording=args.test_recording,
+        model=args.model,
         **({"epochs": args.epochs} if args.epochs else {}),
     )
     out = args.out or "runs/real"

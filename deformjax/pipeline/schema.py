@@ -146,32 +146,27 @@ def pick(schema: type, source: Mapping[str, Any]) -> dict[str, Any]:
 
 @dataclasses.dataclass(frozen=True)
 class FigureSpec:
-    """One figure of the report: the experiment that draws it, its report section and caption."""
+    """One figure of the report: its report section and caption."""
 
-    experiment: str
     section: str
     caption: str
 
 
 FIGURES: dict[str, FigureSpec] = {
-    "fig3_10_gng_sequence": FigureSpec("sequences", "graphs", "Fig. 3.10: GNG"),
-    "fig3_11_cgng_sequence": FigureSpec("sequences", "graphs", "Fig. 3.11: C-GNG"),
-    "fig3_12_bcgng_sequence": FigureSpec("sequences", "graphs", "Fig. 3.12: BC-GNG"),
-    "fig4_6_augmented_graph": FigureSpec(
-        "sequences", "graphs", "Fig. 4.6: graph with contact nodes"
-    ),
-    "fig3_13_runtime_sequence": FigureSpec("runtime", "runtime", "Fig. 3.13"),
-    "fig3_14_runtime_mean": FigureSpec("runtime", "runtime", "Fig. 3.14"),
-    "fig3_15_displacement": FigureSpec("displacement", "smoothing", "Fig. 3.15"),
-    "fig3_16_gng_nodes": FigureSpec("correspondence", "correspondence", "Fig. 3.16: GNG"),
-    "fig3_17_cgng_nodes": FigureSpec("correspondence", "correspondence", "Fig. 3.17: C-GNG"),
-    "fig3_18_bcgng_nodes": FigureSpec("correspondence", "correspondence", "Fig. 3.18: BC-GNG"),
-    "correspondence": FigureSpec(
-        "correspondence", "correspondence", "correspondence error per frame"
-    ),
-    "fig4_7_training": FigureSpec("training", "training", "Fig. 4.7"),
-    "fig4_8_in_vs_propnet": FigureSpec("training", "training", "Fig. 4.8"),
-    "fig4_9_rollout_rmse": FigureSpec("rollout", "rollout", "Fig. 4.9"),
+    "fig3_10_gng_sequence": FigureSpec("graphs", "Fig. 3.10: GNG"),
+    "fig3_11_cgng_sequence": FigureSpec("graphs", "Fig. 3.11: C-GNG"),
+    "fig3_12_bcgng_sequence": FigureSpec("graphs", "Fig. 3.12: BC-GNG"),
+    "fig4_6_augmented_graph": FigureSpec("graphs", "Fig. 4.6: graph with contact nodes"),
+    "fig3_13_runtime_sequence": FigureSpec("runtime", "Fig. 3.13"),
+    "fig3_14_runtime_mean": FigureSpec("runtime", "Fig. 3.14"),
+    "fig3_15_displacement": FigureSpec("smoothing", "Fig. 3.15"),
+    "fig3_16_gng_nodes": FigureSpec("correspondence", "Fig. 3.16: GNG"),
+    "fig3_17_cgng_nodes": FigureSpec("correspondence", "Fig. 3.17: C-GNG"),
+    "fig3_18_bcgng_nodes": FigureSpec("correspondence", "Fig. 3.18: BC-GNG"),
+    "correspondence": FigureSpec("correspondence", "correspondence error per frame"),
+    "fig4_7_training": FigureSpec("training", "Fig. 4.7"),
+    "fig4_8_in_vs_propnet": FigureSpec("training", "Fig. 4.8"),
+    "fig4_9_rollout_rmse": FigureSpec("rollout", "Fig. 4.9"),
 }
 """Every figure ``reproduce`` draws, in report order."""
 
@@ -193,12 +188,13 @@ class ExperimentResult:
 
 
 def merge(into: dict[str, Any], part: Mapping[str, Any]) -> dict[str, Any]:
-    """Merge ``part`` into ``into`` (nested dicts merged key by key; anything else replaced)."""
+    """Merge ``part`` into ``into`` (nested dicts merged key by key and copied, so ``part`` is
+    never changed by a later merge; anything else replaced)."""
     for k, v in part.items():
-        if isinstance(v, Mapping) and isinstance(into.get(k), dict):
-            merge(into[k], v)
+        if isinstance(v, Mapping):
+            merge(into[k] if isinstance(into.get(k), dict) else into.setdefault(k, {}), v)
         else:
-            into[k] = dict(v) if isinstance(v, Mapping) else v
+            into[k] = v
     return into
 
 

@@ -1,0 +1,162 @@
+"""Checkpoints of a training run (orbax ``CheckpointManager``) and its history files.
+
+A checkpoint per epoch under ``<out>/checkpoints/<epoch>/`` holds the :class:`~deformjax.dynamics.
+train_step.TrainState` (as a dict of its four fields) and, as JSON, the resolved configurations,
+normalisation, history and selection state. Unreadable checkpoints are moved aside and the
+previous one is used; checkpoints of another model configuration, other training settings or
+another split are refused with a message saying what differs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import warnings
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+from deformjax.dynamics import models
+from deformjax.dynamics.data import Dataset
+from deformjax.dynamics.train_config import TrainConfig
+
+
+class _ModelMismatch(ValueError):
+    """Checkpoints of another model configuration (not corrupt: never moved aside)."""
+
+
+def manager(ckpt_dir: str, keep: int) -> ocp.CheckpointManager:
+    return ocp.CheckpointManager(
+        os.path.abspath(ckpt_dir),
+        options=ocp.CheckpointManagerOptions(
+            max_to_keep=keep, create=True, enable_async_checkpointing=False
+        ),
+        item_names=("state", "meta"),
+    )
+
+
+def restore_latest(
+    ckpt_dir: str, keep: int, template, model_cfg: models.ModelConfig | None = None
+) -> tuple[int, dict, dict] | None:
+    """Newest readable checkpoint (epoch, state, meta); unreadable ones are moved to
+    ``<out>/corrupt_checkpoints`` with a warning naming them, and the previous one is used.
+
+    With ``model_cfg`` the checkpoint's own config (its JSON meta, read first) must match it, else
+    ``ValueError``: a template of another model would fail to restore and wrongly mark good
+    checkpoints as corrupt."""
+    mngr = manager(ckpt_dir, keep)
+    for step in sorted(mngr.all_steps(), reverse=True):
+        try:
+            meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+            stored = models.ModelConfig.from_dict(meta["model_cfg"])
+            if model_cfg is not None and stored != model_cfg:
+                mngr.close()
+                raise _ModelMismatch(
+                    f"the checkpoints in {ckpt_dir} are of model {meta['model_cfg']}, not "
+                    f"{model_cfg.to_dict()}; use the same model settings or another output "
+                    f"directory"
+                )
+            r = mngr.restore(
+                step,
+                args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(template), meta=ocp.args.JsonRestore()
+                ),
+            )
+            jax.tree.map(lambda a: np.asarray(a).sum(), r["state"])  # force a full read
+            mngr.close()
+            return step, r["state"], r["meta"]
+        except _ModelMismatch:
+            raise
+        except Exception as err:  # orbax raises many kinds for a damaged directory
+            bad = os.path.join(ckpt_dir, str(step))
+            aside = os.path.join(
+                os.path.dirname(os.path.abspath(ckpt_dir)), "corrupt_checkpoints", str(step)
+            )
+            warnings.warn(
+                f"checkpoint of epoch {step} at {bad} is unreadable ({type(err).__name__}: "
+                f"{str(err)[:200]}); moved it to {aside} and falling back to the previous "
+                "checkpoint",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            os.makedirs(os.path.dirname(aside), exist_ok=True)
+            if os.path.exists(aside):
+                shutil.rmtree(aside)
+            shutil.move(bad, aside)
+            mngr.close()
+            mngr = manager(ckpt_dir, keep)
+    mngr.close()
+    return None
+
+
+def save_checkpoint(mngr: ocp.CheckpointManager, epoch: int, state, meta: dict) -> None:
+    """Write epoch ``epoch``'s state (a :class:`TrainState`) and meta, synchronously."""
+    host = jax.tree.map(np.asarray, state._asdict())
+    mngr.save(
+        epoch,
+        args=ocp.args.Composite(state=ocp.args.StandardSave(host), meta=ocp.args.JsonSave(meta)),
+    )
+    mngr.wait_until_finished()
+
+
+# Settings a resumed run may change: they do not change what is computed (or, epochs, how long).
+RESUME_MAY_CHANGE = (
+    "epochs",
+    "steps_per_call",
+    "eval_batch_size",
+    "data_parallel",
+    "keep_checkpoints",
+)
+
+
+def check_resumable(ckpt_dir: str, meta: dict, train_cfg: TrainConfig, dataset: Dataset) -> None:
+    """Refuse to resume checkpoints written with other training settings or on another dataset
+    split.
+
+    Resuming continues the optimizer state and the epoch count; with another learning rate,
+    normalisation, selection rule, ... the run would be neither the old one nor a new one (and its
+    best epoch would compare scores of different kinds)."""
+    old = TrainConfig.from_dict(meta["train_cfg"]).to_dict()
+    new = train_cfg.to_dict()
+    changed = [
+        f"{k}: {old[k]!r} -> {new[k]!r}"
+        for k in new
+        if k not in RESUME_MAY_CHANGE and old.get(k) != new[k]
+    ]
+    if changed:
+        raise ValueError(
+            f"the checkpoints in {ckpt_dir} were trained with other settings "
+            f"({'; '.join(changed)}); "
+            "resume with the run's own settings (config.json) or train into another output "
+            "directory"
+        )
+    as_ints = lambda split: {k: [int(i) for i in v] for k, v in split.items()}
+    if meta.get("split") is not None and as_ints(meta["split"]) != as_ints(dataset.split):
+        raise ValueError(
+            f"the checkpoints in {ckpt_dir} were trained on another split of the trajectories "
+            f"({meta['split']}, now {dataset.split}); resume on the run's own dataset"
+        )
+
+
+def write_history(out_dir: str, history: list[dict], units: str = "m") -> None:
+    with open(os.path.join(out_dir, "history.json"), "w") as f:
+        json.dump(history, f, indent=1)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    ep = [h["epoch"] for h in history]
+    for ax, suffix, unit in ((axes[0], "", "normalised"), (axes[1], "_phys", f"{units}$^2$/s$^2$")):
+        ax.semilogy(ep, [h["train_mse" + suffix] for h in history], "o-", label="train")
+        ax.semilogy(ep, [h["val_mse" + suffix] for h in history], "s-", label="validation")
+        ax.set_xlabel("epoch")
+        ax.set_ylabel(f"velocity MSE ({unit})")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "history.png"), dpi=110)
+    plt.close(fig)
