@@ -58,6 +58,7 @@ VARIANTS = {
     "farneback": dict(),
     "farneback_forward": dict(backward_check=False),
     "farneback_half": dict(scale=0.5),
+    "farneback_half_forward": dict(scale=0.5, backward_check=False),
     "dis": dict(method="dis"),
     "dis_forward": dict(method="dis", backward_check=False),
 }

@@ -8,8 +8,14 @@ the label polygon in yellow, the tracked graph's outline in blue, the predicted 
 ``RUN/figures/contour_error.png`` (contour distance and silhouette IoU against frame, with
 "nothing moves" and the flow-carried labels beside them). Prints the held-out press's summary.
 
+``--outline-sweep`` prints instead, for every labelled recording, the contour distance (px) on
+frame 0 between the tracked graph's outline and the labels for discs of 1.0, 1.5 and 2.0 x QE_max
+around the nodes: how ``deformjax.pipeline.real.OUTLINE_RADIUS_X_QE`` was chosen (on the
+training presses' frame 0).
+
     python experiments/fig_real_prediction.py                         # ../shared/real, runs/real
     python experiments/fig_real_prediction.py --test-recording plasticine_longside --run runs/real_l
+    python experiments/fig_real_prediction.py --outline-sweep
 """
 
 from __future__ import annotations
@@ -17,7 +23,37 @@ from __future__ import annotations
 import argparse
 import json
 
+from deformjax.pipeline import real as P
 from deformjax.pipeline.real import RealPreset, default_folder, reproduce_real
+
+
+def outline_sweep(folder, run: str, factors=(1.0, 1.5, 2.0)) -> dict:
+    """Frame-0 contour distance (full-resolution px) of each labelled recording's tracked graph
+    for discs of ``factors`` x QE_max (tracks from the preset's cached stages)."""
+    from deformjax.evaluation import real as E
+    from deformjax.io.real import label_polygon
+    from deformjax.pipeline.stages import Runner
+    from deformjax.tracks import load_tracks
+
+    preset = RealPreset()
+    runner = Runner(f"{run}/stages")
+    out = {}
+    for rec in P.find_recordings(folder):
+        if rec.labels_px is None:
+            continue
+        frames = P._frames_stage(runner, rec, preset)
+        tracks = load_tracks(P._track_stage(runner, rec, preset, frames, False).file("track.npz"))
+        pos = tracks.positions[0] / preset.scale
+        qe = float(tracks.extra["qe_max"]) / preset.scale
+        poly = label_polygon(rec, 0)
+        out[rec.name] = {
+            f"{f:g}": E.contour_distance(
+                E.graph_outline(pos, tracks.node_mask[0], tracks.adjacency[0], rec.shape, f * qe),
+                poly,
+            )
+            for f in factors
+        }
+    return out
 
 
 def main(argv=None) -> int:
@@ -26,8 +62,13 @@ def main(argv=None) -> int:
     p.add_argument("--run", default="runs/real", help="the preset's output folder")
     p.add_argument("--test-recording", default=None, help="the held-out press")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--outline-sweep", action="store_true", help="see the module docstring")
     args = p.parse_args(argv)
     folder = args.folder or default_folder()
+    if args.outline_sweep:
+        sweep = outline_sweep(folder, args.run)
+        print(json.dumps({"experiment": "outline_sweep", "contour_px_frame0": sweep}, indent=2))
+        return 0
     metrics = reproduce_real(
         folder,
         args.run,

@@ -16,9 +16,11 @@ the same frames and scored by the same drift from the material
   lifted with the sensor's / the noise-free depth.
 * ``flow_image_plane`` -- OpenCV flow, the node keeps its depth (motion in the image plane only).
 * ``flow_no_adaptation`` -- the flow prediction chained alone, no ADAPTATION.
-* every ``lift`` of :data:`deformjax.perception.flow.LIFTS` with OpenCV flow and sensor depth
-  (``flow_lift_<name>``), and ``flow_unmasked_frames`` (the flow on the frames as they are, the
-  finger's texture included).
+* one departure of ``FlowPredictor`` undone at a time: ``flow_pixel_lift`` (the depth of the
+  one nearest pixel at each end instead of the fitted surface), ``flow_unmasked_frames`` (the
+  flow on the frames as they are, the finger's texture included), ``flow_all_adaptation_kept``
+  (the adapted nodes carried on, all of ADAPTATION's correction kept) and ``flow_plain`` (all
+  three at once: the plain "flow at the node's pixel, depth at the new pixel" prediction).
 
 For each flow run it also reports the drift of the predicted positions (before that frame's
 ADAPTATION) beside the drift after it, so what ADAPTATION adds or removes shows per frame; and a
@@ -32,7 +34,6 @@ drifts by the neighbourhood's own slide).
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 import sys
 import time
@@ -157,7 +158,6 @@ def predictors(obs) -> dict:
     common = dict(masks=list(obs["masks"]), intrinsics=obs["intrinsics"])
     common["depth_scale"] = obs["depth_scale"]
     rgb, depth, true_depth = list(obs["rgb"]), list(obs["depth"]), list(obs["true_depth"])
-    lift_default = inspect.signature(F.FlowPredictor).parameters.get("lift")
     out = {
         "oracle_3d": lambda: oracle_3d(obs["particles"]),
         "flow": lambda: F.FlowPredictor(rgb, depths=depth, **common),
@@ -167,15 +167,19 @@ def predictors(obs) -> dict:
             flow=oracle_flow(obs), depths=true_depth, **common
         ),
         "flow_image_plane": lambda: ImagePlane(rgb, depths=depth, **common),
+        "flow_pixel_lift": lambda: F.FlowPredictor(rgb, depths=depth, lift="pixel", **common),
         "flow_unmasked_frames": lambda: F.FlowPredictor(
             rgb, depths=depth, masked_frames=False, **common
         ),
+        "flow_all_adaptation_kept": lambda: F.FlowPredictor(
+            rgb, depths=depth, adaptation_kept="all", **common
+        ),
+        # every departure undone: the flow on the frames as they are, single-pixel depth, the
+        # adapted nodes carried on (the plain specification)
+        "flow_plain": lambda: F.FlowPredictor(
+            rgb, depths=depth, masked_frames=False, lift="pixel", adaptation_kept="all", **common
+        ),
     }
-    if lift_default is not None:
-        for name in F.LIFTS:
-            out[f"flow_lift_{name}"] = lambda name=name: F.FlowPredictor(
-                rgb, depths=depth, lift=name, **common
-            )
     return out
 
 

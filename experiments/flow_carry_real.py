@@ -35,6 +35,7 @@ VARIANTS = {
     "unmasked_frames": dict(masked_frames=False),
     "forward_only": dict(backward_check=False),
     "half_resolution": dict(scale=0.5),
+    "half_resolution_forward_only": dict(scale=0.5, backward_check=False),
     "dis": dict(method="dis"),
     "dis_forward_only": dict(method="dis", backward_check=False),
 }

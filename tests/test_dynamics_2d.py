@@ -8,6 +8,7 @@ model trained a few epochs and rolled out. Mixing units, dimensions or contact c
 
 import dataclasses
 
+import jax
 import numpy as np
 import pytest
 
@@ -192,3 +193,19 @@ def test_build_dataset_command_names_the_files_that_differ(files, tmp_path, caps
     err = capsys.readouterr().err
     assert code == 1 and "units" in err and "metre.npz" in err and "press_0.npz" in err
     assert not out.exists()
+
+
+def test_relational_model_rolls_out_in_2d(dataset):
+    # edges carry a 2-D displacement and relative velocity: 2 + 1 + 2 + 2 = 7 inputs
+    from deformjax.dynamics import models, relational
+
+    sizes = dict(node_encoder=(16, 16), relation_encoder=(16, 16), effect=16, decoder_hidden=(16,))
+    cfg = dynamics.ModelConfig.small("relational", **sizes).fitted_to(dataset.layout)
+    params = models.init_params(cfg, jax.random.key(0))
+    assert params["edge_encoder_0"]["kernel"].shape == (relational.edge_inputs(2), 16) == (7, 16)
+    fd = relational.with_finite_differences(dynamics.graph.stack_trajectories(dataset.trajectories))
+    norm = relational.fit_normalisation(fd, "velocity")
+    test = dataset.trajectories[2]
+    short = test.replace(**{k: v[:6] for k, v in test.arrays().items() if k != "dt_s"})
+    r = dynamics.rollout(cfg, params, norm, short, T=800, graph_cfg=dataset.graph_cfg)
+    assert r.positions.shape == (6, CAP, 2) and np.isfinite(r.rmse).all()

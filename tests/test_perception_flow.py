@@ -337,3 +337,41 @@ def test_flow_guided_tracking_follows_the_material_with_an_oracle_flow():
     assert oracle.reliable_fraction == {t: 1.0 for t in range(1, frames.shape[0])}
     assert drift(np.asarray(states.positions[-1])) < 0.1 * frozen
     assert drift(np.asarray(states.positions[-1])) < 0.5 * drift(np.asarray(thesis.positions[-1]))
+
+
+def test_only_the_normal_part_of_adaptation_is_carried_on_in_3d():
+    """A static plane facing the camera, zero flow: what the next prediction starts from is the
+    node as the predictor placed it plus ADAPTATION's correction along the surface normal (the
+    camera axis here); the slide along the plane is dropped, a correction beyond the gate (a
+    reused slot, a new node) is kept whole, and ``adaptation_kept="all"`` keeps everything."""
+    k = np.array([[500.0, 0, 100], [0, 500.0, 80], [0, 0, 1]])
+    shape = (160, 200)
+    depths = [np.full(shape, 5000, np.uint16)] * 3  # 0.5 m in 0.1 mm units
+    still = grid_field(lambda x, y: (0.0 * x, 0.0 * y), shape)
+    cfg = gng.Config.thesis("bcgng", capacity=4)
+    uv = np.array([[80.0, 60.0], [120.0, 90.0], [100.0, 100.0]])
+    xyz = np.column_stack([(uv - [100, 80]) * 0.5 / 500, np.full(3, 0.5)])
+    state = gng.empty_state(4, 3, cfg)
+    state = state._replace(
+        positions=state.positions.at[:3].set(xyz), node_mask=state.node_mask.at[:3].set(True)
+    )
+    correction = np.array([[0.002, 0.0, 0.001], [0.0, -0.003, -0.0005], [0.02, 0.0, 0.0]])
+    got = {}
+    for kept in F.ADAPTATION_KEPT:
+        pred = F.FlowPredictor(
+            flow=lambda t0, t1: (still, None),
+            depths=depths,
+            intrinsics=k,
+            depth_scale=1e-4,
+            adaptation_kept=kept,
+        )
+        placed = pred(1, state)
+        np.testing.assert_allclose(placed[:3], xyz, atol=1e-6)  # nothing moves
+        adapted = state._replace(positions=state.positions.at[:3].add(correction))
+        got[kept] = pred(2, adapted)[:3]
+    normal_only = xyz + correction * [0.0, 0.0, 1.0]
+    normal_only[2] = xyz[2] + correction[2]  # beyond the gate: kept whole
+    np.testing.assert_allclose(got["normal"], normal_only, atol=1e-6)  # float32 positions
+    np.testing.assert_allclose(got["all"], xyz + correction, atol=1e-6)
+    with pytest.raises(ValueError, match="adaptation_kept"):
+        F.FlowPredictor(flow=lambda t0, t1: (still, None), adaptation_kept="tangential")

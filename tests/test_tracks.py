@@ -63,3 +63,32 @@ def test_corrupt_and_missing_files_are_named(tmp_path):
         load_tracks(bad)
     with pytest.raises(FileNotFoundError, match="nope.npz"):
         load_tracks(tmp_path / "nope.npz")
+
+
+def test_old_3d_file_reads_as_metres_with_three_fingertips(tmp_path):
+    t = _tracks()
+    save_tracks(tmp_path / "a.npz", t)
+    with np.load(tmp_path / "a.npz") as f:  # a file written before units existed
+        old = {k: f[k] for k in f.files if k not in ("units", "contact_radius")}
+    np.savez(tmp_path / "old.npz", **old)
+    u = load_tracks(tmp_path / "old.npz")
+    assert (u.units, u.dim, u.num_contact, u.contact_radius) == ("m", 3, 3, None)
+
+
+def test_units_and_radius_round_trip_and_are_checked(tmp_path):
+    t = _tracks()
+    t.contact_radius = 0.02
+    save_tracks(tmp_path / "a.npz", t)
+    u = load_tracks(tmp_path / "a.npz")
+    assert (u.units, u.contact_radius) == ("m", 0.02)
+    with pytest.raises(ValueError, match="units must be one of"):
+        Tracks(**{**_fields(t), "units": "mm"})
+    with pytest.raises(ValueError, match="contact_radius must be a positive"):
+        Tracks(**{**_fields(t), "contact_radius": -1.0})
+    with pytest.raises(ValueError, match=r"fingertips must have shape \(T, C, 7\)"):
+        Tracks(**{**_fields(t), "fingertips": t.fingertips[..., :2]})  # 2-D points, 3-D nodes
+
+
+def _fields(t):
+    names = ("positions", "node_mask", "adjacency", "qe", "iterations", "fingertips")
+    return {k: getattr(t, k) for k in (*names, "fingertip_valid", "dt", "method")}

@@ -51,7 +51,7 @@ VAL_PERIOD_FRAMES = 50  # frames between fresh observations in the validation ro
 def _stack(dataset, split: str) -> G.Trajectory:
     """The split's trajectories with finite-difference velocities, stacked [B, T, N, ...]."""
     trajs = [dataset.trajectories[i] for i in dataset.split[split]]
-    shapes = {tuple(a.shape for a in tr) for tr in trajs}
+    shapes = {tuple(a.shape for a in tr.arrays().values()) for tr in trajs}
     if len(shapes) != 1:
         raise ValueError(
             f"the relational model trains on trajectories of one shape; the {split} split has "

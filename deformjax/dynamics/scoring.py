@@ -7,7 +7,8 @@ how still a model keeps a resting object. Here every frame of a rollout is put i
 observed) on the same frames:
 
 * ``contact``: a fingertip is in contact (a contact edge of Section 4.1 is active: an object node
-  inside its 2.3 cm sphere) or moving (its Savitzky-Golay speed above ``MOVING_MPS``);
+  inside its contact radius, 2.3 cm on the thesis' hand) or moving (its Savitzky-Golay speed
+  above ``MOVING_MPS``, in m/s: the phases are defined for metre tracks);
 * ``rest``: every other frame.
 
 Per phase: ``rmse_m`` (mean over the phase's frames of the per-frame RMSE), ``rmse_v0_m``,

@@ -336,7 +336,8 @@ def _train_epoch(chunk_fn, state: TrainState, norm, dataset, samples, epoch, cfg
     """One epoch of optimizer steps over ``samples`` in a seeded order, in chunks of
     ``steps_per_call`` (the last one padded with inactive steps). Returns the state and the
     per-step normalised and physical MSEs."""
-    B, k, groups, per_group = cfg.batch_size, cfg.multi_step, shard
+    B, k = cfg.batch_size, cfg.multi_step
+    groups, per_group = shard
     steps_per_epoch = math.ceil(len(samples) / B)
     order = samples[np.random.default_rng([cfg.seed, epoch]).permutation(len(samples))]
     padded = np.full(steps_per_epoch * B, -1, np.int64)

@@ -282,6 +282,15 @@ def contact_nodes(tracks) -> tuple[np.ndarray, np.ndarray, float]:
     )
 
 
+def pusher_px(rec, tracks, preset: RealPreset, ids) -> np.ndarray | None:
+    """``[len(ids), 2]`` the pusher's centre at the tracked frames in full-resolution pixels: the
+    recording's ``finger_position.txt``, else the track file's contact node, else ``None``."""
+    if rec.finger_xy_px is not None:
+        return rec.finger_xy_px[ids]
+    xy, _, _ = contact_nodes(tracks)
+    return None if xy.shape[1] == 0 else xy[: len(ids), 0] / preset.scale
+
+
 def score_recording(rec, preset: RealPreset, tracks, flow_carried, predicted=None) -> dict:
     """Per-frame series and summaries of one labelled recording: the tracked graph, "nothing
     moves", the flow floor and (when given, ``[T,M,2]`` in the track's pixels) the prediction, all
@@ -300,7 +309,8 @@ def score_recording(rec, preset: RealPreset, tracks, flow_carried, predicted=Non
     centre = rec.labels_px[0].mean(axis=0)
     first = rec.labels_px[0]
     order = np.argsort(np.arctan2(first[:, 1] - centre[1], first[:, 0] - centre[0]), kind="stable")
-    discs = [(*rec.finger_xy_px[t], rec.finger_radius_px) for t in ids]
+    finger = pusher_px(rec, tracks, preset, ids)
+    discs = [None] * len(ids) if finger is None else [(*xy, rec.finger_radius_px) for xy in finger]
     shape = rec.shape
     masks = [E.scored_mask(poly, shape, disc) for poly, disc in zip(polys, discs, strict=True)]
     held_pos, held_mask = frozen_graph(pos, nm)
@@ -322,7 +332,10 @@ def score_recording(rec, preset: RealPreset, tracks, flow_carried, predicted=Non
         series["predicted"] = E.graph_scores(
             pred, pred_mask, held_adj, polys, masks, shape, radius, labels
         )
-    deepest = E.deepest_frame(rec.finger_xy_px[ids])
+    if finger is not None:
+        deepest = E.deepest_frame(finger)
+    else:  # no pusher seen: the frame whose labels are farthest from frame 0's
+        deepest = int(np.nanargmax(series["labels_held"]["per_point_px"]))
     return {
         "frames": ids.tolist(),
         "deepest_index": int(deepest),
@@ -582,7 +595,11 @@ def write_figures(folder, rec, preset: RealPreset, tracks, scores: dict, predict
             ax.set_xlim(x0, x1)
             ax.set_ylim(y1, y0)
             ax.axis("off")
-    fig.suptitle(f"{rec.name} (held out): outlines over the real frames", fontsize=10)
+    fig.suptitle(
+        f"{rec.name} (held out): outlines over the real frames (yellow: the label polygon; "
+        f"title: contour distance to it)",
+        fontsize=10,
+    )
     fig.tight_layout()
     paths = [folder / "outlines.png", folder / "contour_error.png"]
     fig.savefig(paths[0], dpi=90)
