@@ -74,6 +74,18 @@ def _scores(ref, pos, nm, adj) -> dict:
     }
 
 
+def _off_nodes(mask, pos, nm, rec, t, qe_px) -> dict:
+    """The active nodes off the segmentation, by where they are: ``under_finger`` (within the
+    ball's radius + 2 QE_max of its centre, or above it within that half-width: the rod) or
+    ``elsewhere`` (left in the background where the surface moved away)."""
+    off = nm & ~S._inside(mask, pos)
+    fx, fy = rec.finger_xy_px[t]
+    reach = rec.finger_radius_px + 2.0 * qe_px
+    dx, dy = pos[:, 0] - fx, pos[:, 1] - fy
+    finger = (np.hypot(dx, dy) < reach) | ((np.abs(dx) < reach) & (dy < 0))
+    return {"under_finger": int((off & finger).sum()), "elsewhere": int((off & ~finger).sum())}
+
+
 def run(name: str, args) -> dict:
     import jax
 
@@ -125,6 +137,10 @@ def run(name: str, args) -> dict:
             S.on_object_fraction(masks[t], pos[t], nm[t], adj[t])[1] for t in range(len(ids))
         ]
         row["vs_segmentation"]["edge_midpoints_min_over_frames"] = round(float(np.min(mids_all)), 4)
+        if rec.finger_xy_px is not None:
+            row["nodes_off_segmentation"] = _off_nodes(
+                masks[deepest], pos[deepest], nm[deepest], rec, ids[deepest], args.qe_max_px
+            )
         row["loop_closure_px"] = round(S.rms_displacement(pos[0], pos[-1], nm[0], nm[-1]), 2)
         row["edges_at_deepest"] = int(np.triu(adj[deepest], 1).sum())
         row["nodes_at_deepest"] = int(nm[deepest].sum())

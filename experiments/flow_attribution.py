@@ -22,6 +22,8 @@ the same frames and scored by the same drift from the material
   (the adapted nodes carried on, all of ADAPTATION's correction kept) and ``flow_plain`` (all
   three at once: the plain "flow at the node's pixel, depth at the new pixel" prediction).
 
+It also scores the OpenCV flow itself at the object's inner pixels against the projected
+particle motion (``flow_error_px``: frames as they are, object-only average, object-only frames).
 For each flow run it also reports the drift of the predicted positions (before that frame's
 ADAPTATION) beside the drift after it, so what ADAPTATION adds or removes shows per frame; and a
 planted tracker must score ~0: nodes glued to the particle nearest to them on frame 0 (the metric's
@@ -149,6 +151,47 @@ class Recorder:
         return out
 
 
+def flow_errors(obs, erode_px: int = 2, every: int = 7) -> dict:
+    """Error (px) of the OpenCV flow at the object's inner pixels (the segmentation eroded by
+    ``erode_px``, on the true mask), against :func:`oracle_flow`, over all frame pairs: the
+    flow on the frames as they are, with the object-only average of ``FlowPredictor``, and on
+    the object-only frames (:func:`~deformjax.perception.flow.object_frame`)."""
+    import cv2
+
+    oracle = oracle_flow(obs)
+    kernel = np.ones((2 * erode_px + 1,) * 2, np.uint8)
+    errors = {"frames_as_they_are": [], "object_average": [], "object_frames": []}
+    for t in range(len(obs["rgb"]) - 1):
+        seg0, seg1 = obs["masks"][t], obs["masks"][t + 1]
+        inner = (cv2.erode(seg0.astype(np.uint8), kernel) > 0) & obs["true_mask"][t]
+        rows, cols = np.nonzero(inner)
+        uv = np.column_stack([cols, rows])[::every].astype(np.float64)
+        if len(uv) == 0:
+            continue
+        truth, _ = oracle(t, t + 1)[0].sample(uv)
+        ys, xs = np.nonzero(seg0)
+        box = F.box_around(np.column_stack([xs, ys]), seg0.shape, 24)
+        raw = F.optical_flow(obs["rgb"][t], obs["rgb"][t + 1], box)
+        masked = F.optical_flow(
+            F.object_frame(obs["rgb"][t], seg0), F.object_frame(obs["rgb"][t + 1], seg1), box
+        )
+        for name, field in (
+            ("frames_as_they_are", raw),
+            ("object_average", F.object_flow(raw, seg0)),
+            ("object_frames", masked),
+        ):
+            errors[name].append(np.linalg.norm(field.sample(uv)[0] - truth, axis=1))
+    out = {}
+    for name, e in errors.items():
+        e = np.concatenate(e)
+        out[name] = {
+            "rms_px": float(np.sqrt(np.mean(e**2))),
+            "median_px": float(np.median(e)),
+            "p90_px": float(np.percentile(e, 90)),
+        }
+    return out
+
+
 def _drift_mm(positions, node_mask, particles) -> tuple[float, np.ndarray]:
     d = S.material_drift(positions, node_mask, particles)
     return d.summary()["mean"] * 1e3, d
@@ -213,7 +256,7 @@ def run(obj: str, args) -> dict:
     glued = pos[:1] + (parts[:, glue] - parts[:1, glue])
     rows["planted_glued_to_a_particle"] = {"drift_mean_mm": _drift_mm(glued, still, parts)[0]}
     for name, make in predictors(obs).items():
-        if args.only and name not in args.only:
+        if args.only is not None and name not in args.only:
             continue
         t0 = time.perf_counter()
         rec = Recorder(make())
@@ -235,10 +278,10 @@ def run(obj: str, args) -> dict:
         predictor = rec.predictor
         if hasattr(predictor, "reliable_fraction") and predictor.reliable_fraction:
             rows[name]["reliable"] = float(np.mean(list(predictor.reliable_fraction.values())))
+        # ADAPTATION's own share: per frame, drift after adaptation beside after prediction
+        rows[name]["per_frame_predicted_mm"] = [round(float(v) * 1e3, 3) for v in dp.tracked]
+        rows[name]["per_frame_adapted_mm"] = [round(float(v) * 1e3, 3) for v in d.tracked]
         if name == "flow":
-            # ADAPTATION's own share: per frame, drift after adaptation minus after prediction
-            rows[name]["per_frame_predicted_mm"] = [round(float(v) * 1e3, 3) for v in dp.tracked]
-            rows[name]["per_frame_adapted_mm"] = [round(float(v) * 1e3, 3) for v in d.tracked]
             # the flow alone: frame 0's nodes carried by the prediction, no ADAPTATION
             carrier, state = make(), start
             carried = [np.asarray(start.positions)]
@@ -247,13 +290,15 @@ def run(obj: str, args) -> dict:
                 carried.append(np.asarray(state.positions))
             carried = np.stack(carried)
             rows["flow_no_adaptation"] = {"drift_mean_mm": _drift_mm(carried, still, parts)[0]}
-    return {"frames": int(len(parts)), "methods": rows}
+    return {"frames": int(len(parts)), "methods": rows, "flow_error_px": flow_errors(obs)}
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--objects", nargs="*", default=["towel", "small_sponge"], choices=B.OBJECTS)
-    p.add_argument("--only", nargs="*", default=None, help="run only these flow variants")
+    p.add_argument(
+        "--only", nargs="*", default=None, help="run only these flow variants (none: baselines)"
+    )
     p.add_argument("--frames", type=int, default=40)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--qe-max-m", type=float, default=0.005)

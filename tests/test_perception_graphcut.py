@@ -196,3 +196,34 @@ def test_rod_strip_and_its_validation(press):
     frames, *_ = press
     with pytest.raises(ValueError, match="pusher_rod must be one of up, down, left, right"):
         GraphCutSegmenter.from_roi(frames[0], (100, 110, 40, 30), pusher_rod="above")
+
+
+def test_track_video_drops_the_edges_across_the_pressing_ball(tmp_path):
+    """The drawn press through ``track-video`` (grabcut, flow): the default ``--bridging-edges
+    drop`` leaves no edge whose midpoint is on the ball or the background around it; ``keep``
+    (the thesis' graph) has such edges. The settings are the track-video tests' (QE_max 3 px, 64
+    slots, 1024 points): one compilation for both."""
+    from deformjax.cli import main as cli
+    from deformjax.evaluation.tracking import on_object_fraction
+    from deformjax.tracks import load_tracks
+
+    frames, truths, _ = drawn_press()
+    folder = tmp_path / "press"
+    folder.mkdir()
+    for t, rgb in enumerate(frames):
+        cv2.imwrite(str(folder / f"frame{t}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    mids = {}
+    for choice in ("drop", "keep"):
+        out = tmp_path / f"{choice}.npz"
+        args = ["track-video", str(folder), "--roi", "100,110,40,30", "--qe-max", "3"]
+        args += ["--capacity", "64", "--max-points", "1024", "--no-progress", "--out", str(out)]
+        assert cli([*args, "--bridging-edges", choice]) == 0
+        tr = load_tracks(out)
+        assert str(tr.extra["bridging_edges"]) == choice
+        # the drawn truth, 1 px wider (the mask's boundary pixels may differ from the drawing)
+        near = cv2.dilate(truths[-1].astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        _, mids[choice] = on_object_fraction(
+            near, tr.positions[-1], tr.node_mask[-1], tr.adjacency[-1]
+        )
+    assert mids["drop"] == 1.0
+    assert mids["keep"] < 1.0

@@ -252,3 +252,92 @@ def test_two_d_dataset_and_rollout_on_a_real_crop(tmp_path):
     on = traj.node_mask[0, : r.positions.shape[1]]
     np.testing.assert_array_equal(r.positions[0][on], traj.positions[0, : r.positions.shape[1]][on])
     assert np.isfinite(r.positions[:, on]).all()
+
+
+def _translated_press(tmp_path, T=8, shift_px=2.0):
+    """A labelled "press" whose block translates down by ``shift_px`` per video frame, a graph
+    on a grid inside it that moves with it (tracked at half resolution, every 2nd frame), and
+    blank frames for the figures."""
+    from scipy.spatial import Delaunay
+
+    from deformjax.io.real import RealRecording
+
+    W, H = 200, 180
+    edge = np.linspace(0, 1, 6, endpoint=False)
+    corners = np.array([[40.3, 60.2], [160.3, 60.2], [160.3, 120.2], [40.3, 120.2]])
+    rect = np.concatenate([c + edge[:, None] * (np.roll(corners, -1, 0)[i] - c)
+                           for i, c in enumerate(corners)])  # fmt: skip
+    down = np.array([0.0, 1.0])
+    labels = np.stack([rect + shift_px * t * down for t in range(T)])
+    finger = np.stack([np.array([100.0, 20.0]) + shift_px * t * down for t in range(T)])
+    paths = []
+    (tmp_path / "images").mkdir()
+    for t in range(T):
+        paths.append(tmp_path / "images" / f"frame{t}.png")
+        cv2.imwrite(str(paths[-1]), np.zeros((H, W, 3), np.uint8))
+    rec = RealRecording("plasticine_test", tmp_path, T, (W, H), 40.0, finger, 10.0, labels,
+                        None, tuple(paths))  # fmt: skip
+    gx, gy = np.meshgrid(np.linspace(50, 150, 9), np.linspace(68, 112, 5))
+    grid = np.stack([gx.ravel(), gy.ravel()], 1)
+    adj = np.zeros((len(grid), len(grid)), bool)
+    for tri in Delaunay(grid).simplices:
+        for i in range(3):
+            a, b = tri[i], tri[(i + 1) % 3]
+            adj[a, b] = adj[b, a] = True
+    ids = np.arange(0, T, 2)
+    pos = np.stack([(grid + shift_px * t * down) * 0.5 for t in ids])
+    tracks = Tracks(
+        positions=pos,
+        node_mask=np.ones(pos.shape[:2], bool),
+        adjacency=np.repeat(adj[None], len(ids), 0),
+        qe=np.zeros(len(ids)),
+        iterations=np.zeros(len(ids), np.int32),
+        fingertips=finger[ids, None] * 0.5,
+        fingertip_valid=np.ones((len(ids), 1), bool),
+        dt=0.05,
+        method="bcgng",
+        units="px",
+        contact_radius=20.0,
+        extra={"qe_max": np.float64(4.0)},
+    )
+    return rec, tracks, ids
+
+
+def test_scores_of_a_translated_press(tmp_path):
+    """A graph that moves with the block carries the labels exactly (per point 0 px, through the
+    half-resolution scaling), keeps its contour distance, and a prediction equal to it scores the
+    same; "nothing moves" is off by the translation itself; the report and figures are written."""
+    rec, tracks, ids = _translated_press(tmp_path)
+    preset = P.RealPreset()
+    flow = rec.labels_px.copy()  # a perfect flow floor
+    s = P.score_recording(rec, preset, tracks, flow, predicted=tracks.positions)
+    series = s["series"]
+    np.testing.assert_allclose(series["tracked"]["per_point_px"], 0.0, atol=1e-9)
+    np.testing.assert_allclose(series["nothing_moves"]["per_point_px"], 2.0 * ids, atol=1e-9)
+    np.testing.assert_allclose(series["flow_floor"]["contour_px"], 0.0, atol=1e-9)
+    tracked = np.array(series["tracked"]["contour_px"])
+    # the outline moves with the block by whole pixels: the same distance on every frame, to
+    # within OpenCV's rasterisation of the discs at another place (0.01 px)
+    np.testing.assert_allclose(tracked, tracked[0], atol=0.01)
+    held = np.array(series["nothing_moves"]["contour_px"])
+    assert held[0] == tracked[0] and (np.diff(held) > 0).all()
+    assert series["predicted"] == series["tracked"]  # the same arrays through the same code
+    assert s["deepest_frame"] == ids[-1]
+    metrics = {
+        "folder": str(tmp_path),
+        "settings": preset.to_dict(),
+        "test_recording": rec.name,
+        "train_recordings": ["a", "b"],
+        "prediction_note": "in model",
+        "scores": {rec.name: s},
+        "skipped": {},
+        "wall_seconds": 12.0,
+    }
+    metrics["figures"] = P.write_figures(
+        tmp_path / "fig", rec, preset, tracks, s, predicted=tracks.positions
+    )
+    assert all(Path(f).stat().st_size > 1000 for f in metrics["figures"])
+    P.write_report(tmp_path / "report.md", metrics)
+    text = (tmp_path / "report.md").read_text()
+    assert "IoU >= 0.9 at the deepest press" in text and "whole preset <= 10 min: 12 s: met" in text
+    assert P._strict_json({"a": [float("nan"), 1.0]}) == {"a": [None, 1.0]}

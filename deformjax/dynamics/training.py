@@ -324,6 +324,15 @@ def _training_samples(dataset: Dataset, train_cfg: TrainConfig) -> np.ndarray:
     return idx
 
 
+def _selection_score(model_cfg, train_cfg, params, norm, dataset, val_mse) -> tuple[tuple, dict]:
+    """The epoch's score for :class:`Selection` and what the epoch's record gains by it (the
+    validation horizon with ``select_by="val_horizon"``)."""
+    if train_cfg.select_by == "val_horizon":
+        frames = _validation_horizon(model_cfg, params, norm, dataset)
+        return (-frames, val_mse), {"val_horizon_frames": frames}
+    return (val_mse,), {}
+
+
 def _progress_bar(total: int, desc: str, enabled: bool):
     try:
         from tqdm.auto import tqdm
@@ -472,14 +481,9 @@ def train(
         state = state._replace(
             plateau=plateau_update(step_settings(train_cfg), state.plateau, np.float32(val_mse))
         )
-        extra = {}
-        if train_cfg.select_by == "val_horizon":
-            extra["val_horizon_frames"] = _validation_horizon(
-                model_cfg, state.params, start.norm, dataset
-            )
-            score = (-extra["val_horizon_frames"], val_mse)
-        else:
-            score = (val_mse,)
+        score, extra = _selection_score(
+            model_cfg, train_cfg, state.params, start.norm, dataset, val_mse
+        )
         if score < selection.score:
             selection = Selection(epoch, val_mse, score)
             state = state._replace(best_params=state.params)

@@ -2,7 +2,7 @@
 Sections 3.2.2 and 4.3.1), with OpenCV.
 
 * :mod:`~deformjax.perception.segmentation` -- :class:`Segmenter` (HSV back-projection + depth
-  crop).
+  crop); :func:`edges_on_mask` / :class:`MaskEdgeFilter` (graph edges that leave the mask).
 * :mod:`~deformjax.perception.graphcut`     -- :class:`GraphCutSegmenter` (two-class colour model
   + ``cv2.grabCut`` propagated frame to frame, the manipulator cut out; beyond the thesis).
 * :mod:`~deformjax.perception.pusher`       -- :func:`track_pusher` (the fingertip ball found by
@@ -40,7 +40,15 @@ from deformjax.perception.markers import (
     rotation_angle_deg,
 )
 from deformjax.perception.pusher import PusherTrack, read_pusher, track_pusher
-from deformjax.perception.segmentation import Segmenter, color_mask, depth_mask, hs_histogram, iou
+from deformjax.perception.segmentation import (
+    MaskEdgeFilter,
+    Segmenter,
+    color_mask,
+    depth_mask,
+    edges_on_mask,
+    hs_histogram,
+    iou,
+)
 from deformjax.perception.sequence import (
     ColorObservation,
     RGBDObservation,
@@ -52,6 +60,8 @@ from deformjax.perception.sequence import (
 __all__ = [
     "Segmenter",
     "GraphCutSegmenter",
+    "MaskEdgeFilter",
+    "edges_on_mask",
     "PusherTrack",
     "track_pusher",
     "read_pusher",

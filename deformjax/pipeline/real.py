@@ -526,9 +526,21 @@ def reproduce_real(
     )
     metrics["seconds"]["total"] = time.perf_counter() - t0
     metrics["wall_seconds"] = metrics["seconds"]["total"]
-    write_json_atomic(out / "metrics.json", metrics)
+    write_json_atomic(out / "metrics.json", _strict_json(metrics))
     write_report(out / "report.md", metrics)
     return metrics
+
+
+def _strict_json(obj):
+    """``obj`` with every NaN or infinite float as ``None`` (JSON has no NaN: a frame that is not
+    scored is ``null``)."""
+    if isinstance(obj, dict):
+        return {k: _strict_json(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_strict_json(v) for v in obj]
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
 
 
 def load_metrics(out) -> dict:
