@@ -24,9 +24,12 @@ BC-GNG (``bcgng_flow``: nodes carried by the optical flow before each ADAPTATION
 coverage and on-object fractions are against the segmentation itself, which checks that the graph
 does not bridge the background the segmentation excludes, not that the segmentation is right.
 
-    python experiments/bench_correspondence.py                   # everything (~5 min, 2 cores)
+    python experiments/bench_correspondence.py                   # everything (~7 min, cached)
     python experiments/bench_correspondence.py --objects small_sponge --recordings sponge_shortside
     python experiments/bench_correspondence.py --frames 40 --real-frames 50 --save runs/corr
+
+The first run renders the synthetic frames and runs the graph cut on the real frames into
+``--cache`` (about 20 min on the loaded 2-core machine); later runs read them.
 
 ``--save DIR`` writes every track (``DIR/<synthetic|real>/<name>/<method>.npz``) and the real
 frames the figure needs; ``experiments/fig_real_nodes.py`` draws from them.

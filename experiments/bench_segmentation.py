@@ -31,11 +31,13 @@ every recording (median / max pixel error), beside "nothing moves" (the file's f
 held) and the ball radius it measures beside the README's.
 
     python experiments/bench_segmentation.py [--frames 100] [--pusher-rod up|none] [--png OUT.png]
+        [--set iterations=2 --set graph_pixels=20000 ...] [--full-only]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import time
@@ -222,8 +224,25 @@ def run_method(
     return out, masks
 
 
-def grabcut_maker(roi, rod):
-    return lambda rgb: GraphCutSegmenter.from_roi(rgb, roi, pusher_rod=rod)
+def grabcut_maker(roi, rod, fields=None):
+    return lambda rgb: GraphCutSegmenter.from_roi(rgb, roi, pusher_rod=rod, **(fields or {}))
+
+
+def field_setting(text: str) -> tuple[str, object]:
+    """``NAME=VALUE`` -> ``(name, value)``, the value read as JSON (``iterations=2``)."""
+    name, sep, value = text.partition("=")
+    fields = {f.name for f in dataclasses.fields(GraphCutSegmenter)}
+    if not sep or name not in fields:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: give NAME=VALUE with NAME a GraphCutSegmenter field "
+            f"({', '.join(sorted(fields))})"
+        )
+    try:
+        return name, json.loads(value)
+    except json.JSONDecodeError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: VALUE must be a JSON number or string"
+        ) from None
 
 
 def hsv_maker(roi):
@@ -257,6 +276,17 @@ def main() -> None:
         help="the rod behind the fingertip ball cut out by grabcut (none: the ball only)",
     )
     ap.add_argument("--png", type=Path, default=None, help="sponge mask contours (0, 50, 99)")
+    ap.add_argument(
+        "--set",
+        type=field_setting,
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="a GraphCutSegmenter field for grabcut (repeatable), e.g. iterations=2",
+    )
+    ap.add_argument(
+        "--full-only", action="store_true", help="only the recordings' own 1288x964, not 640x480"
+    )
     args = ap.parse_args()
     if not args.real.is_dir():
         raise SystemExit(f"bench_segmentation: no real recordings at {args.real}")
@@ -266,6 +296,7 @@ def main() -> None:
         "opencv": cv2.__version__,
         "frames": args.frames,
         "pusher_rod": args.pusher_rod,
+        "grabcut_fields": dict(args.set),
         "targets": {"iou_median": 0.95, "iou_min": 0.92, "ms_1288x964": 60, "ms_640x480": 20},
         "segmentation": {},
         "pusher": {},
@@ -280,7 +311,8 @@ def main() -> None:
         labelled = rec.labels_px is not None
         roi = label_roi(rec) if labelled else SPONGE_ROI
         entry = {"roi": list(roi)}
-        for size in ((rec.frame_size[0], rec.frame_size[1]), (640, 480)):
+        sizes = [(rec.frame_size[0], rec.frame_size[1])] + ([] if args.full_only else [(640, 480)])
+        for size in sizes:
             s = (size[0] / rec.frame_size[0], size[1] / rec.frame_size[1])
             fr = (
                 frames if s == (1.0, 1.0) else [cv2.resize(f, size, cv2.INTER_AREA) for f in frames]
@@ -289,7 +321,7 @@ def main() -> None:
             r = scale_roi(roi, s)
             key = f"{size[0]}x{size[1]}"
             rod = None if args.pusher_rod == "none" else args.pusher_rod
-            gc, masks = run_method(grabcut_maker(r, rod), fr, truths, args.warmup)
+            gc, masks = run_method(grabcut_maker(r, rod, dict(args.set)), fr, truths, args.warmup)
             hsv, _ = run_method(hsv_maker(r), fr, truths, args.warmup)
             gc["cpu_ratio_to_hsv"] = round(gc["cpu_ms"] / max(hsv["cpu_ms"], 1e-3), 2)
             if labelled and s == (1.0, 1.0):

@@ -30,7 +30,12 @@ planted tracker must score ~0: nodes glued to the particle nearest to them on fr
 own floor), and nodes carried by their 8 nearest particles found again every frame (which
 drifts by the neighbourhood's own slide).
 
-    python experiments/flow_attribution.py --objects towel small_sponge   # ~4 min, 2 cores
+    python experiments/flow_attribution.py --objects towel small_sponge   # ~3 min, 2 cores
+    python experiments/flow_attribution.py --objects ball --only flow flow_plain
+
+The first run renders each object twice (with and without sensor noise, 2-3 min an object on
+the 2-core machine) into ``--cache``; later runs read it (delete it after changing the
+simulator or the segmentation).
 """
 
 from __future__ import annotations

@@ -181,6 +181,8 @@ def test_the_surface_depth_leaves_out_the_finger_and_follows_the_slope():
     z = F.surface_depth(uv, depth, 1e-4, mask)
     np.testing.assert_allclose(z[:2], 0.4 + 0.001 * uv[:2, 0], atol=2e-5)  # 0.1 mm units
     assert np.isnan(z[2])  # no object pixel in its window: no depth, the neighbours decide
+    with pytest.raises(ValueError, match="mask"):
+        F.surface_depth(uv, depth, 1e-4, mask[:-1])
 
 
 def textured(shape, seed):

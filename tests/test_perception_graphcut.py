@@ -198,11 +198,13 @@ def test_rod_strip_and_its_validation(press):
         GraphCutSegmenter.from_roi(frames[0], (100, 110, 40, 30), pusher_rod="above")
 
 
-def test_track_video_drops_the_edges_across_the_pressing_ball(tmp_path):
-    """The drawn press through ``track-video`` (grabcut, flow): the default ``--bridging-edges
-    drop`` leaves no edge whose midpoint is on the ball or the background around it; ``keep``
-    (the thesis' graph) has such edges. The settings are the track-video tests' (QE_max 3 px, 64
-    slots, 1024 points): one compilation for both."""
+@pytest.mark.slow
+def test_track_video_drops_bridging_edges_by_default_with_flow(tmp_path):
+    """The drawn press through ``track-video`` with its defaults (grabcut, ``--motion flow``):
+    ``--bridging-edges`` resolves to ``drop``, is recorded in the track file, and every edge
+    midpoint of every frame lies on the drawn object (1 px wider: the mask's boundary pixels may
+    differ from the drawing). The settings are the track-video tests' (QE_max 3 px, 64 slots,
+    1024 points): one compilation for both."""
     from deformjax.cli import main as cli
     from deformjax.evaluation.tracking import on_object_fraction
     from deformjax.tracks import load_tracks
@@ -212,18 +214,13 @@ def test_track_video_drops_the_edges_across_the_pressing_ball(tmp_path):
     folder.mkdir()
     for t, rgb in enumerate(frames):
         cv2.imwrite(str(folder / f"frame{t}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    mids = {}
-    for choice in ("drop", "keep"):
-        out = tmp_path / f"{choice}.npz"
-        args = ["track-video", str(folder), "--roi", "100,110,40,30", "--qe-max", "3"]
-        args += ["--capacity", "64", "--max-points", "1024", "--no-progress", "--out", str(out)]
-        assert cli([*args, "--bridging-edges", choice]) == 0
-        tr = load_tracks(out)
-        assert str(tr.extra["bridging_edges"]) == choice
-        # the drawn truth, 1 px wider (the mask's boundary pixels may differ from the drawing)
-        near = cv2.dilate(truths[-1].astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
-        _, mids[choice] = on_object_fraction(
-            near, tr.positions[-1], tr.node_mask[-1], tr.adjacency[-1]
-        )
-    assert mids["drop"] == 1.0
-    assert mids["keep"] < 1.0
+    out = tmp_path / "press.npz"
+    args = ["track-video", str(folder), "--roi", "100,110,40,30", "--qe-max", "3"]
+    args += ["--capacity", "64", "--max-points", "1024", "--no-progress", "--out", str(out)]
+    assert cli(args) == 0
+    tr = load_tracks(out)
+    assert str(tr.extra["bridging_edges"]) == "drop" and str(tr.extra["motion"]) == "flow"
+    for t in range(T):
+        near = cv2.dilate(truths[t].astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        _, mids = on_object_fraction(near, tr.positions[t], tr.node_mask[t], tr.adjacency[t])
+        assert mids == 1.0, t

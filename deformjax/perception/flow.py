@@ -373,12 +373,19 @@ def surface_depth(
     plane averages the noise over the window and follows the surface's slope to the sub-pixel.
     """
     depth = np.asarray(depth)
+    if depth.ndim != 2:
+        raise ValueError(f"depth must be one frame [H, W], got shape {depth.shape}")
+    if mask is not None and np.shape(mask) != depth.shape:
+        raise ValueError(
+            f"the object mask is {np.shape(mask)} but the depth frame {depth.shape}: pass the "
+            "mask of the same (aligned) frame"
+        )
     h, w = depth.shape
     uv = np.asarray(uv, np.float64)
     r = int(window_px) // 2
     off = np.arange(-r, r + 1)
     dv, du = (g.ravel() for g in np.meshgrid(off, off, indexing="ij"))  # [W2]
-    centre = np.rint(np.nan_to_num(uv, nan=-1e6)).astype(np.int64)
+    centre = np.rint(np.nan_to_num(uv, nan=-1e6, posinf=-1e6, neginf=-1e6)).astype(np.int64)
     cols, rows = centre[:, :1] + du[None], centre[:, 1:] + dv[None]  # [K, W2]
     ok = (cols >= 0) & (rows >= 0) & (cols < w) & (rows < h)
     ok &= np.all(np.isfinite(uv), axis=1)[:, None]

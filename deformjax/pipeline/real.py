@@ -417,15 +417,14 @@ def predict(runner: Runner, preset, held, train_recs, tracks_by_name: dict, prog
     )
     model_cfg = base.fitted_to(ds.layout)  # D = 2 in and out
     train_cfg = dynamics.TrainConfig(epochs=preset.epochs, seed=preset.seed)
-    paths = [tracks_by_name[r.name][0] for r in [*train_recs, held]]
     settings = {
-        "tracks": [runner_key(p) for p in paths],
+        "tracks": [tracks_digest(tracks_by_name[r.name][1]) for r in [*train_recs, held]],
         "names": names,
         "split": split,
         "graph_cfg": graph_cfg.to_dict(),
         "model": dataclasses.asdict(model_cfg),
         "train": dataclasses.asdict(train_cfg),
-        "code": code_hash("deformjax.dynamics", predict, frames_of),
+        "code": code_hash("deformjax.dynamics", predict, frames_of, tracks_digest),
     }
 
     def build(out):
@@ -447,10 +446,19 @@ def predict(runner: Runner, preset, held, train_recs, tracks_by_name: dict, prog
     return pred[..., :2], f"{preset.model} model, free-running from frame 0"
 
 
-def runner_key(path) -> str:
-    from deformjax.pipeline.stages import file_sha256
+def tracks_digest(tracks) -> str:
+    """SHA-256 of what the dynamics reads from a track file (positions, masks, edges, contact
+    nodes, frame period, units, contact radius): the training stage's key, so that a track file
+    rewritten with the same content (a zip archive stamps its time) keeps the trained model."""
+    import hashlib
 
-    return file_sha256(Path(path))
+    h = hashlib.sha256()
+    for name in ("positions", "node_mask", "adjacency", "fingertips", "fingertip_valid"):
+        arr = np.ascontiguousarray(getattr(tracks, name))
+        h.update(f"{name}{arr.dtype}{arr.shape}".encode())
+        h.update(arr.tobytes())
+    h.update(repr((tracks.dt, tracks.units, tracks.contact_radius)).encode())
+    return h.hexdigest()
 
 
 # ------------------------------------------------------------------------------------- runner
