@@ -24,8 +24,10 @@ key                   shape / dtype   meaning
 ====================  ==============  ====================================================
 
 Files written before ``units`` existed load unchanged: a D = 3 file is in metres; a D = 2 file
-is read in the unit its ``extra__units`` names (``track-video`` wrote "pixels"), and one with
-neither is refused (its unit cannot be guessed, and mixing pixels with metres would be silent).
+is read in the unit its ``extra__units`` names (``track-video`` wrote "pixels"). A D = 2 file with
+neither loads with ``units=None`` (a viewer can still draw it over its image) but is refused by
+everything that computes with lengths (``build-dataset``, ``rollout``: its unit cannot be guessed,
+and mixing pixels with metres would be silent).
 
 Extra keys (ground truth, per-frame diagnostics) are kept in ``extra`` and round-trip unchanged.
 """
@@ -190,10 +192,4 @@ def load_tracks(path: str | os.PathLike) -> Tracks:
         )
     except ValueError as err:
         raise ValueError(f"track file {path!r}: {err}") from None
-    if tracks.units is None:
-        raise ValueError(
-            f"track file {path!r} holds {tracks.dim}-D positions but no 'units' key: its unit "
-            f"(pixels or metres) cannot be guessed; rewrite it with units='px' or 'm' "
-            f"(deformjax.tracks.Tracks(..., units=...), save_tracks)"
-        )
     return tracks

@@ -162,10 +162,14 @@ def test_pixel_tracks_need_a_radius_and_2d_files_a_unit(tmp_path):
         dynamics.GraphConfig(contact_radius=20.0),
     )
     assert ds.layout.contact_radius == 20.0
-    no_unit = pressed_disc(0, units=None)
-    save_tracks(tmp_path / "no_unit.npz", no_unit)
-    with pytest.raises(ValueError, match="no_unit.npz.*no 'units'"):
-        load_tracks(tmp_path / "no_unit.npz")
+    # a 2-D file without units still loads (a viewer draws it in its image) but builds nothing
+    save_tracks(tmp_path / "no_unit.npz", pressed_disc(0, units=None))
+    no_unit = load_tracks(tmp_path / "no_unit.npz")
+    assert no_unit.units is None
+    with pytest.raises(ValueError, match="no_unit.npz has 2-D positions in no stated unit"):
+        dynamics.build_dataset([tmp_path / "no_unit.npz"])
+    with pytest.raises(ValueError, match="in no stated unit"):
+        dynamics.graph.trajectory_from_tracks(no_unit)
 
 
 def test_contour_file_with_placeholder_poses_is_refused(tmp_path):

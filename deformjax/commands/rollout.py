@@ -130,6 +130,11 @@ def main(args: argparse.Namespace) -> int:
         trained_units = model.meta.get("units", "m")  # runs from before the key: metres
         for name, tr in items:
             units = tr.units if hasattr(tr, "units") else tr.layout.units
+            if units is None:
+                raise ValueError(
+                    f"{name}: its {tr.dim}-D positions are in no stated unit; give the track "
+                    f"file its 'units' ('px' or 'm')"
+                )
             if units != trained_units:
                 raise ValueError(
                     f"{name}: its positions are in {units!r} but the model was trained on tracks "

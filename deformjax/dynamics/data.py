@@ -233,8 +233,9 @@ def check_compatible(
     for t, src in zip(tracks_list, sources, strict=True):
         if t.units is None:
             raise ValueError(
-                f"build_dataset: {src} has {t.dim}-D positions in no stated unit; give the "
-                f"track its units ('px' or 'm', deformjax.tracks.Tracks(units=...))"
+                f"build_dataset: {src} has {t.dim}-D positions in no stated unit (pixels or "
+                f"metres cannot be guessed); give the track its units ('px' or 'm': the track "
+                f"file's 'units' key, deformjax.tracks.Tracks(units=...))"
             )
 
     def refuse_mixed(what: str, value_of) -> None:

@@ -217,6 +217,12 @@ def trajectory_from_tracks(
     """
     positions = np.asarray(tracks.positions, np.float32)
     T, M, D = positions.shape
+    if tracks.units is None:
+        raise ValueError(
+            f"{name}: its {D}-D positions are in no stated unit (pixels or metres cannot be "
+            f"guessed); give the track its units ('px' or 'm': the track file's 'units' key, "
+            f"deformjax.tracks.Tracks(units=...))"
+        )
     node_mask = np.asarray(tracks.node_mask, bool)
     adjacency = np.asarray(tracks.adjacency, bool) & node_mask[:, :, None] & node_mask[:, None, :]
     contacts = contact_positions(tracks, name)
@@ -274,7 +280,7 @@ def trajectory_from_tracks(
                 f"{name}: frame {t} has {len(s)} object edges, more than the capacity {cap}"
             )
         senders[t, : len(s)], receivers[t, : len(s)], emask[t, : len(s)] = s, r, True
-    layout = GraphLayout(M_pad, C, D, cfg.history, radius, tracks.units or "m")
+    layout = GraphLayout(M_pad, C, D, cfg.history, radius, tracks.units)
     return Trajectory(pos, vel, mask, senders, receivers, emask, np.float32(dt_s), layout)
 
 

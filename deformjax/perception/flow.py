@@ -431,6 +431,18 @@ def surface_normals(uv, plane, intrinsics) -> np.ndarray:
         return n / np.linalg.norm(n, axis=1, keepdims=True)
 
 
+def view_cosine(uv, plane, intrinsics) -> np.ndarray:
+    """``[K]`` |cos| of the angle between the surface normal (:func:`surface_normals` of
+    ``plane``) and the view ray through each pixel of ``uv [K, 2]``: 1 facing the camera, 0
+    edge-on (a silhouette); NaN where there is no plane."""
+    k = np.asarray(intrinsics, np.float64)
+    ray = np.stack(
+        [(uv[:, 0] - k[0, 2]) / k[0, 0], (uv[:, 1] - k[1, 2]) / k[1, 1], np.ones(len(uv))], 1
+    )
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    return np.abs(np.sum(surface_normals(uv, plane, intrinsics) * ray, axis=1))
+
+
 def _lift(uv, z, intrinsics):
     """Camera-frame points ``[K, 3]`` at pixels ``uv [K, 2]`` with depths ``z [K]`` (m)."""
     k = np.asarray(intrinsics, np.float64)
@@ -452,6 +464,7 @@ def carry_points(
     next_mask: np.ndarray | None = None,
     first_mask: np.ndarray | None = None,
     lift: str = "surface",
+    grazing_cos: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """One frame's prediction for a 3-D graph (camera frame, m) -> ``(predicted [M, 3],
     reliable [M])``.
@@ -465,6 +478,11 @@ def carry_points(
     background behind a silhouette) into the motion. A node without depth at either end, or
     whose surface moves more than ``SURFACE_GATE_M`` in depth between the frames, is
     unreliable and moves with its neighbours, like one that fails the flow checks.
+
+    ``grazing_cos > 0`` (surface lift only): a node whose surface, seen at its first pixel, is
+    nearly edge-on (the cosine between the fitted plane's normal and the view ray below
+    ``grazing_cos``) is unreliable too and moves with its neighbours: near a silhouette the image
+    motion is the contour's, foreshortened, not the material's.
     """
     if lift not in LIFTS:
         raise ValueError(f"lift must be one of {LIFTS}, got {lift!r}")
@@ -476,8 +494,11 @@ def carry_points(
         z0 = _pixel_depth(uv, np.asarray(depth_first), depth_scale)
         z1 = _pixel_depth(uv + disp_px, np.asarray(depth_second), depth_scale)
     else:
-        z0 = surface_depth(uv, depth_first, depth_scale, first_mask)
+        plane = surface_depth(uv, depth_first, depth_scale, first_mask, slope=True)
+        z0 = plane[:, 0]
         z1 = surface_depth(uv + disp_px, depth_second, depth_scale, next_mask)
+        if grazing_cos > 0:
+            reliable &= ~(view_cosine(uv, plane, intrinsics) < grazing_cos)
         with np.errstate(invalid="ignore"):
             reliable &= np.abs(z1 - z0) <= SURFACE_GATE_M
     motion = _lift(uv + disp_px, z1, intrinsics) - _lift(uv, z0, intrinsics)
@@ -614,6 +635,7 @@ class FlowPredictor:
         masked_frames: bool = True,
         lift: str = "surface",
         adaptation_kept: str = "normal",
+        grazing_cos: float = 0.0,
         flow: FlowSource | None = None,
     ):
         if method not in FLOW_METHODS:
@@ -646,6 +668,9 @@ class FlowPredictor:
                 f"got {adaptation_kept!r}"
             )
         self.adaptation_kept = adaptation_kept
+        if not 0.0 <= grazing_cos < 1.0:
+            raise ValueError(f"FlowPredictor grazing_cos must be in [0, 1), got {grazing_cos!r}")
+        self.grazing_cos = float(grazing_cos)
         self.flow = flow
         self.reliable_fraction: dict[int, float] = {}
         self._last: tuple[int, np.ndarray] | None = None  # (t, the positions predicted for t)
@@ -714,6 +739,7 @@ class FlowPredictor:
                 next_mask,
                 first_mask=first_mask,
                 lift=self.lift,
+                grazing_cos=self.grazing_cos,
             )
         self.reliable_fraction[t] = float(reliable.sum() / max(node_mask.sum(), 1))
         self._last = (t, np.where(node_mask[:, None], predicted, np.nan))
