@@ -14,7 +14,11 @@ silhouette, BC-GNG at QE_max 8 px with 256 node slots, every ``--step``-th frame
 * on request (``--methods``): ``bcgng_flow_pruned_carried`` (the edges dropped from the carried
   graph too, ``prune_carried=True``), ``bcgng_flow_snap`` and ``bcgng_flow_snap_pruned`` (the
   flow's ``snap`` option: a node the flow leaves off the new mask moves to the nearest object
-  pixel).
+  pixel), ``bcgng_flow_contact_pruned`` (the flow wrapped in
+  :class:`~deformjax.perception.contact.PusherContact` without its snap: nodes predicted inside
+  the pusher's ball or the rod's column above it moved out) and ``bcgng_flow_contact_snap_pruned``
+  (with the tolerant snap too: only nodes farther than ``--snap-tolerance-px`` from the mask move
+  to it; what ``track-video --motion flow`` runs).
 
 Scores at the deepest press (the finger's lowest tracked frame), by
 :func:`~deformjax.evaluation.tracking.on_object_fraction`: the fraction of nodes and of edge
@@ -23,11 +27,15 @@ recording has labels (plasticine) and against the segmentation itself (every rec
 sponge has no labels); beside them the number of edges, the coverage (mean distance from the
 reference's pixels to the nearest node, px) and the minimum over the scored frames of the
 edge-midpoint fraction against the segmentation, and the loop closure (RMS node displacement
-between the first and the last tracked frame, px; meaningful on the sponge, which springs back).
+between the first and the last tracked frame, px; meaningful on the sponge, which springs back)
+and, with ``--cycle``, the cycle consistency (track forward, then backward from the last graph
+with the frames reversed; RMS distance of each node from where it started, px, as
+``experiments/bench_correspondence.py`` scores it).
 Target: >= 0.95 nodes and edge midpoints on the
 object at the deepest press, every recording.
 
-    python experiments/bench_on_object.py [--recordings sponge_shortside ...] [--step 2]
+    python experiments/bench_on_object.py [--recordings sponge_shortside ...] [--step 2] \
+        [--methods ...] [--cycle] [--masks-cache runs/on_object_masks]
 """
 
 from __future__ import annotations
@@ -51,7 +59,13 @@ RECORDINGS = (
 )
 SPONGE_ROI = (540, 300, 140, 260)  # inside the sponge on frame 0, as bench_correspondence's
 METHODS = ("bcgng", "bcgng_pruned", "bcgng_flow", "bcgng_flow_pruned")
-EXTRA = ("bcgng_flow_pruned_carried", "bcgng_flow_snap", "bcgng_flow_snap_pruned")
+EXTRA = (
+    "bcgng_flow_pruned_carried",
+    "bcgng_flow_snap",
+    "bcgng_flow_snap_pruned",
+    "bcgng_flow_contact_pruned",
+    "bcgng_flow_contact_snap_pruned",
+)
 
 
 def _roi(rec) -> tuple[int, int, int, int]:
@@ -86,13 +100,53 @@ def _off_nodes(mask, pos, nm, rec, t, qe_px) -> dict:
     return {"under_finger": int((off & finger).sum()), "elsewhere": int((off & ~finger).sum())}
 
 
+def _masks(name, rec, frames, ids, args):
+    """The graph-cut masks of the tracked frames, read from (or written to) ``--masks-cache``."""
+    from deformjax.perception.graphcut import GraphCutSegmenter
+
+    path = (
+        Path(args.masks_cache) / f"{name}_{args.frames}_{args.step}.npz"
+        if args.masks_cache
+        else None
+    )
+    if path is not None and path.is_file():
+        with np.load(path) as z:
+            masks = np.unpackbits(z["packed"], axis=-1)[..., : rec.shape[1]].astype(bool)
+        return list(masks), 0.0
+    t0 = time.perf_counter()
+    seg = GraphCutSegmenter.from_roi(frames[0], _roi(rec))
+    masks = [seg(f) for f in frames]
+    seconds = time.perf_counter() - t0
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(path, packed=np.packbits(np.stack(masks), axis=-1))
+    return masks, seconds
+
+
+def _predictor(method, frames, masks, pusher_xy, radius_px, args):
+    from deformjax.perception.contact import PusherContact
+    from deformjax.perception.flow import FlowPredictor
+
+    if "flow" not in method:
+        return None
+    flow = FlowPredictor(frames, masks=masks, snap="flow_snap" in method)
+    if "contact" not in method:
+        return flow
+    return PusherContact(
+        flow,
+        pusher_xy,
+        radius_px,
+        masks=masks if "snap" in method else None,
+        snap_tolerance_px=args.snap_tolerance_px,
+    )
+
+
 def run(name: str, args) -> dict:
     import jax
 
     from deformjax import gng
     from deformjax.io.real import iter_frames, read_real, scored_label_mask
-    from deformjax.perception.flow import FlowPredictor
-    from deformjax.perception.graphcut import GraphCutSegmenter
+    from deformjax.perception.pusher import track_pusher
     from deformjax.perception.segmentation import MaskEdgeFilter
 
     rec = read_real(Path(args.real) / name)
@@ -102,10 +156,12 @@ def run(name: str, args) -> dict:
         ids.append(T_video - 1)
     wanted = set(ids)
     frames = [f for i, f in enumerate(iter_frames(rec, 0, T_video)) if i in wanted]
-    t0 = time.perf_counter()
-    seg = GraphCutSegmenter.from_roi(frames[0], _roi(rec))
-    masks = [seg(f) for f in frames]
-    t_seg = time.perf_counter() - t0
+    masks, t_seg = _masks(name, rec, frames, ids, args)
+    if rec.finger_xy_px is not None:
+        pusher_xy, radius_px = rec.finger_xy_px[ids], rec.finger_radius_px
+    else:
+        found = track_pusher(frames)
+        pusher_xy, radius_px = found.xy_px, found.radius_px
     cloud = [perception.silhouette_points(m, max_points=args.max_points) for m in masks]
     points, pmask = np.stack([c[0] for c in cloud]), np.stack([c[1] for c in cloud])
     deepest = int(np.argmax(rec.finger_xy_px[ids, 1])) if rec.finger_xy_px is not None else 0
@@ -113,8 +169,7 @@ def run(name: str, args) -> dict:
     cfg = gng.Config.thesis("bcgng", qe_max=args.qe_max_px, capacity=args.capacity)
     out = {"deepest_frame": ids[deepest], "segmentation_seconds": round(t_seg, 1), "methods": {}}
     for method in args.methods:
-        snap = "snap" in method
-        flow = FlowPredictor(frames, masks=masks, snap=snap) if "flow" in method else None
+        flow = _predictor(method, frames, masks, pusher_xy, radius_px, args)
         edges = MaskEdgeFilter(masks) if "pruned" in method else None
         t1 = time.perf_counter()
         states, _ = gng.track(
@@ -142,6 +197,31 @@ def run(name: str, args) -> dict:
                 masks[deepest], pos[deepest], nm[deepest], rec, ids[deepest], args.qe_max_px
             )
         row["loop_closure_px"] = round(S.rms_displacement(pos[0], pos[-1], nm[0], nm[-1]), 2)
+        if args.cycle:
+            back_flow = _predictor(
+                method, frames[::-1], masks[::-1], pusher_xy[::-1], radius_px, args
+            )
+            back_edges = MaskEdgeFilter(masks[::-1]) if "pruned" in method else None
+            last = jax.tree_util.tree_map(lambda a: a[-1], states)
+            back, _ = gng.track(
+                points[::-1],
+                pmask[::-1],
+                cfg,
+                jax.random.key(args.seed + 1),
+                init=last,
+                predicted=back_flow,
+                edge_filter=back_edges,
+                prune_carried="carried" in method,
+            )
+            row["cycle_px"] = round(
+                S.rms_displacement(
+                    pos[0], np.asarray(back.positions[-1]), nm[0], np.asarray(back.node_mask[-1])
+                ),
+                2,
+            )
+        if hasattr(flow, "pushed"):
+            row["nodes_pushed_at_deepest"] = flow.pushed.get(deepest, 0)
+            row["nodes_snapped_at_deepest"] = flow.snapped.get(deepest, 0)
         row["edges_at_deepest"] = int(np.triu(adj[deepest], 1).sum())
         row["nodes_at_deepest"] = int(nm[deepest].sum())
         if edges is not None:
@@ -202,6 +282,14 @@ def main(argv=None) -> None:
     ap.add_argument("--max-points", type=int, default=2000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--methods", nargs="*", default=list(METHODS), choices=(*METHODS, *EXTRA))
+    ap.add_argument(
+        "--snap-tolerance-px",
+        type=float,
+        default=4.0,
+        help="the contact variants' tolerant snap: nodes farther than this from the mask move",
+    )
+    ap.add_argument("--cycle", action="store_true", help="also track backward: cycle consistency")
+    ap.add_argument("--masks-cache", default=None, help="folder to keep the segmentation in")
     ap.add_argument("--png", default=None, help="folder for overlays of the deepest press")
     args = ap.parse_args(argv)
     if not Path(args.real).is_dir():

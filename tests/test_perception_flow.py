@@ -1,6 +1,8 @@
 """perception.flow: flow sampling, the forward-backward check, neighbour fill, 2-D/3-D carrying,
 OpenCV flow on a known shift, and flow-guided tracking with an oracle flow."""
 
+from typing import NamedTuple
+
 import jax
 import numpy as np
 import pytest
@@ -260,6 +262,10 @@ def test_predictor_errors_name_what_is_missing():
         F.FlowPredictor()
     with pytest.raises(ValueError, match="intrinsics"):
         F.FlowPredictor([np.zeros((4, 4, 3), np.uint8)], depths=[np.zeros((4, 4), np.uint16)])
+    with pytest.raises(ValueError, match="grazing_cos"):
+        F.FlowPredictor([np.zeros((4, 4, 3), np.uint8)], grazing_cos=1.5)
+    with pytest.raises(ValueError, match="levels >= 1"):
+        F.FlowPredictor([np.zeros((4, 4, 3), np.uint8)], levels=0)
     state = gng.empty_state(4, 3, gng.Config.thesis("bcgng", capacity=4))
     with pytest.raises(ValueError, match="3-D"):
         F.FlowPredictor([np.zeros((4, 4, 3), np.uint8)] * 2)(1, state)
@@ -315,9 +321,52 @@ def squeezing_silhouette(t_frames=5, n=256, seed=0):
     return np.stack(frames).astype(np.float32)
 
 
+class _Graph(NamedTuple):
+    positions: np.ndarray
+    node_mask: np.ndarray
+    adjacency: np.ndarray
+
+
+def test_predictor_chained_over_frames_carries_nodes_with_the_material():
+    """The fast guard of the tracking test below, without ``gng`` (no compile): FlowPredictor
+    called as ``track`` calls it, frame after frame on its own output, with the true motion as
+    the flow, keeps every node on the material it started on (float32 positions over 4 steps:
+    1e-3 px); an empty slot stays put."""
+    shape = (200, 240)
+    rng = np.random.default_rng(1)
+    start = np.column_stack([rng.uniform(80, 120, 12), rng.uniform(65, 95, 12)])
+    node_mask = np.ones(12, bool)
+    node_mask[-1] = False  # an empty slot stays where it is
+    adjacency = np.ones((12, 12), bool) & ~np.eye(12, dtype=bool)
+    oracle = F.FlowPredictor(flow=lambda t0, t1: (grid_field(affine, shape), None))
+    state, truth = _Graph(start.astype(np.float32), node_mask, adjacency), start.copy()
+    for t in range(1, 5):
+        state = state._replace(positions=oracle(t, state))
+        truth = truth + np.column_stack(affine(truth[:, 0], truth[:, 1]))
+    np.testing.assert_allclose(state.positions[node_mask], truth[node_mask], atol=1e-3)
+    np.testing.assert_array_equal(state.positions[~node_mask], start[~node_mask].astype("f4"))
+    assert oracle.reliable_fraction == {t: 1.0 for t in range(1, 5)}
+    assert oracle(0, state) is None  # no previous frame to measure motion from
+
+
+def test_view_cosine_is_one_facing_the_camera_and_small_edge_on():
+    """A plane z = 0.5 m seen at the principal point faces the camera (cosine 1); a plane whose
+    depth changes by 0.1 m a pixel (a pixel spans z / f = 1 mm there: a slope of 100, about
+    89.4 degrees) is seen nearly edge-on (cosine 1 / sqrt(1 + 100^2))."""
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    uv = np.array([[320.0, 240.0], [320.0, 240.0]])
+    plane = np.array([[0.5, 0.0, 0.0], [0.5, 0.1, 0.0]])
+    cos = F.view_cosine(uv, plane, K)
+    np.testing.assert_allclose(cos[0], 1.0, atol=1e-12)  # exact geometry, float64
+    np.testing.assert_allclose(cos[1], 1 / np.sqrt(1 + 100.0**2), rtol=1e-9)
+
+
+@pytest.mark.slow
 def test_flow_guided_tracking_follows_the_material_with_an_oracle_flow():
     """gng.track with FlowPredictor fed by the true motion (no OpenCV): the nodes' drift from
-    the material they started on is far below the thesis' BC-GNG and a frozen graph."""
+    the material they started on is far below the thesis' BC-GNG and a frozen graph. Slow (two
+    compiles of the graph's steps, 40-60 s on the 2-core machine); the fast guard of the
+    predictor's side is the test above."""
     frames = squeezing_silhouette()
     masks = np.ones(frames.shape[:2], bool)
     cfg = gng.Config.thesis("bcgng", capacity=32, qe_max=4.0, growth="batch")

@@ -339,5 +339,10 @@ def test_scores_of_a_translated_press(tmp_path):
     assert all(Path(f).stat().st_size > 1000 for f in metrics["figures"])
     P.write_report(tmp_path / "report.md", metrics)
     text = (tmp_path / "report.md").read_text()
-    assert "IoU >= 0.9 at the deepest press" in text and "whole preset <= 10 min: 12 s: met" in text
+    assert (
+        "IoU >= 0.9 at the deepest press" in text
+        and "whole preset <= 10 min: 12 s: met (0 of 0 stages" in text
+    )
     assert P._strict_json({"a": [float("nan"), 1.0]}) == {"a": [None, 1.0]}
+    # the block moved 2 px x 6 video frames between the first and the last tracked frame
+    assert P.loop_closure_px(tracks, preset) == pytest.approx(12.0, rel=1e-6)

@@ -17,7 +17,10 @@ follow the material; ``--motion none`` is the thesis' tracking. ``--bridging-edg
 (default with ``--motion flow``; beyond the thesis) leaves the edges that cross the background
 (around the pressing finger, across a slit) out of each frame's graph
 (:class:`~deformjax.perception.segmentation.MaskEdgeFilter`); ``keep`` (default with
-``--motion none``) is the thesis' graph, whose edges go only by age.
+``--motion none``) is the thesis' graph, whose edges go only by age. ``--pusher-contact on``
+(default with ``--motion flow``; beyond the thesis) keeps the flow's predicted nodes out of the
+pusher's ball and rod and moves a node left far off the mask onto it
+(:class:`~deformjax.perception.contact.PusherContact`); ``off`` uses the flow as it is.
 
 The pusher's track is written beside the graph (the dynamics' contact node, the 2-D analogue of the
 thesis' fingertip markers, Section 4.3.1): found by the colour of its ball
@@ -160,6 +163,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "edges, removed only by age. Default: drop with --motion flow, keep with --motion none",
     )
     p.add_argument(
+        "--pusher-contact",
+        choices=("on", "off"),
+        default=None,
+        help="on (beyond the thesis; --motion flow only): a node the flow predicts inside the "
+        "pusher's ball or its rod is moved out to its boundary, and one left more than "
+        f"{CONTACT_SNAP_X_QE:g} x QE_max off the object's mask moves to the nearest object pixel. "
+        "Default: on with --motion flow and a pusher (--pusher-color or --pusher-file)",
+    )
+    p.add_argument(
         "--on-bad-frame",
         choices=("error", "skip"),
         default="error",
@@ -167,6 +179,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "or skip it with a warning (the other frames keep their times); a video that decodes "
         "fewer frames than it lists is said in the summary either way",
     )
+
+
+CONTACT_SNAP_X_QE = 0.5
+"""``--pusher-contact``'s snap tolerance in QE_max: a node farther than this from the object's
+mask moves onto it (nearer ones keep the flow's position; see ``docs/segmentation.md``)."""
 
 
 def _pusher_color(text: str):
@@ -309,6 +326,11 @@ def main(args: argparse.Namespace) -> int:
         # validated before any frame is read; an automatic QE_max is set from the first frame
         cfg = gng_config(gng, argparse.Namespace(**{**vars(args), "qe_max": qe_max or 1.0}))
         motion = resolve_motion(args, has_frames=True)
+        if args.pusher_contact == "on" and motion != "flow":
+            raise UsageError(
+                "--pusher-contact on constrains the flow's predicted nodes, and --motion none "
+                "predicts none: use --motion flow, or leave --pusher-contact out"
+            )
         from_file = _pusher_file(args)
         track_path, png_path = prepare_outputs(args, [args.path])
         check_video_output(args.video, [args.path, track_path, png_path], args.force)
@@ -378,9 +400,40 @@ def main(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 1
+    T = obs.points.shape[0]
+    try:  # before tracking: the contact constraint needs the pusher's track
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FrameSkippedWarning)
+            pusher, no_pusher = _pusher(args, rec, T, from_file)
+    except ValueError as err:
+        print(f"deformjax track-video: pusher: {err}", file=sys.stderr)
+        return 1
+    if no_pusher:
+        skipped.append(no_pusher)
+    if args.pusher_contact == "on" and pusher is None:
+        print(
+            "deformjax track-video: --pusher-contact on needs the pusher's track, and none was "
+            "found: give --pusher-color or --pusher-file, or pass --pusher-contact off",
+            file=sys.stderr,
+        )
+        return 1
     predictor = edge_filter = None
+    contact = "off"
     if motion == "flow":  # the frames are read a second time, in order, while tracking
         predictor = FlowPredictor((f.rgb for f in rec.frames(limit=args.frames)), masks=seg)
+        if pusher is not None and args.pusher_contact != "off":
+            from deformjax.perception.contact import PusherContact
+
+            predictor = PusherContact(
+                predictor,
+                pusher.xy_px,
+                pusher.radius_px,
+                rod="up" if args.pusher_rod == "none" else args.pusher_rod,
+                rod_half_width_px=0.0 if args.pusher_rod == "none" else None,
+                masks=seg,
+                snap_tolerance_px=CONTACT_SNAP_X_QE * qe_max,
+            )
+            contact = "on"
     if bridging == "drop":
         edge_filter = perception.segmentation.MaskEdgeFilter(seg)
     try:
@@ -398,16 +451,6 @@ def main(args: argparse.Namespace) -> int:
     except ValueError as err:
         print(f"deformjax track-video: --motion flow: {err}", file=sys.stderr)
         return 1
-    T = obs.points.shape[0]
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", FrameSkippedWarning)
-            pusher, no_pusher = _pusher(args, rec, T, from_file)
-    except ValueError as err:
-        print(f"deformjax track-video: pusher: {err}", file=sys.stderr)
-        return 1
-    if no_pusher:
-        skipped.append(no_pusher)
     fields, pusher_extra = pusher_fields(Tracks, T, pusher, qe_max)
     tracks = Tracks(
         positions=states.positions,
@@ -426,6 +469,7 @@ def main(args: argparse.Namespace) -> int:
             "segmentation": np.array(args.segmentation),
             "motion": np.array(motion),
             "bridging_edges": np.array(bridging),
+            "pusher_contact": np.array(contact),
             "qe_max": np.float64(qe_max),
             **pusher_extra,
         },

@@ -157,6 +157,8 @@ def optical_flow(
     box: Sequence[int] | None = None,
     method: str = "farneback",
     scale: float = 1.0,
+    levels: int = FARNEBACK_PARAMS["levels"],
+    winsize: int = FARNEBACK_PARAMS["winsize"],
 ) -> FlowField:
     """Dense optical flow from ``first`` to ``second`` (RGB or grey ``uint8``, same size) on the
     crop ``box = (x0, y0, x1, y1)`` (default: the whole frame).
@@ -164,7 +166,9 @@ def optical_flow(
     ``method``: ``"farneback"`` (``cv2.calcOpticalFlowFarneback``, :data:`FARNEBACK_PARAMS`) or
     ``"dis"`` (``cv2.DISOpticalFlow``, medium preset; faster, worse at carrying points).
     ``scale < 1`` computes the flow on the crop resized by ``scale`` (a quarter of the pixels at
-    0.5) and resizes it back, in full-resolution pixels.
+    0.5) and resizes it back, in full-resolution pixels. ``levels`` and ``winsize`` replace
+    Farneback's pyramid depth and averaging window (the largest motion it follows grows with
+    both).
     """
     if not 0.0 < scale <= 1.0:
         raise ValueError(f"flow scale must be in (0, 1], got {scale!r}")
@@ -186,7 +190,8 @@ def optical_flow(
         a = cv2.resize(a, small, interpolation=cv2.INTER_AREA)
         b = cv2.resize(b, small, interpolation=cv2.INTER_AREA)
     if method == "farneback":
-        flow = cv2.calcOpticalFlowFarneback(a, b, None, **FARNEBACK_PARAMS)
+        params = {**FARNEBACK_PARAMS, "levels": int(levels), "winsize": int(winsize)}
+        flow = cv2.calcOpticalFlowFarneback(a, b, None, **params)
     else:
         flow = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM).calc(a, b, None)
     if scale < 1.0:
@@ -636,6 +641,8 @@ class FlowPredictor:
         lift: str = "surface",
         adaptation_kept: str = "normal",
         grazing_cos: float = 0.0,
+        levels: int = FARNEBACK_PARAMS["levels"],
+        winsize: int = FARNEBACK_PARAMS["winsize"],
         flow: FlowSource | None = None,
     ):
         if method not in FLOW_METHODS:
@@ -671,6 +678,11 @@ class FlowPredictor:
         if not 0.0 <= grazing_cos < 1.0:
             raise ValueError(f"FlowPredictor grazing_cos must be in [0, 1), got {grazing_cos!r}")
         self.grazing_cos = float(grazing_cos)
+        if int(levels) < 1 or int(winsize) < 3:
+            raise ValueError(
+                f"FlowPredictor needs levels >= 1 and winsize >= 3 (px), got {levels}, {winsize}"
+            )
+        self.levels, self.winsize = int(levels), int(winsize)
         self.flow = flow
         self.reliable_fraction: dict[int, float] = {}
         self._last: tuple[int, np.ndarray] | None = None  # (t, the positions predicted for t)
@@ -688,7 +700,7 @@ class FlowPredictor:
             b = object_frame(b, np.asarray(mask_second)[crop], f"frame {t1}")
 
         def flow(p, q):
-            field = optical_flow(p, q, None, self.method, self.scale)
+            field = optical_flow(p, q, None, self.method, self.scale, self.levels, self.winsize)
             return FlowField((x0, y0), field.flow)
 
         forward = flow(a, b)

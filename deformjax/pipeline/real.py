@@ -291,6 +291,16 @@ def pusher_px(rec, tracks, preset: RealPreset, ids) -> np.ndarray | None:
     return None if xy.shape[1] == 0 else xy[: len(ids), 0] / preset.scale
 
 
+def loop_closure_px(tracks, preset: RealPreset) -> float:
+    """Loop closure of a track (:func:`~deformjax.evaluation.tracking.rms_displacement`, last
+    frame against the first) in full-resolution pixels: the label-free score of a recording
+    without labels (the sponge springs back)."""
+    from deformjax.evaluation.tracking import rms_displacement
+
+    pos, nm = np.asarray(tracks.positions, np.float64), np.asarray(tracks.node_mask)
+    return rms_displacement(pos[-1], pos[0], nm[-1], nm[0]) / preset.scale
+
+
 def score_recording(rec, preset: RealPreset, tracks, flow_carried, predicted=None) -> dict:
     """Per-frame series and summaries of one labelled recording: the tracked graph, "nothing
     moves", the flow floor and (when given, ``[T,M,2]`` in the track's pixels) the prediction, all
@@ -507,8 +517,10 @@ def reproduce_real(
             predicted, note = None, f"training or rollout failed: {err}"
             print(f"[real] {note}")
     t_dyn = time.perf_counter() - t0 - t_track
-    scores = {}
+    scores, loop_closure = {}, {}
     for rec in recs:
+        if rec.name in tracks_by_name:
+            loop_closure[rec.name] = loop_closure_px(tracks_by_name[rec.name][1], preset)
         if rec.labels_px is None or rec.name not in tracks_by_name:
             continue
         flow = np.load(_flow_stage(runner, rec).file("carried.npy"))
@@ -525,6 +537,7 @@ def reproduce_real(
         "prediction": None if predicted is None else preset.model,
         "prediction_note": note,
         "skipped": skipped,
+        "loop_closure_px": loop_closure,
         "scores": scores,
         "stages": runner.history,
         "seconds": {"tracking": t_track, "dynamics": t_dyn},
@@ -704,9 +717,11 @@ def write_report(path, metrics: dict) -> None:
     else:
         lines.append(f"- prediction targets: not measured ({metrics['prediction_note']})")
     wall = metrics["wall_seconds"]
+    stages = metrics.get("stages", [])
+    cached = sum(1 for st in stages if st.get("cached"))
     lines += [
         f"- whole preset <= 10 min: {wall:.0f} s: {'met' if wall <= 600 else 'not met'} "
-        f"(stages cached: a rerun only scores)",
+        f"({cached} of {len(stages)} stages taken from the cache)",
         "",
         "## Tracking against the labels, every labelled recording",
         "",
@@ -722,6 +737,14 @@ def write_report(path, metrics: dict) -> None:
             f"{_fmt(sm['flow_floor']['contour_px_mean'])} | "
             f"{_fmt(sm['tracked']['iou_mean'], 3)} / {_fmt(sm['tracked']['iou_deepest'], 3)} |"
         )
+    if metrics.get("loop_closure_px"):
+        lines += [
+            "",
+            "Loop closure (RMS node displacement, last tracked frame against the first, px; a "
+            "material that springs back, the sponge, brings nodes that follow it back; the "
+            "plasticine keeps its dent): "
+            + ", ".join(f"{n} {_fmt(v)}" for n, v in metrics["loop_closure_px"].items()),
+        ]
     for name, why in metrics["skipped"].items():
         lines.append(f"\n{name} not tracked: {why}")
     lines += ["", "Figures: " + ", ".join(f"`{Path(f).name}`" for f in metrics["figures"]), ""]
