@@ -285,13 +285,18 @@ def main(argv=None) -> None:
     ap.add_argument(
         "--snap-tolerance-px",
         type=float,
-        default=4.0,
-        help="the contact variants' tolerant snap: nodes farther than this from the mask move",
+        default=None,
+        help="the contact variants' tolerant snap: nodes farther than this from the mask move "
+        "(default: track-video's, 0.5 x QE_max)",
     )
     ap.add_argument("--cycle", action="store_true", help="also track backward: cycle consistency")
     ap.add_argument("--masks-cache", default=None, help="folder to keep the segmentation in")
     ap.add_argument("--png", default=None, help="folder for overlays of the deepest press")
     args = ap.parse_args(argv)
+    if args.snap_tolerance_px is None:
+        from deformjax.commands.track_video import CONTACT_SNAP_X_QE
+
+        args.snap_tolerance_px = CONTACT_SNAP_X_QE * args.qe_max_px
     if not Path(args.real).is_dir():
         raise SystemExit(f"bench_on_object: no real recordings at {args.real}")
     report = {

@@ -1,6 +1,8 @@
 """The pusher's contact constraint and the tolerant snap (deformjax.perception.contact), against
 hand-built geometry: a disc, a rod's column and a rectangular mask whose distances are known."""
 
+from typing import NamedTuple
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -12,11 +14,17 @@ from deformjax.perception.contact import PusherContact, push_out_of_pusher, snap
 TOL_PX = 1e-9
 
 
-class _State:
-    def __init__(self, positions, node_mask):
-        self.positions = np.asarray(positions, np.float32)
-        self.node_mask = np.asarray(node_mask, bool)
-        self.adjacency = np.zeros((len(node_mask),) * 2, bool)
+class _Graph(NamedTuple):  # the fields of a GNGState that the predictors read
+    positions: np.ndarray
+    node_mask: np.ndarray
+    adjacency: np.ndarray
+
+
+def _State(positions, node_mask):
+    n = len(node_mask)
+    return _Graph(
+        np.asarray(positions, np.float32), np.asarray(node_mask, bool), np.zeros((n, n), bool)
+    )
 
 
 def _rect_mask(shape=(100, 120), box=(20, 30, 80, 90)):
@@ -94,11 +102,32 @@ def test_pusher_contact_wraps_a_predictor():
     nm = np.ones(4, bool)
     contact = _contact(uv, [mask] * 3)
     out = contact(1, _State(uv, nm))
-    assert np.hypot(*(out[0] - [50.0, 40.0])) >= 10.0  # outside the disc
+    # pushed out of the disc, then onto the mask (whose cut is wider than the ball): the nearest
+    # object pixel to (57.8, 47.8) is on the cut's lower side, row 51
+    assert np.hypot(*(out[0] - [50.0, 40.0])) >= 10.0
+    np.testing.assert_array_equal(out[0], [58.0, 51.0])
     np.testing.assert_array_equal(out[1], uv[1])
     np.testing.assert_array_equal(out[2], [70.0, 79.0])
     np.testing.assert_array_equal(out[3], uv[3])
-    assert contact.pushed[1] == 1 and contact.snapped[1] == 1
+    assert contact.pushed[1] == 1 and contact.snapped[1] == 2
+
+
+def test_wrapped_predictor_keeps_its_unconstrained_track():
+    """The predictor is called with the graph moved back by the constraint's offset: a node it
+    predicts inside the ball on frame 1 is given to it on frame 2 where it predicted it (plus
+    ADAPTATION's correction), not where the push put it."""
+    seen = {}
+
+    def predictor(t, state):
+        seen[t] = np.asarray(state.positions, np.float64).copy()
+        return np.asarray(state.positions, np.float64) + [0.0, 1.0]
+
+    contact = PusherContact(predictor, np.array([[50.0, 40.0]] * 3), 10.0, margin_px=0.0)
+    out1 = contact(1, _State([[50.0, 44.0]], [True]))  # predicted (50, 45): pushed to (50, 50)
+    np.testing.assert_allclose(out1, [[50.0, 50.0]], atol=TOL_PX)
+    adapted = out1 + [0.5, 0.0]  # ADAPTATION's correction on frame 1
+    contact(2, _State(adapted, [True]))
+    np.testing.assert_allclose(seen[2], [[50.5, 45.0]], atol=1e-5)  # float32 state
 
 
 def test_pusher_contact_leaves_the_first_frame_and_3d_graphs_alone():
@@ -123,3 +152,23 @@ def test_pusher_contact_rejects_bad_input():
     uv = np.zeros((1, 2))
     with pytest.raises(ValueError, match="frame 5"):
         _contact(uv, None)(5, _State(uv, [True]))
+
+
+def test_rod_column_follows_the_rod_direction():
+    c = np.array([50.0, 40.0])
+    uv = np.array([[70.0, 42.0], [30.0, 42.0]])  # right of the ball, 2 px below its axis
+    out, moved = push_out_of_pusher(uv, np.ones(2, bool), c, 10.0, 5.0, rod="right")
+    np.testing.assert_allclose(out[0], [70.0, 45.0], atol=TOL_PX)
+    np.testing.assert_array_equal(out[1], uv[1])  # on the side away from the rod
+    np.testing.assert_array_equal(moved, [True, False])
+    with pytest.raises(ValueError, match="rod must be one of"):
+        push_out_of_pusher(uv, np.ones(2, bool), c, 10.0, 5.0, rod="above")
+
+
+def test_track_video_refuses_contact_without_flow(tmp_path, capsys):
+    from deformjax.cli import main as cli
+
+    args = ["track-video", str(tmp_path / "x.mp4"), "--roi", "1,1,2,2"]
+    args += ["--out", str(tmp_path / "o.npz"), "--motion", "none", "--pusher-contact", "on"]
+    assert cli(args) == 2
+    assert "--pusher-contact on" in capsys.readouterr().err

@@ -456,6 +456,35 @@ def _lift(uv, z, intrinsics):
     return np.stack([x, y, z], axis=1)
 
 
+FINGERTIP_RADIUS_M = 0.03
+"""How far from a fingertip (its marker's centre, on the back of the fingertip) a covered node
+still moves with it: the fingertips are about 2 cm thick, and the material they press lies
+against their front."""
+
+
+def fingertip_motion(xyz, motion, candidates, first, second, radius_m=FINGERTIP_RADIUS_M):
+    """``(motion [M, 3], pressed [M] bool)``: every ``candidates`` node within ``radius_m`` of
+    a fingertip ``first [F, 3]`` (camera frame, m) takes the nearest fingertip's displacement
+    ``second - first``; other rows unchanged. Fingertips with a non-finite position are
+    ignored (a marker not seen)."""
+    first, second = np.asarray(first, np.float64), np.asarray(second, np.float64)
+    if first.shape != second.shape or first.ndim != 2 or first.shape[1] != 3:
+        raise ValueError(
+            f"fingertips must be two [F, 3] arrays (camera frame, m), got {first.shape} and "
+            f"{second.shape}"
+        )
+    motion = np.array(motion, np.float64)
+    seen = np.all(np.isfinite(first), 1) & np.all(np.isfinite(second), 1)
+    pressed = np.zeros(len(xyz), bool)
+    if not seen.any() or not np.any(candidates):
+        return motion, pressed
+    d = np.linalg.norm(np.asarray(xyz, np.float64)[:, None] - first[seen][None], axis=-1)
+    near = np.argmin(d, axis=1)
+    pressed = np.asarray(candidates, bool) & (d[np.arange(len(xyz)), near] <= radius_m)
+    motion[pressed] = (second[seen] - first[seen])[near[pressed]]
+    return motion, pressed
+
+
 def carry_points(
     xyz: np.ndarray,
     node_mask: np.ndarray,
@@ -470,6 +499,8 @@ def carry_points(
     first_mask: np.ndarray | None = None,
     lift: str = "surface",
     grazing_cos: float = 0.0,
+    fingertips: tuple[np.ndarray, np.ndarray] | None = None,
+    fingertip_radius_m: float = FINGERTIP_RADIUS_M,
 ) -> tuple[np.ndarray, np.ndarray]:
     """One frame's prediction for a 3-D graph (camera frame, m) -> ``(predicted [M, 3],
     reliable [M])``.
@@ -488,6 +519,12 @@ def carry_points(
     nearly edge-on (the cosine between the fitted plane's normal and the view ray below
     ``grazing_cos``) is unreliable too and moves with its neighbours: near a silhouette the image
     motion is the contour's, foreshortened, not the material's.
+
+    ``fingertips = (first [F, 3], second [F, 3])``: the manipulator's fingertip positions
+    (camera frame, m) on the two frames. A node without reliable motion of its own within
+    ``fingertip_radius_m`` of a fingertip on the first frame moves with that fingertip's
+    displacement (the fingertip presses the material under it, which the finger covers from the
+    camera) before the rest are filled from their neighbours, which do not dent with it.
     """
     if lift not in LIFTS:
         raise ValueError(f"lift must be one of {LIFTS}, got {lift!r}")
@@ -508,7 +545,13 @@ def carry_points(
             reliable &= np.abs(z1 - z0) <= SURFACE_GATE_M
     motion = _lift(uv + disp_px, z1, intrinsics) - _lift(uv, z0, intrinsics)
     reliable &= np.all(np.isfinite(motion), axis=1)
-    motion = fill_from_neighbours(np.nan_to_num(motion), reliable, node_mask, adjacency)
+    known = reliable
+    if fingertips is not None:
+        motion, pressed = fingertip_motion(
+            xyz, motion, node_mask & ~reliable, *fingertips, radius_m=fingertip_radius_m
+        )
+        known = reliable | pressed
+    motion = fill_from_neighbours(np.nan_to_num(motion), known, node_mask, adjacency)
     return (xyz + motion).astype(np.float32), reliable
 
 
@@ -641,6 +684,8 @@ class FlowPredictor:
         lift: str = "surface",
         adaptation_kept: str = "normal",
         grazing_cos: float = 0.0,
+        fingertips=None,
+        fingertip_radius_m: float = FINGERTIP_RADIUS_M,
         levels: int = FARNEBACK_PARAMS["levels"],
         winsize: int = FARNEBACK_PARAMS["winsize"],
         flow: FlowSource | None = None,
@@ -683,6 +728,8 @@ class FlowPredictor:
                 f"FlowPredictor needs levels >= 1 and winsize >= 3 (px), got {levels}, {winsize}"
             )
         self.levels, self.winsize = int(levels), int(winsize)
+        self.fingertips = InOrder(fingertips, "fingertips")
+        self.fingertip_radius_m = float(fingertip_radius_m)
         self.flow = flow
         self.reliable_fraction: dict[int, float] = {}
         self._last: tuple[int, np.ndarray] | None = None  # (t, the positions predicted for t)
@@ -752,10 +799,20 @@ class FlowPredictor:
                 first_mask=first_mask,
                 lift=self.lift,
                 grazing_cos=self.grazing_cos,
+                fingertips=self._fingertips(t),
+                fingertip_radius_m=self.fingertip_radius_m,
             )
         self.reliable_fraction[t] = float(reliable.sum() / max(node_mask.sum(), 1))
         self._last = (t, np.where(node_mask[:, None], predicted, np.nan))
         return predicted
+
+    def _fingertips(self, t):
+        if self.fingertips.get is None and self.fingertips.iterator is None:
+            return None
+        first, second = self.fingertips(t - 1), self.fingertips(t)
+        if first is None or second is None:
+            return None
+        return np.asarray(first, np.float64)[..., :3], np.asarray(second, np.float64)[..., :3]
 
     def _normal_adaptation(self, t, adapted, node_mask, mask):
         """The nodes this predictor placed on frame t - 1 plus the normal part of ADAPTATION's
