@@ -30,16 +30,16 @@ from deformjax.pipeline.train import train
 
 
 def augmented_graph_figure(ctx: Context, obj: str, frame_ids) -> tuple[dict, dict]:
-    """Figure 4.6: the graph of trajectory 1 with its 3 contact nodes and contact edges (Sec.
-    4.1)."""
+    """Figure 4.6: the graph of trajectory 1 with its contact nodes and contact edges (Sec. 4.1)."""
     G = require("deformjax.dynamics.graph", "dataset", "dynamics")
     ds = load_dataset(dataset(ctx, obj))
     traj = ds.trajectories[0]
-    Mo = int(traj.num_object)
+    layout = traj.layout
+    Mo, C = int(layout.num_object), int(layout.num_contact)
     pos, mask = np.asarray(traj.positions), np.asarray(traj.node_mask)
     T = pos.shape[0]
     adj = np.zeros((T, Mo, Mo), bool)
-    cedges = np.zeros((T, 3, Mo), bool)
+    cedges = np.zeros((T, C, Mo), bool)
     for t in frame_ids:
         s, r, e = (
             np.asarray(x)[t]
@@ -47,8 +47,7 @@ def augmented_graph_figure(ctx: Context, obj: str, frame_ids) -> tuple[dict, dic
         )
         adj[t, s[e], r[e]] = True
         cs, cr, cm = (
-            np.asarray(x)
-            for x in G.contact_edges(pos[t], mask[t], Mo, ds.graph_cfg.contact_radius_m)
+            np.asarray(x) for x in G.contact_edges(pos[t, : Mo + C], mask[t, : Mo + C], layout)
         )
         cedges[t, cs[cm] - Mo, cr[cm]] = True
     path = plot_graph_sequence(
@@ -57,10 +56,10 @@ def augmented_graph_figure(ctx: Context, obj: str, frame_ids) -> tuple[dict, dic
         mask[:, :Mo],
         adj,
         frame_ids,
-        contacts=pos[:, Mo : Mo + 3],
+        contacts=pos[:, Mo : Mo + C],
         contact_edges=cedges,
         title=f"Augmented graph: {obj} + contact nodes (red), contact radius "
-        f"{ds.graph_cfg.contact_radius_m * 100:g} cm (Fig. 4.6)",
+        f"{layout.contact_radius * 100:g} cm (Fig. 4.6)",
         view=THESIS_VIEW,
     )
     counts = cedges[np.asarray(frame_ids)].sum(axis=(1, 2)).tolist()
