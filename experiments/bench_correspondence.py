@@ -27,6 +27,7 @@ does not bridge the background the segmentation excludes, not that the segmentat
     python experiments/bench_correspondence.py                   # everything (~7 min, cached)
     python experiments/bench_correspondence.py --objects small_sponge --recordings sponge_shortside
     python experiments/bench_correspondence.py --frames 40 --real-frames 50 --save runs/corr
+    python experiments/bench_correspondence.py --farneback-levels 5 --farneback-winsize 21
 
 The first run renders the synthetic frames and runs the graph cut on the real frames into
 ``--cache`` (about 20 min on the loaded 2-core machine); later runs read them.
@@ -194,6 +195,17 @@ def _observe_cached(obj: str, args) -> dict:
     return obs
 
 
+def _flow_options(args) -> dict:
+    """``FlowPredictor`` settings from the command line (Farneback's pyramid and window); the
+    predictor's defaults where not given."""
+    out = {}
+    if getattr(args, "farneback_levels", None) is not None:
+        out["levels"] = args.farneback_levels
+    if getattr(args, "farneback_winsize", None) is not None:
+        out["winsize"] = args.farneback_winsize
+    return out
+
+
 def run_synthetic(obj: str, args, flow: bool, save: Path | None) -> dict:
     from deformjax import gng
 
@@ -217,6 +229,7 @@ def run_synthetic(obj: str, args, flow: bool, save: Path | None) -> dict:
             depths=obs["depth"],
             intrinsics=obs["intrinsics"],
             depth_scale=obs["depth_scale"],
+            **_flow_options(args),
         )
         t1 = time.perf_counter()
         tracks["bcgng_flow"], _ = _track(
@@ -299,6 +312,25 @@ def segment_real(frames, roi, method: str) -> list[np.ndarray]:
     raise ValueError(f"unknown segmentation {method!r}; choose hsv or grabcut")
 
 
+def node_steps(positions, node_mask) -> np.ndarray:
+    """How far each node moved between consecutive tracked frames (px, flat over nodes and
+    steps, nodes active on both frames): the motion the flow has to reach."""
+    pos, nm = np.asarray(positions, np.float64), np.asarray(node_mask, bool)
+    both = nm[1:] & nm[:-1]
+    return np.linalg.norm(pos[1:] - pos[:-1], axis=-1)[both]
+
+
+def cycle_by_height(start, end, valid, bands: int = 5) -> list[float]:
+    """Cycle consistency (RMS px) of the nodes in each of ``bands`` bands of equal node count,
+    by their height on the first frame, from the top of the object (smallest y) down: where
+    on the object the cycle error is."""
+    start, end = np.asarray(start, np.float64), np.asarray(end, np.float64)
+    valid = np.asarray(valid, bool) & np.isfinite(start).all(1) & np.isfinite(end).all(1)
+    idx = np.flatnonzero(valid)[np.argsort(start[valid, 1], kind="stable")]
+    err = np.sum((start - end) ** 2, axis=1)
+    return [float(np.sqrt(err[part].mean())) for part in np.array_split(idx, bands) if part.size]
+
+
 def real_scores(labels, seg_masks, states, back_states, qe_px: float, deepest: int) -> dict:
     """The label-free scores of one real track. ``labels[i]`` is the scored label mask of
     tracked frame i (``None``: no label, or its polygon self-crosses); ``back_states`` the
@@ -312,6 +344,10 @@ def real_scores(labels, seg_masks, states, back_states, qe_px: float, deepest: i
             else None
         ),
     }
+    if back_states is not None:
+        out["cycle_px_by_height"] = cycle_by_height(
+            pos[0], back_states.positions[-1], nm[0] & back_states.node_mask[-1]
+        )
     seg_iou, graph_iou, cover = [], [], []
     for t, label in enumerate(labels):
         ref = label if label is not None else seg_masks[t]
@@ -395,13 +431,19 @@ def run_real(name: str, args, flow: bool, save: Path | None) -> dict:
         variants.append(("bcgng_flow", FlowPredictor))
     for method, make in variants:
         t1 = time.perf_counter()
-        fwd = make(frames, masks=masks) if make else None
+        fwd = make(frames, masks=masks, **_flow_options(args)) if make else None
         states, _ = _track(points, pmask, cfg, args.seed, fwd)
-        bwd = make(frames[::-1], masks=masks[::-1]) if make else None
+        bwd = make(frames[::-1], masks=masks[::-1], **_flow_options(args)) if make else None
         back, _ = _track(points[::-1], pmask[::-1], cfg, args.seed + 1, bwd, _last(states))
         seconds = time.perf_counter() - t1
         methods[method] = real_scores(labels, masks, states, back, args.qe_max_px, deepest)
         methods[method]["seconds_forward_and_back"] = seconds
+        steps = node_steps(states.positions, states.node_mask)
+        methods[method]["node_step_px"] = {
+            "median": float(np.median(steps)) if steps.size else None,
+            "p99": float(np.percentile(steps, 99)) if steps.size else None,
+            "max": float(steps.max()) if steps.size else None,
+        }
         if fwd is not None:
             frac = float(np.mean(list(fwd.reliable_fraction.values())))
             methods[method]["flow_reliable_fraction"] = frac
@@ -556,6 +598,8 @@ def main(argv=None) -> int:
     p.add_argument("--max-points", type=int, default=2000)
     p.add_argument("--segmentation", choices=("grabcut", "hsv"), default=None)
     p.add_argument("--no-flow", action="store_true", help="skip the flow-guided rows")
+    p.add_argument("--farneback-levels", type=int, default=None, help="flow pyramid levels")
+    p.add_argument("--farneback-winsize", type=int, default=None, help="flow window (px)")
     p.add_argument("--real-root", default=str(REAL_ROOT))
     p.add_argument("--save", default=None, help="folder for tracks and figure frames")
     args = p.parse_args(argv)
@@ -580,6 +624,8 @@ def main(argv=None) -> int:
                 "real_capacity",
                 "max_points",
                 "segmentation",
+                "farneback_levels",
+                "farneback_winsize",
             )
         },
         "flow_available": flow,

@@ -2,35 +2,36 @@
 
 On each recording of ``shared/real`` (side view, 1288x964; 2-D graphs on the graph-cut
 silhouette, BC-GNG at QE_max 8 px with 256 node slots, every ``--step``-th frame as
-``experiments/bench_correspondence.py`` tracks them), four trackers:
+``experiments/bench_correspondence.py`` tracks them), five trackers:
 
 * ``bcgng`` -- the thesis' BC-GNG (edges go only by age, Alg. 2 VII / Alg. 3);
 * ``bcgng_pruned`` -- the same, with the edges that leave the frame's mask dropped from every
   frame's graph after its ADAPTATION (:class:`~deformjax.perception.segmentation.MaskEdgeFilter`;
   the graph carried to the next frame keeps them, ``gng.track``'s default);
 * ``bcgng_flow`` -- flow-guided BC-GNG (:class:`~deformjax.perception.flow.FlowPredictor`);
-* ``bcgng_flow_pruned`` -- flow-guided with the edge filter (what ``track-video --motion flow``
-  runs);
+* ``bcgng_flow_pruned`` -- flow-guided with the edge filter (``track-video --motion flow
+  --pusher-contact off``);
+* ``bcgng_flow_contact_snap_pruned`` -- the same with the flow wrapped in
+  :class:`~deformjax.perception.contact.PusherContact` (nodes predicted inside the pusher's ball
+  or the rod's column above it moved out and onto the mask, and nodes farther than
+  ``--snap-tolerance-px`` from the mask moved to it; what ``track-video --motion flow`` runs);
 * on request (``--methods``): ``bcgng_flow_pruned_carried`` (the edges dropped from the carried
   graph too, ``prune_carried=True``), ``bcgng_flow_snap`` and ``bcgng_flow_snap_pruned`` (the
   flow's ``snap`` option: a node the flow leaves off the new mask moves to the nearest object
-  pixel), ``bcgng_flow_contact_pruned`` (the flow wrapped in
-  :class:`~deformjax.perception.contact.PusherContact` without its snap: nodes predicted inside
-  the pusher's ball or the rod's column above it moved out) and ``bcgng_flow_contact_snap_pruned``
-  (with the tolerant snap too: only nodes farther than ``--snap-tolerance-px`` from the mask move
-  to it; what ``track-video --motion flow`` runs).
+  pixel) and ``bcgng_flow_contact_pruned`` (the contact constraint without any snap).
 
 Scores at the deepest press (the finger's lowest tracked frame), by
 :func:`~deformjax.evaluation.tracking.on_object_fraction`: the fraction of nodes and of edge
 midpoints on the object, against the label polygon with the fingertip disc removed where the
 recording has labels (plasticine) and against the segmentation itself (every recording; the
 sponge has no labels); beside them the number of edges, the coverage (mean distance from the
-reference's pixels to the nearest node, px) and the minimum over the scored frames of the
-edge-midpoint fraction against the segmentation, and the loop closure (RMS node displacement
-between the first and the last tracked frame, px; meaningful on the sponge, which springs back)
-and, with ``--cycle``, the cycle consistency (track forward, then backward from the last graph
-with the frames reversed; RMS distance of each node from where it started, px, as
-``experiments/bench_correspondence.py`` scores it).
+reference's pixels to the nearest node, px), the minimum over the scored frames of the
+edge-midpoint fraction against the segmentation, the number of edges with any pixel along them
+off the segmentation (``edges_off_segmentation_anywhere_at_deepest``), and the loop closure
+(RMS node displacement between the first and the last tracked frame, px; meaningful on the
+sponge, which springs back) and, with ``--cycle``, the cycle consistency (track forward, then
+backward from the last graph with the frames reversed; RMS distance of each node from where it
+started, px, as ``experiments/bench_correspondence.py`` scores it).
 Target: >= 0.95 nodes and edge midpoints on the
 object at the deepest press, every recording.
 
@@ -58,13 +59,18 @@ RECORDINGS = (
     "sponge_shortside",
 )
 SPONGE_ROI = (540, 300, 140, 260)  # inside the sponge on frame 0, as bench_correspondence's
-METHODS = ("bcgng", "bcgng_pruned", "bcgng_flow", "bcgng_flow_pruned")
+METHODS = (
+    "bcgng",
+    "bcgng_pruned",
+    "bcgng_flow",
+    "bcgng_flow_pruned",
+    "bcgng_flow_contact_snap_pruned",
+)
 EXTRA = (
     "bcgng_flow_pruned_carried",
     "bcgng_flow_snap",
     "bcgng_flow_snap_pruned",
     "bcgng_flow_contact_pruned",
-    "bcgng_flow_contact_snap_pruned",
 )
 
 
@@ -86,6 +92,19 @@ def _scores(ref, pos, nm, adj) -> dict:
         "edge_midpoints": round(mids, 4),
         "coverage_px": round(S.coverage(ref, pos, nm), 2),
     }
+
+
+def _crossing_edges(mask, pos, nm, adj) -> int:
+    """The edges at the deepest press with a point off ``mask`` anywhere along them (sampled
+    every pixel; the edge filter samples 3 points, so a long edge across a slit whose 3 points
+    land on the lobes stays)."""
+    a, b = np.nonzero(np.triu(adj & nm[:, None] & nm[None, :], 1))
+    crossing = 0
+    for i, j in zip(a, b, strict=True):
+        n = max(2, int(np.ceil(np.linalg.norm(pos[i] - pos[j]))) + 1)
+        pts = pos[i] + np.linspace(0.0, 1.0, n)[:, None] * (pos[j] - pos[i])
+        crossing += int(not S._inside(mask, pts[1:-1]).all()) if n > 2 else 0
+    return crossing
 
 
 def _off_nodes(mask, pos, nm, rec, t, qe_px) -> dict:
@@ -223,6 +242,9 @@ def run(name: str, args) -> dict:
             row["nodes_pushed_at_deepest"] = flow.pushed.get(deepest, 0)
             row["nodes_snapped_at_deepest"] = flow.snapped.get(deepest, 0)
         row["edges_at_deepest"] = int(np.triu(adj[deepest], 1).sum())
+        row["edges_off_segmentation_anywhere_at_deepest"] = _crossing_edges(
+            masks[deepest], pos[deepest], nm[deepest], adj[deepest]
+        )
         row["nodes_at_deepest"] = int(nm[deepest].sum())
         if edges is not None:
             row["edges_dropped_at_deepest"] = edges.dropped.get(deepest, 0)

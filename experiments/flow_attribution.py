@@ -15,6 +15,10 @@ the same frames and scored by the same drift from the material
   visible surface particles as the 2-D flow (nearest visible particle at every object pixel),
   lifted with the sensor's / the noise-free depth.
 * ``flow_image_plane`` -- OpenCV flow, the node keeps its depth (motion in the image plane only).
+* ``flow_levels5`` / ``flow_winsize21`` -- Farneback with 5 pyramid levels / a 21 px window.
+* ``flow_grazing`` -- nodes whose surface is seen nearly edge-on (``grazing_cos=0.3``) move with
+  their neighbours; ``flow_fingertips`` -- covered nodes near a fingertip in contact move with
+  it (the simulator's fingertip marker centres, as the pipeline's marker detection gives them).
 * ``flow_no_adaptation`` -- the flow prediction chained alone, no ADAPTATION.
 * one departure of ``FlowPredictor`` undone at a time: ``flow_pixel_lift`` (the depth of the
   one nearest pixel at each end instead of the fitted surface), ``flow_unmasked_frames`` (the
@@ -32,6 +36,11 @@ drifts by the neighbourhood's own slide).
 
     python experiments/flow_attribution.py --objects towel small_sponge   # ~3 min, 2 cores
     python experiments/flow_attribution.py --objects ball --only flow flow_plain
+    python experiments/flow_attribution.py --objects ball large_sponge \
+        --only flow flow_winsize21 flow_levels5 flow_grazing flow_fingertips
+
+``flow``'s row carries ``attribution``: which nodes (unreliable on some frame, i.e. covered by
+the finger, or always reliable) and which frames (the material still or moving) hold the drift.
 
 The first run renders each object twice (with and without sensor noise, 2-3 min an object on
 the 2-core machine) into ``--cache``; later runs read it (delete it after changing the
@@ -70,7 +79,7 @@ def observe(obj: str, seed: int, frames: int, max_points: int, cache: str) -> di
         with np.load(path) as d:
             obs = {k: d[k] for k in d.files}
         obs["depth_scale"] = float(obs["depth_scale"])
-        return obs
+        return {**obs, **fingertips(obj, seed, frames, cache)}
     obs = B.observe_synthetic(obj, seed, frames, max_points)
     true_depth, true_mask = [], []
     for chunk in sim.stream(obj, seed=seed, frames=frames, chunk=min(40, frames), noise=False):
@@ -82,7 +91,27 @@ def observe(obj: str, seed: int, frames: int, max_points: int, cache: str) -> di
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(path, **obs)
-    return obs
+    return {**obs, **fingertips(obj, seed, frames, cache)}
+
+
+def fingertips(obj: str, seed: int, frames: int, cache: str) -> dict:
+    """The hand's fingertip marker centres ``[T, 3, 3]`` (camera frame, m) and contact flags
+    ``[T, 3]`` of the same trajectory (physics only, no rendering; cached beside the frames)."""
+    from deformjax import sim
+
+    path = Path(cache) / f"attribution_fingertips_{obj}_{seed}_{frames}.npz" if cache else None
+    if path is not None and path.is_file():
+        with np.load(path) as d:
+            return {k: d[k] for k in d.files}
+    tips, contact = [], []
+    for chunk in sim.stream(obj, seed=seed, frames=frames, chunk=min(40, frames), render=False):
+        tips.append(np.asarray(chunk.fingertips)[..., :3])
+        contact.append(np.asarray(chunk.contact, bool))
+    out = {"fingertips": np.concatenate(tips), "contact": np.concatenate(contact)}
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(path, **out)
+    return out
 
 
 def oracle_flow(obs) -> F.FlowSource:
@@ -202,10 +231,51 @@ def _drift_mm(positions, node_mask, particles) -> tuple[float, np.ndarray]:
     return d.summary()["mean"] * 1e3, d
 
 
+def attribution(drift, positions, node_mask, particles, reliable_nodes) -> dict:
+    """Which nodes and frames carry a track's drift from the material.
+
+    Nodes: those whose own flow was unreliable on some frame (``reliable_nodes``; in practice
+    those the finger covers) against those always reliable -- their count, RMS drift over
+    frames 1..T-1 and share of the summed squared drift. Frames: ``still`` (the frozen graph's
+    drift below ``MATERIAL_STILL_MM``: the material under the nodes has not moved yet, or is
+    back) against ``moving``, the mean drift of the track and of the frozen graph on each, and
+    the ratio on the moving frames alone (a check of the target's definition, not the target).
+    """
+    anchors = S.material_anchors(positions, node_mask, particles)
+    active = node_mask & node_mask[:1]
+    dev = np.linalg.norm((positions - anchors) - (positions[:1] - anchors[:1]), axis=-1)
+    sq = np.where(active, dev**2, 0.0)[1:]
+    total = sq.sum()
+    ever = np.zeros(node_mask.shape[1], bool)
+    for flags in reliable_nodes.values():
+        ever |= ~np.asarray(flags, bool)
+    ever &= active[0]
+    out = {}
+    for label, sel in (("unreliable_some_frame", ever), ("always_reliable", active[0] & ~ever)):
+        n = active[1:, sel].sum()
+        out[f"nodes_{label}"] = {
+            "count": int(sel.sum()),
+            "rms_mm": float(np.sqrt(sq[:, sel].sum() / max(n, 1)) * 1e3),
+            "share_of_squared_drift": float(sq[:, sel].sum() / total) if total > 0 else 0.0,
+        }
+    still = drift.frozen[1:] * 1e3 < B.MATERIAL_STILL_MM
+    for label, sel in (("still", still), ("moving", ~still)):
+        out[f"frames_{label}"] = {
+            "count": int(sel.sum()),
+            "drift_mean_mm": float(np.mean(drift.tracked[1:][sel]) * 1e3) if sel.any() else None,
+            "frozen_mean_mm": float(np.mean(drift.frozen[1:][sel]) * 1e3) if sel.any() else None,
+        }
+    mov = out["frames_moving"]
+    if mov["count"]:
+        out["ratio_on_moving_frames"] = mov["drift_mean_mm"] / mov["frozen_mean_mm"]
+    return out
+
+
 def predictors(obs) -> dict:
     common = dict(masks=list(obs["masks"]), intrinsics=obs["intrinsics"])
     common["depth_scale"] = obs["depth_scale"]
     rgb, depth, true_depth = list(obs["rgb"]), list(obs["depth"]), list(obs["true_depth"])
+    tips = list(np.where(obs["contact"][..., None], obs["fingertips"], np.nan))
     out = {
         "oracle_3d": lambda: oracle_3d(obs["particles"]),
         "flow": lambda: F.FlowPredictor(rgb, depths=depth, **common),
@@ -222,6 +292,13 @@ def predictors(obs) -> dict:
         "flow_all_adaptation_kept": lambda: F.FlowPredictor(
             rgb, depths=depth, adaptation_kept="all", **common
         ),
+        # Farneback's pyramid and window
+        "flow_levels5": lambda: F.FlowPredictor(rgb, depths=depth, levels=5, **common),
+        "flow_winsize21": lambda: F.FlowPredictor(rgb, depths=depth, winsize=21, **common),
+        # nodes seen edge-on (near the silhouette) move with their neighbours
+        "flow_grazing": lambda: F.FlowPredictor(rgb, depths=depth, grazing_cos=0.3, **common),
+        # covered nodes near a fingertip in contact move with the fingertip
+        "flow_fingertips": lambda: F.FlowPredictor(rgb, depths=depth, fingertips=tips, **common),
         # every departure undone: the flow on the frames as they are, single-pixel depth, the
         # adapted nodes carried on (the plain specification)
         "flow_plain": lambda: F.FlowPredictor(
@@ -287,6 +364,7 @@ def run(obj: str, args) -> dict:
         rows[name]["per_frame_predicted_mm"] = [round(float(v) * 1e3, 3) for v in dp.tracked]
         rows[name]["per_frame_adapted_mm"] = [round(float(v) * 1e3, 3) for v in d.tracked]
         if name == "flow":
+            rows[name]["attribution"] = attribution(d, p, m, parts, predictor.reliable_nodes)
             # the flow alone: frame 0's nodes carried by the prediction, no ADAPTATION
             carrier, state = make(), start
             carried = [np.asarray(start.positions)]

@@ -151,17 +151,33 @@ def test_in_is_propnet_with_one_step():
 
 
 def test_prepared_and_module_forms_agree(params):
-    """apply() on params, apply() on prepare()d blocks and the Flax module run the same forward."""
+    """apply() on params, apply() on prepare()d blocks and the Flax module's own methods run one
+    forward (the module's): the same arithmetic, so bit-identical outputs."""
     g = _graph(11)
+    module = models.PropNet(SMALL)
     a = np.asarray(_apply(params, g))
     b = np.asarray(
         jax.jit(lambda p, g: models.apply(SMALL, models.prepare(SMALL, p), g))(params, g)
     )
-    c = np.asarray(jax.jit(lambda p, g: models.PropNet(SMALL).apply({"params": p}, g))(params, g))
+    c = np.asarray(jax.jit(lambda p, g: module.apply({"params": p}, g))(params, g))
+    w = jax.jit(lambda p: module.apply({"params": p}, method="prepare"))(params)
+    assert isinstance(w, models.Prepared)
+    d = np.asarray(jax.jit(lambda w, g: module.apply({}, w, g, method="apply_prepared"))(w, g))
     np.testing.assert_array_equal(a, b)
-    np.testing.assert_allclose(c, a, rtol=1e-6, atol=1e-7)
+    np.testing.assert_array_equal(c, a)
+    np.testing.assert_array_equal(d, a)
     with pytest.raises(ValueError, match="factorised"):
         models.apply(SMALL_CONCAT, models.prepare(SMALL, params), g)
+
+
+def test_literal_method_is_the_concatenated_config(params):
+    """PropNet.literal on a factorised config's module is what factorised=False runs, and the two
+    configurations share one parameter tree (a checkpoint of either loads into the other)."""
+    g = _graph(14)
+    lit = jax.jit(lambda p, g: models.PropNet(SMALL).apply({"params": p}, g, method="literal"))
+    np.testing.assert_array_equal(np.asarray(lit(params, g)), np.asarray(_apply_concat(params, g)))
+    tree = lambda cfg: jax.tree.map(lambda x: x.shape, models.init_params(cfg, jax.random.key(0)))
+    assert tree(SMALL) == tree(SMALL_CONCAT)
 
 
 def test_factorised_gradient_equals_concatenated_layers(params):

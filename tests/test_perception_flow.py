@@ -361,6 +361,24 @@ def test_view_cosine_is_one_facing_the_camera_and_small_edge_on():
     np.testing.assert_allclose(cos[1], 1 / np.sqrt(1 + 100.0**2), rtol=1e-9)
 
 
+def test_fingertip_motion_moves_only_covered_nodes_near_a_seen_fingertip():
+    """Candidates within the radius of a fingertip take the nearest one's displacement; a
+    candidate too far, a reliable node beside the fingertip and a fingertip not seen (NaN)
+    move nothing."""
+    xyz = np.array([[0.0, 0, 0.5], [0.05, 0, 0.5], [0.001, 0, 0.5], [0.2, 0, 0.5], [0.3, 0, 0.5]])
+    motion = np.full((5, 3), 7.0)
+    candidates = np.array([True, True, False, True, True])
+    first = np.array([[0.0, 0, 0.48], [0.21, 0, 0.48], [np.nan, 0, 0]])
+    second = first + np.array([[0.0, 0, 0.002], [0.001, 0, 0], [0.0, 0, 0]])
+    out, pressed = F.fingertip_motion(xyz, motion, candidates, first, second, radius_m=0.03)
+    np.testing.assert_array_equal(pressed, [True, False, False, True, False])
+    np.testing.assert_array_equal(out[0], second[0] - first[0])  # the same subtraction
+    np.testing.assert_array_equal(out[3], second[1] - first[1])
+    np.testing.assert_array_equal(out[[1, 2, 4]], motion[[1, 2, 4]])
+    with pytest.raises(ValueError, match="fingertips must be two"):
+        F.fingertip_motion(xyz, motion, candidates, first[:, :2], second[:, :2])
+
+
 @pytest.mark.slow
 def test_flow_guided_tracking_follows_the_material_with_an_oracle_flow():
     """gng.track with FlowPredictor fed by the true motion (no OpenCV): the nodes' drift from
@@ -426,3 +444,23 @@ def test_only_the_normal_part_of_adaptation_is_carried_on_in_3d():
     np.testing.assert_allclose(got["all"], xyz + correction, atol=1e-6)
     with pytest.raises(ValueError, match="adaptation_kept"):
         F.FlowPredictor(flow=lambda t0, t1: (still, None), adaptation_kept="tangential")
+
+
+def test_bench_cycle_by_height_bands_nodes_from_the_top_down():
+    """experiments/bench_correspondence.py's cycle error by height: nodes sorted by their
+    first-frame y into bands of equal count, RMS per band, top first; invalid nodes left out."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "bench_correspondence.py"
+    spec = importlib.util.spec_from_file_location("bench_correspondence_cycle", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    y = np.array([50.0, 10, 40, 20, 30, 0])
+    start = np.column_stack([np.zeros(6), y])
+    err = np.array([5.0, 1, 4, 2, 3, 99])  # the node at y = 0 is invalid
+    end = start + np.column_stack([err, np.zeros(6)])
+    valid = np.array([True, True, True, True, True, False])
+    got = bench.cycle_by_height(start, end, valid, bands=2)
+    # top band: y = 10, 20, 30 -> errors 1, 2, 3; bottom: y = 40, 50 -> 4, 5
+    np.testing.assert_allclose(got, [np.sqrt(14 / 3), np.sqrt(41 / 2)], rtol=1e-12)

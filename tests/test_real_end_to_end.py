@@ -117,7 +117,7 @@ def test_pusher_file_errors_are_clear(crop, tmp_path, capsys):
 
 
 def _tracks(T=5, M=6, pusher=None, qe=4.0):
-    fields, extra = pusher_fields(Tracks, T, pusher, qe)
+    fields, extra = pusher_fields(T, pusher, qe)
     rng = np.random.default_rng(0)
     return Tracks(
         positions=rng.uniform(0, 50, (T, M, 2)),

@@ -271,17 +271,10 @@ def _pusher(args, rec, T: int, from_file):
     )
 
 
-def pusher_fields(tracks_type, T: int, pusher, qe_max_px: float) -> tuple[dict, dict]:
-    """``(fields, extra)`` of a 2-D track file for the pusher's track: ``fingertips [T,C,2]``,
-    ``fingertip_valid [T,C]``, ``units`` and ``contact_radius`` (px).
-
-    Where ``tracks_type`` (:class:`~deformjax.tracks.Tracks`) does not know ``units`` and
-    ``contact_radius`` yet, the same content is written in its older layout: the pusher in
-    fingertip slot 0 of ``fingertips [T,3,7]`` (``x, y, 0`` and the identity quaternion; the other
-    slots never valid) and ``units``, ``contact_radius`` and ``num_contacts`` (C) in ``extra``.
-    """
-    import dataclasses
-
+def pusher_fields(T: int, pusher, qe_max_px: float) -> tuple[dict, dict]:
+    """``(fields, extra)`` of a 2-D track file (:class:`~deformjax.tracks.Tracks`) for the
+    pusher's track: ``fingertips [T,C,2]``, ``fingertip_valid [T,C]``, ``units`` and
+    ``contact_radius`` (px; ``None`` without a pusher), and the ball's radius in ``extra``."""
     C = 0 if pusher is None else 1
     xy = np.zeros((T, C, 2), np.float32)
     valid = np.zeros((T, C), bool)
@@ -291,19 +284,8 @@ def pusher_fields(tracks_type, T: int, pusher, qe_max_px: float) -> tuple[dict, 
         valid[:, 0] = pusher.valid[:T]
         radius = contact_radius_px(pusher.radius_px, qe_max_px)
     extra = {} if pusher is None else {"pusher_radius_px": np.float64(pusher.radius_px)}
-    names = {f.name for f in dataclasses.fields(tracks_type)}
-    if {"units", "contact_radius"} <= names:
-        fields = dict(fingertips=xy, fingertip_valid=valid, units="px", contact_radius=radius)
-        return fields, extra
-    tips = np.zeros((T, 3, 7), np.float32)
-    tips[..., 3] = 1.0
-    tips[:, :C, :2] = xy
-    tips_valid = np.zeros((T, 3), bool)
-    tips_valid[:, :C] = valid
-    extra.update(units=np.array("px"), num_contacts=np.int32(C))
-    if radius is not None:
-        extra["contact_radius"] = np.float64(radius)
-    return dict(fingertips=tips, fingertip_valid=tips_valid), extra
+    fields = dict(fingertips=xy, fingertip_valid=valid, units="px", contact_radius=radius)
+    return fields, extra
 
 
 def _stamped(frames, stamps: list):
@@ -451,7 +433,7 @@ def main(args: argparse.Namespace) -> int:
     except ValueError as err:
         print(f"deformjax track-video: --motion flow: {err}", file=sys.stderr)
         return 1
-    fields, pusher_extra = pusher_fields(Tracks, T, pusher, qe_max)
+    fields, pusher_extra = pusher_fields(T, pusher, qe_max)
     tracks = Tracks(
         positions=states.positions,
         node_mask=states.node_mask,

@@ -141,22 +141,25 @@ def check_resumable(ckpt_dir: str, meta: dict, train_cfg: TrainConfig, dataset: 
 
 
 def write_history(out_dir: str, history: list[dict], units: str = "m") -> None:
+    """``history.json`` (the records as they are) and ``history.png``: the project's loss-curve
+    figure (:func:`deformjax.pipeline.figures.plot_loss_curves`) with two panels, the
+    normalised velocity MSE the model is trained on and the MSE in ``units``^2/s^2."""
+    from deformjax.pipeline.figures import plot_loss_curves  # matplotlib only when writing
+
     with open(os.path.join(out_dir, "history.json"), "w") as f:
         json.dump(history, f, indent=1)
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
-    ep = [h["epoch"] for h in history]
-    for ax, suffix, unit in ((axes[0], "", "normalised"), (axes[1], "_phys", f"{units}$^2$/s$^2$")):
-        ax.semilogy(ep, [h["train_mse" + suffix] for h in history], "o-", label="train")
-        ax.semilogy(ep, [h["val_mse" + suffix] for h in history], "s-", label="validation")
-        ax.set_xlabel("epoch")
-        ax.set_ylabel(f"velocity MSE ({unit})")
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend()
-    fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, "history.png"), dpi=110)
-    plt.close(fig)
+    series = lambda key: [np.nan if h[key] is None else h[key] for h in history]
+    panels = {"normalised": "", f"physical ({units})": "_phys"}
+    plot_loss_curves(
+        os.path.join(out_dir, "history.png"),
+        {
+            name: {"train": series("train_mse" + sfx), "val": series("val_mse" + sfx)}
+            for name, sfx in panels.items()
+        },
+        panels="model",
+        title="Training and validation velocity MSE per epoch",
+        ylabel={
+            "normalised": "velocity MSE (normalised)",
+            f"physical ({units})": f"velocity MSE ({units}$^2$/s$^2$)",
+        },
+    )

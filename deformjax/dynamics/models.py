@@ -10,24 +10,27 @@ How the file is organised:
   ``Propagator``, ``ParticlePredictor``). The Interaction Network (Algorithm 6) is not a second
   copy: it is this model with L=1 (the thesis: "in the case of a propagation step equal to 1,
   PropNet is structurally equivalent to IN"); the relation encoder + relation propagator then play
-  phi_r and the node encoder + node propagator + decoder phi_o.
-* :func:`init_params`, :func:`apply`, :func:`num_params` -- the functional API; :func:`prepare`
-  cuts the parameters into the blocks the factorised forward uses (:class:`Prepared`), so a caller
-  that applies the same parameters many times (a rollout) does it once.
+  phi_r and the node encoder + node propagator + decoder phi_o. The module is the one description
+  of the model and holds both ways to run it: :meth:`~PropNet.prepare` cuts its
+  parameters into the blocks the factorised forward uses (:class:`Prepared`) and
+  :meth:`~PropNet.apply_prepared` runs that forward on them (what ``__call__`` does), so a caller
+  that applies the same parameters many times (a rollout) prepares once;
+  :meth:`~PropNet.literal` is Algorithm 7 with its literal concatenations, the reference.
+* :func:`init_params`, :func:`apply`, :func:`prepare`, :func:`num_params` -- the functional API
+  on parameter pytrees; :func:`apply` and :func:`prepare` call the module's methods.
 
 Layout (thesis sizes), ReLU after every layer except the decoder's last:
 
-=====================  ======================================
-======================================== Algorithm 7 step        module
-sizes =====================  ======================================
-======================================== I   node encoder        phi_o^enc(o_i)
-23 -> 200 -> 200 II  edge encoder        phi_r^enc([o_v, o_u]) (receiver first)  46 -> 300 -> 300 ->
-200 III edge effect         phi_r([c_k, h_v, h_u])                  600 -> 200 (shared over the L
-steps) IV  aggregation         sum over incoming edges (segment_sum)
-V   node effect         phi_o([c_i, e_i]) + h_i (residual)      400 -> 200 (shared over the L steps)
-VI  decoder             phi_o^dec(h_i)                          200 -> 200 -> 200 -> 3
-=====================  ======================================
-========================================
+=====================  ======================================  ================================
+Algorithm 7 step       module                                  sizes
+=====================  ======================================  ================================
+I   node encoder       phi_o^enc(o_i)                          23 -> 200 -> 200
+II  edge encoder       phi_r^enc([o_v, o_u]) (receiver first)  46 -> 300 -> 300 -> 200
+III edge effect        phi_r([c_k, h_v, h_u])                  600 -> 200 (shared over L steps)
+IV  aggregation        sum over incoming edges (segment_sum)
+V   node effect        phi_o([c_i, e_i]) + h_i (residual)      400 -> 200 (shared over L steps)
+VI  decoder            phi_o^dec(h_i)                          200 -> 200 -> 200 -> 3
+=====================  ======================================  ================================
 
 Departures from a literal reading, none of which changes the function computed:
 
@@ -41,10 +44,10 @@ Departures from a literal reading, none of which changes the function computed:
 * Speed-only layout choices (same function up to float32 rounding; tests check each): the
   receiver and sender blocks of a concatenation layer are one product with the side-by-side kernel
   ``h @ [W_r | W_s]`` (one matmul of width 2H instead of two); the kernels are cut into these blocks
-  once per call by :func:`prepare` (``lax.split``, whose gradient is a concatenation, not a sum of
-  padded copies), and a rollout prepares them once for all its steps; masked edges are dropped by
-  the segment sum (their receiver is moved out of range) instead of multiplied by 0 and added; the
-  products' weight gradients are computed as untransposed matmuls (:func:`_mm`).
+  once per call by :meth:`PropNet.prepare` (``lax.split``, whose gradient is a concatenation,
+  not a sum of padded copies), and a rollout prepares them once for all its steps; masked edges
+  are dropped by the segment sum (their receiver is moved out of range) instead of multiplied by 0
+  and added; the products' weight gradients are computed as untransposed matmuls (:func:`_mm`).
 * The thesis writes "24D" inputs; its 491,003 parameters come out with 23 (see ../shared/DESIGN.md).
 * Weights are initialised like PyTorch's ``nn.Linear`` (uniform +-1/sqrt(fan_in) for kernel and
   bias), as the thesis' DGL/PyTorch models were.
@@ -247,41 +250,6 @@ class Prepared(NamedTuple):
     decoder: tuple
 
 
-def _layers(params, prefix: str, n: int) -> tuple:
-    return tuple(
-        (params[f"{prefix}_{i}"]["kernel"], params[f"{prefix}_{i}"]["bias"]) for i in range(n)
-    )
-
-
-def prepare(model_cfg: ModelConfig, params) -> Prepared:
-    """Cut ``params`` into the blocks of the factorised forward (see the module docstring).
-
-    Pure array slicing (``lax.split``: its gradient is a concatenation); :func:`apply` accepts the
-    result in place of ``params``, so a rollout prepares once instead of once per step.
-    """
-    c = model_cfg
-    F, H, C = c.node_features, c.effect, c.relation_encoder[-1]
-    r0 = params["relation_encoder_0"]
-    r0_r, r0_s = jax.lax.split(r0["kernel"], (F, F), axis=0)
-    rp = params["relation_propagator"]
-    rp_c, rp_r, rp_s = jax.lax.split(rp["kernel"], (C, H, H), axis=0)
-    npk = params["node_propagator"]
-    np_c, np_e = jax.lax.split(npk["kernel"], (c.node_encoder[-1], H), axis=0)
-    return Prepared(
-        node_encoder=_layers(params, "node_encoder", len(c.node_encoder)),
-        relation_encoder_rs=jnp.concatenate([r0_r, r0_s], axis=1),
-        relation_encoder_bias=r0["bias"],
-        relation_encoder_rest=_layers(params, "relation_encoder", len(c.relation_encoder))[1:],
-        relation_code=rp_c,
-        relation_rs=jnp.concatenate([rp_r, rp_s], axis=1),
-        relation_bias=rp["bias"],
-        node_code=np_c,
-        node_effect=np_e,
-        node_bias=npk["bias"],
-        decoder=_layers(params, "decoder", len(c.decoder_hidden) + 1),
-    )
-
-
 @jax.custom_vjp
 def _mm(x: jax.Array, kernel: jax.Array) -> jax.Array:
     """``x @ kernel`` (x [rows, in]) with a backward pass that XLA:CPU runs faster.
@@ -363,56 +331,18 @@ _mm_bf16.defvjp(_mm_bf16_fwd, _mm_bf16_bwd)
 _MATMULS = {"float32": _mm, "bfloat16": _mm_bf16}
 
 
-def _forward(c: ModelConfig, w: Prepared, graph: Graph) -> jax.Array:
-    """The factorised PropNet (Algorithm 7, steps I-VI) on prepared parameters."""
-    mm = _MATMULS[c.matmul_dtype]  # float32 or bfloat16 operands
-    x, s, r = graph.nodes, graph.senders, graph.receivers
-    N, H = x.shape[0], c.effect
-    C0 = c.relation_encoder[0]
-    # masked edges get a receiver out of range: the segment sum (mode FILL_OR_DROP) drops them,
-    # exactly what multiplying their effect by 0 and adding it would do
-    r_sum = jnp.where(graph.edge_mask, r, N)
-
-    # I. node encoder c^o_i
-    code_o = x
-    for k, b in w.node_encoder:
-        code_o = nn.relu(mm(code_o, k) + b)
-
-    # II. edge encoder c^r_k on [o_receiver, o_sender]: first layer as node products
-    xw = mm(x, w.relation_encoder_rs)  # [N, 2 C0]: receiver | sender
-    z = nn.relu((xw[:, :C0] + w.relation_encoder_bias)[r] + xw[:, C0:][s])
-    for k, b in w.relation_encoder_rest:
-        z = nn.relu(mm(z, k) + b)
-
-    edge_const = mm(z, w.relation_code) + w.relation_bias  # constant across the L steps
-    node_const = mm(code_o, w.node_code) + w.node_bias
-    h = jnp.zeros((N, H), x.dtype)  # h^0 = 0
-    for step in range(c.propagation_steps):
-        # III. edge effect e^l_k = phi_r(c^r_k, h_receiver, h_sender); h^0 = 0 contributes nothing
-        pre = edge_const
-        if step > 0:
-            hw = mm(h, w.relation_rs)  # [N, 2H]: receiver | sender
-            pre = pre + hw[:, :H][r] + hw[:, H:][s]
-        # IV. sum of incoming (unmasked) edge effects per node
-        agg = jax.ops.segment_sum(nn.relu(pre), r_sum, num_segments=N)
-        # V. node effect with DPI-Net's residual: relu(W [c_i, e_i] + b + h^{l-1})
-        h = nn.relu(node_const + mm(agg, w.node_effect) + h)
-
-    # VI. decoder
-    y = h
-    for k, b in w.decoder[:-1]:
-        y = nn.relu(mm(y, k) + b)
-    k, b = w.decoder[-1]
-    y = mm(y, k) + b
-    return y * graph.node_mask[:, None].astype(y.dtype)
-
-
 class PropNet(nn.Module):
     """PropNet (Algorithm 7) on a :class:`Graph`; with ``propagation_steps=1`` the IN (Algorithm 6).
 
     Input: a graph with normalised node features [N, F]; output: normalised velocities [N, D]
-    (padded nodes return 0). With ``cfg.factorised`` it runs :func:`_forward` on its own
-    parameters (as :func:`apply` does without Flax); otherwise the literal concatenations.
+    (padded nodes return 0). The one description of the model, with two ways to run it:
+
+    * :meth:`prepare` then :meth:`apply_prepared` -- the factorised forward (``cfg.factorised``,
+      the default, what ``__call__`` runs). A caller that applies the same parameters many times
+      (a rollout) calls ``prepare`` once, through ``module.apply(variables, method="prepare")``,
+      and passes its :class:`Prepared` blocks to every ``apply_prepared`` call.
+    * :meth:`literal` -- the literal concatenations of Algorithm 7 (``factorised=False``): the
+      reference the factorised forward is tested against.
     """
 
     cfg: ModelConfig
@@ -429,16 +359,87 @@ class PropNet(nn.Module):
         self.decoder = _mlp_layers(c.decoder_hidden + (c.out_features,), H, "decoder")
 
     def __call__(self, graph: Graph) -> jax.Array:
+        if self.cfg.factorised:
+            return self.apply_prepared(self.prepare(), graph)
+        return self.literal(graph)
+
+    def prepare(self) -> Prepared:
+        """The module's parameters cut into the blocks of the factorised forward (see the module
+        docstring): pure array slicing (``lax.split``: its gradient is a concatenation)."""
         c = self.cfg
-        if c.factorised:
-            layers = (
-                *self.node_encoder,
-                *self.relation_encoder,
-                self.relation_propagator,
-                self.node_propagator,
-                *self.decoder,
-            )
-            return _forward(c, prepare(c, {m.name: m.weights() for m in layers}), graph)
+        F, H, C = c.node_features, c.effect, c.relation_encoder[-1]
+        r0 = self.relation_encoder[0]
+        r0_r, r0_s = jax.lax.split(r0.kernel, (F, F), axis=0)
+        rp = self.relation_propagator
+        rp_c, rp_r, rp_s = jax.lax.split(rp.kernel, (C, H, H), axis=0)
+        npk = self.node_propagator
+        np_c, np_e = jax.lax.split(npk.kernel, (c.node_encoder[-1], H), axis=0)
+        plain = lambda layers: tuple((m.kernel, m.bias) for m in layers)
+        return Prepared(
+            node_encoder=plain(self.node_encoder),
+            relation_encoder_rs=jnp.concatenate([r0_r, r0_s], axis=1),
+            relation_encoder_bias=r0.bias,
+            relation_encoder_rest=plain(self.relation_encoder[1:]),
+            relation_code=rp_c,
+            relation_rs=jnp.concatenate([rp_r, rp_s], axis=1),
+            relation_bias=rp.bias,
+            node_code=np_c,
+            node_effect=np_e,
+            node_bias=npk.bias,
+            decoder=plain(self.decoder),
+        )
+
+    def apply_prepared(self, w: Prepared, graph: Graph) -> jax.Array:
+        """The factorised PropNet (Algorithm 7, steps I-VI) on :meth:`prepare`-d blocks ``w``.
+
+        Reads no parameter of the module itself (``w`` holds them all), so it runs with empty
+        variables: ``PropNet(cfg).apply({}, w, graph, method="apply_prepared")``."""
+        c = self.cfg
+        mm = _MATMULS[c.matmul_dtype]  # float32 or bfloat16 operands
+        x, s, r = graph.nodes, graph.senders, graph.receivers
+        N, H = x.shape[0], c.effect
+        C0 = c.relation_encoder[0]
+        # masked edges get a receiver out of range: the segment sum (mode FILL_OR_DROP) drops them,
+        # exactly what multiplying their effect by 0 and adding it would do
+        r_sum = jnp.where(graph.edge_mask, r, N)
+
+        # I. node encoder c^o_i
+        code_o = x
+        for k, b in w.node_encoder:
+            code_o = nn.relu(mm(code_o, k) + b)
+
+        # II. edge encoder c^r_k on [o_receiver, o_sender]: first layer as node products
+        xw = mm(x, w.relation_encoder_rs)  # [N, 2 C0]: receiver | sender
+        z = nn.relu((xw[:, :C0] + w.relation_encoder_bias)[r] + xw[:, C0:][s])
+        for k, b in w.relation_encoder_rest:
+            z = nn.relu(mm(z, k) + b)
+
+        edge_const = mm(z, w.relation_code) + w.relation_bias  # constant across the L steps
+        node_const = mm(code_o, w.node_code) + w.node_bias
+        h = jnp.zeros((N, H), x.dtype)  # h^0 = 0
+        for step in range(c.propagation_steps):
+            # III. edge effect e^l_k = phi_r(c^r_k, h_receiver, h_sender); h^0 = 0 adds nothing
+            pre = edge_const
+            if step > 0:
+                hw = mm(h, w.relation_rs)  # [N, 2H]: receiver | sender
+                pre = pre + hw[:, :H][r] + hw[:, H:][s]
+            # IV. sum of incoming (unmasked) edge effects per node
+            agg = jax.ops.segment_sum(nn.relu(pre), r_sum, num_segments=N)
+            # V. node effect with DPI-Net's residual: relu(W [c_i, e_i] + b + h^{l-1})
+            h = nn.relu(node_const + mm(agg, w.node_effect) + h)
+
+        # VI. decoder
+        y = h
+        for k, b in w.decoder[:-1]:
+            y = nn.relu(mm(y, k) + b)
+        k, b = w.decoder[-1]
+        y = mm(y, k) + b
+        return y * graph.node_mask[:, None].astype(y.dtype)
+
+    def literal(self, graph: Graph) -> jax.Array:
+        """Algorithm 7 with its literal concatenations, on the module's own parameters (the
+        float32 reference of the factorised forward; same parameters)."""
+        c = self.cfg
         x, s, r = graph.nodes, graph.senders, graph.receivers
         N, H = x.shape[0], c.effect
         edge_mask = graph.edge_mask[:, None].astype(x.dtype)
@@ -513,11 +514,19 @@ def init_params(model_cfg: ModelConfig, key: jax.Array):
     return out
 
 
+def prepare(model_cfg: ModelConfig, params) -> Prepared:
+    """``params`` cut into the blocks of the factorised forward (:meth:`PropNet.prepare`).
+
+    :func:`apply` accepts the result in place of ``params``, so a rollout prepares once instead of
+    once per step."""
+    return PropNet(model_cfg).apply({"params": params}, method="prepare")
+
+
 def apply(model_cfg: ModelConfig, params, graph: Graph) -> jax.Array:
     """Normalised velocities [N, out_features] predicted for a graph with normalised features.
 
-    ``params``: the parameter pytree or its :func:`prepare`-d blocks (factorised models only). A
-    factorised model runs without Flax (the same :func:`_forward` that ``PropNet`` runs). The
+    ``params``: the parameter pytree or its :func:`prepare`-d blocks (factorised models only); both
+    run the module's own methods (:meth:`PropNet.apply_prepared`, :meth:`PropNet.literal`). The
     relational model returns its normalised target (velocity or velocity change)."""
     if model_cfg.kind == "relational":
         return _module(model_cfg).apply({"params": params}, graph)
@@ -526,9 +535,7 @@ def apply(model_cfg: ModelConfig, params, graph: Graph) -> jax.Array:
             raise ValueError(
                 "prepared parameters are for factorised models (ModelConfig.factorised=True)"
             )
-        return _forward(model_cfg, params, graph)
-    if model_cfg.factorised:
-        return _forward(model_cfg, prepare(model_cfg, params), graph)
+        return PropNet(model_cfg).apply({}, params, graph, method="apply_prepared")
     return PropNet(model_cfg).apply({"params": params}, graph)
 
 

@@ -12,7 +12,8 @@ any ``predicted(t, state)`` callback of :func:`deformjax.gng.track` with two con
   ball's disc (centre and radius from :func:`~deformjax.perception.pusher.track_pusher` or
   :func:`~deformjax.perception.pusher.read_pusher`) moves radially out to its boundary, and a
   node in the rod's column above the ball's centre moves sideways out of the column. The node
-  lands where the pusher's surface is, which is where its material was pushed to.
+  lands where the pusher's surface is, which is where its material was pushed to; with masks it
+  then moves on to the nearest object pixel (the segmentation cuts a little more than the ball).
 * :func:`snap_far_from_mask` -- a tolerant snap: only a node farther than ``tolerance_px`` from
   the frame's object mask moves to the nearest object pixel. A node just outside the mask (the
   silhouette's own noise, a node on the rim) keeps the flow's position, so the material
@@ -29,8 +30,9 @@ itself, the push leaves the node on the dent's rim, where the flow (next to the 
 flattened pixels) barely follows the surface back, and on the real sponge press the loop
 closure is lost.
 
-Both are 2-D (pixel graphs, side-view colour recordings); a 3-D graph is passed through
-unchanged.
+Departures: the thesis has no such constraint (its graph follows the cloud only, and the
+cloud has no points where the pusher is). Both constraints are 2-D (pixel graphs, side-view
+colour recordings); a 3-D graph is passed through unchanged.
 """
 
 from __future__ import annotations

@@ -30,6 +30,10 @@ How the file is organised:
   the object's depth pixels around it (mask, gate around their median), so neither one pixel's
   sensor noise nor a depth edge (finger in front, background behind a silhouette) enters the
   node's 3-D motion.
+* :func:`view_cosine` and :func:`fingertip_motion` -- two optional rules for nodes whose own
+  flow is doubtful, both off by default because neither helped on the synthetic world
+  (``docs/flow_tracking.md``): a node whose surface is seen edge-on moves with its neighbours;
+  a covered node near a fingertip moves with the fingertip.
 * :func:`carry_pixels` (D=2, pixels) and :func:`carry_points` (D=3, camera-frame metres: the
   node's pixel is carried by the flow and moved by the surface's 3-D displacement between the
   two pixels, the node keeping its offset from the surface) -- one frame's prediction from
@@ -660,10 +664,22 @@ class FlowPredictor:
         brings every node onto the object at the deepest press, but the snapped nodes leave
         their material and do not come back with it on release (loop closure is lost; see
         ``docs/flow_tracking.md``).
+      grazing_cos: 3-D graphs: a node whose surface is seen nearly edge-on (cosine between the
+        fitted plane's normal and the view ray below this) moves with its neighbours instead of
+        by its own flow (:func:`carry_points`). 0 (default) turns it off: on the synthetic ball
+        the neighbours' mean moves such nodes worse than their own flow does
+        (``docs/flow_tracking.md``).
+      fingertips, fingertip_radius_m: 3-D graphs: the manipulator's fingertip positions per
+        frame (``[F, 3]`` or ``[F, >=3]`` camera frame, m, the first three columns read; NaN
+        rows for a fingertip not seen or not in contact), the same way as ``frames``; a covered
+        node near a fingertip moves with it (:func:`fingertip_motion`). Off by default: on the
+        synthetic sponges the covered nodes do not move with the fingertip's centre.
+      levels, winsize: Farneback's pyramid depth and window (:data:`FARNEBACK_PARAMS`).
       flow: a :data:`FlowSource` to use instead of OpenCV (then ``frames`` may be ``None``).
 
     ``reliable_fraction`` maps each predicted frame t to the fraction of active nodes whose own
-    flow was trusted (the rest moved with their neighbours).
+    flow was trusted (the rest moved with their neighbours); ``reliable_nodes`` each frame's
+    ``[M] bool`` of which.
     """
 
     def __init__(
@@ -732,6 +748,7 @@ class FlowPredictor:
         self.fingertip_radius_m = float(fingertip_radius_m)
         self.flow = flow
         self.reliable_fraction: dict[int, float] = {}
+        self.reliable_nodes: dict[int, np.ndarray] = {}
         self._last: tuple[int, np.ndarray] | None = None  # (t, the positions predicted for t)
 
     def _flows(self, t0, t1, uv):
@@ -803,6 +820,7 @@ class FlowPredictor:
                 fingertip_radius_m=self.fingertip_radius_m,
             )
         self.reliable_fraction[t] = float(reliable.sum() / max(node_mask.sum(), 1))
+        self.reliable_nodes[t] = np.asarray(reliable, bool)
         self._last = (t, np.where(node_mask[:, None], predicted, np.nan))
         return predicted
 

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
 
 METHOD_LABELS = {"gng": "GNG", "cgng": "C-GNG", "bcgng": "BC-GNG", "bcgng_flow": "BC-GNG + flow"}
 METHOD_COLORS = {
@@ -227,19 +228,25 @@ def plot_loss_curves(
     histories: Mapping[str, Mapping[str, Sequence[float]]],
     panels: str = "model",
     title: str | None = None,
-    ylabel: str = "velocity MSE (m$^2$/s$^2$)",
+    ylabel: str | Mapping[str, str] = "velocity MSE (m$^2$/s$^2$)",
 ) -> str:
     """The loss-curve figure: loss per epoch (log scale) of ``histories[model][split]``
-    (``split``: ``"train"``, ``"val"``).
+    (``split``: ``"train"``, ``"val"``), epochs numbered from 1.
 
     ``panels="model"``: one panel per model, a line per split (Figure 4.7); ``panels="split"``:
     one panel per split, a line per model (Figure 4.8, IN vs PropNet). A missing or empty split
-    draws no line."""
+    draws no line. ``ylabel``: one label for every panel, or one per panel key (a training run's
+    ``history.png`` draws its normalised and physical-unit MSEs as two such panels)."""
     if panels not in ("model", "split"):
         raise ValueError(f"panels must be 'model' or 'split', got {panels!r}")
     models = list(histories)
     splits = list(dict.fromkeys(s for h in histories.values() for s in h)) or ["train", "val"]
     outer = models if panels == "model" else splits
+    missing = [] if isinstance(ylabel, str) else [k for k in outer if k not in ylabel]
+    if missing:
+        raise ValueError(
+            f"ylabel names no label for panel(s) {missing}; give one label per panel or one string"
+        )
     fig = Figure(figsize=(5 * len(outer), 3.6))
     for i, key in enumerate(outer):
         ax = fig.add_subplot(1, len(outer), i + 1)
@@ -256,7 +263,8 @@ def plot_loss_curves(
                 ax.semilogy(np.arange(1, y.size + 1), y, style, marker="o", ms=3, label=label)
         ax.set_title(f"{'abcdefgh'[i % 8]}) {name}")
         ax.set_xlabel("epoch")
-        ax.set_ylabel(ylabel)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # epochs are whole numbers
+        ax.set_ylabel(ylabel if isinstance(ylabel, str) else ylabel[key])
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
     if title is None:

@@ -265,20 +265,12 @@ def _flow_stage(runner: Runner, rec):
 
 
 def contact_nodes(tracks) -> tuple[np.ndarray, np.ndarray, float]:
-    """``(xy [T,C,2], valid [T,C], contact_radius)`` of a 2-D track file, from the track file's
-    own fields or, in the older layout, from fingertip slot 0.. C-1 and ``extra``
-    (:func:`deformjax.commands.track_video.pusher_fields`)."""
-    if hasattr(tracks, "contact_radius"):
-        return (
-            np.asarray(tracks.fingertips)[..., :2],
-            np.asarray(tracks.fingertip_valid),
-            np.nan if tracks.contact_radius is None else float(tracks.contact_radius),
-        )
-    C = int(tracks.extra.get("num_contacts", 0))
+    """``(xy [T,C,2], valid [T,C], contact_radius)`` of a 2-D track file (NaN radius where the
+    file states none)."""
     return (
-        np.asarray(tracks.fingertips)[:, :C, :2],
-        np.asarray(tracks.fingertip_valid)[:, :C],
-        float(tracks.extra.get("contact_radius", np.nan)),
+        np.asarray(tracks.fingertips)[..., :2],
+        np.asarray(tracks.fingertip_valid),
+        np.nan if tracks.contact_radius is None else float(tracks.contact_radius),
     )
 
 
