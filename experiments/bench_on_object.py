@@ -309,7 +309,7 @@ def main(argv=None) -> None:
         type=float,
         default=None,
         help="the contact variants' tolerant snap: nodes farther than this from the mask move "
-        "(default: track-video's, 0.5 x QE_max)",
+        "(default: track-video's, CONTACT_SNAP_X_QE = 0.25 x QE_max)",
     )
     ap.add_argument("--cycle", action="store_true", help="also track backward: cycle consistency")
     ap.add_argument("--masks-cache", default=None, help="folder to keep the segmentation in")

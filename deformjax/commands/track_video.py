@@ -181,7 +181,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-CONTACT_SNAP_X_QE = 0.5
+CONTACT_SNAP_X_QE = 0.25
 """``--pusher-contact``'s snap tolerance in QE_max: a node farther than this from the object's
 mask moves onto it (nearer ones keep the flow's position; see ``docs/segmentation.md``)."""
 

@@ -163,8 +163,8 @@ class PusherContact:
         :class:`~deformjax.perception.flow.MaskLog`, or a callable ``t -> mask``), for the
         tolerant snap; ``None`` turns the snap off.
       snap_tolerance_px: a node farther than this from frame t's mask moves to the nearest
-        object pixel; a node pushed out of the pusher moves there at any distance (the mask's
-        cut around the pusher is wider than the ball).
+        object pixel (``track-video`` gives 0.25 QE_max); a node pushed out of the pusher
+        moves there at any distance (the mask's cut around the pusher is wider than the ball).
 
     ``pushed`` and ``snapped`` map each predicted frame to the number of nodes moved.
 
@@ -184,7 +184,7 @@ class PusherContact:
         margin_px: float = 1.0,
         rod_half_width_px: float | None = None,
         masks=None,
-        snap_tolerance_px: float = 4.0,
+        snap_tolerance_px: float = 2.0,
         rod: str = "up",
         reuse_gate_px: float | None = None,
     ):
