@@ -7,6 +7,8 @@ Sections 3.2.2 and 4.3.1), with OpenCV.
   + ``cv2.grabCut`` propagated frame to frame, the manipulator cut out; beyond the thesis).
 * :mod:`~deformjax.perception.pusher`       -- :func:`track_pusher` (the fingertip ball found by
   colour), :func:`read_pusher` (``finger_position.txt``).
+* :mod:`~deformjax.perception.contact`      -- :class:`PusherContact` (predicted nodes kept out of
+  the pusher and on the object; beyond the thesis).
 * :mod:`~deformjax.perception.cloud`        -- :func:`point_cloud`, :func:`organized_cloud`,
   :func:`silhouette_points` (the 2-D path).
 * :mod:`~deformjax.perception.markers`      -- ArUco detection, PnP + depth-plane refinement,
@@ -29,6 +31,7 @@ from deformjax.perception.cloud import (
     silhouette_points,
     subsample_indices,
 )
+from deformjax.perception.contact import PusherContact
 from deformjax.perception.gaps import fill_gaps
 from deformjax.perception.graphcut import GraphCutSegmenter
 from deformjax.perception.markers import (
@@ -63,6 +66,7 @@ __all__ = [
     "MaskEdgeFilter",
     "edges_on_mask",
     "PusherTrack",
+    "PusherContact",
     "track_pusher",
     "read_pusher",
     "color_mask",
