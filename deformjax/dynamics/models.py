@@ -195,8 +195,7 @@ def _torch_uniform(fan_in: int):
 
 class Linear(nn.Module):
     """``x @ kernel + bias`` with PyTorch's default initialisation; the kernel is exposed so a
-    caller
-    can apply row blocks of it separately (:meth:`block`)."""
+    caller can apply row blocks of it separately (:meth:`block`)."""
 
     in_features: int
     features: int
@@ -228,7 +227,7 @@ def _mlp_layers(sizes: tuple[int, ...], in_features: int, prefix: str):
 
 
 class Prepared(NamedTuple):
-    """The parameters cut into the blocks of the factorised forward (:func:`prepare`).
+    """The parameters cut into the blocks of the factorised forward (:meth:`PropNet.prepare`).
 
     node_encoder, relation_encoder_rest, decoder: ((kernel, bias), ...) of plain layers.
     relation_encoder_rs: [F, 2 C0], the receiver and sender blocks of the edge encoder's first
