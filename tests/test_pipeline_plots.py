@@ -88,6 +88,16 @@ def test_the_loss_curves_refuse_an_unknown_layout(tmp_path):
         figures.plot_loss_curves(tmp_path / "x.png", {"in": {"train": [1.0]}}, panels="epoch")
 
 
+def test_the_loss_curves_take_one_label_per_panel_and_name_a_missing_one(tmp_path):
+    hist = {"normalised": {"train": [1.0, 0.5]}, "physical": {"train": [2e-6, 1e-6]}}
+    labels = {"normalised": "MSE", "physical": "MSE (px$^2$/s$^2$)"}
+    path = figures.plot_loss_curves(tmp_path / "two.png", hist, ylabel=labels)
+    assert open(path, "rb").read(8) == PNG
+    with pytest.raises(ValueError, match=r"panel\(s\) \['physical'\]"):
+        figures.plot_loss_curves(tmp_path / "x.png", hist, ylabel={"normalised": "MSE"})
+    assert not (tmp_path / "x.png").exists()
+
+
 @pytest.mark.parametrize("dim", [2, 3])
 def test_a_graph_without_edges_is_drawn(tmp_path, dim):
     """A frame with no edge and no contact edge (a fingertip away from the object)."""
