@@ -300,7 +300,7 @@ def predictors(obs) -> dict:
         # covered nodes near a fingertip in contact move with the fingertip
         "flow_fingertips": lambda: F.FlowPredictor(rgb, depths=depth, fingertips=tips, **common),
         # every departure undone: the flow on the frames as they are, single-pixel depth, the
-        # adapted nodes carried on (the plain specification)
+        # adapted nodes carried on (the plain carry)
         "flow_plain": lambda: F.FlowPredictor(
             rgb, depths=depth, masked_frames=False, lift="pixel", adaptation_kept="all", **common
         ),

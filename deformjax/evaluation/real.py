@@ -226,8 +226,9 @@ def polygon_pixels(poly, shape, exclude_disc=None) -> np.ndarray:
     The set :func:`deformjax.io.real.polygon_mask` gives, computed by scanlines: on each pixel row
     the polygon's edges are crossed at sorted x, and a pixel centre is inside where an odd number
     of crossings lies left of it (the even-odd rule; the same set for a simple polygon, which is
-    all the label masks are scored on). Tens of times faster on a 300 px silhouette, which matters
-    when every frame of every series is scored.
+    all the label masks are scored on). One pass per pixel row instead of a point-in-polygon
+    test per pixel centre of the bounding box, which matters when every frame of every series is
+    scored.
     """
     poly = np.asarray(poly, np.float64)
     H, W = int(shape[0]), int(shape[1])

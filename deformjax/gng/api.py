@@ -369,9 +369,10 @@ def _check_keep(keep, cfg, name="keep"):
 def drop_edges(state: GNGState, keep, cfg: Config) -> GNGState:
     """``state`` without the edges where ``keep [M, M]`` (bool) is False; their ages reset to 0.
 
-    Beyond the thesis, whose edges go only by age (Alg. 2 VII): e.g. the edges whose midpoint
-    lies off the object (:func:`deformjax.perception.segmentation.edges_on_mask`), which bridge
-    the background around a pressing finger. ``keep`` is symmetrised (an edge goes when either
+    Beyond the thesis, whose edges go only by age (Alg. 2 VII): e.g. the edges with a point (a
+    quarter, half or three quarters along) off the object
+    (:func:`deformjax.perception.segmentation.edges_on_mask`), which bridge the background around
+    a pressing finger. ``keep`` is symmetrised (an edge goes when either
     ``keep[i, j]`` or ``keep[j, i]`` is False). Nodes, ids and positions are kept, a node left
     without edges included (its id is the region correspondence).
     """

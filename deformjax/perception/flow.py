@@ -47,8 +47,8 @@ through the press and the release come back far closer to where they started tha
 sparse Lucas-Kanade or Farneback at half resolution (``docs/flow_tracking.md``); its parameters
 are OpenCV's tutorial values (pyramid scale 0.5, 3 levels, 15 px window, 3 iterations, poly_n 5,
 sigma 1.2). Node positions are never rounded: the flow is sampled bilinearly, the depth read
-from a plane at the sub-pixel point. Departures from the plain "flow at the node's pixel, depth
-at the new pixel" of the tracking's specification, both measured on the synthetic world with
+from a plane at the sub-pixel point. Departures from the plain carry ("flow at the node's pixel,
+depth at the new pixel"), both measured on the synthetic world with
 ground-truth material motion (``experiments/flow_attribution.py``, ``docs/flow_tracking.md``):
 the flow is computed on object-only frames, and the depth is read from the fitted surface at
 both ends of the motion rather than from single pixels.

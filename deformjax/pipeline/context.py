@@ -20,7 +20,7 @@ def require(module: str, stage: str, part: str):
     """Import ``module`` for ``stage`` or raise a StageError that says which module is missing."""
     try:
         return importlib.import_module(module)
-    except Exception as err:  # ImportError, or an error inside a half-written module
+    except Exception as err:  # ImportError, or any error the module raises while it is imported
         raise StageError(
             f"stage '{stage}' needs {module} ({part}), which cannot be imported: "
             f"{type(err).__name__}: {err}"

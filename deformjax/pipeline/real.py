@@ -9,9 +9,11 @@ For a folder of real recordings (the layout of ``shared/real``, :mod:`deformjax.
 3. ``flow/<recording>`` -- the flow floor: the frame-0 contour labels carried by Farneback flow over
    every full-resolution frame (:func:`~deformjax.evaluation.real.flow_carried_points`);
 4. ``dataset`` / ``train`` / ``rollout`` -- a 2-D graph dataset split by recording (the test press
-   held out), the relational model (``ModelConfig.relational()``) trained on it and rolled out
-   free-running from frame 0 of the held-out press, only the pusher's trajectory known. Where the
-   dynamics does not take 2-D track files, these stages are skipped and the report says why;
+   held out), the preset's model (default the relational model, ``ModelConfig.relational()``;
+   ``in`` / ``propnet`` the thesis' models, Section 4.2) trained on it and rolled out free-running
+   from frame 0 of the held-out press, only the pusher's trajectory known (the thesis' rollout,
+   Section 4.4.1). Where the dynamics cannot build a dataset from the track files, these stages
+   are skipped and the report says why;
 5. scores (:mod:`deformjax.evaluation.real`) of the predicted graph, the tracked graph, "nothing
    moves" (frame 0's graph held still) and the flow floor against the labels, in full-resolution
    pixels, then ``metrics.json``, ``report.md`` and ``figures/`` under the output folder.
@@ -385,9 +387,9 @@ def frames_of(tracks, lo: int, hi: int):
 
 
 def predict(runner: Runner, preset, held, train_recs, tracks_by_name: dict, progress: bool):
-    """Train the relational model on ``train_recs``' tracks and roll it out free-running on
-    ``held``'s: ``(positions [T,M,2] or None, note)``. ``None`` with the reason where the dynamics
-    does not take these track files (2-D positions, one contact node).
+    """Train the preset's model (``preset.model``) on ``train_recs``' tracks and roll it out
+    free-running on ``held``'s: ``(positions [T,M,2] or None, note)``. ``None`` with the reason
+    where the dynamics cannot build a dataset from these track files (2-D, one contact node).
 
     The dataset: each training press's first three quarters train, its last quarter validates
     (:data:`VAL_FRACTION`); the held-out press is the test split. One contact radius for all (the
@@ -411,7 +413,7 @@ def predict(runner: Runner, preset, held, train_recs, tracks_by_name: dict, prog
     try:
         ds = dynamics.build_dataset(parts, graph_cfg, split=split, names=names)
     except ValueError as err:
-        return None, f"the dynamics does not take these 2-D track files yet ({err})"
+        return None, f"the dynamics cannot build a dataset from these 2-D track files ({err})"
     base = (
         dynamics.ModelConfig.relational()
         if preset.model == "relational"

@@ -28,7 +28,7 @@ def model_config(ctx: Context, model: str):
         models.ModelConfig.thesis if ctx.preset.model_size == "thesis" else models.ModelConfig.small
     )
     if model == "relational" and ctx.preset.model_size == "thesis":
-        make = lambda _, **kw: models.ModelConfig.relational(**kw)  # noqa: E731 (not a thesis model)
+        make = lambda _, **kw: models.ModelConfig.relational(**kw)  # noqa: E731 (beyond the thesis)
     return make(model, **dict(ctx.preset.model_overrides))
 
 

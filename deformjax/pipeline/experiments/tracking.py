@@ -1,8 +1,9 @@
 """The Chapter 3 experiments: each draws one thesis figure group from the cached stages, writes
 its JSON record and fills its slice of ``metrics.json`` (:mod:`deformjax.pipeline.schema`).
 
-* :func:`exp_sequences` -- Figures 3.10-3.12 (and 4.6, drawn by the dynamics experiments' helper)
-  and the perception scores.
+* :func:`exp_sequences` -- Figures 3.10-3.12 (and 4.6, drawn by
+  :func:`~deformjax.pipeline.experiments.dynamics.augmented_graph_figure`) and the perception
+  scores.
 * :func:`exp_runtime` -- Figures 3.13-3.14: per-frame runtime at every QE_max of the sweep.
 * :func:`exp_displacement` -- Figure 3.15 and the smoothness numbers.
 * :func:`exp_correspondence` -- Figures 3.16-3.18, the region-correspondence error and the drift
