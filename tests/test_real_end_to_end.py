@@ -193,6 +193,16 @@ def test_reproduce_real_refuses_bad_folders(tmp_path, capsys):
     assert rc == 2 and "--preset real" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(
+    "flag", [["--lr", "0.1"], ["--min-iters", "0"], ["--videos"], ["--objects", "ball"]]
+)
+def test_reproduce_real_refuses_options_it_would_ignore(tmp_path, capsys, flag):
+    (tmp_path / "empty").mkdir()
+    rc = cli(["reproduce", "--preset", "real", str(tmp_path / "empty"), *flag])
+    err = capsys.readouterr().err
+    assert rc == 2 and flag[0] in err and "synthetic presets" in err
+
+
 @needs_real
 @pytest.mark.slow
 def test_two_d_dataset_and_rollout_on_a_real_crop(tmp_path):

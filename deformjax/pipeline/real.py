@@ -745,7 +745,23 @@ def write_report(path, metrics: dict) -> None:
     Path(path).write_text("\n".join(lines))
 
 
-SYNTHETIC_ONLY = ("objects", "trajectories", "split", "frames", "only", "motion")
+# Options of the synthetic presets that the real preset would otherwise ignore silently.
+SYNTHETIC_ONLY = (
+    "objects",
+    "trajectories",
+    "split",
+    "frames",
+    "only",
+    "motion",
+    "settle_iters",
+    "min_iters",
+    "normalisation",
+    "lr",
+    "velocity_noise",
+    "multi_step",
+    "select_by",
+    "videos",
+)
 
 
 def main(args) -> int:
@@ -753,11 +769,15 @@ def main(args) -> int:
     :mod:`deformjax.commands.reproduce`)."""
     import sys
 
-    given = [f"--{n.replace('_', '-')}" for n in SYNTHETIC_ONLY if getattr(args, n, None)]
+    given = [
+        f"--{n.replace('_', '-')}"
+        for n in SYNTHETIC_ONLY
+        if getattr(args, n, None) is not None and getattr(args, n) is not False
+    ]
     if given:
         print(
-            f"deformjax reproduce: {', '.join(given)} are for the synthetic presets, not --preset "
-            f"real",
+            f"deformjax reproduce: {', '.join(given)}: options of the synthetic presets, which "
+            f"--preset real does not use; leave them out",
             file=sys.stderr,
         )
         return 2
@@ -782,6 +802,9 @@ def main(args) -> int:
     except ValueError as err:
         print(f"deformjax reproduce: {err}", file=sys.stderr)
         return 2
+    except StageError as err:  # the message names the stage and what to do
+        print(f"deformjax reproduce: {err}", file=sys.stderr)
+        return 1
     print(
         f"report: {out}/report.md  metrics: {out}/metrics.json  figures: {out}/figures/  "
         f"({metrics['wall_seconds']:.0f} s)"
