@@ -152,7 +152,11 @@ def test_in_is_propnet_with_one_step():
 
 def test_prepared_and_module_forms_agree(params):
     """apply() on params, apply() on prepare()d blocks and the Flax module's own methods run one
-    forward (the module's): the same arithmetic, so bit-identical outputs."""
+    forward (the module's). The four forms are separately compiled XLA programs of the same
+    arithmetic, and a compiler may fuse or reorder float32 sums differently between them (and
+    between CPUs), so they are compared within a few float32 ulps of the outputs' scale, far below
+    any difference a wrong block would make (a swapped or missing block changes outputs at O(1)
+    of their scale)."""
     g = _graph(11)
     module = models.PropNet(SMALL)
     a = np.asarray(_apply(params, g))
@@ -163,9 +167,9 @@ def test_prepared_and_module_forms_agree(params):
     w = jax.jit(lambda p: module.apply({"params": p}, method="prepare"))(params)
     assert isinstance(w, models.Prepared)
     d = np.asarray(jax.jit(lambda w, g: module.apply({}, w, g, method="apply_prepared"))(w, g))
-    np.testing.assert_array_equal(a, b)
-    np.testing.assert_array_equal(c, a)
-    np.testing.assert_array_equal(d, a)
+    ulps = 8 * np.finfo(np.float32).eps * np.abs(a).max()
+    for other in (b, c, d):
+        np.testing.assert_allclose(other, a, rtol=0, atol=ulps)
     with pytest.raises(ValueError, match="factorised"):
         models.apply(SMALL_CONCAT, models.prepare(SMALL, params), g)
 
@@ -175,7 +179,9 @@ def test_literal_method_is_the_concatenated_config(params):
     configurations share one parameter tree (a checkpoint of either loads into the other)."""
     g = _graph(14)
     lit = jax.jit(lambda p, g: models.PropNet(SMALL).apply({"params": p}, g, method="literal"))
-    np.testing.assert_array_equal(np.asarray(lit(params, g)), np.asarray(_apply_concat(params, g)))
+    a, b = np.asarray(lit(params, g)), np.asarray(_apply_concat(params, g))
+    # two compiled programs of the same arithmetic: within float32 ulps (see the test above)
+    np.testing.assert_allclose(a, b, rtol=0, atol=8 * np.finfo(np.float32).eps * np.abs(b).max())
     tree = lambda cfg: jax.tree.map(lambda x: x.shape, models.init_params(cfg, jax.random.key(0)))
     assert tree(SMALL) == tree(SMALL_CONCAT)
 
