@@ -147,7 +147,8 @@ def main(args: argparse.Namespace) -> int:
         print(f"build-dataset: {err}", file=sys.stderr)
         return 2
     except (ValueError, FileNotFoundError) as err:
-        print(f"build-dataset: {err}", file=sys.stderr)
+        # the library's messages name their function; the command's name is enough here
+        print(f"build-dataset: {str(err).removeprefix('build_dataset: ')}", file=sys.stderr)
         return 1
     save_dataset(args.output, ds)
     sizes = {k: len(v) for k, v in ds.split.items()}
