@@ -352,14 +352,6 @@ def score_recording(rec, preset: RealPreset, tracks, flow_carried, predicted=Non
 # ------------------------------------------------------------------------------------ dynamics
 
 
-def _graph_cfg(contact_radius: float):
-    from deformjax.dynamics import GraphConfig
-
-    names = {f.name for f in dataclasses.fields(GraphConfig)}
-    field = "contact_radius" if "contact_radius" in names else "contact_radius_m"
-    return GraphConfig(**{field: float(contact_radius)})
-
-
 VAL_FRACTION = 0.25
 """The last quarter of each training press validates (model selection, the plateau schedule); the
 first three quarters train. Training needs a validation split and there are only two training
@@ -409,7 +401,7 @@ def predict(runner: Runner, preset, held, train_recs, tracks_by_name: dict, prog
     split = {"train": [2 * i for i in range(n)], "val": [2 * i + 1 for i in range(n)]}
     split["test"] = [2 * n]
     radius = max(contact_nodes(tracks_by_name[r.name][1])[2] for r in [*train_recs, held])
-    graph_cfg = _graph_cfg(radius)
+    graph_cfg = dynamics.GraphConfig(contact_radius=float(radius))
     try:
         ds = dynamics.build_dataset(parts, graph_cfg, split=split, names=names)
     except ValueError as err:
