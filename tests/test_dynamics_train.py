@@ -167,6 +167,46 @@ def test_corrupt_latest_checkpoint_falls_back_to_previous(dataset, uninterrupted
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
 
 
+def test_a_second_corrupt_checkpoint_does_not_replace_the_first_moved_aside(
+    uninterrupted, tmp_path
+):
+    import shutil
+
+    out = tmp_path / "run"
+    shutil.copytree(uninterrupted.out_dir, out)
+    earlier = out / "corrupt_checkpoints" / "3"
+    earlier.mkdir(parents=True)
+    (earlier / "kept").write_text("moved aside by an earlier run")
+    for root, _, files in os.walk(out / "checkpoints" / "3"):
+        for f in files:
+            with open(os.path.join(root, f), "wb") as fh:
+                fh.write(b"\x00garbage")
+    with pytest.warns(RuntimeWarning, match="corrupt_checkpoints/3.1"):
+        assert load_model(out, which="last").epoch == 2
+    assert (earlier / "kept").read_text() == "moved aside by an earlier run"
+    assert (out / "corrupt_checkpoints" / "3.1").is_dir()
+
+
+def test_an_error_that_is_not_damage_propagates_and_moves_nothing(
+    uninterrupted, tmp_path, monkeypatch
+):
+    """Only what a damaged directory raises marks a checkpoint corrupt; a bug (here a TypeError
+    while reading the stored config) propagates and leaves every checkpoint where it is."""
+    import shutil
+
+    out = tmp_path / "run"
+    shutil.copytree(uninterrupted.out_dir, out)
+
+    def broken(d):
+        raise TypeError("a bug, not damage")
+
+    monkeypatch.setattr(models.ModelConfig, "from_dict", staticmethod(broken))
+    with pytest.raises(TypeError, match="a bug"):
+        load_model(out, which="last")
+    assert (out / "checkpoints" / "3").is_dir()
+    assert not (out / "corrupt_checkpoints").exists()
+
+
 def test_refused_runs_leave_the_checkpoints_alone(dataset, uninterrupted, tmp_path):
     """Another model into an existing run: a clear error, and the run still loads (its config.json
     is

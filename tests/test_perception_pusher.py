@@ -65,9 +65,17 @@ def test_read_pusher(tmp_path):
     track = pusher.read_pusher(path, radius_px=30)
     np.testing.assert_array_equal(track.xy_px, [[10, 20], [11, 22]])
     assert track.valid.all() and track.radius_px == 30
-    path.write_text("10 20 3\n")
-    with pytest.raises(ValueError, match="one 'x y' row per frame"):
+    path.write_text("# x y\n10 20\n\n11 22\n")
+    np.testing.assert_array_equal(pusher.read_pusher(path, 30).xy_px, [[10, 20], [11, 22]])
+    for text, line in [("10 20 3\n", 1), ("10 20\n11 x\n", 2), ("10 20\n\nnan 3\n", 3)]:
+        path.write_text(text)
+        with pytest.raises(ValueError, match=f"line {line} is .*one row per frame"):
+            pusher.read_pusher(path, radius_px=30)
+    path.write_text("\n# nothing\n")
+    with pytest.raises(ValueError, match="no 'x y' rows"):
         pusher.read_pusher(path, radius_px=30)
+    with pytest.raises(ValueError, match="cannot read the pusher's track"):
+        pusher.read_pusher(tmp_path / "missing.txt", radius_px=30)
 
 
 @pytest.mark.skipif(

@@ -37,11 +37,21 @@ def manager(ckpt_dir: str, keep: int) -> ocp.CheckpointManager:
     )
 
 
+def _free_path(path: str) -> str:
+    """``path``, or ``path.1``, ``path.2``, ... if it exists: nothing moved aside is overwritten."""
+    candidate, n = path, 0
+    while os.path.exists(candidate):
+        n += 1
+        candidate = f"{path}.{n}"
+    return candidate
+
+
 def restore_latest(
     ckpt_dir: str, keep: int, template, model_cfg: models.ModelConfig | None = None
 ) -> tuple[int, dict, dict] | None:
     """Newest readable checkpoint (epoch, state, meta); unreadable ones are moved to
-    ``<out>/corrupt_checkpoints`` with a warning naming them, and the previous one is used.
+    ``<out>/corrupt_checkpoints/<epoch>`` (``<epoch>.1``, ... when an earlier one was moved there)
+    with a warning naming them, and the previous one is used.
 
     With ``model_cfg`` the checkpoint's own config (its JSON meta, read first) must match it, else
     ``ValueError``: a template of another model would fail to restore and wrongly mark good
@@ -69,10 +79,15 @@ def restore_latest(
             return step, r["state"], r["meta"]
         except _ModelMismatch:
             raise
-        except Exception as err:  # orbax raises many kinds for a damaged directory
+        except (OSError, ValueError, LookupError) as err:
+            # what orbax and tensorstore raise for a damaged directory: a missing file
+            # (FileNotFoundError), an unparsable one (JSONDecodeError, ValueError), a missing
+            # item (KeyError); anything else is a bug and propagates, leaving the checkpoint
             bad = os.path.join(ckpt_dir, str(step))
-            aside = os.path.join(
-                os.path.dirname(os.path.abspath(ckpt_dir)), "corrupt_checkpoints", str(step)
+            aside = _free_path(
+                os.path.join(
+                    os.path.dirname(os.path.abspath(ckpt_dir)), "corrupt_checkpoints", str(step)
+                )
             )
             warnings.warn(
                 f"checkpoint of epoch {step} at {bad} is unreadable ({type(err).__name__}: "
@@ -82,8 +97,6 @@ def restore_latest(
                 stacklevel=2,
             )
             os.makedirs(os.path.dirname(aside), exist_ok=True)
-            if os.path.exists(aside):
-                shutil.rmtree(aside)
             shutil.move(bad, aside)
             mngr.close()
             mngr = manager(ckpt_dir, keep)

@@ -188,13 +188,31 @@ def track_pusher(
 
 def read_pusher(path: str | os.PathLike, radius_px: float) -> PusherTrack:
     """A :class:`PusherTrack` from a text file of ``x y`` pixel rows, one per frame (the
-    ``finger_position.txt`` format); every frame is valid."""
+    ``finger_position.txt`` format; blank lines and ``#`` comments are skipped); every frame is
+    valid. A malformed row is named by its line number and text."""
+    name = os.fspath(path)
     try:
-        xy = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    except (OSError, ValueError) as e:
-        raise ValueError(f"cannot read the pusher's track {os.fspath(path)!r}: {e}") from None
-    if xy.ndim != 2 or xy.shape[1] != 2:
-        raise ValueError(
-            f"{os.fspath(path)!r} has shape {xy.shape}; expected one 'x y' row per frame"
-        )
+        with open(path, encoding="utf-8") as fh:
+            lines = fh.read().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise ValueError(f"cannot read the pusher's track {name!r}: {e}") from None
+    rows = []
+    for number, line in enumerate(lines, start=1):
+        text = line.split("#", 1)[0].strip()
+        if not text:
+            continue
+        fields = text.replace(",", " ").split()
+        try:
+            row = [float(f) for f in fields]
+        except ValueError:
+            row = []
+        if len(row) != 2 or not np.all(np.isfinite(row)):
+            raise ValueError(
+                f"{name!r} line {number} is {line.strip()!r}; expected two finite numbers 'x y' "
+                "(the pusher's pixel position), one row per frame"
+            )
+        rows.append(row)
+    if not rows:
+        raise ValueError(f"{name!r} has no 'x y' rows; expected one row per frame")
+    xy = np.asarray(rows, dtype=np.float64)
     return PusherTrack(xy, np.ones(len(xy), bool), float(radius_px))
