@@ -76,6 +76,16 @@ def test_track_rgbd_folder(tracked):
     np.testing.assert_array_equal(
         tr.extra["points_count"], np.minimum(tr.extra["mask_pixels"], 1024)
     )
+    # flow by default, and with it the bridging edges dropped: every edge of every frame keeps
+    # its quarter, half and three-quarter points on the frame's segmented object (projected)
+    assert str(tr.extra["motion"]) == "flow" and str(tr.extra["bridging_edges"]) == "drop"
+    for t in range(T):
+        i, j = np.nonzero(np.triu(tr.adjacency[t]))
+        assert len(i) > 0
+        for f in (0.25, 0.5, 0.75):
+            uv = perception.flow.project((1 - f) * tr.positions[t, i] + f * tr.positions[t, j], K)
+            u, v = np.rint(uv).astype(int).T
+            assert truth[t][v, u].mean() > 0.95
 
 
 def test_track_ros2_bag(tracked, tmp_path):
@@ -147,6 +157,12 @@ def test_track_marker_never_seen_names_finger(tracked, tmp_path, capsys):
     )
     assert rc == 1
     assert "finger 3 (marker id 9) was never detected" in capsys.readouterr().err
+
+
+def test_track_demo_refuses_dropping_edges_without_masks(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert cli(["track", "--demo", "--out", str(out), "--bridging-edges", "drop"] + ARGS) == 2
+    assert "--bridging-edges drop" in capsys.readouterr().err and not out.exists()
 
 
 def test_track_demo(tmp_path):

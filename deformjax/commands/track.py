@@ -14,6 +14,9 @@ color) or ``--color``. The depth crop is ``--depth-range`` or set around the obj
 ``--motion flow`` (the default for recordings with colour frames; beyond the thesis) moves the
 nodes with the optical flow between frames before each ADAPTATION, lifted to 3-D with the depth
 at the new pixel (:mod:`deformjax.perception.flow`); ``--motion none`` is the thesis' tracking.
+``--bridging-edges drop`` (default with ``--motion flow``; beyond the thesis) leaves the edges
+whose projection crosses the background out of each frame's graph
+(:class:`~deformjax.perception.segmentation.MaskEdgeFilter`); ``keep`` is the thesis' graph.
 """
 
 from __future__ import annotations
@@ -131,6 +134,16 @@ def add_gng_arguments(
         "without trustworthy flow move with their graph neighbours), so they follow the "
         "material; none: the thesis' tracking. Default: flow where colour frames exist and the "
         "method is continual (bcgng, cgng), else none",
+    )
+    p.add_argument(
+        "--bridging-edges",
+        choices=("drop", "keep"),
+        default=None,
+        help="drop (beyond the thesis): after each frame's ADAPTATION, the edges whose points "
+        "(a quarter, half and three quarters along, projected into the image) leave the "
+        "object's mask -- across the pressing finger or a slit -- are left out of that frame's "
+        "graph; keep: the thesis' edges, removed only by age. Default: drop with --motion flow, "
+        "keep with --motion none",
     )
     p.add_argument("--plot-frames", type=int, default=5, help="frames shown in the PNG")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -259,6 +272,19 @@ def resolve_motion(args, has_frames: bool) -> str:
     return args.motion
 
 
+def resolve_bridging(args, motion: str, has_masks: bool) -> str:
+    """``--bridging-edges`` for this run: drop with flow, keep without, or the user's choice
+    checked against the input (dropping needs each frame's object mask)."""
+    if args.bridging_edges is None:
+        return "drop" if motion == "flow" and has_masks else "keep"
+    if args.bridging_edges == "drop" and not has_masks:
+        raise UsageError(
+            "--bridging-edges drop checks each edge against the frame's object mask, and this "
+            "input has no frames to segment (the demo, a stored cloud): use --bridging-edges keep"
+        )
+    return args.bridging_edges
+
+
 def run_gng(gng, points, masks, cfg, seed, predicted=None, edge_filter=None):
     """``gng.track`` on host arrays -> numpy states and infos; ``predicted`` is its callback
     (e.g. a :class:`~deformjax.perception.flow.FlowPredictor` for ``--motion flow``), and
@@ -351,10 +377,11 @@ def _recording(args):
         meta=rec.meta,
     )
     motion = resolve_motion(args, has_frames=True)
-    if motion == "flow":
+    bridging = resolve_bridging(args, motion, has_masks=True)
+    if motion == "flow" or bridging == "drop":
         from deformjax.perception.flow import MaskLog
 
-        seg = MaskLog(seg)  # the flow checks each node against the new frame's mask
+        seg = MaskLog(seg)  # the flow and the edge filter check against each frame's mask
     markers = (
         None
         if args.no_markers
@@ -383,6 +410,7 @@ def _recording(args):
     T = obs.points.shape[0]
     extra = {
         "motion": np.array(motion),
+        "bridging_edges": np.array(bridging),
         "mask_pixels": obs.mask_pixels,
         "fingertips_raw": obs.fingertips_raw,
         "fingertips_source": np.array("none" if markers is None else "markers"),
@@ -414,6 +442,10 @@ def _recording(args):
             depths=lambda t: frames(t).depth,
             intrinsics=rec.intrinsics,
             depth_scale=rec.depth_scale,
+        )
+    if bridging == "drop":
+        extra["edge_filter"] = perception.segmentation.MaskEdgeFilter(
+            seg, intrinsics=np.asarray(rec.intrinsics)
         )
     return (
         obs.points,
@@ -449,7 +481,7 @@ def _stored_cloud(args, err):
             f"{err}, so {' and '.join(given)} (which act on its frames) cannot apply; its stored "
             f"surface cloud is tracked as it is: leave {' and '.join(given)} out"
         )
-    resolve_motion(args, has_frames=False)
+    resolve_bridging(args, resolve_motion(args, has_frames=False), has_masks=False)
     print(
         f"note: {err}; tracking its stored surface cloud and ground-truth fingertip poses instead",
         file=sys.stderr,
@@ -489,11 +521,11 @@ def main(args: argparse.Namespace) -> int:
         return 2
     try:
         cfg = gng_config(gng, args)
-        track_path, png_path = prepare_outputs(args, [] if args.demo else [args.recording])
         if args.demo and args.video:
             raise UsageError("--video needs a recording: the demo has no camera or frames")
         if args.demo:
-            resolve_motion(args, has_frames=False)
+            resolve_bridging(args, resolve_motion(args, has_frames=False), has_masks=False)
+        track_path, png_path = prepare_outputs(args, [] if args.demo else [args.recording])
         check_video_output(args.video, [args.recording, track_path], args.force)
         points, masks, tips, tips_valid, dt, extra, name = (
             _demo(args) if args.demo else _recording(args)
@@ -513,12 +545,16 @@ def main(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
     predictor = extra.pop("motion_predictor", None)
+    edge_filter = extra.pop("edge_filter", None)
     try:
-        states, infos = run_gng(gng, points, masks, cfg, args.seed, predicted=predictor)
+        states, infos = run_gng(
+            gng, points, masks, cfg, args.seed, predicted=predictor, edge_filter=edge_filter
+        )
     except ValueError as err:  # the second, in-order read of the frames for the flow
         print(f"deformjax track: --motion flow: {err}", file=sys.stderr)
         return 1
     extra.setdefault("motion", np.array("none"))
+    extra.setdefault("bridging_edges", np.array("keep"))
     extra["empty"] = np.asarray(infos.empty)
     extra["converged"] = np.asarray(infos.converged)
     extra["points_count"] = masks.sum(1).astype(np.int32)

@@ -57,6 +57,7 @@ from deformjax.commands.track import (
     gng_config,
     plot_frames,
     prepare_outputs,
+    resolve_bridging,
     resolve_motion,
     run_gng,
 )
@@ -152,15 +153,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=positive_float("frames per second"),
         default=None,
         help="frame rate (default: the video's, images 30)",
-    )
-    p.add_argument(
-        "--bridging-edges",
-        choices=("drop", "keep"),
-        default=None,
-        help="drop (beyond the thesis): after each frame's ADAPTATION, the edges whose points "
-        "(a quarter, half and three quarters along) leave the object's mask -- across the "
-        "pressing finger or a slit -- are left out of that frame's graph; keep: the thesis' "
-        "edges, removed only by age. Default: drop with --motion flow, keep with --motion none",
     )
     p.add_argument(
         "--pusher-contact",
@@ -346,7 +338,7 @@ def main(args: argparse.Namespace) -> int:
             ids = plot_frames(T, args.plot_frames)
             # only --frames limits the frames: num_frames is an estimate for some readers
             # (video containers), so limiting by it could drop the last frames; T sizes the bar.
-            bridging = args.bridging_edges or ("drop" if motion == "flow" else "keep")
+            bridging = resolve_bridging(args, motion, has_masks=True)
             if motion == "flow" or bridging == "drop":  # keep every mask: flow and edges use them
                 seg = MaskLog(seg)
             obs = perception.observe_color(
