@@ -440,6 +440,36 @@ def test_build_dataset_from_too_few_files_is_explained(tmp_path, track_files, ca
     assert not out.exists()
 
 
+def test_build_dataset_split_by_name(tmp_path, track_files, capsys):
+    """``--val`` / ``--test`` put exactly the named trajectories in those splits, the rest train;
+    the dataset's sources say which file each split holds."""
+    t0, t1, t2 = map(str, track_files)
+    out = tmp_path / "d.npz"
+    # t1 is among TRACKS and named by --test: it is tested, not trained on
+    assert cli(["build-dataset", t0, t1, "--val", t2, "--test", t1, "-o", str(out)]) == 0
+    ds = D.load_dataset(out)
+    by_split = {k: [ds.sources[i] for i in v] for k, v in ds.split.items()}
+    assert by_split == {"train": [t0], "val": [t2], "test": [t1]}
+    out2 = tmp_path / "d2.npz"
+    assert cli(["build-dataset", t0, "--val", t1, "-o", str(out2)]) == 0  # two files suffice
+    assert {k: len(v) for k, v in D.load_dataset(out2).split.items()} == {
+        "train": 1,
+        "val": 1,
+        "test": 0,
+    }
+    capsys.readouterr()
+    bad = tmp_path / "bad.npz"
+    for args, message in [
+        ([t0, "--val", t1, "--test", t1], "both --val and --test"),
+        ([t0, "--test", t1], "name at least one with --val"),
+        (["--val", t1, "--test", t2], "no training trajectories"),
+        ([t0, t1, "--val", str(tmp_path / "gone.npz")], "does not exist"),
+    ]:
+        assert cli(["build-dataset", *args, "-o", str(bad)]) == 2, args
+        assert message in _err(capsys)
+    assert not bad.exists()
+
+
 def test_train_refuses_an_empty_validation_split(tmp_path, track_files, capsys):
     ds = tmp_path / "noval.npz"
     D.save_dataset(

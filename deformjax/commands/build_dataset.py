@@ -8,7 +8,10 @@ both accepted, but never mixed: all inputs must share one point dimension, unit 
 number of contact nodes and contact radius, else the command names the files that differ. The
 trajectories are split 80/10/10 by trajectory (16/2/2 for 20 files), seeded, and the min-max
 normalisation is fitted on the training split, so at least 3 trajectories are needed, each given
-once (a copy under another name is found by its content). Without track files, `--demo N` builds N
+once (a copy under another name is found by its content). With only a few recordings, split them
+by name instead: `--val FILE` and `--test FILE` (each repeatable, files or folders) put those
+trajectories in validation and test, and the other TRACKS train (at least one training and one
+validation trajectory; the test split may be left empty). Without track files, `--demo N` builds N
 analytic squeezed-box trajectories instead. An existing OUTPUT is replaced only with `--force`,
 and never when it is an input.
 """
@@ -37,6 +40,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-o", "--output", required=True, help="dataset file to write (.npz)")
     add_force_argument(parser)
     parser.add_argument("--seed", type=int, default=0, help="seed of the train/val/test split")
+    parser.add_argument(
+        "--val",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="a track file (or folder) for the validation split instead of the seeded split; "
+        "repeatable. With --val/--test the other TRACKS are the training split",
+    )
+    parser.add_argument(
+        "--test",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="a track file (or folder) for the test split (held out from training and epoch "
+        "selection); repeatable",
+    )
     parser.add_argument(
         "--demo",
         type=int_at_least(MIN_TRAJECTORIES, "trajectories"),
@@ -98,6 +117,34 @@ def _expand(paths: list[str]) -> list[str]:
     return out
 
 
+def _explicit_split(args) -> tuple[list[str], dict[str, list[int]]]:
+    """The track files and the split ``--val`` / ``--test`` name: those files in validation and
+    test, the other TRACKS (a file named by --val/--test may be among them too) in training."""
+    val, test = _expand(args.val), _expand(args.test)
+    both = {os.path.realpath(p) for p in val} & {os.path.realpath(p) for p in test}
+    if both:
+        raise UsageError(
+            f"{sorted(both)} named by both --val and --test; a trajectory belongs to one split"
+        )
+    named = {os.path.realpath(p) for p in val + test}
+    train = [p for p in _expand(args.tracks) if os.path.realpath(p) not in named]
+    if not train:
+        raise UsageError("no training trajectories: give TRACKS besides the --val/--test files")
+    if not val:
+        raise UsageError(
+            "--test without --val: training selects its epoch on validation trajectories; name "
+            "at least one with --val"
+        )
+    items = _expand([*train, *val, *test])  # refuses a copy given under two names
+    n_train, n_val = len(train), len(val)
+    split = {
+        "train": list(range(n_train)),
+        "val": list(range(n_train, n_train + n_val)),
+        "test": list(range(n_train + n_val, len(items))),
+    }
+    return items, split
+
+
 def _check_settings(args) -> None:
     if args.savgol_window < 3 or args.savgol_window % 2 == 0:
         raise UsageError(f"--savgol-window must be an odd number >= 3, got {args.savgol_window}")
@@ -118,10 +165,16 @@ def main(args: argparse.Namespace) -> int:
 
     try:
         _check_settings(args)
+        split = None
+        if args.demo and (args.val or args.test):
+            raise UsageError("--val/--test name track files; the --demo trajectories have none")
         if args.demo:
             items = [demo_tracks(seed=i, frames=args.demo_frames) for i in range(args.demo)]
             names = [f"demo_{i}" for i in range(args.demo)]
             inputs = []
+        elif args.val or args.test:
+            items, split = _explicit_split(args)
+            inputs, names = items, None
         else:
             if not args.tracks:
                 raise UsageError("give track files (or --demo N)")
@@ -134,7 +187,12 @@ def main(args: argparse.Namespace) -> int:
                     f"training could not select an epoch and rollout would have nothing unseen "
                     f"to score"
                 )
-        check_outputs([args.output], [*inputs, *args.tracks], force=args.force, flag="-o")
+        check_outputs(
+            [args.output],
+            [*inputs, *args.tracks, *args.val, *args.test],
+            force=args.force,
+            flag="-o",
+        )
         os.makedirs(os.path.dirname(os.path.abspath(args.output)), exist_ok=True)
         cfg = GraphConfig(
             contact_radius=args.contact_radius,
@@ -142,7 +200,7 @@ def main(args: argparse.Namespace) -> int:
             savgol_order=args.savgol_order,
             history=args.history,
         )
-        ds = build_dataset(items, cfg, seed=args.seed, names=names)
+        ds = build_dataset(items, cfg, seed=args.seed, split=split, names=names)
     except UsageError as err:
         print(f"build-dataset: {err}", file=sys.stderr)
         return 2
