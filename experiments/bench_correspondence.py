@@ -196,9 +196,16 @@ def _observe_cached(obj: str, args) -> dict:
 
 
 def _flow_options(args) -> dict:
-    """``FlowPredictor`` settings from the command line (Farneback's pyramid and window); the
-    predictor's defaults where not given."""
+    """``FlowPredictor`` settings from the command line (Farneback's pyramid and window, the
+    keyframe, what of ADAPTATION the prediction keeps); the predictor's defaults where not
+    given."""
     out = {}
+    if getattr(args, "flow_chained", False):
+        out["keyframes"] = False
+    if getattr(args, "keyframes", False):
+        out["keyframes"] = True
+    if getattr(args, "adaptation_kept", None) is not None:
+        out["adaptation_kept"] = args.adaptation_kept
     if getattr(args, "farneback_levels", None) is not None:
         out["levels"] = args.farneback_levels
     if getattr(args, "farneback_winsize", None) is not None:
@@ -237,6 +244,7 @@ def run_synthetic(obj: str, args, flow: bool, save: Path | None) -> dict:
         )
         seconds["bcgng_flow"] = time.perf_counter() - t1
         reliable = float(np.mean(list(predictor.reliable_fraction.values())))
+        pairs = float(np.mean(list(predictor.flow_pairs.values())))
     methods = {}
     for name, st in tracks.items():
         row, drift = _drift_row(st.positions, st.node_mask, obs["particles"])
@@ -244,6 +252,7 @@ def run_synthetic(obj: str, args, flow: bool, save: Path | None) -> dict:
         methods[name]["seconds"] = seconds[name]
     if flow:
         methods["bcgng_flow"]["flow_reliable_fraction"] = reliable
+        methods["bcgng_flow"]["flow_pairs_per_frame"] = pairs
     # the frozen graph: frame 0 of the thesis' track (both methods grow the same frame-0 graph)
     methods["frozen"] = {
         "drift_mean_mm": drift.summary()["frozen_mean"] * 1e3,
@@ -447,6 +456,8 @@ def run_real(name: str, args, flow: bool, save: Path | None) -> dict:
         if fwd is not None:
             frac = float(np.mean(list(fwd.reliable_fraction.values())))
             methods[method]["flow_reliable_fraction"] = frac
+            pairs = list(fwd.flow_pairs.values()) + list(bwd.flow_pairs.values())
+            methods[method]["flow_pairs_per_frame"] = float(np.mean(pairs))
         tracks[method] = states
     # the frozen graph: frame 0's graph (the same for both methods) held still
     frozen = jax.tree_util.tree_map(lambda a: np.repeat(a[:1], T, axis=0), tracks["bcgng"])
@@ -600,6 +611,23 @@ def main(argv=None) -> int:
     p.add_argument("--no-flow", action="store_true", help="skip the flow-guided rows")
     p.add_argument("--farneback-levels", type=int, default=None, help="flow pyramid levels")
     p.add_argument("--farneback-winsize", type=int, default=None, help="flow window (px)")
+    keyframes = p.add_mutually_exclusive_group()
+    keyframes.add_argument(
+        "--flow-chained",
+        action="store_true",
+        help="flow chained frame to frame only, never measured against a keyframe",
+    )
+    keyframes.add_argument(
+        "--keyframes",
+        action="store_true",
+        help="flow measured against a keyframe also on 2-D graphs (the real recordings)",
+    )
+    p.add_argument(
+        "--adaptation-kept",
+        choices=("normal", "all", "none", "unreliable"),
+        default=None,
+        help="what of ADAPTATION the flow prediction starts from (FlowPredictor's default)",
+    )
     p.add_argument("--real-root", default=str(REAL_ROOT))
     p.add_argument("--save", default=None, help="folder for tracks and figure frames")
     args = p.parse_args(argv)
@@ -626,6 +654,9 @@ def main(argv=None) -> int:
                 "segmentation",
                 "farneback_levels",
                 "farneback_winsize",
+                "flow_chained",
+                "keyframes",
+                "adaptation_kept",
             )
         },
         "flow_available": flow,

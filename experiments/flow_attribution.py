@@ -10,6 +10,11 @@ the same frames and scored by the same drift from the material
 * ``oracle_3d`` -- each node moved by the true 3-D motion of its 8 nearest particles (the
   prediction path without images).
 * ``flow`` -- ``FlowPredictor`` as the benchmark runs it: OpenCV flow, sensor depth.
+* ``flow_chained`` -- the flow chained frame to frame, never measured against a keyframe, and
+  the normal part of ADAPTATION kept (``keyframes=False, adaptation_kept="normal"``); one of
+  the two at a time: ``flow_chained_none_kept`` (chained, none of ADAPTATION kept, the default)
+  and ``flow_normal_kept`` (the keyframe, the normal part kept); ``flow_unreliable_kept``: the
+  keyframe, ADAPTATION kept for the nodes whose own flow failed on the last frame.
 * ``flow_true_depth`` -- OpenCV flow, the noise-free depth of the same frames.
 * ``oracle_flow`` / ``oracle_flow_true_depth`` -- the projected ground-truth motion of the
   visible surface particles as the 2-D flow (nearest visible particle at every object pixel),
@@ -40,7 +45,13 @@ drifts by the neighbourhood's own slide).
         --only flow flow_winsize21 flow_levels5 flow_grazing flow_fingertips
 
 ``flow``'s row carries ``attribution``: which nodes (unreliable on some frame, i.e. covered by
-the finger, or always reliable) and which frames (the material still or moving) hold the drift.
+the finger, or always reliable) and which frames (the material still or moving) hold the drift;
+every flow row carries ``step_errors`` (:func:`step_errors`): each frame's error split by frame
+(a fingertip in contact or not), node (own flow trusted or not), direction (along or across the
+material's surface normal) and ADAPTATION's share, and the per-frame prediction error.
+
+    python experiments/flow_attribution.py --objects ball large_sponge small_sponge towel toy \
+        --only flow flow_chained flow_normal_kept flow_chained_none_kept
 
 The first run renders each object twice (with and without sensor noise, 2-3 min an object on
 the 2-core machine) into ``--cache``; later runs read it (delete it after changing the
@@ -271,6 +282,50 @@ def attribution(drift, positions, node_mask, particles, reliable_nodes) -> dict:
     return out
 
 
+def step_errors(positions, predicted, node_mask, particles, reliable_nodes, contact) -> dict:
+    """Where each frame's error enters the track: share of the summed squared per-frame error.
+
+    The drift of node i changes from frame t - 1 to t by the prediction's error
+    ``(predicted_t - x_{t-1}) - (anchor_t - anchor_{t-1})`` plus that frame's ADAPTATION
+    ``x_t - predicted_t``. The prediction's part is split by frame (``contact``: a fingertip in
+    contact on frame t - 1 or t; ``still``: none), by node (``reliable``: its own flow was
+    trusted on frame t; ``unreliable``: it moved with its neighbours) and into the components
+    along and across the material's surface normal (the least-variance direction of the 24
+    particles nearest to the anchor). Also the RMS over nodes of each frame's prediction error,
+    to tell a random walk (errors on still frames, accumulating) from errors at contact.
+    """
+    anchors = S.material_anchors(positions, node_mask, particles)
+    idx = np.flatnonzero(node_mask[0])
+    touching = np.asarray(contact, bool).any(axis=1)
+    sums: dict[str, float] = {}
+    per_frame = []
+    for t in range(1, len(positions)):
+        err = ((predicted[t] - positions[t - 1]) - (anchors[t] - anchors[t - 1]))[idx]
+        adapt = (positions[t] - predicted[t])[idx]
+        ok = np.isfinite(err).all(1) & node_mask[t, idx]
+        _, near = cKDTree(particles[t]).query(anchors[t, idx[ok]], k=24)
+        local = particles[t][near] - particles[t][near].mean(axis=1, keepdims=True)
+        normal = np.linalg.svd(local, full_matrices=False)[2][:, -1]
+        e = err[ok]
+        across = np.sum(e * normal, axis=1)
+        along = np.linalg.norm(e - across[:, None] * normal, axis=1)
+        rel = np.asarray(reliable_nodes.get(t, node_mask[t]), bool)[idx[ok]]
+        frame = "contact" if touching[t] or touching[t - 1] else "still"
+        for node, sel in (("reliable", rel), ("unreliable", ~rel)):
+            for part, v in (("normal", across), ("tangential", along)):
+                key = f"{frame}/{node}/{part}"
+                sums[key] = sums.get(key, 0.0) + float(np.sum(v[sel] ** 2))
+        key = f"{frame}/adaptation"
+        sums[key] = sums.get(key, 0.0) + float(np.nansum(adapt[ok] ** 2))
+        per_frame.append(round(float(np.sqrt(np.mean(np.sum(e**2, axis=1)))) * 1e3, 3))
+    total = sum(sums.values())
+    return {
+        "share_of_squared_step_error": {k: v / total for k, v in sorted(sums.items())},
+        "per_frame_prediction_error_mm": per_frame,
+        "contact_frames": np.flatnonzero(touching).tolist(),
+    }
+
+
 def predictors(obs) -> dict:
     common = dict(masks=list(obs["masks"]), intrinsics=obs["intrinsics"])
     common["depth_scale"] = obs["depth_scale"]
@@ -291,6 +346,21 @@ def predictors(obs) -> dict:
         ),
         "flow_all_adaptation_kept": lambda: F.FlowPredictor(
             rgb, depths=depth, adaptation_kept="all", **common
+        ),
+        # the keyframe and what the prediction keeps of ADAPTATION, one at a time and together
+        # ("flow_chained" is the prediction without either: chained, the normal part kept)
+        "flow_chained": lambda: F.FlowPredictor(
+            rgb, depths=depth, keyframes=False, adaptation_kept="normal", **common
+        ),
+        "flow_chained_none_kept": lambda: F.FlowPredictor(
+            rgb, depths=depth, keyframes=False, **common
+        ),
+        "flow_normal_kept": lambda: F.FlowPredictor(
+            rgb, depths=depth, adaptation_kept="normal", **common
+        ),
+        # ADAPTATION kept for the nodes whose own flow failed on the last frame only
+        "flow_unreliable_kept": lambda: F.FlowPredictor(
+            rgb, depths=depth, adaptation_kept="unreliable", **common
         ),
         # Farneback's pyramid and window
         "flow_levels5": lambda: F.FlowPredictor(rgb, depths=depth, levels=5, **common),
@@ -363,6 +433,10 @@ def run(obj: str, args) -> dict:
         # ADAPTATION's own share: per frame, drift after adaptation beside after prediction
         rows[name]["per_frame_predicted_mm"] = [round(float(v) * 1e3, 3) for v in dp.tracked]
         rows[name]["per_frame_adapted_mm"] = [round(float(v) * 1e3, 3) for v in d.tracked]
+        if hasattr(predictor, "reliable_nodes"):
+            rows[name]["step_errors"] = step_errors(
+                p, pred, m, parts, predictor.reliable_nodes, obs["contact"]
+            )
         if name == "flow":
             rows[name]["attribution"] = attribution(d, p, m, parts, predictor.reliable_nodes)
             # the flow alone: frame 0's nodes carried by the prediction, no ADAPTATION

@@ -66,6 +66,23 @@ def affine(x, y):
     return -0.05 * (x - 100) + 1.5, 0.03 * (y - 80)
 
 
+def affine_flow(shape):
+    """A FlowSource of the motion ``affine`` applied once per frame: from frame t0 to frame t1
+    every pixel moves by the map iterated t1 - t0 times (backward flow: none)."""
+
+    def flow(t0, t1):
+        def steps(x, y):
+            x1, y1 = x, y
+            for _ in range(t1 - t0):
+                du, dv = affine(x1, y1)
+                x1, y1 = x1 + du, y1 + dv
+            return x1 - x, y1 - y
+
+        return grid_field(steps, shape), None
+
+    return flow
+
+
 def ring_graph(n=12, radius=30.0, centre=(100.0, 80.0), capacity=16):
     a = np.linspace(0, 2 * np.pi, n, endpoint=False)
     uv = np.zeros((capacity, 2))
@@ -338,7 +355,7 @@ def test_predictor_chained_over_frames_carries_nodes_with_the_material():
     node_mask = np.ones(12, bool)
     node_mask[-1] = False  # an empty slot stays where it is
     adjacency = np.ones((12, 12), bool) & ~np.eye(12, dtype=bool)
-    oracle = F.FlowPredictor(flow=lambda t0, t1: (grid_field(affine, shape), None))
+    oracle = F.FlowPredictor(flow=affine_flow(shape))
     state, truth = _Graph(start.astype(np.float32), node_mask, adjacency), start.copy()
     for t in range(1, 5):
         state = state._replace(positions=oracle(t, state))
@@ -389,7 +406,7 @@ def test_flow_guided_tracking_follows_the_material_with_an_oracle_flow():
     masks = np.ones(frames.shape[:2], bool)
     cfg = gng.Config.thesis("bcgng", capacity=32, qe_max=4.0, growth="batch")
     shape = (200, 240)
-    oracle = F.FlowPredictor(flow=lambda t0, t1: (grid_field(affine, shape), None))
+    oracle = F.FlowPredictor(flow=affine_flow(shape))
     key = jax.random.key(0)
     states, _ = gng.track(frames, masks, cfg, key, predicted=oracle)
     thesis, _ = gng.track(frames, masks, cfg, key)
@@ -412,7 +429,9 @@ def test_only_the_normal_part_of_adaptation_is_carried_on_in_3d():
     """A static plane facing the camera, zero flow: what the next prediction starts from is the
     node as the predictor placed it plus ADAPTATION's correction along the surface normal (the
     camera axis here); the slide along the plane is dropped, a correction beyond the gate (a
-    reused slot, a new node) is kept whole, and ``adaptation_kept="all"`` keeps everything."""
+    reused slot, a new node) is kept whole, ``adaptation_kept="all"`` keeps everything and
+    ``"none"`` nothing but the reused slot (``"unreliable"`` the same: every node's flow is
+    trusted here)."""
     k = np.array([[500.0, 0, 100], [0, 500.0, 80], [0, 0, 1]])
     shape = (160, 200)
     depths = [np.full(shape, 5000, np.uint16)] * 3  # 0.5 m in 0.1 mm units
@@ -442,6 +461,10 @@ def test_only_the_normal_part_of_adaptation_is_carried_on_in_3d():
     normal_only[2] = xyz[2] + correction[2]  # beyond the gate: kept whole
     np.testing.assert_allclose(got["normal"], normal_only, atol=1e-6)  # float32 positions
     np.testing.assert_allclose(got["all"], xyz + correction, atol=1e-6)
+    none_kept = xyz.copy()
+    none_kept[2] = xyz[2] + correction[2]  # a reused slot keeps its adapted place
+    np.testing.assert_allclose(got["none"], none_kept, atol=1e-6)
+    np.testing.assert_allclose(got["unreliable"], none_kept, atol=1e-6)  # every node reliable
     with pytest.raises(ValueError, match="adaptation_kept"):
         F.FlowPredictor(flow=lambda t0, t1: (still, None), adaptation_kept="tangential")
 

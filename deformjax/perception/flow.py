@@ -40,7 +40,11 @@ How the file is organised:
   arrays.
 * :class:`FlowPredictor` -- the ``predicted(t, state)`` callback of ``gng.track`` over a
   recording's frames (and masks, depths), with the reliable fraction of every frame recorded;
-  :class:`MaskLog` keeps a segmenter's masks for it.
+  :class:`MaskLog` keeps a segmenter's masks for it. Its motion is measured against a
+  keyframe: each node's anchor (where it was on the keyframe) carried by the flow from the
+  keyframe to the new frame, when that flow passes the same checks and has moved the node at
+  most ``KEYFRAME_MAX_PX``; the chained flow (previous frame to new frame) for the others. A
+  new keyframe is taken when fewer than ``KEYFRAME_MIN_RELIABLE`` of the nodes pass.
 
 Choices: Farneback at full resolution, because on the real sponge press points it carries
 through the press and the release come back far closer to where they started than with DIS,
@@ -52,6 +56,17 @@ depth at the new pixel"), both measured on the synthetic world with
 ground-truth material motion (``experiments/flow_attribution.py``, ``docs/flow_tracking.md``):
 the flow is computed on object-only frames, and the depth is read from the fitted surface at
 both ends of the motion rather than from single pixels.
+
+Two more departures for 3-D graphs (:data:`DEFAULT_KEYFRAMES`, :data:`DEFAULT_ADAPTATION_KEPT`;
+options for 2-D ones), for material that is still or comes back (same measurements): the motion
+is measured against a keyframe rather than only chained frame to frame, so a node the finger
+covered while its material moved and came back returns onto it once seen again (chained, the
+motion it missed is lost for good), and a 3-D prediction keeps none of ADAPTATION
+(``adaptation_kept="none"``, :data:`DEFAULT_ADAPTATION_KEPT`): ADAPTATION corrects the graph
+``track`` returns for each frame, while the flow alone says where each node's material went.
+Per-frame flow noise on still material does not random-walk the nodes either way on the
+synthetic world (its drift stays flat between the touches); what accumulated were the
+touches' errors.
 """
 
 from __future__ import annotations
@@ -59,6 +74,7 @@ from __future__ import annotations
 import dataclasses
 import warnings
 from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -134,10 +150,16 @@ def object_frame(rgb: np.ndarray, mask: np.ndarray, name: str = "frame") -> np.n
     mask = np.asarray(mask, bool)
     if mask.shape != grey.shape:
         raise ValueError(f"{name}'s mask is {mask.shape}, the frame {grey.shape}: they must match")
-    if not mask.any():
+    # np.median(grey[mask]) as uint8, from the grey histogram of the object's pixels (no copy)
+    counts = cv2.calcHist([grey], [0], mask.view(np.uint8), [256], [0, 256]).ravel()
+    cum = np.cumsum(counts.astype(np.int64))
+    n = int(cum[-1])
+    if n == 0:
         return grey
-    fill = np.uint8(np.median(grey[mask]))
-    return np.where(mask, grey, fill).astype(np.uint8)
+    middle = np.searchsorted(cum, [(n - 1) // 2, n // 2], side="right")  # the two middle values
+    out = np.full_like(grey, np.uint8(middle.sum() / 2))
+    np.copyto(out, grey, where=mask)
+    return out
 
 
 def box_around(uv: np.ndarray, shape: tuple[int, int], margin_px: float) -> tuple[int, ...]:
@@ -200,8 +222,11 @@ def optical_flow(
         flow = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM).calc(a, b, None)
     if scale < 1.0:
         gain = np.array([size[0] / a.shape[1], size[1] / a.shape[0]], np.float32)
-        flow = cv2.resize(flow, size, interpolation=cv2.INTER_LINEAR) * gain
-    return FlowField((x0, y0), flow.astype(np.float32))
+        # per-channel float32 products (OpenCV: NumPy's broadcasting over the last axis of
+        # size 2 costs several times more for the same bits)
+        flow = cv2.resize(flow, size, interpolation=cv2.INTER_LINEAR)
+        flow = cv2.multiply(flow, (float(gain[0]), float(gain[1]), 0.0, 0.0))
+    return FlowField((x0, y0), np.asarray(flow, np.float32))
 
 
 def object_flow(field: FlowField, mask: np.ndarray, window_px: int = 31) -> FlowField:
@@ -215,10 +240,18 @@ def object_flow(field: FlowField, mask: np.ndarray, window_px: int = 31) -> Flow
     h, w = field.flow.shape[:2]
     m = np.asarray(mask, bool)[y0 : y0 + h, x0 : x0 + w].astype(np.float32)
     k = (int(window_px), int(window_px))
-    weight = cv2.boxFilter(m, -1, k, normalize=False)
-    summed = cv2.boxFilter(field.flow * m[..., None], -1, k, normalize=False)
-    flow = np.where(weight[..., None] > 0, summed / np.maximum(weight, 1.0)[..., None], 0.0)
-    return FlowField(field.origin, flow.astype(np.float32))
+    weight = cv2.boxFilter(m, -1, k, normalize=False)  # pixel counts: exact in float32
+    # Two-channel products and quotients with OpenCV, in place: NumPy's broadcasting over the
+    # last axis of size 2, and fresh temporaries, cost several times more; IEEE multiplication
+    # and division give the same bits either way.
+    both = cv2.merge([m, m])
+    cv2.multiply(np.asarray(field.flow, np.float32), both, dst=both)
+    flow = cv2.boxFilter(both, -1, k, normalize=False)
+    none = weight == 0
+    np.maximum(weight, 1.0, out=weight)
+    cv2.divide(flow, cv2.merge([weight, weight], dst=both), dst=flow)
+    flow[none] = 0.0
+    return FlowField(field.origin, flow)
 
 
 def flow_reliable(forward: np.ndarray, backward: np.ndarray) -> np.ndarray:
@@ -322,11 +355,17 @@ def carry_pixels(
     uv = np.asarray(uv, np.float64)
     node_mask = np.asarray(node_mask, bool)
     disp, reliable = _pixel_motion(uv, node_mask, forward, backward, next_mask)
+    return _fill_pixels(uv, node_mask, adjacency, disp, reliable, next_mask, snap), reliable
+
+
+def _fill_pixels(uv, node_mask, adjacency, disp, reliable, next_mask, snap):
+    """The 2-D prediction from the nodes' own displacements ``disp [M, 2]`` where ``reliable``:
+    the rest filled from their neighbours, then (``snap``) moved onto ``next_mask``."""
     disp = fill_from_neighbours(disp, reliable, node_mask, adjacency)
     predicted = uv + disp
     if snap and next_mask is not None:
         predicted = snap_to_mask(predicted, node_mask, next_mask)
-    return predicted.astype(np.float32), reliable
+    return predicted.astype(np.float32)
 
 
 def project(xyz: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
@@ -336,8 +375,26 @@ def project(xyz: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
     return np.stack([k[0, 0] * xyz[:, 0] / z + k[0, 2], k[1, 1] * xyz[:, 1] / z + k[1, 2]], axis=1)
 
 
-ADAPTATION_KEPT = ("normal", "all")
-"""What of the last ADAPTATION a 3-D prediction starts from (:class:`FlowPredictor`)."""
+KEYFRAME_MIN_RELIABLE = 0.5
+"""A new keyframe is taken when fewer than this fraction of the active nodes pass the checks
+against the current one (:class:`FlowPredictor`)."""
+
+KEYFRAME_MAX_PX = 6.0
+"""A node whose image motion since the keyframe is larger than this (px) moves by the chained
+flow instead: Farneback (3 levels, 15 px window) on a smooth texture starts returning wrong
+flows that pass the forward-backward check from about 7 px of motion on."""
+
+ADAPTATION_KEPT = ("normal", "all", "none", "unreliable")
+"""What of the last ADAPTATION a prediction starts from (:class:`FlowPredictor`)."""
+
+DEFAULT_ADAPTATION_KEPT = {2: "all", 3: "none"}
+DEFAULT_KEYFRAMES = {2: False, 3: True}
+""":class:`FlowPredictor`'s ``adaptation_kept`` and ``keyframes`` by the graph's dimension D,
+where none is given (``docs/flow_tracking.md``): on the synthetic RGB-D world the keyframe with
+none of ADAPTATION kept follows the material better on every object; on the real side-view
+recordings (2-D) it closes the loops and cycles better on every recording but leaves more nodes
+off the object at the deepest press, so 2-D graphs keep the chained flow and all of
+ADAPTATION unless asked."""
 
 LIFTS = ("surface", "pixel")
 """How :func:`carry_points` reads the surface's depth at a pixel: ``"surface"`` (default) fits a
@@ -530,10 +587,24 @@ def carry_points(
     displacement (the fingertip presses the material under it, which the finger covers from the
     camera) before the rest are filled from their neighbours, which do not dent with it.
     """
-    if lift not in LIFTS:
-        raise ValueError(f"lift must be one of {LIFTS}, got {lift!r}")
     xyz = np.asarray(xyz, np.float64)
     node_mask = np.asarray(node_mask, bool)
+    motion, reliable = _surface_motion(
+        xyz, node_mask, forward, backward, depth_first, depth_second, intrinsics, depth_scale,
+        next_mask, first_mask, lift, grazing_cos,
+    )  # fmt: skip
+    return _fill_points(
+        xyz, node_mask, adjacency, motion, reliable, fingertips, fingertip_radius_m
+    ), reliable
+
+
+def _surface_motion(
+    xyz, node_mask, forward, backward, depth_first, depth_second, intrinsics, depth_scale,
+    next_mask, first_mask, lift, grazing_cos,
+):  # fmt: skip
+    """Each node's own 3-D motion ``[M, 3]`` and whether to trust it (:func:`carry_points`)."""
+    if lift not in LIFTS:
+        raise ValueError(f"lift must be one of {LIFTS}, got {lift!r}")
     uv = project(xyz, intrinsics)
     disp_px, reliable = _pixel_motion(uv, node_mask, forward, backward, next_mask)
     if lift == "pixel":
@@ -549,6 +620,12 @@ def carry_points(
             reliable &= np.abs(z1 - z0) <= SURFACE_GATE_M
     motion = _lift(uv + disp_px, z1, intrinsics) - _lift(uv, z0, intrinsics)
     reliable &= np.all(np.isfinite(motion), axis=1)
+    return motion, reliable
+
+
+def _fill_points(xyz, node_mask, adjacency, motion, reliable, fingertips, fingertip_radius_m):
+    """The 3-D prediction from the nodes' own motion ``[M, 3]`` where ``reliable``: covered nodes
+    near a fingertip moved with it (``fingertips``), the rest filled from their neighbours."""
     known = reliable
     if fingertips is not None:
         motion, pressed = fingertip_motion(
@@ -556,7 +633,7 @@ def carry_points(
         )
         known = reliable | pressed
     motion = fill_from_neighbours(np.nan_to_num(motion), known, node_mask, adjacency)
-    return (xyz + motion).astype(np.float32), reliable
+    return (xyz + motion).astype(np.float32)
 
 
 class MaskLog:
@@ -597,6 +674,7 @@ class InOrder:
     def __init__(self, frames, name: str = "frames"):
         self.name = name
         self.cache: dict[int, np.ndarray] = {}
+        self.pinned: set[int] = set()  # frames kept whatever is read later (keyframes)
         if frames is None or callable(frames) or hasattr(frames, "__getitem__"):
             self.get, self.iterator = frames, None
         elif isinstance(frames, Iterable):
@@ -610,6 +688,8 @@ class InOrder:
     def __call__(self, t: int):
         if self.get is None and self.iterator is None:
             return None
+        if t in self.pinned:
+            return self.cache[t]
         if self.iterator is None:
             # indexing first: a MaskLog is both indexable (its masks) and callable (a segmenter)
             return self.get[t] if hasattr(self.get, "__getitem__") else self.get(t)
@@ -618,7 +698,8 @@ class InOrder:
                 self.cache[self.next_t] = next(self.iterator)
             except StopIteration:
                 raise ValueError(f"{self.name} ended before frame {t}") from None
-            self.cache.pop(self.next_t - 2, None)
+            if self.next_t - 2 not in self.pinned:
+                self.cache.pop(self.next_t - 2, None)
             self.next_t += 1
         if t not in self.cache:
             raise ValueError(
@@ -626,6 +707,19 @@ class InOrder:
                 f"pass a sequence (e.g. a list) to predict frames out of order"
             )
         return self.cache[t]
+
+    def pin(self, t: int, keep: bool = True) -> None:
+        """Keep frame t (read now) readable whatever is read later, e.g. from a source that
+        drops old frames (``keep=False``: let it go)."""
+        if keep:
+            if t not in self.pinned:
+                self.cache[t] = self(t)
+                self.pinned.add(t)
+            return
+        if t in self.pinned:
+            self.pinned.discard(t)
+            if self.iterator is None or t < self.next_t - 2:
+                self.cache.pop(t, None)
 
 
 class FlowPredictor:
@@ -653,12 +747,17 @@ class FlowPredictor:
       lift: for 3-D graphs, how the depth at a pixel is read (:data:`LIFTS`; default
         ``"surface"``, a plane fitted to the object's depth around the pixel).
       adaptation_kept: which part of the last frame's ADAPTATION the prediction starts from
-        (:data:`ADAPTATION_KEPT`). ``"all"``: the adapted nodes, as ``track`` returns them.
-        ``"normal"`` (3-D graphs; the default there): the node as this predictor placed it plus
-        the component of ADAPTATION's correction along the surface normal, so ADAPTATION puts
-        the node back onto the cloud and the flow alone says where along the surface it goes
-        (a BC-GNG iteration pulls every node towards the centroid of its Voronoi cell, a slide
-        along the surface that has nothing to do with the material). 2-D graphs keep ``"all"``.
+        (:data:`ADAPTATION_KEPT`; default by dimension, :data:`DEFAULT_ADAPTATION_KEPT`).
+        ``"none"`` (3-D default): the nodes where this predictor placed them, so ADAPTATION
+        corrects each frame's returned graph onto the cloud and the flow alone carries the
+        nodes on (a BC-GNG iteration pulls every node towards the centroid of its Voronoi cell,
+        a slide that has nothing to do with the material); nodes it did not place (new, or a
+        slot reused: a correction beyond ``SURFACE_GATE_M``, in 2-D beyond ``margin_px``) start
+        from their adapted position. ``"all"`` (2-D default): the adapted nodes, as ``track``
+        returns them. ``"unreliable"``: ADAPTATION kept only for the nodes whose own flow was
+        not trusted on the last frame. ``"normal"`` (3-D graphs; 2-D ones then keep ``"all"``):
+        the node as placed plus the component of ADAPTATION's correction along the surface
+        normal. With keyframes, the part kept is added to the node's anchor too.
       snap: with masks, a 2-D node still off the new mask after the neighbour fill moves to the
         nearest object pixel (:func:`snap_to_mask`). Off by default: on the real sponge press it
         brings every node onto the object at the deepest press, but the snapped nodes leave
@@ -675,11 +774,23 @@ class FlowPredictor:
         node near a fingertip moves with it (:func:`fingertip_motion`). Off by default: on the
         synthetic sponges the covered nodes do not move with the fingertip's centre.
       levels, winsize: Farneback's pyramid depth and window (:data:`FARNEBACK_PARAMS`).
-      flow: a :data:`FlowSource` to use instead of OpenCV (then ``frames`` may be ``None``).
+      flow: a :data:`FlowSource` to use instead of OpenCV (then ``frames`` may be ``None``); it
+        is asked for the flow from the keyframe to frame t too.
+      keyframes: measure each node's motion against the keyframe where its flow from there
+        passes the checks (the module docstring); ``False``: the flow chained frame to frame
+        only; default by dimension (:data:`DEFAULT_KEYFRAMES`: on for 3-D graphs, off for 2-D).
+        The keyframe's frame (and mask, depth) is kept, whatever the source.
+      keyframe_min_reliable: a new keyframe (the last frame) is taken when fewer than this
+        fraction of the active nodes passed the checks against the current one.
+      keyframe_max_px: a node whose image motion since the keyframe exceeds this (px) takes the
+        chained flow (:data:`KEYFRAME_MAX_PX`).
 
     ``reliable_fraction`` maps each predicted frame t to the fraction of active nodes whose own
-    flow was trusted (the rest moved with their neighbours); ``reliable_nodes`` each frame's
-    ``[M] bool`` of which.
+    flow was trusted (chained or from the keyframe; the rest moved with their neighbours);
+    ``reliable_nodes`` each frame's ``[M] bool`` of which; ``keyframe_at`` each frame's keyframe
+    and ``keyframe_fraction`` the fraction of active nodes carried from it; ``flow_pairs`` how
+    many flows (each forward and, with the check, backward) frame t cost: 1 chained, or 1 from
+    the keyframe when it carried every node, else 2.
     """
 
     def __init__(
@@ -698,13 +809,16 @@ class FlowPredictor:
         snap: bool = False,
         masked_frames: bool = True,
         lift: str = "surface",
-        adaptation_kept: str = "normal",
+        adaptation_kept: str | None = None,
         grazing_cos: float = 0.0,
         fingertips=None,
         fingertip_radius_m: float = FINGERTIP_RADIUS_M,
         levels: int = FARNEBACK_PARAMS["levels"],
         winsize: int = FARNEBACK_PARAMS["winsize"],
         flow: FlowSource | None = None,
+        keyframes: bool | None = None,
+        keyframe_min_reliable: float = KEYFRAME_MIN_RELIABLE,
+        keyframe_max_px: float = KEYFRAME_MAX_PX,
     ):
         if method not in FLOW_METHODS:
             raise ValueError(f"flow method must be one of {FLOW_METHODS}, got {method!r}")
@@ -730,7 +844,7 @@ class FlowPredictor:
         if lift not in LIFTS:
             raise ValueError(f"FlowPredictor lift must be one of {LIFTS}, got {lift!r}")
         self.lift = lift
-        if adaptation_kept not in ADAPTATION_KEPT:
+        if adaptation_kept is not None and adaptation_kept not in ADAPTATION_KEPT:
             raise ValueError(
                 f"FlowPredictor adaptation_kept must be one of {ADAPTATION_KEPT}, "
                 f"got {adaptation_kept!r}"
@@ -747,9 +861,25 @@ class FlowPredictor:
         self.fingertips = InOrder(fingertips, "fingertips")
         self.fingertip_radius_m = float(fingertip_radius_m)
         self.flow = flow
+        self.keyframes = None if keyframes is None else bool(keyframes)
+        if not 0.0 <= keyframe_min_reliable <= 1.0:
+            raise ValueError(
+                f"FlowPredictor keyframe_min_reliable must be in [0, 1], got "
+                f"{keyframe_min_reliable!r}"
+            )
+        self.keyframe_min_reliable = float(keyframe_min_reliable)
+        if not keyframe_max_px > 0:
+            raise ValueError(f"FlowPredictor keyframe_max_px must be > 0, got {keyframe_max_px!r}")
+        self.keyframe_max_px = float(keyframe_max_px)
         self.reliable_fraction: dict[int, float] = {}
         self.reliable_nodes: dict[int, np.ndarray] = {}
+        self.keyframe_fraction: dict[int, float] = {}
+        self.keyframe_at: dict[int, int] = {}
+        self.flow_pairs: dict[int, int] = {}
         self._last: tuple[int, np.ndarray] | None = None  # (t, the positions predicted for t)
+        # (keyframe, anchors [M, D] with NaN for none, the kept ADAPTATION offsets [M, D])
+        self._key: tuple[int, np.ndarray, np.ndarray] | None = None
+        self._refresh = False
 
     def _flows(self, t0, t1, uv):
         if self.flow is not None:
@@ -762,18 +892,23 @@ class FlowPredictor:
         if self.masked_frames and mask_first is not None and mask_second is not None:
             a = object_frame(a, np.asarray(mask_first)[crop], f"frame {t0}")
             b = object_frame(b, np.asarray(mask_second)[crop], f"frame {t1}")
+        else:  # grey once, not once per direction
+            a, b = _gray(a, f"frame {t0}"), _gray(b, f"frame {t1}")
+        averaged = mask_first is not None and self.object_window_px > 1
 
-        def flow(p, q):
+        def flow(p, q, mask):
             field = optical_flow(p, q, None, self.method, self.scale, self.levels, self.winsize)
-            return FlowField((x0, y0), field.flow)
+            field = FlowField((x0, y0), field.flow)
+            return object_flow(field, mask, self.object_window_px) if averaged else field
 
-        forward = flow(a, b)
-        backward = flow(b, a) if self.backward_check else None
-        if mask_first is not None and self.object_window_px > 1:
-            forward = object_flow(forward, mask_first, self.object_window_px)
-            if backward is not None:
-                backward = object_flow(backward, mask_second, self.object_window_px)
-        return forward, backward
+        if not self.backward_check:
+            return flow(a, b, mask_first), None
+        # The two directions are independent and OpenCV releases the GIL while it computes
+        # (its Farneback runs on one core), so the backward flow runs in a second thread.
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            backward = pool.submit(flow, b, a, mask_second)
+            forward = flow(a, b, mask_first)
+            return forward, backward.result()
 
     def __call__(self, t: int, state) -> np.ndarray | None:
         if t < 1:
@@ -791,38 +926,114 @@ class FlowPredictor:
             raise ValueError(f"FlowPredictor carries 2-D (px) or 3-D (m) graphs, got D={dim}")
         first_mask = self.masks(t - 1)
         first_mask = None if first_mask is None else np.asarray(first_mask, bool)
-        if dim == 3 and self.adaptation_kept == "normal":
+        kept = self.adaptation_kept or DEFAULT_ADAPTATION_KEPT[dim]
+        keyframes = DEFAULT_KEYFRAMES[dim] if self.keyframes is None else self.keyframes
+        if dim == 3 and kept == "normal":
             positions = self._normal_adaptation(t, positions, node_mask, first_mask)
+        elif kept in ("none", "unreliable"):
+            positions = self._placed(t, positions, node_mask, kept == "none")
+        if keyframes:
+            self._carry_anchors(t, positions, node_mask)
         uv = positions if dim == 2 else project(positions, self.intrinsics)
-        forward, backward = self._flows(t - 1, t, uv[node_mask])
+        carried, anchored = None, np.zeros_like(node_mask)
+        if keyframes:
+            carried, anchored = self._keyframe_motion(t, positions, node_mask)
+        motion, reliable = np.zeros_like(positions), np.zeros_like(node_mask)
+        if (node_mask & ~anchored).any():
+            # the chained flow, for the nodes the keyframe does not carry; on the crop of all the
+            # nodes, so what it gives a node does not depend on which others it is needed for
+            forward, backward = self._flows(t - 1, t, uv[node_mask])
+            motion, reliable = self._own_motion(t - 1, t, positions, node_mask, forward, backward)
+            self.flow_pairs[t] = self.flow_pairs.get(t, 0) + 1
+        if carried is not None:
+            motion = np.where(anchored[:, None], carried - positions, motion)
+            reliable = reliable | anchored
+        if keyframes:  # too few nodes carried from the keyframe: the next one is frame t
+            carried_ones = reliable if carried is None else anchored
+            self.keyframe_fraction[t] = float(carried_ones.sum() / max(node_mask.sum(), 1))
+            self._refresh = self.keyframe_fraction[t] < self.keyframe_min_reliable
         next_mask = self.masks(t)
         next_mask = None if next_mask is None else np.asarray(next_mask, bool)
         if dim == 2:
-            predicted, reliable = carry_pixels(
-                positions, node_mask, adjacency, forward, backward, next_mask, self.snap
+            predicted = _fill_pixels(
+                positions, node_mask, adjacency, motion, reliable, next_mask, self.snap
             )
         else:
-            predicted, reliable = carry_points(
-                positions,
-                node_mask,
-                adjacency,
-                forward,
-                backward,
-                self.depths(t - 1),
-                self.depths(t),
-                self.intrinsics,
-                self.depth_scale,
-                next_mask,
-                first_mask=first_mask,
-                lift=self.lift,
-                grazing_cos=self.grazing_cos,
-                fingertips=self._fingertips(t),
-                fingertip_radius_m=self.fingertip_radius_m,
-            )
+            predicted = _fill_points(
+                positions, node_mask, adjacency, motion, reliable,
+                self._fingertips(t), self.fingertip_radius_m,
+            )  # fmt: skip
         self.reliable_fraction[t] = float(reliable.sum() / max(node_mask.sum(), 1))
         self.reliable_nodes[t] = np.asarray(reliable, bool)
         self._last = (t, np.where(node_mask[:, None], predicted, np.nan))
         return predicted
+
+    def _own_motion(self, t0, t1, positions, node_mask, forward, backward):
+        """Each node's own motion from frame t0 to t1 (``[M, D]``, px or m) and whether to trust
+        it (flow checks, mask, depth), before any neighbour fill."""
+        masks = [self.masks(t) for t in (t0, t1)]
+        first_mask, next_mask = (None if m is None else np.asarray(m, bool) for m in masks)
+        if positions.shape[1] == 2:
+            return _pixel_motion(positions, node_mask, forward, backward, next_mask)
+        return _surface_motion(
+            positions, node_mask, forward, backward, self.depths(t0), self.depths(t1),
+            self.intrinsics, self.depth_scale, next_mask, first_mask, self.lift,
+            self.grazing_cos,
+        )  # fmt: skip
+
+    def _keyframe_motion(self, t, positions, node_mask):
+        """Motion measured against the keyframe k -> ``(carried [M, D] or None, anchored [M])``:
+        every node anchored on the keyframe whose flow from frame k to frame t passes the checks
+        (and moved it at most ``keyframe_max_px``) goes to its anchor carried by that flow,
+        whatever the chained flow and ADAPTATION did to it in between. Frame t - 1 becomes the
+        keyframe (its nodes the anchors) first when the last frame asked for it; ``None`` when
+        the keyframe is frame t - 1 (the chained flow is the keyframe's)."""
+        if self._key is None or self._refresh:
+            self._set_keyframe(t - 1, positions, node_mask)
+        k, anchors, offsets = self._key
+        self.keyframe_at[t] = k
+        if k == t - 1:
+            return None, np.zeros_like(node_mask)
+        valid = node_mask & np.all(np.isfinite(anchors), axis=1)
+        uv = anchors if anchors.shape[1] == 2 else project(anchors, self.intrinsics)
+        forward, backward = self._flows(k, t, uv[valid])
+        self.flow_pairs[t] = self.flow_pairs.get(t, 0) + 1
+        key_motion, anchored = self._own_motion(k, t, anchors, valid, forward, backward)
+        moved = anchors + key_motion
+        if anchors.shape[1] == 3:
+            uv, moved = project(anchors, self.intrinsics), project(moved, self.intrinsics)
+        with np.errstate(invalid="ignore"):  # far from the keyframe, its flow is not trusted
+            anchored &= np.linalg.norm(moved - uv, axis=1) <= self.keyframe_max_px
+        return anchors + key_motion + offsets, anchored
+
+    def _set_keyframe(self, k, positions, node_mask):
+        if self._key is not None and self._key[0] != k:
+            for src in (self.frames, self.masks, self.depths):
+                src.pin(self._key[0], keep=False)
+        for src in (self.frames, self.masks, self.depths):
+            src.pin(k)
+        anchors = np.where(node_mask[:, None], positions, np.nan)
+        self._key = (k, anchors, np.zeros_like(anchors))
+        self._refresh = False
+
+    def _carry_anchors(self, t, positions, node_mask):
+        """What the prediction keeps of ADAPTATION on frame t - 1 (``positions`` less where this
+        predictor placed the nodes) is added to each anchor's offset, so a node carried from the
+        keyframe keeps it too; a slot freed, or reused (3-D: a correction beyond
+        ``SURFACE_GATE_M``), since the keyframe loses its anchor."""
+        if self._key is None:
+            return
+        anchors, offsets = self._key[1], self._key[2]
+        anchors[~node_mask] = np.nan
+        if self._last is None or self._last[0] != t - 1:
+            return
+        kept = positions - self._last[1]
+        placed = node_mask & np.all(np.isfinite(kept), axis=1)
+        if positions.shape[1] == 3:
+            reused = placed & (np.linalg.norm(np.nan_to_num(kept), axis=1) > SURFACE_GATE_M)
+            anchors[reused] = np.nan
+            placed &= ~reused
+        offsets[placed] += kept[placed]
 
     def _fingertips(self, t):
         if self.fingertips.get is None and self.fingertips.iterator is None:
@@ -831,6 +1042,21 @@ class FlowPredictor:
         if first is None or second is None:
             return None
         return np.asarray(first, np.float64)[..., :3], np.asarray(second, np.float64)[..., :3]
+
+    def _placed(self, t, adapted, node_mask, every=True):
+        """The nodes where this predictor placed them on frame t - 1 (none of ADAPTATION kept;
+        ``every=False``: only the nodes it moved by their own flow there); nodes it did not
+        place (new, or a slot reused: for 3-D graphs a correction beyond ``SURFACE_GATE_M``, for
+        2-D beyond ``margin_px``) keep their adapted position."""
+        if self._last is None or self._last[0] != t - 1:
+            return adapted
+        placed = self._last[1]
+        gate = SURFACE_GATE_M if adapted.shape[1] == 3 else self.margin_px
+        with np.errstate(invalid="ignore"):
+            ok = node_mask & (np.linalg.norm(adapted - placed, axis=1) <= gate)
+        if not every:
+            ok &= self.reliable_nodes.get(t - 1, np.zeros_like(node_mask))
+        return np.where(ok[:, None], placed, adapted)
 
     def _normal_adaptation(self, t, adapted, node_mask, mask):
         """The nodes this predictor placed on frame t - 1 plus the normal part of ADAPTATION's

@@ -123,13 +123,19 @@ def largest_component_filled(mask: np.ndarray, max_hole_frac: float = 0.01) -> n
         return np.zeros(mask.shape, bool)
     k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
     one = labels == k
-    holes = (~one).astype(np.uint8)
+    # Holes are labelled on the component's bounding box: a background pixel outside it reaches
+    # the image border in a straight line, so a region touching the box's edge touches the
+    # border, and the regions inside the box are those of the whole image.
+    x, y, w, h, area = (int(v) for v in stats[k])
+    box = one[y : y + h, x : x + w]
+    holes = (~box).astype(np.uint8)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(holes, connectivity=4)
     border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
-    small = stats[:, cv2.CC_STAT_AREA] < max_hole_frac * one.sum()
+    small = stats[:, cv2.CC_STAT_AREA] < max_hole_frac * area
     small[border] = False
     small[0] = False
-    return one | small[labels]
+    box |= small[labels]
+    return one
 
 
 def _connected_to(mask: np.ndarray, seed: np.ndarray) -> np.ndarray:
@@ -142,9 +148,16 @@ def _connected_to(mask: np.ndarray, seed: np.ndarray) -> np.ndarray:
 
 
 def _disc(shape, cx, cy, r):
+    """``bool [h, w]``: the pixels within ``r`` of ``(cx, cy)``, tested on the disc's bounding
+    box only (every pixel outside it is farther than ``r``)."""
     h, w = shape
-    yy, xx = np.ogrid[:h, :w]
-    return (xx - cx) ** 2 + (yy - cy) ** 2 <= r * r
+    out = np.zeros((h, w), bool)
+    x0, x1 = max(0, int(np.floor(cx - r))), min(w, int(np.ceil(cx + r)) + 1)
+    y0, y1 = max(0, int(np.floor(cy - r))), min(h, int(np.ceil(cy + r)) + 1)
+    if x0 < x1 and y0 < y1:
+        yy, xx = np.ogrid[y0:y1, x0:x1]
+        out[y0:y1, x0:x1] = (xx - cx) ** 2 + (yy - cy) ** 2 <= r * r
+    return out
 
 
 ROD_DIRECTIONS = ("up", "down", "left", "right")
@@ -169,6 +182,18 @@ def _rod(shape, cx, cy, width, direction) -> np.ndarray:
     return out
 
 
+def _window_sums(crop: np.ndarray, side: np.ndarray, ys, xs, radius: int):
+    """``(count [K], colour sum [K, 3])`` (``float32``) of the pixels of ``side [h, w] uint8``
+    (0/1) and of their colours in ``crop [h, w, 3]`` over the ``2 radius + 1`` square around
+    each pixel ``(ys, xs)`` (``cv2.boxFilter``'s default border). One box filter of the uint8
+    planes into float32: the sums are integers below 2**24, exact, with no float copy of the
+    crop."""
+    planes = cv2.merge([side, cv2.copyTo(crop, side)])  # [h, w, 4]: side, its colours
+    k = 2 * int(radius) + 1
+    sums = cv2.boxFilter(planes, cv2.CV_32F, (k, k), normalize=False)[ys, xs]
+    return sums[:, 0], sums[:, 1:]
+
+
 def _refine_boundary(crop: np.ndarray, soft: np.ndarray, band_px: int) -> np.ndarray:
     """Full-resolution boundary of a mask upsampled from the coarse graph cut.
 
@@ -182,22 +207,19 @@ def _refine_boundary(crop: np.ndarray, soft: np.ndarray, band_px: int) -> np.nda
     inside = soft > 0.5
     k = 2 * band_px + 1
     ell = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
-    core = cv2.erode(inside.astype(np.uint8), ell).astype(np.float32)
-    far = 1.0 - cv2.dilate(inside.astype(np.uint8), ell).astype(np.float32)
+    core = cv2.erode(inside.astype(np.uint8), ell)
+    far = 1 - cv2.dilate(inside.astype(np.uint8), ell)
     ys, xs = np.nonzero((core == 0) & (far == 0))
     if ys.size == 0:
         return inside
-    f = crop.astype(np.float32)
-    win = (4 * band_px + 1, 4 * band_px + 1)
-    n_in = cv2.boxFilter(core, -1, win, normalize=False)[ys, xs]
-    n_out = cv2.boxFilter(far, -1, win, normalize=False)[ys, xs]
-    sum_in = cv2.boxFilter(f * core[..., None], -1, win, normalize=False)[ys, xs]
-    sum_out = cv2.boxFilter(f * far[..., None], -1, win, normalize=False)[ys, xs]
+    n_in, sum_in = _window_sums(crop, core, ys, xs, 2 * band_px)
+    n_out, sum_out = _window_sums(crop, far, ys, xs, 2 * band_px)
     mu_in = sum_in / np.maximum(n_in, 1)[:, None]
     mu_out = sum_out / np.maximum(n_out, 1)[:, None]
     d = mu_in - mu_out
     dd = np.einsum("ij,ij->i", d, d)
-    alpha = np.einsum("ij,ij->i", f[ys, xs] - mu_out, d) / np.maximum(dd, 1.0)
+    f = crop[ys, xs].astype(np.float32)
+    alpha = np.einsum("ij,ij->i", f - mu_out, d) / np.maximum(dd, 1.0)
     decided = (n_in > 0) & (n_out > 0) & (dd >= 100.0)
     out = inside.copy()
     out[ys[decided], xs[decided]] = alpha[decided] > 0.5
@@ -382,14 +404,15 @@ class GraphCutSegmenter:
             gc[(prior_s > 0) & (llr_s <= 0)] = cv2.GC_PR_FGD
         gc[sure_fg] = cv2.GC_FGD
         gc[pusher_s] = cv2.GC_BGD
-        if not np.isin(gc, (cv2.GC_FGD, cv2.GC_PR_FGD)).any():
+        # GC_FGD = 1 and GC_PR_FGD = 3 are the odd labels: object, sure or probable
+        if not (gc & 1).any():
             return np.zeros((h, w), bool), pusher
-        if np.isin(gc, (cv2.GC_BGD, cv2.GC_PR_BGD)).sum() >= 10:
+        if np.count_nonzero((gc & 1) == 0) >= 10:
             bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
             bgr = cv2.cvtColor(small, cv2.COLOR_RGB2BGR)
             cv2.setRNGSeed(self.seed)  # grabCut's k-means draws from OpenCV's global RNG
             cv2.grabCut(bgr, gc, None, bgd, fgd, self.iterations, cv2.GC_INIT_WITH_MASK)
-        coarse = np.isin(gc, (cv2.GC_FGD, cv2.GC_PR_FGD)).astype(np.float32)
+        coarse = (gc & 1).astype(np.float32)
         soft = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_LINEAR)
         if scale >= 1.0:
             fg = soft > 0.5

@@ -109,13 +109,38 @@ def color_mask(
     """Back-project ``histogram`` onto ``rgb``, convolve with a disc of ``filter_px``, threshold at
     ``threshold`` (0..255) and keep only pixels with evidence of their own, open and close with a
     ``morph_px`` ellipse, drop components smaller
-    than ``min_area_px``. Returns ``[H,W] bool``."""
+    than ``min_area_px``. Returns ``[H,W] bool``.
+
+    Only the per-pixel evidence (colour conversion, back-projection) is computed on the whole
+    frame; the filtering and morphology run on the bounding box of the pixels with evidence plus
+    a margin that covers the reach of the disc and of the opening and closing. Outside that box
+    the mask is False whatever happens there (a pixel without evidence is never object), so the
+    result is the whole frame's: the morphology is integer min/max, and the disc average of the
+    default 5 px disc (17 pixels, an odd count) never lands on a rounding tie, so no summation
+    order changes a pixel (for a disc with an even pixel count a tie could round either way).
+    """
     rgb = _check_rgb(rgb)
     hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
     prob = cv2.calcBackProject([hsv], [0, 1], histogram, [*HUE_RANGE, *SAT_RANGE], 1)
     # Pixels without a meaningful hue carry no evidence (their hue is noise).
     colored = cv2.inRange(hsv, (0, min_saturation, min_value), (255, 255, 255))
-    prob = cv2.bitwise_and(prob, colored)
+    cv2.bitwise_and(prob, colored, dst=prob)
+    out = np.zeros(prob.shape, bool)
+    bx, by, bw, bh = cv2.boundingRect(prob)
+    if bw == 0:
+        return out
+    reach = max(filter_px, 1) // 2 + 2 * (max(morph_px, 1) // 2) + 2
+    H, W = prob.shape
+    x0, y0 = max(0, bx - reach), max(0, by - reach)
+    x1, y1 = min(W, bx + bw + reach), min(H, by + bh + reach)
+    out[y0:y1, x0:x1] = _filtered_evidence(
+        np.ascontiguousarray(prob[y0:y1, x0:x1]), filter_px, threshold, morph_px, min_area_px
+    )
+    return out
+
+
+def _filtered_evidence(prob, filter_px, threshold, morph_px, min_area_px) -> np.ndarray:
+    """:func:`color_mask`'s filtering of the back-projection ``prob [h, w] uint8``."""
     if filter_px > 1:
         disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (filter_px, filter_px)).astype(
             np.float32
@@ -137,17 +162,31 @@ def color_mask(
 
 
 def fill_small_holes(binary: np.ndarray, max_fraction: float) -> np.ndarray:
-    """``binary`` with its holes (4-connected regions of False not touching the image border)
-    smaller than ``max_fraction`` of its True area set to True."""
-    n, labels, stats, _ = cv2.connectedComponentsWithStats((~binary).astype(np.uint8), 4)
+    """``binary`` with its holes (8-connected regions of False not touching the image border)
+    smaller than ``max_fraction`` of its True area set to True.
+
+    The holes are labelled on the mask's bounding box only: a False pixel outside it is joined
+    to the image border by a straight line of False pixels, and one on the box's edge to a pixel
+    outside it, so a region touching the box's edge touches the border and the regions inside are
+    the same as on the whole frame."""
+    binary = np.asarray(binary, bool)
+    bx, by, bw, bh = cv2.boundingRect(binary.view(np.uint8))  # a view: no whole-frame copy
+    if bw == 0:
+        return binary
+    box = binary[by : by + bh, bx : bx + bw]
+    holes = (~box).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(holes, connectivity=8)
     if n <= 1:
         return binary
     x, y, w, h, area = (stats[:, k] for k in range(5))
-    H, W = binary.shape
-    inner = (x > 0) & (y > 0) & (x + w < W) & (y + h < H)
-    small = inner & (area < max_fraction * max(int(binary.sum()), 1))
+    inner = (x > 0) & (y > 0) & (x + w < bw) & (y + h < bh)
+    small = inner & (area < max_fraction * max(int(np.count_nonzero(box)), 1))
     small[0] = False  # label 0 is the mask itself
-    return binary | small[labels]
+    if not small.any():
+        return binary
+    out = binary.copy()
+    out[by : by + bh, bx : bx + bw] |= small[labels]
+    return out
 
 
 def remove_small_components(binary: np.ndarray, min_area_px: int) -> np.ndarray:
