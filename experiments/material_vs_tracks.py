@@ -1,16 +1,29 @@
-"""Where the error comes from: the relational model trained on the tracked nodes vs on the material
-(prints JSON; thesis Section 4.5's open question).
+"""Where the error comes from: the relational model trained on the thesis' BC-GNG tracks, on
+flow-guided tracks and on the material itself (prints JSON; thesis Section 4.5's open question).
 
-The same trajectories twice: (a) the tracked BC-GNG nodes (the dataset ``deformjax reproduce``
-builds) and (c) the material itself: for every node present on frame 0 the ground-truth particle
-nearest to it there, followed through the trajectory, with the tracker's frame-0 graph as the
-edges (held) and the same fingertips, so the graph construction is the same and only the reference
-changes. Each is trained with the same settings and scored on its own test trajectory by contact /
-rest phase beside v = 0 (:mod:`deformjax.dynamics.scoring`), the tracked one also against the
-material.
+The same trajectories three times, the same model and training settings:
+
+* (a) ``bcgng``: the thesis' BC-GNG tracks (what ``deformjax reproduce`` builds its dataset from);
+* (b) ``bcgng_flow``: BC-GNG with the nodes carried by the optical flow before each frame's
+  adaptation (the quick preset tracks its first trajectory so; the others are tracked here through
+  the pipeline's own ``track`` stage, cached beside the rest under ``--stages``);
+* (c) ``material``: for every node present on frame 0 of the BC-GNG tracks the ground-truth
+  particle nearest to it there, followed through the trajectory, with the tracker's frame-0 graph
+  as the edges (held) and the same fingertips, so the graph construction is the same and only the
+  reference changes;
+* ``material_true_fingertips`` (a diagnosis, not in the default ``--sources``): the material with
+  the simulator's fingertip poses instead of the marker estimates, to see what the estimates'
+  jitter costs.
+
+Each dataset is built from the track files with the same graph settings and split
+(``dynamics.build_dataset``), trained with ``ModelConfig.relational()`` (or ``--variant``: the
+overrides of ``experiments/relational_sweep.py``), and scored on its own test trajectory by
+contact / rest phase beside v = 0 on its own nodes and against the material anchors
+(:mod:`deformjax.dynamics.scoring`), with a fresh observation every ``--period`` frames and
+free-running.
 
     nice -n 10 python experiments/material_vs_tracks.py --stages runs/quick/stages \\
-        --object small_sponge --out runs/material [--epochs 30]
+        --object small_sponge --out runs/material [--epochs 6] [--variant base]
 """
 
 from __future__ import annotations
@@ -21,8 +34,13 @@ import glob
 import json
 import os
 import shutil
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
+
+SOURCES = ("bcgng", "bcgng_flow", "material", "material_true_fingertips")
 
 
 def _one(pattern: str) -> str:
@@ -32,8 +50,9 @@ def _one(pattern: str) -> str:
     return files[0]
 
 
-def material_tracks(tracks, particles: np.ndarray):
-    """``tracks`` with each frame-0 node replaced by its nearest particle, carried along."""
+def material_tracks(tracks, particles: np.ndarray, fingertips: np.ndarray | None = None):
+    """``tracks`` with each frame-0 node replaced by its nearest particle, carried along (and,
+    with ``fingertips`` [T, C, 7], the fingertip poses replaced by them)."""
     from deformjax.tracks import Tracks
 
     present = np.flatnonzero(tracks.node_mask[0])
@@ -46,55 +65,123 @@ def material_tracks(tracks, particles: np.ndarray):
         tracks.adjacency[0] & mask[0][:, None] & mask[0][None], mask.shape + mask.shape[1:]
     )
     fields = {f.name: getattr(tracks, f.name) for f in dataclasses.fields(Tracks)}
-    return Tracks(**{**fields, "positions": pos, "node_mask": mask, "adjacency": adj.copy()})
+    new = {"positions": pos, "node_mask": mask, "adjacency": adj.copy()}
+    if fingertips is not None:
+        new["fingertips"] = np.asarray(fingertips, np.float32)
+    return Tracks(**{**fields, **new})
+
+
+def flow_track_files(stages: str, obj: str, seeds: list[str], qe_max: float) -> list[str]:
+    """The ``bcgng_flow`` track file of every seed, tracked through the pipeline's ``track``
+    stage (with the settings of the run's ``preset.json`` beside ``stages``) where missing."""
+    from deformjax.pipeline.context import Context
+    from deformjax.pipeline.observe import observe
+    from deformjax.pipeline.presets import get_preset
+    from deformjax.pipeline.track import track
+
+    run = Path(stages).parent
+    settings = json.loads((run / "preset.json").read_text())
+    ctx = Context.create(get_preset(**settings), run, progress=False, log=lambda _: None)
+    files = []
+    for s in seeds:
+        found = glob.glob(f"{stages}/track/{obj}/{s}/bcgng_flow-qe{qe_max}/*/tracks.npz")
+        if not found:
+            print(f"tracking {obj}/{s} with bcgng_flow ...", file=sys.stderr, flush=True)
+            res = track(ctx, observe(ctx, obj, int(s)), obj, int(s), "bcgng_flow", qe_max)
+            found = [str(res.file("tracks.npz"))]
+        files.append(sorted(found)[0])
+    return files
+
+
+def score(ds, model_dir: str, particles: list, periods) -> dict:
+    """Contact / rest scores of the trained model on ``ds``'s test split, per period."""
+    from deformjax import dynamics
+    from deformjax.dynamics import scoring
+
+    model = dynamics.load_model(model_dir)
+    test = [ds.trajectories[i] for i in ds.split["test"]]
+    parts = [particles[i] for i in ds.split["test"]]
+    row = {"best_epoch": int(model.best_epoch)}
+    for period in periods:
+        res = dynamics.rollout_dataset(
+            model.model_cfg, model.params, model.normalisation, ds, "test", period
+        )
+        row[str(period)] = scoring.score_rollouts(res, test, period, ds.graph_cfg, parts)
+        row[f"{period}_horizon_1mm_frames"] = [r.horizon_frames for r in res]
+    return row
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--stages", required=True, help="a reproduce run's stages/ folder")
     ap.add_argument("--object", default="small_sponge")
-    ap.add_argument("--method", default="bcgng-qe0.005")
+    ap.add_argument("--qe-max", type=float, default=0.005, help="the tracks' QE_max (m)")
+    ap.add_argument("--sources", nargs="+", choices=SOURCES, default=list(SOURCES[:3]))
     ap.add_argument("--out", required=True)
-    ap.add_argument("--epochs", type=int, default=30)
+    ap.add_argument("--epochs", type=int, default=6)
     ap.add_argument("--period", type=int, default=50)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--variant", default="base", help="model / training overrides (relational_sweep.py)"
+    )
     args = ap.parse_args(argv)
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from relational_sweep import parse_variant
+
     from deformjax import dynamics
-    from deformjax.dynamics import scoring
     from deformjax.tracks import load_tracks
 
-    tracked = dynamics.load_dataset(_one(f"{args.stages}/dataset/{args.object}/*/dataset.npz"))
-    seeds = sorted(os.listdir(f"{args.stages}/observe/{args.object}"))
-    particles = [
-        np.load(_one(f"{args.stages}/observe/{args.object}/{s}/*/observation.npz"))["particles"]
-        for s in seeds
+    stages, obj, qe = args.stages, args.object, args.qe_max
+    tracked = dynamics.load_dataset(_one(f"{stages}/dataset/{obj}/*/dataset.npz"))
+    seeds = sorted(os.listdir(f"{stages}/observe/{obj}"))
+    observations = [np.load(_one(f"{stages}/observe/{obj}/{s}/*/observation.npz")) for s in seeds]
+    particles = [o["particles"] for o in observations]
+    bcgng = [
+        load_tracks(_one(f"{stages}/track/{obj}/{s}/bcgng-qe{qe}/*/tracks.npz")) for s in seeds
     ]
-    tracks = [
-        load_tracks(_one(f"{args.stages}/track/{args.object}/{s}/{args.method}/*/tracks.npz"))
-        for s in seeds
-    ]
-    material = dynamics.build_dataset(
-        [material_tracks(t, p) for t, p in zip(tracks, particles, strict=True)],
-        tracked.graph_cfg,
-        split=tracked.split,
+    tracks = {
+        "bcgng": lambda: bcgng,
+        "bcgng_flow": lambda: [load_tracks(f) for f in flow_track_files(stages, obj, seeds, qe)],
+        "material": lambda: [material_tracks(t, p) for t, p in zip(bcgng, particles, strict=True)],
+        "material_true_fingertips": lambda: [
+            material_tracks(t, o["particles"], o["fingertips_gt"])
+            for t, o in zip(bcgng, observations, strict=True)
+        ],
+    }
+    model_over, train_over = parse_variant(args.variant)
+    model_cfg = dynamics.ModelConfig.relational(**model_over)
+    train_cfg = dynamics.TrainConfig(
+        epochs=args.epochs, batch_size=8, seed=args.seed, **{"learning_rate": 1e-3, **train_over}
     )
     rows = {}
-    for name, ds in (("tracked", tracked), ("material", material)):
+    for name in args.sources:
+        try:
+            source = tracks[name]()
+        except Exception as err:  # a track stage that fails leaves its row empty, not the table
+            rows[name] = {"error": f"{type(err).__name__}: {err}"}
+            print(json.dumps({name: rows[name]}), file=sys.stderr, flush=True)
+            continue
+        ds = dynamics.build_dataset(source, tracked.graph_cfg, split=tracked.split)
         out = os.path.join(args.out, name)
         shutil.rmtree(out, ignore_errors=True)
-        cfg = dynamics.TrainConfig(epochs=args.epochs, batch_size=8)
-        dynamics.train(ds, dynamics.ModelConfig.relational(), cfg, out, progress=False)
-        model = dynamics.load_model(out)
-        test = [ds.trajectories[i] for i in ds.split["test"]]
-        parts = [particles[i] for i in ds.split["test"]]
-        row = {}
-        for period in (args.period, test[0].positions.shape[0]):
-            res = dynamics.rollout_dataset(
-                model.model_cfg, model.params, model.normalisation, ds, "test", period
-            )
-            row[str(period)] = scoring.score_rollouts(res, test, period, ds.graph_cfg, parts)
-            row[f"{period}_horizon_1mm_frames"] = [r.horizon_frames for r in res]
+        t0 = time.perf_counter()
+        dynamics.train(ds, model_cfg, train_cfg, out, progress=False)
+        row = {"train_seconds": round(time.perf_counter() - t0, 1)}
+        row.update(score(ds, out, particles, (args.period, ds.trajectories[0].num_frames)))
         rows[name] = row
-    print(json.dumps({"epochs": args.epochs, "stages": args.stages, "trained_on": rows}, indent=1))
+        print(json.dumps({name: row}), file=sys.stderr, flush=True)
+    print(
+        json.dumps(
+            {
+                "epochs": args.epochs,
+                "stages": stages,
+                "variant": args.variant,
+                "model_cfg": model_cfg.to_dict(),
+                "trained_on": rows,
+            },
+            indent=1,
+        )
+    )
     return 0
 
 

@@ -11,8 +11,9 @@ folder of the same trajectories) also against the material.
         [--variant base --variant target=acceleration --variant propagation_steps=2 ...]
 
 A variant is ``name`` or comma-separated ``field=value`` pairs over ``ModelConfig.relational``
-fields (``propagation_steps``, ``target``, ``effect``: the latent size) and the training's
-``velocity_noise_mps`` / ``learning_rate``.
+fields (``propagation_steps``, ``target``, ``effect``: the latent size, ``contact_motion``,
+``contact_radius_factor``) and the training's ``velocity_noise_mps`` / ``learning_rate`` /
+``batch_size``; ``base`` is ``ModelConfig.relational()`` as it is.
 """
 
 from __future__ import annotations

@@ -1,6 +1,7 @@
 """The relational model (deformjax.dynamics.relational): a NumPy reference of its forward pass,
 translation invariance, padding, finite differences, GNS noise, and a short training run."""
 
+import dataclasses
 import json
 
 import jax
@@ -117,6 +118,63 @@ def test_finite_differences_integrate_back_exactly(traj):
     assert np.all(traj.velocities[0] == 0.0)
 
 
+def test_next_contact_motion_is_the_forward_difference(traj):
+    nxt = relational.with_finite_differences(traj, "next")
+    pos, dt = np.float64(traj.positions), np.float64(traj.dt_s)
+    # the fingertips' rows at t hold (x(t+1) - x(t)) / dt; float32 rounding of 0.45 m
+    # coordinates differenced at 30 Hz: ~6e-8 m / dt, ~2e-6 m/s
+    want = (pos[1:, M:] - pos[:-1, M:]) / dt
+    np.testing.assert_allclose(nxt.velocities[:-1, M:], want, atol=1e-5)
+    np.testing.assert_array_equal(nxt.velocities[-1, M:], traj.velocities[-1, M:])
+    np.testing.assert_array_equal(nxt.velocities[:, :M], traj.velocities[:, :M])  # object: v(t)
+    # a stack of trajectories shifts each along its own time axis
+    both = relational.with_finite_differences(G.stack_trajectories([traj, traj]), "next")
+    np.testing.assert_array_equal(both.velocities[1], nxt.velocities)
+    # the history of a fingertip at t: its motion into t+1, then v(t), v(t-1), ...
+    hist = np.asarray(G.history_at(nxt.velocities, 20, CFG.history))[M:]
+    np.testing.assert_array_equal(hist[:, 1:], np.asarray(G.history_at(traj.velocities, 20, 4))[M:])
+    with pytest.raises(ValueError, match="contact_motion"):
+        relational.with_finite_differences(traj, "future")
+
+
+@dataclasses.dataclass(frozen=True)
+class _FollowFingertip:
+    """Every node moves with contact node 0's newest velocity slot, as a rollout hands it."""
+
+    def __call__(self, args, graph, t):
+        v = graph.nodes[M, 3:6]  # row M: the first contact node; columns 3:6: its newest velocity
+        return jnp.broadcast_to(v, graph.nodes[:, :3].shape)
+
+
+def test_rollout_hands_the_fingertip_motion_into_the_predicted_frame(traj):
+    view = relational.model_view(traj, models.ModelConfig.relational(contact_motion="next"))
+    pos, _ = rollout_trajectory(_FollowFingertip(), None, view, 40)  # free-running
+    tip = np.float64(traj.positions[:, M])
+    # object node 0 moved by the fingertip's displacement of the same frame, t -> t+1, in every
+    # frame (float32 rounding of 0.45 m coordinates: ~1e-7 m per step, 40 steps)
+    np.testing.assert_allclose(
+        np.diff(np.float64(pos[:, 0]), axis=0), np.diff(tip, axis=0), atol=2e-6
+    )
+
+
+def test_model_view_scales_the_contact_radius_only(traj):
+    cfg = models.ModelConfig.small("relational", contact_motion="next", contact_radius_factor=2)
+    raw = traj.replace(velocities=np.zeros_like(traj.velocities))  # any velocities: replaced
+    view = relational.model_view(raw, cfg)
+    assert view.layout.contact_radius == 2 * traj.layout.contact_radius
+    np.testing.assert_array_equal(
+        view.velocities, relational.with_finite_differences(traj, "next").velocities
+    )
+    np.testing.assert_array_equal(view.positions, traj.positions)
+    # the contact edges of the view are those of the doubled radius, computed directly
+    g = G.observed_graph(view, 20)
+    pos = np.float64(traj.positions[20])
+    d = np.linalg.norm(pos[M:, None] - pos[None, :M], axis=-1).ravel()  # contact-major
+    want = (d < 2 * traj.layout.contact_radius) & np.tile(traj.node_mask[20, :M], 3)
+    np.testing.assert_array_equal(np.asarray(g.edge_mask)[-3 * M :], want)
+    assert relational.model_view(traj, MODEL).layout == traj.layout  # factor 1: the dataset's
+
+
 def test_noise_is_a_random_walk_with_consistent_positions(traj):
     stacked = G.stack_trajectories([traj])
     sigma, t, H1 = 2e-3, 20, CFG.history + 1
@@ -151,8 +209,21 @@ def test_config_checks():
         models.ModelConfig.thesis("propnet", target="acceleration")
     with pytest.raises(ValueError, match="latent"):
         models.ModelConfig.relational(effect=32)  # the encoders still end in 64
+    with pytest.raises(ValueError, match="contact_motion"):
+        models.ModelConfig.thesis("in", contact_motion="next")
+    with pytest.raises(ValueError, match="contact_motion"):
+        models.ModelConfig.relational(contact_motion="future")
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="contact_radius_factor"):
+            models.ModelConfig.relational(contact_radius_factor=bad)
+    with pytest.raises(ValueError, match="contact_radius_factor"):
+        models.ModelConfig.thesis("propnet", contact_radius_factor=2.0)
     cfg = models.ModelConfig.relational(target="acceleration", propagation_steps=3)
     assert models.ModelConfig.from_dict(cfg.to_dict()) == cfg
+    # a configuration saved before the field existed reads as the contact nodes' past motion
+    old = {k: v for k, v in cfg.to_dict().items() if not k.startswith("contact_")}
+    old_cfg = models.ModelConfig.from_dict(old)
+    assert (old_cfg.contact_motion, old_cfg.contact_radius_factor) == ("past", 1.0)
 
 
 @pytest.mark.slow  # compiles the training step, validation and rollouts: ~30 s on 2 cores

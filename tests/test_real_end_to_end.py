@@ -179,8 +179,8 @@ def test_split_by_recording(tmp_path):
     }
     with pytest.raises(ValueError, match="not one of the recordings"):
         P.choose_split(recs, "towel")
-    with pytest.raises(ValueError, match="no contour labels"):
-        P.choose_split(recs, "sponge_x")
+    held, train = P.choose_split(recs, "sponge_x")  # unlabelled: tracked, predicted, unscored
+    assert held.name == "sponge_x" and train == []  # no other sponge to train on
 
 
 def test_reproduce_real_refuses_bad_folders(tmp_path, capsys):
@@ -191,6 +191,18 @@ def test_reproduce_real_refuses_bad_folders(tmp_path, capsys):
     assert rc == 2 and "no real recording" in capsys.readouterr().err
     rc = cli(["reproduce", "--preset", "quick", str(tmp_path)])
     assert rc == 2 and "--preset real" in capsys.readouterr().err
+
+
+def test_an_unlabelled_test_press_without_an_roi_is_refused_before_tracking(tmp_path, capsys):
+    data = tmp_path / "data"
+    _fake_recording(data, "plasticine_a", True)
+    _fake_recording(data, "foam_x", False)
+    out = tmp_path / "out"
+    rc = cli(["reproduce", "--preset", "real", str(data), "--out", str(out),
+              "--test-recording", "foam_x", "--no-progress"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc == 2 and "foam_x: no contour labels to place the segmentation's ROI" in err
+    assert "--roi X,Y,W,H" in err and not (out / "stages").exists()  # nothing tracked
 
 
 @pytest.mark.parametrize(
@@ -356,3 +368,93 @@ def test_scores_of_a_translated_press(tmp_path):
     assert P._strict_json({"a": [float("nan"), 1.0]}) == {"a": [None, 1.0]}
     # the block moved 2 px x 6 video frames between the first and the last tracked frame
     assert P.loop_closure_px(tracks, preset) == pytest.approx(12.0, rel=1e-6)
+
+
+def test_training_parts_cut_presses_to_one_shape_and_mirror_them(tmp_path):
+    """Presses of 12 and 10 tracked frames give training parts of one shape (the shortest
+    press's first three quarters) and validation parts right after them; the mirror images join
+    the training split only, and are the augmentation module's mirror of the same frames."""
+    from deformjax.dynamics import augment
+
+    _, tracks, _ = _translated_press(tmp_path, T=24)  # 12 tracked frames
+    short = P.frames_of(tracks, 0, 10)
+    named = [("a", tracks), ("b", short)]
+    parts, names, split = P.training_parts(P.RealPreset(mirror=False), named)
+    n = int(round(10 * (1 - P.VAL_FRACTION)))
+    assert [parts[i].num_frames for i in split["train"]] == [n, n]
+    assert [parts[i].num_frames for i in split["val"]] == [10 - n, 10 - n]
+    np.testing.assert_array_equal(parts[split["val"][0]].positions, tracks.positions[n:10])
+    parts, names, split = P.training_parts(P.RealPreset(mirror=True), named)
+    assert len(split["train"]) == 4 and len(split["val"]) == 2
+    mirrored = parts[split["train"][1]]
+    assert names[split["train"][1]] == f"a[:{n}] mirrored"
+    np.testing.assert_array_equal(
+        mirrored.positions, augment.mirrored(P.frames_of(tracks, 0, n)).positions
+    )
+    with pytest.raises(ValueError, match="at least 2"):
+        P.training_parts(P.RealPreset(), [("c", P.frames_of(tracks, 0, 3))])
+
+
+def test_prediction_dataset_holds_the_test_press_and_the_history(tmp_path):
+    _, tracks, _ = _translated_press(tmp_path, T=24)
+    preset = P.RealPreset(history=2)
+    ds = P.prediction_dataset(
+        preset, [("a", tracks), ("b", P.frames_of(tracks, 1, 12))], ("t", tracks)
+    )
+    assert ds.layout.history == 2 and ds.layout.dim == 2
+    assert ds.split["test"] == [len(ds.sources) - 1] and ds.sources[-1] == "t"
+    assert ds.layout.contact_radius == pytest.approx(tracks.contact_radius)
+
+
+def test_an_unlabelled_test_press_is_reported_with_what_cannot_be_scored(tmp_path):
+    """Without labels: the report says which scores are missing and why, and gives the label-free
+    comparison with the tracked outline (a prediction equal to the tracking is 0 px from it,
+    "nothing moves" is not)."""
+    _, tracks, _ = _translated_press(tmp_path)
+    preset = P.RealPreset()
+    vs = P.contour_against_tracks(tracks, preset, predicted=tracks.positions)
+    # identical outlines: 0 up to float64 round-off in the point-to-segment distances
+    assert vs["predicted"] == pytest.approx(0.0, abs=1e-9) and vs["nothing_moves"] > 1.0
+    metrics = {
+        "folder": str(tmp_path),
+        "settings": preset.to_dict(),
+        "test_recording": "sponge_x",
+        "train_recordings": [],
+        "prediction_note": "no other sponge_* recording to train on",
+        "scores": {},
+        "unscored": {"sponge_x": P.UNLABELLED_NOTE},
+        "against_tracks": {"sponge_x": vs},
+        "skipped": {},
+        "figures": [],
+        "wall_seconds": 3.0,
+    }
+    P.write_report(tmp_path / "report.md", metrics)
+    text = (tmp_path / "report.md").read_text()
+    assert "sponge_x: no contour labels" in text and "cannot be scored" in text
+    assert "| predicted (free-running) | 0.0 |" in text and "not measured on sponge_x" in text
+
+
+def test_the_prediction_is_the_mean_of_the_ensembles_rollouts(tmp_path, monkeypatch):
+    """``predict`` trains ``ensemble`` models with consecutive seeds, one cached stage each, and
+    returns the mean of their rollouts (training replaced by a stand-in whose rollout is its
+    seed, so the mean is known)."""
+    from types import SimpleNamespace
+
+    from deformjax.pipeline.stages import Runner
+
+    _, tracks, _ = _translated_press(tmp_path, T=24)
+    M = tracks.positions.shape[1]
+
+    def fake(ds, model_cfg, train_cfg, out):
+        assert model_cfg.contact_motion == "next" and ds.split["test"] == [len(ds.sources) - 1]
+        return np.full((tracks.num_frames, M, 2), float(train_cfg.seed))
+
+    monkeypatch.setattr(P, "train_and_roll_out", fake)
+    by_name = {n: (None, tracks if n != "b" else P.frames_of(tracks, 1, 12)) for n in "abt"}
+    recs = [SimpleNamespace(name=n) for n in "ab"]
+    runner = Runner(tmp_path / "stages", log=lambda *a: None)
+    preset = P.RealPreset(seed=4, ensemble=3)
+    pred, note = P.predict(runner, preset, SimpleNamespace(name="t"), recs, by_name, False)
+    np.testing.assert_array_equal(pred, 5.0)  # the mean of seeds 4, 5, 6
+    assert "mean of 3 seeds' rollouts" in note
+    assert [h["name"] for h in runner.history] == [f"train_rollout/seed{s}" for s in (4, 5, 6)]

@@ -80,7 +80,15 @@ class ModelConfig:
     are its node and edge encoders (their last size is the latent size ``effect``),
     ``propagation_steps`` its message-passing steps, ``decoder_hidden`` its decoder; ``target``
     is what it predicts: ``"velocity"`` (v(t+1), as IN / PropNet) or ``"acceleration"``
-    (v(t+1) - v(t)). IN and PropNet predict velocities only.
+    (v(t+1) - v(t)). IN and PropNet predict velocities only. ``contact_motion`` is what the
+    relational model's contact nodes carry as their newest velocity: ``"past"`` (v(t), as every
+    node) or ``"next"`` (their motion into the predicted frame, ``(x(t+1) - x(t)) / dt``: the
+    fingertips are observed in every frame of a rollout; :func:`deformjax.dynamics.relational.
+    with_finite_differences`). IN and PropNet take ``"past"`` only. ``contact_radius_factor``
+    scales the contact radius of the relational model's contact edges (the dataset's radius, the
+    thesis' 2.3 cm, times the factor; IN and PropNet: 1): its edges carry the relative
+    displacement, so it can tell a touched node from a near one, and the radius only has to reach
+    every node a fingertip pushes.
     """
 
     kind: str = "propnet"
@@ -94,6 +102,8 @@ class ModelConfig:
     factorised: bool = True
     matmul_dtype: str = "float32"
     target: str = "velocity"
+    contact_motion: str = "past"
+    contact_radius_factor: float = 1.0
 
     def __post_init__(self):
         object.__setattr__(self, "node_encoder", tuple(int(x) for x in self.node_encoder))
@@ -105,6 +115,21 @@ class ModelConfig:
             raise ValueError(
                 f"ModelConfig.target must be one of {TARGETS} (IN / PropNet: 'velocity'), got "
                 f"{self.target!r} for kind {self.kind!r}"
+            )
+        if self.contact_motion not in CONTACT_MOTIONS or (
+            self.kind != "relational" and self.contact_motion != "past"
+        ):
+            raise ValueError(
+                f"ModelConfig.contact_motion must be one of {CONTACT_MOTIONS} (IN / PropNet: "
+                f"'past'), got {self.contact_motion!r} for kind {self.kind!r}"
+            )
+        object.__setattr__(self, "contact_radius_factor", float(self.contact_radius_factor))
+        if not (self.contact_radius_factor > 0 and math.isfinite(self.contact_radius_factor)) or (
+            self.kind != "relational" and self.contact_radius_factor != 1.0
+        ):
+            raise ValueError(
+                "ModelConfig.contact_radius_factor must be a positive number (IN / PropNet: 1), "
+                f"got {self.contact_radius_factor!r} for kind {self.kind!r}"
             )
         if self.kind == "relational" and not (
             self.node_encoder[-1] == self.relation_encoder[-1] == self.effect
@@ -139,8 +164,9 @@ class ModelConfig:
     @classmethod
     def relational(cls, **overrides) -> ModelConfig:
         """The relational learned simulator (beyond the thesis): latent 64, MLPs of one hidden
-        layer, 5 message-passing steps, velocity targets (docs/dynamics_scoring.md has what was
-        measured against the alternatives)."""
+        layer, 5 message-passing steps, velocity targets, the fingertips' motion into the
+        predicted frame on their contact edges, which reach twice the dataset's contact radius
+        (docs/dynamics_scoring.md has what was measured against the alternatives)."""
         base = dict(
             kind="relational",
             node_encoder=(64, 64),
@@ -148,6 +174,8 @@ class ModelConfig:
             effect=64,
             decoder_hidden=(64,),
             propagation_steps=5,
+            contact_motion="next",
+            contact_radius_factor=2.0,
         )
         base.update(overrides)
         return cls(**base)
@@ -182,6 +210,7 @@ class ModelConfig:
 
 KINDS = ("propnet", "in", "relational")
 TARGETS = ("velocity", "acceleration")
+CONTACT_MOTIONS = ("past", "next")
 
 
 def _torch_uniform(fan_in: int):

@@ -14,6 +14,15 @@ Battaglia et al. arXiv:1806.01261, Algorithm 1, for the edge / node updates):
 * velocities are backward finite differences of positions, ``v(t) = (x(t) - x(t-1)) / dt``
   (:func:`with_finite_differences`), in training and in a rollout alike, so the model's own
   Eq. 4.2 step writes exactly the velocity it would have been given;
+* the fingertips are the controls: with ``ModelConfig.contact_motion="next"`` a contact node's
+  newest velocity is its motion into the predicted frame, ``(x(t+1) - x(t)) / dt`` (observed in a
+  rollout as in training), so a contact edge carries the push that moves the object at t+1; its
+  own past (the ``"past"`` form) does not tell it, because the hand moves in waypoint slots of
+  moving and dwelling and a fingertip's speed changes several-fold between frames;
+* the contact edges reach ``ModelConfig.contact_radius_factor`` times the dataset's contact radius
+  (:func:`model_view`): the thesis' 2.3 cm sphere sits on the marker, on the back of the distal
+  link, and misses most of the nodes its inner face pushes; the edges' relative displacement lets
+  the model tell a touched node from a near one;
 * features and targets are z-scored on the training split (:func:`fit_normalisation`);
 * encode-process-decode: node and edge encoders, ``propagation_steps`` message-passing steps with
   their own weights (GNS), each ``e_k += phi_e([e_k, h_v, h_u])``, ``h_i += phi_o([h_i,
@@ -30,12 +39,15 @@ measured runs); the edge displacement is in units of the z-score's per-axis stan
 of the node positions (the mean cancels in a difference, so it stays translation invariant);
 the first layer of the edge update is applied as per-block products (``e W_e + (h W_v)[v] + (h
 W_u)[u]``, the receiver / sender products on the N nodes instead of the E edges), the same
-function as the concatenation. Training (:mod:`deformjax.dynamics.relational_training`) keeps the
-epoch whose validation rollouts have the lowest RMSE.
+function as the concatenation; the fingertips (kinematic particles in GNS) are given by their
+motion into the predicted frame rather than by their next position, the same information in the
+model's translation-invariant terms. Training (:mod:`deformjax.dynamics.relational_training`)
+keeps the epoch whose validation rollouts have the lowest RMSE.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import flax.linen as nn
@@ -57,14 +69,25 @@ EDGE_INPUTS = edge_inputs(3)
 _TINY = 1e-12  # inside the distance's square root: a zero-length (padded) edge has a gradient
 
 
-def with_finite_differences(traj: G.Trajectory) -> G.Trajectory:
+def with_finite_differences(traj: G.Trajectory, contact_motion: str = "past") -> G.Trajectory:
     """``traj`` with its velocities replaced by backward finite differences of its positions.
 
     ``v(t) = (x(t) - x(t-1)) / dt`` where the node is present at t and t-1, else 0 (a slot that
     appears at t has no past; frame 0 has none either). Then ``x(t+1) = x(t) + dt v(t+1)``
     (Eq. 4.2) holds exactly for every label, and a rollout's history holds the same kind of
     velocity as the training samples. Works on one trajectory [T, N, D] or a stack [B, T, N, D].
+
+    ``contact_motion="next"`` (``ModelConfig.contact_motion``): the contact nodes' rows hold the
+    forward difference instead, ``(x(t+1) - x(t)) / dt`` (the last frame keeps its backward
+    one), so the newest slot of a fingertip's history at frame t is its motion into the frame
+    being predicted and its older slots are v(t), v(t-1), .... The object moves at t+1 with the
+    fingertip's motion from t to t+1, which its past does not tell: the hand moves in waypoint
+    slots of moving and dwelling, so a fingertip's speed changes several-fold from one frame to
+    the next. A rollout observes the fingertips in every frame (Section 4.4.1), so the motion is
+    known there as in training.
     """
+    if contact_motion not in ("past", "next"):
+        raise ValueError(f"contact_motion must be 'past' or 'next', got {contact_motion!r}")
     pos = np.asarray(traj.positions, np.float64)
     mask = np.asarray(traj.node_mask, bool)
     vel = np.zeros_like(pos)
@@ -72,7 +95,23 @@ def with_finite_differences(traj: G.Trajectory) -> G.Trajectory:
     vel[..., 1:, :, :] = np.diff(pos, axis=-3) / dt_s.reshape(dt_s.shape + (1, 1, 1))
     ok = np.zeros_like(mask)
     ok[..., 1:, :] = mask[..., 1:, :] & mask[..., :-1, :]
-    return traj.replace(velocities=np.where(ok[..., None], vel, 0.0).astype(np.float32))
+    vel = np.where(ok[..., None], vel, 0.0)
+    if contact_motion == "next" and pos.shape[-3] > 1:
+        tips = slice(traj.layout.num_object, None)
+        vel[..., :-1, tips, :] = vel[..., 1:, tips, :]
+    return traj.replace(velocities=vel.astype(np.float32))
+
+
+def model_view(traj: G.Trajectory, model_cfg: ModelConfig) -> G.Trajectory:
+    """``traj`` as the relational model ``model_cfg`` sees it, in training and in a rollout alike:
+    finite-difference velocities (the contact nodes' as ``model_cfg.contact_motion`` says) and
+    the contact radius of the layout times ``model_cfg.contact_radius_factor``. Positions and
+    masks are unchanged, so every score is computed on the same frames."""
+    fd = with_finite_differences(traj, model_cfg.contact_motion)
+    if model_cfg.contact_radius_factor == 1.0:
+        return fd
+    radius = traj.layout.contact_radius * model_cfg.contact_radius_factor
+    return fd.replace(layout=dataclasses.replace(traj.layout, contact_radius=radius))
 
 
 def split_features(nodes: jax.Array, dim: int = 3) -> tuple[jax.Array, jax.Array, jax.Array]:

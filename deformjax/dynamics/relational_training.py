@@ -48,8 +48,9 @@ from deformjax.dynamics.train_step import TrainState, init_state, plateau_update
 VAL_PERIOD_FRAMES = 50  # frames between fresh observations in the validation rollouts
 
 
-def _stack(dataset, split: str) -> G.Trajectory:
-    """The split's trajectories with finite-difference velocities, stacked [B, T, N, ...]."""
+def _stack(dataset, split: str, model_cfg: models.ModelConfig) -> G.Trajectory:
+    """The split's trajectories as the model sees them (:func:`relational.model_view`: finite
+    differences, its contact radius), stacked [B, T, N, ...]."""
     trajs = [dataset.trajectories[i] for i in dataset.split[split]]
     shapes = {tuple(a.shape for a in tr.arrays().values()) for tr in trajs}
     if len(shapes) != 1:
@@ -57,7 +58,7 @@ def _stack(dataset, split: str) -> G.Trajectory:
             f"the relational model trains on trajectories of one shape; the {split} split has "
             f"{len(shapes)} different ones (frames, node slots or edge capacity differ)"
         )
-    return relational.with_finite_differences(G.stack_trajectories(trajs))
+    return relational.model_view(G.stack_trajectories(trajs), model_cfg)
 
 
 def _batch_loss(model_cfg, noise_mps, params, norm, trajs, ii, tt, key):
@@ -179,7 +180,7 @@ def train(
     TR.check_fits(model_cfg, dataset.layout)
     gcfg = dataset.graph_cfg
     num_object = dataset.layout.num_object
-    train_trajs, val_trajs = _stack(dataset, "train"), _stack(dataset, "val")
+    train_trajs, val_trajs = (_stack(dataset, split, model_cfg) for split in ("train", "val"))
     norm = relational.fit_normalisation(train_trajs, model_cfg.target)
     state = init_state(model_cfg, train_cfg)
     history, start, best_epoch, best_score = [], 0, 0, (math.inf, math.inf)

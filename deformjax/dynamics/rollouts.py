@@ -388,10 +388,11 @@ def check_model_fits(model_cfg: models.ModelConfig, layout: G.GraphLayout, what:
 
 def model_trajectory(model_cfg: models.ModelConfig, traj: G.Trajectory) -> G.Trajectory:
     """The trajectory as ``model_cfg`` sees it: the relational model's velocities are finite
-    differences of the positions (:func:`relational.with_finite_differences`), IN / PropNet's the
-    trajectory's Savitzky-Golay ones. Positions (and so every score) are the same."""
+    differences of the positions and its contact radius its own (:func:`relational.model_view`),
+    IN / PropNet's the trajectory's Savitzky-Golay velocities. Positions (and so every score) are
+    the same."""
     if model_cfg.kind == "relational":
-        return relational.with_finite_differences(traj)
+        return relational.model_view(traj, model_cfg)
     return traj
 
 

@@ -28,6 +28,15 @@ keeps the motion well inside the flow's reach at a quarter of the pixels and hal
 Tracks are in the half-resolution pixels of their frames (the track file says ``units = "px"``);
 every score is converted back to the full-resolution pixels of the labels.
 
+Learning from two presses (the defaults of :class:`RealPreset`, chosen by leave-one-press-out
+validation on the training presses, never on the held-out one; ``docs/real_recordings.md``):
+the relational model sized for the data (latent 32, 3 message-passing steps, 10 epochs, the epoch
+kept by the validation rollouts on the training presses' last quarters), the pusher's motion into
+the predicted frame as its newest velocity (``ModelConfig.contact_motion = "next"``: the finger
+is observed in every frame of a rollout), each training press joined by its mirror image about
+the pusher's vertical axis (:mod:`deformjax.dynamics.augment`), and the mean of three models'
+rollouts (seeds 0, 1, 2), since one model's score moves with its seed.
+
 Split: the test press is ``test_recording`` (default :data:`DEFAULT_TEST`, else the first
 labelled recording by name); training takes the other recordings of the same object (the folder
 name's first word: ``plasticine_*``), since a sponge that springs back teaches nothing about
@@ -42,6 +51,7 @@ import json
 import os
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -54,6 +64,12 @@ OUTLINE_RADIUS_X_QE = 1.5
 inside it by about a quantisation distance and the outline between them is scalloped inward, so
 discs of QE_max leave it short; 1.5 was chosen on frame 0 of the training presses, against
 1.0 and 2.0 (``docs/real_recordings.md``)."""
+UNLABELLED_NOTE = (
+    "no contour labels (fixed_control_points.npy): the contour distance, the silhouette IoU, the "
+    "labels carried and the flow floor (it carries the labels) cannot be scored; the track's "
+    "loop closure and a label-free comparison with the tracked outline are reported instead"
+)
+"""What the report says of a test recording without labels."""
 KNOWN_ROIS = {"sponge_shortside": (540, 300, 140, 260)}
 """Full-resolution ROIs (x, y, w, h) of recordings without labels, chosen by eye (a rectangle
 inside the object on frame 0); labelled recordings take the central half of the frame-0 label
@@ -66,8 +82,19 @@ class RealPreset:
 
     step: every step-th video frame is tracked. scale: frames resized by this for tracking.
     max_points: silhouette points per frame. test_recording: the held-out press (None: default).
-    model: ``"relational"`` (``ModelConfig.relational()``), or the thesis' ``"in"`` / ``"propnet"``.
-    epochs: training epochs. seed: GNG and training seed.
+    model: ``"relational"`` (``ModelConfig.relational()`` sized by ``latent`` and
+    ``message_steps``), or the thesis' ``"in"`` / ``"propnet"`` (their own sizes).
+    epochs: training epochs. seed: the GNG's seed and the first training seed.
+    ensemble: models trained with seeds ``seed .. seed + ensemble - 1``; the prediction is the
+    mean of their free-running rollouts (:func:`predict`).
+    mirror: train also on each training press mirrored about the pusher's vertical axis
+    (:func:`deformjax.dynamics.augment.mirrored`).
+    velocity_noise: std (px/s, the tracks' pixels) of the relational model's random-walk
+    training noise (``TrainConfig.velocity_noise_mps``).
+    history: past velocities in each node's state (``GraphConfig.history``; the thesis' 5).
+    contact_motion: what the pusher's newest velocity is in the relational model
+    (``ModelConfig.contact_motion``): ``"past"`` (v(t), like every node) or ``"next"`` (its
+    motion into the predicted frame, known in a rollout from the pusher's trajectory).
     """
 
     step: int = 2
@@ -75,8 +102,15 @@ class RealPreset:
     max_points: int = 1024
     test_recording: str | None = None
     model: str = "relational"
-    epochs: int = 20
+    epochs: int = 10
     seed: int = 0
+    ensemble: int = 3
+    latent: int = 32
+    message_steps: int = 3
+    mirror: bool = True
+    velocity_noise: float = 0.0
+    history: int = 5
+    contact_motion: str = "next"
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -111,7 +145,9 @@ def find_recordings(folder: Path):
 
 
 def choose_split(recs, test: str | None) -> tuple[object, list]:
-    """``(test recording, training recordings)`` (see the module docstring)."""
+    """``(test recording, training recordings)`` (see the module docstring). A named test
+    recording without labels is allowed: it is tracked and predicted, and the report says which
+    scores its missing labels leave out (:data:`UNLABELLED_NOTE`)."""
     labelled = [r for r in recs if r.labels_px is not None]
     names = [r.name for r in recs]
     if test is None:
@@ -123,8 +159,6 @@ def choose_split(recs, test: str | None) -> tuple[object, list]:
     if test not in names:
         raise ValueError(f"--test-recording {test!r} is not one of the recordings {names}")
     held = recs[names.index(test)]
-    if held.labels_px is None:
-        raise ValueError(f"--test-recording {test!r} has no contour labels to score against")
     family = test.split("_")[0]
     train = [r for r in recs if r.name != test and r.name.split("_")[0] == family]
     return held, train
@@ -134,7 +168,11 @@ def label_roi(rec) -> tuple[int, int, int, int]:
     """The full-resolution ROI of a recording (see :data:`KNOWN_ROIS`)."""
     if rec.labels_px is None:
         if rec.name not in KNOWN_ROIS:
-            raise ValueError(f"{rec.name}: no labels to place the ROI from and no known ROI")
+            raise ValueError(
+                f"{rec.name}: no contour labels to place the segmentation's ROI from and no known "
+                f"ROI; add fixed_control_points.npy, or track it with deformjax track-video "
+                f"--roi X,Y,W,H"
+            )
         return KNOWN_ROIS[rec.name]
     from deformjax.io.real import label_polygon
 
@@ -295,51 +333,142 @@ def loop_closure_px(tracks, preset: RealPreset) -> float:
     return rms_displacement(pos[-1], pos[0], nm[-1], nm[0]) / preset.scale
 
 
+def contour_against_tracks(tracks, preset: RealPreset, predicted=None) -> dict[str, float]:
+    """For a recording without labels: the mean over frames 1..T-1 of the contour distance (full-
+    resolution px) from "nothing moves" and (when given, ``[T,M,2]`` in the track's pixels) the
+    prediction to the tracked graph's outline. A label-free comparison: the tracking is not
+    ground truth, so this says how far a prediction strays from it, not how right it is."""
+    from deformjax.evaluation import real as E
+    from deformjax.evaluation.tracking import frozen_graph
+
+    to_full = 1.0 / preset.scale
+    pos = np.asarray(tracks.positions, np.float64) * to_full
+    nm, adj = np.asarray(tracks.node_mask), np.asarray(tracks.adjacency)
+    radius = OUTLINE_RADIUS_X_QE * float(tracks.extra["qe_max"]) * to_full
+    shape = tuple(int(np.ceil(v)) + 1 for v in pos[nm].max(axis=0)[::-1] + 4 * radius)
+    outlines = [E.graph_outline(pos[t], nm[t], adj[t], shape, radius) for t in range(len(pos))]
+    held_pos, held_mask = frozen_graph(pos, nm)
+    graphs = {"nothing_moves": held_pos}
+    if predicted is not None:
+        pred = np.asarray(predicted, np.float64) * to_full
+        graphs["predicted"] = np.concatenate([pred, held_pos[:, pred.shape[1] :]], axis=1)
+    out = {}
+    for name, p in graphs.items():
+        d = []
+        for t in range(1, len(p)):
+            outline = E.graph_outline(p[t], nm[0], adj[0], shape, radius)
+            if outline and outlines[t]:  # a graph with no outline on a frame leaves it out
+                d.append(E.contour_distance(outline, outlines[t]))
+        out[name] = float(np.mean(d)) if d else float("nan")
+    return out
+
+
+class LabelFrames(NamedTuple):
+    """What scoring a graph sequence against one recording's labels needs, on its tracked frames
+    in full-resolution pixels (:func:`label_frames`)."""
+
+    ids: np.ndarray  # [T] video frame of each tracked frame
+    polygons: list  # [T] label polygon [P,2]
+    masks: list  # [T] scored label mask (None: the polygon self-crosses)
+    labels: np.ndarray  # [T,P,2] label points
+    order: np.ndarray  # [P] the label polygon's vertex order
+    discs: list  # [T] the pusher's disc (cx, cy, r) or None
+    finger: np.ndarray | None  # [T,2] the pusher's centre
+    positions: np.ndarray  # [T,M,2] the tracked graph
+    node_mask: np.ndarray  # [T,M]
+    adjacency: np.ndarray  # [T,M,M]
+    radius: float  # the outline's disc radius (px)
+    shape: tuple[int, int]
+
+
+def label_frames(rec, preset: RealPreset, tracks) -> LabelFrames:
+    """The :class:`LabelFrames` of a labelled recording and its track."""
+    from deformjax.evaluation import real as E
+    from deformjax.io.real import label_polygon
+
+    ids = kept_frames(rec, preset.step)[: tracks.num_frames]
+    to_full = 1.0 / preset.scale
+    polys = [label_polygon(rec, int(t)) for t in ids]
+    first = rec.labels_px[0]
+    centre = first.mean(axis=0)
+    order = np.argsort(np.arctan2(first[:, 1] - centre[1], first[:, 0] - centre[0]), kind="stable")
+    finger = pusher_px(rec, tracks, preset, ids)
+    discs = [None] * len(ids) if finger is None else [(*xy, rec.finger_radius_px) for xy in finger]
+    masks = [E.scored_mask(poly, rec.shape, disc) for poly, disc in zip(polys, discs, strict=True)]
+    return LabelFrames(
+        ids=ids,
+        polygons=polys,
+        masks=masks,
+        labels=rec.labels_px[ids],
+        order=order,
+        discs=discs,
+        finger=finger,
+        positions=np.asarray(tracks.positions, np.float64) * to_full,
+        node_mask=np.asarray(tracks.node_mask),
+        adjacency=np.asarray(tracks.adjacency),
+        radius=OUTLINE_RADIUS_X_QE * float(tracks.extra["qe_max"]) * to_full,
+        shape=rec.shape,
+    )
+
+
+def prediction_scores(lf: LabelFrames, preset: RealPreset, predicted) -> dict[str, np.ndarray]:
+    """Per-frame scores of a prediction ``[T,M',2]`` (the track's pixels; its first M' slots,
+    the rest held at frame 0 unused) with frame 0's node mask and edges, the graph it started
+    from."""
+    from deformjax.evaluation import real as E
+    from deformjax.evaluation.tracking import frozen_graph
+
+    held_pos, _ = frozen_graph(lf.positions, lf.node_mask)
+    pred = np.asarray(predicted, np.float64) / preset.scale
+    pred = np.concatenate([pred, held_pos[:, pred.shape[1] :]], axis=1)  # slots cut: unused
+    T = len(lf.ids)
+    return E.graph_scores(
+        pred,
+        np.repeat(lf.node_mask[:1], T, axis=0),
+        np.repeat(lf.adjacency[:1], T, axis=0),
+        lf.polygons,
+        lf.masks,
+        lf.shape,
+        lf.radius,
+        lf.labels,
+    )
+
+
+def deepest_index(lf: LabelFrames) -> int:
+    """The tracked frame of the deepest press: where the pusher is farthest from its frame-0
+    place, else (no pusher seen) where the labels are farthest from frame 0's."""
+    from deformjax.evaluation import real as E
+
+    if lf.finger is not None:
+        return E.deepest_frame(lf.finger)
+    moved = np.linalg.norm(lf.labels - lf.labels[:1], axis=-1).mean(axis=1)
+    return int(np.argmax(moved))
+
+
 def score_recording(rec, preset: RealPreset, tracks, flow_carried, predicted=None) -> dict:
     """Per-frame series and summaries of one labelled recording: the tracked graph, "nothing
     moves", the flow floor and (when given, ``[T,M,2]`` in the track's pixels) the prediction, all
     in full-resolution pixels on the tracked frames."""
     from deformjax.evaluation import real as E
     from deformjax.evaluation.tracking import frozen_graph
-    from deformjax.io.real import label_polygon
 
-    ids = kept_frames(rec, preset.step)[: tracks.num_frames]
-    to_full = 1.0 / preset.scale
-    pos = np.asarray(tracks.positions, np.float64) * to_full
-    nm, adj = np.asarray(tracks.node_mask), np.asarray(tracks.adjacency)
-    radius = OUTLINE_RADIUS_X_QE * float(tracks.extra["qe_max"]) * to_full
-    polys = [label_polygon(rec, int(t)) for t in ids]
-    labels = rec.labels_px[ids]
-    centre = rec.labels_px[0].mean(axis=0)
-    first = rec.labels_px[0]
-    order = np.argsort(np.arctan2(first[:, 1] - centre[1], first[:, 0] - centre[0]), kind="stable")
-    finger = pusher_px(rec, tracks, preset, ids)
-    discs = [None] * len(ids) if finger is None else [(*xy, rec.finger_radius_px) for xy in finger]
-    shape = rec.shape
-    masks = [E.scored_mask(poly, shape, disc) for poly, disc in zip(polys, discs, strict=True)]
+    lf = label_frames(rec, preset, tracks)
+    pos, nm, adj, T = lf.positions, lf.node_mask, lf.adjacency, len(lf.ids)
     held_pos, held_mask = frozen_graph(pos, nm)
-    held_adj = np.repeat(adj[:1], len(ids), axis=0)
+    held_adj = np.repeat(adj[:1], T, axis=0)
+    args, carried = (lf.polygons, lf.masks, lf.shape), (lf.masks, lf.shape, lf.discs)
     series = {
-        "tracked": E.graph_scores(pos, nm, adj, polys, masks, shape, radius, labels),
-        "nothing_moves": E.graph_scores(
-            held_pos, held_mask, held_adj, polys, masks, shape, radius, labels
-        ),
-        "flow_floor": E.points_scores(flow_carried[ids], labels, order, masks, shape, discs),
+        "tracked": E.graph_scores(pos, nm, adj, *args, lf.radius, lf.labels),
+        "nothing_moves": E.graph_scores(held_pos, held_mask, held_adj, *args, lf.radius, lf.labels),
+        "flow_floor": E.points_scores(flow_carried[lf.ids], lf.labels, lf.order, *carried),
         "labels_held": E.points_scores(
-            np.repeat(labels[:1], len(ids), axis=0), labels, order, masks, shape, discs
+            np.repeat(lf.labels[:1], T, axis=0), lf.labels, lf.order, *carried
         ),
     }
     if predicted is not None:
-        pred = np.asarray(predicted, np.float64) * to_full
-        pred = np.concatenate([pred, held_pos[:, pred.shape[1] :]], axis=1)  # slots cut: unused
-        pred_mask = np.repeat(nm[:1], len(ids), axis=0)
-        series["predicted"] = E.graph_scores(
-            pred, pred_mask, held_adj, polys, masks, shape, radius, labels
-        )
-    if finger is not None:
-        deepest = E.deepest_frame(finger)
-    else:  # no pusher seen: the frame whose labels are farthest from frame 0's
-        deepest = int(np.nanargmax(series["labels_held"]["per_point_px"]))
+        series["predicted"] = prediction_scores(lf, preset, predicted)
+    deepest = deepest_index(lf)
+    ids = lf.ids
     return {
         "frames": ids.tolist(),
         "deepest_index": int(deepest),
@@ -378,68 +507,153 @@ def frames_of(tracks, lo: int, hi: int):
     )
 
 
+def training_parts(preset: RealPreset, named_tracks) -> tuple[list, list[str], dict]:
+    """``(tracks, names, split)`` of the training and validation trajectories cut from the
+    training presses ``named_tracks`` (``[(name, Tracks)]``), in :func:`build_dataset`'s form.
+
+    Each press's first ``n`` frames train and the next ``m`` validate, with ``n + m`` the
+    shortest press's length and ``m`` :data:`VAL_FRACTION` of it (the relational model trains on
+    trajectories of one shape; a longer press's later frames are left out). With
+    ``preset.mirror`` each training part is joined by its mirror image
+    (:func:`deformjax.dynamics.augment.mirrored`); validation stays on the recorded presses.
+    """
+    from deformjax.dynamics import augment
+
+    if not named_tracks:
+        raise ValueError("training_parts: no training press")
+    T = min(tr.num_frames for _, tr in named_tracks)
+    n = int(round(T * (1 - VAL_FRACTION)))
+    if n < 2 or T - n < 2:
+        raise ValueError(
+            f"the shortest training press has {T} tracked frames; training and validation need "
+            f"at least 2 each (track more frames: a smaller --step)"
+        )
+    parts, names, split = [], [], {"train": [], "val": []}
+
+    def add(which, tracks, name):
+        split[which].append(len(parts))
+        parts.append(tracks)
+        names.append(name)
+
+    for name, tr in named_tracks:
+        add("train", frames_of(tr, 0, n), f"{name}[:{n}]")
+        if preset.mirror:
+            add("train", augment.mirrored(frames_of(tr, 0, n)), f"{name}[:{n}] mirrored")
+        add("val", frames_of(tr, n, T), f"{name}[{n}:{T}]")
+    return parts, names, split
+
+
+def prediction_dataset(preset: RealPreset, named_train, named_test):
+    """The 2-D graph dataset of a prediction: :func:`training_parts` of the training presses
+    ``named_train`` (``[(name, Tracks)]``) and the test press ``named_test`` (``(name, Tracks)``)
+    as the test split. One contact radius for all (the largest of the files', in the tracks'
+    pixels), since a dataset holds one; ``preset.history`` past velocities per node.
+    ``ValueError`` where the dynamics cannot build it."""
+    from deformjax import dynamics
+
+    parts, names, split = training_parts(preset, named_train)
+    parts.append(named_test[1])
+    names.append(named_test[0])
+    split["test"] = [len(parts) - 1]
+    radius = max(contact_nodes(tr)[2] for _, tr in [*named_train, named_test])
+    graph_cfg = dynamics.GraphConfig(contact_radius=float(radius), history=preset.history)
+    return dynamics.build_dataset(parts, graph_cfg, split=split, names=names)
+
+
+def model_config(preset: RealPreset, layout):
+    """The preset's model fitted to the dataset's layout (D = 2 in and out)."""
+    from deformjax import dynamics
+
+    if preset.model == "relational":
+        L = preset.latent
+        base = dynamics.ModelConfig.relational(
+            node_encoder=(L, L),
+            relation_encoder=(L, L),
+            effect=L,
+            decoder_hidden=(L,),
+            propagation_steps=preset.message_steps,
+            contact_motion=preset.contact_motion,
+        )
+    else:
+        base = dynamics.ModelConfig.thesis(preset.model)
+    return base.fitted_to(layout)
+
+
+def train_and_roll_out(ds, model_cfg, train_cfg, out) -> np.ndarray:
+    """Train on ``ds`` (:func:`deformjax.dynamics.train`, the epoch kept by the validation
+    rollouts) into ``out`` and roll the kept model out free-running from frame 0 of the test
+    trajectory: its positions ``[T, M, 2]``."""
+    from deformjax import dynamics
+
+    dynamics.train(ds, model_cfg, train_cfg, str(out), resume=True, progress=False)
+    model = dynamics.load_model(str(out))
+    r = dynamics.rollout(
+        model.model_cfg,
+        model.params,
+        model.normalisation,
+        ds.trajectories[ds.split["test"][0]],
+        T=10**9,
+        graph_cfg=model.graph_cfg,
+    )
+    return np.asarray(r.positions)[..., :2]
+
+
 def predict(runner: Runner, preset, held, train_recs, tracks_by_name: dict, progress: bool):
     """Train the preset's model (``preset.model``) on ``train_recs``' tracks and roll it out
     free-running on ``held``'s: ``(positions [T,M,2] or None, note)``. ``None`` with the reason
     where the dynamics cannot build a dataset from these track files (2-D, one contact node).
 
-    The dataset: each training press's first three quarters train, its last quarter validates
-    (:data:`VAL_FRACTION`); the held-out press is the test split. One contact radius for all (the
-    largest of the files', in the tracks' pixels), since the dataset holds one.
+    The dataset is :func:`prediction_dataset`'s (the held-out press its test split).
+    ``preset.ensemble`` models are trained with consecutive seeds (one cached
+    stage each) and the prediction is the mean of their rollouts' positions: with two training
+    presses a single model's score moves with its seed, and the mean of independently trained
+    models varies less.
     """
     from deformjax import dynamics
 
-    parts, names = [], []
-    for r in train_recs:
-        tr = tracks_by_name[r.name][1]
-        cut = int(round(tr.num_frames * (1 - VAL_FRACTION)))
-        parts += [frames_of(tr, 0, cut), frames_of(tr, cut, tr.num_frames)]
-        names += [f"{r.name}[:{cut}]", f"{r.name}[{cut}:]"]
-    parts.append(tracks_by_name[held.name][1])
-    names.append(held.name)
-    n = len(train_recs)
-    split = {"train": [2 * i for i in range(n)], "val": [2 * i + 1 for i in range(n)]}
-    split["test"] = [2 * n]
-    radius = max(contact_nodes(tracks_by_name[r.name][1])[2] for r in [*train_recs, held])
-    graph_cfg = dynamics.GraphConfig(contact_radius=float(radius))
+    named = [(r.name, tracks_by_name[r.name][1]) for r in train_recs]
     try:
-        ds = dynamics.build_dataset(parts, graph_cfg, split=split, names=names)
+        ds = prediction_dataset(preset, named, (held.name, tracks_by_name[held.name][1]))
     except ValueError as err:
         return None, f"the dynamics cannot build a dataset from these 2-D track files ({err})"
-    base = (
-        dynamics.ModelConfig.relational()
-        if preset.model == "relational"
-        else dynamics.ModelConfig.thesis(preset.model)
-    )
-    model_cfg = base.fitted_to(ds.layout)  # D = 2 in and out
-    train_cfg = dynamics.TrainConfig(epochs=preset.epochs, seed=preset.seed)
-    settings = {
-        "tracks": [tracks_digest(tracks_by_name[r.name][1]) for r in [*train_recs, held]],
-        "names": names,
-        "split": split,
-        "graph_cfg": graph_cfg.to_dict(),
-        "model": dataclasses.asdict(model_cfg),
-        "train": dataclasses.asdict(train_cfg),
-        "code": code_hash("deformjax.dynamics", predict, frames_of, tracks_digest),
-    }
-
-    def build(out):
-        dynamics.train(ds, model_cfg, train_cfg, str(out), resume=True)
-        model = dynamics.load_model(str(out))
-        r = dynamics.rollout(
-            model.model_cfg,
-            model.params,
-            model.normalisation,
-            ds.trajectories[split["test"][0]],
-            T=10**9,
-            graph_cfg=model.graph_cfg,
+    names, split, graph_cfg = list(ds.sources), ds.split, ds.graph_cfg
+    model_cfg = model_config(preset, ds.layout)
+    rollouts = []
+    for seed in range(preset.seed, preset.seed + preset.ensemble):
+        train_cfg = dynamics.TrainConfig(
+            epochs=preset.epochs, seed=seed, velocity_noise_mps=preset.velocity_noise
         )
-        np.save(Path(out) / "predicted.npy", np.asarray(r.positions))
-        return {}
+        settings = {
+            "tracks": [tracks_digest(tracks_by_name[r.name][1]) for r in [*train_recs, held]],
+            "names": names,
+            "split": split,
+            "mirror": preset.mirror,
+            "graph_cfg": graph_cfg.to_dict(),
+            "model": dataclasses.asdict(model_cfg),
+            "train": dataclasses.asdict(train_cfg),
+            "code": code_hash(
+                "deformjax.dynamics",
+                "deformjax.dynamics.augment",
+                predict,
+                prediction_dataset,
+                training_parts,
+                model_config,
+                train_and_roll_out,
+                frames_of,
+            ),
+        }
+        if progress:
+            print(f"[real] training and rolling out ({preset.model} model, seed {seed})")
 
-    unit = runner.run("train_rollout", settings, build, resumable=True)
-    pred = np.load(unit.file("predicted.npy"))
-    return pred[..., :2], f"{preset.model} model, free-running from frame 0"
+        def build(out, train_cfg=train_cfg):
+            np.save(Path(out) / "predicted.npy", train_and_roll_out(ds, model_cfg, train_cfg, out))
+            return {}
+
+        unit = runner.run(f"train_rollout/seed{seed}", settings, build, resumable=True)
+        rollouts.append(np.load(unit.file("predicted.npy")))
+    n = len(rollouts)
+    what = f"{preset.model} model" + (f", mean of {n} seeds' rollouts" if n > 1 else "")
+    return np.mean(rollouts, axis=0), f"{what}, free-running from frame 0"
 
 
 def tracks_digest(tracks) -> str:
@@ -480,6 +694,10 @@ def reproduce_real(
         raise ValueError(
             f"the output folder {str(out)!r} is inside the input folder; choose another"
         )
+    try:
+        label_roi(held)
+    except ValueError as err:
+        raise ValueError(f"the test recording cannot be tracked: {err}") from None
     runner = Runner(out / "stages", force=force, log=print)
     tracks_by_name, skipped = {}, {}
     for rec in recs:
@@ -495,7 +713,8 @@ def reproduce_real(
         tracks_by_name[rec.name] = (unit.file("track.npz"), load_tracks(unit.file("track.npz")))
     t_track = time.perf_counter() - t0
     train = [r for r in train if r.name in tracks_by_name]
-    predicted, note = None, "no training recording"
+    family = held.name.split("_")[0]
+    predicted, note = None, f"no other {family}_* recording to train on"
     if train:
         try:
             predicted, note = predict(runner, preset, held, train, tracks_by_name, progress)
@@ -503,6 +722,9 @@ def reproduce_real(
             predicted, note = None, f"training or rollout failed: {err}"
             print(f"[real] {note}")
     t_dyn = time.perf_counter() - t0 - t_track
+    if predicted is not None:  # full-resolution px, every tracked frame of the held-out press
+        out.mkdir(parents=True, exist_ok=True)
+        np.save(out / "predicted.npy", np.asarray(predicted, np.float64) / preset.scale)
     scores, loop_closure = {}, {}
     for rec in recs:
         if rec.name in tracks_by_name:
@@ -522,14 +744,28 @@ def reproduce_real(
         "train_recordings": [r.name for r in train],
         "prediction": None if predicted is None else preset.model,
         "prediction_note": note,
+        "predicted_file": None if predicted is None else str(out / "predicted.npy"),
         "skipped": skipped,
+        "unscored": {} if held.labels_px is not None else {held.name: UNLABELLED_NOTE},
         "loop_closure_px": loop_closure,
+        "against_tracks": {}
+        if held.labels_px is not None
+        else {held.name: contour_against_tracks(tracks_by_name[held.name][1], preset, predicted)},
         "scores": scores,
         "stages": runner.history,
         "seconds": {"tracking": t_track, "dynamics": t_dyn},
     }
-    metrics["figures"] = write_figures(
-        out / "figures", held, preset, tracks_by_name[held.name][1], scores[held.name], predicted
+    metrics["figures"] = (
+        write_figures(
+            out / "figures",
+            held,
+            preset,
+            tracks_by_name[held.name][1],
+            scores[held.name],
+            predicted,
+        )
+        if held.name in scores
+        else []
     )
     metrics["seconds"]["total"] = time.perf_counter() - t0
     metrics["wall_seconds"] = metrics["seconds"]["total"]
@@ -648,20 +884,26 @@ def _fmt(x, digits=1) -> str:
     return "-" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
 
 
-def write_report(path, metrics: dict) -> None:
-    """``report.md``: the held-out press's scores beside the baselines and the targets, then the
-    tracking scores of every labelled recording."""
+def _held_section(metrics: dict) -> list[str]:
+    """The held-out press's table and the targets (a labelled press), or what cannot be scored
+    (a press without labels)."""
     held = metrics["test_recording"]
+    if held not in metrics["scores"]:
+        lines = [f"## {held} (held out)", "", f"{held}: {metrics['unscored'][held]}.", ""]
+        vs = metrics.get("against_tracks", {}).get(held)
+        if vs:
+            lines += [
+                "Label-free comparison: contour distance (px) of each outline to the tracked "
+                "graph's outline (the tracking is not ground truth), mean over frames 1..T-1:",
+                "",
+                "| what | contour distance to the tracked outline (px) |",
+                "|---|---|",
+                *[f"| {SERIES_STYLE[k][0]} | {_fmt(v)} |" for k, v in vs.items()],
+                "",
+            ]
+        return lines + ["## Targets", "", f"- not measured on {held}: no labels"]
     s = metrics["scores"][held]["summary"]
     lines = [
-        "# Real recordings: tracked and predicted (`deformjax reproduce --preset real`)",
-        "",
-        f"Folder `{metrics['folder']}`; held-out press **{held}**, trained on "
-        f"{', '.join(metrics['train_recordings']) or 'nothing'}; every "
-        f"{metrics['settings']['step']}nd video frame tracked at "
-        f"{metrics['settings']['scale']:g}x resolution; all distances in full-resolution pixels "
-        f"(1288x964). Prediction: {metrics['prediction_note']}.",
-        "",
         f"## {held} (held out): mean over frames 1..T-1 / at the deepest press "
         f"(video frame {metrics['scores'][held]['deepest_frame']})",
         "",
@@ -702,6 +944,30 @@ def write_report(path, metrics: dict) -> None:
         ]
     else:
         lines.append(f"- prediction targets: not measured ({metrics['prediction_note']})")
+    return lines
+
+
+def write_report(path, metrics: dict) -> None:
+    """``report.md``: the held-out press's scores beside the baselines and the targets (or, for a
+    press without labels, what cannot be scored), then the tracking scores of every labelled
+    recording."""
+    held = metrics["test_recording"]
+    lines = [
+        "# Real recordings: tracked and predicted (`deformjax reproduce --preset real`)",
+        "",
+        f"Folder `{metrics['folder']}`; held-out press **{held}**, trained on "
+        f"{', '.join(metrics['train_recordings']) or 'nothing'}; every "
+        f"{metrics['settings']['step']}nd video frame tracked at "
+        f"{metrics['settings']['scale']:g}x resolution; all distances in full-resolution pixels "
+        f"(1288x964). Prediction: {metrics['prediction_note']}"
+        + (
+            " (positions in `predicted.npy`, full-resolution px)."
+            if metrics.get("predicted_file")
+            else "."
+        ),
+        "",
+        *_held_section(metrics),
+    ]
     wall = metrics["wall_seconds"]
     stages = metrics.get("stages", [])
     cached = sum(1 for st in stages if st.get("cached"))
@@ -733,7 +999,8 @@ def write_report(path, metrics: dict) -> None:
         ]
     for name, why in metrics["skipped"].items():
         lines.append(f"\n{name} not tracked: {why}")
-    lines += ["", "Figures: " + ", ".join(f"`{Path(f).name}`" for f in metrics["figures"]), ""]
+    figures = ", ".join(f"`{Path(f).name}`" for f in metrics["figures"]) or "none (no labels)"
+    lines += ["", f"Figures: {figures}", ""]
     Path(path).write_text("\n".join(lines))
 
 
@@ -797,8 +1064,9 @@ def main(args) -> int:
     except StageError as err:  # the message names the stage and what to do
         print(f"deformjax reproduce: {err}", file=sys.stderr)
         return 1
+    figures = f"  figures: {out}/figures/" if metrics["figures"] else ""
     print(
-        f"report: {out}/report.md  metrics: {out}/metrics.json  figures: {out}/figures/  "
+        f"report: {out}/report.md  metrics: {out}/metrics.json{figures}  "
         f"({metrics['wall_seconds']:.0f} s)"
     )
     return 0

@@ -1,0 +1,225 @@
+"""Experiment: what improves the free-running prediction of a held-out real press (JSON on
+stdout), measured over several training seeds against "nothing moves" on the same frames.
+
+Each variant is a set of :class:`~deformjax.pipeline.real.RealPreset` fields (model size,
+mirror augmentation, training noise, epochs, history, ...). For every variant and seed a model
+is trained exactly as the real preset trains it (:func:`~deformjax.pipeline.real.training_parts`,
+:func:`~deformjax.pipeline.real.model_config`, :func:`~deformjax.pipeline.real.train_and_roll_out`:
+each training press's first three quarters train, its last quarter validates and keeps the
+epoch) and rolled out free-running from frame 0 of a test press, with only the pusher known.
+
+Folds (``--folds``):
+
+* ``heldout`` -- the preset's split: train on the other presses of the object, test on the
+  held-out press (``--test-recording``, default ``plasticine_centre``). Reported, never used to
+  choose a variant.
+* ``lopo`` -- leave one training press out: train on all training presses but one, test on that
+  one (every training press in turn). Only training presses are used: this is the score a
+  variant is chosen by.
+
+Each seed trains one model (the preset's ``ensemble`` field is not used here: the spread over
+seeds is what is measured). For each (variant, fold, test press) the JSON gives the contour
+distance (full-resolution px, mean over frames 1..T-1 and at the deepest press) and the
+silhouette IoU at the deepest press, per seed and as mean / standard deviation over the seeds,
+with "nothing moves" (frame 0's graph held still) beside them and the ratio of the means.
+``--contact-check`` prints instead, per recording, whether the contact radius reaches the nodes
+the finger pushes (:func:`contact_check`).
+
+Tracks come from the real preset's cached stages (``--run``, as
+``deformjax reproduce --preset real`` left them; a stage whose code changed is rebuilt), or
+from ``--tracks DIR`` holding ``<recording>.npz`` track files.
+
+    python experiments/real_prediction_study.py --seeds 0 1 2 --folds heldout lopo \\
+        --variant preset: --variant no-mirror:mirror=false
+    python experiments/real_prediction_study.py --contact-check
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from deformjax.pipeline import real as P
+
+
+def parse_variant(text: str) -> tuple[str, dict]:
+    """``name:field=value,field=value`` -> ``(name, {field: value})`` for RealPreset fields."""
+    name, _, body = text.partition(":")
+    fields = {f.name: f.type for f in dataclasses.fields(P.RealPreset)}
+    out = {}
+    for item in filter(None, body.split(",")):
+        key, _, value = item.partition("=")
+        if key not in fields:
+            raise SystemExit(
+                f"--variant {text!r}: {key!r} is not a RealPreset field {sorted(fields)}"
+            )
+        default = getattr(P.RealPreset(), key)
+        if isinstance(default, bool):
+            out[key] = value.lower() in ("1", "true", "yes")
+        elif isinstance(default, int):
+            out[key] = int(value)
+        elif isinstance(default, float):
+            out[key] = float(value)
+        else:
+            out[key] = value
+    return name, out
+
+
+def load_all_tracks(folder, run: str, tracks_dir: str | None) -> tuple[dict, dict]:
+    """``({name: recording}, {name: Tracks})`` of every tracked recording."""
+    from deformjax.pipeline.stages import Runner
+    from deformjax.tracks import load_tracks
+
+    recs = {r.name: r for r in P.find_recordings(folder)}
+    tracks = {}
+    if tracks_dir is not None:
+        for name in recs:
+            path = Path(tracks_dir) / f"{name}.npz"
+            if path.is_file():
+                tracks[name] = load_tracks(path)
+        return recs, tracks
+    preset, runner = P.RealPreset(), Runner(f"{run}/stages")
+    for name, rec in recs.items():
+        try:
+            P.label_roi(rec)
+        except ValueError:
+            continue
+        frames = P._frames_stage(runner, rec, preset)
+        tracks[name] = load_tracks(
+            P._track_stage(runner, rec, preset, frames, False).file("track.npz")
+        )
+    return recs, tracks
+
+
+def predict_once(preset: P.RealPreset, tracks: dict, train: list[str], test: str) -> np.ndarray:
+    """One model trained as the preset trains it, rolled out on ``test``: ``[T, M, 2]``."""
+    from deformjax import dynamics
+
+    ds = P.prediction_dataset(preset, [(n, tracks[n]) for n in train], (test, tracks[test]))
+    train_cfg = dynamics.TrainConfig(
+        epochs=preset.epochs, seed=preset.seed, velocity_noise_mps=preset.velocity_noise
+    )
+    with tempfile.TemporaryDirectory() as out:
+        return P.train_and_roll_out(ds, P.model_config(preset, ds.layout), train_cfg, out)
+
+
+def nothing_moves(lf: P.LabelFrames) -> dict:
+    """Summaries of frame 0's graph held still, scored like a prediction."""
+    from deformjax.evaluation import real as E
+    from deformjax.evaluation.tracking import frozen_graph
+
+    pos, mask = frozen_graph(lf.positions, lf.node_mask)
+    adj = np.repeat(lf.adjacency[:1], len(lf.ids), axis=0)
+    series = E.graph_scores(pos, mask, adj, lf.polygons, lf.masks, lf.shape, lf.radius)
+    return E.summarise(series, P.deepest_index(lf))
+
+
+KEYS = ("contour_px_mean", "contour_px_deepest", "iou_deepest")
+
+
+def contact_check(recs: dict, tracks: dict) -> dict:
+    """Per tracked recording, in the tracks' pixels: the pusher's ball radius and contact
+    radius, and at the deepest press the object nodes inside the contact radius and the nearest
+    node's gap beyond the ball's surface (does the contact radius reach the nodes the finger
+    pushes, and only those?)."""
+    out = {}
+    for name, tr in tracks.items():
+        xy, valid, radius = P.contact_nodes(tr)
+        if xy.shape[1] == 0 or not valid[:, 0].any():
+            continue
+        ball = recs[name].finger_radius_px * P.RealPreset().scale
+        deep = int(np.argmax(np.linalg.norm(xy[:, 0] - xy[:1, 0], axis=-1)))
+        d = np.linalg.norm(tr.positions[deep] - xy[deep, :1], axis=-1)[tr.node_mask[deep]]
+        out[name] = {
+            "ball_radius_px": ball,
+            "contact_radius_px": radius,
+            "deepest_tracked_frame": deep,
+            "nodes_in_contact": int((d < radius).sum()),
+            "nearest_gap_beyond_ball_px": float(d.min() - ball),
+            "node_spacing_px": float(np.median(_edge_lengths(tr, deep))),
+        }
+    return out
+
+
+def _edge_lengths(tr, t: int) -> np.ndarray:
+    i, j = np.nonzero(np.triu(tr.adjacency[t] & tr.node_mask[t][:, None] & tr.node_mask[t]))
+    return np.linalg.norm(tr.positions[t, i] - tr.positions[t, j], axis=-1)
+
+
+def main(argv=None) -> int:
+    from deformjax.evaluation import real as E
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--folder", default=None, help="real recordings (default ../shared/real)")
+    p.add_argument("--run", default="runs/real", help="the preset's output folder (its stages)")
+    p.add_argument("--tracks", default=None, help="a folder of <recording>.npz track files")
+    p.add_argument("--test-recording", default=None, help="the held-out press")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--folds", nargs="+", choices=("heldout", "lopo"), default=["heldout", "lopo"])
+    p.add_argument(
+        "--variant",
+        action="append",
+        default=None,
+        metavar="NAME:FIELD=VALUE,...",
+        help="RealPreset fields of a variant (repeatable; default: the preset as it is)",
+    )
+    p.add_argument("--contact-check", action="store_true", help="see contact_check; no training")
+    args = p.parse_args(argv)
+    folder = args.folder or P.default_folder()
+    recs, tracks = load_all_tracks(folder, args.run, args.tracks)
+    if args.contact_check:
+        print(
+            json.dumps(
+                {"experiment": "contact_check", "recordings": contact_check(recs, tracks)}, indent=1
+            )
+        )
+        return 0
+    held, train = P.choose_split(list(recs.values()), args.test_recording)
+    train = [r.name for r in train if r.name in tracks]
+    folds = []
+    if "heldout" in args.folds:
+        folds.append(("heldout", train, held.name))
+    if "lopo" in args.folds and len(train) > 1:
+        folds += [("lopo", [n for n in train if n != t], t) for t in train]
+    label_frames = {t: P.label_frames(recs[t], P.RealPreset(), tracks[t]) for _, _, t in folds}
+    results = []
+    for name, fields in map(parse_variant, args.variant or ["preset:"]):
+        for fold, fold_train, test in folds:
+            lf = label_frames[test]
+            per_seed = []
+            for seed in args.seeds:
+                preset = P.RealPreset(**{**fields, "seed": seed})
+                pred = predict_once(preset, tracks, fold_train, test)
+                s = E.summarise(P.prediction_scores(lf, preset, pred), P.deepest_index(lf))
+                per_seed.append({k: s[k] for k in KEYS})
+            nm = nothing_moves(lf)
+            row = {
+                "variant": name,
+                "fields": fields,
+                "fold": fold,
+                "train": fold_train,
+                "test": test,
+                "seeds": args.seeds,
+                "per_seed": per_seed,
+                "nothing_moves": {k: nm[k] for k in KEYS},
+            }
+            for k in KEYS:
+                v = np.array([r[k] for r in per_seed], np.float64)
+                row[f"{k}_mean"] = float(np.nanmean(v)) if np.isfinite(v).any() else None
+                row[f"{k}_std"] = float(np.nanstd(v)) if np.isfinite(v).any() else None
+            row["contour_mean_x_nothing_moves"] = (
+                row["contour_px_mean_mean"] / nm["contour_px_mean"]
+            )
+            results.append(row)
+            print(json.dumps(row), flush=True)
+    print(json.dumps({"experiment": "real_prediction_study", "results": results}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
