@@ -107,13 +107,19 @@ def _np(tree):
     return jax.tree_util.tree_map(np.asarray, tree)
 
 
-def _track(points, masks, cfg, seed, predictor=None, init=None):
+def _track(points, masks, cfg, seed, predictor=None, init=None, edge_filter=None):
     import jax
 
     from deformjax import gng
 
     states, infos = gng.track(
-        points, masks, cfg, jax.random.key(seed), init=init, predicted=predictor
+        points,
+        masks,
+        cfg,
+        jax.random.key(seed),
+        init=init,
+        predicted=predictor,
+        edge_filter=edge_filter,
     )
     return _np(states), _np(infos)
 
@@ -410,6 +416,29 @@ def _segmentation_cached(rec, frames, video_ids, args) -> tuple[list[np.ndarray]
     return masks, seconds
 
 
+def _reversed(xy):
+    return None if xy is None else xy[::-1]
+
+
+def _pusher_contact(predictor, pusher_xy, masks, radius_px: float, qe_px: float):
+    """``predictor`` wrapped as ``track-video`` wraps it by default when the pusher's track is
+    known (:class:`~deformjax.perception.contact.PusherContact`, rod up, the snap tolerance
+    ``CONTACT_SNAP_X_QE`` x QE_max); ``predictor`` itself without a pusher track."""
+    if pusher_xy is None:
+        return predictor
+    from deformjax.commands.track_video import CONTACT_SNAP_X_QE
+    from deformjax.perception.contact import PusherContact
+
+    return PusherContact(
+        predictor,
+        pusher_xy,
+        radius_px,
+        rod="up",
+        masks=masks,
+        snap_tolerance_px=CONTACT_SNAP_X_QE * qe_px,
+    )
+
+
 def run_real(name: str, args, flow: bool, save: Path | None) -> dict:
     import jax
 
@@ -438,12 +467,24 @@ def run_real(name: str, args, flow: bool, save: Path | None) -> dict:
         from deformjax.perception.flow import FlowPredictor
 
         variants.append(("bcgng_flow", FlowPredictor))
+    pusher = rec.finger_xy_px[video_ids] if rec.finger_xy_px is not None else None
+    as_track_video = flow and args.real_tracking == "track-video"
     for method, make in variants:
         t1 = time.perf_counter()
         fwd = make(frames, masks=masks, **_flow_options(args)) if make else None
-        states, _ = _track(points, pmask, cfg, args.seed, fwd)
         bwd = make(frames[::-1], masks=masks[::-1], **_flow_options(args)) if make else None
-        back, _ = _track(points[::-1], pmask[::-1], cfg, args.seed + 1, bwd, _last(states))
+        edges_fwd = edges_bwd = None
+        if make is not None and as_track_video:  # what track-video adds to the flow
+            fwd, bwd = (
+                _pusher_contact(f, xy, m, rec.finger_radius_px, args.qe_max_px)
+                for f, xy, m in ((fwd, pusher, masks), (bwd, _reversed(pusher), masks[::-1]))
+            )
+            edges_fwd = perception.MaskEdgeFilter(masks)
+            edges_bwd = perception.MaskEdgeFilter(masks[::-1])
+        states, _ = _track(points, pmask, cfg, args.seed, fwd, edge_filter=edges_fwd)
+        back, _ = _track(
+            points[::-1], pmask[::-1], cfg, args.seed + 1, bwd, _last(states), edges_bwd
+        )
         seconds = time.perf_counter() - t1
         methods[method] = real_scores(labels, masks, states, back, args.qe_max_px, deepest)
         methods[method]["seconds_forward_and_back"] = seconds
@@ -454,6 +495,7 @@ def run_real(name: str, args, flow: bool, save: Path | None) -> dict:
             "max": float(steps.max()) if steps.size else None,
         }
         if fwd is not None:
+            fwd, bwd = getattr(fwd, "predictor", fwd), getattr(bwd, "predictor", bwd)
             frac = float(np.mean(list(fwd.reliable_fraction.values())))
             methods[method]["flow_reliable_fraction"] = frac
             pairs = list(fwd.flow_pairs.values()) + list(bwd.flow_pairs.values())
@@ -628,6 +670,14 @@ def main(argv=None) -> int:
         default=None,
         help="what of ADAPTATION the flow prediction starts from (FlowPredictor's default)",
     )
+    p.add_argument(
+        "--real-tracking",
+        choices=("track-video", "flow-only"),
+        default="track-video",
+        help="the real recordings' flow-guided rows: track-video's defaults (the flow, the "
+        "pusher kept out of the nodes, the edges across the background dropped) or the flow "
+        "prediction alone",
+    )
     p.add_argument("--real-root", default=str(REAL_ROOT))
     p.add_argument("--save", default=None, help="folder for tracks and figure frames")
     args = p.parse_args(argv)
@@ -657,6 +707,7 @@ def main(argv=None) -> int:
                 "flow_chained",
                 "keyframes",
                 "adaptation_kept",
+                "real_tracking",
             )
         },
         "flow_available": flow,
