@@ -458,3 +458,20 @@ def test_the_prediction_is_the_mean_of_the_ensembles_rollouts(tmp_path, monkeypa
     np.testing.assert_array_equal(pred, 5.0)  # the mean of seeds 4, 5, 6
     assert "mean of 3 seeds' rollouts" in note
     assert [h["name"] for h in runner.history] == [f"train_rollout/seed{s}" for s in (4, 5, 6)]
+
+
+def test_a_failed_prediction_is_reported_and_fails_the_command(tmp_path, monkeypatch, capsys):
+    """A training or rollout stage that fails leaves the report standing (its note says why) and
+    makes ``reproduce --preset real`` exit 1 naming it, as the synthetic presets do."""
+    data = tmp_path / "data"
+    _fake_recording(data, "plasticine_a", True)
+
+    def failed(folder, out, preset, force=(), progress=True):
+        return {"failures": {"prediction": "stage train_rollout/seed0 failed"}, "figures": [],
+                "wall_seconds": 1.0}  # fmt: skip
+
+    monkeypatch.setattr(P, "reproduce_real", failed)
+    rc = cli(["reproduce", "--preset", "real", str(data), "--out", str(tmp_path / "out")])
+    assert rc == 1 and "FAILED prediction: stage train_rollout/seed0" in capsys.readouterr().err
+    monkeypatch.setattr(P, "reproduce_real", lambda *a, **k: {**failed(*a), "failures": {}})
+    assert cli(["reproduce", "--preset", "real", str(data), "--out", str(tmp_path / "out")]) == 0

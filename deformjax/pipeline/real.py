@@ -715,11 +715,13 @@ def reproduce_real(
     train = [r for r in train if r.name in tracks_by_name]
     family = held.name.split("_")[0]
     predicted, note = None, f"no other {family}_* recording to train on"
+    failures = {}
     if train:
         try:
             predicted, note = predict(runner, preset, held, train, tracks_by_name, progress)
         except StageError as err:  # the rest of the report still stands; the error is in it
             predicted, note = None, f"training or rollout failed: {err}"
+            failures["prediction"] = str(err)
             print(f"[real] {note}")
     t_dyn = time.perf_counter() - t0 - t_track
     if predicted is not None:  # full-resolution px, every tracked frame of the held-out press
@@ -746,6 +748,7 @@ def reproduce_real(
         "prediction_note": note,
         "predicted_file": None if predicted is None else str(out / "predicted.npy"),
         "skipped": skipped,
+        "failures": failures,
         "unscored": {} if held.labels_px is not None else {held.name: UNLABELLED_NOTE},
         "loop_closure_px": loop_closure,
         "against_tracks": {}
@@ -1069,4 +1072,6 @@ def main(args) -> int:
         f"report: {out}/report.md  metrics: {out}/metrics.json{figures}  "
         f"({metrics['wall_seconds']:.0f} s)"
     )
-    return 0
+    for name, msg in metrics["failures"].items():  # reported, and the run is not a success
+        print(f"FAILED {name}: {msg}", file=sys.stderr)
+    return 1 if metrics["failures"] else 0
