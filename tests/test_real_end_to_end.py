@@ -447,13 +447,14 @@ def test_the_prediction_is_the_mean_of_the_ensembles_rollouts(tmp_path, monkeypa
 
     def fake(ds, model_cfg, train_cfg, out):
         assert model_cfg.contact_motion == "next" and ds.split["test"] == [len(ds.sources) - 1]
+        assert model_cfg.contact_radius_factor == 1.5  # the preset's reach reaches the model
         return np.full((tracks.num_frames, M, 2), float(train_cfg.seed))
 
     monkeypatch.setattr(P, "train_and_roll_out", fake)
     by_name = {n: (None, tracks if n != "b" else P.frames_of(tracks, 1, 12)) for n in "abt"}
     recs = [SimpleNamespace(name=n) for n in "ab"]
     runner = Runner(tmp_path / "stages", log=lambda *a: None)
-    preset = P.RealPreset(seed=4, ensemble=3)
+    preset = P.RealPreset(seed=4, ensemble=3, contact_radius_factor=1.5)
     pred, note = P.predict(runner, preset, SimpleNamespace(name="t"), recs, by_name, False)
     np.testing.assert_array_equal(pred, 5.0)  # the mean of seeds 4, 5, 6
     assert "mean of 3 seeds' rollouts" in note

@@ -95,6 +95,11 @@ class RealPreset:
     contact_motion: what the pusher's newest velocity is in the relational model
     (``ModelConfig.contact_motion``): ``"past"`` (v(t), like every node) or ``"next"`` (its
     motion into the predicted frame, known in a rollout from the pusher's trajectory).
+    contact_radius_factor: the relational model's reach of the contact edges, in units of the
+    track files' contact radius (``ModelConfig.contact_radius_factor``). 1 here: the pusher's
+    track is the centre of the ball that presses and its contact radius is measured from the
+    ball in the recording, so the factor 2 of the synthetic hand (whose marker sits behind the
+    face that presses) does not apply.
     """
 
     step: int = 2
@@ -111,6 +116,7 @@ class RealPreset:
     velocity_noise: float = 0.0
     history: int = 5
     contact_motion: str = "next"
+    contact_radius_factor: float = 1.0
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -573,6 +579,7 @@ def model_config(preset: RealPreset, layout):
             decoder_hidden=(L,),
             propagation_steps=preset.message_steps,
             contact_motion=preset.contact_motion,
+            contact_radius_factor=preset.contact_radius_factor,
         )
     else:
         base = dynamics.ModelConfig.thesis(preset.model)
