@@ -148,6 +148,26 @@ class Tracks:
         """C, the contact nodes (fingertips or pusher points)."""
         return self.fingertips.shape[1]
 
+    def frames(self, cut: slice) -> Tracks:
+        """The track at the frames ``cut`` selects (``slice(lo, hi, step)``), its ``dt`` times
+        the step; the per-frame ``extra`` diagnostics are left out."""
+        step = cut.step or 1
+        if step < 1:
+            raise ValueError(f"Tracks.frames: the step must be >= 1, got {step}")
+        return Tracks(
+            positions=self.positions[cut],
+            node_mask=self.node_mask[cut],
+            adjacency=self.adjacency[cut],
+            qe=self.qe[cut],
+            iterations=self.iterations[cut],
+            fingertips=self.fingertips[cut],
+            fingertip_valid=self.fingertip_valid[cut],
+            dt=self.dt * step,
+            method=self.method,
+            units=self.units,
+            contact_radius=self.contact_radius,
+        )
+
 
 def save_tracks(path: str | os.PathLike, tracks: Tracks) -> None:
     """Write ``tracks`` to ``path`` (``.npz``, compressed), atomically: a crash never leaves a

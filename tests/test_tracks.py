@@ -92,3 +92,17 @@ def test_units_and_radius_round_trip_and_are_checked(tmp_path):
 def _fields(t):
     names = ("positions", "node_mask", "adjacency", "qe", "iterations", "fingertips")
     return {k: getattr(t, k) for k in (*names, "fingertip_valid", "dt", "method")}
+
+
+def test_frames_selects_every_per_frame_field_and_scales_dt():
+    t = _tracks(T=6)
+    t.extra["mask_pixels"] = np.arange(6)
+    sub = t.frames(slice(1, None, 2))
+    assert sub.num_frames == 3 and sub.dt == pytest.approx(2 * t.dt)
+    np.testing.assert_array_equal(sub.positions, t.positions[1::2])
+    np.testing.assert_array_equal(sub.adjacency, t.adjacency[1::2])
+    np.testing.assert_array_equal(sub.fingertip_valid, t.fingertip_valid[1::2])
+    assert (sub.units, sub.contact_radius, sub.method) == (t.units, t.contact_radius, t.method)
+    assert sub.extra == {}  # per-frame diagnostics are left out
+    with pytest.raises(ValueError, match="step must be >= 1"):
+        t.frames(slice(None, None, -1))

@@ -98,17 +98,4 @@ def time_subsampled(tracks: Tracks, step: int, offset: int = 0) -> Tracks:
             f"time_subsampled: step {step} and offset {offset} must satisfy step >= 1, 0 <= "
             f"offset < step, and leave at least 2 of the track's {T} frames"
         )
-    cut = slice(offset, None, step)
-    return Tracks(
-        positions=tracks.positions[cut],
-        node_mask=tracks.node_mask[cut],
-        adjacency=tracks.adjacency[cut],
-        qe=tracks.qe[cut],
-        iterations=tracks.iterations[cut],
-        fingertips=tracks.fingertips[cut],
-        fingertip_valid=tracks.fingertip_valid[cut],
-        dt=tracks.dt * step,
-        method=tracks.method,
-        units=tracks.units,
-        contact_radius=tracks.contact_radius,
-    )
+    return tracks.frames(slice(offset, None, step))

@@ -495,22 +495,7 @@ presses; the held-out press is never seen, not even for selection."""
 
 def frames_of(tracks, lo: int, hi: int):
     """``tracks`` cut to frames ``lo..hi-1`` (the per-frame ``extra`` diagnostics left out)."""
-    from deformjax.tracks import Tracks
-
-    cut = slice(lo, hi)
-    return Tracks(
-        positions=tracks.positions[cut],
-        node_mask=tracks.node_mask[cut],
-        adjacency=tracks.adjacency[cut],
-        qe=tracks.qe[cut],
-        iterations=tracks.iterations[cut],
-        fingertips=tracks.fingertips[cut],
-        fingertip_valid=tracks.fingertip_valid[cut],
-        dt=tracks.dt,
-        method=tracks.method,
-        units=tracks.units,
-        contact_radius=tracks.contact_radius,
-    )
+    return tracks.frames(slice(lo, hi))
 
 
 def training_parts(preset: RealPreset, named_tracks) -> tuple[list, list[str], dict]:
