@@ -148,12 +148,21 @@ class Tracks:
         """C, the contact nodes (fingertips or pusher points)."""
         return self.fingertips.shape[1]
 
-    def frames(self, cut: slice) -> Tracks:
+    def frames(self, cut: slice, keep_extra: bool = False) -> Tracks:
         """The track at the frames ``cut`` selects (``slice(lo, hi, step)``), its ``dt`` times
-        the step; the per-frame ``extra`` diagnostics are left out."""
+        the step. The ``extra`` entries are left out unless ``keep_extra``: then an entry whose
+        first axis has one row per frame is cut with the track, any other is kept whole (a
+        scalar such as ``qe_max``, a name list such as ``joint_names``)."""
         step = cut.step or 1
         if step < 1:
             raise ValueError(f"Tracks.frames: the step must be >= 1, got {step}")
+        T = self.num_frames
+        extra = {}
+        if keep_extra:
+            extra = {
+                k: (np.asarray(v)[cut] if np.ndim(v) and len(v) == T else v)
+                for k, v in self.extra.items()
+            }
         return Tracks(
             positions=self.positions[cut],
             node_mask=self.node_mask[cut],
@@ -166,6 +175,7 @@ class Tracks:
             method=self.method,
             units=self.units,
             contact_radius=self.contact_radius,
+            extra=extra,
         )
 
 

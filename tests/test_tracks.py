@@ -106,3 +106,15 @@ def test_frames_selects_every_per_frame_field_and_scales_dt():
     assert sub.extra == {}  # per-frame diagnostics are left out
     with pytest.raises(ValueError, match="step must be >= 1"):
         t.frames(slice(None, None, -1))
+
+
+def test_frames_keep_extra_cuts_per_frame_entries_and_keeps_the_rest():
+    t = _tracks(T=6)
+    t.units, t.contact_radius = "m", 0.02
+    t.extra.update(qe_max=np.float64(0.005), joint_names=np.array(["a", "b"]))
+    sub = t.frames(slice(0, 4), keep_extra=True)
+    assert sub.num_frames == 4 and sub.dt == pytest.approx(t.dt)
+    np.testing.assert_array_equal(sub.extra["particles"], t.extra["particles"][:4])
+    assert float(sub.extra["qe_max"]) == 0.005  # a scalar is kept whole
+    np.testing.assert_array_equal(sub.extra["joint_names"], ["a", "b"])  # not per frame
+    assert (sub.units, sub.contact_radius) == ("m", 0.02)

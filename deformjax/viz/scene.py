@@ -105,16 +105,10 @@ class Scene:
 
 
 def _cut_tracks(tracks: Tracks, T: int) -> Tracks:
+    """The first ``T`` frames of ``tracks``, its per-frame extras (ground truth) cut with it."""
     if tracks.num_frames == T:
         return tracks
-    cut = {k: np.asarray(getattr(tracks, k))[:T] for k in ("positions", "node_mask", "adjacency")}
-    cut.update({k: np.asarray(getattr(tracks, k))[:T] for k in ("qe", "iterations")})
-    cut.update(fingertips=tracks.fingertips[:T], fingertip_valid=tracks.fingertip_valid[:T])
-    extra = {
-        k: (v[:T] if np.ndim(v) and len(v) == tracks.num_frames else v)
-        for k, v in tracks.extra.items()
-    }
-    return Tracks(**cut, dt=tracks.dt, method=tracks.method, extra=extra)
+    return tracks.frames(slice(0, T), keep_extra=True)
 
 
 def _frames_from_arrays(rgb, depth, ids=None) -> FrameStream:
