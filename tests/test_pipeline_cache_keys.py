@@ -135,6 +135,32 @@ def test_a_code_change_invalidates_and_a_docstring_or_comment_does_not(tmp_path,
         stages.code_hash("deformjax.missing")
 
 
+def test_an_excluded_package_and_what_only_it_imports_leave_the_hash(tmp_path, monkeypatch):
+    pkg = tmp_path / "deformjax"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "cmd.py").write_text("def main(video):\n    if video:\n        from . import view\n")
+    (pkg / "view.py").write_text("from . import heavy\n")
+    heavy = pkg / "heavy.py"
+    heavy.write_text("X = 1\n")
+    monkeypatch.setattr(stages, "_PACKAGE_ROOT", pkg)
+    monkeypatch.setattr(stages, "_part_digests", functools.cache(stages._part_digests.__wrapped__))
+
+    def hashes():
+        stages._part_digests.cache_clear()
+        return stages.code_hash("deformjax.cmd"), stages.code_hash(
+            "deformjax.cmd", exclude=("deformjax.view",)
+        )
+
+    full, without_view = hashes()
+    heavy.write_text("X = 2\n")
+    full2, without_view2 = hashes()
+    assert full2 != full  # followed through the lazy import by default
+    assert without_view2 == without_view  # the excluded module's imports are not followed
+    (pkg / "cmd.py").write_text("def main(video):\n    return 1\n")
+    assert hashes()[1] != without_view  # the module itself still counts
+
+
 def test_stage_code_is_in_every_key():
     # the library modules a stage calls are hashed with their imports: GNG into the tracks,
     # the simulator into the observations
@@ -209,8 +235,8 @@ CODE_EDITS = {
 def test_editing_a_stage_module_rebuilds_what_it_feeds(edited, base_units, tmp_path, monkeypatch):
     original = stages._part_digests
 
-    def edited_digests(part):
-        digests = dict(original(part))
+    def edited_digests(part, exclude=()):
+        digests = dict(original(part, exclude))
         if edited in digests:
             digests[edited] = "edited" + digests[edited]
         return digests

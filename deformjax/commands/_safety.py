@@ -186,3 +186,23 @@ def gng_warnings(infos, qe_max: float, capacity: int, unit: str, method: str) ->
             f"carried over unchanged"
         )
     return out
+
+
+def add_video_argument(p: argparse.ArgumentParser) -> None:
+    """``--video OUT.mp4``, shared by the commands that write overlay videos."""
+    p.add_argument(
+        "--video",
+        default=None,
+        metavar="OUT.mp4",
+        help="also write an overlay video: the graph drawn on the colour frames (mp4v)",
+    )
+
+
+def check_video_output(video: str | None, inputs, force: bool) -> None:
+    """Refuse (``UsageError``) a ``--video`` that is not ``.mp4`` or would replace or land in an
+    input, or replace an existing file without ``--force``; nothing for ``None``."""
+    if video is None:
+        return
+    if Path(video).suffix.lower() != ".mp4":
+        raise UsageError(f"--video {video!r}: give an .mp4 file (MPEG-4, codec mp4v)")
+    check_outputs([video], [i for i in inputs if i is not None], force=force, flag="--video")

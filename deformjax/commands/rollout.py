@@ -18,8 +18,14 @@ import json
 import os
 import sys
 
-from deformjax.commands._safety import UsageError, add_force_argument, check_outputs, int_at_least
-from deformjax.commands.view import add_video_argument, check_video_output
+from deformjax.commands._safety import (
+    UsageError,
+    add_force_argument,
+    add_video_argument,
+    check_outputs,
+    check_video_output,
+    int_at_least,
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -30,12 +30,13 @@ import numpy as np
 from deformjax.commands._safety import (
     UsageError,
     add_force_argument,
+    add_video_argument,
     check_outputs,
+    check_video_output,
     gng_warnings,
     int_at_least,
     positive_float,
 )
-from deformjax.commands.view import add_video_argument, check_video_output
 from deformjax.pipeline.presets import THESIS_OBJECTS
 
 

@@ -48,6 +48,8 @@ import numpy as np
 from deformjax.commands._safety import (
     UsageError,
     add_force_argument,
+    add_video_argument,
+    check_video_output,
     gng_warnings,
     positive_float,
 )
@@ -61,7 +63,6 @@ from deformjax.commands.track import (
     resolve_motion,
     run_gng,
 )
-from deformjax.commands.view import add_video_argument, check_video_output
 
 # QE_max / sqrt(silhouette area). M nodes quantize a uniform region of area A with a mean distance
 # of about 0.4 sqrt(A / M) (0.377 for the ideal hexagonal cells), so this target needs about 65

@@ -276,7 +276,10 @@ def _track_stage(runner: Runner, rec, preset: RealPreset, frames, progress: bool
         "max_points": preset.max_points,
         "seed": preset.seed,
         "finger_radius_px": rec.finger_radius_px,
-        "code": code_hash("deformjax.commands.track_video", _build_track),
+        # the stage writes no --video: the viewer (and the dynamics it can roll out) is not run
+        "code": code_hash(
+            "deformjax.commands.track_video", _build_track, exclude=("deformjax.viz",)
+        ),
     }
     return runner.run(
         f"track/{rec.name}",

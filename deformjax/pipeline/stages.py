@@ -174,13 +174,18 @@ def _source_digest(source: str, module: str, is_package: bool) -> tuple[str, fro
     return hashlib.sha256(ast.dump(tree).encode()).hexdigest(), frozenset(imports)
 
 
-def _module_closure(module: str) -> dict[str, str]:
-    """{module: digest} of ``module`` and every deformjax module it imports, transitively."""
+def _excluded(module: str, exclude: tuple[str, ...]) -> bool:
+    return any(module == e or module.startswith(e + ".") for e in exclude)
+
+
+def _module_closure(module: str, exclude: tuple[str, ...] = ()) -> dict[str, str]:
+    """{module: digest} of ``module`` and every deformjax module it imports, transitively,
+    not following the packages or modules named in ``exclude``."""
     digests: dict[str, str] = {}
     todo = [module]
     while todo:
         name = todo.pop()
-        if name in digests:
+        if name in digests or _excluded(name, exclude):
             continue
         path = _module_file(name)
         if path is None:
@@ -191,7 +196,7 @@ def _module_closure(module: str) -> dict[str, str]:
     return digests
 
 
-def code_hash(*parts: str | Callable | type) -> str:
+def code_hash(*parts: str | Callable | type, exclude: Sequence[str] = ()) -> str:
     """A hash of the code a stage runs, for its settings.
 
     Args:
@@ -200,6 +205,10 @@ def code_hash(*parts: str | Callable | type) -> str:
         import statement is), and functions or classes (their own source: the stage's function
         and the helpers of the pipeline it calls, which would pull in the whole pipeline as a
         module).
+      exclude: packages or modules (``"deformjax.viz"``) whose code the stage never runs
+        although a module of ``parts`` imports them on a path the stage does not take (a
+        command's ``--video`` branch): they and what only they import are left out, so editing
+        them does not rebuild the stage. Name only code the stage's output cannot depend on.
 
     Each source is hashed as its syntax tree without docstrings (``ast.dump``), so comments,
     docstrings and formatting do not change the hash and everything else does. Each part is
@@ -208,18 +217,18 @@ def code_hash(*parts: str | Callable | type) -> str:
     """
     digests = {}
     for part in parts:
-        digests.update(_part_digests(part))
+        digests.update(_part_digests(part, tuple(exclude)))
     payload = json.dumps(digests, sort_keys=True)
     return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
 
 @functools.cache
-def _part_digests(part: str | Callable | type) -> dict[str, str]:
+def _part_digests(part: str | Callable | type, exclude: tuple[str, ...] = ()) -> dict[str, str]:
     import inspect
     import textwrap
 
     if isinstance(part, str):
-        return _module_closure(part)
+        return _module_closure(part, exclude)
     tree = ast.parse(textwrap.dedent(inspect.getsource(part)))
     _strip_docstrings(tree)
     return {
