@@ -10,6 +10,11 @@ the same frames and scored by the same drift from the material
 * ``oracle_3d`` -- each node moved by the true 3-D motion of its 8 nearest particles (the
   prediction path without images).
 * ``flow`` -- ``FlowPredictor`` as the benchmark runs it: OpenCV flow, sensor depth.
+* ``flow_full_correction`` -- the same, but the nodes whose flow was trusted keep all of
+  ADAPTATION's correction (``trusted_correction="full"``; the default keeps none of it);
+  ``flow_normal_correction`` -- its part along the surface normal (``"normal"``);
+  ``flow_each_iteration`` -- the normal part taken of each BC-GNG iteration's update instead of
+  the frame's whole correction (:func:`track_each_iteration`, kept here as a measurement).
 * ``flow_chained`` -- the flow chained frame to frame, never measured against a keyframe, and
   the normal part of ADAPTATION kept (``keyframes=False, adaptation_kept="normal"``); one of
   the two at a time: ``flow_chained_none_kept`` (chained, none of ADAPTATION kept, the default)
@@ -48,7 +53,12 @@ drifts by the neighbourhood's own slide).
 the finger, or always reliable) and which frames (the material still or moving) hold the drift;
 every flow row carries ``step_errors`` (:func:`step_errors`): each frame's error split by frame
 (a fingertip in contact or not), node (own flow trusted or not), direction (along or across the
-material's surface normal) and ADAPTATION's share, and the per-frame prediction error.
+material's surface normal) and ADAPTATION's share, and the per-frame prediction error; and
+``adaptation_parts`` (:func:`adaptation_parts`): ADAPTATION's correction of the predicted nodes
+split the same ways.
+
+    python experiments/flow_attribution.py --objects ball large_sponge \
+        --only flow flow_full_correction flow_normal_correction flow_each_iteration
 
     python experiments/flow_attribution.py --objects ball large_sponge small_sponge towel toy \
         --only flow flow_chained flow_normal_kept flow_chained_none_kept
@@ -61,12 +71,15 @@ simulator or the segmentation).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -192,8 +205,84 @@ class Recorder:
     def __call__(self, t, state):
         out = self.predictor(t, state)
         if out is not None:
-            self.predicted[t] = np.asarray(out, np.float64)
+            self.predicted[t] = np.asarray(_positions(out), np.float64)
         return out
+
+
+def _positions(prediction):
+    """The predicted positions of a predictor's answer (``[M, D]`` or a ``gng.Prediction``)."""
+    return prediction.positions if isinstance(prediction, gng.Prediction) else prediction
+
+
+class _Track(NamedTuple):
+    positions: np.ndarray  # [T, M, D]
+    node_mask: np.ndarray  # [T, M]
+
+
+class _Infos(NamedTuple):
+    iterations: np.ndarray  # [T]
+
+
+def _adapt_each_iteration(state, points, mask, cfg, normals, moved):
+    """BC-GNG's ADAPTATION loop (Alg. 5 lines 6-8, as ``deformjax.gng.batch.adapt_bcgng``) with
+    each iteration's update of a node that has a normal projected on that normal."""
+    from deformjax.gng.batch import _winners, batch_update
+    from deformjax.gng.guided import keep_normal_correction
+    from deformjax.gng.online import node_motion, update_converged
+
+    tx = cfg.optimizer_transform()
+
+    def cond(c):
+        _, _, qe, it, motion = c
+        return (it < cfg.min_iters) | (
+            (qe > cfg.qe_max) & (it < cfg.max_iters) & ~update_converged(motion, cfg)
+        )
+
+    def body(c):
+        s0, w, _, it, _ = c
+        s, _ = batch_update(
+            s0, points, mask, w, eps_b=cfg.eps_b, eps_n=cfg.eps_n, max_age=cfg.max_age,
+            qe_max=cfg.qe_max, sigma_m=cfg.sigma * cfg.qe_max, remove_isolated=False, tx=tx,
+        )  # fmt: skip
+        s = s._replace(positions=keep_normal_correction(s.positions, s0.positions, normals, moved))
+        w, qe = _winners(s, points, mask, cfg)
+        return s, w, qe, it + 1, node_motion(s0, s)
+
+    w, qe = _winners(state, points, mask, cfg)
+    init = (state, w, qe, jnp.int32(0), jnp.float32(jnp.inf))
+    state, _, qe, it, _ = jax.lax.while_loop(cond, body, init)
+    return state, it
+
+
+@functools.partial(jax.jit, static_argnames="cfg")
+def _step_each_iteration(state, points, mask, predicted, normals, cfg):
+    from deformjax.gng.api import sanitize
+    from deformjax.gng.state import reset_optimizer
+
+    points, mask = sanitize(points, mask)
+    moved = state.node_mask & jnp.all(jnp.isfinite(predicted), axis=-1)
+    state = state._replace(positions=jnp.where(moved[:, None], predicted, state.positions))
+    return _adapt_each_iteration(reset_optimizer(state, cfg), points, mask, cfg, normals, moved)
+
+
+def track_each_iteration(frames, masks, cfg, key, predicted) -> tuple[_Track, _Infos]:
+    """``gng.track`` (BC-GNG, frame 0 grown by ``gng.fit``) with ``predicted``'s normals applied
+    to each ADAPTATION iteration's update rather than to the frame's whole correction."""
+    state, info = gng.fit(frames[0], masks[0], cfg, jax.random.fold_in(key, 0))
+    positions, node_mask, iterations = [state.positions], [state.node_mask], [info.iterations]
+    for t in range(1, len(frames)):
+        guess = predicted(t, state)
+        normals = guess.normals if isinstance(guess, gng.Prediction) else None
+        guess = jnp.asarray(_positions(guess), jnp.float32)
+        normals = jnp.full_like(guess, jnp.nan) if normals is None else jnp.asarray(normals)
+        state, it = _step_each_iteration(
+            state, frames[t], masks[t], guess, normals.astype(jnp.float32), cfg=cfg
+        )
+        positions.append(state.positions)
+        node_mask.append(state.node_mask)
+        iterations.append(it)
+    track = _Track(np.stack([np.asarray(p) for p in positions]), np.stack(node_mask))
+    return track, _Infos(np.asarray(iterations))
 
 
 def flow_errors(obs, erode_px: int = 2, every: int = 7) -> dict:
@@ -282,6 +371,48 @@ def attribution(drift, positions, node_mask, particles, reliable_nodes) -> dict:
     return out
 
 
+def _material_normals(particles_t, anchors_t, k: int = 24) -> np.ndarray:
+    """The material surface's normal at each anchor: the least-variance direction of the ``k``
+    particles nearest to it."""
+    _, near = cKDTree(particles_t).query(anchors_t, k=k)
+    local = particles_t[near] - particles_t[near].mean(axis=1, keepdims=True)
+    return np.linalg.svd(local, full_matrices=False)[2][:, -1]
+
+
+def adaptation_parts(positions, predicted, node_mask, particles, reliable_nodes, contact) -> dict:
+    """What each frame's ADAPTATION did to the predicted nodes, ``x_t - predicted_t``: split
+    along and across the material's surface normal (as in :func:`step_errors`), by node (own
+    flow trusted on frame t or not) and frame (a fingertip in contact on frame t - 1 or t, or
+    none): the RMS over node-frames (mm) and the share of the summed squared correction. The
+    tangential part moves a node along the surface, which only the flow has measured."""
+    anchors = S.material_anchors(positions, node_mask, particles)
+    idx = np.flatnonzero(node_mask[0])
+    touching = np.asarray(contact, bool).any(axis=1)
+    sums: dict[str, list[float]] = {}
+    for t in range(1, len(positions)):
+        corr = (positions[t] - predicted[t])[idx]
+        ok = np.isfinite(corr).all(1) & node_mask[t, idx]
+        normal = _material_normals(particles[t], anchors[t, idx[ok]])
+        across = np.sum(corr[ok] * normal, axis=1)
+        along = np.linalg.norm(corr[ok] - across[:, None] * normal, axis=1)
+        rel = np.asarray(reliable_nodes.get(t, node_mask[t]), bool)[idx[ok]]
+        frame = "contact" if touching[t] or touching[t - 1] else "still"
+        for node, sel in (("trusted", rel), ("covered", ~rel)):
+            for part, v in (("normal", across), ("tangential", along)):
+                acc = sums.setdefault(f"{frame}/{node}/{part}", [0.0, 0])
+                acc[0] += float(np.sum(v[sel] ** 2))
+                acc[1] += int(sel.sum())
+    total = sum(v[0] for v in sums.values())
+    return {
+        key: {
+            "rms_mm": float(np.sqrt(v[0] / max(v[1], 1)) * 1e3),
+            "share_of_squared_correction": v[0] / total if total > 0 else 0.0,
+            "node_frames": v[1],
+        }
+        for key, v in sorted(sums.items())
+    }
+
+
 def step_errors(positions, predicted, node_mask, particles, reliable_nodes, contact) -> dict:
     """Where each frame's error enters the track: share of the summed squared per-frame error.
 
@@ -303,9 +434,7 @@ def step_errors(positions, predicted, node_mask, particles, reliable_nodes, cont
         err = ((predicted[t] - positions[t - 1]) - (anchors[t] - anchors[t - 1]))[idx]
         adapt = (positions[t] - predicted[t])[idx]
         ok = np.isfinite(err).all(1) & node_mask[t, idx]
-        _, near = cKDTree(particles[t]).query(anchors[t, idx[ok]], k=24)
-        local = particles[t][near] - particles[t][near].mean(axis=1, keepdims=True)
-        normal = np.linalg.svd(local, full_matrices=False)[2][:, -1]
+        normal = _material_normals(particles[t], anchors[t, idx[ok]])
         e = err[ok]
         across = np.sum(e * normal, axis=1)
         along = np.linalg.norm(e - across[:, None] * normal, axis=1)
@@ -334,6 +463,18 @@ def predictors(obs) -> dict:
     out = {
         "oracle_3d": lambda: oracle_3d(obs["particles"]),
         "flow": lambda: F.FlowPredictor(rgb, depths=depth, **common),
+        # ADAPTATION's whole correction kept for the trusted nodes too (the thesis' update)
+        "flow_full_correction": lambda: F.FlowPredictor(
+            rgb, depths=depth, trusted_correction="full", **common
+        ),
+        # the normal part of ADAPTATION's correction of the trusted nodes kept: of the frame's
+        # whole correction, or of each iteration's update
+        "flow_normal_correction": lambda: F.FlowPredictor(
+            rgb, depths=depth, trusted_correction="normal", **common
+        ),
+        "flow_each_iteration": lambda: F.FlowPredictor(
+            rgb, depths=depth, trusted_correction="normal", **common
+        ),
         "flow_true_depth": lambda: F.FlowPredictor(rgb, depths=true_depth, **common),
         "oracle_flow": lambda: F.FlowPredictor(flow=oracle_flow(obs), depths=depth, **common),
         "oracle_flow_true_depth": lambda: F.FlowPredictor(
@@ -412,7 +553,8 @@ def run(obj: str, args) -> dict:
             continue
         t0 = time.perf_counter()
         rec = Recorder(make())
-        st, inf = gng.track(obs["points"], obs["points_mask"], cfg, key, predicted=rec)
+        tracker = track_each_iteration if name == "flow_each_iteration" else gng.track
+        st, inf = tracker(obs["points"], obs["points_mask"], cfg, key, predicted=rec)
         p, m = np.asarray(st.positions), np.asarray(st.node_mask)
         mean, d = _drift_mm(p, m, parts)
         pred = p.copy()
@@ -437,13 +579,16 @@ def run(obj: str, args) -> dict:
             rows[name]["step_errors"] = step_errors(
                 p, pred, m, parts, predictor.reliable_nodes, obs["contact"]
             )
+            rows[name]["adaptation_parts"] = adaptation_parts(
+                p, pred, m, parts, predictor.reliable_nodes, obs["contact"]
+            )
         if name == "flow":
             rows[name]["attribution"] = attribution(d, p, m, parts, predictor.reliable_nodes)
             # the flow alone: frame 0's nodes carried by the prediction, no ADAPTATION
             carrier, state = make(), start
             carried = [np.asarray(start.positions)]
             for t in range(1, len(obs["points"])):
-                state = state._replace(positions=carrier(t, state))
+                state = state._replace(positions=_positions(carrier(t, state)))
                 carried.append(np.asarray(state.positions))
             carried = np.stack(carried)
             rows["flow_no_adaptation"] = {"drift_mean_mm": _drift_mm(carried, still, parts)[0]}

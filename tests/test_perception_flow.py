@@ -452,6 +452,7 @@ def test_only_the_normal_part_of_adaptation_is_carried_on_in_3d():
             intrinsics=k,
             depth_scale=1e-4,
             adaptation_kept=kept,
+            trusted_correction="full",  # positions only: what the prediction starts from
         )
         placed = pred(1, state)
         np.testing.assert_allclose(placed[:3], xyz, atol=1e-6)  # nothing moves

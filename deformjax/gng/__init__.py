@@ -11,6 +11,8 @@ Where each piece lives (one idea per file):
 * ``online``   -- Algorithm 2 per sample, GNG (Alg. 1) and C-GNG (Alg. 4, Eq. 3.2-3.4);
 * ``growing``  -- GROWING (Alg. 3) and batched GROWING;
 * ``batch``    -- BC-GNG (Alg. 5, Eq. 3.5-3.7) through optax, and the batched-GROWING loop;
+* ``guided``   -- beyond the thesis: :class:`Prediction` (predicted positions and normals) and
+  what a trusted node keeps of ADAPTATION's correction (its part along a normal, or none);
 * ``api``      -- ``fit``, ``step``, ``track``, ``drop_edges`` and their input checks;
 * ``shapes``   -- a built-in squeezed-cuboid sequence with material ground truth;
 * ``plot``     -- ``plot_graph_sequence`` (PNG).
@@ -25,6 +27,7 @@ Usage::
 
 from .api import drop_edges, fit, step, track
 from .config import Config
+from .guided import Prediction
 from .nearest import nearest_two, quantization_error
 from .state import GNGInfo, GNGState, empty_state
 
@@ -33,6 +36,7 @@ __all__ = [
     "drop_edges",
     "GNGInfo",
     "GNGState",
+    "Prediction",
     "empty_state",
     "fit",
     "step",

@@ -14,7 +14,10 @@ one jitted function with ``cfg`` static:
 Beyond the thesis, both continual entry points take predicted node positions (``step``'s
 ``predicted [M, D]``, ``track``'s ``predicted(t, state)`` callback): the nodes are moved there
 before ADAPTATION, so a graph can follow the material (image motion, computed by
-:mod:`deformjax.perception.flow`) instead of only the silhouette; ``None`` is the thesis.
+:mod:`deformjax.perception.flow`) instead of only the silhouette; ``None`` is the thesis. A
+:class:`~deformjax.gng.guided.Prediction` may add the surface normal of each node whose
+predicted position is trusted: that node then keeps only the normal part of ADAPTATION's
+correction (shape, not slide; see :mod:`deformjax.gng.guided`).
 
 Also beyond the thesis: :func:`drop_edges` removes the edges a caller marks (``keep [M, M]``),
 and ``track``'s ``edge_filter(t, state)`` callback is asked for that mark after every frame's
@@ -50,6 +53,8 @@ import numpy as np
 
 from .batch import adapt_bcgng, grow_batch_gng
 from .config import Config
+from .guided import Prediction, keep_normal_correction
+from .nearest import masked_mean, nearest_two
 from .online import adapt_cgng, grow_gng
 from .state import GNGInfo, GNGState, n_nodes, reset_optimizer
 
@@ -114,26 +119,30 @@ def _fit_frame(points, mask, key, cfg: Config):
     return state, _info(state, qe, iterations, saturated, False, cfg)
 
 
-def _continual_frame(state, points, mask, key, predicted, cfg: Config):
+def _continual_frame(state, points, mask, key, predicted, normals=None, cfg: Config = None):
     if predicted is not None:  # beyond the thesis: move the nodes by the predicted motion first
         move = state.node_mask & jnp.all(jnp.isfinite(predicted), axis=-1)
-        state = state._replace(
-            positions=jnp.where(move[:, None], predicted.astype(jnp.float32), state.positions)
-        )
+        predicted = jnp.where(move[:, None], predicted.astype(jnp.float32), state.positions)
+        state = state._replace(positions=predicted)
     state = reset_optimizer(state, cfg)
     if cfg.method == "cgng":
         compact_points, n_valid = compact(points, mask)
         state, qe, iterations = adapt_cgng(state, points, mask, compact_points, n_valid, key, cfg)
     else:
         state, qe, iterations = adapt_bcgng(state, points, mask, cfg)
+    if normals is not None:  # beyond the thesis: trusted nodes keep the normal correction only
+        positions = keep_normal_correction(state.positions, predicted, normals, move)
+        state = state._replace(positions=positions)
+        winners = nearest_two(points, positions, state.node_mask, exact=cfg.exact_winners)
+        qe = masked_mean(winners.d1, mask)  # the QE of the graph returned
     return state, _info(state, qe, iterations, False, False, cfg)
 
 
-def _step_frame(state, points, mask, key, predicted=None, cfg: Config = None):
+def _step_frame(state, points, mask, key, predicted=None, normals=None, cfg: Config = None):
     points, mask = sanitize(points, mask)
     n_valid = jnp.sum(mask)
 
-    def keep(state, points, mask, key, predicted=None):
+    def keep(state, points, mask, key, predicted=None, normals=None):
         return state, _info(state, jnp.float32(jnp.nan), 0, False, True, cfg)
 
     if cfg.method == "gng":
@@ -146,26 +155,9 @@ def _step_frame(state, points, mask, key, predicted=None, cfg: Config = None):
             mask,
             key,
         )
-    if predicted is None:
-        return jax.lax.cond(
-            n_valid >= 1,
-            partial(_continual_frame, predicted=None, cfg=cfg),
-            keep,
-            state,
-            points,
-            mask,
-            key,
-        )
-    return jax.lax.cond(
-        n_valid >= 1,
-        partial(_continual_frame, cfg=cfg),
-        keep,
-        state,
-        points,
-        mask,
-        key,
-        predicted,
-    )
+    # None (no prediction, no normals: the thesis' frame) is an empty pytree operand
+    frame = partial(_continual_frame, cfg=cfg)
+    return jax.lax.cond(n_valid >= 1, frame, keep, state, points, mask, key, predicted, normals)
 
 
 def _track(frames, masks, key, init, cfg: Config):
@@ -336,9 +328,11 @@ def fit(points, mask, cfg: Config, key) -> tuple[GNGState, GNGInfo]:
     return _fit_jit(points, mask, key, cfg=cfg)
 
 
-Predictor = Callable[[int, GNGState], "jax.Array | np.ndarray | None"]
-"""``predicted(t, state) -> [M, D] | None``: where the nodes of ``state`` (the graph after frame
-t - 1) have moved by frame t; ``None`` = no prediction for this frame (the thesis' step)."""
+Predictor = Callable[[int, GNGState], "jax.Array | np.ndarray | Prediction | None"]
+"""``predicted(t, state) -> [M, D] | Prediction | None``: where the nodes of ``state`` (the graph
+after frame t - 1) have moved by frame t, optionally with the surface normals of the trusted
+ones (:class:`~deformjax.gng.guided.Prediction`); ``None`` = no prediction for this frame (the
+thesis' step)."""
 
 
 EdgeFilter = Callable[[int, GNGState], "jax.Array | np.ndarray | None"]
@@ -381,11 +375,22 @@ def drop_edges(state: GNGState, keep, cfg: Config) -> GNGState:
     return _drop_edges_jit(state, _check_keep(keep, cfg))
 
 
-def _check_predicted(predicted, cfg, dim, name="predicted"):
+def _check_prediction(predicted, cfg, dim, name="predicted"):
+    """``predicted`` (``[M, D]`` or a :class:`Prediction`) -> ``(positions, normals | None)``."""
+    if isinstance(predicted, Prediction):
+        positions = _check_predicted(predicted.positions, cfg, dim, f"{name}.positions")
+        if predicted.normals is None:
+            return positions, None
+        normals = _check_predicted(predicted.normals, cfg, dim, f"{name}.normals", "row")
+        return positions, normals
+    return _check_predicted(predicted, cfg, dim, name), None
+
+
+def _check_predicted(predicted, cfg, dim, name="predicted", what="position"):
     predicted = _array(predicted, name)
     if tuple(predicted.shape) != (cfg.capacity, dim):
         raise ValueError(
-            f"{name} must hold one position per node slot, shape {(cfg.capacity, dim)} "
+            f"{name} must hold one {what} per node slot, shape {(cfg.capacity, dim)} "
             f"(cfg.capacity={cfg.capacity}, D={dim}), got {tuple(predicted.shape)}"
         )
     if np.dtype(predicted.dtype).kind not in "fiu":
@@ -408,7 +413,10 @@ def step(
     active nodes are moved to before ADAPTATION, e.g. the previous nodes carried by the image
     motion (:mod:`deformjax.perception.flow`); ADAPTATION then corrects them onto the frame's
     points. Rows of free slots are ignored; a non-finite row leaves its node where it was. Edges,
-    ages and node ids are kept. Not for ``method="gng"`` (no graph is carried over).
+    ages and node ids are kept. Not for ``method="gng"`` (no graph is carried over). A
+    :class:`~deformjax.gng.guided.Prediction` ``(positions, normals)`` instead: a node with a
+    finite normal keeps only the normal component of ADAPTATION's correction
+    (:mod:`deformjax.gng.guided`), and ``info.qe`` is the QE of the graph returned.
 
     Node ids are kept (the region correspondence). An empty frame returns ``state`` unchanged with
     ``info.empty`` set (the prediction is not applied either).
@@ -417,9 +425,10 @@ def step(
     points, mask = _check_points(points, mask, "points", "mask")
     key = _check_key(key)
     _check_state(state, cfg, points.shape[-1])
+    normals = None
     if predicted is not None:
-        predicted = _check_predicted(predicted, cfg, points.shape[-1])
-    return _step_jit(state, points, mask, key, predicted, cfg=cfg)
+        predicted, normals = _check_prediction(predicted, cfg, points.shape[-1])
+    return _step_jit(state, points, mask, key, predicted, normals, cfg=cfg)
 
 
 def track(
@@ -438,8 +447,9 @@ def track(
     frame is a ``step``. Returns states and infos whose fields gain a leading T.
 
     ``predicted`` (beyond the thesis; ``None`` is the thesis' tracking): a host-side callback
-    ``predicted(t, state) -> [M, D] | None`` called before each continual frame t with the graph
-    after frame t - 1 (``init`` itself for t = 0 when ``init`` is given); its answer is ``step``'s
+    ``predicted(t, state) -> [M, D] | Prediction | None`` called before each continual frame t
+    with the graph after frame t - 1 (``init`` itself for t = 0 when ``init`` is given); its
+    answer (``[M, D]`` or a :class:`~deformjax.gng.guided.Prediction`) is ``step``'s
     ``predicted``. The frames then run as a Python loop over the jitted ``step`` (the function
     the scan runs, compiled on its own) instead of one scan, because a prediction depends on
     where the previous frame left the nodes, and image motion comes from OpenCV on the host: a
@@ -513,10 +523,11 @@ def _track_predicted(frames, masks, cfg, key, init, predicted, edge_filter=None,
         t0 = 1
     for t in range(t0, frames.shape[0]):
         guess = None if predicted is None else predicted(t, state)
+        normals = None
         if guess is not None:
-            guess = _check_predicted(guess, cfg, dim, name=f"predicted(t={t}, state)")
+            guess, normals = _check_prediction(guess, cfg, dim, name=f"predicted(t={t}, state)")
         state, info = _step_jit(
-            state, frames[t], masks[t], jax.random.fold_in(key, t), guess, cfg=cfg
+            state, frames[t], masks[t], jax.random.fold_in(key, t), guess, normals, cfg=cfg
         )
         shown = _filtered(state, t, edge_filter, cfg)
         state = shown if carried else state

@@ -67,6 +67,15 @@ motion it missed is lost for good), and a 3-D prediction keeps none of ADAPTATIO
 Per-frame flow noise on still material does not random-walk the nodes either way on the
 synthetic world (its drift stays flat between the touches); what accumulated were the
 touches' errors.
+
+A third, for the graph each frame returns (:data:`DEFAULT_TRUSTED_CORRECTION`): a 3-D node whose
+own flow was trusted keeps none of ADAPTATION's correction (optionally its part along the
+surface normal; the answer is a :class:`deformjax.gng.Prediction`, applied by
+:mod:`deformjax.gng.guided`): ADAPTATION's pull towards each Voronoi centroid slides trusted
+nodes along the surface as much as it corrects them across it, the slide was most of what
+separated the returned graph from the flow's own track, and the depth lift has already put a
+trusted node on the new frame's surface. Nodes the flow did not measure (covered) are
+corrected as the thesis corrects them.
 """
 
 from __future__ import annotations
@@ -395,6 +404,21 @@ none of ADAPTATION kept follows the material better on every object; on the real
 recordings (2-D) it closes the loops and cycles better on every recording but leaves more nodes
 off the object at the deepest press, so 2-D graphs keep the chained flow and all of
 ADAPTATION unless asked."""
+
+TRUSTED_CORRECTIONS = ("normal", "none", "full")
+"""What ADAPTATION may change of a node whose own flow was trusted (:class:`FlowPredictor`):
+``"normal"``, the component of its correction along the surface normal only (the normals are
+handed to ``gng.track`` in a :class:`deformjax.gng.Prediction`); ``"none"``, nothing (the node
+stays where the flow put it; zero normals); ``"full"``, all of it (the thesis' update)."""
+
+DEFAULT_TRUSTED_CORRECTION = {2: "full", 3: "none"}
+""":class:`FlowPredictor`'s ``trusted_correction`` by the graph's dimension D, where none is
+given (``docs/flow_tracking.md``): on the synthetic RGB-D world a trusted node kept where the
+flow put it follows the material better than with the normal part of the correction, and that
+better than with all of it, on every object; the graph's fit to the cloud (QE) barely differs
+between the first two, since the depth lift already puts a trusted node on the new frame's
+surface. A side-view silhouette graph fills an area, whose inner nodes have no surface normal,
+so 2-D graphs keep all of ADAPTATION."""
 
 LIFTS = ("surface", "pixel")
 """How :func:`carry_points` reads the surface's depth at a pixel: ``"surface"`` (default) fits a
@@ -784,6 +808,18 @@ class FlowPredictor:
         fraction of the active nodes passed the checks against the current one.
       keyframe_max_px: a node whose image motion since the keyframe exceeds this (px) takes the
         chained flow (:data:`KEYFRAME_MAX_PX`).
+      trusted_correction: what the frame's ADAPTATION may change, in the graph ``track``
+        returns, of a node whose own flow was trusted (:data:`TRUSTED_CORRECTIONS`; default by
+        dimension, :data:`DEFAULT_TRUSTED_CORRECTION`). For 3-D graphs the call then returns a
+        :class:`deformjax.gng.Prediction` ``(positions, normals)``, with NaN normals for the
+        nodes that moved with their neighbours (their correction is kept whole: the thesis'
+        update). ``"none"`` (3-D default): zero normals, the trusted node stays where the flow
+        and the depth lift put it, on the new frame's surface. ``"normal"``: the component of
+        its correction along the normal of the surface plane at its predicted pixel on the new
+        frame (:func:`surface_normals`), so ADAPTATION corrects its shape but not its slide.
+        ADAPTATION's slide of a trusted node along the surface (towards its Voronoi centroid)
+        is not the material's motion. ``"full"``: an ``[M, D]`` array (2-D graphs always:
+        their inner nodes have no surface normal).
 
     ``reliable_fraction`` maps each predicted frame t to the fraction of active nodes whose own
     flow was trusted (chained or from the keyframe; the rest moved with their neighbours);
@@ -819,6 +855,7 @@ class FlowPredictor:
         keyframes: bool | None = None,
         keyframe_min_reliable: float = KEYFRAME_MIN_RELIABLE,
         keyframe_max_px: float = KEYFRAME_MAX_PX,
+        trusted_correction: str | None = None,
     ):
         if method not in FLOW_METHODS:
             raise ValueError(f"flow method must be one of {FLOW_METHODS}, got {method!r}")
@@ -871,6 +908,12 @@ class FlowPredictor:
         if not keyframe_max_px > 0:
             raise ValueError(f"FlowPredictor keyframe_max_px must be > 0, got {keyframe_max_px!r}")
         self.keyframe_max_px = float(keyframe_max_px)
+        if trusted_correction is not None and trusted_correction not in TRUSTED_CORRECTIONS:
+            raise ValueError(
+                f"FlowPredictor trusted_correction must be one of {TRUSTED_CORRECTIONS}, "
+                f"got {trusted_correction!r}"
+            )
+        self.trusted_correction = trusted_correction
         self.reliable_fraction: dict[int, float] = {}
         self.reliable_nodes: dict[int, np.ndarray] = {}
         self.keyframe_fraction: dict[int, float] = {}
@@ -966,6 +1009,15 @@ class FlowPredictor:
         self.reliable_fraction[t] = float(reliable.sum() / max(node_mask.sum(), 1))
         self.reliable_nodes[t] = np.asarray(reliable, bool)
         self._last = (t, np.where(node_mask[:, None], predicted, np.nan))
+        correction = self.trusted_correction or DEFAULT_TRUSTED_CORRECTION[dim]
+        if dim == 3 and correction != "full":
+            from deformjax.gng import Prediction
+
+            trusted = node_mask & reliable
+            if correction == "none":  # a zero normal: none of the correction
+                zero = np.zeros_like(predicted)
+                return Prediction(predicted, np.where(trusted[:, None], zero, np.nan))
+            return Prediction(predicted, self._trusted_normals(t, predicted, trusted))
         return predicted
 
     def _own_motion(self, t0, t1, positions, node_mask, forward, backward):
@@ -980,6 +1032,20 @@ class FlowPredictor:
             self.intrinsics, self.depth_scale, next_mask, first_mask, self.lift,
             self.grazing_cos,
         )  # fmt: skip
+
+    def _trusted_normals(self, t, predicted, trusted):
+        """``[M, 3]`` unit normals of the object surface at the predicted pixels of the
+        ``trusted`` nodes on frame t (the plane of :func:`surface_depth` on frame t's depth and
+        mask); NaN for the other nodes and where the surface has no plane."""
+        normals = np.full(predicted.shape, np.nan)
+        if not trusted.any():
+            return normals
+        mask = self.masks(t)
+        mask = None if mask is None else np.asarray(mask, bool)
+        uv = project(np.asarray(predicted, np.float64)[trusted], self.intrinsics)
+        plane = surface_depth(uv, self.depths(t), self.depth_scale, mask, slope=True)
+        normals[trusted] = surface_normals(uv, plane, self.intrinsics)
+        return normals
 
     def _keyframe_motion(self, t, positions, node_mask):
         """Motion measured against the keyframe k -> ``(carried [M, D] or None, anchored [M])``:

@@ -110,7 +110,8 @@ def track(
             )
         # warm-up: compile fit and step on this trajectory's shapes (results discarded)
         st, _ = gng.fit(frames[0], masks[0], cfg, keys[0])
-        warm = st.positions if flow else None
+        # the flow's 3-D answers carry normals (FlowPredictor's default): compile that step
+        warm = gng.Prediction(st.positions, st.positions) if flow else None
         jax.block_until_ready(
             gng.step(st, frames[min(1, T - 1)], masks[min(1, T - 1)], cfg, keys[0], warm)
         )
