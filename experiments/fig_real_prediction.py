@@ -4,9 +4,12 @@ contour error against frame beside "nothing moves" and the flow floor (JSON on s
 Runs the real preset (``deformjax.pipeline.real.reproduce_real``; its stages are cached under
 ``RUN/stages``, so after ``deformjax reproduce --preset real`` this only scores and draws) and
 writes ``RUN/figures/outlines.png`` (first, deepest and last tracked frame of the held-out press:
-the label polygon in yellow, the tracked graph's outline in blue, the predicted one in red) and
-``RUN/figures/contour_error.png`` (contour distance and silhouette IoU against frame, with
-"nothing moves" and the flow-carried labels beside them). Prints the held-out press's summary.
+the label polygon in yellow, the tracked graph's outline in blue, the predicted one in red, and
+dashed in the same colours the shape the silhouette IoU is judged on: frame 0's object mask
+carried by that graph's motion, :func:`deformjax.evaluation.real.carried_silhouette_scores`) and
+``RUN/figures/contour_error.png`` (the graph outline's contour distance and the carried shape's
+IoU against frame, with "nothing moves", frame 0's mask held still, and the flow-carried labels
+beside them). Prints the held-out press's summary.
 
 ``--outline-sweep`` prints instead, for every labelled recording, the contour distance (px) on
 frame 0 between the tracked graph's outline and the labels for discs of 1.0, 1.5 and 2.0 x QE_max

@@ -19,9 +19,13 @@ Folds (``--folds``):
 
 Each seed trains one model (the preset's ``ensemble`` field is not used here: the spread over
 seeds is what is measured). For each (variant, fold, test press) the JSON gives the contour
-distance (full-resolution px, mean over frames 1..T-1 and at the deepest press) and the
-silhouette IoU at the deepest press, per seed and as mean / standard deviation over the seeds,
-with "nothing moves" (frame 0's graph held still) beside them and the ratio of the means.
+distance (full-resolution px, mean over frames 1..T-1 and at the deepest press), the graph
+silhouette's IoU at the deepest press and, where frame 0's mask is known, the carried shape's
+IoU and outline distance (:func:`deformjax.pipeline.real.graph_series`), per seed and as mean /
+standard deviation over the seeds, and for the mean of the seeds' rollouts (what the preset
+predicts), with "nothing moves" (frame 0's graph held still) beside them and the ratios.
+Variants that differ only in the constraints applied to a rollout's output (``CONSTRAINTS``:
+table, rest without contact) share their trained models within one run.
 ``--contact-check`` prints instead, per recording, whether the contact radius reaches the nodes
 the finger pushes (:func:`contact_check`).
 
@@ -70,19 +74,23 @@ def parse_variant(text: str) -> tuple[str, dict]:
     return name, out
 
 
-def load_all_tracks(folder, run: str, tracks_dir: str | None) -> tuple[dict, dict]:
-    """``({name: recording}, {name: Tracks})`` of every tracked recording."""
+def load_all_tracks(folder, run: str, tracks_dir: str | None) -> tuple[dict, dict, dict]:
+    """``({name: recording}, {name: Tracks}, {name: frame 0's object mask})`` of every tracked
+    recording (a mask only where there is one: ``<recording>_mask0.npy`` beside ``--tracks``
+    files)."""
     from deformjax.pipeline.stages import Runner
     from deformjax.tracks import load_tracks
 
     recs = {r.name: r for r in P.find_recordings(folder)}
-    tracks = {}
+    tracks, masks = {}, {}
     if tracks_dir is not None:
         for name in recs:
             path = Path(tracks_dir) / f"{name}.npz"
             if path.is_file():
                 tracks[name] = load_tracks(path)
-        return recs, tracks
+            if (Path(tracks_dir) / f"{name}_mask0.npy").is_file():
+                masks[name] = np.load(Path(tracks_dir) / f"{name}_mask0.npy")
+        return recs, tracks, masks
     preset, runner = P.RealPreset(), Runner(f"{run}/stages")
     for name, rec in recs.items():
         try:
@@ -90,22 +98,40 @@ def load_all_tracks(folder, run: str, tracks_dir: str | None) -> tuple[dict, dic
         except ValueError:
             continue
         frames = P._frames_stage(runner, rec, preset)
-        tracks[name] = load_tracks(
-            P._track_stage(runner, rec, preset, frames, False).file("track.npz")
-        )
-    return recs, tracks
+        unit = P._track_stage(runner, rec, preset, frames, False)
+        tracks[name] = load_tracks(unit.file("track.npz"))
+        masks[name] = np.load(P._mask0_stage(runner, rec, unit).file("mask0.npy"))
+    return recs, tracks, masks
 
 
-def predict_once(preset: P.RealPreset, tracks: dict, train: list[str], test: str) -> np.ndarray:
-    """One model trained as the preset trains it, rolled out on ``test``: ``[T, M, 2]``."""
+CONSTRAINTS = ("rest_without_contact", "table")
+"""RealPreset fields applied to a rollout's output (:func:`deformjax.pipeline.real.constrained`):
+variants that differ only in these share their trained models."""
+_ROLLOUTS: dict = {}
+
+
+def predict_once(
+    preset: P.RealPreset, tracks: dict, train: list[str], test: str
+) -> tuple[np.ndarray, float]:
+    """One model trained as the preset trains it and rolled out on ``test``: its positions
+    ``[T, M, 2]`` and the model's contact radius (the preset's constraints not yet applied:
+    :func:`deformjax.pipeline.real.constrained`). A model is trained once per process for the
+    fields that change training (``CONSTRAINTS`` do not)."""
     from deformjax import dynamics
 
     ds = P.prediction_dataset(preset, [(n, tracks[n]) for n in train], (test, tracks[test]))
-    train_cfg = dynamics.TrainConfig(
-        epochs=preset.epochs, seed=preset.seed, velocity_noise_mps=preset.velocity_noise
+    model_cfg = P.model_config(preset, ds.layout)
+    key = json.dumps(
+        [{k: v for k, v in preset.to_dict().items() if k not in CONSTRAINTS}, train, test],
+        sort_keys=True,
     )
-    with tempfile.TemporaryDirectory() as out:
-        return P.train_and_roll_out(ds, P.model_config(preset, ds.layout), train_cfg, out)
+    if key not in _ROLLOUTS:
+        train_cfg = dynamics.TrainConfig(
+            epochs=preset.epochs, seed=preset.seed, velocity_noise_mps=preset.velocity_noise
+        )
+        with tempfile.TemporaryDirectory() as out:
+            _ROLLOUTS[key] = P.train_and_roll_out(ds, model_cfg, train_cfg, out)
+    return _ROLLOUTS[key], ds.graph_cfg.contact_radius * model_cfg.contact_radius_factor
 
 
 def nothing_moves(lf: P.LabelFrames) -> dict:
@@ -115,11 +141,17 @@ def nothing_moves(lf: P.LabelFrames) -> dict:
 
     pos, mask = frozen_graph(lf.positions, lf.node_mask)
     adj = np.repeat(lf.adjacency[:1], len(lf.ids), axis=0)
-    series = E.graph_scores(pos, mask, adj, lf.polygons, lf.masks, lf.shape, lf.radius)
-    return E.summarise(series, P.deepest_index(lf))
+    return E.summarise(P.graph_series(lf, pos, mask, adj), P.deepest_index(lf))
 
 
-KEYS = ("contour_px_mean", "contour_px_deepest", "iou_deepest")
+KEYS = (
+    "contour_px_mean",
+    "contour_px_deepest",
+    "iou_deepest",
+    "shape_contour_px_mean",
+    "shape_iou_mean",
+    "shape_iou_deepest",
+)
 
 
 def contact_check(recs: dict, tracks: dict) -> dict:
@@ -171,7 +203,7 @@ def main(argv=None) -> int:
     p.add_argument("--contact-check", action="store_true", help="see contact_check; no training")
     args = p.parse_args(argv)
     folder = args.folder or P.default_folder()
-    recs, tracks = load_all_tracks(folder, args.run, args.tracks)
+    recs, tracks, masks = load_all_tracks(folder, args.run, args.tracks)
     if args.contact_check:
         print(
             json.dumps(
@@ -186,17 +218,24 @@ def main(argv=None) -> int:
         folds.append(("heldout", train, held.name))
     if "lopo" in args.folds and len(train) > 1:
         folds += [("lopo", [n for n in train if n != t], t) for t in train]
-    label_frames = {t: P.label_frames(recs[t], P.RealPreset(), tracks[t]) for _, _, t in folds}
+    label_frames = {
+        t: P.label_frames(recs[t], P.RealPreset(), tracks[t], masks.get(t)) for _, _, t in folds
+    }
     results = []
     for name, fields in map(parse_variant, args.variant or ["preset:"]):
         for fold, fold_train, test in folds:
             lf = label_frames[test]
-            per_seed = []
+            per_seed, raw = [], []
             for seed in args.seeds:
                 preset = P.RealPreset(**{**fields, "seed": seed})
-                pred = predict_once(preset, tracks, fold_train, test)
+                pred, radius = predict_once(preset, tracks, fold_train, test)
+                raw.append(pred)
+                pred = P.constrained(preset, pred, tracks[test], radius)
                 s = E.summarise(P.prediction_scores(lf, preset, pred), P.deepest_index(lf))
-                per_seed.append({k: s[k] for k in KEYS})
+                per_seed.append({k: s.get(k) for k in KEYS})
+            # the preset's prediction: the constrained mean of the seeds' rollouts
+            mean = P.constrained(preset, np.mean(raw, axis=0), tracks[test], radius)
+            s = E.summarise(P.prediction_scores(lf, preset, mean), P.deepest_index(lf))
             nm = nothing_moves(lf)
             row = {
                 "variant": name,
@@ -206,15 +245,17 @@ def main(argv=None) -> int:
                 "test": test,
                 "seeds": args.seeds,
                 "per_seed": per_seed,
-                "nothing_moves": {k: nm[k] for k in KEYS},
+                "mean_of_rollouts": {k: s.get(k) for k in KEYS},
+                "nothing_moves": {k: nm.get(k) for k in KEYS},
             }
             for k in KEYS:
-                v = np.array([r[k] for r in per_seed], np.float64)
+                v = np.array([np.nan if r[k] is None else r[k] for r in per_seed], np.float64)
                 row[f"{k}_mean"] = float(np.nanmean(v)) if np.isfinite(v).any() else None
                 row[f"{k}_std"] = float(np.nanstd(v)) if np.isfinite(v).any() else None
             row["contour_mean_x_nothing_moves"] = (
                 row["contour_px_mean_mean"] / nm["contour_px_mean"]
             )
+            row["mean_of_rollouts_x_nothing_moves"] = s["contour_px_mean"] / nm["contour_px_mean"]
             results.append(row)
             print(json.dumps(row), flush=True)
     print(json.dumps({"experiment": "real_prediction_study", "results": results}, indent=1))

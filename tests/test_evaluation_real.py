@@ -225,6 +225,82 @@ def test_polygon_pixels_match_the_readers_polygon_mask():
     assert not R.polygon_pixels(off, shape).any()
 
 
+def test_contours_pixels_of_several_parts_match_point_in_polygon():
+    """Two separate star-shaped polygons of a few hundred vertices each (vertices off the pixel
+    grid): the union of matplotlib's point-in-polygon sets, minus a disc; a self-crossing
+    outline loses the piece it covers twice (the even-odd rule)."""
+    rng = np.random.default_rng(6)
+    polys = []
+    for cx, cy in ((60.3, 70.1), (170.2, 110.6)):
+        t = np.sort(rng.uniform(0, 2 * np.pi, 300))
+        r = 35 + 8 * np.sin(5 * t) + rng.uniform(-2, 2, 300)
+        polys.append(np.stack([cx + r * np.cos(t), cy + 0.8 * r * np.sin(t)], 1))
+    shape = (190, 230)
+    disc = (75.4, 55.2, 12.3)
+    want = polygon_mask(polys[0], shape, exclude_disc=disc) | polygon_mask(
+        polys[1], shape, exclude_disc=disc
+    )
+    np.testing.assert_array_equal(R.contours_pixels(polys, shape, disc), want)
+    a = np.array([[10.2, 10.1], [50.3, 10.2], [50.1, 40.4], [10.3, 40.3]])
+    twice = np.concatenate([a, a + [20.05, 0.07]])  # one outline around both squares in turn
+    got = R.contours_pixels([a, a + [20.05, 0.07]], shape)
+    both = polygon_mask(a, shape) & polygon_mask(a + [20.05, 0.07], shape)
+    assert got.sum() > 0 and not (got & both).any()
+    assert R.contours_pixels(twice, shape).sum() > 0
+    with pytest.raises(ValueError, match="P >= 3"):
+        R.contours_pixels([a, a[:2]], shape)
+
+
+def test_carried_silhouette_of_a_translated_mask_is_exact():
+    """Nodes translated by d_t carry frame 0's mask outline by d_t: it fills the translated
+    rectangle's pixel centres exactly (the translations' fractional parts keep every centre off
+    the edges), so against labels that translate with it the IoU is 1 and the contour distance
+    0; held still, its IoU is that of the two pixel sets (counted by NumPy)."""
+    shape = (120, 160)
+    mask0 = np.zeros(shape, bool)
+    mask0[30:70, 20:100] = True  # boundary pixel centres x 20..99, y 30..69
+    outline0 = R.mask_edge_outline(mask0)  # 0.25 px outside them: x 19.75..99.25
+    np.testing.assert_array_equal(R.contours_pixels(outline0, shape), mask0)
+    gx, gy = np.meshgrid(np.linspace(25, 95, 8), np.linspace(35, 65, 4))
+    grid = np.stack([gx.ravel(), gy.ravel()], 1)
+    d = np.array([[3.3, 1.7]]) * np.arange(5)[:, None]  # fractional parts 0.1 .. 0.9
+    pos = grid[None] + d[:, None]
+    nm = np.ones(pos.shape[:2], bool)
+    rect = np.array([[19.75, 29.75], [99.25, 29.75], [99.25, 69.25], [19.75, 69.25]])
+    polys = [rect + dt for dt in d]
+    yy, xx = np.mgrid[: shape[0], : shape[1]]
+    sets = [
+        (xx > 19.75 + dx) & (xx < 99.25 + dx) & (yy > 29.75 + dy) & (yy < 69.25 + dy)
+        for dx, dy in d
+    ]
+    np.testing.assert_array_equal(sets[0], mask0)
+    s = R.carried_silhouette_scores(pos, nm, outline0, polys, sets, shape)
+    np.testing.assert_array_equal(s["iou"], 1.0)
+    np.testing.assert_allclose(s["contour_px"], 0.0, atol=1e-9)
+    held = R.carried_silhouette_scores(np.repeat(pos[:1], 5, 0), nm, outline0, polys, sets, shape)
+    want = [(mask0 & m).sum() / (mask0 | m).sum() for m in sets]
+    np.testing.assert_allclose(held["iou"], want, rtol=1e-12)
+    assert (np.diff(held["contour_px"]) > 0).all()
+    discs = [(60.0, 30.0 + dy, 10.0) for _, dy in d]  # the fingertip: its pixels left out
+
+    def pusher(t):
+        return R.pusher_pixels(shape, discs[t], rod_width_px=5.0)
+
+    cut = R.carried_silhouette_scores(pos, nm, outline0, polys, sets, shape, pusher)
+    want = [(m & ~pusher(t)).sum() / m.sum() for t, m in enumerate(sets)]
+    np.testing.assert_allclose(cut["iou"], want, rtol=1e-12)
+    ball = R.pusher_pixels(shape, discs[0])
+    yy, xx = np.mgrid[: shape[0], : shape[1]]
+    np.testing.assert_array_equal(ball, (xx - 60) ** 2 + (yy - 30) ** 2 <= 100)
+    rod = (np.abs(xx - 60) <= 2.5) & (yy <= 30)  # 5 px wide, above the ball's centre
+    np.testing.assert_array_equal(pusher(0), ball | rod)
+    assert (pusher(0) & ~ball)[:20, 58:63].all()
+    masks = [None] * 5
+    assert np.isnan(
+        R.carried_silhouette_scores(pos, nm, outline0, polys, masks, shape)["iou"]
+    ).all()
+
+
 def test_deepest_frame():
     xy = np.array([[700, 100], [700, 130], [700, 180], [700, 150]], float)
     assert R.deepest_frame(xy) == 2

@@ -100,6 +100,19 @@ def test_track_video_writes_the_pusher_found_by_colour_and_read_from_file(crop, 
 
 
 @needs_real
+@pytest.mark.slow
+def test_first_frame_mask_is_the_mask_the_track_started_from(crop, tmp_path):
+    """The carried silhouette starts from the segmentation of the track's first frame: rebuilt
+    from the same command line, it has exactly the pixel count the track file records."""
+    root, _, roi, _ = crop
+    argv = ["track-video", str(root / "frames"), "--roi", ",".join(str(v) for v in roi)]
+    mask = P.first_frame_mask([*argv, "--out", str(tmp_path / "t.npz"), "--motion", "none"])
+    assert mask.shape == (CROP[3] - CROP[1], CROP[2] - CROP[0])
+    assert _track(root, roi, tmp_path / "t.npz", "--frames", "1") == 0
+    assert int(mask.sum()) == int(load_tracks(tmp_path / "t.npz").extra["mask_pixels"][0])
+
+
+@needs_real
 def test_pusher_file_errors_are_clear(crop, tmp_path, capsys):
     root, _, roi, _ = crop
     rc = _track(root, roi, tmp_path / "a.npz", "--pusher-file", str(tmp_path / "missing.txt"))
@@ -327,13 +340,22 @@ def _translated_press(tmp_path, T=8, shift_px=2.0):
 
 def test_scores_of_a_translated_press(tmp_path):
     """A graph that moves with the block carries the labels exactly (per point 0 px, through the
-    half-resolution scaling), keeps its contour distance, and a prediction equal to it scores the
-    same; "nothing moves" is off by the translation itself; the report and figures are written."""
+    half-resolution scaling), keeps its contour distance and its carried silhouette's IoU, and a
+    prediction equal to it scores the same; "nothing moves" is off by the translation itself;
+    the report and figures are written."""
     rec, tracks, ids = _translated_press(tmp_path)
     preset = P.RealPreset()
     flow = rec.labels_px.copy()  # a perfect flow floor
-    s = P.score_recording(rec, preset, tracks, flow, predicted=tracks.positions)
+    mask0 = np.zeros((90, 100), bool)  # frame 0's segmentation at half resolution: the block
+    mask0[30:60, 20:80] = True
+    s = P.score_recording(rec, preset, tracks, flow, predicted=tracks.positions, mask0=mask0)
     series = s["series"]
+    # the block and the pusher move 4 px down per tracked frame, the carried mask with them
+    shape_iou = np.array(series["tracked"]["shape_iou"])
+    np.testing.assert_allclose(shape_iou, shape_iou[0], rtol=1e-12)
+    assert 0.95 < shape_iou[0] < 1.0  # the half-resolution mask's pixel rim against the polygon
+    held_iou = np.array(series["nothing_moves"]["shape_iou"])
+    assert held_iou[0] == shape_iou[0] and (np.diff(held_iou) < 0).all()
     np.testing.assert_allclose(series["tracked"]["per_point_px"], 0.0, atol=1e-9)
     np.testing.assert_allclose(series["nothing_moves"]["per_point_px"], 2.0 * ids, atol=1e-9)
     np.testing.assert_allclose(series["flow_floor"]["contour_px"], 0.0, atol=1e-9)
@@ -356,14 +378,15 @@ def test_scores_of_a_translated_press(tmp_path):
         "wall_seconds": 12.0,
     }
     metrics["figures"] = P.write_figures(
-        tmp_path / "fig", rec, preset, tracks, s, predicted=tracks.positions
+        tmp_path / "fig", rec, preset, tracks, s, predicted=tracks.positions, mask0=mask0
     )
     assert all(Path(f).stat().st_size > 1000 for f in metrics["figures"])
     P.write_report(tmp_path / "report.md", metrics)
     text = (tmp_path / "report.md").read_text()
     assert (
-        "IoU >= 0.9 at the deepest press" in text
+        "IoU >= 0.9 at the deepest press (carried shape)" in text
         and "whole preset <= 10 min: 12 s: met (0 of 0 stages" in text
+        and "silhouette IoU, carried shape" in text
     )
     assert P._strict_json({"a": [float("nan"), 1.0]}) == {"a": [None, 1.0]}
     # the block moved 2 px x 6 video frames between the first and the last tracked frame
@@ -379,12 +402,12 @@ def test_training_parts_cut_presses_to_one_shape_and_mirror_them(tmp_path):
     _, tracks, _ = _translated_press(tmp_path, T=24)  # 12 tracked frames
     short = P.frames_of(tracks, 0, 10)
     named = [("a", tracks), ("b", short)]
-    parts, names, split = P.training_parts(P.RealPreset(mirror=False), named)
+    parts, names, split = P.training_parts(P.RealPreset(mirror=False, train_whole=False), named)
     n = int(round(10 * (1 - P.VAL_FRACTION)))
     assert [parts[i].num_frames for i in split["train"]] == [n, n]
     assert [parts[i].num_frames for i in split["val"]] == [10 - n, 10 - n]
     np.testing.assert_array_equal(parts[split["val"][0]].positions, tracks.positions[n:10])
-    parts, names, split = P.training_parts(P.RealPreset(mirror=True), named)
+    parts, names, split = P.training_parts(P.RealPreset(mirror=True, train_whole=False), named)
     assert len(split["train"]) == 4 and len(split["val"]) == 2
     mirrored = parts[split["train"][1]]
     assert names[split["train"][1]] == f"a[:{n}] mirrored"
@@ -393,6 +416,53 @@ def test_training_parts_cut_presses_to_one_shape_and_mirror_them(tmp_path):
     )
     with pytest.raises(ValueError, match="at least 2"):
         P.training_parts(P.RealPreset(), [("c", P.frames_of(tracks, 0, 3))])
+
+
+def test_training_on_whole_presses_keeps_the_validation_quarter(tmp_path):
+    _, tracks, _ = _translated_press(tmp_path, T=24)  # 12 tracked frames
+    parts, names, split = P.training_parts(
+        P.RealPreset(mirror=True, train_whole=True), [("a", tracks)]
+    )
+    n = int(round(12 * (1 - P.VAL_FRACTION)))
+    assert [parts[i].num_frames for i in split["train"]] == [12, 12]
+    np.testing.assert_array_equal(parts[split["train"][0]].positions, tracks.positions)
+    assert names[split["val"][0]] == f"a[{n}:12]" and parts[split["val"][0]].num_frames == 12 - n
+
+
+def test_rest_without_contact_moves_nodes_only_while_the_pusher_touches():
+    """Two nodes, a rollout stepping +1 px in x per frame; the pusher touches node 0 on frames
+    2-3 only (within the radius of the constrained positions), so only steps 2->3 and 3->4 are
+    taken; an unobserved pusher touches nothing."""
+    T = 7
+    pos = np.zeros((T, 2, 2))
+    pos[:, :, 0] = np.arange(T)[:, None] + np.array([0.0, 50.0])
+    far, near = np.array([0.0, 100.0]), np.array([0.0, 3.0])
+    pusher = np.stack([near if t in (2, 3) else far for t in range(T)])
+    out = P.rest_without_contact(pos, pusher, np.ones(T, bool), radius=5.0)
+    np.testing.assert_array_equal(out[:, 0, 0], [0, 0, 0, 1, 2, 2, 2])
+    np.testing.assert_array_equal(out[:, 1, 0], 50 + out[:, 0, 0])
+    np.testing.assert_array_equal(out[:, :, 1], 0.0)
+    unseen = P.rest_without_contact(pos, pusher, np.zeros(T, bool), radius=5.0)
+    np.testing.assert_array_equal(unseen, np.repeat(pos[:1], T, axis=0))
+    with pytest.raises(ValueError, match="pusher must be"):
+        P.rest_without_contact(pos, pusher[:3], np.ones(3, bool), 5.0)
+
+
+def test_above_table_and_the_presets_constraints(tmp_path):
+    _, tracks, _ = _translated_press(tmp_path)  # the block moves down: through its table
+    table = float(tracks.positions[0, :, 1].max())
+    out = P.above_table(tracks.positions, table)
+    assert out[..., 1].max() == table
+    np.testing.assert_array_equal(out[..., 0], tracks.positions[..., 0])
+    moved = tracks.positions[..., 1] <= table
+    np.testing.assert_array_equal(out[..., 1][moved], tracks.positions[..., 1][moved])
+    same = P.constrained(P.RealPreset(table=False), tracks.positions, tracks, 20.0)
+    np.testing.assert_array_equal(same, tracks.positions)
+    both = P.constrained(
+        P.RealPreset(table=True, rest_without_contact=True), tracks.positions, tracks, 20.0
+    )
+    # the pusher (y 10 + 2 t at half resolution) never comes within 20 px of the block (y 34+)
+    np.testing.assert_array_equal(both, np.repeat(tracks.positions[:1], len(both), axis=0))
 
 
 def test_prediction_dataset_holds_the_test_press_and_the_history(tmp_path):

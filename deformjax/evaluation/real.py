@@ -20,6 +20,11 @@ contour), so a prediction is scored against those:
   frame 0 (inverse-distance weights over the ``k`` nearest frame-0 nodes): the label points
   carried by the graph's motion, compared with the labels at frame t in px per point
   (:func:`per_point_error`).
+* :func:`carried_silhouette_scores` -- the shape a graph's motion predicts: the outline of frame
+  0's observed object mask, carried by the nodes' displacements (:func:`carry_contours`) and
+  filled again (:func:`contours_pixels`). The graph's own silhouette is only as fine as its node
+  spacing (the tracked graph's IoU stays below the segmentation's); this shape keeps the
+  observed rim and is what the silhouette IoU of a prediction is judged on.
 * :func:`flow_carried_points` -- the flow floor: the frame-0 points carried frame to frame by
   Farneback optical flow (:func:`~deformjax.perception.flow.optical_flow`, sampled bilinearly at
   each point). That is tracking with every frame seen, not prediction: a prediction learned from
@@ -37,6 +42,7 @@ here both the tracked and the predicted graph are scored against the labels.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 
 import cv2
@@ -128,8 +134,9 @@ def distance_to_contour(points, contours, piece_px: float = 2.0, k: int = 8) -> 
     unsure = np.flatnonzero(dm[:, -1] < out + half) if k < len(a) else np.zeros(0, int)
     if unsure.size:  # every piece that could be closer has its midpoint within out + half
         near = tree.query_ball_point(pts[unsure], r=out[unsure] + half)
-        owner = np.repeat(unsure, [len(n) for n in near])
-        cand = np.concatenate([np.asarray(n, int) for n in near])
+        counts = np.fromiter(map(len, near), np.int64, len(near))
+        owner = np.repeat(unsure, counts)
+        cand = np.fromiter(itertools.chain.from_iterable(near), np.int64, int(counts.sum()))
         d = _segment_distance(pts[owner], a[cand], b[cand])
         np.minimum.at(out, owner, d)
     return out
@@ -154,6 +161,29 @@ def mask_outline(mask) -> list[np.ndarray]:
     contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     out = [c.reshape(-1, 2).astype(np.float64) for c in contours]
     return [c if len(c) >= 2 else np.repeat(c, 2, axis=0) for c in out]
+
+
+def mask_edge_outline(mask, shape=None, upsample: int = 2) -> list[np.ndarray]:
+    """The outer outline of ``mask [h,w]`` along its pixels' edges rather than through its
+    boundary pixels' centres, in the pixel coordinates of an image of ``shape`` (default the
+    mask's own; another shape resizes it, pixel centres aligned as ``cv2.resize`` aligns them).
+
+    The mask is resized bilinearly to ``upsample`` x ``shape`` and thresholded at one half (an
+    edge between an object pixel and a background one falls halfway between their centres), its
+    :func:`mask_outline` taken there and mapped back: the outline runs ``0.5 / upsample`` px
+    outside the boundary pixels' centres, so filling it (:func:`contours_pixels`) gives back the
+    mask's pixels. An outline through the centres themselves cuts the boundary pixels in half
+    and loses a pixel row on two sides when filled.
+    """
+    m = np.asarray(mask)
+    if m.ndim != 2:
+        raise ValueError(f"mask must be [H,W], got shape {m.shape}")
+    H, W = m.shape if shape is None else (int(shape[0]), int(shape[1]))
+    f = int(upsample)
+    if f < 1:
+        raise ValueError(f"upsample must be at least 1, got {upsample}")
+    up = cv2.resize(m.astype(np.float32), (W * f, H * f), interpolation=cv2.INTER_LINEAR)
+    return [(c + 0.5) / f - 0.5 for c in mask_outline(up >= 0.5)]
 
 
 def graph_outline(positions, node_mask, adjacency, shape, radius_px: float) -> list[np.ndarray]:
@@ -198,6 +228,74 @@ def carry_points(positions, node_mask, points0, k: int = DEFAULT_CARRY_K) -> np.
     return p0[None] + moved
 
 
+def carry_contours(positions, node_mask, contours0, k: int = DEFAULT_CARRY_K) -> list:
+    """The closed ``contours0`` (a sequence of ``[K,2]`` polygons given on frame 0, e.g. the
+    :func:`mask_outline` of frame 0's segmentation mask) carried by the graph's motion
+    (:func:`carry_points` on all their vertices at once): ``[T]`` lists of contours."""
+    cs = _contours(contours0)
+    ends = np.cumsum([0] + [len(c) for c in cs])
+    moved = carry_points(positions, node_mask, np.concatenate(cs), k)
+    return [[m[lo:hi] for lo, hi in zip(ends[:-1], ends[1:], strict=True)] for m in moved]
+
+
+def carried_silhouette_scores(
+    positions,
+    node_mask,
+    outline0,
+    label_polygons,
+    label_masks: Sequence[np.ndarray | None],
+    shape,
+    exclude=None,
+    k: int = DEFAULT_CARRY_K,
+) -> dict[str, np.ndarray]:
+    """Per-frame scores ``[T]`` of the shape a graph's motion predicts from frame 0's
+    observation: ``outline0`` (the outline of frame 0's object mask, :func:`mask_edge_outline`)
+    carried by the graph's node displacements (:func:`carry_contours`) and filled again
+    (:func:`contours_pixels`), minus ``exclude(t)`` (``bool [H,W]`` or ``None``: the pixels the
+    object cannot occupy at frame t, the pusher's ball and rod; the scored label mask has the
+    ball removed).
+
+    ``contour_px``: :func:`contour_distance` between the carried outline and
+    ``label_polygons[t]``; ``iou``: the filled carried outline against ``label_masks[t]`` (NaN
+    where that is ``None``). Give ``outline0`` along the mask's pixel edges
+    (:func:`mask_edge_outline`), so that frame 0's carried shape fills the mask itself.
+
+    The graph's own silhouette
+    (:func:`~deformjax.evaluation.tracking.graph_silhouette`) is the union of triangles, edges
+    and discs around its nodes, so its rim is as coarse as the node spacing; this shape keeps
+    the observed mask's rim and moves it as the graph moves (frame 0's graph held still gives
+    frame 0's mask held still).
+    """
+    T = np.asarray(positions).shape[0]
+    if len(label_polygons) != T or len(label_masks) != T:
+        raise ValueError(
+            f"need one label polygon and one label mask per frame ({T}), got "
+            f"{len(label_polygons)} and {len(label_masks)}"
+        )
+    carried = carry_contours(positions, node_mask, outline0, k)
+    contour, iou = np.full(T, np.nan), np.full(T, np.nan)
+    for t in range(T):
+        contour[t] = contour_distance(carried[t], label_polygons[t])
+        if label_masks[t] is not None:
+            filled = contours_pixels(carried[t], shape)
+            cut = None if exclude is None else exclude(t)
+            iou[t] = _iou(filled if cut is None else filled & ~cut, label_masks[t])
+    return {"contour_px": contour, "iou": iou}
+
+
+def pusher_pixels(shape, disc, rod_width_px: float = 0.0) -> np.ndarray:
+    """``bool [H,W]`` the pusher's pixels: the disc ``(cx, cy, r)`` of its ball and, for
+    ``rod_width_px > 0``, the rod above it (a strip that wide from the ball's centre to the
+    image's top edge: a finger pressing from above, as the segmentation's default cuts it)."""
+    H, W = int(shape[0]), int(shape[1])
+    cx, cy, r = (float(v) for v in disc)
+    ys, xs = np.arange(H, dtype=np.float64)[:, None], np.arange(W, dtype=np.float64)[None, :]
+    out = (xs - cx) ** 2 + (ys - cy) ** 2 <= r * r
+    if rod_width_px > 0:
+        out |= (np.abs(xs - cx) <= rod_width_px / 2) & (ys <= cy)
+    return out
+
+
 def flow_carried_points(frames: Sequence[np.ndarray], points0, margin_px: int = 40) -> np.ndarray:
     """The flow floor: ``points0 [P,2]`` (on ``frames[0]``) carried from frame to frame by
     Farneback optical flow sampled bilinearly at each point, ``[T,P,2]``.
@@ -219,40 +317,68 @@ def flow_carried_points(frames: Sequence[np.ndarray], points0, margin_px: int = 
     return np.stack(out)
 
 
+def contours_pixels(contours, shape, exclude_disc=None) -> np.ndarray:
+    """``bool [H,W]`` the pixels whose centre (integer ``x, y``) lies inside the closed
+    ``contours`` (one ``[P,2]`` polygon or a sequence of them) by the even-odd rule over all
+    their edges together, minus the disc ``exclude_disc = (cx, cy, r)`` (the fingertip).
+
+    Scanlines: on each pixel row every edge with one end at or above the row's centre and the
+    other below it is crossed at some x; a pixel centre is inside where an odd number of
+    crossings lies strictly left of it. Each crossing toggles the pixels right of it, so a
+    cumulative sum of toggles along the row gives the parity: one pass over the crossings and
+    one over the pixels, for polygons of thousands of vertices (a carried outline). Separate
+    parts' outlines fill as their union; where one carried outline crosses itself, the piece
+    covered twice counts as outside (the even-odd rule).
+    """
+    cs = [np.asarray(c, np.float64) for c in _contours_of(contours)]
+    H, W = int(shape[0]), int(shape[1])
+    mask = np.zeros((H, W), bool)
+    a = np.concatenate(cs)
+    b = np.concatenate([np.roll(c, -1, axis=0) for c in cs])
+    y0, y1 = max(0, int(np.ceil(a[:, 1].min()))), min(H - 1, int(np.floor(a[:, 1].max())))
+    x0, x1 = max(0, int(np.ceil(a[:, 0].min()))), min(W - 1, int(np.floor(a[:, 0].max())))
+    if y0 > y1 or x0 > x1:
+        return mask
+    ys = np.arange(y0, y1 + 1, dtype=np.float64)[:, None]
+    crosses = ((a[:, 1] <= ys) & (b[:, 1] > ys)) | ((b[:, 1] <= ys) & (a[:, 1] > ys))  # [R,E]
+    row, edge = np.nonzero(crosses)
+    ya, yb = a[edge, 1], b[edge, 1]
+    x = a[edge, 0] + (ys[row, 0] - ya) * (b[edge, 0] - a[edge, 0]) / (yb - ya)
+    C = x1 - x0 + 1
+    # x < column x0 + j  <=>  j >= floor(x) + 1 - x0: the first column the crossing toggles
+    first = np.clip(np.floor(x).astype(np.int64) + 1 - x0, 0, C)
+    toggles = np.zeros((y1 - y0 + 1, C + 1), np.int64)
+    np.add.at(toggles, (row, first), 1)
+    inside = (np.cumsum(toggles[:, :C], axis=1) % 2) == 1
+    if exclude_disc is not None:
+        cx, cy, r = (float(v) for v in exclude_disc)
+        xs = np.arange(x0, x1 + 1, dtype=np.float64)
+        inside &= (xs[None, :] - cx) ** 2 + (ys - cy) ** 2 > r * r
+    mask[y0 : y1 + 1, x0 : x1 + 1] = inside
+    return mask
+
+
+def _contours_of(contours) -> list[np.ndarray]:
+    """:func:`_contours` for polygons to fill: each needs at least 3 vertices."""
+    cs = _contours(contours)
+    for c in cs:
+        if len(c) < 3:
+            raise ValueError(f"polygon must be [P >= 3, 2] (x, y) points, got shape {c.shape}")
+    return cs
+
+
 def polygon_pixels(poly, shape, exclude_disc=None) -> np.ndarray:
     """``bool [H,W]`` the pixels whose centre (integer ``x, y``) lies inside the closed polygon
     ``poly [P,2]``, minus the disc ``exclude_disc = (cx, cy, r)`` (the fingertip).
 
-    The set :func:`deformjax.io.real.polygon_mask` gives, computed by scanlines: on each pixel row
-    the polygon's edges are crossed at sorted x, and a pixel centre is inside where an odd number
-    of crossings lies left of it (the even-odd rule; the same set for a simple polygon, which is
-    all the label masks are scored on). One pass per pixel row instead of a point-in-polygon
-    test per pixel centre of the bounding box, which matters when every frame of every series is
-    scored.
+    The set :func:`deformjax.io.real.polygon_mask` gives (the even-odd rule of
+    :func:`contours_pixels`; the same set for a simple polygon, which is all the label masks are
+    scored on), computed by scanlines, which matters when every frame of every series is scored.
     """
     poly = np.asarray(poly, np.float64)
-    H, W = int(shape[0]), int(shape[1])
     if poly.ndim != 2 or poly.shape[1] != 2 or len(poly) < 3:
         raise ValueError(f"polygon must be [P >= 3, 2] (x, y) points, got shape {poly.shape}")
-    mask = np.zeros((H, W), bool)
-    y0, y1 = max(0, int(np.ceil(poly[:, 1].min()))), min(H - 1, int(np.floor(poly[:, 1].max())))
-    x0, x1 = max(0, int(np.ceil(poly[:, 0].min()))), min(W - 1, int(np.floor(poly[:, 0].max())))
-    if y0 > y1 or x0 > x1:
-        return mask
-    a, b = poly, np.roll(poly, -1, axis=0)
-    ys = np.arange(y0, y1 + 1, dtype=np.float64)[:, None]
-    crosses = ((a[:, 1] <= ys) & (b[:, 1] > ys)) | ((b[:, 1] <= ys) & (a[:, 1] > ys))  # [R,E]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x = a[:, 0] + (ys - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
-    x = np.where(crosses, x, np.inf)
-    xs = np.arange(x0, x1 + 1, dtype=np.float64)
-    left = (x[:, :, None] < xs[None, None, :]).sum(axis=1)  # [R, columns]
-    inside = (left % 2) == 1
-    if exclude_disc is not None:
-        cx, cy, r = (float(v) for v in exclude_disc)
-        inside &= (xs[None, :] - cx) ** 2 + (ys - cy) ** 2 > r * r
-    mask[y0 : y1 + 1, x0 : x1 + 1] = inside
-    return mask
+    return contours_pixels(poly, shape, exclude_disc)
 
 
 def scored_mask(poly, shape, exclude_disc=None) -> np.ndarray | None:

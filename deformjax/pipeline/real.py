@@ -14,9 +14,15 @@ For a folder of real recordings (the layout of ``shared/real``, :mod:`deformjax.
    from frame 0 of the held-out press, only the pusher's trajectory known (the thesis' rollout,
    Section 4.4.1). Where the dynamics cannot build a dataset from the track files, these stages
    are skipped and the report says why;
-5. scores (:mod:`deformjax.evaluation.real`) of the predicted graph, the tracked graph, "nothing
+5. ``mask0/<recording>`` -- frame 0's object mask, segmented as the track stage segmented it
+   (:func:`first_frame_mask`): the observation a predicted *shape* starts from;
+6. scores (:mod:`deformjax.evaluation.real`) of the predicted graph, the tracked graph, "nothing
    moves" (frame 0's graph held still) and the flow floor against the labels, in full-resolution
-   pixels, then ``metrics.json``, ``report.md`` and ``figures/`` under the output folder.
+   pixels, then ``metrics.json``, ``report.md`` and ``figures/`` under the output folder. Each
+   graph is scored by its outline's contour distance (the issue's score) and by the IoU of the
+   shape it predicts: frame 0's mask carried by its node motion, the pusher's ball and rod left
+   out (:func:`graph_series`; the graph's own silhouette of triangles and node discs is only as
+   fine as its node spacing, and is reported beside it).
 
 Stages are cached under ``OUT/stages`` (:mod:`deformjax.pipeline.stages`): a second run only
 scores and reports. Inputs are read, never written.
@@ -31,11 +37,13 @@ every score is converted back to the full-resolution pixels of the labels.
 Learning from two presses (the defaults of :class:`RealPreset`, chosen by leave-one-press-out
 validation on the training presses, never on the held-out one; ``docs/real_recordings.md``):
 the relational model sized for the data (latent 32, 3 message-passing steps, 10 epochs, the epoch
-kept by the validation rollouts on the training presses' last quarters), the pusher's motion into
-the predicted frame as its newest velocity (``ModelConfig.contact_motion = "next"``: the finger
-is observed in every frame of a rollout), each training press joined by its mirror image about
-the pusher's vertical axis (:mod:`deformjax.dynamics.augment`), and the mean of three models'
-rollouts (seeds 0, 1, 2), since one model's score moves with its seed.
+kept by the validation rollouts on the training presses' last quarters), trained on each
+training press whole, the release included (``train_whole``), the pusher's motion into the
+predicted frame as its newest velocity (``ModelConfig.contact_motion = "next"``: the finger is
+observed in every frame of a rollout), each training press joined by its mirror image about the
+pusher's vertical axis (:mod:`deformjax.dynamics.augment`), the mean of three models' rollouts
+(seeds 0, 1, 2), since one model's score moves with its seed, and the table under the object
+(``table``: no predicted node below frame 0's lowest, :func:`above_table`).
 
 Split: the test press is ``test_recording`` (default :data:`DEFAULT_TEST`, else the first
 labelled recording by name); training takes the other recordings of the same object (the folder
@@ -64,6 +72,10 @@ OUTLINE_RADIUS_X_QE = 1.5
 inside it by about a quantisation distance and the outline between them is scalloped inward, so
 discs of QE_max leave it short; 1.5 was chosen on frame 0 of the training presses, against
 1.0 and 2.0 (``docs/real_recordings.md``)."""
+ROD_X_RADIUS = 0.5
+"""The pusher's rod is this x its ball's radius wide (the width
+:class:`~deformjax.perception.graphcut.GraphCutSegmenter` cuts out above the ball): the carried
+silhouette leaves the ball and the rod out, as pixels the object cannot occupy."""
 UNLABELLED_NOTE = (
     "no contour labels (fixed_control_points.npy): the contour distance, the silhouette IoU, the "
     "labels carried and the flow floor (it carries the labels) cannot be scored; the track's "
@@ -100,6 +112,14 @@ class RealPreset:
     track is the centre of the ball that presses and its contact radius is measured from the
     ball in the recording, so the factor 2 of the synthetic hand (whose marker sits behind the
     face that presses) does not apply.
+    train_whole: train on each training press whole, the release included (its last quarter,
+    which then also trains, still keeps the epoch: a choice on the training presses only);
+    otherwise its first three quarters train and its last quarter only validates.
+    rest_without_contact: the predicted nodes move only while the pusher touches the predicted
+    graph (:func:`rest_without_contact`): a plastic material pressed slowly is at rest without a
+    contact force. Not for a material that springs back (a sponge).
+    table: no predicted node goes below frame 0's lowest node (:func:`above_table`): the object
+    lies on a table.
     """
 
     step: int = 2
@@ -117,6 +137,9 @@ class RealPreset:
     history: int = 5
     contact_motion: str = "next"
     contact_radius_factor: float = 1.0
+    train_whole: bool = True
+    rest_without_contact: bool = False
+    table: bool = True
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -289,6 +312,50 @@ def _track_stage(runner: Runner, rec, preset: RealPreset, frames, progress: bool
     )
 
 
+def first_frame_mask(argv: list[str]) -> np.ndarray:
+    """``bool [H,W]`` frame 0's object mask as ``deformjax track-video argv`` segments it (the
+    same segmenter built from the same arguments on the same first frame: the mask the track's
+    frame-0 graph was fitted to)."""
+    import argparse
+
+    from deformjax import io, perception
+    from deformjax.commands import track_video
+
+    parser = argparse.ArgumentParser()
+    track_video.add_arguments(parser)
+    args = parser.parse_args(argv[1:])
+    first = next(io.read_image_folder(args.path, fps=args.fps or 30.0).frames()).rgb
+    if args.segmentation == "grabcut":
+        seg = perception.GraphCutSegmenter.from_roi(
+            first,
+            args.roi,
+            pusher_color=args.pusher_color,
+            pusher_rod=None if args.pusher_rod == "none" else args.pusher_rod,
+        )
+    else:
+        seg = perception.Segmenter.from_roi(first, roi=args.roi)
+    return np.asarray(seg(first, None), bool)
+
+
+def _mask0_stage(runner: Runner, rec, track):
+    """Frame 0's object mask (tracks' pixels) as the track stage ``track`` segmented it, cached:
+    the observation the carried silhouette
+    (:func:`~deformjax.evaluation.real.carried_silhouette_scores`) starts from."""
+    argv = list(track.info["argv"])
+
+    def build(out):
+        np.save(Path(out) / "mask0.npy", first_frame_mask(argv))
+        return {}
+
+    settings = {
+        "recording": rec.name,
+        "code": code_hash(
+            "deformjax.commands.track_video", "deformjax.perception.graphcut", first_frame_mask
+        ),
+    }
+    return runner.run(f"mask0/{rec.name}", settings, build, inputs=[track])
+
+
 def _build_flow(rec, out: Path) -> dict:
     from deformjax.evaluation.real import flow_carried_points
     from deformjax.io.real import iter_frames
@@ -388,10 +455,12 @@ class LabelFrames(NamedTuple):
     adjacency: np.ndarray  # [T,M,M]
     radius: float  # the outline's disc radius (px)
     shape: tuple[int, int]
+    outline0: list | None = None  # frame 0's object mask's outline [K,2] (None: not given)
 
 
-def label_frames(rec, preset: RealPreset, tracks) -> LabelFrames:
-    """The :class:`LabelFrames` of a labelled recording and its track."""
+def label_frames(rec, preset: RealPreset, tracks, mask0=None) -> LabelFrames:
+    """The :class:`LabelFrames` of a labelled recording and its track (and, where given, frame
+    0's object mask ``mask0`` in the tracks' pixels: :func:`_mask0_stage`)."""
     from deformjax.evaluation import real as E
     from deformjax.io.real import label_polygon
 
@@ -417,29 +486,44 @@ def label_frames(rec, preset: RealPreset, tracks) -> LabelFrames:
         adjacency=np.asarray(tracks.adjacency),
         radius=OUTLINE_RADIUS_X_QE * float(tracks.extra["qe_max"]) * to_full,
         shape=rec.shape,
+        # frame 0's mask, resized to the labels' full resolution, outlined along its pixel edges
+        outline0=None if mask0 is None else E.mask_edge_outline(mask0, rec.shape) or None,
     )
+
+
+def graph_series(lf: LabelFrames, positions, node_mask, adjacency) -> dict[str, np.ndarray]:
+    """Per-frame scores of a graph sequence (full-resolution px) against the labels:
+    :func:`~deformjax.evaluation.real.graph_scores` (its outline's ``contour_px``, its
+    silhouette's ``iou``, ``per_point_px``) and, where ``lf`` has frame 0's mask, the carried
+    silhouette's (:func:`~deformjax.evaluation.real.carried_silhouette_scores`: frame 0's mask
+    carried by the graph's motion) ``shape_contour_px`` and ``shape_iou``."""
+    from deformjax.evaluation import real as E
+
+    args = (lf.polygons, lf.masks, lf.shape)
+    out = E.graph_scores(positions, node_mask, adjacency, *args, lf.radius, lf.labels)
+    if lf.outline0 is not None:
+
+        def pusher(t):  # the ball and its rod: where the object cannot be at frame t
+            disc = lf.discs[t]
+            return None if disc is None else E.pusher_pixels(lf.shape, disc, ROD_X_RADIUS * disc[2])
+
+        shape = E.carried_silhouette_scores(positions, node_mask, lf.outline0, *args, pusher)
+        out.update({f"shape_{k}": v for k, v in shape.items()})
+    return out
 
 
 def prediction_scores(lf: LabelFrames, preset: RealPreset, predicted) -> dict[str, np.ndarray]:
     """Per-frame scores of a prediction ``[T,M',2]`` (the track's pixels; its first M' slots,
     the rest held at frame 0 unused) with frame 0's node mask and edges, the graph it started
     from."""
-    from deformjax.evaluation import real as E
     from deformjax.evaluation.tracking import frozen_graph
 
     held_pos, _ = frozen_graph(lf.positions, lf.node_mask)
     pred = np.asarray(predicted, np.float64) / preset.scale
     pred = np.concatenate([pred, held_pos[:, pred.shape[1] :]], axis=1)  # slots cut: unused
     T = len(lf.ids)
-    return E.graph_scores(
-        pred,
-        np.repeat(lf.node_mask[:1], T, axis=0),
-        np.repeat(lf.adjacency[:1], T, axis=0),
-        lf.polygons,
-        lf.masks,
-        lf.shape,
-        lf.radius,
-        lf.labels,
+    return graph_series(
+        lf, pred, np.repeat(lf.node_mask[:1], T, axis=0), np.repeat(lf.adjacency[:1], T, axis=0)
     )
 
 
@@ -454,21 +538,24 @@ def deepest_index(lf: LabelFrames) -> int:
     return int(np.argmax(moved))
 
 
-def score_recording(rec, preset: RealPreset, tracks, flow_carried, predicted=None) -> dict:
+def score_recording(
+    rec, preset: RealPreset, tracks, flow_carried, predicted=None, mask0=None
+) -> dict:
     """Per-frame series and summaries of one labelled recording: the tracked graph, "nothing
     moves", the flow floor and (when given, ``[T,M,2]`` in the track's pixels) the prediction, all
-    in full-resolution pixels on the tracked frames."""
+    in full-resolution pixels on the tracked frames; given frame 0's object mask ``mask0`` (the
+    tracks' pixels), each graph's carried shape too (:func:`graph_series`)."""
     from deformjax.evaluation import real as E
     from deformjax.evaluation.tracking import frozen_graph
 
-    lf = label_frames(rec, preset, tracks)
+    lf = label_frames(rec, preset, tracks, mask0)
     pos, nm, adj, T = lf.positions, lf.node_mask, lf.adjacency, len(lf.ids)
     held_pos, held_mask = frozen_graph(pos, nm)
     held_adj = np.repeat(adj[:1], T, axis=0)
-    args, carried = (lf.polygons, lf.masks, lf.shape), (lf.masks, lf.shape, lf.discs)
+    carried = (lf.masks, lf.shape, lf.discs)
     series = {
-        "tracked": E.graph_scores(pos, nm, adj, *args, lf.radius, lf.labels),
-        "nothing_moves": E.graph_scores(held_pos, held_mask, held_adj, *args, lf.radius, lf.labels),
+        "tracked": graph_series(lf, pos, nm, adj),
+        "nothing_moves": graph_series(lf, held_pos, held_mask, held_adj),
         "flow_floor": E.points_scores(flow_carried[lf.ids], lf.labels, lf.order, *carried),
         "labels_held": E.points_scores(
             np.repeat(lf.labels[:1], T, axis=0), lf.labels, lf.order, *carried
@@ -510,6 +597,8 @@ def training_parts(preset: RealPreset, named_tracks) -> tuple[list, list[str], d
     trajectories of one shape; a longer press's later frames are left out). With
     ``preset.mirror`` each training part is joined by its mirror image
     (:func:`deformjax.dynamics.augment.mirrored`); validation stays on the recorded presses.
+    With ``preset.train_whole`` the training parts are the whole ``n + m`` frames (the
+    validation part then also trains: it only keeps the epoch).
     """
     from deformjax.dynamics import augment
 
@@ -529,10 +618,11 @@ def training_parts(preset: RealPreset, named_tracks) -> tuple[list, list[str], d
         parts.append(tracks)
         names.append(name)
 
+    end = T if preset.train_whole else n
     for name, tr in named_tracks:
-        add("train", frames_of(tr, 0, n), f"{name}[:{n}]")
+        add("train", frames_of(tr, 0, end), f"{name}[:{end}]")
         if preset.mirror:
-            add("train", augment.mirrored(frames_of(tr, 0, n)), f"{name}[:{n}] mirrored")
+            add("train", augment.mirrored(frames_of(tr, 0, end)), f"{name}[:{end}] mirrored")
         add("val", frames_of(tr, n, T), f"{name}[{n}:{T}]")
     return parts, names, split
 
@@ -593,6 +683,55 @@ def train_and_roll_out(ds, model_cfg, train_cfg, out) -> np.ndarray:
     return np.asarray(r.positions)[..., :2]
 
 
+def rest_without_contact(positions, pusher_xy, pusher_valid, radius: float) -> np.ndarray:
+    """A rollout ``positions [T,M,2]`` (the tracks' pixels) whose nodes move only while the
+    pusher touches the graph: from frame t to t+1 every node takes the rollout's own step where
+    some node of the constrained frame t lies within ``radius`` of the pusher ``pusher_xy[t]``
+    (and the pusher is observed, ``pusher_valid[t]``), and stays where it is otherwise.
+
+    Beyond the thesis, applied to the rollout's output (the model's rollout is not changed): a
+    plastic material pressed slowly (plasticine) is at rest without a contact force, so neither
+    the drift before the first touch nor the motion a model goes on with after the release is
+    physical. Where contact ends and starts again, the steps taken after it are the model's from
+    its own unconstrained state. Not for a material that springs back (a sponge moves after the
+    release)."""
+    pos = np.asarray(positions, np.float64)
+    xy, valid = np.asarray(pusher_xy, np.float64), np.asarray(pusher_valid, bool)
+    if xy.shape != (len(pos), 2) or valid.shape != (len(pos),):
+        raise ValueError(
+            f"the pusher must be [T={len(pos)},2] with validity [T], got {xy.shape}, {valid.shape}"
+        )
+    out = pos.copy()
+    for t in range(len(pos) - 1):
+        touching = valid[t] and np.linalg.norm(out[t] - xy[t], axis=-1).min() < radius
+        out[t + 1] = out[t] + (pos[t + 1] - pos[t] if touching else 0.0)
+    return out
+
+
+def above_table(positions, table_y: float) -> np.ndarray:
+    """``positions [T,M,2]`` with every node's y (image rows, down) at most ``table_y``: the
+    table the object lies on. Beyond the thesis, applied to the rollout's output (the model's
+    rollout is not changed): the graph has no table, and a model that lets the bottom nodes move
+    down predicts a bulge through it."""
+    out = np.array(positions, np.float64)
+    out[..., 1] = np.minimum(out[..., 1], table_y)
+    return out
+
+
+def constrained(preset: RealPreset, predicted, tracks, radius: float) -> np.ndarray:
+    """The rollout ``predicted [T,M,2]`` of ``tracks``' press under the preset's constraints
+    (:func:`rest_without_contact` with the model's contact ``radius``, :func:`above_table` at
+    frame 0's lowest node); unchanged where the preset sets none."""
+    out = np.asarray(predicted, np.float64)
+    if preset.rest_without_contact:
+        xy, valid, _ = contact_nodes(tracks)
+        out = rest_without_contact(out, xy[: len(out), 0], valid[: len(out), 0], radius)
+    if preset.table:
+        first = np.asarray(tracks.positions[0], np.float64)[np.asarray(tracks.node_mask[0])]
+        out = above_table(out, float(first[:, 1].max()))
+    return out
+
+
 def predict(runner: Runner, preset, held, train_recs, tracks_by_name: dict, progress: bool):
     """Train the preset's model (``preset.model``) on ``train_recs``' tracks and roll it out
     free-running on ``held``'s: ``(positions [T,M,2] or None, note)``. ``None`` with the reason
@@ -648,7 +787,14 @@ def predict(runner: Runner, preset, held, train_recs, tracks_by_name: dict, prog
         rollouts.append(np.load(unit.file("predicted.npy")))
     n = len(rollouts)
     what = f"{preset.model} model" + (f", mean of {n} seeds' rollouts" if n > 1 else "")
-    return np.mean(rollouts, axis=0), f"{what}, free-running from frame 0"
+    radius = graph_cfg.contact_radius * model_cfg.contact_radius_factor
+    mean = constrained(preset, np.mean(rollouts, axis=0), tracks_by_name[held.name][1], radius)
+    rules = [
+        ("at rest without contact", preset.rest_without_contact),
+        ("above the table", preset.table),
+    ]
+    rules = [r for r, on in rules if on]
+    return mean, f"{what}, free-running from frame 0" + (f" ({', '.join(rules)})" if rules else "")
 
 
 def tracks_digest(tracks) -> str:
@@ -694,7 +840,7 @@ def reproduce_real(
     except ValueError as err:
         raise ValueError(f"the test recording cannot be tracked: {err}") from None
     runner = Runner(out / "stages", force=force, log=print)
-    tracks_by_name, skipped = {}, {}
+    tracks_by_name, track_units, skipped = {}, {}, {}
     for rec in recs:
         try:
             label_roi(rec)
@@ -706,6 +852,7 @@ def reproduce_real(
         frames = _frames_stage(runner, rec, preset)
         unit = _track_stage(runner, rec, preset, frames, progress)
         tracks_by_name[rec.name] = (unit.file("track.npz"), load_tracks(unit.file("track.npz")))
+        track_units[rec.name] = unit
     t_track = time.perf_counter() - t0
     train = [r for r in train if r.name in tracks_by_name]
     family = held.name.split("_")[0]
@@ -722,7 +869,7 @@ def reproduce_real(
     if predicted is not None:  # full-resolution px, every tracked frame of the held-out press
         out.mkdir(parents=True, exist_ok=True)
         np.save(out / "predicted.npy", np.asarray(predicted, np.float64) / preset.scale)
-    scores, loop_closure = {}, {}
+    scores, loop_closure, masks0 = {}, {}, {}
     for rec in recs:
         if rec.name in tracks_by_name:
             loop_closure[rec.name] = loop_closure_px(tracks_by_name[rec.name][1], preset)
@@ -732,7 +879,11 @@ def reproduce_real(
         pred = predicted if rec.name == held.name else None
         if progress:
             print(f"[real] {rec.name}: scores")
-        scores[rec.name] = score_recording(rec, preset, tracks_by_name[rec.name][1], flow, pred)
+        mask0 = np.load(_mask0_stage(runner, rec, track_units[rec.name]).file("mask0.npy"))
+        masks0[rec.name] = mask0
+        scores[rec.name] = score_recording(
+            rec, preset, tracks_by_name[rec.name][1], flow, pred, mask0
+        )
     metrics = {
         "preset": "real",
         "folder": str(folder),
@@ -761,6 +912,7 @@ def reproduce_real(
             tracks_by_name[held.name][1],
             scores[held.name],
             predicted,
+            masks0.get(held.name),
         )
         if held.name in scores
         else []
@@ -799,17 +951,21 @@ SERIES_STYLE = {
 }
 
 
-def write_figures(folder, rec, preset: RealPreset, tracks, scores: dict, predicted=None) -> list:
+def write_figures(
+    folder, rec, preset: RealPreset, tracks, scores: dict, predicted=None, mask0=None
+) -> list:
     """``outlines.png`` (the held-out press at its first, deepest and last tracked frame: the
-    label polygon, the tracked graph's outline and the predicted one over the real frame) and
-    ``contour_error.png`` (contour distance against frame, with "nothing moves" and the flow floor
-    beside it). Returns the paths written."""
+    label polygon, the tracked graph's outline and the predicted one over the real frame, and,
+    given frame 0's object mask ``mask0``, the carried silhouette's outline dashed: the shape the
+    IoU is judged on) and ``contour_error.png`` (the graph outline's contour distance and the
+    carried silhouette's IoU against frame, with "nothing moves" and the flow floor beside
+    them). Returns the paths written."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from deformjax.evaluation.real import graph_outline
+    from deformjax.evaluation.real import carry_contours, graph_outline, mask_edge_outline
     from deformjax.io.real import iter_frames, label_polygon
 
     folder = Path(folder)
@@ -825,6 +981,10 @@ def write_figures(folder, rec, preset: RealPreset, tracks, scores: dict, predict
         pred = np.asarray(predicted, np.float64) * to_full
         M = pred.shape[1]
         rows.append(("predicted", pred, np.repeat(nm[:1, :M], len(pred), 0), adj[:1, :M, :M]))
+    outline0 = None if mask0 is None else mask_edge_outline(mask0, rec.shape) or None
+    carried = {
+        name: carry_contours(p, m, outline0) for name, p, m, _ in rows if outline0 is not None
+    }
     poly0 = label_polygon(rec, 0)
     (x0, y0), (x1, y1) = poly0.min(0) - 80, poly0.max(0) + 80
     x0, y0 = max(0, int(x0)), max(0, int(y0 - 120))  # room above for the finger
@@ -843,14 +1003,20 @@ def write_figures(folder, rec, preset: RealPreset, tracks, scores: dict, predict
             a_t = a[min(k, len(a) - 1)]
             for c in graph_outline(p[k], m[k], a_t, rec.shape, radius):
                 ax.plot(*np.vstack([c, c[:1]]).T, color=SERIES_STYLE[name][1], lw=1.2)
-            err = scores["series"][name]["contour_px"][k]
-            ax.set_title(f"{name}, frame {t}: {err:.1f} px", fontsize=9)
+            for c in carried.get(name, [[]] * len(ids))[k]:
+                ax.plot(*np.vstack([c, c[:1]]).T, color=SERIES_STYLE[name][1], lw=1.0, ls="--")
+            ser = scores["series"][name]
+            title = f"{name}, frame {t}: {ser['contour_px'][k]:.1f} px"
+            if "shape_iou" in ser and ser["shape_iou"][k] is not None:
+                title += f", IoU {ser['shape_iou'][k]:.3f}"
+            ax.set_title(title, fontsize=9)
             ax.set_xlim(x0, x1)
             ax.set_ylim(y1, y0)
             ax.axis("off")
     fig.suptitle(
-        f"{rec.name} (held out): outlines over the real frames (yellow: the label polygon; "
-        f"title: contour distance to it)",
+        f"{rec.name} (held out): graph outlines over the real frames (yellow: the label "
+        f"polygon; dashed: frame 0's mask carried by the graph)\ntitle: the graph outline's "
+        f"contour distance to the labels, the carried shape's IoU",
         fontsize=10,
     )
     fig.tight_layout()
@@ -864,12 +1030,13 @@ def write_figures(folder, rec, preset: RealPreset, tracks, scores: dict, predict
             continue
         ser = scores["series"][name]
         ax[0].plot(ids, ser["contour_px"], color=colour, label=label)
-        ax[1].plot(ids, ser["iou"], color=colour, label=label)
+        iou = ser.get("shape_iou", ser["iou"])  # the carried silhouette where there is one
+        ax[1].plot(ids, np.array(iou, np.float64), color=colour, label=label)
     for a_ in ax:
         a_.axvline(scores["deepest_frame"], color="k", ls=":", lw=0.8)
         a_.set_xlabel("video frame")
     ax[0].set_ylabel("contour distance to the labels (px)")
-    ax[1].set_ylabel("silhouette IoU")
+    ax[1].set_ylabel("silhouette IoU (carried shape)")
     ax[0].legend(fontsize=7)
     fig.suptitle(f"{rec.name} (held out); dotted: the deepest press", fontsize=10)
     fig.tight_layout()
@@ -905,27 +1072,34 @@ def _held_section(metrics: dict) -> list[str]:
         f"## {held} (held out): mean over frames 1..T-1 / at the deepest press "
         f"(video frame {metrics['scores'][held]['deepest_frame']})",
         "",
-        "| what | contour distance (px) | silhouette IoU | labels carried, per point (px) |",
-        "|---|---|---|---|",
+        "| what | **contour distance, graph outline (px)** | **silhouette IoU, carried "
+        "shape** | contour distance, carried shape's outline (px) | silhouette IoU, graph "
+        "silhouette | labels carried, per point (px) |",
+        "|---|---|---|---|---|---|",
     ]
-    for name, (label, _) in SERIES_STYLE.items():
-        if name not in s:
-            continue
-        row = s[name]
+
+    def pair(row, key, digits=1):
+        return f"{_fmt(row.get(f'{key}_mean'), digits)} / {_fmt(row.get(f'{key}_deepest'), digits)}"
+
+    rows = [(label, s[name]) for name, (label, _) in SERIES_STYLE.items() if name in s]
+    rows.append(("frame-0 labels held still (per-point baseline)", s["labels_held"]))
+    for label, row in rows:
+        graph = "shape_iou_mean" in row  # a graph's row; the others carry the label polygon
         lines.append(
-            f"| {label} | {_fmt(row['contour_px_mean'])} / {_fmt(row['contour_px_deepest'])} | "
-            f"{_fmt(row['iou_mean'], 3)} / {_fmt(row['iou_deepest'], 3)} | "
-            f"{_fmt(row['per_point_px_mean'])} / {_fmt(row['per_point_px_deepest'])} |"
+            f"| {label} | {pair(row, 'contour_px')} | "
+            f"{pair(row, 'shape_iou' if graph else 'iou', 3)} | "
+            f"{pair(row, 'shape_contour_px') if graph else '-'} | "
+            f"{pair(row, 'iou', 3) if graph else '-'} | {pair(row, 'per_point_px')} |"
         )
-    lh = s["labels_held"]
     lines += [
-        f"| frame-0 labels held still (per-point baseline) | {_fmt(lh['contour_px_mean'])} / "
-        f"{_fmt(lh['contour_px_deepest'])} | {_fmt(lh['iou_mean'], 3)} / "
-        f"{_fmt(lh['iou_deepest'], 3)} | {_fmt(lh['per_point_px_mean'])} / "
-        f"{_fmt(lh['per_point_px_deepest'])} |",
         "",
-        "Per-point numbers reward predicting how the labels slide along the contour; judge by the "
-        "contour distance.",
+        "Mean over frames 1..T-1 / at the deepest press. The carried shape is frame 0's object "
+        "mask (the segmentation the track started from) carried by each graph's node motion, the "
+        "pusher's ball and rod left out; for the flow floor and the labels held still it is the "
+        "label polygon itself, carried. Judged: the contour distance of the graph's outline (the "
+        "issue's score) and the IoU of the carried shape (the graph's own silhouette, triangles "
+        "and discs around the nodes, is only as fine as the node spacing). Per-point numbers "
+        "reward predicting how the labels slide along the contour; judge by the contour distance.",
         "",
         "## Targets",
         "",
@@ -934,11 +1108,13 @@ def _held_section(metrics: dict) -> list[str]:
     if "predicted" in s:
         p = s["predicted"]
         ratio = p["contour_px_mean"] / nm
+        iou = p.get("shape_iou_deepest", p["iou_deepest"])
+        what = "carried shape" if "shape_iou_deepest" in p else "graph silhouette"
         lines += [
             f'- contour distance <= 0.5x "nothing moves": {_fmt(p["contour_px_mean"])} / '
             f"{_fmt(nm)} px = {ratio:.2f}x: {'met' if ratio <= 0.5 else 'not met'}",
-            f"- IoU >= 0.9 at the deepest press: {_fmt(p['iou_deepest'], 3)}: "
-            f"{'met' if p['iou_deepest'] >= 0.9 else 'not met'}",
+            f"- IoU >= 0.9 at the deepest press ({what}): {_fmt(iou, 3)}: "
+            f"{'met' if iou is not None and iou >= 0.9 else 'not met'}",
         ]
     else:
         lines.append(f"- prediction targets: not measured ({metrics['prediction_note']})")
