@@ -46,7 +46,7 @@ def outline_sweep(folder, run: str, factors=(1.0, 1.5, 2.0)) -> dict:
             continue
         frames = P._frames_stage(runner, rec, preset)
         tracks = load_tracks(P._track_stage(runner, rec, preset, frames, False).file("track.npz"))
-        pos = tracks.positions[0] / preset.scale
+        pos = P.to_full_px(tracks.positions[0], preset.scale)
         qe = float(tracks.extra["qe_max"]) / preset.scale
         poly = label_polygon(rec, 0)
         out[rec.name] = {

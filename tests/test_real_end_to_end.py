@@ -546,3 +546,18 @@ def test_a_failed_prediction_is_reported_and_fails_the_command(tmp_path, monkeyp
     assert rc == 1 and "FAILED prediction: stage train_rollout/seed0" in capsys.readouterr().err
     monkeypatch.setattr(P, "reproduce_real", lambda *a, **k: {**failed(*a), "failures": {}})
     assert cli(["reproduce", "--preset", "real", str(data), "--out", str(tmp_path / "out")]) == 0
+
+
+def test_pixel_maps_between_scales_keep_pixel_centres():
+    from deformjax.pipeline.real import to_full_px, to_tracked_px
+
+    # at half scale the tracked pixel 0 covers full pixels 0 and 1: its centre is 0.5
+    np.testing.assert_allclose(to_full_px([[0.0, 3.0]], 0.5), [[0.5, 6.5]])
+    xy = np.random.default_rng(0).uniform(0, 1288, (20, 2))
+    np.testing.assert_allclose(to_full_px(to_tracked_px(xy, 0.5), 0.5), xy, atol=1e-9)
+    # the block mean a resize to half scale takes (INTER_AREA) is centred where the map says
+    img = np.zeros((8, 8), np.float32)
+    img[4:6, 2:4] = 1.0  # full-res blob centred at (x, y) = (2.5, 4.5)
+    small = cv2.resize(img, (4, 4), interpolation=cv2.INTER_AREA)
+    ys, xs = np.nonzero(small > 0.5)
+    np.testing.assert_allclose(to_full_px([[xs.mean(), ys.mean()]], 0.5), [[2.5, 4.5]])

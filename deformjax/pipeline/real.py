@@ -193,6 +193,19 @@ def choose_split(recs, test: str | None) -> tuple[object, list]:
     return held, train
 
 
+def to_full_px(xy, scale: float) -> np.ndarray:
+    """Pixel positions ``[..., 2]`` in the tracked frames (resized by ``scale``) as full-resolution
+    pixels. Pixel centres sit at integer coordinates, so the map is affine, not a plain division:
+    a tracked pixel ``i`` covers the full-resolution span ``[i / scale, (i + 1) / scale)``, whose
+    centre is ``(i + 0.5) / scale - 0.5`` (half a full pixel off ``i / scale`` at scale 0.5)."""
+    return (np.asarray(xy, np.float64) + 0.5) / scale - 0.5
+
+
+def to_tracked_px(xy, scale: float) -> np.ndarray:
+    """The inverse of :func:`to_full_px`: full-resolution pixel positions in the tracked frames."""
+    return (np.asarray(xy, np.float64) + 0.5) * scale - 0.5
+
+
 def label_roi(rec) -> tuple[int, int, int, int]:
     """The full-resolution ROI of a recording (see :data:`KNOWN_ROIS`)."""
     if rec.labels_px is None:
@@ -232,7 +245,7 @@ def _build_frames(rec, preset: RealPreset, out: Path) -> dict:
         small = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
         cv2.imwrite(str(frames_dir / f"frame{i}.png"), cv2.cvtColor(small, cv2.COLOR_RGB2BGR))
     if rec.finger_xy_px is not None:
-        xy = rec.finger_xy_px[kept_frames(rec, preset.step)] * preset.scale
+        xy = to_tracked_px(rec.finger_xy_px[kept_frames(rec, preset.step)], preset.scale)
         np.savetxt(out / "finger_position.txt", xy, fmt="%.2f")
     return {"frames": len(kept_frames(rec, preset.step)), "size": list(size)}
 
@@ -396,7 +409,7 @@ def pusher_px(rec, tracks, preset: RealPreset, ids) -> np.ndarray | None:
     if rec.finger_xy_px is not None:
         return rec.finger_xy_px[ids]
     xy, _, _ = contact_nodes(tracks)
-    return None if xy.shape[1] == 0 else xy[: len(ids), 0] / preset.scale
+    return None if xy.shape[1] == 0 else to_full_px(xy[: len(ids), 0], preset.scale)
 
 
 def loop_closure_px(tracks, preset: RealPreset) -> float:
@@ -418,7 +431,7 @@ def contour_against_tracks(tracks, preset: RealPreset, predicted=None) -> dict[s
     from deformjax.evaluation.tracking import frozen_graph
 
     to_full = 1.0 / preset.scale
-    pos = np.asarray(tracks.positions, np.float64) * to_full
+    pos = to_full_px(tracks.positions, preset.scale)
     nm, adj = np.asarray(tracks.node_mask), np.asarray(tracks.adjacency)
     radius = OUTLINE_RADIUS_X_QE * float(tracks.extra["qe_max"]) * to_full
     shape = tuple(int(np.ceil(v)) + 1 for v in pos[nm].max(axis=0)[::-1] + 4 * radius)
@@ -426,7 +439,7 @@ def contour_against_tracks(tracks, preset: RealPreset, predicted=None) -> dict[s
     held_pos, held_mask = frozen_graph(pos, nm)
     graphs = {"nothing_moves": held_pos}
     if predicted is not None:
-        pred = np.asarray(predicted, np.float64) * to_full
+        pred = to_full_px(predicted, preset.scale)
         graphs["predicted"] = np.concatenate([pred, held_pos[:, pred.shape[1] :]], axis=1)
     out = {}
     for name, p in graphs.items():
@@ -481,7 +494,7 @@ def label_frames(rec, preset: RealPreset, tracks, mask0=None) -> LabelFrames:
         order=order,
         discs=discs,
         finger=finger,
-        positions=np.asarray(tracks.positions, np.float64) * to_full,
+        positions=to_full_px(tracks.positions, preset.scale),
         node_mask=np.asarray(tracks.node_mask),
         adjacency=np.asarray(tracks.adjacency),
         radius=OUTLINE_RADIUS_X_QE * float(tracks.extra["qe_max"]) * to_full,
@@ -519,7 +532,7 @@ def prediction_scores(lf: LabelFrames, preset: RealPreset, predicted) -> dict[st
     from deformjax.evaluation.tracking import frozen_graph
 
     held_pos, _ = frozen_graph(lf.positions, lf.node_mask)
-    pred = np.asarray(predicted, np.float64) / preset.scale
+    pred = to_full_px(predicted, preset.scale)
     pred = np.concatenate([pred, held_pos[:, pred.shape[1] :]], axis=1)  # slots cut: unused
     T = len(lf.ids)
     return graph_series(
@@ -868,7 +881,7 @@ def reproduce_real(
     t_dyn = time.perf_counter() - t0 - t_track
     if predicted is not None:  # full-resolution px, every tracked frame of the held-out press
         out.mkdir(parents=True, exist_ok=True)
-        np.save(out / "predicted.npy", np.asarray(predicted, np.float64) / preset.scale)
+        np.save(out / "predicted.npy", to_full_px(predicted, preset.scale))
     scores, loop_closure, masks0 = {}, {}, {}
     for rec in recs:
         if rec.name in tracks_by_name:
@@ -973,12 +986,12 @@ def write_figures(
     ids = scores["frames"]
     picks = sorted({0, scores["deepest_index"], len(ids) - 1})
     to_full = 1.0 / preset.scale
-    pos = np.asarray(tracks.positions, np.float64) * to_full
+    pos = to_full_px(tracks.positions, preset.scale)
     nm, adj = np.asarray(tracks.node_mask), np.asarray(tracks.adjacency)
     radius = OUTLINE_RADIUS_X_QE * float(tracks.extra["qe_max"]) * to_full
     rows = [("tracked", pos, nm, adj)]
     if predicted is not None:
-        pred = np.asarray(predicted, np.float64) * to_full
+        pred = to_full_px(predicted, preset.scale)
         M = pred.shape[1]
         rows.append(("predicted", pred, np.repeat(nm[:1, :M], len(pred), 0), adj[:1, :M, :M]))
     outline0 = None if mask0 is None else mask_edge_outline(mask0, rec.shape) or None
