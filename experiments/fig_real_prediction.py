@@ -13,7 +13,7 @@ beside them). Prints the held-out press's summary.
 
 ``--outline-sweep`` prints instead, for every labelled recording, the contour distance (px) on
 frame 0 between the tracked graph's outline and the labels for discs of 1.0, 1.5 and 2.0 x QE_max
-around the nodes: how ``deformjax.pipeline.real.OUTLINE_RADIUS_X_QE`` was chosen (on the
+around the nodes: how ``deformjax.pipeline.real_scores.OUTLINE_RADIUS_X_QE`` was chosen (on the
 training presses' frame 0).
 
     python experiments/fig_real_prediction.py                         # ../shared/real, runs/real
@@ -27,6 +27,7 @@ import argparse
 import json
 
 from deformjax.pipeline import real as P
+from deformjax.pipeline import real_scores as S
 from deformjax.pipeline.real import RealPreset, default_folder, reproduce_real
 
 
@@ -46,7 +47,7 @@ def outline_sweep(folder, run: str, factors=(1.0, 1.5, 2.0)) -> dict:
             continue
         frames = P._frames_stage(runner, rec, preset)
         tracks = load_tracks(P._track_stage(runner, rec, preset, frames, False).file("track.npz"))
-        pos = P.to_full_px(tracks.positions[0], preset.scale)
+        pos = S.to_full_px(tracks.positions[0], preset.scale)
         qe = float(tracks.extra["qe_max"]) / preset.scale
         poly = label_polygon(rec, 0)
         out[rec.name] = {

@@ -21,8 +21,8 @@ Each seed trains one model (the preset's ``ensemble`` field is not used here: th
 seeds is what is measured). For each (variant, fold, test press) the JSON gives the contour
 distance (full-resolution px, mean over frames 1..T-1 and at the deepest press), the graph
 silhouette's IoU at the deepest press and, where frame 0's mask is known, the carried shape's
-IoU and outline distance (:func:`deformjax.pipeline.real.graph_series`), per seed and as mean /
-standard deviation over the seeds, and for the mean of the seeds' rollouts (what the preset
+IoU and outline distance (:func:`deformjax.pipeline.real_scores.graph_series`), per seed and as
+mean / standard deviation over the seeds, and for the mean of the seeds' rollouts (what the preset
 predicts), with "nothing moves" (frame 0's graph held still) beside them and the ratios.
 Variants that differ only in the constraints applied to a rollout's output (``CONSTRAINTS``:
 table, rest without contact) share their trained models within one run.
@@ -49,6 +49,7 @@ from pathlib import Path
 import numpy as np
 
 from deformjax.pipeline import real as P
+from deformjax.pipeline import real_scores as S
 
 
 def parse_variant(text: str) -> tuple[str, dict]:
@@ -134,14 +135,14 @@ def predict_once(
     return _ROLLOUTS[key], ds.graph_cfg.contact_radius * model_cfg.contact_radius_factor
 
 
-def nothing_moves(lf: P.LabelFrames) -> dict:
+def nothing_moves(lf: S.LabelFrames) -> dict:
     """Summaries of frame 0's graph held still, scored like a prediction."""
     from deformjax.evaluation import real as E
     from deformjax.evaluation.tracking import frozen_graph
 
     pos, mask = frozen_graph(lf.positions, lf.node_mask)
     adj = np.repeat(lf.adjacency[:1], len(lf.ids), axis=0)
-    return E.summarise(P.graph_series(lf, pos, mask, adj), P.deepest_index(lf))
+    return E.summarise(S.graph_series(lf, pos, mask, adj), S.deepest_index(lf))
 
 
 KEYS = (
@@ -161,7 +162,7 @@ def contact_check(recs: dict, tracks: dict) -> dict:
     pushes, and only those?)."""
     out = {}
     for name, tr in tracks.items():
-        xy, valid, radius = P.contact_nodes(tr)
+        xy, valid, radius = S.contact_nodes(tr)
         if xy.shape[1] == 0 or not valid[:, 0].any():
             continue
         ball = recs[name].finger_radius_px * P.RealPreset().scale
@@ -219,7 +220,7 @@ def main(argv=None) -> int:
     if "lopo" in args.folds and len(train) > 1:
         folds += [("lopo", [n for n in train if n != t], t) for t in train]
     label_frames = {
-        t: P.label_frames(recs[t], P.RealPreset(), tracks[t], masks.get(t)) for _, _, t in folds
+        t: S.label_frames(recs[t], P.RealPreset(), tracks[t], masks.get(t)) for _, _, t in folds
     }
     results = []
     for name, fields in map(parse_variant, args.variant or ["preset:"]):
@@ -231,11 +232,11 @@ def main(argv=None) -> int:
                 pred, radius = predict_once(preset, tracks, fold_train, test)
                 raw.append(pred)
                 pred = P.constrained(preset, pred, tracks[test], radius)
-                s = E.summarise(P.prediction_scores(lf, preset, pred), P.deepest_index(lf))
+                s = E.summarise(S.prediction_scores(lf, preset, pred), S.deepest_index(lf))
                 per_seed.append({k: s.get(k) for k in KEYS})
             # the preset's prediction: the constrained mean of the seeds' rollouts
             mean = P.constrained(preset, np.mean(raw, axis=0), tracks[test], radius)
-            s = E.summarise(P.prediction_scores(lf, preset, mean), P.deepest_index(lf))
+            s = E.summarise(S.prediction_scores(lf, preset, mean), S.deepest_index(lf))
             nm = nothing_moves(lf)
             row = {
                 "variant": name,

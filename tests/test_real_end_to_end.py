@@ -12,6 +12,8 @@ from deformjax.cli import main as cli
 from deformjax.commands.track_video import CONTACT_MARGIN_X_QE, pusher_fields
 from deformjax.perception.pusher import PusherTrack
 from deformjax.pipeline import real as P
+from deformjax.pipeline import real_report as R
+from deformjax.pipeline import real_scores as S
 from deformjax.tracks import Tracks, load_tracks
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "real"
@@ -75,7 +77,7 @@ def test_track_video_writes_the_pusher_found_by_colour_and_read_from_file(crop, 
     root, finger, roi, radius = crop
     assert _track(root, roi, tmp_path / "colour.npz") == 0
     tr = load_tracks(tmp_path / "colour.npz")
-    xy, valid, contact = P.contact_nodes(tr)
+    xy, valid, contact = S.contact_nodes(tr)
     assert tr.units == "px" and xy.shape == (len(FRAMES), 1, 2) and valid.all()
     err = np.linalg.norm(xy[:, 0] - finger, axis=1)
     assert np.median(err) < 3.0 and err.max() < 6.0, err.round(1)
@@ -86,7 +88,7 @@ def test_track_video_writes_the_pusher_found_by_colour_and_read_from_file(crop, 
     out = tmp_path / "file.npz"
     rc = _track(root, roi, out, "--pusher-file", str(root / "finger_position.txt"))
     assert rc == 0
-    xy_f, valid_f, contact_f = P.contact_nodes(load_tracks(out))
+    xy_f, valid_f, contact_f = S.contact_nodes(load_tracks(out))
     np.testing.assert_allclose(xy_f[:, 0], finger, atol=1e-4)  # float32 of 0.1 px values
     assert valid_f.all()
     # the radius is measured by colour unless given
@@ -96,7 +98,7 @@ def test_track_video_writes_the_pusher_found_by_colour_and_read_from_file(crop, 
         "--pusher-radius", str(radius), "--force",
     )  # fmt: skip
     assert rc == 0
-    assert P.contact_nodes(load_tracks(out))[2] == pytest.approx(radius + 2 * 12.0, rel=1e-6)
+    assert S.contact_nodes(load_tracks(out))[2] == pytest.approx(radius + 2 * 12.0, rel=1e-6)
 
 
 @needs_real
@@ -155,13 +157,13 @@ def test_track_file_contract_round_trips(tmp_path):
     valid = np.array([True, True, False, True, True])
     save_tracks(tmp_path / "a.npz", _tracks(T, pusher=PusherTrack(xy, valid, 7.5)))
     back = load_tracks(tmp_path / "a.npz")
-    got_xy, got_valid, radius = P.contact_nodes(back)
+    got_xy, got_valid, radius = S.contact_nodes(back)
     np.testing.assert_allclose(got_xy[:, 0], xy, rtol=1e-6)
     np.testing.assert_array_equal(got_valid[:, 0], valid)
     assert radius == pytest.approx(7.5 + CONTACT_MARGIN_X_QE * 4.0)
     assert back.units == "px"
     save_tracks(tmp_path / "b.npz", _tracks(T, pusher=None))
-    none_xy, none_valid, _ = P.contact_nodes(load_tracks(tmp_path / "b.npz"))
+    none_xy, none_valid, _ = S.contact_nodes(load_tracks(tmp_path / "b.npz"))
     assert none_xy.shape == (T, 0, 2) and none_valid.shape == (T, 0)
 
 
@@ -348,7 +350,7 @@ def test_scores_of_a_translated_press(tmp_path):
     flow = rec.labels_px.copy()  # a perfect flow floor
     mask0 = np.zeros((90, 100), bool)  # frame 0's segmentation at half resolution: the block
     mask0[30:60, 20:80] = True
-    s = P.score_recording(rec, preset, tracks, flow, predicted=tracks.positions, mask0=mask0)
+    s = S.score_recording(rec, preset, tracks, flow, predicted=tracks.positions, mask0=mask0)
     series = s["series"]
     # the block and the pusher move 4 px down per tracked frame, the carried mask with them
     shape_iou = np.array(series["tracked"]["shape_iou"])
@@ -377,20 +379,20 @@ def test_scores_of_a_translated_press(tmp_path):
         "skipped": {},
         "wall_seconds": 12.0,
     }
-    metrics["figures"] = P.write_figures(
+    metrics["figures"] = R.write_figures(
         tmp_path / "fig", rec, preset, tracks, s, predicted=tracks.positions, mask0=mask0
     )
     assert all(Path(f).stat().st_size > 1000 for f in metrics["figures"])
-    P.write_report(tmp_path / "report.md", metrics)
+    R.write_report(tmp_path / "report.md", metrics)
     text = (tmp_path / "report.md").read_text()
     assert (
         "IoU >= 0.9 at the deepest press (carried shape)" in text
         and "whole preset <= 10 min: 12 s: met (0 of 0 stages" in text
         and "silhouette IoU, carried shape" in text
     )
-    assert P._strict_json({"a": [float("nan"), 1.0]}) == {"a": [None, 1.0]}
+    assert R._strict_json({"a": [float("nan"), 1.0]}) == {"a": [None, 1.0]}
     # the block moved 2 px x 6 video frames between the first and the last tracked frame
-    assert P.loop_closure_px(tracks, preset) == pytest.approx(12.0, rel=1e-6)
+    assert S.loop_closure_px(tracks, preset) == pytest.approx(12.0, rel=1e-6)
 
 
 def test_training_parts_cut_presses_to_one_shape_and_mirror_them(tmp_path):
@@ -482,7 +484,7 @@ def test_an_unlabelled_test_press_is_reported_with_what_cannot_be_scored(tmp_pat
     "nothing moves" is not)."""
     _, tracks, _ = _translated_press(tmp_path)
     preset = P.RealPreset()
-    vs = P.contour_against_tracks(tracks, preset, predicted=tracks.positions)
+    vs = S.contour_against_tracks(tracks, preset, predicted=tracks.positions)
     # identical outlines: 0 up to float64 round-off in the point-to-segment distances
     assert vs["predicted"] == pytest.approx(0.0, abs=1e-9) and vs["nothing_moves"] > 1.0
     metrics = {
@@ -498,7 +500,7 @@ def test_an_unlabelled_test_press_is_reported_with_what_cannot_be_scored(tmp_pat
         "figures": [],
         "wall_seconds": 3.0,
     }
-    P.write_report(tmp_path / "report.md", metrics)
+    R.write_report(tmp_path / "report.md", metrics)
     text = (tmp_path / "report.md").read_text()
     assert "sponge_x: no contour labels" in text and "cannot be scored" in text
     assert "| predicted (free-running) | 0.0 |" in text and "not measured on sponge_x" in text
@@ -549,7 +551,7 @@ def test_a_failed_prediction_is_reported_and_fails_the_command(tmp_path, monkeyp
 
 
 def test_pixel_maps_between_scales_keep_pixel_centres():
-    from deformjax.pipeline.real import to_full_px, to_tracked_px
+    from deformjax.pipeline.real_scores import to_full_px, to_tracked_px
 
     # at half scale the tracked pixel 0 covers full pixels 0 and 1: its centre is 0.5
     np.testing.assert_allclose(to_full_px([[0.0, 3.0]], 0.5), [[0.5, 6.5]])

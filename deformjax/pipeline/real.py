@@ -16,13 +16,14 @@ For a folder of real recordings (the layout of ``shared/real``, :mod:`deformjax.
    are skipped and the report says why;
 5. ``mask0/<recording>`` -- frame 0's object mask, segmented as the track stage segmented it
    (:func:`first_frame_mask`): the observation a predicted *shape* starts from;
-6. scores (:mod:`deformjax.evaluation.real`) of the predicted graph, the tracked graph, "nothing
-   moves" (frame 0's graph held still) and the flow floor against the labels, in full-resolution
-   pixels, then ``metrics.json``, ``report.md`` and ``figures/`` under the output folder. Each
-   graph is scored by its outline's contour distance (the issue's score) and by the IoU of the
-   shape it predicts: frame 0's mask carried by its node motion, the pusher's ball and rod left
-   out (:func:`graph_series`; the graph's own silhouette of triangles and node discs is only as
-   fine as its node spacing, and is reported beside it).
+6. scores (:mod:`deformjax.pipeline.real_scores`, on :mod:`deformjax.evaluation.real`) of the
+   predicted graph, the tracked graph, "nothing moves" (frame 0's graph held still) and the flow
+   floor against the labels, in full-resolution pixels, then ``metrics.json``, ``report.md`` and
+   ``figures/`` under the output folder (:mod:`deformjax.pipeline.real_report`). Each graph is
+   scored by its outline's contour distance and by the IoU of the shape it predicts: frame 0's
+   mask carried by its node motion, the pusher's ball and rod left out
+   (:func:`~deformjax.pipeline.real_scores.graph_series`; the graph's own silhouette of triangles
+   and node discs is only as fine as its node spacing, and is reported beside it).
 
 Stages are cached under ``OUT/stages`` (:mod:`deformjax.pipeline.stages`): a second run only
 scores and reports. Inputs are read, never written.
@@ -55,27 +56,25 @@ on the centre press, a dent between the two in position and depth.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import time
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 
+from deformjax.pipeline.real_report import _strict_json, write_figures, write_report
+from deformjax.pipeline.real_scores import (
+    contact_nodes,
+    contour_against_tracks,
+    kept_frames,
+    loop_closure_px,
+    score_recording,
+    to_full_px,
+    to_tracked_px,
+)
 from deformjax.pipeline.stages import Runner, StageError, code_hash, write_json_atomic
 
 DEFAULT_TEST = "plasticine_centre"
-OUTLINE_RADIUS_X_QE = 1.5
-"""The graph's outline is that of its silhouette with discs of this x QE_max around the nodes
-(:func:`~deformjax.evaluation.tracking.graph_silhouette`). The nodes of the silhouette's rim sit
-inside it by about a quantisation distance and the outline between them is scalloped inward, so
-discs of QE_max leave it short; 1.5 was chosen on frame 0 of the training presses, against
-1.0 and 2.0 (``docs/real_recordings.md``)."""
-ROD_X_RADIUS = 0.5
-"""The pusher's rod is this x its ball's radius wide (the width
-:class:`~deformjax.perception.graphcut.GraphCutSegmenter` cuts out above the ball): the carried
-silhouette leaves the ball and the rod out, as pixels the object cannot occupy."""
 UNLABELLED_NOTE = (
     "no contour labels (fixed_control_points.npy): the contour distance, the silhouette IoU, the "
     "labels carried and the flow floor (it carries the labels) cannot be scored; the track's "
@@ -193,19 +192,6 @@ def choose_split(recs, test: str | None) -> tuple[object, list]:
     return held, train
 
 
-def to_full_px(xy, scale: float) -> np.ndarray:
-    """Pixel positions ``[..., 2]`` in the tracked frames (resized by ``scale``) as full-resolution
-    pixels. Pixel centres sit at integer coordinates, so the map is affine, not a plain division:
-    a tracked pixel ``i`` covers the full-resolution span ``[i / scale, (i + 1) / scale)``, whose
-    centre is ``(i + 0.5) / scale - 0.5`` (half a full pixel off ``i / scale`` at scale 0.5)."""
-    return (np.asarray(xy, np.float64) + 0.5) / scale - 0.5
-
-
-def to_tracked_px(xy, scale: float) -> np.ndarray:
-    """The inverse of :func:`to_full_px`: full-resolution pixel positions in the tracked frames."""
-    return (np.asarray(xy, np.float64) + 0.5) * scale - 0.5
-
-
 def label_roi(rec) -> tuple[int, int, int, int]:
     """The full-resolution ROI of a recording (see :data:`KNOWN_ROIS`)."""
     if rec.labels_px is None:
@@ -222,11 +208,6 @@ def label_roi(rec) -> tuple[int, int, int, int]:
     (x0, y0), (x1, y1) = poly.min(0), poly.max(0)
     w, h = x1 - x0, y1 - y0
     return (int(x0 + w / 4), int(y0 + h / 4), int(w / 2), int(h / 2))
-
-
-def kept_frames(rec, step: int) -> np.ndarray:
-    """Video frame indices tracked: every ``step``-th one."""
-    return np.arange(0, rec.num_frames, step)
 
 
 # ------------------------------------------------------------------------------------- stages
@@ -363,7 +344,10 @@ def _mask0_stage(runner: Runner, rec, track):
     settings = {
         "recording": rec.name,
         "code": code_hash(
-            "deformjax.commands.track_video", "deformjax.perception.graphcut", first_frame_mask
+            "deformjax.commands.track_video",
+            "deformjax.perception.graphcut",
+            first_frame_mask,
+            exclude=("deformjax.viz",),
         ),
     }
     return runner.run(f"mask0/{rec.name}", settings, build, inputs=[track])
@@ -388,203 +372,6 @@ def _flow_stage(runner: Runner, rec):
         "code": code_hash("deformjax.evaluation.real", _build_flow),
     }
     return runner.run(f"flow/{rec.name}", settings, lambda out: _build_flow(rec, Path(out)))
-
-
-# ------------------------------------------------------------------------------------- scores
-
-
-def contact_nodes(tracks) -> tuple[np.ndarray, np.ndarray, float]:
-    """``(xy [T,C,2], valid [T,C], contact_radius)`` of a 2-D track file (NaN radius where the
-    file states none)."""
-    return (
-        np.asarray(tracks.fingertips)[..., :2],
-        np.asarray(tracks.fingertip_valid),
-        np.nan if tracks.contact_radius is None else float(tracks.contact_radius),
-    )
-
-
-def pusher_px(rec, tracks, preset: RealPreset, ids) -> np.ndarray | None:
-    """``[len(ids), 2]`` the pusher's centre at the tracked frames in full-resolution pixels: the
-    recording's ``finger_position.txt``, else the track file's contact node, else ``None``."""
-    if rec.finger_xy_px is not None:
-        return rec.finger_xy_px[ids]
-    xy, _, _ = contact_nodes(tracks)
-    return None if xy.shape[1] == 0 else to_full_px(xy[: len(ids), 0], preset.scale)
-
-
-def loop_closure_px(tracks, preset: RealPreset) -> float:
-    """Loop closure of a track (:func:`~deformjax.evaluation.tracking.rms_displacement`, last
-    frame against the first) in full-resolution pixels: the label-free score of a recording
-    without labels (the sponge springs back)."""
-    from deformjax.evaluation.tracking import rms_displacement
-
-    pos, nm = np.asarray(tracks.positions, np.float64), np.asarray(tracks.node_mask)
-    return rms_displacement(pos[-1], pos[0], nm[-1], nm[0]) / preset.scale
-
-
-def contour_against_tracks(tracks, preset: RealPreset, predicted=None) -> dict[str, float]:
-    """For a recording without labels: the mean over frames 1..T-1 of the contour distance (full-
-    resolution px) from "nothing moves" and (when given, ``[T,M,2]`` in the track's pixels) the
-    prediction to the tracked graph's outline. A label-free comparison: the tracking is not
-    ground truth, so this says how far a prediction strays from it, not how right it is."""
-    from deformjax.evaluation import real as E
-    from deformjax.evaluation.tracking import frozen_graph
-
-    to_full = 1.0 / preset.scale
-    pos = to_full_px(tracks.positions, preset.scale)
-    nm, adj = np.asarray(tracks.node_mask), np.asarray(tracks.adjacency)
-    radius = OUTLINE_RADIUS_X_QE * float(tracks.extra["qe_max"]) * to_full
-    shape = tuple(int(np.ceil(v)) + 1 for v in pos[nm].max(axis=0)[::-1] + 4 * radius)
-    outlines = [E.graph_outline(pos[t], nm[t], adj[t], shape, radius) for t in range(len(pos))]
-    held_pos, held_mask = frozen_graph(pos, nm)
-    graphs = {"nothing_moves": held_pos}
-    if predicted is not None:
-        pred = to_full_px(predicted, preset.scale)
-        graphs["predicted"] = np.concatenate([pred, held_pos[:, pred.shape[1] :]], axis=1)
-    out = {}
-    for name, p in graphs.items():
-        d = []
-        for t in range(1, len(p)):
-            outline = E.graph_outline(p[t], nm[0], adj[0], shape, radius)
-            if outline and outlines[t]:  # a graph with no outline on a frame leaves it out
-                d.append(E.contour_distance(outline, outlines[t]))
-        out[name] = float(np.mean(d)) if d else float("nan")
-    return out
-
-
-class LabelFrames(NamedTuple):
-    """What scoring a graph sequence against one recording's labels needs, on its tracked frames
-    in full-resolution pixels (:func:`label_frames`)."""
-
-    ids: np.ndarray  # [T] video frame of each tracked frame
-    polygons: list  # [T] label polygon [P,2]
-    masks: list  # [T] scored label mask (None: the polygon self-crosses)
-    labels: np.ndarray  # [T,P,2] label points
-    order: np.ndarray  # [P] the label polygon's vertex order
-    discs: list  # [T] the pusher's disc (cx, cy, r) or None
-    finger: np.ndarray | None  # [T,2] the pusher's centre
-    positions: np.ndarray  # [T,M,2] the tracked graph
-    node_mask: np.ndarray  # [T,M]
-    adjacency: np.ndarray  # [T,M,M]
-    radius: float  # the outline's disc radius (px)
-    shape: tuple[int, int]
-    outline0: list | None = None  # frame 0's object mask's outline [K,2] (None: not given)
-
-
-def label_frames(rec, preset: RealPreset, tracks, mask0=None) -> LabelFrames:
-    """The :class:`LabelFrames` of a labelled recording and its track (and, where given, frame
-    0's object mask ``mask0`` in the tracks' pixels: :func:`_mask0_stage`)."""
-    from deformjax.evaluation import real as E
-    from deformjax.io.real import label_polygon
-
-    ids = kept_frames(rec, preset.step)[: tracks.num_frames]
-    to_full = 1.0 / preset.scale
-    polys = [label_polygon(rec, int(t)) for t in ids]
-    first = rec.labels_px[0]
-    centre = first.mean(axis=0)
-    order = np.argsort(np.arctan2(first[:, 1] - centre[1], first[:, 0] - centre[0]), kind="stable")
-    finger = pusher_px(rec, tracks, preset, ids)
-    discs = [None] * len(ids) if finger is None else [(*xy, rec.finger_radius_px) for xy in finger]
-    masks = [E.scored_mask(poly, rec.shape, disc) for poly, disc in zip(polys, discs, strict=True)]
-    return LabelFrames(
-        ids=ids,
-        polygons=polys,
-        masks=masks,
-        labels=rec.labels_px[ids],
-        order=order,
-        discs=discs,
-        finger=finger,
-        positions=to_full_px(tracks.positions, preset.scale),
-        node_mask=np.asarray(tracks.node_mask),
-        adjacency=np.asarray(tracks.adjacency),
-        radius=OUTLINE_RADIUS_X_QE * float(tracks.extra["qe_max"]) * to_full,
-        shape=rec.shape,
-        # frame 0's mask, resized to the labels' full resolution, outlined along its pixel edges
-        outline0=None if mask0 is None else E.mask_edge_outline(mask0, rec.shape) or None,
-    )
-
-
-def graph_series(lf: LabelFrames, positions, node_mask, adjacency) -> dict[str, np.ndarray]:
-    """Per-frame scores of a graph sequence (full-resolution px) against the labels:
-    :func:`~deformjax.evaluation.real.graph_scores` (its outline's ``contour_px``, its
-    silhouette's ``iou``, ``per_point_px``) and, where ``lf`` has frame 0's mask, the carried
-    silhouette's (:func:`~deformjax.evaluation.real.carried_silhouette_scores`: frame 0's mask
-    carried by the graph's motion) ``shape_contour_px`` and ``shape_iou``."""
-    from deformjax.evaluation import real as E
-
-    args = (lf.polygons, lf.masks, lf.shape)
-    out = E.graph_scores(positions, node_mask, adjacency, *args, lf.radius, lf.labels)
-    if lf.outline0 is not None:
-
-        def pusher(t):  # the ball and its rod: where the object cannot be at frame t
-            disc = lf.discs[t]
-            return None if disc is None else E.pusher_pixels(lf.shape, disc, ROD_X_RADIUS * disc[2])
-
-        shape = E.carried_silhouette_scores(positions, node_mask, lf.outline0, *args, pusher)
-        out.update({f"shape_{k}": v for k, v in shape.items()})
-    return out
-
-
-def prediction_scores(lf: LabelFrames, preset: RealPreset, predicted) -> dict[str, np.ndarray]:
-    """Per-frame scores of a prediction ``[T,M',2]`` (the track's pixels; its first M' slots,
-    the rest held at frame 0 unused) with frame 0's node mask and edges, the graph it started
-    from."""
-    from deformjax.evaluation.tracking import frozen_graph
-
-    held_pos, _ = frozen_graph(lf.positions, lf.node_mask)
-    pred = to_full_px(predicted, preset.scale)
-    pred = np.concatenate([pred, held_pos[:, pred.shape[1] :]], axis=1)  # slots cut: unused
-    T = len(lf.ids)
-    return graph_series(
-        lf, pred, np.repeat(lf.node_mask[:1], T, axis=0), np.repeat(lf.adjacency[:1], T, axis=0)
-    )
-
-
-def deepest_index(lf: LabelFrames) -> int:
-    """The tracked frame of the deepest press: where the pusher is farthest from its frame-0
-    place, else (no pusher seen) where the labels are farthest from frame 0's."""
-    from deformjax.evaluation import real as E
-
-    if lf.finger is not None:
-        return E.deepest_frame(lf.finger)
-    moved = np.linalg.norm(lf.labels - lf.labels[:1], axis=-1).mean(axis=1)
-    return int(np.argmax(moved))
-
-
-def score_recording(
-    rec, preset: RealPreset, tracks, flow_carried, predicted=None, mask0=None
-) -> dict:
-    """Per-frame series and summaries of one labelled recording: the tracked graph, "nothing
-    moves", the flow floor and (when given, ``[T,M,2]`` in the track's pixels) the prediction, all
-    in full-resolution pixels on the tracked frames; given frame 0's object mask ``mask0`` (the
-    tracks' pixels), each graph's carried shape too (:func:`graph_series`)."""
-    from deformjax.evaluation import real as E
-    from deformjax.evaluation.tracking import frozen_graph
-
-    lf = label_frames(rec, preset, tracks, mask0)
-    pos, nm, adj, T = lf.positions, lf.node_mask, lf.adjacency, len(lf.ids)
-    held_pos, held_mask = frozen_graph(pos, nm)
-    held_adj = np.repeat(adj[:1], T, axis=0)
-    carried = (lf.masks, lf.shape, lf.discs)
-    series = {
-        "tracked": graph_series(lf, pos, nm, adj),
-        "nothing_moves": graph_series(lf, held_pos, held_mask, held_adj),
-        "flow_floor": E.points_scores(flow_carried[lf.ids], lf.labels, lf.order, *carried),
-        "labels_held": E.points_scores(
-            np.repeat(lf.labels[:1], T, axis=0), lf.labels, lf.order, *carried
-        ),
-    }
-    if predicted is not None:
-        series["predicted"] = prediction_scores(lf, preset, predicted)
-    deepest = deepest_index(lf)
-    ids = lf.ids
-    return {
-        "frames": ids.tolist(),
-        "deepest_index": int(deepest),
-        "deepest_frame": int(ids[deepest]),
-        "series": {k: {n: v.tolist() for n, v in s.items()} for k, s in series.items()},
-        "summary": {k: E.summarise(s, deepest) for k, s in series.items()},
-    }
 
 
 # ------------------------------------------------------------------------------------ dynamics
@@ -937,258 +724,7 @@ def reproduce_real(
     return metrics
 
 
-def _strict_json(obj):
-    """``obj`` with every NaN or infinite float as ``None`` (JSON has no NaN: a frame that is not
-    scored is ``null``)."""
-    if isinstance(obj, dict):
-        return {k: _strict_json(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_strict_json(v) for v in obj]
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    return obj
-
-
-def load_metrics(out) -> dict:
-    with open(Path(out) / "metrics.json") as f:
-        return json.load(f)
-
-
 # ------------------------------------------------------------------------ figures and report
-
-SERIES_STYLE = {
-    "predicted": ("predicted (free-running)", "tab:red"),
-    "tracked": ("tracked (flow-guided BC-GNG)", "tab:blue"),
-    "nothing_moves": ('"nothing moves" (frame 0 graph)', "tab:gray"),
-    "flow_floor": ("flow floor (labels carried by Farneback)", "tab:green"),
-}
-
-
-def write_figures(
-    folder, rec, preset: RealPreset, tracks, scores: dict, predicted=None, mask0=None
-) -> list:
-    """``outlines.png`` (the held-out press at its first, deepest and last tracked frame: the
-    label polygon, the tracked graph's outline and the predicted one over the real frame, and,
-    given frame 0's object mask ``mask0``, the carried silhouette's outline dashed: the shape the
-    IoU is judged on) and ``contour_error.png`` (the graph outline's contour distance and the
-    carried silhouette's IoU against frame, with "nothing moves" and the flow floor beside
-    them). Returns the paths written."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from deformjax.evaluation.real import carry_contours, graph_outline, mask_edge_outline
-    from deformjax.io.real import iter_frames, label_polygon
-
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    ids = scores["frames"]
-    picks = sorted({0, scores["deepest_index"], len(ids) - 1})
-    to_full = 1.0 / preset.scale
-    pos = to_full_px(tracks.positions, preset.scale)
-    nm, adj = np.asarray(tracks.node_mask), np.asarray(tracks.adjacency)
-    radius = OUTLINE_RADIUS_X_QE * float(tracks.extra["qe_max"]) * to_full
-    rows = [("tracked", pos, nm, adj)]
-    if predicted is not None:
-        pred = to_full_px(predicted, preset.scale)
-        M = pred.shape[1]
-        rows.append(("predicted", pred, np.repeat(nm[:1, :M], len(pred), 0), adj[:1, :M, :M]))
-    outline0 = None if mask0 is None else mask_edge_outline(mask0, rec.shape) or None
-    carried = {
-        name: carry_contours(p, m, outline0) for name, p, m, _ in rows if outline0 is not None
-    }
-    poly0 = label_polygon(rec, 0)
-    (x0, y0), (x1, y1) = poly0.min(0) - 80, poly0.max(0) + 80
-    x0, y0 = max(0, int(x0)), max(0, int(y0 - 120))  # room above for the finger
-    x1, y1 = min(rec.shape[1], int(x1)), min(rec.shape[0], int(y1))
-    fig, axes = plt.subplots(
-        len(rows), len(picks), figsize=(4.2 * len(picks), 3.2 * len(rows)), squeeze=False
-    )
-    for j, k in enumerate(picks):
-        t = ids[k]
-        rgb = next(iter_frames(rec, start=t, stop=t + 1))
-        for i, (name, p, m, a) in enumerate(rows):
-            ax = axes[i, j]
-            ax.imshow(rgb[y0:y1, x0:x1], extent=(x0, x1, y1, y0))
-            lab = label_polygon(rec, t)
-            ax.plot(*np.vstack([lab, lab[:1]]).T, color="yellow", lw=1.2, label="label polygon")
-            a_t = a[min(k, len(a) - 1)]
-            for c in graph_outline(p[k], m[k], a_t, rec.shape, radius):
-                ax.plot(*np.vstack([c, c[:1]]).T, color=SERIES_STYLE[name][1], lw=1.2)
-            for c in carried.get(name, [[]] * len(ids))[k]:
-                ax.plot(*np.vstack([c, c[:1]]).T, color=SERIES_STYLE[name][1], lw=1.0, ls="--")
-            ser = scores["series"][name]
-            title = f"{name}, frame {t}: {ser['contour_px'][k]:.1f} px"
-            if "shape_iou" in ser and ser["shape_iou"][k] is not None:
-                title += f", IoU {ser['shape_iou'][k]:.3f}"
-            ax.set_title(title, fontsize=9)
-            ax.set_xlim(x0, x1)
-            ax.set_ylim(y1, y0)
-            ax.axis("off")
-    fig.suptitle(
-        f"{rec.name} (held out): graph outlines over the real frames (yellow: the label "
-        f"polygon; dashed: frame 0's mask carried by the graph)\ntitle: the graph outline's "
-        f"contour distance to the labels, the carried shape's IoU",
-        fontsize=10,
-    )
-    fig.tight_layout()
-    paths = [folder / "outlines.png", folder / "contour_error.png"]
-    fig.savefig(paths[0], dpi=90)
-    plt.close(fig)
-
-    fig, ax = plt.subplots(1, 2, figsize=(10, 3.4))
-    for name, (label, colour) in SERIES_STYLE.items():
-        if name not in scores["series"]:
-            continue
-        ser = scores["series"][name]
-        ax[0].plot(ids, ser["contour_px"], color=colour, label=label)
-        iou = ser.get("shape_iou", ser["iou"])  # the carried silhouette where there is one
-        ax[1].plot(ids, np.array(iou, np.float64), color=colour, label=label)
-    for a_ in ax:
-        a_.axvline(scores["deepest_frame"], color="k", ls=":", lw=0.8)
-        a_.set_xlabel("video frame")
-    ax[0].set_ylabel("contour distance to the labels (px)")
-    ax[1].set_ylabel("silhouette IoU (carried shape)")
-    ax[0].legend(fontsize=7)
-    fig.suptitle(f"{rec.name} (held out); dotted: the deepest press", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(paths[1], dpi=90)
-    plt.close(fig)
-    return [str(p) for p in paths]
-
-
-def _fmt(x, digits=1) -> str:
-    return "-" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
-
-
-def _held_section(metrics: dict) -> list[str]:
-    """The held-out press's table and the targets (a labelled press), or what cannot be scored
-    (a press without labels)."""
-    held = metrics["test_recording"]
-    if held not in metrics["scores"]:
-        lines = [f"## {held} (held out)", "", f"{held}: {metrics['unscored'][held]}.", ""]
-        vs = metrics.get("against_tracks", {}).get(held)
-        if vs:
-            lines += [
-                "Label-free comparison: contour distance (px) of each outline to the tracked "
-                "graph's outline (the tracking is not ground truth), mean over frames 1..T-1:",
-                "",
-                "| what | contour distance to the tracked outline (px) |",
-                "|---|---|",
-                *[f"| {SERIES_STYLE[k][0]} | {_fmt(v)} |" for k, v in vs.items()],
-                "",
-            ]
-        return lines + ["## Targets", "", f"- not measured on {held}: no labels"]
-    s = metrics["scores"][held]["summary"]
-    lines = [
-        f"## {held} (held out): mean over frames 1..T-1 / at the deepest press "
-        f"(video frame {metrics['scores'][held]['deepest_frame']})",
-        "",
-        "| what | **contour distance, graph outline (px)** | **silhouette IoU, carried "
-        "shape** | contour distance, carried shape's outline (px) | silhouette IoU, graph "
-        "silhouette | labels carried, per point (px) |",
-        "|---|---|---|---|---|---|",
-    ]
-
-    def pair(row, key, digits=1):
-        return f"{_fmt(row.get(f'{key}_mean'), digits)} / {_fmt(row.get(f'{key}_deepest'), digits)}"
-
-    rows = [(label, s[name]) for name, (label, _) in SERIES_STYLE.items() if name in s]
-    rows.append(("frame-0 labels held still (per-point baseline)", s["labels_held"]))
-    for label, row in rows:
-        graph = "shape_iou_mean" in row  # a graph's row; the others carry the label polygon
-        lines.append(
-            f"| {label} | {pair(row, 'contour_px')} | "
-            f"{pair(row, 'shape_iou' if graph else 'iou', 3)} | "
-            f"{pair(row, 'shape_contour_px') if graph else '-'} | "
-            f"{pair(row, 'iou', 3) if graph else '-'} | {pair(row, 'per_point_px')} |"
-        )
-    lines += [
-        "",
-        "Mean over frames 1..T-1 / at the deepest press. The carried shape is frame 0's object "
-        "mask (the segmentation the track started from) carried by each graph's node motion, the "
-        "pusher's ball and rod left out; for the flow floor and the labels held still it is the "
-        "label polygon itself, carried. Judged: the contour distance of the graph's outline (the "
-        "issue's score) and the IoU of the carried shape (the graph's own silhouette, triangles "
-        "and discs around the nodes, is only as fine as the node spacing). Per-point numbers "
-        "reward predicting how the labels slide along the contour; judge by the contour distance.",
-        "",
-        "## Targets",
-        "",
-    ]
-    nm = s["nothing_moves"]["contour_px_mean"]
-    if "predicted" in s:
-        p = s["predicted"]
-        ratio = p["contour_px_mean"] / nm
-        iou = p.get("shape_iou_deepest", p["iou_deepest"])
-        what = "carried shape" if "shape_iou_deepest" in p else "graph silhouette"
-        lines += [
-            f'- contour distance <= 0.5x "nothing moves": {_fmt(p["contour_px_mean"])} / '
-            f"{_fmt(nm)} px = {ratio:.2f}x: {'met' if ratio <= 0.5 else 'not met'}",
-            f"- IoU >= 0.9 at the deepest press ({what}): {_fmt(iou, 3)}: "
-            f"{'met' if iou is not None and iou >= 0.9 else 'not met'}",
-        ]
-    else:
-        lines.append(f"- prediction targets: not measured ({metrics['prediction_note']})")
-    return lines
-
-
-def write_report(path, metrics: dict) -> None:
-    """``report.md``: the held-out press's scores beside the baselines and the targets (or, for a
-    press without labels, what cannot be scored), then the tracking scores of every labelled
-    recording."""
-    held = metrics["test_recording"]
-    lines = [
-        "# Real recordings: tracked and predicted (`deformjax reproduce --preset real`)",
-        "",
-        f"Folder `{metrics['folder']}`; held-out press **{held}**, trained on "
-        f"{', '.join(metrics['train_recordings']) or 'nothing'}; every "
-        f"{metrics['settings']['step']}nd video frame tracked at "
-        f"{metrics['settings']['scale']:g}x resolution; all distances in full-resolution pixels "
-        f"(1288x964). Prediction: {metrics['prediction_note']}"
-        + (
-            " (positions in `predicted.npy`, full-resolution px)."
-            if metrics.get("predicted_file")
-            else "."
-        ),
-        "",
-        *_held_section(metrics),
-    ]
-    wall = metrics["wall_seconds"]
-    stages = metrics.get("stages", [])
-    cached = sum(1 for st in stages if st.get("cached"))
-    lines += [
-        f"- whole preset <= 10 min: {wall:.0f} s: {'met' if wall <= 600 else 'not met'} "
-        f"({cached} of {len(stages)} stages taken from the cache)",
-        "",
-        "## Tracking against the labels, every labelled recording",
-        "",
-        "| recording | tracked contour (px) | nothing moves (px) | flow floor (px) | tracked IoU "
-        "mean / deepest |",
-        "|---|---|---|---|---|",
-    ]
-    for name, sc in metrics["scores"].items():
-        sm = sc["summary"]
-        lines.append(
-            f"| {name} | {_fmt(sm['tracked']['contour_px_mean'])} | "
-            f"{_fmt(sm['nothing_moves']['contour_px_mean'])} | "
-            f"{_fmt(sm['flow_floor']['contour_px_mean'])} | "
-            f"{_fmt(sm['tracked']['iou_mean'], 3)} / {_fmt(sm['tracked']['iou_deepest'], 3)} |"
-        )
-    if metrics.get("loop_closure_px"):
-        lines += [
-            "",
-            "Loop closure (RMS node displacement, last tracked frame against the first, px; a "
-            "material that springs back, the sponge, brings nodes that follow it back; the "
-            "plasticine keeps its dent): "
-            + ", ".join(f"{n} {_fmt(v)}" for n, v in metrics["loop_closure_px"].items()),
-        ]
-    for name, why in metrics["skipped"].items():
-        lines.append(f"\n{name} not tracked: {why}")
-    figures = ", ".join(f"`{Path(f).name}`" for f in metrics["figures"]) or "none (no labels)"
-    lines += ["", f"Figures: {figures}", ""]
-    Path(path).write_text("\n".join(lines))
 
 
 # Options of the synthetic presets that the real preset would otherwise ignore silently.

@@ -1,0 +1,267 @@
+"""The real preset's figures (the held-out press: outlines over the frames, error against frame)
+and its ``report.md``, from the scores of :mod:`deformjax.pipeline.real_scores`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from deformjax.pipeline.real_scores import OUTLINE_RADIUS_X_QE, to_full_px
+
+if TYPE_CHECKING:
+    from deformjax.pipeline.real import RealPreset
+
+
+def _strict_json(obj):
+    """``obj`` with every NaN or infinite float as ``None`` (JSON has no NaN: a frame that is not
+    scored is ``null``)."""
+    if isinstance(obj, dict):
+        return {k: _strict_json(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_strict_json(v) for v in obj]
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
+
+
+def load_metrics(out) -> dict:
+    with open(Path(out) / "metrics.json") as f:
+        return json.load(f)
+
+
+SERIES_STYLE = {
+    "predicted": ("predicted (free-running)", "tab:red"),
+    "tracked": ("tracked (flow-guided BC-GNG)", "tab:blue"),
+    "nothing_moves": ('"nothing moves" (frame 0 graph)', "tab:gray"),
+    "flow_floor": ("flow floor (labels carried by Farneback)", "tab:green"),
+}
+
+
+def write_figures(
+    folder, rec, preset: RealPreset, tracks, scores: dict, predicted=None, mask0=None
+) -> list:
+    """``outlines.png`` (the held-out press at its first, deepest and last tracked frame: the
+    label polygon, the tracked graph's outline and the predicted one over the real frame, and,
+    given frame 0's object mask ``mask0``, the carried silhouette's outline dashed: the shape the
+    IoU is judged on) and ``contour_error.png`` (the graph outline's contour distance and the
+    carried silhouette's IoU against frame, with "nothing moves" and the flow floor beside
+    them). Returns the paths written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from deformjax.evaluation.real import carry_contours, graph_outline, mask_edge_outline
+    from deformjax.io.real import iter_frames, label_polygon
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    ids = scores["frames"]
+    picks = sorted({0, scores["deepest_index"], len(ids) - 1})
+    to_full = 1.0 / preset.scale
+    pos = to_full_px(tracks.positions, preset.scale)
+    nm, adj = np.asarray(tracks.node_mask), np.asarray(tracks.adjacency)
+    radius = OUTLINE_RADIUS_X_QE * float(tracks.extra["qe_max"]) * to_full
+    rows = [("tracked", pos, nm, adj)]
+    if predicted is not None:
+        pred = to_full_px(predicted, preset.scale)
+        M = pred.shape[1]
+        rows.append(("predicted", pred, np.repeat(nm[:1, :M], len(pred), 0), adj[:1, :M, :M]))
+    outline0 = None if mask0 is None else mask_edge_outline(mask0, rec.shape) or None
+    carried = {
+        name: carry_contours(p, m, outline0) for name, p, m, _ in rows if outline0 is not None
+    }
+    poly0 = label_polygon(rec, 0)
+    (x0, y0), (x1, y1) = poly0.min(0) - 80, poly0.max(0) + 80
+    x0, y0 = max(0, int(x0)), max(0, int(y0 - 120))  # room above for the finger
+    x1, y1 = min(rec.shape[1], int(x1)), min(rec.shape[0], int(y1))
+    fig, axes = plt.subplots(
+        len(rows), len(picks), figsize=(4.2 * len(picks), 3.2 * len(rows)), squeeze=False
+    )
+    for j, k in enumerate(picks):
+        t = ids[k]
+        rgb = next(iter_frames(rec, start=t, stop=t + 1))
+        for i, (name, p, m, a) in enumerate(rows):
+            ax = axes[i, j]
+            ax.imshow(rgb[y0:y1, x0:x1], extent=(x0, x1, y1, y0))
+            lab = label_polygon(rec, t)
+            ax.plot(*np.vstack([lab, lab[:1]]).T, color="yellow", lw=1.2, label="label polygon")
+            a_t = a[min(k, len(a) - 1)]
+            for c in graph_outline(p[k], m[k], a_t, rec.shape, radius):
+                ax.plot(*np.vstack([c, c[:1]]).T, color=SERIES_STYLE[name][1], lw=1.2)
+            for c in carried.get(name, [[]] * len(ids))[k]:
+                ax.plot(*np.vstack([c, c[:1]]).T, color=SERIES_STYLE[name][1], lw=1.0, ls="--")
+            ser = scores["series"][name]
+            title = f"{name}, frame {t}: {ser['contour_px'][k]:.1f} px"
+            if "shape_iou" in ser and ser["shape_iou"][k] is not None:
+                title += f", IoU {ser['shape_iou'][k]:.3f}"
+            ax.set_title(title, fontsize=9)
+            ax.set_xlim(x0, x1)
+            ax.set_ylim(y1, y0)
+            ax.axis("off")
+    fig.suptitle(
+        f"{rec.name} (held out): graph outlines over the real frames (yellow: the label "
+        f"polygon; dashed: frame 0's mask carried by the graph)\ntitle: the graph outline's "
+        f"contour distance to the labels, the carried shape's IoU",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    paths = [folder / "outlines.png", folder / "contour_error.png"]
+    fig.savefig(paths[0], dpi=90)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.4))
+    for name, (label, colour) in SERIES_STYLE.items():
+        if name not in scores["series"]:
+            continue
+        ser = scores["series"][name]
+        ax[0].plot(ids, ser["contour_px"], color=colour, label=label)
+        iou = ser.get("shape_iou", ser["iou"])  # the carried silhouette where there is one
+        ax[1].plot(ids, np.array(iou, np.float64), color=colour, label=label)
+    for a_ in ax:
+        a_.axvline(scores["deepest_frame"], color="k", ls=":", lw=0.8)
+        a_.set_xlabel("video frame")
+    ax[0].set_ylabel("contour distance to the labels (px)")
+    ax[1].set_ylabel("silhouette IoU (carried shape)")
+    ax[0].legend(fontsize=7)
+    fig.suptitle(f"{rec.name} (held out); dotted: the deepest press", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(paths[1], dpi=90)
+    plt.close(fig)
+    return [str(p) for p in paths]
+
+
+def _fmt(x, digits=1) -> str:
+    return "-" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
+
+
+def _held_section(metrics: dict) -> list[str]:
+    """The held-out press's table and the targets (a labelled press), or what cannot be scored
+    (a press without labels)."""
+    held = metrics["test_recording"]
+    if held not in metrics["scores"]:
+        lines = [f"## {held} (held out)", "", f"{held}: {metrics['unscored'][held]}.", ""]
+        vs = metrics.get("against_tracks", {}).get(held)
+        if vs:
+            lines += [
+                "Label-free comparison: contour distance (px) of each outline to the tracked "
+                "graph's outline (the tracking is not ground truth), mean over frames 1..T-1:",
+                "",
+                "| what | contour distance to the tracked outline (px) |",
+                "|---|---|",
+                *[f"| {SERIES_STYLE[k][0]} | {_fmt(v)} |" for k, v in vs.items()],
+                "",
+            ]
+        return lines + ["## Targets", "", f"- not measured on {held}: no labels"]
+    s = metrics["scores"][held]["summary"]
+    lines = [
+        f"## {held} (held out): mean over frames 1..T-1 / at the deepest press "
+        f"(video frame {metrics['scores'][held]['deepest_frame']})",
+        "",
+        "| what | **contour distance, graph outline (px)** | **silhouette IoU, carried "
+        "shape** | contour distance, carried shape's outline (px) | silhouette IoU, graph "
+        "silhouette | labels carried, per point (px) |",
+        "|---|---|---|---|---|---|",
+    ]
+
+    def pair(row, key, digits=1):
+        return f"{_fmt(row.get(f'{key}_mean'), digits)} / {_fmt(row.get(f'{key}_deepest'), digits)}"
+
+    rows = [(label, s[name]) for name, (label, _) in SERIES_STYLE.items() if name in s]
+    rows.append(("frame-0 labels held still (per-point baseline)", s["labels_held"]))
+    for label, row in rows:
+        graph = "shape_iou_mean" in row  # a graph's row; the others carry the label polygon
+        lines.append(
+            f"| {label} | {pair(row, 'contour_px')} | "
+            f"{pair(row, 'shape_iou' if graph else 'iou', 3)} | "
+            f"{pair(row, 'shape_contour_px') if graph else '-'} | "
+            f"{pair(row, 'iou', 3) if graph else '-'} | {pair(row, 'per_point_px')} |"
+        )
+    lines += [
+        "",
+        "Mean over frames 1..T-1 / at the deepest press. The carried shape is frame 0's object "
+        "mask (the segmentation the track started from) carried by each graph's node motion, the "
+        "pusher's ball and rod left out; for the flow floor and the labels held still it is the "
+        "label polygon itself, carried. Judged: the contour distance of the graph's outline "
+        "and the IoU of the carried shape (the graph's own silhouette, triangles "
+        "and discs around the nodes, is only as fine as the node spacing). Per-point numbers "
+        "reward predicting how the labels slide along the contour; judge by the contour distance.",
+        "",
+        "## Targets",
+        "",
+    ]
+    nm = s["nothing_moves"]["contour_px_mean"]
+    if "predicted" in s:
+        p = s["predicted"]
+        ratio = p["contour_px_mean"] / nm
+        iou = p.get("shape_iou_deepest", p["iou_deepest"])
+        what = "carried shape" if "shape_iou_deepest" in p else "graph silhouette"
+        lines += [
+            f'- contour distance <= 0.5x "nothing moves": {_fmt(p["contour_px_mean"])} / '
+            f"{_fmt(nm)} px = {ratio:.2f}x: {'met' if ratio <= 0.5 else 'not met'}",
+            f"- IoU >= 0.9 at the deepest press ({what}): {_fmt(iou, 3)}: "
+            f"{'met' if iou is not None and iou >= 0.9 else 'not met'}",
+        ]
+    else:
+        lines.append(f"- prediction targets: not measured ({metrics['prediction_note']})")
+    return lines
+
+
+def write_report(path, metrics: dict) -> None:
+    """``report.md``: the held-out press's scores beside the baselines and the targets (or, for a
+    press without labels, what cannot be scored), then the tracking scores of every labelled
+    recording."""
+    held = metrics["test_recording"]
+    lines = [
+        "# Real recordings: tracked and predicted (`deformjax reproduce --preset real`)",
+        "",
+        f"Folder `{metrics['folder']}`; held-out press **{held}**, trained on "
+        f"{', '.join(metrics['train_recordings']) or 'nothing'}; every "
+        f"{metrics['settings']['step']}nd video frame tracked at "
+        f"{metrics['settings']['scale']:g}x resolution; all distances in full-resolution pixels "
+        f"(1288x964). Prediction: {metrics['prediction_note']}"
+        + (
+            " (positions in `predicted.npy`, full-resolution px)."
+            if metrics.get("predicted_file")
+            else "."
+        ),
+        "",
+        *_held_section(metrics),
+    ]
+    wall = metrics["wall_seconds"]
+    stages = metrics.get("stages", [])
+    cached = sum(1 for st in stages if st.get("cached"))
+    lines += [
+        f"- whole preset <= 10 min: {wall:.0f} s: {'met' if wall <= 600 else 'not met'} "
+        f"({cached} of {len(stages)} stages taken from the cache)",
+        "",
+        "## Tracking against the labels, every labelled recording",
+        "",
+        "| recording | tracked contour (px) | nothing moves (px) | flow floor (px) | tracked IoU "
+        "mean / deepest |",
+        "|---|---|---|---|---|",
+    ]
+    for name, sc in metrics["scores"].items():
+        sm = sc["summary"]
+        lines.append(
+            f"| {name} | {_fmt(sm['tracked']['contour_px_mean'])} | "
+            f"{_fmt(sm['nothing_moves']['contour_px_mean'])} | "
+            f"{_fmt(sm['flow_floor']['contour_px_mean'])} | "
+            f"{_fmt(sm['tracked']['iou_mean'], 3)} / {_fmt(sm['tracked']['iou_deepest'], 3)} |"
+        )
+    if metrics.get("loop_closure_px"):
+        lines += [
+            "",
+            "Loop closure (RMS node displacement, last tracked frame against the first, px; a "
+            "material that springs back, the sponge, brings nodes that follow it back; the "
+            "plasticine keeps its dent): "
+            + ", ".join(f"{n} {_fmt(v)}" for n, v in metrics["loop_closure_px"].items()),
+        ]
+    for name, why in metrics["skipped"].items():
+        lines.append(f"\n{name} not tracked: {why}")
+    figures = ", ".join(f"`{Path(f).name}`" for f in metrics["figures"]) or "none (no labels)"
+    lines += ["", f"Figures: {figures}", ""]
+    Path(path).write_text("\n".join(lines))

@@ -1,0 +1,248 @@
+"""Scores of the real preset's graphs against the contour labels, in full-resolution pixels.
+
+The tracks of ``deformjax reproduce --preset real`` (:mod:`deformjax.pipeline.real`) are in the
+pixels of frames resized by the preset's ``scale``; :func:`to_full_px` maps them back to the
+labels' pixels. For each labelled recording :func:`label_frames` gathers the labels of the tracked
+frames (polygon, scored mask with the fingertip disc removed, contour points) and the tracked
+graph, :func:`graph_series` scores a graph sequence against them (:mod:`deformjax.evaluation.real`:
+the outline's contour distance, the IoU of the graph's own silhouette and of the carried shape,
+labels carried per point), :func:`prediction_scores` a prediction, and :func:`score_recording`
+puts together every series the report shows (tracked, predicted, "nothing moves", the flow
+floor). :func:`loop_closure_px` and :func:`contour_against_tracks` are the label-free scores of a
+recording without labels.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, NamedTuple
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from deformjax.pipeline.real import RealPreset
+
+
+OUTLINE_RADIUS_X_QE = 1.5
+"""The graph's outline is that of its silhouette with discs of this x QE_max around the nodes
+(:func:`~deformjax.evaluation.tracking.graph_silhouette`). The nodes of the silhouette's rim sit
+inside it by about a quantisation distance and the outline between them is scalloped inward, so
+discs of QE_max leave it short; 1.5 was chosen on frame 0 of the training presses, against
+1.0 and 2.0 (``docs/real_recordings.md``)."""
+
+
+ROD_X_RADIUS = 0.5
+"""The pusher's rod is this x its ball's radius wide (the width
+:class:`~deformjax.perception.graphcut.GraphCutSegmenter` cuts out above the ball): the carried
+silhouette leaves the ball and the rod out, as pixels the object cannot occupy."""
+
+
+def to_full_px(xy, scale: float) -> np.ndarray:
+    """Pixel positions ``[..., 2]`` in the tracked frames (resized by ``scale``) as full-resolution
+    pixels. Pixel centres sit at integer coordinates, so the map is affine, not a plain division:
+    a tracked pixel ``i`` covers the full-resolution span ``[i / scale, (i + 1) / scale)``, whose
+    centre is ``(i + 0.5) / scale - 0.5`` (half a full pixel off ``i / scale`` at scale 0.5)."""
+    return (np.asarray(xy, np.float64) + 0.5) / scale - 0.5
+
+
+def to_tracked_px(xy, scale: float) -> np.ndarray:
+    """The inverse of :func:`to_full_px`: full-resolution pixel positions in the tracked frames."""
+    return (np.asarray(xy, np.float64) + 0.5) * scale - 0.5
+
+
+def kept_frames(rec, step: int) -> np.ndarray:
+    """Video frame indices tracked: every ``step``-th one."""
+    return np.arange(0, rec.num_frames, step)
+
+
+def contact_nodes(tracks) -> tuple[np.ndarray, np.ndarray, float]:
+    """``(xy [T,C,2], valid [T,C], contact_radius)`` of a 2-D track file (NaN radius where the
+    file states none)."""
+    return (
+        np.asarray(tracks.fingertips)[..., :2],
+        np.asarray(tracks.fingertip_valid),
+        np.nan if tracks.contact_radius is None else float(tracks.contact_radius),
+    )
+
+
+def pusher_px(rec, tracks, preset: RealPreset, ids) -> np.ndarray | None:
+    """``[len(ids), 2]`` the pusher's centre at the tracked frames in full-resolution pixels: the
+    recording's ``finger_position.txt``, else the track file's contact node, else ``None``."""
+    if rec.finger_xy_px is not None:
+        return rec.finger_xy_px[ids]
+    xy, _, _ = contact_nodes(tracks)
+    return None if xy.shape[1] == 0 else to_full_px(xy[: len(ids), 0], preset.scale)
+
+
+def loop_closure_px(tracks, preset: RealPreset) -> float:
+    """Loop closure of a track (:func:`~deformjax.evaluation.tracking.rms_displacement`, last
+    frame against the first) in full-resolution pixels: the label-free score of a recording
+    without labels (the sponge springs back)."""
+    from deformjax.evaluation.tracking import rms_displacement
+
+    pos, nm = np.asarray(tracks.positions, np.float64), np.asarray(tracks.node_mask)
+    return rms_displacement(pos[-1], pos[0], nm[-1], nm[0]) / preset.scale
+
+
+def contour_against_tracks(tracks, preset: RealPreset, predicted=None) -> dict[str, float]:
+    """For a recording without labels: the mean over frames 1..T-1 of the contour distance (full-
+    resolution px) from "nothing moves" and (when given, ``[T,M,2]`` in the track's pixels) the
+    prediction to the tracked graph's outline. A label-free comparison: the tracking is not
+    ground truth, so this says how far a prediction strays from it, not how right it is."""
+    from deformjax.evaluation import real as E
+    from deformjax.evaluation.tracking import frozen_graph
+
+    to_full = 1.0 / preset.scale
+    pos = to_full_px(tracks.positions, preset.scale)
+    nm, adj = np.asarray(tracks.node_mask), np.asarray(tracks.adjacency)
+    radius = OUTLINE_RADIUS_X_QE * float(tracks.extra["qe_max"]) * to_full
+    shape = tuple(int(np.ceil(v)) + 1 for v in pos[nm].max(axis=0)[::-1] + 4 * radius)
+    outlines = [E.graph_outline(pos[t], nm[t], adj[t], shape, radius) for t in range(len(pos))]
+    held_pos, held_mask = frozen_graph(pos, nm)
+    graphs = {"nothing_moves": held_pos}
+    if predicted is not None:
+        pred = to_full_px(predicted, preset.scale)
+        graphs["predicted"] = np.concatenate([pred, held_pos[:, pred.shape[1] :]], axis=1)
+    out = {}
+    for name, p in graphs.items():
+        d = []
+        for t in range(1, len(p)):
+            outline = E.graph_outline(p[t], nm[0], adj[0], shape, radius)
+            if outline and outlines[t]:  # a graph with no outline on a frame leaves it out
+                d.append(E.contour_distance(outline, outlines[t]))
+        out[name] = float(np.mean(d)) if d else float("nan")
+    return out
+
+
+class LabelFrames(NamedTuple):
+    """What scoring a graph sequence against one recording's labels needs, on its tracked frames
+    in full-resolution pixels (:func:`label_frames`)."""
+
+    ids: np.ndarray  # [T] video frame of each tracked frame
+    polygons: list  # [T] label polygon [P,2]
+    masks: list  # [T] scored label mask (None: the polygon self-crosses)
+    labels: np.ndarray  # [T,P,2] label points
+    order: np.ndarray  # [P] the label polygon's vertex order
+    discs: list  # [T] the pusher's disc (cx, cy, r) or None
+    finger: np.ndarray | None  # [T,2] the pusher's centre
+    positions: np.ndarray  # [T,M,2] the tracked graph
+    node_mask: np.ndarray  # [T,M]
+    adjacency: np.ndarray  # [T,M,M]
+    radius: float  # the outline's disc radius (px)
+    shape: tuple[int, int]
+    outline0: list | None = None  # frame 0's object mask's outline [K,2] (None: not given)
+
+
+def label_frames(rec, preset: RealPreset, tracks, mask0=None) -> LabelFrames:
+    """The :class:`LabelFrames` of a labelled recording and its track (and, where given, frame
+    0's object mask ``mask0`` in the tracks' pixels: :func:`_mask0_stage`)."""
+    from deformjax.evaluation import real as E
+    from deformjax.io.real import label_polygon
+
+    ids = kept_frames(rec, preset.step)[: tracks.num_frames]
+    to_full = 1.0 / preset.scale
+    polys = [label_polygon(rec, int(t)) for t in ids]
+    first = rec.labels_px[0]
+    centre = first.mean(axis=0)
+    order = np.argsort(np.arctan2(first[:, 1] - centre[1], first[:, 0] - centre[0]), kind="stable")
+    finger = pusher_px(rec, tracks, preset, ids)
+    discs = [None] * len(ids) if finger is None else [(*xy, rec.finger_radius_px) for xy in finger]
+    masks = [E.scored_mask(poly, rec.shape, disc) for poly, disc in zip(polys, discs, strict=True)]
+    return LabelFrames(
+        ids=ids,
+        polygons=polys,
+        masks=masks,
+        labels=rec.labels_px[ids],
+        order=order,
+        discs=discs,
+        finger=finger,
+        positions=to_full_px(tracks.positions, preset.scale),
+        node_mask=np.asarray(tracks.node_mask),
+        adjacency=np.asarray(tracks.adjacency),
+        radius=OUTLINE_RADIUS_X_QE * float(tracks.extra["qe_max"]) * to_full,
+        shape=rec.shape,
+        # frame 0's mask, resized to the labels' full resolution, outlined along its pixel edges
+        outline0=None if mask0 is None else E.mask_edge_outline(mask0, rec.shape) or None,
+    )
+
+
+def graph_series(lf: LabelFrames, positions, node_mask, adjacency) -> dict[str, np.ndarray]:
+    """Per-frame scores of a graph sequence (full-resolution px) against the labels:
+    :func:`~deformjax.evaluation.real.graph_scores` (its outline's ``contour_px``, its
+    silhouette's ``iou``, ``per_point_px``) and, where ``lf`` has frame 0's mask, the carried
+    silhouette's (:func:`~deformjax.evaluation.real.carried_silhouette_scores`: frame 0's mask
+    carried by the graph's motion) ``shape_contour_px`` and ``shape_iou``."""
+    from deformjax.evaluation import real as E
+
+    args = (lf.polygons, lf.masks, lf.shape)
+    out = E.graph_scores(positions, node_mask, adjacency, *args, lf.radius, lf.labels)
+    if lf.outline0 is not None:
+
+        def pusher(t):  # the ball and its rod: where the object cannot be at frame t
+            disc = lf.discs[t]
+            return None if disc is None else E.pusher_pixels(lf.shape, disc, ROD_X_RADIUS * disc[2])
+
+        shape = E.carried_silhouette_scores(positions, node_mask, lf.outline0, *args, pusher)
+        out.update({f"shape_{k}": v for k, v in shape.items()})
+    return out
+
+
+def prediction_scores(lf: LabelFrames, preset: RealPreset, predicted) -> dict[str, np.ndarray]:
+    """Per-frame scores of a prediction ``[T,M',2]`` (the track's pixels; its first M' slots,
+    the rest held at frame 0 unused) with frame 0's node mask and edges, the graph it started
+    from."""
+    from deformjax.evaluation.tracking import frozen_graph
+
+    held_pos, _ = frozen_graph(lf.positions, lf.node_mask)
+    pred = to_full_px(predicted, preset.scale)
+    pred = np.concatenate([pred, held_pos[:, pred.shape[1] :]], axis=1)  # slots cut: unused
+    T = len(lf.ids)
+    return graph_series(
+        lf, pred, np.repeat(lf.node_mask[:1], T, axis=0), np.repeat(lf.adjacency[:1], T, axis=0)
+    )
+
+
+def deepest_index(lf: LabelFrames) -> int:
+    """The tracked frame of the deepest press: where the pusher is farthest from its frame-0
+    place, else (no pusher seen) where the labels are farthest from frame 0's."""
+    from deformjax.evaluation import real as E
+
+    if lf.finger is not None:
+        return E.deepest_frame(lf.finger)
+    moved = np.linalg.norm(lf.labels - lf.labels[:1], axis=-1).mean(axis=1)
+    return int(np.argmax(moved))
+
+
+def score_recording(
+    rec, preset: RealPreset, tracks, flow_carried, predicted=None, mask0=None
+) -> dict:
+    """Per-frame series and summaries of one labelled recording: the tracked graph, "nothing
+    moves", the flow floor and (when given, ``[T,M,2]`` in the track's pixels) the prediction, all
+    in full-resolution pixels on the tracked frames; given frame 0's object mask ``mask0`` (the
+    tracks' pixels), each graph's carried shape too (:func:`graph_series`)."""
+    from deformjax.evaluation import real as E
+    from deformjax.evaluation.tracking import frozen_graph
+
+    lf = label_frames(rec, preset, tracks, mask0)
+    pos, nm, adj, T = lf.positions, lf.node_mask, lf.adjacency, len(lf.ids)
+    held_pos, held_mask = frozen_graph(pos, nm)
+    held_adj = np.repeat(adj[:1], T, axis=0)
+    carried = (lf.masks, lf.shape, lf.discs)
+    series = {
+        "tracked": graph_series(lf, pos, nm, adj),
+        "nothing_moves": graph_series(lf, held_pos, held_mask, held_adj),
+        "flow_floor": E.points_scores(flow_carried[lf.ids], lf.labels, lf.order, *carried),
+        "labels_held": E.points_scores(
+            np.repeat(lf.labels[:1], T, axis=0), lf.labels, lf.order, *carried
+        ),
+    }
+    if predicted is not None:
+        series["predicted"] = prediction_scores(lf, preset, predicted)
+    deepest = deepest_index(lf)
+    ids = lf.ids
+    return {
+        "frames": ids.tolist(),
+        "deepest_index": int(deepest),
+        "deepest_frame": int(ids[deepest]),
+        "series": {k: {n: v.tolist() for n, v in s.items()} for k, s in series.items()},
+        "summary": {k: E.summarise(s, deepest) for k, s in series.items()},
+    }
