@@ -151,7 +151,8 @@ def main(argv=None) -> int:
     model_over, train_over = parse_variant(args.variant)
     model_cfg = dynamics.ModelConfig.relational(**model_over)
     train_cfg = dynamics.TrainConfig(
-        epochs=args.epochs, batch_size=8, seed=args.seed, **{"learning_rate": 1e-3, **train_over}
+        **{"epochs": args.epochs, "batch_size": 8, "seed": args.seed, "learning_rate": 1e-3}
+        | train_over
     )
     rows = {}
     for name in args.sources:

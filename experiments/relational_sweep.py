@@ -12,8 +12,14 @@ folder of the same trajectories) also against the material.
 
 A variant is ``name`` or comma-separated ``field=value`` pairs over ``ModelConfig.relational``
 fields (``propagation_steps``, ``target``, ``effect``: the latent size, ``contact_motion``,
-``contact_radius_factor``) and the training's ``velocity_noise_mps`` / ``learning_rate`` /
-``batch_size``; ``base`` is ``ModelConfig.relational()`` as it is.
+``contact_radius_factor``) and the training's ``TRAIN_FIELDS`` (``velocity_noise_mps``,
+``learning_rate``, ``batch_size``, ``epochs``, ``lr_schedule``, ``warmup_steps``,
+``final_lr_fraction``, ``weight_decay``); ``base`` is ``ModelConfig.relational()`` as it is.
+With ``--seeds 0 1 2`` every variant is trained once per seed (initialisation, sample order and
+noise) and its row gives the mean, min and max of the scores over the seeds (``summary``): one
+seed's epoch selection on one validation trajectory moves the contact skill by about 0.1. The
+runs share one compiled training step, so ``train_seconds`` of a process's first run includes the
+compilation.
 """
 
 from __future__ import annotations
@@ -28,7 +34,16 @@ import time
 
 import numpy as np
 
-TRAIN_FIELDS = ("velocity_noise_mps", "learning_rate", "batch_size")
+TRAIN_FIELDS = (
+    "velocity_noise_mps",
+    "learning_rate",
+    "batch_size",
+    "epochs",
+    "lr_schedule",
+    "warmup_steps",
+    "final_lr_fraction",
+    "weight_decay",
+)
 
 
 def parse_variant(text: str) -> tuple[dict, dict]:
@@ -65,16 +80,23 @@ def particles_of(observations: str | None, sources: list[str]) -> list | None:
     return out
 
 
-def run_variant(ds, text, args, particles) -> dict:
+def run_variant(ds, text, args, particles, seed: int) -> dict:
     from deformjax import dynamics
     from deformjax.dynamics import scoring
 
     model_over, train_over = parse_variant(text)
     model_cfg = dynamics.ModelConfig.relational(**model_over)
     train_cfg = dynamics.TrainConfig(
-        epochs=args.epochs, batch_size=8, seed=args.seed, **{"learning_rate": 1e-3, **train_over}
+        **{
+            "epochs": args.epochs,
+            "batch_size": 8,
+            "learning_rate": 1e-3,
+            **train_over,
+            "seed": seed,
+        }
     )
-    out = os.path.join(args.out, text.replace(",", "_").replace("=", "-"))
+    name = text.replace(",", "_").replace("=", "-")
+    out = os.path.join(args.out, f"{name}_seed{seed}")
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.perf_counter()
     dynamics.train(ds, model_cfg, train_cfg, out, progress=False)
@@ -83,7 +105,12 @@ def run_variant(ds, text, args, particles) -> dict:
     test = [ds.trajectories[i] for i in ds.split["test"]]
     parts = None if particles is None else [particles[i] for i in ds.split["test"]]
     T = test[0].positions.shape[0]
-    row = {"variant": text, "train_seconds": round(seconds, 1), "best_epoch": model.best_epoch}
+    row = {
+        "variant": text,
+        "seed": seed,
+        "train_seconds": round(seconds, 1),
+        "best_epoch": model.best_epoch,
+    }
     for period in (args.period, T):
         res = dynamics.rollout_dataset(
             model.model_cfg, model.params, model.normalisation, ds, "test", period
@@ -95,6 +122,31 @@ def run_variant(ds, text, args, particles) -> dict:
     return row
 
 
+SUMMARY = {  # name -> (row key, phase, score)
+    "contact_skill": ("T", "contact", "skill"),
+    "contact_skill_material": ("T", "contact", "skill_material"),
+    "rest_skill": ("T", "rest", "skill"),
+    "free_contact_skill": ("free", "contact", "skill"),
+}
+
+
+def summary(rows: list[dict], period: int) -> dict:
+    """Mean, min and max over the seeds' ``rows`` of the headline scores (T = ``period`` and
+    free-running), the free-running 1 mm horizon and the training seconds."""
+    values = {
+        name: [r[f"T{period}" if key == "T" else key][phase][score] for r in rows]
+        for name, (key, phase, score) in SUMMARY.items()
+    }
+    values["free_horizon_1mm_frames"] = [np.mean(r["free_horizon_1mm_frames"]) for r in rows]
+    values["train_seconds"] = [r["train_seconds"] for r in rows]
+    values["best_epoch"] = [r["best_epoch"] for r in rows]
+    out = {"seeds": [r["seed"] for r in rows]}
+    for name, v in values.items():
+        v = np.asarray(v, float)
+        out[name] = {"mean": float(v.mean()), "min": float(v.min()), "max": float(v.max())}
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("dataset")
@@ -103,7 +155,7 @@ def main(argv=None) -> int:
     ap.add_argument("--variant", action="append", default=None)
     ap.add_argument("--epochs", type=int, default=8)
     ap.add_argument("--period", type=int, default=50)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--k", type=int, default=8, help="particles per material anchor")
     args = ap.parse_args(argv)
     from deformjax import dynamics
@@ -112,8 +164,12 @@ def main(argv=None) -> int:
     particles = particles_of(args.observations, ds.sources)
     rows = []
     for text in args.variant or ["base"]:
-        rows.append(run_variant(ds, text, args, particles))
-        print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+        runs = []
+        for seed in args.seeds:
+            runs.append(run_variant(ds, text, args, particles, seed))
+            print(json.dumps(runs[-1]), file=sys.stderr, flush=True)
+        rows.append({"variant": text, "summary": summary(runs, args.period), "runs": runs})
+        print(json.dumps({text: rows[-1]["summary"]}), file=sys.stderr, flush=True)
     print(json.dumps({"dataset": args.dataset, "epochs": args.epochs, "variants": rows}, indent=1))
     return 0
 

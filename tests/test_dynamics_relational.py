@@ -252,3 +252,35 @@ def test_train_load_and_roll_out(tmp_path):
     assert np.isfinite(r.rmse_m).all()
     meta = json.loads((tmp_path / "run" / "config.json").read_text())
     assert meta["model_cfg"]["kind"] == "relational"
+
+
+@pytest.mark.slow  # three short trainings of the small model, one compile: ~40 s on 2 cores
+def test_seeds_share_one_compiled_step_and_the_schedule_reaches_it(tmp_path):
+    from deformjax.dynamics import relational_training as RT
+
+    ds = D.build_dataset(
+        [D.demo_tracks(seed=s, frames=30, num_nodes=10, capacity=M) for s in range(3)],
+        split={"train": [0], "val": [1], "test": [2]},
+    )
+    cfg = models.ModelConfig.small("relational")
+    base = dynamics.TrainConfig(epochs=2, batch_size=4, velocity_noise_mps=1e-3)
+    cosine = dataclasses.replace(base, lr_schedule="cosine", warmup_steps=2, final_lr_fraction=0.1)
+    configs = {"a": base, "again": base, "cosine": dataclasses.replace(cosine, seed=1)}
+    RT._make_chunk.cache_clear()
+    runs = {k: dynamics.train(ds, cfg, c, tmp_path / k, progress=False) for k, c in configs.items()}
+    assert RT._make_chunk.cache_info().misses == 1  # seeds and schedules are arguments
+    # the same seed draws the same noise and order: identical parameters
+    jax.tree.map(np.testing.assert_array_equal, runs["a"].params, runs["again"].params)
+    leaves = zip(
+        jax.tree.leaves(runs["a"].params), jax.tree.leaves(runs["cosine"].params), strict=True
+    )
+    assert any(not np.array_equal(x, y) for x, y in leaves)
+    first, last = (
+        runs["cosine"].history[0]["lr_schedule"],
+        runs["cosine"].history[-1]["lr_schedule"],
+    )
+    assert first[0] == 0.0 and last[1] == pytest.approx(0.1, abs=1e-6)
+    assert runs["a"].history[-1]["lr_schedule"] == [1.0, 1.0]
+    with pytest.raises(ValueError, match="schedule laid over 2 epochs"):
+        longer = dataclasses.replace(cosine, seed=1, epochs=3)
+        dynamics.train(ds, cfg, longer, tmp_path / "cosine", resume=True, progress=False)

@@ -62,6 +62,8 @@ CHANGES: dict[str, tuple[dict, frozenset[str], frozenset[str]]] = {
     "model_size": ({"model_size": "thesis"}, MODELS_ON, NONE),
     "model_overrides": ({"model_overrides": (("propagation_steps", 3),)}, MODELS_ON, NONE),
     "train_overrides": ({"train_overrides": (("learning_rate", 5e-4),)}, MODELS_ON, NONE),
+    # one model's own training budget: its train unit and what it feeds
+    "train_by_model": ({"train_by_model": (("in", (("epochs", 3),)),)}, MODELS_ON, NONE),
     "models": ({"models": ("in",)}, NONE, NONE),
     "epochs": ({"epochs": 3}, MODELS_ON, NONE),
     "batch_size": ({"batch_size": 4}, MODELS_ON, NONE),

@@ -169,6 +169,7 @@ def preset_from_args(args: argparse.Namespace):
     if args.min_iters is not None:
         gng_over["min_iters"] = args.min_iters
     train_over = dict(base.train_overrides)
+    given = {"epochs"} if args.epochs is not None else set()
     for field, value in (
         ("normalisation", args.normalisation),
         ("velocity_noise_mps", args.velocity_noise),
@@ -178,6 +179,12 @@ def preset_from_args(args: argparse.Namespace):
     ):
         if value is not None:
             train_over[field] = value
+            given.add(field)
+    # what the command line sets, it sets for every model: drop it from the per-model budgets
+    by_model = tuple(
+        (model, tuple((k, v) for k, v in fields if k not in given))
+        for model, fields in base.train_by_model
+    )
     return get_preset(
         args.preset,
         objects=args.objects,
@@ -188,6 +195,7 @@ def preset_from_args(args: argparse.Namespace):
         motion=args.motion,
         gng_overrides=tuple(sorted(gng_over.items())),
         train_overrides=tuple(sorted(train_over.items())),
+        train_by_model=by_model,
     )
 
 

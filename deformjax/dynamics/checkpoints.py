@@ -153,14 +153,19 @@ def check_resumable(ckpt_dir: str, meta: dict, train_cfg: TrainConfig, dataset: 
         )
 
 
-def write_history(out_dir: str, history: list[dict], units: str = "m") -> None:
-    """``history.json`` (the records as they are) and ``history.png``: the project's loss-curve
-    figure (:func:`deformjax.pipeline.figures.plot_loss_curves`) with two panels, the
-    normalised velocity MSE the model is trained on and the MSE in ``units``^2/s^2."""
-    from deformjax.pipeline.figures import plot_loss_curves  # matplotlib only when writing
-
+def write_history(
+    out_dir: str, history: list[dict], units: str = "m", *, figure: bool = True
+) -> None:
+    """``history.json`` (the records as they are) and, with ``figure``, ``history.png``: the
+    project's loss-curve figure (:func:`deformjax.pipeline.figures.plot_loss_curves`) with two
+    panels, the normalised velocity MSE the model is trained on and the MSE in ``units``^2/s^2
+    (drawing it costs more than a small model's epoch, so a loop may draw it once at the end)."""
     with open(os.path.join(out_dir, "history.json"), "w") as f:
         json.dump(history, f, indent=1)
+    if not figure:
+        return
+    from deformjax.pipeline.figures import plot_loss_curves  # matplotlib only when drawing
+
     series = lambda key: [np.nan if h[key] is None else h[key] for h in history]
     panels = {"normalised": "", f"physical ({units})": "_phys"}
     plot_loss_curves(

@@ -14,13 +14,26 @@ PropNet's training, and why:
   lowest mean RMSE; ``TrainConfig.select_by`` does not apply. The plateau is fed the single-step
   validation MSE, as in the thesis.
 
+* beyond the thesis' plateau, an optional learning-rate schedule over the whole run
+  (``TrainConfig.lr_schedule``: warm-up, then cosine or exponential decay, as GNS trains; see
+  ``train_config.lr_multipliers``), handed to the step as a multiplier per step beside the
+  plateau's scale.
+
 The rest is shared with ``training``: Adam with the plateau scale, a ``lax.scan`` over a chunk of
 steps per call, orbax checkpoints after every epoch in the layout ``training.load_model`` reads
 (so ``deformjax rollout`` and the pipeline load a relational run like any other), ``resume``.
+
+Cost: the compiled step, the validation MSE and the validation rollout are cached per model
+configuration (and the step's few training fields, :func:`_step_key`), with the seed, the epoch,
+the schedule and the plateau's scale as arguments, so the runs of one process (seeds, schedules,
+lengths) compile once; the loss-curve figure is drawn once, after the last epoch
+(``history.json`` is written after every one).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import json
 import math
 import os
@@ -42,7 +55,7 @@ from deformjax.dynamics.checkpoints import (
     save_checkpoint,
     write_history,
 )
-from deformjax.dynamics.train_config import adam, step_settings
+from deformjax.dynamics.train_config import adam, lr_multipliers, step_settings
 from deformjax.dynamics.train_step import TrainState, init_state, plateau_update
 
 VAL_PERIOD_FRAMES = 50  # frames between fresh observations in the validation rollouts
@@ -78,16 +91,32 @@ def _batch_loss(model_cfg, noise_mps, params, norm, trajs, ii, tt, key):
     return jnp.sum(err * err) / n, jnp.sum(phys * phys) / n, jnp.sum(w) * D
 
 
+def _step_key(train_cfg: TR.TrainConfig) -> TR.TrainConfig:
+    """The training fields the compiled step depends on: :func:`step_settings` without the seed
+    and the learning-rate schedule (arguments of the step), so every seed, schedule and length
+    of a run shares one compiled function in a process."""
+    return dataclasses.replace(
+        step_settings(train_cfg),
+        seed=0,
+        lr_schedule="constant",
+        warmup_steps=0,
+        final_lr_fraction=TR.TrainConfig.final_lr_fraction,
+    )
+
+
+@functools.lru_cache(maxsize=8)
 def _make_chunk(model_cfg, train_cfg):
-    """Jitted ``chunk(state, scale, norm, trajs, ii, tt, active, epoch, first_step) -> (state,
-    losses [K], phys [K])``: K optimizer steps as one ``lax.scan`` (inactive steps change
-    nothing); noise keys from (seed, epoch, step), so a resumed run draws the same noise."""
+    """Jitted ``chunk(state, scale, norm, trajs, ii, tt, active, seed, epoch, first_step) ->
+    (state, losses [K], phys [K])``: K optimizer steps as one ``lax.scan`` (inactive steps change
+    nothing), step k's Adam update multiplied by ``scale[k]`` (the plateau's scale times the
+    learning-rate schedule); noise keys from (seed, epoch, step), so a resumed run draws the
+    same noise. ``train_cfg``: :func:`_step_key`'s fields (cached on them)."""
     opt = adam(train_cfg)
     noise = float(train_cfg.velocity_noise_mps)
 
     def step(carry, xs):
-        state, scale, norm, trajs = carry
-        ii, tt, key, active = xs
+        state, norm, trajs = carry
+        ii, tt, key, active, scale = xs
 
         def loss(p):
             mse, mse_p, _ = _batch_loss(model_cfg, noise, p, norm, trajs, ii, tt, key)
@@ -103,18 +132,26 @@ def _make_chunk(model_cfg, train_cfg):
             )
 
         state = jax.lax.cond(active, update, lambda s: s, state)
-        return (state, scale, norm, trajs), (mse, mse_p)
+        return (state, norm, trajs), (mse, mse_p)
 
     @jax.jit
-    def chunk(state, scale, norm, trajs, ii, tt, active, epoch, first_step):
-        base = jax.random.fold_in(jax.random.key(train_cfg.seed), epoch)
+    def chunk(state, scale, norm, trajs, ii, tt, active, seed, epoch, first_step):
+        base = jax.random.fold_in(jax.random.key(seed), epoch)
         keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(first_step + jnp.arange(len(active)))
         (state, *_), (losses, phys) = jax.lax.scan(
-            step, (state, scale, norm, trajs), (ii, tt, keys, active)
+            step, (state, norm, trajs), (ii, tt, keys, active, scale)
         )
         return state, losses, phys
 
     return chunk
+
+
+@functools.lru_cache(maxsize=8)
+def _make_evaluate(model_cfg):
+    """Jitted ``evaluate(params, norm, trajs, ii, tt)``: :func:`_batch_loss` without noise."""
+    return jax.jit(
+        lambda p, n, tr, ii, tt: _batch_loss(model_cfg, 0.0, p, n, tr, ii, tt, jax.random.key(0))
+    )
 
 
 def _samples(trajs: G.Trajectory) -> tuple[np.ndarray, np.ndarray]:
@@ -199,6 +236,12 @@ def train(
     if restored is not None:
         start, saved, meta = restored
         check_resumable(ckpt_dir, meta, train_cfg, dataset)
+        if train_cfg.lr_schedule != "constant" and meta["train_cfg"]["epochs"] != train_cfg.epochs:
+            raise ValueError(
+                f"the checkpoints in {ckpt_dir} follow a {train_cfg.lr_schedule} learning-rate "
+                f"schedule laid over {meta['train_cfg']['epochs']} epochs; resume with "
+                f"epochs={meta['train_cfg']['epochs']} or train into another output directory"
+            )
         state = TrainState(**saved)
         history, best_epoch = list(meta["history"]), meta["best_epoch"]
         best_score = tuple(meta["best_score"])
@@ -230,10 +273,9 @@ def train(
     B = train_cfg.batch_size
     steps = math.ceil(len(ii_all) / B)
     K = min(train_cfg.steps_per_call, steps)
-    chunk = _make_chunk(model_cfg, step_settings(train_cfg))
-    evaluate = jax.jit(
-        lambda p, n, tr, ii, tt: _batch_loss(model_cfg, 0.0, p, n, tr, ii, tt, jax.random.key(0))
-    )
+    chunk = _make_chunk(model_cfg, _step_key(train_cfg))
+    evaluate = _make_evaluate(model_cfg)
+    schedule = lr_multipliers(train_cfg, train_cfg.epochs * steps)
     step_cfg = step_settings(train_cfg)
     mngr = manager(ckpt_dir, train_cfg.keep_checkpoints)
     for epoch in range(start + 1, train_cfg.epochs + 1):
@@ -242,21 +284,24 @@ def train(
         pad = steps * B - len(order)
         order = np.concatenate([order, order[:pad]])  # the last batch is filled up with repeats
         ii, tt = ii_all[order].reshape(steps, B), tt_all[order].reshape(steps, B)
-        scale = jnp.asarray(state.plateau.scale, jnp.float32)
+        scale = np.float32(state.plateau.scale)
         losses, phys = [], []
         for c0 in range(0, steps, K):
             n = min(K, steps - c0)
             ii_k, tt_k = (
                 np.concatenate([a[c0 : c0 + n], np.zeros((K - n, B), a.dtype)]) for a in (ii, tt)
             )
+            at = (epoch - 1) * steps + c0
+            lr_k = np.concatenate([schedule[at : at + n], np.zeros(K - n, np.float32)])
             state, l, p = chunk(
                 state,
-                scale,
+                scale * lr_k,
                 norm,
                 train_trajs,
                 ii_k,
                 tt_k,
                 np.arange(K) < n,
+                np.int32(train_cfg.seed),
                 np.int32(epoch),
                 np.int32(c0),
             )
@@ -267,6 +312,7 @@ def train(
             raise FloatingPointError(
                 f"training loss became non-finite in epoch {epoch}; lower the learning rate"
             )
+        t1 = time.perf_counter()
         val, val_rmse = _validation(model_cfg, state.params, norm, val_trajs, evaluate)
         plateau = plateau_update(step_cfg, state.plateau, np.float32(val["mse"]))
         state = state._replace(plateau=plateau)
@@ -281,9 +327,14 @@ def train(
             "train_mse_phys": float(np.mean(np.concatenate(phys))),
             "val_mse_phys": val["mse_phys"],
             "lr_scale": float(scale),
+            "lr_schedule": [
+                float(schedule[(epoch - 1) * steps]),
+                float(schedule[epoch * steps - 1]),
+            ],
             "next_lr_scale": float(plateau.scale),
             f"val_rollout_rmse_{dataset.units}": val_rmse,
             "seconds": round(time.perf_counter() - t0, 2),
+            "seconds_steps": round(t1 - t0, 2),  # the first epoch's include the compilation
         }
         history.append(record)
         meta = dict(
@@ -295,7 +346,7 @@ def train(
             epoch=epoch,
         )
         save_checkpoint(mngr, epoch, state, meta)
-        write_history(out_dir, history, dataset.units)
+        write_history(out_dir, history, dataset.units, figure=epoch == train_cfg.epochs)
         if progress:
             print(
                 f"epoch {epoch}: train MSE {train_mse:.4g}, validation MSE {val['mse']:.4g}, "

@@ -7,6 +7,8 @@
 * :func:`adam`, :func:`plateau` -- the optax transformations; :func:`plateau` is
   ``optax.contrib.reduce_on_plateau`` configured to behave like PyTorch's
   ``ReduceLROnPlateau(factor=0.8, patience=3)`` (see its docstring for the off-by-one).
+* :func:`lr_multipliers` -- the learning-rate schedule beyond the thesis (linear warm-up, then
+  cosine or exponential decay, as learned particle simulators train), as one multiplier per step.
 * :func:`step_settings` -- the fields a compiled step depends on, so runs that differ only in
   epochs or checkpoints share one compiled function.
 """
@@ -15,12 +17,14 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import optax
 import optax.contrib
 
 from deformjax.dynamics import graph as G
 
 SELECT_BY = ("val_mse", "val_horizon")
+LR_SCHEDULES = ("constant", "cosine", "exponential")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +45,14 @@ class TrainConfig:
       single-step loss does not see the stability of the model's own feedback, and the horizon of
       successive epochs can differ several-fold; this costs one rollout per validation trajectory
       per epoch. Each epoch's record then holds ``val_horizon_frames``.
+    lr_schedule: ``"constant"`` (thesis: ``learning_rate`` throughout, scaled by the plateau
+      only) or, beyond the thesis and for the relational model only, a schedule laid over the
+      whole run (:func:`lr_multipliers`): ``warmup_steps`` of linear warm-up from 0, then
+      ``"cosine"`` or ``"exponential"`` decay to ``final_lr_fraction`` times ``learning_rate``
+      at the last step. The plateau's scale still multiplies it.
+    weight_decay: beyond the thesis, decoupled weight decay (AdamW, Loshchilov & Hutter 2019:
+      ``optax.adamw``, the decay scaled by the learning rate as Adam's step is); 0 (the default)
+      is the thesis' Adam.
     """
 
     epochs: int = 20
@@ -61,6 +73,10 @@ class TrainConfig:
     data_parallel: int | None = None
     keep_checkpoints: int = 3
     select_by: str = "val_mse"
+    lr_schedule: str = "constant"
+    warmup_steps: int = 0
+    final_lr_fraction: float = 0.01
+    weight_decay: float = 0.0
 
     def __post_init__(self):
         if self.epochs < 1 or self.batch_size < 1 or self.steps_per_call < 1 or self.multi_step < 1:
@@ -76,6 +92,18 @@ class TrainConfig:
         if self.select_by not in SELECT_BY:
             raise ValueError(
                 f"TrainConfig.select_by must be one of {SELECT_BY}, got {self.select_by!r}"
+            )
+
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(
+                f"TrainConfig.lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}"
+            )
+        if self.weight_decay < 0:
+            raise ValueError(f"TrainConfig.weight_decay must be >= 0, got {self.weight_decay}")
+        if self.warmup_steps < 0 or not 0.0 < self.final_lr_fraction <= 1.0:
+            raise ValueError(
+                "TrainConfig: warmup_steps must be >= 0 and final_lr_fraction in (0, 1] (got "
+                f"{self.warmup_steps}, {self.final_lr_fraction})"
             )
 
     def to_dict(self) -> dict:
@@ -109,7 +137,39 @@ def plateau(cfg: TrainConfig) -> optax.GradientTransformationExtraArgs:
 
 
 def adam(cfg: TrainConfig) -> optax.GradientTransformation:
+    """Adam with the thesis' betas; AdamW where ``cfg.weight_decay`` > 0."""
+    if cfg.weight_decay > 0:
+        return optax.adamw(
+            cfg.learning_rate, b1=cfg.adam_b1, b2=cfg.adam_b2, weight_decay=cfg.weight_decay
+        )
     return optax.adam(cfg.learning_rate, b1=cfg.adam_b1, b2=cfg.adam_b2)
+
+
+def lr_multipliers(cfg: TrainConfig, total_steps: int) -> np.ndarray:
+    """The learning rate of each of the run's ``total_steps`` optimizer steps over
+    ``cfg.learning_rate``, float32 [total_steps] (all 1 for ``"constant"``).
+
+    ``"cosine"``: ``optax.warmup_cosine_decay_schedule`` (linear warm-up from 0 over
+    ``warmup_steps``, half a cosine down to ``final_lr_fraction`` at the last step);
+    ``"exponential"``: ``optax.warmup_exponential_decay_schedule`` (the same warm-up, then a
+    constant rate that reaches ``final_lr_fraction`` at the last step, the shape of GNS's decay,
+    Sanchez-Gonzalez et al. 2020). Given as multipliers of Adam's updates (Adam's step is
+    proportional to its learning rate), so the compiled step does not depend on the run's length.
+    """
+    steps = np.arange(total_steps)
+    if cfg.lr_schedule == "constant":
+        return np.ones(total_steps, np.float32)
+    warmup = min(cfg.warmup_steps, max(total_steps - 1, 0))
+    decay = max(total_steps - 1 - warmup, 1)
+    if cfg.lr_schedule == "cosine":
+        schedule = optax.warmup_cosine_decay_schedule(
+            0.0, 1.0, warmup, warmup + decay, end_value=cfg.final_lr_fraction
+        )
+    else:
+        schedule = optax.warmup_exponential_decay_schedule(
+            0.0, 1.0, warmup, decay, cfg.final_lr_fraction, end_value=cfg.final_lr_fraction
+        )
+    return np.asarray(schedule(steps), np.float32)
 
 
 def step_settings(train_cfg: TrainConfig) -> TrainConfig:

@@ -418,6 +418,11 @@ def train(
     :func:`deformjax.dynamics.relational_training.train` (same outputs; no ``init_from``).
     """
     _refuse_empty_validation(dataset)
+    if model_cfg.kind != "relational" and train_cfg.lr_schedule != "constant":
+        raise ValueError(
+            f"lr_schedule={train_cfg.lr_schedule!r} is for the relational model; IN / PropNet "
+            "train with the thesis' constant rate and its plateau (lr_schedule='constant')"
+        )
     if model_cfg.kind == "relational":
         from deformjax.dynamics import relational_training  # it imports this module
 
@@ -508,7 +513,7 @@ def train(
             epoch=epoch,
         )
         save_checkpoint(mngr, epoch, state, meta)
-        write_history(out_dir, history, layout.units)
+        write_history(out_dir, history, layout.units, figure=epoch == train_cfg.epochs)
         if progress:
             _print_epoch(record, layout.units)
         if on_epoch_end is not None:

@@ -74,6 +74,12 @@ class Preset:
       train_overrides: extra ``dynamics.TrainConfig`` fields as (name, value) pairs (the
         stabilisers beyond the thesis: ``normalisation``, ``learning_rate``, ``velocity_noise_mps``,
         ``multi_step``, ``select_by``).
+      train_by_model: per-model ``dynamics.TrainConfig`` fields as (model, ((name, value), ...))
+        pairs, applied over ``epochs`` / ``batch_size`` / ``train_overrides`` for that model only:
+        a training budget per model (the quick preset gives the relational model, whose step
+        costs a fraction of PropNet's, the epochs and schedule it needs; IN and PropNet keep the
+        preset's thesis-style settings). ``reproduce``'s ``--epochs`` and training flags set
+        every model's value, these included.
       models: dynamics models to train.
       epochs: training epochs (thesis 20).
       batch_size: graphs per training step (thesis 1).
@@ -106,6 +112,7 @@ class Preset:
     model_size: str = "thesis"
     model_overrides: tuple[tuple[str, Any], ...] = ()
     train_overrides: tuple[tuple[str, Any], ...] = ()
+    train_by_model: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = ()
     models: tuple[str, ...] = MODELS
     epochs: int = 20
     batch_size: int = 1
@@ -152,6 +159,11 @@ class Preset:
             raise ValueError(
                 f"unknown model(s) {sorted(set(self.models) - set(MODELS))}; choose from {MODELS}"
             )
+        if set(dict(self.train_by_model)) - set(MODELS):
+            raise ValueError(
+                f"train_by_model names unknown model(s) "
+                f"{sorted(set(dict(self.train_by_model)) - set(MODELS))}; choose from {MODELS}"
+            )
         if self.motion not in MOTIONS:
             raise ValueError(f"motion must be one of {MOTIONS}, got {self.motion!r}")
         if self.model_size not in ("thesis", "small"):
@@ -178,7 +190,19 @@ class Preset:
         d["gng_overrides"] = dict(self.gng_overrides)
         d["model_overrides"] = dict(self.model_overrides)
         d["train_overrides"] = dict(self.train_overrides)
+        d["train_by_model"] = {m: dict(over) for m, over in dict(self.train_by_model).items()}
         return d
+
+    def train_fields(self, model: str) -> dict[str, Any]:
+        """The ``dynamics.TrainConfig`` fields of ``model``'s training: ``epochs``,
+        ``batch_size``, ``seed``, ``train_overrides``, then the model's ``train_by_model``."""
+        return {
+            "epochs": self.epochs,
+            "batch_size": self.batch_size,
+            "seed": self.seed,
+            **dict(self.train_overrides),
+            **dict(dict(self.train_by_model).get(model, ())),
+        }
 
 
 PRESETS: dict[str, Preset] = {
@@ -211,6 +235,20 @@ PRESETS: dict[str, Preset] = {
         capacity=128,
         epochs=6,
         batch_size=8,
+        # the relational model's step costs a fraction of PropNet's: 30 epochs with GNS's noise
+        # and a warm-up + cosine schedule (docs/dynamics_scoring.md); IN / PropNet keep 6
+        train_by_model=(
+            (
+                "relational",
+                (
+                    ("epochs", 30),
+                    ("learning_rate", 0.002),
+                    ("lr_schedule", "cosine"),
+                    ("warmup_steps", 100),
+                    ("velocity_noise_mps", 0.001),
+                ),
+            ),
+        ),
         rollout_T=(1, 10, 50, 150),
     ),
     "thesis": Preset(

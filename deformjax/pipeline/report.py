@@ -447,6 +447,11 @@ def write_report(out_dir: str | os.PathLike, metrics: Metrics) -> str:
     beyond = {
         **{f"gng.{k}": v for k, v in (preset.get("gng_overrides") or {}).items()},
         **{f"train.{k}": v for k, v in (preset.get("train_overrides") or {}).items()},
+        **{
+            f"train.{model}.{k}": v
+            for model, over in (preset.get("train_by_model") or {}).items()
+            for k, v in over.items()
+        },
     }
     if beyond:
         L.append(

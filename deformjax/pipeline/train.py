@@ -32,12 +32,10 @@ def model_config(ctx: Context, model: str):
     return make(model, **dict(ctx.preset.model_overrides))
 
 
-def train_config(ctx: Context):
+def train_config(ctx: Context, model: str | None = None):
+    """The preset's ``TrainConfig`` for ``model`` (its ``train_by_model`` fields included)."""
     tr = require("deformjax.dynamics.training", "train", "dynamics")
-    p = ctx.preset
-    return tr.TrainConfig(
-        epochs=p.epochs, batch_size=p.batch_size, seed=p.seed, **dict(p.train_overrides)
-    )
+    return tr.TrainConfig(**ctx.preset.train_fields(model))
 
 
 def _validate_model(path: Path) -> None:
@@ -48,10 +46,11 @@ def _validate_model(path: Path) -> None:
 
 
 def train(ctx: Context, ds_result: StageResult, obj: str, model: str) -> StageResult:
-    """Train ``model`` ("in" or "propnet") on ``obj``'s dataset (``deformjax.dynamics.training``:
-    Adam, reduce-on-plateau, orbax checkpoints every epoch). Resumable: an interrupted training
-    continues from its last checkpoint on the next run."""
-    mcfg, tcfg = model_config(ctx, model), train_config(ctx)
+    """Train ``model`` ("in", "propnet" or "relational") on ``obj``'s dataset
+    (``deformjax.dynamics.training``: Adam, reduce-on-plateau, orbax checkpoints every epoch) with
+    the preset's settings for that model (:meth:`Preset.train_fields`). Resumable: an interrupted
+    training continues from its last checkpoint on the next run."""
+    mcfg, tcfg = model_config(ctx, model), train_config(ctx, model)
     settings = {
         "version": TRAIN_VERSION,
         "model": mcfg.to_dict(),
