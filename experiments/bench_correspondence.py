@@ -17,7 +17,11 @@ BC-GNG (``bcgng_flow``: nodes carried by the optical flow before each ADAPTATION
   plasticine label polygons with the fingertip disc removed, on the frames whose polygon is
   simple; coverage (mean distance from object pixels to the nearest node: the label polygon where
   scored, else the segmentation); nodes and edge midpoints on the object at the deepest press
-  (the finger's lowest point).
+  (the finger's lowest point). The IoUs and the on-object fractions are printed beside against
+  the label polygons with their points moved onto the image's edges (keys ending
+  ``_edge_labels``; :func:`edge_label_masks`): the labels lie inside the visible edge (7 px
+  along the plasticine's top), and this reference takes that bias out without using the
+  segmentation.
 
 ``targets`` says which of the targets of the flow-guided tracking are met (evaluated on
 ``bcgng_flow``; the thesis' BC-GNG is reported beside each). The sponge has no usable labels: its
@@ -30,7 +34,9 @@ does not bridge the background the segmentation excludes, not that the segmentat
     python experiments/bench_correspondence.py --farneback-levels 5 --farneback-winsize 21
 
 The first run renders the synthetic frames and runs the graph cut on the real frames into
-``--cache`` (about 20 min on the loaded 2-core machine); later runs read them.
+``--cache`` (about 20 min on the loaded 2-core machine); later runs read them. The masks' file
+names carry a hash of the segmentation code (:func:`segmenter_fingerprint`), so a change to it
+segments again instead of reading masks another version made.
 
 ``--save DIR`` writes every track (``DIR/<synthetic|real>/<name>/<method>.npz``) and the real
 frames the figure needs; ``experiments/fig_real_nodes.py`` draws from them.
@@ -212,6 +218,8 @@ def _flow_options(args) -> dict:
         out["keyframes"] = True
     if getattr(args, "adaptation_kept", None) is not None:
         out["adaptation_kept"] = args.adaptation_kept
+    if getattr(args, "trusted_correction", None) is not None:
+        out["trusted_correction"] = args.trusted_correction
     if getattr(args, "farneback_levels", None) is not None:
         out["levels"] = args.farneback_levels
     if getattr(args, "farneback_winsize", None) is not None:
@@ -229,9 +237,9 @@ def run_synthetic(obj: str, args, flow: bool, save: Path | None) -> dict:
     if obj == "towel":
         overrides["sigma"] = 0.6  # Section 3.3: more regularisation against outliers
     cfg = gng.Config.thesis("bcgng", **overrides)
-    tracks, seconds = {}, {}
+    tracks, seconds, infos = {}, {}, {}
     t1 = time.perf_counter()
-    tracks["bcgng"], _ = _track(obs["points"], obs["points_mask"], cfg, args.seed)
+    tracks["bcgng"], infos["bcgng"] = _track(obs["points"], obs["points_mask"], cfg, args.seed)
     seconds["bcgng"] = time.perf_counter() - t1
     if flow:
         from deformjax.perception.flow import FlowPredictor
@@ -245,7 +253,7 @@ def run_synthetic(obj: str, args, flow: bool, save: Path | None) -> dict:
             **_flow_options(args),
         )
         t1 = time.perf_counter()
-        tracks["bcgng_flow"], _ = _track(
+        tracks["bcgng_flow"], infos["bcgng_flow"] = _track(
             obs["points"], obs["points_mask"], cfg, args.seed, predictor
         )
         seconds["bcgng_flow"] = time.perf_counter() - t1
@@ -255,6 +263,11 @@ def run_synthetic(obj: str, args, flow: bool, save: Path | None) -> dict:
     for name, st in tracks.items():
         row, drift = _drift_row(st.positions, st.node_mask, obs["particles"])
         methods[name] = {**row, "nodes_mean": float(st.node_mask.sum(1).mean())}
+        # the graph's fit to the cloud beside its drift: QE of the graph returned, frames 1..T-1
+        qe = np.asarray(infos[name].qe, np.float64)[1:]
+        methods[name]["qe_mean_mm"] = float(np.nanmean(qe) * 1e3)
+        methods[name]["qe_max_mm"] = float(np.nanmax(qe) * 1e3)
+        methods[name]["qe_within_qe_max"] = float(np.mean(qe <= args.qe_max_m))
         methods[name]["seconds"] = seconds[name]
     if flow:
         methods["bcgng_flow"]["flow_reliable_fraction"] = reliable
@@ -346,10 +359,40 @@ def cycle_by_height(start, end, valid, bands: int = 5) -> list[float]:
     return [float(np.sqrt(err[part].mean())) for part in np.array_split(idx, bands) if part.size]
 
 
-def real_scores(labels, seg_masks, states, back_states, qe_px: float, deepest: int) -> dict:
+def edge_label_masks(rec, frames, video_ids) -> list[np.ndarray | None]:
+    """The scored label mask of each tracked frame with the label points moved onto the
+    image's edges (:func:`~deformjax.perception.contour.snap_contour_to_edges`, 12 px reach,
+    points within 4 px + the reach of the fingertip kept; the fingertip disc removed), ``None``
+    where the label or the snapped polygon self-crosses or there are no labels. The labels lie
+    inside the visible edge (7-8 px along the plasticine's top): this reference takes their
+    placement bias out, independently of the segmentation."""
+    from deformjax.io.real import label_polygon, polygon_is_simple, polygon_mask
+    from deformjax.perception.contour import snap_contour_to_edges
+
+    if rec.labels_px is None:
+        return [None] * len(video_ids)
+    out = []
+    for v, rgb in zip(video_ids, frames, strict=True):
+        poly = label_polygon(rec, v)
+        disc = None if rec.finger_xy_px is None else (*rec.finger_xy_px[v], rec.finger_radius_px)
+        if not polygon_is_simple(poly):
+            out.append(None)
+            continue
+        keep = None if disc is None else (disc[0], disc[1], disc[2] + 4.0)
+        snapped, _, _ = snap_contour_to_edges(poly, rgb, 12.0, keep_disc=keep)
+        simple = polygon_is_simple(snapped)
+        out.append(polygon_mask(snapped, rec.shape, exclude_disc=disc) if simple else None)
+    return out
+
+
+def real_scores(
+    labels, seg_masks, states, back_states, qe_px: float, deepest: int, edge_labels=None
+) -> dict:
     """The label-free scores of one real track. ``labels[i]`` is the scored label mask of
     tracked frame i (``None``: no label, or its polygon self-crosses); ``back_states`` the
-    backward track (``None``: no cycle score)."""
+    backward track (``None``: no cycle score); ``edge_labels`` the same labels moved onto the
+    image's edges (:func:`edge_label_masks`; ``None``: not scored), against which the IoUs and
+    the on-object fractions are printed beside (keys ending ``_edge_labels``)."""
     pos, nm, adj = states.positions, states.node_mask, states.adjacency
     out = {
         "loop_closure_px": S.rms_displacement(pos[0], pos[-1], nm[0], nm[-1]),
@@ -379,6 +422,24 @@ def real_scores(labels, seg_masks, states, back_states, qe_px: float, deepest: i
             graph_iou_median=float(np.median(graph_iou)),
             graph_iou_min=float(np.min(graph_iou)),
         )
+    if edge_labels is not None:
+        seg_e, graph_e = [], []
+        for t, label in enumerate(edge_labels):
+            if label is not None:
+                seg_e.append(perception.iou(seg_masks[t], label))
+                sil = S.graph_silhouette(pos[t], nm[t], adj[t], label.shape, qe_px)
+                graph_e.append(perception.iou(sil, label))
+        if seg_e:
+            out.update(
+                segmentation_iou_median_edge_labels=float(np.median(seg_e)),
+                segmentation_iou_min_edge_labels=float(np.min(seg_e)),
+                graph_iou_median_edge_labels=float(np.median(graph_e)),
+            )
+        if edge_labels[deepest] is not None:
+            n_e, m_e = S.on_object_fraction(
+                edge_labels[deepest], pos[deepest], nm[deepest], adj[deepest]
+            )
+            out.update(on_object_nodes_edge_labels=n_e, on_object_edge_midpoints_edge_labels=m_e)
     label = labels[deepest]
     ref = label if label is not None else seg_masks[deepest]
     nodes, mids = S.on_object_fraction(ref, pos[deepest], nm[deepest], adj[deepest])
@@ -393,14 +454,29 @@ def real_scores(labels, seg_masks, states, back_states, qe_px: float, deepest: i
     return out
 
 
+def segmenter_fingerprint() -> str:
+    """A short hash of the segmentation code (the perception modules the masks come from), so a
+    cached mask made by other code is never read back as this code's."""
+    import hashlib
+
+    from deformjax.perception import graphcut, pusher, segmentation
+
+    digest = hashlib.sha256()
+    for module in (graphcut, pusher, segmentation):
+        digest.update(Path(module.__file__).read_bytes())
+    return digest.hexdigest()[:12]
+
+
 def _segmentation_cached(rec, frames, video_ids, args) -> tuple[list[np.ndarray], float]:
-    """Masks of the tracked frames, from ``--cache`` when an earlier run made them (graph cut
-    costs about a second per full frame); returns them and the seconds spent now."""
+    """Masks of the tracked frames, from ``--cache`` when an earlier run of the same
+    segmentation code made them (:func:`segmenter_fingerprint`); returns them and the seconds
+    spent now."""
     roi = real_roi(rec)
     path = None
     if args.cache:
         ids = f"{video_ids[0]}-{video_ids[-1]}-{len(video_ids)}"
-        path = Path(args.cache) / f"masks_{rec.name}_{args.segmentation}_{ids}.npz"
+        code = segmenter_fingerprint()
+        path = Path(args.cache) / f"masks_{rec.name}_{args.segmentation}_{ids}_{code}.npz"
         if path.is_file():
             with np.load(path) as d:
                 if list(d["roi"]) == list(roi):
@@ -455,6 +531,7 @@ def run_real(name: str, args, flow: bool, save: Path | None) -> dict:
     T = len(frames)
     masks, t_seg = _segmentation_cached(rec, frames, video_ids, args)
     labels = [scored_label_mask(rec, v) if rec.labels_px is not None else None for v in video_ids]
+    edge_labels = edge_label_masks(rec, frames, video_ids)
     cloud = [perception.silhouette_points(m, max_points=args.max_points) for m in masks]
     points = np.stack([c[0] for c in cloud])
     pmask = np.stack([c[1] for c in cloud])
@@ -486,7 +563,9 @@ def run_real(name: str, args, flow: bool, save: Path | None) -> dict:
             points[::-1], pmask[::-1], cfg, args.seed + 1, bwd, _last(states), edges_bwd
         )
         seconds = time.perf_counter() - t1
-        methods[method] = real_scores(labels, masks, states, back, args.qe_max_px, deepest)
+        methods[method] = real_scores(
+            labels, masks, states, back, args.qe_max_px, deepest, edge_labels
+        )
         methods[method]["seconds_forward_and_back"] = seconds
         steps = node_steps(states.positions, states.node_mask)
         methods[method]["node_step_px"] = {
@@ -503,7 +582,9 @@ def run_real(name: str, args, flow: bool, save: Path | None) -> dict:
         tracks[method] = states
     # the frozen graph: frame 0's graph (the same for both methods) held still
     frozen = jax.tree_util.tree_map(lambda a: np.repeat(a[:1], T, axis=0), tracks["bcgng"])
-    methods["frozen"] = real_scores(labels, masks, frozen, None, args.qe_max_px, deepest)
+    methods["frozen"] = real_scores(
+        labels, masks, frozen, None, args.qe_max_px, deepest, edge_labels
+    )
     methods["frozen"]["loop_closure_px"] = None  # zero by construction: no information
     if save is not None:
         folder = save / "real" / name
@@ -623,6 +704,18 @@ def evaluate_targets(result: dict, qe_px: float, method: str = "bcgng_flow") -> 
             TARGETS["real_on_object"],
             False,
         )
+        # beside the judged value: the same score against the labels moved onto the image's
+        # edges (edge_label_masks), where the benchmark computed it
+        for target, key, row in (
+            ("segmentation_iou_median", "segmentation_iou_median_edge_labels", "bcgng"),
+            ("segmentation_iou_min", "segmentation_iou_min_edge_labels", "bcgng"),
+            ("graph_iou_median", "graph_iou_median_edge_labels", method),
+            ("on_object_nodes", "on_object_nodes_edge_labels", method),
+            ("on_object_edge_midpoints", "on_object_edge_midpoints_edge_labels", method),
+        ):
+            entry = out.get(f"real/{name}/{target}")
+            if entry is not None and key in m.get(row, {}):
+                entry["against_edge_snapped_labels"] = m[row][key]
     return out
 
 
@@ -669,6 +762,13 @@ def main(argv=None) -> int:
         choices=("normal", "all", "none", "unreliable"),
         default=None,
         help="what of ADAPTATION the flow prediction starts from (FlowPredictor's default)",
+    )
+    p.add_argument(
+        "--trusted-correction",
+        choices=("normal", "none", "full"),
+        default=None,
+        help="what ADAPTATION may change of a node whose flow was trusted: the normal part of "
+        "its correction, none or all of it (FlowPredictor's default by dimension)",
     )
     p.add_argument(
         "--real-tracking",

@@ -47,6 +47,7 @@ import cv2
 import numpy as np
 
 from deformjax.io import real
+from deformjax.perception.contour import outward_normals, snap_contour_to_edges
 from deformjax.perception.graphcut import GraphCutSegmenter
 from deformjax.perception.pusher import track_pusher
 from deformjax.perception.segmentation import Segmenter, iou
@@ -110,50 +111,18 @@ def label_agreement(rec: real.RealRecording, masks: list[np.ndarray]) -> dict:
     }
 
 
-def edge_strength(rgb: np.ndarray) -> np.ndarray:
-    """``float32 [H, W]``: colour gradient magnitude (Sobel on each channel of the image blurred
-    with sigma 1 px, summed in quadrature)."""
-    f = cv2.GaussianBlur(rgb.astype(np.float32), (0, 0), 1.0)
-    gx = cv2.Sobel(f, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(f, cv2.CV_32F, 0, 1, ksize=3)
-    return np.sqrt((gx * gx + gy * gy).sum(axis=-1))
-
-
 def snap_labels_to_edges(
     rec: real.RealRecording, t: int, rgb: np.ndarray, reach_px: float = 12.0
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Frame ``t``'s label polygon with each point moved along the polygon's outward normal
-    (within ``reach_px``) to the strongest colour edge of the image: ``(snapped [P, 2], offset_px
+    (within ``reach_px``) to the strongest colour edge of the image
+    (:func:`~deformjax.perception.contour.snap_contour_to_edges`): ``(snapped [P, 2], offset_px
     [P] (positive: the edge lies outside the label point), moved [P] bool)``. Points within the
     fingertip's reach keep their place (the ball's own edge is stronger than the object's)."""
-    poly = real.label_polygon(rec, t)
-    tangent = np.roll(poly, -1, axis=0) - np.roll(poly, 1, axis=0)
-    normal = np.stack([tangent[:, 1], -tangent[:, 0]], axis=1)
-    normal /= np.linalg.norm(normal, axis=1, keepdims=True) + 1e-12
-    contour = poly.astype(np.float32).reshape(-1, 1, 2)
-    inward = np.array(
-        [
-            cv2.pointPolygonTest(contour, (float(x), float(y)), False) >= 0
-            for x, y in poly + 2.0 * normal
-        ]
-    )
-    normal[inward] *= -1.0
-    offsets = np.arange(-reach_px, reach_px + 1e-9, 0.5)
-    along = poly[:, None, :] + offsets[None, :, None] * normal[:, None, :]
-    strength = cv2.remap(
-        edge_strength(rgb),
-        along[..., 0].astype(np.float32),
-        along[..., 1].astype(np.float32),
-        cv2.INTER_LINEAR,
-    )
-    best = offsets[np.argmax(strength, axis=1)]
-    moved = np.ones(len(poly), bool)
+    keep = None
     if rec.finger_xy_px is not None:
-        fx, fy = rec.finger_xy_px[t]
-        near = np.hypot(poly[:, 0] - fx, poly[:, 1] - fy) < rec.finger_radius_px + reach_px + 4
-        moved &= ~near
-    best = np.where(moved, best, 0.0)
-    return poly + best[:, None] * normal, best, moved
+        keep = (*rec.finger_xy_px[t], rec.finger_radius_px + 4.0)
+    return snap_contour_to_edges(real.label_polygon(rec, t), rgb, reach_px, keep_disc=keep)
 
 
 def label_edge_bound(rec: real.RealRecording, frames: list[np.ndarray], masks) -> dict:
@@ -190,6 +159,81 @@ def label_edge_bound(rec: real.RealRecording, frames: list[np.ndarray], masks) -
         "mask_vs_edge_snapped_labels_iou_median": round(float(np.median(mask_vs_snapped)), 4),
         "mask_vs_edge_snapped_labels_iou_min": round(float(np.min(mask_vs_snapped)), 4),
         "edge_snapped_frames": len(bound),
+    }
+
+
+SIDES = ("top", "bottom", "left", "right")
+
+
+def side_of(normal: np.ndarray) -> np.ndarray:
+    """``int [K]`` index into :data:`SIDES` of each outward normal ``[K, 2]`` (image y down):
+    top or bottom where the normal is within 45 degrees of vertical, else left or right."""
+    vertical = np.abs(normal[:, 1]) >= np.abs(normal[:, 0])
+    return np.where(vertical, np.where(normal[:, 1] < 0, 0, 1), np.where(normal[:, 0] < 0, 2, 3))
+
+
+def error_by_region(rec: real.RealRecording, frames, masks, finger_reach_px: float = 12.0) -> dict:
+    """Where a mask's IoU loss against the labels lies, and where the labels lie against the
+    image, per side of the object.
+
+    Per scored frame, each false-positive pixel (mask, not label) and false-negative pixel
+    (label, not mask) is given to the ``finger`` region when it lies within the fingertip's
+    radius + ``finger_reach_px`` of its centre, else to the side (:data:`SIDES`) of the label
+    polygon point nearest to it (the polygon sampled every pixel, each sample with its edge's
+    outward normal). The IoU loss ``1 - IoU = (FP + FN) / union`` splits into these regions;
+    the median over frames of each part is printed, with the median FP and FN pixel counts.
+    Beside it, the label points' median offset to the image's strongest edge along the normal
+    (:func:`snap_labels_to_edges`, positive: the edge lies outside the label point) per side.
+    """
+    from scipy.spatial import cKDTree
+
+    regions = (*SIDES, "finger")
+    loss = {k: [] for k in regions}
+    fp = {k: [] for k in regions}
+    fn = {k: [] for k in regions}
+    offsets = {k: [] for k in SIDES}
+    for t, (rgb, mask) in enumerate(zip(frames, masks, strict=True)):
+        truth = real.scored_label_mask(rec, t)
+        if truth is None:
+            continue
+        poly = real.label_polygon(rec, t)
+        normal = outward_normals(poly)
+        _, off, moved = snap_labels_to_edges(rec, t, rgb)
+        for k, o in zip(side_of(normal)[moved], off[moved], strict=True):
+            offsets[SIDES[k]].append(o)
+        # the polygon's edges sampled every pixel, each sample with its edge's side
+        a, b = poly, np.roll(poly, -1, axis=0)
+        n_steps = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1))).astype(int)
+        edge_normal = np.stack([(b - a)[:, 1], -(b - a)[:, 0]], axis=1)
+        outward = np.einsum("ij,ij->i", edge_normal, normal + np.roll(normal, -1, axis=0)) >= 0
+        edge_side = side_of(np.where(outward[:, None], edge_normal, -edge_normal))
+        samples = np.concatenate(
+            [a[i] + np.linspace(0, 1, n, endpoint=False)[:, None] * (b[i] - a[i])
+             for i, n in enumerate(n_steps)]
+        )  # fmt: skip
+        sample_side = np.repeat(edge_side, n_steps)
+        tree = cKDTree(samples)
+        union = np.count_nonzero(mask | truth)
+        fx, fy = rec.finger_xy_px[t] if rec.finger_xy_px is not None else (np.inf, np.inf)
+        for wrong, out in ((mask & ~truth, fp), (truth & ~mask, fn)):
+            ys, xs = np.nonzero(wrong)
+            near = np.hypot(xs - fx, ys - fy) < rec.finger_radius_px + finger_reach_px
+            side = np.full(xs.size, len(SIDES))
+            if (~near).any():
+                _, idx = tree.query(np.column_stack([xs[~near], ys[~near]]))
+                side[~near] = sample_side[idx]
+            counts = np.bincount(side, minlength=len(regions))
+            for k, name in enumerate(regions):
+                out[name].append(int(counts[k]))
+        for name in regions:
+            loss[name].append((fp[name][-1] + fn[name][-1]) / max(union, 1))
+    return {
+        "iou_loss_by_region_median": {k: round(float(np.median(v)), 4) for k, v in loss.items()},
+        "false_positive_px_by_region_median": {k: int(np.median(v)) for k, v in fp.items()},
+        "false_negative_px_by_region_median": {k: int(np.median(v)) for k, v in fn.items()},
+        "label_to_edge_offset_median_px_by_side": {
+            k: round(float(np.median(v)), 2) if v else None for k, v in offsets.items()
+        },
     }
 
 
@@ -327,6 +371,7 @@ def main() -> None:
             if labelled and s == (1.0, 1.0):
                 gc.update(label_agreement(rec, masks))
                 gc.update(label_edge_bound(rec, frames, masks))
+                gc.update(error_by_region(rec, frames, masks))
             entry[key] = {"grabcut": gc, "hsv": hsv}
             if args.png is not None and name == "sponge_shortside" and s == (1.0, 1.0):
                 ids = [t for t in (0, 50, T - 1) if t < T]

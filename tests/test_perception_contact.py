@@ -112,22 +112,32 @@ def test_pusher_contact_wraps_a_predictor():
     assert contact.pushed[1] == 1 and contact.snapped[1] == 2
 
 
-def test_wrapped_predictor_keeps_its_unconstrained_track():
+@pytest.mark.parametrize("keep_adaptation", [False, True])
+def test_wrapped_predictor_keeps_its_unconstrained_track(keep_adaptation):
     """The predictor is called with the graph moved back by the constraint's offset: a node it
-    predicts inside the ball on frame 1 is given to it on frame 2 where it predicted it (plus
-    ADAPTATION's correction), not where the push put it."""
+    predicts inside the ball on frame 1 is given to it on frame 2 where it predicted it, not
+    where the push put it, with ADAPTATION's correction only when ``pushed_keep_adaptation``;
+    a node the constraint left alone keeps its correction either way."""
     seen = {}
 
     def predictor(t, state):
         seen[t] = np.asarray(state.positions, np.float64).copy()
         return np.asarray(state.positions, np.float64) + [0.0, 1.0]
 
-    contact = PusherContact(predictor, np.array([[50.0, 40.0]] * 3), 10.0, margin_px=0.0)
-    out1 = contact(1, _State([[50.0, 44.0]], [True]))  # predicted (50, 45): pushed to (50, 50)
-    np.testing.assert_allclose(out1, [[50.0, 50.0]], atol=TOL_PX)
+    contact = PusherContact(
+        predictor,
+        np.array([[50.0, 40.0]] * 3),
+        10.0,
+        margin_px=0.0,
+        pushed_keep_adaptation=keep_adaptation,
+    )
+    # node 0 predicted at (50, 45): pushed to (50, 50); node 1 predicted at (80, 45): left alone
+    out1 = contact(1, _State([[50.0, 44.0], [80.0, 44.0]], [True, True]))
+    np.testing.assert_allclose(out1, [[50.0, 50.0], [80.0, 45.0]], atol=TOL_PX)
     adapted = out1 + [0.5, 0.0]  # ADAPTATION's correction on frame 1
-    contact(2, _State(adapted, [True]))
-    np.testing.assert_allclose(seen[2], [[50.5, 45.0]], atol=1e-5)  # float32 state
+    contact(2, _State(adapted, [True, True]))
+    pushed_seen = [50.5, 45.0] if keep_adaptation else [50.0, 45.0]
+    np.testing.assert_allclose(seen[2], [pushed_seen, [80.5, 45.0]], atol=1e-5)  # float32 state
 
 
 def test_pusher_contact_leaves_the_first_frame_and_3d_graphs_alone():

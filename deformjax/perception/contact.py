@@ -25,10 +25,12 @@ The constraints move the graph that ADAPTATION sees, not the wrapped predictor's
 the predictor keeps carrying each node from where it would be without them (its unconstrained
 position plus ADAPTATION's corrections), and the constraints are applied again on every frame.
 A node the pusher pressed into therefore moves with its neighbours under the ball as the flow
-alone moves it, and comes back with the material on release; applied to the predictor's track
-itself, the push leaves the node on the dent's rim, where the flow (next to the pusher's
-flattened pixels) barely follows the surface back, and on the real sponge press the loop
-closure is lost.
+alone moves it, and comes back with the material on release (ADAPTATION's correction of a
+pushed node is not carried on either: it was made where the push put the node, on the dent's
+rim or a slit's wall, and says nothing about the covered material); applied to the
+predictor's track itself, the push leaves the node on the dent's rim, where the flow (next to
+the pusher's flattened pixels) barely follows the surface back, and on the real sponge press
+the loop closure is lost.
 
 Departures: the thesis has no such constraint (its graph follows the cloud only, and the
 cloud has no points where the pusher is). Both constraints are 2-D (pixel graphs, side-view
@@ -165,12 +167,19 @@ class PusherContact:
       snap_tolerance_px: a node farther than this from frame t's mask moves to the nearest
         object pixel (``track-video`` gives 0.25 QE_max); a node pushed out of the pusher
         moves there at any distance (the mask's cut around the pusher is wider than the ball).
+      pushed_keep_adaptation: whether a node pushed out of the pusher on the last frame keeps
+        ADAPTATION's correction on its way back to the wrapped predictor's track. ``False``
+        (default): it is released to where the predictor alone carried it; ADAPTATION
+        corrected it where the push had put it (on the dent's rim, a slit's wall), which says
+        nothing about where its covered material went. ``True``: it keeps the correction, as
+        every node not pushed does.
 
     ``pushed`` and ``snapped`` map each predicted frame to the number of nodes moved.
 
     Departure from a plain wrapper: the wrapped predictor is called with the graph moved back
     to its unconstrained track (see the module docstring): a node keeps, from frame to frame,
-    ADAPTATION's correction but not the constraint's offset. A correction longer than
+    ADAPTATION's correction but not the constraint's offset (a node the pusher pushed keeps
+    neither, unless ``pushed_keep_adaptation``). A correction longer than
     ``reuse_gate_px`` (default 2 ball radii) is a slot ADAPTATION reused for a new node, which
     starts a new track where it is.
     """
@@ -187,6 +196,7 @@ class PusherContact:
         snap_tolerance_px: float = 2.0,
         rod: str = "up",
         reuse_gate_px: float | None = None,
+        pushed_keep_adaptation: bool = False,
     ):
         if rod not in ROD_DIRECTIONS:
             raise ValueError(f"rod must be one of {sorted(ROD_DIRECTIONS)}, got {rod!r}")
@@ -221,10 +231,11 @@ class PusherContact:
         self.masks = masks
         self.snap_tolerance_px = float(snap_tolerance_px)
         self.reuse_gate_px = 2.0 * self.radius_px if reuse_gate_px is None else reuse_gate_px
+        self.pushed_keep_adaptation = bool(pushed_keep_adaptation)
         self.pushed: dict[int, int] = {}
         self.snapped: dict[int, int] = {}
-        # (t, the positions returned for t, the predictor's own positions for t)
-        self._last: tuple[int, np.ndarray, np.ndarray] | None = None
+        # (t, the positions returned for t, the predictor's own positions for t, pushed [M])
+        self._last: tuple[int, np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def __getattr__(self, name):
         # the wrapped predictor's records (e.g. FlowPredictor.reliable_fraction) stay reachable
@@ -237,7 +248,7 @@ class PusherContact:
         constraint's offset back onto the wrapped predictor's track."""
         if self._last is None or self._last[0] != t - 1 or not hasattr(state, "_replace"):
             return state
-        _, placed, own = self._last
+        _, placed, own, pushed = self._last
         positions = np.asarray(state.positions, np.float64)
         if positions.shape != placed.shape:
             return state
@@ -249,6 +260,9 @@ class PusherContact:
             return state
         shifted = positions.copy()
         shifted[keep] += own[keep] - placed[keep]
+        if not self.pushed_keep_adaptation:
+            released = keep & pushed
+            shifted[released] = own[released]
         return state._replace(positions=shifted.astype(np.asarray(state.positions).dtype))
 
     def __call__(self, t: int, state) -> np.ndarray | None:
@@ -279,5 +293,5 @@ class PusherContact:
                 )
                 self.snapped[t] = int(snapped.sum())
         own = np.where(node_mask[:, None], np.asarray(predicted, np.float64), np.nan)
-        self._last = (t, np.where(node_mask[:, None], uv, np.nan), own)
+        self._last = (t, np.where(node_mask[:, None], uv, np.nan), own, pushed)
         return uv
