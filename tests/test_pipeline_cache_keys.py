@@ -221,6 +221,12 @@ def test_a_cached_file_edited_in_place_is_rebuilt(tmp_path):
 CODE_EDITS = {
     "deformjax.sim.render": ALL,
     "deformjax.perception.markers": ALL,
+    # the flow field reaches every stage (deformjax.perception imports perception.contact, which
+    # imports perception.flow_field); the predictor and its carrying only the flow-guided tracks,
+    # which the dataset does not read (it takes the thesis' BC-GNG tracks)
+    "deformjax.perception.flow_field": ALL,
+    "deformjax.perception.carry": frozenset({"track"}),
+    "deformjax.perception.flow": frozenset({"track"}),
     "deformjax.gng.growing": TRACKS_ON,
     "deformjax.tracks": TRACKS_ON,
     "deformjax.dynamics.data": DATASET_ON,

@@ -303,7 +303,7 @@ def flow_carried_points(frames: Sequence[np.ndarray], points0, margin_px: int = 
     The flow is computed on the points' bounding box plus ``margin_px`` (enough for the pyramid's
     reach at the motion of one frame). A point that leaves the frame keeps its last place.
     """
-    from deformjax.perception.flow import box_around, optical_flow
+    from deformjax.perception.flow_field import box_around, optical_flow
 
     p = np.asarray(points0, np.float64).copy()
     if p.ndim != 2 or p.shape[1] != 2:

@@ -18,6 +18,11 @@ Sections 3.2.2 and 4.3.1), with OpenCV.
   recording to padded clouds (+ poses), and :func:`make_segmenter` (the set-up from ROI/metadata).
 * :mod:`~deformjax.perception.overlay`      -- graphs drawn on color frames (the 2-D path's PNG
   strip).
+* :mod:`~deformjax.perception.flow`         -- :class:`~deformjax.perception.flow.FlowPredictor`
+  (flow-guided tracking: the nodes moved by the image motion before each ADAPTATION; beyond
+  the thesis), on :mod:`~deformjax.perception.flow_field` (the dense optical flow on the object)
+  and :mod:`~deformjax.perception.carry` (nodes carried by a flow field, 2-D pixels or 3-D
+  points on the depth surface). Imported on its own, not from this package.
 
 Conventions: images RGB ``uint8``; depth ``uint16`` aligned to color with ``depth_scale`` metres
 per unit (0 = no measurement); camera frame x right, y down, z forward (m); poses are position +

@@ -108,7 +108,7 @@ def snap_far_from_mask(
     material is on the object's surface along it)."""
     from scipy import ndimage
 
-    from deformjax.perception.flow import box_around
+    from deformjax.perception.flow_field import box_around
 
     uv = np.array(uv, np.float64)
     mask = np.asarray(mask, bool)

@@ -6,67 +6,36 @@ by the dense optical flow between the previous and the new frame, sampled at the
 ADAPTATION then corrects the nodes onto the new cloud. ``deformjax.gng`` stays arrays only: this
 module turns images into the predicted node positions ``[M, D]`` it takes.
 
-How the file is organised:
+How the code is organised:
 
-* :class:`FlowField` / :func:`optical_flow` -- dense flow (OpenCV Farneback, or DIS) on a crop
-  of the frames (the nodes' bounding box plus a margin: flow is only needed where nodes are, and
-  its cost grows with the area), sampled bilinearly at sub-pixel positions.
-* :func:`object_flow` -- with the object's mask, the flow averaged over the object's pixels
-  near each pixel, so a node on the silhouette moves with the material, not the background.
-* :func:`flow_reliable` -- the forward-backward check: a pixel carried forward and back must
-  return to itself (|f + b|^2 <= 0.01 (|f|^2 + |b|^2) + 0.5 px^2, the occlusion test of
-  Sundaram, Brox & Keutzer, ECCV 2010), so pixels the finger covers or uncovers are rejected.
-* :func:`fill_from_neighbours` -- nodes with no reliable motion of their own (failed check, off
-  the new mask, no depth) take the mean displacement of their graph neighbours that have one,
-  repeated hop by hop, so a covered region moves with the material around it; a component with
-  no reliable node keeps its place (the thesis' step).
-* :func:`snap_to_mask` -- optionally, a node still off the new frame's mask moves to the nearest
-  object pixel (2-D), so the graph keeps no node on the finger or the background.
-* :func:`object_frame` -- with the object's mask, the frame the flow sees: everything off the
-  object flattened to the object's median grey, so a moving finger's texture cannot drag the
-  object's flow along (Farneback's windows otherwise blend it in, consistently forwards and
-  backwards, so the forward-backward check keeps it).
-* :func:`surface_depth` -- the object surface's depth at a sub-pixel point: a plane fitted to
-  the object's depth pixels around it (mask, gate around their median), so neither one pixel's
-  sensor noise nor a depth edge (finger in front, background behind a silhouette) enters the
-  node's 3-D motion.
-* :func:`view_cosine` and :func:`fingertip_motion` -- two optional rules for nodes whose own
-  flow is doubtful, both off by default because neither helped on the synthetic world
-  (``docs/flow_tracking.md``): a node whose surface is seen edge-on moves with its neighbours;
-  a covered node near a fingertip moves with the fingertip.
-* :func:`carry_pixels` (D=2, pixels) and :func:`carry_points` (D=3, camera-frame metres: the
-  node's pixel is carried by the flow and moved by the surface's 3-D displacement between the
-  two pixels, the node keeping its offset from the surface) -- one frame's prediction from
-  arrays.
-* :class:`FlowPredictor` -- the ``predicted(t, state)`` callback of ``gng.track`` over a
-  recording's frames (and masks, depths), with the reliable fraction of every frame recorded;
-  :class:`MaskLog` keeps a segmenter's masks for it. Its motion is measured against a
-  keyframe: each node's anchor (where it was on the keyframe) carried by the flow from the
-  keyframe to the new frame, when that flow passes the same checks and has moved the node at
-  most ``KEYFRAME_MAX_PX``; the chained flow (previous frame to new frame) for the others. A
-  new keyframe is taken when fewer than ``KEYFRAME_MIN_RELIABLE`` of the nodes pass.
+* :mod:`deformjax.perception.flow_field` -- the dense flow on the object between two frames
+  (:class:`FlowField`, :func:`optical_flow`, :func:`object_frame`, :func:`object_flow`, the
+  forward-backward check :func:`flow_reliable`).
+* :mod:`deformjax.perception.carry` -- one frame's prediction from arrays: the nodes moved by a
+  flow field (:func:`carry_pixels` for 2-D graphs in pixels, :func:`carry_points` for 3-D ones
+  in camera-frame metres, on the depth surface :func:`surface_depth`), the nodes without a
+  reliable motion filled from their neighbours (:func:`fill_from_neighbours`).
+* this module -- :class:`FlowPredictor`, the ``predicted(t, state)`` callback of ``gng.track``
+  over a recording's frames (and masks, depths), with the reliable fraction of every frame
+  recorded; :class:`MaskLog` keeps a segmenter's masks for it, :class:`InOrder` reads its
+  sources. Its motion is measured against a keyframe: each node's anchor (where it was on the
+  keyframe) carried by the flow from the keyframe to the new frame, when that flow passes the
+  same checks and has moved the node at most ``KEYFRAME_MAX_PX``; the chained flow (previous
+  frame to new frame) for the others. A new keyframe is taken when fewer than
+  ``KEYFRAME_MIN_RELIABLE`` of the nodes pass. Every public name of the two modules above is
+  importable from here too.
 
-Choices: Farneback at full resolution, because on the real sponge press points it carries
-through the press and the release come back far closer to where they started than with DIS,
-sparse Lucas-Kanade or Farneback at half resolution (``docs/flow_tracking.md``); its parameters
-are OpenCV's tutorial values (pyramid scale 0.5, 3 levels, 15 px window, 3 iterations, poly_n 5,
-sigma 1.2). Node positions are never rounded: the flow is sampled bilinearly, the depth read
-from a plane at the sub-pixel point. Departures from the plain carry ("flow at the node's pixel,
-depth at the new pixel"), both measured on the synthetic world with
-ground-truth material motion (``experiments/flow_attribution.py``, ``docs/flow_tracking.md``):
-the flow is computed on object-only frames, and the depth is read from the fitted surface at
-both ends of the motion rather than from single pixels.
-
-Two more departures for 3-D graphs (:data:`DEFAULT_KEYFRAMES`, :data:`DEFAULT_ADAPTATION_KEPT`;
-options for 2-D ones), for material that is still or comes back (same measurements): the motion
-is measured against a keyframe rather than only chained frame to frame, so a node the finger
-covered while its material moved and came back returns onto it once seen again (chained, the
-motion it missed is lost for good), and a 3-D prediction keeps none of ADAPTATION
-(``adaptation_kept="none"``, :data:`DEFAULT_ADAPTATION_KEPT`): ADAPTATION corrects the graph
-``track`` returns for each frame, while the flow alone says where each node's material went.
-Per-frame flow noise on still material does not random-walk the nodes either way on the
-synthetic world (its drift stays flat between the touches); what accumulated were the
-touches' errors.
+Two departures for 3-D graphs (:data:`DEFAULT_KEYFRAMES`, :data:`DEFAULT_ADAPTATION_KEPT`;
+options for 2-D ones), for material that is still or comes back (measured on the synthetic world
+with ground-truth material motion, ``experiments/flow_attribution.py``,
+``docs/flow_tracking.md``): the motion is measured against a keyframe rather than only chained
+frame to frame, so a node the finger covered while its material moved and came back returns
+onto it once seen again (chained, the motion it missed is lost for good), and a 3-D prediction
+keeps none of ADAPTATION (``adaptation_kept="none"``, :data:`DEFAULT_ADAPTATION_KEPT`):
+ADAPTATION corrects the graph ``track`` returns for each frame, while the flow alone says where
+each node's material went. Per-frame flow noise on still material does not random-walk the nodes
+either way on the synthetic world (its drift stays flat between the touches); what accumulated
+were the touches' errors.
 
 A third, for the graph each frame returns (:data:`DEFAULT_TRUSTED_CORRECTION`): a 3-D node whose
 own flow was trusted keeps none of ADAPTATION's correction (optionally its part along the
@@ -80,309 +49,81 @@ corrected as the thesis corrects them.
 
 from __future__ import annotations
 
-import dataclasses
-import warnings
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
 
-import cv2
 import numpy as np
 
-FLOW_METHODS = ("farneback", "dis")
-FARNEBACK_PARAMS = dict(
-    pyr_scale=0.5, levels=3, winsize=15, iterations=3, poly_n=5, poly_sigma=1.2, flags=0
+from deformjax.perception.carry import (
+    FINGERTIP_RADIUS_M,
+    LIFTS,
+    SURFACE_GATE_M,
+    SURFACE_MIN_PIXELS,
+    SURFACE_WINDOW_PX,
+    _fill_pixels,
+    _fill_points,
+    _pixel_motion,
+    _surface_motion,
+    carry_pixels,
+    carry_points,
+    fill_from_neighbours,
+    fingertip_motion,
+    project,
+    snap_to_mask,
+    surface_depth,
+    surface_normals,
+    view_cosine,
+)
+from deformjax.perception.flow_field import (
+    FARNEBACK_PARAMS,
+    FLOW_METHODS,
+    FlowField,
+    _gray,
+    box_around,
+    flow_reliable,
+    object_flow,
+    object_frame,
+    optical_flow,
 )
 
-
-@dataclasses.dataclass(frozen=True)
-class FlowField:
-    """Dense optical flow on a crop of a frame.
-
-    Attributes:
-      origin: ``(x0, y0)`` pixel of the crop's top-left corner in the full frame.
-      flow: ``[h, w, 2] float32`` px, the displacement ``(du, dv)`` of the pixel at
-        ``(x0 + j, y0 + i)`` from the first frame to the second.
-    """
-
-    origin: tuple[int, int]
-    flow: np.ndarray
-
-    def sample(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Bilinear flow at ``uv [K, 2]`` (full-frame pixels, x right, y down) -> ``(flow [K, 2],
-        inside [K] bool)``; outside the crop the flow is 0 and ``inside`` False."""
-        uv = np.asarray(uv, np.float64)
-        h, w = self.flow.shape[:2]
-        x = uv[:, 0] - self.origin[0]
-        y = uv[:, 1] - self.origin[1]
-        inside = np.isfinite(x) & np.isfinite(y) & (x >= 0) & (y >= 0) & (x <= w - 1)
-        inside &= y <= h - 1
-        x = np.clip(np.nan_to_num(x), 0, w - 1)
-        y = np.clip(np.nan_to_num(y), 0, h - 1)
-        x0 = np.minimum(np.floor(x).astype(int), max(w - 2, 0))
-        y0 = np.minimum(np.floor(y).astype(int), max(h - 2, 0))
-        x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
-        fx, fy = (x - x0)[:, None], (y - y0)[:, None]
-        f = self.flow
-        out = (
-            f[y0, x0] * (1 - fx) * (1 - fy)
-            + f[y0, x1] * fx * (1 - fy)
-            + f[y1, x0] * (1 - fx) * fy
-            + f[y1, x1] * fx * fy
-        )
-        return np.where(inside[:, None], out, 0.0).astype(np.float32), inside
-
-
-def _gray(rgb: np.ndarray, name: str) -> np.ndarray:
-    rgb = np.asarray(rgb)
-    if rgb.ndim == 2:
-        img = rgb
-    elif rgb.ndim == 3 and rgb.shape[2] == 3:
-        img = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY)
-    else:
-        raise ValueError(f"{name} must be an RGB image [H,W,3] or grey [H,W], got {rgb.shape}")
-    if img.dtype != np.uint8:
-        raise ValueError(f"{name} must be uint8 (0..255), got {img.dtype}")
-    return img
-
-
-def object_frame(rgb: np.ndarray, mask: np.ndarray, name: str = "frame") -> np.ndarray:
-    """The grey frame the flow sees when the object's mask is known: the object's pixels as
-    they are, every other pixel set to the object's median grey.
-
-    Dense flow estimates each pixel's motion from a window around it, so near a moving finger
-    the object's flow takes on the finger's motion (and near the static background, none): the
-    contamination the forward-backward check does not catch, because it is consistent in both
-    directions. With the finger and the background flattened to one grey there is no texture
-    outside the object to follow. An empty mask leaves the frame as it is.
-    """
-    grey = _gray(rgb, name)
-    mask = np.asarray(mask, bool)
-    if mask.shape != grey.shape:
-        raise ValueError(f"{name}'s mask is {mask.shape}, the frame {grey.shape}: they must match")
-    # np.median(grey[mask]) as uint8, from the grey histogram of the object's pixels (no copy)
-    counts = cv2.calcHist([grey], [0], mask.view(np.uint8), [256], [0, 256]).ravel()
-    cum = np.cumsum(counts.astype(np.int64))
-    n = int(cum[-1])
-    if n == 0:
-        return grey
-    middle = np.searchsorted(cum, [(n - 1) // 2, n // 2], side="right")  # the two middle values
-    out = np.full_like(grey, np.uint8(middle.sum() / 2))
-    np.copyto(out, grey, where=mask)
-    return out
-
-
-def box_around(uv: np.ndarray, shape: tuple[int, int], margin_px: float) -> tuple[int, ...]:
-    """``(x0, y0, x1, y1)`` (x1, y1 exclusive): the bounding box of ``uv [K, 2]`` plus
-    ``margin_px`` on every side, clipped to an image of ``shape (H, W)``."""
-    h, w = shape
-    uv = np.asarray(uv, np.float64)
-    uv = uv[np.all(np.isfinite(uv), axis=1)]
-    if uv.size == 0:
-        return 0, 0, w, h
-    lo = np.floor(uv.min(0) - margin_px).astype(int)
-    hi = np.ceil(uv.max(0) + margin_px).astype(int) + 1
-    x0, y0 = max(0, lo[0]), max(0, lo[1])
-    x1, y1 = min(w, max(hi[0], x0 + 2)), min(h, max(hi[1], y0 + 2))
-    return int(x0), int(y0), int(x1), int(y1)
-
-
-def optical_flow(
-    first: np.ndarray,
-    second: np.ndarray,
-    box: Sequence[int] | None = None,
-    method: str = "farneback",
-    scale: float = 1.0,
-    levels: int = FARNEBACK_PARAMS["levels"],
-    winsize: int = FARNEBACK_PARAMS["winsize"],
-) -> FlowField:
-    """Dense optical flow from ``first`` to ``second`` (RGB or grey ``uint8``, same size) on the
-    crop ``box = (x0, y0, x1, y1)`` (default: the whole frame).
-
-    ``method``: ``"farneback"`` (``cv2.calcOpticalFlowFarneback``, :data:`FARNEBACK_PARAMS`) or
-    ``"dis"`` (``cv2.DISOpticalFlow``, medium preset; faster, worse at carrying points).
-    ``scale < 1`` computes the flow on the crop resized by ``scale`` (a quarter of the pixels at
-    0.5) and resizes it back, in full-resolution pixels. ``levels`` and ``winsize`` replace
-    Farneback's pyramid depth and averaging window (the largest motion it follows grows with
-    both).
-    """
-    if not 0.0 < scale <= 1.0:
-        raise ValueError(f"flow scale must be in (0, 1], got {scale!r}")
-    if method not in FLOW_METHODS:
-        raise ValueError(f"flow method must be one of {FLOW_METHODS}, got {method!r}")
-    a, b = _gray(first, "first"), _gray(second, "second")
-    if a.shape != b.shape:
-        raise ValueError(f"the two frames differ in size: {a.shape} and {b.shape}")
-    h, w = a.shape
-    x0, y0, x1, y1 = (0, 0, w, h) if box is None else (int(v) for v in box)
-    x0, y0, x1, y1 = max(0, x0), max(0, y0), min(w, x1), min(h, y1)
-    if x1 - x0 < 2 or y1 - y0 < 2:
-        raise ValueError(f"flow box {tuple(box)} holds no pixels of a {w}x{h} frame")
-    a = np.ascontiguousarray(a[y0:y1, x0:x1])
-    b = np.ascontiguousarray(b[y0:y1, x0:x1])
-    size = (x1 - x0, y1 - y0)
-    if scale < 1.0:
-        small = (max(2, round(size[0] * scale)), max(2, round(size[1] * scale)))
-        a = cv2.resize(a, small, interpolation=cv2.INTER_AREA)
-        b = cv2.resize(b, small, interpolation=cv2.INTER_AREA)
-    if method == "farneback":
-        params = {**FARNEBACK_PARAMS, "levels": int(levels), "winsize": int(winsize)}
-        flow = cv2.calcOpticalFlowFarneback(a, b, None, **params)
-    else:
-        flow = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM).calc(a, b, None)
-    if scale < 1.0:
-        gain = np.array([size[0] / a.shape[1], size[1] / a.shape[0]], np.float32)
-        # per-channel float32 products (OpenCV: NumPy's broadcasting over the last axis of
-        # size 2 costs several times more for the same bits)
-        flow = cv2.resize(flow, size, interpolation=cv2.INTER_LINEAR)
-        flow = cv2.multiply(flow, (float(gain[0]), float(gain[1]), 0.0, 0.0))
-    return FlowField((x0, y0), np.asarray(flow, np.float32))
-
-
-def object_flow(field: FlowField, mask: np.ndarray, window_px: int = 31) -> FlowField:
-    """The flow of the object alone: at every pixel, the mean flow of the object's pixels
-    (``mask [H, W]`` of the first frame) within a ``window_px`` square; 0 where none is.
-
-    A node on the silhouette sits half on the background, whose flow (static, or the finger's)
-    Farneback's windows blend into the object's; this masked average keeps only the material's.
-    """
-    x0, y0 = field.origin
-    h, w = field.flow.shape[:2]
-    m = np.asarray(mask, bool)[y0 : y0 + h, x0 : x0 + w].astype(np.float32)
-    k = (int(window_px), int(window_px))
-    weight = cv2.boxFilter(m, -1, k, normalize=False)  # pixel counts: exact in float32
-    # Two-channel products and quotients with OpenCV, in place: NumPy's broadcasting over the
-    # last axis of size 2, and fresh temporaries, cost several times more; IEEE multiplication
-    # and division give the same bits either way.
-    both = cv2.merge([m, m])
-    cv2.multiply(np.asarray(field.flow, np.float32), both, dst=both)
-    flow = cv2.boxFilter(both, -1, k, normalize=False)
-    none = weight == 0
-    np.maximum(weight, 1.0, out=weight)
-    cv2.divide(flow, cv2.merge([weight, weight], dst=both), dst=flow)
-    flow[none] = 0.0
-    return FlowField(field.origin, flow)
-
-
-def flow_reliable(forward: np.ndarray, backward: np.ndarray) -> np.ndarray:
-    """The forward-backward check of Sundaram et al. (2010): ``[K] bool`` where the forward flow
-    ``[K, 2]`` and the backward flow at the carried pixel ``[K, 2]`` cancel,
-    ``|f + b|^2 <= 0.01 (|f|^2 + |b|^2) + 0.5`` (px^2)."""
-    f, b = np.asarray(forward, np.float64), np.asarray(backward, np.float64)
-    lhs = np.sum((f + b) ** 2, axis=-1)
-    return lhs <= 0.01 * (np.sum(f * f, axis=-1) + np.sum(b * b, axis=-1)) + 0.5
-
-
-def fill_from_neighbours(
-    displacement: np.ndarray,
-    reliable: np.ndarray,
-    node_mask: np.ndarray,
-    adjacency: np.ndarray,
-) -> np.ndarray:
-    """``[M, D]`` displacements where every active node without a reliable one takes the mean of
-    its graph neighbours' that have one, hop by hop (a node filled at hop k is a source at hop
-    k + 1); a node no reliable node reaches gets 0 (it keeps its place).
-    """
-    disp = np.where(reliable[:, None], np.asarray(displacement, np.float64), 0.0)
-    known = np.asarray(reliable, bool) & np.asarray(node_mask, bool)
-    adj = np.asarray(adjacency, bool) & node_mask[None, :] & node_mask[:, None]
-    todo = node_mask & ~known
-    while todo.any():
-        counts = adj[todo] @ known.astype(np.float64)
-        ready = counts > 0
-        if not ready.any():
-            break
-        sums = adj[todo][ready].astype(np.float64) @ np.where(known[:, None], disp, 0.0)
-        idx = np.flatnonzero(todo)[ready]
-        disp[idx] = sums / counts[ready][:, None]
-        known[idx] = True
-        todo[idx] = False
-    return np.where(node_mask[:, None], disp, 0.0).astype(np.float32)
-
-
-def _on_mask(mask: np.ndarray | None, uv: np.ndarray) -> np.ndarray:
-    if mask is None:
-        return np.ones(uv.shape[0], bool)
-    h, w = mask.shape
-    ij = np.rint(np.nan_to_num(uv, nan=-1.0)).astype(int)
-    inside = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < w) & (ij[:, 1] < h)
-    out = np.zeros(uv.shape[0], bool)
-    out[inside] = mask[ij[inside, 1], ij[inside, 0]]
-    return out
-
-
-def _pixel_motion(uv, node_mask, forward, backward, next_mask):
-    """Flow at the nodes' pixels and whether to trust it (in the crop, forward-backward, mask)."""
-    disp, reliable = forward.sample(uv)
-    if backward is not None:
-        back, back_inside = backward.sample(uv + disp)
-        reliable &= back_inside & flow_reliable(disp, back)
-    reliable &= _on_mask(next_mask, uv + disp)
-    return disp, reliable & node_mask
-
-
-def snap_to_mask(uv: np.ndarray, node_mask: np.ndarray, mask: np.ndarray, margin_px: float = 8.0):
-    """``uv [M, 2]`` with every active node whose pixel is off ``mask [H, W]`` moved to the
-    nearest mask pixel (exact Euclidean, ``scipy.ndimage.distance_transform_edt``, on the nodes'
-    bounding box plus ``margin_px``); nodes with no mask pixel in that box stay."""
-    from scipy import ndimage
-
-    uv = np.array(uv, np.float64)
-    off = node_mask & ~_on_mask(mask, uv)
-    if not off.any():
-        return uv
-    x0, y0, x1, y1 = box_around(uv[node_mask], mask.shape, margin_px)
-    crop = np.asarray(mask, bool)[y0:y1, x0:x1]
-    if not crop.any():
-        return uv
-    _, (rows, cols) = ndimage.distance_transform_edt(~crop, return_indices=True)
-    ij = np.rint(uv[off]).astype(int)
-    c = np.clip(ij[:, 0] - x0, 0, crop.shape[1] - 1)
-    r = np.clip(ij[:, 1] - y0, 0, crop.shape[0] - 1)
-    uv[off] = np.column_stack([cols[r, c] + x0, rows[r, c] + y0])
-    return uv
-
-
-def carry_pixels(
-    uv: np.ndarray,
-    node_mask: np.ndarray,
-    adjacency: np.ndarray,
-    forward: FlowField,
-    backward: FlowField | None = None,
-    next_mask: np.ndarray | None = None,
-    snap: bool = False,
-) -> tuple[np.ndarray, np.ndarray]:
-    """One frame's prediction for a 2-D graph in pixels -> ``(predicted [M, 2], reliable [M])``.
-
-    ``uv [M, 2]`` node pixels on the first frame, ``forward`` the flow first -> second,
-    ``backward`` second -> first (``None`` skips the forward-backward check), ``next_mask`` the
-    object mask ``[H, W]`` of the second frame (``None`` skips the check that the carried pixel
-    lands on the object). Unreliable nodes move with their neighbours
-    (:func:`fill_from_neighbours`). ``snap`` (needs ``next_mask``): a node that still ends off
-    the object moves to its nearest object pixel (:func:`snap_to_mask`), so no node is left on
-    the background or the finger for ADAPTATION, which may not run when QE is within QE_max.
-    """
-    uv = np.asarray(uv, np.float64)
-    node_mask = np.asarray(node_mask, bool)
-    disp, reliable = _pixel_motion(uv, node_mask, forward, backward, next_mask)
-    return _fill_pixels(uv, node_mask, adjacency, disp, reliable, next_mask, snap), reliable
-
-
-def _fill_pixels(uv, node_mask, adjacency, disp, reliable, next_mask, snap):
-    """The 2-D prediction from the nodes' own displacements ``disp [M, 2]`` where ``reliable``:
-    the rest filled from their neighbours, then (``snap``) moved onto ``next_mask``."""
-    disp = fill_from_neighbours(disp, reliable, node_mask, adjacency)
-    predicted = uv + disp
-    if snap and next_mask is not None:
-        predicted = snap_to_mask(predicted, node_mask, next_mask)
-    return predicted.astype(np.float32)
-
-
-def project(xyz: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
-    """Pinhole projection of camera-frame points ``[K, 3]`` (m, z forward) to pixels ``[K, 2]``."""
-    k = np.asarray(intrinsics, np.float64)
-    z = np.where(xyz[:, 2] > 0, xyz[:, 2], np.nan)
-    return np.stack([k[0, 0] * xyz[:, 0] / z + k[0, 2], k[1, 1] * xyz[:, 1] / z + k[1, 2]], axis=1)
-
+__all__ = [
+    # the predictor (this module)
+    "FlowPredictor",
+    "FlowSource",
+    "MaskLog",
+    "InOrder",
+    "KEYFRAME_MIN_RELIABLE",
+    "KEYFRAME_MAX_PX",
+    "ADAPTATION_KEPT",
+    "DEFAULT_ADAPTATION_KEPT",
+    "DEFAULT_KEYFRAMES",
+    "TRUSTED_CORRECTIONS",
+    "DEFAULT_TRUSTED_CORRECTION",
+    # the flow field (deformjax.perception.flow_field)
+    "FlowField",
+    "FLOW_METHODS",
+    "FARNEBACK_PARAMS",
+    "object_frame",
+    "box_around",
+    "optical_flow",
+    "object_flow",
+    "flow_reliable",
+    # carrying nodes by it (deformjax.perception.carry)
+    "fill_from_neighbours",
+    "snap_to_mask",
+    "carry_pixels",
+    "project",
+    "LIFTS",
+    "SURFACE_WINDOW_PX",
+    "SURFACE_GATE_M",
+    "SURFACE_MIN_PIXELS",
+    "surface_depth",
+    "surface_normals",
+    "view_cosine",
+    "FINGERTIP_RADIUS_M",
+    "fingertip_motion",
+    "carry_points",
+]
 
 KEYFRAME_MIN_RELIABLE = 0.5
 """A new keyframe is taken when fewer than this fraction of the active nodes pass the checks
@@ -419,245 +160,6 @@ better than with all of it, on every object; the graph's fit to the cloud (QE) b
 between the first two, since the depth lift already puts a trusted node on the new frame's
 surface. A side-view silhouette graph fills an area, whose inner nodes have no surface normal,
 so 2-D graphs keep all of ADAPTATION."""
-
-LIFTS = ("surface", "pixel")
-"""How :func:`carry_points` reads the surface's depth at a pixel: ``"surface"`` (default) fits a
-plane to the object's depth around it (:func:`surface_depth`); ``"pixel"`` reads the one nearest
-depth pixel, noise, dropouts, the finger and the background behind a silhouette included."""
-
-SURFACE_WINDOW_PX = 7
-SURFACE_GATE_M = 0.01
-SURFACE_MIN_PIXELS = 6
-
-
-def _pixel_depth(uv, depth, depth_scale):
-    """Depth (m) of the pixel nearest to each of ``uv [K, 2]``; NaN off the image or missing."""
-    h, w = depth.shape
-    ij = np.rint(np.nan_to_num(uv, nan=-1.0)).astype(int)
-    inside = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < w) & (ij[:, 1] < h)
-    z = np.full(uv.shape[0], np.nan)
-    z[inside] = depth[ij[inside, 1], ij[inside, 0]].astype(np.float64) * depth_scale
-    z[z <= 0] = np.nan
-    return z
-
-
-def surface_depth(
-    uv: np.ndarray,
-    depth: np.ndarray,
-    depth_scale: float,
-    mask: np.ndarray | None = None,
-    window_px: int = SURFACE_WINDOW_PX,
-    gate_m: float = SURFACE_GATE_M,
-    min_pixels: int = SURFACE_MIN_PIXELS,
-    slope: bool = False,
-) -> np.ndarray:
-    """The object surface's depth (m) at sub-pixel points ``uv [K, 2]`` -> ``[K]`` (NaN: none);
-    with ``slope``, ``[K, 3]``: the depth and its slopes ``dz/du, dz/dv`` (m per px).
-
-    In the ``window_px`` square around each point, the depth pixels that are valid (non-zero),
-    on the object (``mask [H, W]``, when given) and within ``gate_m`` of their median (so a
-    finger in front of the surface or the background behind a silhouette is left out) are
-    fitted with a plane ``z = a + b du + c dv`` by least squares, evaluated at the point itself;
-    with fewer than ``min_pixels`` such pixels there is no depth. A single depth pixel would put
-    its sensor noise, its rounding to the pixel grid and every depth edge into the motion; the
-    plane averages the noise over the window and follows the surface's slope to the sub-pixel.
-    """
-    depth = np.asarray(depth)
-    if depth.ndim != 2:
-        raise ValueError(f"depth must be one frame [H, W], got shape {depth.shape}")
-    if mask is not None and np.shape(mask) != depth.shape:
-        raise ValueError(
-            f"the object mask is {np.shape(mask)} but the depth frame {depth.shape}: pass the "
-            "mask of the same (aligned) frame"
-        )
-    h, w = depth.shape
-    uv = np.asarray(uv, np.float64)
-    r = int(window_px) // 2
-    off = np.arange(-r, r + 1)
-    dv, du = (g.ravel() for g in np.meshgrid(off, off, indexing="ij"))  # [W2]
-    centre = np.rint(np.nan_to_num(uv, nan=-1e6, posinf=-1e6, neginf=-1e6)).astype(np.int64)
-    cols, rows = centre[:, :1] + du[None], centre[:, 1:] + dv[None]  # [K, W2]
-    ok = (cols >= 0) & (rows >= 0) & (cols < w) & (rows < h)
-    ok &= np.all(np.isfinite(uv), axis=1)[:, None]
-    cc, rr = np.clip(cols, 0, w - 1), np.clip(rows, 0, h - 1)
-    z = depth[rr, cc].astype(np.float64) * depth_scale
-    ok &= z > 0
-    if mask is not None:
-        ok &= np.asarray(mask, bool)[rr, cc]
-    with warnings.catch_warnings():  # a window with no object depth: NaN, no depth
-        warnings.simplefilter("ignore", RuntimeWarning)
-        med = np.nanmedian(np.where(ok, z, np.nan), axis=1)
-    with np.errstate(invalid="ignore"):
-        ok &= np.abs(z - med[:, None]) <= gate_m
-    # weighted least squares of the plane, in coordinates centred on the point itself
-    x = np.where(ok, cols - np.nan_to_num(uv[:, :1]), 0.0)
-    y = np.where(ok, rows - np.nan_to_num(uv[:, 1:]), 0.0)
-    wgt = ok.astype(np.float64)
-    basis = np.stack([np.ones_like(x), x, y], axis=-1)  # [K, W2, 3]
-    ata = np.einsum("kni,kn,knj->kij", basis, wgt, basis)
-    atb = np.einsum("kni,kn,kn->ki", basis, wgt, np.where(ok, z, 0.0))
-    count = ok.sum(axis=1)
-    solvable = (count >= min_pixels) & (np.abs(np.linalg.det(ata)) > 1e-9)
-    out = np.full((uv.shape[0], 3), np.nan)  # z, dz/du, dz/dv
-    if solvable.any():
-        out[solvable] = np.linalg.solve(ata[solvable], atb[solvable][..., None])[..., 0]
-    # a window whose pixels lie on one line (a one-pixel-wide sliver) has no plane: its mean
-    flat = (count >= min_pixels) & ~solvable
-    out[flat, 0] = np.where(ok[flat], z[flat], 0.0).sum(1) / count[flat]
-    return out if slope else out[:, 0]
-
-
-def surface_normals(uv, plane, intrinsics) -> np.ndarray:
-    """Unit normals ``[K, 3]`` (camera frame) of the surface planes ``plane [K, 3]`` (``z, dz/du,
-    dz/dv`` from :func:`surface_depth` with ``slope=True``) at pixels ``uv [K, 2]``: the cross
-    product of the lifted surface's tangents along u and v. NaN where there is no plane."""
-    k = np.asarray(intrinsics, np.float64)
-    z, bu, bv = plane[:, 0], plane[:, 1], plane[:, 2]
-    xu, yv = (uv[:, 0] - k[0, 2]) / k[0, 0], (uv[:, 1] - k[1, 2]) / k[1, 1]
-    tu = np.stack([z / k[0, 0] + xu * bu, yv * bu, bu], axis=1)
-    tv = np.stack([xu * bv, z / k[1, 1] + yv * bv, bv], axis=1)
-    n = np.cross(tu, tv)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return n / np.linalg.norm(n, axis=1, keepdims=True)
-
-
-def view_cosine(uv, plane, intrinsics) -> np.ndarray:
-    """``[K]`` |cos| of the angle between the surface normal (:func:`surface_normals` of
-    ``plane``) and the view ray through each pixel of ``uv [K, 2]``: 1 facing the camera, 0
-    edge-on (a silhouette); NaN where there is no plane."""
-    k = np.asarray(intrinsics, np.float64)
-    ray = np.stack(
-        [(uv[:, 0] - k[0, 2]) / k[0, 0], (uv[:, 1] - k[1, 2]) / k[1, 1], np.ones(len(uv))], 1
-    )
-    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
-    return np.abs(np.sum(surface_normals(uv, plane, intrinsics) * ray, axis=1))
-
-
-def _lift(uv, z, intrinsics):
-    """Camera-frame points ``[K, 3]`` at pixels ``uv [K, 2]`` with depths ``z [K]`` (m)."""
-    k = np.asarray(intrinsics, np.float64)
-    x = (uv[:, 0] - k[0, 2]) * z / k[0, 0]
-    y = (uv[:, 1] - k[1, 2]) * z / k[1, 1]
-    return np.stack([x, y, z], axis=1)
-
-
-FINGERTIP_RADIUS_M = 0.03
-"""How far from a fingertip (its marker's centre, on the back of the fingertip) a covered node
-still moves with it: the fingertips are about 2 cm thick, and the material they press lies
-against their front."""
-
-
-def fingertip_motion(xyz, motion, candidates, first, second, radius_m=FINGERTIP_RADIUS_M):
-    """``(motion [M, 3], pressed [M] bool)``: every ``candidates`` node within ``radius_m`` of
-    a fingertip ``first [F, 3]`` (camera frame, m) takes the nearest fingertip's displacement
-    ``second - first``; other rows unchanged. Fingertips with a non-finite position are
-    ignored (a marker not seen)."""
-    first, second = np.asarray(first, np.float64), np.asarray(second, np.float64)
-    if first.shape != second.shape or first.ndim != 2 or first.shape[1] != 3:
-        raise ValueError(
-            f"fingertips must be two [F, 3] arrays (camera frame, m), got {first.shape} and "
-            f"{second.shape}"
-        )
-    motion = np.array(motion, np.float64)
-    seen = np.all(np.isfinite(first), 1) & np.all(np.isfinite(second), 1)
-    pressed = np.zeros(len(xyz), bool)
-    if not seen.any() or not np.any(candidates):
-        return motion, pressed
-    d = np.linalg.norm(np.asarray(xyz, np.float64)[:, None] - first[seen][None], axis=-1)
-    near = np.argmin(d, axis=1)
-    pressed = np.asarray(candidates, bool) & (d[np.arange(len(xyz)), near] <= radius_m)
-    motion[pressed] = (second[seen] - first[seen])[near[pressed]]
-    return motion, pressed
-
-
-def carry_points(
-    xyz: np.ndarray,
-    node_mask: np.ndarray,
-    adjacency: np.ndarray,
-    forward: FlowField,
-    backward: FlowField | None,
-    depth_first: np.ndarray,
-    depth_second: np.ndarray,
-    intrinsics: np.ndarray,
-    depth_scale: float,
-    next_mask: np.ndarray | None = None,
-    first_mask: np.ndarray | None = None,
-    lift: str = "surface",
-    grazing_cos: float = 0.0,
-    fingertips: tuple[np.ndarray, np.ndarray] | None = None,
-    fingertip_radius_m: float = FINGERTIP_RADIUS_M,
-) -> tuple[np.ndarray, np.ndarray]:
-    """One frame's prediction for a 3-D graph (camera frame, m) -> ``(predicted [M, 3],
-    reliable [M])``.
-
-    Each node is projected to its pixel ``uv``, carried by the flow to ``uv'``, and moved by the
-    3-D displacement of the surface between the two pixels, ``lift(uv', z_second) - lift(uv,
-    z_first)`` (so a node keeps its offset from the surface). ``lift="surface"`` (default) reads
-    ``z`` as a plane fitted to the object's depth around the pixel (:func:`surface_depth`, on
-    ``first_mask`` / ``next_mask`` when given); ``"pixel"`` from the one nearest depth pixel at
-    each end, which lets every frame's sensor noise and every depth edge (a finger in front, the
-    background behind a silhouette) into the motion. A node without depth at either end, or
-    whose surface moves more than ``SURFACE_GATE_M`` in depth between the frames, is
-    unreliable and moves with its neighbours, like one that fails the flow checks.
-
-    ``grazing_cos > 0`` (surface lift only): a node whose surface, seen at its first pixel, is
-    nearly edge-on (the cosine between the fitted plane's normal and the view ray below
-    ``grazing_cos``) is unreliable too and moves with its neighbours: near a silhouette the image
-    motion is the contour's, foreshortened, not the material's.
-
-    ``fingertips = (first [F, 3], second [F, 3])``: the manipulator's fingertip positions
-    (camera frame, m) on the two frames. A node without reliable motion of its own within
-    ``fingertip_radius_m`` of a fingertip on the first frame moves with that fingertip's
-    displacement (the fingertip presses the material under it, which the finger covers from the
-    camera) before the rest are filled from their neighbours, which do not dent with it.
-    """
-    xyz = np.asarray(xyz, np.float64)
-    node_mask = np.asarray(node_mask, bool)
-    motion, reliable = _surface_motion(
-        xyz, node_mask, forward, backward, depth_first, depth_second, intrinsics, depth_scale,
-        next_mask, first_mask, lift, grazing_cos,
-    )  # fmt: skip
-    return _fill_points(
-        xyz, node_mask, adjacency, motion, reliable, fingertips, fingertip_radius_m
-    ), reliable
-
-
-def _surface_motion(
-    xyz, node_mask, forward, backward, depth_first, depth_second, intrinsics, depth_scale,
-    next_mask, first_mask, lift, grazing_cos,
-):  # fmt: skip
-    """Each node's own 3-D motion ``[M, 3]`` and whether to trust it (:func:`carry_points`)."""
-    if lift not in LIFTS:
-        raise ValueError(f"lift must be one of {LIFTS}, got {lift!r}")
-    uv = project(xyz, intrinsics)
-    disp_px, reliable = _pixel_motion(uv, node_mask, forward, backward, next_mask)
-    if lift == "pixel":
-        z0 = _pixel_depth(uv, np.asarray(depth_first), depth_scale)
-        z1 = _pixel_depth(uv + disp_px, np.asarray(depth_second), depth_scale)
-    else:
-        plane = surface_depth(uv, depth_first, depth_scale, first_mask, slope=True)
-        z0 = plane[:, 0]
-        z1 = surface_depth(uv + disp_px, depth_second, depth_scale, next_mask)
-        if grazing_cos > 0:
-            reliable &= ~(view_cosine(uv, plane, intrinsics) < grazing_cos)
-        with np.errstate(invalid="ignore"):
-            reliable &= np.abs(z1 - z0) <= SURFACE_GATE_M
-    motion = _lift(uv + disp_px, z1, intrinsics) - _lift(uv, z0, intrinsics)
-    reliable &= np.all(np.isfinite(motion), axis=1)
-    return motion, reliable
-
-
-def _fill_points(xyz, node_mask, adjacency, motion, reliable, fingertips, fingertip_radius_m):
-    """The 3-D prediction from the nodes' own motion ``[M, 3]`` where ``reliable``: covered nodes
-    near a fingertip moved with it (``fingertips``), the rest filled from their neighbours."""
-    known = reliable
-    if fingertips is not None:
-        motion, pressed = fingertip_motion(
-            xyz, motion, node_mask & ~reliable, *fingertips, radius_m=fingertip_radius_m
-        )
-        known = reliable | pressed
-    motion = fill_from_neighbours(np.nan_to_num(motion), known, node_mask, adjacency)
-    return (xyz + motion).astype(np.float32)
 
 
 class MaskLog:

@@ -140,14 +140,8 @@ def observe(ctx: Context, obj: str, seed: int) -> StageResult:
         "chunk": chunk_frames,
         "max_points": p.max_points,
         "fingertips": p.fingertips,
-        # observing runs no GNG: the flow predictor's hand-off type to gng is not its code
         "code": code_hash(
-            "deformjax.sim",
-            "deformjax.perception",
-            observe,
-            synthetic_segmenter,
-            trajectory_meta,
-            exclude=("deformjax.gng",),
+            "deformjax.sim", "deformjax.perception", observe, synthetic_segmenter, trajectory_meta
         ),
     }
 
