@@ -103,7 +103,7 @@ def bench_jax(repeats: int, quick: bool) -> dict:
 
     def batches(K, B):
         gs = [_graph(rng) for _ in range(K * B)]
-        g = G.Graph(*[jnp.stack(x).reshape(K, 1, B, *x[0].shape) for x in zip(*gs, strict=True)])
+        g = jax.tree.map(lambda *x: jnp.stack(x).reshape(K, 1, B, *x[0].shape), *gs)
         y = jnp.asarray(rng.normal(size=(K, 1, B, n, 3)), jnp.float32)
         m = jnp.broadcast_to(jnp.arange(n) < N_OBJ, (K, 1, B, n))
         return T.Batch(g, y, m)
@@ -246,11 +246,13 @@ def bench_relational(repeats: int, trajs: list, propnet: dict, K: int) -> dict:
         tcfg = T.TrainConfig(batch_size=B, velocity_noise_mps=1e-3)
         state = T.init_state(cfg, tcfg)
         out["relational_params"] = models.num_params(state.params)
-        chunk = relational_training._make_chunk(cfg, T._step_settings(tcfg))
+        chunk = relational_training._make_chunk(cfg, relational_training._step_key(tcfg))
         rng = np.random.default_rng(B)
         ii = rng.integers(0, len(trajs), (K, B)).astype(np.int64)
         tt = rng.integers(0, fd.positions.shape[1] - 1, (K, B)).astype(np.int64)
-        run = (state, np.float32(1), norm, fd, ii, tt, np.ones(K, bool), np.int32(1), np.int32(0))
+        seed, epoch, first_step = np.int32(1), np.int32(0), np.int32(0)
+        scale = np.ones(K, np.float32)  # each step's update scale (plateau x schedule)
+        run = (state, scale, norm, fd, ii, tt, np.ones(K, bool), seed, epoch, first_step)
         out[f"relational_train_step_ms_b{B}"] = (
             _median_ms(lambda c=chunk, a=run: c(*a)[1], repeats) / K
         )

@@ -12,14 +12,19 @@ folder of the same trajectories) also against the material.
 
 A variant is ``name`` or comma-separated ``field=value`` pairs over ``ModelConfig.relational``
 fields (``propagation_steps``, ``target``, ``effect``: the latent size, ``contact_motion``,
-``contact_radius_factor``) and the training's ``TRAIN_FIELDS`` (``velocity_noise_mps``,
-``learning_rate``, ``batch_size``, ``epochs``, ``lr_schedule``, ``warmup_steps``,
-``final_lr_fraction``, ``weight_decay``); ``base`` is ``ModelConfig.relational()`` as it is.
-With ``--seeds 0 1 2`` every variant is trained once per seed (initialisation, sample order and
-noise) and its row gives the mean, min and max of the scores over the seeds (``summary``): one
-seed's epoch selection on one validation trajectory moves the contact skill by about 0.1. The
-runs share one compiled training step, so ``train_seconds`` of a process's first run includes the
-compilation.
+``contact_radius_factor``, ``contact_orientation=True``) and the training's ``TRAIN_FIELDS``
+(``velocity_noise_mps``, ``learning_rate``, ``batch_size``, ``epochs``, ``lr_schedule``,
+``warmup_steps``, ``final_lr_fraction``, ``weight_decay``); ``base`` is
+``ModelConfig.relational()`` as it is. With ``--seeds 0 1 2`` every variant is trained once
+per seed (initialisation, sample order and noise) and its row gives the mean, min and max of
+the scores over the seeds (``summary``): one seed's epoch selection on one validation
+trajectory moves the contact skill by about 0.1. The runs share one compiled training step, so
+``train_seconds`` of a process's first run includes the compilation.
+
+``--from-tracks`` rebuilds the dataset from the track files it names (its ``sources``, with its
+graph settings and split) instead of using its stored trajectories: a dataset written before
+trajectories kept the fingertips' pressing directions has none, and
+``contact_orientation=True`` needs them (the rebuild takes about a second).
 """
 
 from __future__ import annotations
@@ -53,10 +58,13 @@ def parse_variant(text: str) -> tuple[dict, dict]:
         return model, train
     for pair in text.split(","):
         key, _, value = pair.partition("=")
-        try:
-            value = int(value) if value.isdigit() else float(value)
-        except ValueError:
-            pass
+        if value in ("True", "False"):
+            value = value == "True"
+        else:
+            try:
+                value = int(value) if value.isdigit() else float(value)
+            except ValueError:
+                pass
         (train if key in TRAIN_FIELDS else model)[key] = value
     if "effect" in model:
         L = int(model["effect"])
@@ -78,6 +86,29 @@ def particles_of(observations: str | None, sources: list[str]) -> list | None:
             raise FileNotFoundError(f"no observation.npz for {name} under {observations}")
         out.append(np.load(files[0])["particles"])
     return out
+
+
+def rebuilt(ds):
+    """``ds`` built again from its track files (same graph settings, split and object edge
+    capacity), checked to hold the same trajectories (:func:`dynamics.data.trajectory_digest`)."""
+    from deformjax.dynamics import data
+
+    missing = [s for s in ds.sources if not os.path.exists(s)]
+    if missing:
+        raise SystemExit(
+            f"--from-tracks: the dataset's track file {missing[0]} does not exist (run from the "
+            f"folder the dataset was built in, or rebuild the tracks)"
+        )
+    cap = ds.trajectories[0].object_senders.shape[-1]
+    new = data.build_dataset(ds.sources, ds.graph_cfg, split=ds.split, edge_capacity=None)
+    new_cap = new.trajectories[0].object_senders.shape[-1]
+    same = [
+        data.trajectory_digest(a) == data.trajectory_digest(b)
+        for a, b in zip(ds.trajectories, new.trajectories, strict=True)
+    ]
+    if not all(same) or new_cap != cap:
+        raise SystemExit("--from-tracks: the track files no longer give the dataset's trajectories")
+    return new
 
 
 def run_variant(ds, text, args, particles, seed: int) -> dict:
@@ -157,10 +188,17 @@ def main(argv=None) -> int:
     ap.add_argument("--period", type=int, default=50)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--k", type=int, default=8, help="particles per material anchor")
+    ap.add_argument(
+        "--from-tracks",
+        action="store_true",
+        help="rebuild the dataset from the track files it names (adds fingertip orientations)",
+    )
     args = ap.parse_args(argv)
     from deformjax import dynamics
 
     ds = dynamics.load_dataset(args.dataset)
+    if args.from_tracks:
+        ds = rebuilt(ds)
     particles = particles_of(args.observations, ds.sources)
     rows = []
     for text in args.variant or ["base"]:

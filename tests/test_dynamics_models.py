@@ -129,7 +129,7 @@ def test_padding_changes_nothing(params, seed):
 
 def test_batch_of_concatenated_graphs_equals_each_graph(params):
     graphs = [_graph(s) for s in range(4)]
-    stacked = G.Graph(*[np.stack(x) for x in zip(*graphs)])
+    stacked = jax.tree.map(lambda *x: np.stack(x), *graphs)
     out = np.asarray(
         jax.jit(lambda p, g: models.apply(SMALL, p, G.concatenate_graphs(g)))(params, stacked)
     )

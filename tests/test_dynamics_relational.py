@@ -12,7 +12,7 @@ import pytest
 from deformjax import dynamics
 from deformjax.dynamics import data as D
 from deformjax.dynamics import graph as G
-from deformjax.dynamics import models, relational
+from deformjax.dynamics import models, relational, relational_training
 from deformjax.dynamics.rollouts import LabelVelocity, rollout_trajectory
 
 CFG = G.GraphConfig()
@@ -45,8 +45,12 @@ def _normalised(traj, t, shift=(0.0, 0.0, 0.0)):
     return G.normalise_graph(norm, g)
 
 
-def _reference_forward(p, nodes, senders, receivers, node_mask, edge_mask, steps):
-    """The model written literally in NumPy float64: concatenations, a dense incidence sum."""
+def _reference_forward(
+    p, nodes, senders, receivers, node_mask, edge_mask, steps, orientations=None
+):
+    """The model written literally in NumPy float64: concatenations, a dense incidence sum;
+    with ``orientations`` [N, 3] the contact-orientation features (sender's direction, the
+    receiver's signed distance along it)."""
 
     def mlp(prefix, x):  # ReLU between layers, none after the last
         n = sum(name.startswith(prefix + "_") for name in p)
@@ -62,7 +66,11 @@ def _reference_forward(p, nodes, senders, receivers, node_mask, edge_mask, steps
     h = mlp("node_encoder", np.c_[vel, kind])
     d = pos[senders] - pos[receivers]
     dist = np.sqrt((d**2).sum(-1, keepdims=True) + 1e-12)
-    e = mlp("edge_encoder", np.c_[d, dist, vel[senders, :3] - vel[receivers, :3], kind[senders]])
+    edge = [d, dist, vel[senders, :3] - vel[receivers, :3], kind[senders]]
+    if orientations is not None:
+        n = np.float64(orientations)[senders]
+        edge += [n, np.einsum("ed,ed->e", pos[receivers] - pos[senders], n)[:, None]]
+    e = mlp("edge_encoder", np.concatenate(edge, axis=1))
     incidence = (receivers[None, :] == np.arange(len(x))[:, None]) & edge_mask[None, :]
     for k in range(steps):
         cat = np.c_[e, h[receivers], h[senders]]
@@ -74,9 +82,111 @@ def _reference_forward(p, nodes, senders, receivers, node_mask, edge_mask, steps
 def test_forward_matches_a_numpy_reference(traj, params):
     g = _normalised(traj, 20)
     got = np.asarray(models.apply(MODEL, params, g))
-    want = _reference_forward(params, *(np.asarray(a) for a in g), steps=MODEL.propagation_steps)
+    want = _reference_forward(
+        params, *(np.asarray(a) for a in g[:5]), steps=MODEL.propagation_steps
+    )
     # float32 against float64 through ~10 layers of width 32: agreement to ~1e-5 of the scale
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5 * np.abs(want).max())
+
+
+# fingertip 0 turned about x by A, fingertip 1 about y by B, fingertip 2 not turned; quaternions
+# (w, x, y, z) scaled by 2 (gap-filled poses need not be unit). Turning e_z about x by A gives
+# (0, -sin A, cos A), about y by B (sin B, 0, cos B); the pad presses along -e_z.
+A, B = 0.7, -1.1
+QUATERNIONS = 2.0 * np.array(
+    [[np.cos(A / 2), np.sin(A / 2), 0, 0], [np.cos(B / 2), 0, np.sin(B / 2), 0], [1, 0, 0, 0]]
+)
+PRESSING = -np.array([[0, -np.sin(A), np.cos(A)], [np.sin(B), 0, np.cos(B)], [0, 0, 1]])
+MODEL_ORIENTED = dataclasses.replace(MODEL, contact_orientation=True)
+
+
+def _turned_tracks():
+    tracks = D.demo_tracks(seed=3, frames=40, num_nodes=10, capacity=M, noise_m=2e-4)
+    tips = np.array(tracks.fingertips)
+    tips[:, :, 3:] = QUATERNIONS
+    return dataclasses.replace(tracks, fingertips=tips)
+
+
+@pytest.fixture(scope="module")
+def turned():
+    return relational.with_finite_differences(
+        G.trajectory_from_tracks(_turned_tracks(), CFG, object_edge_capacity_=60)
+    )
+
+
+def test_pressing_directions_of_known_quaternions(turned):
+    # float32 unit vectors: ~1e-7
+    np.testing.assert_allclose(turned.contact_normals, np.broadcast_to(PRESSING, (40, 3, 3)),
+                               atol=1e-6)  # fmt: skip
+    g = G.observed_graph(turned, 20, CFG)
+    orient = np.asarray(g.orientations)
+    assert orient.shape == (M + 3, 3) and not orient[:M].any()  # object rows: no direction
+    np.testing.assert_array_equal(orient[M:], turned.contact_normals[20])
+
+
+def test_contact_orientation_features_match_a_numpy_reference(turned):
+    p = models.init_params(MODEL_ORIENTED, jax.random.key(4))
+    g = _normalised(turned, 20)
+    assert bool(jnp.any(g.edge_mask[g.senders >= M]))  # contact edges are present
+    got = np.asarray(models.apply(MODEL_ORIENTED, p, g))
+    arrays = [np.asarray(a) for a in g[:5]]
+    want = _reference_forward(p, *arrays, MODEL.propagation_steps, np.asarray(g.orientations))
+    # as test_forward_matches_a_numpy_reference
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5 * np.abs(want).max())
+    # the directions reach the output: reversing them moves the prediction by well over the
+    # float32 agreement above (10x its atol; a random initialisation's few contact edges give a
+    # small but real change)
+    flipped = np.asarray(models.apply(MODEL_ORIENTED, p, g._replace(orientations=-g.orientations)))
+    assert np.abs(flipped - got).max() > 1e-4 * np.abs(got).max()
+
+
+def test_tracks_without_orientation_are_unchanged_and_refused_by_the_option(turned, params):
+    tracks = _turned_tracks()
+    positions_only = dataclasses.replace(tracks, fingertips=np.asarray(tracks.fingertips)[..., :3])
+    plain = G.trajectory_from_tracks(positions_only, CFG, object_edge_capacity_=60)
+    flat = dataclasses.replace(
+        tracks,
+        positions=np.asarray(tracks.positions)[..., :2],
+        fingertips=np.asarray(tracks.fingertips)[..., :2],
+    )
+    flat_traj = G.trajectory_from_tracks(flat, CFG, object_edge_capacity_=60)
+    assert plain.contact_normals is None and flat_traj.contact_normals is None
+    assert G.observed_graph(flat_traj, 20, CFG).orientations is None
+    # 3-D positions only: the same trajectory as with poses, without the directions
+    full = G.trajectory_from_tracks(tracks, CFG, object_edge_capacity_=60)
+    for k in G.Trajectory.ARRAYS:
+        np.testing.assert_array_equal(getattr(plain, k), getattr(full, k))
+    # the model without the option ignores the directions (one code path: exact)
+    g = _normalised(turned, 20)
+    np.testing.assert_array_equal(
+        models.apply(MODEL, params, g), models.apply(MODEL, params, g._replace(orientations=None))
+    )
+    p = models.init_params(MODEL_ORIENTED, jax.random.key(4))
+    with pytest.raises(ValueError, match="orientations"):
+        models.apply(MODEL_ORIENTED, p, g._replace(orientations=None))
+    ds = D.build_dataset([positions_only, _shifted(positions_only)], CFG, split=SPLIT)
+    with pytest.raises(ValueError, match="fingertip orientations"):
+        relational_training._check(MODEL_ORIENTED, dynamics.TrainConfig(), ds)
+    with pytest.raises(ValueError, match="contact_orientation"):
+        models.ModelConfig.thesis("propnet", contact_orientation=True)
+
+
+SPLIT = {"train": [0], "val": [1], "test": []}
+
+
+def test_dataset_files_keep_the_pressing_directions(tmp_path):
+    tracks = _turned_tracks()
+    ds = D.build_dataset([tracks, _shifted(tracks)], CFG, split=SPLIT)
+    D.save_dataset(tmp_path / "dataset.npz", ds)
+    back = D.load_dataset(tmp_path / "dataset.npz")
+    for a, b in zip(ds.trajectories, back.trajectories, strict=True):
+        np.testing.assert_array_equal(b.contact_normals, a.contact_normals)
+    relational_training._check(MODEL_ORIENTED, dynamics.TrainConfig(), back)  # accepted
+
+
+def _shifted(tracks):
+    """The same tracks 1 cm further from the camera (a second, distinct trajectory)."""
+    return dataclasses.replace(tracks, positions=np.asarray(tracks.positions) + np.float32(0.01))
 
 
 def test_translation_invariant_unlike_propnet(traj, params):

@@ -441,6 +441,7 @@ def load_dataset(path: str | os.PathLike) -> Dataset:
     trajs = []
     for i in range(meta["num_trajectories"]):
         arrays = {k: data[f"traj{i}__{k}"] for k in G.Trajectory.ARRAYS}
+        arrays["contact_normals"] = data.get(f"traj{i}__contact_normals")  # 3-D poses only
         if "layout" in meta:
             layout = GraphLayout.from_dict(meta["layout"])
         else:  # format 1: the thesis' 3-D layout, M stored beside the arrays

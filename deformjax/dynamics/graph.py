@@ -56,6 +56,10 @@ class Graph(NamedTuple):
     nodes: [N, F] node features. senders, receivers: [E] int32 node indices (edge k carries a
     message from ``senders[k]`` to ``receivers[k]``). node_mask: [N] bool, edge_mask: [E] bool
     (padding is False; padded edges may point anywhere and never contribute).
+    orientations: [N, D] or ``None``: each contact node's pressing direction (unit pad normal,
+    :func:`deformjax.dynamics.trajectory.pressing_directions`), zero on object and padded rows;
+    ``None`` where the contact nodes have no orientation (2-D pushers). Not normalised. Read
+    only by the relational model with ``ModelConfig.contact_orientation``.
     """
 
     nodes: jax.Array
@@ -63,6 +67,7 @@ class Graph(NamedTuple):
     receivers: jax.Array
     node_mask: jax.Array
     edge_mask: jax.Array
+    orientations: jax.Array | None = None
 
 
 def concatenate_graphs(graphs: Graph) -> Graph:
@@ -78,6 +83,9 @@ def concatenate_graphs(graphs: Graph) -> Graph:
         receivers=(graphs.receivers + offsets).reshape(-1),
         node_mask=graphs.node_mask.reshape(-1),
         edge_mask=graphs.edge_mask.reshape(-1),
+        orientations=None
+        if graphs.orientations is None
+        else graphs.orientations.reshape(B * N, -1),
     )
 
 
@@ -140,16 +148,23 @@ def assemble_graph(
     object_receivers,
     object_edge_mask,
     layout: GraphLayout,
+    contact_normals=None,
 ) -> Graph:
     """Raw (unnormalised) graph from a node state: object edges followed by the C x M contact
-    candidates."""
+    candidates; ``contact_normals`` [C, D] (or ``None``) the contact nodes' pressing directions,
+    placed on their rows of :attr:`Graph.orientations`."""
     cs, cr, cm = contact_edges(positions, node_mask, layout)
+    orientations = None
+    if contact_normals is not None:
+        M, C = layout.num_object, layout.num_contact
+        orientations = jnp.zeros_like(positions).at[M : M + C].set(contact_normals)
     return Graph(
         nodes=node_features(positions, velocity_history, layout.num_object),
         senders=jnp.concatenate([object_senders, cs]),
         receivers=jnp.concatenate([object_receivers, cr]),
         node_mask=node_mask,
         edge_mask=jnp.concatenate([object_edge_mask, cm]),
+        orientations=orientations,
     )
 
 
@@ -165,6 +180,7 @@ def observed_graph(traj: Trajectory, t, cfg: GraphConfig | None = None) -> Graph
         traj.object_receivers[t],
         traj.object_edge_mask[t],
         layout,
+        None if traj.contact_normals is None else traj.contact_normals[t],
     )
 
 

@@ -88,7 +88,10 @@ class ModelConfig:
     scales the contact radius of the relational model's contact edges (the dataset's radius, the
     thesis' 2.3 cm, times the factor; IN and PropNet: 1): its edges carry the relative
     displacement, so it can tell a touched node from a near one, and the radius only has to reach
-    every node a fingertip pushes.
+    every node a fingertip pushes. ``contact_orientation`` (relational only) puts each
+    fingertip's pressing direction and the node's signed distance along it on the relational
+    model's contact edges (:func:`deformjax.dynamics.relational.edge_inputs`); it needs
+    trajectories with fingertip orientations (3-D poses; 2-D pushers have none).
     """
 
     kind: str = "propnet"
@@ -104,6 +107,7 @@ class ModelConfig:
     target: str = "velocity"
     contact_motion: str = "past"
     contact_radius_factor: float = 1.0
+    contact_orientation: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "node_encoder", tuple(int(x) for x in self.node_encoder))
@@ -130,6 +134,13 @@ class ModelConfig:
             raise ValueError(
                 "ModelConfig.contact_radius_factor must be a positive number (IN / PropNet: 1), "
                 f"got {self.contact_radius_factor!r} for kind {self.kind!r}"
+            )
+        if not isinstance(self.contact_orientation, bool) or (
+            self.kind != "relational" and self.contact_orientation
+        ):
+            raise ValueError(
+                "ModelConfig.contact_orientation must be True or False (IN / PropNet: False), "
+                f"got {self.contact_orientation!r} for kind {self.kind!r}"
             )
         if self.kind == "relational" and not (
             self.node_encoder[-1] == self.relation_encoder[-1] == self.effect
@@ -507,6 +518,7 @@ def _dummy_graph(cfg: ModelConfig) -> Graph:
         jnp.ones((1,), jnp.int32),
         jnp.ones((2,), bool),
         jnp.ones((1,), bool),
+        jnp.zeros((2, cfg.out_features), jnp.float32) if cfg.contact_orientation else None,
     )
 
 

@@ -11,6 +11,13 @@ Battaglia et al. arXiv:1806.01261, Algorithm 1, for the edge / node updates):
   its one-hot kind (object, fingertip), never its position; an edge k from sender u to receiver v
   sees the displacement ``x_u - x_v``, its length and the relative velocity ``v_u(t) - v_v(t)``
   (on a contact edge: the fingertip's motion against the node it presses), plus the sender's kind;
+* with ``ModelConfig.contact_orientation`` a contact edge also sees the fingertip's pressing
+  direction n_u (the pad's unit normal in the camera frame, rotated with the hand, so not
+  rotation invariant, like the displacement) and the receiver's signed distance along it,
+  ``(x_v - x_u) . n_u`` (zero on object edges): the marker sits ~2 cm behind the pressing face, so
+  its position alone does not say which side of the fingertip a node is on; the face's offset is
+  a constant the edge encoder's bias absorbs. Off by default: on the quick preset it did not
+  raise the contact skill (docs/dynamics_scoring.md);
 * velocities are backward finite differences of positions, ``v(t) = (x(t) - x(t-1)) / dt``
   (:func:`with_finite_differences`), in training and in a rollout alike, so the model's own
   Eq. 4.2 step writes exactly the velocity it would have been given;
@@ -37,12 +44,14 @@ Battaglia et al. arXiv:1806.01261, Algorithm 1, for the edge / node updates):
 Departures from GNS: no LayerNorm (the graphs are small and the latent stays bounded in the
 measured runs); the edge displacement is in units of the z-score's per-axis standard deviation
 of the node positions (the mean cancels in a difference, so it stays translation invariant);
-the first layer of the edge update is applied as per-block products (``e W_e + (h W_v)[v] + (h
-W_u)[u]``, the receiver / sender products on the N nodes instead of the E edges), the same
-function as the concatenation; the fingertips (kinematic particles in GNS) are given by their
-motion into the predicted frame rather than by their next position, the same information in the
-model's translation-invariant terms. Training (:mod:`deformjax.dynamics.relational_training`)
-keeps the epoch whose validation rollouts have the lowest RMSE.
+the signed distance is taken on that displacement, so it is in the same units (exact up to
+the ratio of the axes' deviations); the first layer of the edge update is applied as per-block
+products (``e W_e + (h W_v)[v] + (h W_u)[u]``, the receiver / sender products on the N nodes
+instead of the E edges), the same function as the concatenation; the fingertips (kinematic
+particles in GNS) are given by their motion into the predicted frame rather than by their next
+position, the same information in the model's translation-invariant terms. Training
+(:mod:`deformjax.dynamics.relational_training`) keeps the epoch whose validation rollouts have
+the lowest RMSE.
 """
 
 from __future__ import annotations
@@ -59,10 +68,11 @@ from deformjax.dynamics import graph as G
 from deformjax.dynamics.models import ModelConfig, _mlp_layers
 
 
-def edge_inputs(dim: int) -> int:
+def edge_inputs(dim: int, contact_orientation: bool = False) -> int:
     """Edge features in D dimensions: displacement D, distance 1, relative velocity D, sender's
-    one-hot 2 (9 for D = 3)."""
-    return dim + 1 + dim + 2
+    one-hot 2 (9 for D = 3); with ``contact_orientation`` also the sender's pressing direction D
+    and the signed distance along it 1 (13 for D = 3)."""
+    return dim + 1 + dim + 2 + (dim + 1 if contact_orientation else 0)
 
 
 EDGE_INPUTS = edge_inputs(3)
@@ -140,7 +150,9 @@ class RelationalSimulator(nn.Module):
         L = c.effect
         D = c.out_features
         self.node_encoder = _mlp_layers(c.node_encoder, c.node_features - D, "node_encoder")
-        self.edge_encoder = _mlp_layers(c.relation_encoder, edge_inputs(D), "edge_encoder")
+        self.edge_encoder = _mlp_layers(
+            c.relation_encoder, edge_inputs(D, c.contact_orientation), "edge_encoder"
+        )
         steps = range(c.propagation_steps)
         self.edge_updates = [_mlp_layers((L, L), 3 * L, f"edge_update{k}") for k in steps]
         self.node_updates = [_mlp_layers((L, L), 2 * L, f"node_update{k}") for k in steps]
@@ -155,9 +167,18 @@ class RelationalSimulator(nn.Module):
         h = _relu_mlp(self.node_encoder, jnp.concatenate([vel, kind], axis=-1))
         d = pos[s] - pos[r]
         dist = jnp.sqrt(jnp.sum(d * d, axis=-1, keepdims=True) + _TINY)
-        e = _relu_mlp(
-            self.edge_encoder, jnp.concatenate([d, dist, vel[s, :D] - vel[r, :D], kind[s]], -1)
-        )
+        edge = [d, dist, vel[s, :D] - vel[r, :D], kind[s]]
+        if self.cfg.contact_orientation:
+            if graph.orientations is None:
+                raise ValueError(
+                    "ModelConfig.contact_orientation needs the fingertips' orientations, and "
+                    "this graph has none (a 2-D pusher or fingertip positions without "
+                    "quaternions); build the dataset from 3-D fingertip poses [T, C, 7] or "
+                    "train with contact_orientation=False"
+                )
+            n = graph.orientations[s]  # object senders: 0
+            edge += [n, -jnp.sum(d * n, axis=-1, keepdims=True)]  # (x_v - x_u) . n_u
+        e = _relu_mlp(self.edge_encoder, jnp.concatenate(edge, -1))
         for (e1, e2), (n1, n2) in zip(self.edge_updates, self.node_updates, strict=True):
             pre = e1.block(e, 0, L, bias=True) + e1.block(h, L, 2 * L)[r]
             e = e + e2(nn.relu(pre + e1.block(h, 2 * L, 3 * L)[s]))
@@ -212,6 +233,7 @@ def noisy_sample(trajs: G.Trajectory, i, t, key, noise_mps: float, target: str):
         trajs.object_receivers[i, t],
         trajs.object_edge_mask[i, t],
         layout,
+        None if trajs.contact_normals is None else trajs.contact_normals[i, t],
     )
     y = trajs.velocities[i, t + 1]
     if target == "acceleration":

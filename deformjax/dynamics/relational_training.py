@@ -185,12 +185,25 @@ def _length(value: float, units: str) -> str:
     return f"{value * 1e3:.3g} mm" if units == "m" else f"{value:.3g} {units}"
 
 
-def _check(train_cfg: TR.TrainConfig, dataset) -> None:
+def _check(model_cfg: models.ModelConfig, train_cfg: TR.TrainConfig, dataset) -> None:
     if train_cfg.multi_step != 1:
         raise ValueError(
             "the relational model trains on single frames with random-walk noise; multi_step "
             f"must be 1 (got {train_cfg.multi_step})"
         )
+    if model_cfg.contact_orientation:
+        bare = [
+            src
+            for tr, src in zip(dataset.trajectories, dataset.sources)
+            if tr.contact_normals is None
+        ]
+        if bare:
+            raise ValueError(
+                f"ModelConfig.contact_orientation needs fingertip orientations, and "
+                f"{len(bare)} trajectories have none (first: {bare[0]}); build the dataset "
+                f"from track files with 3-D fingertip poses [T, C, 7] (a 2-D pusher has no "
+                f"orientation) or train with contact_orientation=False"
+            )
     for split in ("train", "val"):
         if not dataset.split.get(split):
             raise ValueError(
@@ -210,7 +223,7 @@ def train(
 ) -> TR.TrainResult:
     """Train the relational model on ``dataset``'s training trajectories (see the module
     docstring); same outputs under ``out_dir`` and same return value as ``training.train``."""
-    _check(train_cfg, dataset)
+    _check(model_cfg, train_cfg, dataset)
     out_dir = os.fspath(out_dir)
     os.makedirs(out_dir, exist_ok=True)
     ckpt_dir = os.path.join(out_dir, "checkpoints")

@@ -170,7 +170,10 @@ def _observe(state: RolloutState, t, traj: G.Trajectory, period):
         is_obj[:, None, None], state.history, G.history_at(traj.velocities, t, layout.history)
     )
     mask = jnp.where(is_obj, state.node_mask, traj.node_mask[t])
-    g = G.assemble_graph(pos, hist, mask, state.senders, state.receivers, state.edge_mask, layout)
+    normals = None if traj.contact_normals is None else traj.contact_normals[t]
+    g = G.assemble_graph(
+        pos, hist, mask, state.senders, state.receivers, state.edge_mask, layout, normals
+    )
     return state._replace(positions=pos, history=hist, node_mask=mask), g
 
 

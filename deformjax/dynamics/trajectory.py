@@ -11,7 +11,7 @@ How the file is organised:
   presence of each slot, so a slot that empties and refills never gives a jump) and the building
   of a trajectory from :class:`deformjax.tracks.Tracks` in any point dimension D (3 for RGB-D
   clouds, 2 for image contours) with any number of contact nodes C (the thesis' 3 fingertips, one
-  pusher).
+  pusher); :func:`pressing_directions`, the fingertip pads' normals of 3-D poses.
 * :func:`stack_trajectories` -- equal-shaped trajectories stacked for ``jax.vmap``.
 """
 
@@ -36,6 +36,10 @@ class Trajectory:
     directions). object_edge_mask: [T, E_obj] bool.
     dt_s: () float32, frame period.
     layout: the static :class:`GraphLayout` (M, C, D, history, contact radius); not a leaf.
+    contact_normals: [T, C, D] float32 or ``None``: each contact node's pressing direction (the
+    unit normal of the fingertip pad's face, :func:`pressing_directions`) where the track has
+    fingertip orientations (3-D poses [T, C, 7]); ``None`` for a pusher without orientation
+    (2-D tracks, 3-D positions [T, C, 3]).
     """
 
     positions: np.ndarray
@@ -46,6 +50,7 @@ class Trajectory:
     object_edge_mask: np.ndarray
     dt_s: np.ndarray
     layout: GraphLayout = struct.field(pytree_node=False)
+    contact_normals: np.ndarray | None = None
 
     ARRAYS = (
         "positions",
@@ -67,8 +72,12 @@ class Trajectory:
         return self.layout.num_object
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """The array fields by name (what a dataset file stores beside the layout)."""
-        return {k: getattr(self, k) for k in self.ARRAYS}
+        """The array fields by name (what a dataset file stores beside the layout), with
+        ``contact_normals`` where the trajectory has them."""
+        out = {k: getattr(self, k) for k in self.ARRAYS}
+        if self.contact_normals is not None:
+            out["contact_normals"] = self.contact_normals
+        return out
 
 
 def savgol_velocities(positions: np.ndarray, dt_s: float, cfg: GraphConfig) -> np.ndarray:
@@ -198,6 +207,26 @@ def contact_positions(tracks, name: str = "tracks") -> np.ndarray:
     )
 
 
+def pressing_directions(poses: np.ndarray) -> np.ndarray | None:
+    """Unit pressing directions [T, C, 3] of fingertip poses [T, C, 7] (position + quaternion
+    w, x, y, z; :mod:`deformjax.geometry`), in the poses' (camera) frame; ``None`` where a
+    quaternion is not finite or has zero norm (a placeholder pose carries no orientation).
+
+    The marker sits on the back of the distal link with its z axis out of the marker (the
+    link's outer normal, :func:`deformjax.sim.hand.marker_poses_world`; OpenCV's marker frame
+    on real recordings), so the pad's face, ~2 cm in front, presses along ``-z``: minus the
+    third column of the marker's rotation, ``-R(q) e_z``. Gap-filled poses (linearly
+    interpolated quaternions) are normalised first.
+    """
+    q = np.asarray(poses, np.float64)[..., 3:7]
+    norm = np.linalg.norm(q, axis=-1, keepdims=True)
+    if not (np.isfinite(q).all() and (norm > 1e-6).all()):
+        return None
+    w, x, y, z = np.moveaxis(q / norm, -1, 0)
+    e_z = np.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], -1)
+    return (-e_z).astype(np.float32)
+
+
 def trajectory_from_tracks(
     tracks,
     cfg: GraphConfig = GraphConfig(),
@@ -212,8 +241,9 @@ def trajectory_from_tracks(
     points, :func:`contact_positions`); the layout's contact radius is :func:`resolved_radius`.
     ``num_object`` pads the object slots to a larger M (so trajectories of different trackers
     stack); ``object_edge_capacity_`` pads the object edges to a fixed count (default: this
-    trajectory's most). Non-finite positions of present nodes or contact nodes raise ``ValueError``
-    naming ``name``, the frame and the node.
+    trajectory's most). The pressing directions of 3-D fingertip poses become
+    ``contact_normals`` (:func:`pressing_directions`). Non-finite positions of present nodes or
+    contact nodes raise ``ValueError`` naming ``name``, the frame and the node.
     """
     positions = np.asarray(tracks.positions, np.float32)
     T, M, D = positions.shape
@@ -281,7 +311,9 @@ def trajectory_from_tracks(
             )
         senders[t, : len(s)], receivers[t, : len(s)], emask[t, : len(s)] = s, r, True
     layout = GraphLayout(M_pad, C, D, cfg.history, radius, tracks.units)
-    return Trajectory(pos, vel, mask, senders, receivers, emask, np.float32(dt_s), layout)
+    tips = np.asarray(tracks.fingertips)
+    normals = pressing_directions(tips) if tips.shape[-1] == 7 and D == 3 else None
+    return Trajectory(pos, vel, mask, senders, receivers, emask, np.float32(dt_s), layout, normals)
 
 
 def stack_trajectories(trajectories: list[Trajectory]) -> Trajectory:
