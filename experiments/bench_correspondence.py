@@ -406,14 +406,21 @@ def real_scores(
         out["cycle_px_by_height"] = cycle_by_height(
             pos[0], back_states.positions[-1], nm[0] & back_states.node_mask[-1]
         )
-    seg_iou, graph_iou, cover = [], [], []
-    for t, label in enumerate(labels):
-        ref = label if label is not None else seg_masks[t]
-        cover.append(S.coverage(ref, pos[t], nm[t]))
-        if label is not None:
-            seg_iou.append(perception.iou(seg_masks[t], label))
-            sil = S.graph_silhouette(pos[t], nm[t], adj[t], label.shape, qe_px)
-            graph_iou.append(perception.iou(sil, label))
+
+    def label_ious(references):  # segmentation and graph IoU on the frames with a reference
+        seg, graph = [], []
+        for t, label in enumerate(references):
+            if label is not None:
+                seg.append(perception.iou(seg_masks[t], label))
+                sil = S.graph_silhouette(pos[t], nm[t], adj[t], label.shape, qe_px)
+                graph.append(perception.iou(sil, label))
+        return seg, graph
+
+    cover = [
+        S.coverage(label if label is not None else seg_masks[t], pos[t], nm[t])
+        for t, label in enumerate(labels)
+    ]
+    seg_iou, graph_iou = label_ious(labels)
     if seg_iou:
         out.update(
             scored_frames=len(seg_iou),
@@ -423,12 +430,7 @@ def real_scores(
             graph_iou_min=float(np.min(graph_iou)),
         )
     if edge_labels is not None:
-        seg_e, graph_e = [], []
-        for t, label in enumerate(edge_labels):
-            if label is not None:
-                seg_e.append(perception.iou(seg_masks[t], label))
-                sil = S.graph_silhouette(pos[t], nm[t], adj[t], label.shape, qe_px)
-                graph_e.append(perception.iou(sil, label))
+        seg_e, graph_e = label_ious(edge_labels)
         if seg_e:
             out.update(
                 segmentation_iou_median_edge_labels=float(np.median(seg_e)),
