@@ -178,3 +178,31 @@ def test_rollout_knows_a_training_trajectory_under_another_name(trained_run, cap
     assert cli.main(["rollout", str(run), "--tracks", str(renamed), str(unseen), *out]) == 1
     notes = [line for line in capsys.readouterr().err.splitlines() if "note:" in line]
     assert len(notes) == 1 and "renamed.npz was a training/validation trajectory" in notes[0]
+
+
+def test_train_schedule_flags_reach_the_config_and_the_thesis_models_refuse_them(
+    trained_run, tmp_path, capsys
+):
+    """`--lr-schedule / --warmup-steps / --final-lr-fraction / --weight-decay` set the TrainConfig
+    fields of the same names; IN / PropNet (constant rate + plateau, the thesis') refuse a
+    schedule with a message and write nothing."""
+    from deformjax.commands import train as train_cmd
+    from deformjax.dynamics import TrainConfig
+
+    ds, _ = trained_run
+    out = tmp_path / "run"
+    flags = ["--lr-schedule", "cosine", "--warmup-steps", "5", "--final-lr-fraction", "0.1"]
+    flags += ["--weight-decay", "1e-4"]
+    args = cli.build_parser().parse_args(["train", str(ds), "-o", str(out), *flags])
+    _, _, fields, _ = train_cmd._settings(args, TrainConfig)
+    cfg = TrainConfig(**fields)
+    assert (cfg.lr_schedule, cfg.warmup_steps, cfg.final_lr_fraction, cfg.weight_decay) == (
+        "cosine",
+        5,
+        0.1,
+        1e-4,
+    )
+    capsys.readouterr()
+    assert cli.main(["train", str(ds), "-o", str(out), "--no-progress", "--small", *flags]) == 1
+    assert "is for the relational model" in capsys.readouterr().err
+    assert not out.exists() or not (out / "config.json").exists()

@@ -38,6 +38,10 @@ _FIELDS = {
     "multi_step": "multi_step",
     "normalisation": "normalisation",
     "select_by": "select_by",
+    "lr_schedule": "lr_schedule",
+    "warmup_steps": "warmup_steps",
+    "final_lr_fraction": "final_lr_fraction",
+    "weight_decay": "weight_decay",
 }
 
 
@@ -88,6 +92,33 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="Adam's learning rate (default 1e-3)",
     )
     parser.add_argument("--seed", type=int, default=None, help="default 0")
+    parser.add_argument(
+        "--lr-schedule",
+        choices=("constant", "cosine", "exponential"),
+        default=None,
+        help="relational model: learning rate over the whole run (default constant, the "
+        "thesis'; cosine / exponential: --warmup-steps of linear warm-up, then a decay to "
+        "--final-lr-fraction of --lr at the last step, as learned particle simulators train)",
+    )
+    parser.add_argument(
+        "--warmup-steps",
+        type=int_at_least(0, "warm-up steps"),
+        default=None,
+        help="steps of linear warm-up from 0 before a --lr-schedule decay (default 0)",
+    )
+    parser.add_argument(
+        "--final-lr-fraction",
+        type=positive_float("fraction of --lr"),
+        default=None,
+        help="the learning rate at the last step of a --lr-schedule decay, as a fraction of --lr "
+        "(default 0.01; at most 1)",
+    )
+    parser.add_argument(
+        "--weight-decay",
+        type=nonnegative_float("weight decay"),
+        default=None,
+        help="decoupled weight decay (AdamW; default 0, plain Adam; beyond the thesis)",
+    )
     parser.add_argument(
         "--max-train-samples",
         type=int_at_least(1, "training samples"),
