@@ -5,8 +5,9 @@ Each variant is a set of :class:`~deformjax.pipeline.real.RealPreset` fields (mo
 mirror augmentation, training noise, epochs, history, ...). For every variant and seed a model
 is trained exactly as the real preset trains it (:func:`~deformjax.pipeline.real.training_parts`,
 :func:`~deformjax.pipeline.real.model_config`, :func:`~deformjax.pipeline.real.train_and_roll_out`:
-each training press's first three quarters train, its last quarter validates and keeps the
-epoch) and rolled out free-running from frame 0 of a test press, with only the pusher known.
+the training presses, whole or their first three quarters as ``train_whole`` says, with the copies
+the variant asks for; their last quarters keep the epoch) and rolled out free-running from frame 0
+of a test press, with only the pusher known.
 
 Folds (``--folds``):
 
@@ -36,6 +37,8 @@ from ``--tracks DIR`` holding ``<recording>.npz`` track files.
     python experiments/real_prediction_study.py --seeds 0 1 2 --folds heldout lopo \\
         --variant preset: --variant no-mirror:mirror=false
     python experiments/real_prediction_study.py --contact-check
+    python experiments/real_prediction_study.py --run runs/real_h3 --folds lopo \
+        --variant preset: --variant scale10:scale_by=0.1 --variant rot5:rotate_deg=5
 """
 
 from __future__ import annotations

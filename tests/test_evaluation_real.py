@@ -143,6 +143,68 @@ def test_carry_points_rigid_motion_and_on_node():
     np.testing.assert_allclose(on[1, 0], pos[1, 5], atol=1e-9)
 
 
+def numpy_thin_plate(x0, disp, points, smoothing):
+    """Reference: the 2-D thin-plate spline solved directly, ``[K + s I, P; P^T, 0] [w; c] =
+    [d; 0]`` with ``K_ij = r^2 log r`` and the affine part ``P = [1, x, y]``, evaluated at
+    ``points``."""
+
+    def phi(a, b):
+        r = np.linalg.norm(a[:, None] - b[None], axis=-1)
+        return np.where(r > 0, r**2 * np.log(np.where(r > 0, r, 1.0)), 0.0)
+
+    n = len(x0)
+    P = np.hstack([np.ones((n, 1)), x0])
+    lhs = np.zeros((n + 3, n + 3))
+    lhs[:n, :n] = phi(x0, x0) + smoothing * np.eye(n)
+    lhs[:n, n:], lhs[n:, :n] = P, P.T
+    sol = np.linalg.solve(lhs, np.vstack([disp, np.zeros((3, 2))]))
+    return phi(points, x0) @ sol[:n] + np.hstack([np.ones((len(points), 1)), points]) @ sol[n:]
+
+
+@pytest.mark.parametrize("smoothing", [0.0, 50.0])
+def test_thin_plate_points_against_numpy_reference(smoothing):
+    """Each frame's field is the thin-plate spline through the nodes present on frames 0 and t
+    (solved here directly); frame 0 is the points themselves. The tolerance is the conditioning
+    of a 30-node system in doubles, far below a pixel."""
+    rng = np.random.default_rng(5)
+    T, M = 4, 30
+    pos = np.cumsum(rng.normal(0, 2.0, (T, M, 2)), axis=0) + rng.uniform(0, 100, (1, M, 2))
+    mask = rng.random((T, M)) > 0.2
+    mask[0] = True
+    p0 = rng.uniform(-20, 120, (15, 2))  # inside and outside the nodes' hull
+    got = R.thin_plate_points(pos, mask, p0, smoothing)
+    np.testing.assert_array_equal(got[0], p0)
+    for t in range(1, T):
+        ok = mask[t]
+        want = p0 + numpy_thin_plate(pos[0, ok], pos[t, ok] - pos[0, ok], p0, smoothing)
+        np.testing.assert_allclose(got[t], want, rtol=1e-7, atol=1e-7)
+    how = R.Carry("thin_plate", smoothing_px2=smoothing)
+    np.testing.assert_array_equal(R.carry(pos, mask, p0, how), got)
+
+
+def test_thin_plate_points_carry_an_affine_motion_exactly_anywhere():
+    """An affine motion of the nodes is in the spline's affine part (no bending), so every point,
+    inside the nodes' hull or far outside it, follows it exactly at any smoothing; with fewer
+    than 3 nodes present a frame carries the points by their mean displacement."""
+    rng = np.random.default_rng(6)
+    pos0 = rng.uniform(0, 50, (25, 2))
+    A = np.array([[1.05, 0.1], [-0.08, 0.93]])
+    b = np.array([4.0, -3.0])
+    pos = np.stack([pos0, pos0 @ A.T + b])
+    mask = np.ones((2, 25), bool)
+    p0 = rng.uniform(-100, 150, (9, 2))
+    for smoothing in (0.0, 1e4):
+        got = R.thin_plate_points(pos, mask, p0, smoothing)
+        np.testing.assert_allclose(got[1], p0 @ A.T + b, atol=1e-6)
+    few = mask.copy()
+    few[1, 2:] = False
+    got = R.thin_plate_points(pos, few, p0)
+    np.testing.assert_allclose(got[1], p0 + (pos[1, :2] - pos0[:2]).mean(0), atol=1e-12)
+    none = mask.copy()
+    none[1] = False
+    np.testing.assert_array_equal(R.thin_plate_points(pos, none, p0)[1], p0)
+
+
 def test_flow_carried_points_follow_a_translated_texture():
     """A smooth random texture shifted by (2, 1) px per frame: points carried by the flow follow
     it (Farneback on a textured rigid shift is accurate to about a tenth of a pixel per frame)."""
@@ -251,7 +313,8 @@ def test_contours_pixels_of_several_parts_match_point_in_polygon():
         R.contours_pixels([a, a[:2]], shape)
 
 
-def test_carried_silhouette_of_a_translated_mask_is_exact():
+@pytest.mark.parametrize("how", [R.Carry(), R.Carry("thin_plate", smoothing_px2=100.0)])
+def test_carried_silhouette_of_a_translated_mask_is_exact(how):
     """Nodes translated by d_t carry frame 0's mask outline by d_t: it fills the translated
     rectangle's pixel centres exactly (the translations' fractional parts keep every centre off
     the edges), so against labels that translate with it the IoU is 1 and the contour distance
@@ -274,7 +337,7 @@ def test_carried_silhouette_of_a_translated_mask_is_exact():
         for dx, dy in d
     ]
     np.testing.assert_array_equal(sets[0], mask0)
-    s = R.carried_silhouette_scores(pos, nm, outline0, polys, sets, shape)
+    s = R.carried_silhouette_scores(pos, nm, outline0, polys, sets, shape, how=how)
     np.testing.assert_array_equal(s["iou"], 1.0)
     np.testing.assert_allclose(s["contour_px"], 0.0, atol=1e-9)
     held = R.carried_silhouette_scores(np.repeat(pos[:1], 5, 0), nm, outline0, polys, sets, shape)
@@ -286,9 +349,20 @@ def test_carried_silhouette_of_a_translated_mask_is_exact():
     def pusher(t):
         return R.pusher_pixels(shape, discs[t], rod_width_px=5.0)
 
-    cut = R.carried_silhouette_scores(pos, nm, outline0, polys, sets, shape, pusher)
+    cut = R.carried_silhouette_scores(pos, nm, outline0, polys, sets, shape, pusher, how=how)
     want = [(m & ~pusher(t)).sum() / m.sum() for t, m in enumerate(sets)]
     np.testing.assert_allclose(cut["iou"], want, rtol=1e-12)
+    # the scored shape's outline runs around the ball's notch, which the labels do not have
+    assert (cut["contour_px"] > 0.5).all()
+
+    def nothing(t):
+        return np.zeros(shape, bool)
+
+    # the outline of the filled pixels: within a pixel of the translated rectangle they fill
+    # (the grid quantises its edges), and on it where the shift is 0
+    same = R.carried_silhouette_scores(pos, nm, outline0, polys, sets, shape, nothing, how=how)
+    np.testing.assert_array_equal(same["iou"], 1.0)
+    assert same["contour_px"][0] < 1e-9 and (same["contour_px"] < 1.0).all()
     ball = R.pusher_pixels(shape, discs[0])
     yy, xx = np.mgrid[: shape[0], : shape[1]]
     np.testing.assert_array_equal(ball, (xx - 60) ** 2 + (yy - 30) ** 2 <= 100)
@@ -311,5 +385,9 @@ def test_bad_input_is_named():
         R.contour_distance(np.zeros((1, 2)), np.zeros((3, 2)))
     with pytest.raises(ValueError, match="no active node"):
         R.carry_points(np.zeros((2, 3, 2)), np.zeros((2, 3), bool), np.zeros((1, 2)))
+    with pytest.raises(ValueError, match="Carry.scheme"):
+        R.carry(np.zeros((2, 3, 2)), np.ones((2, 3), bool), np.zeros((1, 2)), R.Carry("rbf"))
+    with pytest.raises(ValueError, match="smoothing_px2"):
+        R.thin_plate_points(np.zeros((2, 3, 2)), np.ones((2, 3), bool), np.zeros((1, 2)), -1.0)
     with pytest.raises(ValueError, match=r"\[T,P,2\]"):
         R.per_point_error(np.zeros((2, 3, 2)), np.zeros((2, 4, 2)))

@@ -431,6 +431,33 @@ def test_training_on_whole_presses_keeps_the_validation_quarter(tmp_path):
     assert names[split["val"][0]] == f"a[{n}:12]" and parts[split["val"][0]].num_frames == 12 - n
 
 
+def test_rotated_and_scaled_training_copies_keep_the_geometry_about_the_pusher(tmp_path):
+    """With rotate_deg and scale_by each training view (the press and its mirror image) is
+    joined by copies rotated by +/- the angle and scaled by 1 +/- the fraction about the
+    pusher's frame-0 position: a rotation keeps every distance to that point, a scale multiplies
+    it, and validation stays the recorded press."""
+    _, tracks, _ = _translated_press(tmp_path, T=24)  # 12 tracked frames
+    preset = P.RealPreset(mirror=True, train_whole=True, rotate_deg=5.0, scale_by=0.1)
+    parts, names, split = P.training_parts(preset, [("a", tracks)])
+    assert len(split["train"]) == 2 * (1 + 2 + 2) and len(split["val"]) == 1
+    origin = tracks.fingertips[0, 0, :2].astype(np.float64)
+    nm = np.asarray(tracks.node_mask)
+
+    def dist(tr):
+        return np.linalg.norm(np.asarray(tr.positions, np.float64) - origin, axis=-1)[nm]
+
+    by_name = {names[i]: parts[i] for i in split["train"]}
+    base = dist(tracks)
+    # float32 positions: a relative error of about 1e-7 of ~100 px coordinates
+    for name in ("a[:12] rotated 5", "a[:12] rotated -5", "a[:12] mirrored rotated 5"):
+        np.testing.assert_allclose(dist(by_name[name]), base, rtol=1e-5)
+    np.testing.assert_allclose(dist(by_name["a[:12] scaled 1.1"]), 1.1 * base, rtol=1e-5)
+    np.testing.assert_allclose(dist(by_name["a[:12] mirrored scaled 0.9"]), 0.9 * base, rtol=1e-5)
+    rotated = np.asarray(by_name["a[:12] rotated 5"].positions, np.float64)
+    assert np.abs(rotated - tracks.positions).max() > 1.0  # it did turn
+    np.testing.assert_array_equal(parts[split["val"][0]].positions, tracks.positions[9:12])
+
+
 def test_rest_without_contact_moves_nodes_only_while_the_pusher_touches():
     """Two nodes, a rollout stepping +1 px in x per frame; the pusher touches node 0 on frames
     2-3 only (within the radius of the constrained positions), so only steps 2->3 and 3->4 are

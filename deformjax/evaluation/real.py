@@ -16,15 +16,17 @@ contour), so a prediction is scored against those:
   (:func:`~deformjax.evaluation.tracking.graph_silhouette`: filled triangles, edges and a disc of
   ``radius_px`` around every node): the outer boundary pixels of each connected part, as closed
   polygons of pixel centres (:func:`mask_outline`).
-* :func:`carry_points` -- the nodes' displacement since frame 0, interpolated at points given on
-  frame 0 (inverse-distance weights over the ``k`` nearest frame-0 nodes): the label points
-  carried by the graph's motion, compared with the labels at frame t in px per point
-  (:func:`per_point_error`).
+* :func:`carry` -- the nodes' displacement since frame 0, interpolated at points given on
+  frame 0, by the scheme a :class:`Carry` names: a thin-plate spline through the nodes'
+  displacements (:func:`thin_plate_points`) or inverse-distance weights over the ``k`` nearest
+  frame-0 nodes (:func:`carry_points`). The label points carried by the graph's motion are
+  compared with the labels at frame t in px per point (:func:`per_point_error`).
 * :func:`carried_silhouette_scores` -- the shape a graph's motion predicts: the outline of frame
   0's observed object mask, carried by the nodes' displacements (:func:`carry_contours`) and
   filled again (:func:`contours_pixels`). The graph's own silhouette is only as fine as its node
   spacing (the tracked graph's IoU stays below the segmentation's); this shape keeps the
   observed rim and is what the silhouette IoU of a prediction is judged on.
+  :func:`carried_shape` is one frame's shape and :func:`shape_outline` its outline.
 * :func:`flow_carried_points` -- the flow floor: the frame-0 points carried frame to frame by
   Farneback optical flow (:func:`~deformjax.perception.flow.optical_flow`, sampled bilinearly at
   each point). That is tracking with every frame seen, not prediction: a prediction learned from
@@ -44,6 +46,7 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -59,6 +62,22 @@ DEFAULT_CARRY_K = 4
 """k of :func:`carry_points`: the nodes nearest a label point on frame 0 whose displacements are
 blended. Label points lie on the contour, outside the graph's nodes; 4 neighbours span one cell of
 the graph's mesh around the point (the nearest node alone jumps from node to node along it)."""
+
+
+class Carry(NamedTuple):
+    """How points given on frame 0 are carried by a graph's motion (:func:`carry`).
+
+    ``scheme``: ``"idw"`` -- each point takes the inverse-distance weighted displacement of its
+    ``k`` nearest frame-0 nodes (:func:`carry_points`); ``"thin_plate"`` -- the thin-plate
+    spline through all the nodes' displacements, with ``smoothing_px2`` (px squared, in the
+    positions' pixels) trading the fit at the nodes for a smoother field
+    (:func:`thin_plate_points`). The default is the inverse-distance scheme, which needs no
+    scale; the real preset carries by the thin-plate spline
+    (:data:`deformjax.pipeline.real_scores.CARRY_SMOOTHING_X_QE2`)."""
+
+    scheme: str = "idw"
+    k: int = DEFAULT_CARRY_K
+    smoothing_px2: float = 0.0
 
 
 def _closed(poly) -> np.ndarray:
@@ -202,16 +221,8 @@ def carry_points(positions, node_mask, points0, k: int = DEFAULT_CARRY_K) -> np.
     node missing at frame t (mask off, non-finite) drops out of that frame's mean; a point whose
     ``k`` nodes are all missing keeps its place.
     """
-    positions = np.asarray(positions, np.float64)
-    node_mask = np.asarray(node_mask, bool) & np.isfinite(positions).all(-1)
-    p0 = np.asarray(points0, np.float64)
-    if positions.ndim != 3 or positions.shape[2] != 2:
-        raise ValueError(f"positions must be [T,M,2] px, got shape {positions.shape}")
-    if p0.ndim != 2 or p0.shape[1] != 2:
-        raise ValueError(f"points0 must be [P,2] px, got shape {p0.shape}")
+    positions, node_mask, p0 = _carry_inputs(positions, node_mask, points0)
     active = np.flatnonzero(node_mask[0])
-    if active.size == 0:
-        raise ValueError("frame 0 has no active node to carry the points with")
     k = min(int(k), active.size)
     if k < 1:
         raise ValueError(f"k must be at least 1, got {k}")
@@ -228,13 +239,79 @@ def carry_points(positions, node_mask, points0, k: int = DEFAULT_CARRY_K) -> np.
     return p0[None] + moved
 
 
-def carry_contours(positions, node_mask, contours0, k: int = DEFAULT_CARRY_K) -> list:
+def _carry_inputs(positions, node_mask, points0):
+    positions = np.asarray(positions, np.float64)
+    if positions.ndim != 3 or positions.shape[2] != 2:
+        raise ValueError(f"positions must be [T,M,2] px, got shape {positions.shape}")
+    node_mask = np.asarray(node_mask, bool) & np.isfinite(positions).all(-1)
+    p0 = np.asarray(points0, np.float64)
+    if p0.ndim != 2 or p0.shape[1] != 2:
+        raise ValueError(f"points0 must be [P,2] px, got shape {p0.shape}")
+    if not node_mask[0].any():
+        raise ValueError("frame 0 has no active node to carry the points with")
+    return positions, node_mask, p0
+
+
+def thin_plate_points(positions, node_mask, points0, smoothing_px2: float = 0.0) -> np.ndarray:
+    """The points ``points0 [P,2]`` (given on frame 0) carried by the graph's motion along the
+    thin-plate spline of the nodes' displacements: ``[T,P,2]``, frame 0 equal to ``points0``.
+
+    On each frame t the displacement field ``u(x)`` is the 2-D thin-plate spline (kernel
+    ``r^2 log r`` plus an affine part; :class:`scipy.interpolate.RBFInterpolator`) with
+    ``u(x_i(0)) ~ x_i(t) - x_i(0)`` at the nodes present on frames 0 and t; ``smoothing_px2``
+    (px squared, in the positions' pixels: it scales with the square of the image scale) lets
+    the field pass off the nodes for less bending (0: exactly through them). The spline is the
+    smoothest field through the nodes (least bending energy), it reproduces an affine motion of
+    the nodes exactly, and outside the nodes' hull, where a contour point lies (the rim nodes
+    sit about a quantisation distance inside the silhouette), it continues the affine part
+    instead of freezing onto the nearest nodes as inverse-distance weights do. A frame with
+    fewer than 3 nodes present, or whose system is singular (nodes on one line, or two nodes on
+    one spot with ``smoothing_px2 = 0``), carries every point by their mean displacement (none
+    present: the points keep their place).
+    """
+    from scipy.interpolate import RBFInterpolator
+
+    positions, node_mask, p0 = _carry_inputs(positions, node_mask, points0)
+    if smoothing_px2 < 0 or not np.isfinite(smoothing_px2):
+        raise ValueError(f"smoothing_px2 must be finite and >= 0, got {smoothing_px2}")
+    out = np.repeat(p0[None], len(positions), axis=0)
+    for t in range(1, len(positions)):
+        ok = node_mask[0] & node_mask[t]
+        if not ok.any():
+            continue
+        x0, disp = positions[0, ok], positions[t, ok] - positions[0, ok]
+        if not disp.any():  # frame 0's graph held still
+            continue
+        try:
+            if ok.sum() < 3:
+                raise np.linalg.LinAlgError("fewer than 3 nodes")
+            field = RBFInterpolator(
+                x0, disp, kernel="thin_plate_spline", smoothing=float(smoothing_px2)
+            )
+            out[t] = p0 + field(p0)
+        except (np.linalg.LinAlgError, ValueError):  # too few nodes, or all on one line
+            out[t] = p0 + disp.mean(axis=0)
+    return out
+
+
+def carry(positions, node_mask, points0, how: Carry = Carry()) -> np.ndarray:
+    """``points0 [P,2]`` carried by the graph's motion ``[T,P,2]`` by the scheme ``how``
+    (:class:`Carry`: :func:`thin_plate_points` or :func:`carry_points`)."""
+    if how.scheme == "thin_plate":
+        return thin_plate_points(positions, node_mask, points0, how.smoothing_px2)
+    if how.scheme == "idw":
+        return carry_points(positions, node_mask, points0, how.k)
+    raise ValueError(f"Carry.scheme must be 'thin_plate' or 'idw', got {how.scheme!r}")
+
+
+def carry_contours(positions, node_mask, contours0, how: Carry = Carry()) -> list:
     """The closed ``contours0`` (a sequence of ``[K,2]`` polygons given on frame 0, e.g. the
     :func:`mask_outline` of frame 0's segmentation mask) carried by the graph's motion
-    (:func:`carry_points` on all their vertices at once): ``[T]`` lists of contours."""
+    (:func:`carry` on all their vertices at once, by the scheme ``how``): ``[T]`` lists of
+    contours."""
     cs = _contours(contours0)
     ends = np.cumsum([0] + [len(c) for c in cs])
-    moved = carry_points(positions, node_mask, np.concatenate(cs), k)
+    moved = carry(positions, node_mask, np.concatenate(cs), how)
     return [[m[lo:hi] for lo, hi in zip(ends[:-1], ends[1:], strict=True)] for m in moved]
 
 
@@ -246,19 +323,23 @@ def carried_silhouette_scores(
     label_masks: Sequence[np.ndarray | None],
     shape,
     exclude=None,
-    k: int = DEFAULT_CARRY_K,
+    how: Carry = Carry(),
 ) -> dict[str, np.ndarray]:
     """Per-frame scores ``[T]`` of the shape a graph's motion predicts from frame 0's
     observation: ``outline0`` (the outline of frame 0's object mask, :func:`mask_edge_outline`)
-    carried by the graph's node displacements (:func:`carry_contours`) and filled again
+    carried by the graph's node displacements (:func:`carry_contours` by the scheme ``how``)
+    and filled again
     (:func:`contours_pixels`), minus ``exclude(t)`` (``bool [H,W]`` or ``None``: the pixels the
     object cannot occupy at frame t, the pusher's ball and rod; the scored label mask has the
     ball removed).
 
-    ``contour_px``: :func:`contour_distance` between the carried outline and
-    ``label_polygons[t]``; ``iou``: the filled carried outline against ``label_masks[t]`` (NaN
-    where that is ``None``). Give ``outline0`` along the mask's pixel edges
-    (:func:`mask_edge_outline`), so that frame 0's carried shape fills the mask itself.
+    ``contour_px``: :func:`contour_distance` between the scored shape's outline and
+    ``label_polygons[t]`` (with ``exclude``, the outline of the carried shape minus those pixels,
+    along its pixel edges, :func:`mask_edge_outline`: the outline of the very shape the IoU
+    judges; without it, the carried outline itself); ``iou``: the filled carried outline (minus
+    ``exclude(t)``) against ``label_masks[t]`` (NaN where that is ``None``). Give ``outline0``
+    along the mask's pixel edges (:func:`mask_edge_outline`), so that frame 0's carried shape
+    fills the mask itself.
 
     The graph's own silhouette
     (:func:`~deformjax.evaluation.tracking.graph_silhouette`) is the union of triangles, edges
@@ -272,15 +353,42 @@ def carried_silhouette_scores(
             f"need one label polygon and one label mask per frame ({T}), got "
             f"{len(label_polygons)} and {len(label_masks)}"
         )
-    carried = carry_contours(positions, node_mask, outline0, k)
+    carried = carry_contours(positions, node_mask, outline0, how)
     contour, iou = np.full(T, np.nan), np.full(T, np.nan)
     for t in range(T):
-        contour[t] = contour_distance(carried[t], label_polygons[t])
+        cut = None if exclude is None else exclude(t)
+        if cut is None and label_masks[t] is None:
+            contour[t] = contour_distance(carried[t], label_polygons[t])
+            continue
+        filled = carried_shape(carried[t], shape, cut)
+        if cut is not None:  # the scored shape's own outline, along its pixel edges
+            outline = shape_outline(filled)
+            contour[t] = contour_distance(outline, label_polygons[t]) if outline else np.nan
+        else:
+            contour[t] = contour_distance(carried[t], label_polygons[t])
         if label_masks[t] is not None:
-            filled = contours_pixels(carried[t], shape)
-            cut = None if exclude is None else exclude(t)
-            iou[t] = _iou(filled if cut is None else filled & ~cut, label_masks[t])
+            iou[t] = _iou(filled, label_masks[t])
     return {"contour_px": contour, "iou": iou}
+
+
+def carried_shape(contours, shape, cut=None) -> np.ndarray:
+    """``bool [H,W]`` the shape one frame's carried outline predicts (:func:`carry_contours`):
+    the pixels inside ``contours`` (:func:`contours_pixels`) minus ``cut`` (``bool [H,W]`` or
+    ``None``: the pixels the object cannot occupy, the pusher's)."""
+    filled = contours_pixels(contours, shape)
+    return filled if cut is None else filled & ~np.asarray(cut, bool)
+
+
+def shape_outline(mask, pad: int = 2) -> list[np.ndarray]:
+    """:func:`mask_edge_outline` of ``mask [H,W]`` (the outline along its pixel edges),
+    computed on its bounding box (plus ``pad`` pixels) and placed back in the mask's
+    coordinates: the same outline for a fraction of the pixels."""
+    ys, xs = np.nonzero(mask)
+    if ys.size == 0:
+        return []
+    y0, x0 = max(0, ys.min() - pad), max(0, xs.min() - pad)
+    y1, x1 = min(mask.shape[0], ys.max() + pad + 1), min(mask.shape[1], xs.max() + pad + 1)
+    return [c + (x0, y0) for c in mask_edge_outline(mask[y0:y1, x0:x1])]
 
 
 def pusher_pixels(shape, disc, rod_width_px: float = 0.0) -> np.ndarray:
@@ -416,7 +524,7 @@ def graph_scores(
     shape,
     radius_px: float,
     labels=None,
-    k: int = DEFAULT_CARRY_K,
+    how: Carry = Carry(),
 ) -> dict[str, np.ndarray]:
     """Per-frame scores ``[T]`` of a 2-D graph sequence against the labels.
 
@@ -424,7 +532,7 @@ def graph_scores(
     with ``radius_px``) and ``label_polygons[t] [P,2]``; ``iou``: its silhouette against
     ``label_masks[t]`` (NaN where that is ``None``, a self-crossing polygon); ``per_point_px``
     (when ``labels [T,P,2]`` are given): the frame-0 labels carried by the graph
-    (:func:`carry_points`) against ``labels``. NaN where the graph has no outline.
+    (:func:`carry` by the scheme ``how``) against ``labels``. NaN where the graph has no outline.
     """
     positions = np.asarray(positions, np.float64)
     node_mask = np.asarray(node_mask, bool)
@@ -446,9 +554,7 @@ def graph_scores(
     out = {"contour_px": contour, "iou": iou}
     if labels is not None:
         labels = np.asarray(labels, np.float64)
-        out["per_point_px"] = per_point_error(
-            carry_points(positions, node_mask, labels[0], k), labels
-        )
+        out["per_point_px"] = per_point_error(carry(positions, node_mask, labels[0], how), labels)
     return out
 
 

@@ -21,9 +21,10 @@ For a folder of real recordings (the layout of ``shared/real``, :mod:`deformjax.
    floor against the labels, in full-resolution pixels, then ``metrics.json``, ``report.md`` and
    ``figures/`` under the output folder (:mod:`deformjax.pipeline.real_report`). Each graph is
    scored by its outline's contour distance and by the IoU of the shape it predicts: frame 0's
-   mask carried by its node motion, the pusher's ball and rod left out
-   (:func:`~deformjax.pipeline.real_scores.graph_series`; the graph's own silhouette of triangles
-   and node discs is only as fine as its node spacing, and is reported beside it).
+   mask carried by its node motion (the thin-plate spline of the nodes' displacements,
+   :data:`~deformjax.pipeline.real_scores.CARRY_SMOOTHING_X_QE2`), the pusher's ball and rod left
+   out (:func:`~deformjax.pipeline.real_scores.graph_series`; the graph's own silhouette of
+   triangles and node discs is only as fine as its node spacing, and is reported beside it).
 
 Stages are cached under ``OUT/stages`` (:mod:`deformjax.pipeline.stages`): a second run only
 scores and reports. Inputs are read, never written.
@@ -119,6 +120,12 @@ class RealPreset:
     contact force. Not for a material that springs back (a sponge).
     table: no predicted node goes below frame 0's lowest node (:func:`above_table`): the object
     lies on a table.
+    rotate_deg: with a positive angle, each training part (and its mirror image) is joined by
+    copies rotated by +/- this about the pusher's frame-0 position
+    (:func:`deformjax.dynamics.augment.rotated_scaled`: a camera slightly tilted).
+    scale_by: with a positive fraction, each training part (and its mirror image) is joined by
+    copies scaled by 1 +/- this about the pusher's frame-0 position (a camera a little closer
+    or farther; the contact radius stays the track file's).
     """
 
     step: int = 2
@@ -139,6 +146,8 @@ class RealPreset:
     train_whole: bool = True
     rest_without_contact: bool = False
     table: bool = True
+    rotate_deg: float = 0.0
+    scale_by: float = 0.0
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -396,7 +405,9 @@ def training_parts(preset: RealPreset, named_tracks) -> tuple[list, list[str], d
     shortest press's length and ``m`` :data:`VAL_FRACTION` of it (the relational model trains on
     trajectories of one shape; a longer press's later frames are left out). With
     ``preset.mirror`` each training part is joined by its mirror image
-    (:func:`deformjax.dynamics.augment.mirrored`); validation stays on the recorded presses.
+    (:func:`deformjax.dynamics.augment.mirrored`), and with ``preset.rotate_deg`` /
+    ``preset.scale_by`` each of those by its rotated / scaled copies; validation stays on the
+    recorded presses.
     With ``preset.train_whole`` the training parts are the whole ``n + m`` frames (the
     validation part then also trains: it only keeps the epoch).
     """
@@ -420,9 +431,19 @@ def training_parts(preset: RealPreset, named_tracks) -> tuple[list, list[str], d
 
     end = T if preset.train_whole else n
     for name, tr in named_tracks:
-        add("train", frames_of(tr, 0, end), f"{name}[:{end}]")
+        part = frames_of(tr, 0, end)
+        views = [(part, f"{name}[:{end}]")]
         if preset.mirror:
-            add("train", augment.mirrored(frames_of(tr, 0, end)), f"{name}[:{end}] mirrored")
+            views.append((augment.mirrored(part), f"{name}[:{end}] mirrored"))
+        for view, label in list(views):
+            if preset.rotate_deg > 0:
+                for a in (preset.rotate_deg, -preset.rotate_deg):
+                    views.append((augment.rotated_scaled(view, a, 1.0), f"{label} rotated {a:g}"))
+            if preset.scale_by > 0:
+                for f in (1 + preset.scale_by, 1 - preset.scale_by):
+                    views.append((augment.rotated_scaled(view, 0.0, f), f"{label} scaled {f:g}"))
+        for view, label in views:
+            add("train", view, label)
         add("val", frames_of(tr, n, T), f"{name}[{n}:{T}]")
     return parts, names, split
 

@@ -9,7 +9,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from deformjax.pipeline.real_scores import OUTLINE_RADIUS_X_QE, to_full_px
+from deformjax.pipeline.real_scores import (
+    OUTLINE_RADIUS_X_QE,
+    label_frames,
+    scored_shapes,
+    to_full_px,
+)
 
 if TYPE_CHECKING:
     from deformjax.pipeline.real import RealPreset
@@ -54,7 +59,7 @@ def write_figures(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from deformjax.evaluation.real import carry_contours, graph_outline, mask_edge_outline
+    from deformjax.evaluation.real import graph_outline
     from deformjax.io.real import iter_frames, label_polygon
 
     folder = Path(folder)
@@ -70,9 +75,11 @@ def write_figures(
         pred = to_full_px(predicted, preset.scale)
         M = pred.shape[1]
         rows.append(("predicted", pred, np.repeat(nm[:1, :M], len(pred), 0), adj[:1, :M, :M]))
-    outline0 = None if mask0 is None else mask_edge_outline(mask0, rec.shape) or None
-    carried = {
-        name: carry_contours(p, m, outline0) for name, p, m, _ in rows if outline0 is not None
+    lf = None if mask0 is None else label_frames(rec, preset, tracks, mask0)
+    carried = {  # the outline of the very shape the IoU is judged on, at the frames drawn
+        name: dict(zip(picks, scored_shapes(lf, p, m, picks), strict=True))
+        for name, p, m, _ in rows
+        if lf is not None
     }
     poly0 = label_polygon(rec, 0)
     (x0, y0), (x1, y1) = poly0.min(0) - 80, poly0.max(0) + 80
@@ -92,7 +99,7 @@ def write_figures(
             a_t = a[min(k, len(a) - 1)]
             for c in graph_outline(p[k], m[k], a_t, rec.shape, radius):
                 ax.plot(*np.vstack([c, c[:1]]).T, color=SERIES_STYLE[name][1], lw=1.2)
-            for c in carried.get(name, [[]] * len(ids))[k]:
+            for c in carried.get(name, {}).get(k, []):
                 ax.plot(*np.vstack([c, c[:1]]).T, color=SERIES_STYLE[name][1], lw=1.0, ls="--")
             ser = scores["series"][name]
             title = f"{name}, frame {t}: {ser['contour_px'][k]:.1f} px"
@@ -103,9 +110,9 @@ def write_figures(
             ax.set_ylim(y1, y0)
             ax.axis("off")
     fig.suptitle(
-        f"{rec.name} (held out): graph outlines over the real frames (yellow: the label "
-        f"polygon; dashed: frame 0's mask carried by the graph)\ntitle: the graph outline's "
-        f"contour distance to the labels, the carried shape's IoU",
+        f"{rec.name} (held out): yellow the label polygon, solid the graph's outline, dashed "
+        f"the scored shape\n(frame 0's mask carried by the graph, the pusher left out); title: "
+        f"the graph outline's contour distance, the carried shape's IoU",
         fontsize=10,
     )
     fig.tight_layout()

@@ -18,6 +18,8 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
+from deformjax.evaluation.real import Carry
+
 if TYPE_CHECKING:
     from deformjax.pipeline.real import RealPreset
 
@@ -28,6 +30,26 @@ OUTLINE_RADIUS_X_QE = 1.5
 inside it by about a quantisation distance and the outline between them is scalloped inward, so
 discs of QE_max leave it short; 1.5 was chosen on frame 0 of the training presses, against
 1.0 and 2.0 (``docs/real_recordings.md``)."""
+
+
+CARRY_SMOOTHING_X_QE2 = 5.0
+"""Points given on frame 0 (the outline of frame 0's mask, the frame-0 labels) are carried by
+the thin-plate spline of the nodes' displacements (:func:`~deformjax.evaluation.real.carry`,
+``Carry("thin_plate")``) with a smoothing of this x QE_max squared (px squared at the scored
+resolution; the spline's smoothing scales with the square of the image scale, so a multiple of
+QE_max squared means the same at any resolution). Chosen on the tracked graphs of the training
+presses (plasticine_longside, plasticine_shortside) by the carried shape's IoU and outline
+distance, against 0, 0.05, 0.5, 15 and 50 x QE_max squared and against the inverse-distance
+weights of the 4 nearest nodes (``docs/real_recordings.md``). The same scheme carries every
+graph scored: predicted, tracked and "nothing moves" (whose nodes do not move, so its carried
+shape is frame 0's mask under any scheme)."""
+
+
+def carry_scheme(tracks, preset: RealPreset) -> Carry:
+    """The :class:`~deformjax.evaluation.real.Carry` of a track's graphs in full-resolution px
+    (:data:`CARRY_SMOOTHING_X_QE2`; the track's ``qe_max`` is in its own pixels)."""
+    qe_full = float(tracks.extra["qe_max"]) / preset.scale
+    return Carry("thin_plate", smoothing_px2=CARRY_SMOOTHING_X_QE2 * qe_full**2)
 
 
 ROD_X_RADIUS = 0.5
@@ -130,6 +152,7 @@ class LabelFrames(NamedTuple):
     radius: float  # the outline's disc radius (px)
     shape: tuple[int, int]
     outline0: list | None = None  # frame 0's object mask's outline [K,2] (None: not given)
+    carry: Carry = Carry()  # how points given on frame 0 follow the graph's motion
 
 
 def label_frames(rec, preset: RealPreset, tracks, mask0=None) -> LabelFrames:
@@ -162,7 +185,32 @@ def label_frames(rec, preset: RealPreset, tracks, mask0=None) -> LabelFrames:
         shape=rec.shape,
         # frame 0's mask, resized to the labels' full resolution, outlined along its pixel edges
         outline0=None if mask0 is None else E.mask_edge_outline(mask0, rec.shape) or None,
+        carry=carry_scheme(tracks, preset),
     )
+
+
+def pusher_cut(lf: LabelFrames, t: int) -> np.ndarray | None:
+    """``bool [H,W]`` the pusher's ball and rod at tracked frame ``t`` (:data:`ROD_X_RADIUS`):
+    the pixels a carried shape leaves out, the object cannot be there (``None``: no pusher)."""
+    from deformjax.evaluation import real as E
+
+    disc = lf.discs[t]
+    return None if disc is None else E.pusher_pixels(lf.shape, disc, ROD_X_RADIUS * disc[2])
+
+
+def scored_shapes(lf: LabelFrames, positions, node_mask, frames) -> list:
+    """The outline (``[K,2]`` contours, full-resolution px) of the shape each of ``frames``
+    (tracked-frame indices) is scored on: frame 0's mask carried by the graph
+    ``positions [T,M,2]`` by ``lf.carry``, minus :func:`pusher_cut` (what
+    :func:`graph_series` scores; empty lists where ``lf`` has no frame-0 mask)."""
+    from deformjax.evaluation import real as E
+
+    if lf.outline0 is None:
+        return [[] for _ in frames]
+    carried = E.carry_contours(positions, node_mask, lf.outline0, lf.carry)
+    return [
+        E.shape_outline(E.carried_shape(carried[k], lf.shape, pusher_cut(lf, k))) for k in frames
+    ]
 
 
 def graph_series(lf: LabelFrames, positions, node_mask, adjacency) -> dict[str, np.ndarray]:
@@ -170,18 +218,16 @@ def graph_series(lf: LabelFrames, positions, node_mask, adjacency) -> dict[str, 
     :func:`~deformjax.evaluation.real.graph_scores` (its outline's ``contour_px``, its
     silhouette's ``iou``, ``per_point_px``) and, where ``lf`` has frame 0's mask, the carried
     silhouette's (:func:`~deformjax.evaluation.real.carried_silhouette_scores`: frame 0's mask
-    carried by the graph's motion) ``shape_contour_px`` and ``shape_iou``."""
+    carried by the graph's motion) ``shape_contour_px`` and ``shape_iou``; points given on frame
+    0 follow the graph's motion by ``lf.carry`` (:func:`carry_scheme`)."""
     from deformjax.evaluation import real as E
 
     args = (lf.polygons, lf.masks, lf.shape)
-    out = E.graph_scores(positions, node_mask, adjacency, *args, lf.radius, lf.labels)
+    out = E.graph_scores(positions, node_mask, adjacency, *args, lf.radius, lf.labels, how=lf.carry)
     if lf.outline0 is not None:
-
-        def pusher(t):  # the ball and its rod: where the object cannot be at frame t
-            disc = lf.discs[t]
-            return None if disc is None else E.pusher_pixels(lf.shape, disc, ROD_X_RADIUS * disc[2])
-
-        shape = E.carried_silhouette_scores(positions, node_mask, lf.outline0, *args, pusher)
+        shape = E.carried_silhouette_scores(
+            positions, node_mask, lf.outline0, *args, lambda t: pusher_cut(lf, t), how=lf.carry
+        )
         out.update({f"shape_{k}": v for k, v in shape.items()})
     return out
 
