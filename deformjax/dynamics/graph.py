@@ -60,6 +60,12 @@ class Graph(NamedTuple):
     :func:`deformjax.dynamics.trajectory.pressing_directions`), zero on object and padded rows;
     ``None`` where the contact nodes have no orientation (2-D pushers). Not normalised. Read
     only by the relational model with ``ModelConfig.contact_orientation``.
+    rest_offsets: [N, D] or ``None``: each object node's displacement from its rest shape,
+    ``x_v(t) - x_v^0`` (:func:`assemble_graph`), zero on contact and padded rows; ``None`` where
+    the model does not read it. Normalised by the positions' scale, or z-scored on its own for
+    ``ModelConfig.rest_strain`` (:func:`~deformjax.dynamics.normalisation.normalise_graph`).
+    Read only by the relational model with ``ModelConfig.rest_geometry`` /
+    ``rest_displacement`` / ``rest_strain``.
     """
 
     nodes: jax.Array
@@ -68,6 +74,7 @@ class Graph(NamedTuple):
     node_mask: jax.Array
     edge_mask: jax.Array
     orientations: jax.Array | None = None
+    rest_offsets: jax.Array | None = None
 
 
 def concatenate_graphs(graphs: Graph) -> Graph:
@@ -86,6 +93,9 @@ def concatenate_graphs(graphs: Graph) -> Graph:
         orientations=None
         if graphs.orientations is None
         else graphs.orientations.reshape(B * N, -1),
+        rest_offsets=None
+        if graphs.rest_offsets is None
+        else graphs.rest_offsets.reshape(B * N, -1),
     )
 
 
@@ -149,15 +159,23 @@ def assemble_graph(
     object_edge_mask,
     layout: GraphLayout,
     contact_normals=None,
+    rest_positions=None,
 ) -> Graph:
     """Raw (unnormalised) graph from a node state: object edges followed by the C x M contact
     candidates; ``contact_normals`` [C, D] (or ``None``) the contact nodes' pressing directions,
-    placed on their rows of :attr:`Graph.orientations`."""
+    placed on their rows of :attr:`Graph.orientations`; ``rest_positions`` [N, D] (or ``None``)
+    each node's rest shape x^0, giving :attr:`Graph.rest_offsets` ``x - x^0`` on the present
+    object rows."""
     cs, cr, cm = contact_edges(positions, node_mask, layout)
     orientations = None
     if contact_normals is not None:
         M, C = layout.num_object, layout.num_contact
         orientations = jnp.zeros_like(positions).at[M : M + C].set(contact_normals)
+    rest_offsets = None
+    if rest_positions is not None:
+        N = positions.shape[0]
+        present_object = (jnp.arange(N) < layout.num_object) & node_mask
+        rest_offsets = jnp.where(present_object[:, None], positions - rest_positions, 0.0)
     return Graph(
         nodes=node_features(positions, velocity_history, layout.num_object),
         senders=jnp.concatenate([object_senders, cs]),
@@ -165,6 +183,7 @@ def assemble_graph(
         node_mask=node_mask,
         edge_mask=jnp.concatenate([object_edge_mask, cm]),
         orientations=orientations,
+        rest_offsets=rest_offsets,
     )
 
 
@@ -181,7 +200,18 @@ def observed_graph(traj: Trajectory, t, cfg: GraphConfig | None = None) -> Graph
         traj.object_edge_mask[t],
         layout,
         None if traj.contact_normals is None else traj.contact_normals[t],
+        rest_positions_at(traj, t),
     )
+
+
+def rest_positions_at(traj: Trajectory, t):
+    """Each node's rest shape x^0 [N, D] at frame t of a trajectory with
+    :attr:`Trajectory.rest_frames` (its position at the first frame of its presence), or
+    ``None`` where the trajectory has none."""
+    if traj.rest_frames is None:
+        return None
+    N = traj.positions.shape[1]
+    return traj.positions[traj.rest_frames[t], jnp.arange(N)]
 
 
 def labels_at(traj: Trajectory, t):

@@ -92,6 +92,16 @@ class ModelConfig:
     fingertip's pressing direction and the node's signed distance along it on the relational
     model's contact edges (:func:`deformjax.dynamics.relational.edge_inputs`); it needs
     trajectories with fingertip orientations (3-D poses; 2-D pushers have none).
+    ``rest_geometry`` (relational only) puts on every edge its rest-space displacement
+    ``x_u^0 - x_v^0`` and length beside the world-space ones, the rest shape x^0 being each
+    node's position at the first frame of its presence, a fingertip's its current position
+    (MeshGraphNets' mesh-space edge features); ``rest_displacement`` gives every object node
+    its displacement from rest ``x_v - x_v^0`` (:mod:`deformjax.dynamics.relational`);
+    ``rest_strain`` puts on every edge instead the strain, world minus rest displacement
+    ``(x_u - x_u^0) - (x_v - x_v^0)``, and its length, with the displacements from rest
+    z-scored on their own (the node feature of ``rest_displacement`` too); it excludes
+    ``rest_geometry``. All default off (docs/dynamics_scoring.md: none clearly helps); a
+    configuration saved before they existed reads as off.
     """
 
     kind: str = "propnet"
@@ -108,6 +118,9 @@ class ModelConfig:
     contact_motion: str = "past"
     contact_radius_factor: float = 1.0
     contact_orientation: bool = False
+    rest_geometry: bool = False
+    rest_displacement: bool = False
+    rest_strain: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "node_encoder", tuple(int(x) for x in self.node_encoder))
@@ -142,6 +155,19 @@ class ModelConfig:
                 "ModelConfig.contact_orientation must be True or False (IN / PropNet: False), "
                 f"got {self.contact_orientation!r} for kind {self.kind!r}"
             )
+        if self.rest_geometry and self.rest_strain:
+            raise ValueError(
+                "ModelConfig.rest_geometry (rest displacements in the positions' units) and "
+                "rest_strain (displacements from rest z-scored on their own) exclude each other; "
+                "choose one"
+            )
+        for name in ("rest_geometry", "rest_displacement", "rest_strain"):
+            value = getattr(self, name)
+            if not isinstance(value, bool) or (self.kind != "relational" and value):
+                raise ValueError(
+                    f"ModelConfig.{name} must be True or False (IN / PropNet: False), got "
+                    f"{value!r} for kind {self.kind!r}"
+                )
         if self.kind == "relational" and not (
             self.node_encoder[-1] == self.relation_encoder[-1] == self.effect
         ):
@@ -204,6 +230,12 @@ class ModelConfig:
         )
         base.update(overrides)
         return cls(**base)
+
+    @property
+    def uses_rest_shape(self) -> bool:
+        """Whether the model reads the nodes' rest shape (``rest_geometry`` or
+        ``rest_displacement`` or ``rest_strain``)."""
+        return self.rest_geometry or self.rest_displacement or self.rest_strain
 
     def fitted_to(self, layout) -> ModelConfig:
         """This configuration with the input and output sizes of graphs of ``layout``
@@ -519,6 +551,7 @@ def _dummy_graph(cfg: ModelConfig) -> Graph:
         jnp.ones((2,), bool),
         jnp.ones((1,), bool),
         jnp.zeros((2, cfg.out_features), jnp.float32) if cfg.contact_orientation else None,
+        jnp.zeros((2, cfg.out_features), jnp.float32) if cfg.uses_rest_shape else None,
     )
 
 

@@ -82,9 +82,21 @@ def target_scale(norm: Normalisation):
 
 
 def normalise_graph(norm: Normalisation, graph: Graph) -> Graph:
-    """Normalised features; padded nodes stay exactly zero."""
-    nodes = normalise_features(norm, graph.nodes) * graph.node_mask[:, None]
-    return graph._replace(nodes=nodes)
+    """Normalised features; padded nodes stay exactly zero. A graph's displacements from rest
+    (``Graph.rest_offsets``, a difference of positions) are divided by the positions' scale (the
+    first D features), so they are in the units of the normalised positions' differences; a
+    normalisation with D entries beyond the F node features (the relational model's
+    ``rest_strain``, ``relational.fit_normalisation``) z-scores them by those instead."""
+    F = graph.nodes.shape[-1]
+    lo, hi = norm.feature_min[..., :F], norm.feature_max[..., :F]
+    nodes = (graph.nodes - lo) / _scale(lo, hi) * graph.node_mask[:, None]
+    graph = graph._replace(nodes=nodes)
+    if getattr(graph, "rest_offsets", None) is not None:
+        D = graph.rest_offsets.shape[-1]
+        at = F if norm.feature_min.shape[-1] >= F + D else 0
+        scale = _scale(norm.feature_min[..., at : at + D], norm.feature_max[..., at : at + D])
+        graph = graph._replace(rest_offsets=graph.rest_offsets / scale)
+    return graph
 
 
 def fit_normalisation(

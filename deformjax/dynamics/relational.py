@@ -18,6 +18,20 @@ Battaglia et al. arXiv:1806.01261, Algorithm 1, for the edge / node updates):
   its position alone does not say which side of the fingertip a node is on; the face's offset is
   a constant the edge encoder's bias absorbs. Off by default: on the quick preset it did not
   raise the contact skill (docs/dynamics_scoring.md);
+* with ``ModelConfig.rest_geometry`` every edge also sees its rest-space displacement
+  ``x_u^0 - x_v^0`` and its length, beside the world-space ones (MeshGraphNets: Pfaff et al.,
+  "Learning Mesh-Based Simulation with Graph Networks", ICLR 2021, whose edges carry the
+  mesh-space u_ij, |u_ij| and the world-space x_ij, |x_ij|): the current geometry alone does not
+  say how far the object already is from its rest shape, which an elastic object pushes back
+  towards and a plastic one forgets. The rest shape x^0 of a node is its position at the first
+  frame of its presence (:func:`deformjax.dynamics.trajectory.rest_frames`: frame 0 for a node
+  tracked from the start); a contact node is a control with no rest shape of its own, so on a
+  contact edge x_u^0 is the fingertip's current position and the feature is the fingertip's
+  offset from the node's rest place. The strain (world minus rest displacement, and the
+  lengths' difference) is a linear function of these inputs, which the edge encoder's first
+  layer represents exactly. With ``ModelConfig.rest_displacement`` every object node also sees
+  its displacement from rest ``x_v - x_v^0`` (zero on contact nodes): translation invariant,
+  but it reads a rigid slide of the whole object as deformation;
 * velocities are backward finite differences of positions, ``v(t) = (x(t) - x(t-1)) / dt``
   (:func:`with_finite_differences`), in training and in a rollout alike, so the model's own
   Eq. 4.2 step writes exactly the velocity it would have been given;
@@ -45,13 +59,18 @@ Departures from GNS: no LayerNorm (the graphs are small and the latent stays bou
 measured runs); the edge displacement is in units of the z-score's per-axis standard deviation
 of the node positions (the mean cancels in a difference, so it stays translation invariant);
 the signed distance is taken on that displacement, so it is in the same units (exact up to
-the ratio of the axes' deviations); the first layer of the edge update is applied as per-block
-products (``e W_e + (h W_v)[v] + (h W_u)[u]``, the receiver / sender products on the N nodes
-instead of the E edges), the same function as the concatenation; the fingertips (kinematic
-particles in GNS) are given by their motion into the predicted frame rather than by their next
-position, the same information in the model's translation-invariant terms. Training
-(:mod:`deformjax.dynamics.relational_training`) keeps the epoch whose validation rollouts have
-the lowest RMSE.
+the ratio of the axes' deviations); the rest displacements and the displacement from rest are in
+those units too (:func:`~deformjax.dynamics.normalisation.normalise_graph`), not z-scored on
+their own; in a rollout a node's rest shape is its position at the first *observation* of its
+presence (``rollouts._observed_rest``), the same as in training for every node present at
+frame 0, and for a node that appears between two observations the position it had when next
+observed (the rollout never saw the frame it appeared); the first layer of the edge update is
+applied as per-block products (``e W_e + (h W_v)[v] + (h W_u)[u]``, the receiver / sender
+products on the N nodes instead of the E edges), the same function as the concatenation; the
+fingertips (kinematic particles in GNS) are given by their motion into the predicted frame
+rather than by their next position, the same information in the model's translation-invariant
+terms. Training (:mod:`deformjax.dynamics.relational_training`) keeps the epoch whose
+validation rollouts have the lowest RMSE.
 """
 
 from __future__ import annotations
@@ -66,13 +85,29 @@ import numpy as np
 
 from deformjax.dynamics import graph as G
 from deformjax.dynamics.models import ModelConfig, _mlp_layers
+from deformjax.dynamics.trajectory import rest_frames
 
 
-def edge_inputs(dim: int, contact_orientation: bool = False) -> int:
+def edge_inputs(
+    dim: int,
+    contact_orientation: bool = False,
+    rest_geometry: bool = False,
+    rest_strain: bool = False,
+) -> int:
     """Edge features in D dimensions: displacement D, distance 1, relative velocity D, sender's
     one-hot 2 (9 for D = 3); with ``contact_orientation`` also the sender's pressing direction D
-    and the signed distance along it 1 (13 for D = 3)."""
-    return dim + 1 + dim + 2 + (dim + 1 if contact_orientation else 0)
+    and the signed distance along it 1 (+4 for D = 3); with ``rest_geometry`` also the rest
+    displacement D and its length 1, with ``rest_strain`` the strain D and its length 1 (+4
+    each for D = 3)."""
+    extra = sum(dim + 1 for on in (contact_orientation, rest_geometry, rest_strain) if on)
+    return dim + 1 + dim + 2 + extra
+
+
+def node_inputs(cfg: ModelConfig) -> int:
+    """The node encoder's inputs: the velocity history and the one-hot kind (the features
+    without the position), plus the displacement from rest D with ``rest_displacement``."""
+    D = cfg.out_features
+    return cfg.node_features - D + (D if cfg.rest_displacement else 0)
 
 
 EDGE_INPUTS = edge_inputs(3)
@@ -116,8 +151,12 @@ def model_view(traj: G.Trajectory, model_cfg: ModelConfig) -> G.Trajectory:
     """``traj`` as the relational model ``model_cfg`` sees it, in training and in a rollout alike:
     finite-difference velocities (the contact nodes' as ``model_cfg.contact_motion`` says) and
     the contact radius of the layout times ``model_cfg.contact_radius_factor``. Positions and
-    masks are unchanged, so every score is computed on the same frames."""
+    masks are unchanged, so every score is computed on the same frames. A model that reads the
+    rest shape (``ModelConfig.uses_rest_shape``) also gets the rest frames
+    (:attr:`~deformjax.dynamics.trajectory.Trajectory.rest_frames`)."""
     fd = with_finite_differences(traj, model_cfg.contact_motion)
+    if model_cfg.uses_rest_shape:
+        fd = fd.replace(rest_frames=rest_frames(traj.node_mask))
     if model_cfg.contact_radius_factor == 1.0:
         return fd
     radius = traj.layout.contact_radius * model_cfg.contact_radius_factor
@@ -149,9 +188,11 @@ class RelationalSimulator(nn.Module):
         c = self.cfg
         L = c.effect
         D = c.out_features
-        self.node_encoder = _mlp_layers(c.node_encoder, c.node_features - D, "node_encoder")
+        self.node_encoder = _mlp_layers(c.node_encoder, node_inputs(c), "node_encoder")
         self.edge_encoder = _mlp_layers(
-            c.relation_encoder, edge_inputs(D, c.contact_orientation), "edge_encoder"
+            c.relation_encoder,
+            edge_inputs(D, c.contact_orientation, c.rest_geometry, c.rest_strain),
+            "edge_encoder",
         )
         steps = range(c.propagation_steps)
         self.edge_updates = [_mlp_layers((L, L), 3 * L, f"edge_update{k}") for k in steps]
@@ -164,10 +205,23 @@ class RelationalSimulator(nn.Module):
         N = graph.nodes.shape[0]
         r_sum = jnp.where(graph.edge_mask, r, N)  # masked edges: dropped by the segment sum
         pos, vel, kind = split_features(graph.nodes, D)
-        h = _relu_mlp(self.node_encoder, jnp.concatenate([vel, kind], axis=-1))
+        if self.cfg.uses_rest_shape and graph.rest_offsets is None:
+            raise ValueError(
+                "ModelConfig.rest_geometry / rest_displacement need the nodes' rest shape, and "
+                "this graph has none; build graphs from a trajectory through "
+                "relational.model_view (it adds the rest frames) or train without the options"
+            )
+        node = [vel, kind] + ([graph.rest_offsets] if self.cfg.rest_displacement else [])
+        h = _relu_mlp(self.node_encoder, jnp.concatenate(node, axis=-1))
         d = pos[s] - pos[r]
         dist = jnp.sqrt(jnp.sum(d * d, axis=-1, keepdims=True) + _TINY)
         edge = [d, dist, vel[s, :D] - vel[r, :D], kind[s]]
+        if self.cfg.rest_geometry:  # x_u^0 - x_v^0 = (x_u - x_v) - (off_u - off_v)
+            d0 = d - (graph.rest_offsets[s] - graph.rest_offsets[r])
+            edge += [d0, jnp.sqrt(jnp.sum(d0 * d0, axis=-1, keepdims=True) + _TINY)]
+        if self.cfg.rest_strain:  # (x_u - x_u^0) - (x_v - x_v^0), offsets z-scored on their own
+            strain = graph.rest_offsets[s] - graph.rest_offsets[r]
+            edge += [strain, jnp.sqrt(jnp.sum(strain * strain, axis=-1, keepdims=True) + _TINY)]
         if self.cfg.contact_orientation:
             if graph.orientations is None:
                 raise ValueError(
@@ -234,6 +288,9 @@ def noisy_sample(trajs: G.Trajectory, i, t, key, noise_mps: float, target: str):
         trajs.object_edge_mask[i, t],
         layout,
         None if trajs.contact_normals is None else trajs.contact_normals[i, t],
+        None  # the rest shape is observed, never noised
+        if trajs.rest_frames is None
+        else trajs.positions[i, trajs.rest_frames[i, t], jnp.arange(N)],
     )
     y = trajs.velocities[i, t + 1]
     if target == "acceleration":
@@ -255,11 +312,33 @@ def _all_samples(trajs: G.Trajectory, target: str):
     return jax.vmap(jax.vmap(one))(ii, tt)
 
 
-def fit_normalisation(trajs: G.Trajectory, target: str) -> G.Normalisation:
+def fit_normalisation(
+    trajs: G.Trajectory, target: str, rest_scale: bool = False
+) -> G.Normalisation:
     """The z-score of the node features and of the target over every frame of the stacked
-    (training) finite-difference trajectories ``trajs`` (``graph.fit_normalisation``)."""
+    (training) finite-difference trajectories ``trajs`` (``graph.fit_normalisation``).
+
+    ``rest_scale`` (``ModelConfig.rest_strain``; ``trajs`` with rest frames): the features'
+    ``feature_min`` / ``feature_max`` get D more entries, 0 and the per-axis root mean square of
+    the present object nodes' displacements from rest, so
+    :func:`~deformjax.dynamics.normalisation.normalise_graph` z-scores those on their own (no
+    mean taken out: a displacement from rest has its zero)."""
     graphs, y, m = _all_samples(trajs, target)
     nodes, node_mask, y, m = (
         np.asarray(a).reshape(-1, *a.shape[3:]) for a in (graphs.nodes, graphs.node_mask, y, m)
     )
-    return G.fit_normalisation(nodes, node_mask, y, m, kind="standard")
+    norm = G.fit_normalisation(nodes, node_mask, y, m, kind="standard")
+    if not rest_scale:
+        return norm
+    if graphs.rest_offsets is None:
+        raise ValueError("rest_scale needs trajectories with rest frames (relational.model_view)")
+    D = y.shape[-1]
+    off = np.asarray(graphs.rest_offsets, np.float64).reshape(-1, D)
+    N = graphs.nodes.shape[2]
+    is_object = np.broadcast_to(np.arange(N) < trajs.layout.num_object, graphs.node_mask.shape)
+    off = off[(np.asarray(graphs.node_mask) & is_object).reshape(-1)]
+    rms = np.sqrt(np.mean(off * off, axis=0)) if len(off) else np.ones(D)
+    return norm._replace(
+        feature_min=np.r_[norm.feature_min, np.zeros(D)].astype(np.float32),
+        feature_max=np.r_[norm.feature_max, rms].astype(np.float32),
+    )

@@ -10,7 +10,8 @@ How the file is organised:
 * :func:`make_step` -- one rollout step: a fresh observed graph every ``period`` frames; fingertips
   follow their observed poses and velocities; object edges are held from the last observation;
   contact edges are recomputed from the predicted positions; x(t+1) = x(t) + dt v(t+1) (Eq. 4.2);
-  the predicted velocity enters the velocity history.
+  the predicted velocity enters the velocity history; a model that reads the rest shape gets it
+  from the observations only (:func:`_observed_rest`).
 
 Two speed-only departures from running the model literally on every step's graph, neither of which
 changes the velocities (beyond float32 summation order; tests compare both against the literal
@@ -172,9 +173,30 @@ def _observe(state: RolloutState, t, traj: G.Trajectory, period):
     mask = jnp.where(is_obj, state.node_mask, traj.node_mask[t])
     normals = None if traj.contact_normals is None else traj.contact_normals[t]
     g = G.assemble_graph(
-        pos, hist, mask, state.senders, state.receivers, state.edge_mask, layout, normals
+        pos,
+        hist,
+        mask,
+        state.senders,
+        state.receivers,
+        state.edge_mask,
+        layout,
+        normals,
+        _observed_rest(traj, t, period),
     )
     return state._replace(positions=pos, history=hist, node_mask=mask), g
+
+
+def _observed_rest(traj: G.Trajectory, t, period):
+    """The nodes' rest shape [N, D] as the rollout knows it at frame t (``None`` where the
+    trajectory has no rest frames): the position at the first observation (frames 0, period,
+    2 period, ...) of the run of presence that holds the last observation, so a rollout never
+    reads a frame it did not observe; for a node present at frame 0 that is frame 0, as in
+    training (:attr:`~deformjax.dynamics.trajectory.Trajectory.rest_frames`)."""
+    if traj.rest_frames is None:
+        return None
+    last = t - t % period
+    first = -(-traj.rest_frames[last] // period) * period  # <= last: rest_frames[last] <= last
+    return traj.positions[first, jnp.arange(traj.positions.shape[1])]
 
 
 def _advance(state: RolloutState, v, t, traj: G.Trajectory):

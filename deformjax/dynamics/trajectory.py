@@ -11,7 +11,8 @@ How the file is organised:
   presence of each slot, so a slot that empties and refills never gives a jump) and the building
   of a trajectory from :class:`deformjax.tracks.Tracks` in any point dimension D (3 for RGB-D
   clouds, 2 for image contours) with any number of contact nodes C (the thesis' 3 fingertips, one
-  pusher); :func:`pressing_directions`, the fingertip pads' normals of 3-D poses.
+  pusher); :func:`pressing_directions`, the fingertip pads' normals of 3-D poses;
+  :func:`rest_frames`, the frame that holds each node's rest shape (the first of its presence).
 * :func:`stack_trajectories` -- equal-shaped trajectories stacked for ``jax.vmap``.
 """
 
@@ -40,6 +41,10 @@ class Trajectory:
     unit normal of the fingertip pad's face, :func:`pressing_directions`) where the track has
     fingertip orientations (3-D poses [T, C, 7]); ``None`` for a pusher without orientation
     (2-D tracks, 3-D positions [T, C, 3]).
+    rest_frames: [T, N] int32 or ``None``: the frame whose position is each node's rest shape at
+    frame t (:func:`rest_frames`), set by the relational model's view of a trajectory when its
+    ``ModelConfig`` asks for the rest geometry; derived from ``node_mask``, never stored in a
+    dataset file.
     """
 
     positions: np.ndarray
@@ -51,6 +56,7 @@ class Trajectory:
     dt_s: np.ndarray
     layout: GraphLayout = struct.field(pytree_node=False)
     contact_normals: np.ndarray | None = None
+    rest_frames: np.ndarray | None = None
 
     ARRAYS = (
         "positions",
@@ -225,6 +231,24 @@ def pressing_directions(poses: np.ndarray) -> np.ndarray | None:
     w, x, y, z = np.moveaxis(q / norm, -1, 0)
     e_z = np.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], -1)
     return (-e_z).astype(np.float32)
+
+
+def rest_frames(node_mask: np.ndarray) -> np.ndarray:
+    """The rest frame of every node and frame: [T, N] int32 from node_mask [T, N] (or a stack
+    [B, T, N] -> [B, T, N]).
+
+    A node's rest shape is its position at the first frame of the run of presence that holds
+    frame t (frame 0 for a node tracked from the start; for a slot that empties and refills, the
+    frame it refilled: a refilled slot is a new node). An absent node's entry is t itself.
+    """
+    mask = np.asarray(node_mask, bool)
+    T = mask.shape[-2]
+    t = np.arange(T, dtype=np.int32).reshape((T, 1))
+    # the last frame <= t where a run began (present at t, absent at t - 1 or t = 0)
+    began = mask.copy()
+    began[..., 1:, :] &= ~mask[..., :-1, :]
+    start = np.maximum.accumulate(np.where(began, t, 0), axis=-2)
+    return np.where(mask, start, t).astype(np.int32)
 
 
 def trajectory_from_tracks(
