@@ -168,6 +168,7 @@ def test_stage_code_is_in_every_key():
     # the simulator into the observations
     assert "deformjax.gng.growing" in stages._module_closure("deformjax.gng")
     assert "deformjax.sim.render" in stages._module_closure("deformjax.sim")
+    assert "deformjax.sim.raster" in stages._module_closure("deformjax.sim")
     assert "deformjax.dynamics.graph" in stages._module_closure("deformjax.dynamics.data")
 
 
@@ -220,6 +221,8 @@ def test_a_cached_file_edited_in_place_is_rebuilt(tmp_path):
 # ``deformjax.dynamics.data`` runs the package's ``__init__``, which imports training too).
 CODE_EDITS = {
     "deformjax.sim.render": ALL,
+    "deformjax.sim.raster": ALL,
+    "deformjax.sim.fingers": ALL,
     "deformjax.perception.markers": ALL,
     # the flow field reaches every stage (deformjax.perception imports perception.contact, which
     # imports perception.flow_field); the predictor and its carrying only the flow-guided tracks,

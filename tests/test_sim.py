@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from deformjax import geometry, sim
-from deformjax.sim import flowcheck, hand, markers, objects, render, world
+from deformjax.sim import fingers, flowcheck, hand, markers, objects, raster, render, world
 from deformjax.sim.camera import CAMERA, Camera
 
 FRAMES = 60
@@ -388,11 +388,11 @@ def test_finger_windows_cover_the_projected_boxes(name):
     )
     centres, rots, half = hand.finger_boxes(joints, g)
     unit = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T
-    sizes = render.window_sizes(CAMERA, g)
+    sizes = fingers.window_sizes(CAMERA, g)
     for link, pts, size in (
         (0, unit * half[0], sizes[0]),
         (1, unit * half[1], sizes[1]),
-        (1, render._patch_corners_local(half[1]), sizes[2]),
+        (1, fingers.patch_corners_local(half[1]), sizes[2]),
     ):
         world_pts = centres[:, :, link, None, :] + np.einsum("kj,nfij->nfki", pts, rots[:, :, link])
         uv = CAMERA.project(CAMERA.world_to_camera(world_pts))
@@ -587,7 +587,7 @@ def _planes(n: int, depths, half_m: float):
 
 @pytest.fixture(scope="module")
 def raster_small():
-    return jax.jit(render.rasterize, static_argnames=("camera", "tile"))
+    return jax.jit(raster.rasterize, static_argnames=("camera", "tile"))
 
 
 def test_zbuffer_holds_large_meshes_far_away(raster_small):
@@ -616,8 +616,8 @@ def test_zbuffer_clips_at_the_camera_far_plane(raster_small):
 
 def test_zbuffer_refuses_a_mesh_it_cannot_key():
     """Past 2^19 triangles fewer than 12 bits would be left for depth: a clear error."""
-    assert render.zbuffer_bits(16_900) == (15, 16)
+    assert raster.zbuffer_bits(16_900) == (15, 16)
     with pytest.raises(ValueError, match="triangles, more than the renderer's z-buffer holds"):
-        render.rasterize(np.zeros((3, 3), np.float32), np.zeros((600_000, 3), np.int32), SMALL)
+        raster.rasterize(np.zeros((3, 3), np.float32), np.zeros((600_000, 3), np.int32), SMALL)
     with pytest.raises(ValueError, match="near_m"):
         Camera(near_m=0.5, far_m=0.4)

@@ -11,6 +11,8 @@ camera, with ArUco fingertip markers and full ground truth. Files:
 * :mod:`~deformjax.sim.markers`  -- ArUco marker textures and the matching detector.
 * :mod:`~deformjax.sim.texture`  -- surface textures fixed to the material (texture atlas).
 * :mod:`~deformjax.sim.render`   -- the z-buffered RGB-D renderer, lighting and sensor noise.
+* :mod:`~deformjax.sim.raster`   -- the object mesh's z-buffer (sub-tiled triangle raster).
+* :mod:`~deformjax.sim.fingers`  -- the finger boxes and their markers, ray-cast into the frame.
 * :mod:`~deformjax.sim.flowcheck` -- optical flow on rendered frames scored against the particles.
 * :mod:`~deformjax.sim.world`    -- ``simulate`` / ``stream`` and the :class:`Trajectory` record.
 * :mod:`~deformjax.sim.store`    -- ``save_trajectory`` / ``load_trajectory`` (npz).

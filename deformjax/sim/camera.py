@@ -12,7 +12,7 @@ palm plane is at constant depth 0.32 m and a depth crop separates it from the ob
 
 Clipping: the renderer draws object surface between ``near_m`` (0.05 m) and ``far_m`` (0.6 m);
 its z-buffer resolves depth to (far - near) / 2^(31 - ceil(log2 triangles)) (see
-:func:`deformjax.sim.render.rasterize`), so a camera set far away should set ``far_m`` with it.
+:func:`deformjax.sim.raster.rasterize`), so a camera set far away should set ``far_m`` with it.
 """
 
 from __future__ import annotations
@@ -23,6 +23,9 @@ import numpy as np
 
 WIDTH, HEIGHT = 640, 480
 DEPTH_SCALE_M = 0.000125  # metres per depth unit (SR305: 0.125 mm)
+# The scene's one white directional light, fixed in the camera frame (from the upper left): the
+# renderer's object shading and the fingers' boxes are lit by it.
+LIGHT_CAM = np.array([-0.3, -0.45, -1.0]) / np.linalg.norm([-0.3, -0.45, -1.0])
 
 
 @dataclass(frozen=True)
