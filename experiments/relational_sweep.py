@@ -12,9 +12,12 @@ folder of the same trajectories) also against the material.
 
 A variant is ``name`` or comma-separated ``field=value`` pairs over ``ModelConfig.relational``
 fields (``propagation_steps``, ``target``, ``effect``: the latent size, ``contact_motion``,
-``contact_radius_factor``, ``contact_orientation=True``) and the training's ``TRAIN_FIELDS``
+``contact_radius_factor``, ``contact_orientation=True``, the rest shape's ``rest_geometry=True``,
+``rest_displacement=True``, ``rest_strain=True``) and the training's ``TRAIN_FIELDS``
 (``velocity_noise_mps``, ``learning_rate``, ``batch_size``, ``epochs``, ``lr_schedule``,
-``warmup_steps``, ``final_lr_fraction``, ``weight_decay``); ``base`` is
+``warmup_steps``, ``final_lr_fraction``, ``weight_decay``, ``contact_fraction``,
+``contact_rule``, ``multi_step``, ``multi_step_epochs``, ``rotation_augment_deg``,
+``mirror_augment``, ``rotation_scale``); ``base`` is
 ``ModelConfig.relational()`` as it is. With ``--seeds 0 1 2`` every variant is trained once
 per seed (initialisation, sample order and noise) and its row gives the mean, min and max of
 the scores over the seeds (``summary``): one seed's epoch selection on one validation
@@ -48,6 +51,13 @@ TRAIN_FIELDS = (
     "warmup_steps",
     "final_lr_fraction",
     "weight_decay",
+    "contact_fraction",
+    "contact_rule",
+    "multi_step",
+    "multi_step_epochs",
+    "rotation_augment_deg",
+    "mirror_augment",
+    "rotation_scale",
 )
 
 

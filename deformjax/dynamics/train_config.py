@@ -3,7 +3,8 @@
 * :class:`TrainConfig` -- the thesis' settings (MSE on the next-frame object-node velocity,
   Eq. 4.1; Adam lr 1e-3, betas 0.9/0.9999; reduce-on-plateau factor 0.8, patience 3; 20 epochs;
   batch 1) and the options beyond it (velocity noise, multi-step loss, z-score, selection by
-  validation rollouts).
+  validation rollouts, learning-rate schedules, contact-aware sampling of the training windows,
+  rotations and mirror images of the training samples about the vertical).
 * :func:`adam`, :func:`plateau` -- the optax transformations; :func:`plateau` is
   ``optax.contrib.reduce_on_plateau`` configured to behave like PyTorch's
   ``ReduceLROnPlateau(factor=0.8, patience=3)`` (see its docstring for the off-by-one).
@@ -25,6 +26,8 @@ from deformjax.dynamics import graph as G
 
 SELECT_BY = ("val_mse", "val_horizon")
 LR_SCHEDULES = ("constant", "cosine", "exponential")
+CONTACT_RULES = ("scoring", "touching")
+ROTATION_SCALES = ("augmented", "data")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,6 +56,35 @@ class TrainConfig:
     weight_decay: beyond the thesis, decoupled weight decay (AdamW, Loshchilov & Hutter 2019:
       ``optax.adamw``, the decay scaled by the learning rate as Adam's step is); 0 (the default)
       is the thesis' Adam.
+    contact_fraction: beyond the thesis, for the relational model only: the share of each
+      epoch's training windows (frame t -> t+1) drawn from the *contact* windows, those whose
+      predicted frame t+1 is a contact frame by ``contact_rule``; ``None`` (default): every
+      window once per epoch in a random order, as the thesis draws its samples. The epoch keeps
+      its number of windows (so its step count and the learning-rate schedule); each group (contact,
+      rest) is drawn from a stream of seeded permutations of its windows that runs on from epoch
+      to epoch, so every window is drawn once in every pass over its group
+      (:func:`deformjax.dynamics.batches.drawn_windows`).
+    contact_rule: which windows are contact windows, decided on the training trajectories alone:
+      ``"scoring"``, the phases the scores use (:func:`deformjax.dynamics.scoring.
+      contact_frames`: a fingertip within the dataset's contact radius of the object or moving);
+      ``"touching"``, a fingertip within the model's own contact radius (its contact edges
+      active; ``ModelConfig.contact_radius_factor`` times the dataset's), moving or not.
+    multi_step_epochs: with ``multi_step`` k > 1 on the relational model, the number of the
+      run's last epochs that train on k-step unrolls of the model's own predictions (the epochs
+      before them: single steps); ``None``: every epoch.
+    rotation_augment_deg: beyond the thesis, for the relational model on 3-D tracks only: each
+      training sample is turned about the camera's z axis (the overhead camera's optical axis,
+      the world's vertical) by an angle drawn uniformly in ``[-rotation_augment_deg,
+      rotation_augment_deg]`` (at most 180), object nodes, fingertips, velocity history and
+      target alike (:func:`deformjax.dynamics.relational_training.augmentation`); 0 (default):
+      no rotation.
+    mirror_augment: beyond the thesis, for the relational model only: each training sample is
+      also mirrored (x -> -x, before the rotation) with probability 1/2.
+    rotation_scale: with either augmentation, the per-axis z-score's deviations of the vector
+      features and the target: ``"augmented"`` (default), those of the augmented samples (the
+      x and y deviations mixed as the rotation mixes the axes,
+      :func:`deformjax.dynamics.relational_training.augmented_normalisation`); ``"data"``,
+      those of the training trajectories as they are.
     """
 
     epochs: int = 20
@@ -77,6 +109,12 @@ class TrainConfig:
     warmup_steps: int = 0
     final_lr_fraction: float = 0.01
     weight_decay: float = 0.0
+    contact_fraction: float | None = None
+    contact_rule: str = "scoring"
+    multi_step_epochs: int | None = None
+    rotation_augment_deg: float = 0.0
+    mirror_augment: bool = False
+    rotation_scale: str = "augmented"
 
     def __post_init__(self):
         if self.epochs < 1 or self.batch_size < 1 or self.steps_per_call < 1 or self.multi_step < 1:
@@ -104,6 +142,35 @@ class TrainConfig:
             raise ValueError(
                 "TrainConfig: warmup_steps must be >= 0 and final_lr_fraction in (0, 1] (got "
                 f"{self.warmup_steps}, {self.final_lr_fraction})"
+            )
+
+        if self.contact_fraction is not None and not 0.0 < self.contact_fraction < 1.0:
+            raise ValueError(
+                "TrainConfig.contact_fraction must be None (every window once) or in (0, 1), got "
+                f"{self.contact_fraction}"
+            )
+        if self.contact_rule not in CONTACT_RULES:
+            raise ValueError(
+                f"TrainConfig.contact_rule must be one of {CONTACT_RULES}, got "
+                f"{self.contact_rule!r}"
+            )
+        if not 0.0 <= self.rotation_augment_deg <= 180.0:
+            raise ValueError(
+                "TrainConfig.rotation_augment_deg (the largest rotation about the vertical, "
+                f"degrees) must lie in [0, 180], got {self.rotation_augment_deg}"
+            )
+        if self.rotation_scale not in ROTATION_SCALES:
+            raise ValueError(
+                f"TrainConfig.rotation_scale must be one of {ROTATION_SCALES}, got "
+                f"{self.rotation_scale!r}"
+            )
+        if self.multi_step_epochs is not None and not (
+            self.multi_step > 1 and 1 <= self.multi_step_epochs <= self.epochs
+        ):
+            raise ValueError(
+                "TrainConfig.multi_step_epochs (the last epochs trained on multi-step unrolls) "
+                f"needs multi_step > 1 and must lie in 1..epochs (got {self.multi_step_epochs} "
+                f"with multi_step={self.multi_step}, epochs={self.epochs})"
             )
 
     def to_dict(self) -> dict:
@@ -174,7 +241,7 @@ def lr_multipliers(cfg: TrainConfig, total_steps: int) -> np.ndarray:
 
 def step_settings(train_cfg: TrainConfig) -> TrainConfig:
     """The fields a compiled step depends on (others reset), so runs that differ only in epochs,
-    checkpoints, ... share one compiled function."""
+    checkpoints, the draw of their windows, ... share one compiled function."""
     return dataclasses.replace(
         train_cfg,
         epochs=1,
@@ -184,4 +251,6 @@ def step_settings(train_cfg: TrainConfig) -> TrainConfig:
         data_parallel=None,
         keep_checkpoints=1,
         batch_size=1,
+        contact_fraction=None,
+        multi_step_epochs=None,
     )

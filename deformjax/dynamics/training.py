@@ -423,6 +423,21 @@ def train(
             f"lr_schedule={train_cfg.lr_schedule!r} is for the relational model; IN / PropNet "
             "train with the thesis' constant rate and its plateau (lr_schedule='constant')"
         )
+    if model_cfg.kind != "relational" and (
+        train_cfg.contact_fraction is not None or train_cfg.multi_step_epochs is not None
+    ):
+        raise ValueError(
+            "contact_fraction and multi_step_epochs are for the relational model; IN / PropNet "
+            "draw every sample once per epoch and unroll every epoch when multi_step > 1"
+        )
+    if model_cfg.kind != "relational" and (
+        train_cfg.rotation_augment_deg > 0 or train_cfg.mirror_augment
+    ):
+        raise ValueError(
+            "rotation_augment_deg and mirror_augment are for the relational model; IN / "
+            "PropNet see absolute camera-frame positions and train on the dataset's samples as "
+            "they are (rotation_augment_deg=0, mirror_augment=False)"
+        )
     if model_cfg.kind == "relational":
         from deformjax.dynamics import relational_training  # it imports this module
 
