@@ -1,6 +1,6 @@
 """The relational model's training beyond single frames drawn uniformly: the contact-aware draw of
 an epoch's windows (``batches.drawn_windows``, ``relational_training.contact_windows``) and the
-k-step unrolled loss (``relational_training._unrolled_loss``) against the rollout machinery."""
+k-step unrolled loss (``relational_samples.unrolled_loss``) against the rollout machinery."""
 
 import math
 
@@ -13,12 +13,13 @@ from deformjax import dynamics
 from deformjax.dynamics import data as D
 from deformjax.dynamics import graph as G
 from deformjax.dynamics import models, rollouts, scoring
+from deformjax.dynamics import relational_samples as RS
 from deformjax.dynamics import relational_training as RT
 from deformjax.dynamics.batches import drawn_windows
 from deformjax.dynamics.train_config import TrainConfig
 
 M = 12
-LOSS = jax.jit(RT._unrolled_loss, static_argnums=(0, 1, 2))  # (model, noise, k) as the step has
+LOSS = jax.jit(RS.unrolled_loss, static_argnums=(0, 1, 2))  # (model, noise, k) as the step has
 # the demo's fingertips come within the thesis' 2.3 cm of the object in part of the frames
 MODEL = models.ModelConfig.small("relational", contact_motion="next")
 

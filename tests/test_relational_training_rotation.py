@@ -1,5 +1,5 @@
 """Rotations and mirror images of the relational model's training samples about the vertical
-(``relational_training.symmetry_matrices``, ``transformed_sample``, ``augmented_normalisation``):
+(``relational_samples.symmetry_matrices``, ``transformed_sample``, ``augmented_normalisation``):
 a turned sample is the sample of the turned scene, no augmentation is the unaugmented path bit
 for bit, a seed fixes the draw, and IN / PropNet refuse the fields."""
 
@@ -13,6 +13,7 @@ import pytest
 from deformjax.dynamics import data as D
 from deformjax.dynamics import graph as G
 from deformjax.dynamics import models, relational, training
+from deformjax.dynamics import relational_samples as RS
 from deformjax.dynamics import relational_training as RT
 from deformjax.dynamics.train_config import TrainConfig
 
@@ -55,7 +56,7 @@ def _rotation(deg, mirror=False):
 SAMPLE = jax.jit(
     lambda tr, i, t: relational.noisy_sample(tr, i, t, jax.random.key(0), 0.0, "velocity")
 )
-TURN = jax.jit(RT.transformed_sample, static_argnums=3)
+TURN = jax.jit(RS.transformed_sample, static_argnums=3)
 
 
 @pytest.mark.parametrize("deg,mirror", [(37.0, False), (-150.0, True)])
@@ -97,9 +98,9 @@ def test_turned_unrolled_sample_is_that_of_the_turned_scene(trajs):
     pos = g0.nodes[:, :3] + 1e-3  # a model state off the trajectory
     hist = g0.nodes[:, L.velocities].reshape(N, L.history + 1, 3) * 1.1
     At = jnp.asarray(A, jnp.float32)
-    g, y, m = RT._unrolled_sample(trajs, "velocity", 0, 5, 7, pos, hist)
-    g_got, y_got = RT.transformed_sample(g, y, At, L)
-    g_want, y_want, m_want = RT._unrolled_sample(
+    g, y, m = RS.unrolled_sample(trajs, "velocity", 0, 5, 7, pos, hist)
+    g_got, y_got = RS.transformed_sample(g, y, At, L)
+    g_want, y_want, m_want = RS.unrolled_sample(
         turned_scene, "velocity", 0, 5, 7, pos @ At.T, hist @ At.T
     )
     np.testing.assert_allclose(g_got.nodes, g_want.nodes, atol=ATOL)
@@ -109,10 +110,10 @@ def test_turned_unrolled_sample_is_that_of_the_turned_scene(trajs):
 
 
 def test_no_augmentation_is_the_unaugmented_path_bit_for_bit(ds, trajs):
-    assert not RT.augmentation(TrainConfig()).active
-    assert not RT.augmentation(TrainConfig(rotation_augment_deg=0.0)).active
+    assert not RS.augmentation(TrainConfig()).active
+    assert not RS.augmentation(TrainConfig(rotation_augment_deg=0.0)).active
     norm = relational.fit_normalisation(trajs, "velocity")
-    assert RT.augmented_normalisation(norm, trajs.layout, RT.Augmentation()) is norm
+    assert RS.augmented_normalisation(norm, trajs.layout, RS.Augmentation()) is norm
     # the identity turns nothing, exactly (x * 1 + y * 0 + z * 0 = x in IEEE arithmetic)
     g, y, _ = SAMPLE(trajs, 1, 9)
     g_id, y_id = TURN(g, y, jnp.eye(3), trajs.layout)
@@ -135,7 +136,7 @@ def test_no_augmentation_is_the_unaugmented_path_bit_for_bit(ds, trajs):
 
     params = models.init_params(MODEL, jax.random.key(1))
     args = (params, norm, trajs, jnp.array([0, 1, 1]), jnp.array([2, 8, 20]), jax.random.key(4))
-    loss = jax.jit(lambda *a: RT._batch_loss(MODEL, 1e-3, *a, RT.Augmentation()))
+    loss = jax.jit(lambda *a: RS.batch_loss(MODEL, 1e-3, *a, RS.Augmentation()))
     for got, want in zip(loss(*args), jax.jit(plain_loss)(*args), strict=True):
         assert float(got) == float(want)
 
@@ -144,14 +145,12 @@ def test_step_samples_are_the_plain_ones_turned_by_the_steps_draw(trajs):
     """The step's samples with augmentation: its noise the unaugmented step's, each sample
     turned by its own matrix from the key folded from the step's."""
     trajs = jax.tree.map(jnp.asarray, trajs)
-    aug = RT.Augmentation(math.pi, True)
+    aug = RS.Augmentation(math.pi, True)
     ii, tt, key = jnp.array([0, 1, 1, 0]), jnp.array([2, 8, 20, 9]), jax.random.key(4)
-    samples = jax.jit(
-        lambda a: RT._samples_of(MODEL, 1e-3, trajs, ii, tt, key, a), static_argnums=0
-    )
-    plain, turned = samples(RT.Augmentation()), samples(aug)
+    samples = jax.jit(lambda a: RS.samples_of(MODEL, 1e-3, trajs, ii, tt, key, a), static_argnums=0)
+    plain, turned = samples(RS.Augmentation()), samples(aug)
     assert plain[3] is None
-    A = RT.symmetry_matrices(RT._augment_key(key), 4, aug, 3)
+    A = RS.symmetry_matrices(RS.augment_key(key), 4, aug, 3)
     np.testing.assert_array_equal(turned[3], A)
     assert len({tuple(np.round(np.asarray(a).ravel(), 6)) for a in A}) == 4  # one draw each
     for b in range(4):
@@ -163,10 +162,10 @@ def test_step_samples_are_the_plain_ones_turned_by_the_steps_draw(trajs):
 
 
 def test_same_key_same_draw_and_the_draw_is_what_it_says():
-    aug = RT.Augmentation(math.radians(30.0), True)
-    a = np.asarray(RT.symmetry_matrices(jax.random.key(3), 2000, aug, 3))
-    np.testing.assert_array_equal(a, RT.symmetry_matrices(jax.random.key(3), 2000, aug, 3))
-    assert not np.array_equal(a, RT.symmetry_matrices(jax.random.key(4), 2000, aug, 3))
+    aug = RS.Augmentation(math.radians(30.0), True)
+    a = np.asarray(RS.symmetry_matrices(jax.random.key(3), 2000, aug, 3))
+    np.testing.assert_array_equal(a, RS.symmetry_matrices(jax.random.key(3), 2000, aug, 3))
+    assert not np.array_equal(a, RS.symmetry_matrices(jax.random.key(4), 2000, aug, 3))
     # orthogonal, the vertical kept, the x-y plane turned by at most 30 degrees
     np.testing.assert_allclose(
         a @ np.swapaxes(a, 1, 2), np.broadcast_to(np.eye(3), a.shape), atol=1e-6
@@ -201,7 +200,7 @@ def test_augmented_normalisation_is_the_z_score_of_the_turned_samples(deg):
     lo = np.zeros(F, np.float32)
     hi = np.r_[np.tile(sd, 3), 1.0, 1.0].astype(np.float32)
     norm = G.Normalisation(lo, hi, np.zeros(3, np.float32), sd.astype(np.float32))
-    out = RT.augmented_normalisation(norm, layout, RT.Augmentation(math.radians(deg)))
+    out = RS.augmented_normalisation(norm, layout, RS.Augmentation(math.radians(deg)))
     # sampling error of a standard deviation from 2e5 draws: ~0.2 %, so 1 % is 5 of them
     for k in range(0, 9, 3):
         np.testing.assert_allclose(out.feature_max[k : k + 3], want, rtol=0.01)

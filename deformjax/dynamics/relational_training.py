@@ -22,21 +22,22 @@ PropNet's training, and why:
   :func:`contact_windows`, ``batches.drawn_windows``): the same number of steps, the contact
   windows drawn more often than once;
 * ``TrainConfig.multi_step`` k > 1 trains (the last ``multi_step_epochs`` epochs, or all) on
-  k-step unrolls of the model's own predictions (:func:`_unrolled_loss`), where the thesis'
-  path unrolls its Savitzky-Golay graphs (``objectives``): each step's velocities are finite
-  differences of the model's own positions, as in a rollout;
+  k-step unrolls of the model's own predictions (``relational_samples.unrolled_loss``), where
+  the thesis' path unrolls its Savitzky-Golay graphs (``objectives``): each step's velocities
+  are finite differences of the model's own positions, as in a rollout;
 * optionally more samples from a symmetry (``TrainConfig.rotation_augment_deg``,
   ``mirror_augment``): an isotropic material on a horizontal table under gravity moves the same
   when the whole scene is turned about the vertical, or mirrored through a vertical plane, and
   the overhead camera's z axis is the vertical (``deformjax.sim.camera``), so its tracking errors
   turn nearly with the scene (the turn is about its optical axis). The relational model's edges
   carry camera-frame displacements, translation- but not rotation-invariant, so each sample is
-  turned by its own draw (:func:`symmetry_matrices`, :func:`transformed_sample`: nodes and
+  turned by its own draw (:mod:`~deformjax.dynamics.relational_samples`: nodes and
   fingertips, velocity history and target alike) from a key folded from the step's, inside the
   jitted step: no extra steps per epoch, the same seed the same draws, and the noise the
   unaugmented run draws. The per-axis z-score's deviations in the x-y plane are those of the
-  augmented samples (:func:`augmented_normalisation`; ``TrainConfig.rotation_scale``). Departure:
-  the validation rollouts and every score stay on the unturned trajectories.
+  augmented samples (``relational_samples.augmented_normalisation``;
+  ``TrainConfig.rotation_scale``). Departure: the validation rollouts and every score stay on
+  the unturned trajectories.
 
 The rest is shared with ``training``: Adam with the plateau scale, a ``lax.scan`` over a chunk of
 steps per call, orbax checkpoints after every epoch in the layout ``training.load_model`` reads
@@ -58,7 +59,6 @@ import math
 import os
 import sys
 import time
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -67,6 +67,7 @@ import optax
 
 from deformjax.dynamics import graph as G
 from deformjax.dynamics import models, relational, rollouts, scoring
+from deformjax.dynamics import relational_samples as RS
 from deformjax.dynamics import training as TR
 from deformjax.dynamics.batches import drawn_windows
 from deformjax.dynamics.checkpoints import (
@@ -95,230 +96,6 @@ def _stack(dataset, split: str, model_cfg: models.ModelConfig) -> G.Trajectory:
     return relational.model_view(G.stack_trajectories(trajs), model_cfg)
 
 
-# ----------------------------------------------------------------------------------------------
-# Rotations and mirror images about the vertical
-
-
-class Augmentation(NamedTuple):
-    """The symmetry draw of a training step (static: a compiled step depends on it).
-
-    max_angle_rad: the largest rotation about the camera's z axis (0: none); mirror: whether
-    each sample is mirrored (x -> -x) with probability 1/2."""
-
-    max_angle_rad: float = 0.0
-    mirror: bool = False
-
-    @property
-    def active(self) -> bool:
-        return self.max_angle_rad > 0.0 or self.mirror
-
-
-def augmentation(train_cfg: TR.TrainConfig) -> Augmentation:
-    """``TrainConfig.rotation_augment_deg`` / ``mirror_augment`` as an :class:`Augmentation`."""
-    return Augmentation(math.radians(train_cfg.rotation_augment_deg), train_cfg.mirror_augment)
-
-
-def _augment_key(key):
-    """The key of a step's symmetry draw, apart from its noise key (which stays the one an
-    unaugmented step uses, so an augmented run draws the same noise)."""
-    return jax.random.fold_in(key, 0x5EED)
-
-
-def symmetry_matrices(key, n: int, aug: Augmentation, dim: int) -> jax.Array:
-    """[n, D, D] orthogonal matrices, one per sample: a mirror ``x -> -x`` with probability 1/2
-    (``aug.mirror``), then a rotation by a uniform angle in ``[-max, max]`` about the camera's
-    z axis (axes 0 and 1 turn, the rest stay). A row vector v maps to ``v @ A.T``."""
-    k_rot, k_mir = jax.random.split(key)
-    A = jnp.broadcast_to(jnp.eye(dim, dtype=jnp.float32), (n, dim, dim))
-    if aug.mirror:
-        flip = jax.random.bernoulli(k_mir, 0.5, (n,))
-        A = A.at[:, 0, 0].set(jnp.where(flip, -1.0, 1.0))
-    if aug.max_angle_rad > 0.0:
-        th = jax.random.uniform(k_rot, (n,), jnp.float32, -aug.max_angle_rad, aug.max_angle_rad)
-        c, s = jnp.cos(th), jnp.sin(th)
-        R = jnp.broadcast_to(jnp.eye(dim, dtype=jnp.float32), (n, dim, dim))
-        R = R.at[:, 0, 0].set(c).at[:, 0, 1].set(-s).at[:, 1, 0].set(s).at[:, 1, 1].set(c)
-        A = R @ A
-    return A
-
-
-def transformed_sample(graph: G.Graph, y: jax.Array, A: jax.Array, layout):
-    """A raw sample (graph, target [N, D]) of the scene mapped by the orthogonal ``A`` [D, D]
-    about the camera frame's origin: the positions, every velocity of the history, the
-    fingertips' pressing directions, the displacements from rest and the target, as row
-    vectors ``v @ A.T``. The edges stay: an object edge is the tracker's, and a contact edge
-    depends only on a distance, which ``A`` keeps (:func:`G.contact_edges`)."""
-    N, D = graph.nodes.shape[0], layout.dim
-    V = D * (layout.history + 2)  # the position and the H+1 velocities, D columns each
-    vectors = (graph.nodes[:, :V].reshape(N, -1, D) @ A.T).reshape(N, V)
-    turn = lambda a: None if a is None else a @ A.T  # noqa: E731
-    graph = graph._replace(
-        nodes=jnp.concatenate([vectors, graph.nodes[:, V:]], axis=-1),
-        orientations=turn(graph.orientations),
-        rest_offsets=turn(graph.rest_offsets),
-    )
-    return graph, y @ A.T
-
-
-def augmented_normalisation(norm: G.Normalisation, layout, aug: Augmentation):
-    """``norm`` (the z-score of the training trajectories) with the deviations of the vector
-    features and the target in the x-y plane replaced by those of the augmented samples.
-
-    A rotation by theta mixes the axes: ``x' = x cos - y sin`` has the variance
-    ``E[cos^2] var_x + E[sin^2] var_y`` (the cross term has the factor ``E[cos sin] = 0`` for an
-    angle symmetric about 0, with or without the mirror), where for theta uniform in [-a, a]
-    ``E[cos^2] = 1/2 + sin(2a) / (4a)`` (1/2 at a = 180 deg: both axes get the mean of the two
-    variances); the mirror changes no variance. The means stay: the positions' cancels in every
-    edge displacement, and the velocities' and the target's are a hundredth of their deviations
-    on the tracks measured. Applied to the positions, each velocity slot, the rest offsets'
-    own scale (``ModelConfig.rest_strain``) and the target; the one-hot kind is no vector."""
-    if aug.max_angle_rad == 0.0:  # no rotation (a mirror changes no variance)
-        return norm
-    a = aug.max_angle_rad
-    c2 = 0.5 + math.sin(2 * a) / (4 * a)
-    D = layout.dim
-    V = D * (layout.history + 2)
-    lo_f, hi_f, lo_y, hi_y = (np.asarray(x, np.float64) for x in norm)
-
-    def mixed(lo, hi, starts):
-        hi = hi.copy()
-        for k in starts:
-            var = (hi[k : k + 2] - lo[k : k + 2]) ** 2
-            sd = np.sqrt([c2 * var[0] + (1 - c2) * var[1], (1 - c2) * var[0] + c2 * var[1]])
-            hi[k : k + 2] = lo[k : k + 2] + sd
-        return hi
-
-    F = layout.num_features
-    starts = list(range(0, V, D)) + ([F] if len(lo_f) >= F + D else [])
-    return G.Normalisation(
-        lo_f.astype(np.float32),
-        mixed(lo_f, hi_f, starts).astype(np.float32),
-        lo_y.astype(np.float32),
-        mixed(lo_y, hi_y, [0]).astype(np.float32),
-    )
-
-
-def _samples_of(model_cfg, noise_mps, trajs, ii, tt, key, aug: Augmentation):
-    """Raw noisy samples (graphs, targets, label masks) [B, ...] of (ii, tt), each turned by
-    its own draw of ``aug`` (:func:`symmetry_matrices`; none where ``aug`` is inactive), and the
-    matrices [B, D, D] (``None`` where inactive)."""
-    keys = jax.random.split(key, ii.shape[0])
-
-    def sample(i, t, k):
-        return relational.noisy_sample(trajs, i, t, k, noise_mps, model_cfg.target)
-
-    graphs, y, m = jax.vmap(sample)(ii, tt, keys)
-    if not aug.active:
-        return graphs, y, m, None
-    layout = trajs.layout
-    A = symmetry_matrices(_augment_key(key), ii.shape[0], aug, layout.dim)
-    graphs, y = jax.vmap(lambda g, yy, a: transformed_sample(g, yy, a, layout))(graphs, y, A)
-    return graphs, y, m, A
-
-
-# ----------------------------------------------------------------------------------------------
-# Losses
-
-
-def _batch_loss(model_cfg, noise_mps, params, norm, trajs, ii, tt, key, aug=Augmentation()):
-    """(normalised MSE, MSE in target units^2, label count) of samples (ii, tt) [B], each
-    turned by its own draw of ``aug`` (:func:`_samples_of`)."""
-    graphs, y, m, _ = _samples_of(model_cfg, noise_mps, trajs, ii, tt, key, aug)
-    pred = models.apply(model_cfg, params, G.normalise_graph(norm, G.concatenate_graphs(graphs)))
-    D = y.shape[-1]
-    w = m.reshape(-1, 1).astype(jnp.float32)
-    err = (pred - G.normalise_targets(norm, y.reshape(-1, D))) * w
-    phys = err * G.target_scale(norm)
-    n = jnp.maximum(jnp.sum(w) * D, 1.0)
-    return jnp.sum(err * err) / n, jnp.sum(phys * phys) / n, jnp.sum(w) * D
-
-
-def _unrolled_sample(trajs: G.Trajectory, target: str, i, t0, tj, pos, hist):
-    """Raw graph, target [N, D] and label mask [N] of frame ``tj`` of a window of stacked
-    trajectory ``i`` observed at ``t0``, the object rows from the model's own state (positions
-    ``pos`` [N, D], finite-difference velocity history ``hist`` [N, H+1, D]) as a rollout builds
-    them (``rollouts._observe``): object presence and edges of frame t0, fingertips observed at
-    tj, contact edges from these positions. The target is the velocity that lands on the true
-    position at tj+1, ``(x(tj+1) - pos) / dt`` (its error: the position error at tj+1 over dt);
-    for a velocity-change target less the model's own newest velocity."""
-    layout = trajs.layout
-    is_obj = jnp.arange(pos.shape[0]) < layout.num_object
-    x = jnp.where(is_obj[:, None], pos, trajs.positions[i, tj])
-    observed = G.history_at(trajs.velocities[i], tj, layout.history)
-    h = jnp.where(is_obj[:, None, None], hist, observed)
-    mask = jnp.where(is_obj, trajs.node_mask[i, t0], trajs.node_mask[i, tj])
-    graph = G.assemble_graph(
-        x,
-        h,
-        mask,
-        trajs.object_senders[i, t0],
-        trajs.object_receivers[i, t0],
-        trajs.object_edge_mask[i, t0],
-        layout,
-        None if trajs.contact_normals is None else trajs.contact_normals[i, tj],
-        None  # the rest shape of the observation, as the rollout holds it
-        if trajs.rest_frames is None
-        else trajs.positions[i, trajs.rest_frames[i, t0], jnp.arange(pos.shape[0])],
-    )
-    y = (trajs.positions[i, tj + 1] - x) / trajs.dt_s[i]
-    if target == "acceleration":
-        y = y - h[:, 0]
-    return graph, y, mask & trajs.node_mask[i, tj + 1] & is_obj
-
-
-def _unrolled_loss(model_cfg, noise_mps, k, params, norm, trajs, ii, tt, key, aug=Augmentation()):
-    """:func:`_batch_loss` over k-step unrolls from samples (ii, tt) [B]: step 0 is the noisy
-    sample of :func:`_batch_loss`; at step j >= 1 the model sees its own positions and
-    velocities (Eq. 4.2 on its prediction of step j - 1, the prediction written into the
-    velocity history as a rollout writes it) and is scored against the velocity that lands on
-    the true position (:func:`_unrolled_sample`). The gradient runs through the whole unroll
-    (DPI-Net's multi-step training, Li et al. 2019). Steps past a trajectory's last label are
-    masked, so every window of the single-step epochs is a window here too. The MSE averages
-    over the labels of all k steps. With ``aug`` the whole window is turned by its sample's
-    draw: the model's own state is turned back to build step j's sample from the trajectory,
-    and the sample turned again."""
-    layout = trajs.layout
-    D, H1 = layout.dim, layout.history + 1
-    T = trajs.positions.shape[1]
-    graphs, y, m, A = _samples_of(model_cfg, noise_mps, trajs, ii, tt, key, aug)
-    B, N = graphs.nodes.shape[:2]
-    pos = graphs.nodes[..., layout.position]
-    hist = graphs.nodes[..., layout.velocities].reshape(B, N, H1, D)
-    is_obj = (jnp.arange(N) < layout.num_object)[None, :, None]
-    dt = trajs.dt_s[ii][:, None, None]
-    sse = sse_p = cnt = 0.0
-    for j in range(k):
-        if j > 0:
-            tj = jnp.minimum(tt + j, T - 2)
-            if A is None:
-                graphs, y, m = jax.vmap(
-                    lambda i, t0, t, x, h: _unrolled_sample(trajs, model_cfg.target, i, t0, t, x, h)
-                )(ii, tt, tj, pos, hist)
-            else:  # v' = v A^T, so v = v' A
-
-                def turned(i, t0, t, x, h, a):
-                    g, yy, mm = _unrolled_sample(trajs, model_cfg.target, i, t0, t, x @ a, h @ a)
-                    return (*transformed_sample(g, yy, a, layout), mm)
-
-                graphs, y, m = jax.vmap(turned)(ii, tt, tj, pos, hist, A)
-            m = m & (tt + j <= T - 2)[:, None]
-        pred = models.apply(
-            model_cfg, params, G.normalise_graph(norm, G.concatenate_graphs(graphs))
-        )
-        w = m.reshape(-1, 1).astype(jnp.float32)
-        err = (pred - G.normalise_targets(norm, y.reshape(-1, D))) * w
-        phys = err * G.target_scale(norm)
-        sse, sse_p, cnt = sse + jnp.sum(err * err), sse_p + jnp.sum(phys * phys), cnt + jnp.sum(w)
-        if j + 1 < k:
-            v = G.denormalise_targets(norm, pred).reshape(B, N, D)
-            if model_cfg.target == "acceleration":
-                v = v + hist[:, :, 0]
-            pos = jnp.where(is_obj, pos + dt * v, pos)
-            hist = jnp.concatenate([v[:, :, None], hist[:, :, :-1]], axis=2)
-    n = jnp.maximum(cnt * D, 1.0)
-    return sse / n, sse_p / n, cnt * D
-
-
 def _step_key(train_cfg: TR.TrainConfig) -> TR.TrainConfig:
     """The training fields the compiled step depends on: :func:`step_settings` without the seed
     and the learning-rate schedule (arguments of the step), so every seed, schedule and length
@@ -341,11 +118,11 @@ def _make_chunk(model_cfg, train_cfg):
     nothing), step k's Adam update multiplied by ``scale[k]`` (the plateau's scale times the
     learning-rate schedule); noise keys from (seed, epoch, step), so a resumed run draws the
     same noise. ``train_cfg``: :func:`_step_key`'s fields (cached on them); its ``multi_step``
-    k > 1 trains on k-step unrolls (:func:`_unrolled_loss`)."""
+    k > 1 trains on k-step unrolls (``relational_samples.unrolled_loss``)."""
     opt = adam(train_cfg)
     noise = float(train_cfg.velocity_noise_mps)
     k = train_cfg.multi_step
-    aug = augmentation(train_cfg)
+    aug = RS.augmentation(train_cfg)
 
     def step(carry, xs):
         state, norm, trajs = carry
@@ -353,11 +130,11 @@ def _make_chunk(model_cfg, train_cfg):
 
         def loss(p):
             if k > 1:
-                mse, mse_p, _ = _unrolled_loss(
+                mse, mse_p, _ = RS.unrolled_loss(
                     model_cfg, noise, k, p, norm, trajs, ii, tt, key, aug
                 )
             else:
-                mse, mse_p, _ = _batch_loss(model_cfg, noise, p, norm, trajs, ii, tt, key, aug)
+                mse, mse_p, _ = RS.batch_loss(model_cfg, noise, p, norm, trajs, ii, tt, key, aug)
             return mse, mse_p
 
         (mse, mse_p), grads = jax.value_and_grad(loss, has_aux=True)(state.params)
@@ -386,9 +163,10 @@ def _make_chunk(model_cfg, train_cfg):
 
 @functools.lru_cache(maxsize=8)
 def _make_evaluate(model_cfg):
-    """Jitted ``evaluate(params, norm, trajs, ii, tt)``: :func:`_batch_loss` without noise."""
+    """Jitted ``evaluate(params, norm, trajs, ii, tt)``: ``relational_samples.batch_loss`` without
+    noise."""
     return jax.jit(
-        lambda p, n, tr, ii, tt: _batch_loss(model_cfg, 0.0, p, n, tr, ii, tt, jax.random.key(0))
+        lambda p, n, tr, ii, tt: RS.batch_loss(model_cfg, 0.0, p, n, tr, ii, tt, jax.random.key(0))
     )
 
 
@@ -493,7 +271,7 @@ def train(
     train_trajs, val_trajs = (_stack(dataset, split, model_cfg) for split in ("train", "val"))
     norm = relational.fit_normalisation(train_trajs, model_cfg.target, model_cfg.rest_strain)
     if train_cfg.rotation_scale == "augmented":
-        norm = augmented_normalisation(norm, train_trajs.layout, augmentation(train_cfg))
+        norm = RS.augmented_normalisation(norm, train_trajs.layout, RS.augmentation(train_cfg))
     state = init_state(model_cfg, train_cfg)
     history, start, best_epoch, best_score = [], 0, 0, (math.inf, math.inf)
 

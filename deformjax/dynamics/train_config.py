@@ -76,14 +76,14 @@ class TrainConfig:
       training sample is turned about the camera's z axis (the overhead camera's optical axis,
       the world's vertical) by an angle drawn uniformly in ``[-rotation_augment_deg,
       rotation_augment_deg]`` (at most 180), object nodes, fingertips, velocity history and
-      target alike (:func:`deformjax.dynamics.relational_training.augmentation`); 0 (default):
+      target alike (:func:`deformjax.dynamics.relational_samples.augmentation`); 0 (default):
       no rotation.
     mirror_augment: beyond the thesis, for the relational model only: each training sample is
       also mirrored (x -> -x, before the rotation) with probability 1/2.
     rotation_scale: with either augmentation, the per-axis z-score's deviations of the vector
       features and the target: ``"augmented"`` (default), those of the augmented samples (the
       x and y deviations mixed as the rotation mixes the axes,
-      :func:`deformjax.dynamics.relational_training.augmented_normalisation`); ``"data"``,
+      :func:`deformjax.dynamics.relational_samples.augmented_normalisation`); ``"data"``,
       those of the training trajectories as they are.
     """
 
