@@ -204,14 +204,16 @@ def observed_graph(traj: Trajectory, t, cfg: GraphConfig | None = None) -> Graph
     )
 
 
-def rest_positions_at(traj: Trajectory, t):
+def rest_positions_at(traj: Trajectory, t, i=None):
     """Each node's rest shape x^0 [N, D] at frame t of a trajectory with
     :attr:`Trajectory.rest_frames` (its position at the first frame of its presence), or
-    ``None`` where the trajectory has none."""
+    ``None`` where the trajectory has none. ``i``: the trajectory's index in a stack
+    [B, T, ...] of trajectories (``None``: ``traj`` is one trajectory)."""
     if traj.rest_frames is None:
         return None
-    N = traj.positions.shape[1]
-    return traj.positions[traj.rest_frames[t], jnp.arange(N)]
+    if i is None:
+        return traj.positions[traj.rest_frames[t], jnp.arange(traj.positions.shape[1])]
+    return traj.positions[i, traj.rest_frames[i, t], jnp.arange(traj.positions.shape[2])]
 
 
 def labels_at(traj: Trajectory, t):

@@ -288,9 +288,7 @@ def noisy_sample(trajs: G.Trajectory, i, t, key, noise_mps: float, target: str):
         trajs.object_edge_mask[i, t],
         layout,
         None if trajs.contact_normals is None else trajs.contact_normals[i, t],
-        None  # the rest shape is observed, never noised
-        if trajs.rest_frames is None
-        else trajs.positions[i, trajs.rest_frames[i, t], jnp.arange(N)],
+        G.rest_positions_at(trajs, t, i),  # the rest shape is observed, never noised
     )
     y = trajs.velocities[i, t + 1]
     if target == "acceleration":

@@ -189,9 +189,7 @@ def unrolled_sample(trajs: G.Trajectory, target: str, i, t0, tj, pos, hist):
         trajs.object_edge_mask[i, t0],
         layout,
         None if trajs.contact_normals is None else trajs.contact_normals[i, tj],
-        None  # the rest shape of the observation, as the rollout holds it
-        if trajs.rest_frames is None
-        else trajs.positions[i, trajs.rest_frames[i, t0], jnp.arange(pos.shape[0])],
+        G.rest_positions_at(trajs, t0, i),  # the observation's rest shape, as a rollout holds it
     )
     y = (trajs.positions[i, tj + 1] - x) / trajs.dt_s[i]
     if target == "acceleration":
