@@ -2,11 +2,13 @@
 deepest press and the last frame, the thesis' BC-GNG (top row) beside the flow-guided BC-GNG
 (bottom row), on every real recording and one synthetic object.
 
-A node's colour is fixed by where it sat on frame 0 (hue: angle around the frame-0 centroid,
-brightness: distance from it), so a graph that follows the material keeps its rainbow in place on
-the object, and a node that slid shows up as a colour among the wrong neighbours. Nodes that did
-not exist on frame 0 are grey. Synthetic graphs (camera-frame metres) are projected with the
-camera's intrinsics.
+A node's colour is fixed by where it sat on frame 0 (:func:`deformjax.gng.plot.start_colours`:
+hue the angle around the frame-0 centroid, brightness the distance from it), so a graph that
+follows the material keeps its rainbow in place on the object, and a node that slid shows up as
+a colour among the wrong neighbours. Nodes that did not exist on frame 0 are grey.
+``deformjax reproduce --preset real`` draws the same colouring for the flow-guided tracks of
+every recording (``real_nodes.png``, :mod:`deformjax.pipeline.real_figures`). Synthetic graphs
+(camera-frame metres) are projected with the camera's intrinsics.
 
 Reads the tracks and frames that ``experiments/bench_correspondence.py --save DIR`` writes:
 
@@ -19,7 +21,6 @@ and writes ``OUT/real_nodes_<recording>.png`` and ``OUT/synthetic_nodes_<object>
 from __future__ import annotations
 
 import argparse
-import colorsys
 import json
 import sys
 from pathlib import Path
@@ -27,24 +28,9 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from deformjax.gng.plot import plot_graph_frame
+from deformjax.gng.plot import plot_graph_frame, start_colours
 
 ROWS = (("bcgng", "BC-GNG (thesis)"), ("bcgng_flow", "flow-guided BC-GNG"))
-
-
-def node_colours(positions0: np.ndarray, mask0: np.ndarray) -> np.ndarray:
-    """``[M,3]`` RGB per node id from its frame-0 position (grey for nodes absent on frame 0)."""
-    out = np.full((positions0.shape[0], 3), 0.6)
-    if not mask0.any():
-        return out
-    p = positions0[mask0] - positions0[mask0].mean(0)
-    angle = (np.arctan2(p[:, 1], p[:, 0]) / (2 * np.pi)) % 1.0
-    radius = np.linalg.norm(p, axis=1)
-    radius = radius / max(radius.max(), 1e-12)
-    out[mask0] = [
-        colorsys.hsv_to_rgb(a, 0.9, 0.45 + 0.55 * r) for a, r in zip(angle, radius, strict=True)
-    ]
-    return out
 
 
 def _project(positions: np.ndarray, K: np.ndarray | None) -> np.ndarray:
@@ -61,7 +47,7 @@ def draw(path: Path, title: str, frames: dict, tracks: dict, K=None, labels=None
     rows = [(m, name) for m, name in ROWS if m in tracks]
     uv = {m: _project(tracks[m]["positions"], K) for m, _ in rows}
     first = rows[0][0]
-    colours = node_colours(uv[first][0], tracks[first]["node_mask"][0])
+    colours = start_colours(uv[first][0], tracks[first]["node_mask"][0])
     # crop: every shown node of every method, plus a margin
     shown = np.concatenate([uv[m][t][tracks[m]["node_mask"][t]] for m, _ in rows for t in ids])
     H, W = frames["rgb"].shape[1:3]

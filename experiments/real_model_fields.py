@@ -1,40 +1,40 @@
 """The real preset's prediction study (``experiments/real_prediction_study.py``) with
-:class:`~deformjax.dynamics.ModelConfig` fields that the preset (``RealPreset``) does not set,
-e.g. the relational model's rest geometry (JSON on stdout, as the study prints it).
+:class:`~deformjax.dynamics.ModelConfig` fields added to every variant (JSON on stdout, as the
+study prints it).
 
-Every model the study trains is the preset's (``pipeline.real.model_config``) with these fields
-replaced; everything else (folds, seeds, variants of ``RealPreset`` fields, scores) is the
-study's. Fields before ``--``, the study's arguments after it:
+The study's ``--variant`` takes these fields itself now (``RealPreset.model_options``:
+``--variant strain:rest_strain=true``); this script only appends the fields given before ``--``
+to every variant after it (a run without ``--variant`` gets ``preset:`` with the fields), so the
+commands written with it keep working:
 
     nice -n 10 python experiments/real_model_fields.py rest_geometry=True -- \\
         --tracks runs/rest_real_tracks --seeds 0 1 --folds lopo --variant preset:
+    # the same as
+    nice -n 10 python experiments/real_prediction_study.py --tracks runs/rest_real_tracks \\
+        --seeds 0 1 --folds lopo --variant preset:rest_geometry=True
 """
 
 from __future__ import annotations
 
-import dataclasses
 import sys
 from pathlib import Path
 
 
-def parse_fields(items: list[str]) -> dict:
-    """``["rest_geometry=True", "propagation_steps=4"]`` -> ``{"rest_geometry": True, ...}``;
-    unknown ``ModelConfig`` fields are refused by name."""
-    from deformjax.dynamics import ModelConfig
-
-    known = {f.name for f in dataclasses.fields(ModelConfig)}
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or key not in known:
-            raise SystemExit(f"{item!r}: give FIELD=VALUE with a ModelConfig field {sorted(known)}")
-        if value in ("True", "False"):
-            out[key] = value == "True"
+def with_fields(study_argv: list[str], fields: list[str]) -> list[str]:
+    """``study_argv`` with ``fields`` (``FIELD=VALUE``) appended to the body of every
+    ``--variant NAME:BODY`` (one ``--variant preset:FIELDS`` where there is none)."""
+    out, found = [], False
+    args = iter(study_argv)
+    for arg in args:
+        if arg == "--variant" or arg.startswith("--variant="):
+            value = arg.partition("=")[2] if "=" in arg else next(args, "")
+            name, _, body = value.partition(":")
+            out += ["--variant", f"{name}:{','.join(filter(None, [body, *fields]))}"]
+            found = True
         else:
-            try:
-                out[key] = int(value) if value.isdigit() else float(value)
-            except ValueError:
-                out[key] = value
+            out.append(arg)
+    if not found:
+        out += ["--variant", f"preset:{','.join(fields)}"]
     return out
 
 
@@ -43,17 +43,14 @@ def main(argv=None) -> int:
     if "--" not in argv:
         raise SystemExit("usage: real_model_fields.py FIELD=VALUE ... -- STUDY_ARGUMENTS")
     cut = argv.index("--")
-    fields = parse_fields(argv[:cut])
+    fields = argv[:cut]
+    for item in fields:
+        if "=" not in item:
+            raise SystemExit(f"{item!r}: give FIELD=VALUE with a ModelConfig field")
     sys.path.insert(0, str(Path(__file__).parent))
     import real_prediction_study as study
 
-    from deformjax.pipeline import real as P
-
-    preset_config = P.model_config
-    P.model_config = lambda preset, layout: dataclasses.replace(
-        preset_config(preset, layout), **fields
-    )
-    return study.main(argv[cut + 1 :])
+    return study.main(with_fields(argv[cut + 1 :], fields))
 
 
 if __name__ == "__main__":

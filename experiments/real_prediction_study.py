@@ -25,8 +25,9 @@ silhouette's IoU at the deepest press and, where frame 0's mask is known, the ca
 IoU and outline distance (:func:`deformjax.pipeline.real_scores.graph_series`), per seed and as
 mean / standard deviation over the seeds, and for the mean of the seeds' rollouts (what the preset
 predicts), with "nothing moves" (frame 0's graph held still) beside them and the ratios.
-Variants that differ only in the constraints applied to a rollout's output (``CONSTRAINTS``:
-table, rest without contact) share their trained models within one run.
+Variants that differ only in the constraints (``CONSTRAINTS``: the table and the pusher's ball,
+on the rollout's output or inside its step, and rest without contact) share their trained models
+within one run; a constraint inside the step rolls the shared model out again.
 ``--contact-check`` prints instead, per recording, whether the contact radius reaches the nodes
 the finger pushes (:func:`contact_check`).
 
@@ -56,26 +57,40 @@ from deformjax.pipeline import real_scores as S
 
 
 def parse_variant(text: str) -> tuple[str, dict]:
-    """``name:field=value,field=value`` -> ``(name, {field: value})`` for RealPreset fields."""
+    """``name:field=value,field=value`` -> ``(name, {field: value})`` for RealPreset fields; a
+    :class:`~deformjax.dynamics.ModelConfig` field that the preset does not set itself
+    (``rest_strain=true``) goes into ``RealPreset.model_options``."""
+    from deformjax.dynamics import ModelConfig
+
     name, _, body = text.partition(":")
-    fields = {f.name: f.type for f in dataclasses.fields(P.RealPreset)}
-    out = {}
+    fields = {f.name for f in dataclasses.fields(P.RealPreset)} - {"model_options"}
+    model_fields = {f.name for f in dataclasses.fields(ModelConfig)} - set(P.PRESET_MODEL_FIELDS)
+    out, options = {}, []
     for item in filter(None, body.split(",")):
         key, _, value = item.partition("=")
+        if key in model_fields:
+            options.append((key, _typed(getattr(ModelConfig.relational(), key), value)))
+            continue
         if key not in fields:
             raise SystemExit(
-                f"--variant {text!r}: {key!r} is not a RealPreset field {sorted(fields)}"
+                f"--variant {text!r}: {key!r} is neither a RealPreset field {sorted(fields)} "
+                f"nor a ModelConfig field the preset leaves open {sorted(model_fields)}"
             )
-        default = getattr(P.RealPreset(), key)
-        if isinstance(default, bool):
-            out[key] = value.lower() in ("1", "true", "yes")
-        elif isinstance(default, int):
-            out[key] = int(value)
-        elif isinstance(default, float):
-            out[key] = float(value)
-        else:
-            out[key] = value
+        out[key] = _typed(getattr(P.RealPreset(), key), value)
+    if options:
+        out["model_options"] = tuple(options)
     return name, out
+
+
+def _typed(default, value: str):
+    """``value`` in the type of ``default`` (bool: 1 / true / yes)."""
+    if isinstance(default, bool):
+        return value.lower() in ("1", "true", "yes")
+    if isinstance(default, int):
+        return int(value)
+    if isinstance(default, float):
+        return float(value)
+    return value
 
 
 def load_all_tracks(folder, run: str, tracks_dir: str | None) -> tuple[dict, dict, dict]:
@@ -108,19 +123,22 @@ def load_all_tracks(folder, run: str, tracks_dir: str | None) -> tuple[dict, dic
     return recs, tracks, masks
 
 
-CONSTRAINTS = ("rest_without_contact", "table")
-"""RealPreset fields applied to a rollout's output (:func:`deformjax.pipeline.real.constrained`):
-variants that differ only in these share their trained models."""
-_ROLLOUTS: dict = {}
+CONSTRAINTS = ("rest_without_contact", "table", "pusher_ball")
+"""RealPreset fields that do not change training (:func:`deformjax.pipeline.real.constrained`,
+:func:`deformjax.pipeline.real.rollout_constraints`): variants that differ only in these share
+their trained models."""
+_MODELS: dict = {}  # training key -> the temporary folder holding the trained model
+_ROLLOUTS: dict = {}  # (training key, constraints inside the step) -> positions [T, M, 2]
 
 
 def predict_once(
     preset: P.RealPreset, tracks: dict, train: list[str], test: str
 ) -> tuple[np.ndarray, float]:
-    """One model trained as the preset trains it and rolled out on ``test``: its positions
-    ``[T, M, 2]`` and the model's contact radius (the preset's constraints not yet applied:
-    :func:`deformjax.pipeline.real.constrained`). A model is trained once per process for the
-    fields that change training (``CONSTRAINTS`` do not)."""
+    """One model trained as the preset trains it and rolled out on ``test`` with the preset's
+    constraints inside the rollout's step (those on the output not yet applied:
+    :func:`deformjax.pipeline.real.constrained`): its positions ``[T, M, 2]`` and the model's
+    contact radius. A model is trained once per process for the fields that change training
+    (``CONSTRAINTS`` do not) and kept in a temporary folder until the process ends."""
     from deformjax import dynamics
 
     ds = P.prediction_dataset(preset, [(n, tracks[n]) for n in train], (test, tracks[test]))
@@ -129,13 +147,20 @@ def predict_once(
         [{k: v for k, v in preset.to_dict().items() if k not in CONSTRAINTS}, train, test],
         sort_keys=True,
     )
-    if key not in _ROLLOUTS:
+    in_step = P.rollout_constraints(preset, tracks[test], "step")
+    if key not in _MODELS:
         train_cfg = dynamics.TrainConfig(
             epochs=preset.epochs, seed=preset.seed, velocity_noise_mps=preset.velocity_noise
         )
-        with tempfile.TemporaryDirectory() as out:
-            _ROLLOUTS[key] = P.train_and_roll_out(ds, model_cfg, train_cfg, out)
-    return _ROLLOUTS[key], ds.graph_cfg.contact_radius * model_cfg.contact_radius_factor
+        _MODELS[key] = tempfile.TemporaryDirectory()
+        _ROLLOUTS[key, repr(in_step)] = P.train_and_roll_out(
+            ds, model_cfg, train_cfg, _MODELS[key].name, in_step
+        )
+    if (key, repr(in_step)) not in _ROLLOUTS:
+        _ROLLOUTS[key, repr(in_step)] = P.roll_out(ds, _MODELS[key].name, in_step)
+    return _ROLLOUTS[
+        key, repr(in_step)
+    ], ds.graph_cfg.contact_radius * model_cfg.contact_radius_factor
 
 
 def nothing_moves(lf: S.LabelFrames) -> dict:
@@ -156,6 +181,23 @@ KEYS = (
     "shape_iou_mean",
     "shape_iou_deepest",
 )
+
+
+def inside_ball(positions, tracks) -> dict | None:
+    """How far a rollout ``positions [T, M, 2]`` of ``tracks``' press goes into the pusher's
+    ball (tracks' px, frames 1..T-1, the nodes present at frame 0): the fraction of node-frames
+    inside it and the deepest a node gets below its surface. ``None`` without a ball radius."""
+    try:
+        radius = P.pusher_ball_radius(tracks)
+    except ValueError:
+        return None
+    xy = np.asarray(tracks.fingertips)[1 : len(positions), 0, :2]
+    d = np.linalg.norm(np.asarray(positions)[1:] - xy[:, None], axis=-1)
+    d = d[:, np.asarray(tracks.node_mask[0])[: d.shape[1]]]  # the rollout's first M' slots
+    return {
+        "fraction": float(np.mean(d < radius - 1e-3)),
+        "deepest_px": float(max(0.0, radius - d.min())),
+    }
 
 
 def contact_check(recs: dict, tracks: dict) -> dict:
@@ -260,6 +302,10 @@ def main(argv=None) -> int:
                 row["contour_px_mean_mean"] / nm["contour_px_mean"]
             )
             row["mean_of_rollouts_x_nothing_moves"] = s["contour_px_mean"] / nm["contour_px_mean"]
+            row["inside_ball"] = inside_ball(mean, tracks[test])
+            row["inside_ball_before_output_constraints"] = inside_ball(
+                np.mean(raw, 0), tracks[test]
+            )
             results.append(row)
             print(json.dumps(row), flush=True)
     print(json.dumps({"experiment": "real_prediction_study", "results": results}, indent=1))

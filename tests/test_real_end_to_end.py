@@ -485,10 +485,15 @@ def test_above_table_and_the_presets_constraints(tmp_path):
     np.testing.assert_array_equal(out[..., 0], tracks.positions[..., 0])
     moved = tracks.positions[..., 1] <= table
     np.testing.assert_array_equal(out[..., 1][moved], tracks.positions[..., 1][moved])
-    same = P.constrained(P.RealPreset(table=False), tracks.positions, tracks, 20.0)
+    same = P.constrained(
+        P.RealPreset(table=False, pusher_ball=False), tracks.positions, tracks, 20.0
+    )
     np.testing.assert_array_equal(same, tracks.positions)
     both = P.constrained(
-        P.RealPreset(table=True, rest_without_contact=True), tracks.positions, tracks, 20.0
+        P.RealPreset(table=True, pusher_ball=False, rest_without_contact=True),
+        tracks.positions,
+        tracks,
+        20.0,
     )
     # the pusher (y 10 + 2 t at half resolution) never comes within 20 px of the block (y 34+)
     np.testing.assert_array_equal(both, np.repeat(tracks.positions[:1], len(both), axis=0))
@@ -544,7 +549,7 @@ def test_the_prediction_is_the_mean_of_the_ensembles_rollouts(tmp_path, monkeypa
     _, tracks, _ = _translated_press(tmp_path, T=24)
     M = tracks.positions.shape[1]
 
-    def fake(ds, model_cfg, train_cfg, out):
+    def fake(ds, model_cfg, train_cfg, out, constrain=None):
         assert model_cfg.contact_motion == "next" and ds.split["test"] == [len(ds.sources) - 1]
         assert model_cfg.contact_radius_factor == 1.5  # the preset's reach reaches the model
         return np.full((tracks.num_frames, M, 2), float(train_cfg.seed))

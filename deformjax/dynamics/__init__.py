@@ -13,8 +13,9 @@ from track files, split 16/2/2), training (Section 4.4) in ``train_config.py`` (
 ``objectives.py`` (Eq. 4.1), ``batches.py``, ``train_step.py`` (:class:`TrainState`, the jitted
 step), ``checkpoints.py`` (orbax, resume) and ``training.py`` (the loop, :func:`load_model`),
 ``rollouts.py`` (Section 4.4.1: Eq. 4.2 rollouts as one ``lax.scan``, RMSE per frame and the
-1 mm horizon). Beyond the thesis: ``scoring.py`` (rollouts scored by contact / rest phase beside
-v = 0, against the tracked nodes and the material), ``relational.py`` and
+1 mm horizon; an optional per-step constraint hook, with the table and the pusher's ball in
+``constraints.py``). Beyond the thesis: ``scoring.py`` (rollouts scored by contact / rest
+phase beside v = 0, against the tracked nodes and the material), ``relational.py`` and
 ``relational_training.py`` (the relative-geometry learned simulator,
 ``ModelConfig.relational()``, trained by the same :func:`train`). Any D (3 for RGB-D clouds, 2
 for image contours) and any number of contact nodes (3 fingertips, 1 pusher); lengths are in

@@ -11,7 +11,13 @@ How the file is organised:
   follow their observed poses and velocities; object edges are held from the last observation;
   contact edges are recomputed from the predicted positions; x(t+1) = x(t) + dt v(t+1) (Eq. 4.2);
   the predicted velocity enters the velocity history; a model that reads the rest shape gets it
-  from the observations only (:func:`_observed_rest`).
+  from the observations only (:func:`_observed_rest`). An optional constraint
+  (:data:`ConstrainFn`, e.g. :mod:`deformjax.dynamics.constraints`) moves each predicted frame's
+  object nodes before the next step reads them (a departure from the thesis, which integrates
+  Eq. 4.2 and nothing else): the velocity that enters the history of a node it moved is the
+  constrained step's, (x_c(t+1) - x(t)) / dt, so the next graph's velocities and contact edges
+  see the constrained state. Without one the rollout is the thesis' (bit for bit the same code
+  path).
 
 Two speed-only departures from running the model literally on every step's graph, neither of which
 changes the velocities (beyond float32 summation order; tests compare both against the literal
@@ -52,6 +58,10 @@ THRESHOLD_M = 1e-3
 # dropped, see make_step) and may have a ``prepare(args) -> args`` method for work that does not
 # change over the steps (run once, before the scan).
 VelocityFn = Callable[[Any, G.Graph, jax.Array], jax.Array]
+
+# (object positions [M, D] predicted for frame t, t, trajectory) -> constrained positions [M, D].
+# Pure and jittable; hashable (a static jit argument); t is the index of the predicted frame.
+ConstrainFn = Callable[[jax.Array, jax.Array, G.Trajectory], jax.Array]
 
 
 def default_contact_capacity(num_object: int, num_contact: int = G.NUM_FINGERTIPS) -> int:
@@ -199,13 +209,21 @@ def _observed_rest(traj: G.Trajectory, t, period):
     return traj.positions[first, jnp.arange(traj.positions.shape[1])]
 
 
-def _advance(state: RolloutState, v, t, traj: G.Trajectory):
-    """Eq. 4.2 for the object nodes, v(t+1) into their velocity history, and the RMSE of frame
-    t+1."""
+def _advance(state: RolloutState, v, t, traj: G.Trajectory, constrain: ConstrainFn | None = None):
+    """Eq. 4.2 for the object nodes, ``constrain`` (if any) on the predicted frame t+1, v(t+1) into
+    their velocity history (the constrained step's velocity where the constraint moved a
+    coordinate, the model's elsewhere), and the RMSE of frame t+1."""
     num_object = traj.layout.num_object
     is_obj = jnp.arange(state.positions.shape[0]) < num_object
     pos, hist = state.positions, state.history
     new_pos = jnp.where(is_obj[:, None], pos + traj.dt_s * v, pos)  # Eq. 4.2
+    if constrain is not None:
+        free = new_pos[:num_object]
+        held = constrain(free, t + 1, traj)
+        moved = held != free
+        v_held = jnp.where(moved, (held - pos[:num_object]) / traj.dt_s, v[:num_object])
+        new_pos = new_pos.at[:num_object].set(held)
+        v = v.at[:num_object].set(v_held)
     new_hist = jnp.where(
         is_obj[:, None, None], jnp.concatenate([v[:, None], hist[:, :-1]], axis=1), hist
     )
@@ -216,10 +234,15 @@ def _advance(state: RolloutState, v, t, traj: G.Trajectory):
 
 
 def make_step(
-    velocity_fn: VelocityFn, layout: G.GraphLayout, period, contact_capacity: int | None = None
+    velocity_fn: VelocityFn,
+    layout: G.GraphLayout,
+    period,
+    contact_capacity: int | None = None,
+    constrain: ConstrainFn | None = None,
 ):
     """``step(state, t, args, traj) -> (state, (positions_t+1 [M,D], rmse_t+1))`` (module doc);
-    ``traj`` of the static ``layout``.
+    ``traj`` of the static ``layout``; ``constrain`` (default none) is applied to the predicted
+    frame t+1 before it is returned and becomes the next step's state.
 
     ``args`` as returned by ``velocity_fn.prepare`` where it has one. The velocity function sees the
     graph with its masked contact candidates dropped (the first ``contact_capacity`` active ones
@@ -234,22 +257,28 @@ def make_step(
             _compact_contacts(g, state.senders.shape[0], K) if compact else (None, False)
         )
         v = _velocity(velocity_fn, args, g, small, overflow, t)
-        return _advance(state, v, t, traj)
+        return _advance(state, v, t, traj, constrain)
 
     return step
 
 
-@functools.partial(jax.jit, static_argnames=("velocity_fn", "contact_capacity"))
+@functools.partial(jax.jit, static_argnames=("velocity_fn", "contact_capacity", "constrain"))
 def rollout_trajectory(
-    velocity_fn, args, traj: G.Trajectory, period, contact_capacity: int | None = None
+    velocity_fn,
+    args,
+    traj: G.Trajectory,
+    period,
+    contact_capacity: int | None = None,
+    constrain: ConstrainFn | None = None,
 ):
     """One jitted ``lax.scan`` over frames 0..T-2 of ``traj``; returns predicted object positions
     [T, M, D] (frame 0 observed) and RMSE [T] (frame 0: 0). ``period`` is traced: every T of an
     experiment shares one compiled function (the trajectory's layout is static). Step-invariant
-    work (``velocity_fn.prepare``) runs once, before the scan; ``contact_capacity``: see
-    :func:`make_step`."""
+    work (``velocity_fn.prepare``) runs once, before the scan; ``contact_capacity`` and
+    ``constrain`` (applied to every predicted frame, inside the step): see :func:`make_step`.
+    A fresh observation is never constrained."""
     num_object = traj.layout.num_object
-    step = make_step(velocity_fn, traj.layout, period, contact_capacity)
+    step = make_step(velocity_fn, traj.layout, period, contact_capacity, constrain)
     args = _prepare(velocity_fn, args)
     init = _fresh(traj, 0)
     _, (pos, rmse) = jax.lax.scan(
@@ -260,13 +289,18 @@ def rollout_trajectory(
 
 
 def make_batched_step(
-    velocity_fn, layout: G.GraphLayout, period, contact_capacity: int | None = None
+    velocity_fn,
+    layout: G.GraphLayout,
+    period,
+    contact_capacity: int | None = None,
+    constrain: ConstrainFn | None = None,
 ):
     """:func:`make_step` for B trajectories at once: states and graphs are built per trajectory with
     ``jax.vmap``, but the model sees one graph, the B graphs concatenated with node offsets, so its
     matrices are B times taller (the cores are used better than by a vmapped per-graph model, whose
     gathers and segment sums become batched scatters). Contact candidates are compacted per
-    trajectory as in :func:`make_step`; a step where any trajectory overflows uses all of them."""
+    trajectory as in :func:`make_step`; a step where any trajectory overflows uses all of them.
+    ``constrain`` is applied per trajectory (vmapped, each with its own observed frames)."""
     K = _contact_capacity(layout, contact_capacity)
     compact = K < layout.num_candidates
 
@@ -283,21 +317,26 @@ def make_batched_step(
         small = G.concatenate_graphs(small) if compact else None
         v = _velocity(velocity_fn, args, G.concatenate_graphs(graphs), small, jnp.any(overflow), t)
         v = v.reshape(B, N, -1)
-        return jax.vmap(lambda st, vv, tr: _advance(st, vv, t, tr))(state, v, traj)
+        return jax.vmap(lambda st, vv, tr: _advance(st, vv, t, tr, constrain))(state, v, traj)
 
     return step
 
 
-@functools.partial(jax.jit, static_argnames=("velocity_fn", "contact_capacity"))
+@functools.partial(jax.jit, static_argnames=("velocity_fn", "contact_capacity", "constrain"))
 def rollout_many(
-    velocity_fn, args, trajs: G.Trajectory, period, contact_capacity: int | None = None
+    velocity_fn,
+    args,
+    trajs: G.Trajectory,
+    period,
+    contact_capacity: int | None = None,
+    constrain: ConstrainFn | None = None,
 ):
     """B stacked trajectories (leading axis, equal shapes, one layout) rolled out at once in one
     ``lax.scan``: returns positions [B, T, M, D] and RMSE [B, T], equal to
-    :func:`rollout_trajectory` on each. ``velocity_fn`` must be per-node (it sees the B graphs
-    concatenated), as the models are."""
+    :func:`rollout_trajectory` on each (with the same ``constrain``). ``velocity_fn`` must be
+    per-node (it sees the B graphs concatenated), as the models are."""
     num_object = trajs.layout.num_object
-    step = make_batched_step(velocity_fn, trajs.layout, period, contact_capacity)
+    step = make_batched_step(velocity_fn, trajs.layout, period, contact_capacity, constrain)
     args = _prepare(velocity_fn, args)
     init = jax.vmap(lambda tr: _fresh(tr, 0))(trajs)
     _, (pos, rmse) = jax.lax.scan(
@@ -311,24 +350,29 @@ def rollout_many(
 
 
 @functools.lru_cache(maxsize=32)
-def _loop_functions(velocity_fn, layout: G.GraphLayout, contact_capacity: int | None):
+def _loop_functions(velocity_fn, layout: G.GraphLayout, contact_capacity: int | None, constrain):
     """The jitted single step (``period`` an argument) and ``prepare`` of :func:`rollout_loop`."""
     step = jax.jit(
         lambda state, t, args, traj, period: make_step(
-            velocity_fn, layout, period, contact_capacity
+            velocity_fn, layout, period, contact_capacity, constrain
         )(state, t, args, traj)
     )
     return step, jax.jit(functools.partial(_prepare, velocity_fn))
 
 
 def rollout_loop(
-    velocity_fn, args, traj: G.Trajectory, period: int, contact_capacity: int | None = None
+    velocity_fn,
+    args,
+    traj: G.Trajectory,
+    period: int,
+    contact_capacity: int | None = None,
+    constrain: ConstrainFn | None = None,
 ):
     """The same rollout as a Python loop of jitted single steps (reference and benchmark). The
-    jitted step is cached per (velocity_fn, layout, contact_capacity), ``period`` traced, so
-    repeated calls do not recompile it."""
+    jitted step is cached per (velocity_fn, layout, contact_capacity, constrain), ``period``
+    traced, so repeated calls do not recompile it."""
     num_object = traj.layout.num_object
-    step, prepare = _loop_functions(velocity_fn, traj.layout, contact_capacity)
+    step, prepare = _loop_functions(velocity_fn, traj.layout, contact_capacity, constrain)
     args = prepare(args)
     traj = jax.tree.map(jnp.asarray, traj)
     state = _fresh(traj, 0)
@@ -430,11 +474,14 @@ def rollout(
     graph_cfg: G.GraphConfig = G.GraphConfig(),
     *,
     threshold_m: float | None = None,
+    constrain: ConstrainFn | None = None,
 ) -> RolloutResult:
     """Roll ``params`` out over ``tracks`` (a ``Tracks`` or a :class:`Trajectory`) with a fresh
     observed graph every ``T`` frames (T=1: single-step; T >= the trajectory length:
     free-running). ``threshold_m``: the horizon's threshold in the tracks' units (default
-    :data:`THRESHOLDS`: 1 mm, or 1 px for pixel tracks)."""
+    :data:`THRESHOLDS`: 1 mm, or 1 px for pixel tracks). ``constrain``: a constraint applied to
+    every predicted frame inside the rollout's step (:data:`ConstrainFn`; default none, the
+    thesis' rollout)."""
     if T < 1:
         raise ValueError(f"rollout: T (frames between observations) must be >= 1, got {T}")
     traj = model_trajectory(model_cfg, _as_trajectory(tracks, graph_cfg))
@@ -443,7 +490,9 @@ def rollout(
     threshold = THRESHOLDS[layout.units] if threshold_m is None else float(threshold_m)
     M = layout.num_object
     norm = G.Normalisation(*[jnp.asarray(x) for x in norm])
-    pos, rmse = rollout_trajectory(ModelVelocity(model_cfg), (params, norm), traj, int(T))
+    pos, rmse = rollout_trajectory(
+        ModelVelocity(model_cfg), (params, norm), traj, int(T), constrain=constrain
+    )
     rmse = np.asarray(rmse)
     return RolloutResult(
         np.asarray(pos),

@@ -1,7 +1,9 @@
 """The one graph-sequence figure of the project: :func:`plot_graph_frame` draws one frame's graph
 into a matplotlib axes, :func:`plot_graph_sequence` a row of such panels, one per chosen frame
-(PNG). ``deformjax track``, ``reproduce``'s Figures 3.10-3.12 and 4.6 and
-``experiments/fig_real_nodes.py`` (nodes coloured by id over the real frames) draw with them.
+(PNG). ``deformjax track``, ``reproduce``'s Figures 3.10-3.12 and 4.6, the real preset's graph
+figures (:mod:`deformjax.pipeline.real_figures`) and ``experiments/fig_real_nodes.py`` draw with
+them; :func:`start_colours` colours each node by where it sat on frame 0, so that a reader sees
+whether the nodes stay on their material (the counterpart of Figures 3.16-3.18 over images).
 (``track-video``'s strip is the graph drawn into the frames' pixels with OpenCV,
 :mod:`deformjax.perception.overlay`, as the overlay videos are.)
 
@@ -15,6 +17,7 @@ needed).
 
 from __future__ import annotations
 
+import colorsys
 import os
 
 import numpy as np
@@ -33,6 +36,27 @@ def _check(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
 NODE_COLOR = "#08306b"
 POINT_COLOR = "#fd8d3c"
 CONTACT_COLOR = "red"
+
+
+def start_colours(positions0, mask0) -> np.ndarray:
+    """``[M, 3]`` RGB in [0, 1] per node id from its frame-0 position ``positions0 [M, D]``
+    (``mask0 [M]``: the nodes present on frame 0): hue the angle about the frame-0 nodes'
+    centroid in the first two axes, brightness the distance from it (dark at the centre, bright
+    at the rim); grey for a node absent on frame 0 (it was inserted later). Drawn with the same
+    colours on every frame, a graph that follows its material keeps its rainbow in place on the
+    object, and a node that slid shows up as a colour among the wrong neighbours."""
+    positions0, mask0 = np.asarray(positions0, np.float64), np.asarray(mask0, bool)
+    out = np.full((positions0.shape[0], 3), 0.6)
+    if not mask0.any():
+        return out
+    p = positions0[mask0, :2] - positions0[mask0, :2].mean(0)
+    angle = (np.arctan2(p[:, 1], p[:, 0]) / (2 * np.pi)) % 1.0
+    radius = np.linalg.norm(p, axis=1)
+    radius = radius / max(radius.max(), 1e-12)
+    out[mask0] = [
+        colorsys.hsv_to_rgb(a, 0.9, 0.45 + 0.55 * r) for a, r in zip(angle, radius, strict=True)
+    ]
+    return out
 
 
 def _add_lines(ax, segments: np.ndarray, color, width: float, alpha: float) -> None:
@@ -66,6 +90,8 @@ def plot_graph_frame(
     edge_color=NODE_COLOR,
     edge_width: float = 0.7,
     edge_alpha: float = 1.0,
+    contact_color=CONTACT_COLOR,
+    contact_edge_width: float = 0.6,
 ) -> int:
     """Draw one frame's graph into ``ax`` (3-D axes for D=3); returns the number of edges drawn.
 
@@ -77,6 +103,8 @@ def plot_graph_frame(
       node_colors: optional [M, 3] RGB in [0, 1] per node (default: one dark colour).
       image, image_extent: optional background image of a 2-D graph and its
         ``(left, right, bottom, top)`` in pixels (matplotlib's ``imshow`` extent).
+      contact_color, contact_edge_width: the contact nodes' and edges' colour and the edges'
+        width (over a real frame the pusher itself may be red).
     """
     dim = positions.shape[-1]
     flat = {} if dim == 2 else {"depthshade": False}
@@ -90,10 +118,11 @@ def plot_graph_frame(
     outline = {} if node_colors is None else {"edgecolors": "black", "linewidths": 0.3}
     ax.scatter(*positions[node_mask].T, s=node_size, c=colors, **outline, **flat)
     if contacts is not None:
-        ax.scatter(*contacts.T, s=40, c=CONTACT_COLOR, marker="^", **flat)
         if contact_edges is not None:
             ci, ni = np.nonzero(contact_edges & node_mask[None, :])
-            _add_lines(ax, np.stack([contacts[ci], positions[ni]], 1), CONTACT_COLOR, 0.6, 0.7)
+            segments = np.stack([contacts[ci], positions[ni]], 1)
+            _add_lines(ax, segments, contact_color, contact_edge_width, 0.7)
+        ax.scatter(*contacts.T, s=40, c=contact_color, marker="^", **flat)
     return len(i)
 
 

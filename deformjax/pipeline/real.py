@@ -44,8 +44,10 @@ training press whole, the release included (``train_whole``), the pusher's motio
 predicted frame as its newest velocity (``ModelConfig.contact_motion = "next"``: the finger is
 observed in every frame of a rollout), each training press joined by its mirror image about the
 pusher's vertical axis (:mod:`deformjax.dynamics.augment`), the mean of three models' rollouts
-(seeds 0, 1, 2), since one model's score moves with its seed, and the table under the object
-(``table``: no predicted node below frame 0's lowest, :func:`above_table`).
+(seeds 0, 1, 2), since one model's score moves with its seed, and two physical constraints
+inside every step of the rollouts (:mod:`deformjax.dynamics.constraints`, so that the next step
+sees them; and again on the mean): no predicted node below frame 0's lowest (``table``, the
+table under the object) and none inside the pusher's ball (``pusher_ball``).
 
 Split: the test press is ``test_recording`` (default :data:`DEFAULT_TEST`, else the first
 labelled recording by name); training takes the other recordings of the same object (the folder
@@ -63,6 +65,7 @@ from pathlib import Path
 
 import numpy as np
 
+from deformjax.pipeline.real_figures import stage_histories, write_recording_figures
 from deformjax.pipeline.real_report import _strict_json, write_figures, write_report
 from deformjax.pipeline.real_scores import (
     contact_nodes,
@@ -118,14 +121,29 @@ class RealPreset:
     rest_without_contact: the predicted nodes move only while the pusher touches the predicted
     graph (:func:`rest_without_contact`): a plastic material pressed slowly is at rest without a
     contact force. Not for a material that springs back (a sponge).
-    table: no predicted node goes below frame 0's lowest node (:func:`above_table`): the object
-    lies on a table.
+    table: no predicted node goes below frame 0's lowest node
+    (:class:`~deformjax.dynamics.constraints.AboveTable`): the object lies on a table.
+    pusher_ball: no predicted node inside the pusher's ball (a node inside is moved radially out
+    onto it, :class:`~deformjax.dynamics.constraints.OutsidePusher`; the ball's own radius, the
+    track file's ``extra["pusher_radius_px"]``, not the contact radius, which reaches 2 QE_max
+    farther). Each of ``table`` and ``pusher_ball`` is one of :data:`CONSTRAINT_MODES`:
+    ``"off"``; ``"output"``, applied to the rollout's output (the model's steps never see it);
+    ``"step"``, applied to every predicted frame inside the rollout's step
+    (:func:`deformjax.dynamics.rollouts.rollout_trajectory`'s ``constrain``: the next step's
+    velocities and contact edges see the constrained positions), and again to the mean of the
+    ensemble's rollouts, which can break it (a mean of positions outside a disc can lie inside
+    it). ``True`` / ``False`` (and ``"true"`` / ``"false"``) mean ``"output"`` / ``"off"``.
     rotate_deg: with a positive angle, each training part (and its mirror image) is joined by
     copies rotated by +/- this about the pusher's frame-0 position
     (:func:`deformjax.dynamics.augment.rotated_scaled`: a camera slightly tilted).
     scale_by: with a positive fraction, each training part (and its mirror image) is joined by
     copies scaled by 1 +/- this about the pusher's frame-0 position (a camera a little closer
     or farther; the contact radius stays the track file's).
+    model_options: ``(name, value)`` pairs of :class:`~deformjax.dynamics.ModelConfig` fields
+    that the preset does not set through a field of its own (the relational model's
+    ``rest_strain``, ``rest_geometry``, ``rest_displacement``, ``target``, ...), applied to the
+    model :func:`model_config` builds; part of the training stage's key through the model's
+    configuration. Fields the preset sets itself (:data:`PRESET_MODEL_FIELDS`) are refused.
     """
 
     step: int = 2
@@ -145,12 +163,71 @@ class RealPreset:
     contact_radius_factor: float = 1.0
     train_whole: bool = True
     rest_without_contact: bool = False
-    table: bool = True
+    table: str = "step"
+    pusher_ball: str = "step"
     rotate_deg: float = 0.0
     scale_by: float = 0.0
+    model_options: tuple = ()
+
+    def __post_init__(self):
+        object.__setattr__(self, "model_options", _model_options(self.model_options))
+        for name in ("table", "pusher_ball"):
+            value = getattr(self, name)
+            mode = _LEGACY_MODES.get(str(value).lower(), value)
+            if mode not in CONSTRAINT_MODES:
+                raise ValueError(
+                    f"RealPreset.{name} must be one of {CONSTRAINT_MODES} (where the constraint "
+                    f"is applied), got {value!r}"
+                )
+            object.__setattr__(self, name, mode)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+PRESET_MODEL_FIELDS = {
+    "kind": "model",
+    "node_encoder": "latent",
+    "relation_encoder": "latent",
+    "effect": "latent",
+    "decoder_hidden": "latent",
+    "propagation_steps": "message_steps",
+    "contact_motion": "contact_motion",
+    "contact_radius_factor": "contact_radius_factor",
+    "node_features": None,
+    "out_features": None,
+}
+"""``ModelConfig`` fields that :func:`model_config` sets from a field of the preset (named) or
+from the dataset's layout (``None``): not ``model_options``."""
+
+
+def _model_options(options) -> tuple:
+    """``RealPreset.model_options`` checked: ``(name, value)`` pairs of distinct
+    ``ModelConfig`` fields outside :data:`PRESET_MODEL_FIELDS`, as a tuple of pairs."""
+    from deformjax.dynamics import ModelConfig
+
+    known = {f.name for f in dataclasses.fields(ModelConfig)}
+    out = tuple((str(name), value) for name, value in options)
+    for name, _ in out:
+        if name in PRESET_MODEL_FIELDS:
+            own = PRESET_MODEL_FIELDS[name]
+            how = f"set RealPreset.{own}" if own else "it comes from the dataset's layout"
+            raise ValueError(f"RealPreset.model_options: {name!r} is set by the preset ({how})")
+        if name not in known:
+            raise ValueError(
+                f"RealPreset.model_options: {name!r} is not a ModelConfig field "
+                f"{sorted(known - set(PRESET_MODEL_FIELDS))}"
+            )
+    names = [n for n, _ in out]
+    if len(set(names)) != len(names):
+        raise ValueError(f"RealPreset.model_options names a field twice: {names}")
+    return out
+
+
+CONSTRAINT_MODES = ("off", "output", "step")
+"""Where a constraint of :class:`RealPreset` (``table``, ``pusher_ball``) is applied: not at
+all, to the rollout's output, or inside the rollout's step."""
+_LEGACY_MODES = {"true": "output", "false": "off"}
 
 
 def default_folder() -> Path:
@@ -466,7 +543,8 @@ def prediction_dataset(preset: RealPreset, named_train, named_test):
 
 
 def model_config(preset: RealPreset, layout):
-    """The preset's model fitted to the dataset's layout (D = 2 in and out)."""
+    """The preset's model fitted to the dataset's layout (D = 2 in and out), with the preset's
+    ``model_options``."""
     from deformjax import dynamics
 
     if preset.model == "relational":
@@ -482,16 +560,26 @@ def model_config(preset: RealPreset, layout):
         )
     else:
         base = dynamics.ModelConfig.thesis(preset.model)
-    return base.fitted_to(layout)
+    return dataclasses.replace(base, **dict(preset.model_options)).fitted_to(layout)
 
 
-def train_and_roll_out(ds, model_cfg, train_cfg, out) -> np.ndarray:
+def train_and_roll_out(ds, model_cfg, train_cfg, out, constrain=None) -> np.ndarray:
     """Train on ``ds`` (:func:`deformjax.dynamics.train`, the epoch kept by the validation
     rollouts) into ``out`` and roll the kept model out free-running from frame 0 of the test
-    trajectory: its positions ``[T, M, 2]``."""
+    trajectory (:func:`roll_out`): its positions ``[T, M, 2]``."""
     from deformjax import dynamics
 
     dynamics.train(ds, model_cfg, train_cfg, str(out), resume=True, progress=False)
+    return roll_out(ds, out, constrain)
+
+
+def roll_out(ds, out, constrain=None) -> np.ndarray:
+    """The model trained into ``out`` rolled out free-running from frame 0 of ``ds``'s test
+    trajectory, only the pusher known, with ``constrain`` inside the rollout's step
+    (:func:`rollout_constraints`; ``None``: none): its positions ``[T, M, 2]``. The epoch was
+    kept by validation rollouts without constraints."""
+    from deformjax import dynamics
+
     model = dynamics.load_model(str(out))
     r = dynamics.rollout(
         model.model_cfg,
@@ -500,6 +588,7 @@ def train_and_roll_out(ds, model_cfg, train_cfg, out) -> np.ndarray:
         ds.trajectories[ds.split["test"][0]],
         T=10**9,
         graph_cfg=model.graph_cfg,
+        constrain=constrain,
     )
     return np.asarray(r.positions)[..., :2]
 
@@ -531,25 +620,66 @@ def rest_without_contact(positions, pusher_xy, pusher_valid, radius: float) -> n
 
 def above_table(positions, table_y: float) -> np.ndarray:
     """``positions [T,M,2]`` with every node's y (image rows, down) at most ``table_y``: the
-    table the object lies on. Beyond the thesis, applied to the rollout's output (the model's
-    rollout is not changed): the graph has no table, and a model that lets the bottom nodes move
-    down predicts a bulge through it."""
+    table the object lies on, on a rollout's output: the NumPy form of the hook the preset
+    applies (:class:`~deformjax.dynamics.constraints.AboveTable`). Beyond the thesis: the graph
+    has no table, and a model that lets the bottom nodes move down predicts a bulge through it."""
     out = np.array(positions, np.float64)
     out[..., 1] = np.minimum(out[..., 1], table_y)
     return out
 
 
+def pusher_ball_radius(tracks) -> float:
+    """The pusher ball's own radius in the tracks' units: ``extra["pusher_radius_px"]``, which
+    ``deformjax track-video`` writes beside the pusher's track (the file's ``contact_radius`` is
+    larger: the ball plus 2 QE_max, the contact edges' reach). ``ValueError`` where the file has
+    none."""
+    radius = tracks.extra.get("pusher_radius_px")
+    if radius is None or not np.isfinite(float(radius)) or float(radius) <= 0:
+        raise ValueError(
+            "the track file records no pusher ball radius (extra['pusher_radius_px'], written by "
+            "deformjax track-video with a pusher); track the press again with --pusher-radius, "
+            "or set RealPreset.pusher_ball = 'off'"
+        )
+    return float(radius)
+
+
+def rollout_constraints(preset: RealPreset, tracks, where: str):
+    """The preset's constraints (:mod:`deformjax.dynamics.constraints`) for a rollout of
+    ``tracks``' press, as one hook (``None``: none): with ``where="step"`` those applied inside
+    the rollout's step, with ``where="output"`` those applied to the output (the ``"output"``
+    ones and the ``"step"`` ones again: see :class:`RealPreset`). The ball first, then the
+    table: no node is left below the table."""
+    from deformjax.dynamics import constraints
+
+    if where not in ("step", "output"):
+        raise ValueError(f"where must be 'step' or 'output', got {where!r}")
+    modes = ("step",) if where == "step" else ("step", "output")
+    ball = None
+    if preset.pusher_ball in modes:
+        ball = constraints.OutsidePusher(pusher_ball_radius(tracks))
+    table = constraints.AboveTable() if preset.table in modes else None
+    return constraints.chain(ball, table)
+
+
 def constrained(preset: RealPreset, predicted, tracks, radius: float) -> np.ndarray:
     """The rollout ``predicted [T,M,2]`` of ``tracks``' press under the preset's constraints
-    (:func:`rest_without_contact` with the model's contact ``radius``, :func:`above_table` at
-    frame 0's lowest node); unchanged where the preset sets none."""
+    applied to the output: :func:`rest_without_contact` with the model's contact ``radius``,
+    then :func:`rollout_constraints` (``where="output"``) on every frame after frame 0
+    (:func:`deformjax.dynamics.constraints.on_frames`); unchanged where the preset sets none."""
+    from deformjax.dynamics import constraints
+
     out = np.asarray(predicted, np.float64)
     if preset.rest_without_contact:
         xy, valid, _ = contact_nodes(tracks)
         out = rest_without_contact(out, xy[: len(out), 0], valid[: len(out), 0], radius)
-    if preset.table:
-        first = np.asarray(tracks.positions[0], np.float64)[np.asarray(tracks.node_mask[0])]
-        out = above_table(out, float(first[:, 1].max()))
+    hook = rollout_constraints(preset, tracks, "output")
+    if hook is not None:  # the rollout's first M' slots (the dataset's), the rest unused
+        T, M = out.shape[:2]
+        xy, _, _ = contact_nodes(tracks)
+        observed = constraints.Observed.of(
+            np.asarray(tracks.positions)[:T, :M], np.asarray(tracks.node_mask)[:T, :M], xy[:T]
+        )
+        out = constraints.on_frames(hook, out, observed).astype(np.float64)
     return out
 
 
@@ -573,6 +703,14 @@ def predict(runner: Runner, preset, held, train_recs, tracks_by_name: dict, prog
         return None, f"the dynamics cannot build a dataset from these 2-D track files ({err})"
     names, split, graph_cfg = list(ds.sources), ds.split, ds.graph_cfg
     model_cfg = model_config(preset, ds.layout)
+    no_ball = ""
+    if preset.pusher_ball != "off":
+        try:
+            pusher_ball_radius(tracks_by_name[held.name][1])
+        except ValueError:  # a track file without the ball's radius: the rest still predicts
+            preset = dataclasses.replace(preset, pusher_ball="off")
+            no_ball = "; no pusher ball radius in the track file, so no ball constraint"
+    in_step = rollout_constraints(preset, tracks_by_name[held.name][1], "step")
     rollouts = []
     for seed in range(preset.seed, preset.seed + preset.ensemble):
         train_cfg = dynamics.TrainConfig(
@@ -586,14 +724,19 @@ def predict(runner: Runner, preset, held, train_recs, tracks_by_name: dict, prog
             "graph_cfg": graph_cfg.to_dict(),
             "model": dataclasses.asdict(model_cfg),
             "train": dataclasses.asdict(train_cfg),
+            "constraints_in_step": repr(in_step),
             "code": code_hash(
                 "deformjax.dynamics",
                 "deformjax.dynamics.augment",
+                "deformjax.dynamics.constraints",
                 predict,
                 prediction_dataset,
                 training_parts,
                 model_config,
                 train_and_roll_out,
+                roll_out,
+                rollout_constraints,
+                pusher_ball_radius,
                 frames_of,
             ),
         }
@@ -601,7 +744,8 @@ def predict(runner: Runner, preset, held, train_recs, tracks_by_name: dict, prog
             print(f"[real] training and rolling out ({preset.model} model, seed {seed})")
 
         def build(out, train_cfg=train_cfg):
-            np.save(Path(out) / "predicted.npy", train_and_roll_out(ds, model_cfg, train_cfg, out))
+            pred = train_and_roll_out(ds, model_cfg, train_cfg, out, in_step)
+            np.save(Path(out) / "predicted.npy", pred)
             return {}
 
         unit = runner.run(f"train_rollout/seed{seed}", settings, build, resumable=True)
@@ -610,12 +754,15 @@ def predict(runner: Runner, preset, held, train_recs, tracks_by_name: dict, prog
     what = f"{preset.model} model" + (f", mean of {n} seeds' rollouts" if n > 1 else "")
     radius = graph_cfg.contact_radius * model_cfg.contact_radius_factor
     mean = constrained(preset, np.mean(rollouts, axis=0), tracks_by_name[held.name][1], radius)
+    where = {"step": "in every step", "output": "on the output"}
     rules = [
         ("at rest without contact", preset.rest_without_contact),
-        ("above the table", preset.table),
+        (f"above the table {where.get(preset.table)}", preset.table != "off"),
+        (f"outside the pusher's ball {where.get(preset.pusher_ball)}", preset.pusher_ball != "off"),
     ]
     rules = [r for r, on in rules if on]
-    return mean, f"{what}, free-running from frame 0" + (f" ({', '.join(rules)})" if rules else "")
+    rules = f" ({', '.join(rules)})" if rules else ""
+    return mean, f"{what}, free-running from frame 0{rules}{no_ball}"
 
 
 def tracks_digest(tracks) -> str:
@@ -725,6 +872,7 @@ def reproduce_real(
         "stages": runner.history,
         "seconds": {"tracking": t_track, "dynamics": t_dyn},
     }
+    t_fig = time.perf_counter()
     metrics["figures"] = (
         write_figures(
             out / "figures",
@@ -738,6 +886,10 @@ def reproduce_real(
         if held.name in scores
         else []
     )
+    metrics["figures"] += write_recording_figures(
+        out / "figures", recs, preset, tracks_by_name, held, predicted, stage_histories(runner)
+    )
+    metrics["seconds"]["figures"] = time.perf_counter() - t_fig
     metrics["seconds"]["total"] = time.perf_counter() - t0
     metrics["wall_seconds"] = metrics["seconds"]["total"]
     write_json_atomic(out / "metrics.json", _strict_json(metrics))

@@ -1,5 +1,7 @@
-"""The real preset's figures (the held-out press: outlines over the frames, error against frame)
-and its ``report.md``, from the scores of :mod:`deformjax.pipeline.real_scores`."""
+"""The real preset's held-out-press figures (outlines over the frames, error against frame) and
+its ``report.md``, from the scores of :mod:`deformjax.pipeline.real_scores`; the figures of
+every tracked recording are :mod:`deformjax.pipeline.real_figures`', and the report embeds each
+figure with a caption that says what to look for."""
 
 from __future__ import annotations
 
@@ -219,8 +221,8 @@ def _held_section(metrics: dict) -> list[str]:
 
 def write_report(path, metrics: dict) -> None:
     """``report.md``: the held-out press's scores beside the baselines and the targets (or, for a
-    press without labels, what cannot be scored), then the tracking scores of every labelled
-    recording."""
+    press without labels, what cannot be scored), the tracking scores of every labelled
+    recording, then every figure of ``metrics["figures"]`` with its caption."""
     held = metrics["test_recording"]
     lines = [
         "# Real recordings: tracked and predicted (`deformjax reproduce --preset real`)",
@@ -269,6 +271,40 @@ def write_report(path, metrics: dict) -> None:
         ]
     for name, why in metrics["skipped"].items():
         lines.append(f"\n{name} not tracked: {why}")
-    figures = ", ".join(f"`{Path(f).name}`" for f in metrics["figures"]) or "none (no labels)"
-    lines += ["", f"Figures: {figures}", ""]
+    lines += ["", *_figures_section(metrics)]
     Path(path).write_text("\n".join(lines))
+
+
+HELD_CAPTIONS = {
+    "outlines": (
+        "The held-out press at its first, deepest and last tracked frame: the label polygon "
+        "(yellow), the graph's outline (solid) and the carried shape scored by the IoU (dashed), "
+        "tracked (top row) and, where there is a prediction, predicted (bottom row). Look "
+        'for: the predicted outline on the label polygon at the deepest press, where "nothing '
+        'moves" is farthest off.'
+    ),
+    "contour_error": (
+        "Contour distance and silhouette IoU against the video frame, the prediction beside "
+        'the tracking, "nothing moves" and the flow floor; dotted: the deepest press. Look '
+        'for: the predicted curve near the tracked one and well below "nothing moves".'
+    ),
+}
+"""Captions of :func:`write_figures`' figures (the others are
+:data:`deformjax.pipeline.real_figures.CAPTIONS`)."""
+
+
+def _figures_section(metrics: dict) -> list[str]:
+    """``## Figures``: each figure of ``metrics["figures"]`` embedded, with its caption."""
+    from deformjax.pipeline.real_figures import CAPTIONS
+
+    captions = {**HELD_CAPTIONS, **CAPTIONS}
+    if not metrics["figures"]:
+        return ["## Figures", "", "none (no recording was tracked)", ""]
+    seconds = metrics.get("seconds", {}).get("figures")
+    lines = ["## Figures", ""]
+    if seconds is not None:
+        lines += [f"Drawn from the cached stages in {seconds:.1f} s.", ""]
+    for f in metrics["figures"]:
+        name = Path(f).stem
+        lines += [f"![{name}](figures/{Path(f).name})", "", captions.get(name, ""), ""]
+    return lines

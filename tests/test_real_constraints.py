@@ -1,0 +1,111 @@
+"""The real preset's constraints (deformjax.pipeline.real: ``RealPreset.table`` / ``pusher_ball``,
+:func:`rollout_constraints`, :func:`constrained`) against NumPy, on a press made here."""
+
+import numpy as np
+import pytest
+
+from deformjax.pipeline import real as P
+from deformjax.tracks import Tracks
+
+T, M = 6, 5
+BALL_PX = 15.0  # the ball's own radius (extra["pusher_radius_px"])
+CONTACT_PX = 29.0  # the contact edges' reach: the ball plus 2 QE_max
+
+
+def press(ball=BALL_PX) -> Tracks:
+    """A row of M nodes at y = 100 (tracks' px) and a pusher coming down onto them from y = 80."""
+    pos = np.zeros((T, M, 2), np.float32)
+    pos[:, :, 0] = 100 + 10 * np.arange(M)
+    pos[:, :, 1] = 100
+    pusher = np.stack([np.full(T, 120.0), 80 + 4 * np.arange(T)], axis=1)
+    adj = np.zeros((T, M, M), bool)
+    i = np.arange(M - 1)
+    adj[:, i, i + 1] = adj[:, i + 1, i] = True
+    return Tracks(
+        positions=pos,
+        node_mask=np.ones((T, M), bool),
+        adjacency=adj,
+        qe=np.zeros(T),
+        iterations=np.zeros(T, np.int32),
+        fingertips=pusher[:, None].astype(np.float32),
+        fingertip_valid=np.ones((T, 1), bool),
+        dt=0.05,
+        method="bcgng",
+        units="px",
+        contact_radius=CONTACT_PX,
+        extra={} if ball is None else {"pusher_radius_px": np.float64(ball)},
+    )
+
+
+def ball_np(x, centre, radius):
+    out = np.array(x, np.float64)
+    d = out - centre
+    n = np.linalg.norm(d, axis=-1)
+    inside = n < radius
+    unit = np.where(n[:, None] > 0, d / np.where(n > 0, n, 1.0)[:, None], [0.0, -1.0])  # 0: up
+    out[inside] = centre + radius * unit[inside]
+    return out
+
+
+def test_constraint_modes_and_their_legacy_spellings():
+    assert P.RealPreset().table == "step" and P.RealPreset().pusher_ball == "step"
+    assert P.RealPreset(table=False).table == "off"
+    assert P.RealPreset(table=True).table == "output"
+    assert P.RealPreset(table="false", pusher_ball="TRUE").to_dict()["pusher_ball"] == "output"
+    assert P.RealPreset(table="step").table == "step"
+    with pytest.raises(ValueError, match=r"RealPreset.pusher_ball must be one of .*'inside'"):
+        P.RealPreset(pusher_ball="inside")
+
+
+def test_the_ball_is_the_balls_own_radius_not_the_contact_radius():
+    tracks = press()
+    assert P.pusher_ball_radius(tracks) == BALL_PX
+    hook = P.rollout_constraints(P.RealPreset(table="output"), tracks, "step")
+    assert hook.radius == BALL_PX  # the ball alone: this table is on the output only
+    assert P.rollout_constraints(P.RealPreset(table="output"), tracks, "step") == hook
+    out = P.rollout_constraints(P.RealPreset(table="step", pusher_ball="output"), tracks, "output")
+    assert [type(p).__name__ for p in out.parts] == ["OutsidePusher", "AboveTable"]
+    with pytest.raises(ValueError, match="pusher_radius_px.*--pusher-radius"):
+        P.pusher_ball_radius(press(ball=None))
+    with pytest.raises(ValueError, match="where must be"):
+        P.rollout_constraints(P.RealPreset(), tracks, "inside")
+
+
+def test_constrained_output_against_numpy():
+    """The rollout's output: the ball pushes the nodes under the pusher out onto it (frames 1..,
+    the pusher of the same frame), then the table keeps every node at or above frame 0's row;
+    frame 0 is the observation, untouched."""
+    tracks = press()
+    rng = np.random.default_rng(3)
+    pred = np.asarray(tracks.positions, np.float64) + rng.normal(0, 3, size=(T, M, 2))
+    pred[0] = tracks.positions[0]
+    preset = P.RealPreset(table="output", pusher_ball="output")
+    got = P.constrained(preset, pred, tracks, CONTACT_PX)
+    want = pred.copy()
+    for t in range(1, T):
+        want[t] = ball_np(pred[t], tracks.fingertips[t, 0], BALL_PX)
+        want[t, :, 1] = np.minimum(want[t, :, 1], 100.0)
+    np.testing.assert_allclose(got, want, atol=1e-4)  # the hooks run in float32 (~1e-5 px here)
+    np.testing.assert_array_equal(got[0], pred[0])
+    inside = np.linalg.norm(pred[1:] - tracks.fingertips[1:, :1], axis=-1) < BALL_PX
+    assert inside.sum() >= 3  # the pusher does reach into the row: the test has something to do
+    # the table alone leaves the ball's nodes where they are
+    table = P.constrained(P.RealPreset(table="output", pusher_ball="off"), pred, tracks, CONTACT_PX)
+    np.testing.assert_allclose(table[..., 0], pred[..., 0], atol=1e-4)
+    # "step" constraints are applied again to the output (the ensemble's mean may break them)
+    again = P.constrained(P.RealPreset(table="step", pusher_ball="step"), pred, tracks, CONTACT_PX)
+    np.testing.assert_array_equal(again, got)
+
+
+def test_constrained_output_of_a_rollout_with_fewer_slots():
+    """A rollout holds the dataset's first M' slots (the rest of the track's are unused): the
+    hooks then read the track's first M' slots and its pusher."""
+    tracks = press()
+    pred = np.repeat(np.asarray(tracks.positions, np.float64)[:1, :3], T, axis=0)
+    preset = P.RealPreset(pusher_ball="output", table="off")  # the ball pushes node 2 down
+    got = P.constrained(preset, pred, tracks, CONTACT_PX)
+    want = pred.copy()
+    for t in range(1, T):
+        want[t] = ball_np(pred[t], tracks.fingertips[t, 0], BALL_PX)
+    np.testing.assert_allclose(got, want, atol=1e-4)  # float32 hooks
+    assert np.abs(got - pred).max() > 1.0  # the pusher reaches node 2 (x = 120)

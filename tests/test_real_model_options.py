@@ -1,0 +1,64 @@
+"""``RealPreset.model_options``: ModelConfig fields the real preset leaves open, reaching the
+model it trains (and the study's ``--variant``), refused where the preset sets the field."""
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import pytest
+
+from deformjax.dynamics.layout import GraphLayout
+from deformjax.pipeline import real as P
+
+LAYOUT = GraphLayout(20, 1, 2, 5, 29.0)  # 2-D, one pusher, the preset's history
+
+
+def test_model_options_reach_the_model_as_a_replaced_field_would():
+    preset = P.RealPreset(model_options=(("rest_strain", True), ("rest_displacement", True)))
+    got = P.model_config(preset, LAYOUT)
+    base = P.model_config(P.RealPreset(), LAYOUT)
+    assert not base.rest_strain and not base.rest_displacement
+    # what experiments/real_model_fields.py did: the preset's model with the fields replaced
+    assert got == dataclasses.replace(base, rest_strain=True, rest_displacement=True)
+    assert preset.to_dict()["model_options"] == (("rest_strain", True), ("rest_displacement", True))
+
+
+@pytest.mark.parametrize(
+    "options, match",
+    [
+        ((("effect", 64),), r"'effect' is set by the preset \(set RealPreset.latent\)"),
+        ((("node_features", 9),), "comes from the dataset's layout"),
+        ((("rest_stiffness", 1.0),), "'rest_stiffness' is not a ModelConfig field"),
+        ((("rest_strain", True), ("rest_strain", False)), "names a field twice"),
+    ],
+)
+def test_model_options_refused_clearly(options, match):
+    with pytest.raises(ValueError, match=match):
+        P.RealPreset(model_options=options)
+
+
+def test_the_studys_variant_reaches_model_options():
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import real_prediction_study as study
+
+    name, fields = study.parse_variant("strain:rest_strain=true,scale_by=0.1,table=step")
+    assert name == "strain"
+    assert fields == {"scale_by": 0.1, "table": "step", "model_options": (("rest_strain", True),)}
+    assert P.model_config(P.RealPreset(**fields), LAYOUT).rest_strain
+    with pytest.raises(SystemExit, match="neither a RealPreset field"):
+        study.parse_variant("bad:propagation_steps=4")
+
+
+def test_real_model_fields_appends_its_fields_to_every_variant():
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import real_model_fields
+
+    argv = ["--folds", "lopo", "--variant", "a:", "--variant=b:scale_by=0.1", "--seeds", "0"]
+    assert real_model_fields.with_fields(argv, ["rest_strain=True"]) == [
+        "--folds", "lopo", "--variant", "a:rest_strain=True",
+        "--variant", "b:scale_by=0.1,rest_strain=True", "--seeds", "0",
+    ]  # fmt: skip
+    assert real_model_fields.with_fields([], ["rest_geometry=True"]) == [
+        "--variant",
+        "preset:rest_geometry=True",
+    ]
