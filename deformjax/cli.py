@@ -34,7 +34,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "deformjax.commands.build_dataset",
         "turn tracked trajectories into graph datasets",
     ),
-    "train": ("deformjax.commands.train", "train an Interaction Network or PropNet"),
+    "train": ("deformjax.commands.train", "train an IN, PropNet or the relational model"),
     "rollout": ("deformjax.commands.rollout", "roll a trained model out and score it"),
     "reproduce": (
         "deformjax.commands.reproduce",

@@ -232,16 +232,23 @@ def bench_jax(repeats: int, quick: bool) -> dict:
 
 def bench_relational(repeats: int, trajs: list, propnet: dict, K: int) -> dict:
     """The relational model (``ModelConfig.relational()``) as its training runs it (samples with
-    random-walk noise built inside the jitted ``lax.scan`` of K steps, batch 1 and 8) and its
-    800-frame scan rollout, with the ratios to PropNet's step and rollout measured above."""
+    random-walk noise built inside the jitted ``lax.scan`` of K steps, batch 1 and 8, from the
+    trajectories as :func:`relational.model_view` gives them) and its 800-frame scan rollout,
+    with the ratios to PropNet's step and rollout measured above."""
     from deformjax.dynamics import relational, relational_training
     from deformjax.dynamics import training as T
     from deformjax.dynamics.rollouts import ModelVelocity, rollout_trajectory
 
     cfg = models.ModelConfig.relational()
     out = {"relational_params": None}
-    norm = G.Normalisation(jnp.zeros(23), jnp.ones(23), jnp.zeros(3), jnp.ones(3))  # timing only
-    fd = relational.with_finite_differences(G.stack_trajectories(trajs))
+    # the trajectories as the model sees them in training and rollout alike (its velocities, its
+    # contact radius, its rest frames where it reads the rest shape), and its z-score on the first
+    # one (the values do not change the time; the feature layout must be the model's)
+    fd = relational.model_view(G.stack_trajectories(trajs), cfg)
+    one = jax.tree.map(lambda a: a[0], fd)
+    first = jax.tree.map(lambda a: a[:1], fd)
+    norm = relational.fit_normalisation(first, cfg.target, cfg.rest_strain)
+    norm = G.Normalisation(*[jnp.asarray(x) for x in norm])
     for B in (1, 8):
         tcfg = T.TrainConfig(batch_size=B, velocity_noise_mps=1e-3)
         state = T.init_state(cfg, tcfg)
@@ -260,7 +267,6 @@ def bench_relational(repeats: int, trajs: list, propnet: dict, K: int) -> dict:
         out["relational_train_step_ms_b1"] / propnet["train_step_ms_b1"]
     )
     vel = ModelVelocity(cfg)
-    one = jax.tree.map(lambda a: a[0], fd)
     out["relational_rollout_800_scan_ms"] = _median_ms(
         lambda: rollout_trajectory(vel, (state.params, norm), one, 10_000), repeats
     )

@@ -224,33 +224,16 @@ class _Infos(NamedTuple):
 
 
 def _adapt_each_iteration(state, points, mask, cfg, normals, moved):
-    """BC-GNG's ADAPTATION loop (Alg. 5 lines 6-8, as ``deformjax.gng.batch.adapt_bcgng``) with
+    """BC-GNG's ADAPTATION loop (Alg. 5 lines 6-8, ``deformjax.gng.batch.adapt_bcgng``) with
     each iteration's update of a node that has a normal projected on that normal."""
-    from deformjax.gng.batch import _winners, batch_update
+    from deformjax.gng.batch import adapt_bcgng
     from deformjax.gng.guided import keep_normal_correction
-    from deformjax.gng.online import node_motion, update_converged
 
-    tx = cfg.optimizer_transform()
+    def normal_part(before, after):
+        kept = keep_normal_correction(after.positions, before.positions, normals, moved)
+        return after._replace(positions=kept)
 
-    def cond(c):
-        _, _, qe, it, motion = c
-        return (it < cfg.min_iters) | (
-            (qe > cfg.qe_max) & (it < cfg.max_iters) & ~update_converged(motion, cfg)
-        )
-
-    def body(c):
-        s0, w, _, it, _ = c
-        s, _ = batch_update(
-            s0, points, mask, w, eps_b=cfg.eps_b, eps_n=cfg.eps_n, max_age=cfg.max_age,
-            qe_max=cfg.qe_max, sigma_m=cfg.sigma * cfg.qe_max, remove_isolated=False, tx=tx,
-        )  # fmt: skip
-        s = s._replace(positions=keep_normal_correction(s.positions, s0.positions, normals, moved))
-        w, qe = _winners(s, points, mask, cfg)
-        return s, w, qe, it + 1, node_motion(s0, s)
-
-    w, qe = _winners(state, points, mask, cfg)
-    init = (state, w, qe, jnp.int32(0), jnp.float32(jnp.inf))
-    state, _, qe, it, _ = jax.lax.while_loop(cond, body, init)
+    state, _, it = adapt_bcgng(state, points, mask, cfg, after_update=normal_part)
     return state, it
 
 

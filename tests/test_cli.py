@@ -206,3 +206,90 @@ def test_train_schedule_flags_reach_the_config_and_the_thesis_models_refuse_them
     assert cli.main(["train", str(ds), "-o", str(out), "--no-progress", "--small", *flags]) == 1
     assert "is for the relational model" in capsys.readouterr().err
     assert not out.exists() or not (out / "config.json").exists()
+
+
+# the relational model's training options, one non-default setting of each (as flags)
+RELATIONAL_OPTION_FLAGS = {
+    "lr_schedule": ["--lr-schedule", "exponential"],
+    "warmup_steps": ["--warmup-steps", "10"],
+    "final_lr_fraction": ["--final-lr-fraction", "0.5"],
+    "contact_fraction": ["--contact-fraction", "0.5"],
+    "contact_rule": ["--contact-rule", "touching"],
+    "multi_step_epochs": ["--multi-step", "2", "--multi-step-epochs", "1"],
+    "rotation_augment_deg": ["--rotation-augment-deg", "10"],
+    "mirror_augment": ["--mirror-augment"],
+    "rotation_scale": ["--rotation-scale", "data"],
+}
+
+
+def test_every_training_option_has_a_train_flag():
+    """Each TrainConfig field is set by one `deformjax train` flag (none is out of the CLI's
+    reach), and the relational model's options are the ones IN / PropNet refuse."""
+    import dataclasses
+
+    from deformjax.commands import train as train_cmd
+    from deformjax.dynamics import TrainConfig
+    from deformjax.dynamics.train_config import RELATIONAL_ONLY
+
+    fields = sorted(f.name for f in dataclasses.fields(TrainConfig))
+    assert sorted(train_cmd._FIELDS.values()) == fields
+    args = cli.build_parser().parse_args(["train", "ds.npz", "-o", "out"])
+    assert all(getattr(args, flag) is None for flag in train_cmd._FIELDS)  # left out: None
+    assert sorted(RELATIONAL_OPTION_FLAGS) == sorted(RELATIONAL_ONLY)
+
+
+def test_train_flags_reach_the_relational_models_config(trained_run, tmp_path, capsys, monkeypatch):
+    """Every flag the earlier tests leave out lands in the TrainConfig field it names (training
+    stubbed: the wiring is what is tested); a value out of range is argparse's usage error."""
+    import deformjax.dynamics as dynamics
+
+    ds, _ = trained_run
+    seen = {}
+
+    def stub(dataset, model_cfg, train_cfg, out_dir, **kw):
+        seen["model"], seen["train"] = model_cfg, train_cfg
+        raise ValueError("training was reached")
+
+    monkeypatch.setattr(dynamics, "train", stub)
+    flags = ["--contact-fraction", "0.4", "--contact-rule", "touching", "--multi-step", "3"]
+    flags += ["--multi-step-epochs", "2", "--epochs", "4", "--rotation-augment-deg", "30"]
+    flags += ["--mirror-augment", "--rotation-scale", "data", "--adam-b1", "0.8"]
+    flags += ["--adam-b2", "0.99", "--plateau-factor", "0.5", "--plateau-patience", "2"]
+    flags += ["--plateau-threshold", "0.01", "--steps-per-call", "8", "--eval-batch-size", "16"]
+    flags += ["--data-parallel", "1", "--keep-checkpoints", "2"]
+    out = ["train", str(ds), "-o", str(tmp_path / "run"), "--model", "relational", "--small"]
+    capsys.readouterr()
+    assert cli.main([*out, *flags]) == 1
+    assert "training was reached" in capsys.readouterr().err
+    cfg = seen["train"]
+    assert seen["model"].kind == "relational"
+    assert (
+        cfg.contact_fraction, cfg.contact_rule, cfg.multi_step, cfg.multi_step_epochs, cfg.epochs,
+        cfg.rotation_augment_deg, cfg.mirror_augment, cfg.rotation_scale,
+    ) == (0.4, "touching", 3, 2, 4, 30.0, True, "data")  # fmt: skip
+    assert (cfg.adam_b1, cfg.adam_b2, cfg.plateau_factor, cfg.plateau_patience) == (
+        0.8, 0.99, 0.5, 2,
+    )  # fmt: skip
+    assert (
+        cfg.plateau_threshold, cfg.steps_per_call, cfg.eval_batch_size, cfg.data_parallel,
+        cfg.keep_checkpoints,
+    ) == (0.01, 8, 16, 1, 2)  # fmt: skip
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main([*out, "--contact-fraction", "1.5"])
+    assert exit_info.value.code == 2
+    assert "--contact-fraction: must lie in (0, 1)" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("field", sorted(RELATIONAL_OPTION_FLAGS))
+def test_train_thesis_models_refuse_the_relational_options(trained_run, tmp_path, capsys, field):
+    """IN refuses each relational option with the library's message (exit 1, no traceback) and
+    writes nothing."""
+    ds, _ = trained_run
+    out = tmp_path / "run"
+    args = ["train", str(ds), "-o", str(out), "--no-progress", "--small", "--model", "in"]
+    capsys.readouterr()
+    assert cli.main([*args, *RELATIONAL_OPTION_FLAGS[field]]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("train: ") and "for the relational model" in err and field in err
+    assert "Traceback" not in err
+    assert not (out / "config.json").exists()

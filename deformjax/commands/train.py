@@ -1,12 +1,14 @@
-"""Train an Interaction Network or PropNet on a graph dataset (thesis Section 4.4).
+"""Train an Interaction Network, PropNet or the relational model on a graph dataset (Section 4.4).
 
 Defaults are the thesis' settings: Adam (lr 1e-3, betas 0.9/0.9999), reduce-on-plateau (factor 0.8,
-patience 3) on the validation loss, 20 epochs, batch size 1, and the 491,003-parameter model. A
-checkpoint is written after every epoch; `--resume` continues after an interruption, losing at most
-the epoch in progress, with the run's own settings (flags given must agree with them, except
-`--epochs`, which may extend the run but never shorten it). The dataset needs validation
-trajectories (they select the best epoch). The per-epoch train/validation MSE goes to history.json
-and history.png.
+patience 3) on the validation loss, 20 epochs, batch size 1, and the 491,003-parameter model.
+Every ``TrainConfig`` field has a flag; ``--help`` groups them (the thesis' training, options
+beyond it for every model, the relational model's own, speed and storage), and IN / PropNet
+refuse the relational model's options with a message rather than ignore them. A checkpoint is
+written after every epoch; `--resume` continues after an interruption, losing at most the epoch in
+progress, with the run's own settings (flags given must agree with them, except `--epochs`, which
+may extend the run but never shorten it). The dataset needs validation trajectories (they select
+the best epoch). The per-epoch train/validation MSE goes to history.json and history.png.
 """
 
 from __future__ import annotations
@@ -24,25 +26,56 @@ from deformjax.commands._safety import (
     positive_float,
 )
 
-# The training flags and the TrainConfig fields they set. A flag left out takes, with --resume,
-# the run's own value (its config.json), else TrainConfig's default (the thesis'); so resuming
-# needs only the dataset, -o and --resume. (The help texts spell the defaults out so that --help
-# does not import JAX.)
+# The training flags and the TrainConfig fields they set: every field has one. A flag left out
+# takes, with --resume, the run's own value (its config.json), else TrainConfig's default (the
+# thesis'); so resuming needs only the dataset, -o and --resume. (The help texts spell the
+# defaults out so that --help does not import JAX.)
 _FIELDS = {
     "epochs": "epochs",
     "batch_size": "batch_size",
     "lr": "learning_rate",
+    "adam_b1": "adam_b1",
+    "adam_b2": "adam_b2",
+    "plateau_factor": "plateau_factor",
+    "plateau_patience": "plateau_patience",
+    "plateau_threshold": "plateau_threshold",
     "seed": "seed",
     "max_train_samples": "max_train_samples",
     "velocity_noise": "velocity_noise_mps",
     "multi_step": "multi_step",
     "normalisation": "normalisation",
     "select_by": "select_by",
+    "weight_decay": "weight_decay",
     "lr_schedule": "lr_schedule",
     "warmup_steps": "warmup_steps",
     "final_lr_fraction": "final_lr_fraction",
-    "weight_decay": "weight_decay",
+    "contact_fraction": "contact_fraction",
+    "contact_rule": "contact_rule",
+    "multi_step_epochs": "multi_step_epochs",
+    "rotation_augment_deg": "rotation_augment_deg",
+    "mirror_augment": "mirror_augment",
+    "rotation_scale": "rotation_scale",
+    "steps_per_call": "steps_per_call",
+    "eval_batch_size": "eval_batch_size",
+    "data_parallel": "data_parallel",
+    "keep_checkpoints": "keep_checkpoints",
 }
+
+
+def _fraction(what: str, *, one: bool):
+    """An ``argparse`` type: a number in (0, 1), or (0, 1] with ``one``."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number ({what}), got {text!r}") from None
+        if not (0.0 < value < 1.0 or (one and value == 1.0)):
+            interval = "(0, 1]" if one else "(0, 1)"
+            raise argparse.ArgumentTypeError(f"must lie in {interval} ({what}), got {text!r}")
+        return value
+
+    return parse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -59,18 +92,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "noise from --velocity-noise, the epoch kept by validation rollouts)",
     )
     parser.add_argument(
-        "--target",
-        choices=("velocity", "acceleration"),
-        default=None,
-        help="relational model: predict v(t+1) (default) or v(t+1) - v(t)",
-    )
-    parser.add_argument(
-        "--message-steps",
-        type=int,
-        default=None,
-        help="relational model: message-passing steps (default 5)",
-    )
-    parser.add_argument(
         "--small", action="store_true", help="a small model of the same layout (quick runs)"
     )
     parser.add_argument(
@@ -81,85 +102,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "bfloat16 is faster on CPUs with AMX/AVX512-BF16 and on GPUs; accumulation stays "
         "float32)",
     )
-    parser.add_argument("--epochs", type=int_at_least(1, "epochs"), default=None, help="default 20")
-    parser.add_argument(
-        "--batch-size", type=int_at_least(1, "graphs per step"), default=None, help="default 1"
-    )
-    parser.add_argument(
-        "--lr",
-        type=positive_float("Adam's learning rate"),
-        default=None,
-        help="Adam's learning rate (default 1e-3)",
-    )
-    parser.add_argument("--seed", type=int, default=None, help="default 0")
-    parser.add_argument(
-        "--lr-schedule",
-        choices=("constant", "cosine", "exponential"),
-        default=None,
-        help="relational model: learning rate over the whole run (default constant, the "
-        "thesis'; cosine / exponential: --warmup-steps of linear warm-up, then a decay to "
-        "--final-lr-fraction of --lr at the last step, as learned particle simulators train)",
-    )
-    parser.add_argument(
-        "--warmup-steps",
-        type=int_at_least(0, "warm-up steps"),
-        default=None,
-        help="steps of linear warm-up from 0 before a --lr-schedule decay (default 0)",
-    )
-    parser.add_argument(
-        "--final-lr-fraction",
-        type=positive_float("fraction of --lr"),
-        default=None,
-        help="the learning rate at the last step of a --lr-schedule decay, as a fraction of --lr "
-        "(default 0.01; at most 1)",
-    )
-    parser.add_argument(
-        "--weight-decay",
-        type=nonnegative_float("weight decay"),
-        default=None,
-        help="decoupled weight decay (AdamW; default 0, plain Adam; beyond the thesis)",
-    )
-    parser.add_argument(
-        "--max-train-samples",
-        type=int_at_least(1, "training samples"),
-        default=None,
-        help="train on a random subset",
-    )
-    parser.add_argument(
-        "--velocity-noise",
-        type=nonnegative_float("m/s"),
-        default=None,
-        help="std (m/s) of noise on the input velocity history (default 0; beyond the thesis)",
-    )
-    parser.add_argument(
-        "--multi-step",
-        type=int_at_least(1, "frames"),
-        default=None,
-        help="frames unrolled in the loss (default 1; beyond the thesis)",
-    )
-    parser.add_argument(
-        "--normalisation",
-        choices=("minmax", "standard"),
-        default=None,
-        help="feature/label scaling: min-max to [0, 1] (thesis, default) or the z-score (beyond "
-        "the thesis; the tracker's rare velocity jumps make min-max squeeze the typical "
-        "velocities into a few hundredths of the range)",
-    )
-    parser.add_argument(
-        "--select-by",
-        choices=("val_mse", "val_horizon"),
-        default=None,
-        help="which epoch is kept as the best: lowest single-step validation MSE (thesis, "
-        "default) or longest free-running 1 mm horizon on the validation trajectories "
-        "(beyond the thesis; one rollout per validation trajectory per epoch)",
-    )
     parser.add_argument(
         "--init-from",
         default=None,
         metavar="RUN",
         help="start from the best parameters (and the normalisation) of another `deformjax "
         "train` output of the same model, with a fresh optimizer (fine-tuning, e.g. a few "
-        "--multi-step epochs after single-step training)",
+        "--multi-step epochs after single-step training; IN / PropNet)",
     )
     parser.add_argument(
         "--resume",
@@ -167,6 +116,219 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="continue from the newest checkpoint in OUTPUT; settings not given are the run's own",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_thesis_arguments(parser.add_argument_group("training (thesis Section 4.4)"))
+    _add_beyond_arguments(parser.add_argument_group("beyond the thesis (every model)"))
+    _add_relational_arguments(
+        parser.add_argument_group(
+            "relational model only (beyond the thesis; IN / PropNet refuse these with a message)"
+        )
+    )
+    _add_speed_arguments(
+        parser.add_argument_group("speed and storage (the same results, up to float rounding)")
+    )
+
+
+def _add_thesis_arguments(group) -> None:
+    group.add_argument("--epochs", type=int_at_least(1, "epochs"), default=None, help="default 20")
+    group.add_argument(
+        "--batch-size", type=int_at_least(1, "graphs per step"), default=None, help="default 1"
+    )
+    group.add_argument(
+        "--lr",
+        type=positive_float("Adam's learning rate"),
+        default=None,
+        help="Adam's learning rate (default 1e-3)",
+    )
+    group.add_argument(
+        "--adam-b1",
+        type=_fraction("Adam's beta1", one=False),
+        default=None,
+        help="Adam's first-moment decay (default 0.9)",
+    )
+    group.add_argument(
+        "--adam-b2",
+        type=_fraction("Adam's beta2", one=False),
+        default=None,
+        help="Adam's second-moment decay (default 0.9999)",
+    )
+    group.add_argument(
+        "--plateau-factor",
+        type=_fraction("learning-rate factor", one=False),
+        default=None,
+        help="reduce-on-plateau: the learning rate's factor at a reduction (default 0.8)",
+    )
+    group.add_argument(
+        "--plateau-patience",
+        type=int_at_least(0, "epochs"),
+        default=None,
+        help="reduce-on-plateau: epochs without improvement of the validation loss tolerated "
+        "before a reduction, PyTorch's meaning (default 3)",
+    )
+    group.add_argument(
+        "--plateau-threshold",
+        type=nonnegative_float("relative improvement"),
+        default=None,
+        help="reduce-on-plateau: the relative improvement of the validation loss that counts "
+        "(default 1e-4)",
+    )
+    group.add_argument("--seed", type=int, default=None, help="default 0")
+    group.add_argument(
+        "--max-train-samples",
+        type=int_at_least(1, "training samples"),
+        default=None,
+        help="train on a seeded random subset of this many samples (default: all)",
+    )
+
+
+def _add_beyond_arguments(group) -> None:
+    group.add_argument(
+        "--velocity-noise",
+        type=nonnegative_float("m/s"),
+        default=None,
+        help="std (m/s) of noise on the input velocity history (default 0; the relational "
+        "model: a random walk over the history with this std at its newest slot, the input "
+        "positions moved as if it were integrated, as GNS trains)",
+    )
+    group.add_argument(
+        "--multi-step",
+        type=int_at_least(1, "frames"),
+        default=None,
+        help="frames unrolled in the loss (default 1)",
+    )
+    group.add_argument(
+        "--normalisation",
+        choices=("minmax", "standard"),
+        default=None,
+        help="feature/label scaling: min-max to [0, 1] (thesis, default) or the z-score (the "
+        "tracker's rare velocity jumps make min-max squeeze the typical velocities into a few "
+        "hundredths of the range; the relational model always z-scores)",
+    )
+    group.add_argument(
+        "--select-by",
+        choices=("val_mse", "val_horizon"),
+        default=None,
+        help="which epoch is kept as the best: lowest single-step validation MSE (thesis, "
+        "default) or longest free-running 1 mm horizon on the validation trajectories (one "
+        "rollout per validation trajectory per epoch; the relational model keeps the epoch of "
+        "the lowest validation rollout RMSE either way)",
+    )
+    group.add_argument(
+        "--weight-decay",
+        type=nonnegative_float("weight decay"),
+        default=None,
+        help="decoupled weight decay (AdamW; default 0, plain Adam)",
+    )
+
+
+def _add_relational_arguments(group) -> None:
+    group.add_argument(
+        "--target",
+        choices=("velocity", "acceleration"),
+        default=None,
+        help="predict v(t+1) (default) or v(t+1) - v(t)",
+    )
+    group.add_argument(
+        "--message-steps",
+        type=int_at_least(1, "message-passing steps"),
+        default=None,
+        help="message-passing steps (default 5)",
+    )
+    group.add_argument(
+        "--lr-schedule",
+        choices=("constant", "cosine", "exponential"),
+        default=None,
+        help="learning rate over the whole run (default constant, the thesis'; cosine / "
+        "exponential: --warmup-steps of linear warm-up, then a decay to --final-lr-fraction of "
+        "--lr at the last step, as learned particle simulators train)",
+    )
+    group.add_argument(
+        "--warmup-steps",
+        type=int_at_least(0, "warm-up steps"),
+        default=None,
+        help="steps of linear warm-up from 0 before a --lr-schedule decay (default 0)",
+    )
+    group.add_argument(
+        "--final-lr-fraction",
+        type=_fraction("fraction of --lr", one=True),
+        default=None,
+        help="the learning rate at the last step of a --lr-schedule decay, as a fraction of --lr "
+        "(default 0.01; at most 1)",
+    )
+    group.add_argument(
+        "--contact-fraction",
+        type=_fraction("share of the windows", one=False),
+        default=None,
+        help="the share of each epoch's training windows drawn from the contact windows (those "
+        "whose predicted frame is a contact frame by --contact-rule), the epoch keeping its "
+        "number of steps (default: every window once per epoch, as the thesis draws them)",
+    )
+    group.add_argument(
+        "--contact-rule",
+        choices=("scoring", "touching"),
+        default=None,
+        help="which windows --contact-fraction counts as contact: scoring (default), the phases "
+        "the scores use (a fingertip within the dataset's contact radius of the object, or "
+        "moving); touching, a fingertip within the model's own contact radius, moving or not",
+    )
+    group.add_argument(
+        "--multi-step-epochs",
+        type=int_at_least(1, "epochs"),
+        default=None,
+        help="with --multi-step k > 1: only the run's last this many epochs train on k-step "
+        "unrolls of the model's own predictions, the epochs before on single steps (default: "
+        "every epoch)",
+    )
+    group.add_argument(
+        "--rotation-augment-deg",
+        type=nonnegative_float("degrees"),
+        default=None,
+        help="turn each training sample about the camera's z axis (the overhead camera's "
+        "vertical) by an angle drawn uniformly in [-DEG, DEG], at most 180; 3-D tracks only "
+        "(default 0: no rotation)",
+    )
+    group.add_argument(
+        "--mirror-augment",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="mirror each training sample (x -> -x, before any rotation) with probability 1/2 "
+        "(default: off)",
+    )
+    group.add_argument(
+        "--rotation-scale",
+        choices=("augmented", "data"),
+        default=None,
+        help="with --rotation-augment-deg or --mirror-augment, the z-score's per-axis deviations: "
+        "augmented (default), those of the turned samples; data, those of the trajectories as "
+        "they are",
+    )
+
+
+def _add_speed_arguments(group) -> None:
+    group.add_argument(
+        "--steps-per-call",
+        type=int_at_least(1, "optimizer steps"),
+        default=None,
+        help="optimizer steps per compiled call (default 64)",
+    )
+    group.add_argument(
+        "--eval-batch-size",
+        type=int_at_least(1, "graphs"),
+        default=None,
+        help="graphs per validation call (default 64)",
+    )
+    group.add_argument(
+        "--data-parallel",
+        type=int_at_least(1, "devices"),
+        default=None,
+        help="devices each batch is split over (default: the most of JAX's devices that divides "
+        "--batch-size)",
+    )
+    group.add_argument(
+        "--keep-checkpoints",
+        type=int_at_least(1, "checkpoints"),
+        default=None,
+        help="the newest checkpoints kept in OUTPUT (default 3)",
+    )
 
 
 def _settings(args: argparse.Namespace, TrainConfig) -> tuple[str, str, dict, dict | None]:

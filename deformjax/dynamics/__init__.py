@@ -11,7 +11,8 @@ velocities), ``graph.py`` (Section 4.1: contact edges, node features, the graph 
 Algorithms 6-7 as segment-sum message passing in Flax linen), ``data.py`` (Section 4.3: datasets
 from track files, split 16/2/2), training (Section 4.4) in ``train_config.py`` (every default),
 ``objectives.py`` (Eq. 4.1), ``batches.py``, ``train_step.py`` (:class:`TrainState`, the jitted
-step), ``checkpoints.py`` (orbax, resume) and ``training.py`` (the loop, :func:`load_model`),
+step), ``train_start.py`` (fresh, fine-tuned or resumed), ``checkpoints.py`` (orbax, the resume
+rules, the epoch kept, the per-epoch record, :func:`load_model`) and ``training.py`` (the loop),
 ``rollouts.py`` (Section 4.4.1: Eq. 4.2 rollouts as one ``lax.scan``, RMSE per frame and the
 1 mm horizon; an optional per-step constraint hook, with the table and the pusher's ball in
 ``constraints.py``). Beyond the thesis: ``scoring.py`` (rollouts scored by contact / rest

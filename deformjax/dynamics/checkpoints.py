@@ -1,26 +1,38 @@
-"""Checkpoints of a training run (orbax ``CheckpointManager``) and its history files.
+"""What a training run writes and reads back: orbax checkpoints, its history files, the epoch kept.
 
 A checkpoint per epoch under ``<out>/checkpoints/<epoch>/`` holds the :class:`~deformjax.dynamics.
 train_step.TrainState` (as a dict of its four fields) and, as JSON, the resolved configurations,
 normalisation, history and selection state. Unreadable checkpoints are moved aside and the
 previous one is used; checkpoints of another model configuration, other training settings or
 another split are refused with a message saying what differs.
+
+Shared by both training loops (``training`` for IN / PropNet, ``relational_training``):
+:func:`resume_point` (where a run starts: fresh or its newest checkpoint, and what is refused),
+:class:`Selection` and :func:`select_epoch` (the epoch kept), :class:`RunLog` (after every
+epoch: the record, the checkpoint, the history files, the progress line, the callback); and
+:func:`load_model`, which restores a run of either.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
+import sys
 import warnings
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from deformjax.dynamics import graph as G
 from deformjax.dynamics import models
 from deformjax.dynamics.data import Dataset
 from deformjax.dynamics.train_config import TrainConfig
+from deformjax.dynamics.train_step import init_state
 
 
 class _ModelMismatch(ValueError):
@@ -180,4 +192,182 @@ def write_history(
             "normalised": "velocity MSE (normalised)",
             f"physical ({units})": f"velocity MSE ({units}$^2$/s$^2$)",
         },
+    )
+
+
+def write_config(out_dir: str, meta: dict) -> None:
+    """``config.json``: the run's resolved settings (what :func:`load_model
+    <deformjax.dynamics.training.load_model>` reads to restore its checkpoints)."""
+    with open(os.path.join(out_dir, "config.json"), "w") as f:
+        json.dump(meta, f, indent=1)
+
+
+def resume_point(
+    out_dir: str, resume: bool, template: dict, model_cfg, train_cfg: TrainConfig, dataset
+) -> tuple[int, dict, dict] | None:
+    """The newest readable checkpoint a run continues from, ``(epoch, state, meta)``, or None for
+    a fresh start (no checkpoints; or none readable, which a ``RuntimeWarning`` says).
+
+    Refused: checkpoints without ``resume`` (they would be overwritten), of another model
+    configuration (:func:`restore_latest`), other training settings or split
+    (:func:`check_resumable`), a learning-rate schedule laid over another number of epochs, and
+    fewer epochs than the run has trained (a run cannot be shortened). A run that has trained all
+    its epochs resumes to nothing, with a ``RuntimeWarning``."""
+    ckpt_dir = os.path.join(out_dir, "checkpoints")
+    existing = os.path.isdir(ckpt_dir) and any(n.isdigit() for n in os.listdir(ckpt_dir))
+    if existing and not resume:
+        raise ValueError(
+            f"{out_dir} already holds checkpoints; pass resume=True (--resume) to continue "
+            f"them or choose another output directory"
+        )
+    if not existing:
+        return None
+    restored = restore_latest(ckpt_dir, train_cfg.keep_checkpoints, template, model_cfg)
+    if restored is None:
+        warnings.warn(
+            f"no readable checkpoint in {ckpt_dir}; starting from scratch",
+            RuntimeWarning,
+            stacklevel=4,
+        )
+        return None
+    step, _, meta = restored
+    check_resumable(ckpt_dir, meta, train_cfg, dataset)
+    if train_cfg.lr_schedule != "constant" and meta["train_cfg"]["epochs"] != train_cfg.epochs:
+        raise ValueError(
+            f"the checkpoints in {ckpt_dir} follow a {train_cfg.lr_schedule} learning-rate "
+            f"schedule laid over {meta['train_cfg']['epochs']} epochs; resume with "
+            f"epochs={meta['train_cfg']['epochs']} or train into another output directory"
+        )
+    if step > train_cfg.epochs:
+        raise ValueError(
+            f"the run in {out_dir} has trained {step} epochs; epochs={train_cfg.epochs} "
+            f"would train none (a run cannot be shortened): resume with more than {step} "
+            f"epochs to extend it, or train into another output directory"
+        )
+    if step == train_cfg.epochs:
+        warnings.warn(
+            f"the run in {out_dir} has trained all its {step} epochs; nothing to do "
+            f"(resume with more epochs to extend it)",
+            RuntimeWarning,
+            stacklevel=4,
+        )
+    return restored
+
+
+class Selection(NamedTuple):
+    """The epoch kept so far: its number, its validation MSE and its score, a tuple compared in
+    order, lower is better (IN / PropNet: ``(val_mse,)``, or ``(-horizon, val_mse)`` with
+    ``select_by="val_horizon"``; the relational model: ``(val_rollout_rmse, val_mse)``).
+    Saved in every checkpoint's meta as ``best_epoch``, ``best_val``, ``best_score``."""
+
+    epoch: int = 0
+    val_mse: float = float("inf")
+    score: tuple = (float("inf"),)
+
+    @classmethod
+    def from_meta(cls, meta: dict) -> Selection:
+        best_val = meta["best_val"]
+        return cls(meta["best_epoch"], best_val, tuple(meta.get("best_score", (best_val,))))
+
+    def to_meta(self) -> dict:
+        return {"best_epoch": self.epoch, "best_val": self.val_mse, "best_score": list(self.score)}
+
+
+def select_epoch(state, selection: Selection, epoch: int, score: tuple, val_mse: float):
+    """``(state, selection)`` after epoch ``epoch``: with a lower score than the selection's it
+    becomes the selection and its parameters the state's ``best_params``."""
+    if score < selection.score:
+        return state._replace(best_params=state.params), Selection(epoch, val_mse, score)
+    return state, selection
+
+
+class RunLog:
+    """A run's record from epoch to epoch: after every epoch, :meth:`end_epoch` appends its record
+    to the history, writes the checkpoint (the state; the run's ``meta``, history, selection and
+    epoch as JSON) and ``history.json`` (``history.png`` after the run's last epoch, drawing it
+    costs more than a small model's epoch), prints the progress line and calls
+    ``on_epoch_end(record)``."""
+
+    def __init__(
+        self,
+        out_dir: str,
+        meta: dict,
+        history: list[dict],
+        train_cfg: TrainConfig,
+        *,
+        progress: bool,
+        on_epoch_end: Callable[[dict], None] | None,
+    ):
+        self.out_dir, self.meta, self.history = out_dir, meta, list(history)
+        self.last_epoch, self.progress, self.on_epoch_end = (
+            train_cfg.epochs, progress, on_epoch_end,
+        )  # fmt: skip
+        self.mngr = manager(os.path.join(out_dir, "checkpoints"), train_cfg.keep_checkpoints)
+
+    def end_epoch(self, epoch: int, state, record: dict, selection: Selection, line: str):
+        self.history.append(record)
+        meta = dict(self.meta, history=self.history, **selection.to_meta(), epoch=epoch)
+        save_checkpoint(self.mngr, epoch, state, meta)
+        write_history(
+            self.out_dir, self.history, self.meta["units"], figure=epoch == self.last_epoch
+        )
+        if self.progress:
+            print(line, file=sys.stderr)
+        if self.on_epoch_end is not None:
+            self.on_epoch_end(record)
+
+    def close(self) -> None:
+        self.mngr.close()
+
+
+@dataclasses.dataclass
+class TrainedModel:
+    """A model restored by :func:`load_model`."""
+
+    model_cfg: models.ModelConfig
+    params: dict
+    normalisation: G.Normalisation
+    graph_cfg: G.GraphConfig
+    train_cfg: TrainConfig
+    history: list[dict]
+    epoch: int
+    best_epoch: int
+    meta: dict
+    out_dir: str = ""
+
+
+def load_model(out_dir: str | os.PathLike, which: str = "best") -> TrainedModel:
+    """The model of the newest readable checkpoint under ``out_dir`` (written by
+    :func:`~deformjax.dynamics.training.train`).
+
+    which: ``"best"`` (lowest validation MSE so far, the thesis' model selection) or ``"last"``.
+    """
+    out_dir = os.fspath(out_dir)
+    ckpt_dir = os.path.join(out_dir, "checkpoints")
+    if not os.path.isdir(ckpt_dir):
+        raise FileNotFoundError(
+            f"{out_dir} has no checkpoints/ directory; train a model with `deformjax train`"
+        )
+    if which not in ("best", "last"):
+        raise ValueError(f"which must be 'best' or 'last', got {which!r}")
+    with open(os.path.join(out_dir, "config.json")) as f:
+        meta0 = json.load(f)
+    model_cfg = models.ModelConfig.from_dict(meta0["model_cfg"])
+    train_cfg = TrainConfig.from_dict(meta0["train_cfg"])
+    template = init_state(model_cfg, train_cfg)._asdict()
+    restored = restore_latest(ckpt_dir, train_cfg.keep_checkpoints, template, model_cfg)
+    if restored is None:
+        raise ValueError(f"no readable checkpoint in {ckpt_dir}; retrain with `deformjax train`")
+    step, state, meta = restored
+    return TrainedModel(
+        models.ModelConfig.from_dict(meta["model_cfg"]),
+        jax.tree.map(np.asarray, state["best_params" if which == "best" else "params"]),
+        G.Normalisation.from_dict(meta["normalisation"]),
+        G.GraphConfig.from_dict(meta["graph_cfg"]),
+        TrainConfig.from_dict(meta["train_cfg"]),
+        meta["history"],
+        step,
+        meta["best_epoch"],
+        meta,
+        out_dir,
     )

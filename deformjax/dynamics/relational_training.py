@@ -40,8 +40,12 @@ PropNet's training, and why:
   the unturned trajectories.
 
 The rest is shared with ``training``: Adam with the plateau scale, a ``lax.scan`` over a chunk of
-steps per call, orbax checkpoints after every epoch in the layout ``training.load_model`` reads
-(so ``deformjax rollout`` and the pipeline load a relational run like any other), ``resume``.
+steps per call, the resume rules (:func:`~deformjax.dynamics.checkpoints.resume_point`), the
+epoch kept (:class:`~deformjax.dynamics.checkpoints.Selection`), and after every epoch the
+record, an orbax checkpoint in the layout ``training.load_model`` reads (so ``deformjax rollout``
+and the pipeline load a relational run like any other) and the history files
+(:class:`~deformjax.dynamics.checkpoints.RunLog`). :func:`train` reads as the loop: check, start,
+set up (:func:`_set_up`), then per epoch (:func:`_epoch`) train, validate, select, record, save.
 
 Cost: the compiled step, the validation MSE and the validation rollout are cached per model
 configuration (and the step's few training fields, :func:`_step_key`), with the seed, the epoch,
@@ -54,11 +58,11 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
 import os
-import sys
 import time
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -71,13 +75,14 @@ from deformjax.dynamics import relational_samples as RS
 from deformjax.dynamics import training as TR
 from deformjax.dynamics.batches import drawn_windows
 from deformjax.dynamics.checkpoints import (
-    check_resumable,
-    manager,
-    restore_latest,
-    save_checkpoint,
-    write_history,
+    RunLog,
+    Selection,
+    resume_point,
+    select_epoch,
+    write_config,
 )
 from deformjax.dynamics.train_config import adam, lr_multipliers, step_settings
+from deformjax.dynamics.train_start import Start, run_meta
 from deformjax.dynamics.train_step import TrainState, init_state, plateau_update
 
 VAL_PERIOD_FRAMES = 50  # frames between fresh observations in the validation rollouts
@@ -260,63 +265,81 @@ def train(
     on_epoch_end=None,
 ) -> TR.TrainResult:
     """Train the relational model on ``dataset``'s training trajectories (see the module
-    docstring); same outputs under ``out_dir`` and same return value as ``training.train``."""
+    docstring); same outputs under ``out_dir``, same resume rules
+    (:func:`~deformjax.dynamics.checkpoints.resume_point`) and same return value as
+    ``training.train``."""
     _check(model_cfg, train_cfg, dataset)
     out_dir = os.fspath(out_dir)
     os.makedirs(out_dir, exist_ok=True)
-    ckpt_dir = os.path.join(out_dir, "checkpoints")
     TR.check_fits(model_cfg, dataset.layout)
-    gcfg = dataset.graph_cfg
-    num_object = dataset.layout.num_object
     train_trajs, val_trajs = (_stack(dataset, split, model_cfg) for split in ("train", "val"))
+    start = _starting_point(dataset, model_cfg, train_cfg, train_trajs, out_dir, resume)
+    meta = dict(
+        run_meta(dataset, model_cfg, train_cfg, start.norm, None),
+        selected_by=f"validation rollout RMSE, fresh observation every {VAL_PERIOD_FRAMES}",
+    )
+    if not start.finished:  # a refused or finished call leaves the config load_model reads
+        write_config(out_dir, meta)
+    loop = _set_up(dataset, model_cfg, train_cfg, train_trajs, val_trajs, start.norm)
+    state, selection = start.state, start.selection
+    log = RunLog(
+        out_dir, meta, start.history, train_cfg, progress=progress, on_epoch_end=on_epoch_end
+    )
+    for epoch in range(start.epoch + 1, train_cfg.epochs + 1):
+        state, selection, record = _epoch(loop, state, selection, epoch)
+        log.end_epoch(epoch, state, record, selection, _epoch_line(record, dataset.units))
+    log.close()
+    return TR.TrainResult.at_end(
+        state, selection, log.history, start.norm, model_cfg, train_cfg, dataset.graph_cfg,
+        out_dir,
+    )  # fmt: skip
+
+
+def _starting_point(dataset, model_cfg, train_cfg, train_trajs, out_dir, resume) -> Start:
+    """A fresh start (the z-score fitted on the training trajectories) or the run's newest
+    checkpoint, with its own normalisation and selection."""
     norm = relational.fit_normalisation(train_trajs, model_cfg.target, model_cfg.rest_strain)
     if train_cfg.rotation_scale == "augmented":
         norm = RS.augmented_normalisation(norm, train_trajs.layout, RS.augmentation(train_cfg))
     state = init_state(model_cfg, train_cfg)
-    history, start, best_epoch, best_score = [], 0, 0, (math.inf, math.inf)
+    restored = resume_point(out_dir, resume, state._asdict(), model_cfg, train_cfg, dataset)
+    if restored is None:  # scores (validation rollout RMSE, validation MSE)
+        return Start(state, _on_device(norm), 0, [], Selection(score=(math.inf,) * 2), None, False)
+    step, saved, meta = restored
+    norm = G.Normalisation.from_dict(meta["normalisation"])
+    return Start(
+        TrainState(**saved), _on_device(norm), step, list(meta["history"]),
+        Selection.from_meta(meta), None, step == train_cfg.epochs,
+    )  # fmt: skip
 
-    existing = os.path.isdir(ckpt_dir) and any(n.isdigit() for n in os.listdir(ckpt_dir))
-    if existing and not resume:
-        raise ValueError(
-            f"{out_dir} already holds checkpoints; pass resume=True (--resume) to continue "
-            f"them or choose another output directory"
-        )
-    restored = (
-        restore_latest(ckpt_dir, train_cfg.keep_checkpoints, state._asdict(), model_cfg)
-        if existing
-        else None
-    )
-    if restored is not None:
-        start, saved, meta = restored
-        check_resumable(ckpt_dir, meta, train_cfg, dataset)
-        if train_cfg.lr_schedule != "constant" and meta["train_cfg"]["epochs"] != train_cfg.epochs:
-            raise ValueError(
-                f"the checkpoints in {ckpt_dir} follow a {train_cfg.lr_schedule} learning-rate "
-                f"schedule laid over {meta['train_cfg']['epochs']} epochs; resume with "
-                f"epochs={meta['train_cfg']['epochs']} or train into another output directory"
-            )
-        state = TrainState(**saved)
-        history, best_epoch = list(meta["history"]), meta["best_epoch"]
-        best_score = tuple(meta["best_score"])
-        norm = G.Normalisation.from_dict(meta["normalisation"])
-    norm = G.Normalisation(*[jnp.asarray(x) for x in norm])
-    meta_base = {
-        "model_cfg": model_cfg.to_dict(),
-        "train_cfg": train_cfg.to_dict(),
-        "graph_cfg": gcfg.to_dict(),
-        "normalisation": G.Normalisation(*map(np.asarray, norm)).to_dict(),
-        "dt_s": float(dataset.dt_s),
-        "num_object": num_object,
-        "layout": dataset.layout.to_dict(),
-        "units": dataset.units,
-        "sources": dataset.sources,
-        "split": dataset.split,
-        "init_from": None,
-        "selected_by": f"validation rollout RMSE, fresh observation every {VAL_PERIOD_FRAMES}",
-    }
-    with open(os.path.join(out_dir, "config.json"), "w") as f:
-        json.dump(meta_base, f, indent=1)
 
+def _on_device(norm) -> G.Normalisation:
+    return G.Normalisation(*[jnp.asarray(x) for x in norm])
+
+
+class _Loop(NamedTuple):
+    """What every epoch of a run uses: the stacked trajectories, the normalisation, the training
+    windows (trajectory ``ii``, frame ``tt``, whether a contact window), the compiled chunks
+    (single steps; k-step unrolls from epoch ``first_unrolled`` on), the compiled validation and
+    the learning-rate schedule of the whole run (one multiplier per step)."""
+
+    model_cfg: models.ModelConfig
+    train_cfg: TR.TrainConfig
+    train_trajs: G.Trajectory
+    val_trajs: G.Trajectory
+    norm: G.Normalisation
+    ii: np.ndarray
+    tt: np.ndarray
+    is_contact: np.ndarray
+    steps: int  # optimizer steps per epoch
+    single: Callable
+    unrolled: Callable
+    first_unrolled: int
+    evaluate: Callable
+    schedule: np.ndarray
+
+
+def _set_up(dataset, model_cfg, train_cfg, train_trajs, val_trajs, norm) -> _Loop:
     ii_all, tt_all = _samples(train_trajs)
     is_contact = (
         contact_windows(dataset, "train", model_cfg, train_cfg.contact_rule)
@@ -330,107 +353,86 @@ def train(
             )
         )
         ii_all, tt_all, is_contact = ii_all[sub], tt_all[sub], is_contact[sub]
-    B = train_cfg.batch_size
-    steps = math.ceil(len(ii_all) / B)
-    K = min(train_cfg.steps_per_call, steps)
+    steps = math.ceil(len(ii_all) / train_cfg.batch_size)
     step_key = _step_key(train_cfg)
     single = _make_chunk(model_cfg, dataclasses.replace(step_key, multi_step=1))
     unrolled = _make_chunk(model_cfg, step_key) if train_cfg.multi_step > 1 else single
     first_unrolled = train_cfg.epochs + 1 - (train_cfg.multi_step_epochs or train_cfg.epochs)
-    evaluate = _make_evaluate(model_cfg)
-    schedule = lr_multipliers(train_cfg, train_cfg.epochs * steps)
-    step_cfg = step_settings(train_cfg)
-    mngr = manager(ckpt_dir, train_cfg.keep_checkpoints)
-    for epoch in range(start + 1, train_cfg.epochs + 1):
-        t0 = time.perf_counter()
-        chunk = unrolled if epoch >= first_unrolled else single
-        order = drawn_windows(is_contact, train_cfg.contact_fraction, train_cfg.seed, epoch)
-        pad = steps * B - len(order)
-        order = np.concatenate([order, order[:pad]])  # the last batch is filled up with repeats
-        ii, tt = ii_all[order].reshape(steps, B), tt_all[order].reshape(steps, B)
-        scale = np.float32(state.plateau.scale)
-        losses, phys = [], []
-        for c0 in range(0, steps, K):
-            n = min(K, steps - c0)
-            ii_k, tt_k = (
-                np.concatenate([a[c0 : c0 + n], np.zeros((K - n, B), a.dtype)]) for a in (ii, tt)
-            )
-            at = (epoch - 1) * steps + c0
-            lr_k = np.concatenate([schedule[at : at + n], np.zeros(K - n, np.float32)])
-            state, l, p = chunk(
-                state,
-                scale * lr_k,
-                norm,
-                train_trajs,
-                ii_k,
-                tt_k,
-                np.arange(K) < n,
-                np.int32(train_cfg.seed),
-                np.int32(epoch),
-                np.int32(c0),
-            )
-            losses.append(np.asarray(l)[:n])
-            phys.append(np.asarray(p)[:n])
-        train_mse = float(np.mean(np.concatenate(losses)))
-        if not math.isfinite(train_mse):
-            raise FloatingPointError(
-                f"training loss became non-finite in epoch {epoch}; lower the learning rate"
-            )
-        t1 = time.perf_counter()
-        val, val_rmse = _validation(model_cfg, state.params, norm, val_trajs, evaluate)
-        plateau = plateau_update(step_cfg, state.plateau, np.float32(val["mse"]))
-        state = state._replace(plateau=plateau)
-        score = (val_rmse if math.isfinite(val_rmse) else math.inf, val["mse"])
-        if score < best_score:
-            best_score, best_epoch = score, epoch
-            state = state._replace(best_params=state.params)
-        record = {
-            "epoch": epoch,
-            "multi_step": train_cfg.multi_step if chunk is unrolled else 1,
-            "train_mse": train_mse,
-            "val_mse": val["mse"],
-            "train_mse_phys": float(np.mean(np.concatenate(phys))),
-            "val_mse_phys": val["mse_phys"],
-            "lr_scale": float(scale),
-            "lr_schedule": [
-                float(schedule[(epoch - 1) * steps]),
-                float(schedule[epoch * steps - 1]),
-            ],
-            "next_lr_scale": float(plateau.scale),
-            f"val_rollout_rmse_{dataset.units}": val_rmse,
-            "seconds": round(time.perf_counter() - t0, 2),
-            "seconds_steps": round(t1 - t0, 2),  # the first epoch's include the compilation
-        }
-        history.append(record)
-        meta = dict(
-            meta_base,
-            history=history,
-            best_epoch=best_epoch,
-            best_val=best_score[1],
-            best_score=list(best_score),
-            epoch=epoch,
+    return _Loop(
+        model_cfg, train_cfg, train_trajs, val_trajs, norm, ii_all, tt_all, is_contact, steps,
+        single, unrolled, first_unrolled, _make_evaluate(model_cfg),
+        lr_multipliers(train_cfg, train_cfg.epochs * steps),
+    )  # fmt: skip
+
+
+def _epoch(loop: _Loop, state: TrainState, selection: Selection, epoch: int):
+    """One epoch: train, validate (single-step MSE and rollouts), step the plateau, select.
+    Returns ``(state, selection, record)``."""
+    cfg, steps, t0 = loop.train_cfg, loop.steps, time.perf_counter()
+    chunk = loop.unrolled if epoch >= loop.first_unrolled else loop.single
+    scale = np.float32(state.plateau.scale)
+    state, losses, phys = _train_epoch(loop, chunk, state, epoch, scale)
+    train_mse = TR.finite_mean(losses, epoch)
+    t1 = time.perf_counter()
+    val, val_rmse = _validation(
+        loop.model_cfg, state.params, loop.norm, loop.val_trajs, loop.evaluate
+    )
+    plateau = plateau_update(step_settings(cfg), state.plateau, np.float32(val["mse"]))
+    state = state._replace(plateau=plateau)
+    score = (val_rmse if math.isfinite(val_rmse) else math.inf, val["mse"])
+    state, selection = select_epoch(state, selection, epoch, score, val["mse"])
+    units = loop.train_trajs.layout.units
+    record = {
+        "epoch": epoch,
+        "multi_step": cfg.multi_step if chunk is loop.unrolled else 1,
+        "train_mse": train_mse,
+        "val_mse": val["mse"],
+        "train_mse_phys": float(np.mean(phys)),
+        "val_mse_phys": val["mse_phys"],
+        "lr_scale": float(scale),
+        "lr_schedule": [
+            float(loop.schedule[(epoch - 1) * steps]),
+            float(loop.schedule[epoch * steps - 1]),
+        ],
+        "next_lr_scale": float(plateau.scale),
+        f"val_rollout_rmse_{units}": val_rmse,
+        "seconds": round(time.perf_counter() - t0, 2),
+        "seconds_steps": round(t1 - t0, 2),  # the first epoch's include the compilation
+    }
+    return state, selection, record
+
+
+def _train_epoch(loop: _Loop, chunk, state: TrainState, epoch: int, scale: np.float32):
+    """The epoch's optimizer steps over its drawn windows (:func:`batches.drawn_windows`; the
+    last batch filled up with repeats), in chunks of ``steps_per_call`` (the last one padded
+    with inactive steps). Returns the state and the per-step normalised and physical MSEs."""
+    cfg, steps = loop.train_cfg, loop.steps
+    B, K = cfg.batch_size, min(cfg.steps_per_call, steps)
+    order = drawn_windows(loop.is_contact, cfg.contact_fraction, cfg.seed, epoch)
+    pad = steps * B - len(order)
+    order = np.concatenate([order, order[:pad]])  # the last batch is filled up with repeats
+    ii, tt = loop.ii[order].reshape(steps, B), loop.tt[order].reshape(steps, B)
+    losses, phys = [], []
+    for c0 in range(0, steps, K):
+        n = min(K, steps - c0)
+        ii_k, tt_k = (
+            np.concatenate([a[c0 : c0 + n], np.zeros((K - n, B), a.dtype)]) for a in (ii, tt)
         )
-        save_checkpoint(mngr, epoch, state, meta)
-        write_history(out_dir, history, dataset.units, figure=epoch == train_cfg.epochs)
-        if progress:
-            print(
-                f"epoch {epoch}: train MSE {train_mse:.4g}, validation MSE {val['mse']:.4g}, "
-                f"validation rollout RMSE {_length(val_rmse, dataset.units)}, "
-                f"lr x{float(scale):.3g}",
-                file=sys.stderr,
-            )
-        if on_epoch_end is not None:
-            on_epoch_end(record)
-    mngr.close()
-    params, best_params = jax.tree.map(np.asarray, (state.params, state.best_params))
-    return TR.TrainResult(
-        params,
-        best_params,
-        best_epoch,
-        history,
-        G.Normalisation(*[np.asarray(x) for x in norm]),
-        model_cfg,
-        train_cfg,
-        gcfg,
-        out_dir,
+        at = (epoch - 1) * steps + c0
+        lr_k = np.concatenate([loop.schedule[at : at + n], np.zeros(K - n, np.float32)])
+        state, l, p = chunk(
+            state, scale * lr_k, loop.norm, loop.train_trajs, ii_k, tt_k, np.arange(K) < n,
+            np.int32(cfg.seed), np.int32(epoch), np.int32(c0),
+        )  # fmt: skip
+        losses.append(np.asarray(l)[:n])
+        phys.append(np.asarray(p)[:n])
+    return state, np.concatenate(losses), np.concatenate(phys)
+
+
+def _epoch_line(record: dict, units: str) -> str:
+    r = record
+    return (
+        f"epoch {r['epoch']}: train MSE {r['train_mse']:.4g}, validation MSE "
+        f"{r['val_mse']:.4g}, validation rollout RMSE "
+        f"{_length(r[f'val_rollout_rmse_{units}'], units)}, lr x{r['lr_scale']:.3g}"
     )

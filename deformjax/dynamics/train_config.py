@@ -12,6 +12,8 @@
   cosine or exponential decay, as learned particle simulators train), as one multiplier per step.
 * :func:`step_settings` -- the fields a compiled step depends on, so runs that differ only in
   epochs or checkpoints share one compiled function.
+* :meth:`TrainConfig.refusal` -- which options a model kind does not read (``RELATIONAL_ONLY``:
+  IN / PropNet refuse the relational model's options rather than ignore them).
 """
 
 from __future__ import annotations
@@ -28,6 +30,19 @@ SELECT_BY = ("val_mse", "val_horizon")
 LR_SCHEDULES = ("constant", "cosine", "exponential")
 CONTACT_RULES = ("scoring", "touching")
 ROTATION_SCALES = ("augmented", "data")
+# the fields only the relational model's training reads (TrainConfig.refusal: IN / PropNet refuse
+# them at any value but the default)
+RELATIONAL_ONLY = (
+    "lr_schedule",
+    "warmup_steps",
+    "final_lr_fraction",
+    "contact_fraction",
+    "contact_rule",
+    "multi_step_epochs",
+    "rotation_augment_deg",
+    "mirror_augment",
+    "rotation_scale",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -172,6 +187,45 @@ class TrainConfig:
                 f"needs multi_step > 1 and must lie in 1..epochs (got {self.multi_step_epochs} "
                 f"with multi_step={self.multi_step}, epochs={self.epochs})"
             )
+
+    def refusal(self, kind: str) -> str | None:
+        """Why a model of ``kind`` (``ModelConfig.kind``) cannot train with these settings, or
+        None. The options beyond the thesis that only the relational model's training reads
+        (``RELATIONAL_ONLY``) are refused for IN / PropNet rather than ignored."""
+        if kind == "relational":
+            return None
+        if self.lr_schedule != "constant":
+            return (
+                f"lr_schedule={self.lr_schedule!r} is for the relational model; IN / PropNet "
+                "train with the thesis' constant rate and its plateau (lr_schedule='constant')"
+            )
+        if self.warmup_steps != 0 or self.final_lr_fraction != TrainConfig.final_lr_fraction:
+            return (
+                f"warmup_steps={self.warmup_steps} and final_lr_fraction="
+                f"{self.final_lr_fraction} shape an lr_schedule, which is for the relational "
+                "model; IN / PropNet train with the thesis' constant rate and its plateau "
+                "(warmup_steps=0, final_lr_fraction=0.01)"
+            )
+        if self.contact_fraction is not None or self.multi_step_epochs is not None:
+            return (
+                "contact_fraction and multi_step_epochs are for the relational model; IN / "
+                "PropNet draw every sample once per epoch and unroll every epoch when "
+                "multi_step > 1"
+            )
+        if self.rotation_augment_deg > 0 or self.mirror_augment:
+            return (
+                "rotation_augment_deg and mirror_augment are for the relational model; IN / "
+                "PropNet see absolute camera-frame positions and train on the dataset's samples "
+                "as they are (rotation_augment_deg=0, mirror_augment=False)"
+            )
+        if self.contact_rule != "scoring" or self.rotation_scale != "augmented":
+            return (
+                f"contact_rule={self.contact_rule!r} and rotation_scale={self.rotation_scale!r} "
+                "are for the relational model (they qualify contact_fraction and the rotation / "
+                "mirror augmentation); IN / PropNet train with the defaults "
+                "(contact_rule='scoring', rotation_scale='augmented')"
+            )
+        return None
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -9,9 +9,15 @@ The pieces, each in its own module (LagrangeBench's split):
   ``jax.sharding``);
 * :mod:`~deformjax.dynamics.train_step` -- the :class:`TrainState` pytree and the jitted
   ``lax.scan`` over a chunk of optimizer steps;
-* :mod:`~deformjax.dynamics.checkpoints` -- orbax checkpoints, resume checks, history files;
-* this module -- :func:`train` (start or resume, then per epoch: train, validate, step the
-  plateau, select, checkpoint) and :func:`load_model`.
+* :mod:`~deformjax.dynamics.train_start` -- where a run starts (fresh, fine-tuned or resumed) and
+  the resolved settings it records;
+* :mod:`~deformjax.dynamics.checkpoints` -- orbax checkpoints, where a run resumes and what it
+  refuses, the epoch kept (:class:`~deformjax.dynamics.checkpoints.Selection`), the per-epoch
+  record and files (:class:`~deformjax.dynamics.checkpoints.RunLog`), :func:`load_model`;
+* this module -- :func:`train`: refuse what the model kind does not read, hand the relational
+  model to :mod:`~deformjax.dynamics.relational_training`, start (fresh, fine-tuned or resumed),
+  then per epoch (:func:`_epoch`) train, validate, step the plateau, select, and record and save
+  the epoch (``RunLog.end_epoch``).
 
 Beyond the thesis (off by default): ``velocity_noise_mps`` adds Gaussian
 noise to the object nodes' velocity history in the inputs (as learned particle simulators do, so
@@ -32,12 +38,10 @@ its ``units`` and graph ``layout``.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import sys
 import time
-import warnings
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -52,15 +56,15 @@ from deformjax.dynamics import models
 from deformjax.dynamics.batches import Batch, devices_for, gather, window_starts
 from deformjax.dynamics.checkpoints import (
     RESUME_MAY_CHANGE,
-    check_resumable,
-    manager,
-    restore_latest,
-    save_checkpoint,
-    write_history,
+    RunLog,
+    Selection,
+    TrainedModel,
+    load_model,
+    select_epoch,
+    write_config,
 )
-from deformjax.dynamics.data import Dataset, trajectory_digest
+from deformjax.dynamics.data import Dataset
 from deformjax.dynamics.objectives import (
-    _group_sse,
     _noisy,
     _unrolled_graph,
     _unrolled_sse,
@@ -69,30 +73,19 @@ from deformjax.dynamics.objectives import (
     make_eval,
 )
 from deformjax.dynamics.train_config import SELECT_BY, TrainConfig, adam, plateau, step_settings
+from deformjax.dynamics.train_start import Start, run_meta, starting_point
 from deformjax.dynamics.train_step import (
     TrainState,
     _init_optimizer,
     init_state,
     make_train_chunk,
     plateau_update,
-    start_state,
 )
 
-# the names these pieces had when they lived here (tests, experiments and notebooks use them)
-_step_settings, _plateau_update, _restore_latest, _check_resumable = (
-    step_settings,
-    plateau_update,
-    restore_latest,
-    check_resumable,
-)
-_manager, _write_history, _gather, _window_starts, _devices_for = (
-    manager,
-    write_history,
-    gather,
-    window_starts,
-    devices_for,
-)
-_init_state = init_state
+# the names these pieces had when they lived here (tests and experiments use them)
+_step_settings, _plateau_update, _gather, _init_state = (
+    step_settings, plateau_update, gather, init_state,
+)  # fmt: skip
 __all__ = [
     "RESUME_MAY_CHANGE",
     "SELECT_BY",
@@ -104,13 +97,14 @@ __all__ = [
     "adam",
     "check_fits",
     "evaluate",
+    "finite_mean",
     "load_model",
     "loss_terms",
     "make_eval",
     "make_train_chunk",
     "plateau",
+    "refuse_options",
     "train",
-    "_group_sse",
     "_init_optimizer",
     "_noisy",
     "_unrolled_graph",
@@ -134,255 +128,41 @@ class TrainResult:
     graph_cfg: G.GraphConfig
     out_dir: str
 
-
-def _validation_horizon(model_cfg, params, norm, dataset: Dataset) -> float:
-    """Mean free-running 1 mm horizon (frames from frame 0) over the validation trajectories; a
-    rollout that never exceeds 1 mm counts as its length. For ``select_by="val_horizon"``."""
-    from deformjax.dynamics import rollouts  # rollouts imports models, not training
-
-    frames = []
-    for i in dataset.split["val"]:
-        traj = dataset.trajectories[i]
-        r = rollouts.rollout(
-            model_cfg, params, norm, traj, int(traj.positions.shape[0]), dataset.graph_cfg
-        )
-        frames.append(len(r.rmse_m) if r.horizon_frames is None else r.horizon_frames)
-    return float(np.mean(frames))  # train() refuses an empty split
-
-
-def _normalisation(dataset: Dataset, kind: str) -> G.Normalisation:
-    """The dataset's own (min-max) normalisation, or the z-score refitted on its training split."""
-    if kind == "minmax":
-        norm = dataset.normalisation
-    else:
-        idx = dataset.indices("train")
-        norm = G.fit_normalisation(
-            dataset.nodes[idx],
-            dataset.node_mask[idx],
-            dataset.targets[idx],
-            dataset.target_mask[idx],
-            kind=kind,
-        )
-    return G.Normalisation(*[jnp.asarray(x) for x in norm])
-
-
-def check_fits(model_cfg: models.ModelConfig, layout: G.GraphLayout) -> None:
-    """Refuse a model whose input / output sizes are not the dataset's (2D + HD + 2 features,
-    D-dimensional velocities), saying which sizes it needs (:meth:`ModelConfig.fitted_to`)."""
-    if (model_cfg.node_features, model_cfg.out_features) != (layout.num_features, layout.dim):
-        raise ValueError(
-            f"model_cfg has node_features={model_cfg.node_features}, out_features="
-            f"{model_cfg.out_features} but the dataset's graphs have {layout.num_features} "
-            f"features of {layout.dim}-D points; build the model with node_features="
-            f"{layout.num_features}, out_features={layout.dim} (ModelConfig.fitted_to(layout))"
-        )
-
-
-class Selection(NamedTuple):
-    """Which epoch is the best so far: its number, validation MSE and score (lower is better:
-    ``(val_mse,)``, or ``(-horizon, val_mse)`` with ``select_by="val_horizon"``)."""
-
-    epoch: int = 0
-    val_mse: float = float("inf")
-    score: tuple = (float("inf"),)
-
-
-class _Start(NamedTuple):
-    """Where a run starts: fresh, fine-tuned from another run, or resumed from its checkpoints."""
-
-    state: TrainState
-    norm: G.Normalisation
-    epoch: int  # epochs already trained
-    history: list
-    selection: Selection
-    init_record: dict | None
-    finished: bool  # resumed a run that has trained all its epochs
-
-
-def _refuse_empty_validation(dataset: Dataset) -> None:
-    if not dataset.split.get("val"):
-        sizes = {k: len(v) for k, v in dataset.split.items()}
-        raise ValueError(
-            f"the dataset's validation split is empty (split sizes {sizes}): no epoch could be "
-            f"selected; build the dataset from at least 3 trajectories, or give it validation "
-            f"trajectories"
-        )
-
-
-def _fine_tuned(init_from, model_cfg, train_cfg) -> tuple[TrainState, G.Normalisation]:
-    """The state and normalisation of a run starting from ``init_from``'s model."""
-    if dataclasses.replace(init_from.model_cfg, matmul_dtype=model_cfg.matmul_dtype) != model_cfg:
-        raise ValueError(
-            f"init_from is a model {init_from.model_cfg.to_dict()}, not {model_cfg.to_dict()}"
-        )
-    if init_from.train_cfg.normalisation != train_cfg.normalisation:
-        raise ValueError(
-            f"init_from was trained with normalisation={init_from.train_cfg.normalisation!r}; "
-            f"fine-tune with the same (got {train_cfg.normalisation!r})"
-        )
-    state = start_state(train_cfg, jax.tree.map(jnp.asarray, init_from.params))
-    return state, G.Normalisation(*[jnp.asarray(x) for x in init_from.normalisation])
-
-
-def _starting_point(dataset, model_cfg, train_cfg, out_dir, resume, init_from) -> _Start:
-    """The run's start (see :func:`train` for what is refused)."""
-    ckpt_dir = os.path.join(out_dir, "checkpoints")
-    norm = _normalisation(dataset, train_cfg.normalisation)
-    state = init_state(model_cfg, train_cfg)
-    if init_from is not None:
-        state, norm = _fine_tuned(init_from, model_cfg, train_cfg)
-    init_record = (
-        None
-        if init_from is None
-        else {"out_dir": init_from.out_dir, "train_cfg": init_from.train_cfg.to_dict()}
-    )
-    fresh = _Start(state, norm, 0, [], Selection(), init_record, False)
-    existing = os.path.isdir(ckpt_dir) and any(n.isdigit() for n in os.listdir(ckpt_dir))
-    if existing and not resume:
-        raise ValueError(
-            f"{out_dir} already holds checkpoints; pass resume=True (--resume) to continue "
-            f"them or choose another output directory"
-        )
-    if not existing:
-        return fresh
-    restored = restore_latest(ckpt_dir, train_cfg.keep_checkpoints, state._asdict(), model_cfg)
-    if restored is None:
-        warnings.warn(
-            f"no readable checkpoint in {ckpt_dir}; starting from scratch",
-            RuntimeWarning,
-            stacklevel=3,
-        )
-        return fresh
-    step, saved, meta = restored
-    if models.ModelConfig.from_dict(meta["model_cfg"]) != model_cfg:
-        raise ValueError(
-            f"the checkpoints in {ckpt_dir} are of model {meta['model_cfg']}, not "
-            f"{model_cfg.to_dict()}; use another output directory"
-        )
-    check_resumable(ckpt_dir, meta, train_cfg, dataset)
-    if step > train_cfg.epochs:
-        raise ValueError(
-            f"the run in {out_dir} has trained {step} epochs; epochs={train_cfg.epochs} "
-            f"would train none (a run cannot be shortened): resume with more than {step} "
-            f"epochs to extend it, or train into another output directory"
-        )
-    finished = step == train_cfg.epochs
-    if finished:
-        warnings.warn(
-            f"the run in {out_dir} has trained all its {step} epochs; nothing to do "
-            f"(resume with more epochs to extend it)",
-            RuntimeWarning,
-            stacklevel=3,
-        )
-    best_val = meta["best_val"]
-    selection = Selection(meta["best_epoch"], best_val, tuple(meta.get("best_score", (best_val,))))
-    norm = G.Normalisation(
-        *[jnp.asarray(x) for x in G.Normalisation.from_dict(meta["normalisation"])]
-    )
-    # the run's own start, whatever init_from says now
-    return _Start(
-        TrainState(**saved), norm, step, list(meta["history"]), selection,
-        meta.get("init_from"), finished,
-    )  # fmt: skip
-
-
-def _run_meta(dataset: Dataset, model_cfg, train_cfg, norm, init_record) -> dict:
-    """The run's resolved settings, saved in config.json and beside every checkpoint, so a result
-    can be traced to them (the normalisation is the one the parameters were trained with)."""
-    layout = dataset.layout
-    return {
-        "model_cfg": model_cfg.to_dict(),
-        "train_cfg": train_cfg.to_dict(),
-        "graph_cfg": dataset.graph_cfg.to_dict(),
-        "normalisation": G.Normalisation(*map(np.asarray, norm)).to_dict(),
-        "dt_s": float(dataset.dt_s),
-        "num_object": layout.num_object,
-        "layout": layout.to_dict(),
-        "units": layout.units,
-        "sources": dataset.sources,
-        # content of each trajectory, so rollout can tell a renamed copy of a training trajectory
-        "trajectory_digests": [trajectory_digest(tr) for tr in dataset.trajectories],
-        "split": dataset.split,
-        "init_from": init_record,
-    }
-
-
-def _training_samples(dataset: Dataset, train_cfg: TrainConfig) -> np.ndarray:
-    """The training split's samples (window starts for a multi-step loss), or a seeded subset of
-    ``max_train_samples`` of them."""
-    idx = window_starts(dataset, dataset.indices("train"), train_cfg.multi_step)
-    if train_cfg.max_train_samples is not None and len(idx) > train_cfg.max_train_samples:
-        sub = np.random.default_rng([train_cfg.seed, 7]).choice(
-            len(idx), train_cfg.max_train_samples, replace=False
-        )
-        idx = np.sort(idx[sub])
-    if len(idx) == 0:
-        raise ValueError(
-            "no training samples (is the training split empty, or multi_step longer than a "
-            "trajectory?)"
-        )
-    return idx
-
-
-def _selection_score(model_cfg, train_cfg, params, norm, dataset, val_mse) -> tuple[tuple, dict]:
-    """The epoch's score for :class:`Selection` and what the epoch's record gains by it (the
-    validation horizon with ``select_by="val_horizon"``)."""
-    if train_cfg.select_by == "val_horizon":
-        frames = _validation_horizon(model_cfg, params, norm, dataset)
-        return (-frames, val_mse), {"val_horizon_frames": frames}
-    return (val_mse,), {}
-
-
-def _progress_bar(total: int, desc: str, enabled: bool):
-    try:
-        from tqdm.auto import tqdm
-    except ImportError:  # pragma: no cover
-        return None
-    return tqdm(total=total, desc=desc, disable=not enabled, file=sys.stderr, leave=False)
-
-
-def _train_epoch(chunk_fn, state: TrainState, norm, dataset, samples, epoch, cfg, shard, bar):
-    """One epoch of optimizer steps over ``samples`` in a seeded order, in chunks of
-    ``steps_per_call`` (the last one padded with inactive steps). Returns the state and the
-    per-step normalised and physical MSEs."""
-    B, k = cfg.batch_size, cfg.multi_step
-    groups, per_group = shard
-    steps_per_epoch = math.ceil(len(samples) / B)
-    order = samples[np.random.default_rng([cfg.seed, epoch]).permutation(len(samples))]
-    padded = np.full(steps_per_epoch * B, -1, np.int64)
-    padded[: len(order)] = order
-    steps = padded.reshape(steps_per_epoch, B)
-    scale = jnp.asarray(state.plateau.scale, jnp.float32)
-    params, opt_state = state.params, state.opt_state
-    losses, phys = [], []
-    K = min(cfg.steps_per_call, steps_per_epoch)
-    for c0 in range(0, steps_per_epoch, K):
-        sl = steps[c0 : c0 + K]
-        n_real = len(sl)
-        if n_real < K:  # pad the last chunk with inactive steps (no recompilation)
-            sl = np.concatenate([sl, np.full((K - n_real, B), -1, np.int64)])
-        batches = jax.device_put(gather(dataset, sl, groups, k), per_group)
-        params, opt_state, l, lp = chunk_fn(
-            params, opt_state, scale, norm, batches, np.arange(K) < n_real, np.int32(epoch),
-            np.int32(c0),
+    @classmethod
+    def at_end(
+        cls, state: TrainState, selection: Selection, history, norm, model_cfg, train_cfg,
+        graph_cfg, out_dir,
+    ) -> TrainResult:  # fmt: skip
+        """The result of a run that ended in ``state``, on the host."""
+        params, best = jax.tree.map(np.asarray, (state.params, state.best_params))
+        norm = G.Normalisation(*[np.asarray(x) for x in norm])
+        return cls(
+            params, best, selection.epoch, history, norm, model_cfg, train_cfg, graph_cfg,
+            out_dir,
         )  # fmt: skip
-        losses.append(np.asarray(l)[:n_real])
-        phys.append(np.asarray(lp)[:n_real])
-        if bar is not None:
-            bar.update(n_real)
-            bar.set_postfix(mse=f"{float(np.mean(losses[-1])):.3g}")
-    state = state._replace(params=params, opt_state=opt_state)
-    return state, np.concatenate(losses), np.concatenate(phys)
 
 
-def _print_epoch(record: dict, units: str) -> None:
-    r, u = record, units
-    print(
-        f"epoch {r['epoch']}: train MSE {r['train_mse']:.4g} ({r['train_mse_phys']:.3g} "
-        f"{u}^2/s^2), validation MSE {r['val_mse']:.4g} ({r['val_mse_phys']:.3g} {u}^2/s^2), "
-        f"lr x{r['lr_scale']:.3g}",
-        file=sys.stderr,
-    )
+def refuse_options(
+    model_cfg: models.ModelConfig, train_cfg: TrainConfig, init_from: TrainedModel | None = None
+) -> None:
+    """Refuse, before any work, training options the model kind does not read: those of the
+    relational model for IN / PropNet (:meth:`TrainConfig.refusal`), fine-tuning for the
+    relational model."""
+    why = train_cfg.refusal(model_cfg.kind)
+    if why is not None:
+        raise ValueError(why)
+    if model_cfg.kind == "relational" and init_from is not None:
+        raise ValueError("init_from (fine-tuning) is for IN / PropNet runs")
+
+
+def finite_mean(losses: np.ndarray, epoch: int) -> float:
+    """The epoch's mean training loss, refused when it is not finite."""
+    mean = float(np.mean(losses))
+    if not math.isfinite(mean):
+        raise FloatingPointError(
+            f"training loss became non-finite in epoch {epoch}; lower the learning rate"
+        )
+    return mean
 
 
 def train(
@@ -410,191 +190,234 @@ def train(
     (``train --init-from``).
 
     Refused before any work: a dataset with an empty validation split (no epoch could be selected
-    and the plateau schedule would have nothing to watch), and resuming a run with fewer epochs
-    than it has trained (it cannot be shortened). Resuming a run that has trained all its epochs
-    trains nothing, says so with a ``RuntimeWarning`` and leaves its files as they are.
+    and the plateau schedule would have nothing to watch), options the model kind does not read
+    (:func:`refuse_options`), and resuming a run with fewer epochs than it has trained (it cannot
+    be shortened). Resuming a run that has trained all its epochs trains nothing, says so with a
+    ``RuntimeWarning`` and leaves its files as they are.
 
     A ``ModelConfig(kind="relational")`` is trained by
     :func:`deformjax.dynamics.relational_training.train` (same outputs; no ``init_from``).
     """
     _refuse_empty_validation(dataset)
-    if model_cfg.kind != "relational" and train_cfg.lr_schedule != "constant":
-        raise ValueError(
-            f"lr_schedule={train_cfg.lr_schedule!r} is for the relational model; IN / PropNet "
-            "train with the thesis' constant rate and its plateau (lr_schedule='constant')"
-        )
-    if model_cfg.kind != "relational" and (
-        train_cfg.contact_fraction is not None or train_cfg.multi_step_epochs is not None
-    ):
-        raise ValueError(
-            "contact_fraction and multi_step_epochs are for the relational model; IN / PropNet "
-            "draw every sample once per epoch and unroll every epoch when multi_step > 1"
-        )
-    if model_cfg.kind != "relational" and (
-        train_cfg.rotation_augment_deg > 0 or train_cfg.mirror_augment
-    ):
-        raise ValueError(
-            "rotation_augment_deg and mirror_augment are for the relational model; IN / "
-            "PropNet see absolute camera-frame positions and train on the dataset's samples as "
-            "they are (rotation_augment_deg=0, mirror_augment=False)"
-        )
+    refuse_options(model_cfg, train_cfg, init_from)
     if model_cfg.kind == "relational":
         from deformjax.dynamics import relational_training  # it imports this module
 
-        if init_from is not None:
-            raise ValueError("init_from (fine-tuning) is for IN / PropNet runs")
         return relational_training.train(
-            dataset,
-            model_cfg,
-            train_cfg,
-            out_dir,
-            resume=resume,
-            progress=progress,
-            on_epoch_end=on_epoch_end,
-        )
+            dataset, model_cfg, train_cfg, out_dir,
+            resume=resume, progress=progress, on_epoch_end=on_epoch_end,
+        )  # fmt: skip
     out_dir = os.fspath(out_dir)
     os.makedirs(out_dir, exist_ok=True)
-    layout = dataset.layout
-    check_fits(model_cfg, layout)
-    start = _starting_point(dataset, model_cfg, train_cfg, out_dir, resume, init_from)
-    meta_base = _run_meta(dataset, model_cfg, train_cfg, start.norm, start.init_record)
-    # Written only once the run is accepted: a refused call must not overwrite the config that
-    # load_model reads to restore the existing checkpoints (a wrong template reads them as corrupt).
-    if not start.finished:
-        with open(os.path.join(out_dir, "config.json"), "w") as f:
-            json.dump(meta_base, f, indent=1)
+    check_fits(model_cfg, dataset.layout)
+    start = starting_point(dataset, model_cfg, train_cfg, out_dir, resume, init_from)
+    meta = run_meta(dataset, model_cfg, train_cfg, start.norm, start.init_record)
+    if not start.finished:  # a refused or finished call leaves the config load_model reads
+        write_config(out_dir, meta)
+    loop = _set_up(dataset, model_cfg, train_cfg, start)
+    state, selection = loop.place(start.state), start.selection
+    log = RunLog(
+        out_dir, meta, start.history, train_cfg, progress=progress, on_epoch_end=on_epoch_end
+    )
+    for epoch in range(start.epoch + 1, train_cfg.epochs + 1):
+        state, selection, record = _epoch(loop, state, selection, epoch, progress)
+        log.end_epoch(epoch, state, record, selection, _epoch_line(record, dataset.layout.units))
+    log.close()
+    return TrainResult.at_end(
+        state, selection, log.history, start.norm, model_cfg, train_cfg, dataset.graph_cfg,
+        out_dir,
+    )  # fmt: skip
 
+
+def _refuse_empty_validation(dataset: Dataset) -> None:
+    if not dataset.split.get("val"):
+        sizes = {k: len(v) for k, v in dataset.split.items()}
+        raise ValueError(
+            f"the dataset's validation split is empty (split sizes {sizes}): no epoch could be "
+            f"selected; build the dataset from at least 3 trajectories, or give it validation "
+            f"trajectories"
+        )
+
+
+def check_fits(model_cfg: models.ModelConfig, layout: G.GraphLayout) -> None:
+    """Refuse a model whose input / output sizes are not the dataset's (2D + HD + 2 features,
+    D-dimensional velocities), saying which sizes it needs (:meth:`ModelConfig.fitted_to`)."""
+    if (model_cfg.node_features, model_cfg.out_features) != (layout.num_features, layout.dim):
+        raise ValueError(
+            f"model_cfg has node_features={model_cfg.node_features}, out_features="
+            f"{model_cfg.out_features} but the dataset's graphs have {layout.num_features} "
+            f"features of {layout.dim}-D points; build the model with node_features="
+            f"{layout.num_features}, out_features={layout.dim} (ModelConfig.fitted_to(layout))"
+        )
+
+
+# -- one epoch ---------------------------------------------------------------------------------
+
+
+class _Loop(NamedTuple):
+    """What every epoch of a run uses: the compiled step and evaluation, the training samples,
+    the data-parallel placement and the normalisation (placed, and as the run started with it)."""
+
+    dataset: Dataset
+    model_cfg: models.ModelConfig
+    train_cfg: TrainConfig
+    samples: np.ndarray
+    chunk_fn: Callable
+    eval_fn: Callable
+    groups: int  # device groups each batch is split over
+    replicated: NamedSharding
+    per_group: NamedSharding
+    norm: G.Normalisation  # placed on the devices
+    start_norm: G.Normalisation
+
+    def place(self, state: TrainState) -> TrainState:
+        """The state with its parameters and Adam's state replicated over the devices."""
+        return state._replace(
+            params=jax.device_put(state.params, self.replicated),
+            opt_state=jax.device_put(state.opt_state, self.replicated),
+        )
+
+    @property
+    def steps_per_epoch(self) -> int:
+        return math.ceil(len(self.samples) / self.train_cfg.batch_size)
+
+
+def _set_up(dataset: Dataset, model_cfg, train_cfg: TrainConfig, start: Start) -> _Loop:
+    """The samples, the device mesh (data-parallel over ``TrainConfig.data_parallel`` devices),
+    the compiled chunk of steps and the compiled evaluation."""
     samples = _training_samples(dataset, train_cfg)
     groups = devices_for(train_cfg.batch_size, train_cfg.data_parallel)
     mesh = Mesh(np.array(jax.devices()[:groups]), ("data",))
     replicated = NamedSharding(mesh, P())
-    shard = (groups, NamedSharding(mesh, P(None, "data")))
-    chunk_fn = make_train_chunk(model_cfg, train_cfg, layout, float(dataset.dt_s))
-    ev = make_eval(model_cfg)
-    state = start.state._replace(
-        params=jax.device_put(start.state.params, replicated),
-        opt_state=jax.device_put(start.state.opt_state, replicated),
-    )
-    norm = jax.device_put(start.norm, replicated)
-    history, selection = list(start.history), start.selection
-    steps_per_epoch = math.ceil(len(samples) / train_cfg.batch_size)
-    mngr = manager(os.path.join(out_dir, "checkpoints"), train_cfg.keep_checkpoints)
-    for epoch in range(start.epoch + 1, train_cfg.epochs + 1):
-        t_epoch = time.perf_counter()
-        bar = _progress_bar(steps_per_epoch, f"epoch {epoch}/{train_cfg.epochs}", progress)
-        lr_scale = float(state.plateau.scale)
-        state, losses, phys = _train_epoch(
-            chunk_fn, state, norm, dataset, samples, epoch, train_cfg, shard, bar
+    chunk_fn = make_train_chunk(model_cfg, train_cfg, dataset.layout, float(dataset.dt_s))
+    return _Loop(
+        dataset, model_cfg, train_cfg, samples, chunk_fn, make_eval(model_cfg), groups,
+        replicated, NamedSharding(mesh, P(None, "data")), jax.device_put(start.norm, replicated),
+        start.norm,
+    )  # fmt: skip
+
+
+def _training_samples(dataset: Dataset, train_cfg: TrainConfig) -> np.ndarray:
+    """The training split's samples (window starts for a multi-step loss), or a seeded subset of
+    ``max_train_samples`` of them."""
+    idx = window_starts(dataset, dataset.indices("train"), train_cfg.multi_step)
+    if train_cfg.max_train_samples is not None and len(idx) > train_cfg.max_train_samples:
+        sub = np.random.default_rng([train_cfg.seed, 7]).choice(
+            len(idx), train_cfg.max_train_samples, replace=False
         )
+        idx = np.sort(idx[sub])
+    if len(idx) == 0:
+        raise ValueError(
+            "no training samples (is the training split empty, or multi_step longer than a "
+            "trajectory?)"
+        )
+    return idx
+
+
+def _epoch(loop: _Loop, state: TrainState, selection: Selection, epoch: int, progress: bool):
+    """One epoch: train, validate, step the plateau, select. Returns ``(state, selection,
+    record)``."""
+    cfg, t_epoch = loop.train_cfg, time.perf_counter()
+    lr_scale = float(state.plateau.scale)
+    bar = _progress_bar(loop.steps_per_epoch, f"epoch {epoch}/{cfg.epochs}", progress)
+    state, losses, phys = _train_epoch(loop, state, epoch, bar)
+    if bar is not None:
+        bar.close()
+    train_mse = finite_mean(losses, epoch)
+    val = evaluate(
+        loop.model_cfg, state.params, loop.norm, loop.dataset, "val", cfg.eval_batch_size,
+        _ev=loop.eval_fn,
+    )  # fmt: skip
+    val_mse = val["mse"] if val["count"] else train_mse
+    # plateau: fed the validation loss once per epoch; its scale applies from the next epoch on
+    state = state._replace(
+        plateau=plateau_update(step_settings(cfg), state.plateau, np.float32(val_mse))
+    )
+    score, extra = _selection_score(loop, state.params, val_mse)
+    state, selection = select_epoch(state, selection, epoch, score, val_mse)
+    record = {
+        "epoch": epoch,
+        "train_mse": train_mse,
+        "val_mse": val["mse"],
+        "train_mse_phys": float(np.mean(phys)),
+        "val_mse_phys": val["mse_phys"],
+        "lr_scale": lr_scale,
+        "next_lr_scale": float(state.plateau.scale),
+        **extra,
+        "seconds": round(time.perf_counter() - t_epoch, 2),
+    }  # training + validation (1st: + compiling)
+    return state, selection, record
+
+
+def _train_epoch(loop: _Loop, state: TrainState, epoch: int, bar):
+    """One epoch of optimizer steps over the samples in a seeded order, in chunks of
+    ``steps_per_call`` (the last one padded with inactive steps). Returns the state and the
+    per-step normalised and physical MSEs."""
+    cfg, samples = loop.train_cfg, loop.samples
+    B, k, steps_per_epoch = cfg.batch_size, cfg.multi_step, loop.steps_per_epoch
+    order = samples[np.random.default_rng([cfg.seed, epoch]).permutation(len(samples))]
+    padded = np.full(steps_per_epoch * B, -1, np.int64)
+    padded[: len(order)] = order
+    steps = padded.reshape(steps_per_epoch, B)
+    scale = jnp.asarray(state.plateau.scale, jnp.float32)
+    params, opt_state = state.params, state.opt_state
+    losses, phys = [], []
+    K = min(cfg.steps_per_call, steps_per_epoch)
+    for c0 in range(0, steps_per_epoch, K):
+        sl = steps[c0 : c0 + K]
+        n_real = len(sl)
+        if n_real < K:  # pad the last chunk with inactive steps (no recompilation)
+            sl = np.concatenate([sl, np.full((K - n_real, B), -1, np.int64)])
+        batches = jax.device_put(gather(loop.dataset, sl, loop.groups, k), loop.per_group)
+        params, opt_state, l, lp = loop.chunk_fn(
+            params, opt_state, scale, loop.norm, batches, np.arange(K) < n_real,
+            np.int32(epoch), np.int32(c0),
+        )  # fmt: skip
+        losses.append(np.asarray(l)[:n_real])
+        phys.append(np.asarray(lp)[:n_real])
         if bar is not None:
-            bar.close()
-        train_mse = float(np.mean(losses))
-        if not math.isfinite(train_mse):
-            raise FloatingPointError(
-                f"training loss became non-finite in epoch {epoch}; lower the learning rate"
-            )
-        val = evaluate(
-            model_cfg, state.params, norm, dataset, "val", train_cfg.eval_batch_size, _ev=ev
+            bar.update(n_real)
+            bar.set_postfix(mse=f"{float(np.mean(losses[-1])):.3g}")
+    state = state._replace(params=params, opt_state=opt_state)
+    return state, np.concatenate(losses), np.concatenate(phys)
+
+
+def _selection_score(loop: _Loop, params, val_mse: float) -> tuple[tuple, dict]:
+    """The epoch's score for :class:`Selection` and what the epoch's record gains by it (the
+    validation horizon with ``select_by="val_horizon"``)."""
+    if loop.train_cfg.select_by == "val_horizon":
+        frames = _validation_horizon(loop.model_cfg, params, loop.start_norm, loop.dataset)
+        return (-frames, val_mse), {"val_horizon_frames": frames}
+    return (val_mse,), {}
+
+
+def _validation_horizon(model_cfg, params, norm, dataset: Dataset) -> float:
+    """Mean free-running 1 mm horizon (frames from frame 0) over the validation trajectories; a
+    rollout that never exceeds 1 mm counts as its length. For ``select_by="val_horizon"``."""
+    from deformjax.dynamics import rollouts  # rollouts imports models, not training
+
+    frames = []
+    for i in dataset.split["val"]:
+        traj = dataset.trajectories[i]
+        r = rollouts.rollout(
+            model_cfg, params, norm, traj, int(traj.positions.shape[0]), dataset.graph_cfg
         )
-        val_mse = val["mse"] if val["count"] else train_mse
-        # plateau: fed the validation loss once per epoch; its scale applies from the next epoch on
-        state = state._replace(
-            plateau=plateau_update(step_settings(train_cfg), state.plateau, np.float32(val_mse))
-        )
-        score, extra = _selection_score(
-            model_cfg, train_cfg, state.params, start.norm, dataset, val_mse
-        )
-        if score < selection.score:
-            selection = Selection(epoch, val_mse, score)
-            state = state._replace(best_params=state.params)
-        record = {
-            "epoch": epoch,
-            "train_mse": train_mse,
-            "val_mse": val["mse"],
-            "train_mse_phys": float(np.mean(phys)),
-            "val_mse_phys": val["mse_phys"],
-            "lr_scale": lr_scale,
-            "next_lr_scale": float(state.plateau.scale),
-            **extra,
-            "seconds": round(time.perf_counter() - t_epoch, 2),
-        }  # training + validation (1st: + compiling)
-        history.append(record)
-        meta = dict(
-            meta_base,
-            history=history,
-            best_epoch=selection.epoch,
-            best_val=selection.val_mse,
-            best_score=list(selection.score),
-            epoch=epoch,
-        )
-        save_checkpoint(mngr, epoch, state, meta)
-        write_history(out_dir, history, layout.units, figure=epoch == train_cfg.epochs)
-        if progress:
-            _print_epoch(record, layout.units)
-        if on_epoch_end is not None:
-            on_epoch_end(record)
-    mngr.close()
-    to_host = lambda t: jax.tree.map(np.asarray, t)
-    return TrainResult(
-        to_host(state.params),
-        to_host(state.best_params),
-        selection.epoch,
-        history,
-        G.Normalisation(*[np.asarray(x) for x in start.norm]),
-        model_cfg,
-        train_cfg,
-        dataset.graph_cfg,
-        out_dir,
-    )
+        frames.append(len(r.rmse_m) if r.horizon_frames is None else r.horizon_frames)
+    return float(np.mean(frames))  # train() refuses an empty split
 
 
-@dataclasses.dataclass
-class TrainedModel:
-    """A model restored by :func:`load_model`."""
-
-    model_cfg: models.ModelConfig
-    params: dict
-    normalisation: G.Normalisation
-    graph_cfg: G.GraphConfig
-    train_cfg: TrainConfig
-    history: list[dict]
-    epoch: int
-    best_epoch: int
-    meta: dict
-    out_dir: str = ""
+def _progress_bar(total: int, desc: str, enabled: bool):
+    try:
+        from tqdm.auto import tqdm
+    except ImportError:  # pragma: no cover
+        return None
+    return tqdm(total=total, desc=desc, disable=not enabled, file=sys.stderr, leave=False)
 
 
-def load_model(out_dir: str | os.PathLike, which: str = "best") -> TrainedModel:
-    """The model of the newest readable checkpoint under ``out_dir`` (written by :func:`train`).
-
-    which: ``"best"`` (lowest validation MSE so far, the thesis' model selection) or ``"last"``.
-    """
-    out_dir = os.fspath(out_dir)
-    ckpt_dir = os.path.join(out_dir, "checkpoints")
-    if not os.path.isdir(ckpt_dir):
-        raise FileNotFoundError(
-            f"{out_dir} has no checkpoints/ directory; train a model with `deformjax train`"
-        )
-    if which not in ("best", "last"):
-        raise ValueError(f"which must be 'best' or 'last', got {which!r}")
-    with open(os.path.join(out_dir, "config.json")) as f:
-        meta0 = json.load(f)
-    model_cfg = models.ModelConfig.from_dict(meta0["model_cfg"])
-    train_cfg = TrainConfig.from_dict(meta0["train_cfg"])
-    template = init_state(model_cfg, train_cfg)._asdict()
-    restored = restore_latest(ckpt_dir, train_cfg.keep_checkpoints, template, model_cfg)
-    if restored is None:
-        raise ValueError(f"no readable checkpoint in {ckpt_dir}; retrain with `deformjax train`")
-    step, state, meta = restored
-    return TrainedModel(
-        models.ModelConfig.from_dict(meta["model_cfg"]),
-        jax.tree.map(np.asarray, state["best_params" if which == "best" else "params"]),
-        G.Normalisation.from_dict(meta["normalisation"]),
-        G.GraphConfig.from_dict(meta["graph_cfg"]),
-        TrainConfig.from_dict(meta["train_cfg"]),
-        meta["history"],
-        step,
-        meta["best_epoch"],
-        meta,
-        out_dir,
+def _epoch_line(record: dict, units: str) -> str:
+    r, u = record, units
+    return (
+        f"epoch {r['epoch']}: train MSE {r['train_mse']:.4g} ({r['train_mse_phys']:.3g} "
+        f"{u}^2/s^2), validation MSE {r['val_mse']:.4g} ({r['val_mse_phys']:.3g} {u}^2/s^2), "
+        f"lr x{r['lr_scale']:.3g}"
     )

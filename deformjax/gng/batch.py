@@ -26,6 +26,8 @@ graph are the ones the next update uses.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import jax
 import jax.numpy as jnp
 import optax
@@ -129,10 +131,16 @@ def _winners(state, points, mask, cfg, points_t=None):
     return w, masked_mean(w.d1, mask)
 
 
-def adapt_bcgng(state: GNGState, points, mask, cfg):
+AfterUpdate = Callable[[GNGState, GNGState], GNGState]  # (before, after one update) -> state
+
+
+def adapt_bcgng(state: GNGState, points, mask, cfg, after_update: AfterUpdate | None = None):
     """Algorithm 5, lines 6-8: batch ADAPTATION while QE > QE_max. Returns (state, qe, iterations).
 
     Also stops once the update has converged (``Config.converge_tol``; see ``node_motion``).
+    ``after_update(before, after)``, traced inside the loop, replaces each iteration's updated
+    state before its QE and motion are measured (e.g. to keep only part of each update, as
+    ``experiments/flow_attribution.py`` measures); None (default): Algorithm 5 as it is.
     """
     tx = cfg.optimizer_transform()
 
@@ -157,6 +165,8 @@ def adapt_bcgng(state: GNGState, points, mask, cfg):
             remove_isolated=False,
             tx=tx,
         )
+        if after_update is not None:
+            s = after_update(s0, s)
         w, qe = _winners(s, points, mask, cfg, points_t)
         return s, w, qe, it + 1, node_motion(s0, s)
 
