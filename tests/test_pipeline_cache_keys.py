@@ -46,6 +46,8 @@ CHANGES: dict[str, tuple[dict, frozenset[str], frozenset[str]]] = {
     "frames": ({"frames": 20}, ALL, NONE),
     # the same four trajectories, split differently: nothing is observed or tracked again
     "split": ({"split": (1, 2, 1)}, DATASET_ON, NONE),
+    # training seeds 0 and 3 around validation 1 and test 2: the same trajectories, split anew
+    "held_out_after": ({"held_out_after": 1}, DATASET_ON, NONE),
     # trajectories 1-3 again: their observations are reused (a trajectory is its own seed), their
     # tracks are not (the GNG's key is made from both seeds); trajectory 4 is new
     "seed": ({"seed": 1}, TRACKS_ON, {"observe", "track"}),
@@ -61,6 +63,8 @@ CHANGES: dict[str, tuple[dict, frozenset[str], frozenset[str]]] = {
     "gng_overrides": ({"gng_overrides": (("eps_n", 0.02),)}, TRACKS_ON, NONE),
     "model_size": ({"model_size": "thesis"}, MODELS_ON, NONE),
     "model_overrides": ({"model_overrides": (("propagation_steps", 3),)}, MODELS_ON, NONE),
+    # one model's own inputs: its train unit and what it feeds
+    "model_by_model": ({"model_by_model": (("in", (("propagation_steps", 3),)),)}, MODELS_ON, NONE),
     "train_overrides": ({"train_overrides": (("learning_rate", 5e-4),)}, MODELS_ON, NONE),
     # one model's own training budget: its train unit and what it feeds
     "train_by_model": ({"train_by_model": (("in", (("epochs", 3),)),)}, MODELS_ON, NONE),

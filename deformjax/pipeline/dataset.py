@@ -2,8 +2,9 @@
 
 :func:`dataset` tracks every trajectory of the object with the preset's ``dynamics_method`` at
 QE_max (stage ``track``) and writes ``dataset.npz`` (``deformjax.dynamics.data.save_dataset``)
-under ``OUT/stages/dataset/<object>/<key>/``, split by trajectory in seed order (train, then
-validation, then test) as the preset says.
+under ``OUT/stages/dataset/<object>/<key>/``, split by trajectory as the preset says
+(:meth:`~deformjax.pipeline.presets.Preset.split_indices`: train, then validation, then test in
+seed order, unless the preset's ``held_out_after`` puts some training seeds after the test ones).
 """
 
 from __future__ import annotations
@@ -22,8 +23,9 @@ DATASET_VERSION = 2  # 2: velocities per run of presence of a slot (graph._objec
 
 def dataset(ctx: Context, obj: str) -> StageResult:
     """The graph dataset of Section 4.3 for ``obj``: the ``dynamics_method`` tracks at QE_max of
-    every trajectory, split by trajectory (train, validation, test) in seed order as the preset
-    says. Writes ``dataset.npz`` (``deformjax.dynamics.data.save_dataset``)."""
+    every trajectory, split by trajectory (train, validation, test) as the preset's
+    :meth:`~deformjax.pipeline.presets.Preset.split_indices` says. Writes ``dataset.npz``
+    (``deformjax.dynamics.data.save_dataset``)."""
     p = ctx.preset
     tracks = [
         track(ctx, observe(ctx, obj, s), obj, s, p.dynamics_method, p.qe_max)
@@ -31,9 +33,7 @@ def dataset(ctx: Context, obj: str) -> StageResult:
             p.seeds, ctx, desc=f"track {obj} ({p.dynamics_method})", unit="trajectory"
         )
     ]
-    a, b, _ = p.split
-    n = len(tracks)
-    split = {"train": list(range(a)), "val": list(range(a, a + b)), "test": list(range(a + b, n))}
+    split = p.split_indices()
     settings = {
         "version": DATASET_VERSION,
         "object": obj,

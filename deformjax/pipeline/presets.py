@@ -4,9 +4,9 @@ Three sizes of the same pipeline, all defined here (one place for every default)
 
 * ``tiny``   -- the end-to-end test: one object, three very short trajectories, a narrow model,
   one quantization error. Seconds of compute once compiled; proves every stage and figure runs.
-* ``quick``  -- the README's main job (<= 10 minutes on 2 CPU cores): the small sponge, a few
-  short squeeze-and-release trajectories, thesis-size IN and PropNet, the QE sweep of
-  Figures 3.13-3.14 on one trajectory.
+* ``quick``  -- the README's main job (<= 5 minutes on 2 idle CPU cores): the small sponge, a few
+  short squeeze-and-release trajectories, thesis-size IN and PropNet beside the relational
+  simulator, the QE sweep of Figures 3.13-3.14 on one trajectory.
 * ``thesis`` -- Section 4.4 as written: 5 objects x 20 trajectories x 800 frames at 30 Hz, split
   16/2/2 by trajectory, 20 epochs at batch size 1, QE_max 0.007/0.005/0.003 for the runtime study.
   Frames are streamed through perception in chunks and never stored.
@@ -57,6 +57,12 @@ class Preset:
       trajectories: trajectories per object (seeds ``seed, seed+1, ...``).
       frames: frames per trajectory (30 Hz).
       split: (train, validation, test) trajectory counts; must sum to ``trajectories``.
+      held_out_after: how many of the training trajectories take the seeds before the
+        validation and test ones (``None``: all of them, train then validation then test in seed
+        order); the other training trajectories take the seeds after the test ones. A preset that
+        grows its training split this way keeps its validation and test seeds, so its scores stay
+        comparable with the smaller split's. Capped at ``split[0]`` (a smaller training split
+        given with ``--split`` puts validation right after it).
       seed: base seed of the trajectories and of every random key downstream.
       chunk: frames per simulator chunk streamed through perception.
       max_points: N_max of the padded object point cloud per frame.
@@ -71,6 +77,9 @@ class Preset:
       model_size: ``"thesis"`` (``dynamics.ModelConfig.thesis``, 491,003 parameters) or ``"small"``
         (``ModelConfig.small``, the same layout a few thousand parameters wide; ``tiny`` only).
       model_overrides: extra ``ModelConfig`` fields as (name, value) pairs.
+      model_by_model: per-model ``ModelConfig`` fields as (model, ((name, value), ...)) pairs,
+        applied over ``model_overrides`` for that model only (the relational model's inputs beyond
+        the thesis, such as the rest shape's ``rest_strain``, which IN and PropNet refuse).
       train_overrides: extra ``dynamics.TrainConfig`` fields as (name, value) pairs (the
         stabilisers beyond the thesis: ``normalisation``, ``learning_rate``, ``velocity_noise_mps``,
         ``multi_step``, ``select_by``).
@@ -99,6 +108,7 @@ class Preset:
     trajectories: int = 5
     frames: int = 150
     split: tuple[int, int, int] = (3, 1, 1)
+    held_out_after: int | None = None
     seed: int = 0
     chunk: int = 150
     max_points: int = 2000
@@ -111,6 +121,7 @@ class Preset:
     gng_overrides: tuple[tuple[str, Any], ...] = ()
     model_size: str = "thesis"
     model_overrides: tuple[tuple[str, Any], ...] = ()
+    model_by_model: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = ()
     train_overrides: tuple[tuple[str, Any], ...] = ()
     train_by_model: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = ()
     models: tuple[str, ...] = MODELS
@@ -138,6 +149,11 @@ class Preset:
                 f"preset {self.name!r}: split {self.split} needs at least one "
                 f"trajectory in each of train, validation and test"
             )
+        if self.held_out_after is not None and self.held_out_after < 0:
+            raise ValueError(
+                f"preset {self.name!r}: held_out_after={self.held_out_after} must be >= 0 "
+                f"(or None: validation and test after every training trajectory)"
+            )
         if self.eval_trajectories > self.trajectories:
             raise ValueError(
                 f"preset {self.name!r}: eval_trajectories={self.eval_trajectories} "
@@ -164,6 +180,11 @@ class Preset:
                 f"train_by_model names unknown model(s) "
                 f"{sorted(set(dict(self.train_by_model)) - set(MODELS))}; choose from {MODELS}"
             )
+        if set(dict(self.model_by_model)) - set(MODELS):
+            raise ValueError(
+                f"model_by_model names unknown model(s) "
+                f"{sorted(set(dict(self.model_by_model)) - set(MODELS))}; choose from {MODELS}"
+            )
         if self.motion not in MOTIONS:
             raise ValueError(f"motion must be one of {MOTIONS}, got {self.motion!r}")
         if self.model_size not in ("thesis", "small"):
@@ -180,10 +201,21 @@ class Preset:
     def seeds(self) -> tuple[int, ...]:
         return tuple(range(self.seed, self.seed + self.trajectories))
 
+    def split_indices(self) -> dict[str, list[int]]:
+        """Positions in :attr:`seeds` of each split's trajectories: the first
+        ``held_out_after`` (default all) training ones, then validation, then test, then the
+        remaining training ones."""
+        a, b, c = self.split
+        h = a if self.held_out_after is None else min(self.held_out_after, a)
+        return {
+            "train": [*range(h), *range(h + b + c, a + b + c)],
+            "val": list(range(h, h + b)),
+            "test": list(range(h + b, h + b + c)),
+        }
+
     def split_seeds(self) -> dict[str, tuple[int, ...]]:
-        """Trajectory seeds per split, in order: train first, then validation, then test."""
-        s, (a, b, _) = self.seeds, self.split
-        return {"train": s[:a], "val": s[a : a + b], "test": s[a + b :]}
+        """Trajectory seeds per split (:meth:`split_indices`)."""
+        return {k: tuple(self.seeds[i] for i in v) for k, v in self.split_indices().items()}
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -191,7 +223,13 @@ class Preset:
         d["model_overrides"] = dict(self.model_overrides)
         d["train_overrides"] = dict(self.train_overrides)
         d["train_by_model"] = {m: dict(over) for m, over in dict(self.train_by_model).items()}
+        d["model_by_model"] = {m: dict(over) for m, over in dict(self.model_by_model).items()}
         return d
+
+    def model_fields(self, model: str) -> dict[str, Any]:
+        """The ``dynamics.ModelConfig`` fields of ``model`` beyond its constructor's defaults:
+        ``model_overrides``, then the model's ``model_by_model``."""
+        return {**dict(self.model_overrides), **dict(dict(self.model_by_model).get(model, ()))}
 
     def train_fields(self, model: str) -> dict[str, Any]:
         """The ``dynamics.TrainConfig`` fields of ``model``'s training: ``epochs``,
@@ -227,16 +265,21 @@ PRESETS: dict[str, Preset] = {
     "quick": Preset(
         name="quick",
         objects=("small_sponge",),
-        trajectories=5,
+        # 6 training trajectories (seeds 0-2 and 5-7), validation seed 3, test seed 4: the same
+        # validation and test trajectories as a 3/1/1 split (docs/dynamics_scoring.md)
+        trajectories=8,
         frames=150,
-        split=(3, 1, 1),
+        split=(6, 1, 1),
+        held_out_after=3,
         chunk=50,
         max_points=2000,
         capacity=128,
         epochs=6,
         batch_size=8,
         # the relational model's step costs a fraction of PropNet's: 30 epochs with GNS's noise
-        # and a warm-up + cosine schedule (docs/dynamics_scoring.md); IN / PropNet keep 6
+        # and a warm-up + cosine schedule, and the rest shape's strain and displacement as inputs
+        # (docs/dynamics_scoring.md); IN / PropNet keep 6 epochs and the thesis' inputs
+        model_by_model=(("relational", (("rest_displacement", True), ("rest_strain", True))),),
         train_by_model=(
             (
                 "relational",

@@ -452,6 +452,12 @@ def write_report(out_dir: str | os.PathLike, metrics: Metrics) -> str:
             for model, over in (preset.get("train_by_model") or {}).items()
             for k, v in over.items()
         },
+        **{f"model.{k}": v for k, v in (preset.get("model_overrides") or {}).items()},
+        **{
+            f"model.{model}.{k}": v
+            for model, over in (preset.get("model_by_model") or {}).items()
+            for k, v in over.items()
+        },
     }
     if beyond:
         L.append(

@@ -32,8 +32,8 @@ def rollout(
     ``rmse_v0_m`` ``[len(T), n_test, frames]``, ``periods [len(T)]``."""
     p = ctx.preset
     periods = sorted({min(int(T), p.frames) for T in p.rollout_T})
-    a, b, _ = p.split
-    observations = [observe(ctx, obj, s) for s in p.seeds[a + b :]]  # the test split's particles
+    # the test split's particles
+    observations = [observe(ctx, obj, s) for s in p.split_seeds()["test"]]
     settings = {
         "version": ROLLOUT_VERSION,
         "periods": periods,

@@ -29,7 +29,7 @@ def model_config(ctx: Context, model: str):
     )
     if model == "relational" and ctx.preset.model_size == "thesis":
         make = lambda _, **kw: models.ModelConfig.relational(**kw)  # noqa: E731 (beyond the thesis)
-    return make(model, **dict(ctx.preset.model_overrides))
+    return make(model, **ctx.preset.model_fields(model))
 
 
 def train_config(ctx: Context, model: str | None = None):
