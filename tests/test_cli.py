@@ -293,3 +293,25 @@ def test_train_thesis_models_refuse_the_relational_options(trained_run, tmp_path
     assert err.startswith("train: ") and "for the relational model" in err and field in err
     assert "Traceback" not in err
     assert not (out / "config.json").exists()
+
+
+def test_reproduce_models_and_methods_select_what_runs(capsys):
+    import argparse
+
+    from deformjax.commands import reproduce
+
+    parser = argparse.ArgumentParser()
+    reproduce.add_arguments(parser)
+    plain = reproduce.preset_from_args(parser.parse_args(["--preset", "quick"]))
+    assert plain.models == ("in", "propnet", "relational")
+    assert plain.methods == ("gng", "cgng", "bcgng")
+    p = reproduce.preset_from_args(
+        parser.parse_args(
+            ["--preset", "thesis", "--models", "relational", "--methods", "bcgng", "cgng"]
+        )
+    )
+    assert p.models == ("relational",) and p.methods == ("bcgng", "cgng")
+    with pytest.raises(SystemExit) as exit_info:
+        parser.parse_args(["--models", "gns"])
+    assert exit_info.value.code == 2
+    assert "invalid choice" in capsys.readouterr().err

@@ -71,6 +71,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar=("TRAIN", "VAL", "TEST"),
         help="trajectories for training, validation and test",
     )
+    parser.add_argument(
+        "--models",
+        nargs="+",
+        choices=("in", "propnet", "relational"),
+        default=None,
+        metavar="MODEL",
+        help="synthetic presets: the dynamics models to train (in propnet relational); default: "
+        "the preset's (e.g. --preset thesis --objects small_sponge --models relational trains "
+        "the relational model alone at the thesis' size)",
+    )
+    parser.add_argument(
+        "--methods",
+        nargs="+",
+        choices=("gng", "cgng", "bcgng"),
+        default=None,
+        metavar="METHOD",
+        help="synthetic presets: the GNG variants Chapter 3's experiments compare (gng cgng "
+        "bcgng); default: the preset's. The dynamics dataset is tracked with BC-GNG either way",
+    )
     parser.add_argument("--frames", type=int, default=None, help="frames per trajectory (30 Hz)")
     parser.add_argument("--epochs", type=int, default=None, help="training epochs")
     parser.add_argument(
@@ -188,6 +207,8 @@ def preset_from_args(args: argparse.Namespace):
     return get_preset(
         args.preset,
         objects=args.objects,
+        models=args.models,
+        methods=args.methods,
         trajectories=args.trajectories,
         split=args.split,
         frames=args.frames,
