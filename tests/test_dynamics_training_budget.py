@@ -81,10 +81,19 @@ def test_per_model_training_fields():
     assert quick.train_fields("in") == thesis_models
     assert rel["epochs"] > quick.epochs and rel["lr_schedule"] != "constant"
     TrainConfig(**rel), TrainConfig(**thesis_models)  # both are valid configurations
-    for name in ("thesis", "tiny"):
-        p = PRESETS[name]
-        assert p.train_by_model == ()
-        assert p.train_fields("relational") == p.train_fields("propnet")
+    tiny = PRESETS["tiny"]
+    assert tiny.train_by_model == ()
+    assert tiny.train_fields("relational") == tiny.train_fields("propnet")
+    # the thesis preset: IN / PropNet at Section 4.4's settings, the relational model its recipe
+    thesis = PRESETS["thesis"]
+    for model in ("in", "propnet"):
+        fields = thesis.train_fields(model)
+        assert (fields["epochs"], fields["batch_size"]) == (20, 1) and "lr_schedule" not in fields
+    rel_thesis = thesis.train_fields("relational")
+    assert rel_thesis["lr_schedule"] == "cosine" and rel_thesis["batch_size"] == 8
+    # slower trajectories than the quick preset's: a smaller input noise
+    assert rel_thesis["velocity_noise_mps"] < rel["velocity_noise_mps"]
+    TrainConfig(**rel_thesis)
     # the command line's overrides reach every model; the per-model fields win for their model
     over = get_preset("quick", epochs=2, train_overrides=(("velocity_noise_mps", 0.005),))
     assert over.train_fields("in")["epochs"] == 2

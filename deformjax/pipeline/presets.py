@@ -305,6 +305,23 @@ PRESETS: dict[str, Preset] = {
         capacity=128,
         epochs=20,
         batch_size=1,
+        # IN / PropNet: Section 4.4's settings. The relational model (beyond the thesis): the
+        # quick preset's recipe at batch 8, its random-walk input noise scaled to these slower
+        # trajectories (0.3 mm/s; 1 mm/s drowns their motion: docs/dynamics_scoring.md)
+        model_by_model=(("relational", (("rest_displacement", True), ("rest_strain", True))),),
+        train_by_model=(
+            (
+                "relational",
+                (
+                    ("epochs", 30),
+                    ("batch_size", 8),
+                    ("learning_rate", 0.002),
+                    ("lr_schedule", "cosine"),
+                    ("warmup_steps", 100),
+                    ("velocity_noise_mps", 0.0003),
+                ),
+            ),
+        ),
         rollout_T=(1, 10, 50, 100, 800),
         eval_trajectories=1,
     ),
