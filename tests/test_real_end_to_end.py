@@ -480,7 +480,9 @@ def test_rest_without_contact_moves_nodes_only_while_the_pusher_touches():
 def test_above_table_and_the_presets_constraints(tmp_path):
     _, tracks, _ = _translated_press(tmp_path)  # the block moves down: through its table
     table = float(tracks.positions[0, :, 1].max())
-    out = P.above_table(tracks.positions, table)
+    out = P.constrained(
+        P.RealPreset(table="output", pusher_ball="off"), tracks.positions, tracks, 20.0
+    )
     assert out[..., 1].max() == table
     np.testing.assert_array_equal(out[..., 0], tracks.positions[..., 0])
     moved = tracks.positions[..., 1] <= table

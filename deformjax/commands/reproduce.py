@@ -24,7 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--preset",
         default="quick",
         choices=sorted(PRESETS) + ["real"],
-        help="tiny: seconds (the test); quick: the README's main job (tens of minutes on 2 cores); "
+        help="tiny: seconds (the test); quick: the README's main job (about 5 minutes on 2 cores); "
         "thesis: Section 4.4 in full (5 objects x 20 trajectories x 800 frames, hours); real: "
         "the real recordings of FOLDER tracked, learned and predicted on a held-out press",
     )

@@ -618,16 +618,6 @@ def rest_without_contact(positions, pusher_xy, pusher_valid, radius: float) -> n
     return out
 
 
-def above_table(positions, table_y: float) -> np.ndarray:
-    """``positions [T,M,2]`` with every node's y (image rows, down) at most ``table_y``: the
-    table the object lies on, on a rollout's output: the NumPy form of the hook the preset
-    applies (:class:`~deformjax.dynamics.constraints.AboveTable`). Beyond the thesis: the graph
-    has no table, and a model that lets the bottom nodes move down predicts a bulge through it."""
-    out = np.array(positions, np.float64)
-    out[..., 1] = np.minimum(out[..., 1], table_y)
-    return out
-
-
 def pusher_ball_radius(tracks) -> float:
     """The pusher ball's own radius in the tracks' units: ``extra["pusher_radius_px"]``, which
     ``deformjax track-video`` writes beside the pusher's track (the file's ``contact_radius`` is

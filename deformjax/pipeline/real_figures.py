@@ -115,7 +115,7 @@ class RecordingView(NamedTuple):
     crop: tuple[int, int, int, int]  # x0, y0, x1, y1 of the drawn part of the frames
 
 
-def deepest_index(positions, node_mask, pusher) -> int:
+def deepest_tracked_index(positions, node_mask, pusher) -> int:
     """The tracked frame of the deepest press: where the pusher ``[T,2]`` is farthest from its
     frame-0 place (:func:`deformjax.evaluation.real.deepest_frame`, as the scores take it), else
     where the frame-0 nodes moved farthest on average."""
@@ -145,7 +145,7 @@ def recording_view(rec, preset: RealPreset, tracks) -> RecordingView:
     pos = to_full_px(tracks.positions, preset.scale)
     nm, adj = np.asarray(tracks.node_mask, bool), np.asarray(tracks.adjacency, bool)
     pusher = pusher_px(rec, tracks, preset, ids)
-    picks = (0, deepest_index(pos, nm, pusher), len(ids) - 1)
+    picks = (0, deepest_tracked_index(pos, nm, pusher), len(ids) - 1)
     # one sequential decode up to the last drawn frame (exact, and cheaper than three seeks)
     wanted = {int(ids[k]) for k in picks}
     decoded = enumerate(iter_frames(rec, stop=max(wanted) + 1))
