@@ -160,6 +160,34 @@ def _check_settings(args) -> None:
         )
 
 
+def _check_radii(paths: list[str]) -> None:
+    """Track files of one kind whose own contact radii differ (``track-video`` measures each
+    from its pusher's ball, so recordings of one setup differ by a fraction of a pixel): a
+    ``UsageError`` that lists them and says which ``--contact-radius`` to give them all."""
+    import math
+    import zipfile
+
+    import numpy as np
+
+    radii = {}
+    for p in paths:
+        try:
+            with np.load(p) as f:
+                if "contact_radius" in f.files:
+                    radii[p] = float(f["contact_radius"])
+        except (OSError, ValueError, zipfile.BadZipFile):
+            continue  # not a track file: the dataset's reader says so, naming it
+    if len(set(radii.values())) > 1:
+        listed = ", ".join(f"{os.path.basename(p)} {r:.4g}" for p, r in radii.items())
+        largest = math.ceil(max(radii.values()) * 100) / 100
+        raise UsageError(
+            f"the track files' contact radii differ ({listed}); a dataset holds one: give it "
+            f"with --contact-radius R, e.g. the largest rounded up, --contact-radius {largest:g} "
+            "(recordings of one setup differ by the few tenths of a pixel their ball's "
+            "measurement varies), or build one dataset per setup"
+        )
+
+
 def main(args: argparse.Namespace) -> int:
     from deformjax.dynamics import GraphConfig, build_dataset, demo_tracks, save_dataset
 
@@ -200,7 +228,13 @@ def main(args: argparse.Namespace) -> int:
             savgol_order=args.savgol_order,
             history=args.history,
         )
-        ds = build_dataset(items, cfg, seed=args.seed, split=split, names=names)
+        try:
+            ds = build_dataset(items, cfg, seed=args.seed, split=split, names=names)
+        except ValueError as err:
+            # the library checks dimension, units and contact nodes first: only the radius differs
+            if args.contact_radius is None and "differ in contact radius" in str(err):
+                _check_radii(inputs)
+            raise
     except UsageError as err:
         print(f"build-dataset: {err}", file=sys.stderr)
         return 2
@@ -209,12 +243,22 @@ def main(args: argparse.Namespace) -> int:
         print(f"build-dataset: {str(err).removeprefix('build_dataset: ')}", file=sys.stderr)
         return 1
     save_dataset(args.output, ds)
-    sizes = {k: len(v) for k, v in ds.split.items()}
     lay = ds.layout
     print(
         f"wrote {args.output}: {ds.num_samples} graphs of {ds.nodes.shape[1]} nodes / "
-        f"{ds.senders.shape[1]} edges from {len(ds.trajectories)} trajectories (split {sizes}; "
-        f"{lay.dim}-D in {lay.units}, {lay.num_contact} contact nodes, contact radius "
-        f"{lay.contact_radius:g} {lay.units})"
+        f"{ds.senders.shape[1]} edges from {len(ds.trajectories)} trajectories "
+        f"({_split_summary(ds)}), {lay.dim}-D in {lay.units}, {lay.num_contact} contact "
+        f"node(s), contact radius {lay.contact_radius:g} {lay.units}"
     )
     return 0
+
+
+def _split_summary(ds, named: int = 4) -> str:
+    """Each split's trajectories: their file names where a split has at most ``named``, else
+    their number (``train: a.npz, b.npz; val: c.npz; test: 8 trajectories``)."""
+    parts = []
+    for split, idx in ds.split.items():
+        names = [os.path.basename(str(ds.sources[i])) for i in idx]
+        listed = ", ".join(names) if 0 < len(names) <= named else f"{len(names)} trajectories"
+        parts.append(f"{split}: {listed}")
+    return "; ".join(parts)

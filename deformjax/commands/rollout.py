@@ -3,7 +3,10 @@
 A fresh observed graph is fed every T frames (T=1: single-step; T=800: free-running); in between,
 positions follow x(t+1) = x(t) + dt v(t+1) from the predicted velocities, fingertips follow their
 observed poses and contact edges are recomputed from the predicted positions. Reports the position
-RMSE per frame against the observed graphs and the first frame where it exceeds 1 mm, by default on
+RMSE per frame against the observed graphs and the first frame where it exceeds 1 mm, beside
+"nothing moves" (v = 0: every node held at its last observation; ``rmse_mean_v0_*``,
+``horizon_frames_v0``) and the skill 1 - RMSE / RMSE(v = 0) over the frames where a fingertip
+touches the object or moves and over the rest (``skill_contact``, ``skill_rest``), by default on
 the dataset's test trajectories (never seen in training or model selection), as JSON and a PNG
 (an earlier rollout.json in the output folder is replaced only with `--force`). Errors are in the
 tracks' units: each JSON record has ``units`` ("m" or "px") and its lengths say it in their keys
@@ -31,7 +34,13 @@ from deformjax.commands._safety import (
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("model", help="output folder of `deformjax train`")
     parser.add_argument("--dataset", help="dataset file; rolls out its --split trajectories")
-    parser.add_argument("--split", default="test", choices=("train", "val", "test"))
+    parser.add_argument(
+        "--split",
+        default="test",
+        choices=("train", "val", "test"),
+        help="the --dataset split rolled out (default: test, never seen in training or model "
+        "selection)",
+    )
     parser.add_argument(
         "--tracks", nargs="*", default=[], help="track files to roll out instead of a dataset split"
     )
@@ -87,6 +96,56 @@ def seen_in_training(meta: dict, items, splits=("train", "val")) -> list[str]:
             if trajectory_digest(graph) in seen_digests:
                 out.append(name)
     return out
+
+
+def nothing_moves(result, tracks, graph_cfg) -> dict:
+    """The baseline beside a rollout's scores: "nothing moves" (v = 0, every node held at its
+    last observation, :func:`deformjax.dynamics.scoring.rmse_v0`), its mean RMSE and horizon in
+    the tracks' units, and the rollout's skill 1 - RMSE / RMSE(v = 0) over the contact and the
+    rest frames (:func:`deformjax.dynamics.scoring.score_rollouts`; None where a phase has no
+    frame)."""
+    import numpy as np
+
+    from deformjax.dynamics import graph as G
+    from deformjax.dynamics import scoring
+    from deformjax.dynamics.rollouts import horizon
+
+    traj = (
+        tracks if isinstance(tracks, G.Trajectory) else G.trajectory_from_tracks(tracks, graph_cfg)
+    )
+    v0 = scoring.rmse_v0(traj, result.period)
+    phases = scoring.score_rollouts([result], [traj], result.period, graph_cfg)
+    u = result.units
+    return {
+        f"rmse_mean_v0_{u}": float(np.mean(v0[1:])) if len(v0) > 1 else 0.0,
+        "horizon_frames_v0": horizon(v0, result.threshold_m),
+        "skill_contact": phases["contact"]["skill"],
+        "skill_rest": phases["rest"]["skill"],
+    }
+
+
+def _score_line(r: dict, u: str) -> str:
+    """One rollout's scores beside "nothing moves"'s, as the command prints them."""
+    if u == "m":
+        err = f"mean RMSE {r['rmse_mean_m'] * 1e3:.3f} mm (nothing moves: "
+        err += f"{r['rmse_mean_v0_m'] * 1e3:.3f} mm), 1 mm horizon"
+    else:
+        err = f"mean RMSE {r[f'rmse_mean_{u}']:.3f} {u} (nothing moves: "
+        err += f"{r[f'rmse_mean_v0_{u}']:.3f} {u}), {r[f'threshold_{u}']:g} {u} horizon"
+    skills = ", ".join(
+        f"{phase} skill {r[f'skill_{phase}']:.3f}"
+        for phase in ("contact", "rest")
+        if r[f"skill_{phase}"] is not None
+    )
+    blown = (
+        f", diverged (non-finite) from frame {r['diverged_frame']}"
+        if r["diverged_frame"] is not None
+        else ""
+    )
+    frames = lambda h: "none exceeded" if h is None else h  # noqa: E731
+    line = f"{r['trajectory']} T={r['period']}: {err} {frames(r['horizon_frames'])} (nothing "
+    line += f"moves: {frames(r['horizon_frames_v0'])})"
+    return line + f"{', ' + skills if skills else ''}{blown}"
 
 
 def main(args: argparse.Namespace) -> int:
@@ -173,7 +232,12 @@ def main(args: argparse.Namespace) -> int:
                     graph_cfg=model.graph_cfg,
                 )
                 results.append(
-                    {"trajectory": name, **r.summary(), f"rmse_{r.units}": r.rmse.tolist()}
+                    {
+                        "trajectory": name,
+                        **r.summary(),
+                        **nothing_moves(r, tr, model.graph_cfg),
+                        f"rmse_{r.units}": r.rmse.tolist(),
+                    }
                 )
                 if args.video and name == items[0][0]:
                     shown[f"T={T}"] = r
@@ -207,16 +271,8 @@ def main(args: argparse.Namespace) -> int:
     fig.savefig(os.path.join(out, "rollout.png"), dpi=110)
     plt.close(fig)
     for r in results:
-        blown = (
-            f", diverged (non-finite) from frame {r['diverged_frame']}"
-            if r["diverged_frame"] is not None
-            else ""
-        )
-        if u == "m":
-            err = f"mean RMSE {r['rmse_mean_m'] * 1e3:.3f} mm, 1 mm horizon"
-        else:
-            err = f"mean RMSE {r[f'rmse_mean_{u}']:.3f} {u}, {r[f'threshold_{u}']:g} {u} horizon"
-        print(f"{r['trajectory']} T={r['period']}: {err} {r['horizon_frames']}{blown}")
+        print(_score_line(r, u))
+    print(f"wrote {os.path.join(out, 'rollout.json')} and {os.path.join(out, 'rollout.png')}")
     if args.video:
         from deformjax.viz.scene import image_size_of
         from deformjax.viz.video import write_rollout_video

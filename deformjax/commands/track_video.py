@@ -53,9 +53,9 @@ from deformjax.commands._safety import (
     gng_warnings,
     positive_float,
 )
-from deformjax.commands.track import (
-    _ints,
+from deformjax.commands._tracking import (
     add_gng_arguments,
+    comma_ints,
     gng_config,
     plot_frames,
     prepare_outputs,
@@ -90,10 +90,14 @@ def auto_qe_max(mask_pixels: int) -> float:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("path", help="video file or folder of images (natural sort)")
+    p.add_argument(
+        "path",
+        help="video file, folder of images (natural sort), or a recording folder laid out like "
+        "../shared/real/<name>/ (its video.mp4, else its images/)",
+    )
     p.add_argument(
         "--roi",
-        type=_ints(4),
+        type=comma_ints(4),
         required=True,
         metavar="X,Y,W,H",
         help="rectangle inside the object on the first frame (pixels)",
@@ -204,9 +208,21 @@ def _pusher_color(text: str):
 
 
 def _read(args, io):
-    if os.path.isdir(args.path):
-        return io.read_image_folder(args.path, fps=args.fps or 30.0, on_bad_frame=args.on_bad_frame)
-    return io.read_video(args.path, fps=args.fps)
+    """The recording at ``args.path``: a video, a folder of images, or a folder laid out like
+    ``shared/real/<name>/`` (no images of its own: its ``video.mp4``, which the labels and the
+    finger track index, else its ``images/``)."""
+    from deformjax.io.images import list_images
+    from deformjax.io.real import IMAGES_DIR, VIDEO_FILE
+
+    path = args.path
+    if os.path.isdir(path) and not list_images(path):
+        if os.path.isfile(os.path.join(path, VIDEO_FILE)):
+            return io.read_video(os.path.join(path, VIDEO_FILE), fps=args.fps)
+        if os.path.isdir(os.path.join(path, IMAGES_DIR)):
+            path = os.path.join(path, IMAGES_DIR)
+    if os.path.isdir(path):
+        return io.read_image_folder(path, fps=args.fps or 30.0, on_bad_frame=args.on_bad_frame)
+    return io.read_video(path, fps=args.fps)
 
 
 def _pusher_file(args):

@@ -58,7 +58,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "-T",
         "--period",
-        type=int,
+        type=int_at_least(1, "frames between observations"),
         nargs="+",
         default=None,
         help="observation intervals T of the rollouts (default with --model: 1 and the length)",

@@ -1,0 +1,215 @@
+"""What a new user meets on the command line: `track-video` reads a recording folder laid out
+like shared/real, `build-dataset` says which radius to give recordings whose measured contact
+radii differ and names the files of each split, `rollout` scores beside "nothing moves", and
+`simulate` replaces no trajectory without --force. Nothing here tracks or trains."""
+
+import argparse
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from deformjax import cli
+from deformjax.tracks import Tracks, save_tracks
+
+
+def pressed_disc(seed: int, contact_radius: float = 25.0, T: int = 30, M: int = 10) -> Tracks:
+    """A pixel track: a ring of M contour nodes (radius 60 px) whose top nodes a pusher coming
+    down from above pushes in by up to 20 px and lets go, with ring edges."""
+    rng = np.random.default_rng(seed)
+    ang = np.linspace(0, 2 * np.pi, M, endpoint=False) + rng.uniform(0, 0.2)
+    rest = np.stack([320 + 60 * np.cos(ang), 240 - 60 * np.sin(ang)], axis=1)
+    depth = 20.0 * np.sin(np.pi * np.arange(T) / (T - 1)) ** 2  # [T] px
+    pusher = np.stack([np.full(T, 320.0), 150.0 + depth], axis=1)
+    near = np.exp(-np.sum((rest - [320.0, 180.0]) ** 2, axis=1) / (2 * 30.0**2))
+    pos = rest[None] + depth[:, None, None] * near[None, :, None] * np.array([0.0, 1.0])
+    adj = np.zeros((T, M, M), bool)
+    i = np.arange(M)
+    adj[:, i, (i + 1) % M] = adj[:, (i + 1) % M, i] = True
+    return Tracks(
+        positions=pos.astype(np.float32),
+        node_mask=np.ones((T, M), bool),
+        adjacency=adj,
+        qe=np.zeros(T),
+        iterations=np.zeros(T, np.int32),
+        fingertips=pusher[:, None].astype(np.float32),
+        fingertip_valid=np.ones((T, 1), bool),
+        dt=1 / 30,
+        method="bcgng",
+        units="px",
+        contact_radius=contact_radius,
+    )
+
+
+def _frames(n: int) -> list[np.ndarray]:
+    rng = np.random.default_rng(0)
+    return [rng.integers(0, 255, (48, 64, 3), dtype=np.uint8) for _ in range(n)]
+
+
+def _read(path):
+    from deformjax import io
+    from deformjax.commands import track_video
+
+    args = argparse.Namespace(path=str(path), fps=None, on_bad_frame="error")
+    return track_video._read(args, io)
+
+
+def test_track_video_reads_a_real_recording_folder(tmp_path):
+    """A folder laid out like shared/real/<name>/ (no images of its own) is read through its
+    video.mp4, the frames the labels and finger track index, even beside an images/ folder;
+    without a video, through images/; a folder of images as it is."""
+    real = tmp_path / "press"
+    (real / "images").mkdir(parents=True)
+    writer = cv2.VideoWriter(str(real / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 40, (64, 48))
+    for f in _frames(5):
+        writer.write(f)
+    writer.release()
+    for i, f in enumerate(_frames(3)):
+        cv2.imwrite(str(real / "images" / f"frame{i}.png"), f)
+    rec = _read(real)
+    assert rec.source.endswith("video.mp4") and sum(1 for _ in rec.frames()) == 5
+    (real / "video.mp4").unlink()
+    rec = _read(real)
+    assert sum(1 for _ in rec.frames()) == 3 and rec.source.endswith("images")
+    assert sum(1 for _ in _read(real / "images").frames()) == 3
+    with pytest.raises(ValueError, match="holds no images"):
+        (tmp_path / "empty").mkdir()
+        _read(tmp_path / "empty")
+
+
+@pytest.fixture
+def px_tracks(tmp_path):
+    """Three pixel track files whose contact radii differ by a fraction of a pixel, as three
+    recordings of one setup measured by track-video."""
+    paths = []
+    for seed, radius in enumerate((40.0, 40.26, 40.1)):
+        path = tmp_path / f"press_{seed}.npz"
+        save_tracks(path, pressed_disc(seed, contact_radius=radius))
+        paths.append(path)
+    return paths
+
+
+def test_build_dataset_says_which_contact_radius_to_give(px_tracks, tmp_path, capsys):
+    """Exit 2 naming each file's radius and the flag to give (the largest rounded up); with it
+    the dataset is written, and its summary names the files of each split."""
+    out = tmp_path / "ds.npz"
+    capsys.readouterr()
+    assert cli.main(["build-dataset", *map(str, px_tracks), "-o", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "press_0.npz 40, press_1.npz 40.26, press_2.npz 40.1" in err
+    assert "--contact-radius 40.26" in err and not out.exists()
+    code = cli.main(
+        ["build-dataset", *map(str, px_tracks), "-o", str(out), "--contact-radius", "40.26"]
+    )
+    assert code == 0
+    printed = capsys.readouterr().out
+    from deformjax.dynamics import load_dataset
+
+    ds = load_dataset(out)
+    for split, idx in ds.split.items():
+        assert f"{split}: press_{idx[0]}.npz" in printed
+    assert ds.layout.contact_radius == pytest.approx(40.26)
+
+
+def _v0_reference(positions, mask, period):
+    """NumPy: RMSE per frame of every node held at its last observation (frames kT)."""
+    T = len(positions)
+    out = np.zeros(T)
+    for t in range(1, T):
+        s = (t - 1) // period * period
+        present = mask[s] & mask[t]
+        d2 = np.sum((positions[s] - positions[t]) ** 2, axis=-1)[present]
+        out[t] = np.sqrt(d2.mean())
+    return out
+
+
+@pytest.mark.parametrize("period", [1, 7, 100])
+def test_rollout_scores_beside_nothing_moves(period):
+    """The baseline's mean RMSE and horizon against a NumPy reference; a model that returns the
+    observation has skill 1 in both phases."""
+    from deformjax.commands import rollout as rollout_cmd
+    from deformjax.dynamics import graph as G
+    from deformjax.dynamics.rollouts import RolloutResult
+
+    tracks = pressed_disc(0)
+    traj = G.trajectory_from_tracks(tracks, G.GraphConfig())
+    M = traj.layout.num_object
+    obs = np.asarray(traj.positions[:, :M], np.float64)
+    mask = np.asarray(traj.node_mask[:, :M])
+    cheat = RolloutResult(obs, obs, np.zeros(len(obs)), None, period, 1.0, "px")
+    got = rollout_cmd.nothing_moves(cheat, tracks, G.GraphConfig())
+    ref = _v0_reference(obs, mask, period)
+    # float64 on both sides, the same sums in another order
+    assert got["rmse_mean_v0_px"] == pytest.approx(ref[1:].mean(), rel=1e-9)
+    over = np.flatnonzero(ref > 1.0)
+    assert got["horizon_frames_v0"] == (int(over[0]) if len(over) else None)
+    assert got["skill_contact"] == pytest.approx(1.0)
+    assert got["skill_rest"] is None or got["skill_rest"] == pytest.approx(1.0)
+
+
+def _simulate(tmp_path, *extra) -> list[str]:
+    argv = ["simulate", "--object", "small_sponge", "--trajectories", "2", "--frames", "10"]
+    return [*argv, "--seed", "3", "--out", str(tmp_path), "--no-render", *extra]
+
+
+def test_simulate_replaces_no_trajectory_without_force(tmp_path, capsys, monkeypatch):
+    """An existing trajectory file is refused (exit 2) before anything is simulated, and left as
+    it was; a folder of another object's trajectories too, naming its settings."""
+    from deformjax import sim
+
+    def reached(*a, **k):
+        raise AssertionError("simulated before the outputs were checked")
+
+    monkeypatch.setattr(sim, "stream", reached)
+    kept = tmp_path / "small_sponge_seed0004.npz"
+    kept.write_bytes(b"kept")
+    capsys.readouterr()
+    assert cli.main(_simulate(tmp_path)) == 2
+    assert "small_sponge_seed0004.npz' already exists; pass --force" in capsys.readouterr().err
+    assert kept.read_bytes() == b"kept"
+    kept.unlink()
+    manifest = {"object": "towel", "frames": 10, "images": False, "seeds": [0], "files": ["x"]}
+    (tmp_path / "manifest.json").write_text(json.dumps(manifest))
+    assert cli.main(_simulate(tmp_path)) == 2
+    assert "other settings (object towel" in capsys.readouterr().err
+
+
+def test_simulate_adds_its_trajectories_to_the_folders_manifest(tmp_path):
+    """A run with other seeds of the same settings keeps the earlier run's files in the
+    manifest (its own seeds replacing theirs), in seed order."""
+    from deformjax.commands import simulate
+
+    old = {
+        "object": "small_sponge",
+        "frames": 10,
+        "images": False,
+        "seeds": [0, 4],
+        "files": ["small_sponge_seed0000.npz", "small_sponge_seed0004.npz"],
+    }
+    (tmp_path / "manifest.json").write_text(json.dumps(old))
+    args = cli.build_parser().parse_args(_simulate(tmp_path))
+    files = ["small_sponge_seed0003.npz", "small_sponge_seed0004.npz"]
+    got = simulate._manifest(args, files)
+    assert got["seeds"] == [0, 3, 4]
+    assert got["files"] == ["small_sponge_seed0000.npz", *files]
+    args.object = "towel"  # other settings: this run's files only
+    assert simulate._manifest(args, files)["seeds"] == [3, 4]
+
+
+@pytest.mark.parametrize(
+    "argv, flag",
+    [
+        (["track", "--demo", "--out", "o.npz", "--settle-iters", "-3"], "--settle-iters"),
+        (["track", "--demo", "--out", "o.npz", "--plot-frames", "0"], "--plot-frames"),
+        (["simulate", "--object", "towel", "--out", "d", "--chunk", "0"], "--chunk"),
+        (["simulate", "--object", "towel", "--out", "d", "--frames", "9"], "--frames"),
+        (["view", "t.npz", "--model", "m", "-T", "0"], "-T/--period"),
+    ],
+)
+def test_counts_out_of_range_are_usage_errors(argv, flag, capsys):
+    """argparse's one-line usage error naming the flag (exit 2), before anything runs."""
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(argv)
+    assert exit_info.value.code == 2
+    assert f"argument {flag}: must be an integer >= " in capsys.readouterr().err
