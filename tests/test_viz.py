@@ -457,6 +457,27 @@ def test_real_folder_with_2d_track(tmp_path):
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == T and cap.get(cv2.CAP_PROP_FPS) == 40.0
 
 
+def test_2d_rollout_is_drawn_in_the_image_with_its_error_in_pixels(tmp_path):
+    """A 2-D track's rollout (a real recording's prediction) is drawn over the image, in the
+    image's pixels, and its RMSE curve is in pixels, not scaled as metres to millimetres."""
+    pytest.importorskip("rerun")
+    tracks = dataclasses.replace(_track_arrays(np.random.default_rng(6), D=2), units="px")
+    s = scene.Scene(name="press", num_frames=T, dt=1 / 30, image_size=(W, H))
+    s.add_tracks(tracks, "bcgng")
+    rmse = np.linspace(0.0, 3.0, T)
+    s.rollouts.append(scene.Rollout("rel", 5, rmse, tracks.positions + 1.0, "bcgng"))
+    out = tmp_path / "r.rrd"
+    rerun_log.log_scene(s, out, progress=False)
+    ents = _entities(out)
+    assert {
+        "/world/camera/image/rollout/rel/T5/nodes",
+        "/world/camera/image/rollout/rel/T5/edges",
+    } <= ents
+    assert not any(e.startswith("/world/rollout") for e in ents)  # no 3-D entity for 2-D
+    assert "/metrics/rollout_rmse_px/rel/T5" in ents
+    assert "/metrics/rollout_rmse_mm/rel/T5" not in ents
+
+
 def test_rollout_video_has_one_panel_per_period(tmp_path):
     rng = np.random.default_rng(6)
     obs = 0.02 * rng.standard_normal((T, M, 3)) + [0, 0, 0.5]

@@ -23,7 +23,9 @@ convention, ``ViewCoordinates.RDF``). Entities:
                                        2.3 cm contact spheres
 ``world/contacts/<track>``             contact edges: fingertip -> object node within the radius
 ``world/rollout/<model>/T<T>``         a model's predicted nodes beside the observed graph
-``metrics/...``                        per-frame scalars: QE, node count, rollout RMSE (mm)
+                                       (a 2-D rollout: ``world/camera/image/rollout/...``)
+``metrics/...``                        per-frame scalars: QE, node count, rollout RMSE (mm for
+                                       3-D tracks, px for 2-D ones: ``rollout_rmse_px``)
 =====================================  =========================================================
 
 The slot palette is logged once as an annotation context on ``world`` (class id = slot id), so
@@ -190,10 +192,9 @@ class RerunLogger:
             rec.log(f"metrics/qe/{label}", rr.SeriesLines(names=f"QE {label}"), static=True)
             rec.log(f"metrics/nodes/{label}", rr.SeriesLines(names=f"nodes {label}"), static=True)
         for r in s.rollouts:
+            path, _, unit = _rmse_series(s, r)
             rec.log(
-                f"metrics/rollout_rmse_mm/{r.model}/T{r.period}",
-                rr.SeriesLines(names=f"{r.model} T={r.period} RMSE (mm)"),
-                static=True,
+                path, rr.SeriesLines(names=f"{r.model} T={r.period} RMSE ({unit})"), static=True
             )
 
     # -- per frame -----------------------------------------------------------------------------
@@ -346,10 +347,8 @@ class RerunLogger:
     def _log_rollout(self, t: int, r) -> None:
         rr, rec, s = self.rr, self.rec, self.scene
         if r.rmse_m is not None and t < len(r.rmse_m) and np.isfinite(r.rmse_m[t]):
-            rec.log(
-                f"metrics/rollout_rmse_mm/{r.model}/T{r.period}",
-                rr.Scalars(1e3 * float(r.rmse_m[t])),
-            )
+            path, scale, _ = _rmse_series(s, r)
+            rec.log(path, rr.Scalars(scale * float(r.rmse_m[t])))
         if r.positions is None or t >= len(r.positions):
             return
         pos = np.asarray(r.positions[t], np.float64)
@@ -360,15 +359,32 @@ class RerunLogger:
             else np.isfinite(pos).all(1)
         )
         ids = np.flatnonzero(on & np.isfinite(pos).all(1))
-        path = f"world/rollout/{r.model}/T{r.period}"
-        rec.log(f"{path}/nodes", rr.Points3D(pos[ids], class_ids=ids, radii=0.0014))
+        planar = pos.shape[1] == 2  # a 2-D track's rollout, in the image's pixels
+        path = f"world/{'camera/image/' if planar else ''}rollout/{r.model}/T{r.period}"
+        points, strips = (
+            (rr.Points2D, rr.LineStrips2D) if planar else (rr.Points3D, rr.LineStrips3D)
+        )
+        node_r, edge_r = (2.5, 0.8) if planar else (0.0014, 0.0003)
+        rec.log(f"{path}/nodes", points(pos[ids], class_ids=ids, radii=node_r))
         if src is not None:
             pairs = graph_edges(src.adjacency[t][: pos.shape[0], : pos.shape[0]], on)
             pairs = pairs[np.isfinite(pos[pairs]).all((1, 2))] if len(pairs) else pairs
             rec.log(
                 f"{path}/edges",
-                rr.LineStrips3D(_strips(pos, pairs), colors=(255, 140, 0), radii=0.0003),
+                strips(_strips(pos, pairs), colors=(255, 140, 0), radii=edge_r),
             )
+
+
+def _rmse_series(scene: Scene, r) -> tuple[str, float, str]:
+    """The metrics entity, the scale and the unit of a rollout's RMSE curve: millimetres for a
+    track in metres, the track's own unit (pixels) for a 2-D one."""
+    src = scene.tracks.get(r.source) if r.source else None
+    units = src.units if src is not None else ("m" if r.positions is None else None)
+    if units is None and r.positions is not None:
+        units = "m" if np.asarray(r.positions).shape[-1] == 3 else "px"
+    if units in (None, "m"):
+        return f"metrics/rollout_rmse_mm/{r.model}/T{r.period}", 1e3, "mm"
+    return f"metrics/rollout_rmse_{units}/{r.model}/T{r.period}", 1.0, units
 
 
 def log_scene(

@@ -53,8 +53,9 @@ def image_size_of(intrinsics) -> tuple[int, int]:
 
 @dataclasses.dataclass
 class Rollout:
-    """One model's rollout: ``positions [T, M, 3]`` predicted object nodes (``None`` when only
-    the error was stored), ``rmse_m [T]`` against the observed graph, ``period`` the thesis'
+    """One model's rollout: ``positions [T, M, D]`` predicted object nodes (``None`` when only
+    the error was stored), ``rmse_m [T]`` against the observed graph (in the track's units:
+    metres, or pixels for a 2-D track), ``period`` the thesis'
     observation interval T, and the track (``source``, a key of :attr:`Scene.tracks`) it rolls
     out, whose node mask and edges it shares."""
 
@@ -429,8 +430,6 @@ def add_rollouts(
     if source is None:
         source = next((k for k in scene.tracks if k.startswith("bcgng")), next(iter(scene.tracks)))
     tracks = scene.tracks[source]
-    if tracks.positions.shape[2] != 3:
-        raise ValueError("rollouts need a 3-D track (the dynamics model predicts 3-D motion)")
     for name, folder in models.items():
         model = load_model(folder)
         for T in periods:
