@@ -557,6 +557,13 @@ def test_resume_refuses_other_settings_and_keeps_the_trained_normalisation(
         train(
             other_split, MODEL, dataclasses.replace(CFG, epochs=4), out, progress=False, resume=True
         )
+    moved = dataset.trajectories[0]
+    moved = dataclasses.replace(moved, positions=moved.positions + 1e-3)  # same split, new data
+    other_data = dataclasses.replace(dataset, trajectories=[moved, *dataset.trajectories[1:]])
+    with pytest.raises(ValueError, match=r"other trajectories \(trajectories \[0\] differ"):
+        train(
+            other_data, MODEL, dataclasses.replace(CFG, epochs=4), out, progress=False, resume=True
+        )
     saved = json.loads((out / "config.json").read_text())["normalisation"]
     more = train(
         dataset,

@@ -137,8 +137,8 @@ RESUME_MAY_CHANGE = (
 
 
 def check_resumable(ckpt_dir: str, meta: dict, train_cfg: TrainConfig, dataset: Dataset) -> None:
-    """Refuse to resume checkpoints written with other training settings or on another dataset
-    split.
+    """Refuse to resume checkpoints written with other training settings, on another dataset
+    split, or on other trajectories (their content digests, ``data.trajectory_digest``).
 
     Resuming continues the optimizer state and the epoch count; with another learning rate,
     normalisation, selection rule, ... the run would be neither the old one nor a new one (and its
@@ -163,6 +163,22 @@ def check_resumable(ckpt_dir: str, meta: dict, train_cfg: TrainConfig, dataset: 
             f"the checkpoints in {ckpt_dir} were trained on another split of the trajectories "
             f"({meta['split']}, now {dataset.split}); resume on the run's own dataset"
         )
+    saved = meta.get("trajectory_digests")  # absent in runs written before they were recorded
+    if saved is not None:
+        from deformjax.dynamics.data import trajectory_digest
+
+        now = [trajectory_digest(tr) for tr in dataset.trajectories]
+        differ = [i for i, (a, b) in enumerate(zip(saved, now, strict=False)) if a != b]
+        if len(saved) != len(now) or differ:
+            which = (
+                f"trajectories {differ} differ in content"
+                if differ
+                else f"{len(saved)} trajectories, now {len(now)}"
+            )
+            raise ValueError(
+                f"the checkpoints in {ckpt_dir} were trained on other trajectories ({which}); "
+                "resume on the run's own dataset or train into another output directory"
+            )
 
 
 def write_history(
