@@ -26,8 +26,18 @@ IoU and outline distance (:func:`deformjax.pipeline.real_scores.graph_series`), 
 mean / standard deviation over the seeds, and for the mean of the seeds' rollouts (what the preset
 predicts), with "nothing moves" (frame 0's graph held still) beside them and the ratios.
 Variants that differ only in the constraints (``CONSTRAINTS``: the table and the pusher's ball,
-on the rollout's output or inside its step, and rest without contact) share their trained models
-within one run; a constraint inside the step rolls the shared model out again.
+on the rollout's output or inside its step, the ball's push spread to the neighbours, and rest
+without contact) share their trained models within one run; a constraint inside the step rolls
+the shared model out again. ``--ensemble-sizes N ...`` also scores the mean of the first N
+seeds' rollouts (an ensemble of N beside that of all the seeds).
+
+The baselines without learning are the variants with ``model=zero`` (:data:`ZERO`): zero
+velocities rolled out with the variant's constraints inside the step
+(:func:`deformjax.pipeline.real.kinematic_rollout`) and scored as a prediction is. With
+``table=off,pusher_ball=off`` that is "nothing moves"; with the preset's ball in the step, the
+nodes inside the pusher's ball pushed onto its surface every frame (a kinematic plastic dent);
+with ``pusher_spread=K`` that push spread to the graph neighbours by K passes. They train
+nothing, so every seed gives the same rollout (run them with ``--seeds 0``).
 ``--contact-check`` prints instead, per recording, whether the contact radius reaches the nodes
 the finger pushes (:func:`contact_check`).
 
@@ -38,7 +48,9 @@ from ``--tracks DIR`` holding ``<recording>.npz`` track files.
     python experiments/real_prediction_study.py --seeds 0 1 2 --folds heldout lopo \\
         --variant preset: --variant no-mirror:mirror=false
     python experiments/real_prediction_study.py --contact-check
-    python experiments/real_prediction_study.py --run runs/real_h3 --folds lopo \
+    python experiments/real_prediction_study.py --tracks runs/rest_real_tracks --seeds 0 \
+        --variant "ball:model=zero" --variant "ball+spread8:model=zero,pusher_spread=8"
+    python experiments/real_prediction_study.py --run runs/real_h3 --folds lopo \\
         --variant preset: --variant scale10:scale_by=0.1 --variant rot5:rotate_deg=5
 """
 
@@ -123,10 +135,13 @@ def load_all_tracks(folder, run: str, tracks_dir: str | None) -> tuple[dict, dic
     return recs, tracks, masks
 
 
-CONSTRAINTS = ("rest_without_contact", "table", "pusher_ball")
+CONSTRAINTS = ("rest_without_contact", "table", "pusher_ball", "pusher_spread")
 """RealPreset fields that do not change training (:func:`deformjax.pipeline.real.constrained`,
 :func:`deformjax.pipeline.real.rollout_constraints`): variants that differ only in these share
 their trained models."""
+ZERO = "zero"
+"""``model=zero``: no model, zero velocities rolled out with the variant's constraints inside
+the step (:func:`deformjax.pipeline.real.kinematic_rollout`): the baselines without learning."""
 _MODELS: dict = {}  # training key -> the temporary folder holding the trained model
 _ROLLOUTS: dict = {}  # (training key, constraints inside the step) -> positions [T, M, 2]
 
@@ -138,16 +153,23 @@ def predict_once(
     constraints inside the rollout's step (those on the output not yet applied:
     :func:`deformjax.pipeline.real.constrained`): its positions ``[T, M, 2]`` and the model's
     contact radius. A model is trained once per process for the fields that change training
-    (``CONSTRAINTS`` do not) and kept in a temporary folder until the process ends."""
+    (``CONSTRAINTS`` do not) and kept in a temporary folder until the process ends; with
+    ``model=zero`` (:data:`ZERO`) nothing is trained and the rollout is
+    :func:`deformjax.pipeline.real.kinematic_rollout`'s."""
     from deformjax import dynamics
 
     ds = P.prediction_dataset(preset, [(n, tracks[n]) for n in train], (test, tracks[test]))
+    in_step = P.rollout_constraints(preset, tracks[test], "step")
+    if preset.model == ZERO:  # no training: the same for every seed
+        key = ("zero", test, repr(in_step))
+        if key not in _ROLLOUTS:
+            _ROLLOUTS[key] = P.kinematic_rollout(ds, in_step)
+        return _ROLLOUTS[key], ds.graph_cfg.contact_radius * preset.contact_radius_factor
     model_cfg = P.model_config(preset, ds.layout)
     key = json.dumps(
         [{k: v for k, v in preset.to_dict().items() if k not in CONSTRAINTS}, train, test],
         sort_keys=True,
     )
-    in_step = P.rollout_constraints(preset, tracks[test], "step")
     if key not in _MODELS:
         train_cfg = dynamics.TrainConfig(
             epochs=preset.epochs, seed=preset.seed, velocity_noise_mps=preset.velocity_noise
@@ -246,6 +268,13 @@ def main(argv=None) -> int:
         metavar="NAME:FIELD=VALUE,...",
         help="RealPreset fields of a variant (repeatable; default: the preset as it is)",
     )
+    p.add_argument(
+        "--ensemble-sizes",
+        type=int,
+        nargs="*",
+        default=[],
+        help="also score the mean of the first N seeds' rollouts, for each N given",
+    )
     p.add_argument("--contact-check", action="store_true", help="see contact_check; no training")
     args = p.parse_args(argv)
     folder = args.folder or P.default_folder()
@@ -283,6 +312,15 @@ def main(argv=None) -> int:
             mean = P.constrained(preset, np.mean(raw, axis=0), tracks[test], radius)
             s = E.summarise(S.prediction_scores(lf, preset, mean), S.deepest_index(lf))
             nm = nothing_moves(lf)
+            first_n = {}
+            for n in sorted(set(args.ensemble_sizes)):
+                if 1 <= n < len(raw):
+                    sub = P.constrained(preset, np.mean(raw[:n], 0), tracks[test], radius)
+                    sn = E.summarise(S.prediction_scores(lf, preset, sub), S.deepest_index(lf))
+                    first_n[str(n)] = {k: sn.get(k) for k in KEYS}
+                    first_n[str(n)]["x_nothing_moves"] = (
+                        sn["contour_px_mean"] / nm["contour_px_mean"]
+                    )
             row = {
                 "variant": name,
                 "fields": fields,
@@ -293,6 +331,7 @@ def main(argv=None) -> int:
                 "per_seed": per_seed,
                 "mean_of_rollouts": {k: s.get(k) for k in KEYS},
                 "nothing_moves": {k: nm.get(k) for k in KEYS},
+                "mean_of_first_n_rollouts": first_n,
             }
             for k in KEYS:
                 v = np.array([np.nan if r[k] is None else r[k] for r in per_seed], np.float64)

@@ -13,6 +13,9 @@ hook to a rollout's output instead (the model then never sees it).
   along one axis (image rows, down, for a side view: no node below frame 0's lowest).
 * :class:`OutsidePusher` -- the pusher's ball: a node inside the disc (sphere for D = 3) of a
   contact node's ball at frame ``t`` is moved radially out onto its boundary.
+* :class:`SpreadToNeighbours` -- the displacement another constraint gives the nodes it moves,
+  spread to their graph neighbours (Jacobi passes of the graph's mean over frame 0's object
+  edges, the moved nodes held): a push that drags the material around it along.
 * :class:`Chain` -- several constraints, applied in order.
 * :class:`Observed` -- the observed frames a hook reads (``positions``, ``node_mask``), for
   applying a hook to a rollout's output without a whole trajectory (:func:`on_frames`).
@@ -28,7 +31,7 @@ row may move, and it is masked wherever it is read.
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -72,6 +75,44 @@ class OutsidePusher:
         unit = jnp.where(dist > 0, d / jnp.where(dist > 0, dist, 1.0), up)
         inside = dist < self.radius
         return jnp.where(inside, centre + self.radius * unit, positions)
+
+
+@dataclasses.dataclass(frozen=True)
+class SpreadToNeighbours:
+    """The constraint ``inner`` with the displacement it gives the nodes it moves spread to
+    their neighbours along frame 0's object edges (a free-running rollout's edges), then
+    ``inner`` again.
+
+    With ``c`` the displacement ``inner`` makes (non-zero on the nodes it moves, which keep
+    theirs), each of ``passes`` Jacobi passes sets every other present node's ``c`` to the mean
+    of its neighbours' (a node without neighbours keeps 0): a discrete Laplace smoothing of the
+    displacement with the moved nodes as its fixed values, reaching one more ring of
+    neighbours per pass and fading with the distance from the push. A finite number of passes,
+    not the harmonic field itself: that field, with no fixed zero anywhere, moves the whole
+    graph with the push. ``inner`` is applied once more to the spread positions, so its rule
+    holds exactly (a neighbour dragged along cannot end up inside the pusher's ball). The
+    trajectory's object edges index its slots 0..M-1 (both directions); masked edges and
+    absent nodes take no part."""
+
+    inner: Any
+    passes: int = 1
+
+    def __call__(self, positions: jax.Array, t, traj) -> jax.Array:
+        M = positions.shape[0]
+        held = self.inner(positions, t, traj)
+        c = held - positions
+        moved = jnp.any(c != 0, axis=-1, keepdims=True)
+        present = traj.node_mask[0, :M]
+        s, r = traj.object_senders[0], traj.object_receivers[0]
+        ok = traj.object_edge_mask[0] & (s < M) & (r < M)
+        s, r = jnp.where(ok, s, 0), jnp.where(ok, r, 0)
+        w = (ok & present[s] & present[r]).astype(positions.dtype)
+        deg = jax.ops.segment_sum(w, r, num_segments=M)[:, None]
+        for _ in range(self.passes):
+            total = jax.ops.segment_sum(w[:, None] * c[s], r, num_segments=M)
+            mean = jnp.where(deg > 0, total / jnp.maximum(deg, 1.0), 0.0)
+            c = jnp.where(moved, c, jnp.where(present[:, None], mean, 0.0))
+        return self.inner(positions + c, t, traj)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -133,6 +133,16 @@ class RealPreset:
     velocities and contact edges see the constrained positions), and again to the mean of the
     ensemble's rollouts, which can break it (a mean of positions outside a disc can lie inside
     it). ``True`` / ``False`` (and ``"true"`` / ``"false"``) mean ``"output"`` / ``"off"``.
+    pusher_spread: Jacobi passes that spread the push of the ball inside the step to the
+    pushed nodes' graph neighbours (:class:`~deformjax.dynamics.constraints.SpreadToNeighbours`:
+    the material around the dent dragged along; 32 passes reach every node of the presses'
+    graphs, about 65 nodes 10-12 edges across, fading with the distance from the push); 0
+    (default): only the nodes inside the ball move. Off in the preset: on the
+    leave-one-press-out folds it helps the press deeper than its training press and costs the
+    shallower one its deepest frame's IoU (``docs/real_recordings.md``, fifth round). Only
+    the ball in the step spreads (``pusher_ball = "step"``; with the ball on the output or off
+    there is no push in the step to spread), and the ball applied again to the ensemble's mean
+    is the plain one (spreading there would spread twice).
     rotate_deg: with a positive angle, each training part (and its mirror image) is joined by
     copies rotated by +/- this about the pusher's frame-0 position
     (:func:`deformjax.dynamics.augment.rotated_scaled`: a camera slightly tilted).
@@ -165,6 +175,7 @@ class RealPreset:
     rest_without_contact: bool = False
     table: str = "step"
     pusher_ball: str = "step"
+    pusher_spread: int = 0
     rotate_deg: float = 0.0
     scale_by: float = 0.0
     model_options: tuple = ()
@@ -180,6 +191,12 @@ class RealPreset:
                     f"is applied), got {value!r}"
                 )
             object.__setattr__(self, name, mode)
+        if int(self.pusher_spread) != self.pusher_spread or self.pusher_spread < 0:
+            raise ValueError(
+                f"RealPreset.pusher_spread must be a whole number of passes >= 0, got "
+                f"{self.pusher_spread!r}"
+            )
+        object.__setattr__(self, "pusher_spread", int(self.pusher_spread))
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -593,6 +610,36 @@ def roll_out(ds, out, constrain=None) -> np.ndarray:
     return np.asarray(r.positions)[..., :2]
 
 
+@dataclasses.dataclass(frozen=True)
+class AtRest:
+    """The velocity function of a material at rest: v(t+1) = 0 for every node (``dim``: D).
+    Rolled out with the preset's constraints inside the step (:func:`kinematic_rollout`), the
+    nodes move only where a constraint moves them."""
+
+    dim: int
+
+    def __call__(self, args, graph, t):
+        import jax.numpy as jnp
+
+        return jnp.zeros((graph.nodes.shape[0], self.dim), graph.nodes.dtype)
+
+
+def kinematic_rollout(ds, constrain=None) -> np.ndarray:
+    """The prediction without learning: ``ds``'s test trajectory rolled out free-running from
+    frame 0 with zero velocities (:class:`AtRest`) and ``constrain`` inside the step
+    (:func:`rollout_constraints`), the same rollout as :func:`roll_out`'s: its positions
+    ``[T, M, 2]``. Without a constraint it is "nothing moves"; with the pusher's ball, the
+    nodes inside the ball are pushed radially onto its surface in every frame and stay where
+    they are pushed (a purely kinematic plastic dent), the baseline a learned model must beat."""
+    from deformjax.dynamics import rollouts
+
+    traj = ds.trajectories[ds.split["test"][0]]
+    pos, _ = rollouts.rollout_trajectory(
+        AtRest(traj.layout.dim), None, traj, 10**9, constrain=constrain
+    )
+    return np.asarray(pos)[..., :2]
+
+
 def rest_without_contact(positions, pusher_xy, pusher_valid, radius: float) -> np.ndarray:
     """A rollout ``positions [T,M,2]`` (the tracks' pixels) whose nodes move only while the
     pusher touches the graph: from frame t to t+1 every node takes the rollout's own step where
@@ -637,8 +684,9 @@ def rollout_constraints(preset: RealPreset, tracks, where: str):
     """The preset's constraints (:mod:`deformjax.dynamics.constraints`) for a rollout of
     ``tracks``' press, as one hook (``None``: none): with ``where="step"`` those applied inside
     the rollout's step, with ``where="output"`` those applied to the output (the ``"output"``
-    ones and the ``"step"`` ones again: see :class:`RealPreset`). The ball first, then the
-    table: no node is left below the table."""
+    ones and the ``"step"`` ones again: see :class:`RealPreset`). The ball first (in the step,
+    its push spread to the neighbours by ``preset.pusher_spread`` passes), then the table: no
+    node is left below the table."""
     from deformjax.dynamics import constraints
 
     if where not in ("step", "output"):
@@ -647,6 +695,8 @@ def rollout_constraints(preset: RealPreset, tracks, where: str):
     ball = None
     if preset.pusher_ball in modes:
         ball = constraints.OutsidePusher(pusher_ball_radius(tracks))
+        if where == "step" and preset.pusher_spread:
+            ball = constraints.SpreadToNeighbours(ball, preset.pusher_spread)
     table = constraints.AboveTable() if preset.table in modes else None
     return constraints.chain(ball, table)
 
