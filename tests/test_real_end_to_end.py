@@ -2,6 +2,7 @@
 of a real press, cut at test time), the track file's 2-D contract, and the real preset's split,
 errors and scoring on arrays."""
 
+import dataclasses
 from pathlib import Path
 
 import cv2
@@ -565,6 +566,30 @@ def test_the_prediction_is_the_mean_of_the_ensembles_rollouts(tmp_path, monkeypa
     np.testing.assert_array_equal(pred, 5.0)  # the mean of seeds 4, 5, 6
     assert "mean of 3 seeds' rollouts" in note
     assert [h["name"] for h in runner.history] == [f"train_rollout/seed{s}" for s in (4, 5, 6)]
+
+
+def test_the_kinematic_baseline_is_frame_0_pushed_out_of_the_ball(tmp_path):
+    """The baseline without learning: with no constraint it is "nothing moves" (frame 0's graph
+    on every frame); with the pusher's ball in the step no node is left inside the ball, the
+    nodes it pushes stay pushed (plastic), and the nodes it never reaches do not move."""
+    from types import SimpleNamespace
+
+    _, tracks, _ = _translated_press(tmp_path, T=24)
+    r = 8.0  # the ball's radius (tracked px): it reaches the graph's top row as it descends
+    tracks = dataclasses.replace(tracks, extra={**tracks.extra, "pusher_radius_px": r})
+    by_name = {n: (None, tracks if n != "b" else P.frames_of(tracks, 1, 12)) for n in "abt"}
+    recs, held = [SimpleNamespace(name=n) for n in "ab"], SimpleNamespace(name="t")
+    x0 = tracks.positions[:1]
+    off = P.kinematic_prediction(P.RealPreset(pusher_ball="off"), held, recs, by_name)
+    # the rollout runs in float32: frame 0's positions come back to float32 rounding
+    np.testing.assert_allclose(off, np.repeat(x0, len(off), 0), rtol=0, atol=1e-5)
+    on = P.kinematic_prediction(P.RealPreset(), held, recs, by_name)
+    finger = tracks.fingertips[:, 0, :2]
+    assert np.linalg.norm(on[1:] - finger[1:, None], axis=-1).min() >= r - 1e-3
+    moved = np.linalg.norm(on - x0, axis=-1) > 1e-3
+    assert moved[-1].sum() >= 1 and (moved[-1] >= moved[-2]).all()  # pushed nodes stay pushed
+    reached = (np.linalg.norm(x0 - finger[:, None], axis=-1) < r + 1.0).any(axis=0)
+    assert not moved[:, ~reached].any()
 
 
 def test_a_failed_prediction_is_reported_and_fails_the_command(tmp_path, monkeypatch, capsys):

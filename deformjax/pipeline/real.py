@@ -805,6 +805,33 @@ def predict(runner: Runner, preset, held, train_recs, tracks_by_name: dict, prog
     return mean, f"{what}, free-running from frame 0{rules}{no_ball}"
 
 
+def kinematic_prediction(preset: RealPreset, held, train_recs, tracks_by_name: dict):
+    """The prediction without learning, scored beside the model: ``held``'s press rolled out
+    free-running from frame 0 with zero velocities and the preset's constraints inside the step
+    (:func:`kinematic_rollout`: frame 0's graph whose nodes the pusher's ball pushes out of it,
+    a purely kinematic dent), ``[T, M, 2]`` in the tracks' pixels, or ``None`` where the
+    dynamics cannot build a dataset from these track files. Without a ball radius in the
+    held-out track file (or with the ball off) it is "nothing moves"."""
+    named = [(r.name, tracks_by_name[r.name][1]) for r in train_recs]
+    held_tracks = tracks_by_name[held.name][1]
+    try:
+        ds = prediction_dataset(preset, named, (held.name, held_tracks))
+    except ValueError:
+        return None
+    if preset.pusher_ball != "off":
+        try:
+            pusher_ball_radius(held_tracks)
+        except ValueError:
+            preset = dataclasses.replace(preset, pusher_ball="off")
+    step = rollout_constraints(preset, held_tracks, "step")
+    return constrained(
+        preset,
+        kinematic_rollout(ds, step),
+        held_tracks,
+        ds.graph_cfg.contact_radius * model_config(preset, ds.layout).contact_radius_factor,
+    )
+
+
 def tracks_digest(tracks) -> str:
     """SHA-256 of what the dynamics reads from a track file (positions, masks, edges, contact
     nodes, frame period, units, contact radius): the training stage's key, so that a track file
@@ -873,6 +900,9 @@ def reproduce_real(
             predicted, note = None, f"training or rollout failed: {err}"
             failures["prediction"] = str(err)
             print(f"[real] {note}")
+    kinematic = None
+    if predicted is not None:  # the baseline without learning, on the same dataset
+        kinematic = kinematic_prediction(preset, held, train, tracks_by_name)
     t_dyn = time.perf_counter() - t0 - t_track
     if predicted is not None:  # full-resolution px, every tracked frame of the held-out press
         out.mkdir(parents=True, exist_ok=True)
@@ -885,12 +915,13 @@ def reproduce_real(
             continue
         flow = np.load(_flow_stage(runner, rec).file("carried.npy"))
         pred = predicted if rec.name == held.name else None
+        kin = kinematic if rec.name == held.name else None
         if progress:
             print(f"[real] {rec.name}: scores")
         mask0 = np.load(_mask0_stage(runner, rec, track_units[rec.name]).file("mask0.npy"))
         masks0[rec.name] = mask0
         scores[rec.name] = score_recording(
-            rec, preset, tracks_by_name[rec.name][1], flow, pred, mask0
+            rec, preset, tracks_by_name[rec.name][1], flow, pred, mask0, kinematic=kin
         )
     metrics = {
         "preset": "real",

@@ -43,6 +43,10 @@ SERIES_STYLE = {
     "predicted": ("predicted (free-running)", "tab:red"),
     "tracked": ("tracked (flow-guided BC-GNG)", "tab:blue"),
     "nothing_moves": ('"nothing moves" (frame 0 graph)', "tab:gray"),
+    "kinematic": (
+        "pusher's ball alone (frame 0 graph pushed out of the ball; no learning)",
+        "tab:purple",
+    ),  # fmt: skip
     "flow_floor": ("flow floor (labels carried by Farneback)", "tab:green"),
 }
 

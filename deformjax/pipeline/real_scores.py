@@ -259,11 +259,12 @@ def deepest_index(lf: LabelFrames) -> int:
 
 
 def score_recording(
-    rec, preset: RealPreset, tracks, flow_carried, predicted=None, mask0=None
+    rec, preset: RealPreset, tracks, flow_carried, predicted=None, mask0=None, kinematic=None
 ) -> dict:
     """Per-frame series and summaries of one labelled recording: the tracked graph, "nothing
-    moves", the flow floor and (when given, ``[T,M,2]`` in the track's pixels) the prediction, all
-    in full-resolution pixels on the tracked frames; given frame 0's object mask ``mask0`` (the
+    moves", the flow floor and (when given, ``[T,M,2]`` in the track's pixels) the prediction and
+    the ``kinematic`` baseline (:func:`~deformjax.pipeline.real.kinematic_prediction`), all in
+    full-resolution pixels on the tracked frames; given frame 0's object mask ``mask0`` (the
     tracks' pixels), each graph's carried shape too (:func:`graph_series`)."""
     from deformjax.evaluation import real as E
     from deformjax.evaluation.tracking import frozen_graph
@@ -283,6 +284,8 @@ def score_recording(
     }
     if predicted is not None:
         series["predicted"] = prediction_scores(lf, preset, predicted)
+    if kinematic is not None:
+        series["kinematic"] = prediction_scores(lf, preset, kinematic)
     deepest = deepest_index(lf)
     ids = lf.ids
     return {
