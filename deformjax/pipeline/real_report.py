@@ -44,9 +44,9 @@ SERIES_STYLE = {
     "tracked": ("tracked (flow-guided BC-GNG)", "tab:blue"),
     "nothing_moves": ('"nothing moves" (frame 0 graph)', "tab:gray"),
     "kinematic": (
-        "pusher's ball alone (frame 0 graph pushed out of the ball; no learning)",
+        "pusher's ball alone (frame 0 graph pushed out of it; no learning)",
         "tab:purple",
-    ),  # fmt: skip
+    ),
     "flow_floor": ("flow floor (labels carried by Farneback)", "tab:green"),
 }
 
@@ -126,7 +126,7 @@ def write_figures(
     fig.savefig(paths[0], dpi=90)
     plt.close(fig)
 
-    fig, ax = plt.subplots(1, 2, figsize=(10, 3.4))
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.9))
     for name, (label, colour) in SERIES_STYLE.items():
         if name not in scores["series"]:
             continue
@@ -139,9 +139,10 @@ def write_figures(
         a_.set_xlabel("video frame")
     ax[0].set_ylabel("contour distance to the labels (px)")
     ax[1].set_ylabel("silhouette IoU (carried shape)")
-    ax[0].legend(fontsize=7)
+    handles, labels = ax[0].get_legend_handles_labels()  # below the panels: no curve hidden
+    fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=7, frameon=False)
     fig.suptitle(f"{rec.name} (held out); dotted: the deepest press", fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.12, 1, 1))
     fig.savefig(paths[1], dpi=90)
     plt.close(fig)
     return [str(p) for p in paths]
