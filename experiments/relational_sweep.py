@@ -14,15 +14,21 @@ A variant is ``name`` or comma-separated ``field=value`` pairs over ``ModelConfi
 fields (``propagation_steps``, ``target``, ``effect``: the latent size, ``contact_motion``,
 ``contact_radius_factor``, ``contact_orientation=True``, the rest shape's ``rest_geometry=True``,
 ``rest_displacement=True``, ``rest_strain=True``) and the training's ``TRAIN_FIELDS``
-(``velocity_noise_mps``, ``learning_rate``, ``batch_size``, ``epochs``, ``lr_schedule``,
-``warmup_steps``, ``final_lr_fraction``, ``weight_decay``, ``contact_fraction``,
-``contact_rule``, ``multi_step``, ``multi_step_epochs``, ``rotation_augment_deg``,
-``mirror_augment``, ``rotation_scale``); ``base`` is
+(``velocity_noise_mps``, ``velocity_noise_rel``, ``learning_rate``, ``batch_size``,
+``epochs``, ``lr_schedule``, ``warmup_steps``, ``final_lr_fraction``, ``weight_decay``,
+``contact_fraction``, ``contact_rule``, ``multi_step``, ``multi_step_epochs``,
+``rotation_augment_deg``, ``mirror_augment``, ``rotation_scale``); ``base`` is
 ``ModelConfig.relational()`` as it is. With ``--seeds 0 1 2`` every variant is trained once
 per seed (initialisation, sample order and noise) and its row gives the mean, min and max of
 the scores over the seeds (``summary``): one seed's epoch selection on one validation
 trajectory moves the contact skill by about 0.1. The runs share one compiled training step, so
 ``train_seconds`` of a process's first run includes the compilation.
+
+``--score-on`` says which trajectories score the variants: ``test`` (default), ``validation``
+(a recipe chosen without looking at the test trajectories; the validation trajectories also
+select each run's epoch, so their scores are mildly optimistic for every variant alike) or
+``both`` (the validation scores under keys starting with ``val_``, the test ones as with
+``test``).
 
 ``--from-tracks`` rebuilds the dataset from the track files it names (its ``sources``, with its
 graph settings and split) instead of using its stored trajectories: a dataset written before
@@ -35,6 +41,7 @@ from __future__ import annotations
 import argparse
 import glob
 import json
+import math
 import os
 import shutil
 import sys
@@ -44,6 +51,7 @@ import numpy as np
 
 TRAIN_FIELDS = (
     "velocity_noise_mps",
+    "velocity_noise_rel",
     "learning_rate",
     "batch_size",
     "epochs",
@@ -143,24 +151,33 @@ def run_variant(ds, text, args, particles, seed: int) -> dict:
     dynamics.train(ds, model_cfg, train_cfg, out, progress=False)
     seconds = time.perf_counter() - t0
     model = dynamics.load_model(out)
-    test = [ds.trajectories[i] for i in ds.split["test"]]
-    parts = None if particles is None else [particles[i] for i in ds.split["test"]]
-    T = test[0].positions.shape[0]
     row = {
         "variant": text,
         "seed": seed,
         "train_seconds": round(seconds, 1),
         "best_epoch": model.best_epoch,
     }
-    for period in (args.period, T):
-        res = dynamics.rollout_dataset(
-            model.model_cfg, model.params, model.normalisation, ds, "test", period
-        )
-        s = scoring.score_rollouts(res, test, period, ds.graph_cfg, parts, args.k)
-        key = "free" if period == T else f"T{period}"
-        row[key] = s
-        row[f"{key}_horizon_1mm_frames"] = [r.horizon_frames for r in res]
+    for split in scored_splits(args.score_on):
+        trajs = [ds.trajectories[i] for i in ds.split[split]]
+        parts = None if particles is None else [particles[i] for i in ds.split[split]]
+        T = trajs[0].positions.shape[0]
+        for period in (args.period, T):
+            res = dynamics.rollout_dataset(
+                model.model_cfg, model.params, model.normalisation, ds, split, period
+            )
+            s = scoring.score_rollouts(res, trajs, period, ds.graph_cfg, parts, args.k)
+            key = PREFIX[split] + ("free" if period == T else f"T{period}")
+            row[key] = s
+            row[f"{key}_horizon_1mm_frames"] = [r.horizon_frames for r in res]
     return row
+
+
+PREFIX = {"test": "", "val": "val_"}  # row and summary keys of each scored split
+
+
+def scored_splits(score_on: str) -> tuple[str, ...]:
+    """The dataset splits ``--score-on`` names: ``"test"``, ``"validation"`` or ``"both"``."""
+    return {"test": ("test",), "validation": ("val",), "both": ("val", "test")}[score_on]
 
 
 SUMMARY = {  # name -> (row key, phase, score)
@@ -171,14 +188,24 @@ SUMMARY = {  # name -> (row key, phase, score)
 }
 
 
-def summary(rows: list[dict], period: int) -> dict:
+def _or_nan(value) -> float:
+    return math.nan if value is None else float(value)
+
+
+def summary(rows: list[dict], period: int, splits: tuple[str, ...] = ("test",)) -> dict:
     """Mean, min and max over the seeds' ``rows`` of the headline scores (T = ``period`` and
-    free-running), the free-running 1 mm horizon and the training seconds."""
-    values = {
-        name: [r[f"T{period}" if key == "T" else key][phase][score] for r in rows]
-        for name, (key, phase, score) in SUMMARY.items()
-    }
-    values["free_horizon_1mm_frames"] = [np.mean(r["free_horizon_1mm_frames"]) for r in rows]
+    free-running) of each scored split (the validation split's names start with ``val_``), the
+    free-running 1 mm horizon, the training seconds and the kept epoch."""
+    values = {}
+    for split in splits:
+        pre = PREFIX[split]
+        for name, (key, phase, score) in SUMMARY.items():
+            key = pre + (f"T{period}" if key == "T" else key)
+            # a score a run lacks (no particles: no material scores; no rest frames) is NaN
+            values[pre + name] = [_or_nan(r[key][phase].get(score)) for r in rows]
+        values[pre + "free_horizon_1mm_frames"] = [
+            np.mean(r[pre + "free_horizon_1mm_frames"]) for r in rows
+        ]
     values["train_seconds"] = [r["train_seconds"] for r in rows]
     values["best_epoch"] = [r["best_epoch"] for r in rows]
     out = {"seeds": [r["seed"] for r in rows]}
@@ -199,6 +226,14 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--k", type=int, default=8, help="particles per material anchor")
     ap.add_argument(
+        "--score-on",
+        choices=("test", "validation", "both"),
+        default="test",
+        help="which trajectories score the variants: test (default), validation (choose a "
+        "recipe without looking at the test trajectories; the validation trajectories also "
+        "select each run's epoch) or both",
+    )
+    ap.add_argument(
         "--from-tracks",
         action="store_true",
         help="rebuild the dataset from the track files it names (adds fingertip orientations)",
@@ -216,9 +251,11 @@ def main(argv=None) -> int:
         for seed in args.seeds:
             runs.append(run_variant(ds, text, args, particles, seed))
             print(json.dumps(runs[-1]), file=sys.stderr, flush=True)
-        rows.append({"variant": text, "summary": summary(runs, args.period), "runs": runs})
+        scores = summary(runs, args.period, scored_splits(args.score_on))
+        rows.append({"variant": text, "summary": scores, "runs": runs})
         print(json.dumps({text: rows[-1]["summary"]}), file=sys.stderr, flush=True)
-    print(json.dumps({"dataset": args.dataset, "epochs": args.epochs, "variants": rows}, indent=1))
+    out = {"dataset": args.dataset, "epochs": args.epochs, "score_on": args.score_on}
+    print(json.dumps({**out, "variants": rows}, indent=1))
     return 0
 
 

@@ -79,6 +79,32 @@ def test_reproduce_stabiliser_flags_reach_the_gng_and_training_configs():
     }
 
 
+def test_reproduce_velocity_noise_replaces_a_presets_relative_noise(monkeypatch):
+    """``reproduce --velocity-noise`` sets the noise in m/s for every model: a preset's relative
+    noise (``velocity_noise_rel``) goes, else the two would clash in ``TrainConfig``."""
+    import argparse
+    import dataclasses
+
+    from deformjax.commands import reproduce
+    from deformjax.dynamics import TrainConfig
+    from deformjax.pipeline import presets
+
+    rel = (("relational", (("velocity_noise_rel", 0.1), ("epochs", 3))),)
+    monkeypatch.setitem(
+        presets.PRESETS, "tiny", dataclasses.replace(presets.PRESETS["tiny"], train_by_model=rel)
+    )
+    parser = argparse.ArgumentParser()
+    reproduce.add_arguments(parser)
+    kept = reproduce.preset_from_args(parser.parse_args(["--preset", "tiny"]))
+    assert dict(kept.train_by_model)["relational"] == rel[0][1]
+    p = reproduce.preset_from_args(
+        parser.parse_args(["--preset", "tiny", "--velocity-noise", "1e-3"])
+    )
+    fields = {**dict(p.train_overrides), **dict(dict(p.train_by_model)["relational"])}
+    assert fields == {"velocity_noise_mps": 1e-3, "epochs": 3}
+    assert TrainConfig(**fields).velocity_noise_rel == 0.0
+
+
 @pytest.fixture(scope="module")
 def trained_run(tmp_path_factory):
     """A small model trained 1 epoch, then resumed to 2 with only the dataset, -o and --resume."""
@@ -194,8 +220,7 @@ def test_train_schedule_flags_reach_the_config_and_the_thesis_models_refuse_them
     flags = ["--lr-schedule", "cosine", "--warmup-steps", "5", "--final-lr-fraction", "0.1"]
     flags += ["--weight-decay", "1e-4"]
     args = cli.build_parser().parse_args(["train", str(ds), "-o", str(out), *flags])
-    _, _, fields, _ = train_cmd._settings(args, TrainConfig)
-    cfg = TrainConfig(**fields)
+    cfg = TrainConfig(**train_cmd._train_fields(args, None, TrainConfig))
     assert (cfg.lr_schedule, cfg.warmup_steps, cfg.final_lr_fraction, cfg.weight_decay) == (
         "cosine",
         5,
@@ -210,6 +235,7 @@ def test_train_schedule_flags_reach_the_config_and_the_thesis_models_refuse_them
 
 # the relational model's training options, one non-default setting of each (as flags)
 RELATIONAL_OPTION_FLAGS = {
+    "velocity_noise_rel": ["--velocity-noise-rel", "0.1"],
     "lr_schedule": ["--lr-schedule", "exponential"],
     "warmup_steps": ["--warmup-steps", "10"],
     "final_lr_fraction": ["--final-lr-fraction", "0.5"],

@@ -199,6 +199,8 @@ def preset_from_args(args: argparse.Namespace):
         if value is not None:
             train_over[field] = value
             given.add(field)
+    if "velocity_noise_mps" in given:  # a noise in m/s replaces a preset's relative one
+        given.add("velocity_noise_rel")
     # what the command line sets, it sets for every model: drop it from the per-model budgets
     by_model = tuple(
         (model, tuple((k, v) for k, v in fields if k not in given))

@@ -2,13 +2,17 @@
 
 Defaults are the thesis' settings: Adam (lr 1e-3, betas 0.9/0.9999), reduce-on-plateau (factor 0.8,
 patience 3) on the validation loss, 20 epochs, batch size 1, and the 491,003-parameter model.
-Every ``TrainConfig`` field has a flag; ``--help`` groups them (the thesis' training, options
-beyond it for every model, the relational model's own, speed and storage), and IN / PropNet
-refuse the relational model's options with a message rather than ignore them. A checkpoint is
-written after every epoch; `--resume` continues after an interruption, losing at most the epoch in
-progress, with the run's own settings (flags given must agree with them, except `--epochs`, which
-may extend the run but never shorten it). The dataset needs validation trajectories (they select
-the best epoch). The per-epoch train/validation MSE goes to history.json and history.png.
+Every ``TrainConfig`` field has a flag, and so has every ``ModelConfig`` field a user chooses
+(:mod:`deformjax.commands._train_model`); ``--help`` groups them (the thesis' training, options
+beyond it for every model, the model, the relational model's own, speed and storage), and
+a model refuses an option it does not read with a message rather than ignore it. A checkpoint is
+written after every epoch; ``--resume`` continues after an interruption, losing at most the epoch
+in progress, with the run's own settings and model: a flag given must agree with them (the
+command names each one that does not), except ``--epochs``, which may extend the run but never
+shorten it, and the speed and storage flags (``--steps-per-call``, ``--eval-batch-size``,
+``--data-parallel``, ``--keep-checkpoints``), which apply. The dataset needs validation
+trajectories (they select the best epoch). The per-epoch train/validation MSE goes to
+history.json and history.png, the resolved settings to config.json.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import os
 import sys
 import warnings
 
+from deformjax.commands import _train_model
 from deformjax.commands._safety import (
     UsageError,
     int_at_least,
@@ -42,6 +47,7 @@ _FIELDS = {
     "seed": "seed",
     "max_train_samples": "max_train_samples",
     "velocity_noise": "velocity_noise_mps",
+    "velocity_noise_rel": "velocity_noise_rel",
     "multi_step": "multi_step",
     "normalisation": "normalisation",
     "select_by": "select_by",
@@ -83,25 +89,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "-o", "--output", required=True, help="output folder (checkpoints, history)"
     )
-    parser.add_argument(
-        "--model",
-        choices=("propnet", "in", "relational"),
-        default=None,
-        help="default propnet; relational: the relative-geometry learned simulator (beyond the "
-        "thesis: translation-invariant edges, finite-difference velocities, z-score, random-walk "
-        "noise from --velocity-noise, the epoch kept by validation rollouts)",
-    )
-    parser.add_argument(
-        "--small", action="store_true", help="a small model of the same layout (quick runs)"
-    )
-    parser.add_argument(
-        "--matmul-dtype",
-        choices=("float32", "bfloat16"),
-        default=None,
-        help="operands of the model's matrix products (default float32; beyond the thesis: "
-        "bfloat16 is faster on CPUs with AMX/AVX512-BF16 and on GPUs; accumulation stays "
-        "float32)",
-    )
+    _train_model.add_model_choice(parser)
     parser.add_argument(
         "--init-from",
         default=None,
@@ -113,16 +101,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--resume",
         action="store_true",
-        help="continue from the newest checkpoint in OUTPUT; settings not given are the run's own",
+        help="continue from the newest checkpoint in OUTPUT; settings and model flags not "
+        "given are the run's own, those given must agree with them",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     _add_thesis_arguments(parser.add_argument_group("training (thesis Section 4.4)"))
     _add_beyond_arguments(parser.add_argument_group("beyond the thesis (every model)"))
-    _add_relational_arguments(
-        parser.add_argument_group(
-            "relational model only (beyond the thesis; IN / PropNet refuse these with a message)"
-        )
+    _train_model.add_model_arguments(
+        parser.add_argument_group("model (default: the thesis' 491,003-parameter PropNet)")
     )
+    relational = parser.add_argument_group(
+        "relational model only (beyond the thesis; IN / PropNet refuse these with a message)"
+    )
+    _add_relational_arguments(relational)
+    _train_model.add_input_arguments(relational)
     _add_speed_arguments(
         parser.add_argument_group("speed and storage (the same results, up to float rounding)")
     )
@@ -222,16 +214,12 @@ def _add_beyond_arguments(group) -> None:
 
 def _add_relational_arguments(group) -> None:
     group.add_argument(
-        "--target",
-        choices=("velocity", "acceleration"),
+        "--velocity-noise-rel",
+        type=nonnegative_float("fraction of the velocity rms"),
         default=None,
-        help="predict v(t+1) (default) or v(t+1) - v(t)",
-    )
-    group.add_argument(
-        "--message-steps",
-        type=int_at_least(1, "message-passing steps"),
-        default=None,
-        help="message-passing steps (default 5)",
+        help="the random-walk noise of --velocity-noise given as a fraction of the training "
+        "trajectories' velocity rms (object nodes' finite differences, all axes), so one value "
+        "fits slow and fast data; excludes --velocity-noise (default 0: off)",
     )
     group.add_argument(
         "--lr-schedule",
@@ -331,27 +319,72 @@ def _add_speed_arguments(group) -> None:
     )
 
 
-def _settings(args: argparse.Namespace, TrainConfig) -> tuple[str, str, dict, dict | None]:
-    """Model kind, matmul dtype and TrainConfig fields: the flags given, else (with --resume) the
-    run's own, else the defaults; and the run's saved model configuration when resuming one."""
-    saved_model, saved_train = None, {}
+def _saved_run(args: argparse.Namespace) -> dict | None:
+    """The ``config.json`` of the run ``--resume`` continues in OUTPUT (None: a new run)."""
     config = os.path.join(args.output, "config.json")
-    if args.resume and os.path.exists(config):
-        with open(config) as f:
-            meta = json.load(f)
-        saved_model, saved_train = meta["model_cfg"], meta["train_cfg"]
+    if not (args.resume and os.path.exists(config)):
+        return None
+    with open(config) as f:
+        return json.load(f)
+
+
+def _train_fields(args: argparse.Namespace, saved: dict | None, TrainConfig) -> dict:
+    """The TrainConfig fields: the flags given, else the resumed run's own, else the defaults
+    (the library refuses a resumed run's settings changed, :data:`~deformjax.dynamics.
+    checkpoints.RESUME_MAY_CHANGE` aside)."""
+    own = saved["train_cfg"] if saved is not None else {}
+    default = TrainConfig()
 
     def pick(given, saved, default):
         return given if given is not None else (saved if saved is not None else default)
 
-    kind = pick(args.model, saved_model and saved_model["kind"], "propnet")
-    dtype = pick(args.matmul_dtype, saved_model and saved_model["matmul_dtype"], "float32")
-    default = TrainConfig()
-    fields = {
-        f: pick(getattr(args, flag), saved_train.get(f), getattr(default, f))
-        for flag, f in _FIELDS.items()
+    return {
+        f: pick(getattr(args, flag), own.get(f), getattr(default, f)) for flag, f in _FIELDS.items()
     }
-    return kind, dtype, fields, saved_model
+
+
+def _check_same_trajectories(args: argparse.Namespace, saved: dict, dataset) -> None:
+    """A run resumes on the trajectories it was trained on: their content digests (saved in
+    config.json by runs that record them) must be the dataset's, in order."""
+    from deformjax.dynamics.data import trajectory_digest
+
+    own = saved.get("trajectory_digests")
+    if own is None:
+        return
+    if [trajectory_digest(t) for t in dataset.trajectories] != own:
+        raise UsageError(
+            f"the run in {args.output} was trained on other trajectories than {args.dataset}'s "
+            f"(its config.json lists {len(own)} by content, the dataset holds "
+            f"{len(dataset.trajectories)} that differ): resume on the run's own dataset, or "
+            "train into another output folder"
+        )
+
+
+def _same_path(a: str, b: str) -> bool:
+    if os.path.exists(a) and os.path.exists(b):
+        return os.path.samefile(a, b)
+    return os.path.abspath(a) == os.path.abspath(b)
+
+
+def _init_from(args: argparse.Namespace, saved: dict | None) -> str | None:
+    """The run a new run fine-tunes from (``--init-from``). A resumed run keeps its own start:
+    ``--init-from`` given must name the run it was fine-tuned from; left out, that run still
+    starts it while no epoch has been checkpointed."""
+    if saved is None:
+        return args.init_from
+    own = (saved.get("init_from") or {}).get("out_dir")
+    if args.init_from is not None:
+        if own is None or not _same_path(args.init_from, own):
+            started = f"was fine-tuned from {own!r}" if own else "was not fine-tuned"
+            raise UsageError(
+                f"--init-from {args.init_from!r}: the run in {args.output} {started}, and a "
+                "resumed run keeps its start; leave --init-from out to continue it, or fine-tune "
+                "into another output folder"
+            )
+        return args.init_from
+    checkpoints = os.path.join(args.output, "checkpoints")
+    started = os.path.isdir(checkpoints) and any(n.isdigit() for n in os.listdir(checkpoints))
+    return None if started else own
 
 
 def _check_paths(args) -> None:
@@ -370,37 +403,29 @@ def _check_paths(args) -> None:
         )
 
 
-def _new_model(args: argparse.Namespace, kind: str, dtype: str, layout, ModelConfig):
-    """The ModelConfig of a new run: the thesis' sizes (or --small); the relational model's own
-    defaults with --target / --message-steps; inputs and outputs sized for the dataset's graphs
-    (``layout``: 2D + HD + 2 features, D-dimensional velocities)."""
-    given = {"target": args.target, "propagation_steps": args.message_steps}
-    given = {k: v for k, v in given.items() if v is not None}
-    if kind != "relational":
-        if given:
-            raise ValueError("--target and --message-steps are options of --model relational")
-        make = ModelConfig.small if args.small else ModelConfig.thesis
-        return make(kind, matmul_dtype=dtype).fitted_to(layout)
-    if args.small:
-        return ModelConfig.small(kind, matmul_dtype=dtype, **given).fitted_to(layout)
-    return ModelConfig.relational(matmul_dtype=dtype, **given).fitted_to(layout)
-
-
 def main(args: argparse.Namespace) -> int:
     from deformjax.dynamics import ModelConfig, TrainConfig, load_dataset, load_model, train
 
     try:
         _check_paths(args)
         ds = load_dataset(args.dataset)
-        kind, dtype, fields, saved_model = _settings(args, TrainConfig)
-        if (
-            saved_model is not None and not args.small
-        ):  # the run's own sizes; kind/dtype as resolved
-            model_cfg = ModelConfig.from_dict({**saved_model, "kind": kind, "matmul_dtype": dtype})
+        saved = _saved_run(args)
+        if saved is None:
+            if args.resume:
+                print(
+                    f"train: note: {args.output} holds no run to resume (no config.json); "
+                    "starting a new one",
+                    file=sys.stderr,
+                )
+            model_cfg = _train_model.new_model(args, ds.layout, ModelConfig)
         else:
-            model_cfg = _new_model(args, kind, dtype, ds.layout, ModelConfig)
-        cfg = TrainConfig(**fields)
-        init = load_model(args.init_from, "best") if args.init_from else None
+            _check_same_trajectories(args, saved, ds)
+            model_cfg = _train_model.resumed_model(
+                args, saved["model_cfg"], args.output, ModelConfig
+            )
+        cfg = TrainConfig(**_train_fields(args, saved, TrainConfig))
+        init_path = _init_from(args, saved)
+        init = load_model(init_path, "best") if init_path else None
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", RuntimeWarning)
             result = train(
@@ -426,4 +451,10 @@ def main(args: argparse.Namespace) -> int:
     # the *_phys MSEs are in (units/s)^2 of the dataset: m for metre tracks, px for pixel tracks
     summary = {"best_epoch": result.best_epoch, "units": ds.units, "history": result.history}
     print(json.dumps(summary, indent=1))
+    print(
+        f"train: the run is in {args.output} (checkpoints/, config.json, history.json, "
+        f"history.png); best epoch {result.best_epoch}: roll it out with `deformjax rollout "
+        f"{args.output} --dataset {args.dataset}`",
+        file=sys.stderr,
+    )
     return 0

@@ -51,7 +51,8 @@ Battaglia et al. arXiv:1806.01261, Algorithm 1, for the edge / node updates):
   change v(t+1) - v(t) (``ModelConfig.target``; :func:`velocity_from_prediction` turns either into
   v(t+1));
 * training noise as in GNS: a random walk on the velocity history of the object nodes (its newest
-  slot has std ``TrainConfig.velocity_noise_mps``) with the positions integrated from it
+  slot has std ``TrainConfig.velocity_noise_mps``, or ``velocity_noise_rel`` times the training
+  trajectories' velocity rms, :func:`velocity_rms`) with the positions integrated from it
   (:func:`noisy_sample`); the velocity target stays the true v(t+1), so a velocity-change target
   is corrected for the noise in v(t).
 
@@ -340,3 +341,30 @@ def fit_normalisation(
         feature_min=np.r_[norm.feature_min, np.zeros(D)].astype(np.float32),
         feature_max=np.r_[norm.feature_max, rms].astype(np.float32),
     )
+
+
+def velocity_rms(trajs: G.Trajectory) -> float:
+    """The velocity scale of ``TrainConfig.velocity_noise_rel`` (units/s): the root mean square,
+    over every frame t >= 1 of the stacked finite-difference trajectories ``trajs`` ([B, T, ...],
+    :func:`model_view`) and every object node present at t and t-1, of the velocity's
+    components, all D axes pooled.
+
+    One number for all axes, so the noise stays isotropic as GNS's is (a symmetry augmentation
+    turns it with the sample; per-axis noise would not be a property of the material but of the
+    camera's axes). The fingertips are left out (their motion is the control, not noised), and so
+    are the frames without a past (a node's first frame has velocity 0 by
+    :func:`with_finite_differences`, not a measured one). Computed from the trajectories rather
+    than taken from the z-score: the features' velocity statistics pool object nodes and
+    fingertips, and the target's are velocity changes for ``target="acceleration"``."""
+    vel = np.asarray(trajs.velocities, np.float64)
+    mask = np.asarray(trajs.node_mask, bool)
+    M = trajs.layout.num_object
+    ok = mask[:, 1:, :M] & mask[:, :-1, :M]
+    v = vel[:, 1:, :M][ok]
+    if not len(v):
+        raise ValueError(
+            "TrainConfig.velocity_noise_rel needs the velocity scale of the training "
+            "trajectories, and no object node is present in two successive frames; give the "
+            "noise in the data's units instead (velocity_noise_mps)"
+        )
+    return float(np.sqrt(np.mean(v * v)))

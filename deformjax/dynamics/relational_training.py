@@ -5,7 +5,10 @@ PropNet's training, and why:
 
 * samples are built inside the jitted step from the dataset's trajectories with finite-difference
   velocities (:func:`relational.noisy_sample`), not read from the dataset's precomputed
-  Savitzky-Golay graphs, so every step draws fresh random-walk noise on the positions;
+  Savitzky-Golay graphs, so every step draws fresh random-walk noise on the positions; its std
+  is ``TrainConfig.velocity_noise_mps`` or, given relative to the data
+  (``velocity_noise_rel``), that fraction of the training trajectories' velocity rms
+  (:func:`noise_std`, saved as ``velocity_noise_std`` in ``config.json``);
 * the features and the target are z-scored on the training trajectories
   (:func:`relational.fit_normalisation`) whatever ``TrainConfig.normalisation`` says: the
   normalisation is part of the model;
@@ -220,6 +223,15 @@ def _validation(model_cfg, params, norm, trajs, evaluate) -> tuple[dict, float]:
     return {"mse": float(mse), "mse_phys": float(mse_p)}, float(np.mean(np.asarray(rmse)[:, 1:]))
 
 
+def noise_std(train_cfg: TR.TrainConfig, train_trajs: G.Trajectory) -> float:
+    """The std (units/s) of the random walk's newest slot: ``velocity_noise_mps``, or
+    ``velocity_noise_rel`` times :func:`relational.velocity_rms` of the stacked training
+    trajectories (:func:`_stack`)."""
+    if train_cfg.velocity_noise_rel > 0:
+        return train_cfg.velocity_noise_rel * relational.velocity_rms(train_trajs)
+    return float(train_cfg.velocity_noise_mps)
+
+
 def _length(value: float, units: str) -> str:
     """A length for the progress line: mm for metre tracks, px for pixel tracks."""
     return f"{value * 1e3:.3g} mm" if units == "m" else f"{value:.3g} {units}"
@@ -274,13 +286,15 @@ def train(
     TR.check_fits(model_cfg, dataset.layout)
     train_trajs, val_trajs = (_stack(dataset, split, model_cfg) for split in ("train", "val"))
     start = _starting_point(dataset, model_cfg, train_cfg, train_trajs, out_dir, resume)
+    noise = noise_std(train_cfg, train_trajs)
     meta = dict(
         run_meta(dataset, model_cfg, train_cfg, start.norm, None),
         selected_by=f"validation rollout RMSE, fresh observation every {VAL_PERIOD_FRAMES}",
+        velocity_noise_std=noise,
     )
     if not start.finished:  # a refused or finished call leaves the config load_model reads
         write_config(out_dir, meta)
-    loop = _set_up(dataset, model_cfg, train_cfg, train_trajs, val_trajs, start.norm)
+    loop = _set_up(dataset, model_cfg, train_cfg, train_trajs, val_trajs, start.norm, noise)
     state, selection = start.state, start.selection
     log = RunLog(
         out_dir, meta, start.history, train_cfg, progress=progress, on_epoch_end=on_epoch_end
@@ -339,7 +353,10 @@ class _Loop(NamedTuple):
     schedule: np.ndarray
 
 
-def _set_up(dataset, model_cfg, train_cfg, train_trajs, val_trajs, norm) -> _Loop:
+def _set_up(dataset, model_cfg, train_cfg, train_trajs, val_trajs, norm, noise) -> _Loop:
+    """The run's :class:`_Loop`; ``noise``: :func:`noise_std`, compiled into the step as
+    ``velocity_noise_mps`` (so a relative noise and the same noise in units/s share one
+    compile)."""
     ii_all, tt_all = _samples(train_trajs)
     is_contact = (
         contact_windows(dataset, "train", model_cfg, train_cfg.contact_rule)
@@ -354,7 +371,9 @@ def _set_up(dataset, model_cfg, train_cfg, train_trajs, val_trajs, norm) -> _Loo
         )
         ii_all, tt_all, is_contact = ii_all[sub], tt_all[sub], is_contact[sub]
     steps = math.ceil(len(ii_all) / train_cfg.batch_size)
-    step_key = _step_key(train_cfg)
+    step_key = dataclasses.replace(
+        _step_key(train_cfg), velocity_noise_mps=float(noise), velocity_noise_rel=0.0
+    )
     single = _make_chunk(model_cfg, dataclasses.replace(step_key, multi_step=1))
     unrolled = _make_chunk(model_cfg, step_key) if train_cfg.multi_step > 1 else single
     first_unrolled = train_cfg.epochs + 1 - (train_cfg.multi_step_epochs or train_cfg.epochs)

@@ -33,6 +33,7 @@ ROTATION_SCALES = ("augmented", "data")
 # the fields only the relational model's training reads (TrainConfig.refusal: IN / PropNet refuse
 # them at any value but the default)
 RELATIONAL_ONLY = (
+    "velocity_noise_rel",
     "lr_schedule",
     "warmup_steps",
     "final_lr_fraction",
@@ -63,6 +64,14 @@ class TrainConfig:
       single-step loss does not see the stability of the model's own feedback, and the horizon of
       successive epochs can differ several-fold; this costs one rollout per validation trajectory
       per epoch. Each epoch's record then holds ``val_horizon_frames``.
+    velocity_noise_rel: beyond the thesis, for the relational model only: the random-walk
+      noise of ``velocity_noise_mps`` (the std of its newest slot) given relative to the data,
+      as a fraction of the training trajectories' velocity scale
+      (:func:`deformjax.dynamics.relational.velocity_rms`: the root mean square of the present
+      object nodes' finite-difference velocities, all axes pooled), computed once per run; the
+      std it resolves to is saved in the run's ``config.json`` (``velocity_noise_std``). A
+      noise fixed in m/s drowns slow trajectories and barely touches fast ones; a relative one
+      fits both. 0 (default): off. Set at most one of the two.
     lr_schedule: ``"constant"`` (thesis: ``learning_rate`` throughout, scaled by the plateau
       only) or, beyond the thesis and for the relational model only, a schedule laid over the
       whole run (:func:`lr_multipliers`): ``warmup_steps`` of linear warm-up from 0, then
@@ -114,6 +123,7 @@ class TrainConfig:
     steps_per_call: int = 64
     eval_batch_size: int = 64
     velocity_noise_mps: float = 0.0
+    velocity_noise_rel: float = 0.0
     multi_step: int = 1
     normalisation: str = "minmax"
     max_train_samples: int | None = None
@@ -147,6 +157,19 @@ class TrainConfig:
                 f"TrainConfig.select_by must be one of {SELECT_BY}, got {self.select_by!r}"
             )
 
+        if self.velocity_noise_mps < 0 or self.velocity_noise_rel < 0:
+            raise ValueError(
+                "TrainConfig: velocity_noise_mps and velocity_noise_rel must be >= 0 (got "
+                f"{self.velocity_noise_mps}, {self.velocity_noise_rel})"
+            )
+        if self.velocity_noise_mps > 0 and self.velocity_noise_rel > 0:
+            raise ValueError(
+                "TrainConfig: velocity_noise_mps (in the data's units per second) and "
+                "velocity_noise_rel (a fraction of the training velocities' rms; the flags "
+                "--velocity-noise and --velocity-noise-rel) are two ways to give the same noise; "
+                f"set one and leave the other 0 (got "
+                f"{self.velocity_noise_mps} and {self.velocity_noise_rel})"
+            )
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(
                 f"TrainConfig.lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}"
@@ -194,6 +217,12 @@ class TrainConfig:
         (``RELATIONAL_ONLY``) are refused for IN / PropNet rather than ignored."""
         if kind == "relational":
             return None
+        if self.velocity_noise_rel != 0:
+            return (
+                f"velocity_noise_rel={self.velocity_noise_rel} (the noise relative to the "
+                "training velocities) is for the relational model; IN / PropNet take their noise "
+                "in m/s (velocity_noise_mps)"
+            )
         if self.lr_schedule != "constant":
             return (
                 f"lr_schedule={self.lr_schedule!r} is for the relational model; IN / PropNet "
