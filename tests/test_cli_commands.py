@@ -52,7 +52,7 @@ def _read(path):
     from deformjax.commands import track_video
 
     args = argparse.Namespace(path=str(path), fps=None, on_bad_frame="error")
-    return track_video._read(args, io)
+    return track_video.read_recording(args, io)
 
 
 def test_track_video_reads_a_real_recording_folder(tmp_path):

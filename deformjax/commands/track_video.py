@@ -207,7 +207,7 @@ def _pusher_color(text: str):
     return rgb
 
 
-def _read(args, io):
+def read_recording(args, io):
     """The recording at ``args.path``: a video, a folder of images, or a folder laid out like
     ``shared/real/<name>/`` (no images of its own: its ``video.mp4``, which the labels and the
     finger track index, else its ``images/``)."""
@@ -327,7 +327,7 @@ def main(args: argparse.Namespace) -> int:
         check_video_output(args.video, [args.path, track_path, png_path], args.force)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", FrameSkippedWarning)
-            rec = _read(args, io)
+            rec = read_recording(args, io)
             first = next(rec.frames(), None)
             if first is None:
                 raise ValueError(f"{rec.source}: no frame could be decoded")

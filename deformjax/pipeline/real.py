@@ -421,7 +421,7 @@ def first_frame_mask(argv: list[str]) -> np.ndarray:
     parser = argparse.ArgumentParser()
     track_video.add_arguments(parser)
     args = parser.parse_args(argv[1:])
-    first = next(io.read_image_folder(args.path, fps=args.fps or 30.0).frames()).rgb
+    first = next(track_video.read_recording(args, io).frames()).rgb
     if args.segmentation == "grabcut":
         seg = perception.GraphCutSegmenter.from_roi(
             first,
