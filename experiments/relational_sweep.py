@@ -168,7 +168,12 @@ def run_variant(ds, text, args, particles, seed: int) -> dict:
             s = scoring.score_rollouts(res, trajs, period, ds.graph_cfg, parts, args.k)
             key = PREFIX[split] + ("free" if period == T else f"T{period}")
             row[key] = s
-            row[f"{key}_horizon_1mm_frames"] = [r.horizon_frames for r in res]
+            # a rollout that never leaves 1 mm holds it for its whole trajectory (as the
+            # segment horizons count it), not None: the summary's mean stays defined
+            row[f"{key}_horizon_1mm_frames"] = [
+                r.horizon_frames if r.horizon_frames is not None else tr.positions.shape[0]
+                for r, tr in zip(res, trajs, strict=True)
+            ]
     return row
 
 

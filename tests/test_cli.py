@@ -141,8 +141,8 @@ def test_train_resume_takes_the_runs_own_settings(trained_run, capsys):
     assert config["model_cfg"]["effect"] == 32  # the small model's sizes
     assert [h["epoch"] for h in json.loads((out / "history.json").read_text())] == [1, 2]
     capsys.readouterr()
-    assert cli.main(["train", *common, "--resume", "--epochs", "3", "--lr", "1e-2"]) == 1
-    assert "learning_rate: 0.0005 -> 0.01" in capsys.readouterr().err
+    assert cli.main(["train", *common, "--resume", "--epochs", "3", "--lr", "1e-2"]) == 2
+    assert "--lr 0.01 (the run's: --lr 0.0005)" in capsys.readouterr().err
 
 
 def test_train_resume_never_shortens_a_run_and_says_when_it_has_nothing_to_do(trained_run, capsys):

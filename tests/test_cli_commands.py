@@ -112,6 +112,25 @@ def test_build_dataset_says_which_contact_radius_to_give(px_tracks, tmp_path, ca
     assert ds.layout.contact_radius == pytest.approx(40.26)
 
 
+def test_the_radius_suggested_for_metre_tracks_is_rounded_to_a_tenth_of_a_millimetre(tmp_path):
+    """Metre track files get a suggestion in metres, rounded up to 0.1 mm (not to 1 cm), with
+    no word of pixels."""
+    import dataclasses
+
+    from deformjax.commands import build_dataset
+    from deformjax.commands._safety import UsageError
+
+    paths = []
+    for seed, radius in enumerate((0.0115, 0.012, 0.01204)):
+        path = tmp_path / f"m_{seed}.npz"
+        save_tracks(path, dataclasses.replace(pressed_disc(seed), units="m", contact_radius=radius))
+        paths.append(str(path))
+    with pytest.raises(UsageError) as err:
+        build_dataset._check_radii(paths)
+    assert "in m)" in str(err.value) and "--contact-radius 0.0121" in str(err.value)
+    assert "pixel" not in str(err.value)
+
+
 def _v0_reference(positions, mask, period):
     """NumPy: RMSE per frame of every node held at its last observation (frames kT)."""
     T = len(positions)

@@ -224,6 +224,25 @@ def test_resume_refuses_each_model_flag_that_disagrees(dataset, saved_run, capsy
     assert code == 2 and named in err and "another output folder" in err
 
 
+def test_resume_refuses_training_flags_that_disagree_before_any_checkpoint(
+    dataset, saved_run, capsys, reached
+):
+    """With only a config.json (no checkpoint yet, so the library has nothing to compare), a
+    training flag that disagrees with the run's is refused naming the flag and the run's value
+    (it used to replace the run's setting); at the run's value, or a flag that may change
+    (--epochs), it is accepted."""
+    out, _ = saved_run
+    config = (out / "config.json").read_bytes()
+    argv = [dataset, "-o", out, "--resume"]
+    code, err = _train(capsys, *argv, "--lr", "0.01", "--seed", "3")
+    assert code == 2 and "Traceback" not in err
+    assert "--lr 0.01 (the run's: --lr 0.0005)" in err and "--seed 3 (the run's: --seed 0)" in err
+    assert (out / "config.json").read_bytes() == config
+    code, err = _train(capsys, *argv, "--lr", "5e-4", "--epochs", "4")
+    assert code == 1 and "training was reached" in err
+    assert (reached["train"].learning_rate, reached["train"].epochs) == (5e-4, 4)
+
+
 def test_resume_keeps_the_runs_start(dataset, saved_run, tmp_path, capsys, reached):
     """`--init-from` on resume must name the run it was fine-tuned from: a run that was not is
     refused (the flag was silently dropped); `--resume` in a folder with no run says it starts

@@ -564,6 +564,11 @@ def test_resume_refuses_other_settings_and_keeps_the_trained_normalisation(
         train(
             other_data, MODEL, dataclasses.replace(CFG, epochs=4), out, progress=False, resume=True
         )
+    wider = dataclasses.replace(
+        dataset, graph_cfg=dataclasses.replace(dataset.graph_cfg, contact_radius=0.05)
+    )
+    with pytest.raises(ValueError, match="other graph settings.*contact_radius"):
+        train(wider, MODEL, dataclasses.replace(CFG, epochs=4), out, progress=False, resume=True)
     saved = json.loads((out / "config.json").read_text())["normalisation"]
     more = train(
         dataset,

@@ -169,22 +169,30 @@ def _check_radii(paths: list[str]) -> None:
 
     import numpy as np
 
-    radii = {}
+    radii, units = {}, "px"
     for p in paths:
         try:
             with np.load(p) as f:
                 if "contact_radius" in f.files:
                     radii[p] = float(f["contact_radius"])
+                    if "units" in f.files:
+                        units = str(f["units"])
         except (OSError, ValueError, zipfile.BadZipFile):
             continue  # not a track file: the dataset's reader says so, naming it
     if len(set(radii.values())) > 1:
         listed = ", ".join(f"{os.path.basename(p)} {r:.4g}" for p, r in radii.items())
-        largest = math.ceil(max(radii.values()) * 100) / 100
+        step = 1e-4 if units == "m" else 1e-2  # rounded up to 0.1 mm, or to 0.01 px
+        largest = math.ceil(round(max(radii.values()) / step, 6)) * step
+        why = (
+            " (recordings of one setup differ by the few tenths of a pixel their ball's "
+            "measurement varies)"
+            if units != "m"
+            else ""
+        )
         raise UsageError(
-            f"the track files' contact radii differ ({listed}); a dataset holds one: give it "
-            f"with --contact-radius R, e.g. the largest rounded up, --contact-radius {largest:g} "
-            "(recordings of one setup differ by the few tenths of a pixel their ball's "
-            "measurement varies), or build one dataset per setup"
+            f"the track files' contact radii differ ({listed}, in {units}); a dataset holds one: "
+            f"give it with --contact-radius R, e.g. the largest rounded up, --contact-radius "
+            f"{largest:.6g}{why}, or build one dataset per setup"
         )
 
 

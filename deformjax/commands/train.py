@@ -343,6 +343,30 @@ def _train_fields(args: argparse.Namespace, saved: dict | None, TrainConfig) -> 
     }
 
 
+def _check_resumed_settings(args: argparse.Namespace, saved: dict, TrainConfig) -> None:
+    """A training flag given with ``--resume`` must agree with the run's own setting (its
+    config.json), whether or not a checkpoint exists yet; ``--epochs`` and the speed and
+    storage flags (:data:`~deformjax.dynamics.checkpoints.RESUME_MAY_CHANGE`) may change.
+    Else a ``UsageError`` names each flag and the run's value."""
+    from deformjax.commands._train_model import flag
+    from deformjax.dynamics.checkpoints import RESUME_MAY_CHANGE
+
+    own = TrainConfig.from_dict(saved["train_cfg"])
+    disagree = [
+        f"{flag(dest, getattr(args, dest))} (the run's: {flag(dest, getattr(own, field))})"
+        for dest, field in _FIELDS.items()
+        if field not in RESUME_MAY_CHANGE
+        and getattr(args, dest) is not None
+        and getattr(args, dest) != getattr(own, field)
+    ]
+    if disagree:
+        raise UsageError(
+            f"--resume continues the run in {args.output} with its own training settings (its "
+            f"config.json), and {', '.join(disagree)} disagree(s) with them: leave those flags "
+            "out to continue the run, or train a new one into another output folder"
+        )
+
+
 def _check_same_trajectories(args: argparse.Namespace, saved: dict, dataset) -> None:
     """A run resumes on the trajectories it was trained on: their content digests (saved in
     config.json by runs that record them) must be the dataset's, in order."""
@@ -420,6 +444,7 @@ def main(args: argparse.Namespace) -> int:
             model_cfg = _train_model.new_model(args, ds.layout, ModelConfig)
         else:
             _check_same_trajectories(args, saved, ds)
+            _check_resumed_settings(args, saved, TrainConfig)
             model_cfg = _train_model.resumed_model(
                 args, saved["model_cfg"], args.output, ModelConfig
             )

@@ -138,7 +138,9 @@ RESUME_MAY_CHANGE = (
 
 def check_resumable(ckpt_dir: str, meta: dict, train_cfg: TrainConfig, dataset: Dataset) -> None:
     """Refuse to resume checkpoints written with other training settings, on another dataset
-    split, or on other trajectories (their content digests, ``data.trajectory_digest``).
+    split, on other trajectories (their content digests, ``data.trajectory_digest``) or on a
+    dataset built with other graph settings (contact radius, Savitzky-Golay window and order,
+    history).
 
     Resuming continues the optimizer state and the epoch count; with another learning rate,
     normalisation, selection rule, ... the run would be neither the old one nor a new one (and its
@@ -178,6 +180,18 @@ def check_resumable(ckpt_dir: str, meta: dict, train_cfg: TrainConfig, dataset: 
             raise ValueError(
                 f"the checkpoints in {ckpt_dir} were trained on other trajectories ({which}); "
                 "resume on the run's own dataset or train into another output directory"
+            )
+    if meta.get("graph_cfg") is not None:  # the same tracks, other contact edges or velocities
+        from deformjax.dynamics.layout import GraphConfig
+
+        old_g = GraphConfig.from_dict(meta["graph_cfg"]).to_dict()
+        new_g = dataset.graph_cfg.to_dict()
+        changed = [f"{k}: {old_g.get(k)!r} -> {v!r}" for k, v in new_g.items() if old_g.get(k) != v]
+        if changed:
+            raise ValueError(
+                f"the checkpoints in {ckpt_dir} were trained on a dataset built with other graph "
+                f"settings ({'; '.join(changed)}); resume on the run's own dataset (build-dataset "
+                "with the run's --contact-radius / --savgol-window / --savgol-order / --history)"
             )
 
 

@@ -44,7 +44,7 @@ SERIES_STYLE = {
     "tracked": ("tracked (flow-guided BC-GNG)", "tab:blue"),
     "nothing_moves": ('"nothing moves" (frame 0 graph)', "tab:gray"),
     "kinematic": (
-        "pusher's ball alone (frame 0 graph pushed out of it; no learning)",
+        "constraints alone (frame 0 graph pushed by the ball; no learning)",
         "tab:purple",
     ),
     "flow_floor": ("flow floor (labels carried by Farneback)", "tab:green"),
