@@ -214,6 +214,26 @@ def test_simulate_adds_its_trajectories_to_the_folders_manifest(tmp_path):
     assert got["files"] == ["small_sponge_seed0000.npz", *files]
     args.object = "towel"  # other settings: this run's files only
     assert simulate._manifest(args, files)["seeds"] == [3, 4]
+    args.object = "small_sponge"  # physics only is another kind of file than rendered
+    (tmp_path / "manifest.json").write_text(json.dumps({**old, "render": True}))
+    assert simulate._manifest(args, files)["seeds"] == [3, 4]
+
+
+def test_simulate_refuses_an_unreadable_manifest_and_a_physics_only_run_into_a_rendered_folder(
+    tmp_path, capsys
+):
+    """A manifest that is not JSON is named (no traceback); a --no-render run into a folder of
+    rendered trajectories is refused as other settings."""
+    (tmp_path / "manifest.json").write_text("{not json")
+    capsys.readouterr()
+    assert cli.main(_simulate(tmp_path)) == 2
+    err = capsys.readouterr().err
+    assert "cannot be read as a manifest" in err and "Traceback" not in err
+    old = {"object": "small_sponge", "frames": 10, "images": False, "render": True}
+    (tmp_path / "manifest.json").write_text(json.dumps({**old, "seeds": [0], "files": ["x"]}))
+    assert cli.main(_simulate(tmp_path)) == 2  # _simulate's runs are --no-render
+    err = capsys.readouterr().err
+    assert "other settings" in err and "render True" in err
 
 
 @pytest.mark.parametrize(

@@ -66,15 +66,45 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+def _settings(args: argparse.Namespace) -> dict:
+    """What the trajectories of one folder share: object, frame count, images and rendering."""
+    return {
+        "object": args.object,
+        "frames": args.frames,
+        "images": bool(args.images),
+        "render": not args.no_render,
+    }
+
+
+def _old_settings(old: dict, now: dict) -> dict:
+    """A manifest's settings, in ``now``'s keys; a manifest that does not record ``render``
+    (written before it was) is taken to match this run's."""
+    return {k: old.get(k, now[k] if k == "render" else None) for k in now}
+
+
+def _read_manifest(path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise UsageError(
+            f"{str(path)!r} cannot be read as a manifest ({err}); move it away, or pass --force "
+            "to write one for this run's files"
+        ) from None
+
+
 def _manifest(args: argparse.Namespace, files: list[str]) -> dict:
     """The folder's manifest: this run's trajectories, with those an earlier run of the same
-    object, frames and images listed there (its seeds kept, this run's replacing them)."""
-    settings = {"object": args.object, "frames": args.frames, "images": bool(args.images)}
+    object, frames, images and rendering listed there (its seeds kept, this run's replacing
+    them)."""
+    settings = _settings(args)
     seeds = list(range(args.seed, args.seed + args.trajectories))
     path = args.out / "manifest.json"
     if path.exists():
-        old = json.loads(path.read_text())
-        if {k: old.get(k) for k in settings} == settings:
+        try:  # unreadable: _check has refused it already, unless --force rewrites it
+            old = _read_manifest(path)
+        except UsageError:
+            old = {}
+        if old and _old_settings(old, settings) == settings:
             kept = [(s, f) for s, f in zip(old["seeds"], old["files"]) if s not in seeds]
             pairs = sorted(kept + list(zip(seeds, files)))
             seeds, files = [s for s, _ in pairs], [f for _, f in pairs]
@@ -100,12 +130,12 @@ def _check(args: argparse.Namespace) -> None:
     check_outputs(outputs, force=args.force)
     manifest = args.out / "manifest.json"
     if manifest.exists() and not args.force:
-        old = json.loads(manifest.read_text())
-        settings = {"object": args.object, "frames": args.frames, "images": bool(args.images)}
-        if {k: old.get(k) for k in settings} != settings:
+        now = _settings(args)
+        old = _old_settings(_read_manifest(manifest), now)
+        if old != now:
             raise UsageError(
                 f"{str(args.out)!r} holds trajectories of other settings "
-                f"({', '.join(f'{k} {old.get(k)}' for k in settings)}; its manifest.json): "
+                f"({', '.join(f'{k} {v}' for k, v in old.items())}; its manifest.json): "
                 "choose another --out, or pass --force to list only this run's files"
             )
 
