@@ -90,13 +90,15 @@ def test_reproduce_velocity_noise_replaces_a_presets_relative_noise(monkeypatch)
     from deformjax.pipeline import presets
 
     rel = (("relational", (("velocity_noise_rel", 0.1), ("epochs", 3))),)
-    monkeypatch.setitem(
-        presets.PRESETS, "tiny", dataclasses.replace(presets.PRESETS["tiny"], train_by_model=rel)
+    tiny = dataclasses.replace(
+        presets.PRESETS["tiny"], train_by_model=rel, train_overrides=(("velocity_noise_rel", 0.2),)
     )
+    monkeypatch.setitem(presets.PRESETS, "tiny", tiny)
     parser = argparse.ArgumentParser()
     reproduce.add_arguments(parser)
     kept = reproduce.preset_from_args(parser.parse_args(["--preset", "tiny"]))
     assert dict(kept.train_by_model)["relational"] == rel[0][1]
+    assert kept.train_overrides == (("velocity_noise_rel", 0.2),)
     p = reproduce.preset_from_args(
         parser.parse_args(["--preset", "tiny", "--velocity-noise", "1e-3"])
     )

@@ -88,7 +88,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         metavar="METHOD",
         help="synthetic presets: the GNG variants Chapter 3's experiments compare (gng cgng "
-        "bcgng); default: the preset's. The dynamics dataset is tracked with BC-GNG either way",
+        "bcgng); default: the preset's. The dynamics dataset's tracks are --dynamics-method's",
+    )
+    parser.add_argument(
+        "--dynamics-method",
+        choices=("bcgng", "bcgng_flow"),
+        default=None,
+        help="synthetic presets: the tracks every dynamics model learns from: bcgng (default, "
+        "Chapter 4) or bcgng_flow (beyond the thesis: the flow-guided BC-GNG, whose nodes follow "
+        "the material; tracked for every trajectory, about a minute each at 800 frames)",
     )
     parser.add_argument("--frames", type=int, default=None, help="frames per trajectory (30 Hz)")
     parser.add_argument("--epochs", type=int, default=None, help="training epochs")
@@ -201,6 +209,7 @@ def preset_from_args(args: argparse.Namespace):
             given.add(field)
     if "velocity_noise_mps" in given:  # a noise in m/s replaces a preset's relative one
         given.add("velocity_noise_rel")
+        train_over.pop("velocity_noise_rel", None)
     # what the command line sets, it sets for every model: drop it from the per-model budgets
     by_model = tuple(
         (model, tuple((k, v) for k, v in fields if k not in given))
@@ -211,6 +220,7 @@ def preset_from_args(args: argparse.Namespace):
         objects=args.objects,
         models=args.models,
         methods=args.methods,
+        dynamics_method=args.dynamics_method,
         trajectories=args.trajectories,
         split=args.split,
         frames=args.frames,

@@ -28,6 +28,9 @@ MODELS = ("in", "propnet", "relational")  # the thesis' two and the relational s
 MOTIONS = ("flow", "none")
 FLOW_SUFFIX = "_flow"
 """Method names of the flow-guided runs: ``bcgng_flow`` is BC-GNG with ``motion="flow"``."""
+DYNAMICS_METHODS = (*METHODS, "bcgng" + FLOW_SUFFIX)
+"""The tracks a preset's graph dataset can be built from: the thesis' three variants, or the
+flow-guided BC-GNG (beyond the thesis: nodes that follow the material in every frame)."""
 
 
 def flow_methods(preset: Preset) -> tuple[str, ...]:
@@ -70,7 +73,9 @@ class Preset:
       qe_max: QE_max (m) of the tracks that feed the dynamics and the Ch. 3 figures (thesis 0.005).
       qe_sweep: QE_max values of the runtime study (Figures 3.13-3.14).
       methods: GNG variants compared in Chapter 3.
-      dynamics_method: the variant whose tracks become the graph dataset (Ch. 4 uses BC-GNG).
+      dynamics_method: the variant whose tracks become the graph dataset (Ch. 4 uses BC-GNG;
+        ``"bcgng_flow"``, beyond the thesis, the flow-guided BC-GNG: its tracks are made by the
+        ``track`` stage as any method's, so the dataset's key changes with them).
       eval_trajectories: how many trajectories of the figure object the three-variant comparison
         (runtime, smoothness, correspondence) runs on.
       gng_overrides: extra ``gng.Config.thesis`` fields as (name, value) pairs.
@@ -166,10 +171,12 @@ class Preset:
                 f"fingertips must be 'perception' or 'ground_truth', got {self.fingertips!r}"
             )
         unknown = set(self.methods) - set(METHODS)
-        if unknown or self.dynamics_method not in METHODS:
+        if unknown:
+            raise ValueError(f"unknown GNG method(s) {sorted(unknown)}; choose from {METHODS}")
+        if self.dynamics_method not in DYNAMICS_METHODS:
             raise ValueError(
-                f"unknown GNG method(s) {sorted(unknown) or self.dynamics_method}; "
-                f"choose from {METHODS}"
+                f"unknown dynamics_method {self.dynamics_method!r} (the tracks the graph "
+                f"dataset is built from); choose from {DYNAMICS_METHODS}"
             )
         if set(self.models) - set(MODELS):
             raise ValueError(

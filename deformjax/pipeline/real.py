@@ -900,9 +900,9 @@ def reproduce_real(
             predicted, note = None, f"training or rollout failed: {err}"
             failures["prediction"] = str(err)
             print(f"[real] {note}")
-    kinematic = None
-    if predicted is not None:  # the baseline without learning, on the same dataset
-        kinematic = kinematic_prediction(preset, held, train, tracks_by_name)
+    # the baseline without learning, on the same dataset: it needs no training, so it stands
+    # where the prediction failed too
+    kinematic = kinematic_prediction(preset, held, train, tracks_by_name) if train else None
     t_dyn = time.perf_counter() - t0 - t_track
     if predicted is not None:  # full-resolution px, every tracked frame of the held-out press
         out.mkdir(parents=True, exist_ok=True)
@@ -979,6 +979,7 @@ SYNTHETIC_ONLY = (
     "frames",
     "only",
     "motion",
+    "dynamics_method",
     "settle_iters",
     "min_iters",
     "normalisation",
