@@ -313,8 +313,10 @@ PRESETS: dict[str, Preset] = {
         epochs=20,
         batch_size=1,
         # IN / PropNet: Section 4.4's settings. The relational model (beyond the thesis): the
-        # quick preset's recipe at batch 8, its random-walk input noise scaled to these slower
-        # trajectories (0.3 mm/s; 1 mm/s drowns their motion: docs/dynamics_scoring.md)
+        # quick preset's recipe at batch 8, its random-walk input noise 0.15 of the training
+        # tracks' velocity rms: 0.3 mm/s on the BC-GNG tracks (where 1 mm/s, the quick
+        # preset's, drowns these slower trajectories' motion), 0.5 mm/s on the flow-guided ones
+        # (the noise chosen on validation there): docs/dynamics_scoring.md
         model_by_model=(("relational", (("rest_displacement", True), ("rest_strain", True))),),
         train_by_model=(
             (
@@ -325,7 +327,7 @@ PRESETS: dict[str, Preset] = {
                     ("learning_rate", 0.002),
                     ("lr_schedule", "cosine"),
                     ("warmup_steps", 100),
-                    ("velocity_noise_mps", 0.0003),
+                    ("velocity_noise_rel", 0.15),
                 ),
             ),
         ),
