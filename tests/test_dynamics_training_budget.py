@@ -91,9 +91,15 @@ def test_per_model_training_fields():
         assert (fields["epochs"], fields["batch_size"]) == (20, 1) and "lr_schedule" not in fields
     rel_thesis = thesis.train_fields("relational")
     assert rel_thesis["lr_schedule"] == "cosine" and rel_thesis["batch_size"] == 8
-    # slower trajectories than the quick preset's: a smaller input noise
-    assert rel_thesis["velocity_noise_mps"] < rel["velocity_noise_mps"]
+    # slower trajectories than the quick preset's: the noise relative to the data's motion
+    assert "velocity_noise_mps" not in rel_thesis and 0 < rel_thesis["velocity_noise_rel"] < 1
     TrainConfig(**rel_thesis)
+    # a noise given for every model, in either unit, is replaced by the model's own
+    over = get_preset("thesis", train_overrides=(("velocity_noise_mps", 0.002),))
+    assert over.train_fields("relational")["velocity_noise_rel"] == rel_thesis["velocity_noise_rel"]
+    assert "velocity_noise_mps" not in over.train_fields("relational")
+    assert over.train_fields("in")["velocity_noise_mps"] == 0.002
+    TrainConfig(**over.train_fields("relational"))
     # the command line's overrides reach every model; the per-model fields win for their model
     over = get_preset("quick", epochs=2, train_overrides=(("velocity_noise_mps", 0.005),))
     assert over.train_fields("in")["epochs"] == 2

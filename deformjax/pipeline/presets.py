@@ -27,6 +27,8 @@ METHODS = ("gng", "cgng", "bcgng")
 MODELS = ("in", "propnet", "relational")  # the thesis' two and the relational simulator
 MOTIONS = ("flow", "none")
 FLOW_SUFFIX = "_flow"
+NOISE_FIELDS = frozenset({"velocity_noise_mps", "velocity_noise_rel"})
+"""``TrainConfig``'s input noise, in the data's units per second or relative to its motion."""
 """Method names of the flow-guided runs: ``bcgng_flow`` is BC-GNG with ``motion="flow"``."""
 DYNAMICS_METHODS = (*METHODS, "bcgng" + FLOW_SUFFIX)
 """The tracks a preset's graph dataset can be built from: the thesis' three variants, or the
@@ -240,14 +242,16 @@ class Preset:
 
     def train_fields(self, model: str) -> dict[str, Any]:
         """The ``dynamics.TrainConfig`` fields of ``model``'s training: ``epochs``,
-        ``batch_size``, ``seed``, ``train_overrides``, then the model's ``train_by_model``."""
-        return {
-            "epochs": self.epochs,
-            "batch_size": self.batch_size,
-            "seed": self.seed,
-            **dict(self.train_overrides),
-            **dict(dict(self.train_by_model).get(model, ())),
-        }
+        ``batch_size``, ``seed``, ``train_overrides``, then the model's ``train_by_model``. The
+        input noise is one setting in two units (``velocity_noise_mps``, ``velocity_noise_rel``):
+        the later source's noise replaces the earlier one's in either unit."""
+        fields = {"epochs": self.epochs, "batch_size": self.batch_size, "seed": self.seed}
+        for source in (dict(self.train_overrides), dict(dict(self.train_by_model).get(model, ()))):
+            if NOISE_FIELDS & source.keys():
+                for k in NOISE_FIELDS:
+                    fields.pop(k, None)
+            fields.update(source)
+        return fields
 
 
 PRESETS: dict[str, Preset] = {
