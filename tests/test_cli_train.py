@@ -291,3 +291,49 @@ def test_resume_refuses_another_datasets_trajectories(dataset, saved_run, capsys
     (out / "config.json").write_text(json.dumps({**meta, "trajectory_digests": own}))
     code, err = _train(capsys, dataset, "-o", out, "--resume")
     assert code == 1 and "training was reached" in err
+
+
+@pytest.mark.parametrize(
+    "key, other, named",
+    [
+        (
+            "graph_cfg",
+            lambda ds: {**ds.graph_cfg.to_dict(), "contact_radius": 0.05},
+            ["other graph settings", "contact_radius: the run's 0.05", "--contact-radius 0.05"],
+        ),
+        (
+            "graph_cfg",
+            lambda ds: {**ds.graph_cfg.to_dict(), "savgol_window": 7, "history": 3},
+            ["savgol_window: the run's 7, now 9", "--savgol-window 7 --history 3"],
+        ),
+        (
+            "split",
+            lambda ds: {"train": [0], "val": [1, 2], "test": []},
+            ["another split", "the run's {'train': [0], 'val': [1, 2], 'test': []}"],
+        ),
+    ],
+)
+def test_resume_refuses_another_datasets_graph_or_split_before_any_checkpoint(
+    dataset, saved_run, capsys, reached, key, other, named
+):
+    """With only a config.json (no checkpoint yet), a dataset built with other graph settings
+    (the same tracks, other contact edges or velocities) or split otherwise is refused as the
+    library refuses it once a checkpoint exists: one `train:` line naming what differs, the run's
+    value and the dataset, config.json untouched; the dataset's own values are accepted."""
+    from deformjax.dynamics import load_dataset
+
+    out, _ = saved_run
+    ds = load_dataset(dataset)
+    meta = json.loads((out / "config.json").read_text())
+    (out / "config.json").write_text(json.dumps({**meta, key: other(ds)}))
+    config = (out / "config.json").read_bytes()
+    code, err = _train(capsys, dataset, "-o", out, "--resume")
+    assert code == 2 and "Traceback" not in err and str(dataset) in err
+    assert err.startswith("train: ") and len(err.strip().splitlines()) == 1
+    assert all(n in err for n in named), err
+    assert (out / "config.json").read_bytes() == config
+    own = ds.graph_cfg.to_dict() if key == "graph_cfg" else ds.split
+    (out / "config.json").write_text(json.dumps({**meta, key: own}))
+    code, err = _train(capsys, dataset, "-o", out, "--resume")
+    assert code == 1 and "training was reached" in err
+

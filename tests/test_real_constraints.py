@@ -3,6 +3,7 @@
 
 import numpy as np
 import pytest
+from _tracks2d import ball_np, chain_adjacency, pusher_tracks
 
 from deformjax.pipeline import real as P
 from deformjax.tracks import Tracks
@@ -18,33 +19,11 @@ def press(ball=BALL_PX) -> Tracks:
     pos[:, :, 0] = 100 + 10 * np.arange(M)
     pos[:, :, 1] = 100
     pusher = np.stack([np.full(T, 120.0), 80 + 4 * np.arange(T)], axis=1)
-    adj = np.zeros((T, M, M), bool)
-    i = np.arange(M - 1)
-    adj[:, i, i + 1] = adj[:, i + 1, i] = True
-    return Tracks(
-        positions=pos,
-        node_mask=np.ones((T, M), bool),
-        adjacency=adj,
-        qe=np.zeros(T),
-        iterations=np.zeros(T, np.int32),
-        fingertips=pusher[:, None].astype(np.float32),
-        fingertip_valid=np.ones((T, 1), bool),
-        dt=0.05,
-        method="bcgng",
-        units="px",
-        contact_radius=CONTACT_PX,
-        extra={} if ball is None else {"pusher_radius_px": np.float64(ball)},
+    adj = chain_adjacency(T, M, M, closed=False)
+    mask = np.ones((T, M), bool)
+    return pusher_tracks(
+        pos, mask, adj, pusher, dt=0.05, contact_radius=CONTACT_PX, ball_radius=ball
     )
-
-
-def ball_np(x, centre, radius):
-    out = np.array(x, np.float64)
-    d = out - centre
-    n = np.linalg.norm(d, axis=-1)
-    inside = n < radius
-    unit = np.where(n[:, None] > 0, d / np.where(n > 0, n, 1.0)[:, None], [0.0, -1.0])  # 0: up
-    out[inside] = centre + radius * unit[inside]
-    return out
 
 
 def test_constraint_modes_and_their_legacy_spellings():

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _tracks2d import ball_np, chain_adjacency, pusher_tracks
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -42,24 +43,10 @@ def ring_press(seed: int) -> Tracks:
     pos[:, M:] = 1e3 * rng.uniform(size=(CAP - M, 2))  # absent slots: anything
     mask = np.zeros((T, CAP), bool)
     mask[:, :M] = True
-    adj = np.zeros((T, CAP, CAP), bool)
-    i = np.arange(M)
-    adj[:, i, (i + 1) % M] = adj[:, (i + 1) % M, i] = True
+    adj = chain_adjacency(T, CAP, M, closed=True)
     depth = np.linspace(0, 70, T)
     pusher = np.stack([np.full(T, 200 + rng.uniform(-5, 5)), 95 + depth], axis=1)
-    return Tracks(
-        positions=pos,
-        node_mask=mask,
-        adjacency=adj,
-        qe=np.zeros(T),
-        iterations=np.zeros(T, np.int32),
-        fingertips=pusher[:, None].astype(np.float32),
-        fingertip_valid=np.ones((T, 1), bool),
-        dt=1 / 20,
-        method="bcgng",
-        units="px",
-        contact_radius=CONTACT_RADIUS,
-    )
+    return pusher_tracks(pos, mask, adj, pusher, dt=1 / 20, contact_radius=CONTACT_RADIUS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,16 +74,6 @@ class Identity:
 def table_np(x, frame0, mask0):
     out = np.array(x, np.float64)
     out[:, 1] = np.minimum(out[:, 1], frame0[mask0, 1].max())
-    return out
-
-
-def ball_np(x, centre, radius):
-    out = np.array(x, np.float64)
-    d = out - centre
-    n = np.linalg.norm(d, axis=1)
-    inside = n < radius
-    unit = np.where(n[:, None] > 0, d / np.where(n > 0, n, 1.0)[:, None], [0.0, -1.0])  # 0: up
-    out[inside] = centre + radius * unit[inside]
     return out
 
 

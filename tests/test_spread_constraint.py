@@ -7,6 +7,7 @@ import types
 import jax
 import numpy as np
 import pytest
+from _tracks2d import ball_np, pusher_tracks
 
 from deformjax.dynamics import constraints as K
 from deformjax.dynamics import graph as G
@@ -40,36 +41,13 @@ def grid_press(seed: int) -> Tracks:
             if mask[0, i] and mask[0, j]:
                 adj[:, i, j] = adj[:, j, i] = True
     pusher = np.stack([np.full(T, 125.0 + rng.uniform(-2, 2)), 80 + 4.0 * np.arange(T)], axis=1)
-    return Tracks(
-        positions=pos,
-        node_mask=mask,
-        adjacency=adj,
-        qe=np.zeros(T),
-        iterations=np.zeros(T, np.int32),
-        fingertips=pusher[:, None].astype(np.float32),
-        fingertip_valid=np.ones((T, 1), bool),
-        dt=0.05,
-        method="bcgng",
-        units="px",
-        contact_radius=2 * BALL,
-        extra={"pusher_radius_px": np.float64(BALL)},
-    )
-
-
-def ball_np(x, centre, radius=BALL):
-    out = np.array(x, np.float64)
-    d = out - centre
-    n = np.linalg.norm(d, axis=1)
-    inside = n < radius
-    unit = np.where(n[:, None] > 0, d / np.where(n > 0, n, 1.0)[:, None], [0.0, -1.0])
-    out[inside] = centre + radius * unit[inside]
-    return out
+    return pusher_tracks(pos, mask, adj, pusher, dt=0.05, contact_radius=2 * BALL, ball_radius=BALL)
 
 
 def spread_np(x, centre, adjacency, present, passes):
     """The ball, its displacement spread by Jacobi passes of the neighbours' mean (the moved
     nodes held, absent nodes out), the ball again: float64 loops."""
-    held = ball_np(x, centre)
+    held = ball_np(x, centre, BALL)
     c = held - x
     moved = np.any(c != 0, axis=1)
     for _ in range(passes):
@@ -80,7 +58,7 @@ def spread_np(x, centre, adjacency, present, passes):
             nbrs = [j for j in range(len(x)) if adjacency[j, i] and present[j] and present[i]]
             new[i] = np.mean(c[nbrs], axis=0) if nbrs and present[i] else 0.0
         c = new
-    return ball_np(x + c, centre)
+    return ball_np(x + c, centre, BALL)
 
 
 @pytest.fixture(scope="module")
@@ -103,7 +81,7 @@ def test_spread_against_numpy(trajs, passes):
             # float32 hook against float64 loops on ~150 px coordinates
             np.testing.assert_allclose(got[present], want[present], atol=1e-3)
             assert np.linalg.norm(got[present] - centre, axis=1).min() >= BALL - 1e-3
-            plain = ball_np(x, centre)
+            plain = ball_np(x, centre, BALL)
             pushed = ~np.all(plain == x, axis=1)  # the nodes the ball itself moves
             # the push did reach nodes outside the ball
             assert np.abs(got[present & ~pushed] - x[present & ~pushed]).max() > 0.1

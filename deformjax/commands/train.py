@@ -10,9 +10,12 @@ written after every epoch; ``--resume`` continues after an interruption, losing 
 in progress, with the run's own settings and model: a flag given must agree with them (the
 command names each one that does not), except ``--epochs``, which may extend the run but never
 shorten it, and the speed and storage flags (``--steps-per-call``, ``--eval-batch-size``,
-``--data-parallel``, ``--keep-checkpoints``), which apply. The dataset needs validation
-trajectories (they select the best epoch). The per-epoch train/validation MSE goes to
-history.json and history.png, the resolved settings to config.json.
+``--data-parallel``, ``--keep-checkpoints``), which apply; and on the run's own dataset (its
+split, its trajectories by content, its graph settings), checked by the library's
+:func:`~deformjax.dynamics.checkpoints.check_resumable` on config.json before the first
+checkpoint as after it. The dataset needs validation trajectories (they select the best
+epoch). The per-epoch train/validation MSE goes to history.json and history.png, the resolved
+settings to config.json.
 """
 
 from __future__ import annotations
@@ -68,16 +71,16 @@ _FIELDS = {
 }
 
 
-def _fraction(what: str, *, one: bool):
-    """An ``argparse`` type: a number in (0, 1), or (0, 1] with ``one``."""
+def _fraction(what: str, *, one: bool, zero: bool = False):
+    """An ``argparse`` type: a number in (0, 1), with ``one`` also 1, with ``zero`` also 0."""
 
     def parse(text: str) -> float:
         try:
             value = float(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected a number ({what}), got {text!r}") from None
-        if not (0.0 < value < 1.0 or (one and value == 1.0)):
-            interval = "(0, 1]" if one else "(0, 1)"
+        if not (0.0 < value < 1.0 or (one and value == 1.0) or (zero and value == 0.0)):
+            interval = ("[0" if zero else "(0") + (", 1]" if one else ", 1)")
             raise argparse.ArgumentTypeError(f"must lie in {interval} ({what}), got {text!r}")
         return value
 
@@ -367,21 +370,18 @@ def _check_resumed_settings(args: argparse.Namespace, saved: dict, TrainConfig) 
         )
 
 
-def _check_same_trajectories(args: argparse.Namespace, saved: dict, dataset) -> None:
-    """A run resumes on the trajectories it was trained on: their content digests (saved in
-    config.json by runs that record them) must be the dataset's, in order."""
-    from deformjax.dynamics.data import trajectory_digest
+def _check_same_run(args: argparse.Namespace, saved: dict, train_cfg, dataset) -> None:
+    """The library's check of a resumed run (:func:`~deformjax.dynamics.checkpoints.
+    check_resumable`: training settings, split, trajectories by content, graph settings) on the
+    run's config.json, so that a run with no checkpoint yet is held to the same as one with
+    checkpoints (which the library checks again, against the newest); a difference is a
+    ``UsageError`` naming it."""
+    from deformjax.dynamics.checkpoints import ResumeRefused, check_resumable
 
-    own = saved.get("trajectory_digests")
-    if own is None:
-        return
-    if [trajectory_digest(t) for t in dataset.trajectories] != own:
-        raise UsageError(
-            f"the run in {args.output} was trained on other trajectories than {args.dataset}'s "
-            f"(its config.json lists {len(own)} by content, the dataset holds "
-            f"{len(dataset.trajectories)} that differ): resume on the run's own dataset, or "
-            "train into another output folder"
-        )
+    try:
+        check_resumable(args.output, saved, train_cfg, dataset, dataset_name=args.dataset)
+    except ResumeRefused as err:
+        raise UsageError(str(err)) from None
 
 
 def _same_path(a: str, b: str) -> bool:
@@ -443,12 +443,13 @@ def main(args: argparse.Namespace) -> int:
                 )
             model_cfg = _train_model.new_model(args, ds.layout, ModelConfig)
         else:
-            _check_same_trajectories(args, saved, ds)
             _check_resumed_settings(args, saved, TrainConfig)
             model_cfg = _train_model.resumed_model(
                 args, saved["model_cfg"], args.output, ModelConfig
             )
         cfg = TrainConfig(**_train_fields(args, saved, TrainConfig))
+        if saved is not None:
+            _check_same_run(args, saved, cfg, ds)
         init_path = _init_from(args, saved)
         init = load_model(init_path, "best") if init_path else None
         with warnings.catch_warnings(record=True) as caught:

@@ -3,8 +3,10 @@
 A checkpoint per epoch under ``<out>/checkpoints/<epoch>/`` holds the :class:`~deformjax.dynamics.
 train_step.TrainState` (as a dict of its four fields) and, as JSON, the resolved configurations,
 normalisation, history and selection state. Unreadable checkpoints are moved aside and the
-previous one is used; checkpoints of another model configuration, other training settings or
-another split are refused with a message saying what differs.
+previous one is used; checkpoints of another model configuration are refused with a message
+saying what differs, and so is a run continued with other training settings or on other data
+(:func:`check_resumable`: the one check of a resumed run's settings and data, also made by
+``deformjax train --resume`` on a run's ``config.json`` before its first checkpoint).
 
 Shared by both training loops (``training`` for IN / PropNet, ``relational_training``):
 :func:`resume_point` (where a run starts: fresh or its newest checkpoint, and what is refused),
@@ -136,36 +138,50 @@ RESUME_MAY_CHANGE = (
 )
 
 
-def check_resumable(ckpt_dir: str, meta: dict, train_cfg: TrainConfig, dataset: Dataset) -> None:
-    """Refuse to resume checkpoints written with other training settings, on another dataset
-    split, on other trajectories (their content digests, ``data.trajectory_digest``) or on a
-    dataset built with other graph settings (contact radius, Savitzky-Golay window and order,
-    history).
+class ResumeRefused(ValueError):
+    """A run asked to continue with other settings or on other data than its own: the caller's
+    choice to change, never a damaged file (the command line reports it as a usage error)."""
+
+
+def check_resumable(
+    out_dir: str,
+    meta: dict,
+    train_cfg: TrainConfig,
+    dataset: Dataset,
+    *,
+    dataset_name: str | None = None,
+) -> None:
+    """Refuse to continue the run in ``out_dir`` with other training settings or on other data
+    than its ``meta`` records (a checkpoint's meta, or before the first checkpoint the run's
+    ``config.json``, which holds the same keys): ``ResumeRefused`` names each difference, the
+    run's value and what to do.
+
+    Compared, each where the run records it (runs written before a key was recorded lack it):
+    the training settings but :data:`RESUME_MAY_CHANGE`; the split; the trajectories by content
+    (``data.trajectory_digest``, in order); the graph settings the dataset was built with
+    (contact radius, Savitzky-Golay window and order, history: the same tracks with other
+    contact edges or velocities). ``dataset_name`` names the dataset in the messages (e.g. its
+    file).
 
     Resuming continues the optimizer state and the epoch count; with another learning rate,
     normalisation, selection rule, ... the run would be neither the old one nor a new one (and its
     best epoch would compare scores of different kinds)."""
-    old = TrainConfig.from_dict(meta["train_cfg"]).to_dict()
-    new = train_cfg.to_dict()
-    changed = [
-        f"{k}: {old[k]!r} -> {new[k]!r}"
-        for k in new
-        if k not in RESUME_MAY_CHANGE and old.get(k) != new[k]
-    ]
+    run, name = f"the run in {out_dir}", dataset_name or "the dataset"
+    own_data = "resume on the run's own dataset or train into another output directory"
+    own = TrainConfig.from_dict(meta["train_cfg"]).to_dict()
+    changed = _differences(own, train_cfg.to_dict(), may_change=RESUME_MAY_CHANGE)
     if changed:
-        raise ValueError(
-            f"the checkpoints in {ckpt_dir} were trained with other settings "
-            f"({'; '.join(changed)}); "
-            "resume with the run's own settings (config.json) or train into another output "
-            "directory"
+        raise ResumeRefused(
+            f"{run} was trained with other settings ({'; '.join(changed)}); resume with the "
+            "run's own settings (config.json) or train into another output directory"
         )
     as_ints = lambda split: {k: [int(i) for i in v] for k, v in split.items()}
     if meta.get("split") is not None and as_ints(meta["split"]) != as_ints(dataset.split):
-        raise ValueError(
-            f"the checkpoints in {ckpt_dir} were trained on another split of the trajectories "
-            f"({meta['split']}, now {dataset.split}); resume on the run's own dataset"
+        raise ResumeRefused(
+            f"{run} was trained on another split of the trajectories (the run's "
+            f"{as_ints(meta['split'])}, {name}'s {as_ints(dataset.split)}); {own_data}"
         )
-    saved = meta.get("trajectory_digests")  # absent in runs written before they were recorded
+    saved = meta.get("trajectory_digests")
     if saved is not None:
         from deformjax.dynamics.data import trajectory_digest
 
@@ -173,26 +189,37 @@ def check_resumable(ckpt_dir: str, meta: dict, train_cfg: TrainConfig, dataset: 
         differ = [i for i, (a, b) in enumerate(zip(saved, now, strict=False)) if a != b]
         if len(saved) != len(now) or differ:
             which = (
-                f"trajectories {differ} differ in content"
+                f"trajectories {differ} differ in content from {name}'s"
                 if differ
-                else f"{len(saved)} trajectories, now {len(now)}"
+                else f"the run's {len(saved)} trajectories, {name} holds {len(now)}"
             )
-            raise ValueError(
-                f"the checkpoints in {ckpt_dir} were trained on other trajectories ({which}); "
-                "resume on the run's own dataset or train into another output directory"
-            )
-    if meta.get("graph_cfg") is not None:  # the same tracks, other contact edges or velocities
+            raise ResumeRefused(f"{run} was trained on other trajectories ({which}); {own_data}")
+    if meta.get("graph_cfg") is not None:
         from deformjax.dynamics.layout import GraphConfig
 
-        old_g = GraphConfig.from_dict(meta["graph_cfg"]).to_dict()
-        new_g = dataset.graph_cfg.to_dict()
-        changed = [f"{k}: {old_g.get(k)!r} -> {v!r}" for k, v in new_g.items() if old_g.get(k) != v]
+        old = GraphConfig.from_dict(meta["graph_cfg"]).to_dict()
+        changed = _differences(old, dataset.graph_cfg.to_dict())
         if changed:
-            raise ValueError(
-                f"the checkpoints in {ckpt_dir} were trained on a dataset built with other graph "
-                f"settings ({'; '.join(changed)}); resume on the run's own dataset (build-dataset "
-                "with the run's --contact-radius / --savgol-window / --savgol-order / --history)"
+            flags = " ".join(
+                f"--{k.replace('_', '-')} {old.get(k)}"
+                for k, v in dataset.graph_cfg.to_dict().items()
+                if old.get(k) != v
             )
+            raise ResumeRefused(
+                f"{run} was trained on a dataset built with other graph settings than those of "
+                f"{name} ({'; '.join(changed)}); resume on the run's own dataset (`deformjax "
+                f"build-dataset` with the run's {flags}) or train into another output directory"
+            )
+
+
+def _differences(own: dict, now: dict, may_change: tuple[str, ...] = ()) -> list[str]:
+    """``"key: the run's <own>, now <now>"`` for each key of ``now`` but ``may_change`` whose value
+    differs from the run's ``own``."""
+    return [
+        f"{k}: the run's {own.get(k)!r}, now {v!r}"
+        for k, v in now.items()
+        if k not in may_change and own.get(k) != v
+    ]
 
 
 def write_history(
@@ -239,10 +266,10 @@ def resume_point(
     a fresh start (no checkpoints; or none readable, which a ``RuntimeWarning`` says).
 
     Refused: checkpoints without ``resume`` (they would be overwritten), of another model
-    configuration (:func:`restore_latest`), other training settings or split
-    (:func:`check_resumable`), a learning-rate schedule laid over another number of epochs, and
-    fewer epochs than the run has trained (a run cannot be shortened). A run that has trained all
-    its epochs resumes to nothing, with a ``RuntimeWarning``."""
+    configuration (:func:`restore_latest`), other training settings, split, trajectories or
+    graph settings (:func:`check_resumable`), a learning-rate schedule laid over another number
+    of epochs, and fewer epochs than the run has trained (a run cannot be shortened). A run that
+    has trained all its epochs resumes to nothing, with a ``RuntimeWarning``."""
     ckpt_dir = os.path.join(out_dir, "checkpoints")
     existing = os.path.isdir(ckpt_dir) and any(n.isdigit() for n in os.listdir(ckpt_dir))
     if existing and not resume:
@@ -261,7 +288,7 @@ def resume_point(
         )
         return None
     step, _, meta = restored
-    check_resumable(ckpt_dir, meta, train_cfg, dataset)
+    check_resumable(out_dir, meta, train_cfg, dataset)
     if train_cfg.lr_schedule != "constant" and meta["train_cfg"]["epochs"] != train_cfg.epochs:
         raise ValueError(
             f"the checkpoints in {ckpt_dir} follow a {train_cfg.lr_schedule} learning-rate "
