@@ -125,8 +125,9 @@ def _correspondence(m):
 def _training(m):
     dy = m["dynamics"]
     return [
-        [MODEL_LABELS[k], dy[k]["params"], dy[k]["train_mse"][-1], dy[k]["val_mse"][0],
-         dy[k]["val_mse"][-1], THESIS_MSE]
+        [MODEL_LABELS[k], METHOD_LABELS[dy[k]["tracks"]] if "tracks" in dy[k] else None,
+         dy[k]["params"], dy[k]["train_mse"][-1], dy[k]["val_mse"][0], dy[k]["val_mse"][-1],
+         THESIS_MSE]
         for k in _models(m)
     ]  # fmt: skip
 
@@ -185,7 +186,7 @@ TABLES: dict[tuple[str, ...], Callable[[dict], list[list[Any]]]] = {
     ("method", "correspondence (mm)", "drift mean (mm)", "drift deepest (mm)", "drift end (mm)",
      "frozen drift mean (mm)", "frozen drift deepest (mm)",
      "frozen drift end (mm)"): _correspondence,
-    ("model", "params", "train MSE last (m^2/s^2)", "val MSE first", "val MSE last",
+    ("model", "tracks", "params", "train MSE last (m^2/s^2)", "val MSE first", "val MSE last",
      "thesis MSE order"): _training,
     ("model", "single-step RMSE (m)", "thesis single-step", "1 mm horizon (frames)",
      "thesis horizon"): _rollout,

@@ -57,8 +57,16 @@ CHANGES: dict[str, tuple[dict, frozenset[str], frozenset[str]]] = {
     "qe_max": ({"qe_max": 0.007, "qe_sweep": (0.007,)}, DATASET_ON, TRACK),  # QE in the name
     "qe_sweep": ({"qe_sweep": (0.005, 0.007)}, NONE, TRACK),  # the runtime study's extra QE
     "methods": ({"methods": ("cgng", "bcgng")}, NONE, NONE),  # fewer units, none new
-    # C-GNG's tracks of the trajectories beyond the evaluated one are new
-    "dynamics_method": ({"dynamics_method": "cgng"}, DATASET_ON, TRACK),
+    # C-GNG's tracks of the trajectories beyond the evaluated one are new, and so is the dataset
+    # unit of C-GNG's tracks (``dataset/<object>/cgng``) that every model now reads
+    "dynamics_method": ({"dynamics_method": "cgng"}, MODELS_ON, {"track", "dataset"}),
+    # one model's own tracks: the flow-guided tracks of the trajectories beyond the evaluated
+    # one and their dataset are new; that model's train unit and what it feeds read them
+    "dynamics_method_by_model": (
+        {"dynamics_method_by_model": (("in", "bcgng_flow"),)},
+        MODELS_ON,
+        {"track", "dataset"},
+    ),
     "eval_trajectories": ({"eval_trajectories": 2}, NONE, TRACK),
     "gng_overrides": ({"gng_overrides": (("eps_n", 0.02),)}, TRACKS_ON, NONE),
     "model_size": ({"model_size": "thesis"}, MODELS_ON, NONE),

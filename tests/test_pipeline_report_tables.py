@@ -47,6 +47,8 @@ def _distinct_metrics() -> dict:
             }
     tracking["k"] = 8
     dynamics: dict = {}
+    # IN and PropNet on the thesis' tracks, the relational model on the flow-guided ones
+    tracks = {"in": "bcgng", "propnet": "bcgng", "relational": "bcgng_flow"}
     for m in ("in", "propnet", "relational"):
         phases = {
             phase: {
@@ -69,6 +71,7 @@ def _distinct_metrics() -> dict:
             "horizon_1mm_frames": count(),
             "rmse_by_T": {T: num() for T in ("1", "8", "24")},
             "score_period": 8,
+            "tracks": tracks[m],
             **phases,
         }
     perception = {
@@ -135,6 +138,10 @@ PLANTS = {
     "perception: IoU and points swapped": (
         "PERCEPTION_COLUMNS",
         lambda cols: ((cols[0][0], cols[1][1]), (cols[1][0], cols[0][1]), *cols[2:]),
+    ),
+    "training: every model shown on the thesis' tracks": (
+        "_tracks_label",
+        lambda f: lambda d: "BC-GNG",
     ),
     "runtime: ours and first-frame headers swapped": (
         "RUNTIME_HEADER",

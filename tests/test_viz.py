@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -424,6 +425,32 @@ def test_run_folder_reads_its_dataset_once(files, tmp_path, monkeypatch):
     monkeypatch.setattr(data, "load_dataset", load_dataset)
     s = scene.load_scene(tmp_path / "run")
     assert s.name.endswith("small_sponge/000") and reads == [unit / "dataset.npz"]
+
+
+@pytest.mark.parametrize(
+    "unit_dir", ["dataset/small_sponge/k3", "dataset/small_sponge/bcgng_flow/k3"]
+)
+def test_run_folder_finds_the_test_split_in_any_dataset(files, tmp_path, monkeypatch, unit_dir):
+    """A run whose models all learn from another method's tracks has its dataset under
+    ``dataset/OBJECT/METHOD``: the default trajectory is still the first test trajectory."""
+    from types import SimpleNamespace
+
+    from deformjax.dynamics import data
+
+    _fake_run(tmp_path / "run", files[3])
+    # a second observed trajectory, the test one, so the default differs from the first observed
+    first = tmp_path / "run/stages/observe/small_sponge/000"
+    second = first.parent / "001"
+    shutil.copytree(first, second)
+    unit = tmp_path / "run/stages" / unit_dir
+    unit.mkdir(parents=True)
+    (unit / "manifest.json").write_text(json.dumps({"key": unit.name}))
+    (unit / "dataset.npz").write_bytes(b"")
+    source = "run/stages/track/small_sponge/001/bcgng-qe0.005/k2/tracks.npz"
+    monkeypatch.setattr(
+        data, "load_dataset", lambda path: SimpleNamespace(split={"test": [0]}, sources=[source])
+    )
+    assert scene.load_scene(tmp_path / "run").name.endswith("small_sponge/001")
 
 
 def test_real_folder_with_2d_track(tmp_path):

@@ -18,7 +18,17 @@ from deformjax.commands._safety import int_at_least
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from deformjax.pipeline.presets import PRESETS
+    # The choices are the presets' own constants: presets.py imports nothing beyond the standard
+    # library, so `--help` stays instant. normalisation and select_by are TrainConfig's, whose
+    # module imports JAX and optax: written out here, and a test compares them.
+    from deformjax.pipeline.presets import (
+        FLOW_SUFFIX,
+        METHODS,
+        MODELS,
+        MOTIONS,
+        PRESETS,
+        THESIS_OBJECTS,
+    )
 
     parser.add_argument(
         "--preset",
@@ -45,7 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--model",
-        choices=("relational", "in", "propnet"),
+        choices=MODELS,
         default="relational",
         help="--preset real: the dynamics model trained on the 2-D tracks (relational: "
         "ModelConfig.relational(); in / propnet: the thesis' models)",
@@ -55,7 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         nargs="+",
         default=None,
         metavar="OBJECT",
-        help="objects to run (ball large_sponge small_sponge towel toy); default: the preset's",
+        help=f"objects to run ({' '.join(THESIS_OBJECTS)}); default: the preset's",
     )
     parser.add_argument(
         "--trajectories",
@@ -74,35 +84,40 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--models",
         nargs="+",
-        choices=("in", "propnet", "relational"),
+        choices=MODELS,
         default=None,
         metavar="MODEL",
-        help="synthetic presets: the dynamics models to train (in propnet relational); default: "
+        help=f"synthetic presets: the dynamics models to train ({' '.join(MODELS)}); default: "
         "the preset's (e.g. --preset thesis --objects small_sponge --models relational trains "
         "the relational model alone at the thesis' size)",
     )
     parser.add_argument(
         "--methods",
         nargs="+",
-        choices=("gng", "cgng", "bcgng"),
+        choices=METHODS,
         default=None,
         metavar="METHOD",
-        help="synthetic presets: the GNG variants Chapter 3's experiments compare (gng cgng "
-        "bcgng); default: the preset's. The dynamics dataset's tracks are --dynamics-method's",
+        help=f"synthetic presets: the GNG variants Chapter 3's experiments compare "
+        f"({' '.join(METHODS)}); default: the preset's. The dynamics datasets' tracks are "
+        "the preset's per model, or --dynamics-method's",
     )
     parser.add_argument(
         "--dynamics-method",
-        choices=("bcgng", "bcgng_flow"),
+        # BC-GNG's tracks, the thesis' (Chapter 4) or flow-guided; the presets' DYNAMICS_METHODS
+        # also take GNG's and C-GNG's, which only the Preset API offers
+        choices=("bcgng", "bcgng" + FLOW_SUFFIX),
         default=None,
-        help="synthetic presets: the tracks every dynamics model learns from: bcgng (default, "
-        "Chapter 4) or bcgng_flow (beyond the thesis: the flow-guided BC-GNG, whose nodes follow "
-        "the material; tracked for every trajectory, about a minute each at 800 frames)",
+        help="synthetic presets: the tracks every dynamics model learns from: bcgng (Chapter 4) "
+        "or bcgng_flow (beyond the thesis: the flow-guided BC-GNG, whose nodes follow the "
+        "material; tracked for every trajectory, about a minute each at 800 frames). Replaces "
+        "the preset's per-model tracks (default: the preset's; the thesis preset's relational "
+        "model learns from bcgng_flow, IN and PropNet from bcgng)",
     )
     parser.add_argument("--frames", type=int, default=None, help="frames per trajectory (30 Hz)")
     parser.add_argument("--epochs", type=int, default=None, help="training epochs")
     parser.add_argument(
         "--motion",
-        choices=("flow", "none"),
+        choices=MOTIONS,
         default=None,
         help="flow (default): also track with the flow-guided BC-GNG (bcgng_flow: nodes moved by "
         "the rendered frames' optical flow before each ADAPTATION) and report its drift from the "
@@ -221,6 +236,8 @@ def preset_from_args(args: argparse.Namespace):
         models=args.models,
         methods=args.methods,
         dynamics_method=args.dynamics_method,
+        # one method given for every model replaces the preset's per-model methods
+        dynamics_method_by_model=() if args.dynamics_method is not None else None,
         trajectories=args.trajectories,
         split=args.split,
         frames=args.frames,

@@ -284,12 +284,15 @@ def plot_rollout_rmse(
     threshold_m: float = 1e-3,
     horizons: Mapping[str, Mapping[int, int]] | None = None,
     thesis_horizon: int = 50,
+    tracks: Mapping[str, str] | None = None,
 ) -> str:
     """Figure 4.9: node position RMSE (m, log scale) per frame of rollouts that get a fresh observed
     graph every T frames (``rmse[model][T][0]`` is the observed frame 0 and is not drawn), one panel
-    per model (``"v0"``: every node held at its last observation, the baseline); the 1 mm line,
-    each free-running horizon (the largest
-    T) as a dotted vertical line, and the thesis' ~50-frame horizon in grey."""
+    per model (``"v0"``, or ``"v0_<method>"`` on another kind of track: every node held at its last
+    observation, the baseline); the 1 mm line, each free-running horizon (the largest T) as a
+    dotted vertical line, and the thesis' ~50-frame horizon in grey. ``tracks``: the GNG method
+    whose tracked nodes each panel is scored against, named in its title (given where the models
+    learned from different tracks)."""
     models = list(rmse)
     fig = Figure(figsize=(5.5 * len(models), 3.8))
     for i, model in enumerate(models):
@@ -309,7 +312,10 @@ def plot_rollout_rmse(
         ax.axvline(
             thesis_horizon, c="grey", ls="-.", lw=1, label=f"thesis ~{thesis_horizon} frames"
         )
-        ax.set_title(f"{'abcdefgh'[i % 8]}) {MODEL_LABELS.get(model, model)}")
+        label = MODEL_LABELS.get("v0" if model.startswith("v0") else model, model)
+        if tracks and model in tracks:
+            label += f" on {_label(tracks[model])} tracks"
+        ax.set_title(f"{'abcdefgh'[i % 8]}) {label}")
         ax.set_xlabel("frame")
         ax.set_ylabel("position RMSE (m)")
         ax.grid(True, which="both", alpha=0.3)

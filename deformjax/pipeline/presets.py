@@ -9,7 +9,9 @@ Three sizes of the same pipeline, all defined here (one place for every default)
   simulator, the QE sweep of Figures 3.13-3.14 on one trajectory.
 * ``thesis`` -- Section 4.4 as written: 5 objects x 20 trajectories x 800 frames at 30 Hz, split
   16/2/2 by trajectory, 20 epochs at batch size 1, QE_max 0.007/0.005/0.003 for the runtime study.
-  Frames are streamed through perception in chunks and never stored.
+  Frames are streamed through perception in chunks and never stored. IN and PropNet learn from
+  the thesis' BC-GNG tracks; the relational simulator (beyond the thesis) from the flow-guided
+  BC-GNG tracks (``dynamics_method_by_model``), each model from its own dataset.
 
 A preset is a frozen dataclass; ``get_preset(name, **overrides)`` returns one with fields replaced
 (``objects=("ball",)`` from ``--objects``). Every field that changes a result is part of the
@@ -27,9 +29,9 @@ METHODS = ("gng", "cgng", "bcgng")
 MODELS = ("in", "propnet", "relational")  # the thesis' two and the relational simulator
 MOTIONS = ("flow", "none")
 FLOW_SUFFIX = "_flow"
+"""Method names of the flow-guided runs: ``bcgng_flow`` is BC-GNG with ``motion="flow"``."""
 NOISE_FIELDS = frozenset({"velocity_noise_mps", "velocity_noise_rel"})
 """``TrainConfig``'s input noise, in the data's units per second or relative to its motion."""
-"""Method names of the flow-guided runs: ``bcgng_flow`` is BC-GNG with ``motion="flow"``."""
 DYNAMICS_METHODS = (*METHODS, "bcgng" + FLOW_SUFFIX)
 """The tracks a preset's graph dataset can be built from: the thesis' three variants, or the
 flow-guided BC-GNG (beyond the thesis: nodes that follow the material in every frame)."""
@@ -42,6 +44,18 @@ def flow_methods(preset: Preset) -> tuple[str, ...]:
     if preset.motion != "flow" or "bcgng" not in preset.methods:
         return ()
     return ("bcgng" + FLOW_SUFFIX,)
+
+
+def _pairs(value: Any, field: str, what: str) -> dict[str, Any]:
+    """``value`` (``(model, setting)`` pairs, or a dict as ``preset.json`` holds it) as a dict,
+    or a ValueError naming ``field`` and the form it takes."""
+    try:
+        return dict(value)
+    except (TypeError, ValueError) as err:
+        raise ValueError(
+            f'{field} must be (model, {what}) pairs, e.g. (("relational", ...),), got '
+            f"{value!r} ({err})"
+        ) from err
 
 
 def base_method(method: str) -> tuple[str, bool]:
@@ -78,6 +92,12 @@ class Preset:
       dynamics_method: the variant whose tracks become the graph dataset (Ch. 4 uses BC-GNG;
         ``"bcgng_flow"``, beyond the thesis, the flow-guided BC-GNG: its tracks are made by the
         ``track`` stage as any method's, so the dataset's key changes with them).
+      dynamics_method_by_model: per-model tracks as (model, method) pairs, applied over
+        ``dynamics_method`` for that model only (:meth:`dynamics_method_for`): each model learns
+        from, and is rolled out on, the dataset of its own tracks; models whose methods agree
+        share one dataset. The thesis preset's relational model learns from the flow-guided
+        tracks while IN and PropNet, the thesis' baseline, keep the thesis' BC-GNG ones.
+        ``reproduce --dynamics-method`` sets one method for every model and drops these.
       eval_trajectories: how many trajectories of the figure object the three-variant comparison
         (runtime, smoothness, correspondence) runs on.
       gng_overrides: extra ``gng.Config.thesis`` fields as (name, value) pairs.
@@ -124,6 +144,7 @@ class Preset:
     qe_sweep: tuple[float, ...] = (0.007, 0.005, 0.003)
     methods: tuple[str, ...] = METHODS
     dynamics_method: str = "bcgng"
+    dynamics_method_by_model: tuple[tuple[str, str], ...] = ()
     eval_trajectories: int = 1
     gng_overrides: tuple[tuple[str, Any], ...] = ()
     model_size: str = "thesis"
@@ -180,6 +201,18 @@ class Preset:
                 f"unknown dynamics_method {self.dynamics_method!r} (the tracks the graph "
                 f"dataset is built from); choose from {DYNAMICS_METHODS}"
             )
+        by_model = _pairs(self.dynamics_method_by_model, "dynamics_method_by_model", "method")
+        if set(by_model) - set(MODELS):
+            raise ValueError(
+                f"dynamics_method_by_model names unknown model(s) "
+                f"{sorted(set(by_model) - set(MODELS))}; choose from {MODELS}"
+            )
+        bad = sorted({m for m in by_model.values() if m not in DYNAMICS_METHODS}, key=str)
+        if bad:
+            raise ValueError(
+                f"dynamics_method_by_model names unknown method(s) {bad} (the tracks a model's "
+                f"graph dataset is built from); choose from {DYNAMICS_METHODS}"
+            )
         if set(self.models) - set(MODELS):
             raise ValueError(
                 f"unknown model(s) {sorted(set(self.models) - set(MODELS))}; choose from {MODELS}"
@@ -205,6 +238,22 @@ class Preset:
     def figure_object(self) -> str:
         """The object of the Ch. 3/4 figures: the small sponge when it runs, as in the thesis."""
         return "small_sponge" if "small_sponge" in self.objects else self.objects[0]
+
+    def dynamics_method_for(self, model: str) -> str:
+        """The tracks ``model``'s graph dataset is built from: its ``dynamics_method_by_model``
+        entry, else ``dynamics_method``."""
+        if model not in MODELS:
+            raise ValueError(f"unknown model {model!r}; choose from {MODELS}")
+        return dict(self.dynamics_method_by_model).get(model, self.dynamics_method)
+
+    @property
+    def dynamics_methods(self) -> tuple[str, ...]:
+        """The distinct tracks the preset's models learn from, one dataset per object each:
+        ``dynamics_method`` first when a model uses it, then the others in ``models`` order
+        (``(dynamics_method,)`` when no model runs)."""
+        used = [self.dynamics_method_for(m) for m in self.models]
+        first = [self.dynamics_method] if self.dynamics_method in used else []
+        return tuple(dict.fromkeys(first + used)) or (self.dynamics_method,)
 
     @property
     def seeds(self) -> tuple[int, ...]:
@@ -233,6 +282,7 @@ class Preset:
         d["train_overrides"] = dict(self.train_overrides)
         d["train_by_model"] = {m: dict(over) for m, over in dict(self.train_by_model).items()}
         d["model_by_model"] = {m: dict(over) for m, over in dict(self.model_by_model).items()}
+        d["dynamics_method_by_model"] = dict(self.dynamics_method_by_model)
         return d
 
     def model_fields(self, model: str) -> dict[str, Any]:
@@ -316,11 +366,15 @@ PRESETS: dict[str, Preset] = {
         capacity=128,
         epochs=20,
         batch_size=1,
-        # IN / PropNet: Section 4.4's settings. The relational model (beyond the thesis): the
-        # quick preset's recipe at batch 8, its random-walk input noise 0.15 of the training
-        # tracks' velocity rms: 0.3 mm/s on the BC-GNG tracks (where 1 mm/s, the quick
-        # preset's, drowns these slower trajectories' motion), 0.5 mm/s on the flow-guided ones
-        # (the noise chosen on validation there): docs/dynamics_scoring.md
+        # IN / PropNet: Section 4.4's settings on the thesis' BC-GNG tracks. The relational model
+        # (beyond the thesis) learns from the flow-guided BC-GNG tracks (on the thesis' ones it
+        # learns almost nothing at this size), with the quick preset's recipe at batch 8 and a
+        # random-walk input noise of 0.09 of the training tracks' velocity rms: about 0.3 mm/s
+        # on the flow-guided tracks (rms 3.43 mm/s), the noise measured stable there (0.5 mm/s
+        # diverged free-running on one of two seeds' validation). On the thesis' BC-GNG tracks
+        # (``--dynamics-method bcgng``, rms 2.03 mm/s) 0.09 would give 0.18 mm/s, below the
+        # 0.3 mm/s measured there (``--velocity-noise 0.0003``): docs/dynamics_scoring.md
+        dynamics_method_by_model=(("relational", "bcgng_flow"),),
         model_by_model=(("relational", (("rest_displacement", True), ("rest_strain", True))),),
         train_by_model=(
             (
@@ -331,7 +385,7 @@ PRESETS: dict[str, Preset] = {
                     ("learning_rate", 0.002),
                     ("lr_schedule", "cosine"),
                     ("warmup_steps", 100),
-                    ("velocity_noise_rel", 0.15),
+                    ("velocity_noise_rel", 0.09),
                 ),
             ),
         ),

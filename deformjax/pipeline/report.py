@@ -199,17 +199,46 @@ def _phase_table(dy: Mapping[str, Any], models: list[str]) -> list[str]:
     if not rows:
         return []
     period = next((dy[m].get("score_period") for m in models if dy[m].get("score_period")), "?")
+    tracks = model_tracks(dy, models)
+    mixed = (
+        f" The models learned from different tracks ({_tracks_clause(tracks)}): the RMSE, v = 0 "
+        f"and skill columns are against each one's own tracked nodes, the material columns are "
+        f"the reference they share."
+        if len(set(tracks.values())) > 1
+        else ""
+    )
     return [
         f"\nWhile the hand moves (contact: a fingertip touching the object or moving) and at rest, "
         f"with a fresh observation every {period} frames; v = 0 holds every node where it was "
         f"last observed; skill = 1 - RMSE / RMSE(v = 0); material: against the ground-truth "
-        f"particles under each node instead of the tracked nodes:\n",
+        f"particles under each node instead of the tracked nodes.{mixed}\n",
         _table(PHASE_COLUMNS, rows),
     ]
 
 
+def model_tracks(dy: Mapping[str, Any], models) -> dict[str, str]:
+    """{model: the tracks it learned from} of the ``models`` whose metrics say so."""
+    return {
+        m: dy[m]["tracks"] for m in models if isinstance(dy.get(m), Mapping) and dy[m].get("tracks")
+    }
+
+
+def _tracks_clause(tracks: Mapping[str, str]) -> str:
+    """ "IN, PropNet from BC-GNG; relational from BC-GNG + flow" (models grouped by tracks)."""
+    groups: dict[str, list[str]] = {}
+    for m, t in tracks.items():
+        groups.setdefault(t, []).append(MODEL_LABELS[m])
+    return "; ".join(f"{', '.join(ms)} from {_label(t)}" for t, ms in groups.items())
+
+
 def _squeeze_reading(dy: Mapping[str, Any]) -> list[str]:
-    """Which model predicts the squeeze (contact phase) best, and by how much against v = 0."""
+    """Which model predicts the squeeze (contact phase) best, and by how much against v = 0.
+
+    Each model's own-node skill is measured against the nodes of the tracks it learned from.
+    Where the models learned from different tracks those are different references, so the models
+    are ranked against the material (the ground-truth particles under each node, on synthetic
+    runs) when every one of them has that score; without it the sentence says that the skills
+    are not on one reference."""
     scored = {
         m: dy[m]["contact"]
         for m in ("in", "propnet", "relational")
@@ -217,6 +246,17 @@ def _squeeze_reading(dy: Mapping[str, Any]) -> list[str]:
     }
     if not scored:
         return []
+    tracks = model_tracks(dy, scored)
+    if len(set(tracks.values())) > 1:
+        if all(v.get("skill_material") is not None for v in scored.values()):
+            return [_squeeze_on_material(scored, tracks)]
+        caveat = (
+            f" The models learned from different tracks ({_tracks_clause(tracks)}) and this run "
+            "has no material scores, so each skill is against its own tracks' nodes: they are "
+            "not on one reference."
+        )
+    else:
+        caveat = ""
     best = max(scored, key=lambda m: scored[m]["skill"])
     c = scored[best]
     others = ", ".join(
@@ -228,7 +268,9 @@ def _squeeze_reading(dy: Mapping[str, Any]) -> list[str]:
         if c.get("skill_material") is not None
         else ""
     )
-    on_material = {m: v["skill_material"] for m, v in scored.items() if v.get("skill_material")}
+    on_material = {
+        m: v["skill_material"] for m, v in scored.items() if v.get("skill_material") is not None
+    }
     best_mat = max(on_material, key=on_material.get) if on_material else best
     if best_mat != best:
         mat += (
@@ -240,8 +282,31 @@ def _squeeze_reading(dy: Mapping[str, Any]) -> list[str]:
         f"{verdict} v = 0 (nothing moves): skill {_fmt(c['skill'])} (mean RMSE "
         f"{_fmt(c['rmse_m'])} m vs {_fmt(c['rmse_v0_m'])} m), 1 mm horizon "
         f"{_fmt(c['horizon_1mm_frames'])} vs {_fmt(c['horizon_1mm_frames_v0'])} frames after "
-        f"each fresh observation{mat}" + (f" (others: {others})." if others else ".")
+        f"each fresh observation{mat}" + (f" (others: {others})." if others else ".") + caveat
     ]
+
+
+def _squeeze_on_material(scored: Mapping[str, Mapping[str, Any]], tracks: Mapping[str, str]) -> str:
+    """The squeeze sentence of models that learned from different tracks: ranked by their
+    contact skill against the material, their own-node skills beside."""
+    best = max(scored, key=lambda m: scored[m]["skill_material"])
+    c = scored[best]
+    verdict = "beats" if c["skill_material"] > 0 else "does NOT beat"
+    others = ", ".join(
+        f"{MODEL_LABELS[m]} {_fmt(v['skill_material'])}" for m, v in scored.items() if m != best
+    )
+    return (
+        f"**Predicting the squeeze, against the material** (the models learned from different "
+        f"tracks: {_tracks_clause(tracks)}; each one's own nodes are another reference, so they "
+        f"are compared on the ground-truth particles under the nodes): {MODEL_LABELS[best]} "
+        f"predicts the contact frames best and {verdict} v = 0 (nothing moves): skill "
+        f"{_fmt(c['skill_material'])} against the material (mean RMSE "
+        f"{_fmt(c.get('rmse_material_m'))} m vs {_fmt(c.get('rmse_material_v0_m'))} m), 1 mm "
+        f"horizon {_fmt(c.get('horizon_material_1mm_frames'))} vs "
+        f"{_fmt(c.get('horizon_material_1mm_frames_v0'))} frames after each fresh observation; "
+        f"on its own {_label(tracks.get(best, '?'))} nodes its skill is {_fmt(c['skill'])}"
+        + (f" (others against the material: {others})." if others else ".")
+    )
 
 
 def _drift_reading(tr: Mapping[str, Any]) -> list[str]:
@@ -344,7 +409,7 @@ SMOOTHNESS_COLUMNS = (
 """The smoothness table: header and the ``tracking.<method>`` key of each column."""
 
 TRAINING_HEADER = (
-    "model", "params", "train MSE last (m^2/s^2)", "val MSE first", "val MSE last",
+    "model", "tracks", "params", "train MSE last (m^2/s^2)", "val MSE first", "val MSE last",
     "thesis MSE order",
 )  # fmt: skip
 ROLLOUT_HEADER = (
@@ -383,13 +448,19 @@ def _runtime_tables(tr: Mapping[str, Any], methods: list[str]) -> list[str]:
     return out
 
 
+def _tracks_label(d: Mapping[str, Any]) -> str | None:
+    """The label of the tracks a model learned from (``None``: a run that does not say)."""
+    return _label(d["tracks"]) if d.get("tracks") else None
+
+
 def _dynamics_tables(dy: Mapping[str, Any], models: list[str]) -> tuple[list[str], list[str]]:
     """(the training table, the rollout tables) of ``models``."""
     training = [
         _table(
             list(TRAINING_HEADER),
             [
-                [MODEL_LABELS[m], dy[m].get("params"), (dy[m].get("train_mse") or [None])[-1],
+                [MODEL_LABELS[m], _tracks_label(dy[m]), dy[m].get("params"),
+                 (dy[m].get("train_mse") or [None])[-1],
                  (dy[m].get("val_mse") or [None])[0], (dy[m].get("val_mse") or [None])[-1],
                  THESIS["mse_order"]]
                 for m in models
@@ -457,6 +528,10 @@ def write_report(out_dir: str | os.PathLike, metrics: Metrics) -> str:
             f"model.{model}.{k}": v
             for model, over in (preset.get("model_by_model") or {}).items()
             for k, v in over.items()
+        },
+        **{
+            f"tracks.{model}": method
+            for model, method in (preset.get("dynamics_method_by_model") or {}).items()
         },
     }
     if beyond:

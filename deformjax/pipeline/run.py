@@ -1,5 +1,6 @@
 """The whole pipeline: synthetic trajectories -> perception -> GNG tracks -> graph datasets ->
-IN/PropNet -> rollouts -> figures, ``metrics.json`` and ``report.md``.
+IN/PropNet/the relational simulator (each on the dataset of its own tracks) -> rollouts -> figures,
+``metrics.json`` and ``report.md``.
 
 The package is laid out by stage; this module runs them all:
 
@@ -32,7 +33,7 @@ from pathlib import Path
 
 from deformjax.pipeline import context, report, schema
 from deformjax.pipeline.context import Context, require
-from deformjax.pipeline.dataset import dataset, load_dataset
+from deformjax.pipeline.dataset import dataset, load_dataset, model_dataset
 from deformjax.pipeline.experiments import EXPERIMENTS
 from deformjax.pipeline.observe import load_observation, observe
 from deformjax.pipeline.presets import Preset, flow_methods, get_preset
@@ -55,6 +56,7 @@ __all__ = [
     "load_observation",
     "load_track",
     "model_config",
+    "model_dataset",
     "observe",
     "plan",
     "reproduce",
@@ -83,8 +85,10 @@ def plan(preset: Preset) -> dict[str, str]:
             for seed in p.seeds[: p.eval_trajectories]:
                 for method in p.methods + flow_methods(p):
                     track(ctx, observe(ctx, obj, seed), obj, seed, method, p.qe_max)
-            ds = dataset(ctx, obj)
+            for method in p.dynamics_methods:  # one dataset per kind of track the models use
+                dataset(ctx, obj, method)
             for model in p.models:
+                ds = model_dataset(ctx, obj, model)
                 rollout(ctx, ds, train(ctx, ds, obj, model), obj, model)
         units = {h["name"]: h["key"] for h in ctx.runner.history}
     if len(units) != len(ctx.runner.history):

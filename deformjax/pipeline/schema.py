@@ -15,8 +15,10 @@ Layout (``<method>``: ``gng``, ``cgng``, ``bcgng`` and the flow-guided ``bcgng_f
     figures: {figure name: path relative to the run folder}
     perception: Perception (the first trajectory of the figure object)
     tracking.<method>: TrackingMetrics; tracking.k; tracking.by_object.<object>.<method>
-    dynamics.<model>: ModelMetrics; dynamics.dataset; dynamics.by_object.<object>.<model>;
-        dynamics.rollout_by_object.<object>.<model>
+    dynamics.<model>: ModelMetrics (``.tracks``: the tracks it learned from);
+        dynamics.dataset (the first of ``Preset.dynamics_methods``' datasets);
+        dynamics.datasets.<method> (every dataset a model learned from, by its tracks);
+        dynamics.by_object.<object>.<model>; dynamics.rollout_by_object.<object>.<model>
     stages: [{name, key, cached, build_seconds, ...}] (the stage runner's history)
 
 The key names are the JSON's: the README and the docs cite them.
@@ -111,7 +113,14 @@ class RolloutPhaseMetrics(TypedDict, total=False):
     scores_by_T: dict[str, Any]
 
 
-class ModelMetrics(TrainingMetrics, RolloutMetrics, RolloutPhaseMetrics, total=False):
+class ModelTracks(TypedDict):
+    """Which tracks a model learned from and was rolled out on (training and rollouts both say
+    it, so either experiment alone reports it)."""
+
+    tracks: str  # a method of ``presets.DYNAMICS_METHODS``: ``bcgng``, ``bcgng_flow``, ...
+
+
+class ModelMetrics(TrainingMetrics, RolloutMetrics, RolloutPhaseMetrics, ModelTracks, total=False):
     """``dynamics.<model>``: what training and rollouts report."""
 
 
@@ -126,7 +135,7 @@ class Metrics(TypedDict, total=False):
     figures: dict[str, str]
     perception: Perception
     tracking: dict[str, Any]  # <method>: TrackingMetrics, "k": int, "by_object": {...}
-    dynamics: dict[str, Any]  # <model>: ModelMetrics, "dataset", "by_object", ...
+    dynamics: dict[str, Any]  # <model>: ModelMetrics, "dataset", "datasets", "by_object", ...
     stages: list[dict[str, Any]]
 
 

@@ -53,8 +53,13 @@ def run_trajectories(run: str | os.PathLike) -> list[str]:
 
 def _test_sources(root: Path, obj: str) -> list[str]:
     """``OBJECT/SEED/VARIANT`` of the test trajectories of ``obj``'s dataset stage, in the order
-    the rollout stage scores them (empty when there is no dataset)."""
+    the rollout stage scores them (empty when there is no dataset). Every dataset of a run has the
+    preset's split: the thesis' tracks' (``dataset/OBJECT``) is read, else another method's
+    (``dataset/OBJECT/METHOD``, a run whose models all learn from other tracks)."""
+    base = root / "dataset" / obj
     units = _finished_units(root / "dataset", obj)
+    if not units and base.is_dir():
+        units = [u for d in sorted(base.iterdir()) for u in _finished_units(base, d.name)]
     if not units:
         return []
     from deformjax.dynamics.data import load_dataset  # JAX: only where there is a dataset
