@@ -75,6 +75,47 @@ def test_reader_errors_name_the_problem(tmp_path):
         list(real.iter_frames(rec))
 
 
+def test_the_finger_radius_is_given_stated_known_or_assumed(tmp_path):
+    """The argument, else the folder's finger_radius_px.txt, else the dataset's README for its
+    folder names, else 30 px at the dataset's 1288 px width scaled to the frame's: each says
+    where it came from, and a malformed file is named."""
+    folder = write_folder(tmp_path, 2, size=(644, 48))
+    rec = real.read_real(folder)
+    assert rec.finger_radius_source == "assumed" and rec.finger_radius_px == 15.0
+    (folder / "finger_radius_px.txt").write_text("# the red ball\n12.5\n")
+    rec = real.read_real(folder)
+    assert rec.finger_radius_source == "file" and rec.finger_radius_px == 12.5
+    rec = real.read_real(folder, finger_radius_px=9.0)
+    assert rec.finger_radius_source == "given" and rec.finger_radius_px == 9.0
+    for bad in ("", "12 13", "-3", "thirty"):
+        (folder / "finger_radius_px.txt").write_text(bad)
+        with pytest.raises(ValueError, match="finger_radius_px.txt.*one positive number"):
+            real.read_real(folder)
+    known = folder.rename(tmp_path / "plasticine_shortside")
+    (known / "finger_radius_px.txt").unlink()
+    rec = real.read_real(known)
+    assert rec.finger_radius_source == "readme" and rec.finger_radius_px == 26.0
+
+
+def test_a_stated_roi_is_read_and_checked(tmp_path):
+    """roi.txt places the segmentation of a recording without labels: four integers inside the
+    frame, with commas or spaces; anything else is refused naming the file."""
+    from deformjax.pipeline.real import label_roi
+
+    folder = write_folder(tmp_path, 2, size=(64, 48))
+    rec = real.read_real(folder)
+    assert rec.roi_px is None
+    with pytest.raises(ValueError, match="roi.txt"):  # nothing places it: the fix is named
+        label_roi(rec)
+    (folder / "roi.txt").write_text("# inside the block\n10, 12, 20 8\n")
+    rec = real.read_real(folder)
+    assert rec.roi_px == (10, 12, 20, 8) and label_roi(rec) == (10, 12, 20, 8)
+    for bad in ("10 12 20", "10 12 60 8", "-1 0 5 5", "a b c d", "10 12 0 8"):
+        (folder / "roi.txt").write_text(bad)
+        with pytest.raises(ValueError, match="roi.txt"):
+            real.read_real(folder)
+
+
 def test_polygon_simplicity_on_synthetic_polygons():
     square = np.array([[0, 0], [10, 0], [10, 10], [0, 10]], float)
     bowtie = square[[0, 2, 1, 3]]

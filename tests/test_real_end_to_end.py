@@ -218,7 +218,8 @@ def test_an_unlabelled_test_press_without_an_roi_is_refused_before_tracking(tmp_
               "--test-recording", "foam_x", "--no-progress"])  # fmt: skip
     err = capsys.readouterr().err
     assert rc == 2 and "foam_x: no contour labels to place the segmentation's ROI" in err
-    assert "--roi X,Y,W,H" in err and not (out / "stages").exists()  # nothing tracked
+    # the advice is one the preset can take: a rectangle in the recording's roi.txt
+    assert "into foam_x/roi.txt" in err and not (out / "stages").exists()  # nothing tracked
 
 
 @pytest.mark.parametrize(
@@ -590,6 +591,32 @@ def test_the_kinematic_baseline_is_frame_0_pushed_out_of_the_ball(tmp_path):
     assert moved[-1].sum() >= 1 and (moved[-1] >= moved[-2]).all()  # pushed nodes stay pushed
     reached = (np.linalg.norm(x0 - finger[:, None], axis=-1) < r + 1.0).any(axis=0)
     assert not moved[:, ~reached].any()
+
+
+def test_the_kinematic_baseline_shares_the_predictions_dataset(tmp_path, monkeypatch):
+    """Given the dataset :func:`held_out_dataset` built for the prediction, the kinematic
+    baseline builds none of its own and scores the very same rollout (the same code path on
+    the same arrays: exact)."""
+    from types import SimpleNamespace
+
+    _, tracks, _ = _translated_press(tmp_path, T=24)
+    tracks = dataclasses.replace(tracks, extra={**tracks.extra, "pusher_radius_px": 8.0})
+    by_name = {n: (None, tracks if n != "b" else P.frames_of(tracks, 1, 12)) for n in "abt"}
+    recs, held = [SimpleNamespace(name=n) for n in "ab"], SimpleNamespace(name="t")
+    built = P.kinematic_prediction(P.RealPreset(), held, recs, by_name)
+    ds, why = P.held_out_dataset(P.RealPreset(), held, recs, by_name)
+    assert why is None and ds.split["test"] == [len(ds.sources) - 1]
+    calls = []
+    monkeypatch.setattr(P, "prediction_dataset", lambda *a: calls.append(a))
+    shared = P.kinematic_prediction(P.RealPreset(), held, recs, by_name, ds)
+    assert calls == []  # nothing built again
+    np.testing.assert_array_equal(shared, built)
+    # a dataset that cannot be built: the reason, and no baseline
+    short = {n: (None, P.frames_of(tracks, 0, 3)) for n in "abt"}
+    monkeypatch.undo()
+    ds, why = P.held_out_dataset(P.RealPreset(), held, recs, short)
+    assert ds is None and "at least 2 each" in why
+    assert P.kinematic_prediction(P.RealPreset(), held, recs, short) is None
 
 
 def test_a_failed_prediction_is_reported_and_fails_the_command(tmp_path, monkeypatch, capsys):

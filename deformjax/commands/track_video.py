@@ -157,7 +157,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--fps",
         type=positive_float("frames per second"),
         default=None,
-        help="frame rate (default: the video's, images 30)",
+        help="frame rate (default: the video's; a recording folder's images/ 40, the rate of "
+        "the dataset's videos; other image folders 30)",
     )
     p.add_argument(
         "--pusher-contact",
@@ -210,18 +211,20 @@ def _pusher_color(text: str):
 def read_recording(args, io):
     """The recording at ``args.path``: a video, a folder of images, or a folder laid out like
     ``shared/real/<name>/`` (no images of its own: its ``video.mp4``, which the labels and the
-    finger track index, else its ``images/``)."""
+    finger track index, else its ``images/``, at :data:`deformjax.io.real.IMAGES_FPS` unless
+    ``--fps`` says otherwise, the rate :func:`deformjax.io.real.read_real` and the real preset
+    give it)."""
     from deformjax.io.images import list_images
-    from deformjax.io.real import IMAGES_DIR, VIDEO_FILE
+    from deformjax.io.real import IMAGES_DIR, IMAGES_FPS, VIDEO_FILE
 
-    path = args.path
+    path, fps = args.path, args.fps or 30.0
     if os.path.isdir(path) and not list_images(path):
         if os.path.isfile(os.path.join(path, VIDEO_FILE)):
             return io.read_video(os.path.join(path, VIDEO_FILE), fps=args.fps)
         if os.path.isdir(os.path.join(path, IMAGES_DIR)):
-            path = os.path.join(path, IMAGES_DIR)
+            path, fps = os.path.join(path, IMAGES_DIR), args.fps or IMAGES_FPS
     if os.path.isdir(path):
-        return io.read_image_folder(path, fps=args.fps or 30.0, on_bad_frame=args.on_bad_frame)
+        return io.read_image_folder(path, fps=fps, on_bad_frame=args.on_bad_frame)
     return io.read_video(path, fps=args.fps)
 
 

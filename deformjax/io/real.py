@@ -5,6 +5,9 @@ order), and optionally:
 
 * ``finger_position.txt`` -- one row per video frame, ``x y`` in pixels (x right, y down): the
   centre of the red fingertip ball;
+* ``roi.txt`` -- ``x y w h`` in pixels: a rectangle inside the object on the first frame, where
+  segmentation learns the object's colour (a recording without labels needs it to be placed);
+* ``finger_radius_px.txt`` -- the fingertip ball's radius in pixels (below);
 * ``fixed_control_points.npy`` ``[T, P, 2]`` -- contour points of the object per frame, pixels,
   **stored in reversed time** (row k is video frame T-1-k) and in no spatial order. The points
   slide along the contour over time, so they are a silhouette and a contour, never material points.
@@ -23,8 +26,14 @@ What is here:
   (rightly) cuts the finger out must not be charged for it.
 
 The fingertip radius is not measured here (that is perception's job, see
-:mod:`deformjax.perception.pusher`): a folder's ``finger_radius_px`` is the value the dataset's
-README gives (30 px; 26 px for ``plasticine_shortside``), or the ``finger_radius_px`` argument.
+:mod:`deformjax.perception.pusher`). A folder's ``finger_radius_px`` is, in this order: the
+``finger_radius_px`` argument; the number in the folder's ``finger_radius_px.txt`` (optional: a
+user's own recording states its ball there); the value the dataset's README gives for its four
+folders (30 px; 26 px for ``plasticine_shortside``); else an assumption, the README's 30 px at
+the dataset's 1288 px width scaled to the frame's width (the same camera at another
+resolution). ``finger_radius_source`` says which (``"given"``, ``"file"``, ``"readme"``,
+``"assumed"``), so that a pipeline can measure an assumed radius by colour instead
+(:func:`deformjax.pipeline.real.reproduce_real` does).
 """
 
 from __future__ import annotations
@@ -42,11 +51,27 @@ VIDEO_FILE = "video.mp4"
 IMAGES_DIR = "images"
 FINGER_FILE = "finger_position.txt"
 LABELS_FILE = "fixed_control_points.npy"
+FINGER_RADIUS_FILE = "finger_radius_px.txt"
+ROI_FILE = "roi.txt"
+IMAGES_FPS = 40.0
+"""Frame rate of a recording folder's ``images/`` without a video: the dataset's (its videos run
+at 40 fps and its image files are their frames)."""
 
 DEFAULT_FINGER_RADIUS_PX = 30.0
 """Fingertip ball radius in pixels that the dataset's README gives for its recordings."""
-KNOWN_FINGER_RADIUS_PX = {"plasticine_shortside": 26.0}
-"""Per-folder radii where the README gives another value (the camera was closer)."""
+REFERENCE_WIDTH_PX = 1288
+"""The width of the dataset's frames, at which :data:`DEFAULT_FINGER_RADIUS_PX` holds."""
+KNOWN_FINGER_RADIUS_PX = {
+    "sponge_shortside": 30.0,
+    "plasticine_centre": 30.0,
+    "plasticine_longside": 30.0,
+    "plasticine_shortside": 26.0,  # the camera was closer
+}
+"""The radius the dataset's README gives for each of its folders (px)."""
+FINGER_RADIUS_SOURCES = ("given", "file", "readme", "assumed", "measured")
+"""Where a recording's ``finger_radius_px`` comes from (see the module docstring); the reader
+gives the first four, ``"measured"`` is a pipeline's that measured an assumed radius
+(:func:`deformjax.pipeline.real.with_measured_radius`)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,10 +83,14 @@ class RealRecording:
       folder: the folder.
       num_frames: number of frames T.
       frame_size: ``(width, height)`` in pixels.
-      fps: frames per second (the video's; 40 for an image folder without a video).
+      fps: frames per second (the video's; :data:`IMAGES_FPS` for an image folder without a
+        video).
       finger_xy_px: ``[T, 2] float`` fingertip ball centre per frame, or ``None`` when the folder
         has no ``finger_position.txt``.
       finger_radius_px: fingertip ball radius in pixels (see the module docstring).
+      finger_radius_source: where ``finger_radius_px`` comes from, one of
+        :data:`FINGER_RADIUS_SOURCES`; ``"assumed"`` is not a measurement.
+      roi_px: ``(x, y, w, h)`` from the folder's ``roi.txt``, or ``None``.
       labels_px: ``[T, P, 2] float`` contour labels in VIDEO time (the stored array flipped), or
         ``None`` when the folder has none.
       video_path: ``video.mp4`` when present, else ``None``.
@@ -78,6 +107,8 @@ class RealRecording:
     labels_px: np.ndarray | None
     video_path: Path | None = None
     image_paths: tuple[Path, ...] = ()
+    finger_radius_source: str = "readme"
+    roi_px: tuple[int, int, int, int] | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -105,13 +136,15 @@ def read_real(folder: str | os.PathLike, finger_radius_px: float | None = None) 
 
     Args:
       folder: the recording folder.
-      finger_radius_px: the fingertip ball radius in pixels; ``None`` takes the README's value for
-        the folder's name (30 px, 26 px for ``plasticine_shortside``).
+      finger_radius_px: the fingertip ball radius in pixels; ``None`` takes the folder's
+        ``finger_radius_px.txt``, else the README's value for the dataset's folder names, else
+        the assumption of the module docstring.
 
     Raises:
       FileNotFoundError: the folder does not exist or has neither ``video.mp4`` nor image files.
-      ValueError: the video cannot be opened, the label array is not ``[T, P, 2]``, or the
-        finger track / labels do not have one row per frame.
+      ValueError: the video cannot be opened, the label array is not ``[T, P, 2]``, the
+        finger track / labels do not have one row per frame, ``finger_radius_px.txt`` does
+        not hold one positive number, or ``roi.txt`` is not a rectangle inside the frame.
     """
     folder = Path(folder)
     if not folder.is_dir():
@@ -135,12 +168,12 @@ def read_real(folder: str | os.PathLike, finger_radius_px: float | None = None) 
                     f"re-encode it as H.264 mp4 or put its frames in {IMAGES_DIR}/"
                 )
             num_frames = int(round(cap.get(cv2.CAP_PROP_FRAME_COUNT)))
-            fps = float(cap.get(cv2.CAP_PROP_FPS)) or 40.0
+            fps = float(cap.get(cv2.CAP_PROP_FPS)) or IMAGES_FPS
             size = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
         finally:
             cap.release()
     else:
-        num_frames, fps = len(image_paths), 40.0
+        num_frames, fps = len(image_paths), IMAGES_FPS
         first = cv2.imread(os.fspath(image_paths[0]), cv2.IMREAD_COLOR)
         if first is None:
             raise ValueError(f"cannot read image {str(image_paths[0])!r} (not an image)")
@@ -181,8 +214,15 @@ def read_real(folder: str | os.PathLike, finger_radius_px: float | None = None) 
             raise ValueError(f"{str(labels_file)!r} holds NaN or infinite coordinates")
         labels = np.ascontiguousarray(stored[::-1], dtype=np.float64)  # stored in reversed time
 
-    if finger_radius_px is None:
-        finger_radius_px = KNOWN_FINGER_RADIUS_PX.get(folder.name, DEFAULT_FINGER_RADIUS_PX)
+    source = "given"
+    radius_file = folder / FINGER_RADIUS_FILE
+    if finger_radius_px is None and radius_file.is_file():
+        finger_radius_px, source = _radius_file(radius_file), "file"
+    elif finger_radius_px is None and folder.name in KNOWN_FINGER_RADIUS_PX:
+        finger_radius_px, source = KNOWN_FINGER_RADIUS_PX[folder.name], "readme"
+    elif finger_radius_px is None:
+        finger_radius_px = DEFAULT_FINGER_RADIUS_PX * size[0] / REFERENCE_WIDTH_PX
+        source = "assumed"
     if not finger_radius_px > 0:
         raise ValueError(f"finger_radius_px must be positive, got {finger_radius_px}")
     return RealRecording(
@@ -196,7 +236,46 @@ def read_real(folder: str | os.PathLike, finger_radius_px: float | None = None) 
         labels_px=labels,
         video_path=video_path,
         image_paths=image_paths,
+        finger_radius_source=source,
+        roi_px=_roi_file(folder / ROI_FILE, size) if (folder / ROI_FILE).is_file() else None,
     )
+
+
+def _roi_file(path: Path, size: tuple[int, int]) -> tuple[int, int, int, int]:
+    """``(x, y, w, h)`` of a ``roi.txt`` (four integers, spaces or commas), a non-empty
+    rectangle inside a frame of ``size = (W, H)``; ``ValueError`` naming the file otherwise."""
+    text = path.read_text(encoding="utf-8", errors="replace")
+    words = " ".join(line.split("#")[0] for line in text.splitlines()).replace(",", " ").split()
+    try:
+        x, y, w, h = (int(v) for v in words)
+    except ValueError:
+        raise ValueError(
+            f"{str(path)!r} must hold four integers 'x y w h' (pixels): a rectangle inside the "
+            f"object on the first frame, got {text.strip()[:60]!r}"
+        ) from None
+    if w <= 0 or h <= 0 or x < 0 or y < 0 or x + w > size[0] or y + h > size[1]:
+        raise ValueError(
+            f"{str(path)!r}: ({x}, {y}, {w}, {h}) must be a non-empty rectangle inside the "
+            f"{size[0]}x{size[1]} frame"
+        )
+    return (x, y, w, h)
+
+
+def _radius_file(path: Path) -> float:
+    """The one positive number (px) of a ``finger_radius_px.txt``; ``ValueError`` naming the
+    file otherwise."""
+    text = path.read_text(encoding="utf-8", errors="replace")
+    words = [w for line in text.splitlines() for w in line.split("#")[0].split()]
+    try:
+        (value,) = (float(w) for w in words)
+    except ValueError:
+        value = float("nan")
+    if not np.isfinite(value) or value <= 0:
+        raise ValueError(
+            f"{str(path)!r} must hold one positive number, the fingertip ball's radius in "
+            f"pixels (e.g. 30), got {text.strip()[:60]!r}"
+        )
+    return value
 
 
 def iter_frames(

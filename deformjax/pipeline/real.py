@@ -34,7 +34,13 @@ the flow cost grow with the pixel count, and the press moves the material a few 
 frame at 40 fps, so every second frame at half resolution (50 frames of 644x482 per recording)
 keeps the motion well inside the flow's reach at a quarter of the pixels and half the frames.
 Tracks are in the half-resolution pixels of their frames (the track file says ``units = "px"``);
-every score is converted back to the full-resolution pixels of the labels.
+every score is converted back to the full-resolution pixels of the labels. A recording of
+another width is resized to the same tracked width
+(:func:`~deformjax.pipeline.real_scores.recording_preset`: a 644x482 recording is tracked as it
+is), so that all tracks of a run share one pixel size.
+The fingertip ball's radius is the recording's stated one (``finger_radius_px.txt``, or the
+dataset's README for its folders, :mod:`deformjax.io.real`); where none is stated it is
+measured from the ball's colour by ``track-video`` and the report says so.
 
 Learning from two presses (the defaults of :class:`RealPreset`, chosen by leave-one-press-out
 validation on the training presses, never on the held-out one; ``docs/real_recordings.md``):
@@ -72,6 +78,7 @@ from deformjax.pipeline.real_scores import (
     contour_against_tracks,
     kept_frames,
     loop_closure_px,
+    recording_preset,
     score_recording,
     to_full_px,
     to_tracked_px,
@@ -86,16 +93,19 @@ UNLABELLED_NOTE = (
 )
 """What the report says of a test recording without labels."""
 KNOWN_ROIS = {"sponge_shortside": (540, 300, 140, 260)}
-"""Full-resolution ROIs (x, y, w, h) of recordings without labels, chosen by eye (a rectangle
-inside the object on frame 0); labelled recordings take the central half of the frame-0 label
-polygon's bounding box."""
+"""Full-resolution ROIs (x, y, w, h) of the dataset's recordings without labels, chosen by eye (a
+rectangle inside the object on frame 0). A recording's own ``roi.txt`` comes first
+(:mod:`deformjax.io.real`); labelled recordings without one take the central half of the
+frame-0 label polygon's bounding box."""
 
 
 @dataclasses.dataclass(frozen=True)
 class RealPreset:
     """Settings of the real preset (see the module docstring).
 
-    step: every step-th video frame is tracked. scale: frames resized by this for tracking.
+    step: every step-th video frame is tracked. scale: frames resized by this for tracking,
+    for a recording as wide as the dataset's (1288 px); another width is resized to the same
+    tracked width, never enlarged (:func:`~deformjax.pipeline.real_scores.recording_preset`).
     max_points: silhouette points per frame. test_recording: the held-out press (None: default).
     model: ``"relational"`` (``ModelConfig.relational()`` sized by ``latent`` and
     ``message_steps``), or the thesis' ``"in"`` / ``"propnet"`` (their own sizes).
@@ -296,13 +306,16 @@ def choose_split(recs, test: str | None) -> tuple[object, list]:
 
 
 def label_roi(rec) -> tuple[int, int, int, int]:
-    """The full-resolution ROI of a recording (see :data:`KNOWN_ROIS`)."""
+    """The full-resolution ROI of a recording: its ``roi.txt``, else from its labels, else
+    :data:`KNOWN_ROIS`."""
+    if rec.roi_px is not None:
+        return tuple(rec.roi_px)
     if rec.labels_px is None:
         if rec.name not in KNOWN_ROIS:
             raise ValueError(
                 f"{rec.name}: no contour labels to place the segmentation's ROI from and no known "
-                f"ROI; add fixed_control_points.npy, or track it with deformjax track-video "
-                f"--roi X,Y,W,H"
+                f"ROI; write 'x y w h' (pixels of a rectangle inside the object on the first "
+                f"frame) into {rec.name}/roi.txt, or add fixed_control_points.npy"
             )
         return KNOWN_ROIS[rec.name]
     from deformjax.io.real import label_polygon
@@ -373,12 +386,9 @@ def _build_track(rec, preset: RealPreset, frames, out: Path, progress: bool) -> 
         "4",
     ]
     if frames.file("finger_position.txt").is_file():
-        argv += [
-            "--pusher-file",
-            str(frames.file("finger_position.txt")),
-            "--pusher-radius",
-            repr(rec.finger_radius_px * preset.scale),
-        ]
+        argv += ["--pusher-file", str(frames.file("finger_position.txt"))]
+        if rec.finger_radius_source != "assumed":  # else measured from the ball's colour
+            argv += ["--pusher-radius", repr(rec.finger_radius_px * preset.scale)]
     if not progress:
         argv.append("--no-progress")
     log = io.StringIO()
@@ -395,7 +405,9 @@ def _track_stage(runner: Runner, rec, preset: RealPreset, frames, progress: bool
         "roi": label_roi(rec),
         "max_points": preset.max_points,
         "seed": preset.seed,
-        "finger_radius_px": rec.finger_radius_px,
+        "finger_radius_px": (
+            "measured" if rec.finger_radius_source == "assumed" else rec.finger_radius_px
+        ),
         # the stage writes no --video: the viewer (and the dynamics it can roll out) is not run
         "code": code_hash(
             "deformjax.commands.track_video", _build_track, exclude=("deformjax.viz",)
@@ -406,6 +418,19 @@ def _track_stage(runner: Runner, rec, preset: RealPreset, frames, progress: bool
         settings,
         lambda out: _build_track(rec, preset, frames, Path(out), progress),
         inputs=[frames],
+    )
+
+
+def with_measured_radius(rec, tracks, scale: float):
+    """``rec`` with the ball's radius ``track-video`` measured by colour (the track file's
+    ``extra["pusher_radius_px"]``, tracked pixels at ``scale``) where the recording's radius is
+    only assumed (``finger_radius_source == "assumed"``, :mod:`deformjax.io.real`); ``rec`` as
+    it is otherwise, or where the track has no pusher."""
+    radius = tracks.extra.get("pusher_radius_px")
+    if rec.finger_radius_source != "assumed" or radius is None or not float(radius) > 0:
+        return rec
+    return dataclasses.replace(
+        rec, finger_radius_px=float(radius) / scale, finger_radius_source="measured"
     )
 
 
@@ -723,24 +748,38 @@ def constrained(preset: RealPreset, predicted, tracks, radius: float) -> np.ndar
     return out
 
 
-def predict(runner: Runner, preset, held, train_recs, tracks_by_name: dict, progress: bool):
+def held_out_dataset(preset: RealPreset, held, train_recs, tracks_by_name: dict):
+    """``(dataset, None)``: :func:`prediction_dataset` of ``train_recs``' tracks with ``held``'s
+    as the test split, or ``(None, reason)`` where the dynamics cannot build one from these
+    track files (2-D, one contact node). Built once per run and shared by :func:`predict` and
+    :func:`kinematic_prediction`, which score the same test trajectory."""
+    named = [(r.name, tracks_by_name[r.name][1]) for r in train_recs]
+    try:
+        ds = prediction_dataset(preset, named, (held.name, tracks_by_name[held.name][1]))
+    except ValueError as err:
+        return None, f"the dynamics cannot build a dataset from these 2-D track files ({err})"
+    return ds, None
+
+
+def predict(
+    runner: Runner, preset, held, train_recs, tracks_by_name: dict, progress: bool, ds=None
+):
     """Train the preset's model (``preset.model``) on ``train_recs``' tracks and roll it out
     free-running on ``held``'s: ``(positions [T,M,2] or None, note)``. ``None`` with the reason
     where the dynamics cannot build a dataset from these track files (2-D, one contact node).
 
-    The dataset is :func:`prediction_dataset`'s (the held-out press its test split).
-    ``preset.ensemble`` models are trained with consecutive seeds (one cached
+    The dataset is ``ds`` where given, else :func:`held_out_dataset`'s (the held-out press its
+    test split). ``preset.ensemble`` models are trained with consecutive seeds (one cached
     stage each) and the prediction is the mean of their rollouts' positions: with two training
     presses a single model's score moves with its seed, and the mean of independently trained
     models varies less.
     """
     from deformjax import dynamics
 
-    named = [(r.name, tracks_by_name[r.name][1]) for r in train_recs]
-    try:
-        ds = prediction_dataset(preset, named, (held.name, tracks_by_name[held.name][1]))
-    except ValueError as err:
-        return None, f"the dynamics cannot build a dataset from these 2-D track files ({err})"
+    if ds is None:
+        ds, why = held_out_dataset(preset, held, train_recs, tracks_by_name)
+        if ds is None:
+            return None, why
     names, split, graph_cfg = list(ds.sources), ds.split, ds.graph_cfg
     model_cfg = model_config(preset, ds.layout)
     no_ball = ""
@@ -770,6 +809,7 @@ def predict(runner: Runner, preset, held, train_recs, tracks_by_name: dict, prog
                 "deformjax.dynamics.augment",
                 "deformjax.dynamics.constraints",
                 predict,
+                held_out_dataset,
                 prediction_dataset,
                 training_parts,
                 model_config,
@@ -805,19 +845,19 @@ def predict(runner: Runner, preset, held, train_recs, tracks_by_name: dict, prog
     return mean, f"{what}, free-running from frame 0{rules}{no_ball}"
 
 
-def kinematic_prediction(preset: RealPreset, held, train_recs, tracks_by_name: dict):
+def kinematic_prediction(preset: RealPreset, held, train_recs, tracks_by_name: dict, ds=None):
     """The prediction without learning, scored beside the model: ``held``'s press rolled out
     free-running from frame 0 with zero velocities and the preset's constraints inside the step
     (:func:`kinematic_rollout`: frame 0's graph whose nodes the pusher's ball pushes out of it,
     a purely kinematic dent), ``[T, M, 2]`` in the tracks' pixels, or ``None`` where the
-    dynamics cannot build a dataset from these track files. Without a ball radius in the
-    held-out track file (or with the ball off) it is "nothing moves"."""
-    named = [(r.name, tracks_by_name[r.name][1]) for r in train_recs]
+    dynamics cannot build a dataset from these track files. ``ds``: the dataset
+    :func:`predict` used (:func:`held_out_dataset`; built here where not given). Without a ball
+    radius in the held-out track file (or with the ball off) it is "nothing moves"."""
     held_tracks = tracks_by_name[held.name][1]
-    try:
-        ds = prediction_dataset(preset, named, (held.name, held_tracks))
-    except ValueError:
-        return None
+    if ds is None:
+        ds, _ = held_out_dataset(preset, held, train_recs, tracks_by_name)
+        if ds is None:
+            return None
     if preset.pusher_ball != "off":
         try:
             pusher_ball_radius(held_tracks)
@@ -884,33 +924,51 @@ def reproduce_real(
             continue
         if progress:
             print(f"[real] {rec.name}: frames and tracking")
-        frames = _frames_stage(runner, rec, preset)
-        unit = _track_stage(runner, rec, preset, frames, progress)
+        rp = recording_preset(preset, rec)
+        frames = _frames_stage(runner, rec, rp)
+        unit = _track_stage(runner, rec, rp, frames, progress)
         tracks_by_name[rec.name] = (unit.file("track.npz"), load_tracks(unit.file("track.npz")))
         track_units[rec.name] = unit
     t_track = time.perf_counter() - t0
-    train = [r for r in train if r.name in tracks_by_name]
+    # an assumed ball radius replaced by the one measured while tracking (scores, figures)
+    recs = [
+        with_measured_radius(r, tracks_by_name[r.name][1], recording_preset(preset, r).scale)
+        if r.name in tracks_by_name
+        else r
+        for r in recs
+    ]
+    by_name = {r.name: r for r in recs}
+    held = by_name[held.name]
+    held_preset = recording_preset(preset, held)
+    train = [by_name[r.name] for r in train if r.name in tracks_by_name]
     family = held.name.split("_")[0]
     predicted, note = None, f"no other {family}_* recording to train on"
     failures = {}
+    ds = None
     if train:
+        ds, why = held_out_dataset(preset, held, train, tracks_by_name)
+        note = why or note
+    if ds is not None:
         try:
-            predicted, note = predict(runner, preset, held, train, tracks_by_name, progress)
+            predicted, note = predict(runner, preset, held, train, tracks_by_name, progress, ds)
         except StageError as err:  # the rest of the report still stands; the error is in it
             predicted, note = None, f"training or rollout failed: {err}"
             failures["prediction"] = str(err)
             print(f"[real] {note}")
     # the baseline without learning, on the same dataset: it needs no training, so it stands
     # where the prediction failed too
-    kinematic = kinematic_prediction(preset, held, train, tracks_by_name) if train else None
+    kinematic = (
+        None if ds is None else kinematic_prediction(preset, held, train, tracks_by_name, ds)
+    )
     t_dyn = time.perf_counter() - t0 - t_track
     if predicted is not None:  # full-resolution px, every tracked frame of the held-out press
         out.mkdir(parents=True, exist_ok=True)
-        np.save(out / "predicted.npy", to_full_px(predicted, preset.scale))
+        np.save(out / "predicted.npy", to_full_px(predicted, held_preset.scale))
     scores, loop_closure, masks0 = {}, {}, {}
     for rec in recs:
+        rp = recording_preset(preset, rec)
         if rec.name in tracks_by_name:
-            loop_closure[rec.name] = loop_closure_px(tracks_by_name[rec.name][1], preset)
+            loop_closure[rec.name] = loop_closure_px(tracks_by_name[rec.name][1], rp)
         if rec.labels_px is None or rec.name not in tracks_by_name:
             continue
         flow = np.load(_flow_stage(runner, rec).file("carried.npy"))
@@ -921,7 +979,7 @@ def reproduce_real(
         mask0 = np.load(_mask0_stage(runner, rec, track_units[rec.name]).file("mask0.npy"))
         masks0[rec.name] = mask0
         scores[rec.name] = score_recording(
-            rec, preset, tracks_by_name[rec.name][1], flow, pred, mask0, kinematic=kin
+            rec, rp, tracks_by_name[rec.name][1], flow, pred, mask0, kinematic=kin
         )
     metrics = {
         "preset": "real",
@@ -938,8 +996,19 @@ def reproduce_real(
         "loop_closure_px": loop_closure,
         "against_tracks": {}
         if held.labels_px is not None
-        else {held.name: contour_against_tracks(tracks_by_name[held.name][1], preset, predicted)},
+        else {
+            held.name: contour_against_tracks(tracks_by_name[held.name][1], held_preset, predicted)
+        },
         "scores": scores,
+        "recordings": {
+            r.name: {
+                "frame_size": list(r.frame_size),
+                "track_scale": recording_preset(preset, r).scale,
+                "finger_radius_px": r.finger_radius_px,
+                "finger_radius_source": r.finger_radius_source,
+            }
+            for r in recs
+        },
         "stages": runner.history,
         "seconds": {"tracking": t_track, "dynamics": t_dyn},
     }
@@ -948,7 +1017,7 @@ def reproduce_real(
         write_figures(
             out / "figures",
             held,
-            preset,
+            held_preset,
             tracks_by_name[held.name][1],
             scores[held.name],
             predicted,

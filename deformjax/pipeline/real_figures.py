@@ -41,7 +41,7 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
-from deformjax.pipeline.real_scores import kept_frames, pusher_px, to_full_px
+from deformjax.pipeline.real_scores import kept_frames, pusher_px, recording_preset, to_full_px
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -509,8 +509,8 @@ def write_recording_figures(
     (:func:`stage_histories`) holds training records, (e) for the held-out ``held`` (its
     prediction ``predicted [T,M',2]`` in the tracks' pixels where given). Returns the paths."""
     folder = Path(folder)
-    views = [recording_view(r, preset, tracks_by_name[r.name][1]) for r in recs
-             if r.name in tracks_by_name]  # fmt: skip
+    views = [recording_view(r, recording_preset(preset, r), tracks_by_name[r.name][1])
+             for r in recs if r.name in tracks_by_name]  # fmt: skip
     if not views:
         return []
     paths = [
@@ -523,6 +523,7 @@ def write_recording_figures(
         paths.append(plot_training(folder / "real_training.png", histories, units))
     held_view = next((v for v in views if v.name == held.name), None)
     if held_view is not None:
-        pred = None if predicted is None else to_full_px(predicted, preset.scale)
+        scale = recording_preset(preset, held).scale
+        pred = None if predicted is None else to_full_px(predicted, scale)
         paths.append(plot_displacement(folder / "real_displacement.png", held_view, pred))
     return paths

@@ -224,24 +224,64 @@ def _held_section(metrics: dict) -> list[str]:
     return lines
 
 
+def _ordinal(n: int) -> str:
+    """``1st``, ``2nd``, ``3rd``, ``4th``, ... ``11th``, ``12th``, ``21st``."""
+    n = int(n)
+    suffix = "th" if 10 <= n % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(n % 10, "th")
+    return f"{n}{suffix}"
+
+
+def _recording_notes(recordings: dict) -> list[str]:
+    """Report lines for what differs between the run's recordings and what was not stated: a
+    recording tracked at another scale (another frame size) and a ball radius measured by colour
+    (none stated, ``metrics["recordings"]``)."""
+    lines = []
+    scales = {r.get("track_scale") for r in recordings.values()}
+    if len(scales) > 1:
+        each = ", ".join(
+            f"{name} {'x'.join(map(str, r['frame_size']))} at {r['track_scale']:g}x"
+            for name, r in sorted(recordings.items())
+        )
+        lines += ["", f"Frame sizes differ; each recording tracked at the same width: {each}."]
+    measured = {
+        name: r["finger_radius_px"]
+        for name, r in sorted(recordings.items())
+        if r.get("finger_radius_source") == "measured"
+    }
+    if measured:
+        each = ", ".join(f"{name} {v:.1f} px" for name, v in measured.items())
+        lines += [
+            "",
+            f"No fingertip ball radius stated (finger_radius_px.txt) for: {each}, measured from "
+            f"the ball's colour (the area of its red pixels, a few percent under the ball's "
+            f"outline); write the radius into the recording's finger_radius_px.txt to state it.",
+        ]
+    return lines
+
+
 def write_report(path, metrics: dict) -> None:
     """``report.md``: the held-out press's scores beside the baselines and the targets (or, for a
     press without labels, what cannot be scored), the tracking scores of every labelled
     recording, then every figure of ``metrics["figures"]`` with its caption."""
     held = metrics["test_recording"]
+    recordings = metrics.get("recordings", {})
+    own = recordings.get(held, {})
+    size = "x".join(str(v) for v in own.get("frame_size", ())) or "the labels'"
+    scale = own.get("track_scale", metrics["settings"]["scale"])
     lines = [
         "# Real recordings: tracked and predicted (`deformjax reproduce --preset real`)",
         "",
         f"Folder `{metrics['folder']}`; held-out press **{held}**, trained on "
         f"{', '.join(metrics['train_recordings']) or 'nothing'}; every "
-        f"{metrics['settings']['step']}nd video frame tracked at "
-        f"{metrics['settings']['scale']:g}x resolution; all distances in full-resolution pixels "
-        f"(1288x964). Prediction: {metrics['prediction_note']}"
+        f"{_ordinal(metrics['settings']['step'])} video frame tracked at {scale:g}x resolution; "
+        f"all distances in the held-out press's full-resolution pixels ({size}). Prediction: "
+        f"{metrics['prediction_note']}"
         + (
             " (positions in `predicted.npy`, full-resolution px)."
             if metrics.get("predicted_file")
             else "."
         ),
+        *_recording_notes(recordings),
         "",
         *_held_section(metrics),
     ]
@@ -254,10 +294,15 @@ def write_report(path, metrics: dict) -> None:
         "",
         "## Tracking against the labels, every labelled recording",
         "",
-        "| recording | tracked contour (px) | nothing moves (px) | flow floor (px) | tracked IoU "
-        "mean / deepest |",
-        "|---|---|---|---|---|",
     ]
+    if metrics["scores"]:
+        lines += [
+            "| recording | tracked contour (px) | nothing moves (px) | flow floor (px) | tracked "
+            "IoU mean / deepest |",
+            "|---|---|---|---|---|",
+        ]
+    else:
+        lines.append("No recording of this folder has contour labels.")
     for name, sc in metrics["scores"].items():
         sm = sc["summary"]
         lines.append(

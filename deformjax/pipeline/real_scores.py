@@ -1,15 +1,15 @@
 """Scores of the real preset's graphs against the contour labels, in full-resolution pixels.
 
 The tracks of ``deformjax reproduce --preset real`` (:mod:`deformjax.pipeline.real`) are in the
-pixels of frames resized by the preset's ``scale``; :func:`to_full_px` maps them back to the
-labels' pixels. For each labelled recording :func:`label_frames` gathers the labels of the tracked
-frames (polygon, scored mask with the fingertip disc removed, contour points) and the tracked
-graph, :func:`graph_series` scores a graph sequence against them (:mod:`deformjax.evaluation.real`:
-the outline's contour distance, the IoU of the graph's own silhouette and of the carried shape,
-labels carried per point), :func:`prediction_scores` a prediction, and :func:`score_recording`
-puts together every series the report shows (tracked, predicted, "nothing moves", the flow
-floor). :func:`loop_closure_px` and :func:`contour_against_tracks` are the label-free scores of a
-recording without labels.
+pixels of frames resized by the recording's scale (:func:`recording_preset`); :func:`to_full_px`
+maps them back to the labels' pixels (the recording's own, "full resolution"). For each labelled
+recording :func:`label_frames` gathers the labels of the tracked frames (polygon, scored mask with
+the fingertip disc removed, contour points) and the tracked graph, :func:`graph_series` scores a
+graph sequence against them (:mod:`deformjax.evaluation.real`: the outline's contour distance, the
+IoU of the graph's own silhouette and of the carried shape, labels carried per point),
+:func:`prediction_scores` a prediction, and :func:`score_recording` puts together every series the
+report shows (tracked, predicted, "nothing moves", the flow floor). :func:`loop_closure_px` and
+:func:`contour_against_tracks` are the label-free scores of a recording without labels.
 """
 
 from __future__ import annotations
@@ -56,6 +56,22 @@ ROD_X_RADIUS = 0.5
 """The pusher's rod is this x its ball's radius wide (the width
 :class:`~deformjax.perception.graphcut.GraphCutSegmenter` cuts out above the ball): the carried
 silhouette leaves the ball and the rod out, as pixels the object cannot occupy."""
+
+
+def recording_preset(preset: RealPreset, rec) -> RealPreset:
+    """The preset as it applies to the recording ``rec``: its ``scale`` is the scale of a
+    recording as wide as the dataset's (:data:`~deformjax.io.real.REFERENCE_WIDTH_PX`), and a
+    recording of another width is resized to the same tracked width (never enlarged), so that
+    every track of a run is in pixels of one size, the flow's reach, the segmentation's margins
+    and the budget stay those the preset was chosen at, and a model trained on one recording's
+    pixels is rolled out on another's in the same units. Every function of this module takes
+    the recording's preset."""
+    import dataclasses
+
+    from deformjax.io.real import REFERENCE_WIDTH_PX
+
+    scale = min(1.0, preset.scale * REFERENCE_WIDTH_PX / rec.frame_size[0])
+    return preset if scale == preset.scale else dataclasses.replace(preset, scale=scale)
 
 
 def to_full_px(xy, scale: float) -> np.ndarray:
