@@ -55,6 +55,10 @@ _REQUIRED = (
     "method",
 )
 UNITS = ("m", "px")
+IMAGE_WIDTH_KEY, IMAGE_HEIGHT_KEY = "image_width_px", "image_height_px"
+"""The ``extra`` keys of a 2-D pixel track holding the size (px) of the frames it was tracked on
+(``deformjax track-video`` writes them): scalars, so :meth:`Tracks.frames` keeps them whole
+whatever the number of frames."""
 _LEGACY_UNITS = {"m": "m", "metres": "m", "meters": "m", "px": "px", "pixels": "px"}
 
 

@@ -76,6 +76,11 @@ def test_track_video_outputs(tracked):
     )
     assert tr.qe.shape == (T,) and np.isfinite(tr.qe).all()
     assert out.with_suffix(".png").exists()
+    # The tracked frames' size, which build_dataset compares across pixel track files.
+    assert (int(tr.extra["image_width_px"]), int(tr.extra["image_height_px"])) == (
+        rgb.shape[2],
+        rgb.shape[1],
+    )
     # The masks' pixel counts match the drawn silhouettes (finger excluded).
     np.testing.assert_allclose(tr.extra["mask_pixels"], truth.sum((1, 2)), rtol=0.05)
     # Every node lies on the object (within 3 px of its silhouette), none on the finger.

@@ -5,7 +5,9 @@ contact nodes -- three fingertips, or the pusher of a 2-D track -- Savitzky-Gola
 velocities, contact edges within the contact radius: 2.3 cm for metre tracks, the file's own for
 pixel tracks) labelled with the next frame's object-node velocities. 3-D and 2-D track files are
 both accepted, but never mixed: all inputs must share one point dimension, unit ("m" or "px"),
-number of contact nodes and contact radius, else the command names the files that differ. The
+number of contact nodes and contact radius, else the command names the files that differ; pixel
+tracks that record the width of the frames they were tracked on must share it too (a pixel of a
+frame resized to half the width is twice as large), unless `--allow-mixed-widths`. The
 trajectories are split 80/10/10 by trajectory (16/2/2 for 20 files), seeded, and the min-max
 normalisation is fitted on the training split, so at least 3 trajectories are needed, each given
 once (a copy under another name is found by its content). With only a few recordings, split them
@@ -75,6 +77,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="contact radius in the track files' units (default: the files' own contact_radius, "
         "else 0.023 for metre tracks)",
+    )
+    parser.add_argument(
+        "--allow-mixed-widths",
+        action="store_true",
+        help="build from pixel track files tracked on frames of different widths, where their "
+        "pixels are one size all the same (e.g. a cropped recording); refused by default, since "
+        "a recording resized to another width has pixels of another size",
     )
     parser.add_argument(
         "--savgol-window", type=int, default=9, help="Savitzky-Golay window (frames, odd)"
@@ -237,9 +246,17 @@ def main(args: argparse.Namespace) -> int:
             history=args.history,
         )
         try:
-            ds = build_dataset(items, cfg, seed=args.seed, split=split, names=names)
+            ds = build_dataset(
+                items,
+                cfg,
+                seed=args.seed,
+                split=split,
+                names=names,
+                allow_mixed_widths=args.allow_mixed_widths,
+            )
         except ValueError as err:
-            # the library checks dimension, units and contact nodes first: only the radius differs
+            # the library checks dimension, units, contact nodes and tracked width first:
+            # only the radius differs
             if args.contact_radius is None and "differ in contact radius" in str(err):
                 _check_radii(inputs)
             raise

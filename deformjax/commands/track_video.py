@@ -8,7 +8,8 @@ object with a graph cut propagated from frame to frame, cutting the red fingerti
 (deterministically subsampled to ``--max-points``), and BC-GNG (or C-GNG/GNG) tracks them with
 QE_max in pixels (by default set from the object's size on the first frame, see
 :func:`auto_qe_max`). Writes OUT.npz (a track file: positions [T,M,2] px, node_mask, adjacency,
-qe, and the masks' pixel counts as ``extra mask_pixels``) and OUT.png, an overlay strip of a few
+qe, the masks' pixel counts as ``extra mask_pixels``, the tracked frames' size as ``extra
+image_width_px`` / ``image_height_px``) and OUT.png, an overlay strip of a few
 frames.
 Works from any viewpoint (e.g. a side camera); parts of other colors (a finger) are not the object.
 ``--motion flow`` (default for the continual methods; beyond the thesis) moves the nodes with the
@@ -312,7 +313,7 @@ def main(args: argparse.Namespace) -> int:
     from deformjax.io.images import DamagedImageError, FrameSkippedWarning
     from deformjax.perception.flow import FlowPredictor, MaskLog
     from deformjax.perception.overlay import draw_graph, save_strip
-    from deformjax.tracks import Tracks, save_tracks
+    from deformjax.tracks import IMAGE_HEIGHT_KEY, IMAGE_WIDTH_KEY, Tracks, save_tracks
 
     skipped, stamps = [], []
     qe_max = args.qe_max
@@ -465,6 +466,8 @@ def main(args: argparse.Namespace) -> int:
             "bridging_edges": np.array(bridging),
             "pusher_contact": np.array(contact),
             "qe_max": np.float64(qe_max),
+            IMAGE_WIDTH_KEY: np.int32(first.rgb.shape[1]),  # one pixel size per dataset
+            IMAGE_HEIGHT_KEY: np.int32(first.rgb.shape[0]),
             **pusher_extra,
         },
         **fields,

@@ -12,7 +12,10 @@ How the file is organised:
   with the dataset and later the model. Each trajectory's per-frame arrays are kept too, so
   rollouts on the test split need nothing else. All trajectories share one point dimension D,
   one unit (m or px), one number of contact nodes and one contact radius: inputs that differ are
-  refused, naming the files (:func:`check_compatible`), never mixed.
+  refused, naming the files (:func:`check_compatible`), never mixed. Pixel tracks also share one
+  pixel size: files that record the width of the frames they were tracked on
+  (:func:`tracked_image_size`) and differ in it are refused, before their contact radii (which
+  differ with the pixel size) are compared.
 * :func:`save_dataset` / :func:`load_dataset` -- one ``.npz`` (the static layout in its JSON
   metadata; files written before the layout existed are read as the thesis' 3-D, 3-fingertip
   layout they hold).
@@ -38,7 +41,7 @@ from deformjax.dynamics import graph as G
 from deformjax.dynamics.layout import GraphLayout
 from deformjax.dynamics.trajectory import resolved_radius
 from deformjax.npzfile import save_npz_atomic
-from deformjax.tracks import Tracks, load_tracks
+from deformjax.tracks import IMAGE_HEIGHT_KEY, IMAGE_WIDTH_KEY, Tracks, load_tracks
 
 SPLITS = ("train", "val", "test")
 
@@ -224,12 +227,67 @@ def _refuse_duplicates(trajs: Sequence[G.Trajectory], sources: Sequence[str]) ->
         first[digest] = src
 
 
+RESIZE_HINT = (
+    "python experiments/transform_recording.py SRC DST --size W,H resizes a recording folder, "
+    "its labels and finger track with it; give track-video --roi, --qe-max and --pusher-radius "
+    "in the resized pixels"
+)
+"""How to track recordings at one width: ``track-video`` tracks the frames at the size they
+are read, so the frames themselves are resized first (as the real preset does)."""
+
+
+def tracked_image_size(t: Tracks) -> tuple[int, int | None] | None:
+    """``(width, height)`` px of the frames a 2-D track was tracked on, from its ``extra``
+    (:data:`IMAGE_WIDTH_KEY`, :data:`IMAGE_HEIGHT_KEY`; the height ``None`` where only the width
+    is recorded), or ``None`` where the track does not record it (track files of other
+    writers, tracks in metres)."""
+    if t.units != "px" or IMAGE_WIDTH_KEY not in t.extra:
+        return None
+    height = t.extra.get(IMAGE_HEIGHT_KEY)
+    return int(t.extra[IMAGE_WIDTH_KEY]), None if height is None else int(height)
+
+
+def _refuse_mixed_widths(tracks_list: Sequence[Tracks], sources: Sequence[str]) -> None:
+    """Pixel tracks tracked on frames of different widths: a ``ValueError`` naming each file and
+    its frame size. The width stands for the pixel's size, as it does for the real preset (one
+    tracked width per dataset): a recording resized to half its width has pixels twice as large,
+    so its positions, velocities and contact radius are on another scale, and a model trained on
+    both would learn two scales as one. Tracks that do not record their size are not compared
+    (their size cannot be known)."""
+    sizes = {}
+    for t, src in zip(tracks_list, sources, strict=True):
+        size = tracked_image_size(t)
+        if size is not None:
+            sizes.setdefault(size[0], []).append((src, size))
+    if len(sizes) < 2:
+        return
+
+    def named(src, size):
+        w, h = size
+        return f"{src} {w}x{h} px" if h is not None else f"{src} {w} px wide"
+
+    listed = "; ".join(", ".join(named(*item) for item in items) for items in sizes.values())
+    raise ValueError(
+        f"build_dataset: the pixel track files were tracked on frames of different widths "
+        f"({listed}): their pixels are not one size, so their positions, velocities and contact "
+        f"radii are on different scales. Track every recording at one width ({RESIZE_HINT}), "
+        f"or build one dataset per width; where the pixels are one size all the same (a cropped "
+        f"recording), pass allow_mixed_widths=True (build-dataset --allow-mixed-widths)"
+    )
+
+
 def check_compatible(
-    tracks_list: Sequence[Tracks], sources: Sequence[str], graph_cfg: G.GraphConfig
+    tracks_list: Sequence[Tracks],
+    sources: Sequence[str],
+    graph_cfg: G.GraphConfig,
+    *,
+    allow_mixed_widths: bool = False,
 ) -> float:
     """Refuse trajectories that cannot share one graph layout, naming the files and what differs:
-    an unknown unit, another point dimension D, unit (m / px), number of contact nodes or
-    contact radius. Returns the common contact radius (:func:`trajectory.resolved_radius`)."""
+    an unknown unit, another point dimension D, unit (m / px), number of contact nodes, tracked
+    image width (pixel tracks that record it, :func:`tracked_image_size`; unless
+    ``allow_mixed_widths``) or contact radius. Returns the common contact radius
+    (:func:`trajectory.resolved_radius`)."""
     for t, src in zip(tracks_list, sources, strict=True):
         if t.units is None:
             raise ValueError(
@@ -255,6 +313,8 @@ def check_compatible(
     refuse_mixed("point dimension D", lambda t: t.dim)
     refuse_mixed("units", lambda t: t.units)
     refuse_mixed("number of contact nodes", lambda t: t.num_contact)
+    if not allow_mixed_widths:  # before the radii: theirs differ with the pixel's size
+        _refuse_mixed_widths(tracks_list, sources)
     radii = [resolved_radius(t, graph_cfg, src) for t, src in zip(tracks_list, sources)]
     refuse_mixed(
         f"contact radius (in {tracks_list[0].units}; set one for all with "
@@ -273,6 +333,7 @@ def build_dataset(
     split: dict[str, list[int]] | None = None,
     edge_capacity: int | None = None,
     trim_slots: bool = True,
+    allow_mixed_widths: bool = False,
 ) -> Dataset:
     """Build the padded graph dataset of Section 4.3 from tracked trajectories.
 
@@ -288,6 +349,9 @@ def build_dataset(
       M=128 that settles at 34 nodes would otherwise give graphs of 131 nodes of which 94 are
       padding, and the node MLPs cost as much as the edges. Speed only: padded slots are masked
       everywhere, so the model's predictions are unchanged.
+    allow_mixed_widths: build from pixel tracks tracked on frames of different widths (their
+      pixels one size all the same, e.g. a cropped recording); refused by default
+      (:func:`check_compatible`).
     Raises ``ValueError`` naming the trajectory and frame for non-finite input, and naming both
     for a trajectory given twice (same content, :func:`trajectory_digest`, whatever the names).
     """
@@ -301,7 +365,7 @@ def build_dataset(
         else:
             loaded.append(load_tracks(item))
             sources.append(os.fspath(item))
-    radius = check_compatible(loaded, sources, graph_cfg)
+    radius = check_compatible(loaded, sources, graph_cfg, allow_mixed_widths=allow_mixed_widths)
     graph_cfg = dataclasses.replace(graph_cfg, contact_radius=radius)
     dts = {round(t.dt, 9) for t in loaded}
     if len(dts) != 1:
