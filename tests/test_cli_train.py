@@ -336,4 +336,3 @@ def test_resume_refuses_another_datasets_graph_or_split_before_any_checkpoint(
     (out / "config.json").write_text(json.dumps({**meta, key: own}))
     code, err = _train(capsys, dataset, "-o", out, "--resume")
     assert code == 1 and "training was reached" in err
-
