@@ -58,7 +58,7 @@ CHANGES: dict[str, tuple[dict, frozenset[str], frozenset[str]]] = {
     "qe_sweep": ({"qe_sweep": (0.005, 0.007)}, NONE, TRACK),  # the runtime study's extra QE
     "methods": ({"methods": ("cgng", "bcgng")}, NONE, NONE),  # fewer units, none new
     # C-GNG's tracks of the trajectories beyond the evaluated one are new, and so is the dataset
-    # unit of C-GNG's tracks (``dataset/<object>/cgng``) that every model now reads
+    # unit of C-GNG's tracks (``dataset/<object>/cgng``) that every model then reads
     "dynamics_method": ({"dynamics_method": "cgng"}, MODELS_ON, {"track", "dataset"}),
     # one model's own tracks: the flow-guided tracks of the trajectories beyond the evaluated
     # one and their dataset are new; that model's train unit and what it feeds read them

@@ -59,7 +59,7 @@ def test_flow_guided_tracks_feed_the_dataset_and_change_its_key(base_plan):
     flow = pipeline_run.plan(dataclasses.replace(BASE, dynamics_method="bcgng_flow"))
     want = {f"track/{OBJ}/{s:03d}/bcgng_flow-qe{BASE.qe_max:g}" for s in BASE.seeds}
     assert want <= flow.keys()  # every trajectory tracked with the flow, not only the evaluated
-    # the thesis' BC-GNG tracks of the trajectories not evaluated are no longer needed
+    # the thesis' BC-GNG tracks of the trajectories not evaluated are not needed
     thesis_only = {f"track/{OBJ}/{s:03d}/bcgng-qe{BASE.qe_max:g}" for s in BASE.seeds[1:]}
     assert thesis_only <= base.keys() and not thesis_only & flow.keys()
     # the flow-guided dataset has its own unit; the thesis' one is not built when no model reads it
@@ -67,7 +67,7 @@ def test_flow_guided_tracks_feed_the_dataset_and_change_its_key(base_plan):
     assert f"dataset/{OBJ}" in base and f"dataset/{OBJ}/bcgng_flow" not in base
     observed = [n for n in base if n.startswith("observe/")]
     assert observed and all(flow[n] == base[n] for n in observed)  # the same trajectories
-    for unit in ("train", "rollout"):  # every model now reads the other dataset
+    for unit in ("train", "rollout"):  # every model reads the other dataset
         assert all(flow[f"{unit}/{OBJ}/{m}"] != base[f"{unit}/{OBJ}/{m}"] for m in BASE.models)
 
 

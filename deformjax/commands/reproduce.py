@@ -121,7 +121,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="flow (default): also track with the flow-guided BC-GNG (bcgng_flow: nodes moved by "
         "the rendered frames' optical flow before each ADAPTATION) and report its drift from the "
-        "material beside the thesis' methods; none: the thesis' tracking only",
+        "material beside the thesis' methods; none: Chapter 3's tracking-quality experiments "
+        "without it (the datasets' tracks stay the preset's per model, or --dynamics-method's: "
+        "the thesis preset's relational model still learns from bcgng_flow)",
     )
     beyond = parser.add_argument_group(
         "beyond the thesis",

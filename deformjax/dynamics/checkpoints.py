@@ -201,7 +201,10 @@ def check_resumable(
         changed = _differences(old, dataset.graph_cfg.to_dict())
         if changed:
             flags = " ".join(
-                f"--{k.replace('_', '-')} {old.get(k)}"
+                # a setting the run left to the track files (None) has no value to give
+                f"--{k.replace('_', '-')} {old[k]}"
+                if old.get(k) is not None
+                else f"no --{k.replace('_', '-')} (the track files' own)"
                 for k, v in dataset.graph_cfg.to_dict().items()
                 if old.get(k) != v
             )

@@ -89,7 +89,8 @@ class Preset:
       qe_max: QE_max (m) of the tracks that feed the dynamics and the Ch. 3 figures (thesis 0.005).
       qe_sweep: QE_max values of the runtime study (Figures 3.13-3.14).
       methods: GNG variants compared in Chapter 3.
-      dynamics_method: the variant whose tracks become the graph dataset (Ch. 4 uses BC-GNG;
+      dynamics_method: the variant whose tracks become the graph dataset of every model without
+        its own ``dynamics_method_by_model`` entry (Ch. 4 uses BC-GNG;
         ``"bcgng_flow"``, beyond the thesis, the flow-guided BC-GNG: its tracks are made by the
         ``track`` stage as any method's, so the dataset's key changes with them).
       dynamics_method_by_model: per-model tracks as (model, method) pairs, applied over
