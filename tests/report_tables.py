@@ -5,7 +5,9 @@ Each table is named by its header row; :data:`TABLES` says, independently of the
 which metric each column of each table shows (so a column the report swaps, or fills from
 another metric, disagrees here). :func:`check_report` parses every table of a report, refuses a
 table this file does not know (a new table needs its row here) and returns the cells that
-disagree with ``metrics``.
+disagree with ``metrics``, and each table comparing models without a tracks column whose
+introducing sentence does not say that the models learned from different tracks where they did
+(or says it where they did not).
 
 A cell shows 3 significant digits (``report._fmt``): a float agrees with its metric within half a
 unit of the third digit, relative 5e-3. Integers, ``-`` (None), ``n/a`` (NaN) and labels compare
@@ -41,6 +43,19 @@ def parse_tables(markdown: str) -> list[tuple[tuple[str, ...], list[list[str]]]]
             out.append((header, rows))
         else:
             i += 1
+    return out
+
+
+def table_intros(markdown: str) -> dict[tuple[str, ...], str]:
+    """The line above each pipe table of ``markdown`` (its introducing sentence), by header."""
+    lines = markdown.splitlines()
+    out = {}
+    for i in range(1, len(lines) - 1):
+        if lines[i].startswith("|") and lines[i + 1].startswith("|---"):
+            if not lines[i - 1].startswith("|"):
+                header = tuple(c.strip() for c in lines[i].strip().strip("|").split("|"))
+                above = [ln for ln in lines[:i] if ln.strip()]
+                out[header] = above[-1] if above else ""
     return out
 
 
@@ -197,6 +212,39 @@ TABLES: dict[tuple[str, ...], Callable[[dict], list[list[Any]]]] = {
 }  # fmt: skip
 """Each table the report writes, by its header: the rows it must show, from the metrics."""
 
+MIXED_TRACKS = "learned from different tracks"
+"""What a table comparing models without a tracks column says where their tracks differ."""
+
+
+def _without_tracks_column() -> list[tuple[str, ...]]:
+    """The tables that compare models but show no tracks column (the model tables but the
+    training one): their introducing sentence must say when the models' tracks differ."""
+    return [h for h in TABLES if h[0] == "model" and "tracks" not in h]
+
+
+def _tracks_problems(markdown: str, metrics: dict) -> list[str]:
+    """Each model table without a tracks column that hides models on different tracks (or
+    claims different tracks for models on one), with the groups of its sentence checked."""
+    dy = metrics.get("dynamics") or {}
+    tracks = {k: dy[k]["tracks"] for k in _models(metrics) if dy[k].get("tracks")}
+    mixed = len(set(tracks.values())) > 1
+    problems = []
+    for header, intro in table_intros(markdown).items():
+        if header not in _without_tracks_column():
+            continue
+        if (MIXED_TRACKS in intro) != mixed:
+            said = "says" if MIXED_TRACKS in intro else "does not say"
+            problems.append(f"{header[:2]}: {said} {MIXED_TRACKS!r} for tracks {tracks}: {intro!r}")
+        elif mixed:
+            for method in sorted(set(tracks.values())):
+                labels = ", ".join(MODEL_LABELS[k] for k, t in tracks.items() if t == method)
+                if f"{labels} from {METHOD_LABELS[method]}" not in intro:
+                    problems.append(
+                        f"{header[:2]}: the sentence does not name {labels} from "
+                        f"{METHOD_LABELS[method]}: {intro!r}"
+                    )
+    return problems
+
 
 def check_report(markdown: str, metrics: dict) -> tuple[list[tuple[str, ...]], list[str]]:
     """(the headers of the tables found, every disagreement as a readable line)."""
@@ -217,4 +265,4 @@ def check_report(markdown: str, metrics: dict) -> tuple[list[tuple[str, ...]], l
             for column, cell, value in zip(header, row, want):
                 if not cell_agrees(cell, value):
                     problems.append(f"{header[:2]} row {r}, {column!r}: {cell!r} is not {value!r}")
-    return found, problems
+    return found, problems + _tracks_problems(markdown, metrics)

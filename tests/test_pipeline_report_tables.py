@@ -13,7 +13,7 @@ import itertools
 import json
 
 import pytest
-from report_tables import TABLES, check_report
+from report_tables import MIXED_TRACKS, TABLES, check_report, table_intros
 
 from deformjax.pipeline import report
 
@@ -102,10 +102,13 @@ def _distinct_metrics() -> dict:
 
 @pytest.fixture
 def written(tmp_path):
-    """metrics.json written and read back (the report renders what the JSON holds)."""
+    """metrics.json written and read back (the report renders what the JSON holds); ``change``
+    edits the metrics first."""
 
-    def write():
-        report.write_metrics(tmp_path / "metrics.json", _distinct_metrics())
+    def write(change=lambda metrics: None):
+        metrics = _distinct_metrics()
+        change(metrics)
+        report.write_metrics(tmp_path / "metrics.json", metrics)
         metrics = json.loads((tmp_path / "metrics.json").read_text())
         report.write_report(tmp_path, metrics)
         return (tmp_path / "report.md").read_text(), metrics
@@ -143,6 +146,10 @@ PLANTS = {
         "_tracks_label",
         lambda f: lambda d: "BC-GNG",
     ),
+    "rollout tables: models on different tracks compared without saying so": (
+        "_mixed_tracks",
+        lambda f: lambda *args: "",
+    ),
     "runtime: ours and first-frame headers swapped": (
         "RUNTIME_HEADER",
         lambda h: (h[0], h[4], *h[2:4], h[1], *h[5:]),
@@ -157,3 +164,50 @@ def test_a_planted_swap_fails_the_check(plant, written, monkeypatch):
     text, metrics = written()
     found, problems = check_report(text, metrics)
     assert problems, f"the check passed a report with {plant}"
+
+
+def test_the_rollout_tables_say_when_the_models_learned_from_different_tracks(written):
+    """The single-step / horizon table and the RMSE-by-T table (no tracks column) introduce
+    models on different tracks with the groups; on one kind of tracks they say nothing."""
+    text, metrics = written()
+    intros = table_intros(text)
+    for header in (report.ROLLOUT_HEADER, report.RMSE_BY_T_HEADER):
+        assert "IN, PropNet from BC-GNG; relational from BC-GNG + flow" in intros[header]
+        assert MIXED_TRACKS in intros[header]
+
+    def same_tracks(m):
+        for d in m["dynamics"].values():
+            d["tracks"] = "bcgng"
+
+    text, metrics = written(same_tracks)
+    found, problems = check_report(text, metrics)
+    assert not problems, "\n".join(problems)
+    assert MIXED_TRACKS not in text
+    # the same report read against metrics that claim mixed tracks: the check sees the silence
+    assert check_report(text, _distinct_metrics())[1]
+
+
+def _settings_line(tmp_path, models) -> str:
+    metrics = _distinct_metrics()
+    metrics["dynamics"] = {m: metrics["dynamics"][m] for m in models}
+    metrics["preset"] |= {
+        "models": list(models),
+        "dynamics_method_by_model": {"relational": "bcgng_flow"},
+        "train_by_model": {"relational": {"epochs": 7}, "in": {"epochs": 5}},
+        "model_by_model": {"relational": {"latent": 64}},
+    }
+    text = open(report.write_report(tmp_path, metrics)).read()
+    return next(ln for ln in text.splitlines() if ln.startswith("Settings beyond the thesis"))
+
+
+def test_the_settings_line_lists_only_the_models_that_ran(tmp_path):
+    """Per-model settings (tracks, training budget, model size) of a model the run did not
+    train (``--models in propnet`` of a preset that gives the relational model its own) are
+    left out; those of a model that ran are listed."""
+    without = _settings_line(tmp_path, ("in", "propnet"))
+    assert "`train.in.epochs=5`" in without
+    assert "relational" not in without
+    full = _settings_line(tmp_path, ("in", "propnet", "relational"))
+    for setting in ("tracks.relational=bcgng_flow", "train.relational.epochs=7",
+                    "model.relational.latent=64", "train.in.epochs=5"):  # fmt: skip
+        assert f"`{setting}`" in full

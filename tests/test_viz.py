@@ -596,3 +596,129 @@ def test_rgbd_folder_with_3d_track(files, tmp_path):
         "/world/camera/image/graph/bcgng/nodes",
     } <= _entities(out)
     assert _frames_of(out, "/world/depth_camera/depth") == list(range(T))
+
+
+FLOW = "bcgng_flow-qe0.005"  # the relational model's tracks in the thesis preset
+
+
+def _fake_two_track_run(root, tracks, monkeypatch) -> dict[str, np.ndarray]:
+    """A thesis-preset run folder: IN learns from the BC-GNG tracks (dataset ``dataset/OBJ``),
+    the relational model from the flow-guided ones (``dataset/OBJ/bcgng_flow``); each has its
+    train unit (``model/config.json`` naming its sources) and its rollout unit (its manifest
+    naming the dataset it read). Returns ``variant -> the track's frame-0 nodes``."""
+    from types import SimpleNamespace
+
+    from deformjax.dynamics import data
+
+    _fake_run(root, tracks)
+    flow = dataclasses.replace(tracks, positions=tracks.positions + np.float32(0.01))
+    flow_unit = root / f"stages/track/small_sponge/000/{FLOW}/k4"
+    flow_unit.mkdir(parents=True)
+    (flow_unit / "manifest.json").write_text(json.dumps({"key": flow_unit.name}))
+    save_tracks(flow_unit / "tracks.npz", flow)
+    datasets = {
+        "in": ("dataset/small_sponge", "k3"),
+        "relational": ("dataset/small_sponge/bcgng_flow", "k6"),
+    }
+    variants = {"in": "bcgng-qe0.005", "relational": FLOW}
+    loaded = {}
+    for i, (model, (name, key)) in enumerate(datasets.items()):
+        source = str(root / f"stages/track/small_sponge/000/{variants[model]}/k/tracks.npz")
+        units = {
+            "dataset": root / "stages" / name / key,
+            "train": root / f"stages/train/small_sponge/{model}/t{i}",
+            "rollout": root / f"stages/rollout/small_sponge/{model}/r{i}",
+        }
+        for stage, unit in units.items():
+            (unit / "model" if stage == "train" else unit).mkdir(parents=True)
+            inputs = [{"name": name, "key": key}] if stage != "dataset" else []
+            (unit / "manifest.json").write_text(json.dumps({"key": unit.name, "inputs": inputs}))
+        (units["dataset"] / "dataset.npz").write_bytes(b"")
+        loaded[units["dataset"] / "dataset.npz"] = SimpleNamespace(
+            split={"test": [0]}, sources=[source]
+        )
+        (units["train"] / "model/config.json").write_text(json.dumps({"sources": [source]}))
+        np.savez(
+            units["rollout"] / "rmse.npz",
+            rmse_m=np.full((1, 1, T), 1e-3 * (i + 1)),
+            periods=np.array([T]),
+        )
+    monkeypatch.setattr(data, "load_dataset", lambda path: loaded[Path(path)])
+    return {"bcgng-qe0.005": tracks.positions[0], FLOW: flow.positions[0]}
+
+
+@pytest.fixture
+def cheating_rollout(monkeypatch):
+    """``deformjax.dynamics``' model loader and rollout replaced by a model that returns the
+    observation it is rolled out on; returns ``model name (of its train unit) -> the frame-0
+    nodes of the track it was rolled out on``."""
+    from types import SimpleNamespace
+
+    import deformjax.dynamics as dyn
+
+    seen = {}
+
+    def rollout(model_cfg, params, normalisation, tracks, T, graph_cfg):
+        seen[model_cfg] = np.asarray(tracks.positions[0])
+        return SimpleNamespace(rmse_m=np.zeros(tracks.num_frames), positions=tracks.positions)
+
+    monkeypatch.setattr(
+        dyn,
+        "load_model",
+        lambda folder: SimpleNamespace(
+            model_cfg=Path(folder).parent.parent.name,
+            params=None,
+            normalisation=None,
+            graph_cfg=None,
+        ),
+    )
+    monkeypatch.setattr(dyn, "rollout", rollout)
+    return seen
+
+
+def test_run_folder_rollouts_use_each_models_own_tracks(files, tmp_path, monkeypatch):
+    """The stored rollout errors of each model are tagged with the tracks of the dataset its
+    rollout unit read: the relational model's with the flow-guided tracks, IN's with BC-GNG's."""
+    _fake_two_track_run(tmp_path / "run", files[3], monkeypatch)
+    s = scene.load_scene(tmp_path / "run")
+    assert set(s.tracks) == {"bcgng-qe0.005", FLOW}
+    got = {(r.model, r.source, float(r.rmse_m[0])) for r in s.rollouts}
+    assert got == {("in", "bcgng-qe0.005", 1e-3), ("relational", FLOW, 2e-3)}
+
+
+def test_view_rolls_each_run_model_out_on_its_own_tracks(
+    files, tmp_path, monkeypatch, cheating_rollout
+):
+    """``view RUN -T ...`` re-runs each trained model on the tracks it learned from (its
+    ``config.json`` sources), not on the first BC-GNG track of the folder."""
+    pytest.importorskip("rerun")
+    first = _fake_two_track_run(tmp_path / "run", files[3], monkeypatch)
+    assert _run_view(tmp_path / "run", "-T", "2", "--out", tmp_path / "r.rrd") == 0
+    assert set(cheating_rollout) == {"in", "relational"}
+    np.testing.assert_array_equal(cheating_rollout["in"], first["bcgng-qe0.005"])
+    np.testing.assert_array_equal(cheating_rollout["relational"], first[FLOW])
+
+
+def test_run_videos_roll_each_model_out_on_its_own_tracks(
+    files, tmp_path, monkeypatch, cheating_rollout
+):
+    """The rollout video of a run folder rolls each model out on its own tracks."""
+    first = _fake_two_track_run(tmp_path / "run", files[3], monkeypatch)
+    paths = video.write_run_videos(tmp_path / "run", tmp_path / "v", seconds=0.1, progress=False)
+    assert [p.name for p in paths] == ["sequences.mp4", "rollout.mp4"]
+    np.testing.assert_array_equal(cheating_rollout["in"], first["bcgng-qe0.005"])
+    np.testing.assert_array_equal(cheating_rollout["relational"], first[FLOW])
+
+
+def test_view_refuses_a_model_whose_tracks_the_run_folder_lacks(
+    files, tmp_path, monkeypatch, cheating_rollout, capsys
+):
+    """A model that learned from tracks the run folder does not hold for the trajectory is
+    refused by name, never rolled out on another method's tracks."""
+    _fake_two_track_run(tmp_path / "run", files[3], monkeypatch)
+    shutil.rmtree(tmp_path / f"run/stages/track/small_sponge/000/{FLOW}")
+    video_out = tmp_path / "x.mp4"
+    assert _run_view(tmp_path / "run", "-T", "2", "--no-rrd", "--video", video_out) == 1
+    err = capsys.readouterr().err
+    assert "relational" in err and FLOW in err and "Traceback" not in err
+    assert "relational" not in cheating_rollout and not video_out.exists()

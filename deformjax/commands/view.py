@@ -7,7 +7,8 @@ a recording (ROS bag, RGB-D folder, video, image folder, a real side-view folder
 the colour and depth frames with the camera's pinhole model, the object mask, the point cloud,
 the graph (nodes coloured by slot id, edges as line strips), the fingertip poses and contact
 edges, the material ground truth (synthetic) and the rollouts beside the observation (per model
-and T; ``--model`` rolls a trained model out over the track). ``--spawn`` opens the Rerun viewer,
+and T; ``--model`` rolls a trained model out over the track; in a run folder each model over
+the tracks it learned from). ``--spawn`` opens the Rerun viewer,
 ``--serve`` serves the web viewer on localhost; ``--video out.mp4`` writes the graph drawn on the
 colour frames. Needs the optional extra ``viz``: ``pip install -e ".[viz]"``.
 """
@@ -135,6 +136,16 @@ def _models(args, scene) -> dict[str, str]:
     return models
 
 
+def _model_tracks(args, scene, models) -> dict[str, str] | None:
+    """In a run folder, the track each model rolls out on: the one it learned from (models of
+    one run may learn from different tracks); elsewhere the scene's own (``None``)."""
+    if not Path(args.path, "stages").is_dir():
+        return None
+    from deformjax.viz import run_folder
+
+    return run_folder.model_tracks(scene, models)
+
+
 @contextlib.contextmanager
 def _written(path: Path):
     """A temporary name beside ``path`` (with its suffix, which picks the container) for the
@@ -176,7 +187,7 @@ def main(args: argparse.Namespace) -> int:
         models = _models(args, scene)
         if models:
             periods = args.period or sorted({1, scene.num_frames})
-            scene_mod.add_rollouts(scene, models, periods)
+            scene_mod.add_rollouts(scene, models, periods, _model_tracks(args, scene, models))
         for note in scene.notes:
             print(f"note: {note}", file=sys.stderr)
         if out is not None:

@@ -10,6 +10,10 @@ The layout of ``metrics`` is :mod:`deformjax.pipeline.schema` (missing parts are
 run); each section's figures are the schema's :data:`~deformjax.pipeline.schema.FIGURES` of that
 section, and each table's columns are declared once here (``*_COLUMNS``: header and the metric
 key each column shows; ``*_HEADER`` where a column shows the thesis' number beside ours).
+Models of one run may learn from different tracks (the preset's ``dynamics_method_by_model``):
+the training table has a tracks column, and every other table of models says so in the sentence
+that introduces it. The settings line lists per-model settings of the models the run trained
+only.
 """
 
 from __future__ import annotations
@@ -199,13 +203,11 @@ def _phase_table(dy: Mapping[str, Any], models: list[str]) -> list[str]:
     if not rows:
         return []
     period = next((dy[m].get("score_period") for m in models if dy[m].get("score_period")), "?")
-    tracks = model_tracks(dy, models)
-    mixed = (
-        f" The models learned from different tracks ({_tracks_clause(tracks)}): the RMSE, v = 0 "
-        f"and skill columns are against each one's own tracked nodes, the material columns are "
-        f"the reference they share."
-        if len(set(tracks.values())) > 1
-        else ""
+    mixed = _mixed_tracks(
+        dy,
+        models,
+        "the RMSE, v = 0 and skill columns are against each one's own tracked nodes, the "
+        "material columns are the reference they share",
     )
     return [
         f"\nWhile the hand moves (contact: a fingertip touching the object or moving) and at rest, "
@@ -221,6 +223,20 @@ def model_tracks(dy: Mapping[str, Any], models) -> dict[str, str]:
     return {
         m: dy[m]["tracks"] for m in models if isinstance(dy.get(m), Mapping) and dy[m].get("tracks")
     }
+
+
+def _mixed_tracks(dy: Mapping[str, Any], models: list[str], consequence: str) -> str:
+    """The sentence that introduces a table of ``models`` learned from different tracks,
+    ``" The models learned from different tracks (IN from BC-GNG; ...): <consequence>."``, or
+    ``""`` where their tracks agree (or the metrics do not say)."""
+    tracks = model_tracks(dy, models)
+    if len(set(tracks.values())) < 2:
+        return ""
+    return f" The models learned from different tracks ({_tracks_clause(tracks)}): {consequence}."
+
+
+ROLLOUT_MIXED = "each is scored against its own tracked nodes, so the rows are not on one reference"
+"""What the rollout tables of models on different tracks say about their rows."""
 
 
 def _tracks_clause(tracks: Mapping[str, str]) -> str:
@@ -467,8 +483,10 @@ def _dynamics_tables(dy: Mapping[str, Any], models: list[str]) -> tuple[list[str
             ],
         )
     ]  # fmt: skip
+    mixed = _mixed_tracks(dy, models, ROLLOUT_MIXED)
     rollout = [
-        "\nOn the test trajectories (never used for training or model selection):\n",
+        f"\nOn the test trajectories (never used for training or model selection)"
+        f"{'.' + mixed if mixed else ':'}\n",
         _table(
             list(ROLLOUT_HEADER),
             [
@@ -485,7 +503,8 @@ def _dynamics_tables(dy: Mapping[str, Any], models: list[str]) -> tuple[list[str
             rows.append([MODEL_LABELS[m], int(T), v])
     if rows:
         rollout += [
-            "\nMean position RMSE over frames, per observation interval T:\n",
+            f"\nMean position RMSE over frames, per observation interval T"
+            f"{'.' + mixed if mixed else ':'}\n",
             _table(list(RMSE_BY_T_HEADER), rows),
         ]
     return training, rollout + _phase_table(dy, models)
@@ -515,23 +534,30 @@ def write_report(out_dir: str | os.PathLike, metrics: Metrics) -> str:
         "min (stages found in the cache cost nothing now; see the last table). Every number here "
         "is in `metrics.json`.\n"
     )
+    # per-model settings of the models this run trained only (a preset's relational budget or
+    # tracks say nothing about a `--models in propnet` run)
+    ran = set(preset.get("models") or models)
+
+    def per_model(field: str) -> dict[str, Any]:
+        return {m: v for m, v in (preset.get(field) or {}).items() if m in ran}
+
     beyond = {
         **{f"gng.{k}": v for k, v in (preset.get("gng_overrides") or {}).items()},
         **{f"train.{k}": v for k, v in (preset.get("train_overrides") or {}).items()},
         **{
             f"train.{model}.{k}": v
-            for model, over in (preset.get("train_by_model") or {}).items()
+            for model, over in per_model("train_by_model").items()
             for k, v in over.items()
         },
         **{f"model.{k}": v for k, v in (preset.get("model_overrides") or {}).items()},
         **{
             f"model.{model}.{k}": v
-            for model, over in (preset.get("model_by_model") or {}).items()
+            for model, over in per_model("model_by_model").items()
             for k, v in over.items()
         },
         **{
             f"tracks.{model}": method
-            for model, method in (preset.get("dynamics_method_by_model") or {}).items()
+            for model, method in per_model("dynamics_method_by_model").items()
         },
     }
     if beyond:

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -417,34 +417,43 @@ def from_recording(
 
 
 def add_rollouts(
-    scene: Scene, models: dict[str, str | os.PathLike], periods, source: str | None = None
+    scene: Scene,
+    models: dict[str, str | os.PathLike],
+    periods,
+    source: str | Mapping[str, str] | None = None,
 ) -> None:
     """Roll each trained model (``name -> deformjax train folder``) out over the scene's track
-    ``source`` (default: its only or BC-GNG track) for each observation interval T in
-    ``periods``, with :func:`deformjax.dynamics.rollout`; replaces stored RMSE-only rollouts of
-    the same model and T."""
+    ``source`` (one key of :attr:`Scene.tracks` for every model, or ``model name -> key``, e.g.
+    :func:`deformjax.viz.run_folder.model_tracks`; a model it leaves out, or ``None``: the
+    scene's only or first BC-GNG track) for each observation interval T in ``periods``, with
+    :func:`deformjax.dynamics.rollout`; replaces stored RMSE-only rollouts of the same model
+    and T."""
     from deformjax.dynamics import load_model, rollout
 
     if not scene.tracks:
         raise ValueError("rollouts need a track (give --track, or a run folder)")
-    if source is None:
-        source = next((k for k in scene.tracks if k.startswith("bcgng")), next(iter(scene.tracks)))
-    tracks = scene.tracks[source]
+    default = next((k for k in scene.tracks if k.startswith("bcgng")), next(iter(scene.tracks)))
+    by_model = dict(source) if isinstance(source, Mapping) else {}
     for name, folder in models.items():
+        own = by_model.get(name) or (source if isinstance(source, str) else None) or default
+        if own not in scene.tracks:
+            raise ValueError(
+                f"model {name}: the scene has no track {own!r} (it has {', '.join(scene.tracks)})"
+            )
         model = load_model(folder)
         for T in periods:
             r = rollout(
                 model.model_cfg,
                 model.params,
                 model.normalisation,
-                tracks,
+                scene.tracks[own],
                 T=int(T),
                 graph_cfg=model.graph_cfg,
             )
             scene.rollouts = [
                 x for x in scene.rollouts if not (x.model == name and x.period == int(T))
             ]
-            scene.rollouts.append(Rollout(name, int(T), r.rmse_m, r.positions, source))
+            scene.rollouts.append(Rollout(name, int(T), r.rmse_m, r.positions, own))
 
 
 def load_scene(

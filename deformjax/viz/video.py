@@ -23,6 +23,7 @@ recording's. No frame is kept after it is written.
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from pathlib import Path
 
 import cv2
@@ -277,12 +278,12 @@ def _orthographic(points: np.ndarray, size_px: int = 480, margin: float = 0.1):
 
 def write_rollout_video(
     path: str | os.PathLike,
-    observed: np.ndarray,
+    observed: np.ndarray | Mapping[str, np.ndarray],
     predicted: dict[str, np.ndarray],
     dt: float,
     *,
     rmse_m: dict[str, np.ndarray] | None = None,
-    node_mask: np.ndarray | None = None,
+    node_mask: np.ndarray | Mapping[str, np.ndarray] | None = None,
     intrinsics: np.ndarray | None = None,
     image_size: tuple[int, int] | None = None,
     progress: bool = True,
@@ -290,15 +291,25 @@ def write_rollout_video(
     """A rollout beside its observation: one panel per ``predicted [T, M, 3]`` (label -> nodes),
     each showing the observed nodes ``observed [T, M, 3]`` as white rings and the predicted ones
     in their slot colours, joined by the error (red); slots outside ``node_mask [T, M]`` (when
-    given) are not drawn. Projected with ``intrinsics`` onto an
-    ``image_size`` canvas when given, else an orthographic front view (x right, y down) fitted
-    to the observation. Written at ``1 / dt`` fps, one frame at a time."""
+    given) are not drawn. ``observed`` and ``node_mask`` may be ``label -> array`` instead, for
+    panels rolled out on different tracks (models that learned from different tracks). Projected
+    with ``intrinsics`` onto an ``image_size`` canvas when given, else one orthographic front
+    view (x right, y down) fitted to every observation. Written at ``1 / dt`` fps, one frame at
+    a time."""
     from deformjax.viz.rerun_log import project
 
-    obs = np.asarray(observed, np.float64)
-    T, M = obs.shape[:2]
-    on = np.ones((T, M), bool) if node_mask is None else np.asarray(node_mask, bool)[:, :M]
-    obs = np.where(on[..., None], obs, np.nan)
+    labels = list(predicted)
+    observed_of = observed if isinstance(observed, Mapping) else dict.fromkeys(labels, observed)
+    mask_of = node_mask if isinstance(node_mask, Mapping) else dict.fromkeys(labels, node_mask)
+    obs_of, on_of = {}, {}
+    for label in labels:
+        obs = np.asarray(observed_of[label], np.float64)
+        mask = mask_of.get(label)
+        on = np.ones(obs.shape[:2], bool) if mask is None else np.asarray(mask, bool)
+        on_of[label] = on[:, : obs.shape[1]]
+        obs_of[label] = np.where(on_of[label][..., None], obs, np.nan)
+    T = min(len(o) for o in obs_of.values())
+    M = max(o.shape[1] for o in obs_of.values())
     if intrinsics is not None and image_size is not None:
         w, h = int(image_size[0]), int(image_size[1])
 
@@ -306,9 +317,8 @@ def write_rollout_video(
             return project(p, intrinsics)[0]
     else:
         w = h = 480
-        to_px = _orthographic(obs, 480)
+        to_px = _orthographic(np.concatenate([o.reshape(-1, 3) for o in obs_of.values()]), 480)
     colors = slot_colors(M)
-    labels = list(predicted)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -317,10 +327,10 @@ def write_rollout_video(
     with OverlayWriter(path, 1.0 / dt, (w * len(labels), h)) as out:
         for t in range(T):
             panels = []
-            o = to_px(obs[t])
             for label in labels:
                 img = np.zeros((h, w, 3), np.uint8)
-                p = to_px(np.where(on[t, :, None], np.asarray(predicted[label][t], float), np.nan))
+                o, on = to_px(obs_of[label][t]), on_of[label][t]
+                p = to_px(np.where(on[:, None], np.asarray(predicted[label][t], float), np.nan))
                 ok_o, ok_p = np.isfinite(o).all(1), np.isfinite(p).all(1)
                 for i in np.flatnonzero(ok_o & ok_p):
                     cv2.line(img, _pt(o[i]), _pt(p[i]), (255, 60, 60), 1, cv2.LINE_AA)
@@ -361,7 +371,8 @@ def write_run_videos(
     trajectory's first ``seconds``: ``sequences.mp4`` (Figures 3.10-3.12 and 3.16-3.18: its
     GNG, C-GNG and BC-GNG graphs side by side over the projected cloud) and ``rollout.mp4``
     (Figure 4.9: each trained model's rollout beside the observation, for the run's smallest and
-    largest observation interval T, re-run on those frames). Returns the paths written."""
+    largest observation interval T, re-run on those frames, each model on the tracks it learned
+    from). Returns the paths written."""
     from deformjax.viz import run_folder
     from deformjax.viz import scene as S
 
@@ -379,19 +390,21 @@ def write_run_videos(
     obj = scene.name.split(":", 1)[1].split("/")[0]
     models = run_folder.run_models(run, obj)
     periods = sorted({r.period for r in scene.rollouts})
-    source = next((r.source for r in scene.rollouts if r.source), None)
-    if models and periods and source:
+    if models and periods and any(r.source for r in scene.rollouts):
         shown = sorted({min(min(periods), frames), min(max(periods), frames)})
-        S.add_rollouts(scene, models, shown, source)
-        done = [r for r in scene.rollouts if r.positions is not None]
+        S.add_rollouts(scene, models, shown, run_folder.model_tracks(scene, models))
+        done = {f"{r.model} T={r.period}": r for r in scene.rollouts if r.positions is not None}
         written.append(
             write_rollout_video(
                 out_dir / "rollout.mp4",
-                scene.tracks[source].positions[:, : done[0].positions.shape[1]],
-                {f"{r.model} T={r.period}": r.positions for r in done},
+                {  # each panel beside the tracks its model learned from
+                    k: scene.tracks[r.source].positions[:, : r.positions.shape[1]]
+                    for k, r in done.items()
+                },
+                {k: r.positions for k, r in done.items()},
                 scene.dt,
-                rmse_m={f"{r.model} T={r.period}": r.rmse_m for r in done},
-                node_mask=scene.tracks[source].node_mask,
+                rmse_m={k: r.rmse_m for k, r in done.items()},
+                node_mask={k: scene.tracks[r.source].node_mask for k, r in done.items()},
                 progress=progress,  # a front view fitted to the object, not the whole camera
             )
         )
