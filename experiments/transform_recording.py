@@ -4,7 +4,12 @@
         [--gamma G] [--gain A] [--frames START:STOP]
 
 ``SRC`` is a recording folder laid out like ``shared/real/<name>/`` (:mod:`deformjax.io.real`);
-``DST`` a new folder (refused where it exists, and never inside ``SRC``). ``DST`` gets the
+``DST`` a new folder (refused where it exists, and never inside ``SRC``). ``SRC`` must run at
+the dataset's 40 fps (:data:`deformjax.io.real.IMAGES_FPS`): a copy is a folder of images
+without a video, which every reader (``io.real.read_real``, ``track-video``) plays at that rate,
+so a 30 fps source would become a recording 4/3 as fast, its velocities (and a model trained on
+them) with it; such a source is refused (track it as it is, with ``track-video --fps``).
+``DST`` gets the
 transformed frames as lossless PNG files ``images/frame0.png ...`` (no ``video.mp4``: re-encoding
 would add compression noise the original does not have, so that a score that moves would not
 say whether the transform or the codec moved it), the labels and the finger track transformed
@@ -46,6 +51,10 @@ import cv2
 import numpy as np
 
 from deformjax.io import real
+
+FPS_TOLERANCE = 0.01
+"""How far (fps) a source's frame rate may be from :data:`deformjax.io.real.IMAGES_FPS`: a video
+container stores its rate as a ratio, which may round."""
 
 
 def mirror_x(xy: np.ndarray, width: int) -> np.ndarray:
@@ -125,6 +134,14 @@ def transform_recording(
         raise ValueError(f"{str(dst)!r} exists; give a new folder (nothing is overwritten)")
     if src.resolve() in dst.resolve().parents:
         raise ValueError(f"{str(dst)!r} is inside the source {str(src)!r}; choose another folder")
+    if abs(rec.fps - real.IMAGES_FPS) > FPS_TOLERANCE:
+        raise ValueError(
+            f"{str(src)!r} runs at {rec.fps:g} fps, but a copy is a folder of images, which the "
+            f"readers play at {real.IMAGES_FPS:g} fps (the dataset's rate): its motion would be "
+            f"{real.IMAGES_FPS / rec.fps:.3g}x as fast. Copy only {real.IMAGES_FPS:g} fps "
+            f"recordings; track this one as it is (deformjax track-video {str(src)!r} --fps "
+            f"{rec.fps:g})"
+        )
     start, stop = frames
     stop = rec.num_frames if stop is None else stop
     if not 0 <= start < stop <= rec.num_frames or stop - start < 2:
@@ -151,9 +168,9 @@ def transform_recording(
         (dst / real.FINGER_RADIUS_FILE).write_text(f"{radius:.6g}\n")
     roi = rec.roi_px
     if roi is None and rec.labels_px is None:  # the ROI the preset knows for the source's name
-        from deformjax.pipeline.real import KNOWN_ROIS
+        from deformjax.pipeline.real import known_roi
 
-        roi = KNOWN_ROIS.get(rec.name)
+        roi = known_roi(rec)
     if roi is not None:  # where the ROI is not the labels' (those are moved with the labels)
         x, y, w, h = transform_rect(roi, rec.frame_size, mirror, size)
         (dst / real.ROI_FILE).write_text(f"{x} {y} {w} {h}\n")

@@ -1,8 +1,8 @@
 """The real preset on presses it has never seen: copies of a plasticine press, scored beside it.
 
-    python experiments/unseen_recordings.py make OUT        # the copies and the folder sets
+    python experiments/unseen_recordings.py make OUT [--runs RUNS]   # the copies, the sets
     deformjax reproduce --preset real OUT/sets/NAME --test-recording plasticine_NAME \
-        --out runs/...                                      # printed by make, one per copy
+        --out RUNS/NAME                                     # printed by make, one per copy
     python experiments/unseen_recordings.py summary ORIG_RUN COPY_RUN ...   # JSON
     python experiments/unseen_recordings.py mirror-check ORIG_RUN MIRRORED_FOLDER   # JSON
 
@@ -13,7 +13,8 @@ left to right; ``plasticine_centresmall``: 644x482; ``plasticine_centredark``: g
 folder ``OUT/sets/NAME`` that links the copy beside the two training presses
 (``plasticine_longside``, ``plasticine_shortside``), so that the preset's split (the other
 recordings of the same object, the folder name's first word) trains on the same two presses
-and holds out the copy.
+and holds out the copy. It prints the preset's command for each set, whose run folder is
+``RUNS/NAME`` (``--runs``, default ``OUT/runs``).
 
 ``summary`` prints, for each run folder, the held-out press's scores (the graph outline's contour
 distance, the carried shape's IoU, per point) beside "nothing moves", the kinematic baseline, the
@@ -22,7 +23,9 @@ copy resized by ``f`` has its distances divided by ``f``), the ratio to "nothing
 run's seconds.
 
 ``mirror-check`` takes the original's run (its tracks, trained models and prediction under
-``ORIG_RUN/stages``) and asks which part of a mirrored copy's difference is the pipeline's:
+``ORIG_RUN/stages``, the units named by the keys of its ``metrics.json["stages"]``, so that a
+stage cache shared by several runs gives this run's own) and asks which part of a mirrored
+copy's difference is the pipeline's:
 (a) the original's tracks and prediction mirrored and scored against the mirrored recording's
 labels (the scores must not move: no side is hard-coded in the scoring); (b) the trained models
 rolled out on the mirrored tracks against the mirrored rollout (the learned model's own
@@ -53,9 +56,11 @@ COPIES = {
 """The copies of :data:`SOURCE` (``plasticine_<name>``) and their transforms."""
 
 
-def make(out: Path, real_folder: Path) -> list[str]:
-    """The copies and folder sets (module docstring); returns the preset's command for each."""
+def make(out: Path, real_folder: Path, runs: Path | None = None) -> list[str]:
+    """The copies and folder sets (module docstring); returns the preset's command for each,
+    writing its run to ``runs / NAME`` (default ``out / "runs"``)."""
     out = Path(out)
+    runs = out / "runs" if runs is None else Path(runs)
     commands = []
     for name, kwargs in {"orig": None, **COPIES}.items():
         sets = out / "sets" / name
@@ -73,7 +78,7 @@ def make(out: Path, real_folder: Path) -> list[str]:
             _link(copy, sets / held)
         commands.append(
             f"nice -n 10 deformjax reproduce --preset real {sets} --test-recording {held} "
-            f"--out runs/s25_h4_new_{name}"
+            f"--out {runs / name}"
         )
     return commands
 
@@ -123,13 +128,21 @@ def summary(run: Path) -> dict:
     }
 
 
-def _first(stage: Path) -> Path:
-    """The finished unit of a stage folder made first: the original's run, where several runs
-    share ``stages`` and the original's ran first (as ``make``'s commands are ordered)."""
-    units = [p for p in stage.iterdir() if p.is_dir() and not p.name.startswith(".")]
-    if not units:
-        raise ValueError(f"{stage} holds no finished stage")
-    return min(units, key=lambda p: p.stat().st_mtime)
+def run_unit(run: Path, name: str) -> Path:
+    """The folder of the stage unit ``name`` (e.g. ``"track/plasticine_centre"``) that the run
+    ``run`` used: ``run/stages/NAME/KEY`` with the key its ``metrics.json["stages"]`` records
+    (several runs may share one stage cache, whose other units are other runs')."""
+    stages = json.loads((Path(run) / "metrics.json").read_text()).get("stages", [])
+    keys = {st["key"] for st in stages if st.get("name") == name}
+    if len(keys) != 1:
+        raise ValueError(
+            f"{run}/metrics.json records {len(keys)} units of stage {name!r}; expected one "
+            f"(a run of deformjax reproduce --preset real on {SOURCE})"
+        )
+    unit = Path(run) / "stages" / name / keys.pop()
+    if not unit.is_dir():
+        raise ValueError(f"{unit} (stage {name!r} of {run}) is not there; run the preset again")
+    return unit
 
 
 def mirror_check(orig_run: Path, mirrored_folder: Path) -> dict:
@@ -142,7 +155,6 @@ def mirror_check(orig_run: Path, mirrored_folder: Path) -> dict:
     from deformjax.pipeline import real_scores as S
     from deformjax.tracks import load_tracks
 
-    stages = Path(orig_run) / "stages"
     preset = P.RealPreset()
     folder = Path(json.loads((Path(orig_run) / "metrics.json").read_text())["folder"])
     orig = real.read_real(folder / SOURCE)
@@ -155,15 +167,15 @@ def mirror_check(orig_run: Path, mirrored_folder: Path) -> dict:
         a[..., 0] = (width - 1) - a[..., 0]
         return a
 
-    tracks = load_tracks(_first(stages / "track" / SOURCE) / "track.npz")
+    tracks = load_tracks(run_unit(orig_run, f"track/{SOURCE}") / "track.npz")
     flipped = dataclasses.replace(
         tracks,
         positions=flip(tracks.positions).astype(np.asarray(tracks.positions).dtype),
         fingertips=flip(tracks.fingertips).astype(np.asarray(tracks.fingertips).dtype),
     )
     predicted = S.to_tracked_px(np.load(Path(orig_run) / "predicted.npy"), scale)
-    mask0 = np.load(_first(stages / "mask0" / SOURCE) / "mask0.npy")
-    flow = np.load(_first(stages / "flow" / SOURCE) / "carried.npy")
+    mask0 = np.load(run_unit(orig_run, f"mask0/{SOURCE}") / "mask0.npy")
+    flow = np.load(run_unit(orig_run, f"flow/{SOURCE}") / "carried.npy")
     flow_m = flow.copy()
     flow_m[..., 0] = (orig.frame_size[0] - 1) - flow[..., 0]
     a = S.score_recording(orig, preset, tracks, flow, predicted, mask0)["summary"]
@@ -175,9 +187,11 @@ def mirror_check(orig_run: Path, mirrored_folder: Path) -> dict:
         for w in ("predicted", "tracked", "nothing_moves")
     }
     # (b) the trained models on the mirrored tracks
-    by_name = {n: (None, load_tracks(_first(stages / "track" / n) / "track.npz")) for n in TRAINING}
+    by_name = {
+        n: (None, load_tracks(run_unit(orig_run, f"track/{n}") / "track.npz")) for n in TRAINING
+    }
     train = [SimpleNamespace(name=n) for n in TRAINING]
-    seeds = [_first(stages / "train_rollout" / f"seed{k}") for k in range(preset.ensemble)]
+    seeds = [run_unit(orig_run, f"train_rollout/seed{k}") for k in range(preset.ensemble)]
     nodes = np.asarray(tracks.node_mask)[0]
     rollouts = {}
     for key, tr in (("orig", tracks), ("mirrored", flipped)):
@@ -214,6 +228,7 @@ def main(argv=None) -> int:
     sub = p.add_subparsers(dest="cmd", required=True)
     mk = sub.add_parser("make")
     mk.add_argument("out")
+    mk.add_argument("--runs", default=None, help="run folders RUNS/NAME (default OUT/runs)")
     mk.add_argument("--real", default=str(Path(__file__).resolve().parents[2] / "shared" / "real"))
     sm = sub.add_parser("summary")
     sm.add_argument("runs", nargs="+")
@@ -223,7 +238,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     try:
         if args.cmd == "make":
-            out = {"commands": make(Path(args.out), Path(args.real))}
+            runs = None if args.runs is None else Path(args.runs)
+            out = {"commands": make(Path(args.out), Path(args.real), runs)}
         elif args.cmd == "summary":
             out = {"runs": [summary(Path(r)) for r in args.runs]}
         else:

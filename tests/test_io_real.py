@@ -91,10 +91,24 @@ def test_the_finger_radius_is_given_stated_known_or_assumed(tmp_path):
         (folder / "finger_radius_px.txt").write_text(bad)
         with pytest.raises(ValueError, match="finger_radius_px.txt.*one positive number"):
             real.read_real(folder)
-    known = folder.rename(tmp_path / "plasticine_shortside")
-    (known / "finger_radius_px.txt").unlink()
-    rec = real.read_real(known)
-    assert rec.finger_radius_source == "readme" and rec.finger_radius_px == 26.0
+
+
+def test_the_readme_radius_holds_only_at_the_datasets_frame_size(tmp_path):
+    """A folder named like one of the dataset's gets the README's radius only where its frames
+    are the dataset's 1288x964; at another size (a resized copy, or another camera under the
+    same name) the README's value scaled by the width is only assumed, so that the preset
+    measures the ball by colour instead of taking 30 px for a 15 px ball."""
+    cases = [
+        ("plasticine_shortside", (1288, 964), "readme", 26.0),
+        ("plasticine_centre", (1288, 964), "readme", 30.0),
+        ("plasticine_centre", (644, 482), "assumed", 15.0),
+        ("plasticine_shortside", (644, 482), "assumed", 13.0),
+        ("sponge_shortside", (1288, 500), "assumed", 30.0),  # cropped: not the dataset's frame
+    ]
+    for i, (name, size, source, radius) in enumerate(cases):
+        folder = write_folder(tmp_path / str(i), 1, size=size).rename(tmp_path / str(i) / name)
+        rec = real.read_real(folder)
+        assert (rec.finger_radius_source, rec.finger_radius_px) == (source, radius), (name, size)
 
 
 def test_a_stated_roi_is_read_and_checked(tmp_path):

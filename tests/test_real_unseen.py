@@ -3,8 +3,9 @@ stated. Small real recordings cut from ``shared/real/plasticine_centre`` at test
 width, a band of rows, three frames) and copied by ``experiments/transform_recording.py``.
 
 A copy at half the size must be tracked in the very pixels the original is tracked in (the
-preset resizes every recording to one tracked width), and a recording whose ball radius is not
-stated gets the radius measured from the ball's colour, not a guess in the wrong pixels.
+preset resizes every recording at least as wide to one tracked width), and a recording whose
+ball radius is not stated gets the radius measured from the ball's colour, not a guess in the
+wrong pixels.
 """
 
 import sys
@@ -37,13 +38,54 @@ def _fake(width):
     return SimpleNamespace(frame_size=(width, 100))
 
 
-def test_every_recording_is_tracked_at_the_dataset_recordings_width():
+def test_a_recording_is_resized_to_the_tracked_width_but_never_enlarged():
+    """Wider recordings are tracked 644 px wide (the dataset's at 0.5x); a narrower one at its
+    own width (scale 1): enlarging adds no detail."""
     preset = P.RealPreset()
     assert recording_preset(preset, _fake(1288)) is preset  # the dataset's: unchanged
     assert recording_preset(preset, _fake(644)).scale == 1.0  # half size: as it is
     assert recording_preset(preset, _fake(2576)).scale == 0.25
     assert recording_preset(preset, _fake(320)).scale == 1.0  # never enlarged
     assert recording_preset(P.RealPreset(scale=0.25), _fake(644)).scale == 0.5
+
+
+def test_tracked_frames_map_back_with_one_scale_on_both_axes():
+    """A 1920x1080 recording is tracked at 644x362: the tracked frames are resized by the one
+    scale on both axes, so that ``to_full_px`` of a tracked pixel is the centre of the
+    full-resolution span it averages, to the bottom and right edges. Checked on ramps (each
+    pixel's value is its own coordinate): the area mean of a span is its centre. Tolerance:
+    float32 area sums over about 9 pixels of values up to 1920, a few 1e-3 px; one scale on a
+    frame resized to the rounded size instead is 0.74 px off at the bottom edge."""
+    from deformjax.pipeline.real_scores import resize_to_tracked, to_full_px
+
+    scale = recording_preset(P.RealPreset(), _fake(1920)).scale
+    ys, xs = np.mgrid[0:1080, 0:1920].astype(np.float32)
+    ry, rx = resize_to_tracked(ys, scale), resize_to_tracked(xs, scale)
+    assert ry.shape == (362, 644)
+    i, j = np.mgrid[0:362, 0:644]
+    full = to_full_px(np.stack([j, i], axis=-1), scale)
+    np.testing.assert_allclose(rx, full[..., 0], rtol=0, atol=0.01)
+    np.testing.assert_allclose(ry, full[..., 1], rtol=0, atol=0.01)
+
+
+def test_a_known_roi_holds_only_at_the_datasets_frame_size():
+    """The preset's ROI of an unlabelled dataset recording, known by its folder's name, is in
+    the dataset's 1288x964 pixels: a folder of that name resized (the dataset's aspect) gets it
+    scaled with the frame, and one of another shape (cropped, or another camera) none, so that
+    the error asks for roi.txt instead of placing the segmentation off the object."""
+    from types import SimpleNamespace
+
+    def rec(size):
+        return SimpleNamespace(
+            name="sponge_shortside", frame_size=size, roi_px=None, labels_px=None
+        )
+
+    x, y, w, h = P.KNOWN_ROIS["sponge_shortside"]
+    assert P.label_roi(rec((1288, 964))) == (x, y, w, h)
+    assert P.label_roi(rec((644, 482))) == (x // 2, y // 2, w // 2, h // 2)
+    for size in ((1288, 500), (644, 644)):
+        with pytest.raises(ValueError, match="roi.txt"):
+            P.label_roi(rec(size))
 
 
 @pytest.fixture(scope="module")
@@ -190,7 +232,80 @@ def test_the_report_names_the_held_out_size_and_what_was_not_stated(tmp_path):
     assert "plasticine_small 13.8 px, measured from the ball's colour" in text
     assert "No recording of this folder has contour labels." in text  # no empty table
     assert "| recording | tracked contour (px)" not in text
-    recordings["plasticine_small"].update(track_scale=0.5, finger_radius_source="file")
+    assert "every recording tracked at the same width (644 px)" in text
+    assert "Tracked widths differ" not in text
+    recordings["plasticine_small"].update(frame_size=[320, 240])  # narrower: not enlarged
     R.write_report(tmp_path / "report.md", metrics)
     text = (tmp_path / "report.md").read_text()
-    assert "Frame sizes differ" not in text and "measured from" not in text
+    assert "Frame sizes differ" not in text and "Tracked widths differ" in text
+    assert "plasticine_small 320x240 at 1x (320x240 px)" in text
+    assert "plasticine_a 1288x964 at 0.5x (644x482 px)" in text
+    recordings["plasticine_small"].update(
+        frame_size=[1288, 964], track_scale=0.5, finger_radius_source="file"
+    )
+    R.write_report(tmp_path / "report.md", metrics)
+    text = (tmp_path / "report.md").read_text()
+    assert "Frame sizes differ" not in text and "Tracked widths differ" not in text
+    assert "measured from" not in text
+
+
+def _track(width, height):
+    """A stand-in for a pixel track file that records the size of its frames."""
+    from types import SimpleNamespace
+
+    from deformjax.tracks import IMAGE_HEIGHT_KEY, IMAGE_WIDTH_KEY
+
+    return SimpleNamespace(units="px", extra={IMAGE_WIDTH_KEY: width, IMAGE_HEIGHT_KEY: height})
+
+
+def test_tracks_of_different_widths_make_no_prediction_and_the_report_says_why():
+    """A training press narrower than 644 px (tracked as it is) beside the test press tracked
+    at 644 px: no dataset is built, and the reason names each recording and its tracked size
+    (not build_dataset's traceback); at one width nothing is said."""
+    from types import SimpleNamespace
+
+    preset = P.RealPreset()
+    tracks = {"plasticine_a": (None, _track(644, 482)), "plasticine_tiny": (None, _track(320, 240))}
+    held, train = SimpleNamespace(name="plasticine_a"), [SimpleNamespace(name="plasticine_tiny")]
+    ds, why = P.held_out_dataset(preset, held, train, tracks)
+    assert ds is None
+    assert "plasticine_a 644x482 px, plasticine_tiny 320x240 px" in why
+    assert "never enlarged" in why and "--size W,H" in why
+    assert P.mixed_widths_note(preset, [("a", _track(644, 482)), ("b", _track(644, 300))]) is None
+
+
+def test_only_tracked_recordings_are_listed_with_their_sizes():
+    """metrics["recordings"] lists the recordings that were tracked, with their tracked size; a
+    skipped one (no ROI) is not compared with them."""
+    from types import SimpleNamespace
+
+    def rec(name, size):
+        return SimpleNamespace(
+            name=name, frame_size=size, finger_radius_px=30.0, finger_radius_source="readme"
+        )
+
+    recs = [rec("plasticine_a", (1288, 964)), rec("plasticine_skipped", (640, 480))]
+    out = P.recordings_metrics(P.RealPreset(), recs, {"plasticine_a": [644, 482]})
+    assert list(out) == ["plasticine_a"]
+    assert out["plasticine_a"]["tracked_size"] == [644, 482]
+    assert out["plasticine_a"]["track_scale"] == 0.5
+
+
+def test_the_mirror_check_takes_the_runs_own_stage_units(tmp_path):
+    """Where several runs share one stage cache, the unit of a stage is the one the run's
+    metrics.json names by key, not the oldest in the folder; a stage the run did not record is
+    refused naming it."""
+    import json
+    import os
+
+    import unseen_recordings as U
+
+    run = tmp_path / "run"
+    for key in ("0ld0ther", "th1srun0"):  # another run's unit, and this run's
+        (run / "stages" / "track" / "plasticine_centre" / key).mkdir(parents=True)
+    os.utime(run / "stages" / "track" / "plasticine_centre" / "0ld0ther", (1, 1))  # the oldest
+    stages = [{"name": "track/plasticine_centre", "key": "th1srun0", "cached": True}]
+    (run / "metrics.json").write_text(json.dumps({"stages": stages}))
+    assert U.run_unit(run, "track/plasticine_centre").name == "th1srun0"
+    with pytest.raises(ValueError, match="mask0/plasticine_centre"):
+        U.run_unit(run, "mask0/plasticine_centre")

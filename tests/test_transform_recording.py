@@ -187,3 +187,28 @@ def test_bad_arguments_are_refused_without_writing(source, tmp_path):
         X.transform_recording(source, tmp_path / "few", frames=(2, 3))
     assert not (tmp_path / "few").exists() and not (source / "copy").exists()
     assert X.main([str(source), str(tmp_path / "exists"), "--mirror"]) == 2
+
+
+def _video(folder, fps, frames=3, size=(32, 24)):
+    """A recording folder holding only a ``video.mp4`` of ``frames`` flat frames at ``fps``."""
+    folder.mkdir(parents=True)
+    writer = cv2.VideoWriter(str(folder / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), fps, size)
+    for i in range(frames):
+        writer.write(np.full((size[1], size[0], 3), 40 * i, np.uint8))
+    writer.release()
+    return folder
+
+
+def test_a_source_at_another_frame_rate_is_refused(tmp_path):
+    """A copy is a folder of images, read at the dataset's 40 fps: a 30 fps video would become a
+    recording 4/3 as fast, so it is refused, naming both rates, and nothing is written; a 40 fps
+    video is copied and read back at 40 fps."""
+    slow = _video(tmp_path / "slow", 30.0)
+    assert real.read_real(slow).fps == pytest.approx(30.0, abs=X.FPS_TOLERANCE)
+    with pytest.raises(ValueError, match=r"30 fps.*play at 40 fps.*--fps 30"):
+        X.transform_recording(slow, tmp_path / "copy", mirror=True)
+    assert not (tmp_path / "copy").exists()
+    assert X.main([str(slow), str(tmp_path / "copy"), "--mirror"]) == 2
+    ok = _video(tmp_path / "ok", real.IMAGES_FPS)
+    X.transform_recording(ok, tmp_path / "copy", mirror=True)
+    assert real.read_real(tmp_path / "copy").fps == real.IMAGES_FPS

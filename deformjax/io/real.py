@@ -29,11 +29,14 @@ The fingertip radius is not measured here (that is perception's job, see
 :mod:`deformjax.perception.pusher`). A folder's ``finger_radius_px`` is, in this order: the
 ``finger_radius_px`` argument; the number in the folder's ``finger_radius_px.txt`` (optional: a
 user's own recording states its ball there); the value the dataset's README gives for its four
-folders (30 px; 26 px for ``plasticine_shortside``); else an assumption, the README's 30 px at
-the dataset's 1288 px width scaled to the frame's width (the same camera at another
-resolution). ``finger_radius_source`` says which (``"given"``, ``"file"``, ``"readme"``,
-``"assumed"``), so that a pipeline can measure an assumed radius by colour instead
-(:func:`deformjax.pipeline.real.reproduce_real` does).
+folders (30 px; 26 px for ``plasticine_shortside``), for a folder of that name whose frames are
+the dataset's 1288x964 (:func:`is_dataset_frame_size`); else an assumption: the README's value
+(that of the folder's name, else 30 px) at the dataset's 1288 px width scaled to the frame's
+width, i.e. the same camera at another resolution. A folder named like one of the dataset's at
+another frame size is a resized copy or another camera under the same name: the README does not
+state its ball, so its radius is only assumed. ``finger_radius_source`` says which
+(``"given"``, ``"file"``, ``"readme"``, ``"assumed"``), so that a pipeline can measure an
+assumed radius by colour instead (:func:`deformjax.pipeline.real.reproduce_real` does).
 """
 
 from __future__ import annotations
@@ -61,13 +64,17 @@ DEFAULT_FINGER_RADIUS_PX = 30.0
 """Fingertip ball radius in pixels that the dataset's README gives for its recordings."""
 REFERENCE_WIDTH_PX = 1288
 """The width of the dataset's frames, at which :data:`DEFAULT_FINGER_RADIUS_PX` holds."""
+REFERENCE_FRAME_SIZE = (REFERENCE_WIDTH_PX, 964)
+"""``(width, height)`` of the dataset's frames: the size at which the README's radii
+(:data:`KNOWN_FINGER_RADIUS_PX`) and the preset's known ROIs hold."""
 KNOWN_FINGER_RADIUS_PX = {
     "sponge_shortside": 30.0,
     "plasticine_centre": 30.0,
     "plasticine_longside": 30.0,
     "plasticine_shortside": 26.0,  # the camera was closer
 }
-"""The radius the dataset's README gives for each of its folders (px)."""
+"""The radius the dataset's README gives for each of its folders (px), at
+:data:`REFERENCE_FRAME_SIZE`."""
 FINGER_RADIUS_SOURCES = ("given", "file", "readme", "assumed", "measured")
 """Where a recording's ``finger_radius_px`` comes from (see the module docstring); the reader
 gives the first four, ``"measured"`` is a pipeline's that measured an assumed radius
@@ -137,8 +144,8 @@ def read_real(folder: str | os.PathLike, finger_radius_px: float | None = None) 
     Args:
       folder: the recording folder.
       finger_radius_px: the fingertip ball radius in pixels; ``None`` takes the folder's
-        ``finger_radius_px.txt``, else the README's value for the dataset's folder names, else
-        the assumption of the module docstring.
+        ``finger_radius_px.txt``, else the README's value for the dataset's folder names at the
+        dataset's frame size, else the assumption of the module docstring.
 
     Raises:
       FileNotFoundError: the folder does not exist or has neither ``video.mp4`` nor image files.
@@ -218,11 +225,13 @@ def read_real(folder: str | os.PathLike, finger_radius_px: float | None = None) 
     radius_file = folder / FINGER_RADIUS_FILE
     if finger_radius_px is None and radius_file.is_file():
         finger_radius_px, source = _radius_file(radius_file), "file"
-    elif finger_radius_px is None and folder.name in KNOWN_FINGER_RADIUS_PX:
-        finger_radius_px, source = KNOWN_FINGER_RADIUS_PX[folder.name], "readme"
     elif finger_radius_px is None:
-        finger_radius_px = DEFAULT_FINGER_RADIUS_PX * size[0] / REFERENCE_WIDTH_PX
-        source = "assumed"
+        readme = KNOWN_FINGER_RADIUS_PX.get(folder.name)
+        if readme is not None and is_dataset_frame_size(size):
+            finger_radius_px, source = readme, "readme"
+        else:  # the same camera at another resolution: a guess, measured by a pipeline
+            readme = DEFAULT_FINGER_RADIUS_PX if readme is None else readme
+            finger_radius_px, source = readme * size[0] / REFERENCE_WIDTH_PX, "assumed"
     if not finger_radius_px > 0:
         raise ValueError(f"finger_radius_px must be positive, got {finger_radius_px}")
     return RealRecording(
@@ -239,6 +248,12 @@ def read_real(folder: str | os.PathLike, finger_radius_px: float | None = None) 
         finger_radius_source=source,
         roi_px=_roi_file(folder / ROI_FILE, size) if (folder / ROI_FILE).is_file() else None,
     )
+
+
+def is_dataset_frame_size(size: tuple[int, int]) -> bool:
+    """Whether ``size = (W, H)`` is the dataset's frame size (:data:`REFERENCE_FRAME_SIZE`), the
+    one at which what the README and the preset know of its folders by name holds."""
+    return tuple(int(v) for v in size) == REFERENCE_FRAME_SIZE
 
 
 def _roi_file(path: Path, size: tuple[int, int]) -> tuple[int, int, int, int]:

@@ -34,10 +34,13 @@ the flow cost grow with the pixel count, and the press moves the material a few 
 frame at 40 fps, so every second frame at half resolution (50 frames of 644x482 per recording)
 keeps the motion well inside the flow's reach at a quarter of the pixels and half the frames.
 Tracks are in the half-resolution pixels of their frames (the track file says ``units = "px"``);
-every score is converted back to the full-resolution pixels of the labels. A recording of
-another width is resized to the same tracked width
-(:func:`~deformjax.pipeline.real_scores.recording_preset`: a 644x482 recording is tracked as it
-is), so that all tracks of a run share one pixel size.
+every score is converted back to the full-resolution pixels of the labels. A wider recording
+is resized to the same tracked width (644 px), a recording 644 px wide is tracked as it is, and
+a narrower one too: it is never enlarged
+(:func:`~deformjax.pipeline.real_scores.recording_preset`), so its pixels are of another size.
+The report then names the tracked widths, and since a dataset holds pixels of one size the
+prediction is not made where the test and training presses were tracked at different widths
+(:func:`mixed_widths_note`: the report says which recordings, at which sizes).
 The fingertip ball's radius is the recording's stated one (``finger_radius_px.txt``, or the
 dataset's README for its folders, :mod:`deformjax.io.real`); where none is stated it is
 measured from the ball's colour by ``track-video`` and the report says so.
@@ -79,6 +82,7 @@ from deformjax.pipeline.real_scores import (
     kept_frames,
     loop_closure_px,
     recording_preset,
+    resize_to_tracked,
     score_recording,
     to_full_px,
     to_tracked_px,
@@ -93,10 +97,10 @@ UNLABELLED_NOTE = (
 )
 """What the report says of a test recording without labels."""
 KNOWN_ROIS = {"sponge_shortside": (540, 300, 140, 260)}
-"""Full-resolution ROIs (x, y, w, h) of the dataset's recordings without labels, chosen by eye (a
-rectangle inside the object on frame 0). A recording's own ``roi.txt`` comes first
-(:mod:`deformjax.io.real`); labelled recordings without one take the central half of the
-frame-0 label polygon's bounding box."""
+"""ROIs (x, y, w, h) of the dataset's recordings without labels in its 1288x964 pixels, chosen
+by eye (a rectangle inside the object on frame 0); :func:`known_roi` applies them. A
+recording's own ``roi.txt`` comes first (:mod:`deformjax.io.real`); labelled recordings without
+one take the central half of the frame-0 label polygon's bounding box."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -305,19 +309,47 @@ def choose_split(recs, test: str | None) -> tuple[object, list]:
     return held, train
 
 
+def known_roi(rec) -> tuple[int, int, int, int] | None:
+    """:data:`KNOWN_ROIS`' rectangle for ``rec``'s folder name in ``rec``'s own pixels, or
+    ``None``. At the dataset's frame size (:func:`~deformjax.io.real.is_dataset_frame_size`) as
+    it is; at another size of the dataset's aspect (the height within a pixel of the width's
+    share of 964), a resized copy, its edges scaled with the frame on each axis and rounded;
+    at any other shape (cropped, or another camera under the same name) ``None``, since a
+    rectangle chosen on the dataset's frame would place the segmentation off the object."""
+    from deformjax.io.real import REFERENCE_FRAME_SIZE, is_dataset_frame_size
+
+    roi = KNOWN_ROIS.get(rec.name)
+    if roi is None or is_dataset_frame_size(rec.frame_size):
+        return roi
+    (W0, H0), (W, H) = REFERENCE_FRAME_SIZE, rec.frame_size
+    if abs(H - H0 * W / W0) > 1.0:
+        return None
+    x, y, w, h = roi
+    fx, fy = W / W0, H / H0
+    x0, y0, x1, y1 = round(x * fx), round(y * fy), round((x + w) * fx), round((y + h) * fy)
+    return (x0, y0, max(1, x1 - x0), max(1, y1 - y0))
+
+
 def label_roi(rec) -> tuple[int, int, int, int]:
     """The full-resolution ROI of a recording: its ``roi.txt``, else from its labels, else
-    :data:`KNOWN_ROIS`."""
+    :func:`known_roi`."""
     if rec.roi_px is not None:
         return tuple(rec.roi_px)
     if rec.labels_px is None:
-        if rec.name not in KNOWN_ROIS:
+        roi = known_roi(rec)
+        if roi is None:
+            known = (
+                f"; the ROI known for {rec.name} is in the dataset's 1288x964 frames, not in "
+                f"these {rec.frame_size[0]}x{rec.frame_size[1]} ones"
+                if rec.name in KNOWN_ROIS
+                else " and no known ROI"
+            )
             raise ValueError(
-                f"{rec.name}: no contour labels to place the segmentation's ROI from and no known "
-                f"ROI; write 'x y w h' (pixels of a rectangle inside the object on the first "
+                f"{rec.name}: no contour labels to place the segmentation's ROI from{known}; "
+                f"write 'x y w h' (pixels of a rectangle inside the object on the first "
                 f"frame) into {rec.name}/roi.txt, or add fixed_control_points.npy"
             )
-        return KNOWN_ROIS[rec.name]
+        return roi
     from deformjax.io.real import label_polygon
 
     poly = label_polygon(rec, 0)
@@ -338,8 +370,8 @@ def _build_frames(rec, preset: RealPreset, out: Path) -> dict:
     frames_dir.mkdir()
     size = None
     for i, rgb in enumerate(iter_frames(rec, step=preset.step)):
-        size = (round(rgb.shape[1] * preset.scale), round(rgb.shape[0] * preset.scale))
-        small = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+        small = resize_to_tracked(rgb, preset.scale)  # one scale on both axes (to_full_px's)
+        size = (small.shape[1], small.shape[0])
         cv2.imwrite(str(frames_dir / f"frame{i}.png"), cv2.cvtColor(small, cv2.COLOR_RGB2BGR))
     if rec.finger_xy_px is not None:
         xy = to_tracked_px(rec.finger_xy_px[kept_frames(rec, preset.step)], preset.scale)
@@ -748,12 +780,45 @@ def constrained(preset: RealPreset, predicted, tracks, radius: float) -> np.ndar
     return out
 
 
+def mixed_widths_note(preset: RealPreset, named_tracks) -> str | None:
+    """What the report says where the tracks ``named_tracks`` (``[(name, Tracks)]``) were
+    tracked on frames of different widths (the track files' ``image_width_px``), naming each
+    recording and its tracked size; ``None`` where they share one width (or do not record it).
+    A recording narrower than the preset's tracked width is tracked as it is, never enlarged
+    (:func:`~deformjax.pipeline.real_scores.recording_preset`), and a dataset holds pixels of
+    one size (:func:`deformjax.dynamics.data.check_compatible` refuses such tracks), so the
+    prediction is then not made."""
+    from deformjax.dynamics.data import tracked_image_size
+    from deformjax.io.real import REFERENCE_WIDTH_PX
+
+    sizes = {name: tracked_image_size(tr) for name, tr in named_tracks}
+    widths = {size[0] for size in sizes.values() if size is not None}
+    if len(widths) < 2:
+        return None
+    each = ", ".join(
+        f"{name} {w}x{h} px" if h is not None else f"{name} {w} px wide"
+        for name, (w, h) in sorted((n, sz) for n, sz in sizes.items() if sz is not None)
+    )
+    width = round(REFERENCE_WIDTH_PX * preset.scale)
+    return (
+        f"the recordings were tracked at different widths ({each}): a recording narrower than "
+        f"{width} px is tracked at its own width, never enlarged, and a dataset holds pixels of "
+        f"one size, so no model was trained; resize the narrower recordings to at least "
+        f"{width} px wide (python experiments/transform_recording.py SRC DST --size W,H) or "
+        f"leave them out of the folder"
+    )
+
+
 def held_out_dataset(preset: RealPreset, held, train_recs, tracks_by_name: dict):
     """``(dataset, None)``: :func:`prediction_dataset` of ``train_recs``' tracks with ``held``'s
     as the test split, or ``(None, reason)`` where the dynamics cannot build one from these
-    track files (2-D, one contact node). Built once per run and shared by :func:`predict` and
-    :func:`kinematic_prediction`, which score the same test trajectory."""
+    track files (2-D, one contact node, one tracked width: :func:`mixed_widths_note`). Built
+    once per run and shared by :func:`predict` and :func:`kinematic_prediction`, which score
+    the same test trajectory."""
     named = [(r.name, tracks_by_name[r.name][1]) for r in train_recs]
+    mixed = mixed_widths_note(preset, [*named, (held.name, tracks_by_name[held.name][1])])
+    if mixed is not None:
+        return None, mixed
     try:
         ds = prediction_dataset(preset, named, (held.name, tracks_by_name[held.name][1]))
     except ValueError as err:
@@ -890,6 +955,24 @@ def tracks_digest(tracks) -> str:
 # ------------------------------------------------------------------------------------- runner
 
 
+def recordings_metrics(preset: RealPreset, recs, tracked_size: dict) -> dict:
+    """``metrics["recordings"]``: frame size, scale, tracked size (``tracked_size[name]``,
+    ``[W, H]`` of the frames stage) and ball radius of each recording of ``recs`` that was
+    tracked (a name in ``tracked_size``); a skipped one is in ``metrics["skipped"]`` only, so
+    that the report compares the sizes of the tracks the run has."""
+    return {
+        r.name: {
+            "frame_size": list(r.frame_size),
+            "track_scale": recording_preset(preset, r).scale,
+            "tracked_size": tracked_size[r.name],
+            "finger_radius_px": r.finger_radius_px,
+            "finger_radius_source": r.finger_radius_source,
+        }
+        for r in recs
+        if r.name in tracked_size
+    }
+
+
 def reproduce_real(
     folder: str | os.PathLike | None,
     out: str | os.PathLike,
@@ -915,7 +998,7 @@ def reproduce_real(
     except ValueError as err:
         raise ValueError(f"the test recording cannot be tracked: {err}") from None
     runner = Runner(out / "stages", force=force, log=print)
-    tracks_by_name, track_units, skipped = {}, {}, {}
+    tracks_by_name, track_units, skipped, tracked_size = {}, {}, {}, {}
     for rec in recs:
         try:
             label_roi(rec)
@@ -929,6 +1012,7 @@ def reproduce_real(
         unit = _track_stage(runner, rec, rp, frames, progress)
         tracks_by_name[rec.name] = (unit.file("track.npz"), load_tracks(unit.file("track.npz")))
         track_units[rec.name] = unit
+        tracked_size[rec.name] = frames.info.get("size")
     t_track = time.perf_counter() - t0
     # an assumed ball radius replaced by the one measured while tracking (scores, figures)
     recs = [
@@ -1000,15 +1084,7 @@ def reproduce_real(
             held.name: contour_against_tracks(tracks_by_name[held.name][1], held_preset, predicted)
         },
         "scores": scores,
-        "recordings": {
-            r.name: {
-                "frame_size": list(r.frame_size),
-                "track_scale": recording_preset(preset, r).scale,
-                "finger_radius_px": r.finger_radius_px,
-                "finger_radius_source": r.finger_radius_source,
-            }
-            for r in recs
-        },
+        "recordings": recordings_metrics(preset, recs, tracked_size),
         "stages": runner.history,
         "seconds": {"tracking": t_track, "dynamics": t_dyn},
     }

@@ -231,18 +231,42 @@ def _ordinal(n: int) -> str:
     return f"{n}{suffix}"
 
 
+def _tracked_size(r: dict) -> tuple[int, int]:
+    """``(W, H)`` of a recording's tracked frames (``metrics["recordings"][name]``: its
+    ``tracked_size``, else its frame size times its scale, as the frames stage rounds it)."""
+    if r.get("tracked_size"):
+        return tuple(int(v) for v in r["tracked_size"])
+    return tuple(round(v * r["track_scale"]) for v in r["frame_size"])
+
+
 def _recording_notes(recordings: dict) -> list[str]:
-    """Report lines for what differs between the run's recordings and what was not stated: a
-    recording tracked at another scale (another frame size) and a ball radius measured by colour
-    (none stated, ``metrics["recordings"]``)."""
+    """Report lines for what differs between the run's tracked recordings and what was not
+    stated (``metrics["recordings"]``): frame sizes that differ, with the width each was tracked
+    at, said apart where the tracked widths differ too (a recording narrower than the tracked
+    width is never enlarged), and a ball radius measured by colour (none stated)."""
     lines = []
     scales = {r.get("track_scale") for r in recordings.values()}
-    if len(scales) > 1:
+    widths = {_tracked_size(r)[0] for r in recordings.values()}
+    if len(scales) > 1 or len(widths) > 1:
         each = ", ".join(
             f"{name} {'x'.join(map(str, r['frame_size']))} at {r['track_scale']:g}x"
+            + (f" ({'x'.join(map(str, _tracked_size(r)))} px)" if len(widths) > 1 else "")
             for name, r in sorted(recordings.items())
         )
-        lines += ["", f"Frame sizes differ; each recording tracked at the same width: {each}."]
+        if len(widths) == 1:
+            lines += [
+                "",
+                f"Frame sizes differ; every recording tracked at the same width "
+                f"({widths.pop()} px): {each}.",
+            ]
+        else:
+            lines += [
+                "",
+                f"Tracked widths differ: {each}. A recording narrower than the tracked width is "
+                f"tracked at its own width, never enlarged, so these tracks are in pixels of "
+                f"different sizes and cannot share one dataset (the prediction says what was "
+                f"made of it).",
+            ]
     measured = {
         name: r["finger_radius_px"]
         for name, r in sorted(recordings.items())

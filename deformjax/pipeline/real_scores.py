@@ -61,10 +61,15 @@ silhouette leaves the ball and the rod out, as pixels the object cannot occupy."
 def recording_preset(preset: RealPreset, rec) -> RealPreset:
     """The preset as it applies to the recording ``rec``: its ``scale`` is the scale of a
     recording as wide as the dataset's (:data:`~deformjax.io.real.REFERENCE_WIDTH_PX`), and a
-    recording of another width is resized to the same tracked width (never enlarged), so that
-    every track of a run is in pixels of one size, the flow's reach, the segmentation's margins
-    and the budget stay those the preset was chosen at, and a model trained on one recording's
-    pixels is rolled out on another's in the same units. Every function of this module takes
+    wider or narrower recording is resized to the same tracked width (644 px at the default
+    scale), so that the tracks of a run are in pixels of one size, the flow's reach, the
+    segmentation's margins and the budget stay those the preset was chosen at, and a model
+    trained on one recording's pixels is rolled out on another's in the same units. Except that
+    a recording narrower than the tracked width is never enlarged (enlarging adds no detail and
+    costs a full-width recording's time): it is tracked at its own width (scale 1), in pixels
+    of another size; the report names the tracked widths where they differ, and the prediction
+    is not made from tracks of different widths
+    (:func:`~deformjax.pipeline.real.mixed_widths_note`). Every function of this module takes
     the recording's preset."""
     import dataclasses
 
@@ -74,11 +79,25 @@ def recording_preset(preset: RealPreset, rec) -> RealPreset:
     return preset if scale == preset.scale else dataclasses.replace(preset, scale=scale)
 
 
+def resize_to_tracked(image: np.ndarray, scale: float) -> np.ndarray:
+    """``image [H, W, ...]`` resized by ``scale`` on both axes for tracking (``cv2.INTER_AREA``),
+    ``round(W * scale) x round(H * scale)`` pixels. The resize is given the scale, not the
+    size: OpenCV then maps tracked pixel ``i`` to the full-resolution span
+    ``[i / scale, (i + 1) / scale)`` on each axis, which :func:`to_full_px` inverts with one
+    scale. Given the rounded size it would use each axis' own ratio (1920x1080 tracked at
+    644x362: 644/1920 across, 362/1080 down), and one scale would be up to 0.7 px off at the
+    bottom edge."""
+    import cv2
+
+    return cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+
+
 def to_full_px(xy, scale: float) -> np.ndarray:
-    """Pixel positions ``[..., 2]`` in the tracked frames (resized by ``scale``) as full-resolution
-    pixels. Pixel centres sit at integer coordinates, so the map is affine, not a plain division:
-    a tracked pixel ``i`` covers the full-resolution span ``[i / scale, (i + 1) / scale)``, whose
-    centre is ``(i + 0.5) / scale - 0.5`` (half a full pixel off ``i / scale`` at scale 0.5)."""
+    """Pixel positions ``[..., 2]`` in the tracked frames (resized by ``scale`` on both axes,
+    :func:`resize_to_tracked`) as full-resolution pixels. Pixel centres sit at integer
+    coordinates, so the map is affine, not a plain division: a tracked pixel ``i`` covers the
+    full-resolution span ``[i / scale, (i + 1) / scale)``, whose centre is
+    ``(i + 0.5) / scale - 0.5`` (half a full pixel off ``i / scale`` at scale 0.5)."""
     return (np.asarray(xy, np.float64) + 0.5) / scale - 0.5
 
 
