@@ -52,6 +52,7 @@ import numpy as np
 TRAIN_FIELDS = (
     "velocity_noise_mps",
     "velocity_noise_rel",
+    "rigid_noise_share",
     "learning_rate",
     "batch_size",
     "epochs",

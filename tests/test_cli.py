@@ -238,6 +238,7 @@ def test_train_schedule_flags_reach_the_config_and_the_thesis_models_refuse_them
 # the relational model's training options, one non-default setting of each (as flags)
 RELATIONAL_OPTION_FLAGS = {
     "velocity_noise_rel": ["--velocity-noise-rel", "0.1"],
+    "rigid_noise_share": ["--velocity-noise", "0.001", "--rigid-noise-share", "0.5"],
     "lr_schedule": ["--lr-schedule", "exponential"],
     "warmup_steps": ["--warmup-steps", "10"],
     "final_lr_fraction": ["--final-lr-fraction", "0.5"],

@@ -336,3 +336,16 @@ def test_resume_refuses_another_datasets_graph_or_split_before_any_checkpoint(
     (out / "config.json").write_text(json.dumps({**meta, key: own}))
     code, err = _train(capsys, dataset, "-o", out, "--resume")
     assert code == 1 and "training was reached" in err
+
+
+def test_rigid_noise_share_reaches_the_train_config(dataset, tmp_path, capsys, reached):
+    """`--rigid-noise-share` sets its TrainConfig field, 0 and 1 included; outside [0, 1] it is
+    argparse's usage error naming the interval."""
+    argv = [dataset, "-o", tmp_path / "run", "--model", "relational", "--velocity-noise-rel", "0.1"]
+    for share in ("0", "0.5", "1"):
+        code, err = _train(capsys, *argv, "--rigid-noise-share", share)
+        assert code == 1 and "training was reached" in err
+        assert reached["train"].rigid_noise_share == float(share)
+    with pytest.raises(SystemExit) as exit_:
+        _train(capsys, *argv, "--rigid-noise-share", "1.5")
+    assert exit_.value.code == 2 and "must lie in [0, 1]" in capsys.readouterr().err

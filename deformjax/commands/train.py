@@ -51,6 +51,7 @@ _FIELDS = {
     "max_train_samples": "max_train_samples",
     "velocity_noise": "velocity_noise_mps",
     "velocity_noise_rel": "velocity_noise_rel",
+    "rigid_noise_share": "rigid_noise_share",
     "multi_step": "multi_step",
     "normalisation": "normalisation",
     "select_by": "select_by",
@@ -223,6 +224,15 @@ def _add_relational_arguments(group) -> None:
         help="the random-walk noise of --velocity-noise given as a fraction of the training "
         "trajectories' velocity rms (object nodes' finite differences, all axes), so one value "
         "fits slow and fast data; excludes --velocity-noise (default 0: off)",
+    )
+    group.add_argument(
+        "--rigid-noise-share",
+        type=_fraction("share of the noise's variance", one=True, zero=True),
+        default=None,
+        help="the share, in [0, 1], of the random walk's variance drawn once per sample for all "
+        "its object nodes (a rigid motion of the whole object) rather than per node, each "
+        "node's noise keeping its std; needs --velocity-noise or --velocity-noise-rel "
+        "(default 0: GNS's per-node walk)",
     )
     group.add_argument(
         "--lr-schedule",

@@ -56,7 +56,9 @@ Battaglia et al. arXiv:1806.01261, Algorithm 1, for the edge / node updates):
   (:func:`noisy_sample`); the velocity target stays the true v(t+1), so a velocity-change target
   is corrected for the noise in v(t).
 
-Departures from GNS: no LayerNorm (the graphs are small and the latent stays bounded in the
+Departures from GNS: with ``TrainConfig.rigid_noise_share`` a share of the walk is one draw
+common to all the sample's object nodes (a rigid motion no edge sees; GNS draws every particle's
+walk on its own); no LayerNorm (the graphs are small and the latent stays bounded in the
 measured runs); the edge displacement is in units of the z-score's per-axis standard deviation
 of the node positions (the mean cancels in a difference, so it stays translation invariant);
 the signed distance is taken on that displacement, so it is in the same units (exact up to
@@ -259,7 +261,15 @@ def velocity_from_prediction(
 # Samples, noise and normalisation
 
 
-def noisy_sample(trajs: G.Trajectory, i, t, key, noise_mps: float, target: str):
+def noisy_sample(
+    trajs: G.Trajectory,
+    i,
+    t,
+    key,
+    noise_mps: float,
+    target: str,
+    rigid_share: float = 0.0,
+):
     """Raw graph of frame ``t`` of stacked trajectory ``i`` with GNS's random-walk noise on the
     object nodes, and its target [N, D] and label mask [N] (in the trajectories' layout).
 
@@ -268,7 +278,15 @@ def noisy_sample(trajs: G.Trajectory, i, t, key, noise_mps: float, target: str):
     ``noise_mps / sqrt(H+1)``); the position at t moves by ``dt`` times its sum, as if the noisy
     velocities had been integrated. The target is the true v(t+1) (``"velocity"``), or
     ``v(t+1) - noisy v(t)`` (``"acceleration"``): the change that lands on the true next
-    velocity."""
+    velocity.
+
+    ``rigid_share`` (``TrainConfig.rigid_noise_share``, in [0, 1]; a departure from GNS, whose
+    walk is independent per particle): that share of each step's variance is one draw common to
+    all the sample's object nodes, the rest independent per node, so every node's noise has the
+    same std as with 0 and the nodes' walks have correlation ``rigid_share``. A per-node walk
+    shows on the edges as relative velocity, which the relational model learns to discount; a
+    common one is a rigid motion of the whole object that no edge sees, the error a free run
+    accumulates where nothing pushes the object. 0 (default) draws exactly GNS's noise."""
     layout = trajs.layout
     num_object = layout.num_object
     H1 = layout.history + 1
@@ -277,6 +295,10 @@ def noisy_sample(trajs: G.Trajectory, i, t, key, noise_mps: float, target: str):
     N = pos.shape[0]
     noisy = ((jnp.arange(N) < num_object) & mask).astype(pos.dtype)[:, None, None]
     steps = noise_mps / np.sqrt(H1) * jax.random.normal(key, hist.shape, hist.dtype)
+    if rigid_share > 0.0:  # a Python float: the default's draws stay exactly GNS's
+        common = jax.random.normal(jax.random.fold_in(key, 1), (1,) + hist.shape[1:], hist.dtype)
+        common = noise_mps / np.sqrt(H1) * common
+        steps = np.sqrt(1.0 - rigid_share) * steps + np.sqrt(rigid_share) * common
     walk = jnp.cumsum(steps[:, ::-1], axis=1)[:, ::-1] * noisy  # newest slot: the whole walk
     hist = hist + walk
     pos = pos + trajs.dt_s[i] * jnp.sum(walk, axis=1)

@@ -131,14 +131,15 @@ def augmented_normalisation(norm: G.Normalisation, layout, aug: Augmentation):
     )
 
 
-def samples_of(model_cfg, noise_mps, trajs, ii, tt, key, aug: Augmentation):
+def samples_of(model_cfg, noise_mps, trajs, ii, tt, key, aug: Augmentation, rigid_share=0.0):
     """Raw noisy samples (graphs, targets, label masks) [B, ...] of (ii, tt), each turned by
     its own draw of ``aug`` (:func:`symmetry_matrices`; none where ``aug`` is inactive), and the
-    matrices [B, D, D] (``None`` where inactive)."""
+    matrices [B, D, D] (``None`` where inactive). ``rigid_share``: the share of the noise
+    common to a sample's object nodes (:func:`deformjax.dynamics.relational.noisy_sample`)."""
     keys = jax.random.split(key, ii.shape[0])
 
     def sample(i, t, k):
-        return relational.noisy_sample(trajs, i, t, k, noise_mps, model_cfg.target)
+        return relational.noisy_sample(trajs, i, t, k, noise_mps, model_cfg.target, rigid_share)
 
     graphs, y, m = jax.vmap(sample)(ii, tt, keys)
     if not aug.active:
@@ -153,10 +154,21 @@ def samples_of(model_cfg, noise_mps, trajs, ii, tt, key, aug: Augmentation):
 # Losses
 
 
-def batch_loss(model_cfg, noise_mps, params, norm, trajs, ii, tt, key, aug=Augmentation()):
+def batch_loss(
+    model_cfg,
+    noise_mps,
+    params,
+    norm,
+    trajs,
+    ii,
+    tt,
+    key,
+    aug=Augmentation(),
+    rigid_share=0.0,
+):
     """(normalised MSE, MSE in target units^2, label count) of samples (ii, tt) [B], each
-    turned by its own draw of ``aug`` (:func:`samples_of`)."""
-    graphs, y, m, _ = samples_of(model_cfg, noise_mps, trajs, ii, tt, key, aug)
+    turned by its own draw of ``aug`` (:func:`samples_of`, as is ``rigid_share``)."""
+    graphs, y, m, _ = samples_of(model_cfg, noise_mps, trajs, ii, tt, key, aug, rigid_share)
     pred = models.apply(model_cfg, params, G.normalise_graph(norm, G.concatenate_graphs(graphs)))
     D = y.shape[-1]
     w = m.reshape(-1, 1).astype(jnp.float32)
@@ -197,7 +209,19 @@ def unrolled_sample(trajs: G.Trajectory, target: str, i, t0, tj, pos, hist):
     return graph, y, mask & trajs.node_mask[i, tj + 1] & is_obj
 
 
-def unrolled_loss(model_cfg, noise_mps, k, params, norm, trajs, ii, tt, key, aug=Augmentation()):
+def unrolled_loss(
+    model_cfg,
+    noise_mps,
+    k,
+    params,
+    norm,
+    trajs,
+    ii,
+    tt,
+    key,
+    aug=Augmentation(),
+    rigid_share=0.0,
+):
     """:func:`batch_loss` over k-step unrolls from samples (ii, tt) [B]: step 0 is the noisy
     sample of :func:`batch_loss`; at step j >= 1 the model sees its own positions and
     velocities (Eq. 4.2 on its prediction of step j - 1, the prediction written into the
@@ -207,11 +231,11 @@ def unrolled_loss(model_cfg, noise_mps, k, params, norm, trajs, ii, tt, key, aug
     masked, so every window of the single-step epochs is a window here too. The MSE averages
     over the labels of all k steps. With ``aug`` the whole window is turned by its sample's
     draw: the model's own state is turned back to build step j's sample from the trajectory,
-    and the sample turned again."""
+    and the sample turned again. ``rigid_share``: step 0's noise, as in :func:`samples_of`."""
     layout = trajs.layout
     D, H1 = layout.dim, layout.history + 1
     T = trajs.positions.shape[1]
-    graphs, y, m, A = samples_of(model_cfg, noise_mps, trajs, ii, tt, key, aug)
+    graphs, y, m, A = samples_of(model_cfg, noise_mps, trajs, ii, tt, key, aug, rigid_share)
     B, N = graphs.nodes.shape[:2]
     pos = graphs.nodes[..., layout.position]
     hist = graphs.nodes[..., layout.velocities].reshape(B, N, H1, D)

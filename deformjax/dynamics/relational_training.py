@@ -129,6 +129,7 @@ def _make_chunk(model_cfg, train_cfg):
     k > 1 trains on k-step unrolls (``relational_samples.unrolled_loss``)."""
     opt = adam(train_cfg)
     noise = float(train_cfg.velocity_noise_mps)
+    rigid = float(train_cfg.rigid_noise_share)
     k = train_cfg.multi_step
     aug = RS.augmentation(train_cfg)
 
@@ -139,10 +140,12 @@ def _make_chunk(model_cfg, train_cfg):
         def loss(p):
             if k > 1:
                 mse, mse_p, _ = RS.unrolled_loss(
-                    model_cfg, noise, k, p, norm, trajs, ii, tt, key, aug
+                    model_cfg, noise, k, p, norm, trajs, ii, tt, key, aug, rigid
                 )
             else:
-                mse, mse_p, _ = RS.batch_loss(model_cfg, noise, p, norm, trajs, ii, tt, key, aug)
+                mse, mse_p, _ = RS.batch_loss(
+                    model_cfg, noise, p, norm, trajs, ii, tt, key, aug, rigid
+                )
             return mse, mse_p
 
         (mse, mse_p), grads = jax.value_and_grad(loss, has_aux=True)(state.params)

@@ -34,6 +34,7 @@ ROTATION_SCALES = ("augmented", "data")
 # them at any value but the default)
 RELATIONAL_ONLY = (
     "velocity_noise_rel",
+    "rigid_noise_share",
     "lr_schedule",
     "warmup_steps",
     "final_lr_fraction",
@@ -72,6 +73,11 @@ class TrainConfig:
       std it resolves to is saved in the run's ``config.json`` (``velocity_noise_std``). A
       noise fixed in m/s drowns slow trajectories and barely touches fast ones; a relative one
       fits both. 0 (default): off. Set at most one of the two.
+    rigid_noise_share: beyond the thesis (and GNS), for the relational model only: the share,
+      in [0, 1], of the random walk's variance drawn once per sample for all its object nodes
+      (a rigid motion of the whole object) instead of independently per node
+      (:func:`deformjax.dynamics.relational.noisy_sample`); each node's noise keeps its std.
+      0 (default): GNS's per-node walk. Needs a velocity noise to share.
     lr_schedule: ``"constant"`` (thesis: ``learning_rate`` throughout, scaled by the plateau
       only) or, beyond the thesis and for the relational model only, a schedule laid over the
       whole run (:func:`lr_multipliers`): ``warmup_steps`` of linear warm-up from 0, then
@@ -124,6 +130,7 @@ class TrainConfig:
     eval_batch_size: int = 64
     velocity_noise_mps: float = 0.0
     velocity_noise_rel: float = 0.0
+    rigid_noise_share: float = 0.0
     multi_step: int = 1
     normalisation: str = "minmax"
     max_train_samples: int | None = None
@@ -169,6 +176,17 @@ class TrainConfig:
                 "--velocity-noise and --velocity-noise-rel) are two ways to give the same noise; "
                 f"set one and leave the other 0 (got "
                 f"{self.velocity_noise_mps} and {self.velocity_noise_rel})"
+            )
+        if not 0.0 <= self.rigid_noise_share <= 1.0:
+            raise ValueError(
+                "TrainConfig.rigid_noise_share (the share of the input noise common to an "
+                f"object's nodes) must lie in [0, 1], got {self.rigid_noise_share}"
+            )
+        if self.rigid_noise_share > 0 and self.velocity_noise_mps == self.velocity_noise_rel == 0:
+            raise ValueError(
+                f"TrainConfig.rigid_noise_share={self.rigid_noise_share} shares a velocity noise "
+                "between the nodes, and there is none; give velocity_noise_mps or "
+                "velocity_noise_rel too (or leave rigid_noise_share at 0)"
             )
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(
@@ -222,6 +240,12 @@ class TrainConfig:
                 f"velocity_noise_rel={self.velocity_noise_rel} (the noise relative to the "
                 "training velocities) is for the relational model; IN / PropNet take their noise "
                 "in m/s (velocity_noise_mps)"
+            )
+        if self.rigid_noise_share != 0:
+            return (
+                f"rigid_noise_share={self.rigid_noise_share} (the share of the random-walk "
+                "noise common to the object's nodes) is for the relational model; IN / PropNet "
+                "take Gaussian noise per node (rigid_noise_share=0)"
             )
         if self.lr_schedule != "constant":
             return (
