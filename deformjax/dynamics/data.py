@@ -247,6 +247,13 @@ def tracked_image_size(t: Tracks) -> tuple[int, int | None] | None:
     return int(t.extra[IMAGE_WIDTH_KEY]), None if height is None else int(height)
 
 
+def size_label(name: str, size: tuple[int, int | None]) -> str:
+    """``"NAME WxH px"`` (``"NAME W px wide"`` without a height) of a
+    :func:`tracked_image_size`, as the messages that refuse mixed widths name each track."""
+    w, h = size
+    return f"{name} {w}x{h} px" if h is not None else f"{name} {w} px wide"
+
+
 def _refuse_mixed_widths(tracks_list: Sequence[Tracks], sources: Sequence[str]) -> None:
     """Pixel tracks tracked on frames of different widths: a ``ValueError`` naming each file and
     its frame size. The width stands for the pixel's size, as it does for the real preset (one
@@ -261,12 +268,7 @@ def _refuse_mixed_widths(tracks_list: Sequence[Tracks], sources: Sequence[str]) 
             sizes.setdefault(size[0], []).append((src, size))
     if len(sizes) < 2:
         return
-
-    def named(src, size):
-        w, h = size
-        return f"{src} {w}x{h} px" if h is not None else f"{src} {w} px wide"
-
-    listed = "; ".join(", ".join(named(*item) for item in items) for items in sizes.values())
+    listed = "; ".join(", ".join(size_label(*item) for item in items) for items in sizes.values())
     raise ValueError(
         f"build_dataset: the pixel track files were tracked on frames of different widths "
         f"({listed}): their pixels are not one size, so their positions, velocities and contact "

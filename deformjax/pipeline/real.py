@@ -788,7 +788,7 @@ def mixed_widths_note(preset: RealPreset, named_tracks) -> str | None:
     (:func:`~deformjax.pipeline.real_scores.recording_preset`), and a dataset holds pixels of
     one size (:func:`deformjax.dynamics.data.check_compatible` refuses such tracks), so the
     prediction is then not made."""
-    from deformjax.dynamics.data import tracked_image_size
+    from deformjax.dynamics.data import size_label, tracked_image_size
     from deformjax.io.real import REFERENCE_WIDTH_PX
 
     sizes = {name: tracked_image_size(tr) for name, tr in named_tracks}
@@ -796,8 +796,7 @@ def mixed_widths_note(preset: RealPreset, named_tracks) -> str | None:
     if len(widths) < 2:
         return None
     each = ", ".join(
-        f"{name} {w}x{h} px" if h is not None else f"{name} {w} px wide"
-        for name, (w, h) in sorted((n, sz) for n, sz in sizes.items() if sz is not None)
+        size_label(name, size) for name, size in sorted(sizes.items()) if size is not None
     )
     width = round(REFERENCE_WIDTH_PX * preset.scale)
     return (
