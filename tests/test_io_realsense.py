@@ -18,7 +18,7 @@ except ImportError:  # the package, or the system's libusb, is missing
 pytestmark = pytest.mark.skipif(
     rs is None, reason="pyrealsense2 (deformjax[realsense]) is not importable"
 )
-W, H, T = 64, 48, 4
+W, H, T = 64, 48, 6
 
 
 def record(path, rgb, depth):
@@ -68,6 +68,7 @@ def record(path, rgb, depth):
             f.profile = prof.as_video_stream_profile()
             sensor.on_video_frame(f)
         time.sleep(0.05)
+    time.sleep(0.3)  # let the recorder write the last frames before the sensors stop
     ds.stop(), cs.stop(), ds.close(), cs.close()
     del recorder
 

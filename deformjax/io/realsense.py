@@ -31,6 +31,11 @@ def _import_pyrealsense2():
     return rs
 
 
+# Playback is polled every _WAIT_MS; _GIVE_UP_MS without a frame from a file that is still
+# playing ends the read (a damaged file that stalls) instead of hanging.
+_WAIT_MS, _GIVE_UP_MS = 500, 30_000
+
+
 def read_realsense(path: str | os.PathLike, max_frames: int | None = None) -> Recording:
     """A :class:`~deformjax.io.recording.Recording` of a RealSense ``.bag``/``.db3`` recording."""
     path = os.fspath(path)
@@ -93,12 +98,20 @@ def read_realsense(path: str | os.PathLike, max_frames: int | None = None) -> Re
     def frames():
         pipeline, _ = start()
         align = rs.align(rs.stream.color)
-        t = 0
+        playback = pipeline.get_active_profile().get_device().as_playback()
+        t, waited_ms = 0, 0
         try:
             while max_frames is None or t < max_frames:
-                ok, fs = pipeline.try_wait_for_frames(1000)
+                ok, fs = pipeline.try_wait_for_frames(_WAIT_MS)
                 if not ok:
-                    break
+                    # The end of the file, or a machine too busy to decode in time: only the
+                    # first ends the recording (a busy machine would otherwise lose frames).
+                    waited_ms += _WAIT_MS
+                    stopped = playback.current_status() == rs.playback_status.stopped
+                    if stopped or waited_ms >= _GIVE_UP_MS:
+                        break
+                    continue
+                waited_ms = 0
                 fs = align.process(fs)
                 color, depth = fs.get_color_frame(), fs.get_depth_frame()
                 if not color or not depth:
