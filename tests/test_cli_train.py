@@ -73,6 +73,7 @@ RELATIONAL_FLAGS = {
     "contact_orientation": ["--contact-orientation"],
     "rest_displacement": ["--rest-displacement"],
     "rest_strain": ["--rest-strain"],
+    "rest_calibration": ["--rest-calibration"],
 }
 THESIS_FLAGS = {
     "node_encoder": ["--node-encoder", "40"],

@@ -109,9 +109,12 @@ def test_the_thesis_preset_trains_the_relational_model_on_flow_guided_tracks(mon
         "relational": "bcgng_flow",
     }
     assert thesis.dynamics_methods == ("bcgng", "bcgng_flow")
-    # its noise is relative to the flow-guided tracks' velocity rms (3.43 mm/s): about 0.3 mm/s
+    # its noise is relative to the flow-guided tracks' velocity rms (3.43 mm/s): about 0.5 mm/s,
+    # the noise measured best there, stable free-running with its rollouts calibrated at rest
     rel = thesis.train_fields("relational")
-    assert rel["velocity_noise_rel"] * 3.43e-3 == pytest.approx(3e-4, rel=0.05)
+    assert rel["velocity_noise_rel"] * 3.43e-3 == pytest.approx(5e-4, rel=0.05)
+    assert thesis.model_fields("relational")["rest_calibration"] is True
+    assert "rest_calibration" not in thesis.model_fields("propnet")
     # every quick-preset model stays on the thesis' tracks
     quick = get_preset("quick")
     assert {quick.dynamics_method_for(m) for m in MODELS} == {"bcgng"}

@@ -40,6 +40,7 @@ FIELDS = {
     "rest_geometry": "rest_geometry",
     "rest_displacement": "rest_displacement",
     "rest_strain": "rest_strain",
+    "rest_calibration": "rest_calibration",
 }
 # the fields no flag sets: the sizes of the dataset's graphs
 FROM_DATASET = ("node_features", "out_features")
@@ -52,6 +53,7 @@ RELATIONAL_ONLY = (
     "rest_geometry",
     "rest_displacement",
     "rest_strain",
+    "rest_calibration",
 )
 # the fields of IN / PropNet's forward the relational model does not read
 THESIS_ONLY = ("matmul_dtype", "factorised")
@@ -192,6 +194,14 @@ def add_input_arguments(group) -> None:
         default=None,
         help="every edge carries the strain, world minus rest displacement, and its length "
         "(excludes --rest-geometry; default: off; the quick preset's relational model has it)",
+    )
+    group.add_argument(
+        "--rest-calibration",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="its rollouts subtract from every predicted velocity the model's velocity on the "
+        "object at rest (frame 0 untouched, no motion in the history), so a still object stays "
+        "still (default: off; the thesis preset's relational model has it)",
     )
 
 

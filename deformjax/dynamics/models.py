@@ -101,7 +101,12 @@ class ModelConfig:
     ``(x_u - x_u^0) - (x_v - x_v^0)``, and its length, with the displacements from rest
     z-scored on their own (the node feature of ``rest_displacement`` too); it excludes
     ``rest_geometry``. All default off (docs/dynamics_scoring.md: none clearly helps); a
-    configuration saved before they existed reads as off.
+    configuration saved before they existed reads as off. ``rest_calibration`` (relational only,
+    a rule of its rollouts, not of its training) subtracts from every velocity the model predicts
+    in a rollout the velocity it predicts for the object at rest, frame 0's object untouched and
+    without motion in its history (:class:`deformjax.dynamics.rollouts.RestCalibrated`), so a
+    still object stays still; off by default, a configuration saved before it existed reads as
+    off.
     """
 
     kind: str = "propnet"
@@ -121,6 +126,7 @@ class ModelConfig:
     rest_geometry: bool = False
     rest_displacement: bool = False
     rest_strain: bool = False
+    rest_calibration: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "node_encoder", tuple(int(x) for x in self.node_encoder))
@@ -161,7 +167,7 @@ class ModelConfig:
                 "rest_strain (displacements from rest z-scored on their own) exclude each other; "
                 "choose one"
             )
-        for name in ("rest_geometry", "rest_displacement", "rest_strain"):
+        for name in ("rest_geometry", "rest_displacement", "rest_strain", "rest_calibration"):
             value = getattr(self, name)
             if not isinstance(value, bool) or (self.kind != "relational" and value):
                 raise ValueError(

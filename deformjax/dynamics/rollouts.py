@@ -145,6 +145,77 @@ class LabelVelocity:
         return args[t + 1]
 
 
+def rest_graph(traj: G.Trajectory, frame=0) -> G.Graph:
+    """The raw graph of the object at rest as frame ``frame`` observed it: the present object
+    nodes where they were, every velocity of the history zero, no contact edge (the fingertips
+    away), the rest shape that frame's own. Physically the object does not move there."""
+    layout = traj.layout
+    N = traj.positions.shape[1]
+    mask = traj.node_mask[frame] & (jnp.arange(N) < layout.num_object)
+    hist = jnp.zeros_like(G.history_at(traj.velocities, frame, layout.history))
+    num_object_edges = traj.object_senders.shape[1]
+    g = G.assemble_graph(
+        traj.positions[frame],
+        hist,
+        mask,
+        traj.object_senders[frame],
+        traj.object_receivers[frame],
+        traj.object_edge_mask[frame],
+        layout,
+        None if traj.contact_normals is None else traj.contact_normals[frame],
+        None if traj.rest_frames is None else traj.positions[frame],
+    )
+    return g._replace(edge_mask=g.edge_mask.at[num_object_edges:].set(False))
+
+
+def rest_bias(velocity_fn, args, traj: G.Trajectory, frame=0) -> jax.Array:
+    """[N, D] the velocity ``velocity_fn`` predicts for the object at rest
+    (:func:`rest_graph` of ``frame``; zero on the rows that are not present object nodes):
+    what a learned model moves a still object by, its own bias."""
+    g = rest_graph(traj, frame)
+    v = velocity_fn(_prepare(velocity_fn, args), g, frame)
+    return jnp.where(g.node_mask[:, None], v, 0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class RestCalibrated:
+    """``inner``'s v(t+1) minus its velocity on the object at rest (:func:`rest_bias`, computed
+    once per trajectory before the rollout): a still object, untouched and without motion in its
+    history, stays exactly where it is. args = (inner's args, bias [N, D]; for
+    :func:`rollout_many` the trajectories' biases concatenated, [B N, D]).
+
+    A departure from the thesis (whose rollout integrates the model's velocity as it is): a
+    learned model's velocity on a still object is small but not zero, and a free run, observed
+    once, integrates it for hundreds of frames. Frame 0 must be a rest frame (the hand away,
+    the object still), as in the thesis' and the synthetic world's trajectories."""
+
+    inner: Any
+
+    def prepare(self, args):
+        inner_args, bias = args
+        return _prepare(self.inner, inner_args), bias
+
+    def __call__(self, args, graph: G.Graph, t):
+        inner_args, bias = args
+        return self.inner(inner_args, graph, t) - bias
+
+
+def _calibrated(velocity_fn, args, trajs: G.Trajectory, batched: bool = False):
+    """``velocity_fn`` and its args as the rollout runs them: wrapped in :class:`RestCalibrated`
+    where its ``model_cfg`` asks for it (``ModelConfig.rest_calibration``), else unchanged.
+    ``batched``: ``trajs`` are stacked [B, ...] (the biases concatenated for the one graph of
+    :func:`rollout_many`)."""
+    cfg = getattr(velocity_fn, "model_cfg", None)
+    if not getattr(cfg, "rest_calibration", False):
+        return velocity_fn, args
+    if batched:
+        bias = jax.vmap(lambda tr: rest_bias(velocity_fn, args, tr))(trajs)
+        bias = bias.reshape(-1, bias.shape[-1])
+    else:
+        bias = rest_bias(velocity_fn, args, trajs)
+    return RestCalibrated(velocity_fn), (args, bias)
+
+
 class RolloutState(NamedTuple):
     """positions [N, D] (object rows predicted), velocity history [N, H+1, D], node_mask [N] and
     the object edges held from the last observation."""
@@ -278,6 +349,7 @@ def rollout_trajectory(
     ``constrain`` (applied to every predicted frame, inside the step): see :func:`make_step`.
     A fresh observation is never constrained."""
     num_object = traj.layout.num_object
+    velocity_fn, args = _calibrated(velocity_fn, args, traj)
     step = make_step(velocity_fn, traj.layout, period, contact_capacity, constrain)
     args = _prepare(velocity_fn, args)
     init = _fresh(traj, 0)
@@ -336,6 +408,7 @@ def rollout_many(
     :func:`rollout_trajectory` on each (with the same ``constrain``). ``velocity_fn`` must be
     per-node (it sees the B graphs concatenated), as the models are."""
     num_object = trajs.layout.num_object
+    velocity_fn, args = _calibrated(velocity_fn, args, trajs, batched=True)
     step = make_batched_step(velocity_fn, trajs.layout, period, contact_capacity, constrain)
     args = _prepare(velocity_fn, args)
     init = jax.vmap(lambda tr: _fresh(tr, 0))(trajs)
@@ -372,9 +445,10 @@ def rollout_loop(
     jitted step is cached per (velocity_fn, layout, contact_capacity, constrain), ``period``
     traced, so repeated calls do not recompile it."""
     num_object = traj.layout.num_object
+    traj = jax.tree.map(jnp.asarray, traj)
+    velocity_fn, args = _calibrated(velocity_fn, args, traj)
     step, prepare = _loop_functions(velocity_fn, traj.layout, contact_capacity, constrain)
     args = prepare(args)
-    traj = jax.tree.map(jnp.asarray, traj)
     state = _fresh(traj, 0)
     pos, rmse = [traj.positions[0, :num_object]], [jnp.zeros((), jnp.float32)]
     period = jnp.int32(period)

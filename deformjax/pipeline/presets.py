@@ -369,14 +369,18 @@ PRESETS: dict[str, Preset] = {
         batch_size=1,
         # IN / PropNet: Section 4.4's settings on the thesis' BC-GNG tracks. The relational model
         # (beyond the thesis) learns from the flow-guided BC-GNG tracks (on the thesis' ones it
-        # learns almost nothing at this size), with the quick preset's recipe at batch 8 and a
-        # random-walk input noise of 0.09 of the training tracks' velocity rms: about 0.3 mm/s
-        # on the flow-guided tracks (rms 3.43 mm/s), the noise measured stable there (0.5 mm/s
-        # diverged free-running on one of two seeds' validation). On the thesis' BC-GNG tracks
-        # (``--dynamics-method bcgng``, rms 2.03 mm/s) 0.09 would give 0.18 mm/s, below the
-        # 0.3 mm/s measured there (``--velocity-noise 0.0003``): docs/dynamics_scoring.md
+        # learns almost nothing at this size), with the quick preset's recipe at batch 8, a
+        # random-walk input noise of 0.15 of the training tracks' velocity rms (0.51 mm/s on the
+        # flow-guided tracks, rms 3.43 mm/s; 0.30 mm/s on the thesis' BC-GNG ones, rms 2.03 mm/s:
+        # the noise measured best on each) and its rollouts calibrated at rest (without, this
+        # noise diverged free-running on one of two seeds' validation): docs/dynamics_scoring.md
         dynamics_method_by_model=(("relational", "bcgng_flow"),),
-        model_by_model=(("relational", (("rest_displacement", True), ("rest_strain", True))),),
+        model_by_model=(
+            (
+                "relational",
+                (("rest_displacement", True), ("rest_strain", True), ("rest_calibration", True)),
+            ),
+        ),
         train_by_model=(
             (
                 "relational",
@@ -386,7 +390,7 @@ PRESETS: dict[str, Preset] = {
                     ("learning_rate", 0.002),
                     ("lr_schedule", "cosine"),
                     ("warmup_steps", 100),
-                    ("velocity_noise_rel", 0.09),
+                    ("velocity_noise_rel", 0.15),
                 ),
             ),
         ),
