@@ -350,6 +350,12 @@ def main(argv=None) -> int:
         help="a finished `dynamics.train` folder trained on the flow-guided tracks; repeatable",
     )
     ap.add_argument("--splits", nargs="+", default=["val", "test"], choices=["val", "test"])
+    ap.add_argument(
+        "--rest-calibration",
+        action="store_true",
+        help="roll every model out calibrated at rest (ModelConfig.rest_calibration; the "
+        "trained weights unchanged)",
+    )
     ap.add_argument("--table", metavar="JSON", help="print the markdown of a finished run")
     args = ap.parse_args(argv)
     if args.table:
@@ -384,9 +390,13 @@ def main(argv=None) -> int:
         ap.error(f"--stages {stages} --object {obj}: {err}")
     tracks = [load_tracks(f) for f in flow_track_files(stages, obj, seeds, args.qe_max)]
     ds = dynamics.build_dataset(tracks, tracked.graph_cfg, split=tracked.split)
-    result = {"stages": stages, "object": obj, "models": {}}
+    result = {"stages": stages, "object": obj, "rest_calibration": args.rest_calibration}
+    result["models"] = {}
     for name, folder in trained.items():
         model = dynamics.load_model(folder)
+        if args.rest_calibration:
+            cfg = dataclasses.replace(model.model_cfg, rest_calibration=True)
+            model = dataclasses.replace(model, model_cfg=cfg)
         result["models"][name] = {}
         for split in args.splits:
             rows = [

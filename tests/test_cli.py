@@ -185,6 +185,33 @@ def test_rollout_needs_force_to_replace_its_results(trained_run, capsys, monkeyp
     assert "the rollout was reached" in capsys.readouterr().err
 
 
+def test_rollout_rest_calibration_reaches_the_model_and_the_thesis_models_refuse_it(
+    trained_run, capsys, monkeypatch
+):
+    """`--no-rest-calibration` hands the rollout the model's config with the field off (stubbed:
+    what reaches it is what is tested); `--rest-calibration` on the run's PropNet is refused
+    with the field named, not a traceback."""
+    import deformjax.dynamics as dynamics
+
+    ds, run = trained_run
+    seen = {}
+
+    def stub(model_cfg, *a, **k):
+        seen["cfg"] = model_cfg
+        raise ValueError("the rollout was reached")
+
+    monkeypatch.setattr(dynamics, "rollout", stub)
+    out = ["-o", str(run.parent / "roll_cal"), "--force"]
+    args = ["rollout", str(run), "--dataset", str(ds), "--split", "val", *out]
+    capsys.readouterr()
+    assert cli.main([*args, "--no-rest-calibration"]) == 1
+    assert seen["cfg"].kind == "propnet" and seen["cfg"].rest_calibration is False
+    seen.clear()
+    assert cli.main([*args, "--rest-calibration"]) == 1
+    err = capsys.readouterr().err
+    assert "rest_calibration" in err and "Traceback" not in err and not seen
+
+
 def test_rollout_knows_a_training_trajectory_under_another_name(trained_run, capsys, monkeypatch):
     """The run records each trajectory's content digest: a track file holding a training
     trajectory is named as one whatever the file is called; another trajectory is not."""

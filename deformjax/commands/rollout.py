@@ -17,6 +17,7 @@ for pixel tracks). Tracks in another unit or dimension than the model's training
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -54,6 +55,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--which", choices=("best", "last"), default="best", help="checkpoint to use"
+    )
+    parser.add_argument(
+        "--rest-calibration",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="subtract from every predicted velocity the model's velocity on frame 0's object at "
+        "rest (relational models; default: as the model was trained, `train --rest-calibration`)",
     )
     parser.add_argument(
         "-o",
@@ -167,6 +175,9 @@ def main(args: argparse.Namespace) -> int:
                 f"nothing to roll out; give another --split, or --tracks"
             )
         model = load_model(args.model, which=args.which)
+        if args.rest_calibration is not None:
+            cfg = dataclasses.replace(model.model_cfg, rest_calibration=args.rest_calibration)
+            model = dataclasses.replace(model, model_cfg=cfg)
         if args.tracks:
             items = [(p, load_tracks(p)) for p in args.tracks]
             for name in seen_in_training(model.meta, items):
@@ -234,6 +245,7 @@ def main(args: argparse.Namespace) -> int:
                 results.append(
                     {
                         "trajectory": name,
+                        "rest_calibration": model.model_cfg.rest_calibration,
                         **r.summary(),
                         **nothing_moves(r, tr, model.graph_cfg),
                         f"rmse_{r.units}": r.rmse.tolist(),
