@@ -102,7 +102,8 @@ class ModelConfig:
     z-scored on their own (the node feature of ``rest_displacement`` too); it excludes
     ``rest_geometry``. All default off (docs/dynamics_scoring.md: none clearly helps); a
     configuration saved before they existed reads as off. ``rest_calibration`` (relational only,
-    a rule of its rollouts, not of its training) subtracts from every velocity the model predicts
+    a rule of its rollouts, the validation rollouts that choose its kept epoch among them, not of
+    its training steps) subtracts from every velocity the model predicts
     in a rollout the velocity it predicts for the object at rest, frame 0's object untouched and
     without motion in its history (:class:`deformjax.dynamics.rollouts.RestCalibrated`), so a
     still object stays still; off by default, a configuration saved before it existed reads as

@@ -7,6 +7,9 @@ How the file is organised:
   trajectory's velocities are finite differences, :func:`model_trajectory`) and
   :class:`LabelVelocity`, the
   "cheating" model of LagrangeBench's rollout test that returns the observed labels.
+  :class:`RestCalibrated` subtracts from a velocity function its velocity on the object at rest
+  (:func:`rest_bias`); the rollout functions wrap a model's velocity in it where its
+  ``ModelConfig.rest_calibration`` asks (a departure from the thesis, see the class).
 * :func:`make_step` -- one rollout step: a fresh observed graph every ``period`` frames; fingertips
   follow their observed poses and velocities; object edges are held from the last observation;
   contact edges are recomputed from the predicted positions; x(t+1) = x(t) + dt v(t+1) (Eq. 4.2);
