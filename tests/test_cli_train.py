@@ -129,7 +129,8 @@ def test_the_quick_presets_relational_recipe_is_one_train_command(
     from deformjax.pipeline import train as pipeline_train
     from deformjax.pipeline.presets import PRESETS
 
-    command = "--model relational --rest-displacement --rest-strain --epochs 30 --batch-size 8 "
+    command = "--model relational --rest-displacement --rest-strain --rest-calibration --epochs 30 "
+    command += "--batch-size 8 "
     command += "--lr 0.002 --lr-schedule cosine --warmup-steps 100 --velocity-noise 0.001"
     assert _train(capsys, dataset, "-o", tmp_path / "run", *command.split())[0] == 1
     ctx = types.SimpleNamespace(preset=PRESETS["quick"])

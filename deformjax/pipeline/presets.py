@@ -339,9 +339,15 @@ PRESETS: dict[str, Preset] = {
         epochs=6,
         batch_size=8,
         # the relational model's step costs a fraction of PropNet's: 30 epochs with GNS's noise
-        # and a warm-up + cosine schedule, and the rest shape's strain and displacement as inputs
-        # (docs/dynamics_scoring.md); IN / PropNet keep 6 epochs and the thesis' inputs
-        model_by_model=(("relational", (("rest_displacement", True), ("rest_strain", True))),),
+        # and a warm-up + cosine schedule, the rest shape's strain and displacement as inputs
+        # (docs/dynamics_scoring.md) and its rollouts calibrated at rest (docs/rest_calibration.md);
+        # IN / PropNet keep 6 epochs and the thesis' inputs
+        model_by_model=(
+            (
+                "relational",
+                (("rest_displacement", True), ("rest_strain", True), ("rest_calibration", True)),
+            ),
+        ),
         train_by_model=(
             (
                 "relational",
