@@ -188,10 +188,14 @@ def test_rollout_needs_force_to_replace_its_results(trained_run, capsys, monkeyp
 def test_rollout_rest_calibration_reaches_the_model_and_the_thesis_models_refuse_it(
     trained_run, capsys, monkeypatch
 ):
-    """`--no-rest-calibration` hands the rollout the model's config with the field off (stubbed:
-    what reaches it is what is tested); `--rest-calibration` on the run's PropNet is refused
-    with the field named, not a traceback."""
+    """On a relational model saved calibrated, `--no-rest-calibration` hands the rollout its
+    config with the field off and no flag keeps it on (the rollout stubbed: what reaches it is
+    what is tested); `--rest-calibration` on the run's PropNet is a usage error naming the flag.
+    """
+    import dataclasses
+
     import deformjax.dynamics as dynamics
+    from deformjax.dynamics import ModelConfig
 
     ds, run = trained_run
     seen = {}
@@ -204,12 +208,22 @@ def test_rollout_rest_calibration_reaches_the_model_and_the_thesis_models_refuse
     out = ["-o", str(run.parent / "roll_cal"), "--force"]
     args = ["rollout", str(run), "--dataset", str(ds), "--split", "val", *out]
     capsys.readouterr()
-    assert cli.main([*args, "--no-rest-calibration"]) == 1
-    assert seen["cfg"].kind == "propnet" and seen["cfg"].rest_calibration is False
-    seen.clear()
-    assert cli.main([*args, "--rest-calibration"]) == 1
+    assert cli.main([*args, "--rest-calibration"]) == 2
     err = capsys.readouterr().err
-    assert "rest_calibration" in err and "Traceback" not in err and not seen
+    assert "--rest-calibration" in err and "propnet" in err and "Traceback" not in err
+    assert not seen
+    real_load = dynamics.load_model
+
+    def relational(*a, **k):  # the run's model, its config the relational model's, calibrated
+        model = real_load(*a, **k)
+        cfg = ModelConfig.small("relational", rest_calibration=True)
+        return dataclasses.replace(model, model_cfg=cfg)
+
+    monkeypatch.setattr(dynamics, "load_model", relational)
+    assert cli.main([*args, "--no-rest-calibration"]) == 1
+    assert seen.pop("cfg").rest_calibration is False
+    assert cli.main(args) == 1
+    assert seen.pop("cfg").rest_calibration is True
 
 
 def test_rollout_knows_a_training_trajectory_under_another_name(trained_run, capsys, monkeypatch):

@@ -80,7 +80,8 @@ def test_realsense_recording_reads_back(tmp_path):
     depth = np.stack(
         [(400 + 2 * u + v + 5 * t).astype(np.uint16) for t in range(T)]
     )  # a smooth tilted plane
-    path = tmp_path / "rec.db3" if rs.__version__ >= "2.57" else tmp_path / "rec.bag"
+    version = tuple(int(x) for x in rs.__version__.split(".")[:2])
+    path = tmp_path / ("rec.db3" if version >= (2, 57) else "rec.bag")  # the SDK's own format
     record(path, rgb, depth)
     rec = io.open_recording(path)
     assert rec.depth_scale == pytest.approx(0.001)

@@ -108,6 +108,7 @@ def test_share_one_is_a_rigid_motion(stacked):
     assert np.all(dv[:, absent] == 0)
 
 
+@pytest.mark.slow  # an option off by default: its draws are checked above on noisy_sample
 def test_training_samples_take_the_share(stacked):
     # the batch the training step draws (samples_of, which batch_loss and unrolled_loss call):
     # with a share of 1 every sample's present object nodes move together

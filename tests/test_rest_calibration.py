@@ -121,11 +121,13 @@ def test_the_calibrated_rollout_subtracts_the_bias_in_every_step(moving, args):
             rollouts.RestCalibrated(vel), (args, bias), moving, period
         )
         got, _ = rollouts.rollout_trajectory(rollouts.ModelVelocity(CAL), args, moving, period)
-        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))  # one code path
+        # the bias computed eagerly (want) or inside the jitted rollout (got): float32 rounding
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=0, atol=STILL_ATOL_M)
         plain, _ = rollouts.rollout_trajectory(vel, args, moving, period)
         assert np.abs(np.asarray(plain) - np.asarray(got)).max() > 1e-4
 
 
+@pytest.mark.slow  # two more compiled rollouts (rollout_many, the loop's step)
 def test_rollout_many_and_the_loop_calibrate_each_trajectory_with_its_own_bias(moving, still, args):
     vel = rollouts.ModelVelocity(CAL)
     stacked = jax.tree.map(lambda a, b: jnp.stack([a, b]), moving, still)

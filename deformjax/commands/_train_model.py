@@ -201,7 +201,7 @@ def add_input_arguments(group) -> None:
         default=None,
         help="its rollouts subtract from every predicted velocity the model's velocity on the "
         "object at rest (frame 0 untouched, no motion in the history), so a still object stays "
-        "still (default: off; the thesis preset's relational model has it)",
+        "still (default: off; the quick and thesis presets' relational models have it)",
     )
 
 
@@ -230,7 +230,7 @@ def _refuse_unread(kind: str, given: dict, defaults) -> None:
     else:
         unread = [d for d in given if FIELDS[d] in RELATIONAL_ONLY]
         unread = [d for d in unread if given[d] != getattr(defaults, FIELDS[d])]
-        why = "they are the relational model's inputs (--model relational)"
+        why = "they are the relational model's inputs and rules (--model relational)"
         if kind == "in" and given.get("message_steps", 1) != 1:
             raise UsageError(
                 f"{flag('message_steps', given['message_steps'])}: the Interaction Network is "

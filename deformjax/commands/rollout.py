@@ -175,6 +175,11 @@ def main(args: argparse.Namespace) -> int:
                 f"nothing to roll out; give another --split, or --tracks"
             )
         model = load_model(args.model, which=args.which)
+        if args.rest_calibration and model.model_cfg.kind != "relational":
+            raise UsageError(
+                f"--rest-calibration: {args.model} holds a {model.model_cfg.kind} model; the rest "
+                "calibration is the relational model's (drop the flag)"
+            )
         if args.rest_calibration is not None:
             cfg = dataclasses.replace(model.model_cfg, rest_calibration=args.rest_calibration)
             model = dataclasses.replace(model, model_cfg=cfg)

@@ -184,7 +184,8 @@ def rest_bias(velocity_fn, args, traj: G.Trajectory, frame=0) -> jax.Array:
 class RestCalibrated:
     """``inner``'s v(t+1) minus its velocity on the object at rest (:func:`rest_bias`, computed
     once per trajectory before the rollout): a still object, untouched and without motion in its
-    history, stays exactly where it is. args = (inner's args, bias [N, D]; for
+    history, stays where it is (up to float32 rounding). A node absent at frame 0 has no rest
+    velocity there and is not calibrated. args = (inner's args, bias [N, D]; for
     :func:`rollout_many` the trajectories' biases concatenated, [B N, D]).
 
     A departure from the thesis (whose rollout integrates the model's velocity as it is): a
@@ -203,17 +204,26 @@ class RestCalibrated:
         return self.inner(inner_args, graph, t) - bias
 
 
-def _calibrated(velocity_fn, args, trajs: G.Trajectory, batched: bool = False):
+@functools.lru_cache(maxsize=32)
+def _jitted_rest_bias(velocity_fn):
+    """:func:`rest_bias` of ``velocity_fn`` compiled (for :func:`rollout_loop`, whose steps are
+    compiled one by one: the bias is computed as one program there too, not op by op)."""
+    return jax.jit(functools.partial(rest_bias, velocity_fn))
+
+
+def _calibrated(velocity_fn, args, trajs: G.Trajectory, batched: bool = False, jit: bool = False):
     """``velocity_fn`` and its args as the rollout runs them: wrapped in :class:`RestCalibrated`
     where its ``model_cfg`` asks for it (``ModelConfig.rest_calibration``), else unchanged.
     ``batched``: ``trajs`` are stacked [B, ...] (the biases concatenated for the one graph of
-    :func:`rollout_many`)."""
+    :func:`rollout_many`); ``jit``: compile the bias on its own (outside a jitted rollout)."""
     cfg = getattr(velocity_fn, "model_cfg", None)
     if not getattr(cfg, "rest_calibration", False):
         return velocity_fn, args
     if batched:
         bias = jax.vmap(lambda tr: rest_bias(velocity_fn, args, tr))(trajs)
         bias = bias.reshape(-1, bias.shape[-1])
+    elif jit:
+        bias = _jitted_rest_bias(velocity_fn)(args, trajs)
     else:
         bias = rest_bias(velocity_fn, args, trajs)
     return RestCalibrated(velocity_fn), (args, bias)
@@ -449,7 +459,7 @@ def rollout_loop(
     traced, so repeated calls do not recompile it."""
     num_object = traj.layout.num_object
     traj = jax.tree.map(jnp.asarray, traj)
-    velocity_fn, args = _calibrated(velocity_fn, args, traj)
+    velocity_fn, args = _calibrated(velocity_fn, args, traj, jit=True)
     step, prepare = _loop_functions(velocity_fn, traj.layout, contact_capacity, constrain)
     args = prepare(args)
     state = _fresh(traj, 0)
