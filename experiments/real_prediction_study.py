@@ -76,6 +76,7 @@ def parse_variant(text: str) -> tuple[str, dict]:
 
     name, _, body = text.partition(":")
     fields = {f.name for f in dataclasses.fields(P.RealPreset)} - {"model_options"}
+    fields |= set(ROLLOUT_ONLY)
     model_fields = {f.name for f in dataclasses.fields(ModelConfig)} - set(P.PRESET_MODEL_FIELDS)
     out, options = {}, []
     for item in filter(None, body.split(",")):
@@ -88,7 +89,7 @@ def parse_variant(text: str) -> tuple[str, dict]:
                 f"--variant {text!r}: {key!r} is neither a RealPreset field {sorted(fields)} "
                 f"nor a ModelConfig field the preset leaves open {sorted(model_fields)}"
             )
-        out[key] = _typed(getattr(P.RealPreset(), key), value)
+        out[key] = _typed(ROLLOUT_ONLY.get(key, getattr(P.RealPreset(), key, None)), value)
     if options:
         out["model_options"] = tuple(options)
     return name, out
@@ -136,6 +137,11 @@ def load_all_tracks(folder, run: str, tracks_dir: str | None) -> tuple[dict, dic
 
 
 CONSTRAINTS = ("rest_without_contact", "table", "pusher_ball", "pusher_spread")
+ROLLOUT_ONLY = {"rollout_rest_calibration": False}
+"""Keys of a variant that are not RealPreset fields (default beside each):
+``rollout_rest_calibration=true`` rolls the trained model out calibrated at rest
+(``ModelConfig.rest_calibration``) while training it without (its epoch kept by uncalibrated
+validation rollouts), so it shares the trained models of the variant without the key."""
 """RealPreset fields that do not change training (:func:`deformjax.pipeline.real.constrained`,
 :func:`deformjax.pipeline.real.rollout_constraints`): variants that differ only in these share
 their trained models."""
@@ -143,11 +149,11 @@ ZERO = "zero"
 """``model=zero``: no model, zero velocities rolled out with the variant's constraints inside
 the step (:func:`deformjax.pipeline.real.kinematic_rollout`): the baselines without learning."""
 _MODELS: dict = {}  # training key -> the temporary folder holding the trained model
-_ROLLOUTS: dict = {}  # (training key, constraints inside the step) -> positions [T, M, 2]
+_ROLLOUTS: dict = {}  # (training key, constraints in the step, calibrated) -> positions [T, M, 2]
 
 
 def predict_once(
-    preset: P.RealPreset, tracks: dict, train: list[str], test: str
+    preset: P.RealPreset, tracks: dict, train: list[str], test: str, calibrated: bool = False
 ) -> tuple[np.ndarray, float]:
     """One model trained as the preset trains it and rolled out on ``test`` with the preset's
     constraints inside the rollout's step (those on the output not yet applied:
@@ -155,7 +161,8 @@ def predict_once(
     contact radius. A model is trained once per process for the fields that change training
     (``CONSTRAINTS`` do not) and kept in a temporary folder until the process ends; with
     ``model=zero`` (:data:`ZERO`) nothing is trained and the rollout is
-    :func:`deformjax.pipeline.real.kinematic_rollout`'s."""
+    :func:`deformjax.pipeline.real.kinematic_rollout`'s. ``calibrated``: the trained model rolled
+    out calibrated at rest (:data:`ROLLOUT_ONLY`; its training unchanged)."""
     from deformjax import dynamics
 
     ds = P.prediction_dataset(preset, [(n, tracks[n]) for n in train], (test, tracks[test]))
@@ -175,14 +182,14 @@ def predict_once(
             epochs=preset.epochs, seed=preset.seed, velocity_noise_mps=preset.velocity_noise
         )
         _MODELS[key] = tempfile.TemporaryDirectory()
-        _ROLLOUTS[key, repr(in_step)] = P.train_and_roll_out(
+        _ROLLOUTS[key, repr(in_step), False] = P.train_and_roll_out(
             ds, model_cfg, train_cfg, _MODELS[key].name, in_step
         )
-    if (key, repr(in_step)) not in _ROLLOUTS:
-        _ROLLOUTS[key, repr(in_step)] = P.roll_out(ds, _MODELS[key].name, in_step)
-    return _ROLLOUTS[
-        key, repr(in_step)
-    ], ds.graph_cfg.contact_radius * model_cfg.contact_radius_factor
+    rolled = (key, repr(in_step), calibrated)
+    if rolled not in _ROLLOUTS:
+        folder = _MODELS[key].name
+        _ROLLOUTS[rolled] = P.roll_out(ds, folder, in_step, rest_calibration=calibrated or None)
+    return _ROLLOUTS[rolled], ds.graph_cfg.contact_radius * model_cfg.contact_radius_factor
 
 
 def nothing_moves(lf: S.LabelFrames) -> dict:
@@ -301,9 +308,11 @@ def main(argv=None) -> int:
         for fold, fold_train, test in folds:
             lf = label_frames[test]
             per_seed, raw = [], []
+            preset_fields = {k: v for k, v in fields.items() if k not in ROLLOUT_ONLY}
+            calibrated = fields.get("rollout_rest_calibration", False)
             for seed in args.seeds:
-                preset = P.RealPreset(**{**fields, "seed": seed})
-                pred, radius = predict_once(preset, tracks, fold_train, test)
+                preset = P.RealPreset(**{**preset_fields, "seed": seed})
+                pred, radius = predict_once(preset, tracks, fold_train, test, calibrated)
                 raw.append(pred)
                 pred = P.constrained(preset, pred, tracks[test], radius)
                 s = E.summarise(S.prediction_scores(lf, preset, pred), S.deepest_index(lf))

@@ -5,6 +5,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from deformjax.dynamics.layout import GraphLayout
@@ -47,6 +48,36 @@ def test_the_studys_variant_reaches_model_options():
     assert P.model_config(P.RealPreset(**fields), LAYOUT).rest_strain
     with pytest.raises(SystemExit, match="neither a RealPreset field"):
         study.parse_variant("bad:propagation_steps=4")
+
+
+def test_a_rollout_only_calibration_trains_as_the_preset_and_rolls_out_calibrated(monkeypatch):
+    """``rollout_rest_calibration=true`` is no preset field (the model trains as without it) and
+    reaches ``roll_out``, which rolls the loaded model out with the field set (load and rollout
+    stubbed: what reaches them is what is tested)."""
+    import types
+
+    from deformjax import dynamics
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import real_prediction_study as study
+
+    _, fields = study.parse_variant("cal:rollout_rest_calibration=true,table=step")
+    assert fields == {"rollout_rest_calibration": True, "table": "step"}
+    assert set(study.ROLLOUT_ONLY).isdisjoint(f.name for f in dataclasses.fields(P.RealPreset))
+    cfg = P.model_config(P.RealPreset(), LAYOUT)
+    model = types.SimpleNamespace(model_cfg=cfg, params=None, normalisation=None, graph_cfg=None)
+    seen = []
+
+    def rollout(model_cfg, *a, **k):
+        seen.append(model_cfg.rest_calibration)
+        return types.SimpleNamespace(positions=np.zeros((2, 3, 2)))
+
+    monkeypatch.setattr(dynamics, "load_model", lambda out: model)
+    monkeypatch.setattr(dynamics, "rollout", rollout)
+    ds = types.SimpleNamespace(trajectories=[None], split={"test": [0]})
+    for override in (None, True, False):
+        P.roll_out(ds, "unused", rest_calibration=override)
+    assert seen == [cfg.rest_calibration, True, False]
 
 
 def test_real_model_fields_appends_its_fields_to_every_variant():

@@ -647,16 +647,22 @@ def train_and_roll_out(ds, model_cfg, train_cfg, out, constrain=None) -> np.ndar
     return roll_out(ds, out, constrain)
 
 
-def roll_out(ds, out, constrain=None) -> np.ndarray:
+def roll_out(ds, out, constrain=None, rest_calibration: bool | None = None) -> np.ndarray:
     """The model trained into ``out`` rolled out free-running from frame 0 of ``ds``'s test
     trajectory, only the pusher known, with ``constrain`` inside the rollout's step
     (:func:`rollout_constraints`; ``None``: none): its positions ``[T, M, 2]``. The epoch was
-    kept by validation rollouts without constraints."""
+    kept by validation rollouts without constraints. ``rest_calibration``: roll out with
+    ``ModelConfig.rest_calibration`` set so (``None``: as the model was trained)."""
+    import dataclasses
+
     from deformjax import dynamics
 
     model = dynamics.load_model(str(out))
+    cfg = model.model_cfg
+    if rest_calibration is not None:
+        cfg = dataclasses.replace(cfg, rest_calibration=rest_calibration)
     r = dynamics.rollout(
-        model.model_cfg,
+        cfg,
         model.params,
         model.normalisation,
         ds.trajectories[ds.split["test"][0]],
