@@ -47,19 +47,24 @@ def test_every_preset_splits_its_seeds_disjointly():
 
 
 def test_model_by_model_reaches_only_its_model():
-    """The quick preset's rest-shape inputs go to the relational model; IN and PropNet, which
-    refuse them, keep the thesis' inputs (``pipeline.train.model_config`` builds all three)."""
+    """The quick preset's rest-shape inputs and rest calibration go to the relational model; IN
+    and PropNet, which refuse them, keep the thesis' inputs and rollouts
+    (``pipeline.train.model_config`` builds all three)."""
     from types import SimpleNamespace
 
     from deformjax.pipeline.train import model_config
 
     p = PRESETS["quick"]
-    assert p.model_fields("relational") == {"rest_displacement": True, "rest_strain": True}
+    rest = {"rest_displacement": True, "rest_strain": True, "rest_calibration": True}
+    assert p.model_fields("relational") == rest
     assert p.model_fields("in") == p.model_fields("propnet") == {}
     ctx = SimpleNamespace(preset=p)
     cfgs = {m: model_config(ctx, m) for m in p.models}
     assert cfgs["relational"].rest_strain and cfgs["relational"].rest_displacement
-    assert not any(cfgs[m].rest_strain or cfgs[m].rest_displacement for m in ("in", "propnet"))
+    assert cfgs["relational"].rest_calibration
+    thesis_models = ("in", "propnet")
+    assert not any(cfgs[m].rest_strain or cfgs[m].rest_displacement for m in thesis_models)
+    assert not any(cfgs[m].rest_calibration for m in thesis_models)
     assert p.to_dict()["model_by_model"] == {"relational": p.model_fields("relational")}
 
 
