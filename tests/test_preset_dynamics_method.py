@@ -114,6 +114,7 @@ def test_the_thesis_preset_trains_the_relational_model_on_flow_guided_tracks(mon
     rel = thesis.train_fields("relational")
     assert rel["velocity_noise_rel"] * 3.43e-3 == pytest.approx(5e-4, rel=0.05)
     assert thesis.model_fields("relational")["rest_calibration"] is True
+    assert (rel["multi_step"], rel["multi_step_epochs"]) == (3, 5)  # the last 5 epochs unrolled
     assert "rest_calibration" not in thesis.model_fields("propnet")
     # every quick-preset model stays on the thesis' tracks
     quick = get_preset("quick")

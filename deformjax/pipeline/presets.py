@@ -378,8 +378,10 @@ PRESETS: dict[str, Preset] = {
         # learns almost nothing at this size), with the quick preset's recipe at batch 8, a
         # random-walk input noise of 0.15 of the training tracks' velocity rms (0.51 mm/s on the
         # flow-guided tracks, rms 3.43 mm/s; 0.30 mm/s on the thesis' BC-GNG ones, rms 2.03 mm/s:
-        # the noise measured best on each) and its rollouts calibrated at rest (without, this
-        # noise diverged free-running on one of two seeds' validation): docs/dynamics_scoring.md
+        # the noise measured best on each), its rollouts calibrated at rest (without, this
+        # noise diverged free-running on one of two seeds' validation) and its last 5 epochs on
+        # 3-step unrolls of its own predictions (the free run's error against the material on
+        # validation 1.14 / 1.02 -> 0.78 / 0.99 mm over two seeds): docs/dynamics_scoring.md
         dynamics_method_by_model=(("relational", "bcgng_flow"),),
         model_by_model=(
             (
@@ -397,6 +399,8 @@ PRESETS: dict[str, Preset] = {
                     ("lr_schedule", "cosine"),
                     ("warmup_steps", 100),
                     ("velocity_noise_rel", 0.15),
+                    ("multi_step", 3),
+                    ("multi_step_epochs", 5),
                 ),
             ),
         ),
