@@ -27,6 +27,11 @@ TIMING_KEYS = [
     "relational_rollout_800_scan_ms",
     "relational_train_step_over_propnet_b1",
     "relational_rollout_over_propnet_800",
+    "relational_preset_train_step_ms_b1_unroll1",
+    "relational_preset_train_step_ms_b1_unroll3",
+    "relational_preset_train_step_ms_b1_unroll3_over_propnet",
+    "relational_preset_rollout_800_scan_ms",
+    "relational_preset_rollout_over_propnet_800",
     "torch_train_step_ms_b1",
     "params",
 ]
