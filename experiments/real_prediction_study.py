@@ -163,8 +163,6 @@ def predict_once(
     ``model=zero`` (:data:`ZERO`) nothing is trained and the rollout is
     :func:`deformjax.pipeline.real.kinematic_rollout`'s. ``calibrated``: the trained model rolled
     out calibrated at rest (:data:`ROLLOUT_ONLY`; its training unchanged)."""
-    from deformjax import dynamics
-
     ds = P.prediction_dataset(preset, [(n, tracks[n]) for n in train], (test, tracks[test]))
     in_step = P.rollout_constraints(preset, tracks[test], "step")
     if preset.model == ZERO:  # no training: the same for every seed
@@ -178,9 +176,7 @@ def predict_once(
         sort_keys=True,
     )
     if key not in _MODELS:
-        train_cfg = dynamics.TrainConfig(
-            epochs=preset.epochs, seed=preset.seed, velocity_noise_mps=preset.velocity_noise
-        )
+        train_cfg = P.train_config(preset, preset.seed)
         _MODELS[key] = tempfile.TemporaryDirectory()
         _ROLLOUTS[key, repr(in_step), False] = P.train_and_roll_out(
             ds, model_cfg, train_cfg, _MODELS[key].name, in_step

@@ -93,3 +93,18 @@ def test_real_model_fields_appends_its_fields_to_every_variant():
         "--variant",
         "preset:rest_geometry=True",
     ]
+
+
+def test_the_presets_training_takes_its_unrolls_and_is_unchanged_without():
+    from deformjax import dynamics
+
+    cfg = P.train_config(P.RealPreset(multi_step=3, multi_step_epochs=2, epochs=7), 5)
+    assert (cfg.multi_step, cfg.multi_step_epochs, cfg.seed, cfg.epochs) == (3, 2, 5, 7)
+    assert P.train_config(P.RealPreset(multi_step=2), 0).multi_step_epochs is None  # every epoch
+    # the default trains exactly as before the fields existed (the cached stages' keys hold it)
+    assert P.train_config(P.RealPreset(), 1) == dynamics.TrainConfig(
+        epochs=10, seed=1, velocity_noise_mps=0.0
+    )
+    for bad in ({"multi_step": 0}, {"multi_step_epochs": -1}, {"multi_step": 2.5}):
+        with pytest.raises(ValueError, match="RealPreset.multi_step"):
+            P.RealPreset(**bad)

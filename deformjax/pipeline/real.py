@@ -120,6 +120,9 @@ class RealPreset:
     (:func:`deformjax.dynamics.augment.mirrored`).
     velocity_noise: std (px/s, the tracks' pixels) of the relational model's random-walk
     training noise (``TrainConfig.velocity_noise_mps``).
+    multi_step / multi_step_epochs: the last ``multi_step_epochs`` epochs (0: every epoch) train
+    on ``multi_step``-step unrolls of the model's own predictions (``TrainConfig.multi_step``;
+    1, the default: single steps only).
     history: past velocities in each node's state (``GraphConfig.history``; the thesis' 5).
     contact_motion: what the pusher's newest velocity is in the relational model
     (``ModelConfig.contact_motion``): ``"past"`` (v(t), like every node) or ``"next"`` (its
@@ -182,6 +185,8 @@ class RealPreset:
     message_steps: int = 3
     mirror: bool = True
     velocity_noise: float = 0.0
+    multi_step: int = 1
+    multi_step_epochs: int = 0
     history: int = 5
     contact_motion: str = "next"
     contact_radius_factor: float = 1.0
@@ -211,6 +216,13 @@ class RealPreset:
                 f"{self.pusher_spread!r}"
             )
         object.__setattr__(self, "pusher_spread", int(self.pusher_spread))
+        for name, low in (("multi_step", 1), ("multi_step_epochs", 0)):
+            value = getattr(self, name)
+            if int(value) != value or value < low:
+                raise ValueError(
+                    f"RealPreset.{name} must be a whole number >= {low}, got {value!r}"
+                )
+            object.__setattr__(self, name, int(value))
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -647,6 +659,19 @@ def train_and_roll_out(ds, model_cfg, train_cfg, out, constrain=None) -> np.ndar
     return roll_out(ds, out, constrain)
 
 
+def train_config(preset: RealPreset, seed: int):
+    """The :class:`~deformjax.dynamics.TrainConfig` the preset trains its model ``seed`` with."""
+    from deformjax import dynamics
+
+    return dynamics.TrainConfig(
+        epochs=preset.epochs,
+        seed=seed,
+        velocity_noise_mps=preset.velocity_noise,
+        multi_step=preset.multi_step,
+        multi_step_epochs=preset.multi_step_epochs or None,
+    )
+
+
 def roll_out(ds, out, constrain=None, rest_calibration: bool | None = None) -> np.ndarray:
     """The model trained into ``out`` rolled out free-running from frame 0 of ``ds``'s test
     trajectory, only the pusher known, with ``constrain`` inside the rollout's step
@@ -844,8 +869,6 @@ def predict(
     presses a single model's score moves with its seed, and the mean of independently trained
     models varies less.
     """
-    from deformjax import dynamics
-
     if ds is None:
         ds, why = held_out_dataset(preset, held, train_recs, tracks_by_name)
         if ds is None:
@@ -862,9 +885,7 @@ def predict(
     in_step = rollout_constraints(preset, tracks_by_name[held.name][1], "step")
     rollouts = []
     for seed in range(preset.seed, preset.seed + preset.ensemble):
-        train_cfg = dynamics.TrainConfig(
-            epochs=preset.epochs, seed=seed, velocity_noise_mps=preset.velocity_noise
-        )
+        train_cfg = train_config(preset, seed)
         settings = {
             "tracks": [tracks_digest(tracks_by_name[r.name][1]) for r in [*train_recs, held]],
             "names": names,
