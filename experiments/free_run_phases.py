@@ -372,24 +372,21 @@ def main(argv=None) -> int:
         if not os.path.isfile(os.path.join(folder, "config.json")):
             ap.error(f"--trained {name}={folder}: not a finished `dynamics.train` folder")
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    from material_vs_tracks import _one, flow_track_files
+    from material_vs_tracks import _one, flow_guided_dataset
 
     from deformjax import dynamics
-    from deformjax.tracks import load_tracks
 
     t0 = time.perf_counter()
     stages, obj = args.stages, args.object
     try:
-        tracked = dynamics.load_dataset(_one(f"{stages}/dataset/{obj}/*/dataset.npz"))
         seeds = sorted(os.listdir(f"{stages}/observe/{obj}"))
         particles = [
             np.load(_one(f"{stages}/observe/{obj}/{s}/*/observation.npz"))["particles"]
             for s in seeds
         ]
+        ds = flow_guided_dataset(stages, obj, args.qe_max)
     except FileNotFoundError as err:
         ap.error(f"--stages {stages} --object {obj}: {err}")
-    tracks = [load_tracks(f) for f in flow_track_files(stages, obj, seeds, args.qe_max)]
-    ds = dynamics.build_dataset(tracks, tracked.graph_cfg, split=tracked.split)
     result = {"stages": stages, "object": obj, "rest_calibration": args.rest_calibration}
     result["models"] = {}
     for name, folder in trained.items():

@@ -98,6 +98,19 @@ def flow_track_files(stages: str, obj: str, seeds: list[str], qe_max: float) -> 
     return files
 
 
+def flow_guided_dataset(stages: str, obj: str, qe_max: float):
+    """The flow-guided dataset of a run's stages: the ``bcgng_flow`` tracks of every observed
+    seed (:func:`flow_track_files`) built with the graph settings and split of the stage's own
+    dataset (raises ``FileNotFoundError`` where the stages lack it)."""
+    from deformjax import dynamics
+    from deformjax.tracks import load_tracks
+
+    tracked = dynamics.load_dataset(_one(f"{stages}/dataset/{obj}/*/dataset.npz"))
+    seeds = sorted(os.listdir(f"{stages}/observe/{obj}"))
+    tracks = [load_tracks(f) for f in flow_track_files(stages, obj, seeds, qe_max)]
+    return dynamics.build_dataset(tracks, tracked.graph_cfg, split=tracked.split)
+
+
 def all_frames(results, trajectories, particles: list, period: int, k: int = 8) -> dict:
     """Over every frame after the first, pooled over ``trajectories``: the mean RMSE of the
     rollouts ``results`` and of v = 0 against the material (the nodes' k-particle anchors,

@@ -51,14 +51,6 @@ from pathlib import Path
 import numpy as np
 
 ROLLOUTS = ("base", "calibrated")
-THRESHOLD_M = 1e-3
-
-
-def first_over(rmse_m: np.ndarray, threshold_m: float = THRESHOLD_M) -> int | None:
-    """The first frame whose RMSE exceeds ``threshold_m`` (NaN counts as exceeding); None when
-    none does."""
-    over = np.flatnonzero(~(np.asarray(rmse_m) <= threshold_m))
-    return int(over[0]) if len(over) else None
 
 
 def rest_bias_norms(model, traj) -> dict:
@@ -87,6 +79,7 @@ def free_run_material(preds, trajs, particles, k: int = 8) -> dict:
     1..T-1 (mean over trajectories) in mm and the first frame over 1 mm per trajectory, the
     same for v = 0 (frame 0 held) beside them."""
     from deformjax.dynamics import scoring
+    from deformjax.dynamics.rollouts import horizon  # the first frame over 1 mm, NaN counted
 
     free = {"model": [], "v0": []}
     for pred, tr, parts in zip(preds, trajs, particles or [], strict=particles is not None):
@@ -104,7 +97,7 @@ def free_run_material(preds, trajs, particles, k: int = 8) -> dict:
         out[f"free_rmse_material{suffix}_mm"] = (
             1e3 * float(np.mean([x[1:].mean() for x in r])) if r else None
         )
-        out[f"free_leave_1mm_material{suffix}"] = [first_over(x) for x in r] if r else None
+        out[f"free_leave_1mm_material{suffix}"] = [horizon(x) for x in r] if r else None
     return out
 
 
@@ -226,21 +219,15 @@ def load_dataset(args, ap):
             return dynamics.load_dataset(args.dataset)
         except (OSError, ValueError, KeyError) as err:
             ap.error(f"--dataset {args.dataset}: cannot read it as a dynamics dataset ({err})")
-    from material_vs_tracks import _one, flow_track_files
-
-    from deformjax.tracks import load_tracks
+    from material_vs_tracks import _one, flow_guided_dataset
 
     stages, obj = args.stages, args.object
     try:
-        tracked = dynamics.load_dataset(_one(f"{stages}/dataset/{obj}/*/dataset.npz"))
         if args.method == "bcgng":
-            return tracked
-        seeds = sorted(os.listdir(f"{stages}/observe/{obj}"))
-        files = flow_track_files(stages, obj, seeds, args.qe_max)
+            return dynamics.load_dataset(_one(f"{stages}/dataset/{obj}/*/dataset.npz"))
+        return flow_guided_dataset(stages, obj, args.qe_max)
     except (FileNotFoundError, NotADirectoryError) as err:
         ap.error(f"--stages {stages} --object {obj}: {err}")
-    tracks = [load_tracks(f) for f in files]
-    return dynamics.build_dataset(tracks, tracked.graph_cfg, split=tracked.split)
 
 
 def main(argv=None) -> int:

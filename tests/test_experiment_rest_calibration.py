@@ -48,9 +48,11 @@ def test_without_particles_the_material_scores_are_none():
     assert set(out.values()) == {None}
 
 
-def test_first_over_counts_nan_as_leaving():
-    assert rc.first_over(np.array([0.0, 5e-4, np.nan, 2e-3])) == 2
-    assert rc.first_over(np.array([0.0, 5e-4, 1e-3])) is None  # 1 mm itself is within
+def test_the_leave_frame_counts_nan_as_leaving():
+    from deformjax.dynamics.rollouts import horizon  # what the script's leave frames are
+
+    assert horizon(np.array([0.0, 5e-4, np.nan, 2e-3])) == 2
+    assert horizon(np.array([0.0, 5e-4, 1e-3])) is None  # 1 mm itself is within
 
 
 def _row(skill, skill_mat, rmse, leave):
