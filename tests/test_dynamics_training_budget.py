@@ -139,3 +139,31 @@ def test_history_figure_only_when_asked(tmp_path):
     assert not (tmp_path / "history.png").exists()
     checkpoints.write_history(str(tmp_path), [record, record])
     assert (tmp_path / "history.png").stat().st_size > 0
+
+
+def test_command_line_epochs_cap_a_presets_unrolled_epochs():
+    """The thesis preset's relational model trains its last 5 epochs on 3-step unrolls: `--epochs
+    2` makes that its last 2 (not a TrainConfig error after the tracking), `--multi-step`
+    unrolls every epoch, and a setting no model can train with is refused before any work."""
+    import argparse
+
+    from deformjax.commands import reproduce
+
+    parser = argparse.ArgumentParser()
+    reproduce.add_arguments(parser)
+    thesis = PRESETS["thesis"].train_fields("relational")
+    assert (thesis["multi_step"], thesis["multi_step_epochs"], thesis["epochs"]) == (3, 5, 30)
+
+    def fields(*argv):
+        p = reproduce.preset_from_args(parser.parse_args(["--preset", "thesis", *argv]))
+        return p.train_fields("relational")
+
+    short = fields("--epochs", "2")
+    assert (short["epochs"], short["multi_step"], short["multi_step_epochs"]) == (2, 3, 2)
+    long = fields("--epochs", "40")
+    assert (long["epochs"], long["multi_step_epochs"]) == (40, 5)
+    every = fields("--multi-step", "2")
+    assert every["multi_step"] == 2 and "multi_step_epochs" not in every
+    assert "multi_step_epochs" not in fields("--multi-step", "1")
+    with pytest.raises(ValueError, match="model.s training settings: TrainConfig: epochs"):
+        fields("--epochs", "0")

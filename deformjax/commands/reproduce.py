@@ -114,7 +114,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "model learns from bcgng_flow, IN and PropNet from bcgng)",
     )
     parser.add_argument("--frames", type=int, default=None, help="frames per trajectory (30 Hz)")
-    parser.add_argument("--epochs", type=int, default=None, help="training epochs")
+    parser.add_argument(
+        "--epochs",
+        type=int,
+        default=None,
+        help="training epochs of every model (a model's last epochs on multi-step unrolls, the "
+        "thesis preset's relational model's 5, are at most these)",
+    )
     parser.add_argument(
         "--motion",
         choices=MOTIONS,
@@ -165,7 +171,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         metavar="K",
-        help="frames unrolled in the training loss",
+        help="frames unrolled in the training loss, in every epoch of every model",
     )
     beyond.add_argument(
         "--select-by",
@@ -227,12 +233,22 @@ def preset_from_args(args: argparse.Namespace):
     if "velocity_noise_mps" in given:  # a noise in m/s replaces a preset's relative one
         given.add("velocity_noise_rel")
         train_over.pop("velocity_noise_rel", None)
-    # what the command line sets, it sets for every model: drop it from the per-model budgets
+    if "multi_step" in given:  # --multi-step unrolls every epoch, not a preset's last ones
+        given.add("multi_step_epochs")
+    # what the command line sets, it sets for every model: drop it from the per-model budgets;
+    # a model's last epochs on unrolls (multi_step_epochs) are at most the --epochs given
     by_model = tuple(
-        (model, tuple((k, v) for k, v in fields if k not in given))
+        (
+            model,
+            tuple(
+                (k, min(v, args.epochs) if k == "multi_step_epochs" and "epochs" in given else v)
+                for k, v in fields
+                if k not in given
+            ),
+        )
         for model, fields in base.train_by_model
     )
-    return get_preset(
+    preset = get_preset(
         args.preset,
         objects=args.objects,
         models=args.models,
@@ -249,6 +265,22 @@ def preset_from_args(args: argparse.Namespace):
         train_overrides=tuple(sorted(train_over.items())),
         train_by_model=by_model,
     )
+    _check_training(preset)
+    return preset
+
+
+def _check_training(preset) -> None:
+    """Every model's training settings as ``dynamics.TrainConfig`` checks them, before any work
+    (raises ``ValueError`` naming the model)."""
+    from deformjax.dynamics.train_config import TrainConfig
+
+    for model in preset.models:
+        try:
+            why = TrainConfig(**preset.train_fields(model)).refusal(model)
+        except (TypeError, ValueError) as err:
+            why = str(err)
+        if why is not None:
+            raise ValueError(f"the {model} model's training settings: {why}")
 
 
 def main(args: argparse.Namespace) -> int:
