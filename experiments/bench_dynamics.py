@@ -18,7 +18,8 @@ relational model (``ModelConfig.relational()``) as its training runs it and its 
 rollout, with their ratios to PropNet's (``relational_train_step_over_propnet_b1``,
 ``relational_rollout_over_propnet_800``), measured in the same run; the ``relational_preset_*``
 keys the same for the thesis preset's relational model (rest inputs, rollouts calibrated at rest,
-its batch-1 step also on 3-step unrolls).
+its training step at batch 1 and at the preset's batch 8, single-step and on 3-step unrolls; at
+batch 8 also per sample over PropNet's batch-1 step, the batch Section 4.4 trains it at).
 
     python experiments/bench_dynamics.py [--repeats 5] [--quick]
 """
@@ -282,8 +283,9 @@ def bench_relational(repeats: int, trajs: list, propnet: dict, K: int) -> dict:
 
 def bench_relational_thesis_preset(repeats: int, trajs: list, propnet: dict, K: int) -> dict:
     """The thesis preset's relational model (the rest shape's strain and displacement as inputs,
-    its rollouts calibrated at rest): its batch-1 training step, single-step and on 3-step
-    unrolls of its own predictions (``multi_step=3``, what its last epochs train), and its
+    its rollouts calibrated at rest): its training step at batch 1 and at the preset's batch 8,
+    single-step and on 3-step unrolls of its own predictions (``multi_step=3``, what its last
+    epochs train; at batch 8 also per sample over PropNet's batch-1 step), and its
     800-frame scan rollout calibrated (the rest bias included), with the ratios to PropNet's
     step and rollout measured above (``relational_preset_*``)."""
     from deformjax.dynamics import relational, relational_training
@@ -298,19 +300,22 @@ def bench_relational_thesis_preset(repeats: int, trajs: list, propnet: dict, K: 
     norm = relational.fit_normalisation(jax.tree.map(lambda a: a[:1], fd), cfg.target, True)
     norm = G.Normalisation(*[jnp.asarray(x) for x in norm])
     out = {}
-    for k in (1, 3):
-        tcfg = T.TrainConfig(batch_size=1, velocity_noise_mps=1e-3, multi_step=k)
+    for B, k in ((1, 1), (1, 3), (8, 1), (8, 3)):
+        tcfg = T.TrainConfig(batch_size=B, velocity_noise_mps=1e-3, multi_step=k)
         state = T.init_state(cfg, tcfg)
         chunk = relational_training._make_chunk(cfg, relational_training._step_key(tcfg))
-        rng = np.random.default_rng(k)
-        ii = rng.integers(0, len(trajs), (K, 1)).astype(np.int64)
-        tt = rng.integers(0, fd.positions.shape[1] - 1 - k, (K, 1)).astype(np.int64)
+        rng = np.random.default_rng([B, k])
+        ii = rng.integers(0, len(trajs), (K, B)).astype(np.int64)
+        tt = rng.integers(0, fd.positions.shape[1] - 1 - k, (K, B)).astype(np.int64)
         scale = np.ones(K, np.float32)
         run = (state, scale, norm, fd, ii, tt, np.ones(K, bool), np.int32(1), np.int32(0),
                np.int32(0))  # fmt: skip
-        key = f"relational_preset_train_step_ms_b1_unroll{k}"
+        key = f"relational_preset_train_step_ms_b{B}_unroll{k}"
         out[key] = _median_ms(lambda c=chunk, a=run: c(*a)[1], repeats) / K
-        out[f"{key}_over_propnet"] = out[key] / propnet["train_step_ms_b1"]
+        if B == 1:
+            out[f"{key}_over_propnet"] = out[key] / propnet["train_step_ms_b1"]
+        else:  # the preset trains at batch 8, PropNet (Section 4.4) at batch 1: per sample
+            out[f"{key}_per_sample_over_propnet"] = out[key] / B / propnet["train_step_ms_b1"]
     out["relational_preset_rollout_800_scan_ms"] = _median_ms(
         lambda: rollout_trajectory(ModelVelocity(cfg), (state.params, norm), one, 10_000),
         repeats,
