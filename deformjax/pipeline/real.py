@@ -310,7 +310,9 @@ def choose_split(recs, test: str | None) -> tuple[object, list]:
     if test is None:
         if not labelled:
             raise ValueError(
-                "no recording has contour labels (fixed_control_points.npy) to test on"
+                f"no recording has contour labels (fixed_control_points.npy) to choose the "
+                f"held-out press by; name it with --test-recording NAME (one of {names}): a "
+                f"press without labels is tracked, predicted and compared with its own tracking"
             )
         test = DEFAULT_TEST if DEFAULT_TEST in [r.name for r in labelled] else labelled[0].name
     if test not in names:
@@ -319,6 +321,21 @@ def choose_split(recs, test: str | None) -> tuple[object, list]:
     family = test.split("_")[0]
     train = [r for r in recs if r.name != test and r.name.split("_")[0] == family]
     return held, train
+
+
+def no_training_note(held, recs) -> str:
+    """Why :func:`choose_split` found no training press for ``held`` among ``recs``: the rule
+    that picks them (the folder name up to its first ``_``) and the recordings it left out."""
+    family = held.name.split("_")[0]
+    others = [r.name for r in recs if r.name != held.name]
+    if not others:
+        return f"no other {family}_* recording to train on (the folder holds {held.name} alone)"
+    return (
+        f"no other {family}_* recording to train on: the preset trains on the recordings whose "
+        f"folder name starts with the held-out one's up to its first '_' ({family}_), and none "
+        f"of {others} does; name the presses of one object OBJECT_PRESS (as plasticine_centre "
+        f"and plasticine_longside)"
+    )
 
 
 def known_roi(rec) -> tuple[int, int, int, int] | None:
@@ -839,14 +856,37 @@ def mixed_widths_note(preset: RealPreset, named_tracks) -> str | None:
     )
 
 
+def mixed_rates_note(preset: RealPreset, named_tracks) -> str | None:
+    """What the report says where the tracks ``named_tracks`` (``[(name, Tracks)]``) have
+    different frame periods (``Tracks.dt``, as :func:`deformjax.dynamics.build_dataset` compares
+    them), naming each recording with its video's frame rate (``preset.step / dt``: every
+    ``step``-th frame is tracked whatever the rate); ``None`` where they share one. A dataset
+    holds one frame period, so the prediction is then not made. Tracks that record no period
+    are not compared."""
+    from deformjax.io.real import IMAGES_FPS
+
+    dts = {name: float(tr.dt) for name, tr in named_tracks if getattr(tr, "dt", None)}
+    if len({round(dt, 9) for dt in dts.values()}) < 2:
+        return None
+    each = ", ".join(f"{name} {preset.step / dt:.4g} fps" for name, dt in sorted(dts.items()))
+    return (
+        f"the recordings run at different frame rates ({each}): their tracks have different "
+        f"frame periods and a dataset holds one, so no model was trained; record the presses "
+        f"of one object at one frame rate, or leave the others out of the folder (a folder "
+        f"of images without a video plays at {IMAGES_FPS:g} fps)"
+    )
+
+
 def held_out_dataset(preset: RealPreset, held, train_recs, tracks_by_name: dict):
     """``(dataset, None)``: :func:`prediction_dataset` of ``train_recs``' tracks with ``held``'s
     as the test split, or ``(None, reason)`` where the dynamics cannot build one from these
-    track files (2-D, one contact node, one tracked width: :func:`mixed_widths_note`). Built
+    track files (2-D, one contact node, one frame rate: :func:`mixed_rates_note`, one tracked
+    width: :func:`mixed_widths_note`). Built
     once per run and shared by :func:`predict` and :func:`kinematic_prediction`, which score
     the same test trajectory."""
     named = [(r.name, tracks_by_name[r.name][1]) for r in train_recs]
-    mixed = mixed_widths_note(preset, [*named, (held.name, tracks_by_name[held.name][1])])
+    named_all = [*named, (held.name, tracks_by_name[held.name][1])]
+    mixed = mixed_rates_note(preset, named_all) or mixed_widths_note(preset, named_all)
     if mixed is not None:
         return None, mixed
     try:
@@ -1023,6 +1063,8 @@ def reproduce_real(
         label_roi(held)
     except ValueError as err:
         raise ValueError(f"the test recording cannot be tracked: {err}") from None
+    if not train:  # said before the tracking, which still runs: its scores stand
+        print(f"[real] {no_training_note(held, recs)}; tracking and scoring only")
     runner = Runner(out / "stages", force=force, log=print)
     tracks_by_name, track_units, skipped, tracked_size = {}, {}, {}, {}
     for rec in recs:
@@ -1051,8 +1093,7 @@ def reproduce_real(
     held = by_name[held.name]
     held_preset = recording_preset(preset, held)
     train = [by_name[r.name] for r in train if r.name in tracks_by_name]
-    family = held.name.split("_")[0]
-    predicted, note = None, f"no other {family}_* recording to train on"
+    predicted, note = None, no_training_note(held, recs)
     failures = {}
     ds = None
     if train:

@@ -1,0 +1,68 @@
+"""What the real preset says where a folder of recordings cannot give a prediction: no labels
+to choose the held-out press by, no press of the same object to train on, presses at different
+frame rates. Recordings are built in memory (no frames are read)."""
+
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from deformjax.io.real import RealRecording
+from deformjax.pipeline import real as P
+
+
+def _rec(name: str, labelled: bool = True, fps: float = 40.0) -> RealRecording:
+    labels = np.zeros((4, 5, 2)) if labelled else None
+    return RealRecording(
+        name=name,
+        folder=Path("/nonexistent") / name,
+        num_frames=4,
+        frame_size=(64, 48),
+        fps=fps,
+        finger_xy_px=None,
+        finger_radius_px=5.0,
+        labels_px=labels,
+    )
+
+
+def test_a_folder_without_labels_is_told_to_name_its_held_out_press():
+    recs = [_rec("clay_a", False), _rec("clay_b", False)]
+    with pytest.raises(ValueError, match="--test-recording NAME") as err:
+        P.choose_split(recs, None)
+    assert "clay_a" in str(err.value) and "clay_b" in str(err.value)
+    held, train = P.choose_split(recs, "clay_b")  # named, it is allowed (scored without labels)
+    assert held.name == "clay_b" and [r.name for r in train] == ["clay_a"]
+
+
+def test_no_training_press_says_how_presses_are_grouped_and_names_the_others():
+    recs = [_rec("press-centre"), _rec("press-longside"), _rec("press-shortside")]
+    held, train = P.choose_split(recs, "press-centre")
+    assert train == []  # a hyphen is not the separator: every name is its own object
+    note = P.no_training_note(held, recs)
+    assert "up to its first '_'" in note
+    assert "press-longside" in note and "press-shortside" in note
+    alone = P.no_training_note(recs[0], recs[:1])
+    assert "alone" in alone and "press-longside" not in alone
+
+
+def test_presses_at_different_frame_rates_are_named_with_their_rates():
+    """Every 2nd frame tracked: a 30 fps video gives tracks 1/15 s apart, a 40 fps one 1/20 s."""
+    preset = P.RealPreset()
+    assert preset.step == 2  # the periods below are the preset's
+    tracks = {
+        "clay_a": (None, SimpleNamespace(dt=2 / 40)),
+        "clay_b": (None, SimpleNamespace(dt=2 / 40)),
+        "clay_c": (None, SimpleNamespace(dt=2 / 30)),
+    }
+    named = [(n, tr) for n, (_, tr) in tracks.items()]
+    note = P.mixed_rates_note(preset, named)
+    assert "clay_c 30 fps" in note and "clay_a 40 fps" in note and "no model" in note
+    assert P.mixed_rates_note(preset, named[:2]) is None  # one rate: nothing to say
+    # the dataset is not attempted: the note is the reason the prediction is not made
+    held, train = (
+        SimpleNamespace(name="clay_c"),
+        [SimpleNamespace(name=n) for n in ("clay_a", "clay_b")],
+    )
+    ds, why = P.held_out_dataset(preset, held, train, tracks)
+    assert ds is None and why == note
