@@ -215,6 +215,17 @@ def load_tracks(path: str | os.PathLike) -> Tracks:
             f"track file {path!r} is not a readable .npz ({err}); rebuild it with `deformjax track`"
         ) from err
     missing = [k for k in _REQUIRED if k not in contents]
+    if missing and {"meta_json", "nodes", "targets"} <= contents.keys():
+        raise ValueError(
+            f"{path!r} is a graph dataset (written by `deformjax build-dataset`, read by "
+            f"`deformjax train` and `deformjax rollout --dataset`), not a track file (`deformjax "
+            f"track`)"
+        )
+    if missing and {"particles", "format_version"} <= contents.keys():
+        raise ValueError(
+            f"{path!r} is a synthetic trajectory (written by `deformjax simulate`), not a track "
+            f"file: track it first with `deformjax track {path}`"
+        )
     if missing:
         raise ValueError(f"track file {path!r} lacks the keys {missing} (has {sorted(contents)})")
     extra = {k[len("extra__") :]: v for k, v in contents.items() if k.startswith("extra__")}

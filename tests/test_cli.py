@@ -90,8 +90,11 @@ def test_reproduce_velocity_noise_replaces_a_presets_relative_noise(monkeypatch)
     from deformjax.pipeline import presets
 
     rel = (("relational", (("velocity_noise_rel", 0.1), ("epochs", 3))),)
-    tiny = dataclasses.replace(
-        presets.PRESETS["tiny"], train_by_model=rel, train_overrides=(("velocity_noise_rel", 0.2),)
+    tiny = dataclasses.replace(  # the relational model alone: IN / PropNet refuse a relative noise
+        presets.PRESETS["tiny"],
+        models=("relational",),
+        train_by_model=rel,
+        train_overrides=(("velocity_noise_rel", 0.2),),
     )
     monkeypatch.setitem(presets.PRESETS, "tiny", tiny)
     parser = argparse.ArgumentParser()
@@ -385,3 +388,28 @@ def test_reproduce_models_and_methods_select_what_runs(capsys):
         parser.parse_args(["--models", "gns"])
     assert exit_info.value.code == 2
     assert "invalid choice" in capsys.readouterr().err
+
+
+def test_rollout_names_a_missing_model_folder_and_a_damaged_config(trained_run, tmp_path, capsys):
+    """A model folder that does not exist is said to be missing (not "no checkpoints/"); a run's
+    config.json cut short or gone is named with what to do, exit 1 and no traceback."""
+    import shutil
+
+    ds, run = trained_run
+    args = ["--dataset", str(ds), "--split", "val", "-o", str(tmp_path / "roll")]
+    capsys.readouterr()
+    assert cli.main(["rollout", str(tmp_path / "nomodel"), *args]) == 1
+    assert f"model folder {tmp_path / 'nomodel'} does not exist" in capsys.readouterr().err
+    copy = tmp_path / "copy"
+    shutil.copytree(run, copy)
+    config = (copy / "config.json").read_text()
+    for damage in (config[: len(config) // 2], "[]", None):
+        if damage is None:
+            (copy / "config.json").unlink()
+        else:
+            (copy / "config.json").write_text(damage)
+        assert cli.main(["rollout", str(copy), *args]) == 1
+        err = capsys.readouterr().err
+        assert f"{copy / 'config.json'} is not a readable run config" in err
+        assert "Traceback" not in err
+    assert not (tmp_path / "roll").exists()

@@ -252,3 +252,142 @@ def test_counts_out_of_range_are_usage_errors(argv, flag, capsys):
         cli.main(argv)
     assert exit_info.value.code == 2
     assert f"argument {flag}: must be an integer >= " in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("seed", ["-1", str(2**32)])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["simulate", "--object", "towel", "--out", "d"],
+        ["track", "--demo", "--out", "o.npz"],
+        ["build-dataset", "t.npz", "-o", "d.npz"],
+        ["train", "d.npz", "-o", "run"],
+        ["view", "t.npz"],
+    ],
+    ids=lambda a: a[0],
+)
+def test_a_seed_outside_numpys_and_jaxs_range_is_a_usage_error(argv, seed, capsys):
+    """A seed is an integer in 0..2**32 - 1 (NumPy refuses a negative one, JAX's key overflows
+    above): argparse's one-line usage error naming --seed (exit 2), before anything runs."""
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main([*argv, "--seed", seed])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "argument --seed: a seed must be an integer in 0..4294967295" in err
+    assert "Traceback" not in err
+
+
+def test_simulate_refuses_trajectory_seeds_past_the_largest(tmp_path, capsys, monkeypatch):
+    """Trajectory i takes seed --seed + i: the last one must be a seed too, checked before
+    anything is simulated; the largest seed alone is accepted by the check."""
+    from deformjax import sim
+    from deformjax.commands import simulate
+
+    def reached(*a, **k):
+        raise AssertionError("simulated before the seeds were checked")
+
+    monkeypatch.setattr(sim, "stream", reached)
+    argv = ["simulate", "--object", "towel", "--frames", "10", "--no-render", "--no-progress"]
+    argv += ["--out", str(tmp_path), "--seed", str(2**32 - 1)]
+    capsys.readouterr()
+    assert cli.main([*argv, "--trajectories", "2"]) == 2
+    assert "reaches seed 4294967296, above the largest seed" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+    simulate._check(cli.build_parser().parse_args([*argv, "--trajectories", "1"]))
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--roi", "1,2,3,4", "--color", "200,40,40"], "give --roi or --color"),
+        (["--demo", "--roi", "1,2,3,4"], "--roi: the demo has no frames to segment"),
+        (["--demo", "--depth-range", "0.1,0.5"], "--depth-range: the demo has no frames"),
+    ],
+)
+def test_track_refuses_segmentation_flags_it_would_ignore(tmp_path, argv, message, capsys):
+    """--color beside --roi, and --roi / --color / --depth-range on the demo (point clouds, no
+    frames), would be ignored without a word: refused (exit 2) before anything is read."""
+    rec = [] if "--demo" in argv else [str(tmp_path / "missing.npz")]
+    capsys.readouterr()
+    out = tmp_path / "o.npz"
+    assert cli.main(["track", *rec, *argv, "--out", str(out), "--no-progress"]) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+@pytest.fixture
+def reproduce_stubbed(monkeypatch):
+    """The pipeline stubbed: a check that lets the run start fails the test at once."""
+    from deformjax.pipeline import run
+
+    def reached(*a, **k):
+        raise AssertionError("the pipeline ran")
+
+    monkeypatch.setattr(run, "reproduce", reached)
+
+
+def test_reproduce_refuses_a_force_prefix_that_names_no_stage(tmp_path, capsys, reproduce_stubbed):
+    """`--force foo` would rebuild nothing and run on from the cache as if it had: refused (exit
+    2) naming the stages; a stage's prefix or a path below one is accepted."""
+    from deformjax.commands import reproduce
+
+    argv = ["reproduce", "--preset", "tiny", "--out", str(tmp_path / "run"), "--no-progress"]
+    capsys.readouterr()
+    assert cli.main([*argv, "--force", "train", "foo"]) == 2
+    err = capsys.readouterr().err
+    assert "--force foo: names no stage" in err and "observe, track, dataset" in err
+    reproduce.check_force(["tr", "train/small_sponge", "rollout", "observe/"])
+
+
+def test_reproduce_out_never_replaces_a_file_or_another_folders_files(
+    tmp_path, capsys, reproduce_stubbed
+):
+    """--out naming a file, or a folder that is no run's (no preset.json) holding a name the run
+    writes (report.md here), is refused with exit 2 and left as it was; a run's own folder and a
+    folder of other names pass the check."""
+    from deformjax.commands import reproduce
+
+    argv = ["reproduce", "--preset", "tiny", "--no-progress", "--out"]
+    notes = tmp_path / "notes.npz"
+    notes.write_bytes(b"the user's own file")
+    capsys.readouterr()
+    assert cli.main([*argv, str(notes)]) == 2
+    assert "is a file; --out names the run's folder" in capsys.readouterr().err
+    folder = tmp_path / "mine"
+    folder.mkdir()
+    (folder / "report.md").write_text("my report")
+    assert cli.main([*argv, str(folder)]) == 2
+    err = capsys.readouterr().err
+    assert "no preset.json" in err and "report.md" in err and "Traceback" not in err
+    assert notes.read_bytes() == b"the user's own file"
+    assert (folder / "report.md").read_text() == "my report"
+    assert sorted(p.name for p in folder.iterdir()) == ["report.md"]
+    (folder / "preset.json").write_text("{}")  # a run's folder: its report is the run's
+    reproduce.check_out_folder(str(folder))
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.txt").write_text("kept")
+    reproduce.check_out_folder(str(other))
+
+
+@pytest.mark.parametrize(
+    "argv, flag",
+    [(["--settle-iters", "-1"], "--settle-iters"), (["--lr", "0"], "--lr")],
+)
+def test_reproduce_numbers_out_of_range_are_usage_errors(argv, flag, capsys):
+    """A negative --settle-iters (gng.Config refuses it, deep in the pipeline) and a learning
+    rate <= 0 (which would train nothing) are argparse's usage errors, as `train` has them."""
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["reproduce", "--preset", "tiny", *argv])
+    assert exit_info.value.code == 2
+    assert f"argument {flag}: must be" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("port", ["-1", "0", "70000"])
+def test_view_web_port_out_of_range_is_a_usage_error(port, capsys):
+    """A port outside 1..65535 would reach Rerun's server as an OverflowError traceback: it is
+    argparse's usage error naming --web-port (exit 2), before anything is read."""
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["view", "t.npz", "--serve", "--web-port", port])
+    assert exit_info.value.code == 2
+    assert "argument --web-port: a port must be an integer in 1..65535" in capsys.readouterr().err

@@ -440,6 +440,25 @@ def test_build_dataset_from_too_few_files_is_explained(tmp_path, track_files, ca
     assert not out.exists()
 
 
+def test_a_dataset_or_a_trajectory_given_as_a_track_file_is_named_for_what_it_is(
+    tmp_path, track_files, capsys
+):
+    """The project's other .npz files given where track files go say what they are and which
+    command reads or turns them into tracks, rather than listing the keys they lack."""
+    ds = tmp_path / "ds.npz"
+    D.save_dataset(ds, D.build_dataset(track_files, split={"train": [0], "val": [1], "test": [2]}))
+    traj = _synthetic_file(tmp_path / "traj.npz")
+    others = [str(p) for p in track_files[1:]]
+    out = tmp_path / "d.npz"
+    assert cli(["build-dataset", str(ds), *others, "-o", str(out)]) == 1
+    err = _err(capsys)
+    assert "is a graph dataset" in err and "rollout --dataset" in err and "lacks" not in err
+    assert cli(["build-dataset", str(traj), *others, "-o", str(out)]) == 1
+    err = _err(capsys)
+    assert "is a synthetic trajectory" in err and f"deformjax track {traj}" in err
+    assert not out.exists()
+
+
 def test_build_dataset_split_by_name(tmp_path, track_files, capsys):
     """``--val`` / ``--test`` put exactly the named trajectories in those splits, the rest train;
     the dataset's sources say which file each split holds."""

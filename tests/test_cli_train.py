@@ -273,7 +273,7 @@ def test_resume_of_a_fine_tuned_run_keeps_its_start(dataset, tmp_path, capsys, r
     }
     (out / "config.json").write_text(json.dumps(meta))
     code, err = _train(capsys, dataset, "-o", out, "--resume", "--small")
-    assert code == 1 and "first" in err and "has no checkpoints" in err  # it loads A's model
+    assert code == 1 and f"model folder {first} does not exist" in err  # it loads A's model
     code, err = _train(capsys, dataset, "-o", out, "--resume", "--init-from", tmp_path / "b")
     assert code == 2 and f"was fine-tuned from {str(first)!r}" in err
 
@@ -351,3 +351,43 @@ def test_rigid_noise_share_reaches_the_train_config(dataset, tmp_path, capsys, r
     with pytest.raises(SystemExit) as exit_:
         _train(capsys, *argv, "--rigid-noise-share", "1.5")
     assert exit_.value.code == 2 and "must lie in [0, 1]" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "name, text, message",
+    [
+        ("config.json", '{"my": "settings"}', "config.json is not the settings of a"),
+        ("config.json", "[1, 2]", "config.json is not the settings of a"),
+        ("config.json", '{"cut', "config.json is not readable JSON"),
+        ("history.png", "my plot", "holds history.png but no run's config.json"),
+    ],
+)
+@pytest.mark.parametrize("resume", [False, True])
+def test_train_replaces_no_file_of_a_folder_that_holds_no_run(
+    dataset, tmp_path, capsys, reached, name, text, message, resume
+):
+    """-o naming a folder of the user's own files: a config.json that is not a run's (or a
+    history file beside no run's config.json) would be replaced by the run's, so training is
+    refused (exit 2) with the file as it was, --resume or not; no traceback."""
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / name).write_text(text)
+    code, err = _train(capsys, dataset, "-o", out, "--small", *(["--resume"] if resume else []))
+    assert code == 2 and message in err and "choose another output folder" in err
+    assert "Traceback" not in err
+    assert (out / name).read_text() == text and not reached
+    assert sorted(p.name for p in out.iterdir()) == [name]
+
+
+def test_fine_tuning_another_model_names_only_the_settings_that_differ():
+    """`train --init-from` of a run of another model: the refusal lists the settings that differ,
+    each beside this run's, not two whole configurations."""
+    from deformjax.dynamics import ModelConfig, TrainConfig, train_start
+
+    src = types.SimpleNamespace(model_cfg=ModelConfig.small("propnet"))
+    with pytest.raises(ValueError, match="init_from is a model") as err:
+        train_start.fine_tuned(src, ModelConfig.small("in"), TrainConfig())
+    message = str(err.value)
+    assert "kind 'propnet' (this run: 'in')" in message
+    assert "propagation_steps 2 (this run: 1)" in message
+    assert "node_encoder" not in message and "decoder_hidden" not in message

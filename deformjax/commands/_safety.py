@@ -75,6 +75,23 @@ def int_at_least(lo: int, what: str):
     return parse
 
 
+SEED_MAX = 2**32 - 1  # NumPy's and JAX's seeds are unsigned 32-bit integers
+
+
+def seed_int(text: str) -> int:
+    """An ``argparse`` type: a random seed, an integer in 0..2**32 - 1 (NumPy's and JAX's range:
+    a negative seed is refused by NumPy, a larger one overflows JAX's 32-bit key)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer (a seed), got {text!r}") from None
+    if not 0 <= value <= SEED_MAX:
+        raise argparse.ArgumentTypeError(
+            f"a seed must be an integer in 0..{SEED_MAX}, got {text!r}"
+        )
+    return value
+
+
 def add_force_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--force",

@@ -12,7 +12,13 @@ from pathlib import Path
 
 import numpy as np
 
-from deformjax.commands._safety import UsageError, check_outputs, int_at_least, positive_float
+from deformjax.commands._safety import (
+    UsageError,
+    check_outputs,
+    int_at_least,
+    positive_float,
+    seed_int,
+)
 from deformjax.pipeline.presets import THESIS_OBJECTS
 
 
@@ -105,7 +111,7 @@ def add_gng_arguments(
         default=None,
         help="track at most this many frames",
     )
-    p.add_argument("--seed", type=int, default=0, help="random seed of GNG")
+    p.add_argument("--seed", type=seed_int, default=0, help="random seed of GNG")
     p.add_argument(
         "--motion",
         choices=("flow", "none"),

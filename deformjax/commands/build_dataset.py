@@ -31,6 +31,7 @@ from deformjax.commands._safety import (
     check_outputs,
     int_at_least,
     positive_float,
+    seed_int,
 )
 
 # The 80/10/10 split gives validation and test one trajectory each from 3 on (split_trajectories).
@@ -41,7 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("tracks", nargs="*", help="track files (.npz) or folders of them")
     parser.add_argument("-o", "--output", required=True, help="dataset file to write (.npz)")
     add_force_argument(parser)
-    parser.add_argument("--seed", type=int, default=0, help="seed of the train/val/test split")
+    parser.add_argument("--seed", type=seed_int, default=0, help="seed of the train/val/test split")
     parser.add_argument(
         "--val",
         action="append",

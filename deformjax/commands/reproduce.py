@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
-from deformjax.commands._safety import int_at_least
+from deformjax.commands._safety import UsageError, int_at_least, positive_float
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -138,7 +139,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     beyond.add_argument(
         "--settle-iters",
-        type=int,
+        type=int_at_least(0, "ADAPTATION iterations on frame 1"),
         default=None,
         metavar="N",
         help="C-GNG/BC-GNG: at least N ADAPTATION iterations on frame 1, so the grown graph "
@@ -158,7 +159,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="feature/label scaling for training: min-max (thesis) or the z-score",
     )
-    beyond.add_argument("--lr", type=float, default=None, help="Adam learning rate (thesis 1e-3)")
+    beyond.add_argument(
+        "--lr",
+        type=positive_float("Adam's learning rate"),
+        default=None,
+        help="Adam learning rate (thesis 1e-3)",
+    )
     beyond.add_argument(
         "--velocity-noise",
         type=float,
@@ -283,6 +289,42 @@ def _check_training(preset) -> None:
             raise ValueError(f"the {model} model's training settings: {why}")
 
 
+# The stages a synthetic preset builds (their unit names start with these) and what a run writes
+# into --out beside them.
+STAGES = ("observe", "track", "dataset", "train", "rollout")
+RUN_FILES = ("preset.json", "metrics.json", "report.md", "figures", "stages", "videos")
+
+
+def check_force(prefixes) -> None:
+    """Each ``--force`` prefix names a stage (a prefix of one, as ``tr``, or a path below one, as
+    ``train/small_sponge``); raises ``UsageError`` for the others, which would rebuild nothing."""
+    unknown = [
+        p for p in prefixes if not any(k.startswith(p) or p.startswith(k + "/") for k in STAGES)
+    ]
+    if unknown:
+        raise UsageError(
+            f"--force {' '.join(unknown)}: names no stage, so nothing would be rebuilt; the "
+            f"stages are {', '.join(STAGES)} (give a prefix such as train, or train/<object>)"
+        )
+
+
+def check_out_folder(out: str) -> None:
+    """``--out`` is a new folder, an empty one or a run's own (it holds ``preset.json``, which
+    every run writes first); raises ``UsageError`` for a file, and for a folder of other files
+    holding a name the run writes, which the run would replace."""
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"--out {out!r} is a file; --out names the run's folder")
+    if not path.is_dir() or (path / "preset.json").is_file():
+        return
+    clash = [name for name in RUN_FILES if (path / name).exists()]
+    if clash:
+        raise UsageError(
+            f"--out {out!r} is not a reproduce run's folder (no preset.json) but holds "
+            f"{', '.join(clash)}, which the run would replace: choose another --out"
+        )
+
+
 def main(args: argparse.Namespace) -> int:
     if args.preset == "real":
         from deformjax.pipeline.real import main as real_main
@@ -311,6 +353,12 @@ def main(args: argparse.Namespace) -> int:
             )
             return 2
     out = args.out or f"runs/{preset.name}"
+    try:
+        check_force(args.force)
+        check_out_folder(out)
+    except UsageError as err:
+        print(f"deformjax reproduce: {err}", file=sys.stderr)
+        return 2
     status, metrics = reproduce(
         preset,
         out,

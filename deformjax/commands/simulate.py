@@ -19,7 +19,14 @@ import json
 import sys
 from pathlib import Path
 
-from deformjax.commands._safety import UsageError, add_force_argument, check_outputs, int_at_least
+from deformjax.commands._safety import (
+    SEED_MAX,
+    UsageError,
+    add_force_argument,
+    check_outputs,
+    int_at_least,
+    seed_int,
+)
 
 # a squeeze and a release need at least this many frames
 MIN_FRAMES = 10
@@ -43,7 +50,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=800,
         help="frames per trajectory (30 Hz)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the first trajectory")
+    parser.add_argument("--seed", type=seed_int, default=0, help="seed of the first trajectory")
     parser.add_argument(
         "--out",
         type=Path,
@@ -125,6 +132,12 @@ def _check(args: argparse.Namespace) -> None:
         raise UsageError("--images needs rendering; drop --no-render")
     if args.out.exists() and not args.out.is_dir():
         raise UsageError(f"--out {str(args.out)!r} is a file; --out names a folder")
+    last = args.seed + args.trajectories - 1  # trajectory i takes seed --seed + i
+    if last > SEED_MAX:
+        raise UsageError(
+            f"--seed {args.seed} with --trajectories {args.trajectories} reaches seed {last}, "
+            f"above the largest seed {SEED_MAX}: give a smaller --seed"
+        )
     seeds = range(args.seed, args.seed + args.trajectories)
     outputs = [args.out / f"{args.object}_seed{s:04d}.npz" for s in seeds]
     check_outputs(outputs, force=args.force)

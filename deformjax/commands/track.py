@@ -146,6 +146,22 @@ def main(args: argparse.Namespace) -> int:
         cfg = gng_config(gng, args)
         if args.demo and args.video:
             raise UsageError("--video needs a recording: the demo has no camera or frames")
+        if args.roi is not None and args.color is not None:
+            raise UsageError("give --roi or --color (the object's colour), not both")
+        given = [
+            flag
+            for flag, value in (
+                ("--roi", args.roi),
+                ("--color", args.color),
+                ("--depth-range", args.depth_range),
+            )
+            if value is not None
+        ]
+        if args.demo and given:
+            raise UsageError(
+                f"{' and '.join(given)}: the demo has no frames to segment (it is point clouds "
+                f"already); leave {' and '.join(given)} out"
+            )
         if args.demo:
             resolve_bridging(args, resolve_motion(args, has_frames=False), has_masks=False)
         track_path, png_path = prepare_outputs(args, [] if args.demo else [args.recording])

@@ -32,6 +32,7 @@ from deformjax.commands._safety import (
     int_at_least,
     nonnegative_float,
     positive_float,
+    seed_int,
 )
 
 # The training flags and the TrainConfig fields they set: every field has one. A flag left out
@@ -167,7 +168,7 @@ def _add_thesis_arguments(group) -> None:
         help="reduce-on-plateau: the relative improvement of the validation loss that counts "
         "(default 1e-4)",
     )
-    group.add_argument("--seed", type=int, default=None, help="default 0")
+    group.add_argument("--seed", type=seed_int, default=None, help="default 0")
     group.add_argument(
         "--max-train-samples",
         type=int_at_least(1, "training samples"),
@@ -332,13 +333,33 @@ def _add_speed_arguments(group) -> None:
     )
 
 
+RUN_FILES = ("config.json", "history.json", "history.png")  # beside checkpoints/ in OUTPUT
+
+
+def _run_config(output: str) -> dict | None:
+    """OUTPUT's ``config.json`` when it is a run's (a JSON object with the run's model and
+    training settings), None when there is none; raises ``UsageError`` for another file of that
+    name, which training would replace."""
+    config = os.path.join(output, "config.json")
+    if not os.path.exists(config):
+        return None
+    try:
+        with open(config) as f:
+            saved = json.load(f)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        saved, why = None, f"not readable JSON: {err}"
+    else:
+        why = "not the settings of a `deformjax train` run (no model_cfg and train_cfg)"
+    if isinstance(saved, dict) and {"model_cfg", "train_cfg"} <= saved.keys():
+        return saved
+    raise UsageError(
+        f"{config} is {why}; training would replace it: choose another output folder (-o)"
+    )
+
+
 def _saved_run(args: argparse.Namespace) -> dict | None:
     """The ``config.json`` of the run ``--resume`` continues in OUTPUT (None: a new run)."""
-    config = os.path.join(args.output, "config.json")
-    if not (args.resume and os.path.exists(config)):
-        return None
-    with open(config) as f:
-        return json.load(f)
+    return _run_config(args.output) if args.resume else None
 
 
 def _train_fields(args: argparse.Namespace, saved: dict | None, TrainConfig) -> dict:
@@ -431,6 +452,14 @@ def _check_paths(args) -> None:
     if os.path.exists(args.dataset) and os.path.isdir(out):
         if os.path.samefile(out, args.dataset):
             raise UsageError(f"-o {args.output!r} is the dataset; choose an output folder")
+    if os.path.isdir(out) and _run_config(args.output) is None:
+        theirs = [name for name in RUN_FILES if os.path.exists(os.path.join(out, name))]
+        if theirs:
+            raise UsageError(
+                f"-o {args.output!r} holds {', '.join(theirs)} but no run's config.json; "
+                f"training would replace {'it' if len(theirs) == 1 else 'them'}: choose another "
+                "output folder"
+            )
     if args.init_from and os.path.abspath(args.init_from) == out:
         raise UsageError(
             f"--init-from {args.init_from!r} is the output folder; fine-tune into another one"

@@ -30,6 +30,7 @@ from deformjax.commands._safety import (
     check_outputs,
     check_video_output,
     int_at_least,
+    seed_int,
 )
 
 
@@ -91,7 +92,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=1.0,
         help="depth logged in steps of this many mm (0: the recording's own units)",
     )
-    p.add_argument("--seed", type=int, default=0, help="seed of the cloud subsampling")
+    p.add_argument("--seed", type=seed_int, default=0, help="seed of the cloud subsampling")
     viewer = p.add_mutually_exclusive_group()
     viewer.add_argument("--spawn", action="store_true", help="open the Rerun viewer as well")
     viewer.add_argument(
@@ -99,9 +100,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="serve the web viewer on localhost (until Ctrl-C)",
     )
-    p.add_argument("--web-port", type=int, default=9090, help="port of the web viewer (--serve)")
+    p.add_argument("--web-port", type=_port, default=9090, help="port of the web viewer (--serve)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_force_argument(p)
+
+
+def _port(text: str) -> int:
+    """An ``argparse`` type: a TCP port, 1..65535."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer (a port), got {text!r}") from None
+    if not 1 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"a port must be an integer in 1..65535, got {text!r}")
+    return value
 
 
 def _default_out(path: str) -> Path:

@@ -404,14 +404,29 @@ def load_model(out_dir: str | os.PathLike, which: str = "best") -> TrainedModel:
     """
     out_dir = os.fspath(out_dir)
     ckpt_dir = os.path.join(out_dir, "checkpoints")
+    if not os.path.exists(out_dir):
+        raise FileNotFoundError(
+            f"model folder {out_dir} does not exist; give the output folder of `deformjax train`"
+        )
     if not os.path.isdir(ckpt_dir):
         raise FileNotFoundError(
             f"{out_dir} has no checkpoints/ directory; train a model with `deformjax train`"
         )
     if which not in ("best", "last"):
         raise ValueError(f"which must be 'best' or 'last', got {which!r}")
-    with open(os.path.join(out_dir, "config.json")) as f:
-        meta0 = json.load(f)
+    config = os.path.join(out_dir, "config.json")
+    try:
+        with open(config) as f:
+            meta0 = json.load(f)
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        meta0, why = None, err.strerror if isinstance(err, OSError) else str(err)
+    else:
+        why = "no model_cfg and train_cfg"
+    if not (isinstance(meta0, dict) and {"model_cfg", "train_cfg"} <= meta0.keys()):
+        raise ValueError(
+            f"{config} is not a readable run config ({why}); it is written by `deformjax "
+            f"train`: retrain, or copy it back from where the run was trained"
+        )
     model_cfg = models.ModelConfig.from_dict(meta0["model_cfg"])
     train_cfg = TrainConfig.from_dict(meta0["train_cfg"])
     template = init_state(model_cfg, train_cfg)._asdict()

@@ -55,8 +55,15 @@ def normalisation(dataset: Dataset, kind: str) -> G.Normalisation:
 def fine_tuned(init_from, model_cfg, train_cfg) -> tuple[TrainState, G.Normalisation]:
     """The state and normalisation of a run starting from ``init_from``'s model."""
     if dataclasses.replace(init_from.model_cfg, matmul_dtype=model_cfg.matmul_dtype) != model_cfg:
+        theirs, ours = init_from.model_cfg.to_dict(), model_cfg.to_dict()
+        differ = ", ".join(
+            f"{k} {theirs[k]!r} (this run: {ours.get(k)!r})"
+            for k in theirs
+            if k != "matmul_dtype" and theirs[k] != ours.get(k)
+        )
         raise ValueError(
-            f"init_from is a model {init_from.model_cfg.to_dict()}, not {model_cfg.to_dict()}"
+            f"init_from is a model of other settings than this run's: {differ}; fine-tune with "
+            "the model settings it was trained with (its config.json)"
         )
     if init_from.train_cfg.normalisation != train_cfg.normalisation:
         raise ValueError(
