@@ -391,3 +391,45 @@ def test_view_web_port_out_of_range_is_a_usage_error(port, capsys):
         cli.main(["view", "t.npz", "--serve", "--web-port", port])
     assert exit_info.value.code == 2
     assert "argument --web-port: a port must be an integer in 1..65535" in capsys.readouterr().err
+
+
+def test_reproduce_real_checks_out_and_force_before_any_work(tmp_path, capsys):
+    """The real preset refuses, with exit 2 and before reading a recording, --out naming a file
+    or a folder of other files it would replace, and a --force prefix that names none of its
+    stages; its own folder (metrics.json naming a test recording, or stages/ of its stages only)
+    passes the check."""
+    from deformjax.commands import reproduce
+    from deformjax.pipeline import real
+
+    argv = ["reproduce", "--preset", "real", str(tmp_path / "no_recordings"), "--no-progress"]
+    notes = tmp_path / "notes.npz"
+    notes.write_bytes(b"the user's own file")
+    assert cli.main([*argv, "--out", str(notes)]) == 2
+    assert "is a file" in capsys.readouterr().err
+    mine = tmp_path / "mine"
+    (mine / "figures").mkdir(parents=True)
+    (mine / "report.md").write_text("my report")
+    assert cli.main([*argv, "--out", str(mine)]) == 2
+    err = capsys.readouterr().err
+    assert "report.md, figures" in err and "Traceback" not in err
+    assert (mine / "report.md").read_text() == "my report"
+    assert cli.main([*argv, "--out", str(tmp_path / "new"), "--force", "observe"]) == 2
+    err = capsys.readouterr().err
+    assert "--force observe: names no stage" in err and "train_rollout" in err
+    assert not (tmp_path / "new").exists()
+    check = lambda p: reproduce.check_out_folder(  # noqa: E731
+        str(p), real.REAL_RUN_FILES, real.is_real_run, real.REAL_RUN_MARK
+    )
+    reproduce.check_force(["track/plasticine_centre", "train"], real.REAL_STAGES)
+    own = tmp_path / "own"
+    (own / "stages" / "track").mkdir(parents=True)
+    (own / "report.md").write_text("a run's report")
+    check(own)  # an unfinished run: its stages only
+    (own / "stages" / "observe").mkdir()
+    with pytest.raises(reproduce.UsageError, match="no real run's metrics.json"):
+        check(own)
+    (own / "metrics.json").write_text(json.dumps({"test_recording": "plasticine_centre"}))
+    check(own)
+    (own / "metrics.json").write_text(json.dumps("test_recording"))  # no run's metrics
+    with pytest.raises(reproduce.UsageError):
+        check(own)

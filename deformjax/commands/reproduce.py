@@ -295,32 +295,43 @@ STAGES = ("observe", "track", "dataset", "train", "rollout")
 RUN_FILES = ("preset.json", "metrics.json", "report.md", "figures", "stages", "videos")
 
 
-def check_force(prefixes) -> None:
-    """Each ``--force`` prefix names a stage (a prefix of one, as ``tr``, or a path below one, as
-    ``train/small_sponge``); raises ``UsageError`` for the others, which would rebuild nothing."""
+def check_force(prefixes, stages=STAGES) -> None:
+    """Each ``--force`` prefix names a stage of ``stages`` (a prefix of one, as ``tr``, or a path
+    below one, as ``train/small_sponge``); raises ``UsageError`` for the others, which would
+    rebuild nothing."""
     unknown = [
-        p for p in prefixes if not any(k.startswith(p) or p.startswith(k + "/") for k in STAGES)
+        p for p in prefixes if not any(k.startswith(p) or p.startswith(k + "/") for k in stages)
     ]
     if unknown:
         raise UsageError(
             f"--force {' '.join(unknown)}: names no stage, so nothing would be rebuilt; the "
-            f"stages are {', '.join(STAGES)} (give a prefix such as train, or train/<object>)"
+            f"stages are {', '.join(stages)} (give a prefix such as {stages[-1]}, or "
+            f"{stages[-1]}/<name>)"
         )
 
 
-def check_out_folder(out: str) -> None:
-    """``--out`` is a new folder, an empty one or a run's own (it holds ``preset.json``, which
-    every run writes first); raises ``UsageError`` for a file, and for a folder of other files
-    holding a name the run writes, which the run would replace."""
+def _synthetic_run(path: Path) -> bool:
+    """Whether ``path`` is a synthetic run's folder: it holds ``preset.json``, which every run
+    writes first."""
+    return (path / "preset.json").is_file()
+
+
+def check_out_folder(
+    out: str, run_files=RUN_FILES, is_run=_synthetic_run, mark: str = "no preset.json"
+) -> None:
+    """``--out`` is a new folder, an empty one or a run's own (``is_run(path)``); raises
+    ``UsageError`` for a file, and for a folder of other files holding a name of ``run_files``
+    (what the run writes), which the run would replace. ``mark``: why the folder is no run's,
+    for the message."""
     path = Path(out)
     if path.exists() and not path.is_dir():
         raise UsageError(f"--out {out!r} is a file; --out names the run's folder")
-    if not path.is_dir() or (path / "preset.json").is_file():
+    if not path.is_dir() or is_run(path):
         return
-    clash = [name for name in RUN_FILES if (path / name).exists()]
+    clash = [name for name in run_files if (path / name).exists()]
     if clash:
         raise UsageError(
-            f"--out {out!r} is not a reproduce run's folder (no preset.json) but holds "
+            f"--out {out!r} is not a reproduce run's folder ({mark}) but holds "
             f"{', '.join(clash)}, which the run would replace: choose another --out"
         )
 

@@ -68,6 +68,7 @@ on the centre press, a dent between the two in position and depth.
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import time
 from pathlib import Path
@@ -1203,10 +1204,34 @@ SYNTHETIC_ONLY = (
 )
 
 
+REAL_STAGES = ("frames", "mask0", "flow", "track", "train_rollout")  # the stages' unit names
+REAL_RUN_FILES = ("metrics.json", "report.md", "figures", "stages", "predicted.npy")  # in --out
+REAL_RUN_MARK = "no real run's metrics.json, no stages/ of the real preset alone"
+
+
+def is_real_run(path: Path) -> bool:
+    """Whether ``path`` is a real preset run's folder (one it may write into again): its
+    ``metrics.json`` names a test recording, or, before the first run finished, its ``stages/``
+    holds this preset's stages only."""
+    try:
+        metrics = json.loads((path / "metrics.json").read_text())
+    except (OSError, ValueError):
+        metrics = None
+    if isinstance(metrics, dict) and "test_recording" in metrics:
+        return True
+    stages = path / "stages"
+    if not stages.is_dir():
+        return False
+    return {p.name for p in stages.iterdir() if not p.name.startswith(".")} <= set(REAL_STAGES)
+
+
 def main(args) -> int:
     """``deformjax reproduce --preset real [FOLDER]`` (the arguments of
     :mod:`deformjax.commands.reproduce`)."""
     import sys
+
+    from deformjax.commands._safety import UsageError
+    from deformjax.commands.reproduce import check_force, check_out_folder
 
     given = [
         f"--{n.replace('_', '-')}"
@@ -1234,6 +1259,12 @@ def main(args) -> int:
         **({"epochs": args.epochs} if args.epochs else {}),
     )
     out = args.out or "runs/real"
+    try:
+        check_force(args.force, REAL_STAGES)
+        check_out_folder(out, REAL_RUN_FILES, is_real_run, REAL_RUN_MARK)
+    except UsageError as err:
+        print(f"deformjax reproduce: {err}", file=sys.stderr)
+        return 2
     try:
         metrics = reproduce_real(
             folder, out, preset, force=tuple(args.force), progress=not args.no_progress
