@@ -563,8 +563,9 @@ def test_the_prediction_is_the_mean_of_the_ensembles_rollouts(tmp_path, monkeypa
     recs = [SimpleNamespace(name=n) for n in "ab"]
     runner = Runner(tmp_path / "stages", log=lambda *a: None)
     preset = P.RealPreset(seed=4, ensemble=3, contact_radius_factor=1.5)
-    pred, note = P.predict(runner, preset, SimpleNamespace(name="t"), recs, by_name, False)
+    pred, note, each = P.predict(runner, preset, SimpleNamespace(name="t"), recs, by_name, False)
     np.testing.assert_array_equal(pred, 5.0)  # the mean of seeds 4, 5, 6
+    assert [float(np.unique(r)[0]) for r in each] == [4.0, 5.0, 6.0]  # each seed's, in order
     assert "mean of 3 seeds' rollouts" in note
     assert [h["name"] for h in runner.history] == [f"train_rollout/seed{s}" for s in (4, 5, 6)]
 
@@ -649,3 +650,33 @@ def test_pixel_maps_between_scales_keep_pixel_centres():
     small = cv2.resize(img, (4, 4), interpolation=cv2.INTER_AREA)
     ys, xs = np.nonzero(small > 0.5)
     np.testing.assert_allclose(to_full_px([[xs.mean(), ys.mean()]], 0.5), [[2.5, 4.5]])
+
+
+def test_seed_spread_names_the_seed_that_strays_from_the_tracking(tmp_path):
+    """Two seeds' free runs on the tracked graph and one that sinks 20 tracked px (40 full-
+    resolution px) by the last frame: the sinking seed's RMS distance from the tracked nodes is
+    what it sank (per frame), over twice the median, its outline farther from the tracked one,
+    and it is named, in the metrics and in the report; the tracked block's last-frame
+    displacement is its translation (2 px x 6 video frames)."""
+    from deformjax.pipeline import real_report
+    from deformjax.pipeline.real_scores import STRAY_FACTOR, seed_spread
+
+    _, tracks, _ = _translated_press(tmp_path, T=8)
+    preset = P.RealPreset()  # scale 0.5: the tracks' pixels are half the full resolution's
+    good = np.asarray(tracks.positions, np.float64)
+    sink = good + np.linspace(0, 20, len(good))[:, None, None] * np.array([0.0, 1.0])
+    spread = seed_spread(tracks, preset, [good, sink, good], [0, 1, 2])
+    d = [row["rmse_to_tracked_px"] for row in spread["seeds"]]
+    assert d[0] == 0.0 and d[2] == 0.0 and d[1] > 0  # the tracked graph itself: no distance
+    # the sinking seed: 40 full-resolution px at the last of 4 tracked frames, linearly
+    assert d[1] == pytest.approx(np.mean([40 / 3, 80 / 3, 40]), rel=1e-6)
+    c = [row["contour_to_tracked_px"] for row in spread["seeds"]]
+    assert c[0] == c[2] and c[1] > c[0]
+    assert spread["strays"] == [1] and d[1] > STRAY_FACTOR * spread["median_rmse_to_tracked_px"]
+    assert spread["tracked_last_frame_displacement_px"] == pytest.approx(12.0, rel=1e-6)
+    moved = [row["last_frame_displacement_px"] for row in spread["seeds"]]
+    assert moved[0] == pytest.approx(12.0, rel=1e-6) and moved[1] == pytest.approx(52.0, rel=1e-6)
+    lines = "\n".join(real_report._seed_section(spread))
+    assert "**Seed 1 strays**" in lines and lines.count("\n| ") == 4  # header and three seeds
+    calm = seed_spread(tracks, preset, [good, good + 0.1, good + 0.15], [0, 1, 2])
+    assert calm["strays"] == [] and "strays" not in "\n".join(real_report._seed_section(calm))

@@ -72,6 +72,7 @@ import json
 import os
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -85,6 +86,7 @@ from deformjax.pipeline.real_scores import (
     recording_preset,
     resize_to_tracked,
     score_recording,
+    seed_spread,
     to_full_px,
     to_tracked_px,
 )
@@ -897,11 +899,21 @@ def held_out_dataset(preset: RealPreset, held, train_recs, tracks_by_name: dict)
     return ds, None
 
 
+class Prediction(NamedTuple):
+    """What :func:`predict` returns: the prediction's positions ``[T, M, 2]`` (the tracks'
+    pixels; ``None`` where no model could be trained), the note the report prints, and each
+    seed's rollout (the same constraints applied), in seed order."""
+
+    positions: np.ndarray | None
+    note: str
+    seeds: list
+
+
 def predict(
     runner: Runner, preset, held, train_recs, tracks_by_name: dict, progress: bool, ds=None
-):
+) -> Prediction:
     """Train the preset's model (``preset.model``) on ``train_recs``' tracks and roll it out
-    free-running on ``held``'s: ``(positions [T,M,2] or None, note)``. ``None`` with the reason
+    free-running on ``held``'s (:class:`Prediction`). No positions, with the reason as the note,
     where the dynamics cannot build a dataset from these track files (2-D, one contact node).
 
     The dataset is ``ds`` where given, else :func:`held_out_dataset`'s (the held-out press its
@@ -913,7 +925,7 @@ def predict(
     if ds is None:
         ds, why = held_out_dataset(preset, held, train_recs, tracks_by_name)
         if ds is None:
-            return None, why
+            return Prediction(None, why, [])
     names, split, graph_cfg = list(ds.sources), ds.split, ds.graph_cfg
     model_cfg = model_config(preset, ds.layout)
     no_ball = ""
@@ -965,7 +977,9 @@ def predict(
     n = len(rollouts)
     what = f"{preset.model} model" + (f", mean of {n} seeds' rollouts" if n > 1 else "")
     radius = graph_cfg.contact_radius * model_cfg.contact_radius_factor
-    mean = constrained(preset, np.mean(rollouts, axis=0), tracks_by_name[held.name][1], radius)
+    held_tracks = tracks_by_name[held.name][1]
+    mean = constrained(preset, np.mean(rollouts, axis=0), held_tracks, radius)
+    each = [constrained(preset, r, held_tracks, radius) for r in rollouts]
     where = {"step": "in every step", "output": "on the output"}
     rules = [
         ("at rest without contact", preset.rest_without_contact),
@@ -974,7 +988,7 @@ def predict(
     ]
     rules = [r for r, on in rules if on]
     rules = f" ({', '.join(rules)})" if rules else ""
-    return mean, f"{what}, free-running from frame 0{rules}{no_ball}"
+    return Prediction(mean, f"{what}, free-running from frame 0{rules}{no_ball}", each)
 
 
 def kinematic_prediction(preset: RealPreset, held, train_recs, tracks_by_name: dict, ds=None):
@@ -1094,7 +1108,7 @@ def reproduce_real(
     held = by_name[held.name]
     held_preset = recording_preset(preset, held)
     train = [by_name[r.name] for r in train if r.name in tracks_by_name]
-    predicted, note = None, no_training_note(held, recs)
+    predicted, note, seed_rollouts = None, no_training_note(held, recs), []
     failures = {}
     ds = None
     if train:
@@ -1102,7 +1116,9 @@ def reproduce_real(
         note = why or note
     if ds is not None:
         try:
-            predicted, note = predict(runner, preset, held, train, tracks_by_name, progress, ds)
+            predicted, note, seed_rollouts = predict(
+                runner, preset, held, train, tracks_by_name, progress, ds
+            )
         except StageError as err:  # the rest of the report still stands; the error is in it
             predicted, note = None, f"training or rollout failed: {err}"
             failures["prediction"] = str(err)
@@ -1151,6 +1167,14 @@ def reproduce_real(
         else {
             held.name: contour_against_tracks(tracks_by_name[held.name][1], held_preset, predicted)
         },
+        "seed_spread": seed_spread(
+            tracks_by_name[held.name][1],
+            held_preset,
+            seed_rollouts,
+            range(preset.seed, preset.seed + len(seed_rollouts)),
+        )
+        if len(seed_rollouts) > 1
+        else None,
         "scores": scores,
         "recordings": recordings_metrics(preset, recs, tracked_size),
         "stages": runner.history,

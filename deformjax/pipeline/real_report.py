@@ -315,6 +315,7 @@ def write_report(path, metrics: dict) -> None:
     lines += [
         f"- whole preset <= 10 min: {wall:.0f} s: {'met' if wall <= 600 else 'not met'} "
         f"({cached} of {len(stages)} stages taken from the cache)",
+        *_seed_section(metrics.get("seed_spread")),
         "",
         "## Tracking against the labels, every labelled recording",
         "",
@@ -347,6 +348,46 @@ def write_report(path, metrics: dict) -> None:
         lines.append(f"\n{name} not tracked: {why}")
     lines += ["", *_figures_section(metrics)]
     Path(path).write_text("\n".join(lines))
+
+
+def _seed_section(spread: dict | None) -> list[str]:
+    """Each ensemble seed's free run beside the tracked graph
+    (:func:`~deformjax.pipeline.real_scores.seed_spread`), and the seeds that stray; nothing
+    for a single model or no prediction."""
+    if not spread:
+        return []
+    tracked = _fmt(spread["tracked_last_frame_displacement_px"])
+    lines = [
+        "",
+        "Each seed's free run beside the tracked graph (label-free: how far the seeds' models "
+        "stray from the tracking and from each other, not how right they are):",
+        "",
+        "| seed | RMS distance from the tracked nodes, mean (px) | contour distance to the "
+        "tracked outline, mean (px) | mean node displacement at the last frame (px; tracked "
+        f"{tracked}) |",
+        "|---|---|---|---|",
+    ]
+    for row in spread["seeds"]:
+        lines.append(
+            f"| {row['seed']} | {_fmt(row['rmse_to_tracked_px'])} | "
+            f"{_fmt(row['contour_to_tracked_px'])} | {_fmt(row['last_frame_displacement_px'])} |"
+        )
+    if spread["strays"]:
+        strays = spread["strays"]
+        who = (
+            f"Seed {strays[0]} strays"
+            if len(strays) == 1
+            else (f"Seeds {', '.join(str(s) for s in strays)} stray")
+        )
+        lines += [
+            "",
+            f"**{who}**: more than {spread['stray_factor']:g}x the seeds' median RMS distance "
+            f"from the tracked nodes ({_fmt(spread['median_rmse_to_tracked_px'])} px). With two "
+            "training presses one seed's model can fail where the others do not; the "
+            "prediction, the seeds' mean, carries part of it (`docs/real_recordings.md`, "
+            '"Eighth round").',
+        ]
+    return lines
 
 
 HELD_CAPTIONS = {

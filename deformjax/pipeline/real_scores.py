@@ -9,7 +9,8 @@ graph sequence against them (:mod:`deformjax.evaluation.real`: the outline's con
 IoU of the graph's own silhouette and of the carried shape, labels carried per point),
 :func:`prediction_scores` a prediction, and :func:`score_recording` puts together every series the
 report shows (tracked, predicted, "nothing moves", the flow floor). :func:`loop_closure_px` and
-:func:`contour_against_tracks` are the label-free scores of a recording without labels.
+:func:`contour_against_tracks` are the label-free scores of a recording without labels;
+:func:`seed_spread` sets each ensemble seed's free run beside the tracking, label-free too.
 """
 
 from __future__ import annotations
@@ -329,4 +330,54 @@ def score_recording(
         "deepest_frame": int(ids[deepest]),
         "series": {k: {n: v.tolist() for n, v in s.items()} for k, s in series.items()},
         "summary": {k: E.summarise(s, deepest) for k, s in series.items()},
+    }
+
+
+STRAY_FACTOR = 2.0
+"""A seed whose free run lies more than this x the seeds' median RMS distance from the tracked
+nodes is named in the report (:func:`seed_spread`): with two training presses one seed's model
+can fail where the others do not (``docs/real_recordings.md``, "Eighth round")."""
+
+
+def seed_spread(tracks, preset: RealPreset, seed_rollouts, seeds) -> dict:
+    """Each ensemble seed's free run (``seed_rollouts``, ``[T, M, 2]`` in the track's pixels,
+    seeds ``seeds``) beside the tracked graph of the same press, label-free, in full-resolution
+    px: the RMS distance of its nodes from the same tracked nodes (frame 0's nodes, mean over
+    frames 1..T-1), the mean contour distance to the tracked outline
+    (:func:`contour_against_tracks`), the mean displacement of frame 0's nodes at the last
+    frame (the tracked graph's beside it), and the seeds that stray (RMS distance above
+    :data:`STRAY_FACTOR` x the seeds' median). The tracking is not ground truth: this shows how
+    the seeds disagree, not which is right."""
+    nm = np.asarray(tracks.node_mask)
+    pos = to_full_px(tracks.positions, preset.scale)
+
+    def last_frame_displacement(p, keep):
+        return float(np.linalg.norm(p[-1, keep] - p[0, keep], axis=-1).mean())
+
+    rows = []
+    for seed, rollout in zip(seeds, seed_rollouts):
+        pred = to_full_px(rollout, preset.scale)
+        M = pred.shape[1]
+        keep = nm[0, :M]
+        both = keep[None] & nm[1:, :M]  # frame 0's nodes still tracked
+        sq = np.sum((pred[1:] - pos[1:, :M]) ** 2, axis=-1)
+        rms = [np.sqrt(sq[t][both[t]].mean()) for t in range(len(sq)) if both[t].any()]
+        rows.append(
+            {
+                "seed": int(seed),
+                "rmse_to_tracked_px": float(np.mean(rms)) if rms else float("nan"),
+                "contour_to_tracked_px": contour_against_tracks(tracks, preset, rollout)[
+                    "predicted"
+                ],
+                "last_frame_displacement_px": last_frame_displacement(pred, keep),
+            }
+        )
+    rmse = np.array([r["rmse_to_tracked_px"] for r in rows], float)
+    median = float(np.nanmedian(rmse)) if np.isfinite(rmse).any() else float("nan")
+    return {
+        "seeds": rows,
+        "tracked_last_frame_displacement_px": last_frame_displacement(pos, nm[0]),
+        "median_rmse_to_tracked_px": median,
+        "stray_factor": STRAY_FACTOR,
+        "strays": [r["seed"] for r, d in zip(rows, rmse) if d > STRAY_FACTOR * median],
     }
