@@ -141,7 +141,7 @@ def test_history_figure_only_when_asked(tmp_path):
     assert (tmp_path / "history.png").stat().st_size > 0
 
 
-def test_command_line_epochs_cap_a_presets_unrolled_epochs():
+def test_command_line_epochs_cap_a_presets_unrolled_epochs(monkeypatch):
     """The thesis preset's relational model trains its last 5 epochs on 3-step unrolls: `--epochs
     2` makes that its last 2 (not a TrainConfig error after the tracking), `--multi-step`
     unrolls every epoch, and a setting no model can train with is refused before any work."""
@@ -165,5 +165,14 @@ def test_command_line_epochs_cap_a_presets_unrolled_epochs():
     every = fields("--multi-step", "2")
     assert every["multi_step"] == 2 and "multi_step_epochs" not in every
     assert "multi_step_epochs" not in fields("--multi-step", "1")
-    with pytest.raises(ValueError, match="model.s training settings: TrainConfig: epochs"):
+    with pytest.raises(SystemExit):  # argparse: a usage error before any preset is built
         fields("--epochs", "0")
+    # a preset whose settings no model can train with is refused before any work, naming it
+    import dataclasses
+
+    from deformjax.pipeline import presets
+
+    bad = dataclasses.replace(presets.PRESETS["thesis"], train_overrides=(("multi_step", 0),))
+    monkeypatch.setitem(presets.PRESETS, "thesis", bad)
+    with pytest.raises(ValueError, match="the in model's training settings: TrainConfig"):
+        fields()

@@ -117,7 +117,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=None, help="frames per trajectory (30 Hz)")
     parser.add_argument(
         "--epochs",
-        type=int,
+        type=int_at_least(1, "training epochs"),
         default=None,
         help="training epochs of every model (a model's last epochs on multi-step unrolls, the "
         "thesis preset's relational model's 5, are at most these)",
@@ -174,7 +174,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     beyond.add_argument(
         "--multi-step",
-        type=int,
+        type=int_at_least(1, "frames unrolled"),
         default=None,
         metavar="K",
         help="frames unrolled in the training loss, in every epoch of every model",
