@@ -156,3 +156,35 @@ def test_track_requires_recording_or_demo(capsys):
     with pytest.raises(SystemExit):
         cli(["track"])  # --out is required
     assert cli(["track", "--out", "x.npz"]) == 2
+
+
+def test_a_recording_folder_gives_its_roi_and_ball_radius(tracked, tmp_path, capsys):
+    """A recording folder (``images/`` inside, ``roi.txt`` beside it) needs no --roi: the same
+    tracks as with --roi given; without a roi.txt --roi is a usage error; its
+    finger_radius_px.txt sets --pusher-radius where it is left out."""
+    import argparse
+
+    from deformjax.commands.track_video import recording_defaults
+
+    _, out, rgb, _, _ = tracked
+    rec = tmp_path / "press"
+    (rec / "images").mkdir(parents=True)
+    for t in range(T):
+        cv2.imwrite(str(rec / "images" / f"frame{t}.png"), cv2.cvtColor(rgb[t], cv2.COLOR_RGB2BGR))
+    argv = ["track-video", str(rec), "--qe-max", "3", "--max-points", "1024", "--capacity", "64"]
+    argv += ["--no-progress", "--out"]
+    assert cli([*argv, str(tmp_path / "none.npz")]) == 2
+    assert "--roi X,Y,W,H is needed" in capsys.readouterr().err
+    (rec / "roi.txt").write_text("150 165 20 15\n")
+    assert cli([*argv, str(tmp_path / "roi.npz")]) == 0
+    assert "--roi 150,165,20,15 from" in capsys.readouterr().out
+    a, b = load_tracks(out), load_tracks(tmp_path / "roi.npz")
+    np.testing.assert_array_equal(a.positions, b.positions)
+    np.testing.assert_array_equal(a.extra["mask_pixels"], b.extra["mask_pixels"])
+    (rec / "finger_radius_px.txt").write_text("12.5\n")
+    args = argparse.Namespace(path=str(rec), roi=(1, 2, 3, 4), pusher_radius=None)
+    assert len(recording_defaults(args)) == 1 and args.pusher_radius == 12.5
+    assert args.roi == (1, 2, 3, 4)  # what is given stays
+    (rec / "finger_radius_px.txt").write_text("a lot\n")
+    with pytest.raises(Exception, match="one positive number"):
+        recording_defaults(argparse.Namespace(path=str(rec), roi=None, pusher_radius=None))

@@ -42,6 +42,7 @@ import argparse
 import os
 import sys
 import warnings
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -99,9 +100,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--roi",
         type=comma_ints(4),
-        required=True,
+        default=None,
         metavar="X,Y,W,H",
-        help="rectangle inside the object on the first frame (pixels)",
+        help="rectangle inside the object on the first frame (pixels); needed, unless PATH is a "
+        "recording folder with a roi.txt (x y w h)",
     )
     p.add_argument(
         "--segmentation",
@@ -140,8 +142,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=positive_float("pixels"),
         default=None,
         metavar="PX",
-        help="the pusher ball's radius (px); default: measured from its colour (the median over "
-        "the frames it is found in)",
+        help="the pusher ball's radius (px); default: a recording folder's "
+        "finger_radius_px.txt, else measured from its colour (the median over the frames it is "
+        "found in)",
     )
     p.add_argument("--out", required=True, help="output track file (.npz) or folder")
     add_force_argument(p)
@@ -227,6 +230,48 @@ def read_recording(args, io):
     if os.path.isdir(path):
         return io.read_image_folder(path, fps=fps, on_bad_frame=args.on_bad_frame)
     return io.read_video(path, fps=args.fps)
+
+
+def recording_defaults(args) -> list[str]:
+    """For a recording folder (``shared/real/<name>/``'s layout: a ``video.mp4`` or an
+    ``images/`` folder, no images of its own), the options left out that its files give:
+    ``--roi`` from its ``roi.txt``, ``--pusher-radius`` from its ``finger_radius_px.txt``
+    (:mod:`deformjax.io.real`). Sets them on ``args`` and returns what was taken, one line each.
+    ``UsageError`` where ``--roi`` is left out and no ``roi.txt`` gives it, or a file is
+    malformed. The folder's ``finger_position.txt`` is read only with ``--pusher-file``."""
+    from deformjax.io import real as R
+    from deformjax.io.images import list_images
+
+    path = args.path
+    folder = (
+        os.path.isdir(path)
+        and not list_images(path)
+        and (
+            os.path.isfile(os.path.join(path, R.VIDEO_FILE))
+            or os.path.isdir(os.path.join(path, R.IMAGES_DIR))
+        )
+    )
+    roi_file = os.path.join(path, R.ROI_FILE)
+    radius_file = os.path.join(path, R.FINGER_RADIUS_FILE)
+    taken = []
+    if args.roi is None:
+        if not (folder and os.path.isfile(roi_file)):
+            raise UsageError(
+                "--roi X,Y,W,H is needed: a rectangle inside the object on the first frame "
+                f"(pixels); a recording folder may give it in its {R.ROI_FILE} (x y w h)"
+            )
+        try:
+            args.roi = tuple(int(v) for v in R.read_real(path).roi_px)
+        except (OSError, ValueError) as err:
+            raise UsageError(f"{path}: {err}") from None
+        taken.append(f"--roi {','.join(map(str, args.roi))} from {roi_file}")
+    if args.pusher_radius is None and folder and os.path.isfile(radius_file):
+        try:
+            args.pusher_radius = R.read_finger_radius(Path(radius_file))
+        except ValueError as err:
+            raise UsageError(str(err)) from None
+        taken.append(f"--pusher-radius {args.pusher_radius:g} from {radius_file}")
+    return taken
 
 
 def _pusher_file(args):
@@ -326,6 +371,8 @@ def main(args: argparse.Namespace) -> int:
                 "--pusher-contact on constrains the flow's predicted nodes, and --motion none "
                 "predicts none: use --motion flow, or leave --pusher-contact out"
             )
+        for line in recording_defaults(args):
+            print(f"track-video: {line}")
         from_file = _pusher_file(args)
         track_path, png_path = prepare_outputs(args, [args.path])
         check_video_output(args.video, [args.path, track_path, png_path], args.force)

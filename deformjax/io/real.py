@@ -224,7 +224,7 @@ def read_real(folder: str | os.PathLike, finger_radius_px: float | None = None) 
     source = "given"
     radius_file = folder / FINGER_RADIUS_FILE
     if finger_radius_px is None and radius_file.is_file():
-        finger_radius_px, source = _radius_file(radius_file), "file"
+        finger_radius_px, source = read_finger_radius(radius_file), "file"
     elif finger_radius_px is None:
         readme = KNOWN_FINGER_RADIUS_PX.get(folder.name)
         if readme is not None and is_dataset_frame_size(size):
@@ -276,7 +276,7 @@ def _roi_file(path: Path, size: tuple[int, int]) -> tuple[int, int, int, int]:
     return (x, y, w, h)
 
 
-def _radius_file(path: Path) -> float:
+def read_finger_radius(path: Path) -> float:
     """The one positive number (px) of a ``finger_radius_px.txt``; ``ValueError`` naming the
     file otherwise."""
     text = path.read_text(encoding="utf-8", errors="replace")
