@@ -163,6 +163,10 @@ def test_train_resume_never_shortens_a_run_and_says_when_it_has_nothing_to_do(tr
     assert cli.main(common) == 0
     assert "nothing to do" in capsys.readouterr().err
     assert (out / "config.json").read_bytes() == config
+    # the same folder without --resume: a usage error before any work, the run untouched
+    assert cli.main(common[:-1]) == 2
+    assert "already holds a run's checkpoints: pass --resume" in capsys.readouterr().err
+    assert (out / "config.json").read_bytes() == config
     assert [h["epoch"] for h in json.loads((out / "history.json").read_text())] == [1, 2]
 
 

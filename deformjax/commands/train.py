@@ -460,6 +460,12 @@ def _check_paths(args) -> None:
                 f"training would replace {'it' if len(theirs) == 1 else 'them'}: choose another "
                 "output folder"
             )
+    ckpts = os.path.join(out, "checkpoints")
+    if not args.resume and os.path.isdir(ckpts) and any(n.isdigit() for n in os.listdir(ckpts)):
+        raise UsageError(
+            f"-o {args.output!r} already holds a run's checkpoints: pass --resume to continue "
+            "it, or choose another output folder"
+        )
     if args.init_from and os.path.abspath(args.init_from) == out:
         raise UsageError(
             f"--init-from {args.init_from!r} is the output folder; fine-tune into another one"
