@@ -254,6 +254,10 @@ def test_rollout_knows_a_training_trajectory_under_another_name(trained_run, cap
     assert cli.main(["rollout", str(run), "--tracks", str(renamed), str(unseen), *out]) == 1
     notes = [line for line in capsys.readouterr().err.splitlines() if "note:" in line]
     assert len(notes) == 1 and "renamed.npz was a training/validation trajectory" in notes[0]
+    # the same file twice (here once through another path) would be scored twice: refused
+    again = str(run.parent / ".." / run.parent.name / "unseen.npz")
+    assert cli.main(["rollout", str(run), "--tracks", str(unseen), again, *out]) == 2
+    assert "more than once" in capsys.readouterr().err
 
 
 def test_train_schedule_flags_reach_the_config_and_the_thesis_models_refuse_them(

@@ -167,6 +167,13 @@ def main(args: argparse.Namespace) -> int:
             raise UsageError("give --dataset or --tracks, not both")
         if not args.tracks and not args.dataset:
             raise UsageError("give --dataset or --tracks")
+        real = [os.path.realpath(p) for p in args.tracks]
+        twice = sorted({p for p, r in zip(args.tracks, real) if real.count(r) > 1})
+        if twice:
+            raise UsageError(
+                f"--tracks names {', '.join(twice)} more than once; the scores would count the "
+                "same trajectory twice: give each track file once"
+            )
         ds = load_dataset(args.dataset) if args.dataset else None
         if ds is not None and not ds.split[args.split]:
             sizes = {k: len(v) for k, v in ds.split.items()}
