@@ -421,3 +421,32 @@ def test_rollout_names_a_missing_model_folder_and_a_damaged_config(trained_run, 
         assert f"{copy / 'config.json'} is not a readable run config" in err
         assert "Traceback" not in err
     assert not (tmp_path / "roll").exists()
+
+
+def test_rollout_says_when_the_dataset_was_built_with_other_graph_settings(
+    trained_run, tmp_path, capsys, monkeypatch
+):
+    """A dataset whose graph settings differ from the model's (here the contact radius) is rolled
+    out with the model's, and the command says which differ."""
+    import dataclasses
+
+    import deformjax.dynamics as dynamics
+
+    ds_path, run = trained_run
+    ds = dynamics.load_dataset(ds_path)
+    cfg = ds.graph_cfg
+    other = dataclasses.replace(ds, graph_cfg=dataclasses.replace(cfg, contact_radius=0.05))
+    moved = tmp_path / "other_radius.npz"
+    dynamics.save_dataset(moved, other)
+
+    def stub(*a, **k):
+        raise ValueError("the rollout was reached")
+
+    monkeypatch.setattr(dynamics, "rollout", stub)
+    capsys.readouterr()
+    argv = ["rollout", str(run), "--dataset", str(moved), "--split", "train"]
+    argv += ["-o", str(tmp_path / "ro")]
+    assert cli.main(argv) == 1
+    err = capsys.readouterr().err
+    assert f"contact_radius {cfg.contact_radius} (dataset 0.05)" in err
+    assert "the rollout was reached" in err

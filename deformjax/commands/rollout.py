@@ -199,6 +199,15 @@ def main(args: argparse.Namespace) -> int:
                 )
         else:
             items = [(ds.sources[i], ds.trajectories[i]) for i in ds.split[args.split]]
+            ours, theirs = model.graph_cfg.to_dict(), ds.graph_cfg.to_dict()
+            differ = [k for k in ours if k in theirs and ours[k] != theirs[k]]
+            if differ:
+                print(
+                    "rollout: note: the graphs are built with the model's settings, not the "
+                    "dataset's: "
+                    + ", ".join(f"{k} {ours[k]} (dataset {theirs[k]})" for k in differ),
+                    file=sys.stderr,
+                )
             if args.split != "train":
                 # a dataset rebuilt with another seed or other files has another split: its "test"
                 # trajectories may be ones the model was trained or selected on
