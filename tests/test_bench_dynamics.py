@@ -32,6 +32,7 @@ TIMING_KEYS = [
     "relational_preset_train_step_ms_b1_unroll3_over_propnet",
     "relational_preset_train_step_ms_b8_unroll1",
     "relational_preset_train_step_ms_b8_unroll3",
+    "relational_preset_train_step_ms_b8_unroll1_per_sample_over_propnet",
     "relational_preset_train_step_ms_b8_unroll3_per_sample_over_propnet",
     "relational_preset_rollout_800_scan_ms",
     "relational_preset_rollout_over_propnet_800",

@@ -164,6 +164,7 @@ def test_a_recording_folder_gives_its_roi_and_ball_radius(tracked, tmp_path, cap
     finger_radius_px.txt sets --pusher-radius where it is left out."""
     import argparse
 
+    from deformjax.commands._safety import UsageError
     from deformjax.commands.track_video import recording_defaults
 
     _, out, rgb, _, _ = tracked
@@ -186,5 +187,12 @@ def test_a_recording_folder_gives_its_roi_and_ball_radius(tracked, tmp_path, cap
     assert len(recording_defaults(args)) == 1 and args.pusher_radius == 12.5
     assert args.roi == (1, 2, 3, 4)  # what is given stays
     (rec / "finger_radius_px.txt").write_text("a lot\n")
-    with pytest.raises(Exception, match="one positive number"):
-        recording_defaults(argparse.Namespace(path=str(rec), roi=None, pusher_radius=None))
+    with pytest.raises(UsageError, match="one positive number"):
+        recording_defaults(argparse.Namespace(path=str(rec), roi=(1, 2, 3, 4), pusher_radius=None))
+    # each file is read only for the option it gives: a bad radius file does not block the ROI
+    (rec / "finger_position.txt").write_text("oops\n")
+    given = argparse.Namespace(path=str(rec), roi=None, pusher_radius=7.0)
+    assert len(recording_defaults(given)) == 1 and given.roi == (150, 165, 20, 15)
+    (rec / "roi.txt").write_text("150 165 twenty 15\n")
+    with pytest.raises(UsageError, match="four integers"):
+        recording_defaults(argparse.Namespace(path=str(rec), roi=None, pusher_radius=7.0))

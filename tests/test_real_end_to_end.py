@@ -680,3 +680,13 @@ def test_seed_spread_names_the_seed_that_strays_from_the_tracking(tmp_path):
     assert "**Seed 1 strays**" in lines and lines.count("\n| ") == 4  # header and three seeds
     calm = seed_spread(tracks, preset, [good, good + 0.1, good + 0.15], [0, 1, 2])
     assert calm["strays"] == [] and "strays" not in "\n".join(real_report._seed_section(calm))
+    two = seed_spread(tracks, preset, [good, sink], [0, 1])  # a median between two: no flag
+    assert two["strays"] is None and "no seed is named" in "\n".join(real_report._seed_section(two))
+    # a node gone at the last frame (its slot at the origin) does not count in the displacement
+    nm = np.asarray(tracks.node_mask).copy()
+    nm[-1, 0] = False
+    pos = np.asarray(tracks.positions).copy()
+    pos[-1, 0] = 0.0
+    gone = dataclasses.replace(tracks, node_mask=nm, positions=pos)
+    alive = seed_spread(gone, preset, [good, good, good], [0, 1, 2])
+    assert alive["tracked_last_frame_displacement_px"] == pytest.approx(12.0, rel=1e-6)

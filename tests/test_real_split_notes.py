@@ -44,6 +44,13 @@ def test_no_training_press_says_how_presses_are_grouped_and_names_the_others():
     assert "press-longside" in note and "press-shortside" in note
     alone = P.no_training_note(recs[0], recs[:1])
     assert "alone" in alone and "press-longside" not in alone
+    # presses of the object that were picked but not tracked: their reason, not the name rule
+    clay = [_rec("clay_a"), _rec("clay_b", False)]
+    held, train = P.choose_split(clay, "clay_a")
+    assert [r.name for r in train] == ["clay_b"]
+    note = P.no_training_note(held, clay, {"clay_b": "no labels and no roi.txt"})
+    assert "clay_b was not tracked (no labels and no roi.txt)" in note
+    assert "first '_'" not in note
 
 
 def test_presses_at_different_frame_rates_are_named_with_their_rates():

@@ -75,12 +75,13 @@ def int_at_least(lo: int, what: str):
     return parse
 
 
-SEED_MAX = 2**32 - 1  # NumPy's and JAX's seeds are unsigned 32-bit integers
+SEED_MAX = 2**32 - 1  # the simulator's seeds are unsigned 32-bit integers (np.uint32)
 
 
 def seed_int(text: str) -> int:
-    """An ``argparse`` type: a random seed, an integer in 0..2**32 - 1 (NumPy's and JAX's range:
-    a negative seed is refused by NumPy, a larger one overflows JAX's 32-bit key)."""
+    """An ``argparse`` type: a random seed, an integer in 0..2**32 - 1 (a negative seed is refused
+    by NumPy, a larger one overflows the unsigned 32-bit seeds the simulator derives,
+    ``deformjax.sim.world``)."""
     try:
         value = int(text)
     except ValueError:

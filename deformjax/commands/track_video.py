@@ -218,39 +218,46 @@ def read_recording(args, io):
     finger track index, else its ``images/``, at :data:`deformjax.io.real.IMAGES_FPS` unless
     ``--fps`` says otherwise, the rate :func:`deformjax.io.real.read_real` and the real preset
     give it)."""
-    from deformjax.io.images import list_images
     from deformjax.io.real import IMAGES_DIR, IMAGES_FPS, VIDEO_FILE
 
     path, fps = args.path, args.fps or 30.0
-    if os.path.isdir(path) and not list_images(path):
+    if is_recording_folder(path):
         if os.path.isfile(os.path.join(path, VIDEO_FILE)):
             return io.read_video(os.path.join(path, VIDEO_FILE), fps=args.fps)
-        if os.path.isdir(os.path.join(path, IMAGES_DIR)):
-            path, fps = os.path.join(path, IMAGES_DIR), args.fps or IMAGES_FPS
+        path, fps = os.path.join(path, IMAGES_DIR), args.fps or IMAGES_FPS
     if os.path.isdir(path):
         return io.read_image_folder(path, fps=fps, on_bad_frame=args.on_bad_frame)
     return io.read_video(path, fps=args.fps)
+
+
+def is_recording_folder(path: str) -> bool:
+    """Whether ``path`` is a folder laid out like ``shared/real/<name>/``: no images of its own,
+    a ``video.mp4`` or an ``images/`` folder."""
+    from deformjax.io.images import list_images
+    from deformjax.io.real import IMAGES_DIR, VIDEO_FILE
+
+    return (
+        os.path.isdir(path)
+        and not list_images(path)
+        and (
+            os.path.isfile(os.path.join(path, VIDEO_FILE))
+            or os.path.isdir(os.path.join(path, IMAGES_DIR))
+        )
+    )
 
 
 def recording_defaults(args) -> list[str]:
     """For a recording folder (``shared/real/<name>/``'s layout: a ``video.mp4`` or an
     ``images/`` folder, no images of its own), the options left out that its files give:
     ``--roi`` from its ``roi.txt``, ``--pusher-radius`` from its ``finger_radius_px.txt``
-    (:mod:`deformjax.io.real`). Sets them on ``args`` and returns what was taken, one line each.
-    ``UsageError`` where ``--roi`` is left out and no ``roi.txt`` gives it, or a file is
-    malformed. The folder's ``finger_position.txt`` is read only with ``--pusher-file``."""
+    (:mod:`deformjax.io.real`), each file read only for the option it gives. Sets them on
+    ``args`` and returns what was taken, one line each. ``UsageError`` where ``--roi`` is left
+    out and no ``roi.txt`` gives it, or the file read is malformed. The folder's
+    ``finger_position.txt`` is read only with ``--pusher-file``."""
     from deformjax.io import real as R
-    from deformjax.io.images import list_images
 
     path = args.path
-    folder = (
-        os.path.isdir(path)
-        and not list_images(path)
-        and (
-            os.path.isfile(os.path.join(path, R.VIDEO_FILE))
-            or os.path.isdir(os.path.join(path, R.IMAGES_DIR))
-        )
-    )
+    folder = is_recording_folder(path)
     roi_file = os.path.join(path, R.ROI_FILE)
     radius_file = os.path.join(path, R.FINGER_RADIUS_FILE)
     taken = []
@@ -260,10 +267,10 @@ def recording_defaults(args) -> list[str]:
                 "--roi X,Y,W,H is needed: a rectangle inside the object on the first frame "
                 f"(pixels); a recording folder may give it in its {R.ROI_FILE} (x y w h)"
             )
-        try:
-            args.roi = tuple(int(v) for v in R.read_real(path).roi_px)
+        try:  # the rectangle's place in the first frame is checked as --roi's is
+            args.roi = R.read_roi(Path(roi_file))
         except (OSError, ValueError) as err:
-            raise UsageError(f"{path}: {err}") from None
+            raise UsageError(str(err)) from None
         taken.append(f"--roi {','.join(map(str, args.roi))} from {roi_file}")
     if args.pusher_radius is None and folder and os.path.isfile(radius_file):
         try:

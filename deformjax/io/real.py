@@ -246,7 +246,7 @@ def read_real(folder: str | os.PathLike, finger_radius_px: float | None = None) 
         video_path=video_path,
         image_paths=image_paths,
         finger_radius_source=source,
-        roi_px=_roi_file(folder / ROI_FILE, size) if (folder / ROI_FILE).is_file() else None,
+        roi_px=read_roi(folder / ROI_FILE, size) if (folder / ROI_FILE).is_file() else None,
     )
 
 
@@ -256,9 +256,10 @@ def is_dataset_frame_size(size: tuple[int, int]) -> bool:
     return tuple(int(v) for v in size) == REFERENCE_FRAME_SIZE
 
 
-def _roi_file(path: Path, size: tuple[int, int]) -> tuple[int, int, int, int]:
+def read_roi(path: Path, size: tuple[int, int] | None = None) -> tuple[int, int, int, int]:
     """``(x, y, w, h)`` of a ``roi.txt`` (four integers, spaces or commas), a non-empty
-    rectangle inside a frame of ``size = (W, H)``; ``ValueError`` naming the file otherwise."""
+    rectangle (inside a frame of ``size = (W, H)`` where given); ``ValueError`` naming the file
+    otherwise."""
     text = path.read_text(encoding="utf-8", errors="replace")
     words = " ".join(line.split("#")[0] for line in text.splitlines()).replace(",", " ").split()
     try:
@@ -268,10 +269,11 @@ def _roi_file(path: Path, size: tuple[int, int]) -> tuple[int, int, int, int]:
             f"{str(path)!r} must hold four integers 'x y w h' (pixels): a rectangle inside the "
             f"object on the first frame, got {text.strip()[:60]!r}"
         ) from None
-    if w <= 0 or h <= 0 or x < 0 or y < 0 or x + w > size[0] or y + h > size[1]:
+    outside = size is not None and (x + w > size[0] or y + h > size[1])
+    if w <= 0 or h <= 0 or x < 0 or y < 0 or outside:
+        frame = "" if size is None else f" inside the {size[0]}x{size[1]} frame"
         raise ValueError(
-            f"{str(path)!r}: ({x}, {y}, {w}, {h}) must be a non-empty rectangle inside the "
-            f"{size[0]}x{size[1]} frame"
+            f"{str(path)!r}: ({x}, {y}, {w}, {h}) must be a non-empty rectangle{frame}"
         )
     return (x, y, w, h)
 

@@ -315,7 +315,9 @@ def choose_split(recs, test: str | None) -> tuple[object, list]:
             raise ValueError(
                 f"no recording has contour labels (fixed_control_points.npy) to choose the "
                 f"held-out press by; name it with --test-recording NAME (one of {names}): a "
-                f"press without labels is tracked, predicted and compared with its own tracking"
+                f"press without labels is tracked (from a roi.txt, x y w h, a rectangle inside "
+                f"the object on frame 0, in its folder), predicted and compared with its own "
+                f"tracking"
             )
         test = DEFAULT_TEST if DEFAULT_TEST in [r.name for r in labelled] else labelled[0].name
     if test not in names:
@@ -326,10 +328,17 @@ def choose_split(recs, test: str | None) -> tuple[object, list]:
     return held, train
 
 
-def no_training_note(held, recs) -> str:
-    """Why :func:`choose_split` found no training press for ``held`` among ``recs``: the rule
-    that picks them (the folder name up to its first ``_``) and the recordings it left out."""
+def no_training_note(held, recs, skipped: dict | None = None) -> str:
+    """Why there is no training press for ``held`` among ``recs``: the presses :func:`choose_split`
+    picked were all skipped (``skipped``: name -> why, as the tracking reports it), or the rule
+    that picks them (the folder name up to its first ``_``) left every recording out."""
     family = held.name.split("_")[0]
+    picked = [r.name for r in recs if r.name != held.name and r.name.split("_")[0] == family]
+    lost = {n: why for n, why in (skipped or {}).items() if n in picked}
+    if lost:
+        return f"no {family}_* recording left to train on: " + "; ".join(
+            f"{n} was not tracked ({why})" for n, why in lost.items()
+        )
     others = [r.name for r in recs if r.name != held.name]
     if not others:
         return f"no other {family}_* recording to train on (the folder holds {held.name} alone)"
@@ -1108,7 +1117,7 @@ def reproduce_real(
     held = by_name[held.name]
     held_preset = recording_preset(preset, held)
     train = [by_name[r.name] for r in train if r.name in tracks_by_name]
-    predicted, note, seed_rollouts = None, no_training_note(held, recs), []
+    predicted, note, seed_rollouts = None, no_training_note(held, recs, skipped), []
     failures = {}
     ds = None
     if train:

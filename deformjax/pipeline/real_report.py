@@ -372,7 +372,9 @@ def _seed_section(spread: dict | None) -> list[str]:
             f"| {row['seed']} | {_fmt(row['rmse_to_tracked_px'])} | "
             f"{_fmt(row['contour_to_tracked_px'])} | {_fmt(row['last_frame_displacement_px'])} |"
         )
-    if spread["strays"]:
+    if spread["strays"] is None:
+        lines += ["", "(Two seeds: their median lies between them, so no seed is named.)"]
+    elif spread["strays"]:
         strays = spread["strays"]
         who = (
             f"Seed {strays[0]} strays"

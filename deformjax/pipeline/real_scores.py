@@ -346,10 +346,13 @@ def seed_spread(tracks, preset: RealPreset, seed_rollouts, seeds) -> dict:
     frames 1..T-1), the mean contour distance to the tracked outline
     (:func:`contour_against_tracks`), the mean displacement of frame 0's nodes at the last
     frame (the tracked graph's beside it), and the seeds that stray (RMS distance above
-    :data:`STRAY_FACTOR` x the seeds' median). The tracking is not ground truth: this shows how
-    the seeds disagree, not which is right."""
+    :data:`STRAY_FACTOR` x the seeds' median; with fewer than three seeds none is named, since
+    two seeds' median lies between them: ``strays`` is then ``None``). The tracking is not
+    ground truth: this shows how the seeds disagree, not which is right. Frame 0's nodes still
+    tracked at the last frame give the displacements."""
     nm = np.asarray(tracks.node_mask)
     pos = to_full_px(tracks.positions, preset.scale)
+    kept = nm[0] & nm[-1]  # absent slots hold no position
 
     def last_frame_displacement(p, keep):
         return float(np.linalg.norm(p[-1, keep] - p[0, keep], axis=-1).mean())
@@ -369,15 +372,17 @@ def seed_spread(tracks, preset: RealPreset, seed_rollouts, seeds) -> dict:
                 "contour_to_tracked_px": contour_against_tracks(tracks, preset, rollout)[
                     "predicted"
                 ],
-                "last_frame_displacement_px": last_frame_displacement(pred, keep),
+                "last_frame_displacement_px": last_frame_displacement(pred, kept[:M]),
             }
         )
     rmse = np.array([r["rmse_to_tracked_px"] for r in rows], float)
     median = float(np.nanmedian(rmse)) if np.isfinite(rmse).any() else float("nan")
     return {
         "seeds": rows,
-        "tracked_last_frame_displacement_px": last_frame_displacement(pos, nm[0]),
+        "tracked_last_frame_displacement_px": last_frame_displacement(pos, kept),
         "median_rmse_to_tracked_px": median,
         "stray_factor": STRAY_FACTOR,
-        "strays": [r["seed"] for r, d in zip(rows, rmse) if d > STRAY_FACTOR * median],
+        "strays": [r["seed"] for r, d in zip(rows, rmse) if d > STRAY_FACTOR * median]
+        if len(rows) >= 3
+        else None,
     }
