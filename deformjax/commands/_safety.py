@@ -78,19 +78,29 @@ def int_at_least(lo: int, what: str):
 SEED_MAX = 2**32 - 1  # the simulator's seeds are unsigned 32-bit integers (np.uint32)
 
 
-def seed_int(text: str) -> int:
-    """An ``argparse`` type: a random seed, an integer in 0..2**32 - 1 (a negative seed is refused
-    by NumPy, a larger one overflows the unsigned 32-bit seeds the simulator derives,
-    ``deformjax.sim.world``)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer (a seed), got {text!r}") from None
-    if not 0 <= value <= SEED_MAX:
-        raise argparse.ArgumentTypeError(
-            f"a seed must be an integer in 0..{SEED_MAX}, got {text!r}"
-        )
-    return value
+def int_in_range(lo: int, hi: int, what: str):
+    """An ``argparse`` type: an integer in ``lo..hi`` (``what`` names it, e.g. "a seed")."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"expected an integer ({what}), got {text!r}"
+            ) from None
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(
+                f"{what} must be an integer in {lo}..{hi}, got {text!r}"
+            )
+        return value
+
+    return parse
+
+
+seed_int = int_in_range(0, SEED_MAX, "a seed")
+"""An ``argparse`` type: a random seed, an integer in 0..2**32 - 1 (a negative seed is refused
+by NumPy, a larger one overflows the unsigned 32-bit seeds the simulator derives,
+``deformjax.sim.world``)."""
 
 
 def add_force_argument(parser: argparse.ArgumentParser) -> None:

@@ -193,6 +193,13 @@ def recording(args) -> Clouds:
     )
 
 
+def segmentation_flags(args) -> list[str]:
+    """The segmentation options given (``--roi``, ``--color``, ``--depth-range``): they act on a
+    recording's frames, so inputs without frames refuse them."""
+    options = (("--roi", args.roi), ("--color", args.color), ("--depth-range", args.depth_range))
+    return [flag for flag, value in options if value is not None]
+
+
 def stored_cloud(args, err) -> Clouds:
     """A synthetic file saved without images: track its stored visible-surface cloud, with the
     ground-truth fingertip poses (there are no frames to run perception on)."""
@@ -202,15 +209,7 @@ def stored_cloud(args, err) -> Clouds:
     traj = io.load_synthetic(args.recording)
     if traj.cloud is None:
         raise err
-    given = [
-        flag
-        for flag, value in (
-            ("--roi", args.roi),
-            ("--color", args.color),
-            ("--depth-range", args.depth_range),
-        )
-        if value is not None
-    ]
+    given = segmentation_flags(args)
     if given:
         raise UsageError(
             f"{err}, so {' and '.join(given)} (which act on its frames) cannot apply; its stored "

@@ -40,7 +40,7 @@ from deformjax.commands._safety import (
     int_at_least,
     positive_float,
 )
-from deformjax.commands._track_inputs import demo, recording
+from deformjax.commands._track_inputs import demo, recording, segmentation_flags
 from deformjax.commands._tracking import (
     add_gng_arguments,
     comma_floats,
@@ -148,15 +148,7 @@ def main(args: argparse.Namespace) -> int:
             raise UsageError("--video needs a recording: the demo has no camera or frames")
         if args.roi is not None and args.color is not None:
             raise UsageError("give --roi or --color (the object's colour), not both")
-        given = [
-            flag
-            for flag, value in (
-                ("--roi", args.roi),
-                ("--color", args.color),
-                ("--depth-range", args.depth_range),
-            )
-            if value is not None
-        ]
+        given = segmentation_flags(args)
         if args.demo and given:
             raise UsageError(
                 f"{' and '.join(given)}: the demo has no frames to segment (it is point clouds "

@@ -30,6 +30,7 @@ from deformjax.commands._safety import (
     check_outputs,
     check_video_output,
     int_at_least,
+    int_in_range,
     seed_int,
 )
 
@@ -105,15 +106,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_force_argument(p)
 
 
-def _port(text: str) -> int:
-    """An ``argparse`` type: a TCP port, 1..65535."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer (a port), got {text!r}") from None
-    if not 1 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"a port must be an integer in 1..65535, got {text!r}")
-    return value
+_port = int_in_range(1, 65535, "a port")  # an argparse type: a TCP port
 
 
 def _default_out(path: str) -> Path:
