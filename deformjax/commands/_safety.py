@@ -58,16 +58,19 @@ def nonnegative_float(unit: str):
     return parse
 
 
+def _integer(text: str, what: str) -> int:
+    """``text`` as an integer, else the ``argparse`` error naming ``what``."""
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer ({what}), got {text!r}") from None
+
+
 def int_at_least(lo: int, what: str):
     """An ``argparse`` type: an integer >= ``lo`` (``what`` says what it counts)."""
 
     def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"expected an integer ({what}), got {text!r}"
-            ) from None
+        value = _integer(text, what)
         if value < lo:
             raise argparse.ArgumentTypeError(f"must be an integer >= {lo} ({what}), got {text!r}")
         return value
@@ -82,12 +85,7 @@ def int_in_range(lo: int, hi: int, what: str):
     """An ``argparse`` type: an integer in ``lo..hi`` (``what`` names it, e.g. "a seed")."""
 
     def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"expected an integer ({what}), got {text!r}"
-            ) from None
+        value = _integer(text, what)
         if not lo <= value <= hi:
             raise argparse.ArgumentTypeError(
                 f"{what} must be an integer in {lo}..{hi}, got {text!r}"

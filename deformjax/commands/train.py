@@ -340,17 +340,13 @@ def _run_config(output: str) -> dict | None:
     """OUTPUT's ``config.json`` when it is a run's (a JSON object with the run's model and
     training settings), None when there is none; raises ``UsageError`` for another file of that
     name, which training would replace."""
+    from deformjax.dynamics.checkpoints import read_run_config
+
     config = os.path.join(output, "config.json")
     if not os.path.exists(config):
         return None
-    try:
-        with open(config) as f:
-            saved = json.load(f)
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        saved, why = None, f"not readable JSON: {err}"
-    else:
-        why = "not the settings of a `deformjax train` run (no model_cfg and train_cfg)"
-    if isinstance(saved, dict) and {"model_cfg", "train_cfg"} <= saved.keys():
+    saved, why = read_run_config(config)
+    if saved is not None:
         return saved
     raise UsageError(
         f"{config} is {why}; training would replace it: choose another output folder (-o)"

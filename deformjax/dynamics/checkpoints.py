@@ -396,6 +396,22 @@ class TrainedModel:
     out_dir: str = ""
 
 
+def read_run_config(path: str) -> tuple[dict | None, str | None]:
+    """``(meta, None)`` for a run's ``config.json`` at ``path`` (a JSON object with its
+    ``model_cfg`` and ``train_cfg``), else ``(None, why)``: missing or unreadable, not JSON, or
+    not a run's settings."""
+    try:
+        with open(path) as f:
+            meta = json.load(f)
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        if isinstance(err, OSError):
+            return None, err.strerror or str(err)
+        return None, f"not readable JSON: {err}"
+    if isinstance(meta, dict) and {"model_cfg", "train_cfg"} <= meta.keys():
+        return meta, None
+    return None, "not the settings of a `deformjax train` run (no model_cfg and train_cfg)"
+
+
 def load_model(out_dir: str | os.PathLike, which: str = "best") -> TrainedModel:
     """The model of the newest readable checkpoint under ``out_dir`` (written by
     :func:`~deformjax.dynamics.training.train`).
@@ -415,14 +431,8 @@ def load_model(out_dir: str | os.PathLike, which: str = "best") -> TrainedModel:
     if which not in ("best", "last"):
         raise ValueError(f"which must be 'best' or 'last', got {which!r}")
     config = os.path.join(out_dir, "config.json")
-    try:
-        with open(config) as f:
-            meta0 = json.load(f)
-    except (OSError, UnicodeDecodeError, ValueError) as err:
-        meta0, why = None, err.strerror if isinstance(err, OSError) else str(err)
-    else:
-        why = "no model_cfg and train_cfg"
-    if not (isinstance(meta0, dict) and {"model_cfg", "train_cfg"} <= meta0.keys()):
+    meta0, why = read_run_config(config)
+    if meta0 is None:
         raise ValueError(
             f"{config} is not a readable run config ({why}); it is written by `deformjax "
             f"train`: retrain, or copy it back from where the run was trained"

@@ -141,11 +141,14 @@ def loop_closure_px(tracks, preset: RealPreset) -> float:
     return rms_displacement(pos[-1], pos[0], nm[-1], nm[0]) / preset.scale
 
 
-def contour_against_tracks(tracks, preset: RealPreset, predicted=None) -> dict[str, float]:
+def contour_against_tracks(
+    tracks, preset: RealPreset, predicted=None, others: dict | None = None
+) -> dict[str, float]:
     """For a recording without labels: the mean over frames 1..T-1 of the contour distance (full-
     resolution px) from "nothing moves" and (when given, ``[T,M,2]`` in the track's pixels) the
-    prediction to the tracked graph's outline. A label-free comparison: the tracking is not
-    ground truth, so this says how far a prediction strays from it, not how right it is."""
+    prediction to the tracked graph's outline; ``others`` (name -> ``[T,M,2]``), scored under
+    their names against the same outlines, drawn once. A label-free comparison: the tracking is
+    not ground truth, so this says how far a prediction strays from it, not how right it is."""
     from deformjax.evaluation import real as E
     from deformjax.evaluation.tracking import frozen_graph
 
@@ -156,10 +159,11 @@ def contour_against_tracks(tracks, preset: RealPreset, predicted=None) -> dict[s
     shape = tuple(int(np.ceil(v)) + 1 for v in pos[nm].max(axis=0)[::-1] + 4 * radius)
     outlines = [E.graph_outline(pos[t], nm[t], adj[t], shape, radius) for t in range(len(pos))]
     held_pos, held_mask = frozen_graph(pos, nm)
+    given = {"predicted": predicted} if predicted is not None else {}
     graphs = {"nothing_moves": held_pos}
-    if predicted is not None:
-        pred = to_full_px(predicted, preset.scale)
-        graphs["predicted"] = np.concatenate([pred, held_pos[:, pred.shape[1] :]], axis=1)
+    for name, prediction in {**given, **(others or {})}.items():
+        pred = to_full_px(prediction, preset.scale)
+        graphs[name] = np.concatenate([pred, held_pos[:, pred.shape[1] :]], axis=1)
     out = {}
     for name, p in graphs.items():
         d = []
@@ -357,21 +361,22 @@ def seed_spread(tracks, preset: RealPreset, seed_rollouts, seeds) -> dict:
     def last_frame_displacement(p, keep):
         return float(np.linalg.norm(p[-1, keep] - p[0, keep], axis=-1).mean())
 
+    seeds = [int(s) for s in seeds]
+    contours = contour_against_tracks(
+        tracks, preset, others=dict(zip(map(str, seeds), seed_rollouts))
+    )
     rows = []
     for seed, rollout in zip(seeds, seed_rollouts):
         pred = to_full_px(rollout, preset.scale)
         M = pred.shape[1]
-        keep = nm[0, :M]
-        both = keep[None] & nm[1:, :M]  # frame 0's nodes still tracked
+        both = nm[0, :M][None] & nm[1:, :M]  # frame 0's nodes still tracked
         sq = np.sum((pred[1:] - pos[1:, :M]) ** 2, axis=-1)
         rms = [np.sqrt(sq[t][both[t]].mean()) for t in range(len(sq)) if both[t].any()]
         rows.append(
             {
-                "seed": int(seed),
+                "seed": seed,
                 "rmse_to_tracked_px": float(np.mean(rms)) if rms else float("nan"),
-                "contour_to_tracked_px": contour_against_tracks(tracks, preset, rollout)[
-                    "predicted"
-                ],
+                "contour_to_tracked_px": contours[str(seed)],
                 "last_frame_displacement_px": last_frame_displacement(pred, kept[:M]),
             }
         )
