@@ -80,7 +80,7 @@ def test_online_adaptation_matches_reference(seed, variant):
     got = _adapt_sequence(state, jnp.asarray(samples), jnp.int32(len(samples)), p)
     g = ref.to_dict(state)
     for xi in samples.astype(np.float64):
-        g = ref.adapt_sample(g, xi, *p)
+        g = ref.adapt_sample(g, xi, *p[:7])  # the settings of Alg. 2 (not inv_two_var, unset)
     assert_graph_close(got, g, atol=2e-6)
 
 

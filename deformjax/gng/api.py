@@ -1,7 +1,8 @@
 """The public entry points ``fit``, ``step`` and ``track``, and the input checks in front of them.
 
 Each public function checks shapes, dtypes and D eagerly (errors name the argument), then calls
-one jitted function with ``cfg`` static:
+one jitted function with ``cfg`` static except its ``qe_max``, which is traced, so one compiled
+program serves every QE_max of a sweep (:func:`_jit_over_qe`):
 
 * ``fit``   -- one frame from scratch: GROWING (Alg. 1-3, or batched) and, for C-GNG/BC-GNG, their
   ADAPTATION loop (Alg. 4/5 from line 6: frame 1 runs ADAPTATION at least ``min_iters`` times too).
@@ -183,9 +184,35 @@ def _track(frames, masks, key, init, cfg: Config):
     return states, infos
 
 
-_fit_jit = jax.jit(_fit_frame, static_argnames="cfg")
-_step_jit = jax.jit(_step_frame, static_argnames="cfg")
-_track_jit = jax.jit(_track, static_argnames="cfg")
+QE_KEY = 1.0
+"""The ``qe_max`` of the Config a compiled program is cached under (:func:`_jit_over_qe`)."""
+
+
+def _jit_over_qe(fn):
+    """``fn(*args, cfg=cfg)`` compiled once per ``cfg`` *up to its ``qe_max``*: the program is
+    cached under ``cfg`` with ``qe_max = QE_KEY`` and ``qe_max`` enters as a traced float32
+    scalar, so a QE_max sweep (Figures 3.13-3.14, ``deformjax track --qe-max``) compiles each
+    method once instead of once per QE_max. Inside the trace ``cfg.qe_max``, ``cfg.sigma_m`` and
+    ``cfg.converge_m`` are traced (:meth:`Config.qe_scalars`: each rounded to float32 as the
+    constant of a program compiled for that Config would be), so Eq. 3.1's stopping test, Eq.
+    3.2's outlier kernel, the growth's excess QE and the update's convergence compute what they
+    computed with QE_max compiled in."""
+
+    def traced(*args, qe, cfg):
+        return fn(*args, cfg=cfg.with_traced_qe_max(**qe))
+
+    jitted = jax.jit(traced, static_argnames="cfg")
+
+    def call(*args, cfg: Config):
+        return jitted(*args, qe=cfg.qe_scalars(), cfg=cfg.replace(qe_max=QE_KEY))
+
+    call.jitted = jitted  # its compiled programs (tests count them)
+    return call
+
+
+_fit_jit = _jit_over_qe(_fit_frame)
+_step_jit = _jit_over_qe(_step_frame)
+_track_jit = _jit_over_qe(_track)
 
 
 # ----------------------------------------------------------------------------- eager checks

@@ -50,6 +50,7 @@ def batch_update(
     qe_max: float,
     sigma_m: float,
     remove_isolated: bool,
+    inv_two_var: float | None = None,
     tx: optax.GradientTransformation | None,
 ):
     """One batch ADAPTATION (Eq. 3.5-3.7 and the batched edge rules). Returns (state, distance_sums
@@ -60,7 +61,7 @@ def batch_update(
     capacity, dim = state.positions.shape
     x = state.positions
     s1 = jnp.where(mask, winners.s1, capacity)  # capacity = dropped
-    weight = jnp.where(mask, outlier_weight(winners.d1, qe_max, sigma_m), 0.0)
+    weight = jnp.where(mask, outlier_weight(winners.d1, qe_max, sigma_m, inv_two_var), 0.0)
     d1 = jnp.where(mask, winners.d1, 0.0)
     feats = jnp.concatenate(
         [
@@ -161,7 +162,8 @@ def adapt_bcgng(state: GNGState, points, mask, cfg, after_update: AfterUpdate | 
             eps_n=cfg.eps_n,
             max_age=cfg.max_age,
             qe_max=cfg.qe_max,
-            sigma_m=cfg.sigma * cfg.qe_max,
+            sigma_m=cfg.sigma_m,
+            inv_two_var=cfg.outlier_inv_two_var,
             remove_isolated=False,
             tx=tx,
         )

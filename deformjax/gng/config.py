@@ -38,9 +38,12 @@ Field groups:
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import numbers
 from typing import Any
+
+import numpy as np
 
 METHODS = ("gng", "cgng", "bcgng")
 GROWTHS = ("thesis", "batch")
@@ -306,14 +309,76 @@ class Config:
         Each per-method field (``METHOD_FIELDS``) not named in ``changes`` that was left out
         (``None``) when this config was made follows ``method`` and ``object_name``: it takes the
         thesis value of the new method and object; one that was given keeps its value.
-        (``dataclasses.replace`` copies every field as it is: use this method.)
+        (``dataclasses.replace`` copies every field as it is: use this method.) A config whose
+        QE_max is traced (:meth:`with_traced_qe_max`) stays traced; the fields its traced lengths
+        are made from cannot change there.
         """
         unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
         if unknown:
             raise TypeError(f"unknown Config field(s) {sorted(unknown)}")
         for name in self._derived:
             changes.setdefault(name, None)  # resolved by __post_init__ for the new method/object
-        return dataclasses.replace(self, **changes)
+        traced = self.__dict__.get("_traced_qe")
+        if traced is None:
+            return dataclasses.replace(self, **changes)
+        fixed = {"qe_max", "sigma", "converge_tol"} & {
+            k for k, v in changes.items() if v is not None
+        }
+        if fixed:
+            raise ValueError(
+                f"Config.replace: {sorted(fixed)} cannot change where qe_max is traced"
+            )
+        return dataclasses.replace(self, qe_max=1.0, **changes).with_traced_qe_max(**traced)
+
+    @property
+    def sigma_m(self):
+        """Eq. 3.2-3.3's kernel sigma in the points' unit, ``sigma x qe_max``; the Python float
+        0.0 when ``sigma`` is 0 (no outlier weight, a branch decided at trace time)."""
+        if self.sigma == 0:
+            return 0.0
+        return self._traced("sigma_m", self.sigma * self.qe_max)
+
+    @property
+    def outlier_inv_two_var(self):
+        """1 / (2 :attr:`sigma_m` squared), Eq. 3.3's kernel, where ``qe_max`` is traced
+        (:meth:`with_traced_qe_max`); None otherwise (the kernel divides by the constant)."""
+        return self._traced("inv_two_var", None)
+
+    @property
+    def converge_m(self):
+        """The update's convergence tolerance in the points' unit, ``converge_tol x qe_max``."""
+        return self._traced("converge_m", self.converge_tol * self.qe_max)
+
+    def _traced(self, name: str, default):
+        traced = self.__dict__.get("_traced_qe")
+        return default if traced is None else traced[name]
+
+    def qe_scalars(self) -> dict[str, np.float32]:
+        """``qe_max`` and the lengths made from it (:attr:`sigma_m`, :attr:`outlier_inv_two_var`,
+        :attr:`converge_m`), each computed in float64 and rounded once to float32, as XLA makes
+        the constants of a program compiled for this Config (a division by a constant becomes a
+        product with its float32 reciprocal)."""
+        sigma_m = self.sigma * self.qe_max
+        return {
+            "qe_max": np.float32(self.qe_max),
+            "sigma_m": np.float32(sigma_m),
+            "inv_two_var": np.float32(1.0) / np.float32(2.0 * sigma_m * sigma_m),
+            "converge_m": np.float32(self.converge_tol * self.qe_max),
+        }
+
+    def with_traced_qe_max(self, qe_max, sigma_m, inv_two_var, converge_m) -> Config:
+        """A copy whose ``qe_max``, :attr:`sigma_m`, :attr:`outlier_inv_two_var` and
+        :attr:`converge_m` are the values given (traced scalars inside ``jax.jit``, from
+        :meth:`qe_scalars` outside), unvalidated: for the jitted entry points, which compile one
+        program per Config up to its QE_max (:func:`deformjax.gng.api._jit_over_qe`). Not
+        hashable once traced."""
+        traced = copy.copy(self)
+        object.__setattr__(traced, "qe_max", qe_max)
+        scalars = dict(
+            qe_max=qe_max, sigma_m=sigma_m, inv_two_var=inv_two_var, converge_m=converge_m
+        )
+        object.__setattr__(traced, "_traced_qe", scalars)
+        return traced
 
     @property
     def growth_settings(self) -> tuple[float, float, int]:

@@ -38,7 +38,8 @@ from .state import GNGState, init_graph
 
 
 class OnlineParams(NamedTuple):
-    """Per-sample settings of Algorithm 2 (plain floats; static under jit)."""
+    """Per-sample settings of Algorithm 2 (plain floats, static under jit; ``qe_max`` and
+    ``sigma_m`` traced scalars inside the jitted entry points, ``deformjax.gng.api``)."""
 
     eps_b: float
     eps_n: float
@@ -47,14 +48,23 @@ class OnlineParams(NamedTuple):
     qe_max: float
     sigma_m: float  # kernel sigma in the points' unit; 0 = no outlier weight
     remove_isolated: bool
+    inv_two_var: float | None = None  # 1 / (2 sigma_m^2), traced (Config.outlier_inv_two_var)
 
 
-def outlier_weight(distance: jax.Array, qe_max: float, sigma_m: float) -> jax.Array:
-    """Eq. 3.2-3.3: w = 1 if mu < 0 else exp(-mu^2 / (2 sigma^2)), mu = ||x_s1 - xi|| - QE_max."""
-    if sigma_m <= 0:
+def outlier_weight(
+    distance: jax.Array, qe_max: float, sigma_m: float, inv_two_var: float | None = None
+) -> jax.Array:
+    """Eq. 3.2-3.3: w = 1 if mu < 0 else exp(-mu^2 / (2 sigma^2)), mu = ||x_s1 - xi|| - QE_max.
+
+    ``inv_two_var``: 1 / (2 sigma^2) when given, a traced scalar computed outside the trace
+    (:attr:`~deformjax.gng.config.Config.outlier_inv_two_var`) and multiplied by, as XLA
+    computes a division by the constant 2 sigma^2; else the division by ``sigma_m``'s."""
+    if isinstance(sigma_m, (int, float)) and sigma_m <= 0:  # static: Config.sigma = 0
         return jnp.ones_like(distance)
     mu = distance - qe_max
-    return jnp.where(mu < 0, 1.0, jnp.exp(-(mu * mu) / (2.0 * sigma_m * sigma_m)))
+    if inv_two_var is None:
+        return jnp.where(mu < 0, 1.0, jnp.exp(-(mu * mu) / (2.0 * sigma_m * sigma_m)))
+    return jnp.where(mu < 0, 1.0, jnp.exp(-(mu * mu) * inv_two_var))
 
 
 _BIG = jnp.iinfo(jnp.int32).max
@@ -85,7 +95,7 @@ def adapt_sample(state: GNGState, xi: jax.Array, p: OnlineParams) -> GNGState:
     d2 = jnp.sum(diff * diff, axis=-1)
     s1, s2 = _two_nearest(d2, mask)  # I
     errors = state.errors.at[s1].add(d2[s1])  # II
-    weight = outlier_weight(jnp.sqrt(d2[s1]), p.qe_max, p.sigma_m)  # Eq. 3.2
+    weight = outlier_weight(jnp.sqrt(d2[s1]), p.qe_max, p.sigma_m, p.inv_two_var)  # Eq. 3.2
     neighbours = state.adjacency[s1]
     x = x + p.eps_n * diff * neighbours[:, None]  # IV
     x = x.at[s1].add(weight * p.eps_b * diff[s1])  # III / Eq. 3.4
@@ -146,7 +156,7 @@ def update_converged(motion: jax.Array, cfg) -> jax.Array:
     """
     if cfg.converge_tol <= 0:
         return jnp.bool_(False)
-    return motion < cfg.converge_tol * cfg.qe_max
+    return motion < cfg.converge_m
 
 
 def _qe(state: GNGState, points, mask):
@@ -203,7 +213,14 @@ def adapt_cgng(state, points, mask, compact_points, n_valid, key, cfg):
     removed.
     """
     p = OnlineParams(
-        cfg.eps_b, cfg.eps_n, cfg.max_age, cfg.decay, cfg.qe_max, cfg.sigma * cfg.qe_max, False
+        cfg.eps_b,
+        cfg.eps_n,
+        cfg.max_age,
+        cfg.decay,
+        cfg.qe_max,
+        cfg.sigma_m,
+        False,
+        cfg.outlier_inv_two_var,
     )
     n_blocks = (n_valid + cfg.lam - 1) // cfg.lam
 
