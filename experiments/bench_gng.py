@@ -7,7 +7,12 @@ For N in {2 000, 10 000} points and M = 128 node slots:
   iterations per frame, and the same BC-GNG frame loop in vectorised NumPy (below) timed
   in the same run, with the ratio;
 * first-frame time and node count for thesis GROWING and batched GROWING (``fit``);
-* C-GNG and GNG ms per frame (``track`` over frames 2-6 from frame 1's graph; GNG refits each).
+* C-GNG and GNG ms per frame (``track`` over frames 2-6 from frame 1's graph; GNG refits each);
+* ``qe_sweep``: the wall time of a QE_max sweep from a cold start (BC-GNG ``track`` at 7, 5 and
+  3 mm, compilation included: the runtime study of Figures 3.13-3.14), where QE_max is traced and
+  one program serves the sweep, beside the same sweep with QE_max compiled into each program
+  (``api._track`` jitted with the whole Config static), measured first in the same run; the
+  tracks of both are compared (equal node masks, largest position difference).
 
 Times are medians of repeats after a warm-up (compilation) call; the fastest repeat is reported
 too, because the machine is shared and contention inflates medians (the load average is recorded).
@@ -241,6 +246,43 @@ def bench_n(n, frames, repeats, key):
     return out
 
 
+def qe_sweep(n, frames, key, qes=(0.007, 0.005, 0.003)):
+    """Cold-start wall time (s) of BC-GNG tracks at every QE_max of ``qes``: compiled once
+    (``gng.track``, QE_max traced) against once per QE_max (the static-Config reference); a
+    capacity no other part of this run uses (96) keeps both caches cold."""
+    from deformjax.gng import api
+
+    seq = shapes.squeezed_cuboid(frames=frames, n_points=n, seed=0)
+    base = gng.Config.thesis("bcgng", growth="batch", capacity=96)
+
+    def sweep(run):
+        t = time.perf_counter()
+        out = [jax.block_until_ready(run(base.replace(qe_max=q))) for q in qes]
+        return time.perf_counter() - t, out
+
+    static = jax.jit(api._track, static_argnames="cfg")
+    t_ref, ref = sweep(lambda c: static(seq.frames, seq.masks, key, None, cfg=c))
+    t_new, new = sweep(lambda c: gng.track(seq.frames, seq.masks, c, key))
+    masks_equal = all(
+        np.array_equal(np.asarray(a[0].node_mask), np.asarray(b[0].node_mask))
+        for a, b in zip(ref, new, strict=True)
+    )
+    diff = max(
+        float(np.max(np.abs(np.asarray(a[0].positions) - np.asarray(b[0].positions))))
+        for a, b in zip(ref, new, strict=True)
+    )
+    return {
+        "qe_max_m": list(qes),
+        "points": n,
+        "frames": frames,
+        "sweep_s_compiled_once": t_new,
+        "sweep_s_compiled_per_qe_max": t_ref,
+        "ratio_to_compiled_per_qe_max": t_new / t_ref,
+        "node_masks_equal": masks_equal,
+        "max_position_difference_m": diff,
+    }
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="fewer frames and repeats")
@@ -260,6 +302,7 @@ def main():
         "repeats": repeats,
         "qe_max_m": 0.005,
     }
+    result["qe_sweep"] = qe_sweep(2000, frames, key)  # first: its compiles must be cold
     for n in args.sizes:
         result[f"N={n}"] = bench_n(n, frames, repeats, key)
     result["machine"]["loadavg_end"] = os.getloadavg()
