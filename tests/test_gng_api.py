@@ -277,3 +277,21 @@ def test_a_qe_max_sweep_compiles_once_and_tracks_as_qe_max_compiled_in(squeeze):
         atol=1e-6,
     )
     np.testing.assert_array_equal(np.asarray(got_info.iterations), np.asarray(want_info.iterations))
+
+
+def test_a_traced_qe_max_config_keeps_its_lengths_and_refuses_what_would_change_them():
+    """Inside the jitted entry points ``cfg`` carries traced QE_max lengths
+    (``Config.with_traced_qe_max``); ``replace`` keeps them (ADAPTATION's settle iterations use
+    it) and refuses a change they are made from, which would leave them stale."""
+    cfg = BCGNG_BATCH.replace(qe_max=0.004, sigma=2.0)
+    traced = cfg.with_traced_qe_max(**cfg.qe_scalars())
+    settled = traced.replace(min_iters=3)
+    assert settled.min_iters == 3 and settled.qe_max == np.float32(0.004)
+    assert settled.sigma_m == np.float32(0.008) and settled.converge_m == np.float32(
+        cfg.converge_tol * 0.004
+    )
+    assert settled.outlier_inv_two_var == np.float32(1) / np.float32(2 * 0.008 * 0.008)
+    assert cfg.outlier_inv_two_var is None  # untraced: Eq. 3.3 divides by the constant
+    for change in ({"qe_max": 0.01}, {"sigma": 1.0}, {"converge_tol": 0.5}):
+        with pytest.raises(ValueError, match="traced"):
+            traced.replace(**change)

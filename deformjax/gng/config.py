@@ -321,14 +321,15 @@ class Config:
         traced = self.__dict__.get("_traced_qe")
         if traced is None:
             return dataclasses.replace(self, **changes)
-        fixed = {"qe_max", "sigma", "converge_tol"} & {
-            k for k, v in changes.items() if v is not None
-        }
-        if fixed:
+        if changes.get("qe_max") is not None:
+            raise ValueError("Config.replace: qe_max cannot change where it is traced")
+        new = dataclasses.replace(self, qe_max=1.0, **changes)
+        if (new.sigma, new.converge_tol) != (self.sigma, self.converge_tol):
             raise ValueError(
-                f"Config.replace: {sorted(fixed)} cannot change where qe_max is traced"
+                "Config.replace: sigma and converge_tol cannot change where qe_max is traced "
+                "(the traced lengths are made from them)"
             )
-        return dataclasses.replace(self, qe_max=1.0, **changes).with_traced_qe_max(**traced)
+        return new.with_traced_qe_max(**traced)
 
     @property
     def sigma_m(self):
