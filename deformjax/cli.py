@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 
 # name -> (module, one-line help). The order is the pipeline's order.
@@ -65,6 +66,17 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         return super()._get_help_string(action)
 
 
+class _Parser(argparse.ArgumentParser):
+    """``argparse``'s parser, reading a word that starts with a minus sign and a digit as a value,
+    never as an option (no option here starts so): ``--roi -10,20,300,400`` reaches the option's
+    type, which says what is wrong with it, where argparse alone would say "expected one
+    argument" (it takes only a single negative number, ``-10`` or ``-0.5``, for a value)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = re.compile(r"^-\.?\d")
+
+
 def _load(name: str):
     module_name, _ = COMMANDS[name]
     return importlib.import_module(module_name)
@@ -72,7 +84,7 @@ def _load(name: str):
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The top-level parser; only ``command``'s module is imported (all of them for ``None``)."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="deformjax",
         description="Measure and learn the 3-D deformation of objects squeezed by a robot hand.",
     )

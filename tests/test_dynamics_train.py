@@ -147,28 +147,39 @@ def test_killed_and_resumed_run_ends_where_uninterrupted_ends(dataset, uninterru
     )
 
 
-def test_corrupt_latest_checkpoint_falls_back_to_previous(dataset, uninterrupted, tmp_path):
+def _garble(step_dir) -> None:
+    for root, _, files in os.walk(step_dir):
+        for f in files:
+            with open(os.path.join(root, f), "wb") as fh:
+                fh.write(b"\x00garbage")
+
+
+def test_a_damaged_latest_checkpoint_is_refused_by_a_reader_and_set_aside_by_resume(
+    dataset, uninterrupted, tmp_path
+):
+    """load_model (a reader) names the damaged checkpoint and moves nothing; train(resume=True),
+    the run's writer, sets it aside, continues from the previous one and ends where the
+    uninterrupted run ended."""
     import shutil
+
+    from deformjax.dynamics.checkpoints import DamagedCheckpoint
 
     out = tmp_path / "run"
     shutil.copytree(uninterrupted.out_dir, out)
     latest = out / "checkpoints" / "3"
-    for root, _, files in os.walk(latest):
-        for f in files:
-            with open(os.path.join(root, f), "wb") as fh:
-                fh.write(b"\x00garbage")
-    with pytest.warns(RuntimeWarning, match="epoch 3.*unreadable.*previous"):
-        model = load_model(out, which="last")
-    assert model.epoch == 2
-    assert (out / "corrupt_checkpoints" / "3").exists()
-    # resuming retrains the lost epoch and ends where the uninterrupted run ended
-    resumed = train(dataset, MODEL, CFG, out, progress=False, resume=True)
+    _garble(latest)
+    with pytest.raises(DamagedCheckpoint, match=r"epoch 3 at .*checkpoints/3 is damaged"):
+        load_model(out, which="last")
+    assert latest.is_dir() and not (out / "corrupt_checkpoints").exists()
+    with pytest.warns(RuntimeWarning, match=r"epoch 3 .* damaged.*set it aside as .*/3.*epoch 2"):
+        resumed = train(dataset, MODEL, CFG, out, progress=False, resume=True)
+    assert (out / "corrupt_checkpoints" / "3").is_dir()
     for a, b in zip(jax.tree.leaves(resumed.params), jax.tree.leaves(uninterrupted.params)):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
 
 
-def test_a_second_corrupt_checkpoint_does_not_replace_the_first_moved_aside(
-    uninterrupted, tmp_path
+def test_a_second_damaged_checkpoint_does_not_replace_the_first_set_aside(
+    dataset, uninterrupted, tmp_path
 ):
     import shutil
 
@@ -176,14 +187,11 @@ def test_a_second_corrupt_checkpoint_does_not_replace_the_first_moved_aside(
     shutil.copytree(uninterrupted.out_dir, out)
     earlier = out / "corrupt_checkpoints" / "3"
     earlier.mkdir(parents=True)
-    (earlier / "kept").write_text("moved aside by an earlier run")
-    for root, _, files in os.walk(out / "checkpoints" / "3"):
-        for f in files:
-            with open(os.path.join(root, f), "wb") as fh:
-                fh.write(b"\x00garbage")
+    (earlier / "kept").write_text("set aside by an earlier run")
+    _garble(out / "checkpoints" / "3")
     with pytest.warns(RuntimeWarning, match="corrupt_checkpoints/3.1"):
-        assert load_model(out, which="last").epoch == 2
-    assert (earlier / "kept").read_text() == "moved aside by an earlier run"
+        train(dataset, MODEL, CFG, out, progress=False, resume=True)
+    assert (earlier / "kept").read_text() == "set aside by an earlier run"
     assert (out / "corrupt_checkpoints" / "3.1").is_dir()
 
 

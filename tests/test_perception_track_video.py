@@ -152,6 +152,48 @@ def test_track_video_bad_roi(tracked, capsys):
     assert "roi" in capsys.readouterr().err
 
 
+def _recording_folder(folder, rgb):
+    """``folder`` laid out like ``shared/real/<name>/``: ``images/frameN.png`` and a
+    ``roi.txt`` inside the fixture's object."""
+    (folder / "images").mkdir(parents=True)
+    for t in range(len(rgb)):
+        bgr = cv2.cvtColor(rgb[t], cv2.COLOR_RGB2BGR)
+        cv2.imwrite(str(folder / "images" / f"frame{t}.png"), bgr)
+    (folder / "roi.txt").write_text("150 165 20 15\n")
+    return folder
+
+
+def test_a_recording_folder_gives_its_pusher_track_unless_a_pusher_option_is_given(
+    tracked, tmp_path, capsys
+):
+    """A recording folder's finger_position.txt is the pusher's track when neither --pusher-file
+    nor --pusher-color is given (said on stdout, as the ROI is); a --pusher-color given finds the
+    pusher by colour instead, and a plain folder of images gives no file of its own."""
+    _, _, rgb, _, _ = tracked
+    rec = _recording_folder(tmp_path / "press", rgb)
+    xy = np.stack([np.full(T, 160.0), 100.0 + 5.0 * np.arange(T)], axis=1)
+    np.savetxt(rec / "finger_position.txt", xy, fmt="%.1f")
+    (rec / "finger_radius_px.txt").write_text("6\n")
+    argv = ["--qe-max", "3", "--max-points", "1024", "--capacity", "64", "--no-progress"]
+    capsys.readouterr()
+    assert cli(["track-video", str(rec), *argv, "--out", str(tmp_path / "file.npz")]) == 0
+    said = capsys.readouterr().out
+    assert f"--pusher-file {rec / 'finger_position.txt'}, the folder's pusher track" in said
+    tracks = load_tracks(tmp_path / "file.npz")
+    # the file's one-decimal pixel rows, stored as float32
+    np.testing.assert_allclose(tracks.fingertips[:, 0], xy, atol=1e-4)
+    assert float(tracks.extra["pusher_radius_px"]) == 6.0
+    out = str(tmp_path / "colour.npz")
+    assert cli(["track-video", str(rec), *argv, "--pusher-color", "none", "--out", out]) == 0
+    assert "--pusher-file" not in capsys.readouterr().out
+    assert load_tracks(out).fingertips.shape[1] == 0  # no pusher: none was asked for
+    plain = str(rec / "images")
+    np.savetxt(rec / "images" / "finger_position.txt", xy, fmt="%.1f")
+    out = str(tmp_path / "plain.npz")
+    assert cli(["track-video", plain, *argv, "--roi", "150,165,20,15", "--out", out]) == 0
+    assert "--pusher-file" not in capsys.readouterr().out
+
+
 def test_track_requires_recording_or_demo(capsys):
     with pytest.raises(SystemExit):
         cli(["track"])  # --out is required
@@ -183,16 +225,21 @@ def test_a_recording_folder_gives_its_roi_and_ball_radius(tracked, tmp_path, cap
     np.testing.assert_array_equal(a.positions, b.positions)
     np.testing.assert_array_equal(a.extra["mask_pixels"], b.extra["mask_pixels"])
     (rec / "finger_radius_px.txt").write_text("12.5\n")
-    args = argparse.Namespace(path=str(rec), roi=(1, 2, 3, 4), pusher_radius=None)
+    no_pusher = {"pusher_file": None, "pusher_color_given": True}  # finger_position.txt not taken
+    args = argparse.Namespace(path=str(rec), roi=(1, 2, 3, 4), pusher_radius=None, **no_pusher)
     assert len(recording_defaults(args)) == 1 and args.pusher_radius == 12.5
     assert args.roi == (1, 2, 3, 4)  # what is given stays
     (rec / "finger_radius_px.txt").write_text("a lot\n")
     with pytest.raises(UsageError, match="one positive number"):
-        recording_defaults(argparse.Namespace(path=str(rec), roi=(1, 2, 3, 4), pusher_radius=None))
+        recording_defaults(
+            argparse.Namespace(path=str(rec), roi=(1, 2, 3, 4), pusher_radius=None, **no_pusher)
+        )
     # each file is read only for the option it gives: a bad radius file does not block the ROI
     (rec / "finger_position.txt").write_text("oops\n")
-    given = argparse.Namespace(path=str(rec), roi=None, pusher_radius=7.0)
+    given = argparse.Namespace(path=str(rec), roi=None, pusher_radius=7.0, **no_pusher)
     assert len(recording_defaults(given)) == 1 and given.roi == (150, 165, 20, 15)
     (rec / "roi.txt").write_text("150 165 twenty 15\n")
     with pytest.raises(UsageError, match="four integers"):
-        recording_defaults(argparse.Namespace(path=str(rec), roi=None, pusher_radius=7.0))
+        recording_defaults(
+            argparse.Namespace(path=str(rec), roi=None, pusher_radius=7.0, **no_pusher)
+        )

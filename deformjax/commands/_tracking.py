@@ -22,8 +22,9 @@ from deformjax.commands._safety import (
 from deformjax.pipeline.presets import THESIS_OBJECTS
 
 
-def comma_floats(n):
-    """An ``argparse`` type: ``n`` comma-separated numbers (``0.2,0.5``)."""
+def comma_floats(n, check=None):
+    """An ``argparse`` type: ``n`` comma-separated numbers (``0.2,0.5``); ``check(values)``, where
+    given, returns why they are refused (None where they are not)."""
 
     def parse(text):
         try:
@@ -34,22 +35,61 @@ def comma_floats(n):
             ) from None
         if len(values) != n:
             raise argparse.ArgumentTypeError(f"expected {n} comma-separated numbers, got {text!r}")
+        why = None if check is None else check(values)
+        if why is not None:
+            raise argparse.ArgumentTypeError(f"{why}, got {text!r}")
         return values
 
     return parse
 
 
-def comma_ints(n):
-    """An ``argparse`` type: ``n`` comma-separated integers (``X,Y,W,H``)."""
+def comma_ints(n, check=None):
+    """An ``argparse`` type: ``n`` comma-separated integers (``X,Y,W,H``), ``check`` as
+    :func:`comma_floats`'."""
     parse_f = comma_floats(n)
 
     def parse(text):
         values = parse_f(text)
         if any(v != int(v) for v in values):
             raise argparse.ArgumentTypeError(f"expected {n} comma-separated integers, got {text!r}")
-        return tuple(int(v) for v in values)
+        values = tuple(int(v) for v in values)
+        why = None if check is None else check(values)
+        if why is not None:
+            raise argparse.ArgumentTypeError(f"{why}, got {text!r}")
+        return values
 
     return parse
+
+
+def _roi_refusal(roi) -> str | None:
+    x, y, w, h = roi
+    if x < 0 or y < 0 or w <= 0 or h <= 0:
+        return (
+            "X,Y,W,H is a rectangle inside the object on the first frame, in pixels from the "
+            "image's top-left corner: X, Y >= 0 and W, H > 0"
+        )
+    return None
+
+
+roi_px = comma_ints(4, _roi_refusal)
+"""An ``argparse`` type: ``--roi X,Y,W,H``, a non-empty rectangle of non-negative pixel
+coordinates (that it lies inside the frame is checked on the first frame read)."""
+
+color_rgb = comma_floats(
+    3, lambda c: None if all(0 <= v <= 255 for v in c) else "R,G,B are each in 0..255"
+)
+"""An ``argparse`` type: ``--color R,G,B``, the object's colour, each channel in 0..255."""
+
+depth_range_m = comma_floats(
+    2,
+    lambda r: None if 0 <= r[0] < r[1] else "NEAR,FAR are depths in metres, 0 <= NEAR < FAR",
+)
+"""An ``argparse`` type: ``--depth-range NEAR,FAR`` (m), the depth crop."""
+
+marker_ids = comma_ints(
+    3, lambda ids: None if min(ids) >= 0 else "marker ids are integers >= 0 (ArUco's)"
+)
+"""An ``argparse`` type: ``--finger-ids I,J,K``, the markers of fingers 1, 2 and 3."""
 
 
 def add_gng_arguments(

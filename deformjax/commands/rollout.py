@@ -106,6 +106,60 @@ def seen_in_training(meta: dict, items, splits=("train", "val")) -> list[str]:
     return out
 
 
+def _shape(tr) -> tuple[int, str | None, int, int]:
+    """``(D, units, M object slots, C contact nodes)`` of a track file or a dataset's
+    trajectory."""
+    if hasattr(tr, "layout"):
+        lay = tr.layout
+        return lay.dim, lay.units, lay.num_object, lay.num_contact
+    return tr.positions.shape[-1], tr.units, tr.positions.shape[1], tr.fingertips.shape[1]
+
+
+def check_data_fits(model, items, model_dir: str, what: str | None = None) -> list[str]:
+    """Refuse (``UsageError``) trajectories of another kind than the model's training data:
+    another point dimension D (the node features are 2D + HD + 2, the predicted velocities
+    D-dimensional: Section 4.1's layout) or another unit; the message names the data, the
+    model and what differs. ``what`` names the data (``--dataset FILE``; else each track file).
+
+    Other counts of object slots or contact nodes are no mistake (a graph network applies its
+    edge and node functions to any number of nodes): returned as notes, one line each."""
+    from deformjax.dynamics.layout import GraphLayout
+
+    own = model.meta.get("layout")
+    if own is not None:
+        own = GraphLayout.from_dict(own)
+        trained = (own.dim, own.units, own.num_object, own.num_contact)
+    else:  # runs from before the key: the model's own output width, metres by default
+        trained = (model.model_cfg.out_features, model.meta.get("units", "m"), None, None)
+    notes = []
+    for name, tr in items:
+        dim, units, m, c = _shape(tr)
+        data = what or str(name)
+        if dim != trained[0] or (units is not None and units != trained[1]):
+            h = model.graph_cfg.history
+            raise UsageError(
+                f"{data} does not fit the model in {model_dir}: its positions are {dim}-D in "
+                f"{units!r}, the model's training data's {trained[0]}-D in {trained[1]!r} "
+                f"({dim}-D graphs have {2 * dim + h * dim + 2} node features and {dim}-D "
+                f"velocities; the model takes {model.model_cfg.node_features} and predicts "
+                f"{model.model_cfg.out_features}-D ones). Roll out data of the kind the model "
+                "was trained on, or train a model on this data"
+            )
+        said = any(n.startswith(f"{data} ") for n in notes)  # a dataset's: once
+        if trained[2] is not None and (m, c) != trained[2:] and not said:
+            notes.append(
+                f"{data} has {m} object slots and {c} contact node(s) where the model's training "
+                f"data has {trained[2]} and {trained[3]}; a graph network takes any number of "
+                "nodes"
+            )
+    return notes
+
+
+def _say_fit(model, items, model_dir: str, what: str | None = None) -> None:
+    for line in check_data_fits(model, items, model_dir, what):
+        print(f"rollout: note: {line}", file=sys.stderr)
+
+
 def nothing_moves(result, tracks, graph_cfg) -> dict:
     """The baseline beside a rollout's scores: "nothing moves" (v = 0, every node held at its
     last observation, :func:`deformjax.dynamics.scoring.rmse_v0`), its mean RMSE and horizon in
@@ -192,6 +246,7 @@ def main(args: argparse.Namespace) -> int:
             model = dataclasses.replace(model, model_cfg=cfg)
         if args.tracks:
             items = [(p, load_tracks(p)) for p in args.tracks]
+            _say_fit(model, items, args.model)
             for name in seen_in_training(model.meta, items):
                 print(
                     f"rollout: note: {name} was a training/validation trajectory of this model",
@@ -199,6 +254,7 @@ def main(args: argparse.Namespace) -> int:
                 )
         else:
             items = [(ds.sources[i], ds.trajectories[i]) for i in ds.split[args.split]]
+            _say_fit(model, items, args.model, f"--dataset {args.dataset}")
             ours, theirs = model.graph_cfg.to_dict(), ds.graph_cfg.to_dict()
             differ = [k for k in ours if k in theirs and ours[k] != theirs[k]]
             if differ:

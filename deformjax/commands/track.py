@@ -43,13 +43,15 @@ from deformjax.commands._safety import (
 from deformjax.commands._track_inputs import demo, recording, segmentation_flags
 from deformjax.commands._tracking import (
     add_gng_arguments,
-    comma_floats,
-    comma_ints,
+    color_rgb,
+    depth_range_m,
     gng_config,
+    marker_ids,
     plot_frames,
     prepare_outputs,
     resolve_bridging,
     resolve_motion,
+    roi_px,
     run_gng,
 )
 from deformjax.pipeline.presets import THESIS_OBJECTS
@@ -68,7 +70,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_gng_arguments(p, 0.005, "m")
     p.add_argument(
         "--roi",
-        type=comma_ints(4),
+        type=roi_px,
         default=None,
         metavar="X,Y,W,H",
         help="rectangle inside the object on the first frame (pixels); default: the recording's "
@@ -76,14 +78,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--color",
-        type=comma_floats(3),
+        type=color_rgb,
         default=None,
         metavar="R,G,B",
         help="object color (0-255) instead of --roi",
     )
     p.add_argument(
         "--depth-range",
-        type=comma_floats(2),
+        type=depth_range_m,
         default=None,
         metavar="NEAR,FAR",
         help="depth crop (m); default: the metadata's, else around the object on frame 1",
@@ -104,7 +106,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--finger-ids",
-        type=comma_ints(3),
+        type=marker_ids,
         default=(0, 1, 2),
         metavar="I,J,K",
         help="marker ids of fingers 1,2,3",

@@ -26,7 +26,8 @@ pusher's ball and rod and moves a node left far off the mask onto it
 The pusher's track is written beside the graph (the dynamics' contact node, the 2-D analogue of the
 thesis' fingertip markers, Section 4.3.1): found by the colour of its ball
 (``--pusher-color``, :func:`~deformjax.perception.pusher.track_pusher`) or read from a text file
-of ``x y`` rows (``--pusher-file``, the ``finger_position.txt`` format). The track file then has
+of ``x y`` rows (``--pusher-file``, the ``finger_position.txt`` format; a recording folder's own
+``finger_position.txt`` where neither option is given). The track file then has
 ``fingertips [T,C,2]`` px (C = 1: the ball's centre; C = 0 without a pusher),
 ``fingertip_valid [T,C]``, ``units`` = ``"px"`` and ``contact_radius`` px, the radius of the
 contact edges: the ball's radius plus :data:`CONTACT_MARGIN_X_QE` x QE_max (see there).
@@ -57,12 +58,12 @@ from deformjax.commands._safety import (
 )
 from deformjax.commands._tracking import (
     add_gng_arguments,
-    comma_ints,
     gng_config,
     plot_frames,
     prepare_outputs,
     resolve_bridging,
     resolve_motion,
+    roi_px,
     run_gng,
 )
 
@@ -99,7 +100,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--roi",
-        type=comma_ints(4),
+        type=roi_px,
         default=None,
         metavar="X,Y,W,H",
         help="rectangle inside the object on the first frame (pixels); needed, unless PATH is a "
@@ -116,6 +117,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--pusher-color",
         type=_pusher_color,
+        action=_GivenColor,
         default="red",
         metavar="NAME|R,G,B|none",
         help="colour of the pusher's fingertip ball, cut out of the object by --segmentation "
@@ -135,8 +137,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="finger_position.txt",
         help="read the pusher's track (written beside the graph as its contact node) from a text "
         "file of 'x y' pixel rows, one per frame, instead of finding its ball by --pusher-color "
-        "in every frame",
+        "in every frame; default: a recording folder's finger_position.txt where neither this "
+        "nor --pusher-color is given",
     )
+    p.set_defaults(pusher_color_given=False)
     p.add_argument(
         "--pusher-radius",
         type=positive_float("pixels"),
@@ -186,6 +190,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 CONTACT_SNAP_X_QE = 0.25
 """``--pusher-contact``'s snap tolerance in QE_max: a node farther than this from the object's
 mask moves onto it (nearer ones keep the flow's position; see ``docs/segmentation.md``)."""
+
+
+class _GivenColor(argparse.Action):
+    """Stores ``--pusher-color`` and notes that it was given: a pusher found by a colour the user
+    chose is not replaced by a recording folder's ``finger_position.txt``."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        setattr(namespace, self.dest, values)
+        namespace.pusher_color_given = True
 
 
 def _pusher_color(text: str):
@@ -249,11 +262,12 @@ def is_recording_folder(path: str) -> bool:
 def recording_defaults(args) -> list[str]:
     """For a recording folder (``shared/real/<name>/``'s layout: a ``video.mp4`` or an
     ``images/`` folder, no images of its own), the options left out that its files give:
-    ``--roi`` from its ``roi.txt``, ``--pusher-radius`` from its ``finger_radius_px.txt``
-    (:mod:`deformjax.io.real`), each file read only for the option it gives. Sets them on
-    ``args`` and returns what was taken, one line each. ``UsageError`` where ``--roi`` is left
-    out and no ``roi.txt`` gives it, or the file read is malformed. The folder's
-    ``finger_position.txt`` is read only with ``--pusher-file``."""
+    ``--roi`` from its ``roi.txt``, ``--pusher-radius`` from its ``finger_radius_px.txt``, and
+    ``--pusher-file`` its ``finger_position.txt`` where neither ``--pusher-file`` nor
+    ``--pusher-color`` is given (:mod:`deformjax.io.real`; the real preset reads the pusher from
+    that file too), each file read only for the option it gives. Sets them on ``args`` and
+    returns what was taken, one line each. ``UsageError`` where ``--roi`` is left out and no
+    ``roi.txt`` gives it, or the file read is malformed. A plain folder of images gives none."""
     from deformjax.io import real as R
 
     path = args.path
@@ -278,6 +292,14 @@ def recording_defaults(args) -> list[str]:
         except ValueError as err:
             raise UsageError(str(err)) from None
         taken.append(f"--pusher-radius {args.pusher_radius:g} from {radius_file}")
+    finger_file = os.path.join(path, R.FINGER_FILE)
+    chosen = args.pusher_file is not None or args.pusher_color_given
+    if folder and not chosen and os.path.isfile(finger_file):
+        args.pusher_file = finger_file
+        taken.append(
+            f"--pusher-file {finger_file}, the folder's pusher track (give --pusher-color to "
+            "find the ball by its colour instead)"
+        )
     return taken
 
 

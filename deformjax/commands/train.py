@@ -348,9 +348,21 @@ def _run_config(output: str) -> dict | None:
     saved, why = read_run_config(config)
     if saved is not None:
         return saved
+    if _has_checkpoints(output):
+        raise UsageError(
+            f"{config} is {why}, and {os.path.join(output, 'checkpoints')} holds the run's "
+            "checkpoints: copy the run's config.json back (it is written by `deformjax train`) "
+            "to continue it with --resume, or train into another output folder (-o)"
+        )
     raise UsageError(
         f"{config} is {why}; training would replace it: choose another output folder (-o)"
     )
+
+
+def _has_checkpoints(output: str) -> bool:
+    """Whether OUTPUT holds a run's checkpoints (a numbered folder under ``checkpoints/``)."""
+    ckpts = os.path.join(output, "checkpoints")
+    return os.path.isdir(ckpts) and any(n.isdigit() for n in os.listdir(ckpts))
 
 
 def _saved_run(args: argparse.Namespace) -> dict | None:
@@ -433,9 +445,7 @@ def _init_from(args: argparse.Namespace, saved: dict | None) -> str | None:
                 "into another output folder"
             )
         return args.init_from
-    checkpoints = os.path.join(args.output, "checkpoints")
-    started = os.path.isdir(checkpoints) and any(n.isdigit() for n in os.listdir(checkpoints))
-    return None if started else own
+    return None if _has_checkpoints(args.output) else own
 
 
 def _check_paths(args) -> None:
@@ -450,14 +460,19 @@ def _check_paths(args) -> None:
             raise UsageError(f"-o {args.output!r} is the dataset; choose an output folder")
     if os.path.isdir(out) and _run_config(args.output) is None:
         theirs = [name for name in RUN_FILES if os.path.exists(os.path.join(out, name))]
+        if _has_checkpoints(out):
+            raise UsageError(
+                f"-o {args.output!r} holds a run's checkpoints but no config.json, which "
+                "`deformjax train` writes beside them: copy the run's config.json back to "
+                "continue it with --resume, or train into another output folder"
+            )
         if theirs:
             raise UsageError(
                 f"-o {args.output!r} holds {', '.join(theirs)} but no run's config.json; "
                 f"training would replace {'it' if len(theirs) == 1 else 'them'}: choose another "
                 "output folder"
             )
-    ckpts = os.path.join(out, "checkpoints")
-    if not args.resume and os.path.isdir(ckpts) and any(n.isdigit() for n in os.listdir(ckpts)):
+    if not args.resume and _has_checkpoints(out):
         raise UsageError(
             f"-o {args.output!r} already holds a run's checkpoints: pass --resume to continue "
             "it, or choose another output folder"

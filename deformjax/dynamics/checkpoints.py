@@ -2,11 +2,14 @@
 
 A checkpoint per epoch under ``<out>/checkpoints/<epoch>/`` holds the :class:`~deformjax.dynamics.
 train_step.TrainState` (as a dict of its four fields) and, as JSON, the resolved configurations,
-normalisation, history and selection state. Unreadable checkpoints are moved aside and the
-previous one is used; checkpoints of another model configuration are refused with a message
-saying what differs, and so is a run continued with other training settings or on other data
-(:func:`check_resumable`: the one check of a resumed run's settings and data, also made by
-``deformjax train --resume`` on a run's ``config.json`` before its first checkpoint).
+normalisation, history and selection state. A damaged checkpoint is refused by a reader
+(:func:`load_model`), which never moves or changes a run's files, with a message naming it and
+what to do; a run continued in its own folder (:func:`resume_point`) sets it aside, says so,
+and continues from the previous one. Checkpoints of another model configuration are refused
+with a message saying what differs, and so is a run continued with other training settings or
+on other data (:func:`check_resumable`: the one check of a resumed run's settings and data,
+also made by ``deformjax train --resume`` on a run's ``config.json`` before its first
+checkpoint).
 
 Shared by both training loops (``training`` for IN / PropNet, ``relational_training``):
 :func:`resume_point` (where a run starts: fresh or its newest checkpoint, and what is refused),
@@ -17,8 +20,10 @@ epoch: the record, the checkpoint, the history files, the progress line, the cal
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+import logging
 import os
 import shutil
 import sys
@@ -38,21 +43,30 @@ from deformjax.dynamics.train_step import init_state
 
 
 class _ModelMismatch(ValueError):
-    """Checkpoints of another model configuration (not corrupt: never moved aside)."""
+    """Checkpoints of another model configuration (not damaged: never set aside)."""
 
 
-def manager(ckpt_dir: str, keep: int) -> ocp.CheckpointManager:
+class DamagedCheckpoint(ValueError):
+    """A checkpoint that cannot be read (a file missing, cut short or garbled); the message names
+    its folder and what to do. Raised by readers, which never move or change a run's files."""
+
+
+def manager(ckpt_dir: str, keep: int, *, read_only: bool = False) -> ocp.CheckpointManager:
+    """The run's orbax manager; ``read_only`` for a reader (creates, deletes and saves nothing)."""
     return ocp.CheckpointManager(
         os.path.abspath(ckpt_dir),
         options=ocp.CheckpointManagerOptions(
-            max_to_keep=keep, create=True, enable_async_checkpointing=False
+            max_to_keep=keep,
+            create=not read_only,
+            read_only=read_only,
+            enable_async_checkpointing=False,
         ),
         item_names=("state", "meta"),
     )
 
 
 def _free_path(path: str) -> str:
-    """``path``, or ``path.1``, ``path.2``, ... if it exists: nothing moved aside is overwritten."""
+    """``path``, or ``path.1``, ``path.2``, ... if it exists: nothing set aside is overwritten."""
     candidate, n = path, 0
     while os.path.exists(candidate):
         n += 1
@@ -60,62 +74,153 @@ def _free_path(path: str) -> str:
     return candidate
 
 
+def _damage(err: BaseException) -> BaseException | None:
+    """The error that says a checkpoint's files are damaged, or None for any other (a bug, which
+    propagates). Damage is what orbax and tensorstore raise for a missing file
+    (FileNotFoundError), an unparsable one (JSONDecodeError, ValueError), a missing item
+    (KeyError), or a cut-short array, which orbax wraps in a bare ``Exception`` whose cause is
+    tensorstore's ValueError."""
+    if isinstance(err, (OSError, ValueError, LookupError)):
+        return err
+    if type(err) is Exception and isinstance(err.__cause__, (OSError, ValueError)):
+        return err.__cause__
+    return None
+
+
+@contextlib.contextmanager
+def _orbax_quiet():
+    """Orbax logs each unparsable metadata file at ERROR level (with its bytes) before raising;
+    the caller's one message names the checkpoint instead."""
+    absl = logging.getLogger("absl")
+    level = absl.level
+    absl.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        absl.setLevel(level)
+
+
 def restore_latest(
-    ckpt_dir: str, keep: int, template, model_cfg: models.ModelConfig | None = None
+    ckpt_dir: str,
+    keep: int,
+    template,
+    model_cfg: models.ModelConfig | None = None,
+    *,
+    set_aside: bool = False,
 ) -> tuple[int, dict, dict] | None:
-    """Newest readable checkpoint (epoch, state, meta); unreadable ones are moved to
-    ``<out>/corrupt_checkpoints/<epoch>`` (``<epoch>.1``, ... when an earlier one was moved there)
-    with a warning naming them, and the previous one is used.
+    """The newest checkpoint (epoch, state, meta); None where ``ckpt_dir`` holds none.
+
+    A damaged newest checkpoint is refused (:class:`DamagedCheckpoint`, naming its folder and
+    what to do) and nothing is moved: a reader never changes a run's files. Only the run's own
+    writer, a training run continuing in ``ckpt_dir``, passes ``set_aside``: a damaged checkpoint
+    is then moved to ``<out>/corrupt_checkpoints/<epoch>`` (``<epoch>.1``, ... when an earlier
+    one was moved there) with a ``RuntimeWarning`` naming both folders, and the previous one is
+    used (the run trains the lost epochs again).
 
     With ``model_cfg`` the checkpoint's own config (its JSON meta, read first) must match it, else
     ``ValueError``: a template of another model would fail to restore and wrongly mark good
-    checkpoints as corrupt."""
-    mngr = manager(ckpt_dir, keep)
-    for step in sorted(mngr.all_steps(), reverse=True):
-        try:
-            meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
-            stored = models.ModelConfig.from_dict(meta["model_cfg"])
-            if model_cfg is not None and stored != model_cfg:
+    checkpoints as damaged."""
+    with _orbax_quiet():
+        return _restore_newest(ckpt_dir, keep, template, model_cfg, set_aside)
+
+
+def _restore_newest(ckpt_dir, keep, template, model_cfg, set_aside):
+    """:func:`restore_latest`'s loop, newest checkpoint first."""
+    mngr = manager(ckpt_dir, keep, read_only=not set_aside)
+    steps = sorted(mngr.all_steps(), reverse=True)
+    try:
+        for i, step in enumerate(steps):
+            try:
+                return step, *_restore(mngr, step, template, model_cfg, ckpt_dir)
+            except _ModelMismatch:
+                raise
+            except Exception as err:
+                cause = _damage(err)
+                if cause is None:
+                    raise
+                bad = os.path.join(ckpt_dir, str(step))
+                why = _reason(cause)
+                if not set_aside:
+                    raise DamagedCheckpoint(
+                        _damaged_message(ckpt_dir, step, why, steps[i + 1 :])
+                    ) from None
+                out = os.path.dirname(os.path.normpath(ckpt_dir)) or "."
+                aside = _free_path(os.path.join(out, "corrupt_checkpoints", str(step)))
+                goes_on = (
+                    f"trying the previous checkpoint (epoch {steps[i + 1]})"
+                    if i + 1 < len(steps)
+                    else "no earlier checkpoint is left"
+                )
+                warnings.warn(
+                    f"the checkpoint of epoch {step} at {bad} is damaged ({why}); set it aside as "
+                    f"{aside} (delete it when you no longer need it); {goes_on}",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
                 mngr.close()
-                raise _ModelMismatch(
-                    f"the checkpoints in {ckpt_dir} are of model {meta['model_cfg']}, not "
-                    f"{model_cfg.to_dict()}; use the same model settings or another output "
-                    f"directory"
-                )
-            r = mngr.restore(
-                step,
-                args=ocp.args.Composite(
-                    state=ocp.args.StandardRestore(template), meta=ocp.args.JsonRestore()
-                ),
-            )
-            jax.tree.map(lambda a: np.asarray(a).sum(), r["state"])  # force a full read
-            mngr.close()
-            return step, r["state"], r["meta"]
-        except _ModelMismatch:
-            raise
-        except (OSError, ValueError, LookupError) as err:
-            # what orbax and tensorstore raise for a damaged directory: a missing file
-            # (FileNotFoundError), an unparsable one (JSONDecodeError, ValueError), a missing
-            # item (KeyError); anything else is a bug and propagates, leaving the checkpoint
-            bad = os.path.join(ckpt_dir, str(step))
-            aside = _free_path(
-                os.path.join(
-                    os.path.dirname(os.path.abspath(ckpt_dir)), "corrupt_checkpoints", str(step)
-                )
-            )
-            warnings.warn(
-                f"checkpoint of epoch {step} at {bad} is unreadable ({type(err).__name__}: "
-                f"{str(err)[:200]}); moved it to {aside} and falling back to the previous "
-                "checkpoint",
-                RuntimeWarning,
-                stacklevel=2,
-            )
-            os.makedirs(os.path.dirname(aside), exist_ok=True)
-            shutil.move(bad, aside)
-            mngr.close()
-            mngr = manager(ckpt_dir, keep)
-    mngr.close()
-    return None
+                os.makedirs(os.path.dirname(aside), exist_ok=True)
+                shutil.move(bad, aside)
+                mngr = manager(ckpt_dir, keep)
+        return None
+    finally:
+        mngr.close()
+
+
+def _reason(err: BaseException, limit: int = 300) -> str:
+    """``"Type: first line of the message"``, cut at ``limit`` characters (tensorstore's run on
+    for pages)."""
+    text = (str(err).splitlines() or [""])[0]
+    return f"{type(err).__name__}: {text[:limit] + '...' if len(text) > limit else text}"
+
+
+_CHECKPOINT_FILES = ("meta/metadata", "state/_METADATA", "state/manifest.ocdbt")
+"""The files of every checkpoint :func:`save_checkpoint` writes (orbax's layout: the meta's JSON,
+the state's tree metadata and its OCDBT manifest)."""
+
+
+def _restore(mngr, step: int, template, model_cfg, ckpt_dir: str) -> tuple[dict, dict]:
+    """Checkpoint ``step``'s (state, meta), its meta's model configuration checked first.
+
+    The files every checkpoint holds are looked for first: orbax, missing one of them, fails in
+    its reader threads, which print their own tracebacks."""
+    for name in _CHECKPOINT_FILES:
+        path = os.path.join(ckpt_dir, str(step), name)
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"{path} is missing")
+    meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+    if not isinstance(meta, dict):
+        raise ValueError(f"its meta is a JSON {type(meta).__name__}, not an object")
+    stored = models.ModelConfig.from_dict(meta["model_cfg"])
+    if model_cfg is not None and stored != model_cfg:
+        raise _ModelMismatch(
+            f"the checkpoints in {ckpt_dir} are of model {meta['model_cfg']}, not "
+            f"{model_cfg.to_dict()}; use the same model settings or another output directory"
+        )
+    r = mngr.restore(
+        step,
+        args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(template), meta=ocp.args.JsonRestore()
+        ),
+    )
+    jax.tree.map(lambda a: np.asarray(a).sum(), r["state"])  # force a full read
+    return r["state"], r["meta"]
+
+
+def _damaged_message(ckpt_dir: str, step: int, why: str, older: list[int]) -> str:
+    """A reader's refusal of the damaged checkpoint ``step``: what is wrong and what to do."""
+    bad = os.path.join(ckpt_dir, str(step))
+    out = os.path.dirname(os.path.normpath(ckpt_dir)) or "."
+    previous = (
+        f"delete that folder to use the previous checkpoint (epoch {older[0]}), or "
+        if older
+        else ""
+    )
+    return (
+        f"the checkpoint of epoch {step} at {bad} is damaged ({why}); nothing was moved or "
+        f"changed. To go on: {previous}continue the run with `deformjax train DATASET -o {out} "
+        "--resume`, which sets the damaged checkpoint aside and trains again from the newest "
+        "readable one (or retrain into another output folder)"
+    )
 
 
 def save_checkpoint(mngr: ocp.CheckpointManager, epoch: int, state, meta: dict) -> None:
@@ -282,7 +387,9 @@ def resume_point(
         )
     if not existing:
         return None
-    restored = restore_latest(ckpt_dir, train_cfg.keep_checkpoints, template, model_cfg)
+    restored = restore_latest(
+        ckpt_dir, train_cfg.keep_checkpoints, template, model_cfg, set_aside=True
+    )
     if restored is None:
         warnings.warn(
             f"no readable checkpoint in {ckpt_dir}; starting from scratch",
@@ -442,7 +549,10 @@ def load_model(out_dir: str | os.PathLike, which: str = "best") -> TrainedModel:
     template = init_state(model_cfg, train_cfg)._asdict()
     restored = restore_latest(ckpt_dir, train_cfg.keep_checkpoints, template, model_cfg)
     if restored is None:
-        raise ValueError(f"no readable checkpoint in {ckpt_dir}; retrain with `deformjax train`")
+        raise ValueError(
+            f"{ckpt_dir} holds no checkpoint; continue the run with `deformjax train DATASET -o "
+            f"{out_dir} --resume`, or retrain into another output folder"
+        )
     step, state, meta = restored
     return TrainedModel(
         models.ModelConfig.from_dict(meta["model_cfg"]),
