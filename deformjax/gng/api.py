@@ -188,6 +188,13 @@ QE_KEY = 1.0
 """The ``qe_max`` of the Config a compiled program is cached under (:func:`_jit_over_qe`)."""
 
 
+@functools.lru_cache(maxsize=64)
+def _keyed(cfg: Config) -> tuple[Config, dict]:
+    """``cfg`` with ``qe_max = QE_KEY`` (the compiled program's cache key) and its traced scalars
+    (:meth:`Config.qe_scalars`), made once per Config (a host loop calls ``step`` every frame)."""
+    return cfg.replace(qe_max=QE_KEY), cfg.qe_scalars()
+
+
 def _jit_over_qe(fn):
     """``fn(*args, cfg=cfg)`` compiled once per ``cfg`` *up to its ``qe_max``*: the program is
     cached under ``cfg`` with ``qe_max = QE_KEY`` and ``qe_max`` enters as a traced float32
@@ -204,7 +211,8 @@ def _jit_over_qe(fn):
     jitted = jax.jit(traced, static_argnames="cfg")
 
     def call(*args, cfg: Config):
-        return jitted(*args, qe=cfg.qe_scalars(), cfg=cfg.replace(qe_max=QE_KEY))
+        key, qe = _keyed(cfg)
+        return jitted(*args, qe=qe, cfg=key)
 
     call.jitted = jitted  # its compiled programs (tests count them)
     return call
