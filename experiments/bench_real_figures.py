@@ -26,12 +26,14 @@ import numpy as np
 
 
 def _load(run: Path, folder: Path | None):
-    from deformjax.pipeline import real as P
+    from deformjax.pipeline.real_preset import RealPreset
+    from deformjax.pipeline.real_recordings import find_recordings
+    from deformjax.pipeline.real_scores import to_tracked_px
     from deformjax.pipeline.stages import Runner
     from deformjax.tracks import load_tracks
 
     metrics = json.loads((run / "metrics.json").read_text())
-    recs = P.find_recordings(Path(folder or metrics["folder"]))
+    recs = find_recordings(Path(folder or metrics["folder"]))
     held = next(r for r in recs if r.name == metrics["test_recording"])
     stages = {s["name"]: run / "stages" / s["name"] / s["key"] for s in metrics["stages"]}
     tracks = {
@@ -43,10 +45,10 @@ def _load(run: Path, folder: Path | None):
     runner.history = metrics["stages"]
     # what the figures read of the preset (a run's settings may predate other fields)
     figure_fields = ("step", "scale", "contact_radius_factor")
-    preset = P.RealPreset(**{k: metrics["settings"][k] for k in figure_fields})
+    preset = RealPreset(**{k: metrics["settings"][k] for k in figure_fields})
     predicted = None
     if metrics.get("predicted_file"):
-        predicted = P.to_tracked_px(np.load(run / "predicted.npy"), preset.scale)
+        predicted = to_tracked_px(np.load(run / "predicted.npy"), preset.scale)
     mask0 = stages.get(f"mask0/{held.name}")
     mask0 = None if mask0 is None else np.load(mask0 / "mask0.npy")
     return metrics, recs, held, tracks, runner, preset, predicted, mask0

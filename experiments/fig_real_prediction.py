@@ -42,9 +42,11 @@ from pathlib import Path
 
 import numpy as np
 
-from deformjax.pipeline import real as P
 from deformjax.pipeline import real_scores as S
-from deformjax.pipeline.real import RealPreset, default_folder, reproduce_real
+from deformjax.pipeline.real import reproduce_real
+from deformjax.pipeline.real_preset import RealPreset
+from deformjax.pipeline.real_recordings import choose_split, default_folder, find_recordings
+from deformjax.pipeline.real_stages import _frames_stage, _mask0_stage, _track_stage
 
 
 def outline_sweep(folder, run: str, factors=(1.0, 1.5, 2.0)) -> dict:
@@ -58,11 +60,11 @@ def outline_sweep(folder, run: str, factors=(1.0, 1.5, 2.0)) -> dict:
     preset = RealPreset()
     runner = Runner(f"{run}/stages")
     out = {}
-    for rec in P.find_recordings(folder):
+    for rec in find_recordings(folder):
         if rec.labels_px is None:
             continue
-        frames = P._frames_stage(runner, rec, preset)
-        tracks = load_tracks(P._track_stage(runner, rec, preset, frames, False).file("track.npz"))
+        frames = _frames_stage(runner, rec, preset)
+        tracks = load_tracks(_track_stage(runner, rec, preset, frames, False).file("track.npz"))
         pos = S.to_full_px(tracks.positions[0], preset.scale)
         qe = float(tracks.extra["qe_max"]) / preset.scale
         poly = label_polygon(rec, 0)
@@ -97,13 +99,13 @@ def carry_sweep(folder, run: str, smoothings=CARRY_SMOOTHINGS_X_QE2) -> dict:
     runner = Runner(f"{run}/stages")
     keys = ("shape_iou_mean", "shape_iou_deepest", "shape_contour_px_mean")
     out = {}
-    for rec in P.find_recordings(folder):
+    for rec in find_recordings(folder):
         if rec.labels_px is None:
             continue
-        frames = P._frames_stage(runner, rec, preset)
-        unit = P._track_stage(runner, rec, preset, frames, False)
+        frames = _frames_stage(runner, rec, preset)
+        unit = _track_stage(runner, rec, preset, frames, False)
         tracks = load_tracks(unit.file("track.npz"))
-        mask0 = np.load(P._mask0_stage(runner, rec, unit).file("mask0.npy"))
+        mask0 = np.load(_mask0_stage(runner, rec, unit).file("mask0.npy"))
         lf = S.label_frames(rec, preset, tracks, mask0)
         deep = S.deepest_index(lf)
         qe2 = (float(tracks.extra["qe_max"]) / preset.scale) ** 2
@@ -159,12 +161,12 @@ def loss_by_region(folder, run: str, test: str | None) -> dict:
 
     preset = RealPreset(test_recording=test)
     runner = Runner(f"{run}/stages")
-    recs = P.find_recordings(folder)
-    held, _ = P.choose_split(recs, test)
-    frames = P._frames_stage(runner, held, preset)
-    unit = P._track_stage(runner, held, preset, frames, False)
+    recs = find_recordings(folder)
+    held, _ = choose_split(recs, test)
+    frames = _frames_stage(runner, held, preset)
+    unit = _track_stage(runner, held, preset, frames, False)
     tracks = load_tracks(unit.file("track.npz"))
-    mask0 = np.load(P._mask0_stage(runner, held, unit).file("mask0.npy"))
+    mask0 = np.load(_mask0_stage(runner, held, unit).file("mask0.npy"))
     lf = S.label_frames(held, preset, tracks, mask0)
     T, deep = len(lf.ids), S.deepest_index(lf)
     pos0, mask_held = frozen_graph(lf.positions, lf.node_mask)

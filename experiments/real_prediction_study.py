@@ -1,13 +1,15 @@
 """Experiment: what improves the free-running prediction of a held-out real press (JSON on
 stdout), measured over several training seeds against "nothing moves" on the same frames.
 
-Each variant is a set of :class:`~deformjax.pipeline.real.RealPreset` fields (model size,
+Each variant is a set of :class:`~deformjax.pipeline.real_preset.RealPreset` fields (model size,
 mirror augmentation, training noise, epochs, history, ...). For every variant and seed a model
-is trained exactly as the real preset trains it (:func:`~deformjax.pipeline.real.training_parts`,
-:func:`~deformjax.pipeline.real.model_config`, :func:`~deformjax.pipeline.real.train_and_roll_out`:
-the training presses, whole or their first three quarters as ``train_whole`` says, with the copies
-the variant asks for; their last quarters keep the epoch) and rolled out free-running from frame 0
-of a test press, with only the pusher known.
+is trained exactly as the real preset trains it
+(:func:`~deformjax.pipeline.real_dynamics.training_parts`,
+:func:`~deformjax.pipeline.real_dynamics.model_config`,
+:func:`~deformjax.pipeline.real_dynamics.train_and_roll_out`: the training presses, whole or
+their first three quarters as ``train_whole`` says, with the copies the variant asks for; their
+last quarters keep the epoch) and rolled out free-running from frame 0 of a test press, with only
+the pusher known.
 
 Folds (``--folds``):
 
@@ -33,7 +35,7 @@ seeds' rollouts (an ensemble of N beside that of all the seeds).
 
 The baselines without learning are the variants with ``model=zero`` (:data:`ZERO`): zero
 velocities rolled out with the variant's constraints inside the step
-(:func:`deformjax.pipeline.real.kinematic_rollout`) and scored as a prediction is. With
+(:func:`deformjax.pipeline.real_dynamics.kinematic_rollout`) and scored as a prediction is. With
 ``table=off,pusher_ball=off`` that is "nothing moves"; with the preset's ball in the step, the
 nodes inside the pusher's ball pushed onto its surface every frame (a kinematic plastic dent);
 with ``pusher_spread=K`` that push spread to the graph neighbours by K passes. They train
@@ -64,8 +66,26 @@ from pathlib import Path
 
 import numpy as np
 
-from deformjax.pipeline import real as P
 from deformjax.pipeline import real_scores as S
+from deformjax.pipeline.real_dynamics import (
+    constrained,
+    kinematic_rollout,
+    model_config,
+    prediction_dataset,
+    pusher_ball_radius,
+    roll_out,
+    rollout_constraints,
+    train_and_roll_out,
+    train_config,
+)
+from deformjax.pipeline.real_preset import PRESET_MODEL_FIELDS, RealPreset
+from deformjax.pipeline.real_recordings import (
+    choose_split,
+    default_folder,
+    find_recordings,
+    label_roi,
+)
+from deformjax.pipeline.real_stages import _frames_stage, _mask0_stage, _track_stage
 
 
 def parse_variant(text: str) -> tuple[str, dict]:
@@ -75,9 +95,9 @@ def parse_variant(text: str) -> tuple[str, dict]:
     from deformjax.dynamics import ModelConfig
 
     name, _, body = text.partition(":")
-    fields = {f.name for f in dataclasses.fields(P.RealPreset)} - {"model_options"}
+    fields = {f.name for f in dataclasses.fields(RealPreset)} - {"model_options"}
     fields |= set(ROLLOUT_ONLY)
-    model_fields = {f.name for f in dataclasses.fields(ModelConfig)} - set(P.PRESET_MODEL_FIELDS)
+    model_fields = {f.name for f in dataclasses.fields(ModelConfig)} - set(PRESET_MODEL_FIELDS)
     out, options = {}, []
     for item in filter(None, body.split(",")):
         key, _, value = item.partition("=")
@@ -89,7 +109,7 @@ def parse_variant(text: str) -> tuple[str, dict]:
                 f"--variant {text!r}: {key!r} is neither a RealPreset field {sorted(fields)} "
                 f"nor a ModelConfig field the preset leaves open {sorted(model_fields)}"
             )
-        out[key] = _typed(ROLLOUT_ONLY.get(key, getattr(P.RealPreset(), key, None)), value)
+        out[key] = _typed(ROLLOUT_ONLY.get(key, getattr(RealPreset(), key, None)), value)
     if options:
         out["model_options"] = tuple(options)
     return name, out
@@ -113,7 +133,7 @@ def load_all_tracks(folder, run: str, tracks_dir: str | None) -> tuple[dict, dic
     from deformjax.pipeline.stages import Runner
     from deformjax.tracks import load_tracks
 
-    recs = {r.name: r for r in P.find_recordings(folder)}
+    recs = {r.name: r for r in find_recordings(folder)}
     tracks, masks = {}, {}
     if tracks_dir is not None:
         for name in recs:
@@ -123,16 +143,16 @@ def load_all_tracks(folder, run: str, tracks_dir: str | None) -> tuple[dict, dic
             if (Path(tracks_dir) / f"{name}_mask0.npy").is_file():
                 masks[name] = np.load(Path(tracks_dir) / f"{name}_mask0.npy")
         return recs, tracks, masks
-    preset, runner = P.RealPreset(), Runner(f"{run}/stages")
+    preset, runner = RealPreset(), Runner(f"{run}/stages")
     for name, rec in recs.items():
         try:
-            P.label_roi(rec)
+            label_roi(rec)
         except ValueError:
             continue
-        frames = P._frames_stage(runner, rec, preset)
-        unit = P._track_stage(runner, rec, preset, frames, False)
+        frames = _frames_stage(runner, rec, preset)
+        unit = _track_stage(runner, rec, preset, frames, False)
         tracks[name] = load_tracks(unit.file("track.npz"))
-        masks[name] = np.load(P._mask0_stage(runner, rec, unit).file("mask0.npy"))
+        masks[name] = np.load(_mask0_stage(runner, rec, unit).file("mask0.npy"))
     return recs, tracks, masks
 
 
@@ -142,49 +162,51 @@ ROLLOUT_ONLY = {"rollout_rest_calibration": False}
 ``rollout_rest_calibration=true`` rolls the trained model out calibrated at rest
 (``ModelConfig.rest_calibration``) while training it without (its epoch kept by uncalibrated
 validation rollouts), so it shares the trained models of the variant without the key."""
-"""RealPreset fields that do not change training (:func:`deformjax.pipeline.real.constrained`,
-:func:`deformjax.pipeline.real.rollout_constraints`): variants that differ only in these share
-their trained models."""
+"""RealPreset fields that do not change training
+(:func:`deformjax.pipeline.real_dynamics.constrained`,
+:func:`deformjax.pipeline.real_dynamics.rollout_constraints`): variants that differ only in these
+share their trained models."""
 ZERO = "zero"
 """``model=zero``: no model, zero velocities rolled out with the variant's constraints inside
-the step (:func:`deformjax.pipeline.real.kinematic_rollout`): the baselines without learning."""
+the step (:func:`deformjax.pipeline.real_dynamics.kinematic_rollout`): the baselines without
+learning."""
 _MODELS: dict = {}  # training key -> the temporary folder holding the trained model
 _ROLLOUTS: dict = {}  # (training key, constraints in the step, calibrated) -> positions [T, M, 2]
 
 
 def predict_once(
-    preset: P.RealPreset, tracks: dict, train: list[str], test: str, calibrated: bool = False
+    preset: RealPreset, tracks: dict, train: list[str], test: str, calibrated: bool = False
 ) -> tuple[np.ndarray, float]:
     """One model trained as the preset trains it and rolled out on ``test`` with the preset's
     constraints inside the rollout's step (those on the output not yet applied:
-    :func:`deformjax.pipeline.real.constrained`): its positions ``[T, M, 2]`` and the model's
-    contact radius. A model is trained once per process for the fields that change training
+    :func:`deformjax.pipeline.real_dynamics.constrained`): its positions ``[T, M, 2]`` and the
+    model's contact radius. A model is trained once per process for the fields that change training
     (``CONSTRAINTS`` do not) and kept in a temporary folder until the process ends; with
     ``model=zero`` (:data:`ZERO`) nothing is trained and the rollout is
-    :func:`deformjax.pipeline.real.kinematic_rollout`'s. ``calibrated``: the trained model rolled
-    out calibrated at rest (:data:`ROLLOUT_ONLY`; its training unchanged)."""
-    ds = P.prediction_dataset(preset, [(n, tracks[n]) for n in train], (test, tracks[test]))
-    in_step = P.rollout_constraints(preset, tracks[test], "step")
+    :func:`deformjax.pipeline.real_dynamics.kinematic_rollout`'s. ``calibrated``: the trained
+    model rolled out calibrated at rest (:data:`ROLLOUT_ONLY`; its training unchanged)."""
+    ds = prediction_dataset(preset, [(n, tracks[n]) for n in train], (test, tracks[test]))
+    in_step = rollout_constraints(preset, tracks[test], "step")
     if preset.model == ZERO:  # no training: the same for every seed
         key = ("zero", test, repr(in_step))
         if key not in _ROLLOUTS:
-            _ROLLOUTS[key] = P.kinematic_rollout(ds, in_step)
+            _ROLLOUTS[key] = kinematic_rollout(ds, in_step)
         return _ROLLOUTS[key], ds.graph_cfg.contact_radius * preset.contact_radius_factor
-    model_cfg = P.model_config(preset, ds.layout)
+    model_cfg = model_config(preset, ds.layout)
     key = json.dumps(
         [{k: v for k, v in preset.to_dict().items() if k not in CONSTRAINTS}, train, test],
         sort_keys=True,
     )
     if key not in _MODELS:
-        train_cfg = P.train_config(preset, preset.seed)
+        train_cfg = train_config(preset, preset.seed)
         _MODELS[key] = tempfile.TemporaryDirectory()
-        _ROLLOUTS[key, repr(in_step), False] = P.train_and_roll_out(
+        _ROLLOUTS[key, repr(in_step), False] = train_and_roll_out(
             ds, model_cfg, train_cfg, _MODELS[key].name, in_step
         )
     rolled = (key, repr(in_step), calibrated)
     if rolled not in _ROLLOUTS:
         folder = _MODELS[key].name
-        _ROLLOUTS[rolled] = P.roll_out(ds, folder, in_step, rest_calibration=calibrated or None)
+        _ROLLOUTS[rolled] = roll_out(ds, folder, in_step, rest_calibration=calibrated or None)
     return _ROLLOUTS[rolled], ds.graph_cfg.contact_radius * model_cfg.contact_radius_factor
 
 
@@ -213,7 +235,7 @@ def inside_ball(positions, tracks) -> dict | None:
     ball (tracks' px, frames 1..T-1, the nodes present at frame 0): the fraction of node-frames
     inside it and the deepest a node gets below its surface. ``None`` without a ball radius."""
     try:
-        radius = P.pusher_ball_radius(tracks)
+        radius = pusher_ball_radius(tracks)
     except ValueError:
         return None
     xy = np.asarray(tracks.fingertips)[1 : len(positions), 0, :2]
@@ -235,7 +257,7 @@ def contact_check(recs: dict, tracks: dict) -> dict:
         xy, valid, radius = S.contact_nodes(tr)
         if xy.shape[1] == 0 or not valid[:, 0].any():
             continue
-        ball = recs[name].finger_radius_px * P.RealPreset().scale
+        ball = recs[name].finger_radius_px * RealPreset().scale
         deep = int(np.argmax(np.linalg.norm(xy[:, 0] - xy[:1, 0], axis=-1)))
         d = np.linalg.norm(tr.positions[deep] - xy[deep, :1], axis=-1)[tr.node_mask[deep]]
         out[name] = {
@@ -280,7 +302,7 @@ def main(argv=None) -> int:
     )
     p.add_argument("--contact-check", action="store_true", help="see contact_check; no training")
     args = p.parse_args(argv)
-    folder = args.folder or P.default_folder()
+    folder = args.folder or default_folder()
     recs, tracks, masks = load_all_tracks(folder, args.run, args.tracks)
     if args.contact_check:
         print(
@@ -289,7 +311,7 @@ def main(argv=None) -> int:
             )
         )
         return 0
-    held, train = P.choose_split(list(recs.values()), args.test_recording)
+    held, train = choose_split(list(recs.values()), args.test_recording)
     train = [r.name for r in train if r.name in tracks]
     folds = []
     if "heldout" in args.folds:
@@ -297,7 +319,7 @@ def main(argv=None) -> int:
     if "lopo" in args.folds and len(train) > 1:
         folds += [("lopo", [n for n in train if n != t], t) for t in train]
     label_frames = {
-        t: S.label_frames(recs[t], P.RealPreset(), tracks[t], masks.get(t)) for _, _, t in folds
+        t: S.label_frames(recs[t], RealPreset(), tracks[t], masks.get(t)) for _, _, t in folds
     }
     results = []
     for name, fields in map(parse_variant, args.variant or ["preset:"]):
@@ -307,20 +329,20 @@ def main(argv=None) -> int:
             preset_fields = {k: v for k, v in fields.items() if k not in ROLLOUT_ONLY}
             calibrated = fields.get("rollout_rest_calibration", False)
             for seed in args.seeds:
-                preset = P.RealPreset(**{**preset_fields, "seed": seed})
+                preset = RealPreset(**{**preset_fields, "seed": seed})
                 pred, radius = predict_once(preset, tracks, fold_train, test, calibrated)
                 raw.append(pred)
-                pred = P.constrained(preset, pred, tracks[test], radius)
+                pred = constrained(preset, pred, tracks[test], radius)
                 s = E.summarise(S.prediction_scores(lf, preset, pred), S.deepest_index(lf))
                 per_seed.append({k: s.get(k) for k in KEYS})
             # the preset's prediction: the constrained mean of the seeds' rollouts
-            mean = P.constrained(preset, np.mean(raw, axis=0), tracks[test], radius)
+            mean = constrained(preset, np.mean(raw, axis=0), tracks[test], radius)
             s = E.summarise(S.prediction_scores(lf, preset, mean), S.deepest_index(lf))
             nm = nothing_moves(lf)
             first_n = {}
             for n in sorted(set(args.ensemble_sizes)):
                 if 1 <= n < len(raw):
-                    sub = P.constrained(preset, np.mean(raw[:n], 0), tracks[test], radius)
+                    sub = constrained(preset, np.mean(raw[:n], 0), tracks[test], radius)
                     sn = E.summarise(S.prediction_scores(lf, preset, sub), S.deepest_index(lf))
                     first_n[str(n)] = {k: sn.get(k) for k in KEYS}
                     first_n[str(n)]["x_nothing_moves"] = (

@@ -168,7 +168,7 @@ def transform_recording(
         (dst / real.FINGER_RADIUS_FILE).write_text(f"{radius:.6g}\n")
     roi = rec.roi_px
     if roi is None and rec.labels_px is None:  # the ROI the preset knows for the source's name
-        from deformjax.pipeline.real import known_roi
+        from deformjax.pipeline.real_recordings import known_roi
 
         roi = known_roi(rec)
     if roi is not None:  # where the ROI is not the labels' (those are moved with the labels)

@@ -151,11 +151,12 @@ def mirror_check(orig_run: Path, mirrored_folder: Path) -> dict:
     from types import SimpleNamespace
 
     from deformjax.io import real
-    from deformjax.pipeline import real as P
     from deformjax.pipeline import real_scores as S
+    from deformjax.pipeline.real_dynamics import held_out_dataset, roll_out, rollout_constraints
+    from deformjax.pipeline.real_preset import RealPreset
     from deformjax.tracks import load_tracks
 
-    preset = P.RealPreset()
+    preset = RealPreset()
     folder = Path(json.loads((Path(orig_run) / "metrics.json").read_text())["folder"])
     orig = real.read_real(folder / SOURCE)
     mirrored = real.read_real(mirrored_folder)
@@ -195,13 +196,13 @@ def mirror_check(orig_run: Path, mirrored_folder: Path) -> dict:
     nodes = np.asarray(tracks.node_mask)[0]
     rollouts = {}
     for key, tr in (("orig", tracks), ("mirrored", flipped)):
-        ds, why = P.held_out_dataset(
+        ds, why = held_out_dataset(
             preset, SimpleNamespace(name="held"), train, {**by_name, "held": (None, tr)}
         )
         if ds is None:
             raise ValueError(why)
-        step = P.rollout_constraints(preset, tr, "step")
-        runs = [P.roll_out(ds, unit, step) for unit in seeds]
+        step = rollout_constraints(preset, tr, "step")
+        runs = [roll_out(ds, unit, step) for unit in seeds]
         rollouts[key] = [r[:, nodes[: r.shape[1]]] for r in runs]  # frame 0's nodes
     asym = [
         float(np.linalg.norm(m - flip(o), axis=-1).mean())

@@ -114,7 +114,7 @@ def test_the_readme_radius_holds_only_at_the_datasets_frame_size(tmp_path):
 def test_a_stated_roi_is_read_and_checked(tmp_path):
     """roi.txt places the segmentation of a recording without labels: four integers inside the
     frame, with commas or spaces; anything else is refused naming the file."""
-    from deformjax.pipeline.real import label_roi
+    from deformjax.pipeline.real_recordings import label_roi
 
     folder = write_folder(tmp_path, 2, size=(64, 48))
     rec = real.read_real(folder)

@@ -1,11 +1,13 @@
-"""The real preset's constraints (deformjax.pipeline.real: ``RealPreset.table`` / ``pusher_ball``,
-:func:`rollout_constraints`, :func:`constrained`) against NumPy, on a press made here."""
+"""The real preset's constraints (deformjax.pipeline.real_dynamics: ``RealPreset.table`` /
+``pusher_ball``, :func:`rollout_constraints`, :func:`constrained`) against NumPy, on a press made
+here."""
 
 import numpy as np
 import pytest
 from _tracks2d import ball_np, chain_adjacency, pusher_tracks
 
-from deformjax.pipeline import real as P
+from deformjax.pipeline.real_dynamics import constrained, pusher_ball_radius, rollout_constraints
+from deformjax.pipeline.real_preset import RealPreset
 from deformjax.tracks import Tracks
 
 T, M = 6, 5
@@ -27,27 +29,27 @@ def press(ball=BALL_PX) -> Tracks:
 
 
 def test_constraint_modes_and_their_legacy_spellings():
-    assert P.RealPreset().table == "step" and P.RealPreset().pusher_ball == "step"
-    assert P.RealPreset(table=False).table == "off"
-    assert P.RealPreset(table=True).table == "output"
-    assert P.RealPreset(table="false", pusher_ball="TRUE").to_dict()["pusher_ball"] == "output"
-    assert P.RealPreset(table="step").table == "step"
+    assert RealPreset().table == "step" and RealPreset().pusher_ball == "step"
+    assert RealPreset(table=False).table == "off"
+    assert RealPreset(table=True).table == "output"
+    assert RealPreset(table="false", pusher_ball="TRUE").to_dict()["pusher_ball"] == "output"
+    assert RealPreset(table="step").table == "step"
     with pytest.raises(ValueError, match=r"RealPreset.pusher_ball must be one of .*'inside'"):
-        P.RealPreset(pusher_ball="inside")
+        RealPreset(pusher_ball="inside")
 
 
 def test_the_ball_is_the_balls_own_radius_not_the_contact_radius():
     tracks = press()
-    assert P.pusher_ball_radius(tracks) == BALL_PX
-    hook = P.rollout_constraints(P.RealPreset(table="output"), tracks, "step")
+    assert pusher_ball_radius(tracks) == BALL_PX
+    hook = rollout_constraints(RealPreset(table="output"), tracks, "step")
     assert hook.radius == BALL_PX  # the ball alone: this table is on the output only
-    assert P.rollout_constraints(P.RealPreset(table="output"), tracks, "step") == hook
-    out = P.rollout_constraints(P.RealPreset(table="step", pusher_ball="output"), tracks, "output")
+    assert rollout_constraints(RealPreset(table="output"), tracks, "step") == hook
+    out = rollout_constraints(RealPreset(table="step", pusher_ball="output"), tracks, "output")
     assert [type(p).__name__ for p in out.parts] == ["OutsidePusher", "AboveTable"]
     with pytest.raises(ValueError, match="pusher_radius_px.*--pusher-radius"):
-        P.pusher_ball_radius(press(ball=None))
+        pusher_ball_radius(press(ball=None))
     with pytest.raises(ValueError, match="where must be"):
-        P.rollout_constraints(P.RealPreset(), tracks, "inside")
+        rollout_constraints(RealPreset(), tracks, "inside")
 
 
 def test_constrained_output_against_numpy():
@@ -58,8 +60,8 @@ def test_constrained_output_against_numpy():
     rng = np.random.default_rng(3)
     pred = np.asarray(tracks.positions, np.float64) + rng.normal(0, 3, size=(T, M, 2))
     pred[0] = tracks.positions[0]
-    preset = P.RealPreset(table="output", pusher_ball="output")
-    got = P.constrained(preset, pred, tracks, CONTACT_PX)
+    preset = RealPreset(table="output", pusher_ball="output")
+    got = constrained(preset, pred, tracks, CONTACT_PX)
     want = pred.copy()
     for t in range(1, T):
         want[t] = ball_np(pred[t], tracks.fingertips[t, 0], BALL_PX)
@@ -69,10 +71,10 @@ def test_constrained_output_against_numpy():
     inside = np.linalg.norm(pred[1:] - tracks.fingertips[1:, :1], axis=-1) < BALL_PX
     assert inside.sum() >= 3  # the pusher does reach into the row: the test has something to do
     # the table alone leaves the ball's nodes where they are
-    table = P.constrained(P.RealPreset(table="output", pusher_ball="off"), pred, tracks, CONTACT_PX)
+    table = constrained(RealPreset(table="output", pusher_ball="off"), pred, tracks, CONTACT_PX)
     np.testing.assert_allclose(table[..., 0], pred[..., 0], atol=1e-4)
     # "step" constraints are applied again to the output (the ensemble's mean may break them)
-    again = P.constrained(P.RealPreset(table="step", pusher_ball="step"), pred, tracks, CONTACT_PX)
+    again = constrained(RealPreset(table="step", pusher_ball="step"), pred, tracks, CONTACT_PX)
     np.testing.assert_array_equal(again, got)
 
 
@@ -81,8 +83,8 @@ def test_constrained_output_of_a_rollout_with_fewer_slots():
     hooks then read the track's first M' slots and its pusher."""
     tracks = press()
     pred = np.repeat(np.asarray(tracks.positions, np.float64)[:1, :3], T, axis=0)
-    preset = P.RealPreset(pusher_ball="output", table="off")  # the ball pushes node 2 down
-    got = P.constrained(preset, pred, tracks, CONTACT_PX)
+    preset = RealPreset(pusher_ball="output", table="off")  # the ball pushes node 2 down
+    got = constrained(preset, pred, tracks, CONTACT_PX)
     want = pred.copy()
     for t in range(1, T):
         want[t] = ball_np(pred[t], tracks.fingertips[t, 0], BALL_PX)

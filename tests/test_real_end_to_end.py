@@ -12,9 +12,29 @@ import pytest
 from deformjax.cli import main as cli
 from deformjax.commands.track_video import CONTACT_MARGIN_X_QE, pusher_fields
 from deformjax.perception.pusher import PusherTrack
-from deformjax.pipeline import real as P
+from deformjax.pipeline import real as pipeline_real
+from deformjax.pipeline import real_dynamics
 from deformjax.pipeline import real_report as R
 from deformjax.pipeline import real_scores as S
+from deformjax.pipeline.real_dynamics import (
+    VAL_FRACTION,
+    constrained,
+    frames_of,
+    held_out_dataset,
+    kinematic_prediction,
+    predict,
+    prediction_dataset,
+    rest_without_contact,
+    training_parts,
+)
+from deformjax.pipeline.real_preset import RealPreset
+from deformjax.pipeline.real_recordings import (
+    UNLABELLED_NOTE,
+    choose_split,
+    find_recordings,
+    label_roi,
+)
+from deformjax.pipeline.real_stages import first_frame_mask
 from deformjax.tracks import Tracks, load_tracks
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "real"
@@ -40,7 +60,7 @@ def crop(tmp_path_factory):
         cv2.imwrite(str(root / "frames" / f"frame{i}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     finger = rec.finger_xy_px[list(FRAMES)] - (x0, y0)
     np.savetxt(root / "finger_position.txt", finger, fmt="%.1f")
-    roi = [int(v) for v in P.label_roi(rec)]
+    roi = [int(v) for v in label_roi(rec)]
     roi = (roi[0] - x0, roi[1] - y0, roi[2], roi[3])
     return root, finger, roi, rec.finger_radius_px
 
@@ -109,7 +129,7 @@ def test_first_frame_mask_is_the_mask_the_track_started_from(crop, tmp_path):
     from the same command line, it has exactly the pixel count the track file records."""
     root, _, roi, _ = crop
     argv = ["track-video", str(root / "frames"), "--roi", ",".join(str(v) for v in roi)]
-    mask = P.first_frame_mask([*argv, "--out", str(tmp_path / "t.npz"), "--motion", "none"])
+    mask = first_frame_mask([*argv, "--out", str(tmp_path / "t.npz"), "--motion", "none"])
     assert mask.shape == (CROP[3] - CROP[1], CROP[2] - CROP[0])
     assert _track(root, roi, tmp_path / "t.npz", "--frames", "1") == 0
     assert int(mask.sum()) == int(load_tracks(tmp_path / "t.npz").extra["mask_pixels"][0])
@@ -184,18 +204,18 @@ def test_split_by_recording(tmp_path):
         ("sponge_x", False),
     ]:
         _fake_recording(tmp_path, name, lab)
-    recs = P.find_recordings(tmp_path)
-    held, train = P.choose_split(recs, None)
+    recs = find_recordings(tmp_path)
+    held, train = choose_split(recs, None)
     assert held.name == "plasticine_centre"
     assert [r.name for r in train] == ["plasticine_a", "plasticine_z"]  # not the sponge
-    held, train = P.choose_split(recs, "plasticine_z")
+    held, train = choose_split(recs, "plasticine_z")
     assert held.name == "plasticine_z" and {r.name for r in train} == {
         "plasticine_a",
         "plasticine_centre",
     }
     with pytest.raises(ValueError, match="not one of the recordings"):
-        P.choose_split(recs, "towel")
-    held, train = P.choose_split(recs, "sponge_x")  # unlabelled: tracked, predicted, unscored
+        choose_split(recs, "towel")
+    held, train = choose_split(recs, "sponge_x")  # unlabelled: tracked, predicted, unscored
     assert held.name == "sponge_x" and train == []  # no other sponge to train on
 
 
@@ -245,7 +265,7 @@ def test_two_d_dataset_and_rollout_on_a_real_crop(tmp_path):
 
     rec = real.read_real(REAL / "plasticine_centre")
     x0, y0, x1, y1 = CROP
-    roi = [int(v) for v in P.label_roi(rec)]
+    roi = [int(v) for v in label_roi(rec)]
     roi = (roi[0] - x0, roi[1] - y0, roi[2], roi[3])
     paths = []
     for start in (0, 1):
@@ -348,7 +368,7 @@ def test_scores_of_a_translated_press(tmp_path):
     prediction equal to it scores the same; "nothing moves" is off by the translation itself;
     the report and figures are written."""
     rec, tracks, ids = _translated_press(tmp_path)
-    preset = P.RealPreset()
+    preset = RealPreset()
     flow = rec.labels_px.copy()  # a perfect flow floor
     mask0 = np.zeros((90, 100), bool)  # frame 0's segmentation at half resolution: the block
     mask0[30:60, 20:80] = True
@@ -404,30 +424,28 @@ def test_training_parts_cut_presses_to_one_shape_and_mirror_them(tmp_path):
     from deformjax.dynamics import augment
 
     _, tracks, _ = _translated_press(tmp_path, T=24)  # 12 tracked frames
-    short = P.frames_of(tracks, 0, 10)
+    short = frames_of(tracks, 0, 10)
     named = [("a", tracks), ("b", short)]
-    parts, names, split = P.training_parts(P.RealPreset(mirror=False, train_whole=False), named)
-    n = int(round(10 * (1 - P.VAL_FRACTION)))
+    parts, names, split = training_parts(RealPreset(mirror=False, train_whole=False), named)
+    n = int(round(10 * (1 - VAL_FRACTION)))
     assert [parts[i].num_frames for i in split["train"]] == [n, n]
     assert [parts[i].num_frames for i in split["val"]] == [10 - n, 10 - n]
     np.testing.assert_array_equal(parts[split["val"][0]].positions, tracks.positions[n:10])
-    parts, names, split = P.training_parts(P.RealPreset(mirror=True, train_whole=False), named)
+    parts, names, split = training_parts(RealPreset(mirror=True, train_whole=False), named)
     assert len(split["train"]) == 4 and len(split["val"]) == 2
     mirrored = parts[split["train"][1]]
     assert names[split["train"][1]] == f"a[:{n}] mirrored"
     np.testing.assert_array_equal(
-        mirrored.positions, augment.mirrored(P.frames_of(tracks, 0, n)).positions
+        mirrored.positions, augment.mirrored(frames_of(tracks, 0, n)).positions
     )
     with pytest.raises(ValueError, match="at least 2"):
-        P.training_parts(P.RealPreset(), [("c", P.frames_of(tracks, 0, 3))])
+        training_parts(RealPreset(), [("c", frames_of(tracks, 0, 3))])
 
 
 def test_training_on_whole_presses_keeps_the_validation_quarter(tmp_path):
     _, tracks, _ = _translated_press(tmp_path, T=24)  # 12 tracked frames
-    parts, names, split = P.training_parts(
-        P.RealPreset(mirror=True, train_whole=True), [("a", tracks)]
-    )
-    n = int(round(12 * (1 - P.VAL_FRACTION)))
+    parts, names, split = training_parts(RealPreset(mirror=True, train_whole=True), [("a", tracks)])
+    n = int(round(12 * (1 - VAL_FRACTION)))
     assert [parts[i].num_frames for i in split["train"]] == [12, 12]
     np.testing.assert_array_equal(parts[split["train"][0]].positions, tracks.positions)
     assert names[split["val"][0]] == f"a[{n}:12]" and parts[split["val"][0]].num_frames == 12 - n
@@ -439,8 +457,8 @@ def test_rotated_and_scaled_training_copies_keep_the_geometry_about_the_pusher(t
     pusher's frame-0 position: a rotation keeps every distance to that point, a scale multiplies
     it, and validation stays the recorded press."""
     _, tracks, _ = _translated_press(tmp_path, T=24)  # 12 tracked frames
-    preset = P.RealPreset(mirror=True, train_whole=True, rotate_deg=5.0, scale_by=0.1)
-    parts, names, split = P.training_parts(preset, [("a", tracks)])
+    preset = RealPreset(mirror=True, train_whole=True, rotate_deg=5.0, scale_by=0.1)
+    parts, names, split = training_parts(preset, [("a", tracks)])
     assert len(split["train"]) == 2 * (1 + 2 + 2) and len(split["val"]) == 1
     origin = tracks.fingertips[0, 0, :2].astype(np.float64)
     nm = np.asarray(tracks.node_mask)
@@ -469,32 +487,28 @@ def test_rest_without_contact_moves_nodes_only_while_the_pusher_touches():
     pos[:, :, 0] = np.arange(T)[:, None] + np.array([0.0, 50.0])
     far, near = np.array([0.0, 100.0]), np.array([0.0, 3.0])
     pusher = np.stack([near if t in (2, 3) else far for t in range(T)])
-    out = P.rest_without_contact(pos, pusher, np.ones(T, bool), radius=5.0)
+    out = rest_without_contact(pos, pusher, np.ones(T, bool), radius=5.0)
     np.testing.assert_array_equal(out[:, 0, 0], [0, 0, 0, 1, 2, 2, 2])
     np.testing.assert_array_equal(out[:, 1, 0], 50 + out[:, 0, 0])
     np.testing.assert_array_equal(out[:, :, 1], 0.0)
-    unseen = P.rest_without_contact(pos, pusher, np.zeros(T, bool), radius=5.0)
+    unseen = rest_without_contact(pos, pusher, np.zeros(T, bool), radius=5.0)
     np.testing.assert_array_equal(unseen, np.repeat(pos[:1], T, axis=0))
     with pytest.raises(ValueError, match="pusher must be"):
-        P.rest_without_contact(pos, pusher[:3], np.ones(3, bool), 5.0)
+        rest_without_contact(pos, pusher[:3], np.ones(3, bool), 5.0)
 
 
 def test_above_table_and_the_presets_constraints(tmp_path):
     _, tracks, _ = _translated_press(tmp_path)  # the block moves down: through its table
     table = float(tracks.positions[0, :, 1].max())
-    out = P.constrained(
-        P.RealPreset(table="output", pusher_ball="off"), tracks.positions, tracks, 20.0
-    )
+    out = constrained(RealPreset(table="output", pusher_ball="off"), tracks.positions, tracks, 20.0)
     assert out[..., 1].max() == table
     np.testing.assert_array_equal(out[..., 0], tracks.positions[..., 0])
     moved = tracks.positions[..., 1] <= table
     np.testing.assert_array_equal(out[..., 1][moved], tracks.positions[..., 1][moved])
-    same = P.constrained(
-        P.RealPreset(table=False, pusher_ball=False), tracks.positions, tracks, 20.0
-    )
+    same = constrained(RealPreset(table=False, pusher_ball=False), tracks.positions, tracks, 20.0)
     np.testing.assert_array_equal(same, tracks.positions)
-    both = P.constrained(
-        P.RealPreset(table=True, pusher_ball=False, rest_without_contact=True),
+    both = constrained(
+        RealPreset(table=True, pusher_ball=False, rest_without_contact=True),
         tracks.positions,
         tracks,
         20.0,
@@ -505,10 +519,8 @@ def test_above_table_and_the_presets_constraints(tmp_path):
 
 def test_prediction_dataset_holds_the_test_press_and_the_history(tmp_path):
     _, tracks, _ = _translated_press(tmp_path, T=24)
-    preset = P.RealPreset(history=2)
-    ds = P.prediction_dataset(
-        preset, [("a", tracks), ("b", P.frames_of(tracks, 1, 12))], ("t", tracks)
-    )
+    preset = RealPreset(history=2)
+    ds = prediction_dataset(preset, [("a", tracks), ("b", frames_of(tracks, 1, 12))], ("t", tracks))
     assert ds.layout.history == 2 and ds.layout.dim == 2
     assert ds.split["test"] == [len(ds.sources) - 1] and ds.sources[-1] == "t"
     assert ds.layout.contact_radius == pytest.approx(tracks.contact_radius)
@@ -519,7 +531,7 @@ def test_an_unlabelled_test_press_is_reported_with_what_cannot_be_scored(tmp_pat
     comparison with the tracked outline (a prediction equal to the tracking is 0 px from it,
     "nothing moves" is not)."""
     _, tracks, _ = _translated_press(tmp_path)
-    preset = P.RealPreset()
+    preset = RealPreset()
     vs = S.contour_against_tracks(tracks, preset, predicted=tracks.positions)
     # identical outlines: 0 up to float64 round-off in the point-to-segment distances
     assert vs["predicted"] == pytest.approx(0.0, abs=1e-9) and vs["nothing_moves"] > 1.0
@@ -530,7 +542,7 @@ def test_an_unlabelled_test_press_is_reported_with_what_cannot_be_scored(tmp_pat
         "train_recordings": [],
         "prediction_note": "no other sponge_* recording to train on",
         "scores": {},
-        "unscored": {"sponge_x": P.UNLABELLED_NOTE},
+        "unscored": {"sponge_x": UNLABELLED_NOTE},
         "against_tracks": {"sponge_x": vs},
         "skipped": {},
         "figures": [],
@@ -558,12 +570,12 @@ def test_the_prediction_is_the_mean_of_the_ensembles_rollouts(tmp_path, monkeypa
         assert model_cfg.contact_radius_factor == 1.5  # the preset's reach reaches the model
         return np.full((tracks.num_frames, M, 2), float(train_cfg.seed))
 
-    monkeypatch.setattr(P, "train_and_roll_out", fake)
-    by_name = {n: (None, tracks if n != "b" else P.frames_of(tracks, 1, 12)) for n in "abt"}
+    monkeypatch.setattr(real_dynamics, "train_and_roll_out", fake)
+    by_name = {n: (None, tracks if n != "b" else frames_of(tracks, 1, 12)) for n in "abt"}
     recs = [SimpleNamespace(name=n) for n in "ab"]
     runner = Runner(tmp_path / "stages", log=lambda *a: None)
-    preset = P.RealPreset(seed=4, ensemble=3, contact_radius_factor=1.5)
-    pred, note, each = P.predict(runner, preset, SimpleNamespace(name="t"), recs, by_name, False)
+    preset = RealPreset(seed=4, ensemble=3, contact_radius_factor=1.5)
+    pred, note, each = predict(runner, preset, SimpleNamespace(name="t"), recs, by_name, False)
     np.testing.assert_array_equal(pred, 5.0)  # the mean of seeds 4, 5, 6
     assert [float(np.unique(r)[0]) for r in each] == [4.0, 5.0, 6.0]  # each seed's, in order
     assert "mean of 3 seeds' rollouts" in note
@@ -579,13 +591,13 @@ def test_the_kinematic_baseline_is_frame_0_pushed_out_of_the_ball(tmp_path):
     _, tracks, _ = _translated_press(tmp_path, T=24)
     r = 8.0  # the ball's radius (tracked px): it reaches the graph's top row as it descends
     tracks = dataclasses.replace(tracks, extra={**tracks.extra, "pusher_radius_px": r})
-    by_name = {n: (None, tracks if n != "b" else P.frames_of(tracks, 1, 12)) for n in "abt"}
+    by_name = {n: (None, tracks if n != "b" else frames_of(tracks, 1, 12)) for n in "abt"}
     recs, held = [SimpleNamespace(name=n) for n in "ab"], SimpleNamespace(name="t")
     x0 = tracks.positions[:1]
-    off = P.kinematic_prediction(P.RealPreset(pusher_ball="off"), held, recs, by_name)
+    off = kinematic_prediction(RealPreset(pusher_ball="off"), held, recs, by_name)
     # the rollout runs in float32: frame 0's positions come back to float32 rounding
     np.testing.assert_allclose(off, np.repeat(x0, len(off), 0), rtol=0, atol=1e-5)
-    on = P.kinematic_prediction(P.RealPreset(), held, recs, by_name)
+    on = kinematic_prediction(RealPreset(), held, recs, by_name)
     finger = tracks.fingertips[:, 0, :2]
     assert np.linalg.norm(on[1:] - finger[1:, None], axis=-1).min() >= r - 1e-3
     moved = np.linalg.norm(on - x0, axis=-1) > 1e-3
@@ -602,22 +614,22 @@ def test_the_kinematic_baseline_shares_the_predictions_dataset(tmp_path, monkeyp
 
     _, tracks, _ = _translated_press(tmp_path, T=24)
     tracks = dataclasses.replace(tracks, extra={**tracks.extra, "pusher_radius_px": 8.0})
-    by_name = {n: (None, tracks if n != "b" else P.frames_of(tracks, 1, 12)) for n in "abt"}
+    by_name = {n: (None, tracks if n != "b" else frames_of(tracks, 1, 12)) for n in "abt"}
     recs, held = [SimpleNamespace(name=n) for n in "ab"], SimpleNamespace(name="t")
-    built = P.kinematic_prediction(P.RealPreset(), held, recs, by_name)
-    ds, why = P.held_out_dataset(P.RealPreset(), held, recs, by_name)
+    built = kinematic_prediction(RealPreset(), held, recs, by_name)
+    ds, why = held_out_dataset(RealPreset(), held, recs, by_name)
     assert why is None and ds.split["test"] == [len(ds.sources) - 1]
     calls = []
-    monkeypatch.setattr(P, "prediction_dataset", lambda *a: calls.append(a))
-    shared = P.kinematic_prediction(P.RealPreset(), held, recs, by_name, ds)
+    monkeypatch.setattr(real_dynamics, "prediction_dataset", lambda *a: calls.append(a))
+    shared = kinematic_prediction(RealPreset(), held, recs, by_name, ds)
     assert calls == []  # nothing built again
     np.testing.assert_array_equal(shared, built)
     # a dataset that cannot be built: the reason, and no baseline
-    short = {n: (None, P.frames_of(tracks, 0, 3)) for n in "abt"}
+    short = {n: (None, frames_of(tracks, 0, 3)) for n in "abt"}
     monkeypatch.undo()
-    ds, why = P.held_out_dataset(P.RealPreset(), held, recs, short)
+    ds, why = held_out_dataset(RealPreset(), held, recs, short)
     assert ds is None and "at least 2 each" in why
-    assert P.kinematic_prediction(P.RealPreset(), held, recs, short) is None
+    assert kinematic_prediction(RealPreset(), held, recs, short) is None
 
 
 def test_a_failed_prediction_is_reported_and_fails_the_command(tmp_path, monkeypatch, capsys):
@@ -630,10 +642,12 @@ def test_a_failed_prediction_is_reported_and_fails_the_command(tmp_path, monkeyp
         return {"failures": {"prediction": "stage train_rollout/seed0 failed"}, "figures": [],
                 "wall_seconds": 1.0}  # fmt: skip
 
-    monkeypatch.setattr(P, "reproduce_real", failed)
+    monkeypatch.setattr(pipeline_real, "reproduce_real", failed)
     rc = cli(["reproduce", "--preset", "real", str(data), "--out", str(tmp_path / "out")])
     assert rc == 1 and "FAILED prediction: stage train_rollout/seed0" in capsys.readouterr().err
-    monkeypatch.setattr(P, "reproduce_real", lambda *a, **k: {**failed(*a), "failures": {}})
+    monkeypatch.setattr(
+        pipeline_real, "reproduce_real", lambda *a, **k: {**failed(*a), "failures": {}}
+    )
     assert cli(["reproduce", "--preset", "real", str(data), "--out", str(tmp_path / "out")]) == 0
 
 
@@ -662,7 +676,7 @@ def test_seed_spread_names_the_seed_that_strays_from_the_tracking(tmp_path):
     from deformjax.pipeline.real_scores import STRAY_FACTOR, seed_spread
 
     _, tracks, _ = _translated_press(tmp_path, T=8)
-    preset = P.RealPreset()  # scale 0.5: the tracks' pixels are half the full resolution's
+    preset = RealPreset()  # scale 0.5: the tracks' pixels are half the full resolution's
     good = np.asarray(tracks.positions, np.float64)
     sink = good + np.linspace(0, 20, len(good))[:, None, None] * np.array([0.0, 1.0])
     spread = seed_spread(tracks, preset, [good, sink, good], [0, 1, 2])

@@ -15,9 +15,10 @@ import pytest
 from test_real_end_to_end import _translated_press
 
 from deformjax.gng.plot import start_colours
-from deformjax.pipeline import real as P
 from deformjax.pipeline import real_figures as F
 from deformjax.pipeline import real_report as R
+from deformjax.pipeline.real_preset import RealPreset
+from deformjax.pipeline.real_recordings import UNLABELLED_NOTE
 
 # the block (and the graph) moves 2 px down per video frame, every 2nd frame tracked
 SHIFT_PX = 2.0
@@ -52,7 +53,7 @@ def _figure_is_drawn(path) -> None:
 
 def test_every_figure_is_written_and_the_report_embeds_it_with_its_caption(press, tmp_path):
     rec, unlabelled, tracks, _ = press
-    preset = P.RealPreset()
+    preset = RealPreset()
     histories = {"seed 0": _history(4), "seed 1": _history(4)}
     paths = F.write_recording_figures(
         tmp_path / "figures",
@@ -80,7 +81,7 @@ def test_every_figure_is_written_and_the_report_embeds_it_with_its_caption(press
         "train_recordings": ["a"],
         "prediction_note": "relational model",
         "scores": {},
-        "unscored": {rec.name: P.UNLABELLED_NOTE},
+        "unscored": {rec.name: UNLABELLED_NOTE},
         "skipped": {},
         "figures": paths,
         "seconds": {"figures": 1.5},
@@ -109,7 +110,7 @@ def test_a_recording_without_labels_gets_graphs_nodes_and_contact(press, tmp_pat
     paths = F.write_recording_figures(
         tmp_path,
         [unlabelled, bare],
-        P.RealPreset(),
+        RealPreset(),
         {unlabelled.name: (None, tracks), bare.name: (None, no_pusher)},
         SimpleNamespace(name="plasticine_other"),
     )
@@ -128,7 +129,7 @@ def test_the_view_is_in_full_resolution_pixels_with_the_dynamics_contact_edges(p
     are the object nodes within the contact radius of the pusher (NumPy), at the track file's
     radius in full-resolution pixels times the preset's factor."""
     _, unlabelled, tracks, ids = press
-    preset = P.RealPreset(contact_radius_factor=1.5)
+    preset = RealPreset(contact_radius_factor=1.5)
     view = F.recording_view(unlabelled, preset, tracks)
     assert view.picks == (0, len(ids) - 1, len(ids) - 1)
     np.testing.assert_array_equal(view.ids, ids)
@@ -155,7 +156,7 @@ def test_the_view_is_in_full_resolution_pixels_with_the_dynamics_contact_edges(p
 
 def test_the_pusher_depth_is_the_ball_below_the_graph_top_under_it(press):
     _, unlabelled, tracks, ids = press
-    view = F.recording_view(unlabelled, P.RealPreset(), tracks)
+    view = F.recording_view(unlabelled, RealPreset(), tracks)
     nodes = view.positions[0][view.node_mask[0]]
     under = np.abs(nodes[:, 0] - view.pusher[0, 0]) < view.ball_radius
     top = nodes[under, 1].min()

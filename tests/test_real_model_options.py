@@ -9,15 +9,16 @@ import numpy as np
 import pytest
 
 from deformjax.dynamics.layout import GraphLayout
-from deformjax.pipeline import real as P
+from deformjax.pipeline.real_dynamics import model_config, roll_out, train_config
+from deformjax.pipeline.real_preset import RealPreset
 
 LAYOUT = GraphLayout(20, 1, 2, 5, 29.0)  # 2-D, one pusher, the preset's history
 
 
 def test_model_options_reach_the_model_as_a_replaced_field_would():
-    preset = P.RealPreset(model_options=(("rest_strain", True), ("rest_displacement", True)))
-    got = P.model_config(preset, LAYOUT)
-    base = P.model_config(P.RealPreset(), LAYOUT)
+    preset = RealPreset(model_options=(("rest_strain", True), ("rest_displacement", True)))
+    got = model_config(preset, LAYOUT)
+    base = model_config(RealPreset(), LAYOUT)
     assert not base.rest_strain and not base.rest_displacement
     # what experiments/real_model_fields.py did: the preset's model with the fields replaced
     assert got == dataclasses.replace(base, rest_strain=True, rest_displacement=True)
@@ -35,7 +36,7 @@ def test_model_options_reach_the_model_as_a_replaced_field_would():
 )
 def test_model_options_refused_clearly(options, match):
     with pytest.raises(ValueError, match=match):
-        P.RealPreset(model_options=options)
+        RealPreset(model_options=options)
 
 
 def test_the_studys_variant_reaches_model_options():
@@ -45,7 +46,7 @@ def test_the_studys_variant_reaches_model_options():
     name, fields = study.parse_variant("strain:rest_strain=true,scale_by=0.1,table=step")
     assert name == "strain"
     assert fields == {"scale_by": 0.1, "table": "step", "model_options": (("rest_strain", True),)}
-    assert P.model_config(P.RealPreset(**fields), LAYOUT).rest_strain
+    assert model_config(RealPreset(**fields), LAYOUT).rest_strain
     with pytest.raises(SystemExit, match="neither a RealPreset field"):
         study.parse_variant("bad:propagation_steps=4")
 
@@ -63,8 +64,8 @@ def test_a_rollout_only_calibration_trains_as_the_preset_and_rolls_out_calibrate
 
     _, fields = study.parse_variant("cal:rollout_rest_calibration=true,table=step")
     assert fields == {"rollout_rest_calibration": True, "table": "step"}
-    assert set(study.ROLLOUT_ONLY).isdisjoint(f.name for f in dataclasses.fields(P.RealPreset))
-    cfg = P.model_config(P.RealPreset(), LAYOUT)
+    assert set(study.ROLLOUT_ONLY).isdisjoint(f.name for f in dataclasses.fields(RealPreset))
+    cfg = model_config(RealPreset(), LAYOUT)
     model = types.SimpleNamespace(model_cfg=cfg, params=None, normalisation=None, graph_cfg=None)
     seen = []
 
@@ -76,7 +77,7 @@ def test_a_rollout_only_calibration_trains_as_the_preset_and_rolls_out_calibrate
     monkeypatch.setattr(dynamics, "rollout", rollout)
     ds = types.SimpleNamespace(trajectories=[None], split={"test": [0]})
     for override in (None, True, False):
-        P.roll_out(ds, "unused", rest_calibration=override)
+        roll_out(ds, "unused", rest_calibration=override)
     assert seen == [cfg.rest_calibration, True, False]
 
 
@@ -98,13 +99,13 @@ def test_real_model_fields_appends_its_fields_to_every_variant():
 def test_the_presets_training_takes_its_unrolls_and_is_unchanged_without():
     from deformjax import dynamics
 
-    cfg = P.train_config(P.RealPreset(multi_step=3, multi_step_epochs=2, epochs=7), 5)
+    cfg = train_config(RealPreset(multi_step=3, multi_step_epochs=2, epochs=7), 5)
     assert (cfg.multi_step, cfg.multi_step_epochs, cfg.seed, cfg.epochs) == (3, 2, 5, 7)
-    assert P.train_config(P.RealPreset(multi_step=2), 0).multi_step_epochs is None  # every epoch
+    assert train_config(RealPreset(multi_step=2), 0).multi_step_epochs is None  # every epoch
     # the default trains exactly as before the fields existed (the cached stages' keys hold it)
-    assert P.train_config(P.RealPreset(), 1) == dynamics.TrainConfig(
+    assert train_config(RealPreset(), 1) == dynamics.TrainConfig(
         epochs=10, seed=1, velocity_noise_mps=0.0
     )
     for bad in ({"multi_step": 0}, {"multi_step_epochs": -1}, {"multi_step": 2.5}):
         with pytest.raises(ValueError, match="RealPreset.multi_step"):
-            P.RealPreset(**bad)
+            RealPreset(**bad)

@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 
 from deformjax.io.real import RealRecording
-from deformjax.pipeline import real as P
+from deformjax.pipeline.real_dynamics import held_out_dataset
+from deformjax.pipeline.real_preset import RealPreset
+from deformjax.pipeline.real_recordings import choose_split, mixed_rates_note, no_training_note
 
 
 def _rec(name: str, labelled: bool = True, fps: float = 40.0) -> RealRecording:
@@ -29,33 +31,33 @@ def _rec(name: str, labelled: bool = True, fps: float = 40.0) -> RealRecording:
 def test_a_folder_without_labels_is_told_to_name_its_held_out_press():
     recs = [_rec("clay_a", False), _rec("clay_b", False)]
     with pytest.raises(ValueError, match="--test-recording NAME") as err:
-        P.choose_split(recs, None)
+        choose_split(recs, None)
     assert "clay_a" in str(err.value) and "clay_b" in str(err.value)
-    held, train = P.choose_split(recs, "clay_b")  # named, it is allowed (scored without labels)
+    held, train = choose_split(recs, "clay_b")  # named, it is allowed (scored without labels)
     assert held.name == "clay_b" and [r.name for r in train] == ["clay_a"]
 
 
 def test_no_training_press_says_how_presses_are_grouped_and_names_the_others():
     recs = [_rec("press-centre"), _rec("press-longside"), _rec("press-shortside")]
-    held, train = P.choose_split(recs, "press-centre")
+    held, train = choose_split(recs, "press-centre")
     assert train == []  # a hyphen is not the separator: every name is its own object
-    note = P.no_training_note(held, recs)
+    note = no_training_note(held, recs)
     assert "up to its first '_'" in note
     assert "press-longside" in note and "press-shortside" in note
-    alone = P.no_training_note(recs[0], recs[:1])
+    alone = no_training_note(recs[0], recs[:1])
     assert "alone" in alone and "press-longside" not in alone
     # presses of the object that were picked but not tracked: their reason, not the name rule
     clay = [_rec("clay_a"), _rec("clay_b", False)]
-    held, train = P.choose_split(clay, "clay_a")
+    held, train = choose_split(clay, "clay_a")
     assert [r.name for r in train] == ["clay_b"]
-    note = P.no_training_note(held, clay, {"clay_b": "no labels and no roi.txt"})
+    note = no_training_note(held, clay, {"clay_b": "no labels and no roi.txt"})
     assert "clay_b was not tracked (no labels and no roi.txt)" in note
     assert "first '_'" not in note
 
 
 def test_presses_at_different_frame_rates_are_named_with_their_rates():
     """Every 2nd frame tracked: a 30 fps video gives tracks 1/15 s apart, a 40 fps one 1/20 s."""
-    preset = P.RealPreset()
+    preset = RealPreset()
     assert preset.step == 2  # the periods below are the preset's
     tracks = {
         "clay_a": (None, SimpleNamespace(dt=2 / 40)),
@@ -63,13 +65,13 @@ def test_presses_at_different_frame_rates_are_named_with_their_rates():
         "clay_c": (None, SimpleNamespace(dt=2 / 30)),
     }
     named = [(n, tr) for n, (_, tr) in tracks.items()]
-    note = P.mixed_rates_note(preset, named)
+    note = mixed_rates_note(preset, named)
     assert "clay_c 30 fps" in note and "clay_a 40 fps" in note and "no model" in note
-    assert P.mixed_rates_note(preset, named[:2]) is None  # one rate: nothing to say
+    assert mixed_rates_note(preset, named[:2]) is None  # one rate: nothing to say
     # the dataset is not attempted: the note is the reason the prediction is not made
     held, train = (
         SimpleNamespace(name="clay_c"),
         [SimpleNamespace(name=n) for n in ("clay_a", "clay_b")],
     )
-    ds, why = P.held_out_dataset(preset, held, train, tracks)
+    ds, why = held_out_dataset(preset, held, train, tracks)
     assert ds is None and why == note

@@ -16,8 +16,17 @@ import numpy as np
 import pytest
 
 from deformjax.io import real
-from deformjax.pipeline import real as P
+from deformjax.pipeline.real import recordings_metrics
+from deformjax.pipeline.real_dynamics import held_out_dataset
+from deformjax.pipeline.real_preset import KNOWN_ROIS, RealPreset
+from deformjax.pipeline.real_recordings import UNLABELLED_NOTE, label_roi, mixed_widths_note
 from deformjax.pipeline.real_scores import recording_preset
+from deformjax.pipeline.real_stages import (
+    _frames_stage,
+    _track_stage,
+    first_frame_mask,
+    with_measured_radius,
+)
 from deformjax.pipeline.stages import Runner
 from deformjax.tracks import load_tracks
 
@@ -41,12 +50,12 @@ def _fake(width):
 def test_a_recording_is_resized_to_the_tracked_width_but_never_enlarged():
     """Wider recordings are tracked 644 px wide (the dataset's at 0.5x); a narrower one at its
     own width (scale 1): enlarging adds no detail."""
-    preset = P.RealPreset()
+    preset = RealPreset()
     assert recording_preset(preset, _fake(1288)) is preset  # the dataset's: unchanged
     assert recording_preset(preset, _fake(644)).scale == 1.0  # half size: as it is
     assert recording_preset(preset, _fake(2576)).scale == 0.25
     assert recording_preset(preset, _fake(320)).scale == 1.0  # never enlarged
-    assert recording_preset(P.RealPreset(scale=0.25), _fake(644)).scale == 0.5
+    assert recording_preset(RealPreset(scale=0.25), _fake(644)).scale == 0.5
 
 
 def test_tracked_frames_map_back_with_one_scale_on_both_axes():
@@ -58,7 +67,7 @@ def test_tracked_frames_map_back_with_one_scale_on_both_axes():
     frame resized to the rounded size instead is 0.74 px off at the bottom edge."""
     from deformjax.pipeline.real_scores import resize_to_tracked, to_full_px
 
-    scale = recording_preset(P.RealPreset(), _fake(1920)).scale
+    scale = recording_preset(RealPreset(), _fake(1920)).scale
     ys, xs = np.mgrid[0:1080, 0:1920].astype(np.float32)
     ry, rx = resize_to_tracked(ys, scale), resize_to_tracked(xs, scale)
     assert ry.shape == (362, 644)
@@ -80,12 +89,12 @@ def test_a_known_roi_holds_only_at_the_datasets_frame_size():
             name="sponge_shortside", frame_size=size, roi_px=None, labels_px=None
         )
 
-    x, y, w, h = P.KNOWN_ROIS["sponge_shortside"]
-    assert P.label_roi(rec((1288, 964))) == (x, y, w, h)
-    assert P.label_roi(rec((644, 482))) == (x // 2, y // 2, w // 2, h // 2)
+    x, y, w, h = KNOWN_ROIS["sponge_shortside"]
+    assert label_roi(rec((1288, 964))) == (x, y, w, h)
+    assert label_roi(rec((644, 482))) == (x // 2, y // 2, w // 2, h // 2)
     for size in ((1288, 500), (644, 644)):
         with pytest.raises(ValueError, match="roi.txt"):
-            P.label_roi(rec(size))
+            label_roi(rec(size))
 
 
 @pytest.fixture(scope="module")
@@ -106,12 +115,12 @@ def band(tmp_path_factory):
     return folder
 
 
-def _tracked(rec, root, preset=P.RealPreset(step=1)):
+def _tracked(rec, root, preset=RealPreset(step=1)):
     """The preset's frame and track stages on ``rec`` (its own scale): (frames unit, Tracks)."""
     runner = Runner(root, log=lambda *a: None)
     rp = recording_preset(preset, rec)
-    frames = P._frames_stage(runner, rec, rp)
-    unit = P._track_stage(runner, rec, rp, frames, progress=False)
+    frames = _frames_stage(runner, rec, rp)
+    unit = _track_stage(runner, rec, rp, frames, progress=False)
     return frames, load_tracks(unit.file("track.npz")), unit
 
 
@@ -142,7 +151,7 @@ def test_a_half_size_copy_is_tracked_in_the_originals_pixels(band, tmp_path):
     assert ts.contact_radius == ta.contact_radius
     # frame 0's mask of the scores is the same too
     np.testing.assert_array_equal(
-        P.first_frame_mask(us.info["argv"]), P.first_frame_mask(ua.info["argv"])
+        first_frame_mask(us.info["argv"]), first_frame_mask(ua.info["argv"])
     )
 
 
@@ -161,10 +170,10 @@ def test_an_unstated_ball_radius_is_measured_from_its_colour(band, tmp_path):
     assert "--pusher-radius" not in unit.info["argv"]
     measured = float(ts.extra["pusher_radius_px"])
     assert 12.0 < measured < 15.0  # half of the 24-30 px the colour area gives at full size
-    m = P.with_measured_radius(s, ts, recording_preset(P.RealPreset(), s).scale)
+    m = with_measured_radius(s, ts, recording_preset(RealPreset(), s).scale)
     assert m.finger_radius_source == "measured" and m.finger_radius_px == measured
     stated = real.read_real(band)  # a stated radius is kept as it is
-    assert P.with_measured_radius(stated, ts, 1.0) is stated
+    assert with_measured_radius(stated, ts, 1.0) is stated
 
 
 def test_a_recording_folder_of_images_runs_at_the_datasets_rate(tmp_path):
@@ -213,12 +222,12 @@ def test_the_report_names_the_held_out_size_and_what_was_not_stated(tmp_path):
     }
     metrics = {
         "folder": str(tmp_path),
-        "settings": P.RealPreset(step=3).to_dict(),
+        "settings": RealPreset(step=3).to_dict(),
         "test_recording": "plasticine_small",
         "train_recordings": ["plasticine_a"],
         "prediction_note": "none",
         "scores": {},
-        "unscored": {"plasticine_small": P.UNLABELLED_NOTE},
+        "unscored": {"plasticine_small": UNLABELLED_NOTE},
         "against_tracks": {"plasticine_small": {"nothing_moves": 1.0}},
         "recordings": recordings,
         "skipped": {},
@@ -264,14 +273,14 @@ def test_tracks_of_different_widths_make_no_prediction_and_the_report_says_why()
     (not build_dataset's traceback); at one width nothing is said."""
     from types import SimpleNamespace
 
-    preset = P.RealPreset()
+    preset = RealPreset()
     tracks = {"plasticine_a": (None, _track(644, 482)), "plasticine_tiny": (None, _track(320, 240))}
     held, train = SimpleNamespace(name="plasticine_a"), [SimpleNamespace(name="plasticine_tiny")]
-    ds, why = P.held_out_dataset(preset, held, train, tracks)
+    ds, why = held_out_dataset(preset, held, train, tracks)
     assert ds is None
     assert "plasticine_a 644x482 px, plasticine_tiny 320x240 px" in why
     assert "never enlarged" in why and "--size W,H" in why
-    assert P.mixed_widths_note(preset, [("a", _track(644, 482)), ("b", _track(644, 300))]) is None
+    assert mixed_widths_note(preset, [("a", _track(644, 482)), ("b", _track(644, 300))]) is None
 
 
 def test_only_tracked_recordings_are_listed_with_their_sizes():
@@ -285,7 +294,7 @@ def test_only_tracked_recordings_are_listed_with_their_sizes():
         )
 
     recs = [rec("plasticine_a", (1288, 964)), rec("plasticine_skipped", (640, 480))]
-    out = P.recordings_metrics(P.RealPreset(), recs, {"plasticine_a": [644, 482]})
+    out = recordings_metrics(RealPreset(), recs, {"plasticine_a": [644, 482]})
     assert list(out) == ["plasticine_a"]
     assert out["plasticine_a"]["tracked_size"] == [644, 482]
     assert out["plasticine_a"]["track_scale"] == 0.5

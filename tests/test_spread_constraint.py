@@ -1,6 +1,7 @@
 """The pusher's push spread to the graph neighbours (dynamics.constraints.SpreadToNeighbours)
-and the prediction without learning (pipeline.real.kinematic_rollout), against NumPy loops on a
-press made here: a grid of nodes (pixels) with a pusher coming down into its top row."""
+and the prediction without learning (pipeline.real_dynamics.kinematic_rollout), against NumPy
+loops on a press made here: a grid of nodes (pixels) with a pusher coming down into its top
+row."""
 
 import types
 
@@ -11,7 +12,8 @@ from _tracks2d import ball_np, pusher_tracks
 
 from deformjax.dynamics import constraints as K
 from deformjax.dynamics import graph as G
-from deformjax.pipeline import real as P
+from deformjax.pipeline.real_dynamics import kinematic_rollout, rollout_constraints
+from deformjax.pipeline.real_preset import RealPreset
 from deformjax.tracks import Tracks
 
 T, ROWS, COLS, CAP = 8, 3, 6, 20  # frames, grid rows and columns, object slots (two absent)
@@ -106,12 +108,12 @@ def test_kinematic_rollout_against_numpy(trajs):
     traj = trajs[1]
     tracks = grid_press(1)
     ds = types.SimpleNamespace(trajectories=[traj], split={"test": [0]})
-    still = P.kinematic_rollout(ds)
+    still = kinematic_rollout(ds)
     np.testing.assert_array_equal(still, np.repeat(still[:1], T, axis=0))
     np.testing.assert_array_equal(still[0], np.asarray(traj.positions[0, :CAP]))
     for passes in (0, 2):
-        preset = P.RealPreset(pusher_spread=passes, table="off")
-        got = P.kinematic_rollout(ds, P.rollout_constraints(preset, tracks, "step"))
+        preset = RealPreset(pusher_spread=passes, table="off")
+        got = kinematic_rollout(ds, rollout_constraints(preset, tracks, "step"))
         x = np.asarray(traj.positions[0, :CAP], np.float64)
         want = [x]
         for t in range(1, T):
@@ -126,18 +128,18 @@ def test_kinematic_rollout_against_numpy(trajs):
 
 def test_preset_spreads_only_the_ball_in_the_step():
     tracks = grid_press(0)
-    assert P.RealPreset().pusher_spread == 0
-    step = P.rollout_constraints(P.RealPreset(pusher_spread=2), tracks, "step")
+    assert RealPreset().pusher_spread == 0
+    step = rollout_constraints(RealPreset(pusher_spread=2), tracks, "step")
     ball = step.parts[0]
     assert isinstance(ball, K.SpreadToNeighbours) and ball.passes == 2
     assert ball.inner == K.OutsidePusher(BALL)
-    out = P.rollout_constraints(P.RealPreset(pusher_spread=2), tracks, "output")
+    out = rollout_constraints(RealPreset(pusher_spread=2), tracks, "output")
     assert out.parts[0] == K.OutsidePusher(BALL)  # the mean's ball is the plain one
     # the ball on the output only: no push inside the step to spread, the plain ball outside
-    on_output = P.RealPreset(pusher_spread=2, pusher_ball="output", table="off")
-    assert P.rollout_constraints(on_output, tracks, "step") is None
-    assert P.rollout_constraints(on_output, tracks, "output") == K.OutsidePusher(BALL)
+    on_output = RealPreset(pusher_spread=2, pusher_ball="output", table="off")
+    assert rollout_constraints(on_output, tracks, "step") is None
+    assert rollout_constraints(on_output, tracks, "output") == K.OutsidePusher(BALL)
     with pytest.raises(ValueError, match="whole number of passes"):
-        P.RealPreset(pusher_spread=-1)
+        RealPreset(pusher_spread=-1)
     with pytest.raises(ValueError, match="whole number of passes"):
-        P.RealPreset(pusher_spread=1.5)
+        RealPreset(pusher_spread=1.5)

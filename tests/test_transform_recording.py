@@ -75,7 +75,7 @@ def test_mirrored_labels_and_finger_land_on_the_mirrored_object(source, tmp_path
     ball found in the mirrored frame sits on the mirrored finger row."""
     from deformjax.perception import GraphCutSegmenter
     from deformjax.perception.pusher import detect_ball
-    from deformjax.pipeline.real import label_roi
+    from deformjax.pipeline.real_recordings import label_roi
 
     X.transform_recording(source, tmp_path / "m", mirror=True)
     a, m = real.read_real(source), real.read_real(tmp_path / "m")

@@ -78,7 +78,7 @@ KNOWN_FINGER_RADIUS_PX = {
 FINGER_RADIUS_SOURCES = ("given", "file", "readme", "assumed", "measured")
 """Where a recording's ``finger_radius_px`` comes from (see the module docstring); the reader
 gives the first four, ``"measured"`` is a pipeline's that measured an assumed radius
-(:func:`deformjax.pipeline.real.with_measured_radius`)."""
+(:func:`deformjax.pipeline.real_stages.with_measured_radius`)."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -46,7 +46,7 @@ from deformjax.pipeline.real_scores import kept_frames, pusher_px, recording_pre
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-    from deformjax.pipeline.real import RealPreset
+    from deformjax.pipeline.real_preset import RealPreset
 
 PICK_NAMES = ("first frame", "deepest press", "last frame")
 BALL_COLOR = "#ff7f0e"

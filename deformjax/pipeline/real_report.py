@@ -19,7 +19,7 @@ from deformjax.pipeline.real_scores import (
 )
 
 if TYPE_CHECKING:
-    from deformjax.pipeline.real import RealPreset
+    from deformjax.pipeline.real_preset import RealPreset
 
 
 def _strict_json(obj):

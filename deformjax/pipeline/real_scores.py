@@ -22,7 +22,7 @@ import numpy as np
 from deformjax.evaluation.real import Carry
 
 if TYPE_CHECKING:
-    from deformjax.pipeline.real import RealPreset
+    from deformjax.pipeline.real_preset import RealPreset
 
 
 OUTLINE_RADIUS_X_QE = 1.5
@@ -70,8 +70,8 @@ def recording_preset(preset: RealPreset, rec) -> RealPreset:
     costs a full-width recording's time): it is tracked at its own width (scale 1), in pixels
     of another size; the report names the tracked widths where they differ, and the prediction
     is not made from tracks of different widths
-    (:func:`~deformjax.pipeline.real.mixed_widths_note`). Every function of this module takes
-    the recording's preset."""
+    (:func:`~deformjax.pipeline.real_recordings.mixed_widths_note`). Every function of this
+    module takes the recording's preset."""
     import dataclasses
 
     from deformjax.io.real import REFERENCE_WIDTH_PX
@@ -303,8 +303,8 @@ def score_recording(
 ) -> dict:
     """Per-frame series and summaries of one labelled recording: the tracked graph, "nothing
     moves", the flow floor and (when given, ``[T,M,2]`` in the track's pixels) the prediction and
-    the ``kinematic`` baseline (:func:`~deformjax.pipeline.real.kinematic_prediction`), all in
-    full-resolution pixels on the tracked frames; given frame 0's object mask ``mask0`` (the
+    the ``kinematic`` baseline (:func:`~deformjax.pipeline.real_dynamics.kinematic_prediction`),
+    all in full-resolution pixels on the tracked frames; given frame 0's object mask ``mask0`` (the
     tracks' pixels), each graph's carried shape too (:func:`graph_series`)."""
     from deformjax.evaluation import real as E
     from deformjax.evaluation.tracking import frozen_graph
