@@ -257,26 +257,30 @@ def test_settle_iters_adapts_frame_one_longer_and_the_graph_creeps_less():
 
 def test_a_qe_max_sweep_compiles_once_and_tracks_as_qe_max_compiled_in(squeeze):
     """QE_max enters the jitted track as a traced scalar (``api._jit_over_qe``): a second QE_max
-    reuses the compiled program, and the track matches ``_track`` compiled with QE_max as a
-    constant (the reference: the static-Config jit). Tolerance 1e-6 m: both compute the same
-    float32 lengths (``Config.qe_scalars``); only a different fusion of the same float32 ops could
-    differ, by rounding."""
+    reuses the compiled program, and the track follows ``_track`` compiled with QE_max as a
+    constant (the reference: the static-Config jit) -- the same nodes, edges and iterations, the
+    positions and QE to 1e-6 (m, relative): what a wrong QE_max (the cache key's, the sweep's
+    previous one) breaks by far more, as the two QE_max values' tracks show. Equality to the last
+    bit is what ``experiments/bench_gng.py`` (``qe_sweep``) measures on the machine it runs on; a
+    test does not assume that two programs' float32 rounding agrees on every CPU."""
     from deformjax.gng import api
 
     frames, masks = squeeze.frames, squeeze.masks
-    gng.track(frames, masks, BCGNG_BATCH.replace(qe_max=0.006), KEY)
+    other, _ = gng.track(frames, masks, BCGNG_BATCH.replace(qe_max=0.006), KEY)
     compiled = api._track_jit.jitted._cache_size()
     cfg = BCGNG_BATCH.replace(qe_max=0.009)
     got, got_info = gng.track(frames, masks, cfg, KEY)
     assert api._track_jit.jitted._cache_size() == compiled  # the 0.006 program, reused
     want, want_info = jax.jit(api._track, static_argnames="cfg")(frames, masks, KEY, None, cfg=cfg)
-    assert np.array_equal(np.asarray(got.node_mask), np.asarray(want.node_mask))
+    for name in ("node_mask", "adjacency"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+    np.testing.assert_array_equal(got_info.iterations, want_info.iterations)
+    mask = np.asarray(want.node_mask)
     np.testing.assert_allclose(
-        np.asarray(got.positions)[np.asarray(got.node_mask)],
-        np.asarray(want.positions)[np.asarray(want.node_mask)],
-        atol=1e-6,
+        np.asarray(got.positions)[mask], np.asarray(want.positions)[mask], atol=1e-6
     )
-    np.testing.assert_array_equal(np.asarray(got_info.iterations), np.asarray(want_info.iterations))
+    np.testing.assert_allclose(got_info.qe, want_info.qe, rtol=1e-6)
+    assert not np.array_equal(np.asarray(other.node_mask), mask)  # QE_max changes the graph
 
 
 def test_a_traced_qe_max_config_keeps_its_lengths_and_refuses_what_would_change_them():

@@ -167,8 +167,9 @@ def test_a_recording_folder_gives_its_pusher_track_unless_a_pusher_option_is_giv
     tracked, tmp_path, capsys
 ):
     """A recording folder's finger_position.txt is the pusher's track when neither --pusher-file
-    nor --pusher-color is given (said on stdout, as the ROI is); a --pusher-color given finds the
-    pusher by colour instead, and a plain folder of images gives no file of its own."""
+    nor --pusher-color is given (said on stdout, as the ROI is); a --pusher-color given (here
+    ``none``) is not replaced by the file, and a plain folder of images gives no file of its
+    own."""
     _, _, rgb, _, _ = tracked
     rec = _recording_folder(tmp_path / "press", rgb)
     xy = np.stack([np.full(T, 160.0), 100.0 + 5.0 * np.arange(T)], axis=1)
@@ -192,6 +193,25 @@ def test_a_recording_folder_gives_its_pusher_track_unless_a_pusher_option_is_giv
     out = str(tmp_path / "plain.npz")
     assert cli(["track-video", plain, *argv, "--roi", "150,165,20,15", "--out", out]) == 0
     assert "--pusher-file" not in capsys.readouterr().out
+
+
+def test_a_skipped_frame_leaves_its_pusher_file_row_out(tracked, tmp_path, capsys):
+    """With ``--on-bad-frame skip`` the pusher file's rows stay with their frames: frame 2 of
+    the folder is damaged and skipped, so the track's pusher rows are the file's rows 0, 1, 3, 4
+    (a row per frame of the recording), not its first four."""
+    _, _, rgb, _, _ = tracked
+    rec = _recording_folder(tmp_path / "press", rgb)
+    (rec / "images" / "frame2.png").write_bytes(b"not a png")
+    xy = np.stack([np.full(T, 160.0), 100.0 + 5.0 * np.arange(T)], axis=1)
+    np.savetxt(rec / "finger_position.txt", xy, fmt="%.1f")
+    (rec / "finger_radius_px.txt").write_text("6\n")
+    out = tmp_path / "skip.npz"
+    argv = ["--qe-max", "3", "--max-points", "1024", "--capacity", "64", "--no-progress"]
+    rc = cli(["track-video", str(rec), *argv, "--on-bad-frame", "skip", "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    tracks = load_tracks(out)
+    assert tracks.fingertips.shape[0] == T - 1
+    np.testing.assert_allclose(tracks.fingertips[:, 0], xy[[0, 1, 3, 4]], atol=1e-4)
 
 
 def test_track_requires_recording_or_demo(capsys):

@@ -323,17 +323,26 @@ def _pusher_file(args):
     return track
 
 
-def _pusher(args, rec, T: int, from_file):
+def _pusher(args, rec, T: int, from_file, stamps: list):
     """The pusher's :class:`~deformjax.perception.pusher.PusherTrack` over the T tracked frames,
-    or ``None`` (with the reason, a warning) where there is none."""
+    or ``None`` (with the reason, a warning) where there is none. ``stamps``: the tracked frames'
+    time stamps (s); a ``--pusher-file``'s row of a frame is its index in the recording (stamp /
+    frame interval), so the rows of skipped frames (``--on-bad-frame skip``) are left out too."""
     import dataclasses
 
     from deformjax.perception.pusher import track_pusher
 
-    if from_file is not None and len(from_file.xy_px) < T:
-        raise ValueError(
-            f"--pusher-file {args.pusher_file!r} has {len(from_file.xy_px)} rows but {T} frames "
-            f"are tracked; it needs one 'x y' row per frame"
+    if from_file is not None:
+        rows = np.rint(np.asarray(stamps[:T], np.float64) / rec.dt).astype(int)
+        if len(rows) < T or (T and rows[-1] >= len(from_file.xy_px)):
+            last = int(rows[-1]) + 1 if len(rows) else T
+            raise ValueError(
+                f"--pusher-file {args.pusher_file!r} has {len(from_file.xy_px)} rows but the "
+                f"tracked frames reach frame {max(last, T)}; it needs one 'x y' row per frame of "
+                f"the recording"
+            )
+        from_file = dataclasses.replace(
+            from_file, xy_px=from_file.xy_px[rows], valid=from_file.valid[rows]
         )
     radius = args.pusher_radius
     if args.pusher_color is None and from_file is None:
@@ -475,7 +484,7 @@ def main(args: argparse.Namespace) -> int:
     try:  # before tracking: the contact constraint needs the pusher's track
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", FrameSkippedWarning)
-            pusher, no_pusher = _pusher(args, rec, T, from_file)
+            pusher, no_pusher = _pusher(args, rec, T, from_file, stamps)
     except ValueError as err:
         print(f"deformjax track-video: pusher: {err}", file=sys.stderr)
         return 1

@@ -363,7 +363,10 @@ class Config:
         return {
             "qe_max": np.float32(self.qe_max),
             "sigma_m": np.float32(sigma_m),
-            "inv_two_var": np.float32(1.0) / np.float32(2.0 * sigma_m * sigma_m),
+            # unused where sigma is 0 (no outlier weight): 0, not a division by zero
+            "inv_two_var": np.float32(1.0) / np.float32(2.0 * sigma_m * sigma_m)
+            if sigma_m > 0
+            else np.float32(0.0),
             "converge_m": np.float32(self.converge_tol * self.qe_max),
         }
 

@@ -59,7 +59,7 @@ def outlier_weight(
     ``inv_two_var``: 1 / (2 sigma^2) when given, a traced scalar computed outside the trace
     (:attr:`~deformjax.gng.config.Config.outlier_inv_two_var`) and multiplied by, as XLA
     computes a division by the constant 2 sigma^2; else the division by ``sigma_m``'s."""
-    if isinstance(sigma_m, (int, float)) and sigma_m <= 0:  # static: Config.sigma = 0
+    if not isinstance(sigma_m, jax.core.Tracer) and sigma_m <= 0:  # static: Config.sigma = 0
         return jnp.ones_like(distance)
     mu = distance - qe_max
     if inv_two_var is None:
