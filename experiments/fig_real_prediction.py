@@ -46,7 +46,7 @@ from deformjax.pipeline import real_scores as S
 from deformjax.pipeline.real import reproduce_real
 from deformjax.pipeline.real_preset import RealPreset
 from deformjax.pipeline.real_recordings import choose_split, default_folder, find_recordings
-from deformjax.pipeline.real_stages import _frames_stage, _mask0_stage, _track_stage
+from deformjax.pipeline.real_stages import frames_stage, mask0_stage, track_stage
 
 
 def outline_sweep(folder, run: str, factors=(1.0, 1.5, 2.0)) -> dict:
@@ -63,8 +63,8 @@ def outline_sweep(folder, run: str, factors=(1.0, 1.5, 2.0)) -> dict:
     for rec in find_recordings(folder):
         if rec.labels_px is None:
             continue
-        frames = _frames_stage(runner, rec, preset)
-        tracks = load_tracks(_track_stage(runner, rec, preset, frames, False).file("track.npz"))
+        frames = frames_stage(runner, rec, preset)
+        tracks = load_tracks(track_stage(runner, rec, preset, frames, False).file("track.npz"))
         pos = S.to_full_px(tracks.positions[0], preset.scale)
         qe = float(tracks.extra["qe_max"]) / preset.scale
         poly = label_polygon(rec, 0)
@@ -102,10 +102,10 @@ def carry_sweep(folder, run: str, smoothings=CARRY_SMOOTHINGS_X_QE2) -> dict:
     for rec in find_recordings(folder):
         if rec.labels_px is None:
             continue
-        frames = _frames_stage(runner, rec, preset)
-        unit = _track_stage(runner, rec, preset, frames, False)
+        frames = frames_stage(runner, rec, preset)
+        unit = track_stage(runner, rec, preset, frames, False)
         tracks = load_tracks(unit.file("track.npz"))
-        mask0 = np.load(_mask0_stage(runner, rec, unit).file("mask0.npy"))
+        mask0 = np.load(mask0_stage(runner, rec, unit).file("mask0.npy"))
         lf = S.label_frames(rec, preset, tracks, mask0)
         deep = S.deepest_index(lf)
         qe2 = (float(tracks.extra["qe_max"]) / preset.scale) ** 2
@@ -163,10 +163,10 @@ def loss_by_region(folder, run: str, test: str | None) -> dict:
     runner = Runner(f"{run}/stages")
     recs = find_recordings(folder)
     held, _ = choose_split(recs, test)
-    frames = _frames_stage(runner, held, preset)
-    unit = _track_stage(runner, held, preset, frames, False)
+    frames = frames_stage(runner, held, preset)
+    unit = track_stage(runner, held, preset, frames, False)
     tracks = load_tracks(unit.file("track.npz"))
-    mask0 = np.load(_mask0_stage(runner, held, unit).file("mask0.npy"))
+    mask0 = np.load(mask0_stage(runner, held, unit).file("mask0.npy"))
     lf = S.label_frames(held, preset, tracks, mask0)
     T, deep = len(lf.ids), S.deepest_index(lf)
     pos0, mask_held = frozen_graph(lf.positions, lf.node_mask)

@@ -40,6 +40,9 @@ def with_fields(study_argv: list[str], fields: list[str]) -> list[str]:
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] in (["-h"], ["--help"]):
+        print(__doc__)
+        return 0
     if "--" not in argv:
         raise SystemExit("usage: real_model_fields.py FIELD=VALUE ... -- STUDY_ARGUMENTS")
     cut = argv.index("--")

@@ -85,7 +85,7 @@ from deformjax.pipeline.real_recordings import (
     find_recordings,
     label_roi,
 )
-from deformjax.pipeline.real_stages import _frames_stage, _mask0_stage, _track_stage
+from deformjax.pipeline.real_stages import frames_stage, mask0_stage, track_stage
 
 
 def parse_variant(text: str) -> tuple[str, dict]:
@@ -149,10 +149,10 @@ def load_all_tracks(folder, run: str, tracks_dir: str | None) -> tuple[dict, dic
             label_roi(rec)
         except ValueError:
             continue
-        frames = _frames_stage(runner, rec, preset)
-        unit = _track_stage(runner, rec, preset, frames, False)
+        frames = frames_stage(runner, rec, preset)
+        unit = track_stage(runner, rec, preset, frames, False)
         tracks[name] = load_tracks(unit.file("track.npz"))
-        masks[name] = np.load(_mask0_stage(runner, rec, unit).file("mask0.npy"))
+        masks[name] = np.load(mask0_stage(runner, rec, unit).file("mask0.npy"))
     return recs, tracks, masks
 
 

@@ -22,9 +22,9 @@ from deformjax.pipeline.real_preset import KNOWN_ROIS, RealPreset
 from deformjax.pipeline.real_recordings import UNLABELLED_NOTE, label_roi, mixed_widths_note
 from deformjax.pipeline.real_scores import recording_preset
 from deformjax.pipeline.real_stages import (
-    _frames_stage,
-    _track_stage,
     first_frame_mask,
+    frames_stage,
+    track_stage,
     with_measured_radius,
 )
 from deformjax.pipeline.stages import Runner
@@ -119,8 +119,8 @@ def _tracked(rec, root, preset=RealPreset(step=1)):
     """The preset's frame and track stages on ``rec`` (its own scale): (frames unit, Tracks)."""
     runner = Runner(root, log=lambda *a: None)
     rp = recording_preset(preset, rec)
-    frames = _frames_stage(runner, rec, rp)
-    unit = _track_stage(runner, rec, rp, frames, progress=False)
+    frames = frames_stage(runner, rec, rp)
+    unit = track_stage(runner, rec, rp, frames, progress=False)
     return frames, load_tracks(unit.file("track.npz")), unit
 
 

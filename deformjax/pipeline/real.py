@@ -71,10 +71,10 @@ from deformjax.pipeline.real_scores import (
     to_full_px,
 )
 from deformjax.pipeline.real_stages import (
-    _flow_stage,
-    _frames_stage,
-    _mask0_stage,
-    _track_stage,
+    flow_stage,
+    frames_stage,
+    mask0_stage,
+    track_stage,
     with_measured_radius,
 )
 from deformjax.pipeline.stages import Runner, StageError, write_json_atomic
@@ -135,8 +135,8 @@ def reproduce_real(
         if progress:
             print(f"[real] {rec.name}: frames and tracking")
         rp = recording_preset(preset, rec)
-        frames = _frames_stage(runner, rec, rp)
-        unit = _track_stage(runner, rec, rp, frames, progress)
+        frames = frames_stage(runner, rec, rp)
+        unit = track_stage(runner, rec, rp, frames, progress)
         tracks_by_name[rec.name] = (unit.file("track.npz"), load_tracks(unit.file("track.npz")))
         track_units[rec.name] = unit
         tracked_size[rec.name] = frames.info.get("size")
@@ -183,12 +183,12 @@ def reproduce_real(
             loop_closure[rec.name] = loop_closure_px(tracks_by_name[rec.name][1], rp)
         if rec.labels_px is None or rec.name not in tracks_by_name:
             continue
-        flow = np.load(_flow_stage(runner, rec).file("carried.npy"))
+        flow = np.load(flow_stage(runner, rec).file("carried.npy"))
         pred = predicted if rec.name == held.name else None
         kin = kinematic if rec.name == held.name else None
         if progress:
             print(f"[real] {rec.name}: scores")
-        mask0 = np.load(_mask0_stage(runner, rec, track_units[rec.name]).file("mask0.npy"))
+        mask0 = np.load(mask0_stage(runner, rec, track_units[rec.name]).file("mask0.npy"))
         masks0[rec.name] = mask0
         scores[rec.name] = score_recording(
             rec, rp, tracks_by_name[rec.name][1], flow, pred, mask0, kinematic=kin

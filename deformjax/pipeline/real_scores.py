@@ -197,7 +197,7 @@ class LabelFrames(NamedTuple):
 
 def label_frames(rec, preset: RealPreset, tracks, mask0=None) -> LabelFrames:
     """The :class:`LabelFrames` of a labelled recording and its track (and, where given, frame
-    0's object mask ``mask0`` in the tracks' pixels: :func:`_mask0_stage`)."""
+    0's object mask ``mask0`` in the tracks' pixels: :func:`mask0_stage`)."""
     from deformjax.evaluation import real as E
     from deformjax.io.real import label_polygon
 

@@ -39,7 +39,7 @@ def _build_frames(rec, preset: RealPreset, out: Path) -> dict:
     return {"frames": len(kept_frames(rec, preset.step)), "size": list(size)}
 
 
-def _frames_stage(runner: Runner, rec, preset: RealPreset):
+def frames_stage(runner: Runner, rec, preset: RealPreset):
     stat = (rec.video_path or rec.image_paths[0]).stat()
     settings = {
         "recording": rec.name,
@@ -91,7 +91,7 @@ def _build_track(rec, preset: RealPreset, frames, out: Path, progress: bool) -> 
     return {"argv": argv}
 
 
-def _track_stage(runner: Runner, rec, preset: RealPreset, frames, progress: bool):
+def track_stage(runner: Runner, rec, preset: RealPreset, frames, progress: bool):
     settings = {
         "recording": rec.name,
         "roi": label_roi(rec),
@@ -151,7 +151,7 @@ def first_frame_mask(argv: list[str]) -> np.ndarray:
     return np.asarray(seg(first, None), bool)
 
 
-def _mask0_stage(runner: Runner, rec, track):
+def mask0_stage(runner: Runner, rec, track):
     """Frame 0's object mask (tracks' pixels) as the track stage ``track`` segmented it, cached:
     the observation the carried silhouette
     (:func:`~deformjax.evaluation.real.carried_silhouette_scores`) starts from."""
@@ -183,7 +183,7 @@ def _build_flow(rec, out: Path) -> dict:
     return {"frames": len(frames)}
 
 
-def _flow_stage(runner: Runner, rec):
+def flow_stage(runner: Runner, rec):
     stat = (rec.video_path or rec.image_paths[0]).stat()
     settings = {
         "recording": rec.name,

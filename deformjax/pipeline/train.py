@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -72,7 +73,14 @@ def train(ctx: Context, ds_result: StageResult, obj: str, model: str) -> StageRe
         work = out / "model"
         resume = (work / "checkpoints").is_dir()
         t0 = time.perf_counter()
-        res = tr.train(ds, mcfg, tcfg, out_dir=work, resume=resume, progress=ctx.progress)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", RuntimeWarning)
+            res = tr.train(ds, mcfg, tcfg, out_dir=work, resume=resume, progress=ctx.progress)
+        for w in caught:  # a resumed run's notes (a damaged checkpoint set aside) as log lines
+            if issubclass(w.category, RuntimeWarning):
+                ctx.log(f"[stage] train/{obj}/{model}: note: {w.message}")
+            else:
+                warnings.showwarning(w.message, w.category, w.filename, w.lineno)
         hist = res.history
         idx = ds.indices("val")
         v = ds.targets[idx][ds.target_mask[idx]]
