@@ -66,7 +66,6 @@ RECORDINGS = (
     "plasticine_shortside",
 )
 REAL_ROOT = Path(__file__).resolve().parents[1].parent / "shared" / "real"
-SPONGE_ROI = (540, 300, 140, 260)
 """A rectangle inside the sponge on frame 0 of ``sponge_shortside`` (x, y, w, h px), chosen by eye
 (it has no labels to take one from); the plasticine ROIs are the central half of the frame-0 label
 polygon's bounding box, the set-up the synthetic pipeline uses with its ground-truth mask."""
@@ -312,18 +311,12 @@ def _figure_frames(T: int, deepest: int) -> list[int]:
 
 
 def real_roi(rec) -> tuple[int, int, int, int]:
-    if rec.labels_px is None:
-        if rec.name != "sponge_shortside":
-            raise ValueError(
-                f"{rec.name}: no labels to take an ROI from; add its ROI to bench_correspondence"
-            )
-        return SPONGE_ROI
-    from deformjax.io.real import label_polygon
+    """The recording's ROI as the real preset places it (``real_recordings.label_roi``: its
+    ``roi.txt``, else the central half of the frame-0 label polygon's box, else the ROI known
+    for ``sponge_shortside``)."""
+    from deformjax.pipeline.real_recordings import label_roi
 
-    poly = label_polygon(rec, 0)
-    (x0, y0), (x1, y1) = poly.min(0), poly.max(0)
-    w, h = x1 - x0, y1 - y0
-    return (int(x0 + w / 4), int(y0 + h / 4), int(w / 2), int(h / 2))
+    return label_roi(rec)
 
 
 def segment_real(frames, roi, method: str) -> list[np.ndarray]:

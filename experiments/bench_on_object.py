@@ -58,7 +58,6 @@ RECORDINGS = (
     "plasticine_shortside",
     "sponge_shortside",
 )
-SPONGE_ROI = (540, 300, 140, 260)  # inside the sponge on frame 0, as bench_correspondence's
 METHODS = (
     "bcgng",
     "bcgng_pruned",
@@ -75,14 +74,10 @@ EXTRA = (
 
 
 def _roi(rec) -> tuple[int, int, int, int]:
-    if rec.labels_px is None:
-        return SPONGE_ROI
-    from deformjax.io.real import label_polygon
+    """The recording's ROI as the real preset places it (``real_recordings.label_roi``)."""
+    from deformjax.pipeline.real_recordings import label_roi
 
-    poly = label_polygon(rec, 0)
-    (x0, y0), (x1, y1) = poly.min(0), poly.max(0)
-    w, h = x1 - x0, y1 - y0
-    return (int(x0 + w / 4), int(y0 + h / 4), int(w / 2), int(h / 2))
+    return label_roi(rec)
 
 
 def _scores(ref, pos, nm, adj) -> dict:
