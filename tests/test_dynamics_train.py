@@ -486,6 +486,32 @@ def test_train_chunk_skips_inactive_steps_and_matches_plain_adam(dataset):
     assert np.all(np.isfinite(np.asarray(losses)))
 
 
+@given(st.integers(1, 2000), st.integers(1, 128))
+def test_an_epoch_is_cut_into_as_few_equal_chunks_as_steps_per_call_allows(steps, per_call):
+    from deformjax.dynamics.train_step import chunk_length
+
+    K = chunk_length(steps, per_call)
+    calls = -(-steps // K)
+    assert 1 <= K <= min(steps, per_call)
+    assert calls == -(-steps // per_call)  # no more dispatches than steps_per_call's own cut
+    assert 0 <= calls * K - steps < calls  # under one padded step per chunk
+
+
+def test_steps_per_call_changes_no_result(dataset, uninterrupted, tmp_path):
+    """CFG's 32 steps a call against 5 (other chunk lengths and padding): the same losses and
+    parameters. Each chunk is a lax.scan of its own length, which XLA may unroll and fuse
+    differently, so float32 rounding may differ: rtol 1e-5 over three epochs."""
+    other = train(
+        dataset, MODEL, dataclasses.replace(CFG, steps_per_call=5), tmp_path, progress=False
+    )
+    for key in ("train_mse", "val_mse"):
+        np.testing.assert_allclose(
+            [h[key] for h in other.history], [h[key] for h in uninterrupted.history], rtol=1e-5
+        )
+    for a, b in zip(jax.tree.leaves(other.params), jax.tree.leaves(uninterrupted.params)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+
+
 @pytest.mark.slow
 def test_select_by_validation_horizon_keeps_the_epoch_with_the_longest_rollout(
     dataset, tmp_path, monkeypatch

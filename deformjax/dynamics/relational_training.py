@@ -86,7 +86,7 @@ from deformjax.dynamics.checkpoints import (
 )
 from deformjax.dynamics.train_config import adam, lr_multipliers, step_settings
 from deformjax.dynamics.train_start import Start, run_meta
-from deformjax.dynamics.train_step import TrainState, init_state, plateau_update
+from deformjax.dynamics.train_step import TrainState, chunk_length, init_state, plateau_update
 
 VAL_PERIOD_FRAMES = 50  # frames between fresh observations in the validation rollouts
 
@@ -426,10 +426,11 @@ def _epoch(loop: _Loop, state: TrainState, selection: Selection, epoch: int):
 
 def _train_epoch(loop: _Loop, chunk, state: TrainState, epoch: int, scale: np.float32):
     """The epoch's optimizer steps over its drawn windows (:func:`batches.drawn_windows`; the
-    last batch filled up with repeats), in chunks of ``steps_per_call`` (the last one padded
-    with inactive steps). Returns the state and the per-step normalised and physical MSEs."""
+    last batch filled up with repeats), in chunks of ``train_step.chunk_length`` (the last one
+    padded with inactive steps). Returns the state and the per-step normalised and physical
+    MSEs."""
     cfg, steps = loop.train_cfg, loop.steps
-    B, K = cfg.batch_size, min(cfg.steps_per_call, steps)
+    B, K = cfg.batch_size, chunk_length(steps, cfg.steps_per_call)
     order = drawn_windows(loop.is_contact, cfg.contact_fraction, cfg.seed, epoch)
     pad = steps * B - len(order)
     order = np.concatenate([order, order[:pad]])  # the last batch is filled up with repeats

@@ -1,8 +1,9 @@
 """The jitted optimizer step: :class:`TrainState` and a chunk of steps as one ``lax.scan``.
 
-One dispatch per chunk of ``TrainConfig.steps_per_call`` steps, so batch-1 training is not
-dominated by Python; inactive steps (the padding of an epoch's last chunk) change nothing, so the
-last, shorter chunk reuses the compiled function. The noise keys derive from (seed, epoch, step),
+One dispatch per chunk of at most ``TrainConfig.steps_per_call`` steps, so batch-1 training is not
+dominated by Python; an epoch is cut into chunks of equal length (:func:`chunk_length`), and
+inactive steps (the padding of an epoch's last chunk) change nothing, so the last, shorter chunk
+reuses the compiled function. The noise keys derive from (seed, epoch, step),
 so a resumed run draws the same noise.
 """
 
@@ -19,6 +20,15 @@ from deformjax.dynamics import graph as G
 from deformjax.dynamics import models
 from deformjax.dynamics.objectives import loss_terms
 from deformjax.dynamics.train_config import TrainConfig, adam, plateau, step_settings
+
+
+def chunk_length(steps: int, steps_per_call: int) -> int:
+    """The length K of the jitted chunks an epoch of ``steps`` optimizer steps is cut into: as few
+    chunks as ``steps_per_call`` allows, of equal length, so the padding is under one step per
+    chunk (108 steps at 64 a call: 2 chunks of 54, not 64 + 44 and 20 padded steps). A padded
+    step computes its loss and gradient like any other (only its update is skipped)."""
+    calls = -(-steps // steps_per_call)
+    return -(-steps // calls)
 
 
 class TrainState(NamedTuple):

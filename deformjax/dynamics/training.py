@@ -77,6 +77,7 @@ from deformjax.dynamics.train_start import Start, run_meta, starting_point
 from deformjax.dynamics.train_step import (
     TrainState,
     _init_optimizer,
+    chunk_length,
     init_state,
     make_train_chunk,
     plateau_update,
@@ -351,7 +352,8 @@ def _epoch(loop: _Loop, state: TrainState, selection: Selection, epoch: int, pro
 
 def _train_epoch(loop: _Loop, state: TrainState, epoch: int, bar):
     """One epoch of optimizer steps over the samples in a seeded order, in chunks of
-    ``steps_per_call`` (the last one padded with inactive steps). Returns the state and the
+    :func:`~deformjax.dynamics.train_step.chunk_length` (the last one padded with inactive
+    steps). Returns the state and the
     per-step normalised and physical MSEs."""
     cfg, samples = loop.train_cfg, loop.samples
     B, k, steps_per_epoch = cfg.batch_size, cfg.multi_step, loop.steps_per_epoch
@@ -362,7 +364,7 @@ def _train_epoch(loop: _Loop, state: TrainState, epoch: int, bar):
     scale = jnp.asarray(state.plateau.scale, jnp.float32)
     params, opt_state = state.params, state.opt_state
     losses, phys = [], []
-    K = min(cfg.steps_per_call, steps_per_epoch)
+    K = chunk_length(steps_per_epoch, cfg.steps_per_call)
     for c0 in range(0, steps_per_epoch, K):
         sl = steps[c0 : c0 + K]
         n_real = len(sl)
