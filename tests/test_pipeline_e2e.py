@@ -96,6 +96,52 @@ def test_rerun_skips_every_finished_stage(tiny_run):
     ]
 
 
+def test_trainings_side_by_side_train_what_one_after_another_trains(tiny_run, tmp_path):
+    """The fixture's run trained IN and PropNet side by side (the CLI's default --jobs on a
+    machine of 2 or more cores; 2 here); trained again one after another from a copy of its
+    stages, every epoch's losses are the same. Exact equality: the same function on the same
+    inputs and seed, whether or not a thread beside it runs."""
+    import shutil
+
+    out, _ = tiny_run
+    again = tmp_path / "again"
+    shutil.copytree(out, again)
+    status, m = pipeline_run.reproduce(
+        pipeline_run.get_preset("tiny"), again, force=("train",), progress=False,
+        only=("training",), jobs=1,
+    )  # fmt: skip
+    assert status == 0, m.get("failures")
+    rebuilt = sorted(s["name"] for s in m["stages"] if not s["cached"])
+    assert rebuilt == ["train/small_sponge/in", "train/small_sponge/propnet"]
+    side_by_side = _metrics(out)["dynamics"]
+    for model in ("in", "propnet"):
+        for key in ("train_mse", "val_mse", "best_epoch"):
+            assert m["dynamics"][model][key] == side_by_side[model][key], (model, key)
+
+
+def test_a_unit_asked_for_by_two_threads_at_once_is_built_once(tmp_path):
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    from deformjax.pipeline.stages import Runner
+
+    runner, builds, gate = Runner(tmp_path / "stages", log=lambda _: None), [], threading.Event()
+
+    def build(path):
+        builds.append(path)
+        gate.wait(5)  # the second caller arrives while the first builds
+        (path / "x.txt").write_text("built")
+        return {"n": len(builds)}
+
+    with ThreadPoolExecutor(2) as pool:
+        futures = [pool.submit(runner.run, "unit/a", {"v": 1}, build) for _ in range(2)]
+        threading.Timer(0.3, gate.set).start()
+        results = [f.result() for f in futures]
+    assert len(builds) == 1
+    assert results[0].path == results[1].path and results[0].info == results[1].info == {"n": 1}
+    assert (results[0].path / "x.txt").read_text() == "built"
+
+
 def test_broken_intermediate_file_is_rebuilt(tiny_run):
     out, _ = tiny_run
     victim = next(

@@ -22,6 +22,7 @@ import pytest
 
 from deformjax.pipeline import report
 from deformjax.pipeline import run as pipeline_run
+from deformjax.pipeline import train as pipeline_train
 from deformjax.pipeline.context import Context
 from deformjax.pipeline.experiments import dynamics as exp_dynamics
 from deformjax.pipeline.presets import DYNAMICS_METHODS, MODELS, get_preset
@@ -254,7 +255,7 @@ def test_metrics_and_report_name_each_models_tracks(tmp_path, monkeypatch):
         }
         return StageResult(f"rollout/{obj}/{model}", "k", unit, False, 0.0, info)
 
-    monkeypatch.setattr(exp_dynamics, "train", fake_train)
+    monkeypatch.setattr(pipeline_train, "train", fake_train)  # what train_models calls
     monkeypatch.setattr(exp_dynamics, "rollout", fake_rollout)
     ctx = Context(preset, tmp_path, Runner(tmp_path / "stages", plan=True), progress=False)
     results = {"training": exp_dynamics.exp_training(ctx), "rollout": exp_dynamics.exp_rollout(ctx)}

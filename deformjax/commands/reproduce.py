@@ -12,6 +12,7 @@ interrupted run continues where it stopped; a damaged intermediate file is rebui
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -209,6 +210,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="also write OUT/videos/sequences.mp4 and rollout.mp4: the first test trajectory's "
         "graphs and rollouts, a few seconds (deformjax view shows the whole run)",
     )
+    parser.add_argument(
+        "--jobs",
+        type=int_at_least(1, "trainings at a time"),
+        default=None,
+        metavar="N",
+        help="synthetic presets: train at most N models side by side, in threads (default: the "
+        "cores this process may use, at most 4); results are the same for any N, only "
+        "the wall time and each training's train_seconds change",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -295,6 +305,16 @@ STAGES = ("observe", "track", "dataset", "train", "rollout")
 RUN_FILES = ("preset.json", "metrics.json", "report.md", "figures", "stages", "videos")
 
 
+def default_jobs(cap: int = 4) -> int:
+    """``--jobs``'s default: the cores this process may run on (its CPU affinity, which a
+    container's limit sets; else ``os.cpu_count()``), at most ``cap``."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not on every platform
+        cores = os.cpu_count() or 1
+    return max(1, min(cap, cores))
+
+
 def check_force(prefixes, stages=STAGES) -> None:
     """Each ``--force`` prefix names a stage of ``stages`` (a prefix of one, as ``tr``, or a path
     below one, as ``train/small_sponge``); raises ``UsageError`` for the others, which would
@@ -367,6 +387,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         check_force(args.force)
         check_out_folder(out)
+        jobs = default_jobs() if args.jobs is None else args.jobs
     except UsageError as err:
         print(f"deformjax reproduce: {err}", file=sys.stderr)
         return 2
@@ -376,6 +397,7 @@ def main(args: argparse.Namespace) -> int:
         force=tuple(args.force),
         progress=not args.no_progress,
         only=tuple(args.only) if args.only else None,
+        jobs=jobs,
     )
     print(
         f"report: {out}/report.md  metrics: {out}/metrics.json  figures: {out}/figures/  "

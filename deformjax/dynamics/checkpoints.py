@@ -27,6 +27,7 @@ import logging
 import os
 import shutil
 import sys
+import threading
 import warnings
 from collections.abc import Callable
 from typing import NamedTuple
@@ -87,17 +88,28 @@ def _damage(err: BaseException) -> BaseException | None:
     return None
 
 
+_QUIET = {"depth": 0, "level": logging.NOTSET}
+_QUIET_LOCK = threading.Lock()
+
+
 @contextlib.contextmanager
 def _orbax_quiet():
     """Orbax logs each unparsable metadata file at ERROR level (with its bytes) before raising;
-    the caller's one message names the checkpoint instead."""
+    the caller's one message names the checkpoint instead. Counted, so that readers in threads
+    side by side restore absl's level once, when the last of them ends."""
     absl = logging.getLogger("absl")
-    level = absl.level
-    absl.setLevel(logging.CRITICAL)
+    with _QUIET_LOCK:
+        if _QUIET["depth"] == 0:
+            _QUIET["level"] = absl.level
+            absl.setLevel(logging.CRITICAL)
+        _QUIET["depth"] += 1
     try:
         yield
     finally:
-        absl.setLevel(level)
+        with _QUIET_LOCK:
+            _QUIET["depth"] -= 1
+            if _QUIET["depth"] == 0:
+                absl.setLevel(_QUIET["level"])
 
 
 def restore_latest(
@@ -330,6 +342,11 @@ def _differences(own: dict, now: dict, may_change: tuple[str, ...] = ()) -> list
     ]
 
 
+# matplotlib's text layout is not thread-safe (its mathtext parser is shared): trainings side by
+# side in threads (deformjax.pipeline.train.train_models) draw their figures one at a time
+_DRAWING = threading.Lock()
+
+
 def write_history(
     out_dir: str, history: list[dict], units: str = "m", *, figure: bool = True
 ) -> None:
@@ -345,19 +362,20 @@ def write_history(
 
     series = lambda key: [np.nan if h[key] is None else h[key] for h in history]
     panels = {"normalised": "", f"physical ({units})": "_phys"}
-    plot_loss_curves(
-        os.path.join(out_dir, "history.png"),
-        {
-            name: {"train": series("train_mse" + sfx), "val": series("val_mse" + sfx)}
-            for name, sfx in panels.items()
-        },
-        panels="model",
-        title="Training and validation velocity MSE per epoch",
-        ylabel={
-            "normalised": "velocity MSE (normalised)",
-            f"physical ({units})": f"velocity MSE ({units}$^2$/s$^2$)",
-        },
-    )
+    with _DRAWING:
+        plot_loss_curves(
+            os.path.join(out_dir, "history.png"),
+            {
+                name: {"train": series("train_mse" + sfx), "val": series("val_mse" + sfx)}
+                for name, sfx in panels.items()
+            },
+            panels="model",
+            title="Training and validation velocity MSE per epoch",
+            ylabel={
+                "normalised": "velocity MSE (normalised)",
+                f"physical ({units})": f"velocity MSE ({units}$^2$/s$^2$)",
+            },
+        )
 
 
 def write_config(out_dir: str, meta: dict) -> None:

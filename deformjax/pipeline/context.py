@@ -29,13 +29,16 @@ def require(module: str, stage: str, part: str):
 
 @dataclasses.dataclass
 class Context:
-    """One run: preset, output folder (``OUT``), stage runner over ``OUT/stages``."""
+    """One run: preset, output folder (``OUT``), stage runner over ``OUT/stages``. ``jobs``: how
+    many trainings may run at once (:func:`deformjax.pipeline.train.train_models`); it changes
+    no result, only the wall time, so it is no preset field and enters no stage key."""
 
     preset: Preset
     out: Path
     runner: Runner
     progress: bool = True
     log: Callable[[str], None] = print
+    jobs: int = 1
 
     @classmethod
     def create(
@@ -45,10 +48,12 @@ class Context:
         force=(),
         progress: bool = True,
         log: Callable[[str], None] = print,
+        jobs: int = 1,
     ) -> Context:
         out = Path(out)
         (out / "figures").mkdir(parents=True, exist_ok=True)
-        return cls(preset, out, Runner(out / "stages", force=force, log=log), progress, log)
+        runner = Runner(out / "stages", force=force, log=log)
+        return cls(preset, out, runner, progress, log, max(1, int(jobs)))
 
     def figure(self, name: str) -> Path:
         return self.out / "figures" / f"{name}.png"

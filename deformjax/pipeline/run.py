@@ -113,11 +113,13 @@ def reproduce(
     progress: bool = True,
     only: tuple[str, ...] | None = None,
     log: Callable[[str], None] = print,
+    jobs: int = 1,
 ) -> tuple[int, dict]:
     """Run every experiment (or ``only`` those), write ``metrics.json`` and ``report.md`` into
-    ``out``; returns (exit status, metrics). A stage that cannot run is reported, not faked."""
+    ``out``; returns (exit status, metrics). A stage that cannot run is reported, not faked.
+    ``jobs``: trainings run at most that many at a time (``Context.jobs``; results unchanged)."""
     t0 = time.perf_counter()
-    ctx = Context.create(preset, out, force=force, progress=progress, log=log)
+    ctx = Context.create(preset, out, force=force, progress=progress, log=log, jobs=jobs)
     write_json_atomic(ctx.out / "preset.json", preset.to_dict())
     results, failures = {}, {}
     names = list(EXPERIMENTS) if only is None else list(only)

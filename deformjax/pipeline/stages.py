@@ -31,6 +31,9 @@ A finished unit is reused only if its manifest loads, names the same key, every 
 with the recorded size and sha256, and ``validate`` passes. Anything else (a truncated file, a file
 edited by hand, a crash between files) is reported and the unit is rebuilt, never trusted.
 
+Threads: ``run`` may be called from several threads at once (the trainings a run builds side by
+side); a unit asked for twice at once is built once, the second caller waiting for it.
+
 Atomicity: ``build`` writes into ``root/<name>/.<key>.tmp-<pid>-<rand>/``; the manifest goes in
 last and the directory is moved into place with one ``os.replace``. An interrupted run leaves only
 temporary directories, removed when the unit is next built, so rerunning the same command continues
@@ -46,6 +49,7 @@ import hashlib
 import json
 import os
 import shutil
+import threading
 import time
 import uuid
 from collections.abc import Callable, Sequence
@@ -299,6 +303,8 @@ class Runner:
         self.log = log
         self.history: list[dict[str, Any]] = []
         self._done: dict[tuple[str, str], StageResult] = {}  # units finished or checked in this run
+        self._guard = threading.Lock()  # over _locks
+        self._locks: dict[tuple[str, str], threading.Lock] = {}  # one per unit being run
 
     # -- validity -------------------------------------------------------------------------------
     def check(self, path: Path, key: str, validate: ValidateFn | None) -> tuple[dict | None, str]:
@@ -349,6 +355,21 @@ class Runner:
         can continue from it; it still becomes the unit only when ``build`` returns.
         """
         key = settings_key(name, settings, [r.key for r in inputs])
+        with self._guard:
+            lock = self._locks.setdefault((name, key), threading.Lock())
+        with lock:
+            return self._run(name, key, settings, build, inputs, validate, resumable)
+
+    def _run(
+        self,
+        name: str,
+        key: str,
+        settings: dict[str, Any],
+        build: BuildFn,
+        inputs: Sequence[StageResult],
+        validate: ValidateFn | None,
+        resumable: bool,
+    ) -> StageResult:
         unit_dir = self.root / name
         final = unit_dir / key
         if (name, key) in self._done:  # checked or built earlier in this run: no need to rehash

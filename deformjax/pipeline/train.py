@@ -3,15 +3,26 @@ graph dataset.
 
 :func:`train` runs ``deformjax.dynamics.training.train`` (Adam, reduce-on-plateau, orbax
 checkpoints every epoch) into ``OUT/stages/train/<object>/<model>/<key>/model/``; an interrupted
-training continues from its last checkpoint on the next run. :func:`model_config` and
-:func:`train_config` turn the preset into the dynamics package's configurations.
+training continues from its last checkpoint on the next run. :func:`train_models` trains several
+side by side, ``Context.jobs`` at a time. :func:`model_config` and :func:`train_config` turn the
+preset into the dynamics package's configurations.
+
+Side by side: the trainings run in threads of one process (XLA releases the GIL while it
+computes, and the threads share the process's compiled programs); each reads only its dataset
+and seed, so its result is the one it has alone, and only its ``train_seconds`` (the wall time
+of a training that shared the cores) differ. On 2 cores the quick preset's three trainings take
+about three quarters of their time one after another: a training keeps about 1.6 cores busy,
+and one compiling (one core) leaves the other to the rest.
 """
 
 from __future__ import annotations
 
 import json
+import threading
 import time
 import warnings
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -46,11 +57,20 @@ def _validate_model(path: Path) -> None:
         raise ValueError("training history is empty or non-finite")
 
 
-def train(ctx: Context, ds_result: StageResult, obj: str, model: str) -> StageResult:
+def train(
+    ctx: Context,
+    ds_result: StageResult,
+    obj: str,
+    model: str,
+    on_epoch_end: Callable[[dict], None] | None = None,
+) -> StageResult:
     """Train ``model`` ("in", "propnet" or "relational") on ``obj``'s dataset
     (``deformjax.dynamics.training``: Adam, reduce-on-plateau, orbax checkpoints every epoch) with
     the preset's settings for that model (:meth:`Preset.train_fields`). Resumable: an interrupted
-    training continues from its last checkpoint on the next run."""
+    training continues from its last checkpoint on the next run. ``on_epoch_end``: called with
+    each epoch's record, instead of the training's own progress bar and epoch lines, and a
+    resumed run's notes are left to the caller's ``warnings`` (:func:`train_models`: a warnings
+    filter is not per thread)."""
     mcfg, tcfg = model_config(ctx, model), train_config(ctx, model)
     settings = {
         "version": TRAIN_VERSION,
@@ -73,14 +93,14 @@ def train(ctx: Context, ds_result: StageResult, obj: str, model: str) -> StageRe
         work = out / "model"
         resume = (work / "checkpoints").is_dir()
         t0 = time.perf_counter()
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always", RuntimeWarning)
-            res = tr.train(ds, mcfg, tcfg, out_dir=work, resume=resume, progress=ctx.progress)
-        for w in caught:  # a resumed run's notes (a damaged checkpoint set aside) as log lines
-            if issubclass(w.category, RuntimeWarning):
-                ctx.log(f"[stage] train/{obj}/{model}: note: {w.message}")
-            else:
-                warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+        if on_epoch_end is not None:
+            res = tr.train(
+                ds, mcfg, tcfg, out_dir=work, resume=resume, progress=False,
+                on_epoch_end=on_epoch_end,
+            )  # fmt: skip
+        else:
+            with _notes_logged(ctx, f"train/{obj}/{model}"):
+                res = tr.train(ds, mcfg, tcfg, out_dir=work, resume=resume, progress=ctx.progress)
         hist = res.history
         idx = ds.indices("val")
         v = ds.targets[idx][ds.target_mask[idx]]
@@ -107,3 +127,92 @@ def train(ctx: Context, ds_result: StageResult, obj: str, model: str) -> StageRe
         validate=_validate_model,
         resumable=True,
     )
+
+
+class _notes_logged:
+    """Within it, a training's notes (``RuntimeWarning``: a damaged checkpoint set aside on
+    resume) become ``[stage] <what>: note: ...`` log lines; other warnings are shown as usual."""
+
+    def __init__(self, ctx: Context, what: str):
+        self.ctx, self.what = ctx, what
+        self._catch = warnings.catch_warnings(record=True)
+
+    def __enter__(self):
+        self._caught = self._catch.__enter__()
+        warnings.simplefilter("always", RuntimeWarning)
+        return self
+
+    def __exit__(self, *exc):
+        self._catch.__exit__(*exc)
+        for w in self._caught:
+            if issubclass(w.category, RuntimeWarning):
+                self.ctx.log(f"[stage] {self.what}: note: {w.message}")
+            else:
+                warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+        return False
+
+
+def train_models(ctx: Context, items: Sequence[tuple[str, str, StageResult]]) -> list[StageResult]:
+    """:func:`train` of every ``(object, model, dataset)`` of ``items``, ``ctx.jobs`` at a time
+    side by side (module docstring), the most epochs first, one progress bar over all their
+    epochs; the results in the order of ``items``. A failure is raised once every training has
+    ended (those that finished are cached)."""
+    jobs = min(ctx.jobs, len(items))
+    if jobs <= 1:
+        return [train(ctx, ds, obj, model) for obj, model, ds in items]
+    epochs = [train_config(ctx, model).epochs for _, model, _ in items]
+    bar = _SharedBar(ctx, sum(epochs), f"train ({jobs} at a time)")
+    seen = [0] * len(items)
+
+    def one(i: int) -> StageResult:
+        obj, model, ds = items[i]
+
+        def epoch_done(record: dict) -> None:
+            seen[i] += 1
+            bar.update(1)
+
+        result = train(ctx, ds, obj, model, on_epoch_end=epoch_done)
+        bar.skip(epochs[i] - seen[i])  # a cached or resumed training's epochs not run
+        return result
+
+    try:
+        with _notes_logged(ctx, "train"), ThreadPoolExecutor(jobs) as pool:
+            # the longest budgets first (the quick preset's relational 30 epochs beside IN's and
+            # PropNet's 6 one after the other), so the last to finish is not a long one alone
+            order = sorted(range(len(items)), key=lambda i: -epochs[i])
+            futures = {i: pool.submit(one, i) for i in order}
+            return [futures[i].result() for i in range(len(items))]
+    finally:
+        bar.close()
+
+
+class _SharedBar:
+    """One tqdm bar that threads update, opened at the first epoch run (trainings all cached
+    show none); ``skip`` counts epochs that will not run (cached or already trained)."""
+
+    def __init__(self, ctx: Context, total: int, desc: str):
+        self.ctx, self.total, self.desc = ctx, total, desc
+        self._bar, self._skipped, self._lock = None, 0, threading.Lock()
+
+    def update(self, n: int) -> None:
+        if not self.ctx.progress:
+            return
+        with self._lock:
+            if self._bar is None:
+                from tqdm import tqdm
+
+                self._bar = tqdm(
+                    total=self.total, initial=self._skipped, desc=self.desc, unit="epoch"
+                )
+            self._bar.update(n)
+
+    def skip(self, n: int) -> None:
+        with self._lock:
+            if self._bar is None:
+                self._skipped += max(0, n)
+                return
+        self.update(max(0, n))
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()

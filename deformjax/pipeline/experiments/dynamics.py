@@ -32,7 +32,7 @@ from deformjax.pipeline.schema import (
     pick,
 )
 from deformjax.pipeline.stages import load_npz
-from deformjax.pipeline.train import train
+from deformjax.pipeline.train import train_models
 
 
 def augmented_graph_figure(ctx: Context, obj: str, frame_ids) -> tuple[dict, dict]:
@@ -86,20 +86,23 @@ def exp_training(ctx: Context) -> ExperimentResult:
     """Figures 4.7-4.8: training and validation velocity MSE (m^2/s^2) of IN and PropNet per epoch
     on the figure object (every object of the preset is trained; the others go in ``by_object``)."""
     p = ctx.preset
+    datasets = {
+        obj: {method: dataset(ctx, obj, method) for method in p.dynamics_methods}
+        for obj in p.objects
+    }
+    items = [
+        (obj, m, datasets[obj][p.dynamics_method_for(m)]) for obj in p.objects for m in p.models
+    ]
+    trained = dict(zip(((obj, m) for obj, m, _ in items), train_models(ctx, items), strict=True))
     per_object = {}
     for obj in p.objects:
-        datasets = {method: dataset(ctx, obj, method) for method in p.dynamics_methods}
         per_object[obj] = {
-            m: {
-                **train(ctx, datasets[p.dynamics_method_for(m)], obj, m).info,
-                "tracks": p.dynamics_method_for(m),
-            }
-            for m in p.models
+            m: {**trained[obj, m].info, "tracks": p.dynamics_method_for(m)} for m in p.models
         }
         # the first of Preset.dynamics_methods' datasets (the preset's own tracks when a model
         # learns from them), and every dataset by its tracks
-        per_object[obj]["dataset"] = next(iter(datasets.values())).info
-        per_object[obj]["datasets"] = {method: r.info for method, r in datasets.items()}
+        per_object[obj]["dataset"] = next(iter(datasets[obj].values())).info
+        per_object[obj]["datasets"] = {method: r.info for method, r in datasets[obj].items()}
     obj = p.figure_object
     hist = {
         m: {"train": per_object[obj][m]["train_mse"], "val": per_object[obj][m]["val_mse"]}
@@ -137,11 +140,12 @@ def exp_rollout(ctx: Context) -> ExperimentResult:
     p = ctx.preset
     several = len(p.dynamics_methods) > 1
     per_object, curves, panel_tracks = {}, {}, {}
+    items = [(obj, m, model_dataset(ctx, obj, m)) for obj in p.objects for m in p.models]
+    trained = dict(zip(((obj, m) for obj, m, _ in items), train_models(ctx, items), strict=True))
     for obj in p.objects:
         per_object[obj] = {}
         for m in p.models:
-            ds = model_dataset(ctx, obj, m)
-            r = rollout(ctx, ds, train(ctx, ds, obj, m), obj, m)
+            r = rollout(ctx, model_dataset(ctx, obj, m), trained[obj, m], obj, m)
             per_object[obj][m] = {**r.info, "tracks": p.dynamics_method_for(m)}
             if obj == p.figure_object:
                 d = load_npz(r.file("rmse.npz"))
