@@ -580,14 +580,6 @@ def test_the_prediction_is_the_mean_of_the_ensembles_rollouts(tmp_path, monkeypa
     assert [float(np.unique(r)[0]) for r in each] == [4.0, 5.0, 6.0]  # each seed's, in order
     assert "mean of 3 seeds' rollouts" in note
     assert [h["name"] for h in runner.history] == [f"train_rollout/seed{s}" for s in (4, 5, 6)]
-    # the seeds side by side (threads): the same mean and each seed's rollout in seed order
-    runner = Runner(tmp_path / "side_by_side", log=lambda *a: None)
-    pred, _, each = predict(runner, preset, SimpleNamespace(name="t"), recs, by_name, False, jobs=3)
-    np.testing.assert_array_equal(pred, 5.0)
-    assert [float(np.unique(r)[0]) for r in each] == [4.0, 5.0, 6.0]
-    assert sorted(h["name"] for h in runner.history) == [
-        f"train_rollout/seed{s}" for s in (4, 5, 6)
-    ]
 
 
 def test_the_kinematic_baseline_is_frame_0_pushed_out_of_the_ball(tmp_path):
@@ -646,7 +638,7 @@ def test_a_failed_prediction_is_reported_and_fails_the_command(tmp_path, monkeyp
     data = tmp_path / "data"
     _fake_recording(data, "plasticine_a", True)
 
-    def failed(folder, out, preset, force=(), progress=True, jobs=1):
+    def failed(folder, out, preset, force=(), progress=True):
         return {"failures": {"prediction": "stage train_rollout/seed0 failed"}, "figures": [],
                 "wall_seconds": 1.0}  # fmt: skip
 

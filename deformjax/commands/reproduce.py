@@ -215,10 +215,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=int_at_least(1, "trainings at a time"),
         default=None,
         metavar="N",
-        help="train at most N models side by side, in threads (the synthetic presets' models, "
-        "the real preset's ensemble seeds; default: the cores this process may use, at most "
-        "4); results are the same for any N, only the wall time and each training's "
-        "train_seconds change",
+        help="synthetic presets: train at most N models side by side, in threads (default: the "
+        "cores this process may use, at most 4); results are the same for any N, only "
+        "the wall time and each training's train_seconds change",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 

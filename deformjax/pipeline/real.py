@@ -104,11 +104,9 @@ def reproduce_real(
     preset: RealPreset = RealPreset(),
     force: tuple[str, ...] = (),
     progress: bool = True,
-    jobs: int = 1,
 ) -> dict:
     """Run the real preset (module docstring) and write ``out/metrics.json``, ``out/report.md``
-    and ``out/figures/``; returns the metrics. ``ValueError`` for a bad folder or split.
-    ``jobs``: the ensemble's seeds train at most that many at a time (results unchanged)."""
+    and ``out/figures/``; returns the metrics. ``ValueError`` for a bad folder or split."""
     from deformjax.tracks import load_tracks
 
     t0 = time.perf_counter()
@@ -163,7 +161,7 @@ def reproduce_real(
     if ds is not None:
         try:
             predicted, note, seed_rollouts = predict(
-                runner, preset, held, train, tracks_by_name, progress, ds, jobs
+                runner, preset, held, train, tracks_by_name, progress, ds
             )
         except StageError as err:  # the rest of the report still stands; the error is in it
             predicted, note = None, f"training or rollout failed: {err}"
@@ -301,7 +299,7 @@ def main(args) -> int:
     import sys
 
     from deformjax.commands._safety import UsageError
-    from deformjax.commands.reproduce import check_force, check_out_folder, default_jobs
+    from deformjax.commands.reproduce import check_force, check_out_folder
 
     given = [
         f"--{n.replace('_', '-')}"
@@ -337,12 +335,7 @@ def main(args) -> int:
         return 2
     try:
         metrics = reproduce_real(
-            folder,
-            out,
-            preset,
-            force=tuple(args.force),
-            progress=not args.no_progress,
-            jobs=default_jobs() if getattr(args, "jobs", None) is None else args.jobs,
+            folder, out, preset, force=tuple(args.force), progress=not args.no_progress
         )
     except ValueError as err:
         print(f"deformjax reproduce: {err}", file=sys.stderr)

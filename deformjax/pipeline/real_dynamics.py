@@ -15,7 +15,6 @@ stage per seed (:func:`predict`); and the prediction without learning scored bes
 from __future__ import annotations
 
 import dataclasses
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import NamedTuple
 
@@ -318,14 +317,7 @@ class Prediction(NamedTuple):
 
 
 def predict(
-    runner: Runner,
-    preset,
-    held,
-    train_recs,
-    tracks_by_name: dict,
-    progress: bool,
-    ds=None,
-    jobs: int = 1,
+    runner: Runner, preset, held, train_recs, tracks_by_name: dict, progress: bool, ds=None
 ) -> Prediction:
     """Train the preset's model (``preset.model``) on ``train_recs``' tracks and roll it out
     free-running on ``held``'s (:class:`Prediction`). No positions, with the reason as the note,
@@ -335,8 +327,7 @@ def predict(
     test split). ``preset.ensemble`` models are trained with consecutive seeds (one cached
     stage each) and the prediction is the mean of their rollouts' positions: with two training
     presses a single model's score moves with its seed, and the mean of independently trained
-    models varies less. ``jobs``: at most that many seeds train side by side, in threads (as
-    ``deformjax.pipeline.train.train_models`` does; the rollouts are the same for any ``jobs``).
+    models varies less.
     """
     if ds is None:
         ds, why = held_out_dataset(preset, held, train_recs, tracks_by_name)
@@ -352,8 +343,8 @@ def predict(
             preset = dataclasses.replace(preset, pusher_ball="off")
             no_ball = "; no pusher ball radius in the track file, so no ball constraint"
     in_step = rollout_constraints(preset, tracks_by_name[held.name][1], "step")
-
-    def seed_rollout(seed: int) -> np.ndarray:
+    rollouts = []
+    for seed in range(preset.seed, preset.seed + preset.ensemble):
         train_cfg = train_config(preset, seed)
         settings = {
             "tracks": [tracks_digest(tracks_by_name[r.name][1]) for r in [*train_recs, held]],
@@ -389,14 +380,7 @@ def predict(
             return {}
 
         unit = runner.run(f"train_rollout/seed{seed}", settings, build, resumable=True)
-        return np.load(unit.file("predicted.npy"))
-
-    seeds = list(range(preset.seed, preset.seed + preset.ensemble))
-    if min(jobs, len(seeds)) <= 1:
-        rollouts = [seed_rollout(seed) for seed in seeds]
-    else:
-        with ThreadPoolExecutor(min(jobs, len(seeds))) as pool:
-            rollouts = list(pool.map(seed_rollout, seeds))  # in seed order
+        rollouts.append(np.load(unit.file("predicted.npy")))
     n = len(rollouts)
     what = f"{preset.model} model" + (f", mean of {n} seeds' rollouts" if n > 1 else "")
     radius = graph_cfg.contact_radius * model_cfg.contact_radius_factor
