@@ -243,7 +243,8 @@ def test_an_unlabelled_test_press_without_an_roi_is_refused_before_tracking(tmp_
 
 
 @pytest.mark.parametrize(
-    "flag", [["--lr", "0.1"], ["--min-iters", "0"], ["--videos"], ["--objects", "ball"]]
+    "flag",
+    [["--lr", "0.1"], ["--min-iters", "0"], ["--videos"], ["--objects", "ball"], ["--jobs", "2"]],
 )
 def test_reproduce_real_refuses_options_it_would_ignore(tmp_path, capsys, flag):
     (tmp_path / "empty").mkdir()

@@ -269,6 +269,7 @@ SYNTHETIC_ONLY = (
     "multi_step",
     "select_by",
     "videos",
+    "jobs",  # the real preset's trainings hold the GIL: side by side they gain nothing
 )
 
 

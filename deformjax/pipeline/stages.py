@@ -200,6 +200,12 @@ def _module_closure(module: str, exclude: tuple[str, ...] = ()) -> dict[str, str
     return digests
 
 
+# CPython 3.11's ast.parse is not safe to run in two threads at once (it can fail with
+# "SystemError: AST constructor recursion depth mismatch"): stages built side by side in threads
+# hash their code one at a time (each part once per process, so the wait is short)
+_HASHING = threading.Lock()
+
+
 def code_hash(*parts: str | Callable | type, exclude: Sequence[str] = ()) -> str:
     """A hash of the code a stage runs, for its settings.
 
@@ -220,8 +226,9 @@ def code_hash(*parts: str | Callable | type, exclude: Sequence[str] = ()) -> str
     does not change its keys (the next process sees the edit).
     """
     digests = {}
-    for part in parts:
-        digests.update(_part_digests(part, tuple(exclude)))
+    with _HASHING:
+        for part in parts:
+            digests.update(_part_digests(part, tuple(exclude)))
     payload = json.dumps(digests, sort_keys=True)
     return hashlib.sha256(payload.encode()).hexdigest()[:16]
 

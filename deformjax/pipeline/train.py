@@ -169,7 +169,7 @@ def train_models(ctx: Context, items: Sequence[tuple[str, str, StageResult]]) ->
 
         def epoch_done(record: dict) -> None:
             seen[i] += 1
-            bar.update(1)
+            bar.update(1, f"{obj}/{model} {_epoch_summary(record, epochs[i])}")
 
         result = train(ctx, ds, obj, model, on_epoch_end=epoch_done)
         bar.skip(epochs[i] - seen[i])  # a cached or resumed training's epochs not run
@@ -186,6 +186,21 @@ def train_models(ctx: Context, items: Sequence[tuple[str, str, StageResult]]) ->
         bar.close()
 
 
+def _epoch_summary(record: dict, epochs: int) -> str:
+    """``epoch e/E: train MSE ..., validation MSE ...`` (normalised, as the training's own epoch
+    lines) and the validation rollouts' RMSE where the model has them (the relational model)."""
+    text = (
+        f"epoch {record['epoch']}/{epochs}: train MSE {record['train_mse']:.4g}, "
+        f"validation MSE {record['val_mse']:.4g}"
+    )
+    rollout = next((k for k in record if k.startswith("val_rollout_rmse_")), None)
+    if rollout is not None and record[rollout] is not None:
+        units = rollout.removeprefix("val_rollout_rmse_")
+        value = record[rollout] * (1e3 if units == "m" else 1.0)
+        text += f", validation rollout RMSE {value:.3g} {'mm' if units == 'm' else units}"
+    return text
+
+
 class _SharedBar:
     """One tqdm bar that threads update, opened at the first epoch run (trainings all cached
     show none); ``skip`` counts epochs that will not run (cached or already trained)."""
@@ -194,7 +209,8 @@ class _SharedBar:
         self.ctx, self.total, self.desc = ctx, total, desc
         self._bar, self._skipped, self._lock = None, 0, threading.Lock()
 
-    def update(self, n: int) -> None:
+    def update(self, n: int, line: str | None = None) -> None:
+        """Count ``n`` epochs run; ``line``, if given, is printed above the bar."""
         if not self.ctx.progress:
             return
         with self._lock:
@@ -204,6 +220,8 @@ class _SharedBar:
                 self._bar = tqdm(
                     total=self.total, initial=self._skipped, desc=self.desc, unit="epoch"
                 )
+            if line is not None:
+                self._bar.write(line)
             self._bar.update(n)
 
     def skip(self, n: int) -> None:
