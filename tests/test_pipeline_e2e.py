@@ -119,6 +119,50 @@ def test_trainings_side_by_side_train_what_one_after_another_trains(tiny_run, tm
             assert m["dynamics"][model][key] == side_by_side[model][key], (model, key)
 
 
+def test_side_by_side_trainings_resume_and_log_a_damaged_checkpoint_set_aside(tiny_run, tmp_path):
+    """Both trainings interrupted after their last epoch's checkpoint (their units' folders put
+    back as work folders), PropNet's last checkpoint garbled: run again side by side, both
+    resume and each worker thread's warning becomes a `note:` log line: IN has nothing left to
+    train, PropNet sets the damaged checkpoint aside and trains that epoch again, ending with
+    the losses of the uninterrupted run."""
+    import os
+    import shutil
+
+    out, _ = tiny_run
+    again = tmp_path / "again"
+    shutil.copytree(out, again)
+    for model in ("in", "propnet"):
+        (unit,) = (again / "stages" / "train" / "small_sponge" / model).iterdir()
+        (unit / "manifest.json").unlink()
+        unit.rename(unit.with_name(f".{unit.name}.work"))  # the runner's resumable build folder
+        if model == "propnet":
+            for root, _, files in os.walk(
+                unit.with_name(f".{unit.name}.work") / "model" / "checkpoints" / "2"
+            ):
+                for f in files:
+                    Path(root, f).write_bytes(b"\x00garbage")
+    logs = []
+    status, m = pipeline_run.reproduce(
+        pipeline_run.get_preset("tiny"), again, progress=False, only=("training",),
+        log=logs.append, jobs=2,
+    )  # fmt: skip
+    assert status == 0, m.get("failures")
+    notes = [line for line in logs if line.startswith("[stage] train: note: ")]
+    assert len(notes) == 2, logs  # IN: all its epochs trained already; PropNet: the damage
+    (done,) = [n for n in notes if "/in/" in n]
+    (damaged,) = [n for n in notes if "/propnet/" in n]
+    assert "has trained all its 2 epochs" in done
+    assert "epoch 2" in damaged and "damaged" in damaged and "corrupt_checkpoints" in damaged
+    side_by_side = _metrics(out)["dynamics"]
+    for model in ("in", "propnet"):
+        (unit,) = (again / "stages" / "train" / "small_sponge" / model).iterdir()
+        assert json.loads((unit / "manifest.json").read_text())["info"]["resumed"] is True
+        for key in ("train_mse", "val_mse"):
+            np.testing.assert_allclose(  # a resumed epoch: as in the dynamics' own resume test
+                m["dynamics"][model][key], side_by_side[model][key], rtol=1e-5
+            )
+
+
 def test_a_unit_asked_for_by_two_threads_at_once_is_built_once(tmp_path):
     import threading
     from concurrent.futures import ThreadPoolExecutor
