@@ -216,8 +216,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         metavar="N",
         help="synthetic presets: train at most N models side by side, in threads (default: the "
-        "cores this process may use, at most 4); results are the same for any N, only "
-        "the wall time and each training's train_seconds change",
+        "cores this process may use, at most 4); every score and loss is the same for any N, "
+        "only the wall time and each training's train_seconds change",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 

@@ -22,7 +22,7 @@ import threading
 import time
 import warnings
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
 from pathlib import Path
 
 import numpy as np
@@ -155,14 +155,17 @@ class _notes_logged:
 def train_models(ctx: Context, items: Sequence[tuple[str, str, StageResult]]) -> list[StageResult]:
     """:func:`train` of every ``(object, model, dataset)`` of ``items``, ``ctx.jobs`` at a time
     side by side (module docstring), the most epochs first, one progress bar over all their
-    epochs; the results in the order of ``items``. A failure is raised once every training has
-    ended (those that finished are cached)."""
+    epochs; the results in the order of ``items``. On a failure or Ctrl-C no queued training
+    starts and the running ones stop after their next epoch's checkpoint (resumable, as a
+    training interrupted one after another); the first failure in ``items`` order is raised,
+    and the others that have failed by then are logged."""
     jobs = min(ctx.jobs, len(items))
     if jobs <= 1:
         return [train(ctx, ds, obj, model) for obj, model, ds in items]
     epochs = [train_config(ctx, model).epochs for _, model, _ in items]
     bar = _SharedBar(ctx, sum(epochs), f"train ({jobs} at a time)")
     seen = [0] * len(items)
+    stop = threading.Event()  # set on Ctrl-C or a failure: the others end at their next epoch
 
     def one(i: int) -> StageResult:
         obj, model, ds = items[i]
@@ -170,20 +173,44 @@ def train_models(ctx: Context, items: Sequence[tuple[str, str, StageResult]]) ->
         def epoch_done(record: dict) -> None:
             seen[i] += 1
             bar.update(1, f"{obj}/{model} {_epoch_summary(record, epochs[i])}")
+            if stop.is_set():  # the epoch's checkpoint is written: the next run resumes here
+                raise KeyboardInterrupt
 
         result = train(ctx, ds, obj, model, on_epoch_end=epoch_done)
         bar.skip(epochs[i] - seen[i])  # a cached or resumed training's epochs not run
         return result
 
+    pool = ThreadPoolExecutor(jobs)
     try:
-        with _notes_logged(ctx, "train"), ThreadPoolExecutor(jobs) as pool:
+        with _notes_logged(ctx, "train"):
             # the longest budgets first (the quick preset's relational 30 epochs beside IN's and
             # PropNet's 6 one after the other), so the last to finish is not a long one alone
             order = sorted(range(len(items)), key=lambda i: -epochs[i])
             futures = {i: pool.submit(one, i) for i in order}
+            wait(futures.values(), return_when=FIRST_EXCEPTION)
+            failed = [i for i in range(len(items)) if _failure(futures[i]) is not None]
+            if failed:
+                stop.set()
+                pool.shutdown(wait=True, cancel_futures=True)
+                for i in failed[1:]:  # the first is raised; the others are said
+                    ctx.log(f"[stage] train: also failed: {_failure(futures[i])}")
+                raise _failure(futures[failed[0]])
             return [futures[i].result() for i in range(len(items))]
+    except BaseException:  # Ctrl-C in the main thread: no queued training starts
+        stop.set()
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
     finally:
+        pool.shutdown(wait=True)
         bar.close()
+
+
+def _failure(future) -> BaseException | None:
+    """The error a finished training raised (``None`` while it runs, once it succeeded, or if it
+    was cancelled before it started)."""
+    if not future.done() or future.cancelled():
+        return None
+    return future.exception()
 
 
 def _epoch_summary(record: dict, epochs: int) -> str:
