@@ -36,7 +36,9 @@ FIGURES = [
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("tiny")
-    status = cli.main(["reproduce", "--preset", "tiny", "--out", str(out), "--no-progress"])
+    status = cli.main(
+        ["reproduce", "--preset", "tiny", "--out", str(out), "--no-progress", "--jobs", "2"]
+    )
     return out, status
 
 
@@ -97,8 +99,8 @@ def test_rerun_skips_every_finished_stage(tiny_run):
 
 
 def test_trainings_side_by_side_train_what_one_after_another_trains(tiny_run, tmp_path):
-    """The fixture's run trained IN and PropNet side by side (the CLI's default --jobs on a
-    machine of 2 or more cores; 2 here); trained again one after another from a copy of its
+    """The fixture's run trained IN and PropNet side by side (the CLI's default --jobs, pinned
+    to 2 by the fixture); trained again one after another from a copy of its
     stages, every epoch's losses are the same. Exact equality: the same function on the same
     inputs and seed, whether or not a thread beside it runs."""
     import shutil
@@ -117,6 +119,14 @@ def test_trainings_side_by_side_train_what_one_after_another_trains(tiny_run, tm
     for model in ("in", "propnet"):
         for key in ("train_mse", "val_mse", "best_epoch"):
             assert m["dynamics"][model][key] == side_by_side[model][key], (model, key)
+    # the report says when the train stage's seconds may overlap
+    assert m["jobs"] == 1 and "at a time" not in (again / "report.md").read_text()
+    _, m2 = pipeline_run.reproduce(
+        pipeline_run.get_preset("tiny"), again, progress=False, only=("training",), jobs=2
+    )  # every unit cached now
+    assert (
+        m2["jobs"] == 2 and "trainings ran up to 2 at a time" in (again / "report.md").read_text()
+    )
 
 
 def test_side_by_side_trainings_resume_and_log_a_damaged_checkpoint_set_aside(tiny_run, tmp_path):

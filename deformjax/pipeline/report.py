@@ -657,9 +657,16 @@ def write_report(out_dir: str | os.PathLike, metrics: Metrics) -> str:
     times = stage_seconds(metrics.get("stages") or [])
     if times:
         L.append("## Where the time went\n")
+        side_by_side = (
+            f" The trainings ran up to {metrics['jobs']} at a time (`--jobs`), so the train "
+            "stage's seconds add up time they shared; the run's wall time was "
+            f"{metrics['wall_seconds']:.0f} s."
+            if metrics.get("jobs", 1) > 1
+            else ""
+        )
         L.append(
             "Build time of every stage unit this run used (cached units count the time they took "
-            "when built).\n"
+            f"when built).{side_by_side}\n"
         )
         L.append(
             _table(

@@ -102,8 +102,9 @@ def assemble_metrics(
     """The ``metrics.json`` dict (:mod:`deformjax.pipeline.schema`)."""
     p = ctx.preset
     return schema.assemble_metrics(
-        p.to_dict(), p.figure_object, ctx.out, results, failures, wall, ctx.runner.history
-    )
+        p.to_dict(), p.figure_object, ctx.out, results, failures, wall, ctx.runner.history,
+        ctx.jobs,
+    )  # fmt: skip
 
 
 def reproduce(

@@ -137,6 +137,7 @@ class Metrics(TypedDict, total=False):
     tracking: dict[str, Any]  # <method>: TrackingMetrics, "k": int, "by_object": {...}
     dynamics: dict[str, Any]  # <model>: ModelMetrics, "dataset", "datasets", "by_object", ...
     stages: list[dict[str, Any]]
+    jobs: int  # trainings at most that many at a time (``reproduce --jobs``)
 
 
 def keys(schema: type) -> tuple[str, ...]:
@@ -215,6 +216,7 @@ def assemble_metrics(
     failures: Mapping[str, str],
     wall_seconds: float,
     stages: list[dict[str, Any]],
+    jobs: int = 1,
 ) -> Metrics:
     """``metrics.json``: the run's own fields, then every experiment's slice, merged."""
     m: dict[str, Any] = {
@@ -230,4 +232,5 @@ def assemble_metrics(
         m["figures"].update({k: os.path.relpath(v, out) for k, v in r.figures.items()})
         merge(m, r.metrics)
     m["stages"] = stages
+    m["jobs"] = int(jobs)
     return m  # type: ignore[return-value]
