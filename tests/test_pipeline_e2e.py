@@ -129,6 +129,43 @@ def test_trainings_side_by_side_train_what_one_after_another_trains(tiny_run, tm
     )
 
 
+def test_trajectories_tracked_side_by_side_are_those_tracked_one_at_a_time(tiny_run, tmp_path):
+    """The fixture's run (--jobs 2) observed and tracked trajectories 1 and 2 (timings no report
+    shows) in threads; built again one at a time, the same nodes. Exact: the same functions on
+    the same seed."""
+    import shutil
+
+    from deformjax.pipeline.context import Context
+    from deformjax.pipeline.dataset import untimed_seeds
+    from deformjax.pipeline.stages import Runner
+
+    out, _ = tiny_run
+    tiny = pipeline_run.get_preset("tiny")
+    assert untimed_seeds(Context(tiny, out, Runner(out / "stages"), jobs=2), "small_sponge") == [
+        1,
+        2,
+    ]  # trajectory 0: the runtime study's and the tracking table's timings
+    again = tmp_path / "again"
+    shutil.copytree(out, again)
+    force = ("observe/small_sponge/001", "track/small_sponge/001/bcgng-")
+    status, m = pipeline_run.reproduce(
+        tiny, again, force=force, progress=False, only=("training",), jobs=1
+    )
+    assert status == 0, m.get("failures")
+    rebuilt = sorted(s["name"] for s in m["stages"] if not s["cached"])
+    assert rebuilt == ["observe/small_sponge/001", "track/small_sponge/001/bcgng-qe0.005"]
+    for run in (out, again):
+        (path,) = (run / "stages" / "track" / "small_sponge" / "001" / "bcgng-qe0.005").glob(
+            "*/tracks.npz"
+        )
+        with np.load(path) as d:
+            if run == out:
+                first = {k: d[k] for k in ("positions", "node_mask", "adjacency")}
+            else:
+                for k, v in first.items():
+                    np.testing.assert_array_equal(d[k], v, err_msg=k)
+
+
 def test_side_by_side_trainings_resume_and_log_a_damaged_checkpoint_set_aside(tiny_run, tmp_path):
     """Both trainings interrupted after their last epoch's checkpoint (their units' folders put
     back as work folders), PropNet's last checkpoint garbled: run again side by side, both

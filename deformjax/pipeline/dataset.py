@@ -13,10 +13,19 @@ that read ``stages/dataset/<object>/<key>/`` find the thesis' dataset there), an
 ``dataset/<object>/<method>`` for any other method. A dataset's name does not depend on which
 models use it, so models whose methods agree share one unit, and the same tracks give the same
 key whichever preset field chose them.
+
+Side by side (``Context.jobs`` > 1): the observations and tracks of the trajectories whose
+timings no report shows (all but the figure object's first trajectory and each object's
+``eval_trajectories``, whose per-frame milliseconds are Figures 3.13-3.14's and the tracking
+table's) are built in threads, ``jobs`` trajectories at a time, before the dataset reads them
+(:func:`prebuild_tracks`); the others are built one at a time as before. Each unit reads only
+its seed, so the tracks are the ones built one after another.
 """
 
 from __future__ import annotations
 
+import dataclasses
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +56,7 @@ def dataset(ctx: Context, obj: str, method: str) -> StageResult:
     p = ctx.preset
     if method not in DYNAMICS_METHODS:
         raise ValueError(f"unknown dataset method {method!r}; choose from {DYNAMICS_METHODS}")
+    prebuild_tracks(ctx, obj, method)
     tracks = [
         track(ctx, observe(ctx, obj, s), obj, s, method, p.qe_max)
         for s in progress(p.seeds, ctx, desc=f"track {obj} ({method})", unit="trajectory")
@@ -86,6 +96,49 @@ def dataset(ctx: Context, obj: str, method: str) -> StageResult:
     return ctx.runner.run(
         dataset_unit(obj, method), settings, build, inputs=tracks, validate=validate
     )
+
+
+def untimed_seeds(ctx: Context, obj: str) -> list[int]:
+    """The seeds of ``obj`` whose observation and tracking timings no report shows: all but the
+    first ``eval_trajectories`` (the tracking table) and, for the figure object, its first (the
+    runtime study, Figures 3.13-3.14)."""
+    p = ctx.preset
+    first = max(p.eval_trajectories, 1 if obj == p.figure_object else 0)
+    timed = set(p.seeds[:first])
+    return [s for s in p.seeds if s not in timed]
+
+
+def prebuild_tracks(ctx: Context, obj: str, method: str) -> None:
+    """With ``ctx.jobs`` > 1: observe and track (``method`` at QE_max) every trajectory of
+    :func:`untimed_seeds` in threads, ``jobs`` at a time (module docstring), one progress bar
+    over them; the stage units are then cached for :func:`dataset`. A failure is left to
+    :func:`dataset`, which builds that unit again one at a time and reports it as it always
+    does. With ``jobs`` 1 nothing happens."""
+    seeds = untimed_seeds(ctx, obj)
+    if ctx.jobs <= 1 or len(seeds) < 2:
+        return
+    quiet = dataclasses.replace(ctx, progress=False)  # no per-frame bars from the threads
+
+    def chain(seed: int) -> None:
+        track(quiet, observe(quiet, obj, seed), obj, seed, method, ctx.preset.qe_max)
+
+    pool = ThreadPoolExecutor(min(ctx.jobs, len(seeds)))
+    try:
+        futures = [pool.submit(chain, s) for s in seeds]
+        bar = progress(
+            as_completed(futures),
+            ctx,
+            desc=f"track {obj} ({method}, {ctx.jobs} at a time)",
+            total=len(futures),
+            unit="trajectory",
+        )
+        for f in bar:
+            f.exception()  # a failure is built and reported again by dataset()
+    except BaseException:  # Ctrl-C: no queued trajectory starts (running units end theirs)
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    finally:
+        pool.shutdown(wait=True)
 
 
 def model_dataset(ctx: Context, obj: str, model: str) -> StageResult:
