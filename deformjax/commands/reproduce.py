@@ -215,9 +215,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=int_at_least(1, "trainings at a time"),
         default=None,
         metavar="N",
-        help="synthetic presets: train at most N models side by side, in threads (default: the "
-        "cores this process may use, at most 4); every score and loss is the same for any N, "
-        "only the wall time and each training's train_seconds change",
+        help="synthetic presets: train at most N models side by side, in threads, and observe "
+        "and track as many trajectories at once where no figure shows their timings (default: "
+        "the cores this process may use, at most 4); every score and loss is the same for any "
+        "N, only the wall time and the seconds a stage took change",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
