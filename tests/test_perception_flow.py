@@ -1,6 +1,7 @@
 """perception.flow: flow sampling, the forward-backward check, neighbour fill, 2-D/3-D carrying,
 OpenCV flow on a known shift, and flow-guided tracking with an oracle flow."""
 
+import warnings
 from typing import NamedTuple
 
 import jax
@@ -197,7 +198,11 @@ def test_the_surface_depth_leaves_out_the_finger_and_follows_the_slope():
     depth[:, 31:] -= 300  # the finger, 3 cm nearer, right of column 30
     mask[:, 31:] = False
     uv = np.array([[29.4, 20.0], [10.0, 10.0], [55.0, 20.0]])
-    z = F.surface_depth(uv, depth, 1e-4, mask)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no warning, and no warnings filter of its own (the
+        before = list(warnings.filters)  # filters are process-wide: tracks built in threads)
+        z = F.surface_depth(uv, depth, 1e-4, mask)
+        assert warnings.filters == before
     np.testing.assert_allclose(z[:2], 0.4 + 0.001 * uv[:2, 0], atol=2e-5)  # 0.1 mm units
     assert np.isnan(z[2])  # no object pixel in its window: no depth, the neighbours decide
     with pytest.raises(ValueError, match="mask"):

@@ -125,7 +125,8 @@ def test_trainings_side_by_side_train_what_one_after_another_trains(tiny_run, tm
         pipeline_run.get_preset("tiny"), again, progress=False, only=("training",), jobs=2
     )  # every unit cached now
     assert (
-        m2["jobs"] == 2 and "trainings ran up to 2 at a time" in (again / "report.md").read_text()
+        m2["jobs"] == 2
+        and "allowed up to 2 trainings at a time" in (again / "report.md").read_text()
     )
 
 

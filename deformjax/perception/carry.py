@@ -33,8 +33,6 @@ fitted surface at both ends of the motion rather than from single pixels.
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
 
 from deformjax.perception.flow_field import FlowField, box_around, flow_reliable
@@ -216,9 +214,12 @@ def surface_depth(
     ok &= z > 0
     if mask is not None:
         ok &= np.asarray(mask, bool)[rr, cc]
-    with warnings.catch_warnings():  # a window with no object depth: NaN, no depth
-        warnings.simplefilter("ignore", RuntimeWarning)
-        med = np.nanmedian(np.where(ok, z, np.nan), axis=1)
+    # a window with no object depth: NaN, no depth (its rows left out of nanmedian, which warns
+    # on an all-NaN row; a warnings filter is process-wide, not safe in tracks built in threads)
+    med = np.full(z.shape[0], np.nan)
+    any_ok = ok.any(axis=1)
+    if any_ok.any():
+        med[any_ok] = np.nanmedian(np.where(ok[any_ok], z[any_ok], np.nan), axis=1)
     with np.errstate(invalid="ignore"):
         ok &= np.abs(z - med[:, None]) <= gate_m
     # weighted least squares of the plane, in coordinates centred on the point itself

@@ -30,8 +30,10 @@ def require(module: str, stage: str, part: str):
 @dataclasses.dataclass
 class Context:
     """One run: preset, output folder (``OUT``), stage runner over ``OUT/stages``. ``jobs``: how
-    many trainings may run at once (:func:`deformjax.pipeline.train.train_models`); it changes
-    no result, only the wall time, so it is no preset field and enters no stage key."""
+    many trainings may run at once (:func:`deformjax.pipeline.train.train_models`), and
+    observations and tracks whose timings no report shows
+    (:func:`deformjax.pipeline.dataset.prebuild_tracks`); it changes no result, only the wall
+    time, so it is no preset field and enters no stage key."""
 
     preset: Preset
     out: Path

@@ -25,6 +25,7 @@ its seed, so the tracks are the ones built one after another.
 from __future__ import annotations
 
 import dataclasses
+import threading
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
@@ -118,13 +119,16 @@ def prebuild_tracks(ctx: Context, obj: str, method: str) -> None:
     if ctx.jobs <= 1 or len(seeds) < 2:
         return
     quiet = dataclasses.replace(ctx, progress=False)  # no per-frame bars from the threads
+    stop = threading.Event()  # Ctrl-C: a running observation's track is not started
 
     def chain(seed: int) -> None:
-        track(quiet, observe(quiet, obj, seed), obj, seed, method, ctx.preset.qe_max)
+        obs = observe(quiet, obj, seed)
+        if not stop.is_set():
+            track(quiet, obs, obj, seed, method, ctx.preset.qe_max)
 
     pool = ThreadPoolExecutor(min(ctx.jobs, len(seeds)))
     try:
-        futures = [pool.submit(chain, s) for s in seeds]
+        futures = {pool.submit(chain, s): s for s in seeds}
         bar = progress(
             as_completed(futures),
             ctx,
@@ -133,8 +137,14 @@ def prebuild_tracks(ctx: Context, obj: str, method: str) -> None:
             unit="trajectory",
         )
         for f in bar:
-            f.exception()  # a failure is built and reported again by dataset()
-    except BaseException:  # Ctrl-C: no queued trajectory starts (running units end theirs)
+            if f.exception() is not None:  # built again and reported by dataset()
+                ctx.log(
+                    f"[stage] {obj} trajectory {futures[f]}, observed and tracked side by side, "
+                    f"failed ({type(f.exception()).__name__}: {f.exception()}); building it "
+                    "again one at a time"
+                )
+    except BaseException:  # Ctrl-C: no queued trajectory starts, no running one's track
+        stop.set()
         pool.shutdown(wait=True, cancel_futures=True)
         raise
     finally:

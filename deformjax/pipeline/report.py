@@ -658,9 +658,9 @@ def write_report(out_dir: str | os.PathLike, metrics: Metrics) -> str:
     if times:
         L.append("## Where the time went\n")
         side_by_side = (
-            f" The trainings ran up to {metrics['jobs']} at a time, as did the observations "
-            "and tracks whose timings no figure shows (`--jobs`), so those stages' seconds add "
-            "up time they shared; the run's wall time was "
+            f" This run allowed up to {metrics['jobs']} trainings at a time (`--jobs`), and "
+            "as many observations and tracks whose timings no figure shows, so the seconds of "
+            "the units it built may add up time they shared; the run's wall time was "
             f"{metrics['wall_seconds']:.0f} s."
             if metrics.get("jobs", 1) > 1
             else ""

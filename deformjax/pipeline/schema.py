@@ -137,7 +137,7 @@ class Metrics(TypedDict, total=False):
     tracking: dict[str, Any]  # <method>: TrackingMetrics, "k": int, "by_object": {...}
     dynamics: dict[str, Any]  # <model>: ModelMetrics, "dataset", "datasets", "by_object", ...
     stages: list[dict[str, Any]]
-    jobs: int  # trainings at most that many at a time (``reproduce --jobs``)
+    jobs: int  # ``reproduce --jobs``: trainings, and untimed observations and tracks, at once
 
 
 def keys(schema: type) -> tuple[str, ...]:

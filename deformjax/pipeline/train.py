@@ -157,8 +157,8 @@ def train_models(ctx: Context, items: Sequence[tuple[str, str, StageResult]]) ->
     side by side (module docstring), the most epochs first, one progress bar over all their
     epochs; the results in the order of ``items``. On a failure or Ctrl-C no queued training
     starts and the running ones stop after their next epoch's checkpoint (resumable, as a
-    training interrupted one after another); the first failure in ``items`` order is raised,
-    and the others that have failed by then are logged."""
+    training interrupted one after another); the first failure in ``items`` order is raised
+    once every training has ended, the others are logged."""
     jobs = min(ctx.jobs, len(items))
     if jobs <= 1:
         return [train(ctx, ds, obj, model) for obj, model, ds in items]
@@ -188,13 +188,15 @@ def train_models(ctx: Context, items: Sequence[tuple[str, str, StageResult]]) ->
             order = sorted(range(len(items)), key=lambda i: -epochs[i])
             futures = {i: pool.submit(one, i) for i in order}
             wait(futures.values(), return_when=FIRST_EXCEPTION)
-            failed = [i for i in range(len(items)) if _failure(futures[i]) is not None]
-            if failed:
+            if any(_failure(f) is not None for f in futures.values()):
                 stop.set()
-                pool.shutdown(wait=True, cancel_futures=True)
-                for i in failed[1:]:  # the first is raised; the others are said
-                    ctx.log(f"[stage] train: also failed: {_failure(futures[i])}")
-                raise _failure(futures[failed[0]])
+                pool.shutdown(wait=True, cancel_futures=True)  # every training has ended now
+                # the errors, less the stops the first one caused, in the order of items
+                errors = [_failure(futures[i]) for i in range(len(items))]
+                errors = [e for e in errors if not isinstance(e, (type(None), KeyboardInterrupt))]
+                for err in errors[1:]:  # the first is raised; the others are said
+                    ctx.log(f"[stage] train: also failed: {err}")
+                raise errors[0]
             return [futures[i].result() for i in range(len(items))]
     except BaseException:  # Ctrl-C in the main thread: no queued training starts
         stop.set()
