@@ -17,6 +17,7 @@ and one compiling (one core) leaves the other to the rest.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import threading
 import time
@@ -129,27 +130,21 @@ def train(
     )
 
 
-class _notes_logged:
+@contextlib.contextmanager
+def _notes_logged(ctx: Context, what: str):
     """Within it, a training's notes (``RuntimeWarning``: a damaged checkpoint set aside on
     resume) become ``[stage] <what>: note: ...`` log lines; other warnings are shown as usual."""
-
-    def __init__(self, ctx: Context, what: str):
-        self.ctx, self.what = ctx, what
-        self._catch = warnings.catch_warnings(record=True)
-
-    def __enter__(self):
-        self._caught = self._catch.__enter__()
-        warnings.simplefilter("always", RuntimeWarning)
-        return self
-
-    def __exit__(self, *exc):
-        self._catch.__exit__(*exc)
-        for w in self._caught:
+    caught: list = []
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", RuntimeWarning)
+            yield
+    finally:  # said on a failure too, with the caller's filters back
+        for w in caught:
             if issubclass(w.category, RuntimeWarning):
-                self.ctx.log(f"[stage] {self.what}: note: {w.message}")
+                ctx.log(f"[stage] {what}: note: {w.message}")
             else:
                 warnings.showwarning(w.message, w.category, w.filename, w.lineno)
-        return False
 
 
 def train_models(ctx: Context, items: Sequence[tuple[str, str, StageResult]]) -> list[StageResult]:

@@ -141,11 +141,12 @@ def exp_rollout(ctx: Context) -> ExperimentResult:
     several = len(p.dynamics_methods) > 1
     per_object, curves, panel_tracks = {}, {}, {}
     items = [(obj, m, model_dataset(ctx, obj, m)) for obj in p.objects for m in p.models]
-    trained = dict(zip(((obj, m) for obj, m, _ in items), train_models(ctx, items), strict=True))
+    datasets = {(obj, m): ds for obj, m, ds in items}
+    trained = dict(zip(datasets, train_models(ctx, items), strict=True))
     for obj in p.objects:
         per_object[obj] = {}
         for m in p.models:
-            r = rollout(ctx, model_dataset(ctx, obj, m), trained[obj, m], obj, m)
+            r = rollout(ctx, datasets[obj, m], trained[obj, m], obj, m)
             per_object[obj][m] = {**r.info, "tracks": p.dynamics_method_for(m)}
             if obj == p.figure_object:
                 d = load_npz(r.file("rmse.npz"))
