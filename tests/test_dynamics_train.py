@@ -127,13 +127,21 @@ def test_short_training_lowers_validation_loss(dataset, uninterrupted):
     assert model.model_cfg == MODEL and model.graph_cfg == dataset.graph_cfg
 
 
-def test_killed_and_resumed_run_ends_where_uninterrupted_ends(dataset, uninterrupted, tmp_path):
+def test_killed_and_resumed_run_ends_where_uninterrupted_ends(
+    dataset, uninterrupted, tmp_path, monkeypatch
+):
+    from deformjax.dynamics import checkpoints
+
     def kill_after_two(record):
         if record["epoch"] == 2:
             raise KeyboardInterrupt
 
+    closed = []
+    close = checkpoints.RunLog.close
+    monkeypatch.setattr(checkpoints.RunLog, "close", lambda self: closed.append(close(self)))
     with pytest.raises(KeyboardInterrupt):
         train(dataset, MODEL, CFG, tmp_path, progress=False, on_epoch_end=kill_after_two)
+    assert len(closed) == 1  # the checkpoint manager is closed on Ctrl-C too
     with pytest.raises(ValueError, match="resume"):
         train(dataset, MODEL, CFG, tmp_path, progress=False)
     resumed = train(dataset, MODEL, CFG, tmp_path, progress=False, resume=True)

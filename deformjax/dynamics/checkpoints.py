@@ -471,7 +471,7 @@ class RunLog:
     to the history, writes the checkpoint (the state; the run's ``meta``, history, selection and
     epoch as JSON) and ``history.json`` (``history.png`` after the run's last epoch, drawing it
     costs more than a small model's epoch), prints the progress line and calls
-    ``on_epoch_end(record)``."""
+    ``on_epoch_end(record)``. A context manager: leaving it closes the checkpoint manager."""
 
     def __init__(
         self,
@@ -503,6 +503,12 @@ class RunLog:
 
     def close(self) -> None:
         self.mngr.close()
+
+    def __enter__(self) -> RunLog:
+        return self
+
+    def __exit__(self, *exc) -> None:  # closed on an error or Ctrl-C too: no thread left behind
+        self.close()
 
 
 @dataclasses.dataclass

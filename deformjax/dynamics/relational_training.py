@@ -299,13 +299,12 @@ def train(
         write_config(out_dir, meta)
     loop = _set_up(dataset, model_cfg, train_cfg, train_trajs, val_trajs, start.norm, noise)
     state, selection = start.state, start.selection
-    log = RunLog(
+    with RunLog(
         out_dir, meta, start.history, train_cfg, progress=progress, on_epoch_end=on_epoch_end
-    )
-    for epoch in range(start.epoch + 1, train_cfg.epochs + 1):
-        state, selection, record = _epoch(loop, state, selection, epoch)
-        log.end_epoch(epoch, state, record, selection, _epoch_line(record, dataset.units))
-    log.close()
+    ) as log:
+        for epoch in range(start.epoch + 1, train_cfg.epochs + 1):
+            state, selection, record = _epoch(loop, state, selection, epoch)
+            log.end_epoch(epoch, state, record, selection, _epoch_line(record, dataset.units))
     return TR.TrainResult.at_end(
         state, selection, log.history, start.norm, model_cfg, train_cfg, dataset.graph_cfg,
         out_dir,

@@ -217,13 +217,14 @@ def train(
         write_config(out_dir, meta)
     loop = _set_up(dataset, model_cfg, train_cfg, start)
     state, selection = loop.place(start.state), start.selection
-    log = RunLog(
+    with RunLog(
         out_dir, meta, start.history, train_cfg, progress=progress, on_epoch_end=on_epoch_end
-    )
-    for epoch in range(start.epoch + 1, train_cfg.epochs + 1):
-        state, selection, record = _epoch(loop, state, selection, epoch, progress)
-        log.end_epoch(epoch, state, record, selection, _epoch_line(record, dataset.layout.units))
-    log.close()
+    ) as log:
+        for epoch in range(start.epoch + 1, train_cfg.epochs + 1):
+            state, selection, record = _epoch(loop, state, selection, epoch, progress)
+            log.end_epoch(
+                epoch, state, record, selection, _epoch_line(record, dataset.layout.units)
+            )
     return TrainResult.at_end(
         state, selection, log.history, start.norm, model_cfg, train_cfg, dataset.graph_cfg,
         out_dir,
