@@ -1,7 +1,8 @@
-"""Make a recording the project has never seen from one it has: mirrored, resized, relit, trimmed.
+"""Make a recording the project has never seen from one it has: mirrored, resized, relit,
+trimmed, slowed.
 
     python experiments/transform_recording.py SRC DST [--mirror] [--size W,H] \
-        [--gamma G] [--gain A] [--frames START:STOP]
+        [--gamma G] [--gain A] [--frames START:STOP] [--slow K]
 
 ``SRC`` is a recording folder laid out like ``shared/real/<name>/`` (:mod:`deformjax.io.real`);
 ``DST`` a new folder (refused where it exists, and never inside ``SRC``). ``SRC`` must run at
@@ -35,6 +36,11 @@ touches colours):
   covers), the same for ``y``.
 * ``--gamma G`` / ``--gain A``: every colour value ``v`` becomes ``255 * min(1, A * (v / 255) **
   G)`` (a 256-entry table on each channel): other lighting, the geometry unchanged.
+* ``--slow K`` writes every kept frame ``K`` times in a row (its finger row and labels with it):
+  the same press ``K`` times as slow, ``K`` times as long. Every ``K``-th frame of the copy is
+  a frame of the source, so the real preset, which tracks every 2nd frame, tracks a ``--slow 2``
+  copy on each of the source's frames: the same images, half the motion between two tracked
+  frames, twice as many of them.
 
 Everything here is exact integer or float arithmetic on the stored arrays: nothing random.
 """
@@ -125,6 +131,7 @@ def transform_recording(
     gamma: float = 1.0,
     gain: float = 1.0,
     frames: tuple[int, int | None] = (0, None),
+    slow: int = 1,
 ) -> dict:
     """Write the transformed copy of the recording folder ``src`` to ``dst`` (module docstring);
     returns what ``transform.json`` records. ``ValueError`` for a bad argument or destination."""
@@ -149,18 +156,22 @@ def transform_recording(
             f"--frames {start}:{stop} must keep at least 2 of the {rec.num_frames} frames "
             f"(0 <= START < STOP <= {rec.num_frames})"
         )
+    if int(slow) != slow or slow < 1:
+        raise ValueError(f"--slow must be a whole number of repeats >= 1, got {slow!r}")
+    slow = int(slow)
     if size is not None and (size[0] < 2 or size[1] < 2):
         raise ValueError(f"--size must be at least 2x2 pixels, got {size}")
     table = None if (gamma, gain) == (1.0, 1.0) else light_table(gamma, gain)
     (dst / real.IMAGES_DIR).mkdir(parents=True)
     for i, rgb in enumerate(real.iter_frames(rec, start=start, stop=stop)):
-        out = transform_frame(rgb, mirror, size, table)
-        path = dst / real.IMAGES_DIR / f"frame{i}.png"
-        if not cv2.imwrite(str(path), cv2.cvtColor(out, cv2.COLOR_RGB2BGR)):
-            raise ValueError(f"cannot write {str(path)!r}")
+        out = cv2.cvtColor(transform_frame(rgb, mirror, size, table), cv2.COLOR_RGB2BGR)
+        for k in range(slow):
+            path = dst / real.IMAGES_DIR / f"frame{i * slow + k}.png"
+            if not cv2.imwrite(str(path), out):
+                raise ValueError(f"cannot write {str(path)!r}")
     if rec.finger_xy_px is not None:
         raw = np.loadtxt(src / real.FINGER_FILE, ndmin=2)  # as stored (integers stay integers)
-        xy = transform_points(raw[start:stop], rec.frame_size, mirror, size)
+        xy = np.repeat(transform_points(raw[start:stop], rec.frame_size, mirror, size), slow, 0)
         integral = np.array_equal(xy, np.round(xy))
         np.savetxt(dst / real.FINGER_FILE, xy, fmt="%d" if integral else "%.3f")
     radius = rec.finger_radius_px * (size[0] / rec.frame_size[0] if size else 1.0)
@@ -177,7 +188,7 @@ def transform_recording(
     if rec.labels_px is not None:
         stored = np.load(src / real.LABELS_FILE)
         video_time = stored[::-1][start:stop]
-        moved = transform_points(video_time, rec.frame_size, mirror, size)
+        moved = np.repeat(transform_points(video_time, rec.frame_size, mirror, size), slow, 0)
         np.save(dst / real.LABELS_FILE, np.ascontiguousarray(moved[::-1]))
     for licence in (src / "LICENSE", src.parent / "LICENSE"):  # keep it with any copy
         if licence.is_file():
@@ -186,6 +197,7 @@ def transform_recording(
     record = {
         "source": str(src.resolve()),
         "frames": [start, stop],
+        "slow": slow,
         "mirror": mirror,
         "size": list(size) if size is not None else list(rec.frame_size),
         "source_size": list(rec.frame_size),
@@ -223,11 +235,19 @@ def main(argv=None) -> int:
     p.add_argument("--gamma", type=float, default=1.0, help="v -> (v/255)**G (default 1)")
     p.add_argument("--gain", type=float, default=1.0, help="then times A, clipped (default 1)")
     p.add_argument("--frames", type=_frames, default=(0, None), metavar="START:STOP")
+    p.add_argument(
+        "--slow",
+        type=int,
+        default=1,
+        metavar="K",
+        help="every frame K times: a press K times as slow",
+    )
     args = p.parse_args(argv)
     try:
         record = transform_recording(
-            args.src, args.dst, args.mirror, args.size, args.gamma, args.gain, args.frames
-        )
+            args.src, args.dst, args.mirror, args.size, args.gamma, args.gain, args.frames,
+            args.slow,
+        )  # fmt: skip
     except (ValueError, FileNotFoundError) as err:
         print(f"transform_recording: {err}", file=sys.stderr)
         return 2

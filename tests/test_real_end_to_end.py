@@ -216,7 +216,9 @@ def test_split_by_recording(tmp_path):
     with pytest.raises(ValueError, match="not one of the recordings"):
         choose_split(recs, "towel")
     held, train = choose_split(recs, "sponge_x")  # unlabelled: tracked, predicted, unscored
-    assert held.name == "sponge_x" and train == []  # no other sponge to train on
+    # no other sponge to train on: every other recording, the plasticine presses
+    assert held.name == "sponge_x"
+    assert [r.name for r in train] == ["plasticine_a", "plasticine_centre", "plasticine_z"]
 
 
 def test_reproduce_real_refuses_bad_folders(tmp_path, capsys):
@@ -413,6 +415,9 @@ def test_scores_of_a_translated_press(tmp_path):
         and "whole preset <= 10 min: 12 s: met (0 of 0 stages" in text
         and "silhouette IoU, carried shape" in text
     )
+    assert "Split:" not in text  # trained on the press's own object: nothing to say
+    R.write_report(tmp_path / "report.md", {**metrics, "split_note": "trained on others"})
+    assert "\nSplit: trained on others.\n" in (tmp_path / "report.md").read_text()
     assert R._strict_json({"a": [float("nan"), 1.0]}) == {"a": [None, 1.0]}
     # the block moved 2 px x 6 video frames between the first and the last tracked frame
     assert S.loop_closure_px(tracks, preset) == pytest.approx(12.0, rel=1e-6)
@@ -541,7 +546,7 @@ def test_an_unlabelled_test_press_is_reported_with_what_cannot_be_scored(tmp_pat
         "settings": preset.to_dict(),
         "test_recording": "sponge_x",
         "train_recordings": [],
-        "prediction_note": "no other sponge_* recording to train on",
+        "prediction_note": "no other recording to train on (the folder holds sponge_x alone)",
         "scores": {},
         "unscored": {"sponge_x": UNLABELLED_NOTE},
         "against_tracks": {"sponge_x": vs},

@@ -11,7 +11,12 @@ import pytest
 from deformjax.io.real import RealRecording
 from deformjax.pipeline.real_dynamics import held_out_dataset
 from deformjax.pipeline.real_preset import RealPreset
-from deformjax.pipeline.real_recordings import choose_split, mixed_rates_note, no_training_note
+from deformjax.pipeline.real_recordings import (
+    choose_split,
+    mixed_rates_note,
+    no_training_note,
+    split_note,
+)
 
 
 def _rec(name: str, labelled: bool = True, fps: float = 40.0) -> RealRecording:
@@ -37,22 +42,53 @@ def test_a_folder_without_labels_is_told_to_name_its_held_out_press():
     assert held.name == "clay_b" and [r.name for r in train] == ["clay_a"]
 
 
-def test_no_training_press_says_how_presses_are_grouped_and_names_the_others():
-    recs = [_rec("press-centre"), _rec("press-longside"), _rec("press-shortside")]
+def test_an_object_without_other_presses_trains_on_every_other_recording_and_says_so():
+    recs = [_rec("press-centre"), _rec("press-longside"), _rec("sponge_a", False)]
     held, train = choose_split(recs, "press-centre")
-    assert train == []  # a hyphen is not the separator: every name is its own object
-    note = no_training_note(held, recs)
-    assert "up to its first '_'" in note
-    assert "press-longside" in note and "press-shortside" in note
-    alone = no_training_note(recs[0], recs[:1])
-    assert "alone" in alone and "press-longside" not in alone
-    # presses of the object that were picked but not tracked: their reason, not the name rule
+    # a hyphen is not the separator: every name is its own object, so none has a second press
+    assert [r.name for r in train] == ["press-longside", "sponge_a"]
+    note = split_note(held, train)
+    assert "other objects than press-centre" in note
+    assert "press-longside" in note and "sponge_a" in note and "first '_'" in note
+    # presses of one object keep to themselves, and then there is nothing to say
+    clay = [_rec("clay_a"), _rec("clay_b", False), _rec("sponge_a", False)]
+    held, train = choose_split(clay, "clay_a")
+    assert [r.name for r in train] == ["clay_b"] and split_note(held, train) is None
+
+
+def test_no_training_press_says_why():
+    alone = [_rec("clay_a")]
+    held, train = choose_split(alone, "clay_a")
+    assert train == []
+    assert "holds clay_a alone" in no_training_note(held, alone)
+    # presses that were picked but not tracked: their reason
     clay = [_rec("clay_a"), _rec("clay_b", False)]
     held, train = choose_split(clay, "clay_a")
-    assert [r.name for r in train] == ["clay_b"]
     note = no_training_note(held, clay, {"clay_b": "no labels and no roi.txt"})
     assert "clay_b was not tracked (no labels and no roi.txt)" in note
-    assert "first '_'" not in note
+    assert "alone" not in note
+    # a recording skipped that training did not pick is not the reason
+    three = [*clay, _rec("sponge_a", False)]
+    note = no_training_note(held, three, {"sponge_a": "no roi"}, train=[three[1]])
+    assert "sponge_a" not in note
+
+
+def test_named_training_presses_are_taken_in_order_and_checked():
+    recs = [_rec("clay_a"), _rec("clay_b"), _rec("clay_c"), _rec("sponge_a", False)]
+    held, train = choose_split(recs, "clay_a", ("sponge_a", "clay_c"))
+    assert held.name == "clay_a" and [r.name for r in train] == ["sponge_a", "clay_c"]
+    assert "sponge_a" in split_note(held, train) and "clay_c" not in split_note(held, train)
+    for bad, what in (
+        (("clay_x",), "clay_x: not among the recordings"),
+        (("clay_b", "clay_a"), "names the held-out press 'clay_a'"),
+        (("clay_b", "clay_b"), "clay_b more than once"),
+        ((), "at least one recording"),
+    ):
+        with pytest.raises(ValueError, match=what):
+            choose_split(recs, "clay_a", bad)
+    with pytest.raises(ValueError, match="sequence of recording names"):
+        RealPreset(train_recordings="clay_b")
+    assert RealPreset(train_recordings=["clay_b"]).train_recordings == ("clay_b",)
 
 
 def test_presses_at_different_frame_rates_are_named_with_their_rates():

@@ -153,6 +153,20 @@ def test_trimmed_and_relit_copies_keep_the_geometry(source, tmp_path):
     assert table[0] == 0 and table[255] == 204 and np.all(np.diff(table.astype(int)) >= 0)
 
 
+@needs_real
+def test_a_slowed_copy_repeats_each_frame_with_its_finger_row_and_labels(source, tmp_path):
+    a = real.read_real(source)
+    X.transform_recording(source, tmp_path / "s", frames=(1, 3), slow=3)
+    s = real.read_real(tmp_path / "s")
+    assert s.num_frames == 6
+    np.testing.assert_array_equal(s.labels_px, np.repeat(a.labels_px[1:3], 3, 0))
+    np.testing.assert_array_equal(s.finger_xy_px, np.repeat(a.finger_xy_px[1:3], 3, 0))
+    np.testing.assert_array_equal(_frames(s), np.repeat(_frames(a)[1:3], 3, 0))
+    with pytest.raises(ValueError, match="--slow must be a whole number"):
+        X.transform_recording(source, tmp_path / "z", slow=0)
+    assert not (tmp_path / "z").exists()
+
+
 def test_a_stated_roi_moves_with_the_frames(tmp_path):
     """An unlabelled recording's roi.txt (what places its segmentation) is mirrored and resized
     with the frames: mirroring twice is the identity, halving the frame halves it."""

@@ -53,7 +53,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         metavar="NAME",
         help="--preset real: the held-out press (default plasticine_centre, else the first "
-        "labelled recording); training takes the other recordings of the same object",
+        "labelled recording); training takes the other recordings of the same object (the "
+        "folder name up to its first '_'), or every other recording where the object has no "
+        "other press (the report says so)",
+    )
+    parser.add_argument(
+        "--train-recordings",
+        nargs="+",
+        default=None,
+        metavar="NAME",
+        help="--preset real: the training presses by folder name, instead of the held-out "
+        "object's other presses (e.g. --test-recording plasticine_centre --train-recordings "
+        "plasticine_longside)",
     )
     parser.add_argument(
         "--model",
@@ -362,9 +373,15 @@ def main(args: argparse.Namespace) -> int:
         from deformjax.pipeline.real import main as real_main
 
         return real_main(args)
-    if args.folder is not None or args.test_recording is not None or args.model != "relational":
+    if (
+        args.folder is not None
+        or args.test_recording is not None
+        or args.train_recordings is not None
+        or args.model != "relational"
+    ):
         print(
-            "deformjax reproduce: FOLDER, --test-recording and --model are for --preset real",
+            "deformjax reproduce: FOLDER, --test-recording, --train-recordings and --model are "
+            "for --preset real",
             file=sys.stderr,
         )
         return 2

@@ -60,6 +60,7 @@ from deformjax.pipeline.real_recordings import (
     find_recordings,
     label_roi,
     no_training_note,
+    split_note,
 )
 from deformjax.pipeline.real_report import _strict_json, write_figures, write_report
 from deformjax.pipeline.real_scores import (
@@ -112,7 +113,8 @@ def reproduce_real(
     t0 = time.perf_counter()
     folder = default_folder() if folder is None else Path(folder)
     recs = find_recordings(folder)
-    held, train = choose_split(recs, preset.test_recording)
+    held, train = choose_split(recs, preset.test_recording, preset.train_recordings)
+    picked = list(train)
     out = Path(out)
     if out.resolve() == folder.resolve() or folder.resolve() in out.resolve().parents:
         raise ValueError(
@@ -123,7 +125,9 @@ def reproduce_real(
     except ValueError as err:
         raise ValueError(f"the test recording cannot be tracked: {err}") from None
     if not train:  # said before the tracking, which still runs: its scores stand
-        print(f"[real] {no_training_note(held, recs)}; tracking and scoring only")
+        print(f"[real] {no_training_note(held, recs, train=picked)}; tracking and scoring only")
+    elif split_note(held, train):
+        print(f"[real] {split_note(held, train)}")
     runner = Runner(out / "stages", force=force, log=print)
     tracks_by_name, track_units, skipped, tracked_size = {}, {}, {}, {}
     for rec in recs:
@@ -152,7 +156,7 @@ def reproduce_real(
     held = by_name[held.name]
     held_preset = recording_preset(preset, held)
     train = [by_name[r.name] for r in train if r.name in tracks_by_name]
-    predicted, note, seed_rollouts = None, no_training_note(held, recs, skipped), []
+    predicted, note, seed_rollouts = None, no_training_note(held, recs, skipped, picked), []
     failures = {}
     ds = None
     if train:
@@ -199,6 +203,7 @@ def reproduce_real(
         "settings": preset.to_dict(),
         "test_recording": held.name,
         "train_recordings": [r.name for r in train],
+        "split_note": split_note(held, train) if train else None,
         "prediction": None if predicted is None else preset.model,
         "prediction_note": note,
         "predicted_file": None if predicted is None else str(out / "predicted.npy"),
@@ -324,6 +329,7 @@ def main(args) -> int:
         return 2
     preset = RealPreset(
         test_recording=args.test_recording,
+        train_recordings=tuple(args.train_recordings) if args.train_recordings else None,
         model=args.model,
         **({"epochs": args.epochs} if args.epochs else {}),
     )

@@ -54,6 +54,8 @@ class RealPreset:
     for a recording as wide as the dataset's (1288 px); another width is resized to the same
     tracked width, never enlarged (:func:`~deformjax.pipeline.real_scores.recording_preset`).
     max_points: silhouette points per frame. test_recording: the held-out press (None: default).
+    train_recordings: the training presses by name (None: the held-out object's other presses,
+    else every other recording; :func:`~deformjax.pipeline.real_recordings.choose_split`).
     model: ``"relational"`` (``ModelConfig.relational()`` sized by ``latent`` and
     ``message_steps``), or the thesis' ``"in"`` / ``"propnet"`` (their own sizes).
     epochs: training epochs. seed: the GNG's seed and the first training seed.
@@ -122,6 +124,7 @@ class RealPreset:
     scale: float = 0.5
     max_points: int = 1024
     test_recording: str | None = None
+    train_recordings: tuple[str, ...] | None = None
     model: str = "relational"
     epochs: int = 10
     seed: int = 0
@@ -146,6 +149,13 @@ class RealPreset:
 
     def __post_init__(self):
         object.__setattr__(self, "model_options", _model_options(self.model_options))
+        if self.train_recordings is not None:
+            if isinstance(self.train_recordings, str):
+                raise ValueError(
+                    f"RealPreset.train_recordings is a sequence of recording names, got the "
+                    f"string {self.train_recordings!r}"
+                )
+            object.__setattr__(self, "train_recordings", tuple(self.train_recordings))
         for name in ("table", "pusher_ball"):
             value = getattr(self, name)
             mode = _LEGACY_MODES.get(str(value).lower(), value)

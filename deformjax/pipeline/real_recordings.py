@@ -6,10 +6,13 @@ to train on (:func:`no_training_note`), the test press has no labels (:data:`UNL
 or the presses cannot share one dataset (:func:`mixed_rates_note`, :func:`mixed_widths_note`).
 
 Split: the test press is ``test_recording`` (default :data:`DEFAULT_TEST`, else the first
-labelled recording by name); training takes the other recordings of the same object (the folder
-name's first word: ``plasticine_*``), since a sponge that springs back teaches nothing about
-plasticine that keeps its dent. Plasticine: train on the long-side and short-side presses, test
-on the centre press, a dent between the two in position and depth.
+labelled recording by name); training takes the presses named by ``train_recordings`` where
+they are given, else the other recordings of the same object (the folder name's first word:
+``plasticine_*``), since a sponge that springs back teaches a plastic block the wrong release.
+Where the held-out object has no other press, training takes every other recording (other
+objects: a prediction of the press from other materials, which the report says,
+:func:`split_note`, rather than none). Plasticine: train on the long-side and short-side
+presses, test on the centre press, a dent between the two in position and depth.
 """
 
 from __future__ import annotations
@@ -55,10 +58,19 @@ def find_recordings(folder: Path):
     return recs
 
 
-def choose_split(recs, test: str | None) -> tuple[object, list]:
-    """``(test recording, training recordings)`` (see the module docstring). A named test
-    recording without labels is allowed: it is tracked and predicted, and the report says which
-    scores its missing labels leave out (:data:`UNLABELLED_NOTE`)."""
+def object_of(name: str) -> str:
+    """The object a recording folder's name says: its first word (``plasticine_centre`` ->
+    ``plasticine``)."""
+    return name.split("_")[0]
+
+
+def choose_split(recs, test: str | None, train: tuple[str, ...] | None = None):
+    """``(test recording, training recordings)`` (see the module docstring): ``train`` names the
+    training presses (in that order; ``ValueError`` for a name not in the folder, the test
+    press itself or a name twice); without it, the other presses of the test press's object,
+    else every other recording. A named test recording without labels is allowed: it is tracked
+    and predicted, and the report says which scores its missing labels leave out
+    (:data:`UNLABELLED_NOTE`)."""
     labelled = [r for r in recs if r.labels_px is not None]
     names = [r.name for r in recs]
     if test is None:
@@ -74,30 +86,61 @@ def choose_split(recs, test: str | None) -> tuple[object, list]:
     if test not in names:
         raise ValueError(f"--test-recording {test!r} is not one of the recordings {names}")
     held = recs[names.index(test)]
-    family = test.split("_")[0]
-    train = [r for r in recs if r.name != test and r.name.split("_")[0] == family]
-    return held, train
+    if train is not None:
+        train = list(train)
+        unknown = [n for n in train if n not in names]
+        if unknown:
+            raise ValueError(
+                f"--train-recordings {' '.join(unknown)}: not among the recordings {names}"
+            )
+        if test in train:
+            raise ValueError(
+                f"--train-recordings names the held-out press {test!r}: a press cannot train "
+                f"the model that predicts it; leave it out"
+            )
+        twice = sorted({n for n in train if train.count(n) > 1})
+        if twice:
+            raise ValueError(f"--train-recordings names {' '.join(twice)} more than once")
+        if not train:
+            raise ValueError("--train-recordings needs at least one recording")
+        return held, [recs[names.index(n)] for n in train]
+    family = object_of(test)
+    same = [r for r in recs if r.name != test and object_of(r.name) == family]
+    return held, same or [r for r in recs if r.name != test]
 
 
-def no_training_note(held, recs, skipped: dict | None = None) -> str:
+def split_note(held, train) -> str | None:
+    """What the report says where training takes presses of other objects than ``held``'s
+    (:func:`choose_split`'s fallback, or ``--train-recordings``), naming them; ``None`` where
+    every training press is of the held-out object."""
+    family = object_of(held.name)
+    other = [r.name for r in train if object_of(r.name) != family]
+    if not other:
+        return None
+    return (
+        f"trained on presses of other objects than {family} ({', '.join(other)}; the folder "
+        f"name up to its first '_' is the object): a model of other materials predicting this "
+        f"one, whose release (spring back or keep the dent) it may not know; record more "
+        f"presses of one object as OBJECT_PRESS (as plasticine_centre, plasticine_longside) "
+        f"to train on it alone, or choose with --train-recordings"
+    )
+
+
+def no_training_note(held, recs, skipped: dict | None = None, train=None) -> str:
     """Why there is no training press for ``held`` among ``recs``: the presses :func:`choose_split`
-    picked were all skipped (``skipped``: name -> why, as the tracking reports it), or the rule
-    that picks them (the folder name up to its first ``_``) left every recording out."""
-    family = held.name.split("_")[0]
-    picked = [r.name for r in recs if r.name != held.name and r.name.split("_")[0] == family]
+    picked (``train``, default its choice without ``--train-recordings``) were all skipped
+    (``skipped``: name -> why, as the tracking reports it), or the folder holds ``held``
+    alone."""
+    picked = [r.name for r in (choose_split(recs, held.name)[1] if train is None else train)]
     lost = {n: why for n, why in (skipped or {}).items() if n in picked}
     if lost:
-        return f"no {family}_* recording left to train on: " + "; ".join(
+        return "no training recording left to train on: " + "; ".join(
             f"{n} was not tracked ({why})" for n, why in lost.items()
         )
-    others = [r.name for r in recs if r.name != held.name]
-    if not others:
-        return f"no other {family}_* recording to train on (the folder holds {held.name} alone)"
     return (
-        f"no other {family}_* recording to train on: the preset trains on the recordings whose "
-        f"folder name starts with the held-out one's up to its first '_' ({family}_), and none "
-        f"of {others} does; name the presses of one object OBJECT_PRESS (as plasticine_centre "
-        f"and plasticine_longside)"
+        f"no other recording to train on (the folder holds {held.name} alone); put presses "
+        f"of the same object beside it, named OBJECT_PRESS (as plasticine_centre and "
+        f"plasticine_longside)"
     )
 
 

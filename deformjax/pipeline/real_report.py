@@ -306,6 +306,7 @@ def write_report(path, metrics: dict) -> None:
             else "."
         ),
         *_recording_notes(recordings),
+        *(["", f"Split: {metrics['split_note']}."] if metrics.get("split_note") else []),
         "",
         *_held_section(metrics),
     ]
