@@ -229,6 +229,16 @@ def test_reproduce_real_refuses_bad_folders(tmp_path, capsys):
     assert rc == 2 and "no real recording" in capsys.readouterr().err
     rc = cli(["reproduce", "--preset", "quick", str(tmp_path)])
     assert rc == 2 and "--preset real" in capsys.readouterr().err
+    rc = cli(["reproduce", "--preset", "quick", "--train-recordings", "plasticine_a"])
+    assert rc == 2 and "--train-recordings" in capsys.readouterr().err
+    for name, lab in [("plasticine_a", True), ("plasticine_centre", True)]:
+        _fake_recording(tmp_path / "recs", name, lab)
+    out = tmp_path / "out"
+    rc = cli(["reproduce", "--preset", "real", str(tmp_path / "recs"), "--out", str(out),
+              "--train-recordings", "plasticine_b", "--no-progress"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc == 2 and "--train-recordings plasticine_b: not among the recordings" in err
+    assert not out.exists()  # refused before any work
 
 
 def test_an_unlabelled_test_press_without_an_roi_is_refused_before_tracking(tmp_path, capsys):
