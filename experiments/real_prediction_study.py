@@ -29,8 +29,9 @@ mean / standard deviation over the seeds, and for the mean of the seeds' rollout
 predicts), with "nothing moves" (frame 0's graph held still) beside them and the ratios.
 Variants that differ only in the constraints (``CONSTRAINTS``: the table and the pusher's ball,
 on the rollout's output or inside its step, the ball's push spread to the neighbours, and rest
-without contact) share their trained models within one run; a constraint inside the step rolls
-the shared model out again. ``--ensemble-sizes N ...`` also scores the mean of the first N
+without contact) or in the rollout's steps per tracked frame (``substeps``) share their trained
+models within one run; a constraint inside the step, or other steps, roll the shared model out
+again. ``--ensemble-sizes N ...`` also scores the mean of the first N
 seeds' rollouts (an ensemble of N beside that of all the seeds).
 
 The baselines without learning are the variants with ``model=zero`` (:data:`ZERO`): zero
@@ -75,6 +76,7 @@ from deformjax.pipeline.real_dynamics import (
     pusher_ball_radius,
     roll_out,
     rollout_constraints,
+    tracked_frames,
     train_and_roll_out,
     train_config,
 )
@@ -156,16 +158,17 @@ def load_all_tracks(folder, run: str, tracks_dir: str | None) -> tuple[dict, dic
     return recs, tracks, masks
 
 
-CONSTRAINTS = ("rest_without_contact", "table", "pusher_ball", "pusher_spread")
+CONSTRAINTS = ("rest_without_contact", "table", "pusher_ball", "pusher_spread", "substeps")
+"""RealPreset fields that do not change training
+(:func:`deformjax.pipeline.real_dynamics.constrained`,
+:func:`deformjax.pipeline.real_dynamics.rollout_constraints`, and the rollout's steps per
+tracked frame, :func:`deformjax.pipeline.real_dynamics.slowed`): variants that differ only in
+these share their trained models."""
 ROLLOUT_ONLY = {"rollout_rest_calibration": False}
 """Keys of a variant that are not RealPreset fields (default beside each):
 ``rollout_rest_calibration=true`` rolls the trained model out calibrated at rest
 (``ModelConfig.rest_calibration``) while training it without (its epoch kept by uncalibrated
 validation rollouts), so it shares the trained models of the variant without the key."""
-"""RealPreset fields that do not change training
-(:func:`deformjax.pipeline.real_dynamics.constrained`,
-:func:`deformjax.pipeline.real_dynamics.rollout_constraints`): variants that differ only in these
-share their trained models."""
 ZERO = "zero"
 """``model=zero``: no model, zero velocities rolled out with the variant's constraints inside
 the step (:func:`deformjax.pipeline.real_dynamics.kinematic_rollout`): the baselines without
@@ -187,10 +190,11 @@ def predict_once(
     model rolled out calibrated at rest (:data:`ROLLOUT_ONLY`; its training unchanged)."""
     ds = prediction_dataset(preset, [(n, tracks[n]) for n in train], (test, tracks[test]))
     in_step = rollout_constraints(preset, tracks[test], "step")
+    K = preset.substeps
     if preset.model == ZERO:  # no training: the same for every seed
-        key = ("zero", test, repr(in_step))
+        key = ("zero", test, repr(in_step), K)
         if key not in _ROLLOUTS:
-            _ROLLOUTS[key] = kinematic_rollout(ds, in_step)
+            _ROLLOUTS[key] = tracked_frames(kinematic_rollout(ds, in_step), preset)
         return _ROLLOUTS[key], ds.graph_cfg.contact_radius * preset.contact_radius_factor
     model_cfg = model_config(preset, ds.layout)
     key = json.dumps(
@@ -200,13 +204,15 @@ def predict_once(
     if key not in _MODELS:
         train_cfg = train_config(preset, preset.seed)
         _MODELS[key] = tempfile.TemporaryDirectory()
-        _ROLLOUTS[key, repr(in_step), False] = train_and_roll_out(
-            ds, model_cfg, train_cfg, _MODELS[key].name, in_step
+        _ROLLOUTS[key, repr(in_step), False, K] = tracked_frames(
+            train_and_roll_out(ds, model_cfg, train_cfg, _MODELS[key].name, in_step), preset
         )
-    rolled = (key, repr(in_step), calibrated)
+    rolled = (key, repr(in_step), calibrated, K)
     if rolled not in _ROLLOUTS:
         folder = _MODELS[key].name
-        _ROLLOUTS[rolled] = roll_out(ds, folder, in_step, rest_calibration=calibrated or None)
+        _ROLLOUTS[rolled] = tracked_frames(
+            roll_out(ds, folder, in_step, rest_calibration=calibrated or None), preset
+        )
     return _ROLLOUTS[rolled], ds.graph_cfg.contact_radius * model_cfg.contact_radius_factor
 
 

@@ -598,6 +598,37 @@ def test_the_prediction_is_the_mean_of_the_ensembles_rollouts(tmp_path, monkeypa
     assert [h["name"] for h in runner.history] == [f"train_rollout/seed{s}" for s in (4, 5, 6)]
 
 
+def test_substeps_roll_out_the_slowed_press_and_keep_its_tracked_frames(tmp_path, monkeypatch):
+    """With ``substeps = 2`` the model is rolled out on the held-out press slowed down (twice
+    the frames less one, the pusher between its tracked places) and the prediction is every
+    2nd frame of that rollout: the tracked frames. The stand-in training's rollout is its test
+    trajectory's own pusher track, so what reached it is seen."""
+    from types import SimpleNamespace
+
+    from deformjax.pipeline.stages import Runner
+
+    _, tracks, _ = _translated_press(tmp_path, T=24)
+    T, M = tracks.num_frames, tracks.positions.shape[1]
+    seen = []
+
+    def fake(ds, model_cfg, train_cfg, out, constrain=None):
+        test = ds.trajectories[ds.split["test"][0]]
+        seen.append(test.num_frames)
+        finger = np.asarray(test.positions)[:, M:, :2]  # the contact node after the object's
+        return np.repeat(finger[:, :1], M, axis=1)
+
+    monkeypatch.setattr(real_dynamics, "train_and_roll_out", fake)
+    by_name = {n: (None, tracks if n != "b" else frames_of(tracks, 1, 12)) for n in "abt"}
+    recs = [SimpleNamespace(name=n) for n in "ab"]
+    runner = Runner(tmp_path / "stages", log=lambda *a: None)
+    preset = RealPreset(ensemble=1, substeps=2, table="off", pusher_ball="off")
+    pred, note, _ = predict(runner, preset, SimpleNamespace(name="t"), recs, by_name, False)
+    assert seen == [2 * T - 1] and pred.shape == (T, M, 2)
+    finger = tracks.fingertips[:, 0, :2]
+    np.testing.assert_allclose(pred, np.repeat(finger[:, None], M, 1), rtol=0, atol=1e-5)
+    assert "2 model steps per tracked frame" in note
+
+
 def test_the_kinematic_baseline_is_frame_0_pushed_out_of_the_ball(tmp_path):
     """The baseline without learning: with no constraint it is "nothing moves" (frame 0's graph
     on every frame); with the pusher's ball in the step no node is left inside the ball, the
@@ -720,3 +751,49 @@ def test_seed_spread_names_the_seed_that_strays_from_the_tracking(tmp_path):
     gone = dataclasses.replace(tracks, node_mask=nm, positions=pos)
     alive = seed_spread(gone, preset, [good, good, good], [0, 1, 2])
     assert alive["tracked_last_frame_displacement_px"] == pytest.approx(12.0, rel=1e-6)
+
+
+def test_a_slowed_press_keeps_every_tracked_frame_and_interpolates_between_them():
+    """``slowed`` against a loop written out here: frame k*K is tracked frame k, bit for bit;
+    between them nodes and the pusher observed at both ends move on the straight line, the
+    others keep the earlier frame; ``tracked_frames`` cuts a rollout back to the tracked frames."""
+    from deformjax.pipeline.real_dynamics import slowed, tracked_frames
+
+    rng = np.random.default_rng(3)
+    T, N, K = 5, 6, 3
+    tr = _tracks(T, N, pusher=PusherTrack(rng.uniform(0, 50, (T, 2)), np.ones(T, bool), 7.5))
+    tr.adjacency[:] = rng.random(tr.adjacency.shape) < 0.5
+    tr.node_mask[2, 4] = False  # a node lost for one frame, its position not a number
+    tr.positions[2, 4] = np.nan
+    tr.fingertip_valid[3, 0] = False
+    tr.extra["qe_px"] = np.arange(T, dtype=float)
+    assert slowed(tr, 1) is tr
+    s = slowed(tr, K)
+    assert s.num_frames == (T - 1) * K + 1 and s.dt == tr.dt and s.units == tr.units
+    assert s.extra == {"pusher_radius_px": 7.5}  # the per-frame entry left out
+    np.testing.assert_array_equal(tracked_frames(s.positions, RealPreset(substeps=K)), tr.positions)
+    np.testing.assert_array_equal(s.node_mask[::K], tr.node_mask)
+    np.testing.assert_array_equal(s.fingertips[::K], tr.fingertips)
+    for t in range(T - 1):
+        for j in range(1, K):
+            a, w = t * K + j, j / K
+            np.testing.assert_array_equal(s.adjacency[a], tr.adjacency[t])
+            np.testing.assert_array_equal(s.node_mask[a], tr.node_mask[t])
+            for n in range(tr.positions.shape[1]):
+                both = tr.node_mask[t, n] and tr.node_mask[t + 1, n]
+                want = (
+                    (1 - w) * tr.positions[t, n] + w * tr.positions[t + 1, n]
+                    if both
+                    else tr.positions[t, n]
+                )
+                # the interpolation's rounding in the tracks' float type: a few ulps of 50 px
+                np.testing.assert_allclose(s.positions[a, n], want, rtol=0, atol=1e-4)
+            both = tr.fingertip_valid[t, 0] and tr.fingertip_valid[t + 1, 0]
+            want = (1 - w) * tr.fingertips[t, 0] + w * tr.fingertips[t + 1, 0]
+            np.testing.assert_allclose(
+                s.fingertips[a, 0], want if both else tr.fingertips[t, 0], rtol=0, atol=1e-4
+            )
+    with pytest.raises(ValueError, match="whole number"):
+        slowed(tr, 0)
+    with pytest.raises(ValueError, match="substeps"):
+        RealPreset(substeps=1.5)

@@ -36,6 +36,58 @@ def frames_of(tracks, lo: int, hi: int):
     return tracks.frames(slice(lo, hi))
 
 
+def slowed(tracks, substeps: int):
+    """``tracks``' press played ``substeps`` times as slow: between two tracked frames
+    ``substeps - 1`` frames whose node and pusher positions are interpolated linearly (a node or
+    the pusher observed at both ends; otherwise it keeps the earlier frame's position and
+    observation), the earlier frame's edges, the same frame period, so every velocity is
+    ``1 / substeps`` of the press's. Frame ``k * substeps`` is tracked frame ``k``; ``T``
+    frames become ``(T - 1) * substeps + 1``. The ``extra`` entries kept are those that are not
+    per-frame (the pusher's ball radius). ``substeps = 1``: ``tracks`` itself.
+
+    What :attr:`RealPreset.substeps` rolls a model out on: a press slowed down is the same press
+    to a material whose shape follows the pusher's path and not its speed (quasi-static, as a
+    slow press of plasticine or a sponge is), and the model's steps are then ``substeps`` times
+    as short."""
+    from deformjax.tracks import Tracks
+
+    K = int(substeps)
+    if K != substeps or K < 1:
+        raise ValueError(f"slowed: substeps must be a whole number >= 1, got {substeps!r}")
+    if K == 1:
+        return tracks
+    T = tracks.num_frames
+    lo = np.concatenate([np.repeat(np.arange(T - 1), K), [T - 1]])
+    hi = np.minimum(lo + 1, T - 1)
+    f = np.concatenate([np.tile(np.arange(K) / K, T - 1), [0.0]])
+
+    def between(x, valid):  # x [T, N, D], valid [T, N] -> the slowed press's
+        moves = (valid[lo] & valid[hi] & (f > 0)[:, None])[..., None]
+        w = f[:, None, None]
+        mixed = np.where(moves, (1 - w) * x[lo] + w * x[hi], x[lo])
+        return mixed.astype(x.dtype), valid[lo]
+
+    positions, node_mask = between(np.asarray(tracks.positions), np.asarray(tracks.node_mask))
+    fingertips, fingertip_valid = between(
+        np.asarray(tracks.fingertips), np.asarray(tracks.fingertip_valid)
+    )
+    extra = {k: v for k, v in tracks.extra.items() if not (np.ndim(v) and len(v) == T)}
+    return Tracks(
+        positions=positions,
+        node_mask=node_mask,
+        adjacency=np.asarray(tracks.adjacency)[lo],
+        qe=np.asarray(tracks.qe)[lo],
+        iterations=np.asarray(tracks.iterations)[lo],
+        fingertips=fingertips,
+        fingertip_valid=fingertip_valid,
+        dt=tracks.dt,
+        method=tracks.method,
+        units=tracks.units,
+        contact_radius=tracks.contact_radius,
+        extra=extra,
+    )
+
+
 def training_parts(preset: RealPreset, named_tracks) -> tuple[list, list[str], dict]:
     """``(tracks, names, split)`` of the training and validation trajectories cut from the
     training presses ``named_tracks`` (``[(name, Tracks)]``), in :func:`build_dataset`'s form.
@@ -90,18 +142,26 @@ def training_parts(preset: RealPreset, named_tracks) -> tuple[list, list[str], d
 def prediction_dataset(preset: RealPreset, named_train, named_test):
     """The 2-D graph dataset of a prediction: :func:`training_parts` of the training presses
     ``named_train`` (``[(name, Tracks)]``) and the test press ``named_test`` (``(name, Tracks)``)
-    as the test split. One contact radius for all (the largest of the files', in the tracks'
-    pixels), since a dataset holds one; ``preset.history`` past velocities per node.
+    as the test split, :func:`slowed` by ``preset.substeps`` (a rollout on it is cut back to the
+    tracked frames by :func:`tracked_frames`). One contact radius for all (the largest of the
+    files', in the tracks' pixels), since a dataset holds one; ``preset.history`` past velocities
+    per node.
     ``ValueError`` where the dynamics cannot build it."""
     from deformjax import dynamics
 
     parts, names, split = training_parts(preset, named_train)
-    parts.append(named_test[1])
+    parts.append(slowed(named_test[1], preset.substeps))
     names.append(named_test[0])
     split["test"] = [len(parts) - 1]
     radius = max(contact_nodes(tr)[2] for _, tr in [*named_train, named_test])
     graph_cfg = dynamics.GraphConfig(contact_radius=float(radius), history=preset.history)
     return dynamics.build_dataset(parts, graph_cfg, split=split, names=names)
+
+
+def tracked_frames(positions, preset: RealPreset) -> np.ndarray:
+    """A rollout of :func:`prediction_dataset`'s test press at its tracked frames: every
+    ``preset.substeps``-th frame (:func:`slowed`)."""
+    return np.asarray(positions)[:: preset.substeps]
 
 
 def model_config(preset: RealPreset, layout):
@@ -355,6 +415,7 @@ def predict(
             "model": dataclasses.asdict(model_cfg),
             "train": dataclasses.asdict(train_cfg),
             "constraints_in_step": repr(in_step),
+            "substeps": preset.substeps,
             "code": code_hash(
                 "deformjax.dynamics",
                 "deformjax.dynamics.augment",
@@ -369,6 +430,7 @@ def predict(
                 rollout_constraints,
                 pusher_ball_radius,
                 frames_of,
+                slowed,
             ),
         }
         if progress:
@@ -380,9 +442,11 @@ def predict(
             return {}
 
         unit = runner.run(f"train_rollout/seed{seed}", settings, build, resumable=True)
-        rollouts.append(np.load(unit.file("predicted.npy")))
+        rollouts.append(tracked_frames(np.load(unit.file("predicted.npy")), preset))
     n = len(rollouts)
     what = f"{preset.model} model" + (f", mean of {n} seeds' rollouts" if n > 1 else "")
+    if preset.substeps > 1:
+        what += f", {preset.substeps} model steps per tracked frame"
     radius = graph_cfg.contact_radius * model_cfg.contact_radius_factor
     held_tracks = tracks_by_name[held.name][1]
     mean = constrained(preset, np.mean(rollouts, axis=0), held_tracks, radius)
@@ -419,7 +483,7 @@ def kinematic_prediction(preset: RealPreset, held, train_recs, tracks_by_name: d
     step = rollout_constraints(preset, held_tracks, "step")
     return constrained(
         preset,
-        kinematic_rollout(ds, step),
+        tracked_frames(kinematic_rollout(ds, step), preset),
         held_tracks,
         ds.graph_cfg.contact_radius * model_config(preset, ds.layout).contact_radius_factor,
     )

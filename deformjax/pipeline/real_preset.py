@@ -112,6 +112,12 @@ class RealPreset:
     scale_by: with a positive fraction, each training part (and its mirror image) is joined by
     copies scaled by 1 +/- this about the pusher's frame-0 position (a camera a little closer
     or farther; the contact radius stays the track file's).
+    substeps: model steps per tracked frame in the held-out press's free run: the press rolled
+    out ``substeps`` times as slow, the pusher's track interpolated linearly between tracked
+    frames, and every ``substeps``-th predicted frame kept
+    (:func:`~deformjax.pipeline.real_dynamics.slowed`; training and its validation rollouts
+    unchanged). For a quasi-static material, whose shape follows the pusher's path and not its
+    speed, this is the same press in shorter steps.
     model_options: ``(name, value)`` pairs of :class:`~deformjax.dynamics.ModelConfig` fields
     that the preset does not set through a field of its own (the relational model's
     ``rest_strain``, ``rest_geometry``, ``rest_displacement``, ``target``, ...), applied to the
@@ -145,6 +151,7 @@ class RealPreset:
     pusher_spread: int = 0
     rotate_deg: float = 0.0
     scale_by: float = 0.0
+    substeps: int = 1
     model_options: tuple = ()
 
     def __post_init__(self):
@@ -171,7 +178,7 @@ class RealPreset:
                 f"{self.pusher_spread!r}"
             )
         object.__setattr__(self, "pusher_spread", int(self.pusher_spread))
-        for name, low in (("multi_step", 1), ("multi_step_epochs", 0)):
+        for name, low in (("multi_step", 1), ("multi_step_epochs", 0), ("substeps", 1)):
             value = getattr(self, name)
             if int(value) != value or value < low:
                 raise ValueError(
