@@ -6,10 +6,11 @@
     python experiments/unseen_recordings.py summary ORIG_RUN COPY_RUN ...   # JSON
     python experiments/unseen_recordings.py mirror-check ORIG_RUN MIRRORED_FOLDER   # JSON
 
-``make`` writes four copies of ``shared/real/plasticine_centre`` with
+``make`` writes five copies of ``shared/real/plasticine_centre`` with
 ``experiments/transform_recording.py`` under ``OUT/recordings`` (``plasticine_centremirrored``:
 left to right; ``plasticine_centresmall``: 644x482; ``plasticine_centredark``: gamma 1.6, gain
-0.8; ``plasticine_centretrimmed``: video frames 8..77), and for each (and for the original) a
+0.8; ``plasticine_centretrimmed``: video frames 8..77; ``plasticine_centreslow``: every frame
+twice, the press at half speed), and for each (and for the original) a
 folder ``OUT/sets/NAME`` that links the copy beside the two training presses
 (``plasticine_longside``, ``plasticine_shortside``), so that the preset's split (the other
 recordings of the same object, the folder name's first word) trains on the same two presses
@@ -52,6 +53,7 @@ COPIES = {
     "centresmall": {"size": (644, 482)},
     "centredark": {"gamma": 1.6, "gain": 0.8},
     "centretrimmed": {"frames": (8, 78)},
+    "centreslow": {"slow": 2},
 }
 """The copies of :data:`SOURCE` (``plasticine_<name>``) and their transforms."""
 
