@@ -16,8 +16,9 @@ would add compression noise the original does not have, so that a score that mov
 say whether the transform or the codec moved it), the labels and the finger track transformed
 with the frames, the fingertip ball's radius in ``finger_radius_px.txt`` (scaled with a
 resize; left out where the source's radius is only assumed, :mod:`deformjax.io.real`), for a
-source whose ROI is not placed by its labels (its own ``roi.txt``, or the preset's known ROI of
-an unlabelled recording) that rectangle moved with the frames in ``roi.txt``, the
+source whose ROI is not placed by its labels (its own ``roi.txt``, the preset's known ROI of
+an unlabelled recording, or the one frame a label file that repeats it holds,
+:mod:`deformjax.io.real`) that rectangle moved with the frames in ``roi.txt``, the
 source's ``LICENSE``, and ``transform.json`` saying what was done. The
 force file (``finger_force.txt``) is not copied: it is not synchronised with the frames and
 no stage reads it.
@@ -178,10 +179,13 @@ def transform_recording(
     if rec.finger_radius_source != "assumed":  # a stated radius stays stated; a guess is not
         (dst / real.FINGER_RADIUS_FILE).write_text(f"{radius:.6g}\n")
     roi = rec.roi_px
-    if roi is None and rec.labels_px is None:  # the ROI the preset knows for the source's name
-        from deformjax.pipeline.real_recordings import known_roi
+    if roi is None and rec.labels_px is None:  # the ROI the preset places without labels: the
+        from deformjax.pipeline.real_recordings import label_roi  # known one, or a label file's
 
-        roi = known_roi(rec)
+        try:  # one repeated frame (not copied: it is no label file)
+            roi = label_roi(rec)
+        except ValueError:  # none: the copy, like its source, needs a roi.txt to be tracked
+            roi = None
     if roi is not None:  # where the ROI is not the labels' (those are moved with the labels)
         x, y, w, h = transform_rect(roi, rec.frame_size, mirror, size)
         (dst / real.ROI_FILE).write_text(f"{x} {y} {w} {h}\n")

@@ -50,6 +50,40 @@ def test_labels_are_flipped_to_video_time_and_frames_sorted_numerically(tmp_path
     assert frames[0].dtype == np.uint8 and frames[0].shape == (48, 64, 3)
 
 
+def test_a_label_file_that_repeats_one_frame_is_not_read_as_labels(tmp_path):
+    """The dataset's published sponge labels repeat one frame: such a file holds no contour over
+    time, so it is no label source (a press scored against it would make "nothing moves"
+    perfect), but its frame still places the object: the real preset's ROI, the central half of
+    its box. One point moved by a pixel in one frame is a label file again."""
+    from deformjax.pipeline.real_recordings import choose_split, label_roi, unlabelled_note
+
+    T = 6
+    frame = np.array([[10.0, 10], [50, 10], [50, 30], [10, 30], [30, 5]])
+    stored = np.repeat(frame[None], T, axis=0)
+    rec = real.read_real(write_folder(tmp_path, T, labels=stored))
+    assert rec.labels_px is None and "repeats one frame in all 6 rows" in rec.labels_note
+    np.testing.assert_array_equal(rec.static_label_frame_px, frame)
+    assert label_roi(rec) == (20, 11, 20, 12)  # x 10..50, y 5..30: the central half
+    assert "repeats one frame" in unlabelled_note(rec) and "cannot be scored" in unlabelled_note(
+        rec
+    )
+    with pytest.raises(ValueError, match="no recording has contour labels"):
+        choose_split([rec], None)
+    from deformjax.pipeline import real_report
+
+    entry = {"frame_size": [64, 48], "track_scale": 0.5, "tracked_size": [32, 24]}
+    notes = real_report._recording_notes(
+        {"rec": {**entry, "labels_note": rec.labels_note}, "other": {**entry, "labels_note": None}}
+    )
+    assert [n for n in notes if n] == [f"rec: {rec.labels_note}."]  # said in the report, once
+    stored[2, 0, 0] += 1.0
+    (tmp_path / "rec" / "fixed_control_points.npy").unlink()
+    np.save(tmp_path / "rec" / "fixed_control_points.npy", stored)
+    moving = real.read_real(tmp_path / "rec")
+    assert moving.labels_px is not None and moving.labels_note is None
+    assert moving.static_label_frame_px is None
+
+
 def test_reader_errors_name_the_problem(tmp_path):
     with pytest.raises(FileNotFoundError, match="does not exist"):
         real.read_real(tmp_path / "nowhere")

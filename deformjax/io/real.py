@@ -11,6 +11,10 @@ order), and optionally:
 * ``fixed_control_points.npy`` ``[T, P, 2]`` -- contour points of the object per frame, pixels,
   **stored in reversed time** (row k is video frame T-1-k) and in no spatial order. The points
   slide along the contour over time, so they are a silhouette and a contour, never material points.
+  A file that repeats one frame in every row (as the published file of the dataset's sponge
+  does) holds no contour over time: it is not read as labels (``labels_px`` is ``None``,
+  ``labels_note`` says why), and its one frame is kept as ``static_label_frame_px``, which
+  still says where the object is (the real preset places its ROI by it).
 
 What is here:
 
@@ -99,7 +103,10 @@ class RealRecording:
         :data:`FINGER_RADIUS_SOURCES`; ``"assumed"`` is not a measurement.
       roi_px: ``(x, y, w, h)`` from the folder's ``roi.txt``, or ``None``.
       labels_px: ``[T, P, 2] float`` contour labels in VIDEO time (the stored array flipped), or
-        ``None`` when the folder has none.
+        ``None`` when the folder has none or its file repeats one frame.
+      labels_note: why a label file in the folder is not read as labels (it repeats one frame),
+        else ``None``.
+      static_label_frame_px: ``[P, 2]`` the one frame such a file repeats, else ``None``.
       video_path: ``video.mp4`` when present, else ``None``.
       image_paths: the image files in numeric order (empty when the folder has none).
     """
@@ -116,6 +123,8 @@ class RealRecording:
     image_paths: tuple[Path, ...] = ()
     finger_radius_source: str = "readme"
     roi_px: tuple[int, int, int, int] | None = None
+    labels_note: str | None = None
+    static_label_frame_px: np.ndarray | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -203,7 +212,7 @@ def read_real(folder: str | os.PathLike, finger_radius_px: float | None = None) 
                 f"frame, i.e. ({num_frames}, 2)"
             )
 
-    labels = None
+    labels, labels_note, static_frame = None, None, None
     labels_file = folder / LABELS_FILE
     if labels_file.is_file():
         stored = np.load(labels_file)
@@ -220,6 +229,12 @@ def read_real(folder: str | os.PathLike, finger_radius_px: float | None = None) 
         if not np.all(np.isfinite(stored)):
             raise ValueError(f"{str(labels_file)!r} holds NaN or infinite coordinates")
         labels = np.ascontiguousarray(stored[::-1], dtype=np.float64)  # stored in reversed time
+        if num_frames > 1 and np.array_equal(stored, np.broadcast_to(stored[:1], stored.shape)):
+            static_frame, labels = labels[0], None
+            labels_note = (
+                f"{LABELS_FILE} repeats one frame in all {num_frames} rows, so its contour "
+                f"never moves: not used as labels (its one frame only places the object)"
+            )
 
     source = "given"
     radius_file = folder / FINGER_RADIUS_FILE
@@ -247,6 +262,8 @@ def read_real(folder: str | os.PathLike, finger_radius_px: float | None = None) 
         image_paths=image_paths,
         finger_radius_source=source,
         roi_px=read_roi(folder / ROI_FILE, size) if (folder / ROI_FILE).is_file() else None,
+        labels_note=labels_note,
+        static_label_frame_px=static_frame,
     )
 
 

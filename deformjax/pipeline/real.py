@@ -54,13 +54,13 @@ from deformjax.pipeline.real_dynamics import held_out_dataset, kinematic_predict
 from deformjax.pipeline.real_figures import stage_histories, write_recording_figures
 from deformjax.pipeline.real_preset import RealPreset
 from deformjax.pipeline.real_recordings import (
-    UNLABELLED_NOTE,
     choose_split,
     default_folder,
     find_recordings,
     label_roi,
     no_training_note,
     split_note,
+    unlabelled_note,
 )
 from deformjax.pipeline.real_report import _strict_json, write_figures, write_report
 from deformjax.pipeline.real_scores import (
@@ -93,6 +93,7 @@ def recordings_metrics(preset: RealPreset, recs, tracked_size: dict) -> dict:
             "tracked_size": tracked_size[r.name],
             "finger_radius_px": r.finger_radius_px,
             "finger_radius_source": r.finger_radius_source,
+            "labels_note": r.labels_note,
         }
         for r in recs
         if r.name in tracked_size
@@ -128,6 +129,9 @@ def reproduce_real(
         print(f"[real] {no_training_note(held, recs, train=picked)}; tracking and scoring only")
     elif split_note(held, train):
         print(f"[real] {split_note(held, train)}")
+    for rec in recs:  # a label file that cannot be read as labels: said before any work
+        if rec.labels_note:
+            print(f"[real] {rec.name}: {rec.labels_note}")
     runner = Runner(out / "stages", force=force, log=print)
     tracks_by_name, track_units, skipped, tracked_size = {}, {}, {}, {}
     for rec in recs:
@@ -209,7 +213,7 @@ def reproduce_real(
         "predicted_file": None if predicted is None else str(out / "predicted.npy"),
         "skipped": skipped,
         "failures": failures,
-        "unscored": {} if held.labels_px is not None else {held.name: UNLABELLED_NOTE},
+        "unscored": {} if held.labels_px is not None else {held.name: unlabelled_note(held)},
         "loop_closure_px": loop_closure,
         "against_tracks": {}
         if held.labels_px is not None

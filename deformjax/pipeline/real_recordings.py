@@ -19,6 +19,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from deformjax.pipeline.real_preset import KNOWN_ROIS, RealPreset
 
 DEFAULT_TEST = "plasticine_centre"
@@ -165,11 +167,29 @@ def known_roi(rec) -> tuple[int, int, int, int] | None:
     return (x0, y0, max(1, x1 - x0), max(1, y1 - y0))
 
 
+def unlabelled_note(rec) -> str:
+    """What the report says of a test recording without labels: why its label file is not
+    used (:attr:`~deformjax.io.real.RealRecording.labels_note`) where it has one, and what cannot
+    be scored (:data:`UNLABELLED_NOTE`)."""
+    if getattr(rec, "labels_note", None):
+        return f"{rec.labels_note}; " + UNLABELLED_NOTE.split(": ", 1)[1]
+    return UNLABELLED_NOTE
+
+
+def _central_half(points) -> tuple[int, int, int, int]:
+    """``(x, y, w, h)``: the central half of the bounding box of ``points [P, 2]``."""
+    (x0, y0), (x1, y1) = np.min(points, 0), np.max(points, 0)
+    w, h = x1 - x0, y1 - y0
+    return (int(x0 + w / 4), int(y0 + h / 4), int(w / 2), int(h / 2))
+
+
 def label_roi(rec) -> tuple[int, int, int, int]:
-    """The full-resolution ROI of a recording: its ``roi.txt``, else from its labels, else
-    :func:`known_roi`."""
+    """The full-resolution ROI of a recording: its ``roi.txt``, else from its labels (or from
+    the one frame a label file that repeats it holds), else :func:`known_roi`."""
     if rec.roi_px is not None:
         return tuple(rec.roi_px)
+    if rec.labels_px is None and getattr(rec, "static_label_frame_px", None) is not None:
+        return _central_half(rec.static_label_frame_px)
     if rec.labels_px is None:
         roi = known_roi(rec)
         if roi is None:
@@ -187,10 +207,7 @@ def label_roi(rec) -> tuple[int, int, int, int]:
         return roi
     from deformjax.io.real import label_polygon
 
-    poly = label_polygon(rec, 0)
-    (x0, y0), (x1, y1) = poly.min(0), poly.max(0)
-    w, h = x1 - x0, y1 - y0
-    return (int(x0 + w / 4), int(y0 + h / 4), int(w / 2), int(h / 2))
+    return _central_half(label_polygon(rec, 0))
 
 
 def mixed_widths_note(preset: RealPreset, named_tracks) -> str | None:

@@ -267,6 +267,9 @@ def _recording_notes(recordings: dict) -> list[str]:
                 f"different sizes and cannot share one dataset (the prediction says what was "
                 f"made of it).",
             ]
+    for name, r in sorted(recordings.items()):
+        if r.get("labels_note"):
+            lines += ["", f"{name}: {r['labels_note']}."]
     measured = {
         name: r["finger_radius_px"]
         for name, r in sorted(recordings.items())
