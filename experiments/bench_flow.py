@@ -60,9 +60,10 @@ from deformjax.perception.flow import (
     object_frame,
     optical_flow,
 )
+from deformjax.pipeline.real_preset import KNOWN_ROIS
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "real" / "sponge_shortside"
-SPONGE_ROI = (540, 300, 140, 260)  # inside the sponge on frame 0 at 1288x964 (x, y, w, h)
+SPONGE_ROI = KNOWN_ROIS["sponge_shortside"]  # inside the sponge on frame 0 at 1288x964 (x, y, w, h)
 TARGET_MS = {"1288x964": 120.0, "640x480": 40.0}
 WARM_UP = 2  # frame 0 fits the graph, frame 1 compiles the step
 

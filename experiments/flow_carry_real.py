@@ -26,9 +26,10 @@ from deformjax.io import real
 from deformjax.perception.cloud import silhouette_points
 from deformjax.perception.flow import FlowPredictor
 from deformjax.perception.graphcut import GraphCutSegmenter
+from deformjax.pipeline.real_preset import KNOWN_ROIS
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "real" / "sponge_shortside"
-SPONGE_ROI = (540, 300, 140, 260)
+SPONGE_ROI = KNOWN_ROIS["sponge_shortside"]  # inside the sponge on frame 0 at 1288x964 (x, y, w, h)
 VARIANTS = {
     "raw_flow_at_node": dict(object_window_px=1),
     "default": dict(),
