@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -163,6 +164,11 @@ def loss_by_region(folder, run: str, test: str | None) -> dict:
     runner = Runner(f"{run}/stages")
     recs = find_recordings(folder)
     held, _ = choose_split(recs, test)
+    if held.labels_px is None:
+        raise SystemExit(
+            f"fig_real_prediction: {held.name} has no contour labels, so its loss cannot be "
+            f"split by region; hold out a labelled press (--test-recording)"
+        )
     frames = frames_stage(runner, held, preset)
     unit = track_stage(runner, held, preset, frames, False)
     tracks = load_tracks(unit.file("track.npz"))
@@ -238,6 +244,13 @@ def main(argv=None) -> int:
         progress=not args.no_progress,
     )
     held = metrics["test_recording"]
+    if held not in metrics["scores"]:
+        print(
+            f"fig_real_prediction: {held} has no contour labels, so no figure of its scores; "
+            f"its report: {args.run}/report.md",
+            file=sys.stderr,
+        )
+        return 2
     out = {
         "experiment": "fig_real_prediction",
         "test_recording": held,

@@ -98,6 +98,8 @@ def parse_variant(text: str) -> tuple[str, dict]:
 
     name, _, body = text.partition(":")
     fields = {f.name for f in dataclasses.fields(RealPreset)} - {"model_options"}
+    split = {"test_recording", "train_recordings"}  # the folds' split: --test-recording and
+    fields -= split  # --train-recordings, one for every variant
     fields |= set(ROLLOUT_ONLY)
     model_fields = {f.name for f in dataclasses.fields(ModelConfig)} - set(PRESET_MODEL_FIELDS)
     out, options = {}, []
@@ -106,6 +108,11 @@ def parse_variant(text: str) -> tuple[str, dict]:
         if key in model_fields:
             options.append((key, _typed(getattr(ModelConfig.relational(), key), value)))
             continue
+        if key in split:
+            raise SystemExit(
+                f"--variant {text!r}: {key!r} is the folds' split, the same for every variant: "
+                f"give it as --{key.replace('_', '-')}"
+            )
         if key not in fields:
             raise SystemExit(
                 f"--variant {text!r}: {key!r} is neither a RealPreset field {sorted(fields)} "
@@ -289,7 +296,15 @@ def main(argv=None) -> int:
     p.add_argument("--folder", default=None, help="real recordings (default ../shared/real)")
     p.add_argument("--run", default="runs/real", help="the preset's output folder (its stages)")
     p.add_argument("--tracks", default=None, help="a folder of <recording>.npz track files")
-    p.add_argument("--test-recording", default=None, help="the held-out press")
+    p.add_argument("--test-recording", default=None, help="the held-out press (labelled)")
+    p.add_argument(
+        "--train-recordings",
+        nargs="+",
+        default=None,
+        metavar="NAME",
+        help="the training presses (default: the preset's choice, as deformjax reproduce "
+        "--preset real makes it)",
+    )
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--folds", nargs="+", choices=("heldout", "lopo"), default=["heldout", "lopo"])
     p.add_argument(
@@ -317,13 +332,22 @@ def main(argv=None) -> int:
             )
         )
         return 0
-    held, train = choose_split(list(recs.values()), args.test_recording)
+    try:
+        held, train = choose_split(list(recs.values()), args.test_recording, args.train_recordings)
+    except ValueError as err:
+        raise SystemExit(f"real_prediction_study: {err}") from None
+    if held.labels_px is None:
+        raise SystemExit(
+            f"real_prediction_study: {held.name} has no contour labels to score against; "
+            f"hold out a labelled press (--test-recording)"
+        )
     train = [r.name for r in train if r.name in tracks]
     folds = []
     if "heldout" in args.folds:
         folds.append(("heldout", train, held.name))
     if "lopo" in args.folds and len(train) > 1:
-        folds += [("lopo", [n for n in train if n != t], t) for t in train]
+        scored = [t for t in train if recs[t].labels_px is not None]  # a fold is scored
+        folds += [("lopo", [n for n in train if n != t], t) for t in scored]
     label_frames = {
         t: S.label_frames(recs[t], RealPreset(), tracks[t], masks.get(t)) for _, _, t in folds
     }

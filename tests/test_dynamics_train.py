@@ -155,6 +155,28 @@ def test_killed_and_resumed_run_ends_where_uninterrupted_ends(
     )
 
 
+def test_a_failing_close_does_not_replace_the_error_that_stops_a_run(tmp_path, capsys):
+    """``RunLog`` closes its checkpoint manager when a run stops on an error or Ctrl-C; a close
+    that fails then is said, and the stopping error is what the caller gets. Without an error a
+    failing close is the error."""
+    from deformjax.dynamics import checkpoints
+
+    log = checkpoints.RunLog(str(tmp_path), {}, [], CFG, progress=False, on_epoch_end=None)
+    log.mngr.close()
+
+    def broken():
+        raise RuntimeError("disk gone")
+
+    log.close = broken
+    with pytest.raises(KeyboardInterrupt):
+        with log:
+            raise KeyboardInterrupt
+    assert "closing the checkpoint manager failed: disk gone" in capsys.readouterr().err
+    with pytest.raises(RuntimeError, match="disk gone"):
+        with log:
+            pass
+
+
 def _garble(step_dir) -> None:
     for root, _, files in os.walk(step_dir):
         for f in files:

@@ -76,6 +76,8 @@ def test_a_label_file_that_repeats_one_frame_is_not_read_as_labels(tmp_path):
         {"rec": {**entry, "labels_note": rec.labels_note}, "other": {**entry, "labels_note": None}}
     )
     assert [n for n in notes if n] == [f"rec: {rec.labels_note}."]  # said in the report, once
+    both = {"rec": {**entry, "labels_note": rec.labels_note}}
+    assert not [n for n in real_report._recording_notes(both, said=("rec",)) if n]  # unscored
     stored[2, 0, 0] += 1.0
     (tmp_path / "rec" / "fixed_control_points.npy").unlink()
     np.save(tmp_path / "rec" / "fixed_control_points.npy", stored)

@@ -49,6 +49,10 @@ def test_the_studys_variant_reaches_model_options():
     assert model_config(RealPreset(**fields), LAYOUT).rest_strain
     with pytest.raises(SystemExit, match="neither a RealPreset field"):
         study.parse_variant("bad:propagation_steps=4")
+    # the folds' split is one for every variant: its own options, not a variant's field
+    with pytest.raises(SystemExit, match="give it as --train-recordings"):
+        study.parse_variant("split:train_recordings=plasticine_longside")
+    assert study.parse_variant("slow:substeps=2")[1] == {"substeps": 2}
 
 
 def test_a_rollout_only_calibration_trains_as_the_preset_and_rolls_out_calibrated(monkeypatch):

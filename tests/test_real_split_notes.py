@@ -73,6 +73,21 @@ def test_no_training_press_says_why():
     assert "sponge_a" not in note
 
 
+def test_the_fallback_keeps_to_the_held_out_press_frame_rate():
+    """A dataset holds one frame period: other objects at another rate would keep the rest from
+    training, so the fallback leaves them out (named, they are taken and the dataset says why)."""
+    recs = [
+        _rec("clay_a"),
+        _rec("sponge_b", fps=30.0),
+        _rec("sponge_c"),
+        _rec("foam_d", fps=40.004),
+    ]
+    held, train = choose_split(recs, "clay_a")
+    assert [r.name for r in train] == ["sponge_c", "foam_d"]  # within a container's rounding
+    held, train = choose_split(recs, "clay_a", ("sponge_b",))
+    assert [r.name for r in train] == ["sponge_b"]
+
+
 def test_named_training_presses_are_taken_in_order_and_checked():
     recs = [_rec("clay_a"), _rec("clay_b"), _rec("clay_c"), _rec("sponge_a", False)]
     held, train = choose_split(recs, "clay_a", ("sponge_a", "clay_c"))
@@ -80,12 +95,14 @@ def test_named_training_presses_are_taken_in_order_and_checked():
     assert "sponge_a" in split_note(held, train) and "clay_c" not in split_note(held, train)
     for bad, what in (
         (("clay_x",), "clay_x: not among the recordings"),
-        (("clay_b", "clay_a"), "names the held-out press 'clay_a'"),
+        (("clay_b", "clay_a"), "names the held-out press 'clay_a': a press"),
         (("clay_b", "clay_b"), "clay_b more than once"),
         ((), "at least one recording"),
     ):
         with pytest.raises(ValueError, match=what):
             choose_split(recs, "clay_a", bad)
+    with pytest.raises(ValueError, match="the default held-out press"):  # none named
+        choose_split([_rec("plasticine_centre"), *recs], None, ("plasticine_centre",))
     with pytest.raises(ValueError, match="sequence of recording names"):
         RealPreset(train_recordings="clay_b")
     assert RealPreset(train_recordings=["clay_b"]).train_recordings == ("clay_b",)

@@ -507,8 +507,17 @@ class RunLog:
     def __enter__(self) -> RunLog:
         return self
 
-    def __exit__(self, *exc) -> None:  # closed on an error or Ctrl-C too: no thread left behind
-        self.close()
+    def __exit__(self, kind, error, tb) -> None:
+        """Close the manager on an error or Ctrl-C too (it waits for a save in progress, so the
+        run's newest complete checkpoint is on disk); while an error propagates, a failing close
+        is logged and the error, not the close's, reaches the caller."""
+        if kind is None:
+            self.close()
+            return
+        try:
+            self.close()
+        except Exception as close_error:  # noqa: BLE001 - the propagating error matters more
+            print(f"note: closing the checkpoint manager failed: {close_error}", file=sys.stderr)
 
 
 @dataclasses.dataclass

@@ -207,7 +207,7 @@ def reproduce_real(
         "settings": preset.to_dict(),
         "test_recording": held.name,
         "train_recordings": [r.name for r in train],
-        "split_note": split_note(held, train) if train else None,
+        "split_note": split_note(held, train) if ds is not None else None,
         "prediction": None if predicted is None else preset.model,
         "prediction_note": note,
         "predicted_file": None if predicted is None else str(out / "predicted.npy"),

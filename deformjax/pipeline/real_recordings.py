@@ -75,6 +75,7 @@ def choose_split(recs, test: str | None, train: tuple[str, ...] | None = None):
     (:data:`UNLABELLED_NOTE`)."""
     labelled = [r for r in recs if r.labels_px is not None]
     names = [r.name for r in recs]
+    named_test = test is not None
     if test is None:
         if not labelled:
             raise ValueError(
@@ -96,9 +97,14 @@ def choose_split(recs, test: str | None, train: tuple[str, ...] | None = None):
                 f"--train-recordings {' '.join(unknown)}: not among the recordings {names}"
             )
         if test in train:
+            default = (
+                ""
+                if named_test
+                else " (the default held-out press: name another with --test-recording)"
+            )
             raise ValueError(
-                f"--train-recordings names the held-out press {test!r}: a press cannot train "
-                f"the model that predicts it; leave it out"
+                f"--train-recordings names the held-out press {test!r}{default}: a press "
+                f"cannot train the model that predicts it; leave it out"
             )
         twice = sorted({n for n in train if train.count(n) > 1})
         if twice:
@@ -108,7 +114,15 @@ def choose_split(recs, test: str | None, train: tuple[str, ...] | None = None):
         return held, [recs[names.index(n)] for n in train]
     family = object_of(test)
     same = [r for r in recs if r.name != test and object_of(r.name) == family]
-    return held, same or [r for r in recs if r.name != test]
+    # other objects at the held-out press's frame rate: a dataset holds one frame period
+    # (mixed_rates_note), and a recording at another rate would keep the rest from training
+    return held, same or [r for r in recs if r.name != test and same_rate(r, held)]
+
+
+def same_rate(a, b) -> bool:
+    """Whether recordings ``a`` and ``b`` play at one frame rate (within 0.01 fps, a video
+    container's rounding of its rate)."""
+    return abs(float(a.fps) - float(b.fps)) <= 0.01
 
 
 def split_note(held, train) -> str | None:
@@ -120,9 +134,9 @@ def split_note(held, train) -> str | None:
     if not other:
         return None
     return (
-        f"trained on presses of other objects than {family} ({', '.join(other)}; the folder "
-        f"name up to its first '_' is the object): a model of other materials predicting this "
-        f"one, whose release (spring back or keep the dent) it may not know; record more "
+        f"the training presses are of other objects than {family} ({', '.join(other)}; the "
+        f"folder name up to its first '_' is the object): a model of other materials predicting "
+        f"this one, whose release (spring back or keep the dent) it may not know; record more "
         f"presses of one object as OBJECT_PRESS (as plasticine_centre, plasticine_longside) "
         f"to train on it alone, or choose with --train-recordings"
     )
@@ -254,6 +268,6 @@ def mixed_rates_note(preset: RealPreset, named_tracks) -> str | None:
     return (
         f"the recordings run at different frame rates ({each}): their tracks have different "
         f"frame periods and a dataset holds one, so no model was trained; record the presses "
-        f"of one object at one frame rate, or leave the others out of the folder (a folder "
-        f"of images without a video plays at {IMAGES_FPS:g} fps)"
+        f"of one object at one frame rate, or leave the others out of the folder or of "
+        f"--train-recordings (a folder of images without a video plays at {IMAGES_FPS:g} fps)"
     )

@@ -239,11 +239,13 @@ def _tracked_size(r: dict) -> tuple[int, int]:
     return tuple(round(v * r["track_scale"]) for v in r["frame_size"])
 
 
-def _recording_notes(recordings: dict) -> list[str]:
+def _recording_notes(recordings: dict, said: tuple[str, ...] = ()) -> list[str]:
     """Report lines for what differs between the run's tracked recordings and what was not
     stated (``metrics["recordings"]``): frame sizes that differ, with the width each was tracked
     at, said apart where the tracked widths differ too (a recording narrower than the tracked
-    width is never enlarged), and a ball radius measured by colour (none stated)."""
+    width is never enlarged), a label file not read as labels (``labels_note``; not for the
+    recordings ``said``, whose unscored note says it), and a ball radius measured by colour
+    (none stated)."""
     lines = []
     scales = {r.get("track_scale") for r in recordings.values()}
     widths = {_tracked_size(r)[0] for r in recordings.values()}
@@ -268,7 +270,7 @@ def _recording_notes(recordings: dict) -> list[str]:
                 f"made of it).",
             ]
     for name, r in sorted(recordings.items()):
-        if r.get("labels_note"):
+        if r.get("labels_note") and name not in said:  # an unscored press's note says it
             lines += ["", f"{name}: {r['labels_note']}."]
     measured = {
         name: r["finger_radius_px"]
@@ -308,7 +310,7 @@ def write_report(path, metrics: dict) -> None:
             if metrics.get("predicted_file")
             else "."
         ),
-        *_recording_notes(recordings),
+        *_recording_notes(recordings, said=tuple(metrics.get("unscored", {}))),
         *(["", f"Split: {metrics['split_note']}."] if metrics.get("split_note") else []),
         "",
         *_held_section(metrics),
