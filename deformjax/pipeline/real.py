@@ -93,7 +93,7 @@ def recordings_metrics(preset: RealPreset, recs, tracked_size: dict) -> dict:
             "tracked_size": tracked_size[r.name],
             "finger_radius_px": r.finger_radius_px,
             "finger_radius_source": r.finger_radius_source,
-            "labels_note": r.labels_note,
+            "labels_note": getattr(r, "labels_note", None),
         }
         for r in recs
         if r.name in tracked_size
