@@ -26,7 +26,8 @@ distance (full-resolution px, mean over frames 1..T-1 and at the deepest press),
 silhouette's IoU at the deepest press and, where frame 0's mask is known, the carried shape's
 IoU and outline distance (:func:`deformjax.pipeline.real_scores.graph_series`), per seed and as
 mean / standard deviation over the seeds, and for the mean of the seeds' rollouts (what the preset
-predicts), with "nothing moves" (frame 0's graph held still) beside them and the ratios.
+predicts) and, with three seeds or more, their coordinate-wise median, with "nothing moves"
+(frame 0's graph held still) beside them and the ratios.
 Variants that differ only in the constraints (``CONSTRAINTS``: the table and the pusher's ball,
 on the rollout's output or inside its step, the ball's push spread to the neighbours, and rest
 without contact) or in the rollout's steps per tracked frame (``substeps``) share their trained
@@ -378,6 +379,12 @@ def main(argv=None) -> int:
                     first_n[str(n)]["x_nothing_moves"] = (
                         sn["contour_px_mean"] / nm["contour_px_mean"]
                     )
+            median = {}
+            if len(raw) >= 3:  # the seeds' coordinate-wise median: robust to one seed that strays
+                med = constrained(preset, np.median(raw, axis=0), tracks[test], radius)
+                sm = E.summarise(S.prediction_scores(lf, preset, med), S.deepest_index(lf))
+                median = {k: sm.get(k) for k in KEYS}
+                median["x_nothing_moves"] = sm["contour_px_mean"] / nm["contour_px_mean"]
             row = {
                 "variant": name,
                 "fields": fields,
@@ -389,6 +396,7 @@ def main(argv=None) -> int:
                 "mean_of_rollouts": {k: s.get(k) for k in KEYS},
                 "nothing_moves": {k: nm.get(k) for k in KEYS},
                 "mean_of_first_n_rollouts": first_n,
+                "median_of_rollouts": median,
             }
             for k in KEYS:
                 v = np.array([np.nan if r[k] is None else r[k] for r in per_seed], np.float64)
