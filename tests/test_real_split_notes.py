@@ -86,6 +86,13 @@ def test_the_fallback_keeps_to_the_held_out_press_frame_rate():
     assert [r.name for r in train] == ["sponge_c", "foam_d"]  # within a container's rounding
     held, train = choose_split(recs, "clay_a", ("sponge_b",))
     assert [r.name for r in train] == ["sponge_b"]
+    # none at its rate: the note names the rates, not a folder holding the press alone
+    slow = [_rec("clay_a"), _rec("sponge_b", fps=30.0)]
+    held, train = choose_split(slow, "clay_a")
+    assert train == []
+    note = no_training_note(held, slow)
+    assert "sponge_b 30 fps" in note and "clay_a's frame rate (40 fps)" in note
+    assert "alone" not in note
 
 
 def test_named_training_presses_are_taken_in_order_and_checked():

@@ -145,13 +145,21 @@ def split_note(held, train) -> str | None:
 def no_training_note(held, recs, skipped: dict | None = None, train=None) -> str:
     """Why there is no training press for ``held`` among ``recs``: the presses :func:`choose_split`
     picked (``train``, default its choice without ``--train-recordings``) were all skipped
-    (``skipped``: name -> why, as the tracking reports it), or the folder holds ``held``
-    alone."""
+    (``skipped``: name -> why, as the tracking reports it), the other recordings are all at
+    another frame rate, or the folder holds ``held`` alone."""
     picked = [r.name for r in (choose_split(recs, held.name)[1] if train is None else train)]
     lost = {n: why for n, why in (skipped or {}).items() if n in picked}
     if lost:
         return "no training recording left to train on: " + "; ".join(
             f"{n} was not tracked ({why})" for n, why in lost.items()
+        )
+    others = [r for r in recs if r.name != held.name]
+    if others and not picked:  # all at other frame rates than the held-out press's
+        each = ", ".join(f"{r.name} {float(r.fps):.4g} fps" for r in others)
+        return (
+            f"no other recording at {held.name}'s frame rate ({float(held.fps):.4g} fps) to "
+            f"train on ({each}): a dataset holds one frame period; put presses of the same "
+            f"object, at its rate, beside it"
         )
     return (
         f"no other recording to train on (the folder holds {held.name} alone); put presses "
