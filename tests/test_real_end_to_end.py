@@ -546,11 +546,23 @@ def test_an_unlabelled_test_press_is_reported_with_what_cannot_be_scored(tmp_pat
     """Without labels: the report says which scores are missing and why, and gives the label-free
     comparison with the tracked outline (a prediction equal to the tracking is 0 px from it,
     "nothing moves" is not)."""
-    _, tracks, _ = _translated_press(tmp_path)
+    rec, tracks, _ = _translated_press(tmp_path)
     preset = RealPreset()
     vs = S.contour_against_tracks(tracks, preset, predicted=tracks.positions)
     # identical outlines: 0 up to float64 round-off in the point-to-segment distances
     assert vs["predicted"] == pytest.approx(0.0, abs=1e-9) and vs["nothing_moves"] > 1.0
+    # the series behind the means: frame 0 is the same graph for both; the block moves away
+    # from frame 0's place, so "nothing moves" strays further with every frame
+    series = S.against_tracks_series(tracks, preset, predicted=tracks.positions)
+    held = series["nothing_moves"]
+    assert held[0] == pytest.approx(0.0, abs=1e-9) and (np.diff(held) > 0).all()
+    assert vs["nothing_moves"] == pytest.approx(np.mean(held[1:]), rel=1e-12)
+    figures = R.write_unlabelled_figures(
+        tmp_path / "fig", dataclasses.replace(rec, labels_px=None), preset, tracks,
+        predicted=tracks.positions,
+    )  # fmt: skip
+    assert [Path(f).name for f in figures] == ["outlines.png", "contour_error.png"]
+    assert all(Path(f).stat().st_size > 1000 for f in figures)
     metrics = {
         "folder": str(tmp_path),
         "settings": preset.to_dict(),
@@ -568,6 +580,9 @@ def test_an_unlabelled_test_press_is_reported_with_what_cannot_be_scored(tmp_pat
     text = (tmp_path / "report.md").read_text()
     assert "sponge_x: no contour labels" in text and "cannot be scored" in text
     assert "| predicted (free-running) | 0.0 |" in text and "not measured on sponge_x" in text
+    R.write_report(tmp_path / "report.md", {**metrics, "figures": figures})
+    text = (tmp_path / "report.md").read_text()
+    assert R.UNLABELLED_CAPTIONS["outlines"] in text and R.HELD_CAPTIONS["outlines"] not in text
 
 
 def test_the_prediction_is_the_mean_of_the_ensembles_rollouts(tmp_path, monkeypatch):

@@ -62,7 +62,12 @@ from deformjax.pipeline.real_recordings import (
     split_note,
     unlabelled_note,
 )
-from deformjax.pipeline.real_report import _strict_json, write_figures, write_report
+from deformjax.pipeline.real_report import (
+    _strict_json,
+    write_figures,
+    write_report,
+    write_unlabelled_figures,
+)
 from deformjax.pipeline.real_scores import (
     contour_against_tracks,
     loop_closure_px,
@@ -245,6 +250,10 @@ def reproduce_real(
             masks0.get(held.name),
         )
         if held.name in scores
+        else write_unlabelled_figures(
+            out / "figures", held, held_preset, tracks_by_name[held.name][1], predicted
+        )
+        if held.name in tracks_by_name
         else []
     )
     metrics["figures"] += write_recording_figures(

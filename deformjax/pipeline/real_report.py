@@ -13,7 +13,10 @@ import numpy as np
 
 from deformjax.pipeline.real_scores import (
     OUTLINE_RADIUS_X_QE,
+    against_tracks_series,
+    kept_frames,
     label_frames,
+    pusher_px,
     scored_shapes,
     to_full_px,
 )
@@ -143,6 +146,98 @@ def write_figures(
     fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=7, frameon=False)
     fig.suptitle(f"{rec.name} (held out); dotted: the deepest press", fontsize=10)
     fig.tight_layout(rect=(0, 0.12, 1, 1))
+    fig.savefig(paths[1], dpi=90)
+    plt.close(fig)
+    return [str(p) for p in paths]
+
+
+def write_unlabelled_figures(folder, rec, preset: RealPreset, tracks, predicted=None) -> list:
+    """The held-out press's figures where it has no labels: ``outlines.png`` (its first, deepest
+    and last tracked frame with the tracked graph's outline and, given ``predicted`` ``[T,M,2]``
+    in the track's pixels, the predicted one over the real frame) and ``contour_error.png`` (the
+    contour distance of the prediction's and of "nothing moves"' outline to the tracked outline
+    against frame: :func:`~deformjax.pipeline.real_scores.against_tracks_series`, a label-free
+    comparison, the tracking not ground truth). The deepest press: the tracked frame where the
+    pusher is farthest from its frame-0 place (else where the tracked nodes are farthest from
+    frame 0's). Returns the paths written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from deformjax.evaluation.real import deepest_frame, graph_outline
+    from deformjax.io.real import iter_frames
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    T = tracks.num_frames
+    ids = kept_frames(rec, preset.step)[:T]
+    pos = to_full_px(tracks.positions, preset.scale)
+    nm, adj = np.asarray(tracks.node_mask), np.asarray(tracks.adjacency)
+    finger = pusher_px(rec, tracks, preset, ids)
+    if finger is not None:
+        deep = deepest_frame(finger)
+    else:
+        moved = np.where(nm & nm[:1], np.linalg.norm(pos - pos[:1], axis=-1), 0.0)
+        deep = int(np.argmax(moved.sum(axis=1)))
+    picks = sorted({0, deep, T - 1})
+    radius = OUTLINE_RADIUS_X_QE * float(tracks.extra["qe_max"]) * (1.0 / preset.scale)
+    series = against_tracks_series(tracks, preset, predicted)
+    rows = [("tracked", pos, nm, adj)]
+    if predicted is not None:
+        pred = to_full_px(predicted, preset.scale)
+        M = pred.shape[1]
+        rows.append(("predicted", pred, np.repeat(nm[:1, :M], len(pred), 0), adj[:1, :M, :M]))
+    (x0, y0), (x1, y1) = pos[0][nm[0]].min(0) - 80, pos[0][nm[0]].max(0) + 80
+    x0, y0 = max(0, int(x0)), max(0, int(y0 - 120))  # room above for the finger
+    x1, y1 = min(rec.shape[1], int(x1)), min(rec.shape[0], int(y1))
+    fig, axes = plt.subplots(
+        len(rows), len(picks), figsize=(4.2 * len(picks), 3.2 * len(rows)), squeeze=False
+    )
+    for j, k in enumerate(picks):
+        t = int(ids[k])
+        rgb = next(iter_frames(rec, start=t, stop=t + 1))
+        tracked = graph_outline(pos[k], nm[k], adj[k], rec.shape, radius)
+        for i, (name, p, m, a) in enumerate(rows):
+            ax = axes[i, j]
+            ax.imshow(rgb[y0:y1, x0:x1], extent=(x0, x1, y1, y0))
+            if name != "tracked":  # the tracked outline beside it, thin: what it is compared to
+                for c in tracked:
+                    ax.plot(*np.vstack([c, c[:1]]).T, color=SERIES_STYLE["tracked"][1], lw=0.8)
+            for c in graph_outline(p[k], m[k], a[min(k, len(a) - 1)], rec.shape, radius):
+                ax.plot(*np.vstack([c, c[:1]]).T, color=SERIES_STYLE[name][1], lw=1.2)
+            title = f"{name}, frame {t}"
+            if name in series and np.isfinite(series[name][k]):
+                title += f": {series[name][k]:.1f} px from the tracked outline"
+            ax.set_title(title, fontsize=9)
+            ax.set_xlim(x0, x1)
+            ax.set_ylim(y1, y0)
+            ax.axis("off")
+    fig.suptitle(
+        f"{rec.name} (held out, no labels): blue the tracked graph's outline, red the predicted "
+        f"one\n(free-running from frame 0, only the pusher known)",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    paths = [folder / "outlines.png", folder / "contour_error.png"]
+    fig.savefig(paths[0], dpi=90)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6, 3.9))
+    for name in ("predicted", "nothing_moves"):
+        if name in series:
+            label, colour = SERIES_STYLE[name]
+            ax.plot(ids, series[name], color=colour, label=label)
+    ax.axvline(int(ids[deep]), color="k", ls=":", lw=0.8)
+    ax.set_xlabel("video frame")
+    ax.set_ylabel("contour distance to the tracked outline (px)")
+    ax.legend(fontsize=7, frameon=False)
+    ax.set_title(
+        f"{rec.name} (held out, no labels); dotted: the deepest press\nlabel-free: the tracking "
+        f"is not ground truth",
+        fontsize=9,
+    )
+    fig.tight_layout()
     fig.savefig(paths[1], dpi=90)
     plt.close(fig)
     return [str(p) for p in paths]
@@ -414,13 +509,29 @@ HELD_CAPTIONS = {
 }
 """Captions of :func:`write_figures`' figures (the others are
 :data:`deformjax.pipeline.real_figures.CAPTIONS`)."""
+UNLABELLED_CAPTIONS = {
+    "outlines": (
+        "The held-out press (no labels) at its first, deepest and last tracked frame: the "
+        "tracked graph's outline (blue, top row; thin under the prediction) and, where there is "
+        "a prediction, the predicted one (red, bottom row). Look for: the red outline following "
+        "the blue one into the dent, and back where the object springs back."
+    ),
+    "contour_error": (
+        "Contour distance of the prediction's and \"nothing moves\"' outlines to the tracked "
+        "outline against the video frame; dotted: the deepest press. Label-free: the tracking "
+        'is not ground truth. Look for: the red curve below "nothing moves" while the pusher '
+        "presses and after it lets go."
+    ),
+}
+"""Captions of :func:`write_unlabelled_figures`' figures."""
 
 
 def _figures_section(metrics: dict) -> list[str]:
     """``## Figures``: each figure of ``metrics["figures"]`` embedded, with its caption."""
     from deformjax.pipeline.real_figures import CAPTIONS
 
-    captions = {**HELD_CAPTIONS, **CAPTIONS}
+    labelled = metrics["test_recording"] in metrics["scores"]
+    captions = {**(HELD_CAPTIONS if labelled else UNLABELLED_CAPTIONS), **CAPTIONS}
     if not metrics["figures"]:
         return ["## Figures", "", "none (no recording was tracked)", ""]
     seconds = metrics.get("seconds", {}).get("figures")

@@ -148,7 +148,20 @@ def contour_against_tracks(
     resolution px) from "nothing moves" and (when given, ``[T,M,2]`` in the track's pixels) the
     prediction to the tracked graph's outline; ``others`` (name -> ``[T,M,2]``), scored under
     their names against the same outlines, drawn once. A label-free comparison: the tracking is
-    not ground truth, so this says how far a prediction strays from it, not how right it is."""
+    not ground truth, so this says how far a prediction strays from it, not how right it is.
+    The per-frame series: :func:`against_tracks_series`."""
+    series = against_tracks_series(tracks, preset, predicted, others)
+    return {
+        name: float(np.nanmean(d[1:])) if np.isfinite(d[1:]).any() else float("nan")
+        for name, d in series.items()
+    }
+
+
+def against_tracks_series(
+    tracks, preset: RealPreset, predicted=None, others: dict | None = None
+) -> dict[str, np.ndarray]:
+    """:func:`contour_against_tracks`' distances frame by frame: name -> ``[T]`` (full-resolution
+    px; NaN on a frame where either graph has no outline)."""
     from deformjax.evaluation import real as E
     from deformjax.evaluation.tracking import frozen_graph
 
@@ -166,12 +179,12 @@ def contour_against_tracks(
         graphs[name] = np.concatenate([pred, held_pos[:, pred.shape[1] :]], axis=1)
     out = {}
     for name, p in graphs.items():
-        d = []
-        for t in range(1, len(p)):
+        d = np.full(len(p), np.nan)
+        for t in range(len(p)):
             outline = E.graph_outline(p[t], nm[0], adj[0], shape, radius)
             if outline and outlines[t]:  # a graph with no outline on a frame leaves it out
-                d.append(E.contour_distance(outline, outlines[t]))
-        out[name] = float(np.mean(d)) if d else float("nan")
+                d[t] = E.contour_distance(outline, outlines[t])
+        out[name] = d
     return out
 
 
