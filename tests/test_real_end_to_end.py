@@ -580,9 +580,16 @@ def test_an_unlabelled_test_press_is_reported_with_what_cannot_be_scored(tmp_pat
     text = (tmp_path / "report.md").read_text()
     assert "sponge_x: no contour labels" in text and "cannot be scored" in text
     assert "| predicted (free-running) | 0.0 |" in text and "not measured on sponge_x" in text
-    R.write_report(tmp_path / "report.md", {**metrics, "figures": figures})
+    R.write_report(tmp_path / "report.md", {**metrics, "figures": figures, "prediction": "x"})
     text = (tmp_path / "report.md").read_text()
     assert R.UNLABELLED_CAPTIONS["outlines"] in text and R.HELD_CAPTIONS["outlines"] not in text
+    # no prediction: the tracked row alone, and captions that speak of no red curve
+    alone = R.write_unlabelled_figures(
+        tmp_path / "fig_none", dataclasses.replace(rec, labels_px=None), preset, tracks
+    )
+    R.write_report(tmp_path / "report.md", {**metrics, "figures": alone, "prediction": None})
+    text = (tmp_path / "report.md").read_text()
+    assert R.NO_PREDICTION_CAPTIONS["contour_error"] in text and "red curve" not in text
 
 
 def test_the_prediction_is_the_mean_of_the_ensembles_rollouts(tmp_path, monkeypatch):

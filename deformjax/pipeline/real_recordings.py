@@ -155,9 +155,9 @@ def no_training_note(held, recs, skipped: dict | None = None, train=None) -> str
         )
     others = [r for r in recs if r.name != held.name]
     if others and not picked:  # all at other frame rates than the held-out press's
-        each = ", ".join(f"{r.name} {float(r.fps):.4g} fps" for r in others)
+        each = ", ".join(f"{r.name} {float(r.fps):.6g} fps" for r in others)
         return (
-            f"no other recording at {held.name}'s frame rate ({float(held.fps):.4g} fps) to "
+            f"no other recording at {held.name}'s frame rate ({float(held.fps):.6g} fps) to "
             f"train on ({each}): a dataset holds one frame period; put presses of the same "
             f"object, at its rate, beside it"
         )
@@ -272,7 +272,7 @@ def mixed_rates_note(preset: RealPreset, named_tracks) -> str | None:
     dts = {name: float(tr.dt) for name, tr in named_tracks if getattr(tr, "dt", None)}
     if len({round(dt, 9) for dt in dts.values()}) < 2:
         return None
-    each = ", ".join(f"{name} {preset.step / dt:.4g} fps" for name, dt in sorted(dts.items()))
+    each = ", ".join(f"{name} {preset.step / dt:.6g} fps" for name, dt in sorted(dts.items()))
     return (
         f"the recordings run at different frame rates ({each}): their tracks have different "
         f"frame periods and a dataset holds one, so no model was trained; record the presses "

@@ -188,7 +188,11 @@ def write_unlabelled_figures(folder, rec, preset: RealPreset, tracks, predicted=
         pred = to_full_px(predicted, preset.scale)
         M = pred.shape[1]
         rows.append(("predicted", pred, np.repeat(nm[:1, :M], len(pred), 0), adj[:1, :M, :M]))
-    (x0, y0), (x1, y1) = pos[0][nm[0]].min(0) - 80, pos[0][nm[0]].max(0) + 80
+    shown = [pos[k][nm[k]] for k in picks]  # every outline drawn inside the crop
+    if predicted is not None:
+        shown += [pred[k][nm[0, :M]] for k in picks]
+    shown = np.concatenate(shown)
+    (x0, y0), (x1, y1) = shown.min(0) - 80, shown.max(0) + 80
     x0, y0 = max(0, int(x0)), max(0, int(y0 - 120))  # room above for the finger
     x1, y1 = min(rec.shape[1], int(x1)), min(rec.shape[0], int(y1))
     fig, axes = plt.subplots(
@@ -213,9 +217,13 @@ def write_unlabelled_figures(folder, rec, preset: RealPreset, tracks, predicted=
             ax.set_xlim(x0, x1)
             ax.set_ylim(y1, y0)
             ax.axis("off")
+    what = (
+        "red the predicted one\n(free-running from frame 0, only the pusher known)"
+        if predicted is not None
+        else "no prediction (the report says why)"
+    )
     fig.suptitle(
-        f"{rec.name} (held out, no labels): blue the tracked graph's outline, red the predicted "
-        f"one\n(free-running from frame 0, only the pusher known)",
+        f"{rec.name} (held out, no labels): blue the tracked graph's outline, {what}",
         fontsize=10,
     )
     fig.tight_layout()
@@ -231,7 +239,11 @@ def write_unlabelled_figures(folder, rec, preset: RealPreset, tracks, predicted=
     ax.axvline(int(ids[deep]), color="k", ls=":", lw=0.8)
     ax.set_xlabel("video frame")
     ax.set_ylabel("contour distance to the tracked outline (px)")
-    ax.legend(fontsize=7, frameon=False)
+    if finger is not None:  # when the pusher presses and lets go
+        depth = ax.twinx()
+        depth.plot(ids, np.linalg.norm(finger - finger[:1], axis=-1), color="k", lw=0.8, ls="--")
+        depth.set_ylabel("pusher from its frame-0 place (px, dashed)", fontsize=8)
+    ax.legend(fontsize=7, frameon=False, loc="upper left")
     ax.set_title(
         f"{rec.name} (held out, no labels); dotted: the deepest press\nlabel-free: the tracking "
         f"is not ground truth",
@@ -518,12 +530,24 @@ UNLABELLED_CAPTIONS = {
     ),
     "contour_error": (
         "Contour distance of the prediction's and \"nothing moves\"' outlines to the tracked "
-        "outline against the video frame; dotted: the deepest press. Label-free: the tracking "
-        'is not ground truth. Look for: the red curve below "nothing moves" while the pusher '
-        "presses and after it lets go."
+        "outline against the video frame, the pusher's distance from its frame-0 place dashed; "
+        "dotted: the deepest press. Label-free: the tracking is not ground truth. Look for: the "
+        'red curve below "nothing moves" while the pusher presses and after it lets go.'
     ),
 }
 """Captions of :func:`write_unlabelled_figures`' figures."""
+NO_PREDICTION_CAPTIONS = {
+    "outlines": (
+        "The held-out press (no labels, no prediction: the report says why) at its first, "
+        "deepest and last tracked frame: the tracked graph's outline."
+    ),
+    "contour_error": (
+        "Contour distance of \"nothing moves\"' outline (frame 0's graph held still) to the "
+        "tracked outline against the video frame, the pusher's distance from its frame-0 place "
+        "dashed: how far the object moves from its frame-0 shape, as the tracking sees it."
+    ),
+}
+"""Captions of :func:`write_unlabelled_figures`' figures where there is no prediction."""
 
 
 def _figures_section(metrics: dict) -> list[str]:
@@ -531,7 +555,10 @@ def _figures_section(metrics: dict) -> list[str]:
     from deformjax.pipeline.real_figures import CAPTIONS
 
     labelled = metrics["test_recording"] in metrics["scores"]
-    captions = {**(HELD_CAPTIONS if labelled else UNLABELLED_CAPTIONS), **CAPTIONS}
+    held_captions = HELD_CAPTIONS if labelled else UNLABELLED_CAPTIONS
+    if not labelled and metrics.get("prediction") is None:
+        held_captions = NO_PREDICTION_CAPTIONS
+    captions = {**held_captions, **CAPTIONS}
     if not metrics["figures"]:
         return ["## Figures", "", "none (no recording was tracked)", ""]
     seconds = metrics.get("seconds", {}).get("figures")
