@@ -54,6 +54,35 @@ SERIES_STYLE = {
 }
 
 
+def _outline_rows(tracks, preset: RealPreset, predicted=None) -> tuple[list, float]:
+    """``([(name, positions, node_mask, adjacency)], outline radius)`` of the graphs a held-out
+    press's ``outlines.png`` draws, in full-resolution px: the tracked graph and, given
+    ``predicted`` ``[T,M,2]`` in the track's pixels, the prediction with frame 0's nodes and
+    edges."""
+    pos = to_full_px(tracks.positions, preset.scale)
+    nm, adj = np.asarray(tracks.node_mask), np.asarray(tracks.adjacency)
+    rows = [("tracked", pos, nm, adj)]
+    if predicted is not None:
+        pred = to_full_px(predicted, preset.scale)
+        M = pred.shape[1]
+        rows.append(("predicted", pred, np.repeat(nm[:1, :M], len(pred), 0), adj[:1, :M, :M]))
+    radius = OUTLINE_RADIUS_X_QE * float(tracks.extra["qe_max"]) * (1.0 / preset.scale)
+    return rows, radius
+
+
+def _outline_axes(plt, rows, picks, points, shape):
+    """The figure and ``[len(rows), len(picks)]`` axes of an ``outlines.png``, and the crop
+    ``(x0, y0, x1, y1)`` around ``points [N, 2]`` (80 px around them, 120 more above for the
+    finger), inside a frame of ``shape`` ``(H, W)``."""
+    (x0, y0), (x1, y1) = points.min(0) - 80, points.max(0) + 80
+    x0, y0 = max(0, int(x0)), max(0, int(y0 - 120))  # room above for the finger
+    x1, y1 = min(shape[1], int(x1)), min(shape[0], int(y1))
+    fig, axes = plt.subplots(
+        len(rows), len(picks), figsize=(4.2 * len(picks), 3.2 * len(rows)), squeeze=False
+    )
+    return fig, axes, (x0, y0, x1, y1)
+
+
 def write_figures(
     folder, rec, preset: RealPreset, tracks, scores: dict, predicted=None, mask0=None
 ) -> list:
@@ -75,28 +104,14 @@ def write_figures(
     folder.mkdir(parents=True, exist_ok=True)
     ids = scores["frames"]
     picks = sorted({0, scores["deepest_index"], len(ids) - 1})
-    to_full = 1.0 / preset.scale
-    pos = to_full_px(tracks.positions, preset.scale)
-    nm, adj = np.asarray(tracks.node_mask), np.asarray(tracks.adjacency)
-    radius = OUTLINE_RADIUS_X_QE * float(tracks.extra["qe_max"]) * to_full
-    rows = [("tracked", pos, nm, adj)]
-    if predicted is not None:
-        pred = to_full_px(predicted, preset.scale)
-        M = pred.shape[1]
-        rows.append(("predicted", pred, np.repeat(nm[:1, :M], len(pred), 0), adj[:1, :M, :M]))
+    rows, radius = _outline_rows(tracks, preset, predicted)
     lf = None if mask0 is None else label_frames(rec, preset, tracks, mask0)
     carried = {  # the outline of the very shape the IoU is judged on, at the frames drawn
         name: dict(zip(picks, scored_shapes(lf, p, m, picks), strict=True))
         for name, p, m, _ in rows
         if lf is not None
     }
-    poly0 = label_polygon(rec, 0)
-    (x0, y0), (x1, y1) = poly0.min(0) - 80, poly0.max(0) + 80
-    x0, y0 = max(0, int(x0)), max(0, int(y0 - 120))  # room above for the finger
-    x1, y1 = min(rec.shape[1], int(x1)), min(rec.shape[0], int(y1))
-    fig, axes = plt.subplots(
-        len(rows), len(picks), figsize=(4.2 * len(picks), 3.2 * len(rows)), squeeze=False
-    )
+    fig, axes, (x0, y0, x1, y1) = _outline_axes(plt, rows, picks, label_polygon(rec, 0), rec.shape)
     for j, k in enumerate(picks):
         t = ids[k]
         rgb = next(iter_frames(rec, start=t, stop=t + 1))
@@ -172,8 +187,8 @@ def write_unlabelled_figures(folder, rec, preset: RealPreset, tracks, predicted=
     folder.mkdir(parents=True, exist_ok=True)
     T = tracks.num_frames
     ids = kept_frames(rec, preset.step)[:T]
-    pos = to_full_px(tracks.positions, preset.scale)
-    nm, adj = np.asarray(tracks.node_mask), np.asarray(tracks.adjacency)
+    rows, radius = _outline_rows(tracks, preset, predicted)
+    _, pos, nm, adj = rows[0]
     finger = pusher_px(rec, tracks, preset, ids)
     if finger is not None:
         deep = deepest_frame(finger)
@@ -181,23 +196,9 @@ def write_unlabelled_figures(folder, rec, preset: RealPreset, tracks, predicted=
         moved = np.where(nm & nm[:1], np.linalg.norm(pos - pos[:1], axis=-1), 0.0)
         deep = int(np.argmax(moved.sum(axis=1)))
     picks = sorted({0, deep, T - 1})
-    radius = OUTLINE_RADIUS_X_QE * float(tracks.extra["qe_max"]) * (1.0 / preset.scale)
     series = against_tracks_series(tracks, preset, predicted)
-    rows = [("tracked", pos, nm, adj)]
-    if predicted is not None:
-        pred = to_full_px(predicted, preset.scale)
-        M = pred.shape[1]
-        rows.append(("predicted", pred, np.repeat(nm[:1, :M], len(pred), 0), adj[:1, :M, :M]))
-    shown = [pos[k][nm[k]] for k in picks]  # every outline drawn inside the crop
-    if predicted is not None:
-        shown += [pred[k][nm[0, :M]] for k in picks]
-    shown = np.concatenate(shown)
-    (x0, y0), (x1, y1) = shown.min(0) - 80, shown.max(0) + 80
-    x0, y0 = max(0, int(x0)), max(0, int(y0 - 120))  # room above for the finger
-    x1, y1 = min(rec.shape[1], int(x1)), min(rec.shape[0], int(y1))
-    fig, axes = plt.subplots(
-        len(rows), len(picks), figsize=(4.2 * len(picks), 3.2 * len(rows)), squeeze=False
-    )
+    shown = np.concatenate([p[k][m[k]] for _, p, m, _ in rows for k in picks])  # in the crop
+    fig, axes, (x0, y0, x1, y1) = _outline_axes(plt, rows, picks, shown, rec.shape)
     for j, k in enumerate(picks):
         t = int(ids[k])
         rgb = next(iter_frames(rec, start=t, stop=t + 1))
