@@ -69,11 +69,12 @@ from deformjax.pipeline.real_report import (
     write_unlabelled_figures,
 )
 from deformjax.pipeline.real_scores import (
-    contour_against_tracks,
+    against_tracks_series,
     loop_closure_px,
     recording_preset,
     score_recording,
     seed_spread,
+    series_means,
     to_full_px,
 )
 from deformjax.pipeline.real_stages import (
@@ -206,6 +207,11 @@ def reproduce_real(
         scores[rec.name] = score_recording(
             rec, rp, tracks_by_name[rec.name][1], flow, pred, mask0, kinematic=kin
         )
+    held_series = (  # the label-free comparison of a press without labels, frame by frame
+        None
+        if held.labels_px is not None
+        else against_tracks_series(tracks_by_name[held.name][1], held_preset, predicted)
+    )
     metrics = {
         "preset": "real",
         "folder": str(folder),
@@ -220,11 +226,7 @@ def reproduce_real(
         "failures": failures,
         "unscored": {} if held.labels_px is not None else {held.name: unlabelled_note(held)},
         "loop_closure_px": loop_closure,
-        "against_tracks": {}
-        if held.labels_px is not None
-        else {
-            held.name: contour_against_tracks(tracks_by_name[held.name][1], held_preset, predicted)
-        },
+        "against_tracks": {} if held_series is None else {held.name: series_means(held_series)},
         "seed_spread": seed_spread(
             tracks_by_name[held.name][1],
             held_preset,
@@ -251,8 +253,13 @@ def reproduce_real(
         )
         if held.name in scores
         else write_unlabelled_figures(
-            out / "figures", held, held_preset, tracks_by_name[held.name][1], predicted
-        )
+            out / "figures",
+            held,
+            held_preset,
+            tracks_by_name[held.name][1],
+            predicted,
+            held_series,
+        )  # fmt: skip
         if held.name in tracks_by_name
         else []
     )

@@ -24,11 +24,13 @@ import numpy as np
 from deformjax.pipeline.real_preset import KNOWN_ROIS, RealPreset
 
 DEFAULT_TEST = "plasticine_centre"
-UNLABELLED_NOTE = (
-    "no contour labels (fixed_control_points.npy): the contour distance, the silhouette IoU, the "
-    "labels carried and the flow floor (it carries the labels) cannot be scored; the track's "
-    "loop closure and a label-free comparison with the tracked outline are reported instead"
+UNSCORED = (
+    "the contour distance, the silhouette IoU, the labels carried and the flow floor (it "
+    "carries the labels) cannot be scored; the track's loop closure and a label-free comparison "
+    "with the tracked outline are reported instead"
 )
+"""What the report says cannot be scored on a test recording without labels, and what is."""
+UNLABELLED_NOTE = f"no contour labels (fixed_control_points.npy): {UNSCORED}"
 """What the report says of a test recording without labels."""
 
 
@@ -192,9 +194,9 @@ def known_roi(rec) -> tuple[int, int, int, int] | None:
 def unlabelled_note(rec) -> str:
     """What the report says of a test recording without labels: why its label file is not
     used (:attr:`~deformjax.io.real.RealRecording.labels_note`) where it has one, and what cannot
-    be scored (:data:`UNLABELLED_NOTE`)."""
+    be scored (:data:`UNSCORED`)."""
     if getattr(rec, "labels_note", None):
-        return f"{rec.labels_note}; " + UNLABELLED_NOTE.split(": ", 1)[1]
+        return f"{rec.labels_note}; {UNSCORED}"
     return UNLABELLED_NOTE
 
 

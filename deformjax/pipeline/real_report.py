@@ -166,7 +166,9 @@ def write_figures(
     return [str(p) for p in paths]
 
 
-def write_unlabelled_figures(folder, rec, preset: RealPreset, tracks, predicted=None) -> list:
+def write_unlabelled_figures(
+    folder, rec, preset: RealPreset, tracks, predicted=None, series=None
+) -> list:
     """The held-out press's figures where it has no labels: ``outlines.png`` (its first, deepest
     and last tracked frame with the tracked graph's outline and, given ``predicted`` ``[T,M,2]``
     in the track's pixels, the predicted one over the real frame) and ``contour_error.png`` (the
@@ -174,7 +176,8 @@ def write_unlabelled_figures(folder, rec, preset: RealPreset, tracks, predicted=
     against frame: :func:`~deformjax.pipeline.real_scores.against_tracks_series`, a label-free
     comparison, the tracking not ground truth). The deepest press: the tracked frame where the
     pusher is farthest from its frame-0 place (else where the tracked nodes are farthest from
-    frame 0's). Returns the paths written."""
+    frame 0's). ``series``: the distances where the caller has them already (computed here
+    otherwise). Returns the paths written."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -196,7 +199,8 @@ def write_unlabelled_figures(folder, rec, preset: RealPreset, tracks, predicted=
         moved = np.where(nm & nm[:1], np.linalg.norm(pos - pos[:1], axis=-1), 0.0)
         deep = int(np.argmax(moved.sum(axis=1)))
     picks = sorted({0, deep, T - 1})
-    series = against_tracks_series(tracks, preset, predicted)
+    if series is None:
+        series = against_tracks_series(tracks, preset, predicted)
     shown = np.concatenate([p[k][m[k]] for _, p, m, _ in rows for k in picks])  # in the crop
     fig, axes, (x0, y0, x1, y1) = _outline_axes(plt, rows, picks, shown, rec.shape)
     for j, k in enumerate(picks):

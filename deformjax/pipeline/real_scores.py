@@ -150,7 +150,12 @@ def contour_against_tracks(
     their names against the same outlines, drawn once. A label-free comparison: the tracking is
     not ground truth, so this says how far a prediction strays from it, not how right it is.
     The per-frame series: :func:`against_tracks_series`."""
-    series = against_tracks_series(tracks, preset, predicted, others)
+    return series_means(against_tracks_series(tracks, preset, predicted, others))
+
+
+def series_means(series: dict[str, np.ndarray]) -> dict[str, float]:
+    """The mean over frames 1..T-1 of each of :func:`against_tracks_series`' series (NaN
+    frames left out; NaN where none is left)."""
     return {
         name: float(np.nanmean(d[1:])) if np.isfinite(d[1:]).any() else float("nan")
         for name, d in series.items()
